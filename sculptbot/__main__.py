@@ -1,0 +1,5 @@
+import sys
+
+from sculptbot.cli import main
+
+sys.exit(main())

@@ -1,0 +1,300 @@
+"""A thin typed layer over zenoh-python.
+
+Keys are namespaced per robot: topic "camera/cam0/frames" on robot "cell1" is the Zenoh key
+"sculptbot/cell1/camera/cam0/frames". Runtime keys start with "_" (heartbeats, liveliness, query traces,
+service info), so `sculptbot/<robot>/**` is everything a recorder needs.
+
+The default session is local: peer mode, connecting to a router on 127.0.0.1:7447 (`sculptbot router`, which
+`sculptbot up` starts), listening on a loopback port, multicast scouting off. Nothing leaves the machine
+unless the user passes --connect/--listen/--config.
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import logging
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from typing import Callable
+
+import zenoh
+
+from sculptbot import messages
+from sculptbot.messages import Header, MessageError, decode, encode
+from sculptbot.schemas import ErrorReply, QueryTrace
+
+log = logging.getLogger("sculptbot.bus")
+
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+TRACE, HEARTBEAT, LIVE, INFO = "_trace", "_heartbeat", "_live", "_info"
+
+
+class QueryError(RuntimeError):
+    """A query got an error reply, or no reply at all."""
+
+    def __init__(self, text: str, kind: str = "error"):
+        super().__init__(text)
+        self.kind = kind
+
+
+@dataclass
+class BusConfig:
+    robot: str = "default"
+    mode: str = "peer"
+    connect: list[str] = field(default_factory=lambda: [DEFAULT_ROUTER])
+    listen: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:0"])
+    config_file: str | None = None
+    multicast_scouting: bool = False
+    shared_memory: bool | None = None  # None: zenoh's default (on)
+
+    def to_args(self) -> list[str]:
+        """The command-line flags that reproduce this config (the launcher passes them to children)."""
+        args = ["--robot", self.robot, "--mode", self.mode]
+        for e in self.connect:
+            args += ["--connect", e]
+        for e in self.listen:
+            args += ["--listen", e]
+        if self.config_file:
+            args += ["--config", self.config_file]
+        if not self.multicast_scouting:
+            args.append("--no-multicast-scouting")
+        if self.shared_memory is False:
+            args.append("--no-shm")
+        return args
+
+
+def add_bus_args(parser: argparse.ArgumentParser) -> None:
+    """The standard zenoh flags (as in zenoh-python's examples) plus --robot."""
+    g = parser.add_argument_group("bus")
+    g.add_argument("--robot", default="default", help="namespace: all keys are sculptbot/<robot>/...")
+    g.add_argument("--mode", "-m", choices=["peer", "client", "router"], default="peer")
+    g.add_argument("--connect", "-e", action="append", default=None, metavar="ENDPOINT",
+                   help=f"endpoint to connect to (default {DEFAULT_ROUTER})")
+    g.add_argument("--listen", "-l", action="append", default=None, metavar="ENDPOINT",
+                   help="endpoint to listen on (default tcp/127.0.0.1:0, loopback only)")
+    g.add_argument("--config", "-c", dest="zenoh_config", default=None, help="zenoh JSON5 config file")
+    g.add_argument("--no-multicast-scouting", action="store_true", default=True,
+                   help="disable multicast scouting (the default)")
+    g.add_argument("--multicast-scouting", dest="no_multicast_scouting", action="store_false",
+                   help="enable multicast scouting (finds peers on the LAN)")
+    g.add_argument("--no-shm", action="store_true", help="disable zenoh shared memory transport")
+
+
+def config_from_args(args: argparse.Namespace) -> BusConfig:
+    cfg = BusConfig(robot=args.robot, mode=args.mode, config_file=args.zenoh_config,
+                    multicast_scouting=not args.no_multicast_scouting,
+                    shared_memory=False if args.no_shm else None)
+    if args.connect is not None:
+        cfg.connect = args.connect
+    if args.listen is not None:
+        cfg.listen = args.listen
+    return cfg
+
+
+def zenoh_config(cfg: BusConfig) -> zenoh.Config:
+    conf = zenoh.Config.from_file(cfg.config_file) if cfg.config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(cfg.mode))
+    if cfg.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(cfg.connect))
+    if cfg.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(cfg.listen))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+    if cfg.shared_memory is not None:
+        conf.insert_json5("transport/shared_memory/enabled", json.dumps(cfg.shared_memory))
+    return conf
+
+
+_zenoh_log_started = False
+
+
+def open_session(cfg: BusConfig) -> zenoh.Session:
+    global _zenoh_log_started
+    if not _zenoh_log_started:
+        zenoh.init_log_from_env_or("error")
+        _zenoh_log_started = True
+    return zenoh.open(zenoh_config(cfg))
+
+
+class Publisher:
+    """Typed publisher: fills in the header (instance id, per-publisher sequence, publish time)."""
+
+    def __init__(self, bus: "Bus", topic: str, cls: type | None):
+        self.bus, self.topic, self.cls = bus, topic, cls
+        self.key = bus.key(topic)
+        self._pub = bus.session.declare_publisher(self.key, congestion_control=zenoh.CongestionControl.BLOCK)
+        self._seq = itertools.count(1)
+
+    def put(self, msg) -> messages.Message:
+        if self.cls is not None and not isinstance(msg, self.cls):
+            raise TypeError(f"publisher on {self.topic} sends {self.cls.__name__}, not {type(msg).__name__}")
+        msg = msg.with_header(Header(self.bus.instance, next(self._seq), self.bus.clock()))
+        self._pub.put(encode(msg))
+        return msg
+
+    def put_raw(self, payload: bytes) -> None:
+        self._pub.put(payload)
+
+    def close(self):
+        self._pub.undeclare()
+
+
+class IncomingQuery:
+    """A query received by a queryable. Reply exactly once; the reply and the request are traced."""
+
+    def __init__(self, bus: "Bus", topic: str, zquery: zenoh.Query):
+        self.bus, self.topic, self._q = bus, topic, zquery
+        self.payload = zquery.payload.to_bytes() if zquery.payload is not None else b""
+        self.request_header = Header()
+        self.replied = False
+        try:
+            self.request_header = messages.peek_schema(self.payload)[2]
+        except MessageError:
+            pass  # decode() will report it properly to whoever handles the query
+        self.bus.trace(topic, "request", self.request_header, self.payload)
+
+    def decode(self, cls: type | None = None):
+        return decode(self.payload, expect=cls)
+
+    def reply(self, msg) -> None:
+        msg = msg.with_header(Header(self.bus.instance, next(self.bus._reply_seq), self.bus.clock()))
+        data = encode(msg)
+        self._finish("reply", data, lambda: self._q.reply(self._q.key_expr, data))
+
+    def reply_error(self, text: str, kind: str = "error") -> None:
+        data = encode(ErrorReply(error=text, kind=kind).with_header(
+            Header(self.bus.instance, next(self.bus._reply_seq), self.bus.clock())))
+        self._finish("error", data, lambda: self._q.reply_err(data))
+
+    def _finish(self, role: str, data: bytes, send: Callable) -> None:
+        if self.replied:
+            raise RuntimeError(f"query on {self.topic} answered twice")
+        self.replied = True
+        try:
+            send()
+        finally:
+            self._q.drop()  # finalise now, or the caller waits for its full timeout
+        self.bus.trace(self.topic, role, self.request_header, data)
+
+
+class Bus:
+    """One zenoh session, namespaced by robot, with typed publish/subscribe and query/reply."""
+
+    def __init__(self, cfg: BusConfig | None = None, instance: str | None = None,
+                 clock: Callable[[], int] = time.time_ns, session: zenoh.Session | None = None):
+        self.cfg = cfg or BusConfig()
+        self.instance = instance or uuid.uuid4().hex[:12]
+        self.clock = clock
+        self.session = session or open_session(self.cfg)
+        self.prefix = f"sculptbot/{self.cfg.robot}"
+        self._query_seq = itertools.count(1)
+        self._reply_seq = itertools.count(1)
+        self._trace_pubs: dict[str, Publisher] = {}
+        self._trace_lock = threading.Lock()
+        self._declared: list = []
+
+    # ----------------------------------------------------------------------------------- keys
+    def key(self, topic: str) -> str:
+        return f"{self.prefix}/{topic}"
+
+    def topic_of(self, key: str) -> str:
+        return key[len(self.prefix) + 1:] if key.startswith(self.prefix + "/") else key
+
+    # ----------------------------------------------------------------------------------- pub/sub
+    def publisher(self, topic: str, cls: type | None = None) -> Publisher:
+        pub = Publisher(self, topic, cls)
+        self._declared.append(pub)
+        return pub
+
+    def subscribe(self, topic: str, callback: Callable, cls: type | None = None, raw: bool = False):
+        """callback(msg) per sample; with raw=True, callback(topic, payload_bytes). Runs on zenoh's thread:
+        keep it short (enqueue and return), or the session's receive path stalls."""
+        def on_sample(sample: zenoh.Sample):
+            payload = sample.payload.to_bytes()
+            if raw:
+                callback(self.topic_of(str(sample.key_expr)), payload)
+                return
+            try:
+                msg = decode(payload, expect=cls)
+            except MessageError as exc:
+                log.warning("dropping malformed message on %s: %s", sample.key_expr, exc)
+                return
+            callback(msg)
+        sub = self.session.declare_subscriber(self.key(topic), on_sample)
+        self._declared.append(sub)
+        return sub
+
+    # ----------------------------------------------------------------------------------- queries
+    def queryable(self, topic: str, on_query: Callable[[IncomingQuery], None]):
+        """on_query(IncomingQuery) runs on zenoh's thread; it may hand the query to another thread, which must
+        then reply (or reply_error)."""
+        qbl = self.session.declare_queryable(self.key(topic), lambda q: on_query(IncomingQuery(self, topic, q)))
+        self._declared.append(qbl)
+        return qbl
+
+    def serve(self, topic: str, handler: Callable, request_cls: type | None = None):
+        """A queryable answering on zenoh's thread: handler(request) -> reply message. Errors become replies."""
+        def on_query(q: IncomingQuery):
+            try:
+                q.reply(handler(q.decode(request_cls)))
+            except MessageError as exc:
+                q.reply_error(f"bad request on {topic}: {exc}", "bad_request")
+            except Exception as exc:  # the service stays up; the caller learns why
+                log.exception("query handler on %s failed", topic)
+                q.reply_error(f"{type(exc).__name__}: {exc}", "failed")
+        return self.queryable(topic, on_query)
+
+    def query(self, topic: str, request, reply_cls: type | None = None, timeout: float = 5.0):
+        """Send a typed request; return the typed reply. Raises QueryError for an error reply or no reply."""
+        req = request.with_header(Header(self.instance, next(self._query_seq), self.clock()))
+        replies = self.session.get(self.key(topic), payload=encode(req), timeout=timeout)
+        for reply in replies:
+            if reply.ok is not None:
+                return decode(reply.ok.payload.to_bytes(), expect=reply_cls)
+            try:
+                err = decode(reply.err.payload.to_bytes(), expect=ErrorReply)
+                raise QueryError(err.error, err.kind)
+            except MessageError:
+                raise QueryError(reply.err.payload.to_bytes().decode(errors="replace")) from None
+        raise QueryError(f"no reply on {self.key(topic)} within {timeout} s (is the service running?)", "timeout")
+
+    # ----------------------------------------------------------------------------------- runtime keys
+    def trace(self, topic: str, role: str, request_header: Header, payload: bytes) -> None:
+        with self._trace_lock:
+            pub = self._trace_pubs.get(topic)
+            if pub is None:
+                pub = self._trace_pubs[topic] = self.publisher(f"{TRACE}/{topic}", QueryTrace)
+            pub.put(QueryTrace(key=topic, role=role, request_source=request_header.source,
+                                           request_seq=request_header.seq, payload=payload))
+
+    def liveliness_token(self, service: str):
+        token = self.session.liveliness().declare_token(self.key(f"{LIVE}/{service}/{self.instance}"))
+        self._declared.append(token)
+        return token
+
+    def live_services(self, timeout: float = 1.0) -> list[tuple[str, str]]:
+        """(service, instance) for every liveliness token under this robot."""
+        out = []
+        for reply in self.session.liveliness().get(self.key(f"{LIVE}/**"), timeout=timeout):
+            if reply.ok is not None:
+                parts = self.topic_of(str(reply.ok.key_expr)).split("/")
+                if len(parts) == 3:
+                    out.append((parts[1], parts[2]))
+        return sorted(out)
+
+    def close(self) -> None:
+        for d in reversed(self._declared):
+            try:
+                d.undeclare()
+            except Exception:
+                pass
+        self._declared.clear()
+        self.session.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

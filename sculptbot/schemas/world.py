@@ -1,0 +1,110 @@
+"""Messages between the world, the cameras and the arm. Robot frame, metres, unless a field says otherwise.
+
+A grasp action is [x, y, z, rz, d]: fingertip centre position (m), yaw about z (degrees, wrapped to
+[-90, 90)), and final fingertip separation d (m). See ../shared/NOTES.md §1 for the paper's ranges.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sculptbot.messages import Message, array_field, message
+
+__all__ = ["CameraIntrinsics", "CameraFrame", "RenderRequest", "GraspRequest", "GraspResult", "ArmState",
+           "PointCloud", "WorldCommand", "WorldReply", "GroundTruthRequest", "GroundTruth"]
+
+
+@dataclass
+class CameraIntrinsics:
+    """Pinhole model of the colour stream (depth is aligned to colour)."""
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+
+@message("sculptbot.CameraFrame", 1)
+class CameraFrame(Message):
+    """One synchronised colour + depth frame. depth_mm is aligned to the colour image; 0 means no depth."""
+    camera: str
+    frame: int  # per-camera counter
+    capture_ns: int  # when the sensor captured it (camera clock mapped to epoch ns)
+    intrinsics: CameraIntrinsics
+    color: np.ndarray = array_field(dtype="uint8", shape=(None, None, 3))
+    depth_mm: np.ndarray = array_field(dtype="uint16", shape=(None, None))
+    depth_scale_m: float = 0.001  # metres per depth unit
+    serial: str = ""
+
+
+@message("sculptbot.RenderRequest", 1)
+class RenderRequest(Message):
+    """Ask the simulated world for a camera image. pose_world_camera: 4x4, camera frame is OpenCV
+    (x right, y down, z forward). `seed` drives the sensor noise so a render is reproducible."""
+    camera: str
+    intrinsics: CameraIntrinsics
+    pose_world_camera: np.ndarray = array_field(dtype="float64", shape=(4, 4))
+    seed: int = 0
+    frame: int = 0
+
+
+@message("sculptbot.GraspRequest", 1)
+class GraspRequest(Message):
+    action: np.ndarray = array_field(dtype="float64", shape=(5,))  # [x, y, z, rz_deg, d]
+
+
+@message("sculptbot.GraspResult", 1)
+class GraspResult(Message):
+    requested: np.ndarray = array_field(dtype="float64", shape=(5,))
+    executed: np.ndarray = array_field(dtype="float64", shape=(5,))  # measured: pose at the bottom, width closed
+    timings_s: dict | None = None  # phase -> seconds
+    ok: bool = True
+    error: str = ""
+
+
+@message("sculptbot.ArmState", 1)
+class ArmState(Message):
+    position: np.ndarray = array_field(dtype="float64", shape=(3,))  # fingertip centre (TCP)
+    quaternion_xyzw: np.ndarray = array_field(dtype="float64", shape=(4,))
+    gripper_width: float = 0.0
+    phase: str = "idle"  # idle | above | descend | close | open | retreat | error
+
+
+@message("sculptbot.PointCloud", 1)
+class PointCloud(Message):
+    points: np.ndarray = array_field(dtype="float32", shape=(None, 3))
+    frame_id: str = "robot"
+    colors: np.ndarray | None = array_field(dtype="uint8", shape=(None, 3), default=None)
+    source_frames: dict | None = None  # camera -> frame number it was made from
+    flags: list[str] | None = None  # e.g. ["missing:cam2"]
+    status: str = "ok"
+
+
+@message("sculptbot.WorldCommand", 1)
+class WorldCommand(Message):
+    """reset | save | restore | place_calibration_object | remove_calibration_object | squeeze"""
+    command: str
+    name: str = ""  # snapshot name for save/restore
+    args: dict | None = None
+
+
+@message("sculptbot.WorldReply", 1)
+class WorldReply(Message):
+    ok: bool
+    detail: str = ""
+    grasps: int = 0  # grasps applied since the last reset
+
+
+@message("sculptbot.GroundTruthRequest", 1)
+class GroundTruthRequest(Message):
+    surface_points: int = 4096
+    seed: int = 0
+
+
+@message("sculptbot.GroundTruth", 1)
+class GroundTruth(Message):
+    particles: np.ndarray = array_field(dtype="float32", shape=(None, 3))
+    surface: np.ndarray = array_field(dtype="float32", shape=(None, 3))
+    grasps: int = 0

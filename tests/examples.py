@@ -1,0 +1,37 @@
+"""One example instance of every message type, for the codec round-trip test.
+Whoever adds a message type adds an example here (test_every_registered_type_has_an_example checks)."""
+from __future__ import annotations
+
+import numpy as np
+
+from sculptbot import schemas as s
+
+_K = s.CameraIntrinsics(width=4, height=3, fx=600.0, fy=601.0, cx=2.0, cy=1.5)
+_rng = np.random.default_rng(0)
+
+EXAMPLES = [
+    s.Heartbeat(service="fusion", instance="abc", kind="fusion", state="running", last_error="",
+                uptime_s=1.5, handled=3, errors=0, period_s=1.0, details={"cams": 4}),
+    s.ServiceInfo(service="fusion", kind="fusion", instance="abc", config={"k": [1, 2]},
+                  inputs={"a": "x/y"}, outputs={}, queryables={}, pid=12, host="h"),
+    s.QueryTrace(key="model/score", role="request", request_source="p", request_seq=3, payload=b"\x01\x02"),
+    s.ErrorReply(error="bad", kind="bad_request"),
+    s.Tick(count=1, value=2.5),
+    s.Numbers(values=np.array([1.0, float("nan"), -3.0])),
+    s.Total(total=3.0, count=2),
+    s.PlannerChoice(planner="geometric", options={"samples": 35}),
+    s.CameraFrame(camera="cam0", frame=5, capture_ns=10, intrinsics=_K,
+                  color=_rng.integers(0, 255, (3, 4, 3), dtype=np.uint8),
+                  depth_mm=_rng.integers(0, 2000, (3, 4), dtype=np.uint16), serial="123"),
+    s.RenderRequest(camera="cam0", intrinsics=_K, pose_world_camera=np.eye(4), seed=3, frame=1),
+    s.GraspRequest(action=np.array([0.6, 0.0, 0.22, 10.0, 0.02])),
+    s.GraspResult(requested=np.array([0.6, 0.0, 0.22, 10.0, 0.02]), executed=np.array([0.6, 0.0, 0.22, 10.0, 0.021]),
+                  timings_s={"close": 1.0}, ok=True),
+    s.ArmState(position=np.array([0.6, 0.0, 0.3]), quaternion_xyzw=np.array([1.0, 0, 0, 0]), gripper_width=0.08),
+    s.PointCloud(points=_rng.random((2048, 3), dtype=np.float32), colors=None, source_frames={"cam0": 5},
+                 flags=["missing:cam3"]),
+    s.WorldCommand(command="save", name="start"),
+    s.WorldReply(ok=True, detail="saved", grasps=0),
+    s.GroundTruthRequest(surface_points=100, seed=1),
+    s.GroundTruth(particles=_rng.random((10, 3), dtype=np.float32), surface=_rng.random((5, 3), dtype=np.float32)),
+]
