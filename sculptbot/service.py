@@ -61,6 +61,15 @@ class Refused(Exception):
         self.kind = kind
 
 
+class Pending:
+    """Return this from on_query to answer later (from a worker thread): the event loop stays free, so the
+    service can refuse or serve other requests meanwhile. The reply is `future`'s result (or its exception,
+    which becomes an error reply)."""
+
+    def __init__(self, future):
+        self.future = future
+
+
 class Service:
     """Base class. Subclasses set `kind`, a `Config` dataclass, and the port dicts (in __init__ when the
     topics depend on the config)."""
@@ -168,6 +177,8 @@ class Runner:
         self.ctx.now_ns = request.header.stamp_ns
         try:
             reply = self.service.on_query(self.ctx, name, request)
+            if isinstance(reply, Pending):
+                return reply
             if spec.reply is not None and not isinstance(reply, spec.reply):
                 raise TypeError(f"handler returned {type(reply).__name__}, declared {spec.reply.__name__}")
             self.handled += 1
@@ -178,6 +189,23 @@ class Runner:
             return ErrorReply(error=str(exc), kind=exc.kind)
         except Exception as exc:
             self._fail(f"query {name!r} failed: {type(exc).__name__}: {exc}\n{traceback.format_exc()}")
+            return ErrorReply(error=f"{type(exc).__name__}: {exc}", kind="failed")
+
+    def resolve(self, name: str, pending: Pending):
+        """The reply of a finished Pending (or an ErrorReply for its exception)."""
+        spec = self.service.queryables[name]
+        try:
+            reply = pending.future.result()
+            if spec.reply is not None and not isinstance(reply, spec.reply):
+                raise TypeError(f"worker returned {type(reply).__name__}, declared {spec.reply.__name__}")
+            self.handled += 1
+            return reply
+        except Refused as exc:
+            self.errors += 1
+            self.last_error = str(exc)
+            return ErrorReply(error=str(exc), kind=exc.kind)
+        except Exception as exc:
+            self._fail(f"query {name!r} failed in its worker: {type(exc).__name__}: {exc}")
             return ErrorReply(error=f"{type(exc).__name__}: {exc}", kind="failed")
 
     def tick(self, now_ns: int) -> None:
@@ -245,12 +273,18 @@ class Harness:
         self.runner.message(name, payload)
         return self.outputs[before:]
 
-    def query(self, name: str, request, at_ns: int | None = None):
+    def query(self, name: str, request, at_ns: int | None = None, wait: bool = True):
         """Send a query; return the reply (an ErrorReply when refused or failed)."""
-        return self.query_raw(name, encode(self._stamp(request, at_ns)))
+        return self.query_raw(name, encode(self._stamp(request, at_ns)), wait)
 
-    def query_raw(self, name: str, payload: bytes):
-        return decode(encode(self.runner.query(name, payload)))
+    def query_raw(self, name: str, payload: bytes, wait: bool = True):
+        """With wait=False a deferred (Pending) answer is returned as is, to test concurrent requests."""
+        reply = self.runner.query(name, payload)
+        if isinstance(reply, Pending):
+            if not wait:
+                return reply
+            reply = self.runner.resolve(name, reply)
+        return decode(encode(reply))
 
     def tick(self, at_ns: int | None = None) -> list:
         before = len(self.outputs)
@@ -337,10 +371,12 @@ def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading
                 continue
             if ev[0] == "msg":
                 runner.message(ev[1], ev[2])
-            elif ev[0] == "query":
-                q = ev[2]
-                reply = runner.query(ev[1], q.payload)
-                if isinstance(reply, ErrorReply):
+            elif ev[0] in ("query", "done"):
+                name, q = ev[1], ev[2]
+                reply = runner.query(name, q.payload) if ev[0] == "query" else runner.resolve(name, ev[3])
+                if isinstance(reply, Pending):
+                    reply.future.add_done_callback(lambda _f, n=name, q=q, p=reply: events.put(("done", n, q, p)))
+                elif isinstance(reply, ErrorReply):
                     q.reply_error(reply.error, reply.kind)
                 else:
                     q.reply(reply)
