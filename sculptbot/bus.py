@@ -59,8 +59,7 @@ class BusConfig:
             args += ["--listen", e]
         if self.config_file:
             args += ["--config", self.config_file]
-        if not self.multicast_scouting:
-            args.append("--no-multicast-scouting")
+        args.append("--multicast-scouting" if self.multicast_scouting else "--no-multicast-scouting")
         if self.shared_memory is False:
             args.append("--no-shm")
         return args

@@ -1,0 +1,74 @@
+"""Bus layer: flags, namespacing, typed query errors."""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import pytest
+
+from sculptbot.bus import DEFAULT_ROUTER, Bus, BusConfig, QueryError, add_bus_args, config_from_args, zenoh_config
+from sculptbot.schemas import Numbers, Tick, Total
+
+
+def _parse(*argv):
+    p = argparse.ArgumentParser()
+    add_bus_args(p)
+    return config_from_args(p.parse_args(list(argv)))
+
+
+def test_default_config_is_loopback_only_without_multicast():
+    cfg = _parse()
+    assert cfg.connect == [DEFAULT_ROUTER] and cfg.listen == ["tcp/127.0.0.1:0"] and not cfg.multicast_scouting
+    conf = json.loads(zenoh_config(cfg).get_json("scouting/multicast/enabled"))
+    assert conf is False
+    assert json.loads(zenoh_config(cfg).get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
+
+
+def test_standard_flags():
+    cfg = _parse("--mode", "client", "-e", "tcp/10.0.0.2:7447", "-l", "tcp/0.0.0.0:7448", "--robot", "cell2",
+                 "--multicast-scouting", "--no-shm")
+    assert (cfg.mode, cfg.connect, cfg.listen, cfg.robot) == ("client", ["tcp/10.0.0.2:7447"],
+                                                              ["tcp/0.0.0.0:7448"], "cell2")
+    assert cfg.multicast_scouting and cfg.shared_memory is False
+    assert _parse(*cfg.to_args()) == cfg  # the launcher passes configs on as flags
+
+
+def test_robot_namespaces_keys(router):
+    a = Bus(BusConfig(robot="alpha", connect=router.connect))
+    b = Bus(BusConfig(robot="beta", connect=router.connect))
+    got_a, got_b = [], []
+    try:
+        assert a.key("x/y") == "sculptbot/alpha/x/y"
+        a.subscribe("demo", got_a.append, Tick)
+        b.subscribe("demo", got_b.append, Tick)
+
+        time.sleep(1.0)
+        pub = a.publisher("demo", Tick)
+        for i in range(3):
+            pub.put(Tick(count=i, value=0.0))
+        time.sleep(0.5)
+        assert [m.count for m in got_a] == [0, 1, 2] and [m.header.seq for m in got_a] == [1, 2, 3]
+        assert got_b == []
+    finally:
+        a.close()
+        b.close()
+
+
+def test_query_without_queryable_times_out_with_clear_error(router):
+    with Bus(router) as bus:
+        with pytest.raises(QueryError, match="no reply") as exc:
+            bus.query("nobody/home", Numbers(values=np.zeros(1)), Total, timeout=0.5)
+        assert exc.value.kind == "timeout"
+
+
+def test_serve_replies_errors_for_bad_requests(router):
+    with Bus(router) as bus:
+        bus.serve("sum", lambda req: Total(total=float(req.values.sum()), count=req.values.size), Numbers)
+
+        time.sleep(0.3)
+        assert bus.query("sum", Numbers(values=np.ones(3)), Total).total == 3.0
+        with pytest.raises(QueryError, match="bad request") as exc:
+            bus.query("sum", Tick(count=1, value=1.0), Total)
+        assert exc.value.kind == "bad_request"

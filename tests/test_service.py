@@ -1,0 +1,165 @@
+"""Service base: logic tested with no bus (Harness), then the same services live over Zenoh."""
+from __future__ import annotations
+
+import signal
+import subprocess
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from sculptbot.bus import Bus, QueryError
+from sculptbot.example_services import Adder, Doubler, Ticker
+from sculptbot.messages import encode
+from sculptbot.schemas import ErrorReply, Heartbeat, Numbers, Tick, Total
+from sculptbot.service import Endpoint, Harness, Pending, Refused, Service, run_live
+from tests.conftest import start, stop
+
+
+def test_harness_feeds_messages_and_collects_outputs():
+    h = Harness(Doubler.from_config_dict({"factor": 3.0}))
+    out = h.send("ticks", Tick(count=1, value=2.0), at_ns=1000)
+    assert [(name, m.value) for name, m in out] == [("doubled", 6.0)]
+    assert out[0][1].header.stamp_ns == 1000  # event time, not wall clock
+
+
+def test_harness_query_and_refusal():
+    h = Harness(Adder())
+    assert h.query("sum", Numbers(values=np.array([1.0, 2.0]))).total == 3.0
+    err = h.query("sum", Numbers(values=np.array([np.nan])))
+    assert isinstance(err, ErrorReply) and err.kind == "bad_request" and "NaN" in err.error
+
+
+def test_malformed_input_is_counted_and_service_keeps_serving():
+    h = Harness(Doubler())
+    assert h.send_raw("ticks", b"\x00garbage") == []
+    assert h.runner.errors == 1 and "malformed" in h.runner.last_error
+    wrong_type = encode(Numbers(values=np.zeros(2)))
+    assert h.send_raw("ticks", wrong_type) == []
+    assert h.runner.errors == 2
+    assert len(h.send("ticks", Tick(count=2, value=1.0))) == 1  # still serving
+
+
+def test_malformed_request_gets_error_reply():
+    h = Harness(Adder())
+    err = h.query_raw("sum", b"\xc1")
+    assert isinstance(err, ErrorReply) and err.kind == "bad_request"
+
+
+def test_unknown_config_key_is_a_clear_error():
+    with pytest.raises(ValueError, match="unknown config keys.*'factr'"):
+        Doubler.from_config_dict({"factr": 2})
+
+
+def test_undeclared_output_is_an_error():
+    class Sneaky(Doubler):
+        def on_message(self, ctx, name, msg):
+            ctx.publish("elsewhere", msg)
+    h = Harness(Sneaky())
+    h.send("ticks", Tick(count=1, value=1.0))
+    assert "no declared output" in h.runner.last_error
+
+
+class Slow(Service):
+    """Answers from a worker thread; refuses a second request while one runs."""
+    kind = "slow-test"
+
+    @dataclass
+    class Config:
+        seconds: float = 0.3
+
+    queryables = {"work": Endpoint("test/work", Numbers, Total)}
+
+    def __init__(self, config=None, name=None):
+        super().__init__(config, name)
+        self.pool = ThreadPoolExecutor(1)
+        self.busy = threading.Lock()
+
+    def on_query(self, ctx, name, request):
+        if not self.busy.acquire(blocking=False):
+            raise Refused("busy with another request", "busy")
+
+        def work():
+            try:
+                time.sleep(self.config.seconds)
+                return Total(total=float(request.values.sum()), count=int(request.values.size))
+            finally:
+                self.busy.release()
+        return Pending(self.pool.submit(work))
+
+
+def test_pending_reply_and_busy_refusal_in_harness():
+    h = Harness(Slow())
+    first = h.query("work", Numbers(values=np.ones(3)), wait=False)
+    assert isinstance(first, Pending)
+    second = h.query("work", Numbers(values=np.ones(3)))
+    assert isinstance(second, ErrorReply) and second.kind == "busy"
+    assert h.runner.resolve("work", first).total == 3.0
+
+
+def test_live_services_pubsub_query_heartbeat(router):
+    stop_evt = threading.Event()
+    services = [Ticker.from_config_dict({"period_s": 0.05}), Doubler(), Adder(), Slow()]
+    threads = [threading.Thread(target=run_live, args=(s, router, stop_evt, False)) for s in services]
+    for t in threads:
+        t.start()
+    bus = Bus(router)
+    doubled, beats = [], []
+    bus.subscribe("demo/doubled", doubled.append, Tick)
+    bus.subscribe("_heartbeat/**", beats.append, Heartbeat)
+    try:
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline and (len(doubled) < 5 or len(bus.live_services()) < 4):
+            time.sleep(0.2)
+        assert len(doubled) >= 5 and all(m.value == 2 * m.count for m in doubled)
+        assert bus.query("demo/sum", Numbers(values=np.arange(4.0)), Total).total == 6.0
+        with pytest.raises(QueryError, match="empty"):
+            bus.query("demo/sum", Numbers(values=np.zeros(0)), Total)
+        # A worker-thread reply, and a concurrent request refused while it runs.
+        results = {}
+        t = threading.Thread(target=lambda: results.setdefault(
+            "first", bus.query("test/work", Numbers(values=np.ones(2)), Total)))
+        t.start()
+        time.sleep(0.1)
+        with pytest.raises(QueryError) as busy:
+            bus.query("test/work", Numbers(values=np.ones(2)), Total)
+        assert busy.value.kind == "busy"
+        t.join()
+        assert results["first"].total == 2.0
+        # Garbage on an input is logged and counted; the service keeps serving.
+        bus.session.put(bus.key("demo/ticks"), b"\x01not a message")
+        time.sleep(1.5)
+        n = len(doubled)
+        time.sleep(0.5)
+        assert len(doubled) > n
+        dbl = [b for b in beats if b.service == "doubler"]
+        assert dbl[-1].errors >= 1 and "malformed" in dbl[-1].last_error and dbl[-1].state == "running"
+        assert {("ticker", "running"), ("adder", "running")} <= {(b.service, b.state) for b in beats}
+    finally:
+        stop_evt.set()
+        for t in threads:
+            t.join(10)
+        bus.close()
+    assert not any(t.is_alive() for t in threads)
+
+
+def test_sigterm_stops_a_service_process_cleanly(router):
+    proc = start(router, "run", "adder", stderr=subprocess.PIPE)
+    bus = Bus(router)
+    try:
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline and not bus.live_services():
+            time.sleep(0.2)
+        assert [s for s, _ in bus.live_services()] == ["adder"]
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(10) == 0
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and bus.live_services():
+            time.sleep(0.1)
+        assert bus.live_services() == []
+    finally:
+        stop(proc)
+        bus.close()
