@@ -1,0 +1,87 @@
+"""A client for a running cell: what command-line tools (demo, calibrate, collect) do over the bus.
+
+    with Cell(bus_cfg) as cell:
+        cell.wait_for(["world", "arm", "cam0"])
+        frames = cell.capture()                  # one synchronous capture round from every camera
+        result = cell.grasp([0.6, 0, 0.2, 30, 0.015])
+"""
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from sculptbot.bus import Bus, BusConfig, QueryError
+from sculptbot.schemas import (CameraFrame, GraspRequest, GraspResult, GroundTruth, GroundTruthRequest, Tick,
+                               WorldCommand, WorldReply)
+
+TRIGGER_TOPIC = "camera/trigger"
+
+
+class Cell:
+    def __init__(self, cfg: BusConfig, cameras: tuple[str, ...] = ("cam0", "cam1", "cam2", "cam3")):
+        self.bus = Bus(cfg)
+        self.cameras = tuple(cameras)
+        self._frames: dict[tuple[str, int], CameraFrame] = {}
+        self._cv = threading.Condition()
+        for cam in self.cameras:
+            self.bus.subscribe(f"camera/{cam}/frames", self._on_frame, CameraFrame)
+        self._trigger = self.bus.publisher(TRIGGER_TOPIC, Tick)
+        self._round = int(time.time())  # capture rounds are unique across runs of the tool
+
+    def _on_frame(self, frame: CameraFrame) -> None:
+        with self._cv:
+            self._frames[(frame.camera, frame.frame)] = frame
+            self._cv.notify_all()
+
+    def wait_for(self, services: list[str], timeout: float = 120.0) -> None:
+        """Block until every named service holds a liveliness token; raise with the missing ones."""
+        deadline = time.monotonic() + timeout
+        missing = set(services)
+        while time.monotonic() < deadline:
+            missing = set(services) - {s for s, _ in self.bus.live_services()}
+            if not missing:
+                return
+            time.sleep(0.5)
+        raise TimeoutError(f"services not up after {timeout:.0f} s: {sorted(missing)}")
+
+    def capture(self, timeout: float = 30.0) -> dict[str, CameraFrame]:
+        """Trigger one capture round; return {camera: frame} for that round (raises if a camera is silent)."""
+        self._round += 1
+        rnd = self._round
+        self._trigger.put(Tick(count=rnd, value=0.0))
+        deadline = time.monotonic() + timeout
+        with self._cv:
+            while True:
+                got = {c: self._frames[(c, rnd)] for c in self.cameras if (c, rnd) in self._frames}
+                if len(got) == len(self.cameras):
+                    return got
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError(f"capture round {rnd}: no frame from {sorted(set(self.cameras) - set(got))}")
+                self._cv.wait(left)
+
+    def grasp(self, action, timeout: float = 120.0) -> GraspResult:
+        return self.bus.query("arm/grasp", GraspRequest(action=np.asarray(action, dtype=np.float64)),
+                              GraspResult, timeout=timeout)
+
+    def world(self, command: str, name: str = "", timeout: float = 60.0, **args) -> WorldReply:
+        return self.bus.query("world/command", WorldCommand(command=command, name=name, args=args or None),
+                              WorldReply, timeout=timeout)
+
+    def ground_truth(self, surface_points: int = 4096, seed: int = 0) -> GroundTruth:
+        return self.bus.query("world/ground_truth", GroundTruthRequest(surface_points=surface_points, seed=seed),
+                              GroundTruth, timeout=30.0)
+
+    def close(self) -> None:
+        self.bus.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+__all__ = ["Cell", "QueryError", "TRIGGER_TOPIC"]

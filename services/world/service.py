@@ -1,0 +1,179 @@
+"""The simulated world: MPM clay on the stage, a MuJoCo FR3 speaking libfranka, and four RGB-D cameras.
+
+The arm service drives the robot at `robot_host` with the real franky client, exactly as a real Franka.
+When the simulated fingers have closed and come to rest, the robot's squeeze detector hands the world the
+*executed* grasp read from MuJoCo (fingertip centre, yaw, opening); the world squeezes the clay with it
+while the simulated gripper withholds its "done" reply. So the arm cannot open, retreat or answer its
+caller before the clay has been squeezed, and any render or ground-truth query made after a grasp reply
+shows the squeezed clay.
+
+Queryables: "world/render" (RenderRequest -> CameraFrame), "world/ground_truth" (GroundTruthRequest ->
+GroundTruth), "world/command" (WorldCommand -> WorldReply: reset, save, restore, place_calibration_object,
+remove_calibration_object, squeeze with args {"action": [x, y, z, rz, d]} to squeeze without the arm).
+Output "world/squeezes": a GraspResult per applied squeeze (requested = executed = the values from MuJoCo).
+"""
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from sculptbot.schemas import (CameraFrame, GraspResult, GroundTruth, GroundTruthRequest, RenderRequest,
+                               WorldCommand, WorldReply)
+from sculptbot.service import Endpoint, Output, Refused, Service
+
+
+class WorldService(Service):
+    kind = "world"
+    replayable = False  # it simulates a robot in real time
+
+    @dataclass
+    class Config:
+        fidelity: str = "default"  # "fast" for data collection (ClaySim fidelities)
+        threads: int | None = None  # Taichi CPU threads (None: all cores)
+        simulate_robot: bool = True  # False: clay and cameras only (squeeze via world/command)
+        robot_host: str = "127.0.0.2"  # libfranka's ports are fixed, so each world needs its own address
+        realtime: float = 1.0  # robot simulation pace (1.0 = wall clock)
+
+    def __init__(self, config=None, name=None):
+        super().__init__(config, name)
+        self.queryables = {
+            "render": Endpoint("world/render", RenderRequest, CameraFrame),
+            "ground_truth": Endpoint("world/ground_truth", GroundTruthRequest, GroundTruth),
+            "command": Endpoint("world/command", WorldCommand, WorldReply),
+        }
+        self.outputs = {"squeezes": Output("world/squeezes", GraspResult)}
+        self.heartbeat_period_s = 1.0
+        # The clay is touched by the event loop (queries) and by the robot's squeeze dispatcher thread.
+        self._clay_lock = threading.Lock()
+        self.clay = self.robot = None
+        self._particles = None  # cached for renders; refreshed whenever the clay changes
+        self._calibration_pose = None
+        self._snapshots: dict[str, dict] = {}
+        self._ctx = None
+
+    # ------------------------------------------------------------------------------------ lifecycle
+    def start(self, ctx) -> None:
+        from services.world.clay import ClaySim
+        self._ctx = ctx
+        self.clay = ClaySim(self.config.fidelity, threads=self.config.threads)
+        self._refresh()
+        if self.config.simulate_robot:
+            from services.world.robot import SimRobot
+            self.robot = SimRobot(host=self.config.robot_host, realtime=self.config.realtime,
+                                  on_squeeze=self._on_squeeze, hold_gripper=True)
+            address = self.robot.start()
+            self.log.info("simulated FR3 at %s (point the arm service's host here)", address)
+
+    def stop(self, ctx) -> None:
+        if self.robot is not None:
+            self.robot.stop()
+
+    def health(self):
+        details = {"grasps": self._grasps(), "particles": int(self.clay.n) if self.clay else 0}
+        if self.robot is not None:
+            details["robot"] = self.robot.address
+            if not self.robot.running or self.robot.error:
+                return "degraded", {**details, "robot_error": self.robot.error or "robot simulation stopped"}
+        return "running", details
+
+    # ------------------------------------------------------------------------------------ clay
+    def _grasps(self) -> int:
+        return int(self.clay.get_state()["grasps"]) if self.clay is not None else 0
+
+    def _refresh(self) -> None:
+        self._particles = self.clay.particles()
+
+    def _squeeze(self, action: np.ndarray, now_ns: int) -> dict:
+        t0 = time.perf_counter()
+        with self._clay_lock:
+            summary = self.clay.grasp(action)
+            self._refresh()
+        if not summary["finite"]:
+            raise RuntimeError(f"the clay simulation went unstable on {action.tolist()}")
+        e = summary["executed"]
+        executed = np.array([e["x"], e["y"], e["z"], e["rz"], e["d"]])
+        self._ctx.publish("squeezes", GraspResult(requested=np.asarray(action, float), executed=executed,
+                                                  timings_s={"mpm": time.perf_counter() - t0}, ok=True))
+        return summary
+
+    def _on_squeeze(self, event) -> None:
+        """Robot dispatcher thread: the fingers are closed and at rest; squeeze, then let the gripper reply."""
+        try:
+            self._squeeze(event.executed, time.time_ns())
+        except Exception as exc:  # reported in the heartbeat; the gripper is released either way
+            self.log.exception("squeeze failed")
+            self.robot.error = f"squeeze failed: {exc}"
+        finally:
+            event.release()
+
+    # ------------------------------------------------------------------------------------ queries
+    def on_query(self, ctx, name, request):
+        if name == "render":
+            return self._render(request, ctx.now_ns)
+        if name == "ground_truth":
+            if not 1 <= request.surface_points <= 1_000_000:
+                raise Refused(f"surface_points must be in [1, 1000000], got {request.surface_points}")
+            with self._clay_lock:
+                surface = self.clay.surface_points(request.surface_points, seed=request.seed)
+                particles = self._particles
+            return GroundTruth(particles=particles, surface=surface.astype(np.float32), grasps=self._grasps())
+        return self._command(request, ctx.now_ns)
+
+    def _render(self, request: RenderRequest, now_ns: int) -> CameraFrame:
+        from services.world import render, scene
+        K = request.intrinsics
+        if not (0 < K.width <= 4096 and 0 < K.height <= 4096):
+            raise Refused(f"image size {K.width}x{K.height} out of range")
+        if not np.all(np.isfinite([K.fx, K.fy, K.cx, K.cy])) or K.fx <= 0 or K.fy <= 0:
+            raise Refused(f"intrinsics must be finite with positive focal lengths, got {K}")
+        pose = request.pose_world_camera
+        if not np.all(np.isfinite(pose)) or not np.allclose(pose[3], [0, 0, 0, 1]):
+            raise Refused("pose_world_camera must be a finite rigid 4x4 transform")
+        with self._clay_lock:
+            # The clay is taken off the stage while the calibration object stands on it.
+            clay = None if self._calibration_pose is not None else self._particles
+            state = scene.SceneState(particles=clay, particle_radius=self.clay.cfg.spacing / 2,
+                                     calibration_pose=self._calibration_pose)
+        return render.frame_for(state, request, capture_ns=now_ns)
+
+    def _command(self, cmd: WorldCommand, now_ns: int) -> WorldReply:
+        from services.world import scene
+        c = cmd.command
+        if c == "reset":
+            with self._clay_lock:
+                self.clay.reset()
+                self._refresh()
+            return WorldReply(ok=True, detail="clay reset to the start cylinder", grasps=0)
+        if c == "save":
+            with self._clay_lock:
+                self._snapshots[cmd.name or "default"] = self.clay.get_state()
+            return WorldReply(ok=True, detail=f"saved {cmd.name or 'default'!r}", grasps=self._grasps())
+        if c == "restore":
+            snap = self._snapshots.get(cmd.name or "default")
+            if snap is None:
+                raise Refused(f"no snapshot named {cmd.name!r} (saved: {sorted(self._snapshots)})")
+            with self._clay_lock:
+                self.clay.set_state(snap)
+                self._refresh()
+            return WorldReply(ok=True, detail=f"restored {cmd.name or 'default'!r}", grasps=self._grasps())
+        if c == "place_calibration_object":
+            yaw = float((cmd.args or {}).get("yaw_deg", scene.CALIB_YAW_DEG))
+            self._calibration_pose = scene.calibration_object_pose(yaw)
+            return WorldReply(ok=True, detail=f"calibration object on the stage, yaw {yaw} deg",
+                              grasps=self._grasps())
+        if c == "remove_calibration_object":
+            self._calibration_pose = None
+            return WorldReply(ok=True, detail="calibration object removed", grasps=self._grasps())
+        if c == "squeeze":
+            action = np.asarray((cmd.args or {}).get("action", []), dtype=float)
+            if action.shape != (5,) or not np.all(np.isfinite(action)):
+                raise Refused(f"squeeze needs args.action = [x, y, z, rz, d], finite; got {action.tolist()}")
+            if not 0.0 <= action[4] <= 0.08:
+                raise Refused(f"squeeze width d must be in [0, 0.08] m, got {action[4]}")
+            summary = self._squeeze(action, now_ns)
+            return WorldReply(ok=True, detail=f"squeezed in {summary['substeps']} substeps", grasps=self._grasps())
+        raise Refused(f"unknown world command {c!r} (reset, save, restore, place_calibration_object, "
+                      "remove_calibration_object, squeeze)")

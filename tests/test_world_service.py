@@ -1,0 +1,77 @@
+"""The world service's queries, with no bus and no robot (the live cell is tested in test_sim_cell.py)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sculptbot.schemas import (CameraFrame, CameraIntrinsics, ErrorReply, GroundTruthRequest, RenderRequest,
+                               WorldCommand)
+from sculptbot.service import Harness
+from services.world import scene
+from services.world.service import WorldService
+
+
+@pytest.fixture(scope="module")
+def world():
+    return Harness(WorldService.from_config_dict({"simulate_robot": False, "fidelity": "fast"}))
+
+
+def _render(world, cam, seed=1):
+    return world.query("render", RenderRequest(camera=cam.name, intrinsics=cam.intrinsics,
+                                               pose_world_camera=cam.pose_world_camera, seed=seed, frame=0))
+
+
+def test_squeeze_changes_renders_and_ground_truth_and_restore_undoes_it(world):
+    cam = scene.default_cameras()[0]
+    assert world.query("command", WorldCommand(command="reset")).ok
+    assert world.query("command", WorldCommand(command="save", name="start")).ok
+    before, gt0 = _render(world, cam), world.query("ground_truth", GroundTruthRequest(surface_points=2048))
+    assert isinstance(before, CameraFrame) and before.depth_mm.shape == (480, 640)
+    reply = world.query("command", WorldCommand(command="squeeze", args={"action": [0.6, 0.0, 0.2, 0.0, 0.02]}))
+    assert reply.ok and reply.grasps == 1
+    after, gt1 = _render(world, cam), world.query("ground_truth", GroundTruthRequest(surface_points=2048))
+    assert np.mean(before.depth_mm != after.depth_mm) > 0.005  # the clay visibly changed
+    # The squeeze narrowed the clay along x (the closing axis at rz = 0) to about d.
+    assert np.ptp(gt0.particles[:, 0]) > 0.055
+    band = np.abs(gt1.particles[:, 1]) < 0.003
+    assert np.ptp(gt1.particles[band, 0]) < 0.02 + 0.004
+    published = world.outputs[-1]
+    assert published[0] == "squeezes" and published[1].executed[2] == pytest.approx(0.2285)  # z clamped at stage
+    assert world.query("command", WorldCommand(command="restore", name="start")).grasps == 0
+    np.testing.assert_array_equal(_render(world, cam).depth_mm, before.depth_mm)  # same state, same seed
+
+
+def test_calibration_object_is_rendered_when_placed(world):
+    cam = scene.default_cameras()[1]
+    plain = _render(world, cam)
+    assert world.query("command", WorldCommand(command="place_calibration_object")).ok
+    placed = _render(world, cam)
+    assert world.query("command", WorldCommand(command="remove_calibration_object")).ok
+    assert np.mean(plain.depth_mm != placed.depth_mm) > 0.01
+    np.testing.assert_array_equal(_render(world, cam).depth_mm, plain.depth_mm)
+
+
+@pytest.mark.parametrize("request_, match", [
+    (WorldCommand(command="fly"), "unknown world command"),
+    (WorldCommand(command="restore", name="never-saved"), "no snapshot"),
+    (WorldCommand(command="squeeze", args={"action": [0.6, 0.0, float("nan"), 0.0, 0.02]}), "finite"),
+    (WorldCommand(command="squeeze", args={"action": [0.6, 0.0]}), "x, y, z, rz, d"),
+    (WorldCommand(command="squeeze", args={"action": [0.6, 0.0, 0.2, 0.0, 0.5]}), "width"),
+])
+def test_bad_commands_are_refused_and_the_world_keeps_serving(world, request_, match):
+    reply = world.query("command", request_)
+    assert isinstance(reply, ErrorReply) and match in reply.error
+    assert world.query("command", WorldCommand(command="save", name="still-alive")).ok
+
+
+def test_bad_render_requests_are_refused(world):
+    nan_k = CameraIntrinsics(width=640, height=480, fx=float("nan"), fy=600.0, cx=320.0, cy=240.0)
+    reply = world.query("render", RenderRequest(camera="c", intrinsics=nan_k, pose_world_camera=np.eye(4)))
+    assert isinstance(reply, ErrorReply) and "intrinsics" in reply.error
+    bad_pose = np.eye(4)
+    bad_pose[3, 0] = 1.0
+    cam = scene.default_cameras()[0]
+    reply = world.query("render", RenderRequest(camera="c", intrinsics=cam.intrinsics, pose_world_camera=bad_pose))
+    assert isinstance(reply, ErrorReply) and "rigid" in reply.error
+    reply = world.query("ground_truth", GroundTruthRequest(surface_points=0))
+    assert isinstance(reply, ErrorReply)
