@@ -9,6 +9,9 @@ import sys
 
 COMMAND_MODULES = [
     "sculptbot.commands.core",  # run, router
+    "sculptbot.recorder",  # record
+    "sculptbot.recordings",  # recordings info|cat|recover
+    "sculptbot.replay",  # replay, replay --check
 ]
 
 

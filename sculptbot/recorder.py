@@ -1,0 +1,228 @@
+"""`sculptbot record`: every message under the robot's namespace into one MCAP file.
+
+The recorder must never slow a publisher: zenoh's callback only stamps the receive time and appends to the
+recorder's own queue, bounded by bytes. A writer thread drains it into the file (see recordings.py for the
+layout). When the queue is full the message is dropped and counted; drops are logged while running, stored
+in the file's metadata and printed at exit. The writer flushes (closes the MCAP chunk and hands it to the OS)
+every half flush interval, so after a kill -9 everything received more than one interval earlier is in the
+file, readable by `recordings recover`.
+"""
+from __future__ import annotations
+
+import collections
+import logging
+import os
+import signal
+import socket
+import threading
+import time
+
+from sculptbot import recordings
+from sculptbot.bus import INFO, Bus, add_bus_args, config_from_args
+from sculptbot.messages import MessageError, decode
+from sculptbot.schemas import ServiceInfo
+
+log = logging.getLogger("sculptbot.recorder")
+MAX_FLUSH_INTERVAL_S = 1.0
+
+
+class ByteQueue:
+    """FIFO of (topic, payload, receive_ns) bounded by total payload bytes; put never blocks."""
+
+    def __init__(self, max_bytes: int):
+        self.max_bytes = max_bytes
+        self._items: collections.deque = collections.deque()
+        self._bytes = 0
+        self._cv = threading.Condition()
+        self.received = self.dropped = self.dropped_bytes = self.peak_bytes = 0
+
+    def put(self, topic: str, payload: bytes) -> bool:
+        n = len(payload)
+        with self._cv:
+            # Stamped under the lock that orders the queue: file order is then log-time order.
+            now = time.time_ns()
+            self.received += 1
+            if self._bytes + n > self.max_bytes:
+                self.dropped += 1
+                self.dropped_bytes += n
+                return False
+            self._items.append((topic, payload, now))
+            self._bytes += n
+            self.peak_bytes = max(self.peak_bytes, self._bytes)
+            self._cv.notify()
+            return True
+
+    def get(self, timeout: float):
+        with self._cv:
+            if not self._items:
+                self._cv.wait(timeout)
+                if not self._items:
+                    return None
+            item = self._items.popleft()
+            self._bytes -= len(item[1])
+            return item
+
+    def wake(self) -> None:
+        with self._cv:
+            self._cv.notify_all()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+
+class Recorder:
+    """Subscribe, queue, write. start() then stop(); stop() returns the final counts."""
+
+    def __init__(self, bus: Bus, path: str, topics: list[str] | None = None, flush_interval_s: float = 1.0,
+                 max_queue_bytes: int = 256 << 20, info_timeout_s: float = 2.0):
+        if not 0 < flush_interval_s <= MAX_FLUSH_INTERVAL_S:
+            raise ValueError(f"flush interval must be in (0, {MAX_FLUSH_INTERVAL_S}] s, got {flush_interval_s}")
+        self.bus, self.path = bus, path
+        # ServiceInfo is always recorded: without it a recording cannot be re-executed or explained.
+        self.topics = list(topics) if topics else ["**"]
+        if topics and not recordings.TopicFilter(self.topics)(f"{INFO}/x"):
+            self.topics.append(f"{INFO}/**")
+        self.flush_interval_s = flush_interval_s
+        self.info_timeout_s = info_timeout_s
+        self.queue = ByteQueue(max_queue_bytes)
+        self._stop = threading.Event()
+        self._writer_thread: threading.Thread | None = None
+        self._info_thread: threading.Thread | None = None
+        self._subs: list = []
+        self.writer: recordings.RecordingWriter | None = None
+        self.start_ns = self.stop_ns = 0
+        self.info_fetched = 0
+
+    # ----------------------------------------------------------------------------------- receive side
+    def _subscribe(self) -> None:
+        earlier: list[str] = []
+        for pattern in self.topics:
+            # Overlapping patterns each deliver a sample: keep it only in the first that matches it.
+            seen_before = recordings.TopicFilter(list(earlier)) if earlier else None
+            put = self.queue.put
+
+            def on_sample(topic, payload, seen_before=seen_before, put=put):
+                if seen_before is None or not seen_before(topic):
+                    put(topic, payload)
+            self._subs.append(self.bus.subscribe(pattern, on_sample, raw=True))
+            earlier.append(pattern)
+
+    def _fetch_infos(self) -> None:
+        """Services already running published their ServiceInfo before we subscribed: ask them for it."""
+        try:
+            replies = self.bus.session.get(self.bus.key(f"{INFO}/**"), timeout=self.info_timeout_s)
+            for reply in replies:
+                if reply.ok is None:
+                    continue
+                payload = reply.ok.payload.to_bytes()
+                try:
+                    topic = f"{INFO}/{decode(payload, expect=ServiceInfo).service}"
+                except MessageError:
+                    topic = self.bus.topic_of(str(reply.ok.key_expr))
+                self.queue.put(topic, payload)
+                self.info_fetched += 1
+        except Exception as exc:  # the recording goes on without the late infos
+            log.warning("could not fetch service infos: %s", exc)
+
+    # ----------------------------------------------------------------------------------- write side
+    def _stats(self) -> dict:
+        q, w = self.queue, self.writer
+        return {"received": q.received, "written": w.written if w else 0, "dropped": q.dropped,
+                "dropped_bytes": q.dropped_bytes, "undecodable": w.undecodable if w else 0,
+                "bytes": w.bytes if w else 0, "peak_queue_bytes": q.peak_bytes, "info_fetched": self.info_fetched}
+
+    def _write_loop(self) -> None:
+        period = self.flush_interval_s / 2  # leaves half an interval for queueing latency
+        next_flush = time.monotonic() + period
+        reported = 0
+        while True:
+            item = self.queue.get(timeout=max(0.0, next_flush - time.monotonic()))
+            if item is not None:
+                self.writer.write(*item)
+            elif self._stop.is_set():
+                break  # stopped and drained
+            now = time.monotonic()
+            if now >= next_flush:
+                dropped = self.queue.dropped
+                if dropped != reported:
+                    log.warning("dropped %d messages (%.1f MB in all) since the last report: the writer is behind "
+                                "and the queue (%d MB) is full", dropped - reported,
+                                self.queue.dropped_bytes / 1e6, self.queue.max_bytes >> 20)
+                    # Stored as it happens, so even a killed recorder's file says it is incomplete.
+                    self.writer.add_metadata(recordings.STATS_METADATA, {**self._stats(), "at_ns": time.time_ns()})
+                    reported = dropped
+                self.writer.flush()
+                next_flush = now + period
+
+    # ----------------------------------------------------------------------------------- control
+    def start(self) -> None:
+        self.start_ns = time.time_ns()
+        self._subscribe()  # first, so the queue catches what arrives while the file opens
+        self.writer = recordings.RecordingWriter(self.path)
+        self.writer.add_metadata(recordings.START_METADATA, {
+            "robot": self.bus.cfg.robot, "topics": " ".join(self.topics), "start_ns": self.start_ns,
+            "host": socket.gethostname(), "pid": os.getpid(), "flush_interval_s": self.flush_interval_s,
+            "queue_max_bytes": self.queue.max_bytes})
+        self.writer.flush()
+        self._writer_thread = threading.Thread(target=self._write_loop, name="recorder-writer", daemon=True)
+        self._writer_thread.start()
+        self._info_thread = threading.Thread(target=self._fetch_infos, name="recorder-info", daemon=True)
+        self._info_thread.start()
+
+    def stop(self) -> dict:
+        for sub in self._subs:
+            try:
+                sub.undeclare()
+            except Exception:
+                pass
+        self._subs.clear()
+        if self._info_thread is not None:
+            self._info_thread.join(self.info_timeout_s + 1)
+        self._stop.set()
+        self.queue.wake()
+        if self._writer_thread is not None:
+            self._writer_thread.join()
+        self.stop_ns = time.time_ns()
+        stats = self._stats()
+        if self.writer is not None and not self.writer.closed:
+            self.writer.add_metadata(recordings.STATS_METADATA, {**stats, "start_ns": self.start_ns,
+                                                                "stop_ns": self.stop_ns, "finished": "true"})
+            self.writer.close()
+        return stats
+
+
+# --------------------------------------------------------------------------------------------- CLI
+
+def register(sub) -> None:
+    p = sub.add_parser("record", help="record every message of the robot's namespace to an MCAP file")
+    p.add_argument("-o", "--output", required=True, help="MCAP file to write")
+    p.add_argument("--topics", nargs="+", default=None,
+                   help="key expressions relative to the robot namespace (default **); _info/** is always added")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--flush-interval", type=float, default=1.0,
+                   help=f"seconds; after a kill -9 all but the last interval is in the file (max {MAX_FLUSH_INTERVAL_S})")
+    p.add_argument("--queue-mb", type=int, default=256, help="memory for messages waiting to be written")
+    add_bus_args(p)
+    p.set_defaults(func=cmd_record)
+
+
+def cmd_record(args) -> int:
+    if not 0 < args.flush_interval <= MAX_FLUSH_INTERVAL_S:
+        raise SystemExit(f"--flush-interval must be in (0, {MAX_FLUSH_INTERVAL_S}]")
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    bus = Bus(config_from_args(args))
+    rec = Recorder(bus, args.output, args.topics, args.flush_interval, args.queue_mb << 20)
+    rec.start()
+    log.info("recording %s on robot %s to %s", " ".join(rec.topics), bus.cfg.robot, args.output)
+    try:
+        stop.wait(args.duration)
+    finally:
+        stats = rec.stop()
+        bus.close()
+    secs = (rec.stop_ns - rec.start_ns) / 1e9
+    print(f"recorded {stats['written']} messages ({stats['bytes'] / 1e6:.1f} MB) in {secs:.1f} s to {args.output}; "
+          f"dropped {stats['dropped']} ({stats['dropped_bytes'] / 1e6:.1f} MB), "
+          f"undecodable {stats['undecodable']}, service infos fetched {stats['info_fetched']}", flush=True)
+    return 0

@@ -1,0 +1,393 @@
+"""Recordings: the MCAP layout SculptBot writes, a reader that tolerates truncated files, and
+`sculptbot recordings info|cat|recover`.
+
+Layout: one channel per (topic, schema); message encoding "msgpack" (the raw bus payload, unchanged), a JSON
+schema per channel (schema encoding "jsonschema", from messages.json_schema); MCAP `sequence` = header.seq,
+`publish_time` = header.stamp_ns, `log_time` = when the recorder received it. Payloads that do not decode go
+to a channel with no schema (schema id 0, channel metadata undecodable=true). Files are chunked without
+compression (compression costs more CPU than two shared cores have at camera rates); the recorder closes a
+chunk at every flush, so a killed recorder leaves every flushed chunk readable by a linear scan.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import struct
+import sys
+from dataclasses import dataclass
+from typing import Iterator
+
+import msgpack
+import zenoh
+from mcap.exceptions import McapError
+from mcap.records import Channel, Footer, Metadata, Schema
+from mcap.records import Message as McapMessage
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from sculptbot import messages, schemas  # noqa: F401  (schemas: registers every type for peek/lookup)
+from sculptbot.messages import MessageError
+
+MESSAGE_ENCODING = "msgpack"
+SCHEMA_ENCODING = "jsonschema"
+START_METADATA = "sculptbot.recording"  # written when recording starts: robot, topics, start time
+STATS_METADATA = "sculptbot.recorder"  # counts (received, written, dropped, undecodable): at each drop and at exit
+LIBRARY = "sculptbot"
+_U32, _U64 = 2**32, 2**64
+
+
+# ------------------------------------------------------------------------------------------- topics
+
+class TopicFilter:
+    """Zenoh key-expression patterns (relative to the robot namespace) matched against concrete topics."""
+
+    def __init__(self, patterns: list[str] | None):
+        self.patterns = [zenoh.KeyExpr(p) for p in patterns] if patterns else None
+        self._cache: dict[str, bool] = {}
+
+    def __call__(self, topic: str) -> bool:
+        if self.patterns is None:
+            return True
+        hit = self._cache.get(topic)
+        if hit is None:
+            try:
+                key = zenoh.KeyExpr(topic)
+                hit = any(p.includes(key) for p in self.patterns)
+            except Exception:  # not a valid key: it cannot have come over the bus under a pattern
+                hit = False
+            self._cache[topic] = hit
+        return hit
+
+
+# ------------------------------------------------------------------------------------------- writing
+
+def _header_fields(payload: bytes):
+    """(schema class, header) of a SculptBot payload; MessageError when it is not one we can file."""
+    name, version, header = messages.peek_schema(payload)
+    if not isinstance(name, str) or not isinstance(version, int):
+        raise MessageError("schema name or version has the wrong type")
+    cls = messages.lookup(name, version)
+    if (not isinstance(header.source, str) or not isinstance(header.seq, int) or not isinstance(header.stamp_ns, int)
+            or not 0 <= header.seq < _U32 or not 0 <= header.stamp_ns < _U64):  # MCAP field widths
+        raise MessageError(f"bad message header {header!r}")
+    return cls, header
+
+
+class RecordingWriter:
+    """Writes bus payloads into an MCAP file in the layout above. Not thread-safe: one writer thread."""
+
+    def __init__(self, path: str, chunk_size: int = 1 << 20):
+        self.path = path
+        self._file = open(path, "wb")
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.NONE)
+        self._writer.start(profile="", library=LIBRARY)
+        self._schemas: dict = {}
+        self._channels: dict = {}
+        self.written = self.undecodable = self.bytes = 0
+        self.closed = False
+
+    def _schema_id(self, cls) -> int:
+        sid = self._schemas.get(cls)
+        if sid is None:
+            data = json.dumps(messages.json_schema(cls), sort_keys=True).encode()
+            sid = self._schemas[cls] = self._writer.register_schema(cls.SCHEMA, SCHEMA_ENCODING, data)
+        return sid
+
+    def _channel_id(self, topic: str, cls) -> int:
+        cid = self._channels.get((topic, cls))
+        if cid is None:
+            if cls is None:
+                cid = self._writer.register_channel(topic, "", 0, {"undecodable": "true"})
+            else:
+                cid = self._writer.register_channel(topic, MESSAGE_ENCODING, self._schema_id(cls),
+                                                    {"schema_version": str(cls.VERSION)})
+            self._channels[(topic, cls)] = cid
+        return cid
+
+    def write(self, topic: str, payload: bytes, log_time: int) -> bool:
+        """File one payload; False when it did not decode (then it goes to the topic's schemaless channel)."""
+        try:
+            cls, header = _header_fields(payload)
+        except MessageError:
+            self._writer.add_message(self._channel_id(topic, None), log_time, payload, log_time, 0)
+            self.undecodable += 1
+            ok = False
+        else:
+            self._writer.add_message(self._channel_id(topic, cls), log_time, payload, header.stamp_ns, header.seq)
+            ok = True
+        self.written += 1
+        self.bytes += len(payload)
+        return ok
+
+    def write_raw(self, schema: Schema | None, channel: Channel, msg: McapMessage) -> None:
+        """Copy a record as it was (used by `recover`), keeping the original schema text."""
+        key = ("raw", channel.topic, channel.message_encoding, schema.name if schema else "",
+               schema.data if schema else b"", tuple(sorted(channel.metadata.items())))
+        cid = self._channels.get(key)
+        if cid is None:
+            sid = 0
+            if schema is not None:
+                skey = ("raw", schema.name, schema.encoding, schema.data)
+                sid = self._schemas.get(skey) or self._writer.register_schema(schema.name, schema.encoding, schema.data)
+                self._schemas[skey] = sid
+            cid = self._channels[key] = self._writer.register_channel(channel.topic, channel.message_encoding, sid,
+                                                                      dict(channel.metadata))
+        self._writer.add_message(cid, msg.log_time, msg.data, msg.publish_time, msg.sequence)
+        self.written += 1
+        self.bytes += len(msg.data)
+
+    def add_metadata(self, name: str, data: dict) -> None:
+        self._writer.add_metadata(name, {k: str(v) for k, v in data.items()})
+
+    def flush(self) -> None:
+        """Close the chunk in progress and hand everything to the OS: it survives a kill -9 from here on."""
+        self._writer.flush()
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            self._writer.finish()  # summary, chunk and message indexes, footer
+            self._file.close()
+
+
+# ------------------------------------------------------------------------------------------- reading
+
+@dataclass
+class Record:
+    topic: str
+    log_time: int
+    publish_time: int
+    sequence: int
+    payload: bytes
+    schema: str  # "" for undecodable payloads
+    channel_id: int
+
+
+class RecordingReader:
+    """Linear scan of an MCAP file that stops cleanly where a killed writer stopped.
+
+    After iterating: `finished` (the footer was reached), `error` (why the scan stopped early, if it did),
+    `metadata` (name, dict) in file order, `channels` and `schemas` by id."""
+
+    def __init__(self, path: str):
+        self.path = path
+        self.finished = False
+        self.error = ""
+        self.metadata: list[tuple[str, dict]] = []
+        self.channels: dict[int, Channel] = {}
+        self.schemas: dict[int, Schema] = {}
+
+    def records(self) -> Iterator:
+        """Every Schema, Channel, Message and Metadata record, in file order."""
+        with open(self.path, "rb") as f:
+            reader = StreamReader(f, record_size_limit=1 << 31)
+            it = reader.records
+            while True:
+                try:
+                    rec = next(it)
+                except StopIteration:
+                    return
+                except (McapError, struct.error, EOFError, ValueError, UnicodeDecodeError) as exc:
+                    # A kill -9 leaves a record half written; everything before it is intact.
+                    self.error = f"{type(exc).__name__} at byte {f.tell()} of {os.path.getsize(self.path)}"
+                    return
+                if isinstance(rec, Schema):
+                    self.schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    self.channels[rec.id] = rec
+                elif isinstance(rec, Metadata):
+                    self.metadata.append((rec.name, dict(rec.metadata)))
+                elif isinstance(rec, Footer):
+                    self.finished = True
+                yield rec
+
+    def messages(self, topics: list[str] | None = None) -> Iterator[Record]:
+        """Messages in log order (the recorder stamps and enqueues under one lock, so file order is log order)."""
+        wanted = TopicFilter(topics)
+        for rec in self.records():
+            if isinstance(rec, McapMessage):
+                ch = self.channels.get(rec.channel_id)
+                if ch is None or not wanted(ch.topic):
+                    continue
+                schema = self.schemas.get(ch.schema_id)
+                yield Record(ch.topic, rec.log_time, rec.publish_time, rec.sequence, rec.data,
+                             schema.name if schema else "", rec.channel_id)
+
+    def last_metadata(self, name: str) -> dict:
+        found = [d for n, d in self.metadata if n == name]
+        return found[-1] if found else {}
+
+
+def iter_messages(path: str, topics: list[str] | None = None) -> Iterator[Record]:
+    """Messages of a recording (finished or truncated) in log order, optionally only those on `topics`
+    (key expressions such as "camera/**")."""
+    return RecordingReader(path).messages(topics)
+
+
+# ------------------------------------------------------------------------------------------- tools
+
+def summarize(path: str) -> dict:
+    """Per topic: schema, count, bytes, first/last log time; per (topic, source): sequence gaps."""
+    reader = RecordingReader(path)
+    topics: dict[str, dict] = {}
+    streams: dict[tuple[str, str], dict] = {}
+    for rec in reader.messages():
+        t = topics.setdefault(rec.topic, {"schemas": set(), "count": 0, "bytes": 0, "undecodable": 0,
+                                          "first": rec.log_time, "last": rec.log_time})
+        t["count"] += 1
+        t["bytes"] += len(rec.payload)
+        t["last"] = rec.log_time
+        if not rec.schema:
+            t["undecodable"] += 1
+            continue
+        t["schemas"].add(rec.schema)
+        try:
+            source = messages.peek_schema(rec.payload)[2].source
+        except MessageError:
+            source = "?"
+        s = streams.setdefault((rec.topic, source), {"count": 0, "last": None, "missing": 0, "gaps": [],
+                                                     "out_of_order": 0})
+        s["count"] += 1
+        if s["last"] is not None:
+            if rec.sequence > s["last"] + 1:
+                s["missing"] += rec.sequence - s["last"] - 1
+                s["gaps"].append((s["last"] + 1, rec.sequence - 1))
+            elif rec.sequence <= s["last"]:
+                s["out_of_order"] += 1
+        s["last"] = max(rec.sequence, s["last"] or 0)
+    times = [v for t in topics.values() for v in (t["first"], t["last"])]
+    return {"path": path, "finished": reader.finished, "error": reader.error, "topics": topics,
+            "streams": streams, "messages": sum(t["count"] for t in topics.values()),
+            "start_ns": min(times) if times else 0, "end_ns": max(times) if times else 0,
+            "recording": reader.last_metadata(START_METADATA), "stats": reader.last_metadata(STATS_METADATA)}
+
+
+def format_info(s: dict) -> str:
+    duration = (s["end_ns"] - s["start_ns"]) / 1e9
+    state = "finished" if s["finished"] else f"NOT finished ({s['error'] or 'no footer'}; `recordings recover` it)"
+    lines = [f"file:      {s['path']} ({state})",
+             f"messages:  {s['messages']} in {duration:.3f} s"]
+    if s["recording"]:
+        lines.append(f"robot:     {s['recording'].get('robot', '?')}  topics: {s['recording'].get('topics', '**')}")
+    st = s["stats"]
+    if st:
+        lines.append(f"recorder:  received {st.get('received', '?')}, dropped {st.get('dropped', '?')} "
+                     f"({int(st.get('dropped_bytes', 0)) / 1e6:.1f} MB), undecodable {st.get('undecodable', '?')}")
+    lines.append("")
+    lines.append(f"{'topic':40s} {'schema':28s} {'count':>7s} {'MB':>9s} {'Hz':>8s}")
+    for topic in sorted(s["topics"]):
+        t = s["topics"][topic]
+        span = (t["last"] - t["first"]) / 1e9
+        hz = f"{(t['count'] - 1) / span:.1f}" if span > 0 and t["count"] > 1 else "-"
+        schema = ",".join(sorted(t["schemas"])) or "(none)"
+        if t["undecodable"]:
+            schema += f" +{t['undecodable']} undecodable"
+        lines.append(f"{topic:40s} {schema:28s} {t['count']:7d} {t['bytes'] / 1e6:9.3f} {hz:>8s}")
+    gappy = {k: v for k, v in s["streams"].items() if v["missing"] or v["out_of_order"]}
+    lines.append("")
+    if not gappy:
+        lines.append(f"sequence gaps: none ({len(s['streams'])} (topic, source) streams)")
+    else:
+        lines.append("sequence gaps (per topic and publisher):")
+        for (topic, source), v in sorted(gappy.items()):
+            ranges = ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in v["gaps"][:10])
+            more = " ..." if len(v["gaps"]) > 10 else ""
+            lines.append(f"  {topic} from {source}: {v['missing']} missing of {v['count'] + v['missing']} "
+                         f"(seq {ranges}{more}); {v['out_of_order']} out of order")
+    return "\n".join(lines)
+
+
+def _summarize_value(value):
+    """JSON-friendly view of a decoded field: arrays and bytes become short descriptions."""
+    import numpy as np
+    if hasattr(value, "dtype") and hasattr(value, "shape") and isinstance(value, np.ndarray):
+        return f"<{value.dtype} {'x'.join(map(str, value.shape)) or 'scalar'}>"
+    if isinstance(value, (bytes, bytearray, memoryview)):
+        return f"<{len(value)} bytes>"
+    if dataclasses.is_dataclass(value):
+        return {f.name: _summarize_value(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, dict):
+        return {str(k): _summarize_value(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_summarize_value(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    return value
+
+
+def format_message(rec: Record, t0: int) -> str:
+    prefix = f"{(rec.log_time - t0) / 1e9:10.6f} {rec.topic}"
+    try:
+        msg = messages.decode(rec.payload)
+    except MessageError as exc:
+        return f"{prefix} (undecodable, {len(rec.payload)} bytes: {exc})"
+    h = msg.header
+    body = {f.name: _summarize_value(getattr(msg, f.name)) for f in dataclasses.fields(msg) if f.name != "header"}
+    return f"{prefix} {msg.SCHEMA} src={h.source} seq={h.seq} {json.dumps(body, default=str)}"
+
+
+def recover(src: str, dst: str) -> dict:
+    """Rewrite everything readable in `src` (finished or cut short) into a finished, indexed file `dst`."""
+    if os.path.abspath(src) == os.path.abspath(dst):
+        raise ValueError("recover writes a new file: give an output path other than the input")
+    reader = RecordingReader(src)
+    out = RecordingWriter(dst)
+    try:
+        for rec in reader.records():
+            if isinstance(rec, McapMessage):
+                ch = reader.channels.get(rec.channel_id)
+                if ch is not None:
+                    out.write_raw(reader.schemas.get(ch.schema_id), ch, rec)
+            elif isinstance(rec, Metadata):
+                out.add_metadata(rec.name, rec.metadata)
+        out.add_metadata("sculptbot.recovered", {"from": os.path.abspath(src), "messages": out.written,
+                                                 "source_finished": reader.finished, "stopped_at": reader.error})
+    finally:
+        out.close()
+    return {"messages": out.written, "finished": reader.finished, "error": reader.error}
+
+
+# ------------------------------------------------------------------------------------------- CLI
+
+def register(sub) -> None:
+    p = sub.add_parser("recordings", help="inspect, print and repair MCAP recordings")
+    rsub = p.add_subparsers(dest="recordings_command", required=True, metavar="ACTION")
+    q = rsub.add_parser("info", help="topics, schemas, counts, duration and sequence gaps")
+    q.add_argument("file")
+    q.set_defaults(func=cmd_info)
+    q = rsub.add_parser("cat", help="decoded messages, one per line (arrays shown as dtype and shape)")
+    q.add_argument("file")
+    q.add_argument("--topics", nargs="+", default=None, help="key expressions, e.g. demo/** (default: all)")
+    q.add_argument("--limit", type=int, default=None, help="print at most this many messages")
+    q.set_defaults(func=cmd_cat)
+    q = rsub.add_parser("recover", help="rewrite a truncated or unfinished recording as a valid indexed one")
+    q.add_argument("file")
+    q.add_argument("-o", "--output", required=True)
+    q.set_defaults(func=cmd_recover)
+
+
+def cmd_info(args) -> int:
+    print(format_info(summarize(args.file)))
+    return 0
+
+
+def cmd_cat(args) -> int:
+    t0 = None
+    try:
+        for i, rec in enumerate(iter_messages(args.file, args.topics)):
+            if args.limit is not None and i >= args.limit:
+                break
+            t0 = rec.log_time if t0 is None else t0
+            print(format_message(rec, t0))
+    except BrokenPipeError:  # `| head`
+        sys.stderr.close()
+    return 0
+
+
+def cmd_recover(args) -> int:
+    r = recover(args.file, args.output)
+    how = "was finished" if r["finished"] else f"stopped at {r['error'] or 'end of data (no footer)'}"
+    print(f"recovered {r['messages']} messages into {args.output} (input {how})")
+    return 0

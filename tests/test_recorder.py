@@ -1,0 +1,233 @@
+"""Recorder and recording tools: multi-process recording over loopback, kill -9 recovery, info/cat/recover."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+from mcap.reader import make_reader
+
+from sculptbot import cli
+from sculptbot.bus import Bus
+from sculptbot.messages import Header, decode, encode
+from sculptbot.recordings import STATS_METADATA, RecordingReader, RecordingWriter, iter_messages
+from sculptbot.schemas import Numbers, QueryTrace, ServiceInfo, Tick
+from tests.conftest import ROOT, sculptbot_cmd, start, stop
+
+# Publishes n Ticks on demo/data (printing "seq stamp_ns" for each), then sends `queries` sum queries.
+PUBLISHER = r"""
+import sys, time
+import numpy as np
+from sculptbot.bus import Bus, BusConfig, QueryError
+from sculptbot.schemas import Numbers, Tick, Total
+robot, endpoint, n, period, queries = sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), int(sys.argv[5])
+bus = Bus(BusConfig(robot=robot, connect=[endpoint]))
+time.sleep(1.0)  # a new session learns the others' subscriptions asynchronously
+pub = bus.publisher("demo/data", Tick)
+for i in range(n):
+    m = pub.put(Tick(count=i, value=float(i)))
+    print(m.header.seq, m.header.stamp_ns, flush=True)
+    time.sleep(period)
+ok = 0
+for i in range(queries):
+    for attempt in range(40):
+        try:
+            bus.query("demo/sum", Numbers(values=np.arange(i + 1.0)), Total)
+            ok += 1
+            break
+        except QueryError:  # no route to the queryable yet
+            time.sleep(0.25)
+print("queries", ok, flush=True)
+bus.close()
+"""
+
+SUBSCRIBER = r"""
+import signal, sys, threading
+from sculptbot.bus import Bus, BusConfig
+from sculptbot.schemas import Tick
+bus = Bus(BusConfig(robot=sys.argv[1], connect=[sys.argv[2]]))
+count = [0]
+bus.subscribe("demo/data", lambda msg: count.__setitem__(0, count[0] + 1), Tick)
+done = threading.Event()
+signal.signal(signal.SIGTERM, lambda *_: done.set())
+print("ready", flush=True)
+done.wait()
+print("received", count[0], flush=True)
+bus.close()
+"""
+
+
+def python(script: str, *args, **popen) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-c", script, *map(str, args)], cwd=ROOT, text=True, **popen)
+
+
+def start_recorder(cfg, path, *extra) -> subprocess.Popen:
+    """`sculptbot record`; returns once it has subscribed (it creates the file only after subscribing)."""
+    proc = start(cfg, "record", "-o", str(path), *extra, stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    deadline = time.monotonic() + 30
+    while not (os.path.exists(path) and os.path.getsize(path) > 0):
+        assert proc.poll() is None, "recorder exited early"
+        assert time.monotonic() < deadline, "recorder did not start"
+        time.sleep(0.05)
+    time.sleep(0.3)  # its subscription reaches the router
+    return proc
+
+
+def stop_recorder(proc: subprocess.Popen) -> str:
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 0
+    return out
+
+
+def wait_live(cfg, service: str, timeout: float = 30.0) -> None:
+    bus = Bus(cfg)
+    try:
+        deadline = time.monotonic() + timeout
+        while not any(s == service for s, _ in bus.live_services(timeout=0.5)):
+            assert time.monotonic() < deadline, f"{service} did not come up"
+            time.sleep(0.2)
+    finally:
+        bus.close()
+
+
+def test_multiprocess_recording_counts_and_query_traces(router, tmp_path):
+    path = tmp_path / "rec.mcap"
+    endpoint = router.connect[0]
+    rec = start_recorder(router, path)
+    adder = start(router, "run", "adder", cwd=ROOT)
+    sub = python(SUBSCRIBER, router.robot, endpoint, stdout=subprocess.PIPE)
+    try:
+        assert sub.stdout.readline().strip() == "ready"
+        wait_live(router, "adder")
+        pub = python(PUBLISHER, router.robot, endpoint, 200, 0.005, 5, stdout=subprocess.PIPE)
+        out, _ = pub.communicate(timeout=60)
+        lines = out.split("\n")
+        published = [tuple(map(int, ln.split())) for ln in lines if ln and not ln.startswith("queries")]
+        assert len(published) == 200 and "queries 5" in out
+        time.sleep(0.5)
+        sub.terminate()
+        sub_out, _ = sub.communicate(timeout=20)
+    finally:
+        stop(adder)
+        summary = stop_recorder(rec)
+        stop(sub)
+    assert "received 200" in sub_out
+    assert "dropped 0 " in summary
+
+    reader = RecordingReader(str(path))
+    ticks, traces, infos = [], [], []
+    for r in reader.messages():
+        if r.topic == "demo/data":
+            ticks.append(r)
+        elif r.topic == "_trace/demo/sum":
+            traces.append(decode(r.payload, expect=QueryTrace))
+        elif r.topic == "_info/adder":
+            infos.append(decode(r.payload, expect=ServiceInfo))
+    assert reader.finished and not reader.error
+    assert [t.sequence for t in ticks] == [seq for seq, _ in published]  # every one, in order
+    assert [t.publish_time for t in ticks] == [stamp for _, stamp in published]
+    assert all(t.log_time >= t.publish_time for t in ticks)
+    publisher = decode(ticks[0].payload).header.source
+    requests = [t for t in traces if t.role == "request" and t.request_source == publisher]
+    replies = [t for t in traces if t.role == "reply" and t.request_source == publisher]
+    assert len(requests) == 5 and len(replies) == 5
+    assert sorted(decode(t.payload).total for t in replies) == [0.0, 1.0, 3.0, 6.0, 10.0]
+    assert infos and infos[0].kind == "adder"
+    assert int(reader.last_metadata(STATS_METADATA)["dropped"]) == 0
+
+    # The clean stop left an indexed file that the standard (seeking) reader accepts.
+    with open(path, "rb") as f:
+        summary_rec = make_reader(f).get_summary()
+    assert summary_rec.chunk_indexes and summary_rec.statistics.message_count == sum(1 for _ in iter_messages(str(path)))
+
+
+def test_killed_recorder_file_is_recovered(router, tmp_path):
+    path, fixed = tmp_path / "killed.mcap", tmp_path / "fixed.mcap"
+    rec = start_recorder(router, path, "--flush-interval", "1.0")
+    pub = python(PUBLISHER, router.robot, router.connect[0], 2000, 0.01, 0, stdout=subprocess.PIPE)
+    try:
+        assert pub.stdout.readline()  # publishing has begun
+        time.sleep(3.0)
+        kill_ns = time.time_ns()
+        os.kill(rec.pid, signal.SIGKILL)
+        rec.wait(10)
+    finally:
+        stop(rec)
+        pub.terminate()
+    out, _ = pub.communicate(timeout=20)
+    published = [tuple(map(int, ln.split())) for ln in out.split("\n") if ln and not ln.startswith("queries")]
+
+    assert not RecordingReader(str(path)).finished
+    result = subprocess.run(sculptbot_cmd("recordings", "recover", str(path), "-o", str(fixed)), cwd=ROOT,
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    recovered = {r.sequence for r in iter_messages(str(fixed), ["demo/data"])}
+    older = {seq for seq, stamp in published if stamp < kill_ns - 1_000_000_000}
+    assert len(older) > 100
+    assert older <= recovered, f"lost {sorted(older - recovered)[:10]}"
+    with open(fixed, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary.chunk_indexes
+    with open(fixed, "rb") as f:  # readable through the indexes, not only by a linear scan
+        assert sum(1 for _ in make_reader(f).iter_messages(topics=["demo/data"])) == len(recovered)
+
+
+def _tick(source, seq, t):
+    return encode(Tick(count=seq, value=seq * 0.5).with_header(Header(source, seq, t)))
+
+
+def _write_gappy(path):
+    w = RecordingWriter(str(path))
+    t0 = 1_700_000_000_000_000_000
+    for i in range(1, 11):
+        if i != 5:  # the dropped message
+            w.write("demo/t", _tick("A", i, t0 + i * 10**8), t0 + i * 10**8 + 1000)
+        if i <= 5:
+            w.write("demo/t", _tick("B", i, t0 + i * 10**8 + 10), t0 + i * 10**8 + 2000)
+    w.write("demo/t", b"\xc1garbage", t0 + 11 * 10**8)
+    w.write("demo/n", encode(Numbers(values=np.arange(3.0)).with_header(Header("C", 1, t0 + 12 * 10**8))),
+            t0 + 12 * 10**8)
+    w.close()
+
+
+def test_info_shows_counts_and_sequence_gaps(tmp_path, capsys):
+    path = tmp_path / "gappy.mcap"
+    _write_gappy(path)
+    assert cli.main(["recordings", "info", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "(finished)" in out
+    line = next(ln for ln in out.splitlines() if ln.startswith("demo/t "))
+    assert "sculptbot.Tick" in line and " 15 " in line and "+1 undecodable" in line
+    assert "demo/t from A: 1 missing of 10 (seq 5)" in out
+    assert "from B" not in out and "from C" not in out
+
+    assert cli.main(["recordings", "cat", str(path), "--topics", "demo/n"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 1 and '"values": "<float64 3>"' in lines[0]
+    assert cli.main(["recordings", "cat", str(path), "--limit", "3"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 3 and "src=A seq=1" in lines[0] and "src=B seq=1" in lines[1]
+
+
+def test_truncated_file_is_readable_and_recoverable(tmp_path, capsys):
+    path, cut, fixed = tmp_path / "full.mcap", tmp_path / "cut.mcap", tmp_path / "fixed.mcap"
+    w = RecordingWriter(str(path), chunk_size=2000)  # small chunks, as frequent flushes make them
+    t0 = 1_700_000_000_000_000_000
+    for i in range(1, 201):
+        w.write("demo/t", _tick("A", i, t0 + i), t0 + i)
+    w.close()
+    data = path.read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    got = [r.sequence for r in iter_messages(str(cut))]
+    assert 50 < len(got) < 200 and got == list(range(1, len(got) + 1))  # a clean prefix, in order
+
+    assert cli.main(["recordings", "info", str(cut)]) == 0
+    assert "NOT finished" in capsys.readouterr().out
+    assert cli.main(["recordings", "recover", str(cut), "-o", str(fixed)]) == 0
+    reader = RecordingReader(str(fixed))
+    assert [r.sequence for r in reader.messages()] == got and reader.finished
+    assert reader.last_metadata("sculptbot.recovered")["source_finished"] == "False"

@@ -1,0 +1,164 @@
+"""Replay: timing of playback, and `--check` re-execution on honest and tampered recordings."""
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import threading
+import time
+
+from sculptbot.bus import Bus
+from sculptbot.messages import Header, decode, encode
+from sculptbot.recordings import RecordingReader, RecordingWriter
+from sculptbot.replay import play
+from sculptbot.schemas import Heartbeat, QueryTrace, Tick
+from tests.conftest import ROOT, sculptbot_cmd, start, stop
+from tests.test_recorder import python, start_recorder, stop_recorder, wait_live
+
+T0 = 1_700_000_000_000_000_000
+
+
+def _two_second_recording(path):
+    w = RecordingWriter(str(path))
+    for i in range(21):  # 0.0, 0.1, ... 2.0 s
+        t = T0 + i * 100_000_000
+        w.write("demo/t", encode(Tick(count=i, value=float(i)).with_header(Header("rec", i + 1, t))), t)
+        w.write("_heartbeat/x/1", encode(Heartbeat(service="x", instance="1", kind="k", state="running")
+                                         .with_header(Header("1", i + 1, t))), t + 1)
+    w.close()
+
+
+def _replay_span(cfg, path, *flags) -> tuple[int, float, set]:
+    """Run `sculptbot replay` in its own process; (messages received, first-to-last seconds, topics)."""
+    bus = Bus(cfg)
+    arrivals = []
+    bus.subscribe("**", lambda topic, payload: arrivals.append((time.monotonic(), topic)), raw=True)
+    try:
+        time.sleep(0.3)
+        result = subprocess.run(sculptbot_cmd("replay", str(path), *flags, *cfg.to_args()), cwd=ROOT,
+                                capture_output=True, text=True, timeout=60)
+        assert result.returncode == 0, result.stderr
+        time.sleep(0.3)
+    finally:
+        bus.close()
+    return len(arrivals), arrivals[-1][0] - arrivals[0][0], {t for _, t in arrivals}
+
+
+def test_replay_timing_and_rate(router, tmp_path):
+    path = tmp_path / "two_seconds.mcap"
+    _two_second_recording(path)
+    n, span, topics = _replay_span(router, path)
+    assert n == 21 and topics == {"demo/t"}  # runtime topics are not replayed by default
+    assert 1.6 < span < 3.5, span
+    n, span, _ = _replay_span(router, path, "--rate", "2")
+    assert n == 21 and 0.8 < span < 2.0, span
+    n, span, topics = _replay_span(router, path, "--rate", "4", "--start-offset", "1.0", "--include-runtime")
+    assert n == 22 and topics == {"demo/t", "_heartbeat/x/1"}, (n, topics)  # 1.0 s .. 2.0 s, both topics
+
+
+def test_replay_loops_until_stopped(router, tmp_path):
+    path = tmp_path / "two_seconds.mcap"
+    _two_second_recording(path)
+    bus = Bus(router)
+    stop_event = threading.Event()
+    try:
+        timer = threading.Timer(1.2, stop_event.set)  # 10x speed: one pass takes 0.2 s
+        timer.start()
+        sent = play(bus, str(path), rate=10, loop=True, stop=stop_event)
+    finally:
+        bus.close()
+    assert sent > 3 * 21
+
+
+QUERIER = r"""
+import sys, time
+import numpy as np
+from sculptbot.bus import Bus, BusConfig, QueryError
+from sculptbot.schemas import Numbers, Total
+bus = Bus(BusConfig(robot=sys.argv[1], connect=[sys.argv[2]]))
+time.sleep(1.0)
+for values in ([1.0, 2.0], [3.0], [], [0.5, 0.25, 4.0], [10.0, 20.0, 30.0]):  # [] is refused
+    for attempt in range(40):
+        try:
+            bus.query("demo/sum", Numbers(values=np.array(values)), Total)
+            break
+        except QueryError as exc:
+            if exc.kind != "timeout":
+                break
+            time.sleep(0.25)
+bus.close()
+"""
+
+
+def _rewrite(src, dst, edit):
+    """Copy a recording record by record; edit(topic, payload) returns the payload to store."""
+    reader = RecordingReader(str(src))
+    out = RecordingWriter(str(dst))
+    from mcap.records import Message as McapMessage
+    for rec in reader.records():
+        if isinstance(rec, McapMessage):
+            ch = reader.channels[rec.channel_id]
+            rec = dataclasses.replace(rec, data=edit(ch.topic, rec.data))
+            out.write_raw(reader.schemas.get(ch.schema_id), ch, rec)
+    out.close()
+
+
+def _tamper_nth(topic, n, change):
+    seen = [0]
+
+    def edit(t, payload):
+        if t != topic:
+            return payload
+        seen[0] += 1
+        return encode(change(decode(payload))) if seen[0] == n else payload
+    return edit
+
+
+def _check(path, *services):
+    r = subprocess.run(sculptbot_cmd("replay", str(path), "--check", *services), cwd=ROOT,
+                       capture_output=True, text=True, timeout=120)
+    return r.returncode, r.stdout + r.stderr
+
+
+def test_check_honest_and_tampered(router, tmp_path):
+    path = tmp_path / "pipeline.mcap"
+    rec = start_recorder(router, path)
+    procs = [start(router, "run", "doubler", cwd=ROOT), start(router, "run", "adder", cwd=ROOT)]
+    try:
+        wait_live(router, "doubler")
+        wait_live(router, "adder")
+        procs.append(start(router, "run", "ticker", "--set", "period_s=0.05", cwd=ROOT))
+        python(QUERIER, router.robot, router.connect[0]).wait(60)
+        wait_live(router, "ticker")
+        time.sleep(1.0)
+        stop(procs.pop())  # the ticker first, so the doubler's last outputs are recorded
+        time.sleep(0.5)
+    finally:
+        for p in procs:
+            stop(p)
+        stop_recorder(rec)
+
+    rc, out = _check(path, "doubler", "adder")
+    assert rc == 0, out
+    assert "OK doubler" in out and "OK adder" in out and "5 queries" in out
+
+    rc, out = _check(path, "ticker")
+    assert rc == 2 and "not replayable" in out
+
+    doubled = tmp_path / "tampered_output.mcap"
+    _rewrite(path, doubled, _tamper_nth("demo/doubled", 8, lambda m: dataclasses.replace(m, value=m.value + 1)))
+    rc, out = _check(doubled, "doubler")
+    assert rc == 1, out
+    assert "DIVERGENCE in doubler" in out and "demo/doubled" in out and "message #" in out and "value" in out
+
+    def wrong_total(trace):
+        if trace.role != "reply":
+            return trace
+        reply = decode(trace.payload)
+        return dataclasses.replace(trace, payload=encode(dataclasses.replace(reply, total=reply.total + 1)))
+    replies = [decode(r.payload, expect=QueryTrace) for r in RecordingReader(str(path)).messages(["_trace/demo/sum"])]
+    nth = [i for i, t in enumerate(replies, 1) if t.role == "reply"][2]  # the third successful reply
+    summed = tmp_path / "tampered_reply.mcap"
+    _rewrite(path, summed, _tamper_nth("_trace/demo/sum", nth, wrong_total))
+    rc, out = _check(summed, "adder")
+    assert rc == 1, out
+    assert "DIVERGENCE in adder" in out and "demo/sum" in out and "total" in out
