@@ -1,0 +1,212 @@
+"""The static cell the simulated cameras see: table, stage, calibration object, and the four default cameras.
+
+Everything is in the robot base frame, metres (DEVELOPERS.md "Cell geometry"). Camera poses are
+pose_world_camera 4x4 matrices with the OpenCV camera frame (x right, y down, z forward).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from sculptbot.schemas import CameraIntrinsics
+
+TABLE_Z = 0.0
+TABLE_XY = ((-0.3, 1.3), (-0.8, 0.8))  # table top extent, x and y
+STAGE_CENTER = np.array([0.6, 0.0])
+STAGE_RADIUS = 0.04
+STAGE_TOP = 0.2275
+CLAY_RADIUS = 0.03
+CLAY_HEIGHT = 0.025
+CLAY_CENTER = np.array([0.6, 0.0, STAGE_TOP + CLAY_HEIGHT / 2])  # (0.6, 0, 0.24)
+
+# Surface colours (sRGB). Clay green is far below LAB a* = -5 even in shadow; the rest is not green.
+CLAY_RGB = (70, 150, 80)
+TABLE_RGB = (150, 125, 100)
+STAGE_RGB = (190, 190, 195)
+CALIB_BLOCK_RGB = (225, 220, 210)
+CALIB_CYLINDER_RGB = (215, 95, 55)
+
+# The calibration object: an L-shaped step block with a post standing off-centre on its lower step.
+# Object frame: origin at the centre of the 6 x 4 cm footprint, on its bottom face, z up. The step only on
+# +x and the post only on +y leave no symmetry, so registration has one right answer.
+CALIB_BOXES = (  # (min corner, max corner)
+    ((-0.030, -0.020, 0.000), (0.030, 0.020, 0.015)),  # base slab 6 x 4 x 1.5 cm
+    ((0.000, -0.020, 0.015), (0.030, 0.020, 0.035)),  # upper step 3 x 4 x 2 cm
+)
+CALIB_POST = ((-0.015, 0.008), 0.007, 0.015, 0.040)  # centre xy, radius, z bottom, z top
+CALIB_YAW_DEG = 25.0  # default yaw when placed: not axis-aligned, so a registration that ignores yaw fails
+
+
+class Camera(NamedTuple):
+    name: str
+    intrinsics: CameraIntrinsics
+    pose_world_camera: np.ndarray  # 4x4
+
+
+@dataclass
+class SceneState:
+    """What the renderer needs from the world, per render.
+
+    particles: (N, 3) clay particle centres (robot frame, m), or None for no clay.
+    particle_radius: half the particle spacing (m); None estimates it from the particles.
+    calibration_pose: 4x4 pose of the calibration object (calibration_object_pose()) when placed, else None.
+    extra_meshes: further (open3d.geometry.TriangleMesh, rgb) pairs, e.g. gripper fingers, in the robot frame.
+    """
+    particles: np.ndarray | None = None
+    particle_radius: float | None = None
+    calibration_pose: np.ndarray | None = None
+    extra_meshes: tuple = ()
+
+
+# ------------------------------------------------------------------------------------------- cameras
+
+def d415_intrinsics(width: int = 640, height: int = 480) -> CameraIntrinsics:
+    """A D415 colour stream's pinhole model (about 615 px focal length at 640x480, scaling with width)."""
+    f = 615.0 * width / 640.0
+    return CameraIntrinsics(width=width, height=height, fx=f, fy=f + 0.5 * width / 640.0,
+                            cx=(width - 1) / 2.0 + 1.3, cy=(height - 1) / 2.0 - 0.8)
+
+
+def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """pose_world_camera of an OpenCV camera at `eye` looking at `target`, image up towards `up`."""
+    eye, target, up = (np.asarray(a, float) for a in (eye, target, up))
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    pose = np.eye(4)
+    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = x, y, z, eye
+    return pose
+
+
+# Four cameras on the diagonals around the stage (the arm reaches in along -x), 45 deg down onto the clay.
+# Distances differ a little, as they would in a real cell.
+DEFAULT_CAMERA_LAYOUT = (  # name, azimuth about the stage (deg, from +x), distance to the clay centre (m)
+    ("cam0", 45.0, 0.45),
+    ("cam1", 135.0, 0.42),
+    ("cam2", 225.0, 0.48),
+    ("cam3", 315.0, 0.44),
+)
+CAMERA_ELEVATION_DEG = 45.0
+
+
+def default_cameras(width: int = 640, height: int = 480) -> list[Camera]:
+    cams = []
+    el = np.radians(CAMERA_ELEVATION_DEG)
+    for name, az_deg, dist in DEFAULT_CAMERA_LAYOUT:
+        az = np.radians(az_deg)
+        eye = CLAY_CENTER + dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        cams.append(Camera(name, d415_intrinsics(width, height), look_at(eye, CLAY_CENTER)))
+    return cams
+
+
+def default_camera(name: str, width: int = 640, height: int = 480) -> Camera:
+    for cam in default_cameras(width, height):
+        if cam.name == name:
+            return cam
+    raise KeyError(f"no default camera {name!r} (have {[c[0] for c in DEFAULT_CAMERA_LAYOUT]})")
+
+
+# ------------------------------------------------------------------------------------------- geometry
+
+def _o3d():
+    import open3d as o3d  # heavy import: only when geometry is actually built
+    return o3d
+
+
+def _box(lo, hi):
+    o3d = _o3d()
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    mesh = o3d.geometry.TriangleMesh.create_box(*(hi - lo))
+    return mesh.translate(lo)
+
+
+def _cylinder(center_xy, radius, z0, z1, resolution=48):
+    o3d = _o3d()
+    mesh = o3d.geometry.TriangleMesh.create_cylinder(radius, z1 - z0, resolution=resolution, split=1)
+    return mesh.translate((center_xy[0], center_xy[1], (z0 + z1) / 2))  # created centred on the origin
+
+
+def static_meshes() -> list[tuple[object, tuple]]:
+    """(mesh, rgb) of the table and the stage."""
+    (x0, x1), (y0, y1) = TABLE_XY
+    table = _box((x0, y0, TABLE_Z - 0.03), (x1, y1, TABLE_Z))
+    stage = _cylinder(STAGE_CENTER, STAGE_RADIUS, TABLE_Z, STAGE_TOP, resolution=96)
+    return [(table, TABLE_RGB), (stage, STAGE_RGB)]
+
+
+def calibration_object_parts() -> list[tuple[object, tuple]]:
+    """(mesh, rgb) per part, object frame."""
+    parts = [(_box(lo, hi), CALIB_BLOCK_RGB) for lo, hi in CALIB_BOXES]
+    parts.append((_cylinder(*CALIB_POST), CALIB_CYLINDER_RGB))
+    return parts
+
+
+def calibration_object_mesh():
+    """The calibration object as one open3d TriangleMesh in its object frame (parts touch; for registration
+    prefer calibration_object_points(), which has no faces hidden inside the solid)."""
+    mesh = _o3d().geometry.TriangleMesh()
+    for part, _ in calibration_object_parts():
+        mesh += part
+    return mesh.compute_vertex_normals()
+
+
+def calibration_object_points(n: int = 5000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(points (n, 3), normals (n, 3)) on the visible outer surface of the calibration object, object frame,
+    bottom face excluded (it rests on the stage and no camera sees it). Uniform by area, seeded."""
+    rng = np.random.default_rng(seed)
+    pts, nrm = [], []
+    parts = [mesh for mesh, _ in calibration_object_parts()]
+    for i, mesh in enumerate(parts):
+        cloud = mesh.compute_triangle_normals().sample_points_uniformly(4 * n, use_triangle_normal=True)
+        p, q = np.asarray(cloud.points), np.asarray(cloud.normals)
+        keep = p[:, 2] > 1e-4  # the bottom face
+        for other in parts[:i] + parts[i + 1:]:  # faces where parts touch lie inside the solid
+            keep &= ~_covered_by(p, other)
+        pts.append(p[keep])
+        nrm.append(q[keep])
+    p, q = np.concatenate(pts), np.concatenate(nrm)
+    pick = rng.choice(len(p), size=min(n, len(p)), replace=False)
+    return p[pick], q[pick]
+
+
+def _covered_by(p: np.ndarray, mesh, eps: float = 2e-4) -> np.ndarray:
+    """Points inside or on the boundary of one part: a box (8 vertices) or an upright cylinder."""
+    v = np.asarray(mesh.vertices)
+    lo, hi = v.min(0), v.max(0)
+    in_box = np.all((p > lo - eps) & (p < hi + eps), axis=1)
+    if len(v) <= 8:  # a box
+        return in_box
+    centre = (lo + hi) / 2
+    r = (hi[0] - lo[0]) / 2
+    return in_box & (np.hypot(p[:, 0] - centre[0], p[:, 1] - centre[1]) < r + eps)
+
+
+def calibration_object_pose(yaw_deg: float = CALIB_YAW_DEG, xy=(0.6, 0.0)) -> np.ndarray:
+    """pose_world_object of the calibration object standing on the stage top."""
+    a = np.radians(yaw_deg)
+    pose = np.eye(4)
+    pose[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+    pose[:3, 3] = (xy[0], xy[1], STAGE_TOP)
+    return pose
+
+
+# ------------------------------------------------------------------------------------------- clay helpers
+
+def cylinder_particles(n: int = 15000, seed: int = 0) -> tuple[np.ndarray, float]:
+    """The start shape as n particles on a jittered grid filling the clay cylinder: (particles, spacing).
+    For tests and benchmarks; the world's clay model owns the real particles."""
+    volume = np.pi * CLAY_RADIUS ** 2 * CLAY_HEIGHT
+    s = (volume / n) ** (1 / 3)
+    ax = np.arange(-CLAY_RADIUS + s / 2, CLAY_RADIUS, s)
+    az = np.arange(s / 2, CLAY_HEIGHT, s)
+    x, y, z = np.meshgrid(ax, ax, az, indexing="ij")
+    p = np.stack([x.ravel(), y.ravel(), z.ravel()], 1)
+    p = p[np.hypot(p[:, 0], p[:, 1]) <= CLAY_RADIUS - s / 2]
+    rng = np.random.default_rng(seed)
+    p = p + rng.uniform(-0.15 * s, 0.15 * s, p.shape)
+    p += (CLAY_CENTER[0], CLAY_CENTER[1], STAGE_TOP)
+    return p, float(s)
