@@ -12,6 +12,8 @@ COMMAND_MODULES = [
     "sculptbot.recorder",  # record
     "sculptbot.recordings",  # recordings info|cat|recover
     "sculptbot.replay",  # replay, replay --check
+    "sculptbot.launch",  # up
+    "sculptbot.status",  # status
 ]
 
 

@@ -1,0 +1,216 @@
+"""`sculptbot up` and `sculptbot status` over real processes: restart after a kill, clean Ctrl-C, machine
+selection, and a stopped (hung) service reported as STALE."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import psutil
+import pytest
+
+from sculptbot.bus import Bus, BusConfig
+from sculptbot.launch import BACKOFF_START_S, LaunchError, load_launch, plan, validate
+from sculptbot.schemas import Heartbeat, Numbers, Total
+from sculptbot.status import status_rows
+from tests.conftest import ROOT, free_port, sculptbot_cmd, start, stop, wait_port
+
+
+def wait_for(predicate, timeout: float, what: str, every: float = 0.2):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(every)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def service_pids(up: psutil.Process) -> dict[str, int]:
+    """name -> pid of `up`'s children (`run KIND --name NAME` or `router`)."""
+    out = {}
+    for p in up.children():
+        try:
+            cmd = p.cmdline()
+        except psutil.NoSuchProcess:
+            continue
+        if "--name" in cmd:
+            out[cmd[cmd.index("--name") + 1]] = p.pid
+        elif "router" in cmd:
+            out["router"] = p.pid
+    return out
+
+
+MULTI = textwrap.dedent("""
+    robot: sel
+    router: {listen: tcp/0.0.0.0:7999, machine: a}
+    bus: {no_shm: true}
+    machines:
+      a: {listen: [tcp/10.0.0.1:0]}
+      b: {connect: [tcp/10.0.0.1:7999]}
+    services:
+      - {name: adder, kind: adder, machine: a}
+      - {name: ticker, kind: ticker, machine: b, backend: fake, config: {period_s: 0.2}, restart: false}
+      - {name: everywhere, kind: doubler, machine: "*"}
+      - {name: both, kind: doubler, machine: [a, b]}
+      - {name: unlabelled, kind: adder}
+""")
+
+
+def test_machine_selection(tmp_path):
+    doc = validate(__import__("yaml").safe_load(MULTI))
+    names = lambda m: [e.name for e in plan(doc, m)]
+    assert names(None) == ["router", "adder", "ticker", "everywhere", "both", "unlabelled"]
+    assert names("a") == ["router", "adder", "everywhere", "both"]
+    assert names("b") == ["ticker", "everywhere", "both"]
+    with pytest.raises(LaunchError, match="not in the launch file"):
+        plan(doc, "c")
+
+    by_name = {e.name: e for e in plan(doc, "b")}
+    ticker = by_name["ticker"].cmd
+    assert ticker[ticker.index("--config-json") + 1] == '{"backend": "fake", "period_s": 0.2}'
+    assert ticker[ticker.index("--connect") + 1] == "tcp/10.0.0.1:7999" and "--no-shm" in ticker
+    assert not by_name["ticker"].restart and by_name["both"].restart
+    router = plan(doc, "a")[0]
+    assert router.is_router and router.ready == ("127.0.0.1", 7999)
+    adder = plan(doc, "a")[1].cmd  # default connect: the file's router, wildcard -> loopback
+    assert adder[adder.index("--connect") + 1] == "tcp/127.0.0.1:7999"
+    assert adder[adder.index("--listen") + 1] == "tcp/10.0.0.1:0"
+    one_host = plan(doc, None)[1].cmd  # one-host mode ignores `machines`
+    assert one_host[one_host.index("--listen") + 1] == "tcp/127.0.0.1:0"
+
+    path = tmp_path / "multi.yaml"
+    path.write_text(MULTI)
+    out = subprocess.run(sculptbot_cmd("up", str(path), "--machine", "b", "--dry-run"), cwd=ROOT,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert len(lines) == 3 and all(" run " in line for line in lines)
+    assert "--name ticker" in lines[0]
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("services:\n  - {kind: adder, restrat: false}\n")
+    out = subprocess.run(sculptbot_cmd("up", str(bad)), cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "restrat" in out.stderr
+
+
+def test_status_rows_flags_stale_and_tokenless():
+    hb = lambda s, state="running", period=1.0: Heartbeat(service=s, instance="i", kind="k", state=state,
+                                                          period_s=period, handled=3, errors=1, last_error="x")
+    rows = status_rows(
+        tokens=[("ok", "i"), ("hung", "i"), ("silent", "i"), ("slow", "i")],
+        heartbeats={("ok", "i"): (hb("ok"), 0.4), ("hung", "i"): (hb("hung"), 3.5),
+                    ("slow", "i"): (hb("slow", period=5.0), 3.5), ("leaving", "i"): (hb("leaving", "stopping"), 0.1)},
+        listened_s=3.0)
+    flags = {r.service: r.flag for r in rows}
+    assert flags == {"ok": "", "hung": "STALE", "silent": "STALE", "slow": "", "leaving": "NO TOKEN"}
+    ok = next(r for r in rows if r.service == "ok")
+    assert (ok.state, ok.handled, ok.errors, ok.live) == ("running", 3, 1, True)
+    assert "no heartbeat in 3.0 s" in next(r for r in rows if r.service == "silent").last_error
+
+
+def test_up_restarts_killed_service_and_stops_cleanly(tmp_path):
+    port = free_port()
+    robot = f"up{os.getpid()}x{port}"
+    launch = tmp_path / "launch.yaml"
+    launch.write_text(textwrap.dedent(f"""
+        robot: {robot}
+        router: {{listen: [tcp/127.0.0.1:{port}]}}
+        services:
+          - {{name: ticker, kind: ticker, config: {{period_s: 0.2}}}}
+          - {{name: adder, kind: adder}}
+    """))
+    log = open(tmp_path / "up.log", "w+b")
+    up = subprocess.Popen(sculptbot_cmd("up", str(launch)), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    bus = None
+    try:
+        wait_port(port, 30)
+        bus = Bus(BusConfig(robot=robot, connect=[f"tcp/127.0.0.1:{port}"]))
+        live = lambda: {s: i for s, i in bus.live_services()}
+        first = wait_for(lambda: (lambda l: l if {"ticker", "adder"} <= set(l) else None)(live()), 60,
+                         "ticker and adder liveliness")
+        proc = psutil.Process(up.pid)
+        pids = wait_for(lambda: (lambda p: p if {"router", "ticker", "adder"} <= set(p) else None)(
+            service_pids(proc)), 30, "three children")
+        all_pids = set(pids.values())
+
+        os.kill(pids["ticker"], signal.SIGKILL)
+        new = wait_for(lambda: (lambda l: l if l.get("ticker") not in (None, first["ticker"]) else None)(live()),
+                       30 + BACKOFF_START_S, "a new ticker instance")
+        assert new["adder"] == first["adder"]  # the others were left alone
+        new_pid = service_pids(proc)["ticker"]
+        assert new_pid != pids["ticker"]
+        all_pids |= set(service_pids(proc).values())
+        total = bus.query("demo/sum", Numbers(values=np.array([1.0, 2.5])), Total, timeout=10)
+        assert total.total == 3.5
+
+        up.send_signal(signal.SIGINT)
+        assert up.wait(60) == 0
+        gone = lambda: not any(psutil.pid_exists(p) and psutil.Process(p).status() != psutil.STATUS_ZOMBIE
+                               for p in all_pids)
+        wait_for(gone, 10, "every child to exit")
+        wait_for(lambda: not bus.live_services(timeout=0.5), 10, "liveliness tokens to vanish")
+    finally:
+        if bus is not None:
+            bus.close()
+        stop(up)
+        log.seek(0)
+        output = log.read().decode(errors="replace")
+        log.close()
+    assert "ticker exited with code -9" in output
+    assert any(line.startswith("ticker | ") and "serving as" in line for line in output.splitlines())
+    assert any(line.startswith("router | ") for line in output.splitlines())
+
+
+# A ticker whose tick handler hangs while HANG exists (a handler stuck in a long call). Its zenoh threads keep
+# running, so its liveliness token stays while its heartbeats stop. (SIGSTOP is no model of a hang here: a
+# stopped process answers no liveliness query, so zenoh 1.10 reports its token as gone.)
+HANGING_TICKER = """
+import os, sys, time
+from sculptbot.bus import BusConfig
+from sculptbot.example_services import Ticker
+from sculptbot.service import run_live
+hang, robot, endpoint = sys.argv[1:4]
+class Hanging(Ticker):
+    def on_tick(self, ctx):
+        while os.path.exists(hang):
+            time.sleep(0.01)
+        super().on_tick(ctx)
+sys.exit(run_live(Hanging(Ticker.Config(period_s=0.2), name="frozen"), BusConfig(robot=robot, connect=[endpoint])))
+"""
+
+
+def test_status_reports_a_hung_service_as_stale(router, tmp_path):
+    hang = tmp_path / "hang"
+    ticker = subprocess.Popen([sys.executable, "-c", HANGING_TICKER, str(hang), router.robot, router.connect[0]],
+                              cwd=ROOT)
+    status = lambda: subprocess.run(sculptbot_cmd("status", "--timeout", "1.5", *router.to_args()), cwd=ROOT,
+                                    capture_output=True, text=True, timeout=60)
+    try:
+        with Bus(router) as bus:
+            wait_for(lambda: bus.live_services(timeout=0.5), 60, "the ticker's liveliness token")
+        ok = status()
+        assert ok.returncode == 0, ok.stdout + ok.stderr
+        assert "frozen" in ok.stdout and "running" in ok.stdout and "STALE" not in ok.stdout
+
+        hang.touch()
+        stale = status()
+        assert stale.returncode == 1, stale.stdout + stale.stderr
+        row = next(line for line in stale.stdout.splitlines() if line.startswith("frozen"))
+        assert "STALE" in row and "no heartbeat" in row
+
+        hang.unlink()
+        again = wait_for(lambda: (lambda r: r if r.returncode == 0 else None)(status()), 60,
+                         "status to be clean once the loop runs again")
+        assert "frozen" in again.stdout and "STALE" not in again.stdout
+    finally:
+        hang.unlink(missing_ok=True)
+        stop(ticker)
+
+
+if __name__ == "__main__":
+    sys.exit(pytest.main([__file__, "-q"]))
