@@ -1,0 +1,159 @@
+"""The realsense backend on recordings the tests make: synthetic frames fed to a pyrealsense2 software_device,
+recorded with rs.recorder to a .db3, played back through config.enable_device_from_file into the real
+backend (the same pipeline, align and conversion code a device goes through)."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from sculptbot.schemas import CameraIntrinsics
+from sculptbot.service import Harness
+from services.camera.realsense_backend import RealSenseBackend
+from services.camera.service import CameraService
+
+rs = pytest.importorskip("pyrealsense2")
+
+W, H, FPS = 64, 48, 30
+COLOR_K = CameraIntrinsics(width=W, height=H, fx=50.0, fy=51.0, cx=32.5, cy=23.5)
+
+
+def rs_intrinsics(K: CameraIntrinsics):
+    i = rs.intrinsics()
+    i.width, i.height, i.fx, i.fy, i.ppx, i.ppy = K.width, K.height, K.fx, K.fy, K.cx, K.cy
+    i.model, i.coeffs = rs.distortion.none, [0.0] * 5
+    return i
+
+
+def record(path, depths, colors, depth_units, depth_K=COLOR_K, color_K=COLOR_K):
+    """Write a .db3 of depth (z16 raw units) and colour (rgb8) frames, one pair per timestamp."""
+    dev = rs.software_device()
+    depth_sensor, color_sensor = dev.add_sensor("Depth"), dev.add_sensor("Color")
+    profiles = []
+    for sensor, kind, fmt, bpp, K, uid in ((depth_sensor, rs.stream.depth, rs.format.z16, 2, depth_K, 1),
+                                          (color_sensor, rs.stream.color, rs.format.rgb8, 3, color_K, 2)):
+        vs = rs.video_stream()
+        vs.type, vs.fmt, vs.uid, vs.index, vs.bpp, vs.fps = kind, fmt, uid, 0, bpp, FPS
+        vs.width, vs.height, vs.intrinsics = K.width, K.height, rs_intrinsics(K)
+        profiles.append(sensor.add_video_stream(vs))
+    depth_sensor.add_read_only_option(rs.option.depth_units, depth_units)
+    identity = rs.extrinsics()
+    identity.rotation, identity.translation = [1, 0, 0, 0, 1, 0, 0, 0, 1], [0, 0, 0]
+    profiles[0].register_extrinsics_to(profiles[1], identity)
+    recorder = rs.recorder(str(path), dev)
+    sink = rs.frame_queue(64)
+    for sensor, profile in zip((depth_sensor, color_sensor), profiles):
+        sensor.open(profile)
+        sensor.start(sink)
+    for n, (depth, color) in enumerate(zip(depths, colors)):
+        for sensor, profile, pixels, bpp in ((depth_sensor, profiles[0], depth, 2),
+                                             (color_sensor, profiles[1], color, 3)):
+            f = rs.software_video_frame()
+            f.pixels, f.bpp, f.stride = np.ascontiguousarray(pixels), bpp, pixels.shape[1] * bpp
+            f.timestamp, f.domain, f.frame_number = 1000.0 + n * 1000.0 / FPS, rs.timestamp_domain.hardware_clock, n + 1
+            f.profile = profile.as_video_stream_profile()
+            if bpp == 2:
+                f.depth_units = depth_units
+            sensor.on_video_frame(f)
+        time.sleep(1.2 / FPS)  # recorded at about the stream rate, as a device would deliver it
+    for sensor in (depth_sensor, color_sensor):
+        sensor.stop()
+        sensor.close()
+    del recorder  # finishes the file
+
+
+def synthetic(n_frames):
+    """Frames whose pixels say which frame they are: colour (n, row, col) pattern, depth 0.4 m + 2 mm n +
+    a ramp, in 100 um units (what a D400 reports with depth units set to 0.0001)."""
+    v, u = np.mgrid[0:H, 0:W]
+    colors = [np.stack([np.full((H, W), 10 * n), v * 5, u * 3], -1).astype(np.uint8) for n in range(n_frames)]
+    depths = [(4000 + 20 * n + 10 * u + 4 * v).astype(np.uint16) for n in range(n_frames)]  # no .5 mm
+    for d in depths:
+        d[:4, :4] = 0  # no depth there: must stay 0
+    return depths, colors
+
+
+def read_all(backend, limit=40):
+    frames = []
+    for k in range(limit):
+        f = backend.read(k, 0)
+        if f is None:
+            break
+        frames.append(f)
+    return frames
+
+
+def test_playback_gives_the_recorded_pixels_intrinsics_and_depth_scale(tmp_path):
+    depths, colors = synthetic(6)
+    path = tmp_path / "cam.db3"
+    record(path, depths, colors, depth_units=0.0001)
+    cam = RealSenseBackend(name="cam0", file=str(path), realtime=False, timeout_s=0.5)
+    cam.open()
+    try:
+        assert cam.depth_scale_m == pytest.approx(0.0001)
+        assert cam.intrinsics.width == W and cam.intrinsics.height == H
+        for field in ("fx", "fy", "cx", "cy"):
+            assert getattr(cam.intrinsics, field) == pytest.approx(getattr(COLOR_K, field))
+        frames = read_all(cam)
+        assert cam.last_error.startswith("no frameset")  # the end of the recording, reported
+    finally:
+        cam.close()
+    order = []
+    for k, f in enumerate(frames):
+        n = int(f.color[0, 0, 0]) // 10  # which recorded frame this is
+        assert np.array_equal(f.color, colors[n])
+        # Same frame for both streams; shared intrinsics + identity extrinsics: depth passes unchanged.
+        expect_mm = np.rint(depths[n] * 0.1).astype(np.uint16)
+        assert np.array_equal(f.depth_mm, expect_mm)
+        assert f.depth_mm.dtype == np.uint16 and f.depth_scale_m == 0.001 and np.all(f.depth_mm[:4, :4] == 0)
+        assert (f.camera, f.frame) == ("cam0", k)
+        assert f.capture_ns == pytest.approx((1000.0 + n * 1000.0 / FPS) * 1e6, abs=1e3)
+        order.append(n)
+    assert len(set(order)) >= 4 and order == sorted(order)  # most frames, in recorded order
+
+
+def test_depth_with_its_own_intrinsics_is_aligned_to_the_colour_image(tmp_path):
+    """Depth camera with a wider lens and shifted centre: a depth step at depth column 32 must land at
+    colour column 32 + (32 - 28) * 50 / 40 = 37 after alignment."""
+    depth_K = CameraIntrinsics(width=W, height=H, fx=40.0, fy=40.8, cx=28.0, cy=23.5)
+    color_K = CameraIntrinsics(width=W, height=H, fx=50.0, fy=51.0, cx=32.0, cy=23.5)
+    step = np.where(np.arange(W)[None, :] < 32, 400, 600).repeat(H, 0).astype(np.uint16)  # mm
+    depths, colors = [step] * 4, synthetic(4)[1]
+    path = tmp_path / "aligned.db3"
+    record(path, depths, colors, depth_units=0.001, depth_K=depth_K, color_K=color_K)
+    cam = RealSenseBackend(file=str(path), realtime=False, timeout_s=0.5)
+    cam.open()
+    try:
+        frames = read_all(cam)
+    finally:
+        cam.close()
+    assert frames
+    for f in frames:
+        d = f.depth_mm
+        interior = d[4:-4, 4:-4]
+        assert (interior > 0).mean() > 0.9
+        assert set(np.unique(d)) <= {0, 400, 600}
+        near, far = d[4:-4, 4:35], d[4:-4, 40:60]
+        assert np.all(near[near > 0] == 400) and np.all(far[far > 0] == 600)
+        assert (d[4:-4, 33:35] == 400).mean() > 0.8  # unaligned, these columns would read 600
+
+
+def test_the_service_publishes_a_recording_frame_by_frame(tmp_path):
+    depths, colors = synthetic(5)
+    path = tmp_path / "svc.db3"
+    record(path, depths, colors, depth_units=0.001)
+    service = CameraService(CameraService.Config(name="cam3", backend="realsense", file=str(path),
+                                                 realtime=False, width=W, height=H, timeout_s=0.5))
+    h = Harness(service)
+    try:
+        published = [msg for _ in range(12) for _, msg in h.tick()]
+    finally:
+        service.stop(h.runner.ctx)
+    assert len(published) >= 3
+    assert [m.frame for m in published] == list(range(len(published)))
+    for m in published:
+        n = int(m.color[0, 0, 0]) // 10
+        assert np.array_equal(m.depth_mm, depths[n]) and m.camera == "cam3"
+    state, details = service.health()
+    assert details["frames"] == len(published) and details["missed"] >= 1  # the end of the recording
