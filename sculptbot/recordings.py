@@ -3,14 +3,17 @@
 
 Layout: one channel per (topic, schema); message encoding "msgpack" (the raw bus payload, unchanged), a JSON
 schema per channel (schema encoding "jsonschema", from messages.json_schema); MCAP `sequence` = header.seq,
-`publish_time` = header.stamp_ns, `log_time` = when the recorder received it. Payloads that do not decode go
-to a channel with no schema (schema id 0, channel metadata undecodable=true). Files are chunked without
+`publish_time` = header.stamp_ns, `log_time` = when the recorder received it. Payloads whose envelope does not decode
+(not msgpack, unknown schema or version, bad header) go to a channel with no schema (schema id 0, channel
+metadata undecodable=true); bodies are not validated while recording (a full decode of a camera frame costs
+more than writing it), `recordings cat` shows any that fail. Files are chunked without
 compression (compression costs more CPU than two shared cores have at camera rates); the recorder closes a
 chunk at every flush, so a killed recorder leaves every flushed chunk readable by a linear scan.
 """
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import math
 import os
@@ -28,7 +31,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from sculptbot import messages, schemas  # noqa: F401  (schemas: registers every type for peek/lookup)
-from sculptbot.messages import MessageError
+from sculptbot.messages import Header, MessageError
 
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
@@ -63,14 +66,42 @@ class TopicFilter:
 
 # ------------------------------------------------------------------------------------------- writing
 
+def peek_header(payload: bytes) -> tuple[str, int, Header]:
+    """Schema, version and header of a payload without unpacking its body.
+
+    messages.peek_schema unpacks the whole payload (every array's bytes copied): 0.2 ms for a camera frame,
+    on the recorder's hot path. encode() writes schema, version and header before the body, so reading map
+    entries until those three are seen touches only the first few hundred bytes."""
+    unpacker = msgpack.Unpacker(io.BytesIO(payload), raw=False, read_size=1024, max_buffer_size=len(payload) + 1024,
+                                strict_map_key=True)
+    found: dict = {}
+    try:
+        for _ in range(unpacker.read_map_header()):
+            key = unpacker.unpack()
+            if key in ("schema", "version", "header") and len(found) < 3:
+                found[key] = unpacker.unpack()
+                if len(found) == 3:
+                    break
+            else:
+                unpacker.skip()
+        hdr = found["header"]
+        if not (isinstance(hdr, list) and len(hdr) == 3 and isinstance(hdr[0], str)
+                and all(isinstance(x, int) and not isinstance(x, bool) for x in hdr[1:])):
+            raise MessageError(f"bad message header {hdr!r}")
+        return found["schema"], found["version"], Header(*hdr)
+    except MessageError:
+        raise
+    except Exception as exc:  # not a map, missing keys, malformed or truncated msgpack
+        raise MessageError(f"payload is not a SculptBot message ({type(exc).__name__}: {exc})") from None
+
+
 def _header_fields(payload: bytes):
     """(schema class, header) of a SculptBot payload; MessageError when it is not one we can file."""
-    name, version, header = messages.peek_schema(payload)
+    name, version, header = peek_header(payload)
     if not isinstance(name, str) or not isinstance(version, int):
         raise MessageError("schema name or version has the wrong type")
     cls = messages.lookup(name, version)
-    if (not isinstance(header.source, str) or not isinstance(header.seq, int) or not isinstance(header.stamp_ns, int)
-            or not 0 <= header.seq < _U32 or not 0 <= header.stamp_ns < _U64):  # MCAP field widths
+    if not 0 <= header.seq < _U32 or not 0 <= header.stamp_ns < _U64:  # MCAP field widths
         raise MessageError(f"bad message header {header!r}")
     return cls, header
 
@@ -244,7 +275,7 @@ def summarize(path: str) -> dict:
             continue
         t["schemas"].add(rec.schema)
         try:
-            source = messages.peek_schema(rec.payload)[2].source
+            source = peek_header(rec.payload)[2].source
         except MessageError:
             source = "?"
         s = streams.setdefault((rec.topic, source), {"count": 0, "last": None, "missing": 0, "gaps": [],
