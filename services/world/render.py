@@ -1,9 +1,11 @@
 """Colour + depth images of the simulated cell, as a RealSense D415 would see them.
 
-The table, the stage, the calibration object and any extra meshes are ray cast with open3d's
-RaycastingScene; the clay particles are splatted as small spheres into a z-buffer in numpy (cheaper than
-meshing 15k particles every frame, and exactly reproducible). The two are merged by nearest depth, shaded
-with one fixed light plus a weak headlight, and the depth gets a D415-like noise model from a seeded RNG.
+The stage, the calibration object and any extra meshes are ray cast with open3d's RaycastingScene (the
+table is a plane, intersected analytically); the clay particles are splatted as small spheres into a
+z-buffer in numpy (cheaper than meshing 15k particles every frame, and exactly reproducible). The two are
+merged by nearest depth, shaded with one fixed light plus a weak headlight, and the depth gets a D415-like
+noise model from a seeded RNG. The cameras of the cell do not move, so the shaded static scene is kept per
+camera pose and only the clay is drawn per frame.
 
 Conventions (the same as a RealSense colour stream, and what fusion must use to deproject):
 pixel (row, col) has its centre at u = col, v = row; depth is z along the optical axis, not ray length:
@@ -45,11 +47,11 @@ DEFAULT_NOISE = DepthNoise()
 
 
 class Layers(NamedTuple):
-    """Noise-free per-pixel results before shading: z (m, inf where nothing), world-frame unit normals
-    facing the camera, cosine between the normal and the line of sight, base colour, label."""
+    """Noise-free per-pixel results: z (m, inf where nothing), cosine between the surface normal and the
+    line of sight, shading factor, base colour (uint8 RGB), label."""
     z: np.ndarray
-    normal: np.ndarray
     cos_view: np.ndarray
+    shade: np.ndarray
     albedo: np.ndarray
     label: np.ndarray
 
@@ -63,7 +65,7 @@ def render(state: sc.SceneState, camera, seed: int = 0,
     depth (rounded to mm, nothing missing). Same state, camera and seed give the same images."""
     layers = render_layers(state, camera.intrinsics, np.asarray(camera.pose_world_camera, float))
     rng = np.random.default_rng(seed)
-    color = _shade(layers, rng, noise)
+    color = _color(layers, rng, noise)
     depth = _depth_mm(layers, rng, noise)
     return color, depth
 
@@ -78,17 +80,58 @@ def frame_for(state: sc.SceneState, request, capture_ns: int):
 
 
 def render_layers(state: sc.SceneState, K, pose_world_camera: np.ndarray) -> Layers:
-    dirs, inv_len = _world_rays(K, pose_world_camera)
-    z, normal, albedo, label = _cast_meshes(state, dirs, K, pose_world_camera)
+    pose = np.asarray(pose_world_camera, float)
+    if state.extra_meshes:  # moving parts (fingers): nothing to keep
+        static = _static_layers(state, K, pose)
+    else:
+        static = _cached_static_layers(_key(K), pose.tobytes(), _pose_key(state.calibration_pose))
+    z, cos_view, shade, albedo, label = (a.copy() for a in static)
     if state.particles is not None and len(state.particles):
         radius = state.particle_radius or _estimate_radius(state.particles)
-        cz, cn = _splat_spheres(np.asarray(state.particles, float), SPHERE_SCALE * radius, K, pose_world_camera)
-        near = cz < z
-        z[near], label[near] = cz[near], CLAY
-        normal[near] = np.einsum("nc,dc->nd", cn[near], pose_world_camera[:3, :3].astype(np.float32))
-        albedo[near] = sc.CLAY_RGB
+        zbuf, idx, n_cam = _splat_spheres(np.asarray(state.particles, float), SPHERE_SCALE * radius, K, pose)
+        near = zbuf[idx] < z.ravel()[idx]
+        idx, n_cam = idx[near], n_cam[near]
+        x, y, inv_len = _ray_grid(K.width, K.height, K.fx, K.fy, K.cx, K.cy)
+        row, col = np.divmod(idx, K.width)
+        cos = -(n_cam[:, 0] * x[col] + n_cam[:, 1] * y[row] + n_cam[:, 2]) * inv_len[row, col]
+        light = (LIGHT_DIR @ pose[:3, :3]).astype(np.float32)  # world -> camera frame
+        for img, val in ((z, zbuf[idx]), (cos_view, cos), (shade, _shading(n_cam @ light, cos)),
+                         (albedo, sc.CLAY_RGB), (label, CLAY)):
+            img.reshape(-1, *img.shape[2:])[idx] = val
+    return Layers(z, cos_view, shade, albedo, label)
+
+
+def _shading(n_dot_light, cos_view):
+    return (0.3 + 0.5 * np.clip(n_dot_light, 0, None) + 0.25 * np.clip(cos_view, 0, None)).astype(np.float32)
+
+
+def _key(K) -> tuple:
+    return (K.width, K.height, K.fx, K.fy, K.cx, K.cy)
+
+
+def _pose_key(pose) -> bytes | None:
+    return None if pose is None else np.asarray(pose, float).tobytes()
+
+
+@lru_cache(maxsize=8)
+def _cached_static_layers(k: tuple, pose_bytes: bytes, calibration_key: bytes | None) -> Layers:
+    from sculptbot.schemas import CameraIntrinsics
+    state = sc.SceneState(calibration_pose=None if calibration_key is None
+                          else np.frombuffer(calibration_key).reshape(4, 4))
+    layers = _static_layers(state, CameraIntrinsics(*k), np.frombuffer(pose_bytes).reshape(4, 4))
+    for a in layers:
+        a.setflags(write=False)  # shared between renders: copied before drawing the clay
+    return layers
+
+
+def _static_layers(state, K, pose) -> Layers:
+    dirs, inv_len = _world_rays(K, pose)
+    z, normal, albedo, label = _cast_meshes(state, dirs, K, pose)
     cos_view = -np.einsum("hwc,hwc->hw", normal, dirs) * inv_len  # normals face the camera: cos >= 0
-    return Layers(z, normal, cos_view, albedo, label)
+    n_dot_light = normal[..., 0] * LIGHT_DIR[0] + normal[..., 1] * LIGHT_DIR[1] + normal[..., 2] * LIGHT_DIR[2]
+    shade = _shading(n_dot_light, cos_view)
+    shade[label == NOTHING] = 1.0
+    return Layers(z, cos_view.astype(np.float32), shade, albedo.astype(np.uint8), label)
 
 
 # ------------------------------------------------------------------------------------------ meshes
@@ -207,7 +250,8 @@ def _estimate_radius(particles: np.ndarray) -> float:
 
 
 def _splat_spheres(p_world, radius, K, pose):
-    """Z-buffer of spheres of `radius` at p_world: (z HxW, inf where none; camera-frame normals HxWx3).
+    """Z-buffer of spheres of `radius` at p_world: (z per pixel (H*W,), inf where none; the flat indices of
+    the pixels covered; their camera-frame unit normals (n, 3)).
 
     Each sphere covers the pixels within its projected radius; its depth there is the front of the
     sphere, z_c - sqrt(r^2 - rho^2) (exact to first order in r / z)."""
@@ -234,42 +278,39 @@ def _splat_spheres(p_world, radius, K, pose):
     depth = zc[part] - np.float32(radius) * front
     zbuf = np.full(K.width * K.height, np.inf, np.float32)
     np.minimum.at(zbuf, idx, depth)
-    win = depth == zbuf[idx]  # the nearest sample per pixel (exact ties draw the same surface either way)
-    normal = np.zeros((K.width * K.height, 3), np.float32)
-    normal[idx[win]] = np.stack([du[win], dv[win], -front[win]], axis=1)
-    return zbuf.reshape(K.height, K.width), normal.reshape(K.height, K.width, 3)
+    win = np.nonzero(depth == zbuf[idx])[0]  # the nearest sample(s) per pixel
+    pixels, first = np.unique(idx[win], return_index=True)  # exact ties: the first sample, always the same
+    win = win[first]
+    return zbuf, pixels, np.stack([du[win], dv[win], -front[win]], axis=1)
 
 
 # ------------------------------------------------------------------------------------------ sensor
 
-def _shade(layers: Layers, rng, noise):
-    n = layers.normal
-    diffuse = np.clip(n[..., 0] * LIGHT_DIR[0] + n[..., 1] * LIGHT_DIR[1] + n[..., 2] * LIGHT_DIR[2], 0, None)
-    shade = (0.3 + 0.5 * diffuse + 0.25 * layers.cos_view).astype(np.float32)
-    shade[layers.label == NOTHING] = 1.0
-    color = layers.albedo * shade[..., None]
+def _color(layers: Layers, rng, noise):
+    color = layers.albedo * layers.shade[..., None]
     if noise is not None and noise.color_sigma > 0:  # grey sensor noise: one draw per pixel, not per channel
-        color += (noise.color_sigma * rng.standard_normal(shade.shape, dtype=np.float32))[..., None]
+        color += (noise.color_sigma * rng.standard_normal(layers.shade.shape, dtype=np.float32))[..., None]
     return np.clip(color + 0.5, 0, 255).astype(np.uint8)  # +0.5 then truncation rounds
 
 
 def _depth_mm(layers: Layers, rng, noise):
     z = layers.z
     valid = np.isfinite(z)
-    zf = np.where(valid, z, 0.0).astype(np.float32)
+    zf = np.where(valid, z, np.float32(0))
     if noise is None:
         return np.rint(zf * 1000).astype(np.uint16)
     h, w = z.shape
-    sigma = noise.sigma_at_half_metre * (zf / 0.5) ** 2
+    sigma = np.float32(noise.sigma_at_half_metre / 0.25) * zf * zf
     zn = zf + sigma * rng.standard_normal((h, w), dtype=np.float32)
-    lost = ~valid | (zf < noise.z_range[0]) | (zf > noise.z_range[1])
-    lost |= rng.random((h, w), dtype=np.float32) < noise.random_dropout
-    lost |= _edge_band(np.where(valid, zf, 1e3), noise.edge_jump) & (
-        rng.random((h, w), dtype=np.float32) < noise.edge_dropout)
-    c0, c1 = np.cos(np.radians(noise.grazing_deg))  # dropout rises linearly in cos(view angle)
-    lost |= rng.random((h, w), dtype=np.float32) < np.clip((c0 - layers.cos_view) / (c0 - c1), 0, 1)
+    # Independent losses (random, behind a depth edge, grazing view) drawn with one uniform per pixel:
+    # kept only if all three spare it.
+    c0, c1 = np.cos(np.radians(noise.grazing_deg))  # grazing dropout rises linearly in cos(view angle)
+    keep = (1 - noise.random_dropout) * (1 - np.clip((c0 - layers.cos_view) / (c0 - c1), 0, 1))
+    keep[_edge_band(np.where(valid, zf, np.float32(1e3)), noise.edge_jump)] *= 1 - noise.edge_dropout
+    lost = rng.random((h, w), dtype=np.float32) >= keep
+    lost |= ~valid | (zf < noise.z_range[0]) | (zf > noise.z_range[1])
     lost |= _holes(rng, h, w, noise)
-    mm = np.clip(np.rint(zn * 1000), 0, 65535).astype(np.uint16)
+    mm = np.clip(zn * 1000 + 0.5, 0, 65535).astype(np.uint16)  # +0.5 then truncation rounds
     mm[lost] = 0
     return mm
 

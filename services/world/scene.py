@@ -197,16 +197,22 @@ def calibration_object_pose(yaw_deg: float = CALIB_YAW_DEG, xy=(0.6, 0.0)) -> np
 # ------------------------------------------------------------------------------------------- clay helpers
 
 def cylinder_particles(n: int = 15000, seed: int = 0) -> tuple[np.ndarray, float]:
-    """The start shape as n particles on a jittered grid filling the clay cylinder: (particles, spacing).
-    For tests and benchmarks; the world's clay model owns the real particles."""
+    """The start shape as about n particles on a jittered grid filling the clay cylinder:
+    (particles, spacing). For tests and benchmarks; the world's clay model owns the real particles."""
     volume = np.pi * CLAY_RADIUS ** 2 * CLAY_HEIGHT
     s = (volume / n) ** (1 / 3)
-    ax = np.arange(-CLAY_RADIUS + s / 2, CLAY_RADIUS, s)
-    az = np.arange(s / 2, CLAY_HEIGHT, s)
-    x, y, z = np.meshgrid(ax, ax, az, indexing="ij")
-    p = np.stack([x.ravel(), y.ravel(), z.ravel()], 1)
-    p = p[np.hypot(p[:, 0], p[:, 1]) <= CLAY_RADIUS - s / 2]
+    p = _grid_in_cylinder(s)
+    s *= (len(p) / n) ** (1 / 3)  # the grid misses the rim: one correction brings the count near n
+    p = _grid_in_cylinder(s)
     rng = np.random.default_rng(seed)
     p = p + rng.uniform(-0.15 * s, 0.15 * s, p.shape)
     p += (CLAY_CENTER[0], CLAY_CENTER[1], STAGE_TOP)
     return p, float(s)
+
+
+def _grid_in_cylinder(s: float) -> np.ndarray:
+    ax = np.arange(-CLAY_RADIUS + s / 2, CLAY_RADIUS, s)
+    az = np.arange(s / 2, CLAY_HEIGHT, s)
+    x, y, z = np.meshgrid(ax, ax, az, indexing="ij")
+    p = np.stack([x.ravel(), y.ravel(), z.ravel()], 1)
+    return p[np.hypot(p[:, 0], p[:, 1]) <= CLAY_RADIUS - s / 2]
