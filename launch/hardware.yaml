@@ -1,0 +1,29 @@
+# A real cell: four RealSense D415 cameras on the vision PC, the Franka on the arm PC.
+#   vision PC (10.0.0.2):  sculptbot up launch/hardware.yaml --machine vision-pc
+#   arm PC    (10.0.0.3):  sculptbot up launch/hardware.yaml --machine arm-pc
+# Edit the addresses, the camera serial numbers (`rs-enumerate-devices -s`) and the robot's IP (the FCI
+# address of the Franka controller) for your cell. Format: sculptbot/launch.py.
+robot: cell1
+
+router:
+  listen: [tcp/0.0.0.0:7447]     # reachable from the arm PC
+  machine: vision-pc
+
+machines:
+  vision-pc:
+    listen: [tcp/10.0.0.2:0]
+  arm-pc:
+    connect: [tcp/10.0.0.2:7447]
+    listen: [tcp/10.0.0.3:0]
+    no_shm: true                  # separate machines share no memory
+
+services:
+  - name: arm
+    kind: arm
+    backend: franky
+    config: {host: 172.16.0.2}    # the Franka controller's FCI address, seen from the arm PC
+    machine: arm-pc
+  - {name: cam0, kind: camera, backend: realsense, config: {name: cam0, serial: "000000000000"}, machine: vision-pc}
+  - {name: cam1, kind: camera, backend: realsense, config: {name: cam1, serial: "000000000001"}, machine: vision-pc}
+  - {name: cam2, kind: camera, backend: realsense, config: {name: cam2, serial: "000000000002"}, machine: vision-pc}
+  - {name: cam3, kind: camera, backend: realsense, config: {name: cam3, serial: "000000000003"}, machine: vision-pc}

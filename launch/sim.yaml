@@ -1,0 +1,21 @@
+# The simulated cell on one machine: `sculptbot up launch/sim.yaml`.
+# A router on tcp/127.0.0.1:7447, the world (MPM clay + MuJoCo FR3 serving libfranka on 127.0.0.2),
+# the arm service driving that FR3 through the real franky client, and four simulated RealSense cameras
+# that capture one synchronous round per Tick on camera/trigger. Format: sculptbot/launch.py.
+robot: sim
+
+router:
+  listen: [tcp/127.0.0.1:7447]
+
+services:
+  - name: world
+    kind: world
+    config: {fidelity: default, robot_host: 127.0.0.2}
+  - name: arm
+    kind: arm
+    backend: franky
+    config: {host: 127.0.0.2}
+  - {name: cam0, kind: camera, backend: sim, config: {name: cam0, trigger: true}}
+  - {name: cam1, kind: camera, backend: sim, config: {name: cam1, trigger: true}}
+  - {name: cam2, kind: camera, backend: sim, config: {name: cam2, trigger: true}}
+  - {name: cam3, kind: camera, backend: sim, config: {name: cam3, trigger: true}}
