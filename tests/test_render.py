@@ -217,3 +217,24 @@ def test_calibration_model_points_are_on_the_outer_surface_and_not_symmetric():
     for flip in (np.diag([-1, 1, 1]), np.diag([1, -1, 1]), np.diag([-1, -1, 1])):  # mirrors, 180 deg turn
         d, _ = tree.query(points @ flip.T)
         assert np.percentile(d, 90) > 0.005
+
+
+def test_extra_meshes_occlude_the_clay_at_their_true_distance(clay):
+    """Moving parts (gripper fingers) come as extra meshes: drawn in front of the clay where nearer."""
+    import open3d as o3d
+    cam = CAMS[0]
+    K, pose = cam.intrinsics, cam.pose_world_camera
+    # A 1 cm thick plate facing the camera, halfway between it and the clay.
+    centre = (pose[:3, 3] + sc.CLAY_CENTER) / 2
+    plate = o3d.geometry.TriangleMesh.create_box(0.04, 0.04, 0.01).translate((-0.02, -0.02, -0.005))
+    R_plate = pose[:3, :3]  # plate z along the optical axis
+    plate = plate.rotate(R_plate, center=(0, 0, 0)).translate(centre)
+    state = sc.SceneState(particles=clay.particles, particle_radius=clay.particle_radius,
+                          extra_meshes=((plate, (200, 40, 40)),))
+    _, depth = rd.render(state, cam, seed=0, noise=None)
+    labels = rd.render_layers(state, K, pose).label
+    centre_px = (K.height // 2, K.width // 2)
+    assert labels[centre_px] == rd.EXTRA
+    expected = (centre - pose[:3, 3]) @ pose[:3, 2] - 0.005  # the plate's near face, along the axis
+    assert abs(depth[centre_px] / 1000 - expected) <= 0.0006
+    assert (labels == rd.CLAY).sum() < (rd.render_layers(clay, K, pose).label == rd.CLAY).sum() / 2
