@@ -154,3 +154,11 @@ def test_live_trigger_round_over_the_bus(router):
         thread.join(10)
     assert frame is not None and frame.camera == "cam1" and frame.frame == 4
     assert frame.depth_mm.shape == (480, 640) and (frame.depth_mm > 0).mean() > 0.8
+
+
+def test_the_camera_is_named_after_the_service_unless_configured():
+    assert CameraService(name="cam3").outputs["frames"].topic == "camera/cam3/frames"
+    assert CameraService(name="cam3").config_dict()["name"] == "cam3"  # recorded for replay
+    svc = CameraService(CameraService.Config(name="cam1"))
+    assert svc.name == "cam1" and svc.outputs["frames"].topic == "camera/cam1/frames"
+    assert CameraService().config.name == "cam0"

@@ -11,6 +11,7 @@ serving and says so in its heartbeat: health() -> ("degraded", {"camera": "no fr
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,7 +29,7 @@ class CameraService(Service):
 
     @dataclass
     class Config:
-        name: str = "cam0"
+        name: str = ""  # the camera: topics camera/{name}/...; empty: the service's name, else cam0
         backend: str = "sim"  # sim | realsense
         serial: str = ""  # realsense: which device (empty: the only one)
         width: int = 640
@@ -45,7 +46,10 @@ class CameraService(Service):
         reopen_s: float = 2.0  # retry opening a camera that failed to open this often
 
     def __init__(self, config=None, name=None):
-        super().__init__(config, name)
+        config = config if config is not None else self.Config()
+        if not config.name:
+            config = dataclasses.replace(config, name=name or "cam0")
+        super().__init__(config, name or config.name)
         c = self.config
         if c.backend not in BACKENDS:
             raise ValueError(f"camera backend {c.backend!r} unknown (one of {BACKENDS})")
