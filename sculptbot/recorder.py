@@ -14,6 +14,7 @@ import logging
 import os
 import signal
 import socket
+import sys
 import threading
 import time
 
@@ -92,6 +93,8 @@ class Recorder:
         self.writer: recordings.RecordingWriter | None = None
         self.start_ns = self.stop_ns = 0
         self.info_fetched = 0
+        self.failed = ""
+        self.done = threading.Event()  # set when the writer thread ends (stopped, or failed)
 
     # ----------------------------------------------------------------------------------- receive side
     def _subscribe(self) -> None:
@@ -132,6 +135,15 @@ class Recorder:
                 "bytes": w.bytes if w else 0, "peak_queue_bytes": q.peak_bytes, "info_fetched": self.info_fetched}
 
     def _write_loop(self) -> None:
+        try:
+            self._drain()
+        except Exception as exc:  # disk full, file removed...: say so and stop, rather than drop silently
+            log.exception("recording to %s failed", self.path)
+            self.failed = f"{type(exc).__name__}: {exc}"
+        finally:
+            self.done.set()
+
+    def _drain(self) -> None:
         period = self.flush_interval_s / 2  # leaves half an interval for queueing latency
         next_flush = time.monotonic() + period
         reported = 0
@@ -157,8 +169,8 @@ class Recorder:
     # ----------------------------------------------------------------------------------- control
     def start(self) -> None:
         self.start_ns = time.time_ns()
-        self._subscribe()  # first, so the queue catches what arrives while the file opens
-        self.writer = recordings.RecordingWriter(self.path)
+        self.writer = recordings.RecordingWriter(self.path)  # fails here, before subscribing, if it cannot
+        self._subscribe()  # the file grows past its header only after this (tests wait for that)
         self.writer.add_metadata(recordings.START_METADATA, {
             "robot": self.bus.cfg.robot, "topics": " ".join(self.topics), "start_ns": self.start_ns,
             "host": socket.gethostname(), "pid": os.getpid(), "flush_interval_s": self.flush_interval_s,
@@ -184,7 +196,7 @@ class Recorder:
             self._writer_thread.join()
         self.stop_ns = time.time_ns()
         stats = self._stats()
-        if self.writer is not None and not self.writer.closed:
+        if self.writer is not None and not self.writer.closed and not self.failed:
             self.writer.add_metadata(recordings.STATS_METADATA, {**stats, "start_ns": self.start_ns,
                                                                 "stop_ns": self.stop_ns, "finished": "true"})
             self.writer.close()
@@ -200,7 +212,8 @@ def register(sub) -> None:
                    help="key expressions relative to the robot namespace (default **); _info/** is always added")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--flush-interval", type=float, default=1.0,
-                   help=f"seconds; after a kill -9 all but the last interval is in the file (max {MAX_FLUSH_INTERVAL_S})")
+                   help="seconds; after a kill -9 all but the last interval is in the file "
+                        f"(max {MAX_FLUSH_INTERVAL_S})")
     p.add_argument("--queue-mb", type=int, default=256, help="memory for messages waiting to be written")
     add_bus_args(p)
     p.set_defaults(func=cmd_record)
@@ -212,15 +225,28 @@ def cmd_record(args) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    try:
+        open(args.output, "ab").close()
+    except OSError as exc:
+        raise SystemExit(f"cannot write {args.output}: {exc}") from None
     bus = Bus(config_from_args(args))
     rec = Recorder(bus, args.output, args.topics, args.flush_interval, args.queue_mb << 20)
-    rec.start()
-    log.info("recording %s on robot %s to %s", " ".join(rec.topics), bus.cfg.robot, args.output)
+    deadline = time.monotonic() + args.duration if args.duration is not None else None
     try:
-        stop.wait(args.duration)
+        rec.start()
+        log.info("recording %s on robot %s to %s", " ".join(rec.topics), bus.cfg.robot, args.output)
+        while not stop.is_set() and not rec.done.is_set():
+            left = deadline - time.monotonic() if deadline is not None else 0.5
+            if left <= 0:
+                break
+            stop.wait(min(left, 0.5))
     finally:
         stats = rec.stop()
         bus.close()
+    if rec.failed:
+        print(f"recording failed: {rec.failed}; `sculptbot recordings recover {args.output}` keeps what was written",
+              file=sys.stderr, flush=True)
+        return 1
     secs = (rec.stop_ns - rec.start_ns) / 1e9
     print(f"recorded {stats['written']} messages ({stats['bytes'] / 1e6:.1f} MB) in {secs:.1f} s to {args.output}; "
           f"dropped {stats['dropped']} ({stats['dropped_bytes'] / 1e6:.1f} MB), "

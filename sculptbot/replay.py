@@ -14,10 +14,10 @@ import time
 
 import msgpack
 
-from sculptbot import messages
 from sculptbot.bus import INFO, TRACE, Bus, QueryError, add_bus_args, config_from_args
 from sculptbot.messages import MessageError, decode, encode_body
-from sculptbot.recordings import START_METADATA, STATS_METADATA, RecordingReader, TopicFilter, iter_messages
+from sculptbot.recordings import (START_METADATA, STATS_METADATA, RecordingReader, TopicFilter, iter_messages,
+                                  peek_header)
 from sculptbot.schemas import ErrorReply, QueryTrace, ServiceInfo
 from sculptbot.service import Runner, load_service_class
 
@@ -151,7 +151,7 @@ class Check:
             if rec.log_time < self.feed_from or not rec.schema:
                 continue
             try:
-                if messages.peek_schema(rec.payload)[2].source != self.inst:
+                if peek_header(rec.payload)[2].source != self.inst:
                     continue
             except MessageError:
                 continue
@@ -335,8 +335,10 @@ def check(path: str, names: list[str], out=print) -> int:
                 out(f"DIVERGENCE in {name} (instance {info.instance}): {chk.divergence}{aligned}")
                 return 1
             c = chk.counts
-            note = "" if chk.from_start else " (recording began after the service started: compared from its first recorded input)"
-            cut = f", {c['cut_off']} trailing outputs/replies cut off by the end of the recording" if c["cut_off"] else ""
+            note = ("" if chk.from_start else
+                    " (recording began after the service started: compared from its first recorded input)")
+            cut = (f", {c['cut_off']} trailing outputs/replies cut off by the end of the recording"
+                   if c["cut_off"] else "")
             out(f"OK {name} ({info.kind}, instance {info.instance}): {c['inputs']} inputs, {c['queries']} queries, "
                 f"{c['outputs']} outputs and {c['outgoing']} outgoing queries identical, "
                 f"{chk.errors} handler errors{cut}{note}{aligned}")
@@ -349,7 +351,8 @@ CHECK_HELP = ("re-execute these services from the recording, with no bus and the
               "published messages per output topic in order, query replies, and the service's own outgoing "
               "requests (answered from the recording). Bodies are compared byte for byte (messages.encode_body); "
               "headers are not, since they are transport metadata (instance ids, sequence numbers and publish "
-              "times necessarily differ). Exits 1 at the first divergence, 2 if a service cannot be checked.")
+              "times necessarily differ). Ticks are not recorded, so on_tick is not re-run. Exits 1 at the first "
+              "divergence, 2 if a service cannot be checked.")
 
 
 def register(sub) -> None:

@@ -13,7 +13,9 @@ from mcap.reader import make_reader
 from sculptbot import cli
 from sculptbot.bus import Bus
 from sculptbot.messages import Header, decode, encode
-from sculptbot.recordings import STATS_METADATA, RecordingReader, RecordingWriter, iter_messages
+from sculptbot.recorder import Recorder
+from sculptbot.recordings import (STATS_METADATA, RecordingReader, RecordingWriter, format_info, iter_messages,
+                                  summarize)
 from sculptbot.schemas import Numbers, QueryTrace, ServiceInfo, Tick
 from tests.conftest import ROOT, sculptbot_cmd, start, stop
 
@@ -76,8 +78,8 @@ def start_recorder(cfg, path, *extra) -> subprocess.Popen:
     return proc
 
 
-def stop_recorder(proc: subprocess.Popen) -> str:
-    proc.send_signal(signal.SIGINT)
+def stop_recorder(proc: subprocess.Popen, sig=signal.SIGINT) -> str:
+    proc.send_signal(sig)
     out, _ = proc.communicate(timeout=30)
     assert proc.returncode == 0
     return out
@@ -97,12 +99,12 @@ def wait_live(cfg, service: str, timeout: float = 30.0) -> None:
 def test_multiprocess_recording_counts_and_query_traces(router, tmp_path):
     path = tmp_path / "rec.mcap"
     endpoint = router.connect[0]
-    rec = start_recorder(router, path)
     adder = start(router, "run", "adder", cwd=ROOT)
+    wait_live(router, "adder")  # before the recorder: it must ask for the adder's ServiceInfo
+    rec = start_recorder(router, path)
     sub = python(SUBSCRIBER, router.robot, endpoint, stdout=subprocess.PIPE)
     try:
         assert sub.stdout.readline().strip() == "ready"
-        wait_live(router, "adder")
         pub = python(PUBLISHER, router.robot, endpoint, 200, 0.005, 5, stdout=subprocess.PIPE)
         out, _ = pub.communicate(timeout=60)
         lines = out.split("\n")
@@ -113,10 +115,10 @@ def test_multiprocess_recording_counts_and_query_traces(router, tmp_path):
         sub_out, _ = sub.communicate(timeout=20)
     finally:
         stop(adder)
-        summary = stop_recorder(rec)
+        summary = stop_recorder(rec, signal.SIGTERM)
         stop(sub)
     assert "received 200" in sub_out
-    assert "dropped 0 " in summary
+    assert "dropped 0 " in summary and "service infos fetched 1" in summary
 
     reader = RecordingReader(str(path))
     ticks, traces, infos = [], [], []
@@ -142,7 +144,8 @@ def test_multiprocess_recording_counts_and_query_traces(router, tmp_path):
     # The clean stop left an indexed file that the standard (seeking) reader accepts.
     with open(path, "rb") as f:
         summary_rec = make_reader(f).get_summary()
-    assert summary_rec.chunk_indexes and summary_rec.statistics.message_count == sum(1 for _ in iter_messages(str(path)))
+    assert summary_rec.chunk_indexes
+    assert summary_rec.statistics.message_count == sum(1 for _ in iter_messages(str(path)))
 
 
 def test_killed_recorder_file_is_recovered(router, tmp_path):
@@ -231,3 +234,30 @@ def test_truncated_file_is_readable_and_recoverable(tmp_path, capsys):
     reader = RecordingReader(str(fixed))
     assert [r.sequence for r in reader.messages()] == got and reader.finished
     assert reader.last_metadata("sculptbot.recovered")["source_finished"] == "False"
+
+
+def test_drops_are_counted_logged_and_stored(router, tmp_path, caplog):
+    """A queue smaller than one big message: every big one is dropped, the small ones still get through."""
+    path = tmp_path / "drops.mcap"
+    bus, pub_bus = Bus(router), Bus(router)
+    rec = Recorder(bus, str(path), topics=["demo/**"], max_queue_bytes=4000, flush_interval_s=0.2)
+    try:
+        rec.start()
+        time.sleep(0.5)
+        big, small = pub_bus.publisher("demo/big", Numbers), pub_bus.publisher("demo/small", Tick)
+        for i in range(10):
+            big.put(Numbers(values=np.zeros(1000)))  # 8 KB each
+            small.put(Tick(count=i, value=0.0))
+            time.sleep(0.01)
+        time.sleep(1.0)
+        stats = rec.stop()
+    finally:
+        pub_bus.close()
+        bus.close()
+    assert stats["dropped"] == 10 and stats["dropped_bytes"] > 80_000
+    assert any("dropped" in r.getMessage() and "queue" in r.getMessage() for r in caplog.records)
+    reader = RecordingReader(str(path))
+    topics = [r.topic for r in reader.messages()]
+    assert topics.count("demo/small") == 10 and "demo/big" not in topics
+    assert reader.last_metadata(STATS_METADATA)["dropped"] == "10"
+    assert "dropped 10 (" in format_info(summarize(str(path)))
