@@ -12,7 +12,9 @@ import threading
 import time
 from dataclasses import dataclass
 
-from sculptbot.bus import HEARTBEAT, Bus, add_bus_args, config_from_args
+import zenoh
+
+from sculptbot.bus import HEARTBEAT, LIVE, Bus, add_bus_args, config_from_args
 from sculptbot.messages import MessageError, decode
 from sculptbot.schemas import Heartbeat
 
@@ -57,6 +59,34 @@ def status_rows(tokens: list[tuple[str, str]], heartbeats: dict[tuple[str, str],
     return rows
 
 
+class LiveTokens:
+    """The (service, instance) pairs holding a liveliness token, kept current by a liveliness subscriber
+    (history=True: tokens declared before it, then every appearance and disappearance).
+
+    Why not Bus.live_services() (a liveliness get): with zenoh 1.10.2 it returned an empty list, at once, for
+    about one call in five, in peer and in client mode alike, with the tokens plainly there; the subscriber
+    had them all within 0.3 s every time."""
+
+    def __init__(self, bus: Bus):
+        self.bus, self._live, self._lock = bus, set(), threading.Lock()
+        sub = bus.session.liveliness().declare_subscriber(bus.key(f"{LIVE}/**"), self._on_sample, history=True)
+        bus._declared.append(sub)  # undeclared with the bus
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        parts = self.bus.topic_of(str(sample.key_expr)).split("/")
+        if len(parts) != 3:
+            return
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._live.add((parts[1], parts[2]))
+            else:
+                self._live.discard((parts[1], parts[2]))
+
+    def current(self) -> list[tuple[str, str]]:
+        with self._lock:
+            return sorted(self._live)
+
+
 def collect(bus: Bus, timeout: float) -> tuple[list[Row], float]:
     """Listen to heartbeats for `timeout` s, longer (up to 3 periods) while a live service has not sent one."""
     latest: dict[tuple[str, str], tuple[Heartbeat, float]] = {}
@@ -72,9 +102,10 @@ def collect(bus: Bus, timeout: float) -> tuple[list[Row], float]:
 
     t0 = time.monotonic()
     bus.subscribe(f"{HEARTBEAT}/**", on_heartbeat, raw=True)
+    live = LiveTokens(bus)
     time.sleep(timeout)
     while True:
-        tokens = bus.live_services(timeout=1.0)
+        tokens = live.current()
         with lock:
             missing = [t for t in tokens if t not in latest]
             longest = max([hb.period_s for hb, _ in latest.values()] + [DEFAULT_PERIOD_S])

@@ -16,7 +16,7 @@ import pytest
 from sculptbot.bus import Bus, BusConfig
 from sculptbot.launch import BACKOFF_START_S, LaunchError, load_launch, plan, validate
 from sculptbot.schemas import Heartbeat, Numbers, Total
-from sculptbot.status import status_rows
+from sculptbot.status import LiveTokens, status_rows
 from tests.conftest import ROOT, free_port, sculptbot_cmd, start, stop, wait_port
 
 
@@ -123,6 +123,7 @@ def test_up_restarts_killed_service_and_stops_cleanly(tmp_path):
         services:
           - {{name: ticker, kind: ticker, config: {{period_s: 0.2}}}}
           - {{name: adder, kind: adder}}
+          - {{name: crasher, kind: adder, config: {{no_such_key: 1}}}}  # exits at once, every time
     """))
     log = open(tmp_path / "up.log", "w+b")
     up = subprocess.Popen(sculptbot_cmd("up", str(launch)), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
@@ -130,7 +131,8 @@ def test_up_restarts_killed_service_and_stops_cleanly(tmp_path):
     try:
         wait_port(port, 30)
         bus = Bus(BusConfig(robot=robot, connect=[f"tcp/127.0.0.1:{port}"]))
-        live = lambda: {s: i for s, i in bus.live_services()}
+        tokens = LiveTokens(bus)
+        live = lambda: {s: i for s, i in tokens.current()}
         first = wait_for(lambda: (lambda l: l if {"ticker", "adder"} <= set(l) else None)(live()), 60,
                          "ticker and adder liveliness")
         proc = psutil.Process(up.pid)
@@ -148,12 +150,14 @@ def test_up_restarts_killed_service_and_stops_cleanly(tmp_path):
         total = bus.query("demo/sum", Numbers(values=np.array([1.0, 2.5])), Total, timeout=10)
         assert total.total == 3.5
 
+        log_text = lambda: (log.flush(), open(log.name, errors="replace").read())[1]
+        wait_for(lambda: log_text().count("crasher exited") >= 3, 90, "three crasher exits")
         up.send_signal(signal.SIGINT)
         assert up.wait(60) == 0
         gone = lambda: not any(psutil.pid_exists(p) and psutil.Process(p).status() != psutil.STATUS_ZOMBIE
                                for p in all_pids)
         wait_for(gone, 10, "every child to exit")
-        wait_for(lambda: not bus.live_services(timeout=0.5), 10, "liveliness tokens to vanish")
+        wait_for(lambda: not tokens.current(), 10, "liveliness tokens to vanish")
     finally:
         if bus is not None:
             bus.close()
@@ -162,8 +166,30 @@ def test_up_restarts_killed_service_and_stops_cleanly(tmp_path):
         output = log.read().decode(errors="replace")
         log.close()
     assert "ticker exited with code -9" in output
-    assert any(line.startswith("ticker | ") and "serving as" in line for line in output.splitlines())
-    assert any(line.startswith("router | ") for line in output.splitlines())
+    delays = [line.rsplit("restarting in ", 1)[1] for line in output.splitlines()
+              if line.split(" | ")[0].strip() == "up" and "crasher exited" in line]
+    assert delays[:3] == ["0.5 s", "1 s", "2 s"], output  # exponential backoff for a crash loop
+    by_child = [line.split(" | ", 1) for line in output.splitlines() if " | " in line]
+    assert any(name.strip() == "ticker" and "serving as" in text for name, text in by_child)  # prefixed lines
+    assert {name.strip() for name, _ in by_child} == {"up", "router", "ticker", "adder", "crasher"}
+
+
+def test_children_die_with_a_killed_launcher(tmp_path):
+    """Even SIGKILL of `up` (no chance to clean up) leaves no orphans: children get a parent-death signal."""
+    launch = tmp_path / "launch.yaml"
+    launch.write_text(f"robot: orphan{os.getpid()}\nrouter: tcp/127.0.0.1:{free_port()}\nservices: [{{kind: adder}}]\n")
+    up = subprocess.Popen(sculptbot_cmd("up", str(launch)), cwd=ROOT, stdout=subprocess.DEVNULL,
+                          stderr=subprocess.DEVNULL)
+    try:
+        pids = wait_for(lambda: (lambda p: p if len(p) == 2 else None)(service_pids(psutil.Process(up.pid))), 60,
+                        "router and adder")
+        up.kill()
+        up.wait(10)
+        alive = lambda: [p for p in pids.values() if psutil.pid_exists(p)
+                         and psutil.Process(p).status() != psutil.STATUS_ZOMBIE]
+        wait_for(lambda: not alive(), 30, "the children of a killed `up` to exit")
+    finally:
+        stop(up)
 
 
 # A ticker whose tick handler hangs while HANG exists (a handler stuck in a long call). Its zenoh threads keep
@@ -192,7 +218,7 @@ def test_status_reports_a_hung_service_as_stale(router, tmp_path):
                                     capture_output=True, text=True, timeout=60)
     try:
         with Bus(router) as bus:
-            wait_for(lambda: bus.live_services(timeout=0.5), 60, "the ticker's liveliness token")
+            wait_for(LiveTokens(bus).current, 60, "the ticker's liveliness token")
         ok = status()
         assert ok.returncode == 0, ok.stdout + ok.stderr
         assert "frozen" in ok.stdout and "running" in ok.stdout and "STALE" not in ok.stdout

@@ -137,7 +137,7 @@ def test_services_talk_across_network_namespaces(two_hosts, tmp_path):
     finally:
         for up in ups:
             if up.poll() is None:
-                up.send_signal(signal.SIGINT)
+                up.send_signal(signal.SIGTERM)  # (the launcher test stops with SIGINT)
         codes = [up.wait(60) if up.poll() is None else up.returncode for up in ups]
         for up in ups:
             stop(up)
