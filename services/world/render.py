@@ -27,6 +27,7 @@ NOTHING, TABLE, STAGE, CALIBRATION, CLAY, EXTRA = range(6)
 BACKGROUND_RGB = (35, 35, 40)
 LIGHT_DIR = np.array([0.3, -0.2, 1.0]) / np.linalg.norm([0.3, -0.2, 1.0])  # towards the light, world frame
 SPHERE_SCALE = 1.4  # drawn sphere radius / particle radius: neighbours overlap, so the surface closes
+CLAY_NORMAL_SMOOTHING_PX = 5
 
 
 @dataclass(frozen=True)
@@ -90,7 +91,7 @@ def render_layers(state: sc.SceneState, K, pose_world_camera: np.ndarray) -> Lay
         radius = state.particle_radius or _estimate_radius(state.particles)
         zbuf, idx, n_cam = _splat_spheres(np.asarray(state.particles, float), SPHERE_SCALE * radius, K, pose)
         near = zbuf[idx] < z.ravel()[idx]
-        idx, n_cam = idx[near], n_cam[near]
+        idx, n_cam = idx[near], _smooth_normals(idx[near], n_cam[near], K.width)
         x, y, inv_len = _ray_grid(K.width, K.height, K.fx, K.fy, K.cx, K.cy)
         row, col = np.divmod(idx, K.width)
         cos = -(n_cam[:, 0] * x[col] + n_cam[:, 1] * y[row] + n_cam[:, 2]) * inv_len[row, col]
@@ -99,6 +100,21 @@ def render_layers(state: sc.SceneState, K, pose_world_camera: np.ndarray) -> Lay
                          (albedo, sc.CLAY_RGB), (label, CLAY)):
             img.reshape(-1, *img.shape[2:])[idx] = val
     return Layers(z, cos_view, shade, albedo, label)
+
+
+def _smooth_normals(idx, n_cam, width, size=CLAY_NORMAL_SMOOTHING_PX):
+    """Clay normals averaged over size x size pixels: the spheres' own normals are bumpy at the particle
+    scale, which would shade the clay as gravel and drop the sphere rims as grazing views; the average is the
+    normal of the surface the particles sample (finger imprints, centimetres wide, remain)."""
+    from scipy.ndimage import uniform_filter
+    if len(idx) == 0:
+        return n_cam
+    row, col = np.divmod(idx, width)
+    r0, c0 = row.min(), col.min()
+    grid = np.zeros((row.max() - r0 + 1, col.max() - c0 + 1, 3), np.float32)  # the clay's bounding box only
+    grid[row - r0, col - c0] = n_cam
+    n = uniform_filter(grid, size=(size, size, 1), mode="constant")[row - r0, col - c0]
+    return n / np.linalg.norm(n, axis=1, keepdims=True)
 
 
 def _shading(n_dot_light, cos_view):
