@@ -7,6 +7,8 @@ and converted to uint16 millimetres from the device's depth scale.
 """
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from sculptbot.schemas import CameraFrame, CameraIntrinsics
@@ -99,6 +101,7 @@ class RealSenseBackend(CameraBackend):
         rgb = color_to_rgb(np.asanyarray(color.get_data()), color.profile.format())
         depth_mm = depth_to_mm(np.asanyarray(depth.get_data()), self.depth_scale_m)
         self.last_error = ""
+        # Sensor timestamp in ms; D400 cameras map it to the host's epoch clock (global time, on by default).
         return CameraFrame(camera=self.name, frame=frame, capture_ns=int(color.get_timestamp() * 1e6),
                            intrinsics=self.intrinsics, color=rgb, depth_mm=depth_mm, depth_scale_m=0.001,
                            serial=self.serial)
@@ -108,20 +111,18 @@ class RealSenseBackend(CameraBackend):
         if self.freshest:
             while self._pipeline.poll_for_frames():
                 pass
-        timeout_ms = max(1, int(self.timeout_s * 1000))
-        for _ in range(8):  # framesets whose two frames are not from one moment are skipped
-            ok, frames = self._pipeline.try_wait_for_frames(timeout_ms)
+        deadline = time.monotonic() + self.timeout_s
+        while (left_ms := int((deadline - time.monotonic()) * 1000)) > 0:
+            ok, frames = self._pipeline.try_wait_for_frames(left_ms)
             if not ok:
-                self.last_error = f"no frameset within {self.timeout_s} s"
-                return None
+                break
             if self._align is not None:
                 frames = self._align.process(frames)
             depth, color = frames.get_depth_frame(), frames.get_color_frame()
-            if not depth or not color:
-                continue
-            if abs(depth.get_timestamp() - color.get_timestamp()) <= self.max_skew_s * 1000:
+            # Framesets whose two frames are not from one moment are skipped.
+            if depth and color and abs(depth.get_timestamp() - color.get_timestamp()) <= self.max_skew_s * 1000:
                 return depth, color
-        self.last_error = "depth and colour frames never arrived together"
+        self.last_error = f"no frameset with depth and colour together within {self.timeout_s} s"
         return None
 
     def close(self) -> None:
