@@ -26,13 +26,15 @@ def rs_intrinsics(K: CameraIntrinsics):
     return i
 
 
-def record(path, depths, colors, depth_units, depth_K=COLOR_K, color_K=COLOR_K):
-    """Write a .db3 of depth (z16 raw units) and colour (rgb8) frames, one pair per timestamp."""
+def record(path, depths, colors, depth_units, depth_K=COLOR_K, color_K=COLOR_K, color_format=None):
+    """Write a .db3 of depth (z16 raw units) and colour (rgb8, or color_format) frames, one pair per
+    timestamp."""
     dev = rs.software_device()
     depth_sensor, color_sensor = dev.add_sensor("Depth"), dev.add_sensor("Color")
     profiles = []
     for sensor, kind, fmt, bpp, K, uid in ((depth_sensor, rs.stream.depth, rs.format.z16, 2, depth_K, 1),
-                                          (color_sensor, rs.stream.color, rs.format.rgb8, 3, color_K, 2)):
+                                          (color_sensor, rs.stream.color, color_format or rs.format.rgb8, 3,
+                                           color_K, 2)):
         vs = rs.video_stream()
         vs.type, vs.fmt, vs.uid, vs.index, vs.bpp, vs.fps = kind, fmt, uid, 0, bpp, FPS
         vs.width, vs.height, vs.intrinsics = K.width, K.height, rs_intrinsics(K)
@@ -157,3 +159,19 @@ def test_the_service_publishes_a_recording_frame_by_frame(tmp_path):
         assert np.array_equal(m.depth_mm, depths[n]) and m.camera == "cam3"
     state, details = service.health()
     assert details["frames"] == len(published) and details["missed"] >= 1  # the end of the recording
+
+
+def test_a_bgr_camera_still_gives_rgb(tmp_path):
+    depths, colors = synthetic(4)
+    path = tmp_path / "bgr.db3"
+    record(path, depths, [c[..., ::-1] for c in colors], depth_units=0.001, color_format=rs.format.bgr8)
+    cam = RealSenseBackend(file=str(path), realtime=False, timeout_s=0.5)
+    cam.open()
+    try:
+        frames = read_all(cam)
+    finally:
+        cam.close()
+    assert frames
+    for f in frames:
+        n = int(f.color[0, 0, 0]) // 10
+        assert np.array_equal(f.color, colors[n]) and np.array_equal(f.depth_mm, depths[n])
