@@ -26,7 +26,7 @@ import numpy as np
 import zenoh
 
 from sculptbot.bus import Bus, BusConfig
-from sculptbot.messages import Header, encode
+from sculptbot.messages import Header, decode, encode
 from sculptbot.schemas import CameraFrame, CameraIntrinsics, Numbers, PointCloud
 
 ROBOT = "bench"
@@ -143,6 +143,20 @@ class Bench:
             time.sleep(0.02)
 
 
+def codec_us(msg, raw: bytes) -> tuple[float, float]:
+    """Median microseconds to encode and to decode one message, in this process."""
+    def per_call(fn) -> float:
+        n = max(5, min(2000, int(2e7 // len(raw))))
+        runs = []
+        for _ in range(5):
+            t = time.perf_counter()
+            for _ in range(n):
+                fn()
+            runs.append((time.perf_counter() - t) / n * 1e6)
+        return statistics.median(runs)
+    return per_call(lambda: encode(msg)), per_call(lambda: decode(raw))
+
+
 def pct(values: list[float], q: float) -> float:
     return float(np.percentile(values, q)) if values else float("nan")
 
@@ -166,7 +180,8 @@ def measure(args) -> str:
             for rep in range(REPEATS):
                 for layer in (("raw", "bus") if rep % 2 == 0 else ("bus", "raw")):
                     tput[layer].append(bench.throughput(layer, msg, raw, n_tput))
-            rows.append((label, len(raw), lat, {k: statistics.median(v) for k, v in tput.items()}))
+            rows.append((label, len(raw), lat, {k: statistics.median(v) for k, v in tput.items()},
+                         codec_us(msg, raw)))
             print(f"bench_bus: {label} done", file=sys.stderr, flush=True)
     finally:
         child.stdin.close()
@@ -190,19 +205,21 @@ def report(args, rows, seconds: float) -> str:
              f"{'off (--no-shm)' if args.no_shm else 'on (zenoh default)'}, congestion control BLOCK. Latency: ping-pong "
              "round trip / 2, the echo side decodes and re-publishes through the same layer. Throughput: back-to-back "
              f"puts counted at the subscriber, median of {REPEATS} runs per layer, layers alternating. "
-             "Ratio: layer / raw (target >= 0.8). `python -m benchmarks.bench_bus`"
-             + (" --no-shm" if args.no_shm else "") + f", {seconds:.0f} s.", "",
+             "Ratio: layer / raw (target >= 0.8). Codec: encode / decode of one message in this process, which "
+             "is what the layer adds per message. `python -m benchmarks.bench_bus"
+             + (" --no-shm" if args.no_shm else "") + f"`, {seconds:.0f} s.", "",
              "| payload | wire size | latency p50 / p99 raw (ms) | latency p50 / p99 layer (ms) "
-             "| msg/s raw | msg/s layer | MB/s raw | MB/s layer | throughput ratio |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "| msg/s raw | msg/s layer | MB/s raw | MB/s layer | throughput ratio | codec enc / dec (us) |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     verdicts = []
-    for label, size, lat, tput in rows:
+    for label, size, lat, tput, codec in rows:
         (raw_l, raw_lost), (bus_l, bus_lost) = lat["raw"], lat["bus"]
         ratio = tput["bus"] / tput["raw"]
         lost = f" ({raw_lost}/{bus_lost} pings lost)" if raw_lost or bus_lost else ""
         lines.append(f"| {label}{lost} | {size:,} B | {pct(raw_l, 50):.3f} / {pct(raw_l, 99):.3f} "
                      f"| {pct(bus_l, 50):.3f} / {pct(bus_l, 99):.3f} | {tput['raw']:,.0f} | {tput['bus']:,.0f} "
-                     f"| {tput['raw'] * size / 1e6:,.1f} | {tput['bus'] * size / 1e6:,.1f} | {ratio:.2f} |")
+                     f"| {tput['raw'] * size / 1e6:,.1f} | {tput['bus'] * size / 1e6:,.1f} | {ratio:.2f} "
+                     f"| {codec[0]:,.0f} / {codec[1]:,.0f} |")
         verdicts.append(f"{label}: {ratio:.2f} {'meets' if ratio >= 0.8 else 'MISSES'} the 0.8 target")
     lines += ["", "Throughput ratio: " + "; ".join(verdicts) + ".", ""]
     return "\n".join(lines)
