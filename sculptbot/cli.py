@@ -9,6 +9,7 @@ import sys
 
 COMMAND_MODULES = [
     "sculptbot.commands.core",  # run, router
+    "sculptbot.commands.calibrate",  # calibrate the cameras with the calibration object
     "sculptbot.recorder",  # record
     "sculptbot.recordings",  # recordings info|cat|recover
     "sculptbot.replay",  # replay, replay --check

@@ -1,0 +1,258 @@
+"""Camera extrinsics from a known 3D calibration object (the paper's method, NOTES.md §1).
+
+Per camera: the object's pixels are the ones whose depth came nearer between a capture of the empty stage
+and one with the object placed (background subtraction: no colour or pose assumption, works the same on
+hardware); they are deprojected, registered to the object's model, already placed in the robot frame, by
+FPFH features + RANSAC, then refined by point-to-plane ICP. The result maps camera to robot coordinates:
+the camera's pose in the robot frame. An optional joint refinement then aligns every camera's object
+points to the model and to the other cameras' points (their views overlap on the object's top and sides).
+
+Determinism: the model is sampled with a seeded generator, open3d's RANSAC is seeded, and everything else
+(voxel grids, features, ICP) is a function of its input.
+"""
+from __future__ import annotations
+
+import datetime
+from dataclasses import dataclass
+
+import numpy as np
+import yaml
+from scipy.spatial import cKDTree
+
+from services.fusion.pipeline import FusionError, check_intrinsics, deproject, transform, voxel_mean
+
+
+def sample_mesh(vertices: np.ndarray, triangles: np.ndarray, spacing: float, seed: int,
+                min_normal_z: float = -0.5) -> tuple[np.ndarray, np.ndarray]:
+    """Points (and their face normals) spread over the mesh surface, about one per spacing^2. Faces whose
+    normal points down more than `min_normal_z` are skipped: the object rests on them, no camera sees them."""
+    v = np.asarray(vertices, dtype=np.float64)
+    tri = v[np.asarray(triangles)]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = 0.5 * np.linalg.norm(cross, axis=1)
+    normal = cross / np.maximum(2 * area, 1e-30)[:, None]
+    keep = (area > 0) & (normal[:, 2] >= min_normal_z)
+    tri, area, normal = tri[keep], area[keep], normal[keep]
+    rng = np.random.default_rng(seed)
+    n = max(int(area.sum() / spacing ** 2), 100)
+    face = rng.choice(len(area), size=n, p=area / area.sum())
+    r1, r2 = rng.random(n), rng.random(n)
+    s = np.sqrt(r1)  # uniform over each triangle
+    t = tri[face]
+    pts = (1 - s)[:, None] * t[:, 0] + (s * (1 - r2))[:, None] * t[:, 1] + (s * r2)[:, None] * t[:, 2]
+    return pts, normal[face]
+
+
+def scene_points(depth: np.ndarray, intr, scale_m: float, min_height: float, seed: int = 0,
+                 voxel: float = 0.002) -> np.ndarray:
+    """Camera-frame points at least `min_height` above the table: the whole image is deprojected and
+    voxel-averaged, the dominant plane (the table fills most of every view) gives the table and its
+    normal, and the known stage height then leaves the stage top and the object on it: no pose needed."""
+    check_intrinsics(intr, depth.shape)
+    if not np.any(depth):
+        raise FusionError("depth image is all zero")
+    pts, _ = deproject(depth, intr, scale_m)
+    n, d = fit_plane(voxel_mean(pts, voxel), 0.004, seed)
+    if d < 0:  # make the camera (the origin) lie on the positive side
+        n, d = -n, -d
+    above = pts[pts @ n + d > min_height]  # full resolution for ICP; the camera is above the table
+    if len(above) < 50:
+        raise FusionError(f"only {len(above)} points more than {min_height * 1000:.0f} mm above the table plane")
+    return above
+
+
+def fit_plane(points: np.ndarray, tol: float, seed: int, iterations: int = 300) -> tuple[np.ndarray, float]:
+    """The plane (unit normal n, offset d: n.p + d = 0) with the most points within `tol`: seeded RANSAC
+    (open3d's segment_plane is multithreaded and not repeatable), refined by least squares on its inliers."""
+    rng = np.random.default_rng(seed)
+    tri = points[rng.integers(len(points), size=(iterations, 3))]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(n, axis=1)
+    ok = norm > 1e-12
+    n, tri = n[ok] / norm[ok, None], tri[ok]
+    d = -(n * tri[:, 0]).sum(1)
+    sample = points[rng.permutation(len(points))[:5000]]  # scoring on a subset is as good and 10x faster
+    score = (np.abs(sample @ n.T + d) < tol).sum(0)
+    best = int(np.argmax(score))
+    inl = points[np.abs(points @ n[best] + d[best]) < tol]
+    centre = inl.mean(0)
+    normal = np.linalg.svd(inl - centre, full_matrices=False)[2][2]
+    return normal, float(-normal @ centre)
+
+
+def calibration_model(object_pts: np.ndarray, object_normals: np.ndarray, stage_xy=(0.6, 0.0),
+                      stage_radius: float = 0.04, stage_top: float = 0.2275, spacing: float = 0.0015):
+    """The known geometry a camera sees during calibration, robot frame: the object (already placed)
+    plus the stage top it stands on where the object does not cover it, and the top of the stage's side.
+    The disc around the object adds a large plane at a known height: a stronger fit than the object alone."""
+    g = np.arange(-stage_radius, stage_radius + 1e-9, spacing)
+    gx, gy = np.meshgrid(g, g, indexing="ij")
+    disc = np.column_stack([gx.ravel(), gy.ravel()])
+    disc = disc[(disc ** 2).sum(1) <= stage_radius ** 2] + stage_xy
+    covered = cKDTree(object_pts[:, :2]).query(disc, k=1)[0] < 1.5 * spacing
+    top = np.column_stack([disc[~covered], np.full((~covered).sum(), stage_top)])
+    # The top centimetre of the stage's side: scene_points keeps a few mm of it (the table plane is only
+    # known to a few mm), and points with no model surface nearby would pull ICP.
+    na = max(int(2 * np.pi * stage_radius / spacing), 16)
+    ang, zs = np.arange(na) * 2 * np.pi / na, stage_top - spacing * np.arange(1, 8)
+    A, Z = np.meshgrid(ang, zs, indexing="ij")
+    side_n = np.column_stack([np.cos(A.ravel()), np.sin(A.ravel()), np.zeros(A.size)])
+    side = np.column_stack([stage_xy[0] + stage_radius * side_n[:, 0],
+                            stage_xy[1] + stage_radius * side_n[:, 1], Z.ravel()])
+    pts = np.concatenate([object_pts, top, side])
+    normals = np.concatenate([object_normals, np.tile([0.0, 0.0, 1.0], (len(top), 1)), side_n])
+    return pts, normals
+
+
+def _o3d_cloud(points, normals=None):
+    import open3d as o3d
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
+    if normals is not None:
+        pcd.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
+    return pcd
+
+
+def _fpfh(pcd, voxel, viewpoint=None):
+    """Voxel-downsampled cloud and its FPFH features. FPFH depends on the normals' signs: a camera's view
+    gets normals estimated and turned towards the camera; the model keeps its outward mesh normals."""
+    import open3d as o3d
+    down = pcd.voxel_down_sample(voxel)
+    if viewpoint is not None:
+        down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * voxel, max_nn=30))
+        down.orient_normals_towards_camera_location(np.asarray(viewpoint, dtype=np.float64))
+    else:
+        down.normalize_normals()
+    feat = o3d.pipelines.registration.compute_fpfh_feature(
+        down, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100))
+    return down, feat
+
+
+@dataclass
+class Registration:
+    pose_robot_camera: np.ndarray
+    fitness: float  # fraction of the camera's object points with a model point within 2 mm after ICP
+    rmse_m: float  # RMS distance of those inliers
+    points: int
+
+
+def register(view_cam: np.ndarray, model_pts: np.ndarray, model_normals: np.ndarray, seed: int = 0,
+             voxel: float = 0.003, tries: int = 8, good_fitness: float = 0.9) -> Registration:
+    """Pose of the camera in the model's frame (the robot frame) from the object's points as the camera
+    saw them (camera frame). Global: FPFH + RANSAC; local: point-to-plane ICP to the exact model normals.
+    A partial view of a blocky object can match a flipped copy of itself, so RANSAC is restarted with the
+    seeds seed, seed+1, ... and the result whose ICP fits best is kept (stopping early at a good fit)."""
+    import open3d as o3d
+    reg = o3d.pipelines.registration
+    if len(view_cam) < 50:
+        raise FusionError(f"only {len(view_cam)} points on the calibration object")
+    src, tgt = _o3d_cloud(view_cam), _o3d_cloud(model_pts, model_normals)
+    src_d, src_f = _fpfh(src, voxel, viewpoint=(0.0, 0.0, 0.0))
+    tgt_d, tgt_f = _fpfh(tgt, voxel)
+    best = None
+    for attempt in range(tries):
+        o3d.utility.random.seed(seed + attempt)
+        coarse = reg.registration_ransac_based_on_feature_matching(
+            src_d, tgt_d, src_f, tgt_f, True, 1.5 * voxel, reg.TransformationEstimationPointToPoint(False), 3,
+            [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+             reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
+            reg.RANSACConvergenceCriteria(100000, 0.999))
+        T = coarse.transformation
+        for dist in (2.0 * voxel, voxel, 0.002):  # coarse to fine: RANSAC is within a voxel or so
+            T = reg.registration_icp(src, tgt, dist, T, reg.TransformationEstimationPointToPlane(),
+                                     reg.ICPConvergenceCriteria(1e-9, 1e-9, 60)).transformation
+        fine = reg.evaluate_registration(src, tgt, 0.002, T)
+        if best is None or fine.fitness > best.fitness:
+            best = Registration(np.asarray(T).copy(), float(fine.fitness), float(fine.inlier_rmse), len(view_cam))
+        if best.fitness >= good_fitness:
+            break
+    return best
+
+
+def refine_jointly(views_cam: dict[str, np.ndarray], poses: dict[str, np.ndarray], model_pts: np.ndarray,
+                   model_normals: np.ndarray, rounds: int = 2, dist: float = 0.002,
+                   voxel: float = 0.0015) -> dict[str, np.ndarray]:
+    """Camera-to-camera refinement: each camera's object points are aligned (point-to-plane ICP) to the
+    model plus the other cameras' points, in turns. The model in the target anchors the robot frame; the
+    neighbours' points add the surface patches two views share, so the cameras agree with each other.
+    Views are voxel-averaged first: raw depth noise in the target would pull the fit towards it."""
+    import open3d as o3d
+    reg = o3d.pipelines.registration
+    poses = {k: np.asarray(v, dtype=np.float64).copy() for k, v in poses.items()}
+    names = sorted(views_cam)
+    down = {}
+    for name in names:
+        pcd = _o3d_cloud(views_cam[name]).voxel_down_sample(voxel)
+        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel, max_nn=30))
+        pcd.orient_normals_towards_camera_location(np.zeros(3))
+        down[name] = pcd
+    for _ in range(rounds):
+        for name in names:
+            tgt = _o3d_cloud(model_pts, model_normals)
+            for other in names:
+                if other != name:
+                    tgt += _o3d_cloud(np.asarray(down[other].points), np.asarray(down[other].normals)) \
+                        .transform(poses[other])
+            poses[name] = np.asarray(reg.registration_icp(
+                down[name], tgt, dist, poses[name], reg.TransformationEstimationPointToPlane(),
+                reg.ICPConvergenceCriteria(1e-9, 1e-9, 30)).transformation).copy()
+    return poses
+
+
+def pose_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    """(rotation error in degrees, translation error in metres) between two 4x4 poses."""
+    dR = estimate[:3, :3].T @ truth[:3, :3]
+    angle = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1.0, 1.0)))
+    return float(angle), float(np.linalg.norm(estimate[:3, 3] - truth[:3, 3]))
+
+
+def calibrate(captures: dict, model_pts: np.ndarray, model_normals: np.ndarray, seed: int = 0,
+              refine: bool = False, stage_xy=(0.6, 0.0), stage_radius: float = 0.04,
+              stage_top: float = 0.2275) -> dict[str, Registration]:
+    """captures: camera -> (depth image with the object on the stage, intrinsics, depth scale).
+    model_pts/model_normals: the object's visible surface, already placed in the robot frame (see
+    sample_mesh for a mesh). The stage geometry is the cell's (DEVELOPERS.md). Returns camera -> Registration."""
+    pts, normals = calibration_model(np.asarray(model_pts, float), np.asarray(model_normals, float), stage_xy,
+                                     stage_radius, stage_top)
+    views, out = {}, {}
+    for name in sorted(captures):
+        depth, intr, scale = captures[name]
+        try:
+            views[name] = scene_points(np.asarray(depth), intr, scale, stage_top - 0.004, seed)
+            out[name] = register(views[name], pts, normals, seed)
+        except FusionError as exc:
+            raise FusionError(f"{name}: {exc}") from None
+    if refine and len(views) > 1:
+        poses = refine_jointly(views, {k: r.pose_robot_camera for k, r in out.items()}, pts, normals)
+        for name, T in poses.items():
+            out[name].pose_robot_camera = T
+    return out
+
+
+# ------------------------------------------------------------------------------------------ file
+
+def save(path: str, regs: dict[str, Registration], note: str = "") -> None:
+    doc = {"created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+           "note": note, "frame": "robot",
+           "cameras": {name: {"pose_robot_camera": np.round(r.pose_robot_camera, 9).tolist(),
+                              "fitness": round(r.fitness, 4), "rmse_mm": round(r.rmse_m * 1000, 3),
+                              "points": r.points}
+                       for name, r in sorted(regs.items())}}
+    import os
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w") as f:
+        yaml.safe_dump(doc, f, sort_keys=False, default_flow_style=None)
+
+
+def load(path: str) -> dict[str, np.ndarray]:
+    """camera -> 4x4 pose in the robot frame."""
+    with open(path) as f:
+        doc = yaml.safe_load(f)
+    poses = {}
+    for name, entry in (doc or {}).get("cameras", {}).items():
+        T = np.asarray(entry["pose_robot_camera"], dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise FusionError(f"{path}: camera {name!r} has no valid 4x4 pose")
+        poses[name] = T
+    if not poses:
+        raise FusionError(f"{path}: no cameras")
+    return poses

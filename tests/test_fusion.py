@@ -1,0 +1,245 @@
+"""Fusion on rendered frames of the simulated cell: accuracy against the clay's ground truth, determinism,
+capture-round synchronisation and bad input, through the service Harness (no bus) and once live."""
+from __future__ import annotations
+
+import dataclasses
+import threading
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from sculptbot.bus import Bus
+from sculptbot.messages import encode_body
+from sculptbot.schemas import CameraFrame, PointCloud, Tick
+from sculptbot.service import Harness, run_live
+from services.fusion import DEFAULT_CALIBRATION, calibrate
+from services.fusion.pipeline import FusionError, Params, View, fuse
+from services.fusion.service import FusionService
+from services.world import render, scene
+
+CAMS = scene.default_cameras()
+CALIBRATED = calibrate.load(DEFAULT_CALIBRATION)  # what `sculptbot calibrate` wrote for the simulated cell
+S = 1_000_000_000  # ns per s
+
+
+def render_round(particles, spacing, seed=0):
+    state = scene.SceneState(particles=particles, particle_radius=spacing / 2)
+    return {c.name: render.render(state, c, seed=seed * 10 + i) for i, c in enumerate(CAMS)}
+
+
+def views_of(images, poses=CALIBRATED):
+    return [View(c.name, *images[c.name], c.intrinsics, 0.001, poses[c.name]) for c in CAMS]
+
+
+def accuracy_mm(cloud, truth):
+    """Mean nearest-neighbour distance fused -> true surface and true surface -> fused, in mm."""
+    return (cKDTree(truth).query(cloud)[0].mean() * 1000, cKDTree(cloud).query(truth)[0].mean() * 1000)
+
+
+@pytest.fixture(scope="module")
+def clay_states():
+    """(name, particles, true surface) for the start shape and after each of three seeded random grasps."""
+    from services.world.clay import ClaySim
+    sim = ClaySim("default", threads=1)
+    out = [("start", sim.particles(), sim.surface_points(4096, seed=0))]
+    rng = np.random.default_rng(7)
+    for g in range(3):  # the paper's action ranges; z above the stage top, where the fingers can go
+        action = [rng.uniform(0.55, 0.63), rng.uniform(-0.035, 0.035), rng.uniform(0.2285, 0.25),
+                  rng.uniform(-90, 90), rng.uniform(0.005, 0.05)]
+        sim.squeeze(*action)
+        out.append((f"grasp {g + 1}", sim.particles(), sim.surface_points(4096, seed=0)))
+    return out, sim.cfg.spacing
+
+
+@pytest.fixture(scope="module")
+def start_images(clay_states):
+    states, spacing = clay_states
+    return render_round(states[0][1], spacing)
+
+
+def frames_of(images, frame, capture_ns=0, **changes):
+    out = {}
+    for c in CAMS:
+        color, depth = images[c.name]
+        out[c.name] = CameraFrame(camera=c.name, frame=frame, capture_ns=capture_ns, intrinsics=c.intrinsics,
+                                  color=color, depth_mm=depth, serial="sim")
+        if c.name in changes:
+            out[c.name] = dataclasses.replace(out[c.name], **changes[c.name])
+    return out
+
+
+def harness(**config):
+    return Harness(FusionService.from_config_dict(config))
+
+
+def send_round(h, frames, at_ns, skip=()):
+    """Deliver a round's frames 10 ms apart; return what was published."""
+    out = []
+    for i, (cam, f) in enumerate(sorted(frames.items())):
+        if cam not in skip:
+            out += h.send(f"frames/{cam}", f, at_ns=at_ns + i * 10_000_000)
+    return out
+
+
+# ------------------------------------------------------------------------------------------ accuracy
+
+def test_fused_cloud_matches_the_true_surface_within_2_mm(clay_states):
+    states, spacing = clay_states
+    for i, (name, particles, truth) in enumerate(states):
+        cloud = fuse(views_of(render_round(particles, spacing, seed=i)), Params()).points
+        to_true, from_true = accuracy_mm(cloud, truth)
+        print(f"{name}: fused -> true {to_true:.2f} mm, true -> fused {from_true:.2f} mm")
+        assert (to_true + from_true) / 2 <= 2.0, name
+        assert max(to_true, from_true) <= 2.5, name
+
+
+def test_exactly_2048_distinct_points_on_the_stage(start_images):
+    cloud = fuse(views_of(start_images), Params()).points
+    assert cloud.shape == (2048, 3) and cloud.dtype == np.float32
+    assert len(np.unique(cloud, axis=0)) == 2048  # no point drawn twice
+    r = np.hypot(cloud[:, 0] - 0.6, cloud[:, 1])
+    assert r.max() < 0.035 and cloud[:, 2].min() >= scene.STAGE_TOP - 1e-6 and cloud[:, 2].max() < 0.26
+    _, counts = np.unique(cloud[:, 2], return_counts=True)
+    assert counts.max() > 100  # the base plane (one height) closes the shell
+
+
+def test_same_input_same_bytes_and_the_seed_only_moves_the_sample(start_images):
+    a, b = (fuse(views_of(start_images), Params()).points for _ in range(2))
+    assert a.tobytes() == b.tobytes()
+    c = fuse(views_of(start_images), Params(seed=5)).points
+    assert c.tobytes() != a.tobytes()
+    assert cKDTree(a).query(c)[0].mean() < 0.0015  # another sample of the same surface
+
+
+# ------------------------------------------------------------------------------------------ service
+
+def test_a_complete_round_gives_one_cloud_with_its_frame_numbers(start_images):
+    h = harness()
+    out = send_round(h, frames_of(start_images, 7), at_ns=S)
+    assert [name for name, _ in out] == ["clay_cloud"]
+    cloud = out[0][1]
+    assert cloud.status == "ok" and cloud.flags == [] and cloud.points.shape == (2048, 3)
+    assert cloud.source_frames == {c.name: 7 for c in CAMS} and cloud.frame_id == "robot"
+    np.testing.assert_array_equal(cloud.points, fuse(views_of(start_images), Params()).points)
+    assert h.service.health()[0] == "running"
+
+
+def test_service_output_is_byte_identical_across_runs(start_images):
+    bodies = []
+    for _ in range(2):
+        h = harness(publish_scene=True)
+        out = send_round(h, frames_of(start_images, 1), at_ns=S)
+        bodies.append([(name, encode_body(msg)) for name, msg in out])
+    assert [n for n, _ in bodies[0]] == ["clay_cloud", "scene_cloud"]
+    assert bodies[0] == bodies[1]
+
+
+def test_a_missing_camera_times_out_in_event_time_and_is_flagged(start_images):
+    h = harness(round_timeout_s=1.0)
+    assert send_round(h, frames_of(start_images, 3), at_ns=S, skip=("cam2",)) == []
+    assert h.send("trigger", Tick(count=4, value=0.0), at_ns=int(1.5 * S)) == []  # before the deadline
+    out = h.send("trigger", Tick(count=5, value=0.0), at_ns=int(2.1 * S))  # event time passes it
+    cloud = out[0][1]
+    assert cloud.status == "ok" and cloud.flags == ["missing:cam2"]
+    assert cloud.source_frames == {"cam0": 3, "cam1": 3, "cam3": 3}
+    assert cloud.points.shape == (2048, 3)
+    state, details = h.service.health()
+    assert state == "degraded" and "missing:cam2" in details["problem"]
+
+
+def test_a_late_frame_of_a_closed_round_is_never_mixed_into_a_later_one(start_images):
+    h = harness(round_timeout_s=1.0)
+    send_round(h, frames_of(start_images, 1), at_ns=S, skip=("cam3",))
+    late = frames_of(start_images, 1)["cam3"]
+    out = h.send("frames/cam3", late, at_ns=int(2.5 * S))  # after the deadline: closes round 1 first ...
+    assert len(out) == 1 and out[0][1].flags == ["missing:cam3"]
+    assert h.service.stats["stale_frames"] == 1  # ... then is dropped as stale
+    out = send_round(h, frames_of(start_images, 2), at_ns=3 * S)
+    assert out[0][1].source_frames == {c.name: 2 for c in CAMS} and out[0][1].flags == []
+    assert h.send("frames/cam0", frames_of(start_images, 1)["cam0"], at_ns=4 * S) == []
+    assert h.service.stats["stale_frames"] == 2
+
+
+def test_a_frame_captured_long_before_the_others_is_left_out_as_stale(start_images):
+    h = harness()
+    frames = frames_of(start_images, 4, capture_ns=10 * S, cam1={"capture_ns": 8 * S})
+    cloud = send_round(h, frames, at_ns=10 * S)[0][1]
+    assert cloud.flags == ["stale:cam1"] and "cam1" not in cloud.source_frames
+
+
+def test_a_newer_complete_round_closes_an_older_incomplete_one_first(start_images):
+    h = harness(round_timeout_s=100.0)
+    send_round(h, frames_of(start_images, 1), at_ns=S, skip=("cam0",))
+    out = send_round(h, frames_of(start_images, 2), at_ns=2 * S)
+    assert [m.source_frames.get("cam1") for _, m in out] == [1, 2]
+    assert out[0][1].flags == ["missing:cam0"] and out[1][1].flags == []
+
+
+def _grey(images):
+    return {k: (np.full_like(c, 128), d) for k, (c, d) in images.items()}
+
+
+@pytest.mark.parametrize("case, match", [
+    ("zero_depth", "all zero"),
+    ("nan_intrinsics", "not finite"),
+    ("empty_crop", "stage crop is empty"),
+    ("no_colour", "colour threshold selects nothing"),
+    ("too_few_cameras", "2 needed"),
+])
+def test_bad_input_gives_an_error_status_and_the_service_keeps_serving(start_images, case, match):
+    h = harness(round_timeout_s=1.0)
+    frames = frames_of(start_images, 1)
+    if case == "zero_depth":
+        frames["cam1"] = dataclasses.replace(frames["cam1"], depth_mm=np.zeros((480, 640), np.uint16))
+    elif case == "nan_intrinsics":
+        frames["cam2"] = dataclasses.replace(frames["cam2"], intrinsics=dataclasses.replace(
+            CAMS[2].intrinsics, fx=float("nan")))
+    elif case == "empty_crop":  # everything 3 m away: nothing in the stage volume
+        frames = {k: dataclasses.replace(f, depth_mm=np.full((480, 640), 3000, np.uint16)) for k, f in frames.items()}
+    elif case == "no_colour":
+        frames = frames_of(_grey(start_images), 1)
+    skip = ("cam0", "cam1", "cam2") if case == "too_few_cameras" else ()
+    out = send_round(h, frames, at_ns=S, skip=skip)
+    if case == "too_few_cameras":
+        out = h.send("trigger", Tick(count=2, value=0.0), at_ns=3 * S)
+    assert len(out) == 1
+    bad = out[0][1]
+    assert bad.status.startswith("error: ") and match in bad.status, bad.status
+    assert bad.points.shape == (0, 3)
+    assert h.service.health()[0] == "degraded" and match in h.service.health()[1]["problem"]
+    good = send_round(h, frames_of(start_images, 5), at_ns=5 * S)[-1][1]  # still serving
+    assert good.status == "ok" and good.points.shape == (2048, 3)
+    assert h.service.health()[0] == "running"
+
+
+def test_config_without_a_pose_for_a_camera_is_refused(tmp_path):
+    path = tmp_path / "cal.yaml"
+    calibrate.save(str(path), {"cam0": calibrate.Registration(np.eye(4), 1.0, 0.0, 100)})
+    with pytest.raises(FusionError, match="no calibrated pose"):
+        FusionService.from_config_dict({"calibration": str(path)})
+    service = FusionService.from_config_dict({"calibration": str(path), "cameras": ["cam0"]})
+    assert service.config.poses["cam0"] == np.eye(4).tolist()  # kept in the config: replay needs no file
+
+
+def test_live_round_over_the_bus(router, start_images):
+    service = FusionService.from_config_dict({})
+    stop = threading.Event()
+    live = threading.Thread(target=run_live, args=(service, router, stop), kwargs={"install_signals": False})
+    live.start()
+    got, done = [], threading.Event()
+    try:
+        with Bus(router) as bus:
+            bus.subscribe("fusion/clay_cloud", lambda m: (got.append(m), m.status == "ok" and done.set()),
+                          PointCloud)
+            pubs = {c.name: bus.publisher(f"camera/{c.name}/frames", CameraFrame) for c in CAMS}
+            frames = frames_of(start_images, 9)
+            for attempt in range(20):  # until the service's subscriptions have reached the router
+                for cam, f in frames.items():
+                    pubs[cam].put(dataclasses.replace(f, frame=9 + attempt))
+                if done.wait(1.0):
+                    break
+    finally:
+        stop.set()
+        live.join(10)
+    assert done.is_set() and got[-1].status == "ok" and got[-1].points.shape == (2048, 3)
