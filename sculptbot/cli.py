@@ -9,6 +9,7 @@ import sys
 
 COMMAND_MODULES = [
     "sculptbot.commands.core",  # run, router
+    "sculptbot.commands.arm",  # arm grasp, arm state
     "sculptbot.commands.calibrate",  # calibrate the cameras with the calibration object
     "sculptbot.recorder",  # record
     "sculptbot.recordings",  # recordings info|cat|recover

@@ -1,0 +1,179 @@
+"""The `franky` backend: a real Franka (FR3, or a Panda with a franky built on libfranka < 0.10) or franky-sim.
+
+Fingertip frame: libfranka's nominal end effector (NE) is the Franka Hand TCP configured in Desk (0.1034 m
+below the flange, between the fingers). `connect()` sets NE_T_EE to a translation of `fingertip_offset` along
+the hand's z axis, so franky's end effector *is* the fingertip centre at the height of the fingertip bottoms:
+a commanded z is a fingertip-bottom height, straight-line motions are straight for the fingertips, and
+rotations turn about them. Measured poses are forward kinematics of the measured joint angles
+(`model.pose(EndEffector, state)`), which on a real robot equals O_T_EE; franky-sim's O_T_EE is the
+*desired* pose (its kinematics buffer is shared), so O_T_EE itself would hide the tracking error.
+
+Every call into franky is bounded: libfranka blocks forever on some calls when the robot vanishes mid-session
+(error recovery, a move's first state), so calls run with a deadline and a stuck connection is dropped.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import numpy as np
+
+from services.arm.backend import ArmBackend, Progress, RobotError, quat_to_yaw_deg, wrap_yaw_deg, yaw_to_quat_xyzw
+
+log = logging.getLogger("sculptbot.arm.franky")
+
+
+def kernel_is_realtime() -> bool:
+    try:
+        with open("/sys/kernel/realtime") as f:
+            return f.read().strip() == "1"
+    except OSError:
+        return False
+
+
+class FrankyBackend(ArmBackend):
+    def __init__(self, host: str, dynamics_factor: float = 0.1, gripper_speed: float = 0.05,
+                 grasp_force: float = 60.0, fingertip_offset: float = 0.008, realtime: str = "auto",
+                 motion_timeout_s: float = 30.0, call_timeout_s: float = 10.0, settle_tolerance: float = 0.001,
+                 settle_timeout_s: float = 2.0, reach_tolerance: float = 0.005, yaw_tolerance_deg: float = 3.0,
+                 poll_s: float = 0.05):
+        if realtime not in ("auto", "enforce", "ignore"):
+            raise ValueError(f"realtime must be auto, enforce or ignore, not {realtime!r}")
+        self.host = host
+        self.dynamics_factor, self.gripper_speed, self.grasp_force = dynamics_factor, gripper_speed, grasp_force
+        self.fingertip_offset, self.realtime = fingertip_offset, realtime
+        self.motion_timeout_s, self.call_timeout_s = motion_timeout_s, call_timeout_s
+        self.settle_tolerance, self.settle_timeout_s = settle_tolerance, settle_timeout_s
+        self.reach_tolerance, self.yaw_tolerance_deg, self.poll_s = reach_tolerance, yaw_tolerance_deg, poll_s
+        self._robot = self._gripper = None
+        self.realtime_used = ""
+
+    # ------------------------------------------------------------------------------------ connection
+    @property
+    def connected(self) -> bool:
+        return self._robot is not None
+
+    def connect(self) -> None:
+        import franky  # optional SDK: only a process that drives a robot needs it
+        self.close()
+        rt = self.realtime == "enforce" or (self.realtime == "auto" and kernel_is_realtime())
+        self.realtime_used = "enforce" if rt else "ignore"
+        config = franky.RealtimeConfig.Enforce if rt else franky.RealtimeConfig.Ignore
+        robot = self._call(lambda: franky.Robot(self.host, relative_dynamics_factor=self.dynamics_factor,
+                                                realtime_config=config), f"connecting to the robot at {self.host}")
+        gripper = self._call(lambda: franky.Gripper(self.host), f"connecting to the gripper at {self.host}")
+        ne_t_ee = franky.Affine([0.0, 0.0, self.fingertip_offset]).matrix.flatten(order="F").tolist()
+        self._call(lambda: robot.set_ee(ne_t_ee), "setting the fingertip frame (NE_T_EE)")
+        if self._call(lambda: robot.has_errors, "reading the robot state"):
+            self._call(robot.recover_from_errors, "error recovery")
+        self._robot, self._gripper = robot, gripper
+        log.info("connected to %s (realtime %s)", self.host, self.realtime_used)
+
+    def close(self) -> None:
+        self._robot = self._gripper = None  # franky disconnects when the objects go
+
+    def _call(self, fn, what: str, timeout: float | None = None):
+        """fn() with a deadline; franky's exceptions and a missed deadline become RobotError."""
+        box: dict = {}
+
+        def run():
+            try:
+                box["value"] = fn()
+            except BaseException as exc:  # noqa: BLE001 - handed to the caller below
+                box["error"] = exc
+        t = threading.Thread(target=run, name="franky-call", daemon=True)
+        t.start()
+        t.join(self.call_timeout_s if timeout is None else timeout)
+        if t.is_alive():  # libfranka is stuck on a dead connection: abandon it (the thread is a daemon)
+            self.close()
+            raise RobotError(f"{what}: no answer from the robot at {self.host} within "
+                             f"{self.call_timeout_s if timeout is None else timeout:.0f} s (connection dropped)")
+        if "error" in box:
+            exc = box["error"]
+            if type(exc).__name__ in ("NetworkException", "ProtocolException", "IncompatibleVersionException"):
+                self.close()
+            raise RobotError(f"{what}: {type(exc).__name__}: {exc}") from exc
+        return box.get("value")
+
+    def _need(self):
+        if self._robot is None:
+            raise RobotError(f"robot at {self.host} is not connected")
+        return self._robot, self._gripper
+
+    # ------------------------------------------------------------------------------------ motions
+    def move_cartesian(self, position, yaw_deg: float, progress: Progress | None = None) -> None:
+        import franky
+        robot, _ = self._need()
+        position = np.asarray(position, float)
+        target = franky.Affine(position, yaw_to_quat_xyzw(yaw_deg))
+        motion = franky.CartesianMotion(target, franky.ReferenceType.Absolute)
+        self._call(lambda: robot.move(motion, asynchronous=True), "starting a motion")
+        deadline = time.monotonic() + self.motion_timeout_s
+        while not self._call(lambda: robot.join_motion(timeout=self.poll_s), "motion"):
+            if progress:
+                progress()
+            if time.monotonic() > deadline:
+                self._call(robot.stop, "stopping an overdue motion")
+                raise RobotError(f"motion to {np.round(position, 4).tolist()} did not finish "
+                                 f"within {self.motion_timeout_s:.0f} s")
+        self._settle(position, yaw_deg, progress)
+
+    def _settle(self, position: np.ndarray, yaw_deg: float, progress: Progress | None) -> None:
+        """The motion generator is done when the *commanded* trajectory ends; wait for the measured fingertips
+        to arrive (instant on a real FR3, a few hundred ms in franky-sim), then check they did."""
+        deadline = time.monotonic() + self.settle_timeout_s
+        while True:
+            pos, quat = self.tcp_pose()
+            err = float(np.linalg.norm(pos - position))
+            if err < self.settle_tolerance or time.monotonic() > deadline:
+                break
+            if progress:
+                progress()
+            time.sleep(self.poll_s)
+        yaw_err = abs(wrap_yaw_deg(quat_to_yaw_deg(quat) - yaw_deg))
+        if err > self.reach_tolerance or yaw_err > self.yaw_tolerance_deg:
+            raise RobotError(f"fingertips stopped {err * 1000:.1f} mm / {yaw_err:.1f} deg from the target "
+                             f"{np.round(position, 4).tolist()}, yaw {yaw_deg:.1f} (unreachable or blocked?)")
+
+    # ------------------------------------------------------------------------------------ gripper
+    def gripper_move(self, width: float, progress: Progress | None = None) -> None:
+        _, gripper = self._need()
+        self._wait_gripper(lambda: gripper.move_async(width, self.gripper_speed), f"gripper move to {width:.4f} m",
+                           progress)
+
+    def gripper_grasp(self, width: float, progress: Progress | None = None) -> None:
+        # Epsilons of 1 m: "grasped" whatever width the fingers stop at; the measured width is the result.
+        _, gripper = self._need()
+        self._wait_gripper(lambda: gripper.grasp_async(width, self.gripper_speed, self.grasp_force, 1.0, 1.0),
+                           f"gripper grasp to {width:.4f} m at {self.grasp_force:.0f} N", progress)
+
+    def _wait_gripper(self, start, what: str, progress: Progress | None) -> None:
+        future = self._call(start, what)
+        deadline = time.monotonic() + self.motion_timeout_s
+        while not self._call(lambda: future.wait(self.poll_s), what):
+            if progress:
+                progress()
+            if time.monotonic() > deadline:
+                raise RobotError(f"{what} did not finish within {self.motion_timeout_s:.0f} s")
+        if not self._call(future.get, what):
+            raise RobotError(f"{what} failed (the gripper reported no success)")
+
+    def gripper_width(self) -> float:
+        _, gripper = self._need()
+        return float(self._call(lambda: gripper.width, "reading the gripper width"))
+
+    # ------------------------------------------------------------------------------------ state
+    def tcp_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        import franky
+        robot, _ = self._need()
+
+        def read():
+            pose = robot.model.pose(franky.Frame.EndEffector, robot.state)
+            return np.array(pose.translation, float).reshape(3), np.array(pose.quaternion, float).reshape(4)
+        return self._call(read, "reading the robot state")
+
+    def recover(self) -> bool:
+        robot, _ = self._need()
+        return bool(self._call(robot.recover_from_errors, "error recovery"))
+

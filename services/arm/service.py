@@ -1,0 +1,264 @@
+"""The arm service: executes grasp actions [x, y, z, rz, d] and reports what the robot actually did.
+
+Queryable `arm/grasp` (GraspRequest -> GraspResult). A grasp: open, move above the point with the hand down at
+yaw rz, descend to z, close to d (force-controlled, `grasp_force`), open, lift, retreat to the observation pose.
+The reply comes when the arm is back, with the executed action measured from the robot (fingertip position
+and yaw at the bottom, gripper width when closed) and per-phase timings. `arm/state` carries ArmState at
+`1/state_period_s` while it moves.
+
+Refused with an error reply, before anything moves: a malformed or non-finite action, one outside the
+workspace limits (the paper's ranges by default), a grasp while another runs (kind "busy"), any grasp while
+the robot is not connected. A robot failure during a grasp (reflex, motion exception, lost connection) gives
+GraspResult(ok=False, error=...), is counted in the heartbeat, and is followed by error recovery.
+
+Not replayable: it drives hardware and measures wall-clock phase timings.
+"""
+from __future__ import annotations
+
+import math
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from sculptbot.schemas import ArmState, GraspRequest, GraspResult
+from sculptbot.service import Endpoint, Output, Pending, Refused, Service
+from services.arm.backend import ArmBackend, RobotError, quat_to_yaw_deg, wrap_yaw_deg
+
+# Timing keys are the grasp's steps; ArmState.phase uses the schema's coarser names.
+STATE_PHASE = {"release": "open", "lift": "retreat"}
+
+
+def make_backend(cfg) -> ArmBackend:
+    if cfg.backend == "franky":
+        from services.arm.franky_backend import FrankyBackend
+        return FrankyBackend(cfg.host, dynamics_factor=cfg.dynamics_factor, gripper_speed=cfg.gripper_speed,
+                             grasp_force=cfg.grasp_force, fingertip_offset=cfg.fingertip_offset_m,
+                             realtime=cfg.realtime, motion_timeout_s=cfg.motion_timeout_s,
+                             call_timeout_s=cfg.call_timeout_s, settle_tolerance=cfg.settle_tolerance_m,
+                             settle_timeout_s=cfg.settle_timeout_s, reach_tolerance=cfg.reach_tolerance_m)
+    raise ValueError(f"unknown arm backend {cfg.backend!r} (known: franky)")
+
+
+class ArmService(Service):
+    kind = "arm"
+    replayable = False
+
+    @dataclass
+    class Config:
+        backend: str = "franky"
+        host: str = "172.16.0.2"  # the robot's FCI address; the simulated world's loopback address in sim
+        topic: str = "arm"  # arm/grasp (queryable), arm/state (output)
+        # Workspace limits, checked before anything moves (NOTES.md section 1).
+        x_range: tuple = (0.55, 0.63)
+        y_range: tuple = (-0.035, 0.035)
+        z_range: tuple = (0.19, 0.25)
+        rz_range: tuple = (-90.0, 90.0)  # inclusive, then wrapped to [-90, 90)
+        d_range: tuple = (0.005, 0.05)
+        stage_top: float = 0.2275  # fingertips never go below stage_top + stage_clearance
+        stage_clearance: float = 0.001
+        observation: tuple = (0.6, 0.0, 0.325)  # fingertip centre between grasps
+        observation_yaw_deg: float = 0.0
+        approach_height: float = 0.05  # "above" = executed z + this
+        open_width: float = 0.08
+        hold_closed_s: float = 0.0  # pause with the fingers closed before opening
+        # Robot.
+        dynamics_factor: float = 0.1  # franky relative_dynamics_factor (velocity, acceleration, jerk)
+        gripper_speed: float = 0.05  # m/s
+        grasp_force: float = 60.0  # N (the paper's)
+        fingertip_offset_m: float = 0.008  # Desk's Franka Hand TCP -> fingertip bottoms (stock FR3 fingers)
+        realtime: str = "auto"  # enforce | ignore | auto (enforce on a realtime kernel)
+        motion_timeout_s: float = 30.0
+        call_timeout_s: float = 10.0
+        settle_tolerance_m: float = 0.001
+        settle_timeout_s: float = 2.0
+        reach_tolerance_m: float = 0.005
+        reconnect_period_s: float = 2.0
+        state_period_s: float = 0.066  # ArmState at ~15 Hz while moving
+
+    def __init__(self, config=None, name=None, backend: ArmBackend | None = None):
+        super().__init__(config, name)
+        t = self.config.topic
+        self.queryables = {"grasp": Endpoint(f"{t}/grasp", GraspRequest, GraspResult)}
+        self.outputs = {"state": Output(f"{t}/state", ArmState)}
+        self.backend = backend or make_backend(self.config)
+        self._lock = threading.Lock()  # one user of the robot at a time: a grasp, or a (re)connection
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="arm-grasp")
+        self._busy = False
+        self._stop = threading.Event()
+        self._connected = threading.Event()
+        self._reconnector: threading.Thread | None = None
+        self.connect_error = "not connected yet"
+        self.robot_errors = 0
+        self.last_robot_error = ""
+        self.grasps = 0
+
+    # ------------------------------------------------------------------------------------ lifecycle
+    def start(self, ctx) -> None:
+        # Connecting may take seconds (or fail: no robot); it happens in the background, so the service serves
+        # (and refuses grasps with a clear reason) from the first moment.
+        self._ctx = ctx
+        self._reconnector = threading.Thread(target=self._keep_connected, name="arm-connect", daemon=True)
+        self._reconnector.start()
+
+    def stop(self, ctx) -> None:
+        self._stop.set()
+        self._executor.shutdown(wait=False, cancel_futures=True)
+        if self._reconnector is not None:
+            self._reconnector.join(self.config.call_timeout_s + 1)
+        with self._lock:
+            self.backend.close()
+
+    def wait_connected(self, timeout: float) -> bool:
+        return self._connected.wait(timeout)
+
+    def _keep_connected(self) -> None:
+        while not self._stop.is_set():
+            if not self.backend.connected:
+                self._connected.clear()
+                with self._lock:
+                    try:
+                        self.backend.connect()
+                        self.connect_error = ""
+                    except RobotError as exc:
+                        self.connect_error = str(exc)
+                        self.log.warning("robot not reachable: %s", exc)
+                    except Exception as exc:  # e.g. the SDK is not installed: report, keep serving, retry
+                        self.connect_error = f"{type(exc).__name__}: {exc}"
+                        self.log.warning("cannot connect: %s", self.connect_error)
+                if self.backend.connected:
+                    self._connected.set()
+            self._stop.wait(self.config.reconnect_period_s)
+
+    def health(self):
+        details = {"host": self.config.host, "connected": self.backend.connected, "busy": self._busy,
+                   "grasps": self.grasps, "robot_errors": self.robot_errors,
+                   "last_robot_error": self.last_robot_error[:300]}
+        if not self.backend.connected:
+            details["robot"] = f"not connected: {self.connect_error}"[:300]
+            return "degraded", details
+        return "running", details
+
+    # ------------------------------------------------------------------------------------ queries
+    def on_query(self, ctx, name, request):
+        if name != "grasp":
+            raise Refused(f"arm has no queryable {name!r}")
+        action = self.check_action(request.action)
+        requested = np.array(request.action, dtype=float)
+        if self._busy:
+            raise Refused("a grasp is already running; this one was not started", kind="busy")
+        if not self.backend.connected:
+            raise Refused(f"robot at {self.config.host} is not connected ({self.connect_error}); nothing moved",
+                          kind="failed")
+        self._busy = True
+        future = self._executor.submit(self._run_grasp, ctx, requested, action)
+        future.add_done_callback(lambda _f: setattr(self, "_busy", False))
+        return Pending(future)
+
+    def check_action(self, action) -> np.ndarray:
+        """The action to execute, or Refused naming every violated limit. z is clamped at the stage."""
+        a = np.asarray(action, dtype=float)
+        if a.shape != (5,):
+            raise Refused(f"action must be [x, y, z, rz, d], got shape {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise Refused(f"action contains NaN or infinity: {a.tolist()}; nothing moved")
+        c = self.config
+        bad = [f"{n}={v:g} outside [{lo:g}, {hi:g}]"
+               for n, v, (lo, hi) in zip(("x", "y", "z", "rz", "d"), a,
+                                         (c.x_range, c.y_range, c.z_range, c.rz_range, c.d_range))
+               if not lo <= v <= hi]
+        if bad:
+            raise Refused("action outside the workspace limits: " + "; ".join(bad) + "; nothing moved")
+        return np.array([a[0], a[1], max(a[2], c.stage_top + c.stage_clearance), wrap_yaw_deg(a[3]), a[4]])
+
+    # ------------------------------------------------------------------------------------ the grasp
+    def _run_grasp(self, ctx, requested: np.ndarray, action: np.ndarray) -> GraspResult:
+        with self._lock:
+            return self._grasp(ctx, requested, action)
+
+    def _grasp(self, ctx, requested: np.ndarray, action: np.ndarray) -> GraspResult:
+        """`action` is the checked one (z clamped, rz wrapped); the reply echoes `requested` as sent."""
+        c, b = self.config, self.backend
+        x, y, z, rz, d = action
+        executed = np.full(5, np.nan)
+        timings: dict = {}
+        state = _StatePublisher(ctx, b, c.state_period_s)
+        above, observation = [x, y, z + c.approach_height], list(c.observation)
+        steps = [("open", lambda p: self._open_if_needed(p)),
+                 ("above", lambda p: b.move_cartesian(above, rz, p)),
+                 ("descend", lambda p: b.move_cartesian([x, y, z], rz, p)),
+                 ("close", lambda p: b.gripper_grasp(d, p)),
+                 ("release", lambda p: b.gripper_move(c.open_width, p)),
+                 ("lift", lambda p: b.move_cartesian(above, rz, p)),
+                 ("retreat", lambda p: b.move_cartesian(observation, c.observation_yaw_deg, p))]
+        t_start = time.monotonic()
+        phase = ""
+        try:
+            for phase, step in steps:
+                t0 = time.monotonic()
+                state.phase = STATE_PHASE.get(phase, phase)
+                state.publish(force=True)
+                step(state.tick)
+                if phase == "descend":  # the executed pose: measured at the bottom
+                    pos, quat = b.tcp_pose()
+                    executed[:4] = [*pos, quat_to_yaw_deg(quat)]
+                elif phase == "close":
+                    if c.hold_closed_s > 0:
+                        time.sleep(c.hold_closed_s)
+                    executed[4] = b.gripper_width()
+                timings[phase] = time.monotonic() - t0
+            timings["total"] = time.monotonic() - t_start
+            self.grasps += 1
+            state.phase = "idle"
+            state.publish(force=True)
+            return GraspResult(requested=requested, executed=executed, timings_s=timings)
+        except RobotError as exc:
+            return self._failed(state, requested, executed, timings, phase, exc, t_start)
+
+    def _open_if_needed(self, progress) -> None:
+        if self.backend.gripper_width() < self.config.open_width - 0.005:
+            self.backend.gripper_move(self.config.open_width, progress)
+
+    def _failed(self, state, requested, executed, timings, phase, exc, t_start) -> GraspResult:
+        self.robot_errors += 1
+        text = f"robot error during {phase!r}: {exc}"
+        recovered = False
+        if self.backend.connected:
+            try:
+                recovered = self.backend.recover()
+            except RobotError as rexc:
+                text += f"; error recovery failed: {rexc}"
+        text += "; recovered" if recovered else "; not recovered"
+        self.last_robot_error = text
+        self.log.error(text)
+        timings["total"] = time.monotonic() - t_start
+        state.phase = "error"
+        state.publish(force=True)
+        return GraspResult(requested=requested, executed=executed, timings_s=timings, ok=False, error=text)
+
+
+class _StatePublisher:
+    """ArmState from the grasp worker, at most every `period` s (and at every phase change)."""
+
+    def __init__(self, ctx, backend: ArmBackend, period: float):
+        self.ctx, self.backend, self.period = ctx, backend, period
+        self.phase, self.last, self.width = "idle", -math.inf, 0.0
+
+    def tick(self) -> None:
+        self.publish()
+
+    def publish(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if not force and now - self.last < self.period:
+            return
+        self.last = now
+        try:
+            pos, quat = self.backend.tcp_pose()
+            if self.phase in ("open", "close", "release", "idle"):  # the fingers only move in these phases
+                self.width = self.backend.gripper_width()
+        except RobotError:
+            return  # the grasp itself will report it
+        self.ctx.publish("state", ArmState(position=pos, quaternion_xyzw=quat, gripper_width=self.width,
+                                           phase=self.phase))

@@ -1,0 +1,350 @@
+"""The simulated FR3 of the world: franky-sim's headless MuJoCo robot, served on a loopback address.
+
+Any franky/libfranka client (the arm service's `franky` backend, unchanged) connects to `SimRobot.address`
+exactly as to a real Franka. The world reads what the arm actually did straight from MuJoCo:
+
+- `readout()`: fingertip centre (midpoint between the fingers, at the height of the fingertip bottoms), yaw
+  of the closing axis about z (degrees, wrapped to [-90, 90)), finger opening, and the TCP pose;
+- a squeeze detector: when the fingers have closed (by at least `min_travel`) and come to rest, one
+  `SqueezeEvent` per close carries the *executed* (x, y, z_tip, yaw_deg, width) from MuJoCo;
+- a gripper hold (`hold_gripper=True`): from the moment the detector fires, the simulated gripper withholds its
+  "command finished" reply until `event.release()` (or `hold_timeout_s`). The arm cannot open, retreat or reply
+  before the world has squeezed its clay, so a render made after the arm's grasp reply shows squeezed clay.
+
+The detector needs `rest_steps` (30 ms) of rest, the gripper server 100 steps before it replies, so the hold
+always engages before the reply could go out. The clay is not in MuJoCo: the fingers touch nothing.
+The simulation runs in a thread of this process (one MuJoCo step per millisecond, `realtime` scales the pace).
+"""
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import random
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+log = logging.getLogger("sculptbot.world.robot")
+
+DEFAULT_HOST = "127.0.0.2"  # libfranka's ports (1337, 1338) are fixed, so each sim needs its own address
+_STEP_S = 0.001  # franky-sim steps MuJoCo at 1 kHz, libfranka's rate
+
+
+@dataclass(frozen=True)
+class SimReadout:
+    """One snapshot, taken between two simulation steps (never half-updated)."""
+    sim_time_s: float
+    tip: np.ndarray  # (3,) fingertip centre: xy between the fingers, z of the lowest fingertip point
+    yaw_deg: float  # closing axis about z, wrapped to [-90, 90); 0 = fingers close along robot x
+    width: float  # finger opening, the Franka Hand's measure (sum of the two finger joints)
+    tcp: np.ndarray  # (3,) franky-sim's TCP (flange + 0.1034 m), as libfranka reports O_T_EE with NE_T_EE = I
+    tcp_quat_xyzw: np.ndarray  # (4,)
+
+    @property
+    def executed(self) -> np.ndarray:
+        return np.array([*self.tip, self.yaw_deg, self.width])
+
+
+@dataclass
+class SqueezeEvent:
+    """Fingers closed and at rest. Numbers are MuJoCo's (executed), not anything a client commanded."""
+    index: int  # 1, 2, ... per SimRobot
+    sim_time_s: float
+    x: float
+    y: float
+    z_tip: float
+    yaw_deg: float
+    width: float
+    held: bool = False  # the gripper's completion is withheld until release()
+    _released: threading.Event = field(default_factory=threading.Event, repr=False)
+
+    @property
+    def executed(self) -> np.ndarray:
+        """[x, y, z_tip, yaw_deg, width], the action as executed."""
+        return np.array([self.x, self.y, self.z_tip, self.yaw_deg, self.width])
+
+    def release(self) -> None:
+        """Let the gripper report completion (the clay has been squeezed). Idempotent."""
+        self._released.set()
+
+    @property
+    def released(self) -> bool:
+        return self._released.is_set()
+
+
+def wrap_yaw_deg(a: float) -> float:
+    """The gripper is symmetric: yaw modulo 180, in [-90, 90)."""
+    return (a + 90.0) % 180.0 - 90.0
+
+
+class _SqueezeDetector:
+    """Per-step state machine on the finger opening: open -> closing -> (rest) fire -> closed -> open."""
+
+    def __init__(self, min_travel: float, rest_eps: float, rest_steps: int):
+        self.min_travel, self.rest_eps, self.rest_steps = min_travel, rest_eps, rest_steps
+        self.state, self.ref, self.prev, self.rest = "open", None, None, 0
+
+    def step(self, w: float) -> bool:
+        """True exactly once per close, on the step the closed fingers have been at rest `rest_steps`."""
+        prev, self.prev = self.prev, w
+        if self.ref is None:
+            self.ref = w
+            return False
+        if self.state == "open":
+            self.ref = max(self.ref, w)  # the widest opening since the last squeeze
+            if w < self.ref - self.min_travel:
+                self.state, self.rest = "closing", 0
+        elif self.state == "closing":
+            self.rest = self.rest + 1 if abs(w - prev) < self.rest_eps else 0
+            if self.rest >= self.rest_steps:
+                self.state, self.ref = "closed", w
+                return True
+        elif w > self.ref + self.min_travel:  # closed, and reopened: arm again
+            self.state, self.ref = "open", w
+        return False
+
+
+def _random_loopback():
+    """Endless random 127.x.y.z candidates (tests and parallel worlds must not collide)."""
+    while True:
+        yield f"127.{random.randint(1, 254)}.{random.randint(0, 255)}.{random.randint(1, 254)}"
+
+
+class SimRobot:
+    """franky-sim's MuJoCo FR3 on a loopback address, with read-outs, a squeeze detector and a gripper hold.
+
+    host: the address to serve on (None: a free random 127.x.y.z); realtime: 1.0 = wall-clock pace, 0.5 =
+    twice as fast when the CPU allows, 0 = as fast as possible. on_squeeze(event) runs on a dispatcher
+    thread (it may take long, e.g. run the clay simulation, then call event.release())."""
+
+    def __init__(self, host: str | None = DEFAULT_HOST, realtime: float = 1.0,
+                 on_squeeze: Callable[[SqueezeEvent], None] | None = None, hold_gripper: bool = False,
+                 hold_timeout_s: float = 30.0, min_travel: float = 0.005, rest_steps: int = 30,
+                 rest_eps: float = 1e-5, readout_every: int = 5):
+        self.host, self.realtime = host, realtime
+        self.on_squeeze, self.hold_gripper, self.hold_timeout_s = on_squeeze, hold_gripper, hold_timeout_s
+        self._detector = _SqueezeDetector(min_travel, rest_eps, rest_steps)
+        self._readout_every = readout_every
+        self._lock = threading.Lock()
+        self._readout: SimReadout | None = None
+        self._events: list[SqueezeEvent] = []
+        self._event_cv = threading.Condition(self._lock)
+        self._hold: SqueezeEvent | None = None
+        self._hold_since = 0.0
+        self._reflex_armed = False
+        self._running = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._dispatch_q: queue.SimpleQueue = queue.SimpleQueue()
+        self._dispatcher: threading.Thread | None = None
+        self._sim = self._server = self._robot = None
+        self.steps = 0
+        self.error = ""
+
+    # ------------------------------------------------------------------------------------ lifecycle
+    def start(self) -> str:
+        """Build the MuJoCo scene, bind the libfranka server, start stepping. Returns the address."""
+        import franky_sim  # heavy (pinocchio, mujoco): only when a world actually simulates the robot
+        from franky_sim.mujoco_simulator import MujocoSimulator
+
+        self._sim = MujocoSimulator()
+        self._sim.init()
+        self._robot = self._sim.add_robot()
+        candidates = [self.host] if self.host else _random_loopback()
+        self._server = franky_sim.SimulationServer(self._sim, hostname_candidates=candidates)
+        try:
+            self._server.init()
+        except OSError as exc:
+            self._sim.cleanup()
+            raise OSError(f"cannot serve the simulated robot on {self.host or 'a random loopback address'} "
+                          f"(ports 1337/1338; another simulator there?): {exc}") from exc
+        self._bind_mujoco()
+        self._install_gripper_hold()
+        self._take_readout()
+        self._running.set()
+        self._thread = threading.Thread(target=self._loop, name="sim-robot", daemon=True)
+        self._thread.start()
+        self._dispatcher = threading.Thread(target=self._dispatch, name="sim-robot-squeeze", daemon=True)
+        self._dispatcher.start()
+        log.info("simulated FR3 serving libfranka on %s", self.address)
+        return self.address
+
+    def stop(self) -> None:
+        self._running.clear()
+        if self._thread is not None:
+            self._thread.join(5)
+        with self._lock:
+            if self._hold is not None:
+                self._hold.release()
+        self._dispatch_q.put(None)
+        if self._dispatcher is not None:
+            self._dispatcher.join(5)
+        if self._server is not None:
+            self._server.cleanup()  # closes the sockets: clients see the robot go away
+            self._sim.cleanup()
+        self._thread = self._dispatcher = self._server = None
+
+    def __enter__(self):
+        self.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.stop()
+
+    @property
+    def address(self) -> str:
+        """What a franky client connects to: franky.Robot(address), franky.Gripper(address)."""
+        return self._robot.hostname
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    # ------------------------------------------------------------------------------------ read-outs
+    def readout(self) -> SimReadout:
+        with self._lock:
+            return self._readout
+
+    @property
+    def fingertip_offset(self) -> float:
+        """How far the fingertip bottoms lie below franky-sim's TCP along the hand axis (m): the arm
+        service's `fingertip_offset_m` for this robot."""
+        return self._tip_offset
+
+    def squeezes(self) -> list[SqueezeEvent]:
+        with self._lock:
+            return list(self._events)
+
+    def wait_squeeze(self, count: int, timeout: float) -> SqueezeEvent | None:
+        """Block until `count` squeezes have happened in total; the count-th event, or None on timeout."""
+        with self._event_cv:
+            self._event_cv.wait_for(lambda: len(self._events) >= count, timeout)
+            return self._events[count - 1] if len(self._events) >= count else None
+
+    # ------------------------------------------------------------------------------------ fault injection
+    def inject_reflex(self) -> None:
+        """Abort the current (or the next) arm motion the way a real reflex does: the server answers the Move
+        with kReflexAborted and stops, so libfranka raises ControlException in the client."""
+        with self._lock:
+            self._reflex_armed = True
+
+    # ------------------------------------------------------------------------------------ internals
+    def _bind_mujoco(self) -> None:
+        import mujoco
+        m, d = self._sim.model, self._sim.data
+        self._mj, self._m, self._d = mujoco, m, d
+        self._finger_q = [m.jnt_qposadr[m.joint(f"robot0_finger_joint{i}").id] for i in (1, 2)]
+        self._finger_joint = m.joint("robot0_finger_joint1").id
+        fingers = [m.body(f"robot0_{s}_finger").id for s in ("left", "right")]
+        # The fingertip pads: the box collision geoms of the two finger bodies.
+        self._pads = [g for g in range(m.ngeom)
+                      if m.geom_bodyid[g] in fingers and m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX]
+        self._main_pads = [max((g for g in self._pads if m.geom_bodyid[g] == b), key=lambda g: m.geom_size[g][2])
+                           for b in fingers]
+        corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+        self._corners = corners
+        r = self._take_readout_now()
+        # Offset measured along the hand axis (the hand points straight down at franky-sim's start pose).
+        self._tip_offset = float(r.tcp[2] - r.tip[2])
+
+    def _take_readout_now(self) -> SimReadout:
+        m, d = self._m, self._d
+        low = min(float(np.min(d.geom_xpos[g][2] + (self._corners * m.geom_size[g]) @ d.geom_xmat[g].reshape(3, 3)[2]))
+                  for g in self._pads)
+        mid = 0.5 * (d.geom_xpos[self._main_pads[0]] + d.geom_xpos[self._main_pads[1]])
+        axis = d.xaxis[self._finger_joint]  # the finger slide axis, world frame: the closing direction
+        yaw = wrap_yaw_deg(math.degrees(math.atan2(axis[1], axis[0])))
+        width = float(d.qpos[self._finger_q[0]] + d.qpos[self._finger_q[1]])
+        pose = self._robot.kinematics(np.array(self._robot.inner_state.q))
+        quat = _rot_to_quat_xyzw(pose.rotation)
+        return SimReadout(self.steps * _STEP_S, np.array([mid[0], mid[1], low]), yaw, width,
+                          np.array(pose.translation), quat)
+
+    def _take_readout(self) -> None:
+        r = self._take_readout_now()
+        with self._lock:
+            self._readout = r
+
+    def _install_gripper_hold(self) -> None:
+        """While a squeeze is held, skip the gripper server's settle check: its reply stays pending."""
+        gripper = self._server.robot_servers[0].gripper_server
+        check = gripper._check_motion_state
+
+        def held_check():
+            if self._hold is None:
+                return check()
+            if self._hold.released or time.monotonic() - self._hold_since > self.hold_timeout_s:
+                if not self._hold.released:
+                    log.warning("squeeze %d not released within %.0f s: letting the gripper finish",
+                                self._hold.index, self.hold_timeout_s)
+                self._hold = None
+                return check()
+        gripper._check_motion_state = held_check
+
+    def _loop(self) -> None:
+        try:
+            while self._running.is_set():
+                t0 = time.perf_counter()
+                self._server.run_once(False)
+                self.steps += 1
+                self._after_step()
+                pause = _STEP_S * self.realtime - (time.perf_counter() - t0)
+                if pause > 0:
+                    time.sleep(pause)
+        except Exception as exc:  # reported through .error and .running; the world decides what to do
+            self.error = f"{type(exc).__name__}: {exc}"
+            log.exception("simulated robot stopped")
+
+    def _after_step(self) -> None:
+        d = self._d
+        width = float(d.qpos[self._finger_q[0]] + d.qpos[self._finger_q[1]])
+        fired = self._detector.step(width)
+        if fired or self.steps % self._readout_every == 0:
+            self._take_readout()
+        if fired:
+            self._fire(self.readout())
+        if self._reflex_armed:
+            self._maybe_reflex()
+
+    def _fire(self, r: SimReadout) -> None:
+        gripper_busy = self._server.robot_servers[0].gripper_server._pending_command_id is not None
+        with self._lock:
+            ev = SqueezeEvent(len(self._events) + 1, r.sim_time_s, float(r.tip[0]), float(r.tip[1]),
+                              float(r.tip[2]), r.yaw_deg, r.width, held=self.hold_gripper and gripper_busy)
+            self._events.append(ev)
+            if ev.held:
+                self._hold, self._hold_since = ev, time.monotonic()
+            self._event_cv.notify_all()
+        self._dispatch_q.put(ev)
+
+    def _maybe_reflex(self) -> None:
+        from franky_sim.franka_robot_protocol import BaseCommand, MoveStatus, RobotCommand
+        rs = self._server.robot_servers[0]
+        motion = rs.current_motion_id
+        if not motion:
+            return
+        rs.stop_motion(send_preemption_signal=False)
+        BaseCommand.send_response(rs._tcp_socket, RobotCommand.kMove, motion, MoveStatus.kReflexAborted)
+        rs.reset_current_motion_id()  # robot_mode leaves kMove: libfranka then reads the abort and raises
+        with self._lock:
+            self._reflex_armed = False
+        log.info("injected a reflex into motion %d", motion)
+
+    def _dispatch(self) -> None:
+        while (ev := self._dispatch_q.get()) is not None:
+            if self.on_squeeze is None:
+                ev.release()
+                continue
+            try:
+                self.on_squeeze(ev)
+            except Exception:
+                log.exception("on_squeeze failed; releasing the gripper")
+                ev.release()
+
+
+def _rot_to_quat_xyzw(rot: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+    return Rotation.from_matrix(np.asarray(rot)).as_quat()

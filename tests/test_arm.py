@@ -1,0 +1,163 @@
+"""The arm service on the simulated FR3: real franky client, real libfranka protocol, real MuJoCo arm.
+
+Grasps execute and report the measured action; bad, out-of-range and concurrent grasps are refused before
+anything moves; an injected reflex (franky-sim answers the Move with kReflexAborted, as a real robot does) is
+reported and recovered from; with no robot at the address the service stays up, degraded, and replies errors.
+"""
+from __future__ import annotations
+
+import random
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from sculptbot.bus import Bus
+from sculptbot.schemas import ArmState, ErrorReply, GraspRequest, GraspResult
+from sculptbot.service import Harness, Pending, run_live
+from services.arm.service import ArmService
+from services.world.robot import SimRobot
+
+pytest.importorskip("franky")
+
+STAGE_Z = 0.2275 + 0.001
+
+
+def fast_config(sim: SimRobot, **kw) -> ArmService.Config:
+    """Quicker motions than the real-robot defaults, so a simulated grasp takes seconds."""
+    return ArmService.Config(host=sim.address, fingertip_offset_m=sim.fingertip_offset, realtime="ignore",
+                             dynamics_factor=0.6, gripper_speed=0.2, approach_height=0.03, **kw)
+
+
+@pytest.fixture(scope="module")
+def sim():
+    robot = SimRobot(host=None, realtime=0.0)
+    robot.start()
+    yield robot
+    robot.stop()
+
+
+@pytest.fixture(scope="module")
+def arm(sim):
+    svc = ArmService(fast_config(sim))
+    h = Harness(svc)
+    assert svc.wait_connected(20), svc.health()
+    yield svc, h
+    svc.stop(h.runner.ctx)
+
+
+def grasp(h, action, **kw):
+    return h.query("grasp", GraspRequest(action=np.asarray(action, float)), **kw)
+
+
+def assert_executed(result: GraspResult, action, sim_event=None):
+    x, y, z, rz, d = action
+    assert result.ok, result.error
+    exp = np.array([x, y, max(z, STAGE_Z), rz])
+    assert np.allclose(result.executed[:3], exp[:3], atol=0.002), result.executed
+    assert abs(result.executed[3] - rz) < 1.0
+    assert abs(result.executed[4] - d) < 0.003  # franky-sim's fingers stop ~1.6 mm short of the goal
+    if sim_event is not None:  # what the arm measured is what MuJoCo did
+        assert np.allclose(result.executed[:3], sim_event.executed[:3], atol=0.0015)
+        assert abs(result.executed[4] - sim_event.width) < 0.001
+
+
+def test_grasp_executes_and_a_concurrent_one_is_refused(arm, sim):
+    svc, h = arm
+    action = [0.6, 0.01, 0.20, 30.0, 0.02]  # z below the stage: executed at the stage top + 1 mm
+    n = len(sim.squeezes())
+    pending = h.query_raw("grasp", _encoded(h, action), wait=False)
+    assert isinstance(pending, Pending)
+    busy = grasp(h, [0.58, -0.02, 0.24, -45.0, 0.01])
+    assert isinstance(busy, ErrorReply) and busy.kind == "busy"
+    result = h.runner.resolve("grasp", pending)
+    assert_executed(result, action, sim.squeezes()[n])
+    assert len(sim.squeezes()) == n + 1  # one close: the refused grasp never moved
+    assert set(result.timings_s) >= {"above", "descend", "close", "release", "lift", "retreat", "total"}
+    print("grasp timings (s):", {k: round(v, 2) for k, v in result.timings_s.items()})
+    states = [m for name, m in h.outputs if name == "state"]
+    assert {"above", "descend", "close", "open", "retreat", "idle"} <= {s.phase for s in states}
+    assert len(states) > 10 and all(isinstance(s, ArmState) for s in states)
+    # Back at the observation pose, open.
+    r = sim.readout()
+    assert np.linalg.norm(r.tip - [0.6, 0.0, 0.325]) < 0.003 and r.width > 0.075
+
+
+@pytest.mark.parametrize("action, why", [
+    ([np.nan, 0.0, 0.22, 0.0, 0.02], "NaN"),
+    ([0.6, 0.0, np.inf, 0.0, 0.02], "NaN or infinity"),
+    ([0.70, 0.0, 0.22, 0.0, 0.02], "x=0.7 outside"),
+    ([0.6, 0.0, 0.22, 120.0, 0.02], "rz=120 outside"),
+    ([0.6, 0.1, 0.10, 0.0, 0.09], "y=0.1 outside [-0.035, 0.035]; z=0.1 outside"),
+    ([0.6, 0.0, 0.22, 0.0], "shape"),
+])
+def test_bad_actions_are_refused_and_nothing_moves(arm, sim, action, why):
+    svc, h = arm
+    before, n = sim.readout(), len(sim.squeezes())
+    reply = grasp(h, action)
+    assert isinstance(reply, ErrorReply) and reply.kind == "bad_request" and why in reply.error
+    time.sleep(0.2)
+    after = sim.readout()
+    assert np.linalg.norm(after.tip - before.tip) < 0.0005 and abs(after.width - before.width) < 0.0005
+    assert len(sim.squeezes()) == n and not svc._busy
+
+
+def test_reflex_is_reported_and_recovered(arm, sim):
+    svc, h = arm
+    errors = svc.robot_errors
+    sim.inject_reflex()  # aborts the grasp's first motion, as a collision reflex would
+    failed = grasp(h, [0.59, 0.0, 0.23, 0.0, 0.02])
+    assert isinstance(failed, GraspResult) and not failed.ok
+    assert "reflex" in failed.error and "recovered" in failed.error and "not recovered" not in failed.error
+    assert np.all(np.isnan(failed.executed))
+    state, details = svc.health()
+    assert state == "running" and details["robot_errors"] == errors + 1 and "reflex" in details["last_robot_error"]
+    ok = grasp(h, [0.61, -0.015, 0.235, -60.0, 0.012])  # the service is still up and the robot works
+    assert_executed(ok, [0.61, -0.015, 0.235, -60.0, 0.012])
+
+
+def test_no_robot_degraded_and_errors_without_crashing():
+    host = f"127.{random.randint(1, 254)}.{random.randint(0, 255)}.{random.randint(1, 254)}"  # nothing there
+    svc = ArmService(ArmService.Config(host=host, realtime="ignore", reconnect_period_s=0.2))
+    h = Harness(svc)
+    try:
+        deadline = time.monotonic() + 10
+        while svc.connect_error == "not connected yet" and time.monotonic() < deadline:
+            time.sleep(0.05)
+        state, details = svc.health()
+        assert state == "degraded" and "not connected" in details["robot"]
+        reply = grasp(h, [0.6, 0.0, 0.23, 0.0, 0.02])
+        assert isinstance(reply, ErrorReply) and reply.kind == "failed" and "not connected" in reply.error
+        assert grasp(h, [np.nan] * 5).kind == "bad_request"  # input is still checked first
+    finally:
+        svc.stop(h.runner.ctx)
+
+
+def test_live_grasp_over_the_bus(router, arm, sim):
+    svc_h, h = arm
+    svc_h.stop(h.runner.ctx)  # libfranka's server takes one client at a time: hand the robot over
+    svc = ArmService(fast_config(sim))
+    stop = threading.Event()
+    thread = threading.Thread(target=run_live, args=(svc, router), kwargs={"stop": stop, "install_signals": False})
+    thread.start()
+    try:
+        assert svc.wait_connected(20), svc.health()
+        with Bus(router) as bus:
+            states = []
+            bus.subscribe("arm/state", states.append, ArmState)
+            time.sleep(0.3)
+            action = [0.575, 0.02, 0.245, 75.0, 0.03]
+            result = bus.query("arm/grasp", GraspRequest(action=np.array(action)), GraspResult, timeout=90)
+            assert_executed(result, action)
+            time.sleep(0.3)
+            assert len(states) > 10 and states[-1].phase == "idle"
+    finally:
+        stop.set()
+        thread.join(15)
+    assert not thread.is_alive()
+
+
+def _encoded(h, action):
+    from sculptbot.messages import encode
+    return encode(h._stamp(GraspRequest(action=np.asarray(action, float)), None))
