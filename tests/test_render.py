@@ -216,7 +216,7 @@ def test_calibration_model_points_are_on_the_outer_surface_and_not_symmetric():
     tree = cKDTree(points)
     for flip in (np.diag([-1, 1, 1]), np.diag([1, -1, 1]), np.diag([-1, -1, 1])):  # mirrors, 180 deg turn
         d, _ = tree.query(points @ flip.T)
-        assert np.percentile(d, 90) > 0.005
+        assert (d > 0.002).mean() > 0.3  # a large part of the surface lands where there is none
 
 
 def test_extra_meshes_occlude_the_clay_at_their_true_distance(clay):

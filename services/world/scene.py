@@ -29,13 +29,13 @@ CALIB_BLOCK_RGB = (225, 220, 210)
 CALIB_CYLINDER_RGB = (215, 95, 55)
 
 # The calibration object: an L-shaped step block with a post standing off-centre on its lower step.
-# Object frame: origin at the centre of the 6 x 4 cm footprint, on its bottom face, z up. The step only on
-# +x and the post only on +y leave no symmetry, so registration has one right answer.
+# Object frame: origin at the centre of the 6 x 4 cm footprint, on its bottom face, z up. The step on the
+# (+x, -y) quarter and the post on the (-x, +y) one leave no symmetry, so registration has one right answer.
 CALIB_BOXES = (  # (min corner, max corner)
     ((-0.030, -0.020, 0.000), (0.030, 0.020, 0.015)),  # base slab 6 x 4 x 1.5 cm
-    ((0.000, -0.020, 0.015), (0.030, 0.020, 0.035)),  # upper step 3 x 4 x 2 cm
+    ((0.000, -0.020, 0.015), (0.030, 0.006, 0.035)),  # upper step 3 x 2.6 x 2 cm, on the -y side
 )
-CALIB_POST = ((-0.015, 0.008), 0.007, 0.015, 0.040)  # centre xy, radius, z bottom, z top
+CALIB_POST = ((-0.015, 0.010), 0.007, 0.015, 0.040)  # centre xy, radius, z bottom, z top
 CALIB_YAW_DEG = 25.0  # default yaw when placed: not axis-aligned, so a registration that ignores yaw fails
 
 
@@ -159,19 +159,35 @@ def calibration_object_points(n: int = 5000, seed: int = 0) -> tuple[np.ndarray,
     """(points (n, 3), normals (n, 3)) on the visible outer surface of the calibration object, object frame,
     bottom face excluded (it rests on the stage and no camera sees it). Uniform by area, seeded."""
     rng = np.random.default_rng(seed)
-    pts, nrm = [], []
     parts = [mesh for mesh, _ in calibration_object_parts()]
-    for i, mesh in enumerate(parts):
-        cloud = mesh.compute_triangle_normals().sample_points_uniformly(4 * n, use_triangle_normal=True)
-        p, q = np.asarray(cloud.points), np.asarray(cloud.normals)
-        keep = p[:, 2] > 1e-4  # the bottom face
-        for other in parts[:i] + parts[i + 1:]:  # faces where parts touch lie inside the solid
-            keep &= ~_covered_by(p, other)
-        pts.append(p[keep])
-        nrm.append(q[keep])
-    p, q = np.concatenate(pts), np.concatenate(nrm)
-    pick = rng.choice(len(p), size=min(n, len(p)), replace=False)
-    return p[pick], q[pick]
+    tris, normals = [], []
+    for mesh in parts:
+        mesh.compute_triangle_normals()
+        tris.append(np.asarray(mesh.vertices)[np.asarray(mesh.triangles)])
+        normals.append(np.asarray(mesh.triangle_normals))
+    tris, normals = np.concatenate(tris), np.concatenate(normals)
+    area = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1)
+    pick = rng.choice(len(tris), size=6 * n, p=area / area.sum())
+    a, b = rng.random((2, 6 * n, 1))
+    flip = (a + b) > 1  # fold the unit square onto the triangle
+    a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
+    t = tris[pick]
+    p = t[:, 0] + a * (t[:, 1] - t[:, 0]) + b * (t[:, 2] - t[:, 0])
+    q = normals[pick]
+    hidden = p[:, 2] < 1e-4  # the bottom face
+    for part in parts:  # faces where parts touch lie inside the solid; a point on a part's own face
+        inside = _covered_by(p, part)  # is "covered" by that part too, so compare against the others only
+        own = _on_part(pick, parts, part)
+        hidden |= inside & ~own
+    p, q = p[~hidden], q[~hidden]
+    keep = rng.choice(len(p), size=min(n, len(p)), replace=False)
+    return p[keep], q[keep]
+
+
+def _on_part(pick, parts, part):
+    counts = np.cumsum([0] + [len(m.triangles) for m in parts])
+    i = next(k for k, m in enumerate(parts) if m is part)
+    return (pick >= counts[i]) & (pick < counts[i + 1])
 
 
 def _covered_by(p: np.ndarray, mesh, eps: float = 2e-4) -> np.ndarray:
