@@ -11,6 +11,7 @@ COMMAND_MODULES = [
     "sculptbot.commands.core",  # run, router
     "sculptbot.commands.arm",  # arm grasp, arm state
     "sculptbot.commands.calibrate",  # calibrate the cameras with the calibration object
+    "sculptbot.commands.train",  # train tokenizer
     "sculptbot.recorder",  # record
     "sculptbot.recordings",  # recordings info|cat|recover
     "sculptbot.replay",  # replay, replay --check

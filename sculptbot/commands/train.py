@@ -1,0 +1,41 @@
+"""`sculptbot train ...`: offline training jobs, one subcommand each (tokenizer now; dynamics later
+adds its own `_register_dynamics`). Long jobs resume from `<out>/ckpt-last.pth`; run them under nice."""
+from __future__ import annotations
+
+import json
+from dataclasses import fields
+
+
+def register(sub) -> None:
+    p = sub.add_parser("train", help="train a model (resumable)")
+    tsub = p.add_subparsers(dest="what", required=True, metavar="MODEL")
+    _register_tokenizer(tsub)
+
+
+def _register_tokenizer(tsub) -> None:
+    from services.model.train_tokenizer import TrainConfig
+    p = tsub.add_parser("tokenizer", help="pretrain the Point-BERT dVAE tokenizer on the procedural corpus")
+    defaults = TrainConfig()
+    for f in fields(TrainConfig):
+        if f.name == "overrides":
+            continue
+        p.add_argument("--" + f.name.replace("_", "-"), type=type(getattr(defaults, f.name)),
+                       default=getattr(defaults, f.name), help=f"(default {getattr(defaults, f.name)})")
+    p.add_argument("--model-json", default="{}", help="DVAEConfig overrides as a JSON object")
+    p.add_argument("--export", default=None, help="after training, write the weights-only file here")
+    p.add_argument("--stop-at", type=int, default=None, help="pause at this step (checkpointed; rerun to resume)")
+    p.add_argument("--no-progress", action="store_true", help="log lines instead of a progress bar")
+    p.set_defaults(func=cmd_tokenizer)
+
+
+def cmd_tokenizer(args) -> int:
+    from pathlib import Path
+
+    from services.model.train_tokenizer import TrainConfig, export_weights, train
+    cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig) if f.name != "overrides"},
+                      overrides=json.loads(args.model_json))
+    ckpt = train(cfg, progress=not args.no_progress, stop_at=args.stop_at)
+    if args.export:
+        export_weights(ckpt, Path(args.export))
+        print(f"exported {args.export}")
+    return 0

@@ -1,0 +1,1 @@
+"""Model service package: the Point-BERT dVAE tokenizer (dvae.py) and, later, the latent dynamics."""

@@ -1,0 +1,224 @@
+"""Pretraining the dVAE tokenizer on the procedural corpus, with Point-BERT's schedule scaled to our
+iteration budget.
+
+Point-BERT (cfgs/ShapeNet55_models/dvae.yaml) trains ~196.6k iterations (300 epochs x 655 batches of
+64 over ShapeNet-55's 41,952 training clouds). Its schedule, as fractions of that total, is kept:
+- Gumbel temperature: cosine 1 -> 0.0625 over 100k iterations (51 % of training), then constant;
+- KL weight: 0 for 10k iterations (5.1 %), then cosine 0 -> 0.1 over 100k (51 %), then constant;
+- learning rate: linear warm-up from 1e-6 over 10 of 300 epochs (3.3 %), cosine down to 1e-6 at the end
+  (timm CosineLRScheduler, stepped here per iteration instead of per epoch).
+Soft Gumbel (hard=False) in training, as the official runner. AdamW, weight decay only on >= 2-D weights.
+
+Resumable: `ckpt-last.pth` (official layout + optimizer, step, RNG state) is written atomically every
+`ckpt_every_s` seconds. The batch at step i is a pure function of (seed, i), and the torch RNG state
+(Gumbel noise) is restored, so a resumed run continues the same sequence.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from services.model import corpus as corpus_mod
+from services.model.dvae import PRESETS, DiscreteVAE, DVAEConfig, save_official
+from services.model.geometry import chamfer_l1, chamfer_l2
+
+POINTBERT_ITERS = 196_600          # 300 epochs x 655 iterations
+FRACTIONS = {"temp_steps": 100_000 / POINTBERT_ITERS, "kl_start": 10_000 / POINTBERT_ITERS,
+             "kl_steps": 100_000 / POINTBERT_ITERS, "warmup": 10 / 300}
+
+
+@dataclass
+class TrainConfig:
+    preset: str = "cpu"
+    steps: int = 3000
+    batch: int = 16
+    lr: float = 1e-3
+    min_lr: float = 1e-6
+    weight_decay: float = 5e-4
+    temp_start: float = 1.0
+    temp_end: float = 0.0625
+    kl_target: float = 0.1
+    seed: int = 0
+    corpus_size: int = 12_000
+    heldout_size: int = 200
+    val_every: int = 500
+    ckpt_every_s: float = 180.0
+    threads: int = 1
+    out: str = "out/tokenizer"
+    overrides: dict = field(default_factory=dict)     # DVAEConfig field overrides
+
+
+# ---- schedules (step -> value); pure functions of the step and the total, so resume is exact ----
+def _cos(start: float, end: float, t: float) -> float:
+    t = min(max(t, 0.0), 1.0)
+    return end + (start - end) * (1 + math.cos(math.pi * t)) / 2
+
+
+def temperature(cfg: TrainConfig, step: int) -> float:
+    return _cos(cfg.temp_start, cfg.temp_end, step / (FRACTIONS["temp_steps"] * cfg.steps))
+
+
+def kl_weight(cfg: TrainConfig, step: int) -> float:
+    start = FRACTIONS["kl_start"] * cfg.steps
+    if step < start:
+        return 0.0
+    return _cos(0.0, cfg.kl_target, (step - start) / (FRACTIONS["kl_steps"] * cfg.steps))
+
+
+def learning_rate(cfg: TrainConfig, step: int) -> float:
+    warm = max(1, round(FRACTIONS["warmup"] * cfg.steps))
+    if step < warm:
+        return cfg.min_lr + (cfg.lr - cfg.min_lr) * step / warm
+    return _cos(cfg.lr, cfg.min_lr, step / cfg.steps)   # timm counts warm-up inside the cosine period
+
+
+def param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        (no_decay if p.ndim == 1 or name.endswith(".bias") or "token" in name else decay).append(p)
+    return [{"params": no_decay, "weight_decay": 0.0}, {"params": decay, "weight_decay": weight_decay}]
+
+
+# ---- data ----
+def load_or_make_corpus(path: Path, count: int, seed: int, log=print) -> np.ndarray:
+    if path.exists():
+        data = np.load(path, mmap_mode="r")
+        if data.shape[0] >= count:
+            return data[:count]
+    log(f"generating {count} corpus shapes (seed {seed}) -> {path}")
+    data = corpus_mod.make_corpus(count, seed)
+    tmp = path.with_suffix(".tmp.npy")
+    np.save(tmp, data)
+    os.replace(tmp, path)
+    return data
+
+
+def random_rotations(rng: np.random.Generator, n: int) -> np.ndarray:
+    return np.stack([corpus_mod.random_rotation(rng) for _ in range(n)]).astype(np.float32)
+
+
+def batch_at(data: np.ndarray, cfg: TrainConfig, step: int) -> torch.Tensor:
+    """Batch for a step: a function of (seed, step) only. Each cloud gets a fresh random rotation."""
+    rng = np.random.default_rng([cfg.seed, step])
+    idx = np.sort(rng.choice(len(data), cfg.batch, replace=False))
+    pts = np.asarray(data[idx], dtype=np.float32) @ random_rotations(rng, cfg.batch).transpose(0, 2, 1)
+    return torch.from_numpy(np.ascontiguousarray(pts))
+
+
+@torch.no_grad()
+def evaluate(model: DiscreteVAE, clouds: torch.Tensor, chunk: int = 8) -> dict[str, float]:
+    """Deterministic (argmax) reconstruction error on unit-sphere clouds: CD-L1 and CD-L2 (pytorch3d).
+    Small chunks: the Chamfer distance matrix is chunk x 2048 x 2048 floats."""
+    was = model.training
+    model.eval()
+    l1, l2 = [], []
+    for i in range(0, len(clouds), chunk):
+        x = clouds[i:i + chunk]
+        rec = model.reconstruct(x)
+        l1.append(chamfer_l1(rec, x, reduce=False))
+        l2.append(chamfer_l2(rec, x, reduce=False))
+    model.train(was)
+    return {"cd_l1": torch.cat(l1).mean().item(), "cd_l2": torch.cat(l2).mean().item()}
+
+
+# ---- checkpoints ----
+def save_checkpoint(path: Path, model, optimizer, cfg: TrainConfig, step: int, metrics: dict) -> None:
+    tmp = path.with_suffix(".tmp")
+    save_official(model, tmp, epoch=step, metrics=metrics, optimizer_state=optimizer.state_dict(),
+                  step=step, train_config=asdict(cfg), torch_rng=torch.get_rng_state())
+    os.replace(tmp, path)
+
+
+def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -> Path:
+    """Train to cfg.steps (or pause at `stop_at`), resuming from `<out>/ckpt-last.pth` if present."""
+    from tqdm import tqdm
+
+    torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    log_file = open(out / "train.log", "a")
+
+    def log(msg: str) -> None:
+        line = f"{time.strftime('%Y-%m-%d %H:%M:%S')} {msg}"
+        log_file.write(line + "\n")
+        log_file.flush()
+        if not progress:
+            print(line, flush=True)
+
+    data = load_or_make_corpus(out / f"corpus_train_{cfg.corpus_size}_s{corpus_mod.TRAIN_SEED}.npy",
+                               cfg.corpus_size, corpus_mod.TRAIN_SEED, log)
+    heldout = torch.from_numpy(np.array(load_or_make_corpus(
+        out / f"corpus_heldout_{cfg.heldout_size}_s{corpus_mod.HELDOUT_SEED}.npy",
+        cfg.heldout_size, corpus_mod.HELDOUT_SEED, log)))[:64]
+
+    torch.manual_seed(cfg.seed)
+    model_cfg = DVAEConfig.from_dict({**PRESETS[cfg.preset].to_dict(), **cfg.overrides})
+    model = DiscreteVAE(model_cfg)
+    optimizer = torch.optim.AdamW(param_groups(model, cfg.weight_decay), lr=cfg.lr)
+    ckpt_path = out / "ckpt-last.pth"
+    step = 0
+    if ckpt_path.exists():
+        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        if DVAEConfig.from_dict(ckpt["config"]) != model_cfg:
+            raise SystemExit(f"{ckpt_path} holds a different model config; use another --out")
+        model.load_state_dict(ckpt["base_model"], strict=True)
+        optimizer.load_state_dict(ckpt["optimizer_state"])
+        torch.set_rng_state(ckpt["torch_rng"])
+        step = int(ckpt["step"])
+        if ckpt["train_config"]["steps"] != cfg.steps:
+            log(f"warning: resuming a {ckpt['train_config']['steps']}-step run as {cfg.steps} steps: "
+                f"the schedules rescale from here on")
+        log(f"resumed from {ckpt_path} at step {step}")
+    log(f"config {json.dumps(asdict(cfg))} model {json.dumps(model_cfg.to_dict())} "
+        f"params {sum(p.numel() for p in model.parameters())}")
+
+    model.train()
+    last_ckpt = time.monotonic()
+    bar = tqdm(total=cfg.steps, initial=step, disable=not progress, desc="tokenizer", dynamic_ncols=True)
+    metrics: dict = {}
+    ema = None
+    t0 = time.monotonic()
+    end = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
+    while step < end:
+        lr, tau, beta = learning_rate(cfg, step), temperature(cfg, step), kl_weight(cfg, step)
+        for g in optimizer.param_groups:
+            g["lr"] = lr
+        out_ = model(batch_at(data, cfg, step), temperature=tau, hard=False)
+        recon, kl = model.get_loss(out_)
+        loss = recon + beta * kl
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        step += 1
+        ema = recon.item() if ema is None else 0.98 * ema + 0.02 * recon.item()
+        bar.update(1)
+        bar.set_postfix(recon=f"{ema * 1000:.2f}e-3", kl=f"{kl.item():.3f}", tau=f"{tau:.3f}")
+        if step % 50 == 0:
+            log(f"step {step} recon {recon.item():.5f} recon_ema {ema:.5f} kl {kl.item():.4f} "
+                f"tau {tau:.4f} kl_w {beta:.4f} lr {lr:.2e} s/step {(time.monotonic() - t0) / 50:.3f}")
+            t0 = time.monotonic()
+        if step % cfg.val_every == 0 or step == cfg.steps:
+            metrics = {"step": step, **{f"heldout_{k}": v for k, v in evaluate(model, heldout).items()}}
+            log(f"val {json.dumps(metrics)}")
+        if time.monotonic() - last_ckpt > cfg.ckpt_every_s or step == end:
+            save_checkpoint(ckpt_path, model, optimizer, cfg, step, metrics)
+            last_ckpt = time.monotonic()
+    bar.close()
+    log(f"{'done' if step >= cfg.steps else 'paused'} at step {step}")
+    return ckpt_path
+
+
+def export_weights(ckpt_path: Path, dest: Path) -> None:
+    """Strip optimizer and RNG state: the shipped file is the official layout plus our config."""
+    ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    keep = {k: ckpt[k] for k in ("base_model", "epoch", "metrics", "config", "train_config", "step")}
+    keep.update(optimizer=None, best_metrics={})
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(keep, dest)
