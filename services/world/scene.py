@@ -66,7 +66,7 @@ def d415_intrinsics(width: int = 640, height: int = 480) -> CameraIntrinsics:
     """A D415 colour stream's pinhole model: about 615 px focal length at 480 rows. The modes (640x480,
     848x480, 1280x720, ...) are scaled and cropped from one sensor, so the focal length follows the height."""
     f = 615.0 * height / 480.0
-    return CameraIntrinsics(width=width, height=height, fx=f, fy=f * 1.0008,
+    return CameraIntrinsics(width=width, height=height, fx=f, fy=f + 0.5 * height / 480.0,
                             cx=(width - 1) / 2.0 + 1.3, cy=(height - 1) / 2.0 - 0.8)
 
 
