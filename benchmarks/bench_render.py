@@ -22,12 +22,19 @@ REPEATS = 5  # renders per camera for the median
 
 
 def timed(fn, repeats):
-    times = []
+    """Median wall ms; the CPU ms of this process go to CPU_MS (on a shared 2-core host the wall time
+    includes waiting for a core, the CPU time does not)."""
+    times, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
         times.append((time.perf_counter() - t0) * 1e3)
+        cpu.append((time.process_time() - c0) * 1e3)
+    CPU_MS.append(statistics.median(cpu))
     return statistics.median(times)
+
+
+CPU_MS: list[float] = []
 
 
 def naive_render(state, cam):
@@ -69,9 +76,14 @@ def main() -> None:
         rd._cached_static_layers.cache_clear()
         rd.render(state, cam, seed=1)
 
-    ours = statistics.median(timed(lambda c=c: rd.render(state, c, seed=1), REPEATS) for c in cams)
-    ideal = statistics.median(timed(lambda c=c: rd.render(state, c, seed=1, noise=None), REPEATS) for c in cams)
-    first = statistics.median(timed(lambda c=c: cold(c), REPEATS) for c in cams)
+    def over_cameras(fn):  # (wall, cpu) medians over the cameras
+        CPU_MS.clear()
+        wall = statistics.median(timed(lambda c=c: fn(c), REPEATS) for c in cams)
+        return wall, statistics.median(CPU_MS)
+
+    ours, ours_cpu = over_cameras(lambda c: rd.render(state, c, seed=1))
+    ideal, ideal_cpu = over_cameras(lambda c: rd.render(state, c, seed=1, noise=None))
+    first, first_cpu = over_cameras(cold)
     cam = cams[0]
     K, pose = cam.intrinsics, cam.pose_world_camera
     t_static = timed(lambda: rd._static_layers(sc.SceneState(), K, pose), REPEATS)
@@ -80,24 +92,28 @@ def main() -> None:
     layers = rd.render_layers(state, K, pose)
     t_sensor = timed(lambda: (rd._color(layers, np.random.default_rng(0), rd.DEFAULT_NOISE),
                               rd._depth_mm(layers, np.random.default_rng(0), rd.DEFAULT_NOISE)), REPEATS)
+    CPU_MS.clear()
     t_naive = timed(lambda: naive_render(state, cam), 1)
     t_alpha = timed(lambda: alpha_mesh_render(state, cam), 1)
+    naive_cpu, alpha_cpu = CPU_MS
 
     print("## Simulated camera render (services/world/render.py)\n")
     print(f"One 640x480 colour + uint16 depth frame, {len(particles)} clay particles, the four default cameras; "
           f"median of {REPEATS} renders per camera, then over cameras. Baselines in the same run, camera cam0.\n")
-    print("| path | ms / camera | vs ours |")
-    print("|---|---:|---:|")
-    for name, ms in (("**ours**, per frame: static scene cached per camera, clay splatted (numpy z-buffer), "
-                      "D415 noise", ours),
-                     ("ours, noise-free", ideal),
-                     ("ours, first frame of a camera (table analytic, meshes ray cast in their image box, "
-                      "shading; then cached)", first),
-                     ("naive: whole-image ray cast incl. table mesh, Python loop per particle, no noise", t_naive),
-                     ("clay as open3d alpha-shape mesh (built per frame) + ray cast, noise", t_alpha)):
-        print(f"| {name} | {ms:.1f} | {ms / ours:.1f}x |")
+    print("| path | wall ms / camera | CPU ms / camera | wall vs ours |")
+    print("|---|---:|---:|---:|")
+    for name, ms, cpu in (("**ours**, per frame: static scene cached per camera, clay splatted (numpy z-buffer), "
+                           "D415 noise", ours, ours_cpu),
+                          ("ours, noise-free", ideal, ideal_cpu),
+                          ("ours, first frame of a camera (table analytic, meshes ray cast in their image box, "
+                           "shading; then cached)", first, first_cpu),
+                          ("naive: whole-image ray cast incl. table mesh, Python loop per particle, no noise",
+                           t_naive, naive_cpu),
+                          ("clay as open3d alpha-shape mesh (built per frame) + ray cast, noise", t_alpha, alpha_cpu)):
+        print(f"| {name} | {ms:.1f} | {cpu:.1f} | {ms / ours:.1f}x |")
     print(f"\nBreakdown (cam0): static scene build {t_static:.1f} ms (once per camera), clay splat {t_splat:.1f} ms, "
-          f"layers with clay {t_layers:.1f} ms, colour + depth noise {t_sensor:.1f} ms. Target: <= 100 ms per camera.")
+          f"layers with clay {t_layers:.1f} ms, colour + depth noise {t_sensor:.1f} ms (wall). Target: <= 100 ms per "
+          f"camera. CPU time counts every thread of the process (open3d ray casting uses several).")
 
 
 if __name__ == "__main__":
