@@ -12,6 +12,7 @@ from __future__ import annotations
 import collections
 import logging
 import os
+import queue
 import signal
 import socket
 import sys
@@ -19,7 +20,7 @@ import threading
 import time
 
 from sculptbot import recordings
-from sculptbot.bus import INFO, Bus, add_bus_args, config_from_args
+from sculptbot.bus import HEARTBEAT, INFO, Bus, add_bus_args, config_from_args
 from sculptbot.messages import MessageError, decode
 from sculptbot.schemas import ServiceInfo
 
@@ -94,6 +95,9 @@ class Recorder:
         self.start_ns = self.stop_ns = 0
         self.info_fetched = 0
         self.failed = ""
+        self._info_requests: queue.SimpleQueue = queue.SimpleQueue()  # keys to fetch; None ends the thread
+        self._with_info: set[str] = set()  # instances whose ServiceInfo is in the file or has been asked for
+        self._infos_written: set[str] = set()
         self.done = threading.Event()  # set when the writer thread ends (stopped, or failed)
 
     # ----------------------------------------------------------------------------------- receive side
@@ -111,9 +115,19 @@ class Recorder:
             earlier.append(pattern)
 
     def _fetch_infos(self) -> None:
-        """Services already running published their ServiceInfo before we subscribed: ask them for it."""
+        """Ask for ServiceInfos we did not get published: at start (services already running), then for each
+        service instance whose heartbeat shows up without an info before it (a service that starts while we
+        record publishes its info at once, possibly before its session knows of our subscription)."""
+        self._fetch(f"{INFO}/**")
+        while True:
+            key = self._info_requests.get()
+            if key is None:
+                return
+            self._fetch(key)
+
+    def _fetch(self, key: str) -> None:
         try:
-            replies = self.bus.session.get(self.bus.key(f"{INFO}/**"), timeout=self.info_timeout_s)
+            replies = self.bus.session.get(self.bus.key(key), timeout=self.info_timeout_s)
             for reply in replies:
                 if reply.ok is None:
                     continue
@@ -150,7 +164,7 @@ class Recorder:
         while True:
             item = self.queue.get(timeout=max(0.0, next_flush - time.monotonic()))
             if item is not None:
-                self.writer.write(*item)
+                self._write(*item)
             elif self._stop.is_set():
                 break  # stopped and drained
             now = time.monotonic()
@@ -165,6 +179,24 @@ class Recorder:
                     reported = dropped
                 self.writer.flush()
                 next_flush = now + period
+
+    def _write(self, topic: str, payload: bytes, log_time: int) -> None:
+        if topic.startswith(f"{INFO}/"):
+            try:
+                instance = recordings.peek_header(payload)[2].source
+            except MessageError:
+                instance = ""
+            if instance in self._infos_written:
+                return  # published and also fetched (or fetched twice): one copy is enough
+            if instance:
+                self._infos_written.add(instance)
+                self._with_info.add(instance)
+        elif topic.startswith(f"{HEARTBEAT}/"):
+            parts = topic.split("/")  # _heartbeat/<service>/<instance>
+            if len(parts) == 3 and parts[2] not in self._with_info:
+                self._with_info.add(parts[2])
+                self._info_requests.put(f"{INFO}/{parts[1]}/{parts[2]}")
+        self.writer.write(topic, payload, log_time)
 
     # ----------------------------------------------------------------------------------- control
     def start(self) -> None:
@@ -189,6 +221,7 @@ class Recorder:
                 pass
         self._subs.clear()
         if self._info_thread is not None:
+            self._info_requests.put(None)
             self._info_thread.join(self.info_timeout_s + 1)
         self._stop.set()
         self.queue.wake()

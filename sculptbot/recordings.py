@@ -399,12 +399,19 @@ def register(sub) -> None:
     q.set_defaults(func=cmd_recover)
 
 
+def require_file(path: str) -> None:
+    if not os.path.isfile(path):
+        raise SystemExit(f"{path}: no such recording")
+
+
 def cmd_info(args) -> int:
+    require_file(args.file)
     print(format_info(summarize(args.file)))
     return 0
 
 
 def cmd_cat(args) -> int:
+    require_file(args.file)
     t0 = None
     try:
         for i, rec in enumerate(iter_messages(args.file, args.topics)):
@@ -418,6 +425,7 @@ def cmd_cat(args) -> int:
 
 
 def cmd_recover(args) -> int:
+    require_file(args.file)
     r = recover(args.file, args.output)
     how = "was finished" if r["finished"] else f"stopped at {r['error'] or 'end of data (no footer)'}"
     print(f"recovered {r['messages']} messages into {args.output} (input {how})")

@@ -17,14 +17,16 @@ import msgpack
 from sculptbot.bus import INFO, TRACE, Bus, QueryError, add_bus_args, config_from_args
 from sculptbot.messages import MessageError, decode, encode_body
 from sculptbot.recordings import (START_METADATA, STATS_METADATA, RecordingReader, TopicFilter, iter_messages,
-                                  peek_header)
+                                  peek_header, require_file)
 from sculptbot.schemas import ErrorReply, QueryTrace, ServiceInfo
 from sculptbot.service import Runner, load_service_class
 
 END_MARGIN_S = 1.0  # an input this close to the end of the recording may have had its outputs cut off
 # A subscriber that has just connected can miss a publisher's first messages (zenoh declarations propagate
-# asynchronously), and the service and the recorder connect at different moments: the start is aligned by
-# skipping up to this many leading inputs, or leading recorded outputs (one side only), if that is what it takes.
+# asynchronously), and the service and the recorder connect at different moments. When the strict comparison
+# fails before anything matched, the start is aligned: either the service missed up to ALIGN_MAX leading
+# recorded inputs (they are skipped), or the recorder missed some the service handled (comparison starts at the
+# first recorded input, skipping recorded outputs and outgoing queries logged before it).
 ALIGN_MAX = 5
 
 
@@ -114,9 +116,9 @@ class Check:
     """Re-execute one recorded service instance against the recording."""
 
     def __init__(self, path: str, info: ServiceInfo, info_log_time: int, recording_start_ns: int,
-                 recording_end_ns: int, skip_inputs: int = 0, skip_outputs: int = 0):
+                 recording_end_ns: int, skip_inputs: int = 0, recorder_missed: bool = False):
         self.path, self.info = path, info
-        self.skip_inputs, self.skip_outputs = skip_inputs, skip_outputs
+        self.skip_inputs, self.recorder_missed = skip_inputs, recorder_missed
         self.inst = info.instance
         cls = load_service_class(info.kind)
         if not getattr(cls, "replayable", True):
@@ -132,8 +134,10 @@ class Check:
         # Recorded from its start (its info arrived live, not by the recorder's late fetch): compare everything.
         self.from_start = info.header.stamp_ns >= recording_start_ns
         self.feed_from = info_log_time if self.from_start else recording_start_ns
+        # Everything it did is in the recording, start() included: compare from the very beginning.
+        self.strict = self.from_start and not recorder_missed
         self.end_ns = recording_end_ns
-        self.counts = {"inputs": 0, "queries": 0, "outputs": 0, "outgoing": 0, "cut_off": 0}
+        self.counts = {"inputs": 0, "queries": 0, "outputs": 0, "outgoing": 0, "cut_off": 0, "unanswered": 0}
         self._recorded_outputs = {name: self._outputs_of(topic) for name, topic in info.outputs.items()}
         self._index = {name: 0 for name in info.outputs}
         self._replies, self._outgoing = self._load_traces()
@@ -141,12 +145,11 @@ class Check:
         self.divergence: str | None = None
         self._event_log_time = 0
         self.errors = 0
-        # A late recording compares from the first input it holds; start()'s outputs are not in it.
-        self._comparing = self.from_start
+        # Otherwise compare from the first recorded input; start()'s outputs are not in the recording.
+        self._comparing = self.strict
         self._first_event = 0
 
     def _outputs_of(self, topic: str):
-        skip = self.skip_outputs
         for rec in iter_messages(self.path, [topic]):
             if rec.log_time < self.feed_from or not rec.schema:
                 continue
@@ -155,10 +158,7 @@ class Check:
                     continue
             except MessageError:
                 continue
-            if skip > 0:
-                skip -= 1
-            else:
-                yield rec
+            yield rec
 
     def _load_traces(self):
         """Replies this instance sent (by request), and its own outgoing queries (by request seq)."""
@@ -171,7 +171,10 @@ class Check:
             if tr.header.source == self.inst and tr.role in ("reply", "error"):
                 replies[(tr.key, tr.request_source, tr.request_seq)] = tr
             if tr.request_source == self.inst:
-                outgoing.setdefault(tr.request_seq, {})[tr.role if tr.role == "request" else "reply"] = tr
+                pair = outgoing.setdefault(tr.request_seq, {})
+                pair[tr.role if tr.role == "request" else "reply"] = tr
+                if tr.role == "request":
+                    pair["log_time"] = rec.log_time
         return replies, outgoing
 
     # ----------------------------------------------------------------------------------- callbacks
@@ -187,7 +190,7 @@ class Check:
             return
         topic = self.info.outputs[name]
         rec = next(self._recorded_outputs[name], None)
-        while rec is not None and not self.from_start and rec.log_time < self._first_event:
+        while rec is not None and not self.strict and rec.log_time < self._first_event:
             rec = next(self._recorded_outputs[name], None)  # answers to inputs from before the recording
         self._index[name] += 1
         where = f"output {name!r} on {topic}, message #{self._index[name]}"
@@ -206,15 +209,19 @@ class Check:
     def _query(self, topic, request, reply_cls, timeout):
         """The service's own queries, answered with what the recording says they got."""
         if self._outgoing_seq is None:  # the live bus numbered its queries 1, 2, ...
-            self._outgoing_seq = 1 if self.from_start or not self._outgoing else min(self._outgoing)
+            later = [q for q, p in self._outgoing.items() if p.get("log_time", -1) >= self._first_event]
+            self._outgoing_seq = 1 if self.strict else min(later) if later else max(self._outgoing, default=0) + 1
         seq, self._outgoing_seq = self._outgoing_seq, self._outgoing_seq + 1
         pair = self._outgoing.get(seq, {})
         req, rep = pair.get("request"), pair.get("reply")
         where = f"outgoing query #{seq} on {topic}"
         if req is None:
-            if not self._near_end() and self._comparing:
+            if self._outgoing and seq < max(self._outgoing):
+                # Live, this query reached no queryable (no route yet, or lost): it failed there too.
+                self.counts["unanswered"] += 1
+            elif not self._near_end() and self._comparing:
                 self._diverge(f"{where}: made by the replay but not in the recording")
-            raise QueryError(f"no recorded query #{seq}", "timeout")
+            raise QueryError(f"no recorded query #{seq} (it reached no queryable)", "timeout")
         if req.key != topic:
             self._diverge(f"{where}: the recording has it on {req.key}")
         else:
@@ -321,16 +328,17 @@ def check(path: str, names: list[str], out=print) -> int:
                 return 2
             chk.run()
             if chk.divergence and chk.counts["outputs"] == 0:  # diverged before anything matched: try aligning
-                for k, j in [(k, 0) for k in range(1, ALIGN_MAX + 1)] + [(0, j) for j in range(1, ALIGN_MAX + 1)]:
-                    alt = Check(path, info, log_time, first, last, skip_inputs=k, skip_outputs=j)
+                for k, missed in [(k, False) for k in range(1, ALIGN_MAX + 1)] + [(0, True)]:
+                    alt = Check(path, info, log_time, first, last, skip_inputs=k, recorder_missed=missed)
                     alt.run()
                     if alt.counts["outputs"] > chk.counts["outputs"] or not alt.divergence:
                         chk = alt  # the alignment that gets furthest tells the real divergence
                     if not alt.divergence:
                         break
-            k, j = chk.skip_inputs, chk.skip_outputs
+            k = chk.skip_inputs
             aligned = (f" (aligned: the first {k} recorded inputs never reached the service)" if k else
-                       f" (aligned: the first {j} recorded outputs answer inputs the recorder missed)" if j else "")
+                       " (aligned: the recorder missed the service's first inputs; compared from the first recorded "
+                       "input)" if chk.recorder_missed else "")
             if chk.divergence:
                 out(f"DIVERGENCE in {name} (instance {info.instance}): {chk.divergence}{aligned}")
                 return 1
@@ -339,6 +347,9 @@ def check(path: str, names: list[str], out=print) -> int:
                     " (recording began after the service started: compared from its first recorded input)")
             cut = (f", {c['cut_off']} trailing outputs/replies cut off by the end of the recording"
                    if c["cut_off"] else "")
+            if c["unanswered"]:
+                cut += f", {c['unanswered']} outgoing queries that reached no queryable live either"
+
             out(f"OK {name} ({info.kind}, instance {info.instance}): {c['inputs']} inputs, {c['queries']} queries, "
                 f"{c['outputs']} outputs and {c['outgoing']} outgoing queries identical, "
                 f"{chk.errors} handler errors{cut}{note}{aligned}")
@@ -373,6 +384,7 @@ def register(sub) -> None:
 
 
 def cmd_replay(args) -> int:
+    require_file(args.file)
     if args.check:
         return check(args.file, args.check)
     stop = threading.Event()

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 import subprocess
 import threading
 import time
@@ -9,7 +10,7 @@ import time
 from sculptbot.bus import Bus
 from sculptbot.messages import Header, decode, encode
 from sculptbot.recordings import RecordingReader, RecordingWriter
-from sculptbot.replay import play
+from sculptbot.replay import check, play
 from sculptbot.schemas import Heartbeat, QueryTrace, Tick
 from tests.conftest import ROOT, sculptbot_cmd, start, stop
 from tests.test_recorder import python, start_recorder, stop_recorder, wait_live
@@ -114,7 +115,14 @@ def _tamper_nth(topic, n, change):
 
 
 def _check(path, *services):
-    r = subprocess.run(sculptbot_cmd("replay", str(path), "--check", *services), cwd=ROOT,
+    """`replay --check` in this process (the CLI is run once per test: process start-up costs seconds here)."""
+    lines = []
+    rc = check(str(path), list(services), out=lines.append)
+    return rc, "\n".join(lines)
+
+
+def _check_cli(path, *services, env=None):
+    r = subprocess.run(sculptbot_cmd("replay", str(path), "--check", *services), cwd=ROOT, env=env,
                        capture_output=True, text=True, timeout=120)
     return r.returncode, r.stdout + r.stderr
 
@@ -137,7 +145,7 @@ def test_check_honest_and_tampered(router, tmp_path):
             stop(p)
         stop_recorder(rec)
 
-    rc, out = _check(path, "doubler", "adder")
+    rc, out = _check_cli(path, "doubler", "adder")
     assert rc == 0, out
     assert "OK doubler" in out and "OK adder" in out and "5 queries" in out
 
@@ -146,7 +154,7 @@ def test_check_honest_and_tampered(router, tmp_path):
 
     doubled = tmp_path / "tampered_output.mcap"
     _rewrite(path, doubled, _tamper_nth("demo/doubled", 8, lambda m: dataclasses.replace(m, value=m.value + 1)))
-    rc, out = _check(doubled, "doubler")
+    rc, out = _check_cli(doubled, "doubler")
     assert rc == 1, out
     assert "DIVERGENCE in doubler" in out and "demo/doubled" in out and "message #" in out and "value" in out
 
@@ -162,3 +170,85 @@ def test_check_honest_and_tampered(router, tmp_path):
     rc, out = _check(summed, "adder")
     assert rc == 1, out
     assert "DIVERGENCE in adder" in out and "demo/sum" in out and "total" in out
+
+
+# A service kind installed the way another package would add one: a module plus a dist-info whose entry point
+# registers it in the "sculptbot.services" group. It queries the adder for every tick (outgoing queries).
+RELAY = '''
+import numpy as np
+from sculptbot.schemas import Numbers, Tick, Total
+from sculptbot.service import Input, Output, Service
+
+
+class Relay(Service):
+    kind = "relay"
+
+    def __init__(self, config=None, name=None):
+        super().__init__(config, name)
+        self.inputs = {"ticks": Input("demo/ticks", Tick)}
+        self.outputs = {"totals": Output("demo/relayed", Total)}
+
+    def on_message(self, ctx, name, msg):
+        request = Numbers(values=np.array([float(msg.count), msg.value]))
+        ctx.publish("totals", ctx.query("demo/sum", request, Total, timeout=5.0))
+'''
+
+
+def _install_relay(directory):
+    (directory / "relay_kind.py").write_text(RELAY)
+    info = directory / "relay_kind-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: relay-kind\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text("[sculptbot.services]\nrelay = relay_kind:Relay\n")
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([str(directory), ROOT])}
+
+
+def test_check_answers_outgoing_queries_from_the_recording(router, tmp_path, monkeypatch):
+    plugin = tmp_path / "plugin"
+    plugin.mkdir()
+    env = _install_relay(plugin)
+    monkeypatch.syspath_prepend(str(plugin))  # installs the relay kind in this process too
+    path = tmp_path / "relay.mcap"
+    rec = start_recorder(router, path)
+    procs = [start(router, "run", "adder", cwd=ROOT)]
+    try:
+        wait_live(router, "adder")
+        procs.append(start(router, "run", "relay", cwd=ROOT, env=env))
+        wait_live(router, "relay")
+        time.sleep(1.0)  # the relay's session learns the route to the adder
+        procs.append(start(router, "run", "ticker", "--set", "period_s=0.1", cwd=ROOT))
+        wait_live(router, "ticker")
+        time.sleep(2.0)
+        stop(procs.pop())
+        time.sleep(0.5)
+    finally:
+        for p in procs:
+            stop(p)
+        stop_recorder(rec)
+
+    rc, out = _check(path, "relay", "adder")
+    assert rc == 0, out
+    outgoing = int(out.split("outputs and ")[1].split(" outgoing")[0])
+    assert "OK relay" in out and outgoing >= 10, out
+
+    def bump(trace_role, field):
+        def change(trace):
+            if trace.role != trace_role:
+                return trace
+            inner = decode(trace.payload)
+            value = getattr(inner, field)
+            changed = dataclasses.replace(inner, **{field: value + 1})
+            return dataclasses.replace(trace, payload=encode(changed))
+        return change
+
+    # The adder's 5th reply to the relay is wrong: the relay, fed that reply, publishes a different total.
+    wrong_reply = tmp_path / "wrong_reply.mcap"
+    _rewrite(path, wrong_reply, _tamper_nth("_trace/demo/sum", 10, bump("reply", "total")))
+    rc, out = _check(wrong_reply, "relay")
+    assert rc == 1 and "DIVERGENCE in relay" in out and "demo/relayed" in out and "total" in out, out
+
+    # A recorded request that differs from the one the replayed relay makes.
+    wrong_request = tmp_path / "wrong_request.mcap"
+    _rewrite(path, wrong_request, _tamper_nth("_trace/demo/sum", 9, bump("request", "values")))
+    rc, out = _check(wrong_request, "relay")
+    assert rc == 1 and "outgoing query" in out and "(request)" in out and "values" in out, out
