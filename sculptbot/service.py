@@ -118,11 +118,21 @@ class Service:
 class Context:
     """What a handler may do: publish declared outputs, query other services, read event time."""
 
-    def __init__(self, service: Service, publish: Callable, query: Callable):
+    def __init__(self, service: Service, publish: Callable, query: Callable, post: Callable | None = None):
         self.service = service
         self._publish, self._query = publish, query
+        self._post = post
         self.now_ns = 0
         self.log = service.log
+
+    def post(self, fn: Callable[["Context"], None]) -> None:
+        """Run fn(ctx) on the service's event-loop thread, in order with its other events. For work that
+        another thread (a driver callback) hands over and that must run where the handlers run (Taichi,
+        for one, compiles kernels only on the thread that initialised it). Without a loop, runs it now."""
+        if self._post is None:
+            fn(self)
+        else:
+            self._post(fn)
 
     def publish(self, output: str, msg) -> None:
         if output not in self.service.outputs:
@@ -137,9 +147,9 @@ class Runner:
     """Decodes inputs, calls handlers, turns every failure into an error count and (for queries) an error
     reply. Shared by the live loop, the test harness and replay checking."""
 
-    def __init__(self, service: Service, publish: Callable, query: Callable):
+    def __init__(self, service: Service, publish: Callable, query: Callable, post: Callable | None = None):
         self.service = service
-        self.ctx = Context(service, publish, query)
+        self.ctx = Context(service, publish, query, post)
         self.handled = self.errors = 0
         self.last_error = ""
 
@@ -214,6 +224,14 @@ class Runner:
             self.service.on_tick(self.ctx)
         except Exception as exc:
             self._fail(f"tick failed: {type(exc).__name__}: {exc}\n{traceback.format_exc()}")
+
+    def call(self, fn: Callable, now_ns: int) -> None:
+        """Run work posted with ctx.post."""
+        self.ctx.now_ns = now_ns
+        try:
+            fn(self.ctx)
+        except Exception as exc:
+            self._fail(f"posted work failed: {type(exc).__name__}: {exc}\n{traceback.format_exc()}")
 
 
 # --------------------------------------------------------------------------------------------- registry
@@ -309,7 +327,8 @@ def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading
 
     pubs = {name: bus.publisher(out.topic, out.type) for name, out in service.outputs.items()}
     runner = Runner(service, lambda name, msg: pubs[name].put(msg),
-                    lambda topic, req, cls, timeout: bus.query(topic, req, cls, timeout))
+                    lambda topic, req, cls, timeout: bus.query(topic, req, cls, timeout),
+                    lambda fn: events.put(("call", fn)))
 
     for name, inp in service.inputs.items():
         bus.subscribe(inp.topic, lambda _topic, payload, name=name: events.put(("msg", name, payload)), raw=True)
@@ -371,6 +390,8 @@ def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading
                 continue
             if ev[0] == "msg":
                 runner.message(ev[1], ev[2])
+            elif ev[0] == "call":
+                runner.call(ev[1], time.time_ns())
             elif ev[0] in ("query", "done"):
                 name, q = ev[1], ev[2]
                 reply = runner.query(name, q.payload) if ev[0] == "query" else runner.resolve(name, ev[3])

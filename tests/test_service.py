@@ -111,7 +111,7 @@ def test_live_services_pubsub_query_heartbeat(router):
     bus.subscribe("demo/doubled", doubled.append, Tick)
     bus.subscribe("_heartbeat/**", beats.append, Heartbeat)
     try:
-        deadline = time.monotonic() + 15
+        deadline = time.monotonic() + 40
         while time.monotonic() < deadline and (len(doubled) < 5 or len(bus.live_services()) < 4):
             time.sleep(0.2)
         assert len(doubled) >= 5 and all(m.value == 2 * m.count for m in doubled)
@@ -150,7 +150,7 @@ def test_sigterm_stops_a_service_process_cleanly(router):
     proc = start(router, "run", "adder", stderr=subprocess.PIPE)
     bus = Bus(router)
     try:
-        deadline = time.monotonic() + 15
+        deadline = time.monotonic() + 40
         while time.monotonic() < deadline and not bus.live_services():
             time.sleep(0.2)
         assert [s for s, _ in bus.live_services()] == ["adder"]

@@ -100,14 +100,17 @@ class WorldService(Service):
         return summary
 
     def _on_squeeze(self, event) -> None:
-        """Robot dispatcher thread: the fingers are closed and at rest; squeeze, then let the gripper reply."""
-        try:
-            self._squeeze(event.executed, time.time_ns())
-        except Exception as exc:  # reported in the heartbeat; the gripper is released either way
-            self.log.exception("squeeze failed")
-            self.robot.error = f"squeeze failed: {exc}"
-        finally:
-            event.release()
+        """Robot dispatcher thread: the fingers are closed and at rest. The squeeze runs on the event loop
+        (Taichi runs kernels on the thread that initialised it), then the gripper may reply."""
+        def squeeze(ctx):
+            try:
+                self._squeeze(event.executed, ctx.now_ns)
+            except Exception as exc:  # reported in the heartbeat; the gripper is released either way
+                self.log.exception("squeeze failed")
+                self.robot.error = f"squeeze failed: {exc}"
+            finally:
+                event.release()
+        self._ctx.post(squeeze)
 
     # ------------------------------------------------------------------------------------ queries
     def on_query(self, ctx, name, request):
