@@ -16,12 +16,16 @@ Launch file (see launch/example.yaml):
         backend: sim                   # optional: passed as config key "backend"
         config: {period_s: 0.1}        # optional: passed as --config-json
         machine: arm-pc                # optional: a label, a list of labels, or "*" (every machine)
-        restart: true                  # default: restart with exponential backoff when it exits
+        restart: true                  # default: restart whenever it exits (any code), with backoff
         args: [--listen, tcp/0.0.0.0:0]  # optional extra flags for `sculptbot run`
 
 Bus settings (in `bus`, `machines.NAME`): mode, connect, listen, config (a zenoh JSON5 file), no_shm,
 multicast_scouting. When no connect is given, processes connect to the router of this file (a wildcard
 listen address becomes 127.0.0.1), or to tcp/127.0.0.1:7447 with `router: false`.
+
+Restarts: 0.5 s after the first exit, doubling to 30 s while it keeps failing; back to 0.5 s once it has run
+30 s. Ctrl-C / SIGTERM stops services (SIGTERM, then SIGKILL after --stop-timeout), then the router; exit 0.
+Children get SIGTERM if `up` itself dies (Linux parent-death signal), so nothing is orphaned.
 
 Machine selection:
 - `sculptbot up FILE` (no --machine): one-host mode. Every entry and the router start here, with the
@@ -36,6 +40,7 @@ from __future__ import annotations
 import ctypes
 import json
 import os
+import re
 import shlex
 import signal
 import socket
@@ -53,6 +58,9 @@ SERVICE_KEYS = {"name", "kind", "backend", "config", "machine", "restart", "args
 ROUTER_KEYS = {"listen", "connect", "machine", "restart", "config"}
 BUS_KEYS = {"mode", "connect", "listen", "config", "no_shm", "multicast_scouting"}
 TOP_KEYS = {"robot", "router", "bus", "machines", "services"}
+
+NAME = re.compile(r"[A-Za-z0-9_.-]+")
+RESERVED = {"router", "up"}  # the names `up` prefixes its own and the router's lines with
 
 BACKOFF_START_S, BACKOFF_MAX_S, BACKOFF_RESET_AFTER_S = 0.5, 30.0, 30.0
 
@@ -110,7 +118,8 @@ def validate(doc: dict, where: str = "launch file") -> dict:
         _check_keys(router, ROUTER_KEYS, f"{where}: router")
     _check_keys(doc.get("bus") or {}, BUS_KEYS, f"{where}: bus")
     machines = doc.get("machines") or {}
-    _check_keys(machines, set(machines), f"{where}: machines")
+    if not isinstance(machines, dict):
+        raise LaunchError(f"{where}: machines must be a mapping of machine name -> bus settings")
     for name, m in machines.items():
         _check_keys(m or {}, BUS_KEYS, f"{where}: machines.{name}")
     services = doc.get("services") or []
@@ -122,6 +131,9 @@ def validate(doc: dict, where: str = "launch file") -> dict:
         if "kind" not in s:
             raise LaunchError(f"{where}: services[{i}] has no kind")
         name = s.setdefault("name", s["kind"])
+        if not isinstance(name, str) or not NAME.fullmatch(name) or name in RESERVED:
+            raise LaunchError(f"{where}: services[{i}]: bad name {name!r} (letters, digits, _ . -; not "
+                              f"{' or '.join(sorted(RESERVED))}); it is part of the service's keys")
         if name in seen:
             raise LaunchError(f"{where}: two services named {name!r}")
         seen.add(name)

@@ -17,7 +17,7 @@ from sculptbot.bus import Bus, BusConfig
 from sculptbot.launch import BACKOFF_START_S, LaunchError, load_launch, plan, validate
 from sculptbot.schemas import Heartbeat, Numbers, Total
 from sculptbot.status import LiveTokens, status_rows
-from tests.conftest import ROOT, free_port, sculptbot_cmd, start, stop, wait_port
+from tests.conftest import ROOT, free_port, sculptbot_cmd, stop, wait_port
 
 
 def wait_for(predicate, timeout: float, what: str, every: float = 0.2):
@@ -62,7 +62,9 @@ MULTI = textwrap.dedent("""
 
 
 def test_machine_selection(tmp_path):
-    doc = validate(__import__("yaml").safe_load(MULTI))
+    path = tmp_path / "multi.yaml"
+    path.write_text(MULTI)
+    doc = load_launch(str(path))
     names = lambda m: [e.name for e in plan(doc, m)]
     assert names(None) == ["router", "adder", "ticker", "everywhere", "both", "unlabelled"]
     assert names("a") == ["router", "adder", "everywhere", "both"]
@@ -83,8 +85,6 @@ def test_machine_selection(tmp_path):
     one_host = plan(doc, None)[1].cmd  # one-host mode ignores `machines`
     assert one_host[one_host.index("--listen") + 1] == "tcp/127.0.0.1:0"
 
-    path = tmp_path / "multi.yaml"
-    path.write_text(MULTI)
     out = subprocess.run(sculptbot_cmd("up", str(path), "--machine", "b", "--dry-run"), cwd=ROOT,
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
@@ -92,6 +92,8 @@ def test_machine_selection(tmp_path):
     assert len(lines) == 3 and all(" run " in line for line in lines)
     assert "--name ticker" in lines[0]
 
+    with pytest.raises(LaunchError, match="bad name"):
+        validate({"services": [{"kind": "adder", "name": "a/b"}]})
     bad = tmp_path / "bad.yaml"
     bad.write_text("services:\n  - {kind: adder, restrat: false}\n")
     out = subprocess.run(sculptbot_cmd("up", str(bad)), cwd=ROOT, capture_output=True, text=True, timeout=60)
@@ -113,6 +115,7 @@ def test_status_rows_flags_stale_and_tokenless():
     assert "no heartbeat in 3.0 s" in next(r for r in rows if r.service == "silent").last_error
 
 
+@pytest.mark.slow
 def test_up_restarts_killed_service_and_stops_cleanly(tmp_path):
     port = free_port()
     robot = f"up{os.getpid()}x{port}"

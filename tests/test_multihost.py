@@ -99,6 +99,7 @@ with Bus(BusConfig(robot=robot, connect=[router], listen=[listen], shared_memory
 """
 
 
+@pytest.mark.slow
 def test_services_talk_across_network_namespaces(two_hosts, tmp_path):
     robot = f"mh{os.getpid()}"
     launch = tmp_path / "two-hosts.yaml"
