@@ -92,6 +92,11 @@ def test_machine_selection(tmp_path):
     assert len(lines) == 3 and all(" run " in line for line in lines)
     assert "--name ticker" in lines[0]
 
+    example = load_launch(os.path.join(ROOT, "launch", "example.yaml"))  # the shipped example stays valid
+    assert [e.name for e in plan(example)] == ["router", "ticker", "doubler", "adder"]
+    assert [e.name for e in plan(example, "lab-pc")] == ["router", "doubler", "adder"]
+    assert [e.name for e in plan(example, "arm-pc")] == ["ticker"]
+
     with pytest.raises(LaunchError, match="bad name"):
         validate({"services": [{"kind": "adder", "name": "a/b"}]})
     bad = tmp_path / "bad.yaml"
