@@ -1,6 +1,7 @@
 """Recorder and recording tools: multi-process recording over loopback, kill -9 recovery, info/cat/recover."""
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -12,7 +13,7 @@ from mcap.reader import make_reader
 
 from sculptbot import cli
 from sculptbot.bus import Bus
-from sculptbot.messages import Header, decode, encode
+from sculptbot.messages import Header, decode, encode, json_schema
 from sculptbot.recorder import Recorder
 from sculptbot.recordings import (STATS_METADATA, RecordingReader, RecordingWriter, format_info, iter_messages,
                                   summarize)
@@ -130,6 +131,10 @@ def test_multiprocess_recording_counts_and_query_traces(router, tmp_path):
         elif r.topic == "_info/adder":
             infos.append(decode(r.payload, expect=ServiceInfo))
     assert reader.finished and not reader.error
+    channel = reader.channels[ticks[0].channel_id]
+    schema = reader.schemas[channel.schema_id]
+    assert channel.message_encoding == "msgpack" and schema.encoding == "jsonschema"
+    assert schema.name == "sculptbot.Tick" and json.loads(schema.data) == json_schema(Tick)
     assert [t.sequence for t in ticks] == [seq for seq, _ in published]  # every one, in order
     assert [t.publish_time for t in ticks] == [stamp for _, stamp in published]
     assert all(t.log_time >= t.publish_time for t in ticks)
@@ -240,14 +245,17 @@ def test_drops_are_counted_logged_and_stored(router, tmp_path, caplog):
     """A queue smaller than one big message: every big one is dropped, the small ones still get through."""
     path = tmp_path / "drops.mcap"
     bus, pub_bus = Bus(router), Bus(router)
-    rec = Recorder(bus, str(path), topics=["demo/**"], max_queue_bytes=4000, flush_interval_s=0.2)
+    # Overlapping patterns: each sample is still recorded once.
+    rec = Recorder(bus, str(path), topics=["demo/**", "demo/small"], max_queue_bytes=4000, flush_interval_s=0.2)
     try:
         rec.start()
         time.sleep(0.5)
         big, small = pub_bus.publisher("demo/big", Numbers), pub_bus.publisher("demo/small", Tick)
+        other = pub_bus.publisher("other/x", Tick)
         for i in range(10):
             big.put(Numbers(values=np.zeros(1000)))  # 8 KB each
             small.put(Tick(count=i, value=0.0))
+            other.put(Tick(count=i, value=0.0))
             time.sleep(0.01)
         time.sleep(1.0)
         stats = rec.stop()
@@ -258,6 +266,6 @@ def test_drops_are_counted_logged_and_stored(router, tmp_path, caplog):
     assert any("dropped" in r.getMessage() and "queue" in r.getMessage() for r in caplog.records)
     reader = RecordingReader(str(path))
     topics = [r.topic for r in reader.messages()]
-    assert topics.count("demo/small") == 10 and "demo/big" not in topics
+    assert topics.count("demo/small") == 10 and "demo/big" not in topics and "other/x" not in topics
     assert reader.last_metadata(STATS_METADATA)["dropped"] == "10"
     assert "dropped 10 (" in format_info(summarize(str(path)))
