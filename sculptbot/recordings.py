@@ -25,6 +25,7 @@ from typing import Iterator
 import msgpack
 import zenoh
 from mcap.exceptions import McapError
+from mcap.reader import make_reader
 from mcap.records import Channel, Footer, Metadata, Schema
 from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
@@ -235,8 +236,15 @@ class RecordingReader:
                 yield rec
 
     def messages(self, topics: list[str] | None = None) -> Iterator[Record]:
-        """Messages in log order (the recorder stamps and enqueues under one lock, so file order is log order)."""
+        """Messages in log order (the recorder stamps and enqueues under one lock, so file order is log order).
+        With `topics`, a finished file is read through its chunk index: chunks holding none of them (a camera
+        frame each, typically) are skipped instead of read."""
         wanted = TopicFilter(topics)
+        if topics is not None:
+            summary = self._summary()
+            if summary is not None:
+                yield from self._indexed(summary, wanted)
+                return
         for rec in self.records():
             if isinstance(rec, McapMessage):
                 ch = self.channels.get(rec.channel_id)
@@ -245,6 +253,26 @@ class RecordingReader:
                 schema = self.schemas.get(ch.schema_id)
                 yield Record(ch.topic, rec.log_time, rec.publish_time, rec.sequence, rec.data,
                              schema.name if schema else "", rec.channel_id)
+
+    def _summary(self):
+        """The summary section of a finished, chunked file; None for anything else (then: a linear scan)."""
+        try:
+            with open(self.path, "rb") as f:
+                summary = make_reader(f).get_summary()
+        except (McapError, struct.error, EOFError, ValueError, OSError):
+            return None
+        return summary if summary is not None and summary.chunk_indexes else None
+
+    def _indexed(self, summary, wanted) -> Iterator[Record]:
+        self.finished = True
+        self.channels, self.schemas = dict(summary.channels), dict(summary.schemas)
+        names = [c.topic for c in summary.channels.values() if wanted(c.topic)]
+        if not names:
+            return
+        with open(self.path, "rb") as f:
+            for schema, ch, msg in make_reader(f).iter_messages(topics=names, log_time_order=False):
+                yield Record(ch.topic, msg.log_time, msg.publish_time, msg.sequence, msg.data,
+                             schema.name if schema else "", msg.channel_id)
 
     def last_metadata(self, name: str) -> dict:
         found = [d for n, d in self.metadata if n == name]

@@ -269,3 +269,21 @@ def test_drops_are_counted_logged_and_stored(router, tmp_path, caplog):
     assert topics.count("demo/small") == 10 and "demo/big" not in topics and "other/x" not in topics
     assert reader.last_metadata(STATS_METADATA)["dropped"] == "10"
     assert "dropped 10 (" in format_info(summarize(str(path)))
+
+
+def test_topic_reads_use_the_index_and_match_a_linear_scan(tmp_path):
+    path = tmp_path / "mixed.mcap"
+    w = RecordingWriter(str(path))
+    big = np.zeros(300_000)  # 2.4 MB: a chunk of its own
+    for i in range(1, 21):
+        w.write("demo/t", _tick("A", i, i * 1000), i * 1000)
+        if i % 5 == 0:
+            w.write("camera/x", encode(Numbers(values=big).with_header(Header("B", i // 5, i * 1000 + 1))), i * 1000 + 1)
+    w.close()
+    linear = [r for r in RecordingReader(str(path)).records() if hasattr(r, "channel_id") and hasattr(r, "sequence")]
+    reader = RecordingReader(str(path))
+    indexed = list(reader.messages(["demo/**"]))
+    assert reader.finished and [r.sequence for r in indexed] == list(range(1, 21))
+    assert [(r.log_time, r.sequence) for r in indexed] == [(m.log_time, m.sequence) for m in linear
+                                                            if reader.channels[m.channel_id].topic == "demo/t"]
+    assert [r.sequence for r in iter_messages(str(path), ["camera/*"])] == [1, 2, 3, 4]
