@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 
-from sculptbot.bus import Bus
+from sculptbot.bus import Bus, QueryError
 from sculptbot.schemas import ArmState, ErrorReply, GraspRequest, GraspResult
 from sculptbot.service import Harness, Pending, run_live
 from services.arm.service import ArmService
@@ -134,10 +134,19 @@ def test_no_robot_degraded_and_errors_without_crashing():
         svc.stop(h.runner.ctx)
 
 
-def test_live_grasp_over_the_bus(router, arm, sim):
+def test_live_grasp_over_the_bus_then_the_robot_vanishes(router, arm, sim):
+    """Live, with the world's gripper hold on: the reply comes only after the world released the squeeze
+    (so a render made after the reply shows squeezed clay). Then the robot goes away mid-session."""
     svc_h, h = arm
     svc_h.stop(h.runner.ctx)  # libfranka's server takes one client at a time: hand the robot over
-    svc = ArmService(fast_config(sim))
+    svc = ArmService(fast_config(sim, reconnect_period_s=0.5))
+    released = []
+
+    def squeeze_clay(ev):
+        time.sleep(1.0)  # the world's clay simulation
+        released.append(time.monotonic())
+        ev.release()
+    sim.on_squeeze, sim.hold_gripper = squeeze_clay, True
     stop = threading.Event()
     thread = threading.Thread(target=run_live, args=(svc, router), kwargs={"stop": stop, "install_signals": False})
     thread.start()
@@ -149,10 +158,23 @@ def test_live_grasp_over_the_bus(router, arm, sim):
             time.sleep(0.3)
             action = [0.575, 0.02, 0.245, 75.0, 0.03]
             result = bus.query("arm/grasp", GraspRequest(action=np.array(action)), GraspResult, timeout=90)
-            assert_executed(result, action)
+            replied = time.monotonic()
+            assert_executed(result, action, sim.squeezes()[-1])
+            assert len(released) == 1 and released[0] < replied and result.timings_s["close"] > 1.0
             time.sleep(0.3)
             assert len(states) > 10 and states[-1].phase == "idle"
+
+            sim.stop()  # the robot vanishes: the grasp fails with the reason, the service stays up, degraded
+            lost = bus.query("arm/grasp", GraspRequest(action=np.array(action)), GraspResult, timeout=60)
+            assert not lost.ok and "NetworkException" in lost.error, lost.error
+            time.sleep(1.0)
+            state, details = svc.health()
+            assert state == "degraded" and not details["connected"]
+            with pytest.raises(QueryError, match="not connected") as refused:
+                bus.query("arm/grasp", GraspRequest(action=np.array(action)), GraspResult, timeout=10)
+            assert refused.value.kind == "failed"
     finally:
+        sim.on_squeeze, sim.hold_gripper = None, False
         stop.set()
         thread.join(15)
     assert not thread.is_alive()

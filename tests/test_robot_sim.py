@@ -57,10 +57,14 @@ def test_squeeze_detector_fires_once_per_close():
     widths = [0.08] * 3 + list(np.linspace(0.08, 0.02, 10)) + [0.02] * 10  # close, rest
     widths += [0.02] * 5 + list(np.linspace(0.02, 0.08, 5)) + [0.08] * 5  # rest, reopen
     widths += list(np.linspace(0.08, 0.078, 5)) + [0.078] * 5  # a 2 mm twitch is no squeeze
+    widths += [0.07, 0.072, 0.075, 0.079] + [0.079] * 10  # nor is a jolt that springs back open
     widths += list(np.linspace(0.078, 0.01, 10)) + [0.01] * 10  # second close
+    creep = 0.03 - 5e-5 * np.arange(6)  # roughly at rest (50 um/step), reopened before a strict rest
+    widths += [0.08] * 3 + list(np.linspace(0.08, 0.03, 5)) + list(creep) + list(np.linspace(0.03, 0.08, 5))
     fired = [i for i, w in enumerate(widths) if det.step(w)]
-    assert len(fired) == 2
+    assert len(fired) == 3
     assert widths[fired[0]] == pytest.approx(0.02) and widths[fired[1]] == pytest.approx(0.01)
+    assert fired[2] == len(widths) - 5 and widths[fired[2] - 1] == pytest.approx(0.03, abs=3e-4)  # on reopening
 
 
 def test_readouts_follow_the_arm(sim, client):

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 
 import numpy as np
 
@@ -32,6 +33,7 @@ def cmd_grasp(args) -> int:
     from sculptbot.schemas import GraspRequest, GraspResult
     action = np.array([args.x, args.y, args.z, args.rz, args.d])
     with Bus(config_from_args(args)) as bus:
+        wait_for_service(bus, args.topic)
         try:
             result = bus.query(f"{args.topic}/grasp", GraspRequest(action=action), GraspResult, timeout=args.timeout)
         except QueryError as exc:
@@ -42,6 +44,17 @@ def cmd_grasp(args) -> int:
                       "executed": [None if np.isnan(v) else round(float(v), 5) for v in result.executed],
                       "timings_s": {k: round(v, 3) for k, v in (result.timings_s or {}).items()}}, indent=1))
     return 0 if result.ok else 1
+
+
+def wait_for_service(bus: Bus, name: str, timeout: float = 5.0) -> None:
+    """A fresh session may query before it has learnt the route to the queryable (the get then ends at once
+    with no reply): wait until the service's liveliness token is visible, briefly. A service running under
+    another name is still queried after the wait."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if any(service == name for service, _ in bus.live_services(timeout=0.5)):
+            return
+        time.sleep(0.2)
 
 
 def cmd_state(args) -> int:

@@ -48,6 +48,7 @@ class FrankyBackend(ArmBackend):
         self.reach_tolerance, self.yaw_tolerance_deg, self.poll_s = reach_tolerance, yaw_tolerance_deg, poll_s
         self._robot = self._gripper = None
         self.realtime_used = ""
+        self.lost_reason = ""  # why the last connection was dropped
 
     # ------------------------------------------------------------------------------------ connection
     @property
@@ -68,9 +69,13 @@ class FrankyBackend(ArmBackend):
         if self._call(lambda: robot.has_errors, "reading the robot state"):
             self._call(robot.recover_from_errors, "error recovery")
         self._robot, self._gripper = robot, gripper
+        self.lost_reason = ""
         log.info("connected to %s (realtime %s)", self.host, self.realtime_used)
 
-    def close(self) -> None:
+    def close(self, reason: str = "") -> None:
+        if reason and self._robot is not None:
+            self.lost_reason = reason
+            log.error("dropping the connection to %s: %s", self.host, reason)
         self._robot = self._gripper = None  # franky disconnects when the objects go
 
     def _call(self, fn, what: str, timeout: float | None = None):
@@ -86,19 +91,22 @@ class FrankyBackend(ArmBackend):
         t.start()
         t.join(self.call_timeout_s if timeout is None else timeout)
         if t.is_alive():  # libfranka is stuck on a dead connection: abandon it (the thread is a daemon)
-            self.close()
-            raise RobotError(f"{what}: no answer from the robot at {self.host} within "
-                             f"{self.call_timeout_s if timeout is None else timeout:.0f} s (connection dropped)")
+            text = (f"{what}: no answer from the robot at {self.host} within "
+                    f"{self.call_timeout_s if timeout is None else timeout:.0f} s (connection dropped)")
+            self.close(text)
+            raise RobotError(text)
         if "error" in box:
             exc = box["error"]
+            text = f"{what}: {type(exc).__name__}: {exc}"
             if type(exc).__name__ in ("NetworkException", "ProtocolException", "IncompatibleVersionException"):
-                self.close()
-            raise RobotError(f"{what}: {type(exc).__name__}: {exc}") from exc
+                self.close(text)
+            raise RobotError(text) from exc
         return box.get("value")
 
     def _need(self):
         if self._robot is None:
-            raise RobotError(f"robot at {self.host} is not connected")
+            lost = f" (connection lost: {self.lost_reason})" if self.lost_reason else ""
+            raise RobotError(f"robot at {self.host} is not connected{lost}")
         return self._robot, self._gripper
 
     # ------------------------------------------------------------------------------------ motions

@@ -7,12 +7,14 @@ exactly as to a real Franka. The world reads what the arm actually did straight 
   of the closing axis about z (degrees, wrapped to [-90, 90)), finger opening, and the TCP pose;
 - a squeeze detector: when the fingers have closed (by at least `min_travel`) and come to rest, one
   `SqueezeEvent` per close carries the *executed* (x, y, z_tip, yaw_deg, width) from MuJoCo;
-- a gripper hold (`hold_gripper=True`): from the moment the detector fires, the simulated gripper withholds its
-  "command finished" reply until `event.release()` (or `hold_timeout_s`). The arm cannot open, retreat or reply
-  before the world has squeezed its clay, so a render made after the arm's grasp reply shows squeezed clay.
+- a gripper hold (`hold_gripper=True`): from the moment the fingers start closing on a gripper command, the
+  simulated gripper withholds its "command finished" reply until the squeeze event has fired and been
+  released (`event.release()`), or `hold_timeout_s` passed. The arm cannot open, retreat or reply before the
+  world has squeezed its clay, so a render made after the arm's grasp reply shows squeezed clay.
 
-The detector needs `rest_steps` (30 ms) of rest, the gripper server 100 steps before it replies, so the hold
-always engages before the reply could go out. The clay is not in MuJoCo: the fingers touch nothing.
+Rest means the opening changed by less than `rest_eps` per step for `rest_steps` steps: stricter than the
+gripper server's own settle test, so the event carries the final width; the hold, engaged when closing
+starts, keeps the reply from overtaking it. The clay is not in MuJoCo: the fingers touch nothing.
 The simulation runs in a thread of this process (one MuJoCo step per millisecond, `realtime` scales the pace).
 """
 from __future__ import annotations
@@ -41,7 +43,9 @@ class SimReadout:
     tip: np.ndarray  # (3,) fingertip centre: xy between the fingers, z of the lowest fingertip point
     yaw_deg: float  # closing axis about z, wrapped to [-90, 90); 0 = fingers close along robot x
     width: float  # finger opening, the Franka Hand's measure (sum of the two finger joints)
-    tcp: np.ndarray  # (3,) franky-sim's TCP (flange + 0.1034 m), as libfranka reports O_T_EE with NE_T_EE = I
+    # The end effector libfranka clients see: franky-sim's TCP (flange + 0.1034 m) moved by the client's
+    # NE_T_EE (the arm service puts it at the fingertip bottoms, so then tcp == tip).
+    tcp: np.ndarray  # (3,)
     tcp_quat_xyzw: np.ndarray  # (4,)
 
     @property
@@ -82,26 +86,40 @@ def wrap_yaw_deg(a: float) -> float:
 
 
 class _SqueezeDetector:
-    """Per-step state machine on the finger opening: open -> closing -> (rest) fire -> closed -> open."""
+    """Per-step state machine on the finger opening: open -> closing -> fire -> closed -> open.
+
+    A close fires once the fingers are still (|dw| < rest_eps for rest_steps steps): the minimum width is held.
+    If they start opening before that strict rest (no hold, the gripper replied after its own, looser settle),
+    it fires on the first opening step, provided they had come roughly to rest (10 x rest_eps) first: a dip
+    from a jolt that springs straight back never rests, and never fires."""
 
     def __init__(self, min_travel: float, rest_eps: float, rest_steps: int):
         self.min_travel, self.rest_eps, self.rest_steps = min_travel, rest_eps, rest_steps
-        self.state, self.ref, self.prev, self.rest = "open", None, None, 0
+        self.state, self.ref, self.prev = "open", None, None
+        self.rest = self.loose = self.settled = 0
 
     def step(self, w: float) -> bool:
-        """True exactly once per close, on the step the closed fingers have been at rest `rest_steps`."""
+        """True exactly once per close. `state` turns "closing" on the step the fingers have closed by
+        `min_travel` from the widest opening since the last squeeze."""
         prev, self.prev = self.prev, w
         if self.ref is None:
             self.ref = w
             return False
         if self.state == "open":
-            self.ref = max(self.ref, w)  # the widest opening since the last squeeze
+            self.ref = max(self.ref, w)
             if w < self.ref - self.min_travel:
-                self.state, self.rest = "closing", 0
+                self.state, self.rest, self.loose, self.settled = "closing", 0, 0, 0
         elif self.state == "closing":
-            self.rest = self.rest + 1 if abs(w - prev) < self.rest_eps else 0
-            if self.rest >= self.rest_steps:
-                self.state, self.ref = "closed", w
+            if w >= self.ref - self.min_travel:  # sprang back open (fingers jolted by a fast arm motion)
+                self.state = "open"
+                return False
+            dw = w - prev
+            self.rest = self.rest + 1 if abs(dw) < self.rest_eps else 0
+            self.loose = self.loose + 1 if abs(dw) < 10 * self.rest_eps else 0
+            self.settled = max(self.settled, self.loose)
+            reopening = dw > 10 * self.rest_eps and self.settled >= self.rest_steps
+            if self.rest >= self.rest_steps or reopening:
+                self.state, self.ref = "closed", min(w, prev)
                 return True
         elif w > self.ref + self.min_travel:  # closed, and reopened: arm again
             self.state, self.ref = "open", w
@@ -109,9 +127,11 @@ class _SqueezeDetector:
 
 
 def _random_loopback():
-    """Endless random 127.x.y.z candidates (tests and parallel worlds must not collide)."""
+    """Endless random 127.x.y.z candidates (tests and parallel worlds must not collide). Own generator: the
+    global random state stays untouched."""
+    rng = random.Random()
     while True:
-        yield f"127.{random.randint(1, 254)}.{random.randint(0, 255)}.{random.randint(1, 254)}"
+        yield f"127.{rng.randint(1, 254)}.{rng.randint(0, 255)}.{rng.randint(1, 254)}"
 
 
 class SimRobot:
@@ -123,8 +143,8 @@ class SimRobot:
 
     def __init__(self, host: str | None = DEFAULT_HOST, realtime: float = 1.0,
                  on_squeeze: Callable[[SqueezeEvent], None] | None = None, hold_gripper: bool = False,
-                 hold_timeout_s: float = 30.0, min_travel: float = 0.005, rest_steps: int = 30,
-                 rest_eps: float = 1e-5, readout_every: int = 5):
+                 hold_timeout_s: float = 30.0, min_travel: float = 0.005, rest_steps: int = 50,
+                 rest_eps: float = 1e-6, readout_every: int = 5):
         self.host, self.realtime = host, realtime
         self.on_squeeze, self.hold_gripper, self.hold_timeout_s = on_squeeze, hold_gripper, hold_timeout_s
         self._detector = _SqueezeDetector(min_travel, rest_eps, rest_steps)
@@ -133,7 +153,8 @@ class SimRobot:
         self._readout: SimReadout | None = None
         self._events: list[SqueezeEvent] = []
         self._event_cv = threading.Condition(self._lock)
-        self._hold: SqueezeEvent | None = None
+        self._hold: SqueezeEvent | None = None  # fired, held until released
+        self._hold_closing = False  # closing under a gripper command: held until the event fires
         self._hold_since = 0.0
         self._reflex_armed = False
         self._running = threading.Event()
@@ -179,6 +200,7 @@ class SimRobot:
         with self._lock:
             if self._hold is not None:
                 self._hold.release()
+            self._hold_closing = False
         self._dispatch_q.put(None)
         if self._dispatcher is not None:
             self._dispatcher.join(5)
@@ -235,7 +257,7 @@ class SimRobot:
     def _bind_mujoco(self) -> None:
         import mujoco
         m, d = self._sim.model, self._sim.data
-        self._mj, self._m, self._d = mujoco, m, d
+        self._m, self._d = m, d
         self._finger_q = [m.jnt_qposadr[m.joint(f"robot0_finger_joint{i}").id] for i in (1, 2)]
         self._finger_joint = m.joint("robot0_finger_joint1").id
         fingers = [m.body(f"robot0_{s}_finger").id for s in ("left", "right")]
@@ -244,15 +266,15 @@ class SimRobot:
                       if m.geom_bodyid[g] in fingers and m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX]
         self._main_pads = [max((g for g in self._pads if m.geom_bodyid[g] == b), key=lambda g: m.geom_size[g][2])
                            for b in fingers]
-        corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
-        self._corners = corners
+        self._corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
         r = self._take_readout_now()
         # Offset measured along the hand axis (the hand points straight down at franky-sim's start pose).
         self._tip_offset = float(r.tcp[2] - r.tip[2])
 
     def _take_readout_now(self) -> SimReadout:
         m, d = self._m, self._d
-        low = min(float(np.min(d.geom_xpos[g][2] + (self._corners * m.geom_size[g]) @ d.geom_xmat[g].reshape(3, 3)[2]))
+        # Lowest pad corner: a box corner c (geom frame) is at height xpos_z + (R c)_z = xpos_z + c . R[2].
+        low = min(float(d.geom_xpos[g][2] + np.min((self._corners * m.geom_size[g]) @ d.geom_xmat[g][6:9]))
                   for g in self._pads)
         mid = 0.5 * (d.geom_xpos[self._main_pads[0]] + d.geom_xpos[self._main_pads[1]])
         axis = d.xaxis[self._finger_joint]  # the finger slide axis, world frame: the closing direction
@@ -274,14 +296,14 @@ class SimRobot:
         check = gripper._check_motion_state
 
         def held_check():
-            if self._hold is None:
+            if not self._hold_closing and self._hold is None:
                 return check()
-            if self._hold.released or time.monotonic() - self._hold_since > self.hold_timeout_s:
-                if not self._hold.released:
-                    log.warning("squeeze %d not released within %.0f s: letting the gripper finish",
-                                self._hold.index, self.hold_timeout_s)
-                self._hold = None
-                return check()
+            if time.monotonic() - self._hold_since > self.hold_timeout_s:
+                log.warning("squeeze not released within %.0f s: letting the gripper finish", self.hold_timeout_s)
+            elif self._hold is None or not self._hold.released:
+                return None  # withheld: the settle count does not advance, so no reply goes out
+            self._hold, self._hold_closing = None, False
+            return check()
         gripper._check_motion_state = held_check
 
     def _loop(self) -> None:
@@ -301,7 +323,10 @@ class SimRobot:
     def _after_step(self) -> None:
         d = self._d
         width = float(d.qpos[self._finger_q[0]] + d.qpos[self._finger_q[1]])
+        was = self._detector.state
         fired = self._detector.step(width)
+        if was == "open" and self._detector.state == "closing" and self.hold_gripper and self._gripper_busy():
+            self._hold_closing, self._hold_since = True, time.monotonic()
         if fired or self.steps % self._readout_every == 0:
             self._take_readout()
         if fired:
@@ -309,14 +334,16 @@ class SimRobot:
         if self._reflex_armed:
             self._maybe_reflex()
 
+    def _gripper_busy(self) -> bool:
+        return self._server.robot_servers[0].gripper_server._pending_command_id is not None
+
     def _fire(self, r: SimReadout) -> None:
-        gripper_busy = self._server.robot_servers[0].gripper_server._pending_command_id is not None
         with self._lock:
             ev = SqueezeEvent(len(self._events) + 1, r.sim_time_s, float(r.tip[0]), float(r.tip[1]),
-                              float(r.tip[2]), r.yaw_deg, r.width, held=self.hold_gripper and gripper_busy)
+                              float(r.tip[2]), r.yaw_deg, r.width, held=self._hold_closing)
             self._events.append(ev)
             if ev.held:
-                self._hold, self._hold_since = ev, time.monotonic()
+                self._hold = ev
             self._event_cv.notify_all()
         self._dispatch_q.put(ev)
 
