@@ -93,6 +93,7 @@ class ArmService(Service):
         self.connect_error = "not connected yet"
         self.robot_errors = 0
         self.last_robot_error = ""
+        self.unrecovered = False  # the last robot error could not be cleared: degraded until a grasp succeeds
         self.grasps = 0
 
     # ------------------------------------------------------------------------------------ lifecycle
@@ -138,6 +139,9 @@ class ArmService(Service):
                    "last_robot_error": self.last_robot_error[:300]}
         if not self.backend.connected:
             details["robot"] = f"not connected: {self.connect_error}"[:300]
+            return "degraded", details
+        if self.unrecovered:
+            details["robot"] = "the last robot error was not recovered (see last_robot_error)"
             return "degraded", details
         return "running", details
 
@@ -211,6 +215,7 @@ class ArmService(Service):
                 timings[phase] = time.monotonic() - t0
             timings["total"] = time.monotonic() - t_start
             self.grasps += 1
+            self.unrecovered = False
             state.phase = "idle"
             state.publish(force=True)
             return GraspResult(requested=requested, executed=executed, timings_s=timings)
@@ -231,7 +236,7 @@ class ArmService(Service):
             except RobotError as rexc:
                 text += f"; error recovery failed: {rexc}"
         text += "; recovered" if recovered else "; not recovered"
-        self.last_robot_error = text
+        self.last_robot_error, self.unrecovered = text, not recovered
         self.log.error(text)
         timings["total"] = time.monotonic() - t_start
         state.phase = "error"
