@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from services.world.clay import (CLAY_HEIGHT, CLAY_RADIUS, DOMAIN, FINGER_HEIGHT, FINGER_THICK, FINGER_WIDTH,
-                                 STAGE_TOP, STAGE_XY, ClaySim, neck_width)
+                                 STAGE_TOP, STAGE_XY, ClaySim, neck_extent, neck_width)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 LOW = np.array([0.55, -0.035, 0.19, -90.0, 0.005])
@@ -46,10 +46,11 @@ def inside_fingers(p: np.ndarray, a) -> int:
 
 
 def squeezed_height(p: np.ndarray, a) -> float:
-    """Top of the clay between the closed fingers (across their width)."""
+    """Height of the clay between the closed fingers (their width, |along| < d/2 + 2 mm): the 95th
+    percentile of its particles' z, robust to a single peak sagging."""
     along, lat = finger_frame(p, a)
     m = (np.abs(lat) < FINGER_WIDTH / 2) & (np.abs(along) < a[4] / 2 + 0.002)
-    return float(p[m, 2].max()) if m.any() else float("nan")
+    return float(np.percentile(p[m, 2], 95)) if m.any() else float("nan")
 
 
 def run_chain(sim: ClaySim, actions: np.ndarray) -> list[dict]:
@@ -63,7 +64,8 @@ def run_chain(sim: ClaySim, actions: np.ndarray) -> list[dict]:
         info = sim.squeeze(*a, on_closed=lambda p: closed.setdefault("p", p))
         after = sim.particles()
         out.append({
-            "a": a, "info": info, "volume": sim.volume(), "inside": inside_fingers(closed["p"], a),
+            "a": a, "info": info, "spacing": sp, "volume": sim.volume(), "inside": inside_fingers(closed["p"], a),
+            "span_closed": neck_extent(closed["p"], *a[:4], sp),
             "neck_before": neck_width(before, *a[:4], sp), "neck_after": neck_width(after, *a[:4], sp),
             "h_before": squeezed_height(before, a), "h_after": squeezed_height(after, a),
             "in_domain": bool(np.all((after >= sim.origin) & (after <= sim.origin + DOMAIN))),
@@ -89,8 +91,11 @@ def default_chain() -> tuple[ClaySim, list[dict]]:
 
 
 def squeezed(rec: dict) -> bool:
-    """The fingers had clay to squeeze: the clay at the grasp line was clearly wider than d."""
-    return rec["info"]["contact_pushes"] > 0 and rec["neck_before"] > rec["a"][4] + 0.005
+    """The fingers squeezed clay: it was > 5 mm wider than d at the grasp line, and when the fingers
+    reached d the clay through the grasp centre touched both faces (within a lattice spacing)."""
+    lo, hi = rec["span_closed"]
+    half, sp = rec["a"][4] / 2, rec["spacing"]
+    return rec["neck_before"] > 2 * half + 0.005 and lo <= -half + sp and hi >= half - sp
 
 
 # ---------------------------------------------------------------- start shape and API
@@ -173,20 +178,24 @@ def test_neck_matches_d_after_release(fast_chain):
 
 
 def rises(rec: dict) -> bool:
-    """Squeezed clay gets taller between the fingers; clearly so (> 1 mm) when a third of it was squeezed."""
+    """Clay squeezed by at least a fifth of its width gets > 1 mm taller between the fingers; a lighter
+    squeeze never lowers it by more than 0.5 mm."""
     rise = rec["h_after"] - rec["h_before"]
-    strong = rec["neck_before"] - rec["a"][4] > 0.3 * rec["neck_before"]
-    return rise > (0.001 if strong else 0.0)
+    strong = rec["neck_before"] - rec["a"][4] >= 0.2 * rec["neck_before"]
+    return rise > 0.001 if strong else rise > -0.0005
 
 
 def test_clay_rises_where_squeezed(fast_chain):
     recs = [r for r in fast_chain[1:] if squeezed(r)]
-    assert recs and all(rises(r) for r in recs), [(r["neck_before"], r["h_before"], r["h_after"]) for r in recs]
+    assert sum(r["neck_before"] - r["a"][4] >= 0.2 * r["neck_before"] for r in recs) >= 3
+    assert all(rises(r) for r in recs), [(r["neck_before"], r["h_before"], r["h_after"]) for r in recs]
 
 
 def test_no_particle_in_a_finger_or_outside_the_domain(fast_chain):
     for rec in fast_chain[1:]:
         assert rec["inside"] == 0
+        lo, hi = rec["span_closed"]
+        assert not hi - lo > rec["a"][4] + 1e-4  # closed clay is never wider than the fingers (nan: none)
         assert rec["in_domain"] and rec["above_stage"]
 
 

@@ -47,7 +47,7 @@ class Fidelity:
     spacing: float  # particle lattice spacing at reset, metres
     cfl: float = 0.7  # NOTES 3: stable, close to CFL 0.4 results
     finger_speed: float = 0.8  # m/s per finger: a grasp is a few hundred substeps (NOTES 3)
-    settle_s: float = 0.006  # damped settle after closing and after opening
+    settle_s: float = 0.004  # damped settle after closing and after opening
     settle_tau_s: float = 0.002  # damping time constant during the settle
     alpha_j: float = 0.02  # per-substep relaxation of J toward the grid density
 
@@ -58,6 +58,12 @@ FIDELITIES = {
 }
 
 _ENGINES: dict = {}  # one per fidelity and P2G variant per process, shared by instances
+
+
+def _wave_speed(m: dict) -> float:
+    """P-wave speed, the fastest signal the explicit step has to resolve (sets the CFL time step)."""
+    E, nu, rho = m["E"], m["nu"], m["density"]
+    return math.sqrt(E * (1 - nu) / ((1 + nu) * (1 - 2 * nu) * rho))
 
 
 def _cylinder_lattice(spacing: float) -> np.ndarray:
@@ -101,8 +107,7 @@ class ClaySim:
         self._x0 = (_cylinder_lattice(self.cfg.spacing) + self._stage_local).astype(np.float32)
         self.n = len(self._x0)
         self.material = dict(MATERIAL)
-        self.dt = self.cfg.cfl * self.dx / mk.wave_speed(self.material["E"], self.material["nu"],
-                                                          self.material["density"])
+        self.dt = self.cfg.cfl * self.dx / _wave_speed(self.material)
         key = f"{fidelity}/{p2g}"
         self._engine = _ENGINES.get(key)
         if self._engine is None:
@@ -119,18 +124,28 @@ class ClaySim:
             "v": np.zeros((self.n, 3), np.float32),
             "C": np.zeros((self.n, 3, 3), np.float32),
             "b": eye.copy(),
-            "jg": np.ones(self.n, np.float32),
             "grasps": np.array(0, np.int64),
         }
         self._dirty = True
 
+    def set_material(self, **values: float) -> None:
+        """Change material values (keys of MATERIAL) for this instance; the time step follows E, nu, density."""
+        unknown = set(values) - set(MATERIAL)
+        if unknown:
+            raise ValueError(f"unknown material keys {sorted(unknown)}; known: {sorted(MATERIAL)}")
+        self.material.update({k: float(v) for k, v in values.items()})
+        self.dt = self.cfg.cfl * self.dx / _wave_speed(self.material)
+        self._dirty = True
+
     def get_state(self) -> dict[str, np.ndarray]:
-        """A deep copy of the full simulation state (numpy arrays, local frame)."""
+        """A deep copy of the full simulation state: opaque numpy arrays (simulation frame), for set_state."""
         return {k: v.copy() for k, v in self._state.items()}
 
     def set_state(self, state: dict[str, np.ndarray]) -> None:
         """Load a state from get_state() of any ClaySim of the same fidelity."""
         for k, ref in self._state.items():
+            if k not in state:
+                raise ValueError(f"state lacks {k!r}")
             a = np.asarray(state[k])
             if a.shape != ref.shape:
                 raise ValueError(f"state[{k!r}] has shape {a.shape}, this {self.fidelity} sim needs {ref.shape}")
@@ -259,7 +274,7 @@ class ClaySim:
             h += dt * hv
         contact = int(eng.nmoved[None])
         if on_closed is not None:
-            on_closed(eng.x.to_numpy().astype(np.float64) + self.origin)
+            on_closed((eng.x.to_numpy().astype(np.float64) + self.origin).astype(np.float32))
         eng.zero_velocity()  # NOTES 3: fast fingers fling the clay unless stopped at d, then settled
         for _ in range(n_settle):
             eng.substep(h1, 0.0, damp, 1)
@@ -304,26 +319,27 @@ class ClaySim:
             eng.v.from_numpy(st["v"])
             eng.C.from_numpy(st["C"])
             eng.b.from_numpy(st["b"])
-            eng.jg.from_numpy(st["jg"])
+            eng.refresh_stress()
             eng.owner = self._token
             self._dirty = False
         return eng
 
     def _save(self) -> None:
         eng = self._engine
-        for k in ("x", "v", "C", "b", "jg"):
+        for k in ("x", "v", "C", "b"):
             self._state[k] = getattr(eng, k).to_numpy()
 
 
-def neck_width(points: np.ndarray, x: float, y: float, z: float, rz_deg: float, spacing: float,
-               band: float = 0.004, reach: float = OPEN_WIDTH / 2) -> float:
-    """Clay width along a grasp's closing axis, through the grasp centre (metres; nan if no clay there).
+def neck_extent(points: np.ndarray, x: float, y: float, z: float, rz_deg: float, spacing: float,
+                band: float = 0.004, reach: float = OPEN_WIDTH / 2) -> tuple[float, float]:
+    """(lo, hi): where the clay through a grasp's centre starts and ends along its closing axis (metres
+    from the centre, continuum edges; (nan, nan) if no clay there).
 
     Takes the points within `band` of the grasp line (perpendicular to the closing axis), above the
     fingertip bottoms (+2 mm) and within `reach` of the centre; splits them where consecutive points along
-    the axis are more than 2.5 lattice spacings apart, and returns the extent of the run through (or
-    nearest to) the centre if it comes within a spacing of it, plus one spacing because each particle
-    stands for a cube of clay.
+    the axis are more than 2.5 lattice spacings apart, and keeps the run through (or nearest to) the centre
+    if it comes within a spacing of it. Each particle stands for a cube of clay: half a spacing is added
+    at both ends.
     """
     th = math.radians(rz_deg)
     n = np.array([math.cos(th), math.sin(th)])
@@ -333,11 +349,18 @@ def neck_width(points: np.ndarray, x: float, y: float, z: float, rz_deg: float, 
     zb = max(z, STAGE_TOP + MIN_CLEARANCE) + 0.002
     sel = np.sort(a[(np.abs(lat) < band) & (np.asarray(points)[:, 2] > zb) & (np.abs(a) < reach)])
     if len(sel) < 2:
-        return float("nan")
+        return float("nan"), float("nan")
     cut = np.flatnonzero(np.diff(sel) > 2.5 * spacing)
     starts, ends = np.r_[0, cut + 1], np.r_[cut, len(sel) - 1]
     dist = [0.0 if sel[i] <= 0.0 <= sel[j] else min(abs(sel[i]), abs(sel[j])) for i, j in zip(starts, ends)]
     k = int(np.argmin(dist))
     if dist[k] > spacing:
-        return float("nan")
-    return float(sel[ends[k]] - sel[starts[k]] + spacing)
+        return float("nan"), float("nan")
+    return float(sel[starts[k]] - spacing / 2), float(sel[ends[k]] + spacing / 2)
+
+
+def neck_width(points: np.ndarray, x: float, y: float, z: float, rz_deg: float, spacing: float,
+               band: float = 0.004, reach: float = OPEN_WIDTH / 2) -> float:
+    """Clay width along a grasp's closing axis through its centre (see neck_extent; nan if no clay)."""
+    lo, hi = neck_extent(points, x, y, z, rz_deg, spacing, band, reach)
+    return hi - lo

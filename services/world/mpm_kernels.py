@@ -14,10 +14,7 @@ state as numpy arrays and load it into the engine when they run (see clay.py). C
   footprint behind its inner face is pushed out of the face), and particles are clamped inside the grid;
 - every material value lives in a field, so Taichi's offline-cache key does not change with them.
 """
-
-
-import math
-
+# No `from __future__ import annotations`: Taichi reads kernel argument annotations as objects.
 import taichi as ti
 
 _TI_THREADS = []  # the thread count Taichi was initialised with in this process
@@ -53,8 +50,7 @@ class Engine:
         self.v = ti.Vector.field(3, ti.f32, n_max)
         self.C = ti.Matrix.field(3, 3, ti.f32, n_max)
         self.b = ti.Matrix.field(3, 3, ti.f32, n_max)  # elastic left Cauchy-Green tensor
-        self.jg = ti.field(ti.f32, n_max)  # J implied by the grid density (for the volume fix)
-        self.A = ti.Matrix.field(3, 3, ti.f32, n_max)  # per-substep affine momentum (stress + APIC)
+        self.S = ti.Matrix.field(3, 3, ti.f32, n_max)  # stress momentum term for the next substep
         self.gv = ti.Vector.field(3, ti.f32, (n_grid,) * 3)
         self.gm = ti.field(ti.f32, (n_grid,) * 3)
         self.n = ti.field(ti.i32, ())
@@ -83,9 +79,6 @@ class Engine:
         for I in ti.grouped(self.gm):
             self.gm[I] = 0.0
             self.gv[I] = ti.Vector.zero(ti.f32, 3)
-        # stress update, parallel: nothing is shared between particles here
-        for p in range(n):
-            self.A[p] = self._stress(p, dt, inv_dx)
         # particle-to-grid, serialised (NOTES 3: fast and bitwise deterministic on CPU)
         ti.loop_config(serialize=self.serial_p2g)
         for p in range(n):
@@ -94,11 +87,12 @@ class Engine:
             fx = Xp - base
             w = [0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1.0) ** 2, 0.5 * (fx - 0.5) ** 2]
             mv = self.p_p_mass[None] * self.v[p]
+            affine = self.S[p] + self.p_p_mass[None] * self.C[p]
             for i, j, k in ti.static(ti.ndrange(3, 3, 3)):
                 off = ti.Vector([i, j, k])
                 dpos = (off - fx) * dx
                 wt = w[i][0] * w[j][1] * w[k][2]
-                self.gv[base + off] += wt * (mv + self.A[p] @ dpos)
+                self.gv[base + off] += wt * (mv + affine @ dpos)
                 self.gm[base + off] += wt * self.p_p_mass[None]
         for I in ti.grouped(self.gm):
             if self.gm[I] > 0.0:
@@ -111,28 +105,34 @@ class Engine:
             self._g2p(p, dt, dx, inv_dx, h_new, hv, fingers)
 
     @ti.func
-    def _stress(self, p, dt, inv_dx):
-        L = ti.Matrix.identity(ti.f32, 3) + dt * self.C[p]
-        b = L @ self.b[p] @ L.transpose()
+    def _update_b(self, b, C, jg, dt):
+        """Advance b with the new velocity gradient, fix volume, return-map; returns the new b."""
+        L = ti.Matrix.identity(ti.f32, 3) + dt * C
+        b = L @ b @ L.transpose()
         J = ti.sqrt(ti.max(b.determinant(), 1e-6))
         # volume fix: relax J toward the grid-density J; only compaction is corrected (jg > 1 also happens
         # at free surfaces, where the grid density is low because the kernel reaches into empty space)
-        Jt = J + self.p_alpha_j[None] * (ti.min(self.jg[p], 1.0) - J)
+        Jt = J + self.p_alpha_j[None] * (ti.min(jg, 1.0) - J)
         Jt = ti.min(ti.max(Jt, 0.5), 1.5)
         b *= ti.pow(Jt / J, 2.0 / 3.0)
-        J = Jt
-        j23 = ti.pow(J, 2.0 / 3.0)
-        bbar = b / j23
-        tr3 = bbar.trace() / 3.0
-        s = self.p_mu[None] * (bbar - tr3 * ti.Matrix.identity(ti.f32, 3))
+        j23 = ti.pow(Jt, 2.0 / 3.0)
+        tr3 = b.trace() / (3.0 * j23)
+        s = self.p_mu[None] * (b / j23 - tr3 * ti.Matrix.identity(ti.f32, 3))
         ns = s.norm()
         if ns > self.p_tau_y[None]:
             # J2 return mapping on b (radial return of the deviatoric Kirchhoff stress, trace kept)
             s *= self.p_tau_y[None] / ns
             b = (s / self.p_mu[None] + tr3 * ti.Matrix.identity(ti.f32, 3)) * j23
-        self.b[p] = b
-        tau = s + 0.5 * self.p_kappa[None] * (J * J - 1.0) * ti.Matrix.identity(ti.f32, 3)
-        return -dt * self.p_p_vol[None] * 4.0 * inv_dx * inv_dx * tau + self.p_p_mass[None] * self.C[p]
+        return b
+
+    @ti.func
+    def _stress_term(self, b, dt, inv_dx):
+        """MLS-MPM momentum term of the Kirchhoff stress of b (compressible neo-Hookean on b)."""
+        J = ti.sqrt(ti.max(b.determinant(), 1e-6))
+        bbar = b / ti.pow(J, 2.0 / 3.0)
+        tau = self.p_mu[None] * (bbar - bbar.trace() / 3.0 * ti.Matrix.identity(ti.f32, 3))
+        tau += 0.5 * self.p_kappa[None] * (J * J - 1.0) * ti.Matrix.identity(ti.f32, 3)
+        return -dt * self.p_p_vol[None] * 4.0 * inv_dx * inv_dx * tau
 
     @ti.func
     def _contact(self, vel, vwall, nrm, mu):
@@ -208,7 +208,11 @@ class Engine:
             nv += wt * gvel
             nC += 4.0 * inv_dx * wt * gvel.outer_product(dpos)
             rho += wt * self.gm[base + off]
-        self.jg[p] = self.p_rho_ref[None] * dx * dx * dx / ti.max(rho, 1e-12)
+        # the next substep's stress, here where C and the grid density are at hand (one pass fewer)
+        jg = self.p_rho_ref[None] * dx * dx * dx / ti.max(rho, 1e-12)
+        b = self._update_b(self.b[p], nC, jg, dt)
+        self.b[p] = b
+        self.S[p] = self._stress_term(b, dt, inv_dx)
         pos = self.x[p] + dt * nv
         # particle-level guards: nothing enters the stage or a finger, nothing leaves the grid
         rx = pos[0] - self.p_stage_x[None]
@@ -243,12 +247,14 @@ class Engine:
 
     # ------------------------------------------------------------------ helpers
     @ti.kernel
+    def refresh_stress(self):
+        """Stress terms from the stored b (after loading a state)."""
+        for p in range(self.n[None]):
+            self.S[p] = self._stress_term(self.b[p], self.p_dt[None], self.p_inv_dx[None])
+
+    @ti.kernel
     def zero_velocity(self):
         for p in range(self.n[None]):
             self.v[p] = ti.Vector.zero(ti.f32, 3)
             self.C[p] = ti.Matrix.zero(ti.f32, 3, 3)
 
-
-def wave_speed(E: float, nu: float, rho: float) -> float:
-    """P-wave speed, the fastest signal the explicit step has to resolve (for the CFL time step)."""
-    return math.sqrt(E * (1 - nu) / ((1 + nu) * (1 - 2 * nu) * rho))
