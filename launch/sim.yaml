@@ -14,7 +14,8 @@ services:
   - name: arm
     kind: arm
     backend: franky
-    config: {host: 127.0.0.2}
+    # Faster than a careful real-robot setting: the simulated FR3 has nothing to break.
+    config: {host: 127.0.0.2, dynamics_factor: 0.5, gripper_speed: 0.1, realtime: ignore}
   - {name: cam0, kind: camera, backend: sim, config: {name: cam0, trigger: true}}
   - {name: cam1, kind: camera, backend: sim, config: {name: cam1, trigger: true}}
   - {name: cam2, kind: camera, backend: sim, config: {name: cam2, trigger: true}}

@@ -44,6 +44,14 @@ def _stop(proc: subprocess.Popen, timeout: float = 20.0) -> None:
             proc.wait()
 
 
+CHANGE_MM = 4  # well above the simulated sensor noise (about 1 mm at 0.5 m)
+
+
+def _changed_fraction(before: np.ndarray, after: np.ndarray) -> float:
+    valid = (before > 0) & (after > 0)
+    return float(np.mean(np.abs(before.astype(np.int32) - after.astype(np.int32))[valid] > CHANGE_MM))
+
+
 def save_before_after(before: dict, after: dict, path: str) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -95,10 +103,10 @@ def cmd_demo(args) -> int:
             print(f"      executed        {np.round(result.executed, 4).tolist()} in "
                   f"{sum((result.timings_s or {}).values()):.1f} s", flush=True)
             after = cell.capture()
-            changed = {c: float(np.mean(before[c].depth_mm != after[c].depth_mm)) for c in before}
+            changed = {c: _changed_fraction(before[c].depth_mm, after[c].depth_mm) for c in before}
             png = os.path.join(args.out, "before_after.png")
             save_before_after(before, after, png)
-            print(f"demo: depth pixels changed by the grasp: "
+            print(f"demo: pixels whose depth moved by more than {CHANGE_MM} mm: "
                   + ", ".join(f"{c} {100 * v:.1f}%" for c, v in changed.items()), flush=True)
             print(f"demo: one observe-grasp-observe cycle took {time.monotonic() - t0:.1f} s", flush=True)
             time.sleep(1.5)  # let the recorder flush the last frames
