@@ -3,12 +3,12 @@
 
 Layout: one channel per (topic, schema); message encoding "msgpack" (the raw bus payload, unchanged), a JSON
 schema per channel (schema encoding "jsonschema", from messages.json_schema); MCAP `sequence` = header.seq,
-`publish_time` = header.stamp_ns, `log_time` = when the recorder received it. Payloads whose envelope does not decode
-(not msgpack, unknown schema or version, bad header) go to a channel with no schema (schema id 0, channel
-metadata undecodable=true); bodies are not validated while recording (a full decode of a camera frame costs
-more than writing it), `recordings cat` shows any that fail. Files are chunked without
-compression (compression costs more CPU than two shared cores have at camera rates); the recorder closes a
-chunk at every flush, so a killed recorder leaves every flushed chunk readable by a linear scan.
+`publish_time` = header.stamp_ns, `log_time` = when the recorder received it. Payloads whose envelope does
+not decode (not msgpack, unknown schema or version, bad header) go to a channel with no schema (schema id 0,
+channel metadata undecodable=true); bodies are not validated while recording (a full decode of a camera frame
+costs more than writing it), `recordings cat` shows any that fail. Files are chunked without compression
+(compression costs more CPU than two shared cores have at camera rates); the recorder closes a chunk at every
+flush, so a killed recorder leaves every flushed chunk readable by a linear scan.
 """
 from __future__ import annotations
 
@@ -45,10 +45,11 @@ _U32, _U64 = 2**32, 2**64
 # ------------------------------------------------------------------------------------------- topics
 
 class TopicFilter:
-    """Zenoh key-expression patterns (relative to the robot namespace) matched against concrete topics."""
+    """Zenoh key-expression patterns (relative to the robot namespace) matched against concrete topics.
+    None matches every topic, an empty list none."""
 
     def __init__(self, patterns: list[str] | None):
-        self.patterns = [zenoh.KeyExpr(p) for p in patterns] if patterns else None
+        self.patterns = None if patterns is None else [zenoh.KeyExpr(p) for p in patterns]
         self._cache: dict[str, bool] = {}
 
     def __call__(self, topic: str) -> bool:

@@ -4,6 +4,7 @@ against it and compare what they produce with what they recorded.
 Playback sends the raw recorded payloads (headers included, as recorded) on the same topics under the target
 robot's namespace, paced by log-time deltas divided by --rate. Runtime topics ("_heartbeat", "_live",
 "_info", "_trace") are skipped unless --include-runtime: a replayed heartbeat would fake a live service.
+Queries are not re-sent: only their traces are in a recording, and those are runtime topics.
 """
 from __future__ import annotations
 
@@ -385,6 +386,8 @@ def register(sub) -> None:
 
 def cmd_replay(args) -> int:
     require_file(args.file)
+    if args.rate <= 0 or args.start_offset < 0:
+        raise SystemExit("--rate must be positive and --start-offset not negative")
     if args.check:
         return check(args.file, args.check)
     stop = threading.Event()
