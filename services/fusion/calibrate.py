@@ -13,6 +13,7 @@ Determinism: the model is sampled with a seeded generator, open3d's RANSAC is se
 from __future__ import annotations
 
 import datetime
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -132,40 +133,59 @@ class Registration:
     pose_robot_camera: np.ndarray
     fitness: float  # fraction of the camera's object points with a model point within 2 mm after ICP
     rmse_m: float  # RMS distance of those inliers
-    points: int
+    points: int  # the camera's points used
+    object_points: int = 0  # of them, on the calibration object (not the stage) after the fit
 
 
-def register(view_cam: np.ndarray, model_pts: np.ndarray, model_normals: np.ndarray, seed: int = 0,
-             voxel: float = 0.003, tries: int = 8, good_fitness: float = 0.9) -> Registration:
-    """Pose of the camera in the model's frame (the robot frame) from the object's points as the camera
-    saw them (camera frame). Global: FPFH + RANSAC; local: point-to-plane ICP to the exact model normals.
-    A partial view of a blocky object can match a flipped copy of itself, so RANSAC is restarted with the
-    seeds seed, seed+1, ... and the result whose ICP fits best is kept (stopping early at a good fit)."""
+class Model:
+    """The registration target: points with outward normals, and its FPFH features (computed once)."""
+
+    def __init__(self, points: np.ndarray, normals: np.ndarray, n_object: int, voxel: float = 0.003):
+        self.points, self.normals, self.n_object, self.voxel = points, normals, n_object, voxel
+        self.cloud = _o3d_cloud(points, normals)
+        self.down, self.features = _fpfh(self.cloud, voxel)
+        self.object_tree = cKDTree(points[:n_object])
+
+
+def register(view_cam: np.ndarray, model: Model, seed: int = 0, tries: int = 8,
+             good_fitness: float = 0.9) -> Registration:
+    """Pose of the camera in the model's frame (the robot frame) from what the camera saw (camera frame).
+    Global: FPFH + RANSAC; local: point-to-plane ICP to the exact model normals. A partial view of a blocky
+    object can match a turned copy of itself, so RANSAC is restarted with the seeds seed, seed+1, ...;
+    each result is refined by a cheap ICP on the downsampled view and scored, stopping at a good fit,
+    and only the best gets the full-resolution ICP."""
     import open3d as o3d
     reg = o3d.pipelines.registration
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)  # "too few correspondences" spam
     if len(view_cam) < 50:
-        raise FusionError(f"only {len(view_cam)} points on the calibration object")
-    src, tgt = _o3d_cloud(view_cam), _o3d_cloud(model_pts, model_normals)
-    src_d, src_f = _fpfh(src, voxel, viewpoint=(0.0, 0.0, 0.0))
-    tgt_d, tgt_f = _fpfh(tgt, voxel)
-    best = None
+        raise FusionError(f"only {len(view_cam)} points on the stage")
+    v = model.voxel
+    src = _o3d_cloud(view_cam)
+    src_d, src_f = _fpfh(src, v, viewpoint=(0.0, 0.0, 0.0))
+    plane = reg.TransformationEstimationPointToPlane()
+    best_T, best_fit = None, -1.0
     for attempt in range(tries):
         o3d.utility.random.seed(seed + attempt)
         coarse = reg.registration_ransac_based_on_feature_matching(
-            src_d, tgt_d, src_f, tgt_f, True, 1.5 * voxel, reg.TransformationEstimationPointToPoint(False), 3,
-            [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
-             reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
+            src_d, model.down, src_f, model.features, True, 1.5 * v,
+            reg.TransformationEstimationPointToPoint(False), 3,
+            [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * v)],
             reg.RANSACConvergenceCriteria(100000, 0.999))
         T = coarse.transformation
-        for dist in (2.0 * voxel, voxel, 0.002):  # coarse to fine: RANSAC is within a voxel or so
-            T = reg.registration_icp(src, tgt, dist, T, reg.TransformationEstimationPointToPlane(),
-                                     reg.ICPConvergenceCriteria(1e-9, 1e-9, 60)).transformation
-        fine = reg.evaluate_registration(src, tgt, 0.002, T)
-        if best is None or fine.fitness > best.fitness:
-            best = Registration(np.asarray(T).copy(), float(fine.fitness), float(fine.inlier_rmse), len(view_cam))
-        if best.fitness >= good_fitness:
+        for dist in (2.0 * v, v):  # RANSAC lands within a voxel or so
+            T = reg.registration_icp(src_d, model.cloud, dist, T, plane,
+                                     reg.ICPConvergenceCriteria(1e-9, 1e-9, 40)).transformation
+        fit = reg.evaluate_registration(src_d, model.cloud, v, T).fitness
+        if fit > best_fit:
+            best_T, best_fit = T, fit
+        if fit >= good_fitness:
             break
-    return best
+    T = reg.registration_icp(src, model.cloud, 0.002, best_T, plane,
+                             reg.ICPConvergenceCriteria(1e-9, 1e-9, 60)).transformation
+    fine = reg.evaluate_registration(src, model.cloud, 0.002, T)
+    on_object = int((model.object_tree.query(transform(view_cam, np.asarray(T)), k=1)[0] < 0.002).sum())
+    return Registration(np.asarray(T).copy(), float(fine.fitness), float(fine.inlier_rmse), len(view_cam),
+                        on_object)
 
 
 def refine_jointly(views_cam: dict[str, np.ndarray], poses: dict[str, np.ndarray], model_pts: np.ndarray,
@@ -207,20 +227,30 @@ def pose_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
 
 def calibrate(captures: dict, model_pts: np.ndarray, model_normals: np.ndarray, seed: int = 0,
               refine: bool = False, stage_xy=(0.6, 0.0), stage_radius: float = 0.04,
-              stage_top: float = 0.2275) -> dict[str, Registration]:
-    """captures: camera -> (depth image with the object on the stage, intrinsics, depth scale).
+              stage_top: float = 0.2275, min_fitness: float = 0.8,
+              min_object_points: int = 500) -> dict[str, Registration]:
+    """captures: camera -> (depth image with the object on the stage, or a list of them from several
+    rounds, whose points are pooled: depth noise averages out; intrinsics; depth scale).
     model_pts/model_normals: the object's visible surface, already placed in the robot frame (see
     sample_mesh for a mesh). The stage geometry is the cell's (DEVELOPERS.md). Returns camera -> Registration."""
     pts, normals = calibration_model(np.asarray(model_pts, float), np.asarray(model_normals, float), stage_xy,
                                      stage_radius, stage_top)
+    model = Model(pts, normals, len(model_pts))
     views, out = {}, {}
     for name in sorted(captures):
         depth, intr, scale = captures[name]
+        depths = [depth] if isinstance(depth, np.ndarray) and depth.ndim == 2 else list(depth)
         try:
-            views[name] = scene_points(np.asarray(depth), intr, scale, stage_top - 0.004, seed)
-            out[name] = register(views[name], pts, normals, seed)
+            views[name] = np.concatenate([scene_points(np.asarray(d), intr, scale, stage_top - 0.004, seed)
+                                          for d in depths])
+            r = out[name] = register(views[name], model, seed)
         except FusionError as exc:
             raise FusionError(f"{name}: {exc}") from None
+        # A view of the bare stage fits the disc in any yaw: the object itself must be matched.
+        if r.fitness < min_fitness or r.object_points < min_object_points:
+            raise FusionError(f"{name}: registration failed (fitness {r.fitness:.2f}, {r.object_points} points "
+                              f"on the object; need {min_fitness} and {min_object_points}): is the object "
+                              "on the stage and in view?")
     if refine and len(views) > 1:
         poses = refine_jointly(views, {k: r.pose_robot_camera for k, r in out.items()}, pts, normals)
         for name, T in poses.items():
@@ -235,9 +265,8 @@ def save(path: str, regs: dict[str, Registration], note: str = "") -> None:
            "note": note, "frame": "robot",
            "cameras": {name: {"pose_robot_camera": np.round(r.pose_robot_camera, 9).tolist(),
                               "fitness": round(r.fitness, 4), "rmse_mm": round(r.rmse_m * 1000, 3),
-                              "points": r.points}
+                              "points": r.points, "object_points": r.object_points}
                        for name, r in sorted(regs.items())}}
-    import os
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path, "w") as f:
         yaml.safe_dump(doc, f, sort_keys=False, default_flow_style=None)

@@ -1,10 +1,12 @@
 """The fusion pipeline as pure functions: frames in, one 2048-point clay cloud (robot frame, metres) out.
 
-Order (the paper's, NOTES.md §1, with two changes for speed that do not change the result): each depth
-image is deprojected only inside the pixel rectangle the stage volume projects to, transformed to the robot
-frame, cropped to the stage volume, masked by colour in LAB space, cleaned by statistical outlier removal,
-voxel-averaged, closed with a base plane at the stage height, and reduced to exactly 2048 points by seeded
-farthest point sampling (never with replacement, so no duplicated points).
+Steps (the paper's, NOTES.md §1): deproject each depth image with its intrinsics, transform to the robot
+frame, crop to the stage volume, keep the clay by colour in LAB space, remove statistical outliers, voxel
+average, close the shell with a base plane from the footprint outline at the stage height, and reduce to
+exactly 2048 points by seeded farthest point sampling (never with replacement: no duplicated points).
+For speed, only pixels inside the stage volume's image rectangle and depth range are looked at, the colour
+mask is applied to pixels before they are deprojected (per-point masks commute), and voxel averaging
+comes before outlier removal (see fuse()). benchmarks/bench_fusion.py times it against the paper's order.
 
 Every step is deterministic: no global random state, voxel and grid outputs are in sorted key order, and
 the only seed (the FPS start point) is an argument.
@@ -71,40 +73,50 @@ def check_intrinsics(intr, shape: tuple[int, int]) -> None:
         raise FusionError(f"intrinsics are {intr.width}x{intr.height} but the image is {shape[1]}x{shape[0]}")
 
 
-def stage_roi(intr, pose_robot_camera: np.ndarray, stage: Stage) -> tuple[int, int, int, int] | None:
-    """Pixel rectangle (v0, v1, u0, u1) holding the projection of the stage volume, or None if the volume
-    is not in view. Projects the corners of the volume's bounding box: conservative, never cuts clay."""
+def stage_roi(intr, pose_robot_camera: np.ndarray, stage: Stage):
+    """((v0, v1, u0, u1), (z_near, z_far)): the pixel rectangle and the depth range holding the stage
+    volume, or None if it is not in view. A linear function's extremes over a cylinder lie on its rim
+    circles, so projecting the two rims bounds both exactly (to the 64-gon) without cutting any clay."""
     cx, cy = stage.centre_xy
-    r = stage.radius
-    xs, ys = [cx - r, cx + r], [cy - r, cy + r]
-    zs = [stage.top_z - stage.below, stage.top_z + stage.height]
-    corners = np.array([[x, y, z, 1.0] for x in xs for y in ys for z in zs])
-    pc = (pose_inverse(pose_robot_camera) @ corners.T)[:3]
-    if np.any(pc[2] <= 1e-3):  # a corner behind the camera: fall back to the whole image
-        return 0, intr.height, 0, intr.width
-    u = intr.fx * pc[0] / pc[2] + intr.cx
-    v = intr.fy * pc[1] / pc[2] + intr.cy
+    a = np.linspace(0, 2 * np.pi, 64, endpoint=False)
+    r = stage.radius / np.cos(np.pi / 64)  # the 64-gon's edges touch the circle from outside
+    rim = np.column_stack([cx + r * np.cos(a), cy + r * np.sin(a)])
+    pts = np.concatenate([np.column_stack([rim, np.full(64, z)])
+                          for z in (stage.top_z - stage.below, stage.top_z + stage.height)])
+    pc = transform(pts, pose_inverse(pose_robot_camera))
+    if np.any(pc[:, 2] <= 1e-3):  # part of the volume behind the camera: the whole image, any depth
+        return (0, intr.height, 0, intr.width), (0.0, np.inf)
+    u = intr.fx * pc[:, 0] / pc[:, 2] + intr.cx
+    v = intr.fy * pc[:, 1] / pc[:, 2] + intr.cy
     u0, u1 = max(int(np.floor(u.min())), 0), min(int(np.ceil(u.max())) + 1, intr.width)
     v0, v1 = max(int(np.floor(v.min())), 0), min(int(np.ceil(v.max())) + 1, intr.height)
     if u0 >= u1 or v0 >= v1:
         return None
-    return v0, v1, u0, u1
+    return (v0, v1, u0, u1), (float(pc[:, 2].min()), float(pc[:, 2].max()))
 
 
-def deproject(depth: np.ndarray, intr, scale_m: float, roi=None) -> tuple[np.ndarray, np.ndarray]:
-    """Camera-frame points (N, 3, OpenCV axes) of the valid (non-zero) depth pixels inside `roi`, and
-    their flat pixel indices into the full image (to pick colours). Pixel (u, v) is at its integer
-    coordinate, as in the RealSense SDK's rs2_deproject_pixel_to_point."""
-    v0, v1, u0, u1 = roi if roi is not None else (0, depth.shape[0], 0, depth.shape[1])
+def pixels_in_range(depth: np.ndarray, roi, z_range, scale_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column indices of the pixels inside `roi` whose depth lies in `z_range` (m): a test on the
+    raw uint16 values, before any pixel is deprojected."""
+    v0, v1, u0, u1 = roi
+    lo = max(1, int(np.floor(z_range[0] / scale_m)))
+    hi = int(min(np.ceil(z_range[1] / scale_m), np.iinfo(np.uint16).max))
     sub = depth[v0:v1, u0:u1]
-    vv, uu = np.nonzero(sub)
-    z = sub[vv, uu].astype(np.float64) * scale_m
-    uu, vv = uu + u0, vv + v0
-    pts = np.empty((z.size, 3))
-    pts[:, 0] = (uu - intr.cx) * z / intr.fx
-    pts[:, 1] = (vv - intr.cy) * z / intr.fy
-    pts[:, 2] = z
-    return pts, vv * depth.shape[1] + uu
+    vv, uu = np.nonzero((sub >= lo) & (sub <= hi))
+    return vv + v0, uu + u0
+
+
+def deproject_pixels(depth: np.ndarray, vv: np.ndarray, uu: np.ndarray, intr, scale_m: float) -> np.ndarray:
+    """Camera-frame points (OpenCV axes) of pixels (vv, uu). Pixel (u, v) is at its integer coordinate, as
+    in the RealSense SDK's rs2_deproject_pixel_to_point and the simulated renderer."""
+    z = depth[vv, uu].astype(np.float64) * scale_m
+    return np.column_stack([(uu - intr.cx) * z / intr.fx, (vv - intr.cy) * z / intr.fy, z])
+
+
+def deproject(depth: np.ndarray, intr, scale_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-frame points of every valid (non-zero) depth pixel, and their flat pixel indices."""
+    vv, uu = np.nonzero(depth)
+    return deproject_pixels(depth, vv, uu, intr, scale_m), vv * depth.shape[1] + uu
 
 
 def transform(points: np.ndarray, T: np.ndarray) -> np.ndarray:
@@ -224,40 +236,50 @@ class Fused:
     counts: dict  # points left after each step, for logs and benchmarks
 
 
-def fuse(views: list[View], p: Params) -> Fused:
+def check_view(v: View) -> None:
+    depth = np.asarray(v.depth)
+    if depth.ndim != 2 or np.asarray(v.color).shape[:2] != depth.shape:
+        raise FusionError(f"{v.camera}: colour {np.asarray(v.color).shape} and depth {depth.shape} are not aligned")
+    check_intrinsics(v.intrinsics, depth.shape)
+    if not np.isfinite(v.depth_scale_m) or v.depth_scale_m <= 0:
+        raise FusionError(f"{v.camera}: depth scale {v.depth_scale_m} is not a positive number")
+    if not np.any(depth):
+        raise FusionError(f"{v.camera}: depth image is all zero (no depth)")
+
+
+def fuse(views: list[View], p: Params, with_scene: bool = False) -> Fused:
+    """The clay cloud from one round's views. The colour mask is applied per pixel before deprojecting
+    (masks commute): only clay pixels are turned into points. with_scene also returns the cropped scene."""
     if not views:
         raise FusionError("no camera frames to fuse")
-    pts_all, rgb_all, counts = [], [], {}
+    clay_all, scene_all, rgb_all, counts = [], [], [], {"in_range": 0}
     for v in views:
-        depth = np.asarray(v.depth)
-        if depth.ndim != 2 or np.asarray(v.color).shape[:2] != depth.shape:
-            raise FusionError(f"{v.camera}: colour {np.asarray(v.color).shape} and depth {depth.shape} "
-                              "are not aligned")
-        check_intrinsics(v.intrinsics, depth.shape)
-        if not np.isfinite(v.depth_scale_m) or v.depth_scale_m <= 0:
-            raise FusionError(f"{v.camera}: depth scale {v.depth_scale_m} is not a positive number")
-        if not np.any(depth):
-            raise FusionError(f"{v.camera}: depth image is all zero (no depth)")
-        roi = stage_roi(v.intrinsics, v.pose_robot_camera, p.stage)
-        if roi is None:
+        check_view(v)
+        depth, color = np.asarray(v.depth), np.asarray(v.color)
+        found = stage_roi(v.intrinsics, v.pose_robot_camera, p.stage)
+        if found is None:
             counts[v.camera] = 0
             continue
-        pc, pix = deproject(depth, v.intrinsics, v.depth_scale_m, roi)
-        pw = transform(pc, v.pose_robot_camera)
-        keep = crop_mask(pw, p.stage)
-        counts[v.camera] = int(keep.sum())
-        pts_all.append(pw[keep])
-        rgb_all.append(np.asarray(v.color).reshape(-1, 3)[pix[keep]])
-    scene = np.concatenate(pts_all) if pts_all else np.empty((0, 3))
-    colors = np.concatenate(rgb_all) if rgb_all else np.empty((0, 3), np.uint8)
-    counts["crop"] = len(scene)
-    if len(scene) == 0:
+        vv, uu = pixels_in_range(depth, *found, v.depth_scale_m)
+        counts["in_range"] += len(vv)
+        rgb = color[vv, uu]
+        is_clay = lab_mask(rgb_to_lab(rgb), p.lab_min, p.lab_max)
+        pw = transform(deproject_pixels(depth, vv[is_clay], uu[is_clay], v.intrinsics, v.depth_scale_m),
+                       v.pose_robot_camera)
+        clay_all.append(pw[crop_mask(pw, p.stage)])
+        counts[v.camera] = len(clay_all[-1])
+        if with_scene:
+            pw = transform(deproject_pixels(depth, vv, uu, v.intrinsics, v.depth_scale_m), v.pose_robot_camera)
+            keep = crop_mask(pw, p.stage)
+            scene_all.append(pw[keep])
+            rgb_all.append(rgb[keep])
+    if counts["in_range"] == 0:
         raise FusionError("the stage crop is empty: no depth inside the stage volume in any camera")
-    clay = scene[lab_mask(rgb_to_lab(colors), p.lab_min, p.lab_max)]
-    counts["colour"] = len(clay)
+    clay = np.concatenate(clay_all) if clay_all else np.empty((0, 3))
+    counts["clay"] = len(clay)
     if len(clay) == 0:
         raise FusionError(f"the colour threshold selects nothing (LAB min {p.lab_min}, max {p.lab_max}) "
-                          f"among {len(scene)} cropped points")
+                          f"among {counts['in_range']} pixels with depth in the stage volume's range")
     # Voxel averaging before (not after, as the paper) outlier removal: 4x fewer points to search, and a
     # stray point stays alone in its voxel, so it is still an outlier.
     surface = voxel_mean(clay, p.voxel)
@@ -269,5 +291,7 @@ def fuse(views: list[View], p: Params) -> Fused:
     counts["base"] = len(base)
     closed = np.concatenate([surface, base])
     idx = fps(closed, p.n_points, p.seed)
+    scene = np.concatenate(scene_all) if scene_all else np.empty((0, 3))
+    colors = np.concatenate(rgb_all) if rgb_all else np.empty((0, 3), np.uint8)
     return Fused(points=closed[idx].astype(np.float32), scene=scene.astype(np.float32),
                  scene_colors=colors.astype(np.uint8), counts=counts)

@@ -126,7 +126,7 @@ class FusionService(Service):
                                   f"{self.config.min_cameras} needed")
             views = [View(cam, f.color, f.depth_mm, f.intrinsics, f.depth_scale_m, self.poses[cam])
                      for cam, f in sorted(frames.items())]
-            out = fuse(views, self.params)
+            out = fuse(views, self.params, with_scene=self.config.publish_scene)
         except FusionError as exc:
             self.stats["errors"] += 1
             self._warn(ctx, f"round {r}: no cloud: {exc}")
