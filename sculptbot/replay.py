@@ -28,7 +28,7 @@ END_MARGIN_S = 1.0  # an input this close to the end of the recording may have h
 # fails before anything matched, the start is aligned: either the service missed up to ALIGN_MAX leading
 # recorded inputs (they are skipped), or the recorder missed some the service handled (comparison starts at the
 # first recorded input, skipping recorded outputs and outgoing queries logged before it).
-ALIGN_MAX = 5
+ALIGN_MAX = 20  # 1 s of a 20 Hz stream: declarations take milliseconds, or more on a loaded host
 
 
 # --------------------------------------------------------------------------------------------- playback
