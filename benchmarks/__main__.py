@@ -4,7 +4,8 @@ command, the date and the machine.
 
 NAMES select modules ("bus" or "bench_bus"); with NAMES, the other sections already in the output file are
 kept, so one benchmark can be re-measured alone. A module that fails (non-zero exit, or a timeout) gets a
-FAILED section with the end of its stderr, and the command exits non-zero after running the rest.
+FAILED section with the end of its stderr, and the command exits non-zero after running the rest. The file
+is rewritten after each module; Ctrl-C or SIGTERM stops the running module and keeps what finished.
 """
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import os
 import platform
 import re
 import shlex
+import signal
 import subprocess
 import sys
 import time
@@ -50,23 +52,29 @@ def header(argv: list[str]) -> str:
 
 
 def run_one(name: str, timeout: float) -> tuple[bool, str, float]:
-    """(ok, Markdown section, seconds)."""
+    """(ok, Markdown section, seconds). The module is killed on a timeout or when we are interrupted."""
     t0 = time.monotonic()
+    proc = subprocess.Popen([sys.executable, "-m", f"benchmarks.{name}"], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
     try:
-        proc = subprocess.run([sys.executable, "-m", f"benchmarks.{name}"], cwd=ROOT, capture_output=True,
-                              text=True, timeout=timeout)
-    except subprocess.TimeoutExpired as exc:
-        err = exc.stderr.decode(errors="replace") if isinstance(exc.stderr, bytes) else (exc.stderr or "")
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
         return False, failed(name, f"timed out after {timeout:.0f} s", err), time.monotonic() - t0
-    sys.stderr.write(proc.stderr)
+    finally:
+        if proc.poll() is None:  # KeyboardInterrupt / SIGTERM: leave no benchmark running behind us
+            proc.kill()
+            proc.wait()
+    sys.stderr.write(err)
     if proc.returncode != 0:
-        return False, failed(name, f"exit code {proc.returncode}", proc.stderr), time.monotonic() - t0
-    return True, proc.stdout.strip() + "\n", time.monotonic() - t0
+        return False, failed(name, f"exit code {proc.returncode}", err), time.monotonic() - t0
+    return True, out.strip() + "\n", time.monotonic() - t0
 
 
 def failed(name: str, why: str, stderr: str) -> str:
     tail = "\n".join(stderr.strip().splitlines()[-30:])
-    return f"## {name}: FAILED ({why})\n\n```\n{tail}\n```\n"
+    return f"## {name}: FAILED ({why})\n" + (f"\n```\n{tail}\n```\n" if tail else "")
 
 
 def existing_sections(path: str) -> dict[str, str]:
@@ -92,23 +100,35 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"no such benchmark {unknown}; available: {available()}")
 
     sections = existing_sections(args.output) if args.names else {}
-    failures = []
-    for name in names:
-        print(f"running {name} ...", file=sys.stderr, flush=True)
-        ok, text, seconds = run_one(name, args.timeout)
-        print(f"{name}: {'ok' if ok else 'FAILED'} in {seconds:.0f} s", file=sys.stderr, flush=True)
-        sections[name] = text
-        if not ok:
-            failures.append(name)
+    failures: list[str] = []
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM like Ctrl-C: stop the module, write
+    try:
+        for name in names:
+            print(f"running {name} ...", file=sys.stderr, flush=True)
+            ok, text, seconds = run_one(name, args.timeout)
+            print(f"{name}: {'ok' if ok else 'FAILED'} in {seconds:.0f} s", file=sys.stderr, flush=True)
+            sections[name] = text
+            if not ok:
+                failures.append(name)
+            write(args.output, argv, sections)  # after each module: an interrupted run keeps its results
+    except KeyboardInterrupt:
+        sections[name] = failed(name, "interrupted", "")
+        write(args.output, argv, sections)
+        print(f"interrupted; wrote {args.output}", file=sys.stderr)
+        return 130
+    print(f"wrote {args.output}" + (f"; failed: {', '.join(failures)}" if failures else ""), file=sys.stderr)
+    return 1 if failures else 0
+
+
+def write(path: str, argv: list[str], sections: dict[str, str]) -> None:
     body = [header(argv)]
+    failures = [n for n in sorted(sections) if sections[n].startswith(f"## {n}: FAILED")]
     for name in sorted(sections):
         body += [BEGIN.format(name), sections[name].rstrip("\n") + "\n", END.format(name), ""]
     if failures:
         body.append(f"**Failed: {', '.join(failures)}.**\n")
-    with open(args.output, "w") as f:
+    with open(path, "w") as f:
         f.write("\n".join(body))
-    print(f"wrote {args.output}" + (f"; failed: {', '.join(failures)}" if failures else ""), file=sys.stderr)
-    return 1 if failures else 0
 
 
 if __name__ == "__main__":
