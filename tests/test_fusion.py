@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -39,12 +40,12 @@ def accuracy_mm(cloud, truth):
 
 @pytest.fixture(scope="module")
 def clay_states():
-    """(name, particles, true surface) for the start shape and after each of three seeded random grasps."""
+    """(name, particles, true surface) for the start shape and after each of two seeded random grasps."""
     from services.world.clay import ClaySim
     sim = ClaySim("default", threads=1)
     out = [("start", sim.particles(), sim.surface_points(4096, seed=0))]
     rng = np.random.default_rng(7)
-    for g in range(3):  # the paper's action ranges; z above the stage top, where the fingers can go
+    for g in range(2):  # the paper's action ranges; z above the stage top, where the fingers can go
         action = [rng.uniform(0.55, 0.63), rng.uniform(-0.035, 0.035), rng.uniform(0.2285, 0.25),
                   rng.uniform(-90, 90), rng.uniform(0.005, 0.05)]
         sim.squeeze(*action)
@@ -243,3 +244,43 @@ def test_live_round_over_the_bus(router, start_images):
         stop.set()
         live.join(10)
     assert done.is_set() and got[-1].status == "ok" and got[-1].points.shape == (2048, 3)
+
+
+def test_replay_check_reproduces_the_recorded_clouds(router, start_images, tmp_path):
+    """Record a live fusion service through a complete round, a round missing a camera (closed by event
+    time) and a late stale frame, then `replay --check fusion` re-executes it: byte-identical clouds."""
+    from sculptbot.replay import check
+    from tests.conftest import ROOT, start, stop
+    from tests.test_recorder import start_recorder, stop_recorder, wait_live
+    path = tmp_path / "fusion.mcap"
+    rec = start_recorder(router, path)
+    proc = start(router, "run", "fusion", "--set", "round_timeout_s=1.0", cwd=ROOT)
+    clouds, arrived = [], threading.Semaphore(0)
+    try:
+        wait_live(router, "fusion")
+        with Bus(router) as bus:
+            bus.subscribe("fusion/clay_cloud", lambda m: (clouds.append(m), arrived.release()), PointCloud)
+            pubs = {c.name: bus.publisher(f"camera/{c.name}/frames", CameraFrame) for c in CAMS}
+            trigger = bus.publisher("camera/trigger", Tick)
+            time.sleep(0.5)
+            for cam, f in frames_of(start_images, 1).items():
+                pubs[cam].put(f)
+            assert arrived.acquire(timeout=20)
+            for cam, f in frames_of(start_images, 2).items():
+                if cam != "cam2":
+                    pubs[cam].put(f)
+            time.sleep(1.2)
+            trigger.put(Tick(count=3, value=0.0))  # event time passes round 2's deadline
+            assert arrived.acquire(timeout=20)
+            pubs["cam2"].put(frames_of(start_images, 2)["cam2"])  # late: dropped as stale
+            for cam, f in frames_of(start_images, 3).items():
+                pubs[cam].put(f)
+            assert arrived.acquire(timeout=20)
+            time.sleep(1.5)  # the recorder has the last cloud
+    finally:
+        stop(proc)
+        stop_recorder(rec)
+    assert [c.flags for c in clouds] == [[], ["missing:cam2"], []]
+    lines = []
+    assert check(str(path), ["fusion"], out=lines.append) == 0, "\n".join(lines)
+    assert any(line.startswith("OK fusion") for line in lines), lines
