@@ -48,6 +48,9 @@ def status_rows(tokens: list[tuple[str, str]], heartbeats: dict[tuple[str, str],
             hb, age = heartbeats[key]
             row.kind, row.state, row.uptime_s = hb.kind, hb.state, hb.uptime_s
             row.handled, row.errors, row.last_error, row.heartbeat_age_s = hb.handled, hb.errors, hb.last_error, age
+            if hb.details and hb.state != "running":  # why it is degraded, e.g. {"camera": "no frames for 2 s"}
+                row.last_error = "; ".join(f"{k}: {v}" for k, v in hb.details.items()) + (
+                    f" | {hb.last_error}" if hb.last_error else "")
             if row.live and age > STALE_PERIODS * hb.period_s:
                 row.flag = "STALE"
             elif not row.live:

@@ -111,10 +111,14 @@ def test_status_rows_flags_stale_and_tokenless():
     rows = status_rows(
         tokens=[("ok", "i"), ("hung", "i"), ("silent", "i"), ("slow", "i")],
         heartbeats={("ok", "i"): (hb("ok"), 0.4), ("hung", "i"): (hb("hung"), 3.5),
-                    ("slow", "i"): (hb("slow", period=5.0), 3.5), ("leaving", "i"): (hb("leaving", "stopping"), 0.1)},
+                    ("slow", "i"): (hb("slow", period=5.0), 3.5), ("leaving", "i"): (hb("leaving", "stopping"), 0.1),
+                    ("sick", "i"): (Heartbeat(service="sick", instance="i", kind="k", state="degraded",
+                                              details={"camera": "no frames for 2.1 s"}), 0.2)},
         listened_s=3.0)
     flags = {r.service: r.flag for r in rows}
-    assert flags == {"ok": "", "hung": "STALE", "silent": "STALE", "slow": "", "leaving": "NO TOKEN"}
+    assert flags == {"ok": "", "hung": "STALE", "silent": "STALE", "slow": "", "leaving": "NO TOKEN",
+                     "sick": "NO TOKEN"}
+    assert next(r for r in rows if r.service == "sick").last_error == "camera: no frames for 2.1 s"
     ok = next(r for r in rows if r.service == "ok")
     assert (ok.state, ok.handled, ok.errors, ok.live) == ("running", 3, 1, True)
     assert "no heartbeat in 3.0 s" in next(r for r in rows if r.service == "silent").last_error
