@@ -193,6 +193,7 @@ class Bus:
         self._trace_pubs: dict[str, Publisher] = {}
         self._trace_lock = threading.Lock()
         self._declared: list = []
+        self._live: set | None = None  # liveliness tokens seen, once live_services() is first called
 
     # ----------------------------------------------------------------------------------- keys
     def key(self, topic: str) -> str:
@@ -246,18 +247,27 @@ class Bus:
         return self.queryable(topic, on_query)
 
     def query(self, topic: str, request, reply_cls: type | None = None, timeout: float = 5.0):
-        """Send a typed request; return the typed reply. Raises QueryError for an error reply or no reply."""
+        """Send a typed request; return the typed reply. Raises QueryError for an error reply or no reply.
+
+        A session that has just opened may not know the route to a queryable yet, and zenoh then returns
+        no reply at once: such a query is re-sent until `timeout` has passed."""
         req = request.with_header(Header(self.instance, next(self._query_seq), self.clock()))
-        replies = self.session.get(self.key(topic), payload=encode(req), timeout=timeout)
-        for reply in replies:
-            if reply.ok is not None:
-                return decode(reply.ok.payload.to_bytes(), expect=reply_cls)
-            try:
-                err = decode(reply.err.payload.to_bytes(), expect=ErrorReply)
+        payload = encode(req)
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            for reply in self.session.get(self.key(topic), payload=payload, timeout=max(left, 0.01)):
+                if reply.ok is not None:
+                    return decode(reply.ok.payload.to_bytes(), expect=reply_cls)
+                try:
+                    err = decode(reply.err.payload.to_bytes(), expect=ErrorReply)
+                except MessageError:
+                    raise QueryError(reply.err.payload.to_bytes().decode(errors="replace")) from None
                 raise QueryError(err.error, err.kind)
-            except MessageError:
-                raise QueryError(reply.err.payload.to_bytes().decode(errors="replace")) from None
-        raise QueryError(f"no reply on {self.key(topic)} within {timeout} s (is the service running?)", "timeout")
+            if deadline - time.monotonic() < 0.05:
+                raise QueryError(f"no reply on {self.key(topic)} within {timeout} s (is the service running?)",
+                                 "timeout")
+            time.sleep(0.05)
 
     # ----------------------------------------------------------------------------------- runtime keys
     def trace(self, topic: str, role: str, request_header: Header, payload: bytes) -> None:
@@ -274,14 +284,27 @@ class Bus:
         return token
 
     def live_services(self, timeout: float = 1.0) -> list[tuple[str, str]]:
-        """(service, instance) for every liveliness token under this robot."""
-        out = []
-        for reply in self.session.liveliness().get(self.key(f"{LIVE}/**"), timeout=timeout):
-            if reply.ok is not None:
-                parts = self.topic_of(str(reply.ok.key_expr)).split("/")
+        """(service, instance) for every liveliness token under this robot.
+
+        Kept current by a liveliness subscriber (declared on the first call, with history), because a
+        liveliness get alone sometimes answers empty at once with zenoh 1.10.2 (seen about one call in
+        five); the first call also asks with a get, and waits up to `timeout` for the answers."""
+        if self._live is None:
+            self._live = set()
+
+            def on_token(sample: zenoh.Sample):
+                parts = self.topic_of(str(sample.key_expr)).split("/")
                 if len(parts) == 3:
-                    out.append((parts[1], parts[2]))
-        return sorted(out)
+                    with self._trace_lock:
+                        (self._live.add if sample.kind == zenoh.SampleKind.PUT else self._live.discard)(
+                            (parts[1], parts[2]))
+            self._declared.append(self.session.liveliness().declare_subscriber(
+                self.key(f"{LIVE}/**"), on_token, history=True))
+            for reply in self.session.liveliness().get(self.key(f"{LIVE}/**"), timeout=timeout):
+                if reply.ok is not None:
+                    on_token(reply.ok)
+        with self._trace_lock:
+            return sorted(self._live)
 
     def close(self) -> None:
         for d in reversed(self._declared):

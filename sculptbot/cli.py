@@ -1,5 +1,5 @@
-"""`sculptbot` command line. Each command lives in its own module, which exposes
-`register(subparsers)`; add a module to COMMAND_MODULES to add a command."""
+"""`sculptbot` command line. Each command lives in a module exposing `register(subparsers)`; add the
+command word and its module to COMMANDS to add a command."""
 from __future__ import annotations
 
 import argparse
@@ -7,30 +7,49 @@ import importlib
 import logging
 import sys
 
-COMMAND_MODULES = [
-    "sculptbot.commands.core",  # run, router
-    "sculptbot.commands.arm",  # arm grasp, arm state
-    "sculptbot.commands.calibrate",  # calibrate the cameras with the calibration object
-    "sculptbot.commands.train",  # train tokenizer
-    "sculptbot.recorder",  # record
-    "sculptbot.recordings",  # recordings info|cat|recover
-    "sculptbot.replay",  # replay, replay --check
-    "sculptbot.launch",  # up
-    "sculptbot.status",  # status
-]
+# command -> the module that registers it. Only the module of the command being run is imported, so a
+# `sculptbot run adder` process does not pay for torch or open3d.
+COMMANDS = {
+    "run": "sculptbot.commands.core",
+    "router": "sculptbot.commands.core",
+    "up": "sculptbot.launch",
+    "status": "sculptbot.status",
+    "record": "sculptbot.recorder",
+    "recordings": "sculptbot.recordings",
+    "replay": "sculptbot.replay",
+    "arm": "sculptbot.commands.arm",
+    "calibrate": "sculptbot.commands.calibrate",
+    "train": "sculptbot.commands.train",
+    "demo": "sculptbot.commands.demo",
+}
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="sculptbot", description=__doc__.splitlines()[0])
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="sculptbot", description="SculptBot: sculpt clay with a robot arm, "
+                                     "as services on a Zenoh message bus.")
     parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name in COMMAND_MODULES:
+    modules = [COMMANDS[only]] if only in COMMANDS else list(dict.fromkeys(COMMANDS.values()))
+    for name in modules:
         importlib.import_module(name).register(sub)
     return parser
 
 
+def _command_of(argv: list[str]) -> str | None:
+    """The command word of argv (the first argument that is not an option or an option's value)."""
+    rest = list(argv)
+    while rest:
+        arg = rest.pop(0)
+        if arg == "--log-level":
+            rest = rest[1:]
+        elif not arg.startswith("-"):
+            return arg
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    args = build_parser(_command_of(argv)).parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     return int(args.func(args) or 0)

@@ -267,10 +267,18 @@ def decode(data: bytes | bytearray | memoryview, expect: type | None = None):
 
 
 def peek_schema(data: bytes) -> tuple[str, int, Header]:
-    """Schema, version and header of a payload, without building the message."""
-    top = _unpack(data)
+    """Schema, version and header of a payload, without unpacking the body (no array is copied)."""
     try:
-        return top["schema"], top["version"], Header(*top["header"])
+        unpacker = msgpack.Unpacker(raw=False, strict_map_key=True)
+        unpacker.feed(data)
+        found = {}
+        for _ in range(unpacker.read_map_header()):
+            key = unpacker.unpack()
+            if key in ("schema", "version", "header"):
+                found[key] = unpacker.unpack()
+            else:
+                unpacker.skip()
+        return found["schema"], found["version"], Header(*found["header"])
     except Exception:
         raise MessageError("payload is not a SculptBot message") from None
 

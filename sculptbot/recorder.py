@@ -22,7 +22,7 @@ import time
 from sculptbot import recordings
 from sculptbot.bus import HEARTBEAT, INFO, Bus, add_bus_args, config_from_args
 from sculptbot.messages import MessageError, decode
-from sculptbot.schemas import ServiceInfo
+from sculptbot.schemas import Heartbeat, ServiceInfo
 
 log = logging.getLogger("sculptbot.recorder")
 MAX_FLUSH_INTERVAL_S = 1.0
@@ -142,7 +142,7 @@ class Recorder:
             log.warning("could not fetch service infos: %s", exc)
 
     # ----------------------------------------------------------------------------------- write side
-    def _stats(self) -> dict:
+    def stats(self) -> dict:
         q, w = self.queue, self.writer
         return {"received": q.received, "written": w.written if w else 0, "dropped": q.dropped,
                 "dropped_bytes": q.dropped_bytes, "undecodable": w.undecodable if w else 0,
@@ -175,7 +175,7 @@ class Recorder:
                                 "and the queue (%d MB) is full", dropped - reported,
                                 self.queue.dropped_bytes / 1e6, self.queue.max_bytes >> 20)
                     # Stored as it happens, so even a killed recorder's file says it is incomplete.
-                    self.writer.add_metadata(recordings.STATS_METADATA, {**self._stats(), "at_ns": time.time_ns()})
+                    self.writer.add_metadata(recordings.STATS_METADATA, {**self.stats(), "at_ns": time.time_ns()})
                     reported = dropped
                 self.writer.flush()
                 next_flush = now + period
@@ -228,7 +228,7 @@ class Recorder:
         if self._writer_thread is not None:
             self._writer_thread.join()
         self.stop_ns = time.time_ns()
-        stats = self._stats()
+        stats = self.stats()
         if self.writer is not None and not self.writer.closed and not self.failed:
             self.writer.add_metadata(recordings.STATS_METADATA, {**stats, "start_ns": self.start_ns,
                                                                 "stop_ns": self.stop_ns, "finished": "true"})
@@ -267,8 +267,21 @@ def cmd_record(args) -> int:
     deadline = time.monotonic() + args.duration if args.duration is not None else None
     try:
         rec.start()
+        # Announced once subscribed: tools that start a recorder wait for this token before acting.
+        # It heartbeats like a service, so `sculptbot status` shows its counts and any drops.
+        bus.liveliness_token("recorder")
+        beat = bus.publisher(f"{HEARTBEAT}/recorder/{bus.instance}", Heartbeat)
+        t0 = next_beat = time.monotonic()
         log.info("recording %s on robot %s to %s", " ".join(rec.topics), bus.cfg.robot, args.output)
         while not stop.is_set() and not rec.done.is_set():
+            if time.monotonic() >= next_beat:
+                st = rec.stats()
+                beat.put(Heartbeat(service="recorder", instance=bus.instance, kind="recorder",
+                                   state="degraded" if st["dropped"] else "running",
+                                   last_error=f"dropped {st['dropped']} messages" if st["dropped"] else "",
+                                   uptime_s=time.monotonic() - t0, handled=st["written"], errors=st["dropped"],
+                                   details={"file": args.output, **st}))
+                next_beat += 1.0
             left = deadline - time.monotonic() if deadline is not None else 0.5
             if left <= 0:
                 break
