@@ -29,7 +29,7 @@ from services.world import render, scene
 TARGET_MS = 150.0
 
 
-def baseline(views: list[P.View], p: P.Params) -> np.ndarray:
+def baseline(views: list[P.View], p: P.Params, tensor_fps: bool = True) -> np.ndarray:
     """The paper's pipeline order, unoptimised (the same colour box, voxel, base plane and point count)."""
     import open3d as o3d
     pts, rgb = [], []
@@ -46,6 +46,8 @@ def baseline(views: list[P.View], p: P.Params) -> np.ndarray:
     surface = P.voxel_mean(np.asarray(pcd.points), p.voxel)
     closed = np.concatenate([surface, P.base_plane(surface, P.clay_foot(surface, p.stage.top_z, p.base_lift),
                                                    p.base_band, p.base_spacing)])
+    if not tensor_fps:
+        return closed[P.fps(closed, p.n_points, p.seed)].astype(np.float32)
     t = o3d.t.geometry.PointCloud(o3d.core.Tensor(closed))
     return t.farthest_point_down_sample(p.n_points).point.positions.numpy().astype(np.float32)
 
@@ -94,7 +96,7 @@ def main(argv: list[str] | None = None) -> None:
 
     views = [P.View(c.name, *images[c.name], c.intrinsics, 0.001, poses[c.name]) for c in cams]
     params = runner.service.params
-    ours, ours_cpu, base = [], [], []
+    ours, ours_cpu, base, legacy = [], [], [], []
     for r in range(1, args.rounds + 1):
         msgs = payloads(r)
         t0, c0 = time.perf_counter(), time.process_time()
@@ -106,6 +108,9 @@ def main(argv: list[str] | None = None) -> None:
             t0 = time.perf_counter()
             base_cloud = baseline(views, params)
             base.append((time.perf_counter() - t0) * 1000)
+            t0 = time.perf_counter()
+            baseline(views, params, tensor_fps=False)
+            legacy.append((time.perf_counter() - t0) * 1000)
     assert len(published) == args.rounds and runner.errors == 0, runner.last_error
     fused = P.fuse(views, params)
     to_true = cKDTree(truth).query(fused.points)[0].mean() * 1000
@@ -127,6 +132,9 @@ def main(argv: list[str] | None = None) -> None:
           f"<= {TARGET_MS:.0f} | {med / bmed:.3f}x | {to_true:.2f} | {from_true:.2f} |")
     print(f"| baseline: paper order, whole images, tensor FPS | {bmed:.1f} | {min(base):.1f} | {max(base):.1f} | - | "
           f"- | 1.00x | {b_to:.2f} | {b_from:.2f} |")
+    lmed = statistics.median(legacy)
+    print(f"| paper order, whole images, legacy FPS (this pipeline's FPS) | {lmed:.1f} | {min(legacy):.1f} | "
+          f"{max(legacy):.1f} | - | - | {lmed / bmed:.3f}x | - | - |")
     print(f"\nSpeed-up over the baseline: {bmed / med:.0f}x. Load average during the run: "
           f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (wall times stretch with it; CPU time does not).")
     print(f"\nPoints after each step (one round): {fused.counts}. Accuracy: mean nearest-neighbour distance "
