@@ -11,6 +11,7 @@ whose declared shape does not match its bytes) raises MessageError, and only Mes
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import types
 import typing
@@ -94,7 +95,8 @@ def _pack_value(value):
         if value.dtype.name not in ALLOWED_DTYPES:
             raise MessageError(f"array dtype {value.dtype} cannot be sent")
         return {"__nd__": value.dtype.name, "shape": list(value.shape),
-                "data": np.ascontiguousarray(value).tobytes()}
+                # A byte view, not a copy: msgpack copies it once into the packed buffer.
+                "data": memoryview(np.ascontiguousarray(value)).cast("B")}
     if isinstance(value, np.generic):
         return value.item()
     if dataclasses.is_dataclass(value):
@@ -221,18 +223,27 @@ def _check(cls, name: str, annotation, value, meta):
     raise MessageError(f"{_where(cls, name)}: unsupported field type {annotation!r}")
 
 
-def _build(cls, body: dict, header: Header | None = None):
+@functools.cache
+def _plan(cls) -> tuple[tuple, frozenset]:
+    """Per class, once: (name, annotation, metadata, required) for each body field, and all field names.
+    Resolving type hints costs more than decoding a small message, so it is not done per message."""
     hints = typing.get_type_hints(cls)
+    fields = tuple((f.name, hints[f.name], f.metadata,
+                    f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
+                   for f in dataclasses.fields(cls) if f.name != "header")
+    return fields, frozenset(f.name for f in dataclasses.fields(cls))
+
+
+def _build(cls, body: dict, header: Header | None = None):
+    fields, names = _plan(cls)
     kwargs = {}
-    for f in dataclasses.fields(cls):
-        if f.name == "header":
+    for name, annotation, meta, required in fields:
+        if name not in body:
+            if required:
+                raise MessageError(f"{getattr(cls, 'SCHEMA', cls.__name__)}: missing field {name!r}")
             continue
-        if f.name not in body:
-            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-                raise MessageError(f"{getattr(cls, 'SCHEMA', cls.__name__)}: missing field {f.name!r}")
-            continue
-        kwargs[f.name] = _check(cls, f.name, hints[f.name], body[f.name], f.metadata)
-    unknown = set(body) - {f.name for f in dataclasses.fields(cls)}
+        kwargs[name] = _check(cls, name, annotation, body[name], meta)
+    unknown = body.keys() - names
     if unknown:
         raise MessageError(f"{getattr(cls, 'SCHEMA', cls.__name__)}: unknown fields {sorted(unknown)}")
     if header is not None:
