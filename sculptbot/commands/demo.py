@@ -94,7 +94,8 @@ def cmd_demo(args) -> int:
         with Cell(cfg) as cell:
             cell.wait_for(["world", "arm", *cell.cameras], timeout=300)
             recorder = _spawn("record", "-o", recording, *cfg.to_args())
-            time.sleep(2.0)  # the recorder subscribes and collects service info
+            cell.wait_for(["recorder"], timeout=60)
+            time.sleep(1.0)  # the recorder's subscription reaches every publisher
             t0 = time.monotonic()
             before = cell.capture()
             print(f"demo: captured round {before['cam0'].frame} from {len(before)} cameras", flush=True)
