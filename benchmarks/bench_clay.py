@@ -75,10 +75,11 @@ def grasp_times(actions: np.ndarray) -> dict:
             s.squeeze(*a, on_closed=lambda p: closed.setdefault("p", p))
             res[k]["s"].append(time.perf_counter() - t)
             res[k]["vol"].append(s.volume() / v0[k] - 1)
-            lo, hi = neck_extent(closed["p"], *a[:4], sp)
+            reach = half + 0.005  # between the closed fingers (half a finger thickness), not behind them
+            lo, hi = neck_extent(closed["p"], *a[:4], sp, reach)
             if before > 2 * half + 0.005 and lo <= -half + sp and hi >= half - sp:
                 # squeezed: clay wider than d before, touching both faces when the fingers reached d
-                res[k]["neck_err"].append(neck_width(s.particles(), *a[:4], sp) - a[4])
+                res[k]["neck_err"].append(neck_width(s.particles(), *a[:4], sp, reach) - a[4])
     # reproducibility: the same grasp from the same state, twice per variant
     for k, s in sims.items():
         st = s.get_state()

@@ -331,15 +331,14 @@ class ClaySim:
 
 
 def neck_extent(points: np.ndarray, x: float, y: float, z: float, rz_deg: float, spacing: float,
-                band: float = 0.004, reach: float = OPEN_WIDTH / 2) -> tuple[float, float]:
-    """(lo, hi): where the clay through a grasp's centre starts and ends along its closing axis (metres
-    from the centre, continuum edges; (nan, nan) if no clay there).
+                reach: float = OPEN_WIDTH / 2, band: float = 0.004) -> tuple[float, float]:
+    """(lo, hi): where the clay at a grasp line starts and ends along the closing axis (metres from the
+    grasp centre; (nan, nan) if there is none).
 
-    Takes the points within `band` of the grasp line (perpendicular to the closing axis), above the
-    fingertip bottoms (+2 mm) and within `reach` of the centre; splits them where consecutive points along
-    the axis are more than 2.5 lattice spacings apart, and keeps the run through (or nearest to) the centre
-    if it comes within a spacing of it. Each particle stands for a cube of clay: half a spacing is added
-    at both ends.
+    Uses the points within `band` of the grasp line (measured across the closing axis), above the
+    fingertip bottoms + 2 mm, and within `reach` of the centre along the axis. To measure the neck a grasp
+    left, pass reach = d/2 + half a finger thickness: that keeps the clay between the fingers and drops
+    clay lying behind them. Each particle stands for a cube of clay: half a spacing is added at both ends.
     """
     th = math.radians(rz_deg)
     n = np.array([math.cos(th), math.sin(th)])
@@ -347,20 +346,14 @@ def neck_extent(points: np.ndarray, x: float, y: float, z: float, rz_deg: float,
     a = r @ n
     lat = r @ np.array([-n[1], n[0]])
     zb = max(z, STAGE_TOP + MIN_CLEARANCE) + 0.002
-    sel = np.sort(a[(np.abs(lat) < band) & (np.asarray(points)[:, 2] > zb) & (np.abs(a) < reach)])
+    sel = a[(np.abs(lat) < band) & (np.asarray(points)[:, 2] > zb) & (np.abs(a) < reach)]
     if len(sel) < 2:
         return float("nan"), float("nan")
-    cut = np.flatnonzero(np.diff(sel) > 2.5 * spacing)
-    starts, ends = np.r_[0, cut + 1], np.r_[cut, len(sel) - 1]
-    dist = [0.0 if sel[i] <= 0.0 <= sel[j] else min(abs(sel[i]), abs(sel[j])) for i, j in zip(starts, ends)]
-    k = int(np.argmin(dist))
-    if dist[k] > spacing:
-        return float("nan"), float("nan")
-    return float(sel[starts[k]] - spacing / 2), float(sel[ends[k]] + spacing / 2)
+    return float(sel.min() - spacing / 2), float(sel.max() + spacing / 2)
 
 
 def neck_width(points: np.ndarray, x: float, y: float, z: float, rz_deg: float, spacing: float,
-               band: float = 0.004, reach: float = OPEN_WIDTH / 2) -> float:
-    """Clay width along a grasp's closing axis through its centre (see neck_extent; nan if no clay)."""
-    lo, hi = neck_extent(points, x, y, z, rz_deg, spacing, band, reach)
+               reach: float = OPEN_WIDTH / 2, band: float = 0.004) -> float:
+    """Clay width along a grasp's closing axis at the grasp line (see neck_extent; nan if no clay)."""
+    lo, hi = neck_extent(points, x, y, z, rz_deg, spacing, reach, band)
     return hi - lo
