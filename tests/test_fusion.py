@@ -162,6 +162,14 @@ def test_a_late_frame_of_a_closed_round_is_never_mixed_into_a_later_one(start_im
     assert h.service.stats["stale_frames"] == 2
 
 
+def test_a_restarted_trigger_count_is_not_taken_for_stale_frames(start_images):
+    h = harness()
+    assert send_round(h, frames_of(start_images, 40, capture_ns=S), at_ns=S)[0][1].source_frames["cam0"] == 40
+    assert send_round(h, frames_of(start_images, 39, capture_ns=S), at_ns=2 * S) == []  # old: stale
+    out = send_round(h, frames_of(start_images, 1, capture_ns=10 * S), at_ns=10 * S)  # new capture, count reset
+    assert out[0][1].status == "ok" and out[0][1].source_frames == {c.name: 1 for c in CAMS}
+
+
 def test_a_frame_captured_long_before_the_others_is_left_out_as_stale(start_images):
     h = harness()
     frames = frames_of(start_images, 4, capture_ns=10 * S, cam1={"capture_ns": 8 * S})

@@ -11,7 +11,8 @@ input, never the wall clock, so replay makes the same decisions) passes `round_t
 frame: then it is fused from the cameras present and flagged "missing:<cam>". A newer complete round also
 closes every older one. A frame for a round already closed is stale: it is dropped and counted, never mixed
 into a later cloud. A frame whose capture time is more than `max_skew_s` off the round's median is
-excluded too and flagged "stale:<cam>".
+excluded too and flagged "stale:<cam>". An old frame number with a capture time newer than every closed
+round's (by more than the timeout) means the trigger count restarted: numbering starts over.
 
 Errors. A round that cannot give a cloud (bad intrinsics, all-zero depth, empty crop, nothing of the clay
 colour, too few cameras) publishes a PointCloud with status "error: <reason>" and no points, so whoever
@@ -70,6 +71,7 @@ class FusionService(Service):
             self.outputs["scene_cloud"] = Output("fusion/scene_cloud", PointCloud)
         self.pending: dict[int, dict] = {}  # round -> {"first_ns": int, "frames": {camera: CameraFrame}}
         self.last_closed = -1
+        self.last_capture_ns = 0  # latest capture time among the frames of closed rounds
         self.stats = {"rounds": 0, "errors": 0, "flagged": 0, "stale_frames": 0}
         self.last_problem = ""
 
@@ -83,6 +85,12 @@ class FusionService(Service):
             self._warn(ctx, f"frame on {cam}'s topic claims camera {msg.camera!r}; ignored")
             return
         r = int(msg.frame)
+        if r <= self.last_closed and msg.capture_ns > self.last_capture_ns + self.config.round_timeout_s * 1e9:
+            # An old number but a new capture: the trigger source restarted its count, not a stale frame.
+            self._warn(ctx, f"frame numbers restarted ({cam} sent {r} after round {self.last_closed})")
+            for older in sorted(self.pending):
+                self._close(ctx, older)
+            self.last_closed = -1
         if r <= self.last_closed:
             self.stats["stale_frames"] += 1
             self._warn(ctx, f"stale frame {r} from {cam}: round {self.last_closed} is already closed; dropped")
@@ -112,6 +120,7 @@ class FusionService(Service):
     def _close(self, ctx, r: int) -> None:
         frames = self.pending.pop(r)["frames"]
         self.last_closed = max(self.last_closed, r)
+        self.last_capture_ns = max(self.last_capture_ns, max(f.capture_ns for f in frames.values()))
         flags = [f"missing:{cam}" for cam in self.config.cameras if cam not in frames]
         median = float(np.median([f.capture_ns for f in frames.values()]))
         for cam in sorted(frames):
