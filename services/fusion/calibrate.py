@@ -1,14 +1,17 @@
 """Camera extrinsics from a known 3D calibration object (the paper's method, NOTES.md §1).
 
-Per camera: the object's pixels are the ones whose depth came nearer between a capture of the empty stage
-and one with the object placed (background subtraction: no colour or pose assumption, works the same on
-hardware); they are deprojected, registered to the object's model, already placed in the robot frame, by
-FPFH features + RANSAC, then refined by point-to-plane ICP. The result maps camera to robot coordinates:
-the camera's pose in the robot frame. An optional joint refinement then aligns every camera's object
-points to the model and to the other cameras' points (their views overlap on the object's top and sides).
+Per camera, with the object standing on the stage: the depth image is deprojected; the table (the dominant
+plane in every view) gives "up", and the known stage height then leaves only the stage top and the object,
+with no pose guess and no colour assumption, so hardware works the same. These points are registered to
+the known model (the object, placed in the robot frame, plus the stage top around it) by FPFH features +
+RANSAC, restarted with new seeds until the fit is good, then refined by point-to-plane ICP. The result
+maps camera to robot coordinates: the camera's pose in the robot frame. Several capture rounds can be
+pooled (depth noise averages out). An optional camera-to-camera refinement then aligns each camera's
+points to the model plus the other cameras' points (their views overlap on the object and the stage).
 
-Determinism: the model is sampled with a seeded generator, open3d's RANSAC is seeded, and everything else
-(voxel grids, features, ICP) is a function of its input.
+Determinism: the table plane is found by a seeded RANSAC of our own, open3d's registration RANSAC is
+seeded, and the rest is a function of its input (open3d's ICP sums in parallel: poses agree to ~1e-15,
+and the file keeps 9 decimals).
 """
 from __future__ import annotations
 

@@ -131,7 +131,7 @@ class FusionService(Service):
         self.stats["rounds"] += 1
         try:
             if len(frames) < self.config.min_cameras:
-                raise FusionError(f"round {r}: {len(frames)} usable camera(s) {sorted(frames)}, "
+                raise FusionError(f"{len(frames)} usable camera(s) {sorted(frames)}, "
                                   f"{self.config.min_cameras} needed")
             views = [View(cam, f.color, f.depth_mm, f.intrinsics, f.depth_scale_m, self.poses[cam])
                      for cam, f in sorted(frames.items())]
