@@ -1,7 +1,8 @@
 # The simulated cell on one machine: `sculptbot up launch/sim.yaml`.
 # A router on tcp/127.0.0.1:7447, the world (MPM clay + MuJoCo FR3 serving libfranka on 127.0.0.2),
-# the arm service driving that FR3 through the real franky client, and four simulated RealSense cameras
-# that capture one synchronous round per Tick on camera/trigger. Format: sculptbot/launch.py.
+# the arm service driving that FR3 through the real franky client, four simulated RealSense cameras that
+# capture one synchronous round per Tick on camera/trigger, and fusion, which turns each round into a
+# 2048-point clay cloud (calibration: services/fusion/calibration/sim.yaml). Format: sculptbot/launch.py.
 robot: sim
 
 router:
@@ -20,3 +21,5 @@ services:
   - {name: cam1, kind: camera, backend: sim, config: {name: cam1, trigger: true}}
   - {name: cam2, kind: camera, backend: sim, config: {name: cam2, trigger: true}}
   - {name: cam3, kind: camera, backend: sim, config: {name: cam3, trigger: true}}
+  - name: fusion
+    kind: fusion

@@ -3,6 +3,7 @@
     with Cell(bus_cfg) as cell:
         cell.wait_for(["world", "arm", "cam0"])
         frames = cell.capture()                  # one synchronous capture round from every camera
+        cloud, frames = cell.observe()           # a round and the 2048-point clay cloud fusion made of it
         result = cell.grasp([0.6, 0, 0.2, 30, 0.015])
 """
 from __future__ import annotations
@@ -13,8 +14,8 @@ import time
 import numpy as np
 
 from sculptbot.bus import Bus, BusConfig, QueryError
-from sculptbot.schemas import (CameraFrame, GraspRequest, GraspResult, GroundTruth, GroundTruthRequest, Tick,
-                               WorldCommand, WorldReply)
+from sculptbot.schemas import (CameraFrame, GraspRequest, GraspResult, GroundTruth, GroundTruthRequest, PointCloud,
+                               Tick, WorldCommand, WorldReply)
 
 TRIGGER_TOPIC = "camera/trigger"
 
@@ -27,12 +28,21 @@ class Cell:
         self._cv = threading.Condition()
         for cam in self.cameras:
             self.bus.subscribe(f"camera/{cam}/frames", self._on_frame, CameraFrame)
+        self._clouds: dict[int, PointCloud] = {}
+        self.bus.subscribe("fusion/clay_cloud", self._on_cloud, PointCloud)
         self._trigger = self.bus.publisher(TRIGGER_TOPIC, Tick)
         self._round = int(time.time())  # capture rounds are unique across runs of the tool
 
     def _on_frame(self, frame: CameraFrame) -> None:
         with self._cv:
             self._frames[(frame.camera, frame.frame)] = frame
+            self._cv.notify_all()
+
+    def _on_cloud(self, cloud: PointCloud) -> None:
+        rounds = set((cloud.source_frames or {}).values())
+        with self._cv:
+            for r in rounds:
+                self._clouds[r] = cloud
             self._cv.notify_all()
 
     def wait_for(self, services: list[str], timeout: float = 120.0) -> None:
@@ -61,6 +71,22 @@ class Cell:
                 if left <= 0:
                     raise TimeoutError(f"capture round {rnd}: no frame from {sorted(set(self.cameras) - set(got))}")
                 self._cv.wait(left)
+
+    def observe(self, timeout: float = 60.0) -> tuple[PointCloud, dict[str, CameraFrame]]:
+        """One capture round and the clay cloud fusion made of it. Raises if fusion reports an error."""
+        frames = self.capture(timeout)
+        rnd = self._round
+        deadline = time.monotonic() + timeout
+        with self._cv:
+            while rnd not in self._clouds:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError(f"no clay cloud from fusion for capture round {rnd} (is fusion running?)")
+                self._cv.wait(left)
+            cloud = self._clouds.pop(rnd)
+        if cloud.status != "ok":
+            raise RuntimeError(f"fusion failed on round {rnd}: {cloud.status}")
+        return cloud, frames
 
     def grasp(self, action, timeout: float = 120.0) -> GraspResult:
         return self.bus.query("arm/grasp", GraspRequest(action=np.asarray(action, dtype=np.float64)),

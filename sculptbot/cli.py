@@ -21,6 +21,7 @@ COMMANDS = {
     "calibrate": "sculptbot.commands.calibrate",
     "train": "sculptbot.commands.train",
     "demo": "sculptbot.commands.demo",
+    "collect": "sculptbot.commands.collect",
 }
 
 

@@ -13,7 +13,9 @@ from services.world.service import WorldService
 
 @pytest.fixture(scope="module")
 def world():
-    return Harness(WorldService.from_config_dict({"simulate_robot": False, "fidelity": "fast"}))
+    harness = Harness(WorldService.from_config_dict({"simulate_robot": False, "fidelity": "fast"}))
+    yield harness
+    harness.service.stop(harness.runner.ctx)  # ends the clay worker process
 
 
 def _render(world, cam, seed=1):

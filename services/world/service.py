@@ -1,6 +1,7 @@
 """The simulated world: MPM clay on the stage, a MuJoCo FR3 speaking libfranka, and four RGB-D cameras.
 
-The arm service drives the robot at `robot_host` with the real franky client, exactly as a real Franka.
+The clay runs in a worker process (clay_process.py: Taichi holds the GIL while a kernel runs, which would
+starve the simulated robot's 1 kHz state stream). The arm service drives the robot at `robot_host` with the real franky client, exactly as a real Franka.
 When the simulated fingers have closed and come to rest, the robot's squeeze detector hands the world the
 *executed* grasp read from MuJoCo (fingertip centre, yaw, opening); the world squeezes the clay with it
 while the simulated gripper withholds its "done" reply. So the arm cannot open, retreat or answer its
@@ -51,14 +52,15 @@ class WorldService(Service):
         self.clay = self.robot = None
         self._particles = None  # cached for renders; refreshed whenever the clay changes
         self._calibration_pose = None
-        self._snapshots: dict[str, dict] = {}
+        self._snapshots: dict[str, tuple[dict, int]] = {}  # name -> (clay state, grasp count)
+        self._grasp_count = 0  # since the last reset
         self._ctx = None
 
     # ------------------------------------------------------------------------------------ lifecycle
     def start(self, ctx) -> None:
-        from services.world.clay import ClaySim
+        from services.world.clay_process import ClayProcess
         self._ctx = ctx
-        self.clay = ClaySim(self.config.fidelity, threads=self.config.threads)
+        self.clay = ClayProcess(self.config.fidelity, threads=self.config.threads)
         self._refresh()
         if self.config.simulate_robot:
             from services.world.robot import SimRobot
@@ -70,6 +72,8 @@ class WorldService(Service):
     def stop(self, ctx) -> None:
         if self.robot is not None:
             self.robot.stop()
+        if self.clay is not None:
+            self.clay.close()
 
     def health(self):
         details = {"grasps": self._grasps(), "particles": int(self.clay.n) if self.clay else 0}
@@ -81,7 +85,7 @@ class WorldService(Service):
 
     # ------------------------------------------------------------------------------------ clay
     def _grasps(self) -> int:
-        return int(self.clay.get_state()["grasps"]) if self.clay is not None else 0
+        return self._grasp_count
 
     def _refresh(self) -> None:
         self._particles = self.clay.particles()
@@ -90,6 +94,7 @@ class WorldService(Service):
         t0 = time.perf_counter()
         with self._clay_lock:
             summary = self.clay.grasp(action)
+            self._grasp_count += 1
             self._refresh()
         if not summary["finite"]:
             raise RuntimeError(f"the clay simulation went unstable on {action.tolist()}")
@@ -138,7 +143,7 @@ class WorldService(Service):
         with self._clay_lock:
             # The clay is taken off the stage while the calibration object stands on it.
             clay = None if self._calibration_pose is not None else self._particles
-            state = scene.SceneState(particles=clay, particle_radius=self.clay.cfg.spacing / 2,
+            state = scene.SceneState(particles=clay, particle_radius=self.clay.spacing / 2,
                                      calibration_pose=self._calibration_pose)
         return render.frame_for(state, request, capture_ns=now_ns)
 
@@ -148,18 +153,20 @@ class WorldService(Service):
         if c == "reset":
             with self._clay_lock:
                 self.clay.reset()
+                self._grasp_count = 0
                 self._refresh()
             return WorldReply(ok=True, detail="clay reset to the start cylinder", grasps=0)
         if c == "save":
             with self._clay_lock:
-                self._snapshots[cmd.name or "default"] = self.clay.get_state()
+                self._snapshots[cmd.name or "default"] = (self.clay.get_state(), self._grasp_count)
             return WorldReply(ok=True, detail=f"saved {cmd.name or 'default'!r}", grasps=self._grasps())
         if c == "restore":
             snap = self._snapshots.get(cmd.name or "default")
             if snap is None:
                 raise Refused(f"no snapshot named {cmd.name!r} (saved: {sorted(self._snapshots)})")
             with self._clay_lock:
-                self.clay.set_state(snap)
+                self.clay.set_state(snap[0])
+                self._grasp_count = snap[1]
                 self._refresh()
             return WorldReply(ok=True, detail=f"restored {cmd.name or 'default'!r}", grasps=self._grasps())
         if c == "place_calibration_object":

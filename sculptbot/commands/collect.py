@@ -1,0 +1,218 @@
+"""`sculptbot collect random`: the paper's random-action dataset, collected over the running system.
+
+Per trajectory: the world resets to the start cylinder, the cell observes (capture round -> fusion's clay
+cloud), then `--grasps` times: a uniformly random grasp in the paper's ranges through the arm, observe
+again. Every transition (cloud before, executed action, cloud after, and in simulation the true surfaces)
+goes to the dataset file, rewritten atomically after each finished trajectory: an interrupted collection
+resumes with the first unfinished trajectory. A recorder logs the conversation (clouds, grasps, world
+commands; camera frames with --record-frames) to MCAP, one file per cell and run.
+
+With `--launch FILE --cells N` it starts N simulated cells itself (one robot namespace and one simulated
+robot address each, one shared router) and spreads the trajectories over them.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+import numpy as np
+import yaml
+
+from sculptbot.bus import BusConfig, add_bus_args, config_from_args
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+# The paper's ranges (NOTES.md §1), robot frame: x, y, z (m), rz (deg), d (m).
+ACTION_LOW = np.array([0.55, -0.035, 0.19, -90.0, 0.005])
+ACTION_HIGH = np.array([0.63, 0.035, 0.25, 90.0, 0.05])
+RECORDED_TOPICS = ["fusion/**", "world/**", "arm/state", "_trace/arm/**", "_trace/world/command", "_info/**",
+                   "_heartbeat/**"]
+FIELDS = ("states", "next_states", "actions", "requested", "trajectory", "step", "gt_states", "gt_next")
+
+
+def register(sub) -> None:
+    p = sub.add_parser("collect", help="collect a dataset over the running system")
+    csub = p.add_subparsers(dest="what", required=True, metavar="DATASET")
+    r = csub.add_parser("random", help="uniformly random grasps from the start shape (the paper's random data)")
+    r.add_argument("--trajectories", type=int, default=15)
+    r.add_argument("--grasps", type=int, default=10, help="grasps per trajectory")
+    r.add_argument("--out", default=os.path.join(ROOT, "data", "random.npz"))
+    r.add_argument("--seed", type=int, default=0, help="trajectory t draws its actions from seed (seed, t)")
+    r.add_argument("--launch", default=None, help="start simulated cells from this launch file first")
+    r.add_argument("--cells", type=int, default=1, help="with --launch: how many cells to run in parallel")
+    r.add_argument("--recordings", default=os.path.join(ROOT, "recordings"), help="folder for the MCAP files")
+    r.add_argument("--record-frames", action="store_true", help="also record camera frames (1.5 MB each)")
+    r.add_argument("--no-progress", action="store_true")
+    add_bus_args(r)
+    r.set_defaults(func=cmd_collect_random)
+
+
+def sample_action(rng: np.random.Generator) -> np.ndarray:
+    return rng.uniform(ACTION_LOW, ACTION_HIGH)
+
+
+class DatasetFile:
+    """Transitions in one .npz, appended a whole trajectory at a time (atomic rewrite), so it always holds
+    complete trajectories only and a restart knows where to go on."""
+
+    def __init__(self, path: str, grasps: int):
+        self.path, self.grasps = path, grasps
+        self.lock = threading.Lock()
+        self.data = {k: [] for k in FIELDS}
+        if os.path.exists(path):
+            with np.load(path) as z:
+                for k in FIELDS:
+                    if k in z:
+                        self.data[k] = list(z[k])
+
+    def done(self) -> set[int]:
+        with self.lock:
+            traj = np.asarray(self.data["trajectory"], dtype=np.int64)
+            return {int(t) for t in np.unique(traj) if np.sum(traj == t) == self.grasps}
+
+    def add(self, transitions: list[dict]) -> None:
+        with self.lock:
+            for tr in transitions:
+                for k in FIELDS:
+                    self.data[k].append(tr[k])
+            arrays = {k: np.asarray(v) for k, v in self.data.items() if v}
+            order = np.lexsort((arrays["step"], arrays["trajectory"]))
+            arrays = {k: v[order] for k, v in arrays.items()}
+            os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(self.path)), suffix=".npz")
+            os.close(fd)
+            np.savez_compressed(tmp, **arrays)
+            os.replace(tmp, self.path)
+
+
+def collect_trajectory(cell, traj: int, grasps: int, seed: int, on_grasp=None) -> list[dict]:
+    """Reset, observe, then `grasps` random grasps each followed by an observation."""
+    rng = np.random.default_rng([seed, traj])
+    cell.world("reset")
+    cloud, _ = cell.observe()
+    gt = cell.ground_truth(surface_points=2048, seed=0).surface
+    out = []
+    for step in range(grasps):
+        requested = sample_action(rng)
+        result = cell.grasp(requested)
+        if not result.ok:
+            raise RuntimeError(f"trajectory {traj} grasp {step}: the arm reported {result.error}")
+        next_cloud, _ = cell.observe()
+        next_gt = cell.ground_truth(surface_points=2048, seed=0).surface
+        out.append({"states": np.asarray(cloud.points, np.float32),
+                    "next_states": np.asarray(next_cloud.points, np.float32),
+                    "actions": np.asarray(result.executed, np.float64), "requested": requested,
+                    "trajectory": np.int32(traj), "step": np.int32(step),
+                    "gt_states": np.asarray(gt, np.float32), "gt_next": np.asarray(next_gt, np.float32)})
+        cloud, gt = next_cloud, next_gt
+        if on_grasp:
+            on_grasp()
+    return out
+
+
+def _cell_launch_files(launch: str, cells: int, folder: str) -> list[tuple[str, str]]:
+    """(robot namespace, launch file) per cell: own namespace and simulated robot address, one router."""
+    with open(launch) as fh:
+        base = yaml.safe_load(fh)
+    files = []
+    for i in range(cells):
+        spec = yaml.safe_load(yaml.safe_dump(base))
+        spec["robot"] = f"{base.get('robot', 'sim')}-{i}"
+        if i > 0:
+            spec["router"] = False
+        host = f"127.0.{10 + i}.2"
+        for entry in spec["services"]:
+            if entry["kind"] == "world":
+                entry.setdefault("config", {})["robot_host"] = host
+            if entry["kind"] == "arm":
+                entry.setdefault("config", {})["host"] = host
+        path = os.path.join(folder, f"cell{i}.yaml")
+        with open(path, "w") as fh:
+            yaml.safe_dump(spec, fh)
+        files.append((spec["robot"], path))
+    return files
+
+
+def _spawn(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "sculptbot", *args], start_new_session=True)
+
+
+def _stop(proc: subprocess.Popen, timeout: float = 30.0) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def cmd_collect_random(args) -> int:
+    from tqdm import tqdm
+
+    from sculptbot.cell import Cell
+    dataset = DatasetFile(args.out, args.grasps)
+    todo = [t for t in range(args.trajectories) if t not in dataset.done()]
+    print(f"collect: {args.trajectories - len(todo)} of {args.trajectories} trajectories already in {args.out}",
+          flush=True)
+    if not todo:
+        return 0
+    base_cfg = config_from_args(args)
+    procs: list[subprocess.Popen] = []
+    tmpdir = tempfile.mkdtemp(prefix="sculptbot-collect-")
+    if args.launch:
+        cells = [(robot, path) for robot, path in _cell_launch_files(args.launch, args.cells, tmpdir)]
+        for _, path in cells:
+            procs.append(_spawn("up", path))
+            time.sleep(2.0)  # the first file's router comes up before the others connect
+        robots = [robot for robot, _ in cells]
+    else:
+        robots = [base_cfg.robot]
+    os.makedirs(args.recordings, exist_ok=True)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    errors: list[str] = []
+    bar = tqdm(total=len(todo) * args.grasps, desc="grasps", disable=args.no_progress)
+    bar_lock = threading.Lock()
+
+    def tick():
+        with bar_lock:
+            bar.update(1)
+
+    def work(i: int, robot: str):
+        cfg = BusConfig(**{**base_cfg.__dict__, "robot": robot})
+        recorder = None
+        try:
+            with Cell(cfg) as cell:
+                cell.wait_for(["world", "arm", "fusion", *cell.cameras], timeout=600)
+                topics = RECORDED_TOPICS + (["camera/**"] if args.record_frames else [])
+                recorder = _spawn("record", "-o", os.path.join(args.recordings, f"collect-random-{robot}-{stamp}.mcap"),
+                                  "--topics", *topics, *cfg.to_args())
+                cell.wait_for(["recorder"], timeout=60)
+                for traj in todo[i::len(robots)]:
+                    dataset.add(collect_trajectory(cell, traj, args.grasps, args.seed, tick))
+        except Exception as exc:  # the other cells go on; what finished is saved
+            errors.append(f"{robot}: {type(exc).__name__}: {exc}")
+        finally:
+            if recorder is not None:
+                _stop(recorder)
+
+    threads = [threading.Thread(target=work, args=(i, r)) for i, r in enumerate(robots)]
+    try:
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    finally:
+        bar.close()
+        for p in procs:
+            _stop(p, timeout=60)
+    done = dataset.done()
+    print(f"collect: {len(done)} of {args.trajectories} trajectories ({len(done) * args.grasps} transitions) "
+          f"in {args.out}", flush=True)
+    for e in errors:
+        print(f"collect: error: {e}", file=sys.stderr, flush=True)
+    return 1 if errors else 0
