@@ -23,7 +23,8 @@ def register(sub) -> None:
     p = sub.add_parser("calibrate", help="calibrate the cameras with the calibration object")
     p.add_argument("--cameras", default="cam0,cam1,cam2,cam3", help="comma-separated camera names")
     p.add_argument("--out", default=DEFAULT_CALIBRATION, help=f"calibration file (default {DEFAULT_CALIBRATION})")
-    p.add_argument("--yaw", type=float, default=None, help="object yaw on the stage (deg; default: the world's)")
+    p.add_argument("--yaw", type=float, default=None,
+                   help="object yaw on the stage (deg; default scene.CALIB_YAW_DEG)")
     p.add_argument("--frame", type=int, default=None,
                    help="frame number of the capture round (default: one above the highest seen on the bus)")
     p.add_argument("--manual", action="store_true", help="a person places the object (hardware)")
@@ -153,12 +154,13 @@ def cmd_calibrate(args) -> int:
         print(f"[{time.monotonic() - t_start:.1f} s] world: {reply.detail}")
         return reply
 
+    yaw = args.yaw if args.yaw is not None else scene.CALIB_YAW_DEG
     placed = False
     try:
         if args.manual:
             input("Place the calibration object on the stage, then press Enter ")
         else:
-            world("place_calibration_object", **({"yaw_deg": args.yaw} if args.yaw is not None else {}))
+            world("place_calibration_object", yaw_deg=yaw)  # always sent: the model below uses the same yaw
         placed = True
         _wait_for_cameras(bus, cams, args.wait_services)
         print(f"[{time.monotonic() - t_start:.1f} s] cameras live; capturing {args.rounds} round(s)")
@@ -182,7 +184,6 @@ def cmd_calibrate(args) -> int:
             print(f"warning: could not remove the calibration object: {exc}", file=sys.stderr)
 
     numbers = [next(iter(r.values())).frame for r in rounds]
-    yaw = args.yaw if args.yaw is not None else scene.CALIB_YAW_DEG
     pts, normals, _ = _object_model(args, yaw)
     captures = {c: ([r[c].depth_mm for r in rounds], f.intrinsics, f.depth_scale_m) for c, f in rounds[0].items()}
     t0 = time.perf_counter()
