@@ -12,7 +12,8 @@ frame: then it is fused from the cameras present and flagged "missing:<cam>". A 
 closes every older one. A frame for a round already closed is stale: it is dropped and counted, never mixed
 into a later cloud. A frame whose capture time is more than `max_skew_s` off the round's median is
 excluded too and flagged "stale:<cam>". An old frame number with a capture time newer than every closed
-round's (by more than the timeout) means the trigger count restarted: numbering starts over.
+round's (by more than max_skew_s) means the trigger count restarted (a new cell session counts from 1):
+numbering starts over.
 
 Errors. A round that cannot give a cloud (bad intrinsics, all-zero depth, empty crop, nothing of the clay
 colour, too few cameras) publishes a PointCloud with status "error: <reason>" and no points, so whoever
@@ -85,7 +86,7 @@ class FusionService(Service):
             self._warn(ctx, f"frame on {cam}'s topic claims camera {msg.camera!r}; ignored")
             return
         r = int(msg.frame)
-        if r <= self.last_closed and msg.capture_ns > self.last_capture_ns + self.config.round_timeout_s * 1e9:
+        if r <= self.last_closed and msg.capture_ns > self.last_capture_ns + self.config.max_skew_s * 1e9:
             # An old number but a new capture: the trigger source restarted its count, not a stale frame.
             self._warn(ctx, f"frame numbers restarted ({cam} sent {r} after round {self.last_closed})")
             for older in sorted(self.pending):
