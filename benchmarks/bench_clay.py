@@ -95,20 +95,23 @@ def grasp_times(actions: np.ndarray) -> dict:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--grasps", type=int, default=6, help="random grasps per variant (seeded)")
+    ap.add_argument("--grasps", type=int, default=4, help="random grasps per variant (seeded)")
     args = ap.parse_args(argv)
     actions = np.random.default_rng(2024).uniform(LOW, HIGH, size=(args.grasps, 5))
 
     with tempfile.TemporaryDirectory() as tmp:
         cold = start_times(tmp)
         warm = start_times(tmp)
+    load0 = os.getloadavg()[0]
     res = grasp_times(actions)
+    load1 = os.getloadavg()[0]
     med = {k: statistics.median(v["s"]) for k, v in res.items()}
     base = med["default/atomic"]
 
     print("## Clay simulation (services/world/clay.py)\n")
     print(f"{args.grasps} seeded random grasps from the start shape (paper ranges), interleaved; threads = Taichi "
-          f"default (all cores); baseline = parallel-atomics P2G at the default fidelity, same run.\n")
+          f"default (all cores); baseline = parallel-atomics P2G at the default fidelity, same run. "
+          f"Machine load (1-min average) {load0:.1f} before, {load1:.1f} after, on {os.cpu_count()} CPUs.\n")
     print("| variant | particles | s/grasp (median) | target | vs baseline | max abs volume drift | "
           "neck error (mean abs / max abs, n) | same result twice |")
     print("|---|---|---|---|---|---|---|---|")

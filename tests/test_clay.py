@@ -191,8 +191,9 @@ def rise(rec: dict) -> float:
 
 def check_rises(recs: list[dict]) -> None:
     """Strongly squeezed clay gets > 1 mm taller between the fingers, lightly squeezed clay never loses
-    more than 0.5 mm. One strong squeeze per chain may instead extrude sideways (measured: 1 in ~25 squeezed
-    grasps, pinching a raised top above high fingertips), sinking the top by up to 4 mm, never more."""
+    more than 0.5 mm. One strong squeeze per chain may instead extrude sideways (measured: 2 of 33 squeezed
+    grasps over 6 seeded fast chains, both pinching a raised top above high fingertips), sinking the top
+    by up to 4 mm, never more."""
     strong_recs = [r for r in recs if strong(r)]
     assert sum(rise(r) > 0.001 for r in strong_recs) >= len(strong_recs) - 1, [rise(r) for r in strong_recs]
     assert all(rise(r) > -0.004 for r in strong_recs), [rise(r) for r in strong_recs]

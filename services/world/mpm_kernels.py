@@ -51,6 +51,7 @@ class Engine:
         self.C = ti.Matrix.field(3, 3, ti.f32, n_max)
         self.b = ti.Matrix.field(3, 3, ti.f32, n_max)  # elastic left Cauchy-Green tensor
         self.S = ti.Matrix.field(3, 3, ti.f32, n_max)  # stress momentum term for the next substep
+        self.jg = ti.field(ti.f32, n_max)  # J implied by the grid density (for the volume fix)
         self.gv = ti.Vector.field(3, ti.f32, (n_grid,) * 3)
         self.gm = ti.field(ti.f32, (n_grid,) * 3)
         self.n = ti.field(ti.i32, ())
@@ -103,6 +104,12 @@ class Engine:
         h_new = h + dt * hv
         for p in range(n):
             self._g2p(p, dt, dx, inv_dx, h_new, hv, fingers)
+        # the next substep's stress, from the new C: state is then (x, v, C, b), S derives from b. A loop
+        # of its own: fused into the G2P loop above, the pair ran 2x slower (measured).
+        for p in range(n):
+            b = self._update_b(self.b[p], self.C[p], self.jg[p], dt)
+            self.b[p] = b
+            self.S[p] = self._stress_term(b, dt, inv_dx)
 
     @ti.func
     def _update_b(self, b, C, jg, dt):
@@ -208,11 +215,7 @@ class Engine:
             nv += wt * gvel
             nC += 4.0 * inv_dx * wt * gvel.outer_product(dpos)
             rho += wt * self.gm[base + off]
-        # the next substep's stress, here where C and the grid density are at hand (one pass fewer)
-        jg = self.p_rho_ref[None] * dx * dx * dx / ti.max(rho, 1e-12)
-        b = self._update_b(self.b[p], nC, jg, dt)
-        self.b[p] = b
-        self.S[p] = self._stress_term(b, dt, inv_dx)
+        self.jg[p] = self.p_rho_ref[None] * dx * dx * dx / ti.max(rho, 1e-12)
         pos = self.x[p] + dt * nv
         # particle-level guards: nothing enters the stage or a finger, nothing leaves the grid
         rx = pos[0] - self.p_stage_x[None]
