@@ -1,6 +1,7 @@
-"""Issue 3's "done when", end to end over real processes: `sculptbot up` starts the world, the arm and four
-cameras; `sculptbot arm grasp` squeezes the simulated clay through the real franky client; frames before and
-after the grasp show the change; and the recorder has all of it."""
+"""The simulated cell end to end over real processes: `sculptbot up` starts the world, the arm, four
+cameras and fusion; `sculptbot arm grasp` squeezes the simulated clay through the real franky client;
+frames before and after show the change and the recorder has all of it; `sculptbot collect random`
+gathers transitions over the same running cell and resumes where it stopped."""
 from __future__ import annotations
 
 import os
@@ -10,6 +11,7 @@ import subprocess
 import time
 
 import numpy as np
+import pytest
 import yaml
 
 from sculptbot.bus import BusConfig
@@ -17,7 +19,7 @@ from sculptbot.cell import Cell
 from sculptbot.recordings import iter_messages
 from tests.conftest import ROOT, free_port, sculptbot_cmd, stop
 
-pytestmark = __import__("pytest").mark.slow
+pytestmark = pytest.mark.slow
 
 
 def _launch_file(tmp_path, port: int, robot_host: str) -> str:
@@ -35,22 +37,34 @@ def _launch_file(tmp_path, port: int, robot_host: str) -> str:
     return str(path)
 
 
-def test_grasp_through_franky_squeezes_the_clay_and_everything_is_recorded(tmp_path):
+@pytest.fixture(scope="module")
+def sim_cell(tmp_path_factory):
+    """A running simulated cell (fast clay fidelity) on a free port and a random robot address."""
+    tmp_path = tmp_path_factory.mktemp("cell")
     port = free_port()
     robot_host = f"127.{random.randint(1, 250)}.{random.randint(1, 250)}.{random.randint(2, 250)}"
-    launch = _launch_file(tmp_path, port, robot_host)
     cfg = BusConfig(robot=f"simcell{port}", connect=[f"tcp/127.0.0.1:{port}"])
-    recording = str(tmp_path / "cell.mcap")
-    up = subprocess.Popen(sculptbot_cmd("up", launch), start_new_session=True,
+    up = subprocess.Popen(sculptbot_cmd("up", _launch_file(tmp_path, port, robot_host)), start_new_session=True,
                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    recorder = None
     try:
         with Cell(cfg) as cell:
-            cell.wait_for(["world", "arm", "cam0", "cam1", "cam2", "cam3"], timeout=240)
-            recorder = subprocess.Popen(sculptbot_cmd("record", "-o", recording, *cfg.to_args()),
-                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            cell.wait_for(["world", "arm", "fusion", "cam0", "cam1", "cam2", "cam3"], timeout=240)
+        yield cfg, tmp_path
+    finally:
+        os.killpg(up.pid, signal.SIGINT)
+        stop(up, timeout=40)
+
+
+def test_grasp_through_franky_squeezes_the_clay_and_everything_is_recorded(sim_cell):
+    cfg, tmp_path = sim_cell
+    recording = str(tmp_path / "cell.mcap")
+    recorder = subprocess.Popen(sculptbot_cmd("record", "-o", recording, *cfg.to_args()),
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        with Cell(cfg) as cell:
             cell.wait_for(["recorder"], timeout=60)
             time.sleep(1.0)
+            cell.world("reset")
             before = cell.capture(timeout=120)
             grasp = subprocess.run(sculptbot_cmd("arm", "grasp", "0.6", "0.0", "0.2", "0.0", "0.012",
                                                  "--timeout", "180", *cfg.to_args()),
@@ -59,25 +73,48 @@ def test_grasp_through_franky_squeezes_the_clay_and_everything_is_recorded(tmp_p
             gt = cell.ground_truth(surface_points=512)
             after = cell.capture(timeout=120)
             time.sleep(2.0)
-        assert gt.grasps == 1
-        # Closing along x to 12 mm: the clay's neck along x is now about that wide (it was 60 mm).
-        band = np.abs(gt.particles[:, 1]) < 0.003
-        assert np.ptp(gt.particles[band, 0]) < 0.012 + 0.006
-        for cam in before:
-            b, a = before[cam].depth_mm.astype(int), after[cam].depth_mm.astype(int)
-            valid = (a > 0) & (b > 0)
-            assert np.mean(np.abs(a - b)[valid] > 4) > 0.002, f"{cam} saw no change"
     finally:
-        if recorder is not None:
-            recorder.send_signal(signal.SIGINT)
-            recorder.wait(30)
-        os.killpg(up.pid, signal.SIGINT)
-        stop(up, timeout=40)
+        recorder.send_signal(signal.SIGINT)
+        recorder.wait(30)
+    assert gt.grasps == 1
+    # Closing along x to 12 mm: the clay's neck along x is now about that wide (it was 60 mm).
+    band = np.abs(gt.particles[:, 1]) < 0.003
+    assert np.ptp(gt.particles[band, 0]) < 0.012 + 0.006
+    for cam in before:
+        b, a = before[cam].depth_mm.astype(int), after[cam].depth_mm.astype(int)
+        valid = (a > 0) & (b > 0)
+        assert np.mean(np.abs(a - b)[valid] > 4) > 0.002, f"{cam} saw no change"
     topics = {}
     for rec in iter_messages(recording):
         topics[rec.topic] = topics.get(rec.topic, 0) + 1
     for cam in ("cam0", "cam1", "cam2", "cam3"):
         assert topics.get(f"camera/{cam}/frames", 0) >= 2
+    assert topics.get("fusion/clay_cloud", 0) >= 2
     assert topics.get("world/squeezes") == 1
     assert topics.get("arm/state", 0) > 5
     assert topics.get("_trace/arm/grasp", 0) == 2  # the grasp request and its reply
+
+
+def test_collect_random_over_the_running_cell_and_resume(sim_cell):
+    cfg, tmp_path = sim_cell
+    out = str(tmp_path / "random.npz")
+    args = ["collect", "random", "--trajectories", "1", "--grasps", "2", "--out", out, "--seed", "3",
+            "--recordings", str(tmp_path), "--no-progress", *cfg.to_args()]
+    run = subprocess.run(sculptbot_cmd(*args), capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stdout + run.stderr
+    with np.load(out) as z:
+        assert z["states"].shape == (2, 2048, 3) and z["next_states"].shape == (2, 2048, 3)
+        assert list(z["trajectory"]) == [0, 0] and list(z["step"]) == [0, 1]
+        np.testing.assert_allclose(z["actions"][:, :2], z["requested"][:, :2], atol=3e-3, rtol=0)  # metres
+        np.testing.assert_allclose(z["actions"][:, 3], z["requested"][:, 3], atol=0.5, rtol=0)  # degrees
+        # Step 1 starts from where step 0 ended.
+        np.testing.assert_array_equal(z["states"][1], z["next_states"][0])
+        for fused, true in ((z["states"][0], z["gt_states"][0]), (z["next_states"][1], z["gt_next"][1])):
+            from scipy.spatial import cKDTree
+            err = (cKDTree(true).query(fused)[0].mean() + cKDTree(fused).query(true)[0].mean()) / 2
+            # Fusion's own accuracy target (2 mm) is tested in test_fusion at the default clay fidelity; this
+            # cell runs the coarser fast fidelity, whose surface sample is rougher.
+            assert err < 0.003, f"fused cloud {1000 * err:.2f} mm from the true surface"
+    again = subprocess.run(sculptbot_cmd(*args), capture_output=True, text=True, timeout=120)
+    assert again.returncode == 0 and "1 of 1 trajectories already" in again.stdout
+    assert any(f.startswith("collect-random-") and f.endswith(".mcap") for f in os.listdir(tmp_path))

@@ -114,6 +114,19 @@ def collect_trajectory(cell, traj: int, grasps: int, seed: int, on_grasp=None) -
     return out
 
 
+def _with_retries(run, what: str, attempts: int = 3):
+    """A trajectory that fails (a robot error, a lost frame) is collected again from the reset: its
+    actions come from its own seed, so the retry is the same trajectory."""
+    for attempt in range(1, attempts + 1):
+        try:
+            return run()
+        except (RuntimeError, TimeoutError) as exc:
+            if attempt == attempts:
+                raise
+            print(f"collect: {what} failed ({exc}); attempt {attempt + 1} of {attempts}", file=sys.stderr,
+                  flush=True)
+
+
 def _cell_launch_files(launch: str, cells: int, folder: str) -> list[tuple[str, str]]:
     """(robot namespace, launch file) per cell: own namespace and simulated robot address, one router."""
     with open(launch) as fh:
@@ -193,7 +206,8 @@ def cmd_collect_random(args) -> int:
                                   "--topics", *topics, *cfg.to_args())
                 cell.wait_for(["recorder"], timeout=60)
                 for traj in todo[i::len(robots)]:
-                    dataset.add(collect_trajectory(cell, traj, args.grasps, args.seed, tick))
+                    dataset.add(_with_retries(lambda: collect_trajectory(cell, traj, args.grasps, args.seed, tick),
+                                              f"{robot} trajectory {traj}"))
         except Exception as exc:  # the other cells go on; what finished is saved
             errors.append(f"{robot}: {type(exc).__name__}: {exc}")
         finally:

@@ -16,6 +16,9 @@ import threading
 def _serve(conn, fidelity: str, threads: int | None) -> None:
     from services.world.clay import ClaySim
     sim = ClaySim(fidelity, threads=threads)
+    # Taichi compiles a kernel on its first call (15-18 s cold): do that now, on a throwaway copy, rather
+    # than in the first grasp, where the held gripper would wait for it.
+    sim.fork().grasp([0.6, 0.0, 0.2, 0.0, 0.03])
     conn.send(("ok", {"n": sim.n, "spacing": sim.cfg.spacing}))
     while True:
         try:
