@@ -121,7 +121,16 @@ def _capture_round(bus, trigger, frames: queue.SimpleQueue, cams: list[str], fir
 
 
 def cmd_calibrate(args) -> int:
-    from sculptbot.bus import Bus, QueryError
+    from sculptbot.bus import Bus
+    bus = Bus(config_from_args(args))
+    try:
+        return _calibrate(args, bus)
+    finally:
+        bus.close()  # an open session keeps the process alive
+
+
+def _calibrate(args, bus) -> int:
+    from sculptbot.bus import QueryError
     from sculptbot.schemas import CameraFrame, Tick, WorldCommand, WorldReply
     from services.fusion import calibrate
     from services.fusion.pipeline import FusionError
@@ -129,7 +138,6 @@ def cmd_calibrate(args) -> int:
 
     t_start = time.monotonic()
     cams = [c for c in args.cameras.split(",") if c]
-    bus = Bus(config_from_args(args))
     frames: queue.SimpleQueue = queue.SimpleQueue()
     seen = [0]
 
@@ -143,12 +151,12 @@ def cmd_calibrate(args) -> int:
 
     def world(command: str, **kw) -> WorldReply:
         deadline = time.monotonic() + args.wait_services
-        while True:  # the world may still be starting
+        while True:  # the world may still be starting: its queryable can answer "Timeout" until it serves
             try:
                 reply = bus.query("world/command", WorldCommand(command=command, args=kw or None), WorldReply, 5.0)
                 break
             except QueryError as exc:
-                if exc.kind != "timeout" or time.monotonic() > deadline:
+                if exc.kind == "bad_request" or time.monotonic() > deadline:
                     raise
                 time.sleep(0.5)
         print(f"[{time.monotonic() - t_start:.1f} s] world: {reply.detail}")
@@ -191,7 +199,6 @@ def cmd_calibrate(args) -> int:
         regs = calibrate.calibrate(captures, pts, normals, seed=args.seed, refine=args.refine)
     except FusionError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        bus.close()
         return 1
     calibrate.save(args.out, regs, note=f"sculptbot calibrate, frames {numbers}, object yaw {yaw} deg"
                    + (", camera-to-camera refined" if args.refine else ""))
@@ -209,5 +216,4 @@ def cmd_calibrate(args) -> int:
         print(f"| {name} | {r.fitness:.3f} | {r.rmse_m * 1000:.2f} | {err} |")
     if truth:
         print("(errors against the simulated cameras' true poses, from their services' configs)")
-    bus.close()
     return 0
