@@ -229,11 +229,12 @@ class ClaySim:
         """One grasp with the executed values; returns a summary dict.
 
         The fingers stand open at `open_width` (fingertip separation) centred at (x, y), yaw rz_deg
-        (0: closing along robot x), fingertip bottoms at z (raised to stage top + 1 mm if lower). They close
-        at finger_speed to separation d, the clay's velocities are zeroed and it settles (damped) in the
-        closed fingers, the fingers open and retreat (removed), and the clay settles again and is left at rest. Clay lying in a
-        finger's footprint when the grasp starts is pushed out of the finger's face on the first substep,
-        standing in for the descent onto it.
+        (0: closing along robot x; wrapped to [-90, 90)), fingertip bottoms at z (raised to stage top + 1 mm
+        if lower). They close at finger_speed to separation d; the clay's velocities are zeroed and it
+        settles (damped) in the closed fingers; the fingers open and retreat (removed); the clay settles
+        again and is left at rest. Clay lying in a finger's footprint when the grasp starts is pushed out
+        of the finger's face on the first substep, standing in for the descent onto it. Not thread-safe:
+        call a process's sims from one thread at a time.
 
         on_closed: optional callable given particles() (robot frame) when the fingers reach d, before the
         clay is stopped (for checks and rendering of the closed grasp).
