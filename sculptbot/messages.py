@@ -95,8 +95,9 @@ def _pack_value(value):
         if value.dtype.name not in ALLOWED_DTYPES:
             raise MessageError(f"array dtype {value.dtype} cannot be sent")
         return {"__nd__": value.dtype.name, "shape": list(value.shape),
-                # A byte view, not a copy: msgpack copies it once into the packed buffer.
-                "data": memoryview(np.ascontiguousarray(value)).cast("B")}
+                # A byte view, not a copy: msgpack copies it once into the packed buffer. (A view of an
+                # empty array cannot be cast.)
+                "data": memoryview(np.ascontiguousarray(value)).cast("B") if value.size else b""}
     if isinstance(value, np.generic):
         return value.item()
     if dataclasses.is_dataclass(value):

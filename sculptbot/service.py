@@ -344,11 +344,12 @@ def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading
     info_pub = bus.publisher(f"{INFO}/{service.name}", ServiceInfo)
     info_bytes = encode(info_pub.put(info))
 
+    info_key = bus.key(f"{INFO}/{service.name}/{bus.instance}")
+
     def answer_info(q: zenoh.Query):  # late recorders ask for the info they missed
-        q.reply(q.key_expr, info_bytes)
+        q.reply(info_key, info_bytes)  # on our own key: replies to a wildcard get are told apart by key
         q.drop()
-    bus._declared.append(bus.session.declare_queryable(bus.key(f"{INFO}/{service.name}/{bus.instance}"),
-                                                       answer_info))
+    bus._declared.append(bus.session.declare_queryable(info_key, answer_info))
     hb_pub = bus.publisher(f"{HEARTBEAT}/{service.name}/{bus.instance}", Heartbeat)
     t0 = time.monotonic()
     state = "starting"

@@ -94,3 +94,8 @@ def test_field_type_checked():
 def test_unsendable_dtype_refused_at_encode():
     with pytest.raises(MessageError):
         encode(PointCloud(points=np.array([[object(), 1, 2]], dtype=object)))
+
+
+def test_empty_arrays_round_trip():
+    cloud = decode(encode(PointCloud(points=np.zeros((0, 3), np.float32), status="error: nothing")))
+    assert cloud.points.shape == (0, 3) and cloud.status == "error: nothing"
