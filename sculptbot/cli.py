@@ -20,6 +20,7 @@ COMMANDS = {
     "arm": "sculptbot.commands.arm",
     "calibrate": "sculptbot.commands.calibrate",
     "train": "sculptbot.commands.train",
+    "eval": "sculptbot.commands.eval",
     "demo": "sculptbot.commands.demo",
     "collect": "sculptbot.commands.collect",
 }

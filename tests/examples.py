@@ -34,4 +34,10 @@ EXAMPLES = [
     s.WorldReply(ok=True, detail="saved", grasps=0),
     s.GroundTruthRequest(surface_points=100, seed=1),
     s.GroundTruth(particles=_rng.random((10, 3), dtype=np.float32), surface=_rng.random((5, 3), dtype=np.float32)),
+    s.PredictRequest(state=_rng.random((2048, 3), dtype=np.float32), actions=np.array([[0.6, 0.0, 0.23, 10.0, 0.02]])),
+    s.PredictReply(clouds=_rng.random((2, 2048, 3), dtype=np.float32), centroids=_rng.random((2, 64, 3), dtype=np.float32),
+                   model="dynamics_approx.pt"),
+    s.ScoreRequest(state=_rng.random((2048, 3), dtype=np.float32), target=_rng.random((2048, 3), dtype=np.float32),
+                   actions=np.array([[0.6, 0.0, 0.23, 10.0, 0.02], [0.59, 0.01, 0.24, -45.0, 0.03]]), points=512),
+    s.ScoreReply(cd=np.array([0.01, 0.02]), best=0, best_cd=0.01, current_cd=0.03, points=512),
 ]

@@ -10,6 +10,7 @@ def register(sub) -> None:
     p = sub.add_parser("train", help="train a model (resumable)")
     tsub = p.add_subparsers(dest="what", required=True, metavar="MODEL")
     _register_tokenizer(tsub)
+    _register_dynamics(tsub)
 
 
 def _register_tokenizer(tsub) -> None:
@@ -37,5 +38,37 @@ def cmd_tokenizer(args) -> int:
     ckpt = train(cfg, progress=not args.no_progress, stop_at=args.stop_at)
     if args.export:
         export_weights(ckpt, Path(args.export))
+        print(f"exported {args.export}")
+    return 0
+
+
+# Defaults mirrored from services.model.train_dynamics.TrainConfig (checked by tests/test_dynamics.py), so
+# building the parser does not import torch.
+_DYNAMICS_ARGS = {"data": "data/random.npz", "centroids": "approximator", "steps": 2500, "batch": 16, "lr": 1e-3,
+                  "min_lr": 1e-5, "clip": 20.0, "whole_weight": 1.0, "centre_weight": 1.0, "seed": 0,
+                  "split_seed": 0, "test_fraction": 0.2, "rotations": 60, "width": 48, "layers": 3, "hidden": 96,
+                  "tokenizer": "", "ckpt_every_s": 120.0, "threads": 1, "out": "out/dynamics/approximator"}
+
+
+def _register_dynamics(tsub) -> None:
+    p = tsub.add_parser("dynamics", help="train the latent dynamics model (DGCNN token predictor)")
+    for name, default in _DYNAMICS_ARGS.items():
+        kw = {"choices": ["approximator", "gt"]} if name == "centroids" else {}
+        p.add_argument("--" + name.replace("_", "-"), type=type(default), default=default,
+                       help=f"(default {default!r})", **kw)
+    p.add_argument("--export", default=None, help="after training, write the service's weights file here")
+    p.add_argument("--stop-at", type=int, default=None, help="pause at this step (checkpointed; rerun to resume)")
+    p.add_argument("--no-progress", action="store_true", help="log lines instead of a progress bar")
+    p.set_defaults(func=cmd_dynamics)
+
+
+def cmd_dynamics(args) -> int:
+    from pathlib import Path
+
+    from services.model.train_dynamics import TrainConfig, export, train
+    cfg = TrainConfig(**{name: getattr(args, name) for name in _DYNAMICS_ARGS})
+    ckpt = train(cfg, progress=not args.no_progress, stop_at=args.stop_at)
+    if args.export:
+        export(ckpt, Path(args.export))
         print(f"exported {args.export}")
     return 0

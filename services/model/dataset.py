@@ -1,0 +1,193 @@
+"""The grasp dataset: loading `sculptbot collect random` files, rotation augmentation, split by trajectory.
+
+File contract (.npz, robot frame, metres): states / next_states (T, 2048, 3) float32 fused clay clouds
+before and after each grasp; actions (T, 5) float64 the EXECUTED [x, y, z, rz_deg, d]; requested (T, 5);
+trajectory (T,) int32; step (T,) int32; gt_states / gt_next (T, 2048, 3) float32 the simulator's true
+surface samples (evaluation only). A collection still running may leave a file we read as it is.
+
+Augmentation (paper): 60 rotations of 6 degrees about the stage axis (0.6, 0), cloud and action alike:
+x, y rotated, rz shifted by the angle and wrapped to [-90, 90) (the gripper is symmetric), z and d kept.
+The split is over trajectories, never over transitions or rotated copies, so no rotation of a training
+transition is ever tested on (the paper's 80/20 split over augmented copies leaked them).
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+STAGE_XY = np.array([0.6, 0.0])
+STAGE_TOP = 0.2275
+ROTATIONS = 60
+ROT_STEP_DEG = 6.0
+# The paper's action ranges (NOTES.md §1): networks see (a - LO) / (HI - LO).
+ACTION_LO = np.array([0.55, -0.035, 0.19, -90.0, 0.005])
+ACTION_HI = np.array([0.63, 0.035, 0.25, 90.0, 0.05])
+CLOUD_KEYS = ("states", "next_states", "gt_states", "gt_next")
+REQUIRED = ("states", "next_states", "actions", "trajectory")
+
+
+@dataclass
+class GraspData:
+    states: np.ndarray          # (T, N, 3) float32
+    next_states: np.ndarray
+    actions: np.ndarray         # (T, 5) float64, executed
+    trajectory: np.ndarray      # (T,) int
+    step: np.ndarray
+    gt_states: np.ndarray | None = None
+    gt_next: np.ndarray | None = None
+    source: str = ""
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+    def subset(self, idx: np.ndarray) -> "GraspData":
+        take = lambda a: None if a is None else a[idx]  # noqa: E731
+        return GraspData(self.states[idx], self.next_states[idx], self.actions[idx], self.trajectory[idx],
+                         self.step[idx], take(self.gt_states), take(self.gt_next), self.source)
+
+
+def load(path: str | Path) -> GraspData:
+    """Read a dataset file; arrays are checked for the contract's shapes and truncated to the shortest
+    complete prefix (a collection appending while we read may have written some arrays further)."""
+    with np.load(path) as f:
+        missing = [k for k in REQUIRED if k not in f]
+        if missing:
+            raise ValueError(f"{path}: missing arrays {missing}")
+        arrays = {k: f[k] for k in f.files}
+    n = min(len(arrays[k]) for k in REQUIRED)
+    for k in CLOUD_KEYS:
+        if k in arrays and (arrays[k].ndim != 3 or arrays[k].shape[2] != 3):
+            raise ValueError(f"{path}: {k} must be (T, N, 3), got {arrays[k].shape}")
+    if arrays["actions"].ndim != 2 or arrays["actions"].shape[1] != 5:
+        raise ValueError(f"{path}: actions must be (T, 5), got {arrays['actions'].shape}")
+    gt = all(k in arrays for k in ("gt_states", "gt_next"))
+    if gt:
+        n = min(n, len(arrays["gt_states"]), len(arrays["gt_next"]))
+    step = arrays.get("step", np.zeros(n, np.int32))
+    return GraspData(arrays["states"][:n].astype(np.float32), arrays["next_states"][:n].astype(np.float32),
+                     arrays["actions"][:n].astype(np.float64), arrays["trajectory"][:n].astype(np.int64),
+                     np.asarray(step[:n], np.int64),
+                     arrays["gt_states"][:n].astype(np.float32) if gt else None,
+                     arrays["gt_next"][:n].astype(np.float32) if gt else None, source=str(path))
+
+
+def split_by_trajectory(trajectory: np.ndarray, test_fraction: float = 0.2, seed: int = 0
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """(train, test) transition indices; whole trajectories go to one side. At least one trajectory is
+    held out when there are two or more."""
+    ids = np.unique(trajectory)
+    rng = np.random.default_rng(seed)
+    ids = ids[rng.permutation(len(ids))]
+    n_test = int(round(test_fraction * len(ids)))
+    n_test = min(max(n_test, 1 if len(ids) > 1 else 0), len(ids) - 1 if len(ids) > 1 else 0)
+    test_ids = np.sort(ids[:n_test])
+    is_test = np.isin(trajectory, test_ids)
+    return np.flatnonzero(~is_test), np.flatnonzero(is_test)
+
+
+# ---- rotation augmentation ----
+def wrap_rz(rz: np.ndarray) -> np.ndarray:
+    return (np.asarray(rz) + 90.0) % 180.0 - 90.0
+
+
+def rotate_points(points: np.ndarray, deg: float) -> np.ndarray:
+    """Rotate (..., 3) points by deg about the vertical axis through the stage centre."""
+    th = np.deg2rad(deg)
+    c, s = np.cos(th), np.sin(th)
+    out = np.array(points, copy=True)
+    x, y = points[..., 0] - STAGE_XY[0], points[..., 1] - STAGE_XY[1]
+    out[..., 0] = STAGE_XY[0] + c * x - s * y
+    out[..., 1] = STAGE_XY[1] + s * x + c * y
+    return out
+
+
+def rotate_actions(actions: np.ndarray, deg: float) -> np.ndarray:
+    out = np.array(actions, dtype=np.float64, copy=True)
+    out[..., :3] = rotate_points(out[..., :3], deg)
+    out[..., 3] = wrap_rz(out[..., 3] + deg)
+    return out
+
+
+def rotation_deg(k: int) -> float:
+    """Angle of augmentation copy k (0 is the original)."""
+    return (k % ROTATIONS) * ROT_STEP_DEG
+
+
+def normalize_actions(actions) -> np.ndarray:
+    return (np.asarray(actions, np.float64) - ACTION_LO) / (ACTION_HI - ACTION_LO)
+
+
+def actions_in_range(actions: np.ndarray, tol: float = 1e-6) -> np.ndarray:
+    """(B,) bool: inside the paper's ranges. z below the stage is allowed (the arm clamps it), as is the
+    wrap point rz = 90 (the same yaw as -90)."""
+    a = np.asarray(actions, np.float64)
+    return np.all((a >= ACTION_LO - tol) & (a <= ACTION_HI + tol), axis=-1)
+
+
+def random_actions(rng: np.random.Generator, n: int) -> np.ndarray:
+    """Requested actions drawn uniformly from the paper's ranges (rz in [-90, 90))."""
+    return ACTION_LO + rng.random((n, 5)) * (ACTION_HI - ACTION_LO)
+
+
+def executed(requested: np.ndarray) -> np.ndarray:
+    """What the arm executes: z raised to stage top + 1 mm, rz wrapped (DEVELOPERS.md)."""
+    a = np.array(requested, np.float64, copy=True)
+    a[..., 2] = np.maximum(a[..., 2], STAGE_TOP + 0.001)
+    a[..., 3] = wrap_rz(a[..., 3])
+    return a
+
+
+# ---- a dataset from the clay simulator alone (no cameras), in the same file format ----
+def make_sim_dataset(path: str | Path, trajectories: int, steps: int, seed: int = 0, points: int = 2048,
+                     log=print) -> Path:
+    """Random grasps from the start shape with ClaySim (fast fidelity, one thread), written in the
+    collection's format. states are one surface sampling and gt_* another (no fusion, no camera noise):
+    a stand-in for `sculptbot collect random`. Resumable: finished trajectories in `path` are kept."""
+    from services.world.clay import ClaySim
+
+    path = Path(path)
+    keys = ("states", "next_states", "actions", "requested", "trajectory", "step", "gt_states", "gt_next")
+    data = {k: [] for k in keys}
+    if path.exists():
+        with np.load(path) as f:
+            data = {k: list(f[k]) for k in keys}
+    done = set(int(t) for t in data["trajectory"])
+    sim = ClaySim(fidelity="fast", threads=1)
+    for t in range(trajectories):
+        if t in done:
+            continue
+        rng = np.random.default_rng([seed, t])
+        sim.reset()
+        before = sim.surface_points(points, seed=2 * (t * 1000))
+        gt_before = sim.surface_points(points, seed=2 * (t * 1000) + 1)
+        for s, req in enumerate(random_actions(rng, steps)):
+            act = executed(req)
+            info = sim.grasp(act)
+            if not info["finite"]:
+                raise RuntimeError(f"clay sim diverged at trajectory {t} step {s}")
+            after = sim.surface_points(points, seed=2 * (t * 1000 + s + 1))
+            gt_after = sim.surface_points(points, seed=2 * (t * 1000 + s + 1) + 1)
+            for k, v in zip(keys, (before, after, act, req, t, s, gt_before, gt_after)):
+                data[k].append(v)
+            before, gt_before = after, gt_after
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez(tmp, **{k: np.asarray(v, dtype=np.int32 if k in ("trajectory", "step") else None)
+                         for k, v in data.items()})
+        os.replace(tmp, path)
+        log(f"trajectory {t + 1}/{trajectories}: {len(data['actions'])} transitions -> {path}")
+    return path
+
+
+if __name__ == "__main__":
+    import argparse
+
+    p = argparse.ArgumentParser(description="make a ClaySim-only grasp dataset in the collection format")
+    p.add_argument("path")
+    p.add_argument("--trajectories", type=int, default=15)
+    p.add_argument("--steps", type=int, default=10)
+    p.add_argument("--seed", type=int, default=0)
+    a = p.parse_args()
+    make_sim_dataset(a.path, a.trajectories, a.steps, a.seed)

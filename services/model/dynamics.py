@@ -1,0 +1,319 @@
+"""Latent dynamics model (SculptBot's DGCNN token predictor) on the frozen dVAE tokenizer.
+
+state cloud (robot frame) --normalise--> dVAE tokens at 64 centres --frozen dgcnn_2--> per-patch decoder
+features. For a batch of actions, the next-state centres come from the centroid approximator (planning) or
+from FPS on the true next state (teacher forcing, as the paper's final models were trained). A small DGCNN on
+the kNN graph of the next centres turns [source patch features, geometry, action] into decoder features
+(residual: the identity is "each patch keeps its shape") and a small correction of each next centre (the
+approximator's centres are rough); the frozen folding decoder turns the features into 64 x 32 points, one
+patch around each corrected centre.
+
+Frames. Everything inside runs in the STATE's unit-sphere frame: u = (p - c_s) / r_s with the state's own
+centroid c_s and max radius r_s (what the dVAE sees for the state). The next state is predicted in that
+same frame, so its cloud maps back to the robot frame exactly with (c_s, r_s): no estimate of the next
+state's centroid or scale is needed, and squeezing shows up as patches moving inside the frame.
+
+Source patch of each next centre: with approximator centres, node i is where the state's centre i went
+(one-to-one); FPS centres of the true next state have no such correspondence, so each takes the nearest state
+centre's features (the paper's code fed the state tokens in FPS order, unrelated to the next centres).
+
+Edge conv (no normalisation layers, LeakyReLU): W [x_j - x_i, x_i] = W_a x_j + (W_b - W_a) x_i, and since
+LeakyReLU is increasing, max_j act(W_a x_j + c_i) = act(max_j W_a x_j + c_i): per node, not per edge.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from services.model.approximator import FINGER_HEIGHT, ApproximatorConfig, knn_edges, push_by_fingers
+from services.model.dataset import ACTION_HI, ACTION_LO
+from services.model.dvae import DiscreteVAE, DVAEConfig, _fold_bn
+from services.model.geometry import gather_points, knn, normalize_unit_sphere, square_distance
+
+WEIGHTS_DIR = Path(__file__).parent / "weights"
+DEFAULT_WEIGHTS = WEIGHTS_DIR / "dynamics_approx.pt"
+TOKENIZER_WEIGHTS = WEIGHTS_DIR / "tokenizer_cpu.pth"
+TOKENIZER_FALLBACK = Path("out/tokenizer/ckpt-last.pth")
+SCALED_ORIGIN = torch.tensor([0.6, 0.0, 0.24])   # the planner's frame: (p - origin) * 10
+GEOM_DIMS = 17
+CENTROID_MODES = ("approximator", "gt")
+
+
+@dataclass(frozen=True)
+class DynamicsConfig:
+    width: int = 48       # edge-conv width
+    layers: int = 3
+    hidden: int = 96      # head
+    k: int = 4            # graph on the next centres, self included (the paper's k)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+class TokenPredictor(nn.Module):
+    def __init__(self, feat_dims: int, cfg: DynamicsConfig = DynamicsConfig()):
+        super().__init__()
+        self.cfg = cfg
+        w = cfg.width
+        self.inp = nn.Linear(feat_dims + GEOM_DIMS, w)
+        self.edges = nn.ModuleList([nn.Linear(2 * w, w) for _ in range(cfg.layers)])
+        self.feat_dims = feat_dims
+        # Outputs: a residual on the source features and a correction of the node's centre (state frame).
+        self.head = nn.Sequential(nn.Linear(w * cfg.layers + w, cfg.hidden), nn.LeakyReLU(0.2),
+                                  nn.Linear(cfg.hidden, feat_dims + 3))
+        nn.init.zeros_(self.head[2].weight)   # start from the identity: patches keep shape and centre
+        nn.init.zeros_(self.head[2].bias)
+
+    def forward(self, f_src: torch.Tensor, geom: torch.Tensor, coor: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """f_src (B, G, F), geom (B, G, GEOM_DIMS), coor (B, G, 3) -> decoder features (B, G, F) and
+        corrected centres (B, G, 3)."""
+        bsz, g, _ = coor.shape
+        k = self.cfg.k
+        idx = knn(coor, coor, k).reshape(bsz, g * k, 1)
+        h = F.leaky_relu(self.inp(torch.cat([f_src, geom], -1)), 0.2)
+        feats = [h]
+        for lin in self.edges:
+            c = h.shape[-1]
+            w_a, w_b = lin.weight[:, :c], lin.weight[:, c:]
+            p = h @ w_a.t()
+            q = torch.addmm(lin.bias, h.reshape(-1, c), (w_b - w_a).t()).view(bsz, g, -1)
+            pmax = p.gather(1, idx.expand(-1, -1, p.shape[-1])).view(bsz, g, k, -1).amax(2)
+            h = F.leaky_relu(pmax + q, 0.2)
+            feats.append(h)
+        out = self.head(torch.cat(feats, -1))
+        return f_src + out[..., :self.feat_dims], coor + out[..., self.feat_dims:]
+
+
+def normalized_actions(actions: torch.Tensor) -> torch.Tensor:
+    """(B, 5) -> (B, 7): the paper's [0, 1] normalisation, plus sin/cos of 2 rz (rz = -90 and 90 are the
+    same yaw for the symmetric gripper; the plain normalised value jumps there)."""
+    lo = torch.as_tensor(ACTION_LO, dtype=actions.dtype)
+    hi = torch.as_tensor(ACTION_HI, dtype=actions.dtype)
+    th2 = torch.deg2rad(actions[:, 3:4]) * 2
+    return torch.cat([(actions - lo) / (hi - lo), torch.sin(th2), torch.cos(th2)], -1)
+
+
+def geometry_features(next_u: torch.Tensor, src_u: torch.Tensor, actions: torch.Tensor,
+                      centre: torch.Tensor, radius: torch.Tensor) -> torch.Tensor:
+    """Per node: next centre (state frame), its displacement from its source centre, its position in the
+    grasp frame (along the closing axis, along the faces, above the fingertips; 3 cm units), its distance
+    outside the final finger face (1 cm units), and the normalised action. -> (B, G, 17)."""
+    a = actions.to(next_u.dtype)
+    p = next_u * radius + centre                          # robot frame
+    th = torch.deg2rad(a[:, 3])
+    cos, sin = torch.cos(th)[:, None], torch.sin(th)[:, None]
+    rx, ry = p[..., 0] - a[:, 0:1], p[..., 1] - a[:, 1:2]
+    along = rx * cos + ry * sin
+    across = -rx * sin + ry * cos
+    above = p[..., 2] - a[:, 2:3]
+    outside = along.abs() - a[:, 4:5] / 2
+    local = torch.stack([along / 0.03, across / 0.03, above / FINGER_HEIGHT * 2, outside / 0.01], -1)
+    act = normalized_actions(a).unsqueeze(1).expand(-1, next_u.shape[1], -1)
+    return torch.cat([next_u, next_u - src_u, local, act], -1)
+
+
+class DynamicsModel(nn.Module):
+    """Frozen tokenizer + token predictor. Clouds in and out are robot frame, metres."""
+
+    def __init__(self, tokenizer: DiscreteVAE, cfg: DynamicsConfig = DynamicsConfig(),
+                 centroids: str = "approximator"):
+        super().__init__()
+        if centroids not in CENTROID_MODES:
+            raise ValueError(f"centroids must be one of {CENTROID_MODES}")
+        self.tokenizer = tokenizer.eval()
+        for p in self.tokenizer.parameters():
+            p.requires_grad_(False)
+        self.cfg = cfg
+        self.centroids = centroids           # what it was trained on (reported; prediction may use either)
+        self.predictor = TokenPredictor(tokenizer.config.decoder_dims, cfg)
+        self.meta: dict = {}
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        self.tokenizer.eval()                # frozen: BatchNorm statistics stay the pretrained ones
+        return self
+
+    # -- state ------------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def encode_state(self, cloud: torch.Tensor) -> dict[str, torch.Tensor]:
+        """(B, N, 3) or (N, 3) robot-frame clouds -> the state code: centre c (B,1,3), radius r (B,1,1),
+        patch centres u (B,G,3) in the state frame, robot-frame centroids (B,G,3), source features (B,G,F)."""
+        if cloud.ndim == 2:
+            cloud = cloud.unsqueeze(0)
+        u, c, r = normalize_unit_sphere(cloud.float())
+        tokens, centres = self.tokenizer.encode(u)
+        return self.code_from_tokens(tokens, centres, c, r)
+
+    @torch.no_grad()
+    def code_from_tokens(self, tokens, centres, c, r) -> dict[str, torch.Tensor]:
+        tk = self.tokenizer
+        feat = tk.dgcnn_2(tk.codebook[tokens], centres)
+        return {"c": c, "r": r, "u": centres, "centroids": centres * r + c, "feat": feat, "tokens": tokens}
+
+    # -- next state -------------------------------------------------------------------------------------
+    def approximator_centres(self, code: dict, actions: torch.Tensor) -> torch.Tensor:
+        """Next centres (B, G, 3) in the state frame from the approximator; code holds ONE state."""
+        nxt = fast_next_centroids(code["centroids"][0], actions)
+        return (nxt - code["c"]) / code["r"]
+
+    def features(self, code: dict, next_u: torch.Tensor, actions: torch.Tensor,
+                 one_to_one: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        """Decoder features (B, G, F) and corrected centres (B, G, 3) for next centres next_u (B, G, 3).
+        code may hold one state (broadcast over the batch) or B states."""
+        bsz = next_u.shape[0]
+        feat, src = code["feat"], code["u"]
+        if feat.shape[0] != bsz:
+            feat, src = feat.expand(bsz, -1, -1), src.expand(bsz, -1, -1)
+        if not one_to_one:
+            nearest = square_distance(next_u, src).argmin(-1)
+            feat, src = gather_points(feat, nearest), gather_points(src, nearest)
+        geom = geometry_features(next_u, src, actions, code["c"], code["r"])
+        return self.predictor(feat, geom, next_u)
+
+    def decode(self, feats: torch.Tensor):
+        """-> coarse (B,G,8,3), fine (B,G,32,3) patch-relative, state frame."""
+        return self.tokenizer.decoder(feats)
+
+    @torch.no_grad()
+    def decode_fine(self, feats: torch.Tensor, stride: int = 1) -> torch.Tensor:
+        """Fine points (B, G, 32 / stride, 3), patch-relative: fine[:, :, ::stride] of decode(), computing only
+        those (fine point m * 4 + s is coarse point m folded with seed s, so a stride of 2 or 4 drops seeds)."""
+        dec = self.tokenizer.decoder
+        if stride == 1:
+            return dec(feats)[1]
+        if 4 % stride:
+            raise ValueError("stride must be 1, 2 or 4")
+        bsz, g, c = feats.shape
+        f = feats.reshape(bsz * g, c)
+        coarse = dec.mlp(f).reshape(bsz * g, dec.num_coarse, 3)
+        fc = dec.final_conv
+        w0, b0 = _fold_bn(fc[0], fc[1])
+        seeds = dec.folding_seed.t()[::stride]                                     # S 2
+        h = (coarse @ w0[:, c + 2:].t() + torch.addmm(b0, f, w0[:, :c].t()).unsqueeze(1)).unsqueeze(2)
+        h = (h + (seeds @ w0[:, c:c + 2].t()).view(1, 1, len(seeds), -1)).relu_().view(-1, w0.shape[0])
+        w1, b1 = _fold_bn(fc[3], fc[4])
+        h = torch.addmm(b1, h, w1.t()).relu_()
+        off = torch.addmm(fc[6].bias, h, fc[6].weight[:, :, 0].t()).view(bsz * g, dec.num_coarse, len(seeds), 3)
+        return (off + coarse.unsqueeze(2)).reshape(bsz, g, -1, 3)
+
+    @torch.no_grad()
+    def predict(self, code: dict, actions: torch.Tensor, next_u: torch.Tensor | None = None,
+                one_to_one: bool = True) -> torch.Tensor:
+        """Next clouds (B, G * 32, 3), robot frame. Without next_u, the approximator gives the centres."""
+        actions = actions.to(torch.float32)
+        if next_u is None:
+            next_u = self.approximator_centres(code, actions)
+        feats, centres = self.features(code, next_u, actions, one_to_one)
+        _, fine = self.decode(feats)
+        return (fine + centres.unsqueeze(2)).flatten(1, 2) * code["r"] + code["c"]
+
+
+def to_scaled(p: torch.Tensor) -> torch.Tensor:
+    """Robot frame (m) -> the paper's scaled frame (p - [0.6, 0, 0.24]) * 10 (1 unit = 10 cm)."""
+    return (p - SCALED_ORIGIN.to(p.dtype)) * 10.0
+
+
+# -- files --------------------------------------------------------------------------------------------
+def file_sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def default_tokenizer_path() -> Path:
+    """The committed tokenizer when it exists; until then the running pretraining's latest checkpoint."""
+    return TOKENIZER_WEIGHTS if TOKENIZER_WEIGHTS.exists() else TOKENIZER_FALLBACK
+
+
+def save_model(model: DynamicsModel, path: Path, **meta) -> None:
+    """Predictor and the exact tokenizer it was trained against, in one file: the decoder it feeds is part
+    of the model, so a retrained tokenizer elsewhere cannot silently break it."""
+    predictor = {k: v for k, v in model.state_dict().items() if k.startswith("predictor.")}
+    torch.save({"predictor": predictor, "config": model.cfg.to_dict(), "centroids": model.centroids,
+                "tokenizer": model.tokenizer.state_dict(), "tokenizer_config": model.tokenizer.config.to_dict(),
+                "meta": {**model.meta, **meta}}, path)
+
+
+def load_model(path: Path = DEFAULT_WEIGHTS) -> DynamicsModel:
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    tok = DiscreteVAE(DVAEConfig.from_dict(ckpt["tokenizer_config"]))
+    tok.load_state_dict(ckpt["tokenizer"], strict=True)
+    model = DynamicsModel(tok, DynamicsConfig(**ckpt["config"]), ckpt["centroids"])
+    model.predictor.load_state_dict({k[len("predictor."):]: v for k, v in ckpt["predictor"].items()}, strict=True)
+    model.meta = dict(ckpt.get("meta", {}))
+    return model.eval()
+
+
+
+# -- batched inference (the model service and its benchmark) ------------------------------------------
+def fast_next_centroids(centroids: torch.Tensor, actions: torch.Tensor,
+                        cfg: ApproximatorConfig = ApproximatorConfig()) -> torch.Tensor:
+    """approximator.approximate_next_centroids, same maths, 5-6x faster at 2500 actions: float32, the
+    relaxation in node-major layout (N, B, 3) so gathers and scatters move contiguous rows, per-edge
+    weights hoisted out of the sweeps, and grasps that touch no centroid skipped (they change nothing).
+    Equal to the reference within float32 rounding (tests/test_dynamics.py)."""
+    c = centroids.to(torch.float32)
+    a = actions.to(torch.float32)
+    edges = knn_edges(c.double(), cfg.k)                 # same graph as the reference (float64 distances)
+    i, j = edges[:, 0], edges[:, 1]
+    rest = (c[j] - c[i]).norm(dim=-1)
+    pushed, held = push_by_fingers(c, a, cfg)
+    out = pushed
+    touched = held.any(1)
+    if bool(touched.any()):
+        p = pushed[touched].transpose(0, 1).contiguous()                     # N B' 3
+        free = (~held[touched]).to(p.dtype).t().unsqueeze(-1)               # N B' 1
+        lo = torch.clamp(rest, max=cfg.min_edge)[:, None, None]
+        hi = torch.clamp(rest, min=cfg.max_edge)[:, None, None]
+        wi, wj = free[i], free[j]
+        share = (wi + wj).clamp_min(1e-9)
+        ci, cj = wi / share, -wj / share
+        count = torch.zeros_like(free).index_add_(0, i, wi).index_add_(0, j, wj).clamp_min(1.0)
+        for _ in range(cfg.sweeps):
+            delta = p[j] - p[i]
+            length = delta.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+            violation = length - torch.minimum(torch.maximum(length, lo), hi)
+            if bool((violation.abs() < 1e-7).all()):
+                break
+            corr = delta * (violation / length)
+            p = p + torch.zeros_like(p).index_add_(0, i, corr * ci).index_add_(0, j, corr * cj) / count
+        out = pushed.clone()
+        out[touched] = p.transpose(0, 1)
+    return out
+
+
+@torch.no_grad()
+def predict_batch(model: DynamicsModel, code: dict, actions: torch.Tensor, chunk: int = 250, stride: int = 1
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """One encoded state, B actions -> next clouds (B, G * 32 / stride, 3) and centres (B, G, 3), robot frame.
+    The approximator runs on the whole batch (it is vectorised); the predictor and decoder in chunks to
+    bound memory. stride > 1 keeps every stride-th decoded point of each patch (a cheaper scoring cloud)."""
+    actions = actions.to(torch.float32)
+    next_u = model.approximator_centres(code, actions)
+    clouds, centres = [], []
+    for i in range(0, len(actions), chunk):
+        feats, cen = model.features(code, next_u[i:i + chunk], actions[i:i + chunk], one_to_one=True)
+        fine = model.decode_fine(feats, stride)
+        clouds.append((fine + cen.unsqueeze(2)).flatten(1, 2) * code["r"] + code["c"])
+        centres.append(cen * code["r"] + code["c"])
+    return torch.cat(clouds), torch.cat(centres)
+
+
+def cd_to_target(clouds: torch.Tensor, target: torch.Tensor, chunk: int = 4) -> torch.Tensor:
+    """pytorch3d CD (squared, mean each way, summed) of each cloud (B, N, 3) to one target (M, 3), same
+    frame. Chunked so each distance block stays in cache; one GEMM per chunk against the shared target."""
+    tt = (target * target).sum(-1)
+    out = []
+    for i in range(0, len(clouds), chunk):
+        a = clouds[i:i + chunk]
+        b, n, _ = a.shape
+        d = torch.addmm(tt, a.reshape(-1, 3), target.t(), alpha=-2.0).view(b, n, -1)
+        d += (a * a).sum(-1, keepdim=True)
+        d.clamp_min_(0.0)
+        out.append(d.amin(2).mean(1) + d.amin(1).mean(1))
+    return torch.cat(out)

@@ -1,0 +1,133 @@
+"""The model service (kind "model"): the latent dynamics model behind two queryables.
+
+- "model/predict": PredictRequest (state cloud, B actions) -> PredictReply (B next clouds of 2048 points and
+  their 64 predicted centres, robot frame). B <= max_predict_batch (a reply is 24 KB per action).
+- "model/score": ScoreRequest (state, target, B actions, points) -> ScoreReply (CD per action to the target,
+  best index and CD, and the current state's own CD to the target: the MPC's stopping test).
+
+The state is encoded once per query; the centroid approximator gives the next centres (as in planning).
+Deterministic: argmax tokens, FPS from index 0, no sampling anywhere, so a replayed query gets the same
+reply. Bad input (wrong shapes or dtypes, NaN/inf, an empty batch, too many actions, actions outside the
+paper's ranges, a state under 64 points, an unknown resolution) is refused with an error reply.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sculptbot.schemas import PredictReply, PredictRequest, ScoreReply, ScoreRequest
+from sculptbot.service import Endpoint, Refused, Service
+
+SCORE_POINTS = {512: 4, 1024: 2, 2048: 1}   # CD resolution -> stride over each patch's 32 decoded points
+
+
+class ModelService(Service):
+    kind = "model"
+
+    @dataclass
+    class Config:
+        weights: str = ""              # "" = services/model/weights/dynamics_approx.pt
+        max_batch: int = 10000         # actions per score query
+        max_predict_batch: int = 512   # actions per predict query
+        chunk: int = 250               # actions per forward pass
+        threads: int = 1               # NOTES §4: torch processes sharing 2 cores use one thread each
+
+    def __init__(self, config=None, name=None):
+        super().__init__(config, name)
+        self.queryables = {"predict": Endpoint("model/predict", PredictRequest, PredictReply),
+                           "score": Endpoint("model/score", ScoreRequest, ScoreReply)}
+        self.model = None
+        self.model_name = ""
+
+    def start(self, ctx) -> None:
+        import torch
+
+        from services.model.dynamics import DEFAULT_WEIGHTS, load_model
+        torch.set_num_threads(self.config.threads)
+        path = self.config.weights or str(DEFAULT_WEIGHTS)
+        self.model = load_model(path)
+        meta = self.model.meta
+        self.model_name = (f"{path} (trained on {self.model.centroids} centroids, "
+                           f"{meta.get('train_transitions', '?')} transitions of {meta.get('dataset', '?')})")
+
+    def health(self):
+        return "running", {"model": self.model_name}
+
+    def on_query(self, ctx, name, request):
+        if name == "predict":
+            return self._predict(request)
+        if name == "score":
+            return self._score(request)
+        raise Refused(f"model has no queryable {name!r}")
+
+    # -------------------------------------------------------------------------------------- handlers
+    def _predict(self, req: PredictRequest) -> PredictReply:
+        from services.model.dynamics import predict_batch
+        state = _cloud(req.state, "state", 64)
+        actions = self._actions(req.actions, self.config.max_predict_batch)
+        code = self.model.encode_state(state)
+        clouds, centres = predict_batch(self.model, code, actions, self.config.chunk)
+        return PredictReply(clouds=clouds.numpy().astype(np.float32), centroids=centres.numpy().astype(np.float32),
+                            model=self.model_name)
+
+    def _score(self, req: ScoreRequest) -> ScoreReply:
+        import torch
+
+        from services.model.dynamics import cd_to_target, predict_batch, to_scaled
+        from services.model.geometry import farthest_point_sample
+        if req.points not in SCORE_POINTS:
+            raise Refused(f"points must be one of {sorted(SCORE_POINTS)}, got {req.points}")
+        state = _cloud(req.state, "state", 64)
+        target = _cloud(req.target, "target", 1)
+        actions = self._actions(req.actions, self.config.max_batch)
+        target = _reduce(target, req.points, farthest_point_sample)
+        tgt = to_scaled(target)
+        code = self.model.encode_state(state)
+        cds = []
+        for i in range(0, len(actions), self.config.chunk):
+            clouds, _ = predict_batch(self.model, code, actions[i:i + self.config.chunk], self.config.chunk,
+                                      SCORE_POINTS[req.points])
+            cds.append(cd_to_target(to_scaled(clouds), tgt))
+        cd = torch.cat(cds).double().numpy()
+        current = float(cd_to_target(to_scaled(_reduce(state, req.points, farthest_point_sample)).unsqueeze(0), tgt)[0])
+        best = int(np.argmin(cd))
+        return ScoreReply(cd=cd, best=best, best_cd=float(cd[best]), current_cd=current, points=req.points)
+
+    def _actions(self, actions: np.ndarray, limit: int):
+        import torch
+
+        from services.model.dataset import ACTION_HI, ACTION_LO, actions_in_range
+        a = np.asarray(actions, np.float64)
+        if a.ndim != 2 or a.shape[1] != 5:
+            raise Refused(f"actions must be (B, 5), got {a.shape}")
+        if len(a) == 0:
+            raise Refused("empty batch of actions")
+        if len(a) > limit:
+            raise Refused(f"{len(a)} actions: at most {limit} per query")
+        if not np.isfinite(a).all():
+            raise Refused("actions contain NaN or inf")
+        bad = np.flatnonzero(~actions_in_range(a))
+        if len(bad):
+            raise Refused(f"{len(bad)} action(s) outside the ranges [{ACTION_LO.tolist()}, {ACTION_HI.tolist()}], "
+                          f"first at index {int(bad[0])}: {a[bad[0]].tolist()}")
+        return torch.from_numpy(a.copy())
+
+
+def _cloud(points: np.ndarray, what: str, min_points: int):
+    import torch
+    p = np.asarray(points)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise Refused(f"{what} must be (N, 3), got {p.shape}")
+    if len(p) < min_points:
+        raise Refused(f"{what} has {len(p)} points; needs at least {min_points}")
+    if not np.isfinite(p).all():
+        raise Refused(f"{what} contains NaN or inf")
+    return torch.from_numpy(np.array(p, np.float32))
+
+
+def _reduce(cloud, n: int, fps):
+    """cloud (N, 3) -> (min(N, n), 3) by farthest point sampling from index 0."""
+    if len(cloud) <= n:
+        return cloud
+    return cloud[fps(cloud.unsqueeze(0), n)[0]]

@@ -1,0 +1,260 @@
+"""Training the token predictor (`sculptbot train dynamics`): frozen tokenizer, CD-L1 on patches.
+
+Each training sample is (transition, rotation k of 60): the state, next state and action rotated by 6k degrees
+about the stage axis. The state code (tokens, centres, centroid and radius of the rotated state) and both
+kinds of next centres (the approximator's and FPS of the true next state) are computed once per sample
+before training; the next cloud is rotated and normalised per step (cheap, and keeps memory small).
+
+Loss (Point-BERT's, as in the paper's code): CD-L1 of the decoded coarse and fine patches against the true
+next-state points grouped around the same next centres (32-NN, patch-relative), in the state's unit-sphere
+frame; plus (ours, weights configurable, 0 turns them off) CD-L1 of the whole cloud and of the corrected
+centres, which the approximator's misplaced centres need (see loss_terms). Adam, cosine decay, gradient clip. Test trajectories are never read here (split by trajectory).
+
+Resumable: `<out>/ckpt-last.pth` (predictor, optimizer, step, RNG) every ckpt_every_s seconds; the batch at
+step i is a function of (seed, i) only.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from services.model import dataset as ds
+from services.model.dvae import DiscreteVAE, DVAEConfig, load_official
+from services.model.dynamics import (DynamicsConfig, DynamicsModel, default_tokenizer_path, file_sha256,
+                                     save_model)
+from services.model.approximator import approximate_next_centroids
+from services.model.geometry import chamfer_l1, farthest_point_sample, gather_points, knn
+
+
+@dataclass
+class TrainConfig:
+    data: str = "data/random.npz"
+    centroids: str = "approximator"     # next centres in training: "approximator" or "gt" (teacher forcing)
+    steps: int = 2500
+    batch: int = 16
+    lr: float = 1e-3
+    min_lr: float = 1e-5
+    clip: float = 20.0                  # the paper's gradient clip
+    whole_weight: float = 1.0           # whole-cloud CD-L1 term (0: the paper's patch loss only)
+    centre_weight: float = 1.0          # corrected centres vs the true next centres
+    seed: int = 0
+    split_seed: int = 0
+    test_fraction: float = 0.2
+    rotations: int = ds.ROTATIONS
+    width: int = DynamicsConfig.width
+    layers: int = DynamicsConfig.layers
+    hidden: int = DynamicsConfig.hidden
+    tokenizer: str = ""                 # default: the committed tokenizer, else the pretraining checkpoint
+    ckpt_every_s: float = 120.0
+    threads: int = 1
+    out: str = "out/dynamics/approximator"
+
+
+def learning_rate(cfg: TrainConfig, step: int) -> float:
+    t = min(step / max(cfg.steps, 1), 1.0)
+    return cfg.min_lr + (cfg.lr - cfg.min_lr) * (1 + math.cos(math.pi * t)) / 2
+
+
+@torch.no_grad()
+def precompute(model: DynamicsModel, data: ds.GraspData, rotations: int, progress: bool = True) -> dict:
+    """Per (transition, rotation): tokens, state-frame centres, c, r, and both kinds of next centres."""
+    from tqdm import tqdm
+    out = {k: [] for k in ("tokens", "u", "c", "r", "approx_u", "gt_u")}
+    for i in tqdm(range(len(data)), desc="encoding", disable=not progress, dynamic_ncols=True):
+        degs = [ds.rotation_deg(k) for k in range(rotations)]
+        states = torch.from_numpy(np.stack([ds.rotate_points(data.states[i], d) for d in degs]))
+        nexts = torch.from_numpy(np.stack([ds.rotate_points(data.next_states[i], d) for d in degs]))
+        acts = torch.from_numpy(np.stack([ds.rotate_actions(data.actions[i], d) for d in degs]))
+        code = model.encode_state(states)
+        nxt_u = (nexts - code["c"]) / code["r"]
+        gt_u = gather_points(nxt_u, farthest_point_sample(nxt_u, model.tokenizer.num_group))
+        approx = approximate_rotations(model, code, acts, degs)
+        for k, v in (("tokens", code["tokens"]), ("u", code["u"]), ("c", code["c"]), ("r", code["r"]),
+                     ("approx_u", approx), ("gt_u", gt_u)):
+            out[k].append(v)
+    return {k: torch.stack(v) for k, v in out.items()}   # (T, R, ...)
+
+
+def cached_precompute(model, data: ds.GraspData, cfg: TrainConfig, tok_sha: str, progress: bool, log) -> dict:
+    """precompute(), kept in out/dynamics/cache-<key>.pt: the two centroid modes share it, and so does a resume."""
+    h = hashlib.sha256(f"{tok_sha} {cfg.rotations} {len(data)}".encode())
+    h.update(np.ascontiguousarray(data.states[:, :16]).tobytes())
+    h.update(np.ascontiguousarray(data.actions).tobytes())
+    path = Path(cfg.out).parent / f"cache-{h.hexdigest()[:16]}.pt"
+    if path.exists():
+        log(f"precomputed codes from {path}")
+        return torch.load(path, weights_only=True)
+    cache = precompute(model, data, cfg.rotations, progress)
+    tmp = path.with_suffix(".tmp")
+    torch.save(cache, tmp)
+    os.replace(tmp, path)
+    log(f"precomputed codes -> {path}")
+    return cache
+
+
+def approximate_rotations(model: DynamicsModel, code: dict, acts: torch.Tensor, degs: list[float]) -> torch.Tensor:
+    """Approximator centres (R, G, 3), state frame, for the R rotated copies of one transition. The
+    approximator is rotation-equivariant about the stage axis (finger boxes and the kNN graph both rotate),
+    so copy 0's result is rotated; a copy whose FPS centres are not copy 0's rotated (a float tie picked
+    another point) is computed directly."""
+    one = lambda j: {k: v[j:j + 1] for k, v in code.items()}  # noqa: E731
+    base = approximate_next_centroids(code["centroids"][0], acts[0:1].float())[0].numpy()
+    out = []
+    for j, deg in enumerate(degs):
+        cen = code["centroids"][j].numpy()
+        if np.abs(ds.rotate_points(code["centroids"][0].numpy(), deg) - cen).max() < 1e-5:
+            nxt = torch.from_numpy(ds.rotate_points(base, deg)).unsqueeze(0)
+        else:
+            nxt = approximate_next_centroids(code["centroids"][j], acts[j:j + 1].float())
+        out.append(((nxt - one(j)["c"]) / one(j)["r"])[0])
+    return torch.stack(out)
+
+
+def batch_at(cfg: TrainConfig, n: int, step: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng([cfg.seed, step])
+    return rng.integers(0, n, cfg.batch), rng.integers(0, cfg.rotations, cfg.batch)
+
+
+def loss_terms(model: DynamicsModel, data: ds.GraspData, cache: dict, ti: np.ndarray, rk: np.ndarray,
+               centroids: str, step_seed) -> dict[str, torch.Tensor]:
+    """CD-L1 terms, state unit-sphere frame: coarse and fine patches against the true next-state points
+    grouped around the same (corrected) centres; the whole cloud (512 of the decoded points vs 512 random
+    true ones: the patch loss alone does not see patches that crowd one place and leave another bare); and
+    the corrected centres against the true next state's FPS centres."""
+    t, r = torch.from_numpy(ti), torch.from_numpy(rk)
+    c, rad = cache["c"][t, r], cache["r"][t, r]
+    code = model.code_from_tokens(cache["tokens"][t, r], cache["u"][t, r], c, rad)
+    next_u = cache["approx_u" if centroids == "approximator" else "gt_u"][t, r]
+    acts = torch.from_numpy(np.stack([ds.rotate_actions(data.actions[i], ds.rotation_deg(k))
+                                      for i, k in zip(ti, rk)])).float()
+    nxt = torch.from_numpy(np.stack([ds.rotate_points(data.next_states[i], ds.rotation_deg(k))
+                                     for i, k in zip(ti, rk)]))
+    nxt_u = (nxt - c) / rad
+    feats, centres = model.features(code, next_u, acts, one_to_one=centroids == "approximator")
+    coarse, fine = model.decode(feats)
+    gs = model.tokenizer.group_size
+    with torch.no_grad():
+        nbr = knn(centres, nxt_u, gs)
+    gt = gather_points(nxt_u, nbr) - centres.unsqueeze(2)                              # B G M 3
+    bg = coarse.shape[0] * coarse.shape[1]
+    gt = gt.reshape(bg, gs, 3)
+    pick = torch.from_numpy(np.random.default_rng(step_seed).choice(nxt_u.shape[1], 512, replace=False))
+    whole = (fine[:, :, ::4] + centres.unsqueeze(2)).flatten(1, 2)                      # B 512 3
+    return {"coarse": chamfer_l1(coarse.reshape(bg, -1, 3), gt), "fine": chamfer_l1(fine.reshape(bg, -1, 3), gt),
+            "whole": chamfer_l1(whole, nxt_u[:, pick]), "centres": chamfer_l1(centres, cache["gt_u"][t, r])}
+
+
+def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -> Path:
+    """Train to cfg.steps (or pause at stop_at), resuming from <out>/ckpt-last.pth. Returns that path."""
+    from tqdm import tqdm
+
+    torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    log_file = open(out / "train.log", "a")
+
+    def log(msg: str) -> None:
+        line = f"{time.strftime('%Y-%m-%d %H:%M:%S')} {msg}"
+        log_file.write(line + "\n")
+        log_file.flush()
+        if not progress:
+            print(line, flush=True)
+
+    data = ds.load(cfg.data)
+    train_idx, test_idx = ds.split_by_trajectory(data.trajectory, cfg.test_fraction, cfg.split_seed)
+    train_data = data.subset(train_idx)
+    tok_path = Path(cfg.tokenizer) if cfg.tokenizer else default_tokenizer_path()
+    ckpt_path = out / "ckpt-last.pth"
+    ck = torch.load(ckpt_path, map_location="cpu", weights_only=False) if ckpt_path.exists() else None
+    tokenizer = load_official(tok_path)
+    tok_sha = file_sha256(tok_path)
+    if ck is not None:
+        # The tokenizer a run started with stays its tokenizer (the pretraining checkpoint may move on).
+        if ck["train_config"]["centroids"] != cfg.centroids:
+            raise SystemExit(f"{ckpt_path} was trained with another centroid mode; use another --out")
+        tokenizer = DiscreteVAE(DVAEConfig.from_dict(ck["tokenizer_config"]))
+        tokenizer.load_state_dict(ck["tokenizer"], strict=True)
+        tok_path, tok_sha = Path(ck["meta"]["tokenizer_path"]), ck["tokenizer_sha256"]
+    torch.manual_seed(cfg.seed)
+    model = DynamicsModel(tokenizer, DynamicsConfig(cfg.width, cfg.layers, cfg.hidden), cfg.centroids)
+    opt = torch.optim.Adam(model.predictor.parameters(), lr=cfg.lr)
+    step = 0
+    if ck is not None:
+        model.predictor.load_state_dict(ck["predictor"])
+        opt.load_state_dict(ck["optimizer"])
+        torch.set_rng_state(ck["torch_rng"])
+        step = int(ck["step"])
+        log(f"resumed from {ckpt_path} at step {step}")
+    model.meta = {"dataset": str(cfg.data), "transitions": len(data), "trajectories": int(len(np.unique(data.trajectory))),
+                  "train_transitions": len(train_idx), "test_transitions": len(test_idx),
+                  "test_trajectories": sorted(int(t) for t in np.unique(data.trajectory[test_idx])),
+                  "train_trajectories": sorted(int(t) for t in np.unique(data.trajectory[train_idx])),
+                  "tokenizer_path": str(tok_path), "tokenizer_sha256": tok_sha, "train_config": asdict(cfg)}
+    log(f"config {json.dumps(asdict(cfg))} data {len(data)} transitions ({len(train_idx)} train, "
+        f"{len(test_idx)} test, test trajectories {model.meta['test_trajectories']}) tokenizer {tok_path} "
+        f"params {sum(p.numel() for p in model.predictor.parameters())}")
+    cache = cached_precompute(model, train_data, cfg, tok_sha, progress, log)
+    model.train()
+    bar = tqdm(total=cfg.steps, initial=step, disable=not progress, desc=f"dynamics[{cfg.centroids}]",
+               dynamic_ncols=True)
+    last_ckpt, t0, ema = time.monotonic(), time.monotonic(), None
+    end = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
+    while step < end:
+        lr = learning_rate(cfg, step)
+        for g in opt.param_groups:
+            g["lr"] = lr
+        terms = loss_terms(model, train_data, cache, *batch_at(cfg, len(train_data), step), cfg.centroids,
+                           [cfg.seed, step, 1])
+        loss = terms["coarse"] + terms["fine"] + cfg.whole_weight * terms["whole"] + cfg.centre_weight * terms["centres"]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.predictor.parameters(), cfg.clip)
+        opt.step()
+        step += 1
+        ema = loss.item() if ema is None else 0.98 * ema + 0.02 * loss.item()
+        bar.update(1)
+        bar.set_postfix(loss=f"{ema:.4f}")
+        if step % 50 == 0:
+            parts = " ".join(f"{k} {v.item():.4f}" for k, v in terms.items())
+            log(f"step {step} loss {loss.item():.5f} ema {ema:.5f} ({parts}) lr {lr:.2e} "
+                f"s/step {(time.monotonic() - t0) / 50:.3f}")
+            t0 = time.monotonic()
+        if time.monotonic() - last_ckpt > cfg.ckpt_every_s or step == end:
+            _checkpoint(ckpt_path, model, opt, cfg, step, tok_sha, ema)
+            last_ckpt = time.monotonic()
+    bar.close()
+    if step == 0:   # nothing to train (already done): still leave a checkpoint to export
+        _checkpoint(ckpt_path, model, opt, cfg, step, tok_sha, ema)
+    log(f"{'done' if step >= cfg.steps else 'paused'} at step {step}")
+    log_file.close()
+    return ckpt_path
+
+
+def _checkpoint(path: Path, model, opt, cfg, step, tok_sha, ema) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save({"predictor": model.predictor.state_dict(), "optimizer": opt.state_dict(), "step": step,
+                "tokenizer": model.tokenizer.state_dict(), "tokenizer_config": model.tokenizer.config.to_dict(),
+                "train_config": asdict(cfg), "torch_rng": torch.get_rng_state(), "tokenizer_sha256": tok_sha,
+                "meta": model.meta, "loss_ema": ema}, tmp)
+    os.replace(tmp, path)
+
+
+def export(ckpt_path: Path, dest: Path) -> Path:
+    """Weights file for the service: predictor + the tokenizer it was trained against + metadata."""
+    ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    cfg = TrainConfig(**ck["train_config"])
+    tokenizer = DiscreteVAE(DVAEConfig.from_dict(ck["tokenizer_config"]))
+    tokenizer.load_state_dict(ck["tokenizer"], strict=True)
+    model = DynamicsModel(tokenizer, DynamicsConfig(cfg.width, cfg.layers, cfg.hidden), cfg.centroids)
+    model.predictor.load_state_dict(ck["predictor"])
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    save_model(model, dest, **ck["meta"], steps=ck["step"], final_loss_ema=ck["loss_ema"])
+    return dest

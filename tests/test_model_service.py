@@ -1,0 +1,129 @@
+"""The model service: predict and score queryables, determinism, one encoding per query, and error replies for
+bad input. Runs on a small untrained model (its numbers mean nothing; the plumbing and maths are checked)."""
+from __future__ import annotations
+
+import msgpack
+import numpy as np
+import pytest
+import torch
+
+from sculptbot.messages import encode
+from sculptbot.schemas import ErrorReply, PredictReply, PredictRequest, ScoreReply, ScoreRequest
+from sculptbot.service import Harness, load_service_class
+from services.model.dvae import DiscreteVAE
+from services.model.dynamics import DynamicsModel, cd_to_target, save_model, to_scaled
+from services.model.service import ModelService
+from tests.test_dynamics import cylinder, squeeze_points
+
+A0 = [0.6, 0.0, 0.23, 0.0, 0.03]
+A1 = [0.595, 0.005, 0.235, 45.0, 0.02]
+A2 = [0.62, -0.03, 0.25, -90.0, 0.05]
+
+
+@pytest.fixture(scope="module")
+def harness(tmp_path_factory):
+    torch.manual_seed(0)
+    model = DynamicsModel(DiscreteVAE.from_preset("cpu").eval())
+    for p in model.predictor.head[2].parameters():     # a non-identity predictor: actions matter
+        torch.nn.init.normal_(p, std=0.01)
+    path = tmp_path_factory.mktemp("model") / "dyn.pt"
+    save_model(model, path, train_transitions=0, dataset="none")
+    svc = ModelService(ModelService.Config(weights=str(path), chunk=2))
+    return Harness(svc)
+
+
+@pytest.fixture(scope="module")
+def clouds():
+    rng = np.random.default_rng(0)
+    state = cylinder(rng)
+    return state, squeeze_points(state, np.array(A0))
+
+
+def test_registered_as_kind_model():
+    assert load_service_class("model") is ModelService
+    svc = ModelService()
+    assert {n: e.topic for n, e in svc.queryables.items()} == {"predict": "model/predict", "score": "model/score"}
+
+
+def test_predict_shapes_determinism_and_batch_independence(harness, clouds):
+    state, _ = clouds
+    acts = np.array([A0, A1, A2])
+    r1 = harness.query("predict", PredictRequest(state=state, actions=acts))
+    r2 = harness.query("predict", PredictRequest(state=state, actions=acts))
+    assert isinstance(r1, PredictReply) and r1.clouds.shape == (3, 2048, 3) and r1.centroids.shape == (3, 64, 3)
+    assert r1.clouds.tobytes() == r2.clouds.tobytes()
+    one = harness.query("predict", PredictRequest(state=state, actions=acts[1:2]))
+    np.testing.assert_allclose(one.clouds[0], r1.clouds[1], atol=1e-5)
+    assert not np.allclose(r1.clouds[0], r1.clouds[1])
+    # The predicted clay stays where the clay is (robot frame): within a few cm of the stage.
+    assert np.abs(r1.clouds[..., :2] - [0.6, 0.0]).max() < 0.1
+
+
+def test_score_matches_predict_and_encodes_once(harness, clouds, monkeypatch):
+    state, target = clouds
+    acts = np.array([A0, A1, A2, A1])
+    calls = []
+    model = harness.service.model
+    real = model.encode_state
+    monkeypatch.setattr(model, "encode_state", lambda c: (calls.append(1), real(c))[1])
+    rep = harness.query("score", ScoreRequest(state=state, target=target, actions=acts, points=2048))
+    assert calls == [1]                                       # 4 actions in chunks of 2, one encoding
+    assert isinstance(rep, ScoreReply) and rep.cd.shape == (4,) and rep.points == 2048
+    assert rep.best == int(np.argmin(rep.cd)) and rep.best_cd == rep.cd.min()
+    assert rep.cd[1] == rep.cd[3]                             # same action, same score
+    pred = harness.query("predict", PredictRequest(state=state, actions=acts)).clouds
+    want = cd_to_target(to_scaled(torch.from_numpy(pred.copy())), to_scaled(torch.from_numpy(target)))
+    np.testing.assert_allclose(rep.cd, want.numpy(), rtol=1e-4)
+    cur = cd_to_target(to_scaled(torch.from_numpy(state)).unsqueeze(0), to_scaled(torch.from_numpy(target)))
+    assert rep.current_cd == pytest.approx(float(cur[0]), rel=1e-5)
+    assert "scaled" in rep.frame and "pytorch3d" in rep.variant
+
+
+def test_score_at_lower_resolution_is_close_and_deterministic(harness, clouds):
+    state, target = clouds
+    acts = np.array([A0, A1, A2])
+    full = harness.query("score", ScoreRequest(state=state, target=target, actions=acts, points=2048))
+    fast = harness.query("score", ScoreRequest(state=state, target=target, actions=acts, points=512))
+    again = harness.query("score", ScoreRequest(state=state, target=target, actions=acts, points=512))
+    assert fast.points == 512 and fast.cd.tobytes() == again.cd.tobytes()
+    assert np.all(fast.cd >= full.cd * 0.5) and np.all(fast.cd <= full.cd * 4 + 1e-3)
+
+
+def _raw_with_empty_actions(state, target=None) -> bytes:
+    """An empty (0, 5) batch packed by hand (the codec cannot pack a zero-size array view)."""
+    req = (PredictRequest(state=state, actions=np.array([A0])) if target is None else
+           ScoreRequest(state=state, target=target, actions=np.array([A0])))
+    obj = msgpack.unpackb(encode(req), raw=False)
+    obj["body"]["actions"] = {"__nd__": "float64", "shape": [0, 5], "data": b""}
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+def test_bad_input_gets_error_replies(harness, clouds):
+    state, target = clouds
+    ok = np.array([A0])
+    bad = {
+        "NaN state": PredictRequest(state=np.where(np.arange(2048)[:, None] == 5, np.nan, state).astype(np.float32),
+                                    actions=ok),
+        "too few points": PredictRequest(state=state[:10], actions=ok),
+        "out of range d": PredictRequest(state=state, actions=np.array([[0.6, 0, 0.23, 0, 0.07]])),
+        "out of range x": PredictRequest(state=state, actions=np.array([A0, [0.7, 0, 0.23, 0, 0.02]])),
+        "inf action": PredictRequest(state=state, actions=np.array([[0.6, 0, np.inf, 0, 0.02]])),
+        "too many": PredictRequest(state=state, actions=np.repeat(ok, 513, 0)),
+        "NaN target": ScoreRequest(state=state, target=np.full((4, 3), np.nan, np.float32), actions=ok),
+        "bad resolution": ScoreRequest(state=state, target=target, actions=ok, points=300),
+    }
+    for what, req in bad.items():
+        rep = harness.query("predict" if isinstance(req, PredictRequest) else "score", req)
+        assert isinstance(rep, ErrorReply) and rep.kind == "bad_request", what
+    for name, raw in (("predict", _raw_with_empty_actions(state)), ("score", _raw_with_empty_actions(state, target))):
+        rep = harness.query_raw(name, raw)
+        assert isinstance(rep, ErrorReply) and "empty" in rep.error
+    # Wrong shapes and dtypes never reach the handler: the codec refuses them.
+    obj = msgpack.unpackb(encode(PredictRequest(state=state, actions=ok)), raw=False)
+    obj["body"]["actions"] = {"__nd__": "float64", "shape": [1, 4], "data": np.zeros(4).tobytes()}
+    rep = harness.query_raw("predict", msgpack.packb(obj, use_bin_type=True))
+    assert isinstance(rep, ErrorReply) and rep.kind == "bad_request"
+    rep = harness.query("predict", PredictRequest(state=state.astype(np.float64), actions=ok))
+    assert isinstance(rep, ErrorReply)
+    # ... and the service keeps serving.
+    assert isinstance(harness.query("predict", PredictRequest(state=state, actions=ok)), PredictReply)
