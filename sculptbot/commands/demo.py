@@ -1,8 +1,11 @@
 """`sculptbot demo`: the most complete pipeline that exists, on the simulated world.
 
-It launches the simulated cell (launch/sim.yaml: router, world, arm, four cameras) and a recorder, captures
-a round of frames, squeezes the clay with one grasp through the real franky client, captures again, and
-writes a PNG of every camera before and after, plus the MCAP recording of the whole conversation.
+It launches the simulated cell (launch/sim.yaml: router, world, arm, four cameras, fusion) and a recorder,
+then observes (a capture round from four cameras, fused into a 2048-point clay cloud), squeezes the clay with
+one grasp through the real franky client, and observes again. It writes a PNG of every camera and of the
+fused clay before and after, reports how far the fused clouds are from the simulator's true surface,
+leaves the MCAP recording of the whole conversation, and re-executes fusion against that recording
+(`sculptbot replay --check fusion`) to show it reproduces the recorded clouds byte for byte.
 """
 from __future__ import annotations
 
@@ -18,6 +21,7 @@ from sculptbot.bus import BusConfig
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 DEMO_GRASP = [0.6, 0.0, 0.20, 30.0, 0.015]  # a full-depth squeeze across the middle, 30 degrees of yaw
+CHANGE_MM = 4  # well above the simulated sensor noise (about 1 mm at 0.5 m)
 
 
 def register(sub) -> None:
@@ -44,7 +48,10 @@ def _stop(proc: subprocess.Popen, timeout: float = 20.0) -> None:
             proc.wait()
 
 
-CHANGE_MM = 4  # well above the simulated sensor noise (about 1 mm at 0.5 m)
+def surface_error_mm(cloud: np.ndarray, truth: np.ndarray) -> float:
+    """Mean nearest-neighbour distance, cloud to truth and back, averaged (fusion's accuracy measure)."""
+    from scipy.spatial import cKDTree
+    return 1000 * (cKDTree(truth).query(cloud)[0].mean() + cKDTree(cloud).query(truth)[0].mean()) / 2
 
 
 def _changed_fraction(before: np.ndarray, after: np.ndarray) -> float:
@@ -52,16 +59,18 @@ def _changed_fraction(before: np.ndarray, after: np.ndarray) -> float:
     return float(np.mean(np.abs(before.astype(np.int32) - after.astype(np.int32))[valid] > CHANGE_MM))
 
 
-def save_before_after(before: dict, after: dict, path: str) -> None:
+def save_figure(before: dict, after: dict, clouds: tuple, path: str) -> None:
+    """Rows: colour before/after, depth before/after per camera; last row the fused clouds (two views)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     cams = sorted(before)
-    fig, axes = plt.subplots(4, len(cams), figsize=(4 * len(cams), 12))
-    for j, cam in enumerate(cams):
-        for i, (label, frames, kind) in enumerate([("before", before, "color"), ("after", after, "color"),
-                                                   ("before", before, "depth"), ("after", after, "depth")]):
-            ax = axes[i, j]
+    fig = plt.figure(figsize=(4 * len(cams), 15))
+    rows = [("before", before, "color"), ("after", after, "color"), ("before", before, "depth"),
+            ("after", after, "depth")]
+    for i, (label, frames, kind) in enumerate(rows):
+        for j, cam in enumerate(cams):
+            ax = fig.add_subplot(5, len(cams), i * len(cams) + j + 1)
             f = frames[cam]
             if kind == "color":
                 ax.imshow(f.color)
@@ -69,8 +78,14 @@ def save_before_after(before: dict, after: dict, path: str) -> None:
                 d = f.depth_mm.astype(float)
                 d[d == 0] = np.nan
                 ax.imshow(d, cmap="viridis")
-            ax.set_title(f"{cam} {kind} {label} (frame {f.frame})", fontsize=9)
+            ax.set_title(f"{cam} {kind} {label} (round {f.frame})", fontsize=9)
             ax.axis("off")
+    for k, (label, pts) in enumerate([("fused clay before", clouds[0]), ("fused clay after", clouds[1])]):
+        for v, (a, b, name) in enumerate([(0, 1, "top (x, y)"), (0, 2, "side (x, z)")]):
+            ax = fig.add_subplot(5, len(cams), 4 * len(cams) + 2 * k + v + 1)
+            ax.scatter(pts[:, a] * 100, pts[:, b] * 100, s=1, c=pts[:, 2], cmap="viridis")
+            ax.set_aspect("equal")
+            ax.set_title(f"{label}, {name}, cm", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
@@ -85,6 +100,7 @@ def cmd_demo(args) -> int:
     os.makedirs(args.out, exist_ok=True)
     os.makedirs(os.path.join(ROOT, "recordings"), exist_ok=True)
     recording = args.recording or os.path.join(ROOT, "recordings", f"demo-{time.strftime('%Y%m%d-%H%M%S')}.mcap")
+    png = os.path.join(args.out, "before_after.png")
     cfg = BusConfig(robot=robot)
 
     print(f"demo: launching {args.launch} (robot {robot!r})", flush=True)
@@ -92,30 +108,42 @@ def cmd_demo(args) -> int:
     recorder = None
     try:
         with Cell(cfg) as cell:
-            cell.wait_for(["world", "arm", *cell.cameras], timeout=300)
+            cell.wait_for(["world", "arm", "fusion", *cell.cameras], timeout=600)
             recorder = _spawn("record", "-o", recording, *cfg.to_args())
             cell.wait_for(["recorder"], timeout=60)
             time.sleep(1.0)  # the recorder's subscription reaches every publisher
             t0 = time.monotonic()
-            before = cell.capture()
-            print(f"demo: captured round {before['cam0'].frame} from {len(before)} cameras", flush=True)
+            cell.world("reset")
+            cloud0, before = cell.observe()
+            truth0 = cell.ground_truth(surface_points=4096).surface
+            print(f"demo: round {before['cam0'].frame}: {len(before)} cameras -> {len(cloud0.points)}-point clay "
+                  f"cloud, {surface_error_mm(cloud0.points, truth0):.2f} mm from the true surface", flush=True)
             result = cell.grasp(args.grasp)
+            if not result.ok:
+                raise RuntimeError(f"the grasp failed: {result.error}")
             print(f"demo: grasp requested {np.round(result.requested, 4).tolist()}", flush=True)
-            print(f"      executed        {np.round(result.executed, 4).tolist()} in "
-                  f"{sum((result.timings_s or {}).values()):.1f} s", flush=True)
-            after = cell.capture()
+            print(f"      executed        {np.round(result.executed, 4).tolist()} "
+                  f"(measured on the simulated FR3) in {(result.timings_s or {}).get('total', 0.0):.1f} s",
+                  flush=True)
+            cloud1, after = cell.observe()
+            truth1 = cell.ground_truth(surface_points=4096).surface
+            print(f"demo: round {after['cam0'].frame}: clay cloud {surface_error_mm(cloud1.points, truth1):.2f} mm "
+                  f"from the true surface; its x-extent went from {100 * np.ptp(cloud0.points[:, 0]):.1f} "
+                  f"to {100 * np.ptp(cloud1.points[:, 0]):.1f} cm", flush=True)
             changed = {c: _changed_fraction(before[c].depth_mm, after[c].depth_mm) for c in before}
-            png = os.path.join(args.out, "before_after.png")
-            save_before_after(before, after, png)
             print(f"demo: pixels whose depth moved by more than {CHANGE_MM} mm: "
                   + ", ".join(f"{c} {100 * v:.1f}%" for c, v in changed.items()), flush=True)
-            print(f"demo: one observe-grasp-observe cycle took {time.monotonic() - t0:.1f} s", flush=True)
-            time.sleep(1.5)  # let the recorder flush the last frames
+            print(f"demo: observe-grasp-observe took {time.monotonic() - t0:.1f} s", flush=True)
+            save_figure(before, after, (np.asarray(cloud0.points), np.asarray(cloud1.points)), png)
+            time.sleep(1.5)  # let the recorder write the last messages
     finally:
         if recorder is not None:
             _stop(recorder)
-        _stop(up, timeout=30)
-    subprocess.run([sys.executable, "-m", "sculptbot", "recordings", "info", recording], check=False)
+        _stop(up, timeout=60)
+    me = [sys.executable, "-m", "sculptbot", "--log-level", "WARNING"]
+    subprocess.run([*me, "recordings", "info", recording], check=False)
+    print("\ndemo: re-executing fusion against the recording (sculptbot replay --check fusion):", flush=True)
+    check = subprocess.run([*me, "replay", recording, "--check", "fusion"], check=False)
     print(f"\ndemo: PNG       {png}\ndemo: recording {recording}", flush=True)
     print("demo: inspect it with `sculptbot recordings info|cat`, replay it with `sculptbot replay`.")
-    return 0
+    return check.returncode
