@@ -84,6 +84,19 @@ def test_grasp_executes_and_a_concurrent_one_is_refused(arm, sim):
     assert np.linalg.norm(r.tip - [0.6, 0.0, 0.325]) < 0.003 and r.width > 0.075
 
 
+def _at_rest(sim, timeout: float = 10.0):
+    """The readout once the arm has stopped settling from whatever it did last (within 0.1 mm in 0.2 s)."""
+    deadline = time.monotonic() + timeout
+    prev = sim.readout()
+    while time.monotonic() < deadline:
+        time.sleep(0.2)
+        now = sim.readout()
+        if np.linalg.norm(now.tip - prev.tip) < 1e-4 and abs(now.width - prev.width) < 1e-4:
+            return now
+        prev = now
+    return prev
+
+
 @pytest.mark.parametrize("action, why", [
     ([np.nan, 0.0, 0.22, 0.0, 0.02], "NaN"),
     ([0.6, 0.0, np.inf, 0.0, 0.02], "NaN or infinity"),
@@ -94,7 +107,7 @@ def test_grasp_executes_and_a_concurrent_one_is_refused(arm, sim):
 ])
 def test_bad_actions_are_refused_and_nothing_moves(arm, sim, action, why):
     svc, h = arm
-    before, n = sim.readout(), len(sim.squeezes())
+    before, n = _at_rest(sim), len(sim.squeezes())
     reply = grasp(h, action)
     assert isinstance(reply, ErrorReply) and reply.kind == "bad_request" and why in reply.error
     time.sleep(0.2)

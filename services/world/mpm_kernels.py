@@ -15,6 +15,8 @@ state as numpy arrays and load it into the engine when they run (see clay.py). C
 - every material value lives in a field, so Taichi's offline-cache key does not change with them.
 """
 # No `from __future__ import annotations`: Taichi reads kernel argument annotations as objects.
+import logging
+
 import taichi as ti
 
 _TI_THREADS = []  # the thread count Taichi was initialised with in this process
@@ -24,11 +26,14 @@ def ensure_taichi(threads: int | None = None, cache_dir: str | None = None) -> N
     """Initialise Taichi's CPU backend once per process.
 
     threads=None uses Taichi's default (all cores). Re-initialising would invalidate every field, so a
-    second call asking for a different thread count is refused instead of silently ignored.
+    later call asking for another thread count keeps the first one, with a warning: results do not depend
+    on the thread count (the particle-to-grid loop is serial), only the speed does.
     """
     if _TI_THREADS:
         if threads is not None and _TI_THREADS[0] != threads:
-            raise RuntimeError(f"taichi already initialised with cpu_max_num_threads={_TI_THREADS[0]}")
+            logging.getLogger("sculptbot.world.clay").warning(
+                "taichi already runs with cpu_max_num_threads=%s in this process; keeping it (asked: %s)",
+                _TI_THREADS[0], threads)
         return
     kw = dict(arch=ti.cpu, default_fp=ti.f32, random_seed=0, offline_cache=True, log_level=ti.WARN)
     if threads is not None:
