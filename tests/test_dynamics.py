@@ -160,6 +160,16 @@ def test_untrained_predictor_is_the_identity_and_decode_subsets_match(files):
         torch.testing.assert_close(model.decode_fine(feats, stride), full[:, :, ::stride], atol=1e-5, rtol=1e-5)
 
 
+def test_batched_cd_equals_the_reference_chamfer():
+    from services.model.dynamics import cd_to_target
+    from services.model.geometry import chamfer_l2
+    g = torch.Generator().manual_seed(0)
+    clouds, target = torch.rand(5, 300, 3, generator=g), torch.rand(200, 3, generator=g)
+    want = chamfer_l2(clouds, target.expand(5, -1, -1), reduce=False)
+    torch.testing.assert_close(cd_to_target(clouds, target), want, atol=1e-6, rtol=1e-5)
+    assert cd_to_target(target.unsqueeze(0), target)[0] < 1e-6
+
+
 def test_scaled_frame():
     np.testing.assert_allclose(to_scaled(torch.tensor([[0.6, 0.0, 0.24], [0.61, -0.02, 0.25]])),
                                [[0, 0, 0], [0.1, -0.2, 0.1]], atol=1e-6)

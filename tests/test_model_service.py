@@ -127,3 +127,30 @@ def test_bad_input_gets_error_replies(harness, clouds):
     assert isinstance(rep, ErrorReply)
     # ... and the service keeps serving.
     assert isinstance(harness.query("predict", PredictRequest(state=state, actions=ok)), PredictReply)
+
+
+def test_live_over_the_bus(router, harness, clouds, tmp_path):
+    """The same service under run_live answers both topics and refuses bad input with an error reply."""
+    import threading
+
+    from sculptbot.bus import Bus, QueryError
+    from sculptbot.service import run_live
+    state, target = clouds
+    svc = ModelService(harness.service.config)
+    stop = threading.Event()
+    th = threading.Thread(target=run_live, args=(svc, router, stop, False))
+    th.start()
+    bus = Bus(router)
+    try:
+        rep = bus.query("model/score", ScoreRequest(state=state, target=target, actions=np.array([A0, A1])),
+                        ScoreReply, timeout=30)
+        assert rep.cd.shape == (2,) and rep.best in (0, 1)
+        pred = bus.query("model/predict", PredictRequest(state=state, actions=np.array([A1])), PredictReply)
+        assert pred.clouds.shape == (1, 2048, 3)
+        with pytest.raises(QueryError, match="outside the ranges"):
+            bus.query("model/predict", PredictRequest(state=state, actions=np.array([[0.7, 0, 0.2, 0, 0.02]])),
+                      PredictReply)
+    finally:
+        stop.set()
+        th.join(10)
+        bus.close()

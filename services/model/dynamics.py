@@ -304,16 +304,18 @@ def predict_batch(model: DynamicsModel, code: dict, actions: torch.Tensor, chunk
     return torch.cat(clouds), torch.cat(centres)
 
 
-def cd_to_target(clouds: torch.Tensor, target: torch.Tensor, chunk: int = 4) -> torch.Tensor:
+def cd_to_target(clouds: torch.Tensor, target: torch.Tensor, chunk: int = 2) -> torch.Tensor:
     """pytorch3d CD (squared, mean each way, summed) of each cloud (B, N, 3) to one target (M, 3), same
-    frame. Chunked so each distance block stays in cache; one GEMM per chunk against the shared target."""
-    tt = (target * target).sum(-1)
+    frame. One GEMM per chunk gives the squared distances directly, [a, |a|^2, 1] . [-2t, 1, |t|^2], so the
+    distance block is written once and read by the two min reductions; small chunks keep it in cache."""
+    ones = torch.ones(len(target), 1, dtype=target.dtype)
+    tt = torch.cat([-2 * target, ones, (target * target).sum(-1, keepdim=True)], 1).t().contiguous()
     out = []
     for i in range(0, len(clouds), chunk):
         a = clouds[i:i + chunk]
         b, n, _ = a.shape
-        d = torch.addmm(tt, a.reshape(-1, 3), target.t(), alpha=-2.0).view(b, n, -1)
-        d += (a * a).sum(-1, keepdim=True)
-        d.clamp_min_(0.0)
-        out.append(d.amin(2).mean(1) + d.amin(1).mean(1))
+        aa = torch.cat([a, (a * a).sum(-1, keepdim=True), torch.ones(b, n, 1, dtype=a.dtype)], -1)
+        d = (aa.reshape(-1, 5) @ tt).view(b, n, -1)
+        # clamp after the min (the same, clamping is monotone): rounding can make a tiny distance negative
+        out.append(d.amin(2).clamp_min(0).mean(1) + d.amin(1).clamp_min(0).mean(1))
     return torch.cat(out)

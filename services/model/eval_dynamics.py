@@ -11,7 +11,8 @@ trajectories. Rows:
 - no change: next = current state;
 - approximator alone: its centroids; the full cloud moves each state point with its nearest centroid;
 - the token predictor(s): with the approximator's centroids (as used in planning) and, for reference, with
-  the true next state's centroids (teacher forcing: not available when planning);
+  the true next state's centroids (teacher forcing: not available when planning); their centroid CD is that
+  of the predictor's corrected centres;
 - tokenizer floor: the dVAE's own reconstruction of the true next state (normalised by its own frame).
 """
 from __future__ import annotations
@@ -72,17 +73,23 @@ def evaluate(data: ds.GraspData, models: dict[str, DynamicsModel]) -> dict:
         add("centroid approximator alone", cd(approx_c, true_c), *full_cd(moved))
         for name, m in models.items():
             mc = m.encode_state(state)
-            pred = m.predict(mc, act, approx_u, one_to_one=True)
-            add(f"{name}, approximator centroids", cd(approx_c, true_c), *full_cd(pred))
-            true_u = (true_c - mc["c"]) / mc["r"]
-            pred_gt = m.predict(mc, act, true_u, one_to_one=False)
-            add(f"{name}, true next centroids (oracle)", torch.zeros(1), *full_cd(pred_gt))
+            pred, cen = predict_with_centres(m, mc, act, (approx_c - mc["c"]) / mc["r"], True)
+            add(f"{name}, approximator centroids", cd(cen, true_c), *full_cd(pred))
+            pred, cen = predict_with_centres(m, mc, act, (true_c - mc["c"]) / mc["r"], False)
+            add(f"{name}, true next centroids (oracle)", cd(cen, true_c), *full_cd(pred))
         u, c, r = normalize_unit_sphere(nxt)
         add("tokenizer reconstruction of the true next state (floor)", torch.zeros(1),
             *full_cd(ref.tokenizer.reconstruct(u) * r + c))
     out = {k: {kk: (torch.cat(vv).numpy() if vv else None) for kk, vv in v.items()} for k, v in rows.items()}
     return {"rows": out, "test_transitions": len(idx),
             "test_trajectories": sorted(int(t) for t in np.unique(data.trajectory[idx]))}
+
+
+def predict_with_centres(m: DynamicsModel, code: dict, act: torch.Tensor, next_u: torch.Tensor, one_to_one: bool):
+    """The predicted next cloud and the predictor's corrected centres, robot frame."""
+    feats, cen = m.features(code, next_u, act, one_to_one)
+    fine = m.decode(feats)[1]
+    return (fine + cen.unsqueeze(2)).flatten(1, 2) * code["r"] + code["c"], cen * code["r"] + code["c"]
 
 
 def move_with_centroids(cloud: torch.Tensor, before: torch.Tensor, after: torch.Tensor) -> torch.Tensor:
@@ -107,7 +114,7 @@ def table(res: dict, data: ds.GraspData, models: dict[str, DynamicsModel]) -> st
              "| prediction | centroid next-state CD | full next-state CD" + (" | full CD vs sim truth |" if has_gt else " |"),
              "|---|---|---|" + ("---|" if has_gt else "")]
     for name, r in rows.items():
-        cen = "-" if "oracle" in name or "floor" in name else _ms(r["centroid"])
+        cen = "-" if "floor" in name else _ms(r["centroid"])
         lines.append(f"| {name} | {cen} | {_ms(r['full'])} |" + (f" {_ms(r['full_gt'])} |" if has_gt else ""))
     base = rows["no change (next = current)"]["full"].mean()
     floor = rows["tokenizer reconstruction of the true next state (floor)"]["full"].mean()
