@@ -297,3 +297,15 @@ def test_training_resumes_exactly(tmp_path):
     assert resumed["step"] == straight["step"] == 4
     for k, v in straight["base_model"].items():
         assert torch.equal(v, resumed["base_model"][k]), k
+
+
+def test_shipped_weights_reconstruct_clay():
+    """The committed tokenizer loads strictly and reconstructs simulated clay it never saw."""
+    from services.model.tokenizer_eval import CLAY_CACHE, WEIGHTS, load_tokenizer, reconstruction_errors
+    model = load_tokenizer()
+    assert model.config == PRESETS["cpu"] and WEIGHTS.stat().st_size < 20e6
+    data = np.load(CLAY_CACHE)
+    clouds = torch.from_numpy(np.stack([data["start"][0], data["two_grasps"][0]]))
+    err = reconstruction_errors(model, clouds)
+    assert np.all(err["mm"] < 2.5), err["mm"]              # model card: 1.92 mm mean over 12 clouds
+    assert np.array_equal(err["mm"], reconstruction_errors(model, clouds)["mm"])
