@@ -8,6 +8,9 @@
 """
 from __future__ import annotations
 
+import signal
+import subprocess
+import sys
 import threading
 import time
 
@@ -110,4 +113,21 @@ class Cell:
         self.close()
 
 
-__all__ = ["Cell", "QueryError", "TRIGGER_TOPIC"]
+def spawn_sculptbot(*args: str) -> subprocess.Popen:
+    """`sculptbot ARGS...` as a child in its own session: a Ctrl-C reaches the tool, which then stops its
+    children in order (recorder before the cell) with stop_process."""
+    return subprocess.Popen([sys.executable, "-m", "sculptbot", *args], start_new_session=True)
+
+
+def stop_process(proc: subprocess.Popen, timeout: float = 30.0) -> None:
+    """SIGINT (a clean stop: recorders finish their file, launchers stop their services), then SIGKILL."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+__all__ = ["Cell", "QueryError", "TRIGGER_TOPIC", "spawn_sculptbot", "stop_process"]

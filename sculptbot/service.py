@@ -185,8 +185,18 @@ class Runner:
             self._fail(f"malformed request on {name!r} ({spec.topic}): {exc}")
             return ErrorReply(error=f"bad request on {spec.topic}: {exc}", kind="bad_request")
         self.ctx.now_ns = request.header.stamp_ns
+        return self._answer(name, lambda: self.service.on_query(self.ctx, name, request))
+
+    def resolve(self, name: str, pending: Pending):
+        """The reply of a finished Pending (or an ErrorReply for its exception)."""
+        return self._answer(name, pending.future.result)
+
+    def _answer(self, name: str, produce: Callable):
+        """Run a handler (or collect a worker's result) and turn it into a reply: the declared reply type,
+        a Pending to answer later, or an ErrorReply (a refusal, or any failure, which is also counted)."""
+        spec = self.service.queryables[name]
         try:
-            reply = self.service.on_query(self.ctx, name, request)
+            reply = produce()
             if isinstance(reply, Pending):
                 return reply
             if spec.reply is not None and not isinstance(reply, spec.reply):
@@ -199,23 +209,6 @@ class Runner:
             return ErrorReply(error=str(exc), kind=exc.kind)
         except Exception as exc:
             self._fail(f"query {name!r} failed: {type(exc).__name__}: {exc}\n{traceback.format_exc()}")
-            return ErrorReply(error=f"{type(exc).__name__}: {exc}", kind="failed")
-
-    def resolve(self, name: str, pending: Pending):
-        """The reply of a finished Pending (or an ErrorReply for its exception)."""
-        spec = self.service.queryables[name]
-        try:
-            reply = pending.future.result()
-            if spec.reply is not None and not isinstance(reply, spec.reply):
-                raise TypeError(f"worker returned {type(reply).__name__}, declared {spec.reply.__name__}")
-            self.handled += 1
-            return reply
-        except Refused as exc:
-            self.errors += 1
-            self.last_error = str(exc)
-            return ErrorReply(error=str(exc), kind=exc.kind)
-        except Exception as exc:
-            self._fail(f"query {name!r} failed in its worker: {type(exc).__name__}: {exc}")
             return ErrorReply(error=f"{type(exc).__name__}: {exc}", kind="failed")
 
     def tick(self, now_ns: int) -> None:

@@ -13,7 +13,6 @@ robot address each, one shared router) and spreads the trajectories over them.
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -24,6 +23,7 @@ import numpy as np
 import yaml
 
 from sculptbot.bus import BusConfig, add_bus_args, config_from_args
+from sculptbot.cell import spawn_sculptbot, stop_process
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 # The paper's ranges (NOTES.md §1), robot frame: x, y, z (m), rz (deg), d (m).
@@ -150,18 +150,6 @@ def _cell_launch_files(launch: str, cells: int, folder: str) -> list[tuple[str, 
     return files
 
 
-def _spawn(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "sculptbot", *args], start_new_session=True)
-
-
-def _stop(proc: subprocess.Popen, timeout: float = 30.0) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 def cmd_collect_random(args) -> int:
@@ -180,7 +168,7 @@ def cmd_collect_random(args) -> int:
     if args.launch:
         cells = [(robot, path) for robot, path in _cell_launch_files(args.launch, args.cells, tmpdir)]
         for _, path in cells:
-            procs.append(_spawn("up", path))
+            procs.append(spawn_sculptbot("up", path))
             time.sleep(2.0)  # the first file's router comes up before the others connect
         robots = [robot for robot, _ in cells]
     else:
@@ -202,8 +190,9 @@ def cmd_collect_random(args) -> int:
             with Cell(cfg) as cell:
                 cell.wait_for(["world", "arm", "fusion", *cell.cameras], timeout=600)
                 topics = RECORDED_TOPICS + (["camera/**"] if args.record_frames else [])
-                recorder = _spawn("record", "-o", os.path.join(args.recordings, f"collect-random-{robot}-{stamp}.mcap"),
-                                  "--topics", *topics, *cfg.to_args())
+                mcap = os.path.join(args.recordings, f"collect-random-{robot}-{stamp}.mcap")
+                recorder = spawn_sculptbot("record", "-o", mcap,
+                                           "--topics", *topics, *cfg.to_args())
                 cell.wait_for(["recorder"], timeout=60)
                 for traj in todo[i::len(robots)]:
                     dataset.add(_with_retries(lambda: collect_trajectory(cell, traj, args.grasps, args.seed, tick),
@@ -212,7 +201,7 @@ def cmd_collect_random(args) -> int:
             errors.append(f"{robot}: {type(exc).__name__}: {exc}")
         finally:
             if recorder is not None:
-                _stop(recorder)
+                stop_process(recorder)
 
     threads = [threading.Thread(target=work, args=(i, r)) for i, r in enumerate(robots)]
     try:
@@ -223,7 +212,7 @@ def cmd_collect_random(args) -> int:
     finally:
         bar.close()
         for p in procs:
-            _stop(p, timeout=60)
+            stop_process(p, timeout=60)
     done = dataset.done()
     print(f"collect: {len(done)} of {args.trajectories} trajectories ({len(done) * args.grasps} transitions) "
           f"in {args.out}", flush=True)

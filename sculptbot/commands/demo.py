@@ -10,7 +10,6 @@ leaves the MCAP recording of the whole conversation, and re-executes fusion agai
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -18,6 +17,7 @@ import time
 import numpy as np
 
 from sculptbot.bus import BusConfig
+from sculptbot.cell import spawn_sculptbot, stop_process
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 DEMO_GRASP = [0.6, 0.0, 0.20, 30.0, 0.015]  # a full-depth squeeze across the middle, 30 degrees of yaw
@@ -33,19 +33,6 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_demo)
 
 
-def _spawn(*args: str) -> subprocess.Popen:
-    # Own process group: Ctrl-C reaches the demo, which then stops its children in order.
-    return subprocess.Popen([sys.executable, "-m", "sculptbot", *args], start_new_session=True)
-
-
-def _stop(proc: subprocess.Popen, timeout: float = 20.0) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 def surface_error_mm(cloud: np.ndarray, truth: np.ndarray) -> float:
@@ -104,12 +91,12 @@ def cmd_demo(args) -> int:
     cfg = BusConfig(robot=robot)
 
     print(f"demo: launching {args.launch} (robot {robot!r})", flush=True)
-    up = _spawn("up", args.launch)
+    up = spawn_sculptbot("up", args.launch)
     recorder = None
     try:
         with Cell(cfg) as cell:
             cell.wait_for(["world", "arm", "fusion", *cell.cameras], timeout=600)
-            recorder = _spawn("record", "-o", recording, *cfg.to_args())
+            recorder = spawn_sculptbot("record", "-o", recording, *cfg.to_args())
             cell.wait_for(["recorder"], timeout=60)
             time.sleep(1.0)  # the recorder's subscription reaches every publisher
             t0 = time.monotonic()
@@ -138,8 +125,8 @@ def cmd_demo(args) -> int:
             time.sleep(1.5)  # let the recorder write the last messages
     finally:
         if recorder is not None:
-            _stop(recorder)
-        _stop(up, timeout=60)
+            stop_process(recorder)
+        stop_process(up, timeout=60)
     me = [sys.executable, "-m", "sculptbot", "--log-level", "WARNING"]
     subprocess.run([*me, "recordings", "info", recording], check=False)
     print("\ndemo: re-executing fusion against the recording (sculptbot replay --check fusion):", flush=True)
