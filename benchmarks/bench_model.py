@@ -5,7 +5,7 @@
 Prints a Markdown section. The service's `model/score` handler is timed through the test Harness (codec
 included), one thread, best of a few repeats (the machine is shared). Baseline measured in the same run: the
 straightforward pipeline (the reference approximator, every decoded point, geometry.chamfer_l2 against the
-full target); at 2500 it is timed on 250 actions and scaled by 10 (labelled). A per-stage breakdown at 2500
+full target); at 2500 it (and the service at 2048 points) is timed on 250 actions and scaled by 10 (labelled). A per-stage breakdown at 2500
 shows where the time goes. Targets: <= 0.3 s for 35, <= 5 s for 2500.
 """
 from __future__ import annotations
@@ -111,16 +111,16 @@ def main(argv: list[str] | None = None) -> None:
         req = ScoreRequest(state=state, target=target, actions=acts, points=512)
         assert isinstance(h.query("score", req), ScoreReply)
         ours = _best(lambda: h.query("score", req), 5 if n == 35 else 2)
-        full = ScoreRequest(state=state, target=target, actions=acts, points=2048)
-        ours_full = _best(lambda: h.query("score", full), 3 if n == 35 else 1)
         sample = min(n, 250)
+        full = ScoreRequest(state=state, target=target, actions=acts[:sample], points=2048)
+        ours_full = _best(lambda: h.query("score", full), 3 if n == 35 else 1) * n / sample
         ta = torch.from_numpy(acts[:sample])
         st, tg = torch.from_numpy(state), torch.from_numpy(target)
         ref = _best(lambda: reference_score(svc.model, st, tg, ta), 3 if n == 35 else 1) * n / sample
         results[n] = ours
         note = f" ({sample} timed, x{n // sample})" if sample < n else ""
         ok = "meets" if ours <= TARGETS[n] else "MISSES"
-        rows.append(f"| {n} | {ours:.3f} s | {ours_full:.3f} s | {ref:.3f} s{note} | x{ref / ours:.1f} | "
+        rows.append(f"| {n} | {ours:.3f} s | {ours_full:.3f} s{note} | {ref:.3f} s{note} | x{ref / ours:.1f} | "
                     f"{TARGETS[n]} s: {ok} |")
     parts = breakdown(svc.model, torch.from_numpy(state), torch.from_numpy(target),
                       torch.from_numpy(ds.random_actions(rng, 2500)))
