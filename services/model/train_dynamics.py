@@ -197,7 +197,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -
                   "train_transitions": len(train_idx), "test_transitions": len(test_idx),
                   "test_trajectories": sorted(int(t) for t in np.unique(data.trajectory[test_idx])),
                   "train_trajectories": sorted(int(t) for t in np.unique(data.trajectory[train_idx])),
-                  "tokenizer_path": str(tok_path), "tokenizer_sha256": tok_sha, "train_config": asdict(cfg)}
+                  "tokenizer_path": _shown(tok_path), "tokenizer_sha256": tok_sha, "train_config": asdict(cfg)}
     log(f"config {json.dumps(asdict(cfg))} data {len(data)} transitions ({len(train_idx)} train, "
         f"{len(test_idx)} test, test trajectories {model.meta['test_trajectories']}) tokenizer {tok_path} "
         f"params {sum(p.numel() for p in model.predictor.parameters())}")
@@ -238,6 +238,14 @@ def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -
     return ckpt_path
 
 
+def _shown(path: Path) -> str:
+    """A path relative to the working directory when it lies inside it (no machine paths in shipped files)."""
+    try:
+        return str(Path(path).resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
 def _checkpoint(path: Path, model, opt, cfg, step, tok_sha, ema) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save({"predictor": model.predictor.state_dict(), "optimizer": opt.state_dict(), "step": step,
@@ -256,5 +264,6 @@ def export(ckpt_path: Path, dest: Path) -> Path:
     model = DynamicsModel(tokenizer, DynamicsConfig(cfg.width, cfg.layers, cfg.hidden), cfg.centroids)
     model.predictor.load_state_dict(ck["predictor"])
     dest.parent.mkdir(parents=True, exist_ok=True)
-    save_model(model, dest, **ck["meta"], steps=ck["step"], final_loss_ema=ck["loss_ema"])
+    meta = {**ck["meta"], "tokenizer_path": _shown(ck["meta"]["tokenizer_path"])}
+    save_model(model, dest, **meta, steps=ck["step"], final_loss_ema=ck["loss_ema"])
     return dest
