@@ -1,0 +1,103 @@
+"""Candidate grasps for one planning step, as (B, 5) arrays [x, y, z, rz_deg, d] in the robot frame.
+
+Three samplers (NOTES.md §1): the paper's geometric sampler (Algorithm 1), the authors' deployed-code
+variant of it (without its double degree conversion), and random shooting. Every one takes its randomness
+from the `rng` it is given (k-means gets an integer random_state drawn from it), never from global state,
+and every output is clipped into the paper's ranges.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+# The paper's ranges (NOTES.md §1): x, y, z (m), rz (deg), d (m).
+ACTION_LOW = np.array([0.55, -0.035, 0.19, -90.0, 0.005])
+ACTION_HIGH = np.array([0.63, 0.035, 0.25, 90.0, 0.05])
+FINGER_WIDTH = 0.018      # the end-effector width of Algorithm 1: one fingertip's width (DEVELOPERS.md)
+SCALED_ORIGIN = np.array([0.6, 0.0, 0.24])  # the code's scaled frame: (p - origin) * 10
+
+
+def clip_actions(actions: np.ndarray) -> np.ndarray:
+    """Into the ranges; rz first wrapped to [-90, 90) (the gripper is symmetric)."""
+    a = np.array(actions, np.float64, copy=True).reshape(-1, 5)
+    a[:, 3] = wrap_deg(a[:, 3])
+    return np.clip(a, ACTION_LOW, ACTION_HIGH)
+
+
+def wrap_deg(rz: np.ndarray) -> np.ndarray:
+    return (np.asarray(rz, np.float64) + 90.0) % 180.0 - 90.0
+
+
+def random_shooting(rng: np.random.Generator, n: int) -> np.ndarray:
+    """n actions uniform in the ranges."""
+    return ACTION_LOW + rng.random((n, 5)) * (ACTION_HIGH - ACTION_LOW)
+
+
+def kmeans(points: np.ndarray, clusters: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """(centres (K, 3), labels (N,)). One fixed n_init and a seed from rng: the same call gives the same
+    clusters. Fewer points than clusters: K = N."""
+    from sklearn.cluster import KMeans
+    pts = np.asarray(points, np.float64)
+    k = int(min(clusters, len(pts)))
+    km = KMeans(n_clusters=k, n_init=1, random_state=int(rng.integers(2**31 - 1))).fit(pts)
+    return km.cluster_centers_, km.labels_
+
+
+def _pair(state_c: np.ndarray, target_c: np.ndarray) -> np.ndarray:
+    """For each state cluster, the index of the nearest target cluster."""
+    dist = np.linalg.norm(state_c[:, None, :] - target_c[None, :, :], axis=-1)
+    return np.argmin(dist, axis=1)
+
+
+def _draw(rng: np.random.Generator, weights: np.ndarray, n: int) -> np.ndarray:
+    """n indices drawn with probability proportional to weights (uniform when all are zero: identical
+    shapes still get candidates, and the MPC's stop rule ends the run)."""
+    w = np.clip(np.asarray(weights, np.float64), 0.0, None)
+    p = w / w.sum() if w.sum() > 0 else np.full(len(w), 1.0 / len(w))
+    return rng.choice(len(w), size=n, p=p)
+
+
+def _yaw_deg(delta: np.ndarray) -> np.ndarray:
+    """Fingers close along the delta direction: rz = atan2(dy, dx) in degrees, wrapped to [-90, 90)."""
+    return wrap_deg(np.degrees(np.arctan2(delta[:, 1], delta[:, 0])))
+
+
+def geometric(state: np.ndarray, target: np.ndarray, rng: np.random.Generator, n: int = 35,
+              clusters: int = 45, ee_width: float = FINGER_WIDTH) -> np.ndarray:
+    """The paper's Algorithm 1. k-means on state and on target; each state cluster is paired with its
+    nearest target cluster; a pair is drawn with probability proportional to its centroid distance; then
+    position = state centroid + 1/2 * unit(delta) * ee_width (delta = target centroid - state centroid, in
+    the xy plane, where the fingers move), rz = atan2(delta_y, delta_x), d = 1/2 |target centroid -
+    position|, z = the state cluster's height. The paper leaves N open: 45, the deployed code's, is the default."""
+    sc, _ = kmeans(state, clusters, rng)
+    tc, _ = kmeans(target, clusters, rng)
+    tc = tc[_pair(sc, tc)]
+    idx = _draw(rng, np.linalg.norm(tc - sc, axis=1), n)
+    s, t = sc[idx], tc[idx]
+    delta = t - s
+    norm_xy = np.linalg.norm(delta[:, :2], axis=1, keepdims=True)
+    unit = np.divide(delta[:, :2], norm_xy, out=np.zeros_like(delta[:, :2]), where=norm_xy > 0)
+    pos = np.column_stack([s[:, :2] + 0.5 * unit * ee_width, s[:, 2]])
+    d = 0.5 * np.linalg.norm(t - pos, axis=1)
+    return clip_actions(np.column_stack([pos, _yaw_deg(delta), d]))
+
+
+def geometric_code(state: np.ndarray, target: np.ndarray, rng: np.random.Generator, n: int = 35,
+                   clusters: int = 45) -> np.ndarray:
+    """The authors' deployed variant: k-means 45; each state cluster paired with its nearest target cluster,
+    the pair scored by its maximum point distance (the farthest a state-cluster point lies from the target
+    cluster's nearest point, i.e. the one-sided Hausdorff distance, measured in the code's scaled frame);
+    pairs drawn proportionally to that score; grasp at the state cluster centre, rz = atan2(dy, dx) converted
+    to degrees once (their code did it twice), d = score / 10 (scaled units back to metres), clipped."""
+    sp = (np.asarray(state, np.float64) - SCALED_ORIGIN) * 10.0
+    tp = (np.asarray(target, np.float64) - SCALED_ORIGIN) * 10.0
+    sc, slab = kmeans(sp, clusters, rng)
+    tc, tlab = kmeans(tp, clusters, rng)
+    pair = _pair(sc, tc)
+    score = np.zeros(len(sc))
+    for i, j in enumerate(pair):  # K <= 45 small blocks; the distances inside each are vectorised
+        a, b = sp[slab == i], tp[tlab == j]
+        score[i] = np.linalg.norm(a[:, None] - b[None], axis=-1).min(axis=1).max()
+    idx = _draw(rng, score, n)
+    s, t = sc[idx], tc[pair[idx]]
+    pos = s / 10.0 + SCALED_ORIGIN
+    return clip_actions(np.column_stack([pos, _yaw_deg(t - s), score[idx] / 10.0]))

@@ -1,0 +1,247 @@
+"""The target shape library, and loading a user's own target.
+
+Each target is a 2048-point cloud of a solid's whole surface, bottom face included (fusion closes the base
+at the stage height), robot frame, metres. Every solid stands on the stage (base at z = 0.2275) with its
+footprint's centroid at the stage centre (0.6, 0), and has the start cylinder's volume
+V0 = pi * 0.03^2 * 0.025 m^3 (clay is incompressible): one dimension of each is solved for V0, the others
+are fixed proportions:
+
+- X: two crossed bars at +-45 deg, each length L and width L/3, 2.5 cm tall; L solved (about 7.1 cm).
+- T: a bar L x L/3 (along y) on a stem (2L/3) x L/3 (along -x), 2.5 cm tall; L solved (about 7.1 cm).
+- square: a square prism 3 cm tall; side solved (about 4.9 cm).
+- line: a bar 9 cm long along x, 3 cm tall; width solved (about 2.6 cm).
+- cylinder: taller and narrower than the start: 4.5 cm diameter; height solved (about 4.4 cm).
+- triangle: an equilateral triangular prism 3 cm tall, a vertex towards +x; side solved (about 7.4 cm).
+- cone: 3.8 cm base radius; height solved (about 4.7 cm).
+- pyramid: a square pyramid with a 6.5 cm base; height solved (about 5.0 cm).
+
+Round shapes are 256-gons, and the volume is solved for the polygon actually sampled. Sampling is
+deterministic: 16384 points uniform by area from a fixed seed (one per shape), then farthest point sampling
+from index 0 down to 2048 for even coverage. `python -m services.planner.targets` rebuilds targets.npz.
+"""
+from __future__ import annotations
+
+import os
+import zlib
+
+import numpy as np
+
+STAGE_TOP = 0.2275
+STAGE_CENTRE = np.array([0.6, 0.0])
+START_VOLUME = np.pi * 0.03 ** 2 * 0.025
+POINTS = 2048
+LIBRARY = os.path.join(os.path.dirname(os.path.abspath(__file__)), "targets.npz")
+NAMES = ("X", "T", "square", "line", "cylinder", "triangle", "cone", "pyramid")
+_OVERSAMPLE = 16384
+
+
+# ------------------------------------------------------------------------------------ geometry helpers
+
+def polygon_area_centroid(poly: np.ndarray) -> tuple[float, np.ndarray]:
+    """Shoelace area and area centroid of a simple counter-clockwise polygon (V, 2)."""
+    x, y = poly[:, 0], poly[:, 1]
+    xn, yn = np.roll(x, -1), np.roll(y, -1)
+    cross = x * yn - xn * y
+    area = cross.sum() / 2.0
+    centroid = np.array([((x + xn) * cross).sum(), ((y + yn) * cross).sum()]) / (6.0 * area)
+    return float(area), centroid
+
+
+def _fan(poly: np.ndarray, apex: np.ndarray, base_z: float) -> np.ndarray:
+    """Triangles (T, 3, 3) from apex to each polygon edge at base_z."""
+    a = np.column_stack([poly, np.full(len(poly), base_z)])
+    b = np.roll(a, -1, axis=0)
+    return np.stack([np.broadcast_to(apex, a.shape), a, b], axis=1)
+
+
+def _sample_triangles(tris: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    area = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1)
+    idx = rng.choice(len(tris), size=n, p=area / area.sum())
+    u, v = rng.random(n), rng.random(n)
+    flip = u + v > 1  # fold the unit square onto the triangle: uniform by area
+    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    t = tris[idx]
+    return t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
+
+
+def _inside(poly: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Even-odd rule point-in-polygon, vectorised over points and edges."""
+    x, y = pts[:, 0:1], pts[:, 1:2]
+    x0, y0 = poly[:, 0], poly[:, 1]
+    x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
+    crosses = ((y0 > y) != (y1 > y)) & (x < (x1 - x0) * (y - y0) / np.where(y1 == y0, 1e-30, y1 - y0) + x0)
+    return crosses.sum(axis=1) % 2 == 1
+
+
+def _sample_in_polygon(poly: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    lo, hi = poly.min(axis=0), poly.max(axis=0)
+    out = np.empty((0, 2))
+    while len(out) < n:  # rejection from the bounding box
+        cand = lo + rng.random((2 * n, 2)) * (hi - lo)
+        out = np.vstack([out, cand[_inside(poly, cand)]])
+    return out[:n]
+
+
+def sample_prism(poly: np.ndarray, height: float, n: int, rng: np.random.Generator) -> np.ndarray:
+    """A polygon extruded from z = 0 to height: walls, top and bottom, each share by its area."""
+    area, _ = polygon_area_centroid(poly)
+    edges = np.roll(poly, -1, axis=0) - poly
+    lengths = np.linalg.norm(edges, axis=1)
+    wall = lengths.sum() * height
+    counts = rng.multinomial(n, np.array([wall, area, area]) / (wall + 2 * area))
+    e = rng.choice(len(poly), size=counts[0], p=lengths / lengths.sum())
+    side = np.column_stack([poly[e] + rng.random(counts[0])[:, None] * edges[e], height * rng.random(counts[0])])
+    top = np.column_stack([_sample_in_polygon(poly, counts[1], rng), np.full(counts[1], height)])
+    bottom = np.column_stack([_sample_in_polygon(poly, counts[2], rng), np.zeros(counts[2])])
+    return np.vstack([side, top, bottom])
+
+
+def sample_pointed(poly: np.ndarray, height: float, n: int, rng: np.random.Generator) -> np.ndarray:
+    """A cone over a polygon base (a cone, a pyramid) with its apex above the base's centroid."""
+    _, c = polygon_area_centroid(poly)
+    tris = np.concatenate([_fan(poly, np.array([c[0], c[1], height]), 0.0), _fan(poly[::-1], np.array([c[0], c[1], 0.0]), 0.0)])
+    return _sample_triangles(tris, n, rng)
+
+
+def farthest_points(points: np.ndarray, n: int) -> np.ndarray:
+    """Farthest point sampling from index 0 (deterministic)."""
+    chosen = np.zeros(n, dtype=np.int64)
+    dist = np.linalg.norm(points - points[0], axis=1)
+    for i in range(1, n):
+        chosen[i] = int(np.argmax(dist))
+        dist = np.minimum(dist, np.linalg.norm(points - points[chosen[i]], axis=1))
+    return points[chosen]
+
+
+def _circle(r: float, k: int = 256) -> np.ndarray:
+    t = np.linspace(0, 2 * np.pi, k, endpoint=False)
+    return r * np.column_stack([np.cos(t), np.sin(t)])
+
+
+def _rect(w: float, h: float) -> np.ndarray:
+    return np.array([[-w / 2, -h / 2], [w / 2, -h / 2], [w / 2, h / 2], [-w / 2, h / 2]])
+
+
+def _rotate(poly: np.ndarray, deg: float) -> np.ndarray:
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    return poly @ np.array([[c, s], [-s, c]])
+
+
+def _plus(length: float) -> np.ndarray:
+    a, b = length / 2, length / 6
+    return np.array([[a, -b], [a, b], [b, b], [b, a], [-b, a], [-b, b], [-a, b], [-a, -b], [-b, -b], [-b, -a],
+                     [b, -a], [b, -b]])
+
+
+def _tee(length: float) -> np.ndarray:
+    """Bar along y at the top (+x), stem towards -x; both length/3 wide."""
+    w, s = length / 3, length - length / 3
+    return np.array([[-s, -w / 2], [0, -w / 2], [0, -length / 2], [w, -length / 2], [w, length / 2], [0, length / 2],
+                     [0, w / 2], [-s, w / 2]])
+
+
+def _scale_to_area(unit_poly: np.ndarray, area: float) -> np.ndarray:
+    """Scale a polygon (made at size 1) to the given area."""
+    return unit_poly * np.sqrt(area / polygon_area_centroid(unit_poly)[0])
+
+
+# ------------------------------------------------------------------------------------------- shapes
+
+def shape_spec(name: str) -> tuple[str, np.ndarray, float]:
+    """(kind "prism" | "pointed", footprint polygon (counter-clockwise, centroid at 0), height)."""
+    v = START_VOLUME
+    if name == "X":
+        kind, poly, h = "prism", _scale_to_area(_rotate(_plus(1.0), 45), v / 0.025), 0.025
+    elif name == "T":
+        kind, poly, h = "prism", _scale_to_area(_tee(1.0), v / 0.025), 0.025
+    elif name == "square":
+        kind, poly, h = "prism", _scale_to_area(_rect(1.0, 1.0), v / 0.03), 0.03
+    elif name == "line":
+        kind, poly, h = "prism", _rect(0.09, v / (0.09 * 0.03)), 0.03
+    elif name == "cylinder":
+        poly = _circle(0.0225)
+        kind, h = "prism", v / polygon_area_centroid(poly)[0]
+    elif name == "triangle":
+        tri = np.array([[1.0, 0.0], [np.cos(2 * np.pi / 3), np.sin(2 * np.pi / 3)],
+                        [np.cos(4 * np.pi / 3), np.sin(4 * np.pi / 3)]])
+        kind, poly, h = "prism", _scale_to_area(tri, v / 0.03), 0.03
+    elif name == "cone":
+        poly = _circle(0.038)
+        kind, h = "pointed", 3 * v / polygon_area_centroid(poly)[0]
+    elif name == "pyramid":
+        poly = _rect(0.065, 0.065)
+        kind, h = "pointed", 3 * v / polygon_area_centroid(poly)[0]
+    else:
+        raise KeyError(f"unknown target {name!r}; library targets: {', '.join(NAMES)}")
+    _, c = polygon_area_centroid(poly)
+    return kind, poly - c, float(h)
+
+
+def make_target(name: str, n: int = POINTS) -> np.ndarray:
+    """The (n, 3) float32 surface cloud of a library shape, robot frame (deterministic)."""
+    kind, poly, h = shape_spec(name)
+    rng = np.random.default_rng(zlib.crc32(name.encode()))  # a fixed seed per shape
+    sampler = sample_prism if kind == "prism" else sample_pointed
+    dense = sampler(poly, h, _OVERSAMPLE, rng)
+    pts = farthest_points(dense, n)
+    pts[:, :2] += STAGE_CENTRE
+    pts[:, 2] += STAGE_TOP
+    return pts.astype(np.float32)
+
+
+def build_library(path: str = LIBRARY) -> None:
+    np.savez_compressed(path, **{name: make_target(name) for name in NAMES})
+
+
+# -------------------------------------------------------------------------------------------- loading
+
+_cache: dict[str, np.ndarray] = {}
+
+
+def library_names() -> list[str]:
+    return list(NAMES)
+
+
+def load_target(name_or_path: str) -> np.ndarray:
+    """A library target by name, or a user's .npy / .ply file of (N, 3) points (robot frame, metres)."""
+    if name_or_path in NAMES:
+        if not _cache:
+            with np.load(LIBRARY) as z:
+                _cache.update({k: z[k] for k in z.files})
+        return _cache[name_or_path].copy()
+    path = str(name_or_path)
+    if not os.path.exists(path):
+        raise ValueError(f"target {path!r} is neither a library target ({', '.join(NAMES)}) nor an existing file")
+    if path.endswith(".npy"):
+        try:
+            pts = np.load(path, allow_pickle=False)
+        except Exception as exc:
+            raise ValueError(f"target file {path}: not a readable .npy array ({exc})") from exc
+    elif path.endswith(".ply"):
+        import open3d as o3d
+        pts = np.asarray(o3d.io.read_point_cloud(path).points)
+    else:
+        raise ValueError(f"target file {path}: expected a .npy or .ply file")
+    return check_cloud(pts, path)
+
+
+def check_cloud(pts, what: str) -> np.ndarray:
+    """(N, 3) finite points near the stage, else a clear error (millimetres or the camera frame are the
+    usual mistakes)."""
+    pts = np.asarray(pts)
+    if pts.ndim != 2 or pts.shape[1] != 3 or not np.issubdtype(pts.dtype, np.number):
+        raise ValueError(f"target {what}: expected (N, 3) numeric points, got shape {pts.shape} dtype {pts.dtype}")
+    if len(pts) < 64:
+        raise ValueError(f"target {what}: {len(pts)} points; at least 64 needed")
+    if not np.isfinite(pts).all():
+        raise ValueError(f"target {what}: contains NaN or inf")
+    centre = pts.mean(axis=0)
+    if np.linalg.norm(centre[:2] - STAGE_CENTRE) > 0.1 or not (STAGE_TOP - 0.05 < centre[2] < STAGE_TOP + 0.15):
+        raise ValueError(f"target {what}: centred at {np.round(centre, 4).tolist()}, not on the stage at "
+                         f"({STAGE_CENTRE[0]}, {STAGE_CENTRE[1]}, z >= {STAGE_TOP}): robot frame, metres expected")
+    return pts.astype(np.float32)
+
+
+if __name__ == "__main__":
+    build_library()
+    print(f"wrote {LIBRARY}")
