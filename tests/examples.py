@@ -41,3 +41,10 @@ EXAMPLES = [
                    actions=np.array([[0.6, 0.0, 0.23, 10.0, 0.02], [0.59, 0.01, 0.24, -45.0, 0.03]]), points=512),
     s.ScoreReply(cd=np.array([0.01, 0.02]), best=0, best_cd=0.01, current_cd=0.03, points=512),
 ]
+EXAMPLES += [
+    s.PlanRequest(state=_rng.random((2048, 3), dtype=np.float32), target=_rng.random((2048, 3), dtype=np.float32),
+                  step=2, seed=7, points=512),
+    s.PlanReply(action=np.array([0.6, 0.0, 0.23, 10.0, 0.02]), predicted_cd=0.01, current_cd=0.02, stop=False,
+                reason="", planner="geometric", options={"samples": 35}, candidates=35, step=2,
+                variant="chamfer_l2", frame="scaled"),
+]

@@ -2,3 +2,4 @@
 from sculptbot.schemas.runtime import *  # noqa: F401,F403
 from sculptbot.schemas.world import *  # noqa: F401,F403
 from sculptbot.schemas.model import *  # noqa: F401,F403
+from sculptbot.schemas.planner import *  # noqa: F401,F403

@@ -32,14 +32,20 @@ def random_shooting(rng: np.random.Generator, n: int) -> np.ndarray:
     return ACTION_LOW + rng.random((n, 5)) * (ACTION_HIGH - ACTION_LOW)
 
 
-def kmeans(points: np.ndarray, clusters: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """(centres (K, 3), labels (N,)). One fixed n_init and a seed from rng: the same call gives the same
+def kmeans(points: np.ndarray, clusters: int, random_state: int) -> tuple[np.ndarray, np.ndarray]:
+    """(centres (K, 3), labels (N,)). One fixed n_init and a fixed seed: the same call gives the same
     clusters. Fewer points than clusters: K = N."""
     from sklearn.cluster import KMeans
     pts = np.asarray(points, np.float64)
     k = int(min(clusters, len(pts)))
-    km = KMeans(n_clusters=k, n_init=1, random_state=int(rng.integers(2**31 - 1))).fit(pts)
+    km = KMeans(n_clusters=k, n_init=1, random_state=random_state).fit(pts)
     return km.cluster_centers_, km.labels_
+
+
+def _seed(rng: np.random.Generator) -> int:
+    """One k-means seed for state and target alike: k-means is translation-equivariant, so a target that
+    is the state moved gets the same clusters, moved, and the pairs are exact."""
+    return int(rng.integers(2**31 - 1))
 
 
 def _pair(state_c: np.ndarray, target_c: np.ndarray) -> np.ndarray:
@@ -68,8 +74,9 @@ def geometric(state: np.ndarray, target: np.ndarray, rng: np.random.Generator, n
     position = state centroid + 1/2 * unit(delta) * ee_width (delta = target centroid - state centroid, in
     the xy plane, where the fingers move), rz = atan2(delta_y, delta_x), d = 1/2 |target centroid -
     position|, z = the state cluster's height. The paper leaves N open: 45, the deployed code's, is the default."""
-    sc, _ = kmeans(state, clusters, rng)
-    tc, _ = kmeans(target, clusters, rng)
+    seed = _seed(rng)
+    sc, _ = kmeans(state, clusters, seed)
+    tc, _ = kmeans(target, clusters, seed)
     tc = tc[_pair(sc, tc)]
     idx = _draw(rng, np.linalg.norm(tc - sc, axis=1), n)
     s, t = sc[idx], tc[idx]
@@ -90,8 +97,9 @@ def geometric_code(state: np.ndarray, target: np.ndarray, rng: np.random.Generat
     to degrees once (their code did it twice), d = score / 10 (scaled units back to metres), clipped."""
     sp = (np.asarray(state, np.float64) - SCALED_ORIGIN) * 10.0
     tp = (np.asarray(target, np.float64) - SCALED_ORIGIN) * 10.0
-    sc, slab = kmeans(sp, clusters, rng)
-    tc, tlab = kmeans(tp, clusters, rng)
+    seed = _seed(rng)
+    sc, slab = kmeans(sp, clusters, seed)
+    tc, tlab = kmeans(tp, clusters, seed)
     pair = _pair(sc, tc)
     score = np.zeros(len(sc))
     for i, j in enumerate(pair):  # K <= 45 small blocks; the distances inside each are vectorised

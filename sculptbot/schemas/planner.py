@@ -1,0 +1,41 @@
+"""Messages of the planner service (one MPC step: propose candidates, score them with the model, pick one).
+Robot frame, metres; actions [x, y, z, rz_deg, d] in the paper's ranges. CDs are the model service's
+(ScoreReply.variant in ScoreReply.frame, repeated in the reply). Which planner to use is a PlannerChoice
+(runtime.py) on "planner/use".
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from sculptbot.messages import Message, array_field, message
+
+__all__ = ["PlanRequest", "PlanReply"]
+
+
+@message("sculptbot.PlanRequest", 1)
+class PlanRequest(Message):
+    """Plan grasp number `step` (0-based) from `state` toward `target`. The candidates' randomness comes
+    from (service seed, seed, step) only, so the same request gets the same reply."""
+    state: np.ndarray = array_field(dtype="float32", shape=(None, 3))    # current cloud, >= 64 points
+    target: np.ndarray = array_field(dtype="float32", shape=(None, 3))   # goal cloud, >= 64 points
+    step: int = 0
+    seed: int = 0
+    points: int = 512   # CD resolution asked of the model (512, 1024 or 2048)
+
+
+@message("sculptbot.PlanReply", 1)
+class PlanReply(Message):
+    """The chosen action and why to stop. When stop is set by the grasp budget no candidates were scored:
+    action, predicted_cd and current_cd are NaN. When it is set because no candidate improves, action is the
+    best candidate anyway (not worth executing)."""
+    action: np.ndarray = array_field(dtype="float64", shape=(5,))
+    predicted_cd: float = 0.0     # the model's CD of the chosen action's next state to the target
+    current_cd: float = 0.0       # the current state's CD to the target
+    stop: bool = False
+    reason: str = ""              # "" | "no_improvement" | "max_grasps"
+    planner: str = ""             # the planner that proposed the candidates
+    options: dict | None = None   # its options as used
+    candidates: int = 0           # how many actions were scored
+    step: int = 0
+    variant: str = ""             # the CD variant and frame, from the model
+    frame: str = ""

@@ -1,0 +1,110 @@
+"""The planner service (kind "planner"): one MPC step (horizon 1, NOTES.md §1) per query.
+
+- "planner/plan" (queryable): PlanRequest (state, target, step, seed, points) -> PlanReply. The active
+  planner proposes candidate grasps from a generator seeded by (config seed, request seed, step), never the
+  clock; the model service scores them ("model/score"); the best is chosen. stop is set when the best
+  predicted CD is no better than the current CD by more than `min_improvement` ("no_improvement"), or
+  when step >= max_grasps ("max_grasps", nothing scored).
+- "planner/use" (input): PlannerChoice swaps the planner (and its options) from the next request on. An
+  unknown planner or bad options are logged and the old planner kept. The active planner is in every
+  reply and in the heartbeat's details.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sculptbot.bus import QueryError
+from sculptbot.schemas import PlannerChoice, PlanReply, PlanRequest, ScoreReply, ScoreRequest
+from sculptbot.service import Endpoint, Input, Refused, Service
+from services.planner.planners import Planner, load_planner
+from services.planner.samplers import clip_actions
+
+
+class PlannerService(Service):
+    kind = "planner"
+
+    @dataclass
+    class Config:
+        planner: str = "geometric"
+        samples: int | None = None        # None: the planner's own default (35 geometric, 2500 random)
+        options: dict | None = None       # further options of the planner (e.g. {"clusters": 45})
+        seed: int = 0
+        max_grasps: int = 16
+        min_improvement: float = 0.0      # stop unless best CD < current CD - this (their code: 0.001)
+        score_timeout_s: float = 120.0    # 2500 candidates through the model on a shared CPU take a while
+
+    def __init__(self, config=None, name=None):
+        super().__init__(config, name)
+        self.inputs = {"use": Input("planner/use", PlannerChoice)}
+        self.queryables = {"plan": Endpoint("planner/plan", PlanRequest, PlanReply)}
+        # Fail at construction on a bad config: a service that cannot plan should not start.
+        self.planner, self.options = self._choose(self.config.planner,
+                                                  {**(self.config.options or {}), "samples": self.config.samples})
+        self.plans = 0
+        self.rejected = ""
+
+    @staticmethod
+    def _choose(name: str, options: dict | None) -> tuple[Planner, dict]:
+        planner = load_planner(name)
+        return planner, planner.resolve_options(options)
+
+    def health(self):
+        details = {"planner": self.planner.name, "options": self.options, "plans": self.plans}
+        if self.rejected:
+            details["rejected"] = self.rejected
+        return "running", details
+
+    def on_message(self, ctx, name, msg: PlannerChoice) -> None:
+        try:
+            self.planner, self.options = self._choose(msg.planner, msg.options)
+        except (KeyError, ValueError, TypeError, ImportError, AttributeError) as exc:
+            self.rejected = f"planner/use {msg.planner!r} refused, kept {self.planner.name!r}: {exc}"
+            self.log.error(self.rejected)
+            return
+        self.rejected = ""
+        self.log.info("planner is now %r with %s", self.planner.name, self.options)
+
+    def on_query(self, ctx, name, req: PlanRequest) -> PlanReply:
+        if name != "plan":
+            raise Refused(f"planner has no queryable {name!r}")
+        state, target = _cloud(req.state, "state"), _cloud(req.target, "target")
+        if req.step < 0:
+            raise Refused(f"step must be >= 0, got {req.step}")
+        common = dict(planner=self.planner.name, options=self.options, step=req.step)
+        if req.step >= self.config.max_grasps:
+            nan = float("nan")
+            return PlanReply(action=np.full(5, nan), predicted_cd=nan, current_cd=nan, stop=True,
+                             reason="max_grasps", candidates=0, **common)
+        rng = np.random.default_rng([self.config.seed, req.seed, req.step])
+        actions = self._propose(state, target, rng)
+        try:
+            score = ctx.query("model/score", ScoreRequest(state=state, target=target, actions=actions,
+                                                          points=req.points), ScoreReply, self.config.score_timeout_s)
+        except QueryError as exc:
+            raise Refused(f"model/score failed: {exc}", kind="failed") from exc
+        best = int(score.best)
+        improves = score.best_cd < score.current_cd - self.config.min_improvement
+        self.plans += 1
+        return PlanReply(action=actions[best], predicted_cd=float(score.best_cd), current_cd=float(score.current_cd),
+                         stop=not improves, reason="" if improves else "no_improvement", candidates=len(actions),
+                         variant=score.variant, frame=score.frame, **common)
+
+    def _propose(self, state, target, rng) -> np.ndarray:
+        actions = np.asarray(self.planner.propose(state, target, rng, dict(self.options)), np.float64)
+        if actions.ndim != 2 or actions.shape[1] != 5 or len(actions) == 0 or not np.isfinite(actions).all():
+            raise Refused(f"planner {self.planner.name!r} proposed no valid (B, 5) finite actions "
+                          f"(got shape {actions.shape})", kind="failed")
+        return clip_actions(actions)  # a third-party planner may stray out of range: the model would refuse
+
+
+def _cloud(points, what: str) -> np.ndarray:
+    p = np.asarray(points)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise Refused(f"{what} must be (N, 3), got {p.shape}")
+    if len(p) < 64:
+        raise Refused(f"{what} has {len(p)} points; needs at least 64")
+    if not np.isfinite(p).all():
+        raise Refused(f"{what} contains NaN or inf")
+    return np.asarray(p, np.float32)

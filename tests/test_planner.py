@@ -1,0 +1,283 @@
+"""The planner: samplers, the planner registry, the target library, the planner service (in the Harness,
+with a fake model behind "model/score") and its command-line swap."""
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+from scipy.spatial import ConvexHull, cKDTree
+
+from sculptbot.schemas import ErrorReply, PlannerChoice, PlanReply, PlanRequest, ScoreReply
+from sculptbot.service import Harness
+from services.planner import samplers, targets
+from services.planner.planners import GROUP, installed_planners, load_planner
+from services.planner.service import PlannerService
+
+LOW, HIGH = samplers.ACTION_LOW, samplers.ACTION_HIGH
+
+
+def cylinder(n=2048, seed=0):
+    """The start cylinder's surface (sides and caps), robot frame."""
+    rng = np.random.default_rng(seed)
+    th = rng.uniform(0, 2 * np.pi, n)
+    r = np.where(rng.random(n) < 0.6, 0.03, 0.03 * np.sqrt(rng.random(n)))
+    z = np.where(r == 0.03, 0.2275 + 0.025 * rng.random(n), 0.2275 + 0.025 * (rng.random(n) < 0.5))
+    return np.column_stack([0.6 + r * np.cos(th), r * np.sin(th), z]).astype(np.float32)
+
+
+def pinched(state, x_max=0.615):
+    """The state with everything beyond x_max pushed back to it: the shapes differ only at +x."""
+    t = state.copy()
+    t[t[:, 0] > x_max, 0] = x_max
+    return t
+
+
+# ---------------------------------------------------------------------------------------- samplers
+
+SAMPLERS = {
+    "geometric": lambda s, t, rng: samplers.geometric(s, t, rng, 35),
+    "geometric-code": lambda s, t, rng: samplers.geometric_code(s, t, rng, 35),
+    "random": lambda s, t, rng: samplers.random_shooting(rng, 2500),
+}
+
+
+@pytest.mark.parametrize("name", sorted(SAMPLERS))
+def test_samplers_are_deterministic_per_seed_and_in_range(name):
+    state = cylinder()
+    target = pinched(state)
+    a = SAMPLERS[name](state, target, np.random.default_rng(3))
+    b = SAMPLERS[name](state, target, np.random.default_rng(3))
+    c = SAMPLERS[name](state, target, np.random.default_rng(4))
+    assert a.shape == (35 if name != "random" else 2500, 5)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+    assert np.all(a >= LOW) and np.all(a <= HIGH) and np.all(a[:, 3] < 90.0)
+
+
+def test_clip_wraps_yaw_and_clips_every_dimension():
+    a = samplers.clip_actions([[0.7, -0.1, 0.1, 135.0, 0.2], [0.5, 0.1, 0.3, -90.0, 0.0]])
+    np.testing.assert_allclose(a, [[0.63, -0.035, 0.19, -45.0, 0.05], [0.55, 0.035, 0.25, -90.0, 0.005]])
+
+
+@pytest.mark.parametrize("fn", [samplers.geometric, samplers.geometric_code])
+def test_geometric_samplers_grasp_where_the_shapes_differ(fn):
+    """Target = state pinched at +x: most grasps land there, closing along x (rz near 0)."""
+    state = cylinder()
+    a = fn(state, pinched(state, 0.61), np.random.default_rng(2), 200)
+    near = a[:, 0] > 0.605
+    assert near.mean() > (state[:, 0] > 0.605).mean() + 0.12
+    assert np.median(np.abs(a[near, 3])) < 30.0
+
+
+def test_geometric_sampler_follows_algorithm_1_on_a_shifted_target():
+    """Target = state moved +5 mm in y: every pair's delta is (0, 5 mm, 0), so rz = atan2(5, 0) = 90 deg,
+    wrapped to -90; the grasp sits half a finger width (9 mm) from its state cluster toward +y; d = 1/2 |4 mm|
+    clipped up to 5 mm. The code variant grasps at the cluster centre, rz in degrees once (not 5156 deg)."""
+    state = cylinder()
+    target = state + np.float32([0, 0.005, 0])
+    seed = samplers._seed(np.random.default_rng(1))
+    centres, _ = samplers.kmeans(state, 45, seed)
+    for fn, offset in ((samplers.geometric, 0.009), (samplers.geometric_code, 0.0)):
+        a = fn(state, target, np.random.default_rng(1), 40)
+        np.testing.assert_allclose(a[:, 3], -90.0)
+        np.testing.assert_allclose(a[:, 4], 0.005, atol=1e-6)
+        want = centres + [0, offset, 0]
+        dist = np.linalg.norm(a[:, None, :3] - np.clip(want, LOW[:3], HIGH[:3])[None], axis=-1).min(axis=1)
+        assert dist.max() < 1e-4
+
+
+# ---------------------------------------------------------------------------------------- registry
+
+def test_registry_finds_the_builtins_through_entry_points():
+    from importlib.metadata import entry_points
+    assert {"geometric", "geometric-code", "random"} <= {ep.name for ep in entry_points(group=GROUP)}
+    assert {"geometric", "geometric-code", "random"} <= set(installed_planners())
+    assert load_planner("random").resolve_options(None)["samples"] == 2500
+    assert load_planner("geometric").resolve_options({"samples": 10}) == {"samples": 10, "clusters": 45,
+                                                                          "ee_width": 0.018}
+
+
+def test_registry_rejects_unknown_names_and_options():
+    with pytest.raises(KeyError, match="installed planners: .*geometric.*random"):
+        load_planner("oracle")
+    with pytest.raises(ValueError, match="unknown options"):
+        load_planner("random").resolve_options({"clusters": 3})
+    with pytest.raises(ValueError, match="samples must be"):
+        load_planner("random").resolve_options({"samples": 0})
+
+
+# ---------------------------------------------------------------------------------------- targets
+
+def footprint_volume(pts, cell=0.001):
+    """Area of the points' xy projection (rasterised, closed, filled) times their height: for prisms."""
+    from scipy import ndimage
+    ij = np.floor((pts[:, :2] - pts[:, :2].min(0)) / cell).astype(int) + 3
+    grid = np.zeros(ij.max(0) + 4, bool)
+    grid[ij[:, 0], ij[:, 1]] = True
+    grid = ndimage.binary_fill_holes(ndimage.binary_closing(grid, np.ones((5, 5)), border_value=0))
+    return grid.sum() * cell * cell * np.ptp(pts[:, 2])
+
+
+@pytest.mark.parametrize("name", targets.NAMES)
+def test_targets_are_2048_points_on_the_stage_and_volume_matched(name):
+    pts = targets.load_target(name)
+    assert pts.shape == (2048, 3) and pts.dtype == np.float32
+    assert len(np.unique(pts, axis=0)) == 2048
+    assert abs(pts[:, 2].min() - 0.2275) < 1e-4                 # stands on the stage
+    assert (np.abs(pts[:, 2] - 0.2275) < 1e-4).sum() > 50       # the bottom face is there
+    np.testing.assert_allclose(pts[:, :2].mean(0), [0.6, 0.0], atol=0.006)
+    volume = footprint_volume(pts) if name in ("X", "T") else ConvexHull(pts).volume
+    assert abs(volume / targets.START_VOLUME - 1) < 0.10, volume
+
+
+def test_stored_library_is_what_the_generator_makes():
+    np.testing.assert_array_equal(targets.make_target("pyramid"), targets.load_target("pyramid"))
+
+
+def test_load_target_reads_user_files_and_explains_bad_ones(tmp_path):
+    good = tmp_path / "mine.npy"
+    np.save(good, cylinder().astype(np.float64))
+    assert targets.load_target(str(good)).shape == (2048, 3)
+    np.save(tmp_path / "flat.npy", np.zeros((100, 2)))
+    np.save(tmp_path / "mm.npy", cylinder() * 1000)
+    np.save(tmp_path / "few.npy", cylinder()[:10])
+    (tmp_path / "x.txt").write_text("1 2 3")
+    for bad, match in (("flat.npy", r"\(N, 3\)"), ("mm.npy", "robot frame, metres"), ("few.npy", "at least 64"),
+                       ("x.txt", ".npy or .ply"), ("missing.npy", "neither a library target")):
+        with pytest.raises(ValueError, match=match):
+            targets.load_target(str(tmp_path / bad))
+
+
+# ---------------------------------------------------------------------------------------- service
+
+def chamfer(a, b):
+    """Squared NN distances, mean each way, summed, in the scaled frame (the model service's variant)."""
+    a, b = (a - [0.6, 0, 0.24]) * 10, (b - [0.6, 0, 0.24]) * 10
+    return float((cKDTree(b).query(a)[0] ** 2).mean() + (cKDTree(a).query(b)[0] ** 2).mean())
+
+
+class FakeModel:
+    """Stands in for "model/score": a grasp snaps the points within 1 cm (xy) of its position onto their
+    nearest target points; the CD of that next state to the target is the action's score."""
+
+    def __init__(self):
+        self.calls = []
+
+    def __call__(self, req):
+        self.calls.append(req)
+        state, target = np.asarray(req.state, np.float64), np.asarray(req.target, np.float64)
+        nearest = target[cKDTree(target).query(state)[1]]
+        cd = []
+        for a in req.actions:
+            nxt = state.copy()
+            hit = np.linalg.norm(state[:, :2] - a[:2], axis=1) < 0.01
+            nxt[hit] = nearest[hit]
+            cd.append(chamfer(nxt, target))
+        cd = np.array(cd)
+        return ScoreReply(cd=cd, best=int(np.argmin(cd)), best_cd=float(cd.min()),
+                          current_cd=chamfer(state, target), points=req.points)
+
+
+def harness(config=None, model=None):
+    model = model or FakeModel()
+    return Harness(PlannerService(PlannerService.Config(**(config or {}))), {"model/score": model}), model
+
+
+def plan(h, state, target, step=0, seed=0):
+    return h.query("plan", PlanRequest(state=state, target=target, step=step, seed=seed))
+
+
+def test_service_plans_the_best_candidate_toward_the_target():
+    h, model = harness()
+    state = cylinder()
+    reply = plan(h, state, pinched(state))
+    assert isinstance(reply, PlanReply), reply
+    assert reply.planner == "geometric" and reply.candidates == 35 and reply.options["samples"] == 35
+    scored = model.calls[0]
+    assert scored.actions.shape == (35, 5)
+    cd = model(scored).cd
+    np.testing.assert_array_equal(reply.action, scored.actions[int(np.argmin(cd))])
+    assert reply.predicted_cd == pytest.approx(cd.min()) and reply.predicted_cd < reply.current_cd
+    assert not reply.stop and reply.reason == ""
+    assert reply.action[0] > 0.6                                   # the pinch is at +x
+    assert "chamfer" in reply.variant and "scaled" in reply.frame
+    again, _ = harness()
+    np.testing.assert_array_equal(plan(again, state, pinched(state)).action, reply.action)   # replayable
+
+
+def test_candidates_depend_on_request_seed_and_step_only():
+    h, model = harness({"planner": "random", "samples": 20})
+    state = cylinder()
+    target = pinched(state)
+    for seed, step in ((0, 0), (0, 0), (1, 0), (0, 1)):
+        plan(h, state, target, step, seed)
+    acts = [c.actions for c in model.calls]
+    np.testing.assert_array_equal(acts[0], acts[1])
+    assert not np.array_equal(acts[0], acts[2]) and not np.array_equal(acts[0], acts[3])
+
+
+def test_stop_rules():
+    h, model = harness({"max_grasps": 3, "samples": 8})
+    state = cylinder()
+    same = plan(h, state, state)                # nothing can improve on the target itself
+    assert same.stop and same.reason == "no_improvement" and same.candidates == 8
+    calls = len(model.calls)
+    done = plan(h, state, pinched(state), step=3)
+    assert done.stop and done.reason == "max_grasps" and done.candidates == 0 and np.isnan(done.action).all()
+    assert len(model.calls) == calls           # nothing scored
+    strict, _ = harness({"min_improvement": 1.0})
+    assert plan(strict, state, pinched(state)).reason == "no_improvement"
+
+
+def test_live_swap_through_the_input_keeps_the_old_planner_on_bad_choices():
+    h, model = harness()
+    state = cylinder()
+    target = pinched(state)
+    h.send("use", PlannerChoice(planner="random", options={"samples": 50}))
+    reply = plan(h, state, target)
+    assert reply.planner == "random" and reply.candidates == 50 and model.calls[-1].actions.shape == (50, 5)
+    assert h.service.health()[1]["planner"] == "random"
+    h.send("use", PlannerChoice(planner="no-such-planner"))
+    h.send("use", PlannerChoice(planner="geometric", options={"bogus": 1}))
+    details = h.service.health()[1]
+    assert details["planner"] == "random" and "bogus" in details["rejected"]
+    assert plan(h, state, target).planner == "random"
+    h.send("use", PlannerChoice(planner="geometric-code"))
+    reply = plan(h, state, target)
+    assert reply.planner == "geometric-code" and reply.candidates == 35
+    assert "rejected" not in h.service.health()[1]
+
+
+def test_bad_requests_are_refused():
+    h, _ = harness()
+    state = cylinder()
+    for req in (PlanRequest(state=state[:10], target=state),
+                PlanRequest(state=state, target=np.full((100, 3), np.nan, np.float32)),
+                PlanRequest(state=state, target=state, step=-1)):
+        reply = h.query("plan", req)
+        assert isinstance(reply, ErrorReply) and reply.kind == "bad_request"
+    failing = Harness(PlannerService(), {"model/score": lambda req: ErrorReply(error="points must be", kind="bad_request")})
+    reply = failing.query("plan", PlanRequest(state=state, target=pinched(state)))
+    assert isinstance(reply, ErrorReply) and "model/score failed" in reply.error
+    with pytest.raises(KeyError, match="installed planners"):
+        PlannerService(PlannerService.Config(planner="nope"))
+
+
+def test_cli_swaps_the_planner_of_a_live_service(router):
+    """`sculptbot planner use random --set samples=40` over the bus; the heartbeat confirms it."""
+    from sculptbot.cli import main
+    from sculptbot.service import run_live
+    svc = PlannerService()
+    svc.heartbeat_period_s = 0.2
+    stop = threading.Event()
+    th = threading.Thread(target=run_live, args=(svc, router, stop, False), daemon=True)
+    th.start()
+    try:
+        time.sleep(1.0)
+        rc = main(["planner", "use", "random", "--set", "samples=40", "--wait", "10", *router.to_args()])
+        assert rc == 0 and svc.planner.name == "random" and svc.options["samples"] == 40
+    finally:
+        stop.set()
+        th.join(10)
