@@ -144,8 +144,15 @@ def test_load_target_reads_user_files_and_explains_bad_ones(tmp_path):
     np.save(tmp_path / "mm.npy", cylinder() * 1000)
     np.save(tmp_path / "few.npy", cylinder()[:10])
     (tmp_path / "x.txt").write_text("1 2 3")
+    (tmp_path / "junk.ply").write_text("not a ply")
+    pts = cylinder()
+    with open(tmp_path / "mine.ply", "w") as fh:
+        fh.write(f"ply\nformat ascii 1.0\nelement vertex {len(pts)}\nproperty float x\nproperty float y\n"
+                 "property float z\nend_header\n")
+        np.savetxt(fh, pts)
+    np.testing.assert_allclose(targets.load_target(str(tmp_path / "mine.ply")), pts, atol=1e-6)
     for bad, match in (("flat.npy", r"\(N, 3\)"), ("mm.npy", "robot frame, metres"), ("few.npy", "at least 64"),
-                       ("x.txt", ".npy or .ply"), ("missing.npy", "neither a library target")):
+                       ("x.txt", ".npy or .ply"), ("junk.ply", "no points could be read"), ("missing.npy", "neither a library target")):
         with pytest.raises(ValueError, match=match):
             targets.load_target(str(tmp_path / bad))
 

@@ -220,6 +220,8 @@ def load_target(name_or_path: str) -> np.ndarray:
     elif path.endswith(".ply"):
         import open3d as o3d
         pts = np.asarray(o3d.io.read_point_cloud(path).points)
+        if len(pts) == 0:
+            raise ValueError(f"target file {path}: no points could be read (not a point-cloud PLY?)")
     else:
         raise ValueError(f"target file {path}: expected a .npy or .ply file")
     return check_cloud(pts, path)
