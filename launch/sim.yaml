@@ -2,7 +2,8 @@
 # A router on tcp/127.0.0.1:7447, the world (MPM clay + MuJoCo FR3 serving libfranka on 127.0.0.2),
 # the arm service driving that FR3 through the real franky client, four simulated RealSense cameras that
 # capture one synchronous round per Tick on camera/trigger, and fusion, which turns each round into a
-# 2048-point clay cloud (calibration: services/fusion/calibration/sim.yaml). Format: sculptbot/launch.py.
+# 2048-point clay cloud (calibration: services/fusion/calibration/sim.yaml), the model service (latent
+# dynamics) and the planner service (one-step MPC over it). Format: sculptbot/launch.py.
 robot: sim
 
 router:
@@ -23,3 +24,7 @@ services:
   - {name: cam3, kind: camera, backend: sim, config: {name: cam3, trigger: true}}
   - name: fusion
     kind: fusion
+  - name: model
+    kind: model
+  - name: planner
+    kind: planner

@@ -23,6 +23,7 @@ COMMANDS = {
     "eval": "sculptbot.commands.eval",
     "demo": "sculptbot.commands.demo",
     "collect": "sculptbot.commands.collect",
+    "sculpt": "sculptbot.commands.sculpt",
     "planner": "sculptbot.commands.planner",
 }
 

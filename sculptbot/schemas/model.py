@@ -43,6 +43,9 @@ class ScoreReply(Message):
     best: int = 0            # index of the smallest CD (first one on ties)
     best_cd: float = 0.0
     current_cd: float = 0.0  # the current state itself vs the target, same variant and resolution
+    # The model's own rendition of the current state (encoded and decoded, no action) vs the target: the
+    # fair baseline for best_cd, since every prediction carries the decoder's reconstruction error.
+    reconstructed_cd: float = float("nan")
     points: int = 512
     variant: str = "chamfer_l2 (pytorch3d: squared, mean each way, summed)"
     frame: str = "scaled: (p - [0.6, 0, 0.24]) * 10"

@@ -31,6 +31,7 @@ class PlanReply(Message):
     action: np.ndarray = array_field(dtype="float64", shape=(5,))
     predicted_cd: float = 0.0     # the model's CD of the chosen action's next state to the target
     current_cd: float = 0.0       # the current state's CD to the target
+    baseline_cd: float = float("nan")  # what predicted_cd had to beat: the model's rendition of the state
     stop: bool = False
     reason: str = ""              # "" | "no_improvement" | "max_grasps"
     planner: str = ""             # the planner that proposed the candidates

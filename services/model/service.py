@@ -91,8 +91,13 @@ class ModelService(Service):
             cds.append(cd_to_target(to_scaled(clouds), tgt))
         cd = torch.cat(cds).double().numpy()
         current = float(cd_to_target(to_scaled(_reduce(state, req.points, farthest_point_sample)).unsqueeze(0), tgt)[0])
+        # The state as the model itself renders it (its own tokens decoded at its own centres, no action):
+        # predictions carry the decoder's blur, so this, not the raw state, is what they must beat.
+        own = self.model.decode_fine(code["feat"], SCORE_POINTS[req.points]) + code["u"].unsqueeze(2)
+        reconstructed = float(cd_to_target(to_scaled(own.flatten(1, 2) * code["r"] + code["c"]), tgt)[0])
         best = int(np.argmin(cd))
-        return ScoreReply(cd=cd, best=best, best_cd=float(cd[best]), current_cd=current, points=req.points)
+        return ScoreReply(cd=cd, best=best, best_cd=float(cd[best]), current_cd=current,
+                          reconstructed_cd=reconstructed, points=req.points)
 
     def _actions(self, actions: np.ndarray, limit: int):
         import torch

@@ -3,7 +3,8 @@
 - "planner/plan" (queryable): PlanRequest (state, target, step, seed, points) -> PlanReply. The active
   planner proposes candidate grasps from a generator seeded by (config seed, request seed, step), never the
   clock; the model service scores them ("model/score"); the best is chosen. stop is set when the best
-  predicted CD is no better than the current CD by more than `min_improvement` ("no_improvement"), or
+  predicted CD is no better than the model's own rendition of the current state (ScoreReply.reconstructed_cd;
+  the raw state's CD when the model does not give it) by more than `min_improvement` ("no_improvement"), or
   when step >= max_grasps ("max_grasps", nothing scored).
 - "planner/use" (input): PlannerChoice swaps the planner (and its options) from the next request on. An
   unknown planner or bad options are logged and the old planner kept. The active planner is in every
@@ -85,10 +86,15 @@ class PlannerService(Service):
         except QueryError as exc:
             raise Refused(f"model/score failed: {exc}", kind="failed") from exc
         best = int(score.best)
-        improves = score.best_cd < score.current_cd - self.config.min_improvement
+        # Compare like with like: the model's rendition of the current state carries the same decoder error
+        # as every prediction (the raw state's CD is lower by about that error, so no prediction would beat
+        # it). A model without that figure is compared with the raw state, as in the paper.
+        baseline = score.reconstructed_cd if np.isfinite(score.reconstructed_cd) else score.current_cd
+        improves = score.best_cd < baseline - self.config.min_improvement
         self.plans += 1
         return PlanReply(action=actions[best], predicted_cd=float(score.best_cd), current_cd=float(score.current_cd),
-                         stop=not improves, reason="" if improves else "no_improvement", candidates=len(actions),
+                         baseline_cd=float(baseline), stop=not improves,
+                         reason="" if improves else "no_improvement", candidates=len(actions),
                          variant=score.variant, frame=score.frame, **common)
 
     def _propose(self, state, target, rng) -> np.ndarray:

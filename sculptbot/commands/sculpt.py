@@ -1,0 +1,160 @@
+"""`sculptbot sculpt --target NAME`: the closed loop on a running cell (or one it launches).
+
+Observe (a capture round fused into the clay cloud), plan (the planner service proposes grasps, the model
+service scores them, one-step MPC), grasp; repeat until the planner says stop (the best predicted CD is no
+better than the current one) or after --max-grasps. Each step logs the chosen action, the CD the model
+predicted for it and the CD then observed. It ends with a PNG of target vs result and the CD curve, a JSON
+log of the steps, and the MCAP recording of the run.
+
+CDs printed here: chamfer_l2 in the paper's variant as reported by its code (pytorch3d: squared
+nearest-neighbour distances, mean each way, summed) in the scaled frame (p - [0.6, 0, 0.24]) * 10. The
+observed CD uses every point of both clouds; the predicted one is the model service's (at the planner's
+scoring resolution).
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import numpy as np
+
+from sculptbot.bus import BusConfig, add_bus_args, config_from_args
+from sculptbot.cell import spawn_sculptbot, stop_process
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+SCALED_ORIGIN = np.array([0.6, 0.0, 0.24])
+CD_NAME = "CD-L2 (squared, mean each way, summed; scaled frame, dm^2)"
+SERVICES = ["world", "arm", "fusion", "model", "planner", "cam0", "cam1", "cam2", "cam3"]
+
+
+def register(sub) -> None:
+    p = sub.add_parser("sculpt", help="observe, plan, grasp until the clay matches a target")
+    p.add_argument("--target", required=True, help="a library target (X, T, square, line, cylinder, triangle, "
+                                                   "cone, pyramid) or a .npy/.ply file of points, robot frame")
+    p.add_argument("--launch", default=None, help="start the cell from this launch file first (e.g. launch/sim.yaml)")
+    p.add_argument("--planner", default=None, help="switch the planner service to this planner first")
+    p.add_argument("--max-grasps", type=int, default=16)
+    p.add_argument("--seed", type=int, default=0, help="planning seed (each step's candidates come from it)")
+    p.add_argument("--no-reset", action="store_true", help="in simulation, do not reset the clay first")
+    p.add_argument("--out", default=os.path.join(ROOT, "out", "sculpt"), help="folder for the PNG and the log")
+    p.add_argument("--recording", default=None, help="MCAP file (default recordings/sculpt-<target>-<time>.mcap)")
+    add_bus_args(p)
+    p.set_defaults(func=cmd_sculpt)
+
+
+def chamfer_scaled(a: np.ndarray, b: np.ndarray) -> float:
+    """pytorch3d-style Chamfer distance in the scaled frame (see the module docstring)."""
+    from scipy.spatial import cKDTree
+    a, b = (np.asarray(a, float) - SCALED_ORIGIN) * 10, (np.asarray(b, float) - SCALED_ORIGIN) * 10
+    return float(np.mean(cKDTree(b).query(a)[0] ** 2) + np.mean(cKDTree(a).query(b)[0] ** 2))
+
+
+def save_figure(target: np.ndarray, start: np.ndarray, result: np.ndarray, steps: list[dict], path: str,
+                title: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(2, 4, figsize=(18, 8))
+    for col, (name, pts) in enumerate([("start", start), ("result", result), ("target", target)]):
+        for row, (a, b, view) in enumerate([(0, 1, "top (x, y)"), (0, 2, "side (x, z)")]):
+            ax = axes[row, col]
+            ax.scatter(pts[:, a] * 100, pts[:, b] * 100, s=1, c=pts[:, 2], cmap="viridis")
+            ax.set_aspect("equal")
+            ax.set_title(f"{name}, {view}, cm", fontsize=9)
+    ax = axes[0, 3]
+    grasps = [s["step"] for s in steps]
+    ax.plot([0] + [g + 1 for g in grasps if steps[g]["observed_cd_after"] is not None],
+            [steps[0]["observed_cd"]] + [s["observed_cd_after"] for s in steps if s["observed_cd_after"] is not None],
+            "o-", label="observed")
+    pred = [(s["step"] + 1, s["predicted_cd"]) for s in steps if s["executed"] and s["predicted_cd"] is not None]
+    if pred:
+        ax.plot(*zip(*pred), "x--", label="predicted by the model")
+    ax.set_xlabel("grasps")
+    ax.set_ylabel("CD to target (dm^2)")
+    ax.set_title(CD_NAME, fontsize=8)
+    ax.legend(fontsize=8)
+    axes[1, 3].axis("off")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def cmd_sculpt(args) -> int:
+    from sculptbot.cell import Cell
+    from sculptbot.schemas import PlannerChoice, PlanReply, PlanRequest
+    from services.planner.targets import load_target
+
+    target = np.asarray(load_target(args.target), dtype=np.float32)
+    name = os.path.splitext(os.path.basename(args.target))[0]
+    cfg = config_from_args(args)
+    up = None
+    if args.launch:
+        import yaml
+        with open(args.launch) as fh:
+            cfg = BusConfig(**{**cfg.__dict__, "robot": yaml.safe_load(fh).get("robot", cfg.robot)})
+        print(f"sculpt: launching {args.launch} (robot {cfg.robot!r})", flush=True)
+        up = spawn_sculptbot("up", args.launch)
+    os.makedirs(args.out, exist_ok=True)
+    os.makedirs(os.path.join(ROOT, "recordings"), exist_ok=True)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    recording = args.recording or os.path.join(ROOT, "recordings", f"sculpt-{name}-{stamp}.mcap")
+    png = os.path.join(args.out, f"sculpt-{name}.png")
+    log_path = os.path.join(args.out, f"sculpt-{name}.json")
+    recorder = None
+    steps: list[dict] = []
+    try:
+        with Cell(cfg) as cell:
+            cell.wait_for(SERVICES if args.launch else ["fusion", "planner", "model", "arm"], timeout=900)
+            recorder = spawn_sculptbot("record", "-o", recording, *cfg.to_args())
+            cell.wait_for(["recorder"], timeout=60)
+            time.sleep(1.0)
+            if args.planner:
+                cell.bus.publisher("planner/use", PlannerChoice).put(PlannerChoice(planner=args.planner))
+                time.sleep(1.0)
+            if not args.no_reset:
+                cell.world("reset")
+            cloud, _ = cell.observe()
+            start = np.asarray(cloud.points)
+            t0 = time.monotonic()
+            for step in range(args.max_grasps + 1):
+                observed = chamfer_scaled(cloud.points, target)
+                plan = cell.bus.query("planner/plan", PlanRequest(state=np.asarray(cloud.points, np.float32),
+                                                                  target=target, step=step, seed=args.seed),
+                                      PlanReply, timeout=300)
+                entry = {"step": step, "observed_cd": observed, "planner": plan.planner,
+                         "candidates": plan.candidates, "action": np.asarray(plan.action).tolist(),
+                         "predicted_cd": None if np.isnan(plan.predicted_cd) else plan.predicted_cd,
+                         "executed": None, "observed_cd_after": None, "stop": plan.reason if plan.stop else ""}
+                steps.append(entry)
+                if plan.stop:
+                    print(f"sculpt: step {step}: observed CD {observed:.4f}; planner {plan.planner} stops "
+                          f"({plan.reason})", flush=True)
+                    break
+                result = cell.grasp(plan.action)
+                if not result.ok:
+                    raise RuntimeError(f"step {step}: the arm reported {result.error}")
+                cloud, _ = cell.observe()
+                entry["executed"] = np.asarray(result.executed).tolist()
+                entry["observed_cd_after"] = chamfer_scaled(cloud.points, target)
+                print(f"sculpt: step {step}: observed CD {observed:.4f} -> grasp "
+                      f"{np.round(plan.action, 4).tolist()} ({plan.planner}, {plan.candidates} candidates), "
+                      f"predicted CD {plan.predicted_cd:.4f}, observed after {entry['observed_cd_after']:.4f}",
+                      flush=True)
+            grasps = sum(1 for s in steps if s["executed"])
+            final = steps[-1]["observed_cd"] if not steps[-1]["executed"] else steps[-1]["observed_cd_after"]
+            print(f"sculpt: {grasps} grasps in {time.monotonic() - t0:.0f} s; CD to {name}: "
+                  f"{steps[0]['observed_cd']:.4f} -> {final:.4f} [{CD_NAME}]", flush=True)
+            save_figure(target, start, np.asarray(cloud.points), steps, png,
+                        f"sculpt {name}: {grasps} grasps, CD {steps[0]['observed_cd']:.4f} -> {final:.4f}")
+            with open(log_path, "w") as fh:
+                json.dump({"target": args.target, "cd": CD_NAME, "steps": steps}, fh, indent=1)
+            time.sleep(1.5)
+    finally:
+        if recorder is not None:
+            stop_process(recorder)
+        if up is not None:
+            stop_process(up, timeout=60)
+    print(f"sculpt: PNG       {png}\nsculpt: log       {log_path}\nsculpt: recording {recording}", flush=True)
+    return 0
