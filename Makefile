@@ -15,8 +15,12 @@ $(STAMP): pyproject.toml scripts/install-system-packages.sh
 	$(BIN)/pip install -q -e '.[dev]'
 	touch $(STAMP)
 
+# One grasp observed end to end (and fusion re-executed against its recording), then the closed loop
+# sculpting an X. Random shooting: on the shipped model the geometric sampler's 35 candidates predicted
+# no improvement from the start cylinder (README, "Sculpting").
 demo: setup
 	$(BIN)/sculptbot demo
+	$(BIN)/sculptbot sculpt --target X --launch launch/sim.yaml --planner random --max-grasps 8
 
 test: setup
 	$(BIN)/python -m pytest -q -ra

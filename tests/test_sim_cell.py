@@ -48,7 +48,8 @@ def sim_cell(tmp_path_factory):
                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         with Cell(cfg) as cell:
-            cell.wait_for(["world", "arm", "fusion", "cam0", "cam1", "cam2", "cam3"], timeout=240)
+            cell.wait_for(["world", "arm", "fusion", "model", "planner", "cam0", "cam1", "cam2", "cam3"],
+                          timeout=300)
         yield cfg, tmp_path
     finally:
         os.killpg(up.pid, signal.SIGINT)
@@ -118,3 +119,20 @@ def test_collect_random_over_the_running_cell_and_resume(sim_cell):
     again = subprocess.run(sculptbot_cmd(*args), capture_output=True, text=True, timeout=120)
     assert again.returncode == 0 and "1 of 1 trajectories already" in again.stdout
     assert any(f.startswith("collect-random-") and f.endswith(".mcap") for f in os.listdir(tmp_path))
+
+
+def test_sculpt_loop_plans_grasps_and_logs_the_cd(sim_cell):
+    cfg, tmp_path = sim_cell
+    run = subprocess.run(sculptbot_cmd("sculpt", "--target", "X", "--planner", "random", "--max-grasps", "1",
+                                       "--out", str(tmp_path), "--recording", str(tmp_path / "sculpt.mcap"),
+                                       *cfg.to_args()), capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stdout + run.stderr
+    import json
+    with open(tmp_path / "sculpt-X.json") as fh:
+        steps = json.load(fh)["steps"]
+    assert steps[0]["planner"] == "random" and steps[0]["candidates"] == 2500
+    assert steps[0]["executed"] is not None and steps[0]["predicted_cd"] > 0
+    assert steps[-1]["stop"] in ("max_grasps", "no_improvement")
+    assert os.path.exists(tmp_path / "sculpt-X.png")
+    topics = {rec.topic for rec in iter_messages(str(tmp_path / "sculpt.mcap"))}
+    assert {"_trace/planner/plan", "_trace/model/score", "_trace/arm/grasp", "planner/use"} <= topics

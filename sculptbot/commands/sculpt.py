@@ -120,6 +120,13 @@ def cmd_sculpt(args) -> int:
             t0 = time.monotonic()
             for step in range(args.max_grasps + 1):
                 observed = chamfer_scaled(cloud.points, target)
+                if step == args.max_grasps:  # the grasp budget: observe the result, plan nothing more
+                    steps.append({"step": step, "observed_cd": observed, "planner": "", "candidates": 0,
+                                  "action": None, "predicted_cd": None, "executed": None,
+                                  "observed_cd_after": None, "stop": "max_grasps"})
+                    print(f"sculpt: step {step}: observed CD {observed:.4f}; {args.max_grasps} grasps done",
+                          flush=True)
+                    break
                 plan = cell.bus.query("planner/plan", PlanRequest(state=np.asarray(cloud.points, np.float32),
                                                                   target=target, step=step, seed=args.seed),
                                       PlanReply, timeout=300)
