@@ -4,7 +4,8 @@ Observe (a capture round fused into the clay cloud), plan (the planner service p
 service scores them, one-step MPC), grasp; repeat until the planner says stop (the best predicted CD is no
 better than the current one) or after --max-grasps. Each step logs the chosen action, the CD the model
 predicted for it and the CD then observed. It ends with a PNG of target vs result and the CD curve, a JSON
-log of the steps, and the MCAP recording of the run.
+log of the steps, and the MCAP recording of the run; then it re-executes fusion, model and planner against
+that recording (`sculptbot replay --check`), which must reproduce their outputs byte for byte.
 
 CDs printed here: chamfer_l2 in the paper's variant as reported by its code (pytorch3d: squared
 nearest-neighbour distances, mean each way, summed) in the scaled frame (p - [0.6, 0, 0.24]) * 10. The
@@ -39,6 +40,8 @@ def register(sub) -> None:
     p.add_argument("--no-reset", action="store_true", help="in simulation, do not reset the clay first")
     p.add_argument("--out", default=os.path.join(ROOT, "out", "sculpt"), help="folder for the PNG and the log")
     p.add_argument("--recording", default=None, help="MCAP file (default recordings/sculpt-<target>-<time>.mcap)")
+    p.add_argument("--no-check", action="store_true",
+                   help="skip re-executing fusion, model and planner against the recording at the end")
     add_bus_args(p)
     p.set_defaults(func=cmd_sculpt)
 
@@ -164,4 +167,11 @@ def cmd_sculpt(args) -> int:
         if up is not None:
             stop_process(up, timeout=60)
     print(f"sculpt: PNG       {png}\nsculpt: log       {log_path}\nsculpt: recording {recording}", flush=True)
-    return 0
+    if args.no_check:
+        return 0
+    print("sculpt: re-executing fusion, model and planner against the recording "
+          "(sculptbot replay --check fusion model planner):", flush=True)
+    import subprocess
+    import sys
+    return subprocess.run([sys.executable, "-m", "sculptbot", "--log-level", "WARNING", "replay", recording,
+                           "--check", "fusion", "model", "planner"], check=False).returncode
