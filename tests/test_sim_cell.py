@@ -123,11 +123,12 @@ def test_collect_random_over_the_running_cell_and_resume(sim_cell):
 
 def test_sculpt_loop_plans_grasps_and_logs_the_cd(sim_cell):
     cfg, tmp_path = sim_cell
+    # Without --no-check it ends with `replay --check fusion model planner` on its own recording.
     run = subprocess.run(sculptbot_cmd("sculpt", "--target", "X", "--planner", "random", "--max-grasps", "1",
-                                       "--no-check",
                                        "--out", str(tmp_path), "--recording", str(tmp_path / "sculpt.mcap"),
                                        *cfg.to_args()), capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stdout + run.stderr
+    assert "OK fusion" in run.stdout and "OK model" in run.stdout and "OK planner" in run.stdout
     import json
     with open(tmp_path / "sculpt-X.json") as fh:
         steps = json.load(fh)["steps"]
