@@ -76,6 +76,12 @@ def test_score_matches_predict_and_encodes_once(harness, clouds, monkeypatch):
     np.testing.assert_allclose(rep.cd, want.numpy(), rtol=1e-4)
     cur = cd_to_target(to_scaled(torch.from_numpy(state)).unsqueeze(0), to_scaled(torch.from_numpy(target)))
     assert rep.current_cd == pytest.approx(float(cur[0]), rel=1e-5)
+    # reconstructed_cd: the tokenizer's own reconstruction of the state (the "do nothing" prediction).
+    code = real(torch.from_numpy(state))
+    u = (torch.from_numpy(state) - code["c"][0]) / code["r"][0]
+    rec = model.tokenizer.reconstruct(u.unsqueeze(0)) * code["r"] + code["c"]
+    want_rec = cd_to_target(to_scaled(rec), to_scaled(torch.from_numpy(target)))
+    assert rep.reconstructed_cd == pytest.approx(float(want_rec[0]), rel=1e-4)
     assert "scaled" in rep.frame and "pytorch3d" in rep.variant
 
 

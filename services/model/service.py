@@ -3,7 +3,8 @@
 - "model/predict": PredictRequest (state cloud, B actions) -> PredictReply (B next clouds of 2048 points and
   their 64 predicted centres, robot frame). B <= max_predict_batch (a reply is 24 KB per action).
 - "model/score": ScoreRequest (state, target, B actions, points) -> ScoreReply (CD per action to the target,
-  best index and CD, and the current state's own CD to the target: the MPC's stopping test).
+  best index and CD, the current state's own CD to the target, and reconstructed_cd: that of the model's
+  own rendition of the state, the like-for-like "do nothing" score for the MPC's stopping test).
 
 The state is encoded once per query; the centroid approximator gives the next centres (as in planning).
 Deterministic: argmax tokens, FPS from index 0, no sampling anywhere, so a replayed query gets the same
