@@ -164,7 +164,7 @@ def test_live_grasp_over_the_bus_then_the_robot_vanishes(router, arm, sim):
     thread = threading.Thread(target=run_live, args=(svc, router), kwargs={"stop": stop, "install_signals": False})
     thread.start()
     try:
-        assert svc.wait_connected(20), svc.health()
+        assert svc.wait_connected(60), svc.health()  # the old client lets go of the sim server first
         with Bus(router) as bus:
             states = []
             bus.subscribe("arm/state", states.append, ArmState)
