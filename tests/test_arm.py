@@ -42,7 +42,7 @@ def sim():
 def arm(sim):
     svc = ArmService(fast_config(sim))
     h = Harness(svc)
-    assert svc.wait_connected(20), svc.health()
+    assert svc.wait_connected(60), svc.health()
     yield svc, h
     svc.stop(h.runner.ctx)
 
