@@ -41,6 +41,15 @@ def surface_error_mm(cloud: np.ndarray, truth: np.ndarray) -> float:
     return 1000 * (cKDTree(truth).query(cloud)[0].mean() + cKDTree(cloud).query(truth)[0].mean()) / 2
 
 
+def neck_width(points: np.ndarray, action) -> float:
+    """Width of the clay along the closing axis, within 3 mm of the grasp line (where the fingers were)."""
+    p = np.asarray(points, float)[:, :2] - np.asarray(action[:2], float)
+    th = np.deg2rad(action[3])
+    along, across = p @ [np.cos(th), np.sin(th)], p @ [-np.sin(th), np.cos(th)]
+    band = np.abs(across) < 0.003
+    return float(np.ptp(along[band])) if band.any() else float("nan")
+
+
 def _changed_fraction(before: np.ndarray, after: np.ndarray) -> float:
     valid = (before > 0) & (after > 0)
     return float(np.mean(np.abs(before.astype(np.int32) - after.astype(np.int32))[valid] > CHANGE_MM))
@@ -115,8 +124,10 @@ def cmd_demo(args) -> int:
             cloud1, after = cell.observe()
             truth1 = cell.ground_truth(surface_points=4096).surface
             print(f"demo: round {after['cam0'].frame}: clay cloud {surface_error_mm(cloud1.points, truth1):.2f} mm "
-                  f"from the true surface; its x-extent went from {100 * np.ptp(cloud0.points[:, 0]):.1f} "
-                  f"to {100 * np.ptp(cloud1.points[:, 0]):.1f} cm", flush=True)
+                  f"from the true surface; across the grasp line it went from "
+                  f"{100 * neck_width(cloud0.points, result.executed):.1f} to "
+                  f"{100 * neck_width(cloud1.points, result.executed):.1f} cm (d = {100 * result.executed[4]:.1f} cm)",
+                  flush=True)
             changed = {c: _changed_fraction(before[c].depth_mm, after[c].depth_mm) for c in before}
             print(f"demo: pixels whose depth moved by more than {CHANGE_MM} mm: "
                   + ", ".join(f"{c} {100 * v:.1f}%" for c, v in changed.items()), flush=True)
