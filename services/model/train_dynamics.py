@@ -32,6 +32,7 @@ from services.model.dynamics import (DynamicsConfig, DynamicsModel, default_toke
                                      save_model)
 from services.model.approximator import approximate_next_centroids
 from services.model.geometry import chamfer_l1, farthest_point_sample, gather_points, knn
+from services.model.runlog import open_run_log
 
 
 @dataclass
@@ -159,14 +160,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -
     torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    log_file = open(out / "train.log", "a")
-
-    def log(msg: str) -> None:
-        line = f"{time.strftime('%Y-%m-%d %H:%M:%S')} {msg}"
-        log_file.write(line + "\n")
-        log_file.flush()
-        if not progress:
-            print(line, flush=True)
+    log = open_run_log(out, progress)
 
     data = ds.load(cfg.data)
     train_idx, test_idx = ds.split_by_trajectory(data.trajectory, cfg.test_fraction, cfg.split_seed)
@@ -234,7 +228,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -
     if step == 0:   # nothing to train (already done): still leave a checkpoint to export
         _checkpoint(ckpt_path, model, opt, cfg, step, tok_sha, ema)
     log(f"{'done' if step >= cfg.steps else 'paused'} at step {step}")
-    log_file.close()
+    log.close()
     return ckpt_path
 
 

@@ -28,6 +28,7 @@ import torch
 from services.model import corpus as corpus_mod
 from services.model.dvae import PRESETS, DiscreteVAE, DVAEConfig, save_official
 from services.model.geometry import chamfer_l1, chamfer_l2
+from services.model.runlog import open_run_log
 
 POINTBERT_ITERS = 196_600          # 300 epochs x 655 iterations
 FRACTIONS = {"temp_steps": 100_000 / POINTBERT_ITERS, "kl_start": 10_000 / POINTBERT_ITERS,
@@ -143,14 +144,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -
     torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    log_file = open(out / "train.log", "a")
-
-    def log(msg: str) -> None:
-        line = f"{time.strftime('%Y-%m-%d %H:%M:%S')} {msg}"
-        log_file.write(line + "\n")
-        log_file.flush()
-        if not progress:
-            print(line, flush=True)
+    log = open_run_log(out, progress)
 
     data = load_or_make_corpus(out / f"corpus_train_{cfg.corpus_size}_s{corpus_mod.TRAIN_SEED}.npy",
                                cfg.corpus_size, corpus_mod.TRAIN_SEED, log)
