@@ -147,11 +147,12 @@ def test_no_robot_degraded_and_errors_without_crashing():
         svc.stop(h.runner.ctx)
 
 
-def test_live_grasp_over_the_bus_then_the_robot_vanishes(router, arm, sim):
+def test_live_grasp_over_the_bus_then_the_robot_vanishes(router):
     """Live, with the world's gripper hold on: the reply comes only after the world released the squeeze
-    (so a render made after the reply shows squeezed clay). Then the robot goes away mid-session."""
-    svc_h, h = arm
-    svc_h.stop(h.runner.ctx)  # libfranka's server takes one client at a time: hand the robot over
+    (so a render made after the reply shows squeezed clay). Then the robot goes away mid-session.
+    A robot of its own: handing the module's robot from one client to the next was refused at times."""
+    sim = SimRobot(host=None, realtime=0.0)
+    sim.start()
     svc = ArmService(fast_config(sim, reconnect_period_s=0.5))
     released = []
 
@@ -190,6 +191,7 @@ def test_live_grasp_over_the_bus_then_the_robot_vanishes(router, arm, sim):
         sim.on_squeeze, sim.hold_gripper = None, False
         stop.set()
         thread.join(15)
+        sim.stop()
     assert not thread.is_alive()
 
 
