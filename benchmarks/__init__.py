@@ -1,0 +1,25 @@
+"""Benchmarks, one `bench_*.py` module each (run them all with `python -m benchmarks`), and the two
+helpers several of them share."""
+from __future__ import annotations
+
+import subprocess
+import time
+
+
+def best_time(fn, repeats: int) -> float:
+    """Fastest of `repeats` calls, in seconds: on a shared machine the minimum is the least noisy."""
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return min(times)
+
+
+def stop_child(child: subprocess.Popen, timeout: float = 10.0) -> None:
+    """End a benchmark's peer process that reads commands on stdin: close its stdin, wait, then kill."""
+    child.stdin.close()
+    try:
+        child.wait(timeout)
+    except subprocess.TimeoutExpired:
+        child.kill()

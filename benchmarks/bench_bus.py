@@ -25,6 +25,7 @@ from importlib.metadata import version
 import numpy as np
 import zenoh
 
+from benchmarks import stop_child
 from sculptbot.bus import Bus, BusConfig
 from sculptbot.messages import Header, decode, encode
 from sculptbot.schemas import CameraFrame, CameraIntrinsics, Numbers, PointCloud
@@ -184,11 +185,7 @@ def measure(args) -> str:
                          codec_us(msg, raw)))
             print(f"bench_bus: {label} done", file=sys.stderr, flush=True)
     finally:
-        child.stdin.close()
-        try:
-            child.wait(10)
-        except subprocess.TimeoutExpired:
-            child.kill()
+        stop_child(child)
         bus.close()
     return report(args, rows, time.monotonic() - t_start)
 

@@ -11,22 +11,14 @@ shows where the time goes. Targets: <= 0.3 s for 35, <= 5 s for 2500.
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from benchmarks import best_time
+
 TARGETS = {35: 0.3, 2500: 5.0}
-
-
-def _best(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return min(times)
 
 
 def _clouds():
@@ -66,9 +58,9 @@ def breakdown(model, state, target, actions) -> dict[str, float]:
     from services.model.dynamics import cd_to_target, fast_next_centroids, to_scaled
     code = model.encode_state(state)
     cen = code["centroids"][0]
-    t = {"encode state": _best(lambda: model.encode_state(state), 3),
-         "approximator (fast)": _best(lambda: fast_next_centroids(cen, actions), 2),
-         "approximator (reference)": _best(lambda: approximate_next_centroids(cen, actions), 1)}
+    t = {"encode state": best_time(lambda: model.encode_state(state), 3),
+         "approximator (fast)": best_time(lambda: fast_next_centroids(cen, actions), 2),
+         "approximator (reference)": best_time(lambda: approximate_next_centroids(cen, actions), 1)}
     next_u = model.approximator_centres(code, actions)
     feats = []
 
@@ -76,16 +68,16 @@ def breakdown(model, state, target, actions) -> dict[str, float]:
         feats.clear()
         feats.extend(model.features(code, next_u[i:i + 250], actions[i:i + 250].float(), True)
                      for i in range(0, len(actions), 250))
-    t["predictor"] = _best(pred, 2)
+    t["predictor"] = best_time(pred, 2)
     fine = []
 
     def dec():
         fine.clear()
         fine.extend((model.decode_fine(f, 4) + c.unsqueeze(2)).flatten(1, 2) for f, c in feats)
-    t["decoder (512 points)"] = _best(dec, 2)
-    t["decoder (2048 points)"] = _best(lambda: [model.decode_fine(f, 1) for f, _ in feats], 1)
+    t["decoder (512 points)"] = best_time(dec, 2)
+    t["decoder (2048 points)"] = best_time(lambda: [model.decode_fine(f, 1) for f, _ in feats], 1)
     tgt = to_scaled(target[:512])
-    t["CD 512 x 512"] = _best(lambda: [cd_to_target(to_scaled(p * code["r"] + code["c"]), tgt) for p in fine], 2)
+    t["CD 512 x 512"] = best_time(lambda: [cd_to_target(to_scaled(p * code["r"] + code["c"]), tgt) for p in fine], 2)
     return t
 
 
@@ -110,13 +102,13 @@ def main(argv: list[str] | None = None) -> None:
         acts = ds.random_actions(rng, n)
         req = ScoreRequest(state=state, target=target, actions=acts, points=512)
         assert isinstance(h.query("score", req), ScoreReply)
-        ours = _best(lambda: h.query("score", req), 5 if n == 35 else 2)
+        ours = best_time(lambda: h.query("score", req), 5 if n == 35 else 2)
         sample = min(n, 250)
         full = ScoreRequest(state=state, target=target, actions=acts[:sample], points=2048)
-        ours_full = _best(lambda: h.query("score", full), 3 if n == 35 else 1) * n / sample
+        ours_full = best_time(lambda: h.query("score", full), 3 if n == 35 else 1) * n / sample
         ta = torch.from_numpy(acts[:sample])
         st, tg = torch.from_numpy(state), torch.from_numpy(target)
-        ref = _best(lambda: reference_score(svc.model, st, tg, ta), 3 if n == 35 else 1) * n / sample
+        ref = best_time(lambda: reference_score(svc.model, st, tg, ta), 3 if n == 35 else 1) * n / sample
         results[n] = ours
         note = f" ({sample} timed, x{n // sample})" if sample < n else ""
         ok = "meets" if ours <= TARGETS[n] else "MISSES"

@@ -25,6 +25,7 @@ from importlib.metadata import version
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
+from benchmarks import stop_child
 from sculptbot.bus import Bus, BusConfig
 from sculptbot.messages import Header, encode
 from sculptbot.recorder import Recorder
@@ -141,11 +142,7 @@ def measure() -> str:
             print(f"bench_recorder: {mbps or 'max'} MB/s step done", file=sys.stderr, flush=True)
         raw_after = raw_writer_mbps(payload, directory)
     finally:
-        child.stdin.close()
-        try:
-            child.wait(10)
-        except subprocess.TimeoutExpired:
-            child.kill()
+        stop_child(child)
         bus.close()
         shutil.rmtree(directory, ignore_errors=True)
     return report(rows, (raw + raw_after) / 2, len(payload), time.monotonic() - t_start)

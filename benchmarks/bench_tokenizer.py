@@ -10,25 +10,17 @@ told otherwise. --quick times the pointbert preset at batch 2500 on 250 clouds a
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
 import torch
+
+from benchmarks import best_time
 
 from services.model.dvae import DiscreteVAE
 from services.model.tokenizer_eval import WEIGHTS, load_tokenizer, quality_report
 
 DECODE_TARGET_S = 3.0      # 2500 candidates per planning step: the model service's scoring budget
 CHUNK = 100                # clouds per forward at batch 2500 (bounds memory; 100 was fastest here)
-
-
-def _best(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return min(times)
 
 
 @torch.no_grad()
@@ -50,7 +42,7 @@ def time_preset(model: DiscreteVAE, batch: int, repeats: int, sample: int | None
             model.decode(tok, centre)
 
     scale = batch / n
-    return {"encode_s": _best(enc, repeats) * scale, "decode_s": _best(dec, repeats) * scale,
+    return {"encode_s": best_time(enc, repeats) * scale, "decode_s": best_time(dec, repeats) * scale,
             "extrapolated": sample is not None}
 
 
