@@ -5,6 +5,7 @@
         frames = cell.capture()                  # one synchronous capture round from every camera
         cloud, frames = cell.observe()           # a round and the 2048-point clay cloud fusion made of it
         result = cell.grasp([0.6, 0, 0.2, 30, 0.015])
+        plan = cell.plan(cloud.points, target, step=0)   # the planner service's next grasp
 """
 from __future__ import annotations
 
@@ -17,8 +18,8 @@ import time
 import numpy as np
 
 from sculptbot.bus import Bus, BusConfig, QueryError
-from sculptbot.schemas import (CameraFrame, GraspRequest, GraspResult, GroundTruth, GroundTruthRequest, PointCloud,
-                               Tick, WorldCommand, WorldReply)
+from sculptbot.schemas import (CameraFrame, GraspRequest, GraspResult, GroundTruth, GroundTruthRequest, PlanReply,
+                               PlanRequest, PointCloud, Tick, WorldCommand, WorldReply)
 
 TRIGGER_TOPIC = "camera/trigger"
 
@@ -94,6 +95,12 @@ class Cell:
     def grasp(self, action, timeout: float = 120.0) -> GraspResult:
         return self.bus.query("arm/grasp", GraspRequest(action=np.asarray(action, dtype=np.float64)),
                               GraspResult, timeout=timeout)
+
+    def plan(self, state, target, step: int, seed: int = 0, timeout: float = 600.0) -> PlanReply:
+        """One MPC step from the planner service."""
+        return self.bus.query("planner/plan", PlanRequest(state=np.asarray(state, np.float32),
+                                                          target=np.asarray(target, np.float32), step=step, seed=seed),
+                              PlanReply, timeout=timeout)
 
     def world(self, command: str, name: str = "", timeout: float = 60.0, **args) -> WorldReply:
         return self.bus.query("world/command", WorldCommand(command=command, name=name, args=args or None),

@@ -92,16 +92,16 @@ def test_geometric_sampler_follows_algorithm_1_on_a_shifted_target():
 
 def test_registry_finds_the_builtins_through_entry_points():
     from importlib.metadata import entry_points
-    assert {"geometric", "geometric-code", "random"} <= {ep.name for ep in entry_points(group=GROUP)}
-    assert {"geometric", "geometric-code", "random"} <= set(installed_planners())
+    assert {"geometric", "geometric-code", "random", "oracle"} <= {ep.name for ep in entry_points(group=GROUP)}
+    assert {"geometric", "geometric-code", "random", "oracle"} <= set(installed_planners())
     assert load_planner("random").resolve_options(None)["samples"] == 2500
     assert load_planner("geometric").resolve_options({"samples": 10}) == {"samples": 10, "clusters": 45,
                                                                           "ee_width": 0.018}
 
 
 def test_registry_rejects_unknown_names_and_options():
-    with pytest.raises(KeyError, match="installed planners: .*geometric.*random"):
-        load_planner("oracle")
+    with pytest.raises(KeyError, match="installed planners: .*geometric.*oracle.*random"):
+        load_planner("no-such-planner")
     with pytest.raises(ValueError, match="unknown options"):
         load_planner("random").resolve_options({"clusters": 3})
     with pytest.raises(ValueError, match="samples must be"):

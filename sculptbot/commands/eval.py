@@ -1,5 +1,5 @@
 """`sculptbot eval ...`: offline evaluations that print a Markdown report, one subcommand each
-(`eval dynamics` now; `eval sculpt` adds its own `_register_sculpt`). torch is imported only when run."""
+(`eval dynamics` here; `eval sculpt` in eval_sculpt.py). torch is imported only when run."""
 from __future__ import annotations
 
 
@@ -7,6 +7,8 @@ def register(sub) -> None:
     p = sub.add_parser("eval", help="evaluate a model or the system offline (prints Markdown)")
     esub = p.add_subparsers(dest="what", required=True, metavar="WHAT")
     _register_dynamics(esub)
+    from sculptbot.commands.eval_sculpt import register_sculpt
+    register_sculpt(esub)
 
 
 def _register_dynamics(esub) -> None:

@@ -23,9 +23,9 @@ import numpy as np
 from sculptbot.bus import BusConfig, add_bus_args, config_from_args
 from sculptbot.cell import spawn_sculptbot, stop_process
 
+from sculptbot.chamfer import CD_NAME
+
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-SCALED_ORIGIN = np.array([0.6, 0.0, 0.24])
-CD_NAME = "CD-L2 (squared, mean each way, summed; scaled frame, dm^2)"
 SERVICES = ["world", "arm", "fusion", "model", "planner", "cam0", "cam1", "cam2", "cam3"]
 
 
@@ -44,13 +44,6 @@ def register(sub) -> None:
                    help="skip re-executing fusion, model and planner against the recording at the end")
     add_bus_args(p)
     p.set_defaults(func=cmd_sculpt)
-
-
-def chamfer_scaled(a: np.ndarray, b: np.ndarray) -> float:
-    """pytorch3d-style Chamfer distance in the scaled frame (see the module docstring)."""
-    from scipy.spatial import cKDTree
-    a, b = (np.asarray(a, float) - SCALED_ORIGIN) * 10, (np.asarray(b, float) - SCALED_ORIGIN) * 10
-    return float(np.mean(cKDTree(b).query(a)[0] ** 2) + np.mean(cKDTree(a).query(b)[0] ** 2))
 
 
 def save_figure(target: np.ndarray, start: np.ndarray, result: np.ndarray, steps: list[dict], path: str,
@@ -86,7 +79,8 @@ def save_figure(target: np.ndarray, start: np.ndarray, result: np.ndarray, steps
 
 def cmd_sculpt(args) -> int:
     from sculptbot.cell import Cell
-    from sculptbot.schemas import PlannerChoice, PlanReply, PlanRequest
+    from sculptbot.episode import run_episode
+    from sculptbot.schemas import PlannerChoice
     from services.planner.targets import load_target
 
     target = np.asarray(load_target(args.target), dtype=np.float32)
@@ -106,7 +100,6 @@ def cmd_sculpt(args) -> int:
     png = os.path.join(args.out, f"sculpt-{name}.png")
     log_path = os.path.join(args.out, f"sculpt-{name}.json")
     recorder = None
-    steps: list[dict] = []
     try:
         with Cell(cfg) as cell:
             cell.wait_for(SERVICES if args.launch else ["fusion", "planner", "model", "arm"], timeout=900)
@@ -118,46 +111,13 @@ def cmd_sculpt(args) -> int:
                 time.sleep(1.0)
             if not args.no_reset:
                 cell.world("reset")
-            cloud, _ = cell.observe()
-            start = np.asarray(cloud.points)
-            t0 = time.monotonic()
-            for step in range(args.max_grasps + 1):
-                observed = chamfer_scaled(cloud.points, target)
-                if step == args.max_grasps:  # the grasp budget: observe the result, plan nothing more
-                    steps.append({"step": step, "observed_cd": observed, "planner": "", "candidates": 0,
-                                  "action": None, "predicted_cd": None, "executed": None,
-                                  "observed_cd_after": None, "stop": "max_grasps"})
-                    print(f"sculpt: step {step}: observed CD {observed:.4f}; {args.max_grasps} grasps done",
-                          flush=True)
-                    break
-                plan = cell.bus.query("planner/plan", PlanRequest(state=np.asarray(cloud.points, np.float32),
-                                                                  target=target, step=step, seed=args.seed),
-                                      PlanReply, timeout=300)
-                entry = {"step": step, "observed_cd": observed, "planner": plan.planner,
-                         "candidates": plan.candidates, "action": np.asarray(plan.action).tolist(),
-                         "predicted_cd": None if np.isnan(plan.predicted_cd) else plan.predicted_cd,
-                         "executed": None, "observed_cd_after": None, "stop": plan.reason if plan.stop else ""}
-                steps.append(entry)
-                if plan.stop:
-                    print(f"sculpt: step {step}: observed CD {observed:.4f}; planner {plan.planner} stops "
-                          f"({plan.reason})", flush=True)
-                    break
-                result = cell.grasp(plan.action)
-                if not result.ok:
-                    raise RuntimeError(f"step {step}: the arm reported {result.error}")
-                cloud, _ = cell.observe()
-                entry["executed"] = np.asarray(result.executed).tolist()
-                entry["observed_cd_after"] = chamfer_scaled(cloud.points, target)
-                print(f"sculpt: step {step}: observed CD {observed:.4f} -> grasp "
-                      f"{np.round(plan.action, 4).tolist()} ({plan.planner}, {plan.candidates} candidates), "
-                      f"predicted CD {plan.predicted_cd:.4f}, observed after {entry['observed_cd_after']:.4f}",
-                      flush=True)
-            grasps = sum(1 for s in steps if s["executed"])
-            final = steps[-1]["observed_cd"] if not steps[-1]["executed"] else steps[-1]["observed_cd_after"]
-            print(f"sculpt: {grasps} grasps in {time.monotonic() - t0:.0f} s; CD to {name}: "
-                  f"{steps[0]['observed_cd']:.4f} -> {final:.4f} [{CD_NAME}]", flush=True)
-            save_figure(target, start, np.asarray(cloud.points), steps, png,
-                        f"sculpt {name}: {grasps} grasps, CD {steps[0]['observed_cd']:.4f} -> {final:.4f}")
+            episode = run_episode(cell, target, args.max_grasps, args.seed,
+                                  log=lambda line: print("sculpt: " + line, flush=True))
+            steps, grasps, final = episode["steps"], episode["grasps"], episode["final_cd"]
+            print(f"sculpt: {grasps} grasps in {episode['seconds']:.0f} s; CD to {name}: "
+                  f"{episode['initial_cd']:.4f} -> {final:.4f} [{CD_NAME}]", flush=True)
+            save_figure(target, episode["start"], episode["result"], steps, png,
+                        f"sculpt {name}: {grasps} grasps, CD {episode['initial_cd']:.4f} -> {final:.4f}")
             with open(log_path, "w") as fh:
                 json.dump({"target": args.target, "cd": CD_NAME, "steps": steps}, fh, indent=1)
             time.sleep(1.5)

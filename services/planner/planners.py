@@ -1,7 +1,8 @@
 """Planners: what proposes the candidate grasps of one MPC step.
 
-A planner is a class with a `name`, `defaults` (its options and their default values, "samples" among them)
-and `propose(state, target, rng, options) -> (B, 5) actions`. The built-ins are registered in the
+A planner is a class with a `name`, `defaults` (its options and their default values, "samples" among them),
+`scorer` (the queryable that scores its candidates: "model/score", the learned model, unless it says
+otherwise) and `propose(state, target, rng, options) -> (B, 5) actions`. The built-ins are registered in the
 entry-point group "sculptbot.planners" (pyproject.toml); another package adds its own planner the same way:
 
     [project.entry-points."sculptbot.planners"]
@@ -23,6 +24,7 @@ GROUP = "sculptbot.planners"
 class Planner:
     name = "planner"
     defaults: dict = {"samples": 1}
+    scorer = "model/score"  # ScoreRequest -> ScoreReply
 
     def propose(self, state: np.ndarray, target: np.ndarray, rng: np.random.Generator, options: dict) -> np.ndarray:
         raise TypeError(f"{type(self).__name__} does not implement propose()")
@@ -68,7 +70,28 @@ class RandomPlanner(Planner):
         return samplers.random_shooting(rng, int(options["samples"]))
 
 
-BUILTINS = {p.name: p for p in (GeometricPlanner, GeometricCodePlanner, RandomPlanner)}
+class OraclePlanner(Planner):
+    """The simulated world as the model (the stand-in for the paper's human teleoperation): candidates
+    from the geometric sampler and from random shooting (`random_fraction` of them), each simulated by the
+    world on a copy of the true clay state ("world/score"). Only in simulation. A candidate costs one
+    simulated grasp (2.3 s at the default fidelity), hence 10 by default."""
+    name = "oracle"
+    defaults = {"samples": 10, "random_fraction": 0.5, "clusters": 45, "ee_width": samplers.FINGER_WIDTH}
+    scorer = "world/score"
+
+    def propose(self, state, target, rng, options):
+        n = int(options["samples"])
+        n_random = int(round(n * float(options["random_fraction"])))
+        parts = []
+        if n - n_random:
+            parts.append(samplers.geometric(state, target, rng, n - n_random, int(options["clusters"]),
+                                            float(options["ee_width"])))
+        if n_random:
+            parts.append(samplers.random_shooting(rng, n_random))
+        return np.concatenate(parts)
+
+
+BUILTINS = {p.name: p for p in (GeometricPlanner, GeometricCodePlanner, RandomPlanner, OraclePlanner)}
 
 
 def installed_planners() -> dict:

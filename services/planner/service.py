@@ -2,7 +2,8 @@
 
 - "planner/plan" (queryable): PlanRequest (state, target, step, seed, points) -> PlanReply. The active
   planner proposes candidate grasps from a generator seeded by (config seed, request seed, step), never the
-  clock; the model service scores them ("model/score"); the best is chosen. stop is set when the best
+  clock; its scorer scores them (the model service's "model/score"; the oracle's is the simulated world's
+  "world/score"); the best is chosen. stop is set when the best
   predicted CD is no better than the model's own rendition of the current state (ScoreReply.reconstructed_cd;
   the raw state's CD when the model does not give it) by more than `min_improvement` ("no_improvement"), or
   when step >= max_grasps ("max_grasps", nothing scored).
@@ -34,7 +35,7 @@ class PlannerService(Service):
         seed: int = 0
         max_grasps: int = 16
         min_improvement: float = 0.0      # stop unless best CD < current CD - this (their code: 0.001)
-        score_timeout_s: float = 120.0    # 2500 candidates through the model on a shared CPU take a while
+        score_timeout_s: float = 300.0    # 2500 model candidates, or 10 simulated ones, on a shared CPU
 
     def __init__(self, config=None, name=None):
         super().__init__(config, name)
@@ -80,11 +81,12 @@ class PlannerService(Service):
                              reason="max_grasps", candidates=0, **common)
         rng = np.random.default_rng([self.config.seed, req.seed, req.step])
         actions = self._propose(state, target, rng)
+        scorer = getattr(self.planner, "scorer", "model/score")
         try:
-            score = ctx.query("model/score", ScoreRequest(state=state, target=target, actions=actions,
-                                                          points=req.points), ScoreReply, self.config.score_timeout_s)
+            score = ctx.query(scorer, ScoreRequest(state=state, target=target, actions=actions, points=req.points),
+                              ScoreReply, self.config.score_timeout_s)
         except QueryError as exc:
-            raise Refused(f"model/score failed: {exc}", kind="failed") from exc
+            raise Refused(f"{scorer} failed: {exc}", kind="failed") from exc
         best = int(score.best)
         # Compare like with like: the model's rendition of the current state carries the same decoder error
         # as every prediction (the raw state's CD is lower by about that error, so no prediction would beat

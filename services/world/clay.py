@@ -6,6 +6,7 @@
     pts = sim.particles()                    # (N, 3) float32, robot frame
     cloud = sim.surface_points(2048, seed=0) # deterministic surface sample, without replacement
     st = sim.get_state(); other.set_state(st)  # save/restore; a fork is a state loaded elsewhere
+    clouds = sim.try_actions(actions)        # (B, 2048, 3) what each grasp would leave; sim unchanged
 
 Geometry is DEVELOPERS.md "Cell geometry"; the physics choices are NOTES.md section 3 (see mpm_kernels.py).
 The simulation runs in a 12 cm cube around the stage; coordinates are converted only at this API.
@@ -300,6 +301,21 @@ class ClaySim:
         """squeeze() from an action vector [x, y, z, rz_deg, d] (executed values)."""
         a = np.asarray(action, np.float64).reshape(5)
         return self.squeeze(*a)
+
+    def try_actions(self, actions, n: int = 2048, seed: int = 0) -> np.ndarray:
+        """(B, n, 3) surface samples of what each action would leave, each simulated from a copy of the
+        current state (the oracle's lookahead); this sim is left exactly as it was."""
+        a = np.asarray(actions, np.float64).reshape(-1, 5)
+        start = self.get_state()
+        out = np.empty((len(a), n, 3), np.float32)
+        try:
+            for i, action in enumerate(a):
+                self.set_state(start)
+                self.grasp(action)
+                out[i] = self.surface_points(n, seed)
+        finally:
+            self.set_state(start)
+        return out
 
     # ------------------------------------------------------------------ engine plumbing
     def _load(self):

@@ -10,7 +10,12 @@ shows the squeezed clay.
 
 Queryables: "world/render" (RenderRequest -> CameraFrame), "world/ground_truth" (GroundTruthRequest ->
 GroundTruth), "world/command" (WorldCommand -> WorldReply: reset, save, restore, place_calibration_object,
-remove_calibration_object, squeeze with args {"action": [x, y, z, rz, d]} to squeeze without the arm).
+remove_calibration_object, squeeze with args {"action": [x, y, z, rz, d]} to squeeze without the arm),
+"world/score" (ScoreRequest -> ScoreReply: the oracle planner's scorer). Scoring simulates every candidate
+action on a copy of the true clay state (the request's `state` cloud is not used: the world knows better)
+and gives the CD (sculptbot/chamfer.py, every point) from the 2048-point surface sample it would leave to
+the target; current_cd is the present surface sample's. The clay itself is left untouched. Each candidate
+costs a grasp's simulation (2.3 s at the default fidelity), so at most `max_score_actions` per query.
 Output "world/squeezes": a GraspResult per applied squeeze (requested = executed = the values from MuJoCo).
 """
 from __future__ import annotations
@@ -21,8 +26,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sculptbot.chamfer import chamfer_scaled
 from sculptbot.schemas import (CameraFrame, GraspResult, GroundTruth, GroundTruthRequest, RenderRequest,
-                               WorldCommand, WorldReply)
+                               ScoreReply, ScoreRequest, WorldCommand, WorldReply)
 from sculptbot.service import Endpoint, Output, Refused, Service
 
 
@@ -37,6 +43,7 @@ class WorldService(Service):
         simulate_robot: bool = True  # False: clay and cameras only (squeeze via world/command)
         robot_host: str = "127.0.0.2"  # libfranka's ports are fixed, so each world needs its own address
         realtime: float = 1.0  # robot simulation pace (1.0 = wall clock)
+        max_score_actions: int = 64  # candidates per world/score query (each is a simulated grasp)
 
     def __init__(self, config=None, name=None):
         super().__init__(config, name)
@@ -44,6 +51,7 @@ class WorldService(Service):
             "render": Endpoint("world/render", RenderRequest, CameraFrame),
             "ground_truth": Endpoint("world/ground_truth", GroundTruthRequest, GroundTruth),
             "command": Endpoint("world/command", WorldCommand, WorldReply),
+            "score": Endpoint("world/score", ScoreRequest, ScoreReply),
         }
         self.outputs = {"squeezes": Output("world/squeezes", GraspResult)}
         self.heartbeat_period_s = 1.0
@@ -128,7 +136,31 @@ class WorldService(Service):
                 surface = self.clay.surface_points(request.surface_points, seed=request.seed)
                 particles = self._particles
             return GroundTruth(particles=particles, surface=surface.astype(np.float32), grasps=self._grasps())
+        if name == "score":
+            return self._score(request)
         return self._command(request, ctx.now_ns)
+
+    def _score(self, req: ScoreRequest) -> ScoreReply:
+        from services.planner.samplers import ACTION_HIGH, ACTION_LOW
+        actions = np.asarray(req.actions, np.float64)
+        target = np.asarray(req.target, np.float64)
+        if actions.ndim != 2 or actions.shape[1] != 5 or not 1 <= len(actions) <= self.config.max_score_actions:
+            raise Refused(f"actions must be (B, 5) with 1 <= B <= {self.config.max_score_actions}, "
+                          f"got {actions.shape}")
+        if not np.isfinite(actions).all() or not np.isfinite(target).all():
+            raise Refused("actions and target must be finite")
+        if ((actions < ACTION_LOW - 1e-9) | (actions > ACTION_HIGH + 1e-9)).any():
+            raise Refused(f"actions outside the ranges [{ACTION_LOW.tolist()}, {ACTION_HIGH.tolist()}]")
+        if target.ndim != 2 or target.shape[1] != 3 or len(target) < 1:
+            raise Refused(f"target must be (N, 3), got {target.shape}")
+        with self._clay_lock:
+            outcomes = self.clay.try_actions(actions, 2048, 0)
+            current = self.clay.surface_points(2048, seed=0)
+        cd = np.array([chamfer_scaled(c, target) for c in outcomes])
+        best = int(np.argmin(cd))
+        return ScoreReply(cd=cd, best=best, best_cd=float(cd[best]), current_cd=chamfer_scaled(current, target),
+                          points=2048, variant="chamfer_l2 (pytorch3d: squared, mean each way, summed); "
+                          "simulated outcome's surface sample")
 
     def _render(self, request: RenderRequest, now_ns: int) -> CameraFrame:
         from services.world import render, scene

@@ -1,0 +1,127 @@
+"""The oracle (the simulated world scores the candidates), the in-process cell, the demonstration dataset
+and the sculpting experiments, at the fast clay fidelity."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from sculptbot.chamfer import chamfer_scaled
+from sculptbot.schemas import ErrorReply, GroundTruthRequest, PlanRequest, ScoreReply, ScoreRequest, WorldCommand
+from sculptbot.service import Harness
+from services.planner import samplers
+from services.planner.planners import load_planner
+from services.planner.service import PlannerService
+from services.planner.targets import load_target
+from services.world.service import WorldService
+
+
+@pytest.fixture(scope="module")
+def world():
+    harness = Harness(WorldService.from_config_dict({"simulate_robot": False, "fidelity": "fast"}))
+    yield harness
+    harness.service.stop(harness.runner.ctx)
+
+
+def test_oracle_proposes_geometric_and_random_candidates_from_its_seed():
+    oracle = load_planner("oracle")
+    options = oracle.resolve_options({"samples": 6})
+    assert oracle.scorer == "world/score" and load_planner("geometric").scorer == "model/score"
+    state, target = load_target("cylinder"), load_target("X")
+    a = oracle.propose(state, target, np.random.default_rng(3), options)
+    b = oracle.propose(state, target, np.random.default_rng(3), options)
+    np.testing.assert_array_equal(a, b)
+    assert a.shape == (6, 5) and (a >= samplers.ACTION_LOW).all() and (a <= samplers.ACTION_HIGH).all()
+    geo = samplers.geometric(state, target, np.random.default_rng(3), 3)
+    np.testing.assert_array_equal(a[:3], geo)  # the first half is Algorithm 1's, from the same generator
+
+
+def test_world_score_is_what_executing_the_action_gives_and_leaves_the_clay_alone(world):
+    assert world.query("command", WorldCommand(command="reset")).ok
+    target = load_target("line")
+    actions = np.array([[0.6, 0.0, 0.2, 0.0, 0.03], [0.59, 0.01, 0.235, 40.0, 0.02]])
+    before = world.query("ground_truth", GroundTruthRequest(surface_points=2048)).surface
+    reply = world.query("score", ScoreRequest(state=before, target=target, actions=actions))
+    assert isinstance(reply, ScoreReply), reply
+    np.testing.assert_array_equal(world.query("ground_truth", GroundTruthRequest(surface_points=2048)).surface,
+                                  before)  # scoring simulated copies only
+    assert reply.current_cd == pytest.approx(chamfer_scaled(before, target))
+    assert world.query("command", WorldCommand(command="squeeze", args={"action": actions[1].tolist()})).ok
+    after = world.query("ground_truth", GroundTruthRequest(surface_points=2048)).surface
+    assert reply.cd[1] == chamfer_scaled(after, target)  # bitwise: the lookahead is the world's own physics
+    assert reply.cd[0] != reply.cd[1] and reply.best == int(np.argmin(reply.cd))
+
+
+@pytest.mark.parametrize("actions, match", [
+    (np.zeros((0, 5)), "1 <= B"),
+    (np.full((65, 5), 0.6), "1 <= B"),
+    (np.array([[0.6, 0.0, 0.2, 0.0, 0.3]]), "outside the ranges"),
+    (np.array([[0.6, 0.0, np.nan, 0.0, 0.03]]), "finite"),
+])
+def test_world_score_refuses_bad_batches(world, actions, match):
+    reply = world.query("score", ScoreRequest(state=load_target("X"), target=load_target("X"), actions=actions))
+    assert isinstance(reply, ErrorReply) and match in reply.error
+
+
+def test_planner_sends_the_oracles_candidates_to_the_world(world):
+    assert world.query("command", WorldCommand(command="reset")).ok
+    asked = []
+
+    def world_score(req):
+        asked.append(req)
+        return world.query("score", req)
+
+    planner = Harness(PlannerService(PlannerService.Config(planner="oracle", samples=2)),
+                      {"world/score": world_score})
+    state = world.query("ground_truth", GroundTruthRequest(surface_points=2048)).surface
+    reply = planner.query("plan", PlanRequest(state=state, target=load_target("cylinder"), step=0, seed=1))
+    assert reply.planner == "oracle" and reply.candidates == 2 and len(asked) == 1
+    assert reply.predicted_cd == pytest.approx(min(world.query("score", asked[0]).cd))
+    assert reply.baseline_cd == pytest.approx(reply.current_cd)  # the world gives no reconstruction error
+
+
+def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
+    """One cell in this process: an episode, then the two commands on tiny settings, each run twice."""
+    from sculptbot.cli import main
+    from sculptbot.commands import collect_demo, eval_sculpt
+    from sculptbot.episode import run_episode
+    from sculptbot.local_cell import LocalCell
+    with LocalCell(fidelity="fast") as cell:
+        cell.reset()
+        cell.use_planner("geometric", {"samples": 4})
+        episode = run_episode(cell, load_target("T"), max_grasps=1, seed=0, log=lambda _: None)
+        assert episode["steps"][0]["candidates"] == 4 and episode["grasps"] in (0, 1)
+        assert episode["initial_cd"] == pytest.approx(chamfer_scaled(episode["start"], load_target("T")))
+        if episode["grasps"]:
+            assert episode["steps"][0]["executed"] is not None and episode["stop"] == "max_grasps"
+        # The jobs the two commands run, on this cell.
+        demo = collect_demo.demo_job(cell, {"trajectory": 4, "target": "cone", "seed": 4, "max_grasps": 1,
+                                            "samples": 2})
+        assert demo["grasps"] == len(demo["transitions"]) <= 1
+        for tr in demo["transitions"]:
+            assert tr["states"].shape == tr["next_states"].shape == tr["gt_next"].shape == (2048, 3)
+            assert tr["target"] == "cone" and tr["trajectory"] == 4
+        run = eval_sculpt.eval_job(cell, {"target": "X", "method": "geometric/default", "seed": 0, "max_grasps": 1})
+        assert run["steps"][0]["planner"] == "geometric" and run["result"].shape == (2048, 3)
+    # The commands: a resumed command runs nothing twice.
+    out = tmp_path / "demo.npz"
+    args = ["collect", "demo", "--shapes", "cone", "--per-shape", "1", "--max-grasps", "1", "--samples", "1",
+            "--fidelity", "fast", "--out", str(out)]
+    assert main(args) == 0
+    with np.load(out) as z:
+        assert list(z["finished_trajectory"]) == [0] and list(z["finished_target"]) == ["cone"]
+    assert main(args) == 0
+    with np.load(out) as z:
+        assert list(z["finished_trajectory"]) == [0]
+    report = tmp_path / "report"
+    args = ["eval", "sculpt", "--targets", "line", "--methods", "geometric/random-data", "--seeds", "5",
+            "--max-grasps", "1", "--fidelity", "fast", "--report", str(report)]
+    assert main(args) == 0
+    assert main(args) == 0  # resumed: nothing left to run
+    runs = [json.loads(line) for line in (report / "runs.jsonl").read_text().splitlines()]
+    assert len(runs) == 1 and runs[0]["target"] == "line" and runs[0]["seed"] == 5
+    text = (report / "README.md").read_text()
+    assert "| line |" in text and "(n=1)" in text and (report / "final_cd.png").exists()
+    with pytest.raises(SystemExit, match="no weights for nothing"):
+        main(["eval", "sculpt", "--methods", "geometric/nothing", "--report", str(report)])
