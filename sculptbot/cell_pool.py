@@ -14,6 +14,8 @@ import importlib
 import multiprocessing as mp
 import os
 import queue
+import threading
+import time
 import traceback
 
 
@@ -26,10 +28,23 @@ def _worker(job_fn: str, cell_kwargs: dict, jobs, results) -> None:
     """A worker process: one cell, jobs until a None arrives. (Not a multiprocessing.Pool: pool workers are
     daemonic and may not start children, and the world's clay runs in a child process.)"""
     from sculptbot.local_cell import LocalCell
+    _exit_with_parent()
     fn = _resolve(job_fn)
     with LocalCell(**cell_kwargs) as cell:
         while (job := jobs.get()) is not None:
             results.put(_run(fn, cell, job))
+
+
+def _exit_with_parent() -> None:
+    """A worker whose parent is gone (killed, Ctrl-C) would wait for jobs forever: end it. (Its clay
+    worker ends by itself when its pipe closes.)"""
+    parent = os.getppid()
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(2.0)
+        os._exit(1)
+    threading.Thread(target=watch, daemon=True, name="parent-watch").start()
 
 
 def _run(fn, cell, job: dict):

@@ -33,6 +33,8 @@ def register_sculpt(esub) -> None:
                    help="PLANNER/DATA (DATA: random-data or demo-data) or oracle")
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument("--max-grasps", type=int, default=16)
+    p.add_argument("--oracle-samples", type=int, default=20,
+                   help="candidates the oracle simulates per step (half geometric, half random)")
     p.add_argument("--workers", type=int, default=1, help="simulated cells in parallel (one process each)")
     p.add_argument("--fidelity", default="default", help="clay fidelity of the simulated world")
     p.add_argument("--weights", action="append", default=None, metavar="DATA=FILE",
@@ -62,7 +64,7 @@ def eval_job(cell, job: dict) -> dict:
     from services.planner.targets import load_target
     planner, data = parse_method(job["method"])
     cell.reset()
-    cell.use_planner(planner, model=data)
+    cell.use_planner(planner, {"samples": job["oracle_samples"]} if planner == "oracle" else None, model=data)
     episode = run_episode(cell, load_target(job["target"]), job["max_grasps"], job["seed"], log=lambda _: None)
     return {k: episode[k] for k in ("grasps", "initial_cd", "final_cd", "stop", "seconds", "steps", "result")}
 
@@ -91,7 +93,7 @@ def cmd_eval_sculpt(args) -> int:
     if missing and not args.report_only:
         raise SystemExit(f"eval sculpt: no weights for {', '.join(missing)}; pass --weights DATA=FILE")
     # Seed-major order: an interrupted evaluation has whole seeds of every target and method.
-    jobs = [{"target": t, "method": m, "seed": s, "max_grasps": args.max_grasps}
+    jobs = [{"target": t, "method": m, "seed": s, "max_grasps": args.max_grasps, "oracle_samples": args.oracle_samples}
             for s in args.seeds for t in args.targets for m in args.methods if run_key(t, m, s) not in runs]
     print(f"eval sculpt: {len(runs)} runs in {runs_path}; {len(jobs)} to run", flush=True)
     failures = 0
@@ -108,6 +110,7 @@ def cmd_eval_sculpt(args) -> int:
             np.save(os.path.join(args.report, "clouds", name + ".npy"), np.asarray(result.pop("result"), np.float32))
             record = {"target": job["target"], "method": job["method"], "seed": job["seed"],
                       "max_grasps": job["max_grasps"], "fidelity": args.fidelity,
+                      "oracle_samples": job["oracle_samples"] if job["method"] == "oracle" else None,
                       "weights": weights.get(parse_method(job["method"])[1] or "", ""), **result}
             with open(runs_path, "a") as fh:
                 fh.write(json.dumps(record) + "\n")
