@@ -25,9 +25,15 @@ from sculptbot.service import Runner, load_service_class
 END_MARGIN_S = 1.0  # an input this close to the end of the recording may have had its outputs cut off
 # A subscriber that has just connected can miss a publisher's first messages (zenoh declarations propagate
 # asynchronously), and the service and the recorder connect at different moments. When the strict comparison
-# fails before anything matched, the start is aligned: either the service missed up to ALIGN_MAX leading
+# fails at its very first comparison, the start is aligned: either the service missed up to ALIGN_MAX leading
 # recorded inputs (they are skipped), or the recorder missed some the service handled (comparison starts at the
-# first recorded input, skipping recorded outputs and outgoing queries logged before it).
+# first recorded input, skipping recorded outputs and outgoing queries logged before it: they answer inputs
+# that are not in the recording, so nothing can check them).
+# An alignment is chosen on the leading stretch alone: the first one (in that order) under which the first
+# comparison matches. Its verdict is final: from the aligned start on, every recorded output, reply and
+# outgoing request must match. (Taking whichever alignment passed would let one that skips more hide a
+# divergence in the leading stretch.) When no alignment matches even the first comparison, that is a
+# divergence at the start.
 ALIGN_MAX = 20  # 1 s of a 20 Hz stream: declarations take milliseconds, or more on a loaded host
 
 
@@ -65,7 +71,9 @@ def play(bus: Bus, path: str, rate: float = 1.0, topics: list[str] | None = None
 # --------------------------------------------------------------------------------------------- checking
 
 class Divergence(Exception):
-    pass
+    def __init__(self, text: str, fields: int = 1000):
+        super().__init__(text)
+        self.fields = fields  # how many body fields differ (1000: not even the same kind of message)
 
 
 def _body(payload: bytes) -> tuple[str, bytes, dict]:
@@ -96,7 +104,8 @@ def compare(what: str, recorded_payload: bytes, produced) -> None:
     my_body = msgpack.unpackb(my_bytes, raw=False)
     diffs = [f"{k} (recorded {_show(rec_body.get(k))}, replayed {_show(my_body.get(k))})"
              for k in sorted(set(rec_body) | set(my_body)) if rec_body.get(k) != my_body.get(k)]
-    raise Divergence(f"{what}: fields differ: {'; '.join(diffs) or 'encoding only'}")
+    raise Divergence(f"{what}: fields differ: {'; '.join(diffs) or 'encoding only'}", len(diffs))
+
 
 
 def find_infos(path: str) -> dict[str, list[tuple[int, ServiceInfo]]]:
@@ -139,11 +148,13 @@ class Check:
         self.strict = self.from_start and not recorder_missed
         self.end_ns = recording_end_ns
         self.counts = {"inputs": 0, "queries": 0, "outputs": 0, "outgoing": 0, "cut_off": 0, "unanswered": 0}
+        self.matched = 0  # comparisons that matched: outputs, replies and outgoing requests
         self._recorded_outputs = {name: self._outputs_of(topic) for name, topic in info.outputs.items()}
         self._index = {name: 0 for name in info.outputs}
         self._replies, self._outgoing = self._load_traces()
         self._outgoing_seq = None
         self.divergence: str | None = None
+        self.divergence_fields = 0
         self._event_log_time = 0
         self.errors = 0
         # Otherwise compare from the first recorded input; start()'s outputs are not in the recording.
@@ -179,9 +190,9 @@ class Check:
         return replies, outgoing
 
     # ----------------------------------------------------------------------------------- callbacks
-    def _diverge(self, text: str) -> None:
+    def _diverge(self, text: str, fields: int = 1000) -> None:
         if self.divergence is None:
-            self.divergence = text
+            self.divergence, self.divergence_fields = text, fields
 
     def _near_end(self) -> bool:
         return self.end_ns - self._event_log_time <= END_MARGIN_S * 1e9
@@ -204,8 +215,9 @@ class Check:
         try:
             compare(f"{where} (recorded seq {rec.sequence})", rec.payload, msg)
             self.counts["outputs"] += 1
+            self.matched += 1
         except Divergence as exc:
-            self._diverge(str(exc))
+            self._diverge(str(exc), exc.fields)
 
     def _query(self, topic, request, reply_cls, timeout):
         """The service's own queries, answered with what the recording says they got."""
@@ -229,8 +241,9 @@ class Check:
             try:
                 compare(f"{where} (request)", req.payload, request)
                 self.counts["outgoing"] += 1
+                self.matched += 1
             except Divergence as exc:
-                self._diverge(str(exc))
+                self._diverge(str(exc), exc.fields)
         if rep is None:
             raise QueryError(f"no reply within {timeout} s (recorded)", "timeout")
         if rep.role == "error":
@@ -295,8 +308,15 @@ class Check:
             return
         try:
             compare(where, recorded.payload, reply)
+            self.matched += 1
         except Divergence as exc:
-            self._diverge(str(exc))
+            self._diverge(str(exc), exc.fields)
+
+    @property
+    def aligned(self) -> bool:
+        """The recording and the replay agree on the start: the first comparison matched (or there was
+        nothing to disagree on)."""
+        return self.matched > 0 or self.divergence is None
 
 
 def check(path: str, names: list[str], out=print) -> int:
@@ -328,16 +348,29 @@ def check(path: str, names: list[str], out=print) -> int:
                 out(f"REFUSED {exc}")
                 return 2
             chk.run()
-            if chk.divergence and chk.counts["outputs"] == 0:  # diverged before anything matched: try aligning
+            unaligned = ""
+            if not chk.aligned:  # diverged at the very first comparison: a divergence, or another start?
+                closest = chk
                 for k, missed in [(k, False) for k in range(1, ALIGN_MAX + 1)] + [(0, True)]:
                     alt = Check(path, info, log_time, first, last, skip_inputs=k, recorder_missed=missed)
                     alt.run()
-                    if alt.counts["outputs"] > chk.counts["outputs"] or not alt.divergence:
-                        chk = alt  # the alignment that gets furthest tells the real divergence
-                    if not alt.divergence:
+                    if alt.aligned:
+                        chk = alt  # the start is settled; whatever diverges after it is a divergence
                         break
+                    if alt.divergence_fields < closest.divergence_fields:
+                        closest = alt
+                else:
+                    # A divergence at the start. Shown as seen under the alignment whose first comparison
+                    # differs least (a tampered first output shows as that one field, not as an offset).
+                    chk = closest
+                    unaligned = (f" (no start alignment matches the first comparison: none of up to {ALIGN_MAX} "
+                                 "leading inputs skipped, nor comparing from the first recorded input; shown "
+                                 + ("without alignment" if not (chk.skip_inputs or chk.recorder_missed) else
+                                    f"with the first {chk.skip_inputs} inputs skipped" if chk.skip_inputs else
+                                    "compared from the first recorded input") + ", where it differs least)")
             k = chk.skip_inputs
-            aligned = (f" (aligned: the first {k} recorded inputs never reached the service)" if k else
+            aligned = (unaligned if unaligned else
+                       f" (aligned: the first {k} recorded inputs never reached the service)" if k else
                        " (aligned: the recorder missed the service's first inputs; compared from the first recorded "
                        "input)" if chk.recorder_missed else "")
             if chk.divergence:

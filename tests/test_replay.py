@@ -7,6 +7,8 @@ import subprocess
 import threading
 import time
 
+import pytest
+
 from sculptbot.bus import Bus
 from sculptbot.messages import Header, decode, encode
 from sculptbot.recordings import RecordingReader, RecordingWriter
@@ -153,12 +155,22 @@ def test_check_honest_and_tampered(router, tmp_path):
     assert rc == 2 and "not replayable" in out
 
     doubled = tmp_path / "tampered_output.mcap"
-    # An output well past the start: when the service missed the first recorded ticks, --check aligns the
-    # start, and a divergence inside that leading stretch can go unseen (a known limit of the alignment).
     _rewrite(path, doubled, _tamper_nth("demo/doubled", 20, lambda m: dataclasses.replace(m, value=m.value + 1)))
     rc, out = _check_cli(doubled, "doubler")
     assert rc == 1, out
     assert "DIVERGENCE in doubler" in out and "demo/doubled" in out and "message #" in out and "value" in out
+
+    # The first and second outputs after the aligned start are checked as strictly as any other. (Outputs
+    # answering ticks the recorder missed, if any, come before that start: nothing can check them.)
+    ticks = [decode(r.payload).count for r in RecordingReader(str(path)).messages(["demo/ticks"])]
+    outputs = [decode(r.payload).count for r in RecordingReader(str(path)).messages(["demo/doubled"])]
+    first = next(i for i, count in enumerate(outputs, 1) if count >= ticks[0])
+    for n in (first, first + 1):
+        early = tmp_path / f"tampered_output_{n}.mcap"
+        _rewrite(path, early, _tamper_nth("demo/doubled", n, lambda m: dataclasses.replace(m, value=m.value + 1)))
+        rc, out = _check(early, "doubler")
+        assert rc == 1, out
+        assert f"message #{n - first + 1} " in out and "value" in out and "count" not in out, out
 
     def wrong_total(trace):
         if trace.role != "reply":
@@ -254,3 +266,68 @@ def test_check_answers_outgoing_queries_from_the_recording(router, tmp_path, mon
     _rewrite(path, wrong_request, _tamper_nth("_trace/demo/sum", 9, bump("request", "values")))
     rc, out = _check(wrong_request, "relay")
     assert rc == 1 and "outgoing query" in out and "(request)" in out and "values" in out, out
+
+
+# --------------------------------------------------------------------------------- start alignment, offline
+
+def _doubler_recording(path, ticks=30, service_missed=0, recorder_missed=0, tamper=None):
+    """A doubler's recording written directly: ticks 1..N at 20 Hz, the doubler's output 1 ms after each tick
+    it got. The service missed its first `service_missed` ticks, the recorder its first `recorder_missed`
+    ticks (not their outputs). `tamper`: the n-th output after the aligned start (counting only outputs of
+    ticks both got) is recorded with a wrong value."""
+    from sculptbot.example_services import Doubler
+    from sculptbot.schemas import ServiceInfo
+    service = Doubler()
+    inst = "d0ub1e4"
+    w = RecordingWriter(str(path))
+    info = ServiceInfo(service="doubler", kind="doubler", instance=inst, config=service.config_dict(),
+                       inputs={n: i.topic for n, i in service.inputs.items()},
+                       outputs={n: o.topic for n, o in service.outputs.items()}, queryables={})
+    w.write("_info/doubler", encode(info.with_header(Header(inst, 1, T0))), T0)
+    seq, checked = 0, 0
+    for i in range(1, ticks + 1):
+        t = T0 + i * 50_000_000
+        if i > recorder_missed:
+            w.write("demo/ticks", encode(Tick(count=i, value=float(i)).with_header(Header("tkr", i, t))), t)
+        if i > service_missed:
+            seq += 1
+            value = 2.0 * i
+            if i > recorder_missed:
+                checked += 1
+                value += 1.0 if checked == tamper else 0.0
+            w.write("demo/doubled", encode(Tick(count=i, value=value).with_header(Header(inst, seq, t + 10**6))),
+                    t + 10**6)
+    w.close()
+
+
+
+@pytest.mark.parametrize("service_missed, recorder_missed", [(0, 0), (1, 0), (5, 0), (0, 1), (0, 4), (2, 3)])
+@pytest.mark.parametrize("tamper", [None, 1, 2, 12])
+def test_check_alignment_never_hides_a_divergence(tmp_path, service_missed, recorder_missed, tamper):
+    """A recording that misses leading messages (the service's, or the recorder's) passes; a wrong output
+    right after the aligned start, or anywhere later, is a divergence reported on that output."""
+    path = tmp_path / "doubler.mcap"
+    _doubler_recording(path, service_missed=service_missed, recorder_missed=recorder_missed, tamper=tamper)
+    rc, out = _check(path, "doubler")
+    if tamper is None:
+        assert rc == 0 and "OK doubler" in out, out
+        if service_missed > recorder_missed:
+            assert f"the first {service_missed - recorder_missed} recorded inputs never reached" in out, out
+    else:
+        assert rc == 1 and "DIVERGENCE in doubler" in out, out
+        assert f"message #{tamper} " in out and "value" in out and "count" not in out, out
+
+
+def test_check_outputs_of_unrecorded_inputs_are_not_compared(tmp_path):
+    """The outputs answering ticks the recorder missed come before the aligned start: they cannot be checked
+    (their inputs are not in the file), so a change there passes; the next output cannot."""
+    path = tmp_path / "doubler.mcap"
+    _doubler_recording(path, recorder_missed=3)
+    unverifiable = tmp_path / "unverifiable.mcap"
+    _rewrite(path, unverifiable, _tamper_nth("demo/doubled", 2, lambda m: dataclasses.replace(m, value=m.value + 1)))
+    rc, out = _check(unverifiable, "doubler")
+    assert rc == 0 and "the recorder missed the service's first inputs" in out, out
+    first_checked = tmp_path / "first_checked.mcap"
+    _rewrite(path, first_checked, _tamper_nth("demo/doubled", 4, lambda m: dataclasses.replace(m, value=m.value + 1)))
+    rc, out = _check(first_checked, "doubler")
+    assert rc == 1 and "message #1 " in out and "value" in out, out
