@@ -1,11 +1,20 @@
 """Bus benchmark: the project's layer (Bus.publisher / Bus.subscribe with encode / decode) against raw
 zenoh-python, in the same run, between two processes on this host.
 
+What each side does per message, the same payload (the layer's encoding of the message) on both:
+- raw publisher: `zenoh.Publisher.put(payload_bytes)`, the bytes encoded once beforehand;
+  layer publisher: `Bus.publisher(...).put(msg)`: stamp a header (instance id, seq, time), encode, put.
+- raw subscriber: `sample.payload.to_bytes()` (the one copy any Python consumer of the bytes makes: ZBytes has
+  no buffer interface); layer subscriber: the same `to_bytes()`, then `decode()` into the typed message
+  (every field validated, arrays as read-only views over the received bytes), then the user callback.
+- both: the same subscriber callback bookkeeping (count, first and last arrival), congestion control BLOCK.
+
 Latency: ping-pong, one message in flight, round trip / 2. The echo process decodes and re-publishes the message
-through the same layer (raw: re-puts the received bytes). Throughput: back-to-back puts (congestion control
-BLOCK, as the project's publishers use), counted at the subscriber; time from the first put to the last
-arrival on CLOCK_MONOTONIC, which both processes share. The raw subscriber takes the payload out as bytes (the
-least a Python consumer can do); the layer's also decodes it into a message.
+through the same layer (raw: re-puts the received payload). Throughput: back-to-back puts counted at the
+subscriber; time from the first put to the last arrival on CLOCK_MONOTONIC, which both processes share.
+ROUNDS rounds, each running raw then layer (or layer then raw, alternating) back to back: the ratio is the
+median of the per-round ratios, which keeps a machine shared with other jobs from biasing one side. CPU per
+message: each process's CPU time (all its threads, zenoh's included) over a run, divided by the messages.
 
     python -m benchmarks.bench_bus            # prints a Markdown section
     python -m benchmarks.bench_bus --no-shm   # as between two machines
@@ -14,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import socket
 import statistics
 import subprocess
@@ -31,19 +41,19 @@ from sculptbot.messages import Header, decode, encode
 from sculptbot.schemas import CameraFrame, CameraIntrinsics, Numbers, PointCloud
 
 ROBOT = "bench"
-REPEATS = 3  # throughput runs per layer; the median is reported, the layers alternate
+ROUNDS = 7  # throughput rounds, each measuring both layers back to back, alternating which goes first
 BLOCK = zenoh.CongestionControl.BLOCK
 
 
 def cases() -> list[tuple[str, object, int, int]]:
-    """(label, message, latency round trips, throughput messages): sized for ~1 minute in all."""
+    """(label, message, latency round trips, throughput messages): sized for well under a minute in all."""
     rng = np.random.default_rng(0)
     frame = CameraFrame(camera="cam0", frame=1, capture_ns=1, intrinsics=CameraIntrinsics(640, 480, 600, 600, 320, 240),
                         color=rng.integers(0, 255, (480, 640, 3), dtype=np.uint8),
                         depth_mm=rng.integers(0, 2000, (480, 640), dtype=np.uint16))
-    return [("100 B Numbers", Numbers(values=np.array([1.0])), 1000, 20000),
-            ("24 KB PointCloud 2048x3 f32", PointCloud(points=rng.random((2048, 3), dtype=np.float32)), 500, 4000),
-            ("1.5 MB CameraFrame 640x480 RGB+D", frame, 100, 200)]
+    return [("100 B Numbers", Numbers(values=np.array([1.0])), 1000, 50000),
+            ("24 KB PointCloud 2048x3 f32", PointCloud(points=rng.random((2048, 3), dtype=np.float32)), 500, 10000),
+            ("1.5 MB CameraFrame 640x480 RGB+D", frame, 100, 400)]
 
 
 def bus_config(args, listen: str | None = None, connect: str | None = None) -> BusConfig:
@@ -56,7 +66,9 @@ def bus_config(args, listen: str | None = None, connect: str | None = None) -> B
 def echo(args) -> int:
     """Echo pings on both layers, count throughput messages, answer control queries; exit at stdin EOF."""
     bus = Bus(bus_config(args, connect=args.echo))
-    counts = {"raw": [0, 0, 0], "bus": [0, 0, 0]}  # count, first arrival ns, last arrival ns
+    # count, first arrival ns, last arrival ns, process CPU ns at the reset and at the expected last arrival
+    counts = {"raw": [0, 0, 0, 0, 0], "bus": [0, 0, 0, 0, 0]}
+    expected = [0]
     lock = threading.Lock()
 
     def arrived(layer):
@@ -66,20 +78,25 @@ def echo(args) -> int:
             c[0] += 1
             c[1] = c[1] or now
             c[2] = now
+            if c[0] == expected[0]:
+                c[4] = time.process_time_ns()
 
     raw_pong = bus.session.declare_publisher(bus.key("bench/raw/pong"), congestion_control=BLOCK)
     bus.session.declare_subscriber(bus.key("bench/raw/ping"), lambda s: raw_pong.put(s.payload))
     bus_pong = bus.publisher("bench/bus/pong")
     bus.subscribe("bench/bus/ping", bus_pong.put)
+    # The same work but the decode: take the bytes out (as Bus.subscribe does first), then count.
     bus.session.declare_subscriber(bus.key("bench/raw/tput"), lambda s: (s.payload.to_bytes(), arrived("raw")))
     bus.subscribe("bench/bus/tput", lambda msg: arrived("bus"))
 
     def control(q: zenoh.Query):
-        cmd = json.loads(q.payload.to_bytes())["cmd"]
+        req = json.loads(q.payload.to_bytes())
         with lock:
-            if cmd == "reset":
+            if req["cmd"] == "reset":
+                expected[0] = req.get("n", 0)
+                cpu = time.process_time_ns()
                 for c in counts.values():
-                    c[:] = [0, 0, 0]
+                    c[:] = [0, 0, 0, cpu, 0]
             reply = json.dumps(counts)
         q.reply(q.key_expr, reply.encode())
         q.drop()
@@ -101,8 +118,8 @@ class Bench:
                          for t in ("ping", "tput")}
         self.bus_pubs = {t: bus.publisher(f"bench/bus/{t}") for t in ("ping", "tput")}
 
-    def control(self, cmd: str, timeout: float = 5.0) -> dict | None:
-        for reply in self.bus.session.get(self.bus.key("bench/ctl"), payload=json.dumps({"cmd": cmd}),
+    def control(self, cmd: str, timeout: float = 5.0, **args) -> dict | None:
+        for reply in self.bus.session.get(self.bus.key("bench/ctl"), payload=json.dumps({"cmd": cmd, **args}),
                                           timeout=timeout):
             if reply.ok is not None:
                 return json.loads(reply.ok.payload.to_bytes())
@@ -128,24 +145,28 @@ class Bench:
                 out.append((time.perf_counter_ns() - t) / 2e6)
         return out, lost
 
-    def throughput(self, layer: str, msg, raw: bytes, n: int) -> float:
-        """Messages per second, first put to last arrival."""
-        self.control("reset")
+    def throughput(self, layer: str, msg, raw: bytes, n: int) -> tuple[float, float, float]:
+        """(messages per second, first put to last arrival; publisher and subscriber process CPU us per
+        message)."""
+        self.control("reset", n=n)
+        cpu0 = time.process_time_ns()
         t0 = time.monotonic_ns()
         for _ in range(n):
             self.send(layer, "tput", msg, raw)
         deadline = time.monotonic() + 60
         while True:
-            count, _, last = self.control("stats")[layer]
+            count, _, last, sub_cpu0, sub_cpu1 = self.control("stats")[layer]
             if count >= n:
-                return n / ((last - t0) / 1e9)
+                pub_cpu = time.process_time_ns() - cpu0
+                return n / ((last - t0) / 1e9), pub_cpu / n / 1e3, (sub_cpu1 - sub_cpu0) / n / 1e3
             if time.monotonic() > deadline:
                 raise RuntimeError(f"{layer}: only {count} of {n} messages arrived within 60 s")
-            time.sleep(0.02)
+            time.sleep(0.01)
 
 
 def codec_us(msg, raw: bytes) -> tuple[float, float]:
-    """Median microseconds to encode and to decode one message, in this process."""
+    """Microseconds to encode and to decode one message in this process, best of 5 runs (the least noisy
+    on a shared machine)."""
     def per_call(fn) -> float:
         n = max(5, min(2000, int(2e7 // len(raw))))
         runs = []
@@ -154,7 +175,7 @@ def codec_us(msg, raw: bytes) -> tuple[float, float]:
             for _ in range(n):
                 fn()
             runs.append((time.perf_counter() - t) / n * 1e6)
-        return statistics.median(runs)
+        return min(runs)
     return per_call(lambda: encode(msg)), per_call(lambda: decode(raw))
 
 
@@ -167,7 +188,7 @@ def measure(args) -> str:
     bus = Bus(bus_config(args, listen=endpoint))
     child = subprocess.Popen([sys.executable, "-m", "benchmarks.bench_bus", "--echo", endpoint]
                              + (["--no-shm"] if args.no_shm else []), stdin=subprocess.PIPE)
-    rows, t_start = [], time.monotonic()
+    rows, t_start, load0 = [], time.monotonic(), os.getloadavg()[0]
     try:
         bench = Bench(bus)
         deadline = time.monotonic() + 60
@@ -177,17 +198,16 @@ def measure(args) -> str:
         for label, msg, n_lat, n_tput in cases():
             raw = encode(msg.with_header(Header(bus.instance, 1, time.time_ns())))
             lat = {layer: bench.latency(layer, msg, raw, n_lat) for layer in ("raw", "bus")}
-            tput = {"raw": [], "bus": []}
-            for rep in range(REPEATS):
-                for layer in (("raw", "bus") if rep % 2 == 0 else ("bus", "raw")):
-                    tput[layer].append(bench.throughput(layer, msg, raw, n_tput))
-            rows.append((label, len(raw), lat, {k: statistics.median(v) for k, v in tput.items()},
-                         codec_us(msg, raw)))
+            runs = {"raw": [], "bus": []}  # (msg/s, publisher CPU us/msg, subscriber CPU us/msg) per round
+            for rnd in range(ROUNDS):
+                for layer in (("raw", "bus") if rnd % 2 == 0 else ("bus", "raw")):
+                    runs[layer].append(bench.throughput(layer, msg, raw, n_tput))
+            rows.append((label, len(raw), lat, runs, codec_us(msg, raw)))
             print(f"bench_bus: {label} done", file=sys.stderr, flush=True)
     finally:
         stop_child(child)
         bus.close()
-    return report(args, rows, time.monotonic() - t_start)
+    return report(args, rows, time.monotonic() - t_start, (load0, os.getloadavg()[0]))
 
 
 def free_port() -> int:
@@ -196,29 +216,62 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def report(args, rows, seconds: float) -> str:
+def report(args, rows, seconds: float, load: tuple[float, float]) -> str:
+    cmd = "python -m benchmarks bus" + (" (bench_bus --no-shm)" if args.no_shm else "")
     lines = ["## Bus: SculptBot layer vs raw zenoh-python", "",
              f"Two processes, peer to peer over tcp/127.0.0.1, eclipse-zenoh {version('eclipse-zenoh')}, shared memory "
-             f"{'off (--no-shm)' if args.no_shm else 'on (zenoh default)'}, congestion control BLOCK. Latency: ping-pong "
-             "round trip / 2, the echo side decodes and re-publishes through the same layer. Throughput: back-to-back "
-             f"puts counted at the subscriber, median of {REPEATS} runs per layer, layers alternating. "
-             "Ratio: layer / raw (target >= 0.8). Codec: encode / decode of one message in this process, which "
-             "is what the layer adds per message. `python -m benchmarks.bench_bus"
-             + (" --no-shm" if args.no_shm else "") + f"`, {seconds:.0f} s.", "",
+             f"{'off (--no-shm)' if args.no_shm else 'on (zenoh default)'}, congestion control BLOCK, the same payload "
+             "bytes on both sides. Raw: `put(bytes)` of the message encoded once beforehand; the subscriber takes the "
+             "payload out with `to_bytes()`. Layer: `Bus.publisher().put(msg)` (header, encode, put); the subscriber "
+             "does the same `to_bytes()`, then decodes and validates the typed message (arrays as views). Latency: "
+             "ping-pong round trip / 2, the echo side decodes and re-publishes through the same layer. Throughput: "
+             f"back-to-back puts counted at the subscriber, {ROUNDS} rounds of raw and layer back to back (order "
+             "alternating); msg/s: the median per layer; ratio: layer / raw, the median of the per-round ratios "
+             "(min-max in brackets; target >= 0.8). CPU: process CPU time (all threads, zenoh's too) per message, "
+             "median over the rounds, publisher / subscriber. Codec: one encode / decode in the measuring process, best of 5. "
+             f"`{cmd}`, {seconds:.0f} s; load average (1 min) {load[0]:.1f} before, {load[1]:.1f} after, on "
+             f"{os.cpu_count()} CPUs.", "",
              "| payload | wire size | latency p50 / p99 raw (ms) | latency p50 / p99 layer (ms) "
-             "| msg/s raw | msg/s layer | MB/s raw | MB/s layer | throughput ratio | codec enc / dec (us) |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
-    verdicts = []
-    for label, size, lat, tput, codec in rows:
+             "| msg/s raw | msg/s layer | MB/s layer | throughput ratio | CPU us/msg raw pub / sub "
+             "| CPU us/msg layer pub / sub | codec enc / dec (us) |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    verdicts, costs, why = [], [], []
+    for label, size, lat, runs, codec in rows:
         (raw_l, raw_lost), (bus_l, bus_lost) = lat["raw"], lat["bus"]
-        ratio = tput["bus"] / tput["raw"]
+        ratios = [b[0] / r[0] for r, b in zip(runs["raw"], runs["bus"])]
+        ratio = statistics.median(ratios)
+        med = {layer: [statistics.median(x[i] for x in runs[layer]) for i in range(3)] for layer in runs}
+        (raw_rate, raw_pub, raw_sub), (bus_rate, bus_pub, bus_sub) = med["raw"], med["bus"]
         lost = f" ({raw_lost}/{bus_lost} pings lost)" if raw_lost or bus_lost else ""
         lines.append(f"| {label}{lost} | {size:,} B | {pct(raw_l, 50):.3f} / {pct(raw_l, 99):.3f} "
-                     f"| {pct(bus_l, 50):.3f} / {pct(bus_l, 99):.3f} | {tput['raw']:,.0f} | {tput['bus']:,.0f} "
-                     f"| {tput['raw'] * size / 1e6:,.1f} | {tput['bus'] * size / 1e6:,.1f} | {ratio:.2f} "
-                     f"| {codec[0]:,.0f} / {codec[1]:,.0f} |")
+                     f"| {pct(bus_l, 50):.3f} / {pct(bus_l, 99):.3f} | {raw_rate:,.0f} | {bus_rate:,.0f} "
+                     f"| {bus_rate * size / 1e6:,.1f} | {ratio:.2f} ({min(ratios):.2f}-{max(ratios):.2f}) "
+                     f"| {raw_pub:,.1f} / {raw_sub:,.1f} | {bus_pub:,.1f} / {bus_sub:,.1f} "
+                     f"| {codec[0]:,.1f} / {codec[1]:,.1f} |")
         verdicts.append(f"{label}: {ratio:.2f} {'meets' if ratio >= 0.8 else 'MISSES'} the 0.8 target")
-    lines += ["", "Throughput ratio: " + "; ".join(verdicts) + ".", ""]
+        costs.append(f"{label}: the layer adds {bus_pub - raw_pub:,.1f} us publishing (encode {codec[0]:,.1f}) "
+                     f"and {bus_sub - raw_sub:,.1f} us receiving (decode {codec[1]:,.1f}) to raw's "
+                     f"{raw_pub:,.1f} + {raw_sub:,.1f} us; CPU-bound, the ratio would be "
+                     f"{(raw_pub + raw_sub) / (bus_pub + bus_sub):.2f}")
+        if ratio >= 0.8:
+            continue
+        if size < 1_000_000:
+            why.append(f"{label}: raw zenoh-python spends {raw_pub + raw_sub:,.1f} us of CPU per message in all "
+                       f"(it batches back-to-back puts), while the layer's Python work per message is encode "
+                       f"{codec[0]:,.1f} + decode {codec[1]:,.1f} us plus header stamping and the subscriber "
+                       "callback; the rest of the layer's extra is zenoh's own per-message cost, which grows "
+                       "when a slower publisher lets fewer messages share a batch (not measured separately)")
+        else:
+            why.append(f"{label}: the layer copies the arrays into one payload (most of encode's "
+                       f"{codec[0]:,.1f} us: one memcpy of {size / 1e6:.1f} MB), then zenoh-python copies that "
+                       "payload again in put (it takes only bytes or bytearray: no buffer view, no scatter "
+                       "list), where raw's bytes are copied by zenoh only; the subscriber's to_bytes() copy is "
+                       f"on both sides, and decode (arrays left in place) adds {codec[1]:,.1f} us. That one "
+                       f"extra copy alone caps the CPU-bound ratio at {(raw_pub + raw_sub) / (raw_pub + raw_sub + codec[0]):.2f}")
+    lines += ["", "Throughput ratio: " + "; ".join(verdicts) + ".", "",
+              "CPU per message: " + "; ".join(costs) + ".", ""]
+    if why:
+        lines += ["Why the target is missed: " + "; ".join(why) + ".", ""]
     return "\n".join(lines)
 
 

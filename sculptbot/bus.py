@@ -23,7 +23,8 @@ from typing import Callable
 import zenoh
 
 from sculptbot import messages
-from sculptbot.messages import Header, MessageError, decode, encode
+from sculptbot.messages import Header, MessageError, decode, encode, encode_into
+from sculptbot.messages import _new_header as new_header
 from sculptbot.schemas import ErrorReply, QueryTrace
 
 log = logging.getLogger("sculptbot.bus")
@@ -125,12 +126,25 @@ class Publisher:
         self.key = bus.key(topic)
         self._pub = bus.session.declare_publisher(self.key, congestion_control=zenoh.CongestionControl.BLOCK)
         self._seq = itertools.count(1)
+        # A payload with a large array is encoded into this reused buffer (zenoh copies it during put): see
+        # messages.encode_into. One buffer per publisher, the size of its last such message.
+        self._buffer: bytearray | None = None
+        self._buffer_lock = threading.Lock()
 
     def put(self, msg) -> messages.Message:
         if self.cls is not None and not isinstance(msg, self.cls):
             raise TypeError(f"publisher on {self.topic} sends {self.cls.__name__}, not {type(msg).__name__}")
-        msg = msg.with_header(Header(self.bus.instance, next(self._seq), self.bus.clock()))
-        self._pub.put(encode(msg))
+        msg = msg.with_header(new_header(self.bus.instance, next(self._seq), self.bus.clock()))
+        if not self._buffer_lock.acquire(blocking=False):  # another thread is putting: no shared buffer
+            self._pub.put(encode(msg))
+            return msg
+        try:
+            payload = encode_into(msg, self._buffer)
+            if type(payload) is bytearray:
+                self._buffer = payload
+            self._pub.put(payload)
+        finally:
+            self._buffer_lock.release()
         return msg
 
     def put_raw(self, payload: bytes) -> None:

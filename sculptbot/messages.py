@@ -7,12 +7,23 @@ bytes (numpy.frombuffer, no per-array copy).
 
 Anything wrong with a payload (bad msgpack, unknown schema or version, a field of the wrong type, an array
 whose declared shape does not match its bytes) raises MessageError, and only MessageError.
+
+Speed (the codec is most of what the bus layer adds per message, see BENCHMARKS.md): per class, the field
+names and a checker per field are worked out once; msgpack Packers are reused (one per thread); a message
+with a large top-level array (>= BIG_ARRAY_BYTES) is framed piece by piece so that the array's bytes are
+copied exactly once, into the payload (msgpack.packb would copy them two or three times); a large payload
+(>= FAST_DECODE_BYTES, given as `bytes`) is parsed by a small msgpack reader here that leaves array data in
+place (msgpack would copy each bin out first) and hands numpy views over the payload. Both fast paths give
+byte-for-byte the same payloads and the same messages as the plain msgpack paths, and MessageError for the
+same inputs (tests/test_messages.py checks both against msgpack).
 """
 from __future__ import annotations
 
 import dataclasses
 import functools
 import math
+import struct
+import threading
 import types
 import typing
 from dataclasses import dataclass, field
@@ -32,6 +43,11 @@ ALLOWED_DTYPES = frozenset(
      "float16", "float32", "float64"])
 MAX_ARRAY_BYTES = 512 * 1024 * 1024  # refuse declared sizes beyond this before touching memory
 MAX_NDIM = 8
+BIG_ARRAY_BYTES = 32 * 1024     # a top-level array this big is framed without msgpack's copies
+FAST_DECODE_BYTES = 256 * 1024  # a payload this big is parsed without copying its bins out
+
+_DTYPES = {name: np.dtype(name) for name in ALLOWED_DTYPES}   # name -> dtype (native byte order)
+_NAME_OF = {dt: name for name, dt in _DTYPES.items()}          # dtype -> name; dtype.name costs ~1.7 us
 
 
 @dataclass(frozen=True)
@@ -77,6 +93,22 @@ def lookup(schema: str, version: int) -> type:
         raise MessageError(f"unknown schema {schema!r}") from None
 
 
+@functools.cache
+def _plain_fields(cls) -> bool:
+    """True when a shallow copy of the instance dict is exactly what dataclasses.replace would build: every
+    field is an init field, no __post_init__ or InitVar runs, and instances have a __dict__."""
+    return (dataclasses.is_dataclass(cls) and not hasattr(cls, "__post_init__") and "__slots__" not in cls.__dict__
+            and all(f.init for f in dataclasses.fields(cls))
+            and all(f._field_type is not getattr(dataclasses, "_FIELD_INITVAR", None)
+                    for f in cls.__dataclass_fields__.values()))
+
+
+def _new_header(source, seq, stamp_ns) -> Header:
+    h = object.__new__(Header)  # a frozen dataclass: __init__ goes through object.__setattr__ three times
+    h.__dict__.update(source=source, seq=seq, stamp_ns=stamp_ns)
+    return h
+
+
 @dataclass
 class Message:
     """Base of all messages: the fields of the dataclass plus a keyword-only header the bus fills in."""
@@ -85,23 +117,72 @@ class Message:
     header: Header = field(default_factory=Header, kw_only=True)
 
     def with_header(self, header: Header):
-        return dataclasses.replace(self, header=header)
+        """A copy with another header (the same field values, not copied: as dataclasses.replace)."""
+        cls = type(self)
+        if not _plain_fields(cls):
+            return dataclasses.replace(self, header=header)
+        new = object.__new__(cls)
+        d = new.__dict__
+        d.update(self.__dict__)
+        d["header"] = header
+        return new
 
 
 # ---------------------------------------------------------------------------------------------- encode
 
-def _pack_value(value):
-    if isinstance(value, np.ndarray):
-        if value.dtype.name not in ALLOWED_DTYPES:
+_PLAIN = frozenset([str, int, float, bool, bytes, type(None)])
+_local = threading.local()
+
+
+def _packer() -> msgpack.Packer:
+    """This thread's reusable Packer (a Packer is not thread-safe; making one per call costs ~0.3 us)."""
+    try:
+        return _local.packer
+    except AttributeError:
+        p = _local.packer = msgpack.Packer(use_bin_type=True)
+        return p
+
+
+def _dtype_name(value: np.ndarray) -> str:
+    name = _NAME_OF.get(value.dtype)
+    if name is None:  # other spellings and byte orders: as before, by name
+        name = value.dtype.name
+        if name not in ALLOWED_DTYPES:
             raise MessageError(f"array dtype {value.dtype} cannot be sent")
-        return {"__nd__": value.dtype.name, "shape": list(value.shape),
-                # A byte view, not a copy: msgpack copies it once into the packed buffer. (A view of an
-                # empty array cannot be cast.)
-                "data": memoryview(np.ascontiguousarray(value)).cast("B") if value.size else b""}
+    return name
+
+
+def _array_bytes(value: np.ndarray):
+    """The array's bytes as a flat byte view, not a copy (a view of an empty array cannot be cast)."""
+    if not value.size:
+        return b""
+    if not value.flags.c_contiguous:
+        value = np.ascontiguousarray(value)
+    return memoryview(value).cast("B")
+
+
+def _pack_array(value: np.ndarray) -> dict:
+    # msgpack copies the byte view once into the packed buffer (large top-level arrays avoid even that).
+    return {"__nd__": _dtype_name(value), "shape": list(value.shape), "data": _array_bytes(value)}
+
+
+@functools.cache
+def _field_names(cls) -> tuple[str, ...]:
+    return tuple(f.name for f in dataclasses.fields(cls) if f.name != "header")
+
+
+def _pack_value(value):
+    t = type(value)
+    if t in _PLAIN:
+        return value
+    if isinstance(value, np.ndarray):
+        return _pack_array(value)
     if isinstance(value, np.generic):
         return value.item()
     if dataclasses.is_dataclass(value):
-        return {f.name: _pack_value(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        if isinstance(value, type):
+            return {f.name: _pack_value(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        return {name: _pack_value(getattr(value, name)) for name in _all_field_names(t)}
     if isinstance(value, (list, tuple)):
         return [_pack_value(v) for v in value]
     if isinstance(value, dict):
@@ -109,18 +190,108 @@ def _pack_value(value):
     return value
 
 
+@functools.cache
+def _all_field_names(cls) -> tuple[str, ...]:
+    return tuple(f.name for f in dataclasses.fields(cls))
+
+
 def body_of(msg) -> dict:
-    return {f.name: _pack_value(getattr(msg, f.name)) for f in dataclasses.fields(msg) if f.name != "header"}
+    return {name: _pack_value(getattr(msg, name)) for name in _field_names(type(msg))}
+
+
+def _map_header(n: int) -> bytes:
+    return bytes([0x80 | n]) if n < 16 else b"\xde" + struct.pack(">H", n) if n < 65536 else b"\xdf" + struct.pack(">I", n)
+
+
+def _bin_header(n: int) -> bytes:
+    if n < 256:
+        return bytes([0xc4, n])
+    if n < 65536:
+        return b"\xc5" + struct.pack(">H", n)
+    if n < 2 ** 32:
+        return b"\xc6" + struct.pack(">I", n)
+    raise MessageError(f"array of {n} bytes is too large for msgpack")
+
+
+@functools.cache
+def _frame_plan(cls):
+    """(message prefix up to the header value, {field: packed key}, packed "body" key) for the piecewise path."""
+    pack = msgpack.Packer(use_bin_type=True).pack
+    prefix = b"\x84" + pack("schema") + pack(cls.SCHEMA) + pack("version") + pack(cls.VERSION) + pack("header")
+    return prefix, {name: pack(name) for name in _field_names(cls)}, pack("body")
+
+
+_ND_KEY, _SHAPE_KEY, _DATA_KEY = b"\x83\xa6__nd__", b"\xa5shape", b"\xa4data"
+
+
+def _framed(cls, header: list, body: dict, pack) -> list:
+    """The pieces of what msgpack.packb would give for the message map, the large arrays (left as ndarrays in
+    `body`) as byte views: joining them copies the arrays' bytes once, straight into the payload."""
+    prefix, keys, body_key = _frame_plan(cls)
+    pieces = [prefix, pack(header), body_key, _map_header(len(body))]
+    append = pieces.append
+    for name, value in body.items():
+        append(keys[name])
+        if type(value) is np.ndarray:
+            data = _array_bytes(value)
+            pieces += [_ND_KEY, pack(_dtype_name(value)), _SHAPE_KEY, pack(list(value.shape)), _DATA_KEY,
+                       _bin_header(len(data)), data]
+        else:
+            append(pack(value))
+    return pieces
+
+
+def _encode(msg) -> bytes | list:
+    """The payload as bytes, or as a list of pieces (bytes and byte views) when it holds a large array."""
+    cls = type(msg)
+    if not hasattr(cls, "SCHEMA"):
+        raise MessageError(f"{cls.__name__} is not a registered message")
+    body, big = {}, False
+    for name in _field_names(cls):
+        value = getattr(msg, name)
+        if type(value) is np.ndarray and value.nbytes >= BIG_ARRAY_BYTES:
+            _dtype_name(value)  # refuse an unsendable dtype before anything else
+            body[name], big = value, True
+        else:
+            body[name] = _pack_value(value)
+    h = msg.header
+    header = [h.source, h.seq, h.stamp_ns]
+    pack = _packer().pack
+    try:
+        if big:
+            return _framed(cls, header, body, pack)
+        return pack({"schema": cls.SCHEMA, "version": cls.VERSION, "header": header, "body": body})
+    except BaseException:
+        _local.__dict__.pop("packer", None)  # never reuse a Packer an exception went through
+        raise
 
 
 def encode(msg) -> bytes:
     """Message -> msgpack bytes."""
-    if not hasattr(type(msg), "SCHEMA"):
-        raise MessageError(f"{type(msg).__name__} is not a registered message")
-    h = msg.header
-    return msgpack.packb({"schema": msg.SCHEMA, "version": msg.VERSION,
-                          "header": [h.source, h.seq, h.stamp_ns], "body": body_of(msg)},
-                         use_bin_type=True)
+    out = _encode(msg)
+    return out if type(out) is bytes else b"".join(out)
+
+
+def encode_into(msg, buffer: bytearray | None = None) -> bytes | bytearray:
+    """encode(), for a sender that hands the payload to zenoh (which copies it) and can reuse a buffer: a
+    payload holding a large array is written into `buffer` if that has exactly the payload's size, else into
+    a new bytearray, which is returned; other payloads come back as bytes. (A fresh 1.5 MB bytes object per
+    message, freed while zenoh held its own copy, had glibc trim and re-fault the heap: ~700 page faults and
+    up to ~0.9 ms per camera frame.)"""
+    out = _encode(msg)
+    if type(out) is bytes:
+        return out
+    size = 0
+    for piece in out:
+        size += len(piece)
+    if buffer is None or len(buffer) != size:
+        buffer = bytearray(size)
+    view, pos = memoryview(buffer), 0
+    for piece in out:
+        stop = pos + len(piece)
+        view[pos:stop] = piece
+        pos = stop
+    return buffer
 
 
 def encode_body(msg) -> bytes:
@@ -132,20 +303,24 @@ def encode_body(msg) -> bytes:
 
 def _unpack_array(obj: dict) -> np.ndarray:
     dtype, shape, data = obj.get("__nd__"), obj.get("shape"), obj.get("data")
-    if dtype not in ALLOWED_DTYPES:
+    dt = _DTYPES.get(dtype) if type(dtype) is str else None
+    if dt is None:
         raise MessageError(f"array dtype {dtype!r} is not allowed")
-    if (not isinstance(shape, list) or len(shape) > MAX_NDIM
-            or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape)):
+    if type(shape) is not list or len(shape) > MAX_NDIM:
         raise MessageError(f"array shape {shape!r} is not a list of non-negative ints")
-    if not isinstance(data, bytes):
+    for n in shape:
+        if type(n) is not int or n < 0:
+            raise MessageError(f"array shape {shape!r} is not a list of non-negative ints")
+    # bytes from msgpack; a read-only view over the payload from the large-payload reader (_read_msgpack)
+    if type(data) is not bytes and type(data) is not memoryview:
         raise MessageError("array data is not bytes")
-    itemsize = np.dtype(dtype).itemsize
-    expected = math.prod(shape) * itemsize
+    expected = math.prod(shape) * dt.itemsize
     if expected > MAX_ARRAY_BYTES:
         raise MessageError(f"array declares {expected} bytes, more than the {MAX_ARRAY_BYTES} limit")
     if expected != len(data):
         raise MessageError(f"array declares shape {shape} {dtype} ({expected} bytes) but holds {len(data)} bytes")
-    return np.frombuffer(data, dtype=dtype).reshape(shape)
+    array = np.frombuffer(data, dtype=dt)
+    return array if len(shape) == 1 else array.reshape(shape)
 
 
 def _object_hook(obj: dict):
@@ -153,6 +328,184 @@ def _object_hook(obj: dict):
         return _unpack_array(obj)
     return obj
 
+
+class _TooComplex(Exception):
+    """The large-payload reader gives up (too many items, too deep): msgpack's own unpacker takes over."""
+
+
+class _Malformed(Exception):
+    pass
+
+
+FAST_DECODE_ITEMS = 256  # beyond this many container items, msgpack's C unpacker (and its bin copies) wins
+_be = struct.Struct
+_U16, _U32, _U64 = _be(">H").unpack_from, _be(">I").unpack_from, _be(">Q").unpack_from
+_I8, _I16, _I32, _I64 = _be(">b").unpack_from, _be(">h").unpack_from, _be(">i").unpack_from, _be(">q").unpack_from
+_F32, _F64 = _be(">f").unpack_from, _be(">d").unpack_from
+# (struct reader, size) of the fixed-size scalars, by type byte
+_SCALARS = {0xca: (_F32, 4), 0xcb: (_F64, 8), 0xcc: (None, 1), 0xcd: (_U16, 2), 0xce: (_U32, 4), 0xcf: (_U64, 8),
+            0xd0: (_I8, 1), 0xd1: (_I16, 2), 0xd2: (_I32, 4), 0xd3: (_I64, 8)}
+_FIXEXT = {0xd4: 1, 0xd5: 2, 0xd6: 4, 0xd7: 8, 0xd8: 16}
+
+
+def _read_msgpack(data: bytes):
+    """msgpack.unpackb(data, raw=False, strict_map_key=True, object_hook=_object_hook), except that bins
+    that are map values are read as memoryviews over `data` (no copy): an array map turns its bin into a numpy
+    view, any other map gets `bytes` as msgpack gives. Raises _Malformed (or IndexError, struct.error,
+    UnicodeDecodeError, ValueError) on bad input, _TooComplex where msgpack's unpacker should do it."""
+    state = [memoryview(data), len(data), FAST_DECODE_ITEMS]  # view, end, items left
+    try:
+        value, pos = _read(data, state, 0, False)
+    except RecursionError:
+        raise _TooComplex from None
+    if pos != state[1]:
+        raise _Malformed(f"{state[1] - pos} bytes of extra data after the message")
+    return value
+
+
+def _sized(state, pos, n):
+    stop = pos + n
+    if stop > state[1]:
+        raise _Malformed("truncated")
+    return stop
+
+
+def _count(state, pos, n):
+    if n > state[1] - pos:  # every item takes at least a byte: refuse huge declared counts at once
+        raise _Malformed(f"{n} items declared, {state[1] - pos} bytes left")
+    state[2] -= n
+    if state[2] < 0:
+        raise _TooComplex
+
+
+def _read_map(data, state, n, pos):
+    _count(state, pos, n)
+    out = {}
+    views = False
+    for _ in range(n):
+        b = data[pos]
+        if 0xa0 <= b <= 0xbf:  # a short string, as nearly every key is: read here
+            stop = pos + 1 + (b & 0x1f)
+            if stop > state[1]:
+                raise _Malformed("truncated")
+            key, pos = data[pos + 1:stop].decode("utf-8"), stop
+        else:
+            key, pos = _read(data, state, pos, False)
+            if type(key) is not str and type(key) is not bytes:
+                raise ValueError(f"{type(key).__name__} is not allowed for map key")
+        value, pos = _read(data, state, pos, True)
+        if type(value) is memoryview:
+            views = True
+        out[key] = value
+    if "__nd__" in out:
+        return _unpack_array(out), pos
+    if views:
+        for key, value in out.items():
+            if type(value) is memoryview:
+                out[key] = bytes(value)
+    return out, pos
+
+
+def _read_array(data, state, n, pos):
+    _count(state, pos, n)
+    out = []
+    append = out.append
+    for _ in range(n):
+        value, pos = _read(data, state, pos, False)
+        append(value)
+    return out, pos
+
+
+def _read_str(data, state, n, pos):
+    stop = _sized(state, pos, n)
+    return data[pos:stop].decode("utf-8"), stop
+
+
+def _read_bin(data, state, n, pos, as_view):
+    stop = _sized(state, pos, n)
+    return (state[0][pos:stop] if as_view else data[pos:stop]), stop
+
+
+def _read_ext(data, state, n, pos):
+    stop = _sized(state, pos + 1, n)
+    code, payload = _I8(data, pos)[0], data[pos + 1:stop]
+    return (msgpack.Timestamp.from_bytes(payload) if code == -1 else msgpack.ExtType(code, payload)), stop
+
+
+def _read(data, state, pos, as_view):
+    """(value, position after it) of the msgpack object at `pos`."""
+    b = data[pos]
+    pos += 1
+    if b < 0x80:
+        return b, pos
+    if b >= 0xe0:
+        return b - 0x100, pos
+    if b < 0x90:
+        return _read_map(data, state, b & 0x0f, pos)
+    if b < 0xa0:
+        return _read_array(data, state, b & 0x0f, pos)
+    if b < 0xc0:
+        stop = pos + (b & 0x1f)
+        if stop > state[1]:
+            raise _Malformed("truncated")
+        return data[pos:stop].decode("utf-8"), stop
+    if b == 0xc0:
+        return None, pos
+    if b == 0xc2:
+        return False, pos
+    if b == 0xc3:
+        return True, pos
+    scalar = _SCALARS.get(b)
+    if scalar is not None:
+        unpack, size = scalar
+        stop = _sized(state, pos, size)
+        return (data[pos] if unpack is None else unpack(data, pos)[0]), stop
+    if b == 0xc4:
+        return _read_bin(data, state, data[pos], pos + 1, as_view)
+    if b == 0xc5:
+        return _read_bin(data, state, _U16(data, pos)[0], pos + 2, as_view)
+    if b == 0xc6:
+        return _read_bin(data, state, _U32(data, pos)[0], pos + 4, as_view)
+    if b == 0xd9:
+        return _read_str(data, state, data[pos], pos + 1)
+    if b == 0xda:
+        return _read_str(data, state, _U16(data, pos)[0], pos + 2)
+    if b == 0xdb:
+        return _read_str(data, state, _U32(data, pos)[0], pos + 4)
+    if b == 0xdc:
+        return _read_array(data, state, _U16(data, pos)[0], pos + 2)
+    if b == 0xdd:
+        return _read_array(data, state, _U32(data, pos)[0], pos + 4)
+    if b == 0xde:
+        return _read_map(data, state, _U16(data, pos)[0], pos + 2)
+    if b == 0xdf:
+        return _read_map(data, state, _U32(data, pos)[0], pos + 4)
+    if b in _FIXEXT:
+        return _read_ext(data, state, _FIXEXT[b], pos)
+    if b == 0xc7:
+        return _read_ext(data, state, data[pos], pos + 1)
+    if b == 0xc8:
+        return _read_ext(data, state, _U16(data, pos)[0], pos + 2)
+    if b == 0xc9:
+        return _read_ext(data, state, _U32(data, pos)[0], pos + 4)
+    raise _Malformed(f"byte 0x{b:02x} starts no msgpack object")
+
+
+def _unpack(data) -> Any:
+    try:
+        if type(data) is bytes and len(data) >= FAST_DECODE_BYTES:
+            try:
+                return _read_msgpack(data)
+            except _TooComplex:
+                pass  # e.g. a long list of numbers: msgpack's unpacker below
+        return msgpack.unpackb(data, raw=False, object_hook=_object_hook, strict_map_key=True)
+    except MessageError:
+        raise
+    except Exception as exc:  # msgpack raises several types for malformed input
+        raise MessageError(f"malformed msgpack payload ({type(exc).__name__}: {exc})") from None
+
+
+# ---------------------------------------------------------------------------------------------- checking
 
 def _where(cls, name) -> str:
     return f"{getattr(cls, 'SCHEMA', cls.__name__)}.{name}"
@@ -162,74 +515,114 @@ def _type_error(cls, name, expected, value) -> MessageError:
     return MessageError(f"{_where(cls, name)}: expected {expected}, got {type(value).__name__}")
 
 
-def _check(cls, name: str, annotation, value, meta):
-    """Check (and lightly coerce) one decoded field against its annotation."""
+def _checker(cls, name: str, annotation, meta) -> typing.Callable[[Any], Any]:
+    """A function that checks (and lightly coerces) one decoded field against its annotation, built once
+    per field: branching on the annotation per message cost more than decoding a small message."""
     origin = typing.get_origin(annotation)
     if origin in (typing.Union, types.UnionType):
         args = typing.get_args(annotation)
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for arg in args:
-            if arg is type(None):
-                continue
-            try:
-                return _check(cls, name, arg, value, meta)
-            except MessageError as exc:
-                errors.append(str(exc))
-        raise MessageError(errors[0] if errors else f"{_where(cls, name)}: bad value")
+        optional = type(None) in args
+        alternatives = [_checker(cls, name, a, meta) for a in args if a is not type(None)]
+
+        def check_union(value):
+            if value is None and optional:
+                return None
+            errors = []
+            for alt in alternatives:
+                try:
+                    return alt(value)
+                except MessageError as exc:
+                    errors.append(str(exc))
+            raise MessageError(errors[0] if errors else f"{_where(cls, name)}: bad value")
+        return check_union
     if annotation is np.ndarray:
-        if not isinstance(value, np.ndarray):
-            raise _type_error(cls, name, "array", value)
         want_dtype, want_shape = meta.get("dtype"), meta.get("shape")
-        if want_dtype and value.dtype.name != want_dtype:
-            raise MessageError(f"{_where(cls, name)}: expected dtype {want_dtype}, got {value.dtype}")
-        if want_shape is not None:
-            if len(want_shape) != value.ndim or any(w is not None and w != n for w, n in zip(want_shape, value.shape)):
-                raise MessageError(f"{_where(cls, name)}: expected shape {want_shape}, got {value.shape}")
-        return value
+        want_dt = np.dtype(want_dtype) if want_dtype else None
+        want_ndim = None if want_shape is None else len(want_shape)
+        fixed = () if want_shape is None else tuple((i, w) for i, w in enumerate(want_shape) if w is not None)
+
+        def check_array(value):
+            if not isinstance(value, np.ndarray):
+                raise _type_error(cls, name, "array", value)
+            if want_dt is not None and value.dtype != want_dt and value.dtype.name != want_dtype:
+                raise MessageError(f"{_where(cls, name)}: expected dtype {want_dtype}, got {value.dtype}")
+            if want_ndim is not None:
+                shape = value.shape
+                if len(shape) != want_ndim:
+                    raise MessageError(f"{_where(cls, name)}: expected shape {want_shape}, got {shape}")
+                for i, w in fixed:
+                    if shape[i] != w:
+                        raise MessageError(f"{_where(cls, name)}: expected shape {want_shape}, got {shape}")
+            return value
+        return check_array
     if annotation is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise _type_error(cls, name, "float", value)
-        return float(value)
+        def check_float(value):
+            t = type(value)
+            if t is float:
+                return value
+            if t is bool or not isinstance(value, (int, float)):
+                raise _type_error(cls, name, "float", value)
+            return float(value)
+        return check_float
     if annotation is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise _type_error(cls, name, "int", value)
-        return value
+        def check_int(value):
+            if type(value) is int:
+                return value
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise _type_error(cls, name, "int", value)
+            return value
+        return check_int
     if annotation in (str, bool, bytes):
-        if type(value) is not annotation:
-            raise _type_error(cls, name, annotation.__name__, value)
-        return value
+        def check_exact(value):
+            if type(value) is not annotation:
+                raise _type_error(cls, name, annotation.__name__, value)
+            return value
+        return check_exact
     if origin in (list, tuple):
-        if not isinstance(value, list):
-            raise _type_error(cls, name, "list", value)
         args = typing.get_args(annotation)
+        item = each = None
         if args and args[-1] is not Ellipsis and origin is list:
-            value = [_check(cls, name, args[0], v, {}) for v in value]
+            item = _checker(cls, name, args[0], {})
         elif args and origin is tuple and Ellipsis not in args:
-            if len(args) != len(value):
-                raise MessageError(f"{_where(cls, name)}: expected {len(args)} items, got {len(value)}")
-            value = [_check(cls, name, a, v, {}) for a, v in zip(args, value)]
-        return tuple(value) if origin is tuple else value
+            each = [_checker(cls, name, a, {}) for a in args]
+
+        def check_sequence(value):
+            if not isinstance(value, list):
+                raise _type_error(cls, name, "list", value)
+            if item is not None:
+                value = [item(v) for v in value]
+            elif each is not None:
+                if len(each) != len(value):
+                    raise MessageError(f"{_where(cls, name)}: expected {len(each)} items, got {len(value)}")
+                value = [c(v) for c, v in zip(each, value)]
+            return tuple(value) if origin is tuple else value
+        return check_sequence
     if origin is dict or annotation is dict:
-        if not isinstance(value, dict):
-            raise _type_error(cls, name, "map", value)
-        return value
+        def check_map(value):
+            if not isinstance(value, dict):
+                raise _type_error(cls, name, "map", value)
+            return value
+        return check_map
     if dataclasses.is_dataclass(annotation):
-        if not isinstance(value, dict):
-            raise _type_error(cls, name, annotation.__name__, value)
-        return _build(annotation, value)
+        def check_nested(value):
+            if not isinstance(value, dict):
+                raise _type_error(cls, name, annotation.__name__, value)
+            return _build(annotation, value)
+        return check_nested
     if annotation is Any:
-        return value
-    raise MessageError(f"{_where(cls, name)}: unsupported field type {annotation!r}")
+        return lambda value: value
+
+    def unsupported(value):
+        raise MessageError(f"{_where(cls, name)}: unsupported field type {annotation!r}")
+    return unsupported
 
 
 @functools.cache
 def _plan(cls) -> tuple[tuple, frozenset]:
-    """Per class, once: (name, annotation, metadata, required) for each body field, and all field names.
-    Resolving type hints costs more than decoding a small message, so it is not done per message."""
+    """Per class, once: (name, checker, required) for each body field, and all field names. Resolving type
+    hints costs more than decoding a small message, so it is not done per message."""
     hints = typing.get_type_hints(cls)
-    fields = tuple((f.name, hints[f.name], f.metadata,
+    fields = tuple((f.name, _checker(cls, f.name, hints[f.name], f.metadata),
                     f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
                    for f in dataclasses.fields(cls) if f.name != "header")
     return fields, frozenset(f.name for f in dataclasses.fields(cls))
@@ -238,44 +631,44 @@ def _plan(cls) -> tuple[tuple, frozenset]:
 def _build(cls, body: dict, header: Header | None = None):
     fields, names = _plan(cls)
     kwargs = {}
-    for name, annotation, meta, required in fields:
-        if name not in body:
-            if required:
-                raise MessageError(f"{getattr(cls, 'SCHEMA', cls.__name__)}: missing field {name!r}")
-            continue
-        kwargs[name] = _check(cls, name, annotation, body[name], meta)
-    unknown = body.keys() - names
-    if unknown:
-        raise MessageError(f"{getattr(cls, 'SCHEMA', cls.__name__)}: unknown fields {sorted(unknown)}")
+    for name, check, required in fields:
+        if name in body:
+            kwargs[name] = check(body[name])
+        elif required:
+            raise MessageError(f"{getattr(cls, 'SCHEMA', cls.__name__)}: missing field {name!r}")
+    if len(kwargs) != len(body):
+        unknown = body.keys() - names
+        if unknown:
+            raise MessageError(f"{getattr(cls, 'SCHEMA', cls.__name__)}: unknown fields {sorted(unknown)}")
     if header is not None:
         kwargs["header"] = header
     return cls(**kwargs)
 
 
-def _unpack(data) -> Any:
-    try:
-        return msgpack.unpackb(data, raw=False, object_hook=_object_hook, strict_map_key=True)
-    except MessageError:
-        raise
-    except Exception as exc:  # msgpack raises several types for malformed input
-        raise MessageError(f"malformed msgpack payload ({type(exc).__name__}: {exc})") from None
+_TOP_KEYS = frozenset(["schema", "version", "header", "body"])
 
 
 def decode(data: bytes | bytearray | memoryview, expect: type | None = None):
     """msgpack bytes -> message. With `expect`, anything else is a MessageError."""
     top = _unpack(data)
-    if not isinstance(top, dict) or not {"schema", "version", "header", "body"} <= set(top):
-        raise MessageError("payload is not a SculptBot message (needs schema, version, header, body)")
+    if type(top) is not dict or not top.keys() >= _TOP_KEYS:
+        if not isinstance(top, dict) or not _TOP_KEYS <= set(top):
+            raise MessageError("payload is not a SculptBot message (needs schema, version, header, body)")
     schema, version, hdr, body = top["schema"], top["version"], top["header"], top["body"]
     if not isinstance(schema, str) or not isinstance(version, int) or not isinstance(body, dict):
         raise MessageError("message schema, version or body has the wrong type")
-    if (not isinstance(hdr, list) or len(hdr) != 3 or not isinstance(hdr[0], str)
-            or not all(isinstance(x, int) and not isinstance(x, bool) for x in hdr[1:])):
-        raise MessageError(f"bad message header {hdr!r}")
-    cls = lookup(schema, version)
+    if (type(hdr) is not list or len(hdr) != 3 or type(hdr[0]) is not str
+            or type(hdr[1]) is not int or type(hdr[2]) is not int):
+        if (not isinstance(hdr, list) or len(hdr) != 3 or not isinstance(hdr[0], str)
+                or not all(isinstance(x, int) and not isinstance(x, bool) for x in hdr[1:])):
+            raise MessageError(f"bad message header {hdr!r}")
+    try:
+        cls = _REGISTRY[(schema, version)]
+    except (KeyError, TypeError):
+        cls = lookup(schema, version)
     if expect is not None and cls is not expect:
         raise MessageError(f"expected {expect.SCHEMA} v{expect.VERSION}, got {schema} v{version}")
-    return _build(cls, body, Header(*hdr))
+    return _build(cls, body, _new_header(*hdr))
 
 
 def peek_schema(data: bytes) -> tuple[str, int, Header]:

@@ -72,3 +72,36 @@ def test_serve_replies_errors_for_bad_requests(router):
         with pytest.raises(QueryError, match="bad request") as exc:
             bus.query("sum", Tick(count=1, value=1.0), Total)
         assert exc.value.kind == "bad_request"
+
+
+def test_large_messages_through_a_reused_publisher_buffer(router):
+    """Camera-sized frames go through the publisher's reused encode buffer (zenoh copies it at put): back to
+    back, of two sizes, each arrives intact; a small message on the same publisher too."""
+    from sculptbot.messages import Header, decode, encode
+    from sculptbot.schemas import CameraFrame, CameraIntrinsics
+
+    def frame(i, h=480, w=640):
+        rng = np.random.default_rng(i)
+        return CameraFrame(camera="c", frame=i, capture_ns=i, intrinsics=CameraIntrinsics(w, h, 1., 1., 1., 1.),
+                           color=rng.integers(0, 255, (h, w, 3), dtype=np.uint8),
+                           depth_mm=rng.integers(0, 2000, (h, w), dtype=np.uint16))
+    a = Bus(BusConfig(robot=router.robot, connect=router.connect))
+    b = Bus(BusConfig(robot=router.robot, connect=router.connect))
+    got = []
+    try:
+        b.subscribe("frames", got.append, CameraFrame)
+        time.sleep(1.0)
+        pub = a.publisher("frames", CameraFrame)
+        sent = [frame(1), frame(2), frame(3, 240, 320), frame(4), frame(5, 2, 2)]
+        stamped = [pub.put(f) for f in sent]
+        deadline = time.monotonic() + 10
+        while len(got) < len(sent) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert [m.frame for m in got] == [1, 2, 3, 4, 5] and [m.header.seq for m in got] == [1, 2, 3, 4, 5]
+        for s, m in zip(stamped, got):
+            assert encode(m) == encode(s)  # byte for byte, header included
+            assert not m.depth_mm.flags.writeable
+        assert decode(encode(stamped[0])).header == Header(a.instance, 1, stamped[0].header.stamp_ns)
+    finally:
+        a.close()
+        b.close()

@@ -1,6 +1,7 @@
 """Codec: round trips for every registered message type, and hostile inputs."""
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import msgpack
@@ -99,3 +100,155 @@ def test_unsendable_dtype_refused_at_encode():
 def test_empty_arrays_round_trip():
     cloud = decode(encode(PointCloud(points=np.zeros((0, 3), np.float32), status="error: nothing")))
     assert cloud.points.shape == (0, 3) and cloud.status == "error: nothing"
+
+
+# --------------------------------------------------------------------------------- fast paths (large payloads)
+
+def _frame(seed=0, h=480, w=640):
+    rng = np.random.default_rng(seed)
+    return CameraFrame(camera="cam0", frame=seed, capture_ns=1, intrinsics=CameraIntrinsics(w, h, 600., 600., 320., 240.),
+                       color=rng.integers(0, 255, (h, w, 3), dtype=np.uint8),
+                       depth_mm=rng.integers(0, 2000, (h, w), dtype=np.uint16)).with_header(Header("p", 3, 4))
+
+
+def _reference(msg) -> bytes:
+    """The wire format spelled out with msgpack.packb and copied array bytes: what the codec must produce."""
+    def value(v):
+        if isinstance(v, np.ndarray):
+            return {"__nd__": v.dtype.name, "shape": list(v.shape), "data": np.ascontiguousarray(v).tobytes()}
+        if dataclasses.is_dataclass(v):
+            return {f.name: value(getattr(v, f.name)) for f in dataclasses.fields(v)}
+        return v
+    body = {f.name: value(getattr(msg, f.name)) for f in dataclasses.fields(msg) if f.name != "header"}
+    h = msg.header
+    return msgpack.packb({"schema": msg.SCHEMA, "version": msg.VERSION, "header": [h.source, h.seq, h.stamp_ns],
+                          "body": body}, use_bin_type=True)
+
+
+LARGE = {
+    "camera frame": _frame(),
+    "fortran-order colour": dataclasses.replace(_frame(), color=np.asfortranarray(_frame().color)),
+    "strided depth": dataclasses.replace(_frame(), depth_mm=_frame().depth_mm[:, ::2]),
+    "big cloud with colours": PointCloud(points=np.random.default_rng(1).random((30000, 3), dtype=np.float32),
+                                         colors=np.zeros((30000, 3), np.uint8), source_frames={"cam0": 1},
+                                         flags=["x"]).with_header(Header("q", 1, 2)),
+}
+
+
+@pytest.mark.parametrize("msg", LARGE.values(), ids=LARGE.keys())
+def test_large_payloads_are_byte_identical_to_plain_msgpack(msg):
+    wire = encode(msg)
+    assert len(wire) >= messages.FAST_DECODE_BYTES
+    assert wire == _reference(msg)
+    assert bytes(messages.encode_into(msg)) == wire
+    back = decode(wire, expect=type(msg))
+    assert _equal(msg, back) and back.header == msg.header
+
+
+def test_encode_into_reuses_a_buffer_of_the_right_size():
+    a, b = _frame(1), _frame(2)
+    buf = messages.encode_into(a)
+    assert isinstance(buf, bytearray) and bytes(buf) == encode(a)
+    again = messages.encode_into(b, buf)
+    assert again is buf and bytes(buf) == encode(b)
+    smaller = messages.encode_into(_frame(3, h=240, w=320), buf)
+    assert smaller is not buf and bytes(smaller) == encode(_frame(3, h=240, w=320))
+    small = messages.encode_into(Tick(count=1, value=2.0), buf)
+    assert type(small) is bytes and small == encode(Tick(count=1, value=2.0))
+
+
+def test_large_payload_arrays_are_read_only_views_over_the_payload():
+    wire = encode(_frame())
+    back = decode(wire)
+    for arr in (back.color, back.depth_mm):
+        assert not arr.flags.writeable and not arr.flags.owndata
+        assert np.shares_memory(arr, np.frombuffer(wire, np.uint8))  # no copy of the bytes
+    # A mutable buffer is not aliased: its arrays are copies, still read-only.
+    mutable = bytearray(wire)
+    back = decode(mutable)
+    assert not back.depth_mm.flags.writeable and not np.shares_memory(back.depth_mm, np.frombuffer(mutable, np.uint8))
+    np.testing.assert_array_equal(back.depth_mm, _frame().depth_mm)
+
+
+def _large_raw(values_field):
+    """A large Numbers payload whose array map is values_field (plus 300 KB of padding in a str elsewhere)."""
+    return msgpack.packb({"schema": "sculptbot.CameraFrame", "version": 1, "header": ["a", 1, 2],
+                          "body": {"camera": "x" * 300_000, "frame": 1, "capture_ns": 1,
+                                   "intrinsics": {"width": 1, "height": 1, "fx": 1.0, "fy": 1.0, "cx": 0.0, "cy": 0.0},
+                                   "color": {"__nd__": "uint8", "shape": [1, 1, 3], "data": b"abc"},
+                                   "depth_mm": values_field}}, use_bin_type=True)
+
+
+LARGE_HOSTILE = {
+    "truncated by one byte": encode(_frame())[:-1],
+    "truncated in the first array": encode(_frame())[:400_000],
+    "truncated in the header": encode(_frame())[:40] + b"\0" * 300_000,
+    "trailing bytes": encode(_frame()) + b"\0",
+    "bin length past the end": encode(_frame())[:-10] + b"\xc6\xff\xff\xff\xff" + b"\0" * 5,
+    "shape does not match bytes": _large_raw({"__nd__": "uint16", "shape": [3, 3], "data": b"\0" * 16}),
+    "wrong dtype": _large_raw({"__nd__": "float32", "shape": [2, 2], "data": b"\0" * 16}),
+    "object dtype": _large_raw({"__nd__": "object", "shape": [2], "data": b"\0" * 16}),
+    "huge declared size": _large_raw({"__nd__": "uint16", "shape": [2**20, 2**20], "data": b"\0" * 8}),
+    "huge declared map": encode(_frame())[:30] + b"\xdf\xff\xff\xff\xff" + b"\0" * 300_000,
+    "bad utf-8": _large_raw({"__nd__": "uint16", "shape": [1, 1], "data": b"\0\0"}).replace(b"xxxx", b"\xff\xfe\xfd\xfc", 1),
+    "string for array": _large_raw("nope"),
+}
+
+
+@pytest.mark.parametrize("payload", LARGE_HOSTILE.values(), ids=LARGE_HOSTILE.keys())
+def test_hostile_large_input_raises_message_error(payload):
+    assert len(payload) >= messages.FAST_DECODE_BYTES
+    with pytest.raises(MessageError):
+        decode(payload)
+
+
+def test_large_payload_reader_agrees_with_msgpack():
+    """The zero-copy reader against msgpack's unpacker, on every truncation of a message's framing and on
+    random byte changes: the same value or an error from both."""
+    import random
+
+    def outcome(fn, data):
+        try:
+            return "ok", fn(data)
+        except Exception:
+            return "error", None
+
+    def plain(data):
+        return msgpack.unpackb(data, raw=False, strict_map_key=True, object_hook=messages._object_hook)
+
+    def reader(data):
+        try:
+            return messages._read_msgpack(data)
+        except messages._TooComplex:
+            return plain(data)
+
+    rng = random.Random(0)
+    payloads = [encode(m.with_header(Header("p", 1, 2))) for m in EXAMPLES]
+    cases = [p[:cut] for p in payloads for cut in range(len(p)) if cut < 200 or cut > len(p) - 50]
+    for p in payloads:
+        for _ in range(100):
+            q = bytearray(p)
+            q[rng.randrange(len(q))] = rng.randrange(256)
+            cases.append(bytes(q))
+    cases += [msgpack.packb(x, use_bin_type=True) for x in [
+        [1.5, -2, -33, -200, 70000, -70000, 2**40, -2**40, 2**63, True, False, None, "é" * 40, b"\0" * 300],
+        {b"k": msgpack.ExtType(3, b"xy"), "t": msgpack.Timestamp(5, 6)}, list(range(5000)), [[[[]]]]]]
+    cases += [b"\x91" * 900 + b"\xc0", b"\x81\x01\x02", b"\xc1", b"\xca\x3f\x80\x00\x00"]
+    for data in cases:
+        (got, a), (want, b) = outcome(reader, data), outcome(plain, data)
+        assert got == want, data[:60]
+        assert got == "error" or (a == b if data[0] == 0x91 else _equal(a, b))
+
+
+def test_many_items_fall_back_to_msgpack():
+    msg = PointCloud(points=np.zeros((30000, 3), np.float32), flags=[f"f{i}" for i in range(5000)])
+    back = decode(encode(msg))
+    assert back.flags == msg.flags and back.points.shape == (30000, 3)
+
+
+def test_with_header_is_a_shallow_copy_like_replace():
+    msg = PointCloud(points=np.zeros((2, 3), np.float32), flags=["a"])
+    new = msg.with_header(Header("s", 2, 3))
+    assert new.header == Header("s", 2, 3) and msg.header == Header()
+    assert new.points is msg.points and new.flags is msg.flags
+    assert _equal(new, dataclasses.replace(msg, header=Header("s", 2, 3)))
