@@ -8,7 +8,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from sculptbot import messages
+from sculptbot import messages, msgpack_views
 from sculptbot.messages import Header, MessageError, decode, encode, json_schema
 from sculptbot.schemas import CameraFrame, CameraIntrinsics, Numbers, PointCloud, Tick
 from tests.examples import EXAMPLES
@@ -218,8 +218,8 @@ def test_large_payload_reader_agrees_with_msgpack():
 
     def reader(data):
         try:
-            return messages._read_msgpack(data)
-        except messages._TooComplex:
+            return msgpack_views.read_msgpack(data, messages._unpack_array)
+        except msgpack_views.TooComplex:
             return plain(data)
 
     rng = random.Random(0)
