@@ -24,17 +24,18 @@ def world():
     harness.service.stop(harness.runner.ctx)
 
 
-def test_oracle_proposes_geometric_and_random_candidates_from_its_seed():
+def test_oracle_proposes_both_planners_candidates_from_its_seed():
     oracle = load_planner("oracle")
-    options = oracle.resolve_options({"samples": 6})
-    assert oracle.scorer == "world/score" and load_planner("geometric").scorer == "model/score"
+    assert oracle.scorer == "world/score" and oracle.prefilter == "model/score"
+    assert load_planner("geometric").scorer == "model/score"
+    options = oracle.resolve_options({"samples": 4, "geometric": 3})
     state, target = load_target("cylinder"), load_target("X")
     a = oracle.propose(state, target, np.random.default_rng(3), options)
-    b = oracle.propose(state, target, np.random.default_rng(3), options)
-    np.testing.assert_array_equal(a, b)
-    assert a.shape == (6, 5) and (a >= samplers.ACTION_LOW).all() and (a <= samplers.ACTION_HIGH).all()
-    geo = samplers.geometric(state, target, np.random.default_rng(3), 3)
-    np.testing.assert_array_equal(a[:3], geo)  # the first half is Algorithm 1's, from the same generator
+    np.testing.assert_array_equal(a, oracle.propose(state, target, np.random.default_rng(3), options))
+    assert a.shape == (7, 5) and (a >= samplers.ACTION_LOW).all() and (a <= samplers.ACTION_HIGH).all()
+    rng = np.random.default_rng(3)
+    np.testing.assert_array_equal(a[:3], samplers.geometric(state, target, rng, 3))  # Algorithm 1's first,
+    np.testing.assert_array_equal(a[3:], samplers.random_shooting(rng, 4))            # then random shooting's
 
 
 def test_world_score_is_what_executing_the_action_gives_and_leaves_the_clay_alone(world):
@@ -64,21 +65,31 @@ def test_world_score_refuses_bad_batches(world, actions, match):
     assert isinstance(reply, ErrorReply) and match in reply.error
 
 
-def test_planner_sends_the_oracles_candidates_to_the_world(world):
+def test_planner_shortlists_with_the_model_and_lets_the_world_choose(world):
     assert world.query("command", WorldCommand(command="reset")).ok
-    asked = []
+    asked = {"model/score": [], "world/score": []}
+
+    def model_score(req):  # a stand-in model that likes grasps near +x
+        asked["model/score"].append(req)
+        cd = -np.asarray(req.actions)[:, 0]
+        return ScoreReply(cd=cd, best=int(np.argmin(cd)), best_cd=float(cd.min()), current_cd=0.0)
 
     def world_score(req):
-        asked.append(req)
+        asked["world/score"].append(req)
         return world.query("score", req)
 
-    planner = Harness(PlannerService(PlannerService.Config(planner="oracle", samples=2)),
-                      {"world/score": world_score})
+    planner = Harness(PlannerService(PlannerService.Config(planner="oracle", samples=30,
+                                                           options={"geometric": 5, "keep": 3})),
+                      {"model/score": model_score, "world/score": world_score})
     state = world.query("ground_truth", GroundTruthRequest(surface_points=2048)).surface
     reply = planner.query("plan", PlanRequest(state=state, target=load_target("cylinder"), step=0, seed=1))
-    assert reply.planner == "oracle" and reply.candidates == 2 and len(asked) == 1
-    assert reply.predicted_cd == pytest.approx(min(world.query("score", asked[0]).cd))
+    assert reply.planner == "oracle" and reply.candidates == 35, reply
+    ranked, simulated = asked["model/score"][0].actions, asked["world/score"][0].actions
+    assert len(ranked) == 35 and len(simulated) == 3
+    np.testing.assert_array_equal(simulated, ranked[np.argsort(-ranked[:, 0], kind="stable")[:3]])
+    assert reply.predicted_cd == pytest.approx(min(world.query("score", asked["world/score"][0]).cd))
     assert reply.baseline_cd == pytest.approx(reply.current_cd)  # the world gives no reconstruction error
+    assert any(np.array_equal(reply.action, a) for a in simulated)
 
 
 def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
@@ -107,7 +118,7 @@ def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
         assert run["steps"][0]["planner"] == "geometric" and run["result"].shape == (2048, 3)
     # The commands: a resumed command runs nothing twice.
     out = tmp_path / "demo.npz"
-    args = ["collect", "demo", "--shapes", "cone", "--per-shape", "1", "--max-grasps", "1", "--samples", "1",
+    args = ["collect", "demo", "--shapes", "cone", "--per-shape", "1", "--max-grasps", "1", "--samples", "2",
             "--fidelity", "fast", "--out", str(out)]
     assert main(args) == 0
     with np.load(out) as z:

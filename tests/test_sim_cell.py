@@ -141,21 +141,22 @@ def test_sculpt_loop_plans_grasps_and_logs_the_cd(sim_cell):
 
 
 def test_oracle_plans_over_the_bus_with_the_world_as_its_model(sim_cell):
-    """Swapped in live, the oracle's candidates go to the world's "world/score", not to the model."""
+    """Swapped in live, the oracle has the model shortlist its candidates and the world simulate them."""
     from sculptbot.schemas import PlannerChoice
     from services.planner.targets import load_target
     cfg, _ = sim_cell
     with Cell(cfg) as cell:
         cell.world("reset")
         cloud, _ = cell.observe()
-        cell.bus.publisher("planner/use", PlannerChoice).put(PlannerChoice(planner="oracle", options={"samples": 2}))
+        cell.bus.publisher("planner/use", PlannerChoice).put(PlannerChoice(planner="oracle", options={"samples": 20, "geometric": 2,
+                                                                                        "keep": 2}))
         time.sleep(1.0)
         try:
             plan = cell.plan(cloud.points, load_target("cylinder"), step=0, seed=0)
             truth = cell.ground_truth(surface_points=2048, seed=0).surface
         finally:
             cell.bus.publisher("planner/use", PlannerChoice).put(PlannerChoice(planner="geometric"))
-    assert plan.planner == "oracle" and plan.candidates == 2 and "simulated" in plan.variant
+    assert plan.planner == "oracle" and plan.candidates == 22 and "simulated" in plan.variant
     from sculptbot.chamfer import chamfer_scaled
     assert plan.current_cd == pytest.approx(chamfer_scaled(truth, load_target("cylinder")))
     assert plan.stop == (plan.predicted_cd >= plan.current_cd)

@@ -1,8 +1,9 @@
 """`sculptbot collect demo`: the demonstration dataset (Table III's second dataset), made by the oracle.
 
 The paper's demonstrations were a human teleoperating the arm toward cone, cylinder, line, pyramid, T and
-X. Here the oracle planner stands in for the human: it plans with the simulated world itself (each candidate
-simulated on a copy of the true clay), and each trajectory runs from the start cylinder toward one shape
+X. Here the oracle planner stands in for the human: it plans with the simulated world itself (each of
+--samples candidates, half from Algorithm 1 and half random, simulated on a copy of the true clay; no
+learned model is involved, so the demonstrations owe nothing to the model they will train), and each trajectory runs from the start cylinder toward one shape
 for --max-grasps grasps, each the best of the oracle's candidates. Like a demonstrator it keeps working when
 no candidate lowers the CD (it takes the least bad one): with the MPC's stop rule most trajectories would
 end at the first step, since from the cylinder few single grasps of the oracle's candidates lower the CD
@@ -34,7 +35,8 @@ def register_demo(csub) -> None:
     d.add_argument("--per-shape", type=int, default=3, help="trajectories per shape")
     d.add_argument("--max-grasps", type=int, default=6, help="grasps per trajectory")
     d.add_argument("--stop", action="store_true", help="end a trajectory when no candidate improves the CD")
-    d.add_argument("--samples", type=int, default=None, help="oracle candidates per step (default: its own, 10)")
+    d.add_argument("--samples", type=int, default=10,
+                   help="oracle candidates per step, half Algorithm 1's, half random, all simulated (>= 2)")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--workers", type=int, default=1, help="simulated cells in parallel (one process each)")
     d.add_argument("--fidelity", default="default", help="clay fidelity of the simulated world")
@@ -47,7 +49,9 @@ def demo_job(cell, job: dict) -> dict:
     from sculptbot.episode import run_episode
     from services.planner.targets import load_target
     cell.reset()
-    cell.use_planner("oracle", options={"samples": job["samples"]})
+    n = int(job["samples"])
+    # Every candidate simulated (keep 0: no learned model involved), as the demonstrations were made.
+    cell.use_planner("oracle", options={"geometric": n - round(n / 2), "samples": round(n / 2), "keep": 0})
     transitions = []
     gt = [cell.ground_truth(2048, 0).surface]
 
@@ -75,6 +79,8 @@ def cmd_collect_demo(args) -> int:
     jobs = [{"trajectory": t, "target": args.shapes[t % len(args.shapes)], "seed": int(args.seed) * 100003 + t,
              "max_grasps": args.max_grasps, "samples": args.samples, "stop": args.stop} for t in range(total) if t not in done]
     print(f"collect demo: {total - len(jobs)} of {total} trajectories already in {args.out}", flush=True)
+    if args.samples < 2:
+        raise SystemExit("collect demo: --samples must be >= 2 (one geometric and one random at least)")
     failures = 0
     t0 = time.monotonic()
     for job, result in run_jobs(jobs, "sculptbot.commands.collect_demo:demo_job", args.workers,

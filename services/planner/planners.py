@@ -2,7 +2,8 @@
 
 A planner is a class with a `name`, `defaults` (its options and their default values, "samples" among them),
 `scorer` (the queryable that scores its candidates: "model/score", the learned model, unless it says
-otherwise) and `propose(state, target, rng, options) -> (B, 5) actions`. The built-ins are registered in the
+otherwise), optionally `prefilter` (a cheaper scorer that shortlists the best options["keep"] candidates
+first) and `propose(state, target, rng, options) -> (B, 5) actions`. The built-ins are registered in the
 entry-point group "sculptbot.planners" (pyproject.toml); another package adds its own planner the same way:
 
     [project.entry-points."sculptbot.planners"]
@@ -71,23 +72,23 @@ class RandomPlanner(Planner):
 
 
 class OraclePlanner(Planner):
-    """The simulated world as the model (the stand-in for the paper's human teleoperation): candidates
-    from the geometric sampler and from random shooting (`random_fraction` of them), each simulated by the
-    world on a copy of the true clay state ("world/score"). Only in simulation. A candidate costs one
-    simulated grasp (2.3 s at the default fidelity), hence 10 by default."""
+    """The simulated world as the model (the stand-in for the paper's human teleoperation). Its candidates
+    are Algorithm 1's (`geometric`, 35) and random shooting's (`samples`, 2500), i.e. both other planners'
+    sets; the learned model ranks them and the best `keep` (5) are simulated by the world, each on a copy
+    of the true clay state ("world/score"), which picks the grasp and decides the stop. A simulated
+    candidate costs one grasp of MPM (2.3 s at the default fidelity), which is why the model shortlists.
+    keep = 0: no model, every candidate is simulated (keep samples + geometric small). Simulation only."""
     name = "oracle"
-    defaults = {"samples": 10, "random_fraction": 0.5, "clusters": 45, "ee_width": samplers.FINGER_WIDTH}
+    defaults = {"samples": 2500, "geometric": 35, "keep": 5, "clusters": 45, "ee_width": samplers.FINGER_WIDTH}
     scorer = "world/score"
+    prefilter = "model/score"  # ranks the candidates first when options["keep"] > 0
 
     def propose(self, state, target, rng, options):
-        n = int(options["samples"])
-        n_random = int(round(n * float(options["random_fraction"])))
         parts = []
-        if n - n_random:
-            parts.append(samplers.geometric(state, target, rng, n - n_random, int(options["clusters"]),
+        if int(options["geometric"]) > 0:
+            parts.append(samplers.geometric(state, target, rng, int(options["geometric"]), int(options["clusters"]),
                                             float(options["ee_width"])))
-        if n_random:
-            parts.append(samplers.random_shooting(rng, n_random))
+        parts.append(samplers.random_shooting(rng, int(options["samples"])))
         return np.concatenate(parts)
 
 

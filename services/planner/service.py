@@ -3,7 +3,7 @@
 - "planner/plan" (queryable): PlanRequest (state, target, step, seed, points) -> PlanReply. The active
   planner proposes candidate grasps from a generator seeded by (config seed, request seed, step), never the
   clock; its scorer scores them (the model service's "model/score"; the oracle's is the simulated world's
-  "world/score"); the best is chosen. stop is set when the best
+  "world/score", after the model has shortlisted options["keep"] of them); the best is chosen. stop is set when the best
   predicted CD is no better than the model's own rendition of the current state (ScoreReply.reconstructed_cd;
   the raw state's CD when the model does not give it) by more than `min_improvement` ("no_improvement"), or
   when step >= max_grasps ("max_grasps", nothing scored).
@@ -81,12 +81,12 @@ class PlannerService(Service):
                              reason="max_grasps", candidates=0, **common)
         rng = np.random.default_rng([self.config.seed, req.seed, req.step])
         actions = self._propose(state, target, rng)
-        scorer = getattr(self.planner, "scorer", "model/score")
-        try:
-            score = ctx.query(scorer, ScoreRequest(state=state, target=target, actions=actions, points=req.points),
-                              ScoreReply, self.config.score_timeout_s)
-        except QueryError as exc:
-            raise Refused(f"{scorer} failed: {exc}", kind="failed") from exc
+        proposed = len(actions)
+        prefilter, keep = getattr(self.planner, "prefilter", None), int(self.options.get("keep", 0) or 0)
+        if prefilter and 0 < keep < len(actions):  # a cheap scorer shortlists for an expensive one
+            ranked = self._score(ctx, prefilter, state, target, actions, req.points)
+            actions = actions[np.argsort(ranked.cd, kind="stable")[:keep]]
+        score = self._score(ctx, getattr(self.planner, "scorer", "model/score"), state, target, actions, req.points)
         best = int(score.best)
         # Compare like with like: the model's rendition of the current state carries the same decoder error
         # as every prediction (the raw state's CD is lower by about that error, so no prediction would beat
@@ -96,8 +96,15 @@ class PlannerService(Service):
         self.plans += 1
         return PlanReply(action=actions[best], predicted_cd=float(score.best_cd), current_cd=float(score.current_cd),
                          baseline_cd=float(baseline), stop=not improves,
-                         reason="" if improves else "no_improvement", candidates=len(actions),
+                         reason="" if improves else "no_improvement", candidates=proposed,
                          variant=score.variant, frame=score.frame, **common)
+
+    def _score(self, ctx, scorer: str, state, target, actions, points) -> ScoreReply:
+        try:
+            return ctx.query(scorer, ScoreRequest(state=state, target=target, actions=actions, points=points),
+                             ScoreReply, self.config.score_timeout_s)
+        except QueryError as exc:
+            raise Refused(f"{scorer} failed: {exc}", kind="failed") from exc
 
     def _propose(self, state, target, rng) -> np.ndarray:
         actions = np.asarray(self.planner.propose(state, target, rng, dict(self.options)), np.float64)
