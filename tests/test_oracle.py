@@ -114,7 +114,7 @@ def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
             assert tr["states"].shape == tr["next_states"].shape == tr["gt_next"].shape == (2048, 3)
             assert tr["target"] == "cone" and tr["trajectory"] == 4
         run = eval_sculpt.eval_job(cell, {"target": "X", "method": "geometric/default", "seed": 0, "max_grasps": 1,
-                                          "oracle_samples": 2})
+                                          "oracle_keep": 2})
         assert run["steps"][0]["planner"] == "geometric" and run["result"].shape == (2048, 3)
     # The commands: a resumed command runs nothing twice.
     out = tmp_path / "demo.npz"

@@ -4,8 +4,8 @@ For each target, each method and each seed, one episode from the start cylinder 
 same loop as `sculptbot sculpt`), run on in-process simulated cells (sculptbot/local_cell.py: the world,
 cameras, fusion, model and planner services of the simulated system, without the arm), spread over
 --workers processes, each its own world. A method is PLANNER/DATA (the planner with the dynamics model
-trained on that data: random-data or demo-data) or "oracle" (the simulated world itself scores the
-candidates). Each finished run is appended to runs.jsonl in the report folder, so an interrupted
+trained on that data: random-data or demo-data) or "oracle" (the random-data model shortlists, the
+simulated world itself scores the shortlist). Each finished run is appended to runs.jsonl in the report folder, so an interrupted
 evaluation resumes with the runs it lacks and the report can be rebuilt at any point (--report-only).
 """
 from __future__ import annotations
@@ -33,8 +33,8 @@ def register_sculpt(esub) -> None:
                    help="PLANNER/DATA (DATA: random-data or demo-data) or oracle")
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument("--max-grasps", type=int, default=16)
-    p.add_argument("--oracle-samples", type=int, default=20,
-                   help="candidates the oracle simulates per step (half geometric, half random)")
+    p.add_argument("--oracle-keep", type=int, default=5,
+                   help="candidates the oracle simulates per step (the random-data model's best of 2535)")
     p.add_argument("--workers", type=int, default=1, help="simulated cells in parallel (one process each)")
     p.add_argument("--fidelity", default="default", help="clay fidelity of the simulated world")
     p.add_argument("--weights", action="append", default=None, metavar="DATA=FILE",
@@ -45,9 +45,10 @@ def register_sculpt(esub) -> None:
     p.set_defaults(func=cmd_eval_sculpt)
 
 
-def parse_method(method: str) -> tuple[str, str | None]:
+def parse_method(method: str) -> tuple[str, str]:
+    """(planner, data of the model that scores or, for the oracle, shortlists its candidates)."""
     if method == "oracle":
-        return "oracle", None
+        return "oracle", "random-data"
     planner, _, data = method.partition("/")
     if not data:
         raise ValueError(f"method {method!r}: expected PLANNER/DATA (e.g. geometric/random-data) or oracle")
@@ -64,7 +65,7 @@ def eval_job(cell, job: dict) -> dict:
     from services.planner.targets import load_target
     planner, data = parse_method(job["method"])
     cell.reset()
-    cell.use_planner(planner, {"samples": job["oracle_samples"]} if planner == "oracle" else None, model=data)
+    cell.use_planner(planner, {"keep": job["oracle_keep"]} if planner == "oracle" else None, model=data)
     episode = run_episode(cell, load_target(job["target"]), job["max_grasps"], job["seed"], log=lambda _: None)
     return {k: episode[k] for k in ("grasps", "initial_cd", "final_cd", "stop", "seconds", "steps", "result")}
 
@@ -88,17 +89,17 @@ def cmd_eval_sculpt(args) -> int:
     os.makedirs(os.path.join(args.report, "clouds"), exist_ok=True)
     runs_path = os.path.join(args.report, "runs.jsonl")
     runs = load_runs(runs_path)
-    needed = {parse_method(m)[1] for m in args.methods} - {None}
+    needed = {parse_method(m)[1] for m in args.methods}
     missing = [f"{d} ({weights.get(d, 'no file given')})" for d in needed if not os.path.exists(weights.get(d, ""))]
     if missing and not args.report_only:
         raise SystemExit(f"eval sculpt: no weights for {', '.join(missing)}; pass --weights DATA=FILE")
     # Seed-major order: an interrupted evaluation has whole seeds of every target and method.
-    jobs = [{"target": t, "method": m, "seed": s, "max_grasps": args.max_grasps, "oracle_samples": args.oracle_samples}
+    jobs = [{"target": t, "method": m, "seed": s, "max_grasps": args.max_grasps, "oracle_keep": args.oracle_keep}
             for s in args.seeds for t in args.targets for m in args.methods if run_key(t, m, s) not in runs]
     print(f"eval sculpt: {len(runs)} runs in {runs_path}; {len(jobs)} to run", flush=True)
     failures = 0
     if not args.report_only and jobs:
-        cell_kwargs = {"fidelity": args.fidelity, "weights": {d: weights[d] for d in sorted(needed)} or None}
+        cell_kwargs = {"fidelity": args.fidelity, "weights": {d: weights[d] for d in sorted(needed)}}
         t0 = time.monotonic()
         for job, result in run_jobs(jobs, "sculptbot.commands.eval_sculpt:eval_job", args.workers, cell_kwargs):
             if "error" in result:
@@ -110,8 +111,8 @@ def cmd_eval_sculpt(args) -> int:
             np.save(os.path.join(args.report, "clouds", name + ".npy"), np.asarray(result.pop("result"), np.float32))
             record = {"target": job["target"], "method": job["method"], "seed": job["seed"],
                       "max_grasps": job["max_grasps"], "fidelity": args.fidelity,
-                      "oracle_samples": job["oracle_samples"] if job["method"] == "oracle" else None,
-                      "weights": weights.get(parse_method(job["method"])[1] or "", ""), **result}
+                      "oracle_keep": job["oracle_keep"] if job["method"] == "oracle" else None,
+                      "weights": weights[parse_method(job["method"])[1]], **result}
             with open(runs_path, "a") as fh:
                 fh.write(json.dumps(record) + "\n")
             runs[run_key(job["target"], job["method"], job["seed"])] = record
