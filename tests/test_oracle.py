@@ -118,14 +118,15 @@ def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
         assert run["steps"][0]["planner"] == "geometric" and run["result"].shape == (2048, 3)
     # The commands: a resumed command runs nothing twice.
     out = tmp_path / "demo.npz"
-    args = ["collect", "demo", "--shapes", "cone", "--per-shape", "1", "--max-grasps", "1", "--samples", "2",
-            "--fidelity", "fast", "--out", str(out)]
+    args = ["collect", "demo", "--shapes", "cone", "line", "--per-shape", "1", "--max-grasps", "1", "--samples", "2",
+            "--fidelity", "fast", "--workers", "2", "--out", str(out)]  # two worker processes, a world each
     assert main(args) == 0
     with np.load(out) as z:
-        assert list(z["finished_trajectory"]) == [0] and list(z["finished_target"]) == ["cone"]
+        done = dict(zip(z["finished_trajectory"].tolist(), z["finished_target"].tolist()))
+        assert done == {0: "cone", 1: "line"} and set(z["target"]) <= {"cone", "line"}
     assert main(args) == 0
     with np.load(out) as z:
-        assert list(z["finished_trajectory"]) == [0]
+        assert sorted(z["finished_trajectory"].tolist()) == [0, 1]
     report = tmp_path / "report"
     args = ["eval", "sculpt", "--targets", "line", "--methods", "geometric/random-data", "--seeds", "5",
             "--max-grasps", "1", "--fidelity", "fast", "--report", str(report)]
