@@ -35,8 +35,8 @@ def write_report(folder: str, runs: dict, command: str) -> str:
     for r in rows:
         cell[(r["target"], r["method"])].append(r)
     lines = ["# Sculpting experiments in simulation (the paper's Tables II and III)", "",
-             f"Made by `{command}` (rebuild: `sculptbot eval sculpt --report-only`); report written "
-             f"{time.strftime('%Y-%m-%d %H:%M')}. {len(rows)} runs.", "",
+             f"This page: `{command}`, {time.strftime('%Y-%m-%d %H:%M')}, from {len(rows)} runs in runs.jsonl "
+             "(rebuild: `sculptbot eval sculpt --report-only`; how the runs were made: the notes below).", "",
              "Each run: the start cylinder, then observe (four simulated cameras, fusion), plan (one-step MPC) and "
              "grasp until the planner stops (no candidate beats the current CD) or 16 grasps. Methods: "
              "`geometric` (the paper's Algorithm 1, 35 candidates), `random` (random shooting, 2500), scored by "
