@@ -11,10 +11,10 @@ The same service classes as `sculptbot up launch/sim.yaml` (world, four sim came
 planner), each in a `Harness` (sculptbot/service.py) whose outgoing queries are answered by the others in
 this process: the cameras' "world/render" by the world, the planner's "model/score" by the chosen model,
 "world/score" (the oracle's scorer) by the world. Messages still go through the codec. What differs from
-the running system: no arm. A grasp is the world's "squeeze" command with the requested action (the arm
-would execute it within a few tenths of a millimetre; the clay still clamps z at stage top + 1 mm), so an
-episode spends its time simulating clay instead of moving a simulated arm in real time (about 2.5 s a
-grasp instead of about 16 s). Several model services may be loaded; `use_planner(..., model=KEY)` picks
+the running system: no arm. A grasp is the world's "squeeze" command with the requested action (the clay
+still clamps z at stage top + 1 mm; the arm would execute x, y within 0.2 mm, rz within 0.11 deg, d within
+0.02 mm and z 0.8-1.0 mm off, measured over data/random.npz), so an episode spends no time moving a
+simulated arm in real time (measured: 10.2 s a random-shooting step over the bus, 7.2 s in process). Several model services may be loaded; `use_planner(..., model=KEY)` picks
 which one scores. Not thread-safe: one episode at a time per cell.
 """
 from __future__ import annotations
