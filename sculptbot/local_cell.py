@@ -14,7 +14,8 @@ this process: the cameras' "world/render" by the world, the planner's "model/sco
 the running system: no arm. A grasp is the world's "squeeze" command with the requested action (the clay
 still clamps z at stage top + 1 mm; the arm would execute x, y within 0.2 mm, rz within 0.11 deg, d within
 0.02 mm and z 0.8-1.0 mm off, measured over data/random.npz), so an episode spends no time moving a
-simulated arm in real time (measured: 10.2 s a random-shooting step over the bus, 7.2 s in process beside three other jobs). Several model services may be loaded; `use_planner(..., model=KEY)` picks
+simulated arm in real time (measured: 10.2 s a random-shooting step over the bus, 7.2 s in process
+beside three other jobs). Several model services may be loaded; `use_planner(..., model=KEY)` picks
 which one scores. Not thread-safe: one episode at a time per cell.
 """
 from __future__ import annotations
