@@ -136,5 +136,7 @@ def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
     assert len(runs) == 1 and runs[0]["target"] == "line" and runs[0]["seed"] == 5
     text = (report / "README.md").read_text()
     assert "| line |" in text and "(n=1)" in text and (report / "final_cd.png").exists()
+    with pytest.raises(SystemExit, match="holds runs at clay fidelity"):
+        main(["eval", "sculpt", "--fidelity", "default", "--report", str(report)])  # no mixing in one table
     with pytest.raises(SystemExit, match="no weights for nothing"):
-        main(["eval", "sculpt", "--methods", "geometric/nothing", "--report", str(report)])
+        main(["eval", "sculpt", "--methods", "geometric/nothing", "--fidelity", "fast", "--report", str(report)])

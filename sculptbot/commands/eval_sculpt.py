@@ -36,7 +36,8 @@ def register_sculpt(esub) -> None:
     p.add_argument("--oracle-keep", type=int, default=5,
                    help="candidates the oracle simulates per step (the random-data model's best of 2535)")
     p.add_argument("--workers", type=int, default=1, help="simulated cells in parallel (one process each)")
-    p.add_argument("--fidelity", default="default", help="clay fidelity of the simulated world")
+    p.add_argument("--fidelity", default="fast",
+                   help="clay fidelity of the simulated world (fast: as reports/sculpt was made; or default)")
     p.add_argument("--weights", action="append", default=None, metavar="DATA=FILE",
                    help=f"dynamics weights per data name (default {WEIGHTS})")
     p.add_argument("--report", default=os.path.join(ROOT, "reports", "sculpt"),
@@ -89,6 +90,10 @@ def cmd_eval_sculpt(args) -> int:
     os.makedirs(os.path.join(args.report, "clouds"), exist_ok=True)
     runs_path = os.path.join(args.report, "runs.jsonl")
     runs = load_runs(runs_path)
+    other = sorted({r.get("fidelity") for r in runs.values()} - {args.fidelity})
+    if other and not args.report_only:
+        raise SystemExit(f"eval sculpt: {runs_path} holds runs at clay fidelity {other}, not {args.fidelity!r}: "
+                         f"pass --fidelity {other[0]} to extend it, or another --report folder")
     needed = {parse_method(m)[1] for m in args.methods}
     missing = [f"{d} ({weights.get(d, 'no file given')})" for d in needed if not os.path.exists(weights.get(d, ""))]
     if missing and not args.report_only:
