@@ -30,9 +30,16 @@ def _worker(job_fn: str, cell_kwargs: dict, jobs, results) -> None:
     from sculptbot.local_cell import LocalCell
     _exit_with_parent()
     fn = _resolve(job_fn)
-    with LocalCell(**cell_kwargs) as cell:
+    cell = LocalCell(**cell_kwargs)
+    try:
         while (job := jobs.get()) is not None:
-            results.put(_run(fn, cell, job))
+            job, result = _run(fn, cell, job)
+            results.put((job, result))
+            if "error" in result:  # the cell may be broken (a dead clay worker): the next job gets a new one
+                cell.close()
+                cell = LocalCell(**cell_kwargs)
+    finally:
+        cell.close()
 
 
 def _exit_with_parent() -> None:

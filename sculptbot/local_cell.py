@@ -53,7 +53,13 @@ class LocalCell:
 
     # ------------------------------------------------------------------------------------------ the cell
     def reset(self) -> None:
+        """The start cylinder, and capture rounds counted from 1 again, so an episode's camera noise (seeded
+        by the round) is the same whatever this cell ran before. The cameras' clock jumps ahead a minute:
+        fusion takes a lower round number with a newer capture time for a restarted count (a new session)."""
         self._ok(self.world.query("command", WorldCommand(command="reset")), "world reset")
+        self._round = 0
+        for cam in self.cameras:
+            cam.now_ns += 60 * 10**9
 
     def observe(self):
         """One capture round through the four camera services into fusion: (PointCloud, {camera: frame})."""
@@ -65,6 +71,8 @@ class LocalCell:
                 raise RuntimeError(f"camera {name} gave no frame: {cam.service.last_reason}")
             frames[name] = out[-1][1]
             clouds += [m for topic, m in self.fusion.send(f"frames/{name}", frames[name]) if topic == "clay_cloud"]
+            cam.outputs.clear()  # a harness keeps what it published: 1.5 MB a frame over a long evaluation
+        self.fusion.outputs.clear()
         if not clouds:
             raise RuntimeError(f"fusion made no cloud of capture round {self._round}")
         if clouds[-1].status != "ok":
@@ -77,7 +85,7 @@ class LocalCell:
                 raise KeyError(f"no model {model!r} loaded (loaded: {sorted(self.models)})")
             self.model_key = model
         self.planner.send("use", PlannerChoice(planner=planner, options=options))
-        if self.planner.service.planner.name != planner:
+        if self.planner.service.rejected:
             raise ValueError(self.planner.service.rejected)
 
     def plan(self, state, target, step: int, seed: int = 0) -> PlanReply:
@@ -90,6 +98,7 @@ class LocalCell:
         self._ok(self.world.query("command", WorldCommand(command="squeeze",
                                                           args={"action": [float(a) for a in action]})), "squeeze")
         results = [m for topic, m in self.world.outputs[before:] if topic == "squeezes"]
+        self.world.outputs.clear()
         return results[-1]
 
     def ground_truth(self, surface_points: int = 2048, seed: int = 0):

@@ -215,7 +215,7 @@ class Check:
         try:
             compare(f"{where} (recorded seq {rec.sequence})", rec.payload, msg)
             self.counts["outputs"] += 1
-            self.matched += 1
+            self.matched += self.divergence is None
         except Divergence as exc:
             self._diverge(str(exc), exc.fields)
 
@@ -241,7 +241,7 @@ class Check:
             try:
                 compare(f"{where} (request)", req.payload, request)
                 self.counts["outgoing"] += 1
-                self.matched += 1
+                self.matched += self.divergence is None
             except Divergence as exc:
                 self._diverge(str(exc), exc.fields)
         if rep is None:
@@ -308,7 +308,7 @@ class Check:
             return
         try:
             compare(where, recorded.payload, reply)
-            self.matched += 1
+            self.matched += self.divergence is None
         except Divergence as exc:
             self._diverge(str(exc), exc.fields)
 

@@ -100,6 +100,14 @@ def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
     from sculptbot.local_cell import LocalCell
     with LocalCell(fidelity="fast") as cell:
         cell.reset()
+        first, _ = cell.observe()
+        cell.observe()
+        cell.reset()
+        again, _ = cell.observe()  # the same camera noise after a reset, whatever ran before
+        np.testing.assert_array_equal(first.points, again.points)
+        with pytest.raises(ValueError, match="unknown options"):
+            cell.use_planner("geometric", {"bogus": 1})
+        cell.reset()
         cell.use_planner("geometric", {"samples": 4})
         episode = run_episode(cell, load_target("T"), max_grasps=1, seed=0, log=lambda _: None)
         assert episode["steps"][0]["candidates"] == 4 and episode["grasps"] in (0, 1)
@@ -136,7 +144,11 @@ def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
     assert len(runs) == 1 and runs[0]["target"] == "line" and runs[0]["seed"] == 5
     text = (report / "README.md").read_text()
     assert "| line |" in text and "(n=1)" in text and (report / "final_cd.png").exists()
-    with pytest.raises(SystemExit, match="holds runs at clay fidelity"):
+    with pytest.raises(SystemExit, match="holds runs with fidelity"):
         main(["eval", "sculpt", "--fidelity", "default", "--report", str(report)])  # no mixing in one table
+    with pytest.raises(SystemExit, match="holds runs with max_grasps"):
+        main(["eval", "sculpt", "--report", str(report)])
+    (report / "runs.jsonl").write_text((report / "runs.jsonl").read_text() + '{"target": "li')  # killed mid-line
+    assert eval_sculpt.load_runs(str(report / "runs.jsonl")).keys() == {"line|geometric/random-data|5"}
     with pytest.raises(SystemExit, match="no weights for nothing"):
-        main(["eval", "sculpt", "--methods", "geometric/nothing", "--fidelity", "fast", "--report", str(report)])
+        main(["eval", "sculpt", "--methods", "geometric/nothing", "--max-grasps", "1", "--report", str(report)])

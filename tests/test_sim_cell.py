@@ -146,16 +146,18 @@ def test_oracle_plans_over_the_bus_with_the_world_as_its_model(sim_cell):
     from services.planner.targets import load_target
     cfg, _ = sim_cell
     with Cell(cfg) as cell:
+        use = cell.bus.publisher("planner/use", PlannerChoice)
+        time.sleep(0.5)  # a just-declared publisher can lose its first message before its routes exist
         cell.world("reset")
         cloud, _ = cell.observe()
-        cell.bus.publisher("planner/use", PlannerChoice).put(PlannerChoice(planner="oracle", options={"samples": 20, "geometric": 2,
-                                                                                        "keep": 2}))
+        use.put(PlannerChoice(planner="oracle", options={"samples": 20, "geometric": 2, "keep": 2}))
         time.sleep(1.0)
         try:
             plan = cell.plan(cloud.points, load_target("cylinder"), step=0, seed=0)
             truth = cell.ground_truth(surface_points=2048, seed=0).surface
         finally:
-            cell.bus.publisher("planner/use", PlannerChoice).put(PlannerChoice(planner="geometric"))
+            use.put(PlannerChoice(planner="geometric"))
+            time.sleep(0.5)
     assert plan.planner == "oracle" and plan.candidates == 22 and "simulated" in plan.variant
     from sculptbot.chamfer import chamfer_scaled
     assert plan.current_cd == pytest.approx(chamfer_scaled(truth, load_target("cylinder")))

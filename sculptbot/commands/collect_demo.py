@@ -79,12 +79,18 @@ def cmd_collect_demo(args) -> int:
     jobs = [{"trajectory": t, "target": args.shapes[t % len(args.shapes)], "seed": int(args.seed) * 100003 + t,
              "max_grasps": args.max_grasps, "samples": args.samples, "stop": args.stop} for t in range(total) if t not in done]
     print(f"collect demo: {total - len(jobs)} of {total} trajectories already in {args.out}", flush=True)
-    if args.samples < 2:
-        raise SystemExit("collect demo: --samples must be >= 2 (one geometric and one random at least)")
+    if not 2 <= args.samples <= 64:
+        raise SystemExit("collect demo: --samples must be in 2..64 (one geometric and one random at least; "
+                         f"the world simulates at most 64), got {args.samples}")
+    for t, shape in zip(dataset.finished.get("trajectory", []), dataset.finished.get("target", [])):
+        if int(t) < total and args.shapes[int(t) % len(args.shapes)] != shape:
+            raise SystemExit(f"collect demo: {args.out} has trajectory {t} toward {shape!r}, but these --shapes "
+                             f"would aim it at {args.shapes[int(t) % len(args.shapes)]!r}: use the same --shapes "
+                             "or another --out")
     failures = 0
     t0 = time.monotonic()
     for job, result in run_jobs(jobs, "sculptbot.commands.collect_demo:demo_job", args.workers,
-                                {"fidelity": args.fidelity}):
+                                {"fidelity": args.fidelity, "max_grasps": args.max_grasps}):
         if "error" in result:
             failures += 1
             print(f"collect demo: trajectory {job['trajectory']} ({job['target']}) failed: {result['error']}\n"

@@ -22,8 +22,9 @@ from sculptbot.chamfer import CD_NAME
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 TARGETS = ("X", "T", "square", "line", "cylinder", "triangle")
 METHODS = ("geometric/random-data", "random/random-data", "geometric/demo-data", "random/demo-data", "oracle")
-WEIGHTS = {"random-data": "services/model/weights/dynamics_approx.pt",
-           "demo-data": "services/model/weights/dynamics_demo.pt"}
+WEIGHTS = {"random-data": os.path.join(ROOT, "services/model/weights/dynamics_approx.pt"),
+           "demo-data": os.path.join(ROOT, "services/model/weights/dynamics_demo.pt")}
+SETTINGS = ("fidelity", "max_grasps")  # one table, one setting of each
 
 
 def register_sculpt(esub) -> None:
@@ -75,9 +76,13 @@ def load_runs(path: str) -> dict[str, dict]:
     runs = {}
     if os.path.exists(path):
         with open(path) as fh:
-            for line in fh:
-                if line.strip():
-                    r = json.loads(line)
+            for n, line in enumerate(fh, 1):
+                try:
+                    r = json.loads(line) if line.strip() else None
+                except json.JSONDecodeError:  # a line cut short by a kill: that run is made again
+                    print(f"eval sculpt: {path}:{n} is not a whole record; ignored", file=sys.stderr)
+                    continue
+                if r:
                     runs[run_key(r["target"], r["method"], r["seed"])] = r
     return runs
 
@@ -90,10 +95,14 @@ def cmd_eval_sculpt(args) -> int:
     os.makedirs(os.path.join(args.report, "clouds"), exist_ok=True)
     runs_path = os.path.join(args.report, "runs.jsonl")
     runs = load_runs(runs_path)
-    other = sorted({r.get("fidelity") for r in runs.values()} - {args.fidelity})
-    if other and not args.report_only:
-        raise SystemExit(f"eval sculpt: {runs_path} holds runs at clay fidelity {other}, not {args.fidelity!r}: "
-                         f"pass --fidelity {other[0]} to extend it, or another --report folder")
+    for key in SETTINGS if not args.report_only else ():
+        other = sorted({r.get(key) for r in runs.values()} - {getattr(args, key)}, key=str)
+        if other:
+            raise SystemExit(f"eval sculpt: {runs_path} holds runs with {key} {other}, not {getattr(args, key)!r}: "
+                             f"pass --{key.replace('_', '-')} {other[0]} to extend it, or another --report folder")
+    if not 1 <= args.oracle_keep <= 64:
+        raise SystemExit(f"eval sculpt: --oracle-keep must be in 1..64 (the world simulates at most 64), "
+                         f"got {args.oracle_keep}")
     needed = {parse_method(m)[1] for m in args.methods}
     missing = [f"{d} ({weights.get(d, 'no file given')})" for d in needed if not os.path.exists(weights.get(d, ""))]
     if missing and not args.report_only:
@@ -104,7 +113,8 @@ def cmd_eval_sculpt(args) -> int:
     print(f"eval sculpt: {len(runs)} runs in {runs_path}; {len(jobs)} to run", flush=True)
     failures = 0
     if not args.report_only and jobs:
-        cell_kwargs = {"fidelity": args.fidelity, "weights": {d: weights[d] for d in sorted(needed)}}
+        cell_kwargs = {"fidelity": args.fidelity, "weights": {d: weights[d] for d in sorted(needed)},
+                       "max_grasps": args.max_grasps}
         t0 = time.monotonic()
         for job, result in run_jobs(jobs, "sculptbot.commands.eval_sculpt:eval_job", args.workers, cell_kwargs):
             if "error" in result:

@@ -36,7 +36,7 @@ class PlanReply(Message):
     reason: str = ""              # "" | "no_improvement" | "max_grasps"
     planner: str = ""             # the planner that proposed the candidates
     options: dict | None = None   # its options as used
-    candidates: int = 0           # how many actions were scored
+    candidates: int = 0           # how many actions were proposed (the oracle simulates a shortlist of them)
     step: int = 0
     variant: str = ""             # the CD variant and frame, from the model
     frame: str = ""

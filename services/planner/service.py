@@ -35,7 +35,7 @@ class PlannerService(Service):
         seed: int = 0
         max_grasps: int = 16
         min_improvement: float = 0.0      # stop unless best CD < current CD - this (their code: 0.001)
-        score_timeout_s: float = 300.0    # 2500 model candidates, or 10 simulated ones, on a shared CPU
+        score_timeout_s: float = 300.0    # 2500 model candidates, or the oracle's simulated ones, on a shared CPU
 
     def __init__(self, config=None, name=None):
         super().__init__(config, name)

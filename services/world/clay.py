@@ -304,15 +304,16 @@ class ClaySim:
 
     def try_actions(self, actions, n: int = 2048, seed: int = 0) -> np.ndarray:
         """(B, n, 3) surface samples of what each action would leave, each simulated from a copy of the
-        current state (the oracle's lookahead); this sim is left exactly as it was."""
+        current state (the oracle's lookahead); this sim is left exactly as it was. A grasp that made the
+        simulation unstable leaves NaN points."""
         a = np.asarray(actions, np.float64).reshape(-1, 5)
         start = self.get_state()
         out = np.empty((len(a), n, 3), np.float32)
         try:
             for i, action in enumerate(a):
                 self.set_state(start)
-                self.grasp(action)
-                out[i] = self.surface_points(n, seed)
+                finite = self.grasp(action)["finite"]
+                out[i] = self.surface_points(n, seed) if finite else np.nan
         finally:
             self.set_state(start)
         return out

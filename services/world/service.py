@@ -156,7 +156,8 @@ class WorldService(Service):
         with self._clay_lock:
             outcomes = self.clay.try_actions(actions, 2048, 0)
             current = self.clay.surface_points(2048, seed=0)
-        cd = np.array([chamfer_scaled(c, target) for c in outcomes])
+        # An outcome the simulation could not compute (NaN points) is the worst candidate, not a failed query.
+        cd = np.array([chamfer_scaled(c, target) if np.isfinite(c).all() else np.inf for c in outcomes])
         best = int(np.argmin(cd))
         return ScoreReply(cd=cd, best=best, best_cd=float(cd[best]), current_cd=chamfer_scaled(current, target),
                           points=2048, variant="chamfer_l2 (pytorch3d: squared, mean each way, summed); "
