@@ -12,14 +12,14 @@ import numpy as np
 from sculptbot.chamfer import CD_NAME
 
 
-def _ms(values) -> str:
+def _ms(values, digits: int = 2) -> str:
+    """mean ± std (population std over the runs)."""
     v = np.asarray(values, float)
-    return f"{v.mean():.2f} ± {v.std():.2f}" if len(v) else "–"
+    return f"{v.mean():.{digits}f} ± {v.std():.{digits}f}" if len(v) else "–"
 
 
 def _ms4(values) -> str:
-    v = np.asarray(values, float)
-    return f"{v.mean():.4f} ± {v.std():.4f}" if len(v) else "–"
+    return _ms(values, 4)
 
 
 def _order(values, preferred):

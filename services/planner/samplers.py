@@ -9,11 +9,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from sculptbot.chamfer import SCALED_ORIGIN, to_scaled  # the code's scaled frame: (p - origin) * 10
+
 # The paper's ranges (NOTES.md §1): x, y, z (m), rz (deg), d (m).
 ACTION_LOW = np.array([0.55, -0.035, 0.19, -90.0, 0.005])
 ACTION_HIGH = np.array([0.63, 0.035, 0.25, 90.0, 0.05])
 FINGER_WIDTH = 0.018      # the end-effector width of Algorithm 1: one fingertip's width (DEVELOPERS.md)
-SCALED_ORIGIN = np.array([0.6, 0.0, 0.24])  # the code's scaled frame: (p - origin) * 10
 
 
 def clip_actions(actions: np.ndarray) -> np.ndarray:
@@ -95,8 +96,7 @@ def geometric_code(state: np.ndarray, target: np.ndarray, rng: np.random.Generat
     cluster's nearest point, i.e. the one-sided Hausdorff distance, measured in the code's scaled frame);
     pairs drawn proportionally to that score; grasp at the state cluster centre, rz = atan2(dy, dx) converted
     to degrees once (their code did it twice), d = score / 10 (scaled units back to metres), clipped."""
-    sp = (np.asarray(state, np.float64) - SCALED_ORIGIN) * 10.0
-    tp = (np.asarray(target, np.float64) - SCALED_ORIGIN) * 10.0
+    sp, tp = to_scaled(state), to_scaled(target)
     seed = _seed(rng)
     sc, slab = kmeans(sp, clusters, seed)
     tc, tlab = kmeans(tp, clusters, seed)
