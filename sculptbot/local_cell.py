@@ -43,12 +43,15 @@ class LocalCell:
         self.cameras = [Harness(CameraService(CameraService.Config(name=c, trigger=True)), responders=render)
                         for c in CAMERAS]
         self.fusion = Harness(FusionService(FusionService.Config(cameras=list(CAMERAS))))
+        # weights None: the shipped default model; {}: no model (only the oracle with keep 0 can plan then)
         self.models = {key: Harness(ModelService(ModelService.Config(weights=path)))
-                       for key, path in (weights or {"default": ""}).items()}
-        self.model_key = next(iter(self.models))
+                       for key, path in (weights if weights is not None else {"default": ""}).items()}
+        self.model_key = next(iter(self.models), None)
+        responders = {"world/score": lambda req: self.world.query("score", req)}
+        if self.models:
+            responders["model/score"] = lambda req: self.models[self.model_key].query("score", req)
         self.planner = Harness(PlannerService(PlannerService.Config(seed=planner_seed, max_grasps=max_grasps)),
-                               responders={"model/score": lambda req: self.models[self.model_key].query("score", req),
-                                           "world/score": lambda req: self.world.query("score", req)})
+                               responders=responders)
         self._round = 0
 
     # ------------------------------------------------------------------------------------------ the cell

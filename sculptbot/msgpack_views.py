@@ -63,7 +63,7 @@ def _count(state, pos, n):
         raise TooComplex
 
 
-def _read_map(data, state, n, pos):
+def _read_map(data, state, n, pos, as_view=False):
     _count(state, pos, n)
     out = {}
     views = False
@@ -91,7 +91,7 @@ def _read_map(data, state, n, pos):
     return out, pos
 
 
-def _read_array(data, state, n, pos):
+def _read_array(data, state, n, pos, as_view=False):
     _count(state, pos, n)
     out = []
     append = out.append
@@ -101,7 +101,7 @@ def _read_array(data, state, n, pos):
     return out, pos
 
 
-def _read_str(data, state, n, pos):
+def _read_str(data, state, n, pos, as_view=False):
     stop = _sized(state, pos, n)
     return data[pos:stop].decode("utf-8"), stop
 
@@ -111,7 +111,7 @@ def _read_bin(data, state, n, pos, as_view):
     return (state[0][pos:stop] if as_view else data[pos:stop]), stop
 
 
-def _read_ext(data, state, n, pos):
+def _read_ext(data, state, n, pos, as_view=False):
     stop = _sized(state, pos + 1, n)
     code, payload = _I8(data, pos)[0], data[pos + 1:stop]
     return (msgpack.Timestamp.from_bytes(payload) if code == -1 else msgpack.ExtType(code, payload)), stop
@@ -145,32 +145,18 @@ def _read(data, state, pos, as_view):
         unpack, size = scalar
         stop = _sized(state, pos, size)
         return (data[pos] if unpack is None else unpack(data, pos)[0]), stop
-    if b == 0xc4:
-        return _read_bin(data, state, data[pos], pos + 1, as_view)
-    if b == 0xc5:
-        return _read_bin(data, state, _U16(data, pos)[0], pos + 2, as_view)
-    if b == 0xc6:
-        return _read_bin(data, state, _U32(data, pos)[0], pos + 4, as_view)
-    if b == 0xd9:
-        return _read_str(data, state, data[pos], pos + 1)
-    if b == 0xda:
-        return _read_str(data, state, _U16(data, pos)[0], pos + 2)
-    if b == 0xdb:
-        return _read_str(data, state, _U32(data, pos)[0], pos + 4)
-    if b == 0xdc:
-        return _read_array(data, state, _U16(data, pos)[0], pos + 2)
-    if b == 0xdd:
-        return _read_array(data, state, _U32(data, pos)[0], pos + 4)
-    if b == 0xde:
-        return _read_map(data, state, _U16(data, pos)[0], pos + 2)
-    if b == 0xdf:
-        return _read_map(data, state, _U32(data, pos)[0], pos + 4)
+    sized = _LENGTH_PREFIXED.get(b)
+    if sized is not None:  # a length of 1, 2 or 4 bytes, then that many bytes or items
+        read, width = sized
+        n = data[pos] if width == 1 else (_U16 if width == 2 else _U32)(data, pos)[0]
+        return read(data, state, n, pos + width, as_view)
     if b in _FIXEXT:
         return _read_ext(data, state, _FIXEXT[b], pos)
-    if b == 0xc7:
-        return _read_ext(data, state, data[pos], pos + 1)
-    if b == 0xc8:
-        return _read_ext(data, state, _U16(data, pos)[0], pos + 2)
-    if b == 0xc9:
-        return _read_ext(data, state, _U32(data, pos)[0], pos + 4)
     raise Malformed(f"byte 0x{b:02x} starts no msgpack object")
+
+
+# type byte -> (reader, width of its big-endian length field)
+_LENGTH_PREFIXED = {0xc4: (_read_bin, 1), 0xc5: (_read_bin, 2), 0xc6: (_read_bin, 4),
+                    0xd9: (_read_str, 1), 0xda: (_read_str, 2), 0xdb: (_read_str, 4),
+                    0xdc: (_read_array, 2), 0xdd: (_read_array, 4), 0xde: (_read_map, 2), 0xdf: (_read_map, 4),
+                    0xc7: (_read_ext, 1), 0xc8: (_read_ext, 2), 0xc9: (_read_ext, 4)}

@@ -90,7 +90,7 @@ def cmd_collect_demo(args) -> int:
     failures = 0
     t0 = time.monotonic()
     for job, result in run_jobs(jobs, "sculptbot.commands.collect_demo:demo_job", args.workers,
-                                {"fidelity": args.fidelity, "max_grasps": args.max_grasps}):
+                                {"fidelity": args.fidelity, "max_grasps": args.max_grasps, "weights": {}}):
         if "error" in result:
             failures += 1
             print(f"collect demo: trajectory {job['trajectory']} ({job['target']}) failed: {result['error']}\n"

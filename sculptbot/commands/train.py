@@ -1,5 +1,5 @@
-"""`sculptbot train ...`: offline training jobs, one subcommand each (tokenizer now; dynamics later
-adds its own `_register_dynamics`). Long jobs resume from `<out>/ckpt-last.pth`; run them under nice."""
+"""`sculptbot train ...`: offline training jobs, one subcommand each (tokenizer, dynamics). Long jobs
+resume from `<out>/ckpt-last.pth`; run them under nice."""
 from __future__ import annotations
 
 import json
