@@ -25,6 +25,7 @@ COMMANDS = {
     "collect": "sculptbot.commands.collect",
     "sculpt": "sculptbot.commands.sculpt",
     "planner": "sculptbot.commands.planner",
+    "targets": "sculptbot.commands.targets",
 }
 
 

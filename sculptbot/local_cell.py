@@ -50,6 +50,7 @@ class LocalCell:
         responders = {"world/score": lambda req: self.world.query("score", req)}
         if self.models:
             responders["model/score"] = lambda req: self.models[self.model_key].query("score", req)
+            responders["model/predict"] = lambda req: self.models[self.model_key].query("predict", req)
         self.planner = Harness(PlannerService(PlannerService.Config(seed=planner_seed, max_grasps=max_grasps)),
                                responders=responders)
         self._round = 0

@@ -20,8 +20,13 @@ import numpy as np
 from sculptbot.chamfer import CD_NAME
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-TARGETS = ("X", "T", "square", "line", "cylinder", "triangle")
-METHODS = ("geometric/random-data", "random/random-data", "geometric/demo-data", "random/demo-data", "oracle")
+LIBRARY = ("X", "T", "square", "line", "cylinder", "triangle")
+# Both target sets: the library's ideal solids, and the reachable targets (services/planner/targets.py:
+# the clay a stored sequence of at most 8 grasps leaves, so their best CD is the observation floor).
+TARGETS = LIBRARY + tuple(f"reachable/{t}" for t in LIBRARY)
+METHODS = ("geometric/random-data", "geometric-hand/random-data", "random/random-data", "cem/random-data",
+           "horizon/random-data", "oracle", "geometric/demo-data", "random/demo-data")
+DEFAULT_METHODS = ("geometric/random-data", "random/random-data", "cem/random-data", "horizon/random-data", "oracle")
 WEIGHTS = {"random-data": os.path.join(ROOT, "services/model/weights/dynamics_approx.pt"),
            "demo-data": os.path.join(ROOT, "services/model/weights/dynamics_demo.pt")}
 SETTINGS = ("fidelity", "max_grasps")  # one table, one setting of each
@@ -30,7 +35,7 @@ SETTINGS = ("fidelity", "max_grasps")  # one table, one setting of each
 def register_sculpt(esub) -> None:
     p = esub.add_parser("sculpt", help="Tables II/III: sculpt each target with each method and seed")
     p.add_argument("--targets", nargs="+", default=list(TARGETS))
-    p.add_argument("--methods", nargs="+", default=list(METHODS),
+    p.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS),
                    help="PLANNER/DATA (DATA: random-data or demo-data) or oracle")
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument("--max-grasps", type=int, default=16)
@@ -68,8 +73,18 @@ def eval_job(cell, job: dict) -> dict:
     planner, data = parse_method(job["method"])
     cell.reset()
     cell.use_planner(planner, {"keep": job["oracle_keep"]} if planner == "oracle" else None, model=data)
-    episode = run_episode(cell, load_target(job["target"]), job["max_grasps"], job["seed"], log=lambda _: None)
-    return {k: episode[k] for k in ("grasps", "initial_cd", "final_cd", "stop", "seconds", "steps", "result")}
+    from sculptbot.shape_metrics import shape_scores
+    target = load_target(job["target"])
+    episode = run_episode(cell, target, job["max_grasps"], job["seed"], log=lambda _: None)
+    out = {k: episode[k] for k in ("grasps", "initial_cd", "final_cd", "stop", "seconds", "steps", "result")}
+    out.update({f"initial_{k}": v for k, v in shape_scores(episode["start"], target).items()})
+    out.update(shape_scores(episode["result"], target))
+    return out
+
+
+def cloud_name(target: str, method: str, seed: int) -> str:
+    """The result cloud's file name in clouds/ (reachable/X -> reachable_X)."""
+    return f"{target.replace('/', '_')}-{method.replace('/', '_')}-{seed}.npy"
 
 
 def load_runs(path: str) -> dict[str, dict]:
@@ -122,8 +137,8 @@ def cmd_eval_sculpt(args) -> int:
                 print(f"eval sculpt: {run_key(**{k: job[k] for k in ('target', 'method', 'seed')})} failed: "
                       f"{result['error']}\n{result.get('traceback', '')}", file=sys.stderr, flush=True)
                 continue
-            name = f"{job['target']}-{job['method'].replace('/', '_')}-{job['seed']}"
-            np.save(os.path.join(args.report, "clouds", name + ".npy"), np.asarray(result.pop("result"), np.float32))
+            np.save(os.path.join(args.report, "clouds", cloud_name(job["target"], job["method"], job["seed"])),
+                    np.asarray(result.pop("result"), np.float32))
             record = {"target": job["target"], "method": job["method"], "seed": job["seed"],
                       "max_grasps": job["max_grasps"], "fidelity": args.fidelity,
                       "oracle_keep": job["oracle_keep"] if job["method"] == "oracle" else None,
@@ -131,8 +146,9 @@ def cmd_eval_sculpt(args) -> int:
             with open(runs_path, "a") as fh:
                 fh.write(json.dumps(record) + "\n")
             runs[run_key(job["target"], job["method"], job["seed"])] = record
-            print(f"eval sculpt: {job['target']:9s} {job['method']:22s} seed {job['seed']}: {result['grasps']:2d} "
-                  f"grasps, CD {result['initial_cd']:.4f} -> {result['final_cd']:.4f} ({result['seconds']:.0f} s; "
+            print(f"eval sculpt: {job['target']:20s} {job['method']:22s} seed {job['seed']}: {result['grasps']:2d} "
+                  f"grasps, CD {result['initial_cd']:.4f} -> {result['final_cd']:.4f}, IoU {result['iou']:.2f} "
+                  f"({result['seconds']:.0f} s; "
                   f"{time.monotonic() - t0:.0f} s so far)", flush=True)
     path = write_report(args.report, runs, " ".join(["sculptbot", "eval", "sculpt"] + sys.argv[3:]))
     print(f"eval sculpt: report {path} [{CD_NAME}]", flush=True)

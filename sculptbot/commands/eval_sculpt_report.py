@@ -26,55 +26,104 @@ def _order(values, preferred):
     return [v for v in preferred if v in values] + sorted(set(values) - set(preferred))
 
 
+def _with_shape_scores(folder: str, rows: list[dict]) -> None:
+    """Runs recorded before the IoU and height error existed get them from their stored result cloud."""
+    from sculptbot.commands.eval_sculpt import cloud_name
+    from sculptbot.shape_metrics import shape_scores
+    from services.planner.targets import load_target
+    for r in rows:
+        if "iou" not in r:
+            path = os.path.join(folder, "clouds", cloud_name(r["target"], r["method"], r["seed"]))
+            if os.path.exists(path):
+                r.update(shape_scores(np.load(path), load_target(r["target"])))
+
+
+def _floors() -> dict[str, float]:
+    """Observation floor (mean fused-cloud CD at the target's own clay) of each reachable target."""
+    from services.planner.targets import REACHABLE, REACHABLE_PREFIX, load_reachable_file
+    if not os.path.exists(REACHABLE):
+        return {}
+    return {REACHABLE_PREFIX + k: float(np.mean(v["floor_cd"])) for k, v in load_reachable_file(REACHABLE).items()}
+
+
+def _table(lines, title, targets, methods, cell, key, fmt) -> None:
+    lines += [f"### {title}", "", "| target | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
+    for t in targets:
+        cells = []
+        for m in methods:
+            vals = [key(r) for r in cell[(t, m)] if key(r) is not None]
+            cells.append(f"{fmt(vals)} (n={len(vals)})" if vals else "–")
+        lines.append(f"| {t} | " + " | ".join(cells) + " |")
+    lines.append("")
+
+
 def write_report(folder: str, runs: dict, command: str) -> str:
-    from sculptbot.commands.eval_sculpt import METHODS, TARGETS
+    from sculptbot.commands.eval_sculpt import LIBRARY, METHODS, TARGETS
     rows = list(runs.values())
-    targets = _order({r["target"] for r in rows}, TARGETS)
+    _with_shape_scores(folder, rows)
+    floors = _floors()
     methods = _order({r["method"] for r in rows}, METHODS)
     cell = defaultdict(list)
     for r in rows:
         cell[(r["target"], r["method"])].append(r)
-    lines = ["# Sculpting experiments in simulation (the paper's Tables II and III)", "",
+    lines = ["# Sculpting experiments in simulation (the paper's Tables II and III, and reachable targets)", "",
              f"This page: `{command}`, {time.strftime('%Y-%m-%d %H:%M')}, from {len(rows)} runs in runs.jsonl "
              "(rebuild: `sculptbot eval sculpt --report-only`; how the runs were made: the notes below).", "",
-             "Each run: the start cylinder, then observe (four simulated cameras, fusion), plan (one-step MPC) and "
-             "grasp until the planner stops (no candidate beats the current CD) or 16 grasps. Methods: "
-             "`geometric` (the paper's Algorithm 1, 35 candidates), `random` (random shooting, 2500), scored by "
-             "the dynamics model trained on the random data (`random-data`) or on the oracle's demonstrations "
-             "(`demo-data`); `oracle`: its candidates are simulated by the world itself (see the notes). "
-             f"CD: {CD_NAME}, observed on the fused cloud, every point. Mean ± std over seeds (n = runs).", ""]
-    for title, key, fmt in [("Final CD to the target", "final_cd", _ms4), ("Grasps", "grasps", _ms)]:
-        lines += [f"## {title}", "", "| target | " + " | ".join(methods) + " |",
-                  "|---|" + "---|" * len(methods)]
-        for t in targets:
-            cells = []
-            for m in methods:
-                rs = cell[(t, m)]
-                cells.append(f"{fmt([r[key] for r in rs])} (n={len(rs)})" if rs else "–")
-            lines.append(f"| {t} | " + " | ".join(cells) + " |")
+             "Each run: the start cylinder, then observe (four simulated cameras, fusion), plan and grasp until the "
+             "planner stops or 16 grasps. Methods are PLANNER/DATA: the planner, scored by the dynamics model "
+             "trained on the random data (`random-data`) or on demonstrations (`demo-data`). `geometric`: the "
+             "paper's Algorithm 1 (35 candidates); `random`: random shooting (2500); both one-step MPC with the "
+             "paper's stop rule. `cem`: cross-entropy refinement (1500 scored); `horizon`: two grasps ahead "
+             "(1200 + 4 x 300 scored); both stop when the predicted gain is below the observation noise "
+             "(services/planner/planners.py). `oracle`: the model's 5 best candidates simulated by the world. "
+             f"CD: {CD_NAME}, observed on the fused cloud, every point. IoU: top-view silhouette intersection "
+             "over union with the target; height error: mean top-height difference over both footprints, mm "
+             "(sculptbot/shape_metrics.py). Mean ± std over seeds (n = runs).", ""]
+    sets = [("Library targets (ideal solids; their best reachable CD is unknown)",
+             [t for t in _order({r["target"] for r in rows}, TARGETS) if not t.startswith("reachable/")]),
+            ("Reachable targets (made by at most 8 simulated grasps; best CD = the observation floor)",
+             [t for t in _order({r["target"] for r in rows}, TARGETS) if t.startswith("reachable/")])]
+    for title, targets in sets:
+        if not targets:
+            continue
+        lines += [f"## {title}", "", "| method | runs | grasps | final / start CD | IoU (start → final) | "
+                  "height error mm | seconds per run |" + (" final CD / floor |" if "Reachable" in title else ""),
+                  "|---|---|---|---|---|---|---|" + ("---|" if "Reachable" in title else "")]
+        for m in methods:
+            rs = [r for t in targets for r in cell[(t, m)]]
+            if not rs:
+                continue
+            start_iou = [r["initial_iou"] for r in rs if "initial_iou" in r]
+            row = (f"| {m} | {len(rs)} | {_ms([r['grasps'] for r in rs])} | "
+                   f"{_ms([r['final_cd'] / r['initial_cd'] for r in rs])} | "
+                   f"{_ms(start_iou) if start_iou else '–'} → {_ms([r['iou'] for r in rs if 'iou' in r])} | "
+                   f"{_ms([r['height_error_mm'] for r in rs if 'height_error_mm' in r], 1)} | "
+                   f"{_ms([r['seconds'] for r in rs], 0)} |")
+            if "Reachable" in title:
+                row += f" {_ms([r['final_cd'] / floors[r['target']] for r in rs if r['target'] in floors])} |"
+            lines.append(row)
         lines.append("")
-    lines += ["## Over all targets (Table III)", "",
-              "| method | runs | grasps | final CD | start CD | final / start CD | seconds per run |",
-              "|---|---|---|---|---|---|---|"]
-    for m in methods:
-        rs = [r for r in rows if r["method"] == m]
-        ratio = [r["final_cd"] / r["initial_cd"] for r in rs]
-        lines.append(f"| {m} | {len(rs)} | {_ms([r['grasps'] for r in rs])} | {_ms4([r['final_cd'] for r in rs])} | "
-                     f"{_ms4([r['initial_cd'] for r in rs])} | {_ms(ratio)} | {_ms([r['seconds'] for r in rs])} |")
-    lines += ["", "![final CD per target and method](final_cd.png)", "",
-              "![results of seed 0](shapes.png)", ""]
+        _table(lines, "Final / start CD", targets, methods, cell, lambda r: r["final_cd"] / r["initial_cd"], _ms)
+        _table(lines, "Silhouette IoU", targets, methods, cell, lambda r: r.get("iou"), _ms)
+        _table(lines, "Grasps", targets, methods, cell, lambda r: r["grasps"], _ms)
+        if "Reachable" in title:
+            lines += ["Observation floor of each reachable target (mean CD of fused observations of its own "
+                      "clay): " + ", ".join(f"{t} {floors[t]:.5f}" for t in targets if t in floors) + ".", ""]
+        tag = "reachable" if "Reachable" in title else "library"
+        _bar_chart(folder, targets, methods, cell, f"final_cd_{tag}.png")
+        _shapes(folder, targets, methods, cell, f"shapes_{tag}.png")
+        lines += [f"![final CD per target and method](final_cd_{tag}.png)", "",
+                  f"![top views, seed 0: colour is height](shapes_{tag}.png)", ""]
     notes = os.path.join(folder, "NOTES.md")
     if os.path.exists(notes):
         lines += [open(notes).read()]
-    _bar_chart(folder, targets, methods, cell)
-    _shapes(folder, targets, methods, cell)
     path = os.path.join(folder, "README.md")
     with open(path, "w") as fh:
         fh.write("\n".join(lines))
     return path
 
 
-def _bar_chart(folder, targets, methods, cell) -> None:
+def _bar_chart(folder, targets, methods, cell, name) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -91,32 +140,37 @@ def _bar_chart(folder, targets, methods, cell) -> None:
     ax.set_title(CD_NAME, fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(os.path.join(folder, "final_cd.png"), dpi=80)
+    fig.savefig(os.path.join(folder, name), dpi=80)
     plt.close(fig)
 
 
-def _shapes(folder, targets, methods, cell) -> None:
+def _shapes(folder, targets, methods, cell, name) -> None:
     """Top views: the target, then each method's result of its lowest seed."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from sculptbot.shape_metrics import shape_scores
     from services.planner.targets import load_target
     fig, axes = plt.subplots(len(targets), len(methods) + 1, figsize=(2.4 * (len(methods) + 1), 2.4 * len(targets)),
                              squeeze=False)
     for i, t in enumerate(targets):
-        for j, (name, pts) in enumerate([("target " + t, load_target(t))] + [(m, _cloud(folder, t, m, cell)) for m in methods]):
+        target = load_target(t)
+        panels = [("target " + t, target)] + [(m, _cloud(folder, t, m, cell)) for m in methods]
+        for j, (title, pts) in enumerate(panels):
             ax = axes[i, j]
             ax.set_xticks([])
             ax.set_yticks([])
             ax.set_xlim(53, 67)
             ax.set_ylim(-7, 7)
             ax.set_aspect("equal")
-            ax.set_title(name, fontsize=7)
+            if pts is not None and j:
+                title += f"\nIoU {shape_scores(pts, target)['iou']:.2f}"
+            ax.set_title(title, fontsize=7)
             if pts is not None:
                 ax.scatter(pts[:, 0] * 100, pts[:, 1] * 100, s=0.5, c=pts[:, 2], cmap="viridis", vmin=0.2275, vmax=0.28)
     fig.tight_layout()
-    fig.savefig(os.path.join(folder, "shapes.png"), dpi=70)
+    fig.savefig(os.path.join(folder, name), dpi=70)
     plt.close(fig)
 
 
@@ -124,5 +178,6 @@ def _cloud(folder, target, method, cell):
     rs = sorted(cell[(target, method)], key=lambda r: r["seed"])
     if not rs:
         return None
-    path = os.path.join(folder, "clouds", f"{target}-{method.replace('/', '_')}-{rs[0]['seed']}.npy")
+    from sculptbot.commands.eval_sculpt import cloud_name
+    path = os.path.join(folder, "clouds", cloud_name(target, method, rs[0]["seed"]))
     return np.load(path) if os.path.exists(path) else None

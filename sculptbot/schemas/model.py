@@ -35,6 +35,9 @@ class ScoreRequest(Message):
     target: np.ndarray = array_field(dtype="float32", shape=(None, 3))
     actions: np.ndarray = array_field(dtype="float64", shape=(None, 5))
     points: int = 512
+    # > 0: also score up to this many fixed probe grasps that move none of the state's centres (the
+    # approximator's view: a grasp that touches nothing) and reply their best CD as noop_cd.
+    noop_probes: int = 0
 
 
 @message("sculptbot.ScoreReply", 1)
@@ -46,6 +49,10 @@ class ScoreReply(Message):
     # The model's own rendition of the current state (encoded and decoded, no action) vs the target: the
     # fair baseline for best_cd, since every prediction carries the decoder's reconstruction error.
     reconstructed_cd: float = float("nan")
+    # The best CD among grasps that touch nothing (ScoreRequest.noop_probes; NaN if none was asked or found):
+    # what picking the best of many predictions of an unchanged state already "gains", i.e. the model's
+    # own noise. A candidate must beat this, not the reconstruction, to be a real improvement.
+    noop_cd: float = float("nan")
     points: int = 512
     variant: str = "chamfer_l2 (pytorch3d: squared, mean each way, summed)"
     frame: str = "scaled: (p - [0.6, 0, 0.24]) * 10"

@@ -76,7 +76,9 @@ class TokenPredictor(nn.Module):
         corrected centres (B, G, 3)."""
         bsz, g, _ = coor.shape
         k = self.cfg.k
-        idx = knn(coor, coor, k).reshape(bsz, g * k, 1)
+        # Neighbour rows of the flattened (B * G, C) features: one index_select per layer (a batched gather
+        # with an expanded index is several times slower on CPU, and gives the same values).
+        idx = (knn(coor, coor, k) + torch.arange(bsz, device=coor.device).view(bsz, 1, 1) * g).reshape(-1)
         h = F.leaky_relu(self.inp(torch.cat([f_src, geom], -1)), 0.2)
         feats = [h]
         for lin in self.edges:
@@ -84,7 +86,7 @@ class TokenPredictor(nn.Module):
             w_a, w_b = lin.weight[:, :c], lin.weight[:, c:]
             p = h @ w_a.t()
             q = torch.addmm(lin.bias, h.reshape(-1, c), (w_b - w_a).t()).view(bsz, g, -1)
-            pmax = p.gather(1, idx.expand(-1, -1, p.shape[-1])).view(bsz, g, k, -1).amax(2)
+            pmax = p.reshape(bsz * g, -1).index_select(0, idx).view(bsz, g, k, -1).amax(2)
             h = F.leaky_relu(pmax + q, 0.2)
             feats.append(h)
         out = self.head(torch.cat(feats, -1))

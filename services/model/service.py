@@ -21,6 +21,7 @@ from sculptbot.schemas import PredictReply, PredictRequest, ScoreReply, ScoreReq
 from sculptbot.service import Endpoint, Refused, Service
 
 SCORE_POINTS = {512: 4, 1024: 2, 2048: 1}   # CD resolution -> stride over each patch's 32 decoded points
+NOOP_POOL, NOOP_POOL_SEED, MAX_NOOP_PROBES = 2000, 20261217, 512   # the no-contact probes of ScoreRequest
 
 
 class ModelService(Service):
@@ -97,8 +98,29 @@ class ModelService(Service):
         own = self.model.decode_fine(code["feat"], SCORE_POINTS[req.points]) + code["u"].unsqueeze(2)
         reconstructed = float(cd_to_target(to_scaled(own.flatten(1, 2) * code["r"] + code["c"]), tgt)[0])
         best = int(np.argmin(cd))
+        noop = self._noop_cd(code, tgt, req.noop_probes, SCORE_POINTS[req.points]) if req.noop_probes else float("nan")
         return ScoreReply(cd=cd, best=best, best_cd=float(cd[best]), current_cd=current,
-                          reconstructed_cd=reconstructed, points=req.points)
+                          reconstructed_cd=reconstructed, noop_cd=noop, points=req.points)
+
+    def _noop_cd(self, code, tgt, probes: int, stride: int) -> float:
+        """The best predicted CD over up to `probes` grasps that move none of the state's centres, drawn from a
+        fixed pool (the same every query: replies stay deterministic). About 1 in 10 grasps of the paper's
+        ranges touches no centre of the start cylinder; NaN when none of the pool does."""
+        import torch
+
+        from services.model.approximator import ApproximatorConfig, push_by_fingers
+        from services.model.dataset import ACTION_HI, ACTION_LO
+        from services.model.dynamics import cd_to_target, predict_batch, to_scaled
+        if not 0 < probes <= MAX_NOOP_PROBES:
+            raise Refused(f"noop_probes must be in 0..{MAX_NOOP_PROBES}, got {probes}")
+        pool = torch.from_numpy(ACTION_LO + np.random.default_rng(NOOP_POOL_SEED).random((NOOP_POOL, 5))
+                                * (ACTION_HI - ACTION_LO)).float()
+        _, held = push_by_fingers(code["centroids"][0], pool, ApproximatorConfig())
+        free = pool[~held.any(1)][:probes]
+        if len(free) == 0:
+            return float("nan")
+        clouds, _ = predict_batch(self.model, code, free.double(), self.config.chunk, stride)
+        return float(cd_to_target(to_scaled(clouds), tgt).min())
 
     def _actions(self, actions: np.ndarray, limit: int):
         import torch

@@ -10,9 +10,16 @@ entry-point group "sculptbot.planners" (pyproject.toml); another package adds it
     mine = "mypkg.planning:MyPlanner"
 
 `load_planner(name)` finds it by name; `resolve_options` checks a caller's options against the defaults.
+
+A planner that scores more than once per step (refining its candidates, or looking several grasps ahead)
+implements `search(state, target, rng, options, model) -> Searched` instead of `propose`: `model` scores
+actions from any state and predicts next clouds (services/planner/service.py, `ModelAccess`); a planner
+that sets `noop_probes` asks the model, on the first scoring of each state, for the best prediction of a
+grasp that touches nothing, and `model.baseline(reply)` is then that figure.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from importlib.metadata import entry_points
 
 import numpy as np
@@ -20,6 +27,29 @@ import numpy as np
 from services.planner import samplers
 
 GROUP = "sculptbot.planners"
+MAX_SAMPLES = 10000       # candidates per step: the model service's max_batch (services/model/service.py)
+
+# The stop rule of the planners of our own (cem, horizon): a predicted gain smaller than the observation
+# noise is no gain. Measured on the simulated cell (fast clay, six fused observations of one clay state, CD
+# to X, T, line and cylinder, before and after a grasp): the observed CD's standard deviation is 0.3-1.1 %
+# of its value (1.6e-5 to 1.6e-4 dm^2), so two observations of one state differ by up to ~2 % (about two
+# standard deviations of a difference). A candidate must beat the model's rendition of the current state
+# by more than that fraction, and by at least the absolute part for targets already almost reached.
+NOISE_GAIN_REL = 0.02
+NOISE_GAIN_ABS = 5e-5
+
+
+@dataclass
+class Searched:
+    """What a searching planner found: candidate actions (B, 5), the model's one-step CD for each (what its
+    next state is predicted to score) and the value the planner ranks by (the one-step CD, or the best CD
+    reachable within its horizon through that first grasp). baseline_cd: the like-for-like "do nothing"
+    CD (the model's rendition of the current state); scored: how many actions were scored in all."""
+    actions: np.ndarray
+    cd: np.ndarray
+    value: np.ndarray
+    baseline_cd: float
+    scored: int
 
 
 class Planner:
@@ -38,9 +68,13 @@ class Planner:
             raise ValueError(f"planner {self.name!r}: unknown options {sorted(unknown)} "
                              f"(known: {sorted(self.defaults)})")
         merged = {**self.defaults, **options}
-        if int(merged["samples"]) < 1:
-            raise ValueError(f"planner {self.name!r}: samples must be >= 1, got {merged['samples']}")
+        if not 1 <= int(merged["samples"]) <= MAX_SAMPLES:
+            raise ValueError(f"planner {self.name!r}: samples must be in 1..{MAX_SAMPLES}, got {merged['samples']}")
         return merged
+
+    def min_gain(self, baseline_cd: float, options: dict) -> float:
+        """How much a candidate must beat the baseline by to be worth a grasp (0: the paper's rule)."""
+        return 0.0
 
 
 class GeometricPlanner(Planner):
@@ -51,6 +85,22 @@ class GeometricPlanner(Planner):
     def propose(self, state, target, rng, options):
         return samplers.geometric(state, target, rng, int(options["samples"]), int(options["clusters"]),
                                   float(options["ee_width"]))
+
+
+class GeometricHandPlanner(Planner):
+    """Algorithm 1 with the action's z read in the authors' hand frame: their robot executes z - 0.035 m
+    (the fingertip bottoms lie 3.5 cm below the hand's frame; NOTES in reports/sculpt/NOTES.md, "The
+    geometric sampler"), so "z = the state cluster's height" becomes a squeeze from 3.5 cm lower, i.e.
+    down to the stage for every cluster of this clay. `geometric` keeps the paper-literal reading in our
+    frame (z = fingertip bottoms at the cluster's height: pinches of the top)."""
+    name = "geometric-hand"
+    defaults = {"samples": 35, "clusters": 45, "ee_width": samplers.FINGER_WIDTH, "z_offset": -0.035}
+
+    def propose(self, state, target, rng, options):
+        a = samplers.geometric(state, target, rng, int(options["samples"]), int(options["clusters"]),
+                               float(options["ee_width"]))
+        a[:, 2] += float(options["z_offset"])
+        return samplers.clip_actions(a)
 
 
 class GeometricCodePlanner(Planner):
@@ -92,7 +142,120 @@ class OraclePlanner(Planner):
         return np.concatenate(parts)
 
 
-BUILTINS = {p.name: p for p in (GeometricPlanner, GeometricCodePlanner, RandomPlanner, OraclePlanner)}
+class NoiseAwareStop:
+    """The stop rule of the planners of our own: stop when the best predicted gain is below the observation
+    noise (NOISE_GAIN_REL of the baseline, at least NOISE_GAIN_ABS), rather than running out the budget.
+    The gain is measured against the best prediction of grasps that touch nothing (ScoreReply.noop_cd):
+    measured on four states of data/random.npz with the state as its own target, the best of 2500
+    predictions lies 20 % below the model's plain reconstruction even when no grasp can help, and the best
+    no-contact prediction sits at that same level; against the reconstruction no episode ever stops."""
+    noop_probes = 128
+
+    def min_gain(self, baseline_cd: float, options: dict) -> float:
+        return max(float(options["min_gain_rel"]) * baseline_cd, float(options["min_gain_abs"]))
+
+
+def _proposals(state, target, rng, options, n: int) -> np.ndarray:
+    """n first candidates: Algorithm 1's options["geometric"] (toward the target) and random shooting's rest."""
+    g = min(int(options["geometric"]), n)
+    parts = [samplers.geometric(state, target, rng, g, int(options["clusters"]), float(options["ee_width"]))] if g else []
+    return np.concatenate(parts + [samplers.random_shooting(rng, n - g)])
+
+
+class CEMPlanner(NoiseAwareStop, Planner):
+    """Cross-entropy refinement around the best candidates. A first population of `initial` candidates
+    (Algorithm 1's `geometric`, random shooting's rest) is scored by the model; then `iterations` times, the
+    `elites` best so far each seed a Gaussian (a mixture, one component per elite, so separate good regions
+    are refined separately) whose width starts at `sigma` of each action range and halves every iteration,
+    and the rest of the `samples` budget is drawn from it and scored. Yaw wraps (the gripper is symmetric)."""
+    name = "cem"
+    defaults = {"samples": 1500, "initial": 600, "geometric": 35, "iterations": 3, "elites": 16, "sigma": 0.1,
+                "clusters": 45, "ee_width": samplers.FINGER_WIDTH,
+                "min_gain_rel": NOISE_GAIN_REL, "min_gain_abs": NOISE_GAIN_ABS}
+
+    def resolve_options(self, options):
+        o = super().resolve_options(options)
+        if not 1 <= int(o["initial"]) <= int(o["samples"]):
+            raise ValueError(f"planner 'cem': initial must be in 1..samples ({o['samples']}), got {o['initial']}")
+        if not 0 <= int(o["iterations"]) <= 20 or not 1 <= int(o["elites"]) <= int(o["initial"]):
+            raise ValueError("planner 'cem': iterations must be in 0..20 and elites in 1..initial")
+        if not 0 < float(o["sigma"]) <= 1:
+            raise ValueError(f"planner 'cem': sigma must be in (0, 1] (a fraction of each range), got {o['sigma']}")
+        return o
+
+    def search(self, state, target, rng, options, model) -> Searched:
+        actions = _proposals(state, target, rng, options, int(options["initial"]))
+        reply = model.score(state, actions, noop=True)
+        cds, baseline = [np.asarray(reply.cd)], model.baseline(reply)
+        iters = int(options["iterations"])
+        per_iter = (int(options["samples"]) - len(actions)) // max(iters, 1)
+        span = samplers.ACTION_HIGH - samplers.ACTION_LOW
+        every = [actions]
+        for it in range(iters if per_iter > 0 else 0):
+            pool, cd = np.concatenate(every), np.concatenate(cds)
+            elites = pool[np.argsort(cd, kind="stable")[:int(options["elites"])]]
+            centre = elites[rng.integers(len(elites), size=per_iter)]
+            sigma = float(options["sigma"]) * span / 2 ** it
+            batch = samplers.clip_actions(centre + rng.standard_normal((per_iter, 5)) * sigma)
+            every.append(batch)
+            cds.append(np.asarray(model.score(state, batch).cd))
+        pool, cd = np.concatenate(every), np.concatenate(cds)
+        return Searched(actions=pool, cd=cd, value=cd, baseline_cd=baseline, scored=len(pool))
+
+
+class HorizonPlanner(NoiseAwareStop, Planner):
+    """Plans `depth` (2 or 3) grasps ahead with the learned model, executes the first, re-plans. The first
+    grasp's `samples` candidates (Algorithm 1's `geometric` and random shooting's rest) are scored; the
+    model predicts the next cloud of the best `beam`; from each, `next_samples` further candidates are
+    scored (and, at depth 3, from the best of those, again). A first grasp is worth its one-step CD less
+    the best further gain its predicted state allows, each gain measured against the model's rendition of
+    the state it starts from (a predicted cloud is blurrier than an observed one: compare like with like)."""
+    name = "horizon"
+    defaults = {"samples": 1200, "geometric": 35, "depth": 2, "beam": 4, "next_samples": 300,
+                "clusters": 45, "ee_width": samplers.FINGER_WIDTH,
+                "min_gain_rel": NOISE_GAIN_REL, "min_gain_abs": NOISE_GAIN_ABS}
+
+    def resolve_options(self, options):
+        o = super().resolve_options(options)
+        if int(o["depth"]) not in (1, 2, 3):
+            raise ValueError(f"planner 'horizon': depth must be 1, 2 or 3, got {o['depth']}")
+        if not 1 <= int(o["beam"]) <= 16 or not 1 <= int(o["next_samples"]) <= MAX_SAMPLES:
+            raise ValueError(f"planner 'horizon': beam must be in 1..16 and next_samples in 1..{MAX_SAMPLES}")
+        return o
+
+    def search(self, state, target, rng, options, model) -> Searched:
+        actions = _proposals(state, target, rng, options, int(options["samples"]))
+        reply = model.score(state, actions, noop=True)
+        cd = np.asarray(reply.cd)
+        value, scored = cd.copy(), len(actions)
+        if int(options["depth"]) > 1:
+            gains, n = self._gains(state, target, rng, options, model, actions, cd, int(options["depth"]) - 1)
+            value[gains[0]] -= gains[1]
+            scored += n
+        return Searched(actions=actions, cd=cd, value=value, baseline_cd=model.baseline(reply), scored=scored)
+
+    def _gains(self, state, target, rng, options, model, actions, cd, depth):
+        """(indices of the `beam` best actions, the best further gain from each one's predicted state),
+        and how many actions were scored."""
+        top = np.argsort(cd, kind="stable")[:int(options["beam"])]
+        nexts = model.predict(state, actions[top])
+        gains, scored = np.zeros(len(top)), 0
+        for i, nxt in enumerate(nexts):
+            second = _proposals(nxt, target, rng, options, int(options["next_samples"]))
+            r = model.score(nxt, second, noop=True)
+            cd2 = np.asarray(r.cd)
+            scored += len(second)
+            if depth > 1:
+                (idx, further), n = self._gains(nxt, target, rng, {**options, "beam": 2}, model, second, cd2, depth - 1)
+                cd2 = cd2.copy()
+                cd2[idx] -= further
+                scored += n
+            gains[i] = max(0.0, model.baseline(r) - float(cd2.min()))
+        return (top, gains), scored
+
+
+BUILTINS = {p.name: p for p in (GeometricPlanner, GeometricHandPlanner, GeometricCodePlanner, RandomPlanner, OraclePlanner, CEMPlanner,
+                                HorizonPlanner)}
 
 
 def installed_planners() -> dict:

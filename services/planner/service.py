@@ -7,6 +7,9 @@
   predicted CD is no better than the model's own rendition of the current state (ScoreReply.reconstructed_cd;
   the raw state's CD when the model does not give it) by more than `min_improvement` ("no_improvement"), or
   when step >= max_grasps ("max_grasps", nothing scored).
+- A planner with a `search` method (cem, horizon: services/planner/planners.py) scores as often as it needs
+  through `ModelAccess` ("model/score" from any state, "model/predict" for lookahead), and its own
+  min_gain stops the episode when the best predicted gain is below the observation noise.
 - "planner/use" (input): PlannerChoice swaps the planner (and its options) from the next request on. An
   unknown planner or bad options are logged and the old planner kept. The active planner is in every
   reply and in the heartbeat's details.
@@ -18,9 +21,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from sculptbot.bus import QueryError
-from sculptbot.schemas import PlannerChoice, PlanReply, PlanRequest, ScoreReply, ScoreRequest
+from sculptbot.schemas import (PlannerChoice, PlanReply, PlanRequest, PredictReply, PredictRequest, ScoreReply,
+                               ScoreRequest)
 from sculptbot.service import Endpoint, Input, Refused, Service
-from services.planner.planners import Planner, load_planner
+from services.planner.planners import Planner, Searched, load_planner
 from services.planner.samplers import clip_actions
 
 
@@ -42,8 +46,10 @@ class PlannerService(Service):
         self.inputs = {"use": Input("planner/use", PlannerChoice)}
         self.queryables = {"plan": Endpoint("planner/plan", PlanRequest, PlanReply)}
         # Fail at construction on a bad config: a service that cannot plan should not start.
-        self.planner, self.options = self._choose(self.config.planner,
-                                                  {**(self.config.options or {}), "samples": self.config.samples})
+        options = dict(self.config.options or {})
+        if self.config.samples is not None:
+            options["samples"] = self.config.samples
+        self.planner, self.options = self._choose(self.config.planner, options)
         self.plans = 0
         self.rejected = ""
 
@@ -80,31 +86,66 @@ class PlannerService(Service):
             return PlanReply(action=np.full(5, nan), predicted_cd=nan, current_cd=nan, stop=True,
                              reason="max_grasps", candidates=0, **common)
         rng = np.random.default_rng([self.config.seed, req.seed, req.step])
+        if callable(getattr(self.planner, "search", None)):
+            found = self._search(ctx, state, target, rng, req.points)
+        else:
+            found = self._propose_and_score(ctx, state, target, rng, req.points)
+        best = int(np.argmin(found.value))
+        min_gain = max(self.config.min_improvement, self.planner.min_gain(found.baseline_cd, self.options))
+        improves = found.value[best] < found.baseline_cd - min_gain
+        self.plans += 1
+        return PlanReply(action=found.actions[best], predicted_cd=float(found.cd[best]),
+                         current_cd=float(self._last.current_cd), baseline_cd=float(found.baseline_cd),
+                         stop=not improves, reason="" if improves else "no_improvement", candidates=found.scored,
+                         variant=self._last.variant, frame=self._last.frame, **common)
+
+    def _propose_and_score(self, ctx, state, target, rng, points) -> Searched:
+        """The paper's step: propose once, (shortlist,) score once."""
         actions = self._propose(state, target, rng)
         proposed = len(actions)
         prefilter, keep = getattr(self.planner, "prefilter", None), int(self.options.get("keep", 0) or 0)
         if prefilter and 0 < keep < len(actions):  # a cheap scorer shortlists for an expensive one
-            ranked = self._score(ctx, prefilter, state, target, actions, req.points)
+            ranked = self._score(ctx, prefilter, state, target, actions, points)
             actions = actions[np.argsort(ranked.cd, kind="stable")[:keep]]
-        score = self._score(ctx, getattr(self.planner, "scorer", "model/score"), state, target, actions, req.points)
-        best = int(score.best)
-        # Compare like with like: the model's rendition of the current state carries the same decoder error
-        # as every prediction (the raw state's CD is lower by about that error, so no prediction would beat
-        # it). A model without that figure is compared with the raw state, as in the paper.
-        baseline = score.reconstructed_cd if np.isfinite(score.reconstructed_cd) else score.current_cd
-        improves = score.best_cd < baseline - self.config.min_improvement
-        self.plans += 1
-        return PlanReply(action=actions[best], predicted_cd=float(score.best_cd), current_cd=float(score.current_cd),
-                         baseline_cd=float(baseline), stop=not improves,
-                         reason="" if improves else "no_improvement", candidates=proposed,
-                         variant=score.variant, frame=score.frame, **common)
+        score = self._score(ctx, getattr(self.planner, "scorer", "model/score"), state, target, actions, points)
+        cd = np.asarray(score.cd, np.float64)
+        return Searched(actions=actions, cd=cd, value=cd, baseline_cd=ModelAccess.like_for_like(score), scored=proposed)
 
-    def _score(self, ctx, scorer: str, state, target, actions, points) -> ScoreReply:
+    def _search(self, ctx, state, target, rng, points) -> Searched:
+        probes = int(getattr(self.planner, "noop_probes", 0))
+        model = ModelAccess(lambda s, a, noop=False: self._score(ctx, "model/score", s, target, a, points,
+                                                                 probes if noop else 0),
+                            lambda s, a: self._predict(ctx, s, a), use_noop=probes > 0)
+        found = self.planner.search(state, target, rng, dict(self.options), model)
+        acts = np.asarray(found.actions, np.float64)
+        if acts.ndim != 2 or acts.shape[1] != 5 or len(acts) == 0 or len(found.value) != len(acts):
+            raise Refused(f"planner {self.planner.name!r} searched no valid (B, 5) actions with a value each",
+                          kind="failed")
+        # The stop rule and the reply compare with the current state as the first scoring saw it.
+        self._last = model.first
+        return Searched(actions=clip_actions(acts), cd=np.asarray(found.cd, np.float64),
+                        value=np.asarray(found.value, np.float64), baseline_cd=float(found.baseline_cd),
+                        scored=int(found.scored))
+
+    def _predict(self, ctx, state, actions) -> np.ndarray:
         try:
-            return ctx.query(scorer, ScoreRequest(state=state, target=target, actions=actions, points=points),
-                             ScoreReply, self.config.score_timeout_s)
+            reply = ctx.query("model/predict", PredictRequest(state=np.asarray(state, np.float32),
+                                                              actions=np.asarray(actions, np.float64)),
+                              PredictReply, self.config.score_timeout_s)
+        except QueryError as exc:
+            raise Refused(f"model/predict failed: {exc}", kind="failed") from exc
+        return np.asarray(reply.clouds, np.float32)
+
+    def _score(self, ctx, scorer: str, state, target, actions, points, noop_probes: int = 0) -> ScoreReply:
+        try:
+            reply = ctx.query(scorer, ScoreRequest(state=np.asarray(state, np.float32), target=target,
+                                                   actions=np.asarray(actions, np.float64), points=points,
+                                                   noop_probes=noop_probes),
+                              ScoreReply, self.config.score_timeout_s)
         except QueryError as exc:
             raise Refused(f"{scorer} failed: {exc}", kind="failed") from exc
+        self._last = reply
+        return reply
 
     def _propose(self, state, target, rng) -> np.ndarray:
         actions = np.asarray(self.planner.propose(state, target, rng, dict(self.options)), np.float64)
@@ -112,6 +153,35 @@ class PlannerService(Service):
             raise Refused(f"planner {self.planner.name!r} proposed no valid (B, 5) finite actions "
                           f"(got shape {actions.shape})", kind="failed")
         return clip_actions(actions)  # a third-party planner may stray out of range: the model would refuse
+
+
+class ModelAccess:
+    """What a searching planner may ask the model: score(state, actions) -> ScoreReply (CD of each predicted
+    next state to the step's target) and predict(state, actions) -> (B, 2048, 3) next clouds. `first` is
+    the first score reply (the current state's figures); baseline(reply) what a candidate must beat."""
+
+    def __init__(self, score, predict, use_noop: bool = False):
+        self._score, self.predict, self.first, self.use_noop = score, predict, None, use_noop
+
+    def score(self, state, actions, noop: bool = False) -> ScoreReply:
+        """noop: also ask for the state's no-contact baseline (the first scoring of each state should)."""
+        reply = self._score(state, actions, noop and self.use_noop)
+        if self.first is None:
+            self.first = reply
+        return reply
+
+    def baseline(self, reply: ScoreReply) -> float:
+        return self.like_for_like(reply, self.use_noop)
+
+    @staticmethod
+    def like_for_like(reply: ScoreReply, use_noop: bool = False) -> float:
+        """What a candidate must beat. The paper's planners: the model's rendition of the state (it carries the
+        same decoder error as every prediction; the raw state's CD is lower by about that error, so no
+        prediction would beat it), or the raw state for a model without that figure, as in the paper. With
+        use_noop: the best prediction of a grasp that touches nothing, where the model gives it."""
+        if use_noop and np.isfinite(reply.noop_cd):
+            return float(reply.noop_cd)
+        return float(reply.reconstructed_cd if np.isfinite(reply.reconstructed_cd) else reply.current_cd)
 
 
 def _cloud(points, what: str) -> np.ndarray:

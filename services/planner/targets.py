@@ -32,6 +32,11 @@ START_VOLUME = np.pi * 0.03 ** 2 * 0.025
 POINTS = 2048
 LIBRARY = os.path.join(os.path.dirname(os.path.abspath(__file__)), "targets.npz")
 NAMES = ("X", "T", "square", "line", "cylinder", "triangle", "cone", "pyramid")
+# The reachable targets (`sculptbot targets reachable`, sculptbot/commands/targets.py): per library shape,
+# the clay a stored sequence of at most 8 grasps leaves on the simulated stage. Named "reachable/X" etc.
+REACHABLE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "reachable.npz")
+REACHABLE_PREFIX = "reachable/"
+REACHABLE_FIELDS = ("actions", "cloud", "cd_ideal", "floor_cd", "fidelity")
 _OVERSAMPLE = 16384
 
 
@@ -202,8 +207,38 @@ def library_names() -> list[str]:
     return list(NAMES)
 
 
+def load_reachable_file(path: str = REACHABLE) -> dict[str, dict]:
+    """{shape: {"actions" (K, 5), "cloud" (2048, 3), "cd_ideal" (K + 1,), "floor_cd" (R,), "fidelity"}}."""
+    with np.load(path) as z:
+        shapes = sorted({k.split("/")[0] for k in z.files}, key=lambda s: NAMES.index(s) if s in NAMES else 99)
+        return {s: {f: (str(z[f"{s}/{f}"]) if f == "fidelity" else z[f"{s}/{f}"]) for f in REACHABLE_FIELDS}
+                for s in shapes}
+
+
+def save_reachable_file(path: str, targets: dict[str, dict]) -> None:
+    """Atomic rewrite (an interrupted build keeps every shape finished before)."""
+    flat = {f"{s}/{f}": np.asarray(v[f]) for s, v in targets.items() for f in REACHABLE_FIELDS}
+    tmp = path + ".tmp.npz"
+    np.savez_compressed(tmp, **flat)
+    os.replace(tmp, path)
+
+
+def reachable_names() -> list[str]:
+    if not os.path.exists(REACHABLE):
+        return []
+    return [REACHABLE_PREFIX + s for s in load_reachable_file(REACHABLE)]
+
+
 def load_target(name_or_path: str) -> np.ndarray:
-    """A library target by name, or a user's .npy / .ply file of (N, 3) points (robot frame, metres)."""
+    """A library target by name ("X"), a reachable one ("reachable/X"), or a user's .npy / .ply file of
+    (N, 3) points (robot frame, metres)."""
+    if str(name_or_path).startswith(REACHABLE_PREFIX) and not os.path.exists(name_or_path):
+        shape = name_or_path[len(REACHABLE_PREFIX):]
+        known = load_reachable_file(REACHABLE) if os.path.exists(REACHABLE) else {}
+        if shape not in known:
+            raise ValueError(f"target {name_or_path!r}: no such reachable target (there are: "
+                             f"{', '.join(REACHABLE_PREFIX + k for k in known) or 'none; run sculptbot targets reachable'})")
+        return known[shape]["cloud"].astype(np.float32)
     if name_or_path in NAMES:
         if not _cache:
             with np.load(LIBRARY) as z:

@@ -1,0 +1,92 @@
+"""The planners of our own (cem, horizon) on the shipped model: cem beats random shooting at an equal number
+of scored candidates on fixed states, the horizon planner looks ahead through model/predict, and the
+noise-aware stop rule stops where the paper's rule goes on."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sculptbot.schemas import ErrorReply, PlannerChoice, PlanRequest
+from sculptbot.service import Harness
+from services.planner.planners import NOISE_GAIN_ABS, NOISE_GAIN_REL, load_planner
+from services.planner.service import PlannerService
+from services.planner.targets import load_target
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def model():
+    from services.model.service import ModelService
+    h = Harness(ModelService(ModelService.Config()))
+    calls = {"score": 0, "predict": 0}
+
+    def answer(kind):
+        def fn(req):
+            calls[kind] += 1
+            return h.query(kind, req)
+        return fn
+    yield {"model/score": answer("score"), "model/predict": answer("predict")}, calls
+    h.service.stop(h.runner.ctx)
+
+
+@pytest.fixture(scope="module")
+def states():
+    with np.load("data/random.npz") as z:   # a fused cylinder and a sculpted state of the random data
+        return [z["states"][0].astype(np.float32), z["states"][25].astype(np.float32)]
+
+
+def plan(responders, planner, state, target, seed=0, options=None):
+    h = Harness(PlannerService(PlannerService.Config(planner=planner, options=options, seed=seed)), responders)
+    reply = h.query("plan", PlanRequest(state=state, target=target, step=0, seed=0))
+    assert not isinstance(reply, ErrorReply), reply
+    return reply
+
+
+def test_cem_beats_random_shooting_at_equal_candidates(model, states):
+    responders, _ = model
+    wins = []
+    for state in states:
+        for target in ("T", "line"):
+            for seed in (0, 1):
+                cem = plan(responders, "cem", state, load_target(target), seed)
+                rnd = plan(responders, "random", state, load_target(target), seed, {"samples": cem.candidates})
+                assert cem.candidates == rnd.candidates == 1500
+                wins.append(cem.predicted_cd < rnd.predicted_cd)
+    assert sum(wins) >= 7, wins      # measured: 8 of 8 (and 11 of 12 against 2500 random candidates)
+
+
+def test_horizon_looks_ahead_through_predicted_states(model, states):
+    responders, calls = model
+    before = dict(calls)
+    reply = plan(responders, "horizon", states[0], load_target("X"), options={"samples": 300, "next_samples": 100,
+                                                                             "beam": 3})
+    assert calls["predict"] - before["predict"] == 1              # one batch: the beam's next clouds
+    assert calls["score"] - before["score"] == 1 + 3              # the first grasps, then one per beam state
+    assert reply.candidates == 300 + 3 * 100 and reply.planner == "horizon"
+    assert np.isfinite(reply.predicted_cd) and not reply.stop
+
+
+def test_noise_aware_stop_rule_stops_where_the_papers_rule_goes_on(model, states):
+    """At the target itself (the state is its own target) no grasp can be worth it. The paper's rule still
+    grasps whenever some prediction dips below the model's rendition by any amount; ours asks for more than
+    the observation noise."""
+    responders, _ = model
+    state = states[1]
+    ours = plan(responders, "cem", state, state, options={"samples": 300, "initial": 300, "iterations": 0})
+    assert ours.stop and ours.reason == "no_improvement"
+    margin = max(NOISE_GAIN_REL * ours.baseline_cd, NOISE_GAIN_ABS)
+    assert ours.predicted_cd > ours.baseline_cd - margin
+    far = plan(responders, "cem", state, load_target("line"), options={"samples": 300, "initial": 300,
+                                                                      "iterations": 0})
+    assert not far.stop                                            # a real gain is still taken
+
+
+def test_options_are_bounded_and_a_bad_swap_keeps_the_old_planner():
+    for name, bad in (("cem", {"samples": 10**9}), ("cem", {"initial": 5000}), ("cem", {"sigma": 3}),
+                      ("horizon", {"depth": 7}), ("horizon", {"beam": 100}), ("random", {"samples": 10**9})):
+        with pytest.raises(ValueError):
+            load_planner(name).resolve_options(bad)
+    h = Harness(PlannerService(PlannerService.Config(planner="cem")), {})
+    h.send("use", PlannerChoice(planner="random", options={"samples": 1000000000}))
+    assert h.service.planner.name == "cem" and "samples must be in" in h.service.rejected

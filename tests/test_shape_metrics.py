@@ -1,0 +1,43 @@
+"""Silhouette IoU and height error (sculptbot/shape_metrics.py) on solids whose answers are known."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sculptbot.shape_metrics import shape_scores, silhouette
+from services.planner.targets import _circle, _rect, make_target, sample_prism
+
+STAGE = np.array([0.6, 0.0, 0.2275])
+
+
+def prism(poly, height, seed=0, n=2048):
+    pts = sample_prism(poly, height, n, np.random.default_rng(seed))
+    return pts + STAGE
+
+
+def test_same_shape_scores_one_and_zero_whatever_the_sampling():
+    a, b = prism(_circle(0.03), 0.025, seed=0), prism(_circle(0.03), 0.025, seed=1)
+    s = shape_scores(a, b)
+    assert s["iou"] > 0.95 and s["height_error_mm"] < 1.0
+
+
+def test_footprint_area_matches_the_solid():
+    fp = silhouette(prism(_rect(0.04, 0.02), 0.02))
+    assert fp.sum() * 1e-6 == pytest.approx(0.04 * 0.02, rel=0.12)      # 1 mm pixels: +1 row and column
+    disc = silhouette(prism(_circle(0.03), 0.025))
+    assert disc.sum() * 1e-6 == pytest.approx(np.pi * 0.03 ** 2, rel=0.05)
+
+
+def test_known_overlaps_and_heights():
+    # Two 4 x 2 cm rectangles crossing at right angles: intersection 2 x 2, union 12 cm^2 -> IoU 1/3.
+    s = shape_scores(prism(_rect(0.04, 0.02), 0.02), prism(_rect(0.02, 0.04), 0.02))
+    assert s["iou"] == pytest.approx(1 / 3, abs=0.05)
+    # Same footprint, 1 cm taller: the height error is that centimetre.
+    s = shape_scores(prism(_circle(0.03), 0.025), prism(_circle(0.03), 0.035))
+    assert s["iou"] > 0.95 and s["height_error_mm"] == pytest.approx(10.0, abs=1.0)
+
+
+def test_library_targets_differ_from_each_other():
+    x, t, cyl = make_target("X"), make_target("T"), make_target("cylinder")
+    assert shape_scores(x, x)["iou"] == 1.0
+    assert shape_scores(x, t)["iou"] < 0.7 and shape_scores(x, cyl)["iou"] < 0.7
