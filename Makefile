@@ -16,11 +16,10 @@ $(STAMP): pyproject.toml scripts/install-system-packages.sh
 	touch $(STAMP)
 
 # One grasp observed end to end (and fusion re-executed against its recording), then the closed loop
-# sculpting an X. Random shooting: on the shipped model the geometric sampler's 35 candidates predicted
-# no improvement from the start cylinder (README, "Sculpting").
+# sculpting an X with the best learned planner of reports/sculpt (cem), which stops by itself.
 demo: setup
 	$(BIN)/sculptbot demo
-	$(BIN)/sculptbot sculpt --target X --launch launch/sim.yaml --planner random --max-grasps 8
+	$(BIN)/sculptbot sculpt --target X --launch launch/sim.yaml --planner cem --max-grasps 12
 
 test: setup
 	$(BIN)/python -m pytest -q -ra

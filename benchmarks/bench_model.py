@@ -6,7 +6,9 @@ Prints a Markdown section. The service's `model/score` handler is timed through 
 included), one thread, best of a few repeats (the machine is shared). Baseline measured in the same run: the
 straightforward pipeline (the reference approximator, every decoded point, geometry.chamfer_l2 against the
 full target); at 2500 it (and the service at 2048 points) is timed on 250 actions and scaled by 10 (labelled). A per-stage breakdown at 2500
-shows where the time goes. Targets: <= 0.3 s for 35, <= 5 s for 2500.
+shows where the time goes, with the all-pairs CD of an untiled block (the previous cd_to_target) as the CD's
+own baseline, and one step of the `cem` planner through the planner service. Targets (issue 11): <= 0.3 s
+for 35; for 2500, <= 1.0 s at the 512-point CD and <= 5 s at 2048 points; a cem step <= 3 s.
 """
 from __future__ import annotations
 
@@ -18,7 +20,23 @@ import torch
 
 from benchmarks import best_time
 
-TARGETS = {35: 0.3, 2500: 5.0}
+TARGETS = {35: 0.3, 2500: 1.0}
+TARGET_2048 = 5.0
+TARGET_CEM = 3.0
+
+
+def untiled_cd(clouds: torch.Tensor, target: torch.Tensor, chunk: int = 2) -> torch.Tensor:
+    """The previous cd_to_target: the whole (chunk, N, M) block per GEMM, then both min reductions."""
+    ones = torch.ones(len(target), 1, dtype=target.dtype)
+    tt = torch.cat([-2 * target, ones, (target * target).sum(-1, keepdim=True)], 1).t().contiguous()
+    out = []
+    for i in range(0, len(clouds), chunk):
+        a = clouds[i:i + chunk]
+        b, n, _ = a.shape
+        aa = torch.cat([a, (a * a).sum(-1, keepdim=True), torch.ones(b, n, 1, dtype=a.dtype)], -1)
+        d = (aa.reshape(-1, 5) @ tt).view(b, n, -1)
+        out.append(d.amin(2).clamp_min(0).mean(1) + d.amin(1).clamp_min(0).mean(1))
+    return torch.cat(out)
 
 
 def _clouds():
@@ -78,7 +96,29 @@ def breakdown(model, state, target, actions) -> dict[str, float]:
     t["decoder (2048 points)"] = best_time(lambda: [model.decode_fine(f, 1) for f, _ in feats], 1)
     tgt = to_scaled(target[:512])
     t["CD 512 x 512"] = best_time(lambda: [cd_to_target(to_scaled(p * code["r"] + code["c"]), tgt) for p in fine], 2)
+    t["CD 512 x 512, untiled (baseline)"] = best_time(
+        lambda: [untiled_cd(to_scaled(p * code["r"] + code["c"]), tgt) for p in fine], 2)
+    full = [to_scaled((model.decode_fine(f, 1) + c.unsqueeze(2)).flatten(1, 2) * code["r"] + code["c"])
+            for f, c in feats[:1]]                                   # 250 clouds of 2048 points, scaled by 10
+    tgt = to_scaled(target)
+    t["CD 2048 x 2048 (250 timed, x10)"] = 10 * best_time(lambda: [cd_to_target(p, tgt) for p in full], 1)
+    t["CD 2048 x 2048, untiled (baseline; 250 timed, x10)"] = 10 * best_time(
+        lambda: [untiled_cd(p, tgt) for p in full], 1)
     return t
+
+
+def cem_step(svc, state, target) -> tuple[float, int]:
+    """Seconds of one `cem` planning step (planner service and model service through harnesses)."""
+    from sculptbot.schemas import PlanRequest
+    from sculptbot.service import Harness
+    from services.planner.service import PlannerService
+    model = Harness(svc)
+    planner = Harness(PlannerService(PlannerService.Config(planner="cem")),
+                      {"model/score": lambda r: model.query("score", r),
+                       "model/predict": lambda r: model.query("predict", r)})
+    req = PlanRequest(state=np.asarray(state, np.float32), target=np.asarray(target, np.float32))
+    reply = planner.query("plan", req)
+    return best_time(lambda: planner.query("plan", req), 2), int(reply.candidates)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -112,8 +152,10 @@ def main(argv: list[str] | None = None) -> None:
         results[n] = ours
         note = f" ({sample} timed, x{n // sample})" if sample < n else ""
         ok = "meets" if ours <= TARGETS[n] else "MISSES"
+        ok_full = "" if n < 2500 else f"; 2048 points: {TARGET_2048} s: " + ("meets" if ours_full <= TARGET_2048
+                                                                             else "MISSES")
         rows.append(f"| {n} | {ours:.3f} s | {ours_full:.3f} s{note} | {ref:.3f} s{note} | x{ref / ours:.1f} | "
-                    f"{TARGETS[n]} s: {ok} |")
+                    f"{TARGETS[n]} s: {ok}{ok_full} |")
     parts = breakdown(svc.model, torch.from_numpy(state), torch.from_numpy(target),
                       torch.from_numpy(ds.random_actions(rng, 2500)))
     out = ["## Model service (latent dynamics, `model/score`)", "",
@@ -123,6 +165,9 @@ def main(argv: list[str] | None = None) -> None:
            "2048 points, chamfer_l2 | speed-up | target |", "|---|---|---|---|---|---|", *rows, "",
            "Stages at 2500 actions (one encoded state):", "", "| stage | s |", "|---|---|",
            *[f"| {k} | {v:.3f} |" for k, v in parts.items()], ""]
+    seconds, scored = cem_step(svc, state, target)
+    out += [f"One `cem` planning step ({scored} candidates scored, planner + model services in harnesses): "
+            f"{seconds:.2f} s; target {TARGET_CEM} s: {'meets' if seconds <= TARGET_CEM else 'MISSES'}.", ""]
     print("\n".join(out))
 
 

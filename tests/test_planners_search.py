@@ -90,3 +90,20 @@ def test_options_are_bounded_and_a_bad_swap_keeps_the_old_planner():
     h = Harness(PlannerService(PlannerService.Config(planner="cem")), {})
     h.send("use", PlannerChoice(planner="random", options={"samples": 1000000000}))
     assert h.service.planner.name == "cem" and "samples must be in" in h.service.rejected
+
+
+def test_model_replies_a_deterministic_no_contact_baseline(states):
+    from sculptbot.schemas import ScoreRequest
+    from services.model.service import MAX_NOOP_PROBES, ModelService
+    h = Harness(ModelService(ModelService.Config()))
+    acts = np.array([[0.6, 0.0, 0.23, 0.0, 0.02]])
+    req = ScoreRequest(state=states[0], target=load_target("X"), actions=acts, noop_probes=32)
+    a, b = h.query("score", req), h.query("score", req)
+    assert np.isfinite(a.noop_cd) and a.noop_cd == b.noop_cd
+    # A CD of the same kind as the reconstruction's (measured: 10-20 % below it on these states).
+    assert 0.3 * a.reconstructed_cd < a.noop_cd < 1.5 * a.reconstructed_cd
+    assert np.isnan(h.query("score", ScoreRequest(state=states[0], target=load_target("X"), actions=acts)).noop_cd)
+    bad = h.query("score", ScoreRequest(state=states[0], target=load_target("X"), actions=acts,
+                                        noop_probes=MAX_NOOP_PROBES + 1))
+    assert isinstance(bad, ErrorReply) and "noop_probes" in bad.error
+    h.service.stop(h.runner.ctx)

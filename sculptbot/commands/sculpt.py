@@ -32,7 +32,8 @@ SERVICES = ["world", "arm", "fusion", "model", "planner", "cam0", "cam1", "cam2"
 def register(sub) -> None:
     p = sub.add_parser("sculpt", help="observe, plan, grasp until the clay matches a target")
     p.add_argument("--target", required=True, help="a library target (X, T, square, line, cylinder, triangle, "
-                                                   "cone, pyramid) or a .npy/.ply file of points, robot frame")
+                                                   "cone, pyramid), a reachable one (reachable/X, ...) or a "
+                                                   ".npy/.ply file of points, robot frame")
     p.add_argument("--launch", default=None, help="start the cell from this launch file first (e.g. launch/sim.yaml)")
     p.add_argument("--planner", default=None, help="switch the planner service to this planner first")
     p.add_argument("--max-grasps", type=int, default=16)
@@ -70,21 +71,39 @@ def save_figure(target: np.ndarray, start: np.ndarray, result: np.ndarray, steps
     ax.set_ylabel("CD to target (dm^2)")
     ax.set_title(CD_NAME, fontsize=8)
     ax.legend(fontsize=8)
-    axes[1, 3].axis("off")
+    _silhouettes(axes[1, 3], result, target)
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
 
 
+def _silhouettes(ax, result: np.ndarray, target: np.ndarray) -> None:
+    """Top view of both footprints (sculptbot/shape_metrics.py): where they agree and where they do not."""
+    from sculptbot.shape_metrics import HALF_WINDOW, STAGE_XY, shape_scores, silhouette
+    r, t = silhouette(result), silhouette(target)
+    img = np.zeros(r.shape + (3,))
+    img[r & t] = (0.2, 0.6, 0.2)          # both: green
+    img[r & ~t] = (0.85, 0.3, 0.2)        # clay where the target has none: red
+    img[~r & t] = (0.6, 0.75, 0.95)       # target not reached: light blue
+    ext = [(STAGE_XY[0] - HALF_WINDOW) * 100, (STAGE_XY[0] + HALF_WINDOW) * 100,
+           (STAGE_XY[1] - HALF_WINDOW) * 100, (STAGE_XY[1] + HALF_WINDOW) * 100]
+    ax.imshow(img.transpose(1, 0, 2), origin="lower", extent=ext)
+    score = shape_scores(result, target)
+    ax.set_title(f"top view: green both, red extra clay, blue missing\nIoU {score['iou']:.2f}, "
+                 f"height error {score['height_error_mm']:.1f} mm", fontsize=9)
+
+
 def cmd_sculpt(args) -> int:
     from sculptbot.cell import Cell
     from sculptbot.episode import run_episode
     from sculptbot.schemas import PlannerChoice
+    from sculptbot.shape_metrics import shape_scores
     from services.planner.targets import load_target
 
     target = np.asarray(load_target(args.target), dtype=np.float32)
-    name = os.path.splitext(os.path.basename(args.target))[0]
+    name = (os.path.splitext(os.path.basename(args.target))[0] if os.path.exists(args.target)
+            else args.target.replace("/", "_"))
     cfg = config_from_args(args)
     up = None
     if args.launch:
@@ -114,12 +133,17 @@ def cmd_sculpt(args) -> int:
             episode = run_episode(cell, target, args.max_grasps, args.seed,
                                   log=lambda line: print("sculpt: " + line, flush=True))
             steps, grasps, final = episode["steps"], episode["grasps"], episode["final_cd"]
-            print(f"sculpt: {grasps} grasps in {episode['seconds']:.0f} s; CD to {name}: "
-                  f"{episode['initial_cd']:.4f} -> {final:.4f} [{CD_NAME}]", flush=True)
+            before, after = shape_scores(episode["start"], target), shape_scores(episode["result"], target)
+            print(f"sculpt: {grasps} grasps in {episode['seconds']:.0f} s ({episode['stop']}); CD to {name}: "
+                  f"{episode['initial_cd']:.4f} -> {final:.4f} [{CD_NAME}]; silhouette IoU {before['iou']:.2f} -> "
+                  f"{after['iou']:.2f}; height error {before['height_error_mm']:.1f} -> "
+                  f"{after['height_error_mm']:.1f} mm", flush=True)
             save_figure(target, episode["start"], episode["result"], steps, png,
-                        f"sculpt {name}: {grasps} grasps, CD {episode['initial_cd']:.4f} -> {final:.4f}")
+                        f"sculpt {name}: {grasps} grasps, CD {episode['initial_cd']:.4f} -> {final:.4f}, "
+                        f"IoU {before['iou']:.2f} -> {after['iou']:.2f}")
             with open(log_path, "w") as fh:
-                json.dump({"target": args.target, "cd": CD_NAME, "steps": steps}, fh, indent=1)
+                json.dump({"target": args.target, "cd": CD_NAME, "steps": steps, "iou": after["iou"],
+                           "height_error_mm": after["height_error_mm"]}, fh, indent=1)
             time.sleep(1.5)
     finally:
         if recorder is not None:

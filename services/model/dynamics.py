@@ -306,18 +306,26 @@ def predict_batch(model: DynamicsModel, code: dict, actions: torch.Tensor, chunk
     return torch.cat(clouds), torch.cat(centres)
 
 
-def cd_to_target(clouds: torch.Tensor, target: torch.Tensor, chunk: int = 2) -> torch.Tensor:
+def cd_to_target(clouds: torch.Tensor, target: torch.Tensor, rows: int = 2048, tile: int = 128) -> torch.Tensor:
     """pytorch3d CD (squared, mean each way, summed) of each cloud (B, N, 3) to one target (M, 3), same
-    frame. One GEMM per chunk gives the squared distances directly, [a, |a|^2, 1] . [-2t, 1, |t|^2], so the
-    distance block is written once and read by the two min reductions; small chunks keep it in cache."""
+    frame. One GEMM gives squared distances directly, [a, |a|^2, 1] . [-2t, 1, |t|^2]. The distance block is
+    computed in tiles of about `rows` cloud points x `tile` target points (1 MB), each read by both min
+    reductions while it is still in cache: at 2048 points a whole cloud's block is 16 MB, and reading it
+    from memory twice was most of the cost (measured 4-5x slower; BENCHMARKS.md, "Model scoring")."""
     ones = torch.ones(len(target), 1, dtype=target.dtype)
     tt = torch.cat([-2 * target, ones, (target * target).sum(-1, keepdim=True)], 1).t().contiguous()
+    chunk = max(1, rows // clouds.shape[1])
     out = []
     for i in range(0, len(clouds), chunk):
         a = clouds[i:i + chunk]
         b, n, _ = a.shape
-        aa = torch.cat([a, (a * a).sum(-1, keepdim=True), torch.ones(b, n, 1, dtype=a.dtype)], -1)
-        d = (aa.reshape(-1, 5) @ tt).view(b, n, -1)
+        aa = torch.cat([a, (a * a).sum(-1, keepdim=True), torch.ones(b, n, 1, dtype=a.dtype)], -1).reshape(-1, 5)
+        to_target = torch.full((b * n,), float("inf"), dtype=a.dtype)
+        to_cloud = []
+        for j in range(0, tt.shape[1], tile):
+            d = aa @ tt[:, j:j + tile]
+            torch.minimum(to_target, d.amin(1), out=to_target)
+            to_cloud.append(d.view(b, n, -1).amin(1))
         # clamp after the min (the same, clamping is monotone): rounding can make a tiny distance negative
-        out.append(d.amin(2).clamp_min(0).mean(1) + d.amin(1).clamp_min(0).mean(1))
+        out.append(to_target.view(b, n).clamp_min(0).mean(1) + torch.cat(to_cloud, 1).clamp_min(0).mean(1))
     return torch.cat(out)
