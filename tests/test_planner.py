@@ -95,8 +95,23 @@ def test_registry_finds_the_builtins_through_entry_points():
     assert {"geometric", "geometric-code", "random", "oracle"} <= {ep.name for ep in entry_points(group=GROUP)}
     assert {"geometric", "geometric-code", "random", "oracle"} <= set(installed_planners())
     assert load_planner("random").resolve_options(None)["samples"] == 2500
-    assert load_planner("geometric").resolve_options({"samples": 10}) == {"samples": 10, "clusters": 45,
-                                                                          "ee_width": 0.018}
+    assert load_planner("geometric").resolve_options({"samples": 10}) == {
+        "samples": 10, "clusters": 45, "ee_width": 0.018, "z_reading": "cluster", "d_reading": "half-distance"}
+
+
+def test_geometric_readings_change_only_z_and_d():
+    from services.planner.targets import make_target
+    state, target = make_target("cylinder"), make_target("X")
+    literal, hand, ranges = (load_planner(n) for n in ("geometric", "geometric-hand", "geometric-ranges"))
+    a = literal.propose(state, target, np.random.default_rng(3), literal.resolve_options(None))
+    b = hand.propose(state, target, np.random.default_rng(3), hand.resolve_options(None))
+    c = ranges.propose(state, target, np.random.default_rng(3), ranges.resolve_options(None))
+    np.testing.assert_array_equal(a[:, [0, 1, 3, 4]], b[:, [0, 1, 3, 4]])
+    np.testing.assert_allclose(b[:, 2], np.maximum(a[:, 2] - 0.035, 0.19))       # the hand frame, clipped
+    np.testing.assert_array_equal(a[:, [0, 1, 3]], c[:, [0, 1, 3]])
+    assert c[:, 4].std() > 0.005 and np.all((c[:, 2] >= 0.19) & (c[:, 2] <= 0.25))
+    with pytest.raises(ValueError, match="z_reading"):
+        literal.resolve_options({"z_reading": "sideways"})
 
 
 def test_registry_rejects_unknown_names_and_options():

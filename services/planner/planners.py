@@ -78,29 +78,48 @@ class Planner:
 
 
 class GeometricPlanner(Planner):
-    """The paper's geometric sampler (Algorithm 1), 35 candidates per step."""
+    """The paper's geometric sampler (Algorithm 1), 35 candidates per step, read literally in our frame:
+    z = the state cluster's height as the fingertip-bottom height, d = 1/2 |target centroid - position|.
+    Options `z_reading` / `d_reading` select the other readings measured in reports/sculpt/NOTES.md
+    ("The geometric sampler"): z "hand" (the authors' robot executes z - 0.035 m: their z is the hand's
+    frame, 3.5 cm above the fingertips) or "uniform" (drawn from the paper's range), d "uniform"."""
     name = "geometric"
-    defaults = {"samples": 35, "clusters": 45, "ee_width": samplers.FINGER_WIDTH}
+    defaults = {"samples": 35, "clusters": 45, "ee_width": samplers.FINGER_WIDTH, "z_reading": "cluster",
+                "d_reading": "half-distance"}
+    Z_READINGS, D_READINGS = ("cluster", "hand", "uniform"), ("half-distance", "uniform")
+    HAND_OFFSET = -0.035
 
-    def propose(self, state, target, rng, options):
-        return samplers.geometric(state, target, rng, int(options["samples"]), int(options["clusters"]),
-                                  float(options["ee_width"]))
-
-
-class GeometricHandPlanner(Planner):
-    """Algorithm 1 with the action's z read in the authors' hand frame: their robot executes z - 0.035 m
-    (the fingertip bottoms lie 3.5 cm below the hand's frame; NOTES in reports/sculpt/NOTES.md, "The
-    geometric sampler"), so "z = the state cluster's height" becomes a squeeze from 3.5 cm lower, i.e.
-    down to the stage for every cluster of this clay. `geometric` keeps the paper-literal reading in our
-    frame (z = fingertip bottoms at the cluster's height: pinches of the top)."""
-    name = "geometric-hand"
-    defaults = {"samples": 35, "clusters": 45, "ee_width": samplers.FINGER_WIDTH, "z_offset": -0.035}
+    def resolve_options(self, options):
+        o = super().resolve_options(options)
+        if o["z_reading"] not in self.Z_READINGS or o["d_reading"] not in self.D_READINGS:
+            raise ValueError(f"planner {self.name!r}: z_reading must be one of {self.Z_READINGS} and d_reading "
+                             f"one of {self.D_READINGS}, got {o['z_reading']!r}, {o['d_reading']!r}")
+        return o
 
     def propose(self, state, target, rng, options):
         a = samplers.geometric(state, target, rng, int(options["samples"]), int(options["clusters"]),
                                float(options["ee_width"]))
-        a[:, 2] += float(options["z_offset"])
+        lo, hi = samplers.ACTION_LOW, samplers.ACTION_HIGH
+        if options["z_reading"] == "hand":
+            a[:, 2] += self.HAND_OFFSET
+        elif options["z_reading"] == "uniform":
+            a[:, 2] = rng.uniform(lo[2], hi[2], len(a))
+        if options["d_reading"] == "uniform":
+            a[:, 4] = rng.uniform(lo[4], hi[4], len(a))
         return samplers.clip_actions(a)
+
+
+class GeometricHandPlanner(GeometricPlanner):
+    """Algorithm 1 with z in the authors' hand frame (z - 0.035 m): squeezes from the stage up."""
+    name = "geometric-hand"
+    defaults = {**GeometricPlanner.defaults, "z_reading": "hand"}
+
+
+class GeometricRangesPlanner(GeometricPlanner):
+    """Algorithm 1 chooses where and along which direction to squeeze; how deep (z) and how far (d) are
+    drawn from the paper's ranges, and the model picks among the 35."""
+    name = "geometric-ranges"
+    defaults = {**GeometricPlanner.defaults, "z_reading": "uniform", "d_reading": "uniform"}
 
 
 class GeometricCodePlanner(Planner):
@@ -254,7 +273,7 @@ class HorizonPlanner(NoiseAwareStop, Planner):
         return (top, gains), scored
 
 
-BUILTINS = {p.name: p for p in (GeometricPlanner, GeometricHandPlanner, GeometricCodePlanner, RandomPlanner, OraclePlanner, CEMPlanner,
+BUILTINS = {p.name: p for p in (GeometricPlanner, GeometricHandPlanner, GeometricRangesPlanner, GeometricCodePlanner, RandomPlanner, OraclePlanner, CEMPlanner,
                                 HorizonPlanner)}
 
 
