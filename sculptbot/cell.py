@@ -106,6 +106,10 @@ class Cell:
         return self.bus.query("world/command", WorldCommand(command=command, name=name, args=args or None),
                               WorldReply, timeout=timeout)
 
+    def reset(self) -> None:
+        """The simulated world's start cylinder (what an in-process cell's reset() does too)."""
+        self.world("reset")
+
     def ground_truth(self, surface_points: int = 4096, seed: int = 0) -> GroundTruth:
         return self.bus.query("world/ground_truth", GroundTruthRequest(surface_points=surface_points, seed=seed),
                               GroundTruth, timeout=30.0)

@@ -143,7 +143,8 @@ def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
     runs = [json.loads(line) for line in (report / "runs.jsonl").read_text().splitlines()]
     assert len(runs) == 1 and runs[0]["target"] == "line" and runs[0]["seed"] == 5
     text = (report / "README.md").read_text()
-    assert "| line |" in text and "(n=1)" in text and (report / "final_cd.png").exists()
+    assert "| line |" in text and "(n=1)" in text and (report / "final_cd_library.png").exists()
+    assert 0 <= runs[0]["iou"] <= 1 and runs[0]["height_error_mm"] >= 0 and "Silhouette IoU" in text
     with pytest.raises(SystemExit, match="holds runs with fidelity"):
         main(["eval", "sculpt", "--fidelity", "default", "--report", str(report)])  # no mixing in one table
     with pytest.raises(SystemExit, match="holds runs with max_grasps"):

@@ -9,6 +9,14 @@ commands; camera frames with --record-frames) to MCAP, one file per cell and run
 
 With `--launch FILE --cells N` it starts N simulated cells itself (one robot namespace and one simulated
 robot address each, one shared router) and spreads the trajectories over them.
+
+With `--in-process --workers N` (data at scale) the trajectories run on in-process simulated cells
+(sculptbot/local_cell.py: world, cameras and fusion, grasps by the world's squeeze, no arm and no bus),
+one per worker process, at the fast clay fidelity by default. `--warmup K` starts every odd trajectory
+from an already sculpted state: K unrecorded random grasps after the reset. `--shard-trajectories S`
+writes trajectories t to `OUT/shard-{t // S:03d}.npz` (OUT a folder), so each rewrite stays small and
+every file stays under 20 MB with `--half` (float16 clouds: 0.3 mm steps at these coordinates, below
+the fused clouds' noise); services/model/dataset.py reads such a folder as one dataset.
 """
 from __future__ import annotations
 
@@ -47,6 +55,14 @@ def register(sub) -> None:
     r.add_argument("--recordings", default=os.path.join(ROOT, "recordings"), help="folder for the MCAP files")
     r.add_argument("--record-frames", action="store_true", help="also record camera frames (1.5 MB each)")
     r.add_argument("--no-progress", action="store_true")
+    r.add_argument("--in-process", action="store_true", help="in-process simulated cells, no bus (data at scale)")
+    r.add_argument("--workers", type=int, default=1, help="with --in-process: cells in parallel, one process each")
+    r.add_argument("--fidelity", default="fast", help="with --in-process: the clay fidelity")
+    r.add_argument("--warmup", type=int, default=0,
+                   help="odd trajectories start after this many unrecorded random grasps (sculpted states)")
+    r.add_argument("--shard-trajectories", type=int, default=0,
+                   help="with --in-process: OUT is a folder of shards of this many trajectories each")
+    r.add_argument("--half", action="store_true", help="store the clouds as float16")
     add_bus_args(r)
     r.set_defaults(func=cmd_collect_random)
     from sculptbot.commands.collect_demo import register_demo
@@ -103,10 +119,15 @@ class DatasetFile:
             os.replace(tmp, self.path)
 
 
-def collect_trajectory(cell, traj: int, grasps: int, seed: int, on_grasp=None) -> list[dict]:
-    """Reset, observe, then `grasps` random grasps each followed by an observation."""
+def collect_trajectory(cell, traj: int, grasps: int, seed: int, on_grasp=None, warmup: int = 0) -> list[dict]:
+    """Reset, `warmup` unrecorded random grasps, observe, then `grasps` random grasps each followed by an
+    observation."""
     rng = np.random.default_rng([seed, traj])
-    cell.world("reset")
+    cell.reset()
+    for _ in range(warmup):
+        result = cell.grasp(sample_action(rng))
+        if not result.ok:
+            raise RuntimeError(f"trajectory {traj} warm-up grasp: the arm reported {result.error}")
     cloud, _ = cell.observe()
     gt = cell.ground_truth(surface_points=2048, seed=0).surface
     out = []
@@ -166,8 +187,58 @@ def _cell_launch_files(launch: str, cells: int, folder: str) -> list[tuple[str, 
 
 
 
+def random_job(cell, job: dict) -> dict:
+    """One random trajectory on an in-process cell (a cell_pool worker)."""
+    trs = collect_trajectory(cell, job["trajectory"], job["grasps"], job["seed"], warmup=job["warmup"])
+    if job["half"]:
+        for tr in trs:
+            for k in ("states", "next_states", "gt_states", "gt_next"):
+                tr[k] = tr[k].astype(np.float16)
+    return {"transitions": trs}
+
+
+def _in_process(args) -> int:
+    from tqdm import tqdm
+
+    from sculptbot.cell_pool import run_jobs
+    if not 1 <= args.workers <= 64 or args.warmup < 0 or args.shard_trajectories < 0:
+        raise SystemExit("collect: --workers must be in 1..64, --warmup and --shard-trajectories >= 0")
+    shard = args.shard_trajectories
+
+    def file_of(t: int) -> str:
+        return os.path.join(args.out, f"shard-{t // shard:03d}.npz") if shard else args.out
+    files: dict[str, DatasetFile] = {}
+
+    def dataset(t: int) -> DatasetFile:
+        path = file_of(t)
+        if path not in files:
+            files[path] = DatasetFile(path, args.grasps)
+        return files[path]
+    todo = [t for t in range(args.trajectories) if t not in dataset(t).done()]
+    print(f"collect: {args.trajectories - len(todo)} of {args.trajectories} trajectories already in {args.out}",
+          flush=True)
+    jobs = [{"trajectory": t, "grasps": args.grasps, "seed": args.seed, "half": args.half,
+             "warmup": args.warmup if t % 2 else 0} for t in todo]
+    failures = 0
+    with tqdm(total=len(jobs), desc="trajectories", disable=args.no_progress) as bar:
+        for job, result in run_jobs(jobs, "sculptbot.commands.collect:random_job", args.workers,
+                                    {"fidelity": args.fidelity, "weights": {}}):
+            if "error" in result:
+                failures += 1
+                print(f"collect: trajectory {job['trajectory']} failed: {result['error']}", file=sys.stderr, flush=True)
+            else:
+                dataset(job["trajectory"]).add(result["transitions"])
+            bar.update(1)
+    done = sum(len(f.done()) for f in files.values())
+    print(f"collect: {done} of {args.trajectories} trajectories ({done * args.grasps} transitions) in {args.out}",
+          flush=True)
+    return 1 if failures else 0
+
+
 def cmd_collect_random(args) -> int:
     from tqdm import tqdm
+    if args.in_process:
+        return _in_process(args)
 
     from sculptbot.cell import Cell
     dataset = DatasetFile(args.out, args.grasps)

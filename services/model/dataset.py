@@ -50,8 +50,19 @@ class GraspData:
 
 
 def load(path: str | Path) -> GraspData:
-    """Read a dataset file; arrays are checked for the contract's shapes and truncated to the shortest
-    complete prefix (a collection appending while we read may have written some arrays further)."""
+    """Read a dataset file, or a folder of shard files (`collect random --shard-trajectories`: their
+    transitions concatenated in file-name order); arrays are checked for the contract's shapes and
+    truncated to the shortest complete prefix (a collection appending while we read may have written some
+    arrays further)."""
+    if os.path.isdir(path):
+        shards = sorted(Path(path).glob("*.npz"))
+        if not shards:
+            raise ValueError(f"{path}: a folder with no .npz dataset files")
+        parts = [load(p) for p in shards]
+        cat = lambda k: None if any(getattr(p, k) is None for p in parts) else np.concatenate(  # noqa: E731
+            [getattr(p, k) for p in parts])
+        return GraspData(*(cat(k) for k in ("states", "next_states", "actions", "trajectory", "step",
+                                            "gt_states", "gt_next")), source=str(path))
     with np.load(path) as f:
         missing = [k for k in REQUIRED if k not in f]
         if missing:
