@@ -33,6 +33,9 @@ DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 TRACE, HEARTBEAT, LIVE, INFO = "_trace", "_heartbeat", "_live", "_info"
 
 
+MISSING_AFTER_S = 8.0   # a query with no live service on its namespace fails after this (issue: within 10 s)
+
+
 class QueryError(RuntimeError):
     """A query got an error reply, or no reply at all."""
 
@@ -264,10 +267,14 @@ class Bus:
         """Send a typed request; return the typed reply. Raises QueryError for an error reply or no reply.
 
         A session that has just opened may not know the route to a queryable yet, and zenoh then returns
-        no reply at once: such a query is re-sent until `timeout` has passed."""
+        no reply at once: such a query is re-sent until `timeout` has passed, unless after MISSING_AFTER_S
+        no service at all holds a liveliness token on this robot namespace (a wrong --robot, or no cell
+        running): that fails at once, naming the namespace, instead of waiting out a long timeout."""
         req = request.with_header(Header(self.instance, next(self._query_seq), self.clock()))
         payload = encode(req)
-        deadline = time.monotonic() + timeout
+        start = time.monotonic()
+        deadline = start + timeout
+        checked = False
         while True:
             left = deadline - time.monotonic()
             for reply in self.session.get(self.key(topic), payload=payload, timeout=max(left, 0.01)):
@@ -281,6 +288,12 @@ class Bus:
             if deadline - time.monotonic() < 0.05:
                 raise QueryError(f"no reply on {self.key(topic)} within {timeout} s (is the service running?)",
                                  "timeout")
+            if not checked and time.monotonic() - start >= MISSING_AFTER_S:
+                checked = True
+                if not self.live_services(timeout=0.5):
+                    raise QueryError(f"no reply on {self.key(topic)}: no service is running on robot namespace "
+                                     f"{self.cfg.robot!r} (no liveliness token after {MISSING_AFTER_S:.0f} s; "
+                                     f"is the cell up, and is --robot right?)", "missing")
             time.sleep(0.05)
 
     # ----------------------------------------------------------------------------------- runtime keys

@@ -29,6 +29,12 @@ COMMANDS = {
 }
 
 
+def _bad_input_types() -> tuple[type, ...]:
+    """Exceptions that mean the user's input was wrong (exit 2); anything else is a runtime failure (1)."""
+    from sculptbot.messages import MessageError
+    return (ValueError, KeyError, FileNotFoundError, IsADirectoryError, NotADirectoryError, MessageError)
+
+
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sculptbot", description="SculptBot: sculpt clay with a robot arm, "
                                      "as services on a Zenoh message bus.")
@@ -57,7 +63,19 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser(_command_of(argv)).parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print(f"sculptbot {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # one line a person can act on; the traceback only when asked for
+        if args.log_level.upper() == "DEBUG":
+            raise
+        bad_input = isinstance(exc, _bad_input_types())
+        text = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
+        print(f"sculptbot {args.command}: {'error' if bad_input else 'failed'}: {text or type(exc).__name__} "
+              f"({type(exc).__name__}; --log-level DEBUG shows the traceback)", file=sys.stderr)
+        return 2 if bad_input else 1
 
 
 if __name__ == "__main__":

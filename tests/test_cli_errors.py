@@ -1,0 +1,55 @@
+"""Command errors are one line on stderr naming what was wrong, exit 2 for bad input and 1 for a runtime
+failure, no traceback unless --log-level DEBUG; a query to a namespace where nothing runs fails fast."""
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from tests.conftest import sculptbot_cmd
+
+
+def run(*args, timeout=120):
+    return subprocess.run(sculptbot_cmd(*args), capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def bad_targets(tmp_path_factory):
+    d = tmp_path_factory.mktemp("targets")
+    np.save(d / "nan.npy", np.full((100, 3), np.nan))
+    np.save(d / "flat.npy", np.zeros((100, 2)))
+    np.save(d / "three.npy", np.array([[0.6, 0.0, 0.24]] * 3))
+    np.save(d / "off_stage.npy", np.random.default_rng(0).random((100, 3)) * 1000)
+    (d / "text.npy").write_text("hello world")
+    (d / "bad.ply").write_text("ply\nformat nonsense\n")
+    return d
+
+
+@pytest.mark.parametrize("name, expect", [("nan.npy", "NaN"), ("flat.npy", "(N, 3)"), ("three.npy", "3 points"),
+                                          ("off_stage.npy", "not on the stage"), ("text.npy", "not a readable"),
+                                          ("bad.ply", "no points"), ("missing.npy", "neither a library"),
+                                          ("no-such-shape", "neither a library")])
+def test_bad_sculpt_targets_are_one_line_errors(bad_targets, name, expect):
+    r = run("sculpt", "--target", str(bad_targets / name) if name.endswith((".npy", ".ply")) else name)
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr and expect in r.stderr
+    assert len([line for line in r.stderr.splitlines() if line.startswith("sculptbot sculpt: error")]) == 1
+
+
+def test_unknown_service_kind_and_debug_traceback():
+    r = run("run", "no-such-kind")
+    assert r.returncode == 2 and "unknown service kind 'no-such-kind'" in r.stderr and "Traceback" not in r.stderr
+    r = run("--log-level", "DEBUG", "run", "no-such-kind")
+    assert r.returncode != 0 and "Traceback" in r.stderr
+
+
+def test_query_to_an_empty_namespace_fails_fast_naming_it(router):
+    t0 = time.monotonic()
+    nobody = dataclasses.replace(router, robot="nobody")
+    r = run("arm", "grasp", "0.6", "0", "0.23", "0", "0.02", "--timeout", "120", *nobody.to_args())
+    elapsed = time.monotonic() - t0
+    assert r.returncode != 0 and "'nobody'" in (r.stdout + r.stderr) and "no service is running" in r.stdout + r.stderr
+    assert elapsed < 40                     # the query itself gives up after 8 s (process start-up aside)
