@@ -400,6 +400,37 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_up)
 
 
+def check_services(doc: dict, names: set[str] | None = None, configs: bool = True) -> list[str]:
+    """What `validate` cannot see from the file alone: every kind installed, every config key one its
+    service's Config has (the service classes are imported; their SDKs load only when they start).
+    names: only these services (those this machine starts)."""
+    import dataclasses
+
+    from sculptbot.service import service_kinds
+    kinds, problems = service_kinds(), []
+    for s in doc["services"]:
+        if names is not None and s["name"] not in names:
+            continue
+        if s["kind"] not in kinds:
+            problems.append(f"service {s['name']!r}: unknown kind {s['kind']!r}; installed: {sorted(kinds)}")
+            continue
+        if not configs:
+            continue
+        cls = kinds[s["kind"]].load()
+        config_cls = getattr(cls, "Config", None)
+        if config_cls is None or not dataclasses.is_dataclass(config_cls):
+            continue
+        known = {f.name for f in dataclasses.fields(config_cls)}
+        config = dict(s.get("config") or {})
+        if s.get("backend") is not None:
+            config["backend"] = s["backend"]
+        unknown = sorted(set(config) - known)
+        if unknown:
+            problems.append(f"service {s['name']!r} ({s['kind']}): unknown config keys {unknown}; "
+                            f"{s['kind']} takes {sorted(known)}")
+    return problems
+
+
 def cmd_up(args) -> int:
     try:
         entries = plan(load_launch(args.launch_file), args.machine)
@@ -410,16 +441,17 @@ def cmd_up(args) -> int:
         print(f"sculptbot up: nothing to start in {args.launch_file}"
               + (f" for machine {args.machine!r}" if args.machine else ""), file=sys.stderr)
         return 2
+    # A dry run validates the file fully; a real start refuses unknown kinds only (a service with a bad
+    # config fails on its own start, and the supervisor's restart policy handles it like any crash).
+    problems = check_services(load_launch(args.launch_file), {e.name for e in entries}, configs=args.dry_run)
+    if problems:
+        for problem in problems:
+            print(f"sculptbot up: {args.launch_file}: {problem}", file=sys.stderr)
+        return 2
     if args.dry_run:
         for e in entries:
             print(shlex.join(e.cmd))
         return 0
-    from sculptbot.service import service_kinds
-    unknown = sorted({e.kind for e in entries if not e.is_router} - set(service_kinds()))
-    if unknown:
-        print(f"sculptbot up: unknown service kinds {unknown}; installed: {sorted(service_kinds())}",
-              file=sys.stderr)
-        return 2
     sup = Supervisor(entries, stop_timeout=args.stop_timeout)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: sup.stop())

@@ -53,3 +53,12 @@ def test_query_to_an_empty_namespace_fails_fast_naming_it(router):
     elapsed = time.monotonic() - t0
     assert r.returncode != 0 and "'nobody'" in (r.stdout + r.stderr) and "no service is running" in r.stdout + r.stderr
     assert elapsed < 40                     # the query itself gives up after 8 s (process start-up aside)
+
+
+def test_up_dry_run_validates_kinds_and_config_keys(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("services:\n  - kind: no-such-kind\n  - kind: planner\n    config: {bogus: 1}\n")
+    r = run("up", "--dry-run", str(bad))
+    assert r.returncode == 2 and "unknown kind 'no-such-kind'" in r.stderr and "unknown config keys ['bogus']" in r.stderr
+    for shipped in ("launch/sim.yaml", "launch/hardware.yaml"):
+        assert run("up", "--dry-run", shipped).returncode == 0

@@ -87,6 +87,11 @@ def test_machine_selection(tmp_path):
 
     out = subprocess.run(sculptbot_cmd("up", str(path), "--machine", "b", "--dry-run"), cwd=ROOT,
                          capture_output=True, text=True, timeout=60)
+    # A dry run validates fully: a ticker has no backend (the command line above would fail at start).
+    assert out.returncode == 2 and "unknown config keys ['backend']" in out.stderr, out.stderr
+    path.write_text(MULTI.replace(" backend: fake,", ""))
+    out = subprocess.run(sculptbot_cmd("up", str(path), "--machine", "b", "--dry-run"), cwd=ROOT,
+                         capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     lines = out.stdout.splitlines()
     assert len(lines) == 3 and all(" run " in line for line in lines)
