@@ -63,6 +63,9 @@ def register(sub) -> None:
     r.add_argument("--shard-trajectories", type=int, default=0,
                    help="with --in-process: OUT is a folder of shards of this many trajectories each")
     r.add_argument("--half", action="store_true", help="store the clouds as float16")
+    r.add_argument("--first-trajectory", type=int, default=0,
+                   help="with --in-process: collect trajectories first..trajectories-1 only (another process "
+                        "may do the others into the same sharded folder, on whole shards)")
     add_bus_args(r)
     r.set_defaults(func=cmd_collect_random)
     from sculptbot.commands.collect_demo import register_demo
@@ -214,9 +217,11 @@ def _in_process(args) -> int:
         if path not in files:
             files[path] = DatasetFile(path, args.grasps)
         return files[path]
-    todo = [t for t in range(args.trajectories) if t not in dataset(t).done()]
-    print(f"collect: {args.trajectories - len(todo)} of {args.trajectories} trajectories already in {args.out}",
-          flush=True)
+    span = range(args.first_trajectory, args.trajectories)
+    if args.first_trajectory and shard and args.first_trajectory % shard:
+        raise SystemExit(f"collect: --first-trajectory must start a shard (a multiple of {shard})")
+    todo = [t for t in span if t not in dataset(t).done()]
+    print(f"collect: {len(span) - len(todo)} of {len(span)} trajectories already in {args.out}", flush=True)
     jobs = [{"trajectory": t, "grasps": args.grasps, "seed": args.seed, "half": args.half,
              "warmup": args.warmup if t % 2 else 0} for t in todo]
     failures = 0
@@ -230,7 +235,7 @@ def _in_process(args) -> int:
                 dataset(job["trajectory"]).add(result["transitions"])
             bar.update(1)
     done = sum(len(f.done()) for f in files.values())
-    print(f"collect: {done} of {args.trajectories} trajectories ({done * args.grasps} transitions) in {args.out}",
+    print(f"collect: {done} of {len(span)} trajectories ({done * args.grasps} transitions) in {args.out}",
           flush=True)
     return 1 if failures else 0
 
