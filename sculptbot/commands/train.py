@@ -44,7 +44,7 @@ def cmd_tokenizer(args) -> int:
 
 # Defaults mirrored from services.model.train_dynamics.TrainConfig (checked by tests/test_dynamics.py), so
 # building the parser does not import torch.
-_DYNAMICS_ARGS = {"data": "data/random.npz", "centroids": "approximator", "steps": 2500, "batch": 16, "lr": 1e-3,
+_DYNAMICS_ARGS = {"data": "data/random.npz", "trajectories": 0, "centroids": "approximator", "steps": 2500, "batch": 16, "lr": 1e-3,
                   "min_lr": 1e-5, "clip": 20.0, "whole_weight": 1.0, "centre_weight": 1.0, "seed": 0,
                   "split_seed": 0, "test_fraction": 0.2, "rotations": 60, "width": 48, "layers": 3, "hidden": 96,
                   "tokenizer": "", "ckpt_every_s": 120.0, "threads": 1, "out": "out/dynamics/approximator"}

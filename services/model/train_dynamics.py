@@ -38,6 +38,7 @@ from services.model.runlog import open_run_log
 @dataclass
 class TrainConfig:
     data: str = "data/random.npz"
+    trajectories: int = 0               # > 0: only the file's first this many trajectories (data-size curves)
     centroids: str = "approximator"     # next centres in training: "approximator" or "gt" (teacher forcing)
     steps: int = 2500
     batch: int = 16
@@ -163,6 +164,9 @@ def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -
     log = open_run_log(out, progress)
 
     data = ds.load(cfg.data)
+    if cfg.trajectories > 0:
+        kept = np.unique(data.trajectory)[:cfg.trajectories]
+        data = data.subset(np.flatnonzero(np.isin(data.trajectory, kept)))
     train_idx, test_idx = ds.split_by_trajectory(data.trajectory, cfg.test_fraction, cfg.split_seed)
     train_data = data.subset(train_idx)
     tok_path = Path(cfg.tokenizer) if cfg.tokenizer else default_tokenizer_path()
