@@ -36,6 +36,13 @@ def _with_shape_scores(folder: str, rows: list[dict]) -> None:
             path = os.path.join(folder, "clouds", cloud_name(r["target"], r["method"], r["seed"]))
             if os.path.exists(path):
                 r.update(shape_scores(np.load(path), load_target(r["target"])))
+    # Every run of a target starts from the same observed cylinder (camera noise restarts with the reset):
+    # a run recorded without its start scores takes those of a run that has them.
+    start = {r["target"]: {k: r[k] for k in ("initial_iou", "initial_height_error_mm")}
+             for r in rows if "initial_iou" in r}
+    for r in rows:
+        if "initial_iou" not in r and r["target"] in start:
+            r.update(start[r["target"]])
 
 
 def _floors() -> dict[str, float]:
@@ -86,10 +93,11 @@ def write_report(folder: str, runs: dict, command: str) -> str:
     for title, targets in sets:
         if not targets:
             continue
+        here = [m for m in methods if any(cell[(t, m)] for t in targets)]
         lines += [f"## {title}", "", "| method | runs | grasps | final / start CD | IoU (start → final) | "
                   "height error mm | seconds per run |" + (" final CD / floor |" if "Reachable" in title else ""),
                   "|---|---|---|---|---|---|---|" + ("---|" if "Reachable" in title else "")]
-        for m in methods:
+        for m in here:
             rs = [r for t in targets for r in cell[(t, m)]]
             if not rs:
                 continue
@@ -103,15 +111,15 @@ def write_report(folder: str, runs: dict, command: str) -> str:
                 row += f" {_ms([r['final_cd'] / floors[r['target']] for r in rs if r['target'] in floors])} |"
             lines.append(row)
         lines.append("")
-        _table(lines, "Final / start CD", targets, methods, cell, lambda r: r["final_cd"] / r["initial_cd"], _ms)
-        _table(lines, "Silhouette IoU", targets, methods, cell, lambda r: r.get("iou"), _ms)
-        _table(lines, "Grasps", targets, methods, cell, lambda r: r["grasps"], _ms)
+        _table(lines, "Final / start CD", targets, here, cell, lambda r: r["final_cd"] / r["initial_cd"], _ms)
+        _table(lines, "Silhouette IoU", targets, here, cell, lambda r: r.get("iou"), _ms)
+        _table(lines, "Grasps", targets, here, cell, lambda r: r["grasps"], _ms)
         if "Reachable" in title:
             lines += ["Observation floor of each reachable target (mean CD of fused observations of its own "
                       "clay): " + ", ".join(f"{t} {floors[t]:.5f}" for t in targets if t in floors) + ".", ""]
         tag = "reachable" if "Reachable" in title else "library"
-        _bar_chart(folder, targets, methods, cell, f"final_cd_{tag}.png")
-        _shapes(folder, targets, methods, cell, f"shapes_{tag}.png")
+        _bar_chart(folder, targets, here, cell, f"final_cd_{tag}.png")
+        _shapes(folder, targets, here, cell, f"shapes_{tag}.png")
         lines += [f"![final CD per target and method](final_cd_{tag}.png)", "",
                   f"![top views, seed 0: colour is height](shapes_{tag}.png)", ""]
     notes = os.path.join(folder, "NOTES.md")
