@@ -108,7 +108,8 @@ def table(res: dict, data: ds.GraspData, models: dict[str, DynamicsModel]) -> st
     meta = next(iter(models.values())).meta
     lines = [f"Dataset `{data.source}`: {len(data)} transitions in {len(np.unique(data.trajectory))} trajectories; "
              f"test = {res['test_transitions']} transitions of held-out trajectories {res['test_trajectories']} "
-             f"(unrotated). Models trained on {meta.get('train_transitions', '?')} transitions x 60 rotations.",
+             f"(unrotated). Models trained on {meta.get('train_transitions', '?')} transitions x "
+             f"{meta.get('train_config', {}).get('rotations', '?')} rotations (the first model's figures).",
              "", "CD: pytorch3d Chamfer (squared NN distance, mean each way, summed), scaled frame "
              "(p - [0.6, 0, 0.24]) x 10, dm^2; mean ± std over test transitions.", "",
              "| prediction | centroid next-state CD | full next-state CD" + (" | full CD vs sim truth |" if has_gt else " |"),
