@@ -4,7 +4,7 @@
 
 Prints a Markdown section. The machine is shared and noisy, so every speed is also given as a ratio
 against a baseline measured in the same run, grasp by grasp interleaved: the parallel-atomics
-particle-to-grid variant (NOTES.md 3's alternative to the serialised loop) at the default fidelity.
+particle-to-grid variant (docs/NOTES.md §3's alternative to the serialised loop) at the default fidelity.
 """
 from __future__ import annotations
 

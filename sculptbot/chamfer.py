@@ -1,4 +1,4 @@
-"""The Chamfer distance every SculptBot report uses for "CD to the target" (NOTES.md §1): the paper's
+"""The Chamfer distance every SculptBot report uses for "CD to the target" (docs/NOTES.md §1): the paper's
 variant as its code computes it (pytorch3d: squared nearest-neighbour distances, mean each way, summed) in
 its scaled frame (p - [0.6, 0, 0.24]) * 10, so CDs are in dm^2. numpy/scipy only: the world, the planner
 tools and the reports use it without torch (the model service has the same formula in torch)."""

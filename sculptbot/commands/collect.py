@@ -34,7 +34,7 @@ from sculptbot.bus import BusConfig, add_bus_args, config_from_args
 from sculptbot.cell import spawn_sculptbot, stop_process
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-# The paper's ranges (NOTES.md §1), robot frame: x, y, z (m), rz (deg), d (m).
+# The paper's ranges (docs/NOTES.md §1), robot frame: x, y, z (m), rz (deg), d (m).
 ACTION_LOW = np.array([0.55, -0.035, 0.19, -90.0, 0.005])
 ACTION_HIGH = np.array([0.63, 0.035, 0.25, 90.0, 0.05])
 RECORDED_TOPICS = ["fusion/**", "world/**", "arm/state", "_trace/arm/**", "_trace/world/command", "_info/**",

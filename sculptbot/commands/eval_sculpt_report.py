@@ -158,22 +158,20 @@ def _shapes(folder, targets, methods, cell, name) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from sculptbot.shape_metrics import shape_scores
     from services.planner.targets import load_target
     fig, axes = plt.subplots(len(targets), len(methods) + 1, figsize=(2.4 * (len(methods) + 1), 2.4 * len(targets)),
                              squeeze=False)
     for i, t in enumerate(targets):
-        target = load_target(t)
-        panels = [("target " + t, target)] + [(m, _cloud(folder, t, m, cell)) for m in methods]
-        for j, (title, pts) in enumerate(panels):
+        panels = [("target " + t, load_target(t), None)] + [(m, *_cloud(folder, t, m, cell)) for m in methods]
+        for j, (title, pts, iou) in enumerate(panels):
             ax = axes[i, j]
             ax.set_xticks([])
             ax.set_yticks([])
             ax.set_xlim(53, 67)
             ax.set_ylim(-7, 7)
             ax.set_aspect("equal")
-            if pts is not None and j:
-                title += f"\nIoU {shape_scores(pts, target)['iou']:.2f}"
+            if iou is not None:
+                title += f"\nIoU {iou:.2f}"
             ax.set_title(title, fontsize=7)
             if pts is not None:
                 ax.scatter(pts[:, 0] * 100, pts[:, 1] * 100, s=0.5, c=pts[:, 2], cmap="viridis", vmin=0.2275, vmax=0.28)
@@ -183,9 +181,10 @@ def _shapes(folder, targets, methods, cell, name) -> None:
 
 
 def _cloud(folder, target, method, cell):
+    """(result cloud, its IoU) of the method's lowest seed on the target, or (None, None)."""
+    from sculptbot.commands.eval_sculpt import cloud_name
     rs = sorted(cell[(target, method)], key=lambda r: r["seed"])
     if not rs:
-        return None
-    from sculptbot.commands.eval_sculpt import cloud_name
+        return None, None
     path = os.path.join(folder, "clouds", cloud_name(target, method, rs[0]["seed"]))
-    return np.load(path) if os.path.exists(path) else None
+    return (np.load(path) if os.path.exists(path) else None), rs[0].get("iou")

@@ -1,7 +1,7 @@
 """Messages between the world, the cameras and the arm. Robot frame, metres, unless a field says otherwise.
 
 A grasp action is [x, y, z, rz, d]: fingertip centre position (m), yaw about z (degrees, wrapped to
-[-90, 90)), and final fingertip separation d (m). See ../shared/NOTES.md §1 for the paper's ranges.
+[-90, 90)), and final fingertip separation d (m). See docs/NOTES.md §1 for the paper's ranges.
 """
 from __future__ import annotations
 

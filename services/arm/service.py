@@ -51,7 +51,7 @@ class ArmService(Service):
         backend: str = "franky"
         host: str = "172.16.0.2"  # the robot's FCI address; the simulated world's loopback address in sim
         topic: str = "arm"  # arm/grasp (queryable), arm/state (output)
-        # Workspace limits, checked before anything moves (NOTES.md section 1).
+        # Workspace limits, checked before anything moves (docs/NOTES.md section 1).
         x_range: tuple = (0.55, 0.63)
         y_range: tuple = (-0.035, 0.035)
         z_range: tuple = (0.19, 0.25)

@@ -1,4 +1,4 @@
-"""Camera extrinsics from a known 3D calibration object (the paper's method, NOTES.md §1).
+"""Camera extrinsics from a known 3D calibration object (the paper's method, docs/NOTES.md §1).
 
 Per camera, with the object standing on the stage: the depth image is deprojected; the table (the dominant
 plane in every view) gives "up", and the known stage height then leaves only the stage top and the object,

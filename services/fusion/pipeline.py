@@ -1,6 +1,6 @@
 """The fusion pipeline as pure functions: frames in, one 2048-point clay cloud (robot frame, metres) out.
 
-Steps (the paper's, NOTES.md §1): deproject each depth image with its intrinsics, transform to the robot
+Steps (the paper's, docs/NOTES.md §1): deproject each depth image with its intrinsics, transform to the robot
 frame, crop to the stage volume, keep the clay by colour in LAB space, remove statistical outliers, voxel
 average, close the shell with a base plane from the footprint outline at the stage height, and reduce to
 exactly 2048 points by seeded farthest point sampling (never with replacement: no duplicated points).
@@ -206,7 +206,7 @@ def base_plane(points: np.ndarray, top_z: float, band: float, spacing: float, ga
 
 def fps(points: np.ndarray, n: int, seed: int) -> np.ndarray:
     """Indices of `n` distinct points by farthest point sampling from a seeded start point. Uses open3d's
-    legacy implementation (the tensor one is 100x slower, NOTES.md §4); indices are recovered by lookup."""
+    legacy implementation (the tensor one is 100x slower, docs/NOTES.md §4); indices are recovered by lookup."""
     if len(points) < n:
         raise FusionError(f"only {len(points)} clay points, {n} needed")
     import open3d as o3d

@@ -22,7 +22,7 @@ STAGE_XY = np.array([0.6, 0.0])
 STAGE_TOP = 0.2275
 ROTATIONS = 60
 ROT_STEP_DEG = 6.0
-# The paper's action ranges (NOTES.md §1): networks see (a - LO) / (HI - LO).
+# The paper's action ranges (docs/NOTES.md §1): networks see (a - LO) / (HI - LO).
 ACTION_LO = np.array([0.55, -0.035, 0.19, -90.0, 0.005])
 ACTION_HI = np.array([0.63, 0.035, 0.25, 90.0, 0.05])
 CLOUD_KEYS = ("states", "next_states", "gt_states", "gt_next")

@@ -13,6 +13,7 @@ paper's ranges, a state under 64 points, an unknown resolution) is refused with 
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,7 +34,7 @@ class ModelService(Service):
         max_batch: int = 10000         # actions per score query
         max_predict_batch: int = 512   # actions per predict query
         chunk: int = 250               # actions per forward pass
-        threads: int = 1               # NOTES §4: torch processes sharing 2 cores use one thread each
+        threads: int = 1               # docs/NOTES.md §4: torch processes sharing 2 cores use one thread each
 
     def __init__(self, config=None, name=None):
         super().__init__(config, name)
@@ -109,12 +110,10 @@ class ModelService(Service):
         import torch
 
         from services.model.approximator import ApproximatorConfig, push_by_fingers
-        from services.model.dataset import ACTION_HI, ACTION_LO
         from services.model.dynamics import cd_to_target, predict_batch, to_scaled
         if not 0 < probes <= MAX_NOOP_PROBES:
             raise Refused(f"noop_probes must be in 0..{MAX_NOOP_PROBES}, got {probes}")
-        pool = torch.from_numpy(ACTION_LO + np.random.default_rng(NOOP_POOL_SEED).random((NOOP_POOL, 5))
-                                * (ACTION_HI - ACTION_LO)).float()
+        pool = _noop_pool()
         _, held = push_by_fingers(code["centroids"][0], pool, ApproximatorConfig())
         free = pool[~held.any(1)][:probes]
         if len(free) == 0:
@@ -140,6 +139,16 @@ class ModelService(Service):
             raise Refused(f"{len(bad)} action(s) outside the ranges [{ACTION_LO.tolist()}, {ACTION_HI.tolist()}], "
                           f"first at index {int(bad[0])}: {a[bad[0]].tolist()}")
         return torch.from_numpy(a.copy())
+
+
+@functools.cache
+def _noop_pool():
+    """The fixed pool the no-contact probes are drawn from (the same every query: replies stay deterministic)."""
+    import torch
+
+    from services.model.dataset import ACTION_HI, ACTION_LO
+    rng = np.random.default_rng(NOOP_POOL_SEED)
+    return torch.from_numpy(ACTION_LO + rng.random((NOOP_POOL, 5)) * (ACTION_HI - ACTION_LO)).float()
 
 
 def _cloud(points: np.ndarray, what: str, min_points: int):

@@ -1,6 +1,6 @@
 """Candidate grasps for one planning step, as (B, 5) arrays [x, y, z, rz_deg, d] in the robot frame.
 
-Three samplers (NOTES.md §1): the paper's geometric sampler (Algorithm 1), the authors' deployed-code
+Three samplers (docs/NOTES.md §1): the paper's geometric sampler (Algorithm 1), the authors' deployed-code
 variant of it (without its double degree conversion), and random shooting. Every one takes its randomness
 from the `rng` it is given (k-means gets an integer random_state drawn from it), never from global state,
 and every output is clipped into the paper's ranges.
@@ -11,7 +11,7 @@ import numpy as np
 
 from sculptbot.chamfer import SCALED_ORIGIN, to_scaled  # the code's scaled frame: (p - origin) * 10
 
-# The paper's ranges (NOTES.md §1): x, y, z (m), rz (deg), d (m).
+# The paper's ranges (docs/NOTES.md §1): x, y, z (m), rz (deg), d (m).
 ACTION_LOW = np.array([0.55, -0.035, 0.19, -90.0, 0.005])
 ACTION_HIGH = np.array([0.63, 0.035, 0.25, 90.0, 0.05])
 FINGER_WIDTH = 0.018      # the end-effector width of Algorithm 1: one fingertip's width (DEVELOPERS.md)

@@ -1,4 +1,4 @@
-"""The planner service (kind "planner"): one MPC step (horizon 1, NOTES.md §1) per query.
+"""The planner service (kind "planner"): one MPC step (horizon 1, docs/NOTES.md §1) per query.
 
 - "planner/plan" (queryable): PlanRequest (state, target, step, seed, points) -> PlanReply. The active
   planner proposes candidate grasps from a generator seeded by (config seed, request seed, step), never the

@@ -8,7 +8,7 @@
     st = sim.get_state(); other.set_state(st)  # save/restore; a fork is a state loaded elsewhere
     clouds = sim.try_actions(actions)        # (B, 2048, 3) what each grasp would leave; sim unchanged
 
-Geometry is DEVELOPERS.md "Cell geometry"; the physics choices are NOTES.md section 3 (see mpm_kernels.py).
+Geometry is DEVELOPERS.md "Cell geometry"; the physics choices are docs/NOTES.md section 3 (see mpm_kernels.py).
 The simulation runs in a 12 cm cube around the stage; coordinates are converted only at this API.
 Every ClaySim of one fidelity shares one Taichi engine per process and keeps its own state in numpy, so
 forks cost a copy, not a kernel compile. Importing this module does not import taichi; making a ClaySim does.
@@ -35,8 +35,8 @@ MIN_CLEARANCE = 0.001  # the arm never puts fingertips lower than stage top + 1 
 DOMAIN = 0.12  # edge of the simulated cube
 STAGE_Z_LOCAL = 0.015  # stage top above the cube's floor (the floor stands in for the table)
 
-# Material that behaved like modelling clay at this scale (NOTES.md 3), held in Taichi fields, except the
-# yield stress: E is far below real clay's (so the explicit time step stays affordable), which with NOTES'
+# Material that behaved like modelling clay at this scale (docs/NOTES.md §3), held in Taichi fields, except the
+# yield stress: E is far below real clay's (so the explicit time step stays affordable), which with docs/NOTES.md's
 # 2e4 Pa makes the elastic strain at yield ~13 % and the squeezed neck springs back 2-5 mm on release.
 # 8e3 Pa keeps the springback (measured) within ~2 mm; gravity stresses (~0.6 kPa) stay far below yield.
 MATERIAL = dict(density=1500.0, E=4.0e5, nu=0.3, yield_stress=8.0e3, finger_friction=0.5, stage_friction=1.0)
@@ -46,8 +46,8 @@ MATERIAL = dict(density=1500.0, E=4.0e5, nu=0.3, yield_stress=8.0e3, finger_fric
 class Fidelity:
     n_grid: int
     spacing: float  # particle lattice spacing at reset, metres
-    cfl: float = 0.7  # NOTES 3: stable, close to CFL 0.4 results
-    finger_speed: float = 0.8  # m/s per finger: a grasp is a few hundred substeps (NOTES 3)
+    cfl: float = 0.7  # docs/NOTES.md §3: stable, close to CFL 0.4 results
+    finger_speed: float = 0.8  # m/s per finger: a grasp is a few hundred substeps (docs/NOTES.md §3)
     settle_s: float = 0.004  # damped settle after closing and after opening
     settle_tau_s: float = 0.002  # damping time constant during the settle
     alpha_j: float = 0.02  # per-substep relaxation of J toward the grid density
@@ -257,7 +257,7 @@ class ClaySim:
         c = np.array([x, y, z]) - self.origin
         zb = c[2]
         if zb - self._stage_local[2] < 1.5 * self.dx:
-            zb = 0.0  # NOTES 3: a fingertip near the stage top is extended below it, or clay leaks under it
+            zb = 0.0  # docs/NOTES.md §3: a fingertip near the stage top is extended below it, or clay leaks under it
         eng.set_params(f_cx=c[0], f_cy=c[1], f_nx=math.cos(th), f_ny=math.sin(th), f_zb=zb,
                        f_zt=c[2] + FINGER_HEIGHT, f_hw=FINGER_WIDTH / 2, f_thick=FINGER_THICK,
                        f_margin=cfg.spacing / 2)
@@ -277,7 +277,7 @@ class ClaySim:
         contact = int(eng.nmoved[None])
         if on_closed is not None:
             on_closed((eng.x.to_numpy().astype(np.float64) + self.origin).astype(np.float32))
-        eng.zero_velocity()  # NOTES 3: fast fingers fling the clay unless stopped at d, then settled
+        eng.zero_velocity()  # docs/NOTES.md §3: fast fingers fling the clay unless stopped at d, then settled
         for _ in range(n_settle):
             eng.substep(h1, 0.0, damp, 1)
         # Release: the fingers open and retreat. They are removed at once rather than moved outward: a

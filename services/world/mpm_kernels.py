@@ -2,7 +2,7 @@
 
 One `Engine` per grid resolution per process holds the Taichi fields; simulator instances keep their own
 state as numpy arrays and load it into the engine when they run (see clay.py). Choices follow
-../shared/NOTES.md section 3:
+docs/NOTES.md section 3:
 
 - particle-to-grid is a *serialised* range loop: on CPU parallel float atomics are CAS loops, slower and
   not reproducible with 2 threads; the serial loop is fast and bitwise identical for any thread count;
@@ -85,7 +85,7 @@ class Engine:
         for I in ti.grouped(self.gm):
             self.gm[I] = 0.0
             self.gv[I] = ti.Vector.zero(ti.f32, 3)
-        # particle-to-grid, serialised (NOTES 3: fast and bitwise deterministic on CPU)
+        # particle-to-grid, serialised (docs/NOTES.md §3: fast and bitwise deterministic on CPU)
         ti.loop_config(serialize=self.serial_p2g)
         for p in range(n):
             Xp = self.x[p] * inv_dx
@@ -192,7 +192,7 @@ class Engine:
             vel = self._contact(vel, ti.Vector.zero(ti.f32, 3), nrm, self.p_mu_stage[None])
             if r <= self.p_anchor_r[None]:  # the screw holding the clay at the stage centre
                 vel = ti.Vector.zero(ti.f32, 3)
-        if fingers != 0:  # after the stage (NOTES 3: otherwise thin fingers leak)
+        if fingers != 0:  # after the stage (docs/NOTES.md §3: otherwise thin fingers leak)
             for si in ti.static(range(2)):
                 s = 1.0 - 2.0 * si
                 inside, a = self._in_finger(pos, s, h, 0.0)
