@@ -137,7 +137,7 @@ class Publisher:
     def put(self, msg) -> messages.Message:
         if self.cls is not None and not isinstance(msg, self.cls):
             raise TypeError(f"publisher on {self.topic} sends {self.cls.__name__}, not {type(msg).__name__}")
-        msg = msg.with_header(new_header(self.bus.instance, next(self._seq), self.bus.clock()))
+        msg = msg.with_header(new_header(self.bus.instance, next(self._seq), self.bus.clock(), msg.header.cause))
         if not self._buffer_lock.acquire(blocking=False):  # another thread is putting: no shared buffer
             self._pub.put(encode(msg))
             return msg
@@ -175,13 +175,14 @@ class IncomingQuery:
         return decode(self.payload, expect=cls)
 
     def reply(self, msg) -> None:
-        msg = msg.with_header(Header(self.bus.instance, next(self.bus._reply_seq), self.bus.clock()))
+        msg = msg.with_header(Header(self.bus.instance, next(self.bus._reply_seq), self.bus.clock(), msg.header.cause))
         data = encode(msg)
         self._finish("reply", data, lambda: self._q.reply(self._q.key_expr, data))
 
-    def reply_error(self, text: str, kind: str = "error") -> None:
+    def reply_error(self, text: str, kind: str = "error", cause=()) -> None:
+        """`cause`: the Header.cause of the service's ErrorReply (service.Causes), kept for replay."""
         data = encode(ErrorReply(error=text, kind=kind).with_header(
-            Header(self.bus.instance, next(self.bus._reply_seq), self.bus.clock())))
+            Header(self.bus.instance, next(self.bus._reply_seq), self.bus.clock(), cause)))
         self._finish("error", data, lambda: self._q.reply_err(data))
 
     def _finish(self, role: str, data: bytes, send: Callable) -> None:

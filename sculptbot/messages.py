@@ -1,7 +1,7 @@
 """Typed messages and their wire format.
 
 Every message is a dataclass registered under a schema name and a version. On the wire it is one msgpack
-map: {"schema": name, "version": v, "header": [source, seq, stamp_ns], "body": {field: value}}. Numpy arrays
+map: {"schema": name, "version": v, "header": [source, seq, stamp_ns(, cause)], "body": {field: value}}. Numpy arrays
 travel as {"__nd__": dtype, "shape": [...], "data": bytes} and decode as read-only views over the received
 bytes (numpy.frombuffer, no per-array copy).
 
@@ -54,10 +54,17 @@ _NAME_OF = {dt: name for name, dt in _DTYPES.items()}          # dtype -> name; 
 
 @dataclass(frozen=True)
 class Header:
-    """Transport metadata: who published, its per-publisher sequence number, and when (ns since epoch)."""
+    """Transport metadata: who published, its per-publisher sequence number, and when (ns since epoch).
+
+    `cause`, set on what a service emits (outputs and query replies, see service.Runner), says what led to it:
+    [n, events], n counting the instance's emissions (1, 2, ...) and events the inputs it handled since its
+    previous emission, in order, as runs [port, source, first_seq, last_seq] (port: an input name, "?name" for
+    a query on queryable `name`, "@start", "@tick"). It is what lets `replay --check` feed a service exactly
+    the inputs it handled live. Empty for everything else (then the wire header has three elements)."""
     source: str = ""
     seq: int = 0
     stamp_ns: int = 0
+    cause: Any = ()
 
 
 def array_field(dtype: str | None = None, shape: tuple | None = None, **kw) -> Any:
@@ -105,10 +112,28 @@ def _plain_fields(cls) -> bool:
                     for f in cls.__dataclass_fields__.values()))
 
 
-def _new_header(source, seq, stamp_ns) -> Header:
-    h = object.__new__(Header)  # a frozen dataclass: __init__ goes through object.__setattr__ three times
-    h.__dict__.update(source=source, seq=seq, stamp_ns=stamp_ns)
+def _new_header(source, seq, stamp_ns, cause=()) -> Header:
+    h = object.__new__(Header)  # a frozen dataclass: __init__ goes through object.__setattr__ four times
+    h.__dict__.update(source=source, seq=seq, stamp_ns=stamp_ns, cause=cause)
     return h
+
+
+def _valid_cause(cause) -> bool:
+    """[n >= 1, [[port, source, first, last], ...]] with str port and source, ints first <= last."""
+    if not (isinstance(cause, list) and len(cause) == 2 and type(cause[0]) is int and cause[0] >= 1
+            and isinstance(cause[1], list)):
+        return False
+    return all(isinstance(r, list) and len(r) == 4 and type(r[0]) is str and type(r[1]) is str
+               and type(r[2]) is int and type(r[3]) is int and r[2] <= r[3] for r in cause[1])
+
+
+def check_header(hdr) -> Header:
+    """The Header of a wire header list; MessageError when it is malformed."""
+    if (not isinstance(hdr, list) or len(hdr) not in (3, 4) or not isinstance(hdr[0], str)
+            or not all(isinstance(x, int) and not isinstance(x, bool) for x in hdr[1:3])
+            or (len(hdr) == 4 and not _valid_cause(hdr[3]))):
+        raise MessageError(f"bad message header {hdr!r}")
+    return _new_header(*hdr)
 
 
 @dataclass
@@ -257,7 +282,7 @@ def _encode(msg) -> bytes | list:
         else:
             body[name] = _pack_value(value)
     h = msg.header
-    header = [h.source, h.seq, h.stamp_ns]
+    header = [h.source, h.seq, h.stamp_ns, list(h.cause)] if h.cause else [h.source, h.seq, h.stamp_ns]
     pack = _packer().pack
     try:
         if big:
@@ -499,16 +524,16 @@ def decode(data: bytes | bytearray | memoryview, expect: type | None = None):
         raise MessageError("message schema, version or body has the wrong type")
     if (type(hdr) is not list or len(hdr) != 3 or type(hdr[0]) is not str
             or type(hdr[1]) is not int or type(hdr[2]) is not int):
-        if (not isinstance(hdr, list) or len(hdr) != 3 or not isinstance(hdr[0], str)
-                or not all(isinstance(x, int) and not isinstance(x, bool) for x in hdr[1:])):
-            raise MessageError(f"bad message header {hdr!r}")
+        header = check_header(hdr)  # the slow path: a cause, or something wrong
+    else:
+        header = _new_header(*hdr)
     try:
         cls = _REGISTRY[(schema, version)]
     except (KeyError, TypeError):
         cls = lookup(schema, version)
     if expect is not None and cls is not expect:
         raise MessageError(f"expected {expect.SCHEMA} v{expect.VERSION}, got {schema} v{version}")
-    return _build(cls, body, _new_header(*hdr))
+    return _build(cls, body, header)
 
 
 def peek_schema(data: bytes) -> tuple[str, int, Header]:
@@ -523,7 +548,7 @@ def peek_schema(data: bytes) -> tuple[str, int, Header]:
                 found[key] = unpacker.unpack()
             else:
                 unpacker.skip()
-        return found["schema"], found["version"], Header(*found["header"])
+        return found["schema"], found["version"], check_header(found["header"])
     except Exception:
         raise MessageError("payload is not a SculptBot message") from None
 
@@ -567,5 +592,5 @@ def json_schema(cls) -> dict:
     return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": f"{cls.SCHEMA} v{cls.VERSION}",
             "type": "object",
             "properties": {"schema": {"const": cls.SCHEMA}, "version": {"const": cls.VERSION},
-                           "header": {"type": "array", "description": "[source, seq, stamp_ns]"},
+                           "header": {"type": "array", "description": "[source, seq, stamp_ns] or [source, seq, stamp_ns, cause]"},
                            "body": _object_schema(cls)}}

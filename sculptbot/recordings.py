@@ -16,6 +16,7 @@ import dataclasses
 import io
 import json
 import math
+import mmap
 import os
 import struct
 import sys
@@ -26,9 +27,9 @@ import msgpack
 import zenoh
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
-from mcap.records import Channel, Footer, Metadata, Schema
+from mcap.records import Channel, Chunk, Footer, Metadata, Schema
 from mcap.records import Message as McapMessage
-from mcap.stream_reader import StreamReader
+from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from sculptbot import messages, schemas  # noqa: F401  (schemas: registers every type for peek/lookup)
@@ -86,11 +87,7 @@ def peek_header(payload: bytes) -> tuple[str, int, Header]:
                     break
             else:
                 unpacker.skip()
-        hdr = found["header"]
-        if not (isinstance(hdr, list) and len(hdr) == 3 and isinstance(hdr[0], str)
-                and all(isinstance(x, int) and not isinstance(x, bool) for x in hdr[1:])):
-            raise MessageError(f"bad message header {hdr!r}")
-        return found["schema"], found["version"], Header(*hdr)
+        return found["schema"], found["version"], messages.check_header(found["header"])
     except MessageError:
         raise
     except Exception as exc:  # not a map, missing keys, malformed or truncated msgpack
@@ -198,43 +195,133 @@ class Record:
     channel_id: int
 
 
-class RecordingReader:
-    """Linear scan of an MCAP file that stops cleanly where a killed writer stopped.
+class NotARecording(ValueError):
+    """The file is not MCAP at all (bad input, exit 2 at the command line)."""
 
-    After iterating: `finished` (the footer was reached), `error` (why the scan stopped early, if it did),
-    `metadata` (name, dict) in file order, `channels` and `schemas` by id."""
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+_RECORD_HEAD = struct.Struct("<BQ")  # opcode, length: the framing of every MCAP record
+_CHUNK_OPCODE = 0x06
+_MAX_OPCODE = 0x10  # the highest opcode the MCAP spec defines; anything above is damage
+
+
+class RecordingReader:
+    """A scan of an MCAP file that survives a killed writer and damage, and says what it could not read.
+
+    Records are framed here (opcode, length) and parsed by the mcap library one by one, so one bad record
+    costs only itself: a chunk whose CRC does not match its bytes is skipped and reported; where the framing
+    itself is broken the scan looks for the next chunk that parses with a valid CRC and goes on from there.
+    After iterating: `finished` (the footer was reached), `error` (why the scan stopped early: a file cut
+    short by a killed writer), `corrupt` (one line per damaged stretch, "corrupt at byte N: ..."), `metadata`
+    (name, dict) in file order, `channels` and `schemas` by id. A file that does not start with the MCAP magic
+    raises NotARecording."""
 
     def __init__(self, path: str):
         self.path = path
         self.finished = False
         self.error = ""
+        self.corrupt: list[str] = []
         self.metadata: list[tuple[str, dict]] = []
         self.channels: dict[int, Channel] = {}
         self.schemas: dict[int, Schema] = {}
 
-    def records(self) -> Iterator:
-        """Every Schema, Channel, Message and Metadata record, in file order."""
-        with open(self.path, "rb") as f:
-            reader = StreamReader(f, record_size_limit=1 << 31)
-            it = reader.records
-            while True:
+    def _open(self):
+        f = open(self.path, "rb")
+        size = os.path.getsize(self.path)
+        if size < len(MCAP_MAGIC) or f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            f.close()
+            raise NotARecording(f"{self.path} is not an MCAP recording (it does not begin with the MCAP magic "
+                                f"bytes; {size} bytes)")
+        return f, (mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) if size else b"")
+
+    @staticmethod
+    def _parse(data, pos: int, size: int):
+        """(record, end) of the record framed at pos; ValueError when it is not a valid record there."""
+        if pos + _RECORD_HEAD.size > size:
+            raise EOFError("record header cut short")
+        opcode, length = _RECORD_HEAD.unpack_from(data, pos)
+        end = pos + _RECORD_HEAD.size + length
+        if not 0 < opcode <= _MAX_OPCODE:
+            raise ValueError(f"no record begins here (opcode {opcode:#x})")
+        if end > size:
+            raise EOFError(f"a record of {length} bytes runs past the end of the file")
+        reader = StreamReader(io.BytesIO(data[pos:end]), skip_magic=True, emit_chunks=True)
+        try:
+            record = next(reader.records, None)
+        except (McapError, struct.error, EOFError, ValueError, UnicodeDecodeError) as exc:
+            raise ValueError(f"unreadable record ({type(exc).__name__}: {exc})") from None
+        return record, end
+
+    def _chunk_records(self, chunk: Chunk, pos: int) -> list:
+        try:
+            return breakup_chunk(chunk, validate_crc=True)
+        except CRCValidationError:
+            self.corrupt.append(f"corrupt at byte {pos}: a chunk of {len(chunk.data)} bytes fails its CRC "
+                                f"(messages logged {chunk.message_start_time}..{chunk.message_end_time} lost)")
+        except (McapError, struct.error, EOFError, ValueError, UnicodeDecodeError) as exc:
+            self.corrupt.append(f"corrupt at byte {pos}: a chunk's records do not parse ({type(exc).__name__})")
+        return []
+
+    def _resync(self, data, pos: int, size: int) -> int | None:
+        """The offset of the next chunk after pos that parses and passes its CRC, or None."""
+        at = pos
+        while True:
+            at = data.find(bytes([_CHUNK_OPCODE]), at + 1)
+            if at < 0:
+                return None
+            try:
+                record, _end = self._parse(data, at, size)
+            except (ValueError, EOFError):
+                continue
+            if isinstance(record, Chunk):
                 try:
-                    rec = next(it)
-                except StopIteration:
+                    breakup_chunk(record, validate_crc=True)
+                    return at
+                except (McapError, struct.error, EOFError, ValueError, UnicodeDecodeError):
+                    continue
+
+    def records(self) -> Iterator:
+        """Every Schema, Channel, Message and Metadata record (and the Footer), in file order."""
+        f, data = self._open()
+        size = len(data)
+        pos = len(MCAP_MAGIC)
+        try:
+            while pos < size:
+                try:
+                    record, end = self._parse(data, pos, size)
+                except EOFError as exc:  # the tail a killed writer left half written; everything before is intact
+                    self.error = f"cut short at byte {pos} of {size} ({exc})"
                     return
-                except (McapError, struct.error, EOFError, ValueError, UnicodeDecodeError) as exc:
-                    # A kill -9 leaves a record half written; everything before it is intact.
-                    self.error = f"{type(exc).__name__} at byte {f.tell()} of {os.path.getsize(self.path)}"
+                except ValueError as exc:
+                    found = self._resync(data, pos, size)
+                    if found is None:
+                        self.error = f"unreadable from byte {pos} of {size} ({exc})"
+                        if pos + _RECORD_HEAD.size + 64 < size:  # more than a torn tail: damage
+                            self.corrupt.append(f"corrupt at byte {pos}: {exc}; nothing readable after it")
+                        return
+                    self.corrupt.append(f"corrupt at byte {pos}: {exc}; {found - pos} bytes skipped to the "
+                                        f"next intact chunk")
+                    pos = found
+                    continue
+                inner = self._chunk_records(record, pos) if isinstance(record, Chunk) else [record]
+                pos = end
+                for rec in inner:
+                    if isinstance(rec, Schema):
+                        self.schemas[rec.id] = rec
+                    elif isinstance(rec, Channel):
+                        self.channels[rec.id] = rec
+                    elif isinstance(rec, Metadata):
+                        self.metadata.append((rec.name, dict(rec.metadata)))
+                    elif isinstance(rec, Footer):
+                        self.finished = True
+                    if isinstance(rec, (Schema, Channel, McapMessage, Metadata, Footer)):
+                        yield rec
+                if self.finished:
                     return
-                if isinstance(rec, Schema):
-                    self.schemas[rec.id] = rec
-                elif isinstance(rec, Channel):
-                    self.channels[rec.id] = rec
-                elif isinstance(rec, Metadata):
-                    self.metadata.append((rec.name, dict(rec.metadata)))
-                elif isinstance(rec, Footer):
-                    self.finished = True
-                yield rec
+        finally:
+            if not isinstance(data, bytes):
+                data.close()
+            f.close()
 
     def messages(self, topics: list[str] | None = None) -> Iterator[Record]:
         """Messages in log order (the recorder stamps and enqueues under one lock, so file order is log order).
@@ -265,15 +352,33 @@ class RecordingReader:
         return summary if summary is not None and summary.chunk_indexes else None
 
     def _indexed(self, summary, wanted) -> Iterator[Record]:
+        """Only the chunks the index says hold a wanted channel, each parsed and CRC-checked here."""
         self.finished = True
         self.channels, self.schemas = dict(summary.channels), dict(summary.schemas)
-        names = [c.topic for c in summary.channels.values() if wanted(c.topic)]
-        if not names:
+        ids = {cid for cid, c in summary.channels.items() if wanted(c.topic)}
+        if not ids:
             return
-        with open(self.path, "rb") as f:
-            for schema, ch, msg in make_reader(f).iter_messages(topics=names, log_time_order=False):
-                yield Record(ch.topic, msg.log_time, msg.publish_time, msg.sequence, msg.data,
-                             schema.name if schema else "", msg.channel_id)
+        f, data = self._open()
+        try:
+            for index in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+                if not ids & set(index.message_index_offsets):
+                    continue
+                pos = index.chunk_start_offset
+                try:
+                    chunk, _end = self._parse(data, pos, len(data))
+                except (ValueError, EOFError) as exc:
+                    self.corrupt.append(f"corrupt at byte {pos}: the indexed chunk is unreadable ({exc})")
+                    continue
+                for rec in self._chunk_records(chunk, pos) if isinstance(chunk, Chunk) else []:
+                    if isinstance(rec, McapMessage) and rec.channel_id in ids:
+                        ch = self.channels[rec.channel_id]
+                        schema = self.schemas.get(ch.schema_id)
+                        yield Record(ch.topic, rec.log_time, rec.publish_time, rec.sequence, rec.data,
+                                     schema.name if schema else "", rec.channel_id)
+        finally:
+            if not isinstance(data, bytes):
+                data.close()
+            f.close()
 
     def last_metadata(self, name: str) -> dict:
         found = [d for n, d in self.metadata if n == name]
@@ -318,7 +423,8 @@ def summarize(path: str) -> dict:
                 s["out_of_order"] += 1
         s["last"] = max(rec.sequence, s["last"] or 0)
     times = [v for t in topics.values() for v in (t["first"], t["last"])]
-    return {"path": path, "finished": reader.finished, "error": reader.error, "topics": topics,
+    return {"path": path, "finished": reader.finished, "error": reader.error, "corrupt": reader.corrupt,
+            "topics": topics,
             "streams": streams, "messages": sum(t["count"] for t in topics.values()),
             "start_ns": min(times) if times else 0, "end_ns": max(times) if times else 0,
             "recording": reader.last_metadata(START_METADATA), "stats": reader.last_metadata(STATS_METADATA)}
@@ -329,6 +435,8 @@ def format_info(s: dict) -> str:
     state = "finished" if s["finished"] else f"NOT finished ({s['error'] or 'no footer'}; `recordings recover` it)"
     lines = [f"file:      {s['path']} ({state})",
              f"messages:  {s['messages']} in {duration:.3f} s"]
+    for damage in s["corrupt"]:
+        lines.append(f"DAMAGED:   {damage} (`recordings recover` keeps every intact chunk)")
     if s["recording"]:
         lines.append(f"robot:     {s['recording'].get('robot', '?')}  topics: {s['recording'].get('topics', '**')}")
     st = s["stats"]
@@ -403,10 +511,11 @@ def recover(src: str, dst: str) -> dict:
             elif isinstance(rec, Metadata):
                 out.add_metadata(rec.name, rec.metadata)
         out.add_metadata("sculptbot.recovered", {"from": os.path.abspath(src), "messages": out.written,
-                                                 "source_finished": reader.finished, "stopped_at": reader.error})
+                                                 "source_finished": reader.finished, "stopped_at": reader.error,
+                                                 "damaged": "; ".join(reader.corrupt)})
     finally:
         out.close()
-    return {"messages": out.written, "finished": reader.finished, "error": reader.error}
+    return {"messages": out.written, "finished": reader.finished, "error": reader.error, "corrupt": reader.corrupt}
 
 
 # ------------------------------------------------------------------------------------------- CLI
@@ -434,23 +543,29 @@ def require_file(path: str) -> None:
 
 
 def cmd_info(args) -> int:
+    """Exit 1 when the file is damaged (its intact parts are still summarised)."""
     require_file(args.file)
-    print(format_info(summarize(args.file)))
-    return 0
+    summary = summarize(args.file)
+    print(format_info(summary))
+    return 1 if summary["corrupt"] else 0
 
 
 def cmd_cat(args) -> int:
     require_file(args.file)
     t0 = None
+    reader = RecordingReader(args.file)
     try:
-        for i, rec in enumerate(iter_messages(args.file, args.topics)):
+        for i, rec in enumerate(reader.messages(args.topics)):
             if args.limit is not None and i >= args.limit:
                 break
             t0 = rec.log_time if t0 is None else t0
             print(format_message(rec, t0))
     except BrokenPipeError:  # `| head`
         sys.stderr.close()
-    return 0
+        return 0
+    for damage in reader.corrupt:
+        print(f"DAMAGED: {damage}", file=sys.stderr)
+    return 1 if reader.corrupt else 0
 
 
 def cmd_recover(args) -> int:
@@ -458,4 +573,6 @@ def cmd_recover(args) -> int:
     r = recover(args.file, args.output)
     how = "was finished" if r["finished"] else f"stopped at {r['error'] or 'end of data (no footer)'}"
     print(f"recovered {r['messages']} messages into {args.output} (input {how})")
+    for damage in r["corrupt"]:
+        print(f"  skipped: {damage}")
     return 0

@@ -124,6 +124,7 @@ class Context:
         self._post = post
         self.now_ns = 0
         self.log = service.log
+        self.causes = Causes()
 
     def post(self, fn: Callable[["Context"], None]) -> None:
         """Run fn(ctx) on the service's event-loop thread, in order with its other events. For work that
@@ -137,10 +138,40 @@ class Context:
     def publish(self, output: str, msg) -> None:
         if output not in self.service.outputs:
             raise KeyError(f"{self.service.kind} has no declared output {output!r}")
-        self._publish(output, msg)
+        self._publish(output, self.causes.stamp(msg))
 
     def query(self, topic: str, request, reply_cls: type | None = None, timeout: float = 10.0):
         return self._query(topic, request, reply_cls, timeout)
+
+
+class Causes:
+    """What an instance handled since it last emitted: stamped on each output and reply as Header.cause.
+
+    Every event the Runner handles is noted (an input message by its publisher and sequence number, a query
+    by its requester and request number, start, a tick by its time); each emission takes the events noted
+    since the previous one, numbered. So the emissions of one instance, in order, list exactly the events it
+    handled up to its last emission, which `replay --check` feeds it again (see replay.py). Consecutive
+    messages of one publisher on one input are one run, so a steady stream costs one entry per emission."""
+
+    def __init__(self):
+        self.emitted = 0
+        self.events: list[list] = []
+        self._lock = threading.Lock()  # a worker thread may publish while the loop notes an event
+
+    def note(self, port: str, source: str, seq: int) -> None:
+        with self._lock:
+            last = self.events[-1] if self.events else None
+            if (last is not None and last[0] == port and last[1] == source and last[3] + 1 == seq
+                    and not port.startswith("@")):  # "@tick" and the like carry a time, not a sequence
+                last[3] = seq
+            else:
+                self.events.append([port, source, seq, seq])
+
+    def stamp(self, msg):
+        with self._lock:
+            self.emitted += 1
+            cause, self.events = [self.emitted, self.events], []
+        return msg.with_header(Header(cause=cause))
 
 
 class Runner:
@@ -160,6 +191,7 @@ class Runner:
 
     def start(self, now_ns: int) -> None:
         self.ctx.now_ns = now_ns
+        self.ctx.causes.note("@start", "", now_ns)
         self.service.start(self.ctx)
 
     def message(self, name: str, payload: bytes) -> None:
@@ -170,6 +202,7 @@ class Runner:
             self._fail(f"malformed message on input {name!r} ({spec.topic}): {exc}")
             return
         self.ctx.now_ns = msg.header.stamp_ns
+        self.ctx.causes.note(name, msg.header.source, msg.header.seq)
         try:
             self.service.on_message(self.ctx, name, msg)
             self.handled += 1
@@ -185,6 +218,7 @@ class Runner:
             self._fail(f"malformed request on {name!r} ({spec.topic}): {exc}")
             return ErrorReply(error=f"bad request on {spec.topic}: {exc}", kind="bad_request")
         self.ctx.now_ns = request.header.stamp_ns
+        self.ctx.causes.note(f"?{name}", request.header.source, request.header.seq)
         return self._answer(name, lambda: self.service.on_query(self.ctx, name, request))
 
     def resolve(self, name: str, pending: Pending):
@@ -202,17 +236,18 @@ class Runner:
             if spec.reply is not None and not isinstance(reply, spec.reply):
                 raise TypeError(f"handler returned {type(reply).__name__}, declared {spec.reply.__name__}")
             self.handled += 1
-            return reply
         except Refused as exc:
             self.errors += 1
             self.last_error = str(exc)
-            return ErrorReply(error=str(exc), kind=exc.kind)
+            reply = ErrorReply(error=str(exc), kind=exc.kind)
         except Exception as exc:
             self._fail(f"query {name!r} failed: {type(exc).__name__}: {exc}\n{traceback.format_exc()}")
-            return ErrorReply(error=f"{type(exc).__name__}: {exc}", kind="failed")
+            reply = ErrorReply(error=f"{type(exc).__name__}: {exc}", kind="failed")
+        return self.ctx.causes.stamp(reply)
 
     def tick(self, now_ns: int) -> None:
         self.ctx.now_ns = now_ns
+        self.ctx.causes.note("@tick", "", now_ns)
         try:
             self.service.on_tick(self.ctx)
         except Exception as exc:
@@ -221,6 +256,7 @@ class Runner:
     def call(self, fn: Callable, now_ns: int) -> None:
         """Run work posted with ctx.post."""
         self.ctx.now_ns = now_ns
+        self.ctx.causes.note("@call", "", now_ns)
         try:
             fn(self.ctx)
         except Exception as exc:
@@ -392,7 +428,7 @@ def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading
                 if isinstance(reply, Pending):
                     reply.future.add_done_callback(lambda _f, n=name, q=q, p=reply: events.put(("done", n, q, p)))
                 elif isinstance(reply, ErrorReply):
-                    q.reply_error(reply.error, reply.kind)
+                    q.reply_error(reply.error, reply.kind, cause=reply.header.cause)
                 else:
                     q.reply(reply)
     finally:

@@ -24,6 +24,7 @@ from tests.conftest import ROOT, sculptbot_cmd, start, stop
 PUBLISHER = r"""
 import sys, time
 import numpy as np
+import pytest
 from sculptbot.bus import Bus, BusConfig, QueryError
 from sculptbot.schemas import Numbers, Tick, Total
 robot, endpoint, n, period, queries = sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), int(sys.argv[5])
@@ -287,3 +288,59 @@ def test_topic_reads_use_the_index_and_match_a_linear_scan(tmp_path):
     assert [(r.log_time, r.sequence) for r in indexed] == [(m.log_time, m.sequence) for m in linear
                                                             if reader.channels[m.channel_id].topic == "demo/t"]
     assert [r.sequence for r in iter_messages(str(path), ["camera/*"])] == [1, 2, 3, 4]
+
+
+def _small_chunks(path, n=200):
+    w = RecordingWriter(str(path), chunk_size=2000)
+    t0 = 1_700_000_000_000_000_000
+    for i in range(1, n + 1):
+        w.write("demo/t", _tick("A", i, t0 + i), t0 + i)
+    w.close()
+    return path.read_bytes()
+
+
+def _chunk_offsets(data: bytes) -> list[int]:
+    from mcap.reader import make_reader
+    import io
+    return sorted(c.chunk_start_offset for c in make_reader(io.BytesIO(data)).get_summary().chunk_indexes)
+
+
+@pytest.mark.parametrize("where", ["data", "framing"])
+def test_damage_is_reported_and_recover_keeps_every_intact_chunk(tmp_path, capsys, where):
+    """Flipped bytes inside one chunk's data fail its CRC; flipped bytes in its framing (opcode and length)
+    break the record structure. Either way `recordings info` says "corrupt at byte N", readers skip only that
+    chunk, in both the linear and the indexed path, and `recover` keeps all the others."""
+    path, damaged, fixed = tmp_path / "full.mcap", tmp_path / "damaged.mcap", tmp_path / "fixed.mcap"
+    data = bytearray(_small_chunks(path))
+    offsets = _chunk_offsets(bytes(data))
+    victim = offsets[len(offsets) // 2]
+    if where == "data":
+        data[victim + 200: victim + 204] = b"\xde\xad\xbe\xef"
+    else:
+        data[victim: victim + 9] = b"\xff" * 9
+    damaged.write_bytes(bytes(data))
+
+    assert cli.main(["recordings", "info", str(damaged)]) == 1
+    out = capsys.readouterr().out
+    assert f"corrupt at byte {victim}" in out, out
+    everything = list(range(1, 201))
+    linear = [r.sequence for r in iter_messages(str(damaged))]
+    assert 150 < len(linear) < 200 and set(linear) < set(everything) and linear == sorted(linear)
+    reader = RecordingReader(str(damaged))
+    if where == "data":  # the summary is intact: the indexed path reads only wanted chunks, and checks them
+        assert [r.sequence for r in reader.messages(["demo/**"])] == linear
+        assert reader.corrupt and f"byte {victim}" in reader.corrupt[0]
+    assert cli.main(["recordings", "recover", str(damaged), "-o", str(fixed)]) == 0
+    assert "skipped: corrupt at byte" in capsys.readouterr().out
+    recovered = RecordingReader(str(fixed))
+    assert [r.sequence for r in recovered.messages()] == linear and recovered.finished and not recovered.corrupt
+
+
+def test_a_file_that_is_not_mcap_is_refused(tmp_path, capsys):
+    path = tmp_path / "hello.mcap"
+    path.write_bytes(b"hello world " * 100)
+    for argv in (["recordings", "info", str(path)], ["recordings", "cat", str(path)],
+                 ["replay", str(path), "--check", "fusion"]):
+        assert cli.main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert "is not an MCAP recording" in err and "Traceback" not in err, err

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 import subprocess
 import threading
 import time
@@ -160,17 +161,18 @@ def test_check_honest_and_tampered(router, tmp_path):
     assert rc == 1, out
     assert "DIVERGENCE in doubler" in out and "demo/doubled" in out and "message #" in out and "value" in out
 
-    # The first and second outputs after the aligned start are checked as strictly as any other. (Outputs
-    # answering ticks the recorder missed, if any, come before that start: nothing can check them.)
-    ticks = [decode(r.payload).count for r in RecordingReader(str(path)).messages(["demo/ticks"])]
+    # The first and second outputs are checked as strictly as any other: the recorded causes say exactly which
+    # ticks the doubler handled, so nothing is aligned by guesswork. (An output answering a tick the recorder
+    # missed, if any, cannot be checked: its input is not in the file.)
+    ticks = {decode(r.payload).count for r in RecordingReader(str(path)).messages(["demo/ticks"])}
     outputs = [decode(r.payload).count for r in RecordingReader(str(path)).messages(["demo/doubled"])]
-    first = next(i for i, count in enumerate(outputs, 1) if count >= ticks[0])
+    first = next(i for i, count in enumerate(outputs, 1) if count in ticks)
     for n in (first, first + 1):
         early = tmp_path / f"tampered_output_{n}.mcap"
         _rewrite(path, early, _tamper_nth("demo/doubled", n, lambda m: dataclasses.replace(m, value=m.value + 1)))
         rc, out = _check(early, "doubler")
         assert rc == 1, out
-        assert f"message #{n - first + 1} " in out and "value" in out and "count" not in out, out
+        assert f"message #{n} " in out and "value" in out and "count" not in out, out
 
     def wrong_total(trace):
         if trace.role != "reply":
@@ -242,7 +244,7 @@ def test_check_answers_outgoing_queries_from_the_recording(router, tmp_path, mon
 
     rc, out = _check(path, "relay", "adder")
     assert rc == 0, out
-    outgoing = int(out.split("outputs and ")[1].split(" outgoing")[0])
+    outgoing = int(re.search(r"(\d+) outgoing queries identical", out).group(1))
     assert "OK relay" in out and outgoing >= 10, out
 
     def bump(trace_role, field):
@@ -268,13 +270,13 @@ def test_check_answers_outgoing_queries_from_the_recording(router, tmp_path, mon
     assert rc == 1 and "outgoing query" in out and "(request)" in out and "values" in out, out
 
 
-# --------------------------------------------------------------------------------- start alignment, offline
+# --------------------------------------------------------------------------------- exact causes, offline
 
-def _doubler_recording(path, ticks=30, service_missed=0, recorder_missed=0, tamper=None):
-    """A doubler's recording written directly: ticks 1..N at 20 Hz, the doubler's output 1 ms after each tick
-    it got. The service missed its first `service_missed` ticks, the recorder its first `recorder_missed`
-    ticks (not their outputs). `tamper`: the n-th output after the aligned start (counting only outputs of
-    ticks both got) is recorded with a wrong value."""
+def _doubler_recording(path, ticks=30, service_missed=(), recorder_missed=(), tamper=None):
+    """A doubler's recording written directly, causes included as a live doubler stamps them: ticks 1..N at
+    20 Hz, the doubler's output 1 ms after each tick it got. The service missed the ticks numbered in
+    `service_missed`, the recorder those in `recorder_missed` (not their outputs). `tamper`: the n-th output
+    whose tick the recording holds is recorded with a wrong value."""
     from sculptbot.example_services import Doubler
     from sculptbot.schemas import ServiceInfo
     service = Doubler()
@@ -284,50 +286,68 @@ def _doubler_recording(path, ticks=30, service_missed=0, recorder_missed=0, tamp
                        inputs={n: i.topic for n, i in service.inputs.items()},
                        outputs={n: o.topic for n, o in service.outputs.items()}, queryables={})
     w.write("_info/doubler", encode(info.with_header(Header(inst, 1, T0))), T0)
-    seq, checked = 0, 0
+    seq, checked, window = 0, 0, [["@start", "", T0, T0]]
     for i in range(1, ticks + 1):
         t = T0 + i * 50_000_000
-        if i > recorder_missed:
+        if i not in recorder_missed:
             w.write("demo/ticks", encode(Tick(count=i, value=float(i)).with_header(Header("tkr", i, t))), t)
-        if i > service_missed:
+        if i not in service_missed:
             seq += 1
             value = 2.0 * i
-            if i > recorder_missed:
+            if i not in recorder_missed:
                 checked += 1
                 value += 1.0 if checked == tamper else 0.0
-            w.write("demo/doubled", encode(Tick(count=i, value=value).with_header(Header(inst, seq, t + 10**6))),
-                    t + 10**6)
+            cause = [seq, window + [["ticks", "tkr", i, i]]]
+            window = []
+            w.write("demo/doubled", encode(Tick(count=i, value=value).with_header(
+                Header(inst, seq, t + 10**6, cause))), t + 10**6)
     w.close()
 
 
-
-@pytest.mark.parametrize("service_missed, recorder_missed", [(0, 0), (1, 0), (5, 0), (0, 1), (0, 4), (2, 3)])
+@pytest.mark.parametrize("service_missed, recorder_missed", [
+    ((), ()), ((1,), ()), ((1, 2, 3, 4, 5), ()), ((), (1,)), ((), (1, 2, 3, 4)), ((1, 2), (1, 2, 3)),
+    ((7, 8, 15), ()), ((), (6, 20)), ((3, 9), (4, 10, 11))])
 @pytest.mark.parametrize("tamper", [None, 1, 2, 12])
-def test_check_alignment_never_hides_a_divergence(tmp_path, service_missed, recorder_missed, tamper):
-    """A recording that misses leading messages (the service's, or the recorder's) passes; a wrong output
-    right after the aligned start, or anywhere later, is a divergence reported on that output."""
+def test_check_is_exact_and_never_hides_a_divergence(tmp_path, service_missed, recorder_missed, tamper):
+    """Ticks the service missed (leading or in the middle) are not fed to it, ticks the recorder missed make
+    their outputs uncheckable (said, not blamed), and a wrong output anywhere else is a divergence reported on
+    that very output: the first one checked included."""
     path = tmp_path / "doubler.mcap"
     _doubler_recording(path, service_missed=service_missed, recorder_missed=recorder_missed, tamper=tamper)
     rc, out = _check(path, "doubler")
+    unchecked = len(set(recorder_missed) - set(service_missed))
     if tamper is None:
         assert rc == 0 and "OK doubler" in out, out
-        if service_missed > recorder_missed:
-            assert f"the first {service_missed - recorder_missed} recorded inputs never reached" in out, out
+        assert f"{30 - len(service_missed) - unchecked} outputs" in out, out
+        assert ("not checkable" in out) == bool(unchecked), out
     else:
         assert rc == 1 and "DIVERGENCE in doubler" in out, out
-        assert f"message #{tamper} " in out and "value" in out and "count" not in out, out
+        got = [i for i in range(1, 31) if i not in service_missed]  # the ticks it answered, in order
+        tampered = [i for i in got if i not in recorder_missed][tamper - 1]
+        assert f"message #{got.index(tampered) + 1} " in out and "value" in out and "count" not in out, out
 
 
 def test_check_outputs_of_unrecorded_inputs_are_not_compared(tmp_path):
-    """The outputs answering ticks the recorder missed come before the aligned start: they cannot be checked
-    (their inputs are not in the file), so a change there passes; the next output cannot."""
+    """An output answering a tick the recorder missed cannot be checked (its input is not in the file), so a
+    change there passes, with a note; the next output is checked."""
     path = tmp_path / "doubler.mcap"
-    _doubler_recording(path, recorder_missed=3)
+    _doubler_recording(path, recorder_missed=(1, 2, 3))
     unverifiable = tmp_path / "unverifiable.mcap"
     _rewrite(path, unverifiable, _tamper_nth("demo/doubled", 2, lambda m: dataclasses.replace(m, value=m.value + 1)))
     rc, out = _check(unverifiable, "doubler")
-    assert rc == 0 and "the recorder missed the service's first inputs" in out, out
+    assert rc == 0 and "3 stretch(es) not checkable" in out and "is not in the recording" in out, out
     first_checked = tmp_path / "first_checked.mcap"
     _rewrite(path, first_checked, _tamper_nth("demo/doubled", 4, lambda m: dataclasses.replace(m, value=m.value + 1)))
     rc, out = _check(first_checked, "doubler")
-    assert rc == 1 and "message #1 " in out and "value" in out, out
+    assert rc == 1 and "message #4 " in out and "value" in out, out
+
+
+def test_check_refuses_a_damaged_recording_and_blames_no_service(tmp_path):
+    path = tmp_path / "doubler.mcap"
+    _doubler_recording(path)
+    data = bytearray(path.read_bytes())
+    data[len(data) // 3] ^= 0xFF  # a byte inside the one chunk
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data))
+    rc, out = _check(damaged, "doubler")
+    assert rc == 2 and "corrupt at byte" in out and "DIVERGENCE" not in out, out
