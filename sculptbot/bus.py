@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import zenoh
+import zenoh.ext
 
 from sculptbot import messages
 from sculptbot.messages import Header, MessageError, decode, encode, encode_into
@@ -31,6 +32,7 @@ log = logging.getLogger("sculptbot.bus")
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 TRACE, HEARTBEAT, LIVE, INFO = "_trace", "_heartbeat", "_live", "_info"
+RETAINED = "_retained"  # the custodian's queryable: _retained/<a retained output's topic> (custodian.py)
 
 
 MISSING_AFTER_S = 8.0   # a query with no live service on its namespace fails after this (issue: within 10 s)
@@ -105,6 +107,8 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
     if cfg.listen:
         conf.insert_json5("listen/endpoints", json.dumps(cfg.listen))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+    # zenoh-ext advanced publishers (retained state, custodian.py) stamp their samples: they need timestamps.
+    conf.insert_json5("timestamping/enabled", "true")
     if cfg.shared_memory is not None:
         conf.insert_json5("transport/shared_memory/enabled", json.dumps(cfg.shared_memory))
     return conf
@@ -124,10 +128,15 @@ def open_session(cfg: BusConfig) -> zenoh.Session:
 class Publisher:
     """Typed publisher: fills in the header (instance id, per-publisher sequence, publish time)."""
 
-    def __init__(self, bus: "Bus", topic: str, cls: type | None):
+    def __init__(self, bus: "Bus", topic: str, cls: type | None, retained: bool = False):
         self.bus, self.topic, self.cls = bus, topic, cls
         self.key = bus.key(topic)
-        self._pub = bus.session.declare_publisher(self.key, congestion_control=zenoh.CongestionControl.BLOCK)
+        if retained:  # the last sample stays available to late joiners that ask for history
+            self._pub = zenoh.ext.declare_advanced_publisher(
+                bus.session, self.key, congestion_control=zenoh.CongestionControl.BLOCK,
+                cache=zenoh.ext.CacheConfig(max_samples=1), publisher_detection=True)
+        else:
+            self._pub = bus.session.declare_publisher(self.key, congestion_control=zenoh.CongestionControl.BLOCK)
         self._seq = itertools.count(1)
         # A payload with a large array is encoded into this reused buffer (zenoh copies it during put): see
         # messages.encode_into. One buffer per publisher, the size of its last such message.
@@ -221,8 +230,9 @@ class Bus:
         return key[len(self.prefix) + 1:] if key.startswith(self.prefix + "/") else key
 
     # ----------------------------------------------------------------------------------- pub/sub
-    def publisher(self, topic: str, cls: type | None = None) -> Publisher:
-        pub = Publisher(self, topic, cls)
+    def publisher(self, topic: str, cls: type | None = None, retained: bool = False) -> Publisher:
+        """retained=True: a zenoh-ext advanced publisher that keeps its last sample for late joiners."""
+        pub = Publisher(self, topic, cls, retained)
         self._declared.append(pub)
         return pub
 

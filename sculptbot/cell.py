@@ -9,6 +9,7 @@
 """
 from __future__ import annotations
 
+import logging
 import signal
 import subprocess
 import sys
@@ -24,9 +25,23 @@ from sculptbot.schemas import (CameraFrame, GraspRequest, GraspResult, GroundTru
 TRIGGER_TOPIC = "camera/trigger"
 
 
+RIDE_OUT_S = 180.0  # how long observe, plan and named grasps wait for a restarting service
+RETRY_FIRST_S, RETRY_MAX_S = 0.5, 8.0
+RETRY_KINDS = {"timeout", "missing", "busy", "unavailable"}  # QueryError kinds worth asking again
+
+log = logging.getLogger("sculptbot.cell")
+
+
+class ObservationError(RuntimeError):
+    """Fusion answered a capture round with an error (a camera missing, say): a new round may succeed."""
+    kind = "unavailable"
+
+
 class Cell:
-    def __init__(self, cfg: BusConfig, cameras: tuple[str, ...] = ("cam0", "cam1", "cam2", "cam3")):
+    def __init__(self, cfg: BusConfig, cameras: tuple[str, ...] = ("cam0", "cam1", "cam2", "cam3"),
+                 ride_out_s: float = RIDE_OUT_S):
         self.bus = Bus(cfg)
+        self.ride_out_s = ride_out_s
         self.cameras = tuple(cameras)
         self._frames: dict[tuple[str, int], CameraFrame] = {}
         self._cv = threading.Condition()
@@ -77,7 +92,11 @@ class Cell:
                 self._cv.wait(left)
 
     def observe(self, timeout: float = 60.0) -> tuple[PointCloud, dict[str, CameraFrame]]:
-        """One capture round and the clay cloud fusion made of it. Raises if fusion reports an error."""
+        """One capture round and the clay cloud fusion made of it, retried (a new round) while a camera, fusion
+        or the world is missing or restarting, for up to ride_out_s. Raises if fusion reports an error."""
+        return self._ride_out("observe", lambda: self._observe_once(timeout))
+
+    def _observe_once(self, timeout: float) -> tuple[PointCloud, dict[str, CameraFrame]]:
         frames = self.capture(timeout)
         rnd = self._round
         deadline = time.monotonic() + timeout
@@ -89,18 +108,37 @@ class Cell:
                 self._cv.wait(left)
             cloud = self._clouds.pop(rnd)
         if cloud.status != "ok":
-            raise RuntimeError(f"fusion failed on round {rnd}: {cloud.status}")
+            raise ObservationError(f"fusion failed on round {rnd}: {cloud.status}")
         return cloud, frames
 
-    def grasp(self, action, timeout: float = 120.0) -> GraspResult:
-        return self.bus.query("arm/grasp", GraspRequest(action=np.asarray(action, dtype=np.float64)),
-                              GraspResult, timeout=timeout)
+    def grasp(self, action, timeout: float = 120.0, grasp_id: str = "") -> GraspResult:
+        """With a grasp_id the request may be sent again safely (the arm runs a named grasp once), so it
+        rides out an arm that is restarting or reconnecting to its robot."""
+        request = GraspRequest(action=np.asarray(action, dtype=np.float64), grasp_id=grasp_id)
+        ask = lambda: self.bus.query("arm/grasp", request, GraspResult, timeout=timeout)  # noqa: E731
+        return self._ride_out("arm/grasp", ask) if grasp_id else ask()
 
     def plan(self, state, target, step: int, seed: int = 0, timeout: float = 600.0) -> PlanReply:
-        """One MPC step from the planner service."""
-        return self.bus.query("planner/plan", PlanRequest(state=np.asarray(state, np.float32),
-                                                          target=np.asarray(target, np.float32), step=step, seed=seed),
-                              PlanReply, timeout=timeout)
+        """One MPC step from the planner service (rides out a planner or model restart)."""
+        request = PlanRequest(state=np.asarray(state, np.float32), target=np.asarray(target, np.float32), step=step,
+                              seed=seed)
+        return self._ride_out("planner/plan",
+                              lambda: self.bus.query("planner/plan", request, PlanReply, timeout=timeout))
+
+    def _ride_out(self, what: str, call):
+        """call(), retried with backoff while a service it needs is missing, restarting or busy, for up to
+        ride_out_s. Refusals of the request itself (bad_request, failed) are raised at once."""
+        t0, delay = time.monotonic(), RETRY_FIRST_S
+        while True:
+            try:
+                return call()
+            except (QueryError, ObservationError, TimeoutError) as exc:
+                kind = getattr(exc, "kind", "timeout")
+                if kind not in RETRY_KINDS or time.monotonic() - t0 + delay > self.ride_out_s:
+                    raise
+                log.warning("%s: %s (%s); retrying in %.1f s", what, exc, kind, delay)
+                time.sleep(delay)
+                delay = min(2 * delay, RETRY_MAX_S)
 
     def world(self, command: str, name: str = "", timeout: float = 60.0, **args) -> WorldReply:
         return self.bus.query("world/command", WorldCommand(command=command, name=name, args=args or None),
@@ -141,4 +179,4 @@ def stop_process(proc: subprocess.Popen, timeout: float = 30.0) -> None:
             proc.wait()
 
 
-__all__ = ["Cell", "QueryError", "TRIGGER_TOPIC", "spawn_sculptbot", "stop_process"]
+__all__ = ["Cell", "ObservationError", "QueryError", "TRIGGER_TOPIC", "spawn_sculptbot", "stop_process"]

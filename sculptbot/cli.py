@@ -13,6 +13,7 @@ COMMANDS = {
     "run": "sculptbot.commands.core",
     "router": "sculptbot.commands.core",
     "up": "sculptbot.launch",
+    "custodian": "sculptbot.custodian",
     "status": "sculptbot.status",
     "record": "sculptbot.recorder",
     "recordings": "sculptbot.recordings",

@@ -9,6 +9,7 @@ observed before and after (sculptbot/chamfer.py).
 from __future__ import annotations
 
 import time
+import uuid
 
 import numpy as np
 
@@ -16,18 +17,24 @@ from sculptbot.chamfer import chamfer_scaled
 
 
 def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, log=print, on_grasp=None,
-                keep_going: bool = False) -> dict:
+                keep_going: bool = False, max_failures: int = 6) -> dict:
     """Returns {"steps": [...], "start": (N, 3), "result": (N, 3), "grasps", "initial_cd", "final_cd",
     "stop", "seconds"}. The caller resets the clay first if it wants the start cylinder.
     on_grasp(step, cloud_before, result, cloud_after), if given, sees every executed grasp (datasets).
     keep_going: execute the planner's best candidate even when it says no candidate improves (a
-    demonstrator that keeps working for the whole budget); the grasp budget still ends the episode."""
+    demonstrator that keeps working for the whole budget); the grasp budget still ends the episode.
+    A grasp that did not complete (GraspResult.status) is re-planned from a new observation, at most
+    max_failures times per episode; each grasp is named (grasp_id) so that a repeat never runs twice."""
     target = np.asarray(target, np.float32)
     cloud, _ = cell.observe()
     start = np.asarray(cloud.points)
     steps: list[dict] = []
     t0 = time.monotonic()
-    for step in range(max_grasps + 1):
+    episode_id = uuid.uuid4().hex[:8]
+    failures: list[str] = []
+    step = -1
+    while step < max_grasps:
+        step += 1
         observed = chamfer_scaled(cloud.points, target)
         if step == max_grasps:  # the grasp budget: observe the result, plan nothing more
             steps.append({"step": step, "observed_cd": observed, "planner": "", "candidates": 0, "action": None,
@@ -44,9 +51,20 @@ def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, l
         if plan.stop and not (keep_going and plan.reason == "no_improvement"):
             log(f"step {step}: observed CD {observed:.4f}; planner {plan.planner} stops ({plan.reason})")
             break
-        result = cell.grasp(plan.action)
+        result = cell.grasp(plan.action, grasp_id=f"{episode_id}:{step}:{len(failures)}")
         if not result.ok:
-            raise RuntimeError(f"step {step}: the grasp failed: {result.error}")
+            # The robot faulted, or the arm or the world restarted under the grasp before it squeezed (or
+            # while: GraspResult.status says which). The step is planned again from a fresh observation, with
+            # a new grasp id: nothing is sent twice. (A grasp interrupted after its squeeze is ok: it counts.)
+            failures.append(f"step {step}: {result.status}: {result.error}")
+            log(f"step {step}: the grasp did not complete ({result.status}: {result.error}); observing again "
+                "and re-planning this step")
+            if len(failures) > max_failures:
+                raise RuntimeError(f"{len(failures)} grasps did not complete, the last: {failures[-1]}")
+            steps.pop()
+            cloud, _ = cell.observe()
+            step -= 1  # the same step again
+            continue
         before = cloud
         cloud, _ = cell.observe()
         if on_grasp is not None:
@@ -59,5 +77,6 @@ def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, l
     grasps = sum(1 for s in steps if s["executed"])
     final = steps[-1]["observed_cd"] if not steps[-1]["executed"] else steps[-1]["observed_cd_after"]
     return {"steps": steps, "start": start, "result": np.asarray(cloud.points), "grasps": grasps,
+            "failed_grasps": failures,
             "initial_cd": steps[0]["observed_cd"], "final_cd": final, "stop": steps[-1]["stop"],
             "seconds": time.monotonic() - t0}

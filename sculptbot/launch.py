@@ -23,6 +23,9 @@ Bus settings (in `bus`, `machines.NAME`): mode, connect, listen, config (a zenoh
 multicast_scouting. When no connect is given, processes connect to the router of this file (a wildcard
 listen address becomes 127.0.0.1), or to tcp/127.0.0.1:7447 with `router: false`.
 
+With the router `up` starts the custodian (custodian.py), which keeps the services' retained state (the
+planner's choice, the world's clay) so that a restarted service carries on where it was.
+
 Restarts: 0.5 s after the first exit, doubling to 30 s while it keeps failing; back to 0.5 s once it has run
 30 s. Ctrl-C / SIGTERM stops services (SIGTERM, then SIGKILL after --stop-timeout), then the router; exit 0.
 Children get SIGTERM if `up` itself dies (Linux parent-death signal), so nothing is orphaned.
@@ -60,7 +63,7 @@ BUS_KEYS = {"mode", "connect", "listen", "config", "no_shm", "multicast_scouting
 TOP_KEYS = {"robot", "router", "bus", "machines", "services"}
 
 NAME = re.compile(r"[A-Za-z0-9_.-]+")
-RESERVED = {"router", "up"}  # the names `up` prefixes its own and the router's lines with
+RESERVED = {"router", "up", "custodian"}  # the names `up` prefixes its own, the router's and the custodian's lines with
 
 BACKOFF_START_S, BACKOFF_MAX_S, BACKOFF_RESET_AFTER_S = 0.5, 30.0, 30.0
 
@@ -210,6 +213,9 @@ def plan(doc: dict, machine: str | None = None, python: str = sys.executable) ->
             cmd.append("--no-shm")
         entries.append(Entry("router", cmd, bool(router.get("restart", True)), is_router=True,
                              ready=next(filter(None, map(tcp_address, listen)), None), kind="router"))
+    if (router is not False and _runs_on(router.get("machine"), machine)) or (router is False and machine is None):
+        # Keeps the services' retained state across their restarts (custodian.py): beside the router.
+        entries.append(Entry("custodian", base + ["custodian"] + cfg.to_args(), True, kind="custodian"))
     for s in doc["services"]:
         if not _runs_on(s.get("machine"), machine):
             continue  # with --machine, unlabelled entries are skipped too (see the module docstring)

@@ -97,7 +97,8 @@ class LocalCell:
                                                                target=np.asarray(target, np.float32),
                                                                step=step, seed=seed)), "planner/plan")
 
-    def grasp(self, action) -> GraspResult:
+    def grasp(self, action, grasp_id: str = "") -> GraspResult:
+        """grasp_id: accepted for the episode's sake; one process, nothing restarts, so nothing repeats."""
         before = len(self.world.outputs)
         self._ok(self.world.query("command", WorldCommand(command="squeeze",
                                                           args={"action": [float(a) for a in action]})), "squeeze")

@@ -28,9 +28,11 @@ from typing import Any, Callable, ClassVar
 
 import zenoh
 
-from sculptbot.bus import HEARTBEAT, INFO, Bus, BusConfig, QueryError
+from sculptbot.bus import HEARTBEAT, INFO, RETAINED, Bus, BusConfig, QueryError
 from sculptbot.messages import Header, MessageError, decode, encode
-from sculptbot.schemas import ErrorReply, Heartbeat, ServiceInfo
+from sculptbot.schemas import ErrorReply, Heartbeat, RetainedRequest, ServiceInfo
+
+RESTORE_TIMEOUT_S = 1.5  # how long a starting service waits for the custodian (none: a fresh start)
 
 
 @dataclass(frozen=True)
@@ -41,8 +43,16 @@ class Input:
 
 @dataclass(frozen=True)
 class Output:
+    """`retained`: the output carries the service's live state (its topic ends in "/state"). Live, it is
+    published with a zenoh-ext cache, so late joiners get the last one; the custodian (custodian.py) keeps it,
+    and a restarted instance gets it back at start (Service.restore) without anyone re-sending it."""
     topic: str
     type: type | None = None
+    retained: bool = False
+
+    def __post_init__(self):
+        if self.retained and not self.topic.endswith("/state"):
+            raise ValueError(f"a retained output's topic ends in '/state' (the custodian's key), not {self.topic!r}")
 
 
 @dataclass(frozen=True)
@@ -98,6 +108,8 @@ class Service:
         raise Refused(f"{self.kind} has no queryable {name!r}")
     def on_tick(self, ctx: "Context") -> None: ...
     def stop(self, ctx: "Context") -> None: ...
+    def restore(self, ctx: "Context", output: str, state) -> None:
+        """Adopt the last state the previous instance published on retained output `output` (after start)."""
 
     def health(self) -> tuple[str, dict]:
         """(state, details) for the heartbeat; "degraded" when something is wrong but serving goes on."""
@@ -190,9 +202,26 @@ class Runner:
         self.service.log.error(text)
 
     def start(self, now_ns: int) -> None:
+        """For each retained output, the last state of the previous instance from the custodian (an ordinary
+        outgoing query: a recording holds its answer, so replay restores the same), asked before
+        service.start, whose own first state would replace it; then service.start, then service.restore."""
         self.ctx.now_ns = now_ns
         self.ctx.causes.note("@start", "", now_ns)
+        kept = {}
+        for name, out in self.service.outputs.items():
+            if not out.retained:
+                continue
+            try:
+                kept[name] = self.ctx.query(f"{RETAINED}/{out.topic}",
+                                            RetainedRequest(service=self.service.name, topic=out.topic),
+                                            out.type, timeout=RESTORE_TIMEOUT_S)
+            except QueryError as exc:  # none kept ("none"), or no custodian on this bus: a fresh start
+                self.service.log.debug("no retained %s: %s", out.topic, exc)
         self.service.start(self.ctx)
+        for name, state in kept.items():
+            self.service.log.warning("restoring %s from the previous instance (kept by the custodian)",
+                                     self.service.outputs[name].topic)
+            self.service.restore(self.ctx, name, state)
 
     def message(self, name: str, payload: bytes) -> None:
         spec = self.service.inputs[name]
@@ -354,7 +383,7 @@ def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: (stop.set(), events.put(("wake",))))
 
-    pubs = {name: bus.publisher(out.topic, out.type) for name, out in service.outputs.items()}
+    pubs = {name: bus.publisher(out.topic, out.type, retained=out.retained) for name, out in service.outputs.items()}
     runner = Runner(service, lambda name, msg: pubs[name].put(msg),
                     lambda topic, req, cls, timeout: bus.query(topic, req, cls, timeout),
                     lambda fn: events.put(("call", fn)))

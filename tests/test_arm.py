@@ -141,7 +141,7 @@ def test_no_robot_degraded_and_errors_without_crashing():
         state, details = svc.health()
         assert state == "degraded" and "not connected" in details["robot"]
         reply = grasp(h, [0.6, 0.0, 0.23, 0.0, 0.02])
-        assert isinstance(reply, ErrorReply) and reply.kind == "failed" and "not connected" in reply.error
+        assert isinstance(reply, ErrorReply) and reply.kind == "unavailable" and "not connected" in reply.error
         assert grasp(h, [np.nan] * 5).kind == "bad_request"  # input is still checked first
     finally:
         svc.stop(h.runner.ctx)
@@ -186,7 +186,7 @@ def test_live_grasp_over_the_bus_then_the_robot_vanishes(router):
             assert state == "degraded" and not details["connected"]
             with pytest.raises(QueryError, match="not connected") as refused:
                 bus.query("arm/grasp", GraspRequest(action=np.array(action)), GraspResult, timeout=10)
-            assert refused.value.kind == "failed"
+            assert refused.value.kind == "unavailable"
     finally:
         sim.on_squeeze, sim.hold_gripper = None, False
         stop.set()
@@ -198,3 +198,50 @@ def test_live_grasp_over_the_bus_then_the_robot_vanishes(router):
 def _encoded(h, action):
     from sculptbot.messages import encode
     return encode(h._stamp(GraspRequest(action=np.asarray(action, float)), None))
+
+
+def test_a_named_grasp_runs_once_and_an_interrupted_one_says_whether_it_squeezed(arm, sim):
+    """A repeat of a grasp id is answered from the ledger without moving; the ledger is retained state, and a
+    restarted arm answers the grasp its previous instance died in as interrupted, by phase."""
+    from sculptbot.schemas import GraspLog
+    from services.arm.ledger import GraspLedger
+    svc, h = arm
+    action = [0.59, 0.0, 0.24, 10.0, 0.03]
+    n = len(sim.squeezes())
+    first = h.query("grasp", GraspRequest(action=np.asarray(action, float), grasp_id="ep1:0:0"))
+    assert first.ok and first.status == "executed" and first.grasp_id == "ep1:0:0", first
+    again = h.query("grasp", GraspRequest(action=np.asarray(action, float), grasp_id="ep1:0:0"))
+    assert again.ok and again.status == "already_executed" and np.allclose(again.executed, first.executed)
+    assert len(sim.squeezes()) == n + 1  # the repeat did not move the robot
+    logs = [m for name, m in h.outputs if name == "ledger"]
+    assert logs[-1].entries["ep1:0:0"]["status"] == "done"
+    assert [e.entries["ep1:0:0"]["phase"] for e in logs if "ep1:0:0" in e.entries][1:8] == \
+        ["open", "above", "descend", "close", "release", "lift", "retreat"]
+
+    # What a restarted arm makes of its previous instance's ledger (restore runs it through the same code).
+    for phase, status, ok in [("descend", "interrupted_before_squeeze", False),
+                              ("close", "interrupted_during_squeeze", False),
+                              ("lift", "interrupted_after_squeeze", True)]:
+        ledger = GraspLedger.from_message(GraspLog(entries={"ep2:3:0": {"status": "running", "phase": phase}}))
+        assert ledger.interrupt_running() == ["ep2:3:0"]
+        answer = ledger.answer("ep2:3:0")
+        assert answer.status == status and answer.ok == ok and "not run again" in answer.error, answer
+    assert GraspLedger().answer("never-seen") is None  # unknown: it runs
+
+
+def test_a_restarted_arm_restores_its_ledger_and_never_reruns_the_interrupted_grasp():
+    """Service.restore on the arm: the custodian's copy of the ledger (here a responder) names a grasp that was
+    running; asked again, the new instance answers it as interrupted before it even has a robot."""
+    from sculptbot.schemas import GraspLog
+    kept = GraspLog(entries={"ep2:3:0": {"status": "running", "phase": "above"}})
+    svc = ArmService(ArmService.Config(host="127.0.0.9", realtime="ignore", reconnect_period_s=0.2))
+    h = Harness(svc, responders={"_retained/arm/ledger/state": lambda req: kept})
+    try:
+        reply = h.query("grasp", GraspRequest(action=np.array([0.6, 0.0, 0.23, 0.0, 0.02]), grasp_id="ep2:3:0"))
+        assert isinstance(reply, GraspResult) and reply.status == "interrupted_before_squeeze", reply
+        assert not reply.ok and "not touched" in reply.error
+        assert [m for name, m in h.outputs if name == "ledger"][-1].entries["ep2:3:0"]["status"] == "interrupted"
+        fresh = h.query("grasp", GraspRequest(action=np.array([0.6, 0.0, 0.23, 0.0, 0.02]), grasp_id="ep2:4:0"))
+        assert isinstance(fresh, ErrorReply) and fresh.kind == "unavailable"  # a new one needs the robot
+    finally:
+        svc.stop(h.runner.ctx)

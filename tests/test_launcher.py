@@ -66,8 +66,9 @@ def test_machine_selection(tmp_path):
     path.write_text(MULTI)
     doc = load_launch(str(path))
     names = lambda m: [e.name for e in plan(doc, m)]
-    assert names(None) == ["router", "adder", "ticker", "everywhere", "both", "unlabelled"]
-    assert names("a") == ["router", "adder", "everywhere", "both"]
+    # The custodian (retained state across restarts) runs beside the router.
+    assert names(None) == ["router", "custodian", "adder", "ticker", "everywhere", "both", "unlabelled"]
+    assert names("a") == ["router", "custodian", "adder", "everywhere", "both"]
     assert names("b") == ["ticker", "everywhere", "both"]
     with pytest.raises(LaunchError, match="not in the launch file"):
         plan(doc, "c")
@@ -79,10 +80,10 @@ def test_machine_selection(tmp_path):
     assert not by_name["ticker"].restart and by_name["both"].restart
     router = plan(doc, "a")[0]
     assert router.is_router and router.ready == ("127.0.0.1", 7999)
-    adder = plan(doc, "a")[1].cmd  # default connect: the file's router, wildcard -> loopback
+    adder = plan(doc, "a")[2].cmd  # default connect: the file's router, wildcard -> loopback
     assert adder[adder.index("--connect") + 1] == "tcp/127.0.0.1:7999"
     assert adder[adder.index("--listen") + 1] == "tcp/10.0.0.1:0"
-    one_host = plan(doc, None)[1].cmd  # one-host mode ignores `machines`
+    one_host = plan(doc, None)[2].cmd  # one-host mode ignores `machines`
     assert one_host[one_host.index("--listen") + 1] == "tcp/127.0.0.1:0"
 
     out = subprocess.run(sculptbot_cmd("up", str(path), "--machine", "b", "--dry-run"), cwd=ROOT,
@@ -98,8 +99,8 @@ def test_machine_selection(tmp_path):
     assert "--name ticker" in lines[0]
 
     example = load_launch(os.path.join(ROOT, "launch", "example.yaml"))  # the shipped example stays valid
-    assert [e.name for e in plan(example)] == ["router", "ticker", "doubler", "adder"]
-    assert [e.name for e in plan(example, "lab-pc")] == ["router", "doubler", "adder"]
+    assert [e.name for e in plan(example)] == ["router", "custodian", "ticker", "doubler", "adder"]
+    assert [e.name for e in plan(example, "lab-pc")] == ["router", "custodian", "doubler", "adder"]
     assert [e.name for e in plan(example, "arm-pc")] == ["ticker"]
 
     with pytest.raises(LaunchError, match="bad name"):
@@ -188,7 +189,7 @@ def test_up_restarts_killed_service_and_stops_cleanly(tmp_path):
     assert delays[:3] == ["0.5 s", "1 s", "2 s"], output  # exponential backoff for a crash loop
     by_child = [line.split(" | ", 1) for line in output.splitlines() if " | " in line]
     assert any(name.strip() == "ticker" and "serving as" in text for name, text in by_child)  # prefixed lines
-    assert {name.strip() for name, _ in by_child} == {"up", "router", "ticker", "adder", "crasher"}
+    assert {name.strip() for name, _ in by_child} == {"up", "router", "custodian", "ticker", "adder", "crasher"}
 
 
 def test_children_die_with_a_killed_launcher(tmp_path):

@@ -9,6 +9,7 @@ import sys
 import time
 
 import numpy as np
+import pytest
 from mcap.reader import make_reader
 
 from sculptbot import cli
@@ -24,7 +25,6 @@ from tests.conftest import ROOT, sculptbot_cmd, start, stop
 PUBLISHER = r"""
 import sys, time
 import numpy as np
-import pytest
 from sculptbot.bus import Bus, BusConfig, QueryError
 from sculptbot.schemas import Numbers, Tick, Total
 robot, endpoint, n, period, queries = sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), int(sys.argv[5])

@@ -5,7 +5,8 @@ import numpy as np
 
 from sculptbot.messages import Message, array_field, message
 
-__all__ = ["Heartbeat", "ServiceInfo", "QueryTrace", "ErrorReply", "Tick", "Numbers", "Total", "PlannerChoice"]
+__all__ = ["Heartbeat", "ServiceInfo", "QueryTrace", "ErrorReply", "Tick", "Numbers", "Total", "PlannerChoice",
+           "RetainedRequest"]
 
 
 @message("sculptbot.Heartbeat", 1)
@@ -35,6 +36,14 @@ class ServiceInfo(Message):
     queryables: dict
     pid: int = 0
     host: str = ""
+
+
+@message("sculptbot.RetainedRequest", 1)
+class RetainedRequest(Message):
+    """A starting service asks the custodian (sculptbot/custodian.py) for the last state its previous instance
+    published on a retained output (`topic`, ending in "/state"): the reply is that message."""
+    service: str
+    topic: str
 
 
 @message("sculptbot.QueryTrace", 1)

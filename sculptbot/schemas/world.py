@@ -12,7 +12,8 @@ import numpy as np
 from sculptbot.messages import Message, array_field, message
 
 __all__ = ["CameraIntrinsics", "CameraFrame", "RenderRequest", "GraspRequest", "GraspResult", "ArmState",
-           "PointCloud", "WorldCommand", "WorldReply", "GroundTruthRequest", "GroundTruth"]
+           "PointCloud", "WorldCommand", "WorldReply", "GroundTruthRequest", "GroundTruth", "ClayState",
+           "GraspLog"]
 
 
 @dataclass
@@ -53,6 +54,9 @@ class RenderRequest(Message):
 @message("sculptbot.GraspRequest", 1)
 class GraspRequest(Message):
     action: np.ndarray = array_field(dtype="float64", shape=(5,))  # [x, y, z, rz_deg, d]
+    # Names the grasp: a repeat with the same id (a re-sent query, a retry) is answered from what happened
+    # the first time and never moves the robot again (services/arm/ledger.py). "" for no such guarantee.
+    grasp_id: str = ""
 
 
 @message("sculptbot.GraspResult", 1)
@@ -62,6 +66,10 @@ class GraspResult(Message):
     timings_s: dict | None = None  # phase -> seconds
     ok: bool = True
     error: str = ""
+    grasp_id: str = ""
+    # executed | failed | already_executed (a repeat: nothing moved) | interrupted_before_squeeze |
+    # interrupted_during_squeeze | interrupted_after_squeeze (the arm restarted during it: services/arm/ledger.py)
+    status: str = "executed"
 
 
 @message("sculptbot.ArmState", 1)
@@ -108,3 +116,26 @@ class GroundTruth(Message):
     particles: np.ndarray = array_field(dtype="float32", shape=(None, 3))
     surface: np.ndarray = array_field(dtype="float32", shape=(None, 3))
     grasps: int = 0
+
+
+@message("sculptbot.ClayState", 1)
+class ClayState(Message):
+    """The simulated world's live state, retained (on "world/state") after every change so that a restarted
+    world carries on where it was: the full MPM state of the clay (services/world/clay.py ClaySim.get_state,
+    simulation frame), the grasps since the last reset, and the calibration object's yaw if it stands on the
+    stage (NaN when not)."""
+    fidelity: str
+    x: np.ndarray = array_field(dtype="float32", shape=(None, 3))
+    v: np.ndarray = array_field(dtype="float32", shape=(None, 3))
+    C: np.ndarray = array_field(dtype="float32", shape=(None, 3, 3))
+    b: np.ndarray = array_field(dtype="float32", shape=(None, 3, 3))
+    sim_grasps: int = 0
+    grasps: int = 0
+    calibration_yaw_deg: float = float("nan")
+
+
+@message("sculptbot.GraspLog", 1)
+class GraspLog(Message):
+    """The arm's retained state: recent grasp ids -> {status: running | done | failed | interrupted, phase,
+    requested, executed, error} (services/arm/ledger.py)."""
+    entries: dict | None = None

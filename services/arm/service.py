@@ -8,13 +8,19 @@ and yaw at the bottom, gripper width when closed) and per-phase timings. `arm/st
 
 Refused with an error reply, before anything moves: a malformed or non-finite action, one outside the
 workspace limits (the paper's ranges by default), a grasp while another runs (kind "busy"), any grasp while
-the robot is not connected. A robot failure during a grasp (reflex, motion exception, lost connection) gives
+the robot is not connected (kind "unavailable": the caller may retry once it reconnects).
+
+A named grasp (GraspRequest.grasp_id) runs at most once: a repeat is answered from the grasp ledger
+(services/arm/ledger.py), retained on "arm/ledger/state" so that it survives a restart of the arm, and a
+grasp the previous instance was running when it died is answered as interrupted, with whether the clay
+was squeezed. A robot failure during a grasp (reflex, motion exception, lost connection) gives
 GraspResult(ok=False, error=...), is counted in the heartbeat, and is followed by error recovery.
 
 Not replayable: it drives hardware and measures wall-clock phase timings.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 import time
@@ -23,9 +29,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sculptbot.schemas import ArmState, GraspRequest, GraspResult
+from sculptbot.schemas import ArmState, GraspLog, GraspRequest, GraspResult
 from sculptbot.service import Endpoint, Output, Pending, Refused, Service
 from services.arm.backend import ArmBackend, RobotError, quat_to_yaw_deg, wrap_yaw_deg
+from services.arm.ledger import GraspLedger
 
 # Timing keys are the grasp's steps; ArmState.phase uses the schema's coarser names.
 STATE_PHASE = {"release": "open", "lift": "retreat"}
@@ -82,9 +89,12 @@ class ArmService(Service):
         super().__init__(config, name)
         t = self.config.topic
         self.queryables = {"grasp": Endpoint(f"{t}/grasp", GraspRequest, GraspResult)}
-        self.outputs = {"state": Output(f"{t}/state", ArmState)}
+        self.outputs = {"state": Output(f"{t}/state", ArmState),
+                        "ledger": Output(f"{t}/ledger/state", GraspLog, retained=True)}
+        self.ledger = GraspLedger()
         self.backend = backend or make_backend(self.config)
         self._lock = threading.Lock()  # one user of the robot at a time: a grasp, or a (re)connection
+        self._lock_ledger = threading.Lock()  # the ledger: read by the loop, written by the grasp worker
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="arm-grasp")
         self._busy = False
         self._stop = threading.Event()
@@ -103,6 +113,15 @@ class ArmService(Service):
         self._ctx = ctx
         self._reconnector = threading.Thread(target=self._keep_connected, name="arm-connect", daemon=True)
         self._reconnector.start()
+        ctx.publish("ledger", self.ledger.message())
+
+    def restore(self, ctx, output, state: GraspLog) -> None:
+        """The grasps the previous instance ran; the one it was running when it died is now interrupted."""
+        self.ledger = GraspLedger.from_message(state)
+        for gid in self.ledger.interrupt_running():
+            self.log.warning("grasp %s was running when the previous arm instance stopped (phase %r): a repeat "
+                             "is answered as interrupted, never run again", gid, self.ledger.entries[gid]["phase"])
+        ctx.publish("ledger", self.ledger.message())
 
     def stop(self, ctx) -> None:
         self._stop.set()
@@ -149,15 +168,26 @@ class ArmService(Service):
     def on_query(self, ctx, name, request):
         if name != "grasp":
             raise Refused(f"arm has no queryable {name!r}")
+        gid = request.grasp_id
+        if gid:
+            with self._lock_ledger:
+                if self.ledger.running(gid):
+                    raise Refused(f"grasp {gid} is still running; ask again for its result", kind="busy")
+                known = self.ledger.answer(gid)
+            if known is not None:
+                self.log.info("grasp %s asked again: answered from the ledger (%s), nothing moved", gid, known.status)
+                return known
         action = self.check_action(request.action)
         requested = np.array(request.action, dtype=float)
         if self._busy:
             raise Refused("a grasp is already running; this one was not started", kind="busy")
         if not self.backend.connected:
             raise Refused(f"robot at {self.config.host} is not connected ({self.connect_error}); nothing moved",
-                          kind="failed")
+                          kind="unavailable")
         self._busy = True
-        future = self._executor.submit(self._run_grasp, ctx, requested, action)
+        if gid:
+            self._note(ctx, lambda: self.ledger.begin(gid))
+        future = self._executor.submit(self._run_grasp, ctx, requested, action, gid)
         future.add_done_callback(lambda _f: setattr(self, "_busy", False))
         return Pending(future)
 
@@ -178,11 +208,22 @@ class ArmService(Service):
         return np.array([a[0], a[1], max(a[2], c.stage_top + c.stage_clearance), wrap_yaw_deg(a[3]), a[4]])
 
     # ------------------------------------------------------------------------------------ the grasp
-    def _run_grasp(self, ctx, requested: np.ndarray, action: np.ndarray) -> GraspResult:
-        with self._lock:
-            return self._grasp(ctx, requested, action)
+    def _note(self, ctx, change) -> None:
+        """Change the ledger and publish it (retained): from the loop or the grasp worker."""
+        with self._lock_ledger:
+            change()
+            log = self.ledger.message()
+        ctx.publish("ledger", log)
 
-    def _grasp(self, ctx, requested: np.ndarray, action: np.ndarray) -> GraspResult:
+    def _run_grasp(self, ctx, requested: np.ndarray, action: np.ndarray, gid: str = "") -> GraspResult:
+        with self._lock:
+            result = self._grasp(ctx, requested, action, gid)
+        result = dataclasses.replace(result, grasp_id=gid, status="executed" if result.ok else "failed")
+        if gid:
+            self._note(ctx, lambda: self.ledger.finish(gid, result))
+        return result
+
+    def _grasp(self, ctx, requested: np.ndarray, action: np.ndarray, gid: str = "") -> GraspResult:
         """`action` is the checked one (z clamped, rz wrapped); the reply echoes `requested` as sent."""
         c, b = self.config, self.backend
         x, y, z, rz, d = action
@@ -204,6 +245,8 @@ class ArmService(Service):
                 t0 = time.monotonic()
                 state.phase = STATE_PHASE.get(phase, phase)
                 state.publish(force=True)
+                if gid:
+                    self._note(ctx, lambda: self.ledger.phase(gid, phase))
                 step(state.tick)
                 if phase == "descend":  # the executed pose: measured at the bottom
                     pos, quat = b.tcp_pose()

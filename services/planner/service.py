@@ -13,6 +13,8 @@
 - "planner/use" (input): PlannerChoice swaps the planner (and its options) from the next request on. An
   unknown planner or bad options are logged and the old planner kept. The active planner is in every
   reply and in the heartbeat's details.
+- "planner/state" (retained output): the active PlannerChoice, at start and after every change. The
+  custodian (sculptbot/custodian.py) keeps it, so a restarted planner carries on with the same choice.
 """
 from __future__ import annotations
 
@@ -23,7 +25,7 @@ import numpy as np
 from sculptbot.bus import QueryError
 from sculptbot.schemas import (PlannerChoice, PlanReply, PlanRequest, PredictReply, PredictRequest, ScoreReply,
                                ScoreRequest)
-from sculptbot.service import Endpoint, Input, Refused, Service
+from sculptbot.service import Endpoint, Input, Output, Refused, Service
 from services.planner.planners import Planner, Searched, load_planner
 from services.planner.samplers import clip_actions
 
@@ -44,6 +46,7 @@ class PlannerService(Service):
     def __init__(self, config=None, name=None):
         super().__init__(config, name)
         self.inputs = {"use": Input("planner/use", PlannerChoice)}
+        self.outputs = {"state": Output("planner/state", PlannerChoice, retained=True)}
         self.queryables = {"plan": Endpoint("planner/plan", PlanRequest, PlanReply)}
         # Fail at construction on a bad config: a service that cannot plan should not start.
         options = dict(self.config.options or {})
@@ -64,15 +67,27 @@ class PlannerService(Service):
             details["rejected"] = self.rejected
         return "running", details
 
+    def start(self, ctx) -> None:
+        self._announce(ctx)
+
+    def restore(self, ctx, output, state: PlannerChoice) -> None:
+        """The choice the previous instance had (the custodian kept it): a restart does not lose it."""
+        self.on_message(ctx, "restored", state)
+
+    def _announce(self, ctx) -> None:
+        ctx.publish("state", PlannerChoice(planner=self.planner.name, options=dict(self.options)))
+
     def on_message(self, ctx, name, msg: PlannerChoice) -> None:
         try:
             self.planner, self.options = self._choose(msg.planner, msg.options)
         except (KeyError, ValueError, TypeError, ImportError, AttributeError) as exc:
-            self.rejected = f"planner/use {msg.planner!r} refused, kept {self.planner.name!r}: {exc}"
+            self.rejected = f"planner/{name} {msg.planner!r} refused, kept {self.planner.name!r}: {exc}"
             self.log.error(self.rejected)
             return
         self.rejected = ""
-        self.log.info("planner is now %r with %s", self.planner.name, self.options)
+        self.log.info("planner is now %r with %s%s", self.planner.name, self.options,
+                      " (restored from before the restart)" if name == "restored" else "")
+        self._announce(ctx)
 
     def on_query(self, ctx, name, req: PlanRequest) -> PlanReply:
         if name != "plan":

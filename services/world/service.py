@@ -17,6 +17,10 @@ and gives the CD (sculptbot/chamfer.py, every point) from the 2048-point surface
 the target; current_cd is the present surface sample's. The clay itself is left untouched. Each candidate
 costs a grasp's simulation (2.3 s at the default fidelity), so at most `max_score_actions` per query.
 Output "world/squeezes": a GraspResult per applied squeeze (requested = executed = the values from MuJoCo).
+Retained output "world/state": a ClayState after every change (squeeze, reset, restore, calibration object
+placed or removed). The custodian (sculptbot/custodian.py) keeps the last one; a restarted world restores it
+(Service.restore) and carries on with the same clay. (The simulated robot restarts with the world: the arm
+reconnects, see services/arm/service.py.)
 """
 from __future__ import annotations
 
@@ -27,8 +31,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from sculptbot.chamfer import chamfer_scaled
-from sculptbot.schemas import (CameraFrame, GraspResult, GroundTruth, GroundTruthRequest, RenderRequest,
-                               ScoreReply, ScoreRequest, WorldCommand, WorldReply)
+from sculptbot.schemas import (CameraFrame, ClayState, GraspResult, GroundTruth, GroundTruthRequest,
+                               RenderRequest, ScoreReply, ScoreRequest, WorldCommand, WorldReply)
 from sculptbot.service import Endpoint, Output, Refused, Service
 
 
@@ -53,13 +57,15 @@ class WorldService(Service):
             "command": Endpoint("world/command", WorldCommand, WorldReply),
             "score": Endpoint("world/score", ScoreRequest, ScoreReply),
         }
-        self.outputs = {"squeezes": Output("world/squeezes", GraspResult)}
+        self.outputs = {"squeezes": Output("world/squeezes", GraspResult),
+                        "state": Output("world/state", ClayState, retained=True)}
         self.heartbeat_period_s = 1.0
         # The clay is touched by the event loop (queries) and by the robot's squeeze dispatcher thread.
         self._clay_lock = threading.Lock()
         self.clay = self.robot = None
         self._particles = None  # cached for renders; refreshed whenever the clay changes
         self._calibration_pose = None
+        self._calibration_yaw = float("nan")  # NaN: no calibration object on the stage
         self._snapshots: dict[str, tuple[dict, int]] = {}  # name -> (clay state, grasp count)
         self._grasp_count = 0  # since the last reset
         self._ctx = None
@@ -76,6 +82,35 @@ class WorldService(Service):
                                   on_squeeze=self._on_squeeze, hold_gripper=True)
             address = self.robot.start()
             self.log.info("simulated FR3 at %s (point the arm service's host here)", address)
+        self._checkpoint()
+
+    def _checkpoint(self) -> None:
+        """Publish the live state (retained: the custodian keeps it for a restarted world)."""
+        with self._clay_lock:
+            state = self.clay.get_state()
+            yaw = self._calibration_yaw
+        self._ctx.publish("state", ClayState(fidelity=self.config.fidelity, x=state["x"], v=state["v"],
+                                             C=state["C"], b=state["b"], sim_grasps=int(state["grasps"]),
+                                             grasps=self._grasp_count, calibration_yaw_deg=yaw))
+
+    def restore(self, ctx, output, state: ClayState) -> None:
+        """Carry on with the clay (and calibration object) of the world before the restart."""
+        from services.world import scene
+        if state.fidelity != self.config.fidelity:
+            self.log.error("not restoring the clay: it was simulated at fidelity %r, this world runs %r",
+                           state.fidelity, self.config.fidelity)
+            return
+        with self._clay_lock:
+            self.clay.set_state({"x": state.x, "v": state.v, "C": state.C, "b": state.b,
+                                 "grasps": np.array(state.sim_grasps, np.int64)})
+            self._grasp_count = state.grasps
+            self._refresh()
+            yaw = state.calibration_yaw_deg
+            self._calibration_yaw = yaw
+            self._calibration_pose = None if np.isnan(yaw) else scene.calibration_object_pose(yaw)
+        self.log.warning("restored the clay after %d grasps%s", state.grasps,
+                         "" if np.isnan(yaw) else f", calibration object on the stage (yaw {yaw} deg)")
+        self._checkpoint()
 
     def stop(self, ctx) -> None:
         if self.robot is not None:
@@ -110,6 +145,7 @@ class WorldService(Service):
         executed = np.array([e["x"], e["y"], e["z"], e["rz"], e["d"]])
         self._ctx.publish("squeezes", GraspResult(requested=np.asarray(action, float), executed=executed,
                                                   timings_s={"mpm": time.perf_counter() - t0}, ok=True))
+        self._checkpoint()
         return summary
 
     def _on_squeeze(self, event) -> None:
@@ -188,6 +224,7 @@ class WorldService(Service):
                 self.clay.reset()
                 self._grasp_count = 0
                 self._refresh()
+            self._checkpoint()
             return WorldReply(ok=True, detail="clay reset to the start cylinder", grasps=0)
         if c == "save":
             with self._clay_lock:
@@ -201,14 +238,19 @@ class WorldService(Service):
                 self.clay.set_state(snap[0])
                 self._grasp_count = snap[1]
                 self._refresh()
+            self._checkpoint()
             return WorldReply(ok=True, detail=f"restored {cmd.name or 'default'!r}", grasps=self._grasps())
         if c == "place_calibration_object":
             yaw = float((cmd.args or {}).get("yaw_deg", scene.CALIB_YAW_DEG))
             self._calibration_pose = scene.calibration_object_pose(yaw)
+            self._calibration_yaw = yaw
+            self._checkpoint()
             return WorldReply(ok=True, detail=f"calibration object on the stage, yaw {yaw} deg",
                               grasps=self._grasps())
         if c == "remove_calibration_object":
             self._calibration_pose = None
+            self._calibration_yaw = float("nan")
+            self._checkpoint()
             return WorldReply(ok=True, detail="calibration object removed", grasps=self._grasps())
         if c == "squeeze":
             action = np.asarray((cmd.args or {}).get("action", []), dtype=float)

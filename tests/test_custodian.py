@@ -1,0 +1,107 @@
+"""Retained live state: the custodian keeps each service's "/state" output, a restarted service gets it back.
+
+Live over a router: the planner's choice survives a restart of the planner, and a restarted custodian gets
+the states back from the services' zenoh-ext caches. Offline (Harness): the world restores its clay.
+"""
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from sculptbot.bus import Bus
+from sculptbot.custodian import Custodian
+from sculptbot.messages import decode
+from sculptbot.schemas import ClayState, GroundTruthRequest, PlannerChoice, WorldCommand
+from sculptbot.service import Harness, run_live
+from services.planner.service import PlannerService
+from tests.test_recorder import wait_live
+
+
+def _until(predicate, timeout: float, what: str):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def _serve(service, cfg):
+    stop = threading.Event()
+    thread = threading.Thread(target=run_live, args=(service, cfg), kwargs={"stop": stop, "install_signals": False})
+    thread.start()
+    return stop, thread
+
+
+def test_a_restarted_planner_carries_on_with_its_choice_and_the_custodian_survives_too(router):
+    custodian_bus = Bus(router)
+    custodian = Custodian(custodian_bus)
+    client = Bus(router)
+    stops = []
+    try:
+        first = PlannerService()
+        stop, thread = _serve(first, router)
+        stops.append((stop, thread))
+        wait_live(router, "planner")
+        use = client.publisher("planner/use", PlannerChoice)
+        _until(lambda: (use.put(PlannerChoice(planner="random", options={"samples": 300})),
+                        first.planner.name == "random")[1], 20, "the first planner to take the choice")
+        _until(lambda: "planner/state" in custodian.kept(), 10, "the custodian to keep planner/state")
+        stop.set()
+        thread.join(20)
+
+        second = PlannerService()  # configured for geometric, as the launcher would restart it
+        stops.append(_serve(second, router))
+        _until(lambda: second.planner.name == "random", 20, "the restarted planner to restore its choice")
+        assert second.options["samples"] == 300
+
+        # The custodian itself restarts: it gets the state back from the live planner's cache (history).
+        custodian.close()
+        custodian_bus.close()
+        custodian_bus = Bus(router)
+        custodian = Custodian(custodian_bus)
+        _until(lambda: "planner/state" in custodian.kept(), 10, "a new custodian to fetch the history")
+        with custodian._lock:
+            kept = decode(custodian._last["planner/state"], expect=PlannerChoice)
+        assert kept.planner == "random" and kept.options["samples"] == 300
+    finally:
+        for stop, thread in stops:
+            stop.set()
+            thread.join(20)
+        custodian.close()
+        custodian_bus.close()
+        client.close()
+
+
+def test_a_restarted_world_restores_its_clay_and_calibration_object():
+    from services.world.service import WorldService
+    config = WorldService.Config(fidelity="fast", simulate_robot=False, threads=1)
+    world = WorldService(config)
+    h = Harness(world)
+    try:
+        h.query("command", WorldCommand(command="squeeze", args={"action": [0.6, 0.0, 0.235, 30.0, 0.02]}))
+        h.query("command", WorldCommand(command="place_calibration_object", args={"yaw_deg": 20.0}))
+        kept = [m for name, m in h.outputs if name == "state"][-1]
+        assert isinstance(kept, ClayState) and kept.grasps == 1 and kept.calibration_yaw_deg == 20.0
+        before = h.query("ground_truth", GroundTruthRequest(surface_points=512, seed=3))
+    finally:
+        world.stop(h.runner.ctx)
+
+    restarted = WorldService(config)
+    h2 = Harness(restarted, responders={"_retained/world/state": lambda req: kept})
+    try:
+        after = h2.query("ground_truth", GroundTruthRequest(surface_points=512, seed=3))
+        assert after.grasps == 1 and np.array_equal(after.particles, before.particles)
+        assert np.array_equal(after.surface, before.surface)
+        assert restarted._calibration_pose is not None
+        fresh = WorldService(config)  # nobody kept anything: the start cylinder
+        h3 = Harness(fresh)
+        try:
+            assert h3.query("ground_truth", GroundTruthRequest(surface_points=512, seed=3)).grasps == 0
+        finally:
+            fresh.stop(h3.runner.ctx)
+    finally:
+        restarted.stop(h2.runner.ctx)
