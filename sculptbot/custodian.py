@@ -17,13 +17,16 @@ from __future__ import annotations
 import logging
 import signal
 import threading
+import time
 
 import zenoh
 import zenoh.ext
 
-from sculptbot.bus import RETAINED, Bus, IncomingQuery, add_bus_args, config_from_args
+from sculptbot.bus import HEARTBEAT, RETAINED, Bus, IncomingQuery, add_bus_args, config_from_args
 from sculptbot.messages import MessageError, decode
-from sculptbot.schemas import RetainedRequest
+from sculptbot.schemas import Heartbeat, RetainedRequest
+
+HEARTBEAT_PERIOD_S = 1.0  # `sculptbot status` lists the custodian like a service
 
 log = logging.getLogger("sculptbot.custodian")
 
@@ -93,8 +96,15 @@ def cmd_custodian(args) -> int:
     bus = Bus(config_from_args(args))
     custodian = Custodian(bus)
     log.info("custodian serving %s/** on robot %s", RETAINED, bus.cfg.robot)
+    hb = bus.publisher(f"{HEARTBEAT}/custodian/{bus.instance}", Heartbeat)
+    t0 = time.monotonic()
     try:
-        stop.wait()
+        while True:
+            hb.put(Heartbeat(service="custodian", instance=bus.instance, kind="custodian", state="running",
+                             uptime_s=time.monotonic() - t0, period_s=HEARTBEAT_PERIOD_S,
+                             details={"kept": custodian.kept()}))
+            if stop.wait(HEARTBEAT_PERIOD_S):
+                break
     finally:
         custodian.close()
         bus.close()

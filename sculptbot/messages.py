@@ -67,9 +67,31 @@ class Header:
     cause: Any = ()
 
 
-def array_field(dtype: str | None = None, shape: tuple | None = None, **kw) -> Any:
-    """A dataclass field holding a numpy array, with an optional dtype and shape (None = any size) check."""
-    return field(metadata={"dtype": dtype, "shape": shape}, **kw)
+def array_field(dtype: str | None = None, shape: tuple | None = None, max_shape: tuple | None = None, **kw) -> Any:
+    """A dataclass field holding a numpy array, with an optional dtype and shape (None = any size) check, and
+    for arrays a client sizes, upper bounds per dimension (max_shape, None = unbounded)."""
+    return field(metadata={"dtype": dtype, "shape": shape, "max_shape": max_shape}, **kw)
+
+
+# Limits on what a message may carry (the wire rejects more, with a MessageError naming the field and the
+# limit, before any handler runs; docs/LIMITS.md lists them all, see `limits()`).
+INT64 = (-(2**63), 2**63 - 1)
+
+
+def bounded(lo, hi, default=dataclasses.MISSING, **kw) -> Any:
+    """An int or float field limited to [lo, hi] (required unless a default is given)."""
+    return field(default=default, metadata={"range": (lo, hi)}, **kw)
+
+
+def text(max_len: int, default=dataclasses.MISSING, **kw) -> Any:
+    """A str field of at most max_len characters (required unless a default is given)."""
+    return field(default=default, metadata={"max_len": max_len}, **kw)
+
+
+def mapping(max_bytes: int = 4096, **kw) -> Any:
+    """A dict field (default None) whose msgpack encoding takes at most max_bytes."""
+    kw.setdefault("default", None)
+    return field(metadata={"max_bytes": max_bytes}, **kw)
 
 
 _REGISTRY: dict[tuple[str, int], type] = {}
@@ -405,6 +427,7 @@ def _checker(cls, name: str, annotation, meta) -> typing.Callable[[Any], Any]:
         want_dt = np.dtype(want_dtype) if want_dtype else None
         want_ndim = None if want_shape is None else len(want_shape)
         fixed = () if want_shape is None else tuple((i, w) for i, w in enumerate(want_shape) if w is not None)
+        max_shape = meta.get("max_shape")
 
         def check_array(value):
             if not isinstance(value, np.ndarray):
@@ -418,8 +441,30 @@ def _checker(cls, name: str, annotation, meta) -> typing.Callable[[Any], Any]:
                 for i, w in fixed:
                     if shape[i] != w:
                         raise MessageError(f"{_where(cls, name)}: expected shape {want_shape}, got {shape}")
+            if max_shape is not None and any(m is not None and n > m for n, m in zip(value.shape, max_shape)):
+                raise MessageError(f"{_where(cls, name)}: shape {value.shape} is above the limit {max_shape}")
             return value
         return check_array
+    if annotation in (int, float) and meta.get("range"):
+        plain = _checker(cls, name, annotation, {})
+        lo, hi = meta["range"]
+
+        def check_range(value):
+            value = plain(value)
+            if not lo <= value <= hi:  # NaN fails too
+                raise MessageError(f"{_where(cls, name)}: {value!r} outside the limits [{lo}, {hi}]")
+            return value
+        return check_range
+    if annotation is str and meta.get("max_len"):
+        most = meta["max_len"]
+
+        def check_text(value):
+            if type(value) is not str:
+                raise _type_error(cls, name, "str", value)
+            if len(value) > most:
+                raise MessageError(f"{_where(cls, name)}: {len(value)} characters, above the limit of {most}")
+            return value
+        return check_text
     if annotation is float:
         def check_float(value):
             t = type(value)
@@ -463,9 +508,15 @@ def _checker(cls, name: str, annotation, meta) -> typing.Callable[[Any], Any]:
             return tuple(value) if origin is tuple else value
         return check_sequence
     if origin is dict or annotation is dict:
+        max_bytes = meta.get("max_bytes")
+
         def check_map(value):
             if not isinstance(value, dict):
                 raise _type_error(cls, name, "map", value)
+            if max_bytes is not None:
+                size = len(msgpack.packb(value, use_bin_type=True, default=_pack_value))
+                if size > max_bytes:
+                    raise MessageError(f"{_where(cls, name)}: {size} bytes encoded, above the limit of {max_bytes}")
             return value
         return check_map
     if dataclasses.is_dataclass(annotation):
@@ -558,7 +609,7 @@ def peek_schema(data: bytes) -> tuple[str, int, Header]:
 def _json_type(annotation, meta) -> dict:
     origin = typing.get_origin(annotation)
     if origin in (typing.Union, types.UnionType):
-        return {"anyOf": [_json_type(a, {}) for a in typing.get_args(annotation)]}
+        return {"anyOf": [_json_type(a, meta) for a in typing.get_args(annotation)]}
     if annotation is type(None):
         return {"type": "null"}
     if annotation is np.ndarray:
@@ -566,15 +617,22 @@ def _json_type(annotation, meta) -> dict:
                 "properties": {"__nd__": {"type": "string", "const": meta.get("dtype")} if meta.get("dtype")
                                else {"type": "string"},
                                "shape": {"type": "array", "items": {"type": "integer"}},
-                               "data": {"type": "string", "contentEncoding": "binary"}}}
+                               "data": {"type": "string", "contentEncoding": "binary"}},
+                **({"description": f"numpy array, shape at most {meta['max_shape']}"} if meta.get("max_shape") else {})}
     simple = {float: "number", int: "integer", str: "string", bool: "boolean", bytes: "string"}
     if annotation in simple:
-        return {"type": simple[annotation]}
+        out = {"type": simple[annotation]}
+        if meta.get("range"):
+            out["minimum"], out["maximum"] = meta["range"]
+        if meta.get("max_len"):
+            out["maxLength"] = meta["max_len"]
+        return out
     if origin in (list, tuple):
         args = [a for a in typing.get_args(annotation) if a is not Ellipsis]
         return {"type": "array", "items": _json_type(args[0], {}) if args else {}}
     if origin is dict or annotation is dict or annotation is Any:
-        return {"type": "object"}
+        return {"type": "object", **({"description": f"at most {meta['max_bytes']} bytes of msgpack"}
+                                     if meta.get("max_bytes") else {})}
     if dataclasses.is_dataclass(annotation):
         return _object_schema(annotation)
     return {}
@@ -594,3 +652,34 @@ def json_schema(cls) -> dict:
             "properties": {"schema": {"const": cls.SCHEMA}, "version": {"const": cls.VERSION},
                            "header": {"type": "array", "description": "[source, seq, stamp_ns] or [source, seq, stamp_ns, cause]"},
                            "body": _object_schema(cls)}}
+
+
+def limits(cls) -> list[tuple[str, str]]:
+    """(field, limit) for every field of a message (nested dataclasses included), as docs/LIMITS.md lists
+    them; "" where a field has none."""
+    rows = []
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if f.name == "header":
+            continue
+        m, annotation = f.metadata, hints[f.name]
+        kinds = [a for a in typing.get_args(annotation) if a is not type(None)] or [annotation]
+        if m.get("range"):
+            limit = f"{m['range'][0]} .. {m['range'][1]}"
+        elif m.get("max_len"):
+            limit = f"at most {m['max_len']} characters"
+        elif m.get("max_bytes"):
+            limit = f"at most {m['max_bytes']} bytes encoded"
+        elif m.get("max_shape"):
+            limit = "shape at most " + "x".join("any" if d is None else str(d) for d in m["max_shape"])
+        elif m.get("shape") and all(w is not None for w in m["shape"]):
+            limit = f"shape {tuple(m['shape'])}"
+        elif kinds[0] is bool:
+            limit = "true / false"
+        elif dataclasses.is_dataclass(kinds[0]):
+            rows += [(f"{f.name}.{n}", lim) for n, lim in limits(kinds[0])]
+            continue
+        else:
+            limit = ""
+        rows.append((f.name, limit))
+    return rows

@@ -48,3 +48,10 @@ EXAMPLES += [
                 reason="", planner="geometric", options={"samples": 35}, candidates=35, step=2,
                 variant="chamfer_l2", frame="scaled"),
 ]
+EXAMPLES += [
+    s.RetainedRequest(service="planner", topic="planner/state"),
+    s.ClayState(fidelity="fast", x=_rng.random((4, 3), dtype=np.float32), v=np.zeros((4, 3), np.float32),
+                C=np.zeros((4, 3, 3), np.float32), b=np.tile(np.eye(3, dtype=np.float32), (4, 1, 1)), sim_grasps=1,
+                grasps=1, calibration_yaw_deg=float("nan")),
+    s.GraspLog(entries={"ep:0:0": {"status": "done", "phase": "retreat", "executed": [0.6, 0.0, 0.23, 1.0, 0.02]}}),
+]

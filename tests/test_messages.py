@@ -252,3 +252,45 @@ def test_with_header_is_a_shallow_copy_like_replace():
     assert new.header == Header("s", 2, 3) and msg.header == Header()
     assert new.points is msg.points and new.flags is msg.flags
     assert _equal(new, dataclasses.replace(msg, header=Header("s", 2, 3)))
+
+
+def test_every_option_a_client_sets_has_a_limit_and_the_docs_list_them():
+    """What a client can set (a service's input or request type): every field has a documented upper bound."""
+    from scripts.limits_doc import CLIENT_SET
+    from sculptbot import schemas
+    from sculptbot.messages import limits
+    from services.arm.service import ArmService
+    from services.planner.service import PlannerService
+    from services.world.service import WorldService
+    declared = set()
+    for svc in (PlannerService(), WorldService(), ArmService()):
+        declared |= {i.type.__name__ for i in svc.inputs.values()}
+        declared |= {q.request.__name__ for q in svc.queryables.values()}
+    assert declared <= set(CLIENT_SET), declared - set(CLIENT_SET)
+    for name in CLIENT_SET:
+        unbounded = [f for f, limit in limits(getattr(schemas, name)) if not limit]
+        assert not unbounded, f"{name}: no limit on {unbounded}"
+    from scripts.limits_doc import render
+    with open("docs/LIMITS.md") as f:
+        assert f.read() == render(), "docs/LIMITS.md is stale: run `python -m scripts.limits_doc`"
+
+
+@pytest.mark.parametrize("msg, field, why", [
+    (lambda: s_.ScoreRequest(state=np.zeros((64, 3), np.float32), target=np.zeros((64, 3), np.float32),
+                             actions=np.zeros((10_001, 5))), "ScoreRequest.actions", "above the limit"),
+    (lambda: s_.PlanRequest(state=np.zeros((64, 3), np.float32), target=np.zeros((64, 3), np.float32), step=10**6),
+     "PlanRequest.step", "outside the limits"),
+    (lambda: s_.WorldCommand(command="save", name="x" * 65), "WorldCommand.name", "above the limit of 64"),
+    (lambda: s_.PlannerChoice(planner="random", options={"blob": "x" * 5000}), "PlannerChoice.options",
+     "above the limit of 4096"),
+    (lambda: s_.RenderRequest(camera="c", intrinsics=CameraIntrinsics(100_000, 10, 1., 1., 1., 1.),
+                              pose_world_camera=np.eye(4)), "CameraIntrinsics.width", "outside the limits [1, 4096]"),
+    (lambda: s_.Tick(count=1, value=float("nan")), "Tick.value", "outside the limits"),
+])
+def test_a_message_above_a_limit_is_refused_naming_the_field(msg, field, why):
+    with pytest.raises(MessageError) as err:
+        decode(encode(msg()))
+    assert field in str(err.value) and why in str(err.value), err.value
+
+
+from sculptbot import schemas as s_  # noqa: E402

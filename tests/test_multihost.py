@@ -134,7 +134,7 @@ def test_services_talk_across_network_namespaces(two_hosts, tmp_path):
                                 cwd=ROOT, capture_output=True, text=True, timeout=120)
         assert status.returncode == 0, status.stdout + status.stderr
         services = {line.split()[0] for line in status.stdout.splitlines()[1:] if line.strip()}
-        assert services == {"adder", "ticker"}, status.stdout
+        assert services == {"adder", "ticker", "custodian"}, status.stdout  # the custodian runs beside the router
     finally:
         for up in ups:
             if up.poll() is None:

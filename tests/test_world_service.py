@@ -37,8 +37,9 @@ def test_squeeze_changes_renders_and_ground_truth_and_restore_undoes_it(world):
     assert np.ptp(gt0.particles[:, 0]) > 0.055
     band = np.abs(gt1.particles[:, 1]) < 0.003
     assert np.ptp(gt1.particles[band, 0]) < 0.02 + 0.004
-    published = world.outputs[-1]
-    assert published[0] == "squeezes" and published[1].executed[2] == pytest.approx(0.2285)  # z clamped at stage
+    squeezed = [m for name, m in world.outputs if name == "squeezes"][-1]
+    assert squeezed.executed[2] == pytest.approx(0.2285)  # z clamped at the stage
+    assert world.outputs[-1][0] == "state" and world.outputs[-1][1].grasps == 1  # retained after every change
     assert world.query("command", WorldCommand(command="restore", name="start")).grasps == 0
     np.testing.assert_array_equal(_render(world, cam).depth_mm, before.depth_mm)  # same state, same seed
 
@@ -69,7 +70,7 @@ def test_bad_commands_are_refused_and_the_world_keeps_serving(world, request_, m
 def test_bad_render_requests_are_refused(world):
     nan_k = CameraIntrinsics(width=640, height=480, fx=float("nan"), fy=600.0, cx=320.0, cy=240.0)
     reply = world.query("render", RenderRequest(camera="c", intrinsics=nan_k, pose_world_camera=np.eye(4)))
-    assert isinstance(reply, ErrorReply) and "intrinsics" in reply.error
+    assert isinstance(reply, ErrorReply) and "CameraIntrinsics.fx" in reply.error  # refused at the wire: a limit
     bad_pose = np.eye(4)
     bad_pose[3, 0] = 1.0
     cam = scene.default_cameras()[0]

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sculptbot.messages import Message, array_field, message
+from sculptbot.messages import Message, array_field, bounded, message
 
 __all__ = ["PlanRequest", "PlanReply"]
 
@@ -16,11 +16,11 @@ __all__ = ["PlanRequest", "PlanReply"]
 class PlanRequest(Message):
     """Plan grasp number `step` (0-based) from `state` toward `target`. The candidates' randomness comes
     from (service seed, seed, step) only, so the same request gets the same reply."""
-    state: np.ndarray = array_field(dtype="float32", shape=(None, 3))    # current cloud, >= 64 points
-    target: np.ndarray = array_field(dtype="float32", shape=(None, 3))   # goal cloud, >= 64 points
-    step: int = 0
-    seed: int = 0
-    points: int = 512   # CD resolution asked of the model (512, 1024 or 2048)
+    state: np.ndarray = array_field(dtype="float32", shape=(None, 3), max_shape=(100_000, 3))   # current cloud, >= 64 points
+    target: np.ndarray = array_field(dtype="float32", shape=(None, 3), max_shape=(100_000, 3))  # goal cloud, >= 64 points
+    step: int = bounded(0, 1000, default=0)
+    seed: int = bounded(0, 2**32 - 1, default=0)
+    points: int = bounded(512, 2048, default=512)   # CD resolution asked of the model (512, 1024 or 2048)
 
 
 @message("sculptbot.PlanReply", 1)

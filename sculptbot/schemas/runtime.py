@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sculptbot.messages import Message, array_field, message
+from sculptbot.messages import INT64, Message, array_field, bounded, mapping, message, text
 
 __all__ = ["Heartbeat", "ServiceInfo", "QueryTrace", "ErrorReply", "Tick", "Numbers", "Total", "PlannerChoice",
            "RetainedRequest"]
@@ -42,8 +42,8 @@ class ServiceInfo(Message):
 class RetainedRequest(Message):
     """A starting service asks the custodian (sculptbot/custodian.py) for the last state its previous instance
     published on a retained output (`topic`, ending in "/state"): the reply is that message."""
-    service: str
-    topic: str
+    service: str = text(128)
+    topic: str = text(256)
 
 
 @message("sculptbot.QueryTrace", 1)
@@ -65,13 +65,13 @@ class ErrorReply(Message):
 
 @message("sculptbot.Tick", 1)
 class Tick(Message):
-    count: int
-    value: float
+    count: int = bounded(*INT64)
+    value: float = bounded(-1e15, 1e15)
 
 
 @message("sculptbot.Numbers", 1)
 class Numbers(Message):
-    values: np.ndarray = array_field(dtype="float64", shape=(None,))
+    values: np.ndarray = array_field(dtype="float64", shape=(None,), max_shape=(1_000_000,))
 
 
 @message("sculptbot.Total", 1)
@@ -83,5 +83,5 @@ class Total(Message):
 @message("sculptbot.PlannerChoice", 1)
 class PlannerChoice(Message):
     """Which planner implementation to use from the next step on (live swap)."""
-    planner: str
-    options: dict | None = None
+    planner: str = text(64)
+    options: dict | None = mapping(4096)

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sculptbot.messages import Message, array_field, message
+from sculptbot.messages import INT64, Message, array_field, bounded, mapping, message, text
 
 __all__ = ["CameraIntrinsics", "CameraFrame", "RenderRequest", "GraspRequest", "GraspResult", "ArmState",
            "PointCloud", "WorldCommand", "WorldReply", "GroundTruthRequest", "GroundTruth", "ClayState",
@@ -19,36 +19,36 @@ __all__ = ["CameraIntrinsics", "CameraFrame", "RenderRequest", "GraspRequest", "
 @dataclass
 class CameraIntrinsics:
     """Pinhole model of the colour stream (depth is aligned to colour)."""
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
+    width: int = bounded(1, 4096)
+    height: int = bounded(1, 4096)
+    fx: float = bounded(0.0, 1e6)
+    fy: float = bounded(0.0, 1e6)
+    cx: float = bounded(-1e6, 1e6)
+    cy: float = bounded(-1e6, 1e6)
 
 
 @message("sculptbot.CameraFrame", 1)
 class CameraFrame(Message):
     """One synchronised colour + depth frame. depth_mm is aligned to the colour image; 0 means no depth."""
-    camera: str
-    frame: int  # per-camera counter
-    capture_ns: int  # when the sensor captured it (camera clock mapped to epoch ns)
+    camera: str = text(64)
+    frame: int = bounded(*INT64)  # per-camera counter
+    capture_ns: int = bounded(*INT64)  # when the sensor captured it (camera clock mapped to epoch ns)
     intrinsics: CameraIntrinsics
-    color: np.ndarray = array_field(dtype="uint8", shape=(None, None, 3))
-    depth_mm: np.ndarray = array_field(dtype="uint16", shape=(None, None))
-    depth_scale_m: float = 0.001  # metres per depth unit
-    serial: str = ""
+    color: np.ndarray = array_field(dtype="uint8", shape=(None, None, 3), max_shape=(4096, 4096, 3))
+    depth_mm: np.ndarray = array_field(dtype="uint16", shape=(None, None), max_shape=(4096, 4096))
+    depth_scale_m: float = bounded(0.0, 1.0, default=0.001)  # metres per depth unit
+    serial: str = text(64, default="")
 
 
 @message("sculptbot.RenderRequest", 1)
 class RenderRequest(Message):
     """Ask the simulated world for a camera image. pose_world_camera: 4x4, camera frame is OpenCV
     (x right, y down, z forward). `seed` drives the sensor noise so a render is reproducible."""
-    camera: str
+    camera: str = text(64)
     intrinsics: CameraIntrinsics
     pose_world_camera: np.ndarray = array_field(dtype="float64", shape=(4, 4))
-    seed: int = 0
-    frame: int = 0
+    seed: int = bounded(0, 2**32 - 1, default=0)
+    frame: int = bounded(*INT64, default=0)
 
 
 @message("sculptbot.GraspRequest", 1)
@@ -56,7 +56,7 @@ class GraspRequest(Message):
     action: np.ndarray = array_field(dtype="float64", shape=(5,))  # [x, y, z, rz_deg, d]
     # Names the grasp: a repeat with the same id (a re-sent query, a retry) is answered from what happened
     # the first time and never moves the robot again (services/arm/ledger.py). "" for no such guarantee.
-    grasp_id: str = ""
+    grasp_id: str = text(128, default="")
 
 
 @message("sculptbot.GraspResult", 1)
@@ -66,7 +66,7 @@ class GraspResult(Message):
     timings_s: dict | None = None  # phase -> seconds
     ok: bool = True
     error: str = ""
-    grasp_id: str = ""
+    grasp_id: str = text(128, default="")
     # executed | failed | already_executed (a repeat: nothing moved) | interrupted_before_squeeze |
     # interrupted_during_squeeze | interrupted_after_squeeze (the arm restarted during it: services/arm/ledger.py)
     status: str = "executed"
@@ -93,9 +93,9 @@ class PointCloud(Message):
 @message("sculptbot.WorldCommand", 1)
 class WorldCommand(Message):
     """reset | save | restore | place_calibration_object | remove_calibration_object | squeeze"""
-    command: str
-    name: str = ""  # snapshot name for save/restore
-    args: dict | None = None
+    command: str = text(64)
+    name: str = text(64, default="")  # snapshot name for save/restore
+    args: dict | None = mapping(4096)
 
 
 @message("sculptbot.WorldReply", 1)
@@ -107,8 +107,8 @@ class WorldReply(Message):
 
 @message("sculptbot.GroundTruthRequest", 1)
 class GroundTruthRequest(Message):
-    surface_points: int = 4096
-    seed: int = 0
+    surface_points: int = bounded(1, 1_000_000, default=4096)
+    seed: int = bounded(0, 2**32 - 1, default=0)
 
 
 @message("sculptbot.GroundTruth", 1)

@@ -48,6 +48,7 @@ class WorldService(Service):
         robot_host: str = "127.0.0.2"  # libfranka's ports are fixed, so each world needs its own address
         realtime: float = 1.0  # robot simulation pace (1.0 = wall clock)
         max_score_actions: int = 64  # candidates per world/score query (each is a simulated grasp)
+        max_snapshots: int = 16  # named clay states kept by "save" (1.7 MB each at the default fidelity)
 
     def __init__(self, config=None, name=None):
         super().__init__(config, name)
@@ -227,6 +228,10 @@ class WorldService(Service):
             self._checkpoint()
             return WorldReply(ok=True, detail="clay reset to the start cylinder", grasps=0)
         if c == "save":
+            name = cmd.name or "default"
+            if name not in self._snapshots and len(self._snapshots) >= self.config.max_snapshots:
+                raise Refused(f"{len(self._snapshots)} snapshots kept, the limit (max_snapshots): restore or "
+                              f"overwrite one of {sorted(self._snapshots)}; nothing saved")
             with self._clay_lock:
                 self._snapshots[cmd.name or "default"] = (self.clay.get_state(), self._grasp_count)
             return WorldReply(ok=True, detail=f"saved {cmd.name or 'default'!r}", grasps=self._grasps())
