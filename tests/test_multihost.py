@@ -149,4 +149,4 @@ def test_services_talk_across_network_namespaces(two_hosts, tmp_path):
             log.close()
     assert codes == [0, 0], outputs
     prefixes = [{line.split(" | ")[0].strip() for line in out.splitlines() if " | " in line} for out in outputs]
-    assert prefixes == [{"up", "router", "adder"}, {"up", "ticker"}], outputs
+    assert prefixes == [{"up", "router", "custodian", "adder"}, {"up", "ticker"}], outputs
