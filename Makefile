@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test bench chaos clean
 
 setup: $(STAMP)
 
@@ -26,6 +26,11 @@ test: setup
 
 bench: setup
 	$(BIN)/python -m benchmarks
+
+# Kill -9 each service in turn during a sculpt, fuzz every input and queryable, damage recordings; the
+# table goes to reports/chaos/README.md (and the README's Reliability section quotes it).
+chaos: setup
+	$(BIN)/sculptbot chaos --launch launch/sim.yaml --out reports/chaos
 
 clean:
 	rm -rf $(VENV) build *.egg-info

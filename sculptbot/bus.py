@@ -236,9 +236,11 @@ class Bus:
         self._declared.append(pub)
         return pub
 
-    def subscribe(self, topic: str, callback: Callable, cls: type | None = None, raw: bool = False):
+    def subscribe(self, topic: str, callback: Callable, cls: type | None = None, raw: bool = False,
+                  history: bool = False):
         """callback(msg) per sample; with raw=True, callback(topic, payload_bytes). Runs on zenoh's thread:
-        keep it short (enqueue and return), or the session's receive path stalls."""
+        keep it short (enqueue and return), or the session's receive path stalls. history=True: a zenoh-ext
+        advanced subscriber that first gets what retained publishers (service.Output retained) cached."""
         def on_sample(sample: zenoh.Sample):
             payload = sample.payload.to_bytes()
             if raw:
@@ -250,7 +252,12 @@ class Bus:
                 log.warning("dropping malformed message on %s: %s", sample.key_expr, exc)
                 return
             callback(msg)
-        sub = self.session.declare_subscriber(self.key(topic), on_sample)
+        if history:
+            sub = zenoh.ext.declare_advanced_subscriber(
+                self.session, self.key(topic), on_sample,
+                history=zenoh.ext.HistoryConfig(detect_late_publishers=True))
+        else:
+            sub = self.session.declare_subscriber(self.key(topic), on_sample)
         self._declared.append(sub)
         return sub
 
@@ -281,7 +288,7 @@ class Bus:
         no reply at once: such a query is re-sent until `timeout` has passed, unless after MISSING_AFTER_S
         no service at all holds a liveliness token on this robot namespace (a wrong --robot, or no cell
         running): that fails at once, naming the namespace, instead of waiting out a long timeout."""
-        req = request.with_header(Header(self.instance, next(self._query_seq), self.clock()))
+        req = request.with_header(Header(self.instance, next(self._query_seq), self.clock(), request.header.cause))
         payload = encode(req)
         start = time.monotonic()
         deadline = start + timeout

@@ -18,9 +18,9 @@ import time
 
 import numpy as np
 
-from sculptbot.bus import Bus, BusConfig, QueryError
-from sculptbot.schemas import (CameraFrame, GraspRequest, GraspResult, GroundTruth, GroundTruthRequest, PlanReply,
-                               PlanRequest, PointCloud, Tick, WorldCommand, WorldReply)
+from sculptbot.bus import HEARTBEAT, Bus, BusConfig, QueryError
+from sculptbot.schemas import (CameraFrame, GraspRequest, GraspResult, GroundTruth, GroundTruthRequest, Heartbeat,
+                               PlannerChoice, PlanReply, PlanRequest, PointCloud, Tick, WorldCommand, WorldReply)
 
 TRIGGER_TOPIC = "camera/trigger"
 
@@ -79,6 +79,7 @@ class Cell:
         """Trigger one capture round; return {camera: frame} for that round (raises if a camera is silent)."""
         self._round += 1
         rnd = self._round
+        instances = self._camera_instances()
         self._trigger.put(Tick(count=rnd, value=0.0))
         deadline = time.monotonic() + timeout
         with self._cv:
@@ -87,9 +88,23 @@ class Cell:
                 if len(got) == len(self.cameras):
                     return got
                 left = deadline - time.monotonic()
+                missing = sorted(set(self.cameras) - set(got))
                 if left <= 0:
-                    raise TimeoutError(f"capture round {rnd}: no frame from {sorted(set(self.cameras) - set(got))}")
-                self._cv.wait(left)
+                    raise TimeoutError(f"capture round {rnd}: no frame from {missing}")
+                self._cv.wait(min(left, 1.0))
+                # A camera that went away, or came back as a new instance, will not answer this round: say so
+                # now rather than at the timeout (the caller starts a new round).
+                now = self._camera_instances()
+                gone = [c for c in missing if now[c] != instances[c]]
+                if gone:
+                    raise TimeoutError(f"capture round {rnd}: {gone} restarted or went away during the round")
+
+    def _camera_instances(self) -> dict[str, frozenset]:
+        return {c: self._instances_of(c) for c in self.cameras}
+
+    def _instances_of(self, service: str) -> frozenset:
+        """The live instances of a service (liveliness tokens): a change means it restarted or went away."""
+        return frozenset(i for s, i in self.bus.live_services(timeout=0.5) if s == service)
 
     def observe(self, timeout: float = 60.0) -> tuple[PointCloud, dict[str, CameraFrame]]:
         """One capture round and the clay cloud fusion made of it, retried (a new round) while a camera, fusion
@@ -97,6 +112,7 @@ class Cell:
         return self._ride_out("observe", lambda: self._observe_once(timeout))
 
     def _observe_once(self, timeout: float) -> tuple[PointCloud, dict[str, CameraFrame]]:
+        fusion = self._instances_of("fusion")
         frames = self.capture(timeout)
         rnd = self._round
         deadline = time.monotonic() + timeout
@@ -105,7 +121,9 @@ class Cell:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise TimeoutError(f"no clay cloud from fusion for capture round {rnd} (is fusion running?)")
-                self._cv.wait(left)
+                self._cv.wait(min(left, 1.0))
+                if rnd not in self._clouds and self._instances_of("fusion") != fusion:
+                    raise TimeoutError(f"fusion restarted or went away during capture round {rnd}")
             cloud = self._clouds.pop(rnd)
         if cloud.status != "ok":
             raise ObservationError(f"fusion failed on round {rnd}: {cloud.status}")
@@ -139,6 +157,38 @@ class Cell:
                 log.warning("%s: %s (%s); retrying in %.1f s", what, exc, kind, delay)
                 time.sleep(delay)
                 delay = min(2 * delay, RETRY_MAX_S)
+
+    def use_planner(self, planner: str, options: dict | None = None, timeout: float = 30.0) -> PlannerChoice:
+        """Switch the planner service and wait until its retained state ("planner/state") shows the choice;
+        raises with the planner's reason when it refuses (an unknown planner, a bad option)."""
+        seen: list[PlannerChoice] = []
+        sub = self.bus.subscribe("planner/state", seen.append, PlannerChoice, history=True)
+        pub = self.bus.publisher("planner/use", PlannerChoice)
+        try:
+            deadline = time.monotonic() + timeout
+            while time.monotonic() < deadline:
+                pub.put(PlannerChoice(planner=planner, options=options))  # again each second: a put can be lost
+                end = min(deadline, time.monotonic() + 1.0)
+                while time.monotonic() < end:
+                    if seen and seen[-1].planner == planner and all(
+                            seen[-1].options.get(k) == v for k, v in (options or {}).items()):
+                        return seen[-1]
+                    time.sleep(0.05)
+            hb = [h for h in self.heartbeats() if h.service == "planner"]
+            why = (hb[-1].details or {}).get("rejected", "") if hb else "no planner heartbeat"
+            raise RuntimeError(f"the planner did not switch to {planner!r} {options or ''} within {timeout:.0f} s"
+                               f"{': ' + why if why else ''} (now: {seen[-1].planner if seen else 'unknown'})")
+        finally:
+            sub.undeclare()
+            pub.close()
+
+    def heartbeats(self, wait_s: float = 1.5) -> list[Heartbeat]:
+        """The heartbeats heard in wait_s (one per service instance, its latest)."""
+        got: dict[str, Heartbeat] = {}
+        sub = self.bus.subscribe(f"{HEARTBEAT}/**", lambda hb: got.__setitem__(hb.instance, hb), Heartbeat)
+        time.sleep(wait_s)
+        sub.undeclare()
+        return list(got.values())
 
     def world(self, command: str, name: str = "", timeout: float = 60.0, **args) -> WorldReply:
         return self.bus.query("world/command", WorldCommand(command=command, name=name, args=args or None),

@@ -27,6 +27,7 @@ COMMANDS = {
     "sculpt": "sculptbot.commands.sculpt",
     "planner": "sculptbot.commands.planner",
     "targets": "sculptbot.commands.targets",
+    "chaos": "sculptbot.commands.chaos",
 }
 
 

@@ -99,6 +99,8 @@ class Recorder:
         self._with_info: set[str] = set()  # instances whose ServiceInfo is in the file or has been asked for
         self._infos_written: set[str] = set()
         self.done = threading.Event()  # set when the writer thread ends (stopped, or failed)
+        self._states_seen: set[tuple] = set()  # (topic, source, seq) of retained state samples written
+        self._state_lock = threading.Lock()
 
     # ----------------------------------------------------------------------------------- receive side
     def _subscribe(self) -> None:
@@ -110,9 +112,32 @@ class Recorder:
 
             def on_sample(topic, payload, seen_before=seen_before, put=put):
                 if seen_before is None or not seen_before(topic):
-                    put(topic, payload)
+                    if topic.endswith("/state"):
+                        self._put_state(topic, payload)
+                    else:
+                        put(topic, payload)
             self._subs.append(self.bus.subscribe(pattern, on_sample, raw=True))
             earlier.append(pattern)
+        # Retained state (service.Output retained, topics ending in "/state"): the last one each service
+        # published before we started, from its zenoh-ext cache, so a recording that begins mid-run still
+        # holds every service's state (replay --check restores a service from it, replay_check.py).
+        wanted = recordings.TopicFilter(self.topics)
+        self._subs.append(self.bus.subscribe("**/state", lambda t, p: wanted(t) and self._put_state(t, p),
+                                             raw=True, history=True))
+
+    def _put_state(self, topic: str, payload: bytes) -> None:
+        """A state sample once, whichever of the two subscriptions delivers it first."""
+        try:
+            header = recordings.peek_header(payload)[2]
+        except MessageError:
+            self.queue.put(topic, payload)
+            return
+        with self._state_lock:
+            key = (topic, header.source, header.seq)
+            if key in self._states_seen:
+                return
+            self._states_seen.add(key)
+        self.queue.put(topic, payload)
 
     def _fetch_infos(self) -> None:
         """Ask for ServiceInfos we did not get published: at start (services already running), then for each

@@ -102,6 +102,7 @@ class Counts:
     cut_off: int = 0
     unanswered: int = 0
     skipped: list = field(default_factory=list)  # why stretches could not be checked
+    notes: list = field(default_factory=list)
 
 
 class Check:
@@ -182,7 +183,19 @@ class Check:
                 pair = outgoing.setdefault(tr.request_seq, {})
                 pair[tr.role if tr.role == "request" else "reply"] = tr
                 pair.setdefault("log_time", rec.log_time)
+                if tr.role == "request":
+                    try:  # Causes.mark: the emission it came before
+                        cause = peek_header(tr.payload)[2].cause
+                    except MessageError:
+                        cause = ()
+                    pair["window"] = cause[0] if cause else None
         return outgoing
+
+    def _resume_outgoing(self, n: int) -> None:
+        """Number the replay's next own query as the first the live instance made in window n or later."""
+        later = [q for q, p in self._outgoing.items() if (p.get("window") or 0) >= n]
+        if later:
+            self._next_outgoing = min(later)
 
     def _windows(self) -> list[tuple[int, list]]:
         """[(n, events)] for each emission in order; events None where emission n is not in the recording."""
@@ -291,14 +304,26 @@ class Check:
 
     def _start_unrecorded(self, n: int) -> None:
         """Start the service when the recording lacks its start (and its first emissions): what start() emits
-        cannot be compared (its recorded counterparts are missing), and numbering resumes at emission n."""
+        cannot be compared (its recorded counterparts are missing), and numbering resumes at emission n. A
+        service whose live state is a retained output is restored from the last one it published before
+        emission n (a recorder fetches them when it starts), so its state is the live one, not a guess."""
         causes = self.runner.ctx.causes
+        retained = {f"output {name}": name for name, out in self.service.outputs.items() if out.retained}
         self._muted = True
         try:
             self.runner.start(self.emissions[n].log_time)
+            kept = {}
+            for m in sorted(self.emissions):
+                if m < n and self.emissions[m].what in retained:
+                    kept[retained[self.emissions[m].what]] = m
+            for name, m in kept.items():
+                self.service.restore(self.runner.ctx, name, decode(self.emissions[m].payload))
+                self.counts.notes.append(f"started from its retained {self.info.outputs[name]} (emission #{m})")
         finally:
             self._muted = False
+        self._compared.update(range(1, n))
         causes.emitted, causes.events = n - 1, []
+        self._resume_outgoing(n)
 
     def _skip(self, n: int, why: str) -> None:
         """Emission n cannot be reproduced: go on from the next window with the replay numbered to match."""
@@ -308,10 +333,7 @@ class Check:
         self.runner.ctx.causes.events = []
         self._degraded = (f" (note: {len(self.counts.skipped)} stretch(es) before this could not be checked, so the "
                           "service's state may differ for that reason)")
-        later = [q for q, p in self._outgoing.items() if p.get("log_time", 0) >= self.emissions[n].log_time] \
-            if n in self.emissions else []
-        if later:
-            self._next_outgoing = max(self._next_outgoing, min(later))
+        self._resume_outgoing(n + 1)
 
     def _match(self, produced, what: str) -> None:
         """Compare one emission of the replay with the recorded emission of the same number."""
@@ -368,10 +390,15 @@ class Check:
                 self.divergence = str(exc) + self._degraded
         if rep is None:
             raise QueryError(f"no reply within {timeout} s (recorded)", "timeout")
-        if rep.role == "error":
-            err = decode(rep.payload, expect=ErrorReply)
-            raise QueryError(err.error, err.kind)
-        return decode(rep.payload, expect=reply_cls)
+        try:
+            if rep.role == "error":
+                err = decode(rep.payload, expect=ErrorReply)
+                raise QueryError(err.error, err.kind)
+            return decode(rep.payload, expect=reply_cls)
+        except MessageError as exc:  # the recorded answer is not what this query expects
+            if not self.divergence:
+                self.divergence = f"{where}: the recorded reply does not fit ({exc})" + self._degraded
+            raise QueryError(f"recorded reply unusable: {exc}", "failed") from None
 
 
 def check(path: str, names: list[str], out=print) -> int:
@@ -413,6 +440,8 @@ def check(path: str, names: list[str], out=print) -> int:
                 notes += f", {c.unanswered} outgoing queries that reached no queryable live either"
             if c.skipped:
                 notes += (f"; {len(c.skipped)} stretch(es) not checkable, first: {c.skipped[0]}")
+            if c.notes:
+                notes += "; " + "; ".join(c.notes)
             out(f"OK {name} ({info.kind}, instance {info.instance}): {c.inputs} inputs, {c.queries} queries, "
                 f"{c.ticks} ticks fed as handled live; {c.outputs} outputs, {c.replies} replies and {c.outgoing} "
                 f"outgoing queries identical, {chk.errors} handler errors{notes}")

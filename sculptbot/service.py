@@ -153,7 +153,7 @@ class Context:
         self._publish(output, self.causes.stamp(msg))
 
     def query(self, topic: str, request, reply_cls: type | None = None, timeout: float = 10.0):
-        return self._query(topic, request, reply_cls, timeout)
+        return self._query(topic, self.causes.mark(request), reply_cls, timeout)
 
 
 class Causes:
@@ -178,6 +178,12 @@ class Causes:
                 last[3] = seq
             else:
                 self.events.append([port, source, seq, seq])
+
+    def mark(self, request):
+        """An outgoing request, stamped [n, []]: made before emission n (it consumes no events). replay --check
+        uses it to find the request a stretch it could not feed ends at."""
+        with self._lock:
+            return request.with_header(Header(cause=[self.emitted + 1, []]))
 
     def stamp(self, msg):
         with self._lock:

@@ -97,7 +97,6 @@ def _silhouettes(ax, result: np.ndarray, target: np.ndarray) -> None:
 def cmd_sculpt(args) -> int:
     from sculptbot.cell import Cell
     from sculptbot.episode import run_episode
-    from sculptbot.schemas import PlannerChoice
     from sculptbot.shape_metrics import shape_scores
     from services.planner.targets import load_target
 
@@ -107,9 +106,8 @@ def cmd_sculpt(args) -> int:
     cfg = config_from_args(args)
     up = None
     if args.launch:
-        import yaml
-        with open(args.launch) as fh:
-            cfg = BusConfig(**{**cfg.__dict__, "robot": yaml.safe_load(fh).get("robot", cfg.robot)})
+        from sculptbot.launch import bus_config, load_launch
+        cfg = bus_config(load_launch(args.launch), None)  # the robot and router of the cell it launches
         print(f"sculpt: launching {args.launch} (robot {cfg.robot!r})", flush=True)
         up = spawn_sculptbot("up", args.launch)
     os.makedirs(args.out, exist_ok=True)
@@ -126,8 +124,7 @@ def cmd_sculpt(args) -> int:
             cell.wait_for(["recorder"], timeout=60)
             time.sleep(1.0)
             if args.planner:
-                cell.bus.publisher("planner/use", PlannerChoice).put(PlannerChoice(planner=args.planner))
-                time.sleep(1.0)
+                cell.use_planner(args.planner)
             if not args.no_reset:
                 cell.world("reset")
             episode = run_episode(cell, target, args.max_grasps, args.seed,

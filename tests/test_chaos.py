@@ -1,0 +1,39 @@
+"""The short chaos suite: a sculpt on a simulated cell survives a planner killed mid-plan and a world killed
+mid-grasp; every input and queryable refuses hostile payloads; a damaged recording is reported as damage.
+(`make chaos` kills every service in turn: sculptbot/commands/chaos.py.)"""
+from __future__ import annotations
+
+import json
+import os
+import random
+import subprocess
+
+import pytest
+
+from tests.conftest import ROOT, free_port, sculptbot_cmd
+from tests.test_sim_cell import _launch_file
+
+pytestmark = pytest.mark.slow
+
+
+def test_a_sculpt_survives_kills_fuzz_and_damage(tmp_path):
+    port = free_port()
+    robot_host = f"127.{random.randint(1, 250)}.{random.randint(1, 250)}.{random.randint(2, 250)}"
+    launch = _launch_file(tmp_path, port, robot_host)
+    out = tmp_path / "chaos"
+    run = subprocess.run(sculptbot_cmd("chaos", "--launch", launch, "--faults", "planner,world", "--samples", "100",
+                                       "--out", str(out)), cwd=ROOT, capture_output=True, text=True, timeout=1200)
+    table = (out / "README.md").read_text() if (out / "README.md").exists() else ""
+    assert run.returncode == 0, run.stdout[-6000:] + run.stderr[-3000:]
+    report = json.loads((out / "chaos.json").read_text())
+    ep = report["episode"]
+    assert ep["completed"] and ep["executed_grasps"] == ep["world_grasps"] == 3, ep
+    assert ep["planner_after"] == "random"  # the choice survived the planner's restart
+    faults = {f["service"]: f for f in report["faults"]}
+    assert faults["planner"]["back_after_s"] is not None and faults["planner"]["check_rc"] == 0
+    assert faults["world"]["lost"] == "none" and any("clay restored" in h for h in faults["world"]["happened"])
+    assert all(r["same_instance"] and r["all_refused"] for r in report["fuzz"]), report["fuzz"]
+    assert {r["port"].split()[1] for r in report["fuzz"]} >= {"planner/plan", "planner/use", "model/score",
+                                                               "world/command", "arm/grasp", "camera/trigger"}
+    assert "| kill -9 planner |" in table and "Survived: yes." in table
+    assert os.path.getsize(out / "up.log") > 0
