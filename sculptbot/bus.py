@@ -26,7 +26,7 @@ import zenoh.ext
 from sculptbot import messages
 from sculptbot.messages import Header, MessageError, decode, encode, encode_into
 from sculptbot.messages import _new_header as new_header
-from sculptbot.schemas import ErrorReply, QueryTrace
+from sculptbot.schemas import ErrorReply, QueryTrace, ServiceInfo
 
 log = logging.getLogger("sculptbot.bus")
 
@@ -308,11 +308,33 @@ class Bus:
                                  "timeout")
             if not checked and time.monotonic() - start >= MISSING_AFTER_S:
                 checked = True
-                if not self.live_services(timeout=0.5):
+                live = self.live_services(timeout=0.5)
+                if not live:
                     raise QueryError(f"no reply on {self.key(topic)}: no service is running on robot namespace "
                                      f"{self.cfg.robot!r} (no liveliness token after {MISSING_AFTER_S:.0f} s; "
                                      f"is the cell up, and is --robot right?)", "missing")
+                serving = None if topic.startswith("_") else self.serving(topic)
+                if serving == []:
+                    names = ", ".join(sorted({s for s, _ in live}))
+                    raise QueryError(f"no reply on {self.key(topic)}: no live service on robot namespace "
+                                     f"{self.cfg.robot!r} serves {topic} (live: {names}); is it running, or "
+                                     "restarting?", "missing")
             time.sleep(0.05)
+
+    def serving(self, topic: str, timeout: float = 1.0) -> list[str] | None:
+        """The live services whose ServiceInfo declares queryable `topic` (None if no info could be read)."""
+        names, infos = [], 0
+        for reply in self.session.get(self.key(f"{INFO}/*/*"), timeout=timeout):
+            if reply.ok is None:
+                continue
+            try:
+                info = decode(reply.ok.payload.to_bytes(), expect=ServiceInfo)
+            except MessageError:
+                continue
+            infos += 1
+            if topic in (info.queryables or {}).values():
+                names.append(info.service)
+        return names if infos else None
 
     # ----------------------------------------------------------------------------------- runtime keys
     def trace(self, topic: str, role: str, request_header: Header, payload: bytes) -> None:

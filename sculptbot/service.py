@@ -241,6 +241,10 @@ class Runner:
         try:
             self.service.on_message(self.ctx, name, msg)
             self.handled += 1
+        except Refused as exc:  # the message was refused for a reason the service gave: counted, no traceback
+            self.errors += 1
+            self.last_error = f"{name}: {exc}"
+            self.service.log.error("refused a message on %r: %s", name, exc)
         except Exception as exc:
             self._fail(f"handling {name!r} failed: {type(exc).__name__}: {exc}\n{traceback.format_exc()}")
 

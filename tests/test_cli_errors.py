@@ -62,3 +62,26 @@ def test_up_dry_run_validates_kinds_and_config_keys(tmp_path):
     assert r.returncode == 2 and "unknown kind 'no-such-kind'" in r.stderr and "unknown config keys ['bogus']" in r.stderr
     for shipped in ("launch/sim.yaml", "launch/hardware.yaml"):
         assert run("up", "--dry-run", shipped).returncode == 0
+
+
+def test_query_to_a_missing_service_names_it_and_the_namespace(router):
+    """Other services are live (an adder), the arm is not: the grasp fails after 8 s naming what is missing."""
+    import threading
+
+    from sculptbot.example_services import Adder
+    from sculptbot.service import run_live
+    from tests.test_recorder import wait_live
+    stop = threading.Event()
+    thread = threading.Thread(target=run_live, args=(Adder(), router), kwargs={"stop": stop, "install_signals": False})
+    thread.start()
+    try:
+        wait_live(router, "adder")
+        t0 = time.monotonic()
+        r = run("arm", "grasp", "0.6", "0", "0.23", "0", "0.02", "--timeout", "120", *router.to_args())
+        elapsed = time.monotonic() - t0
+    finally:
+        stop.set()
+        thread.join(20)
+    out = r.stdout + r.stderr
+    assert r.returncode != 0 and "serves arm/grasp" in out and f"'{router.robot}'" in out and "adder" in out, out
+    assert "Traceback" not in out and elapsed < 40, (elapsed, out)

@@ -247,6 +247,34 @@ def _check_segments(segments: list[str]) -> dict[str, tuple[int, str]]:
     return results
 
 
+def _segment_gaps(segments: list[str]) -> dict[str, str]:
+    """segment -> what the recording lost between it and the next one: per (topic, publisher) stream present
+    in both, the sequence numbers missing between the last message of one and the first of the next."""
+    from sculptbot.recordings import iter_messages, peek_header
+    from sculptbot.messages import MessageError
+
+    def streams(path, last: bool) -> dict:
+        seen: dict = {}
+        for rec in iter_messages(path):
+            try:
+                source = peek_header(rec.payload)[2].source
+            except MessageError:
+                continue
+            key = (rec.topic, source)
+            if last or key not in seen:
+                seen[key] = rec.sequence
+        return seen
+    out = {}
+    for a, b in zip(segments, segments[1:]):
+        ends, starts = streams(a, True), streams(b, False)
+        missing = {k: starts[k] - ends[k] - 1 for k in ends.keys() & starts.keys() if starts[k] - ends[k] > 1}
+        topics = sorted({t for t, _ in missing})
+        out[a] = (f"{sum(missing.values())} messages on {len(missing)} streams between the segments "
+                  f"({', '.join(topics[:6])}{' ...' if len(topics) > 6 else ''})" if missing else
+                  "no message of a stream in both segments was missed")
+    return out
+
+
 def fuzz_cell(cell, log) -> list[dict]:
     """Every input and queryable of every service in the cell: malformed and hostile payloads."""
     from sculptbot.bus import INFO
@@ -375,8 +403,9 @@ def cmd_chaos(args) -> int:
             recorder.start(cell)
             time.sleep(1.0)
             cell.use_planner(args.planner, {"samples": args.samples})
+            injector = Injector(cell, up.pid, faults, recorder)  # before the reset: it watches world/state
+            time.sleep(0.5)
             cell.reset()
-            injector = Injector(cell, up.pid, faults, recorder)
             completed, episode, error = False, None, ""
             try:
                 episode = _run_episode(cell, np.asarray(load_target(args.target), np.float32), faults, injector, log)
@@ -386,10 +415,14 @@ def cmd_chaos(args) -> int:
                 log(f"the episode failed: {error}")
             world_grasps = cell.ground_truth(surface_points=64).grasps
             executed = episode["grasps"] if episode else None
-            for f in faults:
-                window = [m for t, m in retries if t >= f.killed_at and (t - f.killed_at) < 240]
+            for i, f in enumerate(faults):
+                until = faults[i + 1].killed_at if i + 1 < len(faults) and faults[i + 1].killed_at else 1e18
+                window = [m for t, m in retries if f.killed_at <= t < until]
                 if window:
                     f.happened.append(f"{len(window)} retries by the sculpt loop, e.g. \"{window[0][:140]}\"")
+                elif f.service != "recorder":
+                    f.happened.append("no retry needed: the query in flight was re-sent until the new instance "
+                                      "answered it")
             if episode:
                 for failure in episode["failed_grasps"]:
                     step = int(failure.split()[1].rstrip(":"))
@@ -412,9 +445,13 @@ def cmd_chaos(args) -> int:
         recorder.stop()
         stop_process(up, timeout=90)
     checks = _check_segments(recorder.segments)
+    gaps = _segment_gaps(recorder.segments)
     for f in faults:
         rc, lines = checks.get(f.segment, (None, []))
+        if f.service == "recorder" and f.segment in gaps:
+            f.lost = gaps[f.segment]
         report["faults"].append({**f.__dict__, "check_rc": rc, "check": lines})
+    report["segments"] = {os.path.basename(p): {"check_rc": rc, "check": lines} for p, (rc, lines) in checks.items()}
     if not args.no_damage and recorder.segments:
         report["damage"] = damage(recorder.segments[-1], args.out)  # the last segment: stopped cleanly, finished
     report["seconds"] = time.monotonic() - t0
@@ -437,6 +474,7 @@ def survived(report: dict) -> bool:
     for f in report["faults"]:
         ok = ok and f["check_rc"] == 0 and f["back_after_s"] is not None
         ok = ok and (f["lost"] == "none" or f["service"] == "recorder")
+    ok = ok and all(r["check_rc"] == 0 for r in report.get("segments", {}).values())
     ok = ok and all(r["same_instance"] and r["all_refused"] for r in report["fuzz"])
     for r in report["damage"]:
         if "flipped" in r["damage"]:
@@ -455,7 +493,9 @@ def render(report: dict, args) -> str:
              f"Episode: {'completed' if ep['completed'] else 'FAILED: ' + ep['error']}; {ep['executed_grasps']} "
              f"grasps executed, the world counted {ep['world_grasps']} "
              f"({'no grasp ran twice, no clay state lost' if ep['executed_grasps'] == ep['world_grasps'] else 'MISMATCH'}); "
-             f"planner after its restart: {ep.get('planner_after')}."
+             f"planner after its restart: {ep.get('planner_after')}. `replay --check fusion model planner` per "
+             f"segment: " + ", ".join(f"{name} {'OK' if r['check_rc'] == 0 else 'exit ' + str(r['check_rc'])}"
+                                      for name, r in report.get("segments", {}).items()) + "."
              + (f" Injector: {ep['injector_error']}." if ep.get("injector_error") else ""), "",
              "| fault | when | back after | what happened | episode completed | `replay --check` (its segment) "
              "| data lost |", "|---|---|---|---|---|---|---|"]

@@ -63,11 +63,22 @@ def load(path: str | Path) -> GraspData:
             [getattr(p, k) for p in parts])
         return GraspData(*(cat(k) for k in ("states", "next_states", "actions", "trajectory", "step",
                                             "gt_states", "gt_next")), source=str(path))
-    with np.load(path) as f:
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{path}: no such dataset (a .npz file or a folder of them)")
+    try:
+        f = np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as exc:
+        raise ValueError(f"{path}: not a readable .npz dataset ({exc})") from None
+    if not hasattr(f, "files"):
+        raise ValueError(f"{path}: a single .npy array, not an .npz dataset of arrays {list(REQUIRED)}")
+    with f:
         missing = [k for k in REQUIRED if k not in f]
         if missing:
             raise ValueError(f"{path}: missing arrays {missing}")
-        arrays = {k: f[k] for k in f.files}
+        try:
+            arrays = {k: f[k] for k in f.files}
+        except (ValueError, OSError, EOFError) as exc:  # a damaged member
+            raise ValueError(f"{path}: an array does not read ({exc})") from None
     n = min(len(arrays[k]) for k in REQUIRED)
     for k in CLOUD_KEYS:
         if k in arrays and (arrays[k].ndim != 3 or arrays[k].shape[2] != 3):

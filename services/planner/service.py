@@ -30,6 +30,12 @@ from services.planner.planners import Planner, Searched, load_planner
 from services.planner.samplers import clip_actions
 
 
+def _passing_on(exc: QueryError) -> str:
+    """The kind of the planner's refusal when a service it needs failed: "unavailable" while that service is
+    missing or restarting (the caller may ask again, sculptbot/cell.py does), "failed" otherwise."""
+    return "unavailable" if exc.kind in ("timeout", "missing", "unavailable", "busy") else "failed"
+
+
 class PlannerService(Service):
     kind = "planner"
 
@@ -82,8 +88,7 @@ class PlannerService(Service):
             self.planner, self.options = self._choose(msg.planner, msg.options)
         except (KeyError, ValueError, TypeError, ImportError, AttributeError) as exc:
             self.rejected = f"planner/{name} {msg.planner!r} refused, kept {self.planner.name!r}: {exc}"
-            self.log.error(self.rejected)
-            return
+            raise Refused(self.rejected) from None  # counted in the heartbeat; the old choice stays
         self.rejected = ""
         self.log.info("planner is now %r with %s%s", self.planner.name, self.options,
                       " (restored from before the restart)" if name == "restored" else "")
@@ -148,7 +153,7 @@ class PlannerService(Service):
                                                               actions=np.asarray(actions, np.float64)),
                               PredictReply, self.config.score_timeout_s)
         except QueryError as exc:
-            raise Refused(f"model/predict failed: {exc}", kind="failed") from exc
+            raise Refused(f"model/predict failed: {exc}", kind=_passing_on(exc)) from exc
         return np.asarray(reply.clouds, np.float32)
 
     def _score(self, ctx, scorer: str, state, target, actions, points, noop_probes: int = 0) -> ScoreReply:
@@ -158,7 +163,7 @@ class PlannerService(Service):
                                                    noop_probes=noop_probes),
                               ScoreReply, self.config.score_timeout_s)
         except QueryError as exc:
-            raise Refused(f"{scorer} failed: {exc}", kind="failed") from exc
+            raise Refused(f"{scorer} failed: {exc}", kind=_passing_on(exc)) from exc
         self._last = reply
         return reply
 
