@@ -372,6 +372,8 @@ class Check:
 
     def _query(self, topic, request, reply_cls, timeout):
         """The service's own queries, answered with what the recording says they got."""
+        if self._muted:  # a start the recording lacks: its queries' answers are not in it either
+            raise QueryError("not in the recording (the instance started before it)", "timeout")
         seq, self._next_outgoing = self._next_outgoing, self._next_outgoing + 1
         pair = self._outgoing.get(seq, {})
         req, rep = pair.get("request"), pair.get("reply")

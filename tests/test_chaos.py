@@ -1,5 +1,6 @@
-"""The short chaos suite: a sculpt on a simulated cell survives a planner killed mid-plan and a world killed
-mid-grasp; every input and queryable refuses hostile payloads; a damaged recording is reported as damage.
+"""The short chaos suite: a sculpt on a simulated cell survives a planner killed mid-plan, a world killed
+mid-grasp and its recorder killed mid-step (both segments pass `replay --check`); every input and queryable
+refuses hostile payloads; a damaged recording is reported as damage.
 (`make chaos` kills every service in turn: sculptbot/commands/chaos.py.)"""
 from __future__ import annotations
 
@@ -21,13 +22,13 @@ def test_a_sculpt_survives_kills_fuzz_and_damage(tmp_path):
     robot_host = f"127.{random.randint(1, 250)}.{random.randint(1, 250)}.{random.randint(2, 250)}"
     launch = _launch_file(tmp_path, port, robot_host)
     out = tmp_path / "chaos"
-    run = subprocess.run(sculptbot_cmd("chaos", "--launch", launch, "--faults", "planner,world", "--samples", "100",
+    run = subprocess.run(sculptbot_cmd("chaos", "--launch", launch, "--faults", "planner,world,recorder", "--samples", "100",
                                        "--out", str(out)), cwd=ROOT, capture_output=True, text=True, timeout=1200)
     table = (out / "README.md").read_text() if (out / "README.md").exists() else ""
     assert run.returncode == 0, run.stdout[-6000:] + run.stderr[-3000:]
     report = json.loads((out / "chaos.json").read_text())
     ep = report["episode"]
-    assert ep["completed"] and ep["executed_grasps"] == ep["world_grasps"] == 3, ep
+    assert ep["completed"] and ep["executed_grasps"] == ep["world_grasps"] == 4, ep
     assert ep["planner_after"] == "random"  # the choice survived the planner's restart
     faults = {f["service"]: f for f in report["faults"]}
     assert faults["planner"]["back_after_s"] is not None and faults["planner"]["check_rc"] == 0
@@ -35,5 +36,6 @@ def test_a_sculpt_survives_kills_fuzz_and_damage(tmp_path):
     assert all(r["same_instance"] and r["all_refused"] for r in report["fuzz"]), report["fuzz"]
     assert {r["port"].split()[1] for r in report["fuzz"]} >= {"planner/plan", "planner/use", "model/score",
                                                                "world/command", "arm/grasp", "camera/trigger"}
+    assert len(report["segments"]) == 2 and all(r["check_rc"] == 0 for r in report["segments"].values())
     assert "| kill -9 planner |" in table and "Survived: yes." in table
     assert os.path.getsize(out / "up.log") > 0
