@@ -257,7 +257,7 @@ class RecordingReader:
             return breakup_chunk(chunk, validate_crc=True)
         except CRCValidationError:
             self.corrupt.append(f"corrupt at byte {pos}: a chunk of {len(chunk.data)} bytes fails its CRC "
-                                f"(messages logged {chunk.message_start_time}..{chunk.message_end_time} lost)")
+                                "(its messages are skipped)")
         except (McapError, struct.error, EOFError, ValueError, UnicodeDecodeError) as exc:
             self.corrupt.append(f"corrupt at byte {pos}: a chunk's records do not parse ({type(exc).__name__})")
         return []

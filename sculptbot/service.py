@@ -109,7 +109,10 @@ class Service:
     def on_tick(self, ctx: "Context") -> None: ...
     def stop(self, ctx: "Context") -> None: ...
     def restore(self, ctx: "Context", output: str, state) -> None:
-        """Adopt the last state the previous instance published on retained output `output` (after start)."""
+        """After start, for each retained output: adopt `state`, the last one the previous instance published
+        (the custodian kept it), or with None (nothing kept: a fresh start) publish the fresh state. Either
+        way publish it: until then the custodian still holds the previous instance's, which a crash between
+        start and restore must not lose."""
 
     def health(self) -> tuple[str, dict]:
         """(state, details) for the heartbeat; "degraded" when something is wrong but serving goes on."""
@@ -210,7 +213,8 @@ class Runner:
     def start(self, now_ns: int) -> None:
         """For each retained output, the last state of the previous instance from the custodian (an ordinary
         outgoing query: a recording holds its answer, so replay restores the same), asked before
-        service.start, whose own first state would replace it; then service.start, then service.restore."""
+        service.start, whose own first state would replace it; then service.start, then service.restore (with
+        None when nothing was kept)."""
         self.ctx.now_ns = now_ns
         self.ctx.causes.note("@start", "", now_ns)
         kept = {}
@@ -224,10 +228,13 @@ class Runner:
             except QueryError as exc:  # none kept ("none"), or no custodian on this bus: a fresh start
                 self.service.log.debug("no retained %s: %s", out.topic, exc)
         self.service.start(self.ctx)
-        for name, state in kept.items():
-            self.service.log.warning("restoring %s from the previous instance (kept by the custodian)",
-                                     self.service.outputs[name].topic)
-            self.service.restore(self.ctx, name, state)
+        for name, out in self.service.outputs.items():
+            if not out.retained:
+                continue
+            if name in kept:
+                self.service.log.warning("restoring %s from the previous instance (kept by the custodian)",
+                                         out.topic)
+            self.service.restore(self.ctx, name, kept.get(name))
 
     def message(self, name: str, payload: bytes) -> None:
         spec = self.service.inputs[name]

@@ -34,7 +34,8 @@ from sculptbot.bus import BusConfig
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 CELL = ["world", "arm", "cam0", "cam1", "cam2", "cam3", "fusion", "model", "planner"]
-ALL_FAULTS = ["world", "arm", "cam1", "fusion", "model", "planner", "recorder"]
+# The world goes late, when there is squeezed clay to lose.
+ALL_FAULTS = ["arm", "cam1", "fusion", "model", "planner", "world", "recorder"]
 # When to kill: (what the moment is, the topic to watch, a test on its message).
 MOMENTS = {
     "world": ("mid-grasp (fingers descending)", "arm/state", lambda m: getattr(m, "phase", "") == "descend"),

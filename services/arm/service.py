@@ -113,11 +113,12 @@ class ArmService(Service):
         self._ctx = ctx
         self._reconnector = threading.Thread(target=self._keep_connected, name="arm-connect", daemon=True)
         self._reconnector.start()
-        ctx.publish("ledger", self.ledger.message())
 
-    def restore(self, ctx, output, state: GraspLog) -> None:
-        """The grasps the previous instance ran; the one it was running when it died is now interrupted."""
-        self.ledger = GraspLedger.from_message(state)
+    def restore(self, ctx, output, state: GraspLog | None) -> None:
+        """The grasps the previous instance ran; the one it was running when it died is now interrupted.
+        None: a fresh start, an empty ledger."""
+        if state is not None:
+            self.ledger = GraspLedger.from_message(state)
         for gid in self.ledger.interrupt_running():
             self.log.warning("grasp %s was running when the previous arm instance stopped (phase %r): a repeat "
                              "is answered as interrupted, never run again", gid, self.ledger.entries[gid]["phase"])

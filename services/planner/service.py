@@ -73,12 +73,16 @@ class PlannerService(Service):
             details["rejected"] = self.rejected
         return "running", details
 
-    def start(self, ctx) -> None:
-        self._announce(ctx)
-
-    def restore(self, ctx, output, state: PlannerChoice) -> None:
-        """The choice the previous instance had (the custodian kept it): a restart does not lose it."""
-        self.on_message(ctx, "restored", state)
+    def restore(self, ctx, output, state: PlannerChoice | None) -> None:
+        """The choice the previous instance had (the custodian kept it): a restart does not lose it. None: a
+        fresh start, announce the configured one."""
+        if state is None:
+            self._announce(ctx)
+            return
+        try:
+            self.on_message(ctx, "restored", state)
+        except Refused:  # the kept choice no longer loads (say a planner was uninstalled): the configured one
+            self._announce(ctx)
 
     def _announce(self, ctx) -> None:
         ctx.publish("state", PlannerChoice(planner=self.planner.name, options=dict(self.options)))

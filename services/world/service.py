@@ -83,7 +83,6 @@ class WorldService(Service):
                                   on_squeeze=self._on_squeeze, hold_gripper=True)
             address = self.robot.start()
             self.log.info("simulated FR3 at %s (point the arm service's host here)", address)
-        self._checkpoint()
 
     def _checkpoint(self) -> None:
         """Publish the live state (retained: the custodian keeps it for a restarted world)."""
@@ -94,12 +93,17 @@ class WorldService(Service):
                                              C=state["C"], b=state["b"], sim_grasps=int(state["grasps"]),
                                              grasps=self._grasp_count, calibration_yaw_deg=yaw))
 
-    def restore(self, ctx, output, state: ClayState) -> None:
-        """Carry on with the clay (and calibration object) of the world before the restart."""
+    def restore(self, ctx, output, state: ClayState | None) -> None:
+        """Carry on with the clay (and calibration object) of the world before the restart; None: a fresh
+        start, the start cylinder is the state."""
         from services.world import scene
+        if state is None:
+            self._checkpoint()
+            return
         if state.fidelity != self.config.fidelity:
             self.log.error("not restoring the clay: it was simulated at fidelity %r, this world runs %r",
                            state.fidelity, self.config.fidelity)
+            self._checkpoint()
             return
         with self._clay_lock:
             self.clay.set_state({"x": state.x, "v": state.v, "C": state.C, "b": state.b,
