@@ -26,7 +26,7 @@ import msgpack
 
 from sculptbot.bus import INFO, TRACE, QueryError
 from sculptbot.messages import MessageError, decode, encode_body
-from sculptbot.recordings import STATS_METADATA, RecordingReader, iter_messages, peek_header
+from sculptbot.recordings import START_METADATA, STATS_METADATA, RecordingReader, iter_messages, peek_header
 from sculptbot.schemas import ErrorReply, QueryTrace, ServiceInfo
 from sculptbot.service import Runner, load_service_class
 
@@ -108,8 +108,10 @@ class Counts:
 class Check:
     """Re-execute one recorded service instance against the recording."""
 
-    def __init__(self, path: str, info: ServiceInfo):
+    def __init__(self, path: str, info: ServiceInfo, recording_start_ns: int = 0):
         self.path, self.info, self.inst = path, info, info.instance
+        # Started after the recorder: its start, and the queries it made there, are in the recording.
+        self.from_start = info.header.stamp_ns >= recording_start_ns
         cls = load_service_class(info.kind)
         if not getattr(cls, "replayable", True):
             raise Divergence(f"{info.service} ({info.kind}) is not replayable: its outputs do not follow from its "
@@ -264,6 +266,11 @@ class Check:
             if events is None:
                 self._skip(n, f"emission #{n} is not in the recording (the recorder started late or dropped it)")
                 continue
+            if not started and not self.from_start and any(e[0] == "@start" for e in events):
+                # Its start predates the recording (what it asked then is not in it): begin at the next
+                # emission, from this one if it is retained state (_start_unrecorded).
+                self._compared.add(n)
+                continue
             missing = None
             for i, event in enumerate(events):
                 port, source, seq = event
@@ -408,6 +415,7 @@ def check(path: str, names: list[str], out=print) -> int:
     service cannot be checked (not in the recording, not replayable, the recording damaged)."""
     reader = RecordingReader(path)
     count = sum(1 for _ in reader.messages())
+    start_ns = int(reader.last_metadata(START_METADATA).get("start_ns", 0))
     if reader.corrupt:
         out(f"{path}: {reader.corrupt[0]}; not checked (a damaged recording says nothing about the services; "
             "`sculptbot recordings recover` keeps the intact chunks)")
@@ -426,7 +434,7 @@ def check(path: str, names: list[str], out=print) -> int:
             return 2
         for _log_time, info in infos[name]:
             try:
-                chk = Check(path, info)
+                chk = Check(path, info, start_ns)
                 chk.run()
             except (Divergence, KeyError) as exc:
                 out(f"REFUSED {exc}")
