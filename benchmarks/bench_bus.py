@@ -36,9 +36,9 @@ import numpy as np
 import zenoh
 
 from benchmarks import stop_child
-from sculptbot.bus import Bus, BusConfig
-from sculptbot.messages import Header, decode, encode
-from sculptbot.schemas import CameraFrame, CameraIntrinsics, Numbers, PointCloud
+from sculptbot.runtime.bus import Bus, BusConfig
+from sculptbot.runtime.messages import Header, decode, encode
+from sculptbot.interfaces import CameraFrame, CameraIntrinsics, Numbers, PointCloud
 
 ROBOT = "bench"
 ROUNDS = 7  # throughput rounds, each measuring both layers back to back, alternating which goes first

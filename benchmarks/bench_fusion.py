@@ -18,9 +18,9 @@ import time
 import numpy as np
 from scipy.spatial import cKDTree
 
-from sculptbot.messages import encode
-from sculptbot.schemas import CameraFrame
-from sculptbot.service import Runner
+from sculptbot.runtime.messages import encode
+from sculptbot.interfaces import CameraFrame
+from sculptbot.runtime.service import Runner
 from services.fusion import DEFAULT_CALIBRATION, calibrate
 from services.fusion import pipeline as P
 from services.fusion.service import FusionService

@@ -109,8 +109,8 @@ def breakdown(model, state, target, actions) -> dict[str, float]:
 
 def cem_step(svc, state, target) -> tuple[float, int]:
     """Seconds of one `cem` planning step (planner service and model service through harnesses)."""
-    from sculptbot.schemas import PlanRequest
-    from sculptbot.service import Harness
+    from sculptbot.interfaces import PlanRequest
+    from sculptbot.runtime.service import Harness
     from services.planner.service import PlannerService
     model = Harness(svc)
     planner = Harness(PlannerService(PlannerService.Config(planner="cem")),
@@ -122,8 +122,8 @@ def cem_step(svc, state, target) -> tuple[float, int]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from sculptbot.schemas import ScoreReply, ScoreRequest
-    from sculptbot.service import Harness
+    from sculptbot.interfaces import ScoreReply, ScoreRequest
+    from sculptbot.runtime.service import Harness
     from services.model import dataset as ds
     from services.model.dynamics import DEFAULT_WEIGHTS
     from services.model.service import ModelService

@@ -26,10 +26,10 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from benchmarks import stop_child
-from sculptbot.bus import Bus, BusConfig
-from sculptbot.messages import Header, encode
-from sculptbot.recorder import Recorder
-from sculptbot.schemas import CameraFrame, CameraIntrinsics
+from sculptbot.runtime.bus import Bus, BusConfig
+from sculptbot.runtime.messages import Header, encode
+from sculptbot.runtime.recorder import Recorder
+from sculptbot.interfaces import CameraFrame, CameraIntrinsics
 
 ROBOT = "benchrec"
 TOPIC = "camera/cam0/frames"

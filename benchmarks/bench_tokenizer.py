@@ -17,7 +17,7 @@ import torch
 from benchmarks import best_time
 
 from services.model.dvae import DiscreteVAE
-from services.model.tokenizer_eval import WEIGHTS, load_tokenizer, quality_report
+from sculptbot.apps.tokenizer_eval import WEIGHTS, load_tokenizer, quality_report
 
 DECODE_TARGET_S = 3.0      # 2500 candidates per planning step: the model service's scoring budget
 CHUNK = 100                # clouds per forward at batch 2500 (bounds memory; 100 was fastest here)

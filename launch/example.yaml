@@ -1,6 +1,6 @@
 # `sculptbot up` (one-host mode) starts a router on tcp/127.0.0.1:7447 and the demo services.
 # The same file describes a two-machine deployment: `sculptbot up launch/example.yaml --machine lab-pc` on
-# the lab PC and `--machine arm-pc` on the arm's PC. Format: sculptbot/launch.py.
+# the lab PC and `--machine arm-pc` on the arm's PC. Format: sculptbot/runtime/launch.py.
 robot: demo
 
 router:

@@ -2,7 +2,7 @@
 #   vision PC (10.0.0.2):  sculptbot up launch/hardware.yaml --machine vision-pc
 #   arm PC    (10.0.0.3):  sculptbot up launch/hardware.yaml --machine arm-pc
 # Edit the addresses, the camera serial numbers (`rs-enumerate-devices -s`) and the robot's IP (the FCI
-# address of the Franka controller) for your cell. Format: sculptbot/launch.py.
+# address of the Franka controller) for your cell. Format: sculptbot/runtime/launch.py.
 robot: cell1
 
 router:

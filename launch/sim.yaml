@@ -3,7 +3,7 @@
 # the arm service driving that FR3 through the real franky client, four simulated RealSense cameras that
 # capture one synchronous round per Tick on camera/trigger, and fusion, which turns each round into a
 # 2048-point clay cloud (calibration: services/fusion/calibration/sim.yaml), the model service (latent
-# dynamics) and the planner service (one-step MPC over it). Format: sculptbot/launch.py.
+# dynamics) and the planner service (one-step MPC over it). Format: sculptbot/runtime/launch.py.
 robot: sim
 
 router:

@@ -1,9 +1,9 @@
 """Writes docs/LIMITS.md: the upper bound of every field a client can set, from the message schemas
-(sculptbot/messages.py `limits`). `python -m scripts.limits_doc`; tests/test_messages.py checks it is current."""
+(sculptbot/runtime/messages.py `limits`). `python -m scripts.limits_doc`; tests/test_messages.py checks it is current."""
 from __future__ import annotations
 
-from sculptbot import schemas
-from sculptbot.messages import limits
+from sculptbot import interfaces as schemas
+from sculptbot.runtime.messages import limits
 
 CLIENT_SET = ["PlanRequest", "ScoreRequest", "PredictRequest", "RenderRequest", "CameraFrame", "GroundTruthRequest",
               "WorldCommand", "GraspRequest", "PlannerChoice", "RetainedRequest", "Tick", "Numbers"]
@@ -11,7 +11,7 @@ CLIENT_SET = ["PlanRequest", "ScoreRequest", "PredictRequest", "RenderRequest", 
 
 def render() -> str:
     lines = ["# Limits on what a message may carry", "",
-             "Every field a client can set has an upper bound, enforced by the codec (sculptbot/messages.py) "
+             "Every field a client can set has an upper bound, enforced by the codec (sculptbot/runtime/messages.py) "
              "before any handler runs: a message above one is refused with a MessageError that names the field "
              "and the limit (an error reply for a query; logged and counted for a published input), and the "
              "service keeps its previous state. Services refuse tighter, configurable bounds on top (e.g. the "

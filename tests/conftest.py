@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from sculptbot.bus import BusConfig
+from sculptbot.runtime.bus import BusConfig
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

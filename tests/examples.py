@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sculptbot import schemas as s
+from sculptbot import interfaces as s
 
 _K = s.CameraIntrinsics(width=4, height=3, fx=600.0, fy=601.0, cx=2.0, cy=1.5)
 _rng = np.random.default_rng(0)

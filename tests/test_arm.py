@@ -13,9 +13,9 @@ import time
 import numpy as np
 import pytest
 
-from sculptbot.bus import Bus, QueryError
-from sculptbot.schemas import ArmState, ErrorReply, GraspRequest, GraspResult
-from sculptbot.service import Harness, Pending, run_live
+from sculptbot.runtime.bus import Bus, QueryError
+from sculptbot.interfaces import ArmState, ErrorReply, GraspRequest, GraspResult
+from sculptbot.runtime.service import Harness, Pending, run_live
 from services.arm.service import ArmService
 from services.world.robot import SimRobot
 
@@ -196,14 +196,14 @@ def test_live_grasp_over_the_bus_then_the_robot_vanishes(router):
 
 
 def _encoded(h, action):
-    from sculptbot.messages import encode
+    from sculptbot.runtime.messages import encode
     return encode(h._stamp(GraspRequest(action=np.asarray(action, float)), None))
 
 
 def test_a_named_grasp_runs_once_and_an_interrupted_one_says_whether_it_squeezed(arm, sim):
     """A repeat of a grasp id is answered from the ledger without moving; the ledger is retained state, and a
     restarted arm answers the grasp its previous instance died in as interrupted, by phase."""
-    from sculptbot.schemas import GraspLog
+    from sculptbot.interfaces import GraspLog
     from services.arm.ledger import GraspLedger
     svc, h = arm
     action = [0.59, 0.0, 0.24, 10.0, 0.03]
@@ -232,7 +232,7 @@ def test_a_named_grasp_runs_once_and_an_interrupted_one_says_whether_it_squeezed
 def test_a_restarted_arm_restores_its_ledger_and_never_reruns_the_interrupted_grasp():
     """Service.restore on the arm: the custodian's copy of the ledger (here a responder) names a grasp that was
     running; asked again, the new instance answers it as interrupted before it even has a robot."""
-    from sculptbot.schemas import GraspLog
+    from sculptbot.interfaces import GraspLog
     kept = GraspLog(entries={"ep2:3:0": {"status": "running", "phase": "above"}})
     svc = ArmService(ArmService.Config(host="127.0.0.9", realtime="ignore", reconnect_period_s=0.2))
     h = Harness(svc, responders={"_retained/arm/ledger/state": lambda req: kept})

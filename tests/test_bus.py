@@ -8,8 +8,8 @@ import time
 import numpy as np
 import pytest
 
-from sculptbot.bus import DEFAULT_ROUTER, Bus, BusConfig, QueryError, add_bus_args, config_from_args, zenoh_config
-from sculptbot.schemas import Numbers, Tick, Total
+from sculptbot.runtime.bus import DEFAULT_ROUTER, Bus, BusConfig, QueryError, add_bus_args, config_from_args, zenoh_config
+from sculptbot.interfaces import Numbers, Tick, Total
 
 
 def _parse(*argv):
@@ -77,8 +77,8 @@ def test_serve_replies_errors_for_bad_requests(router):
 def test_large_messages_through_a_reused_publisher_buffer(router):
     """Camera-sized frames go through the publisher's reused encode buffer (zenoh copies it at put): back to
     back, of two sizes, each arrives intact; a small message on the same publisher too."""
-    from sculptbot.messages import Header, decode, encode
-    from sculptbot.schemas import CameraFrame, CameraIntrinsics
+    from sculptbot.runtime.messages import Header, decode, encode
+    from sculptbot.interfaces import CameraFrame, CameraIntrinsics
 
     def frame(i, h=480, w=640):
         rng = np.random.default_rng(i)

@@ -8,8 +8,8 @@ import threading
 import numpy as np
 import pytest
 
-from sculptbot.schemas import CameraFrame, ErrorReply, RenderRequest, Tick
-from sculptbot.service import Harness
+from sculptbot.interfaces import CameraFrame, ErrorReply, RenderRequest, Tick
+from sculptbot.runtime.service import Harness
 from services.camera.service import CameraService
 from services.camera.sim_backend import frame_seed
 from services.world import render, scene
@@ -130,8 +130,8 @@ def test_config_is_checked():
 
 def test_live_trigger_round_over_the_bus(router):
     """Camera process logic under run_live, a world stand-in serving "world/render", one trigger round."""
-    from sculptbot.bus import Bus
-    from sculptbot.service import run_live
+    from sculptbot.runtime.bus import Bus
+    from sculptbot.runtime.service import run_live
 
     got: queue.Queue = queue.Queue()
     with Bus(router) as bus:

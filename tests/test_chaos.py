@@ -1,7 +1,7 @@
 """The short chaos suite: a sculpt on a simulated cell survives a planner killed mid-plan, a world killed
 mid-grasp and its recorder killed mid-step (both segments pass `replay --check`); every input and queryable
 refuses hostile payloads; a damaged recording is reported as damage.
-(`make chaos` kills every service in turn: sculptbot/commands/chaos.py.)"""
+(`make chaos` kills every service in turn: sculptbot/apps/commands/chaos.py.)"""
 from __future__ import annotations
 
 import json

@@ -68,8 +68,8 @@ def test_query_to_a_missing_service_names_it_and_the_namespace(router):
     """Other services are live (an adder), the arm is not: the grasp fails after 8 s naming what is missing."""
     import threading
 
-    from sculptbot.example_services import Adder
-    from sculptbot.service import run_live
+    from sculptbot.runtime.example_services import Adder
+    from sculptbot.runtime.service import run_live
     from tests.test_recorder import wait_live
     stop = threading.Event()
     thread = threading.Thread(target=run_live, args=(Adder(), router), kwargs={"stop": stop, "install_signals": False})

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sculptbot.cli import main
+from sculptbot.apps.cli import main
 from services.model import dataset as ds
 
 pytestmark = pytest.mark.slow
@@ -23,7 +23,7 @@ def test_in_process_collection_shards_resumes_and_loads_as_one_dataset(tmp_path)
     assert len(data) == 2 and data.states.dtype == np.float32 and data.trajectory.tolist() == [0, 1]
     assert ds.actions_in_range(data.actions).all()
     # Trajectory 0 starts at the cylinder, trajectory 1 after one unrecorded grasp: different clay.
-    from sculptbot.chamfer import chamfer_scaled
+    from sculptbot.interfaces.chamfer import chamfer_scaled
     assert chamfer_scaled(data.gt_states[0], data.gt_states[1]) > 1e-5
     before = (out / "shard-001.npz").stat().st_mtime_ns
     assert main(args) == 0                              # resumed: nothing left, nothing rewritten

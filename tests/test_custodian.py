@@ -10,11 +10,11 @@ import time
 
 import numpy as np
 
-from sculptbot.bus import Bus
-from sculptbot.custodian import Custodian
-from sculptbot.messages import decode
-from sculptbot.schemas import ClayState, GroundTruthRequest, PlannerChoice, WorldCommand
-from sculptbot.service import Harness, run_live
+from sculptbot.runtime.bus import Bus
+from sculptbot.runtime.custodian import Custodian
+from sculptbot.runtime.messages import decode
+from sculptbot.interfaces import ClayState, GroundTruthRequest, PlannerChoice, WorldCommand
+from sculptbot.runtime.service import Harness, run_live
 from services.planner.service import PlannerService
 from tests.test_recorder import wait_live
 

@@ -301,7 +301,7 @@ def test_training_resumes_exactly(tmp_path):
 
 def test_shipped_weights_reconstruct_clay():
     """The committed tokenizer loads strictly and reconstructs simulated clay it never saw."""
-    from services.model.tokenizer_eval import CLAY_CACHE, WEIGHTS, load_tokenizer, reconstruction_errors
+    from sculptbot.apps.tokenizer_eval import CLAY_CACHE, WEIGHTS, load_tokenizer, reconstruction_errors
     model = load_tokenizer()
     assert model.config == PRESETS["cpu"] and WEIGHTS.stat().st_size < 20e6
     data = np.load(CLAY_CACHE)

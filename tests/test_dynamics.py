@@ -216,8 +216,8 @@ def test_training_learns_resumes_exactly_and_table_one(files, tmp_path):
 def test_cli_mirrors_the_training_defaults():
     from dataclasses import asdict
 
-    from sculptbot.cli import build_parser
-    from sculptbot.commands.train import _DYNAMICS_ARGS
+    from sculptbot.apps.cli import build_parser
+    from sculptbot.apps.commands.train import _DYNAMICS_ARGS
     from services.model.train_dynamics import TrainConfig
     assert _DYNAMICS_ARGS == asdict(TrainConfig())
     args = build_parser("train").parse_args(["train", "dynamics", "--centroids", "gt", "--steps", "5"])

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from sculptbot.bus import Bus
-from sculptbot.messages import encode_body
-from sculptbot.schemas import CameraFrame, PointCloud, Tick
-from sculptbot.service import Harness, run_live
+from sculptbot.runtime.bus import Bus
+from sculptbot.runtime.messages import encode_body
+from sculptbot.interfaces import CameraFrame, PointCloud, Tick
+from sculptbot.runtime.service import Harness, run_live
 from services.fusion import DEFAULT_CALIBRATION, calibrate
 from services.fusion.pipeline import FusionError, Params, View, fuse
 from services.fusion.service import FusionService
@@ -191,7 +191,7 @@ def _grey(images):
 
 @pytest.mark.parametrize("case, match", [
     ("zero_depth", "all zero"),
-    ("nan_intrinsics", "not finite"),
+    ("zero_focal_length", "focal lengths must be positive"),  # (NaN ones are refused at the wire: test_messages)
     ("empty_crop", "stage crop is empty"),
     ("no_colour", "colour threshold selects nothing"),
     ("too_few_cameras", "2 needed"),
@@ -201,9 +201,9 @@ def test_bad_input_gives_an_error_status_and_the_service_keeps_serving(start_ima
     frames = frames_of(start_images, 1)
     if case == "zero_depth":
         frames["cam1"] = dataclasses.replace(frames["cam1"], depth_mm=np.zeros((480, 640), np.uint16))
-    elif case == "nan_intrinsics":
+    elif case == "zero_focal_length":
         frames["cam2"] = dataclasses.replace(frames["cam2"], intrinsics=dataclasses.replace(
-            CAMS[2].intrinsics, fx=float("nan")))
+            CAMS[2].intrinsics, fx=0.0))
     elif case == "empty_crop":  # everything 3 m away: nothing in the stage volume
         frames = {k: dataclasses.replace(f, depth_mm=np.full((480, 640), 3000, np.uint16)) for k, f in frames.items()}
     elif case == "no_colour":
@@ -257,7 +257,7 @@ def test_live_round_over_the_bus(router, start_images):
 def test_replay_check_reproduces_the_recorded_clouds(router, start_images, tmp_path):
     """Record a live fusion service through a complete round, a round missing a camera (closed by event
     time) and a late stale frame, then `replay --check fusion` re-executes it: byte-identical clouds."""
-    from sculptbot.replay import check
+    from sculptbot.runtime.replay import check
     from tests.conftest import ROOT, start, stop
     from tests.test_recorder import start_recorder, stop_recorder, wait_live
     path = tmp_path / "fusion.mcap"

@@ -13,10 +13,10 @@ import numpy as np
 import psutil
 import pytest
 
-from sculptbot.bus import Bus, BusConfig
-from sculptbot.launch import BACKOFF_START_S, LaunchError, load_launch, plan, validate
-from sculptbot.schemas import Heartbeat, Numbers, Total
-from sculptbot.status import LiveTokens, status_rows
+from sculptbot.runtime.bus import Bus, BusConfig
+from sculptbot.runtime.launch import BACKOFF_START_S, LaunchError, load_launch, plan, validate
+from sculptbot.interfaces import Heartbeat, Numbers, Total
+from sculptbot.runtime.status import LiveTokens, status_rows
 from tests.conftest import ROOT, free_port, sculptbot_cmd, stop, wait_port
 
 
@@ -215,9 +215,9 @@ def test_children_die_with_a_killed_launcher(tmp_path):
 # stopped process answers no liveliness query, so zenoh 1.10 reports its token as gone.)
 HANGING_TICKER = """
 import os, sys, time
-from sculptbot.bus import BusConfig
-from sculptbot.example_services import Ticker
-from sculptbot.service import run_live
+from sculptbot.runtime.bus import BusConfig
+from sculptbot.runtime.example_services import Ticker
+from sculptbot.runtime.service import run_live
 hang, robot, endpoint = sys.argv[1:4]
 class Hanging(Ticker):
     def on_tick(self, ctx):

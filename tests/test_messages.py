@@ -8,9 +8,9 @@ import msgpack
 import numpy as np
 import pytest
 
-from sculptbot import messages, msgpack_views
-from sculptbot.messages import Header, MessageError, decode, encode, json_schema
-from sculptbot.schemas import CameraFrame, CameraIntrinsics, Numbers, PointCloud, Tick
+from sculptbot.runtime import messages, msgpack_views
+from sculptbot.runtime.messages import Header, MessageError, decode, encode, json_schema
+from sculptbot.interfaces import CameraFrame, CameraIntrinsics, Numbers, PointCloud, Tick
 from tests.examples import EXAMPLES
 
 
@@ -257,8 +257,8 @@ def test_with_header_is_a_shallow_copy_like_replace():
 def test_every_option_a_client_sets_has_a_limit_and_the_docs_list_them():
     """What a client can set (a service's input or request type): every field has a documented upper bound."""
     from scripts.limits_doc import CLIENT_SET
-    from sculptbot import schemas
-    from sculptbot.messages import limits
+    from sculptbot import interfaces as schemas
+    from sculptbot.runtime.messages import limits
     from services.arm.service import ArmService
     from services.planner.service import PlannerService
     from services.world.service import WorldService
@@ -293,4 +293,4 @@ def test_a_message_above_a_limit_is_refused_naming_the_field(msg, field, why):
     assert field in str(err.value) and why in str(err.value), err.value
 
 
-from sculptbot import schemas as s_  # noqa: E402
+from sculptbot import interfaces as s_  # noqa: E402

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from sculptbot.messages import encode
-from sculptbot.schemas import ErrorReply, PredictReply, PredictRequest, ScoreReply, ScoreRequest
-from sculptbot.service import Harness, load_service_class
+from sculptbot.runtime.messages import encode
+from sculptbot.interfaces import ErrorReply, PredictReply, PredictRequest, ScoreReply, ScoreRequest
+from sculptbot.runtime.service import Harness, load_service_class
 from services.model.dvae import DiscreteVAE
 from services.model.dynamics import DynamicsModel, cd_to_target, save_model, to_scaled
 from services.model.service import ModelService
@@ -139,8 +139,8 @@ def test_live_over_the_bus(router, harness, clouds, tmp_path):
     """The same service under run_live answers both topics and refuses bad input with an error reply."""
     import threading
 
-    from sculptbot.bus import Bus, QueryError
-    from sculptbot.service import run_live
+    from sculptbot.runtime.bus import Bus, QueryError
+    from sculptbot.runtime.service import run_live
     state, target = clouds
     svc = ModelService(harness.service.config)
     stop = threading.Event()

@@ -67,8 +67,8 @@ def in_ns(ns: str, *args: str) -> list[str]:
 # Probes: plain bus clients in one namespace, retrying until the other namespace's service answers.
 QUERY_PROBE = """
 import sys, time, numpy as np
-from sculptbot.bus import Bus, BusConfig, QueryError
-from sculptbot.schemas import Numbers, Total
+from sculptbot.runtime.bus import Bus, BusConfig, QueryError
+from sculptbot.interfaces import Numbers, Total
 robot, router, listen = sys.argv[1:4]
 with Bus(BusConfig(robot=robot, connect=[router], listen=[listen], shared_memory=False)) as bus:
     deadline = time.monotonic() + 90
@@ -84,8 +84,8 @@ with Bus(BusConfig(robot=robot, connect=[router], listen=[listen], shared_memory
 
 SUBSCRIBE_PROBE = """
 import sys, threading
-from sculptbot.bus import Bus, BusConfig
-from sculptbot.schemas import Tick
+from sculptbot.runtime.bus import Bus, BusConfig
+from sculptbot.interfaces import Tick
 robot, router, listen = sys.argv[1:4]
 got, done = [], threading.Event()
 def on_tick(msg):

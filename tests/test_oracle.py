@@ -7,9 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from sculptbot.chamfer import chamfer_scaled
-from sculptbot.schemas import ErrorReply, GroundTruthRequest, PlanRequest, ScoreReply, ScoreRequest, WorldCommand
-from sculptbot.service import Harness
+from sculptbot.interfaces.chamfer import chamfer_scaled
+from sculptbot.interfaces import ErrorReply, GroundTruthRequest, PlanRequest, ScoreReply, ScoreRequest, WorldCommand
+from sculptbot.runtime.service import Harness
 from services.planner import samplers
 from services.planner.planners import load_planner
 from services.planner.service import PlannerService
@@ -94,10 +94,10 @@ def test_planner_shortlists_with_the_model_and_lets_the_world_choose(world):
 
 def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
     """One cell in this process: an episode, then the two commands on tiny settings, each run twice."""
-    from sculptbot.cli import main
-    from sculptbot.commands import collect_demo, eval_sculpt
-    from sculptbot.episode import run_episode
-    from sculptbot.local_cell import LocalCell
+    from sculptbot.apps.cli import main
+    from sculptbot.apps.commands import collect_demo, eval_sculpt
+    from sculptbot.apps.episode import run_episode
+    from sculptbot.apps.local_cell import LocalCell
     with LocalCell(fidelity="fast") as cell:
         cell.reset()
         first, _ = cell.observe()

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from scipy.spatial import ConvexHull, cKDTree
 
-from sculptbot.schemas import ErrorReply, PlannerChoice, PlanReply, PlanRequest, ScoreReply
-from sculptbot.service import Harness
+from sculptbot.interfaces import ErrorReply, PlannerChoice, PlanReply, PlanRequest, ScoreReply
+from sculptbot.runtime.service import Harness
 from services.planner import samplers, targets
 from services.planner.planners import GROUP, installed_planners, load_planner
 from services.planner.service import PlannerService
@@ -289,8 +289,8 @@ def test_bad_requests_are_refused():
 
 def test_cli_swaps_the_planner_of_a_live_service(router):
     """`sculptbot planner use random --set samples=40` over the bus; the heartbeat confirms it."""
-    from sculptbot.cli import main
-    from sculptbot.service import run_live
+    from sculptbot.apps.cli import main
+    from sculptbot.runtime.service import run_live
     svc = PlannerService()
     svc.heartbeat_period_s = 0.2
     stop = threading.Event()

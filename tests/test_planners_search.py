@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sculptbot.schemas import ErrorReply, PlannerChoice, PlanRequest
-from sculptbot.service import Harness
+from sculptbot.interfaces import ErrorReply, PlannerChoice, PlanRequest
+from sculptbot.runtime.service import Harness
 from services.planner.planners import NOISE_GAIN_ABS, NOISE_GAIN_REL, load_planner
 from services.planner.service import PlannerService
 from services.planner.targets import load_target
@@ -93,7 +93,7 @@ def test_options_are_bounded_and_a_bad_swap_keeps_the_old_planner():
 
 
 def test_model_replies_a_deterministic_no_contact_baseline(states):
-    from sculptbot.schemas import ScoreRequest
+    from sculptbot.interfaces import ScoreRequest
     from services.model.service import MAX_NOOP_PROBES, ModelService
     h = Harness(ModelService(ModelService.Config()))
     acts = np.array([[0.6, 0.0, 0.23, 0.0, 0.02]])

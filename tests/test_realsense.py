@@ -8,8 +8,8 @@ import time
 import numpy as np
 import pytest
 
-from sculptbot.schemas import CameraIntrinsics
-from sculptbot.service import Harness
+from sculptbot.interfaces import CameraIntrinsics
+from sculptbot.runtime.service import Harness
 from services.camera.realsense_backend import RealSenseBackend
 from services.camera.service import CameraService
 

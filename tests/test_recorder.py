@@ -12,21 +12,21 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from sculptbot import cli
-from sculptbot.bus import Bus
-from sculptbot.messages import Header, decode, encode, json_schema
-from sculptbot.recorder import Recorder
-from sculptbot.recordings import (STATS_METADATA, RecordingReader, RecordingWriter, format_info, iter_messages,
+from sculptbot.apps import cli
+from sculptbot.runtime.bus import Bus
+from sculptbot.runtime.messages import Header, decode, encode, json_schema
+from sculptbot.runtime.recorder import Recorder
+from sculptbot.runtime.recordings import (STATS_METADATA, RecordingReader, RecordingWriter, format_info, iter_messages,
                                   summarize)
-from sculptbot.schemas import Numbers, QueryTrace, ServiceInfo, Tick
+from sculptbot.interfaces import Numbers, QueryTrace, ServiceInfo, Tick
 from tests.conftest import ROOT, sculptbot_cmd, start, stop
 
 # Publishes n Ticks on demo/data (printing "seq stamp_ns" for each), then sends `queries` sum queries.
 PUBLISHER = r"""
 import sys, time
 import numpy as np
-from sculptbot.bus import Bus, BusConfig, QueryError
-from sculptbot.schemas import Numbers, Tick, Total
+from sculptbot.runtime.bus import Bus, BusConfig, QueryError
+from sculptbot.interfaces import Numbers, Tick, Total
 robot, endpoint, n, period, queries = sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), int(sys.argv[5])
 bus = Bus(BusConfig(robot=robot, connect=[endpoint]))
 time.sleep(1.0)  # a new session learns the others' subscriptions asynchronously
@@ -50,8 +50,8 @@ bus.close()
 
 SUBSCRIBER = r"""
 import signal, sys, threading
-from sculptbot.bus import Bus, BusConfig
-from sculptbot.schemas import Tick
+from sculptbot.runtime.bus import Bus, BusConfig
+from sculptbot.interfaces import Tick
 bus = Bus(BusConfig(robot=sys.argv[1], connect=[sys.argv[2]]))
 count = [0]
 bus.subscribe("demo/data", lambda msg: count.__setitem__(0, count[0] + 1), Tick)

@@ -10,11 +10,11 @@ import time
 
 import pytest
 
-from sculptbot.bus import Bus
-from sculptbot.messages import Header, decode, encode
-from sculptbot.recordings import RecordingReader, RecordingWriter
-from sculptbot.replay import check, play
-from sculptbot.schemas import Heartbeat, QueryTrace, Tick
+from sculptbot.runtime.bus import Bus
+from sculptbot.runtime.messages import Header, decode, encode
+from sculptbot.runtime.recordings import RecordingReader, RecordingWriter
+from sculptbot.runtime.replay import check, play
+from sculptbot.interfaces import Heartbeat, QueryTrace, Tick
 from tests.conftest import ROOT, sculptbot_cmd, start, stop
 from tests.test_recorder import python, start_recorder, stop_recorder, wait_live
 
@@ -76,8 +76,8 @@ def test_replay_loops_until_stopped(router, tmp_path):
 QUERIER = r"""
 import sys, time
 import numpy as np
-from sculptbot.bus import Bus, BusConfig, QueryError
-from sculptbot.schemas import Numbers, Total
+from sculptbot.runtime.bus import Bus, BusConfig, QueryError
+from sculptbot.interfaces import Numbers, Total
 bus = Bus(BusConfig(robot=sys.argv[1], connect=[sys.argv[2]]))
 time.sleep(1.0)
 for values in ([1.0, 2.0], [3.0], [], [0.5, 0.25, 4.0], [10.0, 20.0, 30.0]):  # [] is refused
@@ -192,8 +192,8 @@ def test_check_honest_and_tampered(router, tmp_path):
 # registers it in the "sculptbot.services" group. It queries the adder for every tick (outgoing queries).
 RELAY = '''
 import numpy as np
-from sculptbot.schemas import Numbers, Tick, Total
-from sculptbot.service import Input, Output, Service
+from sculptbot.interfaces import Numbers, Tick, Total
+from sculptbot.runtime.service import Input, Output, Service
 
 
 class Relay(Service):
@@ -277,8 +277,8 @@ def _doubler_recording(path, ticks=30, service_missed=(), recorder_missed=(), ta
     20 Hz, the doubler's output 1 ms after each tick it got. The service missed the ticks numbered in
     `service_missed`, the recorder those in `recorder_missed` (not their outputs). `tamper`: the n-th output
     whose tick the recording holds is recorded with a wrong value."""
-    from sculptbot.example_services import Doubler
-    from sculptbot.schemas import ServiceInfo
+    from sculptbot.runtime.example_services import Doubler
+    from sculptbot.interfaces import ServiceInfo
     service = Doubler()
     inst = "d0ub1e4"
     w = RecordingWriter(str(path))

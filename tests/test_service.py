@@ -11,11 +11,11 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from sculptbot.bus import Bus, QueryError
-from sculptbot.example_services import Adder, Doubler, Ticker
-from sculptbot.messages import encode
-from sculptbot.schemas import ErrorReply, Heartbeat, Numbers, Tick, Total
-from sculptbot.service import Endpoint, Harness, Pending, Refused, Service, run_live
+from sculptbot.runtime.bus import Bus, QueryError
+from sculptbot.runtime.example_services import Adder, Doubler, Ticker
+from sculptbot.runtime.messages import encode
+from sculptbot.interfaces import ErrorReply, Heartbeat, Numbers, Tick, Total
+from sculptbot.runtime.service import Endpoint, Harness, Pending, Refused, Service, run_live
 from tests.conftest import start, stop
 
 

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 import yaml
 
-from sculptbot.bus import BusConfig
-from sculptbot.cell import Cell
-from sculptbot.recordings import iter_messages
+from sculptbot.runtime.bus import BusConfig
+from sculptbot.apps.cell import Cell
+from sculptbot.runtime.recordings import iter_messages
 from tests.conftest import ROOT, free_port, sculptbot_cmd, stop
 
 pytestmark = pytest.mark.slow
@@ -142,7 +142,7 @@ def test_sculpt_loop_plans_grasps_and_logs_the_cd(sim_cell):
 
 def test_oracle_plans_over_the_bus_with_the_world_as_its_model(sim_cell):
     """Swapped in live, the oracle has the model shortlist its candidates and the world simulate them."""
-    from sculptbot.schemas import PlannerChoice
+    from sculptbot.interfaces import PlannerChoice
     from services.planner.targets import load_target
     cfg, _ = sim_cell
     with Cell(cfg) as cell:
@@ -159,6 +159,6 @@ def test_oracle_plans_over_the_bus_with_the_world_as_its_model(sim_cell):
             use.put(PlannerChoice(planner="geometric"))
             time.sleep(0.5)
     assert plan.planner == "oracle" and plan.candidates == 22 and "simulated" in plan.variant
-    from sculptbot.chamfer import chamfer_scaled
+    from sculptbot.interfaces.chamfer import chamfer_scaled
     assert plan.current_cd == pytest.approx(chamfer_scaled(truth, load_target("cylinder")))
     assert plan.stop == (plan.predicted_cd >= plan.current_cd)

@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sculptbot.chamfer import chamfer_scaled
-from sculptbot.commands.targets import search_sequence
+from sculptbot.interfaces.chamfer import chamfer_scaled
+from sculptbot.apps.commands.targets import search_sequence
 from services.planner.targets import NAMES, REACHABLE, load_reachable_file, load_target, make_target, reachable_names
 
 pytestmark = pytest.mark.slow

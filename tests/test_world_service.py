@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sculptbot.schemas import (CameraFrame, CameraIntrinsics, ErrorReply, GroundTruthRequest, RenderRequest,
+from sculptbot.interfaces import (CameraFrame, CameraIntrinsics, ErrorReply, GroundTruthRequest, RenderRequest,
                                WorldCommand)
-from sculptbot.service import Harness
+from sculptbot.runtime.service import Harness
 from services.world import scene
 from services.world.service import WorldService
 

@@ -20,8 +20,7 @@ class RobotError(RuntimeError):
     """The robot failed to do what was asked: a reflex, a motion exception, a lost connection, a timeout."""
 
 
-def wrap_yaw_deg(a: float) -> float:
-    return (a + 90.0) % 180.0 - 90.0
+from sculptbot.interfaces.action import wrap_yaw as wrap_yaw_deg  # noqa: E402,F401
 
 
 def yaw_to_quat_xyzw(yaw_deg: float) -> np.ndarray:

@@ -13,7 +13,7 @@ from collections import OrderedDict
 
 import numpy as np
 
-from sculptbot.schemas import GraspLog, GraspResult
+from sculptbot.interfaces import GraspLog, GraspResult
 
 KEEP = 256  # the most recent grasp ids remembered
 BEFORE_SQUEEZE = {"", "open", "above", "descend"}

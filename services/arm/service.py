@@ -29,8 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sculptbot.schemas import ArmState, GraspLog, GraspRequest, GraspResult
-from sculptbot.service import Endpoint, Output, Pending, Refused, Service
+from sculptbot.interfaces import ArmState, GraspLog, GraspRequest, GraspResult
+from sculptbot.runtime.service import Endpoint, Output, Pending, Refused, Service
 from services.arm.backend import ArmBackend, RobotError, quat_to_yaw_deg, wrap_yaw_deg
 from services.arm.ledger import GraspLedger
 

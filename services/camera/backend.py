@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 
-from sculptbot.schemas import CameraFrame, CameraIntrinsics
+from sculptbot.interfaces import CameraFrame, CameraIntrinsics
 
 
 class CameraBackend(ABC):

@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from sculptbot.schemas import CameraFrame, CameraIntrinsics
+from sculptbot.interfaces import CameraFrame, CameraIntrinsics
 from services.camera.backend import CameraBackend
 
 

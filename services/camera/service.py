@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sculptbot.schemas import CameraFrame, CameraIntrinsics, Tick
-from sculptbot.service import Input, Output, Service
+from sculptbot.interfaces import CameraFrame, CameraIntrinsics, Tick
+from sculptbot.runtime.service import Input, Output, Service
 from services.camera.backend import CameraBackend
 
 TRIGGER_TOPIC = "camera/trigger"
@@ -146,7 +146,7 @@ class CameraService(Service):
 
 def sim_geometry(c: CameraService.Config) -> tuple[CameraIntrinsics, np.ndarray]:
     """The sim camera's intrinsics and pose: from the config, else the default camera of that name."""
-    from services.world import scene
+    from sculptbot.interfaces import cell as scene
     if c.intrinsics:
         intrinsics = CameraIntrinsics(width=c.width, height=c.height, **c.intrinsics)
     else:

@@ -7,8 +7,8 @@ from typing import Callable
 
 import numpy as np
 
-from sculptbot.bus import QueryError
-from sculptbot.schemas import CameraFrame, CameraIntrinsics, RenderRequest
+from sculptbot.runtime.bus import QueryError
+from sculptbot.interfaces import CameraFrame, CameraIntrinsics, RenderRequest
 from services.camera.backend import CameraBackend
 
 RENDER_TOPIC = "world/render"

@@ -26,8 +26,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sculptbot.schemas import CameraFrame, PointCloud, Tick
-from sculptbot.service import Input, Output, Service
+from sculptbot.interfaces import CameraFrame, PointCloud, Tick
+from sculptbot.runtime.service import Input, Output, Service
 from services.fusion import DEFAULT_CALIBRATION, calibrate
 from services.fusion.pipeline import FusionError, Params, Stage, View, fuse
 

@@ -18,13 +18,14 @@ from pathlib import Path
 
 import numpy as np
 
-STAGE_XY = np.array([0.6, 0.0])
-STAGE_TOP = 0.2275
+from sculptbot.interfaces.action import ACTION_HIGH as ACTION_HI
+from sculptbot.interfaces.action import ACTION_LOW as ACTION_LO  # networks see (a - LO) / (HI - LO)
+from sculptbot.interfaces.action import in_range, wrap_yaw
+from sculptbot.interfaces.cell import STAGE_CENTER as STAGE_XY
+from sculptbot.interfaces.cell import STAGE_TOP  # noqa: F401
+
 ROTATIONS = 60
 ROT_STEP_DEG = 6.0
-# The paper's action ranges (docs/NOTES.md §1): networks see (a - LO) / (HI - LO).
-ACTION_LO = np.array([0.55, -0.035, 0.19, -90.0, 0.005])
-ACTION_HI = np.array([0.63, 0.035, 0.25, 90.0, 0.05])
 CLOUD_KEYS = ("states", "next_states", "gt_states", "gt_next")
 REQUIRED = ("states", "next_states", "actions", "trajectory")
 
@@ -112,7 +113,7 @@ def split_by_trajectory(trajectory: np.ndarray, test_fraction: float = 0.2, seed
 
 # ---- rotation augmentation ----
 def wrap_rz(rz: np.ndarray) -> np.ndarray:
-    return (np.asarray(rz) + 90.0) % 180.0 - 90.0
+    return wrap_yaw(np.asarray(rz, np.float64))
 
 
 def rotate_points(points: np.ndarray, deg: float) -> np.ndarray:
@@ -145,8 +146,7 @@ def normalize_actions(actions) -> np.ndarray:
 def actions_in_range(actions: np.ndarray, tol: float = 1e-6) -> np.ndarray:
     """(B,) bool: inside the paper's ranges. z below the stage is allowed (the arm clamps it), as is the
     wrap point rz = 90 (the same yaw as -90)."""
-    a = np.asarray(actions, np.float64)
-    return np.all((a >= ACTION_LO - tol) & (a <= ACTION_HI + tol), axis=-1)
+    return in_range(actions, tol)
 
 
 def random_actions(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -160,56 +160,3 @@ def executed(requested: np.ndarray) -> np.ndarray:
     a[..., 2] = np.maximum(a[..., 2], STAGE_TOP + 0.001)
     a[..., 3] = wrap_rz(a[..., 3])
     return a
-
-
-# ---- a dataset from the clay simulator alone (no cameras), in the same file format ----
-def make_sim_dataset(path: str | Path, trajectories: int, steps: int, seed: int = 0, points: int = 2048,
-                     log=print) -> Path:
-    """Random grasps from the start shape with ClaySim (fast fidelity, one thread), written in the
-    collection's format. states are one surface sampling and gt_* another (no fusion, no camera noise):
-    a stand-in for `sculptbot collect random`. Resumable: finished trajectories in `path` are kept."""
-    from services.world.clay import ClaySim
-
-    path = Path(path)
-    keys = ("states", "next_states", "actions", "requested", "trajectory", "step", "gt_states", "gt_next")
-    data = {k: [] for k in keys}
-    if path.exists():
-        with np.load(path) as f:
-            data = {k: list(f[k]) for k in keys}
-    done = set(int(t) for t in data["trajectory"])
-    sim = ClaySim(fidelity="fast", threads=1)
-    for t in range(trajectories):
-        if t in done:
-            continue
-        rng = np.random.default_rng([seed, t])
-        sim.reset()
-        before = sim.surface_points(points, seed=2 * (t * 1000))
-        gt_before = sim.surface_points(points, seed=2 * (t * 1000) + 1)
-        for s, req in enumerate(random_actions(rng, steps)):
-            act = executed(req)
-            info = sim.grasp(act)
-            if not info["finite"]:
-                raise RuntimeError(f"clay sim diverged at trajectory {t} step {s}")
-            after = sim.surface_points(points, seed=2 * (t * 1000 + s + 1))
-            gt_after = sim.surface_points(points, seed=2 * (t * 1000 + s + 1) + 1)
-            for k, v in zip(keys, (before, after, act, req, t, s, gt_before, gt_after)):
-                data[k].append(v)
-            before, gt_before = after, gt_after
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez(tmp, **{k: np.asarray(v, dtype=np.int32 if k in ("trajectory", "step") else None)
-                         for k, v in data.items()})
-        os.replace(tmp, path)
-        log(f"trajectory {t + 1}/{trajectories}: {len(data['actions'])} transitions -> {path}")
-    return path
-
-
-if __name__ == "__main__":
-    import argparse
-
-    p = argparse.ArgumentParser(description="make a ClaySim-only grasp dataset in the collection format")
-    p.add_argument("path")
-    p.add_argument("--trajectories", type=int, default=15)
-    p.add_argument("--steps", type=int, default=10)
-    p.add_argument("--seed", type=int, default=0)
-    a = p.parse_args()
-    make_sim_dataset(a.path, a.trajectories, a.steps, a.seed)

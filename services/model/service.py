@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sculptbot.schemas import PredictReply, PredictRequest, ScoreReply, ScoreRequest
-from sculptbot.service import Endpoint, Refused, Service
+from sculptbot.interfaces import PredictReply, PredictRequest, ScoreReply, ScoreRequest
+from sculptbot.runtime.service import Endpoint, Refused, Service
 
 SCORE_POINTS = {512: 4, 1024: 2, 2048: 1}   # CD resolution -> stride over each patch's 32 decoded points
 NOOP_POOL, NOOP_POOL_SEED, MAX_NOOP_PROBES = 2000, 20261217, 512   # the no-contact probes of ScoreRequest

@@ -9,23 +9,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from sculptbot.chamfer import SCALED_ORIGIN, to_scaled  # the code's scaled frame: (p - origin) * 10
+from sculptbot.interfaces.chamfer import SCALED_ORIGIN, to_scaled  # the code's scaled frame: (p - origin) * 10
 
-# The paper's ranges (docs/NOTES.md §1): x, y, z (m), rz (deg), d (m).
-ACTION_LOW = np.array([0.55, -0.035, 0.19, -90.0, 0.005])
-ACTION_HIGH = np.array([0.63, 0.035, 0.25, 90.0, 0.05])
+from sculptbot.interfaces.action import ACTION_HIGH, ACTION_LOW, clip_actions  # noqa: F401  (the paper's ranges)
+from sculptbot.interfaces.action import wrap_yaw as wrap_deg  # noqa: F401
 FINGER_WIDTH = 0.018      # the end-effector width of Algorithm 1: one fingertip's width (DEVELOPERS.md)
-
-
-def clip_actions(actions: np.ndarray) -> np.ndarray:
-    """Into the ranges; rz first wrapped to [-90, 90) (the gripper is symmetric)."""
-    a = np.array(actions, np.float64, copy=True).reshape(-1, 5)
-    a[:, 3] = wrap_deg(a[:, 3])
-    return np.clip(a, ACTION_LOW, ACTION_HIGH)
-
-
-def wrap_deg(rz: np.ndarray) -> np.ndarray:
-    return (np.asarray(rz, np.float64) + 90.0) % 180.0 - 90.0
 
 
 def random_shooting(rng: np.random.Generator, n: int) -> np.ndarray:

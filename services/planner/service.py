@@ -14,7 +14,7 @@
   unknown planner or bad options are logged and the old planner kept. The active planner is in every
   reply and in the heartbeat's details.
 - "planner/state" (retained output): the active PlannerChoice, at start and after every change. The
-  custodian (sculptbot/custodian.py) keeps it, so a restarted planner carries on with the same choice.
+  custodian (sculptbot/runtime/custodian.py) keeps it, so a restarted planner carries on with the same choice.
 """
 from __future__ import annotations
 
@@ -22,17 +22,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sculptbot.bus import QueryError
-from sculptbot.schemas import (PlannerChoice, PlanReply, PlanRequest, PredictReply, PredictRequest, ScoreReply,
+from sculptbot.runtime.bus import QueryError
+from sculptbot.interfaces import (PlannerChoice, PlanReply, PlanRequest, PredictReply, PredictRequest, ScoreReply,
                                ScoreRequest)
-from sculptbot.service import Endpoint, Input, Output, Refused, Service
+from sculptbot.runtime.service import Endpoint, Input, Output, Refused, Service
 from services.planner.planners import Planner, Searched, load_planner
 from services.planner.samplers import clip_actions
 
 
 def _passing_on(exc: QueryError) -> str:
     """The kind of the planner's refusal when a service it needs failed: "unavailable" while that service is
-    missing or restarting (the caller may ask again, sculptbot/cell.py does), "failed" otherwise."""
+    missing or restarting (the caller may ask again, sculptbot/apps/cell.py does), "failed" otherwise."""
     return "unavailable" if exc.kind in ("timeout", "missing", "unavailable", "busy") else "failed"
 
 

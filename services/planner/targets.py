@@ -32,7 +32,7 @@ START_VOLUME = np.pi * 0.03 ** 2 * 0.025
 POINTS = 2048
 LIBRARY = os.path.join(os.path.dirname(os.path.abspath(__file__)), "targets.npz")
 NAMES = ("X", "T", "square", "line", "cylinder", "triangle", "cone", "pyramid")
-# The reachable targets (`sculptbot targets reachable`, sculptbot/commands/targets.py): per library shape,
+# The reachable targets (`sculptbot targets reachable`, sculptbot/apps/commands/targets.py): per library shape,
 # the clay a stored sequence of at most 8 grasps leaves on the simulated stage. Named "reachable/X" etc.
 REACHABLE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "reachable.npz")
 REACHABLE_PREFIX = "reachable/"

@@ -73,7 +73,7 @@ def render(state: sc.SceneState, camera, seed: int = 0,
 
 def frame_for(state: sc.SceneState, request, capture_ns: int):
     """A CameraFrame answering a RenderRequest: what the world's "world/render" queryable returns."""
-    from sculptbot.schemas import CameraFrame
+    from sculptbot.interfaces import CameraFrame
     color, depth = render(state, request, seed=request.seed)
     return CameraFrame(camera=request.camera, frame=request.frame, capture_ns=capture_ns,
                        intrinsics=request.intrinsics, color=color, depth_mm=depth, depth_scale_m=0.001,
@@ -131,7 +131,7 @@ def _pose_key(pose) -> bytes | None:
 
 @lru_cache(maxsize=8)
 def _cached_static_layers(k: tuple, pose_bytes: bytes, calibration_key: bytes | None) -> Layers:
-    from sculptbot.schemas import CameraIntrinsics
+    from sculptbot.interfaces import CameraIntrinsics
     state = sc.SceneState(calibration_pose=None if calibration_key is None
                           else np.frombuffer(calibration_key).reshape(4, 4))
     layers = _static_layers(state, CameraIntrinsics(*k), np.frombuffer(pose_bytes).reshape(4, 4))

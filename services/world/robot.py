@@ -80,9 +80,7 @@ class SqueezeEvent:
         return self._released.is_set()
 
 
-def wrap_yaw_deg(a: float) -> float:
-    """The gripper is symmetric: yaw modulo 180, in [-90, 90)."""
-    return (a + 90.0) % 180.0 - 90.0
+from sculptbot.interfaces.action import wrap_yaw as wrap_yaw_deg  # noqa: E402  (the gripper is symmetric)
 
 
 class _SqueezeDetector:

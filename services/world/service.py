@@ -13,12 +13,12 @@ GroundTruth), "world/command" (WorldCommand -> WorldReply: reset, save, restore,
 remove_calibration_object, squeeze with args {"action": [x, y, z, rz, d]} to squeeze without the arm),
 "world/score" (ScoreRequest -> ScoreReply: the oracle planner's scorer). Scoring simulates every candidate
 action on a copy of the true clay state (the request's `state` cloud is not used: the world knows better)
-and gives the CD (sculptbot/chamfer.py, every point) from the 2048-point surface sample it would leave to
+and gives the CD (sculptbot/interfaces/chamfer.py, every point) from the 2048-point surface sample it would leave to
 the target; current_cd is the present surface sample's. The clay itself is left untouched. Each candidate
 costs a grasp's simulation (2.3 s at the default fidelity), so at most `max_score_actions` per query.
 Output "world/squeezes": a GraspResult per applied squeeze (requested = executed = the values from MuJoCo).
 Retained output "world/state": a ClayState after every change (squeeze, reset, restore, calibration object
-placed or removed). The custodian (sculptbot/custodian.py) keeps the last one; a restarted world restores it
+placed or removed). The custodian (sculptbot/runtime/custodian.py) keeps the last one; a restarted world restores it
 (Service.restore) and carries on with the same clay. (The simulated robot restarts with the world: the arm
 reconnects, see services/arm/service.py.)
 """
@@ -30,10 +30,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sculptbot.chamfer import chamfer_scaled
-from sculptbot.schemas import (CameraFrame, ClayState, GraspResult, GroundTruth, GroundTruthRequest,
+from sculptbot.interfaces.chamfer import chamfer_scaled
+from sculptbot.interfaces import (CameraFrame, ClayState, GraspResult, GroundTruth, GroundTruthRequest,
                                RenderRequest, ScoreReply, ScoreRequest, WorldCommand, WorldReply)
-from sculptbot.service import Endpoint, Output, Refused, Service
+from sculptbot.runtime.service import Endpoint, Output, Refused, Service
 
 
 class WorldService(Service):
@@ -182,7 +182,7 @@ class WorldService(Service):
         return self._command(request, ctx.now_ns)
 
     def _score(self, req: ScoreRequest) -> ScoreReply:
-        from services.planner.samplers import ACTION_HIGH, ACTION_LOW
+        from sculptbot.interfaces.action import ACTION_HIGH, ACTION_LOW
         actions = np.asarray(req.actions, np.float64)
         target = np.asarray(req.target, np.float64)
         if actions.ndim != 2 or actions.shape[1] != 5 or not 1 <= len(actions) <= self.config.max_score_actions:

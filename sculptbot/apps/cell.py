@@ -1,0 +1,232 @@
+"""A client for a running cell: what command-line tools (demo, calibrate, collect) do over the bus.
+
+    with Cell(bus_cfg) as cell:
+        cell.wait_for(["world", "arm", "cam0"])
+        frames = cell.capture()                  # one synchronous capture round from every camera
+        cloud, frames = cell.observe()           # a round and the 2048-point clay cloud fusion made of it
+        result = cell.grasp([0.6, 0, 0.2, 30, 0.015])
+        plan = cell.plan(cloud.points, target, step=0)   # the planner service's next grasp
+"""
+from __future__ import annotations
+
+import logging
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+
+from sculptbot.runtime.bus import HEARTBEAT, Bus, BusConfig, QueryError
+from sculptbot.interfaces import (CameraFrame, GraspRequest, GraspResult, GroundTruth, GroundTruthRequest, Heartbeat,
+                               PlannerChoice, PlanReply, PlanRequest, PointCloud, Tick, WorldCommand, WorldReply)
+
+TRIGGER_TOPIC = "camera/trigger"
+
+
+RIDE_OUT_S = 180.0  # how long observe, plan and named grasps wait for a restarting service
+RETRY_FIRST_S, RETRY_MAX_S = 0.5, 8.0
+RETRY_KINDS = {"timeout", "missing", "busy", "unavailable"}  # QueryError kinds worth asking again
+
+log = logging.getLogger("sculptbot.cell")
+
+
+class ObservationError(RuntimeError):
+    """Fusion answered a capture round with an error (a camera missing, say): a new round may succeed."""
+    kind = "unavailable"
+
+
+class Cell:
+    def __init__(self, cfg: BusConfig, cameras: tuple[str, ...] = ("cam0", "cam1", "cam2", "cam3"),
+                 ride_out_s: float = RIDE_OUT_S):
+        self.bus = Bus(cfg)
+        self.ride_out_s = ride_out_s
+        self.cameras = tuple(cameras)
+        self._frames: dict[tuple[str, int], CameraFrame] = {}
+        self._cv = threading.Condition()
+        for cam in self.cameras:
+            self.bus.subscribe(f"camera/{cam}/frames", self._on_frame, CameraFrame)
+        self._clouds: dict[int, PointCloud] = {}
+        self.bus.subscribe("fusion/clay_cloud", self._on_cloud, PointCloud)
+        self._trigger = self.bus.publisher(TRIGGER_TOPIC, Tick)
+        self._round = int(time.time())  # capture rounds are unique across runs of the tool
+
+    def _on_frame(self, frame: CameraFrame) -> None:
+        with self._cv:
+            self._frames[(frame.camera, frame.frame)] = frame
+            self._cv.notify_all()
+
+    def _on_cloud(self, cloud: PointCloud) -> None:
+        rounds = set((cloud.source_frames or {}).values())
+        with self._cv:
+            for r in rounds:
+                self._clouds[r] = cloud
+            self._cv.notify_all()
+
+    def wait_for(self, services: list[str], timeout: float = 120.0) -> None:
+        """Block until every named service holds a liveliness token; raise with the missing ones."""
+        deadline = time.monotonic() + timeout
+        missing = set(services)
+        while time.monotonic() < deadline:
+            missing = set(services) - {s for s, _ in self.bus.live_services()}
+            if not missing:
+                return
+            time.sleep(0.5)
+        raise TimeoutError(f"services not up after {timeout:.0f} s: {sorted(missing)}")
+
+    def capture(self, timeout: float = 30.0) -> dict[str, CameraFrame]:
+        """Trigger one capture round; return {camera: frame} for that round (raises if a camera is silent)."""
+        self._round += 1
+        rnd = self._round
+        instances = self._camera_instances()
+        self._trigger.put(Tick(count=rnd, value=0.0))
+        deadline = time.monotonic() + timeout
+        with self._cv:
+            while True:
+                got = {c: self._frames[(c, rnd)] for c in self.cameras if (c, rnd) in self._frames}
+                if len(got) == len(self.cameras):
+                    return got
+                left = deadline - time.monotonic()
+                missing = sorted(set(self.cameras) - set(got))
+                if left <= 0:
+                    raise TimeoutError(f"capture round {rnd}: no frame from {missing}")
+                self._cv.wait(min(left, 1.0))
+                # A camera that went away, or came back as a new instance, will not answer this round: say so
+                # now rather than at the timeout (the caller starts a new round).
+                now = self._camera_instances()
+                gone = [c for c in missing if now[c] != instances[c]]
+                if gone:
+                    raise TimeoutError(f"capture round {rnd}: {gone} restarted or went away during the round")
+
+    def _camera_instances(self) -> dict[str, frozenset]:
+        return {c: self._instances_of(c) for c in self.cameras}
+
+    def _instances_of(self, service: str) -> frozenset:
+        """The live instances of a service (liveliness tokens): a change means it restarted or went away."""
+        return frozenset(i for s, i in self.bus.live_services(timeout=0.5) if s == service)
+
+    def observe(self, timeout: float = 60.0) -> tuple[PointCloud, dict[str, CameraFrame]]:
+        """One capture round and the clay cloud fusion made of it, retried (a new round) while a camera, fusion
+        or the world is missing or restarting, for up to ride_out_s. Raises if fusion reports an error."""
+        return self._ride_out("observe", lambda: self._observe_once(timeout))
+
+    def _observe_once(self, timeout: float) -> tuple[PointCloud, dict[str, CameraFrame]]:
+        fusion = self._instances_of("fusion")
+        frames = self.capture(timeout)
+        rnd = self._round
+        deadline = time.monotonic() + timeout
+        with self._cv:
+            while rnd not in self._clouds:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError(f"no clay cloud from fusion for capture round {rnd} (is fusion running?)")
+                self._cv.wait(min(left, 1.0))
+                if rnd not in self._clouds and self._instances_of("fusion") != fusion:
+                    raise TimeoutError(f"fusion restarted or went away during capture round {rnd}")
+            cloud = self._clouds.pop(rnd)
+        if cloud.status != "ok":
+            raise ObservationError(f"fusion failed on round {rnd}: {cloud.status}")
+        return cloud, frames
+
+    def grasp(self, action, timeout: float = 120.0, grasp_id: str = "") -> GraspResult:
+        """With a grasp_id the request may be sent again safely (the arm runs a named grasp once), so it
+        rides out an arm that is restarting or reconnecting to its robot."""
+        request = GraspRequest(action=np.asarray(action, dtype=np.float64), grasp_id=grasp_id)
+        ask = lambda: self.bus.query("arm/grasp", request, GraspResult, timeout=timeout)  # noqa: E731
+        return self._ride_out("arm/grasp", ask) if grasp_id else ask()
+
+    def plan(self, state, target, step: int, seed: int = 0, timeout: float = 600.0) -> PlanReply:
+        """One MPC step from the planner service (rides out a planner or model restart)."""
+        request = PlanRequest(state=np.asarray(state, np.float32), target=np.asarray(target, np.float32), step=step,
+                              seed=seed)
+        return self._ride_out("planner/plan",
+                              lambda: self.bus.query("planner/plan", request, PlanReply, timeout=timeout))
+
+    def _ride_out(self, what: str, call):
+        """call(), retried with backoff while a service it needs is missing, restarting or busy, for up to
+        ride_out_s. Refusals of the request itself (bad_request, failed) are raised at once."""
+        t0, delay = time.monotonic(), RETRY_FIRST_S
+        while True:
+            try:
+                return call()
+            except (QueryError, ObservationError, TimeoutError) as exc:
+                kind = getattr(exc, "kind", "timeout")
+                if kind not in RETRY_KINDS or time.monotonic() - t0 + delay > self.ride_out_s:
+                    raise
+                log.warning("%s: %s (%s); retrying in %.1f s", what, exc, kind, delay)
+                time.sleep(delay)
+                delay = min(2 * delay, RETRY_MAX_S)
+
+    def use_planner(self, planner: str, options: dict | None = None, timeout: float = 30.0) -> PlannerChoice:
+        """Switch the planner service and wait until its retained state ("planner/state") shows the choice;
+        raises with the planner's reason when it refuses (an unknown planner, a bad option)."""
+        seen: list[PlannerChoice] = []
+        sub = self.bus.subscribe("planner/state", seen.append, PlannerChoice, history=True)
+        pub = self.bus.publisher("planner/use", PlannerChoice)
+        try:
+            deadline = time.monotonic() + timeout
+            while time.monotonic() < deadline:
+                pub.put(PlannerChoice(planner=planner, options=options))  # again each second: a put can be lost
+                end = min(deadline, time.monotonic() + 1.0)
+                while time.monotonic() < end:
+                    if seen and seen[-1].planner == planner and all(
+                            seen[-1].options.get(k) == v for k, v in (options or {}).items()):
+                        return seen[-1]
+                    time.sleep(0.05)
+            hb = [h for h in self.heartbeats() if h.service == "planner"]
+            why = (hb[-1].details or {}).get("rejected", "") if hb else "no planner heartbeat"
+            raise RuntimeError(f"the planner did not switch to {planner!r} {options or ''} within {timeout:.0f} s"
+                               f"{': ' + why if why else ''} (now: {seen[-1].planner if seen else 'unknown'})")
+        finally:
+            sub.undeclare()
+            pub.close()
+
+    def heartbeats(self, wait_s: float = 1.5) -> list[Heartbeat]:
+        """The heartbeats heard in wait_s (one per service instance, its latest)."""
+        got: dict[str, Heartbeat] = {}
+        sub = self.bus.subscribe(f"{HEARTBEAT}/**", lambda hb: got.__setitem__(hb.instance, hb), Heartbeat)
+        time.sleep(wait_s)
+        sub.undeclare()
+        return list(got.values())
+
+    def world(self, command: str, name: str = "", timeout: float = 60.0, **args) -> WorldReply:
+        return self.bus.query("world/command", WorldCommand(command=command, name=name, args=args or None),
+                              WorldReply, timeout=timeout)
+
+    def reset(self) -> None:
+        """The simulated world's start cylinder (what an in-process cell's reset() does too)."""
+        self.world("reset")
+
+    def ground_truth(self, surface_points: int = 4096, seed: int = 0) -> GroundTruth:
+        return self.bus.query("world/ground_truth", GroundTruthRequest(surface_points=surface_points, seed=seed),
+                              GroundTruth, timeout=30.0)
+
+    def close(self) -> None:
+        self.bus.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def spawn_sculptbot(*args: str) -> subprocess.Popen:
+    """`sculptbot ARGS...` as a child in its own session: a Ctrl-C reaches the tool, which then stops its
+    children in order (recorder before the cell) with stop_process."""
+    return subprocess.Popen([sys.executable, "-m", "sculptbot", *args], start_new_session=True)
+
+
+def stop_process(proc: subprocess.Popen, timeout: float = 30.0) -> None:
+    """SIGINT (a clean stop: recorders finish their file, launchers stop their services), then SIGKILL."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+__all__ = ["Cell", "ObservationError", "QueryError", "TRIGGER_TOPIC", "spawn_sculptbot", "stop_process"]

@@ -1,0 +1,99 @@
+"""Jobs spread over several in-process simulated cells (sculptbot/apps/local_cell.py), one per worker process.
+
+    for job, result in run_jobs(jobs, "sculptbot.apps.commands.collect_demo:demo_job", workers=2, cell_kwargs={...}):
+        ...   # results arrive as jobs finish, in any order; a failed job gives {"error": "..."}
+
+Each worker process builds one LocalCell (its own world: its own clay simulation, cameras, fusion, model
+and planner) and runs jobs on it one after another; `job_fn` ("module:function") is called as
+fn(cell, job) -> dict. With workers=1 the jobs run in this process (no spawn; easier to debug). The clay's
+Taichi threads are split between the workers (2 cores, 2 workers: one thread each).
+"""
+from __future__ import annotations
+
+import importlib
+import multiprocessing as mp
+import os
+import queue
+import threading
+import time
+import traceback
+
+
+def _resolve(spec: str):
+    module, name = spec.split(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def _worker(job_fn: str, cell_kwargs: dict, jobs, results) -> None:
+    """A worker process: one cell, jobs until a None arrives. (Not a multiprocessing.Pool: pool workers are
+    daemonic and may not start children, and the world's clay runs in a child process.)"""
+    from sculptbot.apps.local_cell import LocalCell
+    _exit_with_parent()
+    fn = _resolve(job_fn)
+    cell = LocalCell(**cell_kwargs)
+    try:
+        while (job := jobs.get()) is not None:
+            job, result = _run(fn, cell, job)
+            results.put((job, result))
+            if "error" in result:  # the cell may be broken (a dead clay worker): the next job gets a new one
+                cell.close()
+                cell = LocalCell(**cell_kwargs)
+    finally:
+        cell.close()
+
+
+def _exit_with_parent() -> None:
+    """A worker whose parent is gone (killed, Ctrl-C) would wait for jobs forever: end it. (Its clay
+    worker ends by itself when its pipe closes.)"""
+    parent = os.getppid()
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(2.0)
+        os._exit(1)
+    threading.Thread(target=watch, daemon=True, name="parent-watch").start()
+
+
+def _run(fn, cell, job: dict):
+    try:
+        return job, fn(cell, job)
+    except Exception as exc:  # the pool goes on; the caller records the failure and may retry later
+        return job, {"error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc(limit=5)}
+
+
+def run_jobs(jobs: list[dict], job_fn: str, workers: int = 1, cell_kwargs: dict | None = None):
+    """Yield (job, result) as each job finishes."""
+    kwargs = dict(cell_kwargs or {})
+    if not jobs:
+        return
+    if workers <= 1:
+        from sculptbot.apps.local_cell import LocalCell
+        fn = _resolve(job_fn)
+        with LocalCell(**kwargs) as cell:
+            for job in jobs:
+                yield _run(fn, cell, job)
+        return
+    kwargs.setdefault("threads", max(1, (os.cpu_count() or 2) // workers))
+    ctx = mp.get_context("spawn")  # Taichi and torch start cleanly in a fresh interpreter
+    jobs_q, results_q = ctx.Queue(), ctx.Queue()
+    for job in jobs:
+        jobs_q.put(job)
+    procs = [ctx.Process(target=_worker, args=(job_fn, kwargs, jobs_q, results_q), name=f"cell-{i}")
+             for i in range(min(workers, len(jobs)))]
+    for p in procs:
+        jobs_q.put(None)
+        p.start()
+    try:
+        for _ in range(len(jobs)):
+            while True:
+                try:
+                    yield results_q.get(timeout=5.0)
+                    break
+                except queue.Empty:
+                    if not any(p.is_alive() for p in procs):
+                        raise RuntimeError("every cell worker has exited with jobs left") from None
+    finally:
+        for p in procs:
+            p.join(10 if p.is_alive() else 0)
+            if p.is_alive():
+                p.kill()

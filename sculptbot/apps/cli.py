@@ -1,0 +1,84 @@
+"""`sculptbot` command line. Each command lives in a module exposing `register(subparsers)`; add the
+command word and its module to COMMANDS to add a command."""
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+# command -> the module that registers it. Only the module of the command being run is imported, so a
+# `sculptbot run adder` process does not pay for torch or open3d.
+COMMANDS = {
+    "run": "sculptbot.apps.commands.core",
+    "router": "sculptbot.apps.commands.core",
+    "up": "sculptbot.runtime.launch",
+    "custodian": "sculptbot.runtime.custodian",
+    "status": "sculptbot.runtime.status",
+    "record": "sculptbot.runtime.recorder",
+    "recordings": "sculptbot.runtime.recordings",
+    "replay": "sculptbot.runtime.replay",
+    "arm": "sculptbot.apps.commands.arm",
+    "calibrate": "sculptbot.apps.commands.calibrate",
+    "train": "sculptbot.apps.commands.train",
+    "eval": "sculptbot.apps.commands.eval",
+    "demo": "sculptbot.apps.commands.demo",
+    "collect": "sculptbot.apps.commands.collect",
+    "sculpt": "sculptbot.apps.commands.sculpt",
+    "planner": "sculptbot.apps.commands.planner",
+    "targets": "sculptbot.apps.commands.targets",
+    "chaos": "sculptbot.apps.commands.chaos",
+}
+
+
+def _bad_input_types() -> tuple[type, ...]:
+    """Exceptions that mean the user's input was wrong (exit 2); anything else is a runtime failure (1)."""
+    from sculptbot.runtime.messages import MessageError
+    return (ValueError, KeyError, FileNotFoundError, IsADirectoryError, NotADirectoryError, MessageError)
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="sculptbot", description="SculptBot: sculpt clay with a robot arm, "
+                                     "as services on a Zenoh message bus.")
+    parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    modules = [COMMANDS[only]] if only in COMMANDS else list(dict.fromkeys(COMMANDS.values()))
+    for name in modules:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def _command_of(argv: list[str]) -> str | None:
+    """The command word of argv (the first argument that is not an option or an option's value)."""
+    rest = list(argv)
+    while rest:
+        arg = rest.pop(0)
+        if arg == "--log-level":
+            rest = rest[1:]
+        elif not arg.startswith("-"):
+            return arg
+    return None
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    args = build_parser(_command_of(argv)).parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print(f"sculptbot {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # one line a person can act on; the traceback only when asked for
+        if args.log_level.upper() == "DEBUG":
+            raise
+        bad_input = isinstance(exc, _bad_input_types())
+        text = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
+        print(f"sculptbot {args.command}: {'error' if bad_input else 'failed'}: {text or type(exc).__name__} "
+              f"({type(exc).__name__}; --log-level DEBUG shows the traceback)", file=sys.stderr)
+        return 2 if bad_input else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,263 @@
+"""`sculptbot collect random`: the paper's random-action dataset, collected over the running system.
+
+Per trajectory: the world resets to the start cylinder, the cell observes (capture round -> fusion's clay
+cloud), then `--grasps` times: a uniformly random grasp in the paper's ranges through the arm, observe
+again. Every transition (cloud before, executed action, cloud after, and in simulation the true surfaces)
+goes to the dataset file, rewritten atomically after each finished trajectory: an interrupted collection
+resumes with the first unfinished trajectory. A recorder logs the conversation (clouds, grasps, world
+commands; camera frames with --record-frames) to MCAP, one file per cell and run.
+
+With `--launch FILE --cells N` it starts N simulated cells itself (one robot namespace and one simulated
+robot address each, one shared router) and spreads the trajectories over them.
+
+With `--in-process --workers N` (data at scale) the trajectories run on in-process simulated cells
+(sculptbot/apps/local_cell.py: world, cameras and fusion, grasps by the world's squeeze, no arm and no bus),
+one per worker process, at the fast clay fidelity by default. `--warmup K` starts every odd trajectory
+from an already sculpted state: K unrecorded random grasps after the reset. `--shard-trajectories S`
+writes trajectories t to `OUT/shard-{t // S:03d}.npz` (OUT a folder), so each rewrite stays small and
+every file stays under 20 MB with `--half` (float16 clouds: 0.3 mm steps at these coordinates, below
+the fused clouds' noise); services/model/dataset.py reads such a folder as one dataset.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+import numpy as np
+import yaml
+
+from sculptbot.runtime.bus import BusConfig, add_bus_args, config_from_args
+from sculptbot.apps.cell import spawn_sculptbot, stop_process
+
+from sculptbot.apps import REPO_ROOT as ROOT  # noqa: E402
+from sculptbot.interfaces.action import ACTION_HIGH, ACTION_LOW  # noqa: E402  (the paper's ranges)
+RECORDED_TOPICS = ["fusion/**", "world/**", "arm/state", "_trace/arm/**", "_trace/world/command", "_info/**",
+                   "_heartbeat/**"]
+from sculptbot.apps.dataset_file import FIELDS, DatasetFile  # noqa: E402,F401
+
+
+def register(sub) -> None:
+    p = sub.add_parser("collect", help="collect a dataset over the running system")
+    csub = p.add_subparsers(dest="what", required=True, metavar="DATASET")
+    r = csub.add_parser("random", help="uniformly random grasps from the start shape (the paper's random data)")
+    r.add_argument("--trajectories", type=int, default=15)
+    r.add_argument("--grasps", type=int, default=10, help="grasps per trajectory")
+    r.add_argument("--out", default=os.path.join(ROOT, "data", "random.npz"))
+    r.add_argument("--seed", type=int, default=0, help="trajectory t draws its actions from seed (seed, t)")
+    r.add_argument("--launch", default=None, help="start simulated cells from this launch file first")
+    r.add_argument("--cells", type=int, default=1, help="with --launch: how many cells to run in parallel")
+    r.add_argument("--recordings", default=os.path.join(ROOT, "recordings"), help="folder for the MCAP files")
+    r.add_argument("--record-frames", action="store_true", help="also record camera frames (1.5 MB each)")
+    r.add_argument("--no-progress", action="store_true")
+    r.add_argument("--in-process", action="store_true", help="in-process simulated cells, no bus (data at scale)")
+    r.add_argument("--workers", type=int, default=1, help="with --in-process: cells in parallel, one process each")
+    r.add_argument("--fidelity", default="fast", help="with --in-process: the clay fidelity")
+    r.add_argument("--warmup", type=int, default=0,
+                   help="odd trajectories start after this many unrecorded random grasps (sculpted states)")
+    r.add_argument("--shard-trajectories", type=int, default=0,
+                   help="with --in-process: OUT is a folder of shards of this many trajectories each")
+    r.add_argument("--half", action="store_true", help="store the clouds as float16")
+    r.add_argument("--first-trajectory", type=int, default=0,
+                   help="with --in-process: collect trajectories first..trajectories-1 only (another process "
+                        "may do the others into the same sharded folder, on whole shards)")
+    add_bus_args(r)
+    r.set_defaults(func=cmd_collect_random)
+    from sculptbot.apps.commands.collect_demo import register_demo
+    register_demo(csub)
+
+
+def sample_action(rng: np.random.Generator) -> np.ndarray:
+    return rng.uniform(ACTION_LOW, ACTION_HIGH)
+
+
+def collect_trajectory(cell, traj: int, grasps: int, seed: int, on_grasp=None, warmup: int = 0) -> list[dict]:
+    """Reset, `warmup` unrecorded random grasps, observe, then `grasps` random grasps each followed by an
+    observation."""
+    rng = np.random.default_rng([seed, traj])
+    cell.reset()
+    for _ in range(warmup):
+        result = cell.grasp(sample_action(rng))
+        if not result.ok:
+            raise RuntimeError(f"trajectory {traj} warm-up grasp: the arm reported {result.error}")
+    cloud, _ = cell.observe()
+    gt = cell.ground_truth(surface_points=2048, seed=0).surface
+    out = []
+    for step in range(grasps):
+        requested = sample_action(rng)
+        result = cell.grasp(requested)
+        if not result.ok:
+            raise RuntimeError(f"trajectory {traj} grasp {step}: the arm reported {result.error}")
+        next_cloud, _ = cell.observe()
+        next_gt = cell.ground_truth(surface_points=2048, seed=0).surface
+        out.append({"states": np.asarray(cloud.points, np.float32),
+                    "next_states": np.asarray(next_cloud.points, np.float32),
+                    "actions": np.asarray(result.executed, np.float64), "requested": requested,
+                    "trajectory": np.int32(traj), "step": np.int32(step),
+                    "gt_states": np.asarray(gt, np.float32), "gt_next": np.asarray(next_gt, np.float32)})
+        cloud, gt = next_cloud, next_gt
+        if on_grasp:
+            on_grasp()
+    return out
+
+
+def _with_retries(run, what: str, attempts: int = 3):
+    """A trajectory that fails (a robot error, a lost frame) is collected again from the reset: its
+    actions come from its own seed, so the retry is the same trajectory."""
+    for attempt in range(1, attempts + 1):
+        try:
+            return run()
+        except (RuntimeError, TimeoutError) as exc:
+            if attempt == attempts:
+                raise
+            print(f"collect: {what} failed ({exc}); attempt {attempt + 1} of {attempts}", file=sys.stderr,
+                  flush=True)
+
+
+def _cell_launch_files(launch: str, cells: int, folder: str) -> list[tuple[str, str]]:
+    """(robot namespace, launch file) per cell: own namespace and simulated robot address, one router."""
+    with open(launch) as fh:
+        base = yaml.safe_load(fh)
+    files = []
+    for i in range(cells):
+        spec = yaml.safe_load(yaml.safe_dump(base))
+        spec["robot"] = f"{base.get('robot', 'sim')}-{i}"
+        if i > 0:
+            spec["router"] = False
+        host = f"127.0.{10 + i}.2"
+        for entry in spec["services"]:
+            if entry["kind"] == "world":
+                entry.setdefault("config", {})["robot_host"] = host
+            if entry["kind"] == "arm":
+                entry.setdefault("config", {})["host"] = host
+        path = os.path.join(folder, f"cell{i}.yaml")
+        with open(path, "w") as fh:
+            yaml.safe_dump(spec, fh)
+        files.append((spec["robot"], path))
+    return files
+
+
+
+
+def random_job(cell, job: dict) -> dict:
+    """One random trajectory on an in-process cell (a cell_pool worker)."""
+    trs = collect_trajectory(cell, job["trajectory"], job["grasps"], job["seed"], warmup=job["warmup"])
+    if job["half"]:
+        for tr in trs:
+            for k in ("states", "next_states", "gt_states", "gt_next"):
+                tr[k] = tr[k].astype(np.float16)
+    return {"transitions": trs}
+
+
+def _in_process(args) -> int:
+    from tqdm import tqdm
+
+    from sculptbot.apps.cell_pool import run_jobs
+    if not 1 <= args.workers <= 64 or args.warmup < 0 or args.shard_trajectories < 0:
+        raise SystemExit("collect: --workers must be in 1..64, --warmup and --shard-trajectories >= 0")
+    shard = args.shard_trajectories
+
+    def file_of(t: int) -> str:
+        return os.path.join(args.out, f"shard-{t // shard:03d}.npz") if shard else args.out
+    files: dict[str, DatasetFile] = {}
+
+    def dataset(t: int) -> DatasetFile:
+        path = file_of(t)
+        if path not in files:
+            files[path] = DatasetFile(path, args.grasps)
+        return files[path]
+    span = range(args.first_trajectory, args.trajectories)
+    if args.first_trajectory and shard and args.first_trajectory % shard:
+        raise SystemExit(f"collect: --first-trajectory must start a shard (a multiple of {shard})")
+    todo = [t for t in span if t not in dataset(t).done()]
+    print(f"collect: {len(span) - len(todo)} of {len(span)} trajectories already in {args.out}", flush=True)
+    jobs = [{"trajectory": t, "grasps": args.grasps, "seed": args.seed, "half": args.half,
+             "warmup": args.warmup if t % 2 else 0} for t in todo]
+    failures = 0
+    with tqdm(total=len(jobs), desc="trajectories", disable=args.no_progress) as bar:
+        for job, result in run_jobs(jobs, "sculptbot.apps.commands.collect:random_job", args.workers,
+                                    {"fidelity": args.fidelity, "weights": {}}):
+            if "error" in result:
+                failures += 1
+                print(f"collect: trajectory {job['trajectory']} failed: {result['error']}", file=sys.stderr, flush=True)
+            else:
+                dataset(job["trajectory"]).add(result["transitions"])
+            bar.update(1)
+    done = sum(len(f.done()) for f in files.values())
+    print(f"collect: {done} of {len(span)} trajectories ({done * args.grasps} transitions) in {args.out}",
+          flush=True)
+    return 1 if failures else 0
+
+
+def cmd_collect_random(args) -> int:
+    from tqdm import tqdm
+    if args.in_process:
+        return _in_process(args)
+
+    from sculptbot.apps.cell import Cell
+    dataset = DatasetFile(args.out, args.grasps)
+    todo = [t for t in range(args.trajectories) if t not in dataset.done()]
+    print(f"collect: {args.trajectories - len(todo)} of {args.trajectories} trajectories already in {args.out}",
+          flush=True)
+    if not todo:
+        return 0
+    base_cfg = config_from_args(args)
+    procs: list[subprocess.Popen] = []
+    tmpdir = tempfile.mkdtemp(prefix="sculptbot-collect-")
+    if args.launch:
+        cells = [(robot, path) for robot, path in _cell_launch_files(args.launch, args.cells, tmpdir)]
+        for _, path in cells:
+            procs.append(spawn_sculptbot("up", path))
+            time.sleep(2.0)  # the first file's router comes up before the others connect
+        robots = [robot for robot, _ in cells]
+    else:
+        robots = [base_cfg.robot]
+    os.makedirs(args.recordings, exist_ok=True)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    errors: list[str] = []
+    bar = tqdm(total=len(todo) * args.grasps, desc="grasps", disable=args.no_progress)
+    bar_lock = threading.Lock()
+
+    def tick():
+        with bar_lock:
+            bar.update(1)
+
+    def work(i: int, robot: str):
+        cfg = BusConfig(**{**base_cfg.__dict__, "robot": robot})
+        recorder = None
+        try:
+            with Cell(cfg) as cell:
+                cell.wait_for(["world", "arm", "fusion", *cell.cameras], timeout=600)
+                topics = RECORDED_TOPICS + (["camera/**"] if args.record_frames else [])
+                mcap = os.path.join(args.recordings, f"collect-random-{robot}-{stamp}.mcap")
+                recorder = spawn_sculptbot("record", "-o", mcap,
+                                           "--topics", *topics, *cfg.to_args())
+                cell.wait_for(["recorder"], timeout=60)
+                for traj in todo[i::len(robots)]:
+                    dataset.add(_with_retries(lambda: collect_trajectory(cell, traj, args.grasps, args.seed, tick),
+                                              f"{robot} trajectory {traj}"))
+        except Exception as exc:  # the other cells go on; what finished is saved
+            errors.append(f"{robot}: {type(exc).__name__}: {exc}")
+        finally:
+            if recorder is not None:
+                stop_process(recorder)
+
+    threads = [threading.Thread(target=work, args=(i, r)) for i, r in enumerate(robots)]
+    try:
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    finally:
+        bar.close()
+        for p in procs:
+            stop_process(p, timeout=60)
+    done = dataset.done()
+    print(f"collect: {len(done)} of {args.trajectories} trajectories ({len(done) * args.grasps} transitions) "
+          f"in {args.out}", flush=True)
+    for e in errors:
+        print(f"collect: error: {e}", file=sys.stderr, flush=True)
+    return 1 if errors else 0

@@ -1,0 +1,109 @@
+"""`sculptbot collect demo`: the demonstration dataset (Table III's second dataset), made by the oracle.
+
+The paper's demonstrations were a human teleoperating the arm toward cone, cylinder, line, pyramid, T and
+X. Here the oracle planner stands in for the human: it plans with the simulated world itself (each of
+--samples candidates, half from Algorithm 1 and half random, simulated on a copy of the true clay; no
+learned model is involved, so the demonstrations owe nothing to the model they will train), and each trajectory runs from the start cylinder toward one shape
+for --max-grasps grasps, each the best of the oracle's candidates. Like a demonstrator it keeps working when
+no candidate lowers the CD (it takes the least bad one): with the MPC's stop rule most trajectories would
+end at the first step, since from the cylinder few single grasps of the oracle's candidates lower the CD
+(measured: 0 of 10 toward X and cone at step 0). --stop restores the rule.
+
+Trajectory t aims at shapes[t % len(shapes)] with planning seed (--seed, t). Trajectories run on in-process
+simulated cells (sculptbot/apps/local_cell.py: the world, four cameras and fusion of the simulated system, no
+arm), spread over --workers processes. Every transition is stored like the random dataset (fused clouds
+before and after, executed action, true surfaces) plus its target; the file is rewritten after each
+finished trajectory, so an interrupted collection resumes with the next unfinished one.
+"""
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+import numpy as np
+
+from sculptbot.apps import REPO_ROOT as ROOT
+from sculptbot.apps.dataset_file import FIELDS, DatasetFile
+
+SHAPES = ("cone", "cylinder", "line", "pyramid", "T", "X")
+DEMO_FIELDS = FIELDS + ("target",)
+
+
+def register_demo(csub) -> None:
+    d = csub.add_parser("demo", help="oracle demonstrations toward target shapes (Table III's demo data)")
+    d.add_argument("--shapes", nargs="+", default=list(SHAPES), help=f"targets (default {' '.join(SHAPES)})")
+    d.add_argument("--per-shape", type=int, default=3, help="trajectories per shape")
+    d.add_argument("--max-grasps", type=int, default=6, help="grasps per trajectory")
+    d.add_argument("--stop", action="store_true", help="end a trajectory when no candidate improves the CD")
+    d.add_argument("--samples", type=int, default=10,
+                   help="oracle candidates per step, half Algorithm 1's, half random, all simulated (>= 2)")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--workers", type=int, default=1, help="simulated cells in parallel (one process each)")
+    d.add_argument("--fidelity", default="default", help="clay fidelity of the simulated world")
+    d.add_argument("--out", default=os.path.join(ROOT, "data", "demo.npz"))
+    d.set_defaults(func=cmd_collect_demo)
+
+
+def demo_job(cell, job: dict) -> dict:
+    """One oracle trajectory from the start cylinder toward job["target"] (runs in a cell worker)."""
+    from sculptbot.apps.episode import run_episode
+    from services.planner.targets import load_target
+    cell.reset()
+    n = int(job["samples"])
+    # Every candidate simulated (keep 0: no learned model involved), as the demonstrations were made.
+    cell.use_planner("oracle", options={"geometric": n - round(n / 2), "samples": round(n / 2), "keep": 0})
+    transitions = []
+    gt = [cell.ground_truth(2048, 0).surface]
+
+    def on_grasp(step, before, result, after):
+        gt.append(cell.ground_truth(2048, 0).surface)
+        transitions.append({"states": np.asarray(before.points, np.float32),
+                            "next_states": np.asarray(after.points, np.float32),
+                            "actions": np.asarray(result.executed, np.float64),
+                            "requested": np.asarray(result.requested, np.float64),
+                            "trajectory": np.int32(job["trajectory"]), "step": np.int32(step),
+                            "gt_states": np.asarray(gt[-2], np.float32), "gt_next": np.asarray(gt[-1], np.float32),
+                            "target": job["target"]})
+
+    episode = run_episode(cell, load_target(job["target"]), job["max_grasps"], job["seed"], log=lambda _: None,
+                          on_grasp=on_grasp, keep_going=not job.get("stop", False))
+    return {"transitions": transitions, "grasps": episode["grasps"], "initial_cd": episode["initial_cd"],
+            "final_cd": episode["final_cd"], "stop": episode["stop"] or "max_grasps", "seconds": episode["seconds"]}
+
+
+def cmd_collect_demo(args) -> int:
+    from sculptbot.apps.cell_pool import run_jobs
+    dataset = DatasetFile(args.out, None, DEMO_FIELDS)
+    total = args.per_shape * len(args.shapes)
+    done = dataset.done()
+    jobs = [{"trajectory": t, "target": args.shapes[t % len(args.shapes)], "seed": int(args.seed) * 100003 + t,
+             "max_grasps": args.max_grasps, "samples": args.samples, "stop": args.stop} for t in range(total) if t not in done]
+    print(f"collect demo: {total - len(jobs)} of {total} trajectories already in {args.out}", flush=True)
+    if not 2 <= args.samples <= 64:
+        raise SystemExit("collect demo: --samples must be in 2..64 (one geometric and one random at least; "
+                         f"the world simulates at most 64), got {args.samples}")
+    for t, shape in zip(dataset.finished.get("trajectory", []), dataset.finished.get("target", [])):
+        if int(t) < total and args.shapes[int(t) % len(args.shapes)] != shape:
+            raise SystemExit(f"collect demo: {args.out} has trajectory {t} toward {shape!r}, but these --shapes "
+                             f"would aim it at {args.shapes[int(t) % len(args.shapes)]!r}: use the same --shapes "
+                             "or another --out")
+    failures = 0
+    t0 = time.monotonic()
+    for job, result in run_jobs(jobs, "sculptbot.apps.commands.collect_demo:demo_job", args.workers,
+                                {"fidelity": args.fidelity, "max_grasps": args.max_grasps, "weights": {}}):
+        if "error" in result:
+            failures += 1
+            print(f"collect demo: trajectory {job['trajectory']} ({job['target']}) failed: {result['error']}\n"
+                  f"{result.get('traceback', '')}", file=sys.stderr, flush=True)
+            continue
+        dataset.add(result["transitions"], {"trajectory": job["trajectory"], "target": job["target"],
+                                            "grasps": result["grasps"], "initial_cd": result["initial_cd"],
+                                            "final_cd": result["final_cd"], "stop": result["stop"],
+                                            "seconds": result["seconds"]})
+        print(f"collect demo: trajectory {job['trajectory']} -> {job['target']}: {result['grasps']} grasps, "
+              f"CD {result['initial_cd']:.4f} -> {result['final_cd']:.4f} ({result['stop']}, "
+              f"{result['seconds']:.0f} s; {time.monotonic() - t0:.0f} s so far)", flush=True)
+    n = len(dataset.data["trajectory"])
+    print(f"collect demo: {len(dataset.done())} of {total} trajectories, {n} transitions in {args.out}", flush=True)
+    return 1 if failures else 0

@@ -1,0 +1,67 @@
+"""`sculptbot run KIND` (one service in this process) and `sculptbot router`."""
+from __future__ import annotations
+
+import json
+import signal
+import threading
+
+import yaml
+
+from sculptbot.runtime.bus import DEFAULT_ROUTER, add_bus_args, config_from_args, open_session, BusConfig
+
+
+def register(sub) -> None:
+    p = sub.add_parser("run", help="run one service in this process")
+    p.add_argument("kind", help="service kind (see `sculptbot run --list`)", nargs="?")
+    p.add_argument("--name", help="instance name (default: the kind)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="config value, parsed as YAML (repeatable)")
+    p.add_argument("--config-json", default=None, help="whole config as a JSON object")
+    p.add_argument("--list", action="store_true", help="list installed service kinds")
+    add_bus_args(p)
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("router", help="run a Zenoh router (there is no zenohd on PyPI or Debian)")
+    p.add_argument("--listen", "-l", action="append", default=None, metavar="ENDPOINT",
+                   help=f"endpoint to listen on (default {DEFAULT_ROUTER})")
+    p.add_argument("--connect", "-e", action="append", default=[], metavar="ENDPOINT",
+                   help="other routers to connect to")
+    p.add_argument("--config", "-c", dest="zenoh_config", default=None, help="zenoh JSON5 config file")
+    p.add_argument("--no-shm", action="store_true", help="disable zenoh shared memory transport")
+    p.set_defaults(func=cmd_router)
+
+
+def parse_settings(pairs: list[str], config_json: str | None = None) -> dict:
+    config = json.loads(config_json) if config_json else {}
+    if not isinstance(config, dict):
+        raise SystemExit("--config-json must be a JSON object")
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"--set expects KEY=VALUE, got {pair!r}")
+        config[key] = yaml.safe_load(value)
+    return config
+
+
+def cmd_run(args) -> int:
+    from sculptbot.runtime.service import load_service_class, run_live, service_kinds
+    if args.list or not args.kind:
+        for kind, ep in sorted(service_kinds().items()):
+            print(f"{kind:12s} {ep.value}")
+        return 0
+    cls = load_service_class(args.kind)
+    service = cls.from_config_dict(parse_settings(args.set, args.config_json), name=args.name)
+    return run_live(service, config_from_args(args))
+
+
+def cmd_router(args) -> int:
+    cfg = BusConfig(mode="router", listen=args.listen or [DEFAULT_ROUTER], connect=args.connect,
+                    config_file=args.zenoh_config, shared_memory=False if args.no_shm else None)
+    session = open_session(cfg)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    print(f"zenoh router {session.zid()} listening on {', '.join(cfg.listen)}", flush=True)
+    stop.wait()
+    session.close()
+    return 0

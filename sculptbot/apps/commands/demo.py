@@ -1,0 +1,147 @@
+"""`sculptbot demo`: the most complete pipeline that exists, on the simulated world.
+
+It launches the simulated cell (launch/sim.yaml: router, world, arm, four cameras, fusion) and a recorder,
+then observes (a capture round from four cameras, fused into a 2048-point clay cloud), squeezes the clay with
+one grasp through the real franky client, and observes again. It writes a PNG of every camera and of the
+fused clay before and after, reports how far the fused clouds are from the simulator's true surface,
+leaves the MCAP recording of the whole conversation, and re-executes fusion against that recording
+(`sculptbot replay --check fusion`) to show it reproduces the recorded clouds byte for byte.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from sculptbot.runtime.bus import BusConfig
+from sculptbot.apps.cell import spawn_sculptbot, stop_process
+
+from sculptbot.apps import REPO_ROOT as ROOT  # noqa: E402
+DEMO_GRASP = [0.6, 0.0, 0.20, 30.0, 0.015]  # a full-depth squeeze across the middle, 30 degrees of yaw
+CHANGE_MM = 4  # well above the simulated sensor noise (about 1 mm at 0.5 m)
+
+
+def register(sub) -> None:
+    p = sub.add_parser("demo", help="run the simulated cell end to end and leave a recording and a PNG")
+    p.add_argument("--launch", default=os.path.join(ROOT, "launch", "sim.yaml"))
+    p.add_argument("--out", default=os.path.join(ROOT, "out", "demo"), help="folder for the PNG")
+    p.add_argument("--recording", default=None, help="MCAP file (default recordings/demo-<time>.mcap)")
+    p.add_argument("--grasp", type=float, nargs=5, default=DEMO_GRASP, metavar=("X", "Y", "Z", "RZ", "D"))
+    p.set_defaults(func=cmd_demo)
+
+
+
+
+def surface_error_mm(cloud: np.ndarray, truth: np.ndarray) -> float:
+    """Mean nearest-neighbour distance, cloud to truth and back, averaged (fusion's accuracy measure)."""
+    from scipy.spatial import cKDTree
+    return 1000 * (cKDTree(truth).query(cloud)[0].mean() + cKDTree(cloud).query(truth)[0].mean()) / 2
+
+
+def neck_width(points: np.ndarray, action) -> float:
+    """Width of the clay along the closing axis, within 3 mm of the grasp line (where the fingers were)."""
+    p = np.asarray(points, float)[:, :2] - np.asarray(action[:2], float)
+    th = np.deg2rad(action[3])
+    along, across = p @ [np.cos(th), np.sin(th)], p @ [-np.sin(th), np.cos(th)]
+    band = np.abs(across) < 0.003
+    return float(np.ptp(along[band])) if band.any() else float("nan")
+
+
+def _changed_fraction(before: np.ndarray, after: np.ndarray) -> float:
+    valid = (before > 0) & (after > 0)
+    return float(np.mean(np.abs(before.astype(np.int32) - after.astype(np.int32))[valid] > CHANGE_MM))
+
+
+def save_figure(before: dict, after: dict, clouds: tuple, path: str) -> None:
+    """Rows: colour before/after, depth before/after per camera; last row the fused clouds (two views)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    cams = sorted(before)
+    fig = plt.figure(figsize=(4 * len(cams), 15))
+    rows = [("before", before, "color"), ("after", after, "color"), ("before", before, "depth"),
+            ("after", after, "depth")]
+    for i, (label, frames, kind) in enumerate(rows):
+        for j, cam in enumerate(cams):
+            ax = fig.add_subplot(5, len(cams), i * len(cams) + j + 1)
+            f = frames[cam]
+            if kind == "color":
+                ax.imshow(f.color)
+            else:
+                d = f.depth_mm.astype(float)
+                d[d == 0] = np.nan
+                ax.imshow(d, cmap="viridis")
+            ax.set_title(f"{cam} {kind} {label} (round {f.frame})", fontsize=9)
+            ax.axis("off")
+    for k, (label, pts) in enumerate([("fused clay before", clouds[0]), ("fused clay after", clouds[1])]):
+        for v, (a, b, name) in enumerate([(0, 1, "top (x, y)"), (0, 2, "side (x, z)")]):
+            ax = fig.add_subplot(5, len(cams), 4 * len(cams) + 2 * k + v + 1)
+            ax.scatter(pts[:, a] * 100, pts[:, b] * 100, s=1, c=pts[:, 2], cmap="viridis")
+            ax.set_aspect("equal")
+            ax.set_title(f"{label}, {name}, cm", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def cmd_demo(args) -> int:
+    import yaml
+    from sculptbot.apps.cell import Cell
+
+    with open(args.launch) as fh:
+        robot = yaml.safe_load(fh).get("robot", "default")
+    os.makedirs(args.out, exist_ok=True)
+    os.makedirs(os.path.join(ROOT, "recordings"), exist_ok=True)
+    recording = args.recording or os.path.join(ROOT, "recordings", f"demo-{time.strftime('%Y%m%d-%H%M%S')}.mcap")
+    png = os.path.join(args.out, "before_after.png")
+    cfg = BusConfig(robot=robot)
+
+    print(f"demo: launching {args.launch} (robot {robot!r})", flush=True)
+    up = spawn_sculptbot("up", args.launch)
+    recorder = None
+    try:
+        with Cell(cfg) as cell:
+            cell.wait_for(["world", "arm", "fusion", *cell.cameras], timeout=600)
+            recorder = spawn_sculptbot("record", "-o", recording, *cfg.to_args())
+            cell.wait_for(["recorder"], timeout=60)
+            time.sleep(1.0)  # the recorder's subscription reaches every publisher
+            t0 = time.monotonic()
+            cell.world("reset")
+            cloud0, before = cell.observe()
+            truth0 = cell.ground_truth(surface_points=4096).surface
+            print(f"demo: round {before['cam0'].frame}: {len(before)} cameras -> {len(cloud0.points)}-point clay "
+                  f"cloud, {surface_error_mm(cloud0.points, truth0):.2f} mm from the true surface", flush=True)
+            result = cell.grasp(args.grasp)
+            if not result.ok:
+                raise RuntimeError(f"the grasp failed: {result.error}")
+            print(f"demo: grasp requested {np.round(result.requested, 4).tolist()}", flush=True)
+            print(f"      executed        {np.round(result.executed, 4).tolist()} "
+                  f"(measured on the simulated FR3) in {(result.timings_s or {}).get('total', 0.0):.1f} s",
+                  flush=True)
+            cloud1, after = cell.observe()
+            truth1 = cell.ground_truth(surface_points=4096).surface
+            print(f"demo: round {after['cam0'].frame}: clay cloud {surface_error_mm(cloud1.points, truth1):.2f} mm "
+                  f"from the true surface; across the grasp line it went from "
+                  f"{100 * neck_width(cloud0.points, result.executed):.1f} to "
+                  f"{100 * neck_width(cloud1.points, result.executed):.1f} cm (d = {100 * result.executed[4]:.1f} cm)",
+                  flush=True)
+            changed = {c: _changed_fraction(before[c].depth_mm, after[c].depth_mm) for c in before}
+            print(f"demo: pixels whose depth moved by more than {CHANGE_MM} mm: "
+                  + ", ".join(f"{c} {100 * v:.1f}%" for c, v in changed.items()), flush=True)
+            print(f"demo: observe-grasp-observe took {time.monotonic() - t0:.1f} s", flush=True)
+            save_figure(before, after, (np.asarray(cloud0.points), np.asarray(cloud1.points)), png)
+            time.sleep(1.5)  # let the recorder write the last messages
+    finally:
+        if recorder is not None:
+            stop_process(recorder)
+        stop_process(up, timeout=60)
+    me = [sys.executable, "-m", "sculptbot", "--log-level", "WARNING"]
+    subprocess.run([*me, "recordings", "info", recording], check=False)
+    print("\ndemo: re-executing fusion against the recording (sculptbot replay --check fusion):", flush=True)
+    check = subprocess.run([*me, "replay", recording, "--check", "fusion"], check=False)
+    print(f"\ndemo: PNG       {png}\ndemo: recording {recording}", flush=True)
+    print("demo: inspect it with `sculptbot recordings info|cat`, replay it with `sculptbot replay`.")
+    return check.returncode

@@ -1,0 +1,34 @@
+"""`sculptbot eval ...`: offline evaluations that print a Markdown report, one subcommand each
+(`eval dynamics` here; `eval sculpt` in eval_sculpt.py). torch is imported only when run."""
+from __future__ import annotations
+
+
+def register(sub) -> None:
+    p = sub.add_parser("eval", help="evaluate a model or the system offline (prints Markdown)")
+    esub = p.add_subparsers(dest="what", required=True, metavar="WHAT")
+    _register_dynamics(esub)
+    from sculptbot.apps.commands.eval_sculpt import register_sculpt
+    register_sculpt(esub)
+
+
+def _register_dynamics(esub) -> None:
+    p = esub.add_parser("dynamics", help="Table I: next-state CD on held-out trajectories, with baselines")
+    p.add_argument("--data", default="data/random.npz", help="dataset file (default data/random.npz)")
+    p.add_argument("--model", action="append", default=None, metavar="NAME=WEIGHTS",
+                   help="a model to evaluate (repeatable); default: the two shipped weights files")
+    p.add_argument("--json", default=None, help="also write mean/std/n per row to this file")
+    p.set_defaults(func=cmd_dynamics)
+
+
+DEFAULT_MODELS = {"predictor trained on approximator centroids": "services/model/weights/dynamics_approx.pt",
+                  "predictor trained on true centroids": "services/model/weights/dynamics_gt.pt"}
+
+
+def cmd_dynamics(args) -> int:
+    from services.model.eval_dynamics import run
+    if args.model:
+        models = dict(m.split("=", 1) for m in args.model)
+    else:
+        models = DEFAULT_MODELS
+    print(run(args.data, models, args.json))
+    return 0

@@ -1,0 +1,142 @@
+"""`sculptbot eval sculpt`: the paper's sculpting experiments (Tables II and III) in simulation.
+
+For each target, each method and each seed, one episode from the start cylinder (sculptbot/apps/episode.py: the
+same loop as `sculptbot sculpt`), run on in-process simulated cells (sculptbot/apps/local_cell.py: the world,
+cameras, fusion, model and planner services of the simulated system, without the arm), spread over
+--workers processes, each its own world. A method is PLANNER/DATA (the planner with the dynamics model
+trained on that data: random-data or demo-data) or "oracle" (the random-data model shortlists, the
+simulated world itself scores the shortlist). Each finished run is appended to runs.jsonl in the report folder, so an interrupted
+evaluation resumes with the runs it lacks and the report can be rebuilt at any point (--report-only).
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+from sculptbot.interfaces.chamfer import CD_NAME
+
+from sculptbot.apps import REPO_ROOT as ROOT  # noqa: E402
+from sculptbot.apps.commands.eval_sculpt_setup import (DEFAULT_METHODS, LIBRARY, METHODS, SETTINGS,  # noqa: E402,F401
+                                                       TARGETS, WEIGHTS, cloud_name)
+
+
+def register_sculpt(esub) -> None:
+    p = esub.add_parser("sculpt", help="Tables II/III: sculpt each target with each method and seed")
+    p.add_argument("--targets", nargs="+", default=list(TARGETS))
+    p.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS),
+                   help="PLANNER/DATA (DATA: random-data or demo-data) or oracle")
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    p.add_argument("--max-grasps", type=int, default=16)
+    p.add_argument("--oracle-keep", type=int, default=5,
+                   help="candidates the oracle simulates per step (the random-data model's best of 2535)")
+    p.add_argument("--workers", type=int, default=1, help="simulated cells in parallel (one process each)")
+    p.add_argument("--fidelity", default="fast",
+                   help="clay fidelity of the simulated world (fast: as reports/sculpt was made; or default)")
+    p.add_argument("--weights", action="append", default=None, metavar="DATA=FILE",
+                   help=f"dynamics weights per data name (default {WEIGHTS})")
+    p.add_argument("--report", default=os.path.join(ROOT, "reports", "sculpt"),
+                   help="folder for runs.jsonl, README.md and the PNGs")
+    p.add_argument("--report-only", action="store_true", help="rebuild the report from runs.jsonl, run nothing")
+    p.set_defaults(func=cmd_eval_sculpt)
+
+
+def parse_method(method: str) -> tuple[str, str]:
+    """(planner, data of the model that scores or, for the oracle, shortlists its candidates)."""
+    if method == "oracle":
+        return "oracle", "random-data"
+    planner, _, data = method.partition("/")
+    if not data:
+        raise ValueError(f"method {method!r}: expected PLANNER/DATA (e.g. geometric/random-data) or oracle")
+    return planner, data
+
+
+def run_key(target: str, method: str, seed: int) -> str:
+    return f"{target}|{method}|{seed}"
+
+
+def eval_job(cell, job: dict) -> dict:
+    """One episode (runs in a cell worker)."""
+    from sculptbot.apps.episode import run_episode
+    from services.planner.targets import load_target
+    planner, data = parse_method(job["method"])
+    cell.reset()
+    cell.use_planner(planner, {"keep": job["oracle_keep"]} if planner == "oracle" else None, model=data)
+    from sculptbot.apps.shape_metrics import shape_scores
+    target = load_target(job["target"])
+    episode = run_episode(cell, target, job["max_grasps"], job["seed"], log=lambda _: None)
+    out = {k: episode[k] for k in ("grasps", "initial_cd", "final_cd", "stop", "seconds", "steps", "result")}
+    out.update({f"initial_{k}": v for k, v in shape_scores(episode["start"], target).items()})
+    out.update(shape_scores(episode["result"], target))
+    return out
+
+
+def load_runs(path: str) -> dict[str, dict]:
+    runs = {}
+    if os.path.exists(path):
+        with open(path) as fh:
+            for n, line in enumerate(fh, 1):
+                try:
+                    r = json.loads(line) if line.strip() else None
+                except json.JSONDecodeError:  # a line cut short by a kill: that run is made again
+                    print(f"eval sculpt: {path}:{n} is not a whole record; ignored", file=sys.stderr)
+                    continue
+                if r:
+                    runs[run_key(r["target"], r["method"], r["seed"])] = r
+    return runs
+
+
+def cmd_eval_sculpt(args) -> int:
+    from sculptbot.apps.cell_pool import run_jobs
+    from sculptbot.apps.commands.eval_sculpt_report import write_report
+    weights = dict(WEIGHTS)
+    weights.update(dict(w.split("=", 1) for w in args.weights or []))
+    os.makedirs(os.path.join(args.report, "clouds"), exist_ok=True)
+    runs_path = os.path.join(args.report, "runs.jsonl")
+    runs = load_runs(runs_path)
+    for key in SETTINGS if not args.report_only else ():
+        other = sorted({r.get(key) for r in runs.values()} - {getattr(args, key)}, key=str)
+        if other:
+            raise SystemExit(f"eval sculpt: {runs_path} holds runs with {key} {other}, not {getattr(args, key)!r}: "
+                             f"pass --{key.replace('_', '-')} {other[0]} to extend it, or another --report folder")
+    if not 1 <= args.oracle_keep <= 64:
+        raise SystemExit(f"eval sculpt: --oracle-keep must be in 1..64 (the world simulates at most 64), "
+                         f"got {args.oracle_keep}")
+    needed = {parse_method(m)[1] for m in args.methods}
+    missing = [f"{d} ({weights.get(d, 'no file given')})" for d in needed if not os.path.exists(weights.get(d, ""))]
+    if missing and not args.report_only:
+        raise SystemExit(f"eval sculpt: no weights for {', '.join(missing)}; pass --weights DATA=FILE")
+    # Seed-major order: an interrupted evaluation has whole seeds of every target and method.
+    jobs = [{"target": t, "method": m, "seed": s, "max_grasps": args.max_grasps, "oracle_keep": args.oracle_keep}
+            for s in args.seeds for t in args.targets for m in args.methods if run_key(t, m, s) not in runs]
+    print(f"eval sculpt: {len(runs)} runs in {runs_path}; {len(jobs)} to run", flush=True)
+    failures = 0
+    if not args.report_only and jobs:
+        cell_kwargs = {"fidelity": args.fidelity, "weights": {d: weights[d] for d in sorted(needed)},
+                       "max_grasps": args.max_grasps}
+        t0 = time.monotonic()
+        for job, result in run_jobs(jobs, "sculptbot.apps.commands.eval_sculpt:eval_job", args.workers, cell_kwargs):
+            if "error" in result:
+                failures += 1
+                print(f"eval sculpt: {run_key(**{k: job[k] for k in ('target', 'method', 'seed')})} failed: "
+                      f"{result['error']}\n{result.get('traceback', '')}", file=sys.stderr, flush=True)
+                continue
+            np.save(os.path.join(args.report, "clouds", cloud_name(job["target"], job["method"], job["seed"])),
+                    np.asarray(result.pop("result"), np.float32))
+            record = {"target": job["target"], "method": job["method"], "seed": job["seed"],
+                      "max_grasps": job["max_grasps"], "fidelity": args.fidelity,
+                      "oracle_keep": job["oracle_keep"] if job["method"] == "oracle" else None,
+                      "weights": weights[parse_method(job["method"])[1]], **result}
+            with open(runs_path, "a") as fh:
+                fh.write(json.dumps(record) + "\n")
+            runs[run_key(job["target"], job["method"], job["seed"])] = record
+            print(f"eval sculpt: {job['target']:20s} {job['method']:22s} seed {job['seed']}: {result['grasps']:2d} "
+                  f"grasps, CD {result['initial_cd']:.4f} -> {result['final_cd']:.4f}, IoU {result['iou']:.2f} "
+                  f"({result['seconds']:.0f} s; "
+                  f"{time.monotonic() - t0:.0f} s so far)", flush=True)
+    path = write_report(args.report, runs, " ".join(["sculptbot", "eval", "sculpt"] + sys.argv[3:]))
+    print(f"eval sculpt: report {path} [{CD_NAME}]", flush=True)
+    return 1 if failures else 0

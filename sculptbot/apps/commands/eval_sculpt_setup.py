@@ -1,0 +1,23 @@
+"""What `sculptbot eval sculpt` runs: the target sets, the methods and their weights, and the result
+clouds' file names. Shared by the experiment (eval_sculpt.py) and its report (eval_sculpt_report.py)."""
+from __future__ import annotations
+
+import os
+
+from sculptbot.apps import REPO_ROOT as ROOT
+
+LIBRARY = ("X", "T", "square", "line", "cylinder", "triangle")
+# Both target sets: the library's ideal solids, and the reachable targets (services/planner/targets.py:
+# the clay a stored sequence of at most 8 grasps leaves, so their best CD is the observation floor).
+TARGETS = LIBRARY + tuple(f"reachable/{t}" for t in LIBRARY)
+METHODS = ("geometric/random-data", "geometric-hand/random-data", "geometric-ranges/random-data", "random/random-data", "cem/random-data",
+           "horizon/random-data", "oracle", "geometric/demo-data", "random/demo-data")
+DEFAULT_METHODS = ("geometric/random-data", "random/random-data", "cem/random-data", "horizon/random-data", "oracle")
+WEIGHTS = {"random-data": os.path.join(ROOT, "services/model/weights/dynamics_approx.pt"),
+           "demo-data": os.path.join(ROOT, "services/model/weights/dynamics_demo.pt")}
+SETTINGS = ("fidelity", "max_grasps")  # one table, one setting of each
+
+
+def cloud_name(target: str, method: str, seed: int) -> str:
+    """The result cloud's file name in clouds/ (reachable/X -> reachable_X)."""
+    return f"{target.replace('/', '_')}-{method.replace('/', '_')}-{seed}.npy"

@@ -1,0 +1,85 @@
+"""`sculptbot planner use NAME [--set k=v ...]`: swap the running planner service's planner live (a
+PlannerChoice on planner/use), then wait for its heartbeat to report it. `sculptbot planner list`: the
+planners installed here (entry-point group "sculptbot.planners") with their options."""
+from __future__ import annotations
+
+import queue
+import sys
+import time
+
+import yaml
+
+from sculptbot.runtime.bus import HEARTBEAT, add_bus_args, config_from_args
+from sculptbot.runtime.messages import decode
+
+
+def register(sub) -> None:
+    p = sub.add_parser("planner", help="choose or list the planners of the planner service")
+    psub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
+    u = psub.add_parser("use", help="switch the running planner service to another planner")
+    u.add_argument("name", help="planner name (see `sculptbot planner list`)")
+    u.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a planner option, e.g. --set samples=100 (values parsed as YAML)")
+    u.add_argument("--wait", type=float, default=5.0, help="seconds to wait for the heartbeat to confirm")
+    add_bus_args(u)
+    u.set_defaults(func=cmd_use)
+    ls = psub.add_parser("list", help="list the installed planners and their options")
+    ls.set_defaults(func=cmd_list)
+
+
+def parse_options(pairs: list[str]) -> dict:
+    out = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"planner: --set expects KEY=VALUE, got {pair!r}")
+        out[key.strip()] = yaml.safe_load(value)
+    return out
+
+
+def cmd_list(args) -> int:
+    from services.planner.planners import installed_planners, load_planner
+    for name in sorted(installed_planners()):
+        try:
+            planner = load_planner(name)
+            doc = (type(planner).__doc__ or "").strip().splitlines()[0:1]
+            print(f"{name}: {planner.defaults}  {doc[0] if doc else ''}")
+        except Exception as exc:  # a broken plugin is listed, not fatal
+            print(f"{name}: cannot load ({type(exc).__name__}: {exc})")
+    return 0
+
+
+def cmd_use(args) -> int:
+    from sculptbot.runtime.bus import Bus
+    from sculptbot.interfaces import Heartbeat, PlannerChoice
+    from services.planner.planners import installed_planners
+    options = parse_options(args.set)
+    if args.name not in installed_planners():
+        # The service may have plugins this machine lacks: send anyway, the heartbeat tells.
+        print(f"planner: {args.name!r} is not installed here ({', '.join(sorted(installed_planners()))})",
+              file=sys.stderr)
+    beats: queue.SimpleQueue = queue.SimpleQueue()
+    with Bus(config_from_args(args)) as bus:
+        bus.subscribe(f"{HEARTBEAT}/**", lambda _t, payload: beats.put(payload), raw=True)
+        pub = bus.publisher("planner/use", PlannerChoice)
+        time.sleep(1.0)  # let the planner service's subscription reach this new publisher
+        sent = pub.put(PlannerChoice(planner=args.name, options=options or None))
+        deadline = time.monotonic() + args.wait
+        while time.monotonic() < deadline:
+            try:
+                hb = decode(beats.get(timeout=max(0.01, deadline - time.monotonic())))
+            except queue.Empty:
+                break
+            except Exception:
+                continue
+            if not isinstance(hb, Heartbeat) or hb.kind != "planner" or hb.header.stamp_ns < sent.header.stamp_ns:
+                continue
+            details = hb.details or {}
+            if details.get("planner") == args.name:
+                print(f"planner: {hb.service} now uses {args.name} with {details.get('options')}")
+                return 0
+            if details.get("rejected"):
+                print(f"planner: {hb.service} refused: {details['rejected']}", file=sys.stderr)
+                return 1
+    print(f"planner: sent {args.name!r}; no planner heartbeat confirmed it within {args.wait:.0f} s", file=sys.stderr)
+    return 1

@@ -1,0 +1,158 @@
+"""`sculptbot sculpt --target NAME`: the closed loop on a running cell (or one it launches).
+
+Observe (a capture round fused into the clay cloud), plan (the planner service proposes grasps, the model
+service scores them, one-step MPC), grasp; repeat until the planner says stop (the best predicted CD is no
+better than the current one) or after --max-grasps. Each step logs the chosen action, the CD the model
+predicted for it and the CD then observed. It ends with a PNG of target vs result and the CD curve, a JSON
+log of the steps, and the MCAP recording of the run; then it re-executes fusion, model and planner against
+that recording (`sculptbot replay --check`), which must reproduce their outputs byte for byte.
+
+CDs printed here: chamfer_l2 in the paper's variant as reported by its code (pytorch3d: squared
+nearest-neighbour distances, mean each way, summed) in the scaled frame (p - [0.6, 0, 0.24]) * 10. The
+observed CD uses every point of both clouds; the predicted one is the model service's (at the planner's
+scoring resolution).
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import numpy as np
+
+from sculptbot.runtime.bus import BusConfig, add_bus_args, config_from_args
+from sculptbot.apps.cell import spawn_sculptbot, stop_process
+
+from sculptbot.interfaces.chamfer import CD_NAME
+
+from sculptbot.apps import REPO_ROOT as ROOT  # noqa: E402
+SERVICES = ["world", "arm", "fusion", "model", "planner", "cam0", "cam1", "cam2", "cam3"]
+
+
+def register(sub) -> None:
+    p = sub.add_parser("sculpt", help="observe, plan, grasp until the clay matches a target")
+    p.add_argument("--target", required=True, help="a library target (X, T, square, line, cylinder, triangle, "
+                                                   "cone, pyramid), a reachable one (reachable/X, ...) or a "
+                                                   ".npy/.ply file of points, robot frame")
+    p.add_argument("--launch", default=None, help="start the cell from this launch file first (e.g. launch/sim.yaml)")
+    p.add_argument("--planner", default=None, help="switch the planner service to this planner first")
+    p.add_argument("--max-grasps", type=int, default=16)
+    p.add_argument("--seed", type=int, default=0, help="planning seed (each step's candidates come from it)")
+    p.add_argument("--no-reset", action="store_true", help="in simulation, do not reset the clay first")
+    p.add_argument("--out", default=os.path.join(ROOT, "out", "sculpt"), help="folder for the PNG and the log")
+    p.add_argument("--recording", default=None, help="MCAP file (default recordings/sculpt-<target>-<time>.mcap)")
+    p.add_argument("--no-check", action="store_true",
+                   help="skip re-executing fusion, model and planner against the recording at the end")
+    add_bus_args(p)
+    p.set_defaults(func=cmd_sculpt)
+
+
+def save_figure(target: np.ndarray, start: np.ndarray, result: np.ndarray, steps: list[dict], path: str,
+                title: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(2, 4, figsize=(18, 8))
+    for col, (name, pts) in enumerate([("start", start), ("result", result), ("target", target)]):
+        for row, (a, b, view) in enumerate([(0, 1, "top (x, y)"), (0, 2, "side (x, z)")]):
+            ax = axes[row, col]
+            ax.scatter(pts[:, a] * 100, pts[:, b] * 100, s=1, c=pts[:, 2], cmap="viridis")
+            ax.set_aspect("equal")
+            ax.set_title(f"{name}, {view}, cm", fontsize=9)
+    ax = axes[0, 3]
+    grasps = [s["step"] for s in steps]
+    ax.plot([0] + [g + 1 for g in grasps if steps[g]["observed_cd_after"] is not None],
+            [steps[0]["observed_cd"]] + [s["observed_cd_after"] for s in steps if s["observed_cd_after"] is not None],
+            "o-", label="observed")
+    pred = [(s["step"] + 1, s["predicted_cd"]) for s in steps if s["executed"] and s["predicted_cd"] is not None]
+    if pred:
+        ax.plot(*zip(*pred), "x--", label="predicted by the model")
+    ax.set_xlabel("grasps")
+    ax.set_ylabel("CD to target (dm^2)")
+    ax.set_title(CD_NAME, fontsize=8)
+    ax.legend(fontsize=8)
+    _silhouettes(axes[1, 3], result, target)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def _silhouettes(ax, result: np.ndarray, target: np.ndarray) -> None:
+    """Top view of both footprints (sculptbot/apps/shape_metrics.py): where they agree and where they do not."""
+    from sculptbot.apps.shape_metrics import HALF_WINDOW, STAGE_XY, shape_scores, silhouette
+    r, t = silhouette(result), silhouette(target)
+    img = np.zeros(r.shape + (3,))
+    img[r & t] = (0.2, 0.6, 0.2)          # both: green
+    img[r & ~t] = (0.85, 0.3, 0.2)        # clay where the target has none: red
+    img[~r & t] = (0.6, 0.75, 0.95)       # target not reached: light blue
+    ext = [(STAGE_XY[0] - HALF_WINDOW) * 100, (STAGE_XY[0] + HALF_WINDOW) * 100,
+           (STAGE_XY[1] - HALF_WINDOW) * 100, (STAGE_XY[1] + HALF_WINDOW) * 100]
+    ax.imshow(img.transpose(1, 0, 2), origin="lower", extent=ext)
+    score = shape_scores(result, target)
+    ax.set_title(f"top view: green both, red extra clay, blue missing\nIoU {score['iou']:.2f}, "
+                 f"height error {score['height_error_mm']:.1f} mm", fontsize=9)
+
+
+def cmd_sculpt(args) -> int:
+    from sculptbot.apps.cell import Cell
+    from sculptbot.apps.episode import run_episode
+    from sculptbot.apps.shape_metrics import shape_scores
+    from services.planner.targets import load_target
+
+    target = np.asarray(load_target(args.target), dtype=np.float32)
+    name = (os.path.splitext(os.path.basename(args.target))[0] if os.path.exists(args.target)
+            else args.target.replace("/", "_"))
+    cfg = config_from_args(args)
+    up = None
+    if args.launch:
+        from sculptbot.runtime.launch import bus_config, load_launch
+        cfg = bus_config(load_launch(args.launch), None)  # the robot and router of the cell it launches
+        print(f"sculpt: launching {args.launch} (robot {cfg.robot!r})", flush=True)
+        up = spawn_sculptbot("up", args.launch)
+    os.makedirs(args.out, exist_ok=True)
+    os.makedirs(os.path.join(ROOT, "recordings"), exist_ok=True)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    recording = args.recording or os.path.join(ROOT, "recordings", f"sculpt-{name}-{stamp}.mcap")
+    png = os.path.join(args.out, f"sculpt-{name}.png")
+    log_path = os.path.join(args.out, f"sculpt-{name}.json")
+    recorder = None
+    try:
+        with Cell(cfg) as cell:
+            cell.wait_for(SERVICES if args.launch else ["fusion", "planner", "model", "arm"], timeout=900)
+            recorder = spawn_sculptbot("record", "-o", recording, *cfg.to_args())
+            cell.wait_for(["recorder"], timeout=60)
+            time.sleep(1.0)
+            if args.planner:
+                cell.use_planner(args.planner)
+            if not args.no_reset:
+                cell.world("reset")
+            episode = run_episode(cell, target, args.max_grasps, args.seed,
+                                  log=lambda line: print("sculpt: " + line, flush=True))
+            steps, grasps, final = episode["steps"], episode["grasps"], episode["final_cd"]
+            before, after = shape_scores(episode["start"], target), shape_scores(episode["result"], target)
+            print(f"sculpt: {grasps} grasps in {episode['seconds']:.0f} s ({episode['stop']}); CD to {name}: "
+                  f"{episode['initial_cd']:.4f} -> {final:.4f} [{CD_NAME}]; silhouette IoU {before['iou']:.2f} -> "
+                  f"{after['iou']:.2f}; height error {before['height_error_mm']:.1f} -> "
+                  f"{after['height_error_mm']:.1f} mm", flush=True)
+            save_figure(target, episode["start"], episode["result"], steps, png,
+                        f"sculpt {name}: {grasps} grasps, CD {episode['initial_cd']:.4f} -> {final:.4f}, "
+                        f"IoU {before['iou']:.2f} -> {after['iou']:.2f}")
+            with open(log_path, "w") as fh:
+                json.dump({"target": args.target, "cd": CD_NAME, "steps": steps, "iou": after["iou"],
+                           "height_error_mm": after["height_error_mm"]}, fh, indent=1)
+            time.sleep(1.5)
+    finally:
+        if recorder is not None:
+            stop_process(recorder)
+        if up is not None:
+            stop_process(up, timeout=60)
+    print(f"sculpt: PNG       {png}\nsculpt: log       {log_path}\nsculpt: recording {recording}", flush=True)
+    if args.no_check:
+        return 0
+    print("sculpt: re-executing fusion, model and planner against the recording "
+          "(sculptbot replay --check fusion model planner):", flush=True)
+    import subprocess
+    import sys
+    return subprocess.run([sys.executable, "-m", "sculptbot", "--log-level", "WARNING", "replay", recording,
+                           "--check", "fusion", "model", "planner"], check=False).returncode

@@ -1,0 +1,82 @@
+"""One sculpting episode: observe, plan, grasp until the planner says stop or the grasp budget is spent.
+
+Shared by `sculptbot sculpt` (over the bus, sculptbot.apps.cell.Cell) and the experiments (`sculptbot eval
+sculpt`, in one process, sculptbot.apps.local_cell.LocalCell): a cell is anything with
+observe() -> (PointCloud, frames), plan(state, target, step, seed) -> PlanReply and grasp(action) ->
+GraspResult. Each step logs the chosen action, the CD the planner's scorer predicted for it and the CD
+observed before and after (sculptbot/interfaces/chamfer.py).
+"""
+from __future__ import annotations
+
+import time
+import uuid
+
+import numpy as np
+
+from sculptbot.interfaces.chamfer import chamfer_scaled
+
+
+def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, log=print, on_grasp=None,
+                keep_going: bool = False, max_failures: int = 6) -> dict:
+    """Returns {"steps": [...], "start": (N, 3), "result": (N, 3), "grasps", "initial_cd", "final_cd",
+    "stop", "seconds"}. The caller resets the clay first if it wants the start cylinder.
+    on_grasp(step, cloud_before, result, cloud_after), if given, sees every executed grasp (datasets).
+    keep_going: execute the planner's best candidate even when it says no candidate improves (a
+    demonstrator that keeps working for the whole budget); the grasp budget still ends the episode.
+    A grasp that did not complete (GraspResult.status) is re-planned from a new observation, at most
+    max_failures times per episode; each grasp is named (grasp_id) so that a repeat never runs twice."""
+    target = np.asarray(target, np.float32)
+    cloud, _ = cell.observe()
+    start = np.asarray(cloud.points)
+    steps: list[dict] = []
+    t0 = time.monotonic()
+    episode_id = uuid.uuid4().hex[:8]
+    failures: list[str] = []
+    step = -1
+    while step < max_grasps:
+        step += 1
+        observed = chamfer_scaled(cloud.points, target)
+        if step == max_grasps:  # the grasp budget: observe the result, plan nothing more
+            steps.append({"step": step, "observed_cd": observed, "planner": "", "candidates": 0, "action": None,
+                          "predicted_cd": None, "executed": None, "observed_cd_after": None, "stop": "max_grasps"})
+            log(f"step {step}: observed CD {observed:.4f}; {max_grasps} grasps done")
+            break
+        plan = cell.plan(np.asarray(cloud.points, np.float32), target, step, seed)
+        entry = {"step": step, "observed_cd": observed, "planner": plan.planner, "candidates": plan.candidates,
+                 "action": np.asarray(plan.action).tolist(),
+                 "predicted_cd": None if np.isnan(plan.predicted_cd) else float(plan.predicted_cd),
+                 "baseline_cd": None if np.isnan(plan.baseline_cd) else float(plan.baseline_cd),
+                 "executed": None, "observed_cd_after": None, "stop": plan.reason if plan.stop else ""}
+        steps.append(entry)
+        if plan.stop and not (keep_going and plan.reason == "no_improvement"):
+            log(f"step {step}: observed CD {observed:.4f}; planner {plan.planner} stops ({plan.reason})")
+            break
+        result = cell.grasp(plan.action, grasp_id=f"{episode_id}:{step}:{len(failures)}")
+        if not result.ok:
+            # The robot faulted, or the arm or the world restarted under the grasp before it squeezed (or
+            # while: GraspResult.status says which). The step is planned again from a fresh observation, with
+            # a new grasp id: nothing is sent twice. (A grasp interrupted after its squeeze is ok: it counts.)
+            failures.append(f"step {step}: {result.status}: {result.error}")
+            log(f"step {step}: the grasp did not complete ({result.status}: {result.error}); observing again "
+                "and re-planning this step")
+            if len(failures) > max_failures:
+                raise RuntimeError(f"{len(failures)} grasps did not complete, the last: {failures[-1]}")
+            steps.pop()
+            cloud, _ = cell.observe()
+            step -= 1  # the same step again
+            continue
+        before = cloud
+        cloud, _ = cell.observe()
+        if on_grasp is not None:
+            on_grasp(step, before, result, cloud)
+        entry["executed"] = np.asarray(result.executed).tolist()
+        entry["observed_cd_after"] = chamfer_scaled(cloud.points, target)
+        log(f"step {step}: observed CD {observed:.4f} -> grasp {np.round(plan.action, 4).tolist()} "
+            f"({plan.planner}, {plan.candidates} candidates), predicted CD {plan.predicted_cd:.4f}, "
+            f"observed after {entry['observed_cd_after']:.4f}")
+    grasps = sum(1 for s in steps if s["executed"])
+    final = steps[-1]["observed_cd"] if not steps[-1]["executed"] else steps[-1]["observed_cd_after"]
+    return {"steps": steps, "start": start, "result": np.asarray(cloud.points), "grasps": grasps,
+            "failed_grasps": failures,
+            "initial_cd": steps[0]["observed_cd"], "final_cd": final, "stop": steps[-1]["stop"],
+            "seconds": time.monotonic() - t0}

@@ -1,0 +1,73 @@
+"""What a person sees, as two numbers beside the CD (sculptbot/interfaces/chamfer.py): the top-view silhouette IoU
+between a result and its target, and the height error between their top-view height maps.
+
+Both clouds are rasterised looking down onto the stage (robot frame, metres) on a 1 mm grid over a fixed
+12 cm square centred at the stage (DEVELOPERS.md, "Cell geometry"). A 2048-point surface cloud of the
+clay has roughly 2 mm between neighbouring points, so each point is first drawn as a disc of radius
+`CLOSE_RADIUS` and the union is then eroded by the same disc (a morphological closing) and its holes
+filled: a dense footprint, neither grown nor shrunk at its outline. Every cloud gets the same treatment,
+so result and target are compared alike whether they come from fusion, the simulator or a solid.
+
+Height map: the highest point within `CLOSE_RADIUS` of each pixel of the footprint, stage top elsewhere.
+The height error is the mean |h_result - h_target| over the union of both footprints, in millimetres: a
+flat disc against a tall cylinder of the same footprint scores its height difference, and a shape that
+misses a bar entirely scores that bar's height over its area.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+STAGE_XY = np.array([0.6, 0.0])
+STAGE_TOP = 0.2275
+PIXEL = 0.001          # metres
+HALF_WINDOW = 0.06     # the grid spans the stage centre +- this, which holds every reachable clay shape
+CLOSE_RADIUS = 0.003   # metres: above the ~2 mm spacing of a 2048-point surface sample
+
+
+def _disc(radius_px: int) -> np.ndarray:
+    r = np.arange(-radius_px, radius_px + 1)
+    return (r[:, None] ** 2 + r[None, :] ** 2) <= radius_px ** 2
+
+
+def _pixels(points) -> tuple[np.ndarray, np.ndarray, int]:
+    p = np.asarray(points, np.float64).reshape(-1, 3)
+    n = int(round(2 * HALF_WINDOW / PIXEL))
+    ij = np.floor((p[:, :2] - STAGE_XY + HALF_WINDOW) / PIXEL).astype(np.int64)
+    inside = np.all((ij >= 0) & (ij < n), axis=1)
+    return ij[inside], p[inside, 2], n
+
+
+def silhouette(points) -> np.ndarray:
+    """(n, n) bool top-view footprint of a cloud (x along rows, y along columns)."""
+    ij, _, n = _pixels(points)
+    grid = np.zeros((n, n), bool)
+    grid[ij[:, 0], ij[:, 1]] = True
+    disc = _disc(int(round(CLOSE_RADIUS / PIXEL)))
+    # Pad so the erosion does not eat a footprint that touches the window's edge.
+    pad = disc.shape[0]
+    grid = np.pad(grid, pad)
+    closed = ndimage.binary_erosion(ndimage.binary_dilation(grid, disc), disc)
+    return ndimage.binary_fill_holes(closed)[pad:-pad, pad:-pad]
+
+
+def height_map(points, footprint: np.ndarray | None = None) -> np.ndarray:
+    """(n, n) top height (metres) inside the footprint, STAGE_TOP outside it."""
+    ij, z, n = _pixels(points)
+    top = np.full((n, n), STAGE_TOP)
+    np.maximum.at(top, (ij[:, 0], ij[:, 1]), z)
+    top = ndimage.grey_dilation(top, footprint=_disc(int(round(CLOSE_RADIUS / PIXEL))))
+    fp = silhouette(points) if footprint is None else footprint
+    return np.where(fp, np.maximum(top, STAGE_TOP), STAGE_TOP)
+
+
+def shape_scores(result, target) -> dict:
+    """{"iou": top-view silhouette intersection over union (1: the same outline seen from above),
+    "height_error_mm": mean |top height difference| over the union of both footprints}."""
+    sa, sb = silhouette(result), silhouette(target)
+    union = sa | sb
+    if not union.any():
+        return {"iou": 1.0, "height_error_mm": 0.0}
+    iou = np.count_nonzero(sa & sb) / np.count_nonzero(union)
+    diff = np.abs(height_map(result, sa) - height_map(target, sb))[union]
+    return {"iou": float(iou), "height_error_mm": float(diff.mean() * 1000.0)}

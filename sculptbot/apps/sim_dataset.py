@@ -1,0 +1,61 @@
+"""A grasp dataset from the clay simulator alone (no cameras, no bus), in the collection's file format
+(services/model/dataset.py reads it): `python -m sculptbot.apps.sim_dataset PATH`."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from services.model.dataset import executed, random_actions
+
+def make_sim_dataset(path: str | Path, trajectories: int, steps: int, seed: int = 0, points: int = 2048,
+                     log=print) -> Path:
+    """Random grasps from the start shape with ClaySim (fast fidelity, one thread), written in the
+    collection's format. states are one surface sampling and gt_* another (no fusion, no camera noise):
+    a stand-in for `sculptbot collect random`. Resumable: finished trajectories in `path` are kept."""
+    from services.world.clay import ClaySim
+
+    path = Path(path)
+    keys = ("states", "next_states", "actions", "requested", "trajectory", "step", "gt_states", "gt_next")
+    data = {k: [] for k in keys}
+    if path.exists():
+        with np.load(path) as f:
+            data = {k: list(f[k]) for k in keys}
+    done = set(int(t) for t in data["trajectory"])
+    sim = ClaySim(fidelity="fast", threads=1)
+    for t in range(trajectories):
+        if t in done:
+            continue
+        rng = np.random.default_rng([seed, t])
+        sim.reset()
+        before = sim.surface_points(points, seed=2 * (t * 1000))
+        gt_before = sim.surface_points(points, seed=2 * (t * 1000) + 1)
+        for s, req in enumerate(random_actions(rng, steps)):
+            act = executed(req)
+            info = sim.grasp(act)
+            if not info["finite"]:
+                raise RuntimeError(f"clay sim diverged at trajectory {t} step {s}")
+            after = sim.surface_points(points, seed=2 * (t * 1000 + s + 1))
+            gt_after = sim.surface_points(points, seed=2 * (t * 1000 + s + 1) + 1)
+            for k, v in zip(keys, (before, after, act, req, t, s, gt_before, gt_after)):
+                data[k].append(v)
+            before, gt_before = after, gt_after
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez(tmp, **{k: np.asarray(v, dtype=np.int32 if k in ("trajectory", "step") else None)
+                         for k, v in data.items()})
+        os.replace(tmp, path)
+        log(f"trajectory {t + 1}/{trajectories}: {len(data['actions'])} transitions -> {path}")
+    return path
+
+
+if __name__ == "__main__":
+    import argparse
+
+    p = argparse.ArgumentParser(description="make a ClaySim-only grasp dataset in the collection format")
+    p.add_argument("path")
+    p.add_argument("--trajectories", type=int, default=15)
+    p.add_argument("--steps", type=int, default=10)
+    p.add_argument("--seed", type=int, default=0)
+    a = p.parse_args()
+    make_sim_dataset(a.path, a.trajectories, a.steps, a.seed)

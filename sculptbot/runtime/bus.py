@@ -1,0 +1,389 @@
+"""A thin typed layer over zenoh-python.
+
+Keys are namespaced per robot: topic "camera/cam0/frames" on robot "cell1" is the Zenoh key
+"sculptbot/cell1/camera/cam0/frames". Runtime keys start with "_" (heartbeats, liveliness, query traces,
+service info), so `sculptbot/<robot>/**` is everything a recorder needs.
+
+The default session is local: peer mode, connecting to a router on 127.0.0.1:7447 (`sculptbot router`, which
+`sculptbot up` starts), listening on a loopback port, multicast scouting off. Nothing leaves the machine
+unless the user passes --connect/--listen/--config.
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import logging
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from typing import Callable
+
+import zenoh
+import zenoh.ext
+
+from sculptbot.runtime import messages
+from sculptbot.runtime.messages import Header, MessageError, decode, encode, encode_into
+from sculptbot.runtime.messages import _new_header as new_header
+from sculptbot.runtime.schemas import ErrorReply, QueryTrace, ServiceInfo
+
+log = logging.getLogger("sculptbot.bus")
+
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+TRACE, HEARTBEAT, LIVE, INFO = "_trace", "_heartbeat", "_live", "_info"
+RETAINED = "_retained"  # the custodian's queryable: _retained/<a retained output's topic> (custodian.py)
+
+
+MISSING_AFTER_S = 8.0   # a query with no live service on its namespace fails after this (issue: within 10 s)
+
+
+class QueryError(RuntimeError):
+    """A query got an error reply, or no reply at all."""
+
+    def __init__(self, text: str, kind: str = "error"):
+        super().__init__(text)
+        self.kind = kind
+
+
+@dataclass
+class BusConfig:
+    robot: str = "default"
+    mode: str = "peer"
+    connect: list[str] = field(default_factory=lambda: [DEFAULT_ROUTER])
+    listen: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:0"])
+    config_file: str | None = None
+    multicast_scouting: bool = False
+    shared_memory: bool | None = None  # None: zenoh's default (on)
+
+    def to_args(self) -> list[str]:
+        """The command-line flags that reproduce this config (the launcher passes them to children)."""
+        args = ["--robot", self.robot, "--mode", self.mode]
+        for e in self.connect:
+            args += ["--connect", e]
+        for e in self.listen:
+            args += ["--listen", e]
+        if self.config_file:
+            args += ["--config", self.config_file]
+        args.append("--multicast-scouting" if self.multicast_scouting else "--no-multicast-scouting")
+        if self.shared_memory is False:
+            args.append("--no-shm")
+        return args
+
+
+def add_bus_args(parser: argparse.ArgumentParser) -> None:
+    """The standard zenoh flags (as in zenoh-python's examples) plus --robot."""
+    g = parser.add_argument_group("bus")
+    g.add_argument("--robot", default="default", help="namespace: all keys are sculptbot/<robot>/...")
+    g.add_argument("--mode", "-m", choices=["peer", "client", "router"], default="peer")
+    g.add_argument("--connect", "-e", action="append", default=None, metavar="ENDPOINT",
+                   help=f"endpoint to connect to (default {DEFAULT_ROUTER})")
+    g.add_argument("--listen", "-l", action="append", default=None, metavar="ENDPOINT",
+                   help="endpoint to listen on (default tcp/127.0.0.1:0, loopback only)")
+    g.add_argument("--config", "-c", dest="zenoh_config", default=None, help="zenoh JSON5 config file")
+    g.add_argument("--no-multicast-scouting", action="store_true", default=True,
+                   help="disable multicast scouting (the default)")
+    g.add_argument("--multicast-scouting", dest="no_multicast_scouting", action="store_false",
+                   help="enable multicast scouting (finds peers on the LAN)")
+    g.add_argument("--no-shm", action="store_true", help="disable zenoh shared memory transport")
+
+
+def config_from_args(args: argparse.Namespace) -> BusConfig:
+    cfg = BusConfig(robot=args.robot, mode=args.mode, config_file=args.zenoh_config,
+                    multicast_scouting=not args.no_multicast_scouting,
+                    shared_memory=False if args.no_shm else None)
+    if args.connect is not None:
+        cfg.connect = args.connect
+    if args.listen is not None:
+        cfg.listen = args.listen
+    return cfg
+
+
+def zenoh_config(cfg: BusConfig) -> zenoh.Config:
+    conf = zenoh.Config.from_file(cfg.config_file) if cfg.config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(cfg.mode))
+    if cfg.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(cfg.connect))
+    if cfg.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(cfg.listen))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+    # zenoh-ext advanced publishers (retained state, custodian.py) stamp their samples: they need timestamps.
+    conf.insert_json5("timestamping/enabled", "true")
+    if cfg.shared_memory is not None:
+        conf.insert_json5("transport/shared_memory/enabled", json.dumps(cfg.shared_memory))
+    return conf
+
+
+_zenoh_log_started = False
+
+
+def open_session(cfg: BusConfig) -> zenoh.Session:
+    global _zenoh_log_started
+    if not _zenoh_log_started:
+        zenoh.init_log_from_env_or("error")
+        _zenoh_log_started = True
+    return zenoh.open(zenoh_config(cfg))
+
+
+class Publisher:
+    """Typed publisher: fills in the header (instance id, per-publisher sequence, publish time)."""
+
+    def __init__(self, bus: "Bus", topic: str, cls: type | None, retained: bool = False):
+        self.bus, self.topic, self.cls = bus, topic, cls
+        self.key = bus.key(topic)
+        if retained:  # the last sample stays available to late joiners that ask for history
+            self._pub = zenoh.ext.declare_advanced_publisher(
+                bus.session, self.key, congestion_control=zenoh.CongestionControl.BLOCK,
+                cache=zenoh.ext.CacheConfig(max_samples=1), publisher_detection=True)
+        else:
+            self._pub = bus.session.declare_publisher(self.key, congestion_control=zenoh.CongestionControl.BLOCK)
+        self._seq = itertools.count(1)
+        # A payload with a large array is encoded into this reused buffer (zenoh copies it during put): see
+        # messages.encode_into. One buffer per publisher, the size of its last such message.
+        self._buffer: bytearray | None = None
+        self._buffer_lock = threading.Lock()
+
+    def put(self, msg) -> messages.Message:
+        if self.cls is not None and not isinstance(msg, self.cls):
+            raise TypeError(f"publisher on {self.topic} sends {self.cls.__name__}, not {type(msg).__name__}")
+        msg = msg.with_header(new_header(self.bus.instance, next(self._seq), self.bus.clock(), msg.header.cause))
+        if not self._buffer_lock.acquire(blocking=False):  # another thread is putting: no shared buffer
+            self._pub.put(encode(msg))
+            return msg
+        try:
+            payload = encode_into(msg, self._buffer)
+            if type(payload) is bytearray:
+                self._buffer = payload
+            self._pub.put(payload)
+        finally:
+            self._buffer_lock.release()
+        return msg
+
+    def put_raw(self, payload: bytes) -> None:
+        self._pub.put(payload)
+
+    def close(self):
+        self._pub.undeclare()
+
+
+class IncomingQuery:
+    """A query received by a queryable. Reply exactly once; the reply and the request are traced."""
+
+    def __init__(self, bus: "Bus", topic: str, zquery: zenoh.Query):
+        self.bus, self.topic, self._q = bus, topic, zquery
+        self.payload = zquery.payload.to_bytes() if zquery.payload is not None else b""
+        self.request_header = Header()
+        self.replied = False
+        try:
+            self.request_header = messages.peek_schema(self.payload)[2]
+        except MessageError:
+            pass  # decode() will report it properly to whoever handles the query
+        self.bus.trace(topic, "request", self.request_header, self.payload)
+
+    def decode(self, cls: type | None = None):
+        return decode(self.payload, expect=cls)
+
+    def reply(self, msg) -> None:
+        msg = msg.with_header(Header(self.bus.instance, next(self.bus._reply_seq), self.bus.clock(), msg.header.cause))
+        data = encode(msg)
+        self._finish("reply", data, lambda: self._q.reply(self._q.key_expr, data))
+
+    def reply_error(self, text: str, kind: str = "error", cause=()) -> None:
+        """`cause`: the Header.cause of the service's ErrorReply (service.Causes), kept for replay."""
+        data = encode(ErrorReply(error=text, kind=kind).with_header(
+            Header(self.bus.instance, next(self.bus._reply_seq), self.bus.clock(), cause)))
+        self._finish("error", data, lambda: self._q.reply_err(data))
+
+    def _finish(self, role: str, data: bytes, send: Callable) -> None:
+        if self.replied:
+            raise RuntimeError(f"query on {self.topic} answered twice")
+        self.replied = True
+        try:
+            send()
+        finally:
+            self._q.drop()  # finalise now, or the caller waits for its full timeout
+        self.bus.trace(self.topic, role, self.request_header, data)
+
+
+class Bus:
+    """One zenoh session, namespaced by robot, with typed publish/subscribe and query/reply."""
+
+    def __init__(self, cfg: BusConfig | None = None, instance: str | None = None,
+                 clock: Callable[[], int] = time.time_ns, session: zenoh.Session | None = None):
+        self.cfg = cfg or BusConfig()
+        self.instance = instance or uuid.uuid4().hex[:12]
+        self.clock = clock
+        self.session = session or open_session(self.cfg)
+        self.prefix = f"sculptbot/{self.cfg.robot}"
+        self._query_seq = itertools.count(1)
+        self._reply_seq = itertools.count(1)
+        self._trace_pubs: dict[str, Publisher] = {}
+        self._trace_lock = threading.Lock()
+        self._declared: list = []
+        self._live: set | None = None  # liveliness tokens seen, once live_services() is first called
+
+    # ----------------------------------------------------------------------------------- keys
+    def key(self, topic: str) -> str:
+        return f"{self.prefix}/{topic}"
+
+    def topic_of(self, key: str) -> str:
+        return key[len(self.prefix) + 1:] if key.startswith(self.prefix + "/") else key
+
+    # ----------------------------------------------------------------------------------- pub/sub
+    def publisher(self, topic: str, cls: type | None = None, retained: bool = False) -> Publisher:
+        """retained=True: a zenoh-ext advanced publisher that keeps its last sample for late joiners."""
+        pub = Publisher(self, topic, cls, retained)
+        self._declared.append(pub)
+        return pub
+
+    def subscribe(self, topic: str, callback: Callable, cls: type | None = None, raw: bool = False,
+                  history: bool = False):
+        """callback(msg) per sample; with raw=True, callback(topic, payload_bytes). Runs on zenoh's thread:
+        keep it short (enqueue and return), or the session's receive path stalls. history=True: a zenoh-ext
+        advanced subscriber that first gets what retained publishers (service.Output retained) cached."""
+        def on_sample(sample: zenoh.Sample):
+            payload = sample.payload.to_bytes()
+            if raw:
+                callback(self.topic_of(str(sample.key_expr)), payload)
+                return
+            try:
+                msg = decode(payload, expect=cls)
+            except MessageError as exc:
+                log.warning("dropping malformed message on %s: %s", sample.key_expr, exc)
+                return
+            callback(msg)
+        if history:
+            sub = zenoh.ext.declare_advanced_subscriber(
+                self.session, self.key(topic), on_sample,
+                history=zenoh.ext.HistoryConfig(detect_late_publishers=True))
+        else:
+            sub = self.session.declare_subscriber(self.key(topic), on_sample)
+        self._declared.append(sub)
+        return sub
+
+    # ----------------------------------------------------------------------------------- queries
+    def queryable(self, topic: str, on_query: Callable[[IncomingQuery], None]):
+        """on_query(IncomingQuery) runs on zenoh's thread; it may hand the query to another thread, which must
+        then reply (or reply_error)."""
+        qbl = self.session.declare_queryable(self.key(topic), lambda q: on_query(IncomingQuery(self, topic, q)))
+        self._declared.append(qbl)
+        return qbl
+
+    def serve(self, topic: str, handler: Callable, request_cls: type | None = None):
+        """A queryable answering on zenoh's thread: handler(request) -> reply message. Errors become replies."""
+        def on_query(q: IncomingQuery):
+            try:
+                q.reply(handler(q.decode(request_cls)))
+            except MessageError as exc:
+                q.reply_error(f"bad request on {topic}: {exc}", "bad_request")
+            except Exception as exc:  # the service stays up; the caller learns why
+                log.exception("query handler on %s failed", topic)
+                q.reply_error(f"{type(exc).__name__}: {exc}", "failed")
+        return self.queryable(topic, on_query)
+
+    def query(self, topic: str, request, reply_cls: type | None = None, timeout: float = 5.0):
+        """Send a typed request; return the typed reply. Raises QueryError for an error reply or no reply.
+
+        A session that has just opened may not know the route to a queryable yet, and zenoh then returns
+        no reply at once: such a query is re-sent until `timeout` has passed, unless after MISSING_AFTER_S
+        no service at all holds a liveliness token on this robot namespace (a wrong --robot, or no cell
+        running): that fails at once, naming the namespace, instead of waiting out a long timeout."""
+        req = request.with_header(Header(self.instance, next(self._query_seq), self.clock(), request.header.cause))
+        payload = encode(req)
+        start = time.monotonic()
+        deadline = start + timeout
+        checked = False
+        while True:
+            left = deadline - time.monotonic()
+            for reply in self.session.get(self.key(topic), payload=payload, timeout=max(left, 0.01)):
+                if reply.ok is not None:
+                    return decode(reply.ok.payload.to_bytes(), expect=reply_cls)
+                try:
+                    err = decode(reply.err.payload.to_bytes(), expect=ErrorReply)
+                except MessageError:
+                    raise QueryError(reply.err.payload.to_bytes().decode(errors="replace")) from None
+                raise QueryError(err.error, err.kind)
+            if deadline - time.monotonic() < 0.05:
+                raise QueryError(f"no reply on {self.key(topic)} within {timeout} s (is the service running?)",
+                                 "timeout")
+            if not checked and time.monotonic() - start >= MISSING_AFTER_S:
+                checked = True
+                live = self.live_services(timeout=0.5)
+                if not live:
+                    raise QueryError(f"no reply on {self.key(topic)}: no service is running on robot namespace "
+                                     f"{self.cfg.robot!r} (no liveliness token after {MISSING_AFTER_S:.0f} s; "
+                                     f"is the cell up, and is --robot right?)", "missing")
+                serving = None if topic.startswith("_") else self.serving(topic)
+                if serving == []:
+                    names = ", ".join(sorted({s for s, _ in live}))
+                    raise QueryError(f"no reply on {self.key(topic)}: no live service on robot namespace "
+                                     f"{self.cfg.robot!r} serves {topic} (live: {names}); is it running, or "
+                                     "restarting?", "missing")
+            time.sleep(0.05)
+
+    def serving(self, topic: str, timeout: float = 1.0) -> list[str] | None:
+        """The live services whose ServiceInfo declares queryable `topic` (None if no info could be read)."""
+        names, infos = [], 0
+        for reply in self.session.get(self.key(f"{INFO}/*/*"), timeout=timeout):
+            if reply.ok is None:
+                continue
+            try:
+                info = decode(reply.ok.payload.to_bytes(), expect=ServiceInfo)
+            except MessageError:
+                continue
+            infos += 1
+            if topic in (info.queryables or {}).values():
+                names.append(info.service)
+        return names if infos else None
+
+    # ----------------------------------------------------------------------------------- runtime keys
+    def trace(self, topic: str, role: str, request_header: Header, payload: bytes) -> None:
+        with self._trace_lock:
+            pub = self._trace_pubs.get(topic)
+            if pub is None:
+                pub = self._trace_pubs[topic] = self.publisher(f"{TRACE}/{topic}", QueryTrace)
+            pub.put(QueryTrace(key=topic, role=role, request_source=request_header.source,
+                                           request_seq=request_header.seq, payload=payload))
+
+    def liveliness_token(self, service: str):
+        token = self.session.liveliness().declare_token(self.key(f"{LIVE}/{service}/{self.instance}"))
+        self._declared.append(token)
+        return token
+
+    def live_services(self, timeout: float = 1.0) -> list[tuple[str, str]]:
+        """(service, instance) for every liveliness token under this robot.
+
+        Kept current by a liveliness subscriber (declared on the first call, with history), because a
+        liveliness get alone sometimes answers empty at once with zenoh 1.10.2 (seen about one call in
+        five); the first call also asks with a get, and waits up to `timeout` for the answers."""
+        if self._live is None:
+            self._live = set()
+
+            def on_token(sample: zenoh.Sample):
+                parts = self.topic_of(str(sample.key_expr)).split("/")
+                if len(parts) == 3:
+                    with self._trace_lock:
+                        (self._live.add if sample.kind == zenoh.SampleKind.PUT else self._live.discard)(
+                            (parts[1], parts[2]))
+            self._declared.append(self.session.liveliness().declare_subscriber(
+                self.key(f"{LIVE}/**"), on_token, history=True))
+            for reply in self.session.liveliness().get(self.key(f"{LIVE}/**"), timeout=timeout):
+                if reply.ok is not None:
+                    on_token(reply.ok)
+        with self._trace_lock:
+            return sorted(self._live)
+
+    def close(self) -> None:
+        for d in reversed(self._declared):
+            try:
+                d.undeclare()
+            except Exception:
+                pass
+        self._declared.clear()
+        self.session.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

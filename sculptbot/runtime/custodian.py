@@ -1,0 +1,111 @@
+"""`sculptbot custodian`: keeps each service's live state across that service's restarts.
+
+A service marks the outputs that carry its live state as retained (service.Output, topic ending in
+"/state"): the planner's choice ("planner/state"), the simulated world's clay ("world/state"). Those are
+published with a zenoh-ext cache of one sample. The custodian subscribes to every "**/state" topic of its
+robot namespace with a zenoh-ext advanced subscriber asking for history (late publishers included), so it
+holds the last state of each, and it answers "_retained/<topic>" queries with it. A service that starts asks
+first (service.Runner.start) and, if the custodian has a state for it, carries on from there: a planner
+killed mid-episode comes back with the planner and options it had, a world with its clay.
+
+The two survive each other: a restarted custodian gets the states back from the services' caches (history),
+a restarted service gets its own from the custodian. `sculptbot up` starts one after the router. Nothing is
+written to disk; the state of a whole cell that is stopped is gone, as a fresh `up` should start fresh.
+"""
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+
+import zenoh
+import zenoh.ext
+
+from sculptbot.runtime.bus import HEARTBEAT, RETAINED, Bus, IncomingQuery, add_bus_args, config_from_args
+from sculptbot.runtime.messages import MessageError, decode
+from sculptbot.runtime.schemas import Heartbeat, RetainedRequest
+
+HEARTBEAT_PERIOD_S = 1.0  # `sculptbot status` lists the custodian like a service
+
+log = logging.getLogger("sculptbot.custodian")
+
+
+class Custodian:
+    def __init__(self, bus: Bus):
+        self.bus = bus
+        self._last: dict[str, bytes] = {}  # topic -> payload of the last state published on it
+        self._lock = threading.Lock()
+        self._declared = [
+            zenoh.ext.declare_advanced_subscriber(
+                bus.session, bus.key("**/state"), self._on_state,
+                history=zenoh.ext.HistoryConfig(detect_late_publishers=True)),
+            bus.session.declare_queryable(bus.key(f"{RETAINED}/**"), self._on_query),
+        ]
+        bus.liveliness_token("custodian")
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        topic = self.bus.topic_of(str(sample.key_expr))
+        if topic.startswith("_"):
+            return
+        with self._lock:
+            first = topic not in self._last
+            self._last[topic] = sample.payload.to_bytes()
+        if first:
+            log.info("keeping %s", topic)
+
+    def kept(self) -> list[str]:
+        with self._lock:
+            return sorted(self._last)
+
+    def _on_query(self, zquery: zenoh.Query) -> None:
+        q = IncomingQuery(self.bus, self.bus.topic_of(str(zquery.key_expr)), zquery)
+        topic = q.topic[len(RETAINED) + 1:]
+        try:
+            q.decode(RetainedRequest)
+        except MessageError as exc:
+            q.reply_error(f"bad request on {q.topic}: {exc}", "bad_request")
+            return
+        with self._lock:
+            payload = self._last.get(topic)
+        if payload is None:
+            q.reply_error(f"the custodian keeps no state on {topic} (kept: {', '.join(self.kept()) or 'none'})",
+                          "none")
+            return
+        try:
+            q.reply(decode(payload))
+        except MessageError as exc:  # someone published garbage on a state topic: say so, keep serving
+            q.reply_error(f"the state kept on {topic} does not decode: {exc}", "failed")
+
+    def close(self) -> None:
+        for d in reversed(self._declared):
+            d.undeclare()
+
+
+def register(sub) -> None:
+    p = sub.add_parser("custodian", help="keep services' retained live state across their restarts "
+                                         "(`up` starts one)")
+    add_bus_args(p)
+    p.set_defaults(func=cmd_custodian)
+
+
+def cmd_custodian(args) -> int:
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    bus = Bus(config_from_args(args))
+    custodian = Custodian(bus)
+    log.info("custodian serving %s/** on robot %s", RETAINED, bus.cfg.robot)
+    hb = bus.publisher(f"{HEARTBEAT}/custodian/{bus.instance}", Heartbeat)
+    t0 = time.monotonic()
+    try:
+        while True:
+            hb.put(Heartbeat(service="custodian", instance=bus.instance, kind="custodian", state="running",
+                             uptime_s=time.monotonic() - t0, period_s=HEARTBEAT_PERIOD_S,
+                             details={"kept": custodian.kept()}))
+            if stop.wait(HEARTBEAT_PERIOD_S):
+                break
+    finally:
+        custodian.close()
+        bus.close()
+    return 0

@@ -1,0 +1,578 @@
+"""Recordings: the MCAP layout SculptBot writes, a reader that tolerates truncated files, and
+`sculptbot recordings info|cat|recover`.
+
+Layout: one channel per (topic, schema); message encoding "msgpack" (the raw bus payload, unchanged), a JSON
+schema per channel (schema encoding "jsonschema", from messages.json_schema); MCAP `sequence` = header.seq,
+`publish_time` = header.stamp_ns, `log_time` = when the recorder received it. Payloads whose envelope does
+not decode (not msgpack, unknown schema or version, bad header) go to a channel with no schema (schema id 0,
+channel metadata undecodable=true); bodies are not validated while recording (a full decode of a camera frame
+costs more than writing it), `recordings cat` shows any that fail. Files are chunked without compression
+(compression costs more CPU than two shared cores have at camera rates); the recorder closes a chunk at every
+flush, so a killed recorder leaves every flushed chunk readable by a linear scan.
+"""
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import math
+import mmap
+import os
+import struct
+import sys
+from dataclasses import dataclass
+from typing import Iterator
+
+import msgpack
+import zenoh
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.records import Channel, Chunk, Footer, Metadata, Schema
+from mcap.records import Message as McapMessage
+from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
+from mcap.writer import CompressionType, Writer
+
+from sculptbot.runtime import messages, schemas  # noqa: F401  (the runtime's types; others load on lookup)
+from sculptbot.runtime.messages import Header, MessageError
+
+MESSAGE_ENCODING = "msgpack"
+SCHEMA_ENCODING = "jsonschema"
+START_METADATA = "sculptbot.recording"  # written when recording starts: robot, topics, start time
+STATS_METADATA = "sculptbot.recorder"  # counts (received, written, dropped, undecodable): at each drop and at exit
+LIBRARY = "sculptbot"
+_U32, _U64 = 2**32, 2**64
+
+
+# ------------------------------------------------------------------------------------------- topics
+
+class TopicFilter:
+    """Zenoh key-expression patterns (relative to the robot namespace) matched against concrete topics.
+    None matches every topic, an empty list none."""
+
+    def __init__(self, patterns: list[str] | None):
+        self.patterns = None if patterns is None else [zenoh.KeyExpr(p) for p in patterns]
+        self._cache: dict[str, bool] = {}
+
+    def __call__(self, topic: str) -> bool:
+        if self.patterns is None:
+            return True
+        hit = self._cache.get(topic)
+        if hit is None:
+            try:
+                key = zenoh.KeyExpr(topic)
+                hit = any(p.includes(key) for p in self.patterns)
+            except Exception:  # not a valid key: it cannot have come over the bus under a pattern
+                hit = False
+            self._cache[topic] = hit
+        return hit
+
+
+# ------------------------------------------------------------------------------------------- writing
+
+def peek_header(payload: bytes) -> tuple[str, int, Header]:
+    """Schema, version and header of a payload without unpacking its body.
+
+    messages.peek_schema unpacks the whole payload (every array's bytes copied): 0.2 ms for a camera frame,
+    on the recorder's hot path. encode() writes schema, version and header before the body, so reading map
+    entries until those three are seen touches only the first few hundred bytes."""
+    unpacker = msgpack.Unpacker(io.BytesIO(payload), raw=False, read_size=1024, max_buffer_size=len(payload) + 1024,
+                                strict_map_key=True)
+    found: dict = {}
+    try:
+        for _ in range(unpacker.read_map_header()):
+            key = unpacker.unpack()
+            if key in ("schema", "version", "header") and len(found) < 3:
+                found[key] = unpacker.unpack()
+                if len(found) == 3:
+                    break
+            else:
+                unpacker.skip()
+        return found["schema"], found["version"], messages.check_header(found["header"])
+    except MessageError:
+        raise
+    except Exception as exc:  # not a map, missing keys, malformed or truncated msgpack
+        raise MessageError(f"payload is not a SculptBot message ({type(exc).__name__}: {exc})") from None
+
+
+def _header_fields(payload: bytes):
+    """(schema class, header) of a SculptBot payload; MessageError when it is not one we can file."""
+    name, version, header = peek_header(payload)
+    if not isinstance(name, str) or not isinstance(version, int):
+        raise MessageError("schema name or version has the wrong type")
+    cls = messages.lookup(name, version)
+    if not 0 <= header.seq < _U32 or not 0 <= header.stamp_ns < _U64:  # MCAP field widths
+        raise MessageError(f"bad message header {header!r}")
+    return cls, header
+
+
+class RecordingWriter:
+    """Writes bus payloads into an MCAP file in the layout above. Not thread-safe: one writer thread."""
+
+    def __init__(self, path: str, chunk_size: int = 1 << 20):
+        self.path = path
+        self._file = open(path, "wb")
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.NONE)
+        self._writer.start(profile="", library=LIBRARY)
+        self._schemas: dict = {}
+        self._channels: dict = {}
+        self.written = self.undecodable = self.bytes = 0
+        self.closed = False
+
+    def _schema_id(self, cls) -> int:
+        sid = self._schemas.get(cls)
+        if sid is None:
+            data = json.dumps(messages.json_schema(cls), sort_keys=True).encode()
+            sid = self._schemas[cls] = self._writer.register_schema(cls.SCHEMA, SCHEMA_ENCODING, data)
+        return sid
+
+    def _channel_id(self, topic: str, cls) -> int:
+        cid = self._channels.get((topic, cls))
+        if cid is None:
+            if cls is None:
+                cid = self._writer.register_channel(topic, "", 0, {"undecodable": "true"})
+            else:
+                cid = self._writer.register_channel(topic, MESSAGE_ENCODING, self._schema_id(cls),
+                                                    {"schema_version": str(cls.VERSION)})
+            self._channels[(topic, cls)] = cid
+        return cid
+
+    def write(self, topic: str, payload: bytes, log_time: int) -> bool:
+        """File one payload; False when it did not decode (then it goes to the topic's schemaless channel)."""
+        try:
+            cls, header = _header_fields(payload)
+        except MessageError:
+            self._writer.add_message(self._channel_id(topic, None), log_time, payload, log_time, 0)
+            self.undecodable += 1
+            ok = False
+        else:
+            self._writer.add_message(self._channel_id(topic, cls), log_time, payload, header.stamp_ns, header.seq)
+            ok = True
+        self.written += 1
+        self.bytes += len(payload)
+        return ok
+
+    def write_raw(self, schema: Schema | None, channel: Channel, msg: McapMessage) -> None:
+        """Copy a record as it was (used by `recover`), keeping the original schema text."""
+        key = ("raw", channel.topic, channel.message_encoding, schema.name if schema else "",
+               schema.data if schema else b"", tuple(sorted(channel.metadata.items())))
+        cid = self._channels.get(key)
+        if cid is None:
+            sid = 0
+            if schema is not None:
+                skey = ("raw", schema.name, schema.encoding, schema.data)
+                sid = self._schemas.get(skey) or self._writer.register_schema(schema.name, schema.encoding, schema.data)
+                self._schemas[skey] = sid
+            cid = self._channels[key] = self._writer.register_channel(channel.topic, channel.message_encoding, sid,
+                                                                      dict(channel.metadata))
+        self._writer.add_message(cid, msg.log_time, msg.data, msg.publish_time, msg.sequence)
+        self.written += 1
+        self.bytes += len(msg.data)
+
+    def add_metadata(self, name: str, data: dict) -> None:
+        self._writer.add_metadata(name, {k: str(v) for k, v in data.items()})
+
+    def flush(self) -> None:
+        """Close the chunk in progress and hand everything to the OS: it survives a kill -9 from here on."""
+        self._writer.flush()
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            self._writer.finish()  # summary, chunk and message indexes, footer
+            self._file.close()
+
+
+# ------------------------------------------------------------------------------------------- reading
+
+@dataclass
+class Record:
+    topic: str
+    log_time: int
+    publish_time: int
+    sequence: int
+    payload: bytes
+    schema: str  # "" for undecodable payloads
+    channel_id: int
+
+
+class NotARecording(ValueError):
+    """The file is not MCAP at all (bad input, exit 2 at the command line)."""
+
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+_RECORD_HEAD = struct.Struct("<BQ")  # opcode, length: the framing of every MCAP record
+_CHUNK_OPCODE = 0x06
+_MAX_OPCODE = 0x10  # the highest opcode the MCAP spec defines; anything above is damage
+
+
+class RecordingReader:
+    """A scan of an MCAP file that survives a killed writer and damage, and says what it could not read.
+
+    Records are framed here (opcode, length) and parsed by the mcap library one by one, so one bad record
+    costs only itself: a chunk whose CRC does not match its bytes is skipped and reported; where the framing
+    itself is broken the scan looks for the next chunk that parses with a valid CRC and goes on from there.
+    After iterating: `finished` (the footer was reached), `error` (why the scan stopped early: a file cut
+    short by a killed writer), `corrupt` (one line per damaged stretch, "corrupt at byte N: ..."), `metadata`
+    (name, dict) in file order, `channels` and `schemas` by id. A file that does not start with the MCAP magic
+    raises NotARecording."""
+
+    def __init__(self, path: str):
+        self.path = path
+        self.finished = False
+        self.error = ""
+        self.corrupt: list[str] = []
+        self.metadata: list[tuple[str, dict]] = []
+        self.channels: dict[int, Channel] = {}
+        self.schemas: dict[int, Schema] = {}
+
+    def _open(self):
+        f = open(self.path, "rb")
+        size = os.path.getsize(self.path)
+        if size < len(MCAP_MAGIC) or f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            f.close()
+            raise NotARecording(f"{self.path} is not an MCAP recording (it does not begin with the MCAP magic "
+                                f"bytes; {size} bytes)")
+        return f, (mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) if size else b"")
+
+    @staticmethod
+    def _parse(data, pos: int, size: int):
+        """(record, end) of the record framed at pos; ValueError when it is not a valid record there."""
+        if pos + _RECORD_HEAD.size > size:
+            raise EOFError("record header cut short")
+        opcode, length = _RECORD_HEAD.unpack_from(data, pos)
+        end = pos + _RECORD_HEAD.size + length
+        if not 0 < opcode <= _MAX_OPCODE:
+            raise ValueError(f"no record begins here (opcode {opcode:#x})")
+        if end > size:
+            raise EOFError(f"a record of {length} bytes runs past the end of the file")
+        reader = StreamReader(io.BytesIO(data[pos:end]), skip_magic=True, emit_chunks=True)
+        try:
+            record = next(reader.records, None)
+        except (McapError, struct.error, EOFError, ValueError, UnicodeDecodeError) as exc:
+            raise ValueError(f"unreadable record ({type(exc).__name__}: {exc})") from None
+        return record, end
+
+    def _chunk_records(self, chunk: Chunk, pos: int) -> list:
+        try:
+            return breakup_chunk(chunk, validate_crc=True)
+        except CRCValidationError:
+            self.corrupt.append(f"corrupt at byte {pos}: a chunk of {len(chunk.data)} bytes fails its CRC "
+                                "(its messages are skipped)")
+        except (McapError, struct.error, EOFError, ValueError, UnicodeDecodeError) as exc:
+            self.corrupt.append(f"corrupt at byte {pos}: a chunk's records do not parse ({type(exc).__name__})")
+        return []
+
+    def _resync(self, data, pos: int, size: int) -> int | None:
+        """The offset of the next chunk after pos that parses and passes its CRC, or None."""
+        at = pos
+        while True:
+            at = data.find(bytes([_CHUNK_OPCODE]), at + 1)
+            if at < 0:
+                return None
+            try:
+                record, _end = self._parse(data, at, size)
+            except (ValueError, EOFError):
+                continue
+            if isinstance(record, Chunk):
+                try:
+                    breakup_chunk(record, validate_crc=True)
+                    return at
+                except (McapError, struct.error, EOFError, ValueError, UnicodeDecodeError):
+                    continue
+
+    def records(self) -> Iterator:
+        """Every Schema, Channel, Message and Metadata record (and the Footer), in file order."""
+        f, data = self._open()
+        size = len(data)
+        pos = len(MCAP_MAGIC)
+        try:
+            while pos < size:
+                try:
+                    record, end = self._parse(data, pos, size)
+                except EOFError as exc:  # the tail a killed writer left half written; everything before is intact
+                    self.error = f"cut short at byte {pos} of {size} ({exc})"
+                    return
+                except ValueError as exc:
+                    found = self._resync(data, pos, size)
+                    if found is None:
+                        self.error = f"unreadable from byte {pos} of {size} ({exc})"
+                        if pos + _RECORD_HEAD.size + 64 < size:  # more than a torn tail: damage
+                            self.corrupt.append(f"corrupt at byte {pos}: {exc}; nothing readable after it")
+                        return
+                    self.corrupt.append(f"corrupt at byte {pos}: {exc}; {found - pos} bytes skipped to the "
+                                        f"next intact chunk")
+                    pos = found
+                    continue
+                inner = self._chunk_records(record, pos) if isinstance(record, Chunk) else [record]
+                pos = end
+                for rec in inner:
+                    if isinstance(rec, Schema):
+                        self.schemas[rec.id] = rec
+                    elif isinstance(rec, Channel):
+                        self.channels[rec.id] = rec
+                    elif isinstance(rec, Metadata):
+                        self.metadata.append((rec.name, dict(rec.metadata)))
+                    elif isinstance(rec, Footer):
+                        self.finished = True
+                    if isinstance(rec, (Schema, Channel, McapMessage, Metadata, Footer)):
+                        yield rec
+                if self.finished:
+                    return
+        finally:
+            if not isinstance(data, bytes):
+                data.close()
+            f.close()
+
+    def messages(self, topics: list[str] | None = None) -> Iterator[Record]:
+        """Messages in log order (the recorder stamps and enqueues under one lock, so file order is log order).
+        With `topics`, a finished file is read through its chunk index: chunks holding none of them (a camera
+        frame each, typically) are skipped instead of read."""
+        wanted = TopicFilter(topics)
+        if topics is not None:
+            summary = self._summary()
+            if summary is not None:
+                yield from self._indexed(summary, wanted)
+                return
+        for rec in self.records():
+            if isinstance(rec, McapMessage):
+                ch = self.channels.get(rec.channel_id)
+                if ch is None or not wanted(ch.topic):
+                    continue
+                schema = self.schemas.get(ch.schema_id)
+                yield Record(ch.topic, rec.log_time, rec.publish_time, rec.sequence, rec.data,
+                             schema.name if schema else "", rec.channel_id)
+
+    def _summary(self):
+        """The summary section of a finished, chunked file; None for anything else (then: a linear scan)."""
+        try:
+            with open(self.path, "rb") as f:
+                summary = make_reader(f).get_summary()
+        except (McapError, struct.error, EOFError, ValueError, OSError):
+            return None
+        return summary if summary is not None and summary.chunk_indexes else None
+
+    def _indexed(self, summary, wanted) -> Iterator[Record]:
+        """Only the chunks the index says hold a wanted channel, each parsed and CRC-checked here."""
+        self.finished = True
+        self.channels, self.schemas = dict(summary.channels), dict(summary.schemas)
+        ids = {cid for cid, c in summary.channels.items() if wanted(c.topic)}
+        if not ids:
+            return
+        f, data = self._open()
+        try:
+            for index in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+                if not ids & set(index.message_index_offsets):
+                    continue
+                pos = index.chunk_start_offset
+                try:
+                    chunk, _end = self._parse(data, pos, len(data))
+                except (ValueError, EOFError) as exc:
+                    self.corrupt.append(f"corrupt at byte {pos}: the indexed chunk is unreadable ({exc})")
+                    continue
+                for rec in self._chunk_records(chunk, pos) if isinstance(chunk, Chunk) else []:
+                    if isinstance(rec, McapMessage) and rec.channel_id in ids:
+                        ch = self.channels[rec.channel_id]
+                        schema = self.schemas.get(ch.schema_id)
+                        yield Record(ch.topic, rec.log_time, rec.publish_time, rec.sequence, rec.data,
+                                     schema.name if schema else "", rec.channel_id)
+        finally:
+            if not isinstance(data, bytes):
+                data.close()
+            f.close()
+
+    def last_metadata(self, name: str) -> dict:
+        found = [d for n, d in self.metadata if n == name]
+        return found[-1] if found else {}
+
+
+def iter_messages(path: str, topics: list[str] | None = None) -> Iterator[Record]:
+    """Messages of a recording (finished or truncated) in log order, optionally only those on `topics`
+    (key expressions such as "camera/**")."""
+    return RecordingReader(path).messages(topics)
+
+
+# ------------------------------------------------------------------------------------------- tools
+
+def summarize(path: str) -> dict:
+    """Per topic: schema, count, bytes, first/last log time; per (topic, source): sequence gaps."""
+    reader = RecordingReader(path)
+    topics: dict[str, dict] = {}
+    streams: dict[tuple[str, str], dict] = {}
+    for rec in reader.messages():
+        t = topics.setdefault(rec.topic, {"schemas": set(), "count": 0, "bytes": 0, "undecodable": 0,
+                                          "first": rec.log_time, "last": rec.log_time})
+        t["count"] += 1
+        t["bytes"] += len(rec.payload)
+        t["last"] = rec.log_time
+        if not rec.schema:
+            t["undecodable"] += 1
+            continue
+        t["schemas"].add(rec.schema)
+        try:
+            source = peek_header(rec.payload)[2].source
+        except MessageError:
+            source = "?"
+        s = streams.setdefault((rec.topic, source), {"count": 0, "last": None, "missing": 0, "gaps": [],
+                                                     "out_of_order": 0})
+        s["count"] += 1
+        if s["last"] is not None:
+            if rec.sequence > s["last"] + 1:
+                s["missing"] += rec.sequence - s["last"] - 1
+                s["gaps"].append((s["last"] + 1, rec.sequence - 1))
+            elif rec.sequence <= s["last"]:
+                s["out_of_order"] += 1
+        s["last"] = max(rec.sequence, s["last"] or 0)
+    times = [v for t in topics.values() for v in (t["first"], t["last"])]
+    return {"path": path, "finished": reader.finished, "error": reader.error, "corrupt": reader.corrupt,
+            "topics": topics,
+            "streams": streams, "messages": sum(t["count"] for t in topics.values()),
+            "start_ns": min(times) if times else 0, "end_ns": max(times) if times else 0,
+            "recording": reader.last_metadata(START_METADATA), "stats": reader.last_metadata(STATS_METADATA)}
+
+
+def format_info(s: dict) -> str:
+    duration = (s["end_ns"] - s["start_ns"]) / 1e9
+    state = "finished" if s["finished"] else f"NOT finished ({s['error'] or 'no footer'}; `recordings recover` it)"
+    lines = [f"file:      {s['path']} ({state})",
+             f"messages:  {s['messages']} in {duration:.3f} s"]
+    for damage in s["corrupt"]:
+        lines.append(f"DAMAGED:   {damage} (`recordings recover` keeps every intact chunk)")
+    if s["recording"]:
+        lines.append(f"robot:     {s['recording'].get('robot', '?')}  topics: {s['recording'].get('topics', '**')}")
+    st = s["stats"]
+    if st:
+        lines.append(f"recorder:  received {st.get('received', '?')}, dropped {st.get('dropped', '?')} "
+                     f"({int(st.get('dropped_bytes', 0)) / 1e6:.1f} MB), undecodable {st.get('undecodable', '?')}")
+    lines.append("")
+    lines.append(f"{'topic':40s} {'schema':28s} {'count':>7s} {'MB':>9s} {'Hz':>8s}")
+    for topic in sorted(s["topics"]):
+        t = s["topics"][topic]
+        span = (t["last"] - t["first"]) / 1e9
+        hz = f"{(t['count'] - 1) / span:.1f}" if span > 0 and t["count"] > 1 else "-"
+        schema = ",".join(sorted(t["schemas"])) or "(none)"
+        if t["undecodable"]:
+            schema += f" +{t['undecodable']} undecodable"
+        lines.append(f"{topic:40s} {schema:28s} {t['count']:7d} {t['bytes'] / 1e6:9.3f} {hz:>8s}")
+    gappy = {k: v for k, v in s["streams"].items() if v["missing"] or v["out_of_order"]}
+    lines.append("")
+    if not gappy:
+        lines.append(f"sequence gaps: none ({len(s['streams'])} (topic, source) streams)")
+    else:
+        lines.append("sequence gaps (per topic and publisher):")
+        for (topic, source), v in sorted(gappy.items()):
+            ranges = ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in v["gaps"][:10])
+            more = " ..." if len(v["gaps"]) > 10 else ""
+            lines.append(f"  {topic} from {source}: {v['missing']} missing of {v['count'] + v['missing']} "
+                         f"(seq {ranges}{more}); {v['out_of_order']} out of order")
+    return "\n".join(lines)
+
+
+def _summarize_value(value):
+    """JSON-friendly view of a decoded field: arrays and bytes become short descriptions."""
+    import numpy as np
+    if hasattr(value, "dtype") and hasattr(value, "shape") and isinstance(value, np.ndarray):
+        return f"<{value.dtype} {'x'.join(map(str, value.shape)) or 'scalar'}>"
+    if isinstance(value, (bytes, bytearray, memoryview)):
+        return f"<{len(value)} bytes>"
+    if dataclasses.is_dataclass(value):
+        return {f.name: _summarize_value(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, dict):
+        return {str(k): _summarize_value(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_summarize_value(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    return value
+
+
+def format_message(rec: Record, t0: int) -> str:
+    prefix = f"{(rec.log_time - t0) / 1e9:10.6f} {rec.topic}"
+    try:
+        msg = messages.decode(rec.payload)
+    except MessageError as exc:
+        return f"{prefix} (undecodable, {len(rec.payload)} bytes: {exc})"
+    h = msg.header
+    body = {f.name: _summarize_value(getattr(msg, f.name)) for f in dataclasses.fields(msg) if f.name != "header"}
+    return f"{prefix} {msg.SCHEMA} src={h.source} seq={h.seq} {json.dumps(body, default=str)}"
+
+
+def recover(src: str, dst: str) -> dict:
+    """Rewrite everything readable in `src` (finished or cut short) into a finished, indexed file `dst`."""
+    if os.path.abspath(src) == os.path.abspath(dst):
+        raise ValueError("recover writes a new file: give an output path other than the input")
+    reader = RecordingReader(src)
+    out = RecordingWriter(dst)
+    try:
+        for rec in reader.records():
+            if isinstance(rec, McapMessage):
+                ch = reader.channels.get(rec.channel_id)
+                if ch is not None:
+                    out.write_raw(reader.schemas.get(ch.schema_id), ch, rec)
+            elif isinstance(rec, Metadata):
+                out.add_metadata(rec.name, rec.metadata)
+        out.add_metadata("sculptbot.recovered", {"from": os.path.abspath(src), "messages": out.written,
+                                                 "source_finished": reader.finished, "stopped_at": reader.error,
+                                                 "damaged": "; ".join(reader.corrupt)})
+    finally:
+        out.close()
+    return {"messages": out.written, "finished": reader.finished, "error": reader.error, "corrupt": reader.corrupt}
+
+
+# ------------------------------------------------------------------------------------------- CLI
+
+def register(sub) -> None:
+    p = sub.add_parser("recordings", help="inspect, print and repair MCAP recordings")
+    rsub = p.add_subparsers(dest="recordings_command", required=True, metavar="ACTION")
+    q = rsub.add_parser("info", help="topics, schemas, counts, duration and sequence gaps")
+    q.add_argument("file")
+    q.set_defaults(func=cmd_info)
+    q = rsub.add_parser("cat", help="decoded messages, one per line (arrays shown as dtype and shape)")
+    q.add_argument("file")
+    q.add_argument("--topics", nargs="+", default=None, help="key expressions, e.g. demo/** (default: all)")
+    q.add_argument("--limit", type=int, default=None, help="print at most this many messages")
+    q.set_defaults(func=cmd_cat)
+    q = rsub.add_parser("recover", help="rewrite a truncated or unfinished recording as a valid indexed one")
+    q.add_argument("file")
+    q.add_argument("-o", "--output", required=True)
+    q.set_defaults(func=cmd_recover)
+
+
+def require_file(path: str) -> None:
+    if not os.path.isfile(path):
+        raise SystemExit(f"{path}: no such recording")
+
+
+def cmd_info(args) -> int:
+    """Exit 1 when the file is damaged (its intact parts are still summarised)."""
+    require_file(args.file)
+    summary = summarize(args.file)
+    print(format_info(summary))
+    return 1 if summary["corrupt"] else 0
+
+
+def cmd_cat(args) -> int:
+    require_file(args.file)
+    t0 = None
+    reader = RecordingReader(args.file)
+    try:
+        for i, rec in enumerate(reader.messages(args.topics)):
+            if args.limit is not None and i >= args.limit:
+                break
+            t0 = rec.log_time if t0 is None else t0
+            print(format_message(rec, t0))
+    except BrokenPipeError:  # `| head`
+        sys.stderr.close()
+        return 0
+    for damage in reader.corrupt:
+        print(f"DAMAGED: {damage}", file=sys.stderr)
+    return 1 if reader.corrupt else 0
+
+
+def cmd_recover(args) -> int:
+    require_file(args.file)
+    r = recover(args.file, args.output)
+    how = "was finished" if r["finished"] else f"stopped at {r['error'] or 'end of data (no footer)'}"
+    print(f"recovered {r['messages']} messages into {args.output} (input {how})")
+    for damage in r["corrupt"]:
+        print(f"  skipped: {damage}")
+    return 0

@@ -1,0 +1,106 @@
+"""`sculptbot replay FILE`: republish a recording with its timing; `--check SERVICE...`: re-execute services
+against it and compare what they produce with what they recorded (replay_check.py).
+
+Playback sends the raw recorded payloads (headers included, as recorded) on the same topics under the target
+robot's namespace, paced by log-time deltas divided by --rate. Runtime topics ("_heartbeat", "_live",
+"_info", "_trace") are skipped unless --include-runtime: a replayed heartbeat would fake a live service.
+Queries are not re-sent: only their traces are in a recording, and those are runtime topics.
+"""
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+import time
+
+from sculptbot.runtime.bus import Bus, add_bus_args, config_from_args
+from sculptbot.runtime.recordings import RecordingReader, TopicFilter, require_file
+from sculptbot.runtime.replay_check import check
+
+__all__ = ["play", "check", "register"]
+
+# --------------------------------------------------------------------------------------------- playback
+
+def play(bus: Bus, path: str, rate: float = 1.0, topics: list[str] | None = None, start_offset_s: float = 0.0,
+         loop: bool = False, include_runtime: bool = False, stop: threading.Event | None = None,
+         damaged: list | None = None) -> int:
+    """Publish the recording's messages on `bus`; returns how many were sent. Damaged stretches of the file
+    are skipped, and described in `damaged` (RecordingReader.corrupt)."""
+    if rate <= 0:
+        raise ValueError("rate must be positive")
+    stop = stop or threading.Event()
+    wanted = TopicFilter(topics)
+    pubs: dict = {}
+    sent = 0
+    while not stop.is_set():
+        origin = wall0 = None
+        reader = RecordingReader(path)
+        for rec in reader.messages():
+            if origin is None:  # the offset counts from the recording's first message, whatever its topic
+                origin = rec.log_time + int(start_offset_s * 1e9)
+            if rec.log_time < origin or (rec.topic.startswith("_") and not include_runtime) or not wanted(rec.topic):
+                continue
+            if wall0 is None:
+                wall0 = time.monotonic()
+            delay = wall0 + (rec.log_time - origin) / 1e9 / rate - time.monotonic()
+            if delay > 0 and stop.wait(delay):
+                return sent
+            pub = pubs.get(rec.topic) or pubs.setdefault(rec.topic, bus.publisher(rec.topic))
+            pub.put_raw(rec.payload)
+            sent += 1
+        if damaged is not None and not damaged:
+            damaged.extend(reader.corrupt)
+        if not loop or wall0 is None:
+            break
+    return sent
+
+
+# --------------------------------------------------------------------------------------------- CLI
+
+CHECK_HELP = ("re-execute these services from the recording, with no bus and the recorded clock: each instance is "
+              "fed exactly the inputs, queries and ticks it handled live (their causes are recorded on its "
+              "outputs and replies), and every output, reply and outgoing request must match the recorded one "
+              "byte for byte (bodies; headers are transport metadata). Exits 1 at the first divergence, 2 if a "
+              "service cannot be checked or the recording is damaged.")
+
+
+def register(sub) -> None:
+    p = sub.add_parser("replay", help="play a recording back onto the bus, or --check services against it")
+    p.add_argument("file")
+    p.add_argument("--rate", "-r", type=float, default=1.0, help="playback speed factor")
+    p.add_argument("--topics", nargs="+", default=None, help="key expressions to play (default: all)")
+    p.add_argument("--start-offset", type=float, default=0.0, help="start this many seconds into the recording")
+    p.add_argument("--loop", action="store_true", help="play again from the start when done")
+    p.add_argument("--include-runtime", action="store_true",
+                   help="also play runtime topics (_heartbeat, _info, _trace, ...), skipped by default")
+    p.add_argument("--delay", "-d", type=float, default=0.5,
+                   help="seconds to wait after connecting before the first message, so subscribers' "
+                        "declarations have reached this session (zenoh drops puts nobody is known to want)")
+    p.add_argument("--check", nargs="+", metavar="SERVICE", default=None, help=CHECK_HELP)
+    add_bus_args(p)
+    p.set_defaults(func=cmd_replay)
+
+
+def cmd_replay(args) -> int:
+    require_file(args.file)
+    if args.rate <= 0 or args.start_offset < 0:
+        raise SystemExit("--rate must be positive and --start-offset not negative")
+    if args.check:
+        return check(args.file, args.check)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    bus = Bus(config_from_args(args))
+    try:
+        if args.delay > 0:
+            stop.wait(args.delay)
+        t0 = time.monotonic()
+        damaged: list[str] = []
+        sent = play(bus, args.file, args.rate, args.topics, args.start_offset, args.loop, args.include_runtime, stop,
+                    damaged)
+    finally:
+        bus.close()
+    print(f"replayed {sent} messages in {time.monotonic() - t0:.2f} s", file=sys.stderr, flush=True)
+    for damage in damaged:
+        print(f"DAMAGED: {damage}: those messages were not played", file=sys.stderr, flush=True)
+    return 1 if damaged else 0

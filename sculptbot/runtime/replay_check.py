@@ -1,0 +1,458 @@
+"""`sculptbot replay FILE --check SERVICE...`: re-execute recorded service instances and compare what they
+produce with what they recorded, exactly.
+
+What a live instance handled is in the recording: every output and query reply carries Header.cause (see
+service.Causes), its emission number and the events it handled since its previous emission. Read in order,
+an instance's emissions list every event it handled up to its last emission: input messages by publisher and
+sequence number, queries by requester and request number, its start, its ticks. The check rebuilds the service
+from its recorded config and feeds it exactly those events, found in the recording, in that order, with the
+recorded clock. Each emission of the replay must match the recorded emission of the same number: the same
+output or reply, after the same events, with a byte-identical body. The service's own outgoing queries are
+answered from the recording by request number. No alignment is guessed: an input the service missed live is
+not in its emissions and is not fed; each instance (a restarted service is a new one) is checked from its own
+first event.
+
+What cannot be checked is said, never reported as a divergence: emissions missing from the recording (the
+recorder started late, or dropped them) and inputs the service handled that the recording lacks. Their stretch
+is skipped to the next emission; later divergences then carry a note that the service's state may differ.
+Emissions the replay makes after the last recorded one, in the handler of the last recorded event, are counted
+as cut off (the instance or the recording ended there).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import msgpack
+
+from sculptbot.runtime.bus import INFO, TRACE, QueryError
+from sculptbot.runtime.messages import MessageError, decode, encode_body
+from sculptbot.runtime.recordings import START_METADATA, STATS_METADATA, RecordingReader, iter_messages, peek_header
+from sculptbot.runtime.schemas import ErrorReply, QueryTrace, ServiceInfo
+from sculptbot.runtime.service import Runner, load_service_class
+
+
+class Divergence(Exception):
+    pass
+
+
+def _body(payload: bytes) -> tuple[str, bytes, dict]:
+    """(schema, body bytes, body) of a wire payload: the body re-packed exactly as messages.encode_body packs
+    it (msgpack round trips of plain maps, lists, strings, bytes and numbers are byte-exact)."""
+    top = msgpack.unpackb(payload, raw=False)
+    return f"{top['schema']} v{top['version']}", msgpack.packb(top["body"], use_bin_type=True), top["body"]
+
+
+def _show(v) -> str:
+    if isinstance(v, dict) and "__nd__" in v:
+        return f"<{v['__nd__']} {v.get('shape')}>"
+    if isinstance(v, bytes):
+        return f"<{len(v)} bytes>"
+    text = repr(v)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def compare(what: str, recorded_payload: bytes, produced) -> None:
+    """Raise Divergence unless `produced` (a message) has the recorded schema and byte-identical body."""
+    schema, rec_bytes, rec_body = _body(recorded_payload)
+    mine = f"{produced.SCHEMA} v{produced.VERSION}"
+    if mine != schema:
+        raise Divergence(f"{what}: recorded a {schema}, replay produced a {mine}")
+    my_bytes = encode_body(produced)
+    if my_bytes == rec_bytes:
+        return
+    my_body = msgpack.unpackb(my_bytes, raw=False)
+    diffs = [f"{k} (recorded {_show(rec_body.get(k))}, replayed {_show(my_body.get(k))})"
+             for k in sorted(set(rec_body) | set(my_body)) if rec_body.get(k) != my_body.get(k)]
+    raise Divergence(f"{what}: fields differ: {'; '.join(diffs) or 'encoding only'}")
+
+
+def find_infos(path: str) -> dict[str, list[tuple[int, ServiceInfo]]]:
+    """service name -> [(log_time, info)], one per instance, in recording order."""
+    found: dict[str, list] = {}
+    for rec in iter_messages(path, [f"{INFO}/**"]):
+        try:
+            info = decode(rec.payload, expect=ServiceInfo)
+        except MessageError:
+            continue
+        entries = found.setdefault(info.service, [])
+        if all(i.instance != info.instance for _, i in entries):
+            entries.append((rec.log_time, info))
+    return found
+
+
+@dataclass
+class Emission:
+    """One recorded output or reply of the instance under check."""
+    n: int
+    runs: list  # the events handled since the previous emission: [port, source, first, last]
+    what: str  # "output NAME" or "reply ?QUERYABLE"
+    payload: bytes
+    log_time: int
+    where: str  # for messages: topic, per-output message number and recorded seq
+
+
+@dataclass
+class Counts:
+    inputs: int = 0
+    queries: int = 0
+    ticks: int = 0
+    outputs: int = 0
+    replies: int = 0
+    outgoing: int = 0
+    cut_off: int = 0
+    unanswered: int = 0
+    skipped: list = field(default_factory=list)  # why stretches could not be checked
+    notes: list = field(default_factory=list)
+
+
+class Check:
+    """Re-execute one recorded service instance against the recording."""
+
+    def __init__(self, path: str, info: ServiceInfo, recording_start_ns: int = 0):
+        self.path, self.info, self.inst = path, info, info.instance
+        # Started after the recorder: its start, and the queries it made there, are in the recording.
+        self.from_start = info.header.stamp_ns >= recording_start_ns
+        cls = load_service_class(info.kind)
+        if not getattr(cls, "replayable", True):
+            raise Divergence(f"{info.service} ({info.kind}) is not replayable: its outputs do not follow from its "
+                             f"inputs alone (e.g. it reads the wall clock or hardware), so --check cannot apply")
+        self.service = cls.from_config_dict(info.config, name=info.service)
+        declared = ({n: i.topic for n, i in self.service.inputs.items()},
+                    {n: o.topic for n, o in self.service.outputs.items()},
+                    {n: q.topic for n, q in self.service.queryables.items()})
+        if declared != (info.inputs, info.outputs, info.queryables):
+            raise Divergence(f"{info.service}: rebuilt from its recorded config, it declares different topics "
+                             f"{declared} than recorded {(info.inputs, info.outputs, info.queryables)}")
+        self.counts = Counts()
+        self.divergence: str | None = None
+        self.errors = 0
+        self._compared: set[int] = set()  # emission numbers compared, or given up on
+        self._degraded = ""  # a note for divergences after a stretch that could not be checked
+        self._next_outgoing = 1  # the live request number of the service's next own query
+        self._muted = False  # while a start the recording lacks runs
+        self.emissions = self._load_emissions()
+        self.last_n = max(self.emissions, default=0)
+        self._outgoing = self._load_outgoing()
+
+    # ----------------------------------------------------------------------------------- the recording
+    def _load_emissions(self) -> dict[int, Emission]:
+        found: dict[int, Emission] = {}
+        legacy = 0
+        for name, topic in self.info.outputs.items():
+            number = 0
+            for rec in iter_messages(self.path, [topic]):
+                try:
+                    header = peek_header(rec.payload)[2]
+                except MessageError:
+                    continue
+                if header.source != self.inst:
+                    continue
+                number += 1
+                if not header.cause:
+                    legacy += 1
+                    continue
+                n, runs = header.cause
+                found[n] = Emission(n, runs, f"output {name}", rec.payload, rec.log_time,
+                                    f"output {name!r} on {topic}, message #{number} (recorded seq {rec.sequence})")
+        for rec in iter_messages(self.path, [f"{TRACE}/{t}" for t in self.info.queryables.values()]):
+            try:
+                tr = decode(rec.payload, expect=QueryTrace)
+                if tr.header.source != self.inst or tr.role not in ("reply", "error"):
+                    continue
+                header = peek_header(tr.payload)[2]
+            except MessageError:
+                continue
+            if not header.cause:
+                legacy += 1
+                continue
+            n, runs = header.cause
+            found[n] = Emission(n, runs, f"reply ?{tr.key}|{tr.request_source}|{tr.request_seq}", tr.payload,
+                                rec.log_time, f"reply on {tr.key} to {tr.request_source} query #{tr.request_seq}")
+        if legacy and not found:
+            raise Divergence(f"{self.info.service}: its {legacy} recorded emissions carry no cause (recorded by a "
+                             "SculptBot before exact replay): --check cannot tell which inputs it handled")
+        return found
+
+    def _load_outgoing(self) -> dict[int, dict]:
+        """This instance's own queries, by request number: the request and reply as the queryable traced them."""
+        outgoing: dict[int, dict] = {}
+        for rec in iter_messages(self.path, [f"{TRACE}/**"]):
+            try:
+                tr = decode(rec.payload, expect=QueryTrace)
+            except MessageError:
+                continue
+            if tr.request_source == self.inst:
+                pair = outgoing.setdefault(tr.request_seq, {})
+                pair[tr.role if tr.role == "request" else "reply"] = tr
+                pair.setdefault("log_time", rec.log_time)
+                if tr.role == "request":
+                    try:  # Causes.mark: the emission it came before
+                        cause = peek_header(tr.payload)[2].cause
+                    except MessageError:
+                        cause = ()
+                    pair["window"] = cause[0] if cause else None
+        return outgoing
+
+    def _resume_outgoing(self, n: int) -> None:
+        """Number the replay's next own query as the first the live instance made in window n or later."""
+        later = [q for q, p in self._outgoing.items() if (p.get("window") or 0) >= n]
+        if later:
+            self._next_outgoing = min(later)
+
+    def _windows(self) -> list[tuple[int, list]]:
+        """[(n, events)] for each emission in order; events None where emission n is not in the recording."""
+        return [(n, self._expand(self.emissions[n].runs) if n in self.emissions else None)
+                for n in range(1, self.last_n + 1)]
+
+    @staticmethod
+    def _expand(runs: list) -> list[tuple[str, str, int]]:
+        return [(port, source, seq) for port, source, first, last in runs
+                for seq in ([first] if port.startswith("@") else range(first, last + 1))]
+
+    def _records(self):
+        """(port, source, seq, payload) of every input and incoming query of this instance, in log order."""
+        by_topic: dict[str, list[str]] = {}
+        for name, topic in self.info.inputs.items():
+            by_topic.setdefault(topic, []).append(name)
+        queryables = {topic: name for name, topic in self.info.queryables.items()}
+        traces = [f"{TRACE}/{t}" for t in queryables]
+        for rec in iter_messages(self.path, list(by_topic) + traces):
+            if rec.topic in by_topic:
+                try:
+                    header = peek_header(rec.payload)[2]
+                except MessageError:
+                    continue  # malformed: the service refused it live and noted no event
+                for port in by_topic[rec.topic]:
+                    yield port, header.source, header.seq, rec.payload
+            else:
+                try:
+                    tr = decode(rec.payload, expect=QueryTrace)
+                except MessageError:
+                    continue
+                if tr.role == "request" and tr.header.source == self.inst and tr.key in queryables:
+                    yield f"?{queryables[tr.key]}", tr.request_source, tr.request_seq, tr.payload
+
+    # ----------------------------------------------------------------------------------- running
+    def run(self) -> None:
+        windows = self._windows()
+        needed = {e for _, events in windows if events for e in events if not e[0].startswith("@")}
+        records = self._records()
+        buffered: dict[tuple, bytes] = {}
+        seen_max: dict[tuple, int] = {}
+        exhausted = False
+
+        def find(event) -> bytes | None:
+            """The recorded payload of an event, reading on as far as needed; None when it is not there."""
+            nonlocal exhausted
+            while event not in buffered:
+                port, source, seq = event
+                if exhausted or (port[0] != "?" and seen_max.get((port, source), -1) > seq):
+                    # A publisher's messages arrive in order: a later one came, this one did not (the recorder
+                    # missed it). (Requests of one requester may cross, so for those only the end says so.)
+                    return None
+                rec = next(records, None)
+                if rec is None:
+                    exhausted = True
+                    continue
+                key = rec[:3]
+                seen_max[key[:2]] = max(seen_max.get(key[:2], -1), key[2])
+                if key in needed:
+                    buffered[key] = rec[3]
+            return buffered.pop(event)
+
+        self.runner = Runner(self.service, self._publish, self._query)
+        started = False
+        for n, events in windows:
+            if events is None:
+                self._skip(n, f"emission #{n} is not in the recording (the recorder started late or dropped it)")
+                continue
+            if not started and not self.from_start and any(e[0] == "@start" for e in events):
+                # Its start predates the recording (what it asked then is not in it): begin at the next
+                # emission, from this one if it is retained state (_start_unrecorded).
+                self._compared.add(n)
+                continue
+            missing = None
+            for i, event in enumerate(events):
+                port, source, seq = event
+                if port == "@start":
+                    started = True
+                    self.runner.start(seq)
+                elif port == "@tick":
+                    self.counts.ticks += 1
+                    self.runner.tick(seq)
+                elif port.startswith("@"):
+                    raise Divergence(f"{self.info.service} handled a {port} event live (work handed over by a "
+                                     "driver thread), which a recording cannot reproduce")
+                else:
+                    payload = find(event)
+                    if payload is None:
+                        missing = event
+                        break
+                    if not started:  # the recording lacks its start: begin from what it has
+                        started = True
+                        self._start_unrecorded(n)
+                    if port.startswith("?"):
+                        self.counts.queries += 1
+                        self._answer(port[1:], payload)
+                    else:
+                        self.counts.inputs += 1
+                        self.runner.message(port, payload)
+                if self.divergence:
+                    return
+            if missing is not None:
+                self._skip(n, f"input {missing[0]!r} from {missing[1]} seq {missing[2]}, handled before emission "
+                              f"#{n}, is not in the recording")
+        for n in range(1, self.last_n + 1):
+            if n in self.emissions and n not in self._compared and not self.divergence:
+                e = self.emissions[n]
+                self.divergence = (f"emission #{n}, the {e.where}: recorded, but the replay did not produce it"
+                                   + self._degraded)
+        self.errors = self.runner.errors
+
+    def _start_unrecorded(self, n: int) -> None:
+        """Start the service when the recording lacks its start (and its first emissions): what start() emits
+        cannot be compared (its recorded counterparts are missing), and numbering resumes at emission n. A
+        service whose live state is a retained output is restored from the last one it published before
+        emission n (a recorder fetches them when it starts), so its state is the live one, not a guess."""
+        causes = self.runner.ctx.causes
+        retained = {f"output {name}": name for name, out in self.service.outputs.items() if out.retained}
+        self._muted = True
+        try:
+            self.runner.start(self.emissions[n].log_time)
+            kept = {}
+            for m in sorted(self.emissions):
+                if m < n and self.emissions[m].what in retained:
+                    kept[retained[self.emissions[m].what]] = m
+            for name, m in kept.items():
+                self.service.restore(self.runner.ctx, name, decode(self.emissions[m].payload))
+                self.counts.notes.append(f"started from its retained {self.info.outputs[name]} (emission #{m})")
+        finally:
+            self._muted = False
+        self._compared.update(range(1, n))
+        causes.emitted, causes.events = n - 1, []
+        self._resume_outgoing(n)
+
+    def _skip(self, n: int, why: str) -> None:
+        """Emission n cannot be reproduced: go on from the next window with the replay numbered to match."""
+        self.counts.skipped.append(why)
+        self._compared.add(n)
+        self.runner.ctx.causes.emitted = n
+        self.runner.ctx.causes.events = []
+        self._degraded = (f" (note: {len(self.counts.skipped)} stretch(es) before this could not be checked, so the "
+                          "service's state may differ for that reason)")
+        self._resume_outgoing(n + 1)
+
+    def _match(self, produced, what: str) -> None:
+        """Compare one emission of the replay with the recorded emission of the same number."""
+        if self.divergence or self._muted:
+            return
+        n, runs = produced.header.cause
+        rec = self.emissions.get(n)
+        if rec is None:
+            if n > self.last_n:
+                self.counts.cut_off += 1  # after the last recorded emission: the instance or the recording ended
+            return
+        self._compared.add(n)
+        try:
+            if rec.what != what:
+                raise Divergence(f"emission #{n}: recorded the {rec.where}, the replay made a {what.split('|')[0]}")
+            if rec.runs != runs:
+                raise Divergence(f"emission #{n}, the {rec.where}: recorded after events {rec.runs}, "
+                                 f"replayed after {runs}")
+            compare(f"emission #{n}, the {rec.where}", rec.payload, produced)
+        except Divergence as exc:
+            self.divergence = str(exc) + self._degraded
+            return
+        if what.startswith("output"):
+            self.counts.outputs += 1
+        else:
+            self.counts.replies += 1
+
+    def _publish(self, name: str, msg) -> None:
+        self._match(msg, f"output {name}")
+
+    def _answer(self, name: str, payload: bytes) -> None:
+        tr_header = peek_header(payload)[2]
+        reply = self.runner.query(name, payload)
+        if hasattr(reply, "header") and reply.header.cause:
+            self._match(reply, f"reply ?{self.info.queryables[name]}|{tr_header.source}|{tr_header.seq}")
+
+    def _query(self, topic, request, reply_cls, timeout):
+        """The service's own queries, answered with what the recording says they got."""
+        if self._muted:  # a start the recording lacks: its queries' answers are not in it either
+            raise QueryError("not in the recording (the instance started before it)", "timeout")
+        seq, self._next_outgoing = self._next_outgoing, self._next_outgoing + 1
+        pair = self._outgoing.get(seq, {})
+        req, rep = pair.get("request"), pair.get("reply")
+        where = f"outgoing query #{seq} on {topic}"
+        if req is None:
+            if self._outgoing and seq < max(self._outgoing):
+                self.counts.unanswered += 1  # live, it reached no queryable (no route yet, or lost): it failed there too
+            raise QueryError(f"no recorded query #{seq} (it reached no queryable)", "timeout")
+        if not self.divergence:
+            try:
+                if req.key != topic:
+                    raise Divergence(f"{where}: the recording has it on {req.key}")
+                compare(f"{where} (request)", req.payload, request)
+                self.counts.outgoing += 1
+            except Divergence as exc:
+                self.divergence = str(exc) + self._degraded
+        if rep is None:
+            raise QueryError(f"no reply within {timeout} s (recorded)", "timeout")
+        try:
+            if rep.role == "error":
+                err = decode(rep.payload, expect=ErrorReply)
+                raise QueryError(err.error, err.kind)
+            return decode(rep.payload, expect=reply_cls)
+        except MessageError as exc:  # the recorded answer is not what this query expects
+            if not self.divergence:
+                self.divergence = f"{where}: the recorded reply does not fit ({exc})" + self._degraded
+            raise QueryError(f"recorded reply unusable: {exc}", "failed") from None
+
+
+def check(path: str, names: list[str], out=print) -> int:
+    """0 when every named service reproduces its recorded outputs; 1 at the first divergence; 2 when a
+    service cannot be checked (not in the recording, not replayable, the recording damaged)."""
+    reader = RecordingReader(path)
+    count = sum(1 for _ in reader.messages())
+    start_ns = int(reader.last_metadata(START_METADATA).get("start_ns", 0))
+    if reader.corrupt:
+        out(f"{path}: {reader.corrupt[0]}; not checked (a damaged recording says nothing about the services; "
+            "`sculptbot recordings recover` keeps the intact chunks)")
+        return 2
+    if not count:
+        out(f"{path}: no messages")
+        return 2
+    dropped = int(reader.last_metadata(STATS_METADATA).get("dropped", 0))
+    if dropped:
+        out(f"warning: the recorder dropped {dropped} messages; what they held is reported as not checkable")
+    infos = find_infos(path)
+    for name in names:
+        if name not in infos:
+            out(f"{name}: no ServiceInfo on {INFO}/{name} in the recording (recorded services: "
+                f"{', '.join(sorted(infos)) or 'none'})")
+            return 2
+        for _log_time, info in infos[name]:
+            try:
+                chk = Check(path, info, start_ns)
+                chk.run()
+            except (Divergence, KeyError) as exc:
+                out(f"REFUSED {exc}")
+                return 2
+            if chk.divergence:
+                out(f"DIVERGENCE in {name} (instance {info.instance}): {chk.divergence}")
+                return 1
+            c = chk.counts
+            notes = ""
+            if c.cut_off:
+                notes += f", {c.cut_off} trailing emissions cut off (the instance or the recording ended)"
+            if c.unanswered:
+                notes += f", {c.unanswered} outgoing queries that reached no queryable live either"
+            if c.skipped:
+                notes += (f"; {len(c.skipped)} stretch(es) not checkable, first: {c.skipped[0]}")
+            if c.notes:
+                notes += "; " + "; ".join(c.notes)
+            out(f"OK {name} ({info.kind}, instance {info.instance}): {c.inputs} inputs, {c.queries} queries, "
+                f"{c.ticks} ticks fed as handled live; {c.outputs} outputs, {c.replies} replies and {c.outgoing} "
+                f"outgoing queries identical, {chk.errors} handler errors{notes}")
+    return 0

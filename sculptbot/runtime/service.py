@@ -1,0 +1,487 @@
+"""One way to write a service.
+
+A service declares its inputs (subscriptions), outputs (publications) and queryables, and implements
+handlers. It never touches the bus itself: it gets a Context with `publish`, `query` and `now_ns`. The same
+handlers then run three ways:
+
+- live (`run_live`): one event loop over a queue the zenoh callbacks fill, heartbeats, liveliness, signals;
+- in tests (`Harness`): feed messages and queries by hand, collect outputs, no bus at all;
+- in `replay --check`: fed from a recording, with the recording's clock.
+
+`ctx.now_ns` is event time: the publish time of the message or query being handled (the tick time for
+ticks). Services that want to be replayable take time and random seeds from their inputs only.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import queue
+import signal
+import socket
+import threading
+import time
+import traceback
+from dataclasses import dataclass
+from importlib.metadata import entry_points
+from typing import Any, Callable, ClassVar
+
+import zenoh
+
+from sculptbot.runtime.bus import HEARTBEAT, INFO, RETAINED, Bus, BusConfig, QueryError
+from sculptbot.runtime.messages import Header, MessageError, decode, encode
+from sculptbot.runtime.schemas import ErrorReply, Heartbeat, RetainedRequest, ServiceInfo
+
+RESTORE_TIMEOUT_S = 1.5  # how long a starting service waits for the custodian (none: a fresh start)
+
+
+@dataclass(frozen=True)
+class Input:
+    topic: str
+    type: type | None = None
+
+
+@dataclass(frozen=True)
+class Output:
+    """`retained`: the output carries the service's live state (its topic ends in "/state"). Live, it is
+    published with a zenoh-ext cache, so late joiners get the last one; the custodian (custodian.py) keeps it,
+    and a restarted instance gets it back at start (Service.restore) without anyone re-sending it."""
+    topic: str
+    type: type | None = None
+    retained: bool = False
+
+    def __post_init__(self):
+        if self.retained and not self.topic.endswith("/state"):
+            raise ValueError(f"a retained output's topic ends in '/state' (the custodian's key), not {self.topic!r}")
+
+
+@dataclass(frozen=True)
+class Endpoint:
+    """A queryable: requests of one type answered with replies of another."""
+    topic: str
+    request: type | None = None
+    reply: type | None = None
+
+
+class Refused(Exception):
+    """Raise from a handler to refuse a request with a clear reason (becomes an error reply)."""
+
+    def __init__(self, text: str, kind: str = "bad_request"):
+        super().__init__(text)
+        self.kind = kind
+
+
+class Pending:
+    """Return this from on_query to answer later (from a worker thread): the event loop stays free, so the
+    service can refuse or serve other requests meanwhile. The reply is `future`'s result (or its exception,
+    which becomes an error reply)."""
+
+    def __init__(self, future):
+        self.future = future
+
+
+class Service:
+    """Base class. Subclasses set `kind`, a `Config` dataclass, and the port dicts (in __init__ when the
+    topics depend on the config)."""
+    kind: ClassVar[str] = "service"
+    replayable: ClassVar[bool] = True  # outputs are a function of inputs: `replay --check` applies
+
+    @dataclass
+    class Config:
+        pass
+
+    inputs: dict[str, Input] = {}
+    outputs: dict[str, Output] = {}
+    queryables: dict[str, Endpoint] = {}
+    tick_period_s: float | None = None  # on_tick is called this often in live mode
+    heartbeat_period_s: float = 1.0
+
+    def __init__(self, config=None, name: str | None = None):
+        self.config = config if config is not None else self.Config()
+        self.name = name or self.kind
+        self.log = logging.getLogger(f"sculptbot.{self.name}")
+
+    # Handlers: override what the service needs.
+    def start(self, ctx: "Context") -> None: ...
+    def on_message(self, ctx: "Context", name: str, msg) -> None: ...
+    def on_query(self, ctx: "Context", name: str, request):
+        raise Refused(f"{self.kind} has no queryable {name!r}")
+    def on_tick(self, ctx: "Context") -> None: ...
+    def stop(self, ctx: "Context") -> None: ...
+    def restore(self, ctx: "Context", output: str, state) -> None:
+        """After start, for each retained output: adopt `state`, the last one the previous instance published
+        (the custodian kept it), or with None (nothing kept: a fresh start) publish the fresh state. Either
+        way publish it: until then the custodian still holds the previous instance's, which a crash between
+        start and restore must not lose."""
+
+    def health(self) -> tuple[str, dict]:
+        """(state, details) for the heartbeat; "degraded" when something is wrong but serving goes on."""
+        return "running", {}
+
+    @classmethod
+    def from_config_dict(cls, config: dict | None, name: str | None = None) -> "Service":
+        fields = {f.name for f in dataclasses.fields(cls.Config)}
+        unknown = set(config or {}) - fields
+        if unknown:
+            raise ValueError(f"{cls.kind}: unknown config keys {sorted(unknown)} (known: {sorted(fields)})")
+        return cls(cls.Config(**(config or {})), name=name)
+
+    def config_dict(self) -> dict:
+        return dataclasses.asdict(self.config)
+
+
+class Context:
+    """What a handler may do: publish declared outputs, query other services, read event time."""
+
+    def __init__(self, service: Service, publish: Callable, query: Callable, post: Callable | None = None):
+        self.service = service
+        self._publish, self._query = publish, query
+        self._post = post
+        self.now_ns = 0
+        self.log = service.log
+        self.causes = Causes()
+
+    def post(self, fn: Callable[["Context"], None]) -> None:
+        """Run fn(ctx) on the service's event-loop thread, in order with its other events. For work that
+        another thread (a driver callback) hands over and that must run where the handlers run (Taichi,
+        for one, compiles kernels only on the thread that initialised it). Without a loop, runs it now."""
+        if self._post is None:
+            fn(self)
+        else:
+            self._post(fn)
+
+    def publish(self, output: str, msg) -> None:
+        if output not in self.service.outputs:
+            raise KeyError(f"{self.service.kind} has no declared output {output!r}")
+        self._publish(output, self.causes.stamp(msg))
+
+    def query(self, topic: str, request, reply_cls: type | None = None, timeout: float = 10.0):
+        return self._query(topic, self.causes.mark(request), reply_cls, timeout)
+
+
+class Causes:
+    """What an instance handled since it last emitted: stamped on each output and reply as Header.cause.
+
+    Every event the Runner handles is noted (an input message by its publisher and sequence number, a query
+    by its requester and request number, start, a tick by its time); each emission takes the events noted
+    since the previous one, numbered. So the emissions of one instance, in order, list exactly the events it
+    handled up to its last emission, which `replay --check` feeds it again (see replay.py). Consecutive
+    messages of one publisher on one input are one run, so a steady stream costs one entry per emission."""
+
+    def __init__(self):
+        self.emitted = 0
+        self.events: list[list] = []
+        self._lock = threading.Lock()  # a worker thread may publish while the loop notes an event
+
+    def note(self, port: str, source: str, seq: int) -> None:
+        with self._lock:
+            last = self.events[-1] if self.events else None
+            if (last is not None and last[0] == port and last[1] == source and last[3] + 1 == seq
+                    and not port.startswith("@")):  # "@tick" and the like carry a time, not a sequence
+                last[3] = seq
+            else:
+                self.events.append([port, source, seq, seq])
+
+    def mark(self, request):
+        """An outgoing request, stamped [n, []]: made before emission n (it consumes no events). replay --check
+        uses it to find the request a stretch it could not feed ends at."""
+        with self._lock:
+            return request.with_header(Header(cause=[self.emitted + 1, []]))
+
+    def stamp(self, msg):
+        with self._lock:
+            self.emitted += 1
+            cause, self.events = [self.emitted, self.events], []
+        return msg.with_header(Header(cause=cause))
+
+
+class Runner:
+    """Decodes inputs, calls handlers, turns every failure into an error count and (for queries) an error
+    reply. Shared by the live loop, the test harness and replay checking."""
+
+    def __init__(self, service: Service, publish: Callable, query: Callable, post: Callable | None = None):
+        self.service = service
+        self.ctx = Context(service, publish, query, post)
+        self.handled = self.errors = 0
+        self.last_error = ""
+
+    def _fail(self, text: str) -> None:
+        self.errors += 1
+        self.last_error = text
+        self.service.log.error(text)
+
+    def start(self, now_ns: int) -> None:
+        """For each retained output, the last state of the previous instance from the custodian (an ordinary
+        outgoing query: a recording holds its answer, so replay restores the same), asked before
+        service.start, whose own first state would replace it; then service.start, then service.restore (with
+        None when nothing was kept)."""
+        self.ctx.now_ns = now_ns
+        self.ctx.causes.note("@start", "", now_ns)
+        kept = {}
+        for name, out in self.service.outputs.items():
+            if not out.retained:
+                continue
+            try:
+                kept[name] = self.ctx.query(f"{RETAINED}/{out.topic}",
+                                            RetainedRequest(service=self.service.name, topic=out.topic),
+                                            out.type, timeout=RESTORE_TIMEOUT_S)
+            except QueryError as exc:  # none kept ("none"), or no custodian on this bus: a fresh start
+                self.service.log.debug("no retained %s: %s", out.topic, exc)
+        self.service.start(self.ctx)
+        for name, out in self.service.outputs.items():
+            if not out.retained:
+                continue
+            if name in kept:
+                self.service.log.warning("restoring %s from the previous instance (kept by the custodian)",
+                                         out.topic)
+            self.service.restore(self.ctx, name, kept.get(name))
+
+    def message(self, name: str, payload: bytes) -> None:
+        spec = self.service.inputs[name]
+        try:
+            msg = decode(payload, expect=spec.type)
+        except MessageError as exc:
+            self._fail(f"malformed message on input {name!r} ({spec.topic}): {exc}")
+            return
+        self.ctx.now_ns = msg.header.stamp_ns
+        self.ctx.causes.note(name, msg.header.source, msg.header.seq)
+        try:
+            self.service.on_message(self.ctx, name, msg)
+            self.handled += 1
+        except Refused as exc:  # the message was refused for a reason the service gave: counted, no traceback
+            self.errors += 1
+            self.last_error = f"{name}: {exc}"
+            self.service.log.error("refused a message on %r: %s", name, exc)
+        except Exception as exc:
+            self._fail(f"handling {name!r} failed: {type(exc).__name__}: {exc}\n{traceback.format_exc()}")
+
+    def query(self, name: str, payload: bytes):
+        """Returns the reply message, or an ErrorReply."""
+        spec = self.service.queryables[name]
+        try:
+            request = decode(payload, expect=spec.request)
+        except MessageError as exc:
+            self._fail(f"malformed request on {name!r} ({spec.topic}): {exc}")
+            return ErrorReply(error=f"bad request on {spec.topic}: {exc}", kind="bad_request")
+        self.ctx.now_ns = request.header.stamp_ns
+        self.ctx.causes.note(f"?{name}", request.header.source, request.header.seq)
+        return self._answer(name, lambda: self.service.on_query(self.ctx, name, request))
+
+    def resolve(self, name: str, pending: Pending):
+        """The reply of a finished Pending (or an ErrorReply for its exception)."""
+        return self._answer(name, pending.future.result)
+
+    def _answer(self, name: str, produce: Callable):
+        """Run a handler (or collect a worker's result) and turn it into a reply: the declared reply type,
+        a Pending to answer later, or an ErrorReply (a refusal, or any failure, which is also counted)."""
+        spec = self.service.queryables[name]
+        try:
+            reply = produce()
+            if isinstance(reply, Pending):
+                return reply
+            if spec.reply is not None and not isinstance(reply, spec.reply):
+                raise TypeError(f"handler returned {type(reply).__name__}, declared {spec.reply.__name__}")
+            self.handled += 1
+        except Refused as exc:
+            self.errors += 1
+            self.last_error = str(exc)
+            reply = ErrorReply(error=str(exc), kind=exc.kind)
+        except Exception as exc:
+            self._fail(f"query {name!r} failed: {type(exc).__name__}: {exc}\n{traceback.format_exc()}")
+            reply = ErrorReply(error=f"{type(exc).__name__}: {exc}", kind="failed")
+        return self.ctx.causes.stamp(reply)
+
+    def tick(self, now_ns: int) -> None:
+        self.ctx.now_ns = now_ns
+        self.ctx.causes.note("@tick", "", now_ns)
+        try:
+            self.service.on_tick(self.ctx)
+        except Exception as exc:
+            self._fail(f"tick failed: {type(exc).__name__}: {exc}\n{traceback.format_exc()}")
+
+    def call(self, fn: Callable, now_ns: int) -> None:
+        """Run work posted with ctx.post."""
+        self.ctx.now_ns = now_ns
+        self.ctx.causes.note("@call", "", now_ns)
+        try:
+            fn(self.ctx)
+        except Exception as exc:
+            self._fail(f"posted work failed: {type(exc).__name__}: {exc}\n{traceback.format_exc()}")
+
+
+# --------------------------------------------------------------------------------------------- registry
+
+def service_kinds() -> dict[str, Any]:
+    return {ep.name: ep for ep in entry_points(group="sculptbot.services")}
+
+
+def load_service_class(kind: str) -> type[Service]:
+    kinds = service_kinds()
+    if kind not in kinds:
+        raise KeyError(f"unknown service kind {kind!r}; installed kinds: {sorted(kinds)}")
+    return kinds[kind].load()
+
+
+# --------------------------------------------------------------------------------------------- testing
+
+class Harness:
+    """Run a service's logic with no bus: feed it messages and queries, collect what it publishes.
+
+    Messages go through the real codec (encoded, then decoded by the Runner) so tests see what the bus
+    would deliver. `responders` answer the service's own outgoing queries: {topic: fn(request) -> reply}."""
+
+    def __init__(self, service: Service, responders: dict[str, Callable] | None = None, start_ns: int = 1):
+        self.service = service
+        self.responders = responders or {}
+        self.outputs: list[tuple[str, Any]] = []
+        self._seq: dict[str, int] = {}
+        self.now_ns = start_ns
+        self.runner = Runner(service, self._publish, self._query)
+        self.runner.start(start_ns)
+
+    def _publish(self, output: str, msg) -> None:
+        self._seq[output] = self._seq.get(output, 0) + 1
+        # Through the codec and back, as a subscriber would see it.
+        msg = decode(encode(msg.with_header(Header("harness", self._seq[output], self.runner.ctx.now_ns))))
+        self.outputs.append((output, msg))
+
+    def _query(self, topic, request, reply_cls, timeout):
+        if topic not in self.responders:
+            raise QueryError(f"no responder for {topic} in this harness", "timeout")
+        reply = self.responders[topic](decode(encode(request)))
+        if isinstance(reply, ErrorReply):
+            raise QueryError(reply.error, reply.kind)
+        return reply
+
+    def _stamp(self, msg, at_ns):
+        self.now_ns = at_ns if at_ns is not None else self.now_ns + 1
+        return msg.with_header(Header("test", 0, self.now_ns))
+
+    def send(self, name: str, msg, at_ns: int | None = None) -> list:
+        """Deliver one message to input `name`; return what the service published in response."""
+        return self.send_raw(name, encode(self._stamp(msg, at_ns)))
+
+    def send_raw(self, name: str, payload: bytes) -> list:
+        before = len(self.outputs)
+        self.runner.message(name, payload)
+        return self.outputs[before:]
+
+    def query(self, name: str, request, at_ns: int | None = None, wait: bool = True):
+        """Send a query; return the reply (an ErrorReply when refused or failed)."""
+        return self.query_raw(name, encode(self._stamp(request, at_ns)), wait)
+
+    def query_raw(self, name: str, payload: bytes, wait: bool = True):
+        """With wait=False a deferred (Pending) answer is returned as is, to test concurrent requests."""
+        reply = self.runner.query(name, payload)
+        if isinstance(reply, Pending):
+            if not wait:
+                return reply
+            reply = self.runner.resolve(name, reply)
+        return decode(encode(reply))
+
+    def tick(self, at_ns: int | None = None) -> list:
+        before = len(self.outputs)
+        self.now_ns = at_ns if at_ns is not None else self.now_ns + 1
+        self.runner.tick(self.now_ns)
+        return self.outputs[before:]
+
+
+# --------------------------------------------------------------------------------------------- live
+
+def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading.Event | None = None,
+             install_signals: bool = True) -> int:
+    """Serve until SIGINT/SIGTERM (or `stop` is set). One thread runs every handler, in arrival order."""
+    bus = Bus(bus_cfg or BusConfig())
+    events: queue.SimpleQueue = queue.SimpleQueue()
+    stop = stop or threading.Event()
+    log = service.log
+
+    if install_signals and threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: (stop.set(), events.put(("wake",))))
+
+    pubs = {name: bus.publisher(out.topic, out.type, retained=out.retained) for name, out in service.outputs.items()}
+    runner = Runner(service, lambda name, msg: pubs[name].put(msg),
+                    lambda topic, req, cls, timeout: bus.query(topic, req, cls, timeout),
+                    lambda fn: events.put(("call", fn)))
+
+    for name, inp in service.inputs.items():
+        bus.subscribe(inp.topic, lambda _topic, payload, name=name: events.put(("msg", name, payload)), raw=True)
+    for name, ep in service.queryables.items():
+        bus.queryable(ep.topic, lambda q, name=name: events.put(("query", name, q)))
+
+    info = ServiceInfo(service=service.name, kind=service.kind, instance=bus.instance,
+                       config=service.config_dict(),
+                       inputs={n: i.topic for n, i in service.inputs.items()},
+                       outputs={n: o.topic for n, o in service.outputs.items()},
+                       queryables={n: q.topic for n, q in service.queryables.items()},
+                       pid=os.getpid(), host=socket.gethostname())
+    info_pub = bus.publisher(f"{INFO}/{service.name}", ServiceInfo)
+    info_bytes = encode(info_pub.put(info))
+
+    info_key = bus.key(f"{INFO}/{service.name}/{bus.instance}")
+
+    def answer_info(q: zenoh.Query):  # late recorders ask for the info they missed
+        q.reply(info_key, info_bytes)  # on our own key: replies to a wildcard get are told apart by key
+        q.drop()
+    bus._declared.append(bus.session.declare_queryable(info_key, answer_info))
+    hb_pub = bus.publisher(f"{HEARTBEAT}/{service.name}/{bus.instance}", Heartbeat)
+    t0 = time.monotonic()
+    state = "starting"
+
+    def heartbeat(state_now: str):
+        health_state, details = service.health()
+        if state_now == "running":
+            state_now = health_state
+        hb_pub.put(Heartbeat(service=service.name, instance=bus.instance, kind=service.kind, state=state_now,
+                             last_error=runner.last_error[:500], uptime_s=time.monotonic() - t0,
+                             handled=runner.handled, errors=runner.errors,
+                             period_s=service.heartbeat_period_s, details=details))
+
+    heartbeat(state)
+    try:
+        runner.start(time.time_ns())
+    except Exception as exc:
+        runner._fail(f"start failed: {type(exc).__name__}: {exc}")
+        heartbeat("error")
+        bus.close()
+        return 1
+    bus.liveliness_token(service.name)
+    state = "running"
+    log.info("%s (%s) serving as %s on robot %s", service.name, service.kind, bus.instance, bus.cfg.robot)
+    next_hb = next_tick = time.monotonic()
+    try:
+        while not stop.is_set():
+            now = time.monotonic()
+            if now >= next_hb:
+                heartbeat(state)
+                next_hb = now + service.heartbeat_period_s
+            if service.tick_period_s and now >= next_tick:
+                runner.tick(time.time_ns())
+                next_tick = max(next_tick + service.tick_period_s, now)
+            wake = min(next_hb, next_tick) if service.tick_period_s else next_hb
+            try:
+                ev = events.get(timeout=max(0.0, wake - time.monotonic()))
+            except queue.Empty:
+                continue
+            if ev[0] == "msg":
+                runner.message(ev[1], ev[2])
+            elif ev[0] == "call":
+                runner.call(ev[1], time.time_ns())
+            elif ev[0] in ("query", "done"):
+                name, q = ev[1], ev[2]
+                reply = runner.query(name, q.payload) if ev[0] == "query" else runner.resolve(name, ev[3])
+                if isinstance(reply, Pending):
+                    reply.future.add_done_callback(lambda _f, n=name, q=q, p=reply: events.put(("done", n, q, p)))
+                elif isinstance(reply, ErrorReply):
+                    q.reply_error(reply.error, reply.kind, cause=reply.header.cause)
+                else:
+                    q.reply(reply)
+    finally:
+        heartbeat("stopping")
+        try:
+            service.stop(runner.ctx)
+        except Exception:
+            log.exception("stop failed")
+        bus.close()
+    return 0

@@ -1,0 +1,158 @@
+"""`sculptbot status`: which services are live, and which are hung.
+
+Two independent signals: the liveliness token (zenoh drops it about 1 ms after the process dies) and the
+heartbeat (sent from the service's main loop every `period_s`). A process hung with the GIL held, or
+stopped, keeps its token but stops heartbeating: that is STALE. Heartbeats without a token come from a
+service that is starting, stopping, or failed to start.
+"""
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from dataclasses import dataclass
+
+import zenoh
+
+from sculptbot.runtime.bus import HEARTBEAT, LIVE, Bus, add_bus_args, config_from_args
+from sculptbot.runtime.messages import MessageError, decode
+from sculptbot.runtime.schemas import Heartbeat
+
+STALE_PERIODS = 3  # no heartbeat for this many periods: stale
+DEFAULT_PERIOD_S = 1.0  # assumed for a token whose heartbeat has never been seen
+
+
+@dataclass
+class Row:
+    service: str
+    instance: str
+    kind: str = ""
+    state: str = ""
+    uptime_s: float | None = None
+    handled: int | None = None
+    errors: int | None = None
+    last_error: str = ""
+    heartbeat_age_s: float | None = None
+    live: bool = False  # holds a liveliness token
+    flag: str = ""  # "" | "STALE" | "NO TOKEN"
+
+
+def status_rows(tokens: list[tuple[str, str]], heartbeats: dict[tuple[str, str], tuple[Heartbeat, float]],
+                listened_s: float) -> list[Row]:
+    """tokens: (service, instance) pairs holding a liveliness token; heartbeats: (service, instance) ->
+    (latest Heartbeat, its age in s); listened_s: how long heartbeats were collected. Rows sorted by name."""
+    rows = []
+    for key in sorted(set(tokens) | set(heartbeats)):
+        row = Row(*key, live=key in set(tokens))
+        if key in heartbeats:
+            hb, age = heartbeats[key]
+            row.kind, row.state, row.uptime_s = hb.kind, hb.state, hb.uptime_s
+            row.handled, row.errors, row.last_error, row.heartbeat_age_s = hb.handled, hb.errors, hb.last_error, age
+            if hb.details and hb.state != "running":  # why it is degraded, e.g. {"camera": "no frames for 2 s"}
+                row.last_error = "; ".join(f"{k}: {v}" for k, v in hb.details.items()) + (
+                    f" | {hb.last_error}" if hb.last_error else "")
+            if row.live and age > STALE_PERIODS * hb.period_s:
+                row.flag = "STALE"
+            elif not row.live:
+                row.flag = "NO TOKEN"
+        else:
+            row.flag = "STALE"
+            row.last_error = f"live, but no heartbeat in {listened_s:.1f} s"
+        rows.append(row)
+    return rows
+
+
+class LiveTokens:
+    """The (service, instance) pairs holding a liveliness token, kept current by a liveliness subscriber
+    (history=True: tokens declared before it, then every appearance and disappearance).
+
+    Why not Bus.live_services() (a liveliness get): with zenoh 1.10.2 it returned an empty list, at once, for
+    about one call in five, in peer and in client mode alike, with the tokens plainly there; the subscriber
+    had them all within 0.3 s every time."""
+
+    def __init__(self, bus: Bus):
+        self.bus, self._live, self._lock = bus, set(), threading.Lock()
+        sub = bus.session.liveliness().declare_subscriber(bus.key(f"{LIVE}/**"), self._on_sample, history=True)
+        bus._declared.append(sub)  # undeclared with the bus
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        parts = self.bus.topic_of(str(sample.key_expr)).split("/")
+        if len(parts) != 3:
+            return
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._live.add((parts[1], parts[2]))
+            else:
+                self._live.discard((parts[1], parts[2]))
+
+    def current(self) -> list[tuple[str, str]]:
+        with self._lock:
+            return sorted(self._live)
+
+
+def collect(bus: Bus, timeout: float) -> tuple[list[Row], float]:
+    """Listen to heartbeats for `timeout` s, longer (up to 3 periods) while a live service has not sent one."""
+    latest: dict[tuple[str, str], tuple[Heartbeat, float]] = {}
+    lock = threading.Lock()
+
+    def on_heartbeat(_topic, payload):  # zenoh's thread: decode a small message, store, return
+        try:
+            hb = decode(payload, expect=Heartbeat)
+        except MessageError:
+            return
+        with lock:
+            latest[(hb.service, hb.instance)] = (hb, time.monotonic())
+
+    t0 = time.monotonic()
+    bus.subscribe(f"{HEARTBEAT}/**", on_heartbeat, raw=True)
+    live = LiveTokens(bus)
+    time.sleep(timeout)
+    while True:
+        tokens = live.current()
+        with lock:
+            missing = [t for t in tokens if t not in latest]
+            longest = max([hb.period_s for hb, _ in latest.values()] + [DEFAULT_PERIOD_S])
+        if not missing or time.monotonic() - t0 >= STALE_PERIODS * longest:
+            break
+        time.sleep(0.2)
+    now = time.monotonic()
+    with lock:
+        heartbeats = {k: (hb, now - at) for k, (hb, at) in latest.items()}
+    return status_rows(tokens, heartbeats, now - t0), now - t0
+
+
+def _fmt(value, spec: str) -> str:
+    return "-" if value is None else format(value, spec)
+
+
+def format_rows(rows: list[Row]) -> str:
+    head = ("SERVICE", "INSTANCE", "KIND", "STATE", "UPTIME", "HANDLED", "ERRORS", "HB AGE", "FLAG", "LAST ERROR")
+    table = [head] + [(r.service, r.instance, r.kind or "-", r.state or "-", _fmt(r.uptime_s, ".0f") + " s",
+                       _fmt(r.handled, "d"), _fmt(r.errors, "d"), _fmt(r.heartbeat_age_s, ".1f") + " s",
+                       r.flag or "ok", r.last_error.strip().splitlines()[-1][:80] if r.last_error.strip() else "")
+                      for r in rows]
+    widths = [max(len(row[i]) for row in table) for i in range(len(head))]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in table)
+
+
+def register(sub) -> None:
+    p = sub.add_parser("status", help="list live services, their heartbeats, and the stale ones")
+    p.add_argument("--timeout", type=float, default=1.5,
+                   help="seconds to listen for heartbeats (longer, up to 3 periods, while one is missing)")
+    add_bus_args(p)
+    p.set_defaults(func=cmd_status)
+
+
+def cmd_status(args) -> int:
+    cfg = config_from_args(args)
+    with Bus(cfg) as bus:
+        rows, listened = collect(bus, args.timeout)
+    if not rows:
+        print(f"no services on robot {cfg.robot!r} (listened {listened:.1f} s via {', '.join(cfg.connect)})")
+        return 0
+    print(format_rows(rows))
+    stale = [r for r in rows if r.flag == "STALE"]
+    if stale:
+        print(f"\n{len(stale)} stale: " + ", ".join(f"{r.service}/{r.instance}" for r in stale), file=sys.stderr)
+        return 1
+    return 0
