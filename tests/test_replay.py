@@ -351,3 +351,22 @@ def test_check_refuses_a_damaged_recording_and_blames_no_service(tmp_path):
     damaged.write_bytes(bytes(data))
     rc, out = _check(damaged, "doubler")
     assert rc == 2 and "corrupt at byte" in out and "DIVERGENCE" not in out, out
+
+
+def test_playback_skips_a_damaged_chunk_and_says_so(router, tmp_path):
+    path = tmp_path / "two_seconds.mcap"
+    _two_second_recording(path)
+    data = bytearray(path.read_bytes())
+    data[len(data) // 3] ^= 0xFF  # inside the one chunk
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data))
+    bus = Bus(router)
+    try:
+        found: list[str] = []
+        sent = play(bus, str(damaged), rate=20, damaged=found)
+    finally:
+        bus.close()
+    assert sent == 0 and found and "corrupt at byte" in found[0], found
+    r = subprocess.run(sculptbot_cmd("replay", str(damaged), "--rate", "20", *router.to_args()), cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "DAMAGED: corrupt at byte" in r.stderr, r.stderr
