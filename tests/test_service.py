@@ -163,3 +163,35 @@ def test_sigterm_stops_a_service_process_cleanly(router):
     finally:
         stop(proc)
         bus.close()
+
+
+def test_typed_ports_carry_their_types():
+    """A Topic or Endpoint (sculptbot/runtime/ports.py, the cell's in sculptbot/interfaces/topics.py) names a
+    port and its types once: Input(TOPIC), Output(TOPIC), queryables = {"x": ENDPOINT}, ctx.query(ENDPOINT, r)."""
+    import numpy as np
+
+    from sculptbot.interfaces import topics
+    from sculptbot.runtime.ports import Endpoint, Topic
+    from sculptbot.runtime.schemas import Numbers, Tick, Total
+    from sculptbot.runtime.service import Harness, Input, Output, Service
+
+    TICKS, TOTALS = Topic("demo/ticks", Tick), Topic("demo/totals", Total)
+    SUM = Endpoint("demo/sum", Numbers, Total)
+
+    class Relay(Service):
+        kind = "typed-relay"
+
+        def __init__(self):
+            super().__init__()
+            self.inputs, self.outputs = {"ticks": Input(TICKS)}, {"totals": Output(TOTALS)}
+
+        def on_message(self, ctx, name, msg):
+            ctx.publish("totals", ctx.query(SUM, Numbers(values=np.array([float(msg.count), msg.value]))))
+
+    relay = Relay()
+    assert relay.inputs["ticks"] == Input("demo/ticks", Tick) and relay.outputs["totals"].type is Total
+    h = Harness(relay, responders={"demo/sum": lambda req: Total(total=float(req.values.sum()),
+                                                                 count=len(req.values))})
+    out = h.send("ticks", Tick(count=2, value=0.5))
+    assert [(name, msg.total) for name, msg in out] == [("totals", 2.5)]
+    assert Output(topics.PLANNER_STATE).retained and topics.MODEL_SCORE.reply.__name__ == "ScoreReply"

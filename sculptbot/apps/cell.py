@@ -20,9 +20,11 @@ import numpy as np
 
 from sculptbot.runtime.bus import HEARTBEAT, Bus, BusConfig, QueryError
 from sculptbot.interfaces import (CameraFrame, GraspRequest, GraspResult, GroundTruth, GroundTruthRequest, Heartbeat,
-                               PlannerChoice, PlanReply, PlanRequest, PointCloud, Tick, WorldCommand, WorldReply)
+                                  PlannerChoice, PlanReply, PlanRequest, PointCloud, Tick, WorldCommand, WorldReply)
+from sculptbot.interfaces.topics import (ARM_GRASP, CAMERA_TRIGGER, CLAY_CLOUD, PLANNER_PLAN, PLANNER_STATE,
+                                         PLANNER_USE, WORLD_COMMAND, WORLD_GROUND_TRUTH, camera_frames)
 
-TRIGGER_TOPIC = "camera/trigger"
+TRIGGER_TOPIC = CAMERA_TRIGGER.topic
 
 
 RIDE_OUT_S = 180.0  # how long observe, plan and named grasps wait for a restarting service
@@ -46,10 +48,10 @@ class Cell:
         self._frames: dict[tuple[str, int], CameraFrame] = {}
         self._cv = threading.Condition()
         for cam in self.cameras:
-            self.bus.subscribe(f"camera/{cam}/frames", self._on_frame, CameraFrame)
+            self.bus.subscribe(camera_frames(cam), self._on_frame)
         self._clouds: dict[int, PointCloud] = {}
-        self.bus.subscribe("fusion/clay_cloud", self._on_cloud, PointCloud)
-        self._trigger = self.bus.publisher(TRIGGER_TOPIC, Tick)
+        self.bus.subscribe(CLAY_CLOUD, self._on_cloud)
+        self._trigger = self.bus.publisher(CAMERA_TRIGGER)
         self._round = int(time.time())  # capture rounds are unique across runs of the tool
 
     def _on_frame(self, frame: CameraFrame) -> None:
@@ -133,15 +135,14 @@ class Cell:
         """With a grasp_id the request may be sent again safely (the arm runs a named grasp once), so it
         rides out an arm that is restarting or reconnecting to its robot."""
         request = GraspRequest(action=np.asarray(action, dtype=np.float64), grasp_id=grasp_id)
-        ask = lambda: self.bus.query("arm/grasp", request, GraspResult, timeout=timeout)  # noqa: E731
-        return self._ride_out("arm/grasp", ask) if grasp_id else ask()
+        ask = lambda: self.bus.query(ARM_GRASP, request, timeout=timeout)  # noqa: E731
+        return self._ride_out(ARM_GRASP.topic, ask) if grasp_id else ask()
 
     def plan(self, state, target, step: int, seed: int = 0, timeout: float = 600.0) -> PlanReply:
         """One MPC step from the planner service (rides out a planner or model restart)."""
         request = PlanRequest(state=np.asarray(state, np.float32), target=np.asarray(target, np.float32), step=step,
                               seed=seed)
-        return self._ride_out("planner/plan",
-                              lambda: self.bus.query("planner/plan", request, PlanReply, timeout=timeout))
+        return self._ride_out(PLANNER_PLAN.topic, lambda: self.bus.query(PLANNER_PLAN, request, timeout=timeout))
 
     def _ride_out(self, what: str, call):
         """call(), retried with backoff while a service it needs is missing, restarting or busy, for up to
@@ -162,8 +163,8 @@ class Cell:
         """Switch the planner service and wait until its retained state ("planner/state") shows the choice;
         raises with the planner's reason when it refuses (an unknown planner, a bad option)."""
         seen: list[PlannerChoice] = []
-        sub = self.bus.subscribe("planner/state", seen.append, PlannerChoice, history=True)
-        pub = self.bus.publisher("planner/use", PlannerChoice)
+        sub = self.bus.subscribe(PLANNER_STATE, seen.append, history=True)
+        pub = self.bus.publisher(PLANNER_USE)
         try:
             deadline = time.monotonic() + timeout
             while time.monotonic() < deadline:
@@ -191,16 +192,16 @@ class Cell:
         return list(got.values())
 
     def world(self, command: str, name: str = "", timeout: float = 60.0, **args) -> WorldReply:
-        return self.bus.query("world/command", WorldCommand(command=command, name=name, args=args or None),
-                              WorldReply, timeout=timeout)
+        return self.bus.query(WORLD_COMMAND, WorldCommand(command=command, name=name, args=args or None),
+                              timeout=timeout)
 
     def reset(self) -> None:
         """The simulated world's start cylinder (what an in-process cell's reset() does too)."""
         self.world("reset")
 
     def ground_truth(self, surface_points: int = 4096, seed: int = 0) -> GroundTruth:
-        return self.bus.query("world/ground_truth", GroundTruthRequest(surface_points=surface_points, seed=seed),
-                              GroundTruth, timeout=30.0)
+        return self.bus.query(WORLD_GROUND_TRUTH, GroundTruthRequest(surface_points=surface_points, seed=seed),
+                              timeout=30.0)
 
     def close(self) -> None:
         self.bus.close()

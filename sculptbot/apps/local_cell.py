@@ -25,6 +25,7 @@ import numpy as np
 from sculptbot.interfaces import (ErrorReply, GraspResult, GroundTruthRequest, PlannerChoice, PlanReply, PlanRequest,
                                Tick, WorldCommand)
 from sculptbot.runtime.service import Harness
+from sculptbot.interfaces.topics import MODEL_PREDICT, MODEL_SCORE, WORLD_RENDER, WORLD_SCORE
 
 CAMERAS = ("cam0", "cam1", "cam2", "cam3")
 
@@ -39,7 +40,7 @@ class LocalCell:
         from services.world.service import WorldService
         self.world = Harness(WorldService(WorldService.Config(fidelity=fidelity, threads=threads,
                                                               simulate_robot=False)))
-        render = {"world/render": lambda req: self.world.query("render", req)}
+        render = {WORLD_RENDER.topic: lambda req: self.world.query("render", req)}
         self.cameras = [Harness(CameraService(CameraService.Config(name=c, trigger=True)), responders=render)
                         for c in CAMERAS]
         self.fusion = Harness(FusionService(FusionService.Config(cameras=list(CAMERAS))))
@@ -47,10 +48,10 @@ class LocalCell:
         self.models = {key: Harness(ModelService(ModelService.Config(weights=path)))
                        for key, path in (weights if weights is not None else {"default": ""}).items()}
         self.model_key = next(iter(self.models), None)
-        responders = {"world/score": lambda req: self.world.query("score", req)}
+        responders = {WORLD_SCORE.topic: lambda req: self.world.query("score", req)}
         if self.models:
-            responders["model/score"] = lambda req: self.models[self.model_key].query("score", req)
-            responders["model/predict"] = lambda req: self.models[self.model_key].query("predict", req)
+            responders[MODEL_SCORE.topic] = lambda req: self.models[self.model_key].query("score", req)
+            responders[MODEL_PREDICT.topic] = lambda req: self.models[self.model_key].query("predict", req)
         self.planner = Harness(PlannerService(PlannerService.Config(seed=planner_seed, max_grasps=max_grasps)),
                                responders=responders)
         self._round = 0

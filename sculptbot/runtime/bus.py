@@ -26,6 +26,7 @@ import zenoh.ext
 from sculptbot.runtime import messages
 from sculptbot.runtime.messages import Header, MessageError, decode, encode, encode_into
 from sculptbot.runtime.messages import _new_header as new_header
+from sculptbot.runtime.ports import Endpoint, Topic
 from sculptbot.runtime.schemas import ErrorReply, QueryTrace, ServiceInfo
 
 log = logging.getLogger("sculptbot.bus")
@@ -230,17 +231,23 @@ class Bus:
         return key[len(self.prefix) + 1:] if key.startswith(self.prefix + "/") else key
 
     # ----------------------------------------------------------------------------------- pub/sub
-    def publisher(self, topic: str, cls: type | None = None, retained: bool = False) -> Publisher:
-        """retained=True: a zenoh-ext advanced publisher that keeps its last sample for late joiners."""
+    def publisher(self, topic: str | Topic, cls: type | None = None, retained: bool = False) -> Publisher:
+        """retained=True: a zenoh-ext advanced publisher that keeps its last sample for late joiners. A typed
+        Topic (ports.py) brings its type and retention."""
+        if isinstance(topic, Topic):
+            topic, cls, retained = topic.topic, cls or topic.type, retained or topic.retained
         pub = Publisher(self, topic, cls, retained)
         self._declared.append(pub)
         return pub
 
-    def subscribe(self, topic: str, callback: Callable, cls: type | None = None, raw: bool = False,
+    def subscribe(self, topic: str | Topic, callback: Callable, cls: type | None = None, raw: bool = False,
                   history: bool = False):
         """callback(msg) per sample; with raw=True, callback(topic, payload_bytes). Runs on zenoh's thread:
         keep it short (enqueue and return), or the session's receive path stalls. history=True: a zenoh-ext
-        advanced subscriber that first gets what retained publishers (service.Output retained) cached."""
+        advanced subscriber that first gets what retained publishers (service.Output retained) cached. A typed
+        Topic (ports.py) brings its type."""
+        if isinstance(topic, Topic):
+            topic, cls = topic.topic, cls if cls is not None or raw else topic.type
         def on_sample(sample: zenoh.Sample):
             payload = sample.payload.to_bytes()
             if raw:
@@ -281,13 +288,16 @@ class Bus:
                 q.reply_error(f"{type(exc).__name__}: {exc}", "failed")
         return self.queryable(topic, on_query)
 
-    def query(self, topic: str, request, reply_cls: type | None = None, timeout: float = 5.0):
+    def query(self, topic: str | Endpoint, request, reply_cls: type | None = None, timeout: float = 5.0):
         """Send a typed request; return the typed reply. Raises QueryError for an error reply or no reply.
 
         A session that has just opened may not know the route to a queryable yet, and zenoh then returns
         no reply at once: such a query is re-sent until `timeout` has passed, unless after MISSING_AFTER_S
         no service at all holds a liveliness token on this robot namespace (a wrong --robot, or no cell
-        running): that fails at once, naming the namespace, instead of waiting out a long timeout."""
+        running): that fails at once, naming the namespace, instead of waiting out a long timeout. topic: a
+        name, or a typed Endpoint (ports.py: then its reply type unless reply_cls is given)."""
+        if isinstance(topic, Endpoint):
+            topic, reply_cls = topic.topic, reply_cls or topic.reply
         req = request.with_header(Header(self.instance, next(self._query_seq), self.clock(), request.header.cause))
         payload = encode(req)
         start = time.monotonic()

@@ -30,15 +30,28 @@ import zenoh
 
 from sculptbot.runtime.bus import HEARTBEAT, INFO, RETAINED, Bus, BusConfig, QueryError
 from sculptbot.runtime.messages import Header, MessageError, decode, encode
+from sculptbot.runtime.ports import Endpoint, Topic
 from sculptbot.runtime.schemas import ErrorReply, Heartbeat, RetainedRequest, ServiceInfo
 
 RESTORE_TIMEOUT_S = 1.5  # how long a starting service waits for the custodian (none: a fresh start)
 
 
+def _from_topic(port, fields: tuple[str, ...]) -> None:
+    """Input(TOPIC) / Output(TOPIC): take the topic name and types of a typed Topic (ports.py)."""
+    if isinstance(port.topic, Topic):
+        typed = port.topic
+        for name in fields:
+            object.__setattr__(port, name, getattr(typed, name))
+
+
 @dataclass(frozen=True)
 class Input:
+    """A subscription: a topic name and its type, or a typed Topic (sculptbot/interfaces/topics.py)."""
     topic: str
     type: type | None = None
+
+    def __post_init__(self):
+        _from_topic(self, ("topic", "type"))
 
 
 @dataclass(frozen=True)
@@ -51,16 +64,9 @@ class Output:
     retained: bool = False
 
     def __post_init__(self):
+        _from_topic(self, ("topic", "type", "retained"))
         if self.retained and not self.topic.endswith("/state"):
             raise ValueError(f"a retained output's topic ends in '/state' (the custodian's key), not {self.topic!r}")
-
-
-@dataclass(frozen=True)
-class Endpoint:
-    """A queryable: requests of one type answered with replies of another."""
-    topic: str
-    request: type | None = None
-    reply: type | None = None
 
 
 class Refused(Exception):
@@ -155,7 +161,10 @@ class Context:
             raise KeyError(f"{self.service.kind} has no declared output {output!r}")
         self._publish(output, self.causes.stamp(msg))
 
-    def query(self, topic: str, request, reply_cls: type | None = None, timeout: float = 10.0):
+    def query(self, topic: str | Endpoint, request, reply_cls: type | None = None, timeout: float = 10.0):
+        """topic: a name, or a typed Endpoint (then its reply type unless reply_cls is given)."""
+        if isinstance(topic, Endpoint):
+            topic, reply_cls = topic.topic, reply_cls or topic.reply
         return self._query(topic, self.causes.mark(request), reply_cls, timeout)
 
 

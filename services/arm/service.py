@@ -29,10 +29,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sculptbot.interfaces import ArmState, GraspLog, GraspRequest, GraspResult
-from sculptbot.runtime.service import Endpoint, Output, Pending, Refused, Service
+from sculptbot.interfaces import ArmState, GraspLog, GraspResult
+from sculptbot.runtime.service import Output, Pending, Refused, Service
 from services.arm.backend import ArmBackend, RobotError, quat_to_yaw_deg, wrap_yaw_deg
 from services.arm.ledger import GraspLedger
+from sculptbot.interfaces.topics import arm_grasp, arm_ledger, arm_state
 
 # Timing keys are the grasp's steps; ArmState.phase uses the schema's coarser names.
 STATE_PHASE = {"release": "open", "lift": "retreat"}
@@ -88,9 +89,8 @@ class ArmService(Service):
     def __init__(self, config=None, name=None, backend: ArmBackend | None = None):
         super().__init__(config, name)
         t = self.config.topic
-        self.queryables = {"grasp": Endpoint(f"{t}/grasp", GraspRequest, GraspResult)}
-        self.outputs = {"state": Output(f"{t}/state", ArmState),
-                        "ledger": Output(f"{t}/ledger/state", GraspLog, retained=True)}
+        self.queryables = {"grasp": arm_grasp(t)}
+        self.outputs = {"state": Output(arm_state(t)), "ledger": Output(arm_ledger(t))}
         self.ledger = GraspLedger()
         self.backend = backend or make_backend(self.config)
         self._lock = threading.Lock()  # one user of the robot at a time: a grasp, or a (re)connection

@@ -16,11 +16,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sculptbot.interfaces import CameraFrame, CameraIntrinsics, Tick
+from sculptbot.interfaces import CameraIntrinsics
 from sculptbot.runtime.service import Input, Output, Service
 from services.camera.backend import CameraBackend
+from sculptbot.interfaces.topics import CAMERA_TRIGGER, camera_frames
 
-TRIGGER_TOPIC = "camera/trigger"
+TRIGGER_TOPIC = CAMERA_TRIGGER.topic
 BACKENDS = ("sim", "realsense")
 
 
@@ -53,9 +54,9 @@ class CameraService(Service):
         c = self.config
         if c.backend not in BACKENDS:
             raise ValueError(f"camera backend {c.backend!r} unknown (one of {BACKENDS})")
-        self.outputs = {"frames": Output(f"camera/{c.name}/frames", CameraFrame)}
+        self.outputs = {"frames": Output(camera_frames(c.name))}
         if c.trigger:
-            self.inputs = {"trigger": Input(TRIGGER_TOPIC, Tick)}
+            self.inputs = {"trigger": Input(CAMERA_TRIGGER)}
         else:
             self.tick_period_s = 1.0 / c.fps
         self.backend: CameraBackend | None = None

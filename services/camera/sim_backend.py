@@ -10,8 +10,9 @@ import numpy as np
 from sculptbot.runtime.bus import QueryError
 from sculptbot.interfaces import CameraFrame, CameraIntrinsics, RenderRequest
 from services.camera.backend import CameraBackend
+from sculptbot.interfaces.topics import WORLD_RENDER
 
-RENDER_TOPIC = "world/render"
+RENDER_TOPIC = WORLD_RENDER.topic
 
 
 def frame_seed(base: int, camera: str, frame: int) -> int:

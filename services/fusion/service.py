@@ -26,10 +26,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sculptbot.interfaces import CameraFrame, PointCloud, Tick
+from sculptbot.interfaces import PointCloud, Tick
 from sculptbot.runtime.service import Input, Output, Service
 from services.fusion import DEFAULT_CALIBRATION, calibrate
 from services.fusion.pipeline import FusionError, Params, Stage, View, fuse
+from sculptbot.interfaces.topics import CAMERA_TRIGGER, CLAY_CLOUD, SCENE_CLOUD, camera_frames
 
 
 class FusionService(Service):
@@ -52,7 +53,7 @@ class FusionService(Service):
         voxel: float = 0.0015
         n_points: int = 2048
         seed: int = 0
-        trigger_topic: str = "camera/trigger"
+        trigger_topic: str = CAMERA_TRIGGER.topic
 
     def __init__(self, config=None, name=None):
         super().__init__(config, name)
@@ -65,11 +66,11 @@ class FusionService(Service):
             raise FusionError(f"no calibrated pose for {missing} (calibration has {sorted(self.poses)})")
         self.params = Params(stage=Stage(), lab_min=tuple(c.lab_min), lab_max=tuple(c.lab_max),
                              voxel=c.voxel, n_points=c.n_points, seed=c.seed)
-        self.inputs = {f"frames/{cam}": Input(f"camera/{cam}/frames", CameraFrame) for cam in c.cameras}
+        self.inputs = {f"frames/{cam}": Input(camera_frames(cam)) for cam in c.cameras}
         self.inputs["trigger"] = Input(c.trigger_topic, Tick)
-        self.outputs = {"clay_cloud": Output("fusion/clay_cloud", PointCloud)}
+        self.outputs = {"clay_cloud": Output(CLAY_CLOUD)}
         if c.publish_scene:
-            self.outputs["scene_cloud"] = Output("fusion/scene_cloud", PointCloud)
+            self.outputs["scene_cloud"] = Output(SCENE_CLOUD)
         self.pending: dict[int, dict] = {}  # round -> {"first_ns": int, "frames": {camera: CameraFrame}}
         self.last_closed = -1
         self.last_capture_ns = 0  # latest capture time among the frames of closed rounds

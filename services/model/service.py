@@ -19,7 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from sculptbot.interfaces import PredictReply, PredictRequest, ScoreReply, ScoreRequest
-from sculptbot.runtime.service import Endpoint, Refused, Service
+from sculptbot.runtime.service import Refused, Service
+from sculptbot.interfaces.topics import MODEL_PREDICT, MODEL_SCORE
 
 SCORE_POINTS = {512: 4, 1024: 2, 2048: 1}   # CD resolution -> stride over each patch's 32 decoded points
 NOOP_POOL, NOOP_POOL_SEED, MAX_NOOP_PROBES = 2000, 20261217, 512   # the no-contact probes of ScoreRequest
@@ -38,8 +39,7 @@ class ModelService(Service):
 
     def __init__(self, config=None, name=None):
         super().__init__(config, name)
-        self.queryables = {"predict": Endpoint("model/predict", PredictRequest, PredictReply),
-                           "score": Endpoint("model/score", ScoreRequest, ScoreReply)}
+        self.queryables = {"predict": MODEL_PREDICT, "score": MODEL_SCORE}
         self.model = None
         self.model_name = ""
 

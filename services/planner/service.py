@@ -25,9 +25,10 @@ import numpy as np
 from sculptbot.runtime.bus import QueryError
 from sculptbot.interfaces import (PlannerChoice, PlanReply, PlanRequest, PredictReply, PredictRequest, ScoreReply,
                                ScoreRequest)
-from sculptbot.runtime.service import Endpoint, Input, Output, Refused, Service
+from sculptbot.runtime.service import Input, Output, Refused, Service
 from services.planner.planners import Planner, Searched, load_planner
 from services.planner.samplers import clip_actions
+from sculptbot.interfaces.topics import MODEL_PREDICT, MODEL_SCORE, PLANNER_PLAN, PLANNER_STATE, PLANNER_USE
 
 
 def _passing_on(exc: QueryError) -> str:
@@ -51,9 +52,9 @@ class PlannerService(Service):
 
     def __init__(self, config=None, name=None):
         super().__init__(config, name)
-        self.inputs = {"use": Input("planner/use", PlannerChoice)}
-        self.outputs = {"state": Output("planner/state", PlannerChoice, retained=True)}
-        self.queryables = {"plan": Endpoint("planner/plan", PlanRequest, PlanReply)}
+        self.inputs = {"use": Input(PLANNER_USE)}
+        self.outputs = {"state": Output(PLANNER_STATE)}
+        self.queryables = {"plan": PLANNER_PLAN}
         # Fail at construction on a bad config: a service that cannot plan should not start.
         options = dict(self.config.options or {})
         if self.config.samples is not None:
@@ -137,7 +138,7 @@ class PlannerService(Service):
 
     def _search(self, ctx, state, target, rng, points) -> Searched:
         probes = int(getattr(self.planner, "noop_probes", 0))
-        model = ModelAccess(lambda s, a, noop=False: self._score(ctx, "model/score", s, target, a, points,
+        model = ModelAccess(lambda s, a, noop=False: self._score(ctx, MODEL_SCORE.topic, s, target, a, points,
                                                                  probes if noop else 0),
                             lambda s, a: self._predict(ctx, s, a), use_noop=probes > 0)
         found = self.planner.search(state, target, rng, dict(self.options), model)
@@ -153,7 +154,7 @@ class PlannerService(Service):
 
     def _predict(self, ctx, state, actions) -> np.ndarray:
         try:
-            reply = ctx.query("model/predict", PredictRequest(state=np.asarray(state, np.float32),
+            reply = ctx.query(MODEL_PREDICT, PredictRequest(state=np.asarray(state, np.float32),
                                                               actions=np.asarray(actions, np.float64)),
                               PredictReply, self.config.score_timeout_s)
         except QueryError as exc:

@@ -31,9 +31,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from sculptbot.interfaces.chamfer import chamfer_scaled
-from sculptbot.interfaces import (CameraFrame, ClayState, GraspResult, GroundTruth, GroundTruthRequest,
-                               RenderRequest, ScoreReply, ScoreRequest, WorldCommand, WorldReply)
-from sculptbot.runtime.service import Endpoint, Output, Refused, Service
+from sculptbot.interfaces import (CameraFrame, ClayState, GraspResult, GroundTruth, RenderRequest, ScoreReply,
+                                  ScoreRequest, WorldCommand, WorldReply)
+from sculptbot.runtime.service import Output, Refused, Service
+from sculptbot.interfaces.topics import WORLD_COMMAND, WORLD_GROUND_TRUTH, WORLD_RENDER, WORLD_SCORE, WORLD_SQUEEZES, WORLD_STATE
 
 
 class WorldService(Service):
@@ -53,13 +54,10 @@ class WorldService(Service):
     def __init__(self, config=None, name=None):
         super().__init__(config, name)
         self.queryables = {
-            "render": Endpoint("world/render", RenderRequest, CameraFrame),
-            "ground_truth": Endpoint("world/ground_truth", GroundTruthRequest, GroundTruth),
-            "command": Endpoint("world/command", WorldCommand, WorldReply),
-            "score": Endpoint("world/score", ScoreRequest, ScoreReply),
+            "render": WORLD_RENDER, "ground_truth": WORLD_GROUND_TRUTH, "command": WORLD_COMMAND,
+            "score": WORLD_SCORE,
         }
-        self.outputs = {"squeezes": Output("world/squeezes", GraspResult),
-                        "state": Output("world/state", ClayState, retained=True)}
+        self.outputs = {"squeezes": Output(WORLD_SQUEEZES), "state": Output(WORLD_STATE)}
         self.heartbeat_period_s = 1.0
         # The clay is touched by the event loop (queries) and by the robot's squeeze dispatcher thread.
         self._clay_lock = threading.Lock()

@@ -16,6 +16,7 @@ import time
 import numpy as np
 
 from sculptbot.runtime.bus import add_bus_args, config_from_args
+from sculptbot.interfaces.topics import CAMERA_TRIGGER, WORLD_COMMAND, camera_frames
 
 
 def register(sub) -> None:
@@ -131,7 +132,7 @@ def cmd_calibrate(args) -> int:
 
 def _calibrate(args, bus) -> int:
     from sculptbot.runtime.bus import QueryError
-    from sculptbot.interfaces import CameraFrame, Tick, WorldCommand, WorldReply
+    from sculptbot.interfaces import WorldCommand, WorldReply
     from services.fusion import calibrate
     from services.fusion.pipeline import FusionError
     from services.world import scene
@@ -145,15 +146,15 @@ def _calibrate(args, bus) -> int:
         seen[0] = max(seen[0], int(msg.frame))
         frames.put(msg)
     for cam in cams:
-        bus.subscribe(f"camera/{cam}/frames", on_frame, CameraFrame)
-    bus.subscribe("camera/trigger", lambda t: seen.__setitem__(0, max(seen[0], int(t.count))), Tick)
-    trigger = bus.publisher("camera/trigger", Tick)
+        bus.subscribe(camera_frames(cam), on_frame)
+    bus.subscribe(CAMERA_TRIGGER, lambda t: seen.__setitem__(0, max(seen[0], int(t.count))))
+    trigger = bus.publisher(CAMERA_TRIGGER)
 
     def world(command: str, **kw) -> WorldReply:
         deadline = time.monotonic() + args.wait_services
         while True:  # the world may still be starting: its queryable can answer "Timeout" until it serves
             try:
-                reply = bus.query("world/command", WorldCommand(command=command, args=kw or None), WorldReply, 5.0)
+                reply = bus.query(WORLD_COMMAND, WorldCommand(command=command, args=kw or None), timeout=5.0)
                 break
             except QueryError as exc:
                 if exc.kind == "bad_request" or time.monotonic() > deadline:

@@ -11,6 +11,7 @@ import yaml
 
 from sculptbot.runtime.bus import HEARTBEAT, add_bus_args, config_from_args
 from sculptbot.runtime.messages import decode
+from sculptbot.interfaces.topics import PLANNER_USE
 
 
 def register(sub) -> None:
@@ -61,7 +62,7 @@ def cmd_use(args) -> int:
     beats: queue.SimpleQueue = queue.SimpleQueue()
     with Bus(config_from_args(args)) as bus:
         bus.subscribe(f"{HEARTBEAT}/**", lambda _t, payload: beats.put(payload), raw=True)
-        pub = bus.publisher("planner/use", PlannerChoice)
+        pub = bus.publisher(PLANNER_USE)
         time.sleep(1.0)  # let the planner service's subscription reach this new publisher
         sent = pub.put(PlannerChoice(planner=args.name, options=options or None))
         deadline = time.monotonic() + args.wait

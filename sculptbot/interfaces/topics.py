@@ -1,0 +1,56 @@
+"""Every topic and endpoint of the cell, typed, written once (sculptbot/runtime/ports.py). Services declare
+their ports with these and callers use them, e.g. `bus.query(MODEL_SCORE, request)`, so a topic's name and
+its types live in one place. Topics are relative to the robot namespace (sculptbot/<robot>/...)."""
+from __future__ import annotations
+
+from sculptbot.interfaces.model import PredictReply, PredictRequest, ScoreReply, ScoreRequest
+from sculptbot.interfaces.planner import PlannerChoice, PlanReply, PlanRequest
+from sculptbot.interfaces.world import (ArmState, CameraFrame, ClayState, GraspLog, GraspRequest, GraspResult,
+                                        GroundTruth, GroundTruthRequest, PointCloud, RenderRequest, WorldCommand,
+                                        WorldReply)
+from sculptbot.runtime.ports import Endpoint, Topic
+from sculptbot.runtime.schemas import Tick
+
+# Cameras and fusion.
+CAMERA_TRIGGER = Topic("camera/trigger", Tick)  # one capture round per Tick; its count numbers the round
+
+
+def camera_frames(camera: str) -> Topic:
+    return Topic(f"camera/{camera}/frames", CameraFrame)
+
+
+CLAY_CLOUD = Topic("fusion/clay_cloud", PointCloud)
+SCENE_CLOUD = Topic("fusion/scene_cloud", PointCloud)
+
+# The model.
+MODEL_PREDICT = Endpoint("model/predict", PredictRequest, PredictReply)
+MODEL_SCORE = Endpoint("model/score", ScoreRequest, ScoreReply)
+
+# The planner.
+PLANNER_PLAN = Endpoint("planner/plan", PlanRequest, PlanReply)
+PLANNER_USE = Topic("planner/use", PlannerChoice)
+PLANNER_STATE = Topic("planner/state", PlannerChoice, retained=True)
+
+# The simulated world.
+WORLD_RENDER = Endpoint("world/render", RenderRequest, CameraFrame)
+WORLD_GROUND_TRUTH = Endpoint("world/ground_truth", GroundTruthRequest, GroundTruth)
+WORLD_COMMAND = Endpoint("world/command", WorldCommand, WorldReply)
+WORLD_SCORE = Endpoint("world/score", ScoreRequest, ScoreReply)
+WORLD_SQUEEZES = Topic("world/squeezes", GraspResult)
+WORLD_STATE = Topic("world/state", ClayState, retained=True)
+
+
+# The arm: its topics sit under the arm service's `topic` prefix ("arm" by default).
+def arm_grasp(prefix: str = "arm") -> Endpoint:
+    return Endpoint(f"{prefix}/grasp", GraspRequest, GraspResult)
+
+
+def arm_state(prefix: str = "arm") -> Topic:
+    return Topic(f"{prefix}/state", ArmState)
+
+
+def arm_ledger(prefix: str = "arm") -> Topic:
+    return Topic(f"{prefix}/ledger/state", GraspLog, retained=True)
+
+
+ARM_GRASP = arm_grasp()

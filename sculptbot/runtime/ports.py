@@ -1,0 +1,28 @@
+"""Typed ports: a topic with its message type, an endpoint with its request and reply types. The domain's
+are declared once (sculptbot/interfaces/topics.py) and used by callers and services alike: a call reads
+`bus.query(MODEL_SCORE, request)`, a service declares `queryables = {"score": MODEL_SCORE}` and
+`inputs = {"trigger": Input(CAMERA_TRIGGER)}`."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Topic:
+    """A pub/sub topic and what travels on it. `retained`: a service's live state (service.Output)."""
+    topic: str
+    type: type | None = None
+    retained: bool = False
+
+
+@dataclass(frozen=True)
+class Endpoint:
+    """A queryable: requests of one type answered with replies of another."""
+    topic: str
+    request: type | None = None
+    reply: type | None = None
+
+
+def topic_of(port) -> str:
+    """The topic name of a port or of a plain string."""
+    return port if isinstance(port, str) else port.topic
