@@ -21,6 +21,7 @@ import numpy as np
 from sculptbot.interfaces import PredictReply, PredictRequest, ScoreReply, ScoreRequest
 from sculptbot.runtime.service import Refused, Service
 from sculptbot.interfaces.topics import MODEL_PREDICT, MODEL_SCORE
+from sculptbot.interfaces.cloud import checked_cloud
 
 SCORE_POINTS = {512: 4, 1024: 2, 2048: 1}   # CD resolution -> stride over each patch's 32 decoded points
 NOOP_POOL, NOOP_POOL_SEED, MAX_NOOP_PROBES = 2000, 20261217, 512   # the no-contact probes of ScoreRequest
@@ -153,14 +154,7 @@ def _noop_pool():
 
 def _cloud(points: np.ndarray, what: str, min_points: int):
     import torch
-    p = np.asarray(points)
-    if p.ndim != 2 or p.shape[1] != 3:
-        raise Refused(f"{what} must be (N, 3), got {p.shape}")
-    if len(p) < min_points:
-        raise Refused(f"{what} has {len(p)} points; needs at least {min_points}")
-    if not np.isfinite(p).all():
-        raise Refused(f"{what} contains NaN or inf")
-    return torch.from_numpy(np.array(p, np.float32))
+    return torch.from_numpy(checked_cloud(points, what, min_points))
 
 
 def _reduce(cloud, n: int, fps):

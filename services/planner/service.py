@@ -29,6 +29,7 @@ from sculptbot.runtime.service import Input, Output, Refused, Service
 from services.planner.planners import Planner, Searched, load_planner
 from services.planner.samplers import clip_actions
 from sculptbot.interfaces.topics import MODEL_PREDICT, MODEL_SCORE, PLANNER_PLAN, PLANNER_STATE, PLANNER_USE
+from sculptbot.interfaces.cloud import checked_cloud
 
 
 def _passing_on(exc: QueryError) -> str:
@@ -210,11 +211,4 @@ class ModelAccess:
 
 
 def _cloud(points, what: str) -> np.ndarray:
-    p = np.asarray(points)
-    if p.ndim != 2 or p.shape[1] != 3:
-        raise Refused(f"{what} must be (N, 3), got {p.shape}")
-    if len(p) < 64:
-        raise Refused(f"{what} has {len(p)} points; needs at least 64")
-    if not np.isfinite(p).all():
-        raise Refused(f"{what} contains NaN or inf")
-    return np.asarray(p, np.float32)
+    return checked_cloud(points, what)
