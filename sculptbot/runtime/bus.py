@@ -25,7 +25,7 @@ import zenoh.ext
 
 from sculptbot.runtime import messages
 from sculptbot.runtime.messages import Header, MessageError, decode, encode, encode_into
-from sculptbot.runtime.messages import _new_header as new_header
+from sculptbot.runtime.messages import new_header
 from sculptbot.runtime.ports import Endpoint, Topic
 from sculptbot.runtime.schemas import ErrorReply, QueryTrace, ServiceInfo
 
@@ -354,6 +354,11 @@ class Bus:
                 pub = self._trace_pubs[topic] = self.publisher(f"{TRACE}/{topic}", QueryTrace)
             pub.put(QueryTrace(key=topic, role=role, request_source=request_header.source,
                                            request_seq=request_header.seq, payload=payload))
+
+    def keep(self, declared):
+        """Hold a zenoh declaration made on self.session (a raw queryable, a subscriber): undeclared by close()."""
+        self._declared.append(declared)
+        return declared
 
     def liveliness_token(self, service: str):
         token = self.session.liveliness().declare_token(self.key(f"{LIVE}/{service}/{self.instance}"))

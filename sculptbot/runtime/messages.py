@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import io
 import math
 import struct
 import threading
@@ -154,7 +155,7 @@ def _plain_fields(cls) -> bool:
                     for f in cls.__dataclass_fields__.values()))
 
 
-def _new_header(source, seq, stamp_ns, cause=()) -> Header:
+def new_header(source, seq, stamp_ns, cause=()) -> Header:
     h = object.__new__(Header)  # a frozen dataclass: __init__ goes through object.__setattr__ four times
     h.__dict__.update(source=source, seq=seq, stamp_ns=stamp_ns, cause=cause)
     return h
@@ -175,7 +176,7 @@ def check_header(hdr) -> Header:
             or not all(isinstance(x, int) and not isinstance(x, bool) for x in hdr[1:3])
             or (len(hdr) == 4 and not _valid_cause(hdr[3]))):
         raise MessageError(f"bad message header {hdr!r}")
-    return _new_header(*hdr)
+    return new_header(*hdr)
 
 
 @dataclass
@@ -597,7 +598,7 @@ def decode(data: bytes | bytearray | memoryview, expect: type | None = None):
             or type(hdr[1]) is not int or type(hdr[2]) is not int):
         header = check_header(hdr)  # the slow path: a cause, or something wrong
     else:
-        header = _new_header(*hdr)
+        header = new_header(*hdr)
     try:
         cls = _REGISTRY[(schema, version)]
     except (KeyError, TypeError):
@@ -608,20 +609,26 @@ def decode(data: bytes | bytearray | memoryview, expect: type | None = None):
 
 
 def peek_schema(data: bytes) -> tuple[str, int, Header]:
-    """Schema, version and header of a payload, without unpacking the body (no array is copied)."""
+    """Schema, version and header of a payload without unpacking its body. encode() writes schema, version
+    and header before the body, so reading map entries until those three are seen touches only the first few
+    hundred bytes (unpacking all of a camera frame costs 0.2 ms, on the recorder's hot path)."""
+    unpacker = msgpack.Unpacker(io.BytesIO(data), raw=False, read_size=1024, max_buffer_size=len(data) + 1024,
+                                strict_map_key=True)
+    found: dict = {}
     try:
-        unpacker = msgpack.Unpacker(raw=False, strict_map_key=True)
-        unpacker.feed(data)
-        found = {}
         for _ in range(unpacker.read_map_header()):
             key = unpacker.unpack()
-            if key in ("schema", "version", "header"):
+            if key in ("schema", "version", "header") and len(found) < 3:
                 found[key] = unpacker.unpack()
+                if len(found) == 3:
+                    break
             else:
                 unpacker.skip()
         return found["schema"], found["version"], check_header(found["header"])
-    except Exception:
-        raise MessageError("payload is not a SculptBot message") from None
+    except MessageError:
+        raise
+    except Exception as exc:  # not a map, missing keys, malformed or truncated msgpack
+        raise MessageError(f"payload is not a SculptBot message ({type(exc).__name__}: {exc})") from None
 
 
 # ---------------------------------------------------------------------------------------------- JSON schema

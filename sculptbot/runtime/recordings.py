@@ -23,7 +23,6 @@ import sys
 from dataclasses import dataclass
 from typing import Iterator
 
-import msgpack
 import zenoh
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
@@ -33,7 +32,7 @@ from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from sculptbot.runtime import messages, schemas  # noqa: F401  (the runtime's types; others load on lookup)
-from sculptbot.runtime.messages import Header, MessageError
+from sculptbot.runtime.messages import MessageError
 
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
@@ -69,29 +68,7 @@ class TopicFilter:
 
 # ------------------------------------------------------------------------------------------- writing
 
-def peek_header(payload: bytes) -> tuple[str, int, Header]:
-    """Schema, version and header of a payload without unpacking its body.
-
-    messages.peek_schema unpacks the whole payload (every array's bytes copied): 0.2 ms for a camera frame,
-    on the recorder's hot path. encode() writes schema, version and header before the body, so reading map
-    entries until those three are seen touches only the first few hundred bytes."""
-    unpacker = msgpack.Unpacker(io.BytesIO(payload), raw=False, read_size=1024, max_buffer_size=len(payload) + 1024,
-                                strict_map_key=True)
-    found: dict = {}
-    try:
-        for _ in range(unpacker.read_map_header()):
-            key = unpacker.unpack()
-            if key in ("schema", "version", "header") and len(found) < 3:
-                found[key] = unpacker.unpack()
-                if len(found) == 3:
-                    break
-            else:
-                unpacker.skip()
-        return found["schema"], found["version"], messages.check_header(found["header"])
-    except MessageError:
-        raise
-    except Exception as exc:  # not a map, missing keys, malformed or truncated msgpack
-        raise MessageError(f"payload is not a SculptBot message ({type(exc).__name__}: {exc})") from None
+peek_header = messages.peek_schema  # schema, version and header without unpacking the body
 
 
 def _header_fields(payload: bytes):

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sculptbot.runtime.messages import INT64, Message, array_field, bounded, mapping, message, text
+from sculptbot.runtime.messages import INT64, Message, array_field, bounded, message, text
 
 __all__ = ["Heartbeat", "ServiceInfo", "QueryTrace", "ErrorReply", "Tick", "Numbers", "Total",
            "RetainedRequest"]

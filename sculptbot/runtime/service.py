@@ -433,7 +433,7 @@ def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading
     def answer_info(q: zenoh.Query):  # late recorders ask for the info they missed
         q.reply(info_key, info_bytes)  # on our own key: replies to a wildcard get are told apart by key
         q.drop()
-    bus._declared.append(bus.session.declare_queryable(info_key, answer_info))
+    bus.keep(bus.session.declare_queryable(info_key, answer_info))
     hb_pub = bus.publisher(f"{HEARTBEAT}/{service.name}/{bus.instance}", Heartbeat)
     t0 = time.monotonic()
     state = "starting"

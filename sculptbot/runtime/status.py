@@ -73,7 +73,7 @@ class LiveTokens:
     def __init__(self, bus: Bus):
         self.bus, self._live, self._lock = bus, set(), threading.Lock()
         sub = bus.session.liveliness().declare_subscriber(bus.key(f"{LIVE}/**"), self._on_sample, history=True)
-        bus._declared.append(sub)  # undeclared with the bus
+        bus.keep(sub)  # undeclared with the bus
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         parts = self.bus.topic_of(str(sample.key_expr)).split("/")
