@@ -213,13 +213,11 @@ def test_training_learns_resumes_exactly_and_table_one(files, tmp_path):
     assert torch.equal(model.predict(model.encode_state(st), acts), again.predict(again.encode_state(st), acts))
 
 
-def test_cli_mirrors_the_training_defaults():
-    from dataclasses import asdict
-
+def test_cli_takes_the_training_defaults_from_the_config():
     from sculptbot.apps.cli import build_parser
-    from sculptbot.apps.commands.train import _DYNAMICS_ARGS
-    from services.model.train_dynamics import TrainConfig
-    assert _DYNAMICS_ARGS == asdict(TrainConfig())
+    from services.model.configs import TrainConfig
+    args = build_parser("train").parse_args(["train", "dynamics"])  # every flag is a TrainConfig field
+    assert all(getattr(args, k) == v for k, v in TrainConfig().__dict__.items())
     args = build_parser("train").parse_args(["train", "dynamics", "--centroids", "gt", "--steps", "5"])
     assert args.centroids == "gt" and args.steps == 5
     args = build_parser("eval").parse_args(["eval", "dynamics", "--model", "a=x.pt"])

@@ -24,7 +24,7 @@ from sculptbot.interfaces.action import in_range, wrap_yaw
 from sculptbot.interfaces.cell import STAGE_CENTER as STAGE_XY
 from sculptbot.interfaces.cell import STAGE_TOP  # noqa: F401
 
-ROTATIONS = 60
+from services.model.configs import ROTATIONS  # noqa: E402
 ROT_STEP_DEG = 6.0
 CLOUD_KEYS = ("states", "next_states", "gt_states", "gt_next")
 REQUIRED = ("states", "next_states", "actions", "trajectory")

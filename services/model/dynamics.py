@@ -22,9 +22,7 @@ LeakyReLU is increasing, max_j act(W_a x_j + c_i) = act(max_j W_a x_j + c_i): pe
 """
 from __future__ import annotations
 
-import dataclasses
 import hashlib
-from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -35,6 +33,7 @@ from services.model.approximator import FINGER_HEIGHT, ApproximatorConfig, knn_e
 from services.model.dataset import ACTION_HI, ACTION_LO
 from services.model.dvae import DiscreteVAE, DVAEConfig, _fold_bn
 from services.model.geometry import gather_points, knn, normalize_unit_sphere, square_distance
+from services.model.configs import DynamicsConfig  # noqa: F401  (torch-free: the CLI reads it)
 
 WEIGHTS_DIR = Path(__file__).parent / "weights"
 DEFAULT_WEIGHTS = WEIGHTS_DIR / "dynamics_approx.pt"
@@ -43,17 +42,6 @@ TOKENIZER_FALLBACK = Path("out/tokenizer/ckpt-last.pth")
 SCALED_ORIGIN = torch.tensor([0.6, 0.0, 0.24])   # the planner's frame: (p - origin) * 10
 GEOM_DIMS = 17
 CENTROID_MODES = ("approximator", "gt")
-
-
-@dataclass(frozen=True)
-class DynamicsConfig:
-    width: int = 48       # edge-conv width
-    layers: int = 3
-    hidden: int = 96      # head
-    k: int = 4            # graph on the next centres, self included (the paper's k)
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
 
 
 class TokenPredictor(nn.Module):

@@ -20,7 +20,7 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -35,29 +35,7 @@ from services.model.geometry import chamfer_l1, farthest_point_sample, gather_po
 from services.model.runlog import open_run_log
 
 
-@dataclass
-class TrainConfig:
-    data: str = "data/random.npz"
-    trajectories: int = 0               # > 0: only the file's first this many trajectories (data-size curves)
-    centroids: str = "approximator"     # next centres in training: "approximator" or "gt" (teacher forcing)
-    steps: int = 2500
-    batch: int = 16
-    lr: float = 1e-3
-    min_lr: float = 1e-5
-    clip: float = 20.0                  # the paper's gradient clip
-    whole_weight: float = 1.0           # whole-cloud CD-L1 term (0: the paper's patch loss only)
-    centre_weight: float = 1.0          # corrected centres vs the true next centres
-    seed: int = 0
-    split_seed: int = 0
-    test_fraction: float = 0.2
-    rotations: int = ds.ROTATIONS
-    width: int = DynamicsConfig.width
-    layers: int = DynamicsConfig.layers
-    hidden: int = DynamicsConfig.hidden
-    tokenizer: str = ""                 # default: the committed tokenizer, else the pretraining checkpoint
-    ckpt_every_s: float = 120.0
-    threads: int = 1
-    out: str = "out/dynamics/approximator"
+from services.model.configs import TrainConfig  # noqa: E402,F401  (torch-free: the CLI builds its flags from it)
 
 
 def learning_rate(cfg: TrainConfig, step: int) -> float:

@@ -2,6 +2,7 @@
 resume from `<out>/ckpt-last.pth`; run them under nice."""
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import fields
 
@@ -42,17 +43,10 @@ def cmd_tokenizer(args) -> int:
     return 0
 
 
-# Defaults mirrored from services.model.train_dynamics.TrainConfig (checked by tests/test_dynamics.py), so
-# building the parser does not import torch.
-_DYNAMICS_ARGS = {"data": "data/random.npz", "trajectories": 0, "centroids": "approximator", "steps": 2500, "batch": 16, "lr": 1e-3,
-                  "min_lr": 1e-5, "clip": 20.0, "whole_weight": 1.0, "centre_weight": 1.0, "seed": 0,
-                  "split_seed": 0, "test_fraction": 0.2, "rotations": 60, "width": 48, "layers": 3, "hidden": 96,
-                  "tokenizer": "", "ckpt_every_s": 120.0, "threads": 1, "out": "out/dynamics/approximator"}
-
-
 def _register_dynamics(tsub) -> None:
     p = tsub.add_parser("dynamics", help="train the latent dynamics model (DGCNN token predictor)")
-    for name, default in _DYNAMICS_ARGS.items():
+    from services.model.configs import TrainConfig  # torch-free: the flags are its fields
+    for name, default in dataclasses.asdict(TrainConfig()).items():
         kw = {"choices": ["approximator", "gt"]} if name == "centroids" else {}
         p.add_argument("--" + name.replace("_", "-"), type=type(default), default=default,
                        help=f"(default {default!r})", **kw)
@@ -66,7 +60,7 @@ def cmd_dynamics(args) -> int:
     from pathlib import Path
 
     from services.model.train_dynamics import TrainConfig, export, train
-    cfg = TrainConfig(**{name: getattr(args, name) for name in _DYNAMICS_ARGS})
+    cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
     ckpt = train(cfg, progress=not args.no_progress, stop_at=args.stop_at)
     if args.export:
         export(ckpt, Path(args.export))
