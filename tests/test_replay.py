@@ -13,7 +13,7 @@ import pytest
 from sculptbot.runtime.bus import Bus
 from sculptbot.runtime.messages import Header, decode, encode
 from sculptbot.runtime.recordings import RecordingReader, RecordingWriter
-from sculptbot.runtime.replay import check, play
+from sculptbot.runtime.replay import PlayOptions, check, play
 from sculptbot.interfaces import Heartbeat, QueryTrace, Tick
 from tests.conftest import ROOT, sculptbot_cmd, start, stop
 from tests.test_recorder import python, start_recorder, stop_recorder, wait_live
@@ -67,7 +67,7 @@ def test_replay_loops_until_stopped(router, tmp_path):
     try:
         timer = threading.Timer(1.2, stop_event.set)  # 10x speed: one pass takes 0.2 s
         timer.start()
-        sent = play(bus, str(path), rate=10, loop=True, stop=stop_event)
+        sent = play(bus, str(path), PlayOptions(rate=10, loop=True), stop=stop_event).sent
     finally:
         bus.close()
     assert sent > 3 * 21
@@ -362,8 +362,8 @@ def test_playback_skips_a_damaged_chunk_and_says_so(router, tmp_path):
     damaged.write_bytes(bytes(data))
     bus = Bus(router)
     try:
-        found: list[str] = []
-        sent = play(bus, str(damaged), rate=20, damaged=found)
+        result = play(bus, str(damaged), PlayOptions(rate=20))
+        sent, found = result.sent, result.damaged
     finally:
         bus.close()
     assert sent == 0 and found and "corrupt at byte" in found[0], found

@@ -516,7 +516,7 @@ def register(sub) -> None:
 
 def require_file(path: str) -> None:
     if not os.path.isfile(path):
-        raise SystemExit(f"{path}: no such recording")
+        raise FileNotFoundError(f"{path}: no such recording")  # bad input: exit 2, one line (apps/cli.py)
 
 
 def cmd_info(args) -> int:

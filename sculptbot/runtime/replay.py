@@ -12,26 +12,47 @@ import signal
 import sys
 import threading
 import time
+from dataclasses import dataclass, field
 
 from sculptbot.runtime.bus import Bus, add_bus_args, config_from_args
 from sculptbot.runtime.recordings import RecordingReader, TopicFilter, require_file
 from sculptbot.runtime.replay_check import check
 
-__all__ = ["play", "check", "register"]
+__all__ = ["PlayOptions", "PlayResult", "play", "check", "register"]
 
 # --------------------------------------------------------------------------------------------- playback
 
-def play(bus: Bus, path: str, rate: float = 1.0, topics: list[str] | None = None, start_offset_s: float = 0.0,
-         loop: bool = False, include_runtime: bool = False, stop: threading.Event | None = None,
-         damaged: list | None = None) -> int:
-    """Publish the recording's messages on `bus`; returns how many were sent. Damaged stretches of the file
-    are skipped, and described in `damaged` (RecordingReader.corrupt)."""
-    if rate <= 0:
-        raise ValueError("rate must be positive")
+@dataclass
+class PlayOptions:
+    """How to play a recording back (the flags of `sculptbot replay`, as `ros2 bag play` has them)."""
+    rate: float = 1.0                     # speed factor
+    topics: list[str] | None = None       # key expressions to play; None: all
+    start_offset_s: float = 0.0           # start this far into the recording
+    loop: bool = False                    # play again from the start when done
+    include_runtime: bool = False         # also the runtime topics (_heartbeat, _info, _trace, ...)
+
+    def __post_init__(self):
+        if not self.rate > 0:
+            raise ValueError(f"rate must be positive, got {self.rate}")
+        if not self.start_offset_s >= 0:
+            raise ValueError(f"start offset must not be negative, got {self.start_offset_s}")
+
+
+@dataclass
+class PlayResult:
+    sent: int = 0
+    damaged: list[str] = field(default_factory=list)  # RecordingReader.corrupt: stretches skipped
+
+
+def play(bus: Bus, path: str, options: PlayOptions | None = None, stop: threading.Event | None = None) -> PlayResult:
+    """Publish the recording's messages on `bus`, paced by their log times; damaged stretches of the file
+    are skipped and described in the result."""
+    o = options or PlayOptions()
+    rate, topics, start_offset_s, loop, include_runtime = o.rate, o.topics, o.start_offset_s, o.loop, o.include_runtime
+    result = PlayResult()
     stop = stop or threading.Event()
     wanted = TopicFilter(topics)
     pubs: dict = {}
-    sent = 0
     while not stop.is_set():
         origin = wall0 = None
         reader = RecordingReader(path)
@@ -44,15 +65,15 @@ def play(bus: Bus, path: str, rate: float = 1.0, topics: list[str] | None = None
                 wall0 = time.monotonic()
             delay = wall0 + (rec.log_time - origin) / 1e9 / rate - time.monotonic()
             if delay > 0 and stop.wait(delay):
-                return sent
+                return result
             pub = pubs.get(rec.topic) or pubs.setdefault(rec.topic, bus.publisher(rec.topic))
             pub.put_raw(rec.payload)
-            sent += 1
-        if damaged is not None and not damaged:
-            damaged.extend(reader.corrupt)
+            result.sent += 1
+        if not result.damaged:
+            result.damaged.extend(reader.corrupt)
         if not loop or wall0 is None:
             break
-    return sent
+    return result
 
 
 # --------------------------------------------------------------------------------------------- CLI
@@ -83,10 +104,9 @@ def register(sub) -> None:
 
 def cmd_replay(args) -> int:
     require_file(args.file)
-    if args.rate <= 0 or args.start_offset < 0:
-        raise SystemExit("--rate must be positive and --start-offset not negative")
     if args.check:
         return check(args.file, args.check)
+    options = PlayOptions(args.rate, args.topics, args.start_offset, args.loop, args.include_runtime)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -95,12 +115,10 @@ def cmd_replay(args) -> int:
         if args.delay > 0:
             stop.wait(args.delay)
         t0 = time.monotonic()
-        damaged: list[str] = []
-        sent = play(bus, args.file, args.rate, args.topics, args.start_offset, args.loop, args.include_runtime, stop,
-                    damaged)
+        result = play(bus, args.file, options, stop)
     finally:
         bus.close()
-    print(f"replayed {sent} messages in {time.monotonic() - t0:.2f} s", file=sys.stderr, flush=True)
-    for damage in damaged:
+    print(f"replayed {result.sent} messages in {time.monotonic() - t0:.2f} s", file=sys.stderr, flush=True)
+    for damage in result.damaged:
         print(f"DAMAGED: {damage}: those messages were not played", file=sys.stderr, flush=True)
-    return 1 if damaged else 0
+    return 1 if result.damaged else 0
