@@ -15,16 +15,14 @@ written to disk; the state of a whole cell that is stopped is gone, as a fresh `
 from __future__ import annotations
 
 import logging
-import signal
 import threading
-import time
 
 import zenoh
 import zenoh.ext
 
-from sculptbot.runtime.bus import HEARTBEAT, RETAINED, Bus, IncomingQuery, add_bus_args, config_from_args
+from sculptbot.runtime.bus import RETAINED, Bus, IncomingQuery
 from sculptbot.runtime.messages import MessageError, decode
-from sculptbot.runtime.schemas import Heartbeat, RetainedRequest
+from sculptbot.runtime.schemas import RetainedRequest
 
 HEARTBEAT_PERIOD_S = 1.0  # `sculptbot status` lists the custodian like a service
 
@@ -80,32 +78,3 @@ class Custodian:
     def close(self) -> None:
         for d in reversed(self._declared):
             d.undeclare()
-
-
-def register(sub) -> None:
-    p = sub.add_parser("custodian", help="keep services' retained live state across their restarts "
-                                         "(`up` starts one)")
-    add_bus_args(p)
-    p.set_defaults(func=cmd_custodian)
-
-
-def cmd_custodian(args) -> int:
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    bus = Bus(config_from_args(args))
-    custodian = Custodian(bus)
-    log.info("custodian serving %s/** on robot %s", RETAINED, bus.cfg.robot)
-    hb = bus.publisher(f"{HEARTBEAT}/custodian/{bus.instance}", Heartbeat)
-    t0 = time.monotonic()
-    try:
-        while True:
-            hb.put(Heartbeat(service="custodian", instance=bus.instance, kind="custodian", state="running",
-                             uptime_s=time.monotonic() - t0, period_s=HEARTBEAT_PERIOD_S,
-                             details={"kept": custodian.kept()}))
-            if stop.wait(HEARTBEAT_PERIOD_S):
-                break
-    finally:
-        custodian.close()
-        bus.close()
-    return 0

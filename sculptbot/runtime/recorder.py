@@ -13,16 +13,14 @@ import collections
 import logging
 import os
 import queue
-import signal
 import socket
-import sys
 import threading
 import time
 
 from sculptbot.runtime import recordings
-from sculptbot.runtime.bus import HEARTBEAT, INFO, Bus, add_bus_args, config_from_args
+from sculptbot.runtime.bus import HEARTBEAT, INFO, Bus
 from sculptbot.runtime.messages import MessageError, decode
-from sculptbot.runtime.schemas import Heartbeat, ServiceInfo
+from sculptbot.runtime.schemas import ServiceInfo
 
 log = logging.getLogger("sculptbot.recorder")
 MAX_FLUSH_INTERVAL_S = 1.0
@@ -259,67 +257,3 @@ class Recorder:
                                                                 "stop_ns": self.stop_ns, "finished": "true"})
             self.writer.close()
         return stats
-
-
-# --------------------------------------------------------------------------------------------- CLI
-
-def register(sub) -> None:
-    p = sub.add_parser("record", help="record every message of the robot's namespace to an MCAP file")
-    p.add_argument("-o", "--output", required=True, help="MCAP file to write")
-    p.add_argument("--topics", nargs="+", default=None,
-                   help="key expressions relative to the robot namespace (default **); _info/** is always added")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
-    p.add_argument("--flush-interval", type=float, default=1.0,
-                   help="seconds; after a kill -9 all but the last interval is in the file "
-                        f"(max {MAX_FLUSH_INTERVAL_S})")
-    p.add_argument("--queue-mb", type=int, default=256, help="memory for messages waiting to be written")
-    add_bus_args(p)
-    p.set_defaults(func=cmd_record)
-
-
-def cmd_record(args) -> int:
-    if not 0 < args.flush_interval <= MAX_FLUSH_INTERVAL_S:
-        raise SystemExit(f"--flush-interval must be in (0, {MAX_FLUSH_INTERVAL_S}]")
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    try:
-        open(args.output, "ab").close()
-    except OSError as exc:
-        raise SystemExit(f"cannot write {args.output}: {exc}") from None
-    bus = Bus(config_from_args(args))
-    rec = Recorder(bus, args.output, args.topics, args.flush_interval, args.queue_mb << 20)
-    deadline = time.monotonic() + args.duration if args.duration is not None else None
-    try:
-        rec.start()
-        # Announced once subscribed: tools that start a recorder wait for this token before acting.
-        # It heartbeats like a service, so `sculptbot status` shows its counts and any drops.
-        bus.liveliness_token("recorder")
-        beat = bus.publisher(f"{HEARTBEAT}/recorder/{bus.instance}", Heartbeat)
-        t0 = next_beat = time.monotonic()
-        log.info("recording %s on robot %s to %s", " ".join(rec.topics), bus.cfg.robot, args.output)
-        while not stop.is_set() and not rec.done.is_set():
-            if time.monotonic() >= next_beat:
-                st = rec.stats()
-                beat.put(Heartbeat(service="recorder", instance=bus.instance, kind="recorder",
-                                   state="degraded" if st["dropped"] else "running",
-                                   last_error=f"dropped {st['dropped']} messages" if st["dropped"] else "",
-                                   uptime_s=time.monotonic() - t0, handled=st["written"], errors=st["dropped"],
-                                   details={"file": args.output, **st}))
-                next_beat += 1.0
-            left = deadline - time.monotonic() if deadline is not None else 0.5
-            if left <= 0:
-                break
-            stop.wait(min(left, 0.5))
-    finally:
-        stats = rec.stop()
-        bus.close()
-    if rec.failed:
-        print(f"recording failed: {rec.failed}; `sculptbot recordings recover {args.output}` keeps what was written",
-              file=sys.stderr, flush=True)
-        return 1
-    secs = (rec.stop_ns - rec.start_ns) / 1e9
-    print(f"recorded {stats['written']} messages ({stats['bytes'] / 1e6:.1f} MB) in {secs:.1f} s to {args.output}; "
-          f"dropped {stats['dropped']} ({stats['dropped_bytes'] / 1e6:.1f} MB), "
-          f"undecodable {stats['undecodable']}, service infos fetched {stats['info_fetched']}", flush=True)
-    return 0

@@ -19,7 +19,6 @@ import math
 import mmap
 import os
 import struct
-import sys
 from dataclasses import dataclass
 from typing import Iterator
 
@@ -497,59 +496,8 @@ def recover(src: str, dst: str) -> dict:
 
 # ------------------------------------------------------------------------------------------- CLI
 
-def register(sub) -> None:
-    p = sub.add_parser("recordings", help="inspect, print and repair MCAP recordings")
-    rsub = p.add_subparsers(dest="recordings_command", required=True, metavar="ACTION")
-    q = rsub.add_parser("info", help="topics, schemas, counts, duration and sequence gaps")
-    q.add_argument("file")
-    q.set_defaults(func=cmd_info)
-    q = rsub.add_parser("cat", help="decoded messages, one per line (arrays shown as dtype and shape)")
-    q.add_argument("file")
-    q.add_argument("--topics", nargs="+", default=None, help="key expressions, e.g. demo/** (default: all)")
-    q.add_argument("--limit", type=int, default=None, help="print at most this many messages")
-    q.set_defaults(func=cmd_cat)
-    q = rsub.add_parser("recover", help="rewrite a truncated or unfinished recording as a valid indexed one")
-    q.add_argument("file")
-    q.add_argument("-o", "--output", required=True)
-    q.set_defaults(func=cmd_recover)
 
 
 def require_file(path: str) -> None:
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path}: no such recording")  # bad input: exit 2, one line (apps/cli.py)
-
-
-def cmd_info(args) -> int:
-    """Exit 1 when the file is damaged (its intact parts are still summarised)."""
-    require_file(args.file)
-    summary = summarize(args.file)
-    print(format_info(summary))
-    return 1 if summary["corrupt"] else 0
-
-
-def cmd_cat(args) -> int:
-    require_file(args.file)
-    t0 = None
-    reader = RecordingReader(args.file)
-    try:
-        for i, rec in enumerate(reader.messages(args.topics)):
-            if args.limit is not None and i >= args.limit:
-                break
-            t0 = rec.log_time if t0 is None else t0
-            print(format_message(rec, t0))
-    except BrokenPipeError:  # `| head`
-        sys.stderr.close()
-        return 0
-    for damage in reader.corrupt:
-        print(f"DAMAGED: {damage}", file=sys.stderr)
-    return 1 if reader.corrupt else 0
-
-
-def cmd_recover(args) -> int:
-    require_file(args.file)
-    r = recover(args.file, args.output)
-    how = "was finished" if r["finished"] else f"stopped at {r['error'] or 'end of data (no footer)'}"
-    print(f"recovered {r['messages']} messages into {args.output} (input {how})")
-    for damage in r["corrupt"]:
-        print(f"  skipped: {damage}")
-    return 0

@@ -8,17 +8,15 @@ Queries are not re-sent: only their traces are in a recording, and those are run
 """
 from __future__ import annotations
 
-import signal
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
 
-from sculptbot.runtime.bus import Bus, add_bus_args, config_from_args
-from sculptbot.runtime.recordings import RecordingReader, TopicFilter, require_file
+from sculptbot.runtime.bus import Bus
+from sculptbot.runtime.recordings import RecordingReader, TopicFilter
 from sculptbot.runtime.replay_check import check
 
-__all__ = ["PlayOptions", "PlayResult", "play", "check", "register"]
+__all__ = ["PlayOptions", "PlayResult", "play", "check"]
 
 # --------------------------------------------------------------------------------------------- playback
 
@@ -74,51 +72,3 @@ def play(bus: Bus, path: str, options: PlayOptions | None = None, stop: threadin
         if not loop or wall0 is None:
             break
     return result
-
-
-# --------------------------------------------------------------------------------------------- CLI
-
-CHECK_HELP = ("re-execute these services from the recording, with no bus and the recorded clock: each instance is "
-              "fed exactly the inputs, queries and ticks it handled live (their causes are recorded on its "
-              "outputs and replies), and every output, reply and outgoing request must match the recorded one "
-              "byte for byte (bodies; headers are transport metadata). Exits 1 at the first divergence, 2 if a "
-              "service cannot be checked or the recording is damaged.")
-
-
-def register(sub) -> None:
-    p = sub.add_parser("replay", help="play a recording back onto the bus, or --check services against it")
-    p.add_argument("file")
-    p.add_argument("--rate", "-r", type=float, default=1.0, help="playback speed factor")
-    p.add_argument("--topics", nargs="+", default=None, help="key expressions to play (default: all)")
-    p.add_argument("--start-offset", type=float, default=0.0, help="start this many seconds into the recording")
-    p.add_argument("--loop", action="store_true", help="play again from the start when done")
-    p.add_argument("--include-runtime", action="store_true",
-                   help="also play runtime topics (_heartbeat, _info, _trace, ...), skipped by default")
-    p.add_argument("--delay", "-d", type=float, default=0.5,
-                   help="seconds to wait after connecting before the first message, so subscribers' "
-                        "declarations have reached this session (zenoh drops puts nobody is known to want)")
-    p.add_argument("--check", nargs="+", metavar="SERVICE", default=None, help=CHECK_HELP)
-    add_bus_args(p)
-    p.set_defaults(func=cmd_replay)
-
-
-def cmd_replay(args) -> int:
-    require_file(args.file)
-    if args.check:
-        return check(args.file, args.check)
-    options = PlayOptions(args.rate, args.topics, args.start_offset, args.loop, args.include_runtime)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    bus = Bus(config_from_args(args))
-    try:
-        if args.delay > 0:
-            stop.wait(args.delay)
-        t0 = time.monotonic()
-        result = play(bus, args.file, options, stop)
-    finally:
-        bus.close()
-    print(f"replayed {result.sent} messages in {time.monotonic() - t0:.2f} s", file=sys.stderr, flush=True)
-    for damage in result.damaged:
-        print(f"DAMAGED: {damage}: those messages were not played", file=sys.stderr, flush=True)
-    return 1 if result.damaged else 0

@@ -7,14 +7,13 @@ service that is starting, stopping, or failed to start.
 """
 from __future__ import annotations
 
-import sys
 import threading
 import time
 from dataclasses import dataclass
 
 import zenoh
 
-from sculptbot.runtime.bus import HEARTBEAT, LIVE, Bus, add_bus_args, config_from_args
+from sculptbot.runtime.bus import HEARTBEAT, LIVE, Bus
 from sculptbot.runtime.messages import MessageError, decode
 from sculptbot.runtime.schemas import Heartbeat
 
@@ -133,26 +132,3 @@ def format_rows(rows: list[Row]) -> str:
                       for r in rows]
     widths = [max(len(row[i]) for row in table) for i in range(len(head))]
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in table)
-
-
-def register(sub) -> None:
-    p = sub.add_parser("status", help="list live services, their heartbeats, and the stale ones")
-    p.add_argument("--timeout", type=float, default=1.5,
-                   help="seconds to listen for heartbeats (longer, up to 3 periods, while one is missing)")
-    add_bus_args(p)
-    p.set_defaults(func=cmd_status)
-
-
-def cmd_status(args) -> int:
-    cfg = config_from_args(args)
-    with Bus(cfg) as bus:
-        rows, listened = collect(bus, args.timeout)
-    if not rows:
-        print(f"no services on robot {cfg.robot!r} (listened {listened:.1f} s via {', '.join(cfg.connect)})")
-        return 0
-    print(format_rows(rows))
-    stale = [r for r in rows if r.flag == "STALE"]
-    if stale:
-        print(f"\n{len(stale)} stale: " + ", ".join(f"{r.service}/{r.instance}" for r in stale), file=sys.stderr)
-        return 1
-    return 0

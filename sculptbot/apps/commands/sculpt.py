@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from sculptbot.runtime.bus import BusConfig, add_bus_args, config_from_args
+from sculptbot.runtime.bus import add_bus_args, config_from_args
 from sculptbot.apps.cell import spawn_sculptbot, stop_process
 
 from sculptbot.interfaces.chamfer import CD_NAME

@@ -27,7 +27,6 @@ import time
 
 import numpy as np
 
-from sculptbot.apps import REPO_ROOT as ROOT  # noqa: E402
 
 
 def register(sub) -> None:

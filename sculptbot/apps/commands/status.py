@@ -1,0 +1,30 @@
+"""`sculptbot status`: the command line of sculptbot/runtime/status.py."""
+from __future__ import annotations
+
+import sys
+
+from sculptbot.runtime.bus import Bus, add_bus_args, config_from_args
+from sculptbot.runtime.status import collect, format_rows
+
+
+def register(sub) -> None:
+    p = sub.add_parser("status", help="list live services, their heartbeats, and the stale ones")
+    p.add_argument("--timeout", type=float, default=1.5,
+                   help="seconds to listen for heartbeats (longer, up to 3 periods, while one is missing)")
+    add_bus_args(p)
+    p.set_defaults(func=cmd_status)
+
+
+def cmd_status(args) -> int:
+    cfg = config_from_args(args)
+    with Bus(cfg) as bus:
+        rows, listened = collect(bus, args.timeout)
+    if not rows:
+        print(f"no services on robot {cfg.robot!r} (listened {listened:.1f} s via {', '.join(cfg.connect)})")
+        return 0
+    print(format_rows(rows))
+    stale = [r for r in rows if r.flag == "STALE"]
+    if stale:
+        print(f"\n{len(stale)} stale: " + ", ".join(f"{r.service}/{r.instance}" for r in stale), file=sys.stderr)
+        return 1
+    return 0

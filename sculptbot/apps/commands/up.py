@@ -1,0 +1,47 @@
+"""`sculptbot up`: the command line of sculptbot/runtime/launch.py."""
+from __future__ import annotations
+
+import shlex
+import signal
+import sys
+
+import yaml
+
+from sculptbot.runtime.launch import LaunchError, Supervisor, check_services, load_launch, plan
+
+
+def register(sub) -> None:
+    p = sub.add_parser("up", help="start the services of a launch file, each as its own process")
+    p.add_argument("launch_file", nargs="?", default="launch/example.yaml", help="YAML launch file")
+    p.add_argument("--machine", default=None, help="start only this machine's entries (see the file format)")
+    p.add_argument("--dry-run", action="store_true", help="print the commands and exit")
+    p.add_argument("--stop-timeout", type=float, default=5.0,
+                   help="seconds between SIGTERM and SIGKILL at shutdown")
+    p.set_defaults(func=cmd_up)
+
+
+def cmd_up(args) -> int:
+    try:
+        entries = plan(load_launch(args.launch_file), args.machine)
+    except (OSError, yaml.YAMLError, LaunchError) as exc:
+        print(f"sculptbot up: {exc}", file=sys.stderr)
+        return 2
+    if not entries:
+        print(f"sculptbot up: nothing to start in {args.launch_file}"
+              + (f" for machine {args.machine!r}" if args.machine else ""), file=sys.stderr)
+        return 2
+    # A dry run validates the file fully; a real start refuses unknown kinds only (a service with a bad
+    # config fails on its own start, and the supervisor's restart policy handles it like any crash).
+    problems = check_services(load_launch(args.launch_file), {e.name for e in entries}, configs=args.dry_run)
+    if problems:
+        for problem in problems:
+            print(f"sculptbot up: {args.launch_file}: {problem}", file=sys.stderr)
+        return 2
+    if args.dry_run:
+        for e in entries:
+            print(shlex.join(e.cmd))
+        return 0
+    sup = Supervisor(entries, stop_timeout=args.stop_timeout)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: sup.stop())
+    return sup.run()
