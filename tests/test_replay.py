@@ -272,7 +272,7 @@ def test_check_answers_outgoing_queries_from_the_recording(router, tmp_path, mon
 
 # --------------------------------------------------------------------------------- exact causes, offline
 
-def _doubler_recording(path, ticks=30, service_missed=(), recorder_missed=(), tamper=None):
+def _doubler_recording(path, ticks=30, service_missed=(), recorder_missed=(), tamper=None, recorder_started_ns=None):
     """A doubler's recording written directly, causes included as a live doubler stamps them: ticks 1..N at
     20 Hz, the doubler's output 1 ms after each tick it got. The service missed the ticks numbered in
     `service_missed`, the recorder those in `recorder_missed` (not their outputs). `tamper`: the n-th output
@@ -282,6 +282,9 @@ def _doubler_recording(path, ticks=30, service_missed=(), recorder_missed=(), ta
     service = Doubler()
     inst = "d0ub1e4"
     w = RecordingWriter(str(path))
+    if recorder_started_ns is not None:  # the recorder started then: after the doubler, if later than T0
+        from sculptbot.runtime.recordings import START_METADATA
+        w.add_metadata(START_METADATA, {"start_ns": recorder_started_ns})
     info = ServiceInfo(service="doubler", kind="doubler", instance=inst, config=service.config_dict(),
                        inputs={n: i.topic for n, i in service.inputs.items()},
                        outputs={n: o.topic for n, o in service.outputs.items()}, queryables={})
@@ -370,3 +373,16 @@ def test_playback_skips_a_damaged_chunk_and_says_so(router, tmp_path):
     r = subprocess.run(sculptbot_cmd("replay", str(damaged), "--rate", "20", *router.to_args()), cwd=ROOT,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 1 and "DAMAGED: corrupt at byte" in r.stderr, r.stderr
+
+
+@pytest.mark.parametrize("tamper", [None, 1, 2])
+def test_an_instance_started_before_the_recording_is_checked_from_its_first_window(tmp_path, tamper):
+    """The doubler started before the recorder (its info is older than the recording): its start cannot be
+    re-run as it was, but the inputs of its first window are in the file, so its first output is checked."""
+    path = tmp_path / "doubler.mcap"
+    _doubler_recording(path, tamper=tamper, recorder_started_ns=T0 + 1)
+    rc, out = _check(path, "doubler")
+    if tamper is None:
+        assert rc == 0 and "30 outputs" in out and "not checkable" not in out, out
+    else:
+        assert rc == 1 and f"message #{tamper} " in out and "value" in out, out

@@ -266,17 +266,15 @@ class Check:
             if events is None:
                 self._skip(n, f"emission #{n} is not in the recording (the recorder started late or dropped it)")
                 continue
-            if not started and not self.from_start and any(e[0] == "@start" for e in events):
-                # Its start predates the recording (what it asked then is not in it): begin at the next
-                # emission, from this one if it is retained state (_start_unrecorded).
-                self._compared.add(n)
-                continue
             missing = None
             for i, event in enumerate(events):
                 port, source, seq = event
                 if port == "@start":
                     started = True
-                    self.runner.start(seq)
+                    if self.from_start:
+                        self.runner.start(seq)
+                    else:
+                        self._start_before_recording(seq)
                 elif port == "@tick":
                     self.counts.ticks += 1
                     self.runner.tick(seq)
@@ -309,23 +307,45 @@ class Check:
                                    + self._degraded)
         self.errors = self.runner.errors
 
+    def _start_before_recording(self, stamp: int) -> None:
+        """The recording holds the instance's start event but not what its start asked (its queries predate
+        the recorder): start muted, with the recorded stamp (so the window's events match), and restore the
+        state a retained output of the start recorded (a recorder fetches them when it starts). What start()
+        emits is not compared; the window's other events are fed and its emission compared as usual."""
+        causes = self.runner.ctx.causes
+        self._muted = True
+        try:
+            self.runner.start(stamp)
+            after = causes.emitted
+            self._restore_retained(after)
+        finally:
+            self._muted = False
+        self._compared.update(range(1, after + 1))
+        if causes.emitted != after:  # the restore published again: numbering as live, where it did not
+            causes.emitted, causes.events = after, []
+        self._resume_outgoing(after + 1)
+
+    def _restore_retained(self, up_to: int) -> None:
+        """restore() the service from the last retained output it recorded numbered <= up_to, if any."""
+        retained = {f"output {name}": name for name, out in self.service.outputs.items() if out.retained}
+        kept = {}
+        for m in sorted(self.emissions):
+            if m <= up_to and self.emissions[m].what in retained:
+                kept[retained[self.emissions[m].what]] = m
+        for name, m in kept.items():
+            self.service.restore(self.runner.ctx, name, decode(self.emissions[m].payload))
+            self.counts.notes.append(f"started from its retained {self.info.outputs[name]} (emission #{m})")
+
     def _start_unrecorded(self, n: int) -> None:
         """Start the service when the recording lacks its start (and its first emissions): what start() emits
         cannot be compared (its recorded counterparts are missing), and numbering resumes at emission n. A
         service whose live state is a retained output is restored from the last one it published before
         emission n (a recorder fetches them when it starts), so its state is the live one, not a guess."""
         causes = self.runner.ctx.causes
-        retained = {f"output {name}": name for name, out in self.service.outputs.items() if out.retained}
         self._muted = True
         try:
             self.runner.start(self.emissions[n].log_time)
-            kept = {}
-            for m in sorted(self.emissions):
-                if m < n and self.emissions[m].what in retained:
-                    kept[retained[self.emissions[m].what]] = m
-            for name, m in kept.items():
-                self.service.restore(self.runner.ctx, name, decode(self.emissions[m].payload))
-                self.counts.notes.append(f"started from its retained {self.info.outputs[name]} (emission #{m})")
+            self._restore_retained(n - 1)
         finally:
             self._muted = False
         self._compared.update(range(1, n))
