@@ -112,8 +112,7 @@ def split_by_trajectory(trajectory: np.ndarray, test_fraction: float = 0.2, seed
 
 
 # ---- rotation augmentation ----
-def wrap_rz(rz: np.ndarray) -> np.ndarray:
-    return wrap_yaw(np.asarray(rz, np.float64))
+wrap_rz = wrap_yaw  # the action's yaw wrapping (sculptbot/interfaces/action.py)
 
 
 def rotate_points(points: np.ndarray, deg: float) -> np.ndarray:

@@ -254,21 +254,22 @@ def _segment_gaps(segments: list[str]) -> dict[str, str]:
     from sculptbot.runtime.recordings import iter_messages, peek_header
     from sculptbot.runtime.messages import MessageError
 
-    def streams(path, last: bool) -> dict:
-        seen: dict = {}
+    def ends(path) -> tuple[dict, dict]:
+        """(first, last) sequence number per (topic, publisher) stream, in one read of the file."""
+        first: dict = {}
+        last: dict = {}
         for rec in iter_messages(path):
             try:
                 source = peek_header(rec.payload)[2].source
             except MessageError:
                 continue
-            key = (rec.topic, source)
-            if last or key not in seen:
-                seen[key] = rec.sequence
-        return seen
+            first.setdefault((rec.topic, source), rec.sequence)
+            last[(rec.topic, source)] = rec.sequence
+        return first, last
+    seen = [ends(p) for p in segments]
     out = {}
-    for a, b in zip(segments, segments[1:]):
-        ends, starts = streams(a, True), streams(b, False)
-        missing = {k: starts[k] - ends[k] - 1 for k in ends.keys() & starts.keys() if starts[k] - ends[k] > 1}
+    for a, (_, last), (first, _) in zip(segments, seen, seen[1:]):
+        missing = {k: first[k] - last[k] - 1 for k in last.keys() & first.keys() if first[k] - last[k] > 1}
         topics = sorted({t for t, _ in missing})
         out[a] = (f"{sum(missing.values())} messages on {len(missing)} streams between the segments "
                   f"({', '.join(topics[:6])}{' ...' if len(topics) > 6 else ''})" if missing else
