@@ -6,7 +6,8 @@ from sculptbot import interfaces as schemas
 from sculptbot.runtime.messages import limits
 
 CLIENT_SET = ["PlanRequest", "ScoreRequest", "PredictRequest", "RenderRequest", "CameraFrame", "GroundTruthRequest",
-              "WorldCommand", "GraspRequest", "PlannerChoice", "RetainedRequest", "Tick", "Numbers"]
+              "WorldReset", "SnapshotSave", "SnapshotRestore", "CalibrationObjectPlace",
+              "CalibrationObjectRemove", "SqueezeRequest", "GraspRequest", "PlannerChoice", "RetainedRequest", "Tick", "Numbers"]
 
 
 def render() -> str:

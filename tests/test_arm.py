@@ -24,10 +24,12 @@ pytest.importorskip("franky")
 STAGE_Z = 0.2275 + 0.001
 
 
-def fast_config(sim: SimRobot, **kw) -> ArmService.Config:
-    """Quicker motions than the real-robot defaults, so a simulated grasp takes seconds."""
-    return ArmService.Config(host=sim.address, fingertip_offset_m=sim.fingertip_offset, realtime="ignore",
-                             dynamics_factor=0.6, gripper_speed=0.2, approach_height=0.03, **kw)
+def fast_arm(sim: SimRobot, **kw) -> ArmService:
+    """Quicker motions than the real-robot defaults, so a simulated grasp takes seconds. One flat config: the
+    service's keys (approach_height) beside the franky backend's (host, dynamics_factor, ...)."""
+    return ArmService.from_config_dict(dict(host=sim.address, fingertip_offset_m=sim.fingertip_offset,
+                                            realtime="ignore", dynamics_factor=0.6, gripper_speed=0.2,
+                                            approach_height=0.03, **kw))
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +42,7 @@ def sim():
 
 @pytest.fixture(scope="module")
 def arm(sim):
-    svc = ArmService(fast_config(sim))
+    svc = fast_arm(sim)
     h = Harness(svc)
     assert svc.wait_connected(60), svc.health()
     yield svc, h
@@ -132,7 +134,7 @@ def test_reflex_is_reported_and_recovered(arm, sim):
 
 def test_no_robot_degraded_and_errors_without_crashing():
     host = f"127.{random.randint(1, 254)}.{random.randint(0, 255)}.{random.randint(1, 254)}"  # nothing there
-    svc = ArmService(ArmService.Config(host=host, realtime="ignore", reconnect_period_s=0.2))
+    svc = ArmService.from_config_dict({"host": host, "realtime": "ignore", "reconnect_period_s": 0.2})
     h = Harness(svc)
     try:
         deadline = time.monotonic() + 10
@@ -153,7 +155,7 @@ def test_live_grasp_over_the_bus_then_the_robot_vanishes(router):
     A robot of its own: handing the module's robot from one client to the next was refused at times."""
     sim = SimRobot(host=None, realtime=0.0)
     sim.start()
-    svc = ArmService(fast_config(sim, reconnect_period_s=0.5))
+    svc = fast_arm(sim, reconnect_period_s=0.5)
     released = []
 
     def squeeze_clay(ev):
@@ -234,7 +236,7 @@ def test_a_restarted_arm_restores_its_ledger_and_never_reruns_the_interrupted_gr
     running; asked again, the new instance answers it as interrupted before it even has a robot."""
     from sculptbot.interfaces import GraspLog
     kept = GraspLog(entries={"ep2:3:0": {"status": "running", "phase": "above"}})
-    svc = ArmService(ArmService.Config(host="127.0.0.9", realtime="ignore", reconnect_period_s=0.2))
+    svc = ArmService.from_config_dict({"host": "127.0.0.9", "realtime": "ignore", "reconnect_period_s": 0.2})
     h = Harness(svc, responders={"_retained/arm/ledger/state": lambda req: kept})
     try:
         reply = h.query("grasp", GraspRequest(action=np.array([0.6, 0.0, 0.23, 0.0, 0.02]), grasp_id="ep2:3:0"))

@@ -33,7 +33,7 @@ class World:
 
 
 def camera(world=None, **config):
-    service = CameraService(CameraService.Config(**config))
+    service = CameraService.from_config_dict(config)
     return service, Harness(service, responders={"world/render": world} if world else {})
 
 
@@ -122,8 +122,12 @@ def test_a_realsense_camera_that_is_not_connected_keeps_serving_degraded():
 
 
 def test_config_is_checked():
-    with pytest.raises(ValueError, match="backend"):
+    with pytest.raises(ValueError, match=r"unknown camera backend 'kinect' \(installed in sculptbot.camera_backends: "
+                                         r"\['realsense', 'sim'\]\)"):
         CameraService(CameraService.Config(backend="kinect"))
+    # One flat config: the service's keys and the chosen backend's; a key neither has is named with both sets.
+    with pytest.raises(ValueError, match=r"unknown config keys \['serial'\].*the 'sim' backend's: \['intrinsics'"):
+        CameraService.from_config_dict({"backend": "sim", "serial": "123"})
     with pytest.raises(KeyError, match="cam9"):
         camera(World(), name="cam9")
 
@@ -162,3 +166,52 @@ def test_the_camera_is_named_after_the_service_unless_configured():
     svc = CameraService(CameraService.Config(name="cam1"))
     assert svc.name == "cam1" and svc.outputs["frames"].topic == "camera/cam1/frames"
     assert CameraService().config.name == "cam0"
+
+
+# A camera backend as another package would add one: one module (a class with its Config) and one entry point,
+# no SculptBot module touched (DEVELOPERS.md "To add ... a camera or arm backend").
+GREY_BACKEND = '''
+from dataclasses import dataclass
+
+import numpy as np
+
+from sculptbot.interfaces import CameraFrame, cell
+from services.camera.backend import CameraBackend
+
+
+class GreyCamera(CameraBackend):
+    @dataclass
+    class Config:
+        level: int = 128  # the grey of every pixel
+        depth_mm: int = 450
+
+    def open(self):
+        self.intrinsics = cell.d415_intrinsics(self.stream.width, self.stream.height)
+
+    def read(self, frame, now_ns):
+        s = self.stream
+        return CameraFrame(camera=s.name, frame=frame, capture_ns=now_ns, intrinsics=self.intrinsics,
+                           color=np.full((s.height, s.width, 3), self.config.level, np.uint8),
+                           depth_mm=np.full((s.height, s.width), self.config.depth_mm, np.uint16))
+
+    def close(self):
+        pass
+'''
+
+
+def test_a_backend_from_another_package_is_one_module_and_one_entry_point(tmp_path, monkeypatch):
+    (tmp_path / "grey_camera.py").write_text(GREY_BACKEND)
+    info = tmp_path / "grey_camera-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: grey-camera\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text("[sculptbot.camera_backends]\ngrey = grey_camera:GreyCamera\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    service = CameraService.from_config_dict({"name": "cam5", "backend": "grey", "level": 77, "width": 32,
+                                              "height": 24, "trigger": True})
+    assert service.config_dict()["level"] == 77  # flat again, as ServiceInfo records it for replay
+    h = Harness(service)
+    (topic, frame), = h.send("trigger", Tick(count=3, value=0.0), at_ns=9)
+    assert topic == "frames" and (frame.camera, frame.frame, frame.color.shape) == ("cam5", 3, (24, 32, 3))
+    assert (frame.color == 77).all() and (frame.depth_mm == 450).all()
+    with pytest.raises(ValueError, match=r"unknown config keys \['serial'\].*the 'grey' backend's: \['depth_mm', 'level'\]"):
+        CameraService.from_config_dict({"backend": "grey", "serial": "x"})

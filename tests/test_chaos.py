@@ -35,7 +35,7 @@ def test_a_sculpt_survives_kills_fuzz_and_damage(tmp_path):
     assert faults["world"]["lost"] == "none" and any("clay restored" in h for h in faults["world"]["happened"])
     assert all(r["same_instance"] and r["all_refused"] for r in report["fuzz"]), report["fuzz"]
     assert {r["port"].split()[1] for r in report["fuzz"]} >= {"planner/plan", "planner/use", "model/score",
-                                                               "world/command", "arm/grasp", "camera/trigger"}
+                                                               "world/squeeze", "world/reset", "arm/grasp", "camera/trigger"}
     assert len(report["segments"]) == 2 and all(r["check_rc"] == 0 for r in report["segments"].values())
     assert "| kill -9 planner |" in table and "Survived: yes." in table
     assert os.path.getsize(out / "up.log") > 0

@@ -13,7 +13,7 @@ import numpy as np
 from sculptbot.runtime.bus import Bus
 from sculptbot.runtime.custodian import Custodian
 from sculptbot.runtime.messages import decode
-from sculptbot.interfaces import ClayState, GroundTruthRequest, PlannerChoice, WorldCommand
+from sculptbot.interfaces import CalibrationObjectPlace, ClayState, GroundTruthRequest, PlannerChoice, SqueezeRequest
 from sculptbot.runtime.service import Harness, run_live
 from services.planner.service import PlannerService
 from tests.test_recorder import wait_live
@@ -82,8 +82,8 @@ def test_a_restarted_world_restores_its_clay_and_calibration_object():
     world = WorldService(config)
     h = Harness(world)
     try:
-        h.query("command", WorldCommand(command="squeeze", args={"action": [0.6, 0.0, 0.235, 30.0, 0.02]}))
-        h.query("command", WorldCommand(command="place_calibration_object", args={"yaw_deg": 20.0}))
+        h.query("squeeze", SqueezeRequest(action=np.array([0.6, 0.0, 0.235, 30.0, 0.02])))
+        h.query("calibration_place", CalibrationObjectPlace(yaw_deg=20.0))
         kept = [m for name, m in h.outputs if name == "state"][-1]
         assert isinstance(kept, ClayState) and kept.grasps == 1 and kept.calibration_yaw_deg == 20.0
         before = h.query("ground_truth", GroundTruthRequest(surface_points=512, seed=3))

@@ -257,6 +257,7 @@ def test_live_round_over_the_bus(router, start_images):
 def test_replay_check_reproduces_the_recorded_clouds(router, start_images, tmp_path):
     """Record a live fusion service through a complete round, a round missing a camera (closed by event
     time) and a late stale frame, then `replay --check fusion` re-executes it: byte-identical clouds."""
+    from sculptbot.apps.commands.replay import render_check
     from sculptbot.runtime.replay import check
     from tests.conftest import ROOT, start, stop
     from tests.test_recorder import start_recorder, stop_recorder, wait_live
@@ -289,6 +290,10 @@ def test_replay_check_reproduces_the_recorded_clouds(router, start_images, tmp_p
         stop(proc)
         stop_recorder(rec)
     assert [c.flags for c in clouds] == [[], ["missing:cam2"], []]
-    lines = []
-    assert check(str(path), ["fusion"], out=lines.append) == 0, "\n".join(lines)
+    result = check(str(path), ["fusion"])
+    lines = render_check(result)
+    assert result.rc == 0, "\n".join(lines)
     assert any(line.startswith("OK fusion") for line in lines), lines
+    # All of it was checked: every frame and trigger fed on its own port, the three clouds compared.
+    counts = result.instances[0].counts
+    assert counts.outputs == 3 and counts.inputs == 12 + 1 and not counts.skipped, lines

@@ -111,6 +111,49 @@ def test_machine_selection(tmp_path):
     assert out.returncode == 2 and "restrat" in out.stderr
 
 
+@pytest.mark.parametrize("text, message", [
+    ("services:\n  - {kind: adder}\n  - kind: planner\n    restrat: false\n",
+     r"bad.yaml:4: services\[1\] \(planner\)?.*unknown keys \['restrat'\]"),
+    ("services:\n  - kind: adder\n    kind: planner\n", r"bad.yaml:3: key 'kind' given twice \(first on line 2\)"),
+    ("services:\n  - {kind: adder}\n  - {kind: adder}\n",
+     r"bad.yaml:3: services\[1\] \(adder\): two services named 'adder' \(the other at .*bad.yaml:2\)"),
+    ("robot: cell1\nbus:\n  mode: peer\n  no_shm: yes please\n", r"bad.yaml:4: bus.no_shm: expected true or false"),
+    ("machines:\n  a:\n    listen: [tcp/10.0.0.1:0]\n  b:\n    conect: [tcp/x:1]\n",
+     r"bad.yaml:5: machines.b: unknown keys \['conect'\]"),
+    ("services:\n  - {kind: adder\n", r"bad.yaml:3: not valid YAML"),
+    ("services:\n  - name: a/b\n    kind: adder\n", r"bad.yaml:2: services\[0\] \(a/b\).name: bad name 'a/b'"),
+    ("services:\n  - {name: x, kind: camera, config: [1, 2]}\n", r"bad.yaml:2: services\[0\] \(x\).config: config must be a mapping"),
+])
+def test_a_bad_launch_file_is_refused_naming_its_line(tmp_path, text, message):
+    """The launch file is parsed into dataclasses (sculptbot/runtime/launch_file.py); every mistake names the
+    file, the line and the entry."""
+    path = tmp_path / "bad.yaml"
+    path.write_text(text)
+    with pytest.raises(LaunchError, match=message):
+        load_launch(str(path))
+
+
+def test_a_launch_file_parses_into_dataclasses(tmp_path):
+    from sculptbot.runtime.launch_file import BusSettings, LaunchFile, RouterSpec, ServiceSpec
+    path = tmp_path / "multi.yaml"
+    path.write_text(MULTI)
+    doc = load_launch(str(path))
+    assert isinstance(doc, LaunchFile) and doc.robot == "sel"
+    assert doc.router == RouterSpec(listen=("tcp/0.0.0.0:7999",), machines=("a",))
+    assert doc.machines["b"] == BusSettings(connect=("tcp/10.0.0.1:7999",))
+    assert doc.machines["b"].over(doc.bus) == BusSettings(connect=("tcp/10.0.0.1:7999",), no_shm=True)
+    ticker = doc.services[1]
+    assert isinstance(ticker, ServiceSpec) and (ticker.name, ticker.kind, ticker.backend) == ("ticker", "ticker", "fake")
+    assert ticker.full_config() == {"period_s": 0.2, "backend": "fake"} and not ticker.restart
+    assert ticker.where == f"{path}:10" and doc.services[3].machines == ("a", "b")
+    # A service's config keys are checked against its class (a camera's: its own and its backend's).
+    from sculptbot.runtime.launch import check_services
+    cams = validate({"services": [{"kind": "camera", "backend": "realsense", "config": {"serial": "1", "fps": 15}},
+                                  {"kind": "camera", "name": "c2", "config": {"serial": "1"}}]})
+    problems = check_services(cams)
+    assert len(problems) == 1 and "'c2'" in problems[0] and "unknown config keys ['serial']" in problems[0], problems
+
+
 def test_status_rows_flags_stale_and_tokenless():
     hb = lambda s, state="running", period=1.0: Heartbeat(service=s, instance="i", kind="k", state=state,
                                                           period_s=period, handled=3, errors=1, last_error="x")

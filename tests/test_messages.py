@@ -280,7 +280,7 @@ def test_every_option_a_client_sets_has_a_limit_and_the_docs_list_them():
                              actions=np.zeros((10_001, 5))), "ScoreRequest.actions", "above the limit"),
     (lambda: s_.PlanRequest(state=np.zeros((64, 3), np.float32), target=np.zeros((64, 3), np.float32), step=10**6),
      "PlanRequest.step", "outside the limits"),
-    (lambda: s_.WorldCommand(command="save", name="x" * 65), "WorldCommand.name", "above the limit of 64"),
+    (lambda: s_.SnapshotSave(name="x" * 65), "SnapshotSave.name", "above the limit of 64"),
     (lambda: s_.PlannerChoice(planner="random", options={"blob": "x" * 5000}), "PlannerChoice.options",
      "above the limit of 4096"),
     (lambda: s_.RenderRequest(camera="c", intrinsics=CameraIntrinsics(100_000, 10, 1., 1., 1., 1.),

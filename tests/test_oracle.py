@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from sculptbot.interfaces.chamfer import chamfer_scaled
-from sculptbot.interfaces import ErrorReply, GroundTruthRequest, PlanRequest, ScoreReply, ScoreRequest, WorldCommand
+from sculptbot.interfaces import ErrorReply, GroundTruthRequest, PlanRequest, ScoreReply, ScoreRequest, SqueezeRequest, WorldReset
 from sculptbot.runtime.service import Harness
 from services.planner import samplers
 from services.planner.planners import load_planner
@@ -39,7 +39,7 @@ def test_oracle_proposes_both_planners_candidates_from_its_seed():
 
 
 def test_world_score_is_what_executing_the_action_gives_and_leaves_the_clay_alone(world):
-    assert world.query("command", WorldCommand(command="reset")).ok
+    assert world.query("reset", WorldReset()).ok
     target = load_target("line")
     actions = np.array([[0.6, 0.0, 0.2, 0.0, 0.03], [0.59, 0.01, 0.235, 40.0, 0.02]])
     before = world.query("ground_truth", GroundTruthRequest(surface_points=2048)).surface
@@ -48,7 +48,7 @@ def test_world_score_is_what_executing_the_action_gives_and_leaves_the_clay_alon
     np.testing.assert_array_equal(world.query("ground_truth", GroundTruthRequest(surface_points=2048)).surface,
                                   before)  # scoring simulated copies only
     assert reply.current_cd == pytest.approx(chamfer_scaled(before, target))
-    assert world.query("command", WorldCommand(command="squeeze", args={"action": actions[1].tolist()})).ok
+    assert world.query("squeeze", SqueezeRequest(action=actions[1])).ok
     after = world.query("ground_truth", GroundTruthRequest(surface_points=2048)).surface
     assert reply.cd[1] == chamfer_scaled(after, target)  # bitwise: the lookahead is the world's own physics
     assert reply.cd[0] != reply.cd[1] and reply.best == int(np.argmin(reply.cd))
@@ -66,7 +66,7 @@ def test_world_score_refuses_bad_batches(world, actions, match):
 
 
 def test_planner_shortlists_with_the_model_and_lets_the_world_choose(world):
-    assert world.query("command", WorldCommand(command="reset")).ok
+    assert world.query("reset", WorldReset()).ok
     asked = {"model/score": [], "world/score": []}
 
     def model_score(req):  # a stand-in model that likes grasps near +x

@@ -10,13 +10,20 @@ import pytest
 
 from sculptbot.interfaces import CameraIntrinsics
 from sculptbot.runtime.service import Harness
-from services.camera.realsense_backend import RealSenseBackend
+from services.camera.backend import Stream
+from services.camera.realsense_backend import RealSenseCamera
 from services.camera.service import CameraService
 
 rs = pytest.importorskip("pyrealsense2")
 
 W, H, FPS = 64, 48, 30
 COLOR_K = CameraIntrinsics(width=W, height=H, fx=50.0, fy=51.0, cx=32.5, cy=23.5)
+
+
+def playback(path, name: str = "") -> RealSenseCamera:
+    """The realsense backend playing a recording frame by frame (its own Config beside the stream's)."""
+    return RealSenseCamera(Stream(name=name, width=W, height=H, fps=FPS, trigger=False, timeout_s=0.5),
+                           RealSenseCamera.Config(file=str(path), realtime=False))
 
 
 def rs_intrinsics(K: CameraIntrinsics):
@@ -90,7 +97,7 @@ def test_playback_gives_the_recorded_pixels_intrinsics_and_depth_scale(tmp_path)
     depths, colors = synthetic(6)
     path = tmp_path / "cam.db3"
     record(path, depths, colors, depth_units=0.0001)
-    cam = RealSenseBackend(name="cam0", file=str(path), realtime=False, timeout_s=0.5)
+    cam = playback(path, name="cam0")
     cam.open()
     try:
         assert cam.depth_scale_m == pytest.approx(0.0001)
@@ -124,7 +131,7 @@ def test_depth_with_its_own_intrinsics_is_aligned_to_the_colour_image(tmp_path):
     depths, colors = [step] * 4, synthetic(4)[1]
     path = tmp_path / "aligned.db3"
     record(path, depths, colors, depth_units=0.001, depth_K=depth_K, color_K=color_K)
-    cam = RealSenseBackend(file=str(path), realtime=False, timeout_s=0.5)
+    cam = playback(path)
     cam.open()
     try:
         frames = read_all(cam)
@@ -145,8 +152,8 @@ def test_the_service_publishes_a_recording_frame_by_frame(tmp_path):
     depths, colors = synthetic(5)
     path = tmp_path / "svc.db3"
     record(path, depths, colors, depth_units=0.001)
-    service = CameraService(CameraService.Config(name="cam3", backend="realsense", file=str(path),
-                                                 realtime=False, width=W, height=H, timeout_s=0.5))
+    service = CameraService.from_config_dict({"name": "cam3", "backend": "realsense", "file": str(path),
+                                              "realtime": False, "width": W, "height": H, "timeout_s": 0.5})
     h = Harness(service)
     try:
         published = [msg for _ in range(12) for _, msg in h.tick()]
@@ -165,7 +172,7 @@ def test_a_bgr_camera_still_gives_rgb(tmp_path):
     depths, colors = synthetic(4)
     path = tmp_path / "bgr.db3"
     record(path, depths, [c[..., ::-1] for c in colors], depth_units=0.001, color_format=rs.format.bgr8)
-    cam = RealSenseBackend(file=str(path), realtime=False, timeout_s=0.5)
+    cam = playback(path)
     cam.open()
     try:
         frames = read_all(cam)

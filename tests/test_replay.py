@@ -13,6 +13,7 @@ import pytest
 from sculptbot.runtime.bus import Bus
 from sculptbot.runtime.messages import Header, decode, encode
 from sculptbot.runtime.recordings import RecordingReader, RecordingWriter
+from sculptbot.apps.commands.replay import render_check
 from sculptbot.runtime.replay import PlayOptions, check, play
 from sculptbot.interfaces import Heartbeat, QueryTrace, Tick
 from tests.conftest import ROOT, sculptbot_cmd, start, stop
@@ -119,9 +120,8 @@ def _tamper_nth(topic, n, change):
 
 def _check(path, *services):
     """`replay --check` in this process (the CLI is run once per test: process start-up costs seconds here)."""
-    lines = []
-    rc = check(str(path), list(services), out=lines.append)
-    return rc, "\n".join(lines)
+    result = check(str(path), list(services))
+    return result.rc, "\n".join(render_check(result))
 
 
 def _check_cli(path, *services, env=None):
@@ -154,6 +154,19 @@ def test_check_honest_and_tampered(router, tmp_path):
 
     rc, out = _check(path, "ticker")
     assert rc == 2 and "not replayable" in out
+
+    # The check reads the recording once, whatever it checks, and returns a result the CLI only renders.
+    reads = []
+    real = RecordingReader.messages
+    monkey = pytest.MonkeyPatch()
+    monkey.setattr(RecordingReader, "messages", lambda self, *a, **kw: (reads.append(a), real(self, *a, **kw))[1])
+    try:
+        result = check(str(path), ["doubler", "adder"])
+    finally:
+        monkey.undo()
+    assert len(reads) == 1 and result.rc == 0 and not result.problem
+    assert [(i.service, i.verdict) for i in result.instances] == [("doubler", "ok"), ("adder", "ok")]
+    assert result.instances[1].counts.queries == 5 and result.instances[0].counts.outputs > 10
 
     doubled = tmp_path / "tampered_output.mcap"
     _rewrite(path, doubled, _tamper_nth("demo/doubled", 20, lambda m: dataclasses.replace(m, value=m.value + 1)))
@@ -201,10 +214,10 @@ class Relay(Service):
 
     def __init__(self, config=None, name=None):
         super().__init__(config, name)
-        self.inputs = {"ticks": Input("demo/ticks", Tick)}
+        self.inputs = {"ticks": Input("demo/ticks", Tick, handler=self.relay)}
         self.outputs = {"totals": Output("demo/relayed", Total)}
 
-    def on_message(self, ctx, name, msg):
+    def relay(self, ctx, msg):
         request = Numbers(values=np.array([float(msg.count), msg.value]))
         ctx.publish("totals", ctx.query("demo/sum", request, Total, timeout=5.0))
 '''

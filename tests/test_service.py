@@ -15,7 +15,7 @@ from sculptbot.runtime.bus import Bus, QueryError
 from sculptbot.runtime.example_services import Adder, Doubler, Ticker
 from sculptbot.runtime.messages import encode
 from sculptbot.interfaces import ErrorReply, Heartbeat, Numbers, Tick, Total
-from sculptbot.runtime.service import Endpoint, Harness, Pending, Refused, Service, run_live
+from sculptbot.runtime.service import Endpoint, Harness, Input, Pending, Queryable, Refused, Service, run_live
 from tests.conftest import start, stop
 
 
@@ -56,7 +56,7 @@ def test_unknown_config_key_is_a_clear_error():
 
 def test_undeclared_output_is_an_error():
     class Sneaky(Doubler):
-        def on_message(self, ctx, name, msg):
+        def on_tick_message(self, ctx, msg):
             ctx.publish("elsewhere", msg)
     h = Harness(Sneaky())
     h.send("ticks", Tick(count=1, value=1.0))
@@ -71,14 +71,14 @@ class Slow(Service):
     class Config:
         seconds: float = 0.3
 
-    queryables = {"work": Endpoint("test/work", Numbers, Total)}
+    queryables = {"work": Queryable(Endpoint("test/work", Numbers, Total), "work")}  # a method, by name
 
     def __init__(self, config=None, name=None):
         super().__init__(config, name)
         self.pool = ThreadPoolExecutor(1)
         self.busy = threading.Lock()
 
-    def on_query(self, ctx, name, request):
+    def work(self, ctx, request):
         if not self.busy.acquire(blocking=False):
             raise Refused("busy with another request", "busy")
 
@@ -167,7 +167,8 @@ def test_sigterm_stops_a_service_process_cleanly(router):
 
 def test_typed_ports_carry_their_types():
     """A Topic or Endpoint (sculptbot/runtime/ports.py, the cell's in sculptbot/interfaces/topics.py) names a
-    port and its types once: Input(TOPIC), Output(TOPIC), queryables = {"x": ENDPOINT}, ctx.query(ENDPOINT, r)."""
+    port and its types once: Input(TOPIC, handler=...), Output(TOPIC), Queryable(ENDPOINT, handler),
+    ctx.query(ENDPOINT, r)."""
     import numpy as np
 
     from sculptbot.interfaces import topics
@@ -183,15 +184,40 @@ def test_typed_ports_carry_their_types():
 
         def __init__(self):
             super().__init__()
-            self.inputs, self.outputs = {"ticks": Input(TICKS)}, {"totals": Output(TOTALS)}
+            self.inputs, self.outputs = {"ticks": Input(TICKS, handler=self.relay)}, {"totals": Output(TOTALS)}
 
-        def on_message(self, ctx, name, msg):
+        def relay(self, ctx, msg):
             ctx.publish("totals", ctx.query(SUM, Numbers(values=np.array([float(msg.count), msg.value]))))
 
     relay = Relay()
-    assert relay.inputs["ticks"] == Input("demo/ticks", Tick) and relay.outputs["totals"].type is Total
+    assert relay.inputs["ticks"] == Input("demo/ticks", Tick, handler=relay.relay)
+    assert relay.outputs["totals"].type is Total
     h = Harness(relay, responders={"demo/sum": lambda req: Total(total=float(req.values.sum()),
                                                                  count=len(req.values))})
     out = h.send("ticks", Tick(count=2, value=0.5))
     assert [(name, msg.total) for name, msg in out] == [("totals", 2.5)]
     assert Output(topics.PLANNER_STATE).retained and topics.MODEL_SCORE.reply.__name__ == "ScoreReply"
+
+
+def test_a_port_without_a_handler_is_refused_at_start_naming_the_port():
+    """Handlers sit on their ports: a service whose input or queryable has none fails before it serves."""
+    class Deaf(Service):
+        kind = "deaf-test"
+        inputs = {"ticks": Input("demo/ticks", Tick)}
+
+    with pytest.raises(TypeError, match=r"input 'ticks' \(demo/ticks\) declares no callable handler"):
+        Harness(Deaf())
+
+    class Bare(Service):
+        kind = "bare-test"
+        queryables = {"sum": Endpoint("demo/sum", Numbers, Total)}  # an Endpoint with no handler
+
+    with pytest.raises(TypeError, match=r"queryable 'sum' must be declared as Queryable\(ENDPOINT, handler\), got Endpoint"):
+        Harness(Bare())
+
+    class Misnamed(Service):
+        kind = "misnamed-test"
+        queryables = {"sum": Queryable(Endpoint("demo/sum", Numbers, Total), "add_up")}
+
+    with pytest.raises(TypeError, match=r"queryable 'sum' \(demo/sum\) declares no callable handler \(got 'add_up'\)"):
+        Harness(Misnamed())

@@ -65,7 +65,7 @@ def test_grasp_through_franky_squeezes_the_clay_and_everything_is_recorded(sim_c
         with Cell(cfg) as cell:
             cell.wait_for(["recorder"], timeout=60)
             time.sleep(1.0)
-            cell.world("reset")
+            cell.reset()
             before = cell.capture(timeout=120)
             grasp = subprocess.run(sculptbot_cmd("arm", "grasp", "0.6", "0.0", "0.2", "0.0", "0.012",
                                                  "--timeout", "180", *cfg.to_args()),
@@ -148,7 +148,7 @@ def test_oracle_plans_over_the_bus_with_the_world_as_its_model(sim_cell):
     with Cell(cfg) as cell:
         use = cell.bus.publisher("planner/use", PlannerChoice)
         time.sleep(0.5)  # a just-declared publisher can lose its first message before its routes exist
-        cell.world("reset")
+        cell.reset()
         cloud, _ = cell.observe()
         use.put(PlannerChoice(planner="oracle", options={"samples": 20, "geometric": 2, "keep": 2}))
         time.sleep(1.0)

@@ -4,8 +4,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sculptbot.interfaces import (CameraFrame, CameraIntrinsics, ErrorReply, GroundTruthRequest, RenderRequest,
-                               WorldCommand)
+from sculptbot.interfaces import (CalibrationObjectPlace, CalibrationObjectRemove, CameraFrame, CameraIntrinsics,
+                                  ErrorReply, GroundTruthRequest, RenderRequest, SnapshotRestore, SnapshotSave,
+                                  SqueezeRequest, WorldReset)
+from sculptbot.runtime.messages import Header, encode
 from sculptbot.runtime.service import Harness
 from services.world import scene
 from services.world.service import WorldService
@@ -25,11 +27,11 @@ def _render(world, cam, seed=1):
 
 def test_squeeze_changes_renders_and_ground_truth_and_restore_undoes_it(world):
     cam = scene.default_cameras()[0]
-    assert world.query("command", WorldCommand(command="reset")).ok
-    assert world.query("command", WorldCommand(command="save", name="start")).ok
+    assert world.query("reset", WorldReset()).ok
+    assert world.query("snapshot_save", SnapshotSave(name="start")).ok
     before, gt0 = _render(world, cam), world.query("ground_truth", GroundTruthRequest(surface_points=2048))
     assert isinstance(before, CameraFrame) and before.depth_mm.shape == (480, 640)
-    reply = world.query("command", WorldCommand(command="squeeze", args={"action": [0.6, 0.0, 0.2, 0.0, 0.02]}))
+    reply = world.query("squeeze", SqueezeRequest(action=np.array([0.6, 0.0, 0.2, 0.0, 0.02])))
     assert reply.ok and reply.grasps == 1
     after, gt1 = _render(world, cam), world.query("ground_truth", GroundTruthRequest(surface_points=2048))
     assert np.mean(before.depth_mm != after.depth_mm) > 0.005  # the clay visibly changed
@@ -40,31 +42,36 @@ def test_squeeze_changes_renders_and_ground_truth_and_restore_undoes_it(world):
     squeezed = [m for name, m in world.outputs if name == "squeezes"][-1]
     assert squeezed.executed[2] == pytest.approx(0.2285)  # z clamped at the stage
     assert world.outputs[-1][0] == "state" and world.outputs[-1][1].grasps == 1  # retained after every change
-    assert world.query("command", WorldCommand(command="restore", name="start")).grasps == 0
+    assert world.query("snapshot_restore", SnapshotRestore(name="start")).grasps == 0
     np.testing.assert_array_equal(_render(world, cam).depth_mm, before.depth_mm)  # same state, same seed
 
 
 def test_calibration_object_is_rendered_when_placed(world):
     cam = scene.default_cameras()[1]
     plain = _render(world, cam)
-    assert world.query("command", WorldCommand(command="place_calibration_object")).ok
+    assert world.query("calibration_place", CalibrationObjectPlace()).ok
     placed = _render(world, cam)
-    assert world.query("command", WorldCommand(command="remove_calibration_object")).ok
+    assert world.query("calibration_remove", CalibrationObjectRemove()).ok
     assert np.mean(plain.depth_mm != placed.depth_mm) > 0.01
     np.testing.assert_array_equal(_render(world, cam).depth_mm, plain.depth_mm)
 
 
-@pytest.mark.parametrize("request_, match", [
-    (WorldCommand(command="fly"), "unknown world command"),
-    (WorldCommand(command="restore", name="never-saved"), "no snapshot"),
-    (WorldCommand(command="squeeze", args={"action": [0.6, 0.0, float("nan"), 0.0, 0.02]}), "finite"),
-    (WorldCommand(command="squeeze", args={"action": [0.6, 0.0]}), "x, y, z, rz, d"),
-    (WorldCommand(command="squeeze", args={"action": [0.6, 0.0, 0.2, 0.0, 0.5]}), "width"),
+@pytest.mark.parametrize("port, request_, match", [
+    ("snapshot_restore", SnapshotRestore(name="never-saved"), "no snapshot"),
+    ("squeeze", SqueezeRequest(action=np.array([0.6, 0.0, float("nan"), 0.0, 0.02])), "finite"),
+    ("squeeze", SqueezeRequest(action=np.array([0.6, 0.0, 0.2, 0.0, 0.5])), "width"),
+    ("reset", SnapshotSave(name="a"), "expected sculptbot.WorldReset"),  # another command's request type
 ])
-def test_bad_commands_are_refused_and_the_world_keeps_serving(world, request_, match):
-    reply = world.query("command", request_)
-    assert isinstance(reply, ErrorReply) and match in reply.error
-    assert world.query("command", WorldCommand(command="save", name="still-alive")).ok
+def test_bad_commands_are_refused_and_the_world_keeps_serving(world, port, request_, match):
+    reply = world.query(port, request_)
+    assert isinstance(reply, ErrorReply) and match in reply.error, reply
+    assert world.query("snapshot_save", SnapshotSave(name="still-alive")).ok
+
+
+def test_a_squeeze_action_of_the_wrong_shape_is_refused_by_the_codec(world):
+    payload = encode(SqueezeRequest(action=np.array([0.6, 0.0])).with_header(Header("test", 1, 1)))
+    reply = world.query_raw("squeeze", payload)
+    assert isinstance(reply, ErrorReply) and "SqueezeRequest.action" in reply.error and "shape" in reply.error, reply
 
 
 def test_bad_render_requests_are_refused(world):

@@ -19,10 +19,11 @@ import time
 import numpy as np
 
 from sculptbot.runtime.bus import HEARTBEAT, Bus, BusConfig, QueryError
+from sculptbot.runtime.ports import Endpoint
 from sculptbot.interfaces import (CameraFrame, GraspRequest, GraspResult, GroundTruth, GroundTruthRequest, Heartbeat,
-                                  PlannerChoice, PlanReply, PlanRequest, PointCloud, Tick, WorldCommand, WorldReply)
+                                  PlannerChoice, PlanReply, PlanRequest, PointCloud, Tick, WorldReply, WorldReset)
 from sculptbot.interfaces.topics import (ARM_GRASP, CAMERA_TRIGGER, CLAY_CLOUD, PLANNER_PLAN, PLANNER_STATE,
-                                         PLANNER_USE, WORLD_COMMAND, WORLD_GROUND_TRUTH, camera_frames)
+                                         PLANNER_USE, WORLD_GROUND_TRUTH, WORLD_RESET, camera_frames)
 
 TRIGGER_TOPIC = CAMERA_TRIGGER.topic
 
@@ -191,13 +192,13 @@ class Cell:
         sub.undeclare()
         return list(got.values())
 
-    def world(self, command: str, name: str = "", timeout: float = 60.0, **args) -> WorldReply:
-        return self.bus.query(WORLD_COMMAND, WorldCommand(command=command, name=name, args=args or None),
-                              timeout=timeout)
+    def world(self, endpoint: Endpoint, request, timeout: float = 60.0) -> WorldReply:
+        """A simulated-world command: `cell.world(WORLD_SNAPSHOT_SAVE, SnapshotSave(name="start"))`."""
+        return self.bus.query(endpoint, request, timeout=timeout)
 
     def reset(self) -> None:
         """The simulated world's start cylinder (what an in-process cell's reset() does too)."""
-        self.world("reset")
+        self.world(WORLD_RESET, WorldReset())
 
     def ground_truth(self, surface_points: int = 4096, seed: int = 0) -> GroundTruth:
         return self.bus.query(WORLD_GROUND_TRUTH, GroundTruthRequest(surface_points=surface_points, seed=seed),

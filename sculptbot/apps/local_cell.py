@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from sculptbot.interfaces import (ErrorReply, GraspResult, GroundTruthRequest, PlannerChoice, PlanReply, PlanRequest,
-                               Tick, WorldCommand)
+                               SqueezeRequest, Tick, WorldReset)
 from sculptbot.runtime.service import Harness
 from sculptbot.interfaces.topics import MODEL_PREDICT, MODEL_SCORE, WORLD_RENDER, WORLD_SCORE
 
@@ -61,7 +61,7 @@ class LocalCell:
         """The start cylinder, and capture rounds counted from 1 again, so an episode's camera noise (seeded
         by the round) is the same whatever this cell ran before. The cameras' clock jumps ahead a minute:
         fusion takes a lower round number with a newer capture time for a restarted count (a new session)."""
-        self._ok(self.world.query("command", WorldCommand(command="reset")), "world reset")
+        self._ok(self.world.query("reset", WorldReset()), "world reset")
         self._round = 0
         for cam in self.cameras:
             cam.now_ns += 60 * 10**9
@@ -101,8 +101,7 @@ class LocalCell:
     def grasp(self, action, grasp_id: str = "") -> GraspResult:
         """grasp_id: accepted for the episode's sake; one process, nothing restarts, so nothing repeats."""
         before = len(self.world.outputs)
-        self._ok(self.world.query("command", WorldCommand(command="squeeze",
-                                                          args={"action": [float(a) for a in action]})), "squeeze")
+        self._ok(self.world.query("squeeze", SqueezeRequest(action=np.asarray(action, float))), "squeeze")
         results = [m for topic, m in self.world.outputs[before:] if topic == "squeezes"]
         self.world.outputs.clear()
         return results[-1]

@@ -5,9 +5,10 @@ from __future__ import annotations
 
 from sculptbot.interfaces.model import PredictReply, PredictRequest, ScoreReply, ScoreRequest
 from sculptbot.interfaces.planner import PlannerChoice, PlanReply, PlanRequest
-from sculptbot.interfaces.world import (ArmState, CameraFrame, ClayState, GraspLog, GraspRequest, GraspResult,
-                                        GroundTruth, GroundTruthRequest, PointCloud, RenderRequest, WorldCommand,
-                                        WorldReply)
+from sculptbot.interfaces.world import (ArmState, CalibrationObjectPlace, CalibrationObjectRemove, CameraFrame,
+                                        ClayState, GraspLog, GraspRequest, GraspResult, GroundTruth,
+                                        GroundTruthRequest, PointCloud, RenderRequest, SnapshotRestore, SnapshotSave,
+                                        SqueezeRequest, WorldReply, WorldReset)
 from sculptbot.runtime.ports import Endpoint, Topic
 from sculptbot.runtime.schemas import Tick
 
@@ -34,7 +35,12 @@ PLANNER_STATE = Topic("planner/state", PlannerChoice, retained=True)
 # The simulated world.
 WORLD_RENDER = Endpoint("world/render", RenderRequest, CameraFrame)
 WORLD_GROUND_TRUTH = Endpoint("world/ground_truth", GroundTruthRequest, GroundTruth)
-WORLD_COMMAND = Endpoint("world/command", WorldCommand, WorldReply)
+WORLD_RESET = Endpoint("world/reset", WorldReset, WorldReply)
+WORLD_SNAPSHOT_SAVE = Endpoint("world/snapshot/save", SnapshotSave, WorldReply)
+WORLD_SNAPSHOT_RESTORE = Endpoint("world/snapshot/restore", SnapshotRestore, WorldReply)
+WORLD_CALIBRATION_PLACE = Endpoint("world/calibration_object/place", CalibrationObjectPlace, WorldReply)
+WORLD_CALIBRATION_REMOVE = Endpoint("world/calibration_object/remove", CalibrationObjectRemove, WorldReply)
+WORLD_SQUEEZE = Endpoint("world/squeeze", SqueezeRequest, WorldReply)  # without the arm
 WORLD_SCORE = Endpoint("world/score", ScoreRequest, ScoreReply)
 WORLD_SQUEEZES = Topic("world/squeezes", GraspResult)
 WORLD_STATE = Topic("world/state", ClayState, retained=True)

@@ -9,10 +9,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sculptbot.runtime.messages import INT64, Message, array_field, bounded, mapping, message, text
+from sculptbot.runtime.messages import INT64, Message, array_field, bounded, message, text
 
 __all__ = ["CameraIntrinsics", "CameraFrame", "RenderRequest", "GraspRequest", "GraspResult", "ArmState",
-           "PointCloud", "WorldCommand", "WorldReply", "GroundTruthRequest", "GroundTruth", "ClayState",
+           "PointCloud", "WorldReset", "SnapshotSave", "SnapshotRestore", "CalibrationObjectPlace",
+           "CalibrationObjectRemove", "SqueezeRequest", "CALIBRATION_YAW_DEG", "WorldReply", "GroundTruthRequest", "GroundTruth", "ClayState",
            "GraspLog"]
 
 
@@ -90,12 +91,46 @@ class PointCloud(Message):
     status: str = "ok"
 
 
-@message("sculptbot.WorldCommand", 1)
-class WorldCommand(Message):
-    """reset | save | restore | place_calibration_object | remove_calibration_object | squeeze"""
-    command: str = text(64)
-    name: str = text(64, default="")  # snapshot name for save/restore
-    args: dict | None = mapping(4096)
+# The simulated world's commands: one request type each, on its own endpoint (interfaces/topics.py), all
+# answered with a WorldReply.
+
+# Default yaw of the calibration object when placed: not axis-aligned, so a registration that ignores yaw fails.
+CALIBRATION_YAW_DEG = 25.0
+
+
+@message("sculptbot.WorldReset", 1)
+class WorldReset(Message):
+    """Put the start cylinder back on the stage (grasp count 0)."""
+
+
+@message("sculptbot.SnapshotSave", 1)
+class SnapshotSave(Message):
+    """Keep the clay as it is now under `name` (a later save with the same name overwrites it)."""
+    name: str = text(64, default="default")
+
+
+@message("sculptbot.SnapshotRestore", 1)
+class SnapshotRestore(Message):
+    """Put back the clay saved under `name`, with the grasp count it had."""
+    name: str = text(64, default="default")
+
+
+@message("sculptbot.CalibrationObjectPlace", 1)
+class CalibrationObjectPlace(Message):
+    """Stand the calibration object on the stage (the clay is taken off while it stands there)."""
+    yaw_deg: float = bounded(-360.0, 360.0, default=CALIBRATION_YAW_DEG)
+
+
+@message("sculptbot.CalibrationObjectRemove", 1)
+class CalibrationObjectRemove(Message):
+    """Take the calibration object off the stage; the clay is back."""
+
+
+@message("sculptbot.SqueezeRequest", 1)
+class SqueezeRequest(Message):
+    """Squeeze the clay with an action [x, y, z, rz_deg, d] without the arm (a world with simulate_robot
+    false, data collection)."""
+    action: np.ndarray = array_field(dtype="float64", shape=(5,))
 
 
 @message("sculptbot.WorldReply", 1)

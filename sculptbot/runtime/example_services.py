@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sculptbot.runtime.schemas import Numbers, Tick, Total
-from sculptbot.runtime.service import Endpoint, Input, Output, Refused, Service
+from sculptbot.runtime.service import Endpoint, Input, Output, Queryable, Refused, Service
 
 
 class Ticker(Service):
@@ -43,10 +43,10 @@ class Doubler(Service):
 
     def __init__(self, config=None, name=None):
         super().__init__(config, name)
-        self.inputs = {"ticks": Input(self.config.input_topic, Tick)}
+        self.inputs = {"ticks": Input(self.config.input_topic, Tick, handler=self.on_tick_message)}
         self.outputs = {"doubled": Output(self.config.output_topic, Tick)}
 
-    def on_message(self, ctx, name, msg):
+    def on_tick_message(self, ctx, msg: Tick):
         ctx.publish("doubled", Tick(count=msg.count, value=msg.value * self.config.factor))
 
 
@@ -60,9 +60,9 @@ class Adder(Service):
 
     def __init__(self, config=None, name=None):
         super().__init__(config, name)
-        self.queryables = {"sum": Endpoint(self.config.topic, Numbers, Total)}
+        self.queryables = {"sum": Queryable(Endpoint(self.config.topic, Numbers, Total), self.add)}
 
-    def on_query(self, ctx, name, request):
+    def add(self, ctx, request: Numbers) -> Total:
         if request.values.size == 0:
             raise Refused("sum of an empty list requested")
         if not np.all(np.isfinite(request.values)):

@@ -19,6 +19,10 @@ Launch file (see launch/example.yaml):
         restart: true                  # default: restart whenever it exits (any code), with backoff
         args: [--listen, tcp/0.0.0.0:0]  # optional extra flags for `sculptbot run`
 
+The file is parsed into dataclasses by launch_file.py (LaunchFile, ServiceSpec, RouterSpec, BusSettings); a
+mistake is refused before anything starts, naming the file, line and entry (`cell.yaml:14: services[2] (cam0):
+unknown keys ['srial']`), and `up --dry-run` also checks every service's config keys against its class.
+
 Bus settings (in `bus`, `machines.NAME`): mode, connect, listen, config (a zenoh JSON5 file), no_shm,
 multicast_scouting. When no connect is given, processes connect to the router of this file (a wildcard
 listen address becomes 127.0.0.1), or to tcp/127.0.0.1:7447 with `router: false`.
@@ -43,7 +47,6 @@ from __future__ import annotations
 import ctypes
 import json
 import os
-import re
 import signal
 import socket
 import subprocess
@@ -52,23 +55,13 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-import yaml
-
 from sculptbot.runtime.bus import DEFAULT_ROUTER, BusConfig
+from sculptbot.runtime.launch_file import LaunchError, LaunchFile, load_launch, validate
 
-SERVICE_KEYS = {"name", "kind", "backend", "config", "machine", "restart", "args"}
-ROUTER_KEYS = {"listen", "connect", "machine", "restart", "config"}
-BUS_KEYS = {"mode", "connect", "listen", "config", "no_shm", "multicast_scouting"}
-TOP_KEYS = {"robot", "router", "bus", "machines", "services"}
-
-NAME = re.compile(r"[A-Za-z0-9_.-]+")
-RESERVED = {"router", "up", "custodian"}  # the names `up` prefixes its own, the router's and the custodian's lines with
+__all__ = ["LaunchError", "LaunchFile", "load_launch", "validate", "plan", "bus_config", "check_services",
+           "Supervisor", "Entry"]
 
 BACKOFF_START_S, BACKOFF_MAX_S, BACKOFF_RESET_AFTER_S = 0.5, 30.0, 30.0
-
-
-class LaunchError(ValueError):
-    """A launch file that cannot be started as written."""
 
 
 @dataclass
@@ -82,73 +75,10 @@ class Entry:
     kind: str = ""
 
 
-# ----------------------------------------------------------------------------------------- launch file
+# ----------------------------------------------------------------------------------------- planning
 
-def _as_list(value, what: str) -> list[str]:
-    if value is None:
-        return []
-    if isinstance(value, str):
-        return [value]
-    if isinstance(value, list) and all(isinstance(v, str) for v in value):
-        return value
-    raise LaunchError(f"{what}: expected a string or a list of strings, got {value!r}")
-
-
-def _check_keys(d, allowed: set, what: str) -> dict:
-    if not isinstance(d, dict):
-        raise LaunchError(f"{what}: expected a mapping, got {type(d).__name__}")
-    unknown = set(d) - allowed
-    if unknown:
-        raise LaunchError(f"{what}: unknown keys {sorted(unknown)} (known: {sorted(allowed)})")
-    return d
-
-
-def load_launch(path: str) -> dict:
-    with open(path) as f:
-        doc = yaml.safe_load(f) or {}
-    return validate(doc, where=path)
-
-
-def validate(doc: dict, where: str = "launch file") -> dict:
-    _check_keys(doc, TOP_KEYS, where)
-    router = doc.get("router", {})
-    if router is None or router is True:
-        router = {}
-    if isinstance(router, str):
-        router = {"listen": [router]}
-    if router is not False:
-        _check_keys(router, ROUTER_KEYS, f"{where}: router")
-    _check_keys(doc.get("bus") or {}, BUS_KEYS, f"{where}: bus")
-    machines = doc.get("machines") or {}
-    if not isinstance(machines, dict):
-        raise LaunchError(f"{where}: machines must be a mapping of machine name -> bus settings")
-    for name, m in machines.items():
-        _check_keys(m or {}, BUS_KEYS, f"{where}: machines.{name}")
-    services = doc.get("services") or []
-    if not isinstance(services, list):
-        raise LaunchError(f"{where}: services must be a list")
-    seen = set()
-    for i, s in enumerate(services):
-        _check_keys(s, SERVICE_KEYS, f"{where}: services[{i}]")
-        if "kind" not in s:
-            raise LaunchError(f"{where}: services[{i}] has no kind")
-        name = s.setdefault("name", s["kind"])
-        if not isinstance(name, str) or not NAME.fullmatch(name) or name in RESERVED:
-            raise LaunchError(f"{where}: services[{i}]: bad name {name!r} (letters, digits, _ . -; not "
-                              f"{' or '.join(sorted(RESERVED))}); it is part of the service's keys")
-        if name in seen:
-            raise LaunchError(f"{where}: two services named {name!r}")
-        seen.add(name)
-        if not isinstance(s.get("config") or {}, dict):
-            raise LaunchError(f"{where}: services[{i}] ({name}): config must be a mapping")
-    return {"robot": str(doc.get("robot", "default")), "router": router, "bus": doc.get("bus") or {},
-            "machines": machines, "services": services}
-
-
-def _runs_on(label, machine: str | None) -> bool:
-    if machine is None:
-        return True
-    return machine in _as_list(label, "machine") or "*" in _as_list(label, "machine")
+def _runs_on(labels: tuple[str, ...], machine: str | None) -> bool:
+    return machine is None or machine in labels or "*" in labels
 
 
 def _connectable(endpoint: str) -> str:
@@ -169,64 +99,81 @@ def tcp_address(endpoint: str) -> tuple[str, int] | None:
         return None
 
 
-def bus_config(doc: dict, machine: str | None) -> BusConfig:
-    settings = dict(doc["bus"])
-    if machine is not None:
-        settings.update(doc["machines"].get(machine) or {})
-    router = doc["router"]
-    default_connect = ([_connectable(e) for e in _as_list(router.get("listen"), "router.listen") or [DEFAULT_ROUTER]]
-                       if router is not False else [DEFAULT_ROUTER])
-    cfg = BusConfig(robot=doc["robot"], mode=settings.get("mode", "peer"),
-                    connect=_as_list(settings.get("connect"), "connect") or default_connect,
-                    config_file=settings.get("config"),
-                    multicast_scouting=bool(settings.get("multicast_scouting", False)),
-                    shared_memory=False if settings.get("no_shm") else None)
-    if settings.get("listen") is not None:
-        cfg.listen = _as_list(settings["listen"], "listen")
+def bus_config(doc: LaunchFile, machine: str | None) -> BusConfig:
+    settings = doc.bus
+    if machine is not None and machine in doc.machines:
+        settings = doc.machines[machine].over(settings)
+    default_connect = ([_connectable(e) for e in doc.router.listen or [DEFAULT_ROUTER]]
+                       if doc.router is not None else [DEFAULT_ROUTER])
+    cfg = BusConfig(robot=doc.robot, mode=settings.mode or "peer",
+                    connect=list(settings.connect or ()) or default_connect, config_file=settings.config,
+                    multicast_scouting=bool(settings.multicast_scouting),
+                    shared_memory=False if settings.no_shm else None)
+    if settings.listen is not None:
+        cfg.listen = list(settings.listen)
     return cfg
 
 
-def plan(doc: dict, machine: str | None = None, python: str = sys.executable) -> list[Entry]:
+def plan(doc: LaunchFile, machine: str | None = None, python: str = sys.executable) -> list[Entry]:
     """The processes `up` starts for `machine` (None: everything, one-host mode), router first."""
+    router = doc.router
     if machine is not None:
-        known = set(doc["machines"]) | {m for s in doc["services"] for m in _as_list(s.get("machine"), "machine")}
-        if doc["router"] is not False:
-            known |= set(_as_list(doc["router"].get("machine"), "router.machine"))
+        known = set(doc.machines) | {m for s in doc.services for m in s.machines}
+        if router is not None:
+            known |= set(router.machines)
         known.discard("*")
         if machine not in known:
             raise LaunchError(f"machine {machine!r} is not in the launch file (known: {sorted(known)})")
     cfg = bus_config(doc, machine)
     base = [python, "-m", "sculptbot"]
     entries = []
-    router = doc["router"]
-    if router is not False and _runs_on(router.get("machine"), machine):
-        listen = _as_list(router.get("listen"), "router.listen") or [DEFAULT_ROUTER]
+    router_here = router is not None and _runs_on(router.machines, machine)
+    if router_here:
+        listen = list(router.listen) or [DEFAULT_ROUTER]
         cmd = base + ["router"]
         for e in listen:
             cmd += ["--listen", e]
-        for e in _as_list(router.get("connect"), "router.connect"):
+        for e in router.connect:
             cmd += ["--connect", e]
-        if router.get("config"):
-            cmd += ["--config", router["config"]]
+        if router.config:
+            cmd += ["--config", router.config]
         if cfg.shared_memory is False:
             cmd.append("--no-shm")
-        entries.append(Entry("router", cmd, bool(router.get("restart", True)), is_router=True,
+        entries.append(Entry("router", cmd, router.restart, is_router=True,
                              ready=next(filter(None, map(tcp_address, listen)), None), kind="router"))
-    if (router is not False and _runs_on(router.get("machine"), machine)) or (router is False and machine is None):
+    if router_here or (router is None and machine is None):
         # Keeps the services' retained state across their restarts (custodian.py): beside the router.
         entries.append(Entry("custodian", base + ["custodian"] + cfg.to_args(), True, kind="custodian"))
-    for s in doc["services"]:
-        if not _runs_on(s.get("machine"), machine):
+    for s in doc.services:
+        if not _runs_on(s.machines, machine):
             continue  # with --machine, unlabelled entries are skipped too (see the module docstring)
-        config = dict(s.get("config") or {})
-        if s.get("backend") is not None:
-            config["backend"] = s["backend"]
-        cmd = base + ["run", s["kind"], "--name", s["name"]]
+        config = s.full_config()
+        cmd = base + ["run", s.kind, "--name", s.name]
         if config:
             cmd += ["--config-json", json.dumps(config, sort_keys=True)]
-        cmd += cfg.to_args() + [str(a) for a in _as_list(s.get("args"), f"{s['name']}.args")]
-        entries.append(Entry(s["name"], cmd, bool(s.get("restart", True)), kind=s["kind"]))
+        cmd += cfg.to_args() + list(s.args)
+        entries.append(Entry(s.name, cmd, s.restart, kind=s.kind))
     return entries
+
+
+def check_services(doc: LaunchFile, names: set[str] | None = None, configs: bool = True) -> list[str]:
+    """What the file alone cannot say: every kind installed, and (configs) every config key one its service
+    takes (Service.check_config: the service classes are imported; their SDKs load only when they start).
+    names: only these services (those this machine starts)."""
+    from sculptbot.runtime.service import service_kinds
+    kinds, problems = service_kinds(), []
+    for s in doc.services:
+        if names is not None and s.name not in names:
+            continue
+        if s.kind not in kinds:
+            problems.append(f"{s.where}: service {s.name!r}: unknown kind {s.kind!r}; installed: {sorted(kinds)}")
+            continue
+        if configs:
+            try:
+                kinds[s.kind].load().check_config(s.full_config())
+            except (ValueError, TypeError) as exc:
+                problems.append(f"{s.where}: service {s.name!r}: {exc}")
+    return problems
 
 
 # ----------------------------------------------------------------------------------------- supervisor
@@ -391,38 +338,3 @@ class Supervisor:
             os.killpg(c.proc.pid, sig)  # the whole group: a service's own helpers go too
         except ProcessLookupError:
             pass
-
-
-# ----------------------------------------------------------------------------------------- command
-
-
-
-def check_services(doc: dict, names: set[str] | None = None, configs: bool = True) -> list[str]:
-    """What `validate` cannot see from the file alone: every kind installed, every config key one its
-    service's Config has (the service classes are imported; their SDKs load only when they start).
-    names: only these services (those this machine starts)."""
-    import dataclasses
-
-    from sculptbot.runtime.service import service_kinds
-    kinds, problems = service_kinds(), []
-    for s in doc["services"]:
-        if names is not None and s["name"] not in names:
-            continue
-        if s["kind"] not in kinds:
-            problems.append(f"service {s['name']!r}: unknown kind {s['kind']!r}; installed: {sorted(kinds)}")
-            continue
-        if not configs:
-            continue
-        cls = kinds[s["kind"]].load()
-        config_cls = getattr(cls, "Config", None)
-        if config_cls is None or not dataclasses.is_dataclass(config_cls):
-            continue
-        known = {f.name for f in dataclasses.fields(config_cls)}
-        config = dict(s.get("config") or {})
-        if s.get("backend") is not None:
-            config["backend"] = s["backend"]
-        unknown = sorted(set(config) - known)
-        if unknown:
-            problems.append(f"service {s['name']!r} ({s['kind']}): unknown config keys {unknown}; "
-                            f"{s['kind']} takes {sorted(known)}")
-    return problems

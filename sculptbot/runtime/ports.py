@@ -1,7 +1,8 @@
 """Typed ports: a topic with its message type, an endpoint with its request and reply types. The domain's
 are declared once (sculptbot/interfaces/topics.py) and used by callers and services alike: a call reads
-`bus.query(MODEL_SCORE, request)`, a service declares `queryables = {"score": MODEL_SCORE}` and
-`inputs = {"trigger": Input(CAMERA_TRIGGER)}`."""
+`bus.query(MODEL_SCORE, request)`, a service serves it with its handler, `queryables = {"score":
+Queryable(MODEL_SCORE, self.score)}`, and subscribes with `inputs = {"trigger": Input(CAMERA_TRIGGER,
+handler=self.on_trigger)}` (sculptbot/runtime/service.py)."""
 from __future__ import annotations
 
 from dataclasses import dataclass

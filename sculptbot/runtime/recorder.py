@@ -19,7 +19,7 @@ import time
 
 from sculptbot.runtime import recordings
 from sculptbot.runtime.bus import HEARTBEAT, INFO, Bus
-from sculptbot.runtime.messages import MessageError, decode
+from sculptbot.runtime.messages import MessageError, decode, peek_schema
 from sculptbot.runtime.schemas import ServiceInfo
 
 log = logging.getLogger("sculptbot.recorder")
@@ -126,7 +126,7 @@ class Recorder:
     def _put_state(self, topic: str, payload: bytes) -> None:
         """A state sample once, whichever of the two subscriptions delivers it first."""
         try:
-            header = recordings.peek_header(payload)[2]
+            header = peek_schema(payload)[2]
         except MessageError:
             self.queue.put(topic, payload)
             return
@@ -206,7 +206,7 @@ class Recorder:
     def _write(self, topic: str, payload: bytes, log_time: int) -> None:
         if topic.startswith(f"{INFO}/"):
             try:
-                instance = recordings.peek_header(payload)[2].source
+                instance = peek_schema(payload)[2].source
             except MessageError:
                 instance = ""
             if instance in self._infos_written:

@@ -67,12 +67,9 @@ class TopicFilter:
 
 # ------------------------------------------------------------------------------------------- writing
 
-peek_header = messages.peek_schema  # schema, version and header without unpacking the body
-
-
 def _header_fields(payload: bytes):
     """(schema class, header) of a SculptBot payload; MessageError when it is not one we can file."""
-    name, version, header = peek_header(payload)
+    name, version, header = messages.peek_schema(payload)
     if not isinstance(name, str) or not isinstance(version, int):
         raise MessageError("schema name or version has the wrong type")
     cls = messages.lookup(name, version)
@@ -385,7 +382,7 @@ def summarize(path: str) -> dict:
             continue
         t["schemas"].add(rec.schema)
         try:
-            source = peek_header(rec.payload)[2].source
+            source = messages.peek_schema(rec.payload)[2].source
         except MessageError:
             source = "?"
         s = streams.setdefault((rec.topic, source), {"count": 0, "last": None, "missing": 0, "gaps": [],

@@ -20,14 +20,15 @@ as cut off (the instance or the recording ended there).
 """
 from __future__ import annotations
 
+import heapq
 from dataclasses import dataclass, field
 
 import msgpack
 
-from sculptbot.runtime.bus import INFO, TRACE, QueryError
-from sculptbot.runtime.messages import MessageError, decode, encode_body
-from sculptbot.runtime.recordings import START_METADATA, STATS_METADATA, RecordingReader, iter_messages, peek_header
-from sculptbot.runtime.schemas import ErrorReply, QueryTrace, ServiceInfo
+from sculptbot.runtime.bus import INFO, QueryError
+from sculptbot.runtime.messages import MessageError, decode, encode_body, peek_schema
+from sculptbot.runtime.recording_index import RecordingIndex
+from sculptbot.runtime.schemas import ErrorReply, ServiceInfo
 from sculptbot.runtime.service import Runner, load_service_class
 
 
@@ -66,20 +67,6 @@ def compare(what: str, recorded_payload: bytes, produced) -> None:
     raise Divergence(f"{what}: fields differ: {'; '.join(diffs) or 'encoding only'}")
 
 
-def find_infos(path: str) -> dict[str, list[tuple[int, ServiceInfo]]]:
-    """service name -> [(log_time, info)], one per instance, in recording order."""
-    found: dict[str, list] = {}
-    for rec in iter_messages(path, [f"{INFO}/**"]):
-        try:
-            info = decode(rec.payload, expect=ServiceInfo)
-        except MessageError:
-            continue
-        entries = found.setdefault(info.service, [])
-        if all(i.instance != info.instance for _, i in entries):
-            entries.append((rec.log_time, info))
-    return found
-
-
 @dataclass
 class Emission:
     """One recorded output or reply of the instance under check."""
@@ -108,10 +95,10 @@ class Counts:
 class Check:
     """Re-execute one recorded service instance against the recording."""
 
-    def __init__(self, path: str, info: ServiceInfo, recording_start_ns: int = 0):
-        self.path, self.info, self.inst = path, info, info.instance
+    def __init__(self, index: RecordingIndex, info: ServiceInfo):
+        self.index, self.info, self.inst = index, info, info.instance
         # Started after the recorder: its start, and the queries it made there, are in the recording.
-        self.from_start = info.header.stamp_ns >= recording_start_ns
+        self.from_start = info.header.stamp_ns >= index.start_ns
         cls = load_service_class(info.kind)
         if not getattr(cls, "replayable", True):
             raise Divergence(f"{info.service} ({info.kind}) is not replayable: its outputs do not follow from its "
@@ -140,34 +127,31 @@ class Check:
         legacy = 0
         for name, topic in self.info.outputs.items():
             number = 0
-            for rec in iter_messages(self.path, [topic]):
-                try:
-                    header = peek_header(rec.payload)[2]
-                except MessageError:
-                    continue
-                if header.source != self.inst:
+            for e in self.index.messages(topic):
+                if e.header is None or e.header.source != self.inst:
                     continue
                 number += 1
+                if not e.header.cause:
+                    legacy += 1
+                    continue
+                n, runs = e.header.cause
+                found[n] = Emission(n, runs, f"output {name}", e.payload, e.log_time,
+                                    f"output {name!r} on {topic}, message #{number} (recorded seq {e.sequence})")
+        for topic in self.info.queryables.values():
+            for t in self.index.traces_on.get(topic, []):
+                tr = t.trace
+                if tr.header.source != self.inst or tr.role not in ("reply", "error"):
+                    continue
+                try:
+                    header = peek_schema(tr.payload)[2]
+                except MessageError:
+                    continue
                 if not header.cause:
                     legacy += 1
                     continue
                 n, runs = header.cause
-                found[n] = Emission(n, runs, f"output {name}", rec.payload, rec.log_time,
-                                    f"output {name!r} on {topic}, message #{number} (recorded seq {rec.sequence})")
-        for rec in iter_messages(self.path, [f"{TRACE}/{t}" for t in self.info.queryables.values()]):
-            try:
-                tr = decode(rec.payload, expect=QueryTrace)
-                if tr.header.source != self.inst or tr.role not in ("reply", "error"):
-                    continue
-                header = peek_header(tr.payload)[2]
-            except MessageError:
-                continue
-            if not header.cause:
-                legacy += 1
-                continue
-            n, runs = header.cause
-            found[n] = Emission(n, runs, f"reply ?{tr.key}|{tr.request_source}|{tr.request_seq}", tr.payload,
-                                rec.log_time, f"reply on {tr.key} to {tr.request_source} query #{tr.request_seq}")
+                found[n] = Emission(n, runs, f"reply ?{tr.key}|{tr.request_source}|{tr.request_seq}", tr.payload,
+                                    t.log_time, f"reply on {tr.key} to {tr.request_source} query #{tr.request_seq}")
         if legacy and not found:
             raise Divergence(f"{self.info.service}: its {legacy} recorded emissions carry no cause (recorded by a "
                              "SculptBot before exact replay): --check cannot tell which inputs it handled")
@@ -176,21 +160,17 @@ class Check:
     def _load_outgoing(self) -> dict[int, dict]:
         """This instance's own queries, by request number: the request and reply as the queryable traced them."""
         outgoing: dict[int, dict] = {}
-        for rec in iter_messages(self.path, [f"{TRACE}/**"]):
-            try:
-                tr = decode(rec.payload, expect=QueryTrace)
-            except MessageError:
-                continue
-            if tr.request_source == self.inst:
-                pair = outgoing.setdefault(tr.request_seq, {})
-                pair[tr.role if tr.role == "request" else "reply"] = tr
-                pair.setdefault("log_time", rec.log_time)
-                if tr.role == "request":
-                    try:  # Causes.mark: the emission it came before
-                        cause = peek_header(tr.payload)[2].cause
-                    except MessageError:
-                        cause = ()
-                    pair["window"] = cause[0] if cause else None
+        for t in self.index.traces_by.get(self.inst, []):
+            tr = t.trace
+            pair = outgoing.setdefault(tr.request_seq, {})
+            pair[tr.role if tr.role == "request" else "reply"] = tr
+            pair.setdefault("log_time", t.log_time)
+            if tr.role == "request":
+                try:  # Causes.mark: the emission it came before
+                    cause = peek_schema(tr.payload)[2].cause
+                except MessageError:
+                    cause = ()
+                pair["window"] = cause[0] if cause else None
         return outgoing
 
     def _resume_outgoing(self, n: int) -> None:
@@ -211,26 +191,19 @@ class Check:
 
     def _records(self):
         """(port, source, seq, payload) of every input and incoming query of this instance, in log order."""
-        by_topic: dict[str, list[str]] = {}
-        for name, topic in self.info.inputs.items():
-            by_topic.setdefault(topic, []).append(name)
-        queryables = {topic: name for name, topic in self.info.queryables.items()}
-        traces = [f"{TRACE}/{t}" for t in queryables]
-        for rec in iter_messages(self.path, list(by_topic) + traces):
-            if rec.topic in by_topic:
-                try:
-                    header = peek_header(rec.payload)[2]
-                except MessageError:
-                    continue  # malformed: the service refused it live and noted no event
-                for port in by_topic[rec.topic]:
-                    yield port, header.source, header.seq, rec.payload
-            else:
-                try:
-                    tr = decode(rec.payload, expect=QueryTrace)
-                except MessageError:
-                    continue
-                if tr.role == "request" and tr.header.source == self.inst and tr.key in queryables:
-                    yield f"?{queryables[tr.key]}", tr.request_source, tr.request_seq, tr.payload
+        def inputs(name: str, topic: str):  # (functions, not generator expressions: each binds its own name)
+            return [(e.order, name, e.header.source, e.header.seq, e.payload)
+                    for e in self.index.messages(topic) if e.header is not None]
+
+        def requests(name: str, topic: str):
+            return [(t.order, f"?{name}", t.trace.request_source, t.trace.request_seq, t.trace.payload)
+                    for t in self.index.traces_on.get(topic, [])
+                    if t.trace.role == "request" and t.trace.header.source == self.inst]
+        streams = [inputs(n, t) for n, t in self.info.inputs.items()]
+        streams += [requests(n, t) for n, t in self.info.queryables.items()]
+        # A malformed input (no header) was refused live and noted no event: it is not fed.
+        for _order, *rec in heapq.merge(*streams, key=lambda r: (r[0], r[1])):
+            yield tuple(rec)
 
     # ----------------------------------------------------------------------------------- running
     def run(self) -> None:
@@ -392,7 +365,7 @@ class Check:
         self._match(msg, f"output {name}")
 
     def _answer(self, name: str, payload: bytes) -> None:
-        tr_header = peek_header(payload)[2]
+        tr_header = peek_schema(payload)[2]
         reply = self.runner.query(name, payload)
         if hasattr(reply, "header") and reply.header.cause:
             self._match(reply, f"reply ?{self.info.queryables[name]}|{tr_header.source}|{tr_header.seq}")
@@ -430,49 +403,66 @@ class Check:
             raise QueryError(f"recorded reply unusable: {exc}", "failed") from None
 
 
-def check(path: str, names: list[str], out=print) -> int:
-    """0 when every named service reproduces its recorded outputs; 1 at the first divergence; 2 when a
-    service cannot be checked (not in the recording, not replayable, the recording damaged)."""
-    reader = RecordingReader(path)
-    count = sum(1 for _ in reader.messages())
-    start_ns = int(reader.last_metadata(START_METADATA).get("start_ns", 0))
-    if reader.corrupt:
-        out(f"{path}: {reader.corrupt[0]}; not checked (a damaged recording says nothing about the services; "
-            "`sculptbot recordings recover` keeps the intact chunks)")
-        return 2
-    if not count:
-        out(f"{path}: no messages")
-        return 2
-    dropped = int(reader.last_metadata(STATS_METADATA).get("dropped", 0))
-    if dropped:
-        out(f"warning: the recorder dropped {dropped} messages; what they held is reported as not checkable")
-    infos = find_infos(path)
-    for name in names:
-        if name not in infos:
-            out(f"{name}: no ServiceInfo on {INFO}/{name} in the recording (recorded services: "
-                f"{', '.join(sorted(infos)) or 'none'})")
+@dataclass
+class InstanceCheck:
+    """The verdict on one recorded instance of a service."""
+    service: str
+    kind: str
+    instance: str
+    verdict: str  # "ok" | "divergence" | "refused" (it cannot be checked: not replayable, no causes, ...)
+    detail: str = ""  # the divergence, or why it was refused
+    counts: Counts = field(default_factory=Counts)
+    handler_errors: int = 0
+
+
+@dataclass
+class CheckResult:
+    """What `replay --check` found; apps/commands/replay.py renders it. Checking stops at the first instance
+    that diverges or cannot be checked, as a test run stops at its first failure."""
+    path: str
+    names: list[str]
+    instances: list[InstanceCheck] = field(default_factory=list)
+    problem: str = ""  # the recording as a whole could not be checked (damaged, empty, a service absent)
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def rc(self) -> int:
+        """0: every instance reproduced its recording; 1: one diverged; 2: something could not be checked."""
+        if self.problem or any(i.verdict == "refused" for i in self.instances):
             return 2
-        for _log_time, info in infos[name]:
+        return 1 if any(i.verdict == "divergence" for i in self.instances) else 0
+
+
+def check(path: str, names: list[str]) -> CheckResult:
+    """Re-execute every recorded instance of the named services against the recording, read once."""
+    result = CheckResult(path, list(names))
+    index = RecordingIndex.read(path)
+    if index.corrupt:
+        result.problem = (f"{path}: {index.corrupt[0]}; not checked (a damaged recording says nothing about the "
+                          "services; `sculptbot recordings recover` keeps the intact chunks)")
+        return result
+    if not index.count:
+        result.problem = f"{path}: no messages"
+        return result
+    if index.dropped:
+        result.warnings.append(f"the recorder dropped {index.dropped} messages; what they held is reported as "
+                               "not checkable")
+    for name in names:
+        if name not in index.infos:
+            result.problem = (f"{name}: no ServiceInfo on {INFO}/{name} in the recording (recorded services: "
+                              f"{', '.join(sorted(index.infos)) or 'none'})")
+            return result
+        for _log_time, info in index.infos[name]:
+            verdict = InstanceCheck(name, info.kind, info.instance, "ok")
+            result.instances.append(verdict)
             try:
-                chk = Check(path, info, start_ns)
+                chk = Check(index, info)
                 chk.run()
             except (Divergence, KeyError) as exc:
-                out(f"REFUSED {exc}")
-                return 2
+                verdict.verdict, verdict.detail = "refused", str(exc)
+                return result
+            verdict.counts, verdict.handler_errors = chk.counts, chk.errors
             if chk.divergence:
-                out(f"DIVERGENCE in {name} (instance {info.instance}): {chk.divergence}")
-                return 1
-            c = chk.counts
-            notes = ""
-            if c.cut_off:
-                notes += f", {c.cut_off} trailing emissions cut off (the instance or the recording ended)"
-            if c.unanswered:
-                notes += f", {c.unanswered} outgoing queries that reached no queryable live either"
-            if c.skipped:
-                notes += (f"; {len(c.skipped)} stretch(es) not checkable, first: {c.skipped[0]}")
-            if c.notes:
-                notes += "; " + "; ".join(c.notes)
-            out(f"OK {name} ({info.kind}, instance {info.instance}): {c.inputs} inputs, {c.queries} queries, "
-                f"{c.ticks} ticks fed as handled live; {c.outputs} outputs, {c.replies} replies and {c.outgoing} "
-                f"outgoing queries identical, {chk.errors} handler errors{notes}")
-    return 0
+                verdict.verdict, verdict.detail = "divergence", chk.divergence
+                return result
+    return result

@@ -1,7 +1,8 @@
 """One way to write a service.
 
-A service declares its inputs (subscriptions), outputs (publications) and queryables, and implements
-handlers. It never touches the bus itself: it gets a Context with `publish`, `query` and `now_ns`. The same
+A service declares its inputs (subscriptions), outputs (publications) and queryables; each input and
+queryable carries its own handler (`Input(TOPIC, handler=self.on_trigger)`, `Queryable(ENDPOINT,
+self.plan)`), so nothing dispatches on port names. It never touches the bus itself: it gets a Context with `publish`, `query` and `now_ns`. The same
 handlers then run three ways:
 
 - live (`run_live`): one event loop over a queue the zenoh callbacks fill, heartbeats, liveliness, signals;
@@ -44,14 +45,40 @@ def _from_topic(port, fields: tuple[str, ...]) -> None:
             object.__setattr__(port, name, getattr(typed, name))
 
 
+# A handler: a callable, or the name of a method of the service (for class-level port declarations).
+Handler = Callable | str
+
+
 @dataclass(frozen=True)
 class Input:
-    """A subscription: a topic name and its type, or a typed Topic (sculptbot/interfaces/topics.py)."""
+    """A subscription: a topic name and its type, or a typed Topic (sculptbot/interfaces/topics.py), and
+    its handler, called as handler(ctx, msg)."""
     topic: str
     type: type | None = None
+    handler: Handler | None = None
 
     def __post_init__(self):
         _from_topic(self, ("topic", "type"))
+
+
+@dataclass(frozen=True)
+class Queryable:
+    """A served endpoint (sculptbot/runtime/ports.py Endpoint) and its handler, called as
+    handler(ctx, request); it returns the endpoint's reply type, or a Pending, or raises Refused."""
+    endpoint: Endpoint
+    handler: Handler
+
+    @property
+    def topic(self) -> str:
+        return self.endpoint.topic
+
+    @property
+    def request(self) -> type | None:
+        return self.endpoint.request
+
+    @property
+    def reply(self) -> type | None:
+        return self.endpoint.reply
 
 
 @dataclass(frozen=True)
@@ -78,7 +105,7 @@ class Refused(Exception):
 
 
 class Pending:
-    """Return this from on_query to answer later (from a worker thread): the event loop stays free, so the
+    """Return this from a query handler to answer later (from a worker thread): the event loop stays free, so the
     service can refuse or serve other requests meanwhile. The reply is `future`'s result (or its exception,
     which becomes an error reply)."""
 
@@ -98,7 +125,7 @@ class Service:
 
     inputs: dict[str, Input] = {}
     outputs: dict[str, Output] = {}
-    queryables: dict[str, Endpoint] = {}
+    queryables: dict[str, Queryable] = {}
     tick_period_s: float | None = None  # on_tick is called this often in live mode
     heartbeat_period_s: float = 1.0
 
@@ -107,11 +134,8 @@ class Service:
         self.name = name or self.kind
         self.log = logging.getLogger(f"sculptbot.{self.name}")
 
-    # Handlers: override what the service needs.
+    # Lifecycle hooks: override what the service needs (message and query handlers sit on their ports).
     def start(self, ctx: "Context") -> None: ...
-    def on_message(self, ctx: "Context", name: str, msg) -> None: ...
-    def on_query(self, ctx: "Context", name: str, request):
-        raise Refused(f"{self.kind} has no queryable {name!r}")
     def on_tick(self, ctx: "Context") -> None: ...
     def stop(self, ctx: "Context") -> None: ...
     def restore(self, ctx: "Context", output: str, state) -> None:
@@ -125,11 +149,16 @@ class Service:
         return "running", {}
 
     @classmethod
-    def from_config_dict(cls, config: dict | None, name: str | None = None) -> "Service":
+    def check_config(cls, config: dict) -> None:
+        """ValueError naming every key of a config mapping (a launch file's, --set's) that Config lacks."""
         fields = {f.name for f in dataclasses.fields(cls.Config)}
-        unknown = set(config or {}) - fields
+        unknown = set(config) - fields
         if unknown:
             raise ValueError(f"{cls.kind}: unknown config keys {sorted(unknown)} (known: {sorted(fields)})")
+
+    @classmethod
+    def from_config_dict(cls, config: dict | None, name: str | None = None) -> "Service":
+        cls.check_config(config or {})
         return cls(cls.Config(**(config or {})), name=name)
 
     def config_dict(self) -> dict:
@@ -213,6 +242,23 @@ class Runner:
         self.ctx = Context(service, publish, query, post)
         self.handled = self.errors = 0
         self.last_error = ""
+        # Every input and queryable names its handler: checked here, so a service missing one fails to start.
+        self._handlers = {**{name: self._resolve(f"input {name!r}", port) for name, port in service.inputs.items()},
+                          **{f"?{name}": self._resolve(f"queryable {name!r}", port)
+                             for name, port in service.queryables.items()}}
+
+    def _resolve(self, what: str, port) -> Callable:
+        if not isinstance(port, (Input, Queryable)):
+            wanted = "Queryable(ENDPOINT, handler)" if isinstance(port, Endpoint) or what.startswith("queryable") \
+                else "Input(TOPIC, handler=...)"
+            raise TypeError(f"{self.service.kind}: {what} must be declared as {wanted}, got {type(port).__name__}")
+        handler = port.handler
+        if isinstance(handler, str):
+            handler = getattr(self.service, handler, None)
+        if not callable(handler):
+            raise TypeError(f"{self.service.kind}: {what} ({port.topic}) declares no callable handler "
+                            f"(got {port.handler!r})")
+        return handler
 
     def _fail(self, text: str) -> None:
         self.errors += 1
@@ -255,7 +301,7 @@ class Runner:
         self.ctx.now_ns = msg.header.stamp_ns
         self.ctx.causes.note(name, msg.header.source, msg.header.seq)
         try:
-            self.service.on_message(self.ctx, name, msg)
+            self._handlers[name](self.ctx, msg)
             self.handled += 1
         except Refused as exc:  # the message was refused for a reason the service gave: counted, no traceback
             self.errors += 1
@@ -274,7 +320,7 @@ class Runner:
             return ErrorReply(error=f"bad request on {spec.topic}: {exc}", kind="bad_request")
         self.ctx.now_ns = request.header.stamp_ns
         self.ctx.causes.note(f"?{name}", request.header.source, request.header.seq)
-        return self._answer(name, lambda: self.service.on_query(self.ctx, name, request))
+        return self._answer(name, lambda: self._handlers[f"?{name}"](self.ctx, request))
 
     def resolve(self, name: str, pending: Pending):
         """The reply of a finished Pending (or an ErrorReply for its exception)."""

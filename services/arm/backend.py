@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -42,7 +43,24 @@ def quat_to_yaw_deg(quat_xyzw) -> float:
 
 class ArmBackend(ABC):
     """One robot connection. Methods block until the robot has finished (calling `progress` meanwhile) and
-    raise RobotError when it could not."""
+    raise RobotError when it could not.
+
+    A backend has its own `Config` dataclass and is registered under the "sculptbot.arm_backends" entry
+    points (pyproject.toml), chosen by the arm service's `backend` key (sculptbot/runtime/backends.py)."""
+
+    @dataclass
+    class Config:
+        """The backend's own settings (a backend overrides this with its fields)."""
+
+    longest_call_s: float = 10.0  # the longest one call may block (a backend that bounds its calls says so)
+
+    def __init__(self, config=None):
+        self.config = config if config is not None else self.Config()
+
+    @property
+    def address(self) -> str:
+        """Where the robot is, for messages ("robot at ...")."""
+        return ""
 
     @property
     @abstractmethod

@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -33,22 +34,41 @@ def kernel_is_realtime() -> bool:
 
 
 class FrankyBackend(ArmBackend):
-    def __init__(self, host: str, dynamics_factor: float = 0.1, gripper_speed: float = 0.05,
-                 grasp_force: float = 60.0, fingertip_offset: float = 0.008, realtime: str = "auto",
-                 motion_timeout_s: float = 30.0, call_timeout_s: float = 10.0, settle_tolerance: float = 0.001,
-                 settle_timeout_s: float = 2.0, reach_tolerance: float = 0.005, yaw_tolerance_deg: float = 3.0,
-                 poll_s: float = 0.05):
-        if realtime not in ("auto", "enforce", "ignore"):
-            raise ValueError(f"realtime must be auto, enforce or ignore, not {realtime!r}")
-        self.host = host
-        self.dynamics_factor, self.gripper_speed, self.grasp_force = dynamics_factor, gripper_speed, grasp_force
-        self.fingertip_offset, self.realtime = fingertip_offset, realtime
-        self.motion_timeout_s, self.call_timeout_s = motion_timeout_s, call_timeout_s
-        self.settle_tolerance, self.settle_timeout_s = settle_tolerance, settle_timeout_s
-        self.reach_tolerance, self.yaw_tolerance_deg, self.poll_s = reach_tolerance, yaw_tolerance_deg, poll_s
+    @dataclass
+    class Config:
+        host: str = "172.16.0.2"  # the robot's FCI address; the simulated world's loopback address in sim
+        dynamics_factor: float = 0.1  # franky relative_dynamics_factor (velocity, acceleration, jerk)
+        gripper_speed: float = 0.05  # m/s
+        grasp_force: float = 60.0  # N (the paper's)
+        fingertip_offset_m: float = 0.008  # Desk's Franka Hand TCP -> fingertip bottoms (stock FR3 fingers)
+        realtime: str = "auto"  # enforce | ignore | auto (enforce on a realtime kernel)
+        motion_timeout_s: float = 30.0
+        call_timeout_s: float = 10.0  # every call into franky has this deadline (see the module docstring)
+        settle_tolerance_m: float = 0.001
+        settle_timeout_s: float = 2.0
+        reach_tolerance_m: float = 0.005
+        yaw_tolerance_deg: float = 3.0
+        poll_s: float = 0.05
+
+    def __init__(self, config: "FrankyBackend.Config | None" = None):
+        c = config if config is not None else self.Config()
+        super().__init__(c)
+        if c.realtime not in ("auto", "enforce", "ignore"):
+            raise ValueError(f"realtime must be auto, enforce or ignore, not {c.realtime!r}")
+        self.host = c.host
+        self.dynamics_factor, self.gripper_speed, self.grasp_force = c.dynamics_factor, c.gripper_speed, c.grasp_force
+        self.fingertip_offset, self.realtime = c.fingertip_offset_m, c.realtime
+        self.motion_timeout_s, self.call_timeout_s = c.motion_timeout_s, c.call_timeout_s
+        self.longest_call_s = c.call_timeout_s
+        self.settle_tolerance, self.settle_timeout_s = c.settle_tolerance_m, c.settle_timeout_s
+        self.reach_tolerance, self.yaw_tolerance_deg, self.poll_s = c.reach_tolerance_m, c.yaw_tolerance_deg, c.poll_s
         self._robot = self._gripper = None
         self.realtime_used = ""
         self.lost_reason = ""  # why the last connection was dropped
+
+    @property
+    def address(self) -> str:
+        return self.host
 
     # ------------------------------------------------------------------------------------ connection
     @property

@@ -29,8 +29,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sculptbot.interfaces import ArmState, GraspLog, GraspResult
-from sculptbot.runtime.service import Output, Pending, Refused, Service
+from sculptbot.interfaces import ArmState, GraspLog, GraspRequest, GraspResult
+from sculptbot.runtime.backends import BackendService
+from sculptbot.runtime.service import Output, Pending, Queryable, Refused
 from services.arm.backend import ArmBackend, RobotError, quat_to_yaw_deg, wrap_yaw_deg
 from services.arm.ledger import GraspLedger
 from sculptbot.interfaces.topics import arm_grasp, arm_ledger, arm_state
@@ -39,25 +40,16 @@ from sculptbot.interfaces.topics import arm_grasp, arm_ledger, arm_state
 STATE_PHASE = {"release": "open", "lift": "retreat"}
 
 
-def make_backend(cfg) -> ArmBackend:
-    if cfg.backend == "franky":
-        from services.arm.franky_backend import FrankyBackend
-        return FrankyBackend(cfg.host, dynamics_factor=cfg.dynamics_factor, gripper_speed=cfg.gripper_speed,
-                             grasp_force=cfg.grasp_force, fingertip_offset=cfg.fingertip_offset_m,
-                             realtime=cfg.realtime, motion_timeout_s=cfg.motion_timeout_s,
-                             call_timeout_s=cfg.call_timeout_s, settle_tolerance=cfg.settle_tolerance_m,
-                             settle_timeout_s=cfg.settle_timeout_s, reach_tolerance=cfg.reach_tolerance_m)
-    raise ValueError(f"unknown arm backend {cfg.backend!r} (known: franky)")
-
-
-class ArmService(Service):
+class ArmService(BackendService):
+    """The grasp primitive on a robot; the robot is a backend (services/arm/backend.py), chosen by `backend`,
+    with the backend's own settings beside the service's in one flat config (sculptbot/runtime/backends.py)."""
     kind = "arm"
     replayable = False
+    backend_group = "sculptbot.arm_backends"
 
     @dataclass
     class Config:
-        backend: str = "franky"
-        host: str = "172.16.0.2"  # the robot's FCI address; the simulated world's loopback address in sim
+        backend: str = "franky"  # an entry point of "sculptbot.arm_backends"
         topic: str = "arm"  # arm/grasp (queryable), arm/state (output)
         # Workspace limits, checked before anything moves (docs/NOTES.md section 1).
         x_range: tuple = (0.55, 0.63)
@@ -72,27 +64,17 @@ class ArmService(Service):
         approach_height: float = 0.05  # "above" = executed z + this
         open_width: float = 0.08
         hold_closed_s: float = 0.0  # pause with the fingers closed before opening
-        # Robot.
-        dynamics_factor: float = 0.1  # franky relative_dynamics_factor (velocity, acceleration, jerk)
-        gripper_speed: float = 0.05  # m/s
-        grasp_force: float = 60.0  # N (the paper's)
-        fingertip_offset_m: float = 0.008  # Desk's Franka Hand TCP -> fingertip bottoms (stock FR3 fingers)
-        realtime: str = "auto"  # enforce | ignore | auto (enforce on a realtime kernel)
-        motion_timeout_s: float = 30.0
-        call_timeout_s: float = 10.0
-        settle_tolerance_m: float = 0.001
-        settle_timeout_s: float = 2.0
-        reach_tolerance_m: float = 0.005
         reconnect_period_s: float = 2.0
         state_period_s: float = 0.066  # ArmState at ~15 Hz while moving
+        backend_config: object = None  # the backend's own Config (FrankyBackend.Config); None: its defaults
 
-    def __init__(self, config=None, name=None, backend: ArmBackend | None = None):
+    def __init__(self, config=None, name=None):
         super().__init__(config, name)
         t = self.config.topic
-        self.queryables = {"grasp": arm_grasp(t)}
+        self.queryables = {"grasp": Queryable(arm_grasp(t), self.grasp)}
         self.outputs = {"state": Output(arm_state(t)), "ledger": Output(arm_ledger(t))}
         self.ledger = GraspLedger()
-        self.backend = backend or make_backend(self.config)
+        self.backend: ArmBackend = self.backend_class(self.config.backend_config)
         self._lock = threading.Lock()  # one user of the robot at a time: a grasp, or a (re)connection
         self._lock_ledger = threading.Lock()  # the ledger: read by the loop, written by the grasp worker
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="arm-grasp")
@@ -128,7 +110,7 @@ class ArmService(Service):
         self._stop.set()
         self._executor.shutdown(wait=False, cancel_futures=True)
         if self._reconnector is not None:
-            self._reconnector.join(self.config.call_timeout_s + 1)
+            self._reconnector.join(self.backend.longest_call_s + 1)
         with self._lock:
             self.backend.close()
 
@@ -154,7 +136,7 @@ class ArmService(Service):
             self._stop.wait(self.config.reconnect_period_s)
 
     def health(self):
-        details = {"host": self.config.host, "connected": self.backend.connected, "busy": self._busy,
+        details = {"host": self.backend.address, "connected": self.backend.connected, "busy": self._busy,
                    "grasps": self.grasps, "robot_errors": self.robot_errors,
                    "last_robot_error": self.last_robot_error[:300]}
         if not self.backend.connected:
@@ -166,9 +148,8 @@ class ArmService(Service):
         return "running", details
 
     # ------------------------------------------------------------------------------------ queries
-    def on_query(self, ctx, name, request):
-        if name != "grasp":
-            raise Refused(f"arm has no queryable {name!r}")
+    def grasp(self, ctx, request: GraspRequest):
+        """Start a grasp on the worker thread (Pending: answered when it ends), or answer a repeat."""
         gid = request.grasp_id
         if gid:
             with self._lock_ledger:
@@ -183,7 +164,7 @@ class ArmService(Service):
         if self._busy:
             raise Refused("a grasp is already running; this one was not started", kind="busy")
         if not self.backend.connected:
-            raise Refused(f"robot at {self.config.host} is not connected ({self.connect_error}); nothing moved",
+            raise Refused(f"robot at {self.backend.address} is not connected ({self.connect_error}); nothing moved",
                           kind="unavailable")
         self._busy = True
         if gid:

@@ -8,11 +8,12 @@ and converted to uint16 millimetres from the device's depth scale.
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
 from sculptbot.interfaces import CameraFrame, CameraIntrinsics
-from services.camera.backend import CameraBackend
+from services.camera.backend import CameraBackend, Query, Stream
 
 
 def _rs():
@@ -41,19 +42,25 @@ def color_to_rgb(data: np.ndarray, fmt) -> np.ndarray:
     raise ValueError(f"colour format {fmt} is not RGB/BGR (configure rgb8)")
 
 
-class RealSenseBackend(CameraBackend):
-    """serial: open that device (empty: the first one); file: play a recording instead. realtime=False
-    plays a recording frame by frame as fast as read() asks (every frame, no drops)."""
+class RealSenseCamera(CameraBackend):
+    """A device (by serial; empty: the first one) or a recording played through the same pipeline."""
 
-    def __init__(self, name: str = "", serial: str = "", width: int = 640, height: int = 480, fps: float = 30,
-                 file: str = "", realtime: bool = True, timeout_s: float = 1.0, max_skew_s: float | None = None,
-                 freshest: bool = False):
-        self.name, self.serial, self.file = name, serial, file
-        self.width, self.height, self.fps = width, height, int(fps)
-        self.realtime, self.timeout_s = realtime, timeout_s
+    @dataclass
+    class Config:
+        serial: str = ""  # which device (empty: the only one)
+        file: str = ""  # play this recording (.db3/.bag) instead of a device
+        realtime: bool = True  # a recording at recorded speed (False: every frame as fast as read() asks)
+        max_skew_s: float | None = None  # depth-colour pairing tolerance; None: half a frame
+
+    def __init__(self, stream: Stream, config: "RealSenseCamera.Config", query: Query | None = None):
+        super().__init__(stream, config, query)
+        self.name, self.serial, self.file = stream.name, config.serial, config.file
+        self.width, self.height, self.fps = stream.width, stream.height, int(stream.fps)
+        self.realtime, self.timeout_s = config.realtime, stream.timeout_s
         # Depth and colour come from different sensors: pair them only when captured within half a frame.
-        self.max_skew_s = max_skew_s if max_skew_s is not None else 0.5 / max(fps, 1)
-        self.freshest = freshest  # trigger mode on a live device: drop queued framesets, take the newest
+        self.max_skew_s = config.max_skew_s if config.max_skew_s is not None else 0.5 / max(stream.fps, 1)
+        # Triggered on a live device: drop queued framesets and take the newest (a recording plays in order).
+        self.freshest = stream.trigger and not config.file
         self.depth_scale_m = 0.001
         self._pipeline = self._align = None
 

@@ -14,37 +14,33 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-import numpy as np
-
-from sculptbot.interfaces import CameraIntrinsics
-from sculptbot.runtime.service import Input, Output, Service
-from services.camera.backend import CameraBackend
+from sculptbot.interfaces import Tick
 from sculptbot.interfaces.topics import CAMERA_TRIGGER, camera_frames
+from sculptbot.runtime.backends import BackendService
+from sculptbot.runtime.service import Input, Output
+from services.camera.backend import CameraBackend, Stream
 
 TRIGGER_TOPIC = CAMERA_TRIGGER.topic
-BACKENDS = ("sim", "realsense")
 
 
-class CameraService(Service):
+class CameraService(BackendService):
+    """One camera; its device is a backend (services/camera/backend.py), chosen by `backend`, with the
+    backend's own settings beside the service's in one flat config (sculptbot/runtime/backends.py)."""
     kind = "camera"
+    backend_group = "sculptbot.camera_backends"
 
     @dataclass
     class Config:
         name: str = ""  # the camera: topics camera/{name}/...; empty: the service's name, else cam0
-        backend: str = "sim"  # sim | realsense
-        serial: str = ""  # realsense: which device (empty: the only one)
+        backend: str = "sim"  # an entry point of "sculptbot.camera_backends": sim | realsense
         width: int = 640
         height: int = 480
-        fps: float = 30.0  # free-running rate (and the realsense stream rate)
+        fps: float = 30.0  # free-running rate (and the device's stream rate)
         trigger: bool = False  # capture on "camera/trigger" ticks instead of free-running
-        file: str = ""  # realsense: play this recording (.db3/.bag) instead of a device
-        realtime: bool = True  # realsense recording: play at recorded speed (False: every frame, no drops)
-        pose_world_camera: list | None = None  # sim: 4x4 (nested list); default scene.default_cameras()[name]
-        intrinsics: dict | None = None  # sim: {fx, fy, cx, cy}; default D415-like for width x height
-        seed: int = 0  # sim: base of the per-frame noise seeds
         timeout_s: float = 5.0  # longest wait for one frame (sim: for the world's render)
         stale_after_s: float = 2.0  # free-running: degraded after this long without a frame
         reopen_s: float = 2.0  # retry opening a camera that failed to open this often
+        backend_config: object = None  # the backend's own Config (SimCamera.Config, ...); None: its defaults
 
     def __init__(self, config=None, name=None):
         config = config if config is not None else self.Config()
@@ -52,11 +48,9 @@ class CameraService(Service):
             config = dataclasses.replace(config, name=name or "cam0")
         super().__init__(config, name or config.name)
         c = self.config
-        if c.backend not in BACKENDS:
-            raise ValueError(f"camera backend {c.backend!r} unknown (one of {BACKENDS})")
         self.outputs = {"frames": Output(camera_frames(c.name))}
         if c.trigger:
-            self.inputs = {"trigger": Input(CAMERA_TRIGGER)}
+            self.inputs = {"trigger": Input(CAMERA_TRIGGER, handler=self.on_trigger)}
         else:
             self.tick_period_s = 1.0 / c.fps
         self.backend: CameraBackend | None = None
@@ -68,17 +62,10 @@ class CameraService(Service):
         self.last_failed = False
         self.last_reason = ""
 
-    # ------------------------------------------------------------------------------------- backends
-    def make_backend(self, ctx) -> CameraBackend:
+    def stream(self) -> Stream:
         c = self.config
-        if c.backend == "sim":
-            from services.camera.sim_backend import SimBackend
-            intrinsics, pose = sim_geometry(c)
-            return SimBackend(c.name, intrinsics, pose, ctx.query, seed=c.seed, timeout_s=c.timeout_s)
-        from services.camera.realsense_backend import RealSenseBackend
-        return RealSenseBackend(name=c.name, serial=c.serial, width=c.width, height=c.height, fps=c.fps,
-                                file=c.file, realtime=c.realtime, timeout_s=c.timeout_s,
-                                freshest=c.trigger and not c.file)
+        return Stream(name=c.name, width=c.width, height=c.height, fps=c.fps, trigger=c.trigger,
+                      timeout_s=c.timeout_s)
 
     def _try_open(self, now_ns: int) -> bool:
         self.last_open_try_ns = now_ns
@@ -94,12 +81,11 @@ class CameraService(Service):
     # ------------------------------------------------------------------------------------- handlers
     def start(self, ctx) -> None:
         self.start_ns = ctx.now_ns
-        self.backend = self.make_backend(ctx)
+        self.backend = self.backend_class(self.stream(), self.config.backend_config, ctx.query)
         self._try_open(ctx.now_ns)
 
-    def on_message(self, ctx, name, msg) -> None:
-        if name == "trigger":
-            self.capture(ctx, int(msg.count))
+    def on_trigger(self, ctx, msg: Tick) -> None:
+        self.capture(ctx, int(msg.count))
 
     def on_tick(self, ctx) -> None:
         if self.capture(ctx, self.next_frame):
@@ -144,16 +130,3 @@ class CameraService(Service):
             return "degraded", details
         return "running", details
 
-
-def sim_geometry(c: CameraService.Config) -> tuple[CameraIntrinsics, np.ndarray]:
-    """The sim camera's intrinsics and pose: from the config, else the default camera of that name."""
-    from sculptbot.interfaces import cell as scene
-    if c.intrinsics:
-        intrinsics = CameraIntrinsics(width=c.width, height=c.height, **c.intrinsics)
-    else:
-        intrinsics = scene.d415_intrinsics(c.width, c.height)
-    if c.pose_world_camera is not None:
-        pose = np.asarray(c.pose_world_camera, float).reshape(4, 4)
-    else:
-        pose = scene.default_camera(c.name, c.width, c.height).pose_world_camera
-    return intrinsics, pose

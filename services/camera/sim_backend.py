@@ -3,13 +3,13 @@ from __future__ import annotations
 
 import dataclasses
 import zlib
-from typing import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
 from sculptbot.runtime.bus import QueryError
-from sculptbot.interfaces import CameraFrame, CameraIntrinsics, RenderRequest
-from services.camera.backend import CameraBackend
+from sculptbot.interfaces import CameraFrame, CameraIntrinsics, RenderRequest, cell
+from services.camera.backend import CameraBackend, Query, Stream
 from sculptbot.interfaces.topics import WORLD_RENDER
 
 RENDER_TOPIC = WORLD_RENDER.topic
@@ -22,13 +22,23 @@ def frame_seed(base: int, camera: str, frame: int) -> int:
     return int(state.generate_state(1, np.uint32)[0])
 
 
-class SimBackend(CameraBackend):
-    def __init__(self, name: str, intrinsics: CameraIntrinsics, pose_world_camera: np.ndarray,
-                 query: Callable, seed: int = 0, timeout_s: float = 5.0):
-        self.name, self.intrinsics, self.seed, self.timeout_s = name, intrinsics, seed, timeout_s
-        self.pose = np.asarray(pose_world_camera, float).reshape(4, 4)
-        self._query = query
-        self.serial = f"sim-{name}"
+class SimCamera(CameraBackend):
+    """Each read asks the world to render this camera: the default camera of its name (sculptbot/interfaces/
+    cell.py) unless the config gives a pose or intrinsics."""
+
+    @dataclass
+    class Config:
+        pose_world_camera: list | None = None  # 4x4 (nested list); default: the cell's camera of this name
+        intrinsics: dict | None = None  # {fx, fy, cx, cy}; default: D415-like for width x height
+        seed: int = 0  # base of the per-frame noise seeds
+
+    def __init__(self, stream: Stream, config: "SimCamera.Config", query: Query | None = None):
+        super().__init__(stream, config, query)
+        if query is None:
+            raise ValueError("the sim camera renders through world/render: it needs the service's query")
+        self.name, self.seed, self.timeout_s = stream.name, config.seed, stream.timeout_s
+        self.intrinsics, self.pose = sim_geometry(stream, config)
+        self.serial = f"sim-{stream.name}"
 
     def open(self) -> None:  # nothing to start: the world renders on request
         self.last_error = ""
@@ -52,3 +62,16 @@ class SimBackend(CameraBackend):
 
     def close(self) -> None:
         pass
+
+
+def sim_geometry(stream: Stream, config: SimCamera.Config) -> tuple[CameraIntrinsics, np.ndarray]:
+    """The sim camera's intrinsics and pose: from the config, else the cell's default camera of that name."""
+    if config.intrinsics:
+        intrinsics = CameraIntrinsics(width=stream.width, height=stream.height, **config.intrinsics)
+    else:
+        intrinsics = cell.d415_intrinsics(stream.width, stream.height)
+    if config.pose_world_camera is not None:
+        pose = np.asarray(config.pose_world_camera, float).reshape(4, 4)
+    else:
+        pose = cell.default_camera(stream.name, stream.width, stream.height).pose_world_camera
+    return intrinsics, pose

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sculptbot.interfaces import PointCloud, Tick
+from sculptbot.interfaces import CameraFrame, PointCloud, Tick
 from sculptbot.runtime.service import Input, Output, Service
 from services.fusion import DEFAULT_CALIBRATION, calibrate
 from services.fusion.pipeline import FusionError, Params, Stage, View, fuse
@@ -66,8 +66,11 @@ class FusionService(Service):
             raise FusionError(f"no calibrated pose for {missing} (calibration has {sorted(self.poses)})")
         self.params = Params(stage=Stage(), lab_min=tuple(c.lab_min), lab_max=tuple(c.lab_max),
                              voxel=c.voxel, n_points=c.n_points, seed=c.seed)
-        self.inputs = {f"frames/{cam}": Input(camera_frames(cam)) for cam in c.cameras}
-        self.inputs["trigger"] = Input(c.trigger_topic, Tick)
+        self.inputs = {f"frames/{cam}": Input(camera_frames(cam),
+                                              handler=lambda ctx, msg, cam=cam: self.on_frame(ctx, cam, msg))
+                       for cam in c.cameras}
+        # A trigger with no frames after it is how a round that lost every camera still times out.
+        self.inputs["trigger"] = Input(c.trigger_topic, Tick, handler=lambda ctx, msg: self._expire(ctx))
         self.outputs = {"clay_cloud": Output(CLAY_CLOUD)}
         if c.publish_scene:
             self.outputs["scene_cloud"] = Output(SCENE_CLOUD)
@@ -78,11 +81,8 @@ class FusionService(Service):
         self.last_problem = ""
 
     # --------------------------------------------------------------------------------- events
-    def on_message(self, ctx, name, msg):
+    def on_frame(self, ctx, cam: str, msg: CameraFrame) -> None:
         self._expire(ctx)
-        if name == "trigger":
-            return
-        cam = name.split("/", 1)[1]
         if msg.camera != cam:
             self._warn(ctx, f"frame on {cam}'s topic claims camera {msg.camera!r}; ignored")
             return

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sculptbot.interfaces import PredictReply, PredictRequest, ScoreReply, ScoreRequest
-from sculptbot.runtime.service import Refused, Service
+from sculptbot.runtime.service import Queryable, Refused, Service
 from sculptbot.interfaces.topics import MODEL_PREDICT, MODEL_SCORE
 from sculptbot.interfaces.cloud import checked_cloud
 
@@ -40,7 +40,8 @@ class ModelService(Service):
 
     def __init__(self, config=None, name=None):
         super().__init__(config, name)
-        self.queryables = {"predict": MODEL_PREDICT, "score": MODEL_SCORE}
+        self.queryables = {"predict": Queryable(MODEL_PREDICT, self.predict),
+                           "score": Queryable(MODEL_SCORE, self.score)}
         self.model = None
         self.model_name = ""
 
@@ -58,15 +59,8 @@ class ModelService(Service):
     def health(self):
         return "running", {"model": self.model_name}
 
-    def on_query(self, ctx, name, request):
-        if name == "predict":
-            return self._predict(request)
-        if name == "score":
-            return self._score(request)
-        raise Refused(f"model has no queryable {name!r}")
-
     # -------------------------------------------------------------------------------------- handlers
-    def _predict(self, req: PredictRequest) -> PredictReply:
+    def predict(self, ctx, req: PredictRequest) -> PredictReply:
         from services.model.dynamics import predict_batch
         state = _cloud(req.state, "state", 64)
         actions = self._actions(req.actions, self.config.max_predict_batch)
@@ -75,7 +69,7 @@ class ModelService(Service):
         return PredictReply(clouds=clouds.numpy().astype(np.float32), centroids=centres.numpy().astype(np.float32),
                             model=self.model_name)
 
-    def _score(self, req: ScoreRequest) -> ScoreReply:
+    def score(self, ctx, req: ScoreRequest) -> ScoreReply:
         import torch
 
         from services.model.dynamics import cd_to_target, predict_batch, to_scaled

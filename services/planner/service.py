@@ -25,7 +25,7 @@ import numpy as np
 from sculptbot.runtime.bus import QueryError
 from sculptbot.interfaces import (PlannerChoice, PlanReply, PlanRequest, PredictReply, PredictRequest, ScoreReply,
                                ScoreRequest)
-from sculptbot.runtime.service import Input, Output, Refused, Service
+from sculptbot.runtime.service import Input, Output, Queryable, Refused, Service
 from services.planner.planners import Planner, Searched, load_planner
 from services.planner.samplers import clip_actions
 from sculptbot.interfaces.topics import MODEL_PREDICT, MODEL_SCORE, PLANNER_PLAN, PLANNER_STATE, PLANNER_USE
@@ -53,9 +53,9 @@ class PlannerService(Service):
 
     def __init__(self, config=None, name=None):
         super().__init__(config, name)
-        self.inputs = {"use": Input(PLANNER_USE)}
+        self.inputs = {"use": Input(PLANNER_USE, handler=self.use)}
         self.outputs = {"state": Output(PLANNER_STATE)}
-        self.queryables = {"plan": PLANNER_PLAN}
+        self.queryables = {"plan": Queryable(PLANNER_PLAN, self.plan)}
         # Fail at construction on a bad config: a service that cannot plan should not start.
         options = dict(self.config.options or {})
         if self.config.samples is not None:
@@ -82,14 +82,16 @@ class PlannerService(Service):
             self._announce(ctx)
             return
         try:
-            self.on_message(ctx, "restored", state)
+            self.use(ctx, state, restored=True)
         except Refused:  # the kept choice no longer loads (say a planner was uninstalled): the configured one
             self._announce(ctx)
 
     def _announce(self, ctx) -> None:
         ctx.publish("state", PlannerChoice(planner=self.planner.name, options=dict(self.options)))
 
-    def on_message(self, ctx, name, msg: PlannerChoice) -> None:
+    def use(self, ctx, msg: PlannerChoice, restored: bool = False) -> None:
+        """Switch planners (a PlannerChoice on planner/use, or the kept one at a restart)."""
+        name = "restored" if restored else "use"
         try:
             self.planner, self.options = self._choose(msg.planner, msg.options)
         except (KeyError, ValueError, TypeError, ImportError, AttributeError) as exc:
@@ -97,12 +99,10 @@ class PlannerService(Service):
             raise Refused(self.rejected) from None  # counted in the heartbeat; the old choice stays
         self.rejected = ""
         self.log.info("planner is now %r with %s%s", self.planner.name, self.options,
-                      " (restored from before the restart)" if name == "restored" else "")
+                      " (restored from before the restart)" if restored else "")
         self._announce(ctx)
 
-    def on_query(self, ctx, name, req: PlanRequest) -> PlanReply:
-        if name != "plan":
-            raise Refused(f"planner has no queryable {name!r}")
+    def plan(self, ctx, req: PlanRequest) -> PlanReply:
         state, target = _cloud(req.state, "state"), _cloud(req.target, "target")
         if req.step < 0:
             raise Refused(f"step must be >= 0, got {req.step}")

@@ -12,6 +12,7 @@ import numpy as np
 from sculptbot.interfaces import CameraIntrinsics  # noqa: F401
 from sculptbot.interfaces.cell import *  # noqa: F401,F403  (stage, clay, cameras: the cell's shared geometry)
 from sculptbot.interfaces.cell import CLAY_CENTER, CLAY_HEIGHT, CLAY_RADIUS, STAGE_CENTER, STAGE_TOP  # noqa: F401
+from sculptbot.interfaces.world import CALIBRATION_YAW_DEG
 
 # Surface colours (sRGB). Clay green is far below LAB a* = -5 even in shadow; the rest is not green.
 CLAY_RGB = (70, 150, 80)
@@ -28,7 +29,7 @@ CALIB_BOXES = (  # (min corner, max corner)
     ((0.000, -0.020, 0.015), (0.030, 0.006, 0.035)),  # upper step 3 x 2.6 x 2 cm, on the -y side
 )
 CALIB_POST = ((-0.015, 0.010), 0.007, 0.015, 0.040)  # centre xy, radius, z bottom, z top
-CALIB_YAW_DEG = 25.0  # default yaw when placed: not axis-aligned, so a registration that ignores yaw fails
+CALIB_YAW_DEG = CALIBRATION_YAW_DEG  # the default yaw when placed (CalibrationObjectPlace's)
 
 
 @dataclass

@@ -8,9 +8,10 @@ while the simulated gripper withholds its "done" reply. So the arm cannot open, 
 caller before the clay has been squeezed, and any render or ground-truth query made after a grasp reply
 shows the squeezed clay.
 
-Queryables: "world/render" (RenderRequest -> CameraFrame), "world/ground_truth" (GroundTruthRequest ->
-GroundTruth), "world/command" (WorldCommand -> WorldReply: reset, save, restore, place_calibration_object,
-remove_calibration_object, squeeze with args {"action": [x, y, z, rz, d]} to squeeze without the arm),
+Queryables (sculptbot/interfaces/topics.py): "world/render" (RenderRequest -> CameraFrame),
+"world/ground_truth" (GroundTruthRequest -> GroundTruth), the commands, each its own request type answered
+with a WorldReply: "world/reset", "world/snapshot/save" and "world/snapshot/restore" (a named clay state),
+"world/calibration_object/place" and ".../remove", "world/squeeze" (an action, without the arm); and
 "world/score" (ScoreRequest -> ScoreReply: the oracle planner's scorer). Scoring simulates every candidate
 action on a copy of the true clay state (the request's `state` cloud is not used: the world knows better)
 and gives the CD (sculptbot/interfaces/chamfer.py, every point) from the 2048-point surface sample it would leave to
@@ -31,10 +32,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from sculptbot.interfaces.chamfer import chamfer_scaled
-from sculptbot.interfaces import (CameraFrame, ClayState, GraspResult, GroundTruth, RenderRequest, ScoreReply,
-                                  ScoreRequest, WorldCommand, WorldReply)
-from sculptbot.runtime.service import Output, Refused, Service
-from sculptbot.interfaces.topics import WORLD_COMMAND, WORLD_GROUND_TRUTH, WORLD_RENDER, WORLD_SCORE, WORLD_SQUEEZES, WORLD_STATE
+from sculptbot.interfaces import (CalibrationObjectPlace, CalibrationObjectRemove, CameraFrame, ClayState,
+                                  GraspResult, GroundTruth, GroundTruthRequest, RenderRequest, ScoreReply,
+                                  ScoreRequest, SnapshotRestore, SnapshotSave, SqueezeRequest, WorldReply, WorldReset)
+from sculptbot.interfaces.topics import (WORLD_CALIBRATION_PLACE, WORLD_CALIBRATION_REMOVE, WORLD_GROUND_TRUTH,
+                                         WORLD_RENDER, WORLD_RESET, WORLD_SCORE, WORLD_SNAPSHOT_RESTORE,
+                                         WORLD_SNAPSHOT_SAVE, WORLD_SQUEEZE, WORLD_SQUEEZES, WORLD_STATE)
+from sculptbot.runtime.service import Output, Queryable, Refused, Service
 
 
 class WorldService(Service):
@@ -45,7 +49,7 @@ class WorldService(Service):
     class Config:
         fidelity: str = "default"  # "fast" for data collection (ClaySim fidelities)
         threads: int | None = None  # Taichi CPU threads (None: all cores)
-        simulate_robot: bool = True  # False: clay and cameras only (squeeze via world/command)
+        simulate_robot: bool = True  # False: clay and cameras only (squeeze via world/squeeze)
         robot_host: str = "127.0.0.2"  # libfranka's ports are fixed, so each world needs its own address
         realtime: float = 1.0  # robot simulation pace (1.0 = wall clock)
         max_score_actions: int = 64  # candidates per world/score query (each is a simulated grasp)
@@ -54,8 +58,15 @@ class WorldService(Service):
     def __init__(self, config=None, name=None):
         super().__init__(config, name)
         self.queryables = {
-            "render": WORLD_RENDER, "ground_truth": WORLD_GROUND_TRUTH, "command": WORLD_COMMAND,
-            "score": WORLD_SCORE,
+            "render": Queryable(WORLD_RENDER, self.render),
+            "ground_truth": Queryable(WORLD_GROUND_TRUTH, self.ground_truth),
+            "score": Queryable(WORLD_SCORE, self.score),
+            "reset": Queryable(WORLD_RESET, self.reset),
+            "snapshot_save": Queryable(WORLD_SNAPSHOT_SAVE, self.snapshot_save),
+            "snapshot_restore": Queryable(WORLD_SNAPSHOT_RESTORE, self.snapshot_restore),
+            "calibration_place": Queryable(WORLD_CALIBRATION_PLACE, self.calibration_place),
+            "calibration_remove": Queryable(WORLD_CALIBRATION_REMOVE, self.calibration_remove),
+            "squeeze": Queryable(WORLD_SQUEEZE, self.squeeze),
         }
         self.outputs = {"squeezes": Output(WORLD_SQUEEZES), "state": Output(WORLD_STATE)}
         self.heartbeat_period_s = 1.0
@@ -165,21 +176,13 @@ class WorldService(Service):
         self._ctx.post(squeeze)
 
     # ------------------------------------------------------------------------------------ queries
-    def on_query(self, ctx, name, request):
-        if name == "render":
-            return self._render(request, ctx.now_ns)
-        if name == "ground_truth":
-            if not 1 <= request.surface_points <= 1_000_000:
-                raise Refused(f"surface_points must be in [1, 1000000], got {request.surface_points}")
-            with self._clay_lock:
-                surface = self.clay.surface_points(request.surface_points, seed=request.seed)
-                particles = self._particles
-            return GroundTruth(particles=particles, surface=surface.astype(np.float32), grasps=self._grasps())
-        if name == "score":
-            return self._score(request)
-        return self._command(request, ctx.now_ns)
+    def ground_truth(self, ctx, request: GroundTruthRequest) -> GroundTruth:
+        with self._clay_lock:
+            surface = self.clay.surface_points(request.surface_points, seed=request.seed)
+            particles = self._particles
+        return GroundTruth(particles=particles, surface=surface.astype(np.float32), grasps=self._grasps())
 
-    def _score(self, req: ScoreRequest) -> ScoreReply:
+    def score(self, ctx, req: ScoreRequest) -> ScoreReply:
         from sculptbot.interfaces.action import ACTION_HIGH, ACTION_LOW
         actions = np.asarray(req.actions, np.float64)
         target = np.asarray(req.target, np.float64)
@@ -202,7 +205,7 @@ class WorldService(Service):
                           points=2048, variant="chamfer_l2 (pytorch3d: squared, mean each way, summed); "
                           "simulated outcome's surface sample")
 
-    def _render(self, request: RenderRequest, now_ns: int) -> CameraFrame:
+    def render(self, ctx, request: RenderRequest) -> CameraFrame:
         from services.world import render, scene
         K = request.intrinsics
         if not (0 < K.width <= 4096 and 0 < K.height <= 4096):
@@ -217,55 +220,56 @@ class WorldService(Service):
             clay = None if self._calibration_pose is not None else self._particles
             state = scene.SceneState(particles=clay, particle_radius=self.clay.spacing / 2,
                                      calibration_pose=self._calibration_pose)
-        return render.frame_for(state, request, capture_ns=now_ns)
+        return render.frame_for(state, request, capture_ns=ctx.now_ns)
 
-    def _command(self, cmd: WorldCommand, now_ns: int) -> WorldReply:
+    # ------------------------------------------------------------------------------------ commands
+    def reset(self, ctx, request: WorldReset) -> WorldReply:
+        with self._clay_lock:
+            self.clay.reset()
+            self._grasp_count = 0
+            self._refresh()
+        self._checkpoint()
+        return WorldReply(ok=True, detail="clay reset to the start cylinder", grasps=0)
+
+    def snapshot_save(self, ctx, request: SnapshotSave) -> WorldReply:
+        name = request.name
+        if name not in self._snapshots and len(self._snapshots) >= self.config.max_snapshots:
+            raise Refused(f"{len(self._snapshots)} snapshots kept, the limit (max_snapshots): restore or "
+                          f"overwrite one of {sorted(self._snapshots)}; nothing saved")
+        with self._clay_lock:
+            self._snapshots[name] = (self.clay.get_state(), self._grasp_count)
+        return WorldReply(ok=True, detail=f"saved {name!r}", grasps=self._grasps())
+
+    def snapshot_restore(self, ctx, request: SnapshotRestore) -> WorldReply:
+        snap = self._snapshots.get(request.name)
+        if snap is None:
+            raise Refused(f"no snapshot named {request.name!r} (saved: {sorted(self._snapshots)})")
+        with self._clay_lock:
+            self.clay.set_state(snap[0])
+            self._grasp_count = snap[1]
+            self._refresh()
+        self._checkpoint()
+        return WorldReply(ok=True, detail=f"restored {request.name!r}", grasps=self._grasps())
+
+    def calibration_place(self, ctx, request: CalibrationObjectPlace) -> WorldReply:
         from services.world import scene
-        c = cmd.command
-        if c == "reset":
-            with self._clay_lock:
-                self.clay.reset()
-                self._grasp_count = 0
-                self._refresh()
-            self._checkpoint()
-            return WorldReply(ok=True, detail="clay reset to the start cylinder", grasps=0)
-        if c == "save":
-            name = cmd.name or "default"
-            if name not in self._snapshots and len(self._snapshots) >= self.config.max_snapshots:
-                raise Refused(f"{len(self._snapshots)} snapshots kept, the limit (max_snapshots): restore or "
-                              f"overwrite one of {sorted(self._snapshots)}; nothing saved")
-            with self._clay_lock:
-                self._snapshots[cmd.name or "default"] = (self.clay.get_state(), self._grasp_count)
-            return WorldReply(ok=True, detail=f"saved {cmd.name or 'default'!r}", grasps=self._grasps())
-        if c == "restore":
-            snap = self._snapshots.get(cmd.name or "default")
-            if snap is None:
-                raise Refused(f"no snapshot named {cmd.name!r} (saved: {sorted(self._snapshots)})")
-            with self._clay_lock:
-                self.clay.set_state(snap[0])
-                self._grasp_count = snap[1]
-                self._refresh()
-            self._checkpoint()
-            return WorldReply(ok=True, detail=f"restored {cmd.name or 'default'!r}", grasps=self._grasps())
-        if c == "place_calibration_object":
-            yaw = float((cmd.args or {}).get("yaw_deg", scene.CALIB_YAW_DEG))
-            self._calibration_pose = scene.calibration_object_pose(yaw)
-            self._calibration_yaw = yaw
-            self._checkpoint()
-            return WorldReply(ok=True, detail=f"calibration object on the stage, yaw {yaw} deg",
-                              grasps=self._grasps())
-        if c == "remove_calibration_object":
-            self._calibration_pose = None
-            self._calibration_yaw = float("nan")
-            self._checkpoint()
-            return WorldReply(ok=True, detail="calibration object removed", grasps=self._grasps())
-        if c == "squeeze":
-            action = np.asarray((cmd.args or {}).get("action", []), dtype=float)
-            if action.shape != (5,) or not np.all(np.isfinite(action)):
-                raise Refused(f"squeeze needs args.action = [x, y, z, rz, d], finite; got {action.tolist()}")
-            if not 0.0 <= action[4] <= 0.08:
-                raise Refused(f"squeeze width d must be in [0, 0.08] m, got {action[4]}")
-            summary = self._squeeze(action, now_ns)
-            return WorldReply(ok=True, detail=f"squeezed in {summary['substeps']} substeps", grasps=self._grasps())
-        raise Refused(f"unknown world command {c!r} (reset, save, restore, place_calibration_object, "
-                      "remove_calibration_object, squeeze)")
+        yaw = float(request.yaw_deg)
+        self._calibration_pose = scene.calibration_object_pose(yaw)
+        self._calibration_yaw = yaw
+        self._checkpoint()
+        return WorldReply(ok=True, detail=f"calibration object on the stage, yaw {yaw} deg", grasps=self._grasps())
+
+    def calibration_remove(self, ctx, request: CalibrationObjectRemove) -> WorldReply:
+        self._calibration_pose = None
+        self._calibration_yaw = float("nan")
+        self._checkpoint()
+        return WorldReply(ok=True, detail="calibration object removed", grasps=self._grasps())
+
+    def squeeze(self, ctx, request: SqueezeRequest) -> WorldReply:
+        action = np.asarray(request.action, dtype=float)
+        if not np.all(np.isfinite(action)):
+            raise Refused(f"squeeze needs a finite action [x, y, z, rz, d]; got {action.tolist()}")
+        if not 0.0 <= action[4] <= 0.08:
+            raise Refused(f"squeeze width d must be in [0, 0.08] m, got {action[4]}")
+        summary = self._squeeze(action, ctx.now_ns)
+        return WorldReply(ok=True, detail=f"squeezed in {summary['substeps']} substeps", grasps=self._grasps())

@@ -1,6 +1,6 @@
 """`sculptbot calibrate`: camera poses in the robot frame from the calibration object, over the bus.
 
-Simulation: the world places the object (WorldCommand "place_calibration_object" on "world/command"),
+Simulation: the world places the object (CalibrationObjectPlace on "world/calibration_object/place"),
 --rounds capture rounds are triggered (Tick on "camera/trigger"; its count is the frame number, one above
 the highest seen on the bus), the object's model is registered into each camera's pooled points
 (services/fusion/calibrate.py), the file is written and the object removed. The estimated poses are
@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 from sculptbot.runtime.bus import add_bus_args, config_from_args
-from sculptbot.interfaces.topics import CAMERA_TRIGGER, WORLD_COMMAND, camera_frames
+from sculptbot.interfaces.topics import CAMERA_TRIGGER, camera_frames
 
 
 def register(sub) -> None:
@@ -132,7 +132,8 @@ def cmd_calibrate(args) -> int:
 
 def _calibrate(args, bus) -> int:
     from sculptbot.runtime.bus import QueryError
-    from sculptbot.interfaces import WorldCommand, WorldReply
+    from sculptbot.interfaces import CalibrationObjectPlace, CalibrationObjectRemove, WorldReply
+    from sculptbot.interfaces.topics import WORLD_CALIBRATION_PLACE, WORLD_CALIBRATION_REMOVE
     from services.fusion import calibrate
     from services.fusion.pipeline import FusionError
     from services.world import scene
@@ -150,11 +151,11 @@ def _calibrate(args, bus) -> int:
     bus.subscribe(CAMERA_TRIGGER, lambda t: seen.__setitem__(0, max(seen[0], int(t.count))))
     trigger = bus.publisher(CAMERA_TRIGGER)
 
-    def world(command: str, **kw) -> WorldReply:
+    def world(endpoint, request) -> WorldReply:
         deadline = time.monotonic() + args.wait_services
         while True:  # the world may still be starting: its queryable can answer "Timeout" until it serves
             try:
-                reply = bus.query(WORLD_COMMAND, WorldCommand(command=command, args=kw or None), timeout=5.0)
+                reply = bus.query(endpoint, request, timeout=5.0)
                 break
             except QueryError as exc:
                 if exc.kind == "bad_request" or time.monotonic() > deadline:
@@ -169,7 +170,7 @@ def _calibrate(args, bus) -> int:
         if args.manual:
             input("Place the calibration object on the stage, then press Enter ")
         else:
-            world("place_calibration_object", yaw_deg=yaw)  # always sent: the model below uses the same yaw
+            world(WORLD_CALIBRATION_PLACE, CalibrationObjectPlace(yaw_deg=yaw))  # always sent: the model below uses the same yaw
         placed = True
         _wait_for_cameras(bus, cams, args.wait_services)
         print(f"[{time.monotonic() - t_start:.1f} s] cameras live; capturing {args.rounds} round(s)")
@@ -188,7 +189,7 @@ def _calibrate(args, bus) -> int:
             if placed and args.manual:
                 input("Remove the calibration object, then press Enter ")
             elif placed:
-                world("remove_calibration_object")
+                world(WORLD_CALIBRATION_REMOVE, CalibrationObjectRemove())
         except (QueryError, EOFError) as exc:
             print(f"warning: could not remove the calibration object: {exc}", file=sys.stderr)
 

@@ -239,19 +239,20 @@ def _run_episode(cell, target, faults, injector, log) -> dict:
 # ----------------------------------------------------------------------------------------- checks
 
 def _check_segments(segments: list[str]) -> dict[str, tuple[int, str]]:
+    from sculptbot.apps.commands.replay import render_check
     from sculptbot.runtime.replay_check import check
     results = {}
     for path in segments:
-        lines: list[str] = []
-        rc = check(path, ["fusion", "model", "planner"], out=lines.append)
-        results[path] = (rc, lines)
+        result = check(path, ["fusion", "model", "planner"])
+        results[path] = (result.rc, render_check(result))
     return results
 
 
 def _segment_gaps(segments: list[str]) -> dict[str, str]:
     """segment -> what the recording lost between it and the next one: per (topic, publisher) stream present
     in both, the sequence numbers missing between the last message of one and the first of the next."""
-    from sculptbot.runtime.recordings import iter_messages, peek_header
+    from sculptbot.runtime.messages import peek_schema
+    from sculptbot.runtime.recordings import iter_messages
     from sculptbot.runtime.messages import MessageError
 
     def ends(path) -> tuple[dict, dict]:
@@ -260,7 +261,7 @@ def _segment_gaps(segments: list[str]) -> dict[str, str]:
         last: dict = {}
         for rec in iter_messages(path):
             try:
-                source = peek_header(rec.payload)[2].source
+                source = peek_schema(rec.payload)[2].source
             except MessageError:
                 continue
             first.setdefault((rec.topic, source), rec.sequence)
@@ -339,6 +340,7 @@ def damage(path: str, out: str) -> list[dict]:
     from mcap.reader import make_reader
 
     from sculptbot.runtime.recordings import RecordingReader, recover, summarize
+    from sculptbot.apps.commands.replay import render_check
     from sculptbot.runtime.replay_check import check
     data = open(path, "rb").read()
     total = sum(1 for _ in RecordingReader(path).messages())
@@ -354,8 +356,8 @@ def damage(path: str, out: str) -> list[dict]:
         with open(bad, "wb") as fh:
             fh.write(blob)
         s = summarize(bad)
-        lines: list[str] = []
-        rc = check(bad, ["fusion"], out=lines.append)
+        result = check(bad, ["fusion"])
+        rc, lines = result.rc, render_check(result)
         fixed = os.path.join(out, "recovered.mcap")
         r = recover(bad, fixed)
         rows.append({"damage": what, "info": (s["corrupt"][0] if s["corrupt"] else

@@ -35,8 +35,9 @@ from sculptbot.apps.cell import spawn_sculptbot, stop_process
 
 from sculptbot.apps import REPO_ROOT as ROOT  # noqa: E402
 from sculptbot.interfaces.action import ACTION_HIGH, ACTION_LOW  # noqa: E402  (the paper's ranges)
-RECORDED_TOPICS = ["fusion/**", "world/**", "arm/state", "_trace/arm/**", "_trace/world/command", "_info/**",
-                   "_heartbeat/**"]
+# The world's commands are traced; its renders and ground-truth replies are not (images, every particle).
+RECORDED_TOPICS = ["fusion/**", "world/**", "arm/state", "_trace/arm/**", "_trace/world/reset", "_trace/world/squeeze",
+                   "_trace/world/snapshot/**", "_trace/world/calibration_object/**", "_info/**", "_heartbeat/**"]
 from sculptbot.apps.dataset_file import FIELDS, DatasetFile  # noqa: E402,F401
 
 

@@ -109,7 +109,7 @@ def cmd_demo(args) -> int:
             cell.wait_for(["recorder"], timeout=60)
             time.sleep(1.0)  # the recorder's subscription reaches every publisher
             t0 = time.monotonic()
-            cell.world("reset")
+            cell.reset()
             cloud0, before = cell.observe()
             truth0 = cell.ground_truth(surface_points=4096).surface
             print(f"demo: round {before['cam0'].frame}: {len(before)} cameras -> {len(cloud0.points)}-point clay "

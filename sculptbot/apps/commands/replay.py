@@ -9,7 +9,7 @@ import time
 from sculptbot.runtime.bus import Bus, add_bus_args, config_from_args
 from sculptbot.runtime.recordings import require_file
 from sculptbot.runtime.replay import PlayOptions, play
-from sculptbot.runtime.replay_check import check
+from sculptbot.runtime.replay_check import CheckResult, InstanceCheck, check
 
 
 CHECK_HELP = ("re-execute these services from the recording, with no bus and the recorded clock: each instance is "
@@ -39,7 +39,10 @@ def register(sub) -> None:
 def cmd_replay(args) -> int:
     require_file(args.file)
     if args.check:
-        return check(args.file, args.check)
+        result = check(args.file, args.check)
+        for line in render_check(result):
+            print(line, flush=True)
+        return result.rc
     options = PlayOptions(args.rate, args.topics, args.start_offset, args.loop, args.include_runtime)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -56,3 +59,32 @@ def cmd_replay(args) -> int:
     for damage in result.damaged:
         print(f"DAMAGED: {damage}: those messages were not played", file=sys.stderr, flush=True)
     return 1 if result.damaged else 0
+
+
+def render_check(result: CheckResult) -> list[str]:
+    """The lines `replay --check` prints: warnings, then one verdict per instance checked, or the problem."""
+    lines = [f"warning: {w}" for w in result.warnings]
+    lines += [_render_instance(i) for i in result.instances]
+    if result.problem:
+        lines.append(result.problem)
+    return lines
+
+
+def _render_instance(i: InstanceCheck) -> str:
+    if i.verdict == "refused":
+        return f"REFUSED {i.detail}"
+    if i.verdict == "divergence":
+        return f"DIVERGENCE in {i.service} (instance {i.instance}): {i.detail}"
+    c = i.counts
+    notes = ""
+    if c.cut_off:
+        notes += f", {c.cut_off} trailing emissions cut off (the instance or the recording ended)"
+    if c.unanswered:
+        notes += f", {c.unanswered} outgoing queries that reached no queryable live either"
+    if c.skipped:
+        notes += f"; {len(c.skipped)} stretch(es) not checkable, first: {c.skipped[0]}"
+    if c.notes:
+        notes += "; " + "; ".join(c.notes)
+    return (f"OK {i.service} ({i.kind}, instance {i.instance}): {c.inputs} inputs, {c.queries} queries, "
+            f"{c.ticks} ticks fed as handled live; {c.outputs} outputs, {c.replies} replies and {c.outgoing} "
+            f"outgoing queries identical, {i.handler_errors} handler errors{notes}")

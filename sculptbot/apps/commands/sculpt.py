@@ -126,7 +126,7 @@ def cmd_sculpt(args) -> int:
             if args.planner:
                 cell.use_planner(args.planner)
             if not args.no_reset:
-                cell.world("reset")
+                cell.reset()
             episode = run_episode(cell, target, args.max_grasps, args.seed,
                                   log=lambda line: print("sculpt: " + line, flush=True))
             steps, grasps, final = episode["steps"], episode["grasps"], episode["final_cd"]

@@ -5,8 +5,6 @@ import shlex
 import signal
 import sys
 
-import yaml
-
 from sculptbot.runtime.launch import LaunchError, Supervisor, check_services, load_launch, plan
 
 
@@ -22,8 +20,9 @@ def register(sub) -> None:
 
 def cmd_up(args) -> int:
     try:
-        entries = plan(load_launch(args.launch_file), args.machine)
-    except (OSError, yaml.YAMLError, LaunchError) as exc:
+        doc = load_launch(args.launch_file)
+        entries = plan(doc, args.machine)
+    except (OSError, LaunchError) as exc:
         print(f"sculptbot up: {exc}", file=sys.stderr)
         return 2
     if not entries:
@@ -32,10 +31,10 @@ def cmd_up(args) -> int:
         return 2
     # A dry run validates the file fully; a real start refuses unknown kinds only (a service with a bad
     # config fails on its own start, and the supervisor's restart policy handles it like any crash).
-    problems = check_services(load_launch(args.launch_file), {e.name for e in entries}, configs=args.dry_run)
+    problems = check_services(doc, {e.name for e in entries}, configs=args.dry_run)
     if problems:
         for problem in problems:
-            print(f"sculptbot up: {args.launch_file}: {problem}", file=sys.stderr)
+            print(f"sculptbot up: {problem}", file=sys.stderr)
         return 2
     if args.dry_run:
         for e in entries:

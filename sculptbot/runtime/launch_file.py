@@ -1,0 +1,258 @@
+"""The launch file of `sculptbot up`, parsed into dataclasses (the format is in launch.py's docstring).
+
+Every mistake is a LaunchError naming the file and line, and the entry it is in:
+`launch/cell.yaml:14: services[2] (cam0): unknown keys ['srial'] (known: ...)`. YAML itself would take the
+last of two equal keys silently; here a repeated key is an error too.
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field, fields, replace
+
+import yaml
+
+NAME = re.compile(r"[A-Za-z0-9_.-]+")
+RESERVED = {"router", "up", "custodian"}  # the names `up` prefixes its own, the router's and the custodian's lines with
+MODES = {"peer", "client", "router"}
+
+
+class LaunchError(ValueError):
+    """A launch file that cannot be started as written."""
+
+
+@dataclass(frozen=True)
+class BusSettings:
+    """Bus settings of `bus` or `machines.NAME`; None: not set here (a machine's settings override the
+    top-level ones only where set)."""
+    mode: str | None = None
+    connect: tuple[str, ...] | None = None
+    listen: tuple[str, ...] | None = None
+    config: str | None = None  # a zenoh JSON5 file
+    no_shm: bool | None = None
+    multicast_scouting: bool | None = None
+
+    def over(self, base: "BusSettings") -> "BusSettings":
+        """These settings where set, else base's."""
+        return replace(base, **{f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) is not None})
+
+
+@dataclass(frozen=True)
+class RouterSpec:
+    listen: tuple[str, ...] = ()  # empty: the default router endpoint
+    connect: tuple[str, ...] = ()
+    machines: tuple[str, ...] = ()  # empty: every machine
+    restart: bool = True
+    config: str | None = None
+
+
+@dataclass(frozen=True)
+class ServiceSpec:
+    name: str
+    kind: str
+    backend: str | None = None  # passed as config key "backend"
+    config: dict = field(default_factory=dict)
+    machines: tuple[str, ...] = ()  # labels; "*" for every machine; empty: one-host mode only
+    restart: bool = True
+    args: tuple[str, ...] = ()
+    where: str = ""  # "file:line" of the entry, for later error messages
+
+    def full_config(self) -> dict:
+        """The config the service is started with: `config`, plus `backend` when given."""
+        return {**self.config, **({"backend": self.backend} if self.backend is not None else {})}
+
+
+@dataclass
+class LaunchFile:
+    robot: str = "default"
+    router: RouterSpec | None = field(default_factory=RouterSpec)  # None: `router: false`, one runs elsewhere
+    bus: BusSettings = field(default_factory=BusSettings)
+    machines: dict[str, BusSettings] = field(default_factory=dict)
+    services: list[ServiceSpec] = field(default_factory=list)
+    path: str = ""
+
+
+# ----------------------------------------------------------------------------------------- YAML with lines
+
+class _Mapping(dict):
+    """A YAML mapping that remembers where it and each of its keys are (1-based lines)."""
+    line: int = 0
+    key_lines: dict
+
+    def line_of(self, key) -> int:
+        return self.key_lines.get(key, self.line)
+
+
+class _Loader(yaml.SafeLoader):
+    pass
+
+
+def _mapping(loader: _Loader, node: yaml.MappingNode) -> _Mapping:
+    loader.flatten_mapping(node)
+    out = _Mapping()
+    out.line, out.key_lines = node.start_mark.line + 1, {}
+    for key_node, value_node in node.value:
+        key = loader.construct_object(key_node, deep=True)
+        if key in out:
+            raise LaunchError(f"{loader.name}:{key_node.start_mark.line + 1}: key {key!r} given twice "
+                              f"(first on line {out.key_lines[key]})")
+        out[key] = loader.construct_object(value_node, deep=True)
+        out.key_lines[key] = key_node.start_mark.line + 1
+    return out
+
+
+_Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _mapping)
+
+
+def load_launch(path: str) -> LaunchFile:
+    """Read and check a launch file. OSError when it cannot be read, LaunchError for anything wrong in it
+    (a YAML syntax error included, with its line)."""
+    with open(path) as f:
+        text = f.read()
+    try:
+        loader = _Loader(text)
+        loader.name = path
+        try:
+            doc = loader.get_single_data()
+        finally:
+            loader.dispose()
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark
+        raise LaunchError(f"{path}:{mark.line + 1 if mark else '?'}: not valid YAML: {exc.problem}") from None
+    return validate(doc if doc is not None else {}, where=path)
+
+
+# ----------------------------------------------------------------------------------------- checking
+
+class _At:
+    """Where in the file a value is, for error messages: "path:line: what"."""
+
+    def __init__(self, path: str, parent, key=None, what: str = ""):
+        self.path, self.what = path, what
+        lines = getattr(parent, "line_of", None)
+        self.line = lines(key) if lines and key is not None else getattr(parent, "line", 0)
+
+    def error(self, text: str) -> LaunchError:
+        where = f"{self.path}:{self.line}" if self.line else self.path
+        return LaunchError(f"{where}: {self.what + ': ' if self.what else ''}{text}")
+
+
+def _mapping_of(value, allowed: set, at: _At) -> dict:
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise at.error(f"expected a mapping, got {type(value).__name__} {value!r}")
+    unknown = set(value) - allowed
+    if unknown:
+        key = sorted(unknown, key=str)[0]
+        raise _At(at.path, value, key, at.what).error(f"unknown keys {sorted(unknown, key=str)} "
+                                                      f"(known: {sorted(allowed)})")
+    return value
+
+
+def _strings(value, at: _At) -> tuple[str, ...]:
+    if value is None:
+        return ()
+    if isinstance(value, str):
+        return (value,)
+    if isinstance(value, list) and all(isinstance(v, str) for v in value):
+        return tuple(value)
+    raise at.error(f"expected a string or a list of strings, got {value!r}")
+
+
+def _bool(value, at: _At) -> bool:
+    if not isinstance(value, bool):
+        raise at.error(f"expected true or false, got {value!r}")
+    return value
+
+
+def _optional_str(value, at: _At) -> str | None:
+    if value is not None and not isinstance(value, str):
+        raise at.error(f"expected a string, got {value!r}")
+    return value
+
+
+def _bus(value, path: str, parent, key, what: str) -> BusSettings:
+    at = _At(path, parent, key, what)
+    d = _mapping_of(value, {f.name for f in fields(BusSettings)}, at)
+    sub = lambda k: _At(path, d, k, f"{what}.{k}")
+    mode = _optional_str(d.get("mode"), sub("mode"))
+    if mode is not None and mode not in MODES:
+        raise sub("mode").error(f"expected one of {sorted(MODES)}, got {mode!r}")
+    return BusSettings(
+        mode=mode,
+        connect=_strings(d["connect"], sub("connect")) if "connect" in d else None,
+        listen=_strings(d["listen"], sub("listen")) if "listen" in d else None,
+        config=_optional_str(d.get("config"), sub("config")),
+        no_shm=_bool(d["no_shm"], sub("no_shm")) if d.get("no_shm") is not None else None,
+        multicast_scouting=(_bool(d["multicast_scouting"], sub("multicast_scouting"))
+                            if d.get("multicast_scouting") is not None else None))
+
+
+def _router(value, path: str, parent) -> RouterSpec | None:
+    if value is False:
+        return None
+    if value is None or value is True:
+        return RouterSpec()
+    if isinstance(value, str):
+        return RouterSpec(listen=(value,))
+    at = _At(path, parent, "router", "router")
+    d = _mapping_of(value, {"listen", "connect", "machine", "restart", "config"}, at)
+    sub = lambda k: _At(path, d, k, f"router.{k}")
+    return RouterSpec(listen=_strings(d.get("listen"), sub("listen")), connect=_strings(d.get("connect"), sub("connect")),
+                      machines=_strings(d.get("machine"), sub("machine")),
+                      restart=_bool(d.get("restart", True), sub("restart")),
+                      config=_optional_str(d.get("config"), sub("config")))
+
+
+SERVICE_KEYS = {"name", "kind", "backend", "config", "machine", "restart", "args"}
+
+
+def _service(value, i: int, path: str, parent) -> ServiceSpec:
+    named = value.get("name", value.get("kind")) if isinstance(value, dict) else None
+    label = f"services[{i}]" + (f" ({named})" if isinstance(named, str) else "")
+    at = _At(path, parent, None, label)
+    at.line = getattr(value, "line", 0)
+    d = _mapping_of(value, SERVICE_KEYS, at)
+    kind = d.get("kind")
+    if not isinstance(kind, str) or not kind:
+        raise at.error("has no kind (a string: see `sculptbot run --list`)")
+    name = d.get("name", kind)
+    sub = lambda k: _At(path, d, k, f"{label}.{k}")
+    if not isinstance(name, str) or not NAME.fullmatch(name) or name in RESERVED:
+        raise sub("name").error(f"bad name {name!r} (letters, digits, _ . -; not {' or '.join(sorted(RESERVED))}); "
+                                "it is part of the service's keys")
+    config = d.get("config")
+    if config is not None and not isinstance(config, dict):
+        raise sub("config").error(f"config must be a mapping, got {config!r}")
+    return ServiceSpec(name=name, kind=kind, backend=_optional_str(d.get("backend"), sub("backend")),
+                       config=dict(config or {}), machines=_strings(d.get("machine"), sub("machine")),
+                       restart=_bool(d.get("restart", True), sub("restart")),
+                       args=tuple(str(a) for a in _strings(d.get("args"), sub("args"))),
+                       where=f"{path}:{at.line}" if at.line else path)
+
+
+def validate(doc, where: str = "launch file") -> LaunchFile:
+    """A parsed YAML document (or a plain dict) as a LaunchFile; LaunchError on the first problem."""
+    top = _mapping_of(doc, {"robot", "router", "bus", "machines", "services"}, _At(where, doc))
+    robot = top.get("robot", "default")
+    if not isinstance(robot, (str, int)) or isinstance(robot, bool) or not NAME.fullmatch(str(robot)):
+        raise _At(where, top, "robot", "robot").error(f"bad robot name {robot!r} (letters, digits, _ . -)")
+    machines_doc = top.get("machines")
+    if machines_doc is not None and not isinstance(machines_doc, dict):
+        raise _At(where, top, "machines", "machines").error("must be a mapping of machine name -> bus settings")
+    machines = {str(name): _bus(m, where, machines_doc, name, f"machines.{name}")
+                for name, m in (machines_doc or {}).items()}
+    services_doc = top.get("services")
+    if services_doc is not None and not isinstance(services_doc, list):
+        raise _At(where, top, "services", "services").error("must be a list")
+    services, seen = [], {}
+    for i, s in enumerate(services_doc or []):
+        spec = _service(s, i, where, services_doc)
+        if spec.name in seen:
+            raise LaunchError(f"{spec.where}: services[{i}] ({spec.name}): two services named {spec.name!r} (the other at "
+                              f"{seen[spec.name]})")
+        seen[spec.name] = spec.where
+        services.append(spec)
+    return LaunchFile(robot=str(robot), router=_router(top.get("router"), where, top),
+                      bus=_bus(top.get("bus"), where, top, "bus", "bus"), machines=machines, services=services,
+                      path=where)
