@@ -7,7 +7,7 @@ from sculptbot.runtime.messages import limits
 
 CLIENT_SET = ["PlanRequest", "ScoreRequest", "PredictRequest", "RenderRequest", "CameraFrame", "GroundTruthRequest",
               "WorldReset", "SnapshotSave", "SnapshotRestore", "CalibrationObjectPlace",
-              "CalibrationObjectRemove", "SqueezeRequest", "GraspRequest", "PlannerChoice", "RetainedRequest", "Tick", "Numbers"]
+              "CalibrationObjectRemove", "SqueezeRequest", "CameraPosesRequest", "GraspRequest", "PlannerChoice", "RetainedRequest", "Tick", "Numbers"]
 
 
 def render() -> str:

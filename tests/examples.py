@@ -31,6 +31,8 @@ EXAMPLES = [
     s.PointCloud(points=_rng.random((2048, 3), dtype=np.float32), colors=None, source_frames={"cam0": 5},
                  flags=["missing:cam3"]),
     s.WorldReset(),
+    s.CameraPosesRequest(),
+    s.CameraPoses(poses=np.stack([np.eye(4)] * 2), cameras=["cam0", "cam1"], source="sim.yaml"),
     s.SnapshotSave(name="start"),
     s.SnapshotRestore(name="start"),
     s.CalibrationObjectPlace(yaw_deg=-12.5),

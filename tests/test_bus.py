@@ -105,3 +105,41 @@ def test_large_messages_through_a_reused_publisher_buffer(router):
     finally:
         a.close()
         b.close()
+
+
+def test_every_put_query_and_reply_names_msgpack_and_its_schema(router):
+    """Zenoh tools and bridges tell types apart by the sample's Encoding, e.g.
+    application/msgpack;sculptbot.Tick/1 (sculptbot/runtime/bus.py encoding_for)."""
+    import queue as queue_
+    seen: queue_.SimpleQueue = queue_.SimpleQueue()
+    asked: queue_.SimpleQueue = queue_.SimpleQueue()
+    with Bus(router) as bus:
+        bus.keep(bus.session.declare_subscriber(bus.key("enc/ticks"), lambda s: seen.put(str(s.encoding))))
+        bus.serve("enc/sum", lambda req: (asked.put(req), Total(total=float(req.values.sum()), count=1))[1], Numbers)
+        raw_query = bus.session.declare_queryable(bus.key("enc/raw"), lambda q: (asked.put(str(q.encoding)),
+                                                                                 q.reply(q.key_expr, b"x"), q.drop()))
+        bus.keep(raw_query)
+        time.sleep(0.3)
+        pub = bus.publisher("enc/ticks", Tick)
+        time.sleep(0.3)
+        pub.put(Tick(count=1, value=1.0))
+        pub.put_raw(b"not a message")
+        assert seen.get(timeout=5) == "application/msgpack;sculptbot.Tick/1"
+        assert seen.get(timeout=5) == "application/msgpack"
+        replies = list(bus.session.get(bus.key("enc/sum"), payload=bus_encode(Numbers(values=np.ones(2)))))
+        assert [str(r.ok.encoding) for r in replies] == ["application/msgpack;sculptbot.Total/1"]
+        from sculptbot.runtime.messages import MessageError
+        with pytest.raises(MessageError):
+            bus.query("enc/raw", Numbers(values=np.ones(2)), Total, timeout=2.0)  # b"x" does not decode
+        while True:
+            item = asked.get(timeout=5)
+            if isinstance(item, str):
+                assert item == "application/msgpack;sculptbot.Numbers/1"
+                break
+        errors = list(bus.session.get(bus.key("enc/sum"), payload=bus_encode(Tick(count=1, value=1.0))))
+        assert [str(r.err.encoding) for r in errors] == ["application/msgpack;sculptbot.ErrorReply/1"]
+
+
+def bus_encode(msg):
+    from sculptbot.runtime.messages import Header, encode
+    return encode(msg.with_header(Header("test", 1, 1)))

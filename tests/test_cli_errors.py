@@ -85,3 +85,30 @@ def test_query_to_a_missing_service_names_it_and_the_namespace(router):
     out = r.stdout + r.stderr
     assert r.returncode != 0 and "serves arm/grasp" in out and f"'{router.robot}'" in out and "adder" in out, out
     assert "Traceback" not in out and elapsed < 40, (elapsed, out)
+
+
+def test_other_libraries_speak_from_warning_up_unless_verbose(monkeypatch):
+    """What a person reads is SculptBot's own progress (franky-sim logs every motion at INFO)."""
+    import logging
+    import os
+
+    from sculptbot.apps.cli import VERBOSE_ENV, _QuietLibraries
+    quiet = _QuietLibraries()
+    record = lambda name, level: logging.LogRecord(name, level, __file__, 1, "x", None, None)
+    assert quiet.filter(record("sculptbot.arm", logging.INFO))
+    assert not quiet.filter(record("franky_sim.franka_server", logging.INFO))
+    assert quiet.filter(record("franky_sim.franka_server", logging.WARNING))
+    monkeypatch.delenv(VERBOSE_ENV, raising=False)
+    r = subprocess.run([*sculptbot_cmd("--verbose", "run", "--list")], capture_output=True, text=True, timeout=60,
+                       env={**os.environ})
+    assert r.returncode == 0 and "viewer" in r.stdout  # (and --verbose is a global flag)
+
+
+def test_up_quiet_starts_services_at_warning_in_one_line():
+    from sculptbot.runtime.launch import Entry, Supervisor, _with_log_level
+    cmd = ["python", "-m", "sculptbot", "run", "adder", "--name", "a"]
+    assert _with_log_level(cmd, "WARNING") == ["python", "-m", "sculptbot", "--log-level", "WARNING", "run",
+                                                "adder", "--name", "a"]
+    sup = Supervisor([Entry("a", cmd)], quiet=True)
+    assert sup.children[0].entry.cmd[3:5] == ["--log-level", "WARNING"]
+    assert Supervisor([Entry("a", cmd)]).children[0].entry.cmd == cmd

@@ -303,3 +303,16 @@ def test_cli_swaps_the_planner_of_a_live_service(router):
     finally:
         stop.set()
         th.join(10)
+
+
+def test_kmeans_is_the_same_whatever_the_thread_count():
+    """The geometric sampler's clusters must not depend on how many OpenMP threads the process has (a
+    planner replayed after torch set one thread diverged from the live one: samplers.kmeans)."""
+    from threadpoolctl import threadpool_limits
+    pts = targets.load_target("triangle").astype(np.float64)  # its centres differed between 1 and 2 threads
+    out = []
+    for threads in (1, 2):
+        with threadpool_limits(limits=threads):
+            out.append(samplers.kmeans(pts, 45, 3))
+    np.testing.assert_array_equal(out[0][0], out[1][0])
+    np.testing.assert_array_equal(out[0][1], out[1][1])

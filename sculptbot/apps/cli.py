@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 
 # command -> the module that registers it. Only the module of the command being run is imported, so a
@@ -18,6 +19,7 @@ COMMANDS = {
     "record": "sculptbot.apps.commands.record",
     "recordings": "sculptbot.apps.commands.recordings",
     "replay": "sculptbot.apps.commands.replay",
+    "view": "sculptbot.apps.commands.view",
     "arm": "sculptbot.apps.commands.arm",
     "calibrate": "sculptbot.apps.commands.calibrate",
     "train": "sculptbot.apps.commands.train",
@@ -41,11 +43,34 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sculptbot", description="SculptBot: sculpt clay with a robot arm, "
                                      "as services on a Zenoh message bus.")
     parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
+    parser.add_argument("--verbose", action="store_true",
+                        help="also other libraries' INFO lines (franky-sim's per motion, ...); without it they show "
+                             f"from WARNING up. Inherited by the processes a command starts ({VERBOSE_ENV}=1)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     modules = [COMMANDS[only]] if only in COMMANDS else list(dict.fromkeys(COMMANDS.values()))
     for name in modules:
         importlib.import_module(name).register(sub)
     return parser
+
+
+VERBOSE_ENV = "SCULPTBOT_VERBOSE"
+
+
+class _QuietLibraries(logging.Filter):
+    """What a person reads is SculptBot's own progress: other loggers pass from WARNING up (--verbose: all)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return record.name.startswith("sculptbot") or record.levelno >= logging.WARNING
+
+
+def configure_logging(level: str, verbose: bool) -> None:
+    logging.basicConfig(level=level.upper(), stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if verbose:
+        os.environ[VERBOSE_ENV] = "1"  # the processes this one starts (up -> run, demo -> up) say as much
+    else:
+        for handler in logging.getLogger().handlers:
+            handler.addFilter(_QuietLibraries())
 
 
 def _command_of(argv: list[str]) -> str | None:
@@ -63,8 +88,7 @@ def _command_of(argv: list[str]) -> str | None:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     args = build_parser(_command_of(argv)).parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure_logging(args.log_level, args.verbose or os.environ.get(VERBOSE_ENV) == "1")
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:

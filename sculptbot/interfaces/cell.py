@@ -11,7 +11,7 @@ import numpy as np
 from sculptbot.interfaces.world import CameraIntrinsics
 
 __all__ = ["TABLE_Z", "TABLE_XY", "STAGE_CENTER", "STAGE_RADIUS", "STAGE_TOP", "CLAY_RADIUS", "CLAY_HEIGHT",
-           "CLAY_CENTER", "Camera", "d415_intrinsics", "look_at", "DEFAULT_CAMERA_LAYOUT", "CAMERA_ELEVATION_DEG",
+           "CLAY_CENTER", "FINGER_WIDTH", "FINGER_THICK", "FINGER_HEIGHT", "OPEN_WIDTH", "Camera", "d415_intrinsics", "look_at", "DEFAULT_CAMERA_LAYOUT", "CAMERA_ELEVATION_DEG",
            "default_cameras", "default_camera"]
 
 TABLE_Z = 0.0
@@ -22,6 +22,13 @@ STAGE_TOP = 0.2275
 CLAY_RADIUS = 0.03
 CLAY_HEIGHT = 0.025
 CLAY_CENTER = np.array([0.6, 0.0, STAGE_TOP + CLAY_HEIGHT / 2])  # (0.6, 0, 0.24)
+
+
+# The Franka Hand's fingers as the cell uses them: boxes, fingertip bottoms at the action's z.
+FINGER_WIDTH = 0.018  # perpendicular to the closing axis
+FINGER_THICK = 0.01  # along the closing axis
+FINGER_HEIGHT = 0.06  # from the fingertip bottoms up
+OPEN_WIDTH = 0.08  # fingertip separation when open
 
 
 class Camera(NamedTuple):

@@ -6,6 +6,7 @@ from __future__ import annotations
 from sculptbot.interfaces.model import PredictReply, PredictRequest, ScoreReply, ScoreRequest
 from sculptbot.interfaces.planner import PlannerChoice, PlanReply, PlanRequest
 from sculptbot.interfaces.world import (ArmState, CalibrationObjectPlace, CalibrationObjectRemove, CameraFrame,
+                                        CameraPoses, CameraPosesRequest,
                                         ClayState, GraspLog, GraspRequest, GraspResult, GroundTruth,
                                         GroundTruthRequest, PointCloud, RenderRequest, SnapshotRestore, SnapshotSave,
                                         SqueezeRequest, WorldReply, WorldReset)
@@ -21,6 +22,7 @@ def camera_frames(camera: str) -> Topic:
 
 
 CLAY_CLOUD = Topic("fusion/clay_cloud", PointCloud)
+FUSION_CALIBRATION = Endpoint("fusion/calibration", CameraPosesRequest, CameraPoses)  # the poses fusion uses
 SCENE_CLOUD = Topic("fusion/scene_cloud", PointCloud)
 
 # The model.

@@ -13,7 +13,8 @@ from sculptbot.runtime.messages import INT64, Message, array_field, bounded, mes
 
 __all__ = ["CameraIntrinsics", "CameraFrame", "RenderRequest", "GraspRequest", "GraspResult", "ArmState",
            "PointCloud", "WorldReset", "SnapshotSave", "SnapshotRestore", "CalibrationObjectPlace",
-           "CalibrationObjectRemove", "SqueezeRequest", "CALIBRATION_YAW_DEG", "WorldReply", "GroundTruthRequest", "GroundTruth", "ClayState",
+           "CalibrationObjectRemove", "SqueezeRequest", "CALIBRATION_YAW_DEG", "WorldReply",
+           "CameraPosesRequest", "CameraPoses", "GroundTruthRequest", "GroundTruth", "ClayState",
            "GraspLog"]
 
 
@@ -131,6 +132,20 @@ class SqueezeRequest(Message):
     """Squeeze the clay with an action [x, y, z, rz_deg, d] without the arm (a world with simulate_robot
     false, data collection)."""
     action: np.ndarray = array_field(dtype="float64", shape=(5,))
+
+
+@message("sculptbot.CameraPosesRequest", 1)
+class CameraPosesRequest(Message):
+    """Ask fusion for the camera calibration it fuses with (fusion/calibration)."""
+
+
+@message("sculptbot.CameraPoses", 1)
+class CameraPoses(Message):
+    """Each camera's pose in the robot frame (pose_robot_camera, 4x4; camera frame OpenCV: x right, y down,
+    z forward), as fusion uses them; `source` names the calibration file."""
+    poses: np.ndarray = array_field(dtype="float64", shape=(None, 4, 4), max_shape=(64, 4, 4))
+    cameras: list[str] | None = None  # one name per pose
+    source: str = text(1024, default="")
 
 
 @message("sculptbot.WorldReply", 1)

@@ -14,6 +14,7 @@ import argparse
 import itertools
 import json
 import logging
+import os
 import threading
 import time
 import uuid
@@ -121,9 +122,37 @@ _zenoh_log_started = False
 def open_session(cfg: BusConfig) -> zenoh.Session:
     global _zenoh_log_started
     if not _zenoh_log_started:
-        zenoh.init_log_from_env_or("error")
+        # Errors only; the shared-memory watchdog's "timer overrun" (it woke late on a loaded CPU, nothing was
+        # lost) is left out unless SCULPTBOT_VERBOSE=1 (`sculptbot --verbose`). RUST_LOG overrides both.
+        quiet = os.environ.get("SCULPTBOT_VERBOSE") != "1"
+        zenoh.init_log_from_env_or("error,zenoh_shm::watchdog=off" if quiet else "error")
         _zenoh_log_started = True
     return zenoh.open(zenoh_config(cfg))
+
+
+MSGPACK = "application/msgpack"
+_encodings: dict[tuple, zenoh.Encoding] = {}
+
+
+def encoding_for(schema: str | None = None, version: int | None = None) -> zenoh.Encoding:
+    """The zenoh Encoding every put, query and reply carries: msgpack and the schema, e.g.
+    "application/msgpack;sculptbot.PointCloud/1", so zenoh tools and bridges can tell types apart."""
+    key = (schema, version)
+    enc = _encodings.get(key)
+    if enc is None:
+        enc = _encodings[key] = zenoh.Encoding(f"{MSGPACK};{schema}/{version}" if schema else MSGPACK)
+    return enc
+
+
+def encoding_of(msg_or_payload) -> zenoh.Encoding:
+    """The Encoding of a message, or of an encoded payload (its schema peeked; plain msgpack if it has none)."""
+    if isinstance(msg_or_payload, (bytes, bytearray, memoryview)):
+        try:
+            schema, version, _ = messages.peek_schema(bytes(msg_or_payload))
+        except MessageError:
+            return encoding_for()
+        return encoding_for(schema, version) if isinstance(schema, str) and isinstance(version, int) else encoding_for()
+    return encoding_for(msg_or_payload.SCHEMA, msg_or_payload.VERSION)
 
 
 class Publisher:
@@ -148,20 +177,21 @@ class Publisher:
         if self.cls is not None and not isinstance(msg, self.cls):
             raise TypeError(f"publisher on {self.topic} sends {self.cls.__name__}, not {type(msg).__name__}")
         msg = msg.with_header(new_header(self.bus.instance, next(self._seq), self.bus.clock(), msg.header.cause))
+        encoding = encoding_of(msg)
         if not self._buffer_lock.acquire(blocking=False):  # another thread is putting: no shared buffer
-            self._pub.put(encode(msg))
+            self._pub.put(encode(msg), encoding=encoding)
             return msg
         try:
             payload = encode_into(msg, self._buffer)
             if type(payload) is bytearray:
                 self._buffer = payload
-            self._pub.put(payload)
+            self._pub.put(payload, encoding=encoding)
         finally:
             self._buffer_lock.release()
         return msg
 
     def put_raw(self, payload: bytes) -> None:
-        self._pub.put(payload)
+        self._pub.put(payload, encoding=encoding_of(payload))
 
     def close(self):
         self._pub.undeclare()
@@ -187,13 +217,14 @@ class IncomingQuery:
     def reply(self, msg) -> None:
         msg = msg.with_header(Header(self.bus.instance, next(self.bus._reply_seq), self.bus.clock(), msg.header.cause))
         data = encode(msg)
-        self._finish("reply", data, lambda: self._q.reply(self._q.key_expr, data))
+        self._finish("reply", data, lambda: self._q.reply(self._q.key_expr, data, encoding=encoding_of(msg)))
 
     def reply_error(self, text: str, kind: str = "error", cause=()) -> None:
         """`cause`: the Header.cause of the service's ErrorReply (service.Causes), kept for replay."""
         data = encode(ErrorReply(error=text, kind=kind).with_header(
             Header(self.bus.instance, next(self.bus._reply_seq), self.bus.clock(), cause)))
-        self._finish("error", data, lambda: self._q.reply_err(data))
+        self._finish("error", data, lambda: self._q.reply_err(data, encoding=encoding_for(ErrorReply.SCHEMA,
+                                                                                            ErrorReply.VERSION)))
 
     def _finish(self, role: str, data: bytes, send: Callable) -> None:
         if self.replied:
@@ -305,7 +336,8 @@ class Bus:
         checked = False
         while True:
             left = deadline - time.monotonic()
-            for reply in self.session.get(self.key(topic), payload=payload, timeout=max(left, 0.01)):
+            for reply in self.session.get(self.key(topic), payload=payload, encoding=encoding_of(req),
+                                          timeout=max(left, 0.01)):
                 if reply.ok is not None:
                     return decode(reply.ok.payload.to_bytes(), expect=reply_cls)
                 try:

@@ -45,6 +45,7 @@ Machine selection:
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import json
 import os
 import signal
@@ -178,6 +179,13 @@ def check_services(doc: LaunchFile, names: set[str] | None = None, configs: bool
 
 # ----------------------------------------------------------------------------------------- supervisor
 
+def _with_log_level(cmd: list[str], level: str) -> list[str]:
+    """`python -m sculptbot ARGS` -> `python -m sculptbot --log-level LEVEL ARGS`."""
+    if cmd[1:3] != ["-m", "sculptbot"] or "--log-level" in cmd:
+        return cmd
+    return cmd[:3] + ["--log-level", level] + cmd[3:]
+
+
 def _die_with_parent():
     """Runs in the child between fork and exec: SIGTERM it if `up` dies, even by SIGKILL (no orphans)."""
     _prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
@@ -229,8 +237,14 @@ class Supervisor:
     """Starts the entries (router first, waiting until it listens), restarts the ones that exit, and on
     stop() terminates services, then the router: SIGTERM, wait, SIGKILL."""
 
-    def __init__(self, entries: list[Entry], stop_timeout: float = 5.0, out=None, err=None):
+    def __init__(self, entries: list[Entry], stop_timeout: float = 5.0, out=None, err=None, quiet: bool = False):
+        """quiet: the children log from WARNING up (they run with --log-level WARNING), and the first starts
+        are one line; restarts, exits and every warning still show. For tools that launch a cell and report
+        their own progress (`sculptbot demo`, `sculpt --launch`)."""
+        if quiet:
+            entries = [dataclasses.replace(e, cmd=_with_log_level(e.cmd, "WARNING")) for e in entries]
         self.children = [Child(e) for e in entries]
+        self.quiet = quiet
         self.stop_timeout = stop_timeout
         self.io = Output(max([len(e.name) for e in entries] + [2]), out, err)
         self.stop_event = threading.Event()
@@ -254,7 +268,8 @@ class Supervisor:
             return
         c.threads = [self.io.pump(c.entry.name, c.proc.stdout, self.io.out),
                      self.io.pump(c.entry.name, c.proc.stderr, self.io.err)]
-        self.say(f"started {c.entry.name} (pid {c.proc.pid})" + (f", restart {c.starts - 1}" if c.starts > 1 else ""))
+        if not self.quiet or c.starts > 1:
+            self.say(f"started {c.entry.name} (pid {c.proc.pid})" + (f", restart {c.starts - 1}" if c.starts > 1 else ""))
 
     def _wait_ready(self, c: Child, timeout: float = 15.0) -> None:
         deadline = time.monotonic() + timeout
@@ -291,6 +306,9 @@ class Supervisor:
                 self._spawn(c)
                 if c.entry.ready and c.proc is not None:
                     self._wait_ready(c)
+            if self.quiet:
+                self.say(f"started {len(self.children)} processes: "
+                         + ", ".join(c.entry.name for c in self.children if c.proc is not None))
             while not self.stop_event.wait(0.1):
                 now = time.monotonic()
                 for c in self.children:

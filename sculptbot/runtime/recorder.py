@@ -16,6 +16,7 @@ import queue
 import socket
 import threading
 import time
+from typing import Callable
 
 from sculptbot.runtime import recordings
 from sculptbot.runtime.bus import HEARTBEAT, INFO, Bus
@@ -74,7 +75,10 @@ class Recorder:
     """Subscribe, queue, write. start() then stop(); stop() returns the final counts."""
 
     def __init__(self, bus: Bus, path: str, topics: list[str] | None = None, flush_interval_s: float = 1.0,
-                 max_queue_bytes: int = 256 << 20, info_timeout_s: float = 2.0):
+                 max_queue_bytes: int = 256 << 20, info_timeout_s: float = 2.0, derive: Callable | None = None):
+        """derive(topic, payload, log_time) -> [(topic, schema, message_encoding, data, log_time)]: more records
+        made from each one written (the viewable channels of `record --viewable`), on the writer thread, after
+        the exact one; a derive that fails costs only its own records (counted in stats()["derive_failed"])."""
         if not 0 < flush_interval_s <= MAX_FLUSH_INTERVAL_S:
             raise ValueError(f"flush interval must be in (0, {MAX_FLUSH_INTERVAL_S}] s, got {flush_interval_s}")
         self.bus, self.path = bus, path
@@ -99,6 +103,8 @@ class Recorder:
         self.done = threading.Event()  # set when the writer thread ends (stopped, or failed)
         self._states_seen: set[tuple] = set()  # (topic, source, seq) of retained state samples written
         self._state_lock = threading.Lock()
+        self.derive = derive
+        self.derived = self.derive_failed = 0
 
     # ----------------------------------------------------------------------------------- receive side
     def _subscribe(self) -> None:
@@ -169,7 +175,8 @@ class Recorder:
         q, w = self.queue, self.writer
         return {"received": q.received, "written": w.written if w else 0, "dropped": q.dropped,
                 "dropped_bytes": q.dropped_bytes, "undecodable": w.undecodable if w else 0,
-                "bytes": w.bytes if w else 0, "peak_queue_bytes": q.peak_bytes, "info_fetched": self.info_fetched}
+                "bytes": w.bytes if w else 0, "peak_queue_bytes": q.peak_bytes, "info_fetched": self.info_fetched,
+                **({"viewable": self.derived, "viewable_failed": self.derive_failed} if self.derive else {})}
 
     def _write_loop(self) -> None:
         try:
@@ -220,6 +227,15 @@ class Recorder:
                 self._with_info.add(parts[2])
                 self._info_requests.put(f"{INFO}/{parts[1]}/{parts[2]}")
         self.writer.write(topic, payload, log_time)
+        if self.derive is not None:
+            try:
+                extra = self.derive(topic, payload, log_time)
+            except Exception:
+                self.derive_failed += 1
+                return
+            for record in extra:
+                self.writer.write_foreign(*record)
+                self.derived += 1
 
     # ----------------------------------------------------------------------------------- control
     def start(self) -> None:

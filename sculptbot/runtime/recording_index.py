@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 from sculptbot.runtime.bus import HEARTBEAT, INFO, LIVE, TRACE
 from sculptbot.runtime.messages import Header, MessageError, decode, peek_schema
-from sculptbot.runtime.recordings import START_METADATA, STATS_METADATA, RecordingReader
+from sculptbot.runtime.recordings import MESSAGE_ENCODING, START_METADATA, STATS_METADATA, RecordingReader
 from sculptbot.runtime.schemas import QueryTrace, ServiceInfo
 
 NOT_INDEXED = (f"{HEARTBEAT}/", f"{LIVE}/")
@@ -56,7 +56,7 @@ class RecordingIndex:
         reader = RecordingReader(path)
         for order, rec in enumerate(reader.messages()):
             index.count += 1
-            if rec.topic.startswith(NOT_INDEXED):
+            if rec.topic.startswith(NOT_INDEXED) or rec.encoding != MESSAGE_ENCODING:  # viewable copies too
                 continue
             if rec.topic.startswith(f"{INFO}/"):
                 index._add_info(rec.log_time, rec.payload)

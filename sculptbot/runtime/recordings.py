@@ -88,7 +88,7 @@ class RecordingWriter:
         self._writer.start(profile="", library=LIBRARY)
         self._schemas: dict = {}
         self._channels: dict = {}
-        self.written = self.undecodable = self.bytes = 0
+        self.written = self.undecodable = self.bytes = self.foreign = 0
         self.closed = False
 
     def _schema_id(self, cls) -> int:
@@ -123,6 +123,21 @@ class RecordingWriter:
         self.written += 1
         self.bytes += len(payload)
         return ok
+
+    def write_foreign(self, topic: str, schema: tuple[str, str, bytes], message_encoding: str, data: bytes,
+                      log_time: int) -> None:
+        """File a message of another encoding (schema = (name, encoding, data)), on a channel of its own: the
+        viewable channels (protobuf Foxglove schemas, JSON) beside the exact msgpack ones. Readers of this
+        project skip them (Record.encoding), viewers read them."""
+        key = ("foreign", topic, message_encoding, schema)
+        cid = self._channels.get(key)
+        if cid is None:
+            skey = ("foreign", schema)
+            sid = self._schemas.get(skey) or self._writer.register_schema(*schema)
+            self._schemas[skey] = sid
+            cid = self._channels[key] = self._writer.register_channel(topic, message_encoding, sid, {})
+        self._writer.add_message(cid, log_time, data, log_time, 0)
+        self.foreign += 1  # not counted in `written`: that is the bus messages filed
 
     def write_raw(self, schema: Schema | None, channel: Channel, msg: McapMessage) -> None:
         """Copy a record as it was (used by `recover`), keeping the original schema text."""
@@ -166,6 +181,7 @@ class Record:
     payload: bytes
     schema: str  # "" for undecodable payloads
     channel_id: int
+    encoding: str = MESSAGE_ENCODING  # the channel's message encoding: another one is a viewable copy, not ours
 
 
 class NotARecording(ValueError):
@@ -313,7 +329,7 @@ class RecordingReader:
                     continue
                 schema = self.schemas.get(ch.schema_id)
                 yield Record(ch.topic, rec.log_time, rec.publish_time, rec.sequence, rec.data,
-                             schema.name if schema else "", rec.channel_id)
+                             schema.name if schema else "", rec.channel_id, ch.message_encoding or MESSAGE_ENCODING)
 
     def _summary(self):
         """The summary section of a finished, chunked file; None for anything else (then: a linear scan)."""
@@ -347,7 +363,8 @@ class RecordingReader:
                         ch = self.channels[rec.channel_id]
                         schema = self.schemas.get(ch.schema_id)
                         yield Record(ch.topic, rec.log_time, rec.publish_time, rec.sequence, rec.data,
-                                     schema.name if schema else "", rec.channel_id)
+                                     schema.name if schema else "", rec.channel_id,
+                                     ch.message_encoding or MESSAGE_ENCODING)
         finally:
             if not isinstance(data, bytes):
                 data.close()
@@ -377,6 +394,9 @@ def summarize(path: str) -> dict:
         t["count"] += 1
         t["bytes"] += len(rec.payload)
         t["last"] = rec.log_time
+        if rec.encoding != MESSAGE_ENCODING:  # a viewable copy (record --viewable): no bus header
+            t["schemas"].add(f"{rec.schema} ({rec.encoding})")
+            continue
         if not rec.schema:
             t["undecodable"] += 1
             continue
@@ -460,6 +480,8 @@ def _summarize_value(value):
 
 def format_message(rec: Record, t0: int) -> str:
     prefix = f"{(rec.log_time - t0) / 1e9:10.6f} {rec.topic}"
+    if rec.encoding != MESSAGE_ENCODING:
+        return f"{prefix} ({rec.schema}, {rec.encoding}, {len(rec.payload)} bytes: a viewable copy)"
     try:
         msg = messages.decode(rec.payload)
     except MessageError as exc:

@@ -13,7 +13,7 @@ import time
 from dataclasses import dataclass, field
 
 from sculptbot.runtime.bus import Bus
-from sculptbot.runtime.recordings import RecordingReader, TopicFilter
+from sculptbot.runtime.recordings import MESSAGE_ENCODING, RecordingReader, TopicFilter
 from sculptbot.runtime.replay_check import check
 
 __all__ = ["PlayOptions", "PlayResult", "play", "check"]
@@ -57,7 +57,8 @@ def play(bus: Bus, path: str, options: PlayOptions | None = None, stop: threadin
         for rec in reader.messages():
             if origin is None:  # the offset counts from the recording's first message, whatever its topic
                 origin = rec.log_time + int(start_offset_s * 1e9)
-            if rec.log_time < origin or (rec.topic.startswith("_") and not include_runtime) or not wanted(rec.topic):
+            if (rec.log_time < origin or (rec.topic.startswith("_") and not include_runtime) or not wanted(rec.topic)
+                    or rec.encoding != MESSAGE_ENCODING):  # viewable copies (record --viewable) are not bus messages
                 continue
             if wall0 is None:
                 wall0 = time.monotonic()

@@ -29,7 +29,7 @@ from typing import Any, Callable, ClassVar
 
 import zenoh
 
-from sculptbot.runtime.bus import HEARTBEAT, INFO, RETAINED, Bus, BusConfig, QueryError
+from sculptbot.runtime.bus import HEARTBEAT, INFO, RETAINED, Bus, BusConfig, QueryError, encoding_of
 from sculptbot.runtime.messages import Header, MessageError, decode, encode
 from sculptbot.runtime.ports import Endpoint, Topic
 from sculptbot.runtime.schemas import ErrorReply, Heartbeat, RetainedRequest, ServiceInfo
@@ -477,7 +477,7 @@ def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading
     info_key = bus.key(f"{INFO}/{service.name}/{bus.instance}")
 
     def answer_info(q: zenoh.Query):  # late recorders ask for the info they missed
-        q.reply(info_key, info_bytes)  # on our own key: replies to a wildcard get are told apart by key
+        q.reply(info_key, info_bytes, encoding=encoding_of(info))  # our own key: replies to a wildcard get are told apart by key
         q.drop()
     bus.keep(bus.session.declare_queryable(info_key, answer_info))
     hb_pub = bus.publisher(f"{HEARTBEAT}/{service.name}/{bus.instance}", Heartbeat)

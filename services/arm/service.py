@@ -65,6 +65,7 @@ class ArmService(BackendService):
         open_width: float = 0.08
         hold_closed_s: float = 0.0  # pause with the fingers closed before opening
         reconnect_period_s: float = 2.0
+        connect_grace_s: float = 30.0  # connection failures before this are INFO (a robot still starting)
         state_period_s: float = 0.066  # ArmState at ~15 Hz while moving
         backend_config: object = None  # the backend's own Config (FrankyBackend.Config); None: its defaults
 
@@ -118,6 +119,11 @@ class ArmService(BackendService):
         return self._connected.wait(timeout)
 
     def _keep_connected(self) -> None:
+        """Connect, and reconnect whenever the connection is lost. For the first `connect_grace_s` a failure
+        is only INFO (a simulated robot still starting, a robot being switched on); after that the same
+        failure again and again is a WARNING once, then every 30th try. The heartbeat says it all along."""
+        last, repeats, warned = "", 0, False
+        t0 = time.monotonic()
         while not self._stop.is_set():
             if not self.backend.connected:
                 self._connected.clear()
@@ -126,12 +132,20 @@ class ArmService(BackendService):
                         self.backend.connect()
                         self.connect_error = ""
                     except RobotError as exc:
-                        self.connect_error = str(exc)
-                        self.log.warning("robot not reachable: %s", exc)
+                        self.connect_error = f"robot not reachable: {exc}"
                     except Exception as exc:  # e.g. the SDK is not installed: report, keep serving, retry
-                        self.connect_error = f"{type(exc).__name__}: {exc}"
-                        self.log.warning("cannot connect: %s", self.connect_error)
+                        self.connect_error = f"cannot connect: {type(exc).__name__}: {exc}"
+                if self.connect_error:
+                    repeats = repeats + 1 if self.connect_error == last else 0
+                    last = self.connect_error
+                    if time.monotonic() - t0 < self.config.connect_grace_s:
+                        self.log.info("waiting for the robot: %s", self.connect_error)
+                    elif repeats % 30 == 0 or not warned:
+                        warned = True
+                        self.log.warning("%s%s (retrying every %g s)", self.connect_error,
+                                         f" [{repeats + 1} tries]" if repeats else "", self.config.reconnect_period_s)
                 if self.backend.connected:
+                    last, repeats, warned = "", 0, False
                     self._connected.set()
             self._stop.wait(self.config.reconnect_period_s)
 

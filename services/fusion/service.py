@@ -3,7 +3,8 @@
 Inputs: "camera/<name>/frames" (CameraFrame) per configured camera, and "camera/trigger" (Tick), which
 only advances event time. Outputs: "fusion/clay_cloud" (PointCloud, robot frame, metres, with
 source_frames = camera -> frame number, and flags) and, with publish_scene, "fusion/scene_cloud" (the
-cropped fused scene with colours).
+cropped fused scene with colours). Queryable: "fusion/calibration" (CameraPosesRequest -> CameraPoses), the
+camera poses it fuses with, for viewers.
 
 Rounds. Frames are grouped by frame number (the camera service numbers a round by its trigger count).
 A round is fused when every camera has delivered it, or when event time (the header stamp of any later
@@ -26,11 +27,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sculptbot.interfaces import CameraFrame, PointCloud, Tick
-from sculptbot.runtime.service import Input, Output, Service
+from sculptbot.interfaces import CameraFrame, CameraPoses, CameraPosesRequest, PointCloud, Tick
+from sculptbot.runtime.service import Input, Output, Queryable, Service
 from services.fusion import DEFAULT_CALIBRATION, calibrate
 from services.fusion.pipeline import FusionError, Params, Stage, View, fuse
-from sculptbot.interfaces.topics import CAMERA_TRIGGER, CLAY_CLOUD, SCENE_CLOUD, camera_frames
+from sculptbot.interfaces.topics import CAMERA_TRIGGER, CLAY_CLOUD, FUSION_CALIBRATION, SCENE_CLOUD, camera_frames
 
 
 class FusionService(Service):
@@ -72,6 +73,7 @@ class FusionService(Service):
         # A trigger with no frames after it is how a round that lost every camera still times out.
         self.inputs["trigger"] = Input(c.trigger_topic, Tick, handler=lambda ctx, msg: self._expire(ctx))
         self.outputs = {"clay_cloud": Output(CLAY_CLOUD)}
+        self.queryables = {"calibration": Queryable(FUSION_CALIBRATION, self.calibration)}
         if c.publish_scene:
             self.outputs["scene_cloud"] = Output(SCENE_CLOUD)
         self.pending: dict[int, dict] = {}  # round -> {"first_ns": int, "frames": {camera: CameraFrame}}
@@ -81,6 +83,12 @@ class FusionService(Service):
         self.last_problem = ""
 
     # --------------------------------------------------------------------------------- events
+    def calibration(self, ctx, request: CameraPosesRequest) -> CameraPoses:
+        """The camera poses this fusion uses (for viewers: services/viewer/)."""
+        cams = list(self.config.cameras)
+        return CameraPoses(cameras=cams, poses=np.stack([self.poses[c] for c in cams]),
+                           source=self.config.calibration or "inline poses")
+
     def on_frame(self, ctx, cam: str, msg: CameraFrame) -> None:
         self._expire(ctx)
         if msg.camera != cam:

@@ -19,8 +19,7 @@ from dataclasses import dataclass
 
 import torch
 
-FINGER_WIDTH = 0.018
-FINGER_HEIGHT = 0.06
+from sculptbot.interfaces.cell import FINGER_HEIGHT, FINGER_WIDTH  # the cell's fingers
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ from sculptbot.interfaces.chamfer import SCALED_ORIGIN, to_scaled  # the code's 
 
 from sculptbot.interfaces.action import ACTION_HIGH, ACTION_LOW, clip_actions  # noqa: F401  (the paper's ranges)
 from sculptbot.interfaces.action import wrap_yaw as wrap_deg  # noqa: F401
-FINGER_WIDTH = 0.018      # the end-effector width of Algorithm 1: one fingertip's width (DEVELOPERS.md)
+from sculptbot.interfaces.cell import FINGER_WIDTH  # Algorithm 1's end-effector width: one fingertip's
 
 
 def random_shooting(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -23,11 +23,18 @@ def random_shooting(rng: np.random.Generator, n: int) -> np.ndarray:
 
 def kmeans(points: np.ndarray, clusters: int, random_state: int) -> tuple[np.ndarray, np.ndarray]:
     """(centres (K, 3), labels (N,)). One fixed n_init and a fixed seed: the same call gives the same
-    clusters. Fewer points than clusters: K = N."""
+    clusters. Fewer points than clusters: K = N.
+
+    On one OpenMP thread: scikit-learn's k-means sums its chunks in an order that depends on the thread
+    count, so the same call gave other centres in a process whose thread count differed (a planner
+    service against `replay --check` after torch had set one thread; measured: 40 of 360 calls on a
+    sculpt recording's states and targets). 2048 points and 45 clusters take milliseconds on one."""
     from sklearn.cluster import KMeans
+    from threadpoolctl import threadpool_limits
     pts = np.asarray(points, np.float64)
     k = int(min(clusters, len(pts)))
-    km = KMeans(n_clusters=k, n_init=1, random_state=random_state).fit(pts)
+    with threadpool_limits(limits=1, user_api="openmp"):
+        km = KMeans(n_clusters=k, n_init=1, random_state=random_state).fit(pts)
     return km.cluster_centers_, km.labels_
 
 

@@ -21,16 +21,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+# The cell's geometry and fingers (DEVELOPERS.md "Cell geometry").
+from sculptbot.interfaces.cell import (CLAY_HEIGHT, CLAY_RADIUS, FINGER_HEIGHT, FINGER_THICK,  # noqa: F401
+                                       FINGER_WIDTH, OPEN_WIDTH, STAGE_CENTER, STAGE_RADIUS, STAGE_TOP)
 
-STAGE_XY = (0.6, 0.0)
-STAGE_TOP = 0.2275
-STAGE_RADIUS = 0.04
-CLAY_RADIUS = 0.03
-CLAY_HEIGHT = 0.025
-FINGER_WIDTH = 0.018  # perpendicular to the closing axis
-FINGER_THICK = 0.01  # along the closing axis
-FINGER_HEIGHT = 0.06
-OPEN_WIDTH = 0.08  # Franka Hand fingertip separation when open
+STAGE_XY = tuple(float(v) for v in STAGE_CENTER)
 MIN_CLEARANCE = 0.001  # the arm never puts fingertips lower than stage top + 1 mm
 DOMAIN = 0.12  # edge of the simulated cube
 STAGE_Z_LOCAL = 0.015  # stage top above the cube's floor (the floor stands in for the table)

@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 
+from sculptbot.apps.progress import add_progress_arg, bar, wanted
 from sculptbot.runtime.bus import add_bus_args, config_from_args
 from sculptbot.interfaces.topics import CAMERA_TRIGGER, camera_frames
 
@@ -39,6 +40,7 @@ def register(sub) -> None:
                    help="trigger a new round if one has not completed after this many seconds")
     p.add_argument("--wait-services", type=float, default=10.0,
                    help="seconds to wait for the world and the camera services to come up")
+    add_progress_arg(p)
     add_bus_args(p)
     p.set_defaults(func=cmd_calibrate)
 
@@ -176,10 +178,13 @@ def _calibrate(args, bus) -> int:
         print(f"[{time.monotonic() - t_start:.1f} s] cameras live; capturing {args.rounds} round(s)")
         time.sleep(0.5)  # hear the latest frame number in use, so this round's number is new
         rounds = []
-        for _ in range(max(1, args.rounds)):
-            first = args.frame if args.frame is not None and not rounds else seen[0] + 1
-            rounds.append(_capture_round(bus, trigger, frames, cams, first, args))
-            print(f"[{time.monotonic() - t_start:.1f} s] round {next(iter(rounds[-1].values())).frame} complete")
+        with bar(max(1, args.rounds), "capture rounds", wanted(args), unit="round") as progress:
+            for _ in range(max(1, args.rounds)):
+                first = args.frame if args.frame is not None and not rounds else seen[0] + 1
+                rounds.append(_capture_round(bus, trigger, frames, cams, first, args))
+                progress.update()
+                progress.write(f"[{time.monotonic() - t_start:.1f} s] round "
+                               f"{next(iter(rounds[-1].values())).frame} complete")
     except (QueryError, TimeoutError) as exc:
         print(f"error: {exc}" + (" (on hardware, use --manual)" if isinstance(exc, QueryError) else ""),
               file=sys.stderr)

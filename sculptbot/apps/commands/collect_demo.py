@@ -25,6 +25,7 @@ import numpy as np
 
 from sculptbot.apps import REPO_ROOT as ROOT
 from sculptbot.apps.dataset_file import FIELDS, DatasetFile
+from sculptbot.apps.progress import add_progress_arg, bar, wanted
 
 SHAPES = ("cone", "cylinder", "line", "pyramid", "T", "X")
 DEMO_FIELDS = FIELDS + ("target",)
@@ -40,6 +41,7 @@ def register_demo(csub) -> None:
                    help="oracle candidates per step, half Algorithm 1's, half random, all simulated (>= 2)")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--workers", type=int, default=1, help="simulated cells in parallel (one process each)")
+    add_progress_arg(d)
     d.add_argument("--fidelity", default="default", help="clay fidelity of the simulated world")
     d.add_argument("--out", default=os.path.join(ROOT, "data", "demo.npz"))
     d.set_defaults(func=cmd_collect_demo)
@@ -90,8 +92,10 @@ def cmd_collect_demo(args) -> int:
                              "or another --out")
     failures = 0
     t0 = time.monotonic()
+    progress = bar(len(jobs), "collect demo", wanted(args), unit="trajectory")
     for job, result in run_jobs(jobs, "sculptbot.apps.commands.collect_demo:demo_job", args.workers,
                                 {"fidelity": args.fidelity, "max_grasps": args.max_grasps, "weights": {}}):
+        progress.update()
         if "error" in result:
             failures += 1
             print(f"collect demo: trajectory {job['trajectory']} ({job['target']}) failed: {result['error']}\n"
@@ -101,9 +105,10 @@ def cmd_collect_demo(args) -> int:
                                             "grasps": result["grasps"], "initial_cd": result["initial_cd"],
                                             "final_cd": result["final_cd"], "stop": result["stop"],
                                             "seconds": result["seconds"]})
-        print(f"collect demo: trajectory {job['trajectory']} -> {job['target']}: {result['grasps']} grasps, "
-              f"CD {result['initial_cd']:.4f} -> {result['final_cd']:.4f} ({result['stop']}, "
-              f"{result['seconds']:.0f} s; {time.monotonic() - t0:.0f} s so far)", flush=True)
+        progress.write(f"collect demo: trajectory {job['trajectory']} -> {job['target']}: {result['grasps']} grasps, "
+                       f"CD {result['initial_cd']:.4f} -> {result['final_cd']:.4f} ({result['stop']}, "
+                       f"{result['seconds']:.0f} s; {time.monotonic() - t0:.0f} s so far)")
+    progress.close()
     n = len(dataset.data["trajectory"])
     print(f"collect demo: {len(dataset.done())} of {total} trajectories, {n} transitions in {args.out}", flush=True)
     return 1 if failures else 0

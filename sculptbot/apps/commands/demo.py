@@ -100,12 +100,12 @@ def cmd_demo(args) -> int:
     cfg = BusConfig(robot=robot)
 
     print(f"demo: launching {args.launch} (robot {robot!r})", flush=True)
-    up = spawn_sculptbot("up", args.launch)
+    up = spawn_sculptbot("up", "--quiet", args.launch)
     recorder = None
     try:
         with Cell(cfg) as cell:
             cell.wait_for(["world", "arm", "fusion", *cell.cameras], timeout=600)
-            recorder = spawn_sculptbot("record", "-o", recording, *cfg.to_args())
+            recorder = spawn_sculptbot("--log-level", "WARNING", "record", "--viewable", "-o", recording, *cfg.to_args())
             cell.wait_for(["recorder"], timeout=60)
             time.sleep(1.0)  # the recorder's subscription reaches every publisher
             t0 = time.monotonic()
@@ -139,9 +139,15 @@ def cmd_demo(args) -> int:
             stop_process(recorder)
         stop_process(up, timeout=60)
     me = [sys.executable, "-m", "sculptbot", "--log-level", "WARNING"]
-    subprocess.run([*me, "recordings", "info", recording], check=False)
-    print("\ndemo: re-executing fusion against the recording (sculptbot replay --check fusion):", flush=True)
+    print("demo: re-executing fusion against the recording (sculptbot replay --check fusion):", flush=True)
     check = subprocess.run([*me, "replay", recording, "--check", "fusion"], check=False)
-    print(f"\ndemo: PNG       {png}\ndemo: recording {recording}", flush=True)
-    print("demo: inspect it with `sculptbot recordings info|cat`, replay it with `sculptbot replay`.")
+    print(f"demo: PNG       {png}\ndemo: recording {recording}", flush=True)
+    print(viewer_hint(recording, "demo"), flush=True)
     return check.returncode
+
+
+def viewer_hint(recording: str, who: str) -> str:
+    """How to look at a viewable recording (`record --viewable`: Foxglove's channels beside the exact ones)."""
+    return (f"{who}: see it in Foxglove (Open local file: the recording; Layouts -> Import: "
+            f"services/viewer/layout.json) or Rerun (`rerun {recording}`); live: `sculptbot view --robot ROBOT`;\n"
+            f"{who}: inspect it with `sculptbot recordings info|cat`, replay it with `sculptbot replay`")

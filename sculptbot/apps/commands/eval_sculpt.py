@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 
+from sculptbot.apps.progress import add_progress_arg, bar, wanted
 from sculptbot.interfaces.chamfer import CD_NAME
 
 from sculptbot.apps import REPO_ROOT as ROOT  # noqa: E402
@@ -34,6 +35,7 @@ def register_sculpt(esub) -> None:
     p.add_argument("--oracle-keep", type=int, default=5,
                    help="candidates the oracle simulates per step (the random-data model's best of 2535)")
     p.add_argument("--workers", type=int, default=1, help="simulated cells in parallel (one process each)")
+    add_progress_arg(p)
     p.add_argument("--fidelity", default="fast",
                    help="clay fidelity of the simulated world (fast: as reports/sculpt was made; or default)")
     p.add_argument("--weights", action="append", default=None, metavar="DATA=FILE",
@@ -118,7 +120,9 @@ def cmd_eval_sculpt(args) -> int:
         cell_kwargs = {"fidelity": args.fidelity, "weights": {d: weights[d] for d in sorted(needed)},
                        "max_grasps": args.max_grasps}
         t0 = time.monotonic()
+        progress = bar(len(jobs), "eval sculpt", wanted(args), unit="run")
         for job, result in run_jobs(jobs, "sculptbot.apps.commands.eval_sculpt:eval_job", args.workers, cell_kwargs):
+            progress.update()
             if "error" in result:
                 failures += 1
                 print(f"eval sculpt: {run_key(**{k: job[k] for k in ('target', 'method', 'seed')})} failed: "
@@ -133,10 +137,11 @@ def cmd_eval_sculpt(args) -> int:
             with open(runs_path, "a") as fh:
                 fh.write(json.dumps(record) + "\n")
             runs[run_key(job["target"], job["method"], job["seed"])] = record
-            print(f"eval sculpt: {job['target']:20s} {job['method']:22s} seed {job['seed']}: {result['grasps']:2d} "
-                  f"grasps, CD {result['initial_cd']:.4f} -> {result['final_cd']:.4f}, IoU {result['iou']:.2f} "
-                  f"({result['seconds']:.0f} s; "
-                  f"{time.monotonic() - t0:.0f} s so far)", flush=True)
+            progress.write(f"eval sculpt: {job['target']:20s} {job['method']:22s} seed {job['seed']}: "
+                           f"{result['grasps']:2d} grasps, CD {result['initial_cd']:.4f} -> {result['final_cd']:.4f}, "
+                           f"IoU {result['iou']:.2f} ({result['seconds']:.0f} s; "
+                           f"{time.monotonic() - t0:.0f} s so far)")
+        progress.close()
     path = write_report(args.report, runs, " ".join(["sculptbot", "eval", "sculpt"] + sys.argv[3:]))
     print(f"eval sculpt: report {path} [{CD_NAME}]", flush=True)
     return 1 if failures else 0

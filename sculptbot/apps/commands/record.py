@@ -21,6 +21,9 @@ def register(sub) -> None:
                    help="seconds; after a kill -9 all but the last interval is in the file "
                         f"(max {MAX_FLUSH_INTERVAL_S})")
     p.add_argument("--queue-mb", type=int, default=256, help="memory for messages waiting to be written")
+    p.add_argument("--viewable", action="store_true",
+                   help="also write Foxglove channels (images, clouds, transforms, the grasp, CDs) beside the exact "
+                        "msgpack ones, so the file opens in Foxglove and Rerun (sculptbot/apps/viewable.py)")
     add_bus_args(p)
     p.set_defaults(func=cmd_record)
 
@@ -36,7 +39,11 @@ def cmd_record(args) -> int:
     except OSError as exc:
         raise SystemExit(f"cannot write {args.output}: {exc}") from None
     bus = Bus(config_from_args(args))
-    rec = Recorder(bus, args.output, args.topics, args.flush_interval, args.queue_mb << 20)
+    derive = None
+    if args.viewable:
+        from sculptbot.apps.viewable import Viewable
+        derive = Viewable()
+    rec = Recorder(bus, args.output, args.topics, args.flush_interval, args.queue_mb << 20, derive=derive)
     deadline = time.monotonic() + args.duration if args.duration is not None else None
     try:
         rec.start()
@@ -69,5 +76,6 @@ def cmd_record(args) -> int:
     secs = (rec.stop_ns - rec.start_ns) / 1e9
     print(f"recorded {stats['written']} messages ({stats['bytes'] / 1e6:.1f} MB) in {secs:.1f} s to {args.output}; "
           f"dropped {stats['dropped']} ({stats['dropped_bytes'] / 1e6:.1f} MB), "
-          f"undecodable {stats['undecodable']}, service infos fetched {stats['info_fetched']}", flush=True)
+          f"undecodable {stats['undecodable']}, service infos fetched {stats['info_fetched']}"
+          + (f"; {stats['viewable']} viewable messages beside them" if args.viewable else ""), flush=True)
     return 0

@@ -17,6 +17,12 @@ def register(sub) -> None:
     q.add_argument("--topics", nargs="+", default=None, help="key expressions, e.g. demo/** (default: all)")
     q.add_argument("--limit", type=int, default=None, help="print at most this many messages")
     q.set_defaults(func=cmd_cat)
+    q = rsub.add_parser("export", help="write a recording's viewable channels (Foxglove's schemas) into a new MCAP")
+    q.add_argument("file")
+    q.add_argument("--foxglove", action="store_true", required=True,
+                   help="Foxglove's well-known schemas (protobuf): opens in Foxglove and Rerun")
+    q.add_argument("-o", "--output", required=True)
+    q.set_defaults(func=cmd_export)
     q = rsub.add_parser("recover", help="rewrite a truncated or unfinished recording as a valid indexed one")
     q.add_argument("file")
     q.add_argument("-o", "--output", required=True)
@@ -47,6 +53,19 @@ def cmd_cat(args) -> int:
     for damage in reader.corrupt:
         print(f"DAMAGED: {damage}", file=sys.stderr)
     return 1 if reader.corrupt else 0
+
+
+def cmd_export(args) -> int:
+    from sculptbot.apps.viewable import export_foxglove
+    require_file(args.file)
+    r = export_foxglove(args.file, args.output)
+    total = sum(r["topics"].values())
+    print(f"exported {total} viewable messages into {args.output}: "
+          + ", ".join(f"{t} {n}" for t, n in sorted(r["topics"].items())))
+    print(f"open it in Foxglove (Open local file) or Rerun (`rerun {args.output}`)")
+    for damage in r["corrupt"]:
+        print(f"DAMAGED: {damage}: those messages were not exported", file=sys.stderr)
+    return 1 if r["corrupt"] else 0
 
 
 def cmd_recover(args) -> int:

@@ -22,6 +22,7 @@ import numpy as np
 
 from sculptbot.runtime.bus import add_bus_args, config_from_args
 from sculptbot.apps.cell import spawn_sculptbot, stop_process
+from sculptbot.apps.progress import add_progress_arg, bar, wanted
 
 from sculptbot.interfaces.chamfer import CD_NAME
 
@@ -36,6 +37,7 @@ def register(sub) -> None:
                                                    ".npy/.ply file of points, robot frame")
     p.add_argument("--launch", default=None, help="start the cell from this launch file first (e.g. launch/sim.yaml)")
     p.add_argument("--planner", default=None, help="switch the planner service to this planner first")
+    add_progress_arg(p)
     p.add_argument("--max-grasps", type=int, default=16)
     p.add_argument("--seed", type=int, default=0, help="planning seed (each step's candidates come from it)")
     p.add_argument("--no-reset", action="store_true", help="in simulation, do not reset the clay first")
@@ -109,7 +111,7 @@ def cmd_sculpt(args) -> int:
         from sculptbot.runtime.launch import bus_config, load_launch
         cfg = bus_config(load_launch(args.launch), None)  # the robot and router of the cell it launches
         print(f"sculpt: launching {args.launch} (robot {cfg.robot!r})", flush=True)
-        up = spawn_sculptbot("up", args.launch)
+        up = spawn_sculptbot("up", "--quiet", args.launch)
     os.makedirs(args.out, exist_ok=True)
     os.makedirs(os.path.join(ROOT, "recordings"), exist_ok=True)
     stamp = time.strftime("%Y%m%d-%H%M%S")
@@ -120,15 +122,17 @@ def cmd_sculpt(args) -> int:
     try:
         with Cell(cfg) as cell:
             cell.wait_for(SERVICES if args.launch else ["fusion", "planner", "model", "arm"], timeout=900)
-            recorder = spawn_sculptbot("record", "-o", recording, *cfg.to_args())
+            recorder = spawn_sculptbot("--log-level", "WARNING", "record", "--viewable", "-o", recording, *cfg.to_args())
             cell.wait_for(["recorder"], timeout=60)
             time.sleep(1.0)
             if args.planner:
                 cell.use_planner(args.planner)
             if not args.no_reset:
                 cell.reset()
-            episode = run_episode(cell, target, args.max_grasps, args.seed,
-                                  log=lambda line: print("sculpt: " + line, flush=True))
+            with bar(args.max_grasps, "sculpt", wanted(args), unit="grasp") as progress:
+                episode = run_episode(cell, target, args.max_grasps, args.seed,
+                                      log=lambda line: progress.write("sculpt: " + line),
+                                      on_grasp=lambda *_: progress.update())
             steps, grasps, final = episode["steps"], episode["grasps"], episode["final_cd"]
             before, after = shape_scores(episode["start"], target), shape_scores(episode["result"], target)
             print(f"sculpt: {grasps} grasps in {episode['seconds']:.0f} s ({episode['stop']}); CD to {name}: "
@@ -148,11 +152,14 @@ def cmd_sculpt(args) -> int:
         if up is not None:
             stop_process(up, timeout=60)
     print(f"sculpt: PNG       {png}\nsculpt: log       {log_path}\nsculpt: recording {recording}", flush=True)
-    if args.no_check:
-        return 0
-    print("sculpt: re-executing fusion, model and planner against the recording "
-          "(sculptbot replay --check fusion model planner):", flush=True)
-    import subprocess
-    import sys
-    return subprocess.run([sys.executable, "-m", "sculptbot", "--log-level", "WARNING", "replay", recording,
-                           "--check", "fusion", "model", "planner"], check=False).returncode
+    rc = 0
+    if not args.no_check:
+        print("sculpt: re-executing fusion, model and planner against the recording "
+              "(sculptbot replay --check fusion model planner):", flush=True)
+        import subprocess
+        import sys
+        rc = subprocess.run([sys.executable, "-m", "sculptbot", "--log-level", "WARNING", "replay", recording,
+                             "--check", "fusion", "model", "planner"], check=False).returncode
+    from sculptbot.apps.commands.demo import viewer_hint
+    print(viewer_hint(recording, "sculpt"), flush=True)
+    return rc

@@ -13,6 +13,8 @@ def register(sub) -> None:
     p.add_argument("launch_file", nargs="?", default="launch/example.yaml", help="YAML launch file")
     p.add_argument("--machine", default=None, help="start only this machine's entries (see the file format)")
     p.add_argument("--dry-run", action="store_true", help="print the commands and exit")
+    p.add_argument("--quiet", action="store_true",
+                   help="services log from WARNING up and the first starts are one line (restarts still show)")
     p.add_argument("--stop-timeout", type=float, default=5.0,
                    help="seconds between SIGTERM and SIGKILL at shutdown")
     p.set_defaults(func=cmd_up)
@@ -40,7 +42,7 @@ def cmd_up(args) -> int:
         for e in entries:
             print(shlex.join(e.cmd))
         return 0
-    sup = Supervisor(entries, stop_timeout=args.stop_timeout)
+    sup = Supervisor(entries, stop_timeout=args.stop_timeout, quiet=args.quiet)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: sup.stop())
     return sup.run()

@@ -1,0 +1,42 @@
+"""Bridge output (bridge.py) as MCAP records: Foxglove messages as protobuf with their schemas, plot values as
+JSON. Used by `record --viewable` (beside the exact msgpack channels, in the same file) and by
+`recordings export --foxglove` (a file of its own); both go through RecordingWriter.write_foreign
+(sculptbot/runtime/recordings.py), so a recording stays one MCAP that this project, Foxglove and Rerun read.
+"""
+from __future__ import annotations
+
+import json
+
+JSON_SCHEMA = json.dumps({"type": "object"}).encode()
+
+
+def encoded(topic: str, msg) -> tuple[tuple[str, str, bytes], str, bytes]:
+    """(schema (name, encoding, data), message encoding, bytes) of one bridge message."""
+    if isinstance(msg, dict):
+        name = "sculptbot.viewer" + topic.replace("/", ".")
+        return (name, "jsonschema", JSON_SCHEMA), "json", json.dumps(msg, sort_keys=True).encode()
+    schema = type(msg).get_schema()
+    return (schema.name, schema.encoding, schema.data), "protobuf", msg.encode()
+
+
+class ViewableRecords:
+    """Feeds recorded bus messages through a Bridge into viewable records: the recorder's `derive` hook
+    (sculptbot/runtime/recorder.py) and the exporter use it."""
+
+    def __init__(self):
+        from services.viewer.bridge import Bridge
+        self.bridge = Bridge()
+        self.failed = 0
+
+    def __call__(self, topic: str, payload: bytes, log_time: int) -> list[tuple]:
+        """[(topic, schema, message_encoding, data, log_time)] for one recorded payload."""
+        from sculptbot.runtime.messages import MessageError, decode
+        try:
+            msg = decode(payload)
+        except MessageError:
+            return []  # not one of ours (or damaged): the exact channel has it as it came
+        try:
+            return [(t, *encoded(t, m), log_time) for t, m in self.bridge.convert(topic, msg)]
+        except Exception:  # a viewer problem never costs a recorded message
+            self.failed += 1
+            return []
