@@ -28,3 +28,23 @@ def test_in_process_collection_shards_resumes_and_loads_as_one_dataset(tmp_path)
     before = (out / "shard-001.npz").stat().st_mtime_ns
     assert main(args) == 0                              # resumed: nothing left, nothing rewritten
     assert (out / "shard-001.npz").stat().st_mtime_ns == before
+
+
+def test_on_policy_data_from_the_learned_planner_aggregates_with_another_dataset(tmp_path):
+    """DAgger-style: `collect demo --planner NAME --weights MODEL` runs the learned planner itself (its stop
+    rule with --stop), numbering trajectories after another dataset's; `dataset.load("A,B")` trains on both."""
+    random_dir, onpolicy = tmp_path / "random", tmp_path / "onpolicy.npz"
+    assert main(["collect", "random", "--in-process", "--trajectories", "1", "--grasps", "1", "--warmup", "0",
+                 "--shard-trajectories", "1", "--fidelity", "fast", "--out", str(random_dir), "--no-progress"]) == 0
+    assert main(["collect", "demo", "--planner", "random", "--planner-options", '{"samples": 200}',
+                 "--weights", "services/model/weights/dynamics_approx.pt", "--shapes", "X", "--per-shape", "1",
+                 "--max-grasps", "1", "--first-trajectory", "100", "--fidelity", "fast", "--out", str(onpolicy),
+                 "--no-progress"]) == 0
+    mine = ds.load(onpolicy)
+    assert mine.trajectory.tolist() == [100] and ds.actions_in_range(mine.actions).all()
+    both = ds.load(f"{random_dir},{onpolicy}")
+    assert len(both) == 2 and both.trajectory.tolist() == [0, 100]
+    with pytest.raises(ValueError, match="appear in more than one dataset"):
+        ds.load(f"{onpolicy},{onpolicy}")
+    with pytest.raises(SystemExit, match="--weights"):
+        main(["collect", "demo", "--planner", "cem", "--out", str(tmp_path / "x.npz")])

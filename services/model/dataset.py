@@ -54,7 +54,19 @@ def load(path: str | Path) -> GraspData:
     """Read a dataset file, or a folder of shard files (`collect random --shard-trajectories`: their
     transitions concatenated in file-name order); arrays are checked for the contract's shapes and
     truncated to the shortest complete prefix (a collection appending while we read may have written some
-    arrays further)."""
+    arrays further). Several datasets, comma-separated ("data/random_2k,data/onpolicy.npz"): their
+    transitions concatenated in that order (trajectory ids must not repeat across them)."""
+    if isinstance(path, str) and "," in path:
+        parts = [load(p) for p in path.split(",") if p]
+        cat = lambda k: None if any(getattr(p, k) is None for p in parts) else np.concatenate(  # noqa: E731
+            [getattr(p, k) for p in parts])
+        ids = [set(np.unique(p.trajectory)) for p in parts]
+        shared = set.intersection(*ids) if len(ids) > 1 else set()
+        if shared:
+            raise ValueError(f"{path}: trajectory ids {sorted(shared)[:5]} appear in more than one dataset (collect "
+                             "the second with --first-trajectory above the first's)")
+        return GraspData(*(cat(k) for k in ("states", "next_states", "actions", "trajectory", "step",
+                                            "gt_states", "gt_next")), source=str(path))
     if os.path.isdir(path):
         shards = sorted(Path(path).glob("*.npz"))
         if not shards:

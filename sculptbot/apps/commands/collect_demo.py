@@ -14,6 +14,11 @@ simulated cells (sculptbot/apps/local_cell.py: the world, four cameras and fusio
 arm), spread over --workers processes. Every transition is stored like the random dataset (fused clouds
 before and after, executed action, true surfaces) plus its target; the file is rewritten after each
 finished trajectory, so an interrupted collection resumes with the next unfinished one.
+
+On-policy data (DAgger-style aggregation, issue 11): `--planner cem --weights MODEL --stop` runs the learned
+planner itself instead of the oracle, with its own stop rule, so the transitions are the states that planner
+visits; `--first-trajectory` numbers them after another dataset's, and `train dynamics --data A,B` trains on
+both (services/model/dataset.py load).
 """
 from __future__ import annotations
 
@@ -40,6 +45,12 @@ def register_demo(csub) -> None:
     d.add_argument("--samples", type=int, default=10,
                    help="oracle candidates per step, half Algorithm 1's, half random, all simulated (>= 2)")
     d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--planner", default="oracle",
+                   help="the demonstrator: the oracle (default), or a learned planner (cem, random, ...: on-policy data)")
+    d.add_argument("--planner-options", default=None, help="the planner's options as JSON (default: its own)")
+    d.add_argument("--weights", default=None, help="the dynamics model a learned planner scores with")
+    d.add_argument("--first-trajectory", type=int, default=0,
+                   help="number trajectories from here (to aggregate with a dataset whose ids are below it)")
     d.add_argument("--workers", type=int, default=1, help="simulated cells in parallel (one process each)")
     add_progress_arg(d)
     d.add_argument("--fidelity", default="default", help="clay fidelity of the simulated world")
@@ -52,9 +63,12 @@ def demo_job(cell, job: dict) -> dict:
     from sculptbot.apps.episode import run_episode
     from services.planner.targets import load_target
     cell.reset()
-    n = int(job["samples"])
-    # Every candidate simulated (keep 0: no learned model involved), as the demonstrations were made.
-    cell.use_planner("oracle", options={"geometric": n - round(n / 2), "samples": round(n / 2), "keep": 0})
+    if job.get("planner", "oracle") == "oracle" and job.get("options") is None:
+        n = int(job["samples"])
+        # Every candidate simulated (keep 0: no learned model involved), as the demonstrations were made.
+        cell.use_planner("oracle", options={"geometric": n - round(n / 2), "samples": round(n / 2), "keep": 0})
+    else:  # on-policy: the planner under study, with the model the cell loaded
+        cell.use_planner(job["planner"], options=job.get("options"))
     transitions = []
     gt = [cell.ground_truth(2048, 0).surface]
 
@@ -77,16 +91,22 @@ def demo_job(cell, job: dict) -> dict:
 def cmd_collect_demo(args) -> int:
     from sculptbot.apps.cell_pool import run_jobs
     dataset = DatasetFile(args.out, None, DEMO_FIELDS)
+    import json
     total = args.per_shape * len(args.shapes)
-    done = dataset.done()
-    jobs = [{"trajectory": t, "target": args.shapes[t % len(args.shapes)], "seed": int(args.seed) * 100003 + t,
-             "max_grasps": args.max_grasps, "samples": args.samples, "stop": args.stop} for t in range(total) if t not in done]
+    first = args.first_trajectory
+    done = {int(t) - first for t in dataset.done()}
+    options = json.loads(args.planner_options) if args.planner_options else None
+    if args.planner != "oracle" and not args.weights:
+        raise SystemExit(f"collect demo: --planner {args.planner} scores with a learned model: pass --weights FILE")
+    jobs = [{"trajectory": first + t, "target": args.shapes[t % len(args.shapes)], "seed": int(args.seed) * 100003 + t,
+             "max_grasps": args.max_grasps, "samples": args.samples, "stop": args.stop, "planner": args.planner,
+             "options": options} for t in range(total) if t not in done]
     print(f"collect demo: {total - len(jobs)} of {total} trajectories already in {args.out}", flush=True)
     if not 2 <= args.samples <= 64:
         raise SystemExit("collect demo: --samples must be in 2..64 (one geometric and one random at least; "
                          f"the world simulates at most 64), got {args.samples}")
     for t, shape in zip(dataset.finished.get("trajectory", []), dataset.finished.get("target", [])):
-        if int(t) < total and args.shapes[int(t) % len(args.shapes)] != shape:
+        if 0 <= int(t) - first < total and args.shapes[(int(t) - first) % len(args.shapes)] != shape:
             raise SystemExit(f"collect demo: {args.out} has trajectory {t} toward {shape!r}, but these --shapes "
                              f"would aim it at {args.shapes[int(t) % len(args.shapes)]!r}: use the same --shapes "
                              "or another --out")
@@ -94,7 +114,8 @@ def cmd_collect_demo(args) -> int:
     t0 = time.monotonic()
     progress = bar(len(jobs), "collect demo", wanted(args), unit="trajectory")
     for job, result in run_jobs(jobs, "sculptbot.apps.commands.collect_demo:demo_job", args.workers,
-                                {"fidelity": args.fidelity, "max_grasps": args.max_grasps, "weights": {}}):
+                                {"fidelity": args.fidelity, "max_grasps": args.max_grasps,
+                                 "weights": {"model": args.weights} if args.weights else {}}):
         progress.update()
         if "error" in result:
             failures += 1
