@@ -240,3 +240,12 @@ def test_the_viewer_is_a_service_kind_a_launch_file_can_start():
     assert any("viewer" in e.cmd and "--config-json" in e.cmd for e in plan(doc))
     bad = validate({"services": [{"kind": "viewer", "config": {"prot": 8765}}]})
     assert "unknown config keys ['prot']" in check_services(bad)[0]
+
+
+def test_a_failed_export_names_the_problem_and_leaves_no_file(tmp_path):
+    bad, out = tmp_path / "notes.mcap", tmp_path / "view.mcap"
+    bad.write_text("not a recording")
+    r = subprocess.run([os.sys.executable, "-m", "sculptbot", "recordings", "export", "--foxglove", str(bad), "-o",
+                        str(out)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "not an MCAP recording" in r.stderr and "Traceback" not in r.stderr
+    assert not out.exists() and not (tmp_path / "view.mcap.part").exists()

@@ -65,7 +65,8 @@ def export_foxglove(src: str, dst: str) -> dict:
     """Write the viewable channels of recording `src` into a new MCAP `dst`; counts by topic."""
     derive = Viewable()
     reader = RecordingReader(src)
-    writer = RecordingWriter(dst)
+    part = dst + ".part"  # renamed when complete: a failed export leaves no file that looks finished
+    writer = RecordingWriter(part)
     counts: dict[str, int] = {}
     try:
         for rec in reader.messages():
@@ -74,6 +75,10 @@ def export_foxglove(src: str, dst: str) -> dict:
             for record in derive(rec.topic, rec.payload, rec.log_time):
                 writer.write_foreign(*record)
                 counts[record[0]] = counts.get(record[0], 0) + 1
-    finally:
         writer.close()
+        os.replace(part, dst)
+    finally:
+        if os.path.exists(part):
+            writer.close()
+            os.remove(part)
     return {"topics": counts, "corrupt": list(reader.corrupt), "failed": derive.failed}
