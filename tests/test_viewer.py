@@ -181,7 +181,7 @@ def _node_client() -> list[str]:
 
 
 def test_the_live_viewer_serves_a_foxglove_client(router):
-    """The viewer service on the bus; @foxglove/ws-protocol's client (what Foxglove itself uses) subscribes
+    """The viewer service on the bus; the client of @foxglove/ws-protocol (Foxglove's protocol library) subscribes
     and receives a point cloud and an image of the right sizes."""
     from sculptbot.runtime.service import run_live
     from services.viewer.service import ViewerService
