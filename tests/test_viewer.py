@@ -249,3 +249,15 @@ def test_a_failed_export_names_the_problem_and_leaves_no_file(tmp_path):
                         str(out)], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "not an MCAP recording" in r.stderr and "Traceback" not in r.stderr
     assert not out.exists() and not (tmp_path / "view.mcap.part").exists()
+
+
+def test_the_bridge_decodes_only_what_it_can_draw():
+    """A viewable recorder decodes every payload it is offered: topics and traces the bridge draws nothing
+    from (clay states, renders, scores, heartbeats) are skipped before decoding."""
+    from services.viewer.bridge import Bridge
+    wanted = ["camera/cam2/frames", "fusion/clay_cloud", "planner/state", "arm/state", "_trace/planner/plan",
+              "_trace/model/predict", "_trace/fusion/calibration"]
+    skipped = ["world/state", "_trace/world/render", "_trace/model/score", "_heartbeat/arm/1", "_info/fusion/1",
+               "fusion/scene_cloud", "camera/trigger"]
+    assert [t for t in wanted if Bridge.wants(t)] == wanted
+    assert [t for t in skipped if Bridge.wants(t)] == []

@@ -34,9 +34,14 @@ from sculptbot.interfaces import (ArmState, CameraFrame, CameraPoses, PlannerCho
                                   PointCloud, PredictReply, QueryTrace)
 from sculptbot.interfaces.cell import FINGER_HEIGHT, FINGER_THICK, FINGER_WIDTH
 from sculptbot.interfaces.chamfer import CD_NAME, chamfer_scaled
+from sculptbot.runtime.bus import TRACE
 from sculptbot.runtime.messages import MessageError, decode
 
 ROBOT_FRAME, FINGERTIPS_FRAME = "robot", "fingertips"
+GRASP_TOPIC = "/view/planner/grasp"
+# The queryables whose traces the bridge draws; every other trace (renders, scores: large) is not decoded.
+TRACED = {"planner/plan", "model/predict", "fusion/calibration"}
+TRACE_PREFIX = f"{TRACE}/"
 GRASP_RGBA = (0.95, 0.35, 0.1, 0.8)
 
 
@@ -111,7 +116,20 @@ class Bridge:
 
     def __init__(self):
         self.target: np.ndarray | None = None  # of the latest plan request
+        self.state: np.ndarray | None = None  # of the latest plan request (the live viewer predicts from it)
+        self.chosen: np.ndarray | None = None  # the latest grasp a plan reply chose (drawn on GRASP_TOPIC)
         self.camera_poses: dict[str, np.ndarray] = {}
+
+    @staticmethod
+    def wants(topic: str) -> bool:
+        """Whether a message on this bus topic can give anything: lets a recorder skip decoding the rest
+        (clay states, renders, scores, heartbeats)."""
+        if topic.startswith(TRACE_PREFIX):
+            return topic[len(TRACE_PREFIX):] in TRACED
+        if topic.startswith("_"):
+            return False
+        return ((topic.startswith("camera/") and topic.endswith("/frames")) or topic in ("fusion/clay_cloud",
+                "planner/state") or (topic.endswith("/state") and not topic.startswith(("world/", "planner/"))))
 
     def convert(self, topic: str, msg) -> list[tuple[str, object]]:
         ns = msg.header.stamp_ns
@@ -162,12 +180,15 @@ class Bridge:
     def trace(self, tr: QueryTrace) -> list:
         """A plan request (the target), a plan reply (the grasp and its CDs), a predict reply (the cloud)."""
         ns = tr.header.stamp_ns
+        if tr.key not in TRACED or (tr.role != "reply" and tr.key != "planner/plan"):
+            return []
         try:
             inner = decode(tr.payload)
         except MessageError:
             return []
         if isinstance(inner, PlanRequest):
             self.target = np.asarray(inner.target, np.float64)
+            self.state = np.asarray(inner.state, np.float32)
             return [("/view/planner/target", point_cloud(inner.target, ns))]
         if isinstance(inner, PlanReply):
             return self.plan_reply(inner, ns)
@@ -182,7 +203,8 @@ class Bridge:
         out = [("/view/planner/step", {"step": int(r.step), "planner": r.planner, "predicted_cd": nan(r.predicted_cd),
                                   "current_cd": nan(r.current_cd), "stop": bool(r.stop), "reason": r.reason})]
         if np.all(np.isfinite(r.action)) and not r.stop:
-            out.append(("/view/planner/grasp", grasp_boxes(r.action, ns)))
+            self.chosen = np.asarray(r.action, np.float64)
+            out.append((GRASP_TOPIC, grasp_boxes(r.action, ns)))
         return out
 
     def predicted(self, reply: PredictReply, ns: int) -> list:

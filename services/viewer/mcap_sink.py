@@ -31,6 +31,8 @@ class ViewableRecords:
     def __call__(self, topic: str, payload: bytes, log_time: int) -> list[tuple]:
         """[(topic, schema, message_encoding, data, log_time)] for one recorded payload."""
         from sculptbot.runtime.messages import MessageError, decode
+        if not self.bridge.wants(topic):
+            return []
         try:
             msg = decode(payload)
         except MessageError:

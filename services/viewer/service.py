@@ -16,15 +16,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import numpy as np
-
-from sculptbot.interfaces import CameraPosesRequest, PlanReply, PlanRequest, PredictRequest, QueryTrace
+from sculptbot.interfaces import CameraPosesRequest, PredictRequest, QueryTrace
 from sculptbot.interfaces.topics import (CLAY_CLOUD, FUSION_CALIBRATION, MODEL_PREDICT, PLANNER_PLAN, PLANNER_STATE,
                                          arm_state, camera_frames)
 from sculptbot.runtime.bus import TRACE, QueryError
-from sculptbot.runtime.messages import MessageError, decode
 from sculptbot.runtime.ports import Topic
 from sculptbot.runtime.service import Input, Service
+from services.viewer.bridge import GRASP_TOPIC, Bridge
 from services.viewer.mcap_sink import encoded
 
 PLAN_TRACE = Topic(f"{TRACE}/{PLANNER_PLAN.topic}", QueryTrace)  # the plan requests and replies, as traced
@@ -87,12 +85,10 @@ class ViewerService(Service):
         self.tick_period_s = 1.0
         self.sink = None
         self.bridge = None
-        self.state: np.ndarray | None = None  # of the latest plan request, for the prediction
         self.have_poses = False
         self.problem = ""
 
     def start(self, ctx) -> None:
-        from services.viewer.bridge import Bridge
         self.bridge = Bridge()
         self.sink = FoxgloveLive(self.config.host, self.config.port, f"SculptBot {self.name}")
         self.log.info("Foxglove WebSocket server on ws://%s:%d (Foxglove: Open connection -> Foxglove WebSocket; "
@@ -129,19 +125,16 @@ class ViewerService(Service):
         self._send(ctx, self.bridge.static_transforms(ctx.now_ns))
 
     def on_plan_trace(self, ctx, trace: QueryTrace) -> None:
-        self._send(ctx, self.bridge.trace(trace))
-        try:
-            inner = decode(trace.payload)
-        except MessageError:
+        """Draw the plan request or reply; for a chosen grasp, also the model's predicted next cloud."""
+        pairs = self.bridge.trace(trace)
+        self._send(ctx, pairs)
+        chose = any(topic == GRASP_TOPIC for topic, _ in pairs)
+        if not (chose and self.config.predict and self.bridge.state is not None):
             return
-        if isinstance(inner, PlanRequest):
-            self.state = np.asarray(inner.state, np.float32)
-        elif isinstance(inner, PlanReply) and self.config.predict and self.state is not None and not inner.stop \
-                and np.all(np.isfinite(inner.action)):
-            try:
-                reply = ctx.query(MODEL_PREDICT, PredictRequest(state=self.state, actions=inner.action[None]),
-                                  timeout=self.config.predict_timeout_s)
-            except QueryError as exc:
-                self.log.warning("no predicted cloud for step %d: %s", inner.step, exc)
-                return
-            self._send(ctx, self.bridge.predicted(reply, ctx.now_ns))
+        try:
+            reply = ctx.query(MODEL_PREDICT, PredictRequest(state=self.bridge.state, actions=self.bridge.chosen[None]),
+                              timeout=self.config.predict_timeout_s)
+        except QueryError as exc:
+            self.log.warning("no predicted cloud for the chosen grasp: %s", exc)
+            return
+        self._send(ctx, self.bridge.predicted(reply, ctx.now_ns))
