@@ -17,6 +17,10 @@ machines:
     listen: [tcp/10.0.0.3:0]
     no_shm: true                  # separate machines share no memory
 
+# Bandwidth (README, "Cameras"): the frames stay on the vision PC, where fusion reads them. A consumer of
+# frames on another machine (a recorder, a viewer, fusion elsewhere) pulls 184 MB/s of raw frames from four
+# cameras at 30 Hz, more than 1 GbE carries: give each camera `compression: zstd+jpeg` (32 MB/s measured)
+# or `zstd+zstd` (lossless, 64 MB/s) for that.
 services:
   - name: arm
     kind: arm

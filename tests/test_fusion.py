@@ -297,3 +297,42 @@ def test_replay_check_reproduces_the_recorded_clouds(router, start_images, tmp_p
     # All of it was checked: every frame and trigger fed on its own port, the three clouds compared.
     counts = result.instances[0].counts
     assert counts.outputs == 3 and counts.inputs == 12 + 1 and not counts.skipped, lines
+
+
+# ------------------------------------------------------------------------------------ compressed frames
+
+def send_compressed(h, frames, at_ns, codecs, skip=(), spoil=None):
+    """As send_round, each frame compressed with codecs ("zstd", "jpeg"); spoil(cam, msg) may damage one."""
+    from sculptbot.interfaces.frames import compress_frame
+    out = []
+    for i, (cam, f) in enumerate(sorted(frames.items())):
+        if cam not in skip:
+            msg = compress_frame(f, *codecs)
+            out += h.send(f"compressed/{cam}", spoil(cam, msg) if spoil else msg, at_ns=at_ns + i * 10_000_000)
+    return out
+
+
+def test_lossless_compressed_frames_fuse_to_the_same_cloud_and_jpeg_colour_to_nearly_it(start_images):
+    raw = send_round(harness(), frames_of(start_images, 3), at_ns=S)[0][1]
+    for codecs in (("zstd", "zstd"), ("png", "zstd")):
+        got = send_compressed(harness(), frames_of(start_images, 3), S, codecs)
+        assert [n for n, _ in got] == ["clay_cloud"], codecs
+        assert got[0][1].points.tobytes() == raw.points.tobytes() and got[0][1].source_frames == raw.source_frames
+    jpeg = send_compressed(harness(), frames_of(start_images, 3), S, ("zstd", "jpeg"))[0][1]
+    assert jpeg.status == "ok" and jpeg.points.shape == (2048, 3)
+    there, back = cKDTree(raw.points).query(jpeg.points)[0], cKDTree(jpeg.points).query(raw.points)[0]
+    assert (there.mean() + back.mean()) / 2 < 0.0015         # another sample of the same surface
+
+
+def test_a_compressed_frame_that_does_not_decode_is_refused_and_the_round_goes_on(start_images):
+    h = harness(round_timeout_s=1.0)
+
+    def spoil(cam, msg):
+        return dataclasses.replace(msg, depth=msg.depth[:100]) if cam == "cam2" else msg
+    out = send_compressed(h, frames_of(start_images, 1), S, ("zstd", "jpeg"), spoil=spoil)
+    assert out == [] and h.runner.errors == 1                 # refused: logged and counted, no cloud yet
+    assert "from cam2" in h.runner.last_error and "depth" in h.runner.last_error
+    out = h.send("trigger", Tick(count=2, value=0.0), at_ns=3 * S)  # the round times out without cam2
+    assert out[0][1].status == "ok" and "missing:cam2" in out[0][1].flags
+    good = send_compressed(h, frames_of(start_images, 5), 5 * S, ("zstd", "zstd"))[-1][1]
+    assert good.status == "ok" and good.flags == []

@@ -13,7 +13,7 @@ from sculptbot.runtime.service import Harness
 from services.planner import samplers
 from services.planner.planners import load_planner
 from services.planner.service import PlannerService
-from services.planner.targets import load_target
+from services.planner.targets import REACHABLE, load_reachable_file, load_target
 from services.world.service import WorldService
 
 
@@ -121,6 +121,13 @@ def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
         for tr in demo["transitions"]:
             assert tr["states"].shape == tr["next_states"].shape == tr["gt_next"].shape == (2048, 3)
             assert tr["target"] == "cone" and tr["trajectory"] == 4
+        # The sequence demonstrator replays a reachable target's stored grasps: it reaches that target.
+        seq = collect_demo.demo_job(cell, {"trajectory": 7, "target": "reachable/T", "seed": 0, "planner": "sequence",
+                                           "jitter": 0.0})
+        floor = float(np.mean(load_reachable_file(REACHABLE)["T"]["floor_cd"]))
+        assert seq["grasps"] == len(seq["transitions"]) == 3 and seq["stop"] == "sequence_done"
+        assert seq["final_cd"] < 1.5 * floor < 0.3 * seq["initial_cd"]
+        assert [tr["step"] for tr in seq["transitions"]] == [0, 1, 2]
         run = eval_sculpt.eval_job(cell, {"target": "X", "method": "geometric/default", "seed": 0, "max_grasps": 1,
                                           "oracle_keep": 2})
         assert run["steps"][0]["planner"] == "geometric" and run["result"].shape == (2048, 3)
@@ -151,5 +158,25 @@ def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
         main(["eval", "sculpt", "--report", str(report)])
     (report / "runs.jsonl").write_text((report / "runs.jsonl").read_text() + '{"target": "li')  # killed mid-line
     assert eval_sculpt.load_runs(str(report / "runs.jsonl")).keys() == {"line|geometric/random-data|5"}
+    with pytest.raises(SystemExit, match="found at clay fidelity"):
+        main(["collect", "demo", "--planner", "sequence", "--shapes", "T", "--fidelity", "default",
+              "--out", str(tmp_path / "seq.npz")])
+    with pytest.raises(SystemExit, match="none for"):
+        main(["collect", "demo", "--planner", "sequence", "--shapes", "nonesuch", "--fidelity", "fast",
+              "--out", str(tmp_path / "seq.npz")])
     with pytest.raises(SystemExit, match="no weights for nothing"):
         main(["eval", "sculpt", "--methods", "geometric/nothing", "--max-grasps", "1", "--report", str(report)])
+
+
+def test_sequence_demonstrations_jitter_within_the_action_ranges():
+    from sculptbot.apps.commands.collect_demo import JITTER_SD, jittered
+    from services.model.dataset import ACTION_HI, ACTION_LO
+    stored = load_reachable_file(REACHABLE)["line"]["actions"]
+    a = jittered(stored, 1.0, np.random.default_rng([0, 9]))
+    np.testing.assert_array_equal(a, jittered(stored, 1.0, np.random.default_rng([0, 9])))   # seeded
+    assert a.shape == stored.shape and np.all(a >= ACTION_LO) and np.all(a <= ACTION_HI)
+    inside = (stored > ACTION_LO + 4 * JITTER_SD) & (stored < ACTION_HI - 4 * JITTER_SD)
+    assert np.all(np.abs(a - stored)[inside] < (4 * JITTER_SD * np.ones_like(stored))[inside])   # small noise
+    assert not np.array_equal(a, stored)
+    wild = jittered(stored, 100.0, np.random.default_rng(1))                           # clipped, not refused
+    assert np.all(wild >= ACTION_LO) and np.all(wild <= ACTION_HI)

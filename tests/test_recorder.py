@@ -272,6 +272,28 @@ def test_drops_are_counted_logged_and_stored(router, tmp_path, caplog):
     assert "dropped 10 (" in format_info(summarize(str(path)))
 
 
+def test_chunks_are_zstd_compressed_by_default_and_read_the_same_as_plain_ones(tmp_path):
+    from mcap.reader import make_reader
+    frames = [encode(Numbers(values=np.repeat(np.arange(2000.0), 20) + i).with_header(Header("C", i, i * 10)))
+              for i in range(1, 6)]                                         # 320 KB each, very compressible
+    sizes, read = {}, {}
+    for compression in ("zstd", "none"):
+        path = tmp_path / f"{compression}.mcap"
+        w = RecordingWriter(str(path), compression=compression)
+        for i, payload in enumerate(frames, 1):
+            w.write("camera/x", payload, i * 10)
+        w.close()
+        with open(path, "rb") as f:
+            kinds = {c.compression for c in make_reader(f).get_summary().chunk_indexes}
+        assert kinds == ({"zstd"} if compression == "zstd" else {""})      # the file says how it was written
+        sizes[compression] = path.stat().st_size
+        read[compression] = [r.payload for r in iter_messages(str(path))]
+    assert read["zstd"] == read["none"] == frames                          # byte-exact either way
+    assert sizes["zstd"] * 5 < sizes["none"]
+    with pytest.raises(ValueError, match="compression must be one of"):
+        RecordingWriter(str(tmp_path / "x.mcap"), compression="gzip")
+
+
 def test_topic_reads_use_the_index_and_match_a_linear_scan(tmp_path):
     path = tmp_path / "mixed.mcap"
     w = RecordingWriter(str(path))
@@ -290,8 +312,8 @@ def test_topic_reads_use_the_index_and_match_a_linear_scan(tmp_path):
     assert [r.sequence for r in iter_messages(str(path), ["camera/*"])] == [1, 2, 3, 4]
 
 
-def _small_chunks(path, n=200):
-    w = RecordingWriter(str(path), chunk_size=2000)
+def _small_chunks(path, n=200, compression="zstd"):
+    w = RecordingWriter(str(path), chunk_size=2000, compression=compression)
     t0 = 1_700_000_000_000_000_000
     for i in range(1, n + 1):
         w.write("demo/t", _tick("A", i, t0 + i), t0 + i)
@@ -305,17 +327,22 @@ def _chunk_offsets(data: bytes) -> list[int]:
     return sorted(c.chunk_start_offset for c in make_reader(io.BytesIO(data)).get_summary().chunk_indexes)
 
 
+@pytest.mark.parametrize("compression", ["zstd", "none"])
 @pytest.mark.parametrize("where", ["data", "framing"])
-def test_damage_is_reported_and_recover_keeps_every_intact_chunk(tmp_path, capsys, where):
-    """Flipped bytes inside one chunk's data fail its CRC; flipped bytes in its framing (opcode and length)
-    break the record structure. Either way `recordings info` says "corrupt at byte N", readers skip only that
-    chunk, in both the linear and the indexed path, and `recover` keeps all the others."""
+def test_damage_is_reported_and_recover_keeps_every_intact_chunk(tmp_path, capsys, where, compression):
+    """Flipped bytes inside one chunk's data fail its CRC (plain) or its decompression (zstd); flipped bytes in
+    its framing (opcode and length) break the record structure. Either way `recordings info` says "corrupt at
+    byte N", readers skip only that chunk, in both the linear and the indexed path, and `recover` keeps all the
+    others."""
     path, damaged, fixed = tmp_path / "full.mcap", tmp_path / "damaged.mcap", tmp_path / "fixed.mcap"
-    data = bytearray(_small_chunks(path))
+    data = bytearray(_small_chunks(path, compression=compression))
     offsets = _chunk_offsets(bytes(data))
     victim = offsets[len(offsets) // 2]
     if where == "data":
-        data[victim + 200: victim + 204] = b"\xde\xad\xbe\xef"
+        # Plain: inside the records. zstd: the frame's magic number, at the start of the chunk's data (after
+        # the record head, three times, sizes, CRC, "zstd" and the data length: 53 bytes), so it cannot decompress.
+        at = victim + (53 if compression == "zstd" else 200)
+        data[at: at + 4] = b"\xde\xad\xbe\xef"
     else:
         data[victim: victim + 9] = b"\xff" * 9
     damaged.write_bytes(bytes(data))
@@ -330,6 +357,7 @@ def test_damage_is_reported_and_recover_keeps_every_intact_chunk(tmp_path, capsy
     if where == "data":  # the summary is intact: the indexed path reads only wanted chunks, and checks them
         assert [r.sequence for r in reader.messages(["demo/**"])] == linear
         assert reader.corrupt and f"byte {victim}" in reader.corrupt[0]
+        assert ("does not decompress" if compression == "zstd" else "fails its CRC") in reader.corrupt[0]
     assert cli.main(["recordings", "recover", str(damaged), "-o", str(fixed)]) == 0
     assert "skipped: corrupt at byte" in capsys.readouterr().out
     recovered = RecordingReader(str(fixed))
@@ -344,3 +372,71 @@ def test_a_file_that_is_not_mcap_is_refused(tmp_path, capsys):
         assert cli.main(argv) == 2, argv
         err = capsys.readouterr().err
         assert "is not an MCAP recording" in err and "Traceback" not in err, err
+
+
+def _frames_twice(path, n=4, compression="none"):
+    """A simulated capture as recorded: each frame first inside the world's traced render reply, then as the
+    camera's frame (the same arrays, another header); a small message between them."""
+    w = RecordingWriter(str(path), compression=compression)
+    rng = np.random.default_rng(0)
+    sent = []
+    for i in range(1, n + 1):
+        frame = Numbers(values=rng.random(40_000))                      # 320 KB of array bytes
+        reply = encode(frame.with_header(Header("world", i, i * 100)))
+        trace = encode(QueryTrace(key="world/render", role="reply", request_source="cam0", request_seq=i,
+                                  payload=reply).with_header(Header("world", i, i * 100 + 1)))
+        camera = encode(frame.with_header(Header("cam0", i, i * 100 + 2)))
+        for topic, payload, t in (("_trace/world/render", trace, i * 100 + 1), ("demo/t", _tick("A", i, i), i * 100 + 2),
+                                  ("camera/cam0/frames", camera, i * 100 + 3)):
+            w.write(topic, payload, t)
+            w.flush()                                                      # a chunk each, as a recorder's flushes
+            sent.append((topic, payload))
+    w.close()
+    return sent
+
+
+def test_frames_traced_and_published_are_stored_once_and_read_back_exactly(tmp_path, capsys):
+    once, twice = tmp_path / "once.mcap", tmp_path / "twice.mcap"
+    sent = _frames_twice(once)
+    w = RecordingWriter(str(twice), compression="none", store_once=False)
+    for i, (topic, payload) in enumerate(sent):
+        w.write(topic, payload, i)
+    w.close()
+    assert once.stat().st_size < 0.55 * twice.stat().st_size              # the camera frames are references
+    # Every reader gets the payloads as received: a linear scan, an indexed read of the camera alone (its
+    # arrays live in trace chunks it does not read), and a recovered copy.
+    assert [(r.topic, r.payload) for r in iter_messages(str(once))] == sent
+    cams = [p for t, p in sent if t.startswith("camera/")]
+    reader = RecordingReader(str(once))
+    assert [r.payload for r in reader.messages(["camera/**"])] == cams and not reader.corrupt
+    assert all(r.encoding == "msgpack" for r in RecordingReader(str(once)).messages())
+    fixed = tmp_path / "fixed.mcap"
+    assert cli.main(["recordings", "recover", str(once), "-o", str(fixed)]) == 0
+    assert [(r.topic, r.payload) for r in iter_messages(str(fixed))] == sent
+    assert cli.main(["recordings", "info", str(once)]) == 0
+    assert "camera/cam0/frames" in capsys.readouterr().out
+
+
+def test_a_frame_whose_stored_arrays_are_damaged_is_reported_and_skipped(tmp_path, capsys):
+    path, damaged = tmp_path / "once.mcap", tmp_path / "damaged.mcap"
+    sent = _frames_twice(path, compression="zstd")
+    data = bytearray(path.read_bytes())
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    trace_ids = {cid for cid, c in summary.channels.items() if c.topic == "_trace/world/render"}
+    victim = sorted(c.chunk_start_offset for c in summary.chunk_indexes if trace_ids & set(c.message_index_offsets))[1]
+    data[victim + 53: victim + 57] = b"\xde\xad\xbe\xef"                   # the second trace's chunk
+    damaged.write_bytes(bytes(data))
+    for topics in (None, ["camera/**"]):
+        reader = RecordingReader(str(damaged))
+        got = [(r.topic, r.payload) for r in reader.messages(topics)]
+        lost = {sent[3], sent[5]}                                          # the second trace, and its frame
+        assert got == [s for s in sent if s not in lost and (topics is None or s[0].startswith("camera/"))], topics
+        assert any("camera/cam0/frames" in c and "cannot be restored" in c for c in reader.corrupt), reader.corrupt
+    assert cli.main(["recordings", "info", str(damaged)]) == 1
+    assert "cannot be restored" in capsys.readouterr().out
+    fixed = tmp_path / "fixed.mcap"
+    assert cli.main(["recordings", "recover", str(damaged), "-o", str(fixed)]) == 0
+    recovered = RecordingReader(str(fixed))
+    assert [(r.topic, r.payload) for r in recovered.messages()] == [s for s in sent if s not in {sent[3], sent[5]}]
+    assert not recovered.corrupt

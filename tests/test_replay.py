@@ -102,8 +102,8 @@ def _rewrite(src, dst, edit):
     for rec in reader.records():
         if isinstance(rec, McapMessage):
             ch = reader.channels[rec.channel_id]
-            rec = dataclasses.replace(rec, data=edit(ch.topic, rec.data))
-            out.write_raw(reader.schemas.get(ch.schema_id), ch, rec)
+            payload = edit(ch.topic, reader.payload(ch, rec))   # as received (a spliced frame restored)
+            out.write_raw(reader.schemas.get(ch.schema_id), ch, dataclasses.replace(rec, data=payload), payload)
     out.close()
 
 

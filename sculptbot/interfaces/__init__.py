@@ -5,3 +5,4 @@ from sculptbot.runtime.schemas import *  # noqa: F401,F403
 from sculptbot.interfaces.world import *  # noqa: F401,F403
 from sculptbot.interfaces.model import *  # noqa: F401,F403
 from sculptbot.interfaces.planner import *  # noqa: F401,F403
+from sculptbot.interfaces.frames import *  # noqa: F401,F403

@@ -3,6 +3,7 @@ their ports with these and callers use them, e.g. `bus.query(MODEL_SCORE, reques
 its types live in one place. Topics are relative to the robot namespace (sculptbot/<robot>/...)."""
 from __future__ import annotations
 
+from sculptbot.interfaces.frames import CompressedCameraFrame
 from sculptbot.interfaces.model import PredictReply, PredictRequest, ScoreReply, ScoreRequest
 from sculptbot.interfaces.planner import PlannerChoice, PlanReply, PlanRequest
 from sculptbot.interfaces.world import (ArmState, CalibrationObjectPlace, CalibrationObjectRemove, CameraFrame,
@@ -19,6 +20,11 @@ CAMERA_TRIGGER = Topic("camera/trigger", Tick)  # one capture round per Tick; it
 
 def camera_frames(camera: str) -> Topic:
     return Topic(f"camera/{camera}/frames", CameraFrame)
+
+
+def camera_compressed(camera: str) -> Topic:
+    """What a camera configured with a codec publishes instead (sculptbot/interfaces/frames.py)."""
+    return Topic(f"camera/{camera}/compressed", CompressedCameraFrame)
 
 
 CLAY_CLOUD = Topic("fusion/clay_cloud", PointCloud)

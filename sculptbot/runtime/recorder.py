@@ -75,7 +75,8 @@ class Recorder:
     """Subscribe, queue, write. start() then stop(); stop() returns the final counts."""
 
     def __init__(self, bus: Bus, path: str, topics: list[str] | None = None, flush_interval_s: float = 1.0,
-                 max_queue_bytes: int = 256 << 20, info_timeout_s: float = 2.0, derive: Callable | None = None):
+                 max_queue_bytes: int = 256 << 20, info_timeout_s: float = 2.0, derive: Callable | None = None,
+                 compression: str = "zstd"):
         """derive(topic, payload, log_time) -> [(topic, schema, message_encoding, data, log_time)]: more records
         made from each one written (the viewable channels of `record --viewable`), on the writer thread, after
         the exact one; a derive that fails costs only its own records (counted in stats()["derive_failed"])."""
@@ -105,6 +106,7 @@ class Recorder:
         self._state_lock = threading.Lock()
         self.derive = derive
         self.derived = self.derive_failed = 0
+        self.compression = compression  # of the MCAP chunks (recordings.COMPRESSIONS)
 
     # ----------------------------------------------------------------------------------- receive side
     def _subscribe(self) -> None:
@@ -240,12 +242,13 @@ class Recorder:
     # ----------------------------------------------------------------------------------- control
     def start(self) -> None:
         self.start_ns = time.time_ns()
-        self.writer = recordings.RecordingWriter(self.path)  # fails here, before subscribing, if it cannot
+        # fails here, before subscribing, if it cannot
+        self.writer = recordings.RecordingWriter(self.path, compression=self.compression)
         self._subscribe()  # the file grows past its header only after this (tests wait for that)
         self.writer.add_metadata(recordings.START_METADATA, {
             "robot": self.bus.cfg.robot, "topics": " ".join(self.topics), "start_ns": self.start_ns,
             "host": socket.gethostname(), "pid": os.getpid(), "flush_interval_s": self.flush_interval_s,
-            "queue_max_bytes": self.queue.max_bytes})
+            "queue_max_bytes": self.queue.max_bytes, "compression": self.compression})
         self.writer.flush()
         self._writer_thread = threading.Thread(target=self._write_loop, name="recorder-writer", daemon=True)
         self._writer_thread.start()

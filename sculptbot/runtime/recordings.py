@@ -6,9 +6,13 @@ schema per channel (schema encoding "jsonschema", from messages.json_schema); MC
 `publish_time` = header.stamp_ns, `log_time` = when the recorder received it. Payloads whose envelope does
 not decode (not msgpack, unknown schema or version, bad header) go to a channel with no schema (schema id 0,
 channel metadata undecodable=true); bodies are not validated while recording (a full decode of a camera frame
-costs more than writing it), `recordings cat` shows any that fail. Files are chunked without compression
-(compression costs more CPU than two shared cores have at camera rates); the recorder closes a chunk at every
-flush, so a killed recorder leaves every flushed chunk readable by a linear scan.
+costs more than writing it), `recordings cat` shows any that fail. Chunks are zstd-compressed by default
+(level 3, as rosbag2's MCAP storage does; each chunk records its compression, so readers need no flag;
+`compression="none"` writes them plain); the recorder closes a chunk at every flush, so a killed recorder
+leaves every flushed chunk readable by a linear scan, and a damaged compressed chunk costs only itself.
+Large arrays are stored once (stored_once.py): a payload holding arrays already in the file is written with
+them cut out, on a channel of its own (message encoding stored_once.SPLICED_ENCODING), and every reader here
+puts them back, so what is read is exactly what was received.
 """
 from __future__ import annotations
 
@@ -19,10 +23,12 @@ import math
 import mmap
 import os
 import struct
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Iterator
 
 import zenoh
+import zstandard
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Footer, Metadata, Schema
@@ -30,7 +36,7 @@ from mcap.records import Message as McapMessage
 from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
-from sculptbot.runtime import messages, schemas  # noqa: F401  (the runtime's types; others load on lookup)
+from sculptbot.runtime import messages, schemas, stored_once  # noqa: F401  (schemas: the runtime's types)
 from sculptbot.runtime.messages import MessageError
 
 MESSAGE_ENCODING = "msgpack"
@@ -38,7 +44,9 @@ SCHEMA_ENCODING = "jsonschema"
 START_METADATA = "sculptbot.recording"  # written when recording starts: robot, topics, start time
 STATS_METADATA = "sculptbot.recorder"  # counts (received, written, dropped, undecodable): at each drop and at exit
 LIBRARY = "sculptbot"
+COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 _U32, _U64 = 2**32, 2**64
+RECENT_BYTES = 256 << 20   # large payloads a reader keeps for the spliced records after them (stored_once.py)
 
 
 # ------------------------------------------------------------------------------------------- topics
@@ -81,10 +89,14 @@ def _header_fields(payload: bytes):
 class RecordingWriter:
     """Writes bus payloads into an MCAP file in the layout above. Not thread-safe: one writer thread."""
 
-    def __init__(self, path: str, chunk_size: int = 1 << 20):
+    def __init__(self, path: str, chunk_size: int = 1 << 20, compression: str = "zstd", store_once: bool = True):
+        if compression not in COMPRESSIONS:
+            raise ValueError(f"compression must be one of {sorted(COMPRESSIONS)}, got {compression!r}")
         self.path = path
+        self.compression = compression
+        self._once = stored_once.StoreOnce() if store_once else None
         self._file = open(path, "wb")
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.NONE)
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=COMPRESSIONS[compression])
         self._writer.start(profile="", library=LIBRARY)
         self._schemas: dict = {}
         self._channels: dict = {}
@@ -98,15 +110,18 @@ class RecordingWriter:
             sid = self._schemas[cls] = self._writer.register_schema(cls.SCHEMA, SCHEMA_ENCODING, data)
         return sid
 
-    def _channel_id(self, topic: str, cls) -> int:
-        cid = self._channels.get((topic, cls))
+    def _channel_id(self, topic: str, cls, spliced: bool = False) -> int:
+        cid = self._channels.get((topic, cls, spliced))
         if cid is None:
             if cls is None:
                 cid = self._writer.register_channel(topic, "", 0, {"undecodable": "true"})
+            elif spliced:   # the same messages with their repeated arrays cut out (stored_once.py)
+                cid = self._writer.register_channel(topic, stored_once.SPLICED_ENCODING, self._schema_id(cls),
+                                                    {"schema_version": str(cls.VERSION), "stored_once": "true"})
             else:
                 cid = self._writer.register_channel(topic, MESSAGE_ENCODING, self._schema_id(cls),
                                                     {"schema_version": str(cls.VERSION)})
-            self._channels[(topic, cls)] = cid
+            self._channels[(topic, cls, spliced)] = cid
         return cid
 
     def write(self, topic: str, payload: bytes, log_time: int) -> bool:
@@ -118,7 +133,9 @@ class RecordingWriter:
             self.undecodable += 1
             ok = False
         else:
-            self._writer.add_message(self._channel_id(topic, cls), log_time, payload, header.stamp_ns, header.seq)
+            spliced = self._once.splice(topic, log_time, payload) if self._once is not None else None
+            self._writer.add_message(self._channel_id(topic, cls, spliced is not None), log_time,
+                                     payload if spliced is None else spliced, header.stamp_ns, header.seq)
             ok = True
         self.written += 1
         self.bytes += len(payload)
@@ -139,10 +156,24 @@ class RecordingWriter:
         self._writer.add_message(cid, log_time, data, log_time, 0)
         self.foreign += 1  # not counted in `written`: that is the bus messages filed
 
-    def write_raw(self, schema: Schema | None, channel: Channel, msg: McapMessage) -> None:
-        """Copy a record as it was (used by `recover`), keeping the original schema text."""
-        key = ("raw", channel.topic, channel.message_encoding, schema.name if schema else "",
-               schema.data if schema else b"", tuple(sorted(channel.metadata.items())))
+    def write_raw(self, schema: Schema | None, channel: Channel, msg: McapMessage, payload: bytes | None = None
+                  ) -> None:
+        """Copy a record (used by `recover`), keeping the original schema text. `payload`: the message as
+        received, when the record is a spliced one (RecordingReader.payload); a bus message is stored in this
+        file's layout, its repeated arrays once (so `recover` also compacts a recording of an older layout)."""
+        encoding, metadata, data = channel.message_encoding, dict(channel.metadata), msg.data
+        if encoding == stored_once.SPLICED_ENCODING:
+            if payload is None:
+                raise ValueError("write_raw of a spliced record needs its restored payload")
+            encoding, data = MESSAGE_ENCODING, payload
+            metadata.pop("stored_once", None)
+        if encoding == MESSAGE_ENCODING and self._once is not None:
+            spliced = self._once.splice(channel.topic, msg.log_time, data)
+            if spliced is not None:
+                encoding, data = stored_once.SPLICED_ENCODING, spliced
+                metadata["stored_once"] = "true"
+        key = ("raw", channel.topic, encoding, schema.name if schema else "",
+               schema.data if schema else b"", tuple(sorted(metadata.items())))
         cid = self._channels.get(key)
         if cid is None:
             sid = 0
@@ -150,9 +181,8 @@ class RecordingWriter:
                 skey = ("raw", schema.name, schema.encoding, schema.data)
                 sid = self._schemas.get(skey) or self._writer.register_schema(schema.name, schema.encoding, schema.data)
                 self._schemas[skey] = sid
-            cid = self._channels[key] = self._writer.register_channel(channel.topic, channel.message_encoding, sid,
-                                                                      dict(channel.metadata))
-        self._writer.add_message(cid, msg.log_time, msg.data, msg.publish_time, msg.sequence)
+            cid = self._channels[key] = self._writer.register_channel(channel.topic, encoding, sid, metadata)
+        self._writer.add_message(cid, msg.log_time, data, msg.publish_time, msg.sequence)
         self.written += 1
         self.bytes += len(msg.data)
 
@@ -192,6 +222,9 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, length: the framing of every MCAP record
 _CHUNK_OPCODE = 0x06
 _MAX_OPCODE = 0x10  # the highest opcode the MCAP spec defines; anything above is damage
+# What a damaged chunk raises on its way out: framing and parsing errors, and from its decompression zstd's
+# error (a cut or altered frame) or lz4's RuntimeError; a chunk that decompresses to wrong bytes fails its CRC.
+_CHUNK_ERRORS = (McapError, struct.error, EOFError, ValueError, UnicodeDecodeError, zstandard.ZstdError, RuntimeError)
 
 
 class RecordingReader:
@@ -213,6 +246,10 @@ class RecordingReader:
         self.metadata: list[tuple[str, dict]] = []
         self.channels: dict[int, Channel] = {}
         self.schemas: dict[int, Schema] = {}
+        # Large payloads read lately, by (topic, log_time): where spliced records find their arrays.
+        self._recent: OrderedDict[tuple[str, int], list[bytes]] = OrderedDict()
+        self._recent_bytes = 0
+        self._looked_up: dict[tuple[str, int], list[bytes]] = {}
 
     def _open(self):
         f = open(self.path, "rb")
@@ -247,7 +284,10 @@ class RecordingReader:
         except CRCValidationError:
             self.corrupt.append(f"corrupt at byte {pos}: a chunk of {len(chunk.data)} bytes fails its CRC "
                                 "(its messages are skipped)")
-        except (McapError, struct.error, EOFError, ValueError, UnicodeDecodeError) as exc:
+        except (zstandard.ZstdError, RuntimeError) as exc:
+            self.corrupt.append(f"corrupt at byte {pos}: a {chunk.compression} chunk of {len(chunk.data)} bytes "
+                                f"does not decompress ({exc}; its messages are skipped)")
+        except _CHUNK_ERRORS as exc:
             self.corrupt.append(f"corrupt at byte {pos}: a chunk's records do not parse ({type(exc).__name__})")
         return []
 
@@ -266,7 +306,7 @@ class RecordingReader:
                 try:
                     breakup_chunk(record, validate_crc=True)
                     return at
-                except (McapError, struct.error, EOFError, ValueError, UnicodeDecodeError):
+                except _CHUNK_ERRORS:
                     continue
 
     def records(self) -> Iterator:
@@ -325,11 +365,85 @@ class RecordingReader:
         for rec in self.records():
             if isinstance(rec, McapMessage):
                 ch = self.channels.get(rec.channel_id)
-                if ch is None or not wanted(ch.topic):
+                if ch is None:
                     continue
-                schema = self.schemas.get(ch.schema_id)
-                yield Record(ch.topic, rec.log_time, rec.publish_time, rec.sequence, rec.data,
-                             schema.name if schema else "", rec.channel_id, ch.message_encoding or MESSAGE_ENCODING)
+                if not wanted(ch.topic):
+                    if len(rec.data) >= stored_once.MIN_BYTES:   # a later record may take arrays from it
+                        self.payload(ch, rec)
+                    continue
+                record = self._record(ch, rec)
+                if record is not None:
+                    yield record
+
+    def _record(self, ch: Channel, rec: McapMessage) -> Record | None:
+        payload = self.payload(ch, rec)
+        if payload is None:
+            return None
+        schema = self.schemas.get(ch.schema_id)
+        encoding = ch.message_encoding or MESSAGE_ENCODING
+        return Record(ch.topic, rec.log_time, rec.publish_time, rec.sequence, payload, schema.name if schema else "",
+                      rec.channel_id, MESSAGE_ENCODING if encoding == stored_once.SPLICED_ENCODING else encoding)
+
+    # ----------------------------------------------------------------------- arrays stored once
+    def payload(self, ch: Channel, rec: McapMessage) -> bytes | None:
+        """The message's payload as it was received: a spliced record gets its arrays back (stored_once.py).
+        None, with a line in `corrupt`, when they cannot be found."""
+        data = rec.data
+        if ch.message_encoding == stored_once.SPLICED_ENCODING:
+            try:
+                data = stored_once.restore(rec.data, self._sources)
+            except stored_once.Unresolved as exc:
+                self.corrupt.append(f"corrupt: the message on {ch.topic} at log time {rec.log_time} cannot be "
+                                    f"restored: {exc}; it is skipped")
+                return None
+        if len(data) >= stored_once.MIN_BYTES:
+            key = (ch.topic, rec.log_time)
+            self._recent.setdefault(key, []).append(data)
+            self._recent.move_to_end(key)
+            self._recent_bytes += len(data)
+            while self._recent_bytes > RECENT_BYTES and len(self._recent) > 1:
+                self._recent_bytes -= sum(len(p) for p in self._recent.popitem(last=False)[1])
+        return data
+
+    def _sources(self, topic: str, log_time: int) -> list[bytes]:
+        """The payloads on `topic` at `log_time`: read lately, else looked up in the file."""
+        key = (topic, log_time)
+        if key in self._recent:
+            return self._recent[key]
+        if key not in self._looked_up:
+            self._looked_up[key] = self._look_up(topic, log_time)
+        return self._looked_up[key]
+
+    def _look_up(self, topic: str, log_time: int) -> list[bytes]:
+        """A message far back, or on a topic an indexed read skipped: through the chunk index of a finished
+        file, else (a file cut short) by a scan from the start."""
+        summary = self._summary()
+        other = RecordingReader(self.path)
+        if summary is None:
+            return [r.payload for r in other.messages() if r.topic == topic and r.log_time == log_time]
+        other.channels, other.schemas = dict(summary.channels), dict(summary.schemas)
+        ids = {cid for cid, c in summary.channels.items() if c.topic == topic}
+        found = []
+        f, data = self._open()
+        try:
+            for index in summary.chunk_indexes:
+                if not (ids & set(index.message_index_offsets)
+                        and index.message_start_time <= log_time <= index.message_end_time):
+                    continue
+                try:
+                    chunk, _end = self._parse(data, index.chunk_start_offset, len(data))
+                except (ValueError, EOFError):
+                    continue
+                for rec in other._chunk_records(chunk, index.chunk_start_offset) if isinstance(chunk, Chunk) else []:
+                    if isinstance(rec, McapMessage) and rec.channel_id in ids and rec.log_time == log_time:
+                        payload = other.payload(other.channels[rec.channel_id], rec)
+                        if payload is not None:
+                            found.append(payload)
+        finally:
+            if not isinstance(data, bytes):
+                data.close()
+            f.close()
+        return found
 
     def _summary(self):
         """The summary section of a finished, chunked file; None for anything else (then: a linear scan)."""
@@ -360,11 +474,9 @@ class RecordingReader:
                     continue
                 for rec in self._chunk_records(chunk, pos) if isinstance(chunk, Chunk) else []:
                     if isinstance(rec, McapMessage) and rec.channel_id in ids:
-                        ch = self.channels[rec.channel_id]
-                        schema = self.schemas.get(ch.schema_id)
-                        yield Record(ch.topic, rec.log_time, rec.publish_time, rec.sequence, rec.data,
-                                     schema.name if schema else "", rec.channel_id,
-                                     ch.message_encoding or MESSAGE_ENCODING)
+                        record = self._record(self.channels[rec.channel_id], rec)
+                        if record is not None:
+                            yield record
         finally:
             if not isinstance(data, bytes):
                 data.close()
@@ -501,8 +613,10 @@ def recover(src: str, dst: str) -> dict:
         for rec in reader.records():
             if isinstance(rec, McapMessage):
                 ch = reader.channels.get(rec.channel_id)
-                if ch is not None:
-                    out.write_raw(reader.schemas.get(ch.schema_id), ch, rec)
+                # A spliced record whose arrays were lost is left out (the reader says so in `corrupt`).
+                payload = reader.payload(ch, rec) if ch is not None else None
+                if payload is not None:
+                    out.write_raw(reader.schemas.get(ch.schema_id), ch, rec, payload)
             elif isinstance(rec, Metadata):
                 out.add_metadata(rec.name, rec.metadata)
         out.add_metadata("sculptbot.recovered", {"from": os.path.abspath(src), "messages": out.written,

@@ -1,5 +1,8 @@
 """The camera service: one process per camera, publishing CameraFrame on f"camera/{name}/frames".
 
+With `compression` ("DEPTH+COLOUR" codecs, e.g. "zstd+jpeg"; sculptbot/interfaces/frames.py) it publishes
+CompressedCameraFrame on f"camera/{name}/compressed" instead, for a link between machines; fusion reads either.
+
 Two capture modes:
 - trigger=True: one frame per Tick on "camera/trigger", numbered with the tick's count (the capture round),
   so the four cameras of the simulated cell capture synchronous rounds; with the sim backend the outputs
@@ -15,7 +18,8 @@ import dataclasses
 from dataclasses import dataclass
 
 from sculptbot.interfaces import Tick
-from sculptbot.interfaces.topics import CAMERA_TRIGGER, camera_frames
+from sculptbot.interfaces.frames import COLOR_CODECS, DEPTH_CODECS, compress_frame
+from sculptbot.interfaces.topics import CAMERA_TRIGGER, camera_compressed, camera_frames
 from sculptbot.runtime.backends import BackendService
 from sculptbot.runtime.service import Input, Output
 from services.camera.backend import CameraBackend, Stream
@@ -40,6 +44,8 @@ class CameraService(BackendService):
         timeout_s: float = 5.0  # longest wait for one frame (sim: for the world's render)
         stale_after_s: float = 2.0  # free-running: degraded after this long without a frame
         reopen_s: float = 2.0  # retry opening a camera that failed to open this often
+        compression: str = ""  # "" raw frames; "DEPTH+COLOUR": depth zstd|png, colour zstd|jpeg (frames.py)
+        jpeg_quality: int = 90
         backend_config: object = None  # the backend's own Config (SimCamera.Config, ...); None: its defaults
 
     def __init__(self, config=None, name=None):
@@ -48,7 +54,9 @@ class CameraService(BackendService):
             config = dataclasses.replace(config, name=name or "cam0")
         super().__init__(config, name or config.name)
         c = self.config
-        self.outputs = {"frames": Output(camera_frames(c.name))}
+        self.codecs = parse_compression(c.compression, c.jpeg_quality)
+        self.outputs = ({"frames": Output(camera_frames(c.name))} if self.codecs is None
+                        else {"compressed": Output(camera_compressed(c.name))})
         if c.trigger:
             self.inputs = {"trigger": Input(CAMERA_TRIGGER, handler=self.on_trigger)}
         else:
@@ -102,7 +110,10 @@ class CameraService(BackendService):
         if result is None:
             self._missed(self.backend.last_error or "no frame")
             return False
-        ctx.publish("frames", result)
+        if self.codecs is None:
+            ctx.publish("frames", result)
+        else:
+            ctx.publish("compressed", compress_frame(result, *self.codecs, quality=self.config.jpeg_quality))
         self.frames += 1
         self.last_ok_ns, self.last_failed = now, False
         return True
@@ -130,3 +141,16 @@ class CameraService(BackendService):
             return "degraded", details
         return "running", details
 
+
+
+def parse_compression(text: str, quality: int) -> tuple[str, str] | None:
+    """"zstd+jpeg" -> ("zstd", "jpeg"); "" -> None (raw frames). A bad value is a config error, named."""
+    if not text:
+        return None
+    depth, _, color = text.partition("+")
+    if depth not in DEPTH_CODECS or color not in COLOR_CODECS:
+        raise ValueError(f"camera compression {text!r}: expected DEPTH+COLOUR with DEPTH one of {DEPTH_CODECS} "
+                         f"and COLOUR one of {COLOR_CODECS}, e.g. 'zstd+jpeg'")
+    if color == "jpeg" and not 1 <= quality <= 95:
+        raise ValueError(f"camera jpeg_quality must be in 1..95, got {quality}")
+    return depth, color

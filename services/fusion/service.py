@@ -1,7 +1,8 @@
 """Fusion service: one capture round of the configured cameras -> one 2048-point clay cloud.
 
-Inputs: "camera/<name>/frames" (CameraFrame) per configured camera, and "camera/trigger" (Tick), which
-only advances event time. Outputs: "fusion/clay_cloud" (PointCloud, robot frame, metres, with
+Inputs: "camera/<name>/frames" (CameraFrame) per configured camera, or "camera/<name>/compressed"
+(CompressedCameraFrame, decoded here; a frame that does not decode is refused, logged, and the round goes on
+without it), and "camera/trigger" (Tick), which only advances event time. Outputs: "fusion/clay_cloud" (PointCloud, robot frame, metres, with
 source_frames = camera -> frame number, and flags) and, with publish_scene, "fusion/scene_cloud" (the
 cropped fused scene with colours). Queryable: "fusion/calibration" (CameraPosesRequest -> CameraPoses), the
 camera poses it fuses with, for viewers.
@@ -28,10 +29,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sculptbot.interfaces import CameraFrame, CameraPoses, CameraPosesRequest, PointCloud, Tick
-from sculptbot.runtime.service import Input, Output, Queryable, Service
+from sculptbot.interfaces.frames import CompressedCameraFrame, FrameCodecError, decompress_frame
+from sculptbot.runtime.service import Input, Output, Queryable, Refused, Service
 from services.fusion import DEFAULT_CALIBRATION, calibrate
 from services.fusion.pipeline import FusionError, Params, Stage, View, fuse
-from sculptbot.interfaces.topics import CAMERA_TRIGGER, CLAY_CLOUD, FUSION_CALIBRATION, SCENE_CLOUD, camera_frames
+from sculptbot.interfaces.topics import (CAMERA_TRIGGER, CLAY_CLOUD, FUSION_CALIBRATION, SCENE_CLOUD, camera_compressed,
+                                        camera_frames)
 
 
 class FusionService(Service):
@@ -70,6 +73,10 @@ class FusionService(Service):
         self.inputs = {f"frames/{cam}": Input(camera_frames(cam),
                                               handler=lambda ctx, msg, cam=cam: self.on_frame(ctx, cam, msg))
                        for cam in c.cameras}
+        # A camera with a codec sends its frames compressed (sculptbot/interfaces/frames.py): decoded here.
+        self.inputs.update({f"compressed/{cam}": Input(camera_compressed(cam),
+                                                       handler=lambda ctx, msg, cam=cam: self.on_compressed(ctx, cam, msg))
+                            for cam in c.cameras})
         # A trigger with no frames after it is how a round that lost every camera still times out.
         self.inputs["trigger"] = Input(c.trigger_topic, Tick, handler=lambda ctx, msg: self._expire(ctx))
         self.outputs = {"clay_cloud": Output(CLAY_CLOUD)}
@@ -88,6 +95,13 @@ class FusionService(Service):
         cams = list(self.config.cameras)
         return CameraPoses(cameras=cams, poses=np.stack([self.poses[c] for c in cams]),
                            source=self.config.calibration or "inline poses")
+
+    def on_compressed(self, ctx, cam: str, msg: CompressedCameraFrame) -> None:
+        try:
+            frame = decompress_frame(msg)
+        except FrameCodecError as exc:
+            raise Refused(f"compressed frame {msg.frame} from {cam}: {exc}") from None
+        self.on_frame(ctx, cam, frame.with_header(msg.header))
 
     def on_frame(self, ctx, cam: str, msg: CameraFrame) -> None:
         self._expire(ctx)

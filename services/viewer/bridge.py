@@ -30,6 +30,7 @@ import math
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from sculptbot.interfaces.frames import CompressedCameraFrame, FrameCodecError, decompress_frame
 from sculptbot.interfaces import (ArmState, CameraFrame, CameraPoses, PlannerChoice, PlanReply, PlanRequest,
                                   PointCloud, PredictReply, QueryTrace)
 from sculptbot.interfaces.cell import FINGER_HEIGHT, FINGER_THICK, FINGER_WIDTH
@@ -128,13 +129,18 @@ class Bridge:
             return topic[len(TRACE_PREFIX):] in TRACED
         if topic.startswith("_"):
             return False
-        return ((topic.startswith("camera/") and topic.endswith("/frames")) or topic in ("fusion/clay_cloud",
+        return ((topic.startswith("camera/") and topic.endswith(("/frames", "/compressed"))) or topic in ("fusion/clay_cloud",
                 "planner/state") or (topic.endswith("/state") and not topic.startswith(("world/", "planner/"))))
 
     def convert(self, topic: str, msg) -> list[tuple[str, object]]:
         ns = msg.header.stamp_ns
         if isinstance(msg, CameraFrame):
             return self.camera_frame(msg)
+        if isinstance(msg, CompressedCameraFrame):
+            try:
+                return self.camera_frame(decompress_frame(msg))
+            except FrameCodecError:
+                return []   # nothing to draw; fusion logs and refuses the same frame
         if isinstance(msg, PointCloud) and topic.endswith("clay_cloud"):
             return self.clay_cloud(msg, ns)
         if isinstance(msg, ArmState):

@@ -19,6 +19,13 @@ On-policy data (DAgger-style aggregation, issue 11): `--planner cem --weights MO
 planner itself instead of the oracle, with its own stop rule, so the transitions are the states that planner
 visits; `--first-trajectory` numbers them after another dataset's, and `train dynamics --data A,B` trains on
 both (services/model/dataset.py load).
+
+Demonstrations that reach their targets (issue 11, Table III retest): `--planner sequence` replays, toward
+`reachable/<shape>`, the stored grasp sequence that made that reachable target (services/planner/reachable.npz,
+`sculptbot targets reachable`): a demonstrator who knows a way to the shape. The first trajectory of each
+shape replays it exactly; the others jitter every action by --jitter standard deviations (--jitter 1 = 1.5 mm
+in x and y, 1 mm in z and d, 4 degrees in rz), so the set is not one path repeated. Collect at the fidelity the
+sequences were found at (the file records it), or the replay does not make the same clay.
 """
 from __future__ import annotations
 
@@ -33,6 +40,7 @@ from sculptbot.apps.dataset_file import FIELDS, DatasetFile
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
 
 SHAPES = ("cone", "cylinder", "line", "pyramid", "T", "X")
+JITTER_SD = np.array([0.0015, 0.0015, 0.001, 4.0, 0.001])   # --jitter 1: x, y, z, d in m, rz in degrees
 DEMO_FIELDS = FIELDS + ("target",)
 
 
@@ -46,7 +54,11 @@ def register_demo(csub) -> None:
                    help="oracle candidates per step, half Algorithm 1's, half random, all simulated (>= 2)")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--planner", default="oracle",
-                   help="the demonstrator: the oracle (default), or a learned planner (cem, random, ...: on-policy data)")
+                   help="the demonstrator: the oracle (default); 'sequence': replay each reachable target's stored "
+                        "grasps toward it; or a learned planner (cem, random, ...: on-policy data)")
+    d.add_argument("--jitter", type=float, default=1.0,
+                   help="with --planner sequence: action noise of every trajectory but each shape's first, in "
+                        "units of 1.5 mm (x, y), 1 mm (z, d), 4 degrees (rz)")
     d.add_argument("--planner-options", default=None, help="the planner's options as JSON (default: its own)")
     d.add_argument("--weights", default=None, help="the dynamics model a learned planner scores with")
     d.add_argument("--first-trajectory", type=int, default=0,
@@ -58,10 +70,55 @@ def register_demo(csub) -> None:
     d.set_defaults(func=cmd_collect_demo)
 
 
+def jittered(actions: np.ndarray, scale: float, rng: np.random.Generator) -> np.ndarray:
+    """The stored actions (K, 5) with Gaussian noise of `scale` x JITTER_SD, kept inside the paper's ranges."""
+    from services.model.dataset import ACTION_HI, ACTION_LO
+    a = np.asarray(actions, np.float64) + rng.standard_normal((len(actions), 5)) * JITTER_SD * scale
+    return np.clip(a, ACTION_LO, ACTION_HI)
+
+
+def sequence_job(cell, job: dict) -> dict:
+    """One replay of a reachable target's stored grasps (jittered unless job["jitter"] is 0), from the start
+    cylinder; the transitions are recorded as the oracle's are (runs in a cell worker)."""
+    from sculptbot.interfaces.chamfer import chamfer_scaled
+    from services.planner.targets import REACHABLE, REACHABLE_PREFIX, load_reachable_file
+    shape = job["target"][len(REACHABLE_PREFIX):]
+    stored = load_reachable_file(REACHABLE)[shape]
+    actions = stored["actions"]
+    if job["jitter"] > 0:
+        actions = jittered(actions, job["jitter"], np.random.default_rng([job["seed"], job["trajectory"]]))
+    target = stored["cloud"]
+    t0 = time.monotonic()
+    cell.reset()
+    cloud, _ = cell.observe()
+    gt = cell.ground_truth(2048, 0).surface
+    initial = chamfer_scaled(cloud.points, target)
+    transitions = []
+    for step, action in enumerate(actions):
+        result = cell.grasp(action, grasp_id=f"sequence:{job['trajectory']}:{step}")
+        if not result.ok:
+            raise RuntimeError(f"{job['target']} grasp {step}: {result.status}: {result.error}")
+        after, _ = cell.observe()
+        gt_next = cell.ground_truth(2048, 0).surface
+        transitions.append({"states": np.asarray(cloud.points, np.float32),
+                            "next_states": np.asarray(after.points, np.float32),
+                            "actions": np.asarray(result.executed, np.float64),
+                            "requested": np.asarray(action, np.float64),
+                            "trajectory": np.int32(job["trajectory"]), "step": np.int32(step),
+                            "gt_states": np.asarray(gt, np.float32), "gt_next": np.asarray(gt_next, np.float32),
+                            "target": job["target"]})
+        cloud, gt = after, gt_next
+    return {"transitions": transitions, "grasps": len(actions), "initial_cd": initial,
+            "final_cd": chamfer_scaled(cloud.points, target), "stop": "sequence_done",
+            "seconds": time.monotonic() - t0}
+
+
 def demo_job(cell, job: dict) -> dict:
     """One oracle trajectory from the start cylinder toward job["target"] (runs in a cell worker)."""
     from sculptbot.apps.episode import run_episode
     from services.planner.targets import load_target
+    if job.get("planner") == "sequence":
+        return sequence_job(cell, job)
     cell.reset()
     if job.get("planner", "oracle") == "oracle" and job.get("options") is None:
         n = int(job["samples"])
@@ -96,11 +153,24 @@ def cmd_collect_demo(args) -> int:
     first = args.first_trajectory
     done = {int(t) - first for t in dataset.done()}
     options = json.loads(args.planner_options) if args.planner_options else None
-    if args.planner != "oracle" and not args.weights:
+    if args.planner == "sequence":
+        from services.planner.targets import REACHABLE, REACHABLE_PREFIX, load_reachable_file
+        known = load_reachable_file(REACHABLE)
+        args.shapes = [s if s.startswith(REACHABLE_PREFIX) else REACHABLE_PREFIX + s for s in args.shapes]
+        missing = [s for s in args.shapes if s[len(REACHABLE_PREFIX):] not in known]
+        if missing:
+            raise SystemExit(f"collect demo: --planner sequence replays stored sequences; none for {missing} "
+                             f"(there are: {', '.join(known)})")
+        made_at = {known[s[len(REACHABLE_PREFIX):]]["fidelity"] for s in args.shapes}
+        if made_at != {args.fidelity}:
+            raise SystemExit(f"collect demo: the sequences were found at clay fidelity {sorted(made_at)}; "
+                             f"replaying them at --fidelity {args.fidelity} would not make the same clay")
+    elif args.planner != "oracle" and not args.weights:
         raise SystemExit(f"collect demo: --planner {args.planner} scores with a learned model: pass --weights FILE")
     jobs = [{"trajectory": first + t, "target": args.shapes[t % len(args.shapes)], "seed": int(args.seed) * 100003 + t,
              "max_grasps": args.max_grasps, "samples": args.samples, "stop": args.stop, "planner": args.planner,
-             "options": options} for t in range(total) if t not in done]
+             "options": options, "jitter": 0.0 if t < len(args.shapes) else args.jitter}
+            for t in range(total) if t not in done]
     print(f"collect demo: {total - len(jobs)} of {total} trajectories already in {args.out}", flush=True)
     if not 2 <= args.samples <= 64:
         raise SystemExit("collect demo: --samples must be in 2..64 (one geometric and one random at least; "

@@ -20,6 +20,8 @@ def register(sub) -> None:
     p.add_argument("--flush-interval", type=float, default=1.0,
                    help="seconds; after a kill -9 all but the last interval is in the file "
                         f"(max {MAX_FLUSH_INTERVAL_S})")
+    p.add_argument("--compression", default="zstd", choices=["zstd", "lz4", "none"],
+                   help="MCAP chunk compression (default zstd, level 3; readers need no flag)")
     p.add_argument("--queue-mb", type=int, default=256, help="memory for messages waiting to be written")
     p.add_argument("--viewable", action="store_true",
                    help="also write Foxglove channels (images, clouds, transforms, the grasp, CDs) beside the exact "
@@ -43,7 +45,8 @@ def cmd_record(args) -> int:
     if args.viewable:
         from sculptbot.apps.viewable import Viewable
         derive = Viewable()
-    rec = Recorder(bus, args.output, args.topics, args.flush_interval, args.queue_mb << 20, derive=derive)
+    rec = Recorder(bus, args.output, args.topics, args.flush_interval, args.queue_mb << 20, derive=derive,
+                   compression=args.compression)
     deadline = time.monotonic() + args.duration if args.duration is not None else None
     try:
         rec.start()
