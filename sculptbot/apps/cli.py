@@ -30,6 +30,7 @@ COMMANDS = {
     "planner": "sculptbot.apps.commands.planner",
     "targets": "sculptbot.apps.commands.targets",
     "chaos": "sculptbot.apps.commands.chaos",
+    "certs": "sculptbot.apps.commands.certs",
 }
 
 

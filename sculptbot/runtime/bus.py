@@ -106,7 +106,7 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
     conf.insert_json5("mode", json.dumps(cfg.mode))
     if cfg.connect:
         conf.insert_json5("connect/endpoints", json.dumps(cfg.connect))
-    if cfg.listen:
+    if cfg.listen and cfg.mode != "client":  # a client reaches everything through its router: it listens nowhere
         conf.insert_json5("listen/endpoints", json.dumps(cfg.listen))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
     # zenoh-ext advanced publishers (retained state, custodian.py) stamp their samples: they need timestamps.

@@ -27,6 +27,11 @@ Bus settings (in `bus`, `machines.NAME`): mode, connect, listen, config (a zenoh
 multicast_scouting. When no connect is given, processes connect to the router of this file (a wildcard
 listen address becomes 127.0.0.1), or to tcp/127.0.0.1:7447 with `router: false`.
 
+Security (`security: {certs: DIR}`, sculptbot/runtime/security.py): the router listens on tls/ endpoints with
+DIR/router.json5 (mutual TLS, access control by certificate name); every service and the custodian is a
+client of the router with the certificate of its identity (by kind: arm, camera, fusion, ...; `identity:` on
+an entry names another), so no process listens and everything passes the router's rules.
+
 With the router `up` starts the custodian (custodian.py), which keeps the services' retained state (the
 planner's choice, the world's clay) so that a restarted service carries on where it was.
 
@@ -58,6 +63,7 @@ from dataclasses import dataclass, field
 
 from sculptbot.runtime.bus import DEFAULT_ROUTER, BusConfig
 from sculptbot.runtime.launch_file import LaunchError, LaunchFile, load_launch, validate
+from sculptbot.runtime.security import KIND_IDENTITY
 
 __all__ = ["LaunchError", "LaunchFile", "load_launch", "validate", "plan", "bus_config", "check_services",
            "Supervisor", "Entry"]
@@ -88,9 +94,10 @@ def _connectable(endpoint: str) -> str:
 
 
 def tcp_address(endpoint: str) -> tuple[str, int] | None:
-    """("10.0.0.2", 7447) for "tcp/10.0.0.2:7447" (metadata after ? or # ignored); None for other protocols."""
+    """("10.0.0.2", 7447) for "tcp/10.0.0.2:7447" or "tls/..." (TLS runs over TCP; metadata after ? or #
+    ignored); None for other protocols."""
     proto, _, addr = _connectable(endpoint).partition("/")
-    if proto != "tcp":
+    if proto not in ("tcp", "tls"):
         return None
     addr = addr.split("?")[0].split("#")[0]
     host, _, port = addr.rpartition(":")
@@ -115,6 +122,15 @@ def bus_config(doc: LaunchFile, machine: str | None) -> BusConfig:
     return cfg
 
 
+def _secured(cfg: BusConfig, doc: LaunchFile, identity: str) -> BusConfig:
+    """With `security:`, a process is a client of the router (so the router's access control sees all it
+    does) over mutual TLS, with the certificate of its identity (sculptbot/runtime/security.py)."""
+    if doc.security is None:
+        return cfg
+    return dataclasses.replace(cfg, mode="client", listen=[],
+                               config_file=os.path.join(doc.security.certs, f"{identity}.json5"))
+
+
 def plan(doc: LaunchFile, machine: str | None = None, python: str = sys.executable) -> list[Entry]:
     """The processes `up` starts for `machine` (None: everything, one-host mode), router first."""
     router = doc.router
@@ -136,7 +152,9 @@ def plan(doc: LaunchFile, machine: str | None = None, python: str = sys.executab
             cmd += ["--listen", e]
         for e in router.connect:
             cmd += ["--connect", e]
-        if router.config:
+        if doc.security is not None:
+            cmd += ["--config", os.path.join(doc.security.certs, "router.json5")]
+        elif router.config:
             cmd += ["--config", router.config]
         if cfg.shared_memory is False:
             cmd.append("--no-shm")
@@ -144,7 +162,8 @@ def plan(doc: LaunchFile, machine: str | None = None, python: str = sys.executab
                              ready=next(filter(None, map(tcp_address, listen)), None), kind="router"))
     if router_here or (router is None and machine is None):
         # Keeps the services' retained state across their restarts (custodian.py): beside the router.
-        entries.append(Entry("custodian", base + ["custodian"] + cfg.to_args(), True, kind="custodian"))
+        entries.append(Entry("custodian", base + ["custodian"] + _secured(cfg, doc, "custodian").to_args(), True,
+                             kind="custodian"))
     for s in doc.services:
         if not _runs_on(s.machines, machine):
             continue  # with --machine, unlabelled entries are skipped too (see the module docstring)
@@ -152,7 +171,7 @@ def plan(doc: LaunchFile, machine: str | None = None, python: str = sys.executab
         cmd = base + ["run", s.kind, "--name", s.name]
         if config:
             cmd += ["--config-json", json.dumps(config, sort_keys=True)]
-        cmd += cfg.to_args() + list(s.args)
+        cmd += _secured(cfg, doc, s.identity or KIND_IDENTITY.get(s.kind, "")).to_args() + list(s.args)
         entries.append(Entry(s.name, cmd, s.restart, kind=s.kind))
     return entries
 

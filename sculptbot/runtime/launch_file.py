@@ -6,6 +6,8 @@ last of two equal keys silently; here a repeated key is an error too.
 """
 from __future__ import annotations
 
+import os
+
 import re
 from dataclasses import dataclass, field, fields, replace
 
@@ -55,15 +57,24 @@ class ServiceSpec:
     restart: bool = True
     args: tuple[str, ...] = ()
     where: str = ""  # "file:line" of the entry, for later error messages
+    identity: str | None = None  # with `security:`, the certificate it connects with (default: by kind)
 
     def full_config(self) -> dict:
         """The config the service is started with: `config`, plus `backend` when given."""
         return {**self.config, **({"backend": self.backend} if self.backend is not None else {})}
 
 
+@dataclass(frozen=True)
+class SecuritySpec:
+    """`security: {certs: DIR}`: every link mutual TLS with the certificates `sculptbot certs init DIR` made,
+    zenoh's access control in the router (sculptbot/runtime/security.py). DIR is relative to the file."""
+    certs: str
+
+
 @dataclass
 class LaunchFile:
     robot: str = "default"
+    security: SecuritySpec | None = None
     router: RouterSpec | None = field(default_factory=RouterSpec)  # None: `router: false`, one runs elsewhere
     bus: BusSettings = field(default_factory=BusSettings)
     machines: dict[str, BusSettings] = field(default_factory=dict)
@@ -204,7 +215,7 @@ def _router(value, path: str, parent) -> RouterSpec | None:
                       config=_optional_str(d.get("config"), sub("config")))
 
 
-SERVICE_KEYS = {"name", "kind", "backend", "config", "machine", "restart", "args"}
+SERVICE_KEYS = {"name", "kind", "backend", "config", "machine", "restart", "args", "identity"}
 
 
 def _service(value, i: int, path: str, parent) -> ServiceSpec:
@@ -228,12 +239,29 @@ def _service(value, i: int, path: str, parent) -> ServiceSpec:
                        config=dict(config or {}), machines=_strings(d.get("machine"), sub("machine")),
                        restart=_bool(d.get("restart", True), sub("restart")),
                        args=tuple(str(a) for a in _strings(d.get("args"), sub("args"))),
-                       where=f"{path}:{at.line}" if at.line else path)
+                       where=f"{path}:{at.line}" if at.line else path,
+                       identity=_optional_str(d.get("identity"), sub("identity")))
+
+
+def _security(value, path: str, parent) -> SecuritySpec | None:
+    if value is None:
+        return None
+    at = _At(path, parent, "security", "security")
+    d = _mapping_of(value, {"certs"}, at)
+    certs = _optional_str(d.get("certs"), _At(path, d, "certs", "security.certs"))
+    if not certs:
+        raise at.error("needs certs: the folder `sculptbot certs init DIR --machines ...` made")
+    base = os.path.dirname(os.path.abspath(path)) if os.path.exists(path) else os.getcwd()
+    folder = certs if os.path.isabs(certs) else os.path.join(base, certs)
+    if not os.path.exists(os.path.join(folder, "ca.pem")):
+        raise _At(path, d, "certs", "security.certs").error(
+            f"{folder} holds no ca.pem: make it with `sculptbot certs init {certs} --machines NAME=ADDRESS ...`")
+    return SecuritySpec(certs=folder)
 
 
 def validate(doc, where: str = "launch file") -> LaunchFile:
     """A parsed YAML document (or a plain dict) as a LaunchFile; LaunchError on the first problem."""
-    top = _mapping_of(doc, {"robot", "router", "bus", "machines", "services"}, _At(where, doc))
+    top = _mapping_of(doc, {"robot", "router", "bus", "machines", "services", "security"}, _At(where, doc))
     robot = top.get("robot", "default")
     if not isinstance(robot, (str, int)) or isinstance(robot, bool) or not NAME.fullmatch(str(robot)):
         raise _At(where, top, "robot", "robot").error(f"bad robot name {robot!r} (letters, digits, _ . -)")
@@ -253,6 +281,32 @@ def validate(doc, where: str = "launch file") -> LaunchFile:
                               f"{seen[spec.name]})")
         seen[spec.name] = spec.where
         services.append(spec)
-    return LaunchFile(robot=str(robot), router=_router(top.get("router"), where, top),
+    security = _security(top.get("security"), where, top)
+    router = _router(top.get("router"), where, top)
+    if security is not None:
+        _check_secured(router, services, security, where, top)
+    return LaunchFile(robot=str(robot), router=router, security=security,
                       bus=_bus(top.get("bus"), where, top, "bus", "bus"), machines=machines, services=services,
                       path=where)
+
+
+def _check_secured(router: RouterSpec | None, services: list[ServiceSpec], security: SecuritySpec, where: str,
+                   top) -> None:
+    """With security, the router listens on tls/ endpoints only, and every service has a certificate."""
+    from sculptbot.runtime.security import KIND_IDENTITY
+    at = _At(where, top, "router", "router")
+    if router is not None:
+        plain = [e for e in (router.listen or ("tcp/127.0.0.1:7447",)) if not e.startswith("tls/")]
+        if plain:
+            raise at.error(f"with security every link is TLS: listen on tls/ endpoints, not {plain}")
+        if router.config:
+            raise at.error("with security the router's zenoh config is the certs folder's router.json5; "
+                           "drop router.config")
+    for s in services:
+        identity = s.identity or KIND_IDENTITY.get(s.kind)
+        if identity is None:
+            raise LaunchError(f"{s.where}: {s.name}: with security it needs an identity (kind {s.kind!r} has no "
+                              "default): add `identity: NAME`, a certificate in the certs folder")
+        if not os.path.exists(os.path.join(security.certs, f"{identity}.json5")):
+            raise LaunchError(f"{s.where}: {s.name}: no certificate for identity {identity!r} in {security.certs} "
+                              f"(`sculptbot certs init` with --identities {identity})")

@@ -1,0 +1,42 @@
+"""`sculptbot certs init DIR --machines NAME=ADDRESS,...`: the CA, certificates and zenoh configs of a secured
+cell (sculptbot/runtime/security.py). A launch file with `security: {certs: DIR}` uses them."""
+from __future__ import annotations
+
+
+def register(sub) -> None:
+    p = sub.add_parser("certs", help="certificates for secured links (mutual TLS and access control)")
+    csub = p.add_subparsers(dest="what", required=True, metavar="WHAT")
+    i = csub.add_parser("init", help="make a CA, one certificate per identity, and their zenoh configs")
+    i.add_argument("folder")
+    i.add_argument("--machines", nargs="+", default=[], metavar="NAME[=ADDRESS,...]",
+                   help="the cell's machines: their names and addresses go in every certificate (the router "
+                        "may run on any of them), e.g. vision-pc=10.0.0.2 arm-pc=10.0.0.3")
+    i.add_argument("--identities", nargs="+", default=[], metavar="NAME",
+                   help="identities beyond the standard ones (router, client, planner, arm, camera, ...)")
+    i.set_defaults(func=cmd_init)
+
+
+def cmd_init(args) -> int:
+    import re
+
+    from sculptbot.runtime import security
+    machines = {}
+    for m in args.machines:
+        name, _, addresses = m.partition("=")
+        if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
+            raise ValueError(f"--machines {m!r}: a machine is NAME or NAME=ADDRESS[,ADDRESS...]")
+        machines[name] = [a for a in addresses.split(",") if a]
+    for ident in args.identities:
+        if not re.fullmatch(r"[A-Za-z0-9_.-]+", ident):
+            raise ValueError(f"--identities {ident!r}: letters, digits, _ . - only (it is a file name)")
+    identities = tuple(dict.fromkeys(security.IDENTITIES + tuple(args.identities)))
+    try:
+        written = security.init(args.folder, machines, identities)
+    except FileExistsError as exc:
+        raise SystemExit(f"certs init: {exc}") from None
+    print(f"certs init: wrote {len(written)} files to {args.folder}: ca.pem (keep ca-key.pem off the cell), "
+          f"{len(identities)} identities ({', '.join(identities)}), router.json5 and one <identity>.json5 each.\n"
+          f"In the launch file: `security: {{certs: {args.folder}}}` and a tls/ router endpoint; a client "
+          f"(sculptbot sculpt, record, ...): --mode client --connect tls/HOST:7447 --config "
+          f"{args.folder}/client.json5 (recorder.json5 for a recorder).")
+    return 0

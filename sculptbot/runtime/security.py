@@ -1,0 +1,159 @@
+"""Secured links: a certificate authority, one certificate per identity, and the zenoh configs that use them.
+
+`sculptbot certs init DIR --machines vision-pc=10.0.0.2 arm-pc=10.0.0.3` (sculptbot/apps/commands/certs.py)
+makes, with the `cryptography` package:
+
+- `ca.pem` / `ca-key.pem`: the authority (keep the key off the cell's machines: whoever holds it can mint
+  identities);
+- per identity (IDENTITIES, and any `--identities` added), `<name>.pem` / `<name>-key.pem`: an ECDSA P-256
+  certificate with common name = the identity, valid for the machines' names and addresses, localhost and
+  127.0.0.1 (every certificate may serve as the router's);
+- per identity, `<name>.json5`: the zenoh config of a client with that identity (mutual TLS to the router);
+  `router.json5`: the router's (mutual TLS on its listen endpoints, and the access-control rules below).
+
+Access control (zenoh's own, enforced by the router on what it receives; every service of a secured cell is a
+client of the router, so nothing bypasses it). Zenoh lets everything through by default, and these denials,
+matched by certificate common name, say who may not do what:
+
+- queries to `arm/grasp` and the world's commands (reset, squeeze, snapshots, calibration object): only the
+  `planner` and `client` identities (the sculpt client, `sculptbot sculpt`, the experiments) may;
+- a `camera` may publish nothing but camera topics and the runtime's own (heartbeats, service info, traces);
+- a `viewer` or `recorder` may only subscribe: no puts on the cell's topics, no queries to the arm, world or
+  planner (reading the fusion's camera poses and the model's predictions stays allowed: they change nothing).
+
+A peer without a certificate from the CA does not get a TLS session with the router at all.
+"""
+from __future__ import annotations
+
+import datetime
+import ipaddress
+import json
+import os
+
+IDENTITIES = ("router", "client", "planner", "arm", "camera", "fusion", "model", "world", "viewer", "recorder",
+              "custodian")
+COMMANDERS = ("planner", "client")
+OBSERVERS = ("viewer", "recorder")
+# The service kind -> its identity (a launch file's entry may name another with `identity:`).
+KIND_IDENTITY = {"arm": "arm", "camera": "camera", "fusion": "fusion", "model": "model", "planner": "planner",
+                 "world": "world", "viewer": "viewer", "custodian": "custodian"}
+COMMANDS = ("arm/grasp", "world/reset", "world/squeeze", "world/snapshot/save", "world/snapshot/restore",
+            "world/calibration_object/place", "world/calibration_object/remove")
+CELL_TOPICS = ("camera", "arm", "fusion", "planner", "model", "world")
+VALID_DAYS = 3650
+
+
+def _ns(key: str) -> str:
+    return f"sculptbot/*/{key}"
+
+
+def acl_config() -> dict:
+    """The router's access_control section (see the module docstring)."""
+    others = [i for i in IDENTITIES if i not in COMMANDERS and i != "router"]
+    everywhere_but_camera = [_ns(f"{t}/**") for t in CELL_TOPICS if t != "camera"]
+    rules = [
+        {"id": "commands", "permission": "deny", "flows": ["ingress"], "messages": ["query"],
+         "key_exprs": [_ns(c) for c in COMMANDS]},
+        {"id": "camera-publishes-frames-only", "permission": "deny", "flows": ["ingress"],
+         "messages": ["put", "delete"], "key_exprs": everywhere_but_camera + [_ns("camera/trigger")]},
+        {"id": "observers-only-subscribe", "permission": "deny", "flows": ["ingress"],
+         "messages": ["put", "delete"], "key_exprs": [_ns(f"{t}/**") for t in CELL_TOPICS]},
+        {"id": "observers-do-not-command", "permission": "deny", "flows": ["ingress"], "messages": ["query"],
+         "key_exprs": [_ns("arm/**"), _ns("world/**"), _ns("planner/**")]},
+    ]
+    subjects = [{"id": name, "cert_common_names": [name]} for name in IDENTITIES]
+    policies = [{"rules": ["commands"], "subjects": others},
+                {"rules": ["camera-publishes-frames-only"], "subjects": ["camera"]},
+                {"rules": ["observers-only-subscribe", "observers-do-not-command"], "subjects": list(OBSERVERS)}]
+    return {"enabled": True, "default_permission": "allow", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+def _tls(folder: str, name: str, listen: bool) -> dict:
+    path = lambda f: os.path.join(os.path.abspath(folder), f)  # noqa: E731
+    tls = {"root_ca_certificate": path("ca.pem"), "enable_mtls": True, "verify_name_on_connect": True,
+           "connect_certificate": path(f"{name}.pem"), "connect_private_key": path(f"{name}-key.pem")}
+    if listen:
+        tls.update(listen_certificate=path(f"{name}.pem"), listen_private_key=path(f"{name}-key.pem"))
+    return tls
+
+
+CONNECT_TIMEOUT_MS = 60_000
+
+
+def client_config(folder: str, name: str) -> dict:
+    # A client needs its router: it waits up to a minute for it (a router restarting, a cell starting up), then
+    # fails with zenoh's "Unable to connect" (zenoh's default for clients is to fail at once).
+    return {"transport": {"link": {"tls": _tls(folder, name, listen=False)}},
+            "connect": {"timeout_ms": {"client": CONNECT_TIMEOUT_MS}}}
+
+
+def router_config(folder: str) -> dict:
+    return {"transport": {"link": {"tls": _tls(folder, "router", listen=True)}}, "access_control": acl_config()}
+
+
+def init(folder: str, machines: dict[str, list[str]], identities: tuple[str, ...] = IDENTITIES) -> list[str]:
+    """Write the CA, every identity's certificate, key and client config, and router.json5. machines: name ->
+    its addresses (hostnames or IPs), all put in every certificate. Returns the files written. Refuses to
+    overwrite an existing CA (that would orphan every certificate it signed)."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    os.makedirs(folder, exist_ok=True)
+    if os.path.exists(os.path.join(folder, "ca.pem")):
+        raise FileExistsError(f"{folder}/ca.pem exists: a new CA would orphan the certificates it signed "
+                              "(use another folder, or delete the old one first)")
+    now = datetime.datetime.now(datetime.timezone.utc)
+    start, end = now - datetime.timedelta(minutes=5), now + datetime.timedelta(days=VALID_DAYS)
+
+    def key():
+        return ec.generate_private_key(ec.SECP256R1())
+
+    def write(name: str, data: bytes, private: bool = False) -> str:
+        path = os.path.join(folder, name)
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600 if private else 0o644)
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        return path
+
+    def pem_key(k) -> bytes:
+        return k.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                               serialization.NoEncryption())
+
+    ca_key = key()
+    ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "sculptbot cell CA")])
+    ca = (x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name).public_key(ca_key.public_key())
+          .serial_number(x509.random_serial_number()).not_valid_before(start).not_valid_after(end)
+          .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+          .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
+                                       content_commitment=False, key_encipherment=False, data_encipherment=False,
+                                       key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
+          .sign(ca_key, hashes.SHA256()))
+    written = [write("ca.pem", ca.public_bytes(serialization.Encoding.PEM)), write("ca-key.pem", pem_key(ca_key), True)]
+    alt = [x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]
+    for machine, addresses in machines.items():
+        alt.append(x509.DNSName(machine))
+        for a in addresses:
+            try:
+                alt.append(x509.IPAddress(ipaddress.ip_address(a)))
+            except ValueError:
+                alt.append(x509.DNSName(a))
+    for name in identities:
+        k = key()
+        cert = (x509.CertificateBuilder()
+                .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
+                .issuer_name(ca_name).public_key(k.public_key()).serial_number(x509.random_serial_number())
+                .not_valid_before(start).not_valid_after(end)
+                .add_extension(x509.SubjectAlternativeName(alt), critical=False)
+                .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+                .add_extension(x509.ExtendedKeyUsage([x509.oid.ExtendedKeyUsageOID.SERVER_AUTH,
+                                                      x509.oid.ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
+                .sign(ca_key, hashes.SHA256()))
+        written += [write(f"{name}.pem", cert.public_bytes(serialization.Encoding.PEM)),
+                    write(f"{name}-key.pem", pem_key(k), True)]
+        if name != "router":
+            written.append(write(f"{name}.json5", json.dumps(client_config(folder, name), indent=2).encode()))
+    written.append(write("router.json5", json.dumps(router_config(folder), indent=2).encode()))
+    return written

@@ -1,0 +1,183 @@
+"""A secured cell across two network namespaces (as tests/test_multihost.py): `security:` in the launch file,
+certificates from `sculptbot certs init`. Host a runs the router (tls/ only, zenoh access control), the
+simulated world and the arm; host b an adder service and a recorder, both clients over mutual TLS. From b: a
+peer without a certificate cannot connect; the camera identity's grasp is denied and never reaches the arm;
+the client identity's grasp runs; the recording made across the secured link passes `replay --check`."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import textwrap
+
+import pytest
+
+from sculptbot.apps import cli
+from sculptbot.runtime.messages import decode
+from sculptbot.runtime.recordings import iter_messages
+from tests.conftest import ROOT, stop
+from tests.test_multihost import ADDR_A, NS_A, NS_B, in_ns, two_hosts  # noqa: F401  (two_hosts: the fixture)
+
+ROUTER = f"tls/{ADDR_A}:7447"
+
+PROBE = """
+import json, sys, time
+import numpy as np
+from sculptbot.runtime.bus import Bus, BusConfig, QueryError
+from sculptbot.interfaces import GraspRequest, GraspResult, Numbers, Total
+robot, router, certs = sys.argv[1:4]
+
+def bus(identity):
+    return Bus(BusConfig(robot=robot, mode="client", connect=[router], config_file=f"{certs}/{identity}.json5",
+                         shared_memory=False))
+
+open(f"{certs}/nobody.json5", "w").write(json.dumps({"transport": {"link": {"tls": {
+    "root_ca_certificate": f"{certs}/ca.pem"}}}}))      # trusts the router, has no certificate of its own
+for endpoint, identity in ((router, "nobody"), (router.replace("tls/", "tcp/"), "nobody")):
+    try:
+        Bus(BusConfig(robot=robot, mode="client", connect=[endpoint], config_file=f"{certs}/{identity}.json5",
+                      shared_memory=False)).close()
+        print("connected without a certificate", endpoint, flush=True)
+    except Exception as exc:
+        print("refused", endpoint.split("/")[0], type(exc).__name__, flush=True)
+
+grasp = GraspRequest(action=np.array([0.6, 0.0, 0.235, 0.0, 0.03]))
+with bus("client") as client:
+    deadline = time.monotonic() + 150
+    while True:   # the adder (host b) and the arm (host a) are up when both answer
+        try:
+            total = client.query("demo/sum", Numbers(values=np.array([2.0, 3.5])), Total, timeout=3).total
+            break
+        except QueryError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.5)
+    print("sum", total, flush=True)
+    while not client.live_services() or "arm" not in {s for s, _ in client.live_services()}:
+        if time.monotonic() > deadline:
+            raise SystemExit("the arm never came up")
+        time.sleep(0.5)
+    for _ in range(20):
+        try:
+            result = client.query("arm/grasp", grasp, GraspResult, timeout=60)
+            break
+        except QueryError:   # the arm's robot link may still be starting
+            time.sleep(2)
+    print("client grasp", result.status, flush=True)
+    print("client", client.instance, flush=True)
+    with bus("camera") as camera:   # the arm is up and serving: a refusal now is the router's
+        print("camera", camera.instance, flush=True)
+        time.sleep(1.0)
+        try:
+            camera.query("arm/grasp", grasp, GraspResult, timeout=8)
+            print("camera grasp ANSWERED", flush=True)
+        except QueryError as exc:
+            print("camera grasp denied", flush=True)
+"""
+
+
+@pytest.mark.slow
+def test_a_secured_cell_lets_only_authorised_identities_command_the_arm(two_hosts, tmp_path):  # noqa: F811
+    robot = f"sec{os.getpid()}"
+    certs = tmp_path / "certs"
+    assert cli.main(["certs", "init", str(certs), "--machines", f"a={ADDR_A}"]) == 0
+    launch = tmp_path / "secured.yaml"
+    launch.write_text(textwrap.dedent(f"""
+        robot: {robot}
+        security: {{certs: certs}}
+        router: {{listen: [{ROUTER}], machine: a}}
+        bus: {{no_shm: true}}
+        services:
+          - {{name: world, kind: world, machine: a, config: {{fidelity: fast, robot_host: 127.0.0.2}}}}
+          - name: arm
+            kind: arm
+            backend: franky
+            machine: a
+            config: {{host: 127.0.0.2, dynamics_factor: 0.5, gripper_speed: 0.1, realtime: ignore}}
+          - {{name: adder, kind: adder, machine: b, identity: fusion}}
+    """))
+    rec = tmp_path / "secured.mcap"
+    logs = {k: open(tmp_path / f"{k}.log", "w+") for k in ("a", "b", "rec")}
+    procs = [subprocess.Popen(in_ns(ns, "-m", "sculptbot", "up", str(launch), "--machine", m), cwd=ROOT,
+                              stdout=logs[m], stderr=subprocess.STDOUT, text=True)
+             for ns, m in ((NS_A, "a"), (NS_B, "b"))]
+    recorder = subprocess.Popen(in_ns(NS_B, "-m", "sculptbot", "record", "-o", str(rec), "--robot", robot,
+                                      "--mode", "client", "--connect", ROUTER, "--config", str(certs / "recorder.json5"),
+                                      "--no-shm"), cwd=ROOT, stdout=logs["rec"], stderr=subprocess.STDOUT, text=True)
+    try:
+        probe = subprocess.run(in_ns(NS_B, "-c", PROBE, robot, ROUTER, str(certs)), cwd=ROOT, capture_output=True,
+                               text=True, timeout=300)
+        lines = probe.stdout.splitlines()
+        assert probe.returncode == 0, probe.stdout + probe.stderr
+        assert lines[:2] == ["refused tls ZError", "refused tcp ZError"], lines   # no certificate, no session
+        assert "sum 5.5" in lines and "camera grasp denied" in lines and "client grasp executed" in lines, lines
+    finally:
+        recorder.send_signal(signal.SIGINT)
+        recorder.wait(60)
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in procs + [recorder]:
+            if p.poll() is None:
+                p.wait(60)
+            stop(p)
+        text = {}
+        for k, log in logs.items():
+            log.seek(0)
+            text[k] = log.read()
+            log.close()
+    # The arm never saw the camera's query: every grasp request it traced is the client's (the first ones
+    # may be answered with an error while the arm's link to the robot starts), and the last one ran.
+    who = dict(line.split() for line in lines if line.startswith(("client ", "camera ")) and "grasp" not in line)
+    traces = [decode(r.payload) for r in iter_messages(str(rec), ["_trace/arm/grasp"])]
+    assert {t.request_source for t in traces if t.role == "request"} == {who["client"]}, (traces, text)
+    assert who["camera"] != who["client"] and traces[-1].role == "reply", traces
+    # The recording made over the secured link re-executes exactly.
+    assert cli.main(["replay", str(rec), "--check", "adder"]) == 0, text
+
+
+def _launch(tmp_path, body: str):
+    from sculptbot.runtime.launch import load_launch
+    path = tmp_path / "cell.yaml"
+    path.write_text(textwrap.dedent(body))
+    return load_launch(str(path))
+
+
+def test_a_secured_launch_file_makes_every_process_a_tls_client_and_checks_what_it_needs(tmp_path):
+    from sculptbot.runtime.launch import LaunchError, plan
+    from sculptbot.runtime.security import acl_config
+    with pytest.raises(LaunchError, match=r"cell.yaml:2: security.certs: .*holds no ca.pem: make it with"):
+        _launch(tmp_path, """
+            security: {certs: nowhere}
+        """)
+    assert cli.main(["certs", "init", str(tmp_path / "certs")]) == 0
+    with pytest.raises(SystemExit, match="ca.pem exists"):          # a second CA would orphan the first's
+        cli.main(["certs", "init", str(tmp_path / "certs")])
+    with pytest.raises(LaunchError, match=r"router: with security every link is TLS: .*tcp/127.0.0.1:7447"):
+        _launch(tmp_path, """
+            security: {certs: certs}
+            router: {listen: [tcp/127.0.0.1:7447]}
+        """)
+    with pytest.raises(LaunchError, match=r"cell.yaml:5: ticker: with security it needs an identity"):
+        _launch(tmp_path, """
+            security: {certs: certs}
+            router: {listen: [tls/127.0.0.1:7447]}
+            services:
+              - {name: ticker, kind: ticker}
+        """)
+    doc = _launch(tmp_path, """
+        security: {certs: certs}
+        router: {listen: [tls/0.0.0.0:7447]}
+        services:
+          - {name: cam0, kind: camera, backend: sim}
+          - {name: ticker, kind: ticker, identity: planner}
+    """)
+    entries = {e.name: e.cmd for e in plan(doc)}
+    assert entries["router"][-2:] == ["--config", str(tmp_path / "certs" / "router.json5")]
+    for name, identity in (("cam0", "camera"), ("ticker", "planner"), ("custodian", "custodian")):
+        cmd = " ".join(entries[name])
+        assert "--mode client --connect tls/127.0.0.1:7447" in cmd and "--listen" not in cmd, cmd
+        assert f"--config {tmp_path / 'certs' / identity}.json5" in cmd, cmd
+    rules = {p["subjects"][0]: p["rules"] for p in acl_config()["policies"]}
+    assert "planner" not in sum((p["subjects"] for p in acl_config()["policies"]), [])   # the planner commands
+    assert rules["camera"] == ["camera-publishes-frames-only"]
