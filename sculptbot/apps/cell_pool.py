@@ -61,10 +61,16 @@ def _run(fn, cell, job: dict):
         return job, {"error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc(limit=5)}
 
 
-def run_jobs(jobs: list[dict], job_fn: str, workers: int = 1, cell_kwargs: dict | None = None):
-    """Yield (job, result) as each job finishes."""
+def run_jobs(jobs: list[dict], job_fn: str, workers: int = 1, cell_kwargs: dict | None = None,
+             ray: str | None = None):
+    """Yield (job, result) as each job finishes. ray: a Ray address ("local", "auto", "ray://..."): the jobs
+    run on Ray actors instead (sculptbot/apps/ray_pool.py; workers = actors, 0 for one per cluster CPU)."""
     kwargs = dict(cell_kwargs or {})
     if not jobs:
+        return
+    if ray is not None:
+        from sculptbot.apps.ray_pool import run_jobs_on_ray
+        yield from run_jobs_on_ray(jobs, job_fn, ray, workers, kwargs)
         return
     if workers <= 1:
         from sculptbot.apps.local_cell import LocalCell

@@ -49,7 +49,11 @@ class DatasetFile:
             if arrays:
                 order = np.lexsort((arrays["step"], arrays["trajectory"]))
                 arrays = {k: v[order] for k, v in arrays.items()}
-            arrays.update({f"finished_{k}": np.asarray(v) for k, v in self.finished.items()})
+            finished = {k: np.asarray(v) for k, v in self.finished.items()}
+            if "trajectory" in finished:   # in trajectory order, not the order workers finished them in
+                order = np.argsort(finished["trajectory"], kind="stable")
+                finished = {k: v[order] for k, v in finished.items()}
+            arrays.update({f"finished_{k}": v for k, v in finished.items()})
             os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
             fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(self.path)), suffix=".npz")
             os.close(fd)

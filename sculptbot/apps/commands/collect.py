@@ -56,6 +56,9 @@ def register(sub) -> None:
     r.add_argument("--no-progress", action="store_true")
     r.add_argument("--in-process", action="store_true", help="in-process simulated cells, no bus (data at scale)")
     r.add_argument("--workers", type=int, default=1, help="with --in-process: cells in parallel, one process each")
+    r.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help="run the cells as Ray actors: no ADDRESS starts Ray here, 'auto' joins this machine's "
+                        "cluster, ray://HEAD:10001 connects to one (--workers: actors, 0 = one per cluster CPU)")
     r.add_argument("--fidelity", default="fast", help="with --in-process: the clay fidelity")
     r.add_argument("--warmup", type=int, default=0,
                    help="odd trajectories start after this many unrecorded random grasps (sculpted states)")
@@ -157,7 +160,7 @@ def _in_process(args) -> int:
     from tqdm import tqdm
 
     from sculptbot.apps.cell_pool import run_jobs
-    if not 1 <= args.workers <= 64 or args.warmup < 0 or args.shard_trajectories < 0:
+    if not (0 if args.ray else 1) <= args.workers <= 64 or args.warmup < 0 or args.shard_trajectories < 0:
         raise SystemExit("collect: --workers must be in 1..64, --warmup and --shard-trajectories >= 0")
     shard = args.shard_trajectories
 
@@ -180,7 +183,7 @@ def _in_process(args) -> int:
     failures = 0
     with tqdm(total=len(jobs), desc="trajectories", disable=args.no_progress) as bar:
         for job, result in run_jobs(jobs, "sculptbot.apps.commands.collect:random_job", args.workers,
-                                    {"fidelity": args.fidelity, "weights": {}}):
+                                    {"fidelity": args.fidelity, "weights": {}}, ray=args.ray):
             if "error" in result:
                 failures += 1
                 print(f"collect: trajectory {job['trajectory']} failed: {result['error']}", file=sys.stderr, flush=True)
@@ -197,6 +200,8 @@ def cmd_collect_random(args) -> int:
     from tqdm import tqdm
     if args.in_process:
         return _in_process(args)
+    if args.ray:
+        raise SystemExit("collect random: --ray runs in-process cells on Ray actors: add --in-process")
 
     from sculptbot.apps.cell import Cell
     dataset = DatasetFile(args.out, args.grasps)

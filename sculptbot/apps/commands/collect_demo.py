@@ -64,6 +64,9 @@ def register_demo(csub) -> None:
     d.add_argument("--first-trajectory", type=int, default=0,
                    help="number trajectories from here (to aggregate with a dataset whose ids are below it)")
     d.add_argument("--workers", type=int, default=1, help="simulated cells in parallel (one process each)")
+    d.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help="run the cells as Ray actors: no ADDRESS starts Ray here, 'auto' joins this machine's "
+                        "cluster, ray://HEAD:10001 connects to one (--workers: actors, 0 = one per cluster CPU)")
     add_progress_arg(d)
     d.add_argument("--fidelity", default="default", help="clay fidelity of the simulated world")
     d.add_argument("--out", default=os.path.join(ROOT, "data", "demo.npz"))
@@ -185,7 +188,7 @@ def cmd_collect_demo(args) -> int:
     progress = bar(len(jobs), "collect demo", wanted(args), unit="trajectory")
     for job, result in run_jobs(jobs, "sculptbot.apps.commands.collect_demo:demo_job", args.workers,
                                 {"fidelity": args.fidelity, "max_grasps": args.max_grasps,
-                                 "weights": {"model": args.weights} if args.weights else {}}):
+                                 "weights": {"model": args.weights} if args.weights else {}}, ray=args.ray):
         progress.update()
         if "error" in result:
             failures += 1

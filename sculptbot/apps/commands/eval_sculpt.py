@@ -35,6 +35,9 @@ def register_sculpt(esub) -> None:
     p.add_argument("--oracle-keep", type=int, default=5,
                    help="candidates the oracle simulates per step (the random-data model's best of 2535)")
     p.add_argument("--workers", type=int, default=1, help="simulated cells in parallel (one process each)")
+    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help="run the cells as Ray actors: no ADDRESS starts Ray here, 'auto' joins this machine's "
+                        "cluster, ray://HEAD:10001 connects to one (--workers: actors, 0 = one per cluster CPU)")
     add_progress_arg(p)
     p.add_argument("--fidelity", default="fast",
                    help="clay fidelity of the simulated world (fast: as reports/sculpt was made; or default)")
@@ -121,7 +124,8 @@ def cmd_eval_sculpt(args) -> int:
                        "max_grasps": args.max_grasps}
         t0 = time.monotonic()
         progress = bar(len(jobs), "eval sculpt", wanted(args), unit="run")
-        for job, result in run_jobs(jobs, "sculptbot.apps.commands.eval_sculpt:eval_job", args.workers, cell_kwargs):
+        for job, result in run_jobs(jobs, "sculptbot.apps.commands.eval_sculpt:eval_job", args.workers, cell_kwargs,
+                                    ray=args.ray):
             progress.update()
             if "error" in result:
                 failures += 1

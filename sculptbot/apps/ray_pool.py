@@ -1,0 +1,59 @@
+"""The cell pool on a Ray cluster (`--ray [ADDRESS]` of `collect random --in-process`, `collect demo` and
+`eval sculpt`): each Ray actor holds one in-process simulated cell (sculptbot/apps/local_cell.py), as a
+worker process of sculptbot/apps/cell_pool.py does, and runs jobs on it one after another.
+
+ADDRESS: "local" (no address given) starts a Ray instance on this machine; "auto" joins the cluster this
+machine is part of (`ray start --address HEAD:6379` on each node first); "ray://HEAD:10001" connects as a
+client. Every node needs this checkout and its environment installed the same way (`pip install -e
+'.[cluster]'`). Results do not depend on where a job ran: a job's data follow from its seeds, each cell is
+reset per job, and the output files order what they store (sculptbot/apps/dataset_file.py).
+Ray is optional (`pip install '.[cluster]'`; `make test` installs it) and imported only here.
+"""
+from __future__ import annotations
+
+
+class CellActor:
+    """One cell; `run(job)` -> (job, result) as cell_pool's workers give them (a failed job gives
+    {"error": ...}, and the next job gets a new cell)."""
+
+    def __init__(self, job_fn: str, cell_kwargs: dict):
+        from sculptbot.apps.cell_pool import _resolve
+        from sculptbot.apps.local_cell import LocalCell
+        self.fn, self.kwargs = _resolve(job_fn), cell_kwargs
+        self.cell = LocalCell(**cell_kwargs)
+
+    def run(self, job: dict):
+        from sculptbot.apps.cell_pool import _run
+        from sculptbot.apps.local_cell import LocalCell
+        job, result = _run(self.fn, self.cell, job)
+        if "error" in result:
+            self.cell.close()
+            self.cell = LocalCell(**self.kwargs)
+        return job, result
+
+
+def _ray():
+    try:
+        import ray
+    except ImportError:
+        raise SystemExit("--ray needs Ray: pip install -e '.[cluster]' (make test installs it)") from None
+    return ray
+
+
+def run_jobs_on_ray(jobs: list[dict], job_fn: str, address: str, actors: int, cell_kwargs: dict):
+    """Yield (job, result) as each job finishes, over `actors` Ray actors (one CPU and one cell each)."""
+    ray = _ray()
+    from ray.util import ActorPool
+    started_here = not ray.is_initialized()
+    if started_here:
+        ray.init(address=None if address == "local" else address, include_dashboard=False,
+                 log_to_driver=False, configure_logging=False)
+    try:
+        kwargs = {**cell_kwargs, "threads": 1}
+        remote = ray.remote(num_cpus=1, max_restarts=0)(CellActor)
+        n = max(1, min(actors or int(ray.cluster_resources().get("CPU", 1)), len(jobs)))
+        pool = ActorPool([remote.remote(job_fn, kwargs) for _ in range(n)])
+        yield from pool.map_unordered(lambda actor, job: actor.run.remote(job), jobs)
+    finally:
+        if started_here:
+            ray.shutdown()

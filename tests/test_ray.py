@@ -1,0 +1,40 @@
+"""Ray for the big jobs (sculptbot/apps/ray_pool.py): the same seeds give the same data, array for array and
+byte for byte, whether the trajectories ran in this process's cell pool or on Ray actors (a local Ray
+instance of 2 CPUs, as a cluster of one node)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sculptbot.apps import cli
+
+pytestmark = pytest.mark.slow
+ray = pytest.importorskip("ray", reason="Ray is the optional [cluster] extra (make test installs it)")
+
+
+def _arrays(path):
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+def test_collect_on_ray_gives_the_same_data_as_the_local_pool(tmp_path):
+    common = ["collect", "random", "--in-process", "--trajectories", "3", "--grasps", "1", "--warmup", "1",
+              "--seed", "4", "--fidelity", "fast", "--no-progress"]
+    assert cli.main(common + ["--workers", "1", "--out", str(tmp_path / "pool.npz")]) == 0
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    try:
+        assert cli.main(common + ["--ray", "--workers", "2", "--out", str(tmp_path / "ray.npz")]) == 0
+        assert ray.is_initialized()            # a Ray the caller started is left to the caller
+    finally:
+        ray.shutdown()
+    pool, on_ray = _arrays(tmp_path / "pool.npz"), _arrays(tmp_path / "ray.npz")
+    assert sorted(pool) == sorted(on_ray) and len(pool["trajectory"]) == 3
+    for k in pool:
+        assert pool[k].dtype == on_ray[k].dtype and pool[k].tobytes() == on_ray[k].tobytes(), k
+    # Resumable as before: a rerun on Ray finds every trajectory done and runs nothing.
+    assert cli.main(common + ["--ray", "--workers", "2", "--out", str(tmp_path / "pool.npz")]) == 0
+
+
+def test_ray_without_in_process_cells_is_refused():
+    with pytest.raises(SystemExit, match="add --in-process"):
+        cli.main(["collect", "random", "--ray", "--trajectories", "1"])
