@@ -38,3 +38,17 @@ def test_collect_on_ray_gives_the_same_data_as_the_local_pool(tmp_path):
 def test_ray_without_in_process_cells_is_refused():
     with pytest.raises(SystemExit, match="add --in-process"):
         cli.main(["collect", "random", "--ray", "--trajectories", "1"])
+
+
+def test_a_sweep_trains_each_combination_and_ray_gives_the_same_models(tmp_path, capsys):
+    import torch
+    common = ["train", "dynamics", "--data", "data/random.npz", "--trajectories", "3", "--rotations", "2",
+              "--steps", "4", "--no-progress", "--sweep", "lr=0.001,0.0003", "--sweep", "hidden=32"]
+    assert cli.main(common + ["--out", str(tmp_path / "here")]) == 0
+    assert cli.main(common + ["--out", str(tmp_path / "ray"), "--ray"]) == 0
+    for run in ("lr=0.001,hidden=32", "lr=0.0003,hidden=32"):
+        a, b = (torch.load(tmp_path / where / run / "ckpt-last.pth", weights_only=False) for where in ("here", "ray"))
+        assert a["step"] == b["step"] == 4 and a["train_config"]["hidden"] == 32
+        assert all(torch.equal(a["predictor"][k], b["predictor"][k]) for k in a["predictor"]), run
+    assert cli.main(["train", "dynamics", "--sweep", "width_x=1,2"]) == 2          # bad input, named
+    assert "'width_x' is not a training setting one can sweep" in capsys.readouterr().err

@@ -73,7 +73,7 @@ def cached_precompute(model, data: ds.GraspData, cfg: TrainConfig, tok_sha: str,
         log(f"precomputed codes from {path}")
         return torch.load(path, weights_only=True)
     cache = precompute(model, data, cfg.rotations, progress)
-    tmp = path.with_suffix(".tmp")
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")   # runs of a sweep may make the same cache side by side
     torch.save(cache, tmp)
     os.replace(tmp, path)
     log(f"precomputed codes -> {path}")

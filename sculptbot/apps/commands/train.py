@@ -53,6 +53,11 @@ def _register_dynamics(tsub) -> None:
     p.add_argument("--export", default=None, help="after training, write the service's weights file here")
     p.add_argument("--stop-at", type=int, default=None, help="pause at this step (checkpointed; rerun to resume)")
     p.add_argument("--no-progress", action="store_true", help="log lines instead of a progress bar")
+    p.add_argument("--sweep", action="append", default=None, metavar="KEY=V1,V2",
+                   help="a hyper-parameter sweep: every combination is a run in <out>/KEY=V,... (repeatable; "
+                        "sculptbot/apps/commands/train_sweep.py)")
+    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help="with --sweep: each run a Ray task (no ADDRESS: Ray on this machine; 'auto': its cluster)")
     p.set_defaults(func=cmd_dynamics)
 
 
@@ -61,6 +66,14 @@ def cmd_dynamics(args) -> int:
 
     from services.model.train_dynamics import TrainConfig, export, train
     cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
+    if args.sweep:
+        if args.export or args.stop_at is not None:
+            raise SystemExit("train dynamics: --sweep trains several models: export the chosen one afterwards "
+                             "(--export with its --out), and pause by interrupting (each run resumes)")
+        from sculptbot.apps.commands.train_sweep import cmd_sweep
+        return cmd_sweep(cfg, args.sweep, args.ray)
+    if args.ray:
+        raise SystemExit("train dynamics: --ray runs the runs of a --sweep")
     ckpt = train(cfg, progress=not args.no_progress, stop_at=args.stop_at)
     if args.export:
         export(ckpt, Path(args.export))

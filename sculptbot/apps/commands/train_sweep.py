@@ -1,0 +1,76 @@
+"""`sculptbot train dynamics --sweep KEY=V1,V2 [--sweep ...] [--ray [ADDRESS]]`: a hyper-parameter sweep.
+
+Every combination of the swept values is one training, in its own folder `<--out>/<KEY>=<V>,...` (so each
+resumes from its own checkpoint: rerun the same command after an interruption). Without --ray they run here
+one after another; with --ray each is a Ray task of `--threads` CPUs on the cluster (sculptbot/apps/
+ray_pool.py says how to join one). Training is seeded and single-threaded by default, so where a run ran does
+not change its result. Prints one line per run: its settings, steps and final loss (EMA).
+"""
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+
+
+def sweep_configs(base, sweeps: list[str]) -> list:
+    """TrainConfigs for the product of `sweeps` ("lr=1e-3,3e-4"), each with its own out folder."""
+    fields = {f.name: f for f in dataclasses.fields(base)}
+    axes = []
+    for item in sweeps:
+        key, _, values = item.partition("=")
+        key = key.replace("-", "_")
+        if key not in fields or key in ("out", "data"):
+            known = sorted(k for k in fields if k not in ("out", "data"))
+            raise ValueError(f"--sweep {item!r}: {key!r} is not a training setting one can sweep ({', '.join(known)})")
+        kind = type(getattr(base, key))
+        try:
+            parsed = [kind(v) for v in values.split(",") if v != ""]
+        except ValueError:
+            raise ValueError(f"--sweep {item!r}: values must be {kind.__name__}s") from None
+        if not parsed:
+            raise ValueError(f"--sweep {item!r}: no values")
+        axes.append([(key, v) for v in parsed])
+    out = []
+    for combo in itertools.product(*axes):
+        name = ",".join(f"{k}={v}" for k, v in combo)
+        out.append(dataclasses.replace(base, **dict(combo), out=f"{base.out}/{name}"))
+    return out
+
+
+def train_one(cfg_dict: dict) -> dict:
+    """One training (resumed if its checkpoint exists); runs in this process or in a Ray task."""
+    import torch
+
+    from services.model.train_dynamics import TrainConfig, train
+    cfg = TrainConfig(**cfg_dict)
+    ckpt = train(cfg, progress=False)
+    state = torch.load(ckpt, map_location="cpu", weights_only=False)
+    return {"out": cfg.out, "steps": int(state["step"]), "loss_ema": state["loss_ema"]}
+
+
+def run_sweep(configs: list, ray_address: str | None) -> list[dict]:
+    dicts = [dataclasses.asdict(c) for c in configs]
+    if ray_address is None:
+        return [train_one(d) for d in dicts]
+    from sculptbot.apps.ray_pool import _ray
+    ray = _ray()
+    started_here = not ray.is_initialized()
+    if started_here:
+        ray.init(address=None if ray_address == "local" else ray_address, include_dashboard=False,
+                 log_to_driver=False, configure_logging=False)
+    try:
+        task = ray.remote(train_one)
+        return ray.get([task.options(num_cpus=d["threads"]).remote(d) for d in dicts])
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
+def cmd_sweep(base, sweeps: list[str], ray_address: str | None) -> int:
+    configs = sweep_configs(base, sweeps)
+    print(f"train dynamics: sweep of {len(configs)} runs under {base.out}"
+          + (f" on Ray ({ray_address})" if ray_address else ""), flush=True)
+    for result in run_sweep(configs, ray_address):
+        print(json.dumps(result), flush=True)
+    return 0
