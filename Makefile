@@ -25,6 +25,7 @@ test: setup
 	$(BIN)/python -m pytest -q -ra
 
 bench: setup
+	$(BIN)/pip install -q -e '.[dev,cluster,bench]'   # dora-rs: the peer the bus is measured against
 	$(BIN)/python -m benchmarks
 
 # Kill -9 each service in turn during a sculpt, fuzz every input and queryable, damage recordings; the
