@@ -22,6 +22,7 @@ message: each process's CPU time (all its threads, zenoh's included) over a run,
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import socket
@@ -183,18 +184,29 @@ def pct(values: list[float], q: float) -> float:
     return float(np.percentile(values, q)) if values else float("nan")
 
 
-def measure(args) -> str:
+@contextlib.contextmanager
+def echo_bench(args):
+    """A Bench in this process with its echo process running (stopped on exit)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     bus = Bus(bus_config(args, listen=endpoint))
     child = subprocess.Popen([sys.executable, "-m", "benchmarks.bench_bus", "--echo", endpoint]
                              + (["--no-shm"] if args.no_shm else []), stdin=subprocess.PIPE)
-    rows, t_start, load0 = [], time.monotonic(), os.getloadavg()[0]
     try:
         bench = Bench(bus)
         deadline = time.monotonic() + 60
         while bench.control("stats", timeout=1.0) is None:
             if time.monotonic() > deadline or child.poll() is not None:
                 raise RuntimeError("the echo process did not come up")
+        yield bench
+    finally:
+        stop_child(child)
+        bus.close()
+
+
+def measure(args) -> str:
+    rows, t_start, load0 = [], time.monotonic(), os.getloadavg()[0]
+    with echo_bench(args) as bench:
+        bus = bench.bus
         for label, msg, n_lat, n_tput in cases():
             raw = encode(msg.with_header(Header(bus.instance, 1, time.time_ns())))
             lat = {layer: bench.latency(layer, msg, raw, n_lat) for layer in ("raw", "bus")}
@@ -204,9 +216,6 @@ def measure(args) -> str:
                     runs[layer].append(bench.throughput(layer, msg, raw, n_tput))
             rows.append((label, len(raw), lat, runs, codec_us(msg, raw)))
             print(f"bench_bus: {label} done", file=sys.stderr, flush=True)
-    finally:
-        stop_child(child)
-        bus.close()
     return report(args, rows, time.monotonic() - t_start, (load0, os.getloadavg()[0]))
 
 

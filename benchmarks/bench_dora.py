@@ -24,9 +24,7 @@ import textwrap
 import time
 from importlib.metadata import version
 
-from benchmarks import stop_child
-from benchmarks.bench_bus import Bench, bus_config, cases, codec_us, free_port, pct
-from sculptbot.runtime.bus import Bus
+from benchmarks.bench_bus import cases, codec_us, echo_bench, pct
 from sculptbot.runtime.messages import Header, encode
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -35,25 +33,13 @@ ROUNDS = 3
 
 def zenoh_side() -> dict:
     """{label: {"raw"|"bus": (latencies ms, msg/s)}} with bench_bus's echo process, shared memory on."""
-    args = type("Args", (), {"no_shm": False})()
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    bus = Bus(bus_config(args, listen=endpoint))
-    child = subprocess.Popen([sys.executable, "-m", "benchmarks.bench_bus", "--echo", endpoint], stdin=subprocess.PIPE)
     out = {}
-    try:
-        bench = Bench(bus)
-        deadline = time.monotonic() + 60
-        while bench.control("stats", timeout=1.0) is None:
-            if time.monotonic() > deadline or child.poll() is not None:
-                raise RuntimeError("the echo process did not come up")
+    with echo_bench(type("Args", (), {"no_shm": False})()) as bench:
         for label, msg, n_lat, n_tput in cases():
-            raw = encode(msg.with_header(Header(bus.instance, 1, time.time_ns())))
+            raw = encode(msg.with_header(Header(bench.bus.instance, 1, time.time_ns())))
             out[label] = {layer: (bench.latency(layer, msg, raw, n_lat)[0],
                                   statistics.median(bench.throughput(layer, msg, raw, n_tput)[0] for _ in range(ROUNDS)))
                           for layer in ("raw", "bus")}
-    finally:
-        stop_child(child)
-        bus.close()
     return out
 
 

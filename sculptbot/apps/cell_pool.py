@@ -10,18 +10,15 @@ Taichi threads are split between the workers (2 cores, 2 workers: one thread eac
 """
 from __future__ import annotations
 
-import importlib
 import multiprocessing as mp
 import os
 import queue
 import threading
 import time
-import traceback
+
+from sculptbot.apps.cell_jobs import resolve_job, run_job
 
 
-def _resolve(spec: str):
-    module, name = spec.split(":")
-    return getattr(importlib.import_module(module), name)
 
 
 def _worker(job_fn: str, cell_kwargs: dict, jobs, results) -> None:
@@ -29,11 +26,11 @@ def _worker(job_fn: str, cell_kwargs: dict, jobs, results) -> None:
     daemonic and may not start children, and the world's clay runs in a child process.)"""
     from sculptbot.apps.local_cell import LocalCell
     _exit_with_parent()
-    fn = _resolve(job_fn)
+    fn = resolve_job(job_fn)
     cell = LocalCell(**cell_kwargs)
     try:
         while (job := jobs.get()) is not None:
-            job, result = _run(fn, cell, job)
+            job, result = run_job(fn, cell, job)
             results.put((job, result))
             if "error" in result:  # the cell may be broken (a dead clay worker): the next job gets a new one
                 cell.close()
@@ -54,11 +51,6 @@ def _exit_with_parent() -> None:
     threading.Thread(target=watch, daemon=True, name="parent-watch").start()
 
 
-def _run(fn, cell, job: dict):
-    try:
-        return job, fn(cell, job)
-    except Exception as exc:  # the pool goes on; the caller records the failure and may retry later
-        return job, {"error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc(limit=5)}
 
 
 def run_jobs(jobs: list[dict], job_fn: str, workers: int = 1, cell_kwargs: dict | None = None,
@@ -74,10 +66,10 @@ def run_jobs(jobs: list[dict], job_fn: str, workers: int = 1, cell_kwargs: dict 
         return
     if workers <= 1:
         from sculptbot.apps.local_cell import LocalCell
-        fn = _resolve(job_fn)
+        fn = resolve_job(job_fn)
         with LocalCell(**kwargs) as cell:
             for job in jobs:
-                yield _run(fn, cell, job)
+                yield run_job(fn, cell, job)
         return
     kwargs.setdefault("threads", max(1, (os.cpu_count() or 2) // workers))
     ctx = mp.get_context("spawn")  # Taichi and torch start cleanly in a fresh interpreter

@@ -11,21 +11,23 @@ Ray is optional (`pip install '.[cluster]'`; `make test` installs it) and import
 """
 from __future__ import annotations
 
+import contextlib
+
 
 class CellActor:
     """One cell; `run(job)` -> (job, result) as cell_pool's workers give them (a failed job gives
     {"error": ...}, and the next job gets a new cell)."""
 
     def __init__(self, job_fn: str, cell_kwargs: dict):
-        from sculptbot.apps.cell_pool import _resolve
+        from sculptbot.apps.cell_jobs import resolve_job
         from sculptbot.apps.local_cell import LocalCell
-        self.fn, self.kwargs = _resolve(job_fn), cell_kwargs
+        self.fn, self.kwargs = resolve_job(job_fn), cell_kwargs
         self.cell = LocalCell(**cell_kwargs)
 
     def run(self, job: dict):
-        from sculptbot.apps.cell_pool import _run
+        from sculptbot.apps.cell_jobs import run_job
         from sculptbot.apps.local_cell import LocalCell
-        job, result = _run(self.fn, self.cell, job)
+        job, result = run_job(self.fn, self.cell, job)
         if "error" in result:
             self.cell.close()
             self.cell = LocalCell(**self.kwargs)
@@ -40,20 +42,28 @@ def _ray():
     return ray
 
 
-def run_jobs_on_ray(jobs: list[dict], job_fn: str, address: str, actors: int, cell_kwargs: dict):
-    """Yield (job, result) as each job finishes, over `actors` Ray actors (one CPU and one cell each)."""
+@contextlib.contextmanager
+def ray_session(address: str):
+    """Ray, initialised for `address` ("local": start one here) unless the caller already did; shut down
+    again only if it was started here."""
     ray = _ray()
-    from ray.util import ActorPool
     started_here = not ray.is_initialized()
     if started_here:
         ray.init(address=None if address == "local" else address, include_dashboard=False,
                  log_to_driver=False, configure_logging=False)
     try:
+        yield ray
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
+def run_jobs_on_ray(jobs: list[dict], job_fn: str, address: str, actors: int, cell_kwargs: dict):
+    """Yield (job, result) as each job finishes, over `actors` Ray actors (one CPU and one cell each)."""
+    with ray_session(address) as ray:
+        from ray.util import ActorPool
         kwargs = {**cell_kwargs, "threads": 1}
         remote = ray.remote(num_cpus=1, max_restarts=0)(CellActor)
         n = max(1, min(actors or int(ray.cluster_resources().get("CPU", 1)), len(jobs)))
         pool = ActorPool([remote.remote(job_fn, kwargs) for _ in range(n)])
         yield from pool.map_unordered(lambda actor, job: actor.run.remote(job), jobs)
-    finally:
-        if started_here:
-            ray.shutdown()

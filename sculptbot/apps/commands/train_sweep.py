@@ -53,18 +53,10 @@ def run_sweep(configs: list, ray_address: str | None) -> list[dict]:
     dicts = [dataclasses.asdict(c) for c in configs]
     if ray_address is None:
         return [train_one(d) for d in dicts]
-    from sculptbot.apps.ray_pool import _ray
-    ray = _ray()
-    started_here = not ray.is_initialized()
-    if started_here:
-        ray.init(address=None if ray_address == "local" else ray_address, include_dashboard=False,
-                 log_to_driver=False, configure_logging=False)
-    try:
+    from sculptbot.apps.ray_pool import ray_session
+    with ray_session(ray_address) as ray:
         task = ray.remote(train_one)
         return ray.get([task.options(num_cpus=d["threads"]).remote(d) for d in dicts])
-    finally:
-        if started_here:
-            ray.shutdown()
 
 
 def cmd_sweep(base, sweeps: list[str], ray_address: str | None) -> int:

@@ -1,0 +1,19 @@
+"""A job of the cell pools (sculptbot/apps/cell_pool.py, sculptbot/apps/ray_pool.py): a "module:function"
+called as fn(cell, job) -> dict, whose failure becomes a result instead of ending the pool."""
+from __future__ import annotations
+
+import importlib
+import traceback
+
+
+def resolve_job(spec: str):
+    module, name = spec.split(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def run_job(fn, cell, job: dict):
+    """(job, result); an exception gives {"error", "traceback"}: the pool goes on, the caller records it."""
+    try:
+        return job, fn(cell, job)
+    except Exception as exc:
+        return job, {"error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc(limit=5)}
