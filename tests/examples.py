@@ -23,6 +23,8 @@ EXAMPLES = [
     s.CameraFrame(camera="cam0", frame=5, capture_ns=10, intrinsics=_K,
                   color=_rng.integers(0, 255, (3, 4, 3), dtype=np.uint8),
                   depth_mm=_rng.integers(0, 2000, (3, 4), dtype=np.uint16), serial="123"),
+    s.CompressedCameraFrame(camera="cam0", frame=5, capture_ns=10, intrinsics=_K, width=4, height=3,
+                            color_codec="jpeg", depth_codec="zstd", color=b"\xff\xd8jpeg", depth=b"(\xb5/\xfdzstd"),
     s.RenderRequest(camera="cam0", intrinsics=_K, pose_world_camera=np.eye(4), seed=3, frame=1),
     s.GraspRequest(action=np.array([0.6, 0.0, 0.22, 10.0, 0.02])),
     s.GraspResult(requested=np.array([0.6, 0.0, 0.22, 10.0, 0.02]), executed=np.array([0.6, 0.0, 0.22, 10.0, 0.021]),
