@@ -69,6 +69,8 @@ def run_one(name: str, timeout: float) -> tuple[bool, str, float]:
     sys.stderr.write(err)
     if proc.returncode != 0:
         return False, failed(name, f"exit code {proc.returncode}", err), time.monotonic() - t0
+    # Taichi prints its banner to stdout when a module starts the clay simulation: not part of the section.
+    out = "\n".join(line for line in out.splitlines() if not line.startswith("[Taichi] "))
     return True, out.strip() + "\n", time.monotonic() - t0
 
 

@@ -11,12 +11,12 @@ on this 2-core machine, which is most of a round; the breakdown column says how 
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
 import sys
 import tempfile
-import textwrap
 import time
 
 import numpy as np
@@ -176,7 +176,8 @@ def main() -> None:
                 rows.append((cams, np.percentile(ms, 50), np.percentile(ms, 99), ok, len(res)))
     finally:
         remove_namespaces()
-    per_render = render_ms()
+    with contextlib.redirect_stdout(sys.stderr):   # Taichi's banner is not part of the section
+        per_render = render_ms()
     base = rows[0][1]
     lines = ["## Capture round across two hosts (trigger -> frames -> fused cloud)", "",
              f"`python -m benchmarks bench_capture`, {time.monotonic() - t0:.0f} s, load average {load0:.1f} before, "

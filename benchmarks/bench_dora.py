@@ -97,9 +97,10 @@ def main() -> None:
                    f"p50 latency x{pct(bus_l, 50) / pct(dl, 50):.2f} dora's)")
         if not meets:
             enc, dec = codec_us(msg, encode(msg))
-            verdict += (f": the layer's encode + decode of this payload take {enc:,.0f} + {dec:,.0f} us here, and "
-                        f"its p50 latency is {1e3 * (pct(bus_l, 50) - pct(raw_l, 50)):,.0f} us above raw zenoh's, "
-                        "which moves the same bytes undecoded, as dora does")
+            verdict += (f": its p50 latency is {1e3 * (pct(bus_l, 50) - pct(raw_l, 50)):,.0f} us above raw "
+                        "zenoh's, which moves the same bytes undecoded, as dora does; of that the layer's own "
+                        f"encode + decode take {enc:,.0f} + {dec:,.0f} us (measured here), the rest is not "
+                        "measured separately (bench_bus, below, breaks the layer's CPU cost down)")
         verdicts.append(verdict)
     lines = ["## Bus against dora-rs", "",
              f"`python -m benchmarks bench_dora`, {time.monotonic() - t0:.0f} s, load average {load0:.1f} before, "

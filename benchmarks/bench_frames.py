@@ -15,7 +15,9 @@ byte-exact.
 """
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
 import tempfile
 import time
 
@@ -134,10 +136,11 @@ def recording_section(frames_) -> list[str]:
 def main() -> None:
     import torch
     torch.set_num_threads(1)
-    frames_, truth = frames()
-    out = ["## Camera frames and recordings (`interfaces/frames.py`, `runtime/stored_once.py`)", ""]
-    out += frame_section(frames_, truth)
-    out += recording_section(frames_)
+    with contextlib.redirect_stdout(sys.stderr):   # Taichi's banner is not part of the section
+        frames_, truth = frames()
+        out = ["## Camera frames and recordings (`interfaces/frames.py`, `runtime/stored_once.py`)", ""]
+        out += frame_section(frames_, truth)
+        out += recording_section(frames_)
     print("\n".join(out))
 
 
