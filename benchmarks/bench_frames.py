@@ -16,6 +16,7 @@ byte-exact.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import sys
 import tempfile
@@ -90,7 +91,7 @@ def recording_section(frames_) -> list[str]:
     for r in range(1, ROUNDS + 1):
         for k, f in enumerate(frames_):
             # The next round's images differ (another noise seed in the simulation): roll them.
-            f = type(f)(**{**f.__dict__, "color": np.roll(f.color, r, 1), "depth_mm": np.roll(f.depth_mm, r, 1)})
+            f = dataclasses.replace(f, color=np.roll(f.color, r, 1), depth_mm=np.roll(f.depth_mm, r, 1))
             stamp = r * 10**9 + k * 10**6
             reply = encode(f.with_header(Header("world", r * 4 + k, stamp)))
             sent.append(("_trace/world/render", encode(QueryTrace(key="world/render", role="reply",

@@ -293,10 +293,11 @@ def validate(doc, where: str = "launch file") -> LaunchFile:
 def _check_secured(router: RouterSpec | None, services: list[ServiceSpec], security: SecuritySpec, where: str,
                    top) -> None:
     """With security, the router listens on tls/ endpoints only, and every service has a certificate."""
+    from sculptbot.runtime.bus import DEFAULT_ROUTER
     from sculptbot.runtime.security import KIND_IDENTITY
     at = _At(where, top, "router", "router")
     if router is not None:
-        plain = [e for e in (router.listen or ("tcp/127.0.0.1:7447",)) if not e.startswith("tls/")]
+        plain = [e for e in (router.listen or (DEFAULT_ROUTER,)) if not e.startswith("tls/")]
         if plain:
             raise at.error(f"with security every link is TLS: listen on tls/ endpoints, not {plain}")
         if router.config:

@@ -446,13 +446,16 @@ class RecordingReader:
         return found
 
     def _summary(self):
-        """The summary section of a finished, chunked file; None for anything else (then: a linear scan)."""
-        try:
-            with open(self.path, "rb") as f:
-                summary = make_reader(f).get_summary()
-        except (McapError, struct.error, EOFError, ValueError, OSError):
-            return None
-        return summary if summary is not None and summary.chunk_indexes else None
+        """The summary section of a finished, chunked file; None for anything else (then: a linear scan).
+        Read once per reader: every look-up of a stored-once array consults it."""
+        if not hasattr(self, "_summary_read"):
+            try:
+                with open(self.path, "rb") as f:
+                    summary = make_reader(f).get_summary()
+            except (McapError, struct.error, EOFError, ValueError, OSError):
+                summary = None
+            self._summary_read = summary if summary is not None and summary.chunk_indexes else None
+        return self._summary_read
 
     def _indexed(self, summary, wanted) -> Iterator[Record]:
         """Only the chunks the index says hold a wanted channel, each parsed and CRC-checked here."""
