@@ -37,8 +37,8 @@ import numpy as np
 import zenoh
 
 from benchmarks import stop_child
-from sculptbot.runtime.bus import Bus, BusConfig
-from sculptbot.runtime.messages import Header, decode, encode
+from sculptbot.runtime.bus import Bus, BusConfig, encoding_of, new_header
+from sculptbot.runtime.messages import Header, decode, encode, encode_into
 from sculptbot.interfaces import CameraFrame, CameraIntrinsics, Numbers, PointCloud
 
 ROBOT = "bench"
@@ -84,6 +84,13 @@ def echo(args) -> int:
 
     raw_pong = bus.session.declare_publisher(bus.key("bench/raw/pong"), congestion_control=BLOCK)
     bus.session.declare_subscriber(bus.key("bench/raw/ping"), lambda s: raw_pong.put(s.payload))
+    # "copy": raw, plus what dora's Python nodes do (benchmarks/dora/nodes.py): bytes out, bytes back in
+    copy_pong = bus.session.declare_publisher(bus.key("bench/copy/pong"), congestion_control=BLOCK)
+    bus.session.declare_subscriber(bus.key("bench/copy/ping"), lambda s: copy_pong.put(s.payload.to_bytes()))
+    # "steps": the layer's hop (Bus.subscribe, then Publisher.put) written out, each step timed
+    steps_pong = bus.session.declare_publisher(bus.key("bench/steps/pong"), congestion_control=BLOCK)
+    step_times: list[tuple] = []
+    bus.session.declare_subscriber(bus.key("bench/steps/ping"), timed_hop(steps_pong, step_times))
     bus_pong = bus.publisher("bench/bus/pong")
     bus.subscribe("bench/bus/ping", bus_pong.put)
     # The same work but the decode: take the bytes out (as Bus.subscribe does first), then count.
@@ -93,6 +100,11 @@ def echo(args) -> int:
     def control(q: zenoh.Query):
         req = json.loads(q.payload.to_bytes())
         with lock:
+            if req["cmd"] == "steps":  # median us per step of the hops since the last call
+                q.reply(q.key_expr, json.dumps([statistics.median(c) / 1e3 for c in zip(*step_times)]).encode())
+                q.drop()
+                step_times.clear()
+                return
             if req["cmd"] == "reset":
                 expected[0] = req.get("n", 0)
                 cpu = time.process_time_ns()
@@ -107,6 +119,32 @@ def echo(args) -> int:
     return 0
 
 
+HOP_STEPS = ("take the bytes out (to_bytes)", "decode", "stamp the header", "encode (into the reused buffer)",
+             "zenoh put")
+
+
+def timed_hop(publisher, times: list):
+    """A subscriber callback doing what Bus.subscribe and Publisher.put do to echo a message, appending each
+    step's ns (HOP_STEPS) to `times`."""
+    buffer = [None]
+
+    def hop(sample):
+        t0 = time.perf_counter_ns()
+        payload = sample.payload.to_bytes()
+        t1 = time.perf_counter_ns()
+        msg = decode(payload)
+        t2 = time.perf_counter_ns()
+        msg = msg.with_header(new_header("echo", 1, time.time_ns(), ()))
+        encoding = encoding_of(msg)
+        t3 = time.perf_counter_ns()
+        out = encode_into(msg, buffer[0])
+        buffer[0] = out if type(out) is bytearray else None
+        t4 = time.perf_counter_ns()
+        publisher.put(out, encoding=encoding)
+        times.append((t1 - t0, t2 - t1, t3 - t2, t4 - t3, time.perf_counter_ns() - t4))
+    return hop
+
+
 # ------------------------------------------------------------------------------------------- measuring side
 
 class Bench:
@@ -114,9 +152,15 @@ class Bench:
         self.bus = bus
         self.pong = threading.Event()
         bus.session.declare_subscriber(bus.key("bench/raw/pong"), lambda s: self.pong.set())
+        bus.session.declare_subscriber(bus.key("bench/copy/pong"), lambda s: (s.payload.to_bytes(), self.pong.set()))
+        bus.session.declare_subscriber(bus.key("bench/steps/pong"),
+                                       lambda s: (decode(s.payload.to_bytes()), self.pong.set()))
         bus.subscribe("bench/bus/pong", lambda msg: self.pong.set())
         self.raw_pubs = {t: bus.session.declare_publisher(bus.key(f"bench/raw/{t}"), congestion_control=BLOCK)
                          for t in ("ping", "tput")}
+        self.raw_pubs.update({f"{layer}/ping": bus.session.declare_publisher(bus.key(f"bench/{layer}/ping"),
+                                                                             congestion_control=BLOCK)
+                              for layer in ("copy", "steps")})
         self.bus_pubs = {t: bus.publisher(f"bench/bus/{t}") for t in ("ping", "tput")}
 
     def control(self, cmd: str, timeout: float = 5.0, **args) -> dict | None:
@@ -127,8 +171,11 @@ class Bench:
         return None
 
     def send(self, layer: str, topic: str, msg, raw: bytes) -> None:
+        """layer "raw", "copy" or "steps" (ping only): the encoded bytes; "bus": the layer's publisher."""
         if layer == "raw":
             self.raw_pubs[topic].put(raw)
+        elif layer in ("copy", "steps"):
+            self.raw_pubs[f"{layer}/{topic}"].put(raw)
         else:
             self.bus_pubs[topic].put(msg)
 
@@ -145,6 +192,11 @@ class Bench:
             if i >= 20:
                 out.append((time.perf_counter_ns() - t) / 2e6)
         return out, lost
+
+    def hop_steps(self, msg, raw: bytes, n: int) -> dict[str, float]:
+        """Median us per step (HOP_STEPS) of the echo's layer hop, over n ping-pongs of `msg`."""
+        self.latency("steps", msg, raw, n)
+        return dict(zip(HOP_STEPS, self.control("steps")))
 
     def throughput(self, layer: str, msg, raw: bytes, n: int) -> tuple[float, float, float]:
         """(messages per second, first put to last arrival; publisher and subscriber process CPU us per

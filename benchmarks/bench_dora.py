@@ -10,6 +10,11 @@ two Python nodes in a dataflow run by `dora run` (benchmarks/dora/nodes.py), mov
 / 2, p50 / p99. Throughput: back-to-back sends counted at the receiver, first send to last arrival, median of
 3 rounds; dora drops inputs beyond a node's queue (it has no back-pressure), so its receiver's count is
 reported beside the rate.
+
+Where the layer's latency goes, measured in the same run: "raw zenoh, copying" is raw zenoh doing in Python
+what dora's nodes do (take each payload out as bytes, send bytes); bench_bus's timed hop times each step of the
+layer's echo (take out, decode, stamp, encode, put); and the largest payload is also published through zenoh's
+shared-memory buffers, the one alternative zenoh-python offers to Publisher.put's copies.
 """
 from __future__ import annotations
 
@@ -24,15 +29,19 @@ import textwrap
 import time
 from importlib.metadata import version
 
-from benchmarks.bench_bus import cases, codec_us, echo_bench, pct
-from sculptbot.runtime.messages import Header, encode
+import zenoh
+import zenoh.shm
+
+from benchmarks.bench_bus import BLOCK, cases, echo_bench, pct
+from sculptbot.runtime.messages import Header, _encode, encode, encode_into
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROUNDS = 3
 
 
-def zenoh_side() -> dict:
-    """{label: {"raw"|"bus": (latencies ms, msg/s)}} with bench_bus's echo process, shared memory on."""
+def zenoh_side() -> tuple[dict, dict]:
+    """({label: {"raw"|"bus": (latencies ms, msg/s), "copy": latencies ms, "steps": {step: us}}}, the largest
+    payload's publishing costs) with bench_bus's echo process, shared memory on."""
     out = {}
     with echo_bench(type("Args", (), {"no_shm": False})()) as bench:
         for label, msg, n_lat, n_tput in cases():
@@ -40,6 +49,44 @@ def zenoh_side() -> dict:
             out[label] = {layer: (bench.latency(layer, msg, raw, n_lat)[0],
                                   statistics.median(bench.throughput(layer, msg, raw, n_tput)[0] for _ in range(ROUNDS)))
                           for layer in ("raw", "bus")}
+            out[label]["copy"] = bench.latency("copy", msg, raw, n_lat)[0]
+            out[label]["steps"] = bench.hop_steps(msg, raw, n_lat)
+        label, msg, _, _ = cases()[-1]
+        publishing = {"label": label, **publish_costs(bench.bus.session, bench.bus.key("bench/raw/tput"), msg)}
+    return out, publishing
+
+
+def publish_costs(session: zenoh.Session, key: str, msg, n: int = 60) -> dict[str, float]:
+    """Median us to publish `msg` to the echo process: as Publisher.put does (encode into a reused buffer, put
+    it, zenoh copies it), and through a buffer from zenoh's shared-memory provider, put without a copy. The
+    provider's buffer takes only `bytes` (no memoryview or numpy array), so the arrays must become bytes first."""
+    pub = session.declare_publisher(key, congestion_control=BLOCK)
+    provider = zenoh.shm.ShmProvider.default_backend(16 << 20)
+    buffer = [None]
+
+    def layer():
+        buffer[0] = encode_into(msg, buffer[0])
+        pub.put(buffer[0])
+
+    def shared_memory():
+        pieces = _encode(msg)  # the header and field bytes, and memoryviews of the arrays (encode_into's input)
+        shm = provider.alloc(sum(len(p) for p in pieces), policy=zenoh.shm.GarbageCollect())
+        pos = 0
+        for piece in pieces:
+            shm[pos:pos + len(piece)] = piece if type(piece) is bytes else bytes(piece)
+            pos += len(piece)
+        pub.put(shm)
+
+    out = {}
+    for name, fn in (("encode into a buffer, put (the layer)", layer), ("into zenoh shared memory, put", shared_memory)):
+        times = []
+        for _ in range(n):
+            t = time.perf_counter_ns()
+            fn()
+            times.append(time.perf_counter_ns() - t)
+            time.sleep(0.002)  # one frame in flight, as in the latency runs
+        out[name] = statistics.median(times) / 1e3
+    pub.undeclare()
     return out
 
 
@@ -79,28 +126,29 @@ def dora_side() -> list[dict]:
 def main() -> None:
     t0 = time.monotonic()
     load0 = os.getloadavg()[0]
-    zen = zenoh_side()
+    zen, publishing = zenoh_side()
     dora = {r["label"]: r for r in dora_side()}
     rows, verdicts = [], []
     for label, msg, _, _ in cases():
-        (raw_l, raw_r), (bus_l, bus_r) = zen[label]["raw"], zen[label]["bus"]
+        (raw_l, raw_r), (bus_l, bus_r), copy_l = zen[label]["raw"], zen[label]["bus"], zen[label]["copy"]
         d = dora[label]
         dora_r = statistics.median(r["count"] / r["seconds"] for r in d["rounds"])
         got = min(r["count"] for r in d["rounds"]), d["rounds"][0]["sent"]
         dl = d["latency_ms"]
         rows.append(f"| {label} | {d['size']:,} B | {pct(bus_l, 50):.3f} / {pct(bus_l, 99):.3f} "
-                    f"| {pct(raw_l, 50):.3f} / {pct(raw_l, 99):.3f} | {pct(dl, 50):.3f} / {pct(dl, 99):.3f} "
+                    f"| {pct(raw_l, 50):.3f} / {pct(raw_l, 99):.3f} | {pct(copy_l, 50):.3f} / {pct(copy_l, 99):.3f} "
+                    f"| {pct(dl, 50):.3f} / {pct(dl, 99):.3f} "
                     f"| {bus_r:,.0f} | {raw_r:,.0f} | {dora_r:,.0f} ({got[0]:,} of {got[1]:,} arrived) "
                     f"| {bus_r / dora_r:.2f} | {bus_r / raw_r:.2f} | {pct(dl, 50) / pct(bus_l, 50):.2f} |")
         meets = bus_r >= dora_r and pct(bus_l, 50) <= pct(dl, 50)
         verdict = (f"{label}: {'meets' if meets else 'MISSES'} (throughput x{bus_r / dora_r:.2f} dora's, "
                    f"p50 latency x{pct(bus_l, 50) / pct(dl, 50):.2f} dora's)")
         if not meets:
-            enc, dec = codec_us(msg, encode(msg))
-            verdict += (f": its p50 latency is {1e3 * (pct(bus_l, 50) - pct(raw_l, 50)):,.0f} us above raw "
-                        "zenoh's, which moves the same bytes undecoded, as dora does; of that the layer's own "
-                        f"encode + decode take {enc:,.0f} + {dec:,.0f} us (measured here), the rest is not "
-                        "measured separately (bench_bus, below, breaks the layer's CPU cost down)")
+            steps = zen[label]["steps"]
+            verdict += (f": its p50 latency is {1e3 * (pct(bus_l, 50) - pct(copy_l, 50)):,.0f} us above raw "
+                        "zenoh's moving the same bytes with dora's copies; one hop of the layer, timed step by "
+                        "step inside the echo process (median us): " + ", ".join(
+                            f"{name} {us:,.0f}" for name, us in steps.items()) + f", {sum(steps.values()):,.0f} in all")
         verdicts.append(verdict)
     lines = ["## Bus against dora-rs", "",
              f"`python -m benchmarks bench_dora`, {time.monotonic() - t0:.0f} s, load average {load0:.1f} before, "
@@ -108,12 +156,32 @@ def main() -> None:
              f"memory on), dora-rs {version('dora-rs')} (`dora run`, its shared memory for large messages). "
              "Layer: SculptBot typed messages (encode, decode, validate); raw zenoh and dora move the same bytes "
              "without decoding them.", "",
-             "| payload | size | latency p50 / p99 ms, SculptBot | raw zenoh | dora | msg/s SculptBot | raw zenoh "
-             "| dora | SculptBot / dora throughput | SculptBot / raw zenoh | dora / SculptBot p50 latency |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|", *rows, "",
+             "Raw zenoh, copying: raw zenoh plus what dora's nodes do in Python (take the payload out as bytes "
+             "on each arrival, send bytes).", "",
+             "| payload | size | latency p50 / p99 ms, SculptBot | raw zenoh | raw zenoh, copying | dora "
+             "| msg/s SculptBot | raw zenoh | dora | SculptBot / dora throughput | SculptBot / raw zenoh "
+             "| dora / SculptBot p50 latency |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|", *rows, "",
              "Target (issue 15): at least dora's Python throughput and at most its latency on every payload. "
-             + "; ".join(verdicts) + ".", ""]
+             + "; ".join(verdicts) + ".", "", *publishing_lines(publishing, zen[publishing["label"]], pct(dora[publishing["label"]]["latency_ms"], 50)), ""]
     print("\n".join(lines))
+
+
+def publishing_lines(pub: dict, zen: dict, dora_p50_ms: float) -> list[str]:
+    """Why the largest payload stays above dora's latency, and the shared-memory alternative, measured here."""
+    raw_p50, copy_p50, bus_p50 = pct(zen["raw"][0], 50), pct(zen["copy"], 50), pct(zen["bus"][0], 50)
+    (layer_name, layer_us), (shm_name, shm_us) = [(k, v) for k, v in pub.items() if k != "label"]
+    saving = layer_us - shm_us
+    return [f"The {pub['label']}: raw zenoh copying the payload out and back in, as dora's nodes do, takes "
+            f"{copy_p50:.3f} ms p50 ({1e3 * (copy_p50 - raw_p50):,.0f} us above raw zenoh, against dora's "
+            f"{dora_p50_ms:.3f} ms): zenoh-python hands a received payload over only by copy (`ZBytes` and `ZShm` "
+            "have no buffer interface in this version), as dora's `to_numpy().tobytes()` does, while raw zenoh's "
+            "echo re-puts the received payload untouched. The layer then decodes, stamps and re-encodes the "
+            f"message (the steps above). Publishing the frame by {layer_name}: {layer_us:,.0f} us; by writing it "
+            f"{shm_name}: {shm_us:,.0f} us (zenoh's shared-memory buffer takes only `bytes`, so the arrays are "
+            f"copied to bytes first). That would save about {saving:,.0f} us per hop, leaving the layer at about "
+            f"{bus_p50 - saving / 1e3:.2f} ms against dora's {dora_p50_ms:.2f}: not adopted, as it does not close "
+            "the gap and works only between processes on one host."]
 
 
 if __name__ == "__main__":
