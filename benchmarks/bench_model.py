@@ -168,7 +168,31 @@ def main(argv: list[str] | None = None) -> None:
     seconds, scored = cem_step(svc, state, target)
     out += [f"One `cem` planning step ({scored} candidates scored, planner + model services in harnesses): "
             f"{seconds:.2f} s; target {TARGET_CEM} s: {'meets' if seconds <= TARGET_CEM else 'MISSES'}.", ""]
+    out += gpu_section(args, state, target, {n: results[n] for n in results})
     print("\n".join(out))
+
+
+def gpu_section(args, state: np.ndarray, target: np.ndarray, cpu_seconds: dict[int, float]) -> list[str]:
+    """The same score queries with the service on CUDA (`device: cuda`), against the CPU timings above, only
+    where torch sees a GPU."""
+    from sculptbot.interfaces import ScoreRequest
+    from sculptbot.runtime.service import Harness
+    from services.model import dataset as ds
+    from services.model.service import ModelService
+
+    if not torch.cuda.is_available():
+        return [f"GPU: none here (torch {torch.__version__}: torch.cuda.is_available() is False), so no GPU "
+                "section; on a machine with one, this section times the service with `device: cuda`.", ""]
+    h = Harness(ModelService(ModelService.Config(weights=args.weights, threads=args.threads, device="cuda")))
+    rng = np.random.default_rng(0)
+    rows = []
+    for n in (35, 2500):
+        req = ScoreRequest(state=state, target=target, actions=ds.random_actions(rng, n), points=512)
+        h.query("score", req)                                  # warm-up: CUDA context, kernels
+        seconds = best_time(lambda: h.query("score", req), 5)  # each reply copies back, so it is synchronised
+        rows.append(f"| {n} | {cpu_seconds[n]:.3f} s | {seconds:.3f} s | x{cpu_seconds[n] / seconds:.1f} |")
+    return [f"### On the GPU ({torch.cuda.get_device_name(0)})", "",
+            "| actions | score on CPU (above) | score on CUDA | speed-up |", "|---|---|---|---|", *rows, ""]
 
 
 if __name__ == "__main__":

@@ -38,7 +38,7 @@ def knn_edges(points: torch.Tensor, k: int) -> torch.Tensor:
     dist = torch.cdist(points, points)
     dist.fill_diagonal_(float("inf"))
     nbr = dist.topk(k, largest=False).indices  # (N, k)
-    src = torch.arange(points.shape[0]).repeat_interleave(k)
+    src = torch.arange(points.shape[0], device=points.device).repeat_interleave(k)
     return torch.stack([src, nbr.reshape(-1)], dim=1)
 
 

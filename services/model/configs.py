@@ -41,4 +41,5 @@ class TrainConfig:
     tokenizer: str = ""                 # default: the committed tokenizer, else the pretraining checkpoint
     ckpt_every_s: float = 120.0
     threads: int = 1
+    device: str = "auto"                # auto | cpu | cuda[:N] (services/model/device.py)
     out: str = "out/dynamics/approximator"

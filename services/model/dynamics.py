@@ -84,8 +84,8 @@ class TokenPredictor(nn.Module):
 def normalized_actions(actions: torch.Tensor) -> torch.Tensor:
     """(B, 5) -> (B, 7): the paper's [0, 1] normalisation, plus sin/cos of 2 rz (rz = -90 and 90 are the
     same yaw for the symmetric gripper; the plain normalised value jumps there)."""
-    lo = torch.as_tensor(ACTION_LO, dtype=actions.dtype)
-    hi = torch.as_tensor(ACTION_HI, dtype=actions.dtype)
+    lo = torch.as_tensor(ACTION_LO, dtype=actions.dtype, device=actions.device)
+    hi = torch.as_tensor(ACTION_HI, dtype=actions.dtype, device=actions.device)
     th2 = torch.deg2rad(actions[:, 3:4]) * 2
     return torch.cat([(actions - lo) / (hi - lo), torch.sin(th2), torch.cos(th2)], -1)
 
@@ -207,7 +207,7 @@ class DynamicsModel(nn.Module):
 
 def to_scaled(p: torch.Tensor) -> torch.Tensor:
     """Robot frame (m) -> the paper's scaled frame (p - [0.6, 0, 0.24]) * 10 (1 unit = 10 cm)."""
-    return (p - SCALED_ORIGIN.to(p.dtype)) * 10.0
+    return (p - SCALED_ORIGIN.to(p.device, p.dtype)) * 10.0
 
 
 # -- files --------------------------------------------------------------------------------------------
@@ -300,15 +300,15 @@ def cd_to_target(clouds: torch.Tensor, target: torch.Tensor, rows: int = 2048, t
     computed in tiles of about `rows` cloud points x `tile` target points (1 MB), each read by both min
     reductions while it is still in cache: at 2048 points a whole cloud's block is 16 MB, and reading it
     from memory twice was most of the cost (measured 4-5x slower; BENCHMARKS.md, "Model scoring")."""
-    ones = torch.ones(len(target), 1, dtype=target.dtype)
+    ones = torch.ones(len(target), 1, dtype=target.dtype, device=target.device)
     tt = torch.cat([-2 * target, ones, (target * target).sum(-1, keepdim=True)], 1).t().contiguous()
     chunk = max(1, rows // clouds.shape[1])
     out = []
     for i in range(0, len(clouds), chunk):
         a = clouds[i:i + chunk]
         b, n, _ = a.shape
-        aa = torch.cat([a, (a * a).sum(-1, keepdim=True), torch.ones(b, n, 1, dtype=a.dtype)], -1).reshape(-1, 5)
-        to_target = torch.full((b * n,), float("inf"), dtype=a.dtype)
+        aa = torch.cat([a, (a * a).sum(-1, keepdim=True), torch.ones(b, n, 1, dtype=a.dtype, device=a.device)], -1).reshape(-1, 5)
+        to_target = torch.full((b * n,), float("inf"), dtype=a.dtype, device=a.device)
         to_cloud = []
         for j in range(0, tt.shape[1], tile):
             d = aa @ tt[:, j:j + tile]

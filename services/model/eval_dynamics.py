@@ -42,8 +42,11 @@ def test_indices(data: ds.GraspData, models: list[DynamicsModel]) -> np.ndarray:
 
 
 @torch.no_grad()
-def evaluate(data: ds.GraspData, models: dict[str, DynamicsModel]) -> dict:
-    """{row name: {"centroid": per-sample CDs, "full": ..., "full_gt": ... or None}}, plus the test set."""
+def evaluate(data: ds.GraspData, models: dict[str, DynamicsModel], device=None) -> dict:
+    """{row name: {"centroid": per-sample CDs, "full": ..., "full_gt": ... or None}}, plus the test set. The
+    models and tensors go to `device` (default: the CPU)."""
+    device = torch.device("cpu") if device is None else device
+    tensor = lambda a: torch.from_numpy(a).to(device)  # noqa: E731
     idx = test_indices(data, list(models.values()))
     if len(idx) == 0:
         raise SystemExit("no held-out trajectories: every trajectory in the dataset was trained on")
@@ -53,16 +56,16 @@ def evaluate(data: ds.GraspData, models: dict[str, DynamicsModel]) -> dict:
 
     def add(name, centroid, full, full_gt):
         r = rows.setdefault(name, {"centroid": [], "full": [], "full_gt": []})
-        r["centroid"].append(centroid)
-        r["full"].append(full)
+        r["centroid"].append(centroid.cpu())
+        r["full"].append(full.cpu())
         if full_gt is not None:
-            r["full_gt"].append(full_gt)
+            r["full_gt"].append(full_gt.cpu())
 
     for i in idx:
-        state = torch.from_numpy(data.states[i]).unsqueeze(0)
-        nxt = torch.from_numpy(data.next_states[i]).unsqueeze(0)
-        gt = None if data.gt_next is None else torch.from_numpy(data.gt_next[i]).unsqueeze(0)
-        act = torch.from_numpy(data.actions[i]).view(1, 5).float()
+        state = tensor(data.states[i]).unsqueeze(0)
+        nxt = tensor(data.next_states[i]).unsqueeze(0)
+        gt = None if data.gt_next is None else tensor(data.gt_next[i]).unsqueeze(0)
+        act = tensor(data.actions[i]).view(1, 5).float()
         true_c = gather_points(nxt, farthest_point_sample(nxt, g))
         full_cd = lambda p: (cd(p, nxt), None if gt is None else cd(p, gt))  # noqa: E731
         code = ref.encode_state(state)
@@ -78,7 +81,7 @@ def evaluate(data: ds.GraspData, models: dict[str, DynamicsModel]) -> dict:
             pred, cen = predict_with_centres(m, mc, act, (true_c - mc["c"]) / mc["r"], False)
             add(f"{name}, true next centroids (oracle)", cd(cen, true_c), *full_cd(pred))
         u, c, r = normalize_unit_sphere(nxt)
-        add("tokenizer reconstruction of the true next state (floor)", torch.zeros(1),
+        add("tokenizer reconstruction of the true next state (floor)", torch.zeros(1, device=device),
             *full_cd(ref.tokenizer.reconstruct(u) * r + c))
     out = {k: {kk: (torch.cat(vv).numpy() if vv else None) for kk, vv in v.items()} for k, v in rows.items()}
     return {"rows": out, "test_transitions": len(idx),
@@ -128,10 +131,10 @@ def table(res: dict, data: ds.GraspData, models: dict[str, DynamicsModel]) -> st
     return "\n".join(lines)
 
 
-def run(data_path: str, weights: dict[str, str], json_out: str | None = None) -> str:
+def run(data_path: str, weights: dict[str, str], json_out: str | None = None, device=None) -> str:
     data = ds.load(data_path)
-    models = {name: load_model(Path(p)) for name, p in weights.items()}
-    res = evaluate(data, models)
+    models = {name: load_model(Path(p)).to(device or "cpu") for name, p in weights.items()}
+    res = evaluate(data, models, device)
     text = table(res, data, models)
     if json_out:
         Path(json_out).write_text(json.dumps(

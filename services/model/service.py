@@ -37,6 +37,7 @@ class ModelService(Service):
         max_predict_batch: int = 512   # actions per predict query
         chunk: int = 250               # actions per forward pass
         threads: int = 1               # docs/NOTES.md §4: torch processes sharing 2 cores use one thread each
+        device: str = "cpu"            # auto | cpu | cuda[:N]; cpu keeps replies replayable (device.py)
 
     def __init__(self, config=None, name=None):
         super().__init__(config, name)
@@ -44,30 +45,33 @@ class ModelService(Service):
                            "score": Queryable(MODEL_SCORE, self.score)}
         self.model = None
         self.model_name = ""
+        self.device = None
 
     def start(self, ctx) -> None:
         import torch
 
+        from services.model.device import pick_device
         from services.model.dynamics import DEFAULT_WEIGHTS, load_model
         torch.set_num_threads(self.config.threads)
+        self.device = pick_device(self.config.device, "model service config device:")
         path = self.config.weights or str(DEFAULT_WEIGHTS)
-        self.model = load_model(path)
+        self.model = load_model(path).to(self.device)
         meta = self.model.meta
         self.model_name = (f"{path} (trained on {self.model.centroids} centroids, "
                            f"{meta.get('train_transitions', '?')} transitions of {meta.get('dataset', '?')})")
 
     def health(self):
-        return "running", {"model": self.model_name}
+        return "running", {"model": self.model_name, "device": str(self.device)}
 
     # -------------------------------------------------------------------------------------- handlers
     def predict(self, ctx, req: PredictRequest) -> PredictReply:
         from services.model.dynamics import predict_batch
-        state = _cloud(req.state, "state", 64)
+        state = _cloud(req.state, "state", 64).to(self.device)
         actions = self._actions(req.actions, self.config.max_predict_batch)
         code = self.model.encode_state(state)
         clouds, centres = predict_batch(self.model, code, actions, self.config.chunk)
-        return PredictReply(clouds=clouds.numpy().astype(np.float32), centroids=centres.numpy().astype(np.float32),
-                            model=self.model_name)
+        return PredictReply(clouds=clouds.cpu().numpy().astype(np.float32),
+                            centroids=centres.cpu().numpy().astype(np.float32), model=self.model_name)
 
     def score(self, ctx, req: ScoreRequest) -> ScoreReply:
         import torch
@@ -76,8 +80,8 @@ class ModelService(Service):
         from services.model.geometry import farthest_point_sample
         if req.points not in SCORE_POINTS:
             raise Refused(f"points must be one of {sorted(SCORE_POINTS)}, got {req.points}")
-        state = _cloud(req.state, "state", 64)
-        target = _cloud(req.target, "target", 1)
+        state = _cloud(req.state, "state", 64).to(self.device)
+        target = _cloud(req.target, "target", 1).to(self.device)
         actions = self._actions(req.actions, self.config.max_batch)
         target = _reduce(target, req.points, farthest_point_sample)
         tgt = to_scaled(target)
@@ -87,7 +91,7 @@ class ModelService(Service):
             clouds, _ = predict_batch(self.model, code, actions[i:i + self.config.chunk], self.config.chunk,
                                       SCORE_POINTS[req.points])
             cds.append(cd_to_target(to_scaled(clouds), tgt))
-        cd = torch.cat(cds).double().numpy()
+        cd = torch.cat(cds).double().cpu().numpy()
         current = float(cd_to_target(to_scaled(_reduce(state, req.points, farthest_point_sample)).unsqueeze(0), tgt)[0])
         # The state as the model itself renders it (its own tokens decoded at its own centres, no action):
         # predictions carry the decoder's blur, so this, not the raw state, is what they must beat.
@@ -102,13 +106,11 @@ class ModelService(Service):
         """The best predicted CD over up to `probes` grasps that move none of the state's centres, drawn from a
         fixed pool (the same every query: replies stay deterministic). About 1 in 10 grasps of the paper's
         ranges touches no centre of the start cylinder; NaN when none of the pool does."""
-        import torch
-
         from services.model.approximator import ApproximatorConfig, push_by_fingers
         from services.model.dynamics import cd_to_target, predict_batch, to_scaled
         if not 0 < probes <= MAX_NOOP_PROBES:
             raise Refused(f"noop_probes must be in 0..{MAX_NOOP_PROBES}, got {probes}")
-        pool = _noop_pool()
+        pool = _noop_pool().to(self.device)
         _, held = push_by_fingers(code["centroids"][0], pool, ApproximatorConfig())
         free = pool[~held.any(1)][:probes]
         if len(free) == 0:
@@ -133,7 +135,7 @@ class ModelService(Service):
         if len(bad):
             raise Refused(f"{len(bad)} action(s) outside the ranges [{ACTION_LO.tolist()}, {ACTION_HI.tolist()}], "
                           f"first at index {int(bad[0])}: {a[bad[0]].tolist()}")
-        return torch.from_numpy(a.copy())
+        return torch.from_numpy(a.copy()).to(self.device)
 
 
 @functools.cache

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from services.model import dataset as ds
+from services.model.device import pick_device
 from services.model.dvae import DiscreteVAE, DVAEConfig, load_official
 from services.model.dynamics import (DynamicsConfig, DynamicsModel, default_tokenizer_path, file_sha256,
                                      save_model)
@@ -109,14 +110,15 @@ def loss_terms(model: DynamicsModel, data: ds.GraspData, cache: dict, ti: np.nda
     grouped around the same (corrected) centres; the whole cloud (512 of the decoded points vs 512 random
     true ones: the patch loss alone does not see patches that crowd one place and leave another bare); and
     the corrected centres against the true next state's FPS centres."""
-    t, r = torch.from_numpy(ti), torch.from_numpy(rk)
+    dev = cache["c"].device
+    t, r = torch.from_numpy(ti).to(dev), torch.from_numpy(rk).to(dev)
     c, rad = cache["c"][t, r], cache["r"][t, r]
     code = model.code_from_tokens(cache["tokens"][t, r], cache["u"][t, r], c, rad)
     next_u = cache["approx_u" if centroids == "approximator" else "gt_u"][t, r]
     acts = torch.from_numpy(np.stack([ds.rotate_actions(data.actions[i], ds.rotation_deg(k))
-                                      for i, k in zip(ti, rk)])).float()
+                                      for i, k in zip(ti, rk)])).float().to(dev)
     nxt = torch.from_numpy(np.stack([ds.rotate_points(data.next_states[i], ds.rotation_deg(k))
-                                     for i, k in zip(ti, rk)]))
+                                     for i, k in zip(ti, rk)])).to(dev)
     nxt_u = (nxt - c) / rad
     feats, centres = model.features(code, next_u, acts, one_to_one=centroids == "approximator")
     coarse, fine = model.decode(feats)
@@ -126,7 +128,7 @@ def loss_terms(model: DynamicsModel, data: ds.GraspData, cache: dict, ti: np.nda
     gt = gather_points(nxt_u, nbr) - centres.unsqueeze(2)                              # B G M 3
     bg = coarse.shape[0] * coarse.shape[1]
     gt = gt.reshape(bg, gs, 3)
-    pick = torch.from_numpy(np.random.default_rng(step_seed).choice(nxt_u.shape[1], 512, replace=False))
+    pick = torch.from_numpy(np.random.default_rng(step_seed).choice(nxt_u.shape[1], 512, replace=False)).to(dev)
     whole = (fine[:, :, ::4] + centres.unsqueeze(2)).flatten(1, 2)                      # B 512 3
     return {"coarse": chamfer_l1(coarse.reshape(bg, -1, 3), gt), "fine": chamfer_l1(fine.reshape(bg, -1, 3), gt),
             "whole": chamfer_l1(whole, nxt_u[:, pick]), "centres": chamfer_l1(centres, cache["gt_u"][t, r])}
@@ -137,6 +139,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -
     from tqdm import tqdm
 
     torch.set_num_threads(cfg.threads)
+    device = pick_device(cfg.device)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     log = open_run_log(out, progress)
@@ -161,11 +164,9 @@ def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -
         tok_path, tok_sha = Path(ck["meta"]["tokenizer_path"]), ck["tokenizer_sha256"]
     torch.manual_seed(cfg.seed)
     model = DynamicsModel(tokenizer, DynamicsConfig(cfg.width, cfg.layers, cfg.hidden), cfg.centroids)
-    opt = torch.optim.Adam(model.predictor.parameters(), lr=cfg.lr)
     step = 0
     if ck is not None:
         model.predictor.load_state_dict(ck["predictor"])
-        opt.load_state_dict(ck["optimizer"])
         torch.set_rng_state(ck["torch_rng"])
         step = int(ck["step"])
         log(f"resumed from {ckpt_path} at step {step}")
@@ -177,7 +178,13 @@ def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -
     log(f"config {json.dumps(asdict(cfg))} data {len(data)} transitions ({len(train_idx)} train, "
         f"{len(test_idx)} test, test trajectories {model.meta['test_trajectories']}) tokenizer {tok_path} "
         f"params {sum(p.numel() for p in model.predictor.parameters())}")
-    cache = cached_precompute(model, train_data, cfg, tok_sha, progress, log)
+    cache = cached_precompute(model, train_data, cfg, tok_sha, progress, log)   # on the CPU (numpy inside)
+    model.to(device)
+    cache = {k: v.to(device) for k, v in cache.items()}
+    opt = torch.optim.Adam(model.predictor.parameters(), lr=cfg.lr)   # after the move: its state follows
+    if ck is not None:
+        opt.load_state_dict(ck["optimizer"])
+    log(f"training on {device}")
     model.train()
     bar = tqdm(total=cfg.steps, initial=step, disable=not progress, desc=f"dynamics[{cfg.centroids}]",
                dynamic_ncols=True)

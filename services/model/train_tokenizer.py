@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from services.model import corpus as corpus_mod
+from services.model.device import pick_device
 from services.model.dvae import PRESETS, DiscreteVAE, DVAEConfig, save_official
 from services.model.geometry import chamfer_l1, chamfer_l2
 from services.model.runlog import open_run_log
@@ -52,6 +53,7 @@ class TrainConfig:
     val_every: int = 500
     ckpt_every_s: float = 180.0
     threads: int = 1
+    device: str = "auto"                               # auto | cpu | cuda[:N] (services/model/device.py)
     out: str = "out/tokenizer"
     overrides: dict = field(default_factory=dict)     # DVAEConfig field overrides
 
@@ -132,8 +134,10 @@ def evaluate(model: DiscreteVAE, clouds: torch.Tensor, chunk: int = 8) -> dict[s
 # ---- checkpoints ----
 def save_checkpoint(path: Path, model, optimizer, cfg: TrainConfig, step: int, metrics: dict) -> None:
     tmp = path.with_suffix(".tmp")
+    # The Gumbel noise comes from the model's device's generator: save that one too, for an exact resume.
+    cuda_rng = torch.cuda.get_rng_state() if next(model.parameters()).is_cuda else None
     save_official(model, tmp, epoch=step, metrics=metrics, optimizer_state=optimizer.state_dict(),
-                  step=step, train_config=asdict(cfg), torch_rng=torch.get_rng_state())
+                  step=step, train_config=asdict(cfg), torch_rng=torch.get_rng_state(), cuda_rng=cuda_rng)
     os.replace(tmp, path)
 
 
@@ -142,6 +146,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -
     from tqdm import tqdm
 
     torch.set_num_threads(cfg.threads)
+    device = pick_device(cfg.device)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     log = open_run_log(out, progress)
@@ -150,11 +155,11 @@ def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -
                                cfg.corpus_size, corpus_mod.TRAIN_SEED, log)
     heldout = torch.from_numpy(np.array(load_or_make_corpus(
         out / f"corpus_heldout_{cfg.heldout_size}_s{corpus_mod.HELDOUT_SEED}.npy",
-        cfg.heldout_size, corpus_mod.HELDOUT_SEED, log)))[:64]
+        cfg.heldout_size, corpus_mod.HELDOUT_SEED, log)))[:64].to(device)
 
     torch.manual_seed(cfg.seed)
     model_cfg = DVAEConfig.from_dict({**PRESETS[cfg.preset].to_dict(), **cfg.overrides})
-    model = DiscreteVAE(model_cfg)
+    model = DiscreteVAE(model_cfg).to(device)
     optimizer = torch.optim.AdamW(param_groups(model, cfg.weight_decay), lr=cfg.lr)
     ckpt_path = out / "ckpt-last.pth"
     step = 0
@@ -165,13 +170,15 @@ def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -
         model.load_state_dict(ckpt["base_model"], strict=True)
         optimizer.load_state_dict(ckpt["optimizer_state"])
         torch.set_rng_state(ckpt["torch_rng"])
+        if device.type == "cuda" and ckpt.get("cuda_rng") is not None:
+            torch.cuda.set_rng_state(ckpt["cuda_rng"])
         step = int(ckpt["step"])
         if ckpt["train_config"]["steps"] != cfg.steps:
             log(f"warning: resuming a {ckpt['train_config']['steps']}-step run as {cfg.steps} steps: "
                 f"the schedules rescale from here on")
         log(f"resumed from {ckpt_path} at step {step}")
     log(f"config {json.dumps(asdict(cfg))} model {json.dumps(model_cfg.to_dict())} "
-        f"params {sum(p.numel() for p in model.parameters())}")
+        f"params {sum(p.numel() for p in model.parameters())} device {device}")
 
     model.train()
     last_ckpt = time.monotonic()
@@ -184,7 +191,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -
         lr, tau, beta = learning_rate(cfg, step), temperature(cfg, step), kl_weight(cfg, step)
         for g in optimizer.param_groups:
             g["lr"] = lr
-        out_ = model(batch_at(data, cfg, step), temperature=tau, hard=False)
+        out_ = model(batch_at(data, cfg, step).to(device), temperature=tau, hard=False)
         recon, kl = model.get_loss(out_)
         loss = recon + beta * kl
         optimizer.zero_grad(set_to_none=True)

@@ -17,6 +17,8 @@ def _register_dynamics(esub) -> None:
     p.add_argument("--model", action="append", default=None, metavar="NAME=WEIGHTS",
                    help="a model to evaluate (repeatable); default: the two shipped weights files")
     p.add_argument("--json", default=None, help="also write mean/std/n per row to this file")
+    p.add_argument("--device", default="cpu", metavar="auto|cpu|cuda",
+                   help="torch device (default cpu: the committed tables are CPU figures; services/model/device.py)")
     p.set_defaults(func=cmd_dynamics)
 
 
@@ -25,10 +27,12 @@ DEFAULT_MODELS = {"predictor trained on approximator centroids": "services/model
 
 
 def cmd_dynamics(args) -> int:
+    from services.model.device import device_or_exit
     from services.model.eval_dynamics import run
+    device = device_or_exit(args.device, "sculptbot eval dynamics")
     if args.model:
         models = dict(m.split("=", 1) for m in args.model)
     else:
         models = DEFAULT_MODELS
-    print(run(args.data, models, args.json))
+    print(run(args.data, models, args.json, device))
     return 0

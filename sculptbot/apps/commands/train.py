@@ -33,9 +33,11 @@ def _register_tokenizer(tsub) -> None:
 def cmd_tokenizer(args) -> int:
     from pathlib import Path
 
+    from services.model.device import device_or_exit
     from services.model.train_tokenizer import TrainConfig, export_weights, train
     cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig) if f.name != "overrides"},
                       overrides=json.loads(args.model_json))
+    device_or_exit(cfg.device, "sculptbot train tokenizer")
     ckpt = train(cfg, progress=not args.no_progress, stop_at=args.stop_at)
     if args.export:
         export_weights(ckpt, Path(args.export))
@@ -64,8 +66,10 @@ def _register_dynamics(tsub) -> None:
 def cmd_dynamics(args) -> int:
     from pathlib import Path
 
+    from services.model.device import device_or_exit
     from services.model.train_dynamics import TrainConfig, export, train
     cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
+    device_or_exit(cfg.device, "sculptbot train dynamics")
     if args.sweep:
         if args.export or args.stop_at is not None:
             raise SystemExit("train dynamics: --sweep trains several models: export the chosen one afterwards "
