@@ -13,6 +13,7 @@ for 35; for 2500, <= 1.0 s at the 512-point CD and <= 5 s at 2048 points; a cem 
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 import numpy as np
@@ -132,6 +133,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--weights", default=str(DEFAULT_WEIGHTS))
     args = p.parse_args(argv)
+    load0 = os.getloadavg()[0]
     torch.set_num_threads(args.threads)
     svc = ModelService(ModelService.Config(weights=args.weights, threads=args.threads))
     h = Harness(svc)
@@ -156,13 +158,24 @@ def main(argv: list[str] | None = None) -> None:
                                                                              else "MISSES")
         rows.append(f"| {n} | {ours:.3f} s | {ours_full:.3f} s{note} | {ref:.3f} s{note} | x{ref / ours:.1f} | "
                     f"{TARGETS[n]} s: {ok}{ok_full} |")
+    # The target is for the 2 cores of the reference machine: the same 2500-action query on both of them (the
+    # other services wait on this reply while it is computed).
+    cores = min(2, os.cpu_count() or 1)
+    torch.set_num_threads(cores)
+    req = ScoreRequest(state=state, target=target, actions=acts, points=512)   # the loop's last: 2500
+    on_cores = best_time(lambda: h.query("score", req), 2)
+    torch.set_num_threads(args.threads)
     parts = breakdown(svc.model, torch.from_numpy(state), torch.from_numpy(target),
                       torch.from_numpy(ds.random_actions(rng, 2500)))
     out = ["## Model service (latent dynamics, `model/score`)", "",
-           f"torch {torch.__version__}, {args.threads} thread(s); weights `{args.weights}`; state and target: {source}. "
-           "Best of repeats, through the service handler and the codec. CD: pytorch3d Chamfer, scaled frame.", "",
+           f"torch {torch.__version__}, {args.threads} thread(s); weights `{os.path.relpath(args.weights)}`; state and target: {source}. "
+           "Best of repeats, through the service handler and the codec. CD: pytorch3d Chamfer, scaled frame. "
+           f"Load average (1 min) {load0:.1f} before, {os.getloadavg()[0]:.1f} after, {os.cpu_count()} CPUs.", "",
            "| actions | score, 512-point CD (default) | score, 2048-point CD | baseline: reference approximator, "
            "2048 points, chamfer_l2 | speed-up | target |", "|---|---|---|---|---|---|", *rows, "",
+           f"2500 actions at the 512-point CD on {cores} threads: {on_cores:.3f} s (x{results[2500] / on_cores:.2f} "
+           f"the 1-thread time); target {TARGETS[2500]} s on 2 cores: "
+           f"{'meets' if on_cores <= TARGETS[2500] else 'MISSES'}.", "",
            "Stages at 2500 actions (one encoded state):", "", "| stage | s |", "|---|---|",
            *[f"| {k} | {v:.3f} |" for k, v in parts.items()], ""]
     seconds, scored = cem_step(svc, state, target)
