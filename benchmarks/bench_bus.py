@@ -90,7 +90,8 @@ def echo(args) -> int:
     # "steps": the layer's hop (Bus.subscribe, then Publisher.put) written out, each step timed
     steps_pong = bus.session.declare_publisher(bus.key("bench/steps/pong"), congestion_control=BLOCK)
     step_times: list[tuple] = []
-    bus.session.declare_subscriber(bus.key("bench/steps/ping"), timed_hop(steps_pong, step_times))
+    step_count = threading.Condition()   # a hop appends its times after its put: "steps" waits for the last
+    bus.session.declare_subscriber(bus.key("bench/steps/ping"), timed_hop(steps_pong, step_times, step_count))
     bus_pong = bus.publisher("bench/bus/pong")
     bus.subscribe("bench/bus/ping", bus_pong.put)
     # The same work but the decode: take the bytes out (as Bus.subscribe does first), then count.
@@ -100,10 +101,13 @@ def echo(args) -> int:
     def control(q: zenoh.Query):
         req = json.loads(q.payload.to_bytes())
         with lock:
-            if req["cmd"] == "steps":  # median us per step of the hops since the last call
-                q.reply(q.key_expr, json.dumps([statistics.median(c) / 1e3 for c in zip(*step_times)]).encode())
+            if req["cmd"] == "steps":  # median us per step of the last n hops (the hops before: warm-up)
+                with step_count:
+                    step_count.wait_for(lambda: len(step_times) >= req["n"], timeout=2.0)
+                    last = step_times[-req["n"]:]
+                    step_times.clear()
+                q.reply(q.key_expr, json.dumps([statistics.median(c) / 1e3 for c in zip(*last)]).encode())
                 q.drop()
-                step_times.clear()
                 return
             if req["cmd"] == "reset":
                 expected[0] = req.get("n", 0)
@@ -123,9 +127,9 @@ HOP_STEPS = ("take the bytes out (to_bytes)", "decode", "stamp the header", "enc
              "zenoh put")
 
 
-def timed_hop(publisher, times: list):
+def timed_hop(publisher, times: list, count: threading.Condition):
     """A subscriber callback doing what Bus.subscribe and Publisher.put do to echo a message, appending each
-    step's ns (HOP_STEPS) to `times`."""
+    step's ns (HOP_STEPS) to `times` under `count`, which it notifies."""
     buffer = [None]
 
     def hop(sample):
@@ -141,7 +145,10 @@ def timed_hop(publisher, times: list):
         buffer[0] = out if type(out) is bytearray else None
         t4 = time.perf_counter_ns()
         publisher.put(out, encoding=encoding)
-        times.append((t1 - t0, t2 - t1, t3 - t2, t4 - t3, time.perf_counter_ns() - t4))
+        t5 = time.perf_counter_ns()
+        with count:
+            times.append((t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4))
+            count.notify_all()
     return hop
 
 
@@ -194,9 +201,10 @@ class Bench:
         return out, lost
 
     def hop_steps(self, msg, raw: bytes, n: int) -> dict[str, float]:
-        """Median us per step (HOP_STEPS) of the echo's layer hop, over n ping-pongs of `msg`."""
+        """Median us per step (HOP_STEPS) of the echo's layer hop, over n ping-pongs of `msg` (after latency()'s
+        warm-up ones)."""
         self.latency("steps", msg, raw, n)
-        return dict(zip(HOP_STEPS, self.control("steps")))
+        return dict(zip(HOP_STEPS, self.control("steps", n=n)))
 
     def throughput(self, layer: str, msg, raw: bytes, n: int) -> tuple[float, float, float]:
         """(messages per second, first put to last arrival; publisher and subscriber process CPU us per

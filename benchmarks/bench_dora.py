@@ -37,6 +37,7 @@ from sculptbot.runtime.messages import Header, _encode, encode, encode_into
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROUNDS = 3
+COPYING_STEPS = ("take the bytes out (to_bytes)", "zenoh put")   # bench_bus.HOP_STEPS that "copying" does too
 
 
 def zenoh_side() -> tuple[dict, dict]:
@@ -46,11 +47,12 @@ def zenoh_side() -> tuple[dict, dict]:
     with echo_bench(type("Args", (), {"no_shm": False})()) as bench:
         for label, msg, n_lat, n_tput in cases():
             raw = encode(msg.with_header(Header(bench.bus.instance, 1, time.time_ns())))
-            out[label] = {layer: (bench.latency(layer, msg, raw, n_lat)[0],
-                                  statistics.median(bench.throughput(layer, msg, raw, n_tput)[0] for _ in range(ROUNDS)))
-                          for layer in ("raw", "bus")}
-            out[label]["copy"] = bench.latency("copy", msg, raw, n_lat)[0]
-            out[label]["steps"] = bench.hop_steps(msg, raw, n_lat)
+            # the latencies back to back, so that their differences are not those of a machine's load over time
+            latency = {layer: bench.latency(layer, msg, raw, n_lat)[0] for layer in ("raw", "copy", "bus")}
+            steps = bench.hop_steps(msg, raw, n_lat)
+            out[label] = {layer: (latency[layer], statistics.median(bench.throughput(layer, msg, raw, n_tput)[0]
+                                                                    for _ in range(ROUNDS))) for layer in ("raw", "bus")}
+            out[label].update(copy=latency["copy"], steps=steps)
         label, msg, _, _ = cases()[-1]
         publishing = {"label": label, **publish_costs(bench.bus.session, bench.bus.key("bench/raw/tput"), msg)}
     return out, publishing
@@ -59,7 +61,8 @@ def zenoh_side() -> tuple[dict, dict]:
 def publish_costs(session: zenoh.Session, key: str, msg, n: int = 60) -> dict[str, float]:
     """Median us to publish `msg` to the echo process: as Publisher.put does (encode into a reused buffer, put
     it, zenoh copies it), and through a buffer from zenoh's shared-memory provider, put without a copy. The
-    provider's buffer takes only `bytes` (no memoryview or numpy array), so the arrays must become bytes first."""
+    provider's buffer takes bytes or a bytearray but no memoryview or numpy array, so the arrays must be copied
+    into one of those first. The two alternate, one frame in flight at a time."""
     pub = session.declare_publisher(key, congestion_control=BLOCK)
     provider = zenoh.shm.ShmProvider.default_backend(16 << 20)
     buffer = [None]
@@ -77,17 +80,16 @@ def publish_costs(session: zenoh.Session, key: str, msg, n: int = 60) -> dict[st
             pos += len(piece)
         pub.put(shm)
 
-    out = {}
-    for name, fn in (("encode into a buffer, put (the layer)", layer), ("into zenoh shared memory, put", shared_memory)):
-        times = []
-        for _ in range(n):
+    ways = {"encode into a buffer, put (the layer)": layer, "into zenoh shared memory, put": shared_memory}
+    times = {name: [] for name in ways}
+    for _ in range(n):
+        for name, fn in ways.items():
             t = time.perf_counter_ns()
             fn()
-            times.append(time.perf_counter_ns() - t)
+            times[name].append(time.perf_counter_ns() - t)
             time.sleep(0.002)  # one frame in flight, as in the latency runs
-        out[name] = statistics.median(times) / 1e3
     pub.undeclare()
-    return out
+    return {name: statistics.median(t) / 1e3 for name, t in times.items()}
 
 
 def dora_side() -> list[dict]:
@@ -118,7 +120,9 @@ def dora_side() -> list[dict]:
                 """))
         run = subprocess.run([dora, "run", flow], cwd=tmp, capture_output=True, text=True, timeout=900)
         if run.returncode != 0 or not os.path.exists(out):
-            raise RuntimeError(f"dora run failed ({run.returncode}): {(run.stdout + run.stderr)[-2000:]}")
+            text = run.stdout + run.stderr   # a panic's message comes before its long backtrace: show both ends
+            why = [line for line in text.splitlines() if "panicked" in line or "Error" in line][:8]
+            raise RuntimeError(f"dora run failed ({run.returncode}): " + "\n".join(why) + "\n...\n" + text[-1000:])
         with open(out) as f:
             return json.load(f)
 
@@ -145,10 +149,12 @@ def main() -> None:
                    f"p50 latency x{pct(bus_l, 50) / pct(dl, 50):.2f} dora's)")
         if not meets:
             steps = zen[label]["steps"]
+            extra = sum(us for name, us in steps.items() if name not in COPYING_STEPS)
             verdict += (f": its p50 latency is {1e3 * (pct(bus_l, 50) - pct(copy_l, 50)):,.0f} us above raw "
                         "zenoh's moving the same bytes with dora's copies; one hop of the layer, timed step by "
                         "step inside the echo process (median us): " + ", ".join(
-                            f"{name} {us:,.0f}" for name, us in steps.items()) + f", {sum(steps.values()):,.0f} in all")
+                            f"{name} {us:,.0f}" for name, us in steps.items())
+                        + f"; of these, the steps raw zenoh's copying does not do take {extra:,.0f}")
         verdicts.append(verdict)
     lines = ["## Bus against dora-rs", "",
              f"`python -m benchmarks bench_dora`, {time.monotonic() - t0:.0f} s, load average {load0:.1f} before, "
@@ -172,16 +178,24 @@ def publishing_lines(pub: dict, zen: dict, dora_p50_ms: float) -> list[str]:
     raw_p50, copy_p50, bus_p50 = pct(zen["raw"][0], 50), pct(zen["copy"], 50), pct(zen["bus"][0], 50)
     (layer_name, layer_us), (shm_name, shm_us) = [(k, v) for k, v in pub.items() if k != "label"]
     saving = layer_us - shm_us
+    if saving <= 0:
+        verdict = "is no faster here: not adopted"
+    elif bus_p50 - saving / 1e3 > dora_p50_ms:
+        verdict = (f"would save about {saving:,.0f} us per hop, leaving the layer at about "
+                   f"{bus_p50 - saving / 1e3:.2f} ms against dora's {dora_p50_ms:.2f}: not adopted, as it does not "
+                   "close the gap and works only between processes on one host")
+    else:
+        verdict = (f"would save about {saving:,.0f} us per hop, which would bring the layer to about "
+                   f"{bus_p50 - saving / 1e3:.2f} ms against dora's {dora_p50_ms:.2f}: worth adopting for "
+                   "same-host links")
     return [f"The {pub['label']}: raw zenoh copying the payload out and back in, as dora's nodes do, takes "
             f"{copy_p50:.3f} ms p50 ({1e3 * (copy_p50 - raw_p50):,.0f} us above raw zenoh, against dora's "
             f"{dora_p50_ms:.3f} ms): zenoh-python hands a received payload over only by copy (`ZBytes` and `ZShm` "
             "have no buffer interface in this version), as dora's `to_numpy().tobytes()` does, while raw zenoh's "
             "echo re-puts the received payload untouched. The layer then decodes, stamps and re-encodes the "
             f"message (the steps above). Publishing the frame by {layer_name}: {layer_us:,.0f} us; by writing it "
-            f"{shm_name}: {shm_us:,.0f} us (zenoh's shared-memory buffer takes only `bytes`, so the arrays are "
-            f"copied to bytes first). That would save about {saving:,.0f} us per hop, leaving the layer at about "
-            f"{bus_p50 - saving / 1e3:.2f} ms against dora's {dora_p50_ms:.2f}: not adopted, as it does not close "
-            "the gap and works only between processes on one host."]
+            f"{shm_name}: {shm_us:,.0f} us (zenoh's shared-memory buffer takes bytes or a bytearray, not a "
+            f"memoryview or numpy array, so the arrays are copied to bytes first). That {verdict}."]
 
 
 if __name__ == "__main__":

@@ -173,8 +173,8 @@ def main(argv: list[str] | None = None) -> None:
            f"Load average (1 min) {load0:.1f} before, {os.getloadavg()[0]:.1f} after, {os.cpu_count()} CPUs.", "",
            "| actions | score, 512-point CD (default) | score, 2048-point CD | baseline: reference approximator, "
            "2048 points, chamfer_l2 | speed-up | target |", "|---|---|---|---|---|---|", *rows, "",
-           f"2500 actions at the 512-point CD on {cores} threads: {on_cores:.3f} s (x{results[2500] / on_cores:.2f} "
-           f"the 1-thread time); target {TARGETS[2500]} s on 2 cores: "
+           f"2500 actions at the 512-point CD on {cores} threads: {on_cores:.3f} s ({results[2500] / on_cores:.2f}x "
+           f"as fast as on 1 thread); target {TARGETS[2500]} s on 2 cores: "
            f"{'meets' if on_cores <= TARGETS[2500] else 'MISSES'}.", "",
            "Stages at 2500 actions (one encoded state):", "", "| stage | s |", "|---|---|",
            *[f"| {k} | {v:.3f} |" for k, v in parts.items()], ""]

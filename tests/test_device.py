@@ -59,7 +59,7 @@ def model():
     return m
 
 
-def test_the_model_forward_path_keeps_to_its_inputs_device(model):
+def test_the_model_forward_path_keeps_to_its_inputs_device():
     """Encoding, the predictor, the decoder, the scaled frame and the CD on meta tensors, as the service and
     training run them (the approximator's relaxation branches on values, which meta tensors do not have:
     its graph and finger push are checked alone)."""

@@ -288,7 +288,7 @@ def test_training_resumes_exactly(tmp_path):
 
     def cfg(out):
         return TrainConfig(steps=4, batch=2, corpus_size=16, heldout_size=8, val_every=2, ckpt_every_s=1e9,
-                           out=str(out), overrides=tiny)
+                           out=str(out), overrides=tiny, device="cpu")   # bit-equal resume: the CPU
 
     straight = torch.load(train(cfg(tmp_path / "a"), progress=False), weights_only=False)
     train(cfg(tmp_path / "b"), progress=False, stop_at=2)

@@ -181,7 +181,7 @@ def test_training_learns_resumes_exactly_and_table_one(files, tmp_path):
     from services.model.train_dynamics import TrainConfig, export, train
 
     cfg = dict(data=str(files["data"]), steps=24, batch=4, rotations=2, width=16, hidden=16, lr=3e-3,
-               tokenizer=str(files["tok"]), test_fraction=0.34)
+               tokenizer=str(files["tok"]), test_fraction=0.34, device="cpu")   # exact resume: the CPU
     whole = train(TrainConfig(**cfg, out=str(tmp_path / "a" / "run")), progress=False)
     split = TrainConfig(**cfg, out=str(tmp_path / "b" / "run"))
     train(split, progress=False, stop_at=10)

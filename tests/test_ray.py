@@ -43,7 +43,8 @@ def test_ray_without_in_process_cells_is_refused():
 def test_a_sweep_trains_each_combination_and_ray_gives_the_same_models(tmp_path, capsys):
     import torch
     common = ["train", "dynamics", "--data", "data/random.npz", "--trajectories", "3", "--rotations", "2",
-              "--steps", "4", "--no-progress", "--sweep", "lr=0.001,0.0003", "--sweep", "hidden=32"]
+              "--steps", "4", "--no-progress", "--device", "cpu",   # bit-equal runs: the CPU
+              "--sweep", "lr=0.001,0.0003", "--sweep", "hidden=32"]
     assert cli.main(common + ["--out", str(tmp_path / "here")]) == 0
     assert cli.main(common + ["--out", str(tmp_path / "ray"), "--ray"]) == 0
     for run in ("lr=0.001,hidden=32", "lr=0.0003,hidden=32"):

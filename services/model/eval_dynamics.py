@@ -46,6 +46,7 @@ def evaluate(data: ds.GraspData, models: dict[str, DynamicsModel], device=None) 
     """{row name: {"centroid": per-sample CDs, "full": ..., "full_gt": ... or None}}, plus the test set. The
     models and tensors go to `device` (default: the CPU)."""
     device = torch.device("cpu") if device is None else device
+    models = {name: m.to(device) for name, m in models.items()}
     tensor = lambda a: torch.from_numpy(a).to(device)  # noqa: E731
     idx = test_indices(data, list(models.values()))
     if len(idx) == 0:
@@ -133,7 +134,7 @@ def table(res: dict, data: ds.GraspData, models: dict[str, DynamicsModel]) -> st
 
 def run(data_path: str, weights: dict[str, str], json_out: str | None = None, device=None) -> str:
     data = ds.load(data_path)
-    models = {name: load_model(Path(p)).to(device or "cpu") for name, p in weights.items()}
+    models = {name: load_model(Path(p)) for name, p in weights.items()}
     res = evaluate(data, models, device)
     text = table(res, data, models)
     if json_out:

@@ -135,7 +135,8 @@ def evaluate(model: DiscreteVAE, clouds: torch.Tensor, chunk: int = 8) -> dict[s
 def save_checkpoint(path: Path, model, optimizer, cfg: TrainConfig, step: int, metrics: dict) -> None:
     tmp = path.with_suffix(".tmp")
     # The Gumbel noise comes from the model's device's generator: save that one too, for an exact resume.
-    cuda_rng = torch.cuda.get_rng_state() if next(model.parameters()).is_cuda else None
+    device = next(model.parameters()).device
+    cuda_rng = torch.cuda.get_rng_state(device) if device.type == "cuda" else None
     save_official(model, tmp, epoch=step, metrics=metrics, optimizer_state=optimizer.state_dict(),
                   step=step, train_config=asdict(cfg), torch_rng=torch.get_rng_state(), cuda_rng=cuda_rng)
     os.replace(tmp, path)
@@ -171,7 +172,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -
         optimizer.load_state_dict(ckpt["optimizer_state"])
         torch.set_rng_state(ckpt["torch_rng"])
         if device.type == "cuda" and ckpt.get("cuda_rng") is not None:
-            torch.cuda.set_rng_state(ckpt["cuda_rng"])
+            torch.cuda.set_rng_state(ckpt["cuda_rng"], device)
         step = int(ckpt["step"])
         if ckpt["train_config"]["steps"] != cfg.steps:
             log(f"warning: resuming a {ckpt['train_config']['steps']}-step run as {cfg.steps} steps: "

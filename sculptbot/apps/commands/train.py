@@ -69,7 +69,8 @@ def cmd_dynamics(args) -> int:
     from services.model.device import device_or_exit
     from services.model.train_dynamics import TrainConfig, export, train
     cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
-    device_or_exit(cfg.device, "sculptbot train dynamics")
+    if not args.ray:   # on Ray the cluster's GPUs count, not this machine's (train_sweep.gpus_for)
+        device_or_exit(cfg.device, "sculptbot train dynamics")
     if args.sweep:
         if args.export or args.stop_at is not None:
             raise SystemExit("train dynamics: --sweep trains several models: export the chosen one afterwards "

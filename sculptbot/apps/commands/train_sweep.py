@@ -56,7 +56,19 @@ def run_sweep(configs: list, ray_address: str | None) -> list[dict]:
     from sculptbot.apps.ray_pool import ray_session
     with ray_session(ray_address) as ray:
         task = ray.remote(train_one)
-        return ray.get([task.options(num_cpus=d["threads"]).remote(d) for d in dicts])
+        return ray.get([task.options(num_cpus=d["threads"], num_gpus=gpus_for(d["device"], ray)).remote(d)
+                        for d in dicts])
+
+
+def gpus_for(device: str, ray) -> int:
+    """GPUs a Ray task asks for: Ray hides the GPUs from a task that asks for none, so `cuda` needs one and
+    `auto` takes one where the cluster has any."""
+    cluster_gpus = ray.cluster_resources().get("GPU", 0)
+    if device.startswith("cuda"):
+        if cluster_gpus < 1:
+            raise SystemExit(f"train dynamics --ray: --device {device}, but the Ray cluster has no GPU")
+        return 1
+    return 1 if device == "auto" and cluster_gpus >= 1 else 0
 
 
 def cmd_sweep(base, sweeps: list[str], ray_address: str | None) -> int:
