@@ -110,3 +110,23 @@ def test_a_service_asked_for_cuda_without_one_fails_to_start_saying_why(model, t
     save_model(model, tmp_path / "dyn.pt", train_transitions=0, dataset="none")
     with pytest.raises(ValueError, match="model service config device: cuda: torch sees no CUDA GPU"):
         Harness(ModelService(ModelService.Config(weights=str(tmp_path / "dyn.pt"), device="cuda")))
+
+
+def test_a_training_step_of_either_model_keeps_to_its_device(tmp_path):
+    """The tokenizer's loss (Gumbel-softmax forward, reconstruction and KL) and the predictor's loss terms on
+    meta tensors: the training loops move the model and these inputs, and nothing else may stay behind."""
+    from services.model import dataset as ds
+    from services.model.train_dynamics import loss_terms
+    from tests.test_dynamics import make_dataset
+    tok = DiscreteVAE.from_preset("cpu").to(META).train()
+    recon, kl = tok.get_loss(tok(torch.empty(2, 2048, 3, device=META), temperature=0.5, hard=False))
+    assert recon.device == kl.device == META
+
+    data = ds.load(make_dataset(tmp_path / "data.npz", trajectories=1, steps=2))
+    m = DynamicsModel(DiscreteVAE.from_preset("cpu").eval()).to(META).train()
+    g, t, r = m.tokenizer.num_group, len(data), 2
+    cache = {"tokens": torch.zeros(t, r, g, dtype=torch.long, device=META),
+             "c": torch.empty(t, r, 1, 3, device=META), "r": torch.empty(t, r, 1, 1, device=META),
+             **{k: torch.empty(t, r, g, 3, device=META) for k in ("u", "approx_u", "gt_u")}}
+    terms = loss_terms(m, data, cache, np.array([0, 1]), np.array([1, 0]), "approximator", [0, 0, 1])
+    assert set(terms) == {"coarse", "fine", "whole", "centres"} and all(v.device == META for v in terms.values())
