@@ -16,10 +16,11 @@ $(STAMP): pyproject.toml scripts/install-system-packages.sh
 	touch $(STAMP)
 
 # One grasp observed end to end (and fusion re-executed against its recording), then the closed loop
-# sculpting an X with the best learned planner of reports/sculpt (cem), which stops by itself.
+# sculpting the line with the best learned planner of reports/sculpt (cem), which stops by itself (the
+# target it shapes most visibly; the X stays a notched disc: README, "Sculpting").
 demo: setup
 	$(BIN)/sculptbot demo
-	$(BIN)/sculptbot sculpt --target X --launch launch/sim.yaml --planner cem --max-grasps 12
+	$(BIN)/sculptbot sculpt --target line --launch launch/sim.yaml --planner cem --max-grasps 12
 
 test: setup
 	$(BIN)/python -m pytest -q -ra
