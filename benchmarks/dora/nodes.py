@@ -19,6 +19,19 @@ def payload_bytes(value) -> bytes:
     return value.to_numpy(zero_copy_only=False).tobytes()
 
 
+def wait_for(node: Node, input_id: str, timeout: float):
+    """The next INPUT event on `input_id` within `timeout` s, or None; other inputs are skipped (a pong may
+    come after its ping gave up)."""
+    deadline = time.monotonic() + timeout
+    while (left := deadline - time.monotonic()) > 0:
+        event = node.next(timeout=left)
+        if event is None or (event["type"] == "ERROR" and "timed out" in str(event.get("error"))):
+            return None   # dora 1.1 reports a timeout as an ERROR event ("Receiver timed out")
+        if event["type"] == "INPUT" and event["id"] == input_id:
+            return event
+    return None
+
+
 def ping(node: Node) -> None:
     from benchmarks.bench_bus import cases
     from sculptbot.runtime.messages import Header, encode
@@ -29,9 +42,10 @@ def ping(node: Node) -> None:
         for i in range(n_lat + 20):
             t = time.perf_counter_ns()
             node.send_output("ping", raw)
-            event = node.next(timeout=2.0)
-            if event is None or event["type"] != "INPUT" or event["id"] != "pong":
+            event = wait_for(node, "pong", 2.0)
+            if event is None:
                 lost += 1
+                wait_for(node, "pong", 10.0)   # a late pong must not pass for the next ping's
                 continue
             payload_bytes(event["value"])
             if i >= 20:
@@ -42,7 +56,9 @@ def ping(node: Node) -> None:
             for _ in range(n_tput):
                 node.send_output("tput", raw)
             node.send_output("end", b"x")
-            event = node.next(timeout=120.0)
+            event = wait_for(node, "stats", 120.0)
+            if event is None:
+                raise RuntimeError("ping: pong sent no stats within 120 s")
             stats = json.loads(payload_bytes(event["value"]).decode())
             rounds.append({"count": stats["count"], "sent": n_tput, "seconds": (stats["last"] - t0) / 1e9,
                            "pub_cpu_us": (time.process_time_ns() - cpu0) / n_tput / 1e3,
