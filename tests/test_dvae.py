@@ -7,7 +7,6 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
 
 from services.model import geometry as geo
 from services.model.dvae import PRESETS, DiscreteVAE, extract_state_dict, load_official, save_official
