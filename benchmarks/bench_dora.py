@@ -32,17 +32,17 @@ from importlib.metadata import version
 import zenoh
 import zenoh.shm
 
-from benchmarks.bench_bus import BLOCK, cases, echo_bench, pct
+from benchmarks.bench_bus import BLOCK, HOP_STEPS, cases, echo_bench, pct
 from sculptbot.runtime.messages import Header, _encode, encode, encode_into
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROUNDS = 3
-COPYING_STEPS = ("take the bytes out (to_bytes)", "zenoh put")   # bench_bus.HOP_STEPS that "copying" does too
+COPYING_STEPS = (HOP_STEPS[0], HOP_STEPS[-1])   # the take-out and the put: "copying" does them too
 
 
-def zenoh_side() -> tuple[dict, dict]:
+def zenoh_side() -> tuple[dict, str, dict]:
     """({label: {"raw"|"bus": (latencies ms, msg/s), "copy": latencies ms, "steps": {step: us}}}, the largest
-    payload's publishing costs) with bench_bus's echo process, shared memory on."""
+    payload's label and its publishing costs) with bench_bus's echo process, shared memory on."""
     out = {}
     with echo_bench(type("Args", (), {"no_shm": False})()) as bench:
         for label, msg, n_lat, n_tput in cases():
@@ -54,8 +54,8 @@ def zenoh_side() -> tuple[dict, dict]:
                                                                     for _ in range(ROUNDS))) for layer in ("raw", "bus")}
             out[label].update(copy=latency["copy"], steps=steps)
         label, msg, _, _ = cases()[-1]
-        publishing = {"label": label, **publish_costs(bench.bus.session, bench.bus.key("bench/raw/tput"), msg)}
-    return out, publishing
+        publishing = publish_costs(bench.bus.session, bench.bus.key("bench/raw/tput"), msg)
+    return out, label, publishing
 
 
 def publish_costs(session: zenoh.Session, key: str, msg, n: int = 60) -> dict[str, float]:
@@ -130,7 +130,7 @@ def dora_side() -> list[dict]:
 def main() -> None:
     t0 = time.monotonic()
     load0 = os.getloadavg()[0]
-    zen, publishing = zenoh_side()
+    zen, largest, publishing = zenoh_side()
     dora = {r["label"]: r for r in dora_side()}
     rows, verdicts = [], []
     for label, msg, _, _ in cases():
@@ -169,14 +169,14 @@ def main() -> None:
              "| dora / SculptBot p50 latency |",
              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|", *rows, "",
              "Target (issue 15): at least dora's Python throughput and at most its latency on every payload. "
-             + "; ".join(verdicts) + ".", "", *publishing_lines(publishing, zen[publishing["label"]], pct(dora[publishing["label"]]["latency_ms"], 50)), ""]
+             + "; ".join(verdicts) + ".", "", *publishing_lines(largest, publishing, zen[largest], pct(dora[largest]["latency_ms"], 50)), ""]
     print("\n".join(lines))
 
 
-def publishing_lines(pub: dict, zen: dict, dora_p50_ms: float) -> list[str]:
+def publishing_lines(label: str, pub: dict, zen: dict, dora_p50_ms: float) -> list[str]:
     """Why the largest payload stays above dora's latency, and the shared-memory alternative, measured here."""
     raw_p50, copy_p50, bus_p50 = pct(zen["raw"][0], 50), pct(zen["copy"], 50), pct(zen["bus"][0], 50)
-    (layer_name, layer_us), (shm_name, shm_us) = [(k, v) for k, v in pub.items() if k != "label"]
+    (layer_name, layer_us), (shm_name, shm_us) = pub.items()
     saving = layer_us - shm_us
     if saving <= 0:
         verdict = "is no faster here: not adopted"
@@ -188,7 +188,7 @@ def publishing_lines(pub: dict, zen: dict, dora_p50_ms: float) -> list[str]:
         verdict = (f"would save about {saving:,.0f} us per hop, which would bring the layer to about "
                    f"{bus_p50 - saving / 1e3:.2f} ms against dora's {dora_p50_ms:.2f}: worth adopting for "
                    "same-host links")
-    return [f"The {pub['label']}: raw zenoh copying the payload out and back in, as dora's nodes do, takes "
+    return [f"The {label}: raw zenoh copying the payload out and back in, as dora's nodes do, takes "
             f"{copy_p50:.3f} ms p50 ({1e3 * (copy_p50 - raw_p50):,.0f} us above raw zenoh, against dora's "
             f"{dora_p50_ms:.3f} ms): zenoh-python hands a received payload over only by copy (`ZBytes` and `ZShm` "
             "have no buffer interface in this version), as dora's `to_numpy().tobytes()` does, while raw zenoh's "

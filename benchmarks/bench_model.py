@@ -181,7 +181,7 @@ def main(argv: list[str] | None = None) -> None:
     seconds, scored = cem_step(svc, state, target)
     out += [f"One `cem` planning step ({scored} candidates scored, planner + model services in harnesses): "
             f"{seconds:.2f} s; target {TARGET_CEM} s: {'meets' if seconds <= TARGET_CEM else 'MISSES'}.", ""]
-    out += gpu_section(args, state, target, {n: results[n] for n in results})
+    out += gpu_section(args, state, target, results)
     print("\n".join(out))
 
 
