@@ -152,18 +152,22 @@ def main(argv: list[str] | None = None) -> None:
         st, tg = torch.from_numpy(state), torch.from_numpy(target)
         ref = best_time(lambda: reference_score(svc.model, st, tg, ta), 3 if n == 35 else 1) * n / sample
         results[n] = ours
+        full_2500 = ours_full
         note = f" ({sample} timed, x{n // sample})" if sample < n else ""
         ok = "meets" if ours <= TARGETS[n] else "MISSES"
-        ok_full = "" if n < 2500 else f"; 2048 points: {TARGET_2048} s: " + ("meets" if ours_full <= TARGET_2048
-                                                                             else "MISSES")
-        rows.append(f"| {n} | {ours:.3f} s | {ours_full:.3f} s{note} | {ref:.3f} s{note} | x{ref / ours:.1f} | "
-                    f"{TARGETS[n]} s: {ok}{ok_full} |")
-    # The target is for the 2 cores of the reference machine: the same 2500-action query on both of them (the
-    # other services wait on this reply while it is computed).
+        goal = f"{TARGETS[n]} s: {ok}" if n < 2500 else "on 2 cores: the table below"
+        rows.append(f"| {n} | {ours:.3f} s | {ours_full:.3f} s{note} | {ref:.3f} s{note} | x{ref / ours:.1f} | {goal} |")
+    # The targets are for the 2 cores of the reference machine: the same 2500-action queries on both of them
+    # (the other services wait on this reply while it is computed). The service's own way: `threads` workers
+    # each scoring whole chunks; baseline in the same run: one worker on that many torch intra-op threads.
     cores = min(2, os.cpu_count() or 1)
-    torch.set_num_threads(cores)
     req = ScoreRequest(state=state, target=target, actions=acts, points=512)   # the loop's last: 2500
-    on_cores = best_time(lambda: h.query("score", req), 2)
+    req_full = ScoreRequest(state=state, target=target, actions=acts, points=2048)
+    workers = Harness(ModelService(ModelService.Config(weights=args.weights, threads=cores)))
+    on_cores = best_time(lambda: workers.query("score", req), 2)
+    full_on_cores = best_time(lambda: workers.query("score", req_full), 1)
+    torch.set_num_threads(cores)
+    intra_op = best_time(lambda: h.query("score", req), 2)
     torch.set_num_threads(args.threads)
     parts = breakdown(svc.model, torch.from_numpy(state), torch.from_numpy(target),
                       torch.from_numpy(ds.random_actions(rng, 2500)))
@@ -173,9 +177,13 @@ def main(argv: list[str] | None = None) -> None:
            f"Load average (1 min) {load0:.1f} before, {os.getloadavg()[0]:.1f} after, {os.cpu_count()} CPUs.", "",
            "| actions | score, 512-point CD (default) | score, 2048-point CD | baseline: reference approximator, "
            "2048 points, chamfer_l2 | speed-up | target |", "|---|---|---|---|---|---|", *rows, "",
-           f"2500 actions at the 512-point CD on {cores} threads: {on_cores:.3f} s ({results[2500] / on_cores:.2f}x "
-           f"as fast as on 1 thread); target {TARGETS[2500]} s on 2 cores: "
-           f"{'meets' if on_cores <= TARGETS[2500] else 'MISSES'}.", "",
+           f"2500 actions on {cores} cores, the service with `threads: {cores}` ({cores} workers scoring whole chunks):",
+           "", "| CD | on 1 thread | one worker, {0} intra-op threads (baseline) | {0} workers | target |".format(cores),
+           "|---|---|---|---|---|",
+           f"| 512 points | {results[2500]:.3f} s | {intra_op:.3f} s | {on_cores:.3f} s (x{intra_op / on_cores:.2f} the "
+           f"baseline) | {TARGETS[2500]} s: {'meets' if on_cores <= TARGETS[2500] else 'MISSES'} |",
+           f"| 2048 points | {full_2500:.3f} s (250 timed, x10) | | {full_on_cores:.3f} s | {TARGET_2048} s: "
+           f"{'meets' if full_on_cores <= TARGET_2048 else 'MISSES'} |", "",
            "Stages at 2500 actions (one encoded state):", "", "| stage | s |", "|---|---|",
            *[f"| {k} | {v:.3f} |" for k, v in parts.items()], ""]
     seconds, scored = cem_step(svc, state, target)

@@ -13,6 +13,7 @@ from sculptbot.runtime.service import Harness, load_service_class
 from services.model.dvae import DiscreteVAE
 from services.model.dynamics import DynamicsModel, cd_to_target, save_model, to_scaled
 from services.model.service import ModelService
+from services.model.dataset import random_actions as ds_random_actions
 from tests.test_dynamics import cylinder, squeeze_points
 
 A0 = [0.6, 0.0, 0.23, 0.0, 0.03]
@@ -94,6 +95,29 @@ def test_score_at_lower_resolution_is_close_and_deterministic(harness, clouds):
     assert fast.points == 512 and fast.cd.tobytes() == again.cd.tobytes()
     assert np.all(fast.cd >= full.cd * 0.5) and np.all(fast.cd <= full.cd * 4 + 1e-3)
 
+
+
+def test_worker_threads_give_the_same_replies(harness, clouds):
+    """threads: 3 scores and predicts the chunks side by side on worker threads; every reply is bytewise the
+    one a single thread gives (each chunk's arithmetic is the same), in the request's order."""
+    state, target = clouds
+    rng = np.random.default_rng(5)
+    acts = np.concatenate([[A0, A1, A2], ds_random_actions(rng, 8)])      # 11 actions, chunks of 2
+    workers = Harness(ModelService(ModelService.Config(weights=harness.service.config.weights, chunk=2,
+                                                       threads=3)))
+    assert workers.service.pool is not None and workers.service.pool._max_workers == 3
+    for points in (512, 2048):
+        req = ScoreRequest(state=state, target=target, actions=acts, points=points)
+        one, many = harness.query("score", req), workers.query("score", req)
+        assert isinstance(many, ScoreReply) and many.cd.tobytes() == one.cd.tobytes() and many.best == one.best
+    req = PredictRequest(state=state, actions=acts)
+    one, many = harness.query("predict", req), workers.query("predict", req)
+    assert many.clouds.tobytes() == one.clouds.tobytes() and many.centroids.tobytes() == one.centroids.tobytes()
+    workers.service.stop(None)
+    assert workers.service.pool is None
+    for key in ("threads", "chunk"):
+        with pytest.raises(ValueError, match=f"config {key}: at least 1, got 0"):
+            Harness(ModelService(ModelService.Config(weights=harness.service.config.weights, **{key: 0})))
 
 def _raw_with_empty_actions(state, target=None) -> bytes:
     """An empty (0, 5) batch packed by hand (the codec cannot pack a zero-size array view)."""

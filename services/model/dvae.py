@@ -184,21 +184,32 @@ class Decoder(nn.Module):
         return coarse.reshape(bsz, g, self.num_coarse, 3), fine.reshape(bsz, g, self.num_fine, 3)
 
 
-    def _fold_eval(self, feature: torch.Tensor, coarse: torch.Tensor) -> torch.Tensor:
-        """Inference folding, same maths as the training path: eval BatchNorm folded into the conv
-        before it, and the coarse-point term computed once per coarse point (it is shared by its 4 seeds)."""
+    def _fold_eval(self, feature: torch.Tensor, coarse: torch.Tensor, stride: int = 1) -> torch.Tensor:
+        """Inference folding, same maths as the training path: eval BatchNorm folded into the conv before it,
+        the coarse-point term computed once per coarse point (it is shared by its 4 seeds), sums in place
+        (each pass over the (patches x points x width) block costs a memory round trip on these CPUs).
+        stride 2 or 4 keeps every stride-th seed (fine point m * 4 + s is coarse point m folded with seed s),
+        computing only those: fine[:, ::stride] of stride 1."""
+        if 4 % stride:
+            raise ValueError("stride must be 1, 2 or 4")
         fc = self.final_conv
         c = feature.shape[1]
         w0, b0 = _fold_bn(fc[0], fc[1])
-        per_patch = torch.addmm(b0, feature, w0[:, :c].t())                        # BG H
-        per_seed = self.folding_seed.t() @ w0[:, c:c + 2].t()                       # 4 H
-        per_coarse = coarse @ w0[:, c + 2:].t()                                     # BG M H
-        h = (per_coarse + per_patch.unsqueeze(1)).unsqueeze(2) + per_seed.view(1, 1, 4, -1)
-        h = h.relu_().view(-1, w0.shape[0])                                         # BG*M*4 H
+        seeds = self.folding_seed.t()[::stride]                                      # S 2
+        h = (coarse @ w0[:, c + 2:].t()).add_(torch.addmm(b0, feature, w0[:, :c].t()).unsqueeze(1))   # BG M H
+        per_seed = seeds @ w0[:, c:c + 2].t()                                        # S H
+        h = h.add_(per_seed) if len(seeds) == 1 else h.unsqueeze(2) + per_seed.view(1, 1, len(seeds), -1)
+        h = h.relu_().view(-1, w0.shape[0])                                          # BG*M*S H
         w1, b1 = _fold_bn(fc[3], fc[4])
         h = torch.addmm(b1, h, w1.t()).relu_()
         off = torch.addmm(fc[6].bias, h, fc[6].weight[:, :, 0].t())
-        return (off.view(coarse.shape[0], self.num_coarse, 4, 3) + coarse.unsqueeze(2)).flatten(1, 2)
+        return (off.view(coarse.shape[0], self.num_coarse, len(seeds), 3) + coarse.unsqueeze(2)).flatten(1, 2)
+
+    def fine(self, feature: torch.Tensor, stride: int = 1) -> torch.Tensor:
+        """Inference: feature (B, G, C) -> fine points (B, G, num_fine / stride, 3), patch-relative."""
+        bsz, g, c = feature.shape
+        f = feature.reshape(bsz * g, c)
+        return self._fold_eval(f, self.mlp(f).reshape(bsz * g, self.num_coarse, 3), stride).reshape(bsz, g, -1, 3)
 
 
 def _fold_bn(conv: nn.Conv1d, bn: nn.BatchNorm1d) -> tuple[torch.Tensor, torch.Tensor]:

@@ -31,7 +31,7 @@ import torch.nn.functional as F
 
 from services.model.approximator import FINGER_HEIGHT, ApproximatorConfig, knn_edges, push_by_fingers
 from services.model.dataset import ACTION_HI, ACTION_LO
-from services.model.dvae import DiscreteVAE, DVAEConfig, _fold_bn
+from services.model.dvae import DiscreteVAE, DVAEConfig
 from services.model.geometry import gather_points, knn, normalize_unit_sphere, square_distance
 from services.model.configs import DynamicsConfig  # noqa: F401  (torch-free: the CLI reads it)
 
@@ -174,24 +174,8 @@ class DynamicsModel(nn.Module):
     @torch.no_grad()
     def decode_fine(self, feats: torch.Tensor, stride: int = 1) -> torch.Tensor:
         """Fine points (B, G, 32 / stride, 3), patch-relative: fine[:, :, ::stride] of decode(), computing only
-        those (fine point m * 4 + s is coarse point m folded with seed s, so a stride of 2 or 4 drops seeds)."""
-        dec = self.tokenizer.decoder
-        if stride == 1:
-            return dec(feats)[1]
-        if 4 % stride:
-            raise ValueError("stride must be 1, 2 or 4")
-        bsz, g, c = feats.shape
-        f = feats.reshape(bsz * g, c)
-        coarse = dec.mlp(f).reshape(bsz * g, dec.num_coarse, 3)
-        fc = dec.final_conv
-        w0, b0 = _fold_bn(fc[0], fc[1])
-        seeds = dec.folding_seed.t()[::stride]                                     # S 2
-        h = (coarse @ w0[:, c + 2:].t() + torch.addmm(b0, f, w0[:, :c].t()).unsqueeze(1)).unsqueeze(2)
-        h = (h + (seeds @ w0[:, c:c + 2].t()).view(1, 1, len(seeds), -1)).relu_().view(-1, w0.shape[0])
-        w1, b1 = _fold_bn(fc[3], fc[4])
-        h = torch.addmm(b1, h, w1.t()).relu_()
-        off = torch.addmm(fc[6].bias, h, fc[6].weight[:, :, 0].t()).view(bsz * g, dec.num_coarse, len(seeds), 3)
-        return (off + coarse.unsqueeze(2)).reshape(bsz, g, -1, 3)
+        those (stride 2 or 4 drops seeds of the folding; dvae.Decoder.fine)."""
+        return self.tokenizer.decoder.fine(feats, stride)
 
     @torch.no_grad()
     def predict(self, code: dict, actions: torch.Tensor, next_u: torch.Tensor | None = None,
@@ -243,37 +227,23 @@ def load_model(path: Path = DEFAULT_WEIGHTS) -> DynamicsModel:
 # -- batched inference (the model service and its benchmark) ------------------------------------------
 def fast_next_centroids(centroids: torch.Tensor, actions: torch.Tensor,
                         cfg: ApproximatorConfig = ApproximatorConfig()) -> torch.Tensor:
-    """approximator.approximate_next_centroids, same maths, 5-6x faster at 2500 actions: float32, the
-    relaxation in node-major layout (N, B, 3) so gathers and scatters move contiguous rows, per-edge
-    weights hoisted out of the sweeps, and grasps that touch no centroid skipped (they change nothing).
-    Equal to the reference within float32 rounding (tests/test_dynamics.py)."""
+    """approximator.approximate_next_centroids, same maths, about 4x faster at 2500 actions: float32, the
+    relaxation compiled per candidate (relaxation.relax_each, on the CPU whatever the tensors' device), and
+    grasps that touch no centroid skipped (they change nothing). Equal to the reference within float32
+    rounding (tests/test_dynamics.py)."""
+    from services.model.relaxation import relax_each
     c = centroids.to(torch.float32)
-    a = actions.to(torch.float32)
     edges = knn_edges(c.double(), cfg.k)                 # same graph as the reference (float64 distances)
     i, j = edges[:, 0], edges[:, 1]
     rest = (c[j] - c[i]).norm(dim=-1)
-    pushed, held = push_by_fingers(c, a, cfg)
-    out = pushed
+    pushed, held = push_by_fingers(c, actions.to(torch.float32), cfg)
     touched = held.any(1)
-    if bool(touched.any()):
-        p = pushed[touched].transpose(0, 1).contiguous()                     # N B' 3
-        free = (~held[touched]).to(p.dtype).t().unsqueeze(-1)               # N B' 1
-        lo = torch.clamp(rest, max=cfg.min_edge)[:, None, None]
-        hi = torch.clamp(rest, min=cfg.max_edge)[:, None, None]
-        wi, wj = free[i], free[j]
-        share = (wi + wj).clamp_min(1e-9)
-        ci, cj = wi / share, -wj / share
-        count = torch.zeros_like(free).index_add_(0, i, wi).index_add_(0, j, wj).clamp_min(1.0)
-        for _ in range(cfg.sweeps):
-            delta = p[j] - p[i]
-            length = delta.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-            violation = length - torch.minimum(torch.maximum(length, lo), hi)
-            if bool((violation.abs() < 1e-7).all()):
-                break
-            corr = delta * (violation / length)
-            p = p + torch.zeros_like(p).index_add_(0, i, corr * ci).index_add_(0, j, corr * cj) / count
-        out = pushed.clone()
-        out[touched] = p.transpose(0, 1)
+    if not bool(touched.any()):
+        return pushed
+    moved = relax_each(pushed[touched].cpu().numpy(), held[touched].cpu().numpy(), i.cpu().numpy(),
+                       j.cpu().numpy(), rest.cpu().numpy(), cfg.min_edge, cfg.max_edge, cfg.sweeps)
+    out = pushed.clone()
+    out[touched] = torch.from_numpy(moved).to(out.device)
     return out
 
 
@@ -294,12 +264,15 @@ def predict_batch(model: DynamicsModel, code: dict, actions: torch.Tensor, chunk
     return torch.cat(clouds), torch.cat(centres)
 
 
-def cd_to_target(clouds: torch.Tensor, target: torch.Tensor, rows: int = 2048, tile: int = 128) -> torch.Tensor:
+def cd_to_target(clouds: torch.Tensor, target: torch.Tensor, rows: int = 8192, tile: int = 64) -> torch.Tensor:
     """pytorch3d CD (squared, mean each way, summed) of each cloud (B, N, 3) to one target (M, 3), same
     frame. One GEMM gives squared distances directly, [a, |a|^2, 1] . [-2t, 1, |t|^2]. The distance block is
-    computed in tiles of about `rows` cloud points x `tile` target points (1 MB), each read by both min
+    computed in tiles of about `rows` cloud points x `tile` target points (2 MB), each read by both min
     reductions while it is still in cache: at 2048 points a whole cloud's block is 16 MB, and reading it
-    from memory twice was most of the cost (measured 4-5x slower; BENCHMARKS.md, "Model scoring")."""
+    from memory twice was most of the cost (measured 4-7x slower; BENCHMARKS.md, "Model service"). At 512
+    points, 8192 x 64 tiles (16 clouds per GEMM) were 15 % faster than 2048 x 128; at 2048 points the same.
+    Measured alternatives that were not faster per core: scipy's cKDTree both ways, and nearest-neighbour
+    search culled by groups or grids in numba (the clouds are far apart: most of the target is a candidate)."""
     ones = torch.ones(len(target), 1, dtype=target.dtype, device=target.device)
     tt = torch.cat([-2 * target, ones, (target * target).sum(-1, keepdim=True)], 1).t().contiguous()
     chunk = max(1, rows // clouds.shape[1])

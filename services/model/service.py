@@ -14,6 +14,7 @@ paper's ranges, a state under 64 points, an unknown resolution) is refused with 
 from __future__ import annotations
 
 import functools
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,8 +36,8 @@ class ModelService(Service):
         weights: str = ""              # "" = services/model/weights/dynamics_approx.pt
         max_batch: int = 10000         # actions per score query
         max_predict_batch: int = 512   # actions per predict query
-        chunk: int = 250               # actions per forward pass
-        threads: int = 1               # docs/NOTES.md §4: torch processes sharing 2 cores use one thread each
+        chunk: int = 125               # actions per forward pass; 250 was 10-25 % slower on 2 workers
+        threads: int = 1               # CPU workers; docs/NOTES.md §4: processes sharing 2 cores use one each
         device: str = "cpu"            # auto | cpu | cuda[:N]; cpu keeps replies replayable (device.py)
 
     def __init__(self, config=None, name=None):
@@ -46,22 +47,44 @@ class ModelService(Service):
         self.model = None
         self.model_name = ""
         self.device = None
+        self.pool: ThreadPoolExecutor | None = None
 
     def start(self, ctx) -> None:
         import torch
 
         from services.model.device import pick_device
         from services.model.dynamics import DEFAULT_WEIGHTS, load_model
-        torch.set_num_threads(self.config.threads)
+        for key in ("threads", "chunk", "max_batch", "max_predict_batch"):
+            if getattr(self.config, key) < 1:
+                raise ValueError(f"model service config {key}: at least 1, got {getattr(self.config, key)}")
         self.device = pick_device(self.config.device, "model service config device:")
+        # threads > 1 on the CPU: that many workers score whole chunks side by side, each on one torch thread.
+        # The chunks are independent and made of small ops, which torch's own intra-op threads split badly
+        # (docs/NOTES.md §4; BENCHMARKS.md, "Model service", measures both). Each chunk's arithmetic is the
+        # same either way, so replies do not change (tests/test_model_service.py).
+        workers = self.config.threads if self.device.type == "cpu" else 1
+        torch.set_num_threads(1 if workers > 1 else self.config.threads)
+        self.pool = ThreadPoolExecutor(workers, thread_name_prefix="model-chunk") if workers > 1 else None
         path = self.config.weights or str(DEFAULT_WEIGHTS)
         self.model = load_model(path).to(self.device)
         meta = self.model.meta
         self.model_name = (f"{path} (trained on {self.model.centroids} centroids, "
                            f"{meta.get('train_transitions', '?')} transitions of {meta.get('dataset', '?')})")
 
+    def stop(self, ctx) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True)
+            self.pool = None
+
     def health(self):
         return "running", {"model": self.model_name, "device": str(self.device)}
+
+    def _chunks(self, fn, n: int) -> list:
+        """fn(start, stop) over the chunks of n actions, in order; on the worker pool when there is one."""
+        spans = [(i, min(i + self.config.chunk, n)) for i in range(0, n, self.config.chunk)]
+        if self.pool is None or len(spans) == 1:
+            return [fn(*s) for s in spans]
+        return list(self.pool.map(lambda s: fn(*s), spans))
 
     # -------------------------------------------------------------------------------------- handlers
     def predict(self, ctx, req: PredictRequest) -> PredictReply:
@@ -69,9 +92,10 @@ class ModelService(Service):
         state = _cloud(req.state, "state", 64).to(self.device)
         actions = self._actions(req.actions, self.config.max_predict_batch)
         code = self.model.encode_state(state)
-        clouds, centres = predict_batch(self.model, code, actions, self.config.chunk)
-        return PredictReply(clouds=clouds.cpu().numpy().astype(np.float32),
-                            centroids=centres.cpu().numpy().astype(np.float32), model=self.model_name)
+        parts = self._chunks(lambda i, j: predict_batch(self.model, code, actions[i:j], self.config.chunk), len(actions))
+        clouds = np.concatenate([c.cpu().numpy() for c, _ in parts]).astype(np.float32)
+        centres = np.concatenate([c.cpu().numpy() for _, c in parts]).astype(np.float32)
+        return PredictReply(clouds=clouds, centroids=centres, model=self.model_name)
 
     def score(self, ctx, req: ScoreRequest) -> ScoreReply:
         import torch
@@ -86,12 +110,11 @@ class ModelService(Service):
         target = _reduce(target, req.points, farthest_point_sample)
         tgt = to_scaled(target)
         code = self.model.encode_state(state)
-        cds = []
-        for i in range(0, len(actions), self.config.chunk):
-            clouds, _ = predict_batch(self.model, code, actions[i:i + self.config.chunk], self.config.chunk,
-                                      SCORE_POINTS[req.points])
-            cds.append(cd_to_target(to_scaled(clouds), tgt))
-        cd = torch.cat(cds).double().cpu().numpy()
+
+        def chunk_cd(i, j):
+            clouds, _ = predict_batch(self.model, code, actions[i:j], self.config.chunk, SCORE_POINTS[req.points])
+            return cd_to_target(to_scaled(clouds), tgt)
+        cd = torch.cat(self._chunks(chunk_cd, len(actions))).double().cpu().numpy()
         current = float(cd_to_target(to_scaled(_reduce(state, req.points, farthest_point_sample)).unsqueeze(0), tgt)[0])
         # The state as the model itself renders it (its own tokens decoded at its own centres, no action):
         # predictions carry the decoder's blur, so this, not the raw state, is what they must beat.
