@@ -131,6 +131,15 @@ def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
         run = eval_sculpt.eval_job(cell, {"target": "X", "method": "geometric/default", "seed": 0, "max_grasps": 1,
                                           "oracle_keep": 2})
         assert run["steps"][0]["planner"] == "geometric" and run["result"].shape == (2048, 3)
+        # The cell asks the model for the CD resolution it was given (eval sculpt --points).
+        asked, model = [], cell.models[cell.model_key]
+        real = model.query
+        model.query = lambda name, req: (asked.append(req.points), real(name, req))[1]
+        for points in (2048, 512):
+            cell.points = points
+            cell.plan(np.asarray(first.points, np.float32), load_target("T"), step=0)
+        model.query = real
+        assert asked == [2048, 512]
     # The commands: a resumed command runs nothing twice.
     out = tmp_path / "demo.npz"
     args = ["collect", "demo", "--shapes", "cone", "line", "--per-shape", "1", "--max-grasps", "1", "--samples", "2",
@@ -156,8 +165,15 @@ def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
         main(["eval", "sculpt", "--fidelity", "default", "--report", str(report)])  # no mixing in one table
     with pytest.raises(SystemExit, match="holds runs with max_grasps"):
         main(["eval", "sculpt", "--report", str(report)])
+    with pytest.raises(SystemExit, match="holds runs with points"):
+        main(["eval", "sculpt", "--fidelity", "fast", "--max-grasps", "1", "--points", "2048", "--report", str(report)])
+    assert runs[0]["points"] == 512
+    older = {k: v for k, v in runs[0].items() if k != "points"} | {"seed": 6}   # a run recorded before --points
+    (report / "runs.jsonl").write_text((report / "runs.jsonl").read_text() + json.dumps(older) + "\n")
+    assert eval_sculpt.load_runs(str(report / "runs.jsonl"))["line|geometric/random-data|6"]["points"] == 512
     (report / "runs.jsonl").write_text((report / "runs.jsonl").read_text() + '{"target": "li')  # killed mid-line
-    assert eval_sculpt.load_runs(str(report / "runs.jsonl")).keys() == {"line|geometric/random-data|5"}
+    assert eval_sculpt.load_runs(str(report / "runs.jsonl")).keys() == {"line|geometric/random-data|5",
+                                                                        "line|geometric/random-data|6"}
     with pytest.raises(SystemExit, match="found at clay fidelity"):
         main(["collect", "demo", "--planner", "sequence", "--shapes", "T", "--fidelity", "default",
               "--out", str(tmp_path / "seq.npz")])

@@ -54,6 +54,7 @@ class Cell:
         self.bus.subscribe(CLAY_CLOUD, self._on_cloud)
         self._trigger = self.bus.publisher(CAMERA_TRIGGER)
         self._round = int(time.time())  # capture rounds are unique across runs of the tool
+        self.points = 512   # the CD resolution plan() asks of the model (PlanRequest.points)
 
     def _on_frame(self, frame: CameraFrame) -> None:
         with self._cv:
@@ -142,7 +143,7 @@ class Cell:
     def plan(self, state, target, step: int, seed: int = 0, timeout: float = 600.0) -> PlanReply:
         """One MPC step from the planner service (rides out a planner or model restart)."""
         request = PlanRequest(state=np.asarray(state, np.float32), target=np.asarray(target, np.float32), step=step,
-                              seed=seed)
+                              seed=seed, points=self.points)
         return self._ride_out(PLANNER_PLAN.topic, lambda: self.bus.query(PLANNER_PLAN, request, timeout=timeout))
 
     def _ride_out(self, what: str, call):

@@ -32,7 +32,7 @@ CAMERAS = ("cam0", "cam1", "cam2", "cam3")
 
 class LocalCell:
     def __init__(self, weights: dict[str, str] | None = None, fidelity: str = "default", threads: int | None = None,
-                 planner_seed: int = 0, max_grasps: int = 16):
+                 planner_seed: int = 0, max_grasps: int = 16, points: int = 512):
         from services.camera.service import CameraService
         from services.fusion.service import FusionService
         from services.model.service import ModelService
@@ -55,6 +55,7 @@ class LocalCell:
         self.planner = Harness(PlannerService(PlannerService.Config(seed=planner_seed, max_grasps=max_grasps)),
                                responders=responders)
         self._round = 0
+        self.points = points   # the CD resolution the planner asks of the model (PlanRequest.points)
 
     # ------------------------------------------------------------------------------------------ the cell
     def reset(self) -> None:
@@ -96,7 +97,8 @@ class LocalCell:
     def plan(self, state, target, step: int, seed: int = 0) -> PlanReply:
         return self._ok(self.planner.query("plan", PlanRequest(state=np.asarray(state, np.float32),
                                                                target=np.asarray(target, np.float32),
-                                                               step=step, seed=seed)), "planner/plan")
+                                                               step=step, seed=seed, points=self.points)),
+                        "planner/plan")
 
     def grasp(self, action, grasp_id: str = "") -> GraspResult:
         """grasp_id: accepted for the episode's sake; one process, nothing restarts, so nothing repeats."""

@@ -21,7 +21,7 @@ from sculptbot.apps.progress import add_progress_arg, bar, wanted
 from sculptbot.interfaces.chamfer import CD_NAME
 
 from sculptbot.apps import REPO_ROOT as ROOT  # noqa: E402
-from sculptbot.apps.commands.eval_sculpt_setup import (DEFAULT_METHODS, LIBRARY, METHODS, SETTINGS,  # noqa: E402,F401
+from sculptbot.apps.commands.eval_sculpt_setup import (DEFAULT_METHODS, LIBRARY, METHODS, SETTING_DEFAULTS, SETTINGS,  # noqa: E402,F401
                                                        TARGETS, WEIGHTS, cloud_name)
 
 
@@ -34,6 +34,9 @@ def register_sculpt(esub) -> None:
     p.add_argument("--max-grasps", type=int, default=16)
     p.add_argument("--oracle-keep", type=int, default=5,
                    help="candidates the oracle simulates per step (the random-data model's best of 2535)")
+    p.add_argument("--points", type=int, choices=(512, 1024, 2048), default=512,
+                   help="the CD resolution the planners ask of the model (PlanRequest.points; the report's CDs "
+                        "are always on every observed point)")
     p.add_argument("--workers", type=int, default=1, help="simulated cells in parallel (one process each)")
     p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
                    help="run the cells as Ray actors: no ADDRESS starts Ray here, 'auto' joins this machine's "
@@ -90,6 +93,8 @@ def load_runs(path: str) -> dict[str, dict]:
                     print(f"eval sculpt: {path}:{n} is not a whole record; ignored", file=sys.stderr)
                     continue
                 if r:
+                    for key, value in SETTING_DEFAULTS.items():
+                        r.setdefault(key, value)
                     runs[run_key(r["target"], r["method"], r["seed"])] = r
     return runs
 
@@ -121,7 +126,7 @@ def cmd_eval_sculpt(args) -> int:
     failures = 0
     if not args.report_only and jobs:
         cell_kwargs = {"fidelity": args.fidelity, "weights": {d: weights[d] for d in sorted(needed)},
-                       "max_grasps": args.max_grasps}
+                       "max_grasps": args.max_grasps, "points": args.points}
         t0 = time.monotonic()
         progress = bar(len(jobs), "eval sculpt", wanted(args), unit="run")
         for job, result in run_jobs(jobs, "sculptbot.apps.commands.eval_sculpt:eval_job", args.workers, cell_kwargs,
@@ -135,7 +140,7 @@ def cmd_eval_sculpt(args) -> int:
             np.save(os.path.join(args.report, "clouds", cloud_name(job["target"], job["method"], job["seed"])),
                     np.asarray(result.pop("result"), np.float32))
             record = {"target": job["target"], "method": job["method"], "seed": job["seed"],
-                      "max_grasps": job["max_grasps"], "fidelity": args.fidelity,
+                      "max_grasps": job["max_grasps"], "fidelity": args.fidelity, "points": args.points,
                       "oracle_keep": job["oracle_keep"] if job["method"] == "oracle" else None,
                       "weights": weights[parse_method(job["method"])[1]], **result}
             with open(runs_path, "a") as fh:

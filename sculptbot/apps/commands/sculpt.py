@@ -40,6 +40,9 @@ def register(sub) -> None:
     add_progress_arg(p)
     p.add_argument("--max-grasps", type=int, default=16)
     p.add_argument("--seed", type=int, default=0, help="planning seed (each step's candidates come from it)")
+    p.add_argument("--points", type=int, choices=(512, 1024, 2048), default=512,
+                   help="the CD resolution the planner asks of the model (finer: slower; the reported CDs are "
+                        "on every observed point either way)")
     p.add_argument("--no-reset", action="store_true", help="in simulation, do not reset the clay first")
     p.add_argument("--out", default=os.path.join(ROOT, "out", "sculpt"), help="folder for the PNG and the log")
     p.add_argument("--recording", default=None, help="MCAP file (default recordings/sculpt-<target>-<time>.mcap)")
@@ -125,6 +128,7 @@ def cmd_sculpt(args) -> int:
             recorder = spawn_sculptbot("--log-level", "WARNING", "record", "--viewable", "-o", recording, *cfg.to_args())
             cell.wait_for(["recorder"], timeout=60)
             time.sleep(1.0)
+            cell.points = args.points
             if args.planner:
                 cell.use_planner(args.planner)
             if not args.no_reset:
