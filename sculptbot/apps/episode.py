@@ -14,17 +14,21 @@ import uuid
 import numpy as np
 
 from sculptbot.interfaces.chamfer import chamfer_scaled
+from services.planner.planners import NOISE_GAIN_ABS, NOISE_GAIN_REL
 
 
 def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, log=print, on_grasp=None,
-                keep_going: bool = False, max_failures: int = 6) -> dict:
+                keep_going: bool = False, max_failures: int = 6, patience: int = 0) -> dict:
     """Returns {"steps": [...], "start": (N, 3), "result": (N, 3), "grasps", "initial_cd", "final_cd",
     "stop", "seconds"}. The caller resets the clay first if it wants the start cylinder.
     on_grasp(step, cloud_before, result, cloud_after), if given, sees every executed grasp (datasets).
     keep_going: execute the planner's best candidate even when it says no candidate improves (a
     demonstrator that keeps working for the whole budget); the grasp budget still ends the episode.
     A grasp that did not complete (GraspResult.status) is re-planned from a new observation, at most
-    max_failures times per episode; each grasp is named (grasp_id) so that a repeat never runs twice."""
+    max_failures times per episode; each grasp is named (grasp_id) so that a repeat never runs twice.
+    patience > 0: also stop ("no_observed_progress") once that many grasps in a row have not brought the observed
+    CD below its best so far by more than the observation noise (the planners' own margin,
+    services/planner/planners.py): whatever the model predicts, the clay has stopped getting closer."""
     target = np.asarray(target, np.float32)
     cloud, _ = cell.observe()
     start = np.asarray(cloud.points)
@@ -32,6 +36,7 @@ def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, l
     t0 = time.monotonic()
     episode_id = uuid.uuid4().hex[:8]
     failures: list[str] = []
+    best, since_best = None, 0   # the lowest observed CD so far, and grasps since it last fell by more than noise
     step = -1
     while step < max_grasps:
         step += 1
@@ -40,6 +45,15 @@ def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, l
             steps.append({"step": step, "observed_cd": observed, "planner": "", "candidates": 0, "action": None,
                           "predicted_cd": None, "executed": None, "observed_cd_after": None, "stop": "max_grasps"})
             log(f"step {step}: observed CD {observed:.4f}; {max_grasps} grasps done")
+            break
+        if best is None:
+            best = observed
+        if patience and since_best >= patience:
+            steps.append({"step": step, "observed_cd": observed, "planner": "", "candidates": 0, "action": None,
+                          "predicted_cd": None, "executed": None, "observed_cd_after": None,
+                          "stop": "no_observed_progress"})
+            log(f"step {step}: observed CD {observed:.4f}; the last {since_best} grasps did not lower it below "
+                f"{best:.4f} by more than the observation noise: stopping")
             break
         plan = cell.plan(np.asarray(cloud.points, np.float32), target, step, seed)
         entry = {"step": step, "observed_cd": observed, "planner": plan.planner, "candidates": plan.candidates,
@@ -71,6 +85,10 @@ def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, l
             on_grasp(step, before, result, cloud)
         entry["executed"] = np.asarray(result.executed).tolist()
         entry["observed_cd_after"] = chamfer_scaled(cloud.points, target)
+        if best - entry["observed_cd_after"] > max(NOISE_GAIN_REL * best, NOISE_GAIN_ABS):
+            best, since_best = entry["observed_cd_after"], 0
+        else:
+            since_best += 1
         log(f"step {step}: observed CD {observed:.4f} -> grasp {np.round(plan.action, 4).tolist()} "
             f"({plan.planner}, {plan.candidates} candidates), predicted CD {plan.predicted_cd:.4f}, "
             f"observed after {entry['observed_cd_after']:.4f}")

@@ -40,6 +40,9 @@ def register(sub) -> None:
     add_progress_arg(p)
     p.add_argument("--max-grasps", type=int, default=16)
     p.add_argument("--seed", type=int, default=0, help="planning seed (each step's candidates come from it)")
+    p.add_argument("--patience", type=int, default=0, metavar="N",
+                   help="also stop once N grasps in a row have not lowered the observed CD below its best by more "
+                        "than the observation noise, whatever the model predicts (0: off, the paper's loop)")
     p.add_argument("--points", type=int, choices=(512, 1024, 2048), default=512,
                    help="the CD resolution the planner asks of the model (finer: slower; the reported CDs are "
                         "on every observed point either way)")
@@ -108,6 +111,8 @@ def cmd_sculpt(args) -> int:
     target = np.asarray(load_target(args.target), dtype=np.float32)
     name = (os.path.splitext(os.path.basename(args.target))[0] if os.path.exists(args.target)
             else args.target.replace("/", "_"))
+    if args.patience < 0:
+        raise SystemExit(f"sculpt: --patience must be 0 (off) or more, got {args.patience}")
     cfg = config_from_args(args)
     up = None
     if args.launch:
@@ -136,7 +141,7 @@ def cmd_sculpt(args) -> int:
             with bar(args.max_grasps, "sculpt", wanted(args), unit="grasp") as progress:
                 episode = run_episode(cell, target, args.max_grasps, args.seed,
                                       log=lambda line: progress.write("sculpt: " + line),
-                                      on_grasp=lambda *_: progress.update())
+                                      on_grasp=lambda *_: progress.update(), patience=args.patience)
             steps, grasps, final = episode["steps"], episode["grasps"], episode["final_cd"]
             before, after = shape_scores(episode["start"], target), shape_scores(episode["result"], target)
             print(f"sculpt: {grasps} grasps in {episode['seconds']:.0f} s ({episode['stop']}); CD to {name}: "

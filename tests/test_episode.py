@@ -1,0 +1,60 @@
+"""The episode loop's own stop rules, on a scripted cell (no bus, no simulator): the observed CD of each capture
+is set by the script, so which grasp the episode stops at is known in advance."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sculptbot.apps.episode import run_episode
+from sculptbot.interfaces import GraspResult, PlanReply, PointCloud
+from sculptbot.interfaces.chamfer import chamfer_scaled
+
+TARGET = np.array([[0.6, 0.0, 0.24]], np.float32)   # one point: a lifted copy's CD is exact
+ACTION = np.array([0.6, 0.0, 0.23, 0.0, 0.02])
+
+
+class ScriptedCell:
+    """Observations whose CD to TARGET is the scripted value (the target lifted by the height that gives it);
+    a planner that always wants another grasp and never stops by itself."""
+
+    def __init__(self, cds):
+        self.cds, self.observations, self.grasps = list(cds), 0, 0
+
+    def observe(self):
+        cd = self.cds[min(self.observations, len(self.cds) - 1)]
+        self.observations += 1
+        # Every point lifted by h: CD-L2 (both ways, scaled frame x10) of a shifted copy is 2 * (10 h)^2.
+        pts = TARGET + np.array([0.0, 0.0, np.sqrt(cd / 2) / 10], np.float32)
+        return PointCloud(points=pts), {}
+
+    def plan(self, state, target, step, seed=0):
+        return PlanReply(action=ACTION, predicted_cd=0.0, current_cd=1.0, planner="scripted", candidates=1,
+                         step=step)
+
+    def grasp(self, action, grasp_id=""):
+        self.grasps += 1
+        return GraspResult(requested=np.asarray(action), executed=np.asarray(action))
+
+
+def test_scripted_observations_have_the_scripted_cd():
+    cloud, _ = ScriptedCell([0.004]).observe()
+    assert chamfer_scaled(cloud.points, TARGET) == pytest.approx(0.004, rel=1e-4)
+
+
+def test_patience_stops_once_the_observed_cd_stops_falling():
+    # 0.010 -> 0.008 -> 0.0065 (gains of 20 %), then three grasps within 2 % of 0.0065: stop before a 4th.
+    cds = [0.010, 0.008, 0.0065, 0.0066, 0.0064, 0.0065, 0.001]
+    cell = ScriptedCell(cds)
+    ep = run_episode(cell, TARGET, max_grasps=16, log=lambda _: None, patience=3)
+    assert ep["stop"] == "no_observed_progress" and ep["grasps"] == cell.grasps == 5
+    assert ep["final_cd"] == pytest.approx(0.0065, rel=1e-3)
+    # Small gains that add up count: 1.5 % a grasp stays under the margin each time, but not for long.
+    slow = [0.010 * 0.985 ** k for k in range(20)]
+    ep = run_episode(ScriptedCell(slow), TARGET, max_grasps=12, log=lambda _: None, patience=2)
+    assert ep["stop"] == "max_grasps" and ep["grasps"] == 12
+
+
+def test_without_patience_only_the_budget_or_the_planner_stops():
+    cell = ScriptedCell([0.005] * 10)
+    ep = run_episode(cell, TARGET, max_grasps=6, log=lambda _: None)
+    assert ep["stop"] == "max_grasps" and ep["grasps"] == cell.grasps == 6
