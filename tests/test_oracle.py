@@ -167,10 +167,14 @@ def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
         main(["eval", "sculpt", "--report", str(report)])
     with pytest.raises(SystemExit, match="holds runs with points"):
         main(["eval", "sculpt", "--fidelity", "fast", "--max-grasps", "1", "--points", "2048", "--report", str(report)])
-    assert runs[0]["points"] == 512
-    older = {k: v for k, v in runs[0].items() if k != "points"} | {"seed": 6}   # a run recorded before --points
+    with pytest.raises(SystemExit, match="holds runs with patience"):
+        main(["eval", "sculpt", "--fidelity", "fast", "--max-grasps", "1", "--patience", "3", "--report", str(report)])
+    assert runs[0]["points"] == 512 and runs[0]["patience"] == 0
+    # A run as recorded before --points and --patience existed.
+    older = {k: v for k, v in runs[0].items() if k not in ("points", "patience")} | {"seed": 6}
     (report / "runs.jsonl").write_text((report / "runs.jsonl").read_text() + json.dumps(older) + "\n")
-    assert eval_sculpt.load_runs(str(report / "runs.jsonl"))["line|geometric/random-data|6"]["points"] == 512
+    assert {k: eval_sculpt.load_runs(str(report / "runs.jsonl"))["line|geometric/random-data|6"][k]
+            for k in ("points", "patience")} == {"points": 512, "patience": 0}
     (report / "runs.jsonl").write_text((report / "runs.jsonl").read_text() + '{"target": "li')  # killed mid-line
     assert eval_sculpt.load_runs(str(report / "runs.jsonl")).keys() == {"line|geometric/random-data|5",
                                                                         "line|geometric/random-data|6"}

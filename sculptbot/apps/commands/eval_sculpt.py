@@ -37,6 +37,9 @@ def register_sculpt(esub) -> None:
     p.add_argument("--points", type=int, choices=(512, 1024, 2048), default=512,
                    help="the CD resolution the planners ask of the model (PlanRequest.points; the report's CDs "
                         "are always on every observed point)")
+    p.add_argument("--patience", type=int, default=0, metavar="N",
+                   help="also end an episode once N grasps in a row have not lowered the observed CD below its best "
+                        "by more than the observation noise (sculptbot/apps/episode.py; 0: off, the paper's loop)")
     p.add_argument("--workers", type=int, default=1, help="simulated cells in parallel (one process each)")
     p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
                    help="run the cells as Ray actors: no ADDRESS starts Ray here, 'auto' joins this machine's "
@@ -75,7 +78,8 @@ def eval_job(cell, job: dict) -> dict:
     cell.use_planner(planner, {"keep": job["oracle_keep"]} if planner == "oracle" else None, model=data)
     from sculptbot.apps.shape_metrics import shape_scores
     target = load_target(job["target"])
-    episode = run_episode(cell, target, job["max_grasps"], job["seed"], log=lambda _: None)
+    episode = run_episode(cell, target, job["max_grasps"], job["seed"], log=lambda _: None,
+                          patience=job.get("patience", 0))
     out = {k: episode[k] for k in ("grasps", "initial_cd", "final_cd", "stop", "seconds", "steps", "result")}
     out.update({f"initial_{k}": v for k, v in shape_scores(episode["start"], target).items()})
     out.update(shape_scores(episode["result"], target))
@@ -120,7 +124,10 @@ def cmd_eval_sculpt(args) -> int:
     if missing and not args.report_only:
         raise SystemExit(f"eval sculpt: no weights for {', '.join(missing)}; pass --weights DATA=FILE")
     # Seed-major order: an interrupted evaluation has whole seeds of every target and method.
-    jobs = [{"target": t, "method": m, "seed": s, "max_grasps": args.max_grasps, "oracle_keep": args.oracle_keep}
+    if args.patience < 0:
+        raise SystemExit(f"eval sculpt: --patience must be 0 (off) or more, got {args.patience}")
+    jobs = [{"target": t, "method": m, "seed": s, "max_grasps": args.max_grasps, "oracle_keep": args.oracle_keep,
+             "patience": args.patience}
             for s in args.seeds for t in args.targets for m in args.methods if run_key(t, m, s) not in runs]
     print(f"eval sculpt: {len(runs)} runs in {runs_path}; {len(jobs)} to run", flush=True)
     failures = 0
@@ -141,6 +148,7 @@ def cmd_eval_sculpt(args) -> int:
                     np.asarray(result.pop("result"), np.float32))
             record = {"target": job["target"], "method": job["method"], "seed": job["seed"],
                       "max_grasps": job["max_grasps"], "fidelity": args.fidelity, "points": args.points,
+                      "patience": args.patience,
                       "oracle_keep": job["oracle_keep"] if job["method"] == "oracle" else None,
                       "weights": weights[parse_method(job["method"])[1]], **result}
             with open(runs_path, "a") as fh:

@@ -15,8 +15,8 @@ METHODS = ("geometric/random-data", "geometric-hand/random-data", "geometric-ran
 DEFAULT_METHODS = ("geometric/random-data", "random/random-data", "cem/random-data", "horizon/random-data", "oracle")
 WEIGHTS = {"random-data": os.path.join(ROOT, "services/model/weights/dynamics_approx.pt"),
            "demo-data": os.path.join(ROOT, "services/model/weights/dynamics_demo.pt")}
-SETTINGS = ("fidelity", "max_grasps", "points")  # one table, one setting of each
-SETTING_DEFAULTS = {"points": 512}  # what runs recorded before a setting existed ran with
+SETTINGS = ("fidelity", "max_grasps", "points", "patience")  # one table, one setting of each
+SETTING_DEFAULTS = {"points": 512, "patience": 0}  # what runs recorded before a setting existed ran with
 
 
 def cloud_name(target: str, method: str, seed: int) -> str:
