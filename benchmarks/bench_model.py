@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> None:
     h = Harness(svc)
     state, target, source = _clouds()
     rng = np.random.default_rng(0)
-    rows, results = [], {}
+    rows, results, results_full = [], {}, {}
     for n in (35, 2500):
         acts = ds.random_actions(rng, n)
         req = ScoreRequest(state=state, target=target, actions=acts, points=512)
@@ -151,8 +151,7 @@ def main(argv: list[str] | None = None) -> None:
         ta = torch.from_numpy(acts[:sample])
         st, tg = torch.from_numpy(state), torch.from_numpy(target)
         ref = best_time(lambda: reference_score(svc.model, st, tg, ta), 3 if n == 35 else 1) * n / sample
-        results[n] = ours
-        full_2500 = ours_full
+        results[n], results_full[n] = ours, ours_full
         note = f" ({sample} timed, x{n // sample})" if sample < n else ""
         ok = "meets" if ours <= TARGETS[n] else "MISSES"
         goal = f"{TARGETS[n]} s: {ok}" if n < 2500 else "on 2 cores: the table below"
@@ -182,7 +181,7 @@ def main(argv: list[str] | None = None) -> None:
            "|---|---|---|---|---|",
            f"| 512 points | {results[2500]:.3f} s | {intra_op:.3f} s | {on_cores:.3f} s (x{intra_op / on_cores:.2f} the "
            f"baseline) | {TARGETS[2500]} s: {'meets' if on_cores <= TARGETS[2500] else 'MISSES'} |",
-           f"| 2048 points | {full_2500:.3f} s (250 timed, x10) | | {full_on_cores:.3f} s | {TARGET_2048} s: "
+           f"| 2048 points | {results_full[2500]:.3f} s (250 timed, x10) | | {full_on_cores:.3f} s | {TARGET_2048} s: "
            f"{'meets' if full_on_cores <= TARGET_2048 else 'MISSES'} |", "",
            "Stages at 2500 actions (one encoded state):", "", "| stage | s |", "|---|---|",
            *[f"| {k} | {v:.3f} |" for k, v in parts.items()], ""]

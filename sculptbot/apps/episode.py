@@ -8,13 +8,33 @@ observed before and after (sculptbot/interfaces/chamfer.py).
 """
 from __future__ import annotations
 
+import argparse
 import time
 import uuid
 
 import numpy as np
 
 from sculptbot.interfaces.chamfer import chamfer_scaled
+from services.model.service import SCORE_POINTS   # the CD resolutions the model scores at (PlanRequest.points)
 from services.planner.planners import NOISE_GAIN_ABS, NOISE_GAIN_REL
+
+
+def add_episode_args(parser) -> None:
+    """The episode options `sculpt` and `eval sculpt` share: --patience and --points."""
+    parser.add_argument("--patience", type=nonnegative_int, default=0, metavar="N",
+                        help="also end an episode once N grasps in a row have not lowered the observed CD below its "
+                             "best by more than the observation noise, whatever the model predicts (0: off, the "
+                             "paper's loop)")
+    parser.add_argument("--points", type=int, choices=sorted(SCORE_POINTS), default=512,
+                        help="the CD resolution the planners ask of the model (finer: slower; the reported CDs are "
+                             "on every observed point either way)")
+
+
+def nonnegative_int(text: str) -> int:
+    n = int(text)
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 (off) or more, got {n}")
+    return n
 
 
 def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, log=print, on_grasp=None,

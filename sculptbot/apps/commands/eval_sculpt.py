@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 
+from sculptbot.apps.episode import add_episode_args
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
 from sculptbot.interfaces.chamfer import CD_NAME
 
@@ -34,12 +35,7 @@ def register_sculpt(esub) -> None:
     p.add_argument("--max-grasps", type=int, default=16)
     p.add_argument("--oracle-keep", type=int, default=5,
                    help="candidates the oracle simulates per step (the random-data model's best of 2535)")
-    p.add_argument("--points", type=int, choices=(512, 1024, 2048), default=512,
-                   help="the CD resolution the planners ask of the model (PlanRequest.points; the report's CDs "
-                        "are always on every observed point)")
-    p.add_argument("--patience", type=int, default=0, metavar="N",
-                   help="also end an episode once N grasps in a row have not lowered the observed CD below its best "
-                        "by more than the observation noise (sculptbot/apps/episode.py; 0: off, the paper's loop)")
+    add_episode_args(p)
     p.add_argument("--workers", type=int, default=1, help="simulated cells in parallel (one process each)")
     p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
                    help="run the cells as Ray actors: no ADDRESS starts Ray here, 'auto' joins this machine's "
@@ -124,8 +120,6 @@ def cmd_eval_sculpt(args) -> int:
     if missing and not args.report_only:
         raise SystemExit(f"eval sculpt: no weights for {', '.join(missing)}; pass --weights DATA=FILE")
     # Seed-major order: an interrupted evaluation has whole seeds of every target and method.
-    if args.patience < 0:
-        raise SystemExit(f"eval sculpt: --patience must be 0 (off) or more, got {args.patience}")
     jobs = [{"target": t, "method": m, "seed": s, "max_grasps": args.max_grasps, "oracle_keep": args.oracle_keep,
              "patience": args.patience}
             for s in args.seeds for t in args.targets for m in args.methods if run_key(t, m, s) not in runs]

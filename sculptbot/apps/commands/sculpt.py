@@ -22,6 +22,7 @@ import numpy as np
 
 from sculptbot.runtime.bus import add_bus_args, config_from_args
 from sculptbot.apps.cell import spawn_sculptbot, stop_process
+from sculptbot.apps.episode import add_episode_args
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
 
 from sculptbot.interfaces.chamfer import CD_NAME
@@ -40,12 +41,7 @@ def register(sub) -> None:
     add_progress_arg(p)
     p.add_argument("--max-grasps", type=int, default=16)
     p.add_argument("--seed", type=int, default=0, help="planning seed (each step's candidates come from it)")
-    p.add_argument("--patience", type=int, default=0, metavar="N",
-                   help="also stop once N grasps in a row have not lowered the observed CD below its best by more "
-                        "than the observation noise, whatever the model predicts (0: off, the paper's loop)")
-    p.add_argument("--points", type=int, choices=(512, 1024, 2048), default=512,
-                   help="the CD resolution the planner asks of the model (finer: slower; the reported CDs are "
-                        "on every observed point either way)")
+    add_episode_args(p)
     p.add_argument("--no-reset", action="store_true", help="in simulation, do not reset the clay first")
     p.add_argument("--out", default=os.path.join(ROOT, "out", "sculpt"), help="folder for the PNG and the log")
     p.add_argument("--recording", default=None, help="MCAP file (default recordings/sculpt-<target>-<time>.mcap)")
@@ -111,8 +107,6 @@ def cmd_sculpt(args) -> int:
     target = np.asarray(load_target(args.target), dtype=np.float32)
     name = (os.path.splitext(os.path.basename(args.target))[0] if os.path.exists(args.target)
             else args.target.replace("/", "_"))
-    if args.patience < 0:
-        raise SystemExit(f"sculpt: --patience must be 0 (off) or more, got {args.patience}")
     cfg = config_from_args(args)
     up = None
     if args.launch:
