@@ -119,6 +119,68 @@ def test_worker_threads_give_the_same_replies(harness, clouds):
         with pytest.raises(ValueError, match=f"config {key}: at least 1, got 0"):
             Harness(ModelService(ModelService.Config(weights=harness.service.config.weights, **{key: 0})))
 
+def test_views_score_the_problem_turned_about_the_stage_axis(harness, clouds):
+    """views=[a]: the reply the model gives the state, target and actions turned by a, sent as they are;
+    several views: the mean of each view's reply; views=[0] and None: the request as sent."""
+    from sculptbot.interfaces.action import turn_actions, turn_points
+    state, target = clouds
+    acts = np.array([A0, A1, A2])
+    plain = harness.query("score", ScoreRequest(state=state, target=target, actions=acts, noop_probes=16))
+    zero = harness.query("score", ScoreRequest(state=state, target=target, actions=acts, noop_probes=16,
+                                               views=np.array([0.0])))
+    assert zero.cd.tobytes() == plain.cd.tobytes() and zero.noop_cd == plain.noop_cd
+    each = {}
+    for deg in (90.0, 180.0):      # A0, A1, A2 turned by these stay in the ranges, so can be sent turned
+        turned = harness.query("score", ScoreRequest(state=state, target=target, actions=acts, noop_probes=16,
+                                                     views=np.array([deg])))
+        sent = harness.query("score", ScoreRequest(state=turn_points(state, deg).astype(np.float32),
+                                                   target=turn_points(target, deg).astype(np.float32),
+                                                   actions=turn_actions(acts, deg)))
+        np.testing.assert_allclose(turned.cd, sent.cd, rtol=1e-4)
+        assert turned.current_cd == pytest.approx(sent.current_cd, rel=1e-4)
+        assert turned.reconstructed_cd == pytest.approx(sent.reconstructed_cd, rel=1e-4)
+        assert np.isfinite(turned.noop_cd)
+        assert not np.allclose(turned.cd, plain.cd, rtol=1e-6)       # another view, another error
+        each[deg] = turned
+    both = harness.query("score", ScoreRequest(state=state, target=target, actions=acts, noop_probes=16,
+                                               views=np.array([90.0, 180.0])))
+    np.testing.assert_allclose(both.cd, (each[90.0].cd + each[180.0].cd) / 2, rtol=1e-9)
+    assert both.best == int(np.argmin(both.cd))
+    # noop_cd: the best of the probes' averaged CDs, so no lower than the mean of each view's best.
+    assert both.noop_cd >= (each[90.0].noop_cd + each[180.0].noop_cd) / 2 - 1e-12
+    for bad in (np.array([np.nan]), np.array([], np.float64)):
+        rep = harness.query("score", ScoreRequest(state=state, target=target, actions=acts, views=bad))
+        assert isinstance(rep, ErrorReply) and rep.kind == "bad_request" and "views" in rep.error
+
+
+def test_z_weight_scales_height_in_every_cd(harness, clouds):
+    """z_weight 0: a CD of outlines (a target that is the state raised by 1 cm is at CD 0 from it); 1: the
+    paper's CD; in between, the CDs lie between those of 0 and 1, and equal the plain CD of clouds whose
+    height was scaled so beforehand."""
+    from sculptbot.interfaces.chamfer import chamfer_scaled
+    state, target = clouds
+    acts = np.array([A0, A1, A2])
+    raised = state + np.float32([0, 0, 0.01])
+    flat = harness.query("score", ScoreRequest(state=state, target=raised, actions=acts, points=2048, z_weight=0.0))
+    full = harness.query("score", ScoreRequest(state=state, target=raised, actions=acts, points=2048))
+    assert flat.current_cd < 1e-8 and full.current_cd > 1e-3          # float32 rounding: ~2e-9
+    assert chamfer_scaled(state, raised, 0.0) == pytest.approx(0.0, abs=1e-12)
+    half = harness.query("score", ScoreRequest(state=state, target=target, actions=acts, points=2048, z_weight=0.5))
+    one = harness.query("score", ScoreRequest(state=state, target=target, actions=acts, points=2048))
+    zero = harness.query("score", ScoreRequest(state=state, target=target, actions=acts, points=2048, z_weight=0.0))
+    assert np.all(zero.cd <= half.cd) and np.all(half.cd <= one.cd)
+    assert half.current_cd == pytest.approx(chamfer_scaled(state, target, 0.5), rel=1e-4)
+    bad = harness.query_raw("score", _with_body(ScoreRequest(state=state, target=target, actions=acts), z_weight=2.0))
+    assert isinstance(bad, ErrorReply) and "z_weight" in bad.error
+
+
+def _with_body(req, **fields) -> bytes:
+    """req encoded, then fields of its body replaced (values the message class would refuse to build)."""
+    obj = msgpack.unpackb(encode(req), raw=False)
+    obj["body"].update(fields)
+    return msgpack.packb(obj, use_bin_type=True)
+
+
 def _raw_with_empty_actions(state, target=None) -> bytes:
     """An empty (0, 5) batch packed by hand (the codec cannot pack a zero-size array view)."""
     req = (PredictRequest(state=state, actions=np.array([A0])) if target is None else

@@ -40,6 +40,7 @@ SAMPLERS = {
     "geometric": lambda s, t, rng: samplers.geometric(s, t, rng, 35),
     "geometric-code": lambda s, t, rng: samplers.geometric_code(s, t, rng, 35),
     "random": lambda s, t, rng: samplers.random_shooting(rng, 2500),
+    "rim": lambda s, t, rng: samplers.rim(s, rng, 35),
 }
 
 
@@ -69,6 +70,25 @@ def test_geometric_samplers_grasp_where_the_shapes_differ(fn):
     near = a[:, 0] > 0.605
     assert near.mean() > (state[:, 0] > 0.605).mean() + 0.12
     assert np.median(np.abs(a[near, 3])) < 30.0
+
+
+def test_rim_sampler_grasps_on_the_outline_and_half_along_it():
+    """On the 3 cm cylinder every grasp centre lies 1-3 cm from its axis (outline minus up to RIM_DEPTH);
+    half close along the rim (yaw perpendicular to the radial direction); on a clay moved +1 cm in x the
+    grasps follow it."""
+    state = cylinder()
+    for shift in (0.0, 0.01):
+        moved = state + np.float32([shift, 0, 0])
+        a = samplers.rim(moved, np.random.default_rng(5), 2000)
+        centre = moved[:, :2].astype(np.float64).mean(0)
+        rel = a[:, :2] - centre
+        r = np.hypot(rel[:, 0], rel[:, 1])
+        inside = a[:, 0] < HIGH[0] - 1e-9          # the x range ends at 0.63: a moved clay's far rim is clipped
+        assert np.all(r[inside] > 0.03 - samplers.RIM_DEPTH - 1e-3) and np.all(r[inside] < 0.03 + 1e-3)
+        radial = np.degrees(np.arctan2(rel[:, 1], rel[:, 0]))
+        off = np.abs(samplers.wrap_deg(a[:, 3] - radial - 90.0))
+        assert 0.45 < (off[inside] < 0.01).mean() < 0.6
+        assert np.all(a >= LOW) and np.all(a <= HIGH)
 
 
 def test_geometric_sampler_follows_algorithm_1_on_a_shifted_target():

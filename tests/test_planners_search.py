@@ -82,6 +82,26 @@ def test_noise_aware_stop_rule_stops_where_the_papers_rule_goes_on(model, states
     assert not far.stop                                            # a real gain is still taken
 
 
+def test_cem_rim_scores_its_shortlist_again_from_turned_views(model, states):
+    """cem-rim: cem's search, then its `rerank` best scored once more from `views` turned views; the grasp
+    it replies is the best of those scores, and the stop rule compares like with like (the no-contact probes
+    averaged over the same views), so at the target itself it stops."""
+    from sculptbot.interfaces import ScoreRequest
+    responders, calls = model
+    opts = {"samples": 300, "initial": 300, "iterations": 0, "rerank": 8, "views": 3}
+    before = dict(calls)
+    reply = plan(responders, "cem-rim", states[0], load_target("T"), options=opts)
+    assert calls["score"] - before["score"] == 2 and reply.candidates == 300 + 8
+    again = responders["model/score"](ScoreRequest(state=states[0], target=load_target("T"),
+                                                   actions=reply.action[None], views=np.array([90.0, 180.0, 270.0])))
+    assert reply.predicted_cd == pytest.approx(float(again.cd[0]), rel=1e-6)
+    assert not reply.stop                                   # a real gain toward T
+    home = plan(responders, "cem-rim", states[1], states[1], options=opts)
+    assert home.stop and home.reason == "no_improvement"
+    with pytest.raises(ValueError, match="rerank must be in"):
+        load_planner("cem-rim").resolve_options({"rerank": -1})
+
+
 def test_options_are_bounded_and_a_bad_swap_keeps_the_old_planner():
     for name, bad in (("cem", {"samples": 10**9}), ("cem", {"initial": 5000}), ("cem", {"sigma": 3}),
                       ("horizon", {"depth": 7}), ("horizon", {"beam": 100}), ("random", {"samples": 10**9})):

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from sculptbot.interfaces.cell import STAGE_CENTER
+
 FIELDS = ("x", "y", "z", "rz", "d")
 UNITS = ("m", "m", "m", "deg", "m")
 ACTION_LOW = np.array([0.55, -0.035, 0.19, -90.0, 0.005])
@@ -42,3 +44,28 @@ def out_of_range(action) -> list[str]:
 def sample_uniform(rng: np.random.Generator, n: int) -> np.ndarray:
     """n actions uniform in the ranges."""
     return rng.uniform(ACTION_LOW, ACTION_HIGH, size=(n, 5))
+
+
+# The cell is the same seen from any yaw about the stage centre's vertical axis (a round stage, a start
+# cylinder, physics with no preferred direction): turning the state, the target and the actions together
+# changes no outcome. The model service uses it to score one problem from several views (ScoreRequest.views).
+STAGE_AXIS_XY = tuple(float(v) for v in STAGE_CENTER)
+
+
+def turn_points(points, deg: float) -> np.ndarray:
+    """(..., 3) points (robot frame) turned by deg about the stage centre's vertical axis."""
+    p = np.array(points, np.float64, copy=True)
+    t = np.radians(deg)
+    x, y = p[..., 0] - STAGE_AXIS_XY[0], p[..., 1] - STAGE_AXIS_XY[1]
+    p[..., 0] = STAGE_AXIS_XY[0] + np.cos(t) * x - np.sin(t) * y
+    p[..., 1] = STAGE_AXIS_XY[1] + np.sin(t) * x + np.cos(t) * y
+    return p
+
+
+def turn_actions(actions, deg: float) -> np.ndarray:
+    """(B, 5) actions turned with the points: their (x, y) about the axis, their yaw by deg (wrapped). A turned
+    action may lie outside the ranges (the box is not round); it is the same grasp relative to the clay."""
+    a = np.array(actions, np.float64, copy=True).reshape(-1, 5)
+    a[:, :3] = turn_points(a[:, :3], deg)
+    a[:, 3] = wrap_yaw(a[:, 3] + deg)
+    return a

@@ -14,8 +14,12 @@ def to_scaled(points) -> np.ndarray:
     return (np.asarray(points, np.float64) - SCALED_ORIGIN) * 10.0
 
 
-def chamfer_scaled(a, b) -> float:
-    """CD between two clouds (N, 3) and (M, 3), robot frame in metres, every point of both."""
+def chamfer_scaled(a, b, z_weight: float = 1.0) -> float:
+    """CD between two clouds (N, 3) and (M, 3), robot frame in metres, every point of both; z_weight scales
+    height in the scaled frame (ScoreRequest.z_weight; 1: the paper's CD)."""
     from scipy.spatial import cKDTree
     a, b = to_scaled(a), to_scaled(b)
+    if z_weight != 1.0:
+        a[:, 2] *= z_weight
+        b[:, 2] *= z_weight
     return float(np.mean(cKDTree(b).query(a)[0] ** 2) + np.mean(cKDTree(a).query(b)[0] ** 2))

@@ -38,6 +38,15 @@ class ScoreRequest(Message):
     # > 0: also score up to this many fixed probe grasps that move none of the state's centres (the
     # approximator's view: a grasp that touches nothing) and reply their best CD as noop_cd.
     noop_probes: int = bounded(0, 512, default=0)
+    # Yaw angles (deg) of the views to score from: the whole problem (state, target, actions) turned about the
+    # stage centre's vertical axis, which changes no outcome (sculptbot/interfaces/action.py), but changes how
+    # the tokenizer cuts the clay into patches, and so the model's error. Every CD of the reply is the mean
+    # over the views; None: one view, as sent.
+    views: np.ndarray | None = array_field(dtype="float64", shape=(None,), max_shape=(16,), default=None)
+    # Weight of height in the CD (its z coordinate, scaled frame, times this): 1 is the paper's CD; lower
+    # values make the outline seen from above count for more than the height (a pinched clay grows taller
+    # while its outline nears the target's: reports/sculpt/NOTES.md, "Height against outline").
+    z_weight: float = bounded(0.0, 1.0, default=1.0)
 
 
 @message("sculptbot.ScoreReply", 1)

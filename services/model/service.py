@@ -22,6 +22,7 @@ import numpy as np
 from sculptbot.interfaces import PredictReply, PredictRequest, ScoreReply, ScoreRequest
 from sculptbot.runtime.service import Queryable, Refused, Service
 from sculptbot.interfaces.topics import MODEL_PREDICT, MODEL_SCORE
+from sculptbot.interfaces.action import turn_actions, turn_points
 from sculptbot.interfaces.cloud import checked_cloud
 
 SCORE_POINTS = {512: 4, 1024: 2, 2048: 1}   # CD resolution -> stride over each patch's 32 decoded points
@@ -99,47 +100,81 @@ class ModelService(Service):
 
     def score(self, ctx, req: ScoreRequest) -> ScoreReply:
         import torch
-
-        from services.model.dynamics import cd_to_target, predict_batch, to_scaled
-        from services.model.geometry import farthest_point_sample
         if req.points not in SCORE_POINTS:
             raise Refused(f"points must be one of {sorted(SCORE_POINTS)}, got {req.points}")
-        state = _cloud(req.state, "state", 64).to(self.device)
-        target = _cloud(req.target, "target", 1).to(self.device)
+        if not 0 <= req.noop_probes <= MAX_NOOP_PROBES:
+            raise Refused(f"noop_probes must be in 0..{MAX_NOOP_PROBES}, got {req.noop_probes}")
+        state = _cloud(req.state, "state", 64)
+        target = _cloud(req.target, "target", 1)
         actions = self._actions(req.actions, self.config.max_batch)
-        target = _reduce(target, req.points, farthest_point_sample)
-        tgt = to_scaled(target)
-        code = self.model.encode_state(state)
-
-        def chunk_cd(i, j):
-            clouds, _ = predict_batch(self.model, code, actions[i:j], self.config.chunk, SCORE_POINTS[req.points])
-            return cd_to_target(to_scaled(clouds), tgt)
-        cd = torch.cat(self._chunks(chunk_cd, len(actions))).double().cpu().numpy()
-        current = float(cd_to_target(to_scaled(_reduce(state, req.points, farthest_point_sample)).unsqueeze(0), tgt)[0])
-        # The state as the model itself renders it (its own tokens decoded at its own centres, no action):
-        # predictions carry the decoder's blur, so this, not the raw state, is what they must beat.
-        own = self.model.decode_fine(code["feat"], SCORE_POINTS[req.points]) + code["u"].unsqueeze(2)
-        reconstructed = float(cd_to_target(to_scaled(own.flatten(1, 2) * code["r"] + code["c"]), tgt)[0])
+        views = _views(req.views)
+        n = len(actions)
+        # View by view: the problem turned as a whole, the no-contact probes (chosen in the first view, then
+        # turned with the rest) scored as extra actions, so that every figure is averaged the same way and
+        # noop_cd is the best of the probes' averaged CDs, as best_cd is of the actions'.
+        first = self._view(state, target, views[0], req.points, req.z_weight)
+        free = torch.from_numpy(turn_actions(self._free_probes(first["code"], req.noop_probes), -views[0]))
+        every = torch.cat([actions.cpu(), free])
+        each = [self._score_view(first if k == 0 else self._view(state, target, deg, req.points, req.z_weight), every, deg,
+                                 req.points)
+                for k, deg in enumerate(views)]
+        cds = np.mean([e[0] for e in each], axis=0)
+        current, reconstructed = (float(np.mean([e[k] for e in each])) for k in (1, 2))
+        cd = cds[:n]
+        noop = float(cds[n:].min()) if len(cds) > n else float("nan")
         best = int(np.argmin(cd))
-        noop = self._noop_cd(code, tgt, req.noop_probes, SCORE_POINTS[req.points]) if req.noop_probes else float("nan")
         return ScoreReply(cd=cd, best=best, best_cd=float(cd[best]), current_cd=current,
                           reconstructed_cd=reconstructed, noop_cd=noop, points=req.points)
 
-    def _noop_cd(self, code, tgt, probes: int, stride: int) -> float:
-        """The best predicted CD over up to `probes` grasps that move none of the state's centres, drawn from a
-        fixed pool (the same every query: replies stay deterministic). About 1 in 10 grasps of the paper's
-        ranges touches no centre of the start cylinder; NaN when none of the pool does."""
+    def _view(self, state, target, deg: float, points: int, z_weight: float = 1.0) -> dict:
+        """The state and target turned by deg about the stage axis: the state's code, the reduced target in
+        the CD's frame, and `frame`, which puts a cloud in that frame (scaled, z times z_weight)."""
+        import torch
+
+        from services.model.dynamics import to_scaled
+        from services.model.geometry import farthest_point_sample
+        if deg:
+            state, target = (torch.from_numpy(turn_points(p.numpy(), deg).astype(np.float32)) for p in (state, target))
+        state, target = state.to(self.device), target.to(self.device)
+        zw = torch.tensor([1.0, 1.0, z_weight], dtype=torch.float32, device=self.device)
+
+        def frame(p):
+            return to_scaled(p) * zw if z_weight != 1.0 else to_scaled(p)
+        return {"state": state, "code": self.model.encode_state(state), "frame": frame,
+                "tgt": frame(_reduce(target, points, farthest_point_sample))}
+
+    def _score_view(self, view: dict, actions, deg: float, points: int) -> tuple[np.ndarray, float, float]:
+        """(CD per action, current, reconstructed) in one view; actions as sent, turned here by deg."""
+        import torch
+
+        from services.model.dynamics import cd_to_target, predict_batch
+        from services.model.geometry import farthest_point_sample
+        code, tgt, frame, stride = view["code"], view["tgt"], view["frame"], SCORE_POINTS[points]
+        if deg:
+            actions = torch.from_numpy(turn_actions(actions.cpu().numpy(), deg))
+        actions = actions.to(self.device)
+
+        def chunk_cd(i, j):
+            clouds, _ = predict_batch(self.model, code, actions[i:j], self.config.chunk, stride)
+            return cd_to_target(frame(clouds), tgt)
+        cd = torch.cat(self._chunks(chunk_cd, len(actions))).double().cpu().numpy()
+        current = float(cd_to_target(frame(_reduce(view["state"], points, farthest_point_sample)).unsqueeze(0), tgt)[0])
+        # The state as the model itself renders it (its own tokens decoded at its own centres, no action):
+        # predictions carry the decoder's blur, so this, not the raw state, is what they must beat.
+        own = self.model.decode_fine(code["feat"], stride) + code["u"].unsqueeze(2)
+        reconstructed = float(cd_to_target(frame(own.flatten(1, 2) * code["r"] + code["c"]), tgt)[0])
+        return cd, current, reconstructed
+
+    def _free_probes(self, code, probes: int) -> np.ndarray:
+        """Up to `probes` grasps (k, 5) that move none of the state's centres, drawn from a fixed pool (the
+        same every query: replies stay deterministic). About 1 in 10 grasps of the paper's ranges touches no
+        centre of the start cylinder; (0, 5) when none of the pool does, or none was asked for."""
         from services.model.approximator import ApproximatorConfig, push_by_fingers
-        from services.model.dynamics import cd_to_target, predict_batch, to_scaled
-        if not 0 < probes <= MAX_NOOP_PROBES:
-            raise Refused(f"noop_probes must be in 0..{MAX_NOOP_PROBES}, got {probes}")
+        if not probes:
+            return np.zeros((0, 5))
         pool = _noop_pool().to(self.device)
         _, held = push_by_fingers(code["centroids"][0], pool, ApproximatorConfig())
-        free = pool[~held.any(1)][:probes]
-        if len(free) == 0:
-            return float("nan")
-        clouds, _ = predict_batch(self.model, code, free.double(), self.config.chunk, stride)
-        return float(cd_to_target(to_scaled(clouds), tgt).min())
+        return pool[~held.any(1)][:probes].double().cpu().numpy()
 
     def _actions(self, actions: np.ndarray, limit: int):
         import torch
@@ -169,6 +204,16 @@ def _noop_pool():
     from services.model.dataset import ACTION_HI, ACTION_LO
     rng = np.random.default_rng(NOOP_POOL_SEED)
     return torch.from_numpy(ACTION_LO + rng.random((NOOP_POOL, 5)) * (ACTION_HI - ACTION_LO)).float()
+
+
+def _views(views) -> list[float]:
+    """ScoreRequest.views -> yaw angles (deg); [0.0] for None."""
+    if views is None:
+        return [0.0]
+    v = np.asarray(views, np.float64).reshape(-1)
+    if len(v) == 0 or not np.isfinite(v).all():
+        raise Refused(f"views must be 1-16 finite yaw angles in degrees, got {v.tolist()}")
+    return [float(x) for x in v]
 
 
 def _cloud(points: np.ndarray, what: str, min_points: int):

@@ -175,10 +175,13 @@ class NoiseAwareStop:
 
 
 def _proposals(state, target, rng, options, n: int) -> np.ndarray:
-    """n first candidates: Algorithm 1's options["geometric"] (toward the target) and random shooting's rest."""
+    """n first candidates: Algorithm 1's options["geometric"] (toward the target), options.get("rim", 0) on
+    the clay's outline (samplers.rim), and random shooting's rest."""
     g = min(int(options["geometric"]), n)
+    k = min(int(options.get("rim", 0)), n - g)
     parts = [samplers.geometric(state, target, rng, g, int(options["clusters"]), float(options["ee_width"]))] if g else []
-    return np.concatenate(parts + [samplers.random_shooting(rng, n - g)])
+    parts += [samplers.rim(state, rng, k)] if k else []
+    return np.concatenate(parts + [samplers.random_shooting(rng, n - g - k)])
 
 
 class CEMPlanner(NoiseAwareStop, Planner):
@@ -220,6 +223,46 @@ class CEMPlanner(NoiseAwareStop, Planner):
             cds.append(np.asarray(model.score(state, batch).cd))
         pool, cd = np.concatenate(every), np.concatenate(cds)
         return Searched(actions=pool, cd=cd, value=cd, baseline_cd=baseline, scored=len(pool))
+
+
+class CEMRimPlanner(CEMPlanner):
+    """`cem` with two changes, each measured on the simulated cell (reports/sculpt/NOTES.md, "cem-rim").
+    1. `rim` of the first population lie on the clay's outline (samplers.rim): the grasps that change the
+       silhouette. From fused states toward X, square and triangle, the best grasp of 2500 such candidates
+       simulated to 0.87-0.89 of the present CD, of 2500 uniform ones 0.94-0.98 (triangle: 0.69 and 0.77).
+    2. The `rerank` best candidates are scored again from `views` turned views of the problem (about the
+       stage axis by 360 k / (views + 1) degrees, k = 1..views; ScoreRequest.views), and the grasp chosen,
+       and the stop rule applied, on those scores. The best of 1500 predictions is mostly the candidate
+       whose prediction erred lowest (the winner's curse); a turned view cuts the clay into other patches,
+       so its errors are largely new ones, and the no-contact baseline is averaged over the same views.
+    Its predicted gains are then about the observed ones (over its 2026-12-18 evaluation: 0.14 predicted,
+    0.13 observed on average, 88 % of grasps lowering the observed CD, against cem's 0.12 and 0.05, 66 %),
+    so its stop margin is one standard deviation of the observation noise (1 %, the upper end of the
+    measured 0.3-1.1 %) rather than cem's two. z_weight: the weight of height in the CD it asks the model
+    for (ScoreRequest.z_weight; 1, the paper's CD, by default)."""
+    name = "cem-rim"
+    defaults = {**CEMPlanner.defaults, "rim": 300, "rerank": 48, "views": 3, "min_gain_rel": 0.01, "z_weight": 1.0}
+
+    def resolve_options(self, options):
+        o = super().resolve_options(options)
+        if not 0 <= int(o["rim"]) <= int(o["initial"]):
+            raise ValueError(f"planner 'cem-rim': rim must be in 0..initial ({o['initial']}), got {o['rim']}")
+        if not 0 <= int(o["rerank"]) <= int(o["samples"]) or not 1 <= int(o["views"]) <= 15:
+            raise ValueError(f"planner 'cem-rim': rerank must be in 0..samples ({o['samples']}) and views in 1..15")
+        if not 0 <= float(o["z_weight"]) <= 1:
+            raise ValueError(f"planner 'cem-rim': z_weight must be in [0, 1], got {o['z_weight']}")
+        return o
+
+    def search(self, state, target, rng, options, model) -> Searched:
+        found = super().search(state, target, rng, options, model)
+        if not int(options["rerank"]):
+            return found
+        short = np.argsort(found.cd, kind="stable")[:int(options["rerank"])]
+        k = int(options["views"])
+        reply = model.score(state, found.actions[short], noop=True, views=360.0 * np.arange(1, k + 1) / (k + 1))
+        cd = np.asarray(reply.cd)
+        return Searched(actions=found.actions[short], cd=cd, value=cd, baseline_cd=model.baseline(reply),
+                        scored=found.scored + len(short))
 
 
 class HorizonPlanner(NoiseAwareStop, Planner):
@@ -274,7 +317,7 @@ class HorizonPlanner(NoiseAwareStop, Planner):
 
 
 BUILTINS = {p.name: p for p in (GeometricPlanner, GeometricHandPlanner, GeometricRangesPlanner, GeometricCodePlanner, RandomPlanner, OraclePlanner, CEMPlanner,
-                                HorizonPlanner)}
+                                CEMRimPlanner, HorizonPlanner)}
 
 
 def installed_planners() -> dict:

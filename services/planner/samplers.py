@@ -104,3 +104,31 @@ def geometric_code(state: np.ndarray, target: np.ndarray, rng: np.random.Generat
     s, t = sc[idx], tc[pair[idx]]
     pos = s / 10.0 + SCALED_ORIGIN
     return clip_actions(np.column_stack([pos, _yaw_deg(t - s), score[idx] / 10.0]))
+
+
+RIM_BINS = 72          # 5 degree sectors of the clay's outline, seen from above
+RIM_DEPTH = 0.02       # how far inside the outline a rim grasp's centre may lie (m): about a finger's width
+
+
+def rim(state: np.ndarray, rng: np.random.Generator, n: int) -> np.ndarray:
+    """n grasps (n, 5) whose centre lies on or just inside the clay's outline seen from above: the grasps
+    that change the silhouette (a tab pinched out, a notch pressed in), which a uniform draw over the ranges
+    mostly misses (a grasp's centre falls in the band of width RIM_DEPTH around the rim for about 1 in 5
+    draws, and with the yaw that pinches along the rim for far fewer). Per grasp: a direction phi from the
+    clay's centroid, uniform; the outline's radius R there (the farthest point of that 5 degree sector); the
+    centre at R - U(0, RIM_DEPTH); the yaw closing along the rim (phi + 90) for half of them, uniform for the
+    rest; z and d uniform in the ranges. Clipped to the ranges."""
+    pts = np.asarray(state, np.float64)
+    centre = pts[:, :2].mean(0)
+    rel = pts[:, :2] - centre
+    sector = ((np.arctan2(rel[:, 1], rel[:, 0]) + np.pi) / (2 * np.pi) * RIM_BINS).astype(int) % RIM_BINS
+    radius = np.zeros(RIM_BINS)
+    np.maximum.at(radius, sector, np.hypot(rel[:, 0], rel[:, 1]))
+    phi = rng.uniform(-np.pi, np.pi, n)
+    r = radius[((phi + np.pi) / (2 * np.pi) * RIM_BINS).astype(int) % RIM_BINS] - rng.uniform(0, RIM_DEPTH, n)
+    out = random_shooting(rng, n)
+    out[:, 0] = centre[0] + np.maximum(r, 0) * np.cos(phi)
+    out[:, 1] = centre[1] + np.maximum(r, 0) * np.sin(phi)
+    along = rng.random(n) < 0.5
+    out[along, 3] = np.degrees(phi[along]) + 90.0
+    return clip_actions(out)

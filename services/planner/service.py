@@ -139,8 +139,8 @@ class PlannerService(Service):
 
     def _search(self, ctx, state, target, rng, points) -> Searched:
         probes = int(getattr(self.planner, "noop_probes", 0))
-        model = ModelAccess(lambda s, a, noop=False: self._score(ctx, MODEL_SCORE.topic, s, target, a, points,
-                                                                 probes if noop else 0),
+        model = ModelAccess(lambda s, a, noop=False, views=None: self._score(ctx, MODEL_SCORE.topic, s, target, a, points,
+                                                                             probes if noop else 0, views),
                             lambda s, a: self._predict(ctx, s, a), use_noop=probes > 0)
         found = self.planner.search(state, target, rng, dict(self.options), model)
         acts = np.asarray(found.actions, np.float64)
@@ -162,11 +162,13 @@ class PlannerService(Service):
             raise Refused(f"model/predict failed: {exc}", kind=_passing_on(exc)) from exc
         return np.asarray(reply.clouds, np.float32)
 
-    def _score(self, ctx, scorer: str, state, target, actions, points, noop_probes: int = 0) -> ScoreReply:
+    def _score(self, ctx, scorer: str, state, target, actions, points, noop_probes: int = 0, views=None) -> ScoreReply:
         try:
             reply = ctx.query(scorer, ScoreRequest(state=np.asarray(state, np.float32), target=target,
                                                    actions=np.asarray(actions, np.float64), points=points,
-                                                   noop_probes=noop_probes),
+                                                   noop_probes=noop_probes,
+                                                   views=None if views is None else np.asarray(views, np.float64),
+                                                   z_weight=float(self.options.get("z_weight", 1.0))),
                               ScoreReply, self.config.score_timeout_s)
         except QueryError as exc:
             raise Refused(f"{scorer} failed: {exc}", kind=_passing_on(exc)) from exc
@@ -189,9 +191,10 @@ class ModelAccess:
     def __init__(self, score, predict, use_noop: bool = False):
         self._score, self.predict, self.first, self.use_noop = score, predict, None, use_noop
 
-    def score(self, state, actions, noop: bool = False) -> ScoreReply:
-        """noop: also ask for the state's no-contact baseline (the first scoring of each state should)."""
-        reply = self._score(state, actions, noop and self.use_noop)
+    def score(self, state, actions, noop: bool = False, views=None) -> ScoreReply:
+        """noop: also ask for the state's no-contact baseline (the first scoring of each state should); views:
+        yaw angles (deg) to score from, the CDs averaged over them (ScoreRequest.views; None: as sent)."""
+        reply = self._score(state, actions, noop and self.use_noop, views)
         if self.first is None:
             self.first = reply
         return reply

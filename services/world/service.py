@@ -199,9 +199,11 @@ class WorldService(Service):
             outcomes = self.clay.try_actions(actions, 2048, 0)
             current = self.clay.surface_points(2048, seed=0)
         # An outcome the simulation could not compute (NaN points) is the worst candidate, not a failed query.
-        cd = np.array([chamfer_scaled(c, target) if np.isfinite(c).all() else np.inf for c in outcomes])
+        # The simulator has no error to average, so ScoreRequest.views changes nothing here; z_weight does.
+        zw = float(req.z_weight)
+        cd = np.array([chamfer_scaled(c, target, zw) if np.isfinite(c).all() else np.inf for c in outcomes])
         best = int(np.argmin(cd))
-        return ScoreReply(cd=cd, best=best, best_cd=float(cd[best]), current_cd=chamfer_scaled(current, target),
+        return ScoreReply(cd=cd, best=best, best_cd=float(cd[best]), current_cd=chamfer_scaled(current, target, zw),
                           points=2048, variant="chamfer_l2 (pytorch3d: squared, mean each way, summed); "
                           "simulated outcome's surface sample")
 
