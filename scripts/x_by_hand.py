@@ -5,7 +5,7 @@ Each grasp on the in-process simulated cell (fast clay, sculptbot/apps/local_cel
 four cameras and fusion; printed per grasp: the observed CD to X over the observed start CD, the
 simulator's surface CD ratio, and the top-view silhouette IoU (sculptbot/apps/shape_metrics.py).
 
-    .venv/bin/python scripts/x_by_hand.py      # about 1 minute; optional: a PNG path for the top views
+    .venv/bin/python -m scripts.x_by_hand [PNG]      # about 1 minute; PNG: also draw the top views
 """
 from __future__ import annotations
 

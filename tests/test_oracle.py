@@ -38,6 +38,21 @@ def test_oracle_proposes_both_planners_candidates_from_its_seed():
     np.testing.assert_array_equal(a[3:], samplers.random_shooting(rng, 4))            # then random shooting's
 
 
+def test_oracle_rim_adds_outline_grasps_to_the_pool():
+    oracle = load_planner("oracle-rim")
+    assert oracle.scorer == "world/score" and oracle.prefilter == "model/score"
+    assert oracle.resolve_options(None)["rim"] == 1000
+    options = oracle.resolve_options({"samples": 4, "geometric": 3, "rim": 6})
+    state, target = load_target("cylinder"), load_target("X")
+    a = oracle.propose(state, target, np.random.default_rng(3), options)
+    rng = np.random.default_rng(3)
+    np.testing.assert_array_equal(a[:3], samplers.geometric(state, target, rng, 3))
+    np.testing.assert_array_equal(a[3:9], samplers.rim(state, rng, 6))
+    np.testing.assert_array_equal(a[9:], samplers.random_shooting(rng, 4))
+    with pytest.raises(ValueError, match="at most 10000"):
+        oracle.resolve_options({"rim": 9000})
+
+
 def test_world_score_is_what_executing_the_action_gives_and_leaves_the_clay_alone(world):
     assert world.query("reset", WorldReset()).ok
     target = load_target("line")

@@ -157,8 +157,24 @@ class OraclePlanner(Planner):
         if int(options["geometric"]) > 0:
             parts.append(samplers.geometric(state, target, rng, int(options["geometric"]), int(options["clusters"]),
                                             float(options["ee_width"])))
+        if int(options.get("rim", 0)) > 0:
+            parts.append(samplers.rim(state, rng, int(options["rim"])))
         parts.append(samplers.random_shooting(rng, int(options["samples"])))
         return np.concatenate(parts)
+
+
+class OracleRimPlanner(OraclePlanner):
+    """The oracle with `rim` (1000) more candidates on the clay's outline (samplers.rim) in the pool the model
+    shortlists from: the grasps that change the silhouette, which uniform sampling seldom draws
+    (reports/sculpt/NOTES.md, "cem-rim"). An upper bound over a better shortlist, not over every grasp."""
+    name = "oracle-rim"
+    defaults = {**OraclePlanner.defaults, "rim": 1000}
+
+    def resolve_options(self, options):
+        o = super().resolve_options(options)
+        if not 0 <= int(o["rim"]) or int(o["rim"]) + int(o["samples"]) + int(o["geometric"]) > MAX_SAMPLES:
+            raise ValueError(f"planner 'oracle-rim': rim must be >= 0, with samples and geometric at most {MAX_SAMPLES}")
+        return o
 
 
 class NoiseAwareStop:
@@ -226,20 +242,24 @@ class CEMPlanner(NoiseAwareStop, Planner):
 
 
 class CEMRimPlanner(CEMPlanner):
-    """`cem` with two changes, each measured on the simulated cell (reports/sculpt/NOTES.md, "cem-rim").
+    """`cem` with two changes, measured on the simulated cell (scripts/winners_curse.py; reports/sculpt/NOTES.md,
+    "cem-rim").
     1. `rim` of the first population lie on the clay's outline (samplers.rim): the grasps that change the
-       silhouette. From fused states toward X, square and triangle, the best grasp of 2500 such candidates
-       simulated to 0.87-0.89 of the present CD, of 2500 uniform ones 0.94-0.98 (triangle: 0.69 and 0.77).
+       silhouette. From fused states toward X, square and triangle, the best of the 6 grasps picked from
+       2500 such candidates simulated to 0.87, 0.89 and 0.69 of the present CD; picked from 2500 uniform
+       ones, to 0.98, 0.94 and 0.77 (toward T: 0.64 and 0.63).
     2. The `rerank` best candidates are scored again from `views` turned views of the problem (about the
        stage axis by 360 k / (views + 1) degrees, k = 1..views; ScoreRequest.views), and the grasp chosen,
-       and the stop rule applied, on those scores. The best of 1500 predictions is mostly the candidate
+       and the stop rule applied, on those scores. The best of 1500 predictions is partly the candidate
        whose prediction erred lowest (the winner's curse); a turned view cuts the clay into other patches,
-       so its errors are largely new ones, and the no-contact baseline is averaged over the same views.
-    Its predicted gains are then about the observed ones (over its 2026-12-18 evaluation: 0.14 predicted,
-    0.13 observed on average, 88 % of grasps lowering the observed CD, against cem's 0.12 and 0.05, 66 %),
-    so its stop margin is one standard deviation of the observation noise (1 %, the upper end of the
-    measured 0.3-1.1 %) rather than cem's two. z_weight: the weight of height in the CD it asks the model
-    for (ScoreRequest.z_weight; 1, the paper's CD, by default)."""
+       so its errors are largely new ones, and the no-contact baseline is averaged over the same views. The
+       pick itself improves on half the states only; what changes is that the predicted gains become
+       honest: over its evaluation (reports/sculpt, 2026-12-18; scripts/gain_calibration.py) 0.125
+       predicted and 0.113 observed per grasp on average, 83 % of its grasps lowering the observed CD,
+       against cem's 0.116 predicted, 0.052 observed, 66 %.
+    Its stop margin is therefore one standard deviation of the observation noise (1 %, the upper end of
+    the measured 0.3-1.1 %) rather than cem's two. z_weight: the weight of height in the CD it asks the
+    model for (ScoreRequest.z_weight; 1, the paper's CD, by default)."""
     name = "cem-rim"
     defaults = {**CEMPlanner.defaults, "rim": 300, "rerank": 48, "views": 3, "min_gain_rel": 0.01, "z_weight": 1.0}
 
@@ -316,7 +336,7 @@ class HorizonPlanner(NoiseAwareStop, Planner):
         return (top, gains), scored
 
 
-BUILTINS = {p.name: p for p in (GeometricPlanner, GeometricHandPlanner, GeometricRangesPlanner, GeometricCodePlanner, RandomPlanner, OraclePlanner, CEMPlanner,
+BUILTINS = {p.name: p for p in (GeometricPlanner, GeometricHandPlanner, GeometricRangesPlanner, GeometricCodePlanner, RandomPlanner, OraclePlanner, OracleRimPlanner, CEMPlanner,
                                 CEMRimPlanner, HorizonPlanner)}
 
 

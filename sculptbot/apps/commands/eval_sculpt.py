@@ -4,8 +4,8 @@ For each target, each method and each seed, one episode from the start cylinder 
 same loop as `sculptbot sculpt`), run on in-process simulated cells (sculptbot/apps/local_cell.py: the world,
 cameras, fusion, model and planner services of the simulated system, without the arm), spread over
 --workers processes, each its own world. A method is PLANNER/DATA (the planner with the dynamics model
-trained on that data: random-data or demo-data) or "oracle" (the random-data model shortlists, the
-simulated world itself scores the shortlist). Each finished run is appended to runs.jsonl in the report folder, so an interrupted
+trained on that data: random-data or demo-data) or "oracle" / "oracle-rim" (the random-data model
+shortlists, the simulated world itself scores the shortlist). Each finished run is appended to runs.jsonl in the report folder, so an interrupted
 evaluation resumes with the runs it lacks and the report can be rebuilt at any point (--report-only).
 """
 from __future__ import annotations
@@ -22,7 +22,7 @@ from sculptbot.apps.progress import add_progress_arg, bar, wanted
 from sculptbot.interfaces.chamfer import CD_NAME
 
 from sculptbot.apps import REPO_ROOT as ROOT  # noqa: E402
-from sculptbot.apps.commands.eval_sculpt_setup import (DEFAULT_METHODS, LIBRARY, METHODS, SETTING_DEFAULTS, SETTINGS,  # noqa: E402,F401
+from sculptbot.apps.commands.eval_sculpt_setup import (DEFAULT_METHODS, LIBRARY, METHODS, ORACLES, SETTING_DEFAULTS, SETTINGS,  # noqa: E402,F401
                                                        TARGETS, WEIGHTS, cloud_name)
 
 
@@ -30,7 +30,7 @@ def register_sculpt(esub) -> None:
     p = esub.add_parser("sculpt", help="Tables II/III: sculpt each target with each method and seed")
     p.add_argument("--targets", nargs="+", default=list(TARGETS))
     p.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS),
-                   help="PLANNER/DATA (DATA: random-data or demo-data) or oracle")
+                   help="PLANNER/DATA (DATA: random-data or demo-data), oracle or oracle-rim")
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument("--max-grasps", type=int, default=16)
     p.add_argument("--oracle-keep", type=int, default=5,
@@ -53,11 +53,11 @@ def register_sculpt(esub) -> None:
 
 def parse_method(method: str) -> tuple[str, str]:
     """(planner, data of the model that scores or, for the oracle, shortlists its candidates)."""
-    if method == "oracle":
-        return "oracle", "random-data"
+    if method in ORACLES:
+        return method, "random-data"
     planner, _, data = method.partition("/")
     if not data:
-        raise ValueError(f"method {method!r}: expected PLANNER/DATA (e.g. geometric/random-data) or oracle")
+        raise ValueError(f"method {method!r}: expected PLANNER/DATA (e.g. geometric/random-data), oracle or oracle-rim")
     return planner, data
 
 
@@ -71,7 +71,7 @@ def eval_job(cell, job: dict) -> dict:
     from services.planner.targets import load_target
     planner, data = parse_method(job["method"])
     cell.reset()
-    cell.use_planner(planner, {"keep": job["oracle_keep"]} if planner == "oracle" else None, model=data)
+    cell.use_planner(planner, {"keep": job["oracle_keep"]} if planner in ORACLES else None, model=data)
     from sculptbot.apps.shape_metrics import shape_scores
     target = load_target(job["target"])
     episode = run_episode(cell, target, job["max_grasps"], job["seed"], log=lambda _: None,
@@ -143,7 +143,7 @@ def cmd_eval_sculpt(args) -> int:
             record = {"target": job["target"], "method": job["method"], "seed": job["seed"],
                       "max_grasps": job["max_grasps"], "fidelity": args.fidelity, "points": args.points,
                       "patience": args.patience,
-                      "oracle_keep": job["oracle_keep"] if job["method"] == "oracle" else None,
+                      "oracle_keep": job["oracle_keep"] if job["method"] in ORACLES else None,
                       "weights": weights[parse_method(job["method"])[1]], **result}
             with open(runs_path, "a") as fh:
                 fh.write(json.dumps(record) + "\n")

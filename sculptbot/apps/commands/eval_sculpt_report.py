@@ -81,8 +81,10 @@ def write_report(folder: str, runs: dict, command: str) -> str:
              "trained on the random data (`random-data`) or on demonstrations (`demo-data`). `geometric`: the "
              "paper's Algorithm 1 (35 candidates); `random`: random shooting (2500); both one-step MPC with the "
              "paper's stop rule. `cem`: cross-entropy refinement (1500 scored); `horizon`: two grasps ahead "
-             "(1200 + 4 x 300 scored); both stop when the predicted gain is below the observation noise "
-             "(services/planner/planners.py). `oracle`: the model's 5 best candidates simulated by the world. "
+             "(1200 + 4 x 300 scored); `cem-rim`: cem with half its first candidates on the clay's outline and "
+             "its 48 best re-scored from three turned views; all three stop when the predicted gain is below "
+             "the observation noise (services/planner/planners.py). `oracle`: the model's 5 best candidates "
+             "simulated by the world. "
              f"CD: {CD_NAME}, observed on the fused cloud, every point. IoU: top-view silhouette intersection "
              "over union with the target; height error: mean top-height difference over both footprints, mm "
              "(sculptbot/apps/shape_metrics.py). Mean ± std over seeds (n = runs).", ""]

@@ -11,8 +11,10 @@ LIBRARY = ("X", "T", "square", "line", "cylinder", "triangle")
 # the clay a stored sequence of at most 8 grasps leaves, so their best CD is the observation floor).
 TARGETS = LIBRARY + tuple(f"reachable/{t}" for t in LIBRARY)
 METHODS = ("geometric/random-data", "geometric-hand/random-data", "geometric-ranges/random-data", "random/random-data", "cem/random-data",
-           "cem-rim/random-data", "horizon/random-data", "oracle", "geometric/demo-data", "random/demo-data")
-DEFAULT_METHODS = ("geometric/random-data", "random/random-data", "cem/random-data", "horizon/random-data", "oracle")
+           "cem-rim/random-data", "horizon/random-data", "oracle", "oracle-rim", "geometric/demo-data", "random/demo-data")
+ORACLES = ("oracle", "oracle-rim")  # methods without /DATA: the random-data model shortlists, the world picks
+DEFAULT_METHODS = ("geometric/random-data", "random/random-data", "cem/random-data", "cem-rim/random-data",
+                   "horizon/random-data", "oracle")
 WEIGHTS = {"random-data": os.path.join(ROOT, "services/model/weights/dynamics_approx.pt"),
            "demo-data": os.path.join(ROOT, "services/model/weights/dynamics_demo.pt")}
 SETTINGS = ("fidelity", "max_grasps", "points", "patience")  # one table, one setting of each
