@@ -48,6 +48,9 @@ EXAMPLES = [
                    model="dynamics_approx.pt"),
     s.ScoreRequest(state=_rng.random((2048, 3), dtype=np.float32), target=_rng.random((2048, 3), dtype=np.float32),
                    actions=np.array([[0.6, 0.0, 0.23, 10.0, 0.02], [0.59, 0.01, 0.24, -45.0, 0.03]]), points=512),
+    s.ScoreRequest(state=_rng.random((2048, 3), dtype=np.float32), target=_rng.random((2048, 3), dtype=np.float32),
+                   actions=np.array([[0.6, 0.0, 0.23, 10.0, 0.02]]), views=np.array([90.0, 180.0, 270.0]),
+                   z_weight=0.3, noop_probes=16),
     s.ScoreReply(cd=np.array([0.01, 0.02]), best=0, best_cd=0.01, current_cd=0.03, points=512),
 ]
 EXAMPLES += [
