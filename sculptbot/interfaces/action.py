@@ -53,8 +53,11 @@ STAGE_AXIS_XY = tuple(float(v) for v in STAGE_CENTER)
 
 
 def turn_points(points, deg: float) -> np.ndarray:
-    """(..., 3) points (robot frame) turned by deg about the stage centre's vertical axis."""
+    """(..., 3) points (robot frame) turned by deg about the stage centre's vertical axis (a copy; a whole
+    number of turns returns the points exactly as they were)."""
     p = np.array(points, np.float64, copy=True)
+    if float(deg) % 360.0 == 0.0:
+        return p
     t = np.radians(deg)
     x, y = p[..., 0] - STAGE_AXIS_XY[0], p[..., 1] - STAGE_AXIS_XY[1]
     p[..., 0] = STAGE_AXIS_XY[0] + np.cos(t) * x - np.sin(t) * y
@@ -66,6 +69,8 @@ def turn_actions(actions, deg: float) -> np.ndarray:
     """(B, 5) actions turned with the points: their (x, y) about the axis, their yaw by deg (wrapped). A turned
     action may lie outside the ranges (the box is not round); it is the same grasp relative to the clay."""
     a = np.array(actions, np.float64, copy=True).reshape(-1, 5)
+    if float(deg) % 360.0 == 0.0:
+        return a
     a[:, :3] = turn_points(a[:, :3], deg)
     a[:, 3] = wrap_yaw(a[:, 3] + deg)
     return a

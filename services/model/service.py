@@ -4,9 +4,11 @@
   their 64 predicted centres, robot frame). B <= max_predict_batch (a reply is 24 KB per action).
 - "model/score": ScoreRequest (state, target, B actions, points) -> ScoreReply (CD per action to the target,
   best index and CD, the current state's own CD to the target, and reconstructed_cd: that of the model's
-  own rendition of the state, the like-for-like "do nothing" score for the MPC's stopping test).
+  own rendition of the state, the like-for-like "do nothing" score for the MPC's stopping test). With
+  `views`, every figure is the mean over those views of the problem turned about the stage axis; with
+  `z_weight`, height counts that much in the CD.
 
-The state is encoded once per query; the centroid approximator gives the next centres (as in planning).
+The state is encoded once per query and view; the centroid approximator gives the next centres (as in planning).
 Deterministic: argmax tokens, FPS from index 0, no sampling anywhere, so a replayed query gets the same
 reply. Bad input (wrong shapes or dtypes, NaN/inf, an empty batch, too many actions, actions outside the
 paper's ranges, a state under 64 points, an unknown resolution) is refused with an error reply.
