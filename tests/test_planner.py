@@ -249,6 +249,21 @@ def test_service_plans_the_best_candidate_toward_the_target():
     np.testing.assert_array_equal(plan(again, state, pinched(state)).action, reply.action)   # replayable
 
 
+def test_cem_rim_sends_its_views_and_height_weight_to_the_model():
+    """cem-rim's options reach the model: every ScoreRequest carries z_weight, the re-scoring the turned
+    views, and a string or overflowing option is refused with the old planner kept."""
+    h, model = harness({"planner": "cem-rim", "options": {"samples": 40, "initial": 40, "iterations": 0, "rim": 20,
+                                                           "rerank": 5, "views": 3, "z_weight": 0.3}})
+    reply = plan(h, cylinder(), pinched(cylinder()))
+    assert isinstance(reply, PlanReply), reply
+    assert [len(c.actions) for c in model.calls] == [40, 5]
+    assert all(c.z_weight == pytest.approx(0.3) for c in model.calls)
+    assert model.calls[0].views is None and list(model.calls[1].views) == [90.0, 180.0, 270.0]
+    for bad in ({"z_weight": "heavy"}, {"rim": float("inf")}, {"views": 17}):
+        h.send("use", PlannerChoice(planner="cem-rim", options=bad))
+        assert "refused" in h.service.rejected and h.service.options["z_weight"] == 0.3, bad
+
+
 def test_candidates_depend_on_request_seed_and_step_only():
     h, model = harness({"planner": "random", "samples": 20})
     state = cylinder()

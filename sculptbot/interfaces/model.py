@@ -39,9 +39,10 @@ class ScoreRequest(Message):
     # approximator's view: a grasp that touches nothing) and reply their best CD as noop_cd.
     noop_probes: int = bounded(0, 512, default=0)
     # Yaw angles (deg) of the views to score from: the whole problem (state, target, actions) turned about the
-    # stage centre's vertical axis, which changes no outcome (sculptbot/interfaces/action.py), but changes how
-    # the tokenizer cuts the clay into patches, and so the model's error. Every CD of the reply is the mean
-    # over the views; None: one view, as sent.
+    # stage centre's vertical axis, which changes no outcome (sculptbot/interfaces/action.py) but changes the
+    # model's error: the patches turn with the clay, but the tokenizer's encoder and the predictor are not
+    # rotation-invariant, so the tokens and features differ. Every CD of the reply is the mean over the
+    # views; None: one view, as sent.
     views: np.ndarray | None = array_field(dtype="float64", shape=(None,), max_shape=(16,), default=None)
     # Weight of height in the CD (its z coordinate, scaled frame, times this): 1 is the paper's CD; lower
     # values make the outline seen from above count for more than the height (a pinched clay grows taller

@@ -125,8 +125,9 @@ class ModelService(Service):
         cd = cds[:n]
         noop = float(cds[n:].min()) if len(cds) > n else float("nan")
         best = int(np.argmin(cd))
+        extra = {} if req.z_weight == 1.0 else {"variant": f"{ScoreReply.variant} with height x {req.z_weight:g}"}
         return ScoreReply(cd=cd, best=best, best_cd=float(cd[best]), current_cd=current,
-                          reconstructed_cd=reconstructed, noop_cd=noop, points=req.points)
+                          reconstructed_cd=reconstructed, noop_cd=noop, points=req.points, **extra)
 
     def _view(self, state, target, deg: float, points: int, z_weight: float = 1.0) -> dict:
         """The state and target turned by deg about the stage axis: the state's code, the reduced target in

@@ -172,7 +172,8 @@ class OracleRimPlanner(OraclePlanner):
 
     def resolve_options(self, options):
         o = super().resolve_options(options)
-        if not 0 <= int(o["rim"]) or int(o["rim"]) + int(o["samples"]) + int(o["geometric"]) > MAX_SAMPLES:
+        o["rim"] = int(o["rim"])
+        if not 0 <= o["rim"] or o["rim"] + int(o["samples"]) + int(o["geometric"]) > MAX_SAMPLES:
             raise ValueError(f"planner 'oracle-rim': rim must be >= 0, with samples and geometric at most {MAX_SAMPLES}")
         return o
 
@@ -251,8 +252,9 @@ class CEMRimPlanner(CEMPlanner):
     2. The `rerank` best candidates are scored again from `views` turned views of the problem (about the
        stage axis by 360 k / (views + 1) degrees, k = 1..views; ScoreRequest.views), and the grasp chosen,
        and the stop rule applied, on those scores. The best of 1500 predictions is partly the candidate
-       whose prediction erred lowest (the winner's curse); a turned view cuts the clay into other patches,
-       so its errors are largely new ones, and the no-contact baseline is averaged over the same views. The
+       whose prediction erred lowest (the winner's curse); in a turned view the tokenizer's encoder and the
+       predictor (not rotation-invariant) see other coordinates, so its errors are largely new ones, and the
+       no-contact baseline is averaged over the same views. `candidates` counts each action once. The
        pick itself improves on half the states only; what changes is that the predicted gains become
        honest: over its evaluation (reports/sculpt, 2026-12-18; scripts/gain_calibration.py) 0.125
        predicted and 0.113 observed per grasp on average, 83 % of its grasps lowering the observed CD,
@@ -265,11 +267,12 @@ class CEMRimPlanner(CEMPlanner):
 
     def resolve_options(self, options):
         o = super().resolve_options(options)
-        if not 0 <= int(o["rim"]) <= int(o["initial"]):
+        o.update(rim=int(o["rim"]), rerank=int(o["rerank"]), views=int(o["views"]), z_weight=float(o["z_weight"]))
+        if not 0 <= o["rim"] <= int(o["initial"]):
             raise ValueError(f"planner 'cem-rim': rim must be in 0..initial ({o['initial']}), got {o['rim']}")
-        if not 0 <= int(o["rerank"]) <= int(o["samples"]) or not 1 <= int(o["views"]) <= 15:
-            raise ValueError(f"planner 'cem-rim': rerank must be in 0..samples ({o['samples']}) and views in 1..15")
-        if not 0 <= float(o["z_weight"]) <= 1:
+        if not 0 <= o["rerank"] <= int(o["samples"]) or not 1 <= o["views"] <= 16:   # ScoreRequest: 16 views
+            raise ValueError(f"planner 'cem-rim': rerank must be in 0..samples ({o['samples']}) and views in 1..16")
+        if not 0 <= o["z_weight"] <= 1:
             raise ValueError(f"planner 'cem-rim': z_weight must be in [0, 1], got {o['z_weight']}")
         return o
 

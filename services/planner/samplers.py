@@ -113,8 +113,8 @@ RIM_DEPTH = 0.02       # how far inside the outline a rim grasp's centre may lie
 def rim(state: np.ndarray, rng: np.random.Generator, n: int) -> np.ndarray:
     """n grasps (n, 5) whose centre lies on or just inside the clay's outline seen from above: the grasps
     that change the silhouette (a tab pinched out, a notch pressed in), which a uniform draw over the ranges
-    mostly misses (a grasp's centre falls in the band of width RIM_DEPTH around the rim for about 1 in 5
-    draws, and with the yaw that pinches along the rim for far fewer). Per grasp: a direction phi from the
+    mostly misses: its centre often falls near the rim, but seldom with the yaw and width that pinch along
+    it (reports/sculpt/NOTES.md, "cem-rim"). Per grasp: a direction phi from the
     clay's centroid, uniform; the outline's radius R there (the farthest point of that 5 degree sector); the
     centre at R - U(0, RIM_DEPTH); the yaw closing along the rim (phi + 90) for half of them, uniform for the
     rest; z and d uniform in the ranges. Clipped to the ranges."""

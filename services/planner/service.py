@@ -94,7 +94,7 @@ class PlannerService(Service):
         name = "restored" if restored else "use"
         try:
             self.planner, self.options = self._choose(msg.planner, msg.options)
-        except (KeyError, ValueError, TypeError, ImportError, AttributeError) as exc:
+        except (KeyError, ValueError, TypeError, OverflowError, ImportError, AttributeError) as exc:
             self.rejected = f"planner/{name} {msg.planner!r} refused, kept {self.planner.name!r}: {exc}"
             raise Refused(self.rejected) from None  # counted in the heartbeat; the old choice stays
         self.rejected = ""

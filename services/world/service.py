@@ -205,7 +205,7 @@ class WorldService(Service):
         best = int(np.argmin(cd))
         return ScoreReply(cd=cd, best=best, best_cd=float(cd[best]), current_cd=chamfer_scaled(current, target, zw),
                           points=2048, variant="chamfer_l2 (pytorch3d: squared, mean each way, summed); "
-                          "simulated outcome's surface sample")
+                          "simulated outcome's surface sample" + ("" if zw == 1.0 else f"; height x {zw:g}"))
 
     def render(self, ctx, request: RenderRequest) -> CameraFrame:
         from services.world import render, scene

@@ -84,7 +84,7 @@ def write_report(folder: str, runs: dict, command: str) -> str:
              "(1200 + 4 x 300 scored); `cem-rim`: cem with half its first candidates on the clay's outline and "
              "its 48 best re-scored from three turned views; all three stop when the predicted gain is below "
              "the observation noise (services/planner/planners.py). `oracle`: the model's 5 best candidates "
-             "simulated by the world. "
+             "simulated by the world; `oracle-rim`: the same with 1000 outline grasps added to its pool. "
              f"CD: {CD_NAME}, observed on the fused cloud, every point. IoU: top-view silhouette intersection "
              "over union with the target; height error: mean top-height difference over both footprints, mm "
              "(sculptbot/apps/shape_metrics.py). Mean ± std over seeds (n = runs).", ""]
