@@ -343,6 +343,30 @@ def test_check_is_exact_and_never_hides_a_divergence(tmp_path, service_missed, r
         assert f"message #{got.index(tampered) + 1} " in out and "value" in out and "count" not in out, out
 
 
+def test_check_accepts_a_field_added_since_the_recording_at_its_default():
+    """A recording from before ScoreRequest had z_weight: the replayed request holds the default (1.0), which
+    is what decoding the recorded one gives, so it is no divergence; any other value is, and so is a field
+    the recording has that the replay lacks."""
+    import msgpack
+    import numpy as np
+
+    from sculptbot.interfaces import ScoreRequest
+    from sculptbot.runtime.messages import encode
+    from sculptbot.runtime.replay_check import Divergence, compare
+    req = ScoreRequest(state=np.zeros((64, 3), np.float32), target=np.zeros((4, 3), np.float32),
+                       actions=np.array([[0.6, 0.0, 0.23, 0.0, 0.02]]))
+    old = msgpack.unpackb(encode(req), raw=False)
+    del old["body"]["z_weight"]
+    recorded = msgpack.packb(old, use_bin_type=True)
+    compare("request", recorded, req)
+    with pytest.raises(Divergence, match=r"z_weight \(recorded None, replayed 0.5\)"):
+        compare("request", recorded, dataclasses.replace(req, z_weight=0.5))
+    extra = msgpack.unpackb(encode(req), raw=False)
+    extra["body"]["retired_field"] = 3
+    with pytest.raises(Divergence, match="retired_field"):
+        compare("request", msgpack.packb(extra, use_bin_type=True), req)
+
+
 def test_check_outputs_of_unrecorded_inputs_are_not_compared(tmp_path):
     """An output answering a tick the recorder missed cannot be checked (its input is not in the file), so a
     change there passes, with a note; the next output is checked."""

@@ -20,6 +20,7 @@ as cut off (the instance or the recording ended there).
 """
 from __future__ import annotations
 
+import dataclasses
 import heapq
 from dataclasses import dataclass, field
 
@@ -62,8 +63,14 @@ def compare(what: str, recorded_payload: bytes, produced) -> None:
     if my_bytes == rec_bytes:
         return
     my_body = msgpack.unpackb(my_bytes, raw=False)
+    # A field the recording lacks, which the replay holds at its default, is no divergence: the message type
+    # gained that field after the recording was made, and decoding the recorded message gives that default.
+    defaults = {f.name: f.default for f in dataclasses.fields(produced) if f.default is not dataclasses.MISSING}
     diffs = [f"{k} (recorded {_show(rec_body.get(k))}, replayed {_show(my_body.get(k))})"
-             for k in sorted(set(rec_body) | set(my_body)) if rec_body.get(k) != my_body.get(k)]
+             for k in sorted(set(rec_body) | set(my_body)) if rec_body.get(k) != my_body.get(k)
+             and not (k not in rec_body and k in defaults and my_body.get(k) == defaults[k])]
+    if not diffs and set(rec_body) <= set(my_body):
+        return
     raise Divergence(f"{what}: fields differ: {'; '.join(diffs) or 'encoding only'}")
 
 
