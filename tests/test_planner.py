@@ -259,9 +259,12 @@ def test_cem_rim_sends_its_views_and_height_weight_to_the_model():
     assert [len(c.actions) for c in model.calls] == [40, 5]
     assert all(c.z_weight == pytest.approx(0.3) for c in model.calls)
     assert model.calls[0].views is None and list(model.calls[1].views) == [90.0, 180.0, 270.0]
-    for bad in ({"z_weight": "heavy"}, {"rim": float("inf")}, {"views": 17}):
+    for bad, why in (({"z_weight": "heavy"}, "z_weight must be a finite number, got 'heavy'"),
+                     ({"rim": float("inf")}, "rim must be a finite number, got inf"),
+                     ({"views": 17}, "views must be in 1..16, got 17")):
         h.send("use", PlannerChoice(planner="cem-rim", options=bad))
         assert "refused" in h.service.rejected and h.service.options["z_weight"] == 0.3, bad
+        assert why in h.service.rejected, h.service.rejected
 
 
 def test_candidates_depend_on_request_seed_and_step_only():

@@ -49,7 +49,6 @@ def sample_uniform(rng: np.random.Generator, n: int) -> np.ndarray:
 # The cell is the same seen from any yaw about the stage centre's vertical axis (a round stage, a start
 # cylinder, physics with no preferred direction): turning the state, the target and the actions together
 # changes no outcome. The model service uses it to score one problem from several views (ScoreRequest.views).
-STAGE_AXIS_XY = tuple(float(v) for v in STAGE_CENTER)
 
 
 def turn_points(points, deg: float) -> np.ndarray:
@@ -59,9 +58,9 @@ def turn_points(points, deg: float) -> np.ndarray:
     if float(deg) % 360.0 == 0.0:
         return p
     t = np.radians(deg)
-    x, y = p[..., 0] - STAGE_AXIS_XY[0], p[..., 1] - STAGE_AXIS_XY[1]
-    p[..., 0] = STAGE_AXIS_XY[0] + np.cos(t) * x - np.sin(t) * y
-    p[..., 1] = STAGE_AXIS_XY[1] + np.sin(t) * x + np.cos(t) * y
+    (cx, cy), x, y = STAGE_CENTER, p[..., 0] - STAGE_CENTER[0], p[..., 1] - STAGE_CENTER[1]
+    p[..., 0] = cx + np.cos(t) * x - np.sin(t) * y
+    p[..., 1] = cy + np.sin(t) * x + np.cos(t) * y
     return p
 
 

@@ -114,12 +114,10 @@ class ModelService(Service):
         # View by view: the problem turned as a whole, the no-contact probes (chosen in the first view, then
         # turned with the rest) scored as extra actions, so that every figure is averaged the same way and
         # noop_cd is the best of the probes' averaged CDs, as best_cd is of the actions'.
-        first = self._view(state, target, views[0], req.points, req.z_weight)
-        free = torch.from_numpy(turn_actions(self._free_probes(first["code"], req.noop_probes), -views[0]))
+        turned = [self._view(state, target, deg, req.points, req.z_weight) for deg in views]
+        free = torch.from_numpy(turn_actions(self._free_probes(turned[0]["code"], req.noop_probes), -views[0]))
         every = torch.cat([actions.cpu(), free])
-        each = [self._score_view(first if k == 0 else self._view(state, target, deg, req.points, req.z_weight), every, deg,
-                                 req.points)
-                for k, deg in enumerate(views)]
+        each = [self._score_view(view, every) for view in turned]
         cds = np.mean([e[0] for e in each], axis=0)
         current, reconstructed = (float(np.mean([e[k] for e in each])) for k in (1, 2))
         cd = cds[:n]
@@ -131,7 +129,8 @@ class ModelService(Service):
 
     def _view(self, state, target, deg: float, points: int, z_weight: float = 1.0) -> dict:
         """The state and target turned by deg about the stage axis: the state's code, the reduced target in
-        the CD's frame, and `frame`, which puts a cloud in that frame (scaled, z times z_weight)."""
+        the CD's frame, and `frame`, which puts a cloud in that frame (scaled, z times z_weight: times 1 is
+        exact, so the paper's CD is unchanged)."""
         import torch
 
         from services.model.dynamics import to_scaled
@@ -142,19 +141,20 @@ class ModelService(Service):
         zw = torch.tensor([1.0, 1.0, z_weight], dtype=torch.float32, device=self.device)
 
         def frame(p):
-            return to_scaled(p) * zw if z_weight != 1.0 else to_scaled(p)
-        return {"state": state, "code": self.model.encode_state(state), "frame": frame,
-                "tgt": frame(_reduce(target, points, farthest_point_sample))}
+            return to_scaled(p) * zw
+        return {"deg": deg, "points": points, "state": state, "code": self.model.encode_state(state),
+                "frame": frame, "tgt": frame(_reduce(target, points, farthest_point_sample))}
 
-    def _score_view(self, view: dict, actions, deg: float, points: int) -> tuple[np.ndarray, float, float]:
-        """(CD per action, current, reconstructed) in one view; actions as sent, turned here by deg."""
+    def _score_view(self, view: dict, actions) -> tuple[np.ndarray, float, float]:
+        """(CD per action, current, reconstructed) in one view (_view); actions as sent, turned here."""
         import torch
 
         from services.model.dynamics import cd_to_target, predict_batch
         from services.model.geometry import farthest_point_sample
-        code, tgt, frame, stride = view["code"], view["tgt"], view["frame"], SCORE_POINTS[points]
-        if deg:
-            actions = torch.from_numpy(turn_actions(actions.cpu().numpy(), deg))
+        code, tgt, frame, points = view["code"], view["tgt"], view["frame"], view["points"]
+        stride = SCORE_POINTS[points]
+        if view["deg"]:
+            actions = torch.from_numpy(turn_actions(actions.cpu().numpy(), view["deg"]))
         actions = actions.to(self.device)
 
         def chunk_cd(i, j):

@@ -77,6 +77,21 @@ class Planner:
         return 0.0
 
 
+def coerce_options(planner: str, options: dict, kinds: dict) -> dict:
+    """options with each key of kinds converted by it (int, float), refusing a value that is not a finite
+    number with the option named (a client's "heavy" or inf)."""
+    out = dict(options)
+    for key, kind in kinds.items():
+        try:
+            value = kind(out[key])
+        except (TypeError, ValueError, OverflowError):
+            value = None
+        if value is None or not np.isfinite(value):
+            raise ValueError(f"planner {planner!r}: {key} must be a finite number, got {out[key]!r}")
+        out[key] = value
+    return out
+
+
 class GeometricPlanner(Planner):
     """The paper's geometric sampler (Algorithm 1), 35 candidates per step, read literally in our frame:
     z = the state cluster's height as the fingertip-bottom height, d = 1/2 |target centroid - position|.
@@ -153,14 +168,8 @@ class OraclePlanner(Planner):
     prefilter = "model/score"  # ranks the candidates first when options["keep"] > 0
 
     def propose(self, state, target, rng, options):
-        parts = []
-        if int(options["geometric"]) > 0:
-            parts.append(samplers.geometric(state, target, rng, int(options["geometric"]), int(options["clusters"]),
-                                            float(options["ee_width"])))
-        if int(options.get("rim", 0)) > 0:
-            parts.append(samplers.rim(state, rng, int(options["rim"])))
-        parts.append(samplers.random_shooting(rng, int(options["samples"])))
-        return np.concatenate(parts)
+        n = int(options["geometric"]) + int(options.get("rim", 0)) + int(options["samples"])
+        return _proposals(state, target, rng, options, n)   # Algorithm 1's, outline grasps, `samples` random
 
 
 class OracleRimPlanner(OraclePlanner):
@@ -171,8 +180,7 @@ class OracleRimPlanner(OraclePlanner):
     defaults = {**OraclePlanner.defaults, "rim": 1000}
 
     def resolve_options(self, options):
-        o = super().resolve_options(options)
-        o["rim"] = int(o["rim"])
+        o = coerce_options(self.name, super().resolve_options(options), {"rim": int})
         if not 0 <= o["rim"] or o["rim"] + int(o["samples"]) + int(o["geometric"]) > MAX_SAMPLES:
             raise ValueError(f"planner 'oracle-rim': rim must be >= 0, with samples and geometric at most {MAX_SAMPLES}")
         return o
@@ -266,12 +274,14 @@ class CEMRimPlanner(CEMPlanner):
     defaults = {**CEMPlanner.defaults, "rim": 300, "rerank": 48, "views": 3, "min_gain_rel": 0.01, "z_weight": 1.0}
 
     def resolve_options(self, options):
-        o = super().resolve_options(options)
-        o.update(rim=int(o["rim"]), rerank=int(o["rerank"]), views=int(o["views"]), z_weight=float(o["z_weight"]))
+        o = coerce_options(self.name, super().resolve_options(options),
+                           {"rim": int, "rerank": int, "views": int, "z_weight": float})
         if not 0 <= o["rim"] <= int(o["initial"]):
             raise ValueError(f"planner 'cem-rim': rim must be in 0..initial ({o['initial']}), got {o['rim']}")
-        if not 0 <= o["rerank"] <= int(o["samples"]) or not 1 <= o["views"] <= 16:   # ScoreRequest: 16 views
-            raise ValueError(f"planner 'cem-rim': rerank must be in 0..samples ({o['samples']}) and views in 1..16")
+        if not 0 <= o["rerank"] <= int(o["samples"]):
+            raise ValueError(f"planner 'cem-rim': rerank must be in 0..samples ({o['samples']}), got {o['rerank']}")
+        if not 1 <= o["views"] <= 16:   # ScoreRequest carries at most 16 views
+            raise ValueError(f"planner 'cem-rim': views must be in 1..16, got {o['views']}")
         if not 0 <= o["z_weight"] <= 1:
             raise ValueError(f"planner 'cem-rim': z_weight must be in [0, 1], got {o['z_weight']}")
         return o

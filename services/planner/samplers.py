@@ -118,14 +118,15 @@ def rim(state: np.ndarray, rng: np.random.Generator, n: int) -> np.ndarray:
     clay's centroid, uniform; the outline's radius R there (the farthest point of that 5 degree sector); the
     centre at R - U(0, RIM_DEPTH); the yaw closing along the rim (phi + 90) for half of them, uniform for the
     rest; z and d uniform in the ranges. Clipped to the ranges."""
+    def sector(angle):
+        return ((angle + np.pi) / (2 * np.pi) * RIM_BINS).astype(int) % RIM_BINS
     pts = np.asarray(state, np.float64)
     centre = pts[:, :2].mean(0)
     rel = pts[:, :2] - centre
-    sector = ((np.arctan2(rel[:, 1], rel[:, 0]) + np.pi) / (2 * np.pi) * RIM_BINS).astype(int) % RIM_BINS
     radius = np.zeros(RIM_BINS)
-    np.maximum.at(radius, sector, np.hypot(rel[:, 0], rel[:, 1]))
+    np.maximum.at(radius, sector(np.arctan2(rel[:, 1], rel[:, 0])), np.hypot(rel[:, 0], rel[:, 1]))
     phi = rng.uniform(-np.pi, np.pi, n)
-    r = radius[((phi + np.pi) / (2 * np.pi) * RIM_BINS).astype(int) % RIM_BINS] - rng.uniform(0, RIM_DEPTH, n)
+    r = radius[sector(phi)] - rng.uniform(0, RIM_DEPTH, n)
     out = random_shooting(rng, n)
     out[:, 0] = centre[0] + np.maximum(r, 0) * np.cos(phi)
     out[:, 1] = centre[1] + np.maximum(r, 0) * np.sin(phi)
