@@ -7,8 +7,8 @@ included), one thread, best of a few repeats (the machine is shared). Baseline m
 straightforward pipeline (the reference approximator, every decoded point, geometry.chamfer_l2 against the
 full target); at 2500 it (and the service at 2048 points) is timed on 250 actions and scaled by 10 (labelled). A per-stage breakdown at 2500
 shows where the time goes, with the all-pairs CD of an untiled block (the previous cd_to_target) as the CD's
-own baseline, and one step of the `cem` planner through the planner service. Targets (issue 11): <= 0.3 s
-for 35; for 2500, <= 1.0 s at the 512-point CD and <= 5 s at 2048 points; a cem step <= 3 s.
+own baseline, and one step each of the `cem` and `cem-rim` planners through the planner service. Targets (issue 11): <= 0.3 s
+for 35; for 2500, <= 1.0 s at the 512-point CD and <= 5 s at 2048 points; a cem (or cem-rim) step <= 3 s.
 """
 from __future__ import annotations
 
@@ -108,18 +108,18 @@ def breakdown(model, state, target, actions) -> dict[str, float]:
     return t
 
 
-def cem_step(svc, state, target) -> tuple[float, int]:
-    """Seconds of one `cem` planning step (planner service and model service through harnesses)."""
+def planning_step(svc, state, target, planner: str = "cem") -> tuple[float, int]:
+    """Seconds of one planning step of `planner` (planner service and model service through harnesses)."""
     from sculptbot.interfaces import PlanRequest
     from sculptbot.runtime.service import Harness
     from services.planner.service import PlannerService
     model = Harness(svc)
-    planner = Harness(PlannerService(PlannerService.Config(planner="cem")),
+    service = Harness(PlannerService(PlannerService.Config(planner=planner)),
                       {"model/score": lambda r: model.query("score", r),
                        "model/predict": lambda r: model.query("predict", r)})
     req = PlanRequest(state=np.asarray(state, np.float32), target=np.asarray(target, np.float32))
-    reply = planner.query("plan", req)
-    return best_time(lambda: planner.query("plan", req), 2), int(reply.candidates)
+    reply = service.query("plan", req)
+    return best_time(lambda: service.query("plan", req), 2), int(reply.candidates)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -185,9 +185,10 @@ def main(argv: list[str] | None = None) -> None:
            f"{'meets' if full_on_cores <= TARGET_2048 else 'MISSES'} |", "",
            "Stages at 2500 actions (one encoded state):", "", "| stage | s |", "|---|---|",
            *[f"| {k} | {v:.3f} |" for k, v in parts.items()], ""]
-    seconds, scored = cem_step(svc, state, target)
-    out += [f"One `cem` planning step ({scored} candidates scored, planner + model services in harnesses): "
-            f"{seconds:.2f} s; target {TARGET_CEM} s: {'meets' if seconds <= TARGET_CEM else 'MISSES'}.", ""]
+    for name in ("cem", "cem-rim"):   # cem-rim: cem, then its 48 best scored again from 3 turned views
+        seconds, scored = planning_step(svc, state, target, name)
+        out += [f"One `{name}` planning step ({scored} candidates scored, planner + model services in harnesses): "
+                f"{seconds:.2f} s; target {TARGET_CEM} s: {'meets' if seconds <= TARGET_CEM else 'MISSES'}.", ""]
     out += gpu_section(args, state, target, results)
     print("\n".join(out))
 

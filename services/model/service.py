@@ -129,8 +129,7 @@ class ModelService(Service):
 
     def _view(self, state, target, deg: float, points: int, z_weight: float = 1.0) -> dict:
         """The state and target turned by deg about the stage axis: the state's code, the reduced target in
-        the CD's frame, and `frame`, which puts a cloud in that frame (scaled, z times z_weight: times 1 is
-        exact, so the paper's CD is unchanged)."""
+        the CD's frame, and `frame`, which puts a cloud in that frame (scaled, z times z_weight)."""
         import torch
 
         from services.model.dynamics import to_scaled
@@ -140,8 +139,8 @@ class ModelService(Service):
         state, target = state.to(self.device), target.to(self.device)
         zw = torch.tensor([1.0, 1.0, z_weight], dtype=torch.float32, device=self.device)
 
-        def frame(p):
-            return to_scaled(p) * zw
+        def frame(p):   # at weight 1 no multiply: one more pass over every 2048-point cloud (BENCHMARKS.md)
+            return to_scaled(p) * zw if z_weight != 1.0 else to_scaled(p)
         return {"deg": deg, "points": points, "state": state, "code": self.model.encode_state(state),
                 "frame": frame, "tgt": frame(_reduce(target, points, farthest_point_sample))}
 
