@@ -3,7 +3,7 @@ the shape from above? And would weighting height down (a footprint CD) rank them
 
 Over simulated transitions of data/random_2k (600 drawn with seed 0, states from the cylinder and from
 sculpted states), per library target: the Spearman correlation between each metric's improvement and the
-improvement of the top-view silhouette IoU (sculptbot/apps/shape_metrics.py), and the mean IoU gain of the
+improvement of the top-view silhouette IoU (sculptbot/interfaces/shape_metrics.py), and the mean IoU gain of the
 5 % of grasps each metric ranks best, beside the best 5 % by IoU itself. CD here: squared nearest-neighbour
 distances, mean each way, summed (the planners' variant), with z scaled by the weight before the search.
 
@@ -15,7 +15,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.stats import spearmanr
 
-from sculptbot.apps.shape_metrics import shape_scores
+from sculptbot.interfaces.shape_metrics import shape_scores
 from services.model import dataset as ds
 
 Z_WEIGHTS = (1.0, 0.3, 0.0)   # 1: the planners' CD; 0: the footprint alone

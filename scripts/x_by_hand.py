@@ -3,7 +3,7 @@ planner: four pinches on the rim at the X's arms (45, 135, 225, 315 degrees from
 out, closing along the rim to 2 cm, fingertips at the stage), then the same four 2.5 cm out to 1.8 cm.
 Each grasp on the in-process simulated cell (fast clay, sculptbot/apps/local_cell.py) is observed by the
 four cameras and fusion; printed per grasp: the observed CD to X over the observed start CD, the
-simulator's surface CD ratio, and the top-view silhouette IoU (sculptbot/apps/shape_metrics.py).
+simulator's surface CD ratio, and the top-view silhouette IoU (sculptbot/interfaces/shape_metrics.py).
 
     .venv/bin/python -m scripts.x_by_hand [PNG]      # about 1 minute; PNG: also draw the top views
 """
@@ -15,7 +15,7 @@ import sys
 import numpy as np
 
 from sculptbot.apps.local_cell import LocalCell
-from sculptbot.apps.shape_metrics import shape_scores
+from sculptbot.interfaces.shape_metrics import shape_scores
 from sculptbot.interfaces.action import clip_actions
 from sculptbot.interfaces.cell import STAGE_CENTER, STAGE_TOP
 from sculptbot.interfaces.chamfer import chamfer_scaled

@@ -222,6 +222,15 @@ class FakeModel:
                           current_cd=chamfer(state, target), points=req.points)
 
 
+    def snapped(self, state, target, actions):
+        nearest = target[cKDTree(target).query(state)[1]]
+        out = np.repeat(state[None], len(actions), axis=0)
+        for i, a in enumerate(actions):
+            hit = np.linalg.norm(state[:, :2] - a[:2], axis=1) < 0.01
+            out[i][hit] = nearest[hit]
+        return out
+
+
 def harness(config=None, model=None):
     model = model or FakeModel()
     return Harness(PlannerService(PlannerService.Config(**(config or {}))), {"model/score": model}), model
@@ -265,6 +274,41 @@ def test_cem_rim_sends_its_views_and_height_weight_to_the_model():
         h.send("use", PlannerChoice(planner="cem-rim", options=bad))
         assert "refused" in h.service.rejected and h.service.options["z_weight"] == 0.3, bad
         assert why in h.service.rejected, h.service.rejected
+
+
+def test_cem_rim_outline_band_picks_the_best_silhouette_among_equal_cds():
+    """outline_band: the re-scored candidates within that fraction of the best CD count as equals, and the one
+    whose predicted cloud (model/predict) overlaps the target's silhouette most is replied; the stop decision
+    is the best CD's. Band 0 replies the best CD."""
+    from sculptbot.interfaces import PredictReply
+    from sculptbot.interfaces.shape_metrics import silhouette, silhouette_iou
+    state, target = cylinder(), targets.load_target("T")
+    model = FakeModel()
+
+    def predict(req):
+        clouds = model.snapped(np.asarray(req.state, np.float64), target, req.actions).astype(np.float32)
+        return PredictReply(clouds=clouds, centroids=np.zeros((len(clouds), 64, 3), np.float32))
+
+    opts = {"samples": 60, "initial": 60, "iterations": 0, "rim": 40, "rerank": 12, "views": 1}
+    replies = {}
+    for band in (0.0, 1.0):
+        model.calls = []
+        h = Harness(PlannerService(PlannerService.Config(planner="cem-rim", options={**opts, "outline_band": band})),
+                    {"model/score": model, "model/predict": predict})
+        replies[band] = plan(h, state, target)
+        assert isinstance(replies[band], PlanReply), replies[band]
+    rescored = model.calls[-1]
+    cd = model(rescored).cd
+    assert replies[0.0].predicted_cd == pytest.approx(cd.min())
+    band = cd <= min(2 * cd.min(), chamfer(state, target) * 0.99)       # 1 % stop margin, the best passes
+    iou = np.array([silhouette_iou(silhouette(c), silhouette(target))
+                    for c in model.snapped(state.astype(np.float64), target, rescored.actions[band])])
+    chosen = rescored.actions[band][int(np.argmax(iou))]
+    np.testing.assert_array_equal(replies[1.0].action, chosen)
+    assert not np.array_equal(replies[1.0].action, replies[0.0].action)   # the band changed the pick here
+    assert replies[1.0].stop == replies[0.0].stop is False
+    with pytest.raises(ValueError, match="outline_band must be in"):
+        load_planner("cem-rim").resolve_options({"outline_band": 2})
 
 
 def test_candidates_depend_on_request_seed_and_step_only():

@@ -1,10 +1,10 @@
-"""Silhouette IoU and height error (sculptbot/apps/shape_metrics.py) on solids whose answers are known."""
+"""Silhouette IoU and height error (sculptbot/interfaces/shape_metrics.py) on solids whose answers are known."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from sculptbot.apps.shape_metrics import shape_scores, silhouette
+from sculptbot.interfaces.shape_metrics import shape_scores, silhouette
 from services.planner.targets import _circle, _rect, make_target, sample_prism
 
 STAGE = np.array([0.6, 0.0, 0.2275])

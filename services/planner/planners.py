@@ -24,6 +24,7 @@ from importlib.metadata import entry_points
 
 import numpy as np
 
+from sculptbot.interfaces.shape_metrics import silhouette, silhouette_iou
 from services.planner import samplers
 
 GROUP = "sculptbot.planners"
@@ -269,13 +270,20 @@ class CEMRimPlanner(CEMPlanner):
        against cem's 0.116 predicted, 0.052 observed, 66 %.
     Its stop margin is therefore one standard deviation of the observation noise (1 %, the upper end of
     the measured 0.3-1.1 %) rather than cem's two. z_weight: the weight of height in the CD it asks the
-    model for (ScoreRequest.z_weight; 1, the paper's CD, by default)."""
+    model for (ScoreRequest.z_weight; 1, the paper's CD, by default).
+    3. `outline_band` > 0: the re-scored candidates whose CD lies within that fraction of the best (and
+       that pass the stop margin when the best does) count as equals, a difference the model cannot
+       resolve, and among them the one whose predicted cloud's top-view silhouette overlaps the target's
+       most is chosen (sculptbot/interfaces/shape_metrics.py): what a person judges the shape by decides
+       where the CD does not. Off (0) by default: at 0.05 it changed no figure beyond the seed spread,
+       since the model barely ranks a shortlist's outlines (reports/sculpt/NOTES.md, "Choosing by outline")."""
     name = "cem-rim"
-    defaults = {**CEMPlanner.defaults, "rim": 300, "rerank": 48, "views": 3, "min_gain_rel": 0.01, "z_weight": 1.0}
+    defaults = {**CEMPlanner.defaults, "rim": 300, "rerank": 48, "views": 3, "min_gain_rel": 0.01, "z_weight": 1.0,
+                "outline_band": 0.0}
 
     def resolve_options(self, options):
         o = coerce_options(self.name, super().resolve_options(options),
-                           {"rim": int, "rerank": int, "views": int, "z_weight": float})
+                           {"rim": int, "rerank": int, "views": int, "z_weight": float, "outline_band": float})
         if not 0 <= o["rim"] <= int(o["initial"]):
             raise ValueError(f"planner 'cem-rim': rim must be in 0..initial ({o['initial']}), got {o['rim']}")
         if not 0 <= o["rerank"] <= int(o["samples"]):
@@ -284,6 +292,9 @@ class CEMRimPlanner(CEMPlanner):
             raise ValueError(f"planner 'cem-rim': views must be in 1..16, got {o['views']}")
         if not 0 <= o["z_weight"] <= 1:
             raise ValueError(f"planner 'cem-rim': z_weight must be in [0, 1], got {o['z_weight']}")
+        if not 0 <= o["outline_band"] <= 1:
+            raise ValueError(f"planner 'cem-rim': outline_band must be in [0, 1] (a fraction of the best CD), "
+                             f"got {o['outline_band']}")
         return o
 
     def search(self, state, target, rng, options, model) -> Searched:
@@ -293,9 +304,28 @@ class CEMRimPlanner(CEMPlanner):
         short = np.argsort(found.cd, kind="stable")[:int(options["rerank"])]
         k = int(options["views"])
         reply = model.score(state, found.actions[short], noop=True, views=360.0 * np.arange(1, k + 1) / (k + 1))
-        cd = np.asarray(reply.cd)
-        return Searched(actions=found.actions[short], cd=cd, value=cd, baseline_cd=model.baseline(reply),
-                        scored=found.scored + len(short))
+        cd, baseline = np.asarray(reply.cd), model.baseline(reply)
+        actions, value = found.actions[short], cd.copy()
+        if float(options["outline_band"]) > 0:
+            actions, cd, value = self._outline_pick(state, target, actions, cd, baseline, options, model)
+        return Searched(actions=actions, cd=cd, value=value, baseline_cd=baseline, scored=found.scored + len(short))
+
+    def _outline_pick(self, state, target, actions, cd, baseline, options, model):
+        """(actions, cd, value) with the band's candidates valued at the best CD and ordered by their predicted
+        silhouette IoU, highest first (the service takes the first smallest value)."""
+        best = float(cd.min())
+        ceiling = best * (1.0 + float(options["outline_band"]))
+        if best < baseline - self.min_gain(baseline, options):
+            ceiling = min(ceiling, baseline - self.min_gain(baseline, options))
+        band = np.flatnonzero(cd <= max(ceiling, best))
+        if len(band) < 2:
+            return actions, cd, cd.copy()
+        goal = silhouette(target)
+        iou = np.array([silhouette_iou(silhouette(c), goal) for c in model.predict(state, actions[band])])
+        order = np.concatenate([band[np.argsort(-iou, kind="stable")], np.setdiff1d(np.arange(len(cd)), band)])
+        value = cd.copy()
+        value[band] = best
+        return actions[order], cd[order], value[order]
 
 
 class HorizonPlanner(NoiseAwareStop, Planner):

@@ -72,7 +72,7 @@ def eval_job(cell, job: dict) -> dict:
     planner, data = parse_method(job["method"])
     cell.reset()
     cell.use_planner(planner, {"keep": job["oracle_keep"]} if planner in ORACLES else None, model=data)
-    from sculptbot.apps.shape_metrics import shape_scores
+    from sculptbot.interfaces.shape_metrics import shape_scores
     target = load_target(job["target"])
     episode = run_episode(cell, target, job["max_grasps"], job["seed"], log=lambda _: None,
                           patience=job.get("patience", 0))

@@ -29,7 +29,7 @@ def _order(values, preferred):
 def _with_shape_scores(folder: str, rows: list[dict]) -> None:
     """Runs recorded before the IoU and height error existed get them from their stored result cloud."""
     from sculptbot.apps.commands.eval_sculpt_setup import cloud_name
-    from sculptbot.apps.shape_metrics import shape_scores
+    from sculptbot.interfaces.shape_metrics import shape_scores
     from services.planner.targets import load_target
     for r in rows:
         if "iou" not in r:
@@ -87,7 +87,7 @@ def write_report(folder: str, runs: dict, command: str) -> str:
              "simulated by the world; `oracle-rim`: the same with 1000 outline grasps added to its pool. "
              f"CD: {CD_NAME}, observed on the fused cloud, every point. IoU: top-view silhouette intersection "
              "over union with the target; height error: mean top-height difference over both footprints, mm "
-             "(sculptbot/apps/shape_metrics.py). Mean ± std over seeds (n = runs).", ""]
+             "(sculptbot/interfaces/shape_metrics.py). Mean ± std over seeds (n = runs).", ""]
     sets = [("Library targets (ideal solids; their best reachable CD is unknown)",
              [t for t in _order({r["target"] for r in rows}, TARGETS) if not t.startswith("reachable/")]),
             ("Reachable targets (made by at most 8 simulated grasps; best CD = the observation floor)",

@@ -83,8 +83,8 @@ def save_figure(target: np.ndarray, start: np.ndarray, result: np.ndarray, steps
 
 
 def _silhouettes(ax, result: np.ndarray, target: np.ndarray) -> None:
-    """Top view of both footprints (sculptbot/apps/shape_metrics.py): where they agree and where they do not."""
-    from sculptbot.apps.shape_metrics import HALF_WINDOW, STAGE_XY, shape_scores, silhouette
+    """Top view of both footprints (sculptbot/interfaces/shape_metrics.py): where they agree and where they do not."""
+    from sculptbot.interfaces.shape_metrics import HALF_WINDOW, STAGE_XY, shape_scores, silhouette
     r, t = silhouette(result), silhouette(target)
     img = np.zeros(r.shape + (3,))
     img[r & t] = (0.2, 0.6, 0.2)          # both: green
@@ -101,7 +101,7 @@ def _silhouettes(ax, result: np.ndarray, target: np.ndarray) -> None:
 def cmd_sculpt(args) -> int:
     from sculptbot.apps.cell import Cell
     from sculptbot.apps.episode import run_episode
-    from sculptbot.apps.shape_metrics import shape_scores
+    from sculptbot.interfaces.shape_metrics import shape_scores
     from services.planner.targets import load_target
 
     target = np.asarray(load_target(args.target), dtype=np.float32)

@@ -18,8 +18,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-STAGE_XY = np.array([0.6, 0.0])
-STAGE_TOP = 0.2275
+from sculptbot.interfaces.cell import STAGE_CENTER as STAGE_XY, STAGE_TOP
 PIXEL = 0.001          # metres
 HALF_WINDOW = 0.06     # the grid spans the stage centre +- this, which holds every reachable clay shape
 CLOSE_RADIUS = 0.003   # metres: above the ~2 mm spacing of a 2048-point surface sample
@@ -61,6 +60,12 @@ def height_map(points, footprint: np.ndarray | None = None) -> np.ndarray:
     return np.where(fp, np.maximum(top, STAGE_TOP), STAGE_TOP)
 
 
+def silhouette_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two footprints (silhouette()); 1 when both are empty."""
+    union = np.count_nonzero(a | b)
+    return np.count_nonzero(a & b) / union if union else 1.0
+
+
 def shape_scores(result, target) -> dict:
     """{"iou": top-view silhouette intersection over union (1: the same outline seen from above),
     "height_error_mm": mean |top height difference| over the union of both footprints}."""
@@ -68,6 +73,6 @@ def shape_scores(result, target) -> dict:
     union = sa | sb
     if not union.any():
         return {"iou": 1.0, "height_error_mm": 0.0}
-    iou = np.count_nonzero(sa & sb) / np.count_nonzero(union)
+    iou = silhouette_iou(sa, sb)
     diff = np.abs(height_map(result, sa) - height_map(target, sb))[union]
     return {"iou": float(iou), "height_error_mm": float(diff.mean() * 1000.0)}
