@@ -30,6 +30,23 @@ def test_in_process_collection_shards_resumes_and_loads_as_one_dataset(tmp_path)
     assert (out / "shard-001.npz").stat().st_mtime_ns == before
 
 
+def test_rim_sampler_records_grasps_on_the_observed_outline(tmp_path):
+    """--sampler rim: every recorded grasp is centred inside the observed clay's outline, within the rim band
+    (services/planner/samplers.py), where uniform grasps often miss the clay altogether."""
+    out = tmp_path / "rim.npz"
+    assert main(["collect", "random", "--in-process", "--trajectories", "1", "--grasps", "8", "--sampler", "rim",
+                 "--seed", "4", "--out", str(out), "--no-progress"]) == 0
+    data = ds.load(out)
+    assert len(data) == 8
+    for state, action in zip(data.states, data.actions):
+        rel, at = state[:, :2] - state[:, :2].mean(0), action[:2] - state[:, :2].mean(0)
+        turn = np.abs((np.arctan2(rel[:, 1], rel[:, 0]) - np.arctan2(at[1], at[0]) + np.pi) % (2 * np.pi) - np.pi)
+        outline = np.hypot(*rel[turn < np.radians(5)].T).max()      # the clay's radius in the grasp's direction
+        assert outline - 0.023 <= np.hypot(*at) <= outline + 1e-3, (np.hypot(*at), outline)
+    with pytest.raises(SystemExit):
+        main(["collect", "random", "--in-process", "--sampler", "edge", "--out", str(tmp_path / "x.npz")])
+
+
 def test_on_policy_data_from_the_learned_planner_aggregates_with_another_dataset(tmp_path):
     """DAgger-style: `collect demo --planner NAME --weights MODEL` runs the learned planner itself (its stop
     rule with --stop), numbering trajectories after another dataset's; `dataset.load("A,B")` trains on both."""

@@ -65,6 +65,10 @@ def register(sub) -> None:
     r.add_argument("--shard-trajectories", type=int, default=0,
                    help="with --in-process: OUT is a folder of shards of this many trajectories each")
     r.add_argument("--half", action="store_true", help="store the clouds as float16")
+    r.add_argument("--sampler", choices=SAMPLERS, default="uniform",
+                   help="where the recorded grasps come from: uniform in the action ranges (the paper's random "
+                        "data), or rim: on the observed clay's outline (services/planner/samplers.py, the grasps "
+                        "cem-rim proposes); warm-up grasps stay uniform")
     r.add_argument("--first-trajectory", type=int, default=0,
                    help="with --in-process: collect trajectories first..trajectories-1 only (another process "
                         "may do the others into the same sharded folder, on whole shards)")
@@ -74,13 +78,21 @@ def register(sub) -> None:
     register_demo(csub)
 
 
-def sample_action(rng: np.random.Generator) -> np.ndarray:
+SAMPLERS = ("uniform", "rim")
+
+
+def sample_action(rng: np.random.Generator, cloud=None, sampler: str = "uniform") -> np.ndarray:
+    """One grasp: uniform in the action ranges, or (sampler "rim") on the outline of the observed cloud."""
+    if sampler == "rim":
+        from services.planner.samplers import rim
+        return rim(np.asarray(cloud.points, np.float32), rng, 1)[0]
     return rng.uniform(ACTION_LOW, ACTION_HIGH)
 
 
-def collect_trajectory(cell, traj: int, grasps: int, seed: int, on_grasp=None, warmup: int = 0) -> list[dict]:
-    """Reset, `warmup` unrecorded random grasps, observe, then `grasps` random grasps each followed by an
-    observation."""
+def collect_trajectory(cell, traj: int, grasps: int, seed: int, on_grasp=None, warmup: int = 0,
+                       sampler: str = "uniform") -> list[dict]:
+    """Reset, `warmup` unrecorded random grasps, observe, then `grasps` grasps from `sampler` each followed
+    by an observation."""
     rng = np.random.default_rng([seed, traj])
     cell.reset()
     for _ in range(warmup):
@@ -91,7 +103,7 @@ def collect_trajectory(cell, traj: int, grasps: int, seed: int, on_grasp=None, w
     gt = cell.ground_truth(surface_points=2048, seed=0).surface
     out = []
     for step in range(grasps):
-        requested = sample_action(rng)
+        requested = sample_action(rng, cloud, sampler)
         result = cell.grasp(requested)
         if not result.ok:
             raise RuntimeError(f"trajectory {traj} grasp {step}: the arm reported {result.error}")
@@ -148,7 +160,8 @@ def _cell_launch_files(launch: str, cells: int, folder: str) -> list[tuple[str, 
 
 def random_job(cell, job: dict) -> dict:
     """One random trajectory on an in-process cell (a cell_pool worker)."""
-    trs = collect_trajectory(cell, job["trajectory"], job["grasps"], job["seed"], warmup=job["warmup"])
+    trs = collect_trajectory(cell, job["trajectory"], job["grasps"], job["seed"], warmup=job["warmup"],
+                             sampler=job.get("sampler", "uniform"))
     if job["half"]:
         for tr in trs:
             for k in ("states", "next_states", "gt_states", "gt_next"):
@@ -179,7 +192,7 @@ def _in_process(args) -> int:
     todo = [t for t in span if t not in dataset(t).done()]
     print(f"collect: {len(span) - len(todo)} of {len(span)} trajectories already in {args.out}", flush=True)
     jobs = [{"trajectory": t, "grasps": args.grasps, "seed": args.seed, "half": args.half,
-             "warmup": args.warmup if t % 2 else 0} for t in todo]
+             "warmup": args.warmup if t % 2 else 0, "sampler": args.sampler} for t in todo]
     failures = 0
     with tqdm(total=len(jobs), desc="trajectories", disable=args.no_progress) as bar:
         for job, result in run_jobs(jobs, "sculptbot.apps.commands.collect:random_job", args.workers,
@@ -243,7 +256,8 @@ def cmd_collect_random(args) -> int:
                                            "--topics", *topics, *cfg.to_args())
                 cell.wait_for(["recorder"], timeout=60)
                 for traj in todo[i::len(robots)]:
-                    dataset.add(_with_retries(lambda: collect_trajectory(cell, traj, args.grasps, args.seed, tick),
+                    dataset.add(_with_retries(lambda: collect_trajectory(cell, traj, args.grasps, args.seed, tick,
+                                                                      sampler=args.sampler),
                                               f"{robot} trajectory {traj}"))
         except Exception as exc:  # the other cells go on; what finished is saved
             errors.append(f"{robot}: {type(exc).__name__}: {exc}")

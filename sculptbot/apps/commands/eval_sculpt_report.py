@@ -78,7 +78,8 @@ def write_report(folder: str, runs: dict, command: str) -> str:
              "(rebuild: `sculptbot eval sculpt --report-only`; how the runs were made: the notes below).", "",
              "Each run: the start cylinder, then observe (four simulated cameras, fusion), plan and grasp until the "
              "planner stops or 16 grasps. Methods are PLANNER/DATA: the planner, scored by the dynamics model "
-             "trained on the random data (`random-data`) or on demonstrations (`demo-data`). `geometric`: the "
+             "trained on the random data (`random-data`), on demonstrations (`demo-data`), or on the 2000 random "
+             "transitions of data/random_2k with a predictor twice as wide (`random2k-w96`). `geometric`: the "
              "paper's Algorithm 1 (35 candidates); `random`: random shooting (2500); both one-step MPC with the "
              "paper's stop rule. `cem`: cross-entropy refinement (1500 scored); `horizon`: two grasps ahead "
              "(1200 + 4 x 300 scored); `cem-rim`: cem with half its first candidates on the clay's outline and "
