@@ -279,13 +279,16 @@ def test_cem_rim_sends_its_views_and_height_weight_to_the_model():
 def test_cem_rim_outline_band_picks_the_best_silhouette_among_equal_cds():
     """outline_band: the re-scored candidates within that fraction of the best CD count as equals, and the one
     whose predicted cloud (model/predict) overlaps the target's silhouette most is replied; the stop decision
-    is the best CD's. Band 0 replies the best CD."""
+    is the best CD's, and a step that stops predicts nothing. Band 0 replies the best CD."""
     from sculptbot.interfaces import PredictReply
     from sculptbot.interfaces.shape_metrics import silhouette, silhouette_iou
     state, target = cylinder(), targets.load_target("T")
     model = FakeModel()
 
+    predicted = []
+
     def predict(req):
+        predicted.append(len(req.actions))
         clouds = model.snapped(np.asarray(req.state, np.float64), target, req.actions).astype(np.float32)
         return PredictReply(clouds=clouds, centroids=np.zeros((len(clouds), 64, 3), np.float32))
 
@@ -306,7 +309,9 @@ def test_cem_rim_outline_band_picks_the_best_silhouette_among_equal_cds():
     chosen = rescored.actions[band][int(np.argmax(iou))]
     np.testing.assert_array_equal(replies[1.0].action, chosen)
     assert not np.array_equal(replies[1.0].action, replies[0.0].action)   # the band changed the pick here
-    assert replies[1.0].stop == replies[0.0].stop is False
+    assert replies[1.0].stop == replies[0.0].stop is False and predicted == [int(band.sum())]
+    home = plan(h, state, state)                   # a step that stops asks for no predicted clouds
+    assert home.stop and predicted == [int(band.sum())]
     with pytest.raises(ValueError, match="outline_band must be in"):
         load_planner("cem-rim").resolve_options({"outline_band": 2})
 

@@ -271,12 +271,12 @@ class CEMRimPlanner(CEMPlanner):
     Its stop margin is therefore one standard deviation of the observation noise (1 %, the upper end of
     the measured 0.3-1.1 %) rather than cem's two. z_weight: the weight of height in the CD it asks the
     model for (ScoreRequest.z_weight; 1, the paper's CD, by default).
-    3. `outline_band` > 0: the re-scored candidates whose CD lies within that fraction of the best (and
-       that pass the stop margin when the best does) count as equals, a difference the model cannot
-       resolve, and among them the one whose predicted cloud's top-view silhouette overlaps the target's
+    3. `outline_band` > 0: when the best re-scored candidate passes the stop margin, those whose CD lies
+       within that fraction of the best and that pass the margin too count as equals, a difference the
+       model cannot resolve, and among them the one whose predicted cloud's top-view silhouette overlaps the target's
        most is chosen (sculptbot/interfaces/shape_metrics.py): what a person judges the shape by decides
-       where the CD does not. Off (0) by default: at 0.05 it changed no figure beyond the seed spread,
-       since the model barely ranks a shortlist's outlines (reports/sculpt/NOTES.md, "Choosing by outline")."""
+       where the CD does not. Off (0) by default: at 0.05 it improved nothing and did worse toward
+       triangle, since the model barely ranks a shortlist's outlines (reports/sculpt/NOTES.md, "Choosing by outline")."""
     name = "cem-rim"
     defaults = {**CEMPlanner.defaults, "rim": 300, "rerank": 48, "views": 3, "min_gain_rel": 0.01, "z_weight": 1.0,
                 "outline_band": 0.0}
@@ -314,15 +314,16 @@ class CEMRimPlanner(CEMPlanner):
         """(actions, cd, value) with the band's candidates valued at the best CD and ordered by their predicted
         silhouette IoU, highest first (the service takes the first smallest value)."""
         best = float(cd.min())
-        ceiling = best * (1.0 + float(options["outline_band"]))
-        if best < baseline - self.min_gain(baseline, options):
-            ceiling = min(ceiling, baseline - self.min_gain(baseline, options))
-        band = np.flatnonzero(cd <= max(ceiling, best))
+        passing = baseline - self.min_gain(baseline, options)
+        if not best < passing:        # the step stops on the best CD whatever is chosen: nothing to predict
+            return actions, cd, cd.copy()
+        band = np.flatnonzero(cd <= max(min(best * (1.0 + float(options["outline_band"])), passing), best))
         if len(band) < 2:
             return actions, cd, cd.copy()
         goal = silhouette(target)
         iou = np.array([silhouette_iou(silhouette(c), goal) for c in model.predict(state, actions[band])])
-        order = np.concatenate([band[np.argsort(-iou, kind="stable")], np.setdiff1d(np.arange(len(cd)), band)])
+        # highest IoU first; equal IoUs by the re-scored CD (not the first scoring's order)
+        order = np.concatenate([band[np.lexsort((cd[band], -iou))], np.setdiff1d(np.arange(len(cd)), band)])
         value = cd.copy()
         value[band] = best
         return actions[order], cd[order], value[order]

@@ -1,8 +1,8 @@
 """`sculptbot collect random`: the paper's random-action dataset, collected over the running system.
 
 Per trajectory: the world resets to the start cylinder, the cell observes (capture round -> fusion's clay
-cloud), then `--grasps` times: a uniformly random grasp in the paper's ranges through the arm, observe
-again. Every transition (cloud before, executed action, cloud after, and in simulation the true surfaces)
+cloud), then `--grasps` times: a uniformly random grasp in the paper's ranges (or, with `--sampler rim`, one
+on the observed clay's outline) through the arm, observe again. Every transition (cloud before, executed action, cloud after, and in simulation the true surfaces)
 goes to the dataset file, rewritten atomically after each finished trajectory: an interrupted collection
 resumes with the first unfinished trajectory. A recorder logs the conversation (clouds, grasps, world
 commands; camera frames with --record-frames) to MCAP, one file per cell and run.
@@ -44,7 +44,8 @@ from sculptbot.apps.dataset_file import FIELDS, DatasetFile  # noqa: E402,F401
 def register(sub) -> None:
     p = sub.add_parser("collect", help="collect a dataset over the running system")
     csub = p.add_subparsers(dest="what", required=True, metavar="DATASET")
-    r = csub.add_parser("random", help="uniformly random grasps from the start shape (the paper's random data)")
+    r = csub.add_parser("random", help="uniformly random grasps from the start shape (the paper's random data; "
+                                        "--sampler rim: grasps on the clay's outline)")
     r.add_argument("--trajectories", type=int, default=15)
     r.add_argument("--grasps", type=int, default=10, help="grasps per trajectory")
     r.add_argument("--out", default=os.path.join(ROOT, "data", "random.npz"))
