@@ -4,7 +4,7 @@ reports/sculpt/NOTES.md, "A sharper model").
 On the fused start cylinder of data/random.npz, toward X and square: the four pinches, scored from three
 views turned 90, 180, 270 degrees (as cem-rim re-scores its shortlist), and 600 outline grasps (samplers.rim)
 as sent; printed as the predicted gain over the best no-contact prediction (1 - CD / noop_cd) for the
-width-48 shipped model and the width-96 one.
+width-48 shipped model, the width-96 one, and the width-96 one trained with data/rim_400 too.
 
     PYTHONPATH=. .venv/bin/python scripts/pinch_predictions.py     # about a minute
 """
@@ -20,7 +20,8 @@ from services.model.service import ModelService
 from services.planner.samplers import rim
 from services.planner.targets import load_target
 
-WEIGHTS = ("services/model/weights/dynamics_approx.pt", "services/model/weights/dynamics_random2k_w96.pt")
+WEIGHTS = ("services/model/weights/dynamics_approx.pt", "services/model/weights/dynamics_random2k_w96.pt",
+           "services/model/weights/dynamics_rim_w96.pt")
 
 
 def main() -> None:
