@@ -17,33 +17,23 @@ from scipy.stats import spearmanr
 
 from sculptbot.apps.local_cell import LocalCell
 from sculptbot.interfaces import PredictRequest, ScoreRequest
-from sculptbot.interfaces.action import clip_actions
 from sculptbot.interfaces.chamfer import chamfer_scaled
 from sculptbot.interfaces.shape_metrics import silhouette, silhouette_iou
 from sculptbot.runtime.service import Harness
-from scripts.winners_curse import CASES
-from scripts.x_by_hand import rim_pinch
+from scripts.winners_curse import case_states
 from services.model.service import ModelService
 from services.planner.samplers import rim
-from services.planner.targets import load_target
 from services.world.clay import ClaySim
 
 
 def main() -> None:
     model = Harness(ModelService(ModelService.Config()))
     sim = ClaySim(fidelity="fast")
-    pinches = clip_actions([rim_pinch(0.03, a, 0.02) for a in (45, 135, 225, 315)])
     print("| target | pinches first | rank corr. IoU predicted / simulated | rank corr. CD predicted / simulated "
           "| simulated IoU: before, pick by predicted CD, by predicted IoU, best of 48 |\n|---|---|---|---|---|")
     with LocalCell(weights={}, fidelity="fast") as cell:
-        for name, first in CASES:
-            target, goal = load_target(name), silhouette(load_target(name))
-            cell.reset()
-            sim.reset()
-            for a in pinches[:first]:
-                cell.grasp(a)
-                sim.grasp(a)
-            state = np.asarray(cell.observe()[0].points, np.float32)
+        for name, first, target, state in case_states(cell, sim):
+            goal = silhouette(target)
             actions = rim(state, np.random.default_rng(3), 2500)
             cd = model.query("score", ScoreRequest(state=state, target=target, actions=actions)).cd
             short = actions[np.argsort(cd, kind="stable")[:48]]

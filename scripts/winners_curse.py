@@ -29,20 +29,25 @@ CASES = (("X", 2), ("square", 0), ("triangle", 2), ("T", 1))
 VIEWS = np.array([90.0, 180.0, 270.0])
 
 
+def case_states(cell, sim):
+    """Per case of CASES: the cell and the simulator reset, the hand-made rim pinches made first on both;
+    yields (target name, pinches made, target cloud, the fused state)."""
+    pinches = clip_actions([rim_pinch(0.03, a, 0.02) for a in (45, 135, 225, 315)])
+    for name, first in CASES:
+        cell.reset()
+        sim.reset()
+        for a in pinches[:first]:
+            cell.grasp(a)
+            sim.grasp(a)
+        yield name, first, load_target(name), np.asarray(cell.observe()[0].points, np.float32)
+
+
 def main() -> None:
     model = Harness(ModelService(ModelService.Config()))
     sim = ClaySim(fidelity="fast")
-    pinches = clip_actions([rim_pinch(0.03, a, 0.02) for a in (45, 135, 225, 315)])
     print("| target | pinches first | candidates | best 3 as scored | best 3 re-scored from 3 views |\n|---|---|---|---|---|")
     with LocalCell(weights={}, fidelity="fast") as cell:
-        for name, first in CASES:
-            target = load_target(name)
-            cell.reset()
-            sim.reset()
-            for a in pinches[:first]:
-                cell.grasp(a)
-                sim.grasp(a)
-            state = np.asarray(cell.observe()[0].points, np.float32)
+        for name, first, target, state in case_states(cell, sim):
             before = chamfer_scaled(sim.surface_points(2048), target)
             for label, actions in (("uniform", sample_uniform(np.random.default_rng(3), 2500)),
                                    ("rim", rim(state, np.random.default_rng(3), 2500))):
