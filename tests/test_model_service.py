@@ -2,6 +2,8 @@
 bad input. Runs on a small untrained model (its numbers mean nothing; the plumbing and maths are checked)."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import msgpack
 import numpy as np
 import pytest
@@ -118,6 +120,22 @@ def test_worker_threads_give_the_same_replies(harness, clouds):
     for key in ("threads", "chunk"):
         with pytest.raises(ValueError, match=f"config {key}: at least 1, got 0"):
             Harness(ModelService(ModelService.Config(weights=harness.service.config.weights, **{key: 0})))
+
+
+def test_weights_name_a_path_or_a_shipped_file(tmp_path, monkeypatch):
+    """A launch file names shipped weights by file name, whatever the working directory; a path is taken as
+    given; a name that is neither is refused, naming it and the shipped files."""
+    from services.model.dynamics import DEFAULT_WEIGHTS, WEIGHTS_DIR, resolve_weights
+    monkeypatch.chdir(tmp_path)
+    assert resolve_weights("") == DEFAULT_WEIGHTS
+    assert resolve_weights("dynamics_rim_w96.pt") == WEIGHTS_DIR / "dynamics_rim_w96.pt"
+    (tmp_path / "mine.pt").write_bytes(b"")
+    assert resolve_weights("mine.pt") == Path("mine.pt")
+    with pytest.raises(FileNotFoundError, match=r"'dynamics_nope.pt'.*shipped: .*dynamics_approx.pt"):
+        resolve_weights("dynamics_nope.pt")
+    with pytest.raises(FileNotFoundError, match="no such file"):
+        resolve_weights("elsewhere/dynamics_rim_w96.pt")   # a path is not looked up among the shipped files
+
 
 def test_views_score_the_problem_turned_about_the_stage_axis(harness, clouds):
     """views=[a]: the reply the model gives the state, target and actions turned by a, sent as they are;

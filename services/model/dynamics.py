@@ -213,6 +213,22 @@ def save_model(model: DynamicsModel, path: Path, **meta) -> None:
                 "meta": {**model.meta, **meta}}, path)
 
 
+def resolve_weights(weights: str) -> Path:
+    """The weights file a model config names: "" is DEFAULT_WEIGHTS; a path that exists is taken as given; a
+    bare file name is one of the shipped files in services/model/weights/, so a launch file can name
+    `dynamics_rim_w96.pt` whatever directory the cell starts in. Anything else is refused by name."""
+    if not weights:
+        return DEFAULT_WEIGHTS
+    path = Path(weights)
+    if path.exists():
+        return path
+    if path.name == weights and (WEIGHTS_DIR / weights).exists():
+        return WEIGHTS_DIR / weights
+    shipped = sorted(p.name for p in WEIGHTS_DIR.glob("dynamics_*.pt"))
+    raise FileNotFoundError(f"model weights {weights!r}: no such file, nor a shipped one in {WEIGHTS_DIR} "
+                            f"(shipped: {', '.join(shipped)})")
+
+
 def load_model(path: Path = DEFAULT_WEIGHTS) -> DynamicsModel:
     ckpt = torch.load(path, map_location="cpu", weights_only=False)
     tok = DiscreteVAE(DVAEConfig.from_dict(ckpt["tokenizer_config"]))

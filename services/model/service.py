@@ -36,7 +36,7 @@ class ModelService(Service):
 
     @dataclass
     class Config:
-        weights: str = ""              # "" = services/model/weights/dynamics_approx.pt
+        weights: str = ""              # a path or a file in services/model/weights/; "" = dynamics_approx.pt
         max_batch: int = 10000         # actions per score query
         max_predict_batch: int = 512   # actions per predict query
         chunk: int = 125               # actions per forward pass; 250 was 10-25 % slower on 2 workers
@@ -56,7 +56,7 @@ class ModelService(Service):
         import torch
 
         from services.model.device import pick_device
-        from services.model.dynamics import DEFAULT_WEIGHTS, load_model
+        from services.model.dynamics import load_model, resolve_weights
         for key in ("threads", "chunk", "max_batch", "max_predict_batch"):
             if getattr(self.config, key) < 1:
                 raise ValueError(f"model service config {key}: at least 1, got {getattr(self.config, key)}")
@@ -68,7 +68,7 @@ class ModelService(Service):
         workers = self.config.threads if self.device.type == "cpu" else 1
         torch.set_num_threads(1 if workers > 1 else self.config.threads)
         self.pool = ThreadPoolExecutor(workers, thread_name_prefix="model-chunk") if workers > 1 else None
-        path = self.config.weights or str(DEFAULT_WEIGHTS)
+        path = resolve_weights(self.config.weights)
         self.model = load_model(path).to(self.device)
         meta = self.model.meta
         self.model_name = (f"{path} (trained on {self.model.centroids} centroids, "

@@ -2,10 +2,11 @@
 
 Per trajectory: the world resets to the start cylinder, the cell observes (capture round -> fusion's clay
 cloud), then `--grasps` times: a uniformly random grasp in the paper's ranges (or, with `--sampler rim`, one
-on the observed clay's outline) through the arm, observe again. Every transition (cloud before, executed action, cloud after, and in simulation the true surfaces)
-goes to the dataset file, rewritten atomically after each finished trajectory: an interrupted collection
-resumes with the first unfinished trajectory. A recorder logs the conversation (clouds, grasps, world
-commands; camera frames with --record-frames) to MCAP, one file per cell and run.
+on the observed clay's outline) through the arm, observe again. Every transition (cloud before,
+executed action, cloud after, and in simulation the true surfaces) goes to the dataset file, rewritten
+atomically after each finished trajectory: an interrupted collection resumes with the first unfinished
+trajectory. A recorder logs the conversation (clouds, grasps, world commands; camera frames with
+--record-frames) to MCAP, one file per cell and run.
 
 With `--launch FILE --cells N` it starts N simulated cells itself (one robot namespace and one simulated
 robot address each, one shared router) and spreads the trajectories over them.
@@ -157,12 +158,10 @@ def _cell_launch_files(launch: str, cells: int, folder: str) -> list[tuple[str, 
     return files
 
 
-
-
 def random_job(cell, job: dict) -> dict:
     """One random trajectory on an in-process cell (a cell_pool worker)."""
     trs = collect_trajectory(cell, job["trajectory"], job["grasps"], job["seed"], warmup=job["warmup"],
-                             sampler=job.get("sampler", "uniform"))
+                             sampler=job["sampler"])
     if job["half"]:
         for tr in trs:
             for k in ("states", "next_states", "gt_states", "gt_next"):
