@@ -189,8 +189,39 @@ def main(argv: list[str] | None = None) -> None:
         seconds, scored = planning_step(svc, state, target, name)
         out += [f"One `{name}` planning step ({scored} candidates scored, planner + model services in harnesses): "
                 f"{seconds:.2f} s; target {TARGET_CEM} s: {'meets' if seconds <= TARGET_CEM else 'MISSES'}.", ""]
+    out += planning_models_section(args.weights, state, target)
     out += gpu_section(args, state, target, results)
     print("\n".join(out))
+
+
+# The models the best planner was measured with (reports/sculpt/NOTES.md, "A sharper model"); launch/sim.yaml
+# names the second. Wider predictors plan better and cost more per candidate.
+PLANNING_MODELS = ("dynamics_rim_w96.pt", "dynamics_rim_w128.pt")
+
+
+def planning_models_section(default: str, state: np.ndarray, target: np.ndarray) -> list[str]:
+    """One cem-rim step on each of PLANNING_MODELS, the model service on as many workers as cores (two on the
+    reference machine); baseline in the same run: the default model, measured first and again last so that
+    a change of the machine's load shows."""
+    from services.model.dynamics import load_model, resolve_weights
+    from services.model.service import ModelService
+    cores = min(2, os.cpu_count() or 1)
+    names = (default, *PLANNING_MODELS, default)
+    seconds = []
+    for name in names:
+        svc = ModelService(ModelService.Config(weights=name, threads=cores))
+        seconds.append(planning_step(svc, state, target, "cem-rim")[0])
+    base = min(seconds[0], seconds[-1])
+    rows = []
+    for name, t in zip(names[1:-1], seconds[1:-1]):
+        params = sum(p.numel() for p in load_model(resolve_weights(name)).predictor.parameters())
+        ok = "meets" if t <= TARGET_CEM else "MISSES"
+        rows.append(f"| `{os.path.basename(name)}` | {params / 1e3:.0f} k | {t:.2f} s | x{t / base:.2f} | "
+                    f"{TARGET_CEM} s: {ok} |")
+    return ["One `cem-rim` step per model, the model service with `threads: {}` (baseline: the default model, "
+            "{:.2f} s before and {:.2f} s after):".format(cores, seconds[0], seconds[-1]), "",
+            "| model | predictor parameters | cem-rim step | against the default | target |", "|---|---|---|---|---|",
+            *rows, ""]
 
 
 def gpu_section(args, state: np.ndarray, target: np.ndarray, cpu_seconds: dict[int, float]) -> list[str]:

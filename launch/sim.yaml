@@ -26,8 +26,8 @@ services:
     kind: fusion
   - name: model
     kind: model
-    # The model the best learned planner (cem-rim) was measured with: width 96, trained on 2,000 random and
-    # 400 rim grasps (services/model/MODEL_CARD_dynamics.md; reports/sculpt/README.md).
-    config: {weights: dynamics_rim_w96.pt}
+    # The model the best learned planner (cem-rim) was measured best with: width 128, trained on 2,000 random
+    # and 400 rim grasps (services/model/MODEL_CARD_dynamics.md; reports/sculpt/NOTES.md, "A sharper model").
+    config: {weights: dynamics_rim_w128.pt}
   - name: planner
     kind: planner

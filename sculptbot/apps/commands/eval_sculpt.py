@@ -4,9 +4,10 @@ For each target, each method and each seed, one episode from the start cylinder 
 same loop as `sculptbot sculpt`), run on in-process simulated cells (sculptbot/apps/local_cell.py: the world,
 cameras, fusion, model and planner services of the simulated system, without the arm), spread over
 --workers processes, each its own world. A method is PLANNER/DATA (the planner with the dynamics model
-trained on that data: random-data, demo-data, random2k-w96 or random2k-rim-w96) or "oracle" / "oracle-rim" (the random-data model
-shortlists, the simulated world itself scores the shortlist). Each finished run is appended to runs.jsonl in the report folder, so an interrupted
-evaluation resumes with the runs it lacks and the report can be rebuilt at any point (--report-only).
+trained on that data: the names of eval_sculpt_setup.WEIGHTS, or NAME=PATH by --weights) or "oracle" /
+"oracle-rim" (the random-data model shortlists, the simulated world itself scores the shortlist). Each
+finished run is appended to runs.jsonl in the report folder, so an interrupted evaluation resumes with the
+runs it lacks and the report can be rebuilt at any point (--report-only).
 """
 from __future__ import annotations
 
@@ -30,7 +31,8 @@ def register_sculpt(esub) -> None:
     p = esub.add_parser("sculpt", help="Tables II/III: sculpt each target with each method and seed")
     p.add_argument("--targets", nargs="+", default=list(TARGETS))
     p.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS),
-                   help="PLANNER/DATA (DATA: random-data, demo-data, random2k-w96 or random2k-rim-w96), oracle or oracle-rim")
+                   help=f"PLANNER/DATA (DATA: {', '.join(WEIGHTS)}, or a --weights name), "
+                        f"{' or '.join(ORACLES)}")
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument("--max-grasps", type=int, default=16)
     p.add_argument("--oracle-keep", type=int, default=5,

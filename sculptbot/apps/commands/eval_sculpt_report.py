@@ -65,7 +65,7 @@ def _table(lines, title, targets, methods, cell, key, fmt) -> None:
 
 
 def write_report(folder: str, runs: dict, command: str) -> str:
-    from sculptbot.apps.commands.eval_sculpt_setup import LIBRARY, METHODS, TARGETS
+    from sculptbot.apps.commands.eval_sculpt_setup import METHODS, TARGETS
     rows = list(runs.values())
     _with_shape_scores(folder, rows)
     floors = _floors()
@@ -80,7 +80,8 @@ def write_report(folder: str, runs: dict, command: str) -> str:
              "planner stops or 16 grasps. Methods are PLANNER/DATA: the planner, scored by the dynamics model "
              "trained on the random data (`random-data`), on demonstrations (`demo-data`), or on the 2000 random "
              "transitions of data/random_2k with a predictor twice as wide (`random2k-w96`), or on those and the 400 "
-             "outline grasps of data/rim_400 (`random2k-rim-w96`). `geometric`: the "
+             "outline grasps of data/rim_400 (`random2k-rim-w96`; `random2k-rim-w128`: 2.7 times as wide). "
+             "`geometric`: the "
              "paper's Algorithm 1 (35 candidates); `random`: random shooting (2500); both one-step MPC with the "
              "paper's stop rule. `cem`: cross-entropy refinement (1500 scored); `horizon`: two grasps ahead "
              "(1200 + 4 x 300 scored); `cem-rim`: cem with half its first candidates on the clay's outline and "

@@ -10,8 +10,9 @@ LIBRARY = ("X", "T", "square", "line", "cylinder", "triangle")
 # Both target sets: the library's ideal solids, and the reachable targets (services/planner/targets.py:
 # the clay a stored sequence of at most 8 grasps leaves, so their best CD is the observation floor).
 TARGETS = LIBRARY + tuple(f"reachable/{t}" for t in LIBRARY)
-METHODS = ("geometric/random-data", "geometric-hand/random-data", "geometric-ranges/random-data", "random/random-data", "cem/random-data",
-           "cem-rim/random-data", "cem-rim/random2k-w96", "cem-rim/random2k-rim-w96", "horizon/random-data", "oracle", "oracle-rim", "geometric/demo-data",
+METHODS = ("geometric/random-data", "geometric-hand/random-data", "geometric-ranges/random-data", "random/random-data",
+           "cem/random-data", "cem-rim/random-data", "cem-rim/random2k-w96", "cem-rim/random2k-rim-w96",
+           "cem-rim/random2k-rim-w128", "horizon/random-data", "oracle", "oracle-rim", "geometric/demo-data",
            "random/demo-data")
 ORACLES = ("oracle", "oracle-rim")  # methods without /DATA: the random-data model shortlists, the world picks
 DEFAULT_METHODS = ("geometric/random-data", "random/random-data", "cem/random-data", "cem-rim/random-data",
@@ -21,7 +22,9 @@ WEIGHTS = {"random-data": os.path.join(ROOT, "services/model/weights/dynamics_ap
            # the 2000 random transitions of data/random_2k, a predictor twice as wide (model card, "Width")
            "random2k-w96": os.path.join(ROOT, "services/model/weights/dynamics_random2k_w96.pt"),
            # the same predictor trained on those and the 400 outline grasps of data/rim_400
-           "random2k-rim-w96": os.path.join(ROOT, "services/model/weights/dynamics_rim_w96.pt")}
+           "random2k-rim-w96": os.path.join(ROOT, "services/model/weights/dynamics_rim_w96.pt"),
+           # the same data, the predictor 2.7 times as wide as the default's (model card, "dynamics_rim_w128.pt")
+           "random2k-rim-w128": os.path.join(ROOT, "services/model/weights/dynamics_rim_w128.pt")}
 SETTINGS = ("fidelity", "max_grasps", "points", "patience")  # one table, one setting of each
 SETTING_DEFAULTS = {"points": 512, "patience": 0}  # what runs recorded before a setting existed ran with
 
