@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml scripts/install-system-packages.sh
 # sculpting the line with the best learned planner of reports/sculpt (cem-rim, on the model launch/sim.yaml
 # names), which stops by itself when no grasp is predicted to gain more than the observation noise; the
 # episode also stops once 3 grasps in a row have not lowered the observed CD (--patience), or at 12 (the
-# line is the target it shapes most visibly; the X stays a notched disc: README, "Sculpting").
+# line is the target it shapes most visibly; the X stays a notched disc: README, "Planning and sculpting").
 demo: setup
 	$(BIN)/sculptbot demo
 	$(BIN)/sculptbot sculpt --target line --launch launch/sim.yaml --planner cem-rim --max-grasps 12 --patience 3

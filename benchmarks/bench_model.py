@@ -7,7 +7,8 @@ included), one thread, best of a few repeats (the machine is shared). Baseline m
 straightforward pipeline (the reference approximator, every decoded point, geometry.chamfer_l2 against the
 full target); at 2500 it (and the service at 2048 points) is timed on 250 actions and scaled by 10 (labelled). A per-stage breakdown at 2500
 shows where the time goes, with the all-pairs CD of an untiled block (the previous cd_to_target) as the CD's
-own baseline, and one step each of the `cem` and `cem-rim` planners through the planner service. Targets (issue 11): <= 0.3 s
+own baseline, one step each of the `cem` and `cem-rim` planners through the planner service, and a cem-rim step
+on each model the best planner was measured with (PLANNING_MODELS) against the default's. Targets (issue 11): <= 0.3 s
 for 35; for 2500, <= 1.0 s at the 512-point CD and <= 5 s at 2048 points; a cem (or cem-rim) step <= 3 s.
 """
 from __future__ import annotations
@@ -189,7 +190,7 @@ def main(argv: list[str] | None = None) -> None:
         seconds, scored = planning_step(svc, state, target, name)
         out += [f"One `{name}` planning step ({scored} candidates scored, planner + model services in harnesses): "
                 f"{seconds:.2f} s; target {TARGET_CEM} s: {'meets' if seconds <= TARGET_CEM else 'MISSES'}.", ""]
-    out += planning_models_section(args.weights, state, target)
+    out += planning_models_section(args.weights, args.threads, state, target)
     out += gpu_section(args, state, target, results)
     print("\n".join(out))
 
@@ -199,28 +200,25 @@ def main(argv: list[str] | None = None) -> None:
 PLANNING_MODELS = ("dynamics_rim_w96.pt", "dynamics_rim_w128.pt")
 
 
-def planning_models_section(default: str, state: np.ndarray, target: np.ndarray) -> list[str]:
-    """One cem-rim step on each of PLANNING_MODELS, the model service on as many workers as cores (two on the
-    reference machine); baseline in the same run: the default model, measured first and again last so that
-    a change of the machine's load shows."""
-    from services.model.dynamics import load_model, resolve_weights
+def planning_models_section(default: str, threads: int, state: np.ndarray, target: np.ndarray) -> list[str]:
+    """One cem-rim step on each of PLANNING_MODELS, the model service with `threads` (the cell's setting:
+    launch/sim.yaml leaves the default, 1); baseline in the same run: `default`, measured first and again
+    last, the ratio against their mean, so that a change of the machine's load shows."""
     from services.model.service import ModelService
-    cores = min(2, os.cpu_count() or 1)
     names = (default, *PLANNING_MODELS, default)
-    seconds = []
+    seconds, params = [], []
     for name in names:
-        svc = ModelService(ModelService.Config(weights=name, threads=cores))
+        svc = ModelService(ModelService.Config(weights=name, threads=threads))
         seconds.append(planning_step(svc, state, target, "cem-rim")[0])
-    base = min(seconds[0], seconds[-1])
-    rows = []
-    for name, t in zip(names[1:-1], seconds[1:-1]):
-        params = sum(p.numel() for p in load_model(resolve_weights(name)).predictor.parameters())
-        ok = "meets" if t <= TARGET_CEM else "MISSES"
-        rows.append(f"| `{os.path.basename(name)}` | {params / 1e3:.0f} k | {t:.2f} s | x{t / base:.2f} | "
-                    f"{TARGET_CEM} s: {ok} |")
-    return ["One `cem-rim` step per model, the model service with `threads: {}` (baseline: the default model, "
-            "{:.2f} s before and {:.2f} s after):".format(cores, seconds[0], seconds[-1]), "",
-            "| model | predictor parameters | cem-rim step | against the default | target |", "|---|---|---|---|---|",
+        params.append(sum(p.numel() for p in svc.model.predictor.parameters()))
+        svc.stop(None)
+    base = (seconds[0] + seconds[-1]) / 2
+    rows = [f"| `{os.path.basename(name)}` | {n / 1e3:.0f} k | {t:.2f} s | x{t / base:.2f} | {TARGET_CEM} s: "
+            f"{'meets' if t <= TARGET_CEM else 'MISSES'} |" for name, n, t in zip(names, params, seconds)][1:-1]
+    return [f"One `cem-rim` step per model, the model service with `threads: {threads}` (baseline: "
+            f"`{os.path.basename(default)}`, {params[0] / 1e3:.0f} k predictor parameters, {seconds[0]:.2f} s "
+            f"before and {seconds[-1]:.2f} s after):", "",
+            "| model | predictor parameters | cem-rim step | against the baseline | target |", "|---|---|---|---|---|",
             *rows, ""]
 
 

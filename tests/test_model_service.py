@@ -2,8 +2,6 @@
 bad input. Runs on a small untrained model (its numbers mean nothing; the plumbing and maths are checked)."""
 from __future__ import annotations
 
-from pathlib import Path
-
 import msgpack
 import numpy as np
 import pytest
@@ -123,17 +121,25 @@ def test_worker_threads_give_the_same_replies(harness, clouds):
 
 
 def test_weights_name_a_path_or_a_shipped_file(tmp_path, monkeypatch):
-    """A launch file names shipped weights by file name, whatever the working directory; a path is taken as
-    given; a name that is neither is refused, naming it and the shipped files."""
+    """A launch file names shipped weights by file name, whatever the working directory, and a file of that
+    name there does not shadow them; any other name is a path, taken as given; a name that is neither is
+    refused, naming it (and, for a bare name, the shipped files)."""
     from services.model.dynamics import DEFAULT_WEIGHTS, WEIGHTS_DIR, resolve_weights
     monkeypatch.chdir(tmp_path)
     assert resolve_weights("") == DEFAULT_WEIGHTS
-    assert resolve_weights("dynamics_rim_w96.pt") == WEIGHTS_DIR / "dynamics_rim_w96.pt"
+    for name in ("dynamics_rim_w96.pt", "dynamics_rim_w128.pt"):   # launch/sim.yaml names the second
+        assert resolve_weights(name) == WEIGHTS_DIR / name
+    (tmp_path / "dynamics_rim_w128.pt").write_bytes(b"")
+    assert resolve_weights("dynamics_rim_w128.pt") == WEIGHTS_DIR / "dynamics_rim_w128.pt"
+    assert resolve_weights("./dynamics_rim_w128.pt") == tmp_path.resolve() / "dynamics_rim_w128.pt"
     (tmp_path / "mine.pt").write_bytes(b"")
-    assert resolve_weights("mine.pt") == Path("mine.pt")
+    assert resolve_weights("mine.pt") == tmp_path.resolve() / "mine.pt"
     with pytest.raises(FileNotFoundError, match=r"'dynamics_nope.pt'.*shipped: .*dynamics_approx.pt"):
         resolve_weights("dynamics_nope.pt")
-    with pytest.raises(FileNotFoundError, match="no such file"):
+    (tmp_path / "folder.pt").mkdir()
+    with pytest.raises(FileNotFoundError, match="'folder.pt': no such file"):
+        resolve_weights("folder.pt")            # a directory is not a weights file
+    with pytest.raises(FileNotFoundError, match=r"'elsewhere/dynamics_rim_w96.pt': no such file$"):
         resolve_weights("elsewhere/dynamics_rim_w96.pt")   # a path is not looked up among the shipped files
 
 

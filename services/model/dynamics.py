@@ -214,18 +214,23 @@ def save_model(model: DynamicsModel, path: Path, **meta) -> None:
 
 
 def resolve_weights(weights: str) -> Path:
-    """The weights file a model config names: "" is DEFAULT_WEIGHTS; a path that exists is taken as given; a
-    bare file name is one of the shipped files in services/model/weights/, so a launch file can name
-    `dynamics_rim_w96.pt` whatever directory the cell starts in. Anything else is refused by name."""
+    """The weights file a model config names, as an absolute path: "" is DEFAULT_WEIGHTS; a bare file name
+    of a shipped file in services/model/weights/ is that file, so a launch file can name
+    `dynamics_rim_w128.pt` whatever directory the cell starts in (a file of that name in the working
+    directory does not shadow it); any other name is a path, taken as given. A name that is none of these
+    is refused by name."""
     if not weights:
         return DEFAULT_WEIGHTS
     path = Path(weights)
-    if path.exists():
-        return path
-    if path.name == weights and (WEIGHTS_DIR / weights).exists():
+    bare = path.name == weights
+    if bare and (WEIGHTS_DIR / weights).is_file():
         return WEIGHTS_DIR / weights
+    if path.is_file():
+        return path.resolve()
+    if not bare:
+        raise FileNotFoundError(f"model weights {weights!r}: no such file")
     shipped = sorted(p.name for p in WEIGHTS_DIR.glob("dynamics_*.pt"))
-    raise FileNotFoundError(f"model weights {weights!r}: no such file, nor a shipped one in {WEIGHTS_DIR} "
+    raise FileNotFoundError(f"model weights {weights!r}: no such file here, nor a shipped one in {WEIGHTS_DIR} "
                             f"(shipped: {', '.join(shipped)})")
 
 

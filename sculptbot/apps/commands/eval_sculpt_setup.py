@@ -23,7 +23,8 @@ WEIGHTS = {"random-data": os.path.join(ROOT, "services/model/weights/dynamics_ap
            "random2k-w96": os.path.join(ROOT, "services/model/weights/dynamics_random2k_w96.pt"),
            # the same predictor trained on those and the 400 outline grasps of data/rim_400
            "random2k-rim-w96": os.path.join(ROOT, "services/model/weights/dynamics_rim_w96.pt"),
-           # the same data, the predictor 2.7 times as wide as the default's (model card, "dynamics_rim_w128.pt")
+           # the same data, the predictor 2.7 times as wide as the default's (model card, "... `_w128.pt`: with grasps
+           # on the clay's outline")
            "random2k-rim-w128": os.path.join(ROOT, "services/model/weights/dynamics_rim_w128.pt")}
 SETTINGS = ("fidelity", "max_grasps", "points", "patience")  # one table, one setting of each
 SETTING_DEFAULTS = {"points": 512, "patience": 0}  # what runs recorded before a setting existed ran with
