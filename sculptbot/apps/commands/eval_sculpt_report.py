@@ -140,18 +140,20 @@ def _bar_chart(folder, targets, methods, cell, name) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(max(8, 1.6 * len(targets)), 4.5))
+    fig, ax = plt.subplots(figsize=(max(8, 1.6 * len(targets)) + 3, 4.5))
     width = 0.8 / max(1, len(methods))
+    # One colour per method: the default cycle has 10, and the main report compares more methods than that.
+    colours = plt.get_cmap("tab20")(np.arange(len(methods)) % 20)
     for i, m in enumerate(methods):
         mean = [np.mean([r["final_cd"] for r in cell[(t, m)]]) if cell[(t, m)] else np.nan for t in targets]
         std = [np.std([r["final_cd"] for r in cell[(t, m)]]) if cell[(t, m)] else 0 for t in targets]
-        ax.bar(np.arange(len(targets)) + i * width, mean, width, yerr=std, label=m, capsize=2)
+        ax.bar(np.arange(len(targets)) + i * width, mean, width, yerr=std, label=m, capsize=2, color=colours[i])
     start = [np.mean([r["initial_cd"] for m in methods for r in cell[(t, m)]] or [np.nan]) for t in targets]
     ax.plot(np.arange(len(targets)) + 0.4 - width / 2, start, "k_", markersize=30, label="start (cylinder)")
     ax.set_xticks(np.arange(len(targets)) + 0.4 - width / 2, targets)
     ax.set_ylabel("final CD (dm^2)")
     ax.set_title(CD_NAME, fontsize=9)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))   # beside the bars, not over them
     fig.tight_layout()
     fig.savefig(os.path.join(folder, name), dpi=80)
     plt.close(fig)
