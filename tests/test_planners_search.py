@@ -102,6 +102,24 @@ def test_cem_rim_scores_its_shortlist_again_from_turned_views(model, states):
         load_planner("cem-rim").resolve_options({"rerank": -1})
 
 
+def test_cem_rim_looks_again_only_where_it_would_stop(model, states):
+    """looks = 2: a step that would stop draws a second search, and the two shortlists are re-scored together
+    (one baseline); a step that already grasps does not."""
+    responders, calls = model
+    opts = {"samples": 300, "initial": 300, "iterations": 0, "rerank": 8, "views": 3, "looks": 2}
+    before = dict(calls)
+    home = plan(responders, "cem-rim", states[1], states[1], options=opts)
+    assert home.stop and home.reason == "no_improvement"
+    assert calls["score"] - before["score"] == 4                   # search, re-score, search, re-score
+    assert home.candidates == 300 + 8 + 300 + 16                   # the second re-scoring holds both shortlists
+    before = dict(calls)
+    far = plan(responders, "cem-rim", states[0], load_target("T"), options=opts)
+    assert not far.stop and calls["score"] - before["score"] == 2 and far.candidates == 300 + 8
+    for bad in (0, 5):
+        with pytest.raises(ValueError, match="looks must be in 1..4"):
+            load_planner("cem-rim").resolve_options({"looks": bad})
+
+
 def test_options_are_bounded_and_a_bad_swap_keeps_the_old_planner():
     for name, bad in (("cem", {"samples": 10**9}), ("cem", {"initial": 5000}), ("cem", {"sigma": 3}),
                       ("horizon", {"depth": 7}), ("horizon", {"beam": 100}), ("random", {"samples": 10**9})):

@@ -60,3 +60,13 @@ def test_search_keeps_only_grasps_that_approach_the_shape():
     for a in found["actions"]:
         sim.grasp(a)
     np.testing.assert_array_equal(sim.surface_points(2048, seed=0), found["cloud"])
+
+
+def test_clay_laid_out_as_a_library_solid_is_seen_as_that_solid():
+    """scripts/library_floor.py: the world's clay restored as the square prism itself, observed by the four
+    cameras and fusion, scores a small fraction of the start cylinder's CD to the square (measured 0.145;
+    reports/sculpt/NOTES.md, "What a perfect sculpture scores") and nearly the square's outline: the
+    library targets' best CD is far below what any planner reaches, so their misses are the sculpting's."""
+    from scripts.library_floor import main
+    found = main(("square",))["square"]
+    assert found["ratio"] < 0.25 and found["iou"] > 0.93

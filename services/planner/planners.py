@@ -202,12 +202,15 @@ class NoiseAwareStop:
 
 def _proposals(state, target, rng, options, n: int) -> np.ndarray:
     """n first candidates: Algorithm 1's options["geometric"] (toward the target), options.get("rim", 0) on
-    the clay's outline (samplers.rim), and random shooting's rest."""
+    the clay's outline (samplers.rim), options.get("extent", 0) squeezing the clay to the target's widths
+    (samplers.extent), and random shooting's rest."""
     g = min(int(options["geometric"]), n)
     k = min(int(options.get("rim", 0)), n - g)
+    e = min(int(options.get("extent", 0)), n - g - k)
     parts = [samplers.geometric(state, target, rng, g, int(options["clusters"]), float(options["ee_width"]))] if g else []
     parts += [samplers.rim(state, rng, k)] if k else []
-    return np.concatenate(parts + [samplers.random_shooting(rng, n - g - k)])
+    parts += [samplers.extent(state, target, rng, e)] if e else []
+    return np.concatenate(parts + [samplers.random_shooting(rng, n - g - k - e)])
 
 
 class CEMPlanner(NoiseAwareStop, Planner):
@@ -276,16 +279,30 @@ class CEMRimPlanner(CEMPlanner):
        model cannot resolve, and among them the one whose predicted cloud's top-view silhouette overlaps the target's
        most is chosen (sculptbot/interfaces/shape_metrics.py): what a person judges the shape by decides
        where the CD does not. Off (0) by default: at 0.05 it improved nothing and did worse toward
-       triangle, since the model barely ranks a shortlist's outlines (reports/sculpt/NOTES.md, "Choosing by outline")."""
+       triangle, since the model barely ranks a shortlist's outlines (reports/sculpt/NOTES.md, "Choosing by outline").
+    4. `looks` > 1: a step that would stop searches again, up to `looks` searches in all, each a fresh cem
+       search of `samples` whose `rerank` best join the shortlist, and the whole shortlist is re-scored
+       together (one no-contact baseline for all, so the stop rule still compares like with like). Most
+       episodes stopped where no re-scored candidate was predicted below the baseline at all
+       (reports/cem-rim-stop2/NOTES.md); a second draw asks whether that was the draw or the state. It was
+       the state: 1 by default (reports/cem-rim-looks2/NOTES.md: no second look found a grasp).
+    5. `extent` > 0: that many of the first population are squeezes to the target's width (samplers.extent),
+       which the other proposals all but never draw. 0 by default: at 100 the square comes out in 2 grasps
+       at 0.51 of the start CD (0.57 in 6.7 without), and no mean moves (reports/cem-rim-extent/NOTES.md)."""
     name = "cem-rim"
     defaults = {**CEMPlanner.defaults, "rim": 300, "rerank": 48, "views": 3, "min_gain_rel": 0.01, "z_weight": 1.0,
-                "outline_band": 0.0}
+                "outline_band": 0.0, "looks": 1, "extent": 0}
 
     def resolve_options(self, options):
         o = coerce_options(self.name, super().resolve_options(options),
-                           {"rim": int, "rerank": int, "views": int, "z_weight": float, "outline_band": float})
+                           {"rim": int, "rerank": int, "views": int, "z_weight": float, "outline_band": float,
+                            "looks": int, "extent": int})
+        if not 1 <= o["looks"] <= 4:
+            raise ValueError(f"planner 'cem-rim': looks must be in 1..4, got {o['looks']}")
         if not 0 <= o["rim"] <= int(o["initial"]):
             raise ValueError(f"planner 'cem-rim': rim must be in 0..initial ({o['initial']}), got {o['rim']}")
+        if not 0 <= o["extent"] <= MAX_SAMPLES:   # of `initial`, at most what geometric and rim leave is drawn
+            raise ValueError(f"planner 'cem-rim': extent must be in 0..{MAX_SAMPLES}, got {o['extent']}")
         if not 0 <= o["rerank"] <= int(o["samples"]):
             raise ValueError(f"planner 'cem-rim': rerank must be in 0..samples ({o['samples']}), got {o['rerank']}")
         if not 1 <= o["views"] <= 16:   # ScoreRequest carries at most 16 views
@@ -301,14 +318,22 @@ class CEMRimPlanner(CEMPlanner):
         found = super().search(state, target, rng, options, model)
         if not int(options["rerank"]):
             return found
-        short = np.argsort(found.cd, kind="stable")[:int(options["rerank"])]
-        k = int(options["views"])
-        reply = model.score(state, found.actions[short], noop=True, views=360.0 * np.arange(1, k + 1) / (k + 1))
-        cd, baseline = np.asarray(reply.cd), model.baseline(reply)
-        actions, value = found.actions[short], cd.copy()
+        k, n = int(options["views"]), int(options["rerank"])
+        shortlist, scored = np.empty((0, 5)), found.scored
+        for look in range(int(options["looks"])):
+            if look:                                   # the last look would stop: draw afresh
+                found = super().search(state, target, rng, options, model)
+                scored += found.scored
+            shortlist = np.concatenate([shortlist, found.actions[np.argsort(found.cd, kind="stable")[:n]]])
+            reply = model.score(state, shortlist, noop=True, views=360.0 * np.arange(1, k + 1) / (k + 1))
+            cd, baseline = np.asarray(reply.cd), model.baseline(reply)
+            scored += len(shortlist)
+            if cd.min() < baseline - self.min_gain(baseline, options):
+                break
+        actions, value = shortlist, cd.copy()
         if float(options["outline_band"]) > 0:
             actions, cd, value = self._outline_pick(state, target, actions, cd, baseline, options, model)
-        return Searched(actions=actions, cd=cd, value=value, baseline_cd=baseline, scored=found.scored + len(short))
+        return Searched(actions=actions, cd=cd, value=value, baseline_cd=baseline, scored=scored)
 
     def _outline_pick(self, state, target, actions, cd, baseline, options, model):
         """(actions, cd, value) with the band's candidates valued at the best CD and ordered by their predicted

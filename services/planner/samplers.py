@@ -1,7 +1,9 @@
 """Candidate grasps for one planning step, as (B, 5) arrays [x, y, z, rz_deg, d] in the robot frame.
 
-Three samplers (docs/NOTES.md §1): the paper's geometric sampler (Algorithm 1), the authors' deployed-code
-variant of it (without its double degree conversion), and random shooting. Every one takes its randomness
+The paper's three (docs/NOTES.md §1): its geometric sampler (Algorithm 1), the authors' deployed-code
+variant of it (without its double degree conversion), and random shooting; and two of our own for the
+planners of our own: `rim` (grasps on the clay's outline) and `extent` (squeezes to the target's width).
+Every one takes its randomness
 from the `rng` it is given (k-means gets an integer random_state drawn from it), never from global state,
 and every output is clipped into the paper's ranges.
 """
@@ -14,6 +16,7 @@ from sculptbot.interfaces.chamfer import SCALED_ORIGIN, to_scaled  # the code's 
 from sculptbot.interfaces.action import ACTION_HIGH, ACTION_LOW, clip_actions  # noqa: F401  (the paper's ranges)
 from sculptbot.interfaces.action import wrap_yaw as wrap_deg  # noqa: F401
 from sculptbot.interfaces.cell import FINGER_WIDTH  # Algorithm 1's end-effector width: one fingertip's
+from sculptbot.interfaces.cell import STAGE_TOP
 
 
 def random_shooting(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -132,4 +135,41 @@ def rim(state: np.ndarray, rng: np.random.Generator, n: int) -> np.ndarray:
     out[:, 1] = centre[1] + np.maximum(r, 0) * np.sin(phi)
     along = rng.random(n) < 0.5
     out[along, 3] = np.degrees(phi[along]) + 90.0
+    return clip_actions(out)
+
+
+EXTENT_YAWS = 36            # closing directions considered per step, 5 degrees apart from a random start
+EXTENT_MARGIN = 0.002       # the clay counts as wider than the target along a direction by more than this (m)
+
+
+def extent(state: np.ndarray, target: np.ndarray, rng: np.random.Generator, n: int) -> np.ndarray:
+    """n full-height squeezes that bring the clay's width along a direction down to the target's: the
+    grasps that square a disc or narrow it into a bar, which neither the other samplers nor a uniform draw
+    propose (a centred squeeze at the stage, yaw and width matched, is about 4e-4 of the ranges' volume).
+    Measured from the start cylinder toward square (reports/sculpt/NOTES.md, "Squeezes to the target's
+    width"): such a squeeze leaves 0.79 of the start CD on the simulated clay, and the model ranks it
+    above cem-rim's own first picks, which left 0.88-0.94. Per direction (EXTENT_YAWS of them, from a
+    random offset), the closing axis u: the extent of the clay and of the target along u (1st to 99th
+    percentile of the points' projections, so a few stray points of an observed cloud do not count). Where
+    the clay is wider than the target by more than EXTENT_MARGIN, a grasp may close along u to the target's
+    width (x U(0.9, 1.05)), centred on the middle of the target's extent along u (+- 2 mm) and on the clay's
+    centroid across it (+- 3 mm), fingertips at the stage (+ U(0, 6) mm). Directions are drawn in proportion
+    to that excess width, so a square's sides are squeezed more often than its diagonals; where the clay
+    fits the target's widths everywhere (a target larger than the clay), random shooting's draws stand in."""
+    s2, t2 = np.asarray(state, np.float64)[:, :2], np.asarray(target, np.float64)[:, :2]
+    yaw = np.radians(rng.uniform(0, 180) + np.arange(EXTENT_YAWS) * 180.0 / EXTENT_YAWS)
+    axes = np.stack([np.cos(yaw), np.sin(yaw)], 1)                        # (Y, 2) closing axes
+    (s_lo, s_hi), (t_lo, t_hi) = (np.percentile(p @ axes.T, [1, 99], axis=0) for p in (s2, t2))
+    excess = np.clip((s_hi - s_lo) - (t_hi - t_lo) - EXTENT_MARGIN, 0, None)
+    out = random_shooting(rng, n)
+    if not excess.any():
+        return clip_actions(out)
+    k = rng.choice(EXTENT_YAWS, size=n, p=excess / excess.sum())
+    along = (t_lo[k] + t_hi[k]) / 2 + rng.normal(0, 0.002, n)
+    across_axes = np.stack([-axes[k, 1], axes[k, 0]], 1)
+    across = (s2.mean(0) @ across_axes.T) + rng.normal(0, 0.003, n)
+    out[:, :2] = along[:, None] * axes[k] + across[:, None] * across_axes
+    out[:, 2] = STAGE_TOP + 0.001 + rng.uniform(0, 0.006, n)
+    out[:, 3] = np.degrees(yaw[k])
+    out[:, 4] = (t_hi[k] - t_lo[k]) * rng.uniform(0.9, 1.05, n)
     return clip_actions(out)
