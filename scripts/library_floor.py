@@ -5,7 +5,7 @@ particles are laid on a lattice of the clay's own spacing filling the target's p
 targets.py, shape_spec), the same count as the start cylinder's, and the four cameras and fusion observe
 it as they observe any clay (sculptbot/apps/local_cell.py; fast clay, as reports/sculpt). Printed per
 target, mean over `ROUNDS` capture rounds: the observed CD of the perfect solid to the target over the
-observed start cylinder's (the least final / start CD any planner can report), its silhouette IoU and
+observed start cylinder's (what a perfect sculpture reports as final / start CD), its silhouette IoU and
 height error (sculptbot/interfaces/shape_metrics.py). The particles are placed, not simulated: nothing
 settles, so this is the shape exactly, seen through the cameras' noise and fusion's cleaning.
 
@@ -21,7 +21,7 @@ from sculptbot.apps.local_cell import LocalCell
 from sculptbot.interfaces import ClayState
 from sculptbot.interfaces.chamfer import chamfer_scaled
 from sculptbot.interfaces.shape_metrics import shape_scores
-from services.planner.targets import STAGE_CENTRE, STAGE_TOP, load_target, polygon_area_centroid, shape_spec
+from services.planner.targets import STAGE_CENTRE, STAGE_TOP, load_target, shape_spec
 from services.world.clay import FIDELITIES
 
 LIBRARY = ("X", "T", "square", "line", "cylinder", "triangle")
@@ -52,8 +52,7 @@ def solid_particles(name: str, n: int, spacing: float, rng: np.random.Generator)
     else:
         extra = pts[rng.choice(len(pts), n - len(pts))] + rng.uniform(-spacing / 4, spacing / 4, (n - len(pts), 3))
         pts = np.concatenate([pts, extra])
-    _, centroid = polygon_area_centroid(poly)
-    return pts + [STAGE_CENTRE[0] - centroid[0], STAGE_CENTRE[1] - centroid[1], STAGE_TOP]
+    return pts + [STAGE_CENTRE[0], STAGE_CENTRE[1], STAGE_TOP]     # shape_spec's footprints are centred
 
 
 def main(targets=LIBRARY, fidelity: str = "fast") -> dict[str, dict]:

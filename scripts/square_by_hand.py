@@ -3,7 +3,7 @@ cylinder (6 cm across) toward the square (4.9 cm wide, services/planner/targets.
 simulated cell (fast clay, as reports/sculpt; sculptbot/apps/local_cell.py):
 
 1. The first grasp: a squeeze through the stage centre along a side (yaw 0), fingertips at the stage,
-   closing to 4.6 or 4.9 cm, the same at 1.2 and 1.7 cm above the stage, and the first grasps `cem-rim` chose
+   closing to 4.6 or 4.9 cm, the same 12.5 and 17.5 mm above the stage, and the first grasps `cem-rim` chose
    toward square in reports/sculpt (the width-128 model, seeds 0-2). Each is scored by that model from the
    observed start (predicted CD over the no-contact baseline, from 3 turned views as cem-rim re-scores)
    and simulated from the start (observed CD over the observed start's).
@@ -36,22 +36,23 @@ def squeeze(yaw: float, d: float, lift: float = 0.001) -> list[float]:
     return clip_actions([[STAGE_CENTER[0], STAGE_CENTER[1], STAGE_TOP + lift, yaw, d]])[0].tolist()
 
 
-def first_picks() -> list[list[float]]:
-    picks = []
+def first_picks() -> list[tuple[int, list[float]]]:
+    """(seed, first action) of cem-rim's square runs in reports/sculpt."""
+    picks = {}
     if os.path.exists(RUNS):
         for line in open(RUNS):
             r = json.loads(line)
             if r["method"] == METHOD and r["target"] == "square" and r["steps"]:
-                picks.append(r["steps"][0]["action"])
-    return picks
+                picks[r["seed"]] = r["steps"][0]["action"]
+    return sorted(picks.items())
 
 
 def main() -> None:
     target = load_target("square")
     firsts = [("centred squeeze, yaw 0, to 4.6 cm", squeeze(0, 0.046)), ("the same to 4.9 cm", squeeze(0, 0.049)),
-              ("to 4.6 cm, fingertips 1.2 cm up", squeeze(0, 0.046, 0.0125)),
-              ("to 4.6 cm, fingertips 1.7 cm up", squeeze(0, 0.046, 0.0175))]
-    firsts += [(f"cem-rim's first pick, seed {i}", a) for i, a in enumerate(first_picks())]
+              ("to 4.6 cm, fingertips 12.5 mm up", squeeze(0, 0.046, 0.0125)),
+              ("to 4.6 cm, fingertips 17.5 mm up", squeeze(0, 0.046, 0.0175))]
+    firsts += [(f"cem-rim's first pick, seed {seed}", a) for seed, a in first_picks()]
     with LocalCell(weights={"w128": WEIGHTS}, fidelity="fast") as cell:
         cell.reset()
         start = cell.observe()[0].points

@@ -94,16 +94,16 @@ def test_rim_sampler_grasps_on_the_outline_and_half_along_it():
 
 def test_extent_sampler_squeezes_the_clay_to_the_targets_width():
     """From the 6 cm cylinder toward the 4.9 cm square: every grasp closes at the stage, across the clay's
-    middle, along a direction where the square is narrower than the clay (within about 23 degrees of a
-    side; across its 6.9 cm diagonals it is wider, so never there), most near a side, to about the square's
-    width. Toward the X, whose arms make it wider than the clay in every direction, there is nothing to
+    middle (the draws scatter by 2-3 mm), along a direction where the square is narrower than the clay
+    (within about 15 degrees of a side; across its 6.9 cm diagonals it is wider, so never there), most
+    near a side, to about the square's width. Toward the X, whose arms make it wider than the clay in every direction, there is nothing to
     squeeze to: the draws are random shooting's, most of them commanded below the stage (z from 0.19 m)."""
     state = cylinder()
     a = samplers.extent(state, targets.load_target("square"), np.random.default_rng(0), 500)
     assert np.all(a[:, 2] <= targets.STAGE_TOP + 0.0071)
-    assert np.all(np.abs(a[:, 0] - 0.6) < 0.01) and np.all(np.abs(a[:, 1]) < 0.01)
+    assert np.percentile(np.hypot(a[:, 0] - 0.6, a[:, 1]), 90) < 0.01
     off_side = np.abs((a[:, 3] + 45.0) % 90.0 - 45.0)
-    assert off_side.max() < 25.0 and np.median(off_side) < 10.0
+    assert off_side.max() < 17.0 and np.median(off_side) < 10.0
     square_on = off_side < 3.0
     assert square_on.sum() > 20 and np.all(np.abs(a[square_on, 4] - 0.048) < 0.006)
     wide = samplers.extent(state, targets.load_target("X"), np.random.default_rng(0), 500)

@@ -285,7 +285,9 @@ class CEMRimPlanner(CEMPlanner):
        together (one no-contact baseline for all, so the stop rule still compares like with like). Most
        episodes stopped where no re-scored candidate was predicted below the baseline at all
        (reports/cem-rim-stop2/NOTES.md); a second draw asks whether that was the draw or the state. It was
-       the state: 1 by default (reports/cem-rim-looks2/NOTES.md: no second look found a grasp).
+       the state: 1 by default (reports/cem-rim-looks2/NOTES.md: no second look found a grasp). Looks need
+       the re-scoring (rerank > 0), and judge by the planner's own margin (not the service's
+       min_improvement, 0 unless configured).
     5. `extent` > 0: that many of the first population are squeezes to the target's width (samplers.extent),
        which the other proposals all but never draw. 0 by default: at 100 the square comes out in 2 grasps
        at 0.51 of the start CD (0.57 in 6.7 without), and no mean moves (reports/cem-rim-extent/NOTES.md)."""
@@ -301,8 +303,8 @@ class CEMRimPlanner(CEMPlanner):
             raise ValueError(f"planner 'cem-rim': looks must be in 1..4, got {o['looks']}")
         if not 0 <= o["rim"] <= int(o["initial"]):
             raise ValueError(f"planner 'cem-rim': rim must be in 0..initial ({o['initial']}), got {o['rim']}")
-        if not 0 <= o["extent"] <= MAX_SAMPLES:   # of `initial`, at most what geometric and rim leave is drawn
-            raise ValueError(f"planner 'cem-rim': extent must be in 0..{MAX_SAMPLES}, got {o['extent']}")
+        if not 0 <= o["extent"] <= int(o["initial"]):   # of `initial`, at most what geometric and rim leave
+            raise ValueError(f"planner 'cem-rim': extent must be in 0..initial ({o['initial']}), got {o['extent']}")
         if not 0 <= o["rerank"] <= int(o["samples"]):
             raise ValueError(f"planner 'cem-rim': rerank must be in 0..samples ({o['samples']}), got {o['rerank']}")
         if not 1 <= o["views"] <= 16:   # ScoreRequest carries at most 16 views
