@@ -8,7 +8,8 @@ straightforward pipeline (the reference approximator, every decoded point, geome
 full target); at 2500 it (and the service at 2048 points) is timed on 250 actions and scaled by 10 (labelled). A per-stage breakdown at 2500
 shows where the time goes, with the all-pairs CD of an untiled block (the previous cd_to_target) as the CD's
 own baseline, one step each of the `cem` and `cem-rim` planners through the planner service, and a cem-rim step
-on each model the best planner was measured with (PLANNING_MODELS) against the default's. Targets (issue 11): <= 0.3 s
+on each model the best planner was measured with (PLANNING_MODELS), on one thread and on launch/sim.yaml's two,
+against the default's. Targets (issue 11): <= 0.3 s
 for 35; for 2500, <= 1.0 s at the 512-point CD and <= 5 s at 2048 points; a cem (or cem-rim) step <= 3 s.
 """
 from __future__ import annotations
@@ -201,25 +202,31 @@ PLANNING_MODELS = ("dynamics_rim_w96.pt", "dynamics_rim_w128.pt")
 
 
 def planning_models_section(default: str, threads: int, state: np.ndarray, target: np.ndarray) -> list[str]:
-    """One cem-rim step on each of PLANNING_MODELS, the model service with `threads` (the cell's setting:
-    launch/sim.yaml leaves the default, 1); baseline in the same run: `default`, measured first and again
-    last, the ratio against their mean, so that a change of the machine's load shows."""
+    """One cem-rim step on each of PLANNING_MODELS, the model service with `threads`, and again with
+    `threads: 2`, launch/sim.yaml's setting (while the planner searches, the world and the cameras wait for
+    its reply, so the model may take both cores); baseline in the same run: `default` with `threads`,
+    measured first and again last, the ratio against their mean, so that a change of the machine's load
+    shows."""
     from services.model.service import ModelService
-    names = (default, *PLANNING_MODELS, default)
-    seconds, params = [], []
-    for name in names:
-        svc = ModelService(ModelService.Config(weights=name, threads=threads))
-        seconds.append(planning_step(svc, state, target, "cem-rim")[0])
-        params.append(sum(p.numel() for p in svc.model.predictor.parameters()))
+
+    def step(name, n):
+        svc = ModelService(ModelService.Config(weights=name, threads=n))
+        seconds = planning_step(svc, state, target, "cem-rim")[0]
         svc.stop(None)
-    base = (seconds[0] + seconds[-1]) / 2
-    rows = [f"| `{os.path.basename(name)}` | {n / 1e3:.0f} k | {t:.2f} s | x{t / base:.2f} | {TARGET_CEM} s: "
-            f"{'meets' if t <= TARGET_CEM else 'MISSES'} |" for name, n, t in zip(names, params, seconds)][1:-1]
-    return [f"One `cem-rim` step per model, the model service with `threads: {threads}` (baseline: "
-            f"`{os.path.basename(default)}`, {params[0] / 1e3:.0f} k predictor parameters, {seconds[0]:.2f} s "
-            f"before and {seconds[-1]:.2f} s after):", "",
-            "| model | predictor parameters | cem-rim step | against the baseline | target |", "|---|---|---|---|---|",
-            *rows, ""]
+        return seconds, sum(p.numel() for p in svc.model.predictor.parameters())
+    first = step(default, threads)
+    rows = [(name, *step(name, threads), step(name, 2)[0]) for name in PLANNING_MODELS]
+    last = step(default, threads)
+    base = (first[0] + last[0]) / 2
+
+    def cell(t):
+        return f"{t:.2f} s | x{t / base:.2f}"
+    return [f"One `cem-rim` step per model (baseline: `{os.path.basename(default)}`, {first[1] / 1e3:.0f} k predictor "
+            f"parameters, the service with `threads: {threads}`, {first[0]:.2f} s before and {last[0]:.2f} s after):", "",
+            f"| model | predictor parameters | `threads: {threads}` | against the baseline | `threads: 2` "
+            "(launch/sim.yaml) | against the baseline | target, at `threads: 2` |", "|---|---|---|---|---|---|---|",
+            *[f"| `{os.path.basename(name)}` | {n / 1e3:.0f} k | {cell(t1)} | {cell(t2)} | {TARGET_CEM} s: "
+              f"{'meets' if t2 <= TARGET_CEM else 'MISSES'} |" for name, t1, n, t2 in rows], ""]
 
 
 def gpu_section(args, state: np.ndarray, target: np.ndarray, cpu_seconds: dict[int, float]) -> list[str]:

@@ -28,6 +28,9 @@ services:
     kind: model
     # The model the best learned planner (cem-rim) was measured best with: width 128, trained on 2,000 random
     # and 400 rim grasps (services/model/MODEL_CARD_dynamics.md; reports/sculpt/NOTES.md, "A sharper model").
-    config: {weights: dynamics_rim_w128.pt}
+    # threads: 2: while the planner searches, the world and the cameras wait for it, so the model takes both
+    # cores: a cem-rim step in this cell 2.6-3.1 s instead of 3.1-4.3 s (BENCHMARKS.md, "Planning in the
+    # running simulated cell").
+    config: {weights: dynamics_rim_w128.pt, threads: 2}
   - name: planner
     kind: planner
