@@ -1,9 +1,17 @@
-"""Benchmarks, one `bench_*.py` module each (run them all with `python -m benchmarks`), and the two
+"""Benchmarks, one `bench_*.py` module each (run them all with `python -m benchmarks`), and the
 helpers several of them share."""
 from __future__ import annotations
 
+import socket
 import subprocess
 import time
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def best_time(fn, repeats: int) -> float:

@@ -25,7 +25,6 @@ import argparse
 import contextlib
 import json
 import os
-import socket
 import statistics
 import subprocess
 import sys
@@ -36,7 +35,7 @@ from importlib.metadata import version
 import numpy as np
 import zenoh
 
-from benchmarks import stop_child
+from benchmarks import free_port, stop_child
 from sculptbot.runtime.bus import Bus, BusConfig, encoding_of, new_header
 from sculptbot.runtime.messages import Header, decode, encode, encode_into
 from sculptbot.interfaces import CameraFrame, CameraIntrinsics, Numbers, PointCloud
@@ -277,12 +276,6 @@ def measure(args) -> str:
             rows.append((label, len(raw), lat, runs, codec_us(msg, raw)))
             print(f"bench_bus: {label} done", file=sys.stderr, flush=True)
     return report(args, rows, time.monotonic() - t_start, (load0, os.getloadavg()[0]))
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def report(args, rows, seconds: float, load: tuple[float, float]) -> str:

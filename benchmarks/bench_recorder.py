@@ -15,7 +15,6 @@ import argparse
 import json
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -25,7 +24,7 @@ from importlib.metadata import version
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
-from benchmarks import stop_child
+from benchmarks import free_port, stop_child
 from sculptbot.runtime.bus import Bus, BusConfig
 from sculptbot.runtime.messages import Header, encode
 from sculptbot.runtime.recorder import Recorder
@@ -73,12 +72,6 @@ def publish(endpoint: str) -> int:
 
 
 # ------------------------------------------------------------------------------------------ measuring side
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
 
 def raw_writer_mbps(payload: bytes, directory: str, seconds: float = 3.0) -> float:
     """The mcap library alone: same layout (chunked, uncompressed), same payloads, a flush every 0.5 s."""

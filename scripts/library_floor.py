@@ -17,20 +17,15 @@ import sys
 
 import numpy as np
 
+from sculptbot.apps.commands.eval_sculpt_setup import LIBRARY
 from sculptbot.apps.local_cell import LocalCell
 from sculptbot.interfaces import ClayState
 from sculptbot.interfaces.chamfer import chamfer_scaled
 from sculptbot.interfaces.shape_metrics import shape_scores
-from services.planner.targets import STAGE_CENTRE, STAGE_TOP, load_target, shape_spec
+from services.planner.targets import STAGE_CENTRE, STAGE_TOP, inside_polygon, load_target, shape_spec
 from services.world.clay import FIDELITIES
 
-LIBRARY = ("X", "T", "square", "line", "cylinder", "triangle")
 ROUNDS = 3
-
-
-def _inside(poly: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    from matplotlib.path import Path
-    return Path(poly).contains_points(xy)
 
 
 def solid_particles(name: str, n: int, spacing: float, rng: np.random.Generator) -> np.ndarray:
@@ -43,7 +38,7 @@ def solid_particles(name: str, n: int, spacing: float, rng: np.random.Generator)
     g = np.arange(-half, half, spacing) + spacing / 2
     gx, gy = np.meshgrid(g, g, indexing="ij")
     xy = np.column_stack([gx.ravel(), gy.ravel()])
-    xy = xy[_inside(poly, xy)]
+    xy = xy[inside_polygon(poly, xy)]
     layers = max(1, round(height / spacing))
     z = (np.arange(layers) + 0.5) * height / layers
     pts = np.concatenate([np.column_stack([xy, np.full(len(xy), zi)]) for zi in z])

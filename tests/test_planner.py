@@ -96,8 +96,9 @@ def test_extent_sampler_squeezes_the_clay_to_the_targets_width():
     """From the 6 cm cylinder toward the 4.9 cm square: every grasp closes at the stage, across the clay's
     middle (the draws scatter by 2-3 mm), along a direction where the square is narrower than the clay
     (within about 15 degrees of a side; across its 6.9 cm diagonals it is wider, so never there), most
-    near a side, to about the square's width. Toward the X, whose arms make it wider than the clay in every direction, there is nothing to
-    squeeze to: the draws are random shooting's, most of them commanded below the stage (z from 0.19 m)."""
+    near a side, to about the square's width. Toward the X, whose arms make it wider than the clay in every
+    direction, there is nothing to squeeze to: the draws are random shooting's, most of them commanded below
+    the stage (z from 0.19 m)."""
     state = cylinder()
     a = samplers.extent(state, targets.load_target("square"), np.random.default_rng(0), 500)
     assert np.all(a[:, 2] <= targets.STAGE_TOP + 0.0071)

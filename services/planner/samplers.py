@@ -3,9 +3,8 @@
 The paper's three (docs/NOTES.md §1): its geometric sampler (Algorithm 1), the authors' deployed-code
 variant of it (without its double degree conversion), and random shooting; and two of our own for the
 planners of our own: `rim` (grasps on the clay's outline) and `extent` (squeezes to the target's width).
-Every one takes its randomness
-from the `rng` it is given (k-means gets an integer random_state drawn from it), never from global state,
-and every output is clipped into the paper's ranges.
+Every one takes its randomness from the `rng` it is given (k-means gets an integer random_state drawn from
+it), never from global state, and every output is clipped into the paper's ranges.
 """
 from __future__ import annotations
 
@@ -148,15 +147,16 @@ def extent(state: np.ndarray, target: np.ndarray, rng: np.random.Generator, n: i
     propose (a centred squeeze at the stage, yaw and width matched, is about 4e-4 of the ranges' volume).
     Measured from the start cylinder toward square (reports/sculpt/NOTES.md, "Squeezes to the target's
     width"): such a squeeze leaves 0.79 of the start CD on the simulated clay, where cem-rim's own first
-    picks left 0.88-0.94, and closing a little narrower (4.6 cm) the model ranks it above those picks. Per direction (EXTENT_YAWS of them, from a
-    random offset), the closing axis u: the extent of the clay and of the target along u (1st to 99th
-    percentile of the points' projections, so a few stray points of an observed cloud do not count). Where
-    the clay is wider than the target by more than EXTENT_MARGIN, a grasp may close along u to the target's
-    width (x U(0.9, 1.05)), centred on the middle of the target's extent along u (+- 2 mm) and on the clay's
-    centroid across it (+- 3 mm), fingertips 1-7 mm above the stage. Directions are drawn in proportion to
-    that excess width (a square is squeezed near its sides, most often square on, never across its
-    diagonals, where it is wider than the disc); where the clay
-    fits the target's widths everywhere (a target larger than the clay), random shooting's draws stand in."""
+    picks left 0.88-0.94, and closing a little narrower (4.6 cm) the model ranks it above those picks.
+
+    Per direction (EXTENT_YAWS of them, from a random offset), the closing axis u: the extent of the clay
+    and of the target along u (1st to 99th percentile of the points' projections, so a few stray points of
+    an observed cloud do not count). Where the clay is wider than the target by more than EXTENT_MARGIN, a
+    grasp may close along u to the target's width (x U(0.9, 1.05)), centred on the middle of the target's
+    extent along u (+- 2 mm) and on the clay's centroid across it (+- 3 mm), fingertips 1-7 mm above the
+    stage. Directions are drawn in proportion to that excess width (a square is squeezed near its sides,
+    most often square on, never across its diagonals, where it is wider than the disc); where the clay fits
+    the target's widths everywhere (a target larger than the clay), random shooting's draws stand in."""
     s2, t2 = np.asarray(state, np.float64)[:, :2], np.asarray(target, np.float64)[:, :2]
     yaw = np.radians(rng.uniform(0, 180) + np.arange(EXTENT_YAWS) * 180.0 / EXTENT_YAWS)
     axes = np.stack([np.cos(yaw), np.sin(yaw)], 1)                        # (Y, 2) closing axes

@@ -69,7 +69,7 @@ def _sample_triangles(tris: np.ndarray, n: int, rng: np.random.Generator) -> np.
     return t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
 
 
-def _inside(poly: np.ndarray, pts: np.ndarray) -> np.ndarray:
+def inside_polygon(poly: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """Even-odd rule point-in-polygon, vectorised over points and edges."""
     x, y = pts[:, 0:1], pts[:, 1:2]
     x0, y0 = poly[:, 0], poly[:, 1]
@@ -83,7 +83,7 @@ def _sample_in_polygon(poly: np.ndarray, n: int, rng: np.random.Generator) -> np
     out = np.empty((0, 2))
     while len(out) < n:  # rejection from the bounding box
         cand = lo + rng.random((2 * n, 2)) * (hi - lo)
-        out = np.vstack([out, cand[_inside(poly, cand)]])
+        out = np.vstack([out, cand[inside_polygon(poly, cand)]])
     return out[:n]
 
 
