@@ -47,6 +47,33 @@ def test_rim_sampler_records_grasps_on_the_observed_outline(tmp_path):
         main(["collect", "random", "--in-process", "--sampler", "edge", "--out", str(tmp_path / "x.npz")])
 
 
+def test_extent_sampler_records_full_height_squeezes_toward_a_turned_library_footprint(tmp_path):
+    """--sampler extent: each trajectory squeezes toward one library footprint turned and shrunk at random
+    (collect.squeeze_target); its recorded grasps are requested with the fingertips 1-7 mm above the stage,
+    centred near the stage centre, where uniform grasps are requested at any height (most of them below the
+    stage, executed at stage top + 1 mm) anywhere in the ranges. Once the clay fits the footprint's widths everywhere, random shooting's draws
+    stand in (samplers.extent)."""
+    from sculptbot.apps.commands.collect import squeeze_target
+    from services.planner.targets import STAGE_CENTRE, STAGE_TOP, library_names, load_target
+    turned = squeeze_target(np.random.default_rng([4, 0]))
+    radii = np.hypot(*(turned[:, :2] - STAGE_CENTRE).T)
+    shapes = [np.hypot(*(load_target(n)[:, :2] - STAGE_CENTRE).T) for n in library_names()]
+    scales = [np.median(radii / np.maximum(r, 1e-9)) for r in shapes]
+    assert any(np.allclose(radii, k * r, atol=1e-5) and 0.5 <= k <= 0.8 for k, r in zip(scales, shapes))
+    assert np.allclose(turned[:, 2], load_target(library_names()[int(np.argmin(
+        [np.abs(radii - k * r).max() for k, r in zip(scales, shapes)]))])[:, 2])   # heights kept
+    out = tmp_path / "extent.npz"
+    assert main(["collect", "random", "--in-process", "--trajectories", "1", "--grasps", "4", "--sampler",
+                 "extent", "--seed", "4", "--out", str(out), "--no-progress"]) == 0
+    data = ds.load(out)
+    assert len(data) == 4 and ds.actions_in_range(data.actions).all()
+    with np.load(out) as z:
+        requested = z["requested"]
+    squeeze = (requested[:, 2] >= STAGE_TOP + 0.001 - 1e-9) & (requested[:, 2] <= STAGE_TOP + 0.007 + 1e-9)
+    assert squeeze[0] and squeeze.sum() >= 2, requested     # the start cylinder is wider than the footprint
+    assert (np.hypot(*(requested[squeeze, :2] - STAGE_CENTRE).T) < 0.02).all(), requested
+
+
 def test_on_policy_data_from_the_learned_planner_aggregates_with_another_dataset(tmp_path):
     """DAgger-style: `collect demo --planner NAME --weights MODEL` runs the learned planner itself (its stop
     rule with --stop), numbering trajectories after another dataset's; `dataset.load("A,B")` trains on both."""

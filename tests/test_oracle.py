@@ -53,6 +53,22 @@ def test_oracle_rim_adds_outline_grasps_to_the_pool():
         oracle.resolve_options({"rim": 9000})
 
 
+def test_oracle_extent_adds_squeezes_to_the_target_width_to_the_pool():
+    oracle = load_planner("oracle-extent")
+    assert oracle.scorer == "world/score" and oracle.prefilter == "model/score"
+    assert oracle.resolve_options(None)["extent"] == 300 and oracle.resolve_options(None)["rim"] == 1000
+    options = oracle.resolve_options({"samples": 4, "geometric": 3, "rim": 2, "extent": 5})
+    state, target = load_target("cylinder"), load_target("square")
+    a = oracle.propose(state, target, np.random.default_rng(3), options)
+    rng = np.random.default_rng(3)
+    np.testing.assert_array_equal(a[:3], samplers.geometric(state, target, rng, 3))
+    np.testing.assert_array_equal(a[3:5], samplers.rim(state, rng, 2))
+    np.testing.assert_array_equal(a[5:10], samplers.extent(state, target, rng, 5))
+    np.testing.assert_array_equal(a[10:], samplers.random_shooting(rng, 4))
+    with pytest.raises(ValueError, match="at most 10000"):
+        oracle.resolve_options({"extent": 7000})
+
+
 def test_world_score_is_what_executing_the_action_gives_and_leaves_the_clay_alone(world):
     assert world.query("reset", WorldReset()).ok
     target = load_target("line")
@@ -201,6 +217,15 @@ def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
               "--out", str(tmp_path / "seq.npz")])
     with pytest.raises(SystemExit, match="no weights for nothing"):
         main(["eval", "sculpt", "--methods", "geometric/nothing", "--max-grasps", "1", "--report", str(report)])
+
+
+def test_an_oracle_method_names_the_model_that_shortlists_for_it():
+    from sculptbot.apps.commands.eval_sculpt import parse_method
+    assert parse_method("oracle") == ("oracle", "random-data")
+    assert parse_method("oracle-extent/random2k-rim-w128") == ("oracle-extent", "random2k-rim-w128")
+    assert parse_method("cem-rim/random2k-rim-w128") == ("cem-rim", "random2k-rim-w128")
+    with pytest.raises(ValueError, match="expected PLANNER/DATA"):
+        parse_method("cem")
 
 
 def test_sequence_demonstrations_jitter_within_the_action_ranges():

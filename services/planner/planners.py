@@ -169,8 +169,8 @@ class OraclePlanner(Planner):
     prefilter = "model/score"  # ranks the candidates first when options["keep"] > 0
 
     def propose(self, state, target, rng, options):
-        n = int(options["geometric"]) + int(options.get("rim", 0)) + int(options["samples"])
-        return _proposals(state, target, rng, options, n)   # Algorithm 1's, outline grasps, `samples` random
+        n = int(options["geometric"]) + int(options.get("rim", 0)) + int(options.get("extent", 0)) + int(options["samples"])
+        return _proposals(state, target, rng, options, n)   # Algorithm 1's, outline grasps, squeezes, `samples` random
 
 
 class OracleRimPlanner(OraclePlanner):
@@ -184,6 +184,22 @@ class OracleRimPlanner(OraclePlanner):
         o = coerce_options(self.name, super().resolve_options(options), {"rim": int})
         if not 0 <= o["rim"] or o["rim"] + int(o["samples"]) + int(o["geometric"]) > MAX_SAMPLES:
             raise ValueError(f"planner 'oracle-rim': rim must be >= 0, with samples and geometric at most {MAX_SAMPLES}")
+        return o
+
+
+class OracleExtentPlanner(OracleRimPlanner):
+    """oracle-rim with `extent` (300) more candidates squeezing the clay to the target's widths
+    (samplers.extent): the full-height squeezes that square a disc or narrow it into a bar, which the
+    learned models under-rank (reports/sculpt/NOTES.md, "Squeezes to the target's width"); the world, not
+    the model, then judges the shortlist."""
+    name = "oracle-extent"
+    defaults = {**OracleRimPlanner.defaults, "extent": 300}
+
+    def resolve_options(self, options):
+        o = coerce_options(self.name, super().resolve_options(options), {"extent": int})
+        if not 0 <= o["extent"] or o["extent"] + o["rim"] + int(o["samples"]) + int(o["geometric"]) > MAX_SAMPLES:
+            raise ValueError(f"planner 'oracle-extent': extent must be >= 0, with rim, samples and geometric at "
+                             f"most {MAX_SAMPLES}")
         return o
 
 
@@ -407,7 +423,8 @@ class HorizonPlanner(NoiseAwareStop, Planner):
         return (top, gains), scored
 
 
-BUILTINS = {p.name: p for p in (GeometricPlanner, GeometricHandPlanner, GeometricRangesPlanner, GeometricCodePlanner, RandomPlanner, OraclePlanner, OracleRimPlanner, CEMPlanner,
+BUILTINS = {p.name: p for p in (GeometricPlanner, GeometricHandPlanner, GeometricRangesPlanner, GeometricCodePlanner, RandomPlanner, OraclePlanner, OracleRimPlanner, OracleExtentPlanner,
+                                CEMPlanner,
                                 CEMRimPlanner, HorizonPlanner)}
 
 

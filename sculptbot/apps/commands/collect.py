@@ -2,7 +2,8 @@
 
 Per trajectory: the world resets to the start cylinder, the cell observes (capture round -> fusion's clay
 cloud), then `--grasps` times: a uniformly random grasp in the paper's ranges (or, with `--sampler rim`, one
-on the observed clay's outline) through the arm, observe again. Every transition (cloud before,
+on the observed clay's outline; with `--sampler extent`, a full-height squeeze of the observed clay toward
+the trajectory's own target footprint) through the arm, observe again. Every transition (cloud before,
 executed action, cloud after, and in simulation the true surfaces) goes to the dataset file, rewritten
 atomically after each finished trajectory: an interrupted collection resumes with the first unfinished
 trajectory. A recorder logs the conversation (clouds, grasps, world commands; camera frames with
@@ -70,7 +71,9 @@ def register(sub) -> None:
     r.add_argument("--sampler", choices=SAMPLERS, default="uniform",
                    help="where the recorded grasps come from: uniform in the action ranges (the paper's random "
                         "data), or rim: on the observed clay's outline (services/planner/samplers.py, the grasps "
-                        "cem-rim proposes); warm-up grasps stay uniform")
+                        "cem-rim proposes), or extent: full-height squeezes to the widths of a library footprint "
+                        "turned and shrunk at random, one per trajectory (samplers.extent); warm-up grasps stay "
+                        "uniform")
     r.add_argument("--first-trajectory", type=int, default=0,
                    help="with --in-process: collect trajectories first..trajectories-1 only (another process "
                         "may do the others into the same sharded folder, on whole shards)")
@@ -80,14 +83,37 @@ def register(sub) -> None:
     register_demo(csub)
 
 
-SAMPLERS = ("uniform", "rim")
+SAMPLERS = ("uniform", "rim", "extent")
 
 
-def sample_action(rng: np.random.Generator, cloud=None, sampler: str = "uniform") -> np.ndarray:
-    """One grasp: uniform in the action ranges, or (sampler "rim") on the outline of the observed cloud."""
+SQUEEZE_SCALE = (0.5, 0.8)   # footprint scales: the library's narrowest widths run 2.6-7.1 cm, the start's 6.2
+
+
+def squeeze_target(rng: np.random.Generator) -> np.ndarray:
+    """The footprint `--sampler extent` squeezes toward for one trajectory: a library shape (any of them,
+    services/planner/targets.py) turned about the stage centre by a uniform yaw and shrunk across by a
+    uniform factor in SQUEEZE_SCALE, so the squeezes close along every direction and to widths of 1.3-5.7 cm,
+    not only toward the evaluated targets as placed; every shrunk footprint is narrower than the start
+    cylinder along some direction. Unshrunk, five of the eight footprints (X, T, triangle,
+    cone, pyramid) are at least as wide as the start cylinder in every direction, and samplers.extent would
+    fall back to uniform draws from the first grasp."""
+    from services.planner.targets import STAGE_CENTRE, library_names, load_target
+    pts = load_target(library_names()[rng.integers(len(library_names()))]).astype(np.float64)
+    yaw, scale = rng.uniform(-np.pi, np.pi), rng.uniform(*SQUEEZE_SCALE)
+    turn = scale * np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+    pts[:, :2] = (pts[:, :2] - STAGE_CENTRE) @ turn.T + STAGE_CENTRE
+    return pts.astype(np.float32)
+
+
+def sample_action(rng: np.random.Generator, cloud=None, sampler: str = "uniform", target=None) -> np.ndarray:
+    """One grasp: uniform in the action ranges, or (sampler "rim") on the outline of the observed cloud, or
+    (sampler "extent") a squeeze of the observed cloud toward `target`'s widths."""
     if sampler == "rim":
         from services.planner.samplers import rim
         return rim(np.asarray(cloud.points, np.float32), rng, 1)[0]
+    if sampler == "extent":
+        from services.planner.samplers import extent
+        return extent(np.asarray(cloud.points, np.float32), target, rng, 1)[0]
     return rng.uniform(ACTION_LOW, ACTION_HIGH)
 
 
@@ -96,6 +122,7 @@ def collect_trajectory(cell, traj: int, grasps: int, seed: int, on_grasp=None, w
     """Reset, `warmup` unrecorded random grasps, observe, then `grasps` grasps from `sampler` each followed
     by an observation."""
     rng = np.random.default_rng([seed, traj])
+    target = squeeze_target(rng) if sampler == "extent" else None
     cell.reset()
     for _ in range(warmup):
         result = cell.grasp(sample_action(rng))
@@ -105,7 +132,7 @@ def collect_trajectory(cell, traj: int, grasps: int, seed: int, on_grasp=None, w
     gt = cell.ground_truth(surface_points=2048, seed=0).surface
     out = []
     for step in range(grasps):
-        requested = sample_action(rng, cloud, sampler)
+        requested = sample_action(rng, cloud, sampler, target)
         result = cell.grasp(requested)
         if not result.ok:
             raise RuntimeError(f"trajectory {traj} grasp {step}: the arm reported {result.error}")

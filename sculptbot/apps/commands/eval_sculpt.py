@@ -5,7 +5,8 @@ same loop as `sculptbot sculpt`), run on in-process simulated cells (sculptbot/a
 cameras, fusion, model and planner services of the simulated system, without the arm), spread over
 --workers processes, each its own world. A method is PLANNER/DATA (the planner with the dynamics model
 trained on that data: the names of eval_sculpt_setup.WEIGHTS, or NAME=PATH by --weights) or "oracle" /
-"oracle-rim" (the random-data model shortlists, the simulated world itself scores the shortlist). Each
+"oracle-rim" / "oracle-extent" (the random-data model, or ORACLE/DATA's, shortlists; the simulated world
+itself scores the shortlist). Each
 finished run is appended to runs.jsonl in the report folder, so an interrupted evaluation resumes with the
 runs it lacks and the report can be rebuilt at any point (--report-only).
 """
@@ -36,7 +37,7 @@ def register_sculpt(esub) -> None:
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument("--max-grasps", type=int, default=16)
     p.add_argument("--oracle-keep", type=int, default=5,
-                   help="candidates the oracle simulates per step (the random-data model's best of 2535)")
+                   help="candidates the oracle simulates per step (the shortlisting model's best of its pool)")
     add_episode_args(p)
     p.add_argument("--workers", type=int, default=1, help="simulated cells in parallel (one process each)")
     p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
@@ -54,12 +55,14 @@ def register_sculpt(esub) -> None:
 
 
 def parse_method(method: str) -> tuple[str, str]:
-    """(planner, data of the model that scores or, for the oracle, shortlists its candidates)."""
-    if method in ORACLES:
-        return method, "random-data"
+    """(planner, data of the model that scores or, for an oracle, shortlists its candidates: random-data
+    unless the method names one, as in oracle-extent/random2k-rim-w128)."""
     planner, _, data = method.partition("/")
+    if planner in ORACLES:
+        return planner, data or "random-data"
     if not data:
-        raise ValueError(f"method {method!r}: expected PLANNER/DATA (e.g. geometric/random-data), oracle or oracle-rim")
+        raise ValueError(f"method {method!r}: expected PLANNER/DATA (e.g. geometric/random-data), or an oracle "
+                         f"({', '.join(ORACLES)}, optionally /DATA)")
     return planner, data
 
 
@@ -145,7 +148,7 @@ def cmd_eval_sculpt(args) -> int:
             record = {"target": job["target"], "method": job["method"], "seed": job["seed"],
                       "max_grasps": job["max_grasps"], "fidelity": args.fidelity, "points": args.points,
                       "patience": args.patience,
-                      "oracle_keep": job["oracle_keep"] if job["method"] in ORACLES else None,
+                      "oracle_keep": job["oracle_keep"] if parse_method(job["method"])[0] in ORACLES else None,
                       "weights": weights[parse_method(job["method"])[1]], **result}
             with open(runs_path, "a") as fh:
                 fh.write(json.dumps(record) + "\n")

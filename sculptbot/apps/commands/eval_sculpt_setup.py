@@ -12,9 +12,11 @@ LIBRARY = ("X", "T", "square", "line", "cylinder", "triangle")
 TARGETS = LIBRARY + tuple(f"reachable/{t}" for t in LIBRARY)
 METHODS = ("geometric/random-data", "geometric-hand/random-data", "geometric-ranges/random-data", "random/random-data",
            "cem/random-data", "cem-rim/random-data", "cem-rim/random2k-w96", "cem-rim/random2k-rim-w96",
-           "cem-rim/random2k-rim-w128", "horizon/random-data", "oracle", "oracle-rim", "geometric/demo-data",
-           "random/demo-data")
-ORACLES = ("oracle", "oracle-rim")  # methods without /DATA: the random-data model shortlists, the world picks
+           "cem-rim/random2k-rim-w128", "cem-rim/random2k-rim-squeeze-w128", "horizon/random-data", "oracle",
+           "oracle-rim", "oracle-extent/random2k-rim-w128", "geometric/demo-data", "random/demo-data")
+# Planners whose candidates the simulated world scores; the model of ORACLE/DATA (random-data when the method
+# is the bare name) only shortlists them.
+ORACLES = ("oracle", "oracle-rim", "oracle-extent")
 DEFAULT_METHODS = ("geometric/random-data", "random/random-data", "cem/random-data", "cem-rim/random-data",
                    "horizon/random-data", "oracle")
 WEIGHTS = {"random-data": os.path.join(ROOT, "services/model/weights/dynamics_approx.pt"),
@@ -25,7 +27,9 @@ WEIGHTS = {"random-data": os.path.join(ROOT, "services/model/weights/dynamics_ap
            "random2k-rim-w96": os.path.join(ROOT, "services/model/weights/dynamics_rim_w96.pt"),
            # the same data, the predictor 2.7 times as wide as the default's (model card, "... `_w128.pt`: with grasps
            # on the clay's outline")
-           "random2k-rim-w128": os.path.join(ROOT, "services/model/weights/dynamics_rim_w128.pt")}
+           "random2k-rim-w128": os.path.join(ROOT, "services/model/weights/dynamics_rim_w128.pt"),
+           # and the 600 full-height squeezes of data/squeeze_600 (model card, "... `dynamics_squeeze_w128.pt`")
+           "random2k-rim-squeeze-w128": os.path.join(ROOT, "services/model/weights/dynamics_squeeze_w128.pt")}
 SETTINGS = ("fidelity", "max_grasps", "points", "patience")  # one table, one setting of each
 SETTING_DEFAULTS = {"points": 512, "patience": 0}  # what runs recorded before a setting existed ran with
 
