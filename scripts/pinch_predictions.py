@@ -6,9 +6,13 @@ views turned 90, 180, 270 degrees (as cem-rim re-scores its shortlist), and 600 
 as sent; printed as the predicted gain over the best no-contact prediction (1 - CD / noop_cd) for the
 width-48 shipped model, the width-96 one, and the width-96 one trained with data/rim_400 too.
 
-    PYTHONPATH=. .venv/bin/python scripts/pinch_predictions.py     # about a minute
+    PYTHONPATH=. .venv/bin/python scripts/pinch_predictions.py [WEIGHTS ...]    # about a minute
+
+WEIGHTS: other models to compare (default the three above).
 """
 from __future__ import annotations
+
+import sys
 
 import numpy as np
 
@@ -24,12 +28,12 @@ WEIGHTS = ("services/model/weights/dynamics_approx.pt", "services/model/weights/
            "services/model/weights/dynamics_rim_w96.pt")
 
 
-def main() -> None:
+def main(weights=WEIGHTS) -> None:
     with np.load("data/random.npz") as z:
         state = z["states"][0].astype(np.float32)
     pinches = clip_actions([rim_pinch(0.03, a, 0.02) for a in (45, 135, 225, 315)])
     outline = rim(state, np.random.default_rng(3), 600)
-    models = {w: Harness(ModelService(ModelService.Config(weights=w))) for w in WEIGHTS}
+    models = {w: Harness(ModelService(ModelService.Config(weights=w))) for w in weights}
     for name in ("X", "square"):
         target = load_target(name)
         for w, h in models.items():
@@ -41,4 +45,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    main(tuple(sys.argv[1:]) or WEIGHTS)

@@ -10,12 +10,15 @@ simulated cell (fast clay, as reports/sculpt; sculptbot/apps/local_cell.py):
 2. Sequences: the centred squeeze alternating yaw 0 and 90 six times, closing to 4.6 or 4.9 cm:
    observed CD over the start's, silhouette IoU and the clay's top height after each grasp.
 
-    .venv/bin/python -m scripts.square_by_hand        # about 2 minutes on 2 cores
+    .venv/bin/python -m scripts.square_by_hand [WEIGHTS]   # about 2 minutes on 2 cores
+
+WEIGHTS: the model that scores the first grasps (default the width-128 rim model below).
 """
 from __future__ import annotations
 
 import json
 import os
+import sys
 
 import numpy as np
 
@@ -47,13 +50,13 @@ def first_picks() -> list[tuple[int, list[float]]]:
     return sorted(picks.items())
 
 
-def main() -> None:
+def main(weights: str = WEIGHTS) -> None:
     target = load_target("square")
     firsts = [("centred squeeze, yaw 0, to 4.6 cm", squeeze(0, 0.046)), ("the same to 4.9 cm", squeeze(0, 0.049)),
               ("to 4.6 cm, fingertips 12.5 mm up", squeeze(0, 0.046, 0.0125)),
               ("to 4.6 cm, fingertips 17.5 mm up", squeeze(0, 0.046, 0.0175))]
     firsts += [(f"cem-rim's first pick, seed {seed}", a) for seed, a in first_picks()]
-    with LocalCell(weights={"w128": WEIGHTS}, fidelity="fast") as cell:
+    with LocalCell(weights={"w128": weights}, fidelity="fast") as cell:
         cell.reset()
         start = cell.observe()[0].points
         start_cd = chamfer_scaled(start, target)
@@ -83,4 +86,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    main(*sys.argv[1:2])
