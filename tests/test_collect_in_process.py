@@ -49,10 +49,11 @@ def test_rim_sampler_records_grasps_on_the_observed_outline(tmp_path):
 
 def test_extent_sampler_records_full_height_squeezes_toward_a_turned_library_footprint(tmp_path):
     """--sampler extent: each trajectory squeezes toward one library footprint turned and shrunk at random
-    (collect.squeeze_target); its recorded grasps are requested with the fingertips 1-7 mm above the stage,
-    centred near the stage centre, where uniform grasps are requested at any height (most of them below the
-    stage, executed at stage top + 1 mm) anywhere in the ranges. Once the clay fits the footprint's widths everywhere, random shooting's draws
-    stand in (samplers.extent)."""
+    (collect.squeeze_target). Its first recorded grasp, and at least half of them, are squeezes: requested
+    with the fingertips 1-7 mm above the stage (a uniform z lands there 1 time in 10), centred within 2 cm
+    of the stage centre and closing to 0.9-1.05 of the footprint's width along their yaw (at most 5 cm),
+    where uniform grasps are requested at any height and width anywhere in the ranges.
+    (Once the clay fits the footprint's widths everywhere, random shooting's draws stand in: samplers.extent.)"""
     from sculptbot.apps.commands.collect import squeeze_target
     from services.planner.targets import STAGE_CENTRE, STAGE_TOP, library_names, load_target
     turned = squeeze_target(np.random.default_rng([4, 0]))
@@ -72,6 +73,9 @@ def test_extent_sampler_records_full_height_squeezes_toward_a_turned_library_foo
     squeeze = (requested[:, 2] >= STAGE_TOP + 0.001 - 1e-9) & (requested[:, 2] <= STAGE_TOP + 0.007 + 1e-9)
     assert squeeze[0] and squeeze.sum() >= 2, requested     # the start cylinder is wider than the footprint
     assert (np.hypot(*(requested[squeeze, :2] - STAGE_CENTRE).T) < 0.02).all(), requested
+    for _, _, _, yaw, d in requested[squeeze]:   # each closes to the footprint's width along its own yaw
+        lo, hi = np.percentile(turned[:, :2] @ [np.cos(np.radians(yaw)), np.sin(np.radians(yaw))], [1, 99])
+        assert min(0.9 * (hi - lo), 0.05) - 1e-6 <= d <= min(1.05 * (hi - lo), 0.05) + 1e-6, (d, hi - lo)
 
 
 def test_on_policy_data_from_the_learned_planner_aggregates_with_another_dataset(tmp_path):

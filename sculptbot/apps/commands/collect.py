@@ -92,9 +92,10 @@ SQUEEZE_SCALE = (0.5, 0.8)   # footprint scales: the library's narrowest widths 
 def squeeze_target(rng: np.random.Generator) -> np.ndarray:
     """The footprint `--sampler extent` squeezes toward for one trajectory: a library shape (any of them,
     services/planner/targets.py) turned about the stage centre by a uniform yaw and shrunk across by a
-    uniform factor in SQUEEZE_SCALE, so the squeezes close along every direction and to widths of 1.3-5.7 cm,
-    not only toward the evaluated targets as placed; every shrunk footprint is narrower than the start
-    cylinder along some direction. Unshrunk, five of the eight footprints (X, T, triangle,
+    uniform factor in SQUEEZE_SCALE (the narrowest footprint widths then run 1.3-5.7 cm, and extent closes
+    to 0.9-1.05 of the footprint's width along its chosen direction, at most d's 5 cm), so the squeezes
+    close along every direction and to many widths, not only toward the evaluated targets as placed; every
+    shrunk footprint is narrower than the start cylinder along some direction. Unshrunk, five of the eight footprints (X, T, triangle,
     cone, pyramid) are at least as wide as the start cylinder in every direction, and samplers.extent would
     fall back to uniform draws from the first grasp."""
     from services.planner.targets import STAGE_CENTRE, library_names, load_target
