@@ -169,7 +169,7 @@ class OraclePlanner(Planner):
     prefilter = "model/score"  # ranks the candidates first when options["keep"] > 0
 
     def propose(self, state, target, rng, options):
-        n = int(options["geometric"]) + int(options.get("rim", 0)) + int(options.get("extent", 0)) + int(options["samples"])
+        n = sum(int(options.get(k, 0)) for k in ("geometric", "rim", "extent", "samples"))
         return _proposals(state, target, rng, options, n)   # Algorithm 1's, outline grasps, squeezes, `samples` random
 
 

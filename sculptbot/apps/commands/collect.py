@@ -95,9 +95,9 @@ def squeeze_target(rng: np.random.Generator) -> np.ndarray:
     uniform factor in SQUEEZE_SCALE (the narrowest footprint widths then run 1.3-5.7 cm, and extent closes
     to 0.9-1.05 of the footprint's width along its chosen direction, at most d's 5 cm), so the squeezes
     close along every direction and to many widths, not only toward the evaluated targets as placed; every
-    shrunk footprint is narrower than the start cylinder along some direction. Unshrunk, five of the eight footprints (X, T, triangle,
-    cone, pyramid) are at least as wide as the start cylinder in every direction, and samplers.extent would
-    fall back to uniform draws from the first grasp."""
+    shrunk footprint is narrower than the start cylinder along some direction. Unshrunk, five of the eight
+    footprints (X, T, triangle, cone, pyramid) are at least as wide as the start cylinder in every
+    direction, and samplers.extent would fall back to uniform draws from the first grasp."""
     from services.planner.targets import STAGE_CENTRE, library_names, load_target
     pts = load_target(library_names()[rng.integers(len(library_names()))]).astype(np.float64)
     yaw, scale = rng.uniform(-np.pi, np.pi), rng.uniform(*SQUEEZE_SCALE)
