@@ -12,7 +12,8 @@ LIBRARY = ("X", "T", "square", "line", "cylinder", "triangle")
 TARGETS = LIBRARY + tuple(f"reachable/{t}" for t in LIBRARY)
 METHODS = ("geometric/random-data", "geometric-hand/random-data", "geometric-ranges/random-data", "random/random-data",
            "cem/random-data", "cem-rim/random-data", "cem-rim/random2k-w96", "cem-rim/random2k-rim-w96",
-           "cem-rim/random2k-rim-w128", "cem-rim/random2k-rim-squeeze-w128", "horizon/random-data", "oracle",
+           "cem-rim/random2k-rim-w128", "cem-rim/random2k-rim-squeeze-w128",
+           "cem-rim/random2k-rim-squeeze300-w128", "horizon/random-data", "oracle",
            "oracle-rim", "oracle-extent/random2k-rim-w128", "oracle-extent/random2k-rim-squeeze-w128", "geometric/demo-data",
            "random/demo-data")
 # Planners whose candidates the simulated world scores; the model of ORACLE/DATA (random-data when the method
@@ -30,7 +31,9 @@ WEIGHTS = {"random-data": os.path.join(ROOT, "services/model/weights/dynamics_ap
            # on the clay's outline")
            "random2k-rim-w128": os.path.join(ROOT, "services/model/weights/dynamics_rim_w128.pt"),
            # and the 600 full-height squeezes of data/squeeze_600 (model card, "... `dynamics_squeeze_w128.pt`")
-           "random2k-rim-squeeze-w128": os.path.join(ROOT, "services/model/weights/dynamics_squeeze_w128.pt")}
+           "random2k-rim-squeeze-w128": os.path.join(ROOT, "services/model/weights/dynamics_squeeze_w128.pt"),
+           # the same with half of them (squeeze_600's first three shards, 300 squeezes)
+           "random2k-rim-squeeze300-w128": os.path.join(ROOT, "services/model/weights/dynamics_squeeze300_w128.pt")}
 SETTINGS = ("fidelity", "max_grasps", "points", "patience")  # one table, one setting of each
 SETTING_DEFAULTS = {"points": 512, "patience": 0}  # what runs recorded before a setting existed ran with
 
