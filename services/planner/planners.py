@@ -167,9 +167,19 @@ class OraclePlanner(Planner):
     defaults = {"samples": 2500, "geometric": 35, "keep": 5, "clusters": 45, "ee_width": samplers.FINGER_WIDTH}
     scorer = "world/score"
     prefilter = "model/score"  # ranks the candidates first when options["keep"] > 0
+    POOL = ("geometric", "rim", "extent", "samples")  # the pool's parts, in _proposals' order
+
+    def resolve_options(self, options):
+        """Each part of the pool this oracle has is a count >= 0, and the whole pool is one model batch."""
+        parts = [k for k in self.POOL if k in self.defaults]
+        o = coerce_options(self.name, super().resolve_options(options), {k: int for k in parts})
+        if min(o[k] for k in parts) < 0 or sum(o[k] for k in parts) > MAX_SAMPLES:
+            raise ValueError(f"planner {self.name!r}: {', '.join(parts)} must be >= 0, together at most "
+                             f"{MAX_SAMPLES}")
+        return o
 
     def propose(self, state, target, rng, options):
-        n = sum(int(options.get(k, 0)) for k in ("geometric", "rim", "extent", "samples"))
+        n = sum(int(options.get(k, 0)) for k in self.POOL)
         return _proposals(state, target, rng, options, n)   # Algorithm 1's, outline grasps, squeezes, `samples` random
 
 
@@ -180,12 +190,6 @@ class OracleRimPlanner(OraclePlanner):
     name = "oracle-rim"
     defaults = {**OraclePlanner.defaults, "rim": 1000}
 
-    def resolve_options(self, options):
-        o = coerce_options(self.name, super().resolve_options(options), {"rim": int})
-        if not 0 <= o["rim"] or o["rim"] + int(o["samples"]) + int(o["geometric"]) > MAX_SAMPLES:
-            raise ValueError(f"planner 'oracle-rim': rim must be >= 0, with samples and geometric at most {MAX_SAMPLES}")
-        return o
-
 
 class OracleExtentPlanner(OracleRimPlanner):
     """oracle-rim with `extent` (300) more candidates squeezing the clay to the target's widths
@@ -194,13 +198,6 @@ class OracleExtentPlanner(OracleRimPlanner):
     the model, then judges the shortlist."""
     name = "oracle-extent"
     defaults = {**OracleRimPlanner.defaults, "extent": 300}
-
-    def resolve_options(self, options):
-        o = coerce_options(self.name, super().resolve_options(options), {"extent": int})
-        if not 0 <= o["extent"] or o["extent"] + o["rim"] + int(o["samples"]) + int(o["geometric"]) > MAX_SAMPLES:
-            raise ValueError(f"planner 'oracle-extent': extent must be >= 0, with rim, samples and geometric at "
-                             f"most {MAX_SAMPLES}")
-        return o
 
 
 class NoiseAwareStop:
@@ -424,8 +421,7 @@ class HorizonPlanner(NoiseAwareStop, Planner):
 
 
 BUILTINS = {p.name: p for p in (GeometricPlanner, GeometricHandPlanner, GeometricRangesPlanner, GeometricCodePlanner, RandomPlanner, OraclePlanner, OracleRimPlanner, OracleExtentPlanner,
-                                CEMPlanner,
-                                CEMRimPlanner, HorizonPlanner)}
+                                CEMPlanner, CEMRimPlanner, HorizonPlanner)}
 
 
 def installed_planners() -> dict:

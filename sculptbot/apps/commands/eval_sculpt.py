@@ -143,13 +143,14 @@ def cmd_eval_sculpt(args) -> int:
                 print(f"eval sculpt: {run_key(**{k: job[k] for k in ('target', 'method', 'seed')})} failed: "
                       f"{result['error']}\n{result.get('traceback', '')}", file=sys.stderr, flush=True)
                 continue
+            planner, data = parse_method(job["method"])
             np.save(os.path.join(args.report, "clouds", cloud_name(job["target"], job["method"], job["seed"])),
                     np.asarray(result.pop("result"), np.float32))
             record = {"target": job["target"], "method": job["method"], "seed": job["seed"],
                       "max_grasps": job["max_grasps"], "fidelity": args.fidelity, "points": args.points,
                       "patience": args.patience,
-                      "oracle_keep": job["oracle_keep"] if parse_method(job["method"])[0] in ORACLES else None,
-                      "weights": weights[parse_method(job["method"])[1]], **result}
+                      "oracle_keep": job["oracle_keep"] if planner in ORACLES else None,
+                      "weights": weights[data], **result}
             with open(runs_path, "a") as fh:
                 fh.write(json.dumps(record) + "\n")
             runs[run_key(job["target"], job["method"], job["seed"])] = record
