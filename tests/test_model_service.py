@@ -143,6 +143,37 @@ def test_weights_name_a_path_or_a_shipped_file(tmp_path, monkeypatch):
         resolve_weights("elsewhere/dynamics_rim_w96.pt")   # a path is not looked up among the shipped files
 
 
+def test_an_ensemble_scores_the_mean_of_its_members(harness, clouds, tmp_path):
+    """weights "a.pt+b.pt": every CD of a score is the mean of the two members' own, action by action; the
+    state's own figures are the tokenizer's, the same; predict gives the first member's clouds. Members on
+    another tokenizer, or an empty name, are refused by name."""
+    state, target = clouds
+    torch.manual_seed(1)
+    other = DynamicsModel(harness.service.model.tokenizer)
+    for p in other.predictor.head[2].parameters():
+        torch.nn.init.normal_(p, std=0.01)
+    second = tmp_path / "second.pt"
+    save_model(other, second, train_transitions=0, dataset="none")
+    b = Harness(ModelService(ModelService.Config(weights=str(second), chunk=2)))
+    both = Harness(ModelService(ModelService.Config(weights=f"{harness.service.config.weights}+{second}", chunk=2)))
+    assert both.service.model_name.startswith("mean of 2: ")
+    acts = np.array([A0, A1, A2, A0])
+    req = ScoreRequest(state=state, target=target, actions=acts, views=np.array([0.0, 90.0]))
+    ra, rb, mean = (h.query("score", req) for h in (harness, b, both))
+    assert np.abs(ra.cd - rb.cd).max() > 1e-4                           # the members disagree
+    np.testing.assert_allclose(mean.cd, (ra.cd + rb.cd) / 2, rtol=1e-5)
+    assert mean.best == int(np.argmin(mean.cd))
+    assert mean.current_cd == ra.current_cd and mean.reconstructed_cd == pytest.approx(ra.reconstructed_cd)
+    pa, pm = (h.query("predict", PredictRequest(state=state, actions=acts)) for h in (harness, both))
+    assert pm.clouds.tobytes() == pa.clouds.tobytes()
+    foreign = DynamicsModel(DiscreteVAE.from_preset("cpu").eval())     # freshly initialised: another tokenizer
+    save_model(foreign, tmp_path / "foreign.pt")
+    with pytest.raises(ValueError, match="foreign.pt was trained on another tokenizer"):
+        Harness(ModelService(ModelService.Config(weights=f"{second}+{tmp_path / 'foreign.pt'}")))
+    with pytest.raises(ValueError, match="an empty name between"):
+        Harness(ModelService(ModelService.Config(weights=f"{second}+")))
+
+
 def test_views_score_the_problem_turned_about_the_stage_axis(harness, clouds):
     """views=[a]: the reply the model gives the state, target and actions turned by a, sent as they are;
     several views: the mean of each view's reply; views=[0] and None: the request as sent."""

@@ -217,6 +217,9 @@ def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
               "--out", str(tmp_path / "seq.npz")])
     with pytest.raises(SystemExit, match="no weights for nothing"):
         main(["eval", "sculpt", "--methods", "geometric/nothing", "--max-grasps", "1", "--report", str(report)])
+    with pytest.raises(SystemExit, match=r"no weights for half \(.*dynamics_approx.pt\+nope.pt\)"):   # an ensemble: every member
+        main(["eval", "sculpt", "--methods", "geometric/half", "--weights",
+              f"half={eval_sculpt.WEIGHTS['random-data']}+nope.pt", "--max-grasps", "1", "--report", str(report)])
 
 
 def test_an_oracle_method_names_the_model_that_shortlists_for_it():

@@ -9,6 +9,11 @@
   `z_weight`, height counts that much in the CD.
 
 The state is encoded once per query and view; the centroid approximator gives the next centres (as in planning).
+`weights` may name several files joined by "+" (an ensemble, e.g. "dynamics_rim_w128.pt+dynamics_squeeze_w128.pt"):
+every score is then the mean of the members' CDs, action by action (a PETS-style mean over models whose
+errors differ); predict returns the first member's clouds. The members must share the tokenizer (the state is
+encoded once, and the "do nothing" renditions are the tokenizer's).
+
 Deterministic: argmax tokens, FPS from index 0, no sampling anywhere, so a replayed query gets the same
 reply. Bad input (wrong shapes or dtypes, NaN/inf, an empty batch, too many actions, actions outside the
 paper's ranges, a state under 64 points, an unknown resolution) is refused with an error reply.
@@ -36,7 +41,8 @@ class ModelService(Service):
 
     @dataclass
     class Config:
-        weights: str = ""              # a path or a file in services/model/weights/; "" = dynamics_approx.pt
+        weights: str = ""              # a path or a file in services/model/weights/; "" = dynamics_approx.pt;
+                                       # "a.pt+b.pt": an ensemble, scores averaged over the members
         max_batch: int = 10000         # actions per score query
         max_predict_batch: int = 512   # actions per predict query
         chunk: int = 125               # actions per forward pass; 250 was 10-25 % slower on 2 workers
@@ -47,7 +53,8 @@ class ModelService(Service):
         super().__init__(config, name)
         self.queryables = {"predict": Queryable(MODEL_PREDICT, self.predict),
                            "score": Queryable(MODEL_SCORE, self.score)}
-        self.model = None
+        self.model = None              # the first member: encodes states, predicts
+        self.members: list = []        # every model whose CDs a score averages (one unless an ensemble)
         self.model_name = ""
         self.device = None
         self.pool: ThreadPoolExecutor | None = None
@@ -68,11 +75,16 @@ class ModelService(Service):
         workers = self.config.threads if self.device.type == "cpu" else 1
         torch.set_num_threads(1 if workers > 1 else self.config.threads)
         self.pool = ThreadPoolExecutor(workers, thread_name_prefix="model-chunk") if workers > 1 else None
-        path = resolve_weights(self.config.weights)
-        self.model = load_model(path).to(self.device)
-        meta = self.model.meta
-        self.model_name = (f"{path} (trained on {self.model.centroids} centroids, "
-                           f"{meta.get('train_transitions', '?')} transitions of {meta.get('dataset', '?')})")
+        names = self.config.weights.split("+") if self.config.weights else [""]
+        if "" in names and len(names) > 1:
+            raise ValueError(f"model service config weights {self.config.weights!r}: an empty name between '+'")
+        paths = [resolve_weights(n) for n in names]
+        self.members = [load_model(p).to(self.device) for p in paths]
+        _check_shared_tokenizer(self.members, paths)
+        self.model = self.members[0]
+        described = [f"{p} (trained on {m.centroids} centroids, {m.meta.get('train_transitions', '?')} transitions "
+                     f"of {m.meta.get('dataset', '?')})" for p, m in zip(paths, self.members)]
+        self.model_name = described[0] if len(paths) == 1 else f"mean of {len(paths)}: " + "; ".join(described)
 
     def stop(self, ctx) -> None:
         if self.pool is not None:
@@ -157,8 +169,9 @@ class ModelService(Service):
         actions = actions.to(self.device)
 
         def chunk_cd(i, j):
-            clouds, _ = predict_batch(self.model, code, actions[i:j], self.config.chunk, stride)
-            return cd_to_target(frame(clouds), tgt)
+            cds = [cd_to_target(frame(predict_batch(m, code, actions[i:j], self.config.chunk, stride)[0]), tgt)
+                   for m in self.members]
+            return cds[0] if len(cds) == 1 else torch.stack(cds).mean(0)
         cd = torch.cat(self._chunks(chunk_cd, len(actions))).double().cpu().numpy()
         current = float(cd_to_target(frame(_reduce(view["state"], points, farthest_point_sample)).unsqueeze(0), tgt)[0])
         # The state as the model itself renders it (its own tokens decoded at its own centres, no action):
@@ -196,6 +209,17 @@ class ModelService(Service):
             raise Refused(f"{len(bad)} action(s) outside the ranges [{ACTION_LO.tolist()}, {ACTION_HI.tolist()}], "
                           f"first at index {int(bad[0])}: {a[bad[0]].tolist()}")
         return torch.from_numpy(a.copy()).to(self.device)
+
+
+def _check_shared_tokenizer(members: list, paths: list) -> None:
+    """An ensemble's members must carry the same tokenizer: the state is encoded once, by the first."""
+    import torch
+    first = members[0].tokenizer.state_dict()
+    for model, path in zip(members[1:], paths[1:]):
+        other = model.tokenizer.state_dict()
+        if other.keys() != first.keys() or any(not torch.equal(first[k], other[k]) for k in first):
+            raise ValueError(f"model service config weights: {path} was trained on another tokenizer than "
+                             f"{paths[0]}; an ensemble's members must share one")
 
 
 @functools.cache

@@ -121,7 +121,8 @@ def cmd_eval_sculpt(args) -> int:
         raise SystemExit(f"eval sculpt: --oracle-keep must be in 1..64 (the world simulates at most 64), "
                          f"got {args.oracle_keep}")
     needed = {parse_method(m)[1] for m in args.methods}
-    missing = [f"{d} ({weights.get(d, 'no file given')})" for d in needed if not os.path.exists(weights.get(d, ""))]
+    missing = [f"{d} ({weights.get(d, 'no file given')})" for d in needed   # "a.pt+b.pt": an ensemble (model service)
+               if not all(os.path.exists(part) for part in weights.get(d, "").split("+"))]
     if missing and not args.report_only:
         raise SystemExit(f"eval sculpt: no weights for {', '.join(missing)}; pass --weights DATA=FILE")
     # Seed-major order: an interrupted evaluation has whole seeds of every target and method.

@@ -33,7 +33,10 @@ WEIGHTS = {"random-data": os.path.join(ROOT, "services/model/weights/dynamics_ap
            # and the 600 full-height squeezes of data/squeeze_600 (model card, "... `dynamics_squeeze_w128.pt`")
            "random2k-rim-squeeze-w128": os.path.join(ROOT, "services/model/weights/dynamics_squeeze_w128.pt"),
            # the same with half of them (squeeze_600's first three shards, 300 squeezes)
-           "random2k-rim-squeeze300-w128": os.path.join(ROOT, "services/model/weights/dynamics_squeeze300_w128.pt")}
+           "random2k-rim-squeeze300-w128": os.path.join(ROOT, "services/model/weights/dynamics_squeeze300_w128.pt"),
+           # both width-128 models, every score the mean of their CDs (services/model/service.py, ensembles)
+           "ensemble-rim-squeeze-w128": "+".join(os.path.join(ROOT, f"services/model/weights/dynamics_{n}_w128.pt")
+                                        for n in ("rim", "squeeze"))}
 SETTINGS = ("fidelity", "max_grasps", "points", "patience")  # one table, one setting of each
 SETTING_DEFAULTS = {"points": 512, "patience": 0}  # what runs recorded before a setting existed ran with
 
