@@ -120,6 +120,28 @@ def test_cem_rim_looks_again_only_where_it_would_stop(model, states):
             load_planner("cem-rim").resolve_options({"looks": bad})
 
 
+def test_cem_rim_ahead_values_a_grasp_by_the_best_second_grasp_after_it(model, states):
+    """ahead = 2: the model predicts the next clouds of the 2 best re-scored candidates (one predict), and
+    from each a one-population search of ahead_samples is re-scored (two scores each); a grasp is valued at
+    its CD less the second gain, so the chosen grasp's value is at most its CD. At the target itself the
+    look ahead finds nothing worth two grasps, and it still stops."""
+    from services.planner.planners import CEMRimPlanner
+    responders, calls = model
+    opts = {"samples": 300, "initial": 300, "iterations": 0, "rerank": 8, "views": 3, "ahead": 2,
+            "ahead_samples": 120}
+    before = dict(calls)
+    reply = plan(responders, "cem-rim", states[0], load_target("T"), options=opts)
+    assert calls["predict"] - before["predict"] == 1 and calls["score"] - before["score"] == 2 + 2 * 2
+    assert reply.candidates == 300 + 8 + 2 * (120 + 8) and not reply.stop
+    home = plan(responders, "cem-rim", states[1], states[1], options=opts)
+    assert home.stop and home.reason == "no_improvement"
+    assert load_planner("cem-rim-ahead").resolve_options(None)["ahead"] == 4      # the planner of that name
+    for bad in ({"ahead": 17, "rerank": 48}, {"ahead": 9, "rerank": 8}, {"ahead_samples": 0},
+                {"ahead": 2, "outline_band": 0.05}):
+        with pytest.raises(ValueError, match="ahead"):
+            CEMRimPlanner().resolve_options(bad)
+
+
 def test_options_are_bounded_and_a_bad_swap_keeps_the_old_planner():
     for name, bad in (("cem", {"samples": 10**9}), ("cem", {"initial": 5000}), ("cem", {"sigma": 3}),
                       ("horizon", {"depth": 7}), ("horizon", {"beam": 100}), ("random", {"samples": 10**9})):

@@ -303,15 +303,22 @@ class CEMRimPlanner(CEMPlanner):
        min_improvement, 0 unless configured).
     5. `extent` > 0: that many of the first population are squeezes to the target's width (samplers.extent),
        which the other proposals all but never draw. 0 by default: at 100 the square comes out in 2 grasps
-       at 0.51 of the start CD (0.57 in 6.7 without), and no mean moves (reports/cem-rim-extent/NOTES.md)."""
+       at 0.51 of the start CD (0.57 in 6.7 without), and no mean moves (reports/cem-rim-extent/NOTES.md).
+    6. `ahead` > 0: two grasps deep. The model predicts the next cloud of the `ahead` best re-scored
+       candidates; from each, a second cem-rim search of `ahead_samples` (first population only, its best
+       re-scored from the same views) finds the best further gain over that predicted state's own
+       no-contact baseline, and a first grasp is valued at its CD less that gain (as `horizon` values
+       them). A grasp that gains little now but opens a larger gain next then counts, and so passes the
+       stop rule where the greedy step stops: most cem-rim episodes end where no single grasp is predicted
+       to help (reports/cem-rim-stop2/NOTES.md). 0 by default."""
     name = "cem-rim"
     defaults = {**CEMPlanner.defaults, "rim": 300, "rerank": 48, "views": 3, "min_gain_rel": 0.01, "z_weight": 1.0,
-                "outline_band": 0.0, "looks": 1, "extent": 0}
+                "outline_band": 0.0, "looks": 1, "extent": 0, "ahead": 0, "ahead_samples": 400}
 
     def resolve_options(self, options):
         o = coerce_options(self.name, super().resolve_options(options),
                            {"rim": int, "rerank": int, "views": int, "z_weight": float, "outline_band": float,
-                            "looks": int, "extent": int})
+                            "looks": int, "extent": int, "ahead": int, "ahead_samples": int})
         if not 1 <= o["looks"] <= 4:
             raise ValueError(f"planner 'cem-rim': looks must be in 1..4, got {o['looks']}")
         if not 0 <= o["rim"] <= int(o["initial"]):
@@ -320,6 +327,12 @@ class CEMRimPlanner(CEMPlanner):
             raise ValueError(f"planner 'cem-rim': extent must be in 0..initial ({o['initial']}), got {o['extent']}")
         if not 0 <= o["rerank"] <= int(o["samples"]):
             raise ValueError(f"planner 'cem-rim': rerank must be in 0..samples ({o['samples']}), got {o['rerank']}")
+        if not 0 <= o["ahead"] <= min(16, o["rerank"]) or not 1 <= o["ahead_samples"] <= MAX_SAMPLES:
+            raise ValueError(f"planner 'cem-rim': ahead must be in 0..min(16, rerank) and ahead_samples in "
+                             f"1..{MAX_SAMPLES}, got {o['ahead']} and {o['ahead_samples']}")
+        if o["ahead"] and o["outline_band"] > 0:
+            raise ValueError("planner 'cem-rim': ahead and outline_band cannot both be on (each sets the value "
+                             "a grasp is chosen by)")
         if not 1 <= o["views"] <= 16:   # ScoreRequest carries at most 16 views
             raise ValueError(f"planner 'cem-rim': views must be in 1..16, got {o['views']}")
         if not 0 <= o["z_weight"] <= 1:
@@ -346,9 +359,28 @@ class CEMRimPlanner(CEMPlanner):
             if cd.min() < baseline - self.min_gain(baseline, options):
                 break
         actions, value = shortlist, cd.copy()
+        if int(options["ahead"]):
+            gains, n = self._second_gains(state, target, rng, options, model, shortlist, cd)
+            value -= gains
+            scored += n
         if float(options["outline_band"]) > 0:
             actions, cd, value = self._outline_pick(state, target, actions, cd, baseline, options, model)
         return Searched(actions=actions, cd=cd, value=value, baseline_cd=baseline, scored=scored)
+
+    def _second_gains(self, state, target, rng, options, model, actions, cd) -> tuple[np.ndarray, int]:
+        """(the best further gain after each action, 0 outside the `ahead` best; how many actions were
+        scored): from each one's predicted next cloud, a one-population cem-rim search, re-scored as the
+        first step was."""
+        top = np.argsort(cd, kind="stable")[:int(options["ahead"])]
+        n = int(options["ahead_samples"])
+        second = {**options, "ahead": 0, "looks": 1, "outline_band": 0.0, "samples": n, "initial": n,
+                  "iterations": 0, "rerank": min(int(options["rerank"]), n)}
+        gains, scored = np.zeros(len(cd)), 0
+        for i, nxt in zip(top, model.predict(state, actions[top])):
+            found = self.search(nxt, target, rng, second, model)
+            gains[i] = max(0.0, found.baseline_cd - float(np.min(found.value)))
+            scored += found.scored
+        return gains, scored
 
     def _outline_pick(self, state, target, actions, cd, baseline, options, model):
         """(actions, cd, value) with the band's candidates valued at the best CD and ordered by their predicted
@@ -367,6 +399,15 @@ class CEMRimPlanner(CEMPlanner):
         value = cd.copy()
         value[band] = best
         return actions[order], cd[order], value[order]
+
+
+class CEMRimAheadPlanner(CEMRimPlanner):
+    """cem-rim two grasps deep (its `ahead` option, 4 by default): each of the 4 best re-scored grasps is
+    valued at its CD less the best second grasp found from its predicted cloud (a search of 400). About
+    twice a cem-rim step's model time. Measured on the library targets with the width-128 rim model
+    (reports/cem-rim-ahead/NOTES.md)."""
+    name = "cem-rim-ahead"
+    defaults = {**CEMRimPlanner.defaults, "ahead": 4}
 
 
 class HorizonPlanner(NoiseAwareStop, Planner):
@@ -421,7 +462,7 @@ class HorizonPlanner(NoiseAwareStop, Planner):
 
 
 BUILTINS = {p.name: p for p in (GeometricPlanner, GeometricHandPlanner, GeometricRangesPlanner, GeometricCodePlanner, RandomPlanner, OraclePlanner, OracleRimPlanner, OracleExtentPlanner,
-                                CEMPlanner, CEMRimPlanner, HorizonPlanner)}
+                                CEMPlanner, CEMRimPlanner, CEMRimAheadPlanner, HorizonPlanner)}
 
 
 def installed_planners() -> dict:
