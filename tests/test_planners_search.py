@@ -122,9 +122,8 @@ def test_cem_rim_looks_again_only_where_it_would_stop(model, states):
 
 def test_cem_rim_ahead_values_a_grasp_by_the_best_second_grasp_after_it(model, states):
     """ahead = 2: the model predicts the next clouds of the 2 best re-scored candidates (one predict), and
-    from each a one-population search of ahead_samples is re-scored (two scores each); a grasp is valued at
-    its CD less the second gain, so the chosen grasp's value is at most its CD. At the target itself the
-    look ahead finds nothing worth two grasps, and it still stops."""
+    from each a one-population search of ahead_samples is re-scored (two scores each), every candidate
+    counted. At the target itself the look ahead finds nothing worth two grasps, and it still stops."""
     from services.planner.planners import CEMRimPlanner
     responders, calls = model
     opts = {"samples": 300, "initial": 300, "iterations": 0, "rerank": 8, "views": 3, "ahead": 2,

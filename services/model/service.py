@@ -11,8 +11,9 @@
 The state is encoded once per query and view; the centroid approximator gives the next centres (as in planning).
 `weights` may name several files joined by "+" (an ensemble, e.g. "dynamics_rim_w128.pt+dynamics_squeeze_w128.pt"):
 every score is then the mean of the members' CDs, action by action (a PETS-style mean over models whose
-errors differ); predict returns the first member's clouds. The members must share the tokenizer (the state is
-encoded once, and the "do nothing" renditions are the tokenizer's).
+errors differ); predict returns the first member's clouds. The members must share the tokenizer: the state is
+encoded once, and reconstructed_cd (the state's own rendition) is the tokenizer's; the no-contact probes
+are scored like any action, so noop_cd is the members' mean too.
 
 Deterministic: argmax tokens, FPS from index 0, no sampling anywhere, so a replayed query gets the same
 reply. Bad input (wrong shapes or dtypes, NaN/inf, an empty batch, too many actions, actions outside the

@@ -404,7 +404,9 @@ class CEMRimPlanner(CEMPlanner):
 class CEMRimAheadPlanner(CEMRimPlanner):
     """cem-rim two grasps deep (its `ahead` option, 4 by default): each of the 4 best re-scored grasps is
     valued at its CD less the best second grasp found from its predicted cloud (a search of 400). About
-    twice a cem-rim step's model time. Measured on the library targets with the width-128 rim model
+    3.5 times a cem-rim step (9.4 s against 2.7 s, the width-128 rim model on `threads: 2`:
+    scripts/step_seconds.py). Measured on both target sets with that model: library 0.427 of the start CD
+    (cem-rim 0.438), reachable targets 2.09x the floor (1.93x), so not the default
     (reports/cem-rim-ahead/NOTES.md)."""
     name = "cem-rim-ahead"
     defaults = {**CEMRimPlanner.defaults, "ahead": 4}
