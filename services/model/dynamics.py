@@ -269,13 +269,16 @@ def fast_next_centroids(centroids: torch.Tensor, actions: torch.Tensor,
 
 
 @torch.no_grad()
-def predict_batch(model: DynamicsModel, code: dict, actions: torch.Tensor, chunk: int = 250, stride: int = 1
-                  ) -> tuple[torch.Tensor, torch.Tensor]:
+def predict_batch(model: DynamicsModel, code: dict, actions: torch.Tensor, chunk: int = 250, stride: int = 1,
+                  next_u: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """One encoded state, B actions -> next clouds (B, G * 32 / stride, 3) and centres (B, G, 3), robot frame.
-    The approximator runs on the whole batch (it is vectorised); the predictor and decoder in chunks to
-    bound memory. stride > 1 keeps every stride-th decoded point of each patch (a cheaper scoring cloud)."""
+    The approximator runs on the whole batch (it is vectorised), unless its centres come as next_u (it
+    depends on the state's centres alone, so an ensemble's members share them); the predictor and decoder
+    in chunks to bound memory. stride > 1 keeps every stride-th decoded point of each patch (a cheaper
+    scoring cloud)."""
     actions = actions.to(torch.float32)
-    next_u = model.approximator_centres(code, actions)
+    if next_u is None:
+        next_u = model.approximator_centres(code, actions)
     clouds, centres = [], []
     for i in range(0, len(actions), chunk):
         feats, cen = model.features(code, next_u[i:i + chunk], actions[i:i + chunk], one_to_one=True)

@@ -170,7 +170,9 @@ class ModelService(Service):
         actions = actions.to(self.device)
 
         def chunk_cd(i, j):
-            cds = [cd_to_target(frame(predict_batch(m, code, actions[i:j], self.config.chunk, stride)[0]), tgt)
+            # The approximator's centres are the state's and the actions' alone: once for every member.
+            next_u = self.model.approximator_centres(code, actions[i:j].to(torch.float32))
+            cds = [cd_to_target(frame(predict_batch(m, code, actions[i:j], self.config.chunk, stride, next_u)[0]), tgt)
                    for m in self.members]
             return cds[0] if len(cds) == 1 else torch.stack(cds).mean(0)
         cd = torch.cat(self._chunks(chunk_cd, len(actions))).double().cpu().numpy()
