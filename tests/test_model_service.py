@@ -207,6 +207,16 @@ def test_views_score_the_problem_turned_about_the_stage_axis(harness, clouds):
         assert isinstance(rep, ErrorReply) and rep.kind == "bad_request" and "views" in rep.error
 
 
+def test_the_model_refuses_what_only_the_simulated_world_can_score(harness, clouds):
+    """A prefix of grasps before each action, and the outcomes' clouds, are world/score's (the oracle's)."""
+    state, target = clouds
+    for extra in ({"prefix": np.array([A0])}, {"clouds": True}):
+        rep = harness.query("score", ScoreRequest(state=state, target=target, actions=np.array([A1]), **extra))
+        assert isinstance(rep, ErrorReply) and rep.kind == "bad_request" and "world/score" in rep.error
+    assert isinstance(harness.query("score", ScoreRequest(state=state, target=target, actions=np.array([A1]))),
+                      ScoreReply)   # and keeps serving
+
+
 def test_turning_clay_and_grasps_together_keeps_what_each_grasp_touches():
     """The views rest on this: turned by any angle (here 30 and -75 degrees, where a sign error in the yaw
     would show), the same grasps touch the same centres and push them to the turned positions."""

@@ -123,6 +123,68 @@ def test_planner_shortlists_with_the_model_and_lets_the_world_choose(world):
     assert any(np.array_equal(reply.action, a) for a in simulated)
 
 
+def test_world_score_after_a_prefix_is_executing_both_and_can_return_the_clouds(world):
+    assert world.query("reset", WorldReset()).ok
+    target = load_target("T")
+    first, second = np.array([[0.6, 0.0, 0.2, 0.0, 0.03]]), np.array([[0.59, 0.01, 0.21, 60.0, 0.025]])
+    before = world.query("ground_truth", GroundTruthRequest(surface_points=2048)).surface
+    reply = world.query("score", ScoreRequest(state=before, target=target, actions=second, prefix=first, clouds=True))
+    assert isinstance(reply, ScoreReply) and reply.clouds.shape == (1, 2048, 3), reply
+    np.testing.assert_array_equal(world.query("ground_truth", GroundTruthRequest(surface_points=2048)).surface,
+                                  before)  # the prefix too was simulated on a copy
+    assert reply.current_cd == pytest.approx(chamfer_scaled(before, target))   # of the clay now, not after it
+    plain = world.query("score", ScoreRequest(state=before, target=target, actions=second))
+    assert plain.clouds is None and plain.cd[0] != reply.cd[0]
+    for action in (first, second):
+        assert world.query("squeeze", SqueezeRequest(action=action[0])).ok
+    after = world.query("ground_truth", GroundTruthRequest(surface_points=2048)).surface
+    np.testing.assert_array_equal(reply.clouds[0], after)   # bitwise: the world's own physics, grasp by grasp
+    assert reply.cd[0] == chamfer_scaled(after, target)
+    bad = world.query("score", ScoreRequest(state=before, target=target, actions=second,
+                                            prefix=np.array([[0.6, 0.0, 0.2, 0.0, 0.3]])))
+    assert isinstance(bad, ErrorReply) and "prefix outside the ranges" in bad.error
+
+
+def test_oracle_ahead_values_a_first_grasp_by_the_best_second_grasp_the_world_simulates_after_it(world):
+    """The model shortlists, the world simulates the shortlist with its clouds, and from the best outcome the
+    model shortlists second grasps that the world simulates after that first grasp (ScoreRequest.prefix)."""
+    assert world.query("reset", WorldReset()).ok
+    asked = []
+
+    def model_score(req):  # a stand-in model that likes narrow grasps
+        cd = np.asarray(req.actions)[:, 4].copy()
+        return ScoreReply(cd=cd, best=int(np.argmin(cd)), best_cd=float(cd.min()), current_cd=1.0)
+
+    def world_score(req):
+        asked.append(req)
+        return world.query("score", req)
+
+    options = {"samples": 20, "geometric": 2, "rim": 3, "extent": 2, "keep": 3, "beam": 1, "next_samples": 10,
+               "next_keep": 2}
+    planner = Harness(PlannerService(PlannerService.Config(planner="oracle-ahead", options=options)),
+                      {"model/score": model_score, "world/score": world_score})
+    state = world.query("ground_truth", GroundTruthRequest(surface_points=2048)).surface
+    target = load_target("line")
+    reply = planner.query("plan", PlanRequest(state=state, target=target, step=0, seed=1))
+    assert reply.planner == "oracle-ahead" and reply.candidates == 27 + 10, reply
+    first, second = asked
+    assert first.clouds and first.prefix is None and len(first.actions) == 3
+    assert second.prefix is not None and len(second.actions) == 2 and not second.clouds
+    firsts = world.query("score", first)
+    best = int(np.argmin(firsts.cd))
+    np.testing.assert_array_equal(second.prefix, first.actions[best:best + 1])   # after the best outcome
+    seconds = world.query("score", second)
+    assert reply.current_cd == pytest.approx(firsts.current_cd) == pytest.approx(reply.baseline_cd)
+    values = firsts.cd.copy()
+    values[best] = min(firsts.cd[best], seconds.cd.min())
+    chosen = int(np.argmin(values))
+    np.testing.assert_array_equal(reply.action, first.actions[chosen])
+    assert reply.predicted_cd == pytest.approx(firsts.cd[chosen])   # its own outcome; its value decides the stop
+    assert reply.stop == (not values[chosen] < firsts.current_cd)
+    with pytest.raises(ValueError, match="beam in 0..keep"):
+        load_planner("oracle-ahead").resolve_options({"keep": 2, "beam": 3})
+
+
 def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
     """One cell in this process: an episode, then the two commands on tiny settings, each run twice."""
     from sculptbot.apps.cli import main

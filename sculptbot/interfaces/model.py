@@ -48,6 +48,11 @@ class ScoreRequest(Message):
     # values make the outline seen from above count for more than the height (a pinched clay grows taller
     # while its outline nears the target's: reports/sculpt/NOTES.md, "Height against outline").
     z_weight: float = bounded(0.0, 1.0, default=1.0)
+    # The simulated world's scorer only ("world/score"; the model refuses both): grasps it makes on its
+    # copy of the clay before each action (the same ones for every action: a two-grasp lookahead scores
+    # second grasps after one first grasp), and whether the reply carries each outcome's cloud.
+    prefix: np.ndarray | None = array_field(dtype="float64", shape=(None, 5), max_shape=(8, 5), default=None)
+    clouds: bool = False
 
 
 @message("sculptbot.ScoreReply", 1)
@@ -64,5 +69,8 @@ class ScoreReply(Message):
     # own noise. A candidate must beat this, not the reconstruction, to be a real improvement.
     noop_cd: float = float("nan")
     points: int = 512
+    # ScoreRequest.clouds: (B, points, 3) robot frame, what each action leaves (NaN where the simulation
+    # could not compute it); None otherwise.
+    clouds: np.ndarray | None = array_field(dtype="float32", shape=(None, None, 3), default=None)
     variant: str = "chamfer_l2 (pytorch3d: squared, mean each way, summed)"
     frame: str = "scaled: (p - [0.6, 0, 0.24]) * 10"

@@ -119,6 +119,9 @@ class ModelService(Service):
             raise Refused(f"points must be one of {sorted(SCORE_POINTS)}, got {req.points}")
         if not 0 <= req.noop_probes <= MAX_NOOP_PROBES:
             raise Refused(f"noop_probes must be in 0..{MAX_NOOP_PROBES}, got {req.noop_probes}")
+        if req.prefix is not None or req.clouds:
+            raise Refused("prefix and clouds are the simulated world's (world/score): the model scores from "
+                          "`state`; predict a prefix's outcome with model/predict and score from that")
         state = _cloud(req.state, "state", 64)
         target = _cloud(req.target, "target", 1)
         actions = self._actions(req.actions, self.config.max_batch)

@@ -200,6 +200,46 @@ class OracleExtentPlanner(OracleRimPlanner):
     defaults = {**OracleRimPlanner.defaults, "extent": 300}
 
 
+class OracleAheadPlanner(OracleExtentPlanner):
+    """oracle-extent two grasps deep, on the true clay. The model shortlists `keep` (5) of the pool, the world
+    simulates them and returns each outcome's cloud; from the `beam` (3) best outcomes, the model shortlists
+    `next_keep` (4) of `next_samples` (1500) second grasps proposed from that simulated cloud (the same
+    pool's parts: Algorithm 1's, outline grasps, squeezes to the target's widths, random), and the world
+    simulates each after its first grasp (ScoreRequest.prefix). A first grasp is worth the lower of its own
+    CD and its best second grasp's, so a grasp that only pays off at the next one passes the stop rule:
+    every oracle-extent run ended where none of its simulated grasps lowered the CD
+    (reports/oracle-extent/NOTES.md). Then the next step searches afresh from what the grasp really left.
+    keep + beam * (1 + next_keep) simulated grasps a step (20 by default). Simulation only."""
+    name = "oracle-ahead"
+    defaults = {**OracleExtentPlanner.defaults, "beam": 3, "next_samples": 1500, "next_keep": 4}
+
+    def resolve_options(self, options):
+        o = coerce_options(self.name, super().resolve_options(options),
+                           {"beam": int, "next_samples": int, "next_keep": int})
+        if not 1 <= o["keep"] <= 64 or not 0 <= o["beam"] <= o["keep"] or not 1 <= o["next_keep"] <= 64:
+            raise ValueError(f"planner {self.name!r}: keep and next_keep must be in 1..64 (one world/score "
+                             f"query each) and beam in 0..keep, got {o['keep']}, {o['next_keep']}, {o['beam']}")
+        if not 1 <= o["next_samples"] <= MAX_SAMPLES:
+            raise ValueError(f"planner {self.name!r}: next_samples must be in 1..{MAX_SAMPLES}, got {o['next_samples']}")
+        return o
+
+    def search(self, state, target, rng, options, model) -> Searched:
+        pool = self.propose(state, target, rng, options)
+        shortlist = pool[np.argsort(model.score(state, pool).cd, kind="stable")[:int(options["keep"])]]
+        first = model.simulate(shortlist, clouds=True)
+        cd = np.asarray(first.cd, np.float64)
+        value, scored = cd.copy(), len(pool)
+        for i in np.argsort(cd, kind="stable")[:int(options["beam"])]:
+            if not np.isfinite(cd[i]):   # the simulation could not compute this grasp: no cloud to go on from
+                continue
+            after = np.asarray(first.clouds[i], np.float32)
+            second = _proposals(after, target, rng, options, int(options["next_samples"]))
+            second = second[np.argsort(model.score(after, second).cd, kind="stable")[:int(options["next_keep"])]]
+            value[i] = min(cd[i], float(np.min(model.simulate(second, prefix=shortlist[i:i + 1]).cd)))
+            scored += int(options["next_samples"])
+        return Searched(actions=shortlist, cd=cd, value=value, baseline_cd=float(first.current_cd), scored=scored)
+
+
 class NoiseAwareStop:
     """The stop rule of the planners of our own: stop when the best predicted gain is below the observation
     noise (NOISE_GAIN_REL of the baseline, at least NOISE_GAIN_ABS), rather than running out the budget.
@@ -464,6 +504,7 @@ class HorizonPlanner(NoiseAwareStop, Planner):
 
 
 BUILTINS = {p.name: p for p in (GeometricPlanner, GeometricHandPlanner, GeometricRangesPlanner, GeometricCodePlanner, RandomPlanner, OraclePlanner, OracleRimPlanner, OracleExtentPlanner,
+                                OracleAheadPlanner,
                                 CEMPlanner, CEMRimPlanner, CEMRimAheadPlanner, HorizonPlanner)}
 
 

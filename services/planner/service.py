@@ -28,7 +28,8 @@ from sculptbot.interfaces import (PlannerChoice, PlanReply, PlanRequest, Predict
 from sculptbot.runtime.service import Input, Output, Queryable, Refused, Service
 from services.planner.planners import Planner, Searched, load_planner
 from services.planner.samplers import clip_actions
-from sculptbot.interfaces.topics import MODEL_PREDICT, MODEL_SCORE, PLANNER_PLAN, PLANNER_STATE, PLANNER_USE
+from sculptbot.interfaces.topics import (MODEL_PREDICT, MODEL_SCORE, PLANNER_PLAN, PLANNER_STATE, PLANNER_USE,
+                                         WORLD_SCORE)
 from sculptbot.interfaces.cloud import checked_cloud
 
 
@@ -141,14 +142,17 @@ class PlannerService(Service):
         probes = int(getattr(self.planner, "noop_probes", 0))
         model = ModelAccess(lambda s, a, noop=False, views=None: self._score(ctx, MODEL_SCORE.topic, s, target, a, points,
                                                                              probes if noop else 0, views),
-                            lambda s, a: self._predict(ctx, s, a), use_noop=probes > 0)
+                            lambda s, a: self._predict(ctx, s, a), use_noop=probes > 0,
+                            simulate=lambda a, prefix=None, clouds=False: self._score(
+                                ctx, WORLD_SCORE.topic, state, target, a, points, prefix=prefix, clouds=clouds))
         found = self.planner.search(state, target, rng, dict(self.options), model)
         acts = np.asarray(found.actions, np.float64)
         if acts.ndim != 2 or acts.shape[1] != 5 or len(acts) == 0 or len(found.value) != len(acts):
             raise Refused(f"planner {self.planner.name!r} searched no valid (B, 5) actions with a value each",
                           kind="failed")
-        # The stop rule and the reply compare with the current state as the first scoring saw it.
-        self._last = model.first
+        # The stop rule and the reply compare with the current state as the first scoring saw it (the world's,
+        # where the planner simulated: its figures, not the model's shortlist, decide).
+        self._last = model.first_simulated if model.first_simulated is not None else model.first
         return Searched(actions=clip_actions(acts), cd=np.asarray(found.cd, np.float64),
                         value=np.asarray(found.value, np.float64), baseline_cd=float(found.baseline_cd),
                         scored=int(found.scored))
@@ -162,13 +166,16 @@ class PlannerService(Service):
             raise Refused(f"model/predict failed: {exc}", kind=_passing_on(exc)) from exc
         return np.asarray(reply.clouds, np.float32)
 
-    def _score(self, ctx, scorer: str, state, target, actions, points, noop_probes: int = 0, views=None) -> ScoreReply:
+    def _score(self, ctx, scorer: str, state, target, actions, points, noop_probes: int = 0, views=None,
+               prefix=None, clouds: bool = False) -> ScoreReply:
         try:
             reply = ctx.query(scorer, ScoreRequest(state=np.asarray(state, np.float32), target=target,
                                                    actions=np.asarray(actions, np.float64), points=points,
                                                    noop_probes=noop_probes,
                                                    views=None if views is None else np.asarray(views, np.float64),
-                                                   z_weight=float(self.options.get("z_weight", 1.0))),
+                                                   z_weight=float(self.options.get("z_weight", 1.0)),
+                                                   prefix=None if prefix is None else np.asarray(prefix, np.float64),
+                                                   clouds=clouds),
                               ScoreReply, self.config.score_timeout_s)
         except QueryError as exc:
             raise Refused(f"{scorer} failed: {exc}", kind=_passing_on(exc)) from exc
@@ -186,10 +193,22 @@ class PlannerService(Service):
 class ModelAccess:
     """What a searching planner may ask the model: score(state, actions) -> ScoreReply (CD of each predicted
     next state to the step's target) and predict(state, actions) -> (B, 2048, 3) next clouds. `first` is
-    the first score reply (the current state's figures); baseline(reply) what a candidate must beat."""
+    the first score reply (the current state's figures); baseline(reply) what a candidate must beat.
+    In the simulated cell a planner may also ask the world: simulate(actions, prefix, clouds) is
+    "world/score" on the true clay (after the grasps of prefix; with each outcome's cloud if asked), and
+    `first_simulated` its first reply."""
 
-    def __init__(self, score, predict, use_noop: bool = False):
+    def __init__(self, score, predict, use_noop: bool = False, simulate=None):
         self._score, self.predict, self.first, self.use_noop = score, predict, None, use_noop
+        self._simulate, self.first_simulated = simulate, None
+
+    def simulate(self, actions, prefix=None, clouds: bool = False) -> ScoreReply:
+        if self._simulate is None:
+            raise RuntimeError("this planner simulates candidates: it needs the simulated world's world/score")
+        reply = self._simulate(actions, prefix, clouds)
+        if self.first_simulated is None:
+            self.first_simulated = reply
+        return reply
 
     def score(self, state, actions, noop: bool = False, views=None) -> ScoreReply:
         """noop: also ask for the state's no-contact baseline (the first scoring of each state should); views:

@@ -297,20 +297,24 @@ class ClaySim:
         a = np.asarray(action, np.float64).reshape(5)
         return self.squeeze(*a)
 
-    def try_actions(self, actions, n: int = 2048, seed: int = 0) -> np.ndarray:
+    def try_actions(self, actions, n: int = 2048, seed: int = 0, prefix=None) -> np.ndarray:
         """(B, n, 3) surface samples of what each action would leave, each simulated from a copy of the
-        current state (the oracle's lookahead); this sim is left exactly as it was. A grasp that made the
-        simulation unstable leaves NaN points."""
+        current state (the oracle's lookahead), after the grasps of `prefix` (simulated once, for all); this
+        sim is left exactly as it was. A grasp that made the simulation unstable leaves NaN points."""
         a = np.asarray(actions, np.float64).reshape(-1, 5)
-        start = self.get_state()
-        out = np.empty((len(a), n, 3), np.float32)
+        before = self.get_state()
+        out = np.full((len(a), n, 3), np.nan, np.float32)
         try:
+            for action in np.asarray(prefix if prefix is not None else [], np.float64).reshape(-1, 5):
+                if not self.grasp(action)["finite"]:
+                    return out
+            start = self.get_state() if prefix is not None and len(prefix) else before
             for i, action in enumerate(a):
                 self.set_state(start)
                 finite = self.grasp(action)["finite"]
                 out[i] = self.surface_points(n, seed) if finite else np.nan
         finally:
-            self.set_state(start)
+            self.set_state(before)
         return out
 
     # ------------------------------------------------------------------ engine plumbing

@@ -72,8 +72,9 @@ class ClayProcess:
     def grasp(self, action) -> dict:
         return self._call("grasp", [float(a) for a in action])
 
-    def try_actions(self, actions, n: int = 2048, seed: int = 0):
-        return self._call("try_actions", [[float(v) for v in a] for a in actions], n, seed)
+    def try_actions(self, actions, n: int = 2048, seed: int = 0, prefix=None):
+        prefix = None if prefix is None else [[float(v) for v in a] for a in prefix]
+        return self._call("try_actions", [[float(v) for v in a] for a in actions], n, seed, prefix)
 
     def particles(self):
         return self._call("particles")

@@ -191,12 +191,16 @@ class WorldService(Service):
                           f"got {actions.shape}")
         if not np.isfinite(actions).all() or not np.isfinite(target).all():
             raise Refused("actions and target must be finite")
-        if ((actions < ACTION_LOW - 1e-9) | (actions > ACTION_HIGH + 1e-9)).any():
-            raise Refused(f"actions outside the ranges [{ACTION_LOW.tolist()}, {ACTION_HIGH.tolist()}]")
+        prefix = np.empty((0, 5)) if req.prefix is None else np.asarray(req.prefix, np.float64)
+        if prefix.ndim != 2 or prefix.shape[1] != 5 or not np.isfinite(prefix).all():
+            raise Refused(f"prefix must be finite (K, 5) grasps, got shape {prefix.shape}")
+        for what, a in (("actions", actions), ("prefix", prefix)):
+            if ((a < ACTION_LOW - 1e-9) | (a > ACTION_HIGH + 1e-9)).any():
+                raise Refused(f"{what} outside the ranges [{ACTION_LOW.tolist()}, {ACTION_HIGH.tolist()}]")
         if target.ndim != 2 or target.shape[1] != 3 or len(target) < 1:
             raise Refused(f"target must be (N, 3), got {target.shape}")
         with self._clay_lock:
-            outcomes = self.clay.try_actions(actions, 2048, 0)
+            outcomes = self.clay.try_actions(actions, 2048, 0, prefix=prefix)
             current = self.clay.surface_points(2048, seed=0)
         # An outcome the simulation could not compute (NaN points) is the worst candidate, not a failed query.
         # The simulator has no error to average, so ScoreRequest.views changes nothing here; z_weight does.
@@ -204,7 +208,7 @@ class WorldService(Service):
         cd = np.array([chamfer_scaled(c, target, zw) if np.isfinite(c).all() else np.inf for c in outcomes])
         best = int(np.argmin(cd))
         return ScoreReply(cd=cd, best=best, best_cd=float(cd[best]), current_cd=chamfer_scaled(current, target, zw),
-                          points=2048, variant="chamfer_l2 (pytorch3d: squared, mean each way, summed); "
+                          points=2048, clouds=outcomes if req.clouds else None, variant="chamfer_l2 (pytorch3d: squared, mean each way, summed); "
                           "simulated outcome's surface sample" + ("" if zw == 1.0 else f"; height x {zw:g}"))
 
     def render(self, ctx, request: RenderRequest) -> CameraFrame:
