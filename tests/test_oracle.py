@@ -185,6 +185,38 @@ def test_oracle_ahead_values_a_first_grasp_by_the_best_second_grasp_the_world_si
         load_planner("oracle-ahead").resolve_options({"keep": 2, "beam": 3})
 
 
+def test_oracle_cem_refines_the_shortlist_in_the_world_around_its_best_outcomes(world):
+    assert world.query("reset", WorldReset()).ok
+    asked = []
+
+    def model_score(req):  # a stand-in model that likes narrow grasps
+        cd = np.asarray(req.actions)[:, 4].copy()
+        return ScoreReply(cd=cd, best=int(np.argmin(cd)), best_cd=float(cd.min()), current_cd=1.0)
+
+    def world_score(req):
+        asked.append(req)
+        return world.query("score", req)
+
+    options = {"samples": 20, "geometric": 2, "rim": 3, "extent": 2, "keep": 3, "rounds": 2, "per_round": 2,
+               "elites": 1, "sigma": 0.02}
+    planner = Harness(PlannerService(PlannerService.Config(planner="oracle-cem", options=options)),
+                      {"model/score": model_score, "world/score": world_score})
+    state = world.query("ground_truth", GroundTruthRequest(surface_points=2048)).surface
+    reply = planner.query("plan", PlanRequest(state=state, target=load_target("line"), step=0, seed=1))
+    assert reply.planner == "oracle-cem" and reply.candidates == 27 + 4, reply
+    assert [len(r.actions) for r in asked] == [3, 2, 2] and all(r.prefix is None for r in asked)
+    simulated = np.concatenate([r.actions for r in asked])
+    cds = np.concatenate([world.query("score", r).cd for r in asked])
+    span = samplers.ACTION_HIGH - samplers.ACTION_LOW
+    best_first = simulated[int(np.argmin(cds[:3]))]
+    assert (np.abs(asked[1].actions - best_first) < 5 * 0.02 * span).all()   # drawn around the best so far
+    np.testing.assert_array_equal(reply.action, simulated[int(np.argmin(cds))])
+    assert reply.predicted_cd == pytest.approx(cds.min()) and reply.current_cd == pytest.approx(reply.baseline_cd)
+    assert reply.stop == (not cds.min() < reply.current_cd)
+    with pytest.raises(ValueError, match="elites must be in 1..keep"):
+        load_planner("oracle-cem").resolve_options({"keep": 2, "elites": 3})
+
+
 def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
     """One cell in this process: an episode, then the two commands on tiny settings, each run twice."""
     from sculptbot.apps.cli import main

@@ -240,6 +240,43 @@ class OracleAheadPlanner(OracleExtentPlanner):
         return Searched(actions=shortlist, cd=cd, value=value, baseline_cd=float(first.current_cd), scored=scored)
 
 
+class OracleCEMPlanner(OracleExtentPlanner):
+    """oracle-extent whose shortlist the world then refines by cross-entropy: after the `keep` (5) grasps the
+    model shortlisted are simulated, `rounds` (2) times `per_round` (5) more are drawn around the `elites`
+    (2) best simulated so far (a Gaussian per elite, `sigma` (0.05) of each action range, halved each round;
+    yaw wraps) and simulated too; the best of all decides the grasp and the stop. Near a target the model
+    cannot tell grasps a few millimetres apart, and the world can. keep + rounds * per_round simulated
+    grasps a step (15 by default). Simulation only."""
+    name = "oracle-cem"
+    defaults = {**OracleExtentPlanner.defaults, "rounds": 2, "per_round": 5, "elites": 2, "sigma": 0.05}
+
+    def resolve_options(self, options):
+        o = coerce_options(self.name, super().resolve_options(options),
+                           {"rounds": int, "per_round": int, "elites": int, "sigma": float})
+        if not 1 <= o["keep"] <= 64 or not 1 <= o["per_round"] <= 64 or not 0 <= o["rounds"] <= 8:
+            raise ValueError(f"planner {self.name!r}: keep and per_round must be in 1..64 (one world/score query "
+                             f"each) and rounds in 0..8, got {o['keep']}, {o['per_round']}, {o['rounds']}")
+        if not 1 <= o["elites"] <= o["keep"] or not 0 < o["sigma"] <= 1:
+            raise ValueError(f"planner {self.name!r}: elites must be in 1..keep and sigma in (0, 1] (a fraction "
+                             f"of each range), got {o['elites']}, {o['sigma']}")
+        return o
+
+    def search(self, state, target, rng, options, model) -> Searched:
+        pool = self.propose(state, target, rng, options)
+        actions = pool[np.argsort(model.score(state, pool).cd, kind="stable")[:int(options["keep"])]]
+        first = model.simulate(actions)
+        cd = np.asarray(first.cd, np.float64)
+        span = samplers.ACTION_HIGH - samplers.ACTION_LOW
+        for r in range(int(options["rounds"])):
+            elites = actions[np.argsort(cd, kind="stable")[:int(options["elites"])]]
+            centre = elites[rng.integers(len(elites), size=int(options["per_round"]))]
+            sigma = float(options["sigma"]) * span / 2 ** r
+            drawn = samplers.clip_actions(centre + rng.standard_normal(centre.shape) * sigma)
+            actions, cd = np.concatenate([actions, drawn]), np.concatenate([cd, model.simulate(drawn).cd])
+        return Searched(actions=actions, cd=cd, value=cd, baseline_cd=float(first.current_cd),
+                        scored=len(pool) + len(actions) - len(first.cd))   # the pool, and every grasp drawn
+
+
 class NoiseAwareStop:
     """The stop rule of the planners of our own: stop when the best predicted gain is below the observation
     noise (NOISE_GAIN_REL of the baseline, at least NOISE_GAIN_ABS), rather than running out the budget.
@@ -504,7 +541,7 @@ class HorizonPlanner(NoiseAwareStop, Planner):
 
 
 BUILTINS = {p.name: p for p in (GeometricPlanner, GeometricHandPlanner, GeometricRangesPlanner, GeometricCodePlanner, RandomPlanner, OraclePlanner, OracleRimPlanner, OracleExtentPlanner,
-                                OracleAheadPlanner,
+                                OracleAheadPlanner, OracleCEMPlanner,
                                 CEMPlanner, CEMRimPlanner, CEMRimAheadPlanner, HorizonPlanner)}
 
 

@@ -15,7 +15,9 @@ with a WorldReply: "world/reset", "world/snapshot/save" and "world/snapshot/rest
 "world/score" (ScoreRequest -> ScoreReply: the oracle planner's scorer). Scoring simulates every candidate
 action on a copy of the true clay state (the request's `state` cloud is not used: the world knows better)
 and gives the CD (sculptbot/interfaces/chamfer.py, every point) from the 2048-point surface sample it would leave to
-the target; current_cd is the present surface sample's. The clay itself is left untouched. Each candidate
+the target; current_cd is the present surface sample's. With a `prefix`, those grasps are simulated
+first (once, on the copy) and every action after them; with `clouds`, the reply carries each outcome's
+surface sample (the two-grasp oracle, oracle-ahead, goes on from them). The clay itself is left untouched. Each candidate
 costs a grasp's simulation (2.3 s at the default fidelity), so at most `max_score_actions` per query.
 Output "world/squeezes": a GraspResult per applied squeeze (requested = executed = the values from MuJoCo).
 Retained output "world/state": a ClayState after every change (squeeze, reset, restore, calibration object

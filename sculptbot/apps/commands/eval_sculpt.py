@@ -5,7 +5,7 @@ same loop as `sculptbot sculpt`), run on in-process simulated cells (sculptbot/a
 cameras, fusion, model and planner services of the simulated system, without the arm), spread over
 --workers processes, each its own world. A method is PLANNER/DATA (the planner with the dynamics model
 trained on that data: the names of eval_sculpt_setup.WEIGHTS, or NAME=PATH by --weights) or "oracle" /
-"oracle-rim" / "oracle-extent" / "oracle-ahead" (the random-data model, or ORACLE/DATA's, shortlists; the simulated world
+"oracle-rim" / "oracle-extent" / "oracle-ahead" / "oracle-cem" (the random-data model, or ORACLE/DATA's, shortlists; the simulated world
 itself scores the shortlist). Each
 finished run is appended to runs.jsonl in the report folder, so an interrupted evaluation resumes with the
 runs it lacks and the report can be rebuilt at any point (--report-only).

@@ -15,11 +15,11 @@ METHODS = ("geometric/random-data", "geometric-hand/random-data", "geometric-ran
            "cem-rim/random2k-rim-w128", "cem-rim/random2k-rim-squeeze-w128",
            "cem-rim/random2k-rim-squeeze300-w128", "horizon/random-data", "oracle",
            "oracle-rim", "oracle-extent/random2k-rim-w128", "oracle-extent/random2k-rim-squeeze-w128",
-           "oracle-ahead/random2k-rim-w128", "geometric/demo-data",
+           "oracle-ahead/random2k-rim-w128", "oracle-cem/random2k-rim-w128", "geometric/demo-data",
            "random/demo-data")
 # Planners whose candidates the simulated world scores; the model of ORACLE/DATA (random-data when the method
 # is the bare name) only shortlists them.
-ORACLES = ("oracle", "oracle-rim", "oracle-extent", "oracle-ahead")
+ORACLES = ("oracle", "oracle-rim", "oracle-extent", "oracle-ahead", "oracle-cem")
 DEFAULT_METHODS = ("geometric/random-data", "random/random-data", "cem/random-data", "cem-rim/random-data",
                    "horizon/random-data", "oracle")
 WEIGHTS = {"random-data": os.path.join(ROOT, "services/model/weights/dynamics_approx.pt"),
