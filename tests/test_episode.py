@@ -27,7 +27,7 @@ class ScriptedCell:
         pts = TARGET + np.array([0.0, 0.0, np.sqrt(cd / 2) / 10], np.float32)
         return PointCloud(points=pts), {}
 
-    def plan(self, state, target, step, seed=0):
+    def plan(self, state, target, step, seed=0, then=None):
         return PlanReply(action=ACTION, predicted_cd=0.0, current_cd=1.0, planner="scripted", candidates=1,
                          step=step)
 

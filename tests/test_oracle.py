@@ -151,22 +151,25 @@ def test_oracle_ahead_values_a_first_grasp_by_the_best_second_grasp_the_world_si
     assert world.query("reset", WorldReset()).ok
     asked = []
 
-    def model_score(req):  # a stand-in model that likes narrow grasps
-        cd = np.asarray(req.actions)[:, 4].copy()
-        return ScoreReply(cd=cd, best=int(np.argmin(cd)), best_cd=float(cd.min()), current_cd=1.0)
+    way = load_reachable_file(REACHABLE)["line"]["actions"]   # the stored grasps that make reachable/line
+    span = samplers.ACTION_HIGH - samplers.ACTION_LOW
+
+    def model_score(req):  # a stand-in model that knows the way: it likes grasps near the stored ones
+        near = np.abs((np.asarray(req.actions)[:, None] - way[None]) / span).max(axis=2).min(axis=1)
+        return ScoreReply(cd=near, best=int(np.argmin(near)), best_cd=float(near.min()), current_cd=1.0)
 
     def world_score(req):
         asked.append(req)
         return world.query("score", req)
 
-    options = {"samples": 20, "geometric": 2, "rim": 3, "extent": 2, "keep": 3, "beam": 1, "next_samples": 10,
+    options = {"samples": 200, "geometric": 2, "rim": 3, "extent": 2, "keep": 3, "beam": 1, "next_samples": 200,
                "next_keep": 2}
     planner = Harness(PlannerService(PlannerService.Config(planner="oracle-ahead", options=options)),
                       {"model/score": model_score, "world/score": world_score})
     state = world.query("ground_truth", GroundTruthRequest(surface_points=2048)).surface
-    target = load_target("line")
+    target = load_target("reachable/line")
     reply = planner.query("plan", PlanRequest(state=state, target=target, step=0, seed=1))
-    assert reply.planner == "oracle-ahead" and reply.candidates == 27 + 10, reply
+    assert reply.planner == "oracle-ahead" and reply.candidates == 207 + 200, reply
     first, second = asked
     assert first.clouds and first.prefix is None and len(first.actions) == 3
     assert second.prefix is not None and len(second.actions) == 2 and not second.clouds
@@ -181,6 +184,18 @@ def test_oracle_ahead_values_a_first_grasp_by_the_best_second_grasp_the_world_si
     np.testing.assert_array_equal(reply.action, first.actions[chosen])
     assert reply.predicted_cd == pytest.approx(firsts.cd[chosen])   # its own outcome; its value decides the stop
     assert reply.stop == (not values[chosen] < firsts.current_cd)
+    # On the way to the line a second grasp lowers the CD further: the reply's `then` is the best one.
+    assert chosen == best and seconds.cd.min() < firsts.cd[best]
+    np.testing.assert_array_equal(reply.then, second.actions[int(np.argmin(seconds.cd))][None])
+    # The next step simulates the last plan's `then` beside its own shortlist.
+    asked.clear()
+    follow = np.array([[0.6, 0.01, 0.22, 30.0, 0.02]])
+    again = planner.query("plan", PlanRequest(state=state, target=target, step=1, seed=1, then=follow))
+    assert again.planner == "oracle-ahead" and len(asked[0].actions) == 4
+    np.testing.assert_array_equal(asked[0].actions[3], follow[0])
+    for bad in (np.array([[0.6, 0.0, 0.2, 0.0, 0.3]]), np.array([[0.6, 0.0, np.nan, 0.0, 0.02]])):
+        refused = planner.query("plan", PlanRequest(state=state, target=target, step=1, seed=1, then=bad))
+        assert isinstance(refused, ErrorReply) and "then must be finite (K, 5) grasps in the ranges" in refused.error
     with pytest.raises(ValueError, match="beam in 0..keep"):
         load_planner("oracle-ahead").resolve_options({"keep": 2, "beam": 3})
 

@@ -140,10 +140,11 @@ class Cell:
         ask = lambda: self.bus.query(ARM_GRASP, request, timeout=timeout)  # noqa: E731
         return self._ride_out(ARM_GRASP.topic, ask) if grasp_id else ask()
 
-    def plan(self, state, target, step: int, seed: int = 0, timeout: float = 600.0) -> PlanReply:
-        """One MPC step from the planner service (rides out a planner or model restart)."""
+    def plan(self, state, target, step: int, seed: int = 0, timeout: float = 600.0, then=None) -> PlanReply:
+        """One MPC step from the planner service (rides out a planner or model restart); then: the previous
+        plan's PlanReply.then."""
         request = PlanRequest(state=np.asarray(state, np.float32), target=np.asarray(target, np.float32), step=step,
-                              seed=seed, points=self.points)
+                              seed=seed, points=self.points, then=then)
         return self._ride_out(PLANNER_PLAN.topic, lambda: self.bus.query(PLANNER_PLAN, request, timeout=timeout))
 
     def _ride_out(self, what: str, call):

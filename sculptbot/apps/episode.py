@@ -58,6 +58,7 @@ def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, l
     failures: list[str] = []
     best, since_best = None, 0   # the lowest observed CD so far, and grasps since it last fell by more than noise
     step = -1
+    then = None   # what the last plan expected to do next (PlanReply.then), once its grasp is made
     while step < max_grasps:
         step += 1
         observed = chamfer_scaled(cloud.points, target)
@@ -75,7 +76,7 @@ def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, l
             log(f"step {step}: observed CD {observed:.4f}; the last {since_best} grasps did not lower it below "
                 f"{best:.4f} by more than the observation noise: stopping")
             break
-        plan = cell.plan(np.asarray(cloud.points, np.float32), target, step, seed)
+        plan = cell.plan(np.asarray(cloud.points, np.float32), target, step, seed, then=then)
         entry = {"step": step, "observed_cd": observed, "planner": plan.planner, "candidates": plan.candidates,
                  "action": np.asarray(plan.action).tolist(),
                  "predicted_cd": None if np.isnan(plan.predicted_cd) else float(plan.predicted_cd),
@@ -98,7 +99,9 @@ def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, l
             steps.pop()
             cloud, _ = cell.observe()
             step -= 1  # the same step again
+            then = None   # planned for a clay the failed grasp may have left otherwise
             continue
+        then = plan.then
         before = cloud
         cloud, _ = cell.observe()
         if on_grasp is not None:

@@ -94,10 +94,11 @@ class LocalCell:
         if self.planner.service.rejected:
             raise ValueError(self.planner.service.rejected)
 
-    def plan(self, state, target, step: int, seed: int = 0) -> PlanReply:
+    def plan(self, state, target, step: int, seed: int = 0, then=None) -> PlanReply:
         return self._ok(self.planner.query("plan", PlanRequest(state=np.asarray(state, np.float32),
                                                                target=np.asarray(target, np.float32),
-                                                               step=step, seed=seed, points=self.points)),
+                                                               step=step, seed=seed, points=self.points,
+                                                               then=then)),
                         "planner/plan")
 
     def grasp(self, action, grasp_id: str = "") -> GraspResult:

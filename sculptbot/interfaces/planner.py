@@ -21,6 +21,10 @@ class PlanRequest(Message):
     step: int = bounded(0, 1000, default=0)
     seed: int = bounded(0, 2**32 - 1, default=0)
     points: int = bounded(512, 2048, default=512)   # CD resolution asked of the model (512, 1024 or 2048)
+    # The grasps the previous step's plan expected to follow (its PlanReply.then), passed on by the episode
+    # after that grasp was made: a planner that plans ahead weighs them beside its own candidates, so the
+    # second grasp it chose the first for is still there to take. None: nothing planned.
+    then: np.ndarray | None = array_field(dtype="float64", shape=(None, 5), max_shape=(8, 5), default=None)
 
 
 @message("sculptbot.PlanReply", 1)
@@ -40,6 +44,9 @@ class PlanReply(Message):
     step: int = 0
     variant: str = ""             # the CD variant and frame, from the model
     frame: str = ""
+    # (1, 5): the grasp this plan expects to make next, after `action` (a planner that looks two grasps ahead
+    # on the simulated world); the next PlanRequest carries it. None: the planner plans one grasp at a time.
+    then: np.ndarray | None = array_field(dtype="float64", shape=(None, 5), default=None)
 
 
 @message("sculptbot.PlannerChoice", 1)

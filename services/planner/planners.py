@@ -51,6 +51,7 @@ class Searched:
     value: np.ndarray
     baseline_cd: float
     scored: int
+    then: np.ndarray | None = None   # (B, 5): the grasp planned after each action (NaN rows: none), or None
 
 
 class Planner:
@@ -208,9 +209,13 @@ class OracleAheadPlanner(OracleExtentPlanner):
     simulates each after its first grasp (ScoreRequest.prefix). A first grasp is worth the lower of its own
     CD and its best second grasp's, so a grasp that only pays off at the next one passes the stop rule:
     every oracle-extent run ended where none of its simulated grasps lowered the CD
-    (reports/oracle-extent/NOTES.md). Then the next step searches afresh from what the grasp really left.
-    keep + beam * (1 + next_keep) simulated grasps a step (20 by default). Simulation only."""
+    (reports/oracle-extent/NOTES.md). The chosen grasp's best second grasp is the reply's `then`, and the
+    next step simulates it beside its own shortlist (`continues`): the world is deterministic, so the value
+    the first grasp was chosen for can be had. Searched afresh, the next step often did not find it again
+    (reports/oracle-ahead-fresh/NOTES.md). keep + beam * (1 + next_keep) simulated grasps a step (20 by
+    default, one more with a `then`). Simulation only."""
     name = "oracle-ahead"
+    continues = True
     defaults = {**OracleExtentPlanner.defaults, "beam": 3, "next_samples": 1500, "next_keep": 4}
 
     def resolve_options(self, options):
@@ -223,21 +228,26 @@ class OracleAheadPlanner(OracleExtentPlanner):
             raise ValueError(f"planner {self.name!r}: next_samples must be in 1..{MAX_SAMPLES}, got {o['next_samples']}")
         return o
 
-    def search(self, state, target, rng, options, model) -> Searched:
+    def search(self, state, target, rng, options, model, then=None) -> Searched:
         pool = self.propose(state, target, rng, options)
         shortlist = pool[np.argsort(model.score(state, pool).cd, kind="stable")[:int(options["keep"])]]
+        if then is not None:   # the last plan's second grasp, simulated beside the shortlist
+            shortlist = np.concatenate([shortlist, np.asarray(then, np.float64)[:64 - len(shortlist)]])
         first = model.simulate(shortlist, clouds=True)
         cd = np.asarray(first.cd, np.float64)
-        value, scored = cd.copy(), len(pool)
+        value, scored, follow = cd.copy(), len(pool), np.full(shortlist.shape, np.nan)
         for i in np.argsort(cd, kind="stable")[:int(options["beam"])]:
             if not np.isfinite(cd[i]):   # the simulation could not compute this grasp: no cloud to go on from
                 continue
             after = np.asarray(first.clouds[i], np.float32)
             second = _proposals(after, target, rng, options, int(options["next_samples"]))
             second = second[np.argsort(model.score(after, second).cd, kind="stable")[:int(options["next_keep"])]]
-            value[i] = min(cd[i], float(np.min(model.simulate(second, prefix=shortlist[i:i + 1]).cd)))
+            cd2 = np.asarray(model.simulate(second, prefix=shortlist[i:i + 1]).cd, np.float64)
+            if cd2.min() < cd[i]:
+                value[i], follow[i] = float(cd2.min()), second[int(np.argmin(cd2))]
             scored += int(options["next_samples"])
-        return Searched(actions=shortlist, cd=cd, value=value, baseline_cd=float(first.current_cd), scored=scored)
+        return Searched(actions=shortlist, cd=cd, value=value, baseline_cd=float(first.current_cd), scored=scored,
+                        then=follow)
 
 
 class OracleCEMPlanner(OracleExtentPlanner):

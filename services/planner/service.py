@@ -10,6 +10,9 @@
 - A planner with a `search` method (cem, horizon: services/planner/planners.py) scores as often as it needs
   through `ModelAccess` ("model/score" from any state, "model/predict" for lookahead), and its own
   min_gain stops the episode when the best predicted gain is below the observation noise.
+- A planner that plans the grasp after the chosen one (oracle-ahead) replies it as PlanReply.then; the
+  episode sends it back in the next PlanRequest.then, and such a planner (`continues`) weighs it beside its
+  own candidates, so the second grasp a first grasp was chosen for is not lost to a fresh draw.
 - "planner/use" (input): PlannerChoice swaps the planner (and its options) from the next request on. An
   unknown planner or bad options are logged and the old planner kept. The active planner is in every
   reply and in the heartbeat's details.
@@ -113,18 +116,21 @@ class PlannerService(Service):
             return PlanReply(action=np.full(5, nan), predicted_cd=nan, current_cd=nan, stop=True,
                              reason="max_grasps", candidates=0, **common)
         rng = np.random.default_rng([self.config.seed, req.seed, req.step])
+        then = _then(req.then)
         if callable(getattr(self.planner, "search", None)):
-            found = self._search(ctx, state, target, rng, req.points)
+            found = self._search(ctx, state, target, rng, req.points, then)
         else:
             found = self._propose_and_score(ctx, state, target, rng, req.points)
         best = int(np.argmin(found.value))
         min_gain = max(self.config.min_improvement, self.planner.min_gain(found.baseline_cd, self.options))
         improves = found.value[best] < found.baseline_cd - min_gain
         self.plans += 1
+        follow = None if found.then is None else np.asarray(found.then, np.float64)[best]
         return PlanReply(action=found.actions[best], predicted_cd=float(found.cd[best]),
                          current_cd=float(self._last.current_cd), baseline_cd=float(found.baseline_cd),
                          stop=not improves, reason="" if improves else "no_improvement", candidates=found.scored,
-                         variant=self._last.variant, frame=self._last.frame, **common)
+                         variant=self._last.variant, frame=self._last.frame,
+                         then=follow[None] if follow is not None and np.isfinite(follow).all() else None, **common)
 
     def _propose_and_score(self, ctx, state, target, rng, points) -> Searched:
         """The paper's step: propose once, (shortlist,) score once."""
@@ -138,14 +144,17 @@ class PlannerService(Service):
         cd = np.asarray(score.cd, np.float64)
         return Searched(actions=actions, cd=cd, value=cd, baseline_cd=ModelAccess.like_for_like(score), scored=proposed)
 
-    def _search(self, ctx, state, target, rng, points) -> Searched:
+    def _search(self, ctx, state, target, rng, points, then=None) -> Searched:
         probes = int(getattr(self.planner, "noop_probes", 0))
         model = ModelAccess(lambda s, a, noop=False, views=None: self._score(ctx, MODEL_SCORE.topic, s, target, a, points,
                                                                              probes if noop else 0, views),
                             lambda s, a: self._predict(ctx, s, a), use_noop=probes > 0,
                             simulate=lambda a, prefix=None, clouds=False: self._score(
                                 ctx, WORLD_SCORE.topic, state, target, a, points, prefix=prefix, clouds=clouds))
-        found = self.planner.search(state, target, rng, dict(self.options), model)
+        if getattr(self.planner, "continues", False):   # it weighs the last plan's next grasp (PlanRequest.then)
+            found = self.planner.search(state, target, rng, dict(self.options), model, then=then)
+        else:
+            found = self.planner.search(state, target, rng, dict(self.options), model)
         acts = np.asarray(found.actions, np.float64)
         if acts.ndim != 2 or acts.shape[1] != 5 or len(acts) == 0 or len(found.value) != len(acts):
             raise Refused(f"planner {self.planner.name!r} searched no valid (B, 5) actions with a value each",
@@ -153,9 +162,12 @@ class PlannerService(Service):
         # The stop rule and the reply compare with the current state as the first scoring saw it (the world's,
         # where the planner simulated: its figures, not the model's shortlist, decide).
         self._last = model.first_simulated if model.first_simulated is not None else model.first
+        if found.then is not None and np.shape(found.then) != acts.shape:
+            raise Refused(f"planner {self.planner.name!r} gave `then` of shape {np.shape(found.then)} for "
+                          f"{len(acts)} actions", kind="failed")
         return Searched(actions=clip_actions(acts), cd=np.asarray(found.cd, np.float64),
                         value=np.asarray(found.value, np.float64), baseline_cd=float(found.baseline_cd),
-                        scored=int(found.scored))
+                        scored=int(found.scored), then=found.then)
 
     def _predict(self, ctx, state, actions) -> np.ndarray:
         try:
@@ -230,6 +242,18 @@ class ModelAccess:
         if use_noop and np.isfinite(reply.noop_cd):
             return float(reply.noop_cd)
         return float(reply.reconstructed_cd if np.isfinite(reply.reconstructed_cd) else reply.current_cd)
+
+
+def _then(then) -> np.ndarray | None:
+    """PlanRequest.then checked: None, or finite (K, 5) grasps in the paper's ranges."""
+    if then is None:
+        return None
+    from sculptbot.interfaces.action import ACTION_HIGH, ACTION_LOW, in_range
+    then = np.asarray(then, np.float64)
+    if then.ndim != 2 or then.shape[1] != 5 or not np.isfinite(then).all() or not in_range(then).all():
+        raise Refused(f"then must be finite (K, 5) grasps in the ranges [{ACTION_LOW.tolist()}, "
+                      f"{ACTION_HIGH.tolist()}], got {then.tolist() if then.size <= 40 else then.shape}")
+    return then
 
 
 def _cloud(points, what: str) -> np.ndarray:
