@@ -58,3 +58,33 @@ def test_without_patience_only_the_budget_or_the_planner_stops():
     cell = ScriptedCell([0.005] * 10)
     ep = run_episode(cell, TARGET, max_grasps=6, log=lambda _: None)
     assert ep["stop"] == "max_grasps" and ep["grasps"] == cell.grasps == 6
+
+
+def test_the_plans_next_grasp_goes_to_the_next_plan_and_not_past_a_failed_grasp():
+    """PlanReply.then of one step is PlanRequest.then of the next, once its grasp is made; a grasp that did not
+    complete leaves a clay the plan did not foresee, so the step is planned again without it."""
+
+    class PlanningAhead(ScriptedCell):
+        def __init__(self):
+            super().__init__([0.005] * 10)
+            self.sent, self.fail_next = [], False
+
+        def plan(self, state, target, step, seed=0, then=None):
+            self.sent.append((step, None if then is None else np.asarray(then).tolist()))
+            follow = ACTION.copy()
+            follow[0] += 0.001 * step
+            return PlanReply(action=ACTION, predicted_cd=0.0, current_cd=1.0, planner="ahead", candidates=1,
+                             step=step, then=follow[None])
+
+        def grasp(self, action, grasp_id=""):
+            if grasp_id.endswith(":1:0"):   # step 1's first try faults
+                return GraspResult(requested=np.asarray(action), executed=np.asarray(action), ok=False,
+                                   status="fault", error="scripted fault")
+            return super().grasp(action, grasp_id)
+
+    cell = PlanningAhead()
+    ep = run_episode(cell, TARGET, max_grasps=3, log=lambda _: None)
+    planned = [(ACTION + [0.001 * k, 0, 0, 0, 0]).tolist() for k in range(3)]
+    assert cell.sent == [(0, None), (1, [planned[0]]), (1, None), (2, [planned[1]])]
+    assert ep["grasps"] == 3 and [s["sent_then"] for s in ep["steps"][:3]] == [None, None, [planned[1]]]
+    assert ep["steps"][2]["then"] == [planned[2]]

@@ -152,9 +152,11 @@ def test_oracle_ahead_values_a_first_grasp_by_the_best_second_grasp_the_world_si
     asked = []
 
     way = load_reachable_file(REACHABLE)["line"]["actions"]   # the stored grasps that make reachable/line
+    ranked = []
     span = samplers.ACTION_HIGH - samplers.ACTION_LOW
 
     def model_score(req):  # a stand-in model that knows the way: it likes grasps near the stored ones
+        ranked.append(req)
         near = np.abs((np.asarray(req.actions)[:, None] - way[None]) / span).max(axis=2).min(axis=1)
         return ScoreReply(cd=near, best=int(np.argmin(near)), best_cd=float(near.min()), current_cd=1.0)
 
@@ -175,7 +177,8 @@ def test_oracle_ahead_values_a_first_grasp_by_the_best_second_grasp_the_world_si
     assert second.prefix is not None and len(second.actions) == 2 and not second.clouds
     firsts = world.query("score", first)
     best = int(np.argmin(firsts.cd))
-    np.testing.assert_array_equal(second.prefix, first.actions[best:best + 1])   # after the best outcome
+    np.testing.assert_array_equal(second.prefix, first.actions[best:best + 1])   # after the best outcome,
+    np.testing.assert_array_equal(ranked[1].state, firsts.clouds[best])           # shortlisted from its cloud
     seconds = world.query("score", second)
     assert reply.current_cd == pytest.approx(firsts.current_cd) == pytest.approx(reply.baseline_cd)
     values = firsts.cd.copy()
@@ -193,6 +196,12 @@ def test_oracle_ahead_values_a_first_grasp_by_the_best_second_grasp_the_world_si
     again = planner.query("plan", PlanRequest(state=state, target=target, step=1, seed=1, then=follow))
     assert again.planner == "oracle-ahead" and len(asked[0].actions) == 4
     np.testing.assert_array_equal(asked[0].actions[3], follow[0])
+    # On the budget's last grasp (max_grasps 16) nothing follows: the grasp's own simulated CD decides.
+    asked.clear()
+    last = planner.query("plan", PlanRequest(state=state, target=target, step=15, seed=1))
+    own = world.query("score", asked[0]).cd
+    np.testing.assert_array_equal(last.action, asked[0].actions[int(np.argmin(own))])
+    assert last.then is None and last.stop == (not own.min() < last.current_cd)
     for bad in (np.array([[0.6, 0.0, 0.2, 0.0, 0.3]]), np.array([[0.6, 0.0, np.nan, 0.0, 0.02]])):
         refused = planner.query("plan", PlanRequest(state=state, target=target, step=1, seed=1, then=bad))
         assert isinstance(refused, ErrorReply) and "then must be finite (K, 5) grasps in the ranges" in refused.error

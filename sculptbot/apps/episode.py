@@ -2,9 +2,10 @@
 
 Shared by `sculptbot sculpt` (over the bus, sculptbot.apps.cell.Cell) and the experiments (`sculptbot eval
 sculpt`, in one process, sculptbot.apps.local_cell.LocalCell): a cell is anything with
-observe() -> (PointCloud, frames), plan(state, target, step, seed) -> PlanReply and grasp(action) ->
+observe() -> (PointCloud, frames), plan(state, target, step, seed, then) -> PlanReply and grasp(action) ->
 GraspResult. Each step logs the chosen action, the CD the planner's scorer predicted for it and the CD
-observed before and after (sculptbot/interfaces/chamfer.py).
+observed before and after (sculptbot/interfaces/chamfer.py). `then` is what the last plan expected to do
+next (PlanReply.then), passed on once its grasp is made.
 """
 from __future__ import annotations
 
@@ -81,6 +82,8 @@ def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, l
                  "action": np.asarray(plan.action).tolist(),
                  "predicted_cd": None if np.isnan(plan.predicted_cd) else float(plan.predicted_cd),
                  "baseline_cd": None if np.isnan(plan.baseline_cd) else float(plan.baseline_cd),
+                 "sent_then": None if then is None else np.asarray(then).tolist(),
+                 "then": None if plan.then is None else np.asarray(plan.then).tolist(),
                  "executed": None, "observed_cd_after": None, "stop": plan.reason if plan.stop else ""}
         steps.append(entry)
         if plan.stop and not (keep_going and plan.reason == "no_improvement"):

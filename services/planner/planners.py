@@ -15,7 +15,10 @@ A planner that scores more than once per step (refining its candidates, or looki
 implements `search(state, target, rng, options, model) -> Searched` instead of `propose`: `model` scores
 actions from any state and predicts next clouds (services/planner/service.py, `ModelAccess`); a planner
 that sets `noop_probes` asks the model, on the first scoring of each state, for the best prediction of a
-grasp that touches nothing, and `model.baseline(reply)` is then that figure.
+grasp that touches nothing, and `model.baseline(reply)` is then that figure. In the simulated cell,
+`model.simulate` is the world's "world/score" (the oracles'). A planner that sets `continues` is called
+`search(..., model, then=...)` with the grasps the last plan expected to make next (PlanRequest.then), and
+returns the grasp it expects after each action as `Searched.then` (the reply's PlanReply.then).
 """
 from __future__ import annotations
 
@@ -210,17 +213,19 @@ class OracleAheadPlanner(OracleExtentPlanner):
     CD and its best second grasp's, so a grasp that only pays off at the next one passes the stop rule:
     every oracle-extent run ended where none of its simulated grasps lowered the CD
     (reports/oracle-extent/NOTES.md). The chosen grasp's best second grasp is the reply's `then`, and the
-    next step simulates it beside its own shortlist (`continues`): the world is deterministic, so the value
-    the first grasp was chosen for can be had. Searched afresh, the next step often did not find it again
-    (reports/oracle-ahead-fresh/NOTES.md). keep + beam * (1 + next_keep) simulated grasps a step (20 by
-    default, one more with a `then`). Simulation only."""
+    next step simulates it beside its own shortlist (`continues`): the world is deterministic, so where the
+    grasp executed is the one planned (the in-process cell of `eval sculpt`; the simulated arm executes
+    about 1 mm off in z) the value the first grasp was chosen for can be had. Searched afresh, the next
+    step missed it in 8 of 20 such steps (reports/oracle-ahead-fresh/NOTES.md). On the last grasp of the
+    budget there is no next one: the planner service ranks by the grasp's own CD there. keep + beam *
+    (1 + next_keep) simulated grasps a step (20 by default, one more with a `then`). Simulation only."""
     name = "oracle-ahead"
     continues = True
     defaults = {**OracleExtentPlanner.defaults, "beam": 3, "next_samples": 1500, "next_keep": 4}
 
     def resolve_options(self, options):
         o = coerce_options(self.name, super().resolve_options(options),
-                           {"beam": int, "next_samples": int, "next_keep": int})
+                           {"keep": int, "beam": int, "next_samples": int, "next_keep": int})
         if not 1 <= o["keep"] <= 64 or not 0 <= o["beam"] <= o["keep"] or not 1 <= o["next_keep"] <= 64:
             raise ValueError(f"planner {self.name!r}: keep and next_keep must be in 1..64 (one world/score "
                              f"query each) and beam in 0..keep, got {o['keep']}, {o['next_keep']}, {o['beam']}")
@@ -234,6 +239,8 @@ class OracleAheadPlanner(OracleExtentPlanner):
         if then is not None:   # the last plan's second grasp, simulated beside the shortlist
             shortlist = np.concatenate([shortlist, np.asarray(then, np.float64)[:64 - len(shortlist)]])
         first = model.simulate(shortlist, clouds=True)
+        if first.clouds is None:
+            raise RuntimeError("world/score sent no clouds: oracle-ahead needs a world that returns them")
         cd = np.asarray(first.cd, np.float64)
         value, scored, follow = cd.copy(), len(pool), np.full(shortlist.shape, np.nan)
         for i in np.argsort(cd, kind="stable")[:int(options["beam"])]:
@@ -262,7 +269,7 @@ class OracleCEMPlanner(OracleExtentPlanner):
 
     def resolve_options(self, options):
         o = coerce_options(self.name, super().resolve_options(options),
-                           {"rounds": int, "per_round": int, "elites": int, "sigma": float})
+                           {"keep": int, "rounds": int, "per_round": int, "elites": int, "sigma": float})
         if not 1 <= o["keep"] <= 64 or not 1 <= o["per_round"] <= 64 or not 0 <= o["rounds"] <= 8:
             raise ValueError(f"planner {self.name!r}: keep and per_round must be in 1..64 (one world/score query "
                              f"each) and rounds in 0..8, got {o['keep']}, {o['per_round']}, {o['rounds']}")

@@ -12,7 +12,9 @@
   min_gain stops the episode when the best predicted gain is below the observation noise.
 - A planner that plans the grasp after the chosen one (oracle-ahead) replies it as PlanReply.then; the
   episode sends it back in the next PlanRequest.then, and such a planner (`continues`) weighs it beside its
-  own candidates, so the second grasp a first grasp was chosen for is not lost to a fresh draw.
+  own candidates, so the second grasp a first grasp was chosen for is not lost to a fresh draw. On the
+  budget's last grasp (step + 1 == max_grasps) every planner is judged by its grasps' own CDs: no
+  second grasp follows.
 - "planner/use" (input): PlannerChoice swaps the planner (and its options) from the next request on. An
   unknown planner or bad options are logged and the old planner kept. The active planner is in every
   reply and in the heartbeat's details.
@@ -121,6 +123,11 @@ class PlannerService(Service):
             found = self._search(ctx, state, target, rng, req.points, then)
         else:
             found = self._propose_and_score(ctx, state, target, rng, req.points)
+        # On the budget's last grasp no second grasp follows: a planner that values grasps by what comes
+        # after them is judged by the grasp's own outcome there.
+        last = req.step + 1 >= self.config.max_grasps
+        if last:
+            found.value, found.then = found.cd, None
         best = int(np.argmin(found.value))
         min_gain = max(self.config.min_improvement, self.planner.min_gain(found.baseline_cd, self.options))
         improves = found.value[best] < found.baseline_cd - min_gain
@@ -253,7 +260,7 @@ def _then(then) -> np.ndarray | None:
     if then.ndim != 2 or then.shape[1] != 5 or not np.isfinite(then).all() or not in_range(then).all():
         raise Refused(f"then must be finite (K, 5) grasps in the ranges [{ACTION_LOW.tolist()}, "
                       f"{ACTION_HIGH.tolist()}], got {then.tolist() if then.size <= 40 else then.shape}")
-    return then
+    return clip_actions(then)   # in_range's tolerance into the ranges exactly, as the world checks them
 
 
 def _cloud(points, what: str) -> np.ndarray:
