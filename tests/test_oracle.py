@@ -143,6 +143,8 @@ def test_world_score_after_a_prefix_is_executing_both_and_can_return_the_clouds(
     bad = world.query("score", ScoreRequest(state=before, target=target, actions=second,
                                             prefix=np.array([[0.6, 0.0, 0.2, 0.0, 0.3]])))
     assert isinstance(bad, ErrorReply) and "prefix outside the ranges" in bad.error
+    empty = world.query("score", ScoreRequest(state=before, target=target, actions=second, prefix=np.empty((0, 5))))
+    assert isinstance(empty, ErrorReply) and "K >= 1" in empty.error
 
 
 def test_oracle_ahead_values_a_first_grasp_by_the_best_second_grasp_the_world_simulates_after_it(world):
@@ -202,9 +204,9 @@ def test_oracle_ahead_values_a_first_grasp_by_the_best_second_grasp_the_world_si
     own = world.query("score", asked[0]).cd
     np.testing.assert_array_equal(last.action, asked[0].actions[int(np.argmin(own))])
     assert last.then is None and last.stop == (not own.min() < last.current_cd)
-    for bad in (np.array([[0.6, 0.0, 0.2, 0.0, 0.3]]), np.array([[0.6, 0.0, np.nan, 0.0, 0.02]])):
+    for bad in (np.array([[0.6, 0.0, 0.2, 0.0, 0.3]]), np.array([[0.6, 0.0, np.nan, 0.0, 0.02]]), np.empty((0, 5))):
         refused = planner.query("plan", PlanRequest(state=state, target=target, step=1, seed=1, then=bad))
-        assert isinstance(refused, ErrorReply) and "then must be finite (K, 5) grasps in the ranges" in refused.error
+        assert isinstance(refused, ErrorReply) and "then must be finite (K, 5) grasps, K >= 1" in refused.error
     with pytest.raises(ValueError, match="beam in 0..keep"):
         load_planner("oracle-ahead").resolve_options({"keep": 2, "beam": 3})
 

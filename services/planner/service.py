@@ -252,13 +252,13 @@ class ModelAccess:
 
 
 def _then(then) -> np.ndarray | None:
-    """PlanRequest.then checked: None, or finite (K, 5) grasps in the paper's ranges."""
+    """PlanRequest.then checked: None, or finite (K >= 1, 5) grasps in the paper's ranges."""
     if then is None:
         return None
     from sculptbot.interfaces.action import ACTION_HIGH, ACTION_LOW, in_range
     then = np.asarray(then, np.float64)
-    if then.ndim != 2 or then.shape[1] != 5 or not np.isfinite(then).all() or not in_range(then).all():
-        raise Refused(f"then must be finite (K, 5) grasps in the ranges [{ACTION_LOW.tolist()}, "
+    if then.ndim != 2 or then.shape[1] != 5 or not len(then) or not np.isfinite(then).all() or not in_range(then).all():
+        raise Refused(f"then must be finite (K, 5) grasps, K >= 1, in the ranges [{ACTION_LOW.tolist()}, "
                       f"{ACTION_HIGH.tolist()}], got {then.tolist() if then.size <= 40 else then.shape}")
     return clip_actions(then)   # in_range's tolerance into the ranges exactly, as the world checks them
 

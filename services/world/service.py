@@ -194,8 +194,9 @@ class WorldService(Service):
         if not np.isfinite(actions).all() or not np.isfinite(target).all():
             raise Refused("actions and target must be finite")
         prefix = np.empty((0, 5)) if req.prefix is None else np.asarray(req.prefix, np.float64)
-        if prefix.ndim != 2 or prefix.shape[1] != 5 or not np.isfinite(prefix).all():
-            raise Refused(f"prefix must be finite (K, 5) grasps, got shape {prefix.shape}")
+        if prefix.ndim != 2 or prefix.shape[1] != 5 or not np.isfinite(prefix).all() or (
+                req.prefix is not None and not len(prefix)):
+            raise Refused(f"prefix must be finite (K, 5) grasps, K >= 1 (None: no prefix), got shape {prefix.shape}")
         for what, a in (("actions", actions), ("prefix", prefix)):
             if ((a < ACTION_LOW - 1e-9) | (a > ACTION_HIGH + 1e-9)).any():
                 raise Refused(f"{what} outside the ranges [{ACTION_LOW.tolist()}, {ACTION_HIGH.tolist()}]")
