@@ -204,7 +204,25 @@ class OracleExtentPlanner(OracleRimPlanner):
     defaults = {**OracleRimPlanner.defaults, "extent": 300}
 
 
-class OracleAheadPlanner(OracleExtentPlanner):
+class _SimulatingOracle(OracleExtentPlanner):
+    """What oracle-ahead and oracle-cem share: the model shortlists `keep` of oracle-extent's pool for the
+    world to simulate, each world/score query at most MAX_SIMULATED grasps."""
+    MAX_SIMULATED = 64   # world/score's max_score_actions (services/world/service.py)
+
+    def resolve_options(self, options):
+        o = coerce_options(self.name, super().resolve_options(options), {"keep": int})
+        if not 1 <= o["keep"] <= self.MAX_SIMULATED:
+            raise ValueError(f"planner {self.name!r}: keep must be in 1..{self.MAX_SIMULATED} (one world/score "
+                             f"query), got {o['keep']}")
+        return o
+
+    def _shortlist(self, state, target, rng, options, model) -> tuple[np.ndarray, int]:
+        """(the `keep` best of the pool by the model's CD, how many the pool held)."""
+        pool = self.propose(state, target, rng, options)
+        return pool[np.argsort(model.score(state, pool).cd, kind="stable")[:int(options["keep"])]], len(pool)
+
+
+class OracleAheadPlanner(_SimulatingOracle):
     """oracle-extent two grasps deep, on the true clay. The model shortlists `keep` (5) of the pool, the world
     simulates them and returns each outcome's cloud; from the `beam` (3) best outcomes, the model shortlists
     `next_keep` (4) of `next_samples` (1500) second grasps proposed from that simulated cloud (the same
@@ -225,24 +243,24 @@ class OracleAheadPlanner(OracleExtentPlanner):
 
     def resolve_options(self, options):
         o = coerce_options(self.name, super().resolve_options(options),
-                           {"keep": int, "beam": int, "next_samples": int, "next_keep": int})
-        if not 1 <= o["keep"] <= 64 or not 0 <= o["beam"] <= o["keep"] or not 1 <= o["next_keep"] <= 64:
-            raise ValueError(f"planner {self.name!r}: keep and next_keep must be in 1..64 (one world/score "
-                             f"query each) and beam in 0..keep, got {o['keep']}, {o['next_keep']}, {o['beam']}")
+                           {"beam": int, "next_samples": int, "next_keep": int})
+        if not 0 <= o["beam"] <= o["keep"] or not 1 <= o["next_keep"] <= self.MAX_SIMULATED:
+            raise ValueError(f"planner {self.name!r}: next_keep must be in 1..{self.MAX_SIMULATED} (one world/score "
+                             f"query) and beam in 0..keep, got {o['next_keep']}, {o['beam']}")
         if not 1 <= o["next_samples"] <= MAX_SAMPLES:
             raise ValueError(f"planner {self.name!r}: next_samples must be in 1..{MAX_SAMPLES}, got {o['next_samples']}")
         return o
 
     def search(self, state, target, rng, options, model, then=None) -> Searched:
-        pool = self.propose(state, target, rng, options)
-        shortlist = pool[np.argsort(model.score(state, pool).cd, kind="stable")[:int(options["keep"])]]
+        shortlist, scored = self._shortlist(state, target, rng, options, model)
         if then is not None:   # the last plan's second grasp, simulated beside the shortlist
-            shortlist = np.concatenate([shortlist, np.asarray(then, np.float64)[:64 - len(shortlist)]])
+            room = self.MAX_SIMULATED - len(shortlist)
+            shortlist = np.concatenate([shortlist, np.asarray(then, np.float64)[:room]])
         first = model.simulate(shortlist, clouds=True)
         if first.clouds is None:
             raise RuntimeError("world/score sent no clouds: oracle-ahead needs a world that returns them")
         cd = np.asarray(first.cd, np.float64)
-        value, scored, follow = cd.copy(), len(pool), np.full(shortlist.shape, np.nan)
+        value, follow = cd.copy(), np.full(shortlist.shape, np.nan)
         for i in np.argsort(cd, kind="stable")[:int(options["beam"])]:
             if not np.isfinite(cd[i]):   # the simulation could not compute this grasp: no cloud to go on from
                 continue
@@ -257,7 +275,7 @@ class OracleAheadPlanner(OracleExtentPlanner):
                         then=follow)
 
 
-class OracleCEMPlanner(OracleExtentPlanner):
+class OracleCEMPlanner(_SimulatingOracle):
     """oracle-extent whose shortlist the world then refines by cross-entropy: after the `keep` (5) grasps the
     model shortlisted are simulated, `rounds` (2) times `per_round` (5) more are drawn around the `elites`
     (2) best simulated so far (a Gaussian per elite, `sigma` (0.05) of each action range, halved each round;
@@ -269,18 +287,17 @@ class OracleCEMPlanner(OracleExtentPlanner):
 
     def resolve_options(self, options):
         o = coerce_options(self.name, super().resolve_options(options),
-                           {"keep": int, "rounds": int, "per_round": int, "elites": int, "sigma": float})
-        if not 1 <= o["keep"] <= 64 or not 1 <= o["per_round"] <= 64 or not 0 <= o["rounds"] <= 8:
-            raise ValueError(f"planner {self.name!r}: keep and per_round must be in 1..64 (one world/score query "
-                             f"each) and rounds in 0..8, got {o['keep']}, {o['per_round']}, {o['rounds']}")
+                           {"rounds": int, "per_round": int, "elites": int, "sigma": float})
+        if not 1 <= o["per_round"] <= self.MAX_SIMULATED or not 0 <= o["rounds"] <= 8:
+            raise ValueError(f"planner {self.name!r}: per_round must be in 1..{self.MAX_SIMULATED} (one world/score "
+                             f"query) and rounds in 0..8, got {o['per_round']}, {o['rounds']}")
         if not 1 <= o["elites"] <= o["keep"] or not 0 < o["sigma"] <= 1:
             raise ValueError(f"planner {self.name!r}: elites must be in 1..keep and sigma in (0, 1] (a fraction "
                              f"of each range), got {o['elites']}, {o['sigma']}")
         return o
 
     def search(self, state, target, rng, options, model) -> Searched:
-        pool = self.propose(state, target, rng, options)
-        actions = pool[np.argsort(model.score(state, pool).cd, kind="stable")[:int(options["keep"])]]
+        actions, pooled = self._shortlist(state, target, rng, options, model)
         first = model.simulate(actions)
         cd = np.asarray(first.cd, np.float64)
         span = samplers.ACTION_HIGH - samplers.ACTION_LOW
@@ -291,7 +308,7 @@ class OracleCEMPlanner(OracleExtentPlanner):
             drawn = samplers.clip_actions(centre + rng.standard_normal(centre.shape) * sigma)
             actions, cd = np.concatenate([actions, drawn]), np.concatenate([cd, model.simulate(drawn).cd])
         return Searched(actions=actions, cd=cd, value=cd, baseline_cd=float(first.current_cd),
-                        scored=len(pool) + len(actions) - len(first.cd))   # the pool, and every grasp drawn
+                        scored=pooled + len(actions) - len(first.cd))   # the pool, and every grasp drawn
 
 
 class NoiseAwareStop:

@@ -302,13 +302,14 @@ class ClaySim:
         current state (the oracle's lookahead), after the grasps of `prefix` (simulated once, for all); this
         sim is left exactly as it was. A grasp that made the simulation unstable leaves NaN points."""
         a = np.asarray(actions, np.float64).reshape(-1, 5)
+        prefix = np.asarray([] if prefix is None else prefix, np.float64).reshape(-1, 5)
         before = self.get_state()
         out = np.full((len(a), n, 3), np.nan, np.float32)
         try:
-            for action in np.asarray(prefix if prefix is not None else [], np.float64).reshape(-1, 5):
+            for action in prefix:
                 if not self.grasp(action)["finite"]:
                     return out
-            start = self.get_state() if prefix is not None and len(prefix) else before
+            start = self.get_state() if len(prefix) else before
             for i, action in enumerate(a):
                 self.set_state(start)
                 finite = self.grasp(action)["finite"]
