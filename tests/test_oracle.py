@@ -67,6 +67,13 @@ def test_oracle_extent_adds_squeezes_to_the_target_width_to_the_pool():
     np.testing.assert_array_equal(a[10:], samplers.random_shooting(rng, 4))
     with pytest.raises(ValueError, match="at most 10000"):
         oracle.resolve_options({"extent": 7000})
+    options = oracle.resolve_options({"samples": 4, "geometric": 0, "rim": 0, "extent": 2, "widths": 5})
+    a = oracle.propose(state, target, np.random.default_rng(3), options)
+    rng = np.random.default_rng(3)
+    np.testing.assert_array_equal(a[:2], samplers.extent(state, target, rng, 2))
+    np.testing.assert_array_equal(a[2:7], samplers.widths(state, target, rng, 5))
+    np.testing.assert_array_equal(a[7:], samplers.random_shooting(rng, 4))
+    assert load_planner("oracle-ahead").resolve_options(None)["widths"] == 0
 
 
 def test_world_score_is_what_executing_the_action_gives_and_leaves_the_clay_alone(world):
@@ -282,6 +289,9 @@ def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
         run = eval_sculpt.eval_job(cell, {"target": "X", "method": "geometric/default", "seed": 0, "max_grasps": 1,
                                           "oracle_keep": 2})
         assert run["steps"][0]["planner"] == "geometric" and run["result"].shape == (2048, 3)
+        run = eval_sculpt.eval_job(cell, {"target": "X", "method": "geometric/default", "seed": 0, "max_grasps": 1,
+                                          "oracle_keep": 2, "planner_options": "samples=3"})   # --planner-option
+        assert run["steps"][0]["candidates"] == 3
         # The cell asks the model for the CD resolution it was given (eval sculpt --points).
         asked, model = [], cell.models[cell.model_key]
         real = model.query
@@ -320,12 +330,20 @@ def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
         main(["eval", "sculpt", "--fidelity", "fast", "--max-grasps", "1", "--points", "2048", "--report", str(report)])
     with pytest.raises(SystemExit, match="holds runs with patience"):
         main(["eval", "sculpt", "--fidelity", "fast", "--max-grasps", "1", "--patience", "3", "--report", str(report)])
-    assert runs[0]["points"] == 512 and runs[0]["patience"] == 0
+    with pytest.raises(SystemExit, match="holds runs with planner_options"):
+        main(["eval", "sculpt", "--fidelity", "fast", "--max-grasps", "1", "--planner-option", "samples=3",
+              "--report", str(report)])
+    with pytest.raises(SystemExit, match="--planner-option expects KEY=VALUE"):
+        main(["eval", "sculpt", "--planner-option", "samples", "--report", str(report)])
+    with pytest.raises(SystemExit, match=r"for geometric/random-data: planner 'geometric': unknown options \['widths'\]"):
+        main(["eval", "sculpt", "--methods", "geometric/random-data", "--planner-option", "widths=3",
+              "--report", str(tmp_path / "other")])
+    assert runs[0]["points"] == 512 and runs[0]["patience"] == 0 and runs[0]["planner_options"] == ""
     # A run as recorded before --points and --patience existed.
-    older = {k: v for k, v in runs[0].items() if k not in ("points", "patience")} | {"seed": 6}
+    older = {k: v for k, v in runs[0].items() if k not in ("points", "patience", "planner_options")} | {"seed": 6}
     (report / "runs.jsonl").write_text((report / "runs.jsonl").read_text() + json.dumps(older) + "\n")
     assert {k: eval_sculpt.load_runs(str(report / "runs.jsonl"))["line|geometric/random-data|6"][k]
-            for k in ("points", "patience")} == {"points": 512, "patience": 0}
+            for k in ("points", "patience", "planner_options")} == {"points": 512, "patience": 0, "planner_options": ""}
     (report / "runs.jsonl").write_text((report / "runs.jsonl").read_text() + '{"target": "li')  # killed mid-line
     assert eval_sculpt.load_runs(str(report / "runs.jsonl")).keys() == {"line|geometric/random-data|5",
                                                                         "line|geometric/random-data|6"}

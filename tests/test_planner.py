@@ -42,6 +42,7 @@ SAMPLERS = {
     "random": lambda s, t, rng: samplers.random_shooting(rng, 2500),
     "rim": lambda s, t, rng: samplers.rim(s, rng, 35),
     "extent": lambda s, t, rng: samplers.extent(s, t, rng, 35),
+    "widths": lambda s, t, rng: samplers.widths(s, t, rng, 35),
 }
 
 
@@ -109,6 +110,37 @@ def test_extent_sampler_squeezes_the_clay_to_the_targets_width():
     assert square_on.sum() > 20 and np.all(np.abs(a[square_on, 4] - 0.048) < 0.006)
     wide = samplers.extent(state, targets.load_target("X"), np.random.default_rng(0), 500)
     assert (wide[:, 2] < targets.STAGE_TOP).mean() > 0.4 and np.all(wide >= LOW) and np.all(wide <= HIGH)
+
+
+def bar(widths, n=2048, seed=0):
+    """A 2.5 cm tall bar along x on the stage, 6 cm long: its two halves (x below / above the stage centre)
+    `widths` (m) across, in y."""
+    rng = np.random.default_rng(seed)
+    p = rng.uniform([0.57, -0.5, 0.2275], [0.63, 0.5, 0.2525], (n, 3))
+    p[:, 1] *= np.where(p[:, 0] < 0.6, widths[0], widths[1])
+    return p.astype(np.float32)
+
+
+def test_widths_sampler_pinches_the_clay_to_the_targets_width_where_it_grasps():
+    """From the 6 cm cylinder toward a bar 1.6 cm wide on one half and 3 cm on the other: grasps closing
+    across the bar (yaw within 5 degrees of 90) at full height close to that half's width, x 0.9-1.05 (a tilted line
+    crosses a little more), centred on the bar's axis; hardly any closes along the bar's 6 cm length,
+    which the 6 cm clay already matches. Toward a target wider than the clay everywhere, random
+    shooting's draws."""
+    state = cylinder()
+    a = samplers.widths(state, bar((0.016, 0.030)), np.random.default_rng(0), 1000)
+    assert np.all(a >= LOW) and np.all(a <= HIGH)
+    assert (np.abs(a[:, 3]) < 10.0).mean() < 0.05 and np.abs(a[:, 3]).mean() > 50.0
+    across = (np.abs(np.abs(a[:, 3]) - 90.0) < 5.0) & (a[:, 2] < targets.STAGE_TOP + 0.0071)  # full height
+    narrow, wide = across & (a[:, 0] < 0.595), across & (a[:, 0] > 0.605)
+    assert narrow.sum() > 5 and wide.sum() > 5
+    assert np.all((a[narrow, 4] > 0.9 * 0.016 - 0.001) & (a[narrow, 4] < 1.05 * 0.016 + 0.0005))
+    assert np.all((a[wide, 4] > 0.9 * 0.030 - 0.001) & (a[wide, 4] < 1.05 * 0.030 + 0.0005))
+    assert np.all(np.abs(a[across, 1]) < 0.005)
+    big = samplers.widths(state, cylinder() * np.float32([1.5, 1.5, 1]) - np.float32([0.3, 0, 0]),
+                          np.random.default_rng(0), 200)
+    assert (big[:, 2] < targets.STAGE_TOP).mean() > 0.4 and np.all(big >= LOW) and np.all(big <= HIGH)
+    assert abs(big[:, 4].mean() - (LOW[4] + HIGH[4]) / 2) < 0.004       # uniform d, not a target's widths
 
 
 def test_geometric_sampler_follows_algorithm_1_on_a_shifted_target():

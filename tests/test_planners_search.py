@@ -8,7 +8,8 @@ import pytest
 
 from sculptbot.interfaces import ErrorReply, PlannerChoice, PlanRequest
 from sculptbot.runtime.service import Harness
-from services.planner.planners import NOISE_GAIN_ABS, NOISE_GAIN_REL, load_planner
+from services.planner import samplers
+from services.planner.planners import NOISE_GAIN_ABS, NOISE_GAIN_REL, _proposals, load_planner
 from services.planner.service import PlannerService
 from services.planner.targets import load_target
 
@@ -100,6 +101,21 @@ def test_cem_rim_scores_its_shortlist_again_from_turned_views(model, states):
     assert home.stop and home.reason == "no_improvement"
     with pytest.raises(ValueError, match="rerank must be in"):
         load_planner("cem-rim").resolve_options({"rerank": -1})
+    with pytest.raises(ValueError, match="widths must be in"):
+        load_planner("cem-rim").resolve_options({"widths": 601})
+
+
+def test_cem_rims_first_population_holds_its_pinches_to_the_targets_widths():
+    """widths = 50: after Algorithm 1's and the outline grasps, 50 of the first population are
+    samplers.widths' pinches (the same draws from the same generator), then random shooting's."""
+    planner = load_planner("cem-rim")
+    options = planner.resolve_options({"initial": 120, "geometric": 0, "rim": 30, "widths": 50})
+    state, target = load_target("cylinder"), load_target("line")
+    a = _proposals(state, target, np.random.default_rng(2), options, 120)
+    rng = np.random.default_rng(2)
+    np.testing.assert_array_equal(a[:30], samplers.rim(state, rng, 30))
+    np.testing.assert_array_equal(a[30:80], samplers.widths(state, target, rng, 50))
+    np.testing.assert_array_equal(a[80:], samplers.random_shooting(rng, 40))
 
 
 def test_cem_rim_looks_again_only_where_it_would_stop(model, states):

@@ -171,7 +171,7 @@ class OraclePlanner(Planner):
     defaults = {"samples": 2500, "geometric": 35, "keep": 5, "clusters": 45, "ee_width": samplers.FINGER_WIDTH}
     scorer = "world/score"
     prefilter = "model/score"  # ranks the candidates first when options["keep"] > 0
-    POOL = ("geometric", "rim", "extent", "samples")  # the pool's parts, in _proposals' order
+    POOL = ("geometric", "rim", "extent", "widths", "samples")  # the pool's parts, in _proposals' order
 
     def resolve_options(self, options):
         """Each part of the pool this oracle has is a count >= 0, and the whole pool is one model batch."""
@@ -184,7 +184,7 @@ class OraclePlanner(Planner):
 
     def propose(self, state, target, rng, options):
         n = sum(int(options.get(k, 0)) for k in self.POOL)
-        return _proposals(state, target, rng, options, n)   # Algorithm 1's, outline grasps, squeezes, `samples` random
+        return _proposals(state, target, rng, options, n)   # Algorithm 1's, outline grasps, squeezes, pinches, random
 
 
 class OracleRimPlanner(OraclePlanner):
@@ -199,9 +199,10 @@ class OracleExtentPlanner(OracleRimPlanner):
     """oracle-rim with `extent` (300) more candidates squeezing the clay to the target's widths
     (samplers.extent): the full-height squeezes that square a disc or narrow it into a bar, which the
     learned models under-rank (reports/sculpt/NOTES.md, "Squeezes to the target's width"); the world, not
-    the model, then judges the shortlist."""
+    the model, then judges the shortlist. `widths` (0) more pinch the clay to the target's own width at
+    a grasp line (samplers.widths)."""
     name = "oracle-extent"
-    defaults = {**OracleRimPlanner.defaults, "extent": 300}
+    defaults = {**OracleRimPlanner.defaults, "extent": 300, "widths": 0}
 
 
 class _SimulatingOracle(OracleExtentPlanner):
@@ -327,14 +328,17 @@ class NoiseAwareStop:
 def _proposals(state, target, rng, options, n: int) -> np.ndarray:
     """n first candidates: Algorithm 1's options["geometric"] (toward the target), options.get("rim", 0) on
     the clay's outline (samplers.rim), options.get("extent", 0) squeezing the clay to the target's widths
-    (samplers.extent), and random shooting's rest."""
+    (samplers.extent), options.get("widths", 0) pinching it to the target's width at a grasp line
+    (samplers.widths), and random shooting's rest."""
     g = min(int(options["geometric"]), n)
     k = min(int(options.get("rim", 0)), n - g)
     e = min(int(options.get("extent", 0)), n - g - k)
+    w = min(int(options.get("widths", 0)), n - g - k - e)
     parts = [samplers.geometric(state, target, rng, g, int(options["clusters"]), float(options["ee_width"]))] if g else []
     parts += [samplers.rim(state, rng, k)] if k else []
     parts += [samplers.extent(state, target, rng, e)] if e else []
-    return np.concatenate(parts + [samplers.random_shooting(rng, n - g - k - e)])
+    parts += [samplers.widths(state, target, rng, w)] if w else []
+    return np.concatenate(parts + [samplers.random_shooting(rng, n - g - k - e - w)])
 
 
 class CEMPlanner(NoiseAwareStop, Planner):
@@ -424,18 +428,20 @@ class CEMRimPlanner(CEMPlanner):
        to help (reports/cem-rim-stop2/NOTES.md). 0 by default."""
     name = "cem-rim"
     defaults = {**CEMPlanner.defaults, "rim": 300, "rerank": 48, "views": 3, "min_gain_rel": 0.01, "z_weight": 1.0,
-                "outline_band": 0.0, "looks": 1, "extent": 0, "ahead": 0, "ahead_samples": 400}
+                "outline_band": 0.0, "looks": 1, "extent": 0, "widths": 0, "ahead": 0, "ahead_samples": 400}
 
     def resolve_options(self, options):
         o = coerce_options(self.name, super().resolve_options(options),
                            {"rim": int, "rerank": int, "views": int, "z_weight": float, "outline_band": float,
-                            "looks": int, "extent": int, "ahead": int, "ahead_samples": int})
+                            "looks": int, "extent": int, "widths": int, "ahead": int, "ahead_samples": int})
         if not 1 <= o["looks"] <= 4:
             raise ValueError(f"planner 'cem-rim': looks must be in 1..4, got {o['looks']}")
         if not 0 <= o["rim"] <= int(o["initial"]):
             raise ValueError(f"planner 'cem-rim': rim must be in 0..initial ({o['initial']}), got {o['rim']}")
         if not 0 <= o["extent"] <= int(o["initial"]):   # of `initial`, at most what geometric and rim leave
             raise ValueError(f"planner 'cem-rim': extent must be in 0..initial ({o['initial']}), got {o['extent']}")
+        if not 0 <= o["widths"] <= int(o["initial"]):
+            raise ValueError(f"planner 'cem-rim': widths must be in 0..initial ({o['initial']}), got {o['widths']}")
         if not 0 <= o["rerank"] <= int(o["samples"]):
             raise ValueError(f"planner 'cem-rim': rerank must be in 0..samples ({o['samples']}), got {o['rerank']}")
         if not 0 <= o["ahead"] <= min(16, o["rerank"]) or not 1 <= o["ahead_samples"] <= MAX_SAMPLES:

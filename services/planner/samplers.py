@@ -174,3 +174,53 @@ def extent(state: np.ndarray, target: np.ndarray, rng: np.random.Generator, n: i
     out[:, 3] = np.degrees(yaw[k])
     out[:, 4] = (t_hi[k] - t_lo[k]) * rng.uniform(0.9, 1.05, n)
     return clip_actions(out)
+
+
+WIDTHS_BAND = 0.004         # half the width of the strip across a grasp line whose points count (m)
+WIDTHS_MARGIN = 0.002       # the clay is wider than the target at a grasp line by more than this (m)
+WIDTHS_MIN_POINTS = 8       # fewer points than this at a line give no width (a sparse strip reads too narrow)
+
+
+def widths(state: np.ndarray, target: np.ndarray, rng: np.random.Generator, n: int) -> np.ndarray:
+    """n pinches, each closing the clay at one grasp line to the target's own width there: the local form
+    of `extent`, for targets whose width varies along them (a bar of two widths, an X's arm, a T's stem),
+    and the kind of grasp every stored sequence of the reachable targets is made of.
+
+    Per candidate line (4n drawn): a centre on the clay (a state point's x, y, jittered 3 mm), a yaw
+    uniform, and fingertip bottoms at the stage (half of them, 1-7 mm up) or uniform in the range. The
+    points of the clay and of the target within WIDTHS_BAND of the line, above the fingertip bottoms + 2 mm,
+    give each one's extent along the closing axis (at least WIDTHS_MIN_POINTS of them). Where the clay's is wider than the target's by more than
+    WIDTHS_MARGIN, the grasp closes to the target's width (x U(0.9, 1.05)) centred on the target's extent,
+    drawn in proportion to that excess; where the target has no clay at the line, or the clay nowhere
+    exceeds it, random shooting's draws stand in."""
+    s, t = np.asarray(state, np.float64), np.asarray(target, np.float64)
+    m = 4 * n
+    centre = s[rng.integers(len(s), size=m), :2] + rng.normal(0, 0.003, (m, 2))
+    yaw = rng.uniform(-np.pi / 2, np.pi / 2, m)
+    u = np.stack([np.cos(yaw), np.sin(yaw)], 1)                          # closing axes (m, 2)
+    w = np.stack([-u[:, 1], u[:, 0]], 1)
+    full = rng.random(m) < 0.5
+    z = np.where(full, STAGE_TOP + 0.001 + rng.uniform(0, 0.006, m), rng.uniform(ACTION_LOW[2], ACTION_HIGH[2], m))
+    z = np.maximum(z, STAGE_TOP + 0.001)   # the world raises lower fingertips to this (services/world/clay.py)
+
+    def extent_along(points):
+        """(lo, hi) of each line's points along its axis, relative to the centre; NaN where none."""
+        rel = points[None, :, :2] - centre[:, None]                       # (m, N, 2)
+        near = (np.abs(np.einsum("mnk,mk->mn", rel, w)) < WIDTHS_BAND) & (points[None, :, 2] > z[:, None] + 0.002)
+        along = np.einsum("mnk,mk->mn", rel, u)
+        lo = np.where(near, along, np.inf).min(1)
+        hi = np.where(near, along, -np.inf).max(1)
+        enough = near.sum(1) >= WIDTHS_MIN_POINTS
+        return np.where(enough, lo, np.nan), np.where(enough, hi, np.nan)
+
+    (s_lo, s_hi), (t_lo, t_hi) = extent_along(s), extent_along(t)
+    excess = np.nan_to_num((s_hi - s_lo) - (t_hi - t_lo) - WIDTHS_MARGIN, nan=0.0).clip(0, None)
+    out = random_shooting(rng, n)
+    if not excess.any():
+        return clip_actions(out)
+    k = rng.choice(m, size=n, p=excess / excess.sum())
+    out[:, :2] = centre[k] + u[k] * ((t_lo[k] + t_hi[k]) / 2)[:, None]
+    out[:, 2] = z[k]
+    out[:, 3] = np.degrees(yaw[k])
+    out[:, 4] = (t_hi[k] - t_lo[k]) * rng.uniform(0.9, 1.05, n)
+    return clip_actions(out)

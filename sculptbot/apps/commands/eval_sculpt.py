@@ -38,6 +38,9 @@ def register_sculpt(esub) -> None:
     p.add_argument("--max-grasps", type=int, default=16)
     p.add_argument("--oracle-keep", type=int, default=5,
                    help="candidates the oracle simulates per step (the shortlisting model's best of its pool)")
+    p.add_argument("--planner-option", action="append", default=[], metavar="KEY=VALUE", dest="planner_option",
+                   help="an option for every method's planner (repeatable; e.g. widths=300); one report folder "
+                        "holds one setting of them")
     add_episode_args(p)
     p.add_argument("--workers", type=int, default=1, help="simulated cells in parallel (one process each)")
     p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
@@ -66,6 +69,24 @@ def parse_method(method: str) -> tuple[str, str]:
     return planner, data
 
 
+def parse_planner_options(text: str) -> dict:
+    """A run's recorded planner_options ("widths=300,min_gain_rel=0.02") as the planner's options."""
+    from sculptbot.apps.commands.planner import parse_options
+    return parse_options([o for o in text.split(",") if o], flag="eval sculpt: --planner-option")
+
+
+def check_planner_options(methods, options: dict, oracle_keep: int) -> None:
+    """Every method's planner takes these options (names and bounds), or the command ends naming which
+    does not: before any run, not in each worker."""
+    from services.planner.planners import load_planner
+    for method in methods:
+        planner = parse_method(method)[0]
+        try:
+            load_planner(planner).resolve_options({**({"keep": oracle_keep} if planner in ORACLES else {}), **options})
+        except (ValueError, KeyError) as exc:
+            raise SystemExit(f"eval sculpt: --planner-option for {method}: {exc}")
+
+
 def run_key(target: str, method: str, seed: int) -> str:
     return f"{target}|{method}|{seed}"
 
@@ -76,7 +97,9 @@ def eval_job(cell, job: dict) -> dict:
     from services.planner.targets import load_target
     planner, data = parse_method(job["method"])
     cell.reset()
-    cell.use_planner(planner, {"keep": job["oracle_keep"]} if planner in ORACLES else None, model=data)
+    options = {"keep": job["oracle_keep"]} if planner in ORACLES else {}
+    options.update(parse_planner_options(job.get("planner_options", "")))
+    cell.use_planner(planner, options or None, model=data)
     from sculptbot.interfaces.shape_metrics import shape_scores
     target = load_target(job["target"])
     episode = run_episode(cell, target, job["max_grasps"], job["seed"], log=lambda _: None,
@@ -107,6 +130,8 @@ def load_runs(path: str) -> dict[str, dict]:
 def cmd_eval_sculpt(args) -> int:
     from sculptbot.apps.cell_pool import run_jobs
     from sculptbot.apps.commands.eval_sculpt_report import write_report
+    args.planner_options = ",".join(sorted(o.strip() for o in args.planner_option))
+    check_planner_options(args.methods, parse_planner_options(args.planner_options), args.oracle_keep)
     weights = dict(WEIGHTS)
     weights.update(dict(w.split("=", 1) for w in args.weights or []))
     os.makedirs(os.path.join(args.report, "clouds"), exist_ok=True)
@@ -127,7 +152,7 @@ def cmd_eval_sculpt(args) -> int:
         raise SystemExit(f"eval sculpt: no weights for {', '.join(missing)}; pass --weights DATA=FILE")
     # Seed-major order: an interrupted evaluation has whole seeds of every target and method.
     jobs = [{"target": t, "method": m, "seed": s, "max_grasps": args.max_grasps, "oracle_keep": args.oracle_keep,
-             "patience": args.patience}
+             "patience": args.patience, "planner_options": args.planner_options}
             for s in args.seeds for t in args.targets for m in args.methods if run_key(t, m, s) not in runs]
     print(f"eval sculpt: {len(runs)} runs in {runs_path}; {len(jobs)} to run", flush=True)
     failures = 0
@@ -149,7 +174,7 @@ def cmd_eval_sculpt(args) -> int:
                     np.asarray(result.pop("result"), np.float32))
             record = {"target": job["target"], "method": job["method"], "seed": job["seed"],
                       "max_grasps": job["max_grasps"], "fidelity": args.fidelity, "points": args.points,
-                      "patience": args.patience,
+                      "patience": args.patience, "planner_options": args.planner_options,
                       "oracle_keep": job["oracle_keep"] if planner in ORACLES else None,
                       "weights": weights[data], **result}
             with open(runs_path, "a") as fh:

@@ -28,12 +28,13 @@ def register(sub) -> None:
     ls.set_defaults(func=cmd_list)
 
 
-def parse_options(pairs: list[str]) -> dict:
+def parse_options(pairs: list[str], flag: str = "planner: --set") -> dict:
+    """["samples=100", ...] -> {"samples": 100, ...}, each value parsed as YAML; the planner checks them."""
     out = {}
     for pair in pairs:
         key, sep, value = pair.partition("=")
-        if not sep or not key:
-            raise SystemExit(f"planner: --set expects KEY=VALUE, got {pair!r}")
+        if not sep or not key.strip():
+            raise SystemExit(f"{flag} expects KEY=VALUE, got {pair!r}")
         out[key.strip()] = yaml.safe_load(value)
     return out
 
