@@ -73,7 +73,8 @@ def test_oracle_extent_adds_squeezes_to_the_target_width_to_the_pool():
     np.testing.assert_array_equal(a[:2], samplers.extent(state, target, rng, 2))
     np.testing.assert_array_equal(a[2:7], samplers.widths(state, target, rng, 5))
     np.testing.assert_array_equal(a[7:], samplers.random_shooting(rng, 4))
-    assert load_planner("oracle-ahead").resolve_options(None)["widths"] == 0
+    assert load_planner("oracle-ahead").resolve_options(None)["widths"] == 300   # oracle-extent's stays 0
+    assert oracle.resolve_options(None)["widths"] == 0
 
 
 def test_world_score_is_what_executing_the_action_gives_and_leaves_the_clay_alone(world):
@@ -173,7 +174,7 @@ def test_oracle_ahead_values_a_first_grasp_by_the_best_second_grasp_the_world_si
         asked.append(req)
         return world.query("score", req)
 
-    options = {"samples": 200, "geometric": 2, "rim": 3, "extent": 2, "keep": 3, "beam": 1, "next_samples": 200,
+    options = {"samples": 200, "geometric": 2, "rim": 3, "extent": 2, "widths": 0, "keep": 3, "beam": 1, "next_samples": 200,
                "next_keep": 2}
     planner = Harness(PlannerService(PlannerService.Config(planner="oracle-ahead", options=options)),
                       {"model/score": model_score, "world/score": world_score})

@@ -102,7 +102,7 @@ def test_cem_rim_scores_its_shortlist_again_from_turned_views(model, states):
     with pytest.raises(ValueError, match="rerank must be in"):
         load_planner("cem-rim").resolve_options({"rerank": -1})
     with pytest.raises(ValueError, match="widths must be in"):
-        load_planner("cem-rim").resolve_options({"widths": 601})
+        load_planner("cem-rim").resolve_options({"widths": 10001})
 
 
 def test_cem_rims_first_population_holds_its_pinches_to_the_targets_widths():

@@ -237,10 +237,13 @@ class OracleAheadPlanner(_SimulatingOracle):
     about 1 mm off in z) the value the first grasp was chosen for can be had. Searched afresh, the next
     step missed it in 8 of 20 such steps (reports/oracle-ahead-fresh/NOTES.md). On the last grasp of the
     budget there is no next one: the planner service ranks by the grasp's own CD there. keep + beam *
-    (1 + next_keep) simulated grasps a step (20 by default, one more with a `then`). Simulation only."""
+    (1 + next_keep) simulated grasps a step (20 by default, one more with a `then`). Both pools hold `widths`
+    (300) pinches to the target's width at a grasp line (samplers.widths), the grasps the reachable targets
+    were made of: with them 1.44x the reachable floor, without 1.52x (reports/oracle-ahead-widths/NOTES.md).
+    Simulation only."""
     name = "oracle-ahead"
     continues = True
-    defaults = {**OracleExtentPlanner.defaults, "beam": 3, "next_samples": 1500, "next_keep": 4}
+    defaults = {**OracleExtentPlanner.defaults, "widths": 300, "beam": 3, "next_samples": 1500, "next_keep": 4}
 
     def resolve_options(self, options):
         o = coerce_options(self.name, super().resolve_options(options),
@@ -425,10 +428,14 @@ class CEMRimPlanner(CEMPlanner):
        no-contact baseline, and a first grasp is valued at its CD less that gain (as `horizon` values
        them). A grasp that gains little now but opens a larger gain next then counts, and so passes the
        stop rule where the greedy step stops: most cem-rim episodes end where no single grasp is predicted
-       to help (reports/cem-rim-stop2/NOTES.md). 0 by default."""
+       to help (reports/cem-rim-stop2/NOTES.md). 0 by default.
+    7. `widths` (150; at most what the parts above leave) of the first population pinch the clay at one grasp line to the target's own width
+       there (samplers.widths). With them the library ends at 0.408 of the start CD in 4.8 grasps, IoU
+       0.788 (without: 0.438, 6.6, 0.758; T 0.59 -> 0.52, square 0.57 -> 0.50), the reachable targets at
+       1.91x the floor (1.93x): reports/cem-rim-widths/NOTES.md."""
     name = "cem-rim"
     defaults = {**CEMPlanner.defaults, "rim": 300, "rerank": 48, "views": 3, "min_gain_rel": 0.01, "z_weight": 1.0,
-                "outline_band": 0.0, "looks": 1, "extent": 0, "widths": 0, "ahead": 0, "ahead_samples": 400}
+                "outline_band": 0.0, "looks": 1, "extent": 0, "widths": 150, "ahead": 0, "ahead_samples": 400}
 
     def resolve_options(self, options):
         o = coerce_options(self.name, super().resolve_options(options),
@@ -440,8 +447,8 @@ class CEMRimPlanner(CEMPlanner):
             raise ValueError(f"planner 'cem-rim': rim must be in 0..initial ({o['initial']}), got {o['rim']}")
         if not 0 <= o["extent"] <= int(o["initial"]):   # of `initial`, at most what geometric and rim leave
             raise ValueError(f"planner 'cem-rim': extent must be in 0..initial ({o['initial']}), got {o['extent']}")
-        if not 0 <= o["widths"] <= int(o["initial"]):
-            raise ValueError(f"planner 'cem-rim': widths must be in 0..initial ({o['initial']}), got {o['widths']}")
+        if not 0 <= o["widths"] <= MAX_SAMPLES:   # of `initial`, at most what geometric, rim and extent leave
+            raise ValueError(f"planner 'cem-rim': widths must be in 0..{MAX_SAMPLES}, got {o['widths']}")
         if not 0 <= o["rerank"] <= int(o["samples"]):
             raise ValueError(f"planner 'cem-rim': rerank must be in 0..samples ({o['samples']}), got {o['rerank']}")
         if not 0 <= o["ahead"] <= min(16, o["rerank"]) or not 1 <= o["ahead_samples"] <= MAX_SAMPLES:

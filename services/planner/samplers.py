@@ -1,8 +1,9 @@
 """Candidate grasps for one planning step, as (B, 5) arrays [x, y, z, rz_deg, d] in the robot frame.
 
 The paper's three (docs/NOTES.md §1): its geometric sampler (Algorithm 1), the authors' deployed-code
-variant of it (without its double degree conversion), and random shooting; and two of our own for the
-planners of our own: `rim` (grasps on the clay's outline) and `extent` (squeezes to the target's width).
+variant of it (without its double degree conversion), and random shooting; and three of our own for the
+planners of our own: `rim` (grasps on the clay's outline), `extent` (squeezes to the target's width) and
+`widths` (pinches to the target's width at a grasp line).
 Every one takes its randomness from the `rng` it is given (k-means gets an integer random_state drawn from
 it), never from global state, and every output is clipped into the paper's ranges.
 """
@@ -205,9 +206,10 @@ def widths(state: np.ndarray, target: np.ndarray, rng: np.random.Generator, n: i
 
     def extent_along(points):
         """(lo, hi) of each line's points along its axis, relative to the centre; NaN where none."""
-        rel = points[None, :, :2] - centre[:, None]                       # (m, N, 2)
-        near = (np.abs(np.einsum("mnk,mk->mn", rel, w)) < WIDTHS_BAND) & (points[None, :, 2] > z[:, None] + 0.002)
-        along = np.einsum("mnk,mk->mn", rel, u)
+        xy = points[:, :2]                                                # offsets from each centre: (m, N)
+        across = xy @ w.T - (centre * w).sum(1)
+        near = (np.abs(across.T) < WIDTHS_BAND) & (points[None, :, 2] > z[:, None] + 0.002)
+        along = (xy @ u.T - (centre * u).sum(1)).T
         lo = np.where(near, along, np.inf).min(1)
         hi = np.where(near, along, -np.inf).max(1)
         enough = near.sum(1) >= WIDTHS_MIN_POINTS

@@ -131,7 +131,8 @@ def cmd_eval_sculpt(args) -> int:
     from sculptbot.apps.cell_pool import run_jobs
     from sculptbot.apps.commands.eval_sculpt_report import write_report
     args.planner_options = ",".join(sorted(o.strip() for o in args.planner_option))
-    check_planner_options(args.methods, parse_planner_options(args.planner_options), args.oracle_keep)
+    if not args.report_only:
+        check_planner_options(args.methods, parse_planner_options(args.planner_options), args.oracle_keep)
     weights = dict(WEIGHTS)
     weights.update(dict(w.split("=", 1) for w in args.weights or []))
     os.makedirs(os.path.join(args.report, "clouds"), exist_ok=True)

@@ -75,7 +75,9 @@ def write_report(folder: str, runs: dict, command: str) -> str:
         cell[(r["target"], r["method"])].append(r)
     lines = ["# Sculpting experiments in simulation (the paper's Tables II and III, and reachable targets)", "",
              f"This page: `{command}`, {time.strftime('%Y-%m-%d %H:%M')}, from {len(rows)} runs in runs.jsonl "
-             "(rebuild: `sculptbot eval sculpt --report-only`; how the runs were made: the notes below).", "",
+             "(rebuild: `sculptbot eval sculpt --report-only`; how the runs were made: the notes below)."
+             + "".join(f" Planner options of every method: `{o}`." for o in sorted({r.get("planner_options") or "" for r in rows}) if o),
+             "",
              "Each run: the start cylinder, then observe (four simulated cameras, fusion), plan and grasp until the "
              "planner stops or 16 grasps. Methods are PLANNER/DATA: the planner, scored by the dynamics model "
              "trained on the random data (`random-data`), on demonstrations (`demo-data`), or on the 2000 random "
