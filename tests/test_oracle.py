@@ -332,8 +332,8 @@ def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
     with pytest.raises(SystemExit, match="holds runs with patience"):
         main(["eval", "sculpt", "--fidelity", "fast", "--max-grasps", "1", "--patience", "3", "--report", str(report)])
     with pytest.raises(SystemExit, match="holds runs with planner_options"):
-        main(["eval", "sculpt", "--fidelity", "fast", "--max-grasps", "1", "--planner-option", "samples=3",
-              "--report", str(report)])
+        main(["eval", "sculpt", "--methods", "geometric/random-data", "--fidelity", "fast", "--max-grasps", "1",
+              "--planner-option", "samples=3", "--report", str(report)])
     with pytest.raises(SystemExit, match="--planner-option expects KEY=VALUE"):
         main(["eval", "sculpt", "--planner-option", "samples", "--report", str(report)])
     with pytest.raises(SystemExit, match=r"for geometric/random-data: planner 'geometric': unknown options \['widths'\]"):
