@@ -36,8 +36,10 @@ def main(n: int = 40, names=("line", "cylinder", "triangle", "T")) -> None:
             present = sim.surface_points(2048, 0)
             pinches = samplers.widths(present, target, np.random.default_rng(1), n)
             cds = [chamfer_scaled(c, target) for c in sim.try_actions(pinches, 2048, 0)]
+            steps = run["steps"]   # a run that reached the budget has no step after its last grasp
+            simulated = steps[depth]["predicted_cd"] if depth < len(steps) and steps[depth]["predicted_cd"] else None
             print(f"reachable/{name} after {depth} grasps: present {chamfer_scaled(present, target) * 1e4:.2f}e-4, "
-                  f"oracle-ahead's best simulated {run['steps'][depth]['predicted_cd'] * 1e4:.2f}e-4, "
+                  f"oracle-ahead's best simulated {'none' if simulated is None else f'{simulated * 1e4:.2f}e-4'}, "
                   f"best of {n} pinches {min(cds) * 1e4:.2f}e-4", flush=True)
 
 

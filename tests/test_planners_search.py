@@ -105,9 +105,11 @@ def test_cem_rim_scores_its_shortlist_again_from_turned_views(model, states):
         load_planner("cem-rim").resolve_options({"widths": 10001})
 
 
-def test_cem_rims_first_population_holds_its_pinches_to_the_targets_widths():
-    """widths = 50: after Algorithm 1's and the outline grasps, 50 of the first population are
-    samplers.widths' pinches (the same draws from the same generator), then random shooting's."""
+def test_the_candidate_pool_holds_pinches_to_the_targets_widths_as_far_as_it_has_room():
+    """_proposals, cem-rim's first population and the oracles' pools: widths = 50, after Algorithm 1's
+    and the outline grasps, are samplers.widths' pinches (the same draws from the same generator), then
+    random shooting's; where the parts before leave less room, the pinches fill what is left and no
+    random grasp is drawn (oracle-ahead's second-grasp pools)."""
     planner = load_planner("cem-rim")
     options = planner.resolve_options({"initial": 120, "geometric": 0, "rim": 30, "widths": 50})
     state, target = load_target("cylinder"), load_target("line")
@@ -116,6 +118,10 @@ def test_cem_rims_first_population_holds_its_pinches_to_the_targets_widths():
     np.testing.assert_array_equal(a[:30], samplers.rim(state, rng, 30))
     np.testing.assert_array_equal(a[30:80], samplers.widths(state, target, rng, 50))
     np.testing.assert_array_equal(a[80:], samplers.random_shooting(rng, 40))
+    small = _proposals(state, target, np.random.default_rng(2), {**options, "widths": 500}, 40)
+    rng = np.random.default_rng(2)
+    np.testing.assert_array_equal(small[:30], samplers.rim(state, rng, 30))
+    np.testing.assert_array_equal(small[30:], samplers.widths(state, target, rng, 10))
 
 
 def test_cem_rim_looks_again_only_where_it_would_stop(model, states):

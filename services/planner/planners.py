@@ -237,9 +237,10 @@ class OracleAheadPlanner(_SimulatingOracle):
     about 1 mm off in z) the value the first grasp was chosen for can be had. Searched afresh, the next
     step missed it in 8 of 20 such steps (reports/oracle-ahead-fresh/NOTES.md). On the last grasp of the
     budget there is no next one: the planner service ranks by the grasp's own CD there. keep + beam *
-    (1 + next_keep) simulated grasps a step (20 by default, one more with a `then`). Both pools hold `widths`
-    (300) pinches to the target's width at a grasp line (samplers.widths), the grasps the reachable targets
-    were made of: with them 1.44x the reachable floor, without 1.52x (reports/oracle-ahead-widths/NOTES.md).
+    (1 + next_keep) simulated grasps a step (20 by default, one more with a `then`). Its first pool holds
+    `widths` (300) pinches to the target's width at a grasp line (samplers.widths), the grasps the reachable
+    targets were made of, and each second-grasp pool of `next_samples` (1500) what the other parts leave of
+    them (165, and no random grasps): with them 1.44x the reachable floor, without 1.52x (reports/oracle-ahead-widths/NOTES.md).
     Simulation only."""
     name = "oracle-ahead"
     continues = True
@@ -531,7 +532,8 @@ class CEMRimAheadPlanner(CEMRimPlanner):
     3.5 times a cem-rim step (9.4 s against 2.7 s, the width-128 rim model on `threads: 2`:
     scripts/step_seconds.py). Measured on both target sets with that model: library 0.427 of the start CD
     (cem-rim 0.438), reachable targets 2.09x the floor (1.93x), so not the default
-    (reports/cem-rim-ahead/NOTES.md)."""
+    (reports/cem-rim-ahead/NOTES.md). Those runs had `widths: 0`; it inherits cem-rim's 150 since, in its
+    second searches too (400: 35 Algorithm 1, 300 outline, 65 pinches, no random)."""
     name = "cem-rim-ahead"
     defaults = {**CEMRimPlanner.defaults, "ahead": 4}
 

@@ -188,12 +188,16 @@ def widths(state: np.ndarray, target: np.ndarray, rng: np.random.Generator, n: i
     and the kind of grasp every stored sequence of the reachable targets is made of.
 
     Per candidate line (4n drawn): a centre on the clay (a state point's x, y, jittered 3 mm), a yaw
-    uniform, and fingertip bottoms at the stage (half of them, 1-7 mm up) or uniform in the range. The
+    uniform, and fingertip bottoms at the stage (half of them, 1-7 mm up) or uniform in the z range, raised
+    to stage + 1 mm as the world raises them (so about two thirds of that half are at the stage too). The
     points of the clay and of the target within WIDTHS_BAND of the line, above the fingertip bottoms + 2 mm,
-    give each one's extent along the closing axis (at least WIDTHS_MIN_POINTS of them). Where the clay's is wider than the target's by more than
-    WIDTHS_MARGIN, the grasp closes to the target's width (x U(0.9, 1.05)) centred on the target's extent,
-    drawn in proportion to that excess; where the target has no clay at the line, or the clay nowhere
-    exceeds it, random shooting's draws stand in."""
+    give each one's extent along the closing axis (at least WIDTHS_MIN_POINTS of them; the extremes, not
+    percentiles: a stray point of a fused cloud makes the clay read wider, which only draws that line more
+    often). Where the clay's is wider than the target's by more than WIDTHS_MARGIN, the grasp closes to the
+    target's width (x U(0.9, 1.05)) centred on the target's extent, drawn in proportion to that excess;
+    where the target has no clay at the line, or the clay nowhere exceeds it, random shooting's draws stand
+    in. A target width beyond the d range (5 cm) is clipped to it, as every sampler's output is: such a
+    pinch closes narrower than the target, and the scoring, not the sampler, turns it down."""
     s, t = np.asarray(state, np.float64), np.asarray(target, np.float64)
     m = 4 * n
     centre = s[rng.integers(len(s), size=m), :2] + rng.normal(0, 0.003, (m, 2))
@@ -204,16 +208,19 @@ def widths(state: np.ndarray, target: np.ndarray, rng: np.random.Generator, n: i
     z = np.where(full, STAGE_TOP + 0.001 + rng.uniform(0, 0.006, m), rng.uniform(ACTION_LOW[2], ACTION_HIGH[2], m))
     z = np.maximum(z, STAGE_TOP + 0.001)   # the world raises lower fingertips to this (services/world/clay.py)
 
-    def extent_along(points):
-        """(lo, hi) of each line's points along its axis, relative to the centre; NaN where none."""
-        xy = points[:, :2]                                                # offsets from each centre: (m, N)
-        across = xy @ w.T - (centre * w).sum(1)
-        near = (np.abs(across.T) < WIDTHS_BAND) & (points[None, :, 2] > z[:, None] + 0.002)
-        along = (xy @ u.T - (centre * u).sum(1)).T
-        lo = np.where(near, along, np.inf).min(1)
-        hi = np.where(near, along, -np.inf).max(1)
-        enough = near.sum(1) >= WIDTHS_MIN_POINTS
-        return np.where(enough, lo, np.nan), np.where(enough, hi, np.nan)
+    def extent_along(points, chunk: int = 1024):
+        """(lo, hi) of each line's points along its axis, relative to the centre; NaN where too few. In
+        chunks of lines, so that memory stays (chunk, N) however many are drawn."""
+        xy, lo, hi = points[:, :2], np.full(m, np.nan), np.full(m, np.nan)
+        for a in range(0, m, chunk):
+            b = slice(a, a + chunk)
+            across = (xy @ w[b].T - (centre[b] * w[b]).sum(1)).T              # (lines, N)
+            near = (np.abs(across) < WIDTHS_BAND) & (points[None, :, 2] > z[b, None] + 0.002)
+            along = (xy @ u[b].T - (centre[b] * u[b]).sum(1)).T
+            enough = near.sum(1) >= WIDTHS_MIN_POINTS
+            lo[b] = np.where(enough, np.where(near, along, np.inf).min(1), np.nan)
+            hi[b] = np.where(enough, np.where(near, along, -np.inf).max(1), np.nan)
+        return lo, hi
 
     (s_lo, s_hi), (t_lo, t_hi) = extent_along(s), extent_along(t)
     excess = np.nan_to_num((s_hi - s_lo) - (t_hi - t_lo) - WIDTHS_MARGIN, nan=0.0).clip(0, None)

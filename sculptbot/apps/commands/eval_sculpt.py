@@ -39,8 +39,9 @@ def register_sculpt(esub) -> None:
     p.add_argument("--oracle-keep", type=int, default=5,
                    help="candidates the oracle simulates per step (the shortlisting model's best of its pool)")
     p.add_argument("--planner-option", action="append", default=[], metavar="KEY=VALUE", dest="planner_option",
-                   help="an option for every method's planner (repeatable; e.g. widths=300); one report folder "
-                        "holds one setting of them")
+                   help="an option for every method's planner (repeatable; e.g. widths=300; values hold no "
+                        "commas); a run records the options given, not the planner's defaults, so one report "
+                        "folder holds one setting of them")
     add_episode_args(p)
     p.add_argument("--workers", type=int, default=1, help="simulated cells in parallel (one process each)")
     p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
@@ -130,7 +131,12 @@ def load_runs(path: str) -> dict[str, dict]:
 def cmd_eval_sculpt(args) -> int:
     from sculptbot.apps.cell_pool import run_jobs
     from sculptbot.apps.commands.eval_sculpt_report import write_report
-    args.planner_options = ",".join(sorted(o.strip() for o in args.planner_option))
+    # One canonical text per setting (what runs record and a table compares): each KEY=VALUE once, sorted.
+    args.planner_options = ",".join(sorted(p.strip() for o in args.planner_option for p in o.split(",") if p.strip()))
+    keys = [p.partition("=")[0].strip() for p in args.planner_options.split(",") if p]
+    if len(set(keys)) < len(keys):
+        raise SystemExit(f"eval sculpt: --planner-option names {sorted({k for k in keys if keys.count(k) > 1})} "
+                         f"more than once")
     if not args.report_only:
         check_planner_options(args.methods, parse_planner_options(args.planner_options), args.oracle_keep)
     weights = dict(WEIGHTS)
@@ -141,8 +147,10 @@ def cmd_eval_sculpt(args) -> int:
     for key in SETTINGS if not args.report_only else ():
         other = sorted({r.get(key) for r in runs.values()} - {getattr(args, key)}, key=str)
         if other:
+            hint = (f"pass the same --planner-option flags ({other[0] or 'none'})" if key == "planner_options"
+                    else f"pass --{key.replace('_', '-')} {other[0]}")
             raise SystemExit(f"eval sculpt: {runs_path} holds runs with {key} {other}, not {getattr(args, key)!r}: "
-                             f"pass --{key.replace('_', '-')} {other[0]} to extend it, or another --report folder")
+                             f"{hint} to extend it, or another --report folder")
     if not 1 <= args.oracle_keep <= 64:
         raise SystemExit(f"eval sculpt: --oracle-keep must be in 1..64 (the world simulates at most 64), "
                          f"got {args.oracle_keep}")
