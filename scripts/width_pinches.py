@@ -18,15 +18,9 @@ from services.planner.targets import load_target
 
 def is_width_pinch(action, target: np.ndarray) -> bool:
     x, y, z, rz, d = action
-    u = np.array([np.cos(np.radians(rz)), np.sin(np.radians(rz))])
-    rel = target[:, :2] - np.array([x, y])
-    near = (np.abs(rel @ np.array([-u[1], u[0]])) < samplers.WIDTHS_BAND + 0.001) & (
-        target[:, 2] > max(z, samplers.STAGE_TOP + 0.001) + 0.002)
-    if near.sum() < samplers.WIDTHS_MIN_POINTS:
-        return False
-    along = rel[near] @ u
-    lo, hi = along.min(), along.max()
-    return 0.85 <= d / (hi - lo) <= 1.1 and abs((lo + hi) / 2) < 0.002
+    lo, hi = (v[0] for v in samplers.line_extent(target, np.array([x, y]), np.radians(rz),
+                                                 max(z, samplers.STAGE_TOP + 0.001), band=samplers.WIDTHS_BAND + 0.001))
+    return bool(np.isfinite(lo)) and 0.85 <= d / (hi - lo) <= 1.1 and abs((lo + hi) / 2) < 0.002
 
 
 def main(paths: list[str]) -> None:

@@ -182,6 +182,27 @@ WIDTHS_MARGIN = 0.002       # the clay is wider than the target at a grasp line 
 WIDTHS_MIN_POINTS = 8       # fewer points than this at a line give no width (a sparse strip reads too narrow)
 
 
+def line_extent(points: np.ndarray, centre: np.ndarray, yaw: np.ndarray, z: np.ndarray,
+                band: float = WIDTHS_BAND, chunk: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi), each (m,): where `points` within `band` of each grasp line (centre (m, 2), closing axis at
+    yaw (m,) radians), above its fingertip bottoms z (m,) + 2 mm, start and end along the closing axis,
+    relative to the centre; NaN where fewer than WIDTHS_MIN_POINTS. In chunks of lines, so that memory
+    stays (chunk, N) however many lines."""
+    centre, yaw, z = np.atleast_2d(centre), np.atleast_1d(yaw), np.atleast_1d(z)
+    u = np.stack([np.cos(yaw), np.sin(yaw)], 1)
+    w = np.stack([-u[:, 1], u[:, 0]], 1)
+    xy, lo, hi = points[:, :2], np.full(len(yaw), np.nan), np.full(len(yaw), np.nan)
+    for a in range(0, len(yaw), chunk):
+        b = slice(a, a + chunk)
+        across = (xy @ w[b].T - (centre[b] * w[b]).sum(1)).T              # (lines, N)
+        near = (np.abs(across) < band) & (points[None, :, 2] > z[b, None] + 0.002)
+        along = (xy @ u[b].T - (centre[b] * u[b]).sum(1)).T
+        enough = near.sum(1) >= WIDTHS_MIN_POINTS
+        lo[b] = np.where(enough, np.where(near, along, np.inf).min(1), np.nan)
+        hi[b] = np.where(enough, np.where(near, along, -np.inf).max(1), np.nan)
+    return lo, hi
+
+
 def widths(state: np.ndarray, target: np.ndarray, rng: np.random.Generator, n: int) -> np.ndarray:
     """n pinches, each closing the clay at one grasp line to the target's own width there: the local form
     of `extent`, for targets whose width varies along them (a bar of two widths, an X's arm, a T's stem),
@@ -203,26 +224,11 @@ def widths(state: np.ndarray, target: np.ndarray, rng: np.random.Generator, n: i
     centre = s[rng.integers(len(s), size=m), :2] + rng.normal(0, 0.003, (m, 2))
     yaw = rng.uniform(-np.pi / 2, np.pi / 2, m)
     u = np.stack([np.cos(yaw), np.sin(yaw)], 1)                          # closing axes (m, 2)
-    w = np.stack([-u[:, 1], u[:, 0]], 1)
     full = rng.random(m) < 0.5
     z = np.where(full, STAGE_TOP + 0.001 + rng.uniform(0, 0.006, m), rng.uniform(ACTION_LOW[2], ACTION_HIGH[2], m))
     z = np.maximum(z, STAGE_TOP + 0.001)   # the world raises lower fingertips to this (services/world/clay.py)
 
-    def extent_along(points, chunk: int = 1024):
-        """(lo, hi) of each line's points along its axis, relative to the centre; NaN where too few. In
-        chunks of lines, so that memory stays (chunk, N) however many are drawn."""
-        xy, lo, hi = points[:, :2], np.full(m, np.nan), np.full(m, np.nan)
-        for a in range(0, m, chunk):
-            b = slice(a, a + chunk)
-            across = (xy @ w[b].T - (centre[b] * w[b]).sum(1)).T              # (lines, N)
-            near = (np.abs(across) < WIDTHS_BAND) & (points[None, :, 2] > z[b, None] + 0.002)
-            along = (xy @ u[b].T - (centre[b] * u[b]).sum(1)).T
-            enough = near.sum(1) >= WIDTHS_MIN_POINTS
-            lo[b] = np.where(enough, np.where(near, along, np.inf).min(1), np.nan)
-            hi[b] = np.where(enough, np.where(near, along, -np.inf).max(1), np.nan)
-        return lo, hi
-
-    (s_lo, s_hi), (t_lo, t_hi) = extent_along(s), extent_along(t)
+    (s_lo, s_hi), (t_lo, t_hi) = (line_extent(p, centre, yaw, z) for p in (s, t))
     excess = np.nan_to_num((s_hi - s_lo) - (t_hi - t_lo) - WIDTHS_MARGIN, nan=0.0).clip(0, None)
     out = random_shooting(rng, n)
     if not excess.any():

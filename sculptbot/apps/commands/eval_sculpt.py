@@ -132,13 +132,14 @@ def cmd_eval_sculpt(args) -> int:
     from sculptbot.apps.cell_pool import run_jobs
     from sculptbot.apps.commands.eval_sculpt_report import write_report
     # One canonical text per setting (what runs record and a table compares): each KEY=VALUE once, sorted.
-    args.planner_options = ",".join(sorted(p.strip() for o in args.planner_option for p in o.split(",") if p.strip()))
-    keys = [p.partition("=")[0].strip() for p in args.planner_options.split(",") if p]
-    if len(set(keys)) < len(keys):
+    pairs = sorted(p.strip() for o in args.planner_option for p in o.split(",") if p.strip())
+    args.planner_options, options = ",".join(pairs), parse_planner_options(",".join(pairs))
+    if len(options) < len(pairs):
+        keys = [p.partition("=")[0].strip() for p in pairs]
         raise SystemExit(f"eval sculpt: --planner-option names {sorted({k for k in keys if keys.count(k) > 1})} "
                          f"more than once")
     if not args.report_only:
-        check_planner_options(args.methods, parse_planner_options(args.planner_options), args.oracle_keep)
+        check_planner_options(args.methods, options, args.oracle_keep)
     weights = dict(WEIGHTS)
     weights.update(dict(w.split("=", 1) for w in args.weights or []))
     os.makedirs(os.path.join(args.report, "clouds"), exist_ok=True)
