@@ -219,6 +219,48 @@ def test_oracle_ahead_values_a_first_grasp_by_the_best_second_grasp_the_world_si
         load_planner("oracle-ahead").resolve_options({"keep": 2, "beam": 3})
 
 
+def test_oracle_ahead_retries_fresh_pools_where_nothing_simulated_lowers_the_cd():
+    """Stuck, oracle-ahead draws up to `retries` fresh pools before it gives up, and stops drawing at the first
+    pool with a grasp that lowers the CD. A stand-in world: every grasp leaves the clay worse until the
+    simulation numbered `helps` (1-based)."""
+    target = load_target("reachable/line")
+    state = load_target("cylinder")
+
+    def run(retries, helps=None):
+        asked = []
+
+        def world_score(req):
+            asked.append(req)
+            cd = np.full(len(req.actions), 2.0)
+            if helps is not None and len(asked) == helps:
+                cd[0] = 0.5
+            clouds = np.repeat(state[None], len(req.actions), axis=0) if req.clouds else None
+            return ScoreReply(cd=cd, best=int(np.argmin(cd)), best_cd=float(cd.min()), current_cd=1.0, clouds=clouds)
+
+        def model_score(req):   # it likes the pool's last grasps: random ones, different in every draw
+            cd = -np.arange(len(req.actions), dtype=np.float64)
+            return ScoreReply(cd=cd, best=int(np.argmin(cd)), best_cd=float(cd.min()), current_cd=1.0)
+
+        options = {"samples": 100, "geometric": 2, "rim": 3, "extent": 2, "widths": 0, "keep": 2, "beam": 1,
+                   "next_samples": 50, "next_keep": 2, "retries": retries}
+        planner = Harness(PlannerService(PlannerService.Config(planner="oracle-ahead", options=options)),
+                          {"model/score": model_score, "world/score": world_score})
+        return planner.query("plan", PlanRequest(state=state, target=target, step=0, seed=3)), asked
+
+    reply, asked = run(retries=0)
+    assert reply.stop and len(asked) == 2 and reply.candidates == 107 + 50   # one pool: firsts, then seconds
+    reply, asked = run(retries=2)
+    assert reply.stop and len(asked) == 6 and reply.candidates == 3 * (107 + 50), reply   # three pools, all worse
+    firsts = [a.actions for a in asked if a.clouds]
+    assert len(firsts) == 3 and not np.array_equal(firsts[0], firsts[1])   # each pool drawn afresh
+    reply, asked = run(retries=2, helps=3)   # the second pool's first simulation finds a better grasp
+    assert not reply.stop and len(asked) == 4, reply
+    np.testing.assert_array_equal(reply.action, asked[2].actions[0])
+    assert reply.predicted_cd == 0.5
+    with pytest.raises(ValueError, match="retries must be in 0..8"):
+        load_planner("oracle-ahead").resolve_options({"retries": -1})
+
+
 def test_oracle_cem_refines_the_shortlist_in_the_world_around_its_best_outcomes(world):
     assert world.query("reset", WorldReset()).ok
     asked = []

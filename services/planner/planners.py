@@ -241,14 +241,19 @@ class OracleAheadPlanner(_SimulatingOracle):
     `widths` (300) pinches to the target's width at a grasp line (samplers.widths), the grasps the reachable
     targets were made of, and each second-grasp pool of `next_samples` (1500) what the other parts leave of
     them (165, and no random grasps): with them 1.44x the reachable floor, without 1.52x (reports/oracle-ahead-widths/NOTES.md).
-    Simulation only."""
+    Where no simulated grasp or pair lowers the CD, up to `retries` (0) fresh pools are drawn, shortlisted
+    and simulated the same way before the step gives up: the stop then means no grasp of several shortlists
+    helps, not one. Simulation only."""
     name = "oracle-ahead"
     continues = True
-    defaults = {**OracleExtentPlanner.defaults, "widths": 300, "beam": 3, "next_samples": 1500, "next_keep": 4}
+    defaults = {**OracleExtentPlanner.defaults, "widths": 300, "beam": 3, "next_samples": 1500, "next_keep": 4,
+                "retries": 0}
 
     def resolve_options(self, options):
         o = coerce_options(self.name, super().resolve_options(options),
-                           {"beam": int, "next_samples": int, "next_keep": int})
+                           {"beam": int, "next_samples": int, "next_keep": int, "retries": int})
+        if not 0 <= o["retries"] <= 8:
+            raise ValueError(f"planner {self.name!r}: retries must be in 0..8, got {o['retries']}")
         if not 0 <= o["beam"] <= o["keep"] or not 1 <= o["next_keep"] <= self.MAX_SIMULATED:
             raise ValueError(f"planner {self.name!r}: next_keep must be in 1..{self.MAX_SIMULATED} (one world/score "
                              f"query) and beam in 0..keep, got {o['next_keep']}, {o['beam']}")
@@ -257,6 +262,19 @@ class OracleAheadPlanner(_SimulatingOracle):
         return o
 
     def search(self, state, target, rng, options, model, then=None) -> Searched:
+        found = self._search_pool(state, target, rng, options, model, then)
+        for _ in range(int(options["retries"])):   # stuck: a fresh pool, until one of its grasps lowers the CD
+            if found.value.min() < found.baseline_cd:
+                break
+            more = self._search_pool(state, target, rng, options, model)
+            found = Searched(actions=np.concatenate([found.actions, more.actions]),
+                             cd=np.concatenate([found.cd, more.cd]), value=np.concatenate([found.value, more.value]),
+                             baseline_cd=found.baseline_cd, scored=found.scored + more.scored,
+                             then=np.concatenate([found.then, more.then]))
+        return found
+
+    def _search_pool(self, state, target, rng, options, model, then=None) -> Searched:
+        """One pool drawn, shortlisted, simulated and looked two deep."""
         shortlist, scored = self._shortlist(state, target, rng, options, model)
         if then is not None:   # the last plan's second grasp, simulated beside the shortlist
             room = self.MAX_SIMULATED - len(shortlist)
