@@ -6,10 +6,13 @@ present one and the best that oracle-ahead had simulated there (its last step's 
 from the start cylinder. reports/oracle-ahead-widths/NOTES.md.
 
     .venv/bin/python -m scripts.widths_probe [N] [TARGET ...]      # 40 line cylinder triangle T: ~5 min
+
+RUNS=reports/NAME/runs.jsonl probes that report's seed-0 runs instead (reports/oracle-ahead-retries/NOTES.md).
 """
 from __future__ import annotations
 
 import json
+import os
 import sys
 
 import numpy as np
@@ -19,7 +22,7 @@ from services.planner import samplers
 from services.planner.targets import load_target
 from services.world.clay import ClaySim
 
-RUNS = "reports/oracle-ahead/runs.jsonl"
+RUNS = os.environ.get("RUNS", "reports/oracle-ahead/runs.jsonl")
 
 
 def main(n: int = 40, names=("line", "cylinder", "triangle", "T")) -> None:
