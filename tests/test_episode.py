@@ -54,6 +54,33 @@ def test_patience_stops_once_the_observed_cd_stops_falling():
     assert ep["stop"] == "max_grasps" and ep["grasps"] == 12
 
 
+class DoubtingCell(ScriptedCell):
+    """A planner that predicts no gain from the second grasp on (PlanReply.stop, "no_improvement")."""
+
+    def plan(self, state, target, step, seed=0, then=None):
+        reply = super().plan(state, target, step, seed, then)
+        reply.stop, reply.reason = step >= 1, "no_improvement" if step >= 1 else ""
+        return reply
+
+
+def test_keep_going_makes_the_grasps_the_model_doubts_and_the_observation_stops():
+    cds = [0.010, 0.008, 0.006, 0.0045, 0.0046, 0.0045, 0.001]
+    ep = run_episode(DoubtingCell(cds), TARGET, max_grasps=16, log=lambda _: None, patience=2)
+    assert ep["stop"] == "no_improvement" and ep["grasps"] == 1   # the model's stop, as before
+    cell = DoubtingCell(cds)
+    ep = run_episode(cell, TARGET, max_grasps=16, log=lambda _: None, patience=2, keep_going=True)
+    assert ep["stop"] == "no_observed_progress" and ep["grasps"] == cell.grasps == 5
+    assert ep["final_cd"] == pytest.approx(0.0045, rel=1e-3)
+    assert [s["stop"] for s in ep["steps"][:5]] == [""] + ["no_improvement"] * 4   # each doubted grasp recorded
+
+
+def test_keep_going_without_patience_is_refused_by_both_commands(tmp_path):
+    from sculptbot.apps.cli import main
+    for argv in (["eval", "sculpt", "--keep-going", "--report", str(tmp_path)], ["sculpt", "--target", "X", "--keep-going"]):
+        with pytest.raises(SystemExit, match="--keep-going needs --patience N"):
+            main(argv)
+
+
 def test_without_patience_only_the_budget_or_the_planner_stops():
     cell = ScriptedCell([0.005] * 10)
     ep = run_episode(cell, TARGET, max_grasps=6, log=lambda _: None)

@@ -21,14 +21,24 @@ from services.planner.planners import NOISE_GAIN_ABS, NOISE_GAIN_REL
 
 
 def add_episode_args(parser) -> None:
-    """The episode options `sculpt` and `eval sculpt` share: --patience and --points."""
+    """The episode options `sculpt` and `eval sculpt` share: --patience, --keep-going and --points."""
     parser.add_argument("--patience", type=nonnegative_int, default=0, metavar="N",
                         help="also end an episode once N grasps in a row have not lowered the observed CD below its "
                              "best by more than the observation noise, whatever the model predicts (0: off, the "
                              "paper's loop)")
+    parser.add_argument("--keep-going", action="store_true",
+                        help="make the planner's best grasp even where it predicts no gain: the observation, not the "
+                             "model, ends the episode (needs --patience N; the grasp budget still holds)")
     parser.add_argument("--points", type=int, choices=sorted(SCORE_POINTS), default=512,
                         help="the CD resolution the planners ask of the model (finer: slower; the reported CDs are "
                              "on every observed point either way)")
+
+
+def check_episode_args(args, command: str) -> None:
+    """SystemExit naming the flag where add_episode_args' options do not go together."""
+    if args.keep_going and not args.patience:
+        raise SystemExit(f"{command}: --keep-going needs --patience N (N >= 1): without it nothing but the grasp "
+                         f"budget would end the episode")
 
 
 def nonnegative_int(text: str) -> int:

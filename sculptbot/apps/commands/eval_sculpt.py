@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 
-from sculptbot.apps.episode import add_episode_args
+from sculptbot.apps.episode import add_episode_args, check_episode_args
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
 from sculptbot.interfaces.chamfer import CD_NAME
 
@@ -104,7 +104,7 @@ def eval_job(cell, job: dict) -> dict:
     from sculptbot.interfaces.shape_metrics import shape_scores
     target = load_target(job["target"])
     episode = run_episode(cell, target, job["max_grasps"], job["seed"], log=lambda _: None,
-                          patience=job.get("patience", 0))
+                          patience=job.get("patience", 0), keep_going=job.get("keep_going", False))
     out = {k: episode[k] for k in ("grasps", "initial_cd", "final_cd", "stop", "seconds", "steps", "result")}
     out.update({f"initial_{k}": v for k, v in shape_scores(episode["start"], target).items()})
     out.update(shape_scores(episode["result"], target))
@@ -131,6 +131,7 @@ def load_runs(path: str) -> dict[str, dict]:
 def cmd_eval_sculpt(args) -> int:
     from sculptbot.apps.cell_pool import run_jobs
     from sculptbot.apps.commands.eval_sculpt_report import write_report
+    check_episode_args(args, "eval sculpt")
     # One canonical text per setting (what runs record and a table compares): each KEY=VALUE once, sorted.
     pairs = sorted(p.strip() for o in args.planner_option for p in o.split(",") if p.strip())
     args.planner_options, options = ",".join(pairs), parse_planner_options(",".join(pairs))
@@ -148,8 +149,10 @@ def cmd_eval_sculpt(args) -> int:
     for key in SETTINGS if not args.report_only else ():
         other = sorted({r.get(key) for r in runs.values()} - {getattr(args, key)}, key=str)
         if other:
+            flag = f"--{key.replace('_', '-')}"
             hint = (f"pass the same --planner-option flags ({other[0] or 'none'})" if key == "planner_options"
-                    else f"pass --{key.replace('_', '-')} {other[0]}")
+                    else (f"pass {flag}" if other[0] else f"leave out {flag}") if isinstance(other[0], bool)
+                    else f"pass {flag} {other[0]}")
             raise SystemExit(f"eval sculpt: {runs_path} holds runs with {key} {other}, not {getattr(args, key)!r}: "
                              f"{hint} to extend it, or another --report folder")
     if not 1 <= args.oracle_keep <= 64:
@@ -162,7 +165,7 @@ def cmd_eval_sculpt(args) -> int:
         raise SystemExit(f"eval sculpt: no weights for {', '.join(missing)}; pass --weights DATA=FILE")
     # Seed-major order: an interrupted evaluation has whole seeds of every target and method.
     jobs = [{"target": t, "method": m, "seed": s, "max_grasps": args.max_grasps, "oracle_keep": args.oracle_keep,
-             "patience": args.patience, "planner_options": args.planner_options}
+             "patience": args.patience, "keep_going": args.keep_going, "planner_options": args.planner_options}
             for s in args.seeds for t in args.targets for m in args.methods if run_key(t, m, s) not in runs]
     print(f"eval sculpt: {len(runs)} runs in {runs_path}; {len(jobs)} to run", flush=True)
     failures = 0
@@ -184,7 +187,8 @@ def cmd_eval_sculpt(args) -> int:
                     np.asarray(result.pop("result"), np.float32))
             record = {"target": job["target"], "method": job["method"], "seed": job["seed"],
                       "max_grasps": job["max_grasps"], "fidelity": args.fidelity, "points": args.points,
-                      "patience": args.patience, "planner_options": args.planner_options,
+                      "patience": args.patience, "keep_going": args.keep_going,
+                      "planner_options": args.planner_options,
                       "oracle_keep": job["oracle_keep"] if planner in ORACLES else None,
                       "weights": weights[data], **result}
             with open(runs_path, "a") as fh:

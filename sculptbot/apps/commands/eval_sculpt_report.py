@@ -76,7 +76,9 @@ def write_report(folder: str, runs: dict, command: str) -> str:
     lines = ["# Sculpting experiments in simulation (the paper's Tables II and III, and reachable targets)", "",
              f"This page: `{command}`, {time.strftime('%Y-%m-%d %H:%M')}, from {len(rows)} runs in runs.jsonl "
              "(rebuild: `sculptbot eval sculpt --report-only`; how the runs were made: the notes below)."
-             + "".join(f" Planner options of every method: `{o}`." for o in sorted({r.get("planner_options") or "" for r in rows}) if o),
+             + "".join(f" Planner options of every method: `{o}`." for o in sorted({r.get("planner_options") or "" for r in rows}) if o)
+             + "".join(f" Episodes end on the observation: `--patience {p}` with `--keep-going`." for p in
+                       sorted({r["patience"] for r in rows if r.get("keep_going")})),
              "",
              "Each run: the start cylinder, then observe (four simulated cameras, fusion), plan and grasp until the "
              "planner stops or 16 grasps. Methods are PLANNER/DATA: the planner, scored by the dynamics model "

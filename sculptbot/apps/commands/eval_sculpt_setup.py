@@ -38,8 +38,8 @@ WEIGHTS = {"random-data": os.path.join(ROOT, "services/model/weights/dynamics_ap
            # both width-128 models, every score the mean of their CDs (services/model/service.py, ensembles)
            "ensemble-rim-squeeze-w128": "+".join(os.path.join(ROOT, f"services/model/weights/dynamics_{n}_w128.pt")
                                         for n in ("rim", "squeeze"))}
-SETTINGS = ("fidelity", "max_grasps", "points", "patience", "planner_options")  # one table, one setting of each
-SETTING_DEFAULTS = {"points": 512, "patience": 0, "planner_options": ""}  # what runs recorded before a setting existed ran with
+SETTINGS = ("fidelity", "max_grasps", "points", "patience", "keep_going", "planner_options")  # one table, one setting of each
+SETTING_DEFAULTS = {"points": 512, "patience": 0, "keep_going": False, "planner_options": ""}  # what runs recorded before a setting existed ran with
 
 
 def cloud_name(target: str, method: str, seed: int) -> str:

@@ -22,7 +22,7 @@ import numpy as np
 
 from sculptbot.runtime.bus import add_bus_args, config_from_args
 from sculptbot.apps.cell import spawn_sculptbot, stop_process
-from sculptbot.apps.episode import add_episode_args
+from sculptbot.apps.episode import add_episode_args, check_episode_args
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
 
 from sculptbot.interfaces.chamfer import CD_NAME
@@ -104,6 +104,7 @@ def cmd_sculpt(args) -> int:
     from sculptbot.interfaces.shape_metrics import shape_scores
     from services.planner.targets import load_target
 
+    check_episode_args(args, "sculpt")
     target = np.asarray(load_target(args.target), dtype=np.float32)
     name = (os.path.splitext(os.path.basename(args.target))[0] if os.path.exists(args.target)
             else args.target.replace("/", "_"))
@@ -135,7 +136,8 @@ def cmd_sculpt(args) -> int:
             with bar(args.max_grasps, "sculpt", wanted(args), unit="grasp") as progress:
                 episode = run_episode(cell, target, args.max_grasps, args.seed,
                                       log=lambda line: progress.write("sculpt: " + line),
-                                      on_grasp=lambda *_: progress.update(), patience=args.patience)
+                                      on_grasp=lambda *_: progress.update(), patience=args.patience,
+                                      keep_going=args.keep_going)
             steps, grasps, final = episode["steps"], episode["grasps"], episode["final_cd"]
             before, after = shape_scores(episode["start"], target), shape_scores(episode["result"], target)
             print(f"sculpt: {grasps} grasps in {episode['seconds']:.0f} s ({episode['stop']}); CD to {name}: "
