@@ -74,10 +74,23 @@ def test_keep_going_makes_the_grasps_the_model_doubts_and_the_observation_stops(
     assert [s["stop"] for s in ep["steps"][:5]] == [""] + ["no_improvement"] * 4   # each doubted grasp recorded
 
 
-def test_keep_going_without_patience_is_refused_by_both_commands(tmp_path):
-    from sculptbot.apps.cli import main
+def test_keep_going_without_patience_is_refused_by_both_commands(tmp_path, monkeypatch):
+    from sculptbot.apps import episode
+    from sculptbot.apps.cli import build_parser, main
     for argv in (["eval", "sculpt", "--keep-going", "--report", str(tmp_path)], ["sculpt", "--target", "X", "--keep-going"]):
+        args = build_parser().parse_args(argv)
         with pytest.raises(SystemExit, match="--keep-going needs --patience N"):
+            episode.check_episode_args(args, argv[0])
+        args = build_parser().parse_args(argv + ["--patience", "2"])
+        episode.check_episode_args(args, argv[0])   # with it: accepted
+    # Each command checks before it does anything (a check that raised nothing would go on to run it:
+    # here the checks are replaced by one that always refuses, so nothing runs either way).
+    def refuse(args, command):
+        raise SystemExit(f"{command}: checked")
+    monkeypatch.setattr("sculptbot.apps.commands.sculpt.check_episode_args", refuse)
+    monkeypatch.setattr("sculptbot.apps.commands.eval_sculpt.check_episode_args", refuse)
+    for argv, command in ((["eval", "sculpt", "--report", str(tmp_path)], "eval sculpt"), (["sculpt", "--target", "X"], "sculpt")):
+        with pytest.raises(SystemExit, match=f"^{command}: checked$"):
             main(argv)
 
 

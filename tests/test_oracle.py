@@ -257,6 +257,11 @@ def test_oracle_ahead_retries_fresh_pools_where_nothing_simulated_lowers_the_cd(
     assert not reply.stop and len(asked) == 4, reply
     np.testing.assert_array_equal(reply.action, asked[2].actions[0])
     assert reply.predicted_cd == 0.5
+    reply, asked = run(retries=2, helps=4)   # a second grasp after the second pool's best first one helps
+    assert not reply.stop and len(asked) == 4 and asked[3].prefix is not None, reply
+    np.testing.assert_array_equal(reply.action, asked[2].actions[0])   # valued by its second grasp,
+    np.testing.assert_array_equal(reply.then, asked[3].actions[:1])     # which is the plan's next grasp
+    assert reply.predicted_cd == 2.0                                    # its own outcome
     with pytest.raises(ValueError, match="retries must be in 0..8"):
         load_planner("oracle-ahead").resolve_options({"retries": -1})
 
@@ -373,6 +378,12 @@ def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
         main(["eval", "sculpt", "--fidelity", "fast", "--max-grasps", "1", "--points", "2048", "--report", str(report)])
     with pytest.raises(SystemExit, match="holds runs with patience"):
         main(["eval", "sculpt", "--fidelity", "fast", "--max-grasps", "1", "--patience", "3", "--report", str(report)])
+    patient = tmp_path / "patient"   # a folder of runs made with --patience 3 but without --keep-going
+    (patient / "clouds").mkdir(parents=True)
+    (patient / "runs.jsonl").write_text(json.dumps({**runs[0], "patience": 3}) + "\n")
+    with pytest.raises(SystemExit, match=r"holds runs with keep_going \[False\], not True: leave out --keep-going"):
+        main(["eval", "sculpt", "--fidelity", "fast", "--max-grasps", "1", "--patience", "3", "--keep-going",
+              "--report", str(patient)])
     with pytest.raises(SystemExit, match="holds runs with planner_options"):
         main(["eval", "sculpt", "--methods", "geometric/random-data", "--fidelity", "fast", "--max-grasps", "1",
               "--planner-option", "samples=3", "--report", str(report)])
@@ -382,6 +393,7 @@ def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
         main(["eval", "sculpt", "--methods", "geometric/random-data", "--planner-option", "widths=3",
               "--report", str(tmp_path / "other")])
     assert runs[0]["points"] == 512 and runs[0]["patience"] == 0 and runs[0]["planner_options"] == ""
+    assert runs[0]["keep_going"] is False
     # A run as recorded before --points and --patience existed.
     older = {k: v for k, v in runs[0].items() if k not in ("points", "patience", "planner_options")} | {"seed": 6}
     (report / "runs.jsonl").write_text((report / "runs.jsonl").read_text() + json.dumps(older) + "\n")

@@ -54,7 +54,8 @@ def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, l
     "stop", "seconds"}. The caller resets the clay first if it wants the start cylinder.
     on_grasp(step, cloud_before, result, cloud_after), if given, sees every executed grasp (datasets).
     keep_going: execute the planner's best candidate even when it says no candidate improves (a
-    demonstrator that keeps working for the whole budget); the grasp budget still ends the episode.
+    demonstrator that keeps working for the whole budget), unless its prediction is not finite (a grasp
+    the simulation could not compute); the grasp budget, or patience, still ends the episode.
     A grasp that did not complete (GraspResult.status) is re-planned from a new observation, at most
     max_failures times per episode; each grasp is named (grasp_id) so that a repeat never runs twice.
     patience > 0: also stop ("no_observed_progress") once that many grasps in a row have not brought the observed
@@ -96,7 +97,7 @@ def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, l
                  "then": None if plan.then is None else np.asarray(plan.then).tolist(),
                  "executed": None, "observed_cd_after": None, "stop": plan.reason if plan.stop else ""}
         steps.append(entry)
-        if plan.stop and not (keep_going and plan.reason == "no_improvement"):
+        if plan.stop and not (keep_going and plan.reason == "no_improvement" and np.isfinite(plan.predicted_cd)):
             log(f"step {step}: observed CD {observed:.4f}; planner {plan.planner} stops ({plan.reason})")
             break
         result = cell.grasp(plan.action, grasp_id=f"{episode_id}:{step}:{len(failures)}")

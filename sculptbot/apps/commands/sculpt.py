@@ -148,7 +148,8 @@ def cmd_sculpt(args) -> int:
                         f"sculpt {name}: {grasps} grasps, CD {episode['initial_cd']:.4f} -> {final:.4f}, "
                         f"IoU {before['iou']:.2f} -> {after['iou']:.2f}")
             with open(log_path, "w") as fh:
-                json.dump({"target": args.target, "cd": CD_NAME, "steps": steps, "iou": after["iou"],
+                json.dump({"target": args.target, "cd": CD_NAME, "patience": args.patience,
+                           "keep_going": args.keep_going, "steps": steps, "iou": after["iou"],
                            "height_error_mm": after["height_error_mm"]}, fh, indent=1)
             time.sleep(1.5)
     finally:
