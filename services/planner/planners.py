@@ -245,8 +245,9 @@ class OracleAheadPlanner(_SimulatingOracle):
     and simulated the same way before the step gives up: the stop then means no grasp of several shortlists
     helps, not one. "Lowers" is judged as the oracles' stop is, by the value (a pair counts) against a margin
     of 0; a planner service configured with a `min_improvement` > 0, or the budget's last grasp (where the
-    service ranks by each grasp's own CD), can still stop at a pool this judged a success. 0 by default: with 3, seed 0's six reachable runs went from 1.52x to 1.51x the floor at
-    1.1-3.7 times the time; 5 of 8 stuck steps found nothing in 3 more pools (reports/oracle-ahead-retries/NOTES.md).
+    service ranks by each grasp's own CD), can still stop at a pool this judged a success. 0 by default: with 3, the 18 reachable runs end at
+    1.44x the floor either way, at about twice the time; 15 of 26 stuck steps found nothing in 3 more
+    pools (reports/oracle-ahead-retries/NOTES.md).
     Simulation only."""
     name = "oracle-ahead"
     continues = True
