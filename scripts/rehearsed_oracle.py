@@ -21,12 +21,12 @@ from collections import defaultdict
 import numpy as np
 
 from sculptbot.interfaces.chamfer import chamfer_scaled
-from services.planner.targets import REACHABLE, REACHABLE_PREFIX, load_reachable_file, load_target
+from services.planner.targets import load_target, reachable_floors
 from services.world.clay import ClaySim
 
 
 def main(path: str) -> None:
-    floors = {REACHABLE_PREFIX + k: float(np.mean(v["floor_cd"])) for k, v in load_reachable_file(REACHABLE).items()}
+    floors = reachable_floors()
     by_target = defaultdict(list)
     for line in open(path):
         run = json.loads(line)

@@ -13,7 +13,7 @@ from sculptbot.runtime.service import Harness
 from services.planner import samplers
 from services.planner.planners import load_planner
 from services.planner.service import PlannerService
-from services.planner.targets import REACHABLE, load_reachable_file, load_target
+from services.planner.targets import REACHABLE, load_reachable_file, load_target, reachable_floors
 from services.world.service import WorldService
 
 
@@ -330,7 +330,7 @@ def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
         # The sequence demonstrator replays a reachable target's stored grasps: it reaches that target.
         seq = collect_demo.demo_job(cell, {"trajectory": 7, "target": "reachable/T", "seed": 0, "planner": "sequence",
                                            "jitter": 0.0})
-        floor = float(np.mean(load_reachable_file(REACHABLE)["T"]["floor_cd"]))
+        floor = reachable_floors()["reachable/T"]
         assert seq["grasps"] == len(seq["transitions"]) == 3 and seq["stop"] == "sequence_done"
         assert seq["final_cd"] < 1.5 * floor < 0.3 * seq["initial_cd"]
         assert [tr["step"] for tr in seq["transitions"]] == [0, 1, 2]

@@ -12,7 +12,7 @@ from scipy.spatial import ConvexHull, cKDTree
 from sculptbot.interfaces import ErrorReply, PlannerChoice, PlanReply, PlanRequest, ScoreReply
 from sculptbot.runtime.service import Harness
 from services.planner import samplers, targets
-from services.planner.planners import GROUP, installed_planners, load_planner
+from services.planner.planners import GROUP, Searched, installed_planners, load_planner
 from services.planner.service import PlannerService
 
 LOW, HIGH = samplers.ACTION_LOW, samplers.ACTION_HIGH
@@ -455,3 +455,16 @@ def test_kmeans_is_the_same_whatever_the_thread_count():
             out.append(samplers.kmeans(pts, 45, 3))
     np.testing.assert_array_equal(out[0][0], out[1][0])
     np.testing.assert_array_equal(out[0][1], out[1][1])
+
+
+def test_searches_join_in_order_with_a_grasp_after_each_where_one_was_planned():
+    a = Searched(actions=np.zeros((2, 5)), cd=np.array([1.0, 2.0]), value=np.array([1.0, 1.5]), baseline_cd=3.0,
+                 scored=10)
+    b = Searched(actions=np.ones((1, 5)), cd=np.array([0.5]), value=np.array([0.4]), baseline_cd=9.0, scored=4,
+                 then=np.full((1, 5), 7.0))
+    both = a.joined(b)
+    np.testing.assert_array_equal(both.actions, [[0] * 5, [0] * 5, [1] * 5])
+    np.testing.assert_array_equal(both.value, [1.0, 1.5, 0.4])
+    assert both.baseline_cd == 3.0 and both.scored == 14
+    assert np.isnan(both.then[:2]).all() and (both.then[2] == 7.0).all()
+    assert a.joined(a).then is None

@@ -56,6 +56,15 @@ class Searched:
     scored: int
     then: np.ndarray | None = None   # (B, 5): the grasp planned after each action (NaN rows: none), or None
 
+    def joined(self, more: "Searched") -> "Searched":
+        """This search's candidates and another's from the same state, as one (the first one's baseline)."""
+        def then(s):
+            return s.then if s.then is not None else np.full(s.actions.shape, np.nan)
+        return Searched(actions=np.concatenate([self.actions, more.actions]), cd=np.concatenate([self.cd, more.cd]),
+                        value=np.concatenate([self.value, more.value]), baseline_cd=self.baseline_cd,
+                        scored=self.scored + more.scored,
+                        then=None if self.then is None and more.then is None else np.concatenate([then(self), then(more)]))
+
 
 class Planner:
     name = "planner"
@@ -271,11 +280,7 @@ class OracleAheadPlanner(_SimulatingOracle):
         for _ in range(int(options["retries"])):   # stuck: a fresh pool, until one of its grasps lowers the CD
             if found.value.min() < found.baseline_cd:
                 break
-            more = self._search_pool(state, target, rng, options, model)
-            found = Searched(actions=np.concatenate([found.actions, more.actions]),
-                             cd=np.concatenate([found.cd, more.cd]), value=np.concatenate([found.value, more.value]),
-                             baseline_cd=found.baseline_cd, scored=found.scored + more.scored,
-                             then=np.concatenate([found.then, more.then]))
+            found = found.joined(self._search_pool(state, target, rng, options, model))
         return found
 
     def _search_pool(self, state, target, rng, options, model, then=None) -> Searched:

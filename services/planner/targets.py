@@ -223,6 +223,14 @@ def save_reachable_file(path: str, targets: dict[str, dict]) -> None:
     os.replace(tmp, path)
 
 
+def reachable_floors(path: str = REACHABLE) -> dict[str, float]:
+    """{"reachable/<shape>": observation floor}: the mean CD between observations of the target's own clay,
+    what a perfect planner scores ({} where the file has not been built)."""
+    if not os.path.exists(path):
+        return {}
+    return {REACHABLE_PREFIX + s: float(np.mean(v["floor_cd"])) for s, v in load_reachable_file(path).items()}
+
+
 def reachable_names() -> list[str]:
     if not os.path.exists(REACHABLE):
         return []

@@ -45,14 +45,6 @@ def _with_shape_scores(folder: str, rows: list[dict]) -> None:
             r.update(start[r["target"]])
 
 
-def _floors() -> dict[str, float]:
-    """Observation floor (mean fused-cloud CD at the target's own clay) of each reachable target."""
-    from services.planner.targets import REACHABLE, REACHABLE_PREFIX, load_reachable_file
-    if not os.path.exists(REACHABLE):
-        return {}
-    return {REACHABLE_PREFIX + k: float(np.mean(v["floor_cd"])) for k, v in load_reachable_file(REACHABLE).items()}
-
-
 def _table(lines, title, targets, methods, cell, key, fmt) -> None:
     lines += [f"### {title}", "", "| target | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
     for t in targets:
@@ -66,9 +58,10 @@ def _table(lines, title, targets, methods, cell, key, fmt) -> None:
 
 def write_report(folder: str, runs: dict, command: str) -> str:
     from sculptbot.apps.commands.eval_sculpt_setup import METHODS, TARGETS
+    from services.planner.targets import reachable_floors
     rows = list(runs.values())
     _with_shape_scores(folder, rows)
-    floors = _floors()
+    floors = reachable_floors()
     methods = _order({r["method"] for r in rows}, METHODS)
     cell = defaultdict(list)
     for r in rows:
