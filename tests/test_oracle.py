@@ -370,6 +370,14 @@ def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
     text = (report / "README.md").read_text()
     assert "| line |" in text and "(n=1)" in text and (report / "final_cd_library.png").exists()
     assert 0 <= runs[0]["iou"] <= 1 and runs[0]["height_error_mm"] >= 0 and "Silhouette IoU" in text
+    # a user's file as the target: its own rows, under a title that says so
+    mine, theirs = tmp_path / "mine.npy", tmp_path / "theirs"
+    np.save(mine, load_target("line"))
+    theirs.mkdir()
+    (theirs / "runs.jsonl").write_text(json.dumps({**runs[0], "target": str(mine)}) + "\n")
+    assert main(["eval", "sculpt", "--report-only", "--report", str(theirs)]) == 0
+    text = (theirs / "README.md").read_text()
+    assert "## Library targets and users' files" in text and f"| {mine} |" in text
     with pytest.raises(SystemExit, match="holds runs with fidelity"):
         main(["eval", "sculpt", "--fidelity", "default", "--report", str(report)])  # no mixing in one table
     with pytest.raises(SystemExit, match="holds runs with max_grasps"):

@@ -2,6 +2,7 @@
 with a fake model behind "model/score") and its command-line swap."""
 from __future__ import annotations
 
+import os
 import threading
 import time
 
@@ -16,6 +17,7 @@ from services.planner.planners import GROUP, Searched, installed_planners, load_
 from services.planner.service import PlannerService
 
 LOW, HIGH = samplers.ACTION_LOW, samplers.ACTION_HIGH
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def cylinder(n=2048, seed=0):
@@ -221,6 +223,19 @@ def test_targets_are_2048_points_on_the_stage_and_volume_matched(name):
 
 def test_stored_library_is_what_the_generator_makes():
     np.testing.assert_array_equal(targets.make_target("pyramid"), targets.load_target("pyramid"))
+
+
+def test_unseen_targets_are_the_start_clays_volume_and_what_their_script_makes(tmp_path):
+    """reports/unseen's user-file targets (scripts/unseen_targets.py): each solid holds the start clay's
+    volume, and the committed files are what the script writes."""
+    from scripts.unseen_targets import main, shapes
+    for name, (kind, poly, h) in shapes().items():
+        assert kind == "prism" and abs(targets.polygon_area_centroid(poly)[0] * h / targets.START_VOLUME - 1) < 1e-6
+    main(str(tmp_path))
+    for name in shapes():
+        made = targets.load_target(str(tmp_path / f"{name}.npy"))
+        assert made.shape == (2048, 3) and abs(made[:, 2].min() - 0.2275) < 1e-4, name
+        np.testing.assert_array_equal(made, targets.load_target(os.path.join(REPO, "reports", "unseen", "targets", f"{name}.npy")))
 
 
 def test_load_target_reads_user_files_and_explains_bad_ones(tmp_path):

@@ -185,9 +185,16 @@ def shape_spec(name: str) -> tuple[str, np.ndarray, float]:
 def make_target(name: str, n: int = POINTS) -> np.ndarray:
     """The (n, 3) float32 surface cloud of a library shape, robot frame (deterministic)."""
     kind, poly, h = shape_spec(name)
-    rng = np.random.default_rng(zlib.crc32(name.encode()))  # a fixed seed per shape
+    return solid_cloud(kind, poly, h, zlib.crc32(name.encode()), n)  # a fixed seed per shape
+
+
+def solid_cloud(kind: str, poly: np.ndarray, height: float, seed: int, n: int = POINTS) -> np.ndarray:
+    """(n, 3) float32 surface cloud of a solid ("prism" or "pointed") over a footprint polygon (metres,
+    counter-clockwise, centroid at 0) standing on the stage, robot frame: how every library target is made,
+    and any shape of a user's (scripts/unseen_targets.py)."""
+    rng = np.random.default_rng(seed)
     sampler = sample_prism if kind == "prism" else sample_pointed
-    dense = sampler(poly, h, _OVERSAMPLE, rng)
+    dense = sampler(poly, height, _OVERSAMPLE, rng)
     pts = farthest_points(dense, n)
     pts[:, :2] += STAGE_CENTRE
     pts[:, 2] += STAGE_TOP

@@ -58,7 +58,7 @@ def _table(lines, title, targets, methods, cell, key, fmt) -> None:
 
 def write_report(folder: str, runs: dict, command: str) -> str:
     from sculptbot.apps.commands.eval_sculpt_setup import METHODS, TARGETS
-    from services.planner.targets import reachable_floors
+    from services.planner.targets import NAMES, reachable_floors
     rows = list(runs.values())
     _with_shape_scores(folder, rows)
     floors = reachable_floors()
@@ -93,8 +93,9 @@ def write_report(folder: str, runs: dict, command: str) -> str:
              f"CD: {CD_NAME}, observed on the fused cloud, every point. IoU: top-view silhouette intersection "
              "over union with the target; height error: mean top-height difference over both footprints, mm "
              "(sculptbot/interfaces/shape_metrics.py). Mean ± std over seeds (n = runs).", ""]
-    sets = [("Library targets (ideal solids; their best reachable CD is unknown)",
-             [t for t in _order({r["target"] for r in rows}, TARGETS) if not t.startswith("reachable/")]),
+    ideal = [t for t in _order({r["target"] for r in rows}, TARGETS) if not t.startswith("reachable/")]
+    users = "" if set(ideal) <= set(NAMES) else " and users' files"
+    sets = [(f"Library targets{users} (ideal solids; their best reachable CD is unknown)", ideal),
             ("Reachable targets (made by at most 8 simulated grasps; best CD = the observation floor)",
              [t for t in _order({r["target"] for r in rows}, TARGETS) if t.startswith("reachable/")])]
     for title, targets in sets:
