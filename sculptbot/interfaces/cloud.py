@@ -7,6 +7,7 @@ import numpy as np
 from sculptbot.runtime.service import Refused
 
 MIN_POINTS = 64  # fewer cannot be told apart from noise (the tokenizer groups 64 centres)
+MAX_POINTS = 100_000  # the most a state or target message carries (sculptbot/interfaces/model.py, planner.py)
 
 
 def checked_cloud(points, what: str, min_points: int = MIN_POINTS) -> np.ndarray:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from sculptbot.interfaces.cloud import MAX_POINTS
 from sculptbot.runtime.messages import Message, array_field, bounded, message
 
 __all__ = ["PredictRequest", "PredictReply", "ScoreRequest", "ScoreReply"]
@@ -15,7 +16,7 @@ __all__ = ["PredictRequest", "PredictReply", "ScoreRequest", "ScoreReply"]
 @message("sculptbot.PredictRequest", 1)
 class PredictRequest(Message):
     """Predict the next clouds of one state under a batch of actions (the state is encoded once)."""
-    state: np.ndarray = array_field(dtype="float32", shape=(None, 3), max_shape=(100_000, 3))      # current cloud, >= 64 points
+    state: np.ndarray = array_field(dtype="float32", shape=(None, 3), max_shape=(MAX_POINTS, 3))      # current cloud, >= 64 points
     actions: np.ndarray = array_field(dtype="float64", shape=(None, 5), max_shape=(4096, 5))  # B >= 1
 
 
@@ -31,8 +32,8 @@ class ScoreRequest(Message):
     """Score a batch of actions: CD from each predicted next state to the target. points: the resolution the
     CD is computed at, 512 (fast: the planner's default), 1024 or 2048 (every decoded point); the target
     is reduced to as many points by farthest point sampling from index 0 (deterministic)."""
-    state: np.ndarray = array_field(dtype="float32", shape=(None, 3), max_shape=(100_000, 3))
-    target: np.ndarray = array_field(dtype="float32", shape=(None, 3), max_shape=(100_000, 3))
+    state: np.ndarray = array_field(dtype="float32", shape=(None, 3), max_shape=(MAX_POINTS, 3))
+    target: np.ndarray = array_field(dtype="float32", shape=(None, 3), max_shape=(MAX_POINTS, 3))
     actions: np.ndarray = array_field(dtype="float64", shape=(None, 5), max_shape=(10_000, 5))
     points: int = bounded(512, 2048, default=512)
     # > 0: also score up to this many fixed probe grasps that move none of the state's centres (the

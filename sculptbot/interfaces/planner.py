@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from sculptbot.interfaces.cloud import MAX_POINTS
 from sculptbot.runtime.messages import Message, array_field, bounded, mapping, message, text
 
 __all__ = ["PlanRequest", "PlanReply", "PlannerChoice"]
@@ -16,8 +17,8 @@ __all__ = ["PlanRequest", "PlanReply", "PlannerChoice"]
 class PlanRequest(Message):
     """Plan grasp number `step` (0-based) from `state` toward `target`. The candidates' randomness comes
     from (service seed, seed, step) only, so the same request gets the same reply."""
-    state: np.ndarray = array_field(dtype="float32", shape=(None, 3), max_shape=(100_000, 3))   # current cloud, >= 64 points
-    target: np.ndarray = array_field(dtype="float32", shape=(None, 3), max_shape=(100_000, 3))  # goal cloud, >= 64 points
+    state: np.ndarray = array_field(dtype="float32", shape=(None, 3), max_shape=(MAX_POINTS, 3))   # current cloud, >= 64 points
+    target: np.ndarray = array_field(dtype="float32", shape=(None, 3), max_shape=(MAX_POINTS, 3))  # goal cloud, >= 64 points
     step: int = bounded(0, 1000, default=0)
     seed: int = bounded(0, 2**32 - 1, default=0)
     points: int = bounded(512, 2048, default=512)   # CD resolution asked of the model (512, 1024 or 2048)

@@ -26,6 +26,8 @@ import zlib
 
 import numpy as np
 
+from sculptbot.interfaces.cloud import MAX_POINTS, MIN_POINTS
+
 STAGE_TOP = 0.2275
 STAGE_CENTRE = np.array([0.6, 0.0])
 START_VOLUME = np.pi * 0.03 ** 2 * 0.025
@@ -283,8 +285,11 @@ def check_cloud(pts, what: str) -> np.ndarray:
     pts = np.asarray(pts)
     if pts.ndim != 2 or pts.shape[1] != 3 or not np.issubdtype(pts.dtype, np.number):
         raise ValueError(f"target {what}: expected (N, 3) numeric points, got shape {pts.shape} dtype {pts.dtype}")
-    if len(pts) < 64:
-        raise ValueError(f"target {what}: {len(pts)} points; at least 64 needed")
+    if len(pts) < MIN_POINTS:
+        raise ValueError(f"target {what}: {len(pts)} points; at least {MIN_POINTS} needed")
+    if len(pts) > MAX_POINTS:
+        raise ValueError(f"target {what}: {len(pts)} points; at most {MAX_POINTS} travel in a plan request "
+                         "(downsample it, e.g. open3d's voxel_down_sample or farthest point sampling)")
     if not np.isfinite(pts).all():
         raise ValueError(f"target {what}: contains NaN or inf")
     centre = pts.mean(axis=0)
