@@ -253,8 +253,14 @@ def test_load_target_reads_user_files_and_explains_bad_ones(tmp_path):
                  "property float z\nend_header\n")
         np.savetxt(fh, pts)
     np.testing.assert_allclose(targets.load_target(str(tmp_path / "mine.ply")), pts, atol=1e-6)
+    import open3d as o3d
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts.astype(np.float64)))
+    for name in ("mine.pcd", "mine.xyz", "MINE.PLY"):   # what else a scanner writes, any case
+        assert o3d.io.write_point_cloud(str(tmp_path / name), cloud)
+        np.testing.assert_allclose(targets.load_target(str(tmp_path / name)), pts, atol=1e-5, err_msg=name)
     for bad, match in (("flat.npy", r"\(N, 3\)"), ("mm.npy", "robot frame, metres"), ("few.npy", "at least 64"),
-                       ("x.txt", ".npy or .ply"), ("junk.ply", "no points could be read"), ("missing.npy", "neither a library target")):
+                       ("x.txt", "expected a .npy array or a point cloud"), ("junk.ply", "no points could be read"),
+                       ("missing.npy", "neither a library target")):
         with pytest.raises(ValueError, match=match):
             targets.load_target(str(tmp_path / bad))
 

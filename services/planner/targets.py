@@ -246,9 +246,12 @@ def reachable_names() -> list[str]:
     return [REACHABLE_PREFIX + s for s in load_reachable_file(REACHABLE)]
 
 
+POINT_CLOUD_FILES = (".ply", ".pcd", ".xyz", ".pts")   # what open3d's read_point_cloud reads
+
+
 def load_target(name_or_path: str) -> np.ndarray:
-    """A library target by name ("X"), a reachable one ("reachable/X"), or a user's .npy / .ply file of
-    (N, 3) points (robot frame, metres)."""
+    """A library target by name ("X"), a reachable one ("reachable/X"), or a user's file of (N, 3) points
+    (robot frame, metres): a .npy array, or a point cloud open3d reads (.ply, .pcd, .xyz, .pts)."""
     if str(name_or_path).startswith(REACHABLE_PREFIX) and not os.path.exists(name_or_path):
         shape = name_or_path[len(REACHABLE_PREFIX):]
         known = load_reachable_file(REACHABLE) if os.path.exists(REACHABLE) else {}
@@ -264,18 +267,20 @@ def load_target(name_or_path: str) -> np.ndarray:
     path = str(name_or_path)
     if not os.path.exists(path):
         raise ValueError(f"target {path!r} is neither a library target ({', '.join(NAMES)}) nor an existing file")
-    if path.endswith(".npy"):
+    ext = os.path.splitext(path)[1].lower()
+    if ext == ".npy":
         try:
             pts = np.load(path, allow_pickle=False)
         except Exception as exc:
             raise ValueError(f"target file {path}: not a readable .npy array ({exc})") from exc
-    elif path.endswith(".ply"):
+    elif ext in POINT_CLOUD_FILES:
         import open3d as o3d
-        pts = np.asarray(o3d.io.read_point_cloud(path).points)
+        pts = np.asarray(o3d.io.read_point_cloud(path, format=ext[1:]).points)
         if len(pts) == 0:
-            raise ValueError(f"target file {path}: no points could be read (not a point-cloud PLY?)")
+            raise ValueError(f"target file {path}: no points could be read (not a point cloud {ext[1:].upper()}?)")
     else:
-        raise ValueError(f"target file {path}: expected a .npy or .ply file")
+        raise ValueError(f"target file {path}: expected a .npy array or a point cloud "
+                         f"({', '.join(POINT_CLOUD_FILES)})")
     return check_cloud(pts, path)
 
 

@@ -35,7 +35,7 @@ def register(sub) -> None:
     p = sub.add_parser("sculpt", help="observe, plan, grasp until the clay matches a target")
     p.add_argument("--target", required=True, help="a library target (X, T, square, line, cylinder, triangle, "
                                                    "cone, pyramid), a reachable one (reachable/X, ...) or a "
-                                                   ".npy/.ply file of points, robot frame")
+                                                   ".npy/.ply/.pcd/.xyz/.pts file of points, robot frame")
     p.add_argument("--launch", default=None, help="start the cell from this launch file first (e.g. launch/sim.yaml)")
     p.add_argument("--planner", default=None, help="switch the planner service to this planner first")
     add_progress_arg(p)
