@@ -30,7 +30,7 @@ def _to_area(poly: np.ndarray, area: float) -> np.ndarray:
 
 
 def shapes() -> dict[str, tuple[str, np.ndarray, float]]:
-    """{name: (kind, footprint polygon centred at 0, height)}."""
+    """{name: (kind, footprint polygon centred at 0, the turned line's moved 8 mm, height)}."""
     out = {}
     ell = np.array([[0, 0], [3, 0], [3, 1], [1, 1], [1, 3], [0, 3]], float)
     out["L"] = ("prism", _centred(_to_area(ell, START_VOLUME / 0.025)), 0.025)

@@ -255,9 +255,12 @@ def test_load_target_reads_user_files_and_explains_bad_ones(tmp_path):
     np.testing.assert_allclose(targets.load_target(str(tmp_path / "mine.ply")), pts, atol=1e-6)
     import open3d as o3d
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts.astype(np.float64)))
-    for name in ("mine.pcd", "mine.xyz", "MINE.PLY"):   # what else a scanner writes, any case
+    for name in ("mine.pcd", "mine.xyz", "OTHER.PLY"):   # what else a scanner writes, any case
         assert o3d.io.write_point_cloud(str(tmp_path / name), cloud)
         np.testing.assert_allclose(targets.load_target(str(tmp_path / name)), pts, atol=1e-5, err_msg=name)
+    holes = np.vstack([pts, np.full((5, 3), np.nan)])   # an organised scan: NaN where the sensor saw nothing
+    assert o3d.io.write_point_cloud(str(tmp_path / "scan.pcd"), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(holes)))
+    np.testing.assert_allclose(targets.load_target(str(tmp_path / "scan.pcd")), pts, atol=1e-5)
     for bad, match in (("flat.npy", r"\(N, 3\)"), ("mm.npy", "robot frame, metres"), ("few.npy", "at least 64"),
                        ("x.txt", "expected a .npy array or a point cloud"), ("junk.ply", "no points could be read"),
                        ("missing.npy", "neither a library target")):
@@ -489,3 +492,4 @@ def test_searches_join_in_order_with_a_grasp_after_each_where_one_was_planned():
     assert both.baseline_cd == 3.0 and both.scored == 14
     assert np.isnan(both.then[:2]).all() and (both.then[2] == 7.0).all()
     assert a.joined(a).then is None
+    assert np.isnan(b.joined(a).then[1:]).all() and (b.joined(a).then[0] == 7.0).all()

@@ -192,7 +192,8 @@ def make_target(name: str, n: int = POINTS) -> np.ndarray:
 
 def solid_cloud(kind: str, poly: np.ndarray, height: float, seed: int, n: int = POINTS) -> np.ndarray:
     """(n, 3) float32 surface cloud of a solid ("prism" or "pointed") over a footprint polygon (metres,
-    counter-clockwise, centroid at 0) standing on the stage, robot frame: how every library target is made,
+    counter-clockwise, about the stage centre: its centroid at 0 unless moved on purpose) standing on the
+    stage, robot frame: how every library target is made,
     and any shape of a user's (scripts/unseen_targets.py)."""
     rng = np.random.default_rng(seed)
     sampler = sample_prism if kind == "prism" else sample_pointed
@@ -246,7 +247,7 @@ def reachable_names() -> list[str]:
     return [REACHABLE_PREFIX + s for s in load_reachable_file(REACHABLE)]
 
 
-POINT_CLOUD_FILES = (".ply", ".pcd", ".xyz", ".pts")   # what open3d's read_point_cloud reads
+POINT_CLOUD_FILES = (".ply", ".pcd", ".xyz", ".pts")   # the open3d point-cloud formats accepted
 
 
 def load_target(name_or_path: str) -> np.ndarray:
@@ -275,7 +276,9 @@ def load_target(name_or_path: str) -> np.ndarray:
             raise ValueError(f"target file {path}: not a readable .npy array ({exc})") from exc
     elif ext in POINT_CLOUD_FILES:
         import open3d as o3d
-        pts = np.asarray(o3d.io.read_point_cloud(path, format=ext[1:]).points)
+        # a scanner's organised cloud holds NaN where it saw nothing: those are not points
+        cloud = o3d.io.read_point_cloud(path, format=ext[1:], remove_nan_points=True, remove_infinite_points=True)
+        pts = np.asarray(cloud.points)
         if len(pts) == 0:
             raise ValueError(f"target file {path}: no points could be read (not a point cloud {ext[1:].upper()}?)")
     else:
