@@ -94,6 +94,14 @@ def test_keep_going_without_patience_is_refused_by_both_commands(tmp_path, monke
             main(argv)
 
 
+def test_a_stop_by_the_model_hints_at_letting_the_observation_decide():
+    from sculptbot.apps.episode import stop_hint
+    assert "--keep-going --patience 2" in stop_hint("no_improvement", keep_going=False)
+    assert stop_hint("no_improvement", keep_going=True) is None          # already going on
+    assert stop_hint("max_grasps", keep_going=False) is None
+    assert stop_hint("no_observed_progress", keep_going=False) is None   # the observation ended it already
+
+
 def test_without_patience_only_the_budget_or_the_planner_stops():
     cell = ScriptedCell([0.005] * 10)
     ep = run_episode(cell, TARGET, max_grasps=6, log=lambda _: None)

@@ -41,6 +41,16 @@ def check_episode_args(args, command: str) -> None:
                          f"budget would end the episode")
 
 
+def stop_hint(stop: str, keep_going: bool) -> str | None:
+    """What a user can do about an episode's stop, or None: where the model, not the observation, ended it,
+    the observation can be asked instead (on targets no planner was tuned on this went on lower in five of
+    six: reports/unseen/NOTES.md)."""
+    if stop == "no_improvement" and not keep_going:
+        return ("the model predicted no grasp would beat the clay as it is by more than the observation noise; "
+                "--keep-going --patience 2 makes its best grasps anyway and lets the observed CD end the episode")
+    return None
+
+
 def nonnegative_int(text: str) -> int:
     n = int(text)
     if n < 0:

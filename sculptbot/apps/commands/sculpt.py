@@ -100,7 +100,7 @@ def _silhouettes(ax, result: np.ndarray, target: np.ndarray) -> None:
 
 def cmd_sculpt(args) -> int:
     from sculptbot.apps.cell import Cell
-    from sculptbot.apps.episode import run_episode
+    from sculptbot.apps.episode import run_episode, stop_hint
     from sculptbot.interfaces.shape_metrics import shape_scores
     from services.planner.targets import load_target
 
@@ -144,6 +144,9 @@ def cmd_sculpt(args) -> int:
                   f"{episode['initial_cd']:.4f} -> {final:.4f} [{CD_NAME}]; silhouette IoU {before['iou']:.2f} -> "
                   f"{after['iou']:.2f}; height error {before['height_error_mm']:.1f} -> "
                   f"{after['height_error_mm']:.1f} mm", flush=True)
+            hint = stop_hint(episode["stop"], args.keep_going)
+            if hint:
+                print(f"sculpt: {hint}", flush=True)
             save_figure(target, episode["start"], episode["result"], steps, png,
                         f"sculpt {name}: {grasps} grasps, CD {episode['initial_cd']:.4f} -> {final:.4f}, "
                         f"IoU {before['iou']:.2f} -> {after['iou']:.2f}")
