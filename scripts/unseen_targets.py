@@ -18,32 +18,28 @@ import sys
 
 import numpy as np
 
-from services.planner.targets import START_VOLUME, polygon_area_centroid, shape_spec, solid_cloud
+from services.planner.targets import (START_VOLUME, polygon_area_centroid, rotate_polygon, scale_to_area, shape_spec,
+                                      solid_cloud)
 
 
 def _centred(poly: np.ndarray) -> np.ndarray:
     return poly - polygon_area_centroid(poly)[1]
 
 
-def _to_area(poly: np.ndarray, area: float) -> np.ndarray:
-    return poly * np.sqrt(area / polygon_area_centroid(poly)[0])
-
-
 def shapes() -> dict[str, tuple[str, np.ndarray, float]]:
     """{name: (kind, footprint polygon centred at 0, the turned line's moved 8 mm, height)}."""
     out = {}
     ell = np.array([[0, 0], [3, 0], [3, 1], [1, 1], [1, 3], [0, 3]], float)
-    out["L"] = ("prism", _centred(_to_area(ell, START_VOLUME / 0.025)), 0.025)
+    out["L"] = ("prism", _centred(scale_to_area(ell, START_VOLUME / 0.025)), 0.025)
     t = np.linspace(0, 2 * np.pi, 256, endpoint=False)
     oval = np.column_stack([0.045 * np.cos(t), 0.022 * np.sin(t)])
     out["oval"] = ("prism", oval, START_VOLUME / polygon_area_centroid(oval)[0])
     k = np.arange(10)
     r, a = np.where(k % 2 == 0, 1.0, 0.45), np.pi / 2 + k * np.pi / 5
-    out["star"] = ("prism", _centred(_to_area(np.column_stack([r * np.cos(a), r * np.sin(a)]), START_VOLUME / 0.025)),
+    out["star"] = ("prism", _centred(scale_to_area(np.column_stack([r * np.cos(a), r * np.sin(a)]), START_VOLUME / 0.025)),
                    0.025)
     kind, line, h = shape_spec("line")
-    c, s = np.cos(np.radians(30)), np.sin(np.radians(30))
-    out["line-turned"] = (kind, line @ np.array([[c, s], [-s, c]]) + [0.0, 0.008], h)
+    out["line-turned"] = (kind, rotate_polygon(line, 30) + [0.0, 0.008], h)
     return out
 
 

@@ -129,7 +129,8 @@ def _rect(w: float, h: float) -> np.ndarray:
     return np.array([[-w / 2, -h / 2], [w / 2, -h / 2], [w / 2, h / 2], [-w / 2, h / 2]])
 
 
-def _rotate(poly: np.ndarray, deg: float) -> np.ndarray:
+def rotate_polygon(poly: np.ndarray, deg: float) -> np.ndarray:
+    """The polygon turned counter-clockwise by deg degrees about the origin."""
     c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
     return poly @ np.array([[c, s], [-s, c]])
 
@@ -147,7 +148,7 @@ def _tee(length: float) -> np.ndarray:
                      [0, w / 2], [-s, w / 2]])
 
 
-def _scale_to_area(unit_poly: np.ndarray, area: float) -> np.ndarray:
+def scale_to_area(unit_poly: np.ndarray, area: float) -> np.ndarray:
     """Scale a polygon (made at size 1) to the given area."""
     return unit_poly * np.sqrt(area / polygon_area_centroid(unit_poly)[0])
 
@@ -158,11 +159,11 @@ def shape_spec(name: str) -> tuple[str, np.ndarray, float]:
     """(kind "prism" | "pointed", footprint polygon (counter-clockwise, centroid at 0), height)."""
     v = START_VOLUME
     if name == "X":
-        kind, poly, h = "prism", _scale_to_area(_rotate(_plus(1.0), 45), v / 0.025), 0.025
+        kind, poly, h = "prism", scale_to_area(rotate_polygon(_plus(1.0), 45), v / 0.025), 0.025
     elif name == "T":
-        kind, poly, h = "prism", _scale_to_area(_tee(1.0), v / 0.025), 0.025
+        kind, poly, h = "prism", scale_to_area(_tee(1.0), v / 0.025), 0.025
     elif name == "square":
-        kind, poly, h = "prism", _scale_to_area(_rect(1.0, 1.0), v / 0.03), 0.03
+        kind, poly, h = "prism", scale_to_area(_rect(1.0, 1.0), v / 0.03), 0.03
     elif name == "line":
         kind, poly, h = "prism", _rect(0.09, v / (0.09 * 0.03)), 0.03
     elif name == "cylinder":
@@ -171,7 +172,7 @@ def shape_spec(name: str) -> tuple[str, np.ndarray, float]:
     elif name == "triangle":
         tri = np.array([[1.0, 0.0], [np.cos(2 * np.pi / 3), np.sin(2 * np.pi / 3)],
                         [np.cos(4 * np.pi / 3), np.sin(4 * np.pi / 3)]])
-        kind, poly, h = "prism", _scale_to_area(tri, v / 0.03), 0.03
+        kind, poly, h = "prism", scale_to_area(tri, v / 0.03), 0.03
     elif name == "cone":
         poly = _circle(0.038)
         kind, h = "pointed", 3 * v / polygon_area_centroid(poly)[0]

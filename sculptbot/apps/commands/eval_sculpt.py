@@ -128,6 +128,16 @@ def load_runs(path: str) -> dict[str, dict]:
     return runs
 
 
+def _setting_hint(key: str, value) -> str:
+    """The flags that give a setting the value a report folder's runs were made with."""
+    flag = f"--{key.replace('_', '-')}"
+    if key == "planner_options":
+        return f"pass the same --planner-option flags ({value or 'none'})"
+    if isinstance(value, bool):
+        return f"pass {flag}" if value else f"leave out {flag}"
+    return f"pass {flag} {value}"
+
+
 def cmd_eval_sculpt(args) -> int:
     from sculptbot.apps.cell_pool import run_jobs
     from sculptbot.apps.commands.eval_sculpt_report import write_report
@@ -149,12 +159,8 @@ def cmd_eval_sculpt(args) -> int:
     for key in SETTINGS if not args.report_only else ():
         other = sorted({r.get(key) for r in runs.values()} - {getattr(args, key)}, key=str)
         if other:
-            flag = f"--{key.replace('_', '-')}"
-            hint = (f"pass the same --planner-option flags ({other[0] or 'none'})" if key == "planner_options"
-                    else (f"pass {flag}" if other[0] else f"leave out {flag}") if isinstance(other[0], bool)
-                    else f"pass {flag} {other[0]}")
             raise SystemExit(f"eval sculpt: {runs_path} holds runs with {key} {other}, not {getattr(args, key)!r}: "
-                             f"{hint} to extend it, or another --report folder")
+                             f"{_setting_hint(key, other[0])} to extend it, or another --report folder")
     if not 1 <= args.oracle_keep <= 64:
         raise SystemExit(f"eval sculpt: --oracle-keep must be in 1..64 (the world simulates at most 64), "
                          f"got {args.oracle_keep}")
