@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from sculptbot.apps.commands import eval_sculpt_report
 from sculptbot.interfaces.chamfer import chamfer_scaled
 from sculptbot.interfaces import ErrorReply, GroundTruthRequest, PlanRequest, ScoreReply, ScoreRequest, SqueezeRequest, WorldReset
 from sculptbot.runtime.service import Harness
@@ -378,6 +379,7 @@ def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
     assert main(["eval", "sculpt", "--report-only", "--report", str(theirs)]) == 0
     text = (theirs / "README.md").read_text()
     assert "## Library targets and users' files" in text and f"| {mine} |" in text
+    assert eval_sculpt_report._label(str(mine)) == "mine" and eval_sculpt_report._label("reachable/X") == "reachable/X"
     with pytest.raises(SystemExit, match="holds runs with fidelity"):
         main(["eval", "sculpt", "--fidelity", "default", "--report", str(report)])  # no mixing in one table
     with pytest.raises(SystemExit, match="holds runs with max_grasps"):

@@ -139,6 +139,11 @@ def write_report(folder: str, runs: dict, command: str) -> str:
     return path
 
 
+def _label(target: str) -> str:
+    """A target as a chart names it: a user's file by its stem (a whole path would overprint its neighbours)."""
+    return os.path.splitext(os.path.basename(target))[0] if os.path.splitext(target)[1] else target
+
+
 def _bar_chart(folder, targets, methods, cell, name) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -153,7 +158,7 @@ def _bar_chart(folder, targets, methods, cell, name) -> None:
         ax.bar(np.arange(len(targets)) + i * width, mean, width, yerr=std, label=m, capsize=2, color=colours[i])
     start = [np.mean([r["initial_cd"] for m in methods for r in cell[(t, m)]] or [np.nan]) for t in targets]
     ax.plot(np.arange(len(targets)) + 0.4 - width / 2, start, "k_", markersize=30, label="start (cylinder)")
-    ax.set_xticks(np.arange(len(targets)) + 0.4 - width / 2, targets)
+    ax.set_xticks(np.arange(len(targets)) + 0.4 - width / 2, [_label(t) for t in targets])
     ax.set_ylabel("final CD (dm^2)")
     ax.set_title(CD_NAME, fontsize=9)
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))   # beside the bars, not over them
@@ -172,7 +177,7 @@ def _shapes(folder, targets, methods, cell, name) -> None:
     fig, axes = plt.subplots(len(targets), len(methods) + 1, figsize=(2.4 * (len(methods) + 1), 2.4 * len(targets)),
                              squeeze=False)
     for i, t in enumerate(targets):
-        panels = [("target " + t, load_target(t), None)] + [(m, *_cloud(folder, t, m, cell)) for m in methods]
+        panels = [("target " + _label(t), load_target(t), None)] + [(m, *_cloud(folder, t, m, cell)) for m in methods]
         for j, (title, pts, iou) in enumerate(panels):
             ax = axes[i, j]
             ax.set_xticks([])
