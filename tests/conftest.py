@@ -30,6 +30,20 @@ def wait_port(port: int, timeout: float = 10.0) -> None:
     raise TimeoutError(f"nothing listening on 127.0.0.1:{port} after {timeout} s")
 
 
+def refused(capsys, match: str, argv: list[str]) -> str:
+    """`sculptbot ARGV` in this process ends with exit 2 and one "sculptbot ..." line on stderr matching the
+    regex `match`: a command refusing its arguments (sculptbot/apps/cli.py); warnings may come before it.
+    Returns that line."""
+    import re
+    from sculptbot.apps.cli import main
+    capsys.readouterr()
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    said = [line for line in err.splitlines() if line.startswith("sculptbot")]
+    assert len(said) == 1 and re.search(match, said[0]), err
+    return said[0]
+
+
 def sculptbot_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "sculptbot", *args]
 

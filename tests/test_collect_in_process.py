@@ -7,6 +7,7 @@ import pytest
 
 from sculptbot.apps.cli import main
 from services.model import dataset as ds
+from tests.conftest import refused
 
 pytestmark = pytest.mark.slow
 
@@ -78,7 +79,7 @@ def test_extent_sampler_records_full_height_squeezes_toward_a_turned_library_foo
         assert min(0.9 * (hi - lo), 0.05) - 1e-6 <= d <= min(1.05 * (hi - lo), 0.05) + 1e-6, (d, hi - lo)
 
 
-def test_on_policy_data_from_the_learned_planner_aggregates_with_another_dataset(tmp_path):
+def test_on_policy_data_from_the_learned_planner_aggregates_with_another_dataset(tmp_path, capsys):
     """DAgger-style: `collect demo --planner NAME --weights MODEL` runs the learned planner itself (its stop
     rule with --stop), numbering trajectories after another dataset's; `dataset.load("A,B")` trains on both."""
     random_dir, onpolicy = tmp_path / "random", tmp_path / "onpolicy.npz"
@@ -94,5 +95,4 @@ def test_on_policy_data_from_the_learned_planner_aggregates_with_another_dataset
     assert len(both) == 2 and both.trajectory.tolist() == [0, 100]
     with pytest.raises(ValueError, match="appear in more than one dataset"):
         ds.load(f"{onpolicy},{onpolicy}")
-    with pytest.raises(SystemExit, match="--weights"):
-        main(["collect", "demo", "--planner", "cem", "--out", str(tmp_path / "x.npz")])
+    refused(capsys, "--weights", ["collect", "demo", "--planner", "cem", "--out", str(tmp_path / "x.npz")])

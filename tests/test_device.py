@@ -12,6 +12,7 @@ from services.model.approximator import ApproximatorConfig, knn_edges, push_by_f
 from services.model.device import device_or_exit, pick_device
 from services.model.dvae import DiscreteVAE
 from services.model.dynamics import DynamicsModel, cd_to_target, normalized_actions, to_scaled
+from tests.conftest import refused
 from tests.test_dynamics import cylinder
 
 META = torch.device("meta")
@@ -38,16 +39,14 @@ def test_unavailable_or_unknown_devices_are_refused_with_the_reason(monkeypatch)
 
 
 def test_the_commands_take_the_flag_and_refuse_cuda_without_a_gpu(monkeypatch, capsys):
-    from sculptbot.apps.cli import build_parser, main
+    from sculptbot.apps.cli import build_parser
     assert build_parser("train").parse_args(["train", "dynamics"]).device == "auto"
     assert build_parser("train").parse_args(["train", "tokenizer"]).device == "auto"
     assert build_parser("eval").parse_args(["eval", "dynamics"]).device == "cpu"
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     for argv in (["train", "dynamics", "--device", "cuda"], ["train", "tokenizer", "--device", "cuda"],
                  ["eval", "dynamics", "--device", "cuda"]):
-        with pytest.raises(SystemExit, match="no CUDA GPU") as err:
-            main(argv)
-        assert f"sculptbot {argv[0]} {argv[1]}" in str(err.value)
+        refused(capsys, f"^sculptbot {argv[0]} {argv[1]}: --device cuda: .*no CUDA GPU", argv)
 
 
 @pytest.fixture(scope="module")

@@ -74,7 +74,7 @@ def test_keep_going_makes_the_grasps_the_model_doubts_and_the_observation_stops(
     assert [s["stop"] for s in ep["steps"][:5]] == [""] + ["no_improvement"] * 4   # each doubted grasp recorded
 
 
-def test_keep_going_without_patience_is_refused_by_both_commands(tmp_path, monkeypatch):
+def test_keep_going_without_patience_is_refused_by_both_commands(tmp_path, monkeypatch, capsys):
     from sculptbot.apps import episode
     from sculptbot.apps.cli import build_parser, main
     for argv in (["eval", "sculpt", "--keep-going", "--report", str(tmp_path)], ["sculpt", "--target", "X", "--keep-going"]):
@@ -90,8 +90,8 @@ def test_keep_going_without_patience_is_refused_by_both_commands(tmp_path, monke
     monkeypatch.setattr("sculptbot.apps.commands.sculpt.check_episode_args", refuse)
     monkeypatch.setattr("sculptbot.apps.commands.eval_sculpt.check_episode_args", refuse)
     for argv, command in ((["eval", "sculpt", "--report", str(tmp_path)], "eval sculpt"), (["sculpt", "--target", "X"], "sculpt")):
-        with pytest.raises(SystemExit, match=f"^{command}: checked$"):
-            main(argv)
+        assert main(argv) == 2   # the command's refusal, as one usage line (sculptbot/apps/cli.py)
+        assert capsys.readouterr().err == f"sculptbot {command}: checked\n"
 
 
 def test_a_stop_by_the_model_hints_at_letting_the_observation_decide():
@@ -100,6 +100,14 @@ def test_a_stop_by_the_model_hints_at_letting_the_observation_decide():
     assert stop_hint("no_improvement", keep_going=True) is None          # already going on
     assert stop_hint("max_grasps", keep_going=False) is None
     assert stop_hint("no_observed_progress", keep_going=False) is None   # the observation ended it already
+
+
+def test_an_episode_refuses_a_budget_it_cannot_number_before_it_observes():
+    cell = ScriptedCell([0.01])
+    for budget, patience in ((0, 0), (-1, 0), (1001, 0), (4, -1)):
+        with pytest.raises(ValueError, match=r"max_grasps in 1..1000 and patience >= 0"):
+            run_episode(cell, TARGET, max_grasps=budget, log=lambda _: None, patience=patience)
+    assert cell.observations == 0
 
 
 def test_without_patience_only_the_budget_or_the_planner_stops():

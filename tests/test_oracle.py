@@ -11,6 +11,7 @@ from sculptbot.apps.commands import eval_sculpt_report
 from sculptbot.interfaces.chamfer import chamfer_scaled
 from sculptbot.interfaces import ErrorReply, GroundTruthRequest, PlanRequest, ScoreReply, ScoreRequest, SqueezeRequest, WorldReset
 from sculptbot.runtime.service import Harness
+from tests.conftest import refused
 from services.planner import samplers
 from services.planner.planners import load_planner
 from services.planner.service import PlannerService
@@ -299,7 +300,7 @@ def test_oracle_cem_refines_the_shortlist_in_the_world_around_its_best_outcomes(
         load_planner("oracle-cem").resolve_options({"keep": 2, "elites": 3})
 
 
-def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
+def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path, capsys):
     """One cell in this process: an episode, then the two commands on tiny settings, each run twice."""
     from sculptbot.apps.cli import main
     from sculptbot.apps.commands import collect_demo, eval_sculpt
@@ -380,27 +381,26 @@ def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
     text = (theirs / "README.md").read_text()
     assert "## Library targets and users' files" in text and f"| {mine} |" in text
     assert eval_sculpt_report._label(str(mine)) == "mine" and eval_sculpt_report._label("reachable/X") == "reachable/X"
-    with pytest.raises(SystemExit, match="holds runs with fidelity"):
-        main(["eval", "sculpt", "--fidelity", "default", "--report", str(report)])  # no mixing in one table
-    with pytest.raises(SystemExit, match="holds runs with max_grasps"):
-        main(["eval", "sculpt", "--report", str(report)])
-    with pytest.raises(SystemExit, match="holds runs with points"):
-        main(["eval", "sculpt", "--fidelity", "fast", "--max-grasps", "1", "--points", "2048", "--report", str(report)])
-    with pytest.raises(SystemExit, match="holds runs with patience"):
-        main(["eval", "sculpt", "--fidelity", "fast", "--max-grasps", "1", "--patience", "3", "--report", str(report)])
+    refused(capsys, "holds runs with fidelity",
+            ["eval", "sculpt", "--fidelity", "default", "--report", str(report)])  # no mixing in one table
+    refused(capsys, "holds runs with max_grasps", ["eval", "sculpt", "--report", str(report)])
+    refused(capsys, "holds runs with points",
+            ["eval", "sculpt", "--fidelity", "fast", "--max-grasps", "1", "--points", "2048", "--report", str(report)])
+    refused(capsys, "holds runs with patience",
+            ["eval", "sculpt", "--fidelity", "fast", "--max-grasps", "1", "--patience", "3", "--report", str(report)])
     patient = tmp_path / "patient"   # a folder of runs made with --patience 3 but without --keep-going
     (patient / "clouds").mkdir(parents=True)
     (patient / "runs.jsonl").write_text(json.dumps({**runs[0], "patience": 3}) + "\n")
-    with pytest.raises(SystemExit, match=r"holds runs with keep_going \[False\], not True: leave out --keep-going"):
-        main(["eval", "sculpt", "--fidelity", "fast", "--max-grasps", "1", "--patience", "3", "--keep-going",
+    refused(capsys, r"holds runs with keep_going \[False\], not True: leave out --keep-going",
+            ["eval", "sculpt", "--fidelity", "fast", "--max-grasps", "1", "--patience", "3", "--keep-going",
               "--report", str(patient)])
-    with pytest.raises(SystemExit, match="holds runs with planner_options"):
-        main(["eval", "sculpt", "--methods", "geometric/random-data", "--fidelity", "fast", "--max-grasps", "1",
+    refused(capsys, "holds runs with planner_options",
+            ["eval", "sculpt", "--methods", "geometric/random-data", "--fidelity", "fast", "--max-grasps", "1",
               "--planner-option", "samples=3", "--report", str(report)])
-    with pytest.raises(SystemExit, match="--planner-option expects KEY=VALUE"):
-        main(["eval", "sculpt", "--planner-option", "samples", "--report", str(report)])
-    with pytest.raises(SystemExit, match=r"for geometric/random-data: planner 'geometric': unknown options \['widths'\]"):
-        main(["eval", "sculpt", "--methods", "geometric/random-data", "--planner-option", "widths=3",
+    refused(capsys, "--planner-option expects KEY=VALUE",
+            ["eval", "sculpt", "--planner-option", "samples", "--report", str(report)])
+    refused(capsys, r"for geometric/random-data: planner 'geometric': unknown options \['widths'\]",
+            ["eval", "sculpt", "--methods", "geometric/random-data", "--planner-option", "widths=3",
               "--report", str(tmp_path / "other")])
     assert runs[0]["points"] == 512 and runs[0]["patience"] == 0 and runs[0]["planner_options"] == ""
     assert runs[0]["keep_going"] is False
@@ -412,17 +412,17 @@ def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path):
     (report / "runs.jsonl").write_text((report / "runs.jsonl").read_text() + '{"target": "li')  # killed mid-line
     assert eval_sculpt.load_runs(str(report / "runs.jsonl")).keys() == {"line|geometric/random-data|5",
                                                                         "line|geometric/random-data|6"}
-    with pytest.raises(SystemExit, match="found at clay fidelity"):
-        main(["collect", "demo", "--planner", "sequence", "--shapes", "T", "--fidelity", "default",
+    refused(capsys, "found at clay fidelity",
+            ["collect", "demo", "--planner", "sequence", "--shapes", "T", "--fidelity", "default",
               "--out", str(tmp_path / "seq.npz")])
-    with pytest.raises(SystemExit, match="none for"):
-        main(["collect", "demo", "--planner", "sequence", "--shapes", "nonesuch", "--fidelity", "fast",
+    refused(capsys, "none for",
+            ["collect", "demo", "--planner", "sequence", "--shapes", "nonesuch", "--fidelity", "fast",
               "--out", str(tmp_path / "seq.npz")])
-    with pytest.raises(SystemExit, match="no weights for nothing"):
-        main(["eval", "sculpt", "--methods", "geometric/nothing", "--max-grasps", "1", "--report", str(report)])
-    with pytest.raises(SystemExit, match=r"no weights for half \(.*dynamics_approx.pt\+nope.pt\)"):   # an ensemble: every member
-        main(["eval", "sculpt", "--methods", "geometric/half", "--weights",
-              f"half={eval_sculpt.WEIGHTS['random-data']}+nope.pt", "--max-grasps", "1", "--report", str(report)])
+    refused(capsys, "no weights for nothing",
+            ["eval", "sculpt", "--methods", "geometric/nothing", "--max-grasps", "1", "--report", str(report)])
+    refused(capsys, r"no weights for half \(.*dynamics_approx.pt\+nope.pt\)",
+            ["eval", "sculpt", "--methods", "geometric/half", "--weights",
+              f"half={eval_sculpt.WEIGHTS['random-data']}+nope.pt", "--max-grasps", "1", "--report", str(report)])   # an ensemble: every member
 
 
 def test_an_oracle_method_names_the_model_that_shortlists_for_it():

@@ -261,7 +261,14 @@ def test_load_target_reads_user_files_and_explains_bad_ones(tmp_path):
     holes = np.vstack([pts, np.full((5, 3), np.nan)])   # an organised scan: NaN where the sensor saw nothing
     assert o3d.io.write_point_cloud(str(tmp_path / "scan.pcd"), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(holes)))
     np.testing.assert_allclose(targets.load_target(str(tmp_path / "scan.pcd")), pts, atol=1e-5)
-    for bad, match in (("flat.npy", r"\(N, 3\)"), ("mm.npy", "robot frame, metres"), ("few.npy", "at least 64"),
+    centre = np.array([0.6, 0.0, 0.0])
+    np.save(tmp_path / "wide.npy", (pts - centre) * [30, 30, 1] + centre)   # scaled wrong: 1.8 m across
+    np.save(tmp_path / "sunk.npy", pts - [0, 0, 0.02])                     # most of it below the stage top
+    np.save(tmp_path / "dot.npy", np.repeat(pts[:1], 100, axis=0))          # one point, 100 times
+    np.save(tmp_path / "complex.npy", pts.astype(np.complex64))
+    for bad, match in (("flat.npy", r"\(N, 3\)"), ("mm.npy", r"metres expected \(millimetres\? divide by 1000\)"),
+                       ("few.npy", "at least 64"), ("wide.npy", "more than 6 cm from the stage centre"),
+                       ("sunk.npy", "below the stage top"), ("dot.npy", "span 0.0 mm"), ("complex.npy", "real numeric"),
                        ("x.txt", "expected a .npy array or a point cloud"), ("junk.ply", "no points could be read"),
                        ("missing.npy", "neither a library target")):
         with pytest.raises(ValueError, match=match):

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from sculptbot.apps import cli
+from tests.conftest import refused
 
 pytestmark = pytest.mark.slow
 ray = pytest.importorskip("ray", reason="Ray is the optional [cluster] extra (make test installs it)")
@@ -35,9 +36,8 @@ def test_collect_on_ray_gives_the_same_data_as_the_local_pool(tmp_path):
     assert cli.main(common + ["--ray", "--workers", "2", "--out", str(tmp_path / "pool.npz")]) == 0
 
 
-def test_ray_without_in_process_cells_is_refused():
-    with pytest.raises(SystemExit, match="add --in-process"):
-        cli.main(["collect", "random", "--ray", "--trajectories", "1"])
+def test_ray_without_in_process_cells_is_refused(capsys):
+    refused(capsys, "add --in-process", ["collect", "random", "--ray", "--trajectories", "1"])
 
 
 def test_a_sweep_trains_each_combination_and_ray_gives_the_same_models(tmp_path, capsys):

@@ -393,6 +393,23 @@ def test_check_refuses_a_damaged_recording_and_blames_no_service(tmp_path):
     assert rc == 2 and "corrupt at byte" in out and "DIVERGENCE" not in out, out
 
 
+def test_check_of_a_recording_cut_short_checks_what_it_holds_and_says_so(tmp_path):
+    """A recorder killed mid-write leaves a file without its footer: the messages before the cut are still a
+    faithful record, so they are checked, and the output says the file ends early and how to finish it."""
+    path = tmp_path / "doubler.mcap"
+    _doubler_recording(path)
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[:int(len(data) * 0.85)])
+    rc, out = _check(cut, "doubler")
+    assert rc == 0 and "the recording ends early (cut short at byte" in out and "recordings recover" in out, out
+    assert "OK doubler" in out and "DIVERGENCE" not in out, out
+    stub = tmp_path / "stub.mcap"
+    stub.write_bytes(data[:len(data) // 20])   # cut before its first message
+    rc, out = _check(stub, "doubler")
+    assert rc == 2 and "no messages (the file ends early: cut short" in out, out
+
+
 def test_playback_skips_a_damaged_chunk_and_says_so(router, tmp_path):
     path = tmp_path / "two_seconds.mcap"
     _two_second_recording(path)

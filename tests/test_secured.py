@@ -15,7 +15,7 @@ import pytest
 from sculptbot.apps import cli
 from sculptbot.runtime.messages import decode
 from sculptbot.runtime.recordings import iter_messages
-from tests.conftest import ROOT, stop
+from tests.conftest import ROOT, refused, stop
 from tests.test_multihost import ADDR_A, NS_A, NS_B, in_ns, two_hosts  # noqa: F401  (two_hosts: the fixture)
 
 ROUTER = f"tls/{ADDR_A}:7447"
@@ -143,7 +143,7 @@ def _launch(tmp_path, body: str):
     return load_launch(str(path))
 
 
-def test_a_secured_launch_file_makes_every_process_a_tls_client_and_checks_what_it_needs(tmp_path):
+def test_a_secured_launch_file_makes_every_process_a_tls_client_and_checks_what_it_needs(tmp_path, capsys):
     from sculptbot.runtime.launch import LaunchError, plan
     from sculptbot.runtime.security import acl_config
     with pytest.raises(LaunchError, match=r"cell.yaml:2: security.certs: .*holds no ca.pem: make it with"):
@@ -151,8 +151,7 @@ def test_a_secured_launch_file_makes_every_process_a_tls_client_and_checks_what_
             security: {certs: nowhere}
         """)
     assert cli.main(["certs", "init", str(tmp_path / "certs")]) == 0
-    with pytest.raises(SystemExit, match="ca.pem exists"):          # a second CA would orphan the first's
-        cli.main(["certs", "init", str(tmp_path / "certs")])
+    refused(capsys, "ca.pem exists", ["certs", "init", str(tmp_path / "certs")])   # a second CA would orphan the first's
     with pytest.raises(LaunchError, match=r"router: with security every link is TLS: .*tcp/127.0.0.1:7447"):
         _launch(tmp_path, """
             security: {certs: certs}

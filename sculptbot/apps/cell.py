@@ -68,14 +68,20 @@ class Cell:
                 self._clouds[r] = cloud
             self._cv.notify_all()
 
-    def wait_for(self, services: list[str], timeout: float = 120.0) -> None:
-        """Block until every named service holds a liveliness token; raise with the missing ones."""
-        deadline = time.monotonic() + timeout
+    def wait_for(self, services: list[str], timeout: float = 120.0, notice=None, notice_after: float = 5.0) -> None:
+        """Block until every named service holds a liveliness token; raise with the missing ones.
+        notice(missing) is called once if they are not all up after notice_after seconds (what a person
+        waiting should know)."""
+        start = time.monotonic()
+        deadline = start + timeout
         missing = set(services)
         while time.monotonic() < deadline:
             missing = set(services) - {s for s, _ in self.bus.live_services()}
             if not missing:
                 return
+            if notice is not None and time.monotonic() - start > notice_after:
+                notice(sorted(missing))
+                notice = None
             time.sleep(0.5)
         raise TimeoutError(f"services not up after {timeout:.0f} s: {sorted(missing)}")
 

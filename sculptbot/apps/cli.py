@@ -37,13 +37,14 @@ COMMANDS = {
 def _bad_input_types() -> tuple[type, ...]:
     """Exceptions that mean the user's input was wrong (exit 2); anything else is a runtime failure (1)."""
     from sculptbot.runtime.messages import MessageError
-    return (ValueError, KeyError, FileNotFoundError, IsADirectoryError, NotADirectoryError, MessageError)
+    return (ValueError, KeyError, FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError,
+            MessageError)
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sculptbot", description="SculptBot: sculpt clay with a robot arm, "
                                      "as services on a Zenoh message bus.")
-    parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
+    parser.add_argument("--log-level", default="INFO", type=str.upper, choices=LOG_LEVELS, help=", ".join(LOG_LEVELS))
     parser.add_argument("--verbose", action="store_true",
                         help="also other libraries' INFO lines (franky-sim's per motion, ...); without it they show "
                              f"from WARNING up. Inherited by the processes a command starts ({VERBOSE_ENV}=1)")
@@ -55,6 +56,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
 
 VERBOSE_ENV = "SCULPTBOT_VERBOSE"
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 
 
 class _QuietLibraries(logging.Filter):
@@ -86,12 +88,24 @@ def _command_of(argv: list[str]) -> str | None:
     return None
 
 
+def _usage_line(text: str, command: str) -> str:
+    """A command's `raise SystemExit("...")` as one line that says which command refused what."""
+    if text.startswith("sculptbot "):
+        return text
+    return f"sculptbot {text}" if text.startswith(command) else f"sculptbot {command}: error: {text}"
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     args = build_parser(_command_of(argv)).parse_args(argv)
     configure_logging(args.log_level, args.verbose or os.environ.get(VERBOSE_ENV) == "1")
     try:
         return int(args.func(args) or 0)
+    except SystemExit as exc:
+        if not isinstance(exc.code, str):   # argparse's own exits, and commands' exit statuses
+            raise
+        print(_usage_line(exc.code, args.command), file=sys.stderr)   # a command refused its arguments
+        return 2
     except KeyboardInterrupt:
         print(f"sculptbot {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -16,6 +16,7 @@ import uuid
 import numpy as np
 
 from sculptbot.interfaces.chamfer import chamfer_scaled
+from sculptbot.interfaces.planner import MAX_SEED, MAX_STEPS
 from services.model.service import SCORE_POINTS   # the CD resolutions the model scores at (PlanRequest.points)
 from services.planner.planners import NOISE_GAIN_ABS, NOISE_GAIN_REL
 
@@ -58,6 +59,30 @@ def nonnegative_int(text: str) -> int:
     return n
 
 
+def int_in(lo: int, hi: int):
+    """An argparse type: a whole number in lo..hi, else the usage error says the range."""
+    def parse(text: str) -> int:
+        try:
+            n = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number in {lo}..{hi}, got {text!r}") from None
+        if not lo <= n <= hi:
+            raise argparse.ArgumentTypeError(f"must be in {lo}..{hi}, got {n}")
+        return n
+    parse.__name__ = f"int in {lo}..{hi}"
+    return parse
+
+
+def grasp_budget(text: str) -> int:
+    """--max-grasps: at least one grasp, at most what a plan request can number."""
+    return int_in(1, MAX_STEPS)(text)
+
+
+def planning_seed(text: str) -> int:
+    """--seed / --seeds: what a plan request carries (unsigned 32-bit)."""
+    return int_in(0, MAX_SEED)(text)
+
+
 def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, log=print, on_grasp=None,
                 keep_going: bool = False, max_failures: int = 6, patience: int = 0) -> dict:
     """Returns {"steps": [...], "start": (N, 3), "result": (N, 3), "grasps", "initial_cd", "final_cd",
@@ -71,6 +96,9 @@ def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, l
     patience > 0: also stop ("no_observed_progress") once that many grasps in a row have not brought the observed
     CD below its best so far by more than the observation noise (the planners' own margin,
     services/planner/planners.py): whatever the model predicts, the clay has stopped getting closer."""
+    if not 1 <= max_grasps <= MAX_STEPS or patience < 0:
+        raise ValueError(f"an episode needs max_grasps in 1..{MAX_STEPS} and patience >= 0, got {max_grasps} and "
+                         f"{patience}")
     target = np.asarray(target, np.float32)
     cloud, _ = cell.observe()
     start = np.asarray(cloud.points)

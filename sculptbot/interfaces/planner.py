@@ -10,7 +10,10 @@ import numpy as np
 from sculptbot.interfaces.cloud import MAX_POINTS
 from sculptbot.runtime.messages import Message, array_field, bounded, mapping, message, text
 
-__all__ = ["PlanRequest", "PlanReply", "PlannerChoice"]
+__all__ = ["PlanRequest", "PlanReply", "PlannerChoice", "MAX_STEPS", "MAX_SEED"]
+
+MAX_STEPS = 1000        # grasps in one episode (PlanRequest.step counts them from 0)
+MAX_SEED = 2**32 - 1    # planning seeds are unsigned 32-bit
 
 
 @message("sculptbot.PlanRequest", 1)
@@ -19,8 +22,8 @@ class PlanRequest(Message):
     from (service seed, seed, step) only, so the same request gets the same reply."""
     state: np.ndarray = array_field(dtype="float32", shape=(None, 3), max_shape=(MAX_POINTS, 3))   # current cloud, >= 64 points
     target: np.ndarray = array_field(dtype="float32", shape=(None, 3), max_shape=(MAX_POINTS, 3))  # goal cloud, >= 64 points
-    step: int = bounded(0, 1000, default=0)
-    seed: int = bounded(0, 2**32 - 1, default=0)
+    step: int = bounded(0, MAX_STEPS, default=0)
+    seed: int = bounded(0, MAX_SEED, default=0)
     points: int = bounded(512, 2048, default=512)   # CD resolution asked of the model (512, 1024 or 2048)
     # The grasps the previous step's plan expected to follow (its PlanReply.then), passed on by the episode
     # after that grasp was made: a planner that plans ahead weighs them beside its own candidates, so the

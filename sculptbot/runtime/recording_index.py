@@ -45,6 +45,7 @@ class RecordingIndex:
     corrupt: list[str] = field(default_factory=list)
     start_ns: int = 0  # when recording started (the recorder's start metadata)
     dropped: int = 0  # messages the recorder dropped
+    unfinished: str = ""  # why the file ends before its footer (a recorder killed mid-write), or ""
     infos: dict[str, list[tuple[int, ServiceInfo]]] = field(default_factory=dict)  # service -> instances
     topics: dict[str, list[Entry]] = field(default_factory=dict)
     traces_on: dict[str, list[Traced]] = field(default_factory=dict)  # by queryable topic (trace.key)
@@ -70,6 +71,7 @@ class RecordingIndex:
                 index.topics.setdefault(rec.topic, []).append(
                     Entry(order, rec.topic, rec.log_time, rec.sequence, rec.payload, header))
         index.corrupt = list(reader.corrupt)
+        index.unfinished = "" if reader.finished else (reader.error or "no footer")
         index.start_ns = int(reader.last_metadata(START_METADATA).get("start_ns", 0))
         index.dropped = int(reader.last_metadata(STATS_METADATA).get("dropped", 0))
         return index

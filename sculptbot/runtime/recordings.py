@@ -635,5 +635,7 @@ def recover(src: str, dst: str) -> dict:
 
 
 def require_file(path: str) -> None:
+    if os.path.isdir(path):
+        raise IsADirectoryError(f"{path}: a folder, not a recording (an .mcap file)")  # bad input: exit 2 (apps/cli.py)
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path}: no such recording")  # bad input: exit 2, one line (apps/cli.py)
+        raise FileNotFoundError(f"{path}: no such recording")

@@ -448,9 +448,14 @@ def check(path: str, names: list[str]) -> CheckResult:
         result.problem = (f"{path}: {index.corrupt[0]}; not checked (a damaged recording says nothing about the "
                           "services; `sculptbot recordings recover` keeps the intact chunks)")
         return result
+    cut = (f" (the file ends early: {index.unfinished}; `sculptbot recordings recover` finishes it)"
+           if index.unfinished else "")
     if not index.count:
-        result.problem = f"{path}: no messages"
+        result.problem = f"{path}: no messages{cut}"
         return result
+    if index.unfinished:   # a recorder killed mid-write: what it wrote is still a faithful record, so check it
+        result.warnings.append(f"the recording ends early ({index.unfinished}): only the messages before that are "
+                               "checked; `sculptbot recordings recover` finishes the file")
     if index.dropped:
         result.warnings.append(f"the recorder dropped {index.dropped} messages; what they held is reported as "
                                "not checkable")

@@ -81,14 +81,42 @@ class Planner:
         if unknown:
             raise ValueError(f"planner {self.name!r}: unknown options {sorted(unknown)} "
                              f"(known: {sorted(self.defaults)})")
-        merged = {**self.defaults, **options}
-        if not 1 <= int(merged["samples"]) <= MAX_SAMPLES:
-            raise ValueError(f"planner {self.name!r}: samples must be in 1..{MAX_SAMPLES}, got {merged['samples']}")
+        merged = {k: typed_option(self.name, k, v, self.defaults[k]) for k, v in {**self.defaults, **options}.items()}
+        for key, (lo, hi) in SHARED_RANGES.items():
+            if key in merged and not lo <= merged[key] <= hi:
+                raise ValueError(f"planner {self.name!r}: {key} must be in {lo}..{hi}, got {merged[key]}")
         return merged
 
     def min_gain(self, baseline_cd: float, options: dict) -> float:
         """How much a candidate must beat the baseline by to be worth a grasp (0: the paper's rule)."""
         return 0.0
+
+
+# Options several planners share, and their bounds (the rest are checked by the planner that has them).
+SHARED_RANGES = {"samples": (1, MAX_SAMPLES), "geometric": (0, MAX_SAMPLES), "clusters": (1, 1000),
+                 "ee_width": (0.001, 0.08),             # Algorithm 1's end-effector width, metres
+                 "min_gain_rel": (0.0, 1.0), "min_gain_abs": (0.0, 1.0)}
+
+
+def typed_option(planner: str, key: str, value, default):
+    """value as its default's kind, or a ValueError naming the option: a whole number where the default is
+    an int (1000, 1e3 and "1000" are; 1.5, True and "abc" are not), a finite number where it is a float, text
+    where it is text (YAML reads `on` as True and `1e3` as text: both reach here)."""
+    if isinstance(default, bool) or not isinstance(default, (int, float)):
+        if type(value) is not type(default):
+            raise ValueError(f"planner {planner!r}: {key} must be {type(default).__name__}, got {value!r}")
+        return value
+    try:
+        number = None if isinstance(value, bool) else float(value)
+    except (TypeError, ValueError, OverflowError):
+        number = None
+    if number is None or not np.isfinite(number):
+        raise ValueError(f"planner {planner!r}: {key} must be a finite number, got {value!r}")
+    if isinstance(default, int):
+        if not number.is_integer():
+            raise ValueError(f"planner {planner!r}: {key} must be a whole number, got {value!r}")
+        return int(number)
+    return number
 
 
 def coerce_options(planner: str, options: dict, kinds: dict) -> dict:

@@ -27,6 +27,7 @@ import zlib
 import numpy as np
 
 from sculptbot.interfaces.cloud import MAX_POINTS, MIN_POINTS
+from sculptbot.interfaces.shape_metrics import HALF_WINDOW
 
 STAGE_TOP = 0.2275
 STAGE_CENTRE = np.array([0.6, 0.0])
@@ -40,6 +41,13 @@ REACHABLE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "reachable.
 REACHABLE_PREFIX = "reachable/"
 REACHABLE_FIELDS = ("actions", "cloud", "cd_ideal", "floor_cd", "fidelity")
 _OVERSAMPLE = 16384
+# A user's target (check_cloud): at most OUTSIDE_ALLOWED of its points (a scanner's strays) may lie more than
+# TARGET_SLACK below the stage top, or outside the square the clay can be shaped in: the top-view IoU's window
+# (sculptbot/interfaces/shape_metrics.py HALF_WINDOW), which holds every library and reachable target.
+TARGET_SLACK = 0.005
+REACH_HALF_WIDTH = HALF_WINDOW
+OUTSIDE_ALLOWED = 0.05
+MIN_SPAN = 0.005
 
 
 # ------------------------------------------------------------------------------------ geometry helpers
@@ -289,11 +297,11 @@ def load_target(name_or_path: str) -> np.ndarray:
 
 
 def check_cloud(pts, what: str) -> np.ndarray:
-    """(N, 3) finite points near the stage, else a clear error (millimetres or the camera frame are the
-    usual mistakes)."""
+    """(N, 3) finite points of a solid on the stage, within reach, else a clear error naming what is wrong
+    (millimetres, the camera frame and a wrong scale are the usual mistakes)."""
     pts = np.asarray(pts)
-    if pts.ndim != 2 or pts.shape[1] != 3 or not np.issubdtype(pts.dtype, np.number):
-        raise ValueError(f"target {what}: expected (N, 3) numeric points, got shape {pts.shape} dtype {pts.dtype}")
+    if pts.ndim != 2 or pts.shape[1] != 3 or not np.issubdtype(pts.dtype, np.number) or np.iscomplexobj(pts):
+        raise ValueError(f"target {what}: expected (N, 3) real numeric points, got shape {pts.shape} dtype {pts.dtype}")
     if len(pts) < MIN_POINTS:
         raise ValueError(f"target {what}: {len(pts)} points; at least {MIN_POINTS} needed")
     if len(pts) > MAX_POINTS:
@@ -301,10 +309,26 @@ def check_cloud(pts, what: str) -> np.ndarray:
                          "(downsample it, e.g. open3d's voxel_down_sample or farthest point sampling)")
     if not np.isfinite(pts).all():
         raise ValueError(f"target {what}: contains NaN or inf")
+    pts = pts.astype(np.float64)
     centre = pts.mean(axis=0)
+    where = f"({STAGE_CENTRE[0]}, {STAGE_CENTRE[1]}, z >= {STAGE_TOP})"
     if np.linalg.norm(centre[:2] - STAGE_CENTRE) > 0.1 or not (STAGE_TOP - 0.05 < centre[2] < STAGE_TOP + 0.15):
-        raise ValueError(f"target {what}: centred at {np.round(centre, 4).tolist()}, not on the stage at "
-                         f"({STAGE_CENTRE[0]}, {STAGE_CENTRE[1]}, z >= {STAGE_TOP}): robot frame, metres expected")
+        unit = " (millimetres? divide by 1000)" if np.abs(centre).max() > 100 else ""
+        raise ValueError(f"target {what}: centred at {np.round(centre, 4).tolist()}, not on the stage at {where}: "
+                         f"robot frame, metres expected{unit}")
+    below = float(np.mean(pts[:, 2] < STAGE_TOP - TARGET_SLACK))
+    if below > OUTSIDE_ALLOWED:
+        raise ValueError(f"target {what}: {below:.0%} of its points are below the stage top (z < "
+                         f"{STAGE_TOP - TARGET_SLACK:.4f}); a target stands on the stage at {where}")
+    outside = float(np.mean(np.abs(pts[:, :2] - STAGE_CENTRE).max(axis=1) > REACH_HALF_WIDTH))
+    if outside > OUTSIDE_ALLOWED:
+        raise ValueError(f"target {what}: {outside:.0%} of its points lie more than {REACH_HALF_WIDTH * 100:.0f} cm "
+                         f"from the stage centre in x or y, where the clay (6 cm across) cannot be shaped and the "
+                         f"IoU is not measured: scaled wrong?")
+    span = float(np.ptp(pts[:, :2], axis=0).max())
+    if span < MIN_SPAN:
+        raise ValueError(f"target {what}: its points span {span * 1000:.1f} mm across; a shape to sculpt spans "
+                         f"at least {MIN_SPAN * 1000:.0f} mm")
     return pts.astype(np.float32)
 
 

@@ -2,6 +2,8 @@
 (`eval dynamics` here; `eval sculpt` in eval_sculpt.py). torch is imported only when run."""
 from __future__ import annotations
 
+import os
+
 
 def register(sub) -> None:
     p = sub.add_parser("eval", help="evaluate a model or the system offline (prints Markdown)")
@@ -26,13 +28,24 @@ DEFAULT_MODELS = {"predictor trained on approximator centroids": "services/model
                   "predictor trained on true centroids": "services/model/weights/dynamics_gt.pt"}
 
 
+def named_files(items: list[str], flag: str, example: str) -> dict[str, str]:
+    """["NAME=FILE", ...] -> {NAME: FILE}, or a usage error naming the flag and the item that is not one."""
+    out = {}
+    for item in items:
+        name, eq, path = item.partition("=")
+        if not (eq and name.strip() and path.strip()):
+            raise SystemExit(f"{flag} expects NAME=FILE (e.g. {example}), got {item!r}")
+        out[name.strip()] = path.strip()
+    return out
+
+
 def cmd_dynamics(args) -> int:
     from services.model.device import device_or_exit
     from services.model.eval_dynamics import run
     device = device_or_exit(args.device, "sculptbot eval dynamics")
-    if args.model:
-        models = dict(m.split("=", 1) for m in args.model)
-    else:
-        models = DEFAULT_MODELS
+    models = named_files(args.model, "eval dynamics: --model", "mine=runs/dynamics.pt") if args.model else DEFAULT_MODELS
+    missing = [f"{name} ({path})" for name, path in models.items() if not os.path.isfile(path)]
+    if missing:
+        raise SystemExit(f"eval dynamics: no weights file for {', '.join(missing)}")
     print(run(args.data, models, args.json, device))
     return 0

@@ -19,7 +19,8 @@ import time
 
 import numpy as np
 
-from sculptbot.apps.episode import add_episode_args, check_episode_args
+from sculptbot.apps.episode import add_episode_args, check_episode_args, grasp_budget, int_in, planning_seed
+from sculptbot.apps.commands.eval import named_files
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
 from sculptbot.interfaces.chamfer import CD_NAME
 
@@ -34,16 +35,18 @@ def register_sculpt(esub) -> None:
     p.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS),
                    help=f"PLANNER/DATA (DATA: {', '.join(WEIGHTS)}, or a --weights name), "
                         f"{' or '.join(ORACLES)}")
-    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    p.add_argument("--max-grasps", type=int, default=16)
-    p.add_argument("--oracle-keep", type=int, default=5,
-                   help="candidates the oracle simulates per step (the shortlisting model's best of its pool)")
+    p.add_argument("--seeds", nargs="+", type=planning_seed, default=[0, 1, 2])
+    p.add_argument("--max-grasps", type=grasp_budget, default=16, help="the grasp budget of each run (1..1000)")
+    p.add_argument("--oracle-keep", type=int_in(1, 64), default=5,
+                   help="candidates the oracle simulates per step (the shortlisting model's best of its pool; "
+                        "1..64, the world simulates at most 64)")
     p.add_argument("--planner-option", action="append", default=[], metavar="KEY=VALUE", dest="planner_option",
                    help="an option for every method's planner (repeatable; e.g. widths=300; values hold no "
                         "commas); a run records the options given, not the planner's defaults, so one report "
                         "folder holds one setting of them")
     add_episode_args(p)
-    p.add_argument("--workers", type=int, default=1, help="simulated cells in parallel (one process each)")
+    p.add_argument("--workers", type=int_in(0, 64), default=1,
+                   help="simulated cells in parallel (one process each; 0 only with --ray)")
     p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
                    help="run the cells as Ray actors: no ADDRESS starts Ray here, 'auto' joins this machine's "
                         "cluster, ray://HEAD:10001 connects to one (--workers: actors, 0 = one per cluster CPU)")
@@ -83,9 +86,24 @@ def check_planner_options(methods, options: dict, oracle_keep: int) -> None:
     for method in methods:
         planner = parse_method(method)[0]
         try:
-            load_planner(planner).resolve_options({**({"keep": oracle_keep} if planner in ORACLES else {}), **options})
+            planner_class = load_planner(planner)
+        except KeyError as exc:
+            raise SystemExit(f"eval sculpt: method {method}: {exc.args[0]}") from None
+        try:
+            planner_class.resolve_options({**({"keep": oracle_keep} if planner in ORACLES else {}), **options})
+        except (ValueError, KeyError, TypeError) as exc:
+            raise SystemExit(f"eval sculpt: --planner-option for {method}: {exc.args[0] if exc.args else exc}") from None
+
+
+def check_targets(names) -> None:
+    """Every --targets entry loads (a library or reachable name, or a good file), or the command ends
+    naming the first that does not: before any cell is built, not in each worker."""
+    from services.planner.targets import load_target
+    for name in names:
+        try:
+            load_target(name)
         except (ValueError, KeyError) as exc:
-            raise SystemExit(f"eval sculpt: --planner-option for {method}: {exc}")
+            raise SystemExit(f"eval sculpt: --targets: {exc.args[0] if exc.args else exc}") from None
 
 
 def run_key(target: str, method: str, seed: int) -> str:
@@ -151,19 +169,20 @@ def cmd_eval_sculpt(args) -> int:
                          f"more than once")
     if not args.report_only:
         check_planner_options(args.methods, options, args.oracle_keep)
-    weights = dict(WEIGHTS)
-    weights.update(dict(w.split("=", 1) for w in args.weights or []))
-    os.makedirs(os.path.join(args.report, "clouds"), exist_ok=True)
+        check_targets(args.targets)
+        if args.workers == 0 and not args.ray:
+            raise SystemExit("eval sculpt: --workers 0 (one per cluster CPU) needs --ray; give 1 or more")
+    weights = {**WEIGHTS, **named_files(args.weights or [], "eval sculpt: --weights", "mine=runs/dynamics.pt")}
     runs_path = os.path.join(args.report, "runs.jsonl")
     runs = load_runs(runs_path)
+    if args.report_only and not runs:
+        raise SystemExit(f"eval sculpt: --report-only: no runs in {runs_path} to report")
+    os.makedirs(os.path.join(args.report, "clouds"), exist_ok=True)
     for key in SETTINGS if not args.report_only else ():
         other = sorted({r.get(key) for r in runs.values()} - {getattr(args, key)}, key=str)
         if other:
             raise SystemExit(f"eval sculpt: {runs_path} holds runs with {key} {other}, not {getattr(args, key)!r}: "
                              f"{_setting_hint(key, other[0])} to extend it, or another --report folder")
-    if not 1 <= args.oracle_keep <= 64:
-        raise SystemExit(f"eval sculpt: --oracle-keep must be in 1..64 (the world simulates at most 64), "
-                         f"got {args.oracle_keep}")
     needed = {parse_method(m)[1] for m in args.methods}
     missing = [f"{d} ({weights.get(d, 'no file given')})" for d in needed   # "a.pt+b.pt": an ensemble (model service)
                if not all(os.path.exists(part) for part in weights.get(d, "").split("+"))]
@@ -173,7 +192,8 @@ def cmd_eval_sculpt(args) -> int:
     jobs = [{"target": t, "method": m, "seed": s, "max_grasps": args.max_grasps, "oracle_keep": args.oracle_keep,
              "patience": args.patience, "keep_going": args.keep_going, "planner_options": args.planner_options}
             for s in args.seeds for t in args.targets for m in args.methods if run_key(t, m, s) not in runs]
-    print(f"eval sculpt: {len(runs)} runs in {runs_path}; {len(jobs)} to run", flush=True)
+    print(f"eval sculpt: {len(runs)} runs in {runs_path}" + ("" if args.report_only else f"; {len(jobs)} to run"),
+          flush=True)
     failures = 0
     if not args.report_only and jobs:
         cell_kwargs = {"fidelity": args.fidelity, "weights": {d: weights[d] for d in sorted(needed)},

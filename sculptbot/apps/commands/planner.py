@@ -21,11 +21,22 @@ def register(sub) -> None:
     u.add_argument("name", help="planner name (see `sculptbot planner list`)")
     u.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="a planner option, e.g. --set samples=100 (values parsed as YAML)")
-    u.add_argument("--wait", type=float, default=5.0, help="seconds to wait for the heartbeat to confirm")
+    u.add_argument("--wait", type=positive_seconds, default=5.0, help="seconds to wait for the heartbeat to confirm")
     add_bus_args(u)
     u.set_defaults(func=cmd_use)
     ls = psub.add_parser("list", help="list the installed planners and their options")
     ls.set_defaults(func=cmd_list)
+
+
+def positive_seconds(text: str) -> float:
+    import argparse
+    try:
+        seconds = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not 0 < seconds < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be more than 0 seconds, got {text}")
+    return seconds
 
 
 def parse_options(pairs: list[str], flag: str = "planner: --set") -> dict:
@@ -35,6 +46,8 @@ def parse_options(pairs: list[str], flag: str = "planner: --set") -> dict:
         key, sep, value = pair.partition("=")
         if not sep or not key.strip():
             raise SystemExit(f"{flag} expects KEY=VALUE, got {pair!r}")
+        if not value.strip():   # YAML would read it as null, and the planner would keep its default silently
+            raise SystemExit(f"{flag} {pair!r}: no value after '=' (leave the option out to keep its default)")
         out[key.strip()] = yaml.safe_load(value)
     return out
 
@@ -54,12 +67,14 @@ def cmd_list(args) -> int:
 def cmd_use(args) -> int:
     from sculptbot.runtime.bus import Bus
     from sculptbot.interfaces import Heartbeat, PlannerChoice
-    from services.planner.planners import installed_planners
+    from services.planner.planners import installed_planners, load_planner
     options = parse_options(args.set)
     if args.name not in installed_planners():
         # The service may have plugins this machine lacks: send anyway, the heartbeat tells.
         print(f"planner: {args.name!r} is not installed here ({', '.join(sorted(installed_planners()))})",
               file=sys.stderr)
+    else:   # the service would refuse them the same way: say so now, without a bus round trip
+        load_planner(args.name).resolve_options(options)
     beats: queue.SimpleQueue = queue.SimpleQueue()
     with Bus(config_from_args(args)) as bus:
         bus.subscribe(f"{HEARTBEAT}/**", lambda _t, payload: beats.put(payload), raw=True)
@@ -83,5 +98,6 @@ def cmd_use(args) -> int:
             if details.get("rejected"):
                 print(f"planner: {hb.service} refused: {details['rejected']}", file=sys.stderr)
                 return 1
-    print(f"planner: sent {args.name!r}; no planner heartbeat confirmed it within {args.wait:.0f} s", file=sys.stderr)
+    print(f"planner: sent {args.name!r}; no planner heartbeat confirmed it within {args.wait:g} s (is a planner "
+          f"service running on this bus? `sculptbot status` lists what is)", file=sys.stderr)
     return 1

@@ -16,12 +16,13 @@ CHECK_HELP = ("re-execute these services from the recording, with no bus and the
               "fed exactly the inputs, queries and ticks it handled live (their causes are recorded on its "
               "outputs and replies), and every output, reply and outgoing request must match the recorded one "
               "byte for byte (bodies; headers are transport metadata). Exits 1 at the first divergence, 2 if a "
-              "service cannot be checked or the recording is damaged.")
+              "service cannot be checked or the recording is damaged. A recording cut short (its recorder killed "
+              "mid-write) is checked as far as it goes, with a warning.")
 
 
 def register(sub) -> None:
     p = sub.add_parser("replay", help="play a recording back onto the bus, or --check services against it")
-    p.add_argument("file")
+    p.add_argument("file", nargs="?", help="the MCAP recording")
     p.add_argument("--rate", "-r", type=float, default=1.0, help="playback speed factor")
     p.add_argument("--topics", nargs="+", default=None, help="key expressions to play (default: all)")
     p.add_argument("--start-offset", type=float, default=0.0, help="start this many seconds into the recording")
@@ -37,6 +38,10 @@ def register(sub) -> None:
 
 
 def cmd_replay(args) -> int:
+    if args.file is None and args.check and len(args.check) > 1 and args.check[-1].lower().endswith(".mcap"):
+        args.file = args.check.pop()   # `replay --check fusion run.mcap`: --check took the file as a service
+    if args.file is None:
+        raise ValueError("no recording given: sculptbot replay FILE [--check SERVICE ...]")
     require_file(args.file)
     if args.check:
         result = check(args.file, args.check)

@@ -22,7 +22,7 @@ import numpy as np
 
 from sculptbot.runtime.bus import add_bus_args, config_from_args
 from sculptbot.apps.cell import spawn_sculptbot, stop_process
-from sculptbot.apps.episode import add_episode_args, check_episode_args
+from sculptbot.apps.episode import add_episode_args, check_episode_args, grasp_budget, planning_seed
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
 
 from sculptbot.interfaces.chamfer import CD_NAME
@@ -39,8 +39,9 @@ def register(sub) -> None:
     p.add_argument("--launch", default=None, help="start the cell from this launch file first (e.g. launch/sim.yaml)")
     p.add_argument("--planner", default=None, help="switch the planner service to this planner first")
     add_progress_arg(p)
-    p.add_argument("--max-grasps", type=int, default=16)
-    p.add_argument("--seed", type=int, default=0, help="planning seed (each step's candidates come from it)")
+    p.add_argument("--max-grasps", type=grasp_budget, default=16, help="the grasp budget (1..1000; default 16)")
+    p.add_argument("--seed", type=planning_seed, default=0,
+                   help="planning seed, 0..2^32-1 (each step's candidates come from it)")
     add_episode_args(p)
     p.add_argument("--no-reset", action="store_true", help="in simulation, do not reset the clay first")
     p.add_argument("--out", default=os.path.join(ROOT, "out", "sculpt"), help="folder for the PNG and the log")
@@ -98,6 +99,26 @@ def _silhouettes(ax, result: np.ndarray, target: np.ndarray) -> None:
                  f"height error {score['height_error_mm']:.1f} mm", fontsize=9)
 
 
+def _check_planner_name(name: str | None, local: bool) -> None:
+    """--planner names an installed planner, checked before a cell is launched or a recording started. A
+    cell elsewhere may have planner plugins this machine lacks: then only a note, and its service decides."""
+    from services.planner.planners import installed_planners
+    if name is None or name in installed_planners():
+        return
+    known = ", ".join(sorted(installed_planners()))
+    if local:
+        raise ValueError(f"--planner {name!r}: no such planner (installed: {known})")
+    print(f"sculpt: --planner {name!r} is not installed here ({known}); the planner service will say whether it "
+          f"has it", flush=True)
+
+
+def _waiting_line(missing: list[str], robot: str, launched: bool) -> str:
+    if launched:
+        return f"sculpt: waiting for {', '.join(missing)} to come up (a cold start takes a minute or two)"
+    return (f"sculpt: waiting for {', '.join(missing)} on robot {robot!r}, not up yet. Start a cell "
+            f"(`sculptbot up launch/sim.yaml`, or pass --launch launch/sim.yaml), or point --robot/--connect at one")
+
+
 def cmd_sculpt(args) -> int:
     from sculptbot.apps.cell import Cell
     from sculptbot.apps.episode import run_episode, stop_hint
@@ -106,6 +127,7 @@ def cmd_sculpt(args) -> int:
 
     check_episode_args(args, "sculpt")
     target = np.asarray(load_target(args.target), dtype=np.float32)
+    _check_planner_name(args.planner, local=bool(args.launch))
     name = (os.path.splitext(os.path.basename(args.target))[0] if os.path.exists(args.target)
             else args.target.replace("/", "_"))
     cfg = config_from_args(args)
@@ -124,7 +146,8 @@ def cmd_sculpt(args) -> int:
     recorder = None
     try:
         with Cell(cfg) as cell:
-            cell.wait_for(SERVICES if args.launch else ["fusion", "planner", "model", "arm"], timeout=900)
+            cell.wait_for(SERVICES if args.launch else ["fusion", "planner", "model", "arm"], timeout=900,
+                          notice=lambda missing: print(_waiting_line(missing, cfg.robot, bool(args.launch)), flush=True))
             recorder = spawn_sculptbot("--log-level", "WARNING", "record", "--viewable", "-o", recording, *cfg.to_args())
             cell.wait_for(["recorder"], timeout=60)
             time.sleep(1.0)
