@@ -171,6 +171,7 @@ class Cell:
     def use_planner(self, planner: str, options: dict | None = None, timeout: float = 30.0) -> PlannerChoice:
         """Switch the planner service and wait until its retained state ("planner/state") shows the choice;
         raises with the planner's reason when it refuses (an unknown planner, a bad option)."""
+        expect = _as_resolved(planner, options)
         seen: list[PlannerChoice] = []
         sub = self.bus.subscribe(PLANNER_STATE, seen.append, history=True)
         pub = self.bus.publisher(PLANNER_USE)
@@ -181,7 +182,7 @@ class Cell:
                 end = min(deadline, time.monotonic() + 1.0)
                 while time.monotonic() < end:
                     if seen and seen[-1].planner == planner and all(
-                            seen[-1].options.get(k) == v for k, v in (options or {}).items()):
+                            seen[-1].options.get(k) == v for k, v in expect.items()):
                         return seen[-1]
                     time.sleep(0.05)
             hb = [h for h in self.heartbeats() if h.service == "planner"]
@@ -240,3 +241,13 @@ def stop_process(proc: subprocess.Popen, timeout: float = 30.0) -> None:
 
 
 __all__ = ["Cell", "ObservationError", "QueryError", "TRIGGER_TOPIC", "spawn_sculptbot", "stop_process"]
+
+
+def _as_resolved(planner: str, options: dict | None) -> dict:
+    """The given options as the planner service will hold them, each in its default's kind ("1e3" -> 1000),
+    where this machine has that planner (a bad one raises here, naming it); else as given."""
+    from services.planner.planners import installed_planners, load_planner
+    if not options or planner not in installed_planners():
+        return dict(options or {})
+    resolved = load_planner(planner).resolve_options(options)
+    return {k: resolved[k] for k in options}

@@ -38,6 +38,9 @@ def register(sub) -> None:
                                                    ".npy/.ply/.pcd/.xyz/.pts file of points, robot frame")
     p.add_argument("--launch", default=None, help="start the cell from this launch file first (e.g. launch/sim.yaml)")
     p.add_argument("--planner", default=None, help="switch the planner service to this planner first")
+    p.add_argument("--planner-option", action="append", default=[], metavar="KEY=VALUE", dest="planner_option",
+                   help="an option for --planner (repeatable, e.g. widths=300; `sculptbot planner list` shows each "
+                        "planner's options and defaults)")
     add_progress_arg(p)
     p.add_argument("--max-grasps", type=grasp_budget, default=16, help="the grasp budget (1..1000; default 16)")
     p.add_argument("--seed", type=planning_seed, default=0,
@@ -99,17 +102,25 @@ def _silhouettes(ax, result: np.ndarray, target: np.ndarray) -> None:
                  f"height error {score['height_error_mm']:.1f} mm", fontsize=9)
 
 
-def _check_planner_name(name: str | None, local: bool) -> None:
-    """--planner names an installed planner, checked before a cell is launched or a recording started. A
-    cell elsewhere may have planner plugins this machine lacks: then only a note, and its service decides."""
-    from services.planner.planners import installed_planners
-    if name is None or name in installed_planners():
-        return
+def _planner_options(args) -> dict:
+    """--planner and its --planner-option values, checked before a cell is launched or a recording started.
+    A cell elsewhere may have planner plugins this machine lacks: then only a note, and its service decides."""
+    from sculptbot.apps.commands.planner import parse_options
+    from services.planner.planners import installed_planners, load_planner
+    options = parse_options(args.planner_option, flag="sculpt: --planner-option")
+    if options and not args.planner:
+        raise ValueError("--planner-option needs --planner NAME (the options are that planner's)")
+    if args.planner is None:
+        return options
+    if args.planner in installed_planners():
+        load_planner(args.planner).resolve_options(options)   # a bad option: refused now, naming it
+        return options
     known = ", ".join(sorted(installed_planners()))
-    if local:
-        raise ValueError(f"--planner {name!r}: no such planner (installed: {known})")
-    print(f"sculpt: --planner {name!r} is not installed here ({known}); the planner service will say whether it "
-          f"has it", flush=True)
+    if args.launch:
+        raise ValueError(f"--planner {args.planner!r}: no such planner (installed: {known})")
+    print(f"sculpt: --planner {args.planner!r} is not installed here ({known}); the planner service will say "
+          f"whether it has it", flush=True)
+    return options
 
 
 def _waiting_line(missing: list[str], robot: str, launched: bool) -> str:
@@ -127,7 +138,7 @@ def cmd_sculpt(args) -> int:
 
     check_episode_args(args, "sculpt")
     target = np.asarray(load_target(args.target), dtype=np.float32)
-    _check_planner_name(args.planner, local=bool(args.launch))
+    options = _planner_options(args)
     name = (os.path.splitext(os.path.basename(args.target))[0] if os.path.exists(args.target)
             else args.target.replace("/", "_"))
     cfg = config_from_args(args)
@@ -153,7 +164,7 @@ def cmd_sculpt(args) -> int:
             time.sleep(1.0)
             cell.points = args.points
             if args.planner:
-                cell.use_planner(args.planner)
+                cell.use_planner(args.planner, options or None)
             if not args.no_reset:
                 cell.reset()
             with bar(args.max_grasps, "sculpt", wanted(args), unit="grasp") as progress:
