@@ -115,9 +115,9 @@ def test_worker_threads_give_the_same_replies(harness, clouds):
     assert many.clouds.tobytes() == one.clouds.tobytes() and many.centroids.tobytes() == one.centroids.tobytes()
     workers.service.stop(None)
     assert workers.service.pool is None
-    for key in ("threads", "chunk"):
-        with pytest.raises(ValueError, match=f"config {key}: at least 1, got 0"):
-            Harness(ModelService(ModelService.Config(weights=harness.service.config.weights, **{key: 0})))
+    for key in ("threads", "chunk"):   # refused where the config is built: `up --dry-run` sees it too
+        with pytest.raises(ValueError, match=f"model: config {key} must be at least 1, got 0"):
+            ModelService.from_config_dict({"weights": harness.service.config.weights, key: 0})
 
 
 def test_weights_name_a_path_or_a_shipped_file(tmp_path, monkeypatch):

@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 from importlib.metadata import entry_points
 
+from sculptbot.runtime import config_types
 from sculptbot.runtime.service import Service
 
 
@@ -70,13 +71,17 @@ class BackendService(Service):
                 {k: v for k, v in config.items() if k in theirs})
 
     @classmethod
-    def check_config(cls, config: dict) -> None:
-        cls._split(dict(config))
+    def check_config(cls, config: dict):
+        """The Config of a flat config mapping, its backend's inside, or a ValueError naming the key that
+        neither takes or the first value of the wrong kind or range (sculptbot/runtime/config_types.py)."""
+        backend_class, own, theirs = cls._split(dict(config))
+        backend_config = config_types.build(f"{cls.kind} ({backend_class.__name__})", backend_class.Config, theirs)
+        config_types.check_values(cls.kind, cls.Config, own)
+        return cls.Config(**own, backend_config=backend_config)
 
     @classmethod
     def from_config_dict(cls, config: dict | None, name: str | None = None) -> "BackendService":
-        backend_class, own, theirs = cls._split(dict(config or {}))
-        return cls(cls.Config(**own, backend_config=backend_class.Config(**theirs)), name=name)
+        return cls(cls.check_config(config or {}), name=name)
 
     def config_dict(self) -> dict:
         flat = {k: v for k, v in dataclasses.asdict(self.config).items() if k != "backend_config"}

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sculptbot.runtime import config_types
 from sculptbot.runtime.schemas import Numbers, Tick, Total
 from sculptbot.runtime.service import Endpoint, Input, Output, Queryable, Refused, Service
 
@@ -19,6 +20,9 @@ class Ticker(Service):
     class Config:
         period_s: float = 0.1
         topic: str = "demo/ticks"
+
+        def __post_init__(self):
+            config_types.above(self, 0, "period_s")
 
     def __init__(self, config=None, name=None):
         super().__init__(config, name)

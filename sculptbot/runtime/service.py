@@ -29,6 +29,7 @@ from typing import Any, Callable, ClassVar
 
 import zenoh
 
+from sculptbot.runtime import config_types
 from sculptbot.runtime.bus import HEARTBEAT, INFO, RETAINED, Bus, BusConfig, QueryError, encoding_of
 from sculptbot.runtime.messages import Header, MessageError, decode, encode
 from sculptbot.runtime.ports import Endpoint, Topic
@@ -149,17 +150,18 @@ class Service:
         return "running", {}
 
     @classmethod
-    def check_config(cls, config: dict) -> None:
-        """ValueError naming every key of a config mapping (a launch file's, --set's) that Config lacks."""
+    def check_config(cls, config: dict) -> "Service.Config":
+        """The Config of a config mapping (a launch file's, --set's), or a ValueError naming every key Config
+        lacks, or the first value of the wrong kind or range (sculptbot/runtime/config_types.py)."""
         fields = {f.name for f in dataclasses.fields(cls.Config)}
         unknown = set(config) - fields
         if unknown:
             raise ValueError(f"{cls.kind}: unknown config keys {sorted(unknown)} (known: {sorted(fields)})")
+        return config_types.build(cls.kind, cls.Config, dict(config))
 
     @classmethod
     def from_config_dict(cls, config: dict | None, name: str | None = None) -> "Service":
-        cls.check_config(config or {})
-        return cls(cls.Config(**(config or {})), name=name)
+        return cls(cls.check_config(config or {}), name=name)
 
     def config_dict(self) -> dict:
         return dataclasses.asdict(self.config)

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sculptbot.runtime import config_types
 from services.arm.backend import ArmBackend, Progress, RobotError, quat_to_yaw_deg, wrap_yaw_deg, yaw_to_quat_xyzw
 
 log = logging.getLogger("sculptbot.arm.franky")
@@ -49,6 +50,12 @@ class FrankyBackend(ArmBackend):
         reach_tolerance_m: float = 0.005
         yaw_tolerance_deg: float = 3.0
         poll_s: float = 0.05
+
+        def __post_init__(self):
+            if not 0 < self.dynamics_factor <= 1:   # franky's relative_dynamics_factor is a fraction of the limits
+                raise ValueError(f"dynamics_factor must be in (0, 1], got {self.dynamics_factor}")
+            config_types.above(self, 0, "gripper_speed", "grasp_force", "motion_timeout_s", "call_timeout_s",
+                               "settle_timeout_s", "poll_s")
 
     def __init__(self, config: "FrankyBackend.Config | None" = None):
         c = config if config is not None else self.Config()

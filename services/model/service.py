@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sculptbot.interfaces import PredictReply, PredictRequest, ScoreReply, ScoreRequest
+from sculptbot.runtime import config_types
 from sculptbot.runtime.service import Queryable, Refused, Service
 from sculptbot.interfaces.topics import MODEL_PREDICT, MODEL_SCORE
 from sculptbot.interfaces.action import turn_actions, turn_points
@@ -50,6 +51,9 @@ class ModelService(Service):
         threads: int = 1               # CPU workers; docs/NOTES.md §4: processes sharing 2 cores use one each
         device: str = "cpu"            # auto | cpu | cuda[:N]; cpu keeps replies replayable (device.py)
 
+        def __post_init__(self):
+            config_types.at_least(self, 1, "threads", "chunk", "max_batch", "max_predict_batch")
+
     def __init__(self, config=None, name=None):
         super().__init__(config, name)
         self.queryables = {"predict": Queryable(MODEL_PREDICT, self.predict),
@@ -65,9 +69,6 @@ class ModelService(Service):
 
         from services.model.device import pick_device
         from services.model.dynamics import load_model, resolve_weights
-        for key in ("threads", "chunk", "max_batch", "max_predict_batch"):
-            if getattr(self.config, key) < 1:
-                raise ValueError(f"model service config {key}: at least 1, got {getattr(self.config, key)}")
         self.device = pick_device(self.config.device, "model service config device:")
         # threads > 1 on the CPU: that many workers score whole chunks side by side, each on one torch thread.
         # The chunks are independent and made of small ops, which torch's own intra-op threads split badly

@@ -40,6 +40,7 @@ from sculptbot.interfaces import (CalibrationObjectPlace, CalibrationObjectRemov
 from sculptbot.interfaces.topics import (WORLD_CALIBRATION_PLACE, WORLD_CALIBRATION_REMOVE, WORLD_GROUND_TRUTH,
                                          WORLD_RENDER, WORLD_RESET, WORLD_SCORE, WORLD_SNAPSHOT_RESTORE,
                                          WORLD_SNAPSHOT_SAVE, WORLD_SQUEEZE, WORLD_SQUEEZES, WORLD_STATE)
+from sculptbot.runtime import config_types
 from sculptbot.runtime.service import Output, Queryable, Refused, Service
 
 
@@ -56,6 +57,14 @@ class WorldService(Service):
         realtime: float = 1.0  # robot simulation pace (1.0 = wall clock)
         max_score_actions: int = 64  # candidates per world/score query (each is a simulated grasp)
         max_snapshots: int = 16  # named clay states kept by "save" (1.7 MB each at the default fidelity)
+
+        def __post_init__(self):
+            from services.world.clay import FIDELITIES
+            if self.fidelity not in FIDELITIES:
+                raise ValueError(f"fidelity must be one of {sorted(FIDELITIES)}, got {self.fidelity!r}")
+            config_types.at_least(self, 1, "threads", "max_score_actions")
+            config_types.at_least(self, 0, "max_snapshots")
+            config_types.above(self, 0, "realtime")
 
     def __init__(self, config=None, name=None):
         super().__init__(config, name)

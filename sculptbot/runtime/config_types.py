@@ -1,0 +1,84 @@
+"""A service's config values against its Config dataclass's annotations, before the service starts.
+
+A launch file or `--set` gives values as YAML reads them; a wrong kind (`threads: many`, `period_s: abc`)
+used to pass `up --dry-run` and fail once the service ran, or worse, run wrong. `check_values` refuses it,
+naming the key, the value and the kind the field wants; `Config.__post_init__`, where a service defines one,
+then checks ranges (it runs when the dataclass is built). Whole numbers are accepted for float fields; a
+bool is not a number here, and a number is not a bool.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+
+
+def check_values(kind: str, config_class: type, values: dict) -> None:
+    """ValueError naming the first key whose value is not of its field's annotated kind."""
+    hints = typing.get_type_hints(config_class)
+    for field in dataclasses.fields(config_class):
+        if field.name in values and field.name in hints and not _matches(values[field.name], hints[field.name]):
+            raise ValueError(f"{kind}: config {field.name} must be {_describe(hints[field.name])}, got "
+                             f"{values[field.name]!r}")
+
+
+def build(kind: str, config_class: type, values: dict):
+    """config_class(**values), its kinds checked first and a ValueError from its __post_init__ named."""
+    check_values(kind, config_class, values)
+    try:
+        return config_class(**values)
+    except ValueError as exc:
+        raise ValueError(f"{kind}: config {exc}") from None
+
+
+def at_least(config, minimum: float, *keys: str) -> None:
+    """For a Config's __post_init__: each named value is at least `minimum` (None passes: "the default")."""
+    for key in keys:
+        value = getattr(config, key)
+        if value is not None and value < minimum:
+            raise ValueError(f"{key} must be at least {minimum}, got {value}")
+
+
+def above(config, minimum: float, *keys: str) -> None:
+    """For a Config's __post_init__: each named value is more than `minimum` (None passes)."""
+    for key in keys:
+        value = getattr(config, key)
+        if value is not None and value <= minimum:
+            raise ValueError(f"{key} must be more than {minimum}, got {value}")
+
+
+def _matches(value, hint) -> bool:
+    origin = typing.get_origin(hint)
+    if hint is typing.Any or isinstance(hint, typing.TypeVar):
+        return True
+    if hint is type(None):
+        return value is None
+    if origin in (typing.Union, types.UnionType):
+        return any(_matches(value, h) for h in typing.get_args(hint))
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if hint is str:
+        return isinstance(value, str)
+    if hint in (list, tuple) or origin in (list, tuple):
+        if not isinstance(value, (list, tuple)):
+            return False
+        args = [a for a in typing.get_args(hint) if a is not Ellipsis]
+        return len(args) != 1 or all(_matches(v, args[0]) for v in value)
+    if hint is dict or origin is dict:
+        return isinstance(value, dict)
+    return True   # a kind this check does not know: the service's own code decides
+
+
+def _describe(hint) -> str:
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        return " or ".join(_describe(h) for h in typing.get_args(hint))
+    if hint is type(None):
+        return "null"
+    names = {bool: "true or false", int: "a whole number", float: "a finite number", str: "text", list: "a list",
+             dict: "a mapping"}
+    return names.get(hint, names.get(typing.get_origin(hint), getattr(hint, "__name__", str(hint))))
