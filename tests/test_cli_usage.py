@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 
 from sculptbot.apps.cli import main
+from tests.conftest import refused
 
 
 def usage_error(capsys, argv: list[str]) -> tuple[int, str]:
@@ -44,6 +45,33 @@ CASES = [
     (["planner", "use", "geometric", "--set", "samples=on"], "samples must be a finite number, got True"),
     (["planner", "use", "geometric", "--wait", "-5"], "argument --wait: must be more than 0 seconds"),
     (["--log-level", "garbage", "planner", "list"], "argument --log-level: invalid choice: 'GARBAGE'"),
+    (["eval", "sculpt", "--fidelity", "ultra"], "argument --fidelity: invalid choice: 'ultra'"),
+    (["collect", "demo", "--shapes", "sphere", "--out", "{tmp}/r"], "collect demo: target 'sphere' is neither"),
+    (["collect", "demo", "--planner", "nosuch", "--out", "{tmp}/r"], "--planner 'nosuch': no such planner"),
+    (["collect", "demo", "--planner-options", "{bad", "--out", "{tmp}/r"], "--planner-options: not JSON (Expecting"),
+    (["collect", "demo", "--samples", "1", "--out", "{tmp}/r"], "argument --samples: must be in 2..64"),
+    (["collect", "random", "--trajectories", "0"], "argument --trajectories: must be in 1..1000000"),
+    (["collect", "random", "--workers", "3", "--out", "{tmp}/r"], "--workers takes effect only with --in-process"),
+    (["collect", "random", "--in-process", "--grasps", "5", "--out", "data/random.npz"],
+     "data/random.npz holds trajectories of [10] grasps, not 5"),
+    (["targets", "reachable", "--out", "data/random.npz"], "data/random.npz: not a reachable-targets file"),
+    (["train", "dynamics", "--steps", "0", "--out", "{tmp}/r"], "steps must be at least 1, got 0"),
+    (["train", "dynamics", "--test-fraction", "5", "--out", "{tmp}/r"], "test_fraction must be in (0, 1)"),
+    (["train", "tokenizer", "--preset", "nosuch", "--out", "{tmp}/r"], "preset must be one of"),
+    (["train", "tokenizer", "--model-json", "[1]", "--out", "{tmp}/r"], "--model-json must be a JSON object"),
+    (["run", "adder", "--config-json", "{bad"], "--config-json: not JSON (Expecting property name"),
+    (["run", "adder", "--name", "a/b"], "argument --name: 'a/b': letters, digits"),
+    (["status", "--robot", "x/y"], "argument --robot: 'x/y': letters, digits"),
+    (["status", "--connect", "bogus"], "'bogus' is not an endpoint: PROTOCOL/ADDRESS"),
+    (["status", "--config", "{tmp}/none.json5"], "none.json5: no such file"),
+    (["status", "--timeout", "-1"], "argument --timeout: must be more than 0 seconds"),
+    (["record", "-o", "{tmp}/r", "--topics", "a//b"], "'a//b' is not a key expression (Invalid Key Expr"),
+    (["recordings", "cat", "{tmp}/r", "--topics", "a//b"], "is not a key expression"),
+    (["view", "--port", "99999"], "argument --port: must be in 0..65535"),
+    (["arm", "grasp", "0.5", "0", "nan", "0", "0.02"], "argument z: must be a finite number, got nan"),
+    (["certs", "init", "{tmp}/r", "--machines", "pc=10.0.0.2", "pc=10.0.0.3"], "--machines names 'pc' twice"),
+    (["certs", "init", "{tmp}/r", "--machines", "pc=not an address"], "is neither an IP address nor a host name"),
+    (["chaos", "--faults", "nosuch", "--out", "{tmp}/r"], "--faults: unknown ['nosuch']"),
     (["replay"], "no recording given: sculptbot replay FILE"),
     (["replay", "{tmp}", "--check", "fusion"], "a folder, not a recording"),
 ]
@@ -71,3 +99,30 @@ def test_planner_options_take_their_defaults_kind():
             cem.resolve_options(bad)
     with pytest.raises(ValueError, match="z_reading must be str"):
         load_planner("geometric").resolve_options({"z_reading": 3})
+
+
+def test_files_of_the_wrong_kind_are_named_as_such(capsys, tmp_path):
+    notes = tmp_path / "notes.txt"
+    notes.write_text("not a dataset")
+    refused(capsys, "notes.txt exists and is not a dataset file \\(not an .npz archive\\)",
+            ["collect", "random", "--in-process", "--out", str(notes)])
+    refused(capsys, "holds demonstrations .*not fixed-length", ["collect", "random", "--in-process", "--grasps", "6",
+                                                                   "--out", "data/demo.npz"])
+    image = tmp_path / "launch.yaml"
+    image.write_bytes(b"\x89PNG\r\n\x1a\n")
+    refused(capsys, "launch.yaml: not a launch file \\(YAML text\\): byte 0 is not UTF-8", ["up", "--dry-run", str(image)])
+    assert notes.read_text() == "not a dataset"
+
+
+def test_record_keeps_an_existing_file_unless_told(capsys, tmp_path):
+    old = tmp_path / "old.mcap"
+    old.write_bytes(b"precious")
+    refused(capsys, r"old.mcap exists \(8 bytes\): give a new -o, or --overwrite", ["record", "-o", str(old)])
+    assert old.read_bytes() == b"precious"
+
+
+def test_status_says_when_it_reached_nothing_at_all(capsys):
+    from sculptbot.apps.cli import main
+    from tests.conftest import free_port
+    assert main(["status", "--robot", "nobody", "--connect", f"tcp/127.0.0.1:{free_port()}", "--timeout", "0.5"]) == 1
+    assert "reached no router or peer via tcp/127.0.0.1:" in capsys.readouterr().err

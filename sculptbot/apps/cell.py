@@ -243,6 +243,19 @@ def stop_process(proc: subprocess.Popen, timeout: float = 30.0) -> None:
 __all__ = ["Cell", "ObservationError", "QueryError", "TRIGGER_TOPIC", "spawn_sculptbot", "stop_process"]
 
 
+def waiting_notice(command: str, robot: str, launched: bool):
+    """A Cell.wait_for notice for a command's user: what it waits for, and, where the command did not start
+    the cell itself, how to start one or point at one."""
+    def notice(missing: list[str]) -> None:
+        if launched:
+            line = f"waiting for {', '.join(missing)} to come up (a cold start takes a minute or two)"
+        else:
+            line = (f"waiting for {', '.join(missing)} on robot {robot!r}, not up yet. Start a cell (`sculptbot up "
+                    f"launch/sim.yaml`, or pass --launch launch/sim.yaml), or point --robot/--connect at one")
+        print(f"{command}: {line}", flush=True)
+    return notice
+
+
 def _as_resolved(planner: str, options: dict | None) -> dict:
     """The given options as the planner service will hold them, each in its default's kind ("1e3" -> 1000),
     where this machine has that planner (a bad one raises here, naming it); else as given."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import tempfile
 import threading
+import zipfile
 
 import numpy as np
 
@@ -25,11 +26,33 @@ class DatasetFile:
         self.data = {k: [] for k in fields}
         self.finished: dict[str, list] = {}
         if os.path.exists(path):
-            with np.load(path) as z:
-                for k in fields:
-                    if k in z:
-                        self.data[k] = list(z[k])
-                self.finished = {k[9:]: list(z[k]) for k in z.files if k.startswith("finished_")}
+            self._read_existing()
+
+    def _read_existing(self) -> None:
+        """Go on with the file at self.path, or a ValueError saying why it is not this collection's to extend
+        (another kind of file, another kind of dataset, or trajectories of another length)."""
+        path = self.path
+        if not zipfile.is_zipfile(path):   # numpy would say "pickled data" of any other file
+            raise ValueError(f"{path} exists and is not a dataset file (not an .npz archive); give another --out")
+        with np.load(path, allow_pickle=False) as z:
+            lacking = [k for k in self.fields if k not in z.files]
+            if z.files and lacking:
+                raise ValueError(f"{path} holds another kind of dataset (it lacks {', '.join(lacking)}); give "
+                                 "another --out")
+            for k in self.fields:
+                if k in z.files:
+                    self.data[k] = list(z[k])
+            self.finished = {k[9:]: list(z[k]) for k in z.files if k.startswith("finished_")}
+        if self.grasps is not None and "trajectory" in self.finished:
+            raise ValueError(f"{path} holds demonstrations (trajectories that end where their planner stops), not "
+                             "fixed-length ones; give another --out")
+        if self.grasps is not None and self.data["trajectory"]:
+            counts = set(np.unique(np.asarray(self.data["trajectory"]), return_counts=True)[1].tolist())
+            if counts != {self.grasps}:
+                raise ValueError(f"{path} holds trajectories of {sorted(counts)} grasps, not {self.grasps}: give "
+                                 "the same --grasps to extend it, or another --out")
+        if self.grasps is None and self.data["trajectory"] and "trajectory" not in self.finished:
+            raise ValueError(f"{path} holds fixed-length (random) trajectories, not demonstrations; give another --out")
 
     def done(self) -> set[int]:
         with self.lock:

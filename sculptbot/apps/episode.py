@@ -9,14 +9,14 @@ next (PlanReply.then), passed on once its grasp is made.
 """
 from __future__ import annotations
 
-import argparse
 import time
 import uuid
 
 import numpy as np
 
 from sculptbot.interfaces.chamfer import chamfer_scaled
-from sculptbot.interfaces.planner import MAX_SEED, MAX_STEPS
+from sculptbot.apps.arg_types import nonnegative_int
+from sculptbot.interfaces.planner import MAX_STEPS
 from services.model.service import SCORE_POINTS   # the CD resolutions the model scores at (PlanRequest.points)
 from services.planner.planners import NOISE_GAIN_ABS, NOISE_GAIN_REL
 
@@ -52,35 +52,6 @@ def stop_hint(stop: str, keep_going: bool) -> str | None:
     return None
 
 
-def nonnegative_int(text: str) -> int:
-    n = int(text)
-    if n < 0:
-        raise argparse.ArgumentTypeError(f"must be 0 (off) or more, got {n}")
-    return n
-
-
-def int_in(lo: int, hi: int):
-    """An argparse type: a whole number in lo..hi, else the usage error says the range."""
-    def parse(text: str) -> int:
-        try:
-            n = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a whole number in {lo}..{hi}, got {text!r}") from None
-        if not lo <= n <= hi:
-            raise argparse.ArgumentTypeError(f"must be in {lo}..{hi}, got {n}")
-        return n
-    parse.__name__ = f"int in {lo}..{hi}"
-    return parse
-
-
-def grasp_budget(text: str) -> int:
-    """--max-grasps: at least one grasp, at most what a plan request can number."""
-    return int_in(1, MAX_STEPS)(text)
-
-
-def planning_seed(text: str) -> int:
-    """--seed / --seeds: what a plan request carries (unsigned 32-bit)."""
-    return int_in(0, MAX_SEED)(text)
 
 
 def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, log=print, on_grasp=None,

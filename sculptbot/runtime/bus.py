@@ -15,6 +15,7 @@ import itertools
 import json
 import logging
 import os
+import re
 import threading
 import time
 import uuid
@@ -27,6 +28,7 @@ import zenoh.ext
 from sculptbot.runtime import messages
 from sculptbot.runtime.messages import Header, MessageError, decode, encode, encode_into
 from sculptbot.runtime.messages import new_header
+from sculptbot.runtime.launch_file import NAME
 from sculptbot.runtime.ports import Endpoint, Topic
 from sculptbot.runtime.schemas import ErrorReply, QueryTrace, ServiceInfo
 
@@ -73,16 +75,50 @@ class BusConfig:
         return args
 
 
+ENDPOINT = re.compile(r"[a-z][a-z0-9+-]*/\S+")   # zenoh's locator form: PROTOCOL/ADDRESS, e.g. tcp/10.0.0.2:7447
+
+
+def key_name(text: str) -> str:
+    """argparse type of --robot and --name: one key chunk (launch_file.NAME), since it becomes part of every key."""
+    if not NAME.fullmatch(text):
+        raise argparse.ArgumentTypeError(f"{text!r}: letters, digits, _ . - only (it becomes part of every key)")
+    return text
+
+
+def key_expression(text: str) -> str:
+    """argparse type of --topics: a zenoh key expression (demo/**, camera/*/frame), checked by zenoh itself."""
+    try:
+        zenoh.KeyExpr(text)
+    except Exception as exc:   # zenoh's ZError, which it does not export under one name
+        reason = str(exc).splitlines()[0].split(" at /")[0]   # without the Rust source path
+        raise argparse.ArgumentTypeError(f"{text!r} is not a key expression ({reason}); e.g. demo/** or "
+                                         "camera/*/frame") from None
+    return text
+
+
+def endpoint(text: str) -> str:
+    if not ENDPOINT.fullmatch(text):
+        raise argparse.ArgumentTypeError(f"{text!r} is not an endpoint: PROTOCOL/ADDRESS, e.g. tcp/10.0.0.2:7447")
+    return text
+
+
+def existing_file(text: str) -> str:
+    if not os.path.isfile(text):
+        raise argparse.ArgumentTypeError(f"{text}: no such file")
+    return text
+
+
 def add_bus_args(parser: argparse.ArgumentParser) -> None:
     """The standard zenoh flags (as in zenoh-python's examples) plus --robot."""
     g = parser.add_argument_group("bus")
-    g.add_argument("--robot", default="default", help="namespace: all keys are sculptbot/<robot>/...")
+    g.add_argument("--robot", default="default", type=key_name, help="namespace: all keys are sculptbot/<robot>/...")
     g.add_argument("--mode", "-m", choices=["peer", "client", "router"], default="peer")
-    g.add_argument("--connect", "-e", action="append", default=None, metavar="ENDPOINT",
+    g.add_argument("--connect", "-e", action="append", default=None, metavar="ENDPOINT", type=endpoint,
                    help=f"endpoint to connect to (default {DEFAULT_ROUTER})")
-    g.add_argument("--listen", "-l", action="append", default=None, metavar="ENDPOINT",
+    g.add_argument("--listen", "-l", action="append", default=None, metavar="ENDPOINT", type=endpoint,
                    help="endpoint to listen on (default tcp/127.0.0.1:0, loopback only)")
-    g.add_argument("--config", "-c", dest="zenoh_config", default=None, help="zenoh JSON5 config file")
+    g.add_argument("--config", "-c", dest="zenoh_config", default=None, type=existing_file,
+                   help="zenoh JSON5 config file")
     g.add_argument("--no-multicast-scouting", action="store_true", default=True,
                    help="disable multicast scouting (the default)")
     g.add_argument("--multicast-scouting", dest="no_multicast_scouting", action="store_false",

@@ -117,8 +117,12 @@ _Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _mapping
 def load_launch(path: str) -> LaunchFile:
     """Read and check a launch file. OSError when it cannot be read, LaunchError for anything wrong in it
     (a YAML syntax error included, with its line)."""
-    with open(path) as f:
-        text = f.read()
+    with open(path, "rb") as f:
+        raw = f.read()
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise LaunchError(f"{path}: not a launch file (YAML text): byte {exc.start} is not UTF-8") from None
     try:
         loader = _Loader(text)
         loader.name = path

@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+from sculptbot.runtime import config_types
+
 ROTATIONS = 60  # augmentation copies per transition (services/model/dataset.py)
 
 
@@ -43,3 +45,13 @@ class TrainConfig:
     threads: int = 1
     device: str = "auto"                # auto | cpu | cuda[:N] (services/model/device.py)
     out: str = "out/dynamics/approximator"
+
+    def __post_init__(self):
+        """Refuse what cannot train, naming it, before any data is read (`train dynamics --steps 0`, ...)."""
+        if self.centroids not in ("approximator", "gt"):
+            raise ValueError(f"centroids must be approximator or gt, got {self.centroids!r}")
+        if not 0 < self.test_fraction < 1:
+            raise ValueError(f"test_fraction must be in (0, 1), got {self.test_fraction}")
+        config_types.at_least(self, 1, "steps", "batch", "rotations", "width", "layers", "hidden", "threads")
+        config_types.at_least(self, 0, "trajectories", "min_lr", "whole_weight", "centre_weight")
+        config_types.above(self, 0, "lr", "clip", "ckpt_every_s")

@@ -19,12 +19,14 @@ import json
 import math
 import os
 import time
+import dataclasses
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from sculptbot.runtime import config_types
 from services.model import corpus as corpus_mod
 from services.model.device import pick_device
 from services.model.dvae import PRESETS, DiscreteVAE, DVAEConfig, save_official
@@ -56,6 +58,20 @@ class TrainConfig:
     device: str = "auto"                               # auto | cpu | cuda[:N] (services/model/device.py)
     out: str = "out/tokenizer"
     overrides: dict = field(default_factory=dict)     # DVAEConfig field overrides
+
+    def __post_init__(self):
+        """Refuse what cannot train, naming it, before the corpus is made (`--steps 0`, `--preset nosuch`)."""
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")
+        if not isinstance(self.overrides, dict):
+            raise ValueError(f"the model overrides (--model-json) must be a JSON object, got {self.overrides!r}")
+        unknown = set(self.overrides) - {f.name for f in dataclasses.fields(DVAEConfig)}
+        if unknown:
+            raise ValueError(f"the model overrides (--model-json) name no DVAEConfig field: {sorted(unknown)} "
+                             f"(fields: {', '.join(f.name for f in dataclasses.fields(DVAEConfig))})")
+        config_types.at_least(self, 1, "steps", "batch", "corpus_size", "heldout_size", "val_every", "threads")
+        config_types.at_least(self, 0, "min_lr", "weight_decay")
+        config_types.above(self, 0, "lr", "ckpt_every_s")
 
 
 # ---- schedules (step -> value); pure functions of the step and the total, so resume is exact ----

@@ -22,6 +22,7 @@ from index 0 down to 2048 for even coverage. `python -m services.planner.targets
 from __future__ import annotations
 
 import os
+import zipfile
 import zlib
 
 import numpy as np
@@ -227,9 +228,18 @@ def library_names() -> list[str]:
 
 
 def load_reachable_file(path: str = REACHABLE) -> dict[str, dict]:
-    """{shape: {"actions" (K, 5), "cloud" (2048, 3), "cd_ideal" (K + 1,), "floor_cd" (R,), "fidelity"}}."""
-    with np.load(path) as z:
-        shapes = sorted({k.split("/")[0] for k in z.files}, key=lambda s: NAMES.index(s) if s in NAMES else 99)
+    """{shape: {"actions" (K, 5), "cloud" (2048, 3), "cd_ideal" (K + 1,), "floor_cd" (R,), "fidelity"}}, or a
+    ValueError where the file is not one of these (another .npz, not an .npz at all)."""
+    if not zipfile.is_zipfile(path):   # numpy would say "pickled data" of any other file
+        raise ValueError(f"{path}: not a reachable-targets file (not an .npz archive)")
+    z = np.load(path, allow_pickle=False)
+    with z:
+        files = set(getattr(z, "files", []))
+        shapes = sorted({k.split("/")[0] for k in files}, key=lambda s: NAMES.index(s) if s in NAMES else 99)
+        lacking = [f"{s}/{f}" for s in shapes for f in REACHABLE_FIELDS if f"{s}/{f}" not in files]
+        if not files or lacking:
+            raise ValueError(f"{path}: not a reachable-targets file (it lacks {', '.join(lacking[:3]) or 'everything'}"
+                             f"; each shape has {', '.join(REACHABLE_FIELDS)})")
         return {s: {f: (str(z[f"{s}/{f}"]) if f == "fidelity" else z[f"{s}/{f}"]) for f in REACHABLE_FIELDS}
                 for s in shapes}
 

@@ -2,11 +2,13 @@
 from __future__ import annotations
 
 import json
+import sys
 import threading
 import time
 
 import numpy as np
 
+from sculptbot.apps.arg_types import finite_number, positive_seconds
 from sculptbot.runtime.bus import Bus, QueryError, add_bus_args, config_from_args
 
 
@@ -16,15 +18,15 @@ def register(sub) -> None:
 
     g = arm.add_parser("grasp", help="execute one grasp [x y z rz d] (m, m, m, degrees, m)")
     for name in ("x", "y", "z", "rz", "d"):
-        g.add_argument(name, type=float)
+        g.add_argument(name, type=finite_number)
     g.add_argument("--topic", default="arm", help="the arm service's topic prefix")
-    g.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for the reply")
+    g.add_argument("--timeout", type=positive_seconds, default=120.0, help="seconds to wait for the reply")
     add_bus_args(g)
     g.set_defaults(func=cmd_grasp)
 
     s = arm.add_parser("state", help="print ArmState messages while the arm moves")
     s.add_argument("--topic", default="arm")
-    s.add_argument("--seconds", type=float, default=10.0, help="listen this long")
+    s.add_argument("--seconds", type=positive_seconds, default=10.0, help="listen this long")
     add_bus_args(s)
     s.set_defaults(func=cmd_state)
 
@@ -36,9 +38,10 @@ def cmd_grasp(args) -> int:
         wait_for_service(bus, args.topic)
         try:
             result = bus.query(f"{args.topic}/grasp", GraspRequest(action=action), GraspResult, timeout=args.timeout)
-        except QueryError as exc:
-            print(f"grasp refused ({exc.kind}): {exc}")
-            return 2
+        except QueryError as exc:   # the service refused the request (2), or nothing answered it (1)
+            refused = exc.kind not in ("timeout", "missing")
+            print(f"sculptbot arm grasp: {'refused' if refused else 'failed'} ({exc.kind}): {exc}", file=sys.stderr)
+            return 2 if refused else 1
     print(json.dumps({"ok": result.ok, "error": result.error,
                       "requested": np.round(result.requested, 5).tolist(),
                       "executed": [None if np.isnan(v) else round(float(v), 5) for v in result.executed],

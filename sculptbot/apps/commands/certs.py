@@ -16,6 +16,17 @@ def register(sub) -> None:
     i.set_defaults(func=cmd_init)
 
 
+def _host_or_ip(text: str) -> bool:
+    """An IPv4/IPv6 address, or a DNS host name (letters, digits, hyphens, dot-separated labels)."""
+    import ipaddress
+    import re
+    try:
+        ipaddress.ip_address(text)
+        return True
+    except ValueError:
+        return bool(re.fullmatch(r"(?=.{1,253}$)([A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?\.?)+", text))
+
+
 def cmd_init(args) -> int:
     import re
 
@@ -25,7 +36,12 @@ def cmd_init(args) -> int:
         name, _, addresses = m.partition("=")
         if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
             raise ValueError(f"--machines {m!r}: a machine is NAME or NAME=ADDRESS[,ADDRESS...]")
+        if name in machines:   # two addresses of one machine go in one entry, NAME=A,B
+            raise ValueError(f"--machines names {name!r} twice; give its addresses once: {name}=ADDRESS,ADDRESS")
         machines[name] = [a for a in addresses.split(",") if a]
+        for address in machines[name]:
+            if not _host_or_ip(address):
+                raise ValueError(f"--machines {m!r}: {address!r} is neither an IP address nor a host name")
     for ident in args.identities:
         if not re.fullmatch(r"[A-Za-z0-9_.-]+", ident):
             raise ValueError(f"--identities {ident!r}: letters, digits, _ . - only (it is a file name)")

@@ -24,12 +24,14 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import threading
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from sculptbot.apps.arg_types import int_in
 from sculptbot.runtime.bus import BusConfig
 
 from sculptbot.apps import REPO_ROOT as ROOT  # noqa: E402
@@ -56,7 +58,7 @@ def register(sub) -> None:
     p.add_argument("--faults", default=",".join(ALL_FAULTS),
                    help=f"services to kill, one per episode step, in order (default {','.join(ALL_FAULTS)})")
     p.add_argument("--planner", default="random", help="planner for the episode (a fast one: this tests faults)")
-    p.add_argument("--samples", type=int, default=200)
+    p.add_argument("--samples", type=int_in(1, 10000), default=200)
     p.add_argument("--no-fuzz", action="store_true")
     p.add_argument("--no-damage", action="store_true")
     p.add_argument("--out", default=os.path.join(ROOT, "reports", "chaos"))
@@ -103,7 +105,7 @@ class Recorder:
         from sculptbot.apps.cell import spawn_sculptbot
         path = os.path.join(self.out, f"chaos-{len(self.segments)}.mcap")
         self.segments.append(path)
-        self.proc = spawn_sculptbot("record", "-o", path, *self.cfg.to_args())
+        self.proc = spawn_sculptbot("record", "--overwrite", "-o", path, *self.cfg.to_args())
         if _wait_new_instance(cell, "recorder", old, 60) is None:
             raise RuntimeError("the recorder did not come up")
         return path
@@ -376,11 +378,16 @@ def cmd_chaos(args) -> int:
 
     from sculptbot.apps.cell import Cell, stop_process
     from services.planner.targets import load_target
-    os.makedirs(args.out, exist_ok=True)
-    faults = [Fault(f, (CAMERA_MOMENT if f.startswith("cam") else MOMENTS[f])[0]) for f in args.faults.split(",") if f]
-    unknown = [f.service for f in faults if f.service not in MOMENTS and not f.service.startswith("cam")]
-    if unknown:
-        raise ValueError(f"--faults: unknown {unknown}; known: {', '.join(ALL_FAULTS)} (any camera camN)")
+    names = [f for f in args.faults.split(",") if f]
+    unknown = [f for f in names if f not in MOMENTS and not re.fullmatch(r"cam\d+", f)]
+    if unknown or not names:
+        raise ValueError(f"--faults: unknown {unknown or 'none given'}; known: {', '.join(ALL_FAULTS)} (any camera camN)")
+    faults = [Fault(f, (CAMERA_MOMENT if f.startswith("cam") else MOMENTS[f])[0]) for f in names]
+    load_target(args.target)   # a bad --target or --planner: refused before the cell is launched
+    from services.planner.planners import installed_planners
+    if args.planner not in installed_planners():
+        raise ValueError(f"--planner {args.planner!r}: no such planner (installed: "
+                         f"{', '.join(sorted(installed_planners()))})")
     from sculptbot.runtime.launch import bus_config, load_launch
     cfg = bus_config(load_launch(args.launch), None)  # where the launched cell's router listens
     log = lambda line: print("chaos: " + line, flush=True)  # noqa: E731

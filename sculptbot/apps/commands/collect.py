@@ -33,7 +33,9 @@ import numpy as np
 import yaml
 
 from sculptbot.runtime.bus import BusConfig, add_bus_args, config_from_args
-from sculptbot.apps.cell import spawn_sculptbot, stop_process
+from sculptbot.apps.cell import spawn_sculptbot, stop_process, waiting_notice
+from sculptbot.apps.arg_types import grasp_budget, int_in
+from services.world.clay import FIDELITIES
 
 from sculptbot.apps import REPO_ROOT as ROOT  # noqa: E402
 from sculptbot.interfaces.action import ACTION_HIGH, ACTION_LOW  # noqa: E402  (the paper's ranges)
@@ -48,24 +50,25 @@ def register(sub) -> None:
     csub = p.add_subparsers(dest="what", required=True, metavar="DATASET")
     r = csub.add_parser("random", help="uniformly random grasps from the start shape (the paper's random data; "
                                         "--sampler rim: grasps on the clay's outline)")
-    r.add_argument("--trajectories", type=int, default=15)
-    r.add_argument("--grasps", type=int, default=10, help="grasps per trajectory")
+    r.add_argument("--trajectories", type=int_in(1, 10**6), default=15)
+    r.add_argument("--grasps", type=grasp_budget, default=10, help="grasps per trajectory")
     r.add_argument("--out", default=os.path.join(ROOT, "data", "random.npz"))
-    r.add_argument("--seed", type=int, default=0, help="trajectory t draws its actions from seed (seed, t)")
+    r.add_argument("--seed", type=int_in(0, 2**31), default=0, help="trajectory t draws its actions from seed (seed, t)")
     r.add_argument("--launch", default=None, help="start simulated cells from this launch file first")
-    r.add_argument("--cells", type=int, default=1, help="with --launch: how many cells to run in parallel")
+    r.add_argument("--cells", type=int_in(1, 64), default=1, help="with --launch: how many cells to run in parallel")
     r.add_argument("--recordings", default=os.path.join(ROOT, "recordings"), help="folder for the MCAP files")
     r.add_argument("--record-frames", action="store_true", help="also record camera frames (1.5 MB each)")
     r.add_argument("--no-progress", action="store_true")
     r.add_argument("--in-process", action="store_true", help="in-process simulated cells, no bus (data at scale)")
-    r.add_argument("--workers", type=int, default=1, help="with --in-process: cells in parallel, one process each")
+    r.add_argument("--workers", type=int_in(0, 64), default=1,
+                   help="with --in-process: cells in parallel, one process each (0 only with --ray)")
     r.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
                    help="run the cells as Ray actors: no ADDRESS starts Ray here, 'auto' joins this machine's "
                         "cluster, ray://HEAD:10001 connects to one (--workers: actors, 0 = one per cluster CPU)")
-    r.add_argument("--fidelity", default="fast", help="with --in-process: the clay fidelity")
-    r.add_argument("--warmup", type=int, default=0,
+    r.add_argument("--fidelity", default="fast", choices=sorted(FIDELITIES), help="with --in-process: the clay fidelity")
+    r.add_argument("--warmup", type=int_in(0, 1000), default=0,
                    help="odd trajectories start after this many unrecorded random grasps (sculpted states)")
-    r.add_argument("--shard-trajectories", type=int, default=0,
+    r.add_argument("--shard-trajectories", type=int_in(0, 10**6), default=0,
                    help="with --in-process: OUT is a folder of shards of this many trajectories each")
     r.add_argument("--half", action="store_true", help="store the clouds as float16")
     r.add_argument("--sampler", choices=SAMPLERS, default="uniform",
@@ -74,7 +77,7 @@ def register(sub) -> None:
                         "cem-rim proposes), or extent: full-height squeezes to the widths of a library footprint "
                         "turned and shrunk at random, one per trajectory (samplers.extent); warm-up grasps stay "
                         "uniform")
-    r.add_argument("--first-trajectory", type=int, default=0,
+    r.add_argument("--first-trajectory", type=int_in(0, 10**6), default=0,
                    help="with --in-process: collect trajectories first..trajectories-1 only (another process "
                         "may do the others into the same sharded folder, on whole shards)")
     add_bus_args(r)
@@ -239,10 +242,21 @@ def _in_process(args) -> int:
 
 def cmd_collect_random(args) -> int:
     from tqdm import tqdm
+    if args.first_trajectory >= args.trajectories:
+        raise SystemExit(f"collect random: --first-trajectory {args.first_trajectory} is not below --trajectories "
+                         f"{args.trajectories}: nothing to collect")
     if args.in_process:
         return _in_process(args)
     if args.ray:
         raise SystemExit("collect random: --ray runs in-process cells on Ray actors: add --in-process")
+    only_in_process = [flag for flag, given in (("--workers", args.workers != 1), ("--warmup", args.warmup),
+                                                ("--shard-trajectories", args.shard_trajectories), ("--half", args.half),
+                                                ("--first-trajectory", args.first_trajectory))
+                       if given]
+    if only_in_process:
+        raise SystemExit(f"collect random: {', '.join(only_in_process)} "
+                         f"{'takes' if len(only_in_process) == 1 else 'take'} effect only with --in-process (a cell "
+                         f"over the bus is set by its launch file)")
 
     from sculptbot.apps.cell import Cell
     dataset = DatasetFile(args.out, args.grasps)
@@ -277,7 +291,8 @@ def cmd_collect_random(args) -> int:
         recorder = None
         try:
             with Cell(cfg) as cell:
-                cell.wait_for(["world", "arm", "fusion", *cell.cameras], timeout=600)
+                cell.wait_for(["world", "arm", "fusion", *cell.cameras], timeout=600,
+                              notice=waiting_notice("collect", robot, launched=bool(args.launch)))
                 topics = RECORDED_TOPICS + (["camera/**"] if args.record_frames else [])
                 mcap = os.path.join(args.recordings, f"collect-random-{robot}-{stamp}.mcap")
                 recorder = spawn_sculptbot("record", "-o", mcap,

@@ -37,7 +37,10 @@ import numpy as np
 
 from sculptbot.apps import REPO_ROOT as ROOT
 from sculptbot.apps.dataset_file import FIELDS, DatasetFile
+from sculptbot.apps.commands.core import json_object
+from sculptbot.apps.arg_types import grasp_budget, int_in
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
+from services.world.clay import FIDELITIES
 
 SHAPES = ("cone", "cylinder", "line", "pyramid", "T", "X")
 JITTER_SD = np.array([0.0015, 0.0015, 0.001, 4.0, 0.001])   # --jitter 1: x, y, z, d in m, rz in degrees
@@ -47,12 +50,12 @@ DEMO_FIELDS = FIELDS + ("target",)
 def register_demo(csub) -> None:
     d = csub.add_parser("demo", help="oracle demonstrations toward target shapes (Table III's demo data)")
     d.add_argument("--shapes", nargs="+", default=list(SHAPES), help=f"targets (default {' '.join(SHAPES)})")
-    d.add_argument("--per-shape", type=int, default=3, help="trajectories per shape")
-    d.add_argument("--max-grasps", type=int, default=6, help="grasps per trajectory")
+    d.add_argument("--per-shape", type=int_in(1, 100000), default=3, help="trajectories per shape")
+    d.add_argument("--max-grasps", type=grasp_budget, default=6, help="grasps per trajectory")
     d.add_argument("--stop", action="store_true", help="end a trajectory when no candidate improves the CD")
-    d.add_argument("--samples", type=int, default=10,
+    d.add_argument("--samples", type=int_in(2, 64), default=10,
                    help="oracle candidates per step, half Algorithm 1's, half random, all simulated (>= 2)")
-    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--seed", type=int_in(0, 2**31), default=0)
     d.add_argument("--planner", default="oracle",
                    help="the demonstrator: the oracle (default); 'sequence': replay each reachable target's stored "
                         "grasps toward it; or a learned planner (cem, random, ...: on-policy data)")
@@ -61,14 +64,15 @@ def register_demo(csub) -> None:
                         "units of 1.5 mm (x, y), 1 mm (z, d), 4 degrees (rz)")
     d.add_argument("--planner-options", default=None, help="the planner's options as JSON (default: its own)")
     d.add_argument("--weights", default=None, help="the dynamics model a learned planner scores with")
-    d.add_argument("--first-trajectory", type=int, default=0,
+    d.add_argument("--first-trajectory", type=int_in(0, 2**31 - 1), default=0,
                    help="number trajectories from here (to aggregate with a dataset whose ids are below it)")
-    d.add_argument("--workers", type=int, default=1, help="simulated cells in parallel (one process each)")
+    d.add_argument("--workers", type=int_in(0, 64), default=1,
+                   help="simulated cells in parallel (one process each; 0 only with --ray)")
     d.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
                    help="run the cells as Ray actors: no ADDRESS starts Ray here, 'auto' joins this machine's "
                         "cluster, ray://HEAD:10001 connects to one (--workers: actors, 0 = one per cluster CPU)")
     add_progress_arg(d)
-    d.add_argument("--fidelity", default="default", help="clay fidelity of the simulated world")
+    d.add_argument("--fidelity", default="default", choices=sorted(FIDELITIES), help="clay fidelity of the simulated world")
     d.add_argument("--out", default=os.path.join(ROOT, "data", "demo.npz"))
     d.set_defaults(func=cmd_collect_demo)
 
@@ -148,14 +152,26 @@ def demo_job(cell, job: dict) -> dict:
             "final_cd": episode["final_cd"], "stop": episode["stop"] or "max_grasps", "seconds": episode["seconds"]}
 
 
+def _check_planner_and_shapes(planner: str, options: dict | None, shapes: list[str]) -> None:
+    """The demonstrator and every target exist, and the options are the planner's: before any cell is built."""
+    from services.planner.planners import installed_planners, load_planner
+    from services.planner.targets import load_target
+    if planner not in installed_planners():
+        raise SystemExit(f"collect demo: --planner {planner!r}: no such planner (installed: "
+                         f"{', '.join(sorted(installed_planners()))}, or sequence)")
+    try:
+        load_planner(planner).resolve_options(options or {})
+        for shape in shapes:
+            load_target(shape)
+    except (ValueError, KeyError) as exc:
+        raise SystemExit(f"collect demo: {exc.args[0] if exc.args else exc}") from None
+
+
 def cmd_collect_demo(args) -> int:
     from sculptbot.apps.cell_pool import run_jobs
-    dataset = DatasetFile(args.out, None, DEMO_FIELDS)
-    import json
-    total = args.per_shape * len(args.shapes)
-    first = args.first_trajectory
-    done = {int(t) - first for t in dataset.done()}
-    options = json.loads(args.planner_options) if args.planner_options else None
+    options = json_object(args.planner_options, "collect demo: --planner-options") if args.planner_options else None
+    if args.workers == 0 and not args.ray:
+        raise SystemExit("collect demo: --workers 0 (one per cluster CPU) needs --ray; give 1 or more")
     if args.planner == "sequence":
         from services.planner.targets import REACHABLE, REACHABLE_PREFIX, load_reachable_file
         known = load_reachable_file(REACHABLE)
@@ -168,16 +184,19 @@ def cmd_collect_demo(args) -> int:
         if made_at != {args.fidelity}:
             raise SystemExit(f"collect demo: the sequences were found at clay fidelity {sorted(made_at)}; "
                              f"replaying them at --fidelity {args.fidelity} would not make the same clay")
-    elif args.planner != "oracle" and not args.weights:
-        raise SystemExit(f"collect demo: --planner {args.planner} scores with a learned model: pass --weights FILE")
+    else:
+        _check_planner_and_shapes(args.planner, options, args.shapes)
+        if args.planner != "oracle" and not args.weights:
+            raise SystemExit(f"collect demo: --planner {args.planner} scores with a learned model: pass --weights FILE")
+    dataset = DatasetFile(args.out, None, DEMO_FIELDS)
+    total = args.per_shape * len(args.shapes)
+    first = args.first_trajectory
+    done = {int(t) - first for t in dataset.done()}
     jobs = [{"trajectory": first + t, "target": args.shapes[t % len(args.shapes)], "seed": int(args.seed) * 100003 + t,
              "max_grasps": args.max_grasps, "samples": args.samples, "stop": args.stop, "planner": args.planner,
              "options": options, "jitter": 0.0 if t < len(args.shapes) else args.jitter}
             for t in range(total) if t not in done]
     print(f"collect demo: {total - len(jobs)} of {total} trajectories already in {args.out}", flush=True)
-    if not 2 <= args.samples <= 64:
-        raise SystemExit("collect demo: --samples must be in 2..64 (one geometric and one random at least; "
-                         f"the world simulates at most 64), got {args.samples}")
     for t, shape in zip(dataset.finished.get("trajectory", []), dataset.finished.get("target", [])):
         if 0 <= int(t) - first < total and args.shapes[(int(t) - first) % len(args.shapes)] != shape:
             raise SystemExit(f"collect demo: {args.out} has trajectory {t} toward {shape!r}, but these --shapes "

@@ -7,13 +7,14 @@ import threading
 
 import yaml
 
-from sculptbot.runtime.bus import DEFAULT_ROUTER, add_bus_args, config_from_args, open_session, BusConfig
+from sculptbot.runtime.bus import (DEFAULT_ROUTER, BusConfig, add_bus_args, config_from_args, endpoint, existing_file,
+                                   key_name, open_session)
 
 
 def register(sub) -> None:
     p = sub.add_parser("run", help="run one service in this process")
     p.add_argument("kind", help="service kind (see `sculptbot run --list`)", nargs="?")
-    p.add_argument("--name", help="instance name (default: the kind)")
+    p.add_argument("--name", type=key_name, help="instance name (default: the kind)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="config value, parsed as YAML (repeatable)")
     p.add_argument("--config-json", default=None, help="whole config as a JSON object")
@@ -22,19 +23,29 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("router", help="run a Zenoh router (there is no zenohd on PyPI or Debian)")
-    p.add_argument("--listen", "-l", action="append", default=None, metavar="ENDPOINT",
+    p.add_argument("--listen", "-l", action="append", default=None, metavar="ENDPOINT", type=endpoint,
                    help=f"endpoint to listen on (default {DEFAULT_ROUTER})")
-    p.add_argument("--connect", "-e", action="append", default=[], metavar="ENDPOINT",
+    p.add_argument("--connect", "-e", action="append", default=[], metavar="ENDPOINT", type=endpoint,
                    help="other routers to connect to")
-    p.add_argument("--config", "-c", dest="zenoh_config", default=None, help="zenoh JSON5 config file")
+    p.add_argument("--config", "-c", dest="zenoh_config", default=None, type=existing_file,
+                   help="zenoh JSON5 config file")
     p.add_argument("--no-shm", action="store_true", help="disable zenoh shared memory transport")
     p.set_defaults(func=cmd_router)
 
 
+def json_object(text: str, flag: str) -> dict:
+    """A flag's JSON object, or a usage error naming the flag and where the JSON breaks."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise SystemExit(f"{flag}: not JSON ({exc.msg} at line {exc.lineno} column {exc.colno}): {text!r}") from None
+    if not isinstance(value, dict):
+        raise SystemExit(f"{flag} must be a JSON object ({{\"key\": value, ...}}), got {text!r}")
+    return value
+
+
 def parse_settings(pairs: list[str], config_json: str | None = None) -> dict:
-    config = json.loads(config_json) if config_json else {}
-    if not isinstance(config, dict):
-        raise SystemExit("--config-json must be a JSON object")
+    config = json_object(config_json, "--config-json") if config_json is not None else {}
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep or not key:

@@ -17,7 +17,7 @@ import time
 import numpy as np
 
 from sculptbot.runtime.bus import BusConfig
-from sculptbot.apps.cell import spawn_sculptbot, stop_process
+from sculptbot.apps.cell import spawn_sculptbot, stop_process, waiting_notice
 
 from sculptbot.apps import REPO_ROOT as ROOT  # noqa: E402
 DEMO_GRASP = [0.6, 0.0, 0.20, 30.0, 0.015]  # a full-depth squeeze across the middle, 30 degrees of yaw
@@ -104,7 +104,8 @@ def cmd_demo(args) -> int:
     recorder = None
     try:
         with Cell(cfg) as cell:
-            cell.wait_for(["world", "arm", "fusion", *cell.cameras], timeout=600)
+            cell.wait_for(["world", "arm", "fusion", *cell.cameras], timeout=600,
+                          notice=waiting_notice("demo", robot, launched=True))
             recorder = spawn_sculptbot("--log-level", "WARNING", "record", "--viewable", "-o", recording, *cfg.to_args())
             cell.wait_for(["recorder"], timeout=60)
             time.sleep(1.0)  # the recorder's subscription reaches every publisher

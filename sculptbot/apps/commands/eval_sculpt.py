@@ -19,10 +19,12 @@ import time
 
 import numpy as np
 
-from sculptbot.apps.episode import add_episode_args, check_episode_args, grasp_budget, int_in, planning_seed
+from sculptbot.apps.arg_types import grasp_budget, int_in, planning_seed
+from sculptbot.apps.episode import add_episode_args, check_episode_args
 from sculptbot.apps.commands.eval import named_files
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
 from sculptbot.interfaces.chamfer import CD_NAME
+from services.world.clay import FIDELITIES
 
 from sculptbot.apps import REPO_ROOT as ROOT  # noqa: E402
 from sculptbot.apps.commands.eval_sculpt_setup import (DEFAULT_METHODS, LIBRARY, METHODS, ORACLES, SETTING_DEFAULTS, SETTINGS,  # noqa: E402,F401
@@ -51,7 +53,7 @@ def register_sculpt(esub) -> None:
                    help="run the cells as Ray actors: no ADDRESS starts Ray here, 'auto' joins this machine's "
                         "cluster, ray://HEAD:10001 connects to one (--workers: actors, 0 = one per cluster CPU)")
     add_progress_arg(p)
-    p.add_argument("--fidelity", default="fast",
+    p.add_argument("--fidelity", default="fast", choices=sorted(FIDELITIES),
                    help="clay fidelity of the simulated world (fast: as reports/sculpt was made; or default)")
     p.add_argument("--weights", action="append", default=None, metavar="DATA=FILE",
                    help=f"dynamics weights per data name (default {WEIGHTS})")

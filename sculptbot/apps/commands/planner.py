@@ -9,6 +9,7 @@ import time
 
 import yaml
 
+from sculptbot.apps.arg_types import positive_seconds
 from sculptbot.runtime.bus import HEARTBEAT, add_bus_args, config_from_args
 from sculptbot.runtime.messages import decode
 from sculptbot.interfaces.topics import PLANNER_USE
@@ -26,17 +27,6 @@ def register(sub) -> None:
     u.set_defaults(func=cmd_use)
     ls = psub.add_parser("list", help="list the installed planners and their options")
     ls.set_defaults(func=cmd_list)
-
-
-def positive_seconds(text: str) -> float:
-    import argparse
-    try:
-        seconds = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
-    if not 0 < seconds < float("inf"):
-        raise argparse.ArgumentTypeError(f"must be more than 0 seconds, got {text}")
-    return seconds
 
 
 def parse_options(pairs: list[str], flag: str = "planner: --set") -> dict:

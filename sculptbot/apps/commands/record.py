@@ -1,28 +1,31 @@
 """`sculptbot record`: the command line of sculptbot/runtime/recorder.py."""
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import threading
 import time
 
-from sculptbot.runtime.bus import Bus, HEARTBEAT, add_bus_args, config_from_args
+from sculptbot.apps.arg_types import int_in, positive_seconds
+from sculptbot.runtime.bus import Bus, HEARTBEAT, add_bus_args, config_from_args, key_expression
 from sculptbot.runtime.recorder import MAX_FLUSH_INTERVAL_S, Recorder, log
 from sculptbot.runtime.schemas import Heartbeat
 
 
 def register(sub) -> None:
     p = sub.add_parser("record", help="record every message of the robot's namespace to an MCAP file")
-    p.add_argument("-o", "--output", required=True, help="MCAP file to write")
-    p.add_argument("--topics", nargs="+", default=None,
+    p.add_argument("-o", "--output", required=True, help="MCAP file to write (a new one: see --overwrite)")
+    p.add_argument("--overwrite", action="store_true", help="replace the --output file if it exists")
+    p.add_argument("--topics", nargs="+", default=None, type=key_expression,
                    help="key expressions relative to the robot namespace (default **); _info/** is always added")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--duration", type=positive_seconds, default=None, help="stop after this many seconds")
     p.add_argument("--flush-interval", type=float, default=1.0,
                    help="seconds; after a kill -9 all but the last interval is in the file "
                         f"(max {MAX_FLUSH_INTERVAL_S})")
     p.add_argument("--compression", default="zstd", choices=["zstd", "lz4", "none"],
                    help="MCAP chunk compression (default zstd, level 3; readers need no flag)")
-    p.add_argument("--queue-mb", type=int, default=256, help="memory for messages waiting to be written")
+    p.add_argument("--queue-mb", type=int_in(1, 65536), default=256, help="memory for messages waiting to be written")
     p.add_argument("--viewable", action="store_true",
                    help="also write Foxglove channels (images, clouds, transforms, the grasp, CDs) beside the exact "
                         "msgpack ones, so the file opens in Foxglove and Rerun (sculptbot/apps/viewable.py)")
@@ -33,6 +36,10 @@ def register(sub) -> None:
 def cmd_record(args) -> int:
     if not 0 < args.flush_interval <= MAX_FLUSH_INTERVAL_S:
         raise SystemExit(f"--flush-interval must be in (0, {MAX_FLUSH_INTERVAL_S}]")
+    if os.path.isfile(args.output) and os.path.getsize(args.output) and not args.overwrite:
+        raise SystemExit(f"record: {args.output} exists ({os.path.getsize(args.output)} bytes): give a new -o, or "
+                         "--overwrite to replace it")
+
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

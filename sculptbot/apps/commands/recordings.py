@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import sys
 
+from sculptbot.apps.arg_types import int_in
+from sculptbot.runtime.bus import key_expression
 from sculptbot.runtime.recordings import RecordingReader, format_info, format_message, recover, require_file, summarize
 
 
@@ -14,8 +16,8 @@ def register(sub) -> None:
     q.set_defaults(func=cmd_info)
     q = rsub.add_parser("cat", help="decoded messages, one per line (arrays shown as dtype and shape)")
     q.add_argument("file")
-    q.add_argument("--topics", nargs="+", default=None, help="key expressions, e.g. demo/** (default: all)")
-    q.add_argument("--limit", type=int, default=None, help="print at most this many messages")
+    q.add_argument("--topics", nargs="+", default=None, type=key_expression, help="key expressions, e.g. demo/** (default: all)")
+    q.add_argument("--limit", type=int_in(1, 2**62), default=None, help="print at most this many messages")
     q.set_defaults(func=cmd_cat)
     q = rsub.add_parser("export", help="write a recording's viewable channels (Foxglove's schemas) into a new MCAP")
     q.add_argument("file")
@@ -39,12 +41,14 @@ def cmd_info(args) -> int:
 
 def cmd_cat(args) -> int:
     require_file(args.file)
-    t0 = None
+    t0, shown, stopped = None, 0, False
     reader = RecordingReader(args.file)
     try:
-        for i, rec in enumerate(reader.messages(args.topics)):
-            if args.limit is not None and i >= args.limit:
+        for rec in reader.messages(args.topics):
+            if args.limit is not None and shown >= args.limit:
+                stopped = True
                 break
+            shown += 1
             t0 = rec.log_time if t0 is None else t0
             print(format_message(rec, t0))
     except BrokenPipeError:  # `| head`
@@ -52,6 +56,9 @@ def cmd_cat(args) -> int:
         return 0
     for damage in reader.corrupt:
         print(f"DAMAGED: {damage}", file=sys.stderr)
+    if not reader.finished and not stopped and not reader.corrupt:
+        print(f"note: {args.file} ends early ({reader.error or 'no footer'}): the messages above are those before "
+              "it; `sculptbot recordings recover` finishes the file", file=sys.stderr)
     return 1 if reader.corrupt else 0
 
 

@@ -21,8 +21,9 @@ import time
 import numpy as np
 
 from sculptbot.runtime.bus import add_bus_args, config_from_args
-from sculptbot.apps.cell import spawn_sculptbot, stop_process
-from sculptbot.apps.episode import add_episode_args, check_episode_args, grasp_budget, planning_seed
+from sculptbot.apps.cell import spawn_sculptbot, stop_process, waiting_notice
+from sculptbot.apps.arg_types import grasp_budget, planning_seed
+from sculptbot.apps.episode import add_episode_args, check_episode_args
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
 
 from sculptbot.interfaces.chamfer import CD_NAME
@@ -123,13 +124,6 @@ def _planner_options(args) -> dict:
     return options
 
 
-def _waiting_line(missing: list[str], robot: str, launched: bool) -> str:
-    if launched:
-        return f"sculpt: waiting for {', '.join(missing)} to come up (a cold start takes a minute or two)"
-    return (f"sculpt: waiting for {', '.join(missing)} on robot {robot!r}, not up yet. Start a cell "
-            f"(`sculptbot up launch/sim.yaml`, or pass --launch launch/sim.yaml), or point --robot/--connect at one")
-
-
 def cmd_sculpt(args) -> int:
     from sculptbot.apps.cell import Cell
     from sculptbot.apps.episode import run_episode, stop_hint
@@ -158,7 +152,7 @@ def cmd_sculpt(args) -> int:
     try:
         with Cell(cfg) as cell:
             cell.wait_for(SERVICES if args.launch else ["fusion", "planner", "model", "arm"], timeout=900,
-                          notice=lambda missing: print(_waiting_line(missing, cfg.robot, bool(args.launch)), flush=True))
+                          notice=waiting_notice("sculpt", cfg.robot, launched=bool(args.launch)))
             recorder = spawn_sculptbot("--log-level", "WARNING", "record", "--viewable", "-o", recording, *cfg.to_args())
             cell.wait_for(["recorder"], timeout=60)
             time.sleep(1.0)

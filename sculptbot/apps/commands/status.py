@@ -3,13 +3,14 @@ from __future__ import annotations
 
 import sys
 
+from sculptbot.apps.arg_types import positive_seconds
 from sculptbot.runtime.bus import Bus, add_bus_args, config_from_args
 from sculptbot.runtime.status import collect, format_rows
 
 
 def register(sub) -> None:
     p = sub.add_parser("status", help="list live services, their heartbeats, and the stale ones")
-    p.add_argument("--timeout", type=float, default=1.5,
+    p.add_argument("--timeout", type=positive_seconds, default=1.5,
                    help="seconds to listen for heartbeats (longer, up to 3 periods, while one is missing)")
     add_bus_args(p)
     p.set_defaults(func=cmd_status)
@@ -19,6 +20,12 @@ def cmd_status(args) -> int:
     cfg = config_from_args(args)
     with Bus(cfg) as bus:
         rows, listened = collect(bus, args.timeout)
+        info = bus.session.info
+        reached = list(info.routers_zid()) + list(info.peers_zid())
+    if not rows and not reached:   # not an empty cell: nothing at all answered this session
+        print(f"sculptbot status: reached no router or peer via {', '.join(cfg.connect)} in {listened:.1f} s (is the "
+              f"router up, and is --connect right?)", file=sys.stderr)
+        return 1
     if not rows:
         print(f"no services on robot {cfg.robot!r} (listened {listened:.1f} s via {', '.join(cfg.connect)})")
         return 0

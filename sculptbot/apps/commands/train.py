@@ -3,8 +3,9 @@ resume from `<out>/ckpt-last.pth`; run them under nice."""
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import fields
+
+from sculptbot.apps.commands.core import json_object
 
 
 def register(sub) -> None:
@@ -36,7 +37,7 @@ def cmd_tokenizer(args) -> int:
     from services.model.device import device_or_exit
     from services.model.train_tokenizer import TrainConfig, export_weights, train
     cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig) if f.name != "overrides"},
-                      overrides=json.loads(args.model_json))
+                      overrides=json_object(args.model_json, "train tokenizer: --model-json"))
     device_or_exit(cfg.device, "sculptbot train tokenizer")
     ckpt = train(cfg, progress=not args.no_progress, stop_at=args.stop_at)
     if args.export:

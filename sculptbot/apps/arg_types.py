@@ -1,0 +1,60 @@
+"""argparse types for the commands' numeric flags: a value out of range is a usage error that says the range
+(exit 2, before the command does anything), not a failure halfway through."""
+from __future__ import annotations
+
+import argparse
+import math
+
+from sculptbot.interfaces.planner import MAX_SEED, MAX_STEPS
+
+
+def int_in(lo: int, hi: int):
+    """A whole number in lo..hi."""
+    def parse(text: str) -> int:
+        try:
+            n = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number in {lo}..{hi}, got {text!r}") from None
+        if not lo <= n <= hi:
+            raise argparse.ArgumentTypeError(f"must be in {lo}..{hi}, got {n}")
+        return n
+    parse.__name__ = f"int in {lo}..{hi}"
+    return parse
+
+
+def nonnegative_int(text: str) -> int:
+    n = int(text)
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 (off) or more, got {n}")
+    return n
+
+
+def grasp_budget(text: str) -> int:
+    """--max-grasps: at least one grasp, at most what a plan request can number."""
+    return int_in(1, MAX_STEPS)(text)
+
+
+def planning_seed(text: str) -> int:
+    """--seed / --seeds: what a plan request carries (unsigned 32-bit)."""
+    return int_in(0, MAX_SEED)(text)
+
+
+def finite_number(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text}")
+    return value
+
+
+def positive_seconds(text: str) -> float:
+    """A finite duration of more than 0 seconds."""
+    try:
+        seconds = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not (seconds > 0 and math.isfinite(seconds)):
+        raise argparse.ArgumentTypeError(f"must be more than 0 seconds (and finite), got {text}")
+    return seconds
