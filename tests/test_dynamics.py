@@ -185,6 +185,8 @@ def test_training_learns_resumes_exactly_and_table_one(files, tmp_path):
     whole = train(TrainConfig(**cfg, out=str(tmp_path / "a" / "run")), progress=False)
     split = TrainConfig(**cfg, out=str(tmp_path / "b" / "run"))
     train(split, progress=False, stop_at=10)
+    with pytest.raises(SystemExit, match=r"was trained with lr 0.003 \(now 0.001\), width 16 \(now 24\); give the same"):
+        train(TrainConfig(**{**cfg, "width": 24, "lr": 1e-3}, out=split.out), progress=False)   # not the same run
     resumed = train(split, progress=False)
     a, b = (torch.load(p, weights_only=False) for p in (whole, resumed))
     assert a["step"] == b["step"] == 24

@@ -39,6 +39,12 @@ from services.model.runlog import open_run_log
 from services.model.configs import TrainConfig  # noqa: E402,F401  (torch-free: the CLI builds its flags from it)
 
 
+# The TrainConfig fields that define a run: a resume with any other value would not be the same run (the
+# learning-rate schedule's length, `steps`, may grow; threads, device and checkpointing are the machine's).
+RUN_DEFINING = ("data", "trajectories", "centroids", "batch", "lr", "min_lr", "clip", "whole_weight", "centre_weight",
+                "seed", "split_seed", "test_fraction", "rotations", "width", "layers", "hidden", "tokenizer")
+
+
 def learning_rate(cfg: TrainConfig, step: int) -> float:
     t = min(step / max(cfg.steps, 1), 1.0)
     return cfg.min_lr + (cfg.lr - cfg.min_lr) * (1 + math.cos(math.pi * t)) / 2
@@ -157,8 +163,12 @@ def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -
     tok_sha = file_sha256(tok_path)
     if ck is not None:
         # The tokenizer a run started with stays its tokenizer (the pretraining checkpoint may move on).
-        if ck["train_config"]["centroids"] != cfg.centroids:
-            raise SystemExit(f"{ckpt_path} was trained with another centroid mode; use another --out")
+        was = ck["train_config"]
+        changed = {k: (was[k], getattr(cfg, k)) for k in RUN_DEFINING if k in was and was[k] != getattr(cfg, k)}
+        if changed:   # going on would train another model from this one's weights, or not fit them at all
+            raise SystemExit(f"{ckpt_path} was trained with " + ", ".join(f"{k} {old!r} (now {new!r})" for k, (old, new)
+                                                                       in changed.items()) +
+                             "; give the same flags to resume it, or another --out")
         tokenizer = DiscreteVAE(DVAEConfig.from_dict(ck["tokenizer_config"]))
         tokenizer.load_state_dict(ck["tokenizer"], strict=True)
         tok_path, tok_sha = Path(ck["meta"]["tokenizer_path"]), ck["tokenizer_sha256"]
