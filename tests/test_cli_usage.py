@@ -58,6 +58,8 @@ CASES = [
     (["train", "dynamics", "--steps", "0", "--out", "{tmp}/r"], "steps must be at least 1, got 0"),
     (["train", "dynamics", "--test-fraction", "5", "--out", "{tmp}/r"], "test_fraction must be in (0, 1)"),
     (["train", "tokenizer", "--preset", "nosuch", "--out", "{tmp}/r"], "preset must be one of"),
+    (["train", "dynamics", "--data", ",", "--out", "{tmp}/r"], "',': no dataset named"),
+    (["train", "dynamics", "--data", "{tmp}/none.npz", "--out", "{tmp}/r"], "none.npz: no such dataset"),
     (["train", "tokenizer", "--model-json", "[1]", "--out", "{tmp}/r"], "--model-json must be a JSON object"),
     (["run", "adder", "--config-json", "{bad"], "--config-json: not JSON (Expecting property name"),
     (["run", "adder", "--name", "a/b"], "argument --name: 'a/b': letters, digits"),

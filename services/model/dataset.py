@@ -57,7 +57,10 @@ def load(path: str | Path) -> GraspData:
     arrays further). Several datasets, comma-separated ("data/random_2k,data/onpolicy.npz"): their
     transitions concatenated in that order (trajectory ids must not repeat across them)."""
     if isinstance(path, str) and "," in path:
-        parts = [load(p) for p in path.split(",") if p]
+        names = [p for p in path.split(",") if p.strip()]
+        if not names:
+            raise ValueError(f"{path!r}: no dataset named (DATA or DATA,DATA,...)")
+        parts = [load(p) for p in names]
         cat = lambda k: None if any(getattr(p, k) is None for p in parts) else np.concatenate(  # noqa: E731
             [getattr(p, k) for p in parts])
         ids = [set(np.unique(p.trajectory)) for p in parts]

@@ -12,6 +12,7 @@ Two exact rewrites make CPU inference cheaper without changing the state dict:
 from __future__ import annotations
 
 import dataclasses
+import pickle
 from dataclasses import dataclass
 
 import torch
@@ -304,7 +305,10 @@ def save_official(model: DiscreteVAE, path, epoch: int = -1, metrics: dict | Non
 
 def load_official(path, preset: str | DVAEConfig = "pointbert", map_location="cpu") -> DiscreteVAE:
     """Load a dVAE checkpoint strictly. Uses the file's own `config` if present, else the preset."""
-    ckpt = torch.load(path, map_location=map_location, weights_only=False)
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=False)
+    except (pickle.UnpicklingError, RuntimeError, EOFError) as exc:   # not a torch file at all, or cut short
+        raise ValueError(f"{path}: not a tokenizer weights file ({type(exc).__name__}: {exc})") from None
     cfg = ckpt.get("config") if isinstance(ckpt, dict) else None
     if cfg is not None:
         config = DVAEConfig.from_dict(cfg)

@@ -147,10 +147,10 @@ def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -
     torch.set_num_threads(cfg.threads)
     device = pick_device(cfg.device)
     out = Path(cfg.out)
+    data = ds.load(cfg.data)   # a missing or bad dataset is refused before anything is written
     out.mkdir(parents=True, exist_ok=True)
     log = open_run_log(out, progress)
 
-    data = ds.load(cfg.data)
     if cfg.trajectories > 0:
         kept = np.unique(data.trajectory)[:cfg.trajectories]
         data = data.subset(np.flatnonzero(np.isin(data.trajectory, kept)))

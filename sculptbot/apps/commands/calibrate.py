@@ -186,7 +186,7 @@ def _calibrate(args, bus) -> int:
                 progress.write(f"[{time.monotonic() - t_start:.1f} s] round "
                                f"{next(iter(rounds[-1].values())).frame} complete")
     except (QueryError, TimeoutError) as exc:
-        print(f"error: {exc}" + (" (on hardware, use --manual)" if isinstance(exc, QueryError) else ""),
+        print(f"sculptbot calibrate: failed: {exc}" + (" (on hardware, use --manual)" if isinstance(exc, QueryError) else ""),
               file=sys.stderr)
         return 1
     finally:
@@ -196,7 +196,7 @@ def _calibrate(args, bus) -> int:
             elif placed:
                 world(WORLD_CALIBRATION_REMOVE, CalibrationObjectRemove())
         except (QueryError, EOFError) as exc:
-            print(f"warning: could not remove the calibration object: {exc}", file=sys.stderr)
+            print(f"sculptbot calibrate: warning: could not remove the calibration object: {exc}", file=sys.stderr)
 
     numbers = [next(iter(r.values())).frame for r in rounds]
     pts, normals, _ = _object_model(args, yaw)
@@ -205,7 +205,7 @@ def _calibrate(args, bus) -> int:
     try:
         regs = calibrate.calibrate(captures, pts, normals, seed=args.seed, refine=args.refine)
     except FusionError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"sculptbot calibrate: failed: {exc}", file=sys.stderr)
         return 1
     calibrate.save(args.out, regs, note=f"sculptbot calibrate, frames {numbers}, object yaw {yaw} deg"
                    + (", camera-to-camera refined" if args.refine else ""))
