@@ -23,6 +23,8 @@ SIM_LAUNCH = "launch/sim.yaml"
      r"world: config fidelity must be one of \['default', 'fast'\], got 'ultra'"),
     ("dynamics_factor: 0.5", "dynamics_factor: -5", r"arm \(FrankyBackend\): config dynamics_factor must be in \(0, 1\]"),
     ("{name: cam0, trigger: true}", "{name: cam0, trigger: maybe}", "config trigger must be true or false, got 'maybe'"),
+    ("  - name: planner\n    kind: planner", "  - name: planner\n    kind: planner\n    config: {planner: cem, options: {sigma: wide}}",
+     "planner: config planner 'cem': sigma must be a finite number, got 'wide'"),
 ])
 def test_up_dry_run_refuses_a_config_value_of_the_wrong_kind_or_range(tmp_path, capsys, old, new, expect):
     text = open(SIM_LAUNCH).read()

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sculptbot.runtime import config_types
 from sculptbot.runtime.bus import QueryError
 from sculptbot.interfaces import (PlannerChoice, PlanReply, PlanRequest, PredictReply, PredictRequest, ScoreReply,
                                ScoreRequest)
@@ -56,6 +57,16 @@ class PlannerService(Service):
         max_grasps: int = 16
         min_improvement: float = 0.0      # stop unless best CD < current CD - this (their code: 0.001)
         score_timeout_s: float = 300.0    # 2500 model candidates, or the oracle's simulated ones, on a shared CPU
+
+        def __post_init__(self):   # where the config is built, so `up --dry-run` refuses a bad planner or option
+            options = {**(self.options or {}), **({"samples": self.samples} if self.samples is not None else {})}
+            try:
+                load_planner(self.planner).resolve_options(options)
+            except KeyError as exc:
+                raise ValueError(exc.args[0]) from None
+            config_types.at_least(self, 0, "seed", "min_improvement")
+            config_types.at_least(self, 1, "max_grasps")
+            config_types.above(self, 0, "score_timeout_s")
 
     def __init__(self, config=None, name=None):
         super().__init__(config, name)
