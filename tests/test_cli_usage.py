@@ -74,6 +74,10 @@ CASES = [
     (["certs", "init", "{tmp}/r", "--machines", "pc=10.0.0.2", "pc=10.0.0.3"], "--machines names 'pc' twice"),
     (["certs", "init", "{tmp}/r", "--machines", "pc=not an address"], "is neither an IP address nor a host name"),
     (["chaos", "--faults", "nosuch", "--out", "{tmp}/r"], "--faults: unknown ['nosuch']"),
+    (["calibrate", "--cameras", ",", "--robot", "nobody-here"], "--cameras ',' names no camera"),
+    (["calibrate", "--out", "{tmp}/no/such/cal.yaml", "--robot", "nobody-here"], "no folder"),
+    (["targets", "reachable", "--shapes", "sphere", "--out", "{tmp}/r"], "--shapes ['sphere']: not library shapes"),
+    (["targets", "reachable", "--shortlist", "60", "--explore", "10", "--out", "{tmp}/r"], "at most 64, got 70"),
     (["replay"], "no recording given: sculptbot replay FILE"),
     (["replay", "{tmp}", "--check", "fusion"], "a folder, not a recording"),
 ]

@@ -9,12 +9,14 @@ Hardware: --manual asks a person to place and remove the object instead, and --m
 """
 from __future__ import annotations
 
+import os
 import queue
 import sys
 import time
 
 import numpy as np
 
+from sculptbot.apps.arg_types import int_in, positive_seconds
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
 from sculptbot.runtime.bus import add_bus_args, config_from_args
 from sculptbot.interfaces.topics import CAMERA_TRIGGER, camera_frames
@@ -31,14 +33,14 @@ def register(sub) -> None:
                    help="frame number of the capture round (default: one above the highest seen on the bus)")
     p.add_argument("--manual", action="store_true", help="a person places the object (hardware)")
     p.add_argument("--model", default=None, help="object mesh file (hardware; default: the simulated object)")
-    p.add_argument("--rounds", type=int, default=3,
+    p.add_argument("--rounds", type=int_in(1, 100), default=3,
                    help="capture rounds to pool per camera (depth noise averages out)")
     p.add_argument("--refine", action="store_true", help="camera-to-camera refinement after registration")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for one complete round")
-    p.add_argument("--retrigger", type=float, default=8.0,
+    p.add_argument("--timeout", type=positive_seconds, default=30.0, help="seconds to wait for one complete round")
+    p.add_argument("--retrigger", type=positive_seconds, default=8.0,
                    help="trigger a new round if one has not completed after this many seconds")
-    p.add_argument("--wait-services", type=float, default=10.0,
+    p.add_argument("--wait-services", type=positive_seconds, default=10.0,
                    help="seconds to wait for the world and the camera services to come up")
     add_progress_arg(p)
     add_bus_args(p)
@@ -125,11 +127,23 @@ def _capture_round(bus, trigger, frames: queue.SimpleQueue, cams: list[str], fir
 
 def cmd_calibrate(args) -> int:
     from sculptbot.runtime.bus import Bus
+    _check_args(args)
     bus = Bus(config_from_args(args))
     try:
         return _calibrate(args, bus)
     finally:
         bus.close()  # an open session keeps the process alive
+
+
+def _check_args(args) -> None:
+    """What would otherwise fail only after the capture rounds: refused first, naming the flag."""
+    if not [c for c in args.cameras.split(",") if c.strip()]:
+        raise SystemExit(f"calibrate: --cameras {args.cameras!r} names no camera (e.g. cam0,cam1,cam2,cam3)")
+    folder = os.path.dirname(os.path.abspath(args.out))
+    if not os.path.isdir(folder):
+        raise SystemExit(f"calibrate: --out {args.out}: no folder {folder} to write it in")
+    if args.model is not None and not os.path.isfile(args.model):
+        raise SystemExit(f"calibrate: --model {args.model}: no such mesh file")
 
 
 def _calibrate(args, bus) -> int:

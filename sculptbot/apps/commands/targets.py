@@ -27,6 +27,9 @@ import time
 
 import numpy as np
 
+from sculptbot.apps.arg_types import int_in
+from services.world.clay import FIDELITIES
+
 
 
 def register(sub) -> None:
@@ -36,10 +39,11 @@ def register(sub) -> None:
     r = tsub.add_parser("reachable", help="targets made by the simulator from the start cylinder")
     r.add_argument("--shapes", nargs="+", default=list(NAMES), help="library shapes to make reachable versions of")
     r.add_argument("--grasps", type=int, default=8, help="at most this many grasps per target")
-    r.add_argument("--shortlist", type=int, default=6, help="model-ranked candidates simulated per step")
-    r.add_argument("--explore", type=int, default=2, help="random further candidates simulated per step")
-    r.add_argument("--fidelity", default="fast", help="clay fidelity (fast: as the evaluations run)")
-    r.add_argument("--floor-rounds", type=int, default=3, help="capture rounds for the observation floor")
+    r.add_argument("--shortlist", type=int_in(1, 63), default=6, help="model-ranked candidates simulated per step")
+    r.add_argument("--explore", type=int_in(0, 62), default=2, help="random further candidates simulated per step")
+    r.add_argument("--fidelity", default="fast", choices=sorted(FIDELITIES),
+                   help="clay fidelity (fast: as the evaluations run)")
+    r.add_argument("--floor-rounds", type=int_in(1, 20), default=3, help="capture rounds for the observation floor")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--out", default=REACHABLE)
     r.set_defaults(func=cmd_reachable)
@@ -87,10 +91,16 @@ def cmd_reachable(args) -> int:
     from sculptbot.interfaces import ScoreRequest
     from sculptbot.runtime.service import Harness
     from services.model.service import ModelService
-    from services.planner.targets import load_reachable_file, make_target, save_reachable_file
+    from services.planner.targets import NAMES, load_reachable_file, make_target, save_reachable_file
     from services.world.clay import ClaySim
     if not 1 <= args.grasps <= 16:
         raise SystemExit(f"targets reachable: --grasps must be in 1..16, got {args.grasps}")
+    if args.shortlist + args.explore > 64:   # one world/score query simulates at most 64
+        raise SystemExit(f"targets reachable: --shortlist + --explore must be at most 64, got "
+                         f"{args.shortlist + args.explore}")
+    unknown = [s for s in args.shapes if s not in NAMES]
+    if unknown:
+        raise SystemExit(f"targets reachable: --shapes {unknown}: not library shapes ({', '.join(NAMES)})")
     done = load_reachable_file(args.out) if os.path.exists(args.out) else {}
     todo = [s for s in args.shapes if s not in done]
     print(f"targets reachable: {len(done)} in {args.out}; to make: {', '.join(todo) or 'none'}", flush=True)
