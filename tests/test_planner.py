@@ -453,7 +453,7 @@ def test_bad_requests_are_refused():
     failing = Harness(PlannerService(), {"model/score": lambda req: ErrorReply(error="points must be", kind="bad_request")})
     reply = failing.query("plan", PlanRequest(state=state, target=pinched(state)))
     assert isinstance(reply, ErrorReply) and "model/score failed" in reply.error
-    with pytest.raises(KeyError, match="installed planners"):
+    with pytest.raises(ValueError, match="unknown planner 'nope'; installed planners"):   # where the config is built
         PlannerService(PlannerService.Config(planner="nope"))
 
 

@@ -39,6 +39,17 @@ def planning_seed(text: str) -> int:
     return int_in(0, MAX_SEED)(text)
 
 
+def named_files(items: list[str], flag: str, example: str) -> dict[str, str]:
+    """["NAME=FILE", ...] -> {NAME: FILE}, or a usage error naming the flag and the item that is not one."""
+    out = {}
+    for item in items:
+        name, eq, path = item.partition("=")
+        if not (eq and name.strip() and path.strip()):
+            raise SystemExit(f"{flag} expects NAME=FILE (e.g. {example}), got {item!r}")
+        out[name.strip()] = path.strip()
+    return out
+
+
 def finite_number(text: str) -> float:
     try:
         value = float(text)

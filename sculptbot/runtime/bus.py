@@ -28,8 +28,7 @@ import zenoh.ext
 from sculptbot.runtime import messages
 from sculptbot.runtime.messages import Header, MessageError, decode, encode, encode_into
 from sculptbot.runtime.messages import new_header
-from sculptbot.runtime.launch_file import NAME
-from sculptbot.runtime.ports import Endpoint, Topic
+from sculptbot.runtime.ports import NAME, Endpoint, Topic
 from sculptbot.runtime.schemas import ErrorReply, QueryTrace, ServiceInfo
 
 log = logging.getLogger("sculptbot.bus")
@@ -79,7 +78,7 @@ ENDPOINT = re.compile(r"[a-z][a-z0-9+-]*/\S+")   # zenoh's locator form: PROTOCO
 
 
 def key_name(text: str) -> str:
-    """argparse type of --robot and --name: one key chunk (launch_file.NAME), since it becomes part of every key."""
+    """argparse type of --robot and --name: one key chunk (ports.NAME), since it becomes part of every key."""
     if not NAME.fullmatch(text):
         raise argparse.ArgumentTypeError(f"{text!r}: letters, digits, _ . - only (it becomes part of every key)")
     return text

@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import os
 
-import re
 from dataclasses import dataclass, field, fields, replace
 
 import yaml
 
-NAME = re.compile(r"[A-Za-z0-9_.-]+")
+from sculptbot.runtime.ports import NAME
+
 RESERVED = {"router", "up", "custodian"}  # the names `up` prefixes its own, the router's and the custodian's lines with
 MODES = {"peer", "client", "router"}
 

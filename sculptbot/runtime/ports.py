@@ -5,7 +5,11 @@ Queryable(MODEL_SCORE, self.score)}`, and subscribes with `inputs = {"trigger": 
 handler=self.on_trigger)}` (sculptbot/runtime/service.py)."""
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
+
+# One chunk of a key: a robot namespace, a service or instance name (launch files, --robot, --name).
+NAME = re.compile(r"[A-Za-z0-9_.-]+")
 
 
 @dataclass(frozen=True)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 
+from sculptbot.apps.arg_types import named_files
+
 
 def register(sub) -> None:
     p = sub.add_parser("eval", help="evaluate a model or the system offline (prints Markdown)")
@@ -26,17 +28,6 @@ def _register_dynamics(esub) -> None:
 
 DEFAULT_MODELS = {"predictor trained on approximator centroids": "services/model/weights/dynamics_approx.pt",
                   "predictor trained on true centroids": "services/model/weights/dynamics_gt.pt"}
-
-
-def named_files(items: list[str], flag: str, example: str) -> dict[str, str]:
-    """["NAME=FILE", ...] -> {NAME: FILE}, or a usage error naming the flag and the item that is not one."""
-    out = {}
-    for item in items:
-        name, eq, path = item.partition("=")
-        if not (eq and name.strip() and path.strip()):
-            raise SystemExit(f"{flag} expects NAME=FILE (e.g. {example}), got {item!r}")
-        out[name.strip()] = path.strip()
-    return out
 
 
 def cmd_dynamics(args) -> int:

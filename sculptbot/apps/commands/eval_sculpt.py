@@ -19,9 +19,8 @@ import time
 
 import numpy as np
 
-from sculptbot.apps.arg_types import grasp_budget, int_in, planning_seed
+from sculptbot.apps.arg_types import grasp_budget, int_in, named_files, planning_seed
 from sculptbot.apps.episode import add_episode_args, check_episode_args
-from sculptbot.apps.commands.eval import named_files
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
 from sculptbot.interfaces.chamfer import CD_NAME
 from services.world.clay import FIDELITIES
