@@ -1,5 +1,6 @@
-"""argparse types for the commands' numeric flags: a value out of range is a usage error that says the range
-(exit 2, before the command does anything), not a failure halfway through."""
+"""argparse types for the commands' numeric flags, and the NAME=FILE flag parser: a value out of range or of
+the wrong form is a usage error that says what is expected (exit 2, before the command does anything), not a
+failure halfway through."""
 from __future__ import annotations
 
 import argparse
