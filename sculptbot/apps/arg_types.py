@@ -64,9 +64,9 @@ def finite_number(text: str) -> float:
 def positive_seconds(text: str) -> float:
     """A finite duration of more than 0 seconds."""
     try:
-        seconds = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
-    if not (seconds > 0 and math.isfinite(seconds)):
+        seconds = finite_number(text)
+    except argparse.ArgumentTypeError:
+        seconds = math.nan
+    if not seconds > 0:
         raise argparse.ArgumentTypeError(f"must be more than 0 seconds (and finite), got {text}")
     return seconds
