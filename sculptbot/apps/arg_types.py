@@ -1,9 +1,10 @@
-"""argparse types for the commands' numeric flags, and the NAME=FILE flag parser: a value out of range or of
-the wrong form is a usage error that says what is expected (exit 2, before the command does anything), not a
-failure halfway through."""
+"""argparse types for the commands' numeric flags, and the parsers of NAME=FILE and JSON flags: a value out
+of range or of the wrong form is a usage error that says what is expected (exit 2, before the command does
+anything), not a failure halfway through."""
 from __future__ import annotations
 
 import argparse
+import json
 import math
 
 from sculptbot.interfaces.planner import MAX_SEED, MAX_STEPS
@@ -49,6 +50,17 @@ def named_files(items: list[str], flag: str, example: str) -> dict[str, str]:
             raise SystemExit(f"{flag} expects NAME=FILE (e.g. {example}), got {item!r}")
         out[name.strip()] = path.strip()
     return out
+
+
+def json_object(text: str, flag: str) -> dict:
+    """A flag's JSON object, or a usage error naming the flag and where the JSON breaks."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise SystemExit(f"{flag}: not JSON ({exc.msg} at line {exc.lineno} column {exc.colno}): {text!r}") from None
+    if not isinstance(value, dict):
+        raise SystemExit(f"{flag} must be a JSON object ({{\"key\": value, ...}}), got {text!r}")
+    return value
 
 
 def finite_number(text: str) -> float:

@@ -119,21 +119,6 @@ def typed_option(planner: str, key: str, value, default):
     return number
 
 
-def coerce_options(planner: str, options: dict, kinds: dict) -> dict:
-    """options with each key of kinds converted by it (int, float), refusing a value that is not a finite
-    number with the option named (a client's "heavy" or inf)."""
-    out = dict(options)
-    for key, kind in kinds.items():
-        try:
-            value = kind(out[key])
-        except (TypeError, ValueError, OverflowError):
-            value = None
-        if value is None or not np.isfinite(value):
-            raise ValueError(f"planner {planner!r}: {key} must be a finite number, got {out[key]!r}")
-        out[key] = value
-    return out
-
-
 class GeometricPlanner(Planner):
     """The paper's geometric sampler (Algorithm 1), 35 candidates per step, read literally in our frame:
     z = the state cluster's height as the fingertip-bottom height, d = 1/2 |target centroid - position|.
@@ -213,7 +198,7 @@ class OraclePlanner(Planner):
     def resolve_options(self, options):
         """Each part of the pool this oracle has is a count >= 0, and the whole pool is one model batch."""
         parts = [k for k in self.POOL if k in self.defaults]
-        o = coerce_options(self.name, super().resolve_options(options), {k: int for k in parts})
+        o = super().resolve_options(options)
         if min(o[k] for k in parts) < 0 or sum(o[k] for k in parts) > MAX_SAMPLES:
             raise ValueError(f"planner {self.name!r}: {', '.join(parts)} must be >= 0, together at most "
                              f"{MAX_SAMPLES}")
@@ -248,7 +233,7 @@ class _SimulatingOracle(OracleExtentPlanner):
     MAX_SIMULATED = 64   # world/score's max_score_actions (services/world/service.py)
 
     def resolve_options(self, options):
-        o = coerce_options(self.name, super().resolve_options(options), {"keep": int})
+        o = super().resolve_options(options)
         if not 1 <= o["keep"] <= self.MAX_SIMULATED:
             raise ValueError(f"planner {self.name!r}: keep must be in 1..{self.MAX_SIMULATED} (one world/score "
                              f"query), got {o['keep']}")
@@ -292,8 +277,7 @@ class OracleAheadPlanner(_SimulatingOracle):
                 "retries": 0}
 
     def resolve_options(self, options):
-        o = coerce_options(self.name, super().resolve_options(options),
-                           {"beam": int, "next_samples": int, "next_keep": int, "retries": int})
+        o = super().resolve_options(options)
         if not 0 <= o["retries"] <= 8:
             raise ValueError(f"planner {self.name!r}: retries must be in 0..8, got {o['retries']}")
         if not 0 <= o["beam"] <= o["keep"] or not 1 <= o["next_keep"] <= self.MAX_SIMULATED:
@@ -347,8 +331,7 @@ class OracleCEMPlanner(_SimulatingOracle):
     defaults = {**OracleExtentPlanner.defaults, "rounds": 2, "per_round": 5, "elites": 2, "sigma": 0.05}
 
     def resolve_options(self, options):
-        o = coerce_options(self.name, super().resolve_options(options),
-                           {"rounds": int, "per_round": int, "elites": int, "sigma": float})
+        o = super().resolve_options(options)
         if not 1 <= o["per_round"] <= self.MAX_SIMULATED or not 0 <= o["rounds"] <= 8:
             raise ValueError(f"planner {self.name!r}: per_round must be in 1..{self.MAX_SIMULATED} (one world/score "
                              f"query) and rounds in 0..8, got {o['per_round']}, {o['rounds']}")
@@ -495,9 +478,7 @@ class CEMRimPlanner(CEMPlanner):
                 "outline_band": 0.0, "looks": 1, "extent": 0, "widths": 150, "ahead": 0, "ahead_samples": 400}
 
     def resolve_options(self, options):
-        o = coerce_options(self.name, super().resolve_options(options),
-                           {"rim": int, "rerank": int, "views": int, "z_weight": float, "outline_band": float,
-                            "looks": int, "extent": int, "widths": int, "ahead": int, "ahead_samples": int})
+        o = super().resolve_options(options)
         if not 1 <= o["looks"] <= 4:
             raise ValueError(f"planner 'cem-rim': looks must be in 1..4, got {o['looks']}")
         if not 0 <= o["rim"] <= int(o["initial"]):

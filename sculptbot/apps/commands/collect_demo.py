@@ -37,8 +37,7 @@ import numpy as np
 
 from sculptbot.apps import REPO_ROOT as ROOT
 from sculptbot.apps.dataset_file import FIELDS, DatasetFile
-from sculptbot.apps.commands.core import json_object
-from sculptbot.apps.arg_types import grasp_budget, int_in
+from sculptbot.apps.arg_types import grasp_budget, int_in, json_object
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
 from services.world.clay import FIDELITIES
 

@@ -1,12 +1,12 @@
 """`sculptbot run KIND` (one service in this process) and `sculptbot router`."""
 from __future__ import annotations
 
-import json
 import signal
 import threading
 
 import yaml
 
+from sculptbot.apps.arg_types import json_object
 from sculptbot.runtime.bus import (DEFAULT_ROUTER, BusConfig, add_bus_args, config_from_args, endpoint, existing_file,
                                    key_name, open_session)
 
@@ -31,17 +31,6 @@ def register(sub) -> None:
                    help="zenoh JSON5 config file")
     p.add_argument("--no-shm", action="store_true", help="disable zenoh shared memory transport")
     p.set_defaults(func=cmd_router)
-
-
-def json_object(text: str, flag: str) -> dict:
-    """A flag's JSON object, or a usage error naming the flag and where the JSON breaks."""
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise SystemExit(f"{flag}: not JSON ({exc.msg} at line {exc.lineno} column {exc.colno}): {text!r}") from None
-    if not isinstance(value, dict):
-        raise SystemExit(f"{flag} must be a JSON object ({{\"key\": value, ...}}), got {text!r}")
-    return value
 
 
 def parse_settings(pairs: list[str], config_json: str | None = None) -> dict:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import fields
 
-from sculptbot.apps.commands.core import json_object
+from sculptbot.apps.arg_types import json_object
 
 
 def register(sub) -> None:
