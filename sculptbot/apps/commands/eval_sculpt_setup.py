@@ -13,7 +13,7 @@ TARGETS = LIBRARY + tuple(f"reachable/{t}" for t in LIBRARY)
 METHODS = ("geometric/random-data", "geometric-hand/random-data", "geometric-ranges/random-data", "random/random-data",
            "cem/random-data", "cem-rim/random-data", "cem-rim/random2k-w96", "cem-rim/random2k-rim-w96",
            "cem-rim/random2k-rim-w128", "cem-rim/random2k-rim-squeeze-w128",
-           "cem-rim/random2k-rim-squeeze300-w128", "horizon/random-data", "oracle",
+           "cem-rim/random2k-rim-squeeze300-w128", "cem-rim/random2k-rim-dagger2-w128", "horizon/random-data", "oracle",
            "oracle-rim", "oracle-extent/random2k-rim-w128", "oracle-extent/random2k-rim-squeeze-w128",
            "oracle-ahead/random2k-rim-w128", "oracle-cem/random2k-rim-w128", "geometric/demo-data",
            "random/demo-data")
@@ -35,6 +35,9 @@ WEIGHTS = {"random-data": os.path.join(ROOT, "services/model/weights/dynamics_ap
            "random2k-rim-squeeze-w128": os.path.join(ROOT, "services/model/weights/dynamics_squeeze_w128.pt"),
            # the same with half of them (squeeze_600's first three shards, 300 squeezes)
            "random2k-rim-squeeze300-w128": os.path.join(ROOT, "services/model/weights/dynamics_squeeze300_w128.pt"),
+           # the rim model's data and 280 transitions of the shipped planner itself, past its own stop
+           # (data/onpolicy_r2.npz; model card, "DAgger round 2")
+           "random2k-rim-dagger2-w128": os.path.join(ROOT, "services/model/weights/dynamics_dagger2_w128.pt"),
            # both width-128 models, every score the mean of their CDs (services/model/service.py, ensembles)
            "ensemble-rim-squeeze-w128": "+".join(os.path.join(ROOT, f"services/model/weights/dynamics_{n}_w128.pt")
                                         for n in ("rim", "squeeze"))}
