@@ -6,10 +6,14 @@ by the world (the true CD after each) and scored by the planning model two ways:
 - whole: the predicted next cloud as decoded (what the model service scores), its gain over the model's own
   rendition of the state;
 - sharp: the observed cloud, with only the patches whose centre the grasp moves replaced by decoded points,
-  its gain over the same cloud with those patches replaced by the model's own rendition of them.
+  its gain over the same cloud with those patches replaced by the model's own rendition of them;
+- warped: every observed point moved as the decoder moves its counterpart (the nearest point of its patch in
+  the model's own rendition; the folding decoder draws point j of a patch from the same seed in every
+  decoding), its gain over the observed cloud itself.
 
 Printed per target: the Spearman correlation of predicted and true gains, the true gain of each scoring's
-best pick and how many candidates each predicts to gain more than the planner's 1 % stop margin.
+best pick and mean true gain of its best five, and how many candidates each predicts to gain more than the
+planner's 1 % stop margin.
 
     .venv/bin/python -m scripts.sharp_scoring [WEIGHTS]     # about 10 minutes on 2 cores (simulations cached in out/)
 """
@@ -50,7 +54,7 @@ def masked_cd(clouds: torch.Tensor, keep: torch.Tensor, target: torch.Tensor) ->
 
 
 def scores(model, state: np.ndarray, target: np.ndarray, actions: np.ndarray, eps: float, stride: int = 4):
-    """(whole gain, sharp gain) per action, both 1 - CD after / the like-for-like no-grasp CD."""
+    """{scoring: gain per action}, each 1 - CD after / its like-for-like no-grasp CD."""
     code = model.encode_state(torch.as_tensor(state, dtype=torch.float32))
     a = torch.as_tensor(actions, dtype=torch.float32)
     tgt = to_scaled(fps(target, 512))
@@ -68,7 +72,14 @@ def scores(model, state: np.ndarray, target: np.ndarray, actions: np.ndarray, ep
     keep = torch.cat([keep_seen, keep_dec], 1)
     sharp = masked_cd(to_scaled(torch.cat([seen.expand(len(a), -1, -1), pred], 1)), keep, tgt)
     base = masked_cd(to_scaled(torch.cat([seen.expand(len(a), -1, -1), own.expand(len(a), -1, -1)], 1)), keep, tgt)
-    return (1 - whole / whole_base).numpy(), (1 - sharp / base).numpy(), moved.sum(1).numpy()
+    # warped: each observed point displaced as its counterpart in its own patch is by the grasp
+    patches, own_patches = pred.view(len(a), 64, k, 3), own.view(64, k, 3)
+    j = ((own_patches[owner] - seen[:, None]) ** 2).sum(-1).argmin(1)
+    warped = seen + patches[:, owner, j] - own_patches[owner, j]
+    every = torch.ones(warped.shape[:2], dtype=torch.bool)
+    warp = masked_cd(to_scaled(warped), every, tgt) / masked_cd(to_scaled(seen[None]), every[:1], tgt)
+    return {"whole": (1 - whole / whole_base).numpy(), "sharp": (1 - sharp / base).numpy(),
+            "warped": (1 - warp).numpy()}
 
 
 def collect() -> dict:
@@ -107,16 +118,18 @@ def main(weights: str = WEIGHTS) -> None:
         CACHE.parent.mkdir(exist_ok=True)
         np.savez(CACHE, **{k: np.array(v, dtype=object) for k, v in data.items()})
     model = load_model(Path(weights))
-    print("| target | eps mm | best true gain | true > 1 % | spearman whole / sharp | pick's true gain whole / sharp |"
-          " predicted > 1 % whole / sharp | patches moved |")
-    print("|---|---|---|---|---|---|---|---|")
-    for eps in (0.0003, 0.001):
-        for name, d in data.items():
-            whole, sharp, moved = scores(model, d["state"], load_target(name), d["actions"], eps)
-            t = d["true_gain"]
-            print(f"| {name} | {eps * 1e3:.1f} | {t.max():.3f} | {(t > 0.01).sum()} | {spearman(whole, t):.2f} / "
-                  f"{spearman(sharp, t):.2f} | {t[whole.argmax()]:.3f} / {t[sharp.argmax()]:.3f} | "
-                  f"{(whole > 0.01).sum()} / {(sharp > 0.01).sum()} | {moved.mean():.1f} |", flush=True)
+    kinds = ("whole", "sharp", "warped")
+    names = " / ".join(kinds)
+    print(f"| target | best true gain | true > 1 % | spearman {names} | pick's true gain {names} |"
+          f" best five's {names} | predicted > 1 % {names} |")
+    print("|---" * 7 + "|")
+    for name, d in data.items():
+        gains, t = scores(model, d["state"], load_target(name), d["actions"], eps=0.0003), d["true_gain"]
+        cells = [[spearman(gains[k], t) for k in kinds], [t[gains[k].argmax()] for k in kinds],
+                 [t[np.argsort(-gains[k])[:5]].mean() for k in kinds]]
+        text = [" / ".join(f"{v:.2f}" if i == 0 else f"{v:+.3f}" for v in c) for i, c in enumerate(cells)]
+        print(f"| {name} | {t.max():.3f} | {(t > 0.01).sum()} | {' | '.join(text)} | "
+              f"{' / '.join(str((gains[k] > 0.01).sum()) for k in kinds)} |", flush=True)
 
 
 if __name__ == "__main__":
