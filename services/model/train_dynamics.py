@@ -147,7 +147,14 @@ def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -
     torch.set_num_threads(cfg.threads)
     device = pick_device(cfg.device)
     out = Path(cfg.out)
-    data = ds.load(cfg.data)   # a missing or bad dataset is refused before anything is written
+    data = ds.load(cfg.data)   # a missing or bad dataset or tokenizer is refused before anything is written
+    ckpt_path = out / "ckpt-last.pth"
+    ck = torch.load(ckpt_path, map_location="cpu", weights_only=False) if ckpt_path.exists() else None
+    tok_path = Path(cfg.tokenizer) if cfg.tokenizer else default_tokenizer_path()
+    if ck is None:
+        if not tok_path.is_file():
+            raise FileNotFoundError(f"--tokenizer {tok_path}: no such file")
+        tokenizer, tok_sha = load_official(tok_path), file_sha256(tok_path)
     out.mkdir(parents=True, exist_ok=True)
     log = open_run_log(out, progress)
 
@@ -156,11 +163,6 @@ def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -
         data = data.subset(np.flatnonzero(np.isin(data.trajectory, kept)))
     train_idx, test_idx = ds.split_by_trajectory(data.trajectory, cfg.test_fraction, cfg.split_seed)
     train_data = data.subset(train_idx)
-    tok_path = Path(cfg.tokenizer) if cfg.tokenizer else default_tokenizer_path()
-    ckpt_path = out / "ckpt-last.pth"
-    ck = torch.load(ckpt_path, map_location="cpu", weights_only=False) if ckpt_path.exists() else None
-    tokenizer = load_official(tok_path)
-    tok_sha = file_sha256(tok_path)
     if ck is not None:
         # The tokenizer a run started with stays its tokenizer (the pretraining checkpoint may move on).
         was = ck["train_config"]
