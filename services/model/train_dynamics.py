@@ -153,7 +153,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -
     tok_path = Path(cfg.tokenizer) if cfg.tokenizer else default_tokenizer_path()
     if ck is None:
         if not tok_path.is_file():
-            raise FileNotFoundError(f"--tokenizer {tok_path}: no such file")
+            raise FileNotFoundError(f"tokenizer weights {tok_path}: no such file (--tokenizer names another)")
         tokenizer, tok_sha = load_official(tok_path), file_sha256(tok_path)
     out.mkdir(parents=True, exist_ok=True)
     log = open_run_log(out, progress)
