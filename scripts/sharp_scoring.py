@@ -13,7 +13,8 @@ by the world (the true CD after each) and scored by the planning model two ways:
 
 Printed per target: the Spearman correlation of predicted and true gains, the true gain of each scoring's
 best pick and mean true gain of its best five, and how many candidates each predicts to gain more than the
-planner's 1 % stop margin.
+planner's 1 % stop margin; then, per group of candidates, how many truly gain over 1 %, their median true
+gain, and the true gain of the decoded scoring's pick among that group alone.
 
     .venv/bin/python -m scripts.sharp_scoring [WEIGHTS]     # about 10 minutes on 2 cores (simulations cached in out/)
 """
@@ -38,6 +39,7 @@ RUNS, METHOD = "reports/cem-rim-widths/runs.jsonl", "cem-rim/random2k-rim-w128"
 TARGETS = ("X", "T", "square", "line", "cylinder", "triangle")
 CACHE = Path("out/sharp_scoring.npz")
 WEIGHTS = "services/model/weights/dynamics_rim_w128.pt"
+GROUPS = {"outline": slice(0, 70), "width pinch": slice(70, 110), "uniform": slice(110, 150)}   # the candidates
 
 
 def fps(points: np.ndarray, n: int) -> torch.Tensor:
@@ -95,8 +97,9 @@ def collect() -> dict:
                     cell.grasp(s["executed"])
             state = cell.observe()[0].points
             rng = np.random.default_rng(0)
-            actions = np.concatenate([samplers.rim(state, rng, 70), samplers.widths(state, target, rng, 40),
-                                      sample_uniform(rng, 40)])
+            actions = np.concatenate([samplers.rim(state, rng, GROUPS["outline"].stop - GROUPS["outline"].start),
+                                      samplers.widths(state, target, rng, GROUPS["width pinch"].stop - GROUPS["width pinch"].start),
+                                      sample_uniform(rng, GROUPS["uniform"].stop - GROUPS["uniform"].start)])
             replies = [cell.world.query("score", ScoreRequest(state=state, target=target, actions=actions[i:i + 50],
                                                               points=2048)) for i in range(0, len(actions), 50)]
             cd = np.concatenate([r.cd for r in replies])
@@ -130,6 +133,10 @@ def main(weights: str = WEIGHTS) -> None:
         text = [" / ".join(f"{v:.2f}" if i == 0 else f"{v:+.3f}" for v in c) for i, c in enumerate(cells)]
         print(f"| {name} | {t.max():.3f} | {(t > 0.01).sum()} | {' | '.join(text)} | "
               f"{' / '.join(str((gains[k] > 0.01).sum()) for k in kinds)} |", flush=True)
+        for group, rows in GROUPS.items():   # where the real gains are, and whether the model finds them there
+            g, tg = gains["whole"][rows], t[rows]
+            print(f"|   {group}: true > 1 % {(tg > 0.01).sum()}, median true gain {np.median(tg):+.3f}, "
+                  f"decoded scoring's pick among them {tg[g.argmax()]:+.3f} |")
 
 
 if __name__ == "__main__":
