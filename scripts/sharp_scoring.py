@@ -1,7 +1,7 @@
 """Does the decoder's blur hide the gains where the learned planner stops? At the state where `cem-rim` stopped
 on each library target (reports/cem-rim-widths/runs.jsonl, seed 0, its executed grasps replayed on the
 in-process simulated cell, fast clay), 150 candidate grasps (outline, width pinches, uniform) are simulated
-by the world (the true CD after each) and scored by the planning model two ways:
+by the world (the true CD after each) and scored by the planning model three ways:
 
 - whole: the predicted next cloud as decoded (what the model service scores), its gain over the model's own
   rendition of the state;
@@ -97,9 +97,10 @@ def collect() -> dict:
                     cell.grasp(s["executed"])
             state = cell.observe()[0].points
             rng = np.random.default_rng(0)
-            actions = np.concatenate([samplers.rim(state, rng, GROUPS["outline"].stop - GROUPS["outline"].start),
-                                      samplers.widths(state, target, rng, GROUPS["width pinch"].stop - GROUPS["width pinch"].start),
-                                      sample_uniform(rng, GROUPS["uniform"].stop - GROUPS["uniform"].start)])
+            size = {g: rows.stop - rows.start for g, rows in GROUPS.items()}
+            actions = np.concatenate([samplers.rim(state, rng, size["outline"]),
+                                      samplers.widths(state, target, rng, size["width pinch"]),
+                                      sample_uniform(rng, size["uniform"])])
             replies = [cell.world.query("score", ScoreRequest(state=state, target=target, actions=actions[i:i + 50],
                                                               points=2048)) for i in range(0, len(actions), 50)]
             cd = np.concatenate([r.cd for r in replies])
