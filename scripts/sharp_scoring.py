@@ -16,7 +16,7 @@ best pick and mean true gain of its best five, and how many candidates each pred
 planner's 1 % stop margin; then, per group of candidates, how many truly gain over 1 %, their median true
 gain, and the true gain of the decoded scoring's pick among that group alone.
 
-    .venv/bin/python -m scripts.sharp_scoring [WEIGHTS]     # about 10 minutes on 2 cores (simulations cached in out/)
+    .venv/bin/python -m scripts.sharp_scoring [WEIGHTS]     # 4 minutes on a quiet 2-core host (simulations cached in out/)
 """
 from __future__ import annotations
 
