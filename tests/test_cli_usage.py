@@ -50,6 +50,8 @@ CASES = [
     (["collect", "demo", "--planner", "nosuch", "--out", "{tmp}/r"], "--planner 'nosuch': no such planner"),
     (["collect", "demo", "--planner-options", "{bad", "--out", "{tmp}/r"], "--planner-options: not JSON (Expecting"),
     (["collect", "demo", "--samples", "1", "--out", "{tmp}/r"], "argument --samples: must be in 2..64"),
+    (["collect", "demo", "--seed", "50000", "--out", "{tmp}/r"], "argument --seed: must be in 0..42947, got 50000"),
+    (["collect", "demo", "--per-shape", "20000", "--out", "{tmp}/r"], "is 120000 trajectories, more than one"),
     (["collect", "random", "--trajectories", "0"], "argument --trajectories: must be in 1..1000000"),
     (["collect", "random", "--workers", "3", "--out", "{tmp}/r"], "--workers takes effect only with --in-process"),
     (["collect", "random", "--in-process", "--grasps", "5", "--out", "data/random.npz"],

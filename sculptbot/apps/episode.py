@@ -52,8 +52,6 @@ def stop_hint(stop: str, keep_going: bool) -> str | None:
     return None
 
 
-
-
 def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, log=print, on_grasp=None,
                 keep_going: bool = False, max_failures: int = 6, patience: int = 0) -> dict:
     """Returns {"steps": [...], "start": (N, 3), "result": (N, 3), "grasps", "initial_cd", "final_cd",

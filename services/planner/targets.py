@@ -232,9 +232,8 @@ def load_reachable_file(path: str = REACHABLE) -> dict[str, dict]:
     ValueError where the file is not one of these (another .npz, not an .npz at all)."""
     if not zipfile.is_zipfile(path):   # numpy would say "pickled data" of any other file
         raise ValueError(f"{path}: not a reachable-targets file (not an .npz archive)")
-    z = np.load(path, allow_pickle=False)
-    with z:
-        files = set(getattr(z, "files", []))
+    with np.load(path, allow_pickle=False) as z:
+        files = set(z.files)
         shapes = sorted({k.split("/")[0] for k in files}, key=lambda s: NAMES.index(s) if s in NAMES else 99)
         lacking = [f"{s}/{f}" for s in shapes for f in REACHABLE_FIELDS if f"{s}/{f}" not in files]
         if not files or lacking:

@@ -9,7 +9,7 @@ no candidate lowers the CD (it takes the least bad one): with the MPC's stop rul
 end at the first step, since from the cylinder few single grasps of the oracle's candidates lower the CD
 (measured: 0 of 10 toward X and cone at step 0). --stop restores the rule.
 
-Trajectory t aims at shapes[t % len(shapes)] with planning seed (--seed, t). Trajectories run on in-process
+Trajectory t aims at shapes[t % len(shapes)] with planning seed --seed x 100003 + t. Trajectories run on in-process
 simulated cells (sculptbot/apps/local_cell.py: the world, four cameras and fusion of the simulated system, no
 arm), spread over --workers processes. Every transition is stored like the random dataset (fused clouds
 before and after, executed action, true surfaces) plus its target; the file is rewritten after each
@@ -39,11 +39,14 @@ from sculptbot.apps import REPO_ROOT as ROOT
 from sculptbot.apps.dataset_file import FIELDS, DatasetFile
 from sculptbot.apps.arg_types import grasp_budget, int_in, json_object
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
+from sculptbot.interfaces.planner import MAX_SEED
 from services.world.clay import FIDELITIES
 
 SHAPES = ("cone", "cylinder", "line", "pyramid", "T", "X")
 JITTER_SD = np.array([0.0015, 0.0015, 0.001, 4.0, 0.001])   # --jitter 1: x, y, z, d in m, rz in degrees
 DEMO_FIELDS = FIELDS + ("target",)
+# Trajectory t of a collection plans with seed --seed * SEED_STRIDE + t, one plan request's seed (MAX_SEED at most)
+SEED_STRIDE = 100003
 
 
 def register_demo(csub) -> None:
@@ -54,7 +57,7 @@ def register_demo(csub) -> None:
     d.add_argument("--stop", action="store_true", help="end a trajectory when no candidate improves the CD")
     d.add_argument("--samples", type=int_in(2, 64), default=10,
                    help="oracle candidates per step, half Algorithm 1's, half random, all simulated (>= 2)")
-    d.add_argument("--seed", type=int_in(0, 2**31), default=0)
+    d.add_argument("--seed", type=int_in(0, MAX_SEED // SEED_STRIDE - 1), default=0)
     d.add_argument("--planner", default="oracle",
                    help="the demonstrator: the oracle (default); 'sequence': replay each reachable target's stored "
                         "grasps toward it; or a learned planner (cem, random, ...: on-policy data)")
@@ -187,11 +190,14 @@ def cmd_collect_demo(args) -> int:
         _check_planner_and_shapes(args.planner, options, args.shapes)
         if args.planner != "oracle" and not args.weights:
             raise SystemExit(f"collect demo: --planner {args.planner} scores with a learned model: pass --weights FILE")
-    dataset = DatasetFile(args.out, None, DEMO_FIELDS)
     total = args.per_shape * len(args.shapes)
+    if total > SEED_STRIDE:   # trajectory seeds would repeat across --seed values, and pass MAX_SEED
+        raise SystemExit(f"collect demo: --per-shape x shapes is {total} trajectories, more than one collection's "
+                         f"{SEED_STRIDE}")
+    dataset = DatasetFile(args.out, None, DEMO_FIELDS)
     first = args.first_trajectory
     done = {int(t) - first for t in dataset.done()}
-    jobs = [{"trajectory": first + t, "target": args.shapes[t % len(args.shapes)], "seed": int(args.seed) * 100003 + t,
+    jobs = [{"trajectory": first + t, "target": args.shapes[t % len(args.shapes)], "seed": args.seed * SEED_STRIDE + t,
              "max_grasps": args.max_grasps, "samples": args.samples, "stop": args.stop, "planner": args.planner,
              "options": options, "jitter": 0.0 if t < len(args.shapes) else args.jitter}
             for t in range(total) if t not in done]

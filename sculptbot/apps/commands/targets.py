@@ -31,7 +31,6 @@ from sculptbot.apps.arg_types import int_in
 from services.world.clay import FIDELITIES
 
 
-
 def register(sub) -> None:
     from services.planner.targets import NAMES, REACHABLE
     p = sub.add_parser("targets", help="build the target sets")
