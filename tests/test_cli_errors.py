@@ -3,6 +3,7 @@ failure, no traceback unless --log-level DEBUG; a query to a namespace where not
 from __future__ import annotations
 
 import dataclasses
+import signal
 import subprocess
 import time
 
@@ -41,6 +42,53 @@ def test_bad_sculpt_targets_are_one_line_errors(bad_targets, name, expect):
     assert "Traceback" not in r.stderr and expect in r.stderr
     assert len([line for line in r.stderr.splitlines() if line.startswith("sculptbot sculpt: error")]) == 1
 
+
+
+@pytest.mark.parametrize("command", ["sculpt", "demo"])
+def test_a_recording_that_cannot_be_written_is_refused_before_launching(tmp_path, command):
+    """Before: the cell's cold start (a minute or more), then 60 s waiting for a recorder that had failed at
+    once, then "services not up after 60 s: ['recorder']". Now one line, before anything is launched."""
+    full = tmp_path / "full.mcap"
+    full.write_bytes(b"x" * 10)
+    target = ["--target", "line"] if command == "sculpt" else []
+    for path, expect in [(tmp_path / "no" / "dir.mcap", "no such directory"), (full, "exists (10 bytes)"),
+                         (tmp_path, "is a directory")]:
+        t0 = time.monotonic()
+        r = run(command, *target, "--launch", "launch/sim.yaml", "--recording", str(path))
+        assert r.returncode == 2 and f"sculptbot {command}: error: --recording: " in r.stderr, r.stderr
+        assert expect in r.stderr and "launching" not in r.stdout and time.monotonic() - t0 < 60
+
+
+def test_waiting_for_a_service_ends_when_its_process_has_exited(router):
+    from sculptbot.apps.cell import Cell
+    exited = subprocess.Popen(["python3", "-c", "raise SystemExit(3)"])
+    exited.wait(30)
+    t0 = time.monotonic()
+    with Cell(router) as cell, pytest.raises(RuntimeError, match=r"the recorder this command started exited "
+                                                                 r"\(status 3\) before coming up"):
+        cell.wait_for(["recorder"], timeout=60, started={"recorder": exited})
+    assert time.monotonic() - t0 < 20
+
+
+def test_sigusr1_prints_every_threads_stack_and_the_command_goes_on(tmp_path):
+    """`kill -USR1 PID` on any sculptbot process: where each thread is (what a hang shows), without stopping it."""
+    from tests.conftest import free_port, stop, wait_port
+    port = free_port()
+    err = open(tmp_path / "stderr", "w+")
+    proc = subprocess.Popen(sculptbot_cmd("router", "--listen", f"tcp/127.0.0.1:{port}"), stdout=subprocess.DEVNULL,
+                            stderr=err, text=True)
+    try:
+        wait_port(port, 60)
+        proc.send_signal(signal.SIGUSR1)
+        deadline = time.monotonic() + 20
+        while "most recent call first" not in (tmp_path / "stderr").read_text() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        dump = (tmp_path / "stderr").read_text()
+        assert "most recent call first" in dump and "sculptbot/runtime/bus.py" in dump, dump
+        assert proc.poll() is None                  # still routing
+    finally:
+        stop(proc)
+        err.close()
 
 def test_unknown_service_kind_and_debug_traceback():
     r = run("run", "no-such-kind")

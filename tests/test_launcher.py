@@ -253,6 +253,36 @@ def test_children_die_with_a_killed_launcher(tmp_path):
         stop(up)
 
 
+
+@pytest.mark.parametrize("how", ["SIGTERM", "SIGKILL"])
+def test_a_stopped_sculpt_leaves_no_cell_running(tmp_path, how):
+    """`sculpt --launch` stopped while it waits for the cell it launched: SIGTERM (`timeout`, `kill`) runs its
+    cleanup as Ctrl-C does (exit 143, the cell stopped in order); SIGKILL leaves it no cleanup, and the cell
+    still goes (parent-death signal). Before, both left `up` and its services running with no parent."""
+    launch = tmp_path / "launch.yaml"
+    launch.write_text(f"robot: stopped{how}{os.getpid()}\nrouter: tcp/127.0.0.1:{free_port()}\n"
+                      "services: [{kind: adder}]\n")
+    sculpt = subprocess.Popen(sculptbot_cmd("sculpt", "--target", "line", "--launch", str(launch), "--no-check",
+                                            "--out", str(tmp_path)),
+                              cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        def launched():
+            return next((p for p in psutil.Process(sculpt.pid).children() if "up" in p.cmdline()), None)
+        up = wait_for(launched, 60, "the `up` that sculpt launched")
+        cell = wait_for(lambda: (lambda p: p if len(p) == 2 else None)(service_pids(up)), 60, "router and adder")
+        pids = [up.pid, *cell.values()]
+        sculpt.send_signal(getattr(signal, how))
+        rc = sculpt.wait(90)
+        alive = lambda: [p for p in pids if psutil.pid_exists(p)   # noqa: E731
+                         and psutil.Process(p).status() != psutil.STATUS_ZOMBIE]
+        wait_for(lambda: not alive(), 60, f"the cell of a sculpt stopped by {how} to exit")
+        if how == "SIGTERM":
+            assert rc == 143 and "sculptbot sculpt: terminated (SIGTERM)" in sculpt.stderr.read()
+        else:
+            assert rc == -signal.SIGKILL
+    finally:
+        stop(sculpt)
+
 # A ticker whose tick handler hangs while HANG exists (a handler stuck in a long call). Its zenoh threads keep
 # running, so its liveliness token stays while its heartbeats stop. (SIGSTOP is no model of a hang here: a
 # stopped process answers no liveliness query, so zenoh 1.10 reports its token as gone.)

@@ -82,7 +82,15 @@ def start_recorder(cfg, path, *extra) -> subprocess.Popen:
 
 def stop_recorder(proc: subprocess.Popen, sig=signal.SIGINT) -> str:
     proc.send_signal(sig)
-    out, _ = proc.communicate(timeout=30)
+    try:
+        out, _ = proc.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGUSR1)   # sculptbot/apps/cli.py: its threads' stacks go to stderr
+        time.sleep(2)
+        proc.kill()
+        proc.communicate()
+        raise AssertionError(f"the recorder did not stop within 30 s of {signal.Signals(sig).name}: its threads' "
+                             "stacks are in the captured stderr above") from None
     assert proc.returncode == 0
     return out
 

@@ -19,6 +19,7 @@ import time
 import numpy as np
 
 from sculptbot.runtime.bus import HEARTBEAT, Bus, BusConfig, QueryError
+from sculptbot.runtime.launch import DIE_WITH_PARENT
 from sculptbot.runtime.ports import Endpoint
 from sculptbot.interfaces import (CameraFrame, GraspRequest, GraspResult, GroundTruth, GroundTruthRequest, Heartbeat,
                                   PlannerChoice, PlanReply, PlanRequest, PointCloud, Tick, WorldReply, WorldReset)
@@ -68,10 +69,12 @@ class Cell:
                 self._clouds[r] = cloud
             self._cv.notify_all()
 
-    def wait_for(self, services: list[str], timeout: float = 120.0, notice=None, notice_after: float = 5.0) -> None:
+    def wait_for(self, services: list[str], timeout: float = 120.0, notice=None, notice_after: float = 5.0,
+                 started: dict[str, subprocess.Popen] | None = None) -> None:
         """Block until every named service holds a liveliness token; raise with the missing ones.
         notice(missing) is called once if they are not all up after notice_after seconds (what a person
-        waiting should know)."""
+        waiting should know). started: {service: the process this tool started for it}; one that has exited
+        ends the wait at once (its own error is already on stderr), rather than after the timeout."""
         start = time.monotonic()
         deadline = start + timeout
         missing = set(services)
@@ -79,6 +82,11 @@ class Cell:
             missing = set(services) - {s for s, _ in self.bus.live_services()}
             if not missing:
                 return
+            gone = {name: proc.poll() for name, proc in (started or {}).items() if name in missing}
+            gone = {name: rc for name, rc in gone.items() if rc is not None}
+            if gone:
+                raise RuntimeError(", ".join(f"the {name} this command started exited (status {rc}) before coming "
+                                             f"up: its error is above" for name, rc in sorted(gone.items())))
             if notice is not None and time.monotonic() - start > notice_after:
                 notice(sorted(missing))
                 notice = None
@@ -224,9 +232,15 @@ class Cell:
 
 
 def spawn_sculptbot(*args: str) -> subprocess.Popen:
-    """`sculptbot ARGS...` as a child in its own session: a Ctrl-C reaches the tool, which then stops its
-    children in order (recorder before the cell) with stop_process."""
-    return subprocess.Popen([sys.executable, "-m", "sculptbot", *args], start_new_session=True)
+    """`sculptbot ARGS...` as a child in its own session: a Ctrl-C (or SIGTERM, sculptbot/apps/cli.py) reaches
+    the tool, which then stops its children in order (recorder before the cell) with stop_process. Should the
+    tool die without that (SIGKILL, a crash), the child gets SIGTERM (Linux's parent-death signal), which
+    `up` and `record` take as a clean stop: a launched cell is never left running, burning CPU, with no one
+    to stop it. Linux sends that signal when the spawning *thread* ends, so only children of the main thread
+    get it: a recorder that `chaos`'s fault injector restarts must outlive the injector's thread."""
+    on_main = threading.current_thread() is threading.main_thread()
+    return subprocess.Popen([sys.executable, "-m", "sculptbot", *args], start_new_session=True,
+                            preexec_fn=DIE_WITH_PARENT if on_main else None)
 
 
 def stop_process(proc: subprocess.Popen, timeout: float = 30.0) -> None:

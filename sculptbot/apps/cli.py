@@ -3,10 +3,13 @@ command word and its module to COMMANDS to add a command."""
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import importlib
 import logging
 import os
+import signal
 import sys
+import threading
 
 # command -> the module that registers it. Only the module of the command being run is imported, so a
 # `sculptbot run adder` process does not pay for torch or open3d.
@@ -32,6 +35,16 @@ COMMANDS = {
     "chaos": "sculptbot.apps.commands.chaos",
     "certs": "sculptbot.apps.commands.certs",
 }
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (`timeout`, `kill`, a process manager), raised as a Ctrl-C is, so that a command's cleanup runs:
+    `sculpt --launch` stops its recorder (the file is finished) and the cell it launched. Commands that serve
+    (run, up, record, replay, custodian) install their own handler and stop in their own way."""
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated()
 
 
 def _bad_input_types() -> tuple[type, ...]:
@@ -99,6 +112,13 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     args = build_parser(_command_of(argv)).parse_args(argv)
     configure_logging(args.log_level, args.verbose or os.environ.get(VERBOSE_ENV) == "1")
+    on_main = threading.current_thread() is threading.main_thread()   # signal handlers live on it only
+    previous = signal.signal(signal.SIGTERM, _raise_terminated) if on_main else None
+    if on_main and hasattr(signal, "SIGUSR1"):   # `kill -USR1 PID`: every thread's stack on stderr (a hang's where)
+        try:
+            faulthandler.register(signal.SIGUSR1, all_threads=True, chain=False)
+        except (AttributeError, ValueError, OSError):   # stderr is no file (main() called in-process, captured)
+            pass
     try:
         return int(args.func(args) or 0)
     except SystemExit as exc:
@@ -106,9 +126,10 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(_usage_line(exc.code, args.command), file=sys.stderr)   # a command refused its arguments
         return 2
-    except KeyboardInterrupt:
-        print(f"sculptbot {args.command}: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        terminated = isinstance(exc, Terminated)
+        print(f"sculptbot {args.command}: {'terminated (SIGTERM)' if terminated else 'interrupted'}", file=sys.stderr)
+        return 128 + (signal.SIGTERM if terminated else signal.SIGINT)
     except Exception as exc:  # one line a person can act on; the traceback only when asked for
         if args.log_level.upper() == "DEBUG":
             raise
@@ -117,6 +138,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sculptbot {args.command}: {'error' if bad_input else 'failed'}: {text or type(exc).__name__} "
               f"({type(exc).__name__}; --log-level DEBUG shows the traceback)", file=sys.stderr)
         return 2 if bad_input else 1
+    finally:
+        if on_main:   # main() called in-process (tests) leaves no handler behind
+            signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
 
 
 if __name__ == "__main__":

@@ -206,7 +206,8 @@ def _with_log_level(cmd: list[str], level: str) -> list[str]:
 
 
 def _die_with_parent():
-    """Runs in the child between fork and exec: SIGTERM it if `up` dies, even by SIGKILL (no orphans)."""
+    """Runs in the child between fork and exec: SIGTERM it if its parent dies, even by SIGKILL (no orphans).
+    Linux sends it when the thread that forked exits: spawn from a thread that lives as long as the child."""
     _prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
@@ -214,6 +215,9 @@ try:
     _prctl = ctypes.CDLL(None, use_errno=True).prctl  # resolved here: nothing may be loaded after fork
 except (OSError, AttributeError):  # not Linux: no parent-death signal, shutdown still stops children
     _prctl = None
+
+# subprocess.Popen(..., preexec_fn=DIE_WITH_PARENT): the child gets SIGTERM when its parent dies (None off Linux).
+DIE_WITH_PARENT = _die_with_parent if _prctl else None
 
 
 class Output:
@@ -279,7 +283,7 @@ class Supervisor:
             # Own process group: a terminal's Ctrl-C reaches `up` only, which stops children in order.
             c.proc = subprocess.Popen(c.entry.cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                       stderr=subprocess.PIPE, env=env, process_group=0,
-                                      preexec_fn=_die_with_parent if _prctl else None)
+                                      preexec_fn=DIE_WITH_PARENT)
         except OSError as exc:
             self.say(f"cannot start {c.entry.name}: {exc}")
             c.proc = None

@@ -18,6 +18,7 @@ import numpy as np
 
 from sculptbot.runtime.bus import BusConfig
 from sculptbot.apps.cell import spawn_sculptbot, stop_process, waiting_notice
+from sculptbot.apps.commands.record import output_problem
 
 from sculptbot.apps import REPO_ROOT as ROOT  # noqa: E402
 DEMO_GRASP = [0.6, 0.0, 0.20, 30.0, 0.015]  # a full-depth squeeze across the middle, 30 degrees of yaw
@@ -97,6 +98,9 @@ def cmd_demo(args) -> int:
     os.makedirs(os.path.join(ROOT, "recordings"), exist_ok=True)
     recording = args.recording or os.path.join(ROOT, "recordings", f"demo-{time.strftime('%Y%m%d-%H%M%S')}.mcap")
     png = os.path.join(args.out, "before_after.png")
+    problem = output_problem(recording)
+    if problem:
+        raise ValueError(f"--recording: {problem}: give another path")
     cfg = BusConfig(robot=robot)
 
     print(f"demo: launching {args.launch} (robot {robot!r})", flush=True)
@@ -107,7 +111,7 @@ def cmd_demo(args) -> int:
             cell.wait_for(["world", "arm", "fusion", *cell.cameras], timeout=600,
                           notice=waiting_notice("demo", robot, launched=True))
             recorder = spawn_sculptbot("--log-level", "WARNING", "record", "--viewable", "-o", recording, *cfg.to_args())
-            cell.wait_for(["recorder"], timeout=60)
+            cell.wait_for(["recorder"], timeout=60, started={"recorder": recorder})
             time.sleep(1.0)  # the recorder's subscription reaches every publisher
             t0 = time.monotonic()
             cell.reset()

@@ -33,6 +33,21 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_record)
 
 
+def output_problem(path: str, overwrite: bool = False) -> str | None:
+    """Why a recorder could not write `path`, or None. Tools that start a recorder (sculpt, demo) ask before
+    they launch a cell, so a bad --recording is refused in a second, not after the cell's cold start."""
+    folder = os.path.dirname(os.path.abspath(path))
+    if os.path.isdir(path):
+        return f"{path} is a directory"
+    if os.path.isfile(path) and os.path.getsize(path) and not overwrite:
+        return f"{path} exists ({os.path.getsize(path)} bytes)"
+    if not os.path.isdir(folder):
+        return f"{folder}: no such directory"
+    if not os.access(folder, os.W_OK) or (os.path.exists(path) and not os.access(path, os.W_OK)):
+        return f"{path}: not writable"
+    return None
+
+
 def cmd_record(args) -> int:
     if not 0 < args.flush_interval <= MAX_FLUSH_INTERVAL_S:
         raise SystemExit(f"--flush-interval must be in (0, {MAX_FLUSH_INTERVAL_S}]")

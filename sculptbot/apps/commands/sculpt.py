@@ -22,6 +22,7 @@ import numpy as np
 
 from sculptbot.runtime.bus import add_bus_args, config_from_args
 from sculptbot.apps.cell import spawn_sculptbot, stop_process, waiting_notice
+from sculptbot.apps.commands.record import output_problem
 from sculptbot.apps.arg_types import grasp_budget, planning_seed
 from sculptbot.apps.episode import add_episode_args, check_episode_args
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
@@ -136,6 +137,12 @@ def cmd_sculpt(args) -> int:
     name = (os.path.splitext(os.path.basename(args.target))[0] if os.path.exists(args.target)
             else args.target.replace("/", "_"))
     cfg = config_from_args(args)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    recording = args.recording or os.path.join(ROOT, "recordings", f"sculpt-{name}-{stamp}.mcap")
+    os.makedirs(os.path.join(ROOT, "recordings"), exist_ok=True)
+    problem = output_problem(recording)
+    if problem:
+        raise ValueError(f"--recording: {problem}: give another path")
     up = None
     if args.launch:
         from sculptbot.runtime.launch import bus_config, load_launch
@@ -143,9 +150,6 @@ def cmd_sculpt(args) -> int:
         print(f"sculpt: launching {args.launch} (robot {cfg.robot!r})", flush=True)
         up = spawn_sculptbot("up", "--quiet", args.launch)
     os.makedirs(args.out, exist_ok=True)
-    os.makedirs(os.path.join(ROOT, "recordings"), exist_ok=True)
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    recording = args.recording or os.path.join(ROOT, "recordings", f"sculpt-{name}-{stamp}.mcap")
     png = os.path.join(args.out, f"sculpt-{name}.png")
     log_path = os.path.join(args.out, f"sculpt-{name}.json")
     recorder = None
@@ -154,7 +158,7 @@ def cmd_sculpt(args) -> int:
             cell.wait_for(SERVICES if args.launch else ["fusion", "planner", "model", "arm"], timeout=900,
                           notice=waiting_notice("sculpt", cfg.robot, launched=bool(args.launch)))
             recorder = spawn_sculptbot("--log-level", "WARNING", "record", "--viewable", "-o", recording, *cfg.to_args())
-            cell.wait_for(["recorder"], timeout=60)
+            cell.wait_for(["recorder"], timeout=60, started={"recorder": recorder})
             time.sleep(1.0)
             cell.points = args.points
             if args.planner:
