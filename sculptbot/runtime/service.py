@@ -18,7 +18,6 @@ import dataclasses
 import logging
 import os
 import queue
-import signal
 import socket
 import threading
 import time
@@ -34,6 +33,7 @@ from sculptbot.runtime.bus import HEARTBEAT, INFO, RETAINED, Bus, BusConfig, Que
 from sculptbot.runtime.messages import Header, MessageError, decode, encode
 from sculptbot.runtime.ports import Endpoint, Topic
 from sculptbot.runtime.schemas import ErrorReply, Heartbeat, RetainedRequest, ServiceInfo
+from sculptbot.runtime.signals import on_stop_signal
 
 RESTORE_TIMEOUT_S = 1.5  # how long a starting service waits for the custodian (none: a fresh start)
 
@@ -454,8 +454,7 @@ def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading
     log = service.log
 
     if install_signals and threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: (stop.set(), events.put(("wake",))))
+        on_stop_signal(lambda: (stop.set(), events.put(("wake",))))   # no lock taken in the handler
 
     pubs = {name: bus.publisher(out.topic, out.type, retained=out.retained) for name, out in service.outputs.items()}
     runner = Runner(service, lambda name, msg: pubs[name].put(msg),

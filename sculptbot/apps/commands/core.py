@@ -1,7 +1,6 @@
 """`sculptbot run KIND` (one service in this process) and `sculptbot router`."""
 from __future__ import annotations
 
-import signal
 import threading
 
 import yaml
@@ -9,6 +8,7 @@ import yaml
 from sculptbot.apps.arg_types import json_object
 from sculptbot.runtime.bus import (DEFAULT_ROUTER, BusConfig, add_bus_args, config_from_args, endpoint, existing_file,
                                    key_name, open_session)
+from sculptbot.runtime.signals import on_stop_signal
 
 
 def register(sub) -> None:
@@ -59,8 +59,7 @@ def cmd_router(args) -> int:
                     config_file=args.zenoh_config, shared_memory=False if args.no_shm else None)
     session = open_session(cfg)
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    on_stop_signal(stop.set)
     print(f"zenoh router {session.zid()} listening on {', '.join(cfg.listen)}", flush=True)
     stop.wait()
     session.close()

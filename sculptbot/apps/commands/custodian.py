@@ -1,13 +1,13 @@
 """`sculptbot custodian`: the command line of sculptbot/runtime/custodian.py."""
 from __future__ import annotations
 
-import signal
 import threading
 import time
 
 from sculptbot.runtime.bus import Bus, HEARTBEAT, RETAINED, add_bus_args, config_from_args
 from sculptbot.runtime.custodian import Custodian, HEARTBEAT_PERIOD_S, log
 from sculptbot.runtime.schemas import Heartbeat
+from sculptbot.runtime.signals import on_stop_signal
 
 
 def register(sub) -> None:
@@ -19,8 +19,7 @@ def register(sub) -> None:
 
 def cmd_custodian(args) -> int:
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    on_stop_signal(stop.set)
     bus = Bus(config_from_args(args))
     custodian = Custodian(bus)
     log.info("custodian serving %s/** on robot %s", RETAINED, bus.cfg.robot)

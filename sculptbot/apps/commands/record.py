@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import os
-import signal
 import sys
 import threading
 import time
@@ -11,6 +10,7 @@ from sculptbot.apps.arg_types import int_in, positive_seconds
 from sculptbot.runtime.bus import Bus, HEARTBEAT, add_bus_args, config_from_args, key_expression
 from sculptbot.runtime.recorder import MAX_FLUSH_INTERVAL_S, Recorder, log
 from sculptbot.runtime.schemas import Heartbeat
+from sculptbot.runtime.signals import on_stop_signal
 
 
 def register(sub) -> None:
@@ -56,8 +56,7 @@ def cmd_record(args) -> int:
                          "--overwrite to replace it")
 
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    on_stop_signal(stop.set)
     try:
         open(args.output, "ab").close()
     except OSError as exc:

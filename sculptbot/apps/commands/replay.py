@@ -1,7 +1,6 @@
 """`sculptbot replay`: the command line of sculptbot/runtime/replay.py."""
 from __future__ import annotations
 
-import signal
 import sys
 import threading
 import time
@@ -10,6 +9,7 @@ from sculptbot.runtime.bus import Bus, add_bus_args, config_from_args
 from sculptbot.runtime.recordings import require_file
 from sculptbot.runtime.replay import PlayOptions, play
 from sculptbot.runtime.replay_check import CheckResult, InstanceCheck, check
+from sculptbot.runtime.signals import on_stop_signal
 
 
 CHECK_HELP = ("re-execute these services from the recording, with no bus and the recorded clock: each instance is "
@@ -50,8 +50,7 @@ def cmd_replay(args) -> int:
         return result.rc
     options = PlayOptions(args.rate, args.topics, args.start_offset, args.loop, args.include_runtime)
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    on_stop_signal(stop.set)
     bus = Bus(config_from_args(args))
     try:
         if args.delay > 0:

@@ -2,10 +2,10 @@
 from __future__ import annotations
 
 import shlex
-import signal
 import sys
 
 from sculptbot.runtime.launch import LaunchError, Supervisor, check_services, load_launch, plan
+from sculptbot.runtime.signals import on_stop_signal
 
 
 def register(sub) -> None:
@@ -43,6 +43,5 @@ def cmd_up(args) -> int:
             print(shlex.join(e.cmd))
         return 0
     sup = Supervisor(entries, stop_timeout=args.stop_timeout, quiet=args.quiet)
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: sup.stop())
+    on_stop_signal(sup.stop)
     return sup.run()
