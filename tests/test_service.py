@@ -16,7 +16,7 @@ from sculptbot.runtime.example_services import Adder, Doubler, Ticker
 from sculptbot.runtime.messages import encode
 from sculptbot.interfaces import ErrorReply, Heartbeat, Numbers, Tick, Total
 from sculptbot.runtime.service import Endpoint, Harness, Input, Pending, Queryable, Refused, Service, run_live
-from tests.conftest import start, stop
+from tests.conftest import sculptbot_cmd, start, stop
 
 
 def test_harness_feeds_messages_and_collects_outputs():
@@ -163,6 +163,42 @@ def test_sigterm_stops_a_service_process_cleanly(router):
     finally:
         stop(proc)
         bus.close()
+
+
+def test_a_second_service_on_the_same_ports_is_refused_and_the_first_keeps_serving(router):
+    """A twin (a second `up` of the same launch file, a service started by hand beside its launched one)
+    would get half of the first's queries: it is refused before it declares anything, naming the owner."""
+    first = start(router, "run", "adder", stderr=subprocess.PIPE, text=True)
+    bus = Bus(router)
+    try:
+        deadline = time.monotonic() + 40
+        while time.monotonic() < deadline and not bus.live_services():
+            time.sleep(0.2)
+        twin = subprocess.run(sculptbot_cmd("run", "adder", "--name", "adder2", *router.to_args()),
+                              capture_output=True, text=True, timeout=60)
+        assert twin.returncode == 1
+        assert f"'adder' (instance {bus.live_services()[0][1]}, pid {first.pid}" in twin.stderr
+        assert "already serves demo/sum" in twin.stderr and "another --robot" in twin.stderr
+        assert [s for s, _ in bus.live_services()] == ["adder"]
+        assert bus.query("demo/sum", Numbers(values=np.arange(3.0)), Total).total == 3.0
+    finally:
+        stop(first)
+        bus.close()
+
+
+def test_port_conflicts_are_queryables_and_outputs_never_inputs():
+    from sculptbot.runtime.port_conflicts import conflicts
+    from sculptbot.runtime.schemas import ServiceInfo
+    cam = ServiceInfo(service="cam0", kind="camera", instance="i1", config={}, inputs={"trigger": "camera/trigger"},
+                      outputs={"frames": "camera/cam0/frames"}, queryables={}, pid=7, host="lab-pc")
+    model = ServiceInfo(service="model", kind="model", instance="i2", config={}, inputs={},
+                        outputs={}, queryables={"score": "model/score"}, pid=8, host="")
+    assert conflicts("viewer", [], [], [cam, model]) == []                       # inputs only: any number
+    assert conflicts("cam1", [], ["camera/cam1/frames"], [cam, model]) == []
+    assert conflicts("spare", [], ["camera/cam0/frames"], [cam]) == [
+        "'cam0' (instance i1, pid 7 on lab-pc) already publishes camera/cam0/frames"]
+    assert conflicts("model", ["model/score", "model/predict"], [], [model]) == [
+        "'model' (instance i2, pid 8 on an unnamed host) already serves model/score"]
 
 
 def test_typed_ports_carry_their_types():

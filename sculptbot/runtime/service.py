@@ -31,6 +31,7 @@ import zenoh
 from sculptbot.runtime import config_types
 from sculptbot.runtime.bus import HEARTBEAT, INFO, RETAINED, Bus, BusConfig, QueryError, encoding_of
 from sculptbot.runtime.messages import Header, MessageError, decode, encode
+from sculptbot.runtime.port_conflicts import conflicts, live_infos
 from sculptbot.runtime.ports import Endpoint, Topic
 from sculptbot.runtime.schemas import ErrorReply, Heartbeat, RetainedRequest, ServiceInfo
 from sculptbot.runtime.signals import on_stop_signal
@@ -452,6 +453,14 @@ def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading
     events: queue.SimpleQueue = queue.SimpleQueue()
     stop = stop or threading.Event()
     log = service.log
+    taken = conflicts(service.name, [q.topic for q in service.queryables.values()],
+                      [o.topic for o in service.outputs.values()], live_infos(bus))
+    if taken:   # before any declaration: a refused twin never answers a query or publishes
+        log.error("%s refused to start on robot namespace %r: %s. Two would split those queries or interleave "
+                  "those messages; stop the other, or start this one with another --robot",
+                  service.name, bus.cfg.robot, "; ".join(taken))
+        bus.close()
+        return 1
 
     if install_signals and threading.current_thread() is threading.main_thread():
         on_stop_signal(lambda: (stop.set(), events.put(("wake",))))   # no lock taken in the handler

@@ -1,0 +1,62 @@
+"""One owner per port on a robot namespace: a service that would share a queryable or an output with a live
+service is refused at start.
+
+Zenoh answers a query from one of the queryables that match it, and lets any number of processes publish on
+one key. So a second `sculptbot up` of the same launch file (its router fails on the taken port, its
+services join the first router), or a service started by hand on another machine beside its launched twin,
+would split `model/score` between two models, interleave two `cam0`s' frames in fusion, or drive one robot
+from two arm services, all without an error. A starting service therefore asks every live service for its
+ServiceInfo (each answers for itself from its own process, so a dead one whose liveliness token lingers
+cannot) and refuses to start beside one that serves one of its queryables or publishes one of its outputs.
+Inputs are never exclusive: any number of viewers may subscribe. tests/test_service.py checks both paths.
+"""
+from __future__ import annotations
+
+import time
+from typing import Iterable
+
+import zenoh
+
+from sculptbot.runtime.bus import INFO, Bus
+from sculptbot.runtime.messages import MessageError, decode
+from sculptbot.runtime.schemas import ServiceInfo
+
+ASK_FOR_S = 2.0   # how long a starting service waits for the live services' infos
+
+
+def conflicts(name: str, queryables: Iterable[str], outputs: Iterable[str], others: Iterable[ServiceInfo]) -> list[str]:
+    """What a service `name` with these queryable and output topics would share with `others`, one line each."""
+    queryables, outputs = set(queryables), set(outputs)
+    found = []
+    for info in others:
+        where = f"{info.service!r} (instance {info.instance}, pid {info.pid} on {info.host or 'an unnamed host'})"
+        for topic in sorted(queryables & set((info.queryables or {}).values())):
+            found.append(f"{where} already serves {topic}")
+        for topic in sorted(outputs & set((info.outputs or {}).values())):
+            found.append(f"{where} already publishes {topic}")
+    return found
+
+
+def live_infos(bus: Bus, timeout: float = ASK_FOR_S) -> list[ServiceInfo]:
+    """The ServiceInfo of each live service on this robot namespace, as each answers for itself.
+
+    The liveliness tokens say who to expect; the get is repeated until each has answered or `timeout` has
+    passed (a session just opened may not know every route yet). A token whose owner never answers is a
+    process that has died and whose token the router has not yet dropped: it is left out."""
+    expected = {instance for _, instance in bus.live_services(timeout=min(1.0, timeout))}
+    infos: dict[str, ServiceInfo] = {}
+    deadline = time.monotonic() + timeout
+    while True:
+        for reply in bus.session.get(bus.key(f"{INFO}/*/*"), target=zenoh.QueryTarget.ALL,
+                                     consolidation=zenoh.ConsolidationMode.NONE,
+                                     timeout=max(0.05, min(0.5, deadline - time.monotonic()))):
+            if reply.ok is None:
+                continue
+            try:
+                info = decode(reply.ok.payload.to_bytes(), expect=ServiceInfo)
+            except MessageError:
+                continue
+            infos[info.instance] = info
+        if expected <= set(infos) or time.monotonic() >= deadline:
+            return list(infos.values())
+        time.sleep(0.1)
