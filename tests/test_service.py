@@ -1,6 +1,7 @@
 """Service base: logic tested with no bus (Harness), then the same services live over Zenoh."""
 from __future__ import annotations
 
+import dataclasses
 import signal
 import subprocess
 import threading
@@ -15,7 +16,9 @@ from sculptbot.runtime.bus import Bus, QueryError
 from sculptbot.runtime.example_services import Adder, Doubler, Ticker
 from sculptbot.runtime.messages import encode
 from sculptbot.interfaces import ErrorReply, Heartbeat, Numbers, Tick, Total
-from sculptbot.runtime.service import Endpoint, Harness, Input, Pending, Queryable, Refused, Service, run_live
+from sculptbot.runtime.ports import Topic
+from sculptbot.runtime.service import (Endpoint, Harness, Input, Output, Pending, Queryable, Refused, Service,
+                                        run_live)
 from tests.conftest import sculptbot_cmd, start, stop
 
 
@@ -61,6 +64,76 @@ def test_undeclared_output_is_an_error():
     h = Harness(Sneaky())
     h.send("ticks", Tick(count=1, value=1.0))
     assert "no declared output" in h.runner.last_error
+
+
+class Overflowing(Adder):
+    """Adds, except that three numbers give a count msgpack cannot carry (2**70), and its health details
+    cannot be encoded either: a handler's bad result must fail that one reply, not the service."""
+
+    def add(self, ctx, request):
+        total = super().add(ctx, request)
+        return dataclasses.replace(total, count=2 ** 70) if request.values.size == 3 else total
+
+    def health(self):
+        return "running", {"big": 2 ** 70}
+
+
+def test_a_reply_that_cannot_be_encoded_fails_that_query_and_the_service_goes_on():
+    h = Harness(Overflowing())
+    err = h.query("sum", Numbers(values=np.ones(3)))
+    assert isinstance(err, ErrorReply) and err.kind == "failed" and "Total could not be encoded" in err.error
+    assert h.runner.errors == 1
+    assert h.query("sum", Numbers(values=np.ones(2))).total == 2.0
+
+
+def test_a_live_service_survives_an_unencodable_reply_and_heartbeat(router):
+    """Live, the reply is encoded by the loop itself: before, its OverflowError ended run_live (and the
+    heartbeat's, every beat)."""
+    stop_evt = threading.Event()
+    thread = threading.Thread(target=run_live, args=(Overflowing(), router, stop_evt, False))
+    thread.start()
+    bus = Bus(router)
+    beats = []
+    bus.subscribe("_heartbeat/**", beats.append, Heartbeat)
+    try:
+        assert bus.query("demo/sum", Numbers(values=np.ones(2)), Total, timeout=30).total == 2.0
+        with pytest.raises(QueryError, match="could not be encoded") as failed:
+            bus.query("demo/sum", Numbers(values=np.ones(3)), Total)
+        assert failed.value.kind == "failed"
+        assert bus.query("demo/sum", Numbers(values=np.ones(4)), Total).total == 4.0
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and not beats:
+            time.sleep(0.1)
+        assert beats and "could not be encoded" in beats[-1].details["heartbeat"] and thread.is_alive()
+    finally:
+        stop_evt.set()
+        thread.join(10)
+        bus.close()
+    assert not thread.is_alive()
+
+
+class Remembering(Adder):
+    """Keeps its running total on a retained output; a kept state it cannot adopt raises in restore."""
+    def __init__(self, config=None, name=None):
+        super().__init__(config, name)
+        self.outputs = {"state": Output(Topic("demo/adder/state", Total, retained=True))}
+
+    def restore(self, ctx, output, state):
+        if state is not None and state.count < 0:
+            raise ValueError(f"count {state.count} is negative")
+        self.kept = state
+        ctx.publish("state", state or Total(total=0.0, count=0))
+
+
+def test_a_kept_state_that_cannot_be_restored_is_reported_and_the_service_starts_fresh():
+    """Before, restore's exception stopped the start, and the custodian handed the same state to every
+    restart: the service never came back."""
+    h = Harness(Remembering(), {"_retained/demo/adder/state": lambda r: Total(total=5.0, count=-1)})
+    assert h.service.kept is None and h.outputs[-1][1].count == 0
+    assert h.runner.errors == 1 and "could not be restored (ValueError: count -1 is negative)" in h.runner.last_error
+    assert h.query("sum", Numbers(values=np.ones(2))).total == 2.0
+    good = Harness(Remembering(), {"_retained/demo/adder/state": lambda r: Total(total=5.0, count=2)})
+    assert good.service.kept.total == 5.0 and good.runner.errors == 0
 
 
 class Slow(Service):

@@ -21,7 +21,8 @@ from sculptbot.runtime.bus import INFO, Bus
 from sculptbot.runtime.messages import MessageError, decode
 from sculptbot.runtime.schemas import ServiceInfo
 
-ASK_FOR_S = 2.0   # how long a starting service waits for the live services' infos
+ASK_FOR_S = 2.0   # how long a starting service waits for the live services' infos, at most
+LISTEN_S = 0.6    # and at least: a session just opened may answer empty at first (measured: up to 20 ms idle)
 
 
 def conflicts(name: str, queryables: Iterable[str], outputs: Iterable[str], others: Iterable[ServiceInfo]) -> list[str]:
@@ -37,19 +38,19 @@ def conflicts(name: str, queryables: Iterable[str], outputs: Iterable[str], othe
     return found
 
 
-def live_infos(bus: Bus, timeout: float = ASK_FOR_S) -> list[ServiceInfo]:
+def live_infos(bus: Bus, timeout: float = ASK_FOR_S, listen: float = LISTEN_S) -> list[ServiceInfo]:
     """The ServiceInfo of each live service on this robot namespace, as each answers for itself.
 
-    The liveliness tokens say who to expect; the get is repeated until each has answered or `timeout` has
-    passed (a session just opened may not know every route yet). A token whose owner never answers is a
-    process that has died and whose token the router has not yet dropped: it is left out."""
-    expected = {instance for _, instance in bus.live_services(timeout=min(1.0, timeout))}
+    A session just opened may know neither every liveliness token nor every route yet, and then answers
+    empty at once (zenoh 1.10.2, about one get in three in a probe): so the get is repeated for at least
+    `listen` seconds, and on until each live token's owner has answered or `timeout` has passed. A token
+    whose owner never answers is a process that has died and whose token the router has not yet dropped:
+    it is left out."""
     infos: dict[str, ServiceInfo] = {}
-    deadline = time.monotonic() + timeout
+    start = time.monotonic()
     while True:
         for reply in bus.session.get(bus.key(f"{INFO}/*/*"), target=zenoh.QueryTarget.ALL,
-                                     consolidation=zenoh.ConsolidationMode.NONE,
-                                     timeout=max(0.05, min(0.5, deadline - time.monotonic()))):
+                                     consolidation=zenoh.ConsolidationMode.NONE, timeout=0.5):
             if reply.ok is None:
                 continue
             try:
@@ -57,6 +58,8 @@ def live_infos(bus: Bus, timeout: float = ASK_FOR_S) -> list[ServiceInfo]:
             except MessageError:
                 continue
             infos[info.instance] = info
-        if expected <= set(infos) or time.monotonic() >= deadline:
+        waited = time.monotonic() - start
+        expected = {instance for _, instance in bus.live_services(timeout=0.2)}
+        if waited >= timeout or (waited >= listen and expected <= set(infos)):
             return list(infos.values())
         time.sleep(0.1)

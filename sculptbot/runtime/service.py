@@ -289,10 +289,16 @@ class Runner:
         for name, out in self.service.outputs.items():
             if not out.retained:
                 continue
-            if name in kept:
-                self.service.log.warning("restoring %s from the previous instance (kept by the custodian)",
-                                         out.topic)
-            self.service.restore(self.ctx, name, kept.get(name))
+            if name not in kept:
+                self.service.restore(self.ctx, name, None)
+                continue
+            self.service.log.warning("restoring %s from the previous instance (kept by the custodian)", out.topic)
+            try:
+                self.service.restore(self.ctx, name, kept[name])
+            except Exception as exc:   # a kept state this instance cannot adopt must not stop every restart
+                self._fail(f"the kept {out.topic} could not be restored ({type(exc).__name__}: {exc}); "
+                           f"starting without it\n{traceback.format_exc()}")
+                self.service.restore(self.ctx, name, None)
 
     def message(self, name: str, payload: bytes) -> None:
         spec = self.service.inputs[name]
@@ -348,6 +354,13 @@ class Runner:
             self._fail(f"query {name!r} failed: {type(exc).__name__}: {exc}\n{traceback.format_exc()}")
             reply = ErrorReply(error=f"{type(exc).__name__}: {exc}", kind="failed")
         return self.ctx.causes.stamp(reply)
+
+    def unsendable(self, name: str, reply, exc: Exception) -> ErrorReply:
+        """The error reply for a reply that cannot be encoded (an int beyond 64 bits, an array of str): counted,
+        so that one query fails and the service goes on."""
+        text = f"query {name!r}: its {type(reply).__name__} could not be encoded: {type(exc).__name__}: {exc}"
+        self._fail(text)
+        return ErrorReply(error=text, kind="failed").with_header(Header(cause=reply.header.cause))
 
     def tick(self, now_ns: int) -> None:
         self.ctx.now_ns = now_ns
@@ -435,7 +448,11 @@ class Harness:
             if not wait:
                 return reply
             reply = self.runner.resolve(name, reply)
-        return decode(encode(reply))
+        try:
+            data = encode(reply)
+        except Exception as exc:
+            data = encode(self.runner.unsendable(name, reply, exc))
+        return decode(data)
 
     def tick(self, at_ns: int | None = None) -> list:
         before = len(self.outputs)
@@ -495,13 +512,22 @@ def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading
     state = "starting"
 
     def heartbeat(state_now: str):
-        health_state, details = service.health()
+        try:
+            health_state, details = service.health()
+        except Exception as exc:
+            health_state, details = "degraded", {"health": f"health() failed: {type(exc).__name__}: {exc}"}
         if state_now == "running":
             state_now = health_state
-        hb_pub.put(Heartbeat(service=service.name, instance=bus.instance, kind=service.kind, state=state_now,
-                             last_error=runner.last_error[:500], uptime_s=time.monotonic() - t0,
-                             handled=runner.handled, errors=runner.errors,
-                             period_s=service.heartbeat_period_s, details=details))
+
+        def beat(details: dict) -> None:
+            hb_pub.put(Heartbeat(service=service.name, instance=bus.instance, kind=service.kind, state=state_now,
+                                 last_error=runner.last_error[:500], uptime_s=time.monotonic() - t0,
+                                 handled=runner.handled, errors=runner.errors,
+                                 period_s=service.heartbeat_period_s, details=details))
+        try:
+            beat(details)
+        except Exception as exc:   # details that cannot be encoded: say so, and keep beating (and serving)
+            beat({"heartbeat": f"details could not be encoded: {type(exc).__name__}: {exc}"[:500]})
 
     heartbeat(state)
     try:
@@ -541,7 +567,11 @@ def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading
                 elif isinstance(reply, ErrorReply):
                     q.reply_error(reply.error, reply.kind, cause=reply.header.cause)
                 else:
-                    q.reply(reply)
+                    try:
+                        q.reply(reply)
+                    except Exception as exc:   # that query fails, not the service (the Harness does the same)
+                        err = runner.unsendable(name, reply, exc)
+                        q.reply_error(err.error, err.kind, cause=err.header.cause)
     finally:
         heartbeat("stopping")
         try:
