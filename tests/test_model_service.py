@@ -284,10 +284,17 @@ def test_bad_input_gets_error_replies(harness, clouds):
         "too many": PredictRequest(state=state, actions=np.repeat(ok, 513, 0)),
         "NaN target": ScoreRequest(state=state, target=np.full((4, 3), np.nan, np.float32), actions=ok),
         "bad resolution": ScoreRequest(state=state, target=target, actions=ok, points=300),
+        "state in millimetres": ScoreRequest(state=state * 1000, target=target * 1000, actions=ok),
+        "target far out": ScoreRequest(state=state, target=target + np.float32(1e30), actions=ok),
+        "state of one point, repeated": PredictRequest(state=np.repeat(state[:1], 2048, 0), actions=ok),
+        "views beyond a turn": ScoreRequest(state=state, target=target, actions=ok, views=np.array([1e300])),
     }
+    said = {"state in millimetres": "outside the cell", "target far out": "is it in metres",
+            "state of one point, repeated": "not a clay cloud", "views beyond a turn": "-360..360"}
     for what, req in bad.items():
         rep = harness.query("predict" if isinstance(req, PredictRequest) else "score", req)
         assert isinstance(rep, ErrorReply) and rep.kind == "bad_request", what
+        assert said.get(what, "") in rep.error, (what, rep.error)
     for name, raw in (("predict", _raw_with_empty_actions(state)), ("score", _raw_with_empty_actions(state, target))):
         rep = harness.query_raw(name, raw)
         assert isinstance(rep, ErrorReply) and "empty" in rep.error

@@ -457,6 +457,53 @@ def test_bad_requests_are_refused():
         PlannerService(PlannerService.Config(planner="nope"))
 
 
+def test_a_plan_is_refused_for_a_bad_resolution_or_a_cloud_outside_the_cell():
+    h, model = harness()
+    state = cylinder()
+    for req, said in ((PlanRequest(state=state, target=pinched(state), points=600), "points must be one of"),
+                      (PlanRequest(state=state * 1000, target=pinched(state) * 1000), "outside the cell"),
+                      (PlanRequest(state=np.zeros((2048, 3), np.float32), target=state), "not a clay cloud")):
+        reply = h.query("plan", req)
+        assert isinstance(reply, ErrorReply) and reply.kind == "bad_request" and said in reply.error, reply
+    assert not model.calls   # refused before the model was asked
+
+
+@pytest.mark.parametrize("cds, said", [(lambda n: np.ones(1), "returned 1 CDs for 35 actions"),
+                                       (lambda n: np.ones(n + 10), "returned 45 CDs for 35 actions"),
+                                       (lambda n: np.zeros(0), "returned 0 CDs"),
+                                       (lambda n: np.full(n, np.nan), "35 of them NaN")])
+def test_a_scorer_reply_that_does_not_fit_the_candidates_fails_the_plan(cds, said):
+    """Before: one CD for 35 actions picked candidate 0; 45 raised IndexError; NaN CDs stopped quietly."""
+    def scorer(req):
+        return ScoreReply(cd=cds(len(req.actions)), best=0, best_cd=0.0, current_cd=1.0)
+    h = Harness(PlannerService(PlannerService.Config(planner="geometric")), {"model/score": scorer})
+    state = cylinder()
+    reply = h.query("plan", PlanRequest(state=state, target=pinched(state)))
+    assert isinstance(reply, ErrorReply) and reply.kind == "failed" and said in reply.error, reply
+
+
+def test_a_choice_with_an_oracle_keep_the_world_cannot_simulate_is_refused_and_the_old_kept():
+    """keep 1e30 used to be adopted (then no reply or heartbeat could be encoded, and the live planner
+    died); keep 1000 failed every plan at world/score's 64 per query."""
+    h, _ = harness()
+    for options, said in (({"keep": "1e30"}, "within +-2147483647"), ({"keep": 1000}, "keep must be in 0..64"),
+                          ({"keep": -1}, "keep must be in 0..64"), ({"keep": 0}, "keep 0 simulates the whole pool"),
+                          ({"samples": 10**12}, "within +-2147483647")):
+        h.send("use", PlannerChoice(planner="oracle", options=options))
+        details = h.service.health()[1]
+        assert details["planner"] == "geometric" and said in details["rejected"], (options, details)
+    h.send("use", PlannerChoice(planner="oracle", options={"keep": 0, "samples": 20, "geometric": 10}))
+    assert h.service.health()[1]["planner"] == "oracle"
+
+
+def test_the_codes_sampler_stays_linear_in_memory_on_big_clusters():
+    """One cluster of 100,000 points each side: the all-pairs block was (100000, 100000, 3), 224 GB."""
+    rng = np.random.default_rng(0)
+    state = np.concatenate([cylinder(2048, seed) for seed in range(49)])[:100_000]
+    actions = samplers.geometric_code(state, pinched(state), rng, 35, clusters=1)
+    assert actions.shape == (35, 5) and np.isfinite(actions).all()
+
+
 def test_cli_swaps_the_planner_of_a_live_service(router):
     """`sculptbot planner use random --set samples=40` over the bus; the heartbeat confirms it."""
     from sculptbot.apps.cli import main

@@ -12,6 +12,8 @@ from sculptbot.runtime.messages import Message, array_field, bounded, message
 
 __all__ = ["PredictRequest", "PredictReply", "ScoreRequest", "ScoreReply"]
 
+SCORE_RESOLUTIONS = (512, 1024, 2048)   # the CD resolutions (points) the model scores at: ScoreRequest.points
+
 
 @message("sculptbot.PredictRequest", 1)
 class PredictRequest(Message):

@@ -33,8 +33,10 @@ from sculptbot.runtime.service import Queryable, Refused, Service
 from sculptbot.interfaces.topics import MODEL_PREDICT, MODEL_SCORE
 from sculptbot.interfaces.action import turn_actions, turn_points
 from sculptbot.interfaces.cloud import checked_cloud
+from sculptbot.interfaces.model import SCORE_RESOLUTIONS
 
 SCORE_POINTS = {512: 4, 1024: 2, 2048: 1}   # CD resolution -> stride over each patch's 32 decoded points
+assert tuple(sorted(SCORE_POINTS)) == SCORE_RESOLUTIONS   # what clients are told (sculptbot/interfaces/model.py)
 NOOP_POOL, NOOP_POOL_SEED, MAX_NOOP_PROBES = 2000, 20261217, 512   # the no-contact probes of ScoreRequest
 
 
@@ -244,8 +246,8 @@ def _views(views) -> list[float]:
     if views is None:
         return [0.0]
     v = np.asarray(views, np.float64).reshape(-1)
-    if len(v) == 0 or not np.isfinite(v).all():
-        raise Refused(f"views must be 1-16 finite yaw angles in degrees, got {v.tolist()}")
+    if len(v) == 0 or not np.isfinite(v).all() or np.abs(v).max() > 360:
+        raise Refused(f"views must be 1-16 yaw angles in -360..360 degrees, got {v.tolist()}")
     return [float(x) for x in v]
 
 

@@ -31,6 +31,7 @@ from sculptbot.interfaces.shape_metrics import silhouette, silhouette_iou
 from services.planner import samplers
 
 GROUP = "sculptbot.planners"
+MAX_WHOLE = 2 ** 31 - 1  # the largest whole-number option any planner takes (typed_option)
 MAX_SAMPLES = 10000       # candidates per step: the model service's max_batch (services/model/service.py)
 
 # The stop rule of the planners of our own (cem, horizon): a predicted gain smaller than the observation
@@ -115,6 +116,8 @@ def typed_option(planner: str, key: str, value, default):
     if isinstance(default, int):
         if not number.is_integer():
             raise ValueError(f"planner {planner!r}: {key} must be a whole number, got {value!r}")
+        if abs(number) > MAX_WHOLE:   # every count here is far smaller; 1e30 would not even encode in a reply
+            raise ValueError(f"planner {planner!r}: {key} must be within +-{MAX_WHOLE}, got {value!r}")
         return int(number)
     return number
 
@@ -194,14 +197,23 @@ class OraclePlanner(Planner):
     scorer = "world/score"
     prefilter = "model/score"  # ranks the candidates first when options["keep"] > 0
     POOL = ("geometric", "rim", "extent", "widths", "samples")  # the pool's parts, in _proposals' order
+    MAX_SIMULATED = 64   # world/score's max_score_actions (services/world/service.py)
 
     def resolve_options(self, options):
-        """Each part of the pool this oracle has is a count >= 0, and the whole pool is one model batch."""
+        """Each part of the pool this oracle has is a count >= 0, and the whole pool is one model batch; the
+        world simulates `keep` of it, or all of it with keep 0, in one world/score query."""
         parts = [k for k in self.POOL if k in self.defaults]
         o = super().resolve_options(options)
-        if min(o[k] for k in parts) < 0 or sum(o[k] for k in parts) > MAX_SAMPLES:
+        pool = sum(o[k] for k in parts)
+        if min(o[k] for k in parts) < 0 or pool > MAX_SAMPLES:
             raise ValueError(f"planner {self.name!r}: {', '.join(parts)} must be >= 0, together at most "
                              f"{MAX_SAMPLES}")
+        if not 0 <= o["keep"] <= self.MAX_SIMULATED:
+            raise ValueError(f"planner {self.name!r}: keep must be in 0..{self.MAX_SIMULATED} (one world/score "
+                             f"query), got {o['keep']}")
+        if o["keep"] == 0 and pool > self.MAX_SIMULATED:
+            raise ValueError(f"planner {self.name!r}: keep 0 simulates the whole pool, {pool} candidates; at most "
+                             f"{self.MAX_SIMULATED} (one world/score query): lower {', '.join(parts)}")
         return o
 
     def propose(self, state, target, rng, options):
@@ -230,7 +242,6 @@ class OracleExtentPlanner(OracleRimPlanner):
 class _SimulatingOracle(OracleExtentPlanner):
     """What oracle-ahead and oracle-cem share: the model shortlists `keep` of oracle-extent's pool for the
     world to simulate, each world/score query at most MAX_SIMULATED grasps."""
-    MAX_SIMULATED = 64   # world/score's max_score_actions (services/world/service.py)
 
     def resolve_options(self, options):
         o = super().resolve_options(options)

@@ -10,6 +10,7 @@ it), never from global state, and every output is clipped into the paper's range
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from sculptbot.interfaces.chamfer import SCALED_ORIGIN, to_scaled  # the code's scaled frame: (p - origin) * 10
 
@@ -100,9 +101,9 @@ def geometric_code(state: np.ndarray, target: np.ndarray, rng: np.random.Generat
     tc, tlab = kmeans(tp, clusters, seed)
     pair = _pair(sc, tc)
     score = np.zeros(len(sc))
-    for i, j in enumerate(pair):  # K <= 45 small blocks; the distances inside each are vectorised
-        a, b = sp[slab == i], tp[tlab == j]
-        score[i] = np.linalg.norm(a[:, None] - b[None], axis=-1).min(axis=1).max()
+    for i, j in enumerate(pair):  # a tree per target cluster: memory stays linear in the clusters' sizes
+        a, b = sp[slab == i], tp[tlab == j]   # (an all-pairs block was 9 GB for 20,000 coincident points)
+        score[i] = cKDTree(b).query(a)[0].max() if len(a) and len(b) else 0.0
     idx = _draw(rng, score, n)
     s, t = sc[idx], tc[pair[idx]]
     pos = s / 10.0 + SCALED_ORIGIN

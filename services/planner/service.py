@@ -37,6 +37,7 @@ from services.planner.samplers import clip_actions
 from sculptbot.interfaces.topics import (MODEL_PREDICT, MODEL_SCORE, PLANNER_PLAN, PLANNER_STATE, PLANNER_USE,
                                          WORLD_SCORE)
 from sculptbot.interfaces.cloud import checked_cloud
+from sculptbot.interfaces.model import SCORE_RESOLUTIONS
 
 
 def _passing_on(exc: QueryError) -> str:
@@ -123,6 +124,8 @@ class PlannerService(Service):
         state, target = _cloud(req.state, "state"), _cloud(req.target, "target")
         if req.step < 0:
             raise Refused(f"step must be >= 0, got {req.step}")
+        if req.points not in SCORE_RESOLUTIONS:   # refused here, as bad input, not as the model's failure
+            raise Refused(f"points must be one of {list(SCORE_RESOLUTIONS)}, got {req.points}")
         common = dict(planner=self.planner.name, options=self.options, step=req.step)
         if req.step >= self.config.max_grasps:
             nan = float("nan")
@@ -209,6 +212,10 @@ class PlannerService(Service):
                               ScoreReply, self.config.score_timeout_s)
         except QueryError as exc:
             raise Refused(f"{scorer} failed: {exc}", kind=_passing_on(exc)) from exc
+        cd = np.asarray(reply.cd)
+        if cd.shape != (len(actions),) or np.isnan(cd).any():   # a broken or foreign scorer: never pick from it
+            raise Refused(f"{scorer} returned {cd.size} CDs for {len(actions)} actions"
+                          + (f", {int(np.isnan(cd).sum())} of them NaN" if np.isnan(cd).any() else ""), kind="failed")
         self._last = reply
         return reply
 
