@@ -5,6 +5,7 @@ the states back from the services' zenoh-ext caches. Offline (Harness): the worl
 """
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 
@@ -103,5 +104,13 @@ def test_a_restarted_world_restores_its_clay_and_calibration_object():
             assert h3.query("ground_truth", GroundTruthRequest(surface_points=512, seed=3)).grasps == 0
         finally:
             fresh.stop(h3.runner.ctx)
+        damaged = dataclasses.replace(kept, x=np.where(np.arange(len(kept.x))[:, None] == 7, np.nan, kept.x))
+        wary = WorldService(config)  # a kept clay with a NaN particle: reported, and the start cylinder
+        h4 = Harness(wary, responders={"_retained/world/state": lambda req: damaged})
+        try:
+            assert "NaN or inf in x" in h4.runner.last_error and "starting without it" in h4.runner.last_error
+            assert h4.query("ground_truth", GroundTruthRequest(surface_points=512, seed=3)).grasps == 0
+        finally:
+            wary.stop(h4.runner.ctx)
     finally:
         restarted.stop(h2.runner.ctx)

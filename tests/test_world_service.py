@@ -6,11 +6,11 @@ import pytest
 
 from sculptbot.interfaces import (CalibrationObjectPlace, CalibrationObjectRemove, CameraFrame, CameraIntrinsics,
                                   ErrorReply, GroundTruthRequest, RenderRequest, SnapshotRestore, SnapshotSave,
-                                  SqueezeRequest, WorldReset)
+                                  ScoreRequest, SqueezeRequest, WorldReset)
 from sculptbot.runtime.messages import Header, encode
 from sculptbot.runtime.service import Harness
 from services.world import scene
-from services.world.service import WorldService
+from services.world.service import WorldService, check_camera_pose
 
 
 @pytest.fixture(scope="module")
@@ -61,10 +61,21 @@ def test_calibration_object_is_rendered_when_placed(world):
     ("squeeze", SqueezeRequest(action=np.array([0.6, 0.0, float("nan"), 0.0, 0.02])), "finite"),
     ("squeeze", SqueezeRequest(action=np.array([0.6, 0.0, 0.2, 0.0, 0.5])), "width"),
     ("reset", SnapshotSave(name="a"), "expected sculptbot.WorldReset"),  # another command's request type
+    # Fingers far off the stage, high above the clay or below the table: refused as the arm refuses them.
+    ("squeeze", SqueezeRequest(action=np.array([100.0, 0.0, 0.23, 0.0, 0.02])), "x=100 outside [0.55, 0.63] m"),
+    ("squeeze", SqueezeRequest(action=np.array([0.6, 0.5, 0.23, 0.0, 0.02])), "y=0.5 outside [-0.035, 0.035] m"),
+    ("squeeze", SqueezeRequest(action=np.array([0.6, 0.0, 5.0, 0.0, 0.02])), "z=5 outside [0.19, 0.25] m"),
+    ("squeeze", SqueezeRequest(action=np.array([0.6, 0.0, -5.0, 0.0, 0.02])), "z=-5 outside [0.19, 0.25] m"),
+    ("ground_truth", GroundTruthRequest(surface_points=100_000), "surface_points 100000 is more than the clay's"),
+    # A target in millimetres, or junk: refused, not scored (it gave a CD of 6e62).
+    ("score", ScoreRequest(state=np.zeros((64, 3), np.float32), target=np.full((64, 3), 1e30, np.float32),
+                           actions=np.array([[0.6, 0.0, 0.23, 0.0, 0.02]])), "target lies outside the cell"),
 ])
 def test_bad_commands_are_refused_and_the_world_keeps_serving(world, port, request_, match):
+    grasps = world.service._grasp_count
     reply = world.query(port, request_)
-    assert isinstance(reply, ErrorReply) and match in reply.error, reply
+    assert isinstance(reply, ErrorReply) and reply.kind == "bad_request" and match in reply.error, reply
+    assert world.service._grasp_count == grasps  # nothing squeezed
     assert world.query("snapshot_save", SnapshotSave(name="still-alive")).ok
 
 
@@ -85,3 +96,26 @@ def test_bad_render_requests_are_refused(world):
     assert isinstance(reply, ErrorReply) and "rigid" in reply.error
     reply = world.query("ground_truth", GroundTruthRequest(surface_points=0))
     assert isinstance(reply, ErrorReply)
+
+
+def _with_rotation_block(pose, block):
+    bad = pose.copy()
+    bad[:3, :3] = block(pose[:3, :3])
+    return bad
+
+
+@pytest.mark.parametrize("rotation", [
+    lambda r: np.zeros((3, 3)),  # degenerate
+    lambda r: r * 1000.0,  # scaled
+    lambda r: r @ np.diag([1.0, 1.0, -1.0]),  # mirrored: orthonormal, det -1
+], ids=["zero", "scaled", "mirrored"])
+def test_a_render_pose_whose_rotation_block_is_not_a_rotation_is_refused(world, rotation):
+    cam = scene.default_cameras()[0]
+    pose = _with_rotation_block(cam.pose_world_camera, rotation)
+    reply = world.query("render", RenderRequest(camera="c", intrinsics=cam.intrinsics, pose_world_camera=pose))
+    assert isinstance(reply, ErrorReply) and reply.kind == "bad_request", reply
+    assert "rotation block is not orthonormal" in reply.error and "det = " in reply.error, reply
+
+
+def test_a_render_pose_written_to_four_decimals_is_accepted():
+    check_camera_pose(np.round(scene.default_cameras()[0].pose_world_camera, 4))  # a hand-edited config's pose

@@ -19,6 +19,9 @@ the target; current_cd is the present surface sample's. With a `prefix`, those g
 first (once, on the copy) and every action after them; with `clouds`, the reply carries each outcome's
 surface sample (the two-grasp oracle, oracle-ahead, goes on from them). The clay itself is left untouched. Each candidate
 costs a grasp's simulation (2.3 s at the default fidelity), so at most `max_score_actions` per query.
+Refused (bad_request) before the clay is touched: a squeeze whose x, y or z is outside the action ranges
+(sculptbot/interfaces/action.py; z below the stage top within them is still raised to stage top + 1 mm), a
+render pose that is not rigid (rotation block not orthonormal, or mirrored), more surface points than particles.
 Output "world/squeezes": a GraspResult per applied squeeze (requested = executed = the values from MuJoCo).
 Retained output "world/state": a ClayState after every change (squeeze, reset, restore, calibration object
 placed or removed). The custodian (sculptbot/runtime/custodian.py) keeps the last one; a restarted world restores it
@@ -40,8 +43,46 @@ from sculptbot.interfaces import (CalibrationObjectPlace, CalibrationObjectRemov
 from sculptbot.interfaces.topics import (WORLD_CALIBRATION_PLACE, WORLD_CALIBRATION_REMOVE, WORLD_GROUND_TRUTH,
                                          WORLD_RENDER, WORLD_RESET, WORLD_SCORE, WORLD_SNAPSHOT_RESTORE,
                                          WORLD_SNAPSHOT_SAVE, WORLD_SQUEEZE, WORLD_SQUEEZES, WORLD_STATE)
+from sculptbot.interfaces.cloud import checked_cloud
 from sculptbot.runtime import config_types
 from sculptbot.runtime.service import Output, Queryable, Refused, Service
+
+# How far a camera pose's rotation block may be from orthonormal: a pose written to a few decimals (a
+# hand-edited camera config, services/camera/sim_backend.py) passes; at 1e-3 an axis is at most 0.05 %
+# too long, about 0.2 mm at the default cameras' 0.45 m, under the rendered depth noise (README.md "Cameras").
+ROTATION_TOLERANCE = 1e-3
+
+
+def check_camera_pose(pose: np.ndarray) -> None:
+    """Refused unless pose is a finite rigid transform: last row [0, 0, 0, 1] and a proper rotation block
+    (a scaled, degenerate or mirrored one renders an empty frame, not an error)."""
+    if not np.all(np.isfinite(pose)) or not np.allclose(pose[3], [0, 0, 0, 1]):
+        raise Refused("pose_world_camera must be a finite rigid 4x4 transform (last row [0, 0, 0, 1])")
+    rotation = pose[:3, :3]
+    off_orthonormal = float(np.abs(rotation.T @ rotation - np.eye(3)).max())
+    det = float(np.linalg.det(rotation))
+    if off_orthonormal > ROTATION_TOLERANCE or det <= 0:
+        raise Refused(f"pose_world_camera: rotation block is not orthonormal with det +1 (|R^T R - I| = "
+                      f"{off_orthonormal:.3g}, det = {det:.3g}; needs |R^T R - I| <= {ROTATION_TOLERANCE:g}, det > 0)")
+
+
+def check_squeeze_action(action: np.ndarray) -> None:
+    """Refused unless the fingers would stand in the cell: x, y, z within the action ranges, the same ones the
+    arm's default workspace limits and world/score hold to (sculptbot/interfaces/action.py). z between the
+    range's low end and the stage top is allowed: the clay raises it to stage top + 1 mm, as the arm does
+    (services/world/clay.py ClaySim.squeeze). rz is any yaw (wrapped); d is the hand's own limit."""
+    from sculptbot.interfaces.action import ACTION_HIGH, ACTION_LOW, FIELDS, UNITS
+    from sculptbot.interfaces.cell import OPEN_WIDTH
+    if not np.all(np.isfinite(action)):
+        raise Refused(f"squeeze needs a finite action [x, y, z, rz, d]; got {action.tolist()}")
+    position_ranges = zip(FIELDS[:3], UNITS[:3], action[:3], ACTION_LOW[:3], ACTION_HIGH[:3])
+    outside = [f"{name}={value:g} outside [{low:g}, {high:g}] {unit}"
+               for name, unit, value, low, high in position_ranges if not low - 1e-9 <= value <= high + 1e-9]
+    if outside:
+        raise Refused("squeeze action outside the cell's action ranges (sculptbot/interfaces/action.py): "
+                      + "; ".join(outside) + "; nothing squeezed")
+    if not 0.0 <= action[4] <= OPEN_WIDTH:
+        raise Refused(f"squeeze width d must be in [0, {OPEN_WIDTH:g}] m, got {action[4]}")
 
 
 class WorldService(Service):
@@ -125,6 +166,9 @@ class WorldService(Service):
                            state.fidelity, self.config.fidelity)
             self._checkpoint()
             return
+        bad = [name for name in ("x", "v", "C", "b") if not np.isfinite(getattr(state, name)).all()]
+        if bad:   # the runner reports it and starts fresh (sculptbot/runtime/service.py Runner.start)
+            raise ValueError(f"the kept clay state has NaN or inf in {', '.join(bad)}")
         with self._clay_lock:
             self.clay.set_state({"x": state.x, "v": state.v, "C": state.C, "b": state.b,
                                  "grasps": np.array(state.sim_grasps, np.int64)})
@@ -188,6 +232,9 @@ class WorldService(Service):
 
     # ------------------------------------------------------------------------------------ queries
     def ground_truth(self, ctx, request: GroundTruthRequest) -> GroundTruth:
+        # The sample is drawn without replacement (services/world/clay.py surface_points).
+        if request.surface_points > self.clay.n:
+            raise Refused(f"surface_points {request.surface_points} is more than the clay's {self.clay.n} particles")
         with self._clay_lock:
             surface = self.clay.surface_points(request.surface_points, seed=request.seed)
             particles = self._particles
@@ -209,8 +256,7 @@ class WorldService(Service):
         for what, a in (("actions", actions), ("prefix", prefix)):
             if ((a < ACTION_LOW - 1e-9) | (a > ACTION_HIGH + 1e-9)).any():
                 raise Refused(f"{what} outside the ranges [{ACTION_LOW.tolist()}, {ACTION_HIGH.tolist()}]")
-        if target.ndim != 2 or target.shape[1] != 3 or len(target) < 1:
-            raise Refused(f"target must be (N, 3), got {target.shape}")
+        target = checked_cloud(target, "target", min_points=1)   # (N, 3), in the cell, more than a point
         with self._clay_lock:
             outcomes = self.clay.try_actions(actions, 2048, 0, prefix=prefix)
             current = self.clay.surface_points(2048, seed=0)
@@ -230,9 +276,7 @@ class WorldService(Service):
             raise Refused(f"image size {K.width}x{K.height} out of range")
         if not np.all(np.isfinite([K.fx, K.fy, K.cx, K.cy])) or K.fx <= 0 or K.fy <= 0:
             raise Refused(f"intrinsics must be finite with positive focal lengths, got {K}")
-        pose = request.pose_world_camera
-        if not np.all(np.isfinite(pose)) or not np.allclose(pose[3], [0, 0, 0, 1]):
-            raise Refused("pose_world_camera must be a finite rigid 4x4 transform")
+        check_camera_pose(request.pose_world_camera)
         with self._clay_lock:
             # The clay is taken off the stage while the calibration object stands on it.
             clay = None if self._calibration_pose is not None else self._particles
@@ -285,9 +329,6 @@ class WorldService(Service):
 
     def squeeze(self, ctx, request: SqueezeRequest) -> WorldReply:
         action = np.asarray(request.action, dtype=float)
-        if not np.all(np.isfinite(action)):
-            raise Refused(f"squeeze needs a finite action [x, y, z, rz, d]; got {action.tolist()}")
-        if not 0.0 <= action[4] <= 0.08:
-            raise Refused(f"squeeze width d must be in [0, 0.08] m, got {action[4]}")
+        check_squeeze_action(action)
         summary = self._squeeze(action, ctx.now_ns)
         return WorldReply(ok=True, detail=f"squeezed in {summary['substeps']} substeps", grasps=self._grasps())
