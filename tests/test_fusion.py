@@ -190,8 +190,9 @@ def _grey(images):
 
 
 @pytest.mark.parametrize("case, match", [
-    ("zero_depth", "all zero"),
-    ("zero_focal_length", "focal lengths must be positive"),  # (NaN ones are refused at the wire: test_messages)
+    ("zero_depth_in_every_view", "bad:cam1: depth image is all zero"),
+    # (NaN ones are refused at the wire: test_messages)
+    ("zero_focal_length_in_all_views_but_one", "1 usable camera(s) ['cam3'], 2 needed (bad:cam0: focal lengths"),
     ("empty_crop", "stage crop is empty"),
     ("no_colour", "colour threshold selects nothing"),
     ("too_few_cameras", "2 needed"),
@@ -199,11 +200,11 @@ def _grey(images):
 def test_bad_input_gives_an_error_status_and_the_service_keeps_serving(start_images, case, match):
     h = harness(round_timeout_s=1.0)
     frames = frames_of(start_images, 1)
-    if case == "zero_depth":
-        frames["cam1"] = dataclasses.replace(frames["cam1"], depth_mm=np.zeros((480, 640), np.uint16))
-    elif case == "zero_focal_length":
-        frames["cam2"] = dataclasses.replace(frames["cam2"], intrinsics=dataclasses.replace(
-            CAMS[2].intrinsics, fx=0.0))
+    if case == "zero_depth_in_every_view":
+        frames = {k: dataclasses.replace(f, depth_mm=np.zeros((480, 640), np.uint16)) for k, f in frames.items()}
+    elif case == "zero_focal_length_in_all_views_but_one":
+        for i, cam in enumerate(("cam0", "cam1", "cam2")):
+            frames[cam] = dataclasses.replace(frames[cam], intrinsics=dataclasses.replace(CAMS[i].intrinsics, fx=0.0))
     elif case == "empty_crop":  # everything 3 m away: nothing in the stage volume
         frames = {k: dataclasses.replace(f, depth_mm=np.full((480, 640), 3000, np.uint16)) for k, f in frames.items()}
     elif case == "no_colour":
@@ -216,10 +217,87 @@ def test_bad_input_gives_an_error_status_and_the_service_keeps_serving(start_ima
     bad = out[0][1]
     assert bad.status.startswith("error: ") and match in bad.status, bad.status
     assert bad.points.shape == (0, 3)
+    assert bad.source_frames == {c.name: 1 for c in CAMS if c.name not in skip}  # the round's waiter finds it
     assert h.service.health()[0] == "degraded" and match in h.service.health()[1]["problem"]
     good = send_round(h, frames_of(start_images, 5), at_ns=5 * S)[-1][1]  # still serving
     assert good.status == "ok" and good.points.shape == (2048, 3)
     assert h.service.health()[0] == "running"
+
+
+@pytest.mark.parametrize("change, reason", [
+    ({"depth_mm": np.zeros((480, 640), np.uint16)}, "depth image is all zero"),
+    ({"depth_mm": np.zeros((240, 320), np.uint16)}, "colour (480, 640, 3) and depth (240, 320) are not aligned"),
+    ({"intrinsics": dataclasses.replace(CAMS[1].intrinsics, width=320)}, "intrinsics are 320x480"),
+])
+def test_one_bad_view_is_left_out_and_flagged_and_the_others_are_fused(start_images, change, reason):
+    cloud = send_round(harness(), frames_of(start_images, 1, cam1=change), at_ns=S)[0][1]
+    assert cloud.status == "ok" and len(cloud.flags) == 1, (cloud.status, cloud.flags)
+    assert cloud.flags[0].startswith("bad:cam1: ") and reason in cloud.flags[0]
+    assert cloud.source_frames == {"cam0": 1, "cam2": 1, "cam3": 1}
+    others = [v for v in views_of(start_images) if v.camera != "cam1"]
+    np.testing.assert_array_equal(cloud.points, fuse(others, Params()).points)
+
+
+@pytest.mark.parametrize("intrinsics", [{"cx": 1e6}, {"fx": 1e-9}])
+def test_a_view_that_gives_no_clay_point_is_flagged_empty_and_is_no_source(start_images, intrinsics):
+    def blind(i):
+        return {"intrinsics": dataclasses.replace(CAMS[i].intrinsics, **intrinsics)}
+    cloud = send_round(harness(), frames_of(start_images, 1, cam1=blind(1)), at_ns=S)[0][1]
+    assert cloud.status == "ok" and cloud.flags == ["empty:cam1"]
+    assert cloud.source_frames == {"cam0": 1, "cam2": 1, "cam3": 1}
+    # Fewer than min_cameras views that gave points: an error, naming the empty ones.
+    cloud = send_round(harness(), frames_of(start_images, 1, cam0=blind(0), cam1=blind(1), cam2=blind(2)),
+                       at_ns=S)[0][1]
+    assert cloud.status == "error: 1 usable camera(s) ['cam3'], 2 needed (empty:cam0; empty:cam1; empty:cam2)"
+    assert cloud.points.shape == (0, 3)
+
+
+def test_a_negative_frame_number_or_trigger_count_is_refused_saying_so(start_images):
+    h = harness()
+    assert send_round(h, frames_of(start_images, -1), at_ns=S) == []
+    assert h.runner.errors == 4 and "frame number must be >= 0, got -1" in h.runner.last_error
+    assert h.service.stats["refused_frames"] == 4 and h.service.stats["stale_frames"] == 0
+    assert h.send("trigger", Tick(count=-1, value=0.0), at_ns=2 * S) == []
+    assert h.runner.errors == 5 and "trigger count must be >= 0, got -1" in h.runner.last_error
+    good = send_round(h, frames_of(start_images, 0), at_ns=3 * S)[0][1]  # still serving, from round 0
+    assert good.status == "ok" and good.source_frames == {c.name: 0 for c in CAMS}
+
+
+def test_one_frame_far_ahead_in_number_or_capture_time_never_makes_later_rounds_stale(start_images):
+    big = 2 ** 63 - 1
+    h = harness(round_timeout_s=1.0)
+    h.send("trigger", Tick(count=1, value=0.0), at_ns=S)
+    send_round(h, frames_of(start_images, 1, capture_ns=S), at_ns=S)
+    # A number no trigger asked for: refused.
+    assert h.send("frames/cam0", frames_of(start_images, big, capture_ns=big)["cam0"], at_ns=int(1.5 * S)) == []
+    assert f"frame {big} from cam0 is {big - 1} rounds ahead of the latest trigger (1)" in h.runner.last_error
+    assert h.service.stats["refused_frames"] == 1 and h.runner.errors == 1
+    # A round asked for, but only one frame of it arrives, with a clock far ahead: it closes on its own ...
+    h.send("trigger", Tick(count=2, value=0.0), at_ns=2 * S)
+    h.send("frames/cam0", frames_of(start_images, 2, capture_ns=big)["cam0"], at_ns=2 * S)
+    lone = h.send("trigger", Tick(count=3, value=0.0), at_ns=4 * S)[0][1]
+    assert lone.status.startswith("error: 1 usable camera(s) ['cam0']") and lone.source_frames == {"cam0": 2}
+    out = send_round(h, frames_of(start_images, 3, capture_ns=5 * S), at_ns=5 * S)
+    assert [(m.status, m.source_frames) for _, m in out] == [("ok", {c.name: 3 for c in CAMS})]
+    # ... and does not hide a new cell session counting from 1 again (the restart rule).
+    out = send_round(h, frames_of(start_images, 1, capture_ns=10 * S), at_ns=10 * S)
+    assert [(m.status, m.source_frames) for _, m in out] == [("ok", {c.name: 1 for c in CAMS})]
+    assert h.service.stats["stale_frames"] == 0
+
+
+def test_a_lone_frame_no_trigger_asked_for_closes_alone_and_moves_no_bookkeeping(start_images):
+    h = harness(round_timeout_s=1.0)  # no trigger heard (free-running cameras): the number is not refused
+    send_round(h, frames_of(start_images, 1, capture_ns=S), at_ns=S)
+    assert h.send("frames/cam0", frames_of(start_images, 10 ** 12, capture_ns=2 * S)["cam0"], at_ns=2 * S) == []
+    round_2 = frames_of(start_images, 2, capture_ns=int(2.5 * S))
+    send_round(h, round_2, at_ns=int(2.5 * S), skip=("cam2", "cam3"))
+    # cam2 and cam3 deliver late. The lone frame's round times out first; had it moved the last closed round
+    # to 10**12, round 2 would be taken for a restart, fused half and then again from the late frames.
+    out = send_round(h, round_2, at_ns=int(3.2 * S), skip=("cam0", "cam1"))
+    assert [m.source_frames for _, m in out] == [{"cam0": 10 ** 12}, {c.name: 2 for c in CAMS}]
+    assert out[0][1].status.startswith("error: 1 usable camera(s) ['cam0'], 2 needed")
+    assert out[1][1].status == "ok" and out[1][1].flags == []
+    assert h.service.last_closed == 2 and h.service.stats["stale_frames"] == 0
 
 
 def test_config_without_a_pose_for_a_camera_is_refused(tmp_path):

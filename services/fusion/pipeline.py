@@ -233,18 +233,30 @@ class Fused:
     points: np.ndarray  # (n_points, 3) float32, robot frame
     scene: np.ndarray  # cropped fused scene before the colour mask, float32
     scene_colors: np.ndarray  # uint8
-    counts: dict  # points left after each step, for logs and benchmarks
+    counts: dict  # points left after each step, and clay points per camera (0: it contributed nothing)
+
+
+def view_problem(v: View) -> str | None:
+    """Why this view cannot be fused, or None if it can. Separate from check_view so that the service can
+    leave one bad view out of a round and fuse the others (services/fusion/service.py)."""
+    depth, color = np.asarray(v.depth), np.asarray(v.color)
+    if depth.ndim != 2 or color.shape[:2] != depth.shape:
+        return f"colour {color.shape} and depth {depth.shape} are not aligned"
+    try:
+        check_intrinsics(v.intrinsics, depth.shape)
+    except FusionError as exc:
+        return str(exc)
+    if not np.isfinite(v.depth_scale_m) or v.depth_scale_m <= 0:
+        return f"depth scale {v.depth_scale_m} is not a positive number"
+    if not np.any(depth):
+        return "depth image is all zero (no depth)"
+    return None
 
 
 def check_view(v: View) -> None:
-    depth = np.asarray(v.depth)
-    if depth.ndim != 2 or np.asarray(v.color).shape[:2] != depth.shape:
-        raise FusionError(f"{v.camera}: colour {np.asarray(v.color).shape} and depth {depth.shape} are not aligned")
-    check_intrinsics(v.intrinsics, depth.shape)
-    if not np.isfinite(v.depth_scale_m) or v.depth_scale_m <= 0:
-        raise FusionError(f"{v.camera}: depth scale {v.depth_scale_m} is not a positive number")
-    if not np.any(depth):
-        raise FusionError(f"{v.camera}: depth image is all zero (no depth)")
+    problem = view_problem(v)
+    if problem:
+        raise FusionError(f"{v.camera}: {problem}")
 
 
 def fuse(views: list[View], p: Params, with_scene: bool = False) -> Fused:

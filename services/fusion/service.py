@@ -2,10 +2,11 @@
 
 Inputs: "camera/<name>/frames" (CameraFrame) per configured camera, or "camera/<name>/compressed"
 (CompressedCameraFrame, decoded here; a frame that does not decode is refused, logged, and the round goes on
-without it), and "camera/trigger" (Tick), which only advances event time. Outputs: "fusion/clay_cloud" (PointCloud, robot frame, metres, with
-source_frames = camera -> frame number, and flags) and, with publish_scene, "fusion/scene_cloud" (the
-cropped fused scene with colours). Queryable: "fusion/calibration" (CameraPosesRequest -> CameraPoses), the
-camera poses it fuses with, for viewers.
+without it), and "camera/trigger" (Tick), which advances event time and says which rounds were asked for.
+Outputs: "fusion/clay_cloud" (PointCloud, robot frame, metres, with source_frames = camera -> frame number,
+and flags) and, with publish_scene, "fusion/scene_cloud" (the cropped fused scene with colours).
+Queryable: "fusion/calibration" (CameraPosesRequest -> CameraPoses), the camera poses it fuses with, for
+viewers.
 
 Rounds. Frames are grouped by frame number (the camera service numbers a round by its trigger count).
 A round is fused when every camera has delivered it, or when event time (the header stamp of any later
@@ -17,10 +18,26 @@ excluded too and flagged "stale:<cam>". An old frame number with a capture time 
 round's (by more than max_skew_s) means the trigger count restarted (a new cell session counts from 1):
 numbering starts over.
 
-Errors. A round that cannot give a cloud (bad intrinsics, all-zero depth, empty crop, nothing of the clay
-colour, too few cameras) publishes a PointCloud with status "error: <reason>" and no points, so whoever
-waits for that round hears about it at once; health() turns "degraded" with the reason (it reaches the
-heartbeat). The service keeps serving the next round.
+Implausible frames. A frame numbered below 0, captured before 0 ns, or numbered more than
+`max_rounds_ahead` past the count of a trigger heard within the last `round_timeout_s`, is refused (logged,
+counted in "refused_frames") and never held for a round. And one frame alone never moves the round
+bookkeeping: the last closed round moves only when two of a round's frames agree on it or a trigger asked
+for it, the capture time a restart is told by only when two frames agree on it. So no single frame, however
+wrong its number or clock, makes later rounds stale or hides a restart: fusion recovers by itself. Capture
+times are not checked against event time: they need not share a clock (sculptbot/apps/local_cell.py stamps
+fusion's input with its own; a RealSense recording played back carries the times it was recorded at,
+services/camera/realsense_backend.py).
+
+Views. A frame the pipeline cannot use (colour and depth not aligned, intrinsics not of the image, all-zero
+depth) is left out and flagged "bad:<cam>: <reason>"; one that gives no clay point (it does not see the
+stage) is flagged "empty:<cam>". Neither is in the cloud's source_frames. The round is fused from the rest
+when at least `min_cameras` remain.
+
+Errors. A round that cannot give a cloud (an empty crop, nothing of the clay colour, fewer than min_cameras
+usable cameras: the reason names each one left out) publishes a PointCloud with status "error: <reason>", no
+points, and source_frames naming every frame the round received, so whoever waits for that round hears about
+it at once (sculptbot/apps/cell.py matches clouds to rounds by source_frames); health() turns "degraded"
+with the reason (it reaches the heartbeat). The service keeps serving the next round.
 """
 from __future__ import annotations
 
@@ -32,7 +49,7 @@ from sculptbot.interfaces import CameraFrame, CameraPoses, CameraPosesRequest, P
 from sculptbot.interfaces.frames import CompressedCameraFrame, FrameCodecError, decompress_frame
 from sculptbot.runtime.service import Input, Output, Queryable, Refused, Service
 from services.fusion import DEFAULT_CALIBRATION, calibrate
-from services.fusion.pipeline import FusionError, Params, Stage, View, fuse
+from services.fusion.pipeline import FusionError, Params, Stage, View, fuse, view_problem
 from sculptbot.interfaces.topics import (CAMERA_TRIGGER, CLAY_CLOUD, FUSION_CALIBRATION, SCENE_CLOUD, camera_compressed,
                                         camera_frames)
 
@@ -49,6 +66,9 @@ class FusionService(Service):
         poses: dict | None = None
         round_timeout_s: float = 3.0  # simulated cameras render one after another: about 1 s a round
         max_skew_s: float = 0.1
+        # A frame answers a trigger that fusion hears too. Generous: it only has to catch numbers no trigger
+        # asked for (a lone frame's round never moves the bookkeeping anyway, see _closed_round).
+        max_rounds_ahead: int = 1000
         min_cameras: int = 2
         max_pending: int = 8  # rounds waiting for frames; older ones are closed first
         publish_scene: bool = False
@@ -78,15 +98,17 @@ class FusionService(Service):
                                                        handler=lambda ctx, msg, cam=cam: self.on_compressed(ctx, cam, msg))
                             for cam in c.cameras})
         # A trigger with no frames after it is how a round that lost every camera still times out.
-        self.inputs["trigger"] = Input(c.trigger_topic, Tick, handler=lambda ctx, msg: self._expire(ctx))
+        self.inputs["trigger"] = Input(c.trigger_topic, Tick, handler=self.on_trigger)
         self.outputs = {"clay_cloud": Output(CLAY_CLOUD)}
         self.queryables = {"calibration": Queryable(FUSION_CALIBRATION, self.calibration)}
         if c.publish_scene:
             self.outputs["scene_cloud"] = Output(SCENE_CLOUD)
         self.pending: dict[int, dict] = {}  # round -> {"first_ns": int, "frames": {camera: CameraFrame}}
         self.last_closed = -1
-        self.last_capture_ns = 0  # latest capture time among the frames of closed rounds
-        self.stats = {"rounds": 0, "errors": 0, "flagged": 0, "stale_frames": 0}
+        self.last_capture_ns = 0  # latest capture time among the agreeing frames of closed rounds
+        self.latest_trigger = -1  # count of the latest trigger heard (-1: none yet) ...
+        self.latest_trigger_ns = 0  # ... and when
+        self.stats = {"rounds": 0, "errors": 0, "flagged": 0, "stale_frames": 0, "refused_frames": 0}
         self.last_problem = ""
 
     # --------------------------------------------------------------------------------- events
@@ -103,11 +125,22 @@ class FusionService(Service):
             raise Refused(f"compressed frame {msg.frame} from {cam}: {exc}") from None
         self.on_frame(ctx, cam, frame.with_header(msg.header))
 
+    def on_trigger(self, ctx, msg: Tick) -> None:
+        self._expire(ctx)  # first: a trigger with no frames after it is how a round that lost every camera ends
+        if msg.count < 0:
+            raise Refused(f"trigger count must be >= 0, got {msg.count}")
+        self.latest_trigger, self.latest_trigger_ns = int(msg.count), ctx.now_ns
+
     def on_frame(self, ctx, cam: str, msg: CameraFrame) -> None:
         self._expire(ctx)
         if msg.camera != cam:
             self._warn(ctx, f"frame on {cam}'s topic claims camera {msg.camera!r}; ignored")
             return
+        problem = self._implausible(ctx, cam, msg)
+        if problem:
+            self.stats["refused_frames"] += 1
+            self.last_problem = problem
+            raise Refused(problem)  # the runner logs and counts it
         r = int(msg.frame)
         if r <= self.last_closed and msg.capture_ns > self.last_capture_ns + self.config.max_skew_s * 1e9:
             # An old number but a new capture: the trigger source restarted its count, not a stale frame.
@@ -130,6 +163,22 @@ class FusionService(Service):
         while len(self.pending) > self.config.max_pending:
             self._close(ctx, min(self.pending))
 
+    def _implausible(self, ctx, cam: str, msg: CameraFrame) -> str | None:
+        """Why this frame cannot be what it says, or None: held, it would open a round no other camera
+        takes part in."""
+        r, capture_ns = int(msg.frame), int(msg.capture_ns)
+        if r < 0:
+            return f"frame number must be >= 0, got {r} (from {cam})"
+        if capture_ns < 0:
+            return f"capture time must be >= 0 ns, got {capture_ns} (frame {r} from {cam})"
+        # Only a trigger heard lately is a reference: if triggers stop reaching fusion, frames still do.
+        trigger_is_recent = (self.latest_trigger >= 0 and
+                             ctx.now_ns - self.latest_trigger_ns <= self.config.round_timeout_s * 1e9)
+        if trigger_is_recent and r - self.latest_trigger > self.config.max_rounds_ahead:
+            return (f"frame {r} from {cam} is {r - self.latest_trigger} rounds ahead of the latest trigger "
+                    f"({self.latest_trigger}); max_rounds_ahead is {self.config.max_rounds_ahead}")
+        return None
+
     def _expire(self, ctx) -> None:
         deadline_ns = int(self.config.round_timeout_s * 1e9)
         for r in sorted(self.pending):
@@ -143,38 +192,70 @@ class FusionService(Service):
     # --------------------------------------------------------------------------------- fusing
     def _close(self, ctx, r: int) -> None:
         frames = self.pending.pop(r)["frames"]
-        self.last_closed = max(self.last_closed, r)
-        self.last_capture_ns = max(self.last_capture_ns, max(f.capture_ns for f in frames.values()))
+        received = {cam: int(f.frame) for cam, f in sorted(frames.items())}
         flags = [f"missing:{cam}" for cam in self.config.cameras if cam not in frames]
-        median = float(np.median([f.capture_ns for f in frames.values()]))
-        for cam in sorted(frames):
-            if abs(frames[cam].capture_ns - median) > self.config.max_skew_s * 1e9:
-                flags.append(f"stale:{cam}")
-                del frames[cam]
-        source = {cam: int(frames[cam].frame) for cam in sorted(frames)}
+        agreeing = self._agreeing(frames, flags)
+        self._closed_round(r, agreeing)
+        views = {cam: View(cam, f.color, f.depth_mm, f.intrinsics, f.depth_scale_m, self.poses[cam])
+                 for cam, f in sorted(agreeing.items())}
+        for cam in sorted(views):
+            problem = view_problem(views[cam])
+            if problem:
+                flags.append(f"bad:{cam}: {problem}")
+                del views[cam]
         self.stats["rounds"] += 1
         try:
-            if len(frames) < self.config.min_cameras:
-                raise FusionError(f"{len(frames)} usable camera(s) {sorted(frames)}, "
-                                  f"{self.config.min_cameras} needed")
-            views = [View(cam, f.color, f.depth_mm, f.intrinsics, f.depth_scale_m, self.poses[cam])
-                     for cam, f in sorted(frames.items())]
-            out = fuse(views, self.params, with_scene=self.config.publish_scene)
+            self._need_cameras(views, flags)
+            out = fuse(list(views.values()), self.params, with_scene=self.config.publish_scene)
+            for cam in sorted(views):
+                if out.counts.get(cam, 0) == 0:
+                    flags.append(f"empty:{cam}")
+                    del views[cam]
+            self._need_cameras(views, flags)
         except FusionError as exc:
             self.stats["errors"] += 1
             self._warn(ctx, f"round {r}: no cloud: {exc}")
-            ctx.publish("clay_cloud", PointCloud(points=np.empty((0, 3), np.float32), source_frames=source,
+            ctx.publish("clay_cloud", PointCloud(points=np.empty((0, 3), np.float32), source_frames=received,
                                                  flags=flags, status=f"error: {exc}"))
             return
+        source = {cam: received[cam] for cam in sorted(views)}
         if flags:
             self.stats["flagged"] += 1
-            self._warn(ctx, f"round {r} fused from {sorted(frames)} only: {', '.join(flags)}")
+            self._warn(ctx, f"round {r} fused from {sorted(views)} only: {', '.join(flags)}")
         else:
             self.last_problem = ""
         ctx.publish("clay_cloud", PointCloud(points=out.points, source_frames=source, flags=flags))
         if self.config.publish_scene:
             ctx.publish("scene_cloud", PointCloud(points=out.scene, colors=out.scene_colors,
                                                   source_frames=source, flags=flags))
+
+    def _agreeing(self, frames: dict, flags: list) -> dict:
+        """The frames captured within max_skew_s of the round's median; the others are flagged stale."""
+        median = float(np.median([f.capture_ns for f in frames.values()]))
+        agreeing = {}
+        for cam in sorted(frames):
+            if abs(frames[cam].capture_ns - median) > self.config.max_skew_s * 1e9:
+                flags.append(f"stale:{cam}")
+            else:
+                agreeing[cam] = frames[cam]
+        return agreeing
+
+    def _closed_round(self, r: int, agreeing: dict) -> None:
+        """Move the bookkeeping past round r as far as the round vouches for it: two frames that agree (on
+        the number and the capture time) vouch for both, a trigger that asked for round r for its number
+        only. One frame alone moves nothing: a bad number would make every later round stale, a bad clock
+        would hide the next restart of the count."""
+        agreed = len(agreeing) >= min(2, len(self.config.cameras))
+        if agreed or r <= self.latest_trigger:
+            self.last_closed = max(self.last_closed, r)
+        if agreed:
+            self.last_capture_ns = max(self.last_capture_ns, max(f.capture_ns for f in agreeing.values()))
+
+    def _need_cameras(self, views: dict, flags: list) -> None:
+        if len(views) < self.config.min_cameras:
+            left_out = "; ".join(flags)
+            raise FusionError(f"{len(views)} usable camera(s) {sorted(views)}, {self.config.min_cameras} needed"
+                              + (f" ({left_out})" if left_out else ""))
 
     def health(self):
         details = {**self.stats, "last_round": self.last_closed, "pending": sorted(self.pending)}
