@@ -215,10 +215,15 @@ def test_a_named_grasp_runs_once_and_an_interrupted_one_says_whether_it_squeezed
     again = h.query("grasp", GraspRequest(action=np.asarray(action, float), grasp_id="ep1:0:0"))
     assert again.ok and again.status == "already_executed" and np.allclose(again.executed, first.executed)
     assert len(sim.squeezes()) == n + 1  # the repeat did not move the robot
+    other = h.query("grasp", GraspRequest(action=np.array([0.58, 0.03, 0.24, 45.0, 0.04]), grasp_id="ep1:0:0"))
+    assert isinstance(other, ErrorReply) and other.kind == "bad_request" and "already used" in other.error, other
+    assert len(sim.squeezes()) == n + 1  # another action under a used id: refused, nothing moved
     logs = [m for name, m in h.outputs if name == "ledger"]
     assert logs[-1].entries["ep1:0:0"]["status"] == "done"
     assert [e.entries["ep1:0:0"]["phase"] for e in logs if "ep1:0:0" in e.entries][1:8] == \
         ["open", "above", "descend", "close", "release", "lift", "retreat"]
+    # The action is kept from the start: a restart mid-grasp still knows what the id was used for.
+    assert all(np.allclose(e.entries["ep1:0:0"]["requested"], action) for e in logs if "ep1:0:0" in e.entries)
 
     # What a restarted arm makes of its previous instance's ledger (restore runs it through the same code).
     for phase, status, ok in [("descend", "interrupted_before_squeeze", False),
@@ -245,5 +250,80 @@ def test_a_restarted_arm_restores_its_ledger_and_never_reruns_the_interrupted_gr
         assert [m for name, m in h.outputs if name == "ledger"][-1].entries["ep2:3:0"]["status"] == "interrupted"
         fresh = h.query("grasp", GraspRequest(action=np.array([0.6, 0.0, 0.23, 0.0, 0.02]), grasp_id="ep2:4:0"))
         assert isinstance(fresh, ErrorReply) and fresh.kind == "unavailable"  # a new one needs the robot
+    finally:
+        svc.stop(h.runner.ctx)
+
+
+def _restarted_arm(kept):
+    """An arm with no robot whose previous instance left `kept` (a GraspLog) with the custodian."""
+    svc = ArmService.from_config_dict({"host": "127.0.0.9", "realtime": "ignore", "reconnect_period_s": 0.2})
+    return svc, Harness(svc, responders={"_retained/arm/ledger/state": lambda req: kept})
+
+
+def test_a_grasp_id_is_never_answered_for_another_action():
+    """The action is checked before the ledger, and a used grasp id asking for another action is refused
+    (answering it from the ledger would report a grasp that never ran as done); a true retry is answered."""
+    from sculptbot.interfaces import GraspLog
+    first = [0.6, 0.0, 0.23, 0.0, 0.02]
+    kept = GraspLog(entries={"ep5:0:0": {"status": "done", "phase": "retreat", "requested": first,
+                                         "executed": [0.6, 0.0, 0.2285, 0.1, 0.018], "error": ""},
+                             "ep5:1:0": {"status": "running", "phase": "above", "requested": first}})
+    svc, h = _restarted_arm(kept)
+    try:
+        def ask(action, gid):
+            return h.query("grasp", GraspRequest(action=np.array(action, float), grasp_id=gid))
+        for gid in ("ep5:0:0", "ep5:1:0"):  # finished, and interrupted by the restart
+            other = ask([0.58, 0.03, 0.24, 45.0, 0.04], gid)
+            assert isinstance(other, ErrorReply) and other.kind == "bad_request", other
+            assert (f"grasp_id '{gid}' was already used for action [0.6, 0, 0.23, 0, 0.02]; "
+                    "this request asks for [0.58, 0.03, 0.24, 45, 0.04]") in other.error
+            nan = ask([np.nan] * 5, gid)
+            assert nan.kind == "bad_request" and "NaN" in nan.error, nan
+            outside = ask([5.0] * 5, gid)
+            assert outside.kind == "bad_request" and "outside the workspace limits" in outside.error, outside
+        retry = ask(np.array(first) + 1e-9, "ep5:0:0")  # the same action, up to rounding
+        assert isinstance(retry, GraspResult) and retry.ok and retry.status == "already_executed", retry
+        assert np.allclose(retry.requested, first)
+        interrupted = ask(first, "ep5:1:0")
+        assert interrupted.status == "interrupted_before_squeeze" and np.allclose(interrupted.requested, first)
+    finally:
+        svc.stop(h.runner.ctx)
+
+
+def test_malformed_entries_of_a_restored_ledger_are_dropped_with_a_warning(caplog):
+    """Entries of the kept ledger that the arm could not have written are dropped, each with a warning naming
+    the grasp id and what was wrong; the sound ones are kept, and the arm serves on."""
+    import logging
+    from sculptbot.interfaces import GraspLog
+    action = [0.6, 0.0, 0.23, 0.0, 0.02]
+    sound = {"status": "done", "phase": "retreat", "requested": action,
+             "executed": [0.6, 0.0, 0.2285, 0.1, 0.018], "error": ""}
+    failed = {"status": "failed", "phase": "above", "requested": action, "executed": [np.nan] * 5,
+              "error": "robot error during 'above': reflex; recovered"}
+    malformed = {"C": ({"status": "interrupted"}, "no phase"),
+                 "B": ({"status": "done", "requested": [1, 2], "executed": "x"}, "requested [1, 2] is not 5"),
+                 "N": ({**sound, "requested": [np.nan] * 5}, "is not 5 finite numbers"),
+                 "X": ({**sound, "executed": "x"}, "executed 'x' is not 5 numbers"),
+                 "I": ({**sound, "executed": [np.inf] * 5}, "executed [inf"),
+                 "E": ({**sound, "error": 3}, "error 3 is not text"),
+                 "P": ({"status": "running", "phase": 7}, "phase 7"),
+                 "S": ({"status": "weird"}, "status 'weird'"),
+                 "L": ([1, 2], "not a mapping")}
+    kept = GraspLog(entries={"G": sound, "F": failed, **{gid: entry for gid, (entry, _) in malformed.items()}})
+    caplog.set_level(logging.WARNING)
+    svc, h = _restarted_arm(kept)
+    try:
+        warnings = [r.getMessage() for r in caplog.records if "malformed" in r.getMessage()]
+        for gid, (_, why) in malformed.items():
+            assert any(f"{gid!r}" in w and why in w for w in warnings), (gid, warnings)
+        assert set(svc.ledger.entries) == {"G", "F"}
+        assert set([m for name, m in h.outputs if name == "ledger"][-1].entries) == {"G", "F"}
+        for gid in malformed:  # forgotten: each runs as a new grasp (here refused: there is no robot)
+            reply = h.query("grasp", GraspRequest(action=np.array(action), grasp_id=gid))
+            assert isinstance(reply, ErrorReply) and reply.kind == "unavailable", (gid, reply)
+        for gid, ok in (("G", True), ("F", False)):
+            known = h.query("grasp", GraspRequest(action=np.array(action), grasp_id=gid))
+            assert isinstance(known, GraspResult) and known.status == "already_executed" and known.ok == ok, known
+        assert h.runner.errors == len(malformed)  # the refusals above; nothing failed
     finally:
         svc.stop(h.runner.ctx)

@@ -6,10 +6,13 @@ such a repeat from what happened the first time instead of moving again. It is t
 ("arm/ledger/state", a GraspLog after every phase): the custodian keeps it, so a restarted arm knows the
 grasp its previous instance was running when it died, and in which phase. That phase says whether the clay
 was squeezed: not before the fingers closed, yes once they opened again, unknown while they closed.
+A kept entry this arm could not have written (a field missing, of the wrong type or shape, not finite) is
+dropped at restore, with a warning: a repeat of that id then runs as a new grasp.
 """
 from __future__ import annotations
 
 from collections import OrderedDict
+from typing import Callable
 
 import numpy as np
 
@@ -18,14 +21,17 @@ from sculptbot.interfaces import GraspLog, GraspResult
 KEEP = 256  # the most recent grasp ids remembered
 BEFORE_SQUEEZE = {"", "open", "above", "descend"}
 AFTER_SQUEEZE = {"release", "lift", "retreat"}
+STATUSES = ("running", "done", "failed", "interrupted")
 
 
 class GraspLedger:
     def __init__(self):
         self.entries: OrderedDict[str, dict] = OrderedDict()
 
-    def begin(self, grasp_id: str) -> None:
-        self.entries[grasp_id] = {"status": "running", "phase": ""}
+    def begin(self, grasp_id: str, requested) -> None:
+        # The action is kept from the start: a repeat asking for another action is refused even while this
+        # grasp runs, or after a restart interrupted it.
+        self.entries[grasp_id] = {"status": "running", "phase": "", "requested": np.asarray(requested).tolist()}
         self.entries.move_to_end(grasp_id)
         while len(self.entries) > KEEP:
             self.entries.popitem(last=False)
@@ -42,6 +48,12 @@ class GraspLedger:
 
     def running(self, grasp_id: str) -> bool:
         return self.entries.get(grasp_id, {}).get("status") == "running"
+
+    def requested(self, grasp_id: str) -> np.ndarray | None:
+        """The action `grasp_id` was first asked for; None when it is not known (or an older ledger's running
+        entry, which did not keep it)."""
+        requested = self.entries.get(grasp_id, {}).get("requested")
+        return None if requested is None else np.array(requested, dtype=float)
 
     def answer(self, grasp_id: str) -> GraspResult | None:
         """What a repeat of `grasp_id` gets instead of a new grasp; None when it is not known (run it)."""
@@ -75,9 +87,71 @@ class GraspLedger:
         return GraspLog(entries={gid: dict(e) for gid, e in self.entries.items()})
 
     @classmethod
-    def from_message(cls, log: GraspLog) -> "GraspLedger":
+    def from_message(cls, log: GraspLog, on_dropped: Callable[[str, str], None] | None = None) -> "GraspLedger":
+        """The ledger kept by the custodian. An entry this arm could not have written (a missing field, a
+        wrong type or shape, a non-finite action) is dropped, and `on_dropped(grasp_id, what was wrong)`
+        is told: answering a repeat from it would fail, or echo nonsense as what the robot did."""
         ledger = cls()
         for gid, e in (log.entries or {}).items():
-            if isinstance(e, dict) and e.get("status") in ("running", "done", "failed", "interrupted"):
-                ledger.entries[str(gid)] = dict(e)
+            problem = entry_problem(e)
+            if problem:
+                if on_dropped is not None:
+                    on_dropped(str(gid), problem)
+                continue
+            ledger.entries[str(gid)] = _normalised(e)
         return ledger
+
+
+def entry_problem(entry) -> str:
+    """What is wrong with one restored ledger entry, "" when it is what GraspLedger writes: every entry has a
+    status and, while running or interrupted, the phase it reached; a finished one (done, failed) has the
+    requested action (finite: it passed the arm's check) and the executed one (NaN where not measured),
+    which a running one may have too."""
+    if not isinstance(entry, dict):
+        return f"entry is a {type(entry).__name__}, not a mapping"
+    status = entry.get("status")
+    if status not in STATUSES:
+        return f"status {status!r} is not one of {', '.join(STATUSES)}"
+    if status in ("running", "interrupted"):
+        if "phase" not in entry:
+            return "no phase (how far the grasp got)"
+        if not isinstance(entry["phase"], str):
+            return f"phase {_short(entry['phase'])} is not a phase name"
+    if not isinstance(entry.get("error", ""), str):
+        return f"error {_short(entry['error'])} is not text"
+    finished = status in ("done", "failed")
+    for key, allow_nan in (("requested", False), ("executed", True)):
+        if key not in entry:
+            if finished:
+                return f"no {key} action"
+            continue  # a running grasp has not measured one (and older ledgers did not keep what it was asked)
+        numbers = _five_numbers(entry[key])
+        if numbers is None or np.any(np.isinf(numbers) if allow_nan else ~np.isfinite(numbers)):
+            what = "numbers (NaN where not measured)" if allow_nan else "finite numbers"
+            return f"{key} {_short(entry[key])} is not 5 {what}"
+    return ""
+
+
+def _five_numbers(value) -> np.ndarray | None:
+    """`value` as 5 floats, or None when it is anything else (text, another length, nested lists, booleans)."""
+    if isinstance(value, np.ndarray):
+        value = value.tolist() if value.ndim == 1 else None
+    if not isinstance(value, (list, tuple)) or len(value) != 5:
+        return None
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+        return None
+    return np.array(value, dtype=float)
+
+
+def _normalised(entry: dict) -> dict:
+    """A checked entry with its actions as plain lists of floats, as GraspLedger.finish writes them."""
+    entry = dict(entry)
+    for key in ("requested", "executed"):
+        if key in entry:
+            entry[key] = _five_numbers(entry[key]).tolist()
+    return entry
+
+
+def _short(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."

@@ -10,7 +10,8 @@ Refused with an error reply, before anything moves: a malformed or non-finite ac
 workspace limits (the paper's ranges by default), a grasp while another runs (kind "busy"), any grasp while
 the robot is not connected (kind "unavailable": the caller may retry once it reconnects).
 
-A named grasp (GraspRequest.grasp_id) runs at most once: a repeat is answered from the grasp ledger
+A named grasp (GraspRequest.grasp_id) runs at most once: a repeat (its action checked first, and the same
+as the first time: a used id asking for another action is refused) is answered from the grasp ledger
 (services/arm/ledger.py), retained on "arm/ledger/state" so that it survives a restart of the arm, and a
 grasp the previous instance was running when it died is answered as interrupted, with whether the clay
 was squeezed. A robot failure during a grasp (reflex, motion exception, lost connection) gives
@@ -38,6 +39,9 @@ from sculptbot.interfaces.topics import arm_grasp, arm_ledger, arm_state
 
 # Timing keys are the grasp's steps; ArmState.phase uses the schema's coarser names.
 STATE_PHASE = {"release": "open", "lift": "retreat"}
+# A repeat of a grasp id asks for the same action as the first time within this (m, degrees): a retry
+# re-sends the same numbers, so this only absorbs rounding; anything more is another grasp under a used id.
+SAME_ACTION_TOLERANCE = 1e-6
 
 
 class ArmService(BackendService):
@@ -101,11 +105,15 @@ class ArmService(BackendService):
         """The grasps the previous instance ran; the one it was running when it died is now interrupted.
         None: a fresh start, an empty ledger."""
         if state is not None:
-            self.ledger = GraspLedger.from_message(state)
+            self.ledger = GraspLedger.from_message(state, on_dropped=self._dropped_from_ledger)
         for gid in self.ledger.interrupt_running():
             self.log.warning("grasp %s was running when the previous arm instance stopped (phase %r): a repeat "
                              "is answered as interrupted, never run again", gid, self.ledger.entries[gid]["phase"])
         ctx.publish("ledger", self.ledger.message())
+
+    def _dropped_from_ledger(self, gid: str, problem: str) -> None:
+        self.log.warning("the kept grasp ledger's entry for %r is malformed (%s): dropped, so a repeat of that "
+                         "grasp id runs as a new grasp", gid, problem)
 
     def stop(self, ctx) -> None:
         self._stop.set()
@@ -164,17 +172,14 @@ class ArmService(BackendService):
     # ------------------------------------------------------------------------------------ queries
     def grasp(self, ctx, request: GraspRequest):
         """Start a grasp on the worker thread (Pending: answered when it ends), or answer a repeat."""
+        action = self.check_action(request.action)  # first: a bad action is refused, named or not
+        requested = np.array(request.action, dtype=float)
         gid = request.grasp_id
         if gid:
-            with self._lock_ledger:
-                if self.ledger.running(gid):
-                    raise Refused(f"grasp {gid} is still running; ask again for its result", kind="busy")
-                known = self.ledger.answer(gid)
+            known = self._repeat(gid, requested)
             if known is not None:
                 self.log.info("grasp %s asked again: answered from the ledger (%s), nothing moved", gid, known.status)
                 return known
-        action = self.check_action(request.action)
-        requested = np.array(request.action, dtype=float)
         if self._busy:
             raise Refused("a grasp is already running; this one was not started", kind="busy")
         if not self.backend.connected:
@@ -182,10 +187,23 @@ class ArmService(BackendService):
                           kind="unavailable")
         self._busy = True
         if gid:
-            self._note(ctx, lambda: self.ledger.begin(gid))
+            self._note(ctx, lambda: self.ledger.begin(gid, requested))
         future = self._executor.submit(self._run_grasp, ctx, requested, action, gid)
         future.add_done_callback(lambda _f: setattr(self, "_busy", False))
         return Pending(future)
+
+    def _repeat(self, gid: str, requested: np.ndarray) -> GraspResult | None:
+        """What the ledger answers for grasp `gid` (nothing moves), or None when it is new. Refused when it is
+        still running, or when `gid` was used for another action: answering that from the ledger would
+        report a grasp that never happened as done."""
+        with self._lock_ledger:
+            first = self.ledger.requested(gid)
+            if first is not None and not np.allclose(first, requested, rtol=0, atol=SAME_ACTION_TOLERANCE):
+                raise Refused(f"grasp_id {gid!r} was already used for action {_action_text(first)}; this request "
+                              f"asks for {_action_text(requested)}; nothing moved (a new grasp needs a new id)")
+            if self.ledger.running(gid):
+                raise Refused(f"grasp {gid} is still running; ask again for its result", kind="busy")
+            return self.ledger.answer(gid)
 
     def check_action(self, action) -> np.ndarray:
         """The action to execute, or Refused naming every violated limit. z is clamped at the stage."""
@@ -281,6 +299,10 @@ class ArmService(BackendService):
         state.phase = "error"
         state.publish(force=True)
         return GraspResult(requested=requested, executed=executed, timings_s=timings, ok=False, error=text)
+
+
+def _action_text(action) -> str:
+    return "[" + ", ".join(f"{v:g}" for v in action) + "]"
 
 
 class _StatePublisher:
