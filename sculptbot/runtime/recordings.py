@@ -43,6 +43,8 @@ MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
 START_METADATA = "sculptbot.recording"  # written when recording starts: robot, topics, start time
 STATS_METADATA = "sculptbot.recorder"  # counts (received, written, dropped, undecodable): at each drop and at exit
+RECOVERED_METADATA = "sculptbot.recovered"  # written by `recordings recover`: the source and what it lacked
+PART_SUFFIX = ".part"  # a file being written by recover or export; renamed to its name only once complete
 LIBRARY = "sculptbot"
 COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 _U32, _U64 = 2**32, 2**64
@@ -56,8 +58,13 @@ class TopicFilter:
     None matches every topic, an empty list none."""
 
     def __init__(self, patterns: list[str] | None):
-        self.patterns = None if patterns is None else [zenoh.KeyExpr(p) for p in patterns]
+        self.patterns = None if patterns is None else [zenoh.KeyExpr(self.key(p)) for p in patterns]
         self._cache: dict[str, bool] = {}
+
+    @staticmethod
+    def key(topic: str) -> str:
+        """The key expression a topic or pattern is matched as."""
+        return topic
 
     def __call__(self, topic: str) -> bool:
         if self.patterns is None:
@@ -65,12 +72,22 @@ class TopicFilter:
         hit = self._cache.get(topic)
         if hit is None:
             try:
-                key = zenoh.KeyExpr(topic)
+                key = zenoh.KeyExpr(self.key(topic))
                 hit = any(p.includes(key) for p in self.patterns)
             except Exception:  # not a valid key: it cannot have come over the bus under a pattern
                 hit = False
             self._cache[topic] = hit
         return hit
+
+
+class RecordedTopicFilter(TopicFilter):
+    """A TopicFilter for the topics of a file. An MCAP topic may begin with "/" (the viewable copies,
+    /view/... in services/viewer/bridge.py; other tools' files), which no key expression can: one leading "/"
+    is dropped from topics and patterns alike, so "**" selects every topic and "/view/**" the viewable ones."""
+
+    @staticmethod
+    def key(topic: str) -> str:
+        return topic[1:] if topic.startswith("/") else topic
 
 
 # ------------------------------------------------------------------------------------------- writing
@@ -199,6 +216,12 @@ class RecordingWriter:
             self._writer.finish()  # summary, chunk and message indexes, footer
             self._file.close()
 
+    def discard(self) -> None:
+        """Close the file without finishing it: a copy that failed or was interrupted, about to be removed."""
+        if not self.closed:
+            self.closed = True
+            self._file.close()
+
 
 # ------------------------------------------------------------------------------------------- reading
 
@@ -235,14 +258,16 @@ class RecordingReader:
     itself is broken the scan looks for the next chunk that parses with a valid CRC and goes on from there.
     After iterating: `finished` (the footer was reached), `error` (why the scan stopped early: a file cut
     short by a killed writer), `corrupt` (one line per damaged stretch, "corrupt at byte N: ..."), `metadata`
-    (name, dict) in file order, `channels` and `schemas` by id. A file that does not start with the MCAP magic
-    raises NotARecording."""
+    (name, dict) in file order, `channels` and `schemas` by id, `after_footer` ((offset, bytes) of what follows
+    the first footer: another recording appended, which is not read; None if nothing). A file that does not
+    start with the MCAP magic raises NotARecording."""
 
     def __init__(self, path: str):
         self.path = path
         self.finished = False
         self.error = ""
         self.corrupt: list[str] = []
+        self.after_footer: tuple[int, int] | None = None
         self.metadata: list[tuple[str, dict]] = []
         self.channels: dict[int, Channel] = {}
         self.schemas: dict[int, Schema] = {}
@@ -259,6 +284,21 @@ class RecordingReader:
             raise NotARecording(f"{self.path} is not an MCAP recording (it does not begin with the MCAP magic "
                                 f"bytes; {size} bytes)")
         return f, (mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) if size else b"")
+
+    def check(self) -> None:
+        """NotARecording unless the file begins with the MCAP magic: a tool refuses it before writing anything."""
+        f, data = self._open()
+        if not isinstance(data, bytes):
+            data.close()
+        f.close()
+
+    @property
+    def appended(self) -> str:
+        """What follows the footer, in words ("" if nothing): known once the scan has reached the footer."""
+        if self.after_footer is None:
+            return ""
+        start, size = self.after_footer
+        return f"{size} bytes after the footer at byte {start} (another recording appended?)"
 
     @staticmethod
     def _parse(data, pos: int, size: int):
@@ -343,6 +383,7 @@ class RecordingReader:
                         self.metadata.append((rec.name, dict(rec.metadata)))
                     elif isinstance(rec, Footer):
                         self.finished = True
+                        self._note_after_footer(data, pos, size)
                     if isinstance(rec, (Schema, Channel, McapMessage, Metadata, Footer)):
                         yield rec
                 if self.finished:
@@ -352,11 +393,19 @@ class RecordingReader:
                 data.close()
             f.close()
 
+    def _note_after_footer(self, data, footer_end: int, size: int) -> None:
+        """An MCAP ends with its footer and the magic: anything after them is another file's (`cat a b > c`)."""
+        end = footer_end
+        if data[end:end + len(MCAP_MAGIC)] == MCAP_MAGIC:
+            end += len(MCAP_MAGIC)
+        if end < size:
+            self.after_footer = (end, size - end)
+
     def messages(self, topics: list[str] | None = None) -> Iterator[Record]:
         """Messages in log order (the recorder stamps and enqueues under one lock, so file order is log order).
         With `topics`, a finished file is read through its chunk index: chunks holding none of them (a camera
         frame each, typically) are skipped instead of read."""
-        wanted = TopicFilter(topics)
+        wanted = RecordedTopicFilter(topics)
         if topics is not None:
             summary = self._summary()
             if summary is not None:
@@ -532,7 +581,7 @@ def summarize(path: str) -> dict:
         s["last"] = max(rec.sequence, s["last"] or 0)
     times = [v for t in topics.values() for v in (t["first"], t["last"])]
     return {"path": path, "finished": reader.finished, "error": reader.error, "corrupt": reader.corrupt,
-            "topics": topics,
+            "appended": reader.appended, "recovered": reader.last_metadata(RECOVERED_METADATA), "topics": topics,
             "streams": streams, "messages": sum(t["count"] for t in topics.values()),
             "start_ns": min(times) if times else 0, "end_ns": max(times) if times else 0,
             "recording": reader.last_metadata(START_METADATA), "stats": reader.last_metadata(STATS_METADATA)}
@@ -545,6 +594,10 @@ def format_info(s: dict) -> str:
              f"messages:  {s['messages']} in {duration:.3f} s"]
     for damage in s["corrupt"]:
         lines.append(f"DAMAGED:   {damage} (`recordings recover` keeps every intact chunk)")
+    if s["appended"]:
+        lines.append(f"WARNING:   {s['appended']}: not read (a recording ends at its footer)")
+    if s["recovered"]:
+        lines.append(f"recovered: {format_recovered(s['recovered'])}")
     if s["recording"]:
         lines.append(f"robot:     {s['recording'].get('robot', '?')}  topics: {s['recording'].get('topics', '**')}")
     st = s["stats"]
@@ -573,6 +626,20 @@ def format_info(s: dict) -> str:
             lines.append(f"  {topic} from {source}: {v['missing']} missing of {v['count'] + v['missing']} "
                          f"(seq {ranges}{more}); {v['out_of_order']} out of order")
     return "\n".join(lines)
+
+
+def format_recovered(meta: dict) -> str:
+    """What `recover` wrote about its source (RECOVERED_METADATA), in one line."""
+    if meta.get("source_finished") == "True":
+        source = "finished"
+    else:
+        source = f"cut short ({meta.get('stopped_at') or 'no footer'})"
+    line = f"by `recordings recover` from {meta.get('from', '?')} ({source}), {meta.get('messages', '?')} messages"
+    if meta.get("damaged"):
+        line += f"; skipped: {meta['damaged']}"
+    if meta.get("after_footer"):
+        line += f"; not copied: {meta['after_footer']}"
+    return line
 
 
 def _summarize_value(value):
@@ -606,12 +673,21 @@ def format_message(rec: Record, t0: int) -> str:
     return f"{prefix} {msg.SCHEMA} src={h.source} seq={h.seq} {json.dumps(body, default=str)}"
 
 
+def same_file(a: str, b: str) -> bool:
+    """Whether the paths name one file (hard and symbolic links included)."""
+    return os.path.exists(a) and os.path.exists(b) and os.path.samefile(a, b)
+
+
 def recover(src: str, dst: str) -> dict:
-    """Rewrite everything readable in `src` (finished or cut short) into a finished, indexed file `dst`."""
-    if os.path.abspath(src) == os.path.abspath(dst):
-        raise ValueError("recover writes a new file: give an output path other than the input")
+    """Rewrite everything readable in `src` (finished or cut short) into a finished, indexed file `dst`.
+    Written to `dst`.part and renamed only when complete: an input that is not a recording, a failure or a
+    Ctrl-C leaves `dst` as it was (and no .part)."""
+    part = dst + PART_SUFFIX
+    if same_file(src, dst) or same_file(src, part):
+        raise ValueError(f"recover writes a new file: {dst} is the input {src}; give another output path")
     reader = RecordingReader(src)
-    out = RecordingWriter(dst)
+    reader.check()
+    out = RecordingWriter(part)
     try:
         for rec in reader.records():
             if isinstance(rec, McapMessage):
@@ -622,12 +698,17 @@ def recover(src: str, dst: str) -> dict:
                     out.write_raw(reader.schemas.get(ch.schema_id), ch, rec, payload)
             elif isinstance(rec, Metadata):
                 out.add_metadata(rec.name, rec.metadata)
-        out.add_metadata("sculptbot.recovered", {"from": os.path.abspath(src), "messages": out.written,
-                                                 "source_finished": reader.finished, "stopped_at": reader.error,
-                                                 "damaged": "; ".join(reader.corrupt)})
-    finally:
+        out.add_metadata(RECOVERED_METADATA, {"from": os.path.abspath(src), "messages": out.written,
+                                              "source_finished": reader.finished, "stopped_at": reader.error,
+                                              "damaged": "; ".join(reader.corrupt), "after_footer": reader.appended})
         out.close()
-    return {"messages": out.written, "finished": reader.finished, "error": reader.error, "corrupt": reader.corrupt}
+        os.replace(part, dst)
+    finally:
+        if os.path.exists(part):  # failed or interrupted: a partial copy must not look like a recording
+            out.discard()
+            os.remove(part)
+    return {"messages": out.written, "finished": reader.finished, "error": reader.error, "corrupt": reader.corrupt,
+            "appended": reader.appended}
 
 
 # ------------------------------------------------------------------------------------------- CLI

@@ -46,9 +46,24 @@ TRACE_PREFIX = f"{TRACE}/"
 GRASP_RGBA = (0.95, 0.35, 0.1, 0.8)
 
 
+SDK_PACKAGE = "foxglove-sdk"  # the pip package of `import foxglove`
+
+
+class SdkMissing(ImportError):
+    """The Foxglove SDK does not import: no message can be converted, so this is no per-message failure."""
+
+
 def _fg():
-    from foxglove import messages  # optional SDK: imported by whoever makes Foxglove messages
+    try:
+        from foxglove import messages  # optional SDK: imported by whoever makes Foxglove messages
+    except ImportError as exc:
+        raise SdkMissing(f"the Foxglove SDK does not import ({exc}): pip install {SDK_PACKAGE}") from None
     return messages
+
+
+def require_sdk() -> None:
+    """SdkMissing unless Foxglove messages can be made: a tool checks before it reads a whole recording."""
+    _fg()
 
 
 def timestamp(ns: int):

@@ -19,6 +19,16 @@ def encoded(topic: str, msg) -> tuple[tuple[str, str, bytes], str, bytes]:
     return (schema.name, schema.encoding, schema.data), "protobuf", msg.encode()
 
 
+class FailureCount(int):
+    """How many messages could not be converted, and why the first could not ("" when none failed): an int,
+    so the counts of sculptbot/apps/viewable.py and the recorder's stats stay plain numbers."""
+
+    def __new__(cls, count: int = 0, first: str = ""):
+        self = super().__new__(cls, count)
+        self.first = first
+        return self
+
+
 class ViewableRecords:
     """Feeds recorded bus messages through a Bridge into viewable records: the recorder's `derive` hook
     (sculptbot/runtime/recorder.py) and the exporter use it."""
@@ -26,7 +36,7 @@ class ViewableRecords:
     def __init__(self):
         from services.viewer.bridge import Bridge
         self.bridge = Bridge()
-        self.failed = 0
+        self.failed = FailureCount()
 
     def __call__(self, topic: str, payload: bytes, log_time: int) -> list[tuple]:
         """[(topic, schema, message_encoding, data, log_time)] for one recorded payload."""
@@ -39,6 +49,9 @@ class ViewableRecords:
             return []  # not one of ours (or damaged): the exact channel has it as it came
         try:
             return [(t, *encoded(t, m), log_time) for t, m in self.bridge.convert(topic, msg)]
-        except Exception:  # a viewer problem never costs a recorded message
-            self.failed += 1
+        except ImportError:
+            raise  # the SDK is missing (bridge.SdkMissing): no per-message failure, the caller reports it
+        except Exception as exc:  # a viewer problem never costs a recorded message
+            first = self.failed.first or f"{type(msg).__name__} on {topic}: {type(exc).__name__}: {exc}"
+            self.failed = FailureCount(self.failed + 1, first)
             return []

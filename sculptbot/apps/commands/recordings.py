@@ -1,11 +1,19 @@
 """`sculptbot recordings`: the command line of sculptbot/runtime/recordings.py."""
 from __future__ import annotations
 
+import argparse
+import os
 import sys
 
 from sculptbot.apps.arg_types import int_in
+from sculptbot.apps.commands.record import output_problem
 from sculptbot.runtime.bus import key_expression
-from sculptbot.runtime.recordings import RecordingReader, format_info, format_message, recover, require_file, summarize
+from sculptbot.runtime.recordings import (PART_SUFFIX, RecordingReader, format_info, format_message, recover,
+                                          require_file, same_file, summarize)
+
+TOPICS_HELP = ('key expressions, e.g. demo/** (default: all). One leading "/" is dropped from topics and patterns '
+               'alike before matching (MCAP topics may begin with one, bus keys cannot): ** selects every topic, '
+               '/view/** the viewable copies')
 
 
 def register(sub) -> None:
@@ -16,26 +24,64 @@ def register(sub) -> None:
     q.set_defaults(func=cmd_info)
     q = rsub.add_parser("cat", help="decoded messages, one per line (arrays shown as dtype and shape)")
     q.add_argument("file")
-    q.add_argument("--topics", nargs="+", default=None, type=key_expression, help="key expressions, e.g. demo/** (default: all)")
+    q.add_argument("--topics", nargs="+", default=None, type=recorded_topic_pattern, help=TOPICS_HELP)
     q.add_argument("--limit", type=int_in(1, 2**62), default=None, help="print at most this many messages")
     q.set_defaults(func=cmd_cat)
     q = rsub.add_parser("export", help="write a recording's viewable channels (Foxglove's schemas) into a new MCAP")
     q.add_argument("file")
     q.add_argument("--foxglove", action="store_true", required=True,
                    help="Foxglove's well-known schemas (protobuf): opens in Foxglove and Rerun")
-    q.add_argument("-o", "--output", required=True)
+    add_output_args(q)
     q.set_defaults(func=cmd_export)
     q = rsub.add_parser("recover", help="rewrite a truncated or unfinished recording as a valid indexed one")
     q.add_argument("file")
-    q.add_argument("-o", "--output", required=True)
+    add_output_args(q)
     q.set_defaults(func=cmd_recover)
+
+
+def add_output_args(q) -> None:
+    q.add_argument("-o", "--output", required=True,
+                   help=f"MCAP file to write, never the input (a new one: see --overwrite); written as "
+                        f"OUTPUT{PART_SUFFIX} and renamed when complete")
+    q.add_argument("--overwrite", action="store_true", help=f"replace the --output file (and OUTPUT{PART_SUFFIX}) "
+                                                            "if it exists")
+
+
+def recorded_topic_pattern(text: str) -> str:
+    """argparse type of `cat --topics`: a key expression, optionally after one "/" (runtime RecordedTopicFilter)."""
+    if not text.startswith("/"):
+        return key_expression(text)
+    try:
+        key_expression(text[1:])
+    except argparse.ArgumentTypeError as exc:  # it names the pattern without its "/": name the one given too
+        raise argparse.ArgumentTypeError(f"{text!r}: {exc}") from None
+    return text
+
+
+def refuse_bad_output(action: str, src: str, out: str, overwrite: bool) -> None:
+    """Exit 2 unless `out` may be written: never the input (not even through a link), an existing file only
+    with --overwrite (the convention of `sculptbot record`, sculptbot/apps/commands/record.py)."""
+    part = out + PART_SUFFIX
+    for path in (out, part):
+        if same_file(src, path):
+            raise SystemExit(f"recordings {action}: {path} is the input {src}: give a new -o")
+    for path in (out, part):
+        if os.path.isfile(path) and os.path.getsize(path) and not overwrite:
+            raise SystemExit(f"recordings {action}: {path} exists ({os.path.getsize(path)} bytes): give a new -o, "
+                             "or --overwrite to replace it")
+    problem = output_problem(out, overwrite=True)
+    if problem:
+        raise SystemExit(f"recordings {action}: -o {problem}")
 
 
 def cmd_info(args) -> int:
     """Exit 1 when the file is damaged (its intact parts are still summarised)."""
     require_file(args.file)
     summary = summarize(args.file)
-    print(format_info(summary))
+    try:
+        print(format_info(summary))
+    except BrokenPipeError:  # `| head`
+        sys.stderr.close()
     return 1 if summary["corrupt"] else 0
 
 
@@ -56,6 +102,8 @@ def cmd_cat(args) -> int:
         return 0
     for damage in reader.corrupt:
         print(f"DAMAGED: {damage}", file=sys.stderr)
+    if reader.appended:
+        print(f"warning: {args.file}: {reader.appended}: not read (a recording ends at its footer)", file=sys.stderr)
     if not reader.finished and not stopped and not reader.corrupt:
         print(f"note: {args.file} ends early ({reader.error or 'no footer'}): the messages above are those before "
               "it; `sculptbot recordings recover` finishes the file", file=sys.stderr)
@@ -63,13 +111,25 @@ def cmd_cat(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from sculptbot.apps.viewable import export_foxglove
+    from services.viewer.bridge import SdkMissing, require_sdk
     require_file(args.file)
+    refuse_bad_output("export", args.file, args.output, args.overwrite)
+    RecordingReader(args.file).check()
+    try:
+        require_sdk()
+    except SdkMissing as exc:  # as --ray without Ray (sculptbot/apps/ray_pool.py): exit 2, naming the package
+        raise SystemExit(f"recordings export: --foxglove: {exc}") from None
+    from sculptbot.apps.viewable import export_foxglove
     r = export_foxglove(args.file, args.output)
     total = sum(r["topics"].values())
     print(f"exported {total} viewable messages into {args.output}: "
           + ", ".join(f"{t} {n}" for t, n in sorted(r["topics"].items())))
     print(f"open it in Foxglove (Open local file) or Rerun (`rerun {args.output}`)")
+    failed = r["failed"]
+    if failed:  # the recording keeps them; only the viewable copy lacks them
+        print(f"{failed} message{'s' if failed != 1 else ''} could not be converted "
+              f"(first: {getattr(failed, 'first', '') or 'no reason recorded'}): they are not in {args.output}",
+              file=sys.stderr)
     for damage in r["corrupt"]:
         print(f"DAMAGED: {damage}: those messages were not exported", file=sys.stderr)
     return 1 if r["corrupt"] else 0
@@ -77,9 +137,12 @@ def cmd_export(args) -> int:
 
 def cmd_recover(args) -> int:
     require_file(args.file)
+    refuse_bad_output("recover", args.file, args.output, args.overwrite)
     r = recover(args.file, args.output)
     how = "was finished" if r["finished"] else f"stopped at {r['error'] or 'end of data (no footer)'}"
     print(f"recovered {r['messages']} messages into {args.output} (input {how})")
     for damage in r["corrupt"]:
         print(f"  skipped: {damage}")
+    if r["appended"]:
+        print(f"warning: {args.file}: {r['appended']}: not copied into {args.output}", file=sys.stderr)
     return 0

@@ -1,0 +1,196 @@
+"""`sculptbot recordings export|recover|info|cat`: nothing is lost (the input, an existing output, an interrupted
+copy) and nothing is dropped unsaid (conversion failures, a missing SDK, a second recording after the footer)."""
+from __future__ import annotations
+
+import os
+import sys
+
+import numpy as np
+import pytest
+
+from sculptbot.apps.cli import main
+from sculptbot.interfaces import ArmState, Tick
+from sculptbot.runtime.messages import Header, encode
+from sculptbot.runtime.recordings import RecordingReader, RecordingWriter
+from tests.conftest import refused
+
+T0 = 1_700_000_000_000_000_000
+
+
+def write_ticks(path, count=5, topic="demo/t") -> bytes:
+    """A small finished recording of Ticks; returns its bytes."""
+    w = RecordingWriter(str(path))
+    for i in range(count):
+        t = T0 + i * 100_000_000
+        w.write(topic, encode(Tick(count=i, value=float(i)).with_header(Header("rec", i + 1, t))), t)
+    w.close()
+    return path.read_bytes()
+
+
+def ran(capsys, argv) -> tuple[int, str, str]:
+    capsys.readouterr()
+    rc = main(argv)
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+# ------------------------------------------------------------------------------- export and recover: outputs
+
+@pytest.mark.parametrize("action", ["export", "recover"])
+@pytest.mark.parametrize("link", ["same path", "symbolic link", "hard link", "part is a link"])
+def test_the_output_is_never_the_input(tmp_path, capsys, action, link):
+    """Before: `export keep.mcap -o keep.mcap` left 295 bytes and said "exported 0"; `recover good -o hard`
+    (a hard link) emptied good.mcap and blamed the input."""
+    src = tmp_path / "keep.mcap"
+    kept = write_ticks(src)
+    out = tmp_path / "out.mcap"
+    if link == "same path":
+        out = src
+    elif link == "symbolic link":
+        out.symlink_to(src)
+    elif link == "hard link":
+        os.link(src, out)
+    else:
+        os.link(src, str(out) + ".part")
+    extra = ["--foxglove"] if action == "export" else []
+    for overwrite in ([], ["--overwrite"]):
+        refused(capsys, rf"^sculptbot recordings {action}: .* is the input .*keep\.mcap: give a new -o$",
+                ["recordings", action, str(src), *extra, "-o", str(out), *overwrite])
+    assert src.read_bytes() == kept
+
+
+@pytest.mark.parametrize("action", ["export", "recover"])
+@pytest.mark.parametrize("existing", ["", ".part"])
+def test_an_existing_output_is_replaced_only_with_overwrite(tmp_path, capsys, action, existing):
+    src, out = tmp_path / "in.mcap", tmp_path / "out.mcap"
+    write_ticks(src)
+    theirs = tmp_path / f"out.mcap{existing}"
+    theirs.write_bytes(b"someone's file")
+    extra = ["--foxglove"] if action == "export" else []
+    argv = ["recordings", action, str(src), *extra, "-o", str(out)]
+    refused(capsys, rf"recordings {action}: .*out\.mcap{existing} exists \(14 bytes\): give a new -o, or --overwrite",
+            argv)
+    assert theirs.read_bytes() == b"someone's file"
+    rc, _, err = ran(capsys, [*argv, "--overwrite"])
+    assert rc == 0, err
+    written = RecordingReader(str(out))
+    list(written.messages())
+    assert written.finished and not os.path.exists(str(out) + ".part")
+
+
+@pytest.mark.parametrize("action", ["export", "recover"])
+def test_a_bad_input_leaves_the_output_as_it_was(tmp_path, capsys, action):
+    """Before: `recover text.mcap -o keep2.mcap` said error but had already truncated keep2.mcap."""
+    bad, out = tmp_path / "text.mcap", tmp_path / "keep2.mcap"
+    bad.write_text("hello world\n")
+    kept = write_ticks(out)
+    extra = ["--foxglove"] if action == "export" else []
+    refused(capsys, "not an MCAP recording", ["recordings", action, str(bad), *extra, "-o", str(out), "--overwrite"])
+    assert out.read_bytes() == kept and not os.path.exists(str(out) + ".part")
+
+
+# ------------------------------------------------------------------------------- recover: interrupted, marked
+
+@pytest.mark.parametrize("existing", [False, True])
+def test_an_interrupted_recover_leaves_no_file_that_looks_finished(tmp_path, capsys, monkeypatch, existing):
+    """Before: Ctrl-C during recover wrote a footer on the partial copy, and `info` called it "(finished)"."""
+    src, out = tmp_path / "in.mcap", tmp_path / "out.mcap"
+    write_ticks(src, count=10)
+    kept = write_ticks(out, count=2) if existing else None
+    copy = RecordingWriter.write_raw
+    copied = []
+
+    def interrupted(self, *args, **kwargs):
+        if len(copied) == 3:
+            raise KeyboardInterrupt
+        copied.append(1)
+        return copy(self, *args, **kwargs)
+
+    monkeypatch.setattr(RecordingWriter, "write_raw", interrupted)
+    overwrite = ["--overwrite"] if existing else []
+    rc, _, err = ran(capsys, ["recordings", "recover", str(src), "-o", str(out), *overwrite])
+    assert rc == 130 and "interrupted" in err
+    assert (out.read_bytes() == kept) if existing else not out.exists()
+    assert not os.path.exists(str(out) + ".part")
+
+
+def test_info_says_a_file_was_recovered_and_from_what(tmp_path, capsys):
+    src, out = tmp_path / "in.mcap", tmp_path / "fixed.mcap"
+    whole = write_ticks(src, count=20)
+    src.write_bytes(whole[:len(whole) // 2])  # a recorder killed mid-write
+    assert ran(capsys, ["recordings", "recover", str(src), "-o", str(out)])[0] == 0
+    rc, info, _ = ran(capsys, ["recordings", "info", str(out)])
+    assert rc == 0
+    recovered = [line for line in info.splitlines() if line.startswith("recovered:")]
+    assert len(recovered) == 1 and str(src) in recovered[0] and "cut short" in recovered[0], info
+
+
+# ------------------------------------------------------------------------------- export: conversion failures
+
+def test_export_without_the_foxglove_sdk_names_the_package(tmp_path, capsys, monkeypatch):
+    """Before: "exported 0 viewable messages", exit 0: every conversion failed on the import, uncounted."""
+    src, out = tmp_path / "in.mcap", tmp_path / "view.mcap"
+    write_ticks(src)
+    monkeypatch.setitem(sys.modules, "foxglove", None)  # `import foxglove` raises ImportError
+    refused(capsys, r"^sculptbot recordings export: --foxglove: .*pip install foxglove-sdk",
+            ["recordings", "export", str(src), "--foxglove", "-o", str(out)])
+    assert not out.exists() and not os.path.exists(str(out) + ".part")
+
+
+def test_export_says_how_many_messages_could_not_be_converted_and_why(tmp_path, capsys):
+    """An arm state with a zero quaternion has no rotation: it was dropped and never mentioned."""
+    src, out = tmp_path / "arm.mcap", tmp_path / "view.mcap"
+    w = RecordingWriter(str(src))
+    for i, quat in enumerate([[0, 0, 0, 1.0], [0, 0, 0, 0.0], [0, 0, 0, 0.0]]):
+        t = T0 + i * 100_000_000
+        state = ArmState(position=np.zeros(3), quaternion_xyzw=np.array(quat)).with_header(Header("arm", i + 1, t))
+        w.write("arm/state", encode(state), t)
+    w.close()
+    rc, said, err = ran(capsys, ["recordings", "export", str(src), "--foxglove", "-o", str(out)])
+    assert rc == 0 and "/view/tf 1" in said, said + err
+    assert "2 messages could not be converted (first: ArmState on arm/state: ValueError: " in err, err
+    assert "zero norm" in err
+
+
+# ------------------------------------------------------------------------------- a recording appended
+
+def test_data_after_the_footer_is_reported(tmp_path, capsys):
+    """`cat a.mcap b.mcap > c.mcap`: every reader stops at a's footer; before, without a word about b."""
+    a, b, both = tmp_path / "a.mcap", tmp_path / "b.mcap", tmp_path / "both.mcap"
+    first, second = write_ticks(a, 3), write_ticks(b, 7, topic="demo/other")
+    both.write_bytes(first + second)
+    warning = f"{len(second)} bytes after the footer at byte {len(first)} (another recording appended?)"
+    rc, info, _ = ran(capsys, ["recordings", "info", str(both)])
+    assert rc == 0 and warning in info, info
+    rc, _, err = ran(capsys, ["recordings", "cat", str(both)])
+    assert rc == 0 and warning in err, err
+    rc, _, err = ran(capsys, ["recordings", "recover", str(both), "-o", str(tmp_path / "fixed.mcap")])
+    assert rc == 0 and warning in err and "not copied" in err, err
+    _, info, _ = ran(capsys, ["recordings", "info", str(a)])
+    assert "after the footer" not in info
+
+
+# ------------------------------------------------------------------------------- cat --topics and "/"
+
+def test_cat_selects_topics_that_begin_with_a_slash(tmp_path, capsys):
+    """The viewable copies live on /view/...: before, "**" matched none of them and "/view/**" was refused."""
+    path = tmp_path / "mixed.mcap"
+    w = RecordingWriter(str(path))
+    w.write("demo/t", encode(Tick(count=0, value=0.0).with_header(Header("rec", 1, T0))), T0)
+    w.write_foreign("/view/arm/gripper", ("sculptbot.viewer.view.arm.gripper", "jsonschema", b"{}"), "json",
+                    b'{"width": 0.0}', T0 + 1)
+    w.close()
+
+    def topics(*patterns) -> list[str]:
+        rc, said, err = ran(capsys, ["recordings", "cat", str(path), "--topics", *patterns])
+        assert rc == 0, err
+        return [line.split()[1] for line in said.splitlines()]
+
+    assert topics("/view/**") == ["/view/arm/gripper"]
+    assert topics("view/arm/*") == ["/view/arm/gripper"]
+    assert topics("**") == ["demo/t", "/view/arm/gripper"]
+    assert topics("demo/**") == ["demo/t"]
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as usage:  # argparse's own refusal
+        main(["recordings", "cat", str(path), "--topics", "/view//x"])
+    assert usage.value.code == 2 and "'/view//x'" in capsys.readouterr().err
