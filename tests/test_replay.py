@@ -169,7 +169,9 @@ def test_check_honest_and_tampered(router, tmp_path):
     assert result.instances[1].counts.queries == 5 and result.instances[0].counts.outputs > 10
 
     doubled = tmp_path / "tampered_output.mcap"
-    _rewrite(path, doubled, _tamper_nth("demo/doubled", 20, lambda m: dataclasses.replace(m, value=m.value + 1)))
+    # The 20th output, or the last where a loaded machine's ticker made fewer in its second of ticking.
+    nth = min(20, sum(1 for _ in RecordingReader(str(path)).messages(["demo/doubled"])))
+    _rewrite(path, doubled, _tamper_nth("demo/doubled", nth, lambda m: dataclasses.replace(m, value=m.value + 1)))
     rc, out = _check_cli(doubled, "doubler")
     assert rc == 1, out
     assert "DIVERGENCE in doubler" in out and "demo/doubled" in out and "message #" in out and "value" in out
@@ -440,3 +442,262 @@ def test_an_instance_started_before_the_recording_is_checked_from_its_first_wind
         assert rc == 0 and "30 outputs" in out and "not checkable" not in out, out
     else:
         assert rc == 1 and f"message #{tamper} " in out and "value" in out, out
+
+
+# --------------------------------------------------------------------------------- bad input, said as such
+
+def _with_extra(src, dst, extra):
+    """A copy of a recording with more messages after its own: extra is [(topic, payload, log_time)]."""
+    reader = RecordingReader(str(src))
+    out = RecordingWriter(str(dst))
+    from mcap.records import Message as McapMessage
+    for rec in reader.records():
+        if isinstance(rec, McapMessage):
+            ch = reader.channels[rec.channel_id]
+            out.write_raw(reader.schemas.get(ch.schema_id), ch, rec, reader.payload(ch, rec))
+    for topic, payload, log_time in extra:
+        out.write(topic, payload, log_time)
+    out.close()
+
+
+def _raw_edit(topic, **top):
+    """An edit for _rewrite: the payloads on `topic` with their top-level fields (schema, version, ...) set."""
+    import msgpack
+
+    def edit(t, payload):
+        if t != topic:
+            return payload
+        return msgpack.packb({**msgpack.unpackb(payload, raw=False), **top}, use_bin_type=True)
+    return edit
+
+
+def _body_edit(topic, **body):
+    import msgpack
+
+    def edit(t, payload):
+        if t != topic:
+            return payload
+        message = msgpack.unpackb(payload, raw=False)
+        message["body"].update(body)
+        return msgpack.packb(message, use_bin_type=True)
+    return edit
+
+
+@pytest.mark.parametrize("topic", ["demo/ticks", "demo/doubled"])
+def test_check_refuses_a_message_version_it_cannot_read_and_blames_no_service(tmp_path, topic):
+    """A recording made by a newer SculptBot (its ticks or outputs are sculptbot.Tick v2): the replay could only
+    feed or produce v1, which says nothing about the service: not checkable (2), never a divergence."""
+    path = tmp_path / "doubler.mcap"
+    _doubler_recording(path)
+    future = tmp_path / "future.mcap"
+    _rewrite(path, future, _raw_edit(topic, version=2))
+    rc, out = _check(future, "doubler")
+    assert rc == 2 and "DIVERGENCE" not in out, out
+    assert f"not checkable: the recording holds sculptbot.Tick v2 on {topic}, this SculptBot knows v1" in out, out
+
+
+@pytest.mark.parametrize("edit, reason", [(_raw_edit("_info/doubler", version=2), "unknown version 2"),
+                                          (_body_edit("_info/doubler", config="notadict"), "config: expected map")])
+def test_check_says_when_the_service_info_is_unreadable(tmp_path, edit, reason):
+    path = tmp_path / "doubler.mcap"
+    _doubler_recording(path)
+    unreadable = tmp_path / "unreadable.mcap"
+    _rewrite(path, unreadable, edit)
+    rc, out = _check(unreadable, "doubler")
+    assert rc == 2 and "_info/doubler holds a ServiceInfo this version cannot read: " in out and reason in out, out
+    assert "no ServiceInfo" not in out, out
+
+
+def _second_service_info(service, inst, config, t=T0 + 5):
+    from sculptbot.interfaces import ServiceInfo
+    info = ServiceInfo(service=service, kind="doubler", instance=inst, config=config,
+                       inputs={"ticks": "demo/ticks"}, outputs={"doubled": "demo/doubled"}, queryables={})
+    return (f"_info/{service}", encode(info.with_header(Header(inst, 1, t))), t)
+
+
+def test_check_refuses_a_config_that_does_not_load_and_still_checks_the_others(tmp_path, monkeypatch):
+    """A config that does not build here, or a start that fails here (weights missing on this machine), is
+    refused for that instance, naming it (2); the other services' verdicts are still given."""
+    path = tmp_path / "doubler.mcap"
+    _doubler_recording(path)
+    both = tmp_path / "both.mcap"
+    _with_extra(path, both, [_second_service_info("broken", "b40ken", {"factor": "abc"})])
+    rc, out = _check(both, "broken", "doubler")
+    assert rc == 2, out
+    assert "REFUSED broken (instance b40ken): its recorded config {'factor': 'abc'} does not load here: " in out, out
+    assert "factor must be a finite number" in out and "OK doubler" in out, out
+
+    from sculptbot.runtime.example_services import Doubler
+
+    def start_fails(self, ctx):
+        raise FileNotFoundError("weights /gone.pt: no such file")
+    monkeypatch.setattr(Doubler, "start", start_fails)
+    rc, out = _check(path, "doubler")
+    assert rc == 2 and "REFUSED doubler (instance d0ub1e4): its recorded config" in out, out
+    assert "does not load here: weights /gone.pt: no such file (FileNotFoundError)" in out, out
+
+
+def test_check_of_an_instance_with_no_emissions_says_nothing_was_checked(tmp_path):
+    """An instance that made no output or reply is not reported OK: NOTHING TO CHECK. A named service none of
+    whose instances could be compared exits 2; an idle instance beside checked ones does not change the exit."""
+    path = tmp_path / "doubler.mcap"
+    _doubler_recording(path)
+    idle = tmp_path / "idle.mcap"
+    _with_extra(path, idle, [_second_service_info("idle", "1d1e", {}), _second_service_info("doubler", "d2", {})])
+    rc, out = _check(idle, "idle")
+    assert rc == 2 and "NOTHING TO CHECK idle (doubler, instance 1d1e)" in out and "OK idle" not in out, out
+    rc, out = _check(idle, "doubler")
+    assert rc == 0 and "OK doubler" in out and "NOTHING TO CHECK doubler (doubler, instance d2)" in out, out
+
+
+def test_check_validates_every_name_before_checking_any(tmp_path, monkeypatch, capsys):
+    from sculptbot.runtime import replay_check
+    from tests.conftest import refused
+    path = tmp_path / "doubler.mcap"
+    _doubler_recording(path)
+    runs = []
+    monkeypatch.setattr(replay_check.Check, "run", lambda self: runs.append(self.info.service))
+    rc, out = _check(path, "doubler", "nope", "neither")
+    assert rc == 2 and "nope: no ServiceInfo" in out and "neither: no ServiceInfo" in out and not runs, out
+    with pytest.raises(ValueError, match="doubler more than once"):
+        check(str(path), ["doubler", "doubler"])
+    refused(capsys, r"^sculptbot replay: error: --check names doubler more than once$",
+            ["replay", str(path), "--check", "doubler", "doubler"])
+    refused(capsys, r"^sculptbot replay: error: --rate, --loop apply only to playback",
+            ["replay", str(path), "--check", "doubler", "--rate", "2", "--loop"])
+    assert not runs
+
+
+@pytest.mark.parametrize("flags, match", [
+    (["--topics", "demo//t"], r"argument --topics: 'demo//t' is not a key expression \(Invalid"),
+    (["--start-offset", "inf"], r"argument --start-offset: must be a number from 0 to 1e\+07 s, got inf"),
+    (["--start-offset", "1e300"], r"argument --start-offset: must be a number"),
+    (["--delay", "inf"], r"argument --delay/-d: must be a number from 0 to 60 s"),
+    (["--delay", "-1"], r"argument --delay/-d: must be a number from 0 to 60 s, got -1"),
+    (["--delay", "nan"], r"argument --delay/-d: must be a number"),
+    (["--rate", "1e-300"], r"argument --rate/-r: must be a number from 0.001 to 1000, got 1e-300"),
+    (["--rate", "0"], r"argument --rate/-r: must be a number"),
+    (["--topics", "nothing/**"], r"--topics nothing/\*\* matches none of the recording's topics \(it holds "
+                                 r"demo/t, 1 runtime topics, over 2.000 s\)$"),
+    (["--topics", "sculptbot/rv1/demo/t"], r"matches none .* relative to the robot namespace"),
+    (["--topics", "_heartbeat/**"], r"matches only runtime topics of the recording, which --include-runtime"),
+    (["--start-offset", "2.5"], r"--start-offset 2.5 s is past the last message selected \(it holds demo/t, "),
+])
+def test_playback_flags_that_select_nothing_or_overflow_are_usage_errors(tmp_path, capsys, flags, match):
+    """Refused at once (exit 2, one line naming the flag or what the recording holds), before connecting: no
+    bus is given here, so a refusal after connecting would hang or fail otherwise."""
+    import re
+    from sculptbot.apps.cli import main
+    path = tmp_path / "two_seconds.mcap"
+    _two_second_recording(path)
+    capsys.readouterr()
+    try:
+        rc = main(["replay", str(path), *flags, "--connect", "tcp/127.0.0.1:1"])
+    except SystemExit as exc:  # argparse's own refusal (a flag's type)
+        rc = exc.code
+    said = [line for line in capsys.readouterr().err.splitlines() if line.startswith("sculptbot")]
+    assert rc == 2 and len(said) == 1 and said[0].startswith("sculptbot replay: error: "), said
+    assert re.search(match, said[0]) and "Error" not in said[0].replace("Invalid", ""), said
+
+
+def test_playback_of_a_file_with_no_sculptbot_messages_is_refused(tmp_path, capsys):
+    from tests.conftest import refused
+    path = tmp_path / "foreign.mcap"
+    w = RecordingWriter(str(path))
+    w.write_foreign("/points", ("Points", "jsonschema", b"{}"), "json", b'{"x": 1}', T0)
+    w.close()
+    refused(capsys, r"holds no SculptBot bus messages, nothing to replay \(it holds /points \(json\)",
+            ["replay", str(path), "--connect", "tcp/127.0.0.1:1"])
+
+
+def test_playback_refuses_a_namespace_with_live_services(router, tmp_path, capsys):
+    """Replayed messages would reach a live service as its own inputs: refused naming it, unless --into-live.
+    A viewer (it shows what it is given) and a recorder (recording a replay is what it is for) are no reason
+    to refuse. The recorded robot is named when it differs."""
+    import threading
+    from sculptbot.apps.cli import main
+    from sculptbot.runtime.example_services import Adder, Doubler
+    from sculptbot.runtime.recordings import START_METADATA
+    from sculptbot.runtime.service import run_live
+    from tests.conftest import refused
+    path = tmp_path / "rv1.mcap"
+    w = RecordingWriter(str(path))
+    w.add_metadata(START_METADATA, {"robot": "rv1", "topics": "**", "start_ns": T0})
+    w.write("demo/t", encode(Tick(count=1, value=1.0).with_header(Header("rec", 1, T0))), T0)
+    w.close()
+    argv = ["replay", str(path), "--delay", "0", *router.to_args()]
+    stop = threading.Event()
+    viewer = type("Viewing", (Doubler,), {"kind": "viewer"})(name="viewer")
+    threads = [threading.Thread(target=run_live, args=(svc, router, stop, False)) for svc in (viewer, Adder())]
+    live = Bus(router)
+    try:
+        live.liveliness_token("recorder")
+        threads[0].start()
+        _until(lambda: any(s == "viewer" for s, _ in live.live_services()))
+        assert main(argv) == 0
+        threads[1].start()
+        _until(lambda: any(s == "adder" for s, _ in live.live_services()))
+        line = refused(capsys, rf"services run live on robot {router.robot}: adder; .*--into-live", argv)
+        assert "recorder" not in line and "viewer" not in line
+        assert main([*argv, "--into-live"]) == 0
+        err = capsys.readouterr().err
+        assert f"note: recorded on robot rv1, replaying onto robot {router.robot}" in err and "replayed 1" in err
+    finally:
+        stop.set()
+        for t in threads:
+            if t.is_alive():
+                t.join(10)
+        live.close()
+
+
+def _until(condition, timeout: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.1)
+
+
+def test_playback_says_what_it_skipped_and_keeps_file_order(router, tmp_path):
+    """Runtime topics and foreign channels skipped, payloads that are no SculptBot message sent as recorded,
+    log times that go backwards sent in file order (counted), and a file that ends early: all said."""
+    import msgpack
+    path = tmp_path / "mixed.mcap"
+    w = RecordingWriter(str(path), compression="none")
+    for i, dt in enumerate([2, 0, 1]):  # log times go backwards after the first
+        t = T0 + dt * 10_000_000
+        w.write("demo/t", encode(Tick(count=i, value=0.0).with_header(Header("rec", i + 1, t))), t)
+    w.write("demo/raw", msgpack.packb({"not": "sculptbot"}), T0 + 30_000_000)
+    w.write("_heartbeat/x/1", encode(Heartbeat(service="x", instance="1", kind="k", state="running")
+                                     .with_header(Header("1", 1, T0))), T0 + 31_000_000)
+    w.write_foreign("/points", ("Points", "jsonschema", b"{}"), "json", b'{"x": 1}', T0 + 32_000_000)
+    w.close()
+    bus = Bus(router)
+    try:
+        result = play(bus, str(path), PlayOptions(rate=10))
+        data = path.read_bytes()
+        cut = tmp_path / "cut.mcap"
+        cut.write_bytes(data[:len(data) - 40])
+        cut_result = play(bus, str(cut), PlayOptions(rate=10))
+    finally:
+        bus.close()
+    assert result.sent == 4 and result.out_of_order == 2 and result.undecodable == 1, result
+    note = result.notes()
+    assert len(note) == 1 and "1 on runtime topics (--include-runtime plays them)" in note[0], note
+    assert "1 on channels of another encoding" in note[0] and "2 logged earlier" in note[0], note
+    assert "1 payloads that are no SculptBot message were sent as recorded" in note[0], note
+    assert cut_result.unfinished and any("the recording ends early" in n for n in cut_result.notes()), cut_result
+
+
+def test_a_looped_one_message_recording_does_not_spin(router, tmp_path):
+    path = tmp_path / "one.mcap"
+    w = RecordingWriter(str(path))
+    w.write("demo/t", encode(Tick(count=1, value=1.0).with_header(Header("rec", 1, T0))), T0)
+    w.close()
+    bus = Bus(router)
+    stop_event = threading.Event()
+    try:
+        threading.Timer(0.5, stop_event.set).start()
+        sent = play(bus, str(path), PlayOptions(loop=True), stop=stop_event).sent
+    finally:
+        bus.close()
+    assert 1 <= sent <= 6, sent  # a pass lasts at least replay.LOOP_MIN_PERIOD_S (0.1 s)

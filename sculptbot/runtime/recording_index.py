@@ -47,6 +47,9 @@ class RecordingIndex:
     dropped: int = 0  # messages the recorder dropped
     unfinished: str = ""  # why the file ends before its footer (a recorder killed mid-write), or ""
     infos: dict[str, list[tuple[int, ServiceInfo]]] = field(default_factory=dict)  # service -> instances
+    # service -> why its _info/SERVICE message does not decode here (a newer ServiceInfo version, a bad body):
+    # a check then says so instead of "no ServiceInfo"
+    unreadable_infos: dict[str, str] = field(default_factory=dict)
     topics: dict[str, list[Entry]] = field(default_factory=dict)
     traces_on: dict[str, list[Traced]] = field(default_factory=dict)  # by queryable topic (trace.key)
     traces_by: dict[str, list[Traced]] = field(default_factory=dict)  # by requesting instance
@@ -60,7 +63,7 @@ class RecordingIndex:
             if rec.topic.startswith(NOT_INDEXED) or rec.encoding != MESSAGE_ENCODING:  # viewable copies too
                 continue
             if rec.topic.startswith(f"{INFO}/"):
-                index._add_info(rec.log_time, rec.payload)
+                index._add_info(rec.topic, rec.log_time, rec.payload)
             elif rec.topic.startswith(f"{TRACE}/"):
                 index._add_trace(order, rec.log_time, rec.payload)
             else:
@@ -76,10 +79,11 @@ class RecordingIndex:
         index.dropped = int(reader.last_metadata(STATS_METADATA).get("dropped", 0))
         return index
 
-    def _add_info(self, log_time: int, payload: bytes) -> None:
+    def _add_info(self, topic: str, log_time: int, payload: bytes) -> None:
         try:
             info = decode(payload, expect=ServiceInfo)
-        except MessageError:
+        except MessageError as exc:
+            self.unreadable_infos.setdefault(topic[len(INFO) + 1:], str(exc))
             return
         entries = self.infos.setdefault(info.service, [])
         if all(i.instance != info.instance for _, i in entries):

@@ -5,20 +5,41 @@ Playback sends the raw recorded payloads (headers included, as recorded) on the 
 robot's namespace, paced by log-time deltas divided by --rate. Runtime topics ("_heartbeat", "_live",
 "_info", "_trace") are skipped unless --include-runtime: a replayed heartbeat would fake a live service.
 Queries are not re-sent: only their traces are in a recording, and those are runtime topics.
+
+Messages are played in file order. One logged earlier than a message before it (the file's log times go
+backwards there) is sent at once and counted; --start-offset skips by log time. A selection that plays
+nothing (a --topics filter matching none of the recording's topics, an offset past its end, a file with no
+SculptBot messages) is refused before anything is published, naming what the recording holds (contents(),
+refuse_empty_selection()). A looped pass lasts at least its recording's span, and at least LOOP_MIN_PERIOD_S,
+so a one-message recording does not spin.
 """
 from __future__ import annotations
 
+import math
 import threading
 import time
 from dataclasses import dataclass, field
 
+from mcap.records import Channel
+from mcap.records import Message as McapMessage
+
+from sculptbot.runtime import stored_once
 from sculptbot.runtime.bus import Bus
-from sculptbot.runtime.recordings import MESSAGE_ENCODING, RecordingReader, TopicFilter
+from sculptbot.runtime.recordings import MESSAGE_ENCODING, START_METADATA, RecordingReader, TopicFilter
 from sculptbot.runtime.replay_check import check
 
-__all__ = ["PlayOptions", "PlayResult", "play", "check"]
+__all__ = ["PlayOptions", "PlayResult", "Contents", "contents", "refuse_empty_selection", "play", "check"]
+
+# Bounds of the playback flags (apps/commands/replay.py checks them at the command line): past them a wait
+# no longer fits a timer, and no use of replay needs them.
+RATE_RANGE = (1e-3, 1e3)
+MAX_START_OFFSET_S = 1e7   # about 115 days
+MAX_DELAY_S = 60.0
+LOOP_MIN_PERIOD_S = 0.1
+BUS_ENCODINGS = (MESSAGE_ENCODING, stored_once.SPLICED_ENCODING)  # channels holding bus payloads
 
 # --------------------------------------------------------------------------------------------- playback
+
 
 @dataclass
 class PlayOptions:
@@ -30,46 +51,163 @@ class PlayOptions:
     include_runtime: bool = False         # also the runtime topics (_heartbeat, _info, _trace, ...)
 
     def __post_init__(self):
-        if not self.rate > 0:
-            raise ValueError(f"rate must be positive, got {self.rate}")
-        if not self.start_offset_s >= 0:
-            raise ValueError(f"start offset must not be negative, got {self.start_offset_s}")
+        low, high = RATE_RANGE
+        if not (math.isfinite(self.rate) and low <= self.rate <= high):
+            raise ValueError(f"--rate must be a number from {low:g} to {high:g}, got {self.rate}")
+        if not (math.isfinite(self.start_offset_s) and 0 <= self.start_offset_s <= MAX_START_OFFSET_S):
+            raise ValueError(f"--start-offset must be from 0 to {MAX_START_OFFSET_S:g} s, got {self.start_offset_s}")
+
+
+@dataclass
+class Contents:
+    """What a recording holds, by channel kind: read before playing, so a selection of nothing is refused
+    before connecting, with the recording's topics and duration in the message."""
+    path: str
+    first_ns: int | None = None  # log time of the file's first message (--start-offset counts from it)
+    end_ns: int | None = None  # the latest log time
+    last_ns: dict[str, int] = field(default_factory=dict)  # bus topic -> its latest log time
+    foreign: dict[str, str] = field(default_factory=dict)  # topic -> encoding, for channels of no bus payload
+    robot: str = ""  # the namespace it was recorded on (its start metadata), "" if not said
+    damaged: list[str] = field(default_factory=list)  # RecordingReader.corrupt: playback reports these itself
+
+    @property
+    def duration_s(self) -> float:
+        return 0.0 if self.first_ns is None else (self.end_ns - self.first_ns) / 1e9
+
+    def topics(self) -> str:
+        """Its topics in a line: the runtime ones (a heartbeat per instance) only counted."""
+        named = sorted(t for t in self.last_ns if not t.startswith("_"))
+        named += [f"{t} ({e})" for t, e in sorted(self.foreign.items())]
+        runtime = sum(t.startswith("_") for t in self.last_ns)
+        if runtime:
+            named.append(f"{runtime} runtime topics")
+        return ", ".join(named) or "none"
+
+    def summary(self) -> str:
+        return f"it holds {self.topics()}, over {self.duration_s:.3f} s"
+
+
+def contents(path: str) -> Contents:
+    """One scan of the file's records (no payload is restored): its topics, log times and robot."""
+    found = Contents(path)
+    reader = RecordingReader(path)
+    channels: dict[int, Channel] = {}
+    for rec in reader.records():
+        if isinstance(rec, Channel):
+            channels[rec.id] = rec
+        elif isinstance(rec, McapMessage) and rec.channel_id in channels:
+            ch = channels[rec.channel_id]
+            if found.first_ns is None:
+                found.first_ns = rec.log_time
+            found.end_ns = max(found.end_ns or rec.log_time, rec.log_time)
+            if (ch.message_encoding or MESSAGE_ENCODING) in BUS_ENCODINGS:
+                found.last_ns[ch.topic] = max(found.last_ns.get(ch.topic, rec.log_time), rec.log_time)
+            else:
+                found.foreign[ch.topic] = ch.message_encoding
+    found.robot = str(reader.last_metadata(START_METADATA).get("robot", ""))
+    found.damaged = list(reader.corrupt)
+    return found
+
+
+def refuse_empty_selection(held: Contents, options: PlayOptions) -> None:
+    """ValueError, naming what the recording holds, when these options would play none of its messages."""
+    if not held.last_ns and held.damaged:
+        return  # what it held is in damaged stretches: playback reports them (exit 1), not a bad selection
+    if not held.last_ns:
+        raise ValueError(f"{held.path} holds no SculptBot bus messages, nothing to replay ({held.summary()})")
+    wanted = TopicFilter(options.topics)
+    selected = [t for t in held.last_ns if wanted(t) and (options.include_runtime or not t.startswith("_"))]
+    if not selected:
+        given = f"--topics {' '.join(options.topics or [])}"
+        if any(wanted(t) for t in held.last_ns):
+            raise ValueError(f"{given} matches only runtime topics of the recording, which --include-runtime plays")
+        hint = ""
+        if any(p.startswith("sculptbot/") for p in options.topics or []):
+            hint = "; topics are relative to the robot namespace (demo/t, not sculptbot/ROBOT/demo/t)"
+        raise ValueError(f"{given} matches none of the recording's topics ({held.summary()}){hint}")
+    offset_ns = int(options.start_offset_s * 1e9)
+    if all(held.last_ns[t] < held.first_ns + offset_ns for t in selected):
+        raise ValueError(f"--start-offset {options.start_offset_s:g} s is past the last message selected "
+                         f"({held.summary()})")
 
 
 @dataclass
 class PlayResult:
     sent: int = 0
     damaged: list[str] = field(default_factory=list)  # RecordingReader.corrupt: stretches skipped
+    unfinished: str = ""  # why the file ends before its footer (a recorder killed mid-write), or ""
+    # Counted on the first pass: why messages were not sent, and what was sent though not quite as recorded.
+    skipped: dict[str, int] = field(default_factory=dict)
+    undecodable: int = 0  # payloads that are no SculptBot message (sent as recorded: they came over the bus)
+    out_of_order: int = 0  # logged earlier than a message before them: sent at once, in file order
+
+    def notes(self) -> list[str]:
+        """One line on what was skipped or sent out of its timing, and one if the file ends early."""
+        parts = [f"{n} {why}" for why, n in self.skipped.items()]
+        if self.undecodable:
+            parts.append(f"{self.undecodable} payloads that are no SculptBot message were sent as recorded")
+        if self.out_of_order:
+            parts.append(f"{self.out_of_order} logged earlier than a message before them were sent at once, "
+                         "in file order")
+        lines = [f"note: {'; '.join(parts)}"] if parts else []
+        if self.unfinished:
+            lines.append(f"warning: the recording ends early ({self.unfinished}): played what it holds; "
+                         "`sculptbot recordings recover` finishes the file")
+        return lines
+
+
+def _skip_reason(rec, wanted: TopicFilter, options: PlayOptions, start_ns: int) -> str:
+    """Why a recorded message is not played, or ""."""
+    if rec.encoding != MESSAGE_ENCODING:  # viewable copies (record --viewable), foreign channels
+        return f"on channels of another encoding than {MESSAGE_ENCODING} (not bus messages)"
+    if rec.topic.startswith("_") and not options.include_runtime:
+        return "on runtime topics (--include-runtime plays them)"
+    if not wanted(rec.topic):
+        return "outside --topics"
+    if options.start_offset_s and rec.log_time < start_ns:
+        return "before --start-offset"
+    return ""
 
 
 def play(bus: Bus, path: str, options: PlayOptions | None = None, stop: threading.Event | None = None) -> PlayResult:
     """Publish the recording's messages on `bus`, paced by their log times; damaged stretches of the file
     are skipped and described in the result."""
-    o = options or PlayOptions()
-    rate, topics, start_offset_s, loop, include_runtime = o.rate, o.topics, o.start_offset_s, o.loop, o.include_runtime
+    options = options or PlayOptions()
     result = PlayResult()
     stop = stop or threading.Event()
-    wanted = TopicFilter(topics)
+    wanted = TopicFilter(options.topics)
     pubs: dict = {}
+    first_pass = True
     while not stop.is_set():
-        origin = wall0 = None
+        origin = start_ns = wall0 = latest = None
         reader = RecordingReader(path)
         for rec in reader.messages():
             if origin is None:  # the offset counts from the recording's first message, whatever its topic
-                origin = rec.log_time + int(start_offset_s * 1e9)
-            if (rec.log_time < origin or (rec.topic.startswith("_") and not include_runtime) or not wanted(rec.topic)
-                    or rec.encoding != MESSAGE_ENCODING):  # viewable copies (record --viewable) are not bus messages
+                origin = start_ns = rec.log_time + int(options.start_offset_s * 1e9)
+            why = _skip_reason(rec, wanted, options, start_ns)
+            if why:
+                if first_pass:
+                    result.skipped[why] = result.skipped.get(why, 0) + 1
                 continue
             if wall0 is None:
                 wall0 = time.monotonic()
-            delay = wall0 + (rec.log_time - origin) / 1e9 / rate - time.monotonic()
+            if first_pass:
+                result.undecodable += not rec.schema
+                result.out_of_order += latest is not None and rec.log_time < latest
+            latest = rec.log_time if latest is None else max(latest, rec.log_time)
+            delay = wall0 + (rec.log_time - origin) / 1e9 / options.rate - time.monotonic()
             if delay > 0 and stop.wait(delay):
                 return result
             pub = pubs.get(rec.topic) or pubs.setdefault(rec.topic, bus.publisher(rec.topic))
             pub.put_raw(rec.payload)
             result.sent += 1
-        if not result.damaged:
+        if first_pass:
             result.damaged.extend(reader.corrupt)
-        if not loop or wall0 is None:
+            result.unfinished = "" if reader.finished else (reader.error or "no footer")
+        first_pass = False
+        if not options.loop or wall0 is None:
+            break
+        span_s = (latest - origin) / 1e9 / options.rate
+        if stop.wait(max(0.0, wall0 + max(span_s, LOOP_MIN_PERIOD_S) - time.monotonic())):
             break
     return result

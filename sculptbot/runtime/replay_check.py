@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 import msgpack
 
 from sculptbot.runtime.bus import INFO, QueryError
-from sculptbot.runtime.messages import MessageError, decode, encode_body, peek_schema
+from sculptbot.runtime.messages import MessageError, decode, encode_body, lookup, peek_schema, registered_types
 from sculptbot.runtime.recording_index import RecordingIndex
 from sculptbot.runtime.schemas import ErrorReply, ServiceInfo
 from sculptbot.runtime.service import Runner, load_service_class
@@ -35,6 +35,35 @@ from sculptbot.runtime.service import Runner, load_service_class
 
 class Divergence(Exception):
     pass
+
+
+class NotCheckable(Exception):
+    """The instance cannot be checked here: nothing it did is in question (its config does not load here, the
+    recording holds message versions this SculptBot cannot read, ...). Its check is refused, never failed."""
+
+
+def _reason(exc: BaseException) -> str:
+    text = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
+    return f"{text} ({type(exc).__name__})" if text else type(exc).__name__
+
+
+def unknown_type(payload: bytes, topic: str) -> str:
+    """Why this SculptBot cannot read the recorded message, when its schema or version is unknown here (a
+    recording made by a newer SculptBot); "" when it knows the type, or the payload is no message at all (a
+    malformed message was refused live as it would be here)."""
+    try:
+        schema, version = peek_schema(payload)[:2]
+    except MessageError:
+        return ""
+    if not isinstance(schema, str) or not isinstance(version, int):
+        return ""
+    try:
+        lookup(schema, version)
+        return ""
+    except MessageError:
+        known = sorted(c.VERSION for c in registered_types() if c.SCHEMA == schema)
+        knows = ", ".join(f"v{v}" for v in known) if known else "no such schema"
+        return f"not checkable: the recording holds {schema} v{version} on {topic}, this SculptBot knows {knows}"
 
 
 def _body(payload: bytes) -> tuple[str, bytes, dict]:
@@ -83,6 +112,7 @@ class Emission:
     payload: bytes
     log_time: int
     where: str  # for messages: topic, per-output message number and recorded seq
+    topic: str = ""  # the output's topic, or the queryable's
 
 
 @dataclass
@@ -106,17 +136,23 @@ class Check:
         self.index, self.info, self.inst = index, info, info.instance
         # Started after the recorder: its start, and the queries it made there, are in the recording.
         self.from_start = info.header.stamp_ns >= index.start_ns
-        cls = load_service_class(info.kind)
+        try:
+            cls = load_service_class(info.kind)
+        except Exception as exc:  # an unknown kind, or its module fails to import here
+            raise NotCheckable(f"its kind {info.kind!r} does not load here: {_reason(exc)}") from None
         if not getattr(cls, "replayable", True):
-            raise Divergence(f"{info.service} ({info.kind}) is not replayable: its outputs do not follow from its "
-                             f"inputs alone (e.g. it reads the wall clock or hardware), so --check cannot apply")
-        self.service = cls.from_config_dict(info.config, name=info.service)
+            raise NotCheckable(f"{info.kind} is not replayable: its outputs do not follow from its inputs alone "
+                               "(e.g. it reads the wall clock or hardware), so --check cannot apply")
+        try:
+            self.service = cls.from_config_dict(info.config, name=info.service)
+        except Exception as exc:  # live it loaded: what differs is this machine or this SculptBot, not the service
+            raise NotCheckable(f"its recorded config {_show(info.config)} does not load here: {_reason(exc)}") from None
         declared = ({n: i.topic for n, i in self.service.inputs.items()},
                     {n: o.topic for n, o in self.service.outputs.items()},
                     {n: q.topic for n, q in self.service.queryables.items()})
         if declared != (info.inputs, info.outputs, info.queryables):
-            raise Divergence(f"{info.service}: rebuilt from its recorded config, it declares different topics "
-                             f"{declared} than recorded {(info.inputs, info.outputs, info.queryables)}")
+            raise NotCheckable(f"rebuilt from its recorded config, it declares different topics {declared} than "
+                               f"recorded {(info.inputs, info.outputs, info.queryables)}")
         self.counts = Counts()
         self.divergence: str | None = None
         self.errors = 0
@@ -127,6 +163,7 @@ class Check:
         self.emissions = self._load_emissions()
         self.last_n = max(self.emissions, default=0)
         self._outgoing = self._load_outgoing()
+        self._refuse_unknown_types()
 
     # ----------------------------------------------------------------------------------- the recording
     def _load_emissions(self) -> dict[int, Emission]:
@@ -142,8 +179,8 @@ class Check:
                     legacy += 1
                     continue
                 n, runs = e.header.cause
-                found[n] = Emission(n, runs, f"output {name}", e.payload, e.log_time,
-                                    f"output {name!r} on {topic}, message #{number} (recorded seq {e.sequence})")
+                where = f"output {name!r} on {topic}, message #{number} (recorded seq {e.sequence})"
+                found[n] = Emission(n, runs, f"output {name}", e.payload, e.log_time, where, topic)
         for topic in self.info.queryables.values():
             for t in self.index.traces_on.get(topic, []):
                 tr = t.trace
@@ -158,10 +195,11 @@ class Check:
                     continue
                 n, runs = header.cause
                 found[n] = Emission(n, runs, f"reply ?{tr.key}|{tr.request_source}|{tr.request_seq}", tr.payload,
-                                    t.log_time, f"reply on {tr.key} to {tr.request_source} query #{tr.request_seq}")
+                                    t.log_time, f"reply on {tr.key} to {tr.request_source} query #{tr.request_seq}",
+                                    tr.key)
         if legacy and not found:
-            raise Divergence(f"{self.info.service}: its {legacy} recorded emissions carry no cause (recorded by a "
-                             "SculptBot before exact replay): --check cannot tell which inputs it handled")
+            raise NotCheckable(f"its {legacy} recorded emissions carry no cause (recorded by a SculptBot before "
+                               "exact replay): --check cannot tell which inputs it handled")
         return found
 
     def _load_outgoing(self) -> dict[int, dict]:
@@ -179,6 +217,20 @@ class Check:
                     cause = ()
                 pair["window"] = cause[0] if cause else None
         return outgoing
+
+    def _refuse_unknown_types(self) -> None:
+        """Raise NotCheckable when a recorded emission or outgoing query holds a message type this SculptBot
+        cannot read: the replay could only produce the types it knows, which is no divergence of the service."""
+        for e in self.emissions.values():
+            why = unknown_type(e.payload, e.topic)
+            if why:
+                raise NotCheckable(why)
+        for pair in self._outgoing.values():
+            for role in ("request", "reply"):
+                trace = pair.get(role)
+                why = trace and unknown_type(trace.payload, trace.key)
+                if why:
+                    raise NotCheckable(why)
 
     def _resume_outgoing(self, n: int) -> None:
         """Number the replay's next own query as the first the live instance made in window n or later."""
@@ -251,24 +303,24 @@ class Check:
                 port, source, seq = event
                 if port == "@start":
                     started = True
-                    if self.from_start:
-                        self.runner.start(seq)
-                    else:
-                        self._start_before_recording(seq)
+                    self._starting(self.runner.start if self.from_start else self._start_before_recording, seq)
                 elif port == "@tick":
                     self.counts.ticks += 1
                     self.runner.tick(seq)
                 elif port.startswith("@"):
-                    raise Divergence(f"{self.info.service} handled a {port} event live (work handed over by a "
-                                     "driver thread), which a recording cannot reproduce")
+                    raise NotCheckable(f"it handled a {port} event live (work handed over by a driver thread), "
+                                       "which a recording cannot reproduce")
                 else:
                     payload = find(event)
                     if payload is None:
                         missing = event
                         break
+                    why = unknown_type(payload, self._topic_of(port))
+                    if why:  # handled live by a SculptBot that knew its version: this one cannot feed it
+                        raise NotCheckable(why)
                     if not started:  # the recording lacks its start: begin from what it has
                         started = True
-                        self._start_unrecorded(n)
+                        self._starting(self._start_unrecorded, n)
                     if port.startswith("?"):
                         self.counts.queries += 1
                         self._answer(port[1:], payload)
@@ -286,6 +338,20 @@ class Check:
                 self.divergence = (f"emission #{n}, the {e.where}: recorded, but the replay did not produce it"
                                    + self._degraded)
         self.errors = self.runner.errors
+
+    def _topic_of(self, port: str) -> str:
+        return self.info.queryables[port[1:]] if port.startswith("?") else self.info.inputs[port]
+
+    def _starting(self, start, arg) -> None:
+        """Run a start of the service: one that fails here (its weights are not on this machine, a device it
+        names is absent) started live, so the check is refused, not failed."""
+        try:
+            start(arg)
+        except (Divergence, NotCheckable):
+            raise
+        except Exception as exc:
+            raise NotCheckable(f"its recorded config {_show(self.info.config)} does not load here: "
+                               f"{_reason(exc)}") from None
 
     def _start_before_recording(self, stamp: int) -> None:
         """The recording holds the instance's start event but not what its start asked (its queries predate
@@ -416,7 +482,9 @@ class InstanceCheck:
     service: str
     kind: str
     instance: str
-    verdict: str  # "ok" | "divergence" | "refused" (it cannot be checked: not replayable, no causes, ...)
+    # "ok" | "divergence" | "refused" (it cannot be checked: not replayable, no causes, its config does not load
+    # here, ...) | "empty" (it made no output or reply in the recording: nothing of it could be compared)
+    verdict: str
     detail: str = ""  # the divergence, or why it was refused
     counts: Counts = field(default_factory=Counts)
     handler_errors: int = 0
@@ -425,7 +493,8 @@ class InstanceCheck:
 @dataclass
 class CheckResult:
     """What `replay --check` found; apps/commands/replay.py renders it. Checking stops at the first instance
-    that diverges or cannot be checked, as a test run stops at its first failure."""
+    that diverges, as a test run stops at its first failure; an instance that cannot be checked is refused and
+    the others are still checked."""
     path: str
     names: list[str]
     instances: list[InstanceCheck] = field(default_factory=list)
@@ -434,14 +503,23 @@ class CheckResult:
 
     @property
     def rc(self) -> int:
-        """0: every instance reproduced its recording; 1: one diverged; 2: something could not be checked."""
+        """1: an instance diverged (whatever else was refused: that is a finding about the service); 2: the
+        recording, an instance, or a named service as a whole (every instance of it "empty") could not be
+        checked; 0: every instance checked reproduced its recording."""
+        if any(i.verdict == "divergence" for i in self.instances):
+            return 1
         if self.problem or any(i.verdict == "refused" for i in self.instances):
             return 2
-        return 1 if any(i.verdict == "divergence" for i in self.instances) else 0
+        nothing_checked = [n for n in self.names
+                           if all(i.verdict == "empty" for i in self.instances if i.service == n)]
+        return 2 if nothing_checked else 0
 
 
 def check(path: str, names: list[str]) -> CheckResult:
     """Re-execute every recorded instance of the named services against the recording, read once."""
+    doubled = sorted({n for n in names if names.count(n) > 1})
+    if doubled:
+        raise ValueError(f"--check names {', '.join(doubled)} more than once")
     result = CheckResult(path, list(names))
     index = RecordingIndex.read(path)
     if index.corrupt:
@@ -459,22 +537,43 @@ def check(path: str, names: list[str]) -> CheckResult:
     if index.dropped:
         result.warnings.append(f"the recorder dropped {index.dropped} messages; what they held is reported as "
                                "not checkable")
+    absent = [_absent(index, name) for name in names if name not in index.infos]
+    if absent:  # every name is looked up before any check runs: a typo costs no wait
+        result.problem = "; ".join(absent)
+        return result
     for name in names:
-        if name not in index.infos:
-            result.problem = (f"{name}: no ServiceInfo on {INFO}/{name} in the recording (recorded services: "
-                              f"{', '.join(sorted(index.infos)) or 'none'})")
-            return result
+        if name in index.unreadable_infos:
+            result.warnings.append(f"{INFO}/{name} also holds a ServiceInfo this version cannot read "
+                                   f"({index.unreadable_infos[name]}): that instance is not checked")
         for _log_time, info in index.infos[name]:
-            verdict = InstanceCheck(name, info.kind, info.instance, "ok")
+            verdict = _check_instance(index, info)
             result.instances.append(verdict)
-            try:
-                chk = Check(index, info)
-                chk.run()
-            except (Divergence, KeyError) as exc:
-                verdict.verdict, verdict.detail = "refused", str(exc)
-                return result
-            verdict.counts, verdict.handler_errors = chk.counts, chk.errors
-            if chk.divergence:
-                verdict.verdict, verdict.detail = "divergence", chk.divergence
+            if verdict.verdict == "divergence":
                 return result
     return result
+
+
+def _absent(index: RecordingIndex, name: str) -> str:
+    if name in index.unreadable_infos:
+        return f"{INFO}/{name} holds a ServiceInfo this version cannot read: {index.unreadable_infos[name]}"
+    return (f"{name}: no ServiceInfo on {INFO}/{name} in the recording (recorded services: "
+            f"{', '.join(sorted(index.infos)) or 'none'})")
+
+
+def _check_instance(index: RecordingIndex, info: ServiceInfo) -> InstanceCheck:
+    verdict = InstanceCheck(info.service, info.kind, info.instance, "ok")
+    try:
+        chk = Check(index, info)
+        chk.run()
+    except NotCheckable as exc:
+        verdict.verdict, verdict.detail = "refused", str(exc)
+        return verdict
+    except Exception as exc:  # the check itself failed: said for this instance, the others still checked
+        verdict.verdict, verdict.detail = "refused", f"the check could not run: {_reason(exc)}"
+        return verdict
+    verdict.counts, verdict.handler_errors = chk.counts, chk.errors
+    if chk.divergence:
+        verdict.verdict, verdict.detail = "divergence", chk.divergence
+    elif not chk.emissions:
+        verdict.verdict = "empty"
+    return verdict

@@ -1,13 +1,17 @@
 """`sculptbot replay`: the command line of sculptbot/runtime/replay.py."""
 from __future__ import annotations
 
+import argparse
+import math
 import sys
 import threading
 import time
 
-from sculptbot.runtime.bus import Bus, add_bus_args, config_from_args
+from sculptbot.runtime.bus import Bus, add_bus_args, config_from_args, key_expression
+from sculptbot.runtime.port_conflicts import live_infos
 from sculptbot.runtime.recordings import require_file
-from sculptbot.runtime.replay import PlayOptions, play
+from sculptbot.runtime.replay import (MAX_DELAY_S, MAX_START_OFFSET_S, RATE_RANGE, PlayOptions, contents, play,
+                                      refuse_empty_selection)
 from sculptbot.runtime.replay_check import CheckResult, InstanceCheck, check
 from sculptbot.runtime.signals import on_stop_signal
 
@@ -16,22 +20,51 @@ CHECK_HELP = ("re-execute these services from the recording, with no bus and the
               "fed exactly the inputs, queries and ticks it handled live (their causes are recorded on its "
               "outputs and replies), and every output, reply and outgoing request must match the recorded one "
               "byte for byte (bodies; headers are transport metadata). Exits 1 at the first divergence, 2 if a "
-              "service cannot be checked or the recording is damaged. A recording cut short (its recorder killed "
+              "service cannot be checked (the others are still checked), none of its instances made an output or "
+              "reply (NOTHING TO CHECK), or the recording is damaged. A recording cut short (its recorder killed "
               "mid-write) is checked as far as it goes, with a warning.")
+# Playback flags, by destination, with how they are spelled: --check ignores them, so it refuses them.
+PLAYBACK_FLAGS = {"rate": "--rate", "topics": "--topics", "start_offset": "--start-offset", "loop": "--loop",
+                  "include_runtime": "--include-runtime", "delay": "--delay", "into_live": "--into-live"}
+# Kinds a replay may play into: a viewer shows what it is given, replayed or live (README, "Seeing the cell").
+# (A recorder records a replay and is no service: it holds no ServiceInfo.)
+PASSIVE_KINDS = {"viewer"}
+
+
+def bounded_number(low: float, high: float, unit: str = ""):
+    """argparse type: a finite number from low to high (argparse names the flag when it refuses one)."""
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not (math.isfinite(value) and low <= value <= high):   # inf, nan, or past what a timer holds
+            raise argparse.ArgumentTypeError(f"must be a number from {low:g} to {high:g}{unit}, got {text}")
+        return value
+    return parse
 
 
 def register(sub) -> None:
     p = sub.add_parser("replay", help="play a recording back onto the bus, or --check services against it")
     p.add_argument("file", nargs="?", help="the MCAP recording")
-    p.add_argument("--rate", "-r", type=float, default=1.0, help="playback speed factor")
-    p.add_argument("--topics", nargs="+", default=None, help="key expressions to play (default: all)")
-    p.add_argument("--start-offset", type=float, default=0.0, help="start this many seconds into the recording")
-    p.add_argument("--loop", action="store_true", help="play again from the start when done")
-    p.add_argument("--include-runtime", action="store_true",
+    # Playback flags default to None, so --check can tell which were given and refuse them.
+    p.add_argument("--rate", "-r", type=bounded_number(*RATE_RANGE), default=None,
+                   help=f"playback speed factor (default 1, {RATE_RANGE[0]:g} to {RATE_RANGE[1]:g})")
+    p.add_argument("--topics", nargs="+", type=key_expression, default=None,
+                   help="key expressions to play, relative to the robot namespace (default: all)")
+    p.add_argument("--start-offset", type=bounded_number(0, MAX_START_OFFSET_S, " s"), default=None,
+                   help="start this many seconds into the recording (from its first message)")
+    p.add_argument("--loop", action="store_true", default=None,
+                   help="play again from the start when done; a pass lasts at least the recording's span and at "
+                        "least 0.1 s")
+    p.add_argument("--include-runtime", action="store_true", default=None,
                    help="also play runtime topics (_heartbeat, _info, _trace, ...), skipped by default")
-    p.add_argument("--delay", "-d", type=float, default=0.5,
-                   help="seconds to wait after connecting before the first message, so subscribers' "
+    p.add_argument("--delay", "-d", type=bounded_number(0, MAX_DELAY_S, " s"), default=None,
+                   help="seconds to wait after connecting before the first message (default 0.5), so subscribers' "
                         "declarations have reached this session (zenoh drops puts nobody is known to want)")
+    p.add_argument("--into-live", action="store_true", default=None,
+                   help="play even though services run live on the target robot (they would handle the replayed "
+                        "messages mixed with their own); refused by default, naming them")
     p.add_argument("--check", nargs="+", metavar="SERVICE", default=None, help=CHECK_HELP)
     add_bus_args(p)
     p.set_defaults(func=cmd_replay)
@@ -44,25 +77,68 @@ def cmd_replay(args) -> int:
         raise ValueError("no recording given: sculptbot replay FILE [--check SERVICE ...]")
     require_file(args.file)
     if args.check:
-        result = check(args.file, args.check)
-        for line in render_check(result):
-            print(line, flush=True)
-        return result.rc
-    options = PlayOptions(args.rate, args.topics, args.start_offset, args.loop, args.include_runtime)
+        return _check(args)
+    options = PlayOptions(_given(args.rate, 1.0), args.topics, _given(args.start_offset, 0.0), bool(args.loop),
+                          bool(args.include_runtime))
+    held = contents(args.file)
+    try:
+        refuse_empty_selection(held, options)   # before connecting: a selection of nothing costs no wait
+    except ValueError as exc:   # the flags select nothing: a usage error
+        raise SystemExit(str(exc)) from None
+    robot = config_from_args(args).robot
+    if held.robot and held.robot != robot:
+        print(f"note: recorded on robot {held.robot}, replaying onto robot {robot}", file=sys.stderr, flush=True)
     stop = threading.Event()
     on_stop_signal(stop.set)
     bus = Bus(config_from_args(args))
     try:
-        if args.delay > 0:
-            stop.wait(args.delay)
+        connected = time.monotonic()
+        _refuse_live_services(bus, _live_services(bus), bool(args.into_live))   # this takes >= 0.6 s itself
+        delay = _given(args.delay, 0.5) - (time.monotonic() - connected)
+        if delay > 0:
+            stop.wait(delay)
         t0 = time.monotonic()
         result = play(bus, args.file, options, stop)
     finally:
         bus.close()
     print(f"replayed {result.sent} messages in {time.monotonic() - t0:.2f} s", file=sys.stderr, flush=True)
+    for line in result.notes():
+        print(line, file=sys.stderr, flush=True)
     for damage in result.damaged:
         print(f"DAMAGED: {damage}: those messages were not played", file=sys.stderr, flush=True)
     return 1 if result.damaged else 0
+
+
+def _given(value, default):
+    return default if value is None else value
+
+
+def _check(args) -> int:
+    given = [flag for dest, flag in PLAYBACK_FLAGS.items() if getattr(args, dest) is not None]
+    if given:
+        verb = "applies" if len(given) == 1 else "apply"
+        raise SystemExit(f"{', '.join(given)} {verb} only to playback: --check re-executes services offline, "
+                         "with the recorded clock, from the whole recording")
+    doubled = sorted({n for n in args.check if args.check.count(n) > 1})
+    if doubled:
+        raise SystemExit(f"--check names {', '.join(doubled)} more than once")
+    result = check(args.file, args.check)
+    for line in render_check(result):
+        print(line, flush=True)
+    return result.rc
+
+
+def _live_services(bus: Bus) -> set[str]:
+    """The live services on the target robot that a replay would mix with (each answers for itself)."""
+    return {info.service for info in live_infos(bus) if info.kind not in PASSIVE_KINDS}
+
+
+def _refuse_live_services(bus: Bus, live: set[str], into_live: bool) -> None:
+    """Replayed messages reach live services as their own inputs would (a live doubler doubles the replayed
+    ticks; a replayed planner/use switches a live planner): refuse unless asked for by --into-live."""
+    if live and not into_live:
+        raise SystemExit(f"services run live on robot {bus.cfg.robot}: {', '.join(sorted(live))}; the replay "
+                         "would mix with their messages (--into-live plays anyway; or replay onto another --robot)")
 
 
 def render_check(result: CheckResult) -> list[str]:
@@ -76,7 +152,10 @@ def render_check(result: CheckResult) -> list[str]:
 
 def _render_instance(i: InstanceCheck) -> str:
     if i.verdict == "refused":
-        return f"REFUSED {i.detail}"
+        return f"REFUSED {i.service} (instance {i.instance}): {i.detail}"
+    if i.verdict == "empty":
+        return (f"NOTHING TO CHECK {i.service} ({i.kind}, instance {i.instance}): the recording holds no output or "
+                "reply of it, so nothing it did can be compared")
     if i.verdict == "divergence":
         return f"DIVERGENCE in {i.service} (instance {i.instance}): {i.detail}"
     c = i.counts
