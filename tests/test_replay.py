@@ -94,8 +94,9 @@ bus.close()
 """
 
 
-def _rewrite(src, dst, edit):
-    """Copy a recording record by record; edit(topic, payload) returns the payload to store."""
+def _rewrite(src, dst, edit=lambda topic, payload: payload, extra=()):
+    """Copy a recording record by record; edit(topic, payload) returns the payload to store. extra:
+    [(topic, payload, log_time)] more messages written after the recording's own."""
     reader = RecordingReader(str(src))
     out = RecordingWriter(str(dst))
     from mcap.records import Message as McapMessage
@@ -104,6 +105,8 @@ def _rewrite(src, dst, edit):
             ch = reader.channels[rec.channel_id]
             payload = edit(ch.topic, reader.payload(ch, rec))   # as received (a spliced frame restored)
             out.write_raw(reader.schemas.get(ch.schema_id), ch, dataclasses.replace(rec, data=payload), payload)
+    for topic, payload, log_time in extra:
+        out.write(topic, payload, log_time)
     out.close()
 
 
@@ -446,20 +449,6 @@ def test_an_instance_started_before_the_recording_is_checked_from_its_first_wind
 
 # --------------------------------------------------------------------------------- bad input, said as such
 
-def _with_extra(src, dst, extra):
-    """A copy of a recording with more messages after its own: extra is [(topic, payload, log_time)]."""
-    reader = RecordingReader(str(src))
-    out = RecordingWriter(str(dst))
-    from mcap.records import Message as McapMessage
-    for rec in reader.records():
-        if isinstance(rec, McapMessage):
-            ch = reader.channels[rec.channel_id]
-            out.write_raw(reader.schemas.get(ch.schema_id), ch, rec, reader.payload(ch, rec))
-    for topic, payload, log_time in extra:
-        out.write(topic, payload, log_time)
-    out.close()
-
-
 def _raw_edit(topic, **top):
     """An edit for _rewrite: the payloads on `topic` with their top-level fields (schema, version, ...) set."""
     import msgpack
@@ -521,7 +510,7 @@ def test_check_refuses_a_config_that_does_not_load_and_still_checks_the_others(t
     path = tmp_path / "doubler.mcap"
     _doubler_recording(path)
     both = tmp_path / "both.mcap"
-    _with_extra(path, both, [_second_service_info("broken", "b40ken", {"factor": "abc"})])
+    _rewrite(path, both, extra=[_second_service_info("broken", "b40ken", {"factor": "abc"})])
     rc, out = _check(both, "broken", "doubler")
     assert rc == 2, out
     assert "REFUSED broken (instance b40ken): its recorded config {'factor': 'abc'} does not load here: " in out, out
@@ -543,7 +532,7 @@ def test_check_of_an_instance_with_no_emissions_says_nothing_was_checked(tmp_pat
     path = tmp_path / "doubler.mcap"
     _doubler_recording(path)
     idle = tmp_path / "idle.mcap"
-    _with_extra(path, idle, [_second_service_info("idle", "1d1e", {}), _second_service_info("doubler", "d2", {})])
+    _rewrite(path, idle, extra=[_second_service_info("idle", "1d1e", {}), _second_service_info("doubler", "d2", {})])
     rc, out = _check(idle, "idle")
     assert rc == 2 and "NOTHING TO CHECK idle (doubler, instance 1d1e)" in out and "OK idle" not in out, out
     rc, out = _check(idle, "doubler")

@@ -398,20 +398,24 @@ class Bus:
                                      "restarting?", "missing")
             time.sleep(0.05)
 
-    def serving(self, topic: str, timeout: float = 1.0) -> list[str] | None:
-        """The live services whose ServiceInfo declares queryable `topic` (None if no info could be read)."""
-        names, infos = [], 0
-        for reply in self.session.get(self.key(f"{INFO}/*/*"), timeout=timeout):
+    def service_infos(self, timeout: float = 1.0) -> list[ServiceInfo]:
+        """The ServiceInfo of each live service, as each answers for itself on its own key (one get, to every
+        queryable, unconsolidated; sculptbot/runtime/service.py run_live answers it)."""
+        infos = []
+        for reply in self.session.get(self.key(f"{INFO}/*/*"), target=zenoh.QueryTarget.ALL,
+                                      consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout):
             if reply.ok is None:
                 continue
             try:
-                info = decode(reply.ok.payload.to_bytes(), expect=ServiceInfo)
+                infos.append(decode(reply.ok.payload.to_bytes(), expect=ServiceInfo))
             except MessageError:
                 continue
-            infos += 1
-            if topic in (info.queryables or {}).values():
-                names.append(info.service)
-        return names if infos else None
+        return infos
+
+    def serving(self, topic: str, timeout: float = 1.0) -> list[str] | None:
+        """The live services whose ServiceInfo declares queryable `topic` (None if no info could be read)."""
+        infos = self.service_infos(timeout)
+        return [i.service for i in infos if topic in (i.queryables or {}).values()] if infos else None
 
     # ----------------------------------------------------------------------------------- runtime keys
     def trace(self, topic: str, role: str, request_header: Header, payload: bytes) -> None:

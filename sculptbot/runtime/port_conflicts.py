@@ -15,10 +15,7 @@ from __future__ import annotations
 import time
 from typing import Iterable
 
-import zenoh
-
-from sculptbot.runtime.bus import INFO, Bus
-from sculptbot.runtime.messages import MessageError, decode
+from sculptbot.runtime.bus import Bus
 from sculptbot.runtime.schemas import ServiceInfo
 
 ASK_FOR_S = 2.0   # how long a starting service waits for the live services' infos, at most
@@ -49,15 +46,7 @@ def live_infos(bus: Bus, timeout: float = ASK_FOR_S, listen: float = LISTEN_S) -
     infos: dict[str, ServiceInfo] = {}
     start = time.monotonic()
     while True:
-        for reply in bus.session.get(bus.key(f"{INFO}/*/*"), target=zenoh.QueryTarget.ALL,
-                                     consolidation=zenoh.ConsolidationMode.NONE, timeout=0.5):
-            if reply.ok is None:
-                continue
-            try:
-                info = decode(reply.ok.payload.to_bytes(), expect=ServiceInfo)
-            except MessageError:
-                continue
-            infos[info.instance] = info
+        infos.update((info.instance, info) for info in bus.service_infos(timeout=0.5))
         waited = time.monotonic() - start
         expected = {instance for _, instance in bus.live_services(timeout=0.2)}
         if waited >= timeout or (waited >= listen and expected <= set(infos)):
