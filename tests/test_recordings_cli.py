@@ -127,6 +127,16 @@ def test_info_says_a_file_was_recovered_and_from_what(tmp_path, capsys):
 
 # ------------------------------------------------------------------------------- export: conversion failures
 
+def test_record_viewable_without_the_foxglove_sdk_is_refused_before_anything_is_written(tmp_path, capsys,
+                                                                                          monkeypatch):
+    from tests.conftest import refused
+    out = tmp_path / "run.mcap"
+    monkeypatch.setitem(sys.modules, "foxglove", None)  # `import foxglove` raises ImportError
+    refused(capsys, r"^sculptbot record: --viewable: .*pip install foxglove-sdk",
+            ["record", "-o", str(out), "--viewable", "--connect", "tcp/127.0.0.1:1"])
+    assert not out.exists()
+
+
 def test_export_without_the_foxglove_sdk_names_the_package(tmp_path, capsys, monkeypatch):
     """Before: "exported 0 viewable messages", exit 0: every conversion failed on the import, uncounted."""
     src, out = tmp_path / "in.mcap", tmp_path / "view.mcap"

@@ -55,6 +55,12 @@ def cmd_record(args) -> int:
         raise SystemExit(f"record: {args.output} exists ({os.path.getsize(args.output)} bytes): give a new -o, or "
                          "--overwrite to replace it")
 
+    if args.viewable:   # refused now, not found out message by message in the file's counts
+        from services.viewer.bridge import SdkMissing, require_sdk
+        try:
+            require_sdk()
+        except SdkMissing as exc:
+            raise SystemExit(f"record: --viewable: {exc}") from None
     stop = threading.Event()
     on_stop_signal(stop.set)
     try:
