@@ -44,6 +44,12 @@ for endpoint, identity in ((router, "nobody"), (router.replace("tls/", "tcp/"), 
 grasp = GraspRequest(action=np.array([0.6, 0.0, 0.235, 0.0, 0.03]))
 with bus("client") as client:
     deadline = time.monotonic() + 150
+    # The recorder's token says it has subscribed: the sum below is then recorded, for replay --check
+    # (before, a recorder slower than the adder missed it, and the check had nothing to compare).
+    while "recorder" not in {s for s, _ in client.live_services()}:
+        if time.monotonic() > deadline:
+            raise SystemExit("the recorder never came up")
+        time.sleep(0.2)
     while True:   # the adder (host b) and the arm (host a) are up when both answer
         try:
             total = client.query("demo/sum", Numbers(values=np.array([2.0, 3.5])), Total, timeout=3).total
