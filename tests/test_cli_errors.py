@@ -97,6 +97,14 @@ def test_unknown_service_kind_and_debug_traceback():
     assert r.returncode != 0 and "Traceback" in r.stderr
 
 
+def test_no_router_at_connect_is_said_without_zenohs_source_paths():
+    from tests.conftest import free_port
+    r = run("status", "--mode", "client", "--connect", f"tcp/127.0.0.1:{free_port()}")
+    line = r.stderr.strip().splitlines()[-1]
+    assert r.returncode == 1 and line.startswith("sculptbot status: failed: Unable to connect"), r.stderr
+    assert ".rs:" not in line and "is `sculptbot up` or `sculptbot router` running" in line, line
+
+
 def test_query_to_an_empty_namespace_fails_fast_naming_it(router):
     t0 = time.monotonic()
     nobody = dataclasses.replace(router, robot="nobody")

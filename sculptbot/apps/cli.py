@@ -7,6 +7,7 @@ import faulthandler
 import importlib
 import logging
 import os
+import re
 import signal
 import sys
 import threading
@@ -45,6 +46,17 @@ class Terminated(KeyboardInterrupt):
 
 def _raise_terminated(signum, frame):
     raise Terminated()
+
+
+RUST_SOURCE = re.compile(r"\s+at /\S+\.rs:\d+\.?")   # zenoh's errors end with where in its Rust code they arose
+
+
+def _readable(text: str) -> str:
+    """An exception's text for the one-line report: no Rust source path, and a hint for the commonest."""
+    text = RUST_SOURCE.sub("", text)
+    if text.startswith("Unable to connect to any of"):
+        text += " (no router answered there: is `sculptbot up` or `sculptbot router` running, and --connect right?)"
+    return text
 
 
 def _bad_input_types() -> tuple[type, ...]:
@@ -134,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.log_level.upper() == "DEBUG":
             raise
         bad_input = isinstance(exc, _bad_input_types())
-        text = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
+        text = _readable(exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc))
         print(f"sculptbot {args.command}: {'error' if bad_input else 'failed'}: {text or type(exc).__name__} "
               f"({type(exc).__name__}; --log-level DEBUG shows the traceback)", file=sys.stderr)
         return 2 if bad_input else 1
