@@ -204,3 +204,15 @@ def test_cat_selects_topics_that_begin_with_a_slash(tmp_path, capsys):
     with pytest.raises(SystemExit) as usage:  # argparse's own refusal
         main(["recordings", "cat", str(path), "--topics", "/view//x"])
     assert usage.value.code == 2 and "'/view//x'" in capsys.readouterr().err
+
+
+def test_info_tells_repeated_sequence_numbers_from_gaps_and_disorder(tmp_path, capsys):
+    """Before: a publisher repeating its numbers read "0 missing of 5 (seq ); 4 out of order"."""
+    path = tmp_path / "repeats.mcap"
+    w = RecordingWriter(str(path))
+    for i, seq in enumerate([1, 1, 1, 3, 2]):   # twice the same, a gap (2), then 2 late
+        t = T0 + i * 100_000_000
+        w.write("demo/t", encode(Tick(count=i, value=0.0).with_header(Header("rec", seq, t))), t)
+    w.close()
+    rc, out, _ = ran(capsys, ["recordings", "info", str(path)])
+    assert rc == 0 and "demo/t from rec: 1 missing of 6 (seq 2); 2 repeated; 1 out of order" in out, out

@@ -570,13 +570,15 @@ def summarize(path: str) -> dict:
         except MessageError:
             source = "?"
         s = streams.setdefault((rec.topic, source), {"count": 0, "last": None, "missing": 0, "gaps": [],
-                                                     "out_of_order": 0})
+                                                     "repeated": 0, "out_of_order": 0})
         s["count"] += 1
         if s["last"] is not None:
             if rec.sequence > s["last"] + 1:
                 s["missing"] += rec.sequence - s["last"] - 1
                 s["gaps"].append((s["last"] + 1, rec.sequence - 1))
-            elif rec.sequence <= s["last"]:
+            elif rec.sequence == s["last"]:   # the same number again: a publisher restarted its count, or a copy
+                s["repeated"] += 1
+            elif rec.sequence < s["last"]:
                 s["out_of_order"] += 1
         s["last"] = max(rec.sequence, s["last"] or 0)
     times = [v for t in topics.values() for v in (t["first"], t["last"])]
@@ -614,7 +616,7 @@ def format_info(s: dict) -> str:
         if t["undecodable"]:
             schema += f" +{t['undecodable']} undecodable"
         lines.append(f"{topic:40s} {schema:28s} {t['count']:7d} {t['bytes'] / 1e6:9.3f} {hz:>8s}")
-    gappy = {k: v for k, v in s["streams"].items() if v["missing"] or v["out_of_order"]}
+    gappy = {k: v for k, v in s["streams"].items() if v["missing"] or v.get("repeated") or v["out_of_order"]}
     lines.append("")
     if not gappy:
         lines.append(f"sequence gaps: none ({len(s['streams'])} (topic, source) streams)")
@@ -623,8 +625,9 @@ def format_info(s: dict) -> str:
         for (topic, source), v in sorted(gappy.items()):
             ranges = ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in v["gaps"][:10])
             more = " ..." if len(v["gaps"]) > 10 else ""
-            lines.append(f"  {topic} from {source}: {v['missing']} missing of {v['count'] + v['missing']} "
-                         f"(seq {ranges}{more}); {v['out_of_order']} out of order")
+            said = [f"{v['missing']} missing of {v['count'] + v['missing']} (seq {ranges}{more})"] if v["missing"] else []
+            said += [f"{v[k]} {k.replace('_', ' ')}" for k in ("repeated", "out_of_order") if v.get(k)]
+            lines.append(f"  {topic} from {source}: {'; '.join(said)}")
     return "\n".join(lines)
 
 
