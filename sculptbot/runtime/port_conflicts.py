@@ -41,8 +41,9 @@ def live_infos(bus: Bus, timeout: float = ASK_FOR_S, listen: float = LISTEN_S) -
     A session just opened may know neither every liveliness token nor every route yet, and then answers
     empty at once (zenoh 1.10.2, about one get in three in a probe): so the get is repeated for at least
     `listen` seconds, and on until each live token's owner has answered or `timeout` has passed. A token
-    whose owner never answers is a process that has died and whose token the router has not yet dropped:
-    it is left out."""
+    whose owner never answers is left out: a process that has died and whose token the router has not yet
+    dropped, or one that is no service (the recorder holds a token, no ServiceInfo: with one running, a
+    service's start waits the whole `timeout`)."""
     infos: dict[str, ServiceInfo] = {}
     start = time.monotonic()
     while True:
