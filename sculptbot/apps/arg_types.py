@@ -82,3 +82,16 @@ def positive_seconds(text: str) -> float:
     if not seconds > 0:
         raise argparse.ArgumentTypeError(f"must be more than 0 seconds (and finite), got {text}")
     return seconds
+
+
+def number_in(low: float, high: float, unit: str = ""):
+    """A finite number from low to high (argparse names the flag when it refuses one)."""
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not (math.isfinite(value) and low <= value <= high):   # inf, nan, or past what a timer holds
+            raise argparse.ArgumentTypeError(f"must be a number from {low:g} to {high:g}{unit}, got {text}")
+        return value
+    return parse

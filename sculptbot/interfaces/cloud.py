@@ -25,8 +25,9 @@ def checked_cloud(points, what: str, min_points: int = MIN_POINTS) -> np.ndarray
         raise Refused(f"{what} contains NaN or inf")
     far = float(np.abs(p).max())
     if far > REACH_M:
+        centroid = np.round(p.mean(0, dtype=np.float64), 3).tolist()
         raise Refused(f"{what} lies outside the cell: a coordinate of {far:.4g} m, at most {REACH_M} m from the "
-                      f"robot base (centroid {np.round(p.mean(0), 3).tolist()}); is it in metres, in the robot frame?")
+                      f"robot base (centroid {centroid}); is it in metres, in the robot frame?")
     extent = float((p.max(0) - p.min(0)).max())
     if extent < MIN_EXTENT_M:
         raise Refused(f"{what}: all {len(p)} points lie within {extent * 1000:.3g} mm of each other; not a clay "

@@ -470,8 +470,10 @@ def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading
     events: queue.SimpleQueue = queue.SimpleQueue()
     stop = stop or threading.Event()
     log = service.log
-    taken = conflicts(service.name, [q.topic for q in service.queryables.values()],
-                      [o.topic for o in service.outputs.values()], live_infos(bus))
+    queryables = [q.topic for q in service.queryables.values()]
+    outputs = [o.topic for o in service.outputs.values()]
+    # Only queryables and outputs are exclusive: a service with neither (a viewer) starts without asking.
+    taken = conflicts(service.name, queryables, outputs, live_infos(bus)) if queryables or outputs else []
     if taken:   # before any declaration: a refused twin never answers a query or publishes
         log.error("%s refused to start on robot namespace %r: %s. Two would split those queries or interleave "
                   "those messages; stop the other, or start this one with another --robot",

@@ -1,12 +1,11 @@
 """`sculptbot replay`: the command line of sculptbot/runtime/replay.py."""
 from __future__ import annotations
 
-import argparse
-import math
 import sys
 import threading
 import time
 
+from sculptbot.apps.arg_types import number_in
 from sculptbot.runtime.bus import Bus, add_bus_args, config_from_args, key_expression
 from sculptbot.runtime.port_conflicts import live_infos
 from sculptbot.runtime.recordings import require_file
@@ -31,35 +30,22 @@ PLAYBACK_FLAGS = {"rate": "--rate", "topics": "--topics", "start_offset": "--sta
 PASSIVE_KINDS = {"viewer"}
 
 
-def bounded_number(low: float, high: float, unit: str = ""):
-    """argparse type: a finite number from low to high (argparse names the flag when it refuses one)."""
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-        if not (math.isfinite(value) and low <= value <= high):   # inf, nan, or past what a timer holds
-            raise argparse.ArgumentTypeError(f"must be a number from {low:g} to {high:g}{unit}, got {text}")
-        return value
-    return parse
-
-
 def register(sub) -> None:
     p = sub.add_parser("replay", help="play a recording back onto the bus, or --check services against it")
     p.add_argument("file", nargs="?", help="the MCAP recording")
     # Playback flags default to None, so --check can tell which were given and refuse them.
-    p.add_argument("--rate", "-r", type=bounded_number(*RATE_RANGE), default=None,
+    p.add_argument("--rate", "-r", type=number_in(*RATE_RANGE), default=None,
                    help=f"playback speed factor (default 1, {RATE_RANGE[0]:g} to {RATE_RANGE[1]:g})")
     p.add_argument("--topics", nargs="+", type=key_expression, default=None,
                    help="key expressions to play, relative to the robot namespace (default: all)")
-    p.add_argument("--start-offset", type=bounded_number(0, MAX_START_OFFSET_S, " s"), default=None,
+    p.add_argument("--start-offset", type=number_in(0, MAX_START_OFFSET_S, " s"), default=None,
                    help="start this many seconds into the recording (from its first message)")
     p.add_argument("--loop", action="store_true", default=None,
                    help="play again from the start when done; a pass lasts at least the recording's span and at "
                         "least 0.1 s")
     p.add_argument("--include-runtime", action="store_true", default=None,
                    help="also play runtime topics (_heartbeat, _info, _trace, ...), skipped by default")
-    p.add_argument("--delay", "-d", type=bounded_number(0, MAX_DELAY_S, " s"), default=None,
+    p.add_argument("--delay", "-d", type=number_in(0, MAX_DELAY_S, " s"), default=None,
                    help="seconds to wait after connecting before the first message (default 0.5), so subscribers' "
                         "declarations have reached this session (zenoh drops puts nobody is known to want)")
     p.add_argument("--into-live", action="store_true", default=None,
