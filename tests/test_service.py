@@ -274,6 +274,14 @@ def test_port_conflicts_are_queryables_and_outputs_never_inputs():
         "'model' (instance i2, pid 8 on an unnamed host) already serves model/score"]
 
 
+def test_a_starting_service_waits_only_for_services_infos():
+    """The recorder and the custodian hold liveliness tokens but answer no ServiceInfo: waiting for them
+    made every service started beside a recorder wait the whole ASK_FOR_S."""
+    from sculptbot.runtime.port_conflicts import awaited
+    live = [("recorder", "r1"), ("model", "m1"), ("custodian", "c1"), ("cam0", "k1")]
+    assert awaited(live) == {"m1", "k1"}
+
+
 def test_typed_ports_carry_their_types():
     """A Topic or Endpoint (sculptbot/runtime/ports.py, the cell's in sculptbot/interfaces/topics.py) names a
     port and its types once: Input(TOPIC, handler=...), Output(TOPIC), Queryable(ENDPOINT, handler),

@@ -56,6 +56,35 @@ def test_calibration_object_is_rendered_when_placed(world):
     np.testing.assert_array_equal(_render(world, cam).depth_mm, plain.depth_mm)
 
 
+def test_no_squeeze_while_the_calibration_object_stands_on_the_stage(world):
+    """The clay is off the stage then (it is not rendered): squeezing it would change a clay nobody sees."""
+    assert world.query("calibration_place", CalibrationObjectPlace()).ok
+    grasps = world.service._grasp_count
+    try:
+        reply = world.query("squeeze", SqueezeRequest(action=np.array([0.6, 0.0, 0.2, 0.0, 0.02])))
+        assert isinstance(reply, ErrorReply) and reply.kind == "bad_request", reply
+        assert "calibration object is on the stage" in reply.error and "remove" in reply.error
+        assert world.service._grasp_count == grasps
+    finally:
+        assert world.query("calibration_remove", CalibrationObjectRemove()).ok
+    assert world.query("squeeze", SqueezeRequest(action=np.array([0.6, 0.0, 0.24, 0.0, 0.05]))).ok
+
+
+def test_an_arm_grasp_on_the_calibration_object_leaves_the_clay_and_releases_the_gripper(world):
+    class Closed:  # what services/world/robot.py hands over once the fingers are closed
+        executed, released = np.array([0.6, 0.0, 0.2, 0.0, 0.02]), False
+
+        def release(self):
+            self.released = True
+    event, grasps = Closed(), world.service._grasp_count
+    assert world.query("calibration_place", CalibrationObjectPlace()).ok
+    try:
+        world.service._on_squeeze(event)  # no event loop in a Harness: runs at once
+    finally:
+        assert world.query("calibration_remove", CalibrationObjectRemove()).ok
+    assert event.released and world.service._grasp_count == grasps
+
+
 @pytest.mark.parametrize("port, request_, match", [
     ("snapshot_restore", SnapshotRestore(name="never-saved"), "no snapshot"),
     ("squeeze", SqueezeRequest(action=np.array([0.6, 0.0, float("nan"), 0.0, 0.02])), "finite"),

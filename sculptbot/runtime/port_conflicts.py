@@ -20,6 +20,9 @@ from sculptbot.runtime.schemas import ServiceInfo
 
 ASK_FOR_S = 2.0   # how long a starting service waits for the live services' infos, at most
 LISTEN_S = 0.6    # and at least: a session just opened may answer empty at first (measured: up to 20 ms idle)
+# Processes that hold a liveliness token but are no service, so never answer with a ServiceInfo: the
+# recorder (sculptbot/apps/commands/record.py) and the custodian (sculptbot/runtime/custodian.py).
+NO_INFO = frozenset({"recorder", "custodian"})
 
 
 def conflicts(name: str, queryables: Iterable[str], outputs: Iterable[str], others: Iterable[ServiceInfo]) -> list[str]:
@@ -42,14 +45,18 @@ def live_infos(bus: Bus, timeout: float = ASK_FOR_S, listen: float = LISTEN_S) -
     empty at once (zenoh 1.10.2, about one get in three in a probe): so the get is repeated for at least
     `listen` seconds, and on until each live token's owner has answered or `timeout` has passed. A token
     whose owner never answers is left out: a process that has died and whose token the router has not yet
-    dropped, or one that is no service (the recorder holds a token, no ServiceInfo: with one running, a
-    service's start waits the whole `timeout`)."""
+    dropped. The tokens of NO_INFO's tools are not waited for: they hold no ports."""
     infos: dict[str, ServiceInfo] = {}
     start = time.monotonic()
     while True:
         infos.update((info.instance, info) for info in bus.service_infos(timeout=0.5))
         waited = time.monotonic() - start
-        expected = {instance for _, instance in bus.live_services(timeout=0.2)}
+        expected = awaited(bus.live_services(timeout=0.2))
         if waited >= timeout or (waited >= listen and expected <= set(infos)):
             return list(infos.values())
         time.sleep(0.1)
+
+
+def awaited(live: Iterable[tuple[str, str]]) -> set[str]:
+    """The instances, among (service, instance) liveliness tokens, that will answer with a ServiceInfo."""
+    return {instance for service, instance in live if service not in NO_INFO}

@@ -21,7 +21,8 @@ surface sample (the two-grasp oracle, oracle-ahead, goes on from them). The clay
 costs a grasp's simulation (2.3 s at the default fidelity), so at most `max_score_actions` per query.
 Refused (bad_request) before the clay is touched: a squeeze whose x, y or z is outside the action ranges
 (sculptbot/interfaces/action.py; z below the stage top within them is still raised to stage top + 1 mm), a
-render pose that is not rigid (rotation block not orthonormal, or mirrored), more surface points than particles.
+render pose that is not rigid (rotation block not orthonormal, or mirrored), more surface points than particles,
+a squeeze while the calibration object stands on the stage (an arm grasp then leaves the clay as it was).
 Output "world/squeezes": a GraspResult per applied squeeze (requested = executed = the values from MuJoCo).
 Retained output "world/state": a ClayState after every change (squeeze, reset, restore, calibration object
 placed or removed). The custodian (sculptbot/runtime/custodian.py) keeps the last one; a restarted world restores it
@@ -222,6 +223,12 @@ class WorldService(Service):
         (Taichi runs kernels on the thread that initialised it), then the gripper may reply."""
         def squeeze(ctx):
             try:
+                if self._calibration_pose is not None:
+                    # The clay is off the stage (see render): the fingers closed on the calibration object.
+                    self.log.error("grasp %s with the calibration object on the stage: the clay was not "
+                                   "squeezed (remove the object first: world/calibration_object/remove)",
+                                   np.round(event.executed, 4).tolist())
+                    return
                 self._squeeze(event.executed, ctx.now_ns)
             except Exception as exc:  # reported in the heartbeat; the gripper is released either way
                 self.log.exception("squeeze failed")
@@ -330,5 +337,8 @@ class WorldService(Service):
     def squeeze(self, ctx, request: SqueezeRequest) -> WorldReply:
         action = np.asarray(request.action, dtype=float)
         check_squeeze_action(action)
+        if self._calibration_pose is not None:
+            raise Refused("the calibration object is on the stage and the clay off it: remove the object "
+                          "first (world/calibration_object/remove; `sculptbot calibrate` removes it when done)")
         summary = self._squeeze(action, ctx.now_ns)
         return WorldReply(ok=True, detail=f"squeezed in {summary['substeps']} substeps", grasps=self._grasps())
