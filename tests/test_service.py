@@ -259,6 +259,48 @@ def test_a_second_service_on_the_same_ports_is_refused_and_the_first_keeps_servi
         bus.close()
 
 
+def test_of_two_twins_started_together_exactly_one_serves(router):
+    """Both ask for the live services at the same moment (threads released together): each must hear the
+    other's claim. Before claims, both found no one and both served."""
+    from sculptbot.runtime.service import run_live
+    stops, codes, go = [threading.Event(), threading.Event()], [None, None], threading.Barrier(2)
+
+    def twin(i):
+        go.wait()
+        codes[i] = run_live(Adder(), router, stops[i], install_signals=False)
+    threads = [threading.Thread(target=twin, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    bus = Bus(router)
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and codes == [None, None]:
+            time.sleep(0.1)
+        time.sleep(2.5)   # past the other's longest wait (port_conflicts.ASK_FOR_S): it must not give way too
+        assert sorted(codes, key=str) == [1, None], codes   # one refused, one still serving
+        assert bus.query("demo/sum", Numbers(values=np.arange(3.0)), Total).total == 3.0
+    finally:
+        for e in stops:
+            e.set()
+        for t in threads:
+            t.join(30)
+        bus.close()
+
+
+def test_a_claim_gives_way_only_to_earlier_claims():
+    from sculptbot.runtime.messages import Header
+    from sculptbot.runtime.port_conflicts import claimed_before
+    from sculptbot.runtime.schemas import ServiceInfo
+
+    def info(instance, stamp_ns):
+        return ServiceInfo(service="adder", kind="adder", instance=instance, config={}, inputs={}, outputs={},
+                           queryables={"sum": "demo/sum"}).with_header(Header(instance, 0, stamp_ns))
+    a, b, c, a_again = info("a", 10), info("b", 20), info("c", 20), info("a", 10)
+    assert claimed_before(b, [a, b, c]) == [a]          # itself, and a later claim on a tie, do not count
+    assert claimed_before(c, [a, b]) == [a, b]          # same stamp: the instance id decides
+    assert claimed_before(a, [a_again, b, c]) == []
+
+
 def test_port_conflicts_are_queryables_and_outputs_never_inputs():
     from sculptbot.runtime.port_conflicts import conflicts
     from sculptbot.runtime.schemas import ServiceInfo

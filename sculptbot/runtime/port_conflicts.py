@@ -9,6 +9,12 @@ from two arm services, all without an error. A starting service therefore asks e
 ServiceInfo (each answers for itself from its own process, so a dead one whose liveliness token lingers
 cannot) and refuses to start beside one that serves one of its queryables or publishes one of its outputs.
 Inputs are never exclusive: any number of viewers may subscribe. tests/test_service.py checks both paths.
+
+Two twins starting at once would each ask before the other answers, and both start. So a service answers
+for itself from before it asks (run_live), its ServiceInfo stamped with the time of that claim, and gives
+way only to the services that claimed earlier (claimed_before; the instance id breaks a tie): of two that
+start together, each hears the other and exactly one is refused. Across machines this needs their clocks
+to agree to within the listening time, as a recording's timestamps do anyway.
 """
 from __future__ import annotations
 
@@ -60,3 +66,9 @@ def live_infos(bus: Bus, timeout: float = ASK_FOR_S, listen: float = LISTEN_S) -
 def awaited(live: Iterable[tuple[str, str]]) -> set[str]:
     """The instances, among (service, instance) liveliness tokens, that will answer with a ServiceInfo."""
     return {instance for service, instance in live if service not in NO_INFO}
+
+
+def claimed_before(claim: ServiceInfo, others: Iterable[ServiceInfo]) -> list[ServiceInfo]:
+    """The other services whose claim (their info's header stamp, instance id on a tie) precedes `claim`."""
+    mine = (claim.header.stamp_ns, claim.instance)
+    return [o for o in others if o.instance != claim.instance and (o.header.stamp_ns, o.instance) < mine]

@@ -31,7 +31,7 @@ import zenoh
 from sculptbot.runtime import config_types
 from sculptbot.runtime.bus import HEARTBEAT, INFO, RETAINED, Bus, BusConfig, QueryError, encoding_of
 from sculptbot.runtime.messages import Header, MessageError, decode, encode
-from sculptbot.runtime.port_conflicts import conflicts, live_infos
+from sculptbot.runtime.port_conflicts import claimed_before, conflicts, live_infos
 from sculptbot.runtime.ports import Endpoint, Topic
 from sculptbot.runtime.schemas import ErrorReply, Heartbeat, RetainedRequest, ServiceInfo
 from sculptbot.runtime.signals import on_stop_signal
@@ -470,13 +470,31 @@ def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading
     events: queue.SimpleQueue = queue.SimpleQueue()
     stop = stop or threading.Event()
     log = service.log
+    info = ServiceInfo(service=service.name, kind=service.kind, instance=bus.instance,
+                       config=service.config_dict(),
+                       inputs={n: i.topic for n, i in service.inputs.items()},
+                       outputs={n: o.topic for n, o in service.outputs.items()},
+                       queryables={n: q.topic for n, q in service.queryables.items()},
+                       pid=os.getpid(), host=socket.gethostname())
+    # The info is answered from now on, stamped with this claim's time: of two twins starting at once, each
+    # sees the other's claim and the later one is refused (sculptbot/runtime/port_conflicts.py).
+    claim = info.with_header(Header(bus.instance, 0, bus.clock()))
+    info_key = bus.key(f"{INFO}/{service.name}/{bus.instance}")
+    info_bytes = encode(claim)
+
+    def answer_info(q: zenoh.Query):  # late recorders ask for the info they missed
+        q.reply(info_key, info_bytes, encoding=encoding_of(info))  # our own key: replies to a wildcard get are told apart by key
+        q.drop()
+    bus.keep(bus.session.declare_queryable(info_key, answer_info))
+
     queryables = [q.topic for q in service.queryables.values()]
     outputs = [o.topic for o in service.outputs.values()]
     # Only queryables and outputs are exclusive: a service with neither (a viewer) starts without asking.
-    taken = conflicts(service.name, queryables, outputs, live_infos(bus)) if queryables or outputs else []
-    if taken:   # before any declaration: a refused twin never answers a query or publishes
-        log.error("%s refused to start on robot namespace %r: %s. Two would split those queries or interleave "
-                  "those messages; stop the other, or start this one with another --robot",
+    taken = conflicts(service.name, queryables, outputs, claimed_before(claim, live_infos(bus))) \
+        if queryables or outputs else []
+    if taken:   # before any port is declared: a refused twin never answers a query or publishes
+        log.error("%s refused to start on robot namespace %r: %s. Two would split its queries or interleave "
+                  "its messages; stop the other, or start this one with another --robot",
                   service.name, bus.cfg.robot, "; ".join(taken))
         bus.close()
         return 1
@@ -494,21 +512,7 @@ def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading
     for name, ep in service.queryables.items():
         bus.queryable(ep.topic, lambda q, name=name: events.put(("query", name, q)))
 
-    info = ServiceInfo(service=service.name, kind=service.kind, instance=bus.instance,
-                       config=service.config_dict(),
-                       inputs={n: i.topic for n, i in service.inputs.items()},
-                       outputs={n: o.topic for n, o in service.outputs.items()},
-                       queryables={n: q.topic for n, q in service.queryables.items()},
-                       pid=os.getpid(), host=socket.gethostname())
-    info_pub = bus.publisher(f"{INFO}/{service.name}", ServiceInfo)
-    info_bytes = encode(info_pub.put(info))
-
-    info_key = bus.key(f"{INFO}/{service.name}/{bus.instance}")
-
-    def answer_info(q: zenoh.Query):  # late recorders ask for the info they missed
-        q.reply(info_key, info_bytes, encoding=encoding_of(info))  # our own key: replies to a wildcard get are told apart by key
-        q.drop()
-    bus.keep(bus.session.declare_queryable(info_key, answer_info))
+    bus.publisher(f"{INFO}/{service.name}", ServiceInfo).put(info)
     hb_pub = bus.publisher(f"{HEARTBEAT}/{service.name}/{bus.instance}", Heartbeat)
     t0 = time.monotonic()
     state = "starting"
