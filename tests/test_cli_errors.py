@@ -26,14 +26,13 @@ def bad_targets(tmp_path_factory):
     np.save(d / "off_stage.npy", np.random.default_rng(0).random((100, 3)) * 1000)
     (d / "text.npy").write_text("hello world")
     (d / "bad.ply").write_text("ply\nformat nonsense\n")
-    dense = np.random.default_rng(1).random((100_001, 3)) * [0.06, 0.06, 0.025] + [0.57, -0.03, 0.2275]
-    np.save(d / "dense.npy", dense.astype(np.float32))   # a scan too dense for a plan request
+    np.save(d / "floating.npy", np.random.default_rng(1).random((2048, 3)) * [0.06, 0.06, 0.025] + [0.57, -0.03, 0.3])
     return d
 
 
 @pytest.mark.parametrize("name, expect", [("nan.npy", "NaN"), ("flat.npy", "(N, 3)"), ("three.npy", "3 points"),
                                           ("off_stage.npy", "not on the stage"), ("text.npy", "not a readable"),
-                                          ("bad.ply", "no points"), ("dense.npy", "at most 100000"),
+                                          ("bad.ply", "no points"), ("floating.npy", "above the stage top"),
                                           ("missing.npy", "neither a library"),
                                           ("no-such-shape", "neither a library")])
 def test_bad_sculpt_targets_are_one_line_errors(bad_targets, name, expect):

@@ -269,10 +269,93 @@ def test_load_target_reads_user_files_and_explains_bad_ones(tmp_path):
     for bad, match in (("flat.npy", r"\(N, 3\)"), ("mm.npy", r"metres expected \(millimetres\? divide by 1000\)"),
                        ("few.npy", "at least 64"), ("wide.npy", "more than 6 cm from the stage centre"),
                        ("sunk.npy", "below the stage top"), ("dot.npy", "span 0.0 mm"), ("complex.npy", "real numeric"),
-                       ("x.txt", "expected a .npy array or a point cloud"), ("junk.ply", "no points could be read"),
+                       ("x.txt", "expected a .npy array, a point cloud"), ("junk.ply", "no points could be read"),
                        ("missing.npy", "neither a library target")):
         with pytest.raises(ValueError, match=match):
             targets.load_target(str(tmp_path / bad))
+
+
+def _box_mesh(height=0.0196):
+    """A 6 cm square block of the clay's volume on the stage, as an open3d mesh (8 vertices, 12 faces)."""
+    import open3d as o3d
+    side = 0.06 * np.sqrt(0.0196 / height)
+    return o3d.geometry.TriangleMesh.create_box(side, side, height).translate((0.6 - side / 2, -side / 2, 0.2275))
+
+
+def test_a_mesh_target_is_its_surface_sampled_evenly(tmp_path):
+    """A mesh's vertices are no sample of its surface (a box has 8, a UV sphere's bunch at its poles)."""
+    import open3d as o3d
+    for name in ("box.ply", "box.obj", "box.stl"):
+        mesh = _box_mesh()
+        mesh.compute_triangle_normals()   # STL needs them
+        assert o3d.io.write_triangle_mesh(str(tmp_path / name), mesh)
+        pts = targets.load_target(str(tmp_path / name))
+        assert pts.shape == (2048, 3), name
+        np.testing.assert_allclose(pts.min(0), [0.57, -0.03, 0.2275], atol=2e-3, err_msg=name)
+        np.testing.assert_allclose(pts.max(0), [0.63, 0.03, 0.2471], atol=2e-3, err_msg=name)
+        assert (np.abs(pts[:, 2] - 0.2275) < 1e-6).sum() > 300, name   # the base face is sampled too
+    (tmp_path / "empty.obj").write_text("# no faces\nv 0.6 0 0.23\n")
+    with pytest.raises(ValueError, match="no triangles could be read"):
+        targets.load_target(str(tmp_path / "empty.obj"))
+
+
+def test_user_targets_that_no_sculpture_can_match_are_refused_by_name(tmp_path, caplog):
+    pts = cylinder()
+    base = np.array([0.6, 0.0, 0.2275])
+    cases = {
+        "floating.npy": (pts + [0, 0, 0.10], "base is at z = 0.3275, 100 mm above the stage top"),
+        "tall.npy": ((pts - base) * [1, 1, 5] + base, r"holds about 5.0. x the clay.s 71 cm\^3"),
+        "tiny.npy": ((pts - base) * 0.3 + base, "holds about 0.0. x the clay's"),
+        "flat.npy": (np.column_stack([pts[:, :2], np.full(len(pts), 0.2275)]), "holds about 0.00 x"),
+        "sparse.npy": (pts[:500], "500 distinct points; a target needs at least 1024"),
+        "dups.npy": (np.repeat(pts[:100], 20, axis=0), "100 distinct points"),
+        "cm.npy": (pts * 100, r"centimetres\? divide by 100"),
+        "moved.npy": (pts + [0.05, 0, 0], "moved 5.0 cm off the stage centre"),
+    }
+    for name, (cloud, _) in cases.items():
+        np.save(tmp_path / name, cloud)
+    with open(tmp_path / "archive.npy", "wb") as fh:   # an .npz renamed (numpy.savez adds .npz to a path)
+        np.savez(fh, a=pts)
+    np.save(tmp_path / "objects.npy", np.array([{"x": 1}], dtype=object))
+    (tmp_path / "folder.npy").mkdir()
+    cases.update({"archive.npy": (None, "an .npz archive"), "objects.npy": (None, "holds Python objects"),
+                  "folder.npy": (None, "is a folder")})
+    for name, (_, match) in cases.items():
+        with pytest.raises(ValueError, match=match):
+            targets.load_target(str(tmp_path / name))
+    np.save(tmp_path / "wide.npy", (pts - base) * [1.25, 1.25, 1] + base)   # 1.56 x the volume: a warning
+    with caplog.at_level("WARNING"):
+        assert targets.load_target(str(tmp_path / "wide.npy")).shape == (2048, 3)
+    assert "holds about 1.5" in caplog.text
+
+
+def test_text_point_files_are_read_whole_or_refused_at_the_bad_line(tmp_path, caplog):
+    pts = cylinder().astype(np.float64)
+    with open(tmp_path / "scan.pts", "w") as fh:   # count line, then x y z intensity r g b
+        fh.write(f"{len(pts)}\n")
+        np.savetxt(fh, np.column_stack([pts, np.full((len(pts), 4), 7)]), fmt="%.7f")
+    np.testing.assert_allclose(targets.load_target(str(tmp_path / "scan.pts")), pts, atol=1e-6)
+    lines = [" ".join(f"{v:.7f}" for v in p) for p in pts]
+    lines[5] = "hello world foo"
+    (tmp_path / "mixed.xyz").write_text("\n".join(lines))
+    with pytest.raises(ValueError, match="line 6 is not x y z numbers: 'hello world foo'"):
+        targets.load_target(str(tmp_path / "mixed.xyz"))
+    lines[5] = "nan nan nan"
+    (tmp_path / "holes.xyz").write_text("\n".join(lines))
+    with caplog.at_level("WARNING"):
+        assert len(targets.load_target(str(tmp_path / "holes.xyz"))) == len(pts) - 1
+    assert "left out 1 of its 2048 points, which are NaN or inf" in caplog.text
+
+
+def test_a_dense_user_target_is_thinned_evenly_to_the_librarys_2048(tmp_path):
+    dense = np.vstack([cylinder(20_000, seed=s) for s in range(3)])   # 60,000 points
+    np.save(tmp_path / "dense.npy", dense)
+    pts = targets.load_target(str(tmp_path / "dense.npy"))
+    assert pts.shape == (2048, 3) and len(np.unique(pts, axis=0)) == 2048
+    np.testing.assert_array_equal(pts, targets.load_target(str(tmp_path / "dense.npy")))   # deterministic
+    # evenly spread: no point's nearest neighbour is much farther than the typical spacing
+    spacing = cKDTree(pts).query(pts, k=2)[0][:, 1]
+    assert spacing.max() < 2.5 * np.median(spacing)
 
 
 # ---------------------------------------------------------------------------------------- service

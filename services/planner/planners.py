@@ -409,11 +409,13 @@ class CEMPlanner(NoiseAwareStop, Planner):
     def resolve_options(self, options):
         o = super().resolve_options(options)
         if not 1 <= int(o["initial"]) <= int(o["samples"]):
-            raise ValueError(f"planner 'cem': initial must be in 1..samples ({o['samples']}), got {o['initial']}")
-        if not 0 <= int(o["iterations"]) <= 20 or not 1 <= int(o["elites"]) <= int(o["initial"]):
-            raise ValueError("planner 'cem': iterations must be in 0..20 and elites in 1..initial")
+            raise ValueError(f"planner {self.name!r}: initial must be in 1..samples ({o['samples']}), got {o['initial']}")
+        if not 0 <= int(o["iterations"]) <= 20:
+            raise ValueError(f"planner {self.name!r}: iterations must be in 0..20, got {o['iterations']}")
+        if not 1 <= int(o["elites"]) <= int(o["initial"]):
+            raise ValueError(f"planner {self.name!r}: elites must be in 1..initial ({o['initial']}), got {o['elites']}")
         if not 0 < float(o["sigma"]) <= 1:
-            raise ValueError(f"planner 'cem': sigma must be in (0, 1] (a fraction of each range), got {o['sigma']}")
+            raise ValueError(f"planner {self.name!r}: sigma must be in (0, 1] (a fraction of each range), got {o['sigma']}")
         return o
 
     def search(self, state, target, rng, options, model) -> Searched:

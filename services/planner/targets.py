@@ -21,14 +21,15 @@ from index 0 down to 2048 for even coverage. `python -m services.planner.targets
 """
 from __future__ import annotations
 
+import logging
 import os
 import zipfile
 import zlib
 
 import numpy as np
 
-from sculptbot.interfaces.cloud import MAX_POINTS, MIN_POINTS
-from sculptbot.interfaces.shape_metrics import HALF_WINDOW
+from sculptbot.interfaces.cloud import MIN_POINTS
+from sculptbot.interfaces.shape_metrics import HALF_WINDOW, PIXEL, height_map, silhouette
 
 STAGE_TOP = 0.2275
 STAGE_CENTRE = np.array([0.6, 0.0])
@@ -42,7 +43,7 @@ REACHABLE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "reachable.
 REACHABLE_PREFIX = "reachable/"
 REACHABLE_FIELDS = ("actions", "cloud", "cd_ideal", "floor_cd", "fidelity")
 _OVERSAMPLE = 16384
-# A user's target (check_cloud): at most OUTSIDE_ALLOWED of its points (a scanner's strays) may lie more than
+# A user's target (check_placement): at most OUTSIDE_ALLOWED of its points (a scanner's strays) may lie more than
 # TARGET_SLACK below the stage top, or outside the square the clay can be shaped in: the top-view IoU's window
 # (sculptbot/interfaces/shape_metrics.py HALF_WINDOW), which holds every library and reachable target.
 TARGET_SLACK = 0.005
@@ -265,12 +266,28 @@ def reachable_names() -> list[str]:
     return [REACHABLE_PREFIX + s for s in load_reachable_file(REACHABLE)]
 
 
-POINT_CLOUD_FILES = (".ply", ".pcd", ".xyz", ".pts")   # the open3d point-cloud formats accepted
+POINT_CLOUD_FILES = (".ply", ".pcd", ".xyz", ".pts")   # the point-cloud formats accepted
+MESH_FILES = (".obj", ".stl", ".off", ".gltf", ".glb")  # meshes (and a .ply with faces): their surface is sampled
+# A user's target needs about the library's density: the top-view IoU closes gaps of a 2048-point surface
+# sample (sculptbot/interfaces/shape_metrics.py CLOSE_RADIUS), and a sparse target scores even itself badly.
+# Measured on random subsets of the line and the X against the whole: IoU 0.68 / 0.88 at 512 points, 0.98 /
+# 0.96 at 768, 0.995 / 0.993 at 1024.
+MIN_TARGET_POINTS = 1024
+# A solid's volume from its top-view height map, against the clay's (which the clay keeps: it is
+# incompressible). The library and reachable targets measure 0.95-1.21 x START_VOLUME this way.
+VOLUME_RATIO = (0.5, 2.0)       # outside: refused, no sculpture can match it
+VOLUME_WARN = (0.75, 1.33)      # outside: sculpted, with a warning that the best CD is raised by the mismatch
+FLOAT_SLACK = 0.01              # a base this far above the stage top is floating
+log = logging.getLogger(__name__)
 
 
 def load_target(name_or_path: str) -> np.ndarray:
-    """A library target by name ("X"), a reachable one ("reachable/X"), or a user's file of (N, 3) points
-    (robot frame, metres): a .npy array, or a point cloud open3d reads (.ply, .pcd, .xyz, .pts)."""
+    """A library target by name ("X"), a reachable one ("reachable/X"), or a user's file (robot frame,
+    metres): a .npy array of (N, 3) points, a point cloud (.ply, .pcd, .xyz, .pts) or a mesh (.obj, .stl,
+    .off, .gltf, .glb, or a .ply with faces; its surface is sampled). Points that are not finite (a scanner's
+    holes) are left out, saying how many; a file of more than 2048 points is thinned to 2048 evenly spread
+    ones, as the library's are (farthest point sampling). Refused, naming the problem, unless check_placement
+    passes, at least MIN_TARGET_POINTS distinct points remain, and check_volume passes."""
     if str(name_or_path).startswith(REACHABLE_PREFIX) and not os.path.exists(name_or_path):
         shape = name_or_path[len(REACHABLE_PREFIX):]
         known = load_reachable_file(REACHABLE) if os.path.exists(REACHABLE) else {}
@@ -286,59 +303,179 @@ def load_target(name_or_path: str) -> np.ndarray:
     path = str(name_or_path)
     if not os.path.exists(path):
         raise ValueError(f"target {path!r} is neither a library target ({', '.join(NAMES)}) nor an existing file")
+    if os.path.isdir(path):
+        raise ValueError(f"target {path}: is a folder; give a file of points or a mesh")
+    if not os.access(path, os.R_OK):
+        raise ValueError(f"target file {path}: cannot be read (permission denied)")
+    pts = _read_points(path)
+    if pts.ndim == 2 and pts.shape[1:] == (3,) and np.issubdtype(pts.dtype, np.number) and not np.iscomplexobj(pts):
+        finite = np.isfinite(pts).all(axis=1)
+        if not finite.any():
+            raise ValueError(f"target file {path}: none of its {len(pts)} points is finite (all NaN or inf)")
+        if not finite.all():
+            log.warning("target file %s: left out %d of its %d points, which are NaN or inf", path,
+                        int((~finite).sum()), len(pts))
+            pts = pts[finite]
+    pts = check_placement(pts, path)
+    distinct = len(np.unique(pts, axis=0))
+    if distinct < MIN_TARGET_POINTS:
+        raise ValueError(f"target file {path}: {distinct} distinct points; a target needs at least "
+                         f"{MIN_TARGET_POINTS} spread over its surface (the clay's cloud has {POINTS}: a sparser "
+                         "target scores even itself badly): sample it more densely, or give a mesh")
+    check_volume(pts, path)
+    return (_thinned(pts) if len(pts) > POINTS else pts).astype(np.float32)
+
+
+def _read_points(path: str) -> np.ndarray:
     ext = os.path.splitext(path)[1].lower()
     if ext == ".npy":
+        if zipfile.is_zipfile(path):
+            raise ValueError(f"target file {path}: an .npz archive, not a .npy array (save one (N, 3) array "
+                             "with numpy.save)")
+        with open(path, "rb") as fh:
+            if fh.read(6) != b"\x93NUMPY":
+                raise ValueError(f"target file {path}: not a readable .npy array (no numpy header: another "
+                                 "format renamed?)")
         try:
-            pts = np.load(path, allow_pickle=False)
+            return np.load(path, allow_pickle=False)
+        except ValueError as exc:
+            if "allow_pickle" in str(exc):
+                raise ValueError(f"target file {path}: holds Python objects, not an array of numbers") from None
+            raise ValueError(f"target file {path}: not a readable .npy array ({exc})") from None
         except Exception as exc:
-            raise ValueError(f"target file {path}: not a readable .npy array ({exc})") from exc
-    elif ext in POINT_CLOUD_FILES:
-        import open3d as o3d
-        # a scanner's organised cloud holds NaN where it saw nothing: those are not points
-        cloud = o3d.io.read_point_cloud(path, format=ext[1:], remove_nan_points=True, remove_infinite_points=True)
+            raise ValueError(f"target file {path}: not a readable .npy array ({exc})") from None
+    if ext in (".xyz", ".pts"):
+        return _read_text_points(path, ext)
+    if ext not in MESH_FILES + (".ply", ".pcd"):
+        raise ValueError(f"target file {path}: expected a .npy array, a point cloud ({', '.join(POINT_CLOUD_FILES)}) "
+                         f"or a mesh ({', '.join(MESH_FILES)})")
+    import open3d as o3d
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):  # our errors say what failed
+        if ext in MESH_FILES or (ext == ".ply" and _ply_has_faces(path)):
+            mesh = o3d.io.read_triangle_mesh(path)
+            if not mesh.has_triangles():
+                raise ValueError(f"target file {path}: no triangles could be read (not a {ext[1:].upper()} mesh?)")
+            return _sampled_surface(np.asarray(mesh.vertices), np.asarray(mesh.triangles), path)
+        # NaN and inf are kept here, to be counted and left out with the other formats'
+        cloud = o3d.io.read_point_cloud(path, format=ext[1:], remove_nan_points=False, remove_infinite_points=False)
         pts = np.asarray(cloud.points)
         if len(pts) == 0:
             raise ValueError(f"target file {path}: no points could be read (not a point cloud {ext[1:].upper()}?)")
-    else:
-        raise ValueError(f"target file {path}: expected a .npy array or a point cloud "
-                         f"({', '.join(POINT_CLOUD_FILES)})")
-    return check_cloud(pts, path)
+        return pts
 
 
-def check_cloud(pts, what: str) -> np.ndarray:
-    """(N, 3) finite points of a solid on the stage, within reach, else a clear error naming what is wrong
-    (millimetres, the camera frame and a wrong scale are the usual mistakes)."""
+def _ply_has_faces(path: str) -> bool:
+    """Whether a PLY's header (text, even in a binary PLY) declares faces."""
+    with open(path, "rb") as fh:
+        for line in fh.read(1 << 16).split(b"\n"):
+            words = line.split()
+            if words[:2] == [b"element", b"face"] and len(words) == 3 and words[2].isdigit():
+                return int(words[2]) > 0
+            if words[:1] == [b"end_header"]:
+                break
+    return False
+
+
+def _read_text_points(path: str, ext: str) -> np.ndarray:
+    """x y z per line, any further columns (intensity, colour) ignored; a .pts may start with a count line.
+    (open3d's reader returns uninitialised points for a .pts with colour columns, and skips bad lines.)"""
+    rows = []
+    with open(path, errors="replace") as fh:
+        for number, line in enumerate(fh, 1):
+            fields = line.replace(",", " ").split()
+            if not fields or line.lstrip().startswith(("#", "//")):
+                continue
+            if ext == ".pts" and not rows and len(fields) == 1 and fields[0].isdigit():
+                continue   # the point count
+            try:
+                rows.append([float(v) for v in fields[:3]])
+            except ValueError:
+                rows = None
+            if rows is None or len(rows[-1]) < 3:
+                raise ValueError(f"target file {path}: line {number} is not x y z numbers: {line.strip()[:60]!r}")
+    if not rows:
+        raise ValueError(f"target file {path}: no points could be read (no x y z lines)")
+    return np.array(rows)
+
+
+def _sampled_surface(vertices: np.ndarray, triangles: np.ndarray, path: str) -> np.ndarray:
+    """_OVERSAMPLE points uniform by area on a mesh's surface (deterministic: a fixed seed)."""
+    tris = vertices[triangles].astype(np.float64)
+    area = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1)
+    if not np.isfinite(area).all() or area.sum() <= 0:
+        raise ValueError(f"target file {path}: its mesh has no area (degenerate or non-finite triangles)")
+    return _sample_triangles(tris, _OVERSAMPLE, np.random.default_rng(0))
+
+
+def _thinned(pts: np.ndarray) -> np.ndarray:
+    """POINTS evenly spread points, as the library samples its solids (a random _OVERSAMPLE first)."""
+    if len(pts) > _OVERSAMPLE:
+        pts = pts[np.random.default_rng(0).choice(len(pts), _OVERSAMPLE, replace=False)]
+    return farthest_points(pts, POINTS)
+
+
+def footprint_volume(pts: np.ndarray) -> float:
+    """m^3 under the top-view height map (sculptbot/interfaces/shape_metrics.py) of a cloud."""
+    footprint = silhouette(pts)
+    return float((height_map(pts, footprint) - STAGE_TOP)[footprint].sum() * PIXEL ** 2)
+
+
+def check_placement(pts, what: str) -> np.ndarray:
+    """(N, 3) finite points (float64) of a solid standing on the stage within reach, else a clear error naming what is wrong (millimetres, the camera frame and a wrong scale are the usual
+    mistakes)."""
     pts = np.asarray(pts)
     if pts.ndim != 2 or pts.shape[1] != 3 or not np.issubdtype(pts.dtype, np.number) or np.iscomplexobj(pts):
         raise ValueError(f"target {what}: expected (N, 3) real numeric points, got shape {pts.shape} dtype {pts.dtype}")
     if len(pts) < MIN_POINTS:
         raise ValueError(f"target {what}: {len(pts)} points; at least {MIN_POINTS} needed")
-    if len(pts) > MAX_POINTS:
-        raise ValueError(f"target {what}: {len(pts)} points; at most {MAX_POINTS} travel in a plan request "
-                         "(downsample it, e.g. open3d's voxel_down_sample or farthest point sampling)")
     if not np.isfinite(pts).all():
         raise ValueError(f"target {what}: contains NaN or inf")
     pts = pts.astype(np.float64)
-    centre = pts.mean(axis=0)
+    with np.errstate(over="ignore", invalid="ignore"):
+        centre = pts.mean(axis=0)
     where = f"({STAGE_CENTRE[0]}, {STAGE_CENTRE[1]}, z >= {STAGE_TOP})"
-    if np.linalg.norm(centre[:2] - STAGE_CENTRE) > 0.1 or not (STAGE_TOP - 0.05 < centre[2] < STAGE_TOP + 0.15):
-        unit = " (millimetres? divide by 1000)" if np.abs(centre).max() > 100 else ""
-        raise ValueError(f"target {what}: centred at {np.round(centre, 4).tolist()}, not on the stage at {where}: "
+    if not np.isfinite(centre).all() or np.linalg.norm(centre[:2] - STAGE_CENTRE) > 0.1 \
+            or not (STAGE_TOP - 0.05 < centre[2] < STAGE_TOP + 0.15):
+        largest = float(np.abs(centre).max()) if np.isfinite(centre).all() else float("inf")
+        unit = (" (millimetres? divide by 1000)" if 100 < largest < 1e5 else
+                " (centimetres? divide by 100)" if 10 < largest <= 100 else "")
+        shown = np.round(centre, 4).tolist() if np.isfinite(centre).all() else "beyond any cell"
+        raise ValueError(f"target {what}: centred at {shown}, not on the stage at {where}: "
                          f"robot frame, metres expected{unit}")
     below = float(np.mean(pts[:, 2] < STAGE_TOP - TARGET_SLACK))
     if below > OUTSIDE_ALLOWED:
         raise ValueError(f"target {what}: {below:.0%} of its points are below the stage top (z < "
                          f"{STAGE_TOP - TARGET_SLACK:.4f}); a target stands on the stage at {where}")
-    outside = float(np.mean(np.abs(pts[:, :2] - STAGE_CENTRE).max(axis=1) > REACH_HALF_WIDTH))
-    if outside > OUTSIDE_ALLOWED:
-        raise ValueError(f"target {what}: {outside:.0%} of its points lie more than {REACH_HALF_WIDTH * 100:.0f} cm "
-                         f"from the stage centre in x or y, where the clay (6 cm across) cannot be shaped and the "
-                         f"IoU is not measured: scaled wrong?")
     span = float(np.ptp(pts[:, :2], axis=0).max())
     if span < MIN_SPAN:
         raise ValueError(f"target {what}: its points span {span * 1000:.1f} mm across; a shape to sculpt spans "
                          f"at least {MIN_SPAN * 1000:.0f} mm")
-    return pts.astype(np.float32)
+    base = float(np.quantile(pts[:, 2], OUTSIDE_ALLOWED))
+    if base > STAGE_TOP + FLOAT_SLACK:
+        raise ValueError(f"target {what}: its base is at z = {base:.4f}, {(base - STAGE_TOP) * 1000:.0f} mm above "
+                         f"the stage top ({STAGE_TOP}): a target stands on the stage, and is its whole surface, "
+                         "sides and base included (as fusion sees the clay): move it down, or add its sides")
+    outside = float(np.mean(np.abs(pts[:, :2] - STAGE_CENTRE).max(axis=1) > REACH_HALF_WIDTH))
+    if outside > OUTSIDE_ALLOWED:
+        offset = float(np.abs(centre[:2] - STAGE_CENTRE).max())
+        hint = (f"moved {offset * 100:.1f} cm off the stage centre?" if offset > 0.01 else "scaled wrong?")
+        raise ValueError(f"target {what}: {outside:.0%} of its points lie more than {REACH_HALF_WIDTH * 100:.0f} cm "
+                         f"from the stage centre in x or y, where the clay (6 cm across) cannot be shaped and the "
+                         f"IoU is not measured: {hint}")
+    return pts
+
+
+def check_volume(pts: np.ndarray, what: str) -> None:
+    """Refused if no sculpture of the clay can hold this volume; a warning if the best one stays far from it.
+    (After the density check: a sparse cloud's footprint, and so its volume, reads too small.)"""
+    ratio = footprint_volume(pts) / START_VOLUME
+    clay = f"the clay's {START_VOLUME * 1e6:.0f} cm^3, which it keeps"
+    if not VOLUME_RATIO[0] <= ratio <= VOLUME_RATIO[1]:
+        scale = f"; scale it by {ratio ** (-1 / 3):.2f} about its base" if ratio > 0 else ""
+        raise ValueError(f"target {what}: holds about {ratio:.2f} x {clay}: no sculpture of this clay can match "
+                         f"it{scale}")
+    if not VOLUME_WARN[0] <= ratio <= VOLUME_WARN[1]:
+        log.warning("target %s holds about %.2f x %s: the closest sculpture stays that far from it", what, ratio, clay)
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import sys
 import time
 
@@ -42,8 +43,8 @@ def register_sculpt(esub) -> None:
                    help="candidates the oracle simulates per step (the shortlisting model's best of its pool; "
                         "1..64, the world simulates at most 64)")
     p.add_argument("--planner-option", action="append", default=[], metavar="KEY=VALUE", dest="planner_option",
-                   help="an option for every method's planner (repeatable; e.g. widths=300; values hold no "
-                        "commas); a run records the options given, not the planner's defaults, so one report "
+                   help="an option for every method's planner (repeatable; e.g. widths=300 or "
+                        "widths=[150,300]); a run records the options given, not the planner's defaults, so one report "
                         "folder holds one setting of them")
     add_episode_args(p)
     p.add_argument("--workers", type=int_in(0, 64), default=1,
@@ -77,7 +78,12 @@ def parse_method(method: str) -> tuple[str, str]:
 def parse_planner_options(text: str) -> dict:
     """A run's recorded planner_options ("widths=300,min_gain_rel=0.02") as the planner's options."""
     from sculptbot.apps.commands.planner import parse_options
-    return parse_options([o for o in text.split(",") if o], flag="eval sculpt: --planner-option")
+    return parse_options(split_options(text), flag="eval sculpt: --planner-option")
+
+
+def split_options(text: str) -> list[str]:
+    """"widths=[1,2],samples=50" -> ["widths=[1,2]", "samples=50"]: split at the commas before a KEY=."""
+    return [o.strip() for o in re.split(r",(?=\s*[A-Za-z_][A-Za-z0-9_]*\s*=)", text) if o.strip()]
 
 
 def check_planner_options(methods, options: dict, oracle_keep: int) -> None:
@@ -162,7 +168,7 @@ def cmd_eval_sculpt(args) -> int:
     from sculptbot.apps.commands.eval_sculpt_report import write_report
     check_episode_args(args, "eval sculpt")
     # One canonical text per setting (what runs record and a table compares): each KEY=VALUE once, sorted.
-    pairs = sorted(p.strip() for o in args.planner_option for p in o.split(",") if p.strip())
+    pairs = sorted(p for o in args.planner_option for p in split_options(o))
     args.planner_options, options = ",".join(pairs), parse_planner_options(",".join(pairs))
     if len(options) < len(pairs):
         keys = [p.partition("=")[0].strip() for p in pairs]

@@ -38,7 +38,15 @@ def parse_options(pairs: list[str], flag: str = "planner: --set") -> dict:
             raise SystemExit(f"{flag} expects KEY=VALUE, got {pair!r}")
         if not value.strip():   # YAML would read it as null, and the planner would keep its default silently
             raise SystemExit(f"{flag} {pair!r}: no value after '=' (leave the option out to keep its default)")
-        out[key.strip()] = yaml.safe_load(value)
+        try:
+            parsed = yaml.safe_load(value)
+        except yaml.YAMLError as exc:
+            problem = getattr(exc, "problem", None) or type(exc).__name__
+            raise SystemExit(f"{flag} {key.strip()}: {value!r} is not a value ({problem}; lists are "
+                             "written [1, 2], text with ':' or brackets in quotes)") from None
+        if parsed is None:   # null, ~: the planner would keep its default silently
+            raise SystemExit(f"{flag} {pair!r}: null is no value (leave the option out to keep its default)")
+        out[key.strip()] = parsed
     return out
 
 

@@ -147,6 +147,13 @@ def cmd_sculpt(args) -> int:
     if args.launch:
         from sculptbot.runtime.launch import bus_config, load_launch
         cfg = bus_config(load_launch(args.launch), None)  # the robot and router of the cell it launches
+        given = [f for f, v in (("--robot", args.robot if args.robot not in ("default", cfg.robot) else None),
+                                ("--connect", args.connect if args.connect not in (None, cfg.connect) else None))
+                 if v is not None]
+        if given:
+            raise ValueError(f"{' and '.join(given)} would not apply: --launch {args.launch} starts its cell on robot "
+                             f"{cfg.robot!r}, router {', '.join(cfg.connect) or 'its own'}; leave them out, or leave "
+                             "out --launch to sculpt on a running cell")
         print(f"sculpt: launching {args.launch} (robot {cfg.robot!r})", flush=True)
         up = spawn_sculptbot("up", "--quiet", args.launch)
     os.makedirs(args.out, exist_ok=True)
