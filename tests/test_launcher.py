@@ -123,6 +123,40 @@ def test_machine_selection(tmp_path):
     ("services:\n  - {kind: adder\n", r"bad.yaml:3: not valid YAML"),
     ("services:\n  - name: a/b\n    kind: adder\n", r"bad.yaml:2: services\[0\] \(a/b\).name: bad name 'a/b'"),
     ("services:\n  - {name: x, kind: camera, config: [1, 2]}\n", r"bad.yaml:2: services\[0\] \(x\).config: config must be a mapping"),
+    # Endpoints are checked as `sculptbot run` checks them, not by every child crash-looping on them.
+    ("bus: {connect: ['127.0.0.1:7618']}\nservices: [{kind: adder}]\n",
+     r"bad.yaml:1: bus.connect: '127.0.0.1:7618' is not an endpoint: PROTOCOL/ADDRESS"),
+    ("services: [{kind: adder}]\nrouter:\n  listen: [foo]\n", r"bad.yaml:3: router.listen: 'foo' is not an endpoint"),
+    ("services: [{kind: adder}]\nrouter: 7447\n", r"bad.yaml:2: router: expected a mapping"),
+    ("services: [{kind: adder}]\nrouter: foo\n", r"bad.yaml:2: router: 'foo' is not an endpoint"),
+    ("services: [{kind: adder}]\nmachines:\n  a: {connect: [x:1]}\n", r"bad.yaml:3: machines.a.connect: 'x:1' is not an"),
+    # Every process of a machine listens on its listen endpoints: only port 0 lets them all.
+    ("services: [{kind: adder}]\nmachines:\n  a:\n    listen: [tcp/127.0.0.1:7628]\n",
+     r"bad.yaml:4: machines.a.listen: tcp/127.0.0.1:7628: every process of the machine listens there, so the "
+     r"port must be 0 .*not 7628"),
+    ("services: [{kind: adder}]\nbus: {listen: ['tcp/[::1]:7000?iface=lo']}\n", r"bad.yaml:2: bus.listen: .*not 7000"),
+    # With a `machines:` section, a misspelt label would start its entry nowhere.
+    ("machines: {lab-pc: {}}\nservices:\n  - {kind: adder, machine: [lab-pc, lab-pcc]}\n",
+     r"bad.yaml:3: services\[0\] \(adder\).machine: unknown machine 'lab-pcc' \(known, from `machines:`: \['lab-pc'\]"),
+    ("machines: {lab-pc: {}}\nrouter: {machine: labpc}\nservices: [{kind: adder}]\n",
+     r"bad.yaml:2: router.machine: unknown machine 'labpc'"),
+    ("machines: {lab-pc: {}}\ncustodian: {machine: labpc}\nservices: [{kind: adder}]\n",
+     r"bad.yaml:2: custodian.machine: unknown machine 'labpc'"),
+    # A config travels as JSON: what JSON cannot carry is refused naming the key, not by json.dumps.
+    ("services:\n  - name: x\n    kind: adder\n    config:\n      since: 2020-01-01\n",
+     r"bad.yaml:5: services\[0\] \(x\).config.since: a YAML date \(datetime.date\(2020, 1, 1\)\) cannot be passed"),
+    ("services:\n  - {name: x, kind: adder, config: {topic: [a, !!binary aGVsbG8=]}}\n",
+     r"bad.yaml:2: services\[0\] \(x\).config.topic\[1\]: a YAML bytes"),
+    ("services:\n  - {name: x, kind: adder, config: {1: a}}\n", r"bad.yaml:2: services\[0\] \(x\).config: key 1 is not"),
+    # An empty (or misindented) file would start a bare router.
+    ("", r"bad.yaml: services: no services to start"),
+    ("robot: r\nrouter: {listen: [tcp/127.0.0.1:7447]}\n", r"bad.yaml:1: services: no services to start"),
+    # A bus flag the file sets itself, given again in args, would silently win (another namespace, mode...).
+    ("services:\n  - {kind: adder, args: [--robot, other]}\n", r"bad.yaml:2: services\[0\] \(adder\).args: --robot is set by"),
+    ("services:\n  - {kind: adder, args: [--rob=other]}\n", r"args: --robot is set by the file"),
+    ("services:\n  - {kind: adder, args: [-mclient]}\n", r"args: --mode is set by the file"),
+    # A real repeat is refused even beside a merge key.
+    ("x-d: &d {kind: adder}\nservices:\n  - {<<: *d, name: b, name: c}\n", r"bad.yaml:3: key 'name' given twice"),
 ])
 def test_a_bad_launch_file_is_refused_naming_its_line(tmp_path, text, message):
     """The launch file is parsed into dataclasses (sculptbot/runtime/launch_file.py); every mistake names the
@@ -152,6 +186,129 @@ def test_a_launch_file_parses_into_dataclasses(tmp_path):
                                   {"kind": "camera", "name": "c2", "config": {"serial": "1"}}]})
     problems = check_services(cams)
     assert len(problems) == 1 and "'c2'" in problems[0] and "unknown config keys ['serial']" in problems[0], problems
+
+
+def _file(tmp_path, text: str, name: str = "cell.yaml"):
+    path = tmp_path / name
+    path.write_text(textwrap.dedent(text))
+    return load_launch(str(path))
+
+
+def test_with_machine_every_process_is_placed_and_every_label_known(tmp_path):
+    names = lambda doc, m: [e.name for e in plan(doc, m)]
+    # A router without `machine:` started nowhere with --machine, the custodian with it, silently.
+    unplaced = _file(tmp_path, """
+        machines: {lab-pc: {}, arm-pc: {}}
+        services: [{kind: adder, machine: lab-pc}]
+    """)
+    assert names(unplaced, None) == ["router", "custodian", "adder"]  # one-host mode needs no labels
+    with pytest.raises(LaunchError, match=r"cell.yaml:2: router: give `machine:` — which machine runs the router\?"):
+        plan(unplaced, "lab-pc")
+    # --machine must be a machine of the file; a misspelt one started nothing and said nothing.
+    with pytest.raises(LaunchError, match=r"cell.yaml: machine 'lab-pcc' is not in the launch file \(known: "
+                                          r"\['arm-pc', 'lab-pc'\]\)"):
+        plan(unplaced, "lab-pcc")
+    # Labels "*" only: every machine runs the same; any --machine is one of them (it was "known: []").
+    anywhere = _file(tmp_path, """
+        router: false
+        custodian: false
+        services: [{kind: adder, machine: "*"}]
+    """)
+    assert names(anywhere, "any-pc") == ["adder"] and names(anywhere, None) == ["adder"]
+    with pytest.raises(LaunchError, match=r"--machine x: no entry of the file has a `machine:` label"):
+        plan(_file(tmp_path, "router: false\nservices: [{kind: adder}]\n"), "x")
+
+
+def test_the_custodian_can_be_placed_and_must_be_with_no_router(tmp_path):
+    names = lambda doc, m: [e.name for e in plan(doc, m)]
+    text = """
+        router: false
+        machines: {lab-pc: {}, arm-pc: {}}
+        services:
+          - {kind: adder, machine: lab-pc}
+          - {kind: ticker, machine: arm-pc}
+    """
+    # `router: false` with --machine: no custodian anywhere, so restarted services lost their state silently.
+    with pytest.raises(LaunchError, match=r"cell.yaml:2: custodian: with `router: false` and --machine, say which "
+                                          r"machine runs the custodian .*`custodian: \{machine: NAME\}`"):
+        plan(_file(tmp_path, text), "lab-pc")
+    assert names(_file(tmp_path, text), None) == ["custodian", "adder", "ticker"]  # one-host mode: here
+    placed = _file(tmp_path, textwrap.dedent(text) + "custodian: {machine: lab-pc}\n")
+    assert names(placed, "lab-pc") == ["custodian", "adder"] and names(placed, "arm-pc") == ["ticker"]
+    custodian = next(e for e in plan(placed, "lab-pc") if e.name == "custodian")
+    assert custodian.cmd[3] == "custodian" and "--robot" in custodian.cmd
+    none = _file(tmp_path, textwrap.dedent(text) + "custodian: false\n")
+    assert names(none, "lab-pc") == ["adder"] and names(none, None) == ["adder", "ticker"]
+    # With a router, `custodian.machine` moves it off the router's machine.
+    moved = _file(tmp_path, """
+        router: {machine: lab-pc}
+        custodian: {machine: arm-pc}
+        machines: {lab-pc: {}, arm-pc: {}}
+        services: [{kind: adder, machine: lab-pc}]
+    """)
+    assert names(moved, "lab-pc") == ["router", "adder"] and names(moved, "arm-pc") == ["custodian"]
+
+
+def test_yaml_merge_keys_may_override_what_they_merge(tmp_path):
+    doc = _file(tmp_path, """
+        x-defaults: &d {kind: ticker, restart: true, config: {period_s: 0.5}}
+        services:
+          - {<<: *d, name: t1}
+          - {<<: *d, name: t2, restart: false}
+          - &e {kind: adder, name: a1}
+          - {<<: [*e, *d], name: a2}
+    """)
+    got = [(s.name, s.kind, s.restart, s.config) for s in doc.services]
+    assert got == [("t1", "ticker", True, {"period_s": 0.5}), ("t2", "ticker", False, {"period_s": 0.5}),
+                   ("a1", "adder", True, {}), ("a2", "adder", True, {"period_s": 0.5})]  # the first listed wins
+    assert doc.services[1].where.endswith("cell.yaml:5")
+
+
+def test_the_hardware_cell_is_whole_and_valid():
+    from sculptbot.runtime.launch import check_services
+    doc = load_launch(os.path.join(ROOT, "launch", "hardware.yaml"))
+    vision = [e.name for e in plan(doc, "vision-pc")]
+    assert vision == ["router", "custodian", "cam0", "cam1", "cam2", "cam3", "fusion", "model", "planner"]
+    assert [e.name for e in plan(doc, "arm-pc")] == ["arm"]
+    assert check_services(doc) == []   # every config key and value, its backends' included
+
+
+def test_up_checks_configs_before_starting_anything(tmp_path):
+    """Not only a dry run: a real `up` with a misspelt config key crash-looped the service forever."""
+    path = tmp_path / "crash.yaml"
+    path.write_text(f"robot: crash{os.getpid()}\nrouter: {{listen: [tcp/127.0.0.1:{free_port()}]}}\n"
+                    "services:\n  - {name: a, kind: adder}\n  - {name: d, kind: doubler, config: {factr: 3}}\n")
+    out = subprocess.run(sculptbot_cmd("up", str(path)), cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2, out.stderr
+    assert f"{path}:5: service 'd': doubler: unknown config keys ['factr']" in out.stderr, out.stderr
+    assert "started" not in out.stderr + out.stdout
+
+
+def test_a_process_refusing_its_input_is_not_restarted():
+    """Exit 2 (usage or config refused) is the same on every start: stop, say so, do not crash-loop."""
+    import io
+    import threading
+    from sculptbot.runtime.launch import Entry, Supervisor
+    log = io.StringIO()
+    sup = Supervisor([Entry("refused", [sys.executable, "-c", "import sys; sys.exit(2)"])], out=log, err=log)
+    result = []
+    runner = threading.Thread(target=lambda: result.append(sup.run()))
+    runner.start()
+    runner.join(20)
+    if runner.is_alive():
+        sup.stop()
+        runner.join(20)
+    assert result == [1], log.getvalue()   # it ended by itself: every process done, one failed
+    assert log.getvalue().count("started refused") == 1, log.getvalue()
+    assert "refused exited with code 2 after" in log.getvalue() and "not restarting it" in log.getvalue()
+
+
+def test_up_bounds_its_stop_timeout(capsys):
+    from sculptbot.apps.cli import build_parser
+    with pytest.raises(SystemExit):
+        build_parser("up").parse_args(["up", "--stop-timeout", "-3"])
+    assert "--stop-timeout: must be a number from 0 to 3600 s, got -3" in capsys.readouterr().err
+    assert build_parser("up").parse_args(["up", "--stop-timeout", "0"]).stop_timeout == 0
 
 
 def test_status_rows_flags_stale_and_tokenless():
@@ -184,7 +341,8 @@ def test_up_restarts_killed_service_and_stops_cleanly(tmp_path):
         services:
           - {{name: ticker, kind: ticker, config: {{period_s: 0.2}}}}
           - {{name: adder, kind: adder}}
-          - {{name: crasher, kind: adder, config: {{no_such_key: 1}}}}  # exits at once, every time
+          # exits at once with code 1, every time: its extra listen endpoint is the router's, in use
+          - {{name: crasher, kind: adder, args: [--listen, "tcp/127.0.0.1:{port}"]}}
     """))
     log = open(tmp_path / "up.log", "w+b")
     up = subprocess.Popen(sculptbot_cmd("up", str(launch)), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)

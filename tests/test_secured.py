@@ -183,6 +183,83 @@ def test_a_secured_launch_file_makes_every_process_a_tls_client_and_checks_what_
         cmd = " ".join(entries[name])
         assert "--mode client --connect tls/127.0.0.1:7447" in cmd and "--listen" not in cmd, cmd
         assert f"--config {tmp_path / 'certs' / identity}.json5" in cmd, cmd
+    os.remove(tmp_path / "certs" / "router.json5")   # the router's own config is checked too, before anything starts
+    with pytest.raises(LaunchError, match=r"router \(machine any\): .*router.json5 is missing: identity 'router'"):
+        _launch(tmp_path, """
+            security: {certs: certs}
+            router: {listen: [tls/0.0.0.0:7447]}
+            services:
+              - {name: cam0, kind: camera, backend: sim}
+        """)
     rules = {p["subjects"][0]: p["rules"] for p in acl_config()["policies"]}
     assert "planner" not in sum((p["subjects"] for p in acl_config()["policies"]), [])   # the planner commands
     assert rules["camera"] == ["camera-publishes-frames-only"]
+
+
+def test_a_certs_folder_works_wherever_it_is_copied_and_says_what_is_missing(tmp_path, monkeypatch, capsys):
+    """The README copies the certs folder to each machine: the configs `certs init` wrote must not depend on
+    where it was made (they held absolute paths: a moved folder's router failed with zenoh's "Invalid TLS
+    private key file: No such file or directory", naming no file), nor on the working directory."""
+    import json
+    import shutil
+
+    import numpy as np
+
+    from sculptbot.interfaces import Numbers, Total
+    from sculptbot.runtime import security
+    from sculptbot.runtime.bus import Bus, BusConfig, QueryError
+    from sculptbot.runtime.launch import plan
+    from tests.conftest import free_port
+    made = tmp_path / "made" / "certs"
+    assert cli.main(["certs", "init", str(made)]) == 0
+    cell = tmp_path / "m2" / "cell"
+    cell.mkdir(parents=True)
+    shutil.move(str(made), str(cell / "certs"))   # copied to another machine, the original gone
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")     # zenoh would resolve a relative path against this
+    certs = cell / "certs"
+    assert not any(str(made) in p.read_text() for p in certs.glob("*.json5"))
+    assert oct((certs / "arm.json5").stat().st_mode & 0o777) == "0o600"   # it holds the arm's key
+    port = free_port()
+    doc = _launch(cell, f"""
+        robot: moved{os.getpid()}
+        security: {{certs: certs}}
+        router: {{listen: [tls/127.0.0.1:{port}]}}
+        services:
+          - {{name: cam0, kind: camera, backend: sim}}
+    """)
+    entries = {e.name: e.cmd for e in plan(doc)}
+    assert all(security.check(str(certs), i) is None for i in ("router", "camera", "custodian", "client"))
+
+    def bus(mode: str, config: str) -> Bus:
+        return Bus(BusConfig(robot=doc.robot, mode=mode, listen=[f"tls/127.0.0.1:{port}"],
+                             connect=[f"tls/127.0.0.1:{port}"], config_file=config, shared_memory=False))
+
+    ask = Numbers(values=np.array([2.0, 3.5]))
+    with bus("router", entries["router"][-1]), bus("client", str(certs / "arm.json5")) as arm:
+        arm.serve("arm/grasp", lambda n: Total(total=float(n.values.sum()), count=len(n.values)), Numbers)
+        with bus("client", str(certs / "client.json5")) as client:   # mutual TLS from the moved folder
+            assert client.query("arm/grasp", ask, Total, timeout=10).total == 5.5
+        camera_config = entries["cam0"][entries["cam0"].index("--config") + 1]
+        assert camera_config == str(certs / "camera.json5")
+        with bus("client", camera_config) as camera:    # the router still knows who is who: denied
+            with pytest.raises(QueryError):
+                camera.query("arm/grasp", ask, Total, timeout=1.5)
+
+    # What a config needs and lacks is named, with its identity, before zenoh starts (zenoh names no file).
+    (certs / "fusion.json5").unlink()
+    assert security.check(str(certs), "fusion") == (
+        f"{certs}/fusion.json5 is missing: identity 'fusion' needs it (`sculptbot certs init` with --identities "
+        "fusion, or `sculptbot certs refresh` where its .pem files are)")
+    old = {"transport": {"link": {"tls": {"root_ca_certificate": str(made / "ca.pem"),
+                                          "connect_private_key": str(made / "arm-key.pem")}}}}
+    (certs / "arm.json5").write_text(json.dumps(old))   # as an older `certs init` wrote it
+    assert f"names {made}/ca.pem (root_ca_certificate), which does not exist" in security.check(str(certs), "arm")
+    assert cli.main(["certs", "refresh", str(certs)]) == 0
+    assert security.check(str(certs), "arm") is None and security.check(str(certs), "fusion") is None
+    (certs / "viewer-key.pem").unlink()
+    refused(capsys, r"certs refresh: .*/viewer-key.pem is missing: identity 'viewer' needs it",
+            ["certs", "refresh", str(certs)])
+    with pytest.raises(security.MissingFile, match="router-key.pem is missing: identity 'router'"):
+        (certs / "router-key.pem").unlink()
+        security.router_config(str(certs))

@@ -238,6 +238,40 @@ def test_sigterm_stops_a_service_process_cleanly(router):
         bus.close()
 
 
+def test_an_input_on_a_retained_topic_gets_the_state_published_before_it_started(router):
+    """A viewer started after the planner shows the planner in use: the last state comes on subscribing."""
+    from sculptbot.runtime.service import run_live
+    STATE = Topic("demo/kept/state", Total, retained=True)
+    seen, stop_evt = [], threading.Event()
+
+    class Watcher(Service):
+        kind = "watcher"
+
+        def __init__(self):
+            super().__init__()
+            self.inputs = {"state": Input(STATE, handler=lambda ctx, msg: seen.append(msg.total))}
+    bus = Bus(router)
+    thread = threading.Thread(target=run_live, args=(Watcher(), router, stop_evt), kwargs={"install_signals": False})
+    try:
+        bus.publisher(STATE.topic, Total, retained=True).put(Total(total=7.0, count=1))
+        thread.start()
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and not seen:
+            time.sleep(0.1)
+        assert seen == [7.0]
+    finally:
+        stop_evt.set()
+        thread.join(10)
+        bus.close()
+
+
+def test_a_port_zenoh_refuses_ends_the_service_process(router):
+    """Before, the error was printed and the process hung on the open session's threads."""
+    r = subprocess.run(sculptbot_cmd("run", "doubler", "--set", "input_topic=a$b", *router.to_args()),
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "Invalid Key Expr" in r.stderr and "Traceback" not in r.stderr
+
+
 def test_a_second_service_on_the_same_ports_is_refused_and_the_first_keeps_serving(router):
     """A twin (a second `up` of the same launch file, a service started by hand beside its launched one)
     would get half of the first's queries: it is refused before it declares anything, naming the owner."""

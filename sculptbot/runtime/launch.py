@@ -5,7 +5,8 @@ Launch file (see launch/example.yaml):
     robot: cell1                       # namespace: keys are sculptbot/cell1/...
     router:                            # started first; `router: false` when one runs elsewhere
       listen: [tcp/127.0.0.1:7447]     # default; a string is shorthand for one endpoint
-      machine: lab-pc                  # optional: only `up --machine lab-pc` starts it
+      machine: lab-pc                  # needed with --machine: only `up --machine lab-pc` starts it
+    custodian: {machine: lab-pc}       # optional: default beside the router; `custodian: false`: none
     bus: {no_shm: false}               # bus settings for every process (one-host mode uses only these)
     machines:                          # per-machine bus settings, merged over `bus` by `up --machine NAME`
       lab-pc: {listen: [tcp/10.0.0.2:0]}
@@ -16,12 +17,16 @@ Launch file (see launch/example.yaml):
         backend: sim                   # optional: passed as config key "backend"
         config: {period_s: 0.1}        # optional: passed as --config-json
         machine: arm-pc                # optional: a label, a list of labels, or "*" (every machine)
-        restart: true                  # default: restart whenever it exits (any code), with backoff
-        args: [--listen, tcp/0.0.0.0:0]  # optional extra flags for `sculptbot run`
+        restart: true                  # default: restart whenever it exits (any code but 2), with backoff
+        args: [--listen, tcp/0.0.0.0:0]  # optional extra flags for `sculptbot run` (not those the file sets)
+    x-defaults: &d {kind: ticker}      # top-level keys starting with x- are ignored: anchors for `<<: *d`
 
 The file is parsed into dataclasses by launch_file.py (LaunchFile, ServiceSpec, RouterSpec, BusSettings); a
 mistake is refused before anything starts, naming the file, line and entry (`cell.yaml:14: services[2] (cam0):
-unknown keys ['srial']`), and `up --dry-run` also checks every service's config keys against its class.
+unknown keys ['srial']`); endpoints are checked as the command line checks them, a machine's (or `bus`'s)
+listen port must be 0 (each process of the machine listens there), and with a `machines:` section every
+`machine:` label is one of its keys. Before anything starts `up` also checks every service's config against
+its class (check_services), a dry run or not.
 
 Bus settings (in `bus`, `machines.NAME`): mode, connect, listen, config (a zenoh JSON5 file), no_shm,
 multicast_scouting. When no connect is given, processes connect to the router of this file (a wildcard
@@ -33,17 +38,20 @@ client of the router with the certificate of its identity (by kind: arm, camera,
 an entry names another), so no process listens and everything passes the router's rules.
 
 With the router `up` starts the custodian (custodian.py), which keeps the services' retained state (the
-planner's choice, the world's clay) so that a restarted service carries on where it was.
+planner's choice, the world's clay) so that a restarted service carries on where it was; `custodian:
+{machine: NAME}` places it elsewhere (with `router: false` and --machine it must be placed, or `false`).
 
 Restarts: 0.5 s after the first exit, doubling to 30 s while it keeps failing; back to 0.5 s once it has run
-30 s. Ctrl-C / SIGTERM stops services (SIGTERM, then SIGKILL after --stop-timeout), then the router; exit 0.
+30 s. A process that exits with code 2 (its command line or config refused: the same on every start) is not
+restarted. Ctrl-C / SIGTERM stops services (SIGTERM, then SIGKILL after --stop-timeout), then the router; exit 0.
 Children get SIGTERM if `up` itself dies (Linux parent-death signal), so nothing is orphaned.
 
 Machine selection:
 - `sculptbot up FILE` (no --machine): one-host mode. Every entry and the router start here, with the
   top-level `bus` settings only (`machines` is ignored): a whole deployment on one PC, e.g. in simulation.
 - `sculptbot up FILE --machine NAME`: only entries labelled NAME (or "*"), and the router if its machine is
-  NAME, with `bus` + `machines.NAME` settings. Entries without a label are NOT started: a service started
+  NAME, with `bus` + `machines.NAME` settings. NAME must be a key of `machines:` (without that section, a
+  label), and the router needs a `machine:`. Entries without a label are NOT started: a service started
   twice (two arm drivers, two answers to one query) is a silent bug, a missing one is loud (`sculptbot
   status`, query timeouts). Label every entry of a multi-machine file.
 """
@@ -69,6 +77,7 @@ __all__ = ["LaunchError", "LaunchFile", "load_launch", "validate", "plan", "bus_
            "Supervisor", "Entry"]
 
 BACKOFF_START_S, BACKOFF_MAX_S, BACKOFF_RESET_AFTER_S = 0.5, 30.0, 30.0
+USAGE_ERROR = 2  # sculptbot's exit status for refused input (apps/cli.py): a restart would be refused alike
 
 
 @dataclass
@@ -131,16 +140,42 @@ def _secured(cfg: BusConfig, doc: LaunchFile, identity: str) -> BusConfig:
                                config_file=os.path.join(doc.security.certs, f"{identity}.json5"))
 
 
+def _check_machine(doc: LaunchFile, machine: str) -> None:
+    """`--machine NAME` names a machine of the file: a key of `machines:`, or without that section a label."""
+    labels = {m for s in doc.services for m in s.machines}
+    labels |= set(doc.router.machines if doc.router else ()) | set(doc.custodian.machines if doc.custodian else ())
+    known = set(doc.machines) or labels - {"*"}
+    if machine in known or (not known and "*" in labels):  # labels "*" only: every machine runs the same
+        return
+    if not known:
+        raise LaunchError(f"{doc.path}: --machine {machine}: no entry of the file has a `machine:` label")
+    raise LaunchError(f"{doc.path}: machine {machine!r} is not in the launch file (known: {sorted(known)})")
+
+
+def _custodian_here(doc: LaunchFile, machine: str | None, router_here: bool) -> bool:
+    """Whether the custodian starts here: on `custodian.machine`, else beside the router, else (`router: false`)
+    in one-host mode only."""
+    if doc.custodian is None:  # `custodian: false`
+        return False
+    if doc.custodian.machines:
+        return _runs_on(doc.custodian.machines, machine)
+    if doc.router is not None:
+        return router_here
+    if machine is None:
+        return True
+    raise LaunchError(f"{doc.custodian.where}: custodian: with `router: false` and --machine, say which machine "
+                      "runs the custodian (it gives restarted services their state back): `custodian: {machine: "
+                      "NAME}`, or `custodian: false` when one runs with the router elsewhere")
+
+
 def plan(doc: LaunchFile, machine: str | None = None, python: str = sys.executable) -> list[Entry]:
     """The processes `up` starts for `machine` (None: everything, one-host mode), router first."""
     router = doc.router
     if machine is not None:
-        known = set(doc.machines) | {m for s in doc.services for m in s.machines}
-        if router is not None:
-            known |= set(router.machines)
-        known.discard("*")
-        if machine not in known:
-            raise LaunchError(f"machine {machine!r} is not in the launch file (known: {sorted(known)})")
+        _check_machine(doc, machine)
+        if router is not None and not router.machines:  # else it would start on no machine, silently
+            raise LaunchError(f"{router.where}: router: give `machine:` — which machine runs the router? "
+                              "(with --machine only labelled entries start; `router: false` if one runs elsewhere)")
     cfg = bus_config(doc, machine)
     base = [python, "-m", "sculptbot"]
     entries = []
@@ -160,8 +195,8 @@ def plan(doc: LaunchFile, machine: str | None = None, python: str = sys.executab
             cmd.append("--no-shm")
         entries.append(Entry("router", cmd, router.restart, is_router=True,
                              ready=next(filter(None, map(tcp_address, listen)), None), kind="router"))
-    if router_here or (router is None and machine is None):
-        # Keeps the services' retained state across their restarts (custodian.py): beside the router.
+    if _custodian_here(doc, machine, router_here):
+        # Keeps the services' retained state across their restarts (custodian.py).
         entries.append(Entry("custodian", base + ["custodian"] + _secured(cfg, doc, "custodian").to_args(), True,
                              kind="custodian"))
     for s in doc.services:
@@ -313,6 +348,12 @@ class Supervisor:
         if not c.entry.restart:
             c.done = True
             self.say(f"{c.entry.name} exited with code {code} after {ran:.1f} s (restart: false)")
+            return
+        if code == USAGE_ERROR:
+            # Refused input: every restart would be refused alike, a crash loop that fixes nothing.
+            c.done = True
+            self.say(f"{c.entry.name} exited with code 2 after {ran:.1f} s: its command line or config was refused "
+                     "(its error is above); not restarting it. Fix the launch file and start `up` again")
             return
         if ran >= BACKOFF_RESET_AFTER_S:
             c.backoff = BACKOFF_START_S  # it had been healthy: this is a new failure, not a crash loop

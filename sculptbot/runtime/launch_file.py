@@ -6,12 +6,14 @@ last of two equal keys silently; here a repeated key is an error too.
 """
 from __future__ import annotations
 
+import argparse
 import os
 
 from dataclasses import dataclass, field, fields, replace
 
 import yaml
 
+from sculptbot.runtime.bus import endpoint
 from sculptbot.runtime.ports import NAME
 
 RESERVED = {"router", "up", "custodian"}  # the names `up` prefixes its own, the router's and the custodian's lines with
@@ -42,9 +44,18 @@ class BusSettings:
 class RouterSpec:
     listen: tuple[str, ...] = ()  # empty: the default router endpoint
     connect: tuple[str, ...] = ()
-    machines: tuple[str, ...] = ()  # empty: every machine
+    machines: tuple[str, ...] = ()  # empty: one-host mode only (`up --machine` refuses an unplaced router)
     restart: bool = True
     config: str | None = None
+    where: str = field(default="", compare=False)  # "file:line", for plan()'s errors
+
+
+@dataclass(frozen=True)
+class CustodianSpec:
+    """`custodian: {machine: NAME}`: where the custodian (retained state across restarts) runs; by default
+    beside the router. `custodian: false`: none (LaunchFile.custodian is None)."""
+    machines: tuple[str, ...] = ()  # empty: the router's machine
+    where: str = field(default="", compare=False)  # "file:line", for plan()'s errors
 
 
 @dataclass(frozen=True)
@@ -76,6 +87,7 @@ class LaunchFile:
     robot: str = "default"
     security: SecuritySpec | None = None
     router: RouterSpec | None = field(default_factory=RouterSpec)  # None: `router: false`, one runs elsewhere
+    custodian: CustodianSpec | None = field(default_factory=CustodianSpec)
     bus: BusSettings = field(default_factory=BusSettings)
     machines: dict[str, BusSettings] = field(default_factory=dict)
     services: list[ServiceSpec] = field(default_factory=list)
@@ -98,14 +110,24 @@ class _Loader(yaml.SafeLoader):
 
 
 def _mapping(loader: _Loader, node: yaml.MappingNode) -> _Mapping:
-    loader.flatten_mapping(node)
+    # Repeats are looked for among the keys written here, before merging: a key merged in (`<<: *defaults`)
+    # is one this mapping may override, as YAML's merge keys mean.
+    written = {}
+    for key_node, _ in node.value:
+        if key_node.tag == "tag:yaml.org,2002:merge":
+            continue
+        key, line = loader.construct_object(key_node, deep=True), key_node.start_mark.line + 1
+        if key in written:
+            raise LaunchError(f"{loader.name}:{line}: key {key!r} given twice (first on line {written[key]})")
+        written[key] = line
+    loader.flatten_mapping(node)  # the merged pairs first, then the written ones, which win
+    merged = len(node.value) - len(written)
     out = _Mapping()
     out.line, out.key_lines = node.start_mark.line + 1, {}
-    for key_node, value_node in node.value:
+    for i, (key_node, value_node) in enumerate(node.value):
         key = loader.construct_object(key_node, deep=True)
-        if key in out:
-            raise LaunchError(f"{loader.name}:{key_node.start_mark.line + 1}: key {key!r} given twice "
-                              f"(first on line {out.key_lines[key]})")
+        if i < merged and key in out:
+            continue  # `<<: [*a, *b]`: the first mapping listed wins
         out[key] = loader.construct_object(value_node, deep=True)
         out.key_lines[key] = key_node.start_mark.line + 1
     return out
@@ -186,6 +208,33 @@ def _optional_str(value, at: _At) -> str | None:
     return value
 
 
+def _endpoints(value, at: _At) -> tuple[str, ...]:
+    """Endpoints, refused here as `sculptbot run` would refuse them (bus.endpoint), not by every child's start."""
+    out = _strings(value, at)
+    for e in out:
+        try:
+            endpoint(e)
+        except argparse.ArgumentTypeError as exc:
+            raise at.error(str(exc)) from None
+    return out
+
+
+def _port(locator: str) -> int | None:
+    """The port of PROTOCOL/HOST:PORT (metadata after ? or # ignored); None where there is none (a path)."""
+    port = locator.partition("/")[2].split("?")[0].split("#")[0].rpartition(":")[2]
+    return int(port) if port.isdigit() else None
+
+
+def _labels(value, at: _At, machines: dict) -> tuple[str, ...]:
+    """Machine labels; with a `machines:` section each must be one of its keys (a misspelt one would start its
+    entry nowhere, silently)."""
+    labels = _strings(value, at)
+    unknown = [m for m in labels if machines and m != "*" and m not in machines]
+    if unknown:
+        raise at.error(f"unknown machine {unknown[0]!r} (known, from `machines:`: {sorted(machines)}, or \"*\")")
+    return labels
+
+
 def _bus(value, path: str, parent, key, what: str) -> BusSettings:
     at = _At(path, parent, key, what)
     d = _mapping_of(value, {f.name for f in fields(BusSettings)}, at)
@@ -193,36 +242,90 @@ def _bus(value, path: str, parent, key, what: str) -> BusSettings:
     mode = _optional_str(d.get("mode"), sub("mode"))
     if mode is not None and mode not in MODES:
         raise sub("mode").error(f"expected one of {sorted(MODES)}, got {mode!r}")
+    listen = _endpoints(d["listen"], sub("listen")) if "listen" in d else None
+    for e in listen or ():
+        # Every process `up` starts on a machine (the custodian, each service) listens there: a fixed port
+        # would go to the first, and the others would crash-loop on "Address already in use".
+        if _port(e):
+            raise sub("listen").error(f"{e}: every process of the machine listens there, so the port must be 0 "
+                                      f"(each takes a free one), not {_port(e)}; a fixed port is the router's "
+                                      "(router.listen)")
     return BusSettings(
         mode=mode,
-        connect=_strings(d["connect"], sub("connect")) if "connect" in d else None,
-        listen=_strings(d["listen"], sub("listen")) if "listen" in d else None,
+        connect=_endpoints(d["connect"], sub("connect")) if "connect" in d else None,
+        listen=listen,
         config=_optional_str(d.get("config"), sub("config")),
         no_shm=_bool(d["no_shm"], sub("no_shm")) if d.get("no_shm") is not None else None,
         multicast_scouting=(_bool(d["multicast_scouting"], sub("multicast_scouting"))
                             if d.get("multicast_scouting") is not None else None))
 
 
-def _router(value, path: str, parent) -> RouterSpec | None:
+def _router(value, path: str, parent, machines: dict) -> RouterSpec | None:
+    at = _At(path, parent, "router", "router")
+    where = f"{path}:{at.line}" if at.line else path
     if value is False:
         return None
     if value is None or value is True:
-        return RouterSpec()
+        return RouterSpec(where=where)
     if isinstance(value, str):
-        return RouterSpec(listen=(value,))
-    at = _At(path, parent, "router", "router")
+        return RouterSpec(listen=_endpoints(value, at), where=where)
     d = _mapping_of(value, {"listen", "connect", "machine", "restart", "config"}, at)
     sub = lambda k: _At(path, d, k, f"router.{k}")
-    return RouterSpec(listen=_strings(d.get("listen"), sub("listen")), connect=_strings(d.get("connect"), sub("connect")),
-                      machines=_strings(d.get("machine"), sub("machine")),
+    return RouterSpec(listen=_endpoints(d.get("listen"), sub("listen")),
+                      connect=_endpoints(d.get("connect"), sub("connect")),
+                      machines=_labels(d.get("machine"), sub("machine"), machines),
                       restart=_bool(d.get("restart", True), sub("restart")),
-                      config=_optional_str(d.get("config"), sub("config")))
+                      config=_optional_str(d.get("config"), sub("config")), where=where)
+
+
+def _custodian(value, path: str, parent, machines: dict) -> CustodianSpec | None:
+    at = _At(path, parent, "custodian" if "custodian" in parent else "router", "custodian")
+    where = f"{path}:{at.line}" if at.line else path
+    if value is False:
+        return None
+    if value is None or value is True:
+        return CustodianSpec(where=where)
+    d = _mapping_of(value, {"machine"}, at)
+    return CustodianSpec(machines=_labels(d.get("machine"), _At(path, d, "machine", "custodian.machine"), machines),
+                         where=where)
 
 
 SERVICE_KEYS = {"name", "kind", "backend", "config", "machine", "restart", "args", "identity"}
 
+# Flags `up` gives every service from the file (its name and config, the robot, the bus settings). Given again
+# in `args`, the later one would win silently: a service moved to another namespace, mode or zenoh config.
+# (--listen and --connect in `args` add endpoints, and --no-shm only turns shared memory off: allowed.)
+FILE_FLAGS = ("--name", "--config-json", "--set", "--robot", "--mode", "--config", "--multicast-scouting",
+              "--no-multicast-scouting")
+FILE_SHORT_FLAGS = {"-m": "--mode", "-c": "--config"}
 
-def _service(value, i: int, path: str, parent) -> ServiceSpec:
+
+def _file_flag(arg: str) -> str | None:
+    """The FILE_FLAGS flag that arg is (argparse also takes a unique prefix, --rob, and --flag=VALUE)."""
+    if arg.startswith("--"):
+        name = arg.split("=", 1)[0]
+        return next((f for f in FILE_FLAGS if len(name) > 2 and f.startswith(name)), None)
+    return FILE_SHORT_FLAGS.get(arg[:2])
+
+
+def _json_values(value, path: str, parent, key, what: str) -> None:
+    """A config travels to its service as --config-json: refuse here what JSON cannot carry (a YAML date,
+    !!binary, a non-string key), naming the key, rather than fail in json.dumps with neither file nor line."""
+    if isinstance(value, dict):
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise _At(path, value, k, what).error(f"key {k!r} is not a string (a config is passed as JSON)")
+            _json_values(v, path, value, k, f"{what}.{k}")
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            _json_values(v, path, parent, key, f"{what}[{i}]")
+    elif value is not None and not isinstance(value, (str, int, float)):
+        raise _At(path, parent, key, what).error(
+            f"a YAML {type(value).__name__} ({value!r}) cannot be passed to the service (a config is passed as "
+            "JSON): write a string (quote it), a number, true/false, a list or a mapping")
+
+
+def _service(value, i: int, path: str, parent, machines: dict) -> ServiceSpec:
     named = value.get("name", value.get("kind")) if isinstance(value, dict) else None
     label = f"services[{i}]" + (f" ({named})" if isinstance(named, str) else "")
     at = _At(path, parent, None, label)
@@ -239,10 +342,15 @@ def _service(value, i: int, path: str, parent) -> ServiceSpec:
     config = d.get("config")
     if config is not None and not isinstance(config, dict):
         raise sub("config").error(f"config must be a mapping, got {config!r}")
+    _json_values(config or {}, path, d, "config", f"{label}.config")
+    args = tuple(str(a) for a in _strings(d.get("args"), sub("args")))
+    flag = next(filter(None, map(_file_flag, args)), None)
+    if flag:
+        raise sub("args").error(f"{flag} is set by the file (name:, config:, robot:, bus: or machines:); "
+                                "set it there, not in args")
     return ServiceSpec(name=name, kind=kind, backend=_optional_str(d.get("backend"), sub("backend")),
-                       config=dict(config or {}), machines=_strings(d.get("machine"), sub("machine")),
-                       restart=_bool(d.get("restart", True), sub("restart")),
-                       args=tuple(str(a) for a in _strings(d.get("args"), sub("args"))),
+                       config=dict(config or {}), machines=_labels(d.get("machine"), sub("machine"), machines),
+                       restart=_bool(d.get("restart", True), sub("restart")), args=args,
                        where=f"{path}:{at.line}" if at.line else path,
                        identity=_optional_str(d.get("identity"), sub("identity")))
 
@@ -263,9 +371,14 @@ def _security(value, path: str, parent) -> SecuritySpec | None:
     return SecuritySpec(certs=folder)
 
 
+TOP_KEYS = {"robot", "router", "custodian", "bus", "machines", "services", "security"}
+
+
 def validate(doc, where: str = "launch file") -> LaunchFile:
     """A parsed YAML document (or a plain dict) as a LaunchFile; LaunchError on the first problem."""
-    top = _mapping_of(doc, {"robot", "router", "bus", "machines", "services", "security"}, _At(where, doc))
+    # Top-level keys starting with x- are the file's own, e.g. `x-defaults: &d {...}` for `- {<<: *d, ...}`.
+    extensions = {k for k in doc if isinstance(k, str) and k.startswith("x-")} if isinstance(doc, dict) else set()
+    top = _mapping_of(doc, TOP_KEYS | extensions, _At(where, doc))
     robot = top.get("robot", "default")
     if not isinstance(robot, (str, int)) or isinstance(robot, bool) or not NAME.fullmatch(str(robot)):
         raise _At(where, top, "robot", "robot").error(f"bad robot name {robot!r} (letters, digits, _ . -)")
@@ -279,26 +392,30 @@ def validate(doc, where: str = "launch file") -> LaunchFile:
         raise _At(where, top, "services", "services").error("must be a list")
     services, seen = [], {}
     for i, s in enumerate(services_doc or []):
-        spec = _service(s, i, where, services_doc)
+        spec = _service(s, i, where, services_doc, machines)
         if spec.name in seen:
             raise LaunchError(f"{spec.where}: services[{i}] ({spec.name}): two services named {spec.name!r} (the other at "
                               f"{seen[spec.name]})")
         seen[spec.name] = spec.where
         services.append(spec)
     security = _security(top.get("security"), where, top)
-    router = _router(top.get("router"), where, top)
+    router = _router(top.get("router"), where, top, machines)
     if security is not None:
         _check_secured(router, services, security, where, top)
-    return LaunchFile(robot=str(robot), router=router, security=security,
-                      bus=_bus(top.get("bus"), where, top, "bus", "bus"), machines=machines, services=services,
-                      path=where)
+    custodian = _custodian(top.get("custodian"), where, top, machines)
+    bus = _bus(top.get("bus"), where, top, "bus", "bus")
+    if not services:  # an empty or misindented file would otherwise start a bare router
+        raise _At(where, top, "services", "services").error(
+            "no services to start: list them under `services:` (a router alone is `sculptbot router`)")
+    return LaunchFile(robot=str(robot), router=router, security=security, custodian=custodian, bus=bus,
+                      machines=machines, services=services, path=where)
 
 
 def _check_secured(router: RouterSpec | None, services: list[ServiceSpec], security: SecuritySpec, where: str,
                    top) -> None:
     """With security, the router listens on tls/ endpoints only, and every service has a certificate."""
     from sculptbot.runtime.bus import DEFAULT_ROUTER
-    from sculptbot.runtime.security import KIND_IDENTITY
+    from sculptbot.runtime.security import KIND_IDENTITY, check as check_identity
     at = _At(where, top, "router", "router")
     if router is not None:
         plain = [e for e in (router.listen or (DEFAULT_ROUTER,)) if not e.startswith("tls/")]
@@ -312,6 +429,11 @@ def _check_secured(router: RouterSpec | None, services: list[ServiceSpec], secur
         if identity is None:
             raise LaunchError(f"{s.where}: {s.name}: with security it needs an identity (kind {s.kind!r} has no "
                               "default): add `identity: NAME`, a certificate in the certs folder")
-        if not os.path.exists(os.path.join(security.certs, f"{identity}.json5")):
-            raise LaunchError(f"{s.where}: {s.name}: no certificate for identity {identity!r} in {security.certs} "
-                              f"(`sculptbot certs init` with --identities {identity})")
+        problem = check_identity(security.certs, identity)
+        if problem:
+            raise LaunchError(f"{s.where}: {s.name} (machine {', '.join(s.machines) or 'any'}): {problem}")
+    # The router and the custodian beside it are secured too: a missing config made them crash-loop
+    for name in (("router", "custodian") if router is not None else ()):
+        problem = check_identity(security.certs, name)
+        if problem:
+            raise at.error(f"{name} (machine {', '.join(router.machines) or 'any'}): {problem}")

@@ -10,6 +10,12 @@ makes, with the `cryptography` package:
   127.0.0.1 (every certificate may serve as the router's);
 - per identity, `<name>.json5`: the zenoh config of a client with that identity (mutual TLS to the router);
   `router.json5`: the router's (mutual TLS on its listen endpoints, and the access-control rules below).
+  They hold the CA certificate and the identity's certificate and key inline (zenoh's `*_base64` TLS
+  settings), not paths: zenoh would resolve a path against each process's working directory, and an absolute
+  one breaks once the folder is copied to another machine or path. So a config is as private as its key
+  (mode 0600), and the folder works wherever it is copied. `sculptbot certs refresh DIR` (write_configs)
+  rewrites them from the .pem files (after replacing a certificate, or for a folder made before configs were
+  inline); check() says what in an identity's config would stop zenoh, before zenoh is started.
 
 Access control (zenoh's own, enforced by the router on what it receives; every service of a secured cell is a
 client of the router, so nothing bypasses it). Zenoh lets everything through by default, and these denials,
@@ -25,6 +31,7 @@ A peer without a certificate from the CA does not get a TLS session with the rou
 """
 from __future__ import annotations
 
+import base64
 import datetime
 import ipaddress
 import json
@@ -69,12 +76,27 @@ def acl_config() -> dict:
             "policies": policies}
 
 
+class MissingFile(FileNotFoundError):
+    """A certificate or key file an identity's zenoh config needs is not in the certs folder."""
+
+
+def _inline(folder: str, file: str, name: str) -> str:
+    path = os.path.join(folder, file)
+    try:
+        with open(path, "rb") as f:
+            return base64.b64encode(f.read()).decode()
+    except FileNotFoundError:
+        raise MissingFile(f"{path} is missing: identity {name!r} needs it (copy the whole certs folder, or "
+                          f"`sculptbot certs init` with --identities {name} in a new one)") from None
+
+
 def _tls(folder: str, name: str, listen: bool) -> dict:
-    path = lambda f: os.path.join(os.path.abspath(folder), f)  # noqa: E731
-    tls = {"root_ca_certificate": path("ca.pem"), "enable_mtls": True, "verify_name_on_connect": True,
-           "connect_certificate": path(f"{name}.pem"), "connect_private_key": path(f"{name}-key.pem")}
+    """The TLS settings of identity `name`, with the files' contents inline (see the module docstring)."""
+    cert, key = _inline(folder, f"{name}.pem", name), _inline(folder, f"{name}-key.pem", name)
+    tls = {"root_ca_certificate_base64": _inline(folder, "ca.pem", name), "enable_mtls": True,
+           "verify_name_on_connect": True, "connect_certificate_base64": cert, "connect_private_key_base64": key}
     if listen:
-        tls.update(listen_certificate=path(f"{name}.pem"), listen_private_key=path(f"{name}-key.pem"))
+        tls.update(listen_certificate_base64=cert, listen_private_key_base64=key)
     return tls
 
 
@@ -92,8 +114,60 @@ def router_config(folder: str) -> dict:
     return {"transport": {"link": {"tls": _tls(folder, "router", listen=True)}}, "access_control": acl_config()}
 
 
+def config_path(folder: str, name: str) -> str:
+    """The zenoh config of identity `name` (the router's is router.json5)."""
+    return os.path.join(folder, f"{name}.json5")
+
+
+def write_configs(folder: str, identities: tuple[str, ...] | None = None) -> list[str]:
+    """(Re)write `<name>.json5` of every identity (None: every `<name>.pem` in the folder but the CA's) and
+    router.json5 (when router.pem is there) from the folder's .pem files. Returns the files written; raises
+    MissingFile naming a file an identity needs that is not there (and then writes nothing)."""
+    if identities is None:
+        identities = tuple(sorted(f[:-4] for f in os.listdir(folder)
+                                  if f.endswith(".pem") and f != "ca.pem" and not f.endswith("-key.pem")))
+    configs = {name: router_config(folder) if name == "router" else client_config(folder, name)
+               for name in identities}
+    written = []
+    for name, config in configs.items():
+        path = config_path(folder, name)
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)   # it holds the identity's key
+        os.fchmod(fd, 0o600)   # also where an older, world-readable one is replaced
+        with os.fdopen(fd, "w") as f:
+            f.write(json.dumps(config, indent=2))
+        written.append(path)
+    return written
+
+
+TLS_FILES = ("root_ca_certificate", "connect_certificate", "connect_private_key", "listen_certificate",
+             "listen_private_key")
+
+
+def check(folder: str, name: str) -> str | None:
+    """What in identity `name`'s zenoh config (`<name>.json5`) would stop zenoh, or None: the config missing
+    or unreadable, or a certificate or key file it names that does not exist (zenoh says only "No such file",
+    naming none). A relative path there is checked, as zenoh reads it, against the working directory."""
+    import zenoh
+    path = config_path(folder, name)
+    if not os.path.isfile(path):
+        return (f"{path} is missing: identity {name!r} needs it (`sculptbot certs init` with --identities {name}, "
+                "or `sculptbot certs refresh` where its .pem files are)")
+    try:
+        tls = json.loads(zenoh.Config.from_file(path).get_json("transport/link/tls"))
+    except Exception as exc:   # zenoh's ZError on a config it cannot read
+        return f"{path} (identity {name!r}) is not a zenoh config zenoh can read: {str(exc).splitlines()[0]}"
+    for setting in TLS_FILES:
+        file = (tls or {}).get(setting)
+        if file and not os.path.isfile(file):
+            return (f"{path} (identity {name!r}) names {file} ({setting}), which does not exist here: a certs "
+                    f"folder made elsewhere or moved? `sculptbot certs refresh {folder}` rewrites its configs "
+                    "with the certificates inline")
+    return None
+
+
 def init(folder: str, machines: dict[str, list[str]], identities: tuple[str, ...] = IDENTITIES) -> list[str]:
-    """Write the CA, every identity's certificate, key and client config, and router.json5. machines: name ->
+    """Write the CA, every identity's certificate, key and client config, and router.json5 (write_configs; the
+    router's identity is always made, as the router.json5 it serves with needs it). machines: name ->
     its addresses (hostnames or IPs), all put in every certificate. Returns the files written. Refuses to
     overwrite an existing CA (that would orphan every certificate it signed)."""
     from cryptography import x509
@@ -101,6 +175,7 @@ def init(folder: str, machines: dict[str, list[str]], identities: tuple[str, ...
     from cryptography.hazmat.primitives.asymmetric import ec
     from cryptography.x509.oid import NameOID
 
+    identities = tuple(dict.fromkeys(identities + ("router",)))
     os.makedirs(folder, exist_ok=True)
     if os.path.exists(os.path.join(folder, "ca.pem")):
         raise FileExistsError(f"{folder}/ca.pem exists: a new CA would orphan the certificates it signed "
@@ -153,7 +228,4 @@ def init(folder: str, machines: dict[str, list[str]], identities: tuple[str, ...
                 .sign(ca_key, hashes.SHA256()))
         written += [write(f"{name}.pem", cert.public_bytes(serialization.Encoding.PEM)),
                     write(f"{name}-key.pem", pem_key(k), True)]
-        if name != "router":
-            written.append(write(f"{name}.json5", json.dumps(client_config(folder, name), indent=2).encode()))
-    written.append(write("router.json5", json.dumps(router_config(folder), indent=2).encode()))
-    return written
+    return written + write_configs(folder, identities)

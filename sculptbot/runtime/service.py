@@ -58,9 +58,10 @@ class Input:
     topic: str
     type: type | None = None
     handler: Handler | None = None
+    retained: bool = False   # a service's live state (a retained Output's topic): its last one is had on subscribing
 
     def __post_init__(self):
-        _from_topic(self, ("topic", "type"))
+        _from_topic(self, ("topic", "type", "retained"))
 
 
 @dataclass(frozen=True)
@@ -502,15 +503,20 @@ def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading
     if install_signals and threading.current_thread() is threading.main_thread():
         on_stop_signal(lambda: (stop.set(), events.put(("wake",))))   # no lock taken in the handler
 
-    pubs = {name: bus.publisher(out.topic, out.type, retained=out.retained) for name, out in service.outputs.items()}
+    try:   # a port zenoh refuses (a key expression with '$' or '#' in it) ends the service, not its exit:
+        # an open session's threads would keep the process alive
+        pubs = {name: bus.publisher(out.topic, out.type, retained=out.retained) for name, out in service.outputs.items()}
+        for name, inp in service.inputs.items():   # a retained topic's last state comes first (zenoh-ext cache)
+            bus.subscribe(inp.topic, lambda _topic, payload, name=name: events.put(("msg", name, payload)), raw=True,
+                          history=inp.retained)
+        for name, ep in service.queryables.items():
+            bus.queryable(ep.topic, lambda q, name=name: events.put(("query", name, q)))
+    except Exception:
+        bus.close()
+        raise
     runner = Runner(service, lambda name, msg: pubs[name].put(msg),
                     lambda topic, req, cls, timeout: bus.query(topic, req, cls, timeout),
                     lambda fn: events.put(("call", fn)))
-
-    for name, inp in service.inputs.items():
-        bus.subscribe(inp.topic, lambda _topic, payload, name=name: events.put(("msg", name, payload)), raw=True)
-    for name, ep in service.queryables.items():
-        bus.queryable(ep.topic, lambda q, name=name: events.put(("query", name, q)))
 
     bus.publisher(f"{INFO}/{service.name}", ServiceInfo).put(info)
     hb_pub = bus.publisher(f"{HEARTBEAT}/{service.name}/{bus.instance}", Heartbeat)

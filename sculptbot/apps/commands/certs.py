@@ -1,5 +1,7 @@
 """`sculptbot certs init DIR --machines NAME=ADDRESS,...`: the CA, certificates and zenoh configs of a secured
-cell (sculptbot/runtime/security.py). A launch file with `security: {certs: DIR}` uses them."""
+cell (sculptbot/runtime/security.py). A launch file with `security: {certs: DIR}` uses them. The configs hold the
+certificates inline, so the folder works wherever it is copied; `sculptbot certs refresh DIR` rewrites them from
+the folder's .pem files."""
 from __future__ import annotations
 
 
@@ -14,6 +16,10 @@ def register(sub) -> None:
     i.add_argument("--identities", nargs="+", default=[], metavar="NAME",
                    help="identities beyond the standard ones (router, client, planner, arm, camera, ...)")
     i.set_defaults(func=cmd_init)
+    r = csub.add_parser("refresh", help="rewrite the zenoh configs (*.json5) from the folder's .pem files "
+                                        "(after replacing a certificate, or for a folder from an older version)")
+    r.add_argument("folder")
+    r.set_defaults(func=cmd_refresh)
 
 
 def _host_or_ip(text: str) -> bool:
@@ -54,5 +60,21 @@ def cmd_init(args) -> int:
           f"{len(identities)} identities ({', '.join(identities)}), router.json5 and one <identity>.json5 each.\n"
           f"In the launch file: `security: {{certs: {args.folder}}}` and a tls/ router endpoint; a client "
           f"(sculptbot sculpt, record, ...): --mode client --connect tls/HOST:7447 --config "
-          f"{args.folder}/client.json5 (recorder.json5 for a recorder).")
+          f"{args.folder}/client.json5 (recorder.json5 for a recorder). Copy the whole folder to each machine "
+          "(any path): the configs hold their certificates and keys inline.")
+    return 0
+
+
+def cmd_refresh(args) -> int:
+    import os
+
+    from sculptbot.runtime import security
+    if not os.path.isfile(os.path.join(args.folder, "ca.pem")):
+        raise SystemExit(f"certs refresh: {args.folder} holds no ca.pem (not a folder `sculptbot certs init` made)")
+    try:
+        written = security.write_configs(args.folder)
+    except security.MissingFile as exc:
+        raise SystemExit(f"certs refresh: {exc}") from None
+    print(f"certs refresh: rewrote {len(written)} zenoh configs in {args.folder}: "
+          f"{', '.join(os.path.basename(w) for w in written)}")
     return 0

@@ -4,6 +4,7 @@ from __future__ import annotations
 import shlex
 import sys
 
+from sculptbot.apps.arg_types import number_in
 from sculptbot.runtime.launch import LaunchError, Supervisor, check_services, load_launch, plan
 from sculptbot.runtime.signals import on_stop_signal
 
@@ -15,7 +16,7 @@ def register(sub) -> None:
     p.add_argument("--dry-run", action="store_true", help="print the commands and exit")
     p.add_argument("--quiet", action="store_true",
                    help="services log from WARNING up and the first starts are one line (restarts still show)")
-    p.add_argument("--stop-timeout", type=float, default=5.0,
+    p.add_argument("--stop-timeout", type=number_in(0, 3600, " s"), default=5.0,
                    help="seconds between SIGTERM and SIGKILL at shutdown")
     p.set_defaults(func=cmd_up)
 
@@ -31,9 +32,10 @@ def cmd_up(args) -> int:
         print(f"sculptbot up: nothing to start in {args.launch_file}"
               + (f" for machine {args.machine!r}" if args.machine else ""), file=sys.stderr)
         return 2
-    # A dry run validates the file fully; a real start refuses unknown kinds only (a service with a bad
-    # config fails on its own start, and the supervisor's restart policy handles it like any crash).
-    problems = check_services(doc, {e.name for e in entries}, configs=args.dry_run)
+    # Every config key and value is checked before anything starts, a dry run or not: a bad config would
+    # fail the same way on every restart. (It imports the service classes, not their SDKs: about 0.4 s for
+    # launch/sim.yaml.)
+    problems = check_services(doc, {e.name for e in entries})
     if problems:
         for problem in problems:
             print(f"sculptbot up: {problem}", file=sys.stderr)
