@@ -307,8 +307,7 @@ def test_user_targets_that_no_sculpture_can_match_are_refused_by_name(tmp_path, 
         "tall.npy": ((pts - base) * [1, 1, 5] + base, r"holds about 5.0. x the clay.s 71 cm\^3"),
         "tiny.npy": ((pts - base) * 0.3 + base, "holds about 0.0. x the clay's"),
         "flat.npy": (np.column_stack([pts[:, :2], np.full(len(pts), 0.2275)]), "holds about 0.00 x"),
-        "sparse.npy": (pts[:500], "500 distinct points; a target needs at least 1024"),
-        "dups.npy": (np.repeat(pts[:100], 20, axis=0), "100 distinct points"),
+        "dups.npy": (np.repeat(pts[:40], 50, axis=0), "40 distinct points; at least 64 needed"),
         "cm.npy": (pts * 100, r"centimetres\? divide by 100"),
         "moved.npy": (pts + [0.05, 0, 0], "moved 5.0 cm off the stage centre"),
     }
@@ -324,9 +323,11 @@ def test_user_targets_that_no_sculpture_can_match_are_refused_by_name(tmp_path, 
         with pytest.raises(ValueError, match=match):
             targets.load_target(str(tmp_path / name))
     np.save(tmp_path / "wide.npy", (pts - base) * [1.25, 1.25, 1] + base)   # 1.56 x the volume: a warning
+    np.save(tmp_path / "sparse.npy", pts[:300])                            # sculpted, measured coarser
     with caplog.at_level("WARNING"):
         assert targets.load_target(str(tmp_path / "wide.npy")).shape == (2048, 3)
-    assert "holds about 1.5" in caplog.text
+        assert targets.load_target(str(tmp_path / "sparse.npy")).shape == (300, 3)
+    assert "holds about 1.5" in caplog.text and "300 distinct points, fewer than 1024" in caplog.text
 
 
 def test_text_point_files_are_read_whole_or_refused_at_the_bad_line(tmp_path, caplog):

@@ -41,3 +41,16 @@ def test_library_targets_differ_from_each_other():
     x, t, cyl = make_target("X"), make_target("T"), make_target("cylinder")
     assert shape_scores(x, x)["iou"] == 1.0
     assert shape_scores(x, t)["iou"] < 0.7 and shape_scores(x, cyl)["iou"] < 0.7
+
+
+@pytest.mark.parametrize("name", ["line", "X", "T"])
+def test_a_sparse_sample_of_a_shape_scores_close_to_the_shape(name):
+    """A user's target of few points is closed with a wider disc: with the 2048-point disc, a 512-point
+    sample of the line scored IoU 0.68 against the line (2026-12-24)."""
+    whole = make_target(name)
+    for n, least in ((128, 0.85), (512, 0.95)):
+        part = whole[np.random.default_rng(n).choice(len(whole), n, replace=False)]
+        s = shape_scores(part, whole)
+        assert s["iou"] > least and s["height_error_mm"] < 4.0, (n, s)
+    # and a wider disc never merges two shapes a dense cloud tells apart
+    assert shape_scores(make_target("X")[::8], make_target("T"))["iou"] < 0.75

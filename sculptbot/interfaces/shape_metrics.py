@@ -6,9 +6,12 @@ Both clouds are rasterised looking down onto the stage (robot frame, metres) on 
 clay has roughly 2 mm between neighbouring points, so each point is first drawn as a disc of radius
 `CLOSE_RADIUS` and the union is then eroded by the same disc (a morphological closing) and its holes
 filled: a dense footprint, neither grown nor shrunk at its outline. Every cloud gets the same treatment,
-so result and target are compared alike whether they come from fusion, the simulator or a solid.
+so result and target are compared alike whether they come from fusion, the simulator or a solid. A sparser
+cloud (a user's target of fewer points) has wider gaps, so its disc grows as 1/sqrt(points) below
+`DENSE_POINTS` (close_radius): a 512-point sample of the line scored 0.68 against the line with 3 mm, and
+0.98 with this (tests/test_shape_metrics.py).
 
-Height map: the highest point within `CLOSE_RADIUS` of each pixel of the footprint, stage top elsewhere.
+Height map: the highest point within the closing radius of each pixel of the footprint, stage top elsewhere.
 The height error is the mean |h_result - h_target| over the union of both footprints, in millimetres: a
 flat disc against a tall cylinder of the same footprint scores its height difference, and a shape that
 misses a bar entirely scores that bar's height over its area.
@@ -22,6 +25,7 @@ from sculptbot.interfaces.cell import STAGE_CENTER as STAGE_XY, STAGE_TOP
 PIXEL = 0.001          # metres
 HALF_WINDOW = 0.06     # the grid spans the stage centre +- this, which holds every reachable clay shape
 CLOSE_RADIUS = 0.003   # metres: above the ~2 mm spacing of a 2048-point surface sample
+DENSE_POINTS = 2048    # clouds of at least this many points in the window are closed with CLOSE_RADIUS
 
 
 def _disc(radius_px: int) -> np.ndarray:
@@ -37,12 +41,18 @@ def _pixels(points) -> tuple[np.ndarray, np.ndarray, int]:
     return ij[inside], p[inside, 2], n
 
 
+def close_radius(points_in_window: int) -> float:
+    """The closing disc's radius (metres) for a cloud of this many points: the gaps between neighbours
+    grow as 1/sqrt(points) on the same surface."""
+    return CLOSE_RADIUS * max(1.0, np.sqrt(DENSE_POINTS / max(points_in_window, 1)))
+
+
 def silhouette(points) -> np.ndarray:
     """(n, n) bool top-view footprint of a cloud (x along rows, y along columns)."""
     ij, _, n = _pixels(points)
     grid = np.zeros((n, n), bool)
     grid[ij[:, 0], ij[:, 1]] = True
-    disc = _disc(int(round(CLOSE_RADIUS / PIXEL)))
+    disc = _disc(int(round(close_radius(len(ij)) / PIXEL)))
     # Pad so the erosion does not eat a footprint that touches the window's edge.
     pad = disc.shape[0]
     grid = np.pad(grid, pad)
@@ -55,7 +65,7 @@ def height_map(points, footprint: np.ndarray | None = None) -> np.ndarray:
     ij, z, n = _pixels(points)
     top = np.full((n, n), STAGE_TOP)
     np.maximum.at(top, (ij[:, 0], ij[:, 1]), z)
-    top = ndimage.grey_dilation(top, footprint=_disc(int(round(CLOSE_RADIUS / PIXEL))))
+    top = ndimage.grey_dilation(top, footprint=_disc(int(round(close_radius(len(ij)) / PIXEL))))
     fp = silhouette(points) if footprint is None else footprint
     return np.where(fp, np.maximum(top, STAGE_TOP), STAGE_TOP)
 

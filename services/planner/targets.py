@@ -268,14 +268,14 @@ def reachable_names() -> list[str]:
 
 POINT_CLOUD_FILES = (".ply", ".pcd", ".xyz", ".pts")   # the point-cloud formats accepted
 MESH_FILES = (".obj", ".stl", ".off", ".gltf", ".glb")  # meshes (and a .ply with faces): their surface is sampled
-# A user's target needs about the library's density: the top-view IoU closes gaps of a 2048-point surface
-# sample (sculptbot/interfaces/shape_metrics.py CLOSE_RADIUS), and a sparse target scores even itself badly.
-# Measured on random subsets of the line and the X against the whole: IoU 0.68 / 0.88 at 512 points, 0.98 /
-# 0.96 at 768, 0.995 / 0.993 at 1024.
-MIN_TARGET_POINTS = 1024
+# A user's target sparser than the library's is measured coarser: the top-view IoU closes its wider gaps
+# with a wider disc (sculptbot/interfaces/shape_metrics.py close_radius), and the CD of a full cloud to it
+# grows. Random subsets of the line, X and T against the whole scored IoU 0.78-0.88 at 64 points,
+# 0.94-0.95 at 256, 0.98 at 512, 0.995 at 1024: below SPARSE_POINTS distinct points, a warning.
+SPARSE_POINTS = 1024
 # A solid's volume from its top-view height map, against the clay's (which the clay keeps: it is
 # incompressible). The library and reachable targets measure 0.95-1.21 x START_VOLUME this way.
-VOLUME_RATIO = (0.5, 2.0)       # outside: refused, no sculpture can match it
+VOLUME_RATIO = (0.4, 2.5)       # outside: refused, no sculpture can match it (a scale or unit mistake)
 VOLUME_WARN = (0.75, 1.33)      # outside: sculpted, with a warning that the best CD is raised by the mismatch
 FLOAT_SLACK = 0.01              # a base this far above the stage top is floating
 log = logging.getLogger(__name__)
@@ -287,7 +287,8 @@ def load_target(name_or_path: str) -> np.ndarray:
     .off, .gltf, .glb, or a .ply with faces; its surface is sampled). Points that are not finite (a scanner's
     holes) are left out, saying how many; a file of more than 2048 points is thinned to 2048 evenly spread
     ones, as the library's are (farthest point sampling). Refused, naming the problem, unless check_placement
-    passes, at least MIN_TARGET_POINTS distinct points remain, and check_volume passes."""
+    passes, at least MIN_POINTS distinct points remain (fewer than SPARSE_POINTS: a warning), and check_volume
+    passes."""
     if str(name_or_path).startswith(REACHABLE_PREFIX) and not os.path.exists(name_or_path):
         shape = name_or_path[len(REACHABLE_PREFIX):]
         known = load_reachable_file(REACHABLE) if os.path.exists(REACHABLE) else {}
@@ -318,10 +319,11 @@ def load_target(name_or_path: str) -> np.ndarray:
             pts = pts[finite]
     pts = check_placement(pts, path)
     distinct = len(np.unique(pts, axis=0))
-    if distinct < MIN_TARGET_POINTS:
-        raise ValueError(f"target file {path}: {distinct} distinct points; a target needs at least "
-                         f"{MIN_TARGET_POINTS} spread over its surface (the clay's cloud has {POINTS}: a sparser "
-                         "target scores even itself badly): sample it more densely, or give a mesh")
+    if distinct < MIN_POINTS:
+        raise ValueError(f"target file {path}: {distinct} distinct points; at least {MIN_POINTS} needed")
+    if distinct < SPARSE_POINTS:
+        log.warning("target file %s: %d distinct points, fewer than %d: its CD and IoU are measured coarser (the "
+                    "clay's cloud has %d; a mesh gives an even sample)", path, distinct, SPARSE_POINTS, POINTS)
     check_volume(pts, path)
     return (_thinned(pts) if len(pts) > POINTS else pts).astype(np.float32)
 
