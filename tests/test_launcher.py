@@ -284,6 +284,22 @@ def test_up_checks_configs_before_starting_anything(tmp_path):
     assert "started" not in out.stderr + out.stdout
 
 
+def test_up_refuses_a_router_port_another_process_listens_on(tmp_path):
+    """A second `up` of a running cell's file crash-looped its router while its services joined the first."""
+    import socket
+    with socket.socket() as owner:
+        owner.bind(("127.0.0.1", 0))
+        owner.listen()
+        port = owner.getsockname()[1]
+        path = tmp_path / "second.yaml"
+        path.write_text(f"robot: second{os.getpid()}\nrouter: {{listen: [tcp/127.0.0.1:{port}]}}\n"
+                        "services:\n  - {name: a, kind: adder}\n")
+        out = subprocess.run(sculptbot_cmd("up", str(path)), cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2, out.stderr
+    assert f"the router's port 127.0.0.1:{port} is in use: another `sculptbot up`" in out.stderr
+    assert "started" not in out.stderr + out.stdout
+
+
 def test_a_process_refusing_its_input_is_not_restarted():
     """Exit 2 (usage or config refused) is the same on every start: stop, say so, do not crash-loop."""
     import io

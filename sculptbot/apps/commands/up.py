@@ -1,7 +1,9 @@
 """`sculptbot up`: the command line of sculptbot/runtime/launch.py."""
 from __future__ import annotations
 
+import errno
 import shlex
+import socket
 import sys
 
 from sculptbot.apps.arg_types import number_in
@@ -40,6 +42,10 @@ def cmd_up(args) -> int:
         for problem in problems:
             print(f"sculptbot up: {problem}", file=sys.stderr)
         return 2
+    taken = None if args.dry_run else _router_port_taken(entries)
+    if taken:
+        print(f"sculptbot up: {taken}", file=sys.stderr)
+        return 2
     if args.dry_run:
         for e in entries:
             print(shlex.join(e.cmd))
@@ -47,3 +53,23 @@ def cmd_up(args) -> int:
     sup = Supervisor(entries, stop_timeout=args.stop_timeout, quiet=args.quiet)
     on_stop_signal(sup.stop)
     return sup.run()
+
+
+def _router_port_taken(entries) -> str | None:
+    """Why the router cannot listen, if its port is in use: a second `up` of the same file would otherwise
+    restart its router forever ("Address already in use") while its services joined the first cell."""
+    for e in entries:
+        if not (e.is_router and e.ready):
+            continue
+        host, port = e.ready
+        try:
+            family, kind, _, _, address = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0]
+            with socket.socket(family, kind) as probe:
+                probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)   # a closed router's TIME_WAIT is no owner
+                probe.bind(address)
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                return (f"the router's port {host}:{port} is in use: another `sculptbot up` or `sculptbot router` "
+                        f"runs there (`sculptbot status --connect tcp/{host}:{port} --robot ROBOT` lists its "
+                        "services); stop it, or give this file's router another port")
+    return None
