@@ -22,9 +22,15 @@ msgpack channels of the same file in Rerun, whose entity for MCAP topic "fusion/
   /view/sculpt/cd                                  JSON {observed_cd}: each fused cloud's CD to the target
   /view/planner/state                              JSON {planner, options}
   /view/arm/gripper                                JSON {width, phase}
+
+Images are named after the camera of the bus topic they came on (camera/<cam>/frames or /compressed, which
+is decoded), never after the frame's own `camera` field. Bad input is left out, not fatal: points with a NaN
+or infinite coordinate, a camera pose that is no rigid transform, an arm state whose quaternion has no
+direction; each kind is logged once and counted (Bridge.dropped). JSON gets null for NaN (mcap_sink.py).
 """
 from __future__ import annotations
 
+import logging
 import math
 
 import numpy as np
@@ -40,6 +46,34 @@ from sculptbot.runtime.messages import MessageError, decode
 
 ROBOT_FRAME, FINGERTIPS_FRAME = "robot", "fingertips"
 GRASP_TOPIC = "/view/planner/grasp"
+TF_TOPIC = "/view/tf"
+# What each viewer topic carries: a Foxglove message's name (in `foxglove.messages`), or "json" (a plot's
+# dict). The live viewer advertises them all when it starts (a channel made on first use loses its first
+# message to clients already connected: they subscribe only after the advertisement reaches them).
+TOPICS = {TF_TOPIC: "FrameTransforms", "/view/fusion/clay_cloud": "PointCloud", "/view/planner/target": "PointCloud",
+          "/view/model/predicted_cloud": "PointCloud", GRASP_TOPIC: "SceneUpdate", "/view/planner/step": "json",
+          "/view/sculpt/cd": "json", "/view/planner/state": "json", "/view/arm/gripper": "json"}
+# Topics whose latest message stands until the next (a state, not a stream): the live viewer re-sends it to
+# a client that subscribes later. The cameras' transforms on TF_TOPIC are re-sent too (by the viewer).
+LATCHED = {"/view/planner/state", "/view/planner/target", GRASP_TOPIC, "/view/model/predicted_cloud"}
+log = logging.getLogger("sculptbot.viewer.bridge")
+
+
+def camera_topics(camera: str) -> dict[str, str]:
+    return {f"/view/camera/{camera}/color": "RawImage", f"/view/camera/{camera}/depth": "RawImage"}
+
+
+def topics_for(cameras) -> dict[str, str]:
+    """Every topic a bridge fed these cameras can give, with what it carries (TOPICS)."""
+    out = dict(TOPICS)
+    for cam in cameras:
+        out.update(camera_topics(cam))
+    return out
+
+
+def message_class(kind: str):
+    """The Foxglove message class of a TOPICS entry (None for "json")."""
+    return None if kind == "json" else getattr(_fg(), kind)
 # The queryables whose traces the bridge draws; every other trace (renders, scores: large) is not decoded.
 TRACED = {"planner/plan", "model/predict", "fusion/calibration"}
 TRACE_PREFIX = f"{TRACE}/"
@@ -86,10 +120,41 @@ def transform(parent: str, child: str, pose_4x4: np.ndarray, ns: int):
                              rotation=_quat(Rotation.from_matrix(pose_4x4[:3, :3]).as_quat()))
 
 
+def finite_points(points) -> tuple[np.ndarray, int]:
+    """(the points with finite x, y, z, as float32 N x 3; how many were dropped)."""
+    pts = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+    keep = np.isfinite(pts).all(axis=1)
+    return (pts, 0) if keep.all() else (pts[keep], int(len(pts) - keep.sum()))
+
+
+def rigid(pose) -> np.ndarray | None:
+    """A 4x4 rigid transform as float64, or None when it is none (not 4x4, not finite, its rotation part
+    not orthonormal and right-handed: a singular or mirrored calibration has no rotation to draw)."""
+    try:
+        T = np.asarray(pose, dtype=np.float64)
+    except (TypeError, ValueError):
+        return None
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        return None
+    R = T[:3, :3]
+    if np.linalg.det(R) <= 0 or not np.allclose(R.T @ R, np.eye(3), atol=1e-3):
+        return None
+    return T
+
+
+def unit_quaternion(q) -> np.ndarray | None:
+    """q (x, y, z, w) normalised, or None when it has no direction (all zero, not finite)."""
+    q = np.asarray(q, dtype=np.float64).reshape(-1)
+    norm = float(np.linalg.norm(q)) if q.shape == (4,) and np.isfinite(q).all() else 0.0
+    return q / norm if norm > 1e-9 else None
+
+
 def point_cloud(points: np.ndarray, ns: int, frame: str = ROBOT_FRAME):
-    """x, y, z float32, packed (the schema Foxglove's 3D panel and Rerun's MCAP loader read)."""
+    """x, y, z float32, packed (the schema Foxglove's 3D panel and Rerun's MCAP loader read). Points with a
+    NaN or infinite coordinate are left out (Bridge drops them before, and says so once)."""
     fg = _fg()
-    pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
+    pts, _ = finite_points(points)
+    pts = np.ascontiguousarray(pts)
     f32 = fg.PackedElementFieldNumericType.Float32
     return fg.PointCloud(timestamp=timestamp(ns), frame_id=frame,
                          pose=fg.Pose(position=fg.Vector3(), orientation=fg.Quaternion(w=1.0)), point_stride=12,
@@ -135,6 +200,15 @@ class Bridge:
         self.state: np.ndarray | None = None  # of the latest plan request (the live viewer predicts from it)
         self.chosen: np.ndarray | None = None  # the latest grasp a plan reply chose (drawn on GRASP_TOPIC)
         self.camera_poses: dict[str, np.ndarray] = {}
+        self.warned: set[str] = set()  # what was already logged once (bad input is said once, then counted)
+        self.dropped: dict[str, int] = {}  # what was left out of which message, counted
+
+    def _bad(self, what: str, text: str, n: int = 1) -> None:
+        """Count bad input (a NaN point, a quaternion of no direction, ...), and log it the first time."""
+        self.dropped[what] = self.dropped.get(what, 0) + n
+        if what not in self.warned:
+            self.warned.add(what)
+            log.warning("%s (said once; counted in the heartbeat's details as dropped[%r])", text, what)
 
     @staticmethod
     def wants(topic: str) -> bool:
@@ -147,15 +221,28 @@ class Bridge:
         return ((topic.startswith("camera/") and topic.endswith(("/frames", "/compressed"))) or topic in ("fusion/clay_cloud",
                 "planner/state") or (topic.endswith("/state") and not topic.startswith(("world/", "planner/"))))
 
+    @staticmethod
+    def camera_of(topic: str) -> str | None:
+        """The camera a bus topic camera/<cam>/frames|compressed is of (None for other topics): images are
+        named after the topic they came on, never after the message's own `camera` field."""
+        parts = topic.split("/")
+        return parts[1] if len(parts) == 3 and parts[0] == "camera" and parts[2] in ("frames", "compressed") \
+            and parts[1] else None
+
     def convert(self, topic: str, msg) -> list[tuple[str, object]]:
         ns = msg.header.stamp_ns
-        if isinstance(msg, CameraFrame):
-            return self.camera_frame(msg)
-        if isinstance(msg, CompressedCameraFrame):
-            try:
-                return self.camera_frame(decompress_frame(msg))
-            except FrameCodecError:
-                return []   # nothing to draw; fusion logs and refuses the same frame
+        if isinstance(msg, (CameraFrame, CompressedCameraFrame)):
+            camera = self.camera_of(topic)
+            if camera is None:
+                return []  # a frame on no camera's topic: no image topic to give it
+            if isinstance(msg, CompressedCameraFrame):
+                try:
+                    msg = decompress_frame(msg)
+                except FrameCodecError as exc:
+                    self._bad(f"frames:{camera}", f"a compressed frame of {camera} does not decode ({exc}): "
+                              "not drawn")
+                    return []   # nothing to draw; fusion logs and refuses the same frame
+            return self.camera_frame(msg, camera)
         if isinstance(msg, PointCloud) and topic.endswith("clay_cloud"):
             return self.clay_cloud(msg, ns)
         if isinstance(msg, ArmState):
@@ -168,34 +255,63 @@ class Bridge:
             return self.trace(msg)
         return []
 
-    def camera_frame(self, f: CameraFrame) -> list:
-        return [(f"/view/camera/{f.camera}/color", raw_image(f.color, "rgb8", f.capture_ns, f.camera)),
-                (f"/view/camera/{f.camera}/depth", raw_image(f.depth_mm, "16UC1", f.capture_ns, f.camera))]
+    def camera_frame(self, f: CameraFrame, camera: str | None = None) -> list:
+        camera = camera or f.camera
+        return [(f"/view/camera/{camera}/color", raw_image(f.color, "rgb8", f.capture_ns, camera)),
+                (f"/view/camera/{camera}/depth", raw_image(f.depth_mm, "16UC1", f.capture_ns, camera))]
+
+    def _finite(self, points, what: str) -> np.ndarray:
+        pts, dropped = finite_points(points)
+        if dropped:
+            self._bad(what, f"{what}: {dropped} of {dropped + len(pts)} points have a NaN or infinite coordinate; "
+                      "drawn without them", dropped)
+        return pts
 
     def clay_cloud(self, cloud: PointCloud, ns: int) -> list:
-        if len(cloud.points) == 0:  # an error round: nothing to draw
+        points = self._finite(cloud.points, "fusion/clay_cloud")
+        if len(points) == 0:  # an error round (or nothing finite): nothing to draw
             return []
-        out = [("/view/fusion/clay_cloud", point_cloud(cloud.points, ns))]
-        if self.target is not None:
-            out.append(("/view/sculpt/cd", {"observed_cd": chamfer_scaled(cloud.points, self.target), "cd": CD_NAME}))
+        out = [("/view/fusion/clay_cloud", point_cloud(points, ns, cloud.frame_id or ROBOT_FRAME))]
+        if self.target is not None and len(self.target):
+            out.append(("/view/sculpt/cd", {"observed_cd": chamfer_scaled(points, self.target), "cd": CD_NAME}))
         return out
 
     def arm_state(self, s: ArmState, ns: int) -> list:
-        pose = np.eye(4)
-        pose[:3, :3] = Rotation.from_quat(s.quaternion_xyzw).as_matrix()
-        pose[:3, 3] = s.position
-        return [("/view/tf", _fg().FrameTransforms(transforms=[transform(ROBOT_FRAME, FINGERTIPS_FRAME, pose, ns)])),
-                ("/view/arm/gripper", {"width": float(s.gripper_width), "phase": s.phase})]
+        out = []
+        q, position = unit_quaternion(s.quaternion_xyzw), np.asarray(s.position, np.float64)
+        if q is None or not np.isfinite(position).all():
+            self._bad("arm/state", f"an arm state with no fingertip pose (position {position.tolist()}, quaternion "
+                      f"{np.asarray(s.quaternion_xyzw).tolist()}): its fingertip frame is not drawn")
+        else:
+            pose = np.eye(4)
+            pose[:3, :3] = Rotation.from_quat(q).as_matrix()
+            pose[:3, 3] = position
+            out.append((TF_TOPIC, _fg().FrameTransforms(transforms=[transform(ROBOT_FRAME, FINGERTIPS_FRAME, pose,
+                                                                               ns)])))
+        return out + [("/view/arm/gripper", {"width": float(s.gripper_width), "phase": s.phase})]
 
     def poses(self, p: CameraPoses, ns: int) -> list:
-        self.camera_poses = {c: np.asarray(T, float) for c, T in zip(p.cameras or [], p.poses)}
+        """Adopt fusion's camera poses (those that are rigid transforms, one per named camera)."""
+        names = list(p.cameras or [])
+        if len(names) != len(p.poses):
+            self._bad("camera_poses", f"fusion's camera poses name {len(names)} cameras for {len(p.poses)} poses: "
+                      "only the named ones are drawn")
+        poses = {}
+        for cam, T in zip(names, p.poses):
+            good = rigid(T)
+            if good is None or not isinstance(cam, str) or not cam:
+                self._bad("camera_poses", f"fusion's pose of camera {cam!r} is no rigid transform (singular, "
+                          f"mirrored or not finite): {np.asarray(T).tolist()}; that camera is not drawn")
+                continue
+            poses[cam] = good
+        self.camera_poses = poses
         return self.static_transforms(ns)
 
     def static_transforms(self, ns: int) -> list:
         """The cameras' transforms (re-sent now and then live: a client that joins later needs them)."""
         if not self.camera_poses:
             return []
-        return [("/view/tf", _fg().FrameTransforms(transforms=[transform(ROBOT_FRAME, cam, T, ns)
+        return [(TF_TOPIC, _fg().FrameTransforms(transforms=[transform(ROBOT_FRAME, cam, T, ns)
                                                           for cam, T in sorted(self.camera_poses.items())]))]
 
     def trace(self, tr: QueryTrace) -> list:
@@ -208,9 +324,9 @@ class Bridge:
         except MessageError:
             return []
         if isinstance(inner, PlanRequest):
-            self.target = np.asarray(inner.target, np.float64)
+            self.target = self._finite(inner.target, "planner/target").astype(np.float64)
             self.state = np.asarray(inner.state, np.float32)
-            return [("/view/planner/target", point_cloud(inner.target, ns))]
+            return [("/view/planner/target", point_cloud(self.target, ns))]
         if isinstance(inner, PlanReply):
             return self.plan_reply(inner, ns)
         if isinstance(inner, PredictReply) and len(inner.clouds):
@@ -229,4 +345,5 @@ class Bridge:
         return out
 
     def predicted(self, reply: PredictReply, ns: int) -> list:
-        return [("/view/model/predicted_cloud", point_cloud(reply.clouds[0], ns))]
+        return [("/view/model/predicted_cloud", point_cloud(self._finite(reply.clouds[0], "model/predicted_cloud"),
+                                                           ns))]

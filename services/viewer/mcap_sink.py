@@ -6,15 +6,35 @@ JSON. Used by `record --viewable` (beside the exact msgpack channels, in the sam
 from __future__ import annotations
 
 import json
+import math
 
 JSON_SCHEMA = json.dumps({"type": "object"}).encode()
+
+
+def json_schema(topic: str) -> tuple[str, str, bytes]:
+    """The schema (name, encoding, data) of a bridge topic that carries JSON (a plot's dict)."""
+    return "sculptbot.viewer" + topic.replace("/", "."), "jsonschema", JSON_SCHEMA
+
+
+def json_safe(value):
+    """value with every NaN and infinity replaced by None: JSON has neither (json.dumps would write NaN,
+    which no JSON reader, Foxglove's included, accepts), and a plot shows a gap for null."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if hasattr(value, "tolist"):  # a numpy scalar or array
+        return json_safe(value.tolist())
+    return value
 
 
 def encoded(topic: str, msg) -> tuple[tuple[str, str, bytes], str, bytes]:
     """(schema (name, encoding, data), message encoding, bytes) of one bridge message."""
     if isinstance(msg, dict):
-        name = "sculptbot.viewer" + topic.replace("/", ".")
-        return (name, "jsonschema", JSON_SCHEMA), "json", json.dumps(msg, sort_keys=True).encode()
+        data = json.dumps(json_safe(msg), sort_keys=True, allow_nan=False, default=str).encode()
+        return json_schema(topic), "json", data
     schema = type(msg).get_schema()
     return (schema.name, schema.encoding, schema.data), "protobuf", msg.encode()
 

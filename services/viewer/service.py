@@ -2,56 +2,135 @@
 
 It runs foxglove-sdk's WebSocket server (Foxglove: "Open connection" -> Foxglove WebSocket ->
 ws://HOST:PORT, default ws://127.0.0.1:8765) and bridges the bus into Foxglove's well-known schemas
-(bridge.py has the topics): the cameras' colour and depth, the camera poses fusion uses and the arm's
-fingertip pose as transforms, the fused clay cloud, the target, the model's predicted next cloud for the
-chosen grasp, the chosen grasp as two fingertip boxes, and the CDs and the planner in use as plottable
-JSON. services/viewer/layout.json is a Foxglove layout that shows all of it.
+(bridge.py has the topics): the cameras' colour and depth (raw or compressed frames), the camera poses
+fusion uses and the arm's fingertip pose as transforms, the fused clay cloud, the target, the model's
+predicted next cloud for the chosen grasp, the chosen grasp as two fingertip boxes, and the CDs and the
+planner in use as plottable JSON. services/viewer/layout.json is a Foxglove layout that shows all of it.
 
-It asks fusion for the camera poses ("fusion/calibration") until it gets them, and, with `predict`, the
-model for the chosen grasp's next cloud ("model/predict": one action, a fraction of a second). It publishes
-nothing on the bus; it is not replayable (it serves a socket), and its own queries are traced like
-anyone's, so a recording of a viewed run holds the predicted clouds too.
+Every channel is advertised when the server starts, so a connected client gets each topic's first message;
+the latest message of each state topic (bridge.LATCHED: the planner in use, the target, the grasp, the
+predicted cloud) and the cameras' transforms are re-sent when a client subscribes to it later.
+
+It asks fusion for the camera poses ("fusion/calibration": until it answers, then every `poses_refresh_s`,
+and at once when a fusion instance starts, seen by its ServiceInfo) and, with `predict`, the model for the
+chosen grasp's next cloud ("model/predict": one action). Both queries run on a worker thread, one of each at
+a time, their answers handled on the event loop: the loop never waits for a service that is down, and while
+one is down it is asked only every `poses_retry_s` / `predict_retry_s`. It publishes nothing on the bus; it
+is not replayable (it serves a socket), and its own queries are traced like anyone's, so a recording of a
+viewed run holds the predicted clouds too.
 """
 from __future__ import annotations
 
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
-from sculptbot.interfaces import CameraPosesRequest, PredictRequest, QueryTrace
+from sculptbot.interfaces import CameraPoses, CameraPosesRequest, PredictRequest, QueryTrace
 from sculptbot.interfaces.topics import (CLAY_CLOUD, FUSION_CALIBRATION, MODEL_PREDICT, PLANNER_PLAN, PLANNER_STATE,
-                                         arm_state, camera_frames)
-from sculptbot.runtime.bus import TRACE, QueryError
-from sculptbot.runtime.ports import Topic
+                                         arm_state, camera_compressed, camera_frames)
+from sculptbot.runtime.bus import INFO, TRACE
+from sculptbot.runtime.config_types import above, at_least
+from sculptbot.runtime.messages import MessageError, decode
+from sculptbot.runtime.ports import NAME, Topic
+from sculptbot.runtime.schemas import ServiceInfo
 from sculptbot.runtime.service import Input, Service
-from services.viewer.bridge import GRASP_TOPIC, Bridge
-from services.viewer.mcap_sink import encoded
+from services.viewer.bridge import (GRASP_TOPIC, LATCHED, SDK_PACKAGE, Bridge, SdkMissing, camera_topics,
+                                    message_class, topics_for)
+from services.viewer.mcap_sink import encoded, json_schema
 
 PLAN_TRACE = Topic(f"{TRACE}/{PLANNER_PLAN.topic}", QueryTrace)  # the plan requests and replies, as traced
+CALIBRATION_TRACE = Topic(f"{TRACE}/{FUSION_CALIBRATION.topic}", QueryTrace)  # fusion's poses, to whoever asks
+SERVICE_INFOS = Topic(f"{INFO}/*", ServiceInfo)  # what each service instance publishes as it starts
+CAMERA_POSES_KEY = "camera_poses"  # the latch key of the cameras' transforms on TF_TOPIC
+
+
+class PortUnavailable(OSError):
+    """The WebSocket server could not listen where it was told to."""
+
+
+def _import_foxglove():
+    try:
+        import foxglove  # optional SDK
+    except ImportError as exc:
+        raise SdkMissing(f"the Foxglove SDK does not import ({exc}): pip install {SDK_PACKAGE}") from None
+    return foxglove
 
 
 class FoxgloveLive:
-    """A foxglove-sdk WebSocket server and one channel per topic (created on first use)."""
+    """A foxglove-sdk WebSocket server and one channel per topic: those of `topics` ({topic: what it carries},
+    bridge.topics_for) advertised at once, any other made on first use. Keeps the latest message of each
+    latched key and re-logs it when a client subscribes to its channel (the Python SDK cannot log to one
+    client only, so the clients already subscribed get it again: harmless for a state)."""
 
-    def __init__(self, host: str, port: int, name: str):
-        import foxglove
-        self._fg = foxglove
+    def __init__(self, host: str, port: int, name: str, topics: dict[str, str] | None = None):
+        foxglove = self._fg = _import_foxglove()
+        from foxglove.websocket import ServerListener
         self.context = foxglove.Context()
-        self.server = foxglove.start_server(name=name, host=host, port=port, context=self.context)
         self.channels: dict[str, object] = {}
+        self.latched: dict[str, dict[str, tuple[bytes, int]]] = {}  # topic -> {key: (data, log_time)}
+        self.subscriptions = 0  # client subscriptions seen (tests wait on it)
         self.sent = 0
+        self._lock = threading.Lock()
+        for topic, kind in (topics or {}).items():
+            cls = message_class(kind)
+            if cls is None:
+                self._channel(topic, json_schema(topic), "json")
+            else:
+                schema = cls.get_schema()
+                self._channel(topic, (schema.name, schema.encoding, schema.data), "protobuf")
+        live = self
+
+        class Listener(ServerListener):   # called on the SDK's threads
+            def on_subscribe(self, client, channel) -> None:
+                live._resend(channel.topic)
+
+        try:
+            self.server = foxglove.start_server(name=name, host=host, port=port, context=self.context,
+                                                server_listener=Listener())
+        except Exception as exc:   # the SDK's FoxgloveError: "Failed to bind port", and the like
+            raise PortUnavailable(f"the Foxglove WebSocket server cannot listen on {host}:{port} ({exc}): is "
+                                  "another viewer (or program) using that port? Give another with --port "
+                                  "(`run viewer`: --set port=N), or 0 for any free port") from None
 
     @property
     def port(self) -> int:
         return self.server.port
 
-    def log(self, topic: str, msg, log_time: int) -> None:
-        (name, schema_encoding, schema_data), encoding, data = encoded(topic, msg)
+    def _channel(self, topic: str, schema: tuple[str, str, bytes], encoding: str):
+        name, schema_encoding, schema_data = schema
+        ch = self.channels[topic] = self._fg.Channel(
+            topic, schema=self._fg.Schema(name=name, encoding=schema_encoding, data=schema_data),
+            message_encoding=encoding, context=self.context)
+        return ch
+
+    def watched(self, topic: str) -> bool:
+        """Whether a client subscribes to this topic now (an unknown topic: maybe, once it is advertised)."""
         ch = self.channels.get(topic)
+        return ch is None or ch.has_sinks()
+
+    def log(self, topic: str, msg, log_time: int, latch: str | None = None) -> None:
+        """Send one bridge message; `latch`: also keep it, under that key, for clients that subscribe later.
+        A message nobody subscribes to and nobody will be re-sent is not even encoded."""
+        ch = self.channels.get(topic)
+        if ch is not None and latch is None and not ch.has_sinks():
+            return
+        schema, encoding, data = encoded(topic, msg)
         if ch is None:
-            schema = self._fg.Schema(name=name, encoding=schema_encoding, data=schema_data)
-            ch = self.channels[topic] = self._fg.Channel(topic, schema=schema, message_encoding=encoding,
-                                                         context=self.context)
+            ch = self._channel(topic, schema, encoding)
+        if latch is not None:
+            with self._lock:
+                self.latched.setdefault(topic, {})[latch] = (data, log_time)
         ch.log(data, log_time=log_time)
         self.sent += 1
+
+    def _resend(self, topic: str) -> None:
+        with self._lock:
+            self.subscriptions += 1
+            kept = list(self.latched.get(topic, {}).values())
+            ch = self.channels.get(topic)
+        for data, log_time in kept:
+            ch.log(data, log_time=log_time)
 
     def close(self) -> None:
         self.server.stop()
@@ -60,6 +139,9 @@ class FoxgloveLive:
 class ViewerService(Service):
     kind = "viewer"
     replayable = False  # it serves a socket; it emits nothing on the bus
+    sink_factory = FoxgloveLive  # (host, port, name, topics) -> the sink; tests give a recording one
+    executor = None  # runs the outgoing queries (a ThreadPoolExecutor from start; tests give their own)
+    clock = staticmethod(time.monotonic)  # paces the queries (tests give their own)
 
     @dataclass
     class Config:
@@ -70,6 +152,22 @@ class ViewerService(Service):
         images: bool = True  # the cameras' colour and depth (about 1.5 MB a frame each)
         predict: bool = True  # ask the model for the chosen grasp's next cloud
         predict_timeout_s: float = 5.0
+        predict_retry_s: float = 30.0  # after the model failed to answer, ask again no sooner than this
+        poses_timeout_s: float = 2.0
+        poses_retry_s: float = 3.0  # fusion has not answered: ask again this long after the last ask began
+        poses_refresh_s: float = 10.0  # fusion answered: ask again this often (a recalibration shows)
+
+        def __post_init__(self):
+            if not (isinstance(self.port, int) and 0 <= self.port <= 65535):
+                raise ValueError(f"port must be in 0..65535 (0: any free port), got {self.port!r}")
+            bad = [c for c in self.cameras if not (isinstance(c, str) and NAME.fullmatch(c))]
+            if bad:
+                raise ValueError(f"cameras: {bad[0]!r} is no camera name (letters, digits, _ . - only: it becomes "
+                                 "part of the topic camera/<name>/frames)")
+            if not (isinstance(self.arm, str) and all(NAME.fullmatch(p) for p in self.arm.split("/"))):
+                raise ValueError(f"arm must be a topic prefix (letters, digits, _ . - and /), got {self.arm!r}")
+            above(self, 0, "predict_timeout_s", "poses_timeout_s", "poses_retry_s", "poses_refresh_s")
+            at_least(self, 0, "predict_retry_s")
 
     def __init__(self, config=None, name=None):
         super().__init__(config, name)
@@ -77,64 +175,216 @@ class ViewerService(Service):
         self.inputs = {"clay_cloud": Input(CLAY_CLOUD, handler=self._shows(CLAY_CLOUD.topic)),
                        "arm_state": Input(arm_state(c.arm), handler=self._shows("arm/state")),
                        "planner_state": Input(PLANNER_STATE, handler=self._shows(PLANNER_STATE.topic)),
-                       "plan_trace": Input(PLAN_TRACE, handler=self.on_plan_trace)}
+                       "plan_trace": Input(PLAN_TRACE, handler=self.on_plan_trace),
+                       "calibration_trace": Input(CALIBRATION_TRACE, handler=self.on_calibration_trace),
+                       "service_info": Input(SERVICE_INFOS, handler=self.on_service_info)}
         if c.images:
-            for cam in c.cameras:
-                frames = camera_frames(cam)
-                self.inputs[f"frames/{cam}"] = Input(frames, handler=self._shows(frames.topic))
+            for cam in c.cameras:  # a camera publishes one of the two: raw frames, or with `compression:`
+                for topic in (camera_frames(cam), camera_compressed(cam)):
+                    self.inputs[f"{topic.topic.rsplit('/', 1)[1]}/{cam}"] = Input(topic, handler=self._image(cam))
         self.tick_period_s = 1.0
         self.sink = None
         self.bridge = None
-        self.have_poses = False
+        self.busy: set[str] = set()  # the queries in flight ("poses", "predict")
+        # Camera poses: when fusion last answered (clock), which instance, and when to ask next.
+        self.poses_at: float | None = None
+        self.poses_from = ""
+        self.poses_stale = False  # a newer fusion instance started, or the last refresh failed
+        self.poses_next = 0.0
         self.problem = ""
+        # Predictions: the grasp they are for (numbered), the next to ask, and the model's last failure.
+        self.grasp_id = 0
+        self.predict_next: tuple | None = None
+        self.predict_error = ""
+        self.predict_retry_at = 0.0
+        self.predicts_skipped = 0
+
+    @property
+    def have_poses(self) -> bool:
+        """Fusion's current camera poses are drawn (not just some it gave before, nor none usable)."""
+        return self.poses_at is not None and not self.poses_stale and bool(self.bridge and self.bridge.camera_poses)
 
     def start(self, ctx) -> None:
         self.bridge = Bridge()
-        self.sink = FoxgloveLive(self.config.host, self.config.port, f"SculptBot {self.name}")
+        if self.executor is None:
+            self.executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix=f"{self.name}-query")
+        cameras = self.config.cameras if self.config.images else []
+        self.sink = self.sink_factory(self.config.host, self.config.port, f"SculptBot {self.name}",
+                                      topics_for(cameras))
         self.log.info("Foxglove WebSocket server on ws://%s:%d (Foxglove: Open connection -> Foxglove WebSocket; "
                       "layout: services/viewer/layout.json)", self.config.host, self.sink.port)
         self.on_tick(ctx)
 
     def stop(self, ctx) -> None:
+        if self.executor is not None and hasattr(self.executor, "shutdown"):
+            self.executor.shutdown(wait=False, cancel_futures=True)
         if self.sink is not None:
             self.sink.close()
 
     def health(self):
         details = {"port": self.sink.port if self.sink else None, "sent": self.sink.sent if self.sink else 0,
                    "camera_poses": self.have_poses}
+        if self.poses_at is not None:
+            details["camera_poses_age_s"] = round(self.clock() - self.poses_at, 1)
+            details["camera_poses_from"] = self.poses_from
+        if self.poses_stale:
+            details["camera_poses_stale"] = True
+        if self.predict_error:
+            details["predict"] = f"failing: {self.predict_error}"[:300]
+            details["predicts_skipped"] = self.predicts_skipped
+        if self.bridge is not None and self.bridge.dropped:
+            details["dropped"] = dict(self.bridge.dropped)
         return ("degraded", {**details, "problem": self.problem}) if self.problem else ("running", details)
 
-    def _send(self, ctx, pairs) -> None:
+    # ------------------------------------------------------------------------------- drawing
+
+    def _send(self, ctx, pairs, latch_all: bool = False) -> None:
         for topic, msg in pairs:
-            self.sink.log(topic, msg, ctx.now_ns)
+            latch = topic if topic in LATCHED else (CAMERA_POSES_KEY if latch_all else None)
+            self.sink.log(topic, msg, ctx.now_ns, latch=latch)
 
     def _shows(self, topic: str):
         """The handler of an input the bridge draws as it is."""
         return lambda ctx, msg: self._send(ctx, self.bridge.convert(topic, msg))
 
-    def on_tick(self, ctx) -> None:
-        """Camera poses: asked of fusion until it answers, then re-sent each second for clients that join."""
-        if not self.have_poses:
-            try:
-                poses = ctx.query(FUSION_CALIBRATION, CameraPosesRequest(), timeout=2.0)
-            except QueryError as exc:
-                self.problem = f"no camera poses from fusion yet: {exc}"
-            else:
-                self.have_poses, self.problem = True, ""
-                self.bridge.convert(FUSION_CALIBRATION.topic, poses)
-        self._send(ctx, self.bridge.static_transforms(ctx.now_ns))
+    def _image(self, camera: str):
+        """The handler of a camera's frames (raw or compressed): converted (and decoded) only while a client
+        looks at that camera's colour or depth."""
+        def handle(ctx, msg) -> None:
+            if any(self.sink.watched(t) for t in camera_topics(camera)):
+                self._send(ctx, self.bridge.convert(f"camera/{camera}/frames", msg))
+        return handle
 
-    def on_plan_trace(self, ctx, trace: QueryTrace) -> None:
-        """Draw the plan request or reply; for a chosen grasp, also the model's predicted next cloud."""
-        pairs = self.bridge.trace(trace)
-        self._send(ctx, pairs)
-        chose = any(topic == GRASP_TOPIC for topic, _ in pairs)
-        if not (chose and self.config.predict and self.bridge.state is not None):
+    def _send_poses(self, ctx) -> None:
+        self._send(ctx, self.bridge.static_transforms(ctx.now_ns), latch_all=True)
+
+    # ------------------------------------------------------------------------------- asking, without waiting
+
+    def _ask(self, ctx, what: str, endpoint, request, timeout: float, answered, failed) -> None:
+        """Query on the worker thread; answered(ctx, reply) or failed(ctx, exc) later, on the event loop
+        (ctx.post). One query of each kind (`what`) at a time."""
+        self.busy.add(what)
+
+        def done(future) -> None:
+            def finish(ctx) -> None:
+                self.busy.discard(what)
+                try:
+                    reply = future.result()
+                except Exception as exc:   # QueryError (no reply, an error reply), a reply that does not decode
+                    failed(ctx, exc)
+                else:
+                    answered(ctx, reply)
+            ctx.post(finish)
+        try:
+            future = self.executor.submit(ctx.query, endpoint, request, timeout=timeout)
+        except RuntimeError as exc:   # the executor was shut down: the service is stopping
+            self.busy.discard(what)
+            self.log.debug("not asking %s: %s", endpoint.topic, exc)
+            return
+        future.add_done_callback(done)
+
+    # ------------------------------------------------------------------------------- camera poses
+
+    def on_tick(self, ctx) -> None:
+        """Camera poses: asked of fusion when due; the cameras' transforms re-sent each second."""
+        self._ask_poses_if_due(ctx)
+        self._send_poses(ctx)
+
+    def _ask_poses_if_due(self, ctx) -> None:
+        now = self.clock()
+        if "poses" in self.busy or now < self.poses_next:
+            return
+        self.poses_next = now + self.config.poses_retry_s  # until it answers (or fails)
+        asked = now
+
+        def answered(ctx, poses) -> None:
+            self.poses_next = asked + self.config.poses_refresh_s
+            self._adopt_poses(ctx, poses, poses.header.source)
+
+        def failed(ctx, exc) -> None:
+            self.poses_next = asked + self.config.poses_retry_s
+            if self.poses_at is not None:
+                self.poses_stale = True
+                self.problem = f"camera poses not refreshed (showing those of {self.poses_age(self.clock())}): {exc}"
+            else:
+                self.problem = f"no camera poses from fusion yet: {exc}"
+        self._ask(ctx, "poses", FUSION_CALIBRATION, CameraPosesRequest(), self.config.poses_timeout_s, answered,
+                  failed)
+
+    def poses_age(self, now: float) -> str:
+        return f"{now - self.poses_at:.0f} s ago" if self.poses_at is not None else "none"
+
+    def _adopt_poses(self, ctx, poses: CameraPoses, source: str) -> None:
+        self.bridge.poses(poses, ctx.now_ns)
+        self._fresh_poses(ctx, source)
+
+    def _fresh_poses(self, ctx, source: str) -> None:
+        self.poses_at, self.poses_from, self.poses_stale = self.clock(), source, False
+        self.problem = "" if self.bridge.camera_poses else \
+            "fusion's camera poses hold no usable pose (none named, or none a rigid transform: see the log)"
+        self._send_poses(ctx)
+
+    def on_service_info(self, ctx, info: ServiceInfo) -> None:
+        """A service instance started: if it serves the camera poses and is not the one they came from (fusion
+        restarted, maybe recalibrated), the poses drawn are stale: ask again now."""
+        if FUSION_CALIBRATION.topic not in (info.queryables or {}).values():
+            return
+        if info.instance and info.instance != self.poses_from:
+            if self.poses_at is not None:
+                self.poses_stale = True
+            self.poses_next = 0.0
+            self._ask_poses_if_due(ctx)
+
+    def on_calibration_trace(self, ctx, trace: QueryTrace) -> None:
+        """Fusion's answer to someone's pose request (a viewable recorder, another viewer, or a replayed
+        recording's): the poses fusion uses now, as good as an answer of our own."""
+        if trace.role != "reply":
             return
         try:
-            reply = ctx.query(MODEL_PREDICT, PredictRequest(state=self.bridge.state, actions=self.bridge.chosen[None]),
-                              timeout=self.config.predict_timeout_s)
-        except QueryError as exc:
-            self.log.warning("no predicted cloud for the chosen grasp: %s", exc)
+            inner = decode(trace.payload, expect=CameraPoses)
+        except MessageError:
+            return   # an error reply, or no poses
+        self.bridge.poses(inner, ctx.now_ns)
+        self.poses_next = self.clock() + self.config.poses_refresh_s
+        self._fresh_poses(ctx, inner.header.source or trace.header.source)
+
+    # ------------------------------------------------------------------------------- plans and predictions
+
+    def on_plan_trace(self, ctx, trace: QueryTrace) -> None:
+        """Draw the plan request or reply; for a chosen grasp, also ask the model for its predicted next cloud."""
+        pairs = self.bridge.trace(trace)
+        self._send(ctx, pairs)
+        if not any(topic == GRASP_TOPIC for topic, _ in pairs):
             return
-        self._send(ctx, self.bridge.predicted(reply, ctx.now_ns))
+        self.grasp_id += 1
+        if not (self.config.predict and self.bridge.state is not None):
+            return
+        if self.predict_error and self.clock() < self.predict_retry_at:
+            self.predicts_skipped += 1  # the model failed a moment ago: not asked for every grasp
+            return
+        self.predict_next = (self.bridge.state, self.bridge.chosen, self.grasp_id)
+        if "predict" not in self.busy:
+            self._ask_predict(ctx)
+
+    def _ask_predict(self, ctx) -> None:
+        state, action, grasp = self.predict_next
+        self.predict_next = None
+
+        def answered(ctx, reply) -> None:
+            if self.predict_error:
+                self.log.info("the model answers again: predicted clouds are drawn")
+                self.predict_error = ""
+            if grasp == self.grasp_id:   # not for a grasp chosen since
+                self._send(ctx, self.bridge.predicted(reply, ctx.now_ns))
+            if self.predict_next is not None:
+                self._ask_predict(ctx)
+
+        def failed(ctx, exc) -> None:
+            if not self.predict_error:
+                self.log.warning("no predicted cloud for the chosen grasp: %s (asking again in %g s at the "
+                                 "earliest)", exc, self.config.predict_retry_s)
+            self.predict_error = str(exc) or type(exc).__name__
+            self.predict_retry_at = self.clock() + self.config.predict_retry_s
+            self.predict_next = None
+        self._ask(ctx, "predict", MODEL_PREDICT, PredictRequest(state=state, actions=action[None]),
+                  self.config.predict_timeout_s, answered, failed)
