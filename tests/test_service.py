@@ -265,6 +265,46 @@ def test_an_input_on_a_retained_topic_gets_the_state_published_before_it_started
         bus.close()
 
 
+def test_a_latest_only_input_skips_to_the_newest_message_when_its_handler_is_slow(router):
+    """The viewer's camera frames: a handler slower than the stream queued every frame, without bound."""
+    from sculptbot.runtime.service import run_live
+    TICKS = Topic("demo/fast", Tick)
+    seen, release, stop_evt = [], threading.Event(), threading.Event()
+
+    class Slow(Service):
+        kind = "slow"
+
+        def __init__(self):
+            super().__init__()
+            self.inputs = {"ticks": Input(TICKS, handler=self.on_tick_message, latest_only=True)}
+
+        def on_tick_message(self, ctx, msg):
+            seen.append(msg.count)
+            release.wait(20)   # the first one holds the loop while the rest arrive
+    bus = Bus(router)
+    thread = threading.Thread(target=run_live, args=(Slow(), router, stop_evt), kwargs={"install_signals": False})
+    thread.start()
+    try:
+        pub = bus.publisher(TICKS.topic, Tick)
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and not seen:   # until it hears us (it subscribes as it starts)
+            pub.put(Tick(count=0, value=0.0))
+            time.sleep(0.1)
+        for i in range(1, 51):
+            pub.put(Tick(count=i, value=0.0))
+        time.sleep(1.0)   # all delivered, while the handler still waits
+        release.set()
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and seen[-1] != 50:
+            time.sleep(0.05)
+        assert seen[-1] == 50 and len(seen) <= 3, seen   # the held one, perhaps a 0 behind it, then the newest
+    finally:
+        release.set()
+        stop_evt.set()
+        thread.join(10)
+        bus.close()
+
+
 def test_a_port_zenoh_refuses_ends_the_service_process(router):
     """Before, the error was printed and the process hung on the open session's threads."""
     r = subprocess.run(sculptbot_cmd("run", "doubler", "--set", "input_topic=a$b", *router.to_args()),

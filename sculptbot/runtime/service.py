@@ -59,6 +59,9 @@ class Input:
     type: type | None = None
     handler: Handler | None = None
     retained: bool = False   # a service's live state (a retained Output's topic): its last one is had on subscribing
+    # Live, keep only the newest message not yet handled: a handler slower than the stream (a viewer's
+    # camera frames) skips to the latest instead of queueing without bound. Skips are counted in the heartbeat.
+    latest_only: bool = False
 
     def __post_init__(self):
         _from_topic(self, ("topic", "type", "retained"))
@@ -464,6 +467,28 @@ class Harness:
 
 # --------------------------------------------------------------------------------------------- live
 
+class _Newest:
+    """The newest unhandled payload of each latest_only input: one event on the loop's queue per input
+    at most, whatever the rate (zenoh's threads put, the loop takes)."""
+
+    def __init__(self, events: queue.SimpleQueue):
+        self.events, self.payloads, self.skipped = events, {}, {}
+        self.lock = threading.Lock()
+
+    def put(self, name: str, payload: bytes) -> None:
+        with self.lock:
+            waiting = name in self.payloads
+            self.payloads[name] = payload
+            if waiting:
+                self.skipped[name] = self.skipped.get(name, 0) + 1
+        if not waiting:
+            self.events.put(("newest", name))
+
+    def take(self, name: str) -> bytes:
+        with self.lock:
+            return self.payloads.pop(name)
+
+
 def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading.Event | None = None,
              install_signals: bool = True) -> int:
     """Serve until SIGINT/SIGTERM (or `stop` is set). One thread runs every handler, in arrival order."""
@@ -502,13 +527,15 @@ def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading
 
     if install_signals and threading.current_thread() is threading.main_thread():
         on_stop_signal(lambda: (stop.set(), events.put(("wake",))))   # no lock taken in the handler
+    newest = _Newest(events)
 
     try:   # a port zenoh refuses (a key expression with '$' or '#' in it) ends the service, not its exit:
         # an open session's threads would keep the process alive
         pubs = {name: bus.publisher(out.topic, out.type, retained=out.retained) for name, out in service.outputs.items()}
         for name, inp in service.inputs.items():   # a retained topic's last state comes first (zenoh-ext cache)
-            bus.subscribe(inp.topic, lambda _topic, payload, name=name: events.put(("msg", name, payload)), raw=True,
-                          history=inp.retained)
+            deliver = ((lambda _topic, payload, name=name: newest.put(name, payload)) if inp.latest_only else
+                       (lambda _topic, payload, name=name: events.put(("msg", name, payload))))
+            bus.subscribe(inp.topic, deliver, raw=True, history=inp.retained)
         for name, ep in service.queryables.items():
             bus.queryable(ep.topic, lambda q, name=name: events.put(("query", name, q)))
     except Exception:
@@ -536,6 +563,8 @@ def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading
                                  last_error=runner.last_error[:500], uptime_s=time.monotonic() - t0,
                                  handled=runner.handled, errors=runner.errors,
                                  period_s=service.heartbeat_period_s, details=details))
+        if newest.skipped:
+            details = {**details, "skipped_for_newer": dict(newest.skipped)}
         try:
             beat(details)
         except Exception as exc:   # details that cannot be encoded: say so, and keep beating (and serving)
@@ -569,6 +598,8 @@ def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading
                 continue
             if ev[0] == "msg":
                 runner.message(ev[1], ev[2])
+            elif ev[0] == "newest":
+                runner.message(ev[1], newest.take(ev[1]))
             elif ev[0] == "call":
                 runner.call(ev[1], time.time_ns())
             elif ev[0] in ("query", "done"):

@@ -181,7 +181,8 @@ class ViewerService(Service):
         if c.images:
             for cam in c.cameras:  # a camera publishes one of the two: raw frames, or with `compression:`
                 for topic in (camera_frames(cam), camera_compressed(cam)):
-                    self.inputs[f"{topic.topic.rsplit('/', 1)[1]}/{cam}"] = Input(topic, handler=self._image(cam))
+                    self.inputs[f"{topic.topic.rsplit('/', 1)[1]}/{cam}"] = Input(topic, handler=self._image(cam),
+                                                                                   latest_only=True)
         self.tick_period_s = 1.0
         self.sink = None
         self.bridge = None
