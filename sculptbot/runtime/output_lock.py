@@ -1,0 +1,52 @@
+"""One job per output: a long job (collection, training, an experiment) holds an exclusive lock on its
+output while it runs, so a second job started on the same file or folder is refused at once, naming the
+first, instead of both resuming from the same checkpoint and one silently losing the other's work.
+
+The lock is `flock` on a hidden file beside the output (`.NAME.lock`): the kernel releases it when the
+holder exits, however it exits (SIGKILL included), so a killed job never leaves its output locked. The
+file itself stays (removing it while another process waits on it would let two hold "the" lock).
+tests/test_output_lock.py.
+"""
+from __future__ import annotations
+
+import fcntl
+import os
+
+
+class OutputBusy(RuntimeError):
+    """Another live job holds the output's lock."""
+
+
+def lock_path(output: str) -> str:
+    output = os.path.abspath(output.rstrip(os.sep) or os.sep)
+    return os.path.join(os.path.dirname(output), f".{os.path.basename(output)}.lock")
+
+
+class OutputLock:
+    """`with OutputLock(path, "train dynamics"):` the job; raises OutputBusy if another job holds it."""
+
+    def __init__(self, output: str, job: str = "a job"):
+        self.output, self.job, self.path = output, job, lock_path(output)
+        self._fd: int | None = None
+
+    def __enter__(self) -> "OutputLock":
+        os.makedirs(os.path.dirname(self.path), exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
+            os.close(fd)
+            raise OutputBusy(f"{self.output} is being written by {holder}: wait for it to end, or give another "
+                             "output") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{self.job} (pid {os.getpid()})".encode(), 0)
+        self._fd = fd
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._fd is not None:
+            os.ftruncate(self._fd, 0)
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+            os.close(self._fd)
+            self._fd = None
