@@ -305,6 +305,22 @@ def test_a_latest_only_input_skips_to_the_newest_message_when_its_handler_is_slo
         bus.close()
 
 
+def test_a_query_a_service_holds_past_the_timeout_fails_as_a_timeout(router):
+    """zenoh answers such a query with its own "Timeout" error: it was called a refusal ("error"), so
+    `arm grasp` said "refused" while the grasp ran on."""
+    held = []
+    owner, asker = Bus(router), Bus(router)
+    try:
+        owner.keep(owner.session.declare_queryable(owner.key("demo/slow"), held.append))   # never answers
+        with pytest.raises(QueryError, match="has the query and had not answered") as caught:
+            asker.query("demo/slow", Numbers(values=np.arange(3.0)), Total, timeout=1.0)
+        assert caught.value.kind == "timeout" and held
+    finally:
+        held.clear()
+        asker.close()
+        owner.close()
+
+
 def test_a_port_zenoh_refuses_ends_the_service_process(router):
     """Before, the error was printed and the process hung on the open session's threads."""
     r = subprocess.run(sculptbot_cmd("run", "doubler", "--set", "input_topic=a$b", *router.to_args()),

@@ -378,7 +378,12 @@ class Bus:
                 try:
                     err = decode(reply.err.payload.to_bytes(), expect=ErrorReply)
                 except MessageError:
-                    raise QueryError(reply.err.payload.to_bytes().decode(errors="replace")) from None
+                    text = reply.err.payload.to_bytes().decode(errors="replace")
+                    if text == "Timeout":   # zenoh's own: a queryable got it and had not answered by the timeout
+                        raise QueryError(f"no reply on {self.key(topic)} within {timeout} s: the service has the "
+                                         "query and had not answered (it may still be working on it)",
+                                         "timeout") from None
+                    raise QueryError(text) from None
                 raise QueryError(err.error, err.kind)
             if deadline - time.monotonic() < 0.05:
                 raise QueryError(f"no reply on {self.key(topic)} within {timeout} s (is the service running?)",
