@@ -229,8 +229,12 @@ def library_names() -> list[str]:
 
 
 def load_reachable_file(path: str = REACHABLE) -> dict[str, dict]:
-    """{shape: {"actions" (K, 5), "cloud" (2048, 3), "cd_ideal" (K + 1,), "floor_cd" (R,), "fidelity"}}, or a
-    ValueError where the file is not one of these (another .npz, not an .npz at all)."""
+    """{shape: {"actions" (K, 5), "cloud" (2048, 3), "cd_ideal" (K + 1,), "floor_cd" (R,), "fidelity",
+    "settings"}}, or a ValueError where the file is not one of these (another .npz, not an .npz at all).
+    "settings": what the shape was made with (`sculptbot targets reachable`: grasps, shortlist, explore, seed,
+    fidelity, floor_rounds, model, model_sha256); a shape stored before they were recorded (the committed
+    reachable.npz) has {"fidelity": its fidelity} only, the rest unknown."""
+    import json
     if not zipfile.is_zipfile(path):   # numpy would say "pickled data" of any other file
         raise ValueError(f"{path}: not a reachable-targets file (not an .npz archive)")
     with np.load(path, allow_pickle=False) as z:
@@ -240,16 +244,40 @@ def load_reachable_file(path: str = REACHABLE) -> dict[str, dict]:
         if not files or lacking:
             raise ValueError(f"{path}: not a reachable-targets file (it lacks {', '.join(lacking[:3]) or 'everything'}"
                              f"; each shape has {', '.join(REACHABLE_FIELDS)})")
-        return {s: {f: (str(z[f"{s}/{f}"]) if f == "fidelity" else z[f"{s}/{f}"]) for f in REACHABLE_FIELDS}
-                for s in shapes}
+        out = {s: {f: (str(z[f"{s}/{f}"]) if f == "fidelity" else z[f"{s}/{f}"]) for f in REACHABLE_FIELDS}
+               for s in shapes}
+        for s, v in out.items():
+            v["settings"] = {"fidelity": v["fidelity"]}
+            if f"{s}/settings" in files:
+                try:
+                    v["settings"] = {**json.loads(str(z[f"{s}/settings"])), "fidelity": v["fidelity"]}
+                except (ValueError, TypeError) as exc:
+                    raise ValueError(f"{path}: {s}/settings is not a JSON object ({exc})") from None
+        return out
 
 
 def save_reachable_file(path: str, targets: dict[str, dict]) -> None:
-    """Atomic rewrite (an interrupted build keeps every shape finished before)."""
+    """Atomic rewrite (an interrupted build keeps every shape finished before): the whole file is written to
+    a temporary file of its own beside `path` (a unique name: no other writer shares it), flushed to disk,
+    then renamed over `path`. A shape's "settings" (a dict) are stored as JSON text beside its fields."""
+    import json
+    import tempfile
     flat = {f"{s}/{f}": np.asarray(v[f]) for s, v in targets.items() for f in REACHABLE_FIELDS}
-    tmp = path + ".tmp.npz"
-    np.savez_compressed(tmp, **flat)
-    os.replace(tmp, path)
+    flat.update({f"{s}/settings": np.asarray(json.dumps(v["settings"], sort_keys=True))
+                 for s, v in targets.items() if v.get("settings")})
+    folder, name = os.path.split(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.savez_compressed(fh, **flat)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.chmod(tmp, os.stat(path).st_mode & 0o7777 if os.path.exists(path) else 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
 
 
 def reachable_floors(path: str = REACHABLE) -> dict[str, float]:

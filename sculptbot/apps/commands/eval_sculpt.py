@@ -7,16 +7,25 @@ cameras, fusion, model and planner services of the simulated system, without the
 trained on that data: the names of eval_sculpt_setup.WEIGHTS, or NAME=PATH by --weights) or "oracle" /
 "oracle-rim" / "oracle-extent" / "oracle-ahead" / "oracle-cem" (the random-data model, or ORACLE/DATA's, shortlists; the simulated world
 itself scores the shortlist). Each
-finished run is appended to runs.jsonl in the report folder, so an interrupted evaluation resumes with the
-runs it lacks and the report can be rebuilt at any point (--report-only).
+finished run is appended to runs.jsonl in the report folder (flushed to disk), so an interrupted evaluation
+resumes with the runs it lacks and the report can be rebuilt at any point (--report-only).
+
+One folder, one setting: a run records the settings of SETTINGS, its oracle_keep (oracles) and its model's
+weights file and sha256 (hashed once per command); a resume that differs in any of them, or a folder whose
+runs differ (--report-only too), is refused naming what differs. A run recorded before the hash existed is
+known by its weights path only (a resume giving that file again extends it). One job per folder: a run
+holds the folder's lock (sculptbot/runtime/output_lock.py); a second is refused naming the first.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
 import sys
+import tempfile
 import time
+from collections import Counter
 
 import numpy as np
 
@@ -153,6 +162,133 @@ def load_runs(path: str) -> dict[str, dict]:
     return runs
 
 
+def end_whole(path: str) -> None:
+    """Before records are appended: a last line cut short (a kill mid-write) is dropped, so the next record
+    starts a line of its own (its run is made again); a whole record that only lacks its newline gets it."""
+    if not os.path.exists(path):
+        return
+    with open(path, "rb+") as fh:
+        size = fh.seek(0, os.SEEK_END)
+        start = size
+        while start > 0:   # back to the last newline, a block at a time
+            step = min(65536, start)
+            fh.seek(start - step)
+            block = fh.read(step)
+            cut = block.rfind(b"\n")
+            if cut >= 0:
+                start = start - step + cut + 1
+                break
+            start -= step
+        if start == size:
+            return
+        fh.seek(start)
+        tail = fh.read()
+        try:
+            whole = isinstance(json.loads(tail), dict)
+        except ValueError:
+            whole = False
+        if whole:
+            fh.seek(size)
+            fh.write(b"\n")
+        else:
+            fh.truncate(start)
+            print(f"eval sculpt: {path}: dropped its last line, cut short ({size - start} bytes; not a whole "
+                  "record): that run is made again", file=sys.stderr, flush=True)
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def append_run(path: str, record: dict) -> None:
+    """One record, one line, on disk before the next run is counted done."""
+    with open(path, "a") as fh:
+        fh.write(json.dumps(record) + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def weights_sha256(weights: str, cache: dict) -> str:
+    """The sha256 of a weights file ("a.pt+b.pt", an ensemble: each member's, joined by +), each file read
+    once per command (cache)."""
+    out = []
+    for part in weights.split("+"):
+        key = os.path.realpath(part)
+        if key not in cache:
+            digest = hashlib.sha256()
+            with open(part, "rb") as fh:
+                for block in iter(lambda: fh.read(1 << 20), b""):
+                    digest.update(block)
+            cache[key] = digest.hexdigest()
+        out.append(cache[key])
+    return "+".join(out)
+
+
+def _same_file(path: str) -> str:
+    """A recorded weights path as one name per file (relative ones were given from the repository root)."""
+    return "+".join(os.path.realpath(p if os.path.isabs(p) else os.path.join(ROOT, p)) for p in path.split("+"))
+
+
+def _data(run: dict) -> str | None:
+    try:
+        return parse_method(run["method"])[1]
+    except ValueError:
+        return None
+
+
+def _is_oracle(method: str) -> bool:
+    return method.partition("/")[0] in ORACLES
+
+
+def _counted(counts: Counter) -> str:
+    return ", ".join(f"{v} ({n} run{'s' if n > 1 else ''})" for v, n in sorted(counts.items(), key=lambda i: str(i[0])))
+
+
+def mixed_settings(runs) -> list[str]:
+    """What the runs of one folder differ in, one phrase per setting ([] when they are one setting): each of
+    SETTINGS; oracle_keep among the oracles' runs; per data name, the weights (by sha256; a run recorded before
+    the hash by its path, which must then be the file of the hashed runs). A field a run lacks is unknown
+    (the value at the time) and differs from nothing."""
+    runs = list(runs.values()) if isinstance(runs, dict) else list(runs)
+    out = []
+    for key in SETTINGS:
+        counts = Counter(r.get(key) for r in runs if key in r)
+        if len(counts) > 1:
+            out.append(f"{key} {_counted(counts)}")
+    keeps = Counter(r["oracle_keep"] for r in runs if _is_oracle(r["method"]) and r.get("oracle_keep") is not None)
+    if len(keeps) > 1:
+        out.append(f"oracle_keep {_counted(keeps)}")
+    for data in sorted({d for d in map(_data, runs) if d}):
+        of = [r for r in runs if _data(r) == data and r.get("weights")]
+        hashed = Counter(f"{r['weights']} (sha256 {r['weights_sha256'][:12]})" for r in of if r.get("weights_sha256"))
+        hashes = {r["weights_sha256"] for r in of if r.get("weights_sha256")}
+        files = {_same_file(r["weights"]) for r in of if r.get("weights_sha256")}
+        legacy = Counter(_same_file(r["weights"]) for r in of if not r.get("weights_sha256"))
+        if len(hashes) > 1 or len(legacy) > 1 or (hashes and set(legacy) - files):
+            out.append(f"weights of {data} {_counted(hashed + Counter({f'{p} (no sha256)': n for p, n in legacy.items()}))}")
+    return out
+
+
+def check_writable(folder: str, runs_path: str) -> None:
+    """The report folder takes new files and its outputs can be rewritten, or the command ends now, not after
+    its first episode."""
+    for where in (folder, os.path.join(folder, "clouds")):
+        try:
+            fd, probe = tempfile.mkstemp(dir=where, prefix=".eval-sculpt-write-test-")
+            os.close(fd)
+            os.unlink(probe)
+        except OSError as exc:
+            raise SystemExit(f"eval sculpt: --report {folder}: cannot write in {where} ({exc.strerror or exc}); "
+                             "make it writable or give another --report folder") from None
+    for name in ("runs.jsonl", "README.md", "final_cd_library.png", "final_cd_reachable.png", "shapes_library.png",
+                 "shapes_reachable.png"):
+        path = os.path.join(folder, name)
+        if os.path.exists(path):
+            try:
+                open(path, "ab").close()
+            except OSError as exc:
+                raise SystemExit(f"eval sculpt: --report {folder}: cannot write {path} ({exc.strerror or exc}); "
+                                 "make it writable or give another --report folder") from None
+
+
 def _setting_hint(key: str, value) -> str:
     """The flags that give a setting the value a report folder's runs were made with."""
     flag = f"--{key.replace('_', '-')}"
@@ -164,8 +300,9 @@ def _setting_hint(key: str, value) -> str:
 
 
 def cmd_eval_sculpt(args) -> int:
-    from sculptbot.apps.cell_pool import run_jobs
-    from sculptbot.apps.commands.eval_sculpt_report import write_report
+    from contextlib import nullcontext
+
+    from sculptbot.runtime.output_lock import OutputBusy, OutputLock
     check_episode_args(args, "eval sculpt")
     # One canonical text per setting (what runs record and a table compares): each KEY=VALUE once, sorted.
     pairs = sorted(p for o in args.planner_option for p in split_options(o))
@@ -174,17 +311,39 @@ def cmd_eval_sculpt(args) -> int:
         keys = [p.partition("=")[0].strip() for p in pairs]
         raise SystemExit(f"eval sculpt: --planner-option names {sorted({k for k in keys if keys.count(k) > 1})} "
                          f"more than once")
+    weights = {**WEIGHTS, **named_files(args.weights or [], "eval sculpt: --weights", "mine=runs/dynamics.pt")}
     if not args.report_only:
         check_planner_options(args.methods, options, args.oracle_keep)
         check_targets(args.targets)
         if args.workers == 0 and not args.ray:
             raise SystemExit("eval sculpt: --workers 0 (one per cluster CPU) needs --ray; give 1 or more")
-    weights = {**WEIGHTS, **named_files(args.weights or [], "eval sculpt: --weights", "mine=runs/dynamics.pt")}
+        try:
+            os.makedirs(os.path.join(args.report, "clouds"), exist_ok=True)
+        except OSError as exc:
+            raise SystemExit(f"eval sculpt: --report {args.report}: cannot make it ({exc.strerror or exc})") from None
+    # One job per folder: the settings check, the runs and the report under one lock (a report-only rebuild
+    # writes nothing a run needs, and takes none).
+    try:
+        with nullcontext() if args.report_only else OutputLock(args.report, "eval sculpt"):
+            return _eval_sculpt(args, weights)
+    except OutputBusy as exc:
+        raise SystemExit(f"eval sculpt: --report {exc}") from None
+
+
+def _eval_sculpt(args, weights: dict) -> int:
+    from sculptbot.apps.cell_pool import run_jobs
+    from sculptbot.apps.commands.eval_sculpt_report import write_report
     runs_path = os.path.join(args.report, "runs.jsonl")
+    if not args.report_only:
+        check_writable(args.report, runs_path)
     runs = load_runs(runs_path)
     if args.report_only and not runs:
         raise SystemExit(f"eval sculpt: --report-only: no runs in {runs_path} to report")
     os.makedirs(os.path.join(args.report, "clouds"), exist_ok=True)
+    mixed = mixed_settings(runs)
+    if mixed:   # one table, one setting: never averaged together
+        raise SystemExit(f"eval sculpt: {runs_path} holds runs of different settings: {'; '.join(mixed)}; a report "
+                         "holds one setting of each: move the runs of the others into another folder")
     for key in SETTINGS if not args.report_only else ():
         other = sorted({r.get(key) for r in runs.values()} - {getattr(args, key)}, key=str)
         if other:
@@ -195,6 +354,7 @@ def cmd_eval_sculpt(args) -> int:
                if not all(os.path.exists(part) for part in weights.get(d, "").split("+"))]
     if missing and not args.report_only:
         raise SystemExit(f"eval sculpt: no weights for {', '.join(missing)}; pass --weights DATA=FILE")
+    hashes = {} if args.report_only else _check_resume_models(args, runs, runs_path, weights, needed)
     # Seed-major order: an interrupted evaluation has whole seeds of every target and method.
     jobs = [{"target": t, "method": m, "seed": s, "max_grasps": args.max_grasps, "oracle_keep": args.oracle_keep,
              "patience": args.patience, "keep_going": args.keep_going, "planner_options": args.planner_options}
@@ -203,6 +363,7 @@ def cmd_eval_sculpt(args) -> int:
           flush=True)
     failures = 0
     if not args.report_only and jobs:
+        end_whole(runs_path)   # the first record starts a line of its own
         cell_kwargs = {"fidelity": args.fidelity, "weights": {d: weights[d] for d in sorted(needed)},
                        "max_grasps": args.max_grasps, "points": args.points}
         t0 = time.monotonic()
@@ -223,9 +384,8 @@ def cmd_eval_sculpt(args) -> int:
                       "patience": args.patience, "keep_going": args.keep_going,
                       "planner_options": args.planner_options,
                       "oracle_keep": job["oracle_keep"] if planner in ORACLES else None,
-                      "weights": weights[data], **result}
-            with open(runs_path, "a") as fh:
-                fh.write(json.dumps(record) + "\n")
+                      "weights": weights[data], "weights_sha256": hashes[data], **result}
+            append_run(runs_path, record)
             runs[run_key(job["target"], job["method"], job["seed"])] = record
             progress.write(f"eval sculpt: {job['target']:20s} {job['method']:22s} seed {job['seed']}: "
                            f"{result['grasps']:2d} grasps, CD {result['initial_cd']:.4f} -> {result['final_cd']:.4f}, "
@@ -235,3 +395,35 @@ def cmd_eval_sculpt(args) -> int:
     path = write_report(args.report, runs, " ".join(["sculptbot", "eval", "sculpt"] + sys.argv[3:]))
     print(f"eval sculpt: report {path} [{CD_NAME}]", flush=True)
     return 1 if failures else 0
+
+
+def _check_resume_models(args, runs: dict, runs_path: str, weights: dict, needed) -> dict[str, str]:
+    """A resume's --oracle-keep and weights are those of the folder's runs, or the command ends naming what
+    differs. Returns {data: sha256 of its weights} (each file hashed once). A run recorded before the hash
+    existed is known by its path only: the same file given again extends it (its content then unknown)."""
+    if any(_is_oracle(m) for m in args.methods):
+        keeps = sorted({r["oracle_keep"] for r in runs.values() if _is_oracle(r["method"])
+                        and r.get("oracle_keep") is not None} - {args.oracle_keep})
+        if keeps:
+            raise SystemExit(f"eval sculpt: {runs_path} holds oracle runs with oracle_keep {keeps}, not "
+                             f"{args.oracle_keep}: pass --oracle-keep {keeps[0]} to extend it, or another --report "
+                             "folder")
+    cache, hashes = {}, {}
+    for data in sorted(needed):
+        hashes[data] = weights_sha256(weights[data], cache)
+        for r in runs.values():
+            if _data(r) != data or not r.get("weights"):
+                continue
+            if r.get("weights_sha256"):
+                differs = r["weights_sha256"] != hashes[data]
+                was = f"{r['weights']} (sha256 {r['weights_sha256'][:12]})"
+                now = f"{weights[data]} (sha256 {hashes[data][:12]})"
+            else:
+                differs = _same_file(r["weights"]) != _same_file(weights[data])
+                was, now = f"{r['weights']} (no sha256 recorded)", weights[data]
+            if differs:
+                raise SystemExit(f"eval sculpt: {runs_path} holds runs of {data} with weights {was}, not {now}"
+                                 f"{' (the file changed since)' if r['weights'] == weights[data] else ''}: pass "
+                                 f"--weights {data}=FILE with the weights of those runs to extend it, or another "
+                                 "--report folder")
+    return hashes

@@ -18,17 +18,27 @@ is taken over --floor-rounds capture rounds. That is what a perfect planner woul
 evaluation CD is observed through the cameras.
 
 Resumable: the file is rewritten (atomically) after each finished shape, and a shape already in it is
-skipped.
+skipped. Each shape records the settings it was made with (SETTINGS: --grasps, --shortlist, --explore,
+--seed, --fidelity, --floor-rounds and the sha256 of the shortlisting model's weights); a resume with other
+settings is refused naming them, so one file holds one setting. A shape made before the settings were
+stored (the committed reachable.npz) records only its fidelity: that is checked, the rest is unknown and
+accepted. One job per file: a run holds the file's lock (sculptbot/runtime/output_lock.py).
 """
 from __future__ import annotations
 
+import hashlib
 import os
 import time
 
 import numpy as np
 
+from sculptbot.apps import REPO_ROOT as ROOT
 from sculptbot.apps.arg_types import int_in
 from services.world.clay import FIDELITIES
+
+# What makes a reachable target, recorded with each shape and compared on a resume ("model": the weights file
+# that shortlists, for the eye; its sha256 is what is compared).
+SETTINGS = ("grasps", "shortlist", "explore", "seed", "fidelity", "floor_rounds", "model_sha256")
 
 
 def register(sub) -> None:
@@ -85,13 +95,46 @@ def observation_floor(cell, actions: np.ndarray, target: np.ndarray, rounds: int
     return np.array([chamfer_scaled(cell.observe()[0].points, target) for _ in range(rounds)])
 
 
+def _sha256(path: str) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def run_settings(args, model: str) -> dict:
+    """The settings a shape made by this run records (SETTINGS, and the model's file)."""
+    return {"grasps": args.grasps, "shortlist": args.shortlist, "explore": args.explore, "seed": args.seed,
+            "fidelity": args.fidelity, "floor_rounds": args.floor_rounds, "model": os.path.relpath(model, ROOT),
+            "model_sha256": _sha256(model)}
+
+
+def check_resume(out: str, done: dict, settings: dict) -> list[str]:
+    """The shapes in `out` were made with `settings`, or the command ends naming each setting that differs
+    (a setting a shape does not record is unknown, and accepted). Returns the shapes that record only part."""
+    differ, partial = {}, []
+    for shape, stored in done.items():
+        recorded = stored.get("settings") or {"fidelity": stored["fidelity"]}
+        for key in SETTINGS:
+            if key in recorded and recorded[key] != settings[key]:
+                differ.setdefault(key, {}).setdefault(recorded[key], []).append(shape)
+        if any(key not in recorded for key in SETTINGS):
+            partial.append(shape)
+    if differ:
+        flag = {"model_sha256": "the model (its sha256)", "floor_rounds": "--floor-rounds"}
+        said = "; ".join(f"{flag.get(k, '--' + k)} " + ", ".join(f"{str(v)[:12] if k == 'model_sha256' else v} "
+                                                             f"({', '.join(shapes)})" for v, shapes in vals.items())
+                         + f", not {str(settings[k])[:12] if k == 'model_sha256' else settings[k]}"
+                         for k, vals in differ.items())
+        raise SystemExit(f"targets reachable: {out} holds shapes made with other settings: {said}: give the "
+                         "settings of its shapes to add to it, or another --out")
+    return partial
+
+
 def cmd_reachable(args) -> int:
-    from sculptbot.apps.local_cell import LocalCell
-    from sculptbot.interfaces import ScoreRequest
-    from sculptbot.runtime.service import Harness
-    from services.model.service import ModelService
-    from services.planner.targets import NAMES, load_reachable_file, make_target, save_reachable_file
-    from services.world.clay import ClaySim
+    from sculptbot.runtime.output_lock import OutputBusy, OutputLock
+    from services.planner.targets import NAMES
     if not 1 <= args.grasps <= 16:
         raise SystemExit(f"targets reachable: --grasps must be in 1..16, got {args.grasps}")
     if args.shortlist + args.explore > 64:   # one world/score query simulates at most 64
@@ -100,12 +143,36 @@ def cmd_reachable(args) -> int:
     unknown = [s for s in args.shapes if s not in NAMES]
     if unknown:
         raise SystemExit(f"targets reachable: --shapes {unknown}: not library shapes ({', '.join(NAMES)})")
+    from services.planner.targets import load_reachable_file
+    if os.path.exists(args.out):
+        load_reachable_file(args.out)   # not such a file: said before a lock file is made beside it
+    try:
+        with OutputLock(args.out, "targets reachable"):   # one job per file: the check and the writes under it
+            return _reachable(args)
+    except OutputBusy as exc:
+        raise SystemExit(f"targets reachable: --out {exc}") from None
+
+
+def _reachable(args) -> int:
+    from sculptbot.apps.commands.eval_sculpt_setup import WEIGHTS
+    from sculptbot.apps.local_cell import LocalCell
+    from sculptbot.interfaces import ScoreRequest
+    from sculptbot.runtime.service import Harness
+    from services.model.service import ModelService
+    from services.planner.targets import load_reachable_file, make_target, save_reachable_file
+    from services.world.clay import ClaySim
     done = load_reachable_file(args.out) if os.path.exists(args.out) else {}
+    weights = WEIGHTS["random-data"]   # the model service's default (dynamics_approx.pt), given by name
+    settings = run_settings(args, weights)
+    partial = check_resume(args.out, done, settings)
     todo = [s for s in args.shapes if s not in done]
     print(f"targets reachable: {len(done)} in {args.out}; to make: {', '.join(todo) or 'none'}", flush=True)
+    if partial and todo:
+        print(f"targets reachable: {', '.join(partial)} in {args.out} record only some settings (made before "
+              f"they were stored); the rest unknown, taken as this run's", flush=True)
     if not todo:
         return 0
-    model = Harness(ModelService(ModelService.Config()))
+    model = Harness(ModelService(ModelService.Config(weights=weights)))
 
     def score(state, target, actions):
         reply = model.query("score", ScoreRequest(state=np.asarray(state, np.float32),
@@ -122,7 +189,7 @@ def cmd_reachable(args) -> int:
             rng = np.random.default_rng([args.seed, sum(map(ord, shape))])
             found = search_sequence(sim, make_target(shape), score, rng, args.grasps, args.shortlist, args.explore)
             floor = observation_floor(cell, found["actions"], found["cloud"], args.floor_rounds)
-            done[shape] = {**found, "floor_cd": floor, "fidelity": args.fidelity}
+            done[shape] = {**found, "floor_cd": floor, "fidelity": args.fidelity, "settings": settings}
             save_reachable_file(args.out, done)
             print(f"targets reachable: {shape}: {len(found['actions'])} grasps, CD to the library shape "
                   f"{found['cd_ideal'][0]:.4f} -> {found['cd_ideal'][-1]:.4f}, observation floor "
