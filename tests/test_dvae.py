@@ -296,6 +296,40 @@ def test_training_resumes_exactly(tmp_path):
     assert resumed["step"] == straight["step"] == 4
     for k, v in straight["base_model"].items():
         assert torch.equal(v, resumed["base_model"][k]), k
+    assert resumed["recon_ema"] == straight["recon_ema"] is not None   # checkpointed, not restarted
+
+
+def test_training_resume_refuses_other_settings_and_unreadable_checkpoints(tmp_path, capsys):
+    from sculptbot.runtime.output_lock import OutputBusy, OutputLock
+    from services.model.checkpoints import CheckpointError
+    from services.model.train_tokenizer import TrainConfig, train
+    tiny = {"num_tokens": 32, "encoder_dims": 16, "tokens_dims": 8, "decoder_dims": 16,
+            "enc_hidden": [8, 16, 16], "dgcnn_width": 8, "mlp_hidden": 16, "fold_hidden": 8}
+    out = tmp_path / "tok"
+
+    def cfg(**kw):
+        return TrainConfig(**{**dict(steps=4, batch=2, corpus_size=16, heldout_size=8, val_every=2, out=str(out),
+                                     overrides=tiny, device="cpu"), **kw})
+
+    train(cfg(), progress=False, stop_at=2)
+    with pytest.raises(SystemExit, match=r"ckpt-last.pth was trained with batch 2 \(now 4\), lr 0.001 \(now 0.05\), "
+                                         r"weight_decay 0.0005 \(now 0.0\), kl_target 0.1 \(now 0.2\), seed 0 "
+                                         r"\(now 9\), heldout_size 8 \(now 16\); give the same flags"):
+        train(cfg(batch=4, lr=0.05, seed=9, weight_decay=0.0, kl_target=0.2, heldout_size=16), progress=False)
+    with pytest.raises(SystemExit, match=r"holds a different model config: num_tokens 32 \(now 64\) "):
+        train(cfg(overrides={**tiny, "num_tokens": 64}), progress=False)
+    assert not list(out.glob("corpus_heldout_16_*"))             # refused before making anything
+    with OutputLock(str(out), "train tokenizer"):
+        with pytest.raises(OutputBusy, match=r"tok is being written by train tokenizer"):
+            train(cfg(), progress=False)
+
+    capsys.readouterr()
+    assert torch.load(train(cfg(steps=5), progress=False), weights_only=False)["step"] == 5   # --steps may grow
+    assert "warning: resuming a 4-step run at step 2 as 5 steps" in capsys.readouterr().err   # and says so
+    (out / "ckpt-last.pth").write_bytes((out / "ckpt-last.pth").read_bytes()[:2000])
+    with pytest.raises(CheckpointError, match=r"tok/ckpt-last.pth: not a readable train tokenizer checkpoint "
+                                              r"\(.+\).*move it away to start over"):
+        train(cfg(steps=5), progress=False)
 
 
 def test_shipped_weights_reconstruct_clay():

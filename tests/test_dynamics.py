@@ -194,6 +194,7 @@ def test_training_learns_resumes_exactly_and_table_one(files, tmp_path):
         torch.testing.assert_close(a["predictor"][k], b["predictor"][k], atol=1e-6, rtol=1e-5)
     log = (tmp_path / "a" / "run" / "train.log").read_text()
     assert "done at step 24" in log and a["loss_ema"] is not None
+    assert b["loss_ema"] == pytest.approx(a["loss_ema"], rel=1e-5)   # checkpointed: the export's final_loss_ema
 
     model = load_model(export(whole, tmp_path / "dyn.pt"))
     meta = model.meta
@@ -213,6 +214,123 @@ def test_training_learns_resumes_exactly_and_table_one(files, tmp_path):
     st = torch.from_numpy(data.states[0])
     acts = torch.from_numpy(data.actions[:2])
     assert torch.equal(model.predict(model.encode_state(st), acts), again.predict(again.encode_state(st), acts))
+
+
+# ---- resume safety: data fingerprint, settings, one job per output, atomic files ------------------------
+def _tiny(files, data, out, **kw):
+    from services.model.train_dynamics import TrainConfig
+    return TrainConfig(**{**dict(data=str(data), steps=4, batch=2, rotations=2, width=16, hidden=16, layers=1,
+                                 tokenizer=str(files["tok"]), test_fraction=0.34, device="cpu", out=str(out)), **kw})
+
+
+def _shard(path, first_trajectory, trajectories=1, seed=5):
+    """A shard of make_dataset's data whose trajectory ids start at first_trajectory."""
+    make_dataset(path, trajectories=trajectories, steps=2, seed=seed)
+    arrays = dict(np.load(path))
+    arrays["trajectory"] = arrays["trajectory"] + first_trajectory
+    np.savez(path, **arrays)
+    return path
+
+
+def test_resume_refuses_changed_data_and_split_naming_what_changed(files, tmp_path, capsys):
+    from services.model.train_dynamics import train
+    data = tmp_path / "data1"
+    data.mkdir()
+    _shard(data / "a.npz", 0, trajectories=3)
+    out, split = tmp_path / "runs" / "e", {"test_fraction": 0.4}    # 1 of 3 trajectories held out, 2 of 4
+    train(_tiny(files, data, out, **split), progress=False, stop_at=2)
+
+    _shard(data / "b.npz", 3)                                    # a shard more: trajectory 3, and another split
+    with pytest.raises(SystemExit, match=r"ckpt-last.pth was trained on other data than .*data1 holds now: "
+                                         r"trajectories \[3\] added; held-out test trajectories \[\d, \d\] "
+                                         r"\(were \[\d\]\).*give the data it was trained on"):
+        train(_tiny(files, data, out, **split), progress=False)
+    (data / "b.npz").unlink()
+    arrays = dict(np.load(data / "a.npz"))
+    saved = arrays["next_states"].copy()
+    arrays["next_states"][arrays["trajectory"] == 1] += 0.02        # same ids, other content
+    np.savez(data / "a.npz", **arrays)
+    with pytest.raises(SystemExit, match=r"holds now: trajectories \[1\] changed\. Resuming"):
+        train(_tiny(files, data, out, **split), progress=False)
+    arrays["next_states"] = saved
+    np.savez(data / "a.npz", **arrays)
+
+    capsys.readouterr()   # the same data under another spelling resumes; a longer --steps says so on stderr
+    ck = torch.load(train(_tiny(files, f"{data}/", out, steps=6, **split), progress=False), weights_only=False)
+    err = capsys.readouterr().err
+    assert ck["step"] == 6 and "resuming a 4-step run at step 2 as 6 steps (extending it)" in err
+    assert set(ck["data_fingerprint"]["trajectories"]) == {0, 1, 2}
+
+
+def test_one_training_per_output_and_checkpoints_written_atomically(files, tmp_path, capsys, monkeypatch):
+    import os
+
+    from sculptbot.apps import cli
+    from sculptbot.runtime.output_lock import OutputBusy, OutputLock
+    from services.model.train_dynamics import train
+    out = tmp_path / "run"
+    with OutputLock(str(out), "train dynamics"):                 # another job is writing it
+        with pytest.raises(OutputBusy, match=r"run is being written by train dynamics \(pid"):
+            train(_tiny(files, files["data"], out), progress=False)
+        capsys.readouterr()
+        assert cli.main(["train", "dynamics", "--data", str(files["data"]), "--tokenizer", str(files["tok"]),
+                         "--device", "cpu", "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("sculptbot train dynamics: ") and "is being written by" in err[0]
+
+    out.mkdir()   # a second writer's temp file under the old fixed name stays its own; ours is fsynced, renamed
+    (out / "ckpt-last.tmp").write_text("another writer's")
+    events, fsync, replace = [], os.fsync, os.replace
+    monkeypatch.setattr(os, "fsync", lambda fd: (events.append(("fsync", os.readlink(f"/proc/self/fd/{fd}"))),
+                                                 fsync(fd)))
+    monkeypatch.setattr(os, "replace", lambda a, b: (events.append(("replace", str(a), str(b))), replace(a, b)))
+    ckpt = train(_tiny(files, files["data"], out, steps=2), progress=False)
+    assert (out / "ckpt-last.tmp").read_text() == "another writer's"
+    moved = [e for e in events if e[0] == "replace" and e[2] == str(ckpt)]
+    assert moved and ("fsync", moved[0][1]) in events[:events.index(moved[0])]
+    assert sorted(p.name for p in out.iterdir()) == ["ckpt-last.pth", "ckpt-last.tmp", "train.log"]
+
+
+@pytest.mark.parametrize("content", [b"garbage\n", "cut"])
+def test_an_unreadable_checkpoint_is_named_with_what_to_do(files, tmp_path, content):
+    from services.model.checkpoints import CheckpointError
+    from services.model.train_dynamics import export, train
+    out = tmp_path / "run"
+    if content == "cut":
+        whole = train(_tiny(files, files["data"], out, steps=1), progress=False).read_bytes()
+        content = whole[:len(whole) // 2]
+    out.mkdir(exist_ok=True)
+    (out / "ckpt-last.pth").write_bytes(content)
+    for job in (lambda: train(_tiny(files, files["data"], out), progress=False),
+                lambda: export(out / "ckpt-last.pth", tmp_path / "x.pt")):
+        with pytest.raises(CheckpointError, match=r"run/ckpt-last.pth: not a readable train dynamics checkpoint "
+                                                  r"\(.+\).*move it away to start over"):
+            job()
+
+
+def test_code_cache_covers_all_it_encodes_and_a_bad_cache_is_rebuilt(files, tmp_path):
+    from services.model.dvae import load_official
+    from services.model.dynamics import DynamicsConfig
+    from services.model.train_dynamics import TrainConfig, cached_precompute
+    model = DynamicsModel(load_official(files["tok"]), DynamicsConfig(16, 1, 16), "approximator")
+    cfg = TrainConfig(rotations=2, out=str(tmp_path / "run"))
+    data = ds.load(files["data"]).subset(np.arange(2))
+    moved = data.subset(np.arange(2))
+    moved.next_states = moved.next_states + np.float32(0.02)     # only the next states differ
+    said = []
+    a = cached_precompute(model, data, cfg, "tok", False, said.append)
+    b = cached_precompute(model, moved, cfg, "tok", False, said.append)
+    caches = sorted(tmp_path.glob("cache-*.pt"))
+    assert len(caches) == 2 and not torch.equal(a["gt_u"], b["gt_u"])
+    assert torch.equal(a["tokens"], b["tokens"])
+
+    path = next(p for p in caches if torch.equal(torch.load(p, weights_only=True)["gt_u"], a["gt_u"]))
+    path.write_bytes(path.read_bytes()[:3000])                   # cut short
+    said.clear()
+    again = cached_precompute(model, data, cfg, "tok", False, said.append)
+    assert any(f"cache {path} does not read" in m and "rebuilding" in m for m in said), said
+    assert torch.equal(again["gt_u"], a["gt_u"]) and torch.equal(torch.load(path, weights_only=True)["u"], a["u"])
+    assert sorted(tmp_path.glob("cache-*.pt")) == caches and not list(tmp_path.glob(".*tmp"))
 
 
 def test_cli_takes_the_training_defaults_from_the_config():

@@ -10,8 +10,12 @@ next-state points grouped around the same next centres (32-NN, patch-relative), 
 frame; plus (ours, weights configurable, 0 turns them off) CD-L1 of the whole cloud and of the corrected
 centres, which the approximator's misplaced centres need (see loss_terms). Adam, cosine decay, gradient clip. Test trajectories are never read here (split by trajectory).
 
-Resumable: `<out>/ckpt-last.pth` (predictor, optimizer, step, RNG) every ckpt_every_s seconds; the batch at
-step i is a function of (seed, i) only.
+Resumable: `<out>/ckpt-last.pth` (predictor, optimizer, step, RNG, loss EMA) every ckpt_every_s seconds,
+written atomically (services/model/checkpoints.py); the batch at step i is a function of (seed, i) only. A
+resume refuses other run-defining settings, and other data: the checkpoint holds a fingerprint of what was
+loaded (a hash per trajectory and of the whole) and the train/test split, and a resume that finds trajectories
+added, gone or changed, or another split, names them and stops (the held-out set must stay held out). The
+run holds the output lock on <out> (sculptbot/runtime/output_lock.py): a second run on it is refused.
 """
 from __future__ import annotations
 
@@ -26,7 +30,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from sculptbot.runtime.output_lock import OutputLock
 from services.model import dataset as ds
+from services.model.checkpoints import (load_cache, load_checkpoint, refuse_changed, stderr_and_log, steps_changed,
+                                        torch_save)
 from services.model.device import pick_device
 from services.model.dvae import DiscreteVAE, DVAEConfig, load_official
 from services.model.dynamics import (DynamicsConfig, DynamicsModel, default_tokenizer_path, file_sha256,
@@ -41,8 +48,13 @@ from services.model.configs import TrainConfig  # noqa: E402,F401  (torch-free: 
 
 # The TrainConfig fields that define a run: a resume with any other value would not be the same run (the
 # learning-rate schedule's length, `steps`, may grow; threads, device and checkpointing are the machine's).
-RUN_DEFINING = ("data", "trajectories", "centroids", "batch", "lr", "min_lr", "clip", "whole_weight", "centre_weight",
+# The data is checked by its content (data_fingerprint), not by the --data path: the same files under another
+# name resume, a changed file under the same name does not.
+RUN_DEFINING = ("trajectories", "centroids", "batch", "lr", "min_lr", "clip", "whole_weight", "centre_weight",
                 "seed", "split_seed", "test_fraction", "rotations", "width", "layers", "hidden", "tokenizer")
+CKPT_KEYS = ("predictor", "optimizer", "step", "tokenizer", "tokenizer_config", "train_config", "torch_rng",
+             "tokenizer_sha256", "meta")
+CACHE_KEYS = ("tokens", "u", "c", "r", "approx_u", "gt_u")
 
 
 def learning_rate(cfg: TrainConfig, step: int) -> float:
@@ -70,21 +82,106 @@ def precompute(model: DynamicsModel, data: ds.GraspData, rotations: int, progres
     return {k: torch.stack(v) for k, v in out.items()}   # (T, R, ...)
 
 
-def cached_precompute(model, data: ds.GraspData, cfg: TrainConfig, tok_sha: str, progress: bool, log) -> dict:
-    """precompute(), kept in out/dynamics/cache-<key>.pt: the two centroid modes share it, and so does a resume."""
-    h = hashlib.sha256(f"{tok_sha} {cfg.rotations} {len(data)}".encode())
-    h.update(np.ascontiguousarray(data.states[:, :16]).tobytes())
-    h.update(np.ascontiguousarray(data.actions).tobytes())
-    path = Path(cfg.out).parent / f"cache-{h.hexdigest()[:16]}.pt"
-    if path.exists():
+def _hash_arrays(h, *arrays: np.ndarray) -> None:
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(f"{a.dtype.str} {a.shape}".encode())
+        h.update(memoryview(a).cast("B"))
+
+
+def cache_key(data: ds.GraspData, rotations: int, tok_sha: str) -> str:
+    """Everything precompute() reads: the tokenizer, the rotations, and the whole states, next states and
+    actions arrays (a cache keyed on part of them was reused for other data)."""
+    h = hashlib.sha256(f"codes-v2 {tok_sha} {rotations} {len(data)}".encode())
+    _hash_arrays(h, data.states, data.next_states, data.actions)
+    return h.hexdigest()[:16]
+
+
+def cached_precompute(model, data: ds.GraspData, cfg: TrainConfig, tok_sha: str, progress: bool, log,
+                      warn=None) -> dict:
+    """precompute(), kept in out/dynamics/cache-<key>.pt: the two centroid modes share it, and so does a resume.
+    A cache that does not read (cut short) or does not fit the data is warned about and rebuilt."""
+    path = Path(cfg.out).parent / f"cache-{cache_key(data, cfg.rotations, tok_sha)}.pt"
+
+    def fault(obj) -> str | None:
+        if not isinstance(obj, dict) or any(not isinstance(obj.get(k), torch.Tensor) for k in CACHE_KEYS):
+            return f"does not hold the arrays {', '.join(CACHE_KEYS)}"
+        bad = [k for k in CACHE_KEYS if tuple(obj[k].shape[:2]) != (len(data), cfg.rotations)]
+        return f"has arrays {bad} not of {len(data)} transitions x {cfg.rotations} rotations" if bad else None
+
+    cache = load_cache(path, fault, warn or log)
+    if cache is not None:
         log(f"precomputed codes from {path}")
-        return torch.load(path, weights_only=True)
+        return {k: cache[k] for k in CACHE_KEYS}
     cache = precompute(model, data, cfg.rotations, progress)
-    tmp = path.with_suffix(f".{os.getpid()}.tmp")   # runs of a sweep may make the same cache side by side
-    torch.save(cache, tmp)
-    os.replace(tmp, path)
+    torch_save(cache, path)   # atomic, under a temp name of its own: runs of a sweep may make it side by side
     log(f"precomputed codes -> {path}")
     return cache
+
+
+def data_fingerprint(data: ds.GraspData) -> dict:
+    """What a resume must find unchanged in the data it trains on: per trajectory id, a hash of its
+    transitions' states, next states and actions (in file order), and a hash of the whole (the order of the
+    transitions included). Hashing 2000 transitions takes a fraction of a second."""
+    order = np.argsort(data.trajectory, kind="stable")
+    ids, starts = np.unique(data.trajectory[order], return_index=True)
+    per = {}
+    for t, rows in zip(ids, np.split(order, starts[1:])):
+        h = hashlib.sha256()
+        _hash_arrays(h, data.states[rows], data.next_states[rows], data.actions[rows])
+        per[int(t)] = h.hexdigest()[:16]
+    whole = hashlib.sha256()
+    _hash_arrays(whole, data.trajectory)
+    whole.update(" ".join(per[int(t)] for t in ids).encode())
+    return {"transitions": len(data), "sha256": whole.hexdigest(), "trajectories": per}
+
+
+def _ids(ids: list) -> str:
+    return str(ids) if len(ids) <= 12 else f"[{', '.join(map(str, ids[:12]))}, ...] ({len(ids)})"
+
+
+def data_changes(was: dict, now: dict) -> list[str]:
+    """How the data a checkpoint was trained on differs from `now` (both data_fingerprint()s); [] if not."""
+    a, b = was["trajectories"], now["trajectories"]
+    out = [f"trajectories {_ids(ids)} {what}" for what, ids in (
+        ("added", sorted(set(b) - set(a))), ("gone", sorted(set(a) - set(b))),
+        ("changed", sorted(t for t in set(a) & set(b) if a[t] != b[t]))) if ids]
+    if not out and was["sha256"] != now["sha256"]:
+        out.append("the same trajectories' transitions in another order")
+    return out
+
+
+def check_same_data(ckpt_path: Path, ck: dict, fingerprint: dict, meta: dict, cfg: TrainConfig, warn) -> None:
+    """Refuse a resume on other data than the checkpoint's, or with another train/test split, naming what
+    changed. A checkpoint from before fingerprints: the transition count and the split are checked (warned)."""
+    was_meta, was_fp = ck["meta"], ck.get("data_fingerprint")
+    changes = data_changes(was_fp, fingerprint) if was_fp else (
+        [f"{meta['transitions']} transitions (were {was_meta['transitions']})"]
+        if was_meta.get("transitions") != meta["transitions"] else [])
+    for side in ("test", "train"):
+        key = f"{side}_trajectories"
+        if key in was_meta and was_meta[key] != meta[key]:
+            changes.append(f"{'held-out ' if side == 'test' else ''}{side} trajectories {_ids(meta[key])} (were "
+                           f"{_ids(was_meta[key])})")
+    if changes:
+        raise SystemExit(f"{ckpt_path} was trained on other data than {cfg.data} holds now: " + "; ".join(changes) +
+                         ". Resuming would train on changed data and move trajectories between the training and "
+                         "the test set: give the data it was trained on, or another --out")
+    if not was_fp:
+        warn(f"warning: {ckpt_path} predates data fingerprints: only its transition count and train/test split "
+             "were checked against the data")
+    was_data = ck["train_config"].get("data", "")
+    if _norm_paths(was_data) != _norm_paths(cfg.data):
+        warn(f"note: resuming with the data from {cfg.data} (the run began with {was_data}): the same content")
+
+
+def _norm_paths(paths: str) -> str:
+    """--data / --tokenizer as a comparable name: each comma-separated path normalised (`data1/` is `data1`)."""
+    return ",".join(os.path.normpath(p.strip()) for p in str(paths).split(",") if p.strip())
+
+
+def _same_setting(key: str, was, now) -> bool:
+    return _norm_paths(was) == _norm_paths(now) if key == "tokenizer" and was and now else was == now
 
 
 def approximate_rotations(model: DynamicsModel, code: dict, acts: torch.Tensor, degs: list[float]) -> torch.Tensor:
@@ -141,56 +238,72 @@ def loss_terms(model: DynamicsModel, data: ds.GraspData, cache: dict, ti: np.nda
 
 
 def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -> Path:
-    """Train to cfg.steps (or pause at stop_at), resuming from <out>/ckpt-last.pth. Returns that path."""
-    from tqdm import tqdm
-
+    """Train to cfg.steps (or pause at stop_at), resuming from <out>/ckpt-last.pth. Returns that path.
+    Holds <out>'s output lock throughout (OutputBusy if another job has it)."""
     torch.set_num_threads(cfg.threads)
     device = pick_device(cfg.device)
     out = Path(cfg.out)
     data = ds.load(cfg.data)   # a missing or bad dataset or tokenizer is refused before anything is written
     ckpt_path = out / "ckpt-last.pth"
-    ck = torch.load(ckpt_path, map_location="cpu", weights_only=False) if ckpt_path.exists() else None
     tok_path = Path(cfg.tokenizer) if cfg.tokenizer else default_tokenizer_path()
-    if ck is None:
-        if not tok_path.is_file():
-            raise FileNotFoundError(f"tokenizer weights {tok_path}: no such file (--tokenizer names another)")
-        tokenizer, tok_sha = load_official(tok_path), file_sha256(tok_path)
+    tokenizer = tok_sha = None
+    if not ckpt_path.exists():
+        tokenizer, tok_sha = _load_tokenizer(tok_path)
+    with OutputLock(str(out), "train dynamics"):
+        return _train(cfg, device, data, ckpt_path, tok_path, tokenizer, tok_sha, progress, stop_at)
+
+
+def _load_tokenizer(tok_path: Path):
+    if not tok_path.is_file():
+        raise FileNotFoundError(f"tokenizer weights {tok_path}: no such file (--tokenizer names another)")
+    return load_official(tok_path), file_sha256(tok_path)
+
+
+def _train(cfg, device, data, ckpt_path, tok_path, tokenizer, tok_sha, progress, stop_at) -> Path:
+    from tqdm import tqdm
+
+    out = ckpt_path.parent
+    ck = load_checkpoint(ckpt_path, "train dynamics", CKPT_KEYS) if ckpt_path.exists() else None
+    if ck is None and tokenizer is None:   # the checkpoint was moved away since we looked: a fresh start
+        tokenizer, tok_sha = _load_tokenizer(tok_path)
     out.mkdir(parents=True, exist_ok=True)
     log = open_run_log(out, progress)
+    warn = stderr_and_log(log, progress)
 
     if cfg.trajectories > 0:
         kept = np.unique(data.trajectory)[:cfg.trajectories]
         data = data.subset(np.flatnonzero(np.isin(data.trajectory, kept)))
     train_idx, test_idx = ds.split_by_trajectory(data.trajectory, cfg.test_fraction, cfg.split_seed)
     train_data = data.subset(train_idx)
+    meta = {"dataset": str(cfg.data), "transitions": len(data), "trajectories": int(len(np.unique(data.trajectory))),
+            "train_transitions": len(train_idx), "test_transitions": len(test_idx),
+            "test_trajectories": sorted(int(t) for t in np.unique(data.trajectory[test_idx])),
+            "train_trajectories": sorted(int(t) for t in np.unique(data.trajectory[train_idx]))}
+    fingerprint = data_fingerprint(data)
     if ck is not None:
         # The tokenizer a run started with stays its tokenizer (the pretraining checkpoint may move on).
         was = ck["train_config"]
-        changed = {k: (was[k], getattr(cfg, k)) for k in RUN_DEFINING if k in was and was[k] != getattr(cfg, k)}
-        if changed:   # going on would train another model from this one's weights, or not fit them at all
-            raise SystemExit(f"{ckpt_path} was trained with " + ", ".join(f"{k} {old!r} (now {new!r})" for k, (old, new)
-                                                                       in changed.items()) +
-                             "; give the same flags to resume it, or another --out")
+        refuse_changed(ckpt_path, was, asdict(cfg), RUN_DEFINING, _same_setting)
+        check_same_data(ckpt_path, ck, fingerprint, meta, cfg, warn)
         tokenizer = DiscreteVAE(DVAEConfig.from_dict(ck["tokenizer_config"]))
         tokenizer.load_state_dict(ck["tokenizer"], strict=True)
         tok_path, tok_sha = Path(ck["meta"]["tokenizer_path"]), ck["tokenizer_sha256"]
     torch.manual_seed(cfg.seed)
     model = DynamicsModel(tokenizer, DynamicsConfig(cfg.width, cfg.layers, cfg.hidden), cfg.centroids)
-    step = 0
+    step, ema = 0, None
     if ck is not None:
         model.predictor.load_state_dict(ck["predictor"])
         torch.set_rng_state(ck["torch_rng"])
-        step = int(ck["step"])
+        step, ema = int(ck["step"]), ck.get("loss_ema")
         log(f"resumed from {ckpt_path} at step {step}")
-    model.meta = {"dataset": str(cfg.data), "transitions": len(data), "trajectories": int(len(np.unique(data.trajectory))),
-                  "train_transitions": len(train_idx), "test_transitions": len(test_idx),
-                  "test_trajectories": sorted(int(t) for t in np.unique(data.trajectory[test_idx])),
-                  "train_trajectories": sorted(int(t) for t in np.unique(data.trajectory[train_idx])),
-                  "tokenizer_path": _shown(tok_path), "tokenizer_sha256": tok_sha, "train_config": asdict(cfg)}
+        msg = steps_changed(int(ck["train_config"]["steps"]), cfg.steps, step)
+        if msg:
+            warn(msg)
+    model.meta = {**meta, "tokenizer_path": _shown(tok_path), "tokenizer_sha256": tok_sha, "train_config": asdict(cfg)}
     log(f"config {json.dumps(asdict(cfg))} data {len(data)} transitions ({len(train_idx)} train, "
-        f"{len(test_idx)} test, test trajectories {model.meta['test_trajectories']}) tokenizer {tok_path} "
-        f"params {sum(p.numel() for p in model.predictor.parameters())}")
-    cache = cached_precompute(model, train_data, cfg, tok_sha, progress, log)   # on the CPU (numpy inside)
+        f"{len(test_idx)} test, test trajectories {model.meta['test_trajectories']}) data sha256 "
+        f"{fingerprint['sha256'][:16]} tokenizer {tok_path} params {sum(p.numel() for p in model.predictor.parameters())}")
+    cache = cached_precompute(model, train_data, cfg, tok_sha, progress, log, warn)   # on the CPU (numpy inside)
     model.to(device)
     cache = {k: v.to(device) for k, v in cache.items()}
     opt = torch.optim.Adam(model.predictor.parameters(), lr=cfg.lr)   # after the move: its state follows
@@ -200,8 +313,9 @@ def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -
     model.train()
     bar = tqdm(total=cfg.steps, initial=step, disable=not progress, desc=f"dynamics[{cfg.centroids}]",
                dynamic_ncols=True)
-    last_ckpt, t0, ema = time.monotonic(), time.monotonic(), None
+    last_ckpt, t0 = time.monotonic(), time.monotonic()
     end = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
+    save = lambda: _checkpoint(ckpt_path, model, opt, cfg, step, tok_sha, ema, fingerprint)  # noqa: E731
     while step < end:
         lr = learning_rate(cfg, step)
         for g in opt.param_groups:
@@ -223,11 +337,11 @@ def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -
                 f"s/step {(time.monotonic() - t0) / 50:.3f}")
             t0 = time.monotonic()
         if time.monotonic() - last_ckpt > cfg.ckpt_every_s or step == end:
-            _checkpoint(ckpt_path, model, opt, cfg, step, tok_sha, ema)
+            save()
             last_ckpt = time.monotonic()
     bar.close()
     if step == 0:   # nothing to train (already done): still leave a checkpoint to export
-        _checkpoint(ckpt_path, model, opt, cfg, step, tok_sha, ema)
+        save()
     log(f"{'done' if step >= cfg.steps else 'paused'} at step {step}")
     log.close()
     return ckpt_path
@@ -241,18 +355,16 @@ def _shown(path: Path) -> str:
         return str(path)
 
 
-def _checkpoint(path: Path, model, opt, cfg, step, tok_sha, ema) -> None:
-    tmp = path.with_suffix(".tmp")
-    torch.save({"predictor": model.predictor.state_dict(), "optimizer": opt.state_dict(), "step": step,
+def _checkpoint(path: Path, model, opt, cfg, step, tok_sha, ema, fingerprint: dict) -> None:
+    torch_save({"predictor": model.predictor.state_dict(), "optimizer": opt.state_dict(), "step": step,
                 "tokenizer": model.tokenizer.state_dict(), "tokenizer_config": model.tokenizer.config.to_dict(),
                 "train_config": asdict(cfg), "torch_rng": torch.get_rng_state(), "tokenizer_sha256": tok_sha,
-                "meta": model.meta, "loss_ema": ema}, tmp)
-    os.replace(tmp, path)
+                "meta": model.meta, "loss_ema": ema, "data_fingerprint": fingerprint}, path)
 
 
 def export(ckpt_path: Path, dest: Path) -> Path:
     """Weights file for the service: predictor + the tokenizer it was trained against + metadata."""
-    ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    ck = load_checkpoint(ckpt_path, "train dynamics", CKPT_KEYS + ("loss_ema",))
     cfg = TrainConfig(**ck["train_config"])
     tokenizer = DiscreteVAE(DVAEConfig.from_dict(ck["tokenizer_config"]))
     tokenizer.load_state_dict(ck["tokenizer"], strict=True)

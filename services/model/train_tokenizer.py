@@ -9,15 +9,16 @@ Point-BERT (cfgs/ShapeNet55_models/dvae.yaml) trains ~196.6k iterations (300 epo
   (timm CosineLRScheduler, stepped here per iteration instead of per epoch).
 Soft Gumbel (hard=False) in training, as the official runner. AdamW, weight decay only on >= 2-D weights.
 
-Resumable: `ckpt-last.pth` (official layout + optimizer, step, RNG state) is written atomically every
-`ckpt_every_s` seconds. The batch at step i is a pure function of (seed, i), and the torch RNG state
-(Gumbel noise) is restored, so a resumed run continues the same sequence.
+Resumable: `ckpt-last.pth` (official layout + optimizer, step, RNG state, recon EMA) is written atomically
+every `ckpt_every_s` seconds (services/model/checkpoints.py). The batch at step i is a pure function of
+(seed, i), and the torch RNG state (Gumbel noise) is restored, so a resumed run continues the same sequence.
+A resume refuses another model config or run-defining setting (RUN_DEFINING), naming each with both values;
+another --steps is allowed (warned on stderr: the schedules rescale). The run holds the output lock on <out>.
 """
 from __future__ import annotations
 
 import json
 import math
-import os
 import time
 import dataclasses
 from dataclasses import asdict, dataclass, field
@@ -27,7 +28,10 @@ import numpy as np
 import torch
 
 from sculptbot.runtime import config_types
+from sculptbot.runtime.output_lock import OutputLock
 from services.model import corpus as corpus_mod
+from services.model.checkpoints import (atomic_write, load_checkpoint, refuse_changed, stderr_and_log, steps_changed,
+                                        torch_save)
 from services.model.device import pick_device
 from services.model.dvae import PRESETS, DiscreteVAE, DVAEConfig, save_official
 from services.model.geometry import chamfer_l1, chamfer_l2
@@ -36,6 +40,11 @@ from services.model.runlog import open_run_log
 POINTBERT_ITERS = 196_600          # 300 epochs x 655 iterations
 FRACTIONS = {"temp_steps": 100_000 / POINTBERT_ITERS, "kl_start": 10_000 / POINTBERT_ITERS,
              "kl_steps": 100_000 / POINTBERT_ITERS, "warmup": 10 / 300}
+# The TrainConfig fields that define a run besides the model config: a resume with another value is refused.
+# `steps` may change (warned); val_every only changes what is logged; the rest is the machine's.
+RUN_DEFINING = ("batch", "lr", "min_lr", "weight_decay", "temp_start", "temp_end", "kl_target", "seed",
+                "corpus_size", "heldout_size")
+CKPT_KEYS = ("base_model", "config", "optimizer_state", "step", "train_config", "torch_rng")
 
 
 @dataclass
@@ -108,14 +117,20 @@ def param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
 # ---- data ----
 def load_or_make_corpus(path: Path, count: int, seed: int, log=print) -> np.ndarray:
     if path.exists():
-        data = np.load(path, mmap_mode="r")
-        if data.shape[0] >= count:
-            return data[:count]
+        try:
+            data = np.load(path, mmap_mode="r")
+        except (ValueError, OSError, EOFError) as exc:   # cut short: made again (it is a function of the seed)
+            log(f"warning: corpus {path} does not read ({exc}): making it again")
+        else:
+            if data.shape[0] >= count:
+                return data[:count]
     log(f"generating {count} corpus shapes (seed {seed}) -> {path}")
     data = corpus_mod.make_corpus(count, seed)
-    tmp = path.with_suffix(".tmp.npy")
-    np.save(tmp, data)
-    os.replace(tmp, path)
+
+    def write(tmp: str) -> None:
+        with open(tmp, "wb") as f:   # a file object: np.save would add ".npy" to the temp name
+            np.save(f, data)
+    atomic_write(path, write)
     return data
 
 
@@ -148,18 +163,35 @@ def evaluate(model: DiscreteVAE, clouds: torch.Tensor, chunk: int = 8) -> dict[s
 
 
 # ---- checkpoints ----
-def save_checkpoint(path: Path, model, optimizer, cfg: TrainConfig, step: int, metrics: dict) -> None:
-    tmp = path.with_suffix(".tmp")
+def save_checkpoint(path: Path, model, optimizer, cfg: TrainConfig, step: int, metrics: dict,
+                    recon_ema: float | None = None) -> None:
     # The Gumbel noise comes from the model's device's generator: save that one too, for an exact resume.
     device = next(model.parameters()).device
     cuda_rng = torch.cuda.get_rng_state(device) if device.type == "cuda" else None
-    save_official(model, tmp, epoch=step, metrics=metrics, optimizer_state=optimizer.state_dict(),
-                  step=step, train_config=asdict(cfg), torch_rng=torch.get_rng_state(), cuda_rng=cuda_rng)
-    os.replace(tmp, path)
+    atomic_write(path, lambda tmp: save_official(
+        model, tmp, epoch=step, metrics=metrics, optimizer_state=optimizer.state_dict(), step=step,
+        train_config=asdict(cfg), torch_rng=torch.get_rng_state(), cuda_rng=cuda_rng, recon_ema=recon_ema))
+
+
+def check_resume(ckpt_path: Path, ckpt: dict, cfg: TrainConfig, model_cfg: DVAEConfig) -> None:
+    """SystemExit naming every model-config field and run-defining setting that differs from the checkpoint's."""
+    was_cfg = DVAEConfig.from_dict(ckpt["config"])
+    if was_cfg != model_cfg:
+        was, now = dataclasses.asdict(was_cfg), dataclasses.asdict(model_cfg)
+        raise SystemExit(f"{ckpt_path} holds a different model config: " + ", ".join(
+            f"{k} {was[k]!r} (now {now[k]!r})" for k in now if was[k] != now[k]) +
+            " (--preset, --model-json); give the same to resume it, or another --out")
+    refuse_changed(ckpt_path, ckpt["train_config"], asdict(cfg), RUN_DEFINING)
 
 
 def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -> Path:
-    """Train to cfg.steps (or pause at `stop_at`), resuming from `<out>/ckpt-last.pth` if present."""
+    """Train to cfg.steps (or pause at `stop_at`), resuming from `<out>/ckpt-last.pth` if present. Holds
+    <out>'s output lock throughout (OutputBusy if another job has it)."""
+    with OutputLock(str(cfg.out), "train tokenizer"):
+        return _train(cfg, progress, stop_at)
+
+
+def _train(cfg: TrainConfig, progress: bool, stop_at: int | None) -> Path:
     from tqdm import tqdm
 
     torch.set_num_threads(cfg.threads)
@@ -167,6 +199,14 @@ def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     log = open_run_log(out, progress)
+    warn = stderr_and_log(log, progress)
+
+    model_cfg = DVAEConfig.from_dict({**PRESETS[cfg.preset].to_dict(), **cfg.overrides})
+    ckpt_path = out / "ckpt-last.pth"
+    ckpt = None
+    if ckpt_path.exists():   # checked before the corpus is made: a refused resume costs nothing
+        ckpt = load_checkpoint(ckpt_path, "train tokenizer", CKPT_KEYS)
+        check_resume(ckpt_path, ckpt, cfg, model_cfg)
 
     data = load_or_make_corpus(out / f"corpus_train_{cfg.corpus_size}_s{corpus_mod.TRAIN_SEED}.npy",
                                cfg.corpus_size, corpus_mod.TRAIN_SEED, log)
@@ -175,33 +215,26 @@ def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -
         cfg.heldout_size, corpus_mod.HELDOUT_SEED, log)))[:64].to(device)
 
     torch.manual_seed(cfg.seed)
-    model_cfg = DVAEConfig.from_dict({**PRESETS[cfg.preset].to_dict(), **cfg.overrides})
     model = DiscreteVAE(model_cfg).to(device)
     optimizer = torch.optim.AdamW(param_groups(model, cfg.weight_decay), lr=cfg.lr)
-    ckpt_path = out / "ckpt-last.pth"
-    step = 0
-    if ckpt_path.exists():
-        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        if DVAEConfig.from_dict(ckpt["config"]) != model_cfg:
-            raise SystemExit(f"{ckpt_path} holds a different model config; use another --out")
+    step, metrics, ema = 0, {}, None
+    if ckpt is not None:
         model.load_state_dict(ckpt["base_model"], strict=True)
         optimizer.load_state_dict(ckpt["optimizer_state"])
         torch.set_rng_state(ckpt["torch_rng"])
         if device.type == "cuda" and ckpt.get("cuda_rng") is not None:
             torch.cuda.set_rng_state(ckpt["cuda_rng"], device)
-        step = int(ckpt["step"])
-        if ckpt["train_config"]["steps"] != cfg.steps:
-            log(f"warning: resuming a {ckpt['train_config']['steps']}-step run as {cfg.steps} steps: "
-                f"the schedules rescale from here on")
+        step, metrics, ema = int(ckpt["step"]), dict(ckpt.get("metrics") or {}), ckpt.get("recon_ema")
         log(f"resumed from {ckpt_path} at step {step}")
+        msg = steps_changed(int(ckpt["train_config"]["steps"]), cfg.steps, step)
+        if msg:
+            warn(msg)
     log(f"config {json.dumps(asdict(cfg))} model {json.dumps(model_cfg.to_dict())} "
         f"params {sum(p.numel() for p in model.parameters())} device {device}")
 
     model.train()
     last_ckpt = time.monotonic()
     bar = tqdm(total=cfg.steps, initial=step, disable=not progress, desc="tokenizer", dynamic_ncols=True)
-    metrics: dict = {}
-    ema = None
     t0 = time.monotonic()
     end = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
     while step < end:
@@ -226,17 +259,18 @@ def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -
             metrics = {"step": step, **{f"heldout_{k}": v for k, v in evaluate(model, heldout).items()}}
             log(f"val {json.dumps(metrics)}")
         if time.monotonic() - last_ckpt > cfg.ckpt_every_s or step == end:
-            save_checkpoint(ckpt_path, model, optimizer, cfg, step, metrics)
+            save_checkpoint(ckpt_path, model, optimizer, cfg, step, metrics, ema)
             last_ckpt = time.monotonic()
     bar.close()
     log(f"{'done' if step >= cfg.steps else 'paused'} at step {step}")
+    log.close()
     return ckpt_path
 
 
 def export_weights(ckpt_path: Path, dest: Path) -> None:
     """Strip optimizer and RNG state: the shipped file is the official layout plus our config."""
-    ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    ckpt = load_checkpoint(ckpt_path, "train tokenizer", CKPT_KEYS + ("epoch", "metrics"))
     keep = {k: ckpt[k] for k in ("base_model", "epoch", "metrics", "config", "train_config", "step")}
     keep.update(optimizer=None, best_metrics={})
     dest.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(keep, dest)
+    torch_save(keep, dest)

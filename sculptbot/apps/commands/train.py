@@ -1,5 +1,7 @@
 """`sculptbot train ...`: offline training jobs, one subcommand each (tokenizer, dynamics). Long jobs
-resume from `<out>/ckpt-last.pth`; run them under nice."""
+resume from `<out>/ckpt-last.pth`; run them under nice. One job per --out: a second training on an output
+another is writing is refused with one line naming the holder (sculptbot/runtime/output_lock.py), as is a
+checkpoint that does not read."""
 from __future__ import annotations
 
 import dataclasses
@@ -39,9 +41,9 @@ def cmd_tokenizer(args) -> int:
     cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig) if f.name != "overrides"},
                       overrides=json_object(args.model_json, "train tokenizer: --model-json"))
     device_or_exit(cfg.device, "sculptbot train tokenizer")
-    ckpt = train(cfg, progress=not args.no_progress, stop_at=args.stop_at)
+    ckpt = _one_line(lambda: train(cfg, progress=not args.no_progress, stop_at=args.stop_at), "train tokenizer")
     if args.export:
-        export_weights(ckpt, Path(args.export))
+        _one_line(lambda: export_weights(ckpt, Path(args.export)), "train tokenizer")
         print(f"exported {args.export}")
     return 0
 
@@ -77,11 +79,21 @@ def cmd_dynamics(args) -> int:
             raise SystemExit("train dynamics: --sweep trains several models: export the chosen one afterwards "
                              "(--export with its --out), and pause by interrupting (each run resumes)")
         from sculptbot.apps.commands.train_sweep import cmd_sweep
-        return cmd_sweep(cfg, args.sweep, args.ray)
+        return _one_line(lambda: cmd_sweep(cfg, args.sweep, args.ray), "train dynamics")
     if args.ray:
         raise SystemExit("train dynamics: --ray runs the runs of a --sweep")
-    ckpt = train(cfg, progress=not args.no_progress, stop_at=args.stop_at)
+    ckpt = _one_line(lambda: train(cfg, progress=not args.no_progress, stop_at=args.stop_at), "train dynamics")
     if args.export:
-        export(ckpt, Path(args.export))
+        _one_line(lambda: export(ckpt, Path(args.export)), "train dynamics")
         print(f"exported {args.export}")
     return 0
+
+
+def _one_line(job, command: str):
+    """job(); another job on the output, or a checkpoint that does not read, as the command's one-line refusal."""
+    from sculptbot.runtime.output_lock import OutputBusy
+    from services.model.checkpoints import CheckpointError
+    try:
+        return job()
+    except (OutputBusy, CheckpointError) as exc:
+        raise SystemExit(f"{command}: {exc}") from None

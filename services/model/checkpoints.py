@@ -1,0 +1,131 @@
+"""The files of the training jobs (`train tokenizer`, `train dynamics`): checkpoints and caches written
+atomically, read back with errors that name the file, and the resume checks both jobs share.
+
+Writing: a temp file of a name no other writer uses (pid and random suffix, created exclusively) in the
+destination's folder, flushed to disk (fsync) and then renamed over the destination (os.replace), so a
+reader sees the old file or the new one, never a part; a crash leaves at most a hidden `.NAME.*.tmp`.
+Reading: a file that torch cannot read (cut short, overwritten, not a checkpoint) is a CheckpointError
+saying which file and how to go on; a cache that does not read is only a warning (the caller rebuilds it).
+Each job holds sculptbot/runtime/output_lock.py's lock on its output while it runs.
+"""
+from __future__ import annotations
+
+import os
+import secrets
+import sys
+from pathlib import Path
+from typing import Callable, Iterable
+
+START_OVER = "move it away to start over, or give another --out"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be resumed from; the text names the file, what is wrong and what to do."""
+
+
+def atomic_write(path: str | Path, write: Callable[[str], None]) -> None:
+    """`write(tmp)` writes the file's content to the path it is given; that file becomes `path` atomically."""
+    path = Path(path)
+    while True:
+        tmp = path.parent / f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp"
+        try:
+            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))   # ours alone
+            break
+        except FileExistsError:
+            continue
+    try:
+        write(str(tmp))
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)          # the data is on disk before the name points at it
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    try:   # and the rename itself
+        fd = os.open(path.parent, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def torch_save(obj, path: str | Path) -> None:
+    import torch
+    atomic_write(path, lambda tmp: torch.save(obj, tmp))
+
+
+def _reason(exc: BaseException) -> str:
+    text = " ".join(str(exc).split()) or "no detail"
+    if len(text) > 160 and ". " in text:   # torch's miniz errors go on with advice that does not apply
+        text = text[:text.index(". ")]
+    return f"{type(exc).__name__}: {text[:200]}"
+
+
+def load_checkpoint(path: str | Path, job: str, required: Iterable[str]) -> dict:
+    """The checkpoint at `path` as a dict with the `required` keys, or a CheckpointError naming the file."""
+    import torch
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:   # torch's reasons range from "invalid literal for int()" to miniz's zip errors
+        raise CheckpointError(f"{path}: not a readable {job} checkpoint ({_reason(exc)}): it was cut short or "
+                              f"overwritten; {START_OVER}") from None
+    missing = [k for k in required if not isinstance(ck, dict) or k not in ck]
+    if missing:
+        raise CheckpointError(f"{path}: not a {job} checkpoint (no {', '.join(missing)}); {START_OVER}")
+    return ck
+
+
+def load_cache(path: str | Path, check: Callable[[object], str | None], warn: Callable[[str], None]):
+    """The cache at `path`, or None when there is none or it does not read / `check(obj)` names a fault
+    (warned: the caller rebuilds it)."""
+    import torch
+    if not Path(path).exists():
+        return None
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        warn(f"warning: cache {path} does not read ({_reason(exc)}): rebuilding it")
+        return None
+    fault = check(obj)
+    if fault:
+        warn(f"warning: cache {path} {fault}: rebuilding it")
+        return None
+    return obj
+
+
+def stderr_and_log(log: Callable[[str], None], progress: bool) -> Callable[[str], None]:
+    """A warning a person must see: on stderr, and in train.log (whose lines go to stdout without a bar)."""
+    def warn(msg: str) -> None:
+        log(msg)
+        print(msg, file=sys.stderr, flush=True)
+    return warn
+
+
+def refuse_changed(ckpt_path: str | Path, was: dict, now: dict, keys: Iterable[str],
+                   same: Callable[[str, object, object], bool] | None = None) -> None:
+    """SystemExit naming each run-defining setting whose value differs from the checkpoint's, both values."""
+    same = same or (lambda k, a, b: a == b)
+    changed = {k: (was[k], now[k]) for k in keys if k in was and k in now and not same(k, was[k], now[k])}
+    if changed:   # going on would train another model from this one's weights, or not fit them at all
+        raise SystemExit(f"{ckpt_path} was trained with " + ", ".join(
+            f"{k} {old!r} (now {new!r})" for k, (old, new) in changed.items()) +
+            "; give the same flags to resume it, or another --out")
+
+
+def steps_changed(was_steps: int, steps: int, step: int) -> str | None:
+    """The warning for a resume with another --steps (allowed: the schedules rescale), or None."""
+    if was_steps == steps:
+        return None
+    more = "extending" if steps > was_steps else "shortening"
+    return (f"warning: resuming a {was_steps}-step run at step {step} as {steps} steps ({more} it): the "
+            f"schedules rescale from here on (not quite the run a straight {steps}-step training gives)")
