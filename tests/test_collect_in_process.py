@@ -2,6 +2,8 @@
 read back as one dataset; odd trajectories start from already sculpted clay."""
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -17,7 +19,7 @@ def test_in_process_collection_shards_resumes_and_loads_as_one_dataset(tmp_path)
     args = ["collect", "random", "--in-process", "--trajectories", "2", "--grasps", "1", "--warmup", "1",
             "--shard-trajectories", "1", "--half", "--out", str(out), "--no-progress"]
     assert main(args) == 0
-    assert sorted(p.name for p in out.iterdir()) == ["shard-000.npz", "shard-001.npz"]
+    assert sorted(p.name for p in out.iterdir() if not p.name.endswith(".lock")) == ["shard-000.npz", "shard-001.npz"]
     with np.load(out / "shard-000.npz") as z:
         assert z["states"].dtype == np.float16 and z["states"].shape == (1, 2048, 3)
     data = ds.load(out)
@@ -29,6 +31,42 @@ def test_in_process_collection_shards_resumes_and_loads_as_one_dataset(tmp_path)
     before = (out / "shard-001.npz").stat().st_mtime_ns
     assert main(args) == 0                              # resumed: nothing left, nothing rewritten
     assert (out / "shard-001.npz").stat().st_mtime_ns == before
+
+
+def test_a_resume_is_refused_when_its_settings_differ_or_its_shards_are_busy(tmp_path, capsys):
+    """The run's settings are stored in each file and a resume with others is refused, naming each with both
+    values (how many trajectories and --first-trajectory only pick which trajectories, not what they are);
+    another --shard-trajectories would store trajectories twice; a shard another job writes is refused,
+    naming that job, while other shards of the folder stay free (two processes side by side)."""
+    from sculptbot.runtime.output_lock import OutputLock
+    out = tmp_path / "random"
+    base = ["collect", "random", "--in-process", "--grasps", "1", "--seed", "1", "--out", str(out), "--no-progress"]
+    assert main(base + ["--trajectories", "2", "--shard-trajectories", "1"]) == 0
+    before = [(out / n).read_bytes() for n in ("shard-000.npz", "shard-001.npz")]
+    capsys.readouterr()
+    line = refused(capsys, "shard-000.npz was collected with other settings: ",
+                   base + ["--trajectories", "3", "--shard-trajectories", "1", "--seed", "99", "--sampler", "rim",
+                           "--half", "--warmup", "3", "--fidelity", "default"])
+    for said in ("--fidelity fast in the file, default now", "--half off in the file, on now",
+                 "--sampler uniform in the file, rim now", "--seed 1 in the file, 99 now",
+                 "--warmup 0 in the file, 3 now"):
+        assert said in line, line
+    refused(capsys, "shard-000.npz was collected with other settings: --shard-trajectories 1 in the file, 2 now",
+            base + ["--trajectories", "6", "--shard-trajectories", "2"])
+    refused(capsys, "--shard-trajectories 1 in the file, 3 now",        # shards outside the span count too
+            base + ["--first-trajectory", "3", "--trajectories", "6", "--shard-trajectories", "3"])
+    assert [(out / n).read_bytes() for n in ("shard-000.npz", "shard-001.npz")] == before
+    assert sorted(p.name for p in out.glob("*.npz")) == ["shard-000.npz", "shard-001.npz"]
+    for more in (["--trajectories", "1"], ["--first-trajectory", "1", "--trajectories", "2"]):
+        assert main(base + more + ["--shard-trajectories", "1"]) == 0   # nothing left to collect: accepted
+    with OutputLock(str(out / "shard-000.npz"), "collect random"):
+        refused(capsys, r"collect random: .*shard-000.npz is being written by collect random \(pid \d+\)",
+                base + ["--trajectories", "2", "--shard-trajectories", "1"])
+        assert main(base + ["--first-trajectory", "1", "--trajectories", "2", "--shard-trajectories", "1"]) == 0
+    single = tmp_path / "one.npz"
+    with OutputLock(str(single), "collect random"):
+        refused(capsys, "one.npz is being written by", ["collect", "random", "--in-process", "--out", str(single)])
+    assert not single.exists()
 
 
 def test_rim_sampler_records_grasps_on_the_observed_outline(tmp_path):
@@ -96,3 +134,60 @@ def test_on_policy_data_from_the_learned_planner_aggregates_with_another_dataset
     with pytest.raises(ValueError, match="appear in more than one dataset"):
         ds.load(f"{onpolicy},{onpolicy}")
     refused(capsys, "--weights", ["collect", "demo", "--planner", "cem", "--out", str(tmp_path / "x.npz")])
+
+
+DEMO = ["collect", "demo", "--max-grasps", "1", "--samples", "2", "--fidelity", "fast", "--no-progress"]
+
+
+def _demo_file(path, argv: list[str], targets: dict[int, str]) -> None:
+    """A demonstration file as `collect demo ARGV` would have written it (its settings), holding one
+    transition per trajectory toward targets[trajectory]; made by hand, so no planner runs."""
+    from sculptbot.apps.cli import build_parser
+    from sculptbot.apps.commands.collect_demo import DEMO_FIELDS, demo_settings
+    from sculptbot.apps.dataset_file import DatasetFile
+    f = DatasetFile(str(path), None, DEMO_FIELDS, settings=demo_settings(build_parser("collect").parse_args(argv),
+                                                                         None))
+    cloud = np.zeros((2048, 3), np.float32)
+    for t, target in targets.items():
+        f.add([{"states": cloud, "next_states": cloud, "actions": np.zeros(5), "requested": np.zeros(5),
+                "trajectory": np.int32(t), "step": np.int32(0), "gt_states": cloud, "gt_next": cloud,
+                "target": target}],
+              {"trajectory": t, "target": target, "grasps": 1, "initial_cd": 0.0, "final_cd": 0.0,
+               "stop": "max_grasps", "seconds": 0.0})
+
+
+def test_a_demo_resume_is_refused_when_its_settings_or_targets_differ(tmp_path, capsys):
+    """collect demo stores its settings (planner, options, weights, stop, seed, fidelity, samples,
+    max-grasps, jitter, first-trajectory) and refuses a resume with others, naming each; a trajectory whose
+    target these --shapes would change is refused before anything is counted or run. A file made before
+    collections recorded their settings (data/demo.npz) is refused too, and is left as it was."""
+    out = tmp_path / "demo.npz"
+    made = DEMO + ["--shapes", "X", "line", "--per-shape", "1", "--first-trajectory", "101", "--out", str(out)]
+    _demo_file(out, made, {101: "X", 102: "line"})
+    assert main(made) == 0 and "2 of 2 trajectories already" in capsys.readouterr().out   # the same: resumed
+    line = refused(capsys, "demo.npz was collected with other settings: ",
+                   made + ["--seed", "3", "--stop", "--samples", "4", "--max-grasps", "2", "--fidelity", "default",
+                           "--first-trajectory", "0"])
+    for said in ("--first-trajectory 101 in the file, 0 now", "--fidelity fast in the file, default now",
+                 "--max-grasps 1 in the file, 2 now", "--samples 2 in the file, 4 now", "--seed 0 in the file, 3 now",
+                 "--stop off in the file, on now"):
+        assert said in line, line
+    refused(capsys, "--planner oracle in the file, random now; --planner-options none in the file, "
+                    r'\{"samples": 200\} now; --samples 2 in the file, none now; --weights none in the file, '
+                    "services/model/weights/dynamics_approx.pt now",
+            made + ["--planner", "random", "--planner-options", '{"samples": 200}',
+                    "--weights", "services/model/weights/dynamics_approx.pt"])
+    capsys.readouterr()
+    assert main(made[:made.index("--shapes")] + ["--shapes", "X", "T", "--per-shape", "1", "--first-trajectory",
+                                                 "101", "--out", str(out)]) == 2
+    said = capsys.readouterr()
+    assert said.err.strip() == (f"sculptbot collect demo: {out} has trajectory 102 toward 'line', but these "
+                                "--shapes would aim it at 'T': use the same --shapes or another --out"), said.err
+    assert "already" not in said.out
+    before = os.stat("data/demo.npz").st_mtime_ns
+    refused(capsys, "data/demo.npz was written before collections recorded their settings",
+            ["collect", "demo", "--per-shape", "3", "--max-grasps", "6", "--out", "data/demo.npz"])
+    assert os.stat("data/demo.npz").st_mtime_ns == before
+    from sculptbot.runtime.output_lock import OutputLock
+    with OutputLock(str(out), "collect demo"):
+        refused(capsys, r"collect demo: .*demo.npz is being written by collect demo \(pid \d+\)", made)

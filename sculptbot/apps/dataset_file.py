@@ -1,15 +1,112 @@
 """A dataset file that grows one whole trajectory at a time (the collection's format, read by
-services/model/dataset.py): what `sculptbot collect random` and `collect demo` write."""
+services/model/dataset.py): what `sculptbot collect random` and `collect demo` write.
+
+Besides the transitions, the file keeps the settings that made them (`collection_settings`, a JSON text:
+seed, sampler, fidelity, ...; not the number of trajectories, which a resume extends), and a resume with
+other settings is refused naming each one that differs, so one file never mixes two collections. A file
+written before collections recorded their settings is not resumed either (its trajectories' settings cannot
+be checked); it still loads for training. Each rewrite goes to a hidden `.NAME.<random>.part` beside the file
+(never a name a dataset folder's reader takes for a shard) and replaces the file when complete."""
 from __future__ import annotations
 
+import json
 import os
-import tempfile
 import threading
+import uuid
 import zipfile
 
 import numpy as np
 
 FIELDS = ("states", "next_states", "actions", "requested", "trajectory", "step", "gt_states", "gt_next")
+SETTINGS_KEY = "collection_settings"   # the run-defining settings, a 0-d JSON string array
+TEMP_SUFFIX = ".part"
+
+
+def temp_path(path: str) -> str:
+    """A fresh hidden name beside `path` for a rewrite in progress: `.NAME.<random>.part`."""
+    folder, name = os.path.split(os.path.abspath(path))
+    return os.path.join(folder, f".{name}.{uuid.uuid4().hex[:12]}{TEMP_SUFFIX}")
+
+
+def check_writable(path: str, folder: bool = False) -> None:
+    """Make the folder `path` goes in (or, with folder=True, `path` itself) and write a scratch file there,
+    before any work: a ValueError naming the folder if it cannot be written."""
+    where = os.path.abspath(path) if folder else os.path.dirname(os.path.abspath(path))
+    if os.path.exists(where) and not os.path.isdir(where):
+        raise ValueError(f"{where} exists and is not a folder; give another --out")
+    try:
+        os.makedirs(where, exist_ok=True)
+        probe = temp_path(os.path.join(where, "probe"))
+        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+        os.remove(probe)
+    except OSError as exc:
+        raise ValueError(f"cannot write the dataset into {where} ({exc.strerror or exc}); give a writable --out") \
+            from None
+
+
+def _normal(settings: dict) -> dict:
+    return json.loads(json.dumps(settings, sort_keys=True))
+
+
+def _shown(value) -> str:
+    if isinstance(value, bool):
+        return "on" if value else "off"
+    if value is None:
+        return "none"
+    return json.dumps(value, sort_keys=True) if isinstance(value, (dict, list)) else str(value)
+
+
+def settings_differ(path: str, stored: dict, wanted: dict) -> str | None:
+    """None if the run's settings are the file's, else a message naming each differing one with both values."""
+    stored, wanted = _normal(stored), _normal(wanted)
+    missing = object()
+    diffs = [f"--{k.replace('_', '-')} {_shown(stored.get(k))} in the file, {_shown(wanted.get(k))} now"
+             for k in sorted(set(stored) | set(wanted)) if stored.get(k, missing) != wanted.get(k, missing)]
+    if not diffs:
+        return None
+    return (f"{path} was collected with other settings: {'; '.join(diffs)}. Give the file's settings to extend "
+            "it, or another --out")
+
+
+def check_existing(path: str, grasps: int | None, fields: tuple[str, ...] = FIELDS,
+                   settings: dict | None = None) -> dict | None:
+    """The stored settings of the dataset file at `path`, or a ValueError saying why it is not this
+    collection's to extend: another kind of file or dataset, trajectories of another length, or (with
+    `settings`, the run's) other settings, or none recorded. Reads only the small arrays."""
+    if not zipfile.is_zipfile(path):   # numpy would say "pickled data" of any other file
+        raise ValueError(f"{path} exists and is not a dataset file (not an .npz archive); give another --out")
+    with np.load(path, allow_pickle=False) as z:
+        lacking = [k for k in fields if k not in z.files]
+        if z.files and lacking:
+            raise ValueError(f"{path} holds another kind of dataset (it lacks {', '.join(lacking)}); give "
+                             "another --out")
+        trajectory = z["trajectory"] if "trajectory" in z.files else np.zeros(0, np.int64)
+        demos = "finished_trajectory" in z.files
+        has_any = len(trajectory) > 0 or (demos and len(z["finished_trajectory"]) > 0)
+        try:
+            stored = json.loads(str(z[SETTINGS_KEY])) if SETTINGS_KEY in z.files else None
+        except ValueError:
+            raise ValueError(f"{path}: its {SETTINGS_KEY} is not JSON; give another --out") from None
+    if grasps is not None and demos:
+        raise ValueError(f"{path} holds demonstrations (trajectories that end where their planner stops), not "
+                         "fixed-length ones; give another --out")
+    if grasps is not None and len(trajectory):
+        counts = set(np.unique(np.asarray(trajectory), return_counts=True)[1].tolist())
+        if counts != {grasps}:
+            raise ValueError(f"{path} holds trajectories of {sorted(counts)} grasps, not {grasps}: give "
+                             "the same --grasps to extend it, or another --out")
+    if grasps is None and len(trajectory) and not demos:
+        raise ValueError(f"{path} holds fixed-length (random) trajectories, not demonstrations; give another --out")
+    if settings is not None and has_any:
+        if stored is None:
+            raise ValueError(f"{path} was written before collections recorded their settings, so this run's "
+                             "cannot be checked against its trajectories'; collect into another --out, with "
+                             "--first-trajectory past its last trajectory so the ids stay unique, and train on "
+                             "both comma-joined (--data OLD,NEW; the old file still loads)")
+        differ = settings_differ(path, stored, settings)
+        if differ:
+            raise ValueError(differ)
+    return stored
 
 
 class DatasetFile:
@@ -18,10 +115,14 @@ class DatasetFile:
 
     Fixed-length trajectories (random data): a trajectory is done when it has `grasps` transitions.
     Variable-length ones (demonstrations, which stop when the planner does; `grasps=None`): add() is given a
-    summary per trajectory, kept as `finished_<key>` arrays, and done() reads those."""
+    summary per trajectory, kept as `finished_<key>` arrays, and done() reads those.
+    `settings` (JSON-able): the run's settings, stored in the file; an existing file made with others is
+    refused (check_existing). Without them the file's own are kept."""
 
-    def __init__(self, path: str, grasps: int | None, fields: tuple[str, ...] = FIELDS):
+    def __init__(self, path: str, grasps: int | None, fields: tuple[str, ...] = FIELDS,
+                 settings: dict | None = None):
         self.path, self.grasps, self.fields = path, grasps, fields
+        self.settings = None if settings is None else _normal(settings)
         self.lock = threading.Lock()
         self.data = {k: [] for k in fields}
         self.finished: dict[str, list] = {}
@@ -29,30 +130,27 @@ class DatasetFile:
             self._read_existing()
 
     def _read_existing(self) -> None:
-        """Go on with the file at self.path, or a ValueError saying why it is not this collection's to extend
-        (another kind of file, another kind of dataset, or trajectories of another length)."""
-        path = self.path
-        if not zipfile.is_zipfile(path):   # numpy would say "pickled data" of any other file
-            raise ValueError(f"{path} exists and is not a dataset file (not an .npz archive); give another --out")
-        with np.load(path, allow_pickle=False) as z:
-            lacking = [k for k in self.fields if k not in z.files]
-            if z.files and lacking:
-                raise ValueError(f"{path} holds another kind of dataset (it lacks {', '.join(lacking)}); give "
-                                 "another --out")
+        """Go on with the file at self.path, or a ValueError saying why it is not this collection's to extend."""
+        stored = check_existing(self.path, self.grasps, self.fields, self.settings)
+        if self.settings is None:
+            self.settings = stored
+        with np.load(self.path, allow_pickle=False) as z:
             for k in self.fields:
                 if k in z.files:
                     self.data[k] = list(z[k])
             self.finished = {k[9:]: list(z[k]) for k in z.files if k.startswith("finished_")}
-        if self.grasps is not None and "trajectory" in self.finished:
-            raise ValueError(f"{path} holds demonstrations (trajectories that end where their planner stops), not "
-                             "fixed-length ones; give another --out")
-        if self.grasps is not None and self.data["trajectory"]:
-            counts = set(np.unique(np.asarray(self.data["trajectory"]), return_counts=True)[1].tolist())
-            if counts != {self.grasps}:
-                raise ValueError(f"{path} holds trajectories of {sorted(counts)} grasps, not {self.grasps}: give "
-                                 "the same --grasps to extend it, or another --out")
-        if self.grasps is None and self.data["trajectory"] and "trajectory" not in self.finished:
-            raise ValueError(f"{path} holds fixed-length (random) trajectories, not demonstrations; give another --out")
+
+    def remove_leftovers(self) -> None:
+        """Delete the temporary files of rewrites that were killed (`.NAME.*.part`); call it holding the
+        output's lock only."""
+        folder, name = os.path.split(os.path.abspath(self.path))
+        if os.path.isdir(folder):
+            for entry in os.listdir(folder):
+                if entry.startswith(f".{name}.") and entry.endswith(TEMP_SUFFIX):
+                    try:
+                        os.remove(os.path.join(folder, entry))
+                    except FileNotFoundError:
+                        pass
 
     def done(self) -> set[int]:
         with self.lock:
@@ -77,8 +175,25 @@ class DatasetFile:
                 order = np.argsort(finished["trajectory"], kind="stable")
                 finished = {k: v[order] for k, v in finished.items()}
             arrays.update({f"finished_{k}": v for k, v in finished.items()})
-            os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(self.path)), suffix=".npz")
-            os.close(fd)
-            np.savez_compressed(tmp, **arrays)
+            if self.settings is not None:
+                arrays[SETTINGS_KEY] = np.asarray(json.dumps(self.settings, sort_keys=True))
+            self._write(arrays)
+
+    def _write(self, arrays: dict[str, np.ndarray]) -> None:
+        """The whole file, atomically: written to a hidden temporary name (not *.npz), created with the
+        umask's mode (not mkstemp's 0600), synced, then renamed over the file."""
+        os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
+        tmp = temp_path(self.path)
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                np.savez_compressed(fh, **arrays)
+                fh.flush()
+                os.fsync(fh.fileno())
             os.replace(tmp, self.path)
+        except BaseException:
+            try:
+                os.remove(tmp)
+            except FileNotFoundError:
+                pass
+            raise

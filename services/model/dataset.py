@@ -52,10 +52,24 @@ class GraspData:
 
 def load(path: str | Path) -> GraspData:
     """Read a dataset file, or a folder of shard files (`collect random --shard-trajectories`: their
-    transitions concatenated in file-name order); arrays are checked for the contract's shapes and
+    transitions concatenated in file-name order; hidden files, such as a collection's temporary
+    `.NAME.npz.<random>.part` rewrites, are not shards); arrays are checked for the contract's shapes and
     truncated to the shortest complete prefix (a collection appending while we read may have written some
     arrays further). Several datasets, comma-separated ("data/random_2k,data/onpolicy.npz"): their
-    transitions concatenated in that order (trajectory ids must not repeat across them)."""
+    transitions concatenated in that order. Trajectory ids must not repeat across the datasets, nor across
+    a folder's shards (a trajectory collected twice)."""
+    def repeated(parts: list[GraspData], names: list[str]) -> list[tuple[int, str, str]]:
+        """(trajectory id, first part's name, later part's name) for each id found in two of the parts."""
+        first: dict[int, str] = {}
+        repeats = []
+        for part, name in zip(parts, names):
+            for t in np.unique(part.trajectory).tolist():
+                if t in first:
+                    repeats.append((t, first[t], name))
+                else:
+                    first[t] = name
+        return repeats
+
     if isinstance(path, str) and "," in path:
         names = [p for p in path.split(",") if p.strip()]
         if not names:
@@ -63,18 +77,25 @@ def load(path: str | Path) -> GraspData:
         parts = [load(p) for p in names]
         cat = lambda k: None if any(getattr(p, k) is None for p in parts) else np.concatenate(  # noqa: E731
             [getattr(p, k) for p in parts])
-        ids = [set(np.unique(p.trajectory)) for p in parts]
-        shared = set.intersection(*ids) if len(ids) > 1 else set()
-        if shared:
-            raise ValueError(f"{path}: trajectory ids {sorted(shared)[:5]} appear in more than one dataset (collect "
-                             "the second with --first-trajectory above the first's)")
+        repeats = repeated(parts, names)
+        if repeats:
+            ids = sorted({t for t, _, _ in repeats})
+            raise ValueError(f"{path}: trajectory ids {ids[:5]} appear in more than one dataset (trajectory "
+                             f"{repeats[0][0]} in {repeats[0][1]} and {repeats[0][2]}; collect the second with "
+                             "--first-trajectory above the first's)")
         return GraspData(*(cat(k) for k in ("states", "next_states", "actions", "trajectory", "step",
                                             "gt_states", "gt_next")), source=str(path))
     if os.path.isdir(path):
-        shards = sorted(Path(path).glob("*.npz"))
+        shards = [p for p in sorted(Path(path).glob("*.npz")) if not p.name.startswith(".")]
         if not shards:
             raise ValueError(f"{path}: a folder with no .npz dataset files")
         parts = [load(p) for p in shards]
+        repeats = repeated(parts, [p.name for p in shards])
+        if repeats:
+            said = "; ".join(f"trajectory {t} in {a} and {b}" for t, a, b in repeats[:3])
+            more = f" (and {len(repeats) - 3} more)" if len(repeats) > 3 else ""
+            raise ValueError(f"{path}: shards repeat trajectories: {said}{more}. A trajectory was collected "
+                             "twice (a resume with another --shard-trajectories?): keep one copy of each")
         cat = lambda k: None if any(getattr(p, k) is None for p in parts) else np.concatenate(  # noqa: E731
             [getattr(p, k) for p in parts])
         return GraspData(*(cat(k) for k in ("states", "next_states", "actions", "trajectory", "step",

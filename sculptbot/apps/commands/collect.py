@@ -28,6 +28,7 @@ import sys
 import tempfile
 import threading
 import time
+from contextlib import ExitStack
 
 import numpy as np
 import yaml
@@ -42,7 +43,8 @@ from sculptbot.interfaces.action import ACTION_HIGH, ACTION_LOW  # noqa: E402  (
 # The world's commands are traced; its renders and ground-truth replies are not (images, every particle).
 RECORDED_TOPICS = ["fusion/**", "world/**", "arm/state", "_trace/arm/**", "_trace/world/reset", "_trace/world/squeeze",
                    "_trace/world/snapshot/**", "_trace/world/calibration_object/**", "_info/**", "_heartbeat/**"]
-from sculptbot.apps.dataset_file import FIELDS, DatasetFile  # noqa: E402,F401
+from sculptbot.apps.dataset_file import FIELDS, DatasetFile, check_existing, check_writable  # noqa: E402,F401
+from sculptbot.runtime.output_lock import OutputBusy, OutputLock  # noqa: E402
 
 
 def register(sub) -> None:
@@ -200,6 +202,26 @@ def random_job(cell, job: dict) -> dict:
     return {"transitions": trs}
 
 
+def run_settings(args, in_process: bool) -> dict:
+    """What makes a random collection's trajectories what they are, stored in its files: a resume with
+    others is refused (sculptbot/apps/dataset_file.py). Not the number of trajectories nor
+    --first-trajectory (trajectory t is the same whichever run collects it), nor --workers / --ray / --cells."""
+    return {"in_process": in_process, "grasps": args.grasps, "seed": args.seed, "sampler": args.sampler,
+            "warmup": args.warmup, "half": args.half, "shard_trajectories": args.shard_trajectories,
+            "fidelity": args.fidelity if in_process else "the cell's own"}
+
+
+def _busy(exc: OutputBusy) -> SystemExit:
+    return SystemExit(f"collect random: {exc}")
+
+
+def _folder_datasets(folder: str) -> list[str]:
+    """The dataset files services/model/dataset.py reads from a folder (not hidden temporary or lock files)."""
+    if not os.path.isdir(folder):
+        return []
+    return sorted(os.path.join(folder, n) for n in os.listdir(folder) if n.endswith(".npz") and not n.startswith("."))
+
+
 def _in_process(args) -> int:
     from tqdm import tqdm
 
@@ -207,41 +229,55 @@ def _in_process(args) -> int:
     if not (0 if args.ray else 1) <= args.workers <= 64 or args.warmup < 0 or args.shard_trajectories < 0:
         raise SystemExit("collect: --workers must be in 1..64, --warmup and --shard-trajectories >= 0")
     shard = args.shard_trajectories
+    if args.first_trajectory and shard and args.first_trajectory % shard:
+        raise SystemExit(f"collect: --first-trajectory must start a shard (a multiple of {shard})")
+    settings = run_settings(args, True)
 
     def file_of(t: int) -> str:
         return os.path.join(args.out, f"shard-{t // shard:03d}.npz") if shard else args.out
-    files: dict[str, DatasetFile] = {}
-
-    def dataset(t: int) -> DatasetFile:
-        path = file_of(t)
-        if path not in files:
-            files[path] = DatasetFile(path, args.grasps)
-        return files[path]
     span = range(args.first_trajectory, args.trajectories)
-    if args.first_trajectory and shard and args.first_trajectory % shard:
-        raise SystemExit(f"collect: --first-trajectory must start a shard (a multiple of {shard})")
-    todo = [t for t in span if t not in dataset(t).done()]
-    print(f"collect: {len(span) - len(todo)} of {len(span)} trajectories already in {args.out}", flush=True)
-    jobs = [{"trajectory": t, "grasps": args.grasps, "seed": args.seed, "half": args.half,
-             "warmup": args.warmup if t % 2 else 0, "sampler": args.sampler} for t in todo]
-    failures = 0
-    with tqdm(total=len(jobs), desc="trajectories", disable=args.no_progress) as bar:
-        for job, result in run_jobs(jobs, "sculptbot.apps.commands.collect:random_job", args.workers,
-                                    {"fidelity": args.fidelity, "weights": {}}, ray=args.ray):
-            if "error" in result:
-                failures += 1
-                print(f"collect: trajectory {job['trajectory']} failed: {result['error']}", file=sys.stderr, flush=True)
-            else:
-                dataset(job["trajectory"]).add(result["transitions"])
-            bar.update(1)
-    done = sum(len(f.done()) for f in files.values())
+    mine = list(dict.fromkeys(file_of(t) for t in (range(span.start, span.stop, shard) if shard else span[:1])))
+    # Every dataset file of a sharded folder is one dataset: its shards outside this run's span (another
+    # process's, an earlier run's) must have been made with these settings too, --shard-trajectories included.
+    checked = mine + [p for p in _folder_datasets(args.out) if p not in mine] if shard else mine
+    for path in checked:   # before anything is written: a wrong --out is refused as it is
+        if os.path.exists(path):
+            check_existing(path, args.grasps, FIELDS, settings)
+    check_writable(args.out, folder=bool(shard))
+    with ExitStack() as held:
+        try:   # one job per file: another process may collect other shards of the folder meanwhile
+            for path in mine:
+                held.enter_context(OutputLock(path, "collect random"))
+        except OutputBusy as exc:
+            raise _busy(exc) from None
+        for path in checked:   # again, now that nobody else writes them
+            if path not in mine and os.path.exists(path):
+                check_existing(path, args.grasps, FIELDS, settings)
+        files = {path: DatasetFile(path, args.grasps, settings=settings) for path in mine}
+        for f in files.values():
+            f.remove_leftovers()
+        todo = [t for t in span if t not in files[file_of(t)].done()]
+        print(f"collect: {len(span) - len(todo)} of {len(span)} trajectories already in {args.out}", flush=True)
+        jobs = [{"trajectory": t, "grasps": args.grasps, "seed": args.seed, "half": args.half,
+                 "warmup": args.warmup if t % 2 else 0, "sampler": args.sampler} for t in todo]
+        failures = 0
+        with tqdm(total=len(jobs), desc="trajectories", disable=args.no_progress) as bar:
+            for job, result in run_jobs(jobs, "sculptbot.apps.commands.collect:random_job", args.workers,
+                                        {"fidelity": args.fidelity, "weights": {}}, ray=args.ray):
+                if "error" in result:
+                    failures += 1
+                    print(f"collect: trajectory {job['trajectory']} failed: {result['error']}", file=sys.stderr,
+                          flush=True)
+                else:
+                    files[file_of(job["trajectory"])].add(result["transitions"])
+                bar.update(1)
+    done = sum(len(f.done() & set(span)) for f in files.values())
     print(f"collect: {done} of {len(span)} trajectories ({done * args.grasps} transitions) in {args.out}",
           flush=True)
     return 1 if failures else 0
 
 
 def cmd_collect_random(args) -> int:
-    from tqdm import tqdm
     if args.first_trajectory >= args.trajectories:
         raise SystemExit(f"collect random: --first-trajectory {args.first_trajectory} is not below --trajectories "
                          f"{args.trajectories}: nothing to collect")
@@ -258,8 +294,24 @@ def cmd_collect_random(args) -> int:
                          f"{'takes' if len(only_in_process) == 1 else 'take'} effect only with --in-process (a cell "
                          f"over the bus is set by its launch file)")
 
+    settings = run_settings(args, False)
+    if os.path.exists(args.out):   # a wrong --out is refused before anything is written
+        check_existing(args.out, args.grasps, FIELDS, settings)
+    check_writable(args.out)
+    with ExitStack() as held:
+        try:
+            held.enter_context(OutputLock(args.out, "collect random"))
+        except OutputBusy as exc:
+            raise _busy(exc) from None
+        return _over_the_bus(args, settings)
+
+
+def _over_the_bus(args, settings: dict) -> int:
+    from tqdm import tqdm
+
     from sculptbot.apps.cell import Cell
-    dataset = DatasetFile(args.out, args.grasps)
+    dataset = DatasetFile(args.out, args.grasps, settings=settings)
+    dataset.remove_leftovers()
     todo = [t for t in range(args.trajectories) if t not in dataset.done()]
     print(f"collect: {args.trajectories - len(todo)} of {args.trajectories} trajectories already in {args.out}",
           flush=True)
@@ -318,7 +370,7 @@ def cmd_collect_random(args) -> int:
         bar.close()
         for p in procs:
             stop_process(p, timeout=60)
-    done = dataset.done()
+    done = dataset.done() & set(range(args.trajectories))
     print(f"collect: {len(done)} of {args.trajectories} trajectories ({len(done) * args.grasps} transitions) "
           f"in {args.out}", flush=True)
     for e in errors:

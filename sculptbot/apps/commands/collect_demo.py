@@ -32,14 +32,16 @@ from __future__ import annotations
 import os
 import sys
 import time
+from contextlib import ExitStack
 
 import numpy as np
 
 from sculptbot.apps import REPO_ROOT as ROOT
-from sculptbot.apps.dataset_file import FIELDS, DatasetFile
+from sculptbot.apps.dataset_file import FIELDS, DatasetFile, check_existing, check_writable
 from sculptbot.apps.arg_types import grasp_budget, int_in, json_object
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
 from sculptbot.interfaces.planner import MAX_SEED
+from sculptbot.runtime.output_lock import OutputBusy, OutputLock
 from services.world.clay import FIDELITIES
 
 SHAPES = ("cone", "cylinder", "line", "pyramid", "T", "X")
@@ -170,7 +172,6 @@ def _check_planner_and_shapes(planner: str, options: dict | None, shapes: list[s
 
 
 def cmd_collect_demo(args) -> int:
-    from sculptbot.apps.cell_pool import run_jobs
     options = json_object(args.planner_options, "collect demo: --planner-options") if args.planner_options else None
     if args.workers == 0 and not args.ray:
         raise SystemExit("collect demo: --workers 0 (one per cluster CPU) needs --ray; give 1 or more")
@@ -194,7 +195,44 @@ def cmd_collect_demo(args) -> int:
     if total > SEED_STRIDE:   # trajectory seeds would repeat across --seed values, and pass MAX_SEED
         raise SystemExit(f"collect demo: --per-shape x shapes is {total} trajectories, more than one collection's "
                          f"{SEED_STRIDE}")
-    dataset = DatasetFile(args.out, None, DEMO_FIELDS)
+    settings = demo_settings(args, options)
+    if os.path.exists(args.out):   # a wrong --out is refused before anything is written
+        check_existing(args.out, None, DEMO_FIELDS, settings)
+    check_writable(args.out)
+    with ExitStack() as held:
+        try:
+            held.enter_context(OutputLock(args.out, "collect demo"))
+        except OutputBusy as exc:
+            raise SystemExit(f"collect demo: {exc}") from None
+        return _collect(args, options, total, DatasetFile(args.out, None, DEMO_FIELDS, settings=settings))
+
+
+def demo_settings(args, options: dict | None) -> dict:
+    """What makes a demonstration collection's trajectories what they are, stored in its file: a resume with
+    others is refused (sculptbot/apps/dataset_file.py). --per-shape only extends; --shapes is checked per
+    trajectory (_check_targets). --first-trajectory is one: trajectory t's seed and target follow from
+    t - first, so another --first-trajectory would collect the file's trajectories again under new ids."""
+    oracle = args.planner == "oracle" and options is None
+    return {"planner": args.planner, "planner_options": options, "weights": args.weights, "stop": args.stop,
+            "seed": args.seed, "fidelity": args.fidelity, "max_grasps": args.max_grasps,
+            "samples": args.samples if oracle else None,   # what the oracle's candidates are; others' options say
+            "jitter": args.jitter if args.planner == "sequence" else None, "first_trajectory": args.first_trajectory}
+
+
+def _check_targets(args, dataset: DatasetFile, total: int) -> None:
+    """Each trajectory the file holds aims where these --shapes would aim it."""
+    first, shapes = args.first_trajectory, args.shapes
+    for t, shape in zip(dataset.finished.get("trajectory", []), dataset.finished.get("target", [])):
+        t, shape, rel = int(t), str(shape), int(t) - first
+        if 0 <= rel < total and shapes[rel % len(shapes)] != shape:
+            raise SystemExit(f"collect demo: {args.out} has trajectory {t} toward {shape!r}, but these --shapes "
+                             f"would aim it at {shapes[rel % len(shapes)]!r}: use the same --shapes or another --out")
+
+
+def _collect(args, options: dict | None, total: int, dataset: DatasetFile) -> int:
+    from sculptbot.apps.cell_pool import run_jobs
+    dataset.remove_leftovers()
+    _check_targets(args, dataset, total)
     first = args.first_trajectory
     done = {int(t) - first for t in dataset.done()}
     jobs = [{"trajectory": first + t, "target": args.shapes[t % len(args.shapes)], "seed": args.seed * SEED_STRIDE + t,
@@ -202,11 +240,6 @@ def cmd_collect_demo(args) -> int:
              "options": options, "jitter": 0.0 if t < len(args.shapes) else args.jitter}
             for t in range(total) if t not in done]
     print(f"collect demo: {total - len(jobs)} of {total} trajectories already in {args.out}", flush=True)
-    for t, shape in zip(dataset.finished.get("trajectory", []), dataset.finished.get("target", [])):
-        if 0 <= int(t) - first < total and args.shapes[(int(t) - first) % len(args.shapes)] != shape:
-            raise SystemExit(f"collect demo: {args.out} has trajectory {t} toward {shape!r}, but these --shapes "
-                             f"would aim it at {args.shapes[int(t) % len(args.shapes)]!r}: use the same --shapes "
-                             "or another --out")
     failures = 0
     t0 = time.monotonic()
     progress = bar(len(jobs), "collect demo", wanted(args), unit="trajectory")
@@ -228,5 +261,6 @@ def cmd_collect_demo(args) -> int:
                        f"{result['seconds']:.0f} s; {time.monotonic() - t0:.0f} s so far)")
     progress.close()
     n = len(dataset.data["trajectory"])
-    print(f"collect demo: {len(dataset.done())} of {total} trajectories, {n} transitions in {args.out}", flush=True)
+    done = dataset.done() & set(range(first, first + total))
+    print(f"collect demo: {len(done)} of {total} trajectories, {n} transitions in {args.out}", flush=True)
     return 1 if failures else 0
