@@ -71,11 +71,24 @@ class ArmBackend(ABC):
         """Open the connection (raises RobotError when the robot is absent)."""
 
     @abstractmethod
-    def close(self) -> None: ...
+    def close(self) -> None:
+        """Let go of the connection (a backend must not block here: it may be called on a dead one)."""
+
+    def stuck_calls(self) -> list[str]:
+        """Calls into the robot's SDK abandoned past their deadline that have still not returned (what each
+        was): native state this process cannot free, which may keep it from connecting again."""
+        return []
 
     @abstractmethod
     def move_cartesian(self, position, yaw_deg: float, progress: Progress | None = None) -> None:
         """Move the fingertip centre to `position` with the hand down at `yaw_deg`; return once settled."""
+
+    def move_vertical(self, z: float, progress: Progress | None = None) -> None:
+        """Straight up or down to height `z`, x, y and the hand's orientation kept. A backend that can command
+        the measured orientation itself should: near yaw 0 the two flange yaws of one grasp swap
+        (yaw_to_quat_xyzw), so a yaw measured a hair below 0 commands the flange half a turn round."""
+        pos, quat = self.tcp_pose()
+        self.move_cartesian([pos[0], pos[1], z], quat_to_yaw_deg(quat), progress)
 
     @abstractmethod
     def gripper_move(self, width: float, progress: Progress | None = None) -> None:

@@ -8,10 +8,16 @@ grasp its previous instance was running when it died, and in which phase. That p
 was squeezed: not before the fingers closed, yes once they opened again, unknown while they closed.
 A kept entry this arm could not have written (a field missing, of the wrong type or shape, not finite) is
 dropped at restore, with a warning: a repeat of that id then runs as a new grasp.
+
+With the arm's `ledger_file` set, the ledger is also kept on disk (`LedgerFile`), so it survives a restart
+with no custodian, or a custodian slower than the restore timeout.
 """
 from __future__ import annotations
 
+import json
+import os
 from collections import OrderedDict
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -19,7 +25,7 @@ import numpy as np
 from sculptbot.interfaces import GraspLog, GraspResult
 
 KEEP = 256  # the most recent grasp ids remembered
-BEFORE_SQUEEZE = {"", "open", "above", "descend"}
+BEFORE_SQUEEZE = {"", "rise", "open", "above", "descend"}  # rise: clear of the clay before this grasp
 AFTER_SQUEEZE = {"release", "lift", "retreat"}
 STATUSES = ("running", "done", "failed", "interrupted")
 
@@ -155,3 +161,78 @@ def _normalised(entry: dict) -> dict:
 def _short(value) -> str:
     text = repr(value)
     return text if len(text) <= 60 else text[:57] + "..."
+
+
+class LedgerFile:
+    """The ledger on disk: JSON lines, one per change (`{"id": grasp id, "entry": {...}}`, NaN where not
+    measured, as Python's json writes it), each appended and fsynced before the change is published; the
+    last line of an id wins. It stays bounded: past COMPACT_AFTER appended lines it is rewritten with the
+    ledger's current entries (at most KEEP), atomically (a temporary file, fsynced, renamed over it). A line
+    that does not parse (a crash mid-write leaves a torn last line) is skipped, and reported."""
+
+    COMPACT_AFTER = 4 * KEEP
+
+    def __init__(self, path: str):
+        self.path = Path(path).expanduser()
+        self.lines = 0
+
+    def load(self, on_bad_line: Callable[[int, str], None] | None = None,
+             on_dropped: Callable[[str, str], None] | None = None) -> GraspLedger:
+        """The ledger the file holds (empty when there is no file yet); OSError when it cannot be read."""
+        if not self.path.exists():
+            return GraspLedger()
+        entries: OrderedDict[str, object] = OrderedDict()
+        with open(self.path, encoding="utf-8") as f:
+            for number, line in enumerate(f, 1):
+                self.lines += 1
+                if not line.strip():
+                    continue
+                try:
+                    record = json.loads(line)
+                    gid, entry = record["id"], record["entry"]
+                    if not isinstance(gid, str) or not gid:
+                        raise ValueError(f"id {_short(gid)} is not a grasp id")
+                except (ValueError, KeyError, TypeError) as exc:
+                    if on_bad_line is not None:
+                        on_bad_line(number, f"{type(exc).__name__}: {exc}")
+                    continue
+                entries[gid] = entry
+                entries.move_to_end(gid)
+        while len(entries) > KEEP:
+            entries.popitem(last=False)
+        return GraspLedger.from_message(GraspLog(entries=dict(entries)), on_dropped=on_dropped)
+
+    def append(self, ledger: GraspLedger, grasp_id: str) -> None:
+        """Record `grasp_id`'s entry as it is now (compacting when the file has grown long)."""
+        entry = ledger.entries.get(grasp_id)
+        if entry is None:
+            return
+        if self.lines >= self.COMPACT_AFTER:
+            self.rewrite(ledger)
+            return
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.path, "a", encoding="utf-8") as f:
+            f.write(json.dumps({"id": grasp_id, "entry": entry}) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        self.lines += 1
+
+    def rewrite(self, ledger: GraspLedger) -> None:
+        """The whole ledger, replacing the file atomically."""
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        with open(tmp, "w", encoding="utf-8") as f:
+            for gid, entry in ledger.entries.items():
+                f.write(json.dumps({"id": gid, "entry": entry}) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.path)
+        try:
+            fd = os.open(self.path.parent, os.O_RDONLY)
+            try:
+                os.fsync(fd)  # the rename itself
+            finally:
+                os.close(fd)
+        except OSError:
+            pass
+        self.lines = len(ledger.entries)

@@ -14,15 +14,28 @@ A named grasp (GraspRequest.grasp_id) runs at most once: a repeat (its action ch
 as the first time: a used id asking for another action is refused) is answered from the grasp ledger
 (services/arm/ledger.py), retained on "arm/ledger/state" so that it survives a restart of the arm, and a
 grasp the previous instance was running when it died is answered as interrupted, with whether the clay
-was squeezed. A robot failure during a grasp (reflex, motion exception, lost connection) gives
-GraspResult(ok=False, error=...), is counted in the heartbeat, and is followed by error recovery.
+was squeezed. With `ledger_file` set the ledger is kept on disk as well (LedgerFile), so a restart with no
+custodian (`sculptbot run arm`), or one slower than the restore timeout, still knows every grasp id; with
+neither, the start says loudly that earlier grasp ids are unknown. A robot failure during a grasp (reflex,
+motion exception, lost connection, a gripper that never answers) gives GraspResult(ok=False, error=...), is
+counted in the heartbeat, and is followed by error recovery; the fingertips then rise straight up to
+`safe_height` (opening first, so they never carry clay up), and a grasp that starts below it does the same
+before anything else, so no move cuts diagonally through the clay.
+
+A dropped connection is opened again by itself (the backend lets go of the old one first). While it stays
+down the heartbeat is degraded and says why, and after `connect_grace_s` what to do. When calls into the
+robot's SDK are still stuck past their deadline (native state this process cannot free) and the robot has
+not been reached for `wedged_exit_s`, the process exits with status 3 so that its supervisor (`sculptbot
+up`) starts a fresh one, which the ledger keeps from repeating a grasp.
 
 Not replayable: it drives hardware and measures wall-clock phase timings.
 """
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
+import os
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -32,16 +45,23 @@ import numpy as np
 
 from sculptbot.interfaces import ArmState, GraspLog, GraspRequest, GraspResult
 from sculptbot.runtime.backends import BackendService
-from sculptbot.runtime.service import Output, Pending, Queryable, Refused
+from sculptbot.runtime.bus import RETAINED, QueryError
+from sculptbot.runtime.schemas import RetainedRequest
+from sculptbot.runtime.service import RESTORE_TIMEOUT_S, Output, Pending, Queryable, Refused
 from services.arm.backend import ArmBackend, RobotError, quat_to_yaw_deg, wrap_yaw_deg
-from services.arm.ledger import GraspLedger
+from services.arm.ledger import KEEP, GraspLedger, LedgerFile
 from sculptbot.interfaces.topics import arm_grasp, arm_ledger, arm_state
 
 # Timing keys are the grasp's steps; ArmState.phase uses the schema's coarser names.
-STATE_PHASE = {"release": "open", "lift": "retreat"}
+STATE_PHASE = {"release": "open", "lift": "retreat", "rise": "retreat"}
 # A repeat of a grasp id asks for the same action as the first time within this (m, degrees): a retry
 # re-sends the same numbers, so this only absorbs rounding; anything more is another grasp under a used id.
 SAME_ACTION_TOLERANCE = 1e-6
+LOW_TOLERANCE = 0.01  # m: fingertips lower than safe_height by more than this rise before moving sideways
+CUSTODIAN_RETRY_S = 3.0  # a second, longer ask for the kept ledger when the first found none in time
+WEDGED_EXIT_STATUS = 3
+RESTART_ADVICE = ("if the robot is on, its FCI active and its address right, restart the arm service "
+                  "(`sculptbot up` restarts it if you stop it; under `sculptbot run arm`, run it again)")
 
 
 class ArmService(BackendService):
@@ -66,10 +86,14 @@ class ArmService(BackendService):
         observation: tuple = (0.6, 0.0, 0.325)  # fingertip centre between grasps
         observation_yaw_deg: float = 0.0
         approach_height: float = 0.05  # "above" = executed z + this
+        safe_height: float = 0.0  # fingertips below this rise straight up to it first (0: the observation's z)
         open_width: float = 0.08
         hold_closed_s: float = 0.0  # pause with the fingers closed before opening
         reconnect_period_s: float = 2.0
         connect_grace_s: float = 30.0  # connection failures before this are INFO (a robot still starting)
+        # Down this long while SDK calls are still stuck: exit (status 3) for the supervisor to restart it; 0: never
+        wedged_exit_s: float = 60.0
+        ledger_file: str = ""  # the grasp ledger on disk too (JSON lines, see ledger.py); "": custodian only
         state_period_s: float = 0.066  # ArmState at ~15 Hz while moving
         backend_config: object = None  # the backend's own Config (FrankyBackend.Config); None: its defaults
 
@@ -90,8 +114,13 @@ class ArmService(BackendService):
         self.connect_error = "not connected yet"
         self.robot_errors = 0
         self.last_robot_error = ""
-        self.unrecovered = False  # the last robot error could not be cleared: degraded until a grasp succeeds
+        self.unrecovered = False  # the last robot error was not recovered: degraded until it is, or a reconnect
         self.grasps = 0
+        self.down_since: float | None = None  # monotonic time the robot was last found not connected
+        self.ledger_file = LedgerFile(self.config.ledger_file) if self.config.ledger_file else None
+        self.ledger_file_error = ""
+        self._ledger_loaded = False  # the file was read at restore (until then, or when it could not be, unwritten)
+        self._exit_process = os._exit  # the wedged exit (a test replaces it)
 
     # ------------------------------------------------------------------------------------ lifecycle
     def start(self, ctx) -> None:
@@ -102,14 +131,75 @@ class ArmService(BackendService):
         self._reconnector.start()
 
     def restore(self, ctx, output, state: GraspLog | None) -> None:
-        """The grasps the previous instance ran; the one it was running when it died is now interrupted.
-        None: a fresh start, an empty ledger."""
+        """The grasps the previous instance ran (the custodian's copy, and the ledger file's, which wins for
+        an id both know: it is written before every publish); the one it was running when it died is now
+        interrupted. None and no file: a fresh start, an empty ledger, said loudly unless a custodian
+        answered that it keeps none."""
+        if output != "ledger":
+            return
+        custodian_said_none = False
+        if state is None and self.ledger_file is None:
+            state, custodian_said_none = self._ask_custodian_again(ctx)
         if state is not None:
             self.ledger = GraspLedger.from_message(state, on_dropped=self._dropped_from_ledger)
+        if self.ledger_file is not None:
+            self._merge_ledger_file()
+        elif state is None and not custodian_said_none:
+            self.log.warning("no grasp ledger was restored (no custodian answered within %g s, and no ledger_file "
+                             "is set): grasp ids sent before this start are unknown, so a repeat of one would run "
+                             "the grasp again. Run the arm under `sculptbot up` with a custodian, or set ledger_file",
+                             RESTORE_TIMEOUT_S + CUSTODIAN_RETRY_S)
         for gid in self.ledger.interrupt_running():
             self.log.warning("grasp %s was running when the previous arm instance stopped (phase %r): a repeat "
                              "is answered as interrupted, never run again", gid, self.ledger.entries[gid]["phase"])
+        if self.ledger_file is not None:
+            self._write_ledger_file(lambda: self.ledger_file.rewrite(self.ledger))
         ctx.publish("ledger", self.ledger.message())
+
+    def _ask_custodian_again(self, ctx) -> tuple[GraspLog | None, bool]:
+        """The first ask (RESTORE_TIMEOUT_S) found no kept ledger: ask once more, longer, since a busy custodian
+        may answer late. (the ledger or None, whether a custodian answered that it keeps none)."""
+        topic = arm_ledger(self.config.topic).topic
+        try:
+            return ctx.query(f"{RETAINED}/{topic}", RetainedRequest(service=self.name, topic=topic), GraspLog,
+                             timeout=CUSTODIAN_RETRY_S), False
+        except QueryError as exc:
+            return None, exc.kind == "none"
+
+    def _merge_ledger_file(self) -> None:
+        path = self.ledger_file.path
+        try:
+            on_disk = self.ledger_file.load(
+                on_bad_line=lambda n, why: self.log.warning("grasp ledger file %s: line %d skipped (%s)", path, n, why),
+                on_dropped=self._dropped_from_ledger)
+        except OSError as exc:  # and it is not written either: a rewrite would lose what it holds
+            self.ledger_file_error = f"cannot read {path}: {exc}"
+            self.log.error("grasp ledger file %s cannot be read (%s): grasp ids it holds are unknown, so a repeat "
+                           "of one would run the grasp again; it is left as it is", path, exc)
+            return
+        self._ledger_loaded = True
+        for gid, entry in on_disk.entries.items():
+            self.ledger.entries[gid] = entry
+            self.ledger.entries.move_to_end(gid)
+        while len(self.ledger.entries) > KEEP:
+            self.ledger.entries.popitem(last=False)
+        if on_disk.entries:
+            self.log.info("grasp ledger: %d grasp ids from %s", len(on_disk.entries), path)
+
+    def _write_ledger_file(self, write) -> None:
+        if not self._ledger_loaded:
+            return
+        try:
+            write()
+            if self.ledger_file_error:
+                self.log.info("grasp ledger file %s is written again", self.ledger_file.path)
+            self.ledger_file_error = ""
+        except OSError as exc:
+            text = f"cannot write {self.ledger_file.path}: {exc}"
+            if text != self.ledger_file_error:
+                self.log.error("grasp ledger file: %s; after a restart without the custodian a repeat of a grasp "
+                               "id could run again", text)
+            self.ledger_file_error = text
 
     def _dropped_from_ledger(self, gid: str, problem: str) -> None:
         self.log.warning("the kept grasp ledger's entry for %r is malformed (%s): dropped, so a repeat of that "
@@ -132,9 +222,12 @@ class ArmService(BackendService):
         failure again and again is a WARNING once, then every 30th try. The heartbeat says it all along."""
         last, repeats, warned = "", 0, False
         t0 = time.monotonic()
+        ever = False
         while not self._stop.is_set():
             if not self.backend.connected:
                 self._connected.clear()
+                if self.down_since is None:
+                    self.down_since = time.monotonic()
                 with self._lock:
                     try:
                         self.backend.connect()
@@ -150,19 +243,57 @@ class ArmService(BackendService):
                         self.log.info("waiting for the robot: %s", self.connect_error)
                     elif repeats % 30 == 0 or not warned:
                         warned = True
-                        self.log.warning("%s%s (retrying every %g s)", self.connect_error,
-                                         f" [{repeats + 1} tries]" if repeats else "", self.config.reconnect_period_s)
+                        self.log.warning("%s%s (retrying every %g s); %s", self.connect_error,
+                                         f" [{repeats + 1} tries]" if repeats else "", self.config.reconnect_period_s,
+                                         RESTART_ADVICE)
+                    if self._wedged():
+                        return
                 if self.backend.connected:
+                    if ever:
+                        self.log.info("reconnected to the robot at %s after %.1f s", self.backend.address,
+                                      time.monotonic() - self.down_since)
+                    # connect() cleared the robot's errors: an error that was not recovered is now
+                    self.unrecovered = False
+                    ever, self.down_since = True, None
                     last, repeats, warned = "", 0, False
                     self._connected.set()
             self._stop.wait(self.config.reconnect_period_s)
+
+    def _wedged(self) -> bool:
+        """Down for wedged_exit_s with SDK calls still stuck: exit for the supervisor to start afresh (True
+        only where the exit is replaced, in a test). In-process nothing frees a native call that never returns,
+        nor what it holds, and a fresh process is the one sure way back to the robot; the ledger (custodian,
+        ledger_file) keeps the fresh process from repeating a grasp."""
+        stuck = self.backend.stuck_calls()
+        limit = self.config.wedged_exit_s
+        if not stuck or limit <= 0 or self._busy or time.monotonic() - self.down_since < limit:
+            return False
+        self.log.error("the robot at %s has not been reached for %.0f s (%s) and %d call(s) of the dropped "
+                       "connection are still stuck (%s): this process cannot free them, so it exits with status "
+                       "%d for its supervisor to start a fresh one (`sculptbot up` does; under `sculptbot run "
+                       "arm`, run it again)", self.backend.address, time.monotonic() - self.down_since,
+                       self.connect_error, len(stuck), "; ".join(stuck)[:300], WEDGED_EXIT_STATUS)
+        for handler in logging.getLogger().handlers + self.log.handlers:
+            handler.flush()
+        self._exit_process(WEDGED_EXIT_STATUS)
+        return True
 
     def health(self):
         details = {"host": self.backend.address, "connected": self.backend.connected, "busy": self._busy,
                    "grasps": self.grasps, "robot_errors": self.robot_errors,
                    "last_robot_error": self.last_robot_error[:300]}
+        stuck = self.backend.stuck_calls()
+        if stuck:
+            details["stuck_calls"] = "; ".join(stuck)[:300]
+        if self.ledger_file is not None:
+            details["ledger_file"] = str(self.ledger_file.path)
         if not self.backend.connected:
-            details["robot"] = f"not connected: {self.connect_error}"[:300]
+            down = time.monotonic() - self.down_since if self.down_since is not None else 0.0
+            advice = f"; {RESTART_ADVICE}" if down >= self.config.connect_grace_s else ""
+            details["robot"] = (f"not connected for {down:.0f} s: {self.connect_error}"[:300] + advice)
+            return "degraded", details
+        if self.ledger_file_error:
+            details["ledger"] = f"{self.ledger_file_error}; a repeat after a restart may run again"[:300]
             return "degraded", details
         if self.unrecovered:
             details["robot"] = "the last robot error was not recovered (see last_robot_error)"
@@ -187,7 +318,7 @@ class ArmService(BackendService):
                           kind="unavailable")
         self._busy = True
         if gid:
-            self._note(ctx, lambda: self.ledger.begin(gid, requested))
+            self._note(ctx, gid, lambda: self.ledger.begin(gid, requested))
         future = self._executor.submit(self._run_grasp, ctx, requested, action, gid)
         future.add_done_callback(lambda _f: setattr(self, "_busy", False))
         return Pending(future)
@@ -222,10 +353,13 @@ class ArmService(BackendService):
         return np.array([a[0], a[1], max(a[2], c.stage_top + c.stage_clearance), wrap_yaw_deg(a[3]), a[4]])
 
     # ------------------------------------------------------------------------------------ the grasp
-    def _note(self, ctx, change) -> None:
-        """Change the ledger and publish it (retained): from the loop or the grasp worker."""
+    def _note(self, ctx, gid: str, change) -> None:
+        """Change grasp `gid`'s ledger entry, write it to the ledger file (if any), publish the ledger
+        (retained): from the loop or the grasp worker."""
         with self._lock_ledger:
             change()
+            if self.ledger_file is not None:
+                self._write_ledger_file(lambda: self.ledger_file.append(self.ledger, gid))
             log = self.ledger.message()
         ctx.publish("ledger", log)
 
@@ -234,7 +368,7 @@ class ArmService(BackendService):
             result = self._grasp(ctx, requested, action, gid)
         result = dataclasses.replace(result, grasp_id=gid, status="executed" if result.ok else "failed")
         if gid:
-            self._note(ctx, lambda: self.ledger.finish(gid, result))
+            self._note(ctx, gid, lambda: self.ledger.finish(gid, result))
         return result
 
     def _grasp(self, ctx, requested: np.ndarray, action: np.ndarray, gid: str = "") -> GraspResult:
@@ -255,12 +389,15 @@ class ArmService(BackendService):
         t_start = time.monotonic()
         phase = ""
         try:
+            phase = "rise"
+            if self._below_safe_height():  # e.g. left low by a failure it could not rise from
+                steps.insert(0, ("rise", lambda p: self._rise_clear(p)))
             for phase, step in steps:
                 t0 = time.monotonic()
                 state.phase = STATE_PHASE.get(phase, phase)
                 state.publish(force=True)
                 if gid:
-                    self._note(ctx, lambda: self.ledger.phase(gid, phase))
+                    self._note(ctx, gid, lambda: self.ledger.phase(gid, phase))
                 step(state.tick)
                 if phase == "descend":  # the executed pose: measured at the bottom
                     pos, quat = b.tcp_pose()
@@ -283,6 +420,22 @@ class ArmService(BackendService):
         if self.backend.gripper_width() < self.config.open_width - 0.005:
             self.backend.gripper_move(self.config.open_width, progress)
 
+    @property
+    def safe_height(self) -> float:
+        return self.config.safe_height or self.config.observation[2]
+
+    def _below_safe_height(self) -> bool:
+        return float(self.backend.tcp_pose()[0][2]) < self.safe_height - LOW_TOLERANCE
+
+    def _rise_clear(self, progress) -> bool:
+        """From below the safe height: open the fingers (rising with them closed would lift the clay), then go
+        straight up to it at the same x, y and yaw. False when already high enough."""
+        if not self._below_safe_height():
+            return False
+        self._open_if_needed(progress)
+        self.backend.move_vertical(self.safe_height, progress)
+        return True
+
     def _failed(self, state, requested, executed, timings, phase, exc, t_start) -> GraspResult:
         self.robot_errors += 1
         text = f"robot error during {phase!r}: {exc}"
@@ -292,6 +445,17 @@ class ArmService(BackendService):
                 recovered = self.backend.recover()
             except RobotError as rexc:
                 text += f"; error recovery failed: {rexc}"
+        if recovered:  # out of the clay before anything else moves sideways
+            state.phase = "retreat"
+            try:
+                if self._rise_clear(state.tick):
+                    text += f"; rose straight up to z={self.safe_height:g}"
+            except RobotError as rexc:
+                text += f"; could not rise clear of the clay ({rexc}): the next grasp rises first"
+                try:
+                    recovered = self.backend.connected and self.backend.recover()
+                except RobotError:
+                    recovered = False
         text += "; recovered" if recovered else "; not recovered"
         self.last_robot_error, self.unrecovered = text, not recovered
         self.log.error(text)

@@ -1,15 +1,26 @@
 """`sculptbot arm grasp X Y Z RZ D` (one grasp through the arm service) and `sculptbot arm state`."""
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 import threading
 import time
+import uuid
 
 import numpy as np
 
 from sculptbot.apps.arg_types import finite_number, positive_seconds
 from sculptbot.runtime.bus import Bus, QueryError, add_bus_args, config_from_args
+
+GRASP_ID_MAX = 128  # GraspRequest.grasp_id's limit
+NO_ROUTER_AFTER_S = 1.5  # this long with no router or peer reached: nothing could be asked (as `sculptbot status`)
+
+
+def grasp_id_text(text: str) -> str:
+    if not text.strip() or len(text) > GRASP_ID_MAX:
+        raise argparse.ArgumentTypeError(f"must be 1 to {GRASP_ID_MAX} characters, got {text!r}")
+    return text
 
 
 def register(sub) -> None:
@@ -19,6 +30,9 @@ def register(sub) -> None:
     g = arm.add_parser("grasp", help="execute one grasp [x y z rz d] (m, m, m, degrees, m)")
     for name in ("x", "y", "z", "rz", "d"):
         g.add_argument(name, type=finite_number)
+    g.add_argument("--id", dest="grasp_id", type=grasp_id_text, default=None,
+                   help="name of this grasp (default: a new random id, printed): asked again with the same --id "
+                        "and action, the arm answers from its ledger instead of grasping again")
     g.add_argument("--topic", default="arm", help="the arm service's topic prefix")
     g.add_argument("--timeout", type=positive_seconds, default=120.0, help="seconds to wait for the reply")
     add_bus_args(g)
@@ -34,30 +48,57 @@ def register(sub) -> None:
 def cmd_grasp(args) -> int:
     from sculptbot.interfaces import GraspRequest, GraspResult
     action = np.array([args.x, args.y, args.z, args.rz, args.d])
-    with Bus(config_from_args(args)) as bus:
-        wait_for_service(bus, args.topic)
+    gid = args.grasp_id or uuid.uuid4().hex
+    again = f"sculptbot arm grasp {' '.join(f'{v:g}' for v in action)} --id {gid}"
+    if not args.grasp_id:
+        print(f"sculptbot arm grasp: grasp id {gid}", file=sys.stderr)
+    cfg = config_from_args(args)
+    with Bus(cfg) as bus:
+        t0 = time.monotonic()
+        if not wait_for_service(bus, args.topic) and not reached_anyone(bus):
+            print(f"sculptbot arm grasp: reached no router or peer via {', '.join(cfg.connect)} in "
+                  f"{time.monotonic() - t0:.1f} s (is the router up, and is --connect right?); nothing was sent",
+                  file=sys.stderr)
+            return 1
         try:
-            result = bus.query(f"{args.topic}/grasp", GraspRequest(action=action), GraspResult, timeout=args.timeout)
+            result = bus.query(f"{args.topic}/grasp", GraspRequest(action=action, grasp_id=gid), GraspResult,
+                               timeout=args.timeout)
         except QueryError as exc:   # the service refused the request (2), or nothing answered it (1)
-            refused = exc.kind not in ("timeout", "missing")
+            if exc.kind == "timeout":
+                print(f"sculptbot arm grasp: no reply within {args.timeout:g} s; the grasp may still be running "
+                      f"— `{again}` with the same --id to ask again", file=sys.stderr)
+                return 1
+            refused = exc.kind != "missing"
             print(f"sculptbot arm grasp: {'refused' if refused else 'failed'} ({exc.kind}): {exc}", file=sys.stderr)
             return 2 if refused else 1
-    print(json.dumps({"ok": result.ok, "error": result.error,
+    print(json.dumps({"ok": result.ok, "error": result.error, "grasp_id": result.grasp_id, "status": result.status,
                       "requested": np.round(result.requested, 5).tolist(),
                       "executed": [None if np.isnan(v) else round(float(v), 5) for v in result.executed],
                       "timings_s": {k: round(v, 3) for k, v in (result.timings_s or {}).items()}}, indent=1))
     return 0 if result.ok else 1
 
 
-def wait_for_service(bus: Bus, name: str, timeout: float = 5.0) -> None:
+def reached_anyone(bus: Bus) -> bool:
+    """Whether this session reached a router or a peer (what `sculptbot status` checks)."""
+    info = bus.session.info
+    return bool(list(info.routers_zid()) + list(info.peers_zid()))
+
+
+def wait_for_service(bus: Bus, name: str, timeout: float = 5.0) -> bool:
     """A fresh session may query before it has learnt the route to the queryable (the get then ends at once
-    with no reply): wait until the service's liveliness token is visible, briefly. A service running under
-    another name is still queried after the wait."""
-    deadline = time.monotonic() + timeout
+    with no reply): wait until the service's liveliness token is visible, briefly; True when it is. A service
+    running under another name is still queried after the wait. Gives up after NO_ROUTER_AFTER_S when the
+    session reached no router or peer at all: then nothing could answer."""
+    start = time.monotonic()
+    deadline = start + timeout
     while time.monotonic() < deadline:
-        if any(service == name for service, _ in bus.live_services(timeout=0.5)):
-            return
+        live = bus.live_services(timeout=0.5)
+        if any(service == name for service, _ in live):
+            return True
+        if not live and time.monotonic() - start >= NO_ROUTER_AFTER_S and not reached_anyone(bus):
+            return False
         time.sleep(0.2)
+    return False
 
 
 def cmd_state(args) -> int:
