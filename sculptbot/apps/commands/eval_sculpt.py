@@ -25,7 +25,6 @@ import re
 import sys
 import tempfile
 import time
-from collections import Counter
 
 import numpy as np
 
@@ -37,7 +36,8 @@ from services.world.clay import FIDELITIES
 
 from sculptbot.apps import REPO_ROOT as ROOT  # noqa: E402
 from sculptbot.apps.commands.eval_sculpt_setup import (DEFAULT_METHODS, LIBRARY, METHODS, ORACLES, SETTING_DEFAULTS, SETTINGS,  # noqa: E402,F401
-                                                       TARGETS, WEIGHTS, cloud_name)
+                                                       TARGETS, WEIGHTS, cloud_name, is_oracle, mixed_settings, parse_method,
+                                                       run_data, same_file)
 
 
 def register_sculpt(esub) -> None:
@@ -70,18 +70,6 @@ def register_sculpt(esub) -> None:
                    help="folder for runs.jsonl, README.md and the PNGs")
     p.add_argument("--report-only", action="store_true", help="rebuild the report from runs.jsonl, run nothing")
     p.set_defaults(func=cmd_eval_sculpt)
-
-
-def parse_method(method: str) -> tuple[str, str]:
-    """(planner, data of the model that scores or, for an oracle, shortlists its candidates: random-data
-    unless the method names one, as in oracle-extent/random2k-rim-w128)."""
-    planner, _, data = method.partition("/")
-    if planner in ORACLES:
-        return planner, data or "random-data"
-    if not data:
-        raise ValueError(f"method {method!r}: expected PLANNER/DATA (e.g. geometric/random-data), or an oracle "
-                         f"({', '.join(ORACLES)}, optionally /DATA)")
-    return planner, data
 
 
 def parse_planner_options(text: str) -> dict:
@@ -222,51 +210,6 @@ def weights_sha256(weights: str, cache: dict) -> str:
     return "+".join(out)
 
 
-def _same_file(path: str) -> str:
-    """A recorded weights path as one name per file (relative ones were given from the repository root)."""
-    return "+".join(os.path.realpath(p if os.path.isabs(p) else os.path.join(ROOT, p)) for p in path.split("+"))
-
-
-def _data(run: dict) -> str | None:
-    try:
-        return parse_method(run["method"])[1]
-    except ValueError:
-        return None
-
-
-def _is_oracle(method: str) -> bool:
-    return method.partition("/")[0] in ORACLES
-
-
-def _counted(counts: Counter) -> str:
-    return ", ".join(f"{v} ({n} run{'s' if n > 1 else ''})" for v, n in sorted(counts.items(), key=lambda i: str(i[0])))
-
-
-def mixed_settings(runs) -> list[str]:
-    """What the runs of one folder differ in, one phrase per setting ([] when they are one setting): each of
-    SETTINGS; oracle_keep among the oracles' runs; per data name, the weights (by sha256; a run recorded before
-    the hash by its path, which must then be the file of the hashed runs). A field a run lacks is unknown
-    (the value at the time) and differs from nothing."""
-    runs = list(runs.values()) if isinstance(runs, dict) else list(runs)
-    out = []
-    for key in SETTINGS:
-        counts = Counter(r.get(key) for r in runs if key in r)
-        if len(counts) > 1:
-            out.append(f"{key} {_counted(counts)}")
-    keeps = Counter(r["oracle_keep"] for r in runs if _is_oracle(r["method"]) and r.get("oracle_keep") is not None)
-    if len(keeps) > 1:
-        out.append(f"oracle_keep {_counted(keeps)}")
-    for data in sorted({d for d in map(_data, runs) if d}):
-        of = [r for r in runs if _data(r) == data and r.get("weights")]
-        hashed = Counter(f"{r['weights']} (sha256 {r['weights_sha256'][:12]})" for r in of if r.get("weights_sha256"))
-        hashes = {r["weights_sha256"] for r in of if r.get("weights_sha256")}
-        files = {_same_file(r["weights"]) for r in of if r.get("weights_sha256")}
-        legacy = Counter(_same_file(r["weights"]) for r in of if not r.get("weights_sha256"))
-        if len(hashes) > 1 or len(legacy) > 1 or (hashes and set(legacy) - files):
-            out.append(f"weights of {data} {_counted(hashed + Counter({f'{p} (no sha256)': n for p, n in legacy.items()}))}")
-    return out
-
-
 def check_writable(folder: str, runs_path: str) -> None:
     """The report folder takes new files and its outputs can be rewritten, or the command ends now, not after
     its first episode."""
@@ -401,8 +344,8 @@ def _check_resume_models(args, runs: dict, runs_path: str, weights: dict, needed
     """A resume's --oracle-keep and weights are those of the folder's runs, or the command ends naming what
     differs. Returns {data: sha256 of its weights} (each file hashed once). A run recorded before the hash
     existed is known by its path only: the same file given again extends it (its content then unknown)."""
-    if any(_is_oracle(m) for m in args.methods):
-        keeps = sorted({r["oracle_keep"] for r in runs.values() if _is_oracle(r["method"])
+    if any(is_oracle(m) for m in args.methods):
+        keeps = sorted({r["oracle_keep"] for r in runs.values() if is_oracle(r["method"])
                         and r.get("oracle_keep") is not None} - {args.oracle_keep})
         if keeps:
             raise SystemExit(f"eval sculpt: {runs_path} holds oracle runs with oracle_keep {keeps}, not "
@@ -412,14 +355,14 @@ def _check_resume_models(args, runs: dict, runs_path: str, weights: dict, needed
     for data in sorted(needed):
         hashes[data] = weights_sha256(weights[data], cache)
         for r in runs.values():
-            if _data(r) != data or not r.get("weights"):
+            if run_data(r) != data or not r.get("weights"):
                 continue
             if r.get("weights_sha256"):
                 differs = r["weights_sha256"] != hashes[data]
                 was = f"{r['weights']} (sha256 {r['weights_sha256'][:12]})"
                 now = f"{weights[data]} (sha256 {hashes[data][:12]})"
             else:
-                differs = _same_file(r["weights"]) != _same_file(weights[data])
+                differs = same_file(r["weights"]) != same_file(weights[data])
                 was, now = f"{r['weights']} (no sha256 recorded)", weights[data]
             if differs:
                 raise SystemExit(f"eval sculpt: {runs_path} holds runs of {data} with weights {was}, not {now}"

@@ -58,7 +58,7 @@ def _table(lines, title, targets, methods, cell, key, fmt) -> None:
 
 def write_report(folder: str, runs: dict, command: str) -> str:
     from sculptbot.apps.commands.eval_sculpt_setup import METHODS, TARGETS
-    from sculptbot.apps.commands.eval_sculpt import mixed_settings
+    from sculptbot.apps.commands.eval_sculpt_setup import mixed_settings
     from services.planner.targets import NAMES, reachable_floors
     mixed = mixed_settings(runs)
     if mixed:   # a cell averages its runs: never over two settings (the command refuses such a folder first)

@@ -1,8 +1,10 @@
-"""What `sculptbot eval sculpt` runs: the target sets, the methods and their weights, and the result
-clouds' file names. Shared by the experiment (eval_sculpt.py) and its report (eval_sculpt_report.py)."""
+"""What `sculptbot eval sculpt` runs: the target sets, the methods and their weights, the result clouds'
+file names, and what makes runs one setting (mixed_settings). Shared by the experiment (eval_sculpt.py)
+and its report (eval_sculpt_report.py)."""
 from __future__ import annotations
 
 import os
+from collections import Counter
 
 from sculptbot.apps import REPO_ROOT as ROOT
 
@@ -48,3 +50,60 @@ SETTING_DEFAULTS = {"points": 512, "patience": 0, "keep_going": False, "planner_
 def cloud_name(target: str, method: str, seed: int) -> str:
     """The result cloud's file name in clouds/ (reachable/X -> reachable_X)."""
     return f"{target.replace('/', '_')}-{method.replace('/', '_')}-{seed}.npy"
+
+
+def parse_method(method: str) -> tuple[str, str]:
+    """(planner, data of the model that scores or, for an oracle, shortlists its candidates: random-data
+    unless the method names one, as in oracle-extent/random2k-rim-w128)."""
+    planner, _, data = method.partition("/")
+    if planner in ORACLES:
+        return planner, data or "random-data"
+    if not data:
+        raise ValueError(f"method {method!r}: expected PLANNER/DATA (e.g. geometric/random-data), or an oracle "
+                         f"({', '.join(ORACLES)}, optionally /DATA)")
+    return planner, data
+
+
+def same_file(path: str) -> str:
+    """A recorded weights path as one name per file (relative ones were given from the repository root)."""
+    return "+".join(os.path.realpath(p if os.path.isabs(p) else os.path.join(ROOT, p)) for p in path.split("+"))
+
+
+def run_data(run: dict) -> str | None:
+    try:
+        return parse_method(run["method"])[1]
+    except ValueError:
+        return None
+
+
+def is_oracle(method: str) -> bool:
+    return method.partition("/")[0] in ORACLES
+
+
+def _counted(counts: Counter) -> str:
+    return ", ".join(f"{v} ({n} run{'s' if n > 1 else ''})" for v, n in sorted(counts.items(), key=lambda i: str(i[0])))
+
+
+def mixed_settings(runs) -> list[str]:
+    """What the runs of one folder differ in, one phrase per setting ([] when they are one setting): each of
+    SETTINGS; oracle_keep among the oracles' runs; per data name, the weights (by sha256; a run recorded before
+    the hash by its path, which must then be the file of the hashed runs). A field a run lacks is unknown
+    (the value at the time) and differs from nothing."""
+    runs = list(runs.values()) if isinstance(runs, dict) else list(runs)
+    out = []
+    for key in SETTINGS:
+        counts = Counter(r.get(key) for r in runs if key in r)
+        if len(counts) > 1:
+            out.append(f"{key} {_counted(counts)}")
+    keeps = Counter(r["oracle_keep"] for r in runs if is_oracle(r["method"]) and r.get("oracle_keep") is not None)
+    if len(keeps) > 1:
+        out.append(f"oracle_keep {_counted(keeps)}")
+    for data in sorted({d for d in map(run_data, runs) if d}):
+        of = [r for r in runs if run_data(r) == data and r.get("weights")]
+        hashed = Counter(f"{r['weights']} (sha256 {r['weights_sha256'][:12]})" for r in of if r.get("weights_sha256"))
+        hashes = {r["weights_sha256"] for r in of if r.get("weights_sha256")}
+        files = {same_file(r["weights"]) for r in of if r.get("weights_sha256")}
+        legacy = Counter(same_file(r["weights"]) for r in of if not r.get("weights_sha256"))
+        if len(hashes) > 1 or len(legacy) > 1 or (hashes and set(legacy) - files):
+            out.append(f"weights of {data} {_counted(hashed + Counter({f'{p} (no sha256)': n for p, n in legacy.items()}))}")
+    return out
