@@ -2,14 +2,18 @@
 reproducible seeds, and a world that stops answering shows up in the heartbeat instead of a crash."""
 from __future__ import annotations
 
+import logging
 import queue
 import threading
+import time
 
 import numpy as np
 import pytest
 
 from sculptbot.interfaces import CameraFrame, ErrorReply, RenderRequest, Tick
+from sculptbot.runtime.messages import Header, encode
 from sculptbot.runtime.service import Harness
+from services.camera.backend import CameraBackend
 from services.camera.service import CameraService
 from services.camera.sim_backend import frame_seed
 from services.world import render, scene
@@ -121,6 +125,124 @@ def test_a_realsense_camera_that_is_not_connected_keeps_serving_degraded():
     assert service.health()[0] == "degraded" and h.runner.errors == 0
 
 
+class StalledWorld(World):
+    """A world that stops (SIGSTOP): each render waits until it is let go, then renders the world as it is
+    then; `answered` holds (frame, when) for each render given."""
+
+    def __init__(self):
+        super().__init__()
+        self.go = threading.Event()
+        self.answered: list[tuple[int, float]] = []
+
+    def __call__(self, request: RenderRequest):
+        self.go.wait(10.0)
+        reply = super().__call__(request)
+        self.answered.append((request.frame, time.monotonic()))
+        return reply
+
+
+def test_a_stalled_world_neither_holds_up_the_loop_nor_gets_old_rounds_captured_late():
+    """Live (frames taken on the worker), 8 triggers 0.15 s apart into a stopped world, then it goes on: every
+    trigger is handled at once (the loop, and so the heartbeat, go on), the heartbeat says "no frames", and
+    no frame is published for a round asked more than timeout_s before its frame came."""
+    world = StalledWorld()
+    service = CameraService.from_config_dict({"name": "cam0", "trigger": True, "timeout_s": 0.5, "width": 160,
+                                              "height": 120})
+    service.background = True  # as under run_live
+    h = Harness(service, responders={"world/render": world})
+    sent = {}
+    try:
+        for k in range(1, 9):
+            sent[k] = time.monotonic()
+            h.send("trigger", Tick(count=k, value=0.0), at_ns=k * 150_000_000)
+            assert time.monotonic() - sent[k] < 0.1, f"trigger {k} held up the loop"
+            if k == 6:
+                state, details = service.health()
+                assert state == "degraded" and details["camera"].startswith("no frames for"), details
+            time.sleep(0.15)
+        world.go.set()
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and not (service.frames and not service._busy and not service._pending):
+            time.sleep(0.05)
+    finally:
+        service.stop(h.runner.ctx)
+    published = [m.frame for _, m in h.outputs]
+    assert published and published == sorted(published)
+    assert min(published) >= 5  # rounds 1-4 were asked 0.6 s or more before the world went on: dropped
+    answered = dict(world.answered)
+    for k in published:  # every frame published came within timeout_s of its trigger
+        assert answered[k] - sent[k] <= 0.5 + 0.1, (k, answered[k] - sent[k])
+    state, details = service.health()
+    assert state == "running" and details["dropped_triggers"] >= 4, details
+    assert details["frames"] == len(published) and h.runner.errors == 0
+
+
+def test_a_duplicate_or_older_trigger_is_ignored_and_a_new_publisher_may_count_anew(caplog):
+    world = World()
+    service, h = camera(world, name="cam0", trigger=True)
+    with caplog.at_level(logging.WARNING):
+        assert [m.frame for _, m in h.send("trigger", Tick(count=900, value=0.0))] == [900]
+        assert h.send("trigger", Tick(count=900, value=0.0)) == []  # the same round again
+        assert h.send("trigger", Tick(count=899, value=0.0)) == []  # an older one, after it
+    assert service.health()[1]["ignored_triggers"] == 2 and len(world.requests) == 1
+    assert len([r for r in caplog.records if "ignored" in r.getMessage()]) == 1  # said once, then counted
+    restarted = Tick(count=1, value=0.0).with_header(Header("a-new-cell", 0, 10**9))
+    assert [m.frame for _, m in h.send_raw("trigger", encode(restarted))] == [1]
+
+
+class FlakyDevice(CameraBackend):
+    """A device that opens, then delivers nothing (unplugged); `raises`: its read() raises instead."""
+    reopen_on_failure = True
+    opens = 0
+    raises = False
+
+    def open(self):
+        type(self).opens += 1
+        from sculptbot.interfaces import cell
+        self.intrinsics = cell.d415_intrinsics(self.stream.width, self.stream.height)
+
+    def read(self, frame, now_ns):
+        if self.raises:
+            raise ValueError("colour format yuyv is not RGB/BGR")
+        self.last_error = "no frameset with depth and colour together within 5.0 s"
+        return None
+
+    def close(self):
+        pass
+
+
+def flaky_camera(**config):
+    service = CameraService.from_config_dict({"name": "cam0", "trigger": True, "reopen_s": 1.0, **config})
+    service.backend_class = FlakyDevice  # in place of the sim backend it was configured with
+    FlakyDevice.opens = 0
+    return service, Harness(service)
+
+
+def test_a_device_that_stops_delivering_is_closed_and_reopened():
+    service, h = flaky_camera()  # reopen_after: 3
+    assert FlakyDevice.opens == 1
+    for k in range(1, 4):
+        assert h.send("trigger", Tick(count=k, value=0.0), at_ns=k * 10**9) == []
+    assert not service.opened  # three reads in a row without a frame: closed
+    state, details = service.health()
+    assert state == "degraded" and details["camera"] == "no frames for 3.0 s"
+    assert "closed after 3 reads without a frame (no frameset" in details["error"]
+    h.send("trigger", Tick(count=4, value=0.0), at_ns=4 * 10**9)
+    assert FlakyDevice.opens == 2 and service.opened  # opened again at the next capture
+    assert h.runner.errors == 0
+
+
+def test_a_backend_whose_read_raises_is_a_lost_frame_not_a_traceback_per_tick(caplog):
+    service, h = flaky_camera()
+    service.backend.raises = True
+    with caplog.at_level(logging.ERROR):
+        for k in range(1, 4):
+            assert h.send("trigger", Tick(count=k, value=0.0), at_ns=k * 10**9) == []
+    state, details = service.health()
+    assert state == "degraded" and "read() raised ValueError: colour format yuyv" in details["error"]
+    assert h.runner.errors == 0 and len([r for r in caplog.records if "raised" in r.getMessage()]) == 1
+
+
 def test_config_is_checked():
     with pytest.raises(ValueError, match=r"unknown camera backend 'kinect' \(installed in sculptbot.camera_backends: "
                                          r"\['realsense', 'sim'\]\)"):
@@ -158,6 +280,58 @@ def test_live_trigger_round_over_the_bus(router):
         thread.join(10)
     assert frame is not None and frame.camera == "cam1" and frame.frame == 4
     assert frame.depth_mm.shape == (480, 640) and (frame.depth_mm > 0).mean() > 0.8
+
+
+def test_a_stalled_world_keeps_the_live_heartbeat_going_degraded(router):
+    """Under run_live: while the world does not answer, the camera's heartbeat still comes every second and
+    says "degraded: no frames for X s" (a camera held up in its handler went silent: STALE)."""
+    from sculptbot.runtime.bus import Bus
+    from sculptbot.runtime.schemas import Heartbeat
+    from sculptbot.runtime.service import run_live
+
+    go = threading.Event()
+    go.set()
+    frames: queue.Queue = queue.Queue()
+    beats: list[tuple[float, Heartbeat]] = []
+
+    def render_slowly(req):
+        go.wait(6.0)
+        return render.frame_for(STATE, req, capture_ns=1)
+    with Bus(router) as world, Bus(router) as bus:
+        world.serve("world/render", render_slowly, RenderRequest)
+        bus.subscribe("camera/cam2/frames", frames.put, CameraFrame)
+        bus.subscribe("_heartbeat/cam2/*", lambda hb: beats.append((time.monotonic(), hb)), Heartbeat)
+        service = CameraService.from_config_dict({"name": "cam2", "trigger": True, "timeout_s": 2.5,
+                                                  "width": 160, "height": 120}, name="cam2")
+        stop = threading.Event()
+        thread = threading.Thread(target=run_live, args=(service, router, stop, False), daemon=True)
+        thread.start()
+        trigger = bus.publisher("camera/trigger", Tick)
+        count = 0
+        try:
+            for _ in range(50):  # until the camera's subscription is up
+                count += 1
+                trigger.put(Tick(count=count, value=0.0))
+                try:
+                    frames.get(timeout=0.2)
+                    break
+                except queue.Empty:
+                    continue
+            go.clear()  # the world stops
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 4.0:
+                count += 1
+                trigger.put(Tick(count=count, value=0.0))
+                time.sleep(0.5)
+            stalled = [(t, hb) for t, hb in beats if t > t0]
+        finally:
+            go.set()
+            stop.set()
+            thread.join(10)
+    gaps = np.diff([t0] + [t for t, _ in stalled])
+    assert len(stalled) >= 3 and gaps.max() < 1.6, gaps  # one a second, as ever
+    last = stalled[-1][1]
+    assert last.state == "degraded" and last.details["camera"].startswith("no frames for"), last.details
 
 
 def test_the_camera_is_named_after_the_service_unless_configured():

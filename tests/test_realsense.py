@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from sculptbot.interfaces import CameraIntrinsics
+from sculptbot.interfaces import CameraIntrinsics, Tick
 from sculptbot.runtime.service import Harness
 from services.camera.backend import Stream
 from services.camera.realsense_backend import RealSenseCamera
@@ -33,15 +33,15 @@ def rs_intrinsics(K: CameraIntrinsics):
     return i
 
 
-def record(path, depths, colors, depth_units, depth_K=COLOR_K, color_K=COLOR_K, color_format=None):
-    """Write a .db3 of depth (z16 raw units) and colour (rgb8, or color_format) frames, one pair per
-    timestamp."""
+def record(path, depths, colors, depth_units, depth_K=COLOR_K, color_K=COLOR_K, color_format=None, color_bpp=3):
+    """Write a .db3 of depth (z16 raw units) and colour (rgb8, or color_format with color_bpp bytes a pixel)
+    frames, one pair per timestamp; colors None: a recording of depth alone."""
     dev = rs.software_device()
     depth_sensor, color_sensor = dev.add_sensor("Depth"), dev.add_sensor("Color")
     profiles = []
     for sensor, kind, fmt, bpp, K, uid in ((depth_sensor, rs.stream.depth, rs.format.z16, 2, depth_K, 1),
-                                          (color_sensor, rs.stream.color, color_format or rs.format.rgb8, 3,
-                                           color_K, 2)):
+                                          (color_sensor, rs.stream.color, color_format or rs.format.rgb8,
+                                           color_bpp, color_K, 2)):
         vs = rs.video_stream()
         vs.type, vs.fmt, vs.uid, vs.index, vs.bpp, vs.fps = kind, fmt, uid, 0, bpp, FPS
         vs.width, vs.height, vs.intrinsics = K.width, K.height, rs_intrinsics(K)
@@ -50,14 +50,15 @@ def record(path, depths, colors, depth_units, depth_K=COLOR_K, color_K=COLOR_K, 
     identity = rs.extrinsics()
     identity.rotation, identity.translation = [1, 0, 0, 0, 1, 0, 0, 0, 1], [0, 0, 0]
     profiles[0].register_extrinsics_to(profiles[1], identity)
+    sensors = (depth_sensor, color_sensor) if colors is not None else (depth_sensor,)
     recorder = rs.recorder(str(path), dev)
     sink = rs.frame_queue(64)
-    for sensor, profile in zip((depth_sensor, color_sensor), profiles):
+    for sensor, profile in zip(sensors, profiles):
         sensor.open(profile)
         sensor.start(sink)
-    for n, (depth, color) in enumerate(zip(depths, colors)):
+    for n, (depth, color) in enumerate(zip(depths, colors if colors is not None else depths)):
         for sensor, profile, pixels, bpp in ((depth_sensor, profiles[0], depth, 2),
-                                             (color_sensor, profiles[1], color, 3)):
+                                             (color_sensor, profiles[1], color, color_bpp))[:len(sensors)]:
             f = rs.software_video_frame()
             f.pixels, f.bpp, f.stride = np.ascontiguousarray(pixels), bpp, pixels.shape[1] * bpp
             f.timestamp, f.domain, f.frame_number = 1000.0 + n * 1000.0 / FPS, rs.timestamp_domain.hardware_clock, n + 1
@@ -66,7 +67,7 @@ def record(path, depths, colors, depth_units, depth_K=COLOR_K, color_K=COLOR_K, 
                 f.depth_units = depth_units
             sensor.on_video_frame(f)
         time.sleep(1.2 / FPS)  # recorded at about the stream rate, as a device would deliver it
-    for sensor in (depth_sensor, color_sensor):
+    for sensor in sensors:
         sensor.stop()
         sensor.close()
     del recorder  # finishes the file
@@ -104,8 +105,12 @@ def test_playback_gives_the_recorded_pixels_intrinsics_and_depth_scale(tmp_path)
         assert cam.intrinsics.width == W and cam.intrinsics.height == H
         for field in ("fx", "fy", "cx", "cy"):
             assert getattr(cam.intrinsics, field) == pytest.approx(getattr(COLOR_K, field))
+        t0 = time.monotonic()
         frames = read_all(cam)
-        assert cam.last_error.startswith("no frameset")  # the end of the recording, reported
+        # The end of the recording, said as such, at once (not after timeout_s), and not to be reopened.
+        assert cam.last_error == (f"recording {path} ended after {len(frames)} frame(s) (loop: false; set loop: "
+                                  "true to play it again)")
+        assert cam.ended and time.monotonic() - t0 < 0.5 + 0.4
     finally:
         cam.close()
     order = []
@@ -182,3 +187,83 @@ def test_a_bgr_camera_still_gives_rgb(tmp_path):
     for f in frames:
         n = int(f.color[0, 0, 0]) // 10
         assert np.array_equal(f.color, colors[n]) and np.array_equal(f.depth_mm, depths[n])
+
+
+def yuyv(y: int, u: int, v: int) -> np.ndarray:
+    """A YUYV (YUY2) image of one colour: Y U Y V byte pairs, two pixels per four bytes."""
+    px = np.zeros((H, W, 2), np.uint8)
+    px[..., 0], px[:, 0::2, 1], px[:, 1::2, 1] = y, u, v
+    return px
+
+
+def test_yuyv_and_grey_recordings_give_rgb(tmp_path):
+    """A D415's colour sensor streams YUYV (the SDK converts it when asked for rgb8): a recording of it is
+    decoded as the SDK decodes it (BT.601, video range); a grey (y8) one repeats the grey into R, G and B."""
+    depths = synthetic(3)[0]
+    record(tmp_path / "yuyv.db3", depths, [yuyv(120, 100, 160)] * 3, 0.001, color_format=rs.format.yuyv,
+           color_bpp=2)
+    c, d, e = 120 - 16, 100 - 128, 160 - 128
+    expect = [min(255, max(0, (298 * c + k + 128) >> 8)) for k in (409 * e, -100 * d - 208 * e, 516 * d)]
+    greys = [np.full((H, W), 40 * (n + 1), np.uint8) for n in range(3)]
+    record(tmp_path / "y8.db3", depths, greys, 0.001, color_format=rs.format.y8, color_bpp=1)
+    for name in ("yuyv", "y8"):
+        cam = playback(tmp_path / f"{name}.db3")
+        cam.open()
+        try:
+            frames = read_all(cam)
+        finally:
+            cam.close()
+        assert frames, cam.last_error
+        for f in frames:
+            assert f.color.shape == (H, W, 3) and f.color.dtype == np.uint8
+            if name == "yuyv":
+                assert np.abs(f.color.astype(int) - expect).max() <= 1, (f.color[0, 0], expect)  # SIMD rounding
+            else:
+                assert np.all(f.color == f.color[..., :1]) and int(f.color[0, 0, 0]) in (40, 80, 120)
+
+
+def test_recordings_that_cannot_deliver_are_refused_at_open_naming_file_and_reason(tmp_path):
+    depths, colors = synthetic(3)
+    record(tmp_path / "y16.db3", depths, depths, 0.001, color_format=rs.format.y16, color_bpp=2)
+    record(tmp_path / "depth_only.db3", depths, None, 0.001)
+    record(tmp_path / "good.db3", depths, colors, 0.001)
+    data = (tmp_path / "good.db3").read_bytes()
+    (tmp_path / "cut.db3").write_bytes(data[:len(data) // 2])  # a copy that stopped half way
+    for name, match in (("y16", r"colour format y16 is not supported \(supported: rgb8, bgr8, rgba8, bgra8, yuyv, y8\)"),
+                        ("depth_only", r"has no colour stream \(it has: depth z16\)"),
+                        ("cut", r"is damaged or not a RealSense recording"),
+                        ("absent", r": no such file")):
+        path = tmp_path / f"{name}.db3"
+        cam = playback(path)
+        with pytest.raises(RuntimeError, match=f"^recording {path}.*" + match):
+            cam.open()
+        assert cam._pipeline is None  # nothing left running (a reopen every 2 s would pile them up)
+
+
+def test_a_triggered_recording_says_when_it_ended_and_is_not_reopened_unless_it_loops(tmp_path):
+    depths, colors = synthetic(3)
+    path = tmp_path / "short.db3"
+    record(path, depths, colors, depth_units=0.001)
+    config = {"name": "cam1", "backend": "realsense", "file": str(path), "realtime": False, "trigger": True,
+              "width": W, "height": H, "timeout_s": 3.0, "reopen_s": 0.0}
+    service = CameraService.from_config_dict(config)
+    h = Harness(service)
+    t0 = time.monotonic()
+    try:
+        got = [m.frame for k in range(1, 8) for _, m in h.send("trigger", Tick(count=k, value=0.0), at_ns=k * 10**9)]
+    finally:
+        service.stop(h.runner.ctx)
+    assert got == [1, 2, 3]
+    assert time.monotonic() - t0 < 3.0  # the end is seen as it comes, not after timeout_s per trigger
+    state, details = service.health()
+    assert state == "degraded" and details["error"].startswith(f"recording {path} ended after 3 frame(s) (loop: false")
+    assert service.opened and service.backend.ended  # a finished recording is not reopened (it would replay)
+
+    service = CameraService.from_config_dict({**config, "loop": True})
+    h = Harness(service)
+    try:
+        looped = [int(m.color[0, 0, 0]) // 10 for k in range(1, 8)
+                  for _, m in h.send("trigger", Tick(count=k, value=0.0), at_ns=k * 10**9)]
+    finally:
+        service.stop(h.runner.ctx)
+    assert looped == [0, 1, 2, 0, 1, 2, 0] and service.health()[0] == "running"

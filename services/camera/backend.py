@@ -34,7 +34,13 @@ class CameraBackend(ABC):
 
     read() returns a CameraFrame (colour RGB uint8, depth uint16 mm aligned to colour) or None when no frame
     came (timeout, device gone, world not answering); the reason is then in `last_error`. Backends never
-    raise from read(): a camera that stops delivering is a health state, not a crash."""
+    raise from read(): a camera that stops delivering is a health state, not a crash (the camera service
+    catches what one raises anyway, as a lost frame). open() checks what it can (streams, formats) and
+    raises with a message naming the device or file, so a camera that opens delivers frames.
+
+    `reopen_on_failure`: the camera service closes and reopens the backend after repeated failed reads (a
+    device that stopped delivering); `ended`: no frame will ever come (a recording played to its end), so
+    it is not reopened."""
 
     @dataclass
     class Config:
@@ -43,6 +49,8 @@ class CameraBackend(ABC):
     intrinsics: CameraIntrinsics | None = None  # of the colour stream, known after open()
     serial: str = ""
     last_error: str = ""
+    reopen_on_failure: bool = False
+    ended: bool = False
 
     def __init__(self, stream: Stream, config, query: Query | None = None):
         self.stream, self.config, self._query = stream, config, query

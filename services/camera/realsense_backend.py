@@ -3,10 +3,18 @@ through the same pipeline, so tests and replays of real data exercise the driver
 
 Depth is aligned to the colour stream with rs.align (skipped when the two streams already share one pinhole
 model and identity extrinsics: then alignment is the identity, and rs.align would only add rounding holes)
-and converted to uint16 millimetres from the device's depth scale.
+and converted to uint16 millimetres from the device's depth scale. Colour comes out RGB: a device is asked
+for rgb8; a recording's colour may be rgb8, bgr8, rgba8, bgra8, yuyv (converted by the SDK's own decoder,
+as a device converts it) or y8 (grey, repeated into three channels); any other format is refused at open().
+
+A recording that has played to its end says so ("recording FILE ended") and sets `ended`, so the camera
+service does not reopen it; with `loop: true` it plays again from the start instead (the capture times
+then repeat: they are the recording's).
 """
 from __future__ import annotations
 
+import logging
+import os
 import time
 from dataclasses import dataclass
 
@@ -19,6 +27,10 @@ from services.camera.backend import CameraBackend, Query, Stream
 def _rs():
     import pyrealsense2 as rs  # optional SDK: only a realsense camera needs it
     return rs
+
+
+# The colour formats a recording may hold (a device is always asked for rgb8).
+COLOR_FORMATS = ("rgb8", "bgr8", "rgba8", "bgra8", "yuyv", "y8")
 
 
 def intrinsics_of(rs_intrinsics) -> CameraIntrinsics:
@@ -34,12 +46,19 @@ def depth_to_mm(raw: np.ndarray, depth_scale_m: float) -> np.ndarray:
 
 
 def color_to_rgb(data: np.ndarray, fmt) -> np.ndarray:
+    """An rgb8/rgba8/bgr8/bgra8/y8 image as RGB uint8 (yuyv is decoded by the SDK before this)."""
     rs = _rs()
     if fmt in (rs.format.rgb8, rs.format.rgba8):
         return np.ascontiguousarray(data[..., :3])
     if fmt in (rs.format.bgr8, rs.format.bgra8):
         return np.ascontiguousarray(data[..., 2::-1])
-    raise ValueError(f"colour format {fmt} is not RGB/BGR (configure rgb8)")
+    if fmt == rs.format.y8:
+        return np.ascontiguousarray(np.repeat(data[..., None], 3, axis=-1))
+    raise ValueError(f"colour format {fmt} is not one of {', '.join(COLOR_FORMATS)}")
+
+
+def _format_name(fmt) -> str:
+    return str(fmt).rsplit(".", 1)[-1]
 
 
 class RealSenseCamera(CameraBackend):
@@ -47,28 +66,41 @@ class RealSenseCamera(CameraBackend):
 
     @dataclass
     class Config:
-        serial: str = ""  # which device (empty: the only one)
+        serial: str = ""  # which device (empty: the only one); with `file`, only checked against the recording's
         file: str = ""  # play this recording (.db3/.bag) instead of a device
         realtime: bool = True  # a recording at recorded speed (False: every frame as fast as read() asks)
+        loop: bool = False  # a recording that ended plays again from the start (False: the camera reports it ended)
         max_skew_s: float | None = None  # depth-colour pairing tolerance; None: half a frame
 
     def __init__(self, stream: Stream, config: "RealSenseCamera.Config", query: Query | None = None):
         super().__init__(stream, config, query)
         self.name, self.serial, self.file = stream.name, config.serial, config.file
         self.width, self.height, self.fps = stream.width, stream.height, int(stream.fps)
-        self.realtime, self.timeout_s = config.realtime, stream.timeout_s
+        self.realtime, self.loop, self.timeout_s = config.realtime, config.loop, stream.timeout_s
         # Depth and colour come from different sensors: pair them only when captured within half a frame.
         self.max_skew_s = config.max_skew_s if config.max_skew_s is not None else 0.5 / max(stream.fps, 1)
         # Triggered on a live device: drop queued framesets and take the newest (a recording plays in order).
         self.freshest = stream.trigger and not config.file
         self.depth_scale_m = 0.001
-        self._pipeline = self._align = None
+        self.ended = False  # a recording played to its end (and does not loop)
+        self.reopen_on_failure = not config.file  # a device that stopped delivering often comes back reopened
+        self.log = logging.getLogger(f"sculptbot.{stream.name or 'camera'}")
+        self._pipeline = self._align = self._playback = self._yuyv = None
+        self._played = 0  # framesets delivered since open()
+        self._opened_at = 0.0
+
+    def _where(self) -> str:
+        return f"recording {self.file}" if self.file else f"RealSense {self.serial or '(any)'}"
 
     def open(self) -> None:
         rs = _rs()
+        self.ended, self._played, self._opened_at = False, 0, time.monotonic()
         config = rs.config()
         if self.file:
-            config.enable_device_from_file(self.file, repeat_playback=False)
+            if not os.path.isfile(self.file):
+                raise RuntimeError(f"recording {self.file}: no such file" if not os.path.exists(self.file)
+                                   else f"recording {self.file} is not a file")
+            config.enable_device_from_file(self.file, repeat_playback=self.loop)
         else:
             serials = [d.get_info(rs.camera_info.serial_number) for d in rs.context().query_devices()]
             if not serials or (self.serial and self.serial not in serials):
@@ -78,20 +110,69 @@ class RealSenseCamera(CameraBackend):
             config.enable_stream(rs.stream.depth, self.width, self.height, rs.format.z16, self.fps)
             config.enable_stream(rs.stream.color, self.width, self.height, rs.format.rgb8, self.fps)
         pipeline = rs.pipeline()
-        profile = pipeline.start(config)
+        try:
+            if self.file:  # the playback speed set before it starts: set after, the first frames may be lost
+                config.resolve(rs.pipeline_wrapper(pipeline)).get_device().as_playback().set_real_time(self.realtime)
+            profile = pipeline.start(config)
+        except RuntimeError as exc:
+            raise RuntimeError(self._start_failed(exc)) from None
         self._pipeline = pipeline
+        try:
+            self._configure(rs, profile)
+        except Exception:
+            self.close()  # a started pipeline holds threads and the file: never left behind
+            raise
+        self.last_error = ""
+
+    def _start_failed(self, exc: RuntimeError) -> str:
+        text = str(exc)
+        if not self.file:
+            return f"RealSense {self.serial or '(any)'} did not start: {text}"
+        if "SQLite error" in text or "Error reading version" in text or "ros reader" in text:
+            return (f"recording {self.file} is damaged or not a RealSense recording (truncated, or another "
+                    f"kind of file?): {text.rsplit('Reason: ', 1)[-1]}")
+        return f"recording {self.file} cannot be played: {text}"
+
+    def _configure(self, rs, profile) -> None:
         device = profile.get_device()
+        streams = {s.stream_type(): s for s in profile.get_streams()}
         if self.file:
-            device.as_playback().set_real_time(self.realtime)
+            missing = [name for kind, name in ((rs.stream.depth, "depth"), (rs.stream.color, "colour"))
+                       if kind not in streams]
+            if missing:
+                have = ", ".join(f"{_format_name(s.stream_type())} {_format_name(s.format())}"
+                                 for s in streams.values()) or "none"
+                raise RuntimeError(f"recording {self.file} has no {' and no '.join(missing)} stream (it has: "
+                                   f"{have}); a camera needs depth and colour recorded together")
+            self._playback = device.as_playback()
+            self._playback.set_real_time(self.realtime)
         if device.supports(rs.camera_info.serial_number):
-            self.serial = device.get_info(rs.camera_info.serial_number)
+            recorded = device.get_info(rs.camera_info.serial_number)
+            if self.file and self.serial and recorded and recorded != self.serial:
+                self.log.warning("camera %s: serial %s configured, but %s was recorded by %s", self.name,
+                                 self.serial, self.file, recorded)
+            self.serial = recorded
         # The SDK keeps the scale in float32 (0.001 reads 0.0010000000475): back to the decimal it was set to.
         self.depth_scale_m = float(f"{device.first_depth_sensor().get_depth_scale():.6g}")
-        depth_p = profile.get_stream(rs.stream.depth).as_video_stream_profile()
-        color_p = profile.get_stream(rs.stream.color).as_video_stream_profile()
+        depth_p = streams[rs.stream.depth].as_video_stream_profile()
+        color_p = streams[rs.stream.color].as_video_stream_profile()
+        fmt = color_p.format()
+        if _format_name(fmt) not in COLOR_FORMATS:
+            raise RuntimeError(f"{self._where()}: colour format {_format_name(fmt)} is not supported (supported: "
+                               f"{', '.join(COLOR_FORMATS)})")
+        self._yuyv = rs.yuy_decoder() if fmt == rs.format.yuyv else None
         self.intrinsics = intrinsics_of(color_p.get_intrinsics())
+        if self.file:
+            K = self.intrinsics
+            if (K.width, K.height) != (self.width, self.height):
+                self.log.warning("camera %s: %s holds %dx%d colour; the configured width x height %dx%d does not "
+                                 "apply to a recording", self.name, self.file, K.width, K.height, self.width,
+                                 self.height)
+            if self.stream.trigger and self.realtime:
+                self.log.warning("camera %s: a triggered recording with realtime: true plays at recorded speed "
+                                 "whatever the triggers: the frames between two triggers are skipped (realtime: "
+                                 "false gives the next recorded frame per trigger)", self.name)
         self._align = None if _same_geometry(depth_p, color_p) else rs.align(rs.stream.color)
-        self.last_error = ""
 
     def read(self, frame: int, now_ns: int) -> CameraFrame | None:
         if self._pipeline is None:
@@ -99,38 +180,63 @@ class RealSenseCamera(CameraBackend):
             return None
         try:
             pair = self._next_pair()
-        except RuntimeError as exc:  # the SDK reports a lost device this way
-            self.last_error = f"realsense: {exc}"
+            if pair is None:
+                return None
+            depth, color = pair
+            if self._yuyv is not None:
+                color = self._yuyv.process(color)
+            rgb = color_to_rgb(np.asanyarray(color.get_data()), color.profile.format())
+            depth_mm = depth_to_mm(np.asanyarray(depth.get_data()), self.depth_scale_m)
+        except Exception as exc:  # RuntimeError: the SDK reports a lost device this way; never raised from read()
+            self.last_error = f"realsense: {exc}" if isinstance(exc, RuntimeError) else \
+                f"realsense: {type(exc).__name__}: {exc}"
             return None
-        if pair is None:
-            return None
-        depth, color = pair
-        rgb = color_to_rgb(np.asanyarray(color.get_data()), color.profile.format())
-        depth_mm = depth_to_mm(np.asanyarray(depth.get_data()), self.depth_scale_m)
         self.last_error = ""
+        self._played += 1
         # Sensor timestamp in ms; D400 cameras map it to the host's epoch clock (global time, on by default).
         return CameraFrame(camera=self.name, frame=frame, capture_ns=int(color.get_timestamp() * 1e6),
                            intrinsics=self.intrinsics, color=rgb, depth_mm=depth_mm, depth_scale_m=0.001,
                            serial=self.serial)
 
     def _next_pair(self):
-        """(depth, colour) frames of one coherent frameset, depth aligned to colour; None after timeout_s."""
+        """(depth, colour) frames of one coherent frameset, depth aligned to colour; None after timeout_s,
+        or at once when a recording has ended."""
+        rs = _rs()
+        if self.ended:
+            self.last_error = self._ended_text()
+            return None
         if self.freshest:
             while self._pipeline.poll_for_frames():
                 pass
         deadline = time.monotonic() + self.timeout_s
+        # A recording is waited on in slices, to see its end as it comes rather than after timeout_s.
+        slice_ms = 100 if self._playback is not None else None
         while (left_ms := int((deadline - time.monotonic()) * 1000)) > 0:
-            ok, frames = self._pipeline.try_wait_for_frames(left_ms)
+            ok, frames = self._pipeline.try_wait_for_frames(min(left_ms, slice_ms or left_ms))
             if not ok:
-                break
+                # The status reads "stopped" for a moment before playback starts: the end only after a frame
+                # came, or once playback had time to start.
+                if (self._playback is not None and not self.loop
+                        and (self._played or time.monotonic() - self._opened_at > 0.5)
+                        and self._playback.current_status() == rs.playback_status.stopped):
+                    self.ended = True
+                    self.last_error = self._ended_text()
+                    return None
+                if slice_ms is None:
+                    break
+                continue
             if self._align is not None:
                 frames = self._align.process(frames)
             depth, color = frames.get_depth_frame(), frames.get_color_frame()
             # Framesets whose two frames are not from one moment are skipped.
             if depth and color and abs(depth.get_timestamp() - color.get_timestamp()) <= self.max_skew_s * 1000:
                 return depth, color
-        self.last_error = f"no frameset with depth and colour together within {self.timeout_s} s"
+        self.last_error = f"{self._where()}: no frameset with depth and colour together within {self.timeout_s} s"
         return None
+
+    def _ended_text(self) -> str:
+        return (f"recording {self.file} ended after {self._played} frame(s) (loop: false; set loop: true to "
+                "play it again)")
 
     def close(self) -> None:
         if self._pipeline is not None:
@@ -138,7 +244,7 @@ class RealSenseCamera(CameraBackend):
                 self._pipeline.stop()
             except RuntimeError:
                 pass  # already stopped (device unplugged)
-            self._pipeline = None
+            self._pipeline = self._playback = None
 
 
 def _same_geometry(depth_profile, color_profile) -> bool:

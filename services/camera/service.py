@@ -6,15 +6,32 @@ CompressedCameraFrame on f"camera/{name}/compressed" instead, for a link between
 Two capture modes:
 - trigger=True: one frame per Tick on "camera/trigger", numbered with the tick's count (the capture round),
   so the four cameras of the simulated cell capture synchronous rounds; with the sim backend the outputs
-  follow from the triggers and the world's replies alone (replayable);
+  follow from the triggers and the world's replies alone (replayable). A trigger whose count is not newer
+  than the last one taken from the same publisher (a duplicate, or an older round) is ignored, counted in
+  the heartbeat ("ignored_triggers") and logged once; a new publisher may count anew (a restarted cell);
 - trigger=False: free-running at `fps`, frames numbered 0, 1, 2, ...
 
+Live (run_live), frames are taken on a worker thread, one at a time, so a frame source that stalls (a world
+that does not render, a device that delivers nothing) never holds up the service's loop: its heartbeat goes
+on, saying "degraded" ("no frames for X s"). Triggers wait for the worker in order; one that waited longer
+than `timeout_s`, or whose frame came more than `timeout_s` after it, is dropped (logged, counted in
+"dropped_triggers"): its round is over, and a frame of a later moment must not pass for it. A free-running
+tick that finds the worker busy is skipped. Without a loop (the test Harness, `replay --check`), frames are
+taken in the handler, in order, so a replay of a camera that kept up with its triggers makes the same output.
+
 A camera that stops delivering (no frames, world not answering, device unplugged or never opened) keeps
-serving and says so in its heartbeat: health() -> ("degraded", {"camera": "no frames for X s", ...}).
+serving and says so in its heartbeat: health() -> ("degraded", {"camera": "no frames for X s", ...}). A
+backend that reopening can help (`reopen_on_failure`: a RealSense device) is closed after `reopen_after`
+failed reads in a row and opened again, every `reopen_s` until it opens; a recording that ended is not
+reopened (its backend sets `ended`; `loop: true` plays it again instead).
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
+import threading
+import time
+import traceback
 from dataclasses import dataclass
 
 from sculptbot.interfaces import Tick
@@ -32,6 +49,8 @@ class CameraService(BackendService):
     backend's own settings beside the service's in one flat config (sculptbot/runtime/backends.py)."""
     kind = "camera"
     backend_group = "sculptbot.camera_backends"
+    # Frames taken on a worker thread: None decides by the context (live: yes; Harness, replay: no).
+    background: bool | None = None
 
     @dataclass
     class Config:
@@ -41,9 +60,10 @@ class CameraService(BackendService):
         height: int = 480
         fps: float = 30.0  # free-running rate (and the device's stream rate)
         trigger: bool = False  # capture on "camera/trigger" ticks instead of free-running
-        timeout_s: float = 5.0  # longest wait for one frame (sim: for the world's render)
+        timeout_s: float = 5.0  # longest wait for one frame (sim: for the world's render); and for a trigger
         stale_after_s: float = 2.0  # free-running: degraded after this long without a frame
         reopen_s: float = 2.0  # retry opening a camera that failed to open this often
+        reopen_after: int = 3  # a device that gave no frame this many reads in a row is closed and reopened
         compression: str = ""  # "" raw frames; "DEPTH+COLOUR": depth zstd|png, colour zstd|jpeg (frames.py)
         jpeg_quality: int = 90
         backend_config: object = None  # the backend's own Config (SimCamera.Config, ...); None: its defaults
@@ -54,6 +74,8 @@ class CameraService(BackendService):
             config = dataclasses.replace(config, name=name or "cam0")
         super().__init__(config, name or config.name)
         c = self.config
+        if c.reopen_after < 1:
+            raise ValueError(f"camera reopen_after must be at least 1, got {c.reopen_after}")
         self.codecs = parse_compression(c.compression, c.jpeg_quality)
         self.outputs = ({"frames": Output(camera_frames(c.name))} if self.codecs is None
                         else {"compressed": Output(camera_compressed(c.name))})
@@ -62,13 +84,24 @@ class CameraService(BackendService):
         else:
             self.tick_period_s = 1.0 / c.fps
         self.backend: CameraBackend | None = None
-        self.opened = False
+        self.opened = self.was_open = False  # open now / ever opened
         self.open_error = ""
         self.next_frame = 0
         self.frames = self.misses = 0
+        self.failed_reads = 0  # in a row
+        self.dropped = self.ignored = 0  # triggers: too old to capture / not newer than the last one
+        self.last_round: int | None = None  # the latest trigger count taken, and who sent it
+        self.last_round_source = ""
+        self._told_ignored = self._told_raised = self._told_dropped = False
         self.start_ns = self.last_ok_ns = self.last_try_ns = self.last_open_try_ns = 0
         self.last_failed = False
         self.last_reason = ""
+        # The worker (live): requests (frame, event time, arrival on the monotonic clock), in order.
+        self._pending: collections.deque = collections.deque()
+        self._cv = threading.Condition()
+        self._worker: threading.Thread | None = None
+        self._busy = self._stopping = False
+        self._busy_since = 0.0
 
     def stream(self) -> Stream:
         c = self.config
@@ -80,10 +113,15 @@ class CameraService(BackendService):
         try:
             self.backend.open()
         except Exception as exc:  # no device, bad file, SDK missing: reported, retried, never fatal
-            self.open_error = f"{type(exc).__name__}: {exc}"
-            self.log.warning("camera %s did not open: %s", self.config.name, self.open_error)
+            error = f"{type(exc).__name__}: {exc}"
+            # Said when it changes; the same again at each retry only at debug level (it is in the heartbeat).
+            (self.log.debug if error == self.open_error else self.log.warning)(
+                "camera %s did not open: %s (retried every %s s)", self.config.name, error, self.config.reopen_s)
+            self.open_error = error
             return False
-        self.opened, self.open_error = True, ""
+        if self.was_open:
+            self.log.warning("camera %s opened again", self.config.name)
+        self.opened, self.was_open, self.open_error, self.failed_reads = True, True, "", 0
         return True
 
     # ------------------------------------------------------------------------------------- handlers
@@ -92,31 +130,145 @@ class CameraService(BackendService):
         self.backend = self.backend_class(self.stream(), self.config.backend_config, ctx.query)
         self._try_open(ctx.now_ns)
 
+    def _in_background(self, ctx) -> bool:
+        if self.background is not None:
+            return self.background
+        # run_live gives the context its loop to post to; the Harness and replay --check give none.
+        return getattr(ctx, "_post", None) is not None
+
     def on_trigger(self, ctx, msg: Tick) -> None:
-        self.capture(ctx, int(msg.count))
+        frame, source = int(msg.count), msg.header.source
+        if self.last_round is not None and frame <= self.last_round:
+            if source == self.last_round_source:
+                self.ignored += 1
+                if not self._told_ignored:
+                    self._told_ignored = True
+                    self.log.warning("camera %s: trigger %d ignored: round %d was already taken (a duplicate or "
+                                     "older trigger; further ones are only counted: ignored_triggers)",
+                                     self.config.name, frame, self.last_round)
+                return
+            self.log.info("camera %s: trigger %d from a new publisher after round %d: its count starts anew",
+                          self.config.name, frame, self.last_round)
+        self.last_round, self.last_round_source = frame, source
+        if self._in_background(ctx):
+            self._submit(ctx, frame, ctx.now_ns)
+        else:
+            self.capture(ctx, frame, ctx.now_ns)
 
     def on_tick(self, ctx) -> None:
-        if self.capture(ctx, self.next_frame):
+        if self._in_background(ctx):
+            with self._cv:
+                if self._busy or self._pending:
+                    return  # free-running: the device sets the pace; a frame still being taken skips this tick
+            self._submit(ctx, None, ctx.now_ns)
+        elif self.capture(ctx, self.next_frame, ctx.now_ns):
             self.next_frame += 1
 
-    def capture(self, ctx, frame: int) -> bool:
-        now = ctx.now_ns
-        self.last_try_ns = now
+    # ------------------------------------------------------------------------------------- the worker
+    def _submit(self, ctx, frame: int | None, now_ns: int) -> None:
+        """Queue one capture for the worker (frame None: free-running, the next number)."""
+        with self._cv:
+            if self._stopping:
+                return
+            self._pending.append((frame, now_ns, time.monotonic()))
+            self.last_try_ns = max(self.last_try_ns, now_ns)  # asked for: "no frames for X s" counts from here
+            if self._worker is None:
+                self._worker = threading.Thread(target=self._work, args=(ctx,), daemon=True,
+                                                name=f"camera-{self.config.name}")
+                self._worker.start()
+            self._cv.notify()
+
+    def _work(self, ctx) -> None:
+        while True:
+            with self._cv:
+                while not self._pending and not self._stopping:
+                    self._cv.wait()
+                if self._stopping:
+                    return
+                frame, now_ns, asked = self._pending.popleft()
+                self._busy, self._busy_since = True, time.monotonic()
+            try:
+                waited = time.monotonic() - asked
+                if frame is None:
+                    if self.capture(ctx, self.next_frame, now_ns):
+                        self.next_frame += 1
+                elif waited > self.config.timeout_s:
+                    self._drop(frame, now_ns, f"trigger {frame} waited {waited:.1f} s for the camera (more than "
+                                              f"timeout_s {self.config.timeout_s} s): dropped, its round is over")
+                else:
+                    self.capture(ctx, frame, now_ns, asked)
+            except Exception as exc:  # a bug here must not end the worker: counted, like a handler's failure
+                self._missed(f"capture failed: {type(exc).__name__}: {exc}")
+                self.log.error("camera %s: capture failed:\n%s", self.config.name, traceback.format_exc())
+            finally:
+                with self._cv:
+                    self._busy = False
+
+    def _drop(self, frame: int, now_ns: int, why: str) -> None:
+        """A trigger whose round is over before its frame could be published: said once per stall, counted."""
+        self.dropped += 1
+        if not self._told_dropped:
+            self._told_dropped = True
+            self.log.warning("camera %s: %s (until a frame comes again, further ones are only counted: "
+                             "dropped_triggers)", self.config.name, why)
+        self.last_try_ns = max(self.last_try_ns, now_ns)
+        self.last_failed, self.last_reason = True, why
+
+    # ------------------------------------------------------------------------------------- capturing
+    def capture(self, ctx, frame: int, now_ns: int | None = None, asked: float | None = None) -> bool:
+        """Take one frame numbered `frame` for the request of event time `now_ns` and publish it. `asked`: when
+        the request arrived (monotonic): a frame that comes more than timeout_s after it is dropped."""
+        now = ctx.now_ns if now_ns is None else now_ns
+        self.last_try_ns = max(self.last_try_ns, now)
         if not self.opened:
             if now - self.last_open_try_ns < self.config.reopen_s * 1e9 or not self._try_open(now):
                 self._missed("camera not open: " + self.open_error)
                 return False
-        result = self.backend.read(frame, now)
+        try:
+            result = self.backend.read(frame, now)
+        except Exception as exc:  # backends must not raise from read(); one that does is a lost frame, not a crash
+            result = None
+            self.backend.last_error = f"read() raised {type(exc).__name__}: {exc}"
+            if not self._told_raised:
+                self._told_raised = True
+                self.log.error("camera %s: the %s backend's read() raised (it should return None):\n%s",
+                               self.config.name, self.config.backend, traceback.format_exc())
         if result is None:
             self._missed(self.backend.last_error or "no frame")
+            self._read_failed(now)
+            return False
+        self.failed_reads = 0
+        late = None if asked is None else time.monotonic() - asked
+        if late is not None and late > self.config.timeout_s:
+            self._drop(frame, now, f"the frame for trigger {frame} came {late:.1f} s after it (more than timeout_s "
+                                   f"{self.config.timeout_s} s): dropped, its round is over")
             return False
         if self.codecs is None:
             ctx.publish("frames", result)
         else:
             ctx.publish("compressed", compress_frame(result, *self.codecs, quality=self.config.jpeg_quality))
         self.frames += 1
-        self.last_ok_ns, self.last_failed = now, False
+        self.last_ok_ns, self.last_failed, self._told_dropped = now, False, False
         return True
+
+    def _read_failed(self, now_ns: int) -> None:
+        """After reopen_after failed reads in a row, a backend that reopening may help is closed, to be
+        opened again (after reopen_s); a recording that ended stays as it is."""
+        self.failed_reads += 1
+        backend = self.backend
+        if (not getattr(backend, "reopen_on_failure", False) or getattr(backend, "ended", False)
+                or self.failed_reads < self.config.reopen_after):
+            return
+        why = self.last_reason
+        self.log.warning("camera %s: %d reads in a row gave no frame (%s): closing it, to open it again",
+                         self.config.name, self.failed_reads, why)
+        try:
+            backend.close()
+        except Exception as exc:
+            self.log.warning("camera %s: close failed: %s: %s", self.config.name, type(exc).__name__, exc)
+        self.opened, self.failed_reads = False, 0
+        self.open_error = f"closed after {self.config.reopen_after} reads without a frame ({why}); reopening"
+        self.last_open_try_ns = now_ns - int(self.config.reopen_s * 1e9)  # the next capture tries at once
 
     def _missed(self, why: str) -> None:
         self.misses += 1
@@ -125,22 +277,40 @@ class CameraService(BackendService):
         self.last_failed, self.last_reason = True, why
 
     def stop(self, ctx) -> None:
+        with self._cv:
+            self._stopping = True
+            self._pending.clear()
+            self._cv.notify_all()
+            worker = self._worker
+        if worker is not None:
+            worker.join(self.config.timeout_s + 2.0)  # a read in progress ends within timeout_s
+            if worker.is_alive():
+                self.log.warning("camera %s: a frame still being taken at stop", self.config.name)
         if self.backend is not None:
             self.backend.close()
 
     def health(self) -> tuple[str, dict]:
         details = {"frames": self.frames, "missed": self.misses, "backend": self.config.backend}
-        if not self.opened:
+        if self.dropped:
+            details["dropped_triggers"] = self.dropped
+        if self.ignored:
+            details["ignored_triggers"] = self.ignored
+        if not self.opened and not self.was_open:
             details["camera"] = f"not open: {self.open_error}"
             return "degraded", details
         since = (self.last_try_ns - (self.last_ok_ns or self.start_ns)) / 1e9
+        stuck = time.monotonic() - self._busy_since if self._busy else 0.0
         # A trigger that found no frame is a lost round; free-running, a dropped frame is only noise.
-        if self.last_failed and (self.config.trigger or since >= self.config.stale_after_s):
+        ended = getattr(self.backend, "ended", False)  # a recording played to its end: no frame will come
+        if self.last_failed and (self.config.trigger or ended or since >= self.config.stale_after_s):
             details["camera"] = f"no frames for {since:.1f} s"
-            details["error"] = self.last_reason
+            details["error"] = self.last_reason if self.opened else f"not open: {self.open_error}"
+            return "degraded", details
+        if stuck > self.config.timeout_s:  # a read that outlasts its timeout: the frame source is stalled
+            details["camera"] = f"no frames for {max(since, stuck):.1f} s"
+            details["error"] = f"a frame asked for {stuck:.1f} s ago has not come (the frame source is stalled)"
             return "degraded", details
         return "running", details
-
 
 
 def parse_compression(text: str, quality: int) -> tuple[str, str] | None:

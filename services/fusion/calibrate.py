@@ -26,6 +26,51 @@ from scipy.spatial import cKDTree
 from services.fusion.pipeline import FusionError, check_intrinsics, deproject, transform, voxel_mean
 
 
+MESH_EXTENSIONS = (".ply", ".stl", ".obj", ".off", ".gltf", ".glb")  # what open3d reads a triangle mesh from
+MAX_OBJECT_M, MIN_OBJECT_M = 0.3, 0.005  # a calibration object standing on the 8 cm stage, in a camera's view
+MAX_SAMPLES = 2_000_000
+
+
+def load_mesh(path: str) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (m), triangles) of the calibration object's mesh file, in its object frame (origin at the
+    centre of its footprint, on its bottom face, z up: how it stands on the stage), checked before anything is
+    captured: a FusionError starting with the path says what is wrong with it."""
+    if not os.path.isfile(path):
+        raise FusionError(f"{path}: no such mesh file")
+    ext = os.path.splitext(path)[1].lower()
+    if ext not in MESH_EXTENSIONS:
+        raise FusionError(f"{path}: not a mesh file (its name should end in one of {', '.join(MESH_EXTENSIONS)}, "
+                          "the formats a mesh is read from)")
+    import open3d as o3d
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)  # it warns, and returns an empty mesh
+    mesh = o3d.io.read_triangle_mesh(path)
+    v, t = np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.triangles)
+    if len(t) == 0:
+        raise FusionError(f"{path}: no triangles in it (is it a {ext} mesh? a point cloud, a text file or an "
+                          "empty one has none)")
+    if not np.all(np.isfinite(v)):
+        raise FusionError(f"{path}: {int((~np.isfinite(v)).any(1).sum())} vertices are not finite numbers")
+    used = v[np.unique(t)]
+    size = used.max(0) - used.min(0)
+    span = " x ".join(f"{x:.4g}" for x in size)
+    if size.max() > MAX_OBJECT_M:
+        hint = ("; millimetres? scale it by 0.001" if MIN_OBJECT_M <= size.max() * 0.001 <= MAX_OBJECT_M
+                else "")
+        raise FusionError(f"{path}: the mesh spans {span} (read as metres): too large for a calibration object "
+                          f"on the stage (at most {MAX_OBJECT_M} m){hint}")
+    if size.max() < MIN_OBJECT_M:
+        raise FusionError(f"{path}: the mesh spans {span} (read as metres): smaller than {MIN_OBJECT_M * 1000:.0f} "
+                          "mm; is it in metres?")
+    tri = v[t]
+    if not np.any(np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1) > 0):
+        raise FusionError(f"{path}: every triangle has zero area")
+    z0 = used[:, 2].min()
+    if abs(z0) > 0.005:
+        raise FusionError(f"{path}: its lowest point is at z = {z0 * 1000:.1f} mm; the object frame has its "
+                          "origin on the object's bottom face (z = 0, z up), where it stands on the stage")
+    return v, t
+
+
 def sample_mesh(vertices: np.ndarray, triangles: np.ndarray, spacing: float, seed: int,
                 min_normal_z: float = -0.5) -> tuple[np.ndarray, np.ndarray]:
     """Points (and their face normals) spread over the mesh surface, about one per spacing^2. Faces whose
@@ -37,6 +82,12 @@ def sample_mesh(vertices: np.ndarray, triangles: np.ndarray, spacing: float, see
     normal = cross / np.maximum(2 * area, 1e-30)[:, None]
     keep = (area > 0) & (normal[:, 2] >= min_normal_z)
     tri, area, normal = tri[keep], area[keep], normal[keep]
+    if not len(area) or not np.isfinite(area.sum()):
+        raise FusionError("the mesh has no face a camera could see (none of finite, non-zero area facing up "
+                          "or sideways)")
+    if area.sum() / spacing ** 2 > MAX_SAMPLES:
+        raise FusionError(f"the mesh's surface is {area.sum():.4g} m^2: far more than a calibration object's "
+                          "(millimetres? scale it by 0.001)")
     rng = np.random.default_rng(seed)
     n = max(int(area.sum() / spacing ** 2), 100)
     face = rng.choice(len(area), size=n, p=area / area.sum())
@@ -61,7 +112,8 @@ def scene_points(depth: np.ndarray, intr, scale_m: float, min_height: float, see
         n, d = -n, -d
     above = pts[pts @ n + d > min_height]  # full resolution for ICP; the camera is above the table
     if len(above) < 50:
-        raise FusionError(f"only {len(above)} points more than {min_height * 1000:.0f} mm above the table plane")
+        raise FusionError(f"does not see the stage or the object on it: only {len(above)} points more than "
+                          f"{min_height * 1000:.0f} mm above the table plane (50 needed); is the stage in its view?")
     return above
 
 
@@ -228,6 +280,15 @@ def pose_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
     return float(angle), float(np.linalg.norm(estimate[:3, 3] - truth[:3, 3]))
 
 
+class CalibrationFailed(FusionError):
+    """Some cameras could not be registered: `failed` camera -> why; `registered` holds the others' results,
+    good to keep (each camera's pose is found from its own view)."""
+
+    def __init__(self, failed: dict[str, str], registered: dict[str, "Registration"]):
+        super().__init__("; ".join(f"{name}: {why}" for name, why in sorted(failed.items())))
+        self.failed, self.registered = failed, registered
+
+
 def calibrate(captures: dict, model_pts: np.ndarray, model_normals: np.ndarray, seed: int = 0,
               refine: bool = False, stage_xy=(0.6, 0.0), stage_radius: float = 0.04,
               stage_top: float = 0.2275, min_fitness: float = 0.8,
@@ -235,44 +296,72 @@ def calibrate(captures: dict, model_pts: np.ndarray, model_normals: np.ndarray, 
     """captures: camera -> (depth image with the object on the stage, or a list of them from several
     rounds, whose points are pooled: depth noise averages out; intrinsics; depth scale).
     model_pts/model_normals: the object's visible surface, already placed in the robot frame (see
-    sample_mesh for a mesh). The stage geometry is the cell's (DEVELOPERS.md). Returns camera -> Registration."""
+    sample_mesh for a mesh). The stage geometry is the cell's (DEVELOPERS.md). Returns camera -> Registration.
+    Every camera is tried: if any fails, CalibrationFailed names each failed one and why, and carries the
+    registrations of the others (refined among themselves with `refine`)."""
     pts, normals = calibration_model(np.asarray(model_pts, float), np.asarray(model_normals, float), stage_xy,
                                      stage_radius, stage_top)
     model = Model(pts, normals, len(model_pts))
-    views, out = {}, {}
+    views, out, failed = {}, {}, {}
     for name in sorted(captures):
         depth, intr, scale = captures[name]
         depths = [depth] if isinstance(depth, np.ndarray) and depth.ndim == 2 else list(depth)
         try:
-            views[name] = np.concatenate([scene_points(np.asarray(d), intr, scale, stage_top - 0.004, seed)
-                                          for d in depths])
-            r = out[name] = register(views[name], model, seed)
+            view = np.concatenate([scene_points(np.asarray(d), intr, scale, stage_top - 0.004, seed)
+                                   for d in depths])
+            r = register(view, model, seed)
         except FusionError as exc:
-            raise FusionError(f"{name}: {exc}") from None
+            failed[name] = str(exc)
+            continue
         # A view of the bare stage fits the disc in any yaw: the object itself must be matched.
         if r.fitness < min_fitness or r.object_points < min_object_points:
-            raise FusionError(f"{name}: registration failed (fitness {r.fitness:.2f}, {r.object_points} points "
-                              f"on the object; need {min_fitness} and {min_object_points}): is the object "
-                              "on the stage and in view?")
+            failed[name] = (f"registration failed (fitness {r.fitness:.2f}, {r.object_points} points on the "
+                            f"object; need {min_fitness} and {min_object_points}): is the object on the stage "
+                            "and in view?")
+            continue
+        views[name], out[name] = view, r
     if refine and len(views) > 1:
         poses = refine_jointly(views, {k: r.pose_robot_camera for k, r in out.items()}, pts, normals)
         for name, T in poses.items():
             out[name].pose_robot_camera = T
+    if failed:
+        raise CalibrationFailed(failed, out)
     return out
 
 
 # ------------------------------------------------------------------------------------------ file
 
-def save(path: str, regs: dict[str, Registration], note: str = "") -> None:
+def save(path: str, regs: dict[str, Registration], note: str = "", kept: dict[str, dict] | None = None) -> None:
+    """Write the registrations; `kept`: camera -> its entry from a previous file (previous_entries), written
+    as it was, for cameras not calibrated this time."""
+    cameras = {name: {"pose_robot_camera": np.round(r.pose_robot_camera, 9).tolist(),
+                      "fitness": round(r.fitness, 4), "rmse_mm": round(r.rmse_m * 1000, 3),
+                      "points": r.points, "object_points": r.object_points}
+               for name, r in regs.items()}
+    cameras.update({name: entry for name, entry in (kept or {}).items() if name not in regs})
     doc = {"created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-           "note": note, "frame": "robot",
-           "cameras": {name: {"pose_robot_camera": np.round(r.pose_robot_camera, 9).tolist(),
-                              "fitness": round(r.fitness, 4), "rmse_mm": round(r.rmse_m * 1000, 3),
-                              "points": r.points, "object_points": r.object_points}
-                       for name, r in sorted(regs.items())}}
+           "note": note, "frame": "robot", "cameras": dict(sorted(cameras.items()))}
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path, "w") as f:
         yaml.safe_dump(doc, f, sort_keys=False, default_flow_style=None)
+
+
+def previous_entries(path: str, names=None) -> dict[str, dict]:
+    """The entries of `names` (None: all) in an existing calibration file that hold a valid pose, each marked
+    with when it was calibrated ("kept_from"); {} when there is no such file or it does not read."""
+    try:
+        with open(path) as f:
+            doc = yaml.safe_load(f) or {}
+        entries = doc.get("cameras") or {}
+        out = {}
+        for name in (entries if names is None else names):
+            entry = entries.get(name)
+            T = np.asarray((entry or {}).get("pose_robot_camera"), dtype=np.float64)
+            if T.shape == (4, 4) and np.all(np.isfinite(T)):
+                out[name] = {**entry, "kept_from": entry.get("kept_from") or str(doc.get("created", "?"))}
+        return out
+    except (OSError, yaml.YAMLError, AttributeError, TypeError, ValueError):
+        return {}
 
 
 def load(path: str) -> dict[str, np.ndarray]:

@@ -5,7 +5,12 @@ Simulation: the world places the object (CalibrationObjectPlace on "world/calibr
 the highest seen on the bus), the object's model is registered into each camera's pooled points
 (services/fusion/calibrate.py), the file is written and the object removed. The estimated poses are
 compared with the simulated cameras' true ones, read from the camera services' descriptions.
-Hardware: --manual asks a person to place and remove the object instead, and --model gives its mesh.
+Hardware: --manual asks a person to place and remove the object instead, and --model gives its mesh (read
+and checked with the other arguments, before anything is placed or captured).
+Failures name what failed: cameras not live (with the namespace and the live ones), no service at all on the
+namespace (with the namespaces that have some), each camera that did not register (with its reason); the
+cameras that registered are written all the same (exit 1), and cameras not calibrated now keep the poses
+they had in --out.
 """
 from __future__ import annotations
 
@@ -54,10 +59,8 @@ def _object_model(args, yaw_deg: float):
     from services.world import scene
     pose = scene.calibration_object_pose(yaw_deg)
     if args.model:
-        import open3d as o3d
-        mesh = o3d.io.read_triangle_mesh(args.model)
-        pts, normals = calibrate.sample_mesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles), 0.001,
-                                             args.seed)
+        mesh = getattr(args, "model_mesh", None) or calibrate.load_mesh(args.model)  # checked by _check_args
+        pts, normals = calibrate.sample_mesh(*mesh, 0.001, args.seed)
     else:
         pts, normals = scene.calibration_object_points(6000, seed=args.seed)
     return transform(pts, pose), normals @ pose[:3, :3].T, pose
@@ -91,15 +94,53 @@ def _true_poses(bus, cams: list[str], tries: int = 3) -> dict[str, np.ndarray]:
     return out
 
 
-def _wait_for_cameras(bus, cams: list[str], seconds: float) -> None:
-    """Until a service named after each camera is live (how the launcher names them), or `seconds`."""
-    from sculptbot.runtime.status import LiveTokens
-    tokens = LiveTokens(bus)
+def _other_namespaces(bus) -> list[str]:
+    """Robot namespaces other than the bus's where some service holds a liveliness token (a wrong --robot)."""
+    from sculptbot.runtime.bus import LIVE
+    found = set()
+    try:
+        for reply in bus.session.liveliness().get(f"sculptbot/*/{LIVE}/**", timeout=1.0):
+            if reply.ok is not None:
+                parts = str(reply.ok.key_expr).split("/")
+                if len(parts) > 2 and parts[1] != bus.cfg.robot:
+                    found.add(parts[1])
+    except Exception:  # an access-controlled router may refuse it: only a hint is lost
+        return []
+    return sorted(found)
+
+
+def _nobody_there(bus, waited: float) -> str:
+    """Why nothing answers when no service at all is live on the namespace, naming it (and others in use)."""
+    others = _other_namespaces(bus)
+    where = (f"; services are live on robot namespace(s) {', '.join(repr(o) for o in others)}: "
+             f"--robot {others[0]}?" if others else "; is the cell up, and is --robot right?")
+    return f"no service is running on robot namespace {bus.cfg.robot!r} (none live after {waited:.0f} s{where})"
+
+
+def _wait_for_cameras(bus, tokens, cams: list[str], seconds: float) -> None:
+    """Until a service for each camera is live (a service named after it, how the launcher names them, or a
+    camera service configured with that name), or `seconds`: then TimeoutError naming the cameras not live,
+    the namespace, and the cameras that are."""
     deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
-        if set(cams) <= {name for name, _ in tokens.current()}:
-            return
+    missing = list(cams)
+    while True:
+        missing = [c for c in cams if c not in {name for name, _ in tokens.current()}]
+        if not missing or time.monotonic() >= deadline:
+            break
         time.sleep(0.1)
+    if not missing:
+        return
+    infos = bus.service_infos(timeout=1.0)
+    cameras = sorted({str((i.config or {}).get("name") or i.service) for i in infos if i.kind == "camera"})
+    missing = [c for c in missing if c not in cameras]
+    if not missing:
+        return
+    if not tokens.current() and not infos:
+        raise TimeoutError(_nobody_there(bus, seconds))
+    others = sorted({name for name, _ in tokens.current()} - set(cameras))
+    raise TimeoutError(f"camera(s) {', '.join(missing)} not live on robot namespace {bus.cfg.robot!r} after "
+                       f"{seconds:.0f} s (live cameras: {', '.join(cameras) or 'none'}; other live services: "
+                       f"{', '.join(others) or 'none'}); check --cameras and --robot")
 
 
 def _capture_round(bus, trigger, frames: queue.SimpleQueue, cams: list[str], first: int, args) -> dict:
@@ -136,26 +177,32 @@ def cmd_calibrate(args) -> int:
 
 
 def _check_args(args) -> None:
-    """What would otherwise fail only after the capture rounds: refused first, naming the flag."""
+    """What would otherwise fail only after the capture rounds: refused first, naming the flag. The --model
+    mesh is read and checked here (args.model_mesh), before the object is placed or anything captured."""
     if not [c for c in args.cameras.split(",") if c.strip()]:
         raise SystemExit(f"calibrate: --cameras {args.cameras!r} names no camera (e.g. cam0,cam1,cam2,cam3)")
     folder = os.path.dirname(os.path.abspath(args.out))
     if not os.path.isdir(folder):
         raise SystemExit(f"calibrate: --out {args.out}: no folder {folder} to write it in")
-    if args.model is not None and not os.path.isfile(args.model):
-        raise SystemExit(f"calibrate: --model {args.model}: no such mesh file")
+    if args.model is not None:
+        from services.fusion import calibrate
+        from services.fusion.pipeline import FusionError
+        try:
+            args.model_mesh = calibrate.load_mesh(args.model)
+        except FusionError as exc:
+            raise SystemExit(f"calibrate: --model {exc}") from None
 
 
 def _calibrate(args, bus) -> int:
     from sculptbot.runtime.bus import QueryError
     from sculptbot.interfaces import CalibrationObjectPlace, CalibrationObjectRemove, WorldReply
     from sculptbot.interfaces.topics import WORLD_CALIBRATION_PLACE, WORLD_CALIBRATION_REMOVE
-    from services.fusion import calibrate
-    from services.fusion.pipeline import FusionError
+    from sculptbot.runtime.status import LiveTokens
     from services.world import scene
 
     t_start = time.monotonic()
-    cams = [c for c in args.cameras.split(",") if c]
+    cams = [c.strip() for c in args.cameras.split(",") if c.strip()]
+    tokens = LiveTokens(bus)  # from now on: who is live on this namespace, to say so when something is not
     frames: queue.SimpleQueue = queue.SimpleQueue()
     seen = [0]
 
@@ -168,15 +215,27 @@ def _calibrate(args, bus) -> int:
     trigger = bus.publisher(CAMERA_TRIGGER)
 
     def world(endpoint, request) -> WorldReply:
-        deadline = time.monotonic() + args.wait_services
-        while True:  # the world may still be starting: its queryable can answer "Timeout" until it serves
+        start = time.monotonic()
+        deadline = start + args.wait_services
+        while True:  # the world may still be starting: a query waits for it up to --wait-services
             try:
-                reply = bus.query(endpoint, request, timeout=5.0)
+                # One query for all the time left: Bus.query resends it while no route is known, and says at
+                # once (after its 8 s namespace check) when no service at all is live on the namespace.
+                reply = bus.query(endpoint, request, timeout=max(deadline - time.monotonic(), 1.0))
                 break
             except QueryError as exc:
-                if exc.kind == "bad_request" or time.monotonic() > deadline:
+                if exc.kind not in ("bad_request", "missing") and time.monotonic() < deadline - 0.1:
+                    time.sleep(0.5)
+                    continue
+                live = sorted({name for name, _ in tokens.current()})
+                if exc.kind == "bad_request":
                     raise
-                time.sleep(0.5)
+                if not live:
+                    raise QueryError(_nobody_there(bus, time.monotonic() - start), "missing") from None
+                text = str(exc) if "(live: " in str(exc) else \
+                    f"{exc} (live on robot namespace {bus.cfg.robot!r}: {', '.join(live)})"
+                raise QueryError(text + (" No world: on hardware, use --manual." if "world" not in live else ""),
+                                 exc.kind) from None
         print(f"[{time.monotonic() - t_start:.1f} s] world: {reply.detail}")
         return reply
 
@@ -188,8 +247,8 @@ def _calibrate(args, bus) -> int:
         else:
             world(WORLD_CALIBRATION_PLACE, CalibrationObjectPlace(yaw_deg=yaw))  # always sent: the model below uses the same yaw
         placed = True
-        _wait_for_cameras(bus, cams, args.wait_services)
-        print(f"[{time.monotonic() - t_start:.1f} s] cameras live; capturing {args.rounds} round(s)")
+        _wait_for_cameras(bus, tokens, cams, args.wait_services)
+        print(f"[{time.monotonic() - t_start:.1f} s] cameras {', '.join(cams)} live; capturing {args.rounds} round(s)")
         time.sleep(0.5)  # hear the latest frame number in use, so this round's number is new
         rounds = []
         with bar(max(1, args.rounds), "capture rounds", wanted(args), unit="round") as progress:
@@ -200,8 +259,7 @@ def _calibrate(args, bus) -> int:
                 progress.write(f"[{time.monotonic() - t_start:.1f} s] round "
                                f"{next(iter(rounds[-1].values())).frame} complete")
     except (QueryError, TimeoutError) as exc:
-        print(f"sculptbot calibrate: failed: {exc}" + (" (on hardware, use --manual)" if isinstance(exc, QueryError) else ""),
-              file=sys.stderr)
+        print(f"sculptbot calibrate: failed: {exc}", file=sys.stderr)
         return 1
     finally:
         try:
@@ -212,20 +270,51 @@ def _calibrate(args, bus) -> int:
         except (QueryError, EOFError) as exc:
             print(f"sculptbot calibrate: warning: could not remove the calibration object: {exc}", file=sys.stderr)
 
+    return _register(args, rounds, yaw, lambda: {} if args.manual else _true_poses(bus, cams))
+
+
+def _register(args, rounds: list[dict], yaw: float, true_poses) -> int:
+    """Register each camera's pooled rounds, write --out, print the table; 1 if any camera failed (the ones
+    that registered are written all the same). true_poses(): camera -> its true pose (simulation)."""
+    from services.fusion import calibrate
+    from services.fusion.pipeline import FusionError
+
     numbers = [next(iter(r.values())).frame for r in rounds]
     pts, normals, _ = _object_model(args, yaw)
     captures = {c: ([r[c].depth_mm for r in rounds], f.intrinsics, f.depth_scale_m) for c, f in rounds[0].items()}
     t0 = time.perf_counter()
+    failed: dict[str, str] = {}
     try:
         regs = calibrate.calibrate(captures, pts, normals, seed=args.seed, refine=args.refine)
+    except calibrate.CalibrationFailed as exc:  # the cameras that registered are kept: each is its own fit
+        regs, failed = exc.registered, exc.failed
     except FusionError as exc:
         print(f"sculptbot calibrate: failed: {exc}", file=sys.stderr)
         return 1
-    calibrate.save(args.out, regs, note=f"sculptbot calibrate, frames {numbers}, object yaw {yaw} deg"
-                   + (", camera-to-camera refined" if args.refine else ""))
-    truth = {} if args.manual else _true_poses(bus, cams)
-    print(f"registered {len(regs)} cameras from rounds {numbers} in {time.perf_counter() - t0:.1f} s; "
-          f"wrote {args.out}")
+    hint = f" Or is --model {args.model} not the object on the stage?" if args.model else ""
+    for name, why in sorted(failed.items()):
+        print(f"sculptbot calibrate: failed: {name}: {why}" + (hint if "registration failed" in why else ""),
+              file=sys.stderr)
+    if not regs:
+        print(f"sculptbot calibrate: no camera registered; {args.out} left as it was", file=sys.stderr)
+        return 1
+    # A camera not calibrated now (it failed, or is not in --cameras) keeps the pose it had in --out, if any:
+    # fusion still starts with every camera it had.
+    kept = {name: e for name, e in calibrate.previous_entries(args.out).items() if name not in regs}
+    calibrate.save(args.out, regs, kept=kept, note=f"sculptbot calibrate, frames {numbers}, object yaw {yaw} deg"
+                   + (", camera-to-camera refined" if args.refine else "")
+                   + (f"; not recalibrated (failed): {sorted(failed)}" if failed else ""))
+    truth = true_poses()
+    print(f"registered {len(regs)} of {len(captures)} cameras from rounds {numbers} in "
+          f"{time.perf_counter() - t0:.1f} s; wrote {args.out}")
+    for name in sorted(failed):
+        print(f"{name}: FAILED, " + (f"its previous pose (calibrated {kept[name]['kept_from']}) kept in {args.out}"
+                                     if name in kept else
+                                     f"no pose for it in {args.out}: fusion refuses to start with it until it is "
+                                     "calibrated"))
+    others = sorted(set(kept) - set(failed))
+    if others:
+        print(f"not in --cameras, kept as they were in {args.out}: {', '.join(others)}")
     print("| camera | fitness | ICP rmse (mm) | rotation error (deg) | translation error (mm) |")
     print("|---|---|---|---|---|")
     for name, r in sorted(regs.items()):
@@ -237,4 +326,4 @@ def _calibrate(args, bus) -> int:
         print(f"| {name} | {r.fitness:.3f} | {r.rmse_m * 1000:.2f} | {err} |")
     if truth:
         print("(errors against the simulated cameras' true poses, from their services' configs)")
-    return 0
+    return 1 if failed else 0
