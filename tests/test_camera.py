@@ -188,6 +188,9 @@ def test_a_duplicate_or_older_trigger_is_ignored_and_a_new_publisher_may_count_a
     assert len([r for r in caplog.records if "ignored" in r.getMessage()]) == 1  # said once, then counted
     restarted = Tick(count=1, value=0.0).with_header(Header("a-new-cell", 0, 10**9))
     assert [m.frame for _, m in h.send_raw("trigger", encode(restarted))] == [1]
+    # the same publisher counting anew after a pause longer than timeout_s (local_cell's reset): taken
+    again = Tick(count=1, value=0.0).with_header(Header("a-new-cell", 1, 61 * 10**9))
+    assert [m.frame for _, m in h.send_raw("trigger", encode(again))] == [1]
 
 
 class FlakyDevice(CameraBackend):

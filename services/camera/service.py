@@ -92,6 +92,7 @@ class CameraService(BackendService):
         self.dropped = self.ignored = 0  # triggers: too old to capture / not newer than the last one
         self.last_round: int | None = None  # the latest trigger count taken, and who sent it
         self.last_round_source = ""
+        self.last_round_ns = 0
         self._told_ignored = self._told_raised = self._told_dropped = False
         self.start_ns = self.last_ok_ns = self.last_try_ns = self.last_open_try_ns = 0
         self.last_failed = False
@@ -138,8 +139,12 @@ class CameraService(BackendService):
 
     def on_trigger(self, ctx, msg: Tick) -> None:
         frame, source = int(msg.count), msg.header.source
+        # A count not newer than the last, from the same publisher within timeout_s of it, is a duplicate or
+        # a stray: ignored. Later, it is that publisher counting anew (sculptbot/apps/local_cell.py restarts
+        # its rounds at each reset, its clock a minute on, so that an episode's camera noise repeats).
+        recent = ctx.now_ns - self.last_round_ns < self.config.timeout_s * 1e9
         if self.last_round is not None and frame <= self.last_round:
-            if source == self.last_round_source:
+            if source == self.last_round_source and recent:
                 self.ignored += 1
                 if not self._told_ignored:
                     self._told_ignored = True
@@ -147,9 +152,9 @@ class CameraService(BackendService):
                                      "older trigger; further ones are only counted: ignored_triggers)",
                                      self.config.name, frame, self.last_round)
                 return
-            self.log.info("camera %s: trigger %d from a new publisher after round %d: its count starts anew",
+            self.log.info("camera %s: trigger %d after round %d from a new publisher or later: its count starts anew",
                           self.config.name, frame, self.last_round)
-        self.last_round, self.last_round_source = frame, source
+        self.last_round, self.last_round_source, self.last_round_ns = frame, source, ctx.now_ns
         if self._in_background(ctx):
             self._submit(ctx, frame, ctx.now_ns)
         else:
