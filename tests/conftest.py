@@ -30,6 +30,17 @@ def wait_port(port: int, timeout: float = 10.0) -> None:
     raise TimeoutError(f"nothing listening on 127.0.0.1:{port} after {timeout} s")
 
 
+def wait_until(predicate, timeout: float, what: str):
+    """predicate()'s first true value, polled every 50 ms, or an AssertionError naming what did not happen."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.05)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
 def refused(capsys, match: str, argv: list[str]) -> str:
     """`sculptbot ARGV` in this process ends with exit 2 and one "sculptbot ..." line on stderr matching the
     regex `match`: a command refusing its arguments (sculptbot/apps/cli.py); warnings may come before it.

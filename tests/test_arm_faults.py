@@ -22,7 +22,7 @@ from sculptbot.runtime.service import Harness, run_live
 from services.arm.ledger import LedgerFile
 from services.arm.service import ArmService
 from services.world.robot import SimRobot
-from tests.conftest import ROOT, free_port, start, stop
+from tests.conftest import ROOT, free_port, start, stop, wait_until
 from tests.test_arm import assert_executed, fast_arm, grasp
 from tests.test_recorder import wait_live
 
@@ -37,16 +37,6 @@ def sim():
     robot.start()
     yield robot
     robot.stop()
-
-
-def _wait(predicate, timeout: float, what: str):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise AssertionError(f"{what} within {timeout} s")
 
 
 def _withhold_the_gripper(sim: SimRobot) -> None:
@@ -75,7 +65,7 @@ def test_robot_vanishing_while_the_gripper_closes_fails_fast_and_the_process_ser
         with Bus(router) as bus:
             beats = []
             bus.subscribe("_heartbeat/arm/**", beats.append, Heartbeat)
-            _wait(lambda: beats and beats[-1].details.get("connected"), 30, "the arm did not connect")
+            wait_until(lambda: beats and beats[-1].details.get("connected"), 30, "the arm did not connect")
             stopped = []
 
             def vanish():
@@ -120,7 +110,7 @@ def test_a_gripper_that_never_answers_drops_the_connection_and_the_arm_reconnect
         assert svc.health()[0] == "degraded"
         _answer_the_gripper(sim)
         # Reconnected, and healthy again before any grasp succeeded (connecting cleared the robot's errors).
-        _wait(lambda: svc.health()[0] == "running", 20, f"no reconnect: {svc.health()}")
+        wait_until(lambda: svc.health()[0] == "running", 20, f"no reconnect: {svc.health()}")
         action = [0.59, 0.01, 0.235, 20.0, 0.025]
         assert_executed(grasp(h, action), action)
     finally:
@@ -142,7 +132,7 @@ def test_stuck_sdk_calls_and_no_robot_end_the_process_for_its_supervisor(sim):
         with svc._lock:
             with pytest.raises(Exception, match="no answer from the robot"):
                 svc.backend._call(never.wait, "a call that never returns", timeout=0.2)
-        _wait(lambda: exits, 15, "no exit")
+        wait_until(lambda: exits, 15, "no exit")
         assert exits == [3]
         state, details = svc.health()
         assert state == "degraded" and "a call that never returns" in details["stuck_calls"], details
@@ -207,7 +197,7 @@ def test_a_client_that_stops_waiting_gets_an_id_to_ask_again_and_asking_again_ne
         assert "no reply within 1 s; the grasp may still be running" in err and "with the same --id" in err, err
         gid = err.split("grasp id ")[1].split()[0]
         assert f"--id {gid}" in err
-        _wait(lambda: not svc._busy, 60, "the grasp did not end")
+        wait_until(lambda: not svc._busy, 60, "the grasp did not end")
         assert main([*argv, "--id", gid, "--timeout", "30"]) == 0
         out = json.loads(capsys.readouterr().out)
         assert out["ok"] and out["status"] == "already_executed" and out["grasp_id"] == gid, out

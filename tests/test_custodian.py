@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import dataclasses
 import threading
-import time
 
 import numpy as np
 
@@ -17,17 +16,8 @@ from sculptbot.runtime.messages import decode
 from sculptbot.interfaces import CalibrationObjectPlace, ClayState, GroundTruthRequest, PlannerChoice, SqueezeRequest
 from sculptbot.runtime.service import Harness, run_live
 from services.planner.service import PlannerService
+from tests.conftest import wait_until
 from tests.test_recorder import wait_live
-
-
-def _until(predicate, timeout: float, what: str):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def _serve(service, cfg):
@@ -48,15 +38,15 @@ def test_a_restarted_planner_carries_on_with_its_choice_and_the_custodian_surviv
         stops.append((stop, thread))
         wait_live(router, "planner")
         use = client.publisher("planner/use", PlannerChoice)
-        _until(lambda: (use.put(PlannerChoice(planner="random", options={"samples": 300})),
+        wait_until(lambda: (use.put(PlannerChoice(planner="random", options={"samples": 300})),
                         first.planner.name == "random")[1], 20, "the first planner to take the choice")
-        _until(lambda: "planner/state" in custodian.kept(), 10, "the custodian to keep planner/state")
+        wait_until(lambda: "planner/state" in custodian.kept(), 10, "the custodian to keep planner/state")
         stop.set()
         thread.join(20)
 
         second = PlannerService()  # configured for geometric, as the launcher would restart it
         stops.append(_serve(second, router))
-        _until(lambda: second.planner.name == "random", 20, "the restarted planner to restore its choice")
+        wait_until(lambda: second.planner.name == "random", 20, "the restarted planner to restore its choice")
         assert second.options["samples"] == 300
 
         # The custodian itself restarts: it gets the state back from the live planner's cache (history).
@@ -64,7 +54,7 @@ def test_a_restarted_planner_carries_on_with_its_choice_and_the_custodian_surviv
         custodian_bus.close()
         custodian_bus = Bus(router)
         custodian = Custodian(custodian_bus)
-        _until(lambda: "planner/state" in custodian.kept(), 10, "a new custodian to fetch the history")
+        wait_until(lambda: "planner/state" in custodian.kept(), 10, "a new custodian to fetch the history")
         with custodian._lock:
             kept = decode(custodian._last["planner/state"], expect=PlannerChoice)
         assert kept.planner == "random" and kept.options["samples"] == 300

@@ -44,7 +44,7 @@ def test_a_file_without_recorded_settings_is_not_resumed_but_still_loads(tmp_pat
     """data/ holds datasets made before collections recorded settings: training and the tests load them
     (services/model/dataset.py ignores the settings), and a collection refuses to extend them."""
     with pytest.raises(ValueError, match="data/random.npz was written before collections recorded their "
-                                         r"settings.*give another --out \(the file still loads for training\)"):
+                                         r"settings.*collect into another --out.*the old file still loads"):
         DatasetFile("data/random.npz", 10, settings={**SETTINGS, "grasps": 10})
     assert DatasetFile("data/random.npz", 10).settings is None and len(ds.load("data/random.npz")) == 150
     path = str(tmp_path / "new.npz")

@@ -158,8 +158,8 @@ def test_export_says_how_many_messages_could_not_be_converted_and_why(tmp_path, 
     w.close()
     rc, said, err = ran(capsys, ["recordings", "export", str(src), "--foxglove", "-o", str(out)])
     assert rc == 0 and "/view/tf 1" in said, said + err
-    assert "2 messages could not be converted (first: ArmState on arm/state: ValueError: " in err, err
-    assert "zero norm" in err
+    assert "2 messages could not be converted whole (first: ArmState on arm/state: an arm state with no " \
+        "fingertip pose" in err, err
 
 
 # ------------------------------------------------------------------------------- a recording appended

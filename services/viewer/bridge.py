@@ -202,10 +202,12 @@ class Bridge:
         self.camera_poses: dict[str, np.ndarray] = {}
         self.warned: set[str] = set()  # what was already logged once (bad input is said once, then counted)
         self.dropped: dict[str, int] = {}  # what was left out of which message, counted
+        self.last_problem = ""  # the text of the latest of them
 
     def _bad(self, what: str, text: str, n: int = 1) -> None:
         """Count bad input (a NaN point, a quaternion of no direction, ...), and log it the first time."""
         self.dropped[what] = self.dropped.get(what, 0) + n
+        self.last_problem = text
         if what not in self.warned:
             self.warned.add(what)
             log.warning("%s (said once; counted in the heartbeat's details as dropped[%r])", text, what)

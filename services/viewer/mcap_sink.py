@@ -40,7 +40,7 @@ def encoded(topic: str, msg) -> tuple[tuple[str, str, bytes], str, bytes]:
 
 
 class FailureCount(int):
-    """How many messages could not be converted, and why the first could not ("" when none failed): an int,
+    """How many messages could not be converted whole, and why the first could not ("" when none failed): an int,
     so the counts of sculptbot/apps/viewable.py and the recorder's stats stay plain numbers."""
 
     def __new__(cls, count: int = 0, first: str = ""):
@@ -68,10 +68,16 @@ class ViewableRecords:
         except MessageError:
             return []  # not one of ours (or damaged): the exact channel has it as it came
         try:
-            return [(t, *encoded(t, m), log_time) for t, m in self.bridge.convert(topic, msg)]
+            before = sum(self.bridge.dropped.values())
+            records = [(t, *encoded(t, m), log_time) for t, m in self.bridge.convert(topic, msg)]
+            if sum(self.bridge.dropped.values()) > before:   # bad input: left out, whole or in part
+                self._failed(f"{type(msg).__name__} on {topic}: {self.bridge.last_problem}")
+            return records
         except ImportError:
             raise  # the SDK is missing (bridge.SdkMissing): no per-message failure, the caller reports it
         except Exception as exc:  # a viewer problem never costs a recorded message
-            first = self.failed.first or f"{type(msg).__name__} on {topic}: {type(exc).__name__}: {exc}"
-            self.failed = FailureCount(self.failed + 1, first)
+            self._failed(f"{type(msg).__name__} on {topic}: {type(exc).__name__}: {exc}")
             return []
+
+    def _failed(self, why: str) -> None:
+        self.failed = FailureCount(self.failed + 1, self.failed.first or why)

@@ -127,9 +127,9 @@ def cmd_export(args) -> int:
     print(f"open it in Foxglove (Open local file) or Rerun (`rerun {args.output}`)")
     failed = r["failed"]
     if failed:  # the recording keeps them; only the viewable copy lacks them
-        print(f"{failed} message{'s' if failed != 1 else ''} could not be converted "
-              f"(first: {getattr(failed, 'first', '') or 'no reason recorded'}): they are not in {args.output}",
-              file=sys.stderr)
+        print(f"{failed} message{'s' if failed != 1 else ''} could not be converted whole "
+              f"(first: {getattr(failed, 'first', '') or 'no reason recorded'}): what could not is not in "
+              f"{args.output}", file=sys.stderr)
     for damage in r["corrupt"]:
         print(f"DAMAGED: {damage}: those messages were not exported", file=sys.stderr)
     return 1 if r["corrupt"] else 0
