@@ -87,12 +87,19 @@ class SdkMissing(ImportError):
     """The Foxglove SDK does not import: no message can be converted, so this is no per-message failure."""
 
 
-def _fg():
+def import_sdk(submodule: str = ""):
+    """The optional SDK (`foxglove`, or its `submodule`), imported by whoever makes Foxglove messages or
+    serves them; SdkMissing without it."""
+    import importlib
     try:
-        from foxglove import messages  # optional SDK: imported by whoever makes Foxglove messages
+        sdk = importlib.import_module("foxglove")
+        return importlib.import_module(f"foxglove.{submodule}") if submodule else sdk
     except ImportError as exc:
         raise SdkMissing(f"the Foxglove SDK does not import ({exc}): pip install {SDK_PACKAGE}") from None
-    return messages
+
+
+def _fg():
+    return import_sdk("messages")
 
 
 def require_sdk() -> None:

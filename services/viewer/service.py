@@ -35,8 +35,8 @@ from sculptbot.runtime.messages import MessageError, decode
 from sculptbot.runtime.ports import NAME, Topic
 from sculptbot.runtime.schemas import ServiceInfo
 from sculptbot.runtime.service import Input, Service
-from services.viewer.bridge import (GRASP_TOPIC, LATCHED, SDK_PACKAGE, Bridge, SdkMissing, camera_topics,
-                                    message_class, topics_for)
+from services.viewer.bridge import (GRASP_TOPIC, LATCHED, Bridge, camera_topics, import_sdk, message_class,
+                                    topics_for)
 from services.viewer.mcap_sink import encoded, json_schema
 
 PLAN_TRACE = Topic(f"{TRACE}/{PLANNER_PLAN.topic}", QueryTrace)  # the plan requests and replies, as traced
@@ -49,14 +49,6 @@ class PortUnavailable(OSError):
     """The WebSocket server could not listen where it was told to."""
 
 
-def _import_foxglove():
-    try:
-        import foxglove  # optional SDK
-    except ImportError as exc:
-        raise SdkMissing(f"the Foxglove SDK does not import ({exc}): pip install {SDK_PACKAGE}") from None
-    return foxglove
-
-
 class FoxgloveLive:
     """A foxglove-sdk WebSocket server and one channel per topic: those of `topics` ({topic: what it carries},
     bridge.topics_for) advertised at once, any other made on first use. Keeps the latest message of each
@@ -64,7 +56,7 @@ class FoxgloveLive:
     client only, so the clients already subscribed get it again: harmless for a state)."""
 
     def __init__(self, host: str, port: int, name: str, topics: dict[str, str] | None = None):
-        foxglove = self._fg = _import_foxglove()
+        foxglove = self._fg = import_sdk()
         from foxglove.websocket import ServerListener
         self.context = foxglove.Context()
         self.channels: dict[str, object] = {}
