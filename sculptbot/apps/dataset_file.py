@@ -12,10 +12,11 @@ from __future__ import annotations
 import json
 import os
 import threading
-import uuid
 import zipfile
 
 import numpy as np
+
+from sculptbot.runtime import files
 
 FIELDS = ("states", "next_states", "actions", "requested", "trajectory", "step", "gt_states", "gt_next")
 SETTINGS_KEY = "collection_settings"   # the run-defining settings, a 0-d JSON string array
@@ -24,8 +25,7 @@ TEMP_SUFFIX = ".part"
 
 def temp_path(path: str) -> str:
     """A fresh hidden name beside `path` for a rewrite in progress: `.NAME.<random>.part`."""
-    folder, name = os.path.split(os.path.abspath(path))
-    return os.path.join(folder, f".{name}.{uuid.uuid4().hex[:12]}{TEMP_SUFFIX}")
+    return files.temp_path(path, TEMP_SUFFIX)
 
 
 def check_writable(path: str, folder: bool = False) -> None:
@@ -180,20 +180,8 @@ class DatasetFile:
             self._write(arrays)
 
     def _write(self, arrays: dict[str, np.ndarray]) -> None:
-        """The whole file, atomically: written to a hidden temporary name (not *.npz), created with the
-        umask's mode (not mkstemp's 0600), synced, then renamed over the file."""
-        os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
-        tmp = temp_path(self.path)
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-        try:
-            with os.fdopen(fd, "wb") as fh:
+        """The whole file, atomically (sculptbot/runtime/files.py), through a hidden `.NAME.<random>.part`."""
+        def write(tmp: str) -> None:
+            with open(tmp, "wb") as fh:
                 np.savez_compressed(fh, **arrays)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, self.path)
-        except BaseException:
-            try:
-                os.remove(tmp)
-            except FileNotFoundError:
-                pass
-            raise
+        files.atomic_write(self.path, write, TEMP_SUFFIX)

@@ -2,12 +2,17 @@
 (services/model/dataset.py reads it): `python -m sculptbot.apps.sim_dataset PATH`."""
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 
+from sculptbot.runtime.files import atomic_write
 from services.model.dataset import executed, random_actions
+
+
+def _savez(path: str, arrays: dict) -> None:
+    with open(path, "wb") as fh:   # a file, not a name: numpy would add ".npz" to the temporary's
+        np.savez(fh, **arrays)
 
 def make_sim_dataset(path: str | Path, trajectories: int, steps: int, seed: int = 0, points: int = 2048,
                      log=print) -> Path:
@@ -41,10 +46,8 @@ def make_sim_dataset(path: str | Path, trajectories: int, steps: int, seed: int 
             for k, v in zip(keys, (before, after, act, req, t, s, gt_before, gt_after)):
                 data[k].append(v)
             before, gt_before = after, gt_after
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez(tmp, **{k: np.asarray(v, dtype=np.int32 if k in ("trajectory", "step") else None)
-                         for k, v in data.items()})
-        os.replace(tmp, path)
+        arrays = {k: np.asarray(v, dtype=np.int32 if k in ("trajectory", "step") else None) for k, v in data.items()}
+        atomic_write(path, lambda tmp, arrays=arrays: _savez(tmp, arrays))
         log(f"trajectory {t + 1}/{trajectories}: {len(data['actions'])} transitions -> {path}")
     return path
 

@@ -23,6 +23,7 @@ from typing import Callable
 import numpy as np
 
 from sculptbot.interfaces import GraspLog, GraspResult
+from sculptbot.runtime.files import atomic_write
 
 KEEP = 256  # the most recent grasp ids remembered
 BEFORE_SQUEEZE = {"", "rise", "open", "above", "descend"}  # rise: clear of the clay before this grasp
@@ -218,21 +219,10 @@ class LedgerFile:
         self.lines += 1
 
     def rewrite(self, ledger: GraspLedger) -> None:
-        """The whole ledger, replacing the file atomically."""
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        with open(tmp, "w", encoding="utf-8") as f:
-            for gid, entry in ledger.entries.items():
-                f.write(json.dumps({"id": gid, "entry": entry}) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.path)
-        try:
-            fd = os.open(self.path.parent, os.O_RDONLY)
-            try:
-                os.fsync(fd)  # the rename itself
-            finally:
-                os.close(fd)
-        except OSError:
-            pass
+        """The whole ledger, replacing the file atomically (sculptbot/runtime/files.py)."""
+        def write(tmp: str) -> None:
+            with open(tmp, "w", encoding="utf-8") as f:
+                for gid, entry in ledger.entries.items():
+                    f.write(json.dumps({"id": gid, "entry": entry}) + "\n")
+        atomic_write(self.path, write)
         self.lines = len(ledger.entries)

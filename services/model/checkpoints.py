@@ -1,62 +1,25 @@
 """The files of the training jobs (`train tokenizer`, `train dynamics`): checkpoints and caches written
 atomically, read back with errors that name the file, and the resume checks both jobs share.
 
-Writing: a temp file of a name no other writer uses (pid and random suffix, created exclusively) in the
-destination's folder, flushed to disk (fsync) and then renamed over the destination (os.replace), so a
-reader sees the old file or the new one, never a part; a crash leaves at most a hidden `.NAME.*.tmp`.
+Writing: sculptbot/runtime/files.py's atomic_write, so a reader sees the old file or the new one, never a
+part; a crash leaves at most a hidden `.NAME.*.tmp`.
 Reading: a file that torch cannot read (cut short, overwritten, not a checkpoint) is a CheckpointError
 saying which file and how to go on; a cache that does not read is only a warning (the caller rebuilds it).
 Each job holds sculptbot/runtime/output_lock.py's lock on its output while it runs.
 """
 from __future__ import annotations
 
-import os
-import secrets
 import sys
 from pathlib import Path
 from typing import Callable, Iterable
+
+from sculptbot.runtime.files import atomic_write  # noqa: F401  (train_tokenizer writes with it too)
 
 START_OVER = "move it away to start over, or give another --out"
 
 
 class CheckpointError(ValueError):
     """A checkpoint that cannot be resumed from; the text names the file, what is wrong and what to do."""
-
-
-def atomic_write(path: str | Path, write: Callable[[str], None]) -> None:
-    """`write(tmp)` writes the file's content to the path it is given; that file becomes `path` atomically."""
-    path = Path(path)
-    while True:
-        tmp = path.parent / f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp"
-        try:
-            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))   # ours alone
-            break
-        except FileExistsError:
-            continue
-    try:
-        write(str(tmp))
-        fd = os.open(tmp, os.O_RDONLY)
-        try:
-            os.fsync(fd)          # the data is on disk before the name points at it
-        finally:
-            os.close(fd)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    try:   # and the rename itself
-        fd = os.open(path.parent, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def torch_save(obj, path: str | Path) -> None:

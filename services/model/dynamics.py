@@ -22,7 +22,6 @@ LeakyReLU is increasing, max_j act(W_a x_j + c_i) = act(max_j W_a x_j + c_i): pe
 """
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
 import torch
@@ -195,10 +194,6 @@ def to_scaled(p: torch.Tensor) -> torch.Tensor:
 
 
 # -- files --------------------------------------------------------------------------------------------
-def file_sha256(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
 def default_tokenizer_path() -> Path:
     """The committed tokenizer when it exists; until then the running pretraining's latest checkpoint."""
     return TOKENIZER_WEIGHTS if TOKENIZER_WEIGHTS.exists() else TOKENIZER_FALLBACK

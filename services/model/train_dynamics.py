@@ -36,11 +36,12 @@ from services.model.checkpoints import (load_cache, load_checkpoint, refuse_chan
                                         torch_save)
 from services.model.device import pick_device
 from services.model.dvae import DiscreteVAE, DVAEConfig, load_official
-from services.model.dynamics import (DynamicsConfig, DynamicsModel, default_tokenizer_path, file_sha256,
+from services.model.dynamics import (DynamicsConfig, DynamicsModel, default_tokenizer_path,
                                      save_model)
 from services.model.approximator import approximate_next_centroids
 from services.model.geometry import chamfer_l1, farthest_point_sample, gather_points, knn
 from services.model.runlog import open_run_log
+from sculptbot.runtime.files import file_sha256
 
 
 from services.model.configs import TrainConfig  # noqa: E402,F401  (torch-free: the CLI builds its flags from it)

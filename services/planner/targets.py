@@ -30,6 +30,7 @@ import numpy as np
 
 from sculptbot.interfaces.cloud import MIN_POINTS
 from sculptbot.interfaces.shape_metrics import HALF_WINDOW, PIXEL, height_map, silhouette
+from sculptbot.runtime.files import atomic_write
 
 STAGE_TOP = 0.2275
 STAGE_CENTRE = np.array([0.6, 0.0])
@@ -257,27 +258,17 @@ def load_reachable_file(path: str = REACHABLE) -> dict[str, dict]:
 
 
 def save_reachable_file(path: str, targets: dict[str, dict]) -> None:
-    """Atomic rewrite (an interrupted build keeps every shape finished before): the whole file is written to
-    a temporary file of its own beside `path` (a unique name: no other writer shares it), flushed to disk,
-    then renamed over `path`. A shape's "settings" (a dict) are stored as JSON text beside its fields."""
+    """Rewritten atomically (sculptbot/runtime/files.py), so an interrupted build keeps every shape finished
+    before. A shape's "settings" (a dict) are stored as JSON text beside its fields."""
     import json
-    import tempfile
     flat = {f"{s}/{f}": np.asarray(v[f]) for s, v in targets.items() for f in REACHABLE_FIELDS}
     flat.update({f"{s}/settings": np.asarray(json.dumps(v["settings"], sort_keys=True))
                  for s, v in targets.items() if v.get("settings")})
-    folder, name = os.path.split(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
+
+    def write(tmp: str) -> None:
+        with open(tmp, "wb") as fh:
             np.savez_compressed(fh, **flat)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, os.stat(path).st_mode & 0o7777 if os.path.exists(path) else 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write(path, write)
 
 
 def reachable_floors(path: str = REACHABLE) -> dict[str, float]:

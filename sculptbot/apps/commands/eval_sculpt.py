@@ -18,7 +18,6 @@ holds the folder's lock (sculptbot/runtime/output_lock.py); a second is refused 
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import re
@@ -32,6 +31,7 @@ from sculptbot.apps.arg_types import grasp_budget, int_in, named_files, planning
 from sculptbot.apps.episode import add_episode_args, check_episode_args
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
 from sculptbot.interfaces.chamfer import CD_NAME
+from sculptbot.runtime.files import file_sha256
 from services.world.clay import FIDELITIES
 
 from sculptbot.apps import REPO_ROOT as ROOT  # noqa: E402
@@ -201,11 +201,7 @@ def weights_sha256(weights: str, cache: dict) -> str:
     for part in weights.split("+"):
         key = os.path.realpath(part)
         if key not in cache:
-            digest = hashlib.sha256()
-            with open(part, "rb") as fh:
-                for block in iter(lambda: fh.read(1 << 20), b""):
-                    digest.update(block)
-            cache[key] = digest.hexdigest()
+            cache[key] = file_sha256(part)
         out.append(cache[key])
     return "+".join(out)
 

@@ -26,7 +26,6 @@ accepted. One job per file: a run holds the file's lock (sculptbot/runtime/outpu
 """
 from __future__ import annotations
 
-import hashlib
 import os
 import time
 
@@ -34,6 +33,7 @@ import numpy as np
 
 from sculptbot.apps import REPO_ROOT as ROOT
 from sculptbot.apps.arg_types import int_in
+from sculptbot.runtime.files import file_sha256
 from services.world.clay import FIDELITIES
 
 # What makes a reachable target, recorded with each shape and compared on a resume ("model": the weights file
@@ -95,19 +95,11 @@ def observation_floor(cell, actions: np.ndarray, target: np.ndarray, rounds: int
     return np.array([chamfer_scaled(cell.observe()[0].points, target) for _ in range(rounds)])
 
 
-def _sha256(path: str) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def run_settings(args, model: str) -> dict:
     """The settings a shape made by this run records (SETTINGS, and the model's file)."""
     return {"grasps": args.grasps, "shortlist": args.shortlist, "explore": args.explore, "seed": args.seed,
             "fidelity": args.fidelity, "floor_rounds": args.floor_rounds, "model": os.path.relpath(model, ROOT),
-            "model_sha256": _sha256(model)}
+            "model_sha256": file_sha256(model)}
 
 
 def check_resume(out: str, done: dict, settings: dict) -> list[str]:

@@ -1,0 +1,68 @@
+"""Files that must never be seen half-written, and their fingerprints.
+
+atomic_write: the content goes to a hidden temporary file beside the destination, of a name no other writer
+uses (`.NAME.<random><suffix>`, created exclusively with the umask's mode), is flushed to disk (fsync) and
+then renamed over the destination (os.replace), and the rename itself is synced. A reader sees the old file
+or the new one, never a part; a crash leaves at most the hidden temporary file, which the callers that care
+(sculptbot/apps/dataset_file.py) recognise by its suffix. Checkpoints, datasets, the reachable-target file
+and the arm's grasp ledger are all written this way.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import secrets
+from pathlib import Path
+from typing import Callable
+
+
+def temp_path(path: str | Path, suffix: str = ".tmp") -> str:
+    """A fresh hidden name beside `path`: `.NAME.<random><suffix>`."""
+    folder, name = os.path.split(os.path.abspath(path))
+    return os.path.join(folder, f".{name}.{secrets.token_hex(6)}{suffix}")
+
+
+def atomic_write(path: str | Path, write: Callable[[str], None], suffix: str = ".tmp") -> None:
+    """`write(tmp)` writes the file's content to the path it is given; that file becomes `path` atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    while True:
+        tmp = temp_path(path, suffix)
+        try:
+            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))   # ours alone
+            break
+        except FileExistsError:
+            continue
+    try:
+        write(tmp)
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)          # the data is on disk before the name points at it
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    try:   # and the rename itself
+        fd = os.open(path.parent, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def file_sha256(path: str | Path) -> str:
+    """The hex sha256 of a file's bytes, read in 1 MiB blocks (weights files are up to 20 MB)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()

@@ -1,0 +1,45 @@
+"""sculptbot/runtime/files.py: a file is replaced whole or not at all, and hashed in blocks."""
+import hashlib
+import os
+
+import pytest
+
+from sculptbot.runtime.files import atomic_write, file_sha256
+
+
+def test_a_failed_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path):
+    path = tmp_path / "weights.pt"
+    path.write_bytes(b"old")
+
+    def half_then_fail(tmp):
+        with open(tmp, "wb") as fh:
+            fh.write(b"ne")
+        raise KeyboardInterrupt   # Ctrl-C mid-write
+
+    with pytest.raises(KeyboardInterrupt):
+        atomic_write(path, half_then_fail)
+    assert path.read_bytes() == b"old" and os.listdir(tmp_path) == ["weights.pt"]
+
+    def whole(tmp):
+        with open(tmp, "wb") as fh:
+            fh.write(b"new")
+    atomic_write(path, whole)
+    assert path.read_bytes() == b"new" and os.listdir(tmp_path) == ["weights.pt"]
+
+
+def test_the_temporary_is_hidden_beside_the_file_with_the_callers_suffix(tmp_path):
+    seen = []
+
+    def write(tmp):
+        seen.append(os.path.basename(tmp))
+        with open(tmp, "w") as fh:
+            fh.write("x")
+    atomic_write(tmp_path / "sub" / "data.npz", write, suffix=".part")   # the folder is made
+    assert seen[0].startswith(".data.npz.") and seen[0].endswith(".part")
+    assert (tmp_path / "sub" / "data.npz").read_text() == "x"
+
+
+def test_sha256_of_a_file_larger_than_one_block(tmp_path):
+    data = os.urandom((1 << 20) + 123)
+    (tmp_path / "f").write_bytes(data)
+    assert file_sha256(tmp_path / "f") == hashlib.sha256(data).hexdigest()
