@@ -304,7 +304,7 @@ def test_user_targets_that_no_sculpture_can_match_are_refused_by_name(tmp_path, 
     base = np.array([0.6, 0.0, 0.2275])
     cases = {
         "floating.npy": (pts + [0, 0, 0.10], "base is at z = 0.3275, 100 mm above the stage top"),
-        "tall.npy": ((pts - base) * [1, 1, 5] + base, r"holds about 5.0. x the clay.s 71 cm\^3"),
+        "tall.npy": ((pts - base) * [1, 1, 5] + base, r"holds about 5.0. x the clay.s volume \(71 cm\^3"),
         "tiny.npy": ((pts - base) * 0.3 + base, "holds about 0.0. x the clay's"),
         "flat.npy": (np.column_stack([pts[:, :2], np.full(len(pts), 0.2275)]), "holds about 0.00 x"),
         "dups.npy": (np.repeat(pts[:40], 50, axis=0), "40 distinct points; at least 64 needed"),
@@ -327,7 +327,7 @@ def test_user_targets_that_no_sculpture_can_match_are_refused_by_name(tmp_path, 
     with caplog.at_level("WARNING"):
         assert targets.load_target(str(tmp_path / "wide.npy")).shape == (2048, 3)
         assert targets.load_target(str(tmp_path / "sparse.npy")).shape == (300, 3)
-    assert "holds about 1.5" in caplog.text and "300 distinct points, fewer than 1024" in caplog.text
+    assert "holds about 1.5" in caplog.text and "scale it by 0.8" in caplog.text and "300 distinct points, fewer than 1024" in caplog.text
 
 
 def test_text_point_files_are_read_whole_or_refused_at_the_bad_line(tmp_path, caplog):

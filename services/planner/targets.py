@@ -490,14 +490,14 @@ def check_volume(pts: np.ndarray, what: str) -> None:
     """Refused if no sculpture of the clay can hold this volume; a warning if the best one stays far from it.
     (After the density check: a sparse cloud's footprint, and so its volume, reads too small.)"""
     ratio = footprint_volume(pts) / START_VOLUME
-    clay = f"the clay's {START_VOLUME * 1e6:.0f} cm^3, which it keeps"
+    clay = f"the clay's volume ({START_VOLUME * 1e6:.0f} cm^3, which squeezing keeps)"
+    scale = f"; scale it by {ratio ** (-1 / 3):.2f} about its base" if ratio > 0 else ""
     if not VOLUME_RATIO[0] <= ratio <= VOLUME_RATIO[1]:
-        scale = f"; scale it by {ratio ** (-1 / 3):.2f} about its base" if ratio > 0 else ""
         raise ValueError(f"target {what}: holds about {ratio:.2f} x {clay}: no sculpture of this clay can match "
                          f"it{scale}")
     if not VOLUME_WARN[0] <= ratio <= VOLUME_WARN[1]:
-        log.warning("target %s holds about %.2f x %s: the closest sculpture stays that far from it", what, ratio, clay)
-
+        log.warning("target %s holds about %.2f x %s: the closest sculpture stays that far from it%s to match "
+                    "the clay's", what, ratio, clay, scale)
 
 if __name__ == "__main__":
     build_library()

@@ -36,8 +36,10 @@ SERVICES = ["world", "arm", "fusion", "model", "planner", "cam0", "cam1", "cam2"
 def register(sub) -> None:
     p = sub.add_parser("sculpt", help="observe, plan, grasp until the clay matches a target")
     p.add_argument("--target", required=True, help="a library target (X, T, square, line, cylinder, triangle, "
-                                                   "cone, pyramid), a reachable one (reachable/X, ...) or a "
-                                                   ".npy/.ply/.pcd/.xyz/.pts file of points, robot frame")
+                                                   "cone, pyramid), a reachable one (reachable/X, ...), a "
+                                                   ".npy/.ply/.pcd/.xyz/.pts file of points or a mesh "
+                                                   "(.obj/.stl/.off/.gltf/.glb, or a .ply with faces), metres, "
+                                                   "robot frame")
     p.add_argument("--launch", default=None, help="start the cell from this launch file first (e.g. launch/sim.yaml)")
     p.add_argument("--planner", default=None, help="switch the planner service to this planner first")
     p.add_argument("--planner-option", action="append", default=[], metavar="KEY=VALUE", dest="planner_option",
