@@ -308,6 +308,26 @@ def test_an_unreadable_checkpoint_is_named_with_what_to_do(files, tmp_path, cont
             job()
 
 
+def test_a_weights_file_that_is_not_a_model_is_named_with_why(tmp_path):
+    """What the model service says at start for each wrong --config weights file, instead of torch's words."""
+    from services.model.dynamics import DEFAULT_WEIGHTS
+    good = torch.load(DEFAULT_WEIGHTS, map_location="cpu", weights_only=False)
+    (tmp_path / "cut.pt").write_bytes(DEFAULT_WEIGHTS.read_bytes()[:5000])
+    (tmp_path / "notes.pt").write_text("hello")
+    torch.save({"base_model": {}, "epoch": 3}, tmp_path / "tokenizer.pt")
+    torch.save({**good, "config": {**good["config"], "width_typo": 1}}, tmp_path / "other_config.pt")
+    first = next(iter(good["predictor"]))
+    torch.save({**good, "predictor": {**good["predictor"], first: torch.zeros(3)}}, tmp_path / "other_shape.pt")
+    expected = {"cut.pt": r"not a readable weights file \(.+\): cut short",
+                "notes.pt": r"not a readable weights file",
+                "tokenizer.pt": r"not a dynamics model, it has no predictor, .*it is a tokenizer checkpoint",
+                "other_config.pt": r"its parts do not make the model .*width_typo",
+                "other_shape.pt": r"its parts do not make the model .*size mismatch"}
+    for name, match in expected.items():
+        with pytest.raises(ValueError, match=rf"model weights {tmp_path / name}: {match}.*sculptbot train dynamics"):
+            load_model(tmp_path / name)
+
+
 def test_code_cache_covers_all_it_encodes_and_a_bad_cache_is_rebuilt(files, tmp_path):
     from services.model.dvae import load_official
     from services.model.dynamics import DynamicsConfig

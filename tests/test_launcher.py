@@ -155,6 +155,10 @@ def test_machine_selection(tmp_path):
     ("services:\n  - {kind: adder, args: [--robot, other]}\n", r"bad.yaml:2: services\[0\] \(adder\).args: --robot is set by"),
     ("services:\n  - {kind: adder, args: [--rob=other]}\n", r"args: --robot is set by the file"),
     ("services:\n  - {kind: adder, args: [-mclient]}\n", r"args: --mode is set by the file"),
+    # The watchdog: seconds, 0 for none.
+    ("services:\n  - {kind: adder, watchdog_s: -1}\n", r"bad.yaml:2: services\[0\] \(adder\).watchdog_s: expected seconds from 0"),
+    ("services:\n  - {kind: adder, watchdog_s: yes}\n", r"watchdog_s: expected seconds from 0 \(no watchdog\) to 86400, got True"),
+    ("services:\n  - {kind: adder, watchdog_s: .nan}\n", r"watchdog_s: expected seconds"),
     # A real repeat is refused even beside a merge key.
     ("x-d: &d {kind: adder}\nservices:\n  - {<<: *d, name: b, name: c}\n", r"bad.yaml:3: key 'name' given twice"),
 ])
@@ -180,6 +184,7 @@ def test_a_launch_file_parses_into_dataclasses(tmp_path):
     assert isinstance(ticker, ServiceSpec) and (ticker.name, ticker.kind, ticker.backend) == ("ticker", "ticker", "fake")
     assert ticker.full_config() == {"period_s": 0.2, "backend": "fake"} and not ticker.restart
     assert ticker.where == f"{path}:10" and doc.services[3].machines == ("a", "b")
+    assert ticker.watchdog_s == 60 and [e.watchdog_s for e in plan(doc) if e.name in ("router", "ticker")] == [0, 60]
     # A service's config keys are checked against its class (a camera's: its own and its backend's).
     from sculptbot.runtime.launch import check_services
     cams = validate({"services": [{"kind": "camera", "backend": "realsense", "config": {"serial": "1", "fps": 15}},
@@ -407,6 +412,61 @@ def test_up_restarts_killed_service_and_stops_cleanly(tmp_path):
     by_child = [line.split(" | ", 1) for line in output.splitlines() if " | " in line]
     assert any(name.strip() == "ticker" and "serving as" in text for name, text in by_child)  # prefixed lines
     assert {name.strip() for name, _ in by_child} == {"up", "router", "custodian", "ticker", "adder", "crasher"}
+
+
+def test_up_restarts_a_hung_service_and_spares_a_slow_starter(tmp_path):
+    """A stopped process (SIGSTOP: its token alive, its loop frozen) is killed by the watchdog and restarted;
+    the other service, which takes longer than watchdog_s to start, is not judged before it serves."""
+    port = free_port()
+    robot = f"wd{os.getpid()}x{port}"
+    launch = tmp_path / "launch.yaml"
+    slow = tmp_path / "slow_adder.py"   # an adder that spends 4 s starting (like a model loading its weights)
+    slow.write_text("import time, sys; time.sleep(4); from sculptbot.apps.cli import main; sys.exit(main())\n")
+    launch.write_text(textwrap.dedent(f"""
+        robot: {robot}
+        router: {{listen: [tcp/127.0.0.1:{port}]}}
+        custodian: false
+        services:
+          - {{name: ticker, kind: ticker, config: {{period_s: 0.2}}, watchdog_s: 2}}
+          - {{name: adder, kind: adder, watchdog_s: 2}}
+    """))
+    doc = load_launch(str(launch))
+    entries = plan(doc)
+    adder = next(e for e in entries if e.name == "adder")
+    adder.cmd[1:3] = [str(slow)]   # python slow_adder.py run adder ... (instead of -m sculptbot)
+    import io
+    import threading
+    from sculptbot.runtime.launch import Supervisor
+    log = io.StringIO()
+    sup = Supervisor(entries, out=log, err=log)
+    runner = threading.Thread(target=sup.run)
+    runner.start()
+    bus = None
+    try:
+        wait_port(port, 30)
+        bus = Bus(BusConfig(robot=robot, connect=[f"tcp/127.0.0.1:{port}"]))
+        tokens = LiveTokens(bus)
+        live = lambda: {s: i for s, i in tokens.current()}
+        first = wait_for(lambda: (lambda l: l if {"ticker", "adder"} <= set(l) else None)(live()), 60,
+                         "ticker and adder liveliness")
+        ticker = next(c for c in sup.children if c.entry.name == "ticker")
+        os.killpg(ticker.proc.pid, signal.SIGSTOP)
+        new = wait_for(lambda: (lambda l: l if l.get("ticker") not in (None, first["ticker"]) else None)(live()),
+                       60, "a new ticker instance after the watchdog's kill")
+        assert new["adder"] == first["adder"]   # the slow starter was left alone
+        total = bus.query("demo/sum", Numbers(values=np.array([1.0, 2.5])), Total, timeout=10)
+        assert total.total == 3.5
+    finally:
+        if bus is not None:
+            bus.close()
+        sup.stop()
+        runner.join(60)
+    text = log.getvalue()
+    assert "ticker (pid" in text and "has sent no heartbeat for" in text and "hung; SIGKILL" in text, text
+    assert "ticker exited with code -9 (the watchdog's SIGKILL)" in text, text
+    assert "adder exited" not in text and text.count("started adder") == 1, text
+    assert not any("adder" in line and "no heartbeat" in line for line in text.splitlines()), text
+    assert not os.path.exists(sup.watchdog_dir)
 
 
 def test_children_die_with_a_killed_launcher(tmp_path):

@@ -18,6 +18,7 @@ Launch file (see launch/example.yaml):
         config: {period_s: 0.1}        # optional: passed as --config-json
         machine: arm-pc                # optional: a label, a list of labels, or "*" (every machine)
         restart: true                  # default: restart whenever it exits (any code but 2), with backoff
+        watchdog_s: 60                 # default: killed and restarted after 60 s without a heartbeat (0: never)
         args: [--listen, tcp/0.0.0.0:0]  # optional extra flags for `sculptbot run` (not those the file sets)
     x-defaults: &d {kind: ticker}      # top-level keys starting with x- are ignored: anchors for `<<: *d`
 
@@ -41,6 +42,10 @@ With the router `up` starts the custodian (custodian.py), which keeps the servic
 planner's choice, the world's clay) so that a restarted service carries on where it was; `custodian:
 {machine: NAME}` places it elsewhere (with `router: false` and --machine it must be placed, or `false`).
 
+Watchdog: each service's event loop touches a file of `up`'s (SCULPTBOT_WATCHDOG_FILE, service.py) at every
+heartbeat once it serves; one that has not for `watchdog_s` (default 60 s, 0: never) is hung (a deadlocked
+handler, a stopped process: its liveliness token stays, it answers nothing), and gets SIGKILL and a restart.
+
 Restarts: 0.5 s after the first exit, doubling to 30 s while it keeps failing; back to 0.5 s once it has run
 30 s. A process that exits with code 2 (its command line or config refused: the same on every start) is not
 restarted. Ctrl-C / SIGTERM stops services (SIGTERM, then SIGKILL after --stop-timeout), then the router; exit 0.
@@ -63,8 +68,10 @@ import json
 import os
 import signal
 import socket
+import shutil
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
@@ -72,6 +79,7 @@ from dataclasses import dataclass, field
 from sculptbot.runtime.bus import DEFAULT_ROUTER, BusConfig
 from sculptbot.runtime.launch_file import LaunchError, LaunchFile, load_launch, validate
 from sculptbot.runtime.security import KIND_IDENTITY
+from sculptbot.runtime.service import WATCHDOG_ENV
 
 __all__ = ["LaunchError", "LaunchFile", "load_launch", "validate", "plan", "bus_config", "check_services",
            "Supervisor", "Entry"]
@@ -89,6 +97,7 @@ class Entry:
     is_router: bool = False
     ready: tuple[str, int] | None = None  # (host, port) to wait for before starting the others
     kind: str = ""
+    watchdog_s: float = 0.0  # SIGKILL and restart it when its event loop has not beaten for this long; 0: never
 
 
 # ----------------------------------------------------------------------------------------- planning
@@ -207,7 +216,7 @@ def plan(doc: LaunchFile, machine: str | None = None, python: str = sys.executab
         if config:
             cmd += ["--config-json", json.dumps(config, sort_keys=True)]
         cmd += _secured(cfg, doc, s.identity or KIND_IDENTITY.get(s.kind, "")).to_args() + list(s.args)
-        entries.append(Entry(s.name, cmd, s.restart, kind=s.kind))
+        entries.append(Entry(s.name, cmd, s.restart, kind=s.kind, watchdog_s=s.watchdog_s))
     return entries
 
 
@@ -289,6 +298,7 @@ class Child:
     done: bool = False  # exited and will not be restarted
     returncode: int | None = None
     threads: list = field(default_factory=list)
+    hung_for: float = 0.0  # > 0: the watchdog killed it after this many seconds without a heartbeat
 
 
 class Supervisor:
@@ -306,14 +316,26 @@ class Supervisor:
         self.stop_timeout = stop_timeout
         self.io = Output(max([len(e.name) for e in entries] + [2]), out, err)
         self.stop_event = threading.Event()
+        self.watchdog_dir = tempfile.mkdtemp(prefix="sculptbot-up-watchdog-")
 
     def say(self, text: str) -> None:
         self.io.line("up", text, self.io.err)
 
+    def _watchdog_file(self, c: Child) -> str:
+        return os.path.join(self.watchdog_dir, c.entry.name)
+
     def _spawn(self, c: Child) -> None:
         env = dict(os.environ, PYTHONUNBUFFERED="1")  # children's lines reach us as they are written
+        env.pop(WATCHDOG_ENV, None)
+        if c.entry.watchdog_s > 0:
+            try:
+                os.unlink(self._watchdog_file(c))  # armed again by the new process's first beat
+            except FileNotFoundError:
+                pass
+            env[WATCHDOG_ENV] = self._watchdog_file(c)
         c.starts += 1
         c.started_at = time.monotonic()
+        c.hung_for = 0.0
         try:
             # Own process group: a terminal's Ctrl-C reaches `up` only, which stops children in order.
             c.proc = subprocess.Popen(c.entry.cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
@@ -342,6 +364,21 @@ class Supervisor:
         if not self.stop_event.is_set():
             self.say(f"{c.entry.name} is not listening on {c.entry.ready[0]}:{c.entry.ready[1]} after {timeout} s")
 
+    def _check_watchdog(self, c: Child) -> None:
+        """SIGKILL a child whose event loop has beaten (so it serves) but not for watchdog_s; the main loop
+        then restarts it as after any exit. Before its first beat (starting: loading a model, compiling
+        kernels) it is not judged."""
+        try:
+            silent = time.time() - os.stat(self._watchdog_file(c)).st_mtime
+        except FileNotFoundError:
+            return
+        if silent > c.entry.watchdog_s:
+            c.hung_for = silent
+            self.say(f"{c.entry.name} (pid {c.proc.pid}) has sent no heartbeat for {silent:.0f} s "
+                     f"(watchdog_s {c.entry.watchdog_s:g}): hung; SIGKILL")
+            os.unlink(self._watchdog_file(c))
+            self._signal(c, signal.SIGKILL)
+
     def _exited(self, c: Child, code: int) -> None:
         ran = time.monotonic() - c.started_at
         c.returncode = code
@@ -358,7 +395,8 @@ class Supervisor:
         if ran >= BACKOFF_RESET_AFTER_S:
             c.backoff = BACKOFF_START_S  # it had been healthy: this is a new failure, not a crash loop
         c.next_start = time.monotonic() + c.backoff
-        self.say(f"{c.entry.name} exited with code {code} after {ran:.1f} s; restarting in {c.backoff:g} s")
+        why = " (the watchdog's SIGKILL)" if c.hung_for else ""
+        self.say(f"{c.entry.name} exited with code {code}{why} after {ran:.1f} s; restarting in {c.backoff:g} s")
         c.backoff = min(c.backoff * 2, BACKOFF_MAX_S)
 
     def run(self) -> int:
@@ -382,6 +420,8 @@ class Supervisor:
                         code = c.proc.returncode
                         c.proc = None
                         self._exited(c, code)
+                    elif c.proc is not None and c.entry.watchdog_s > 0:
+                        self._check_watchdog(c)
                     elif c.proc is None and now >= c.next_start:
                         self._spawn(c)
                 if all(c.done for c in self.children):
@@ -412,6 +452,7 @@ class Supervisor:
         for c in self.children:
             for t in c.threads:
                 t.join(2.0)
+        shutil.rmtree(self.watchdog_dir, ignore_errors=True)
         self.say("stopped")
 
     @staticmethod

@@ -18,6 +18,10 @@ from sculptbot.runtime.ports import NAME
 
 RESERVED = {"router", "up", "custodian"}  # the names `up` prefixes its own, the router's and the custodian's lines with
 MODES = {"peer", "client", "router"}
+# A hung service (a deadlocked handler, a stopped process) keeps its liveliness token and answers nothing;
+# the longest handler measured blocks its loop for about 3 s (the model scoring a cem step), the sculpt
+# loop retries for 180 s, so a minute tells a hang from work and leaves time to restart and carry on.
+WATCHDOG_DEFAULT_S, WATCHDOG_MAX_S = 60.0, 86400.0
 
 
 class LaunchError(ValueError):
@@ -69,6 +73,8 @@ class ServiceSpec:
     args: tuple[str, ...] = ()
     where: str = ""  # "file:line" of the entry, for later error messages
     identity: str | None = None  # with `security:`, the certificate it connects with (default: by kind)
+    # `up` kills and restarts a service whose event loop sent no heartbeat for this long (hung); 0: never.
+    watchdog_s: float = WATCHDOG_DEFAULT_S
 
     def full_config(self) -> dict:
         """The config the service is started with: `config`, plus `backend` when given."""
@@ -202,6 +208,12 @@ def _bool(value, at: _At) -> bool:
     return value
 
 
+def _watchdog(value, at: _At) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= WATCHDOG_MAX_S:
+        raise at.error(f"expected seconds from 0 (no watchdog) to {WATCHDOG_MAX_S:g}, got {value!r}")
+    return float(value)
+
+
 def _optional_str(value, at: _At) -> str | None:
     if value is not None and not isinstance(value, str):
         raise at.error(f"expected a string, got {value!r}")
@@ -290,7 +302,7 @@ def _custodian(value, path: str, parent, machines: dict) -> CustodianSpec | None
                          where=where)
 
 
-SERVICE_KEYS = {"name", "kind", "backend", "config", "machine", "restart", "args", "identity"}
+SERVICE_KEYS = {"name", "kind", "backend", "config", "machine", "restart", "args", "identity", "watchdog_s"}
 
 # Flags `up` gives every service from the file (its name and config, the robot, the bus settings). Given again
 # in `args`, the later one would win silently: a service moved to another namespace, mode or zenoh config.
@@ -352,7 +364,8 @@ def _service(value, i: int, path: str, parent, machines: dict) -> ServiceSpec:
                        config=dict(config or {}), machines=_labels(d.get("machine"), sub("machine"), machines),
                        restart=_bool(d.get("restart", True), sub("restart")), args=args,
                        where=f"{path}:{at.line}" if at.line else path,
-                       identity=_optional_str(d.get("identity"), sub("identity")))
+                       identity=_optional_str(d.get("identity"), sub("identity")),
+                       watchdog_s=_watchdog(d.get("watchdog_s", WATCHDOG_DEFAULT_S), sub("watchdog_s")))
 
 
 def _security(value, path: str, parent) -> SecuritySpec | None:

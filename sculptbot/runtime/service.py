@@ -37,6 +37,19 @@ from sculptbot.runtime.schemas import ErrorReply, Heartbeat, RetainedRequest, Se
 from sculptbot.runtime.signals import on_stop_signal
 
 RESTORE_TIMEOUT_S = 1.5  # how long a starting service waits for the custodian (none: a fresh start)
+# Set by `up` (launch.py): a file the event loop touches at each heartbeat once serving, so that `up` can tell
+# a hung service (its token alive, its loop stuck) from a busy one and restart it.
+WATCHDOG_ENV = "SCULPTBOT_WATCHDOG_FILE"
+
+
+def _watchdog_beat(path: str | None) -> None:
+    if path:
+        try:
+            with open(path, "a"):
+                pass
+            os.utime(path)
+        except OSError:   # `up` gone or its folder removed: nobody to tell, keep serving
+            pass
 
 
 def _from_topic(port, fields: tuple[str, ...]) -> None:
@@ -582,11 +595,13 @@ def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading
     state = "running"
     log.info("%s (%s) serving as %s on robot %s", service.name, service.kind, bus.instance, bus.cfg.robot)
     next_hb = next_tick = time.monotonic()
+    watchdog = os.environ.get(WATCHDOG_ENV)
     try:
         while not stop.is_set():
             now = time.monotonic()
             if now >= next_hb:
                 heartbeat(state)
+                _watchdog_beat(watchdog)
                 next_hb = now + service.heartbeat_period_s
             if service.tick_period_s and now >= next_tick:
                 runner.tick(time.time_ns())

@@ -27,7 +27,8 @@ def torch_save(obj, path: str | Path) -> None:
     atomic_write(path, lambda tmp: torch.save(obj, tmp))
 
 
-def _reason(exc: BaseException) -> str:
+def load_error(exc: BaseException) -> str:
+    """Why torch could not read a file, in one short line."""
     text = " ".join(str(exc).split()) or "no detail"
     if len(text) > 160 and ". " in text:   # torch's miniz errors go on with advice that does not apply
         text = text[:text.index(". ")]
@@ -40,7 +41,7 @@ def load_checkpoint(path: str | Path, job: str, required: Iterable[str]) -> dict
     try:
         ck = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as exc:   # torch's reasons range from "invalid literal for int()" to miniz's zip errors
-        raise CheckpointError(f"{path}: not a readable {job} checkpoint ({_reason(exc)}): it was cut short or "
+        raise CheckpointError(f"{path}: not a readable {job} checkpoint ({load_error(exc)}): it was cut short or "
                               f"overwritten; {START_OVER}") from None
     missing = [k for k in required if not isinstance(ck, dict) or k not in ck]
     if missing:
@@ -57,7 +58,7 @@ def load_cache(path: str | Path, check: Callable[[object], str | None], warn: Ca
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
-        warn(f"warning: cache {path} does not read ({_reason(exc)}): rebuilding it")
+        warn(f"warning: cache {path} does not read ({load_error(exc)}): rebuilding it")
         return None
     fault = check(obj)
     if fault:

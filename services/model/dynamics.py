@@ -229,12 +229,33 @@ def resolve_weights(weights: str) -> Path:
                             f"(shipped: {', '.join(shipped)})")
 
 
+MODEL_KEYS = ("predictor", "config", "centroids", "tokenizer", "tokenizer_config")   # what save_model writes
+MAKE_ONE = "`sculptbot train dynamics` makes one (services/model/MODEL_CARD_dynamics.md)"
+
+
 def load_model(path: Path = DEFAULT_WEIGHTS) -> DynamicsModel:
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    tok = DiscreteVAE(DVAEConfig.from_dict(ckpt["tokenizer_config"]))
-    tok.load_state_dict(ckpt["tokenizer"], strict=True)
-    model = DynamicsModel(tok, DynamicsConfig(**ckpt["config"]), ckpt["centroids"])
-    model.predictor.load_state_dict({k[len("predictor."):]: v for k, v in ckpt["predictor"].items()}, strict=True)
+    """The model save_model wrote to `path`; a file that is not one is a ValueError naming it and why."""
+    from services.model.checkpoints import load_error
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:
+        raise ValueError(f"model weights {path}: not a readable weights file ({load_error(exc)}): cut short, "
+                         f"overwritten or not a torch file; {MAKE_ONE}") from None
+    missing = [k for k in MODEL_KEYS if not isinstance(ckpt, dict) or k not in ckpt]
+    if missing:
+        hint = " (it is a tokenizer checkpoint: the model's encoder, not a model)" if isinstance(ckpt, dict) \
+            and "base_model" in ckpt else ""
+        raise ValueError(f"model weights {path}: not a dynamics model, it has no {', '.join(missing)}{hint}; "
+                         f"{MAKE_ONE}")
+    try:
+        tok = DiscreteVAE(DVAEConfig.from_dict(ckpt["tokenizer_config"]))
+        tok.load_state_dict(ckpt["tokenizer"], strict=True)
+        model = DynamicsModel(tok, DynamicsConfig(**ckpt["config"]), ckpt["centroids"])
+        model.predictor.load_state_dict({k[len("predictor."):]: v for k, v in ckpt["predictor"].items()},
+                                        strict=True)
+    except Exception as exc:   # a config another version wrote, tensors of other shapes
+        raise ValueError(f"model weights {path}: its parts do not make the model its config describes "
+                         f"({load_error(exc)}); {MAKE_ONE}") from None
     model.meta = dict(ckpt.get("meta", {}))
     return model.eval()
 

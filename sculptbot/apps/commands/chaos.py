@@ -7,6 +7,8 @@ recordings damaged; a table of what happened.
    mid-step); `up` restarts it, the custodian gives it its state back, the sculpt loop rides it out. Per
    fault: did the service come back and how fast, what the episode did about it, whether the episode
    completed, whether the recording segment it fell in passes `replay --check`, and what was lost.
+   `hang:NAME` stops the service instead (SIGSTOP: it keeps its liveliness token and answers nothing, a
+   deadlock seen from outside); `up`'s watchdog must kill and restart it (launch.py, `watchdog_s`).
    Across the episode: the world's grasp count must equal the grasps the episode executed (no grasp ran
    twice, no clay state lost).
 2. Fuzz. Every input topic and queryable of every replayable-or-not service in the cell gets malformed and
@@ -25,6 +27,7 @@ import json
 import logging
 import os
 import re
+import signal
 import threading
 import time
 from dataclasses import dataclass, field
@@ -36,8 +39,9 @@ from sculptbot.runtime.bus import BusConfig
 
 from sculptbot.apps import REPO_ROOT as ROOT  # noqa: E402
 CELL = ["world", "arm", "cam0", "cam1", "cam2", "cam3", "fusion", "model", "planner"]
-# The world goes late, when there is squeezed clay to lose.
-ALL_FAULTS = ["arm", "cam1", "fusion", "model", "planner", "world", "recorder"]
+# The world goes late, when there is squeezed clay to lose; the hang last (it takes the watchdog's minute).
+ALL_FAULTS = ["arm", "cam1", "fusion", "model", "planner", "world", "recorder", "hang:model"]
+HANG = "hang:"
 # When to kill: (what the moment is, the topic to watch, a test on its message).
 MOMENTS = {
     "world": ("mid-grasp (fingers descending)", "arm/state", lambda m: getattr(m, "phase", "") == "descend"),
@@ -69,6 +73,7 @@ def register(sub) -> None:
 class Fault:
     service: str
     moment: str
+    how: str = "kill"   # "kill": SIGKILL; "hang": SIGSTOP, left to `up`'s watchdog
     step: int = -1
     killed_at: float = 0.0
     back_after_s: float | None = None
@@ -203,8 +208,14 @@ class Injector(threading.Thread):
         if pid is None:
             raise RuntimeError(f"no process for {fault.service} under `up`")
         before = [g for _, g in self.state_grasps]
-        os.kill(pid, 9)
+        os.kill(pid, signal.SIGSTOP if fault.how == "hang" else signal.SIGKILL)
         fault.back_after_s = _wait_new_instance(self.cell, fault.service, old, 180)
+        if fault.how == "hang":
+            if fault.back_after_s is None:
+                os.kill(pid, signal.SIGCONT)   # not left stopped for ever
+            fault.happened.append("stopped, so hung (its token alive, no answer, no heartbeat); "
+                                  + ("`up`'s watchdog killed and restarted it" if fault.back_after_s is not None
+                                     else "NOT restarted by the watchdog within 180 s"))
         if fault.service == "world":
             t_kill = fault.killed_at
             deadline = time.monotonic() + 60
@@ -379,10 +390,14 @@ def cmd_chaos(args) -> int:
     from sculptbot.apps.cell import Cell, stop_process
     from services.planner.targets import load_target
     names = [f for f in args.faults.split(",") if f]
-    unknown = [f for f in names if f not in MOMENTS and not re.fullmatch(r"cam\d+", f)]
+    target = lambda f: f[len(HANG):] if f.startswith(HANG) else f   # noqa: E731
+    unknown = [f for f in names if (target(f) not in MOMENTS and not re.fullmatch(r"cam\d+", target(f)))
+               or f == HANG + "recorder"]   # the recorder is chaos's own process, not `up`'s: no watchdog
     if unknown or not names:
-        raise ValueError(f"--faults: unknown {unknown or 'none given'}; known: {', '.join(ALL_FAULTS)} (any camera camN)")
-    faults = [Fault(f, (CAMERA_MOMENT if f.startswith("cam") else MOMENTS[f])[0]) for f in names]
+        raise ValueError(f"--faults: unknown {unknown or 'none given'}; known: {', '.join(ALL_FAULTS)} (any camera "
+                         "camN; hang:NAME for any service but the recorder)")
+    faults = [Fault(target(f), (CAMERA_MOMENT if target(f).startswith("cam") else MOMENTS[target(f)])[0],
+                    "hang" if f.startswith(HANG) else "kill") for f in names]
     load_target(args.target)   # a bad --target or --planner: refused before the cell is launched
     from services.planner.planners import installed_planners
     if args.planner not in installed_planners():
@@ -500,7 +515,8 @@ def render(report: dict, args) -> str:
     lines = ["# Chaos: a sculpt that survives its services being killed", "",
              f"`sculptbot chaos --faults {args.faults}` on {os.path.relpath(args.launch, ROOT)}, target "
              f"{args.target}, planner {args.planner} ({args.samples} samples); {report['seconds']:.0f} s. "
-             "Each fault is a SIGKILL of that service's process at the moment named; `up` restarts it.", "",
+             "Each fault is a SIGKILL of that service's process at the moment named (`hang`: a SIGSTOP, which "
+             "leaves it hung until `up`'s watchdog kills it); `up` restarts it.", "",
              f"Episode: {'completed' if ep['completed'] else 'FAILED: ' + ep['error']}; {ep['executed_grasps']} "
              f"grasps executed, the world counted {ep['world_grasps']} "
              f"({'no grasp ran twice, no clay state lost' if ep['executed_grasps'] == ep['world_grasps'] else 'MISMATCH'}); "
@@ -515,7 +531,8 @@ def render(report: dict, args) -> str:
         check = {0: "OK", 1: "DIVERGENCE", 2: "not checkable"}.get(f["check_rc"], "-")
         seg = os.path.basename(f["segment"]) if f["segment"] else "-"
         when = f"step {f['step']}, {f['moment']}" + ("" if f["trigger_seen"] else " (moment not seen: killed at 120 s)")
-        lines.append(f"| kill -9 {f['service']} | {when} | {back} | {'; '.join(f['happened']) or 'nothing visible'} "
+        what = f"kill -9 {f['service']}" if f.get("how", "kill") == "kill" else f"hang {f['service']} (SIGSTOP)"
+        lines.append(f"| {what} | {when} | {back} | {'; '.join(f['happened']) or 'nothing visible'} "
                      f"| {'yes' if ep['completed'] else 'no'} | {check} ({seg}) | {f['lost']} |")
     if report["fuzz"]:
         total = sum(r["payloads"] for r in report["fuzz"])
