@@ -352,6 +352,21 @@ def test_status_rows_flags_stale_and_tokenless():
 
 
 @pytest.mark.slow
+def _ticker_and_adder_live(port: int, robot: str):
+    """A bus on the router at `port`, once ticker and adder hold tokens: (bus, tokens, live(), the first live())."""
+    wait_port(port, 30)
+    bus = Bus(BusConfig(robot=robot, connect=[f"tcp/127.0.0.1:{port}"]))
+    tokens = LiveTokens(bus)
+    live = lambda: {s: i for s, i in tokens.current()}
+    try:
+        first = wait_for(lambda: (lambda l: l if {"ticker", "adder"} <= set(l) else None)(live()), 60,
+                         "ticker and adder liveliness")
+    except BaseException:
+        bus.close()
+        raise
+    return bus, tokens, live, first
+
+
 def test_up_restarts_killed_service_and_stops_cleanly(tmp_path):
     port = free_port()
     robot = f"up{os.getpid()}x{port}"
@@ -369,12 +384,7 @@ def test_up_restarts_killed_service_and_stops_cleanly(tmp_path):
     up = subprocess.Popen(sculptbot_cmd("up", str(launch)), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
     bus = None
     try:
-        wait_port(port, 30)
-        bus = Bus(BusConfig(robot=robot, connect=[f"tcp/127.0.0.1:{port}"]))
-        tokens = LiveTokens(bus)
-        live = lambda: {s: i for s, i in tokens.current()}
-        first = wait_for(lambda: (lambda l: l if {"ticker", "adder"} <= set(l) else None)(live()), 60,
-                         "ticker and adder liveliness")
+        bus, tokens, live, first = _ticker_and_adder_live(port, robot)
         proc = psutil.Process(up.pid)
         pids = wait_for(lambda: (lambda p: p if {"router", "ticker", "adder"} <= set(p) else None)(
             service_pids(proc)), 30, "three children")
@@ -443,12 +453,7 @@ def test_up_restarts_a_hung_service_and_spares_a_slow_starter(tmp_path):
     runner.start()
     bus = None
     try:
-        wait_port(port, 30)
-        bus = Bus(BusConfig(robot=robot, connect=[f"tcp/127.0.0.1:{port}"]))
-        tokens = LiveTokens(bus)
-        live = lambda: {s: i for s, i in tokens.current()}
-        first = wait_for(lambda: (lambda l: l if {"ticker", "adder"} <= set(l) else None)(live()), 60,
-                         "ticker and adder liveliness")
+        bus, _tokens, live, first = _ticker_and_adder_live(port, robot)
         ticker = next(c for c in sup.children if c.entry.name == "ticker")
         os.killpg(ticker.proc.pid, signal.SIGSTOP)
         new = wait_for(lambda: (lambda l: l if l.get("ticker") not in (None, first["ticker"]) else None)(live()),
