@@ -424,9 +424,27 @@ def test_up_restarts_killed_service_and_stops_cleanly(tmp_path):
     assert {name.strip() for name, _ in by_child} == {"up", "router", "custodian", "ticker", "adder", "crasher"}
 
 
+PATIENT_TICKER = """
+import os, sys, time
+from sculptbot.runtime.bus import BusConfig
+from sculptbot.runtime.example_services import Ticker
+from sculptbot.runtime.service import run_live
+done, robot, endpoint = sys.argv[1:4]
+class Patient(Ticker):
+    def on_tick(self, ctx):
+        if not os.path.exists(done):   # once: a handler that says it will be long, then is
+            ctx.busy(30)
+            time.sleep(4)
+            open(done, "w").close()
+        super().on_tick(ctx)
+sys.exit(run_live(Patient(Ticker.Config(period_s=0.2, topic="demo/patient"), name="patient"), BusConfig(robot=robot, connect=[endpoint])))
+"""
+
+
 def test_up_restarts_a_hung_service_and_spares_a_slow_starter(tmp_path):
     """A stopped process (SIGSTOP: its token alive, its loop frozen) is killed by the watchdog and restarted;
-    the other service, which takes longer than watchdog_s to start, is not judged before it serves."""
+    a service that takes longer than watchdog_s to start is not judged before it serves, nor one whose
+    handler said it would be busy (Context.busy) for longer."""
     port = free_port()
     robot = f"wd{os.getpid()}x{port}"
     launch = tmp_path / "launch.yaml"
@@ -444,6 +462,10 @@ def test_up_restarts_a_hung_service_and_spares_a_slow_starter(tmp_path):
     entries = plan(doc)
     adder = next(e for e in entries if e.name == "adder")
     adder.cmd[1:3] = [str(slow)]   # python slow_adder.py run adder ... (instead of -m sculptbot)
+    from sculptbot.runtime.launch import Entry
+    done = tmp_path / "patient-done"
+    entries.append(Entry("patient", [sys.executable, "-c", PATIENT_TICKER, str(done), robot, f"tcp/127.0.0.1:{port}"],
+                         watchdog_s=2))
     import io
     import threading
     from sculptbot.runtime.launch import Supervisor
@@ -461,12 +483,17 @@ def test_up_restarts_a_hung_service_and_spares_a_slow_starter(tmp_path):
         assert new["adder"] == first["adder"]   # the slow starter was left alone
         total = bus.query("demo/sum", Numbers(values=np.array([1.0, 2.5])), Total, timeout=10)
         assert total.total == 3.5
+        wait_for(done.exists, 60, "the patient ticker's long handler to end")
+        time.sleep(1.0)
+    except AssertionError as exc:
+        raise AssertionError(f"{exc}\n{log.getvalue()}") from None
     finally:
         if bus is not None:
             bus.close()
         sup.stop()
         runner.join(60)
     text = log.getvalue()
+    assert "patient exited" not in text and text.count("started patient") == 1, text
     assert "ticker (pid" in text and "has sent no heartbeat for" in text and "hung; SIGKILL" in text, text
     assert "ticker exited with code -9 (the watchdog's SIGKILL)" in text, text
     assert "adder exited" not in text and text.count("started adder") == 1, text

@@ -367,12 +367,22 @@ class Supervisor:
     def _check_watchdog(self, c: Child) -> None:
         """SIGKILL a child whose event loop has beaten (so it serves) but not for watchdog_s; the main loop
         then restarts it as after any exit. Before its first beat (starting: loading a model, compiling
-        kernels) it is not judged."""
+        kernels) it is not judged; while a handler has said it is busy (Context.busy: a long simulation, a
+        query's timeout) the silence counts from the end of that."""
+        path = self._watchdog_file(c)
         try:
-            silent = time.time() - os.stat(self._watchdog_file(c)).st_mtime
+            beat = os.stat(path).st_mtime
+            with open(path) as fh:
+                text = fh.read().strip()
         except FileNotFoundError:
             return
+        try:
+            busy_until = float(text) if text else 0.0
+        except ValueError:   # caught mid-write
+            busy_until = 0.0
+        silent = time.time() - max(beat, busy_until)
         if silent > c.entry.watchdog_s:
+            silent = time.time() - beat
             c.hung_for = silent
             self.say(f"{c.entry.name} (pid {c.proc.pid}) has sent no heartbeat for {silent:.0f} s "
                      f"(watchdog_s {c.entry.watchdog_s:g}): hung; SIGKILL")

@@ -42,12 +42,12 @@ RESTORE_TIMEOUT_S = 1.5  # how long a starting service waits for the custodian (
 WATCHDOG_ENV = "SCULPTBOT_WATCHDOG_FILE"
 
 
-def _watchdog_beat(path: str | None) -> None:
+def _watchdog_beat(path: str | None, busy_until: float = 0.0) -> None:
+    """Touch the watchdog file; its text: until when (epoch s) a running handler said it would be busy."""
     if path:
         try:
-            with open(path, "a"):
-                pass
-            os.utime(path)
+            with open(path, "w") as fh:
+                fh.write(f"{busy_until:.3f}" if busy_until else "")
         except OSError:   # `up` gone or its folder removed: nobody to tell, keep serving
             pass
 
@@ -192,9 +192,17 @@ class Context:
         self.service = service
         self._publish, self._query = publish, query
         self._post = post
+        self._busy: Callable[[float], None] | None = None   # run_live's: tells `up`'s watchdog
         self.now_ns = 0
         self.log = service.log
         self.causes = Causes()
+
+    def busy(self, seconds: float) -> None:
+        """The handler now running will keep the event loop from beating for up to `seconds` more (a long
+        simulation): `up`'s watchdog (launch.py) adds that much before it takes the silence for a hang.
+        A query does so for its timeout by itself."""
+        if self._busy is not None:
+            self._busy(seconds)
 
     def post(self, fn: Callable[["Context"], None]) -> None:
         """Run fn(ctx) on the service's event-loop thread, in order with its other events. For work that
@@ -214,6 +222,7 @@ class Context:
         """topic: a name, or a typed Endpoint (then its reply type unless reply_cls is given)."""
         if isinstance(topic, Endpoint):
             topic, reply_cls = topic.topic, reply_cls or topic.reply
+        self.busy(timeout)   # waiting for another service is not a hang of this one
         return self._query(topic, self.causes.mark(request), reply_cls, timeout)
 
 
@@ -596,6 +605,7 @@ def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading
     log.info("%s (%s) serving as %s on robot %s", service.name, service.kind, bus.instance, bus.cfg.robot)
     next_hb = next_tick = time.monotonic()
     watchdog = os.environ.get(WATCHDOG_ENV)
+    runner.ctx._busy = lambda seconds: _watchdog_beat(watchdog, time.time() + seconds) if watchdog else None
     try:
         while not stop.is_set():
             now = time.monotonic()

@@ -18,7 +18,8 @@ and gives the CD (sculptbot/interfaces/chamfer.py, every point) from the 2048-po
 the target; current_cd is the present surface sample's. With a `prefix`, those grasps are simulated
 first (once, on the copy) and every action after them; with `clouds`, the reply carries each outcome's
 surface sample (the two-grasp oracle, oracle-ahead, goes on from them). The clay itself is left untouched. Each candidate
-costs a grasp's simulation (2.3 s at the default fidelity), so at most `max_score_actions` per query.
+costs a grasp's simulation (2.3 s at the default fidelity), so at most `max_score_actions` per query; the
+world tells `up`'s watchdog it is busy for SIMULATED_GRASP_BOUND_S a grasp meanwhile.
 Refused (bad_request) before the clay is touched: a squeeze whose x, y or z is outside the action ranges
 (sculptbot/interfaces/action.py; z below the stage top within them is still raised to stage top + 1 mm), a
 render pose that is not rigid (rotation block not orthonormal, or mirrored), more surface points than particles,
@@ -84,6 +85,10 @@ def check_squeeze_action(action: np.ndarray) -> None:
                       + "; ".join(outside) + "; nothing squeezed")
     if not 0.0 <= action[4] <= OPEN_WIDTH:
         raise Refused(f"squeeze width d must be in [0, {OPEN_WIDTH:g}] m, got {action[4]}")
+
+# A simulated grasp's time, generously: 2.3 s measured at the default fidelity, four times that on a loaded
+# host (what a world/score query says it will be busy for, per grasp it simulates).
+SIMULATED_GRASP_BOUND_S = 10.0
 
 
 class WorldService(Service):
@@ -264,6 +269,7 @@ class WorldService(Service):
             if ((a < ACTION_LOW - 1e-9) | (a > ACTION_HIGH + 1e-9)).any():
                 raise Refused(f"{what} outside the ranges [{ACTION_LOW.tolist()}, {ACTION_HIGH.tolist()}]")
         target = checked_cloud(target, "target", min_points=1)   # (N, 3), in the cell, more than a point
+        ctx.busy(SIMULATED_GRASP_BOUND_S * (len(prefix) + len(actions)))   # minutes for 64: not a hang
         with self._clay_lock:
             outcomes = self.clay.try_actions(actions, 2048, 0, prefix=prefix)
             current = self.clay.surface_points(2048, seed=0)
