@@ -191,6 +191,10 @@ def test_a_duplicate_or_older_trigger_is_ignored_and_a_new_publisher_may_count_a
     # the same publisher counting anew after a pause longer than timeout_s (local_cell's reset): taken
     again = Tick(count=1, value=0.0).with_header(Header("a-new-cell", 1, 61 * 10**9))
     assert [m.frame for _, m in h.send_raw("trigger", encode(again))] == [1]
+    # a negative count is no round (fusion refuses it too): refused, counted, nothing rendered
+    errors = h.runner.errors
+    assert h.send("trigger", Tick(count=-5, value=0.0)) == [] and h.runner.errors == errors + 1
+    assert "trigger count must be >= 0, got -5" in h.runner.last_error and len(world.requests) == 3
 
 
 class FlakyDevice(CameraBackend):

@@ -13,7 +13,8 @@ import numpy as np
 from sculptbot.runtime.bus import Bus
 from sculptbot.runtime.custodian import Custodian
 from sculptbot.runtime.messages import decode
-from sculptbot.interfaces import CalibrationObjectPlace, ClayState, GroundTruthRequest, PlannerChoice, SqueezeRequest
+from sculptbot.interfaces import (CalibrationObjectPlace, ClayState, GroundTruthRequest, PlannerChoice, SqueezeRequest,
+                                  Tick)
 from sculptbot.runtime.service import Harness, run_live
 from services.planner.service import PlannerService
 from tests.conftest import wait_until
@@ -49,6 +50,19 @@ def test_a_restarted_planner_carries_on_with_its_choice_and_the_custodian_surviv
         wait_until(lambda: second.planner.name == "random", 20, "the restarted planner to restore its choice")
         assert second.options["samples"] == 300
 
+        # A stray message of another type and bytes that are no message at all, on the state topic: neither
+        # becomes the planner's state (a restart used to fail on the Tick, every time).
+        client.publisher("planner/state", Tick).put(Tick(count=1, value=1.0))
+        client.session.put(client.key("planner/state"), b"\xc1 not a message")
+        wait_until(lambda: Tick.SCHEMA in custodian._last["planner/state"], 10, "the custodian to see the Tick")
+        stop, thread = stops.pop()
+        stop.set()
+        thread.join(20)
+        third = PlannerService()
+        stops.append(_serve(third, router))
+        wait_until(lambda: third.planner.name == "random", 20, "a planner restarted after the stray state")
+        assert third.options["samples"] == 300
+
         # The custodian itself restarts: it gets the state back from the live planner's cache (history).
         custodian.close()
         custodian_bus.close()
@@ -56,7 +70,7 @@ def test_a_restarted_planner_carries_on_with_its_choice_and_the_custodian_surviv
         custodian = Custodian(custodian_bus)
         wait_until(lambda: "planner/state" in custodian.kept(), 10, "a new custodian to fetch the history")
         with custodian._lock:
-            kept = decode(custodian._last["planner/state"], expect=PlannerChoice)
+            kept = decode(custodian._last["planner/state"][PlannerChoice.SCHEMA], expect=PlannerChoice)
         assert kept.planner == "random" and kept.options["samples"] == 300
     finally:
         for stop, thread in stops:

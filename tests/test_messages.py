@@ -73,7 +73,34 @@ HOSTILE = {
     "negative shape": _raw(body={"values": {"__nd__": "float64", "shape": [-1], "data": b""}}),
     "wrong ndim": _raw(body={"values": {"__nd__": "float64", "shape": [1, 1], "data": b"\0" * 8}}),
     "string for array": _raw(body={"values": "hello"}),
+    # str and bytes keys do not sort together: wording the error must not raise TypeError instead
+    "unknown str and bytes fields": msgpack.packb({"schema": "sculptbot.Numbers", "version": 1, "header": ["", 0, 0],
+                                                   "body": {"values": {"__nd__": "float64", "shape": [0], "data": b""},
+                                                            "zz": 1, b"yy": 2}}, use_bin_type=True),
 }
+
+
+def test_random_damage_to_any_message_raises_message_error_or_decodes():
+    """Bytes flipped, cut or inserted anywhere in an example of every type: decode gives a message or a
+    MessageError, never another exception (a service catches MessageError; anything else ended it)."""
+    rng = np.random.default_rng(0)
+    for msg in EXAMPLES:
+        good = encode(msg)
+        for _ in range(40):
+            data = bytearray(good)
+            for _ in range(int(rng.integers(1, 4))):
+                i = int(rng.integers(0, len(data)))
+                what = rng.integers(0, 3)
+                if what == 0:
+                    data[i] = int(rng.integers(0, 256))
+                elif what == 1:
+                    del data[i:i + int(rng.integers(1, 9))]
+                else:
+                    data[i:i] = bytes(rng.integers(0, 256, int(rng.integers(1, 9)), dtype=np.uint8))
+            try:
+                decode(bytes(data))
+            except MessageError:
+                pass
 
 
 @pytest.mark.parametrize("payload", HOSTILE.values(), ids=HOSTILE.keys())

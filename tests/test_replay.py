@@ -288,6 +288,64 @@ def test_check_answers_outgoing_queries_from_the_recording(router, tmp_path, mon
     assert rc == 1 and "outgoing query" in out and "(request)" in out and "values" in out, out
 
 
+# A queryable that asks another service and, when that query gets no reply, answers its caller with the
+# error (as the planner answers a plan request when the model is gone): the error's text is in a reply.
+ASKER = '''
+from sculptbot.interfaces import Numbers, Total
+from sculptbot.runtime.ports import Endpoint
+from sculptbot.runtime.service import Queryable, Service
+
+
+class Asker(Service):
+    kind = "asker"
+
+    def __init__(self, config=None, name=None):
+        super().__init__(config, name)
+        self.queryables = {"ask": Queryable(Endpoint("demo/ask", Numbers, Total), self.ask)}
+
+    def ask(self, ctx, request):
+        return ctx.query("demo/sum", request, Total, timeout=1.5)
+'''
+
+
+def test_check_answers_a_query_that_got_no_reply_as_it_failed_live(router, tmp_path, monkeypatch):
+    """No adder runs, so the asker's own queries fail in the asker (no reply came: nothing the adder could
+    trace); the asker's bus traces that failure, and the replayed asker gets the same error, answers the
+    same error reply, and checks OK."""
+    plugin = tmp_path / "plugin"
+    plugin.mkdir()
+    (plugin / "asker_kind.py").write_text(ASKER)
+    info = plugin / "asker_kind-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: asker-kind\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text("[sculptbot.services]\nasker = asker_kind:Asker\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(plugin), ROOT])}
+    monkeypatch.syspath_prepend(str(plugin))
+    path = tmp_path / "asker.mcap"
+    rec = start_recorder(router, path)
+    asker = start(router, "run", "asker", cwd=ROOT, env=env)
+    errors = []
+    try:
+        wait_live(router, "asker")
+        import numpy as np
+        from sculptbot.interfaces import Numbers, Total
+        from sculptbot.runtime.bus import QueryError
+        with Bus(router) as bus:
+            for i in range(2):
+                with pytest.raises(QueryError) as failed:
+                    bus.query("demo/ask", Numbers(values=np.array([1.0, float(i)])), Total, timeout=20)
+                errors.append(str(failed.value))
+        time.sleep(0.5)
+    finally:
+        stop(asker)
+        stop_recorder(rec)
+    assert all("demo/sum" in e and "no" in e for e in errors), errors
+    traces = [decode(r.payload, expect=QueryTrace) for r in RecordingReader(str(path)).messages(["_trace/demo/sum"])]
+    assert [t.role for t in traces] == ["failed", "failed"], traces   # traced by the asker, not by an adder
+    rc, out = _check(path, "asker")
+    assert rc == 0 and "OK asker" in out and "2 replies" in out, out
+
+
 # --------------------------------------------------------------------------------- exact causes, offline
 
 def _doubler_recording(path, ticks=30, service_missed=(), recorder_missed=(), tamper=None, recorder_started_ns=None):

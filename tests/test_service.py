@@ -164,12 +164,14 @@ class Slow(Service):
         return Pending(self.pool.submit(work))
 
 
-def test_pending_reply_and_busy_refusal_in_harness():
+def test_pending_reply_and_busy_refusal_in_harness(caplog):
     h = Harness(Slow())
     first = h.query("work", Numbers(values=np.ones(3)), wait=False)
     assert isinstance(first, Pending)
-    second = h.query("work", Numbers(values=np.ones(3)))
+    with caplog.at_level("WARNING"):
+        second = h.query("work", Numbers(values=np.ones(3)))
     assert isinstance(second, ErrorReply) and second.kind == "busy"
+    assert "refused a query on 'work' (busy): busy with another request" in caplog.text   # logged, not only answered
     assert h.runner.resolve("work", first).total == 3.0
 
 

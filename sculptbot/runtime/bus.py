@@ -369,6 +369,16 @@ class Bus:
         start = time.monotonic()
         deadline = start + timeout
         checked = False
+
+        def failed(text: str, kind: str) -> QueryError:
+            # No reply came, so no queryable traced one: say on the trace key what this query got, so that a
+            # recording holds it and a replayed service's query fails the same way (replay_check.py).
+            try:
+                self.trace(topic, "failed", req.header, encode(ErrorReply(error=text, kind=kind).with_header(
+                    Header(self.instance, 0, self.clock()))))
+            except Exception as exc:   # a closing session: the caller still learns why its query failed
+                log.debug("could not trace the failed query on %s: %s", topic, exc)
+            return QueryError(text, kind)
         while True:
             left = deadline - time.monotonic()
             for reply in self.session.get(self.key(topic), payload=payload, encoding=encoding_of(req),
@@ -380,27 +390,25 @@ class Bus:
                 except MessageError:
                     text = reply.err.payload.to_bytes().decode(errors="replace")
                     if text == "Timeout":   # zenoh's own: a queryable got it and had not answered by the timeout
-                        raise QueryError(f"no reply on {self.key(topic)} within {timeout} s: the service has the "
-                                         "query and had not answered (it may still be working on it)",
-                                         "timeout") from None
+                        raise failed(f"no reply on {self.key(topic)} within {timeout} s: the service has the "
+                                     "query and had not answered (it may still be working on it)", "timeout") from None
                     raise QueryError(text) from None
                 raise QueryError(err.error, err.kind)
             if deadline - time.monotonic() < 0.05:
-                raise QueryError(f"no reply on {self.key(topic)} within {timeout} s (is the service running?)",
-                                 "timeout")
+                raise failed(f"no reply on {self.key(topic)} within {timeout} s (is the service running?)", "timeout")
             if not checked and time.monotonic() - start >= MISSING_AFTER_S:
                 checked = True
                 live = self.live_services(timeout=0.5)
                 if not live:
-                    raise QueryError(f"no reply on {self.key(topic)}: no service is running on robot namespace "
-                                     f"{self.cfg.robot!r} (no liveliness token after {MISSING_AFTER_S:.0f} s; "
-                                     f"is the cell up, and is --robot right?)", "missing")
+                    raise failed(f"no reply on {self.key(topic)}: no service is running on robot namespace "
+                                 f"{self.cfg.robot!r} (no liveliness token after {MISSING_AFTER_S:.0f} s; "
+                                 f"is the cell up, and is --robot right?)", "missing")
                 serving = None if topic.startswith("_") else self.serving(topic)
                 if serving == []:
                     names = ", ".join(sorted({s for s, _ in live}))
-                    raise QueryError(f"no reply on {self.key(topic)}: no live service on robot namespace "
-                                     f"{self.cfg.robot!r} serves {topic} (live: {names}); is it running, or "
-                                     "restarting?", "missing")
+                    raise failed(f"no reply on {self.key(topic)}: no live service on robot namespace "
+                                 f"{self.cfg.robot!r} serves {topic} (live: {names}); is it running, or "
+                                 "restarting?", "missing")
             time.sleep(0.05)
 
     def service_infos(self, timeout: float = 1.0) -> list[ServiceInfo]:

@@ -8,6 +8,10 @@ holds the last state of each, and it answers "_retained/<topic>" queries with it
 first (service.Runner.start) and, if the custodian has a state for it, carries on from there: a planner
 killed mid-episode comes back with the planner and options it had, a world with its clay.
 
+A state is kept by message type: a starting service asks for the type its output declares, so a message
+of another type on a state topic (a stray or hostile publisher) is never handed to it as its state; a
+payload that is not a SculptBot message is not kept at all (logged).
+
 The two survive each other: a restarted custodian gets the states back from the services' caches (history),
 a restarted service gets its own from the custodian. `sculptbot up` starts one after the router. Nothing is
 written to disk; the state of a whole cell that is stopped is gone, as a fresh `up` should start fresh.
@@ -21,7 +25,7 @@ import zenoh
 import zenoh.ext
 
 from sculptbot.runtime.bus import RETAINED, Bus, IncomingQuery
-from sculptbot.runtime.messages import MessageError, decode
+from sculptbot.runtime.messages import MessageError, decode, peek_schema
 from sculptbot.runtime.schemas import RetainedRequest
 
 HEARTBEAT_PERIOD_S = 1.0  # `sculptbot status` lists the custodian like a service
@@ -32,7 +36,8 @@ log = logging.getLogger("sculptbot.custodian")
 class Custodian:
     def __init__(self, bus: Bus):
         self.bus = bus
-        self._last: dict[str, bytes] = {}  # topic -> payload of the last state published on it
+        # topic -> {schema: payload of the last state of that type published on it}, newest type last
+        self._last: dict[str, dict[str, bytes]] = {}
         self._lock = threading.Lock()
         self._declared = [
             zenoh.ext.declare_advanced_subscriber(
@@ -46,9 +51,17 @@ class Custodian:
         topic = self.bus.topic_of(str(sample.key_expr))
         if topic.startswith("_"):
             return
+        payload = sample.payload.to_bytes()
+        try:
+            schema = peek_schema(payload)[0]
+        except MessageError as exc:
+            log.warning("not keeping what was published on %s: %s", topic, exc)
+            return
         with self._lock:
-            first = topic not in self._last
-            self._last[topic] = sample.payload.to_bytes()
+            kept = self._last.setdefault(topic, {})
+            first = not kept
+            kept.pop(schema, None)
+            kept[schema] = payload
         if first:
             log.info("keeping %s", topic)
 
@@ -60,14 +73,16 @@ class Custodian:
         q = IncomingQuery(self.bus, self.bus.topic_of(str(zquery.key_expr)), zquery)
         topic = q.topic[len(RETAINED) + 1:]
         try:
-            q.decode(RetainedRequest)
+            request = q.decode(RetainedRequest)
         except MessageError as exc:
             q.reply_error(f"bad request on {q.topic}: {exc}", "bad_request")
             return
         with self._lock:
-            payload = self._last.get(topic)
+            kept = dict(self._last.get(topic, {}))
+        payload = kept.get(request.schema) if request.schema else next(reversed(kept.values()), None)
         if payload is None:
-            q.reply_error(f"the custodian keeps no state on {topic} (kept: {', '.join(self.kept()) or 'none'})",
+            others = f" of type {request.schema} (only {', '.join(kept)}: not that service's state)" if kept else ""
+            q.reply_error(f"the custodian keeps no state on {topic}{others} (kept: {', '.join(self.kept()) or 'none'})",
                           "none")
             return
         try:

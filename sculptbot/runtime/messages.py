@@ -576,7 +576,9 @@ def _build(cls, body: dict, header: Header | None = None):
     if len(kwargs) != len(body):
         unknown = body.keys() - names
         if unknown:
-            raise MessageError(f"{getattr(cls, 'SCHEMA', cls.__name__)}: unknown fields {sorted(unknown)}")
+            # repr: the keys of a hostile body may mix str and bytes, which do not sort together
+            raise MessageError(f"{getattr(cls, 'SCHEMA', cls.__name__)}: unknown fields "
+                               f"[{', '.join(sorted(map(repr, unknown)))}]")
     if header is not None:
         kwargs["header"] = header
     return cls(**kwargs)
@@ -586,7 +588,17 @@ _TOP_KEYS = frozenset(["schema", "version", "header", "body"])
 
 
 def decode(data: bytes | bytearray | memoryview, expect: type | None = None):
-    """msgpack bytes -> message. With `expect`, anything else is a MessageError."""
+    """msgpack bytes -> message. With `expect`, anything else is a MessageError; so is any payload this
+    decoder did not foresee (the services catch MessageError: nothing a sender writes may end one)."""
+    try:
+        return _decode(data, expect)
+    except MessageError:
+        raise
+    except Exception as exc:
+        raise MessageError(f"payload does not decode ({type(exc).__name__}: {exc})") from None
+
+
+def _decode(data, expect: type | None):
     top = _unpack(data)
     if type(top) is not dict or not top.keys() >= _TOP_KEYS:
         if not isinstance(top, dict) or not _TOP_KEYS <= set(top):

@@ -208,7 +208,10 @@ class Check:
         for t in self.index.traces_by.get(self.inst, []):
             tr = t.trace
             pair = outgoing.setdefault(tr.request_seq, {})
-            pair[tr.role if tr.role == "request" else "reply"] = tr
+            if tr.role == "request":
+                pair["request"] = tr
+            elif tr.role == "failed" or getattr(pair.get("reply"), "role", "") != "failed":
+                pair["reply"] = tr   # what the live query got: a reply after its querier gave up is not it
             pair.setdefault("log_time", t.log_time)
             if tr.role == "request":
                 try:  # Causes.mark: the emission it came before
@@ -451,6 +454,10 @@ class Check:
         pair = self._outgoing.get(seq, {})
         req, rep = pair.get("request"), pair.get("reply")
         where = f"outgoing query #{seq} on {topic}"
+        if req is None and rep is not None and rep.role == "failed":
+            self.counts.outgoing += 1   # live, it reached no queryable and failed as the querier traced
+            err = decode(rep.payload, expect=ErrorReply)
+            raise QueryError(err.error, err.kind)
         if req is None:
             if self._outgoing and seq < max(self._outgoing):
                 self.counts.unanswered += 1  # live, it reached no queryable (no route yet, or lost): it failed there too
@@ -466,7 +473,7 @@ class Check:
         if rep is None:
             raise QueryError(f"no reply within {timeout} s (recorded)", "timeout")
         try:
-            if rep.role == "error":
+            if rep.role in ("error", "failed"):
                 err = decode(rep.payload, expect=ErrorReply)
                 raise QueryError(err.error, err.kind)
             return decode(rep.payload, expect=reply_cls)

@@ -41,16 +41,19 @@ class ServiceInfo(Message):
 @message("sculptbot.RetainedRequest", 1)
 class RetainedRequest(Message):
     """A starting service asks the custodian (sculptbot/runtime/custodian.py) for the last state its previous instance
-    published on a retained output (`topic`, ending in "/state"): the reply is that message."""
+    published on a retained output (`topic`, ending in "/state"): the reply is that message. `schema`: the
+    output's message type; the custodian answers only a state of that type ("": the last of any)."""
     service: str = text(128)
     topic: str = text(256)
+    schema: str = text(128, default="")
 
 
 @message("sculptbot.QueryTrace", 1)
 class QueryTrace(Message):
-    """A query as seen by its queryable, and its reply: mirrored on the trace key so recordings hold both."""
+    """A query as seen by its queryable, and its reply: mirrored on the trace key so recordings hold both.
+    "failed": traced by the querier instead, when no reply came (a timeout, no service serving the key)."""
     key: str
-    role: str  # request | reply | error
+    role: str  # request | reply | error (by the queryable) | failed (by the querier)
     request_source: str
     request_seq: int
     payload: bytes

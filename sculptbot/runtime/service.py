@@ -307,10 +307,15 @@ class Runner:
                 continue
             try:
                 kept[name] = self.ctx.query(f"{RETAINED}/{out.topic}",
-                                            RetainedRequest(service=self.service.name, topic=out.topic),
+                                            RetainedRequest(service=self.service.name, topic=out.topic,
+                                                            schema=getattr(out.type, "SCHEMA", "")),
                                             out.type, timeout=RESTORE_TIMEOUT_S)
             except QueryError as exc:  # none kept ("none"), or no custodian on this bus: a fresh start
-                self.service.log.debug("no retained %s: %s", out.topic, exc)
+                (self.service.log.debug if exc.kind in ("none", "timeout", "missing") else self.service.log.warning)(
+                    "no retained %s: %s", out.topic, exc)
+            except MessageError as exc:   # what the custodian kept is not this output's state: start fresh
+                self.service.log.warning("not restoring %s: the kept state is not a %s (%s); starting fresh",
+                                         out.topic, out.type.__name__, exc)
         self.service.start(self.ctx)
         for name, out in self.service.outputs.items():
             if not out.retained:
@@ -372,9 +377,10 @@ class Runner:
             if spec.reply is not None and not isinstance(reply, spec.reply):
                 raise TypeError(f"handler returned {type(reply).__name__}, declared {spec.reply.__name__}")
             self.handled += 1
-        except Refused as exc:
+        except Refused as exc:   # answered with the reason; logged too, as a refused message is
             self.errors += 1
             self.last_error = str(exc)
+            self.service.log.warning("refused a query on %r (%s): %s", name, exc.kind, exc)
             reply = ErrorReply(error=str(exc), kind=exc.kind)
         except Exception as exc:
             self._fail(f"query {name!r} failed: {type(exc).__name__}: {exc}\n{traceback.format_exc()}")

@@ -46,6 +46,7 @@ import numpy as np
 from sculptbot.interfaces import ArmState, GraspLog, GraspRequest, GraspResult
 from sculptbot.runtime.backends import BackendService
 from sculptbot.runtime.bus import RETAINED, QueryError
+from sculptbot.runtime.messages import MessageError
 from sculptbot.runtime.schemas import RetainedRequest
 from sculptbot.runtime.service import RESTORE_TIMEOUT_S, Output, Pending, Queryable, Refused
 from services.arm.backend import ArmBackend, RobotError, quat_to_yaw_deg, wrap_yaw_deg
@@ -161,10 +162,14 @@ class ArmService(BackendService):
         may answer late. (the ledger or None, whether a custodian answered that it keeps none)."""
         topic = arm_ledger(self.config.topic).topic
         try:
-            return ctx.query(f"{RETAINED}/{topic}", RetainedRequest(service=self.name, topic=topic), GraspLog,
+            return ctx.query(f"{RETAINED}/{topic}", RetainedRequest(service=self.name, topic=topic,
+                                                                    schema=GraspLog.SCHEMA), GraspLog,
                              timeout=CUSTODIAN_RETRY_S), False
         except QueryError as exc:
             return None, exc.kind == "none"
+        except MessageError as exc:   # the kept ledger does not decode as one: as good as none
+            self.log.warning("the custodian's grasp ledger is not a GraspLog (%s): not using it", exc)
+            return None, True
 
     def _merge_ledger_file(self) -> None:
         path = self.ledger_file.path

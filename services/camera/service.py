@@ -38,7 +38,7 @@ from sculptbot.interfaces import Tick
 from sculptbot.interfaces.frames import COLOR_CODECS, DEPTH_CODECS, compress_frame
 from sculptbot.interfaces.topics import CAMERA_TRIGGER, camera_compressed, camera_frames
 from sculptbot.runtime.backends import BackendService
-from sculptbot.runtime.service import Input, Output
+from sculptbot.runtime.service import Input, Output, Refused
 from services.camera.backend import CameraBackend, Stream
 
 TRIGGER_TOPIC = CAMERA_TRIGGER.topic
@@ -139,6 +139,8 @@ class CameraService(BackendService):
 
     def on_trigger(self, ctx, msg: Tick) -> None:
         frame, source = int(msg.count), msg.header.source
+        if frame < 0:   # fusion refuses such a round too (services/fusion/service.py): no frame is taken for it
+            raise Refused(f"trigger count must be >= 0, got {frame}")
         # A count not newer than the last, from the same publisher within timeout_s of it, is a duplicate or
         # a stray: ignored. Later, it is that publisher counting anew (sculptbot/apps/local_cell.py restarts
         # its rounds at each reset, its clock a minute on, so that an episode's camera noise repeats).
