@@ -7,6 +7,9 @@ from __future__ import annotations
 
 import dataclasses
 import threading
+import time
+
+import msgpack
 
 import numpy as np
 
@@ -54,7 +57,12 @@ def test_a_restarted_planner_carries_on_with_its_choice_and_the_custodian_surviv
         # becomes the planner's state (a restart used to fail on the Tick, every time).
         client.publisher("planner/state", Tick).put(Tick(count=1, value=1.0))
         client.session.put(client.key("planner/state"), b"\xc1 not a message")
+        for n in range(20):   # types that do not exist: not kept, so what is kept stays bounded
+            client.session.put(client.key("planner/state"), msgpack.packb(
+                {"schema": f"made.Up{n}", "version": 1, "header": ["x", 0, 0], "body": {}}))
         wait_until(lambda: Tick.SCHEMA in custodian._last["planner/state"], 10, "the custodian to see the Tick")
+        time.sleep(0.5)
+        assert sorted(custodian._last["planner/state"]) == [PlannerChoice.SCHEMA, Tick.SCHEMA]
         stop, thread = stops.pop()
         stop.set()
         thread.join(20)

@@ -441,10 +441,26 @@ sys.exit(run_live(Patient(Ticker.Config(period_s=0.2, topic="demo/patient"), nam
 """
 
 
+STUCK_TICKER = """
+import os, sys, time
+from sculptbot.runtime.bus import BusConfig
+from sculptbot.runtime.example_services import Ticker
+from sculptbot.runtime.service import run_live
+stuck, robot, endpoint = sys.argv[1:4]
+class Stuck(Ticker):
+    def on_tick(self, ctx):
+        while os.path.exists(stuck):   # a deadlocked handler: the loop stops, zenoh's threads go on
+            time.sleep(0.05)
+        super().on_tick(ctx)
+sys.exit(run_live(Stuck(Ticker.Config(period_s=0.2, topic="demo/stuck"), name="stuck"),
+                  BusConfig(robot=robot, connect=[endpoint])))
+"""
+
+
 def test_up_restarts_a_hung_service_and_spares_a_slow_starter(tmp_path):
-    """A stopped process (SIGSTOP: its token alive, its loop frozen) is killed by the watchdog and restarted;
-    a service that takes longer than watchdog_s to start is not judged before it serves, nor one whose
-    handler said it would be busy (Context.busy) for longer."""
+    """A stopped process (SIGSTOP) and a deadlocked handler (its session and token alive, its loop stuck)
+    are killed by the watchdog and restarted; a service that takes longer than watchdog_s to start is not
+    judged before it serves, nor one whose handler said it would be busy (Context.busy) for longer."""
     port = free_port()
     robot = f"wd{os.getpid()}x{port}"
     launch = tmp_path / "launch.yaml"
@@ -466,6 +482,9 @@ def test_up_restarts_a_hung_service_and_spares_a_slow_starter(tmp_path):
     done = tmp_path / "patient-done"
     entries.append(Entry("patient", [sys.executable, "-c", PATIENT_TICKER, str(done), robot, f"tcp/127.0.0.1:{port}"],
                          watchdog_s=2))
+    stuck = tmp_path / "stuck"
+    entries.append(Entry("stuck", [sys.executable, "-c", STUCK_TICKER, str(stuck), robot, f"tcp/127.0.0.1:{port}"],
+                         watchdog_s=2))
     import io
     import threading
     from sculptbot.runtime.launch import Supervisor
@@ -476,6 +495,13 @@ def test_up_restarts_a_hung_service_and_spares_a_slow_starter(tmp_path):
     bus = None
     try:
         bus, _tokens, live, first = _ticker_and_adder_live(port, robot)
+        wait_for(lambda: "stuck" in live(), 60, "the stuck ticker's liveliness")
+        stuck_first = live()["stuck"]
+        stuck.touch()   # its next tick never returns
+        wait_for(lambda: any(line.startswith("up") and "stuck (pid" in line and "hung; SIGKILL" in line
+                             for line in log.getvalue().splitlines()), 30, "the watchdog to kill the deadlocked ticker")
+        stuck.unlink()
+        wait_for(lambda: live().get("stuck") not in (None, stuck_first), 60, "a new stuck-ticker instance")
         ticker = next(c for c in sup.children if c.entry.name == "ticker")
         os.killpg(ticker.proc.pid, signal.SIGSTOP)
         new = wait_for(lambda: (lambda l: l if l.get("ticker") not in (None, first["ticker"]) else None)(live()),
@@ -494,6 +520,7 @@ def test_up_restarts_a_hung_service_and_spares_a_slow_starter(tmp_path):
         runner.join(60)
     text = log.getvalue()
     assert "patient exited" not in text and text.count("started patient") == 1, text
+    assert "stuck exited with code -9 (the watchdog's SIGKILL)" in text, text
     assert "ticker (pid" in text and "has sent no heartbeat for" in text and "hung; SIGKILL" in text, text
     assert "ticker exited with code -9 (the watchdog's SIGKILL)" in text, text
     assert "adder exited" not in text and text.count("started adder") == 1, text

@@ -361,9 +361,12 @@ class Bus:
         no reply at once: such a query is re-sent until `timeout` has passed, unless after MISSING_AFTER_S
         no service at all holds a liveliness token on this robot namespace (a wrong --robot, or no cell
         running): that fails at once, naming the namespace, instead of waiting out a long timeout. topic: a
-        name, or a typed Endpoint (ports.py: then its reply type unless reply_cls is given)."""
+        name (`key?a=b`: with selector parameters, which the queryable may read), or a typed Endpoint (ports.py:
+        then its reply type unless reply_cls is given)."""
         if isinstance(topic, Endpoint):
             topic, reply_cls = topic.topic, reply_cls or topic.reply
+        topic, _, parameters = topic.partition("?")   # "key?a=b": selector parameters ride with the key
+        selector = self.key(topic) + (f"?{parameters}" if parameters else "")
         req = request.with_header(Header(self.instance, next(self._query_seq), self.clock(), request.header.cause))
         payload = encode(req)
         start = time.monotonic()
@@ -375,13 +378,13 @@ class Bus:
             # recording holds it and a replayed service's query fails the same way (replay_check.py).
             try:
                 self.trace(topic, "failed", req.header, encode(ErrorReply(error=text, kind=kind).with_header(
-                    Header(self.instance, 0, self.clock()))))
+                    Header(self.instance, 0, self.clock(), req.header.cause))))
             except Exception as exc:   # a closing session: the caller still learns why its query failed
                 log.debug("could not trace the failed query on %s: %s", topic, exc)
             return QueryError(text, kind)
         while True:
             left = deadline - time.monotonic()
-            for reply in self.session.get(self.key(topic), payload=payload, encoding=encoding_of(req),
+            for reply in self.session.get(selector, payload=payload, encoding=encoding_of(req),
                                           timeout=max(left, 0.01)):
                 if reply.ok is not None:
                     return decode(reply.ok.payload.to_bytes(), expect=reply_cls)

@@ -8,9 +8,10 @@ holds the last state of each, and it answers "_retained/<topic>" queries with it
 first (service.Runner.start) and, if the custodian has a state for it, carries on from there: a planner
 killed mid-episode comes back with the planner and options it had, a world with its clay.
 
-A state is kept by message type: a starting service asks for the type its output declares, so a message
-of another type on a state topic (a stray or hostile publisher) is never handed to it as its state; a
-payload that is not a SculptBot message is not kept at all (logged).
+A state is kept by message type: a starting service asks for the type its output declares
+(`_retained/<topic>?schema=NAME`, service.retained_selector), so a message of another type on a state topic
+(a stray or hostile publisher) is never handed to it as its state; a payload that is not a message of a
+known type is not kept at all (logged), so what is kept is bounded by the types there are.
 
 The two survive each other: a restarted custodian gets the states back from the services' caches (history),
 a restarted service gets its own from the custodian. `sculptbot up` starts one after the router. Nothing is
@@ -25,7 +26,7 @@ import zenoh
 import zenoh.ext
 
 from sculptbot.runtime.bus import RETAINED, Bus, IncomingQuery
-from sculptbot.runtime.messages import MessageError, decode, peek_schema
+from sculptbot.runtime.messages import MessageError, decode, lookup, peek_schema
 from sculptbot.runtime.schemas import RetainedRequest
 
 HEARTBEAT_PERIOD_S = 1.0  # `sculptbot status` lists the custodian like a service
@@ -53,7 +54,10 @@ class Custodian:
             return
         payload = sample.payload.to_bytes()
         try:
-            schema = peek_schema(payload)[0]
+            schema, version, _ = peek_schema(payload)
+            if not isinstance(schema, str) or not isinstance(version, int):
+                raise MessageError("its schema or version is not a name and a number")
+            lookup(schema, version)   # a known type, or MessageError
         except MessageError as exc:
             log.warning("not keeping what was published on %s: %s", topic, exc)
             return
@@ -73,15 +77,16 @@ class Custodian:
         q = IncomingQuery(self.bus, self.bus.topic_of(str(zquery.key_expr)), zquery)
         topic = q.topic[len(RETAINED) + 1:]
         try:
-            request = q.decode(RetainedRequest)
+            q.decode(RetainedRequest)
         except MessageError as exc:
             q.reply_error(f"bad request on {q.topic}: {exc}", "bad_request")
             return
+        schema = zquery.parameters.get("schema") if zquery.parameters is not None else None
         with self._lock:
             kept = dict(self._last.get(topic, {}))
-        payload = kept.get(request.schema) if request.schema else next(reversed(kept.values()), None)
+        payload = kept.get(schema) if schema else next(reversed(kept.values()), None)
         if payload is None:
-            others = f" of type {request.schema} (only {', '.join(kept)}: not that service's state)" if kept else ""
+            others = f" of type {schema} (only {', '.join(kept)}: not that service's state)" if kept else ""
             q.reply_error(f"the custodian keeps no state on {topic}{others} (kept: {', '.join(self.kept()) or 'none'})",
                           "none")
             return

@@ -299,6 +299,9 @@ class Child:
     returncode: int | None = None
     threads: list = field(default_factory=list)
     hung_for: float = 0.0  # > 0: the watchdog killed it after this many seconds without a heartbeat
+    beat: tuple | None = None  # the watchdog file's (mtime, text) last seen, when (monotonic), busy for (s)
+    beat_seen: float = 0.0
+    busy_for: float = 0.0
 
 
 class Supervisor:
@@ -335,7 +338,7 @@ class Supervisor:
             env[WATCHDOG_ENV] = self._watchdog_file(c)
         c.starts += 1
         c.started_at = time.monotonic()
-        c.hung_for = 0.0
+        c.hung_for, c.beat = 0.0, None
         try:
             # Own process group: a terminal's Ctrl-C reaches `up` only, which stops children in order.
             c.proc = subprocess.Popen(c.entry.cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
@@ -368,25 +371,31 @@ class Supervisor:
         """SIGKILL a child whose event loop has beaten (so it serves) but not for watchdog_s; the main loop
         then restarts it as after any exit. Before its first beat (starting: loading a model, compiling
         kernels) it is not judged; while a handler has said it is busy (Context.busy: a long simulation, a
-        query's timeout) the silence counts from the end of that."""
+        query's timeout) the silence counts from the end of that. Time is this process's monotonic clock
+        from when a change of the file was seen: a step of the wall clock moves nothing."""
+        if c.hung_for:
+            return   # killed already: the main loop restarts it once it has exited
         path = self._watchdog_file(c)
         try:
-            beat = os.stat(path).st_mtime
-            with open(path) as fh:
+            with open(path) as fh:   # replaced whole by the child (service.py): one version, read and stat'ed
                 text = fh.read().strip()
+                mark = (os.fstat(fh.fileno()).st_mtime_ns, text)
         except FileNotFoundError:
             return
-        try:
-            busy_until = float(text) if text else 0.0
-        except ValueError:   # caught mid-write
-            busy_until = 0.0
-        silent = time.time() - max(beat, busy_until)
-        if silent > c.entry.watchdog_s:
-            silent = time.time() - beat
+        now = time.monotonic()
+        if mark != c.beat:
+            c.beat, c.beat_seen = mark, now
+            try:
+                c.busy_for = max(0.0, float(text)) if text else 0.0
+            except ValueError:
+                c.busy_for = 0.0
+            return
+        silent = now - c.beat_seen
+        if silent > c.entry.watchdog_s + c.busy_for:
             c.hung_for = silent
+            busy = f", {c.busy_for:.0f} s of it declared busy" if c.busy_for else ""
             self.say(f"{c.entry.name} (pid {c.proc.pid}) has sent no heartbeat for {silent:.0f} s "
-                     f"(watchdog_s {c.entry.watchdog_s:g}): hung; SIGKILL")
-            os.unlink(self._watchdog_file(c))
+                     f"(watchdog_s {c.entry.watchdog_s:g}{busy}): hung; SIGKILL")
             self._signal(c, signal.SIGKILL)
 
     def _exited(self, c: Child, code: int) -> None:

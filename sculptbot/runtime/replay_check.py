@@ -213,8 +213,8 @@ class Check:
             elif tr.role == "failed" or getattr(pair.get("reply"), "role", "") != "failed":
                 pair["reply"] = tr   # what the live query got: a reply after its querier gave up is not it
             pair.setdefault("log_time", t.log_time)
-            if tr.role == "request":
-                try:  # Causes.mark: the emission it came before
+            if tr.role in ("request", "failed") and (tr.role == "request" or "window" not in pair):
+                try:  # Causes.mark: the emission it came before (a failed trace's header carries it too)
                     cause = peek_schema(tr.payload)[2].cause
                 except MessageError:
                     cause = ()
@@ -448,6 +448,7 @@ class Check:
 
     def _query(self, topic, request, reply_cls, timeout):
         """The service's own queries, answered with what the recording says they got."""
+        topic = topic.partition("?")[0]   # selector parameters are not part of the traced key
         if self._muted:  # a start the recording lacks: its queries' answers are not in it either
             raise QueryError("not in the recording (the instance started before it)", "timeout")
         seq, self._next_outgoing = self._next_outgoing, self._next_outgoing + 1

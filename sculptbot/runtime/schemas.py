@@ -41,11 +41,11 @@ class ServiceInfo(Message):
 @message("sculptbot.RetainedRequest", 1)
 class RetainedRequest(Message):
     """A starting service asks the custodian (sculptbot/runtime/custodian.py) for the last state its previous instance
-    published on a retained output (`topic`, ending in "/state"): the reply is that message. `schema`: the
-    output's message type; the custodian answers only a state of that type ("": the last of any)."""
+    published on a retained output (`topic`, ending in "/state"): the reply is that message. The type it
+    wants rides in the selector, `_retained/<topic>?schema=NAME` (the body stays as older peers and
+    recordings have it); the custodian then answers only a state of that type."""
     service: str = text(128)
     topic: str = text(256)
-    schema: str = text(128, default="")
 
 
 @message("sculptbot.QueryTrace", 1)

@@ -42,12 +42,22 @@ RESTORE_TIMEOUT_S = 1.5  # how long a starting service waits for the custodian (
 WATCHDOG_ENV = "SCULPTBOT_WATCHDOG_FILE"
 
 
-def _watchdog_beat(path: str | None, busy_until: float = 0.0) -> None:
-    """Touch the watchdog file; its text: until when (epoch s) a running handler said it would be busy."""
+def retained_selector(topic: str, cls) -> str:
+    """What a starting service asks the custodian (custodian.py) for the last `cls` state on `topic`."""
+    schema = getattr(cls, "SCHEMA", "")
+    return f"{RETAINED}/{topic}" + (f"?schema={schema}" if schema else "")
+
+
+def _watchdog_beat(path: str | None, busy_for: float = 0.0) -> None:
+    """Replace the watchdog file (whole: `up` never reads a half-written one); its text: for how many more
+    seconds, from now, a running handler said it would be busy. A duration, not a time: clock steps do not
+    move it."""
     if path:
+        tmp = f"{path}.{threading.get_ident()}.tmp"   # one per thread: a worker's query may beat too
         try:
-            with open(path, "w") as fh:
-                fh.write(f"{busy_until:.3f}" if busy_until else "")
+            with open(tmp, "w") as fh:
+                fh.write(f"{busy_for:.3f}" if busy_for > 0 else "")
+            os.replace(tmp, path)
         except OSError:   # `up` gone or its folder removed: nobody to tell, keep serving
             pass
 
@@ -306,9 +316,8 @@ class Runner:
             if not out.retained:
                 continue
             try:
-                kept[name] = self.ctx.query(f"{RETAINED}/{out.topic}",
-                                            RetainedRequest(service=self.service.name, topic=out.topic,
-                                                            schema=getattr(out.type, "SCHEMA", "")),
+                kept[name] = self.ctx.query(retained_selector(out.topic, out.type),
+                                            RetainedRequest(service=self.service.name, topic=out.topic),
                                             out.type, timeout=RESTORE_TIMEOUT_S)
             except QueryError as exc:  # none kept ("none"), or no custodian on this bus: a fresh start
                 (self.service.log.debug if exc.kind in ("none", "timeout", "missing") else self.service.log.warning)(
@@ -449,6 +458,7 @@ class Harness:
         self.outputs.append((output, msg))
 
     def _query(self, topic, request, reply_cls, timeout):
+        topic = topic.partition("?")[0]   # a selector's parameters (retained_selector's schema) aside
         if topic not in self.responders:
             raise QueryError(f"no responder for {topic} in this harness", "timeout")
         reply = self.responders[topic](decode(encode(request)))
@@ -611,12 +621,18 @@ def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading
     log.info("%s (%s) serving as %s on robot %s", service.name, service.kind, bus.instance, bus.cfg.robot)
     next_hb = next_tick = time.monotonic()
     watchdog = os.environ.get(WATCHDOG_ENV)
-    runner.ctx._busy = lambda seconds: _watchdog_beat(watchdog, time.time() + seconds) if watchdog else None
+    busy_until = [0.0]   # monotonic: the latest end any handler has declared since the loop last beat
+
+    def declare_busy(seconds: float) -> None:   # Context.busy; a shorter declaration never cuts a longer one
+        busy_until[0] = max(busy_until[0], time.monotonic() + max(0.0, float(seconds)))
+        _watchdog_beat(watchdog, busy_until[0] - time.monotonic())
+    runner.ctx._busy = declare_busy if watchdog else None
     try:
         while not stop.is_set():
             now = time.monotonic()
             if now >= next_hb:
                 heartbeat(state)
+                busy_until[0] = 0.0   # the loop runs: whatever was declared is over
                 _watchdog_beat(watchdog)
                 next_hb = now + service.heartbeat_period_s
             if service.tick_period_s and now >= next_tick:

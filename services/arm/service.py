@@ -45,10 +45,10 @@ import numpy as np
 
 from sculptbot.interfaces import ArmState, GraspLog, GraspRequest, GraspResult
 from sculptbot.runtime.backends import BackendService
-from sculptbot.runtime.bus import RETAINED, QueryError
+from sculptbot.runtime.bus import QueryError
 from sculptbot.runtime.messages import MessageError
 from sculptbot.runtime.schemas import RetainedRequest
-from sculptbot.runtime.service import RESTORE_TIMEOUT_S, Output, Pending, Queryable, Refused
+from sculptbot.runtime.service import RESTORE_TIMEOUT_S, Output, Pending, Queryable, Refused, retained_selector
 from services.arm.backend import ArmBackend, RobotError, quat_to_yaw_deg, wrap_yaw_deg
 from services.arm.ledger import KEEP, GraspLedger, LedgerFile
 from sculptbot.interfaces.topics import arm_grasp, arm_ledger, arm_state
@@ -162,9 +162,8 @@ class ArmService(BackendService):
         may answer late. (the ledger or None, whether a custodian answered that it keeps none)."""
         topic = arm_ledger(self.config.topic).topic
         try:
-            return ctx.query(f"{RETAINED}/{topic}", RetainedRequest(service=self.name, topic=topic,
-                                                                    schema=GraspLog.SCHEMA), GraspLog,
-                             timeout=CUSTODIAN_RETRY_S), False
+            return ctx.query(retained_selector(topic, GraspLog), RetainedRequest(service=self.name, topic=topic),
+                             GraspLog, timeout=CUSTODIAN_RETRY_S), False
         except QueryError as exc:
             return None, exc.kind == "none"
         except MessageError as exc:   # the kept ledger does not decode as one: as good as none

@@ -39,6 +39,11 @@ SCORE_POINTS = {512: 4, 1024: 2, 2048: 1}   # CD resolution -> stride over each 
 assert tuple(sorted(SCORE_POINTS)) == SCORE_RESOLUTIONS   # what clients are told (sculptbot/interfaces/model.py)
 NOOP_POOL, NOOP_POOL_SEED, MAX_NOOP_PROBES = 2000, 20261217, 512   # the no-contact probes of ScoreRequest
 
+# How long one action may take to score (or predict) at each CD resolution, generously: 2500 actions take
+# about 1 s at 512 points and 5 s at 2048 on this project's 2-core host (BENCHMARKS.md, "Model service"),
+# 0.4 and 2 ms an action; these are ten times that. A query tells `up`'s watchdog it will be busy that long.
+BUSY_S_PER_ACTION = {512: 0.004, 1024: 0.01, 2048: 0.02}
+
 
 class ModelService(Service):
     kind = "model"
@@ -110,6 +115,7 @@ class ModelService(Service):
         from services.model.dynamics import predict_batch
         state = _cloud(req.state, "state", 64).to(self.device)
         actions = self._actions(req.actions, self.config.max_predict_batch)
+        ctx.busy(BUSY_S_PER_ACTION[2048] * len(actions))   # a long batch is work, not a hang (up's watchdog)
         code = self.model.encode_state(state)
         parts = self._chunks(lambda i, j: predict_batch(self.model, code, actions[i:j], self.config.chunk), len(actions))
         clouds = np.concatenate([c.cpu().numpy() for c, _ in parts]).astype(np.float32)
@@ -130,6 +136,7 @@ class ModelService(Service):
         actions = self._actions(req.actions, self.config.max_batch)
         views = _views(req.views)
         n = len(actions)
+        ctx.busy(BUSY_S_PER_ACTION[req.points] * (n + req.noop_probes) * max(1, len(views)) * len(self.members))
         # View by view: the problem turned as a whole, the no-contact probes (chosen in the first view, then
         # turned with the rest) scored as extra actions, so that every figure is averaged the same way and
         # noop_cd is the best of the probes' averaged CDs, as best_cd is of the actions'.

@@ -19,7 +19,8 @@ the target; current_cd is the present surface sample's. With a `prefix`, those g
 first (once, on the copy) and every action after them; with `clouds`, the reply carries each outcome's
 surface sample (the two-grasp oracle, oracle-ahead, goes on from them). The clay itself is left untouched. Each candidate
 costs a grasp's simulation (2.3 s at the default fidelity), so at most `max_score_actions` per query; the
-world tells `up`'s watchdog it is busy for SIMULATED_GRASP_BOUND_S a grasp meanwhile.
+world tells `up`'s watchdog it is busy for SIMULATED_GRASP_BOUND_S a grasp meanwhile (and for one before
+a squeeze or a reset).
 Refused (bad_request) before the clay is touched: a squeeze whose x, y or z is outside the action ranges
 (sculptbot/interfaces/action.py; z below the stage top within them is still raised to stage top + 1 mm), a
 render pose that is not rigid (rotation block not orthonormal, or mirrored), more surface points than particles,
@@ -234,6 +235,7 @@ class WorldService(Service):
                                    "squeezed (remove the object first: world/calibration_object/remove)",
                                    np.round(event.executed, 4).tolist())
                     return
+                ctx.busy(SIMULATED_GRASP_BOUND_S)
                 self._squeeze(event.executed, ctx.now_ns)
             except Exception as exc:  # reported in the heartbeat; the gripper is released either way
                 self.log.exception("squeeze failed")
@@ -299,6 +301,7 @@ class WorldService(Service):
 
     # ------------------------------------------------------------------------------------ commands
     def reset(self, ctx, request: WorldReset) -> WorldReply:
+        ctx.busy(SIMULATED_GRASP_BOUND_S)
         with self._clay_lock:
             self.clay.reset()
             self._grasp_count = 0
@@ -346,5 +349,6 @@ class WorldService(Service):
         if self._calibration_pose is not None:
             raise Refused("the calibration object is on the stage and the clay off it: remove the object "
                           "first (world/calibration_object/remove; `sculptbot calibrate` removes it when done)")
+        ctx.busy(SIMULATED_GRASP_BOUND_S)
         summary = self._squeeze(action, ctx.now_ns)
         return WorldReply(ok=True, detail=f"squeezed in {summary['substeps']} substeps", grasps=self._grasps())

@@ -7,8 +7,9 @@ recordings damaged; a table of what happened.
    mid-step); `up` restarts it, the custodian gives it its state back, the sculpt loop rides it out. Per
    fault: did the service come back and how fast, what the episode did about it, whether the episode
    completed, whether the recording segment it fell in passes `replay --check`, and what was lost.
-   `hang:NAME` stops the service instead (SIGSTOP: it keeps its liveliness token and answers nothing, a
-   deadlock seen from outside); `up`'s watchdog must kill and restart it (launch.py, `watchdog_s`).
+   `hang:NAME` stops the service instead (SIGSTOP: it answers nothing and sends no heartbeat; its liveliness
+   token lapses with zenoh's lease, about 10 s on); `up`'s watchdog must kill and restart it (launch.py,
+   `watchdog_s`). A deadlocked handler, whose token stays, is tests/test_launcher.py's.
    Across the episode: the world's grasp count must equal the grasps the episode executed (no grasp ran
    twice, no clay state lost).
 2. Fuzz. Every input topic and queryable of every replayable-or-not service in the cell gets malformed and
@@ -208,12 +209,14 @@ class Injector(threading.Thread):
         if pid is None:
             raise RuntimeError(f"no process for {fault.service} under `up`")
         before = [g for _, g in self.state_grasps]
-        os.kill(pid, signal.SIGSTOP if fault.how == "hang" else signal.SIGKILL)
+        import psutil
+        proc = psutil.Process(pid)   # knows its start time: a later pid of the same number is not it
+        proc.send_signal(signal.SIGSTOP if fault.how == "hang" else signal.SIGKILL)
         fault.back_after_s = _wait_new_instance(self.cell, fault.service, old, 180)
         if fault.how == "hang":
-            if fault.back_after_s is None:
-                os.kill(pid, signal.SIGCONT)   # not left stopped for ever
-            fault.happened.append("stopped, so hung (its token alive, no answer, no heartbeat); "
+            if fault.back_after_s is None and proc.is_running():
+                proc.send_signal(signal.SIGCONT)   # not left stopped for ever
+            fault.happened.append("stopped, so hung (no answer, no heartbeat); "
                                   + ("`up`'s watchdog killed and restarted it" if fault.back_after_s is not None
                                      else "NOT restarted by the watchdog within 180 s"))
         if fault.service == "world":
