@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -448,3 +449,26 @@ def test_a_frame_whose_stored_arrays_are_damaged_is_reported_and_skipped(tmp_pat
     recovered = RecordingReader(str(fixed))
     assert [(r.topic, r.payload) for r in recovered.messages()] == [s for s in sent if s not in {sent[3], sent[5]}]
     assert not recovered.corrupt
+
+
+def test_a_recording_whose_file_is_deleted_mid_run_fails_saying_so(router, tmp_path):
+    """Its folder removed while it records: the recorder stops and exits 1 saying what was lost, rather than
+    'recorded N messages to' a file that is gone."""
+    folder = tmp_path / "recdir"
+    folder.mkdir()
+    path = folder / "a.mcap"
+    proc = start(router, "record", "-o", str(path), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                 cwd=ROOT)
+    try:
+        deadline = time.monotonic() + 30
+        while not (path.exists() and path.stat().st_size > 0):
+            assert proc.poll() is None and time.monotonic() < deadline, "recorder did not start"
+            time.sleep(0.05)
+        shutil.rmtree(folder)
+        out, err = proc.communicate(timeout=30)   # it ends by itself within a heartbeat
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 1, out + err
+    assert "was removed or replaced while recording" in err and "recorded" not in out, out + err

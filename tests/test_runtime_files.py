@@ -43,3 +43,14 @@ def test_sha256_of_a_file_larger_than_one_block(tmp_path):
     data = os.urandom((1 << 20) + 123)
     (tmp_path / "f").write_bytes(data)
     assert file_sha256(tmp_path / "f") == hashlib.sha256(data).hexdigest()
+
+
+def test_a_write_that_fails_names_the_file_and_the_space_left(tmp_path):
+    from sculptbot.runtime.files import FileWriteError
+
+    def full(tmp):
+        raise OSError(28, "No space left on device")
+    with pytest.raises(FileWriteError, match=r"ckpt.pth: could not be written \(OSError: .*No space left.*\) — the "
+                                             r"disk is full; [\d.]+ MB free there; the previous file, if any, is kept"):
+        atomic_write(tmp_path / "ckpt.pth", full)
+    assert os.listdir(tmp_path) == []

@@ -140,6 +140,38 @@ def test_sculpt_loop_plans_grasps_and_logs_the_cd(sim_cell):
     assert {"_trace/planner/plan", "_trace/model/score", "_trace/arm/grasp", "planner/use"} <= topics
 
 
+def test_a_sculpt_whose_recorder_dies_records_the_rest_into_a_new_segment(sim_cell):
+    """The recorder killed after the first grasp: sculpt says so, records the rest to sculpt-2.mcap, checks
+    both segments, and exits 1 (the record has a gap)."""
+    import psutil
+    cfg, tmp_path = sim_cell
+    out = tmp_path / "segments"
+    out.mkdir()
+    proc = subprocess.Popen(sculptbot_cmd("sculpt", "--target", "X", "--planner", "random", "--planner-option",
+                                          "samples=200", "--max-grasps", "2", "--patience", "5", "--keep-going",
+                                          "--out", str(out), "--recording", str(out / "sculpt.mcap"),
+                                          *cfg.to_args()), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
+    try:
+        for line in proc.stdout:
+            lines.append(line)
+            if line.startswith("sculpt: step 0") and "->" in line:
+                recorders = [p for p in psutil.Process(proc.pid).children(recursive=True)
+                             if "record" in p.cmdline()]
+                assert len(recorders) == 1, [p.cmdline() for p in recorders]
+                recorders[0].kill()
+        proc.wait(600)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    text = "".join(lines)
+    assert proc.returncode == 1, text
+    assert "WARNING: the recorder of" in text and f"recording the rest of the run to {out / 'sculpt-2.mcap'}" in text
+    assert "(2 segments: the recorder was restarted)" in text and "OK planner" in text, text
+    assert "the run's record has a gap" in text, text
+    assert "2 grasps" in text, text
+
+
 def test_oracle_plans_over_the_bus_with_the_world_as_its_model(sim_cell):
     """Swapped in live, the oracle has the model shortlist its candidates and the world simulate them."""
     from sculptbot.interfaces import PlannerChoice

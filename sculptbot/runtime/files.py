@@ -16,6 +16,22 @@ from pathlib import Path
 from typing import Callable
 
 
+class FileWriteError(OSError):
+    """A file that could not be written whole: the text names it, why, and the space left where it goes."""
+
+
+def _write_failure(path: Path, exc: BaseException) -> FileWriteError:
+    import shutil
+    try:
+        free = f"; {shutil.disk_usage(path.parent).free / 1e6:.1f} MB free there"
+    except OSError:
+        free = ""
+    why = " ".join(str(exc).split())[:200] or type(exc).__name__
+    full = getattr(exc, "errno", None) == 28 or "unexpected pos" in why   # torch's zip writer on a full disk
+    return FileWriteError(f"{path}: could not be written ({type(exc).__name__}: {why})"
+                          + (" — the disk is full" if full else "") + free + "; the previous file, if any, is kept")
+
+
 def temp_path(path: str | Path, suffix: str = ".tmp") -> str:
     """A fresh hidden name beside `path`: `.NAME.<random><suffix>`."""
     folder, name = os.path.split(os.path.abspath(path))
@@ -41,11 +57,13 @@ def atomic_write(path: str | Path, write: Callable[[str], None], suffix: str = "
         finally:
             os.close(fd)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         try:
             os.unlink(tmp)
         except FileNotFoundError:
             pass
+        if isinstance(exc, Exception) and not isinstance(exc, FileWriteError):
+            raise _write_failure(path, exc) from exc
         raise
     try:   # and the rename itself
         fd = os.open(path.parent, os.O_RDONLY)

@@ -13,6 +13,15 @@ from sculptbot.runtime.schemas import Heartbeat
 from sculptbot.runtime.signals import on_stop_signal
 
 
+
+def _identity(path: str) -> tuple[int, int] | None:
+    """(device, inode) of the file being recorded, None once it is gone."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino
+
 def register(sub) -> None:
     p = sub.add_parser("record", help="record every message of the robot's namespace to an MCAP file")
     p.add_argument("-o", "--output", required=True, help="MCAP file to write (a new one: see --overwrite)")
@@ -77,6 +86,8 @@ def cmd_record(args) -> int:
     deadline = time.monotonic() + args.duration if args.duration is not None else None
     try:
         rec.start()
+        written_to = _identity(args.output)
+        gone = ""
         # Announced once subscribed: tools that start a recorder wait for this token before acting.
         # It heartbeats like a service, so `sculptbot status` shows its counts and any drops.
         bus.liveliness_token("recorder")
@@ -84,6 +95,10 @@ def cmd_record(args) -> int:
         t0 = next_beat = time.monotonic()
         log.info("recording %s on robot %s to %s", " ".join(rec.topics), bus.cfg.robot, args.output)
         while not stop.is_set() and not rec.done.is_set():
+            if time.monotonic() >= next_beat and _identity(args.output) != written_to:
+                gone = (f"{args.output} was removed or replaced while recording (its folder deleted?): what was "
+                        "recorded is lost")
+                break
             if time.monotonic() >= next_beat:
                 st = rec.stats()
                 beat.put(Heartbeat(service="recorder", instance=bus.instance, kind="recorder",
@@ -99,6 +114,9 @@ def cmd_record(args) -> int:
     finally:
         stats = rec.stop()
         bus.close()
+    if gone:
+        print(f"recording failed: {gone}", file=sys.stderr, flush=True)
+        return 1
     if rec.failed:
         print(f"recording failed: {rec.failed}; `sculptbot recordings recover {args.output}` keeps what was written",
               file=sys.stderr, flush=True)

@@ -22,6 +22,7 @@ import numpy as np
 
 from sculptbot.runtime.bus import add_bus_args, config_from_args
 from sculptbot.apps.cell import spawn_sculptbot, stop_process, waiting_notice
+from sculptbot.apps.run_recording import RunRecording
 from sculptbot.apps.commands.record import output_problem
 from sculptbot.apps.arg_types import grasp_budget, planning_seed
 from sculptbot.apps.episode import add_episode_args, check_episode_args
@@ -161,13 +162,14 @@ def cmd_sculpt(args) -> int:
     os.makedirs(args.out, exist_ok=True)
     png = os.path.join(args.out, f"sculpt-{name}.png")
     log_path = os.path.join(args.out, f"sculpt-{name}.json")
-    recorder = None
+    recording_run = None
     try:
         with Cell(cfg) as cell:
             cell.wait_for(SERVICES if args.launch else ["fusion", "planner", "model", "arm"], timeout=900,
                           notice=waiting_notice("sculpt", cfg.robot, launched=bool(args.launch)))
-            recorder = spawn_sculptbot("--log-level", "WARNING", "record", "--viewable", "-o", recording, *cfg.to_args())
-            cell.wait_for(["recorder"], timeout=60, started={"recorder": recorder})
+            recording_run = RunRecording(cell, cfg.to_args(), recording,
+                                         warn=lambda text: print(f"sculpt: WARNING: {text}", flush=True))
+            recording_run.start()
             time.sleep(1.0)
             cell.points = args.points
             if args.planner:
@@ -176,8 +178,9 @@ def cmd_sculpt(args) -> int:
                 cell.reset()
             with bar(args.max_grasps, "sculpt", wanted(args), unit="grasp") as progress:
                 episode = run_episode(cell, target, args.max_grasps, args.seed,
-                                      log=lambda line: progress.write("sculpt: " + line),
-                                      on_grasp=lambda *_: progress.update(), patience=args.patience,
+                                      log=lambda line: (progress.write("sculpt: " + line), recording_run.check()),
+                                      on_grasp=lambda *_: (progress.update(), recording_run.check()),
+                                      patience=args.patience,
                                       keep_going=args.keep_going)
             steps, grasps, final = episode["steps"], episode["grasps"], episode["final_cd"]
             before, after = shape_scores(episode["start"], target), shape_scores(episode["result"], target)
@@ -197,19 +200,27 @@ def cmd_sculpt(args) -> int:
                            "height_error_mm": after["height_error_mm"]}, fh, indent=1)
             time.sleep(1.5)
     finally:
-        if recorder is not None:
-            stop_process(recorder)
+        if recording_run is not None:
+            recording_run.stop()
         if up is not None:
             stop_process(up, timeout=60)
-    print(f"sculpt: PNG       {png}\nsculpt: log       {log_path}\nsculpt: recording {recording}", flush=True)
+    segments = [p for p in recording_run.segments if os.path.exists(p)]
+    print(f"sculpt: PNG       {png}\nsculpt: log       {log_path}\nsculpt: recording {', '.join(segments) or 'NONE'}"
+          + (f" ({len(recording_run.segments)} segments: the recorder was restarted)"
+             if len(recording_run.segments) > 1 else ""), flush=True)
+    gap = not len(segments) == len(recording_run.segments) == 1
     rc = 0
     if not args.no_check:
         print("sculpt: re-executing fusion, model and planner against the recording "
               "(sculptbot replay --check fusion model planner):", flush=True)
         import subprocess
         import sys
-        rc = subprocess.run([sys.executable, "-m", "sculptbot", "--log-level", "WARNING", "replay", recording,
-                             "--check", "fusion", "model", "planner"], check=False).returncode
+        for segment in segments:
+            rc = max(rc, subprocess.run([sys.executable, "-m", "sculptbot", "--log-level", "WARNING", "replay",
+                                         segment, "--check", "fusion", "model", "planner"], check=False).returncode)
+    if gap:   # what the recorders missed cannot be replayed: not a clean run, whatever the segments' checks say
+        print("sculpt: the run's record has a gap (the recorder was restarted): exit status 1", flush=True)
+        rc = 1
     from sculptbot.apps.commands.demo import viewer_hint
     print(viewer_hint(recording, "sculpt"), flush=True)
     return rc

@@ -1,0 +1,54 @@
+"""The recording of a `sculptbot sculpt` run, kept going: a recorder that dies mid-run (killed, its disk
+full, its file removed) is said at once and restarted into the next segment file, so that the rest of the
+run is still recorded; the run ends if it cannot be recorded at all.
+
+Segments are named after the first: `run.mcap`, `run-2.mcap`, `run-3.mcap`, ... Each is a whole recording
+(a new recorder starts with every service's retained state), checked by `replay --check` on its own. What
+was published between the death and the new recorder's start is not in any of them; the warning says so.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+
+from sculptbot.apps.cell import spawn_sculptbot, stop_process
+
+MAX_SEGMENTS = 4   # a recorder that keeps dying (a full disk) is not restarted for ever
+
+
+class RunRecording:
+    def __init__(self, cell, bus_args: list[str], path: str, warn=print):
+        self.cell, self.bus_args, self.warn = cell, bus_args, warn
+        self.segments = [path]
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> None:
+        self.proc = spawn_sculptbot("--log-level", "WARNING", "record", "--viewable", "-o", self.segments[-1],
+                                    *self.bus_args)
+        self.cell.wait_for(["recorder"], timeout=60, started={"recorder": self.proc})
+
+    def check(self) -> None:
+        """Call between steps: a recorder that has exited is reported and replaced (RuntimeError when the run
+        cannot be recorded any more)."""
+        if self.proc is None or self.proc.poll() is None:
+            return
+        died = f"the recorder of {self.segments[-1]} exited (status {self.proc.returncode}; its error is above)"
+        if len(self.segments) >= MAX_SEGMENTS:
+            raise RuntimeError(f"{died}, the {len(self.segments)}th time: the run cannot be recorded; what was "
+                               f"recorded is in {', '.join(self.segments)}")
+        stem, ext = os.path.splitext(self.segments[0])
+        self.segments.append(f"{stem}-{len(self.segments) + 1}{ext}")
+        self.warn(f"{died}; recording the rest of the run to {self.segments[-1]} (what was published meanwhile "
+                  "is in neither)")
+        try:
+            self.start()
+        except (RuntimeError, TimeoutError) as exc:
+            raise RuntimeError(f"the run cannot be recorded any more: a new recorder did not start ({exc}); what "
+                               f"was recorded is in {', '.join(self.segments[:-1])}") from None
+
+    def stop(self) -> None:
+        if self.proc is not None:
+            stop_process(self.proc)
+            if self.proc.returncode not in (0, None):
+                self.warn(f"the recorder of {self.segments[-1]} ended with status {self.proc.returncode}: its "
+                          "error is above")
