@@ -172,6 +172,44 @@ def test_a_sculpt_whose_recorder_dies_records_the_rest_into_a_new_segment(sim_ce
     assert "2 grasps" in text, text
 
 
+def test_a_planner_restarted_without_its_kept_choice_is_switched_back(sim_cell):
+    """The custodian and the planner killed together: the new planner starts with its configured default,
+    the Cell notices (another instance planning otherwise), says so, puts the choice back and plans again.
+    A world that comes back with the start cylinder after squeezed clay is said too."""
+    import psutil
+    from sculptbot.interfaces import ClayState
+    from sculptbot.runtime.messages import Header
+    from services.planner.targets import load_target
+    cfg, _ = sim_cell
+    with Cell(cfg) as cell:
+        cell.use_planner("random", {"samples": 60})
+        cloud, _ = cell.observe()
+        first = cell.plan(cloud.points, load_target("cylinder"), step=0, seed=0)
+        assert first.planner == "random" and not cell.state_lost
+        victims = [p for p in psutil.process_iter(["cmdline"]) if cfg.robot in " ".join(p.info["cmdline"] or [])
+                   and ("custodian" in (p.info["cmdline"] or []) or "planner" in (p.info["cmdline"] or []))]
+        assert len(victims) == 2, [p.info["cmdline"] for p in victims]
+        old = {i for s, i in cell.bus.live_services() if s == "planner"}
+        for p in victims:
+            p.kill()
+        deadline = time.monotonic() + 120
+        while not ({i for s, i in cell.bus.live_services() if s == "planner"} - old) or \
+                "custodian" not in {s for s, _ in cell.bus.live_services()}:
+            assert time.monotonic() < deadline, "the planner and the custodian did not come back"
+            time.sleep(0.2)
+        again = cell.plan(cloud.points, load_target("cylinder"), step=1, seed=0)
+        assert again.planner == "random" and again.candidates == 60, again
+        assert len(cell.state_lost) == 1 and "the planner restarted as 'geometric', not 'random'" in cell.state_lost[0]
+
+        world = lambda source, grasps: ClayState(fidelity="fast", x=np.zeros((1, 3), np.float32), v=np.zeros((1, 3), np.float32),
+                                                 C=np.zeros((1, 3, 3), np.float32), b=np.zeros((1, 3, 3), np.float32),
+                                                 sim_grasps=grasps, grasps=grasps).with_header(Header(source, 0, 0))
+        cell._clay = None
+        for state in (world("w1", 0), world("w1", 3), world("w2", 3), world("w3", 0)):
+            cell._on_clay(state)   # w2: restored, w3: came back with the start cylinder
+        assert len(cell.state_lost) == 2 and "3 grasps of squeezed clay are gone" in cell.state_lost[1]
+
+
 def test_oracle_plans_over_the_bus_with_the_world_as_its_model(sim_cell):
     """Swapped in live, the oracle has the model shortlist its candidates and the world simulate them."""
     from sculptbot.interfaces import PlannerChoice

@@ -24,7 +24,7 @@ from sculptbot.runtime.ports import Endpoint
 from sculptbot.interfaces import (CameraFrame, GraspRequest, GraspResult, GroundTruth, GroundTruthRequest, Heartbeat,
                                   PlannerChoice, PlanReply, PlanRequest, PointCloud, Tick, WorldReply, WorldReset)
 from sculptbot.interfaces.topics import (ARM_GRASP, CAMERA_TRIGGER, CLAY_CLOUD, PLANNER_PLAN, PLANNER_STATE,
-                                         PLANNER_USE, WORLD_GROUND_TRUTH, WORLD_RESET, camera_frames)
+                                         PLANNER_USE, WORLD_GROUND_TRUTH, WORLD_RESET, WORLD_STATE, camera_frames)
 
 TRIGGER_TOPIC = CAMERA_TRIGGER.topic
 
@@ -56,6 +56,30 @@ class Cell:
         self._trigger = self.bus.publisher(CAMERA_TRIGGER)
         self._round = int(time.time())  # capture rounds are unique across runs of the tool
         self.points = 512   # the CD resolution plan() asks of the model (PlanRequest.points)
+        # A service restarted while the custodian was down too comes back without its state. Watched here so
+        # that it is said, and the planner's choice put back (state_lost; plan()).
+        self._choices: dict[str, PlannerChoice] = {}   # planner instance -> the last choice it published
+        self._plan_source: str | None = None           # the planner instance of the last plan
+        self._clay: tuple[str, int] | None = None      # (world instance, its grasp count) last published
+        self.bus.subscribe(PLANNER_STATE, self._on_choice, history=True)
+        self.bus.subscribe(WORLD_STATE, self._on_clay, history=True)
+        self.state_lost: list[str] = []                # what was said, for the episode's log
+
+    def _on_choice(self, choice: PlannerChoice) -> None:
+        with self._cv:
+            self._choices[choice.header.source] = choice
+
+    def _on_clay(self, state) -> None:
+        with self._cv:
+            before, self._clay = self._clay, (state.header.source, int(state.grasps))
+        if before is not None and before[0] != state.header.source and state.grasps == 0 and before[1] > 0:
+            self._lost(f"the simulated world restarted without its clay (the custodian did not give it back: "
+                       f"restarted too?): {before[1]} grasps of squeezed clay are gone and the clay is the start "
+                       "cylinder again")
+
+    def _lost(self, text: str) -> None:
+        log.warning("%s", text)
+        self.state_lost.append(text)
 
     def _on_frame(self, frame: CameraFrame) -> None:
         with self._cv:
@@ -159,7 +183,19 @@ class Cell:
         plan's PlanReply.then."""
         request = PlanRequest(state=np.asarray(state, np.float32), target=np.asarray(target, np.float32), step=step,
                               seed=seed, points=self.points, then=then)
-        return self._ride_out(PLANNER_PLAN.topic, lambda: self.bus.query(PLANNER_PLAN, request, timeout=timeout))
+        ask = lambda: self._ride_out(PLANNER_PLAN.topic, lambda: self.bus.query(PLANNER_PLAN, request, timeout=timeout))
+        reply = ask()
+        with self._cv:
+            before = self._choices.get(self._plan_source) if self._plan_source else None
+        if before is not None and reply.header.source != self._plan_source and reply.planner != before.planner:
+            # A new planner instance planning otherwise than the last one chose: it started without its
+            # kept choice (a live `planner use` is published by the same instance, so it never looks like this).
+            self._lost(f"the planner restarted as {reply.planner!r}, not {before.planner!r} (its kept choice was "
+                       f"lost: the custodian restarted too?); switching it back and planning again")
+            self.use_planner(before.planner, before.options)
+            reply = ask()
+        self._plan_source = reply.header.source
+        return reply
 
     def _ride_out(self, what: str, call):
         """call(), retried with backoff while a service it needs is missing, restarting or busy, for up to
