@@ -210,6 +210,15 @@ def test_a_planner_restarted_without_its_kept_choice_is_switched_back(sim_cell):
         assert len(cell.state_lost) == 2 and "3 grasps of squeezed clay are gone" in cell.state_lost[1]
 
 
+def test_a_round_with_a_camera_that_is_not_running_fails_at_once_naming_it(sim_cell):
+    cfg, _ = sim_cell
+    with Cell(cfg, cameras=("cam0", "cam9")) as cell:
+        t0 = time.monotonic()
+        with pytest.raises(TimeoutError, match=r"\['cam9'\] not running \(no live camera service of that name"):
+            cell.capture(timeout=60)
+        assert time.monotonic() - t0 < 10   # not the round's 60 s
+
+
 def test_oracle_plans_over_the_bus_with_the_world_as_its_model(sim_cell):
     """Swapped in live, the oracle has the model shortlist its candidates and the world simulate them."""
     from sculptbot.interfaces import PlannerChoice

@@ -27,6 +27,7 @@ from sculptbot.interfaces.topics import (ARM_GRASP, CAMERA_TRIGGER, CLAY_CLOUD, 
                                          PLANNER_USE, WORLD_GROUND_TRUTH, WORLD_RESET, WORLD_STATE, camera_frames)
 
 TRIGGER_TOPIC = CAMERA_TRIGGER.topic
+ABSENT_CAMERA_S = 2.0   # a camera with no live instance when its round began has this long to appear
 
 
 RIDE_OUT_S = 180.0  # how long observe, plan and named grasps wait for a restarting service
@@ -140,6 +141,11 @@ class Cell:
                 gone = [c for c in missing if now[c] != instances[c]]
                 if gone:
                     raise TimeoutError(f"capture round {rnd}: {gone} restarted or went away during the round")
+                absent = [c for c in missing if not instances[c] and not now[c]]
+                if absent and timeout - left > ABSENT_CAMERA_S:
+                    raise TimeoutError(f"capture round {rnd}: {absent} not running (no live camera service of "
+                                       f"that name on robot {self.bus.cfg.robot!r}; `sculptbot status` lists what "
+                                       f"runs): a round needs all of {list(self.cameras)}")
 
     def _camera_instances(self) -> dict[str, frozenset]:
         return {c: self._instances_of(c) for c in self.cameras}

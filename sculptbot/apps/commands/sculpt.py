@@ -165,7 +165,7 @@ def cmd_sculpt(args) -> int:
     recording_run = None
     try:
         with Cell(cfg) as cell:
-            cell.wait_for(SERVICES if args.launch else ["fusion", "planner", "model", "arm"], timeout=900,
+            cell.wait_for(SERVICES if args.launch else ["fusion", "planner", "model", "arm", *cell.cameras], timeout=900,
                           notice=waiting_notice("sculpt", cfg.robot, launched=bool(args.launch)))
             recording_run = RunRecording(cell, cfg.to_args(), recording,
                                          warn=lambda text: print(f"sculpt: WARNING: {text}", flush=True))
