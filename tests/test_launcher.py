@@ -305,6 +305,22 @@ def test_up_refuses_a_router_port_another_process_listens_on(tmp_path):
     assert "started" not in out.stderr + out.stdout
 
 
+def test_two_ups_of_one_robot_started_at_once_leave_one_running(tmp_path):
+    """Both passed the router-port check and split the cell between them; now the second is refused at once."""
+    from sculptbot.runtime.output_lock import OutputLock
+    import tempfile
+    robot = f"twice{os.getpid()}"
+    path = tmp_path / "cell.yaml"
+    path.write_text(f"robot: {robot}\nrouter: {{listen: [tcp/127.0.0.1:{free_port()}]}}\n"
+                    "services:\n  - {name: a, kind: adder}\n")
+    with OutputLock(os.path.join(tempfile.gettempdir(), f"sculptbot-up-{robot}-"), "sculptbot up cell.yaml"):
+        out = subprocess.run(sculptbot_cmd("up", str(path)), cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2, out.stderr
+    assert f"robot {robot!r} is already up on this host: sculptbot up cell.yaml (pid {os.getpid()}) runs it" \
+        in out.stderr, out.stderr
+    assert "started" not in out.stderr + out.stdout
+
+
 def test_a_process_refusing_its_input_is_not_restarted():
     """Exit 2 (usage or config refused) is the same on every start: stop, say so, do not crash-loop."""
     import io

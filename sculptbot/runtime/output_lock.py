@@ -14,7 +14,8 @@ import os
 
 
 class OutputBusy(RuntimeError):
-    """Another live job holds the output's lock."""
+    """Another live job holds the output's lock (`holder`: its job and pid, as it wrote them)."""
+    holder = "another process"
 
 
 def lock_path(output: str) -> str:
@@ -37,8 +38,10 @@ class OutputLock:
         except BlockingIOError:
             holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
             os.close(fd)
-            raise OutputBusy(f"{self.output} is being written by {holder}: wait for it to end, or give another "
-                             "output") from None
+            busy = OutputBusy(f"{self.output} is being written by {holder}: wait for it to end, or give another "
+                              "output")
+            busy.holder = holder
+            raise busy from None
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{self.job} (pid {os.getpid()})".encode(), 0)
         self._fd = fd

@@ -2,12 +2,15 @@
 from __future__ import annotations
 
 import errno
+import os
 import shlex
 import socket
 import sys
+import tempfile
 
 from sculptbot.apps.arg_types import number_in
 from sculptbot.runtime.launch import LaunchError, Supervisor, check_services, load_launch, plan
+from sculptbot.runtime.output_lock import OutputBusy, OutputLock
 from sculptbot.runtime.signals import on_stop_signal
 
 
@@ -42,14 +45,28 @@ def cmd_up(args) -> int:
         for problem in problems:
             print(f"sculptbot up: {problem}", file=sys.stderr)
         return 2
-    taken = None if args.dry_run else _router_port_taken(entries)
-    if taken:
-        print(f"sculptbot up: {taken}", file=sys.stderr)
-        return 2
     if args.dry_run:
         for e in entries:
             print(shlex.join(e.cmd))
         return 0
+    # One `up` per robot namespace and machine: two started at once both passed the port check below, and
+    # split the services between them, each restarting the other's twins for ever.
+    lock = OutputLock(os.path.join(tempfile.gettempdir(), f"sculptbot-up-{doc.robot}-{args.machine or ''}"),
+                      f"sculptbot up {args.launch_file}")
+    try:
+        with lock:   # the kernel lets go of it however `up` ends
+            return _run(args, entries)
+    except OutputBusy as exc:
+        print(f"sculptbot up: robot {doc.robot!r} is already up on {args.machine or 'this host'}: {exc.holder} runs "
+              "it; stop it first, or give this file another `robot:`", file=sys.stderr)
+        return 2
+
+
+def _run(args, entries) -> int:
+    taken = _router_port_taken(entries)
+    if taken:
+        print(f"sculptbot up: {taken}", file=sys.stderr)
+        return 2
     sup = Supervisor(entries, stop_timeout=args.stop_timeout, quiet=args.quiet)
     on_stop_signal(sup.stop)
     return sup.run()
