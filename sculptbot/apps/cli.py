@@ -138,6 +138,12 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(_usage_line(exc.code, args.command), file=sys.stderr)   # a command refused its arguments
         return 2
+    except BrokenPipeError:   # `sculptbot status | head`: the reader has what it wanted; as a shell tool ends
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())   # the final flush must not fail again
+        except (OSError, ValueError):
+            pass
+        return 128 + signal.SIGPIPE
     except KeyboardInterrupt as exc:
         terminated = isinstance(exc, Terminated)
         print(f"sculptbot {args.command}: {'terminated (SIGTERM)' if terminated else 'interrupted'}", file=sys.stderr)
