@@ -320,8 +320,13 @@ class Runner:
                                             RetainedRequest(service=self.service.name, topic=out.topic),
                                             out.type, timeout=RESTORE_TIMEOUT_S)
             except QueryError as exc:  # none kept ("none"), or no custodian on this bus: a fresh start
-                (self.service.log.debug if exc.kind in ("none", "timeout", "missing") else self.service.log.warning)(
-                    "no retained %s: %s", out.topic, exc)
+                if exc.kind == "none":
+                    self.service.log.debug("no retained %s: %s", out.topic, exc)
+                elif exc.kind in ("timeout", "missing"):   # said: after a restart, this is where state is lost
+                    self.service.log.info("no custodian answered for %s within %.1f s: starting without a kept "
+                                          "state", out.topic, RESTORE_TIMEOUT_S)
+                else:
+                    self.service.log.warning("no retained %s: %s", out.topic, exc)
             except MessageError as exc:   # what the custodian kept is not this output's state: start fresh
                 self.service.log.warning("not restoring %s: the kept state is not a %s (%s); starting fresh",
                                          out.topic, out.type.__name__, exc)
