@@ -19,6 +19,7 @@ import numpy as np
 from sculptbot.runtime.bus import BusConfig
 from sculptbot.apps.cell import spawn_sculptbot, stop_process, waiting_notice
 from sculptbot.apps.commands.record import output_problem
+from sculptbot.apps.run_recording import RunRecording
 
 from sculptbot.apps import REPO_ROOT as ROOT  # noqa: E402
 DEMO_GRASP = [0.6, 0.0, 0.20, 30.0, 0.015]  # a full-depth squeeze across the middle, 30 degrees of yaw
@@ -105,13 +106,14 @@ def cmd_demo(args) -> int:
 
     print(f"demo: launching {args.launch} (robot {robot!r})", flush=True)
     up = spawn_sculptbot("up", "--quiet", args.launch)
-    recorder = None
+    recording_run = None
     try:
         with Cell(cfg) as cell:
             cell.wait_for(["world", "arm", "fusion", *cell.cameras], timeout=600,
                           notice=waiting_notice("demo", robot, launched=True))
-            recorder = spawn_sculptbot("--log-level", "WARNING", "record", "--viewable", "-o", recording, *cfg.to_args())
-            cell.wait_for(["recorder"], timeout=60, started={"recorder": recorder})
+            recording_run = RunRecording(cell, cfg.to_args(), recording,
+                                         warn=lambda text: print(f"demo: WARNING: {text}", flush=True))
+            recording_run.start()
             time.sleep(1.0)  # the recorder's subscription reaches every publisher
             t0 = time.monotonic()
             cell.reset()
@@ -120,6 +122,7 @@ def cmd_demo(args) -> int:
             print(f"demo: round {before['cam0'].frame}: {len(before)} cameras -> {len(cloud0.points)}-point clay "
                   f"cloud, {surface_error_mm(cloud0.points, truth0):.2f} mm from the true surface", flush=True)
             result = cell.grasp(args.grasp)
+            recording_run.check()
             if not result.ok:
                 raise RuntimeError(f"the grasp failed: {result.error}")
             print(f"demo: grasp requested {np.round(result.requested, 4).tolist()}", flush=True)
@@ -139,16 +142,22 @@ def cmd_demo(args) -> int:
             print(f"demo: observe-grasp-observe took {time.monotonic() - t0:.1f} s", flush=True)
             save_figure(before, after, (np.asarray(cloud0.points), np.asarray(cloud1.points)), png)
             time.sleep(1.5)  # let the recorder write the last messages
+            recording_run.check()
     finally:
-        if recorder is not None:
-            stop_process(recorder)
+        if recording_run is not None:
+            recording_run.stop()
         stop_process(up, timeout=60)
     me = [sys.executable, "-m", "sculptbot", "--log-level", "WARNING"]
     print("demo: re-executing fusion against the recording (sculptbot replay --check fusion):", flush=True)
-    check = subprocess.run([*me, "replay", recording, "--check", "fusion"], check=False)
-    print(f"demo: PNG       {png}\ndemo: recording {recording}", flush=True)
+    rc = 0
+    for segment in recording_run.segments:
+        rc = max(rc, subprocess.run([*me, "replay", segment, "--check", "fusion"], check=False).returncode)
+    print(f"demo: PNG       {png}\ndemo: recording {', '.join(recording_run.segments)}", flush=True)
     print(viewer_hint(recording, "demo"), flush=True)
-    return check.returncode
+    if len(recording_run.segments) > 1:
+        print("demo: the run's record has a gap (the recorder was restarted): exit status 1", flush=True)
+        rc = 1
+    return rc
 
 
 def viewer_hint(recording: str, who: str) -> str:
