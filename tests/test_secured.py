@@ -137,7 +137,9 @@ def test_a_secured_cell_lets_only_authorised_identities_command_the_arm(two_host
     who = dict(line.split() for line in lines if line.startswith(("client ", "camera ")) and "grasp" not in line)
     traces = [decode(r.payload) for r in iter_messages(str(rec), ["_trace/arm/grasp"])]
     assert {t.request_source for t in traces if t.role == "request"} == {who["client"]}, (traces, text)
-    assert who["camera"] != who["client"] and traces[-1].role == "reply", traces
+    served = [t for t in traces if t.role != "failed"]   # "failed": a querier's own trace of a query no one answered
+    assert who["camera"] != who["client"] and served[-1].role == "reply", traces
+    assert {t.request_source for t in traces if t.role == "failed"} <= {who["camera"]}, traces   # the denied one
     # The recording made over the secured link re-executes exactly.
     assert cli.main(["replay", str(rec), "--check", "adder"]) == 0, text
 

@@ -213,6 +213,7 @@ def test_a_planner_restarted_without_its_kept_choice_is_switched_back(sim_cell):
 def test_a_round_with_a_camera_that_is_not_running_fails_at_once_naming_it(sim_cell):
     cfg, _ = sim_cell
     with Cell(cfg, cameras=("cam0", "cam9")) as cell:
+        cell.wait_for(["cam0"], timeout=60)   # a new session's view of who is live fills in first (as commands do)
         t0 = time.monotonic()
         with pytest.raises(TimeoutError, match=r"\['cam9'\] not running \(no live camera service of that name"):
             cell.capture(timeout=60)

@@ -46,6 +46,13 @@ class Cell:
     def __init__(self, cfg: BusConfig, cameras: tuple[str, ...] = ("cam0", "cam1", "cam2", "cam3"),
                  ride_out_s: float = RIDE_OUT_S):
         self.bus = Bus(cfg)
+        try:
+            self._declare(cameras, ride_out_s)
+        except BaseException:   # Ctrl-C or SIGTERM mid-way: an open zenoh session would hold the exit for ever
+            self.bus.close()
+            raise
+
+    def _declare(self, cameras, ride_out_s: float) -> None:
         self.ride_out_s = ride_out_s
         self.cameras = tuple(cameras)
         self._frames: dict[tuple[str, int], CameraFrame] = {}

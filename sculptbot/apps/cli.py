@@ -125,6 +125,10 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser(_command_of(argv)).parse_args(argv)
     configure_logging(args.log_level, args.verbose or os.environ.get(VERBOSE_ENV) == "1")
     on_main = threading.current_thread() is threading.main_thread()   # signal handlers live on it only
+    # A zenoh session an interrupt left open holds the interpreter's exit for ever: main closes what it opened
+    # (in-process callers, tests, keep theirs). The bus module is looked up, not imported: --help needs no zenoh.
+    bus = sys.modules.get("sculptbot.runtime.bus")
+    held = bus.open_buses() if bus else set()
     previous = signal.signal(signal.SIGTERM, _raise_terminated) if on_main else None
     if on_main and hasattr(signal, "SIGUSR1"):   # `kill -USR1 PID`: every thread's stack on stderr (a hang's where)
         try:
@@ -159,6 +163,9 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if on_main:   # main() called in-process (tests) leaves no handler behind
             signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
+        bus = sys.modules.get("sculptbot.runtime.bus")
+        if bus is not None:
+            bus.close_all(keep=held)
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ import re
 import threading
 import time
 import uuid
+import weakref
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -39,6 +40,26 @@ RETAINED = "_retained"  # the custodian's queryable: _retained/<a retained outpu
 
 
 MISSING_AFTER_S = 8.0   # a query with no live service on its namespace fails after this (issue: within 10 s)
+
+
+# Every Bus not closed yet: close_all() at a command's end (apps/cli.py), since a zenoh session left open
+# (an interrupt between opening and the `with` that closes it) holds the interpreter's exit for ever.
+_OPEN: "weakref.WeakSet[Bus]" = weakref.WeakSet()
+
+
+def open_buses() -> set:
+    return set(_OPEN)
+
+
+def close_all(keep: set = frozenset()) -> None:
+    """Close every Bus still open but those in `keep` (open_buses() before: what a caller's caller holds)."""
+    for bus in list(_OPEN):
+        if bus in keep:
+            continue
+        try:
+            bus.close()
+        except Exception as exc:
+            log.debug("closing a bus left open: %s", exc)
 
 
 class QueryError(RuntimeError):
@@ -288,6 +309,7 @@ class Bus:
         self._trace_lock = threading.Lock()
         self._declared: list = []
         self._live: set | None = None  # liveliness tokens seen, once live_services() is first called
+        _OPEN.add(self)
 
     # ----------------------------------------------------------------------------------- keys
     def key(self, topic: str) -> str:
@@ -482,6 +504,7 @@ class Bus:
             except Exception:
                 pass
         self._declared.clear()
+        _OPEN.discard(self)
         self.session.close()
 
     def __enter__(self):

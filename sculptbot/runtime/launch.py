@@ -371,7 +371,7 @@ class Supervisor:
         """SIGKILL a child whose event loop has beaten (so it serves) but not for watchdog_s; the main loop
         then restarts it as after any exit. Before its first beat (starting: loading a model, compiling
         kernels) it is not judged; while a handler has said it is busy (Context.busy: a long simulation, a
-        query's timeout) the silence counts from the end of that. Time is this process's monotonic clock
+        query still waiting) the silence counts from the end of that. Time is this process's monotonic clock
         from when a change of the file was seen: a step of the wall clock moves nothing."""
         if c.hung_for:
             return   # killed already: the main loop restarts it once it has exited

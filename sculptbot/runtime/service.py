@@ -40,6 +40,7 @@ RESTORE_TIMEOUT_S = 1.5  # how long a starting service waits for the custodian (
 # Set by `up` (launch.py): a file the event loop touches at each heartbeat once serving, so that `up` can tell
 # a hung service (its token alive, its loop stuck) from a busy one and restart it.
 WATCHDOG_ENV = "SCULPTBOT_WATCHDOG_FILE"
+QUERY_WAIT_GRACE_S = 3.0   # while a handler waits on a query, a beat each second says it is busy this much longer
 
 
 def retained_selector(topic: str, cls) -> str:
@@ -210,7 +211,7 @@ class Context:
     def busy(self, seconds: float) -> None:
         """The handler now running will keep the event loop from beating for up to `seconds` more (a long
         simulation): `up`'s watchdog (launch.py) adds that much before it takes the silence for a hang.
-        A query does so for its timeout by itself."""
+        A query says so by itself, second by second while it waits."""
         if self._busy is not None:
             self._busy(seconds)
 
@@ -232,8 +233,23 @@ class Context:
         """topic: a name, or a typed Endpoint (then its reply type unless reply_cls is given)."""
         if isinstance(topic, Endpoint):
             topic, reply_cls = topic.topic, reply_cls or topic.reply
-        self.busy(timeout)   # waiting for another service is not a hang of this one
-        return self._query(topic, self.causes.mark(request), reply_cls, timeout)
+        request = self.causes.mark(request)
+        if self._busy is None:
+            return self._query(topic, request, reply_cls, timeout)
+        # Waiting on another service is not a hang of this one: a thread says so every second while the query
+        # waits. Not the whole timeout up front: a process stopped mid-query would then be spared minutes.
+        waited = threading.Event()
+
+        def still_waiting():
+            while not waited.wait(1.0):
+                self.busy(QUERY_WAIT_GRACE_S)
+        self.busy(QUERY_WAIT_GRACE_S)
+        beat = threading.Thread(target=still_waiting, name="watchdog-query-wait", daemon=True)
+        beat.start()
+        try:
+            return self._query(topic, request, reply_cls, timeout)
+        finally:
+            waited.set()
 
 
 class Causes:
