@@ -305,6 +305,76 @@ def test_up_refuses_a_router_port_another_process_listens_on(tmp_path):
     assert "started" not in out.stderr + out.stdout
 
 
+SLOW_SUM = """
+import sys, time
+from sculptbot.interfaces import Numbers, Total
+from sculptbot.runtime.bus import BusConfig
+from sculptbot.runtime.ports import Endpoint
+from sculptbot.runtime.service import Queryable, Service, run_live
+robot, endpoint = sys.argv[1:3]
+class SlowSum(Service):
+    kind = "slow-sum"
+    def __init__(self):
+        super().__init__(None, "slowsum")
+        self.queryables = {"sum": Queryable(Endpoint("demo/slowsum", Numbers, Total), self.add)}
+    def add(self, ctx, request):
+        time.sleep(40)
+        return Total(total=float(request.values.sum()), count=int(request.values.size))
+sys.exit(run_live(SlowSum(), BusConfig(robot=robot, connect=[endpoint])))
+"""
+
+WAITER = """
+import os, sys
+import numpy as np
+from sculptbot.interfaces import Numbers, Total
+from sculptbot.runtime.bus import BusConfig
+from sculptbot.runtime.example_services import Ticker
+from sculptbot.runtime.service import run_live
+marker, robot, endpoint = sys.argv[1:4]
+class Waiter(Ticker):
+    def on_tick(self, ctx):
+        if not os.path.exists(marker):
+            open(marker, "w").close()
+            ctx.query("demo/slowsum", Numbers(values=np.ones(2)), Total, timeout=60)   # 40 s: waiting, not hung
+sys.exit(run_live(Waiter(Ticker.Config(period_s=0.5, topic="demo/waiter"), name="waiter"),
+                  BusConfig(robot=robot, connect=[endpoint])))
+"""
+
+
+def test_a_service_waiting_on_a_query_is_spared_until_it_is_stopped(tmp_path):
+    """A handler waiting 40 s on another service's answer, with watchdog_s 2: spared while it waits (its
+    query says so each second), killed soon after its process is stopped mid-wait."""
+    import io
+    import threading
+    from sculptbot.runtime.launch import Entry, Supervisor
+    port = free_port()
+    robot = f"wait{os.getpid()}x{port}"
+    endpoint = f"tcp/127.0.0.1:{port}"
+    marker = tmp_path / "waiting"
+    router = next(e for e in plan(validate({"robot": robot, "router": {"listen": [endpoint]}, "custodian": False,
+                                            "services": [{"kind": "adder"}]})) if e.is_router)
+    entries = [router, Entry("slowsum", [sys.executable, "-c", SLOW_SUM, robot, endpoint], watchdog_s=0),
+               Entry("waiter", [sys.executable, "-c", WAITER, str(marker), robot, endpoint], watchdog_s=2)]
+    log = io.StringIO()
+    sup = Supervisor(entries, out=log, err=log)
+    runner = threading.Thread(target=sup.run)
+    runner.start()
+    try:
+        wait_for(marker.exists, 60, "the waiter to send its query")
+        time.sleep(8)   # 2 s of watchdog and 3 of grace, passed more than once
+        assert "waiter (pid" not in "".join(line for line in log.getvalue().splitlines(True) if "hung" in line), \
+            log.getvalue()
+        waiter = next(c for c in sup.children if c.entry.name == "waiter")
+        os.killpg(waiter.proc.pid, signal.SIGSTOP)
+        t0 = time.monotonic()
+        wait_for(lambda: "waiter exited with code -9 (the watchdog's SIGKILL)" in log.getvalue(), 30,
+                 "the watchdog to kill the waiter stopped mid-query")
+        assert time.monotonic() - t0 < 15, log.getvalue()   # not the query's 60 s
+    finally:
+        sup.stop()
+        runner.join(60)
+
+
 def test_two_ups_of_one_robot_started_at_once_leave_one_running(tmp_path):
     """Both passed the router-port check and split the cell between them; now the second is refused at once."""
     from sculptbot.runtime.output_lock import OutputLock
