@@ -377,13 +377,13 @@ def test_a_service_waiting_on_a_query_is_spared_until_it_is_stopped(tmp_path):
 
 def test_two_ups_of_one_robot_started_at_once_leave_one_running(tmp_path):
     """Both passed the router-port check and split the cell between them; now the second is refused at once."""
+    from sculptbot.apps.commands.up import up_lock_path
     from sculptbot.runtime.output_lock import OutputLock
-    import tempfile
     robot = f"twice{os.getpid()}"
     path = tmp_path / "cell.yaml"
     path.write_text(f"robot: {robot}\nrouter: {{listen: [tcp/127.0.0.1:{free_port()}]}}\n"
                     "services:\n  - {name: a, kind: adder}\n")
-    with OutputLock(os.path.join(tempfile.gettempdir(), f"sculptbot-up-{robot}-"), "sculptbot up cell.yaml"):
+    with OutputLock(up_lock_path(load_launch(str(path)), None), "sculptbot up cell.yaml"):
         out = subprocess.run(sculptbot_cmd("up", str(path)), cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert out.returncode == 2, out.stderr
     assert f"robot {robot!r} is already up on this host: sculptbot up cell.yaml (pid {os.getpid()}) runs it" \

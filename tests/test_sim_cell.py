@@ -200,6 +200,10 @@ def test_a_planner_restarted_without_its_kept_choice_is_switched_back(sim_cell):
         again = cell.plan(cloud.points, load_target("cylinder"), step=1, seed=0)
         assert again.planner == "random" and again.candidates == 60, again
         assert len(cell.state_lost) == 1 and "the planner restarted as 'geometric', not 'random'" in cell.state_lost[0]
+        with Cell(cfg) as other:   # a live `planner use` from another terminal is the user's: never undone
+            other.use_planner("geometric")
+        third = cell.plan(cloud.points, load_target("cylinder"), step=2, seed=0)
+        assert third.planner == "geometric" and len(cell.state_lost) == 1, cell.state_lost
 
         world = lambda source, grasps: ClayState(fidelity="fast", x=np.zeros((1, 3), np.float32), v=np.zeros((1, 3), np.float32),
                                                  C=np.zeros((1, 3, 3), np.float32), b=np.zeros((1, 3, 3), np.float32),

@@ -67,15 +67,23 @@ class Cell:
         # A service restarted while the custodian was down too comes back without its state. Watched here so
         # that it is said, and the planner's choice put back (state_lost; plan()).
         self._choices: dict[str, PlannerChoice] = {}   # planner instance -> the last choice it published
-        self._plan_source: str | None = None           # the planner instance of the last plan
+        self._choice_source: str | None = None         # the instance that published the latest choice
+        self._lost_choice: PlannerChoice | None = None  # a new instance began with other than the last one had
         self._clay: tuple[str, int] | None = None      # (world instance, its grasp count) last published
         self.bus.subscribe(PLANNER_STATE, self._on_choice, history=True)
         self.bus.subscribe(WORLD_STATE, self._on_clay, history=True)
         self.state_lost: list[str] = []                # what was said, for the episode's log
 
     def _on_choice(self, choice: PlannerChoice) -> None:
+        """A new instance's first choice (restored, or its configured default) unlike the previous
+        instance's last one: its kept choice was lost. Later choices of an instance are `planner use`s."""
         with self._cv:
-            self._choices[choice.header.source] = choice
+            source, previous = choice.header.source, self._choices.get(self._choice_source)
+            if source not in self._choices and previous is not None and (
+                    choice.planner, choice.options) != (previous.planner, previous.options):
+                self._lost_choice = previous
+            self._choices[source] = choice
+            self._choice_source = source
 
     def _on_clay(self, state) -> None:
         with self._cv:
@@ -199,15 +207,12 @@ class Cell:
         ask = lambda: self._ride_out(PLANNER_PLAN.topic, lambda: self.bus.query(PLANNER_PLAN, request, timeout=timeout))
         reply = ask()
         with self._cv:
-            before = self._choices.get(self._plan_source) if self._plan_source else None
-        if before is not None and reply.header.source != self._plan_source and reply.planner != before.planner:
-            # A new planner instance planning otherwise than the last one chose: it started without its
-            # kept choice (a live `planner use` is published by the same instance, so it never looks like this).
-            self._lost(f"the planner restarted as {reply.planner!r}, not {before.planner!r} (its kept choice was "
+            lost, self._lost_choice = self._lost_choice, None
+        if lost is not None:
+            self._lost(f"the planner restarted as {reply.planner!r}, not {lost.planner!r} (its kept choice was "
                        f"lost: the custodian restarted too?); switching it back and planning again")
-            self.use_planner(before.planner, before.options)
+            self.use_planner(lost.planner, lost.options)
             reply = ask()
-        self._plan_source = reply.header.source
         return reply
 
     def _ride_out(self, what: str, call):

@@ -2,7 +2,8 @@
 full, its file removed) is said at once and restarted into the next segment file, so that the rest of the
 run is still recorded; the run ends if it cannot be recorded at all.
 
-Segments are named after the first: `run.mcap`, `run-2.mcap`, `run-3.mcap`, ... Each is a whole recording
+Segments are named after the first: `run.mcap`, `run-2.mcap`, `run-3.mcap`, ... (the next free number).
+Each is a whole recording
 (a new recorder starts with every service's retained state), checked by `replay --check` on its own. What
 was published between the death and the new recorder's start is not in any of them; the warning says so.
 """
@@ -10,6 +11,7 @@ from __future__ import annotations
 
 import os
 import subprocess
+import time
 
 from sculptbot.apps.cell import spawn_sculptbot, stop_process
 
@@ -22,10 +24,20 @@ class RunRecording:
         self.segments = [path]
         self.proc: subprocess.Popen | None = None
 
-    def start(self) -> None:
+    def start(self, timeout: float = 60.0) -> None:
+        """A recorder of the last segment, once it has subscribed (its own token: another recorder on the
+        robot, a user's `sculptbot record`, is not it)."""
+        before = {i for s, i in self.cell.bus.live_services() if s == "recorder"}
         self.proc = spawn_sculptbot("--log-level", "WARNING", "record", "--viewable", "-o", self.segments[-1],
                                     *self.bus_args)
-        self.cell.wait_for(["recorder"], timeout=60, started={"recorder": self.proc})
+        deadline = time.monotonic() + timeout
+        while not {i for s, i in self.cell.bus.live_services() if s == "recorder"} - before:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"the recorder of {self.segments[-1]} exited (status {self.proc.returncode}) "
+                                   "before it came up: its error is above")
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"the recorder of {self.segments[-1]} did not come up within {timeout:.0f} s")
+            time.sleep(0.1)
 
     def check(self) -> None:
         """Call between steps: a recorder that has exited is reported and replaced (RuntimeError when the run
@@ -37,7 +49,10 @@ class RunRecording:
             raise RuntimeError(f"{died}, the {len(self.segments)}th time: the run cannot be recorded; what was "
                                f"recorded is in {', '.join(self.segments)}")
         stem, ext = os.path.splitext(self.segments[0])
-        self.segments.append(f"{stem}-{len(self.segments) + 1}{ext}")
+        n = len(self.segments) + 1
+        while os.path.exists(f"{stem}-{n}{ext}"):   # an earlier run's segment keeps its name
+            n += 1
+        self.segments.append(f"{stem}-{n}{ext}")
         self.warn(f"{died}; recording the rest of the run to {self.segments[-1]} (what was published meanwhile "
                   "is in neither)")
         try:

@@ -106,6 +106,10 @@ def _header_fields(payload: bytes):
 class RecordingWriter:
     """Writes bus payloads into an MCAP file in the layout above. Not thread-safe: one writer thread."""
 
+    def fileno(self) -> int:
+        """The open file's descriptor (`record` checks that the file it writes is still the one named)."""
+        return self._file.fileno()
+
     def __init__(self, path: str, chunk_size: int = 1 << 20, compression: str = "zstd", store_once: bool = True):
         if compression not in COMPRESSIONS:
             raise ValueError(f"compression must be one of {sorted(COMPRESSIONS)}, got {compression!r}")

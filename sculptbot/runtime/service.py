@@ -240,8 +240,9 @@ class Context:
         # waits. Not the whole timeout up front: a process stopped mid-query would then be spared minutes.
         waited = threading.Event()
 
-        def still_waiting():
-            while not waited.wait(1.0):
+        def still_waiting():   # ends with the query's own timeout: a query stuck past it shields nothing
+            until = time.monotonic() + timeout
+            while not waited.wait(1.0) and time.monotonic() < until:
                 self.busy(QUERY_WAIT_GRACE_S)
         self.busy(QUERY_WAIT_GRACE_S)
         beat = threading.Thread(target=still_waiting, name="watchdog-query-wait", daemon=True)

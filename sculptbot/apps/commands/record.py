@@ -86,7 +86,8 @@ def cmd_record(args) -> int:
     deadline = time.monotonic() + args.duration if args.duration is not None else None
     try:
         rec.start()
-        written_to = _identity(args.output)
+        st = os.fstat(rec.writer.fileno())   # the file it opened, not whatever has the name by now
+        written_to = (st.st_dev, st.st_ino)
         gone = ""
         # Announced once subscribed: tools that start a recorder wait for this token before acting.
         # It heartbeats like a service, so `sculptbot status` shows its counts and any drops.

@@ -197,6 +197,7 @@ def cmd_sculpt(args) -> int:
             with open(log_path, "w") as fh:
                 json.dump({"target": args.target, "cd": CD_NAME, "patience": args.patience,
                            "keep_going": args.keep_going, "steps": steps, "iou": after["iou"],
+                           "state_lost": cell.state_lost,
                            "height_error_mm": after["height_error_mm"]}, fh, indent=1)
             time.sleep(1.5)
     finally:

@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import errno
+import hashlib
+import json
 import os
 import shlex
 import socket
@@ -51,15 +53,32 @@ def cmd_up(args) -> int:
         return 0
     # One `up` per robot namespace and machine: two started at once both passed the port check below, and
     # split the services between them, each restarting the other's twins for ever.
-    lock = OutputLock(os.path.join(tempfile.gettempdir(), f"sculptbot-up-{doc.robot}-{args.machine or ''}"),
-                      f"sculptbot up {args.launch_file}")
+    lock = OutputLock(up_lock_path(doc, args.machine), f"sculptbot up {args.launch_file}")
     try:
-        with lock:   # the kernel lets go of it however `up` ends
-            return _run(args, entries)
+        lock.__enter__()   # the kernel lets go of it however `up` ends
     except OutputBusy as exc:
         print(f"sculptbot up: robot {doc.robot!r} is already up on {args.machine or 'this host'}: {exc.holder} runs "
               "it; stop it first, or give this file another `robot:`", file=sys.stderr)
         return 2
+    except OSError as exc:   # a folder this user cannot write: the check is lost, not the cell
+        print(f"sculptbot up: warning: cannot take the one-up-per-robot lock ({exc}); starting anyway",
+              file=sys.stderr)
+        lock = None
+    try:
+        return _run(args, entries)
+    finally:
+        if lock is not None:
+            lock.__exit__(None, None, None)
+
+
+def up_lock_path(doc, machine: str | None) -> str:
+    """The lock of one robot namespace on one machine and bus (its router or connect endpoints), in a folder
+    of this user's own: another user's cell, or a cell of the same name on another router, is not this one."""
+    from sculptbot.runtime.launch import bus_config
+    key = json.dumps([doc.robot, machine, sorted(bus_config(doc, machine).connect or [])])
+    folder = os.path.join(tempfile.gettempdir(), f"sculptbot-{os.getuid()}")
+    os.makedirs(folder, mode=0o700, exist_ok=True)
+    return os.path.join(folder, f"up-{doc.robot}-{hashlib.sha1(key.encode()).hexdigest()[:12]}")
 
 
 def _run(args, entries) -> int:
