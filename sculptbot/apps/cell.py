@@ -234,8 +234,6 @@ class Cell:
         """Switch the planner service and wait until its retained state ("planner/state") shows the choice;
         raises with the planner's reason when it refuses (an unknown planner, a bad option)."""
         expect = _as_resolved(planner, options)
-        seen: list[PlannerChoice] = []
-        sub = self.bus.subscribe(PLANNER_STATE, seen.append, history=True)
         pub = self.bus.publisher(PLANNER_USE)
         try:
             deadline = time.monotonic() + timeout
@@ -243,17 +241,22 @@ class Cell:
                 pub.put(PlannerChoice(planner=planner, options=options))  # again each second: a put can be lost
                 end = min(deadline, time.monotonic() + 1.0)
                 while time.monotonic() < end:
-                    if seen and seen[-1].planner == planner and all(
-                            seen[-1].options.get(k) == v for k, v in expect.items()):
-                        return seen[-1]
+                    now = self._latest_choice()   # planner/state, as _on_choice keeps it
+                    if now is not None and now.planner == planner and all(
+                            now.options.get(k) == v for k, v in expect.items()):
+                        return now
                     time.sleep(0.05)
             hb = [h for h in self.heartbeats() if h.service == "planner"]
             why = (hb[-1].details or {}).get("rejected", "") if hb else "no planner heartbeat"
+            now = self._latest_choice()
             raise RuntimeError(f"the planner did not switch to {planner!r} {options or ''} within {timeout:.0f} s"
-                               f"{': ' + why if why else ''} (now: {seen[-1].planner if seen else 'unknown'})")
+                               f"{': ' + why if why else ''} (now: {now.planner if now else 'unknown'})")
         finally:
-            sub.undeclare()
             pub.close()
+
+    def _latest_choice(self) -> PlannerChoice | None:
+        with self._cv:
+            return self._choices.get(self._choice_source)
 
     def heartbeats(self, wait_s: float = 1.5) -> list[Heartbeat]:
         """The heartbeats heard in wait_s (one per service instance, its latest)."""

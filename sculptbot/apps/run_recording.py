@@ -67,3 +67,22 @@ class RunRecording:
             if self.proc.returncode not in (0, None):
                 self.warn(f"the recorder of {self.segments[-1]} ended with status {self.proc.returncode}: its "
                           "error is above")
+
+    @property
+    def written(self) -> list[str]:
+        """The segment files there are (a recorder that died before writing leaves none)."""
+        return [p for p in self.segments if os.path.exists(p)]
+
+    @property
+    def gap(self) -> bool:
+        """What the recorders missed cannot be replayed: not a clean run, whatever each segment's check says."""
+        return not len(self.written) == len(self.segments) == 1
+
+    def replay_check(self, *services: str) -> int:
+        """`sculptbot replay SEGMENT --check SERVICES` on every segment; the worst exit status."""
+        import sys
+        rc = 0
+        for segment in self.written:
+            rc = max(rc, subprocess.run([sys.executable, "-m", "sculptbot", "--log-level", "WARNING", "replay",
+                                         segment, "--check", *services], check=False).returncode)
+        return rc

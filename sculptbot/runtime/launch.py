@@ -42,9 +42,10 @@ With the router `up` starts the custodian (custodian.py), which keeps the servic
 planner's choice, the world's clay) so that a restarted service carries on where it was; `custodian:
 {machine: NAME}` places it elsewhere (with `router: false` and --machine it must be placed, or `false`).
 
-Watchdog: each service's event loop touches a file of `up`'s (SCULPTBOT_WATCHDOG_FILE, service.py) at every
-heartbeat once it serves; one that has not for `watchdog_s` (default 60 s, 0: never) is hung (a deadlocked
-handler, a stopped process: its liveliness token stays, it answers nothing), and gets SIGKILL and a restart.
+Watchdog: each service's event loop replaces a file of `up`'s (SCULPTBOT_WATCHDOG_FILE, service.py) at every
+heartbeat once it serves; one that has not for `watchdog_s` (default 60 s, 0: never; longer while a handler
+said it is busy, Context.busy) is hung (a deadlocked handler, which keeps its liveliness token and answers
+nothing; a stopped process), and gets SIGKILL and a restart.
 
 Restarts: 0.5 s after the first exit, doubling to 30 s while it keeps failing; back to 0.5 s once it has run
 30 s. A process that exits with code 2 (its command line or config refused: the same on every start) is not

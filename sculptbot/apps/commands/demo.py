@@ -10,8 +10,6 @@ leaves the MCAP recording of the whole conversation, and re-executes fusion agai
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 import time
 
 import numpy as np
@@ -147,14 +145,11 @@ def cmd_demo(args) -> int:
         if recording_run is not None:
             recording_run.stop()
         stop_process(up, timeout=60)
-    me = [sys.executable, "-m", "sculptbot", "--log-level", "WARNING"]
     print("demo: re-executing fusion against the recording (sculptbot replay --check fusion):", flush=True)
-    rc = 0
-    for segment in recording_run.segments:
-        rc = max(rc, subprocess.run([*me, "replay", segment, "--check", "fusion"], check=False).returncode)
-    print(f"demo: PNG       {png}\ndemo: recording {', '.join(recording_run.segments)}", flush=True)
+    rc = recording_run.replay_check("fusion")
+    print(f"demo: PNG       {png}\ndemo: recording {', '.join(recording_run.written)}", flush=True)
     print(viewer_hint(recording, "demo"), flush=True)
-    if len(recording_run.segments) > 1:
+    if recording_run.gap:
         print("demo: the run's record has a gap (the recorder was restarted): exit status 1", flush=True)
         rc = 1
     return rc

@@ -205,21 +205,16 @@ def cmd_sculpt(args) -> int:
             recording_run.stop()
         if up is not None:
             stop_process(up, timeout=60)
-    segments = [p for p in recording_run.segments if os.path.exists(p)]
-    print(f"sculpt: PNG       {png}\nsculpt: log       {log_path}\nsculpt: recording {', '.join(segments) or 'NONE'}"
+    print(f"sculpt: PNG       {png}\nsculpt: log       {log_path}\n"
+          f"sculpt: recording {', '.join(recording_run.written) or 'NONE'}"
           + (f" ({len(recording_run.segments)} segments: the recorder was restarted)"
              if len(recording_run.segments) > 1 else ""), flush=True)
-    gap = not len(segments) == len(recording_run.segments) == 1
     rc = 0
     if not args.no_check:
         print("sculpt: re-executing fusion, model and planner against the recording "
               "(sculptbot replay --check fusion model planner):", flush=True)
-        import subprocess
-        import sys
-        for segment in segments:
-            rc = max(rc, subprocess.run([sys.executable, "-m", "sculptbot", "--log-level", "WARNING", "replay",
-                                         segment, "--check", "fusion", "model", "planner"], check=False).returncode)
-    if gap:   # what the recorders missed cannot be replayed: not a clean run, whatever the segments' checks say
+        rc = recording_run.replay_check("fusion", "model", "planner")
+    if recording_run.gap:
         print("sculpt: the run's record has a gap (the recorder was restarted): exit status 1", flush=True)
         rc = 1
     from sculptbot.apps.commands.demo import viewer_hint
