@@ -36,9 +36,7 @@ def check_writable(path: str, folder: bool = False) -> None:
         raise ValueError(f"{where} exists and is not a folder; give another --out")
     try:
         os.makedirs(where, exist_ok=True)
-        probe = temp_path(os.path.join(where, "probe"))
-        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
-        os.remove(probe)
+        files.probe_writable(where)
     except OSError as exc:
         raise ValueError(f"cannot write the dataset into {where} ({exc.strerror or exc}); give a writable --out") \
             from None

@@ -38,6 +38,14 @@ def temp_path(path: str | Path, suffix: str = ".tmp") -> str:
     return os.path.join(folder, f".{name}.{secrets.token_hex(6)}{suffix}")
 
 
+def probe_writable(folder: str | Path) -> None:
+    """Create and remove a hidden scratch file in `folder`: the OSError a later write there would raise, now,
+    before any long work."""
+    probe = temp_path(os.path.join(folder, "probe"), ".probe")
+    os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+    os.remove(probe)
+
+
 def atomic_write(path: str | Path, write: Callable[[str], None], suffix: str = ".tmp") -> None:
     """`write(tmp)` writes the file's content to the path it is given; that file becomes `path` atomically."""
     path = Path(path)

@@ -22,7 +22,6 @@ import json
 import os
 import re
 import sys
-import tempfile
 import time
 
 import numpy as np
@@ -31,7 +30,7 @@ from sculptbot.apps.arg_types import grasp_budget, int_in, named_files, planning
 from sculptbot.apps.episode import add_episode_args, check_episode_args
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
 from sculptbot.interfaces.chamfer import CD_NAME
-from sculptbot.runtime.files import file_sha256
+from sculptbot.runtime.files import file_sha256, probe_writable
 from services.world.clay import FIDELITIES
 
 from sculptbot.apps import REPO_ROOT as ROOT  # noqa: E402
@@ -211,9 +210,7 @@ def check_writable(folder: str, runs_path: str) -> None:
     its first episode."""
     for where in (folder, os.path.join(folder, "clouds")):
         try:
-            fd, probe = tempfile.mkstemp(dir=where, prefix=".eval-sculpt-write-test-")
-            os.close(fd)
-            os.unlink(probe)
+            probe_writable(where)
         except OSError as exc:
             raise SystemExit(f"eval sculpt: --report {folder}: cannot write in {where} ({exc.strerror or exc}); "
                              "make it writable or give another --report folder") from None
