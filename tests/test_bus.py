@@ -143,3 +143,64 @@ def test_every_put_query_and_reply_names_msgpack_and_its_schema(router):
 def bus_encode(msg):
     from sculptbot.runtime.messages import Header, encode
     return encode(msg.with_header(Header("test", 1, 1)))
+
+
+def test_a_config_files_mode_and_endpoints_are_used_unless_a_flag_gives_them(tmp_path):
+    f = tmp_path / "client.json5"
+    f.write_text('{mode: "client", connect: {endpoints: ["tcp/10.0.0.9:7000"]}, '
+                 'listen: {endpoints: {peer: ["tcp/127.0.0.1:7001"]}}, scouting: {multicast: {enabled: true}}}')
+    cfg = _parse("--config", str(f))
+    assert (cfg.mode, cfg.connect, cfg.multicast_scouting) == ("client", ["tcp/10.0.0.9:7000"], True)
+    assert json.loads(zenoh_config(cfg).get_json("connect/endpoints")) == ["tcp/10.0.0.9:7000"]
+    cfg = _parse("--config", str(f), "--mode", "peer", "-e", "tcp/10.0.0.2:7447", "--no-multicast-scouting")
+    assert (cfg.mode, cfg.connect, cfg.listen, cfg.multicast_scouting) == (
+        "peer", ["tcp/10.0.0.2:7447"], ["tcp/127.0.0.1:7001"], False)   # the file's listen, for its peer mode
+    (tmp_path / "empty.json5").write_text("{}")
+    assert _parse("--config", str(tmp_path / "empty.json5")) == BusConfig(config_file=str(tmp_path / "empty.json5"))
+
+
+@pytest.mark.parametrize("text, why", [("{mode: ", "cannot read it"), ("{mode: 42}", "cannot read it")])
+def test_an_unreadable_config_file_is_named(tmp_path, text, why):
+    f = tmp_path / "bad.json5"
+    f.write_text(text)
+    with pytest.raises(ValueError, match=f"--config {f}: zenoh {why}"):
+        _parse("--config", str(f))
+
+
+@pytest.mark.parametrize("flag, value, why", [("-e", "tcp/127.0.0.1:99999", "port in 1..65535"),
+                                              ("-l", "udp/1.2.3.4:70000", "port in 1..65535"),
+                                              ("-e", "tcp/127.0.0.1:0", "nothing can be connected to"),
+                                              ("-e", "tcp/127.0.0.1:port", "port in 1..65535")])
+def test_endpoint_ports_are_checked_when_parsed(capsys, flag, value, why):
+    with pytest.raises(SystemExit):
+        _parse(flag, value)
+    assert why in capsys.readouterr().err
+    assert _parse("-l", "tcp/127.0.0.1:0").listen == ["tcp/127.0.0.1:0"]   # any free port, to listen on
+
+
+def test_a_session_that_reaches_nobody_says_so_and_says_when_it_loses_its_router(router, caplog):
+    import logging
+    from sculptbot.runtime.bus import LinkWatch
+    from tests.conftest import free_port
+    alone = Bus(BusConfig(robot=router.robot, connect=[f"tcp/127.0.0.1:{free_port()}"]))
+    try:
+        watch = LinkWatch(alone, logging.getLogger("t.alone"), after_s=0.0)
+        watch.check()
+        assert not alone.reached() and "has reached no router or peer" in caplog.text
+        assert alone.cfg.connect[0] in caplog.text        # naming where it looked
+    finally:
+        alone.close()
+    caplog.clear()
+    linked = Bus(router)
+    try:
+        watch = LinkWatch(linked, logging.getLogger("t.linked"), after_s=0.0)
+        deadline = time.monotonic() + 10
+        while not linked.reached() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        watch.check()
+        assert linked.reached() and not caplog.text
+        linked.session.close()   # as a link that dies: the session has nobody now
+        watch.check()
+        assert "lost every router and peer" in caplog.text
+    finally:
+        linked.close()

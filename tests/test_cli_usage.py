@@ -80,6 +80,8 @@ CASES = [
     (["status", "--robot", "x/y"], "argument --robot: 'x/y': letters, digits"),
     (["status", "--connect", "bogus"], "'bogus' is not an endpoint: PROTOCOL/ADDRESS"),
     (["status", "--config", "{tmp}/none.json5"], "none.json5: no such file"),
+    (["status", "--connect", "tcp/127.0.0.1:99999"], "port in 1..65535"),
+    (["router", "--listen", "tcp/127.0.0.1:0"], "a router needs a fixed port"),
     (["status", "--timeout", "-1"], "argument --timeout: must be more than 0 seconds"),
     (["record", "-o", "{tmp}/r", "--topics", "a//b"], "'a//b' is not a key expression (Invalid Key Expr"),
     (["recordings", "cat", "{tmp}/r", "--topics", "a//b"], "is not a key expression"),
@@ -93,6 +95,10 @@ CASES = [
     (["targets", "reachable", "--shapes", "sphere", "--out", "{tmp}/r"], "--shapes ['sphere']: not library shapes"),
     (["targets", "reachable", "--shortlist", "60", "--explore", "10", "--out", "{tmp}/r"], "at most 64, got 70"),
     (["replay"], "no recording given: sculptbot replay FILE"),
+    (["eval", "dynamics", "--data", "data/random.npz", "--json", "data/random.npz"], "is an input of this evaluation"),
+    (["eval", "dynamics", "--json", "{tmp}/no/such/x.json"], "cannot write in"),
+    (["train", "dynamics", "--export", "{tmp}", "--out", "{tmp}/r"], "is a folder; give the weights file's path"),
+    (["train", "tokenizer", "--lr", "nan", "--out", "{tmp}/r"], "lr must be a finite number"),
     (["replay", "{tmp}", "--check", "fusion"], "a folder, not a recording"),
 ]
 
@@ -145,4 +151,5 @@ def test_status_says_when_it_reached_nothing_at_all(capsys):
     from sculptbot.apps.cli import main
     from tests.conftest import free_port
     assert main(["status", "--robot", "nobody", "--connect", f"tcp/127.0.0.1:{free_port()}", "--timeout", "0.5"]) == 1
-    assert "reached no router or peer via tcp/127.0.0.1:" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "reached no router or peer in " in err and "[--mode peer; --connect tcp/127.0.0.1:" in err

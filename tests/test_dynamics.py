@@ -215,6 +215,18 @@ def test_training_learns_resumes_exactly_and_table_one(files, tmp_path):
     acts = torch.from_numpy(data.actions[:2])
     assert torch.equal(model.predict(model.encode_state(st), acts), again.predict(again.encode_state(st), acts))
 
+    # An export killed mid-write (here: torch fails after writing part of it) leaves the previous file whole.
+    before = (tmp_path / "again.pt").read_bytes()
+
+    def torn(obj, f):
+        open(f, "wb").write(before[:100])
+        raise OSError("killed")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(torch, "save", torn)
+        with pytest.raises(OSError, match="again.pt: could not be written"):
+            save_model(model, tmp_path / "again.pt")
+    assert (tmp_path / "again.pt").read_bytes() == before and not list(tmp_path.glob(".again.pt.*"))
+
 
 # ---- resume safety: data fingerprint, settings, one job per output, atomic files ------------------------
 def _tiny(files, data, out, **kw):
@@ -362,3 +374,39 @@ def test_cli_takes_the_training_defaults_from_the_config():
     assert args.centroids == "gt" and args.steps == 5
     args = build_parser("eval").parse_args(["eval", "dynamics", "--model", "a=x.pt"])
     assert args.model == ["a=x.pt"] and args.data == "data/random.npz"
+
+
+def test_nan_data_and_hyper_parameters_are_refused_and_a_diverged_run_is_not_exported(files, tmp_path, capsys):
+    """Trained on NaN (or with --lr inf) a model is all NaN and used to be exported over good weights, exit 0."""
+    from sculptbot.apps import cli
+    from services.model.checkpoints import CheckpointError
+    from services.model.train_dynamics import export, train
+    arrays = dict(np.load(files["data"]))
+    arrays["states"] = arrays["states"].copy()
+    arrays["states"][1, 7, 2] = np.nan
+    np.savez(tmp_path / "nan.npz", **arrays)
+    with pytest.raises(ValueError, match=r"nan.npz: states holds NaN or infinite values in 1 of its \d+ transitions"):
+        ds.load(tmp_path / "nan.npz")
+    arrays["states"][1, 7, 2] = 600.0   # millimetres
+    np.savez(tmp_path / "mm.npz", **arrays)
+    with pytest.raises(ValueError, match="coordinates up to 600: clouds are in metres"):
+        ds.load(tmp_path / "mm.npz")
+    for flag, value in (("--lr", "inf"), ("--clip", "nan"), ("--threads", "100000"), ("--seed", "-1")):
+        capsys.readouterr()
+        assert cli.main(["train", "dynamics", flag, value, "--out", str(tmp_path / "r")]) == 2
+        assert flag.strip("-").replace("-", "_") in capsys.readouterr().err
+
+    ckpt = train(_tiny(files, files["data"], tmp_path / "run"), progress=False)
+    good = export(ckpt, tmp_path / "good.pt").read_bytes()
+    ck = torch.load(ckpt, weights_only=False)
+    first = next(iter(ck["predictor"]))
+    ck["predictor"][first] = torch.full_like(ck["predictor"][first], float("nan"))
+    torch.save(ck, ckpt)
+    with pytest.raises(CheckpointError, match="hold NaN or infinity at step 4 .* the training diverged; nothing exported"):
+        export(ckpt, tmp_path / "good.pt")
+    assert (tmp_path / "good.pt").read_bytes() == good
+    model = load_model(tmp_path / "good.pt")
+    next(iter(model.predictor.parameters())).data.fill_(float("nan"))
+    save_model(model, tmp_path / "diverged.pt")
+    with pytest.raises(ValueError, match="diverged.pt: 1 of its tensors hold NaN .* Train it again"):
+        load_model(tmp_path / "diverged.pt")

@@ -38,6 +38,7 @@ def episodes(monkeypatch):
             yield job, _result(job)
 
     monkeypatch.setattr("sculptbot.apps.cell_pool.run_jobs", run_jobs)
+    monkeypatch.setattr(eval_sculpt, "check_weights_files", lambda paths: None)   # the weights here are fakes
     monkeypatch.setattr(eval_sculpt_report, "write_report",
                         lambda folder, runs, command: os.path.join(folder, "README.md"))
     return ran
@@ -166,3 +167,16 @@ def test_a_report_folder_that_cannot_be_written_is_refused_before_any_episode(tm
     finally:
         undo()
     assert episodes == []
+
+
+def test_weights_that_are_no_model_are_refused_before_any_episode(tmp_path, capsys):
+    fake = tmp_path / "fake.pt"
+    fake.write_bytes(b"one")
+    refused(capsys, r"eval sculpt: model weights .*fake\.pt: not a readable weights file",
+            _argv(tmp_path / "es", "--weights", f"random-data={fake}"))
+    assert not (tmp_path / "es" / "runs.jsonl").exists()
+    (tmp_path / "es2").mkdir()
+    (tmp_path / "es2" / "runs.jsonl").write_text('{"a": 1}\n')
+    refused(capsys, r"--report-only: no runs in", ["eval", "sculpt", "--report-only", "--report", str(tmp_path / "es2")])
+    assert eval_sculpt.load_runs(str(tmp_path / "es2" / "runs.jsonl")) == {}
+    assert "runs.jsonl:1 is not a run record (it has no final_cd, grasps" in capsys.readouterr().err

@@ -97,6 +97,8 @@ def test_machine_selection(tmp_path):
     lines = out.stdout.splitlines()
     assert len(lines) == 3 and all(" run " in line for line in lines)
     assert "--name ticker" in lines[0]
+    # What this machine leaves to the others is said, and what no machine starts is called out.
+    assert "not here: router (a), adder (a), unlabelled (no machine: it starts nowhere)" in out.stderr, out.stderr
 
     example = load_launch(os.path.join(ROOT, "launch", "example.yaml"))  # the shipped example stays valid
     assert [e.name for e in plan(example)] == ["router", "custodian", "ticker", "doubler", "adder"]
@@ -121,12 +123,17 @@ def test_machine_selection(tmp_path):
     ("machines:\n  a:\n    listen: [tcp/10.0.0.1:0]\n  b:\n    conect: [tcp/x:1]\n",
      r"bad.yaml:5: machines.b: unknown keys \['conect'\]"),
     ("services:\n  - {kind: adder\n", r"bad.yaml:3: not valid YAML"),
+    ("robot: a\x00\n", r"bad.yaml: not valid YAML: unacceptable character #x0000"),
     ("services:\n  - name: a/b\n    kind: adder\n", r"bad.yaml:2: services\[0\] \(a/b\).name: bad name 'a/b'"),
     ("services:\n  - {name: x, kind: camera, config: [1, 2]}\n", r"bad.yaml:2: services\[0\] \(x\).config: config must be a mapping"),
     # Endpoints are checked as `sculptbot run` checks them, not by every child crash-looping on them.
     ("bus: {connect: ['127.0.0.1:7618']}\nservices: [{kind: adder}]\n",
      r"bad.yaml:1: bus.connect: '127.0.0.1:7618' is not an endpoint: PROTOCOL/ADDRESS"),
     ("services: [{kind: adder}]\nrouter:\n  listen: [foo]\n", r"bad.yaml:3: router.listen: 'foo' is not an endpoint"),
+    ("services: [{kind: adder}]\nrouter:\n  listen: [tcp/127.0.0.1:0]\n",
+     r"bad.yaml:3: router.listen: tcp/127.0.0.1:0: the router needs a fixed port"),
+    ("services: [{kind: adder}]\nrouter: tcp/127.0.0.1:99999\n", r"bad.yaml:2: router: .*port in 1..65535"),
+    ("services: [{kind: adder}]\nbus: {connect: [tcp/127.0.0.1:0]}\n", r"bad.yaml:2: bus.connect: .*nothing can be"),
     ("services: [{kind: adder}]\nrouter: 7447\n", r"bad.yaml:2: router: expected a mapping"),
     ("services: [{kind: adder}]\nrouter: foo\n", r"bad.yaml:2: router: 'foo' is not an endpoint"),
     ("services: [{kind: adder}]\nmachines:\n  a: {connect: [x:1]}\n", r"bad.yaml:3: machines.a.connect: 'x:1' is not an"),
@@ -710,3 +717,69 @@ def test_status_reports_a_hung_service_as_stale(router, tmp_path):
 
 if __name__ == "__main__":
     sys.exit(pytest.main([__file__, "-q"]))
+
+
+SPAWNS_FROM_A_THREAD = """
+import os, sys, threading, time
+from sculptbot.runtime.launch import popen_dying_with_parent
+got = []
+asker = threading.Thread(target=lambda: got.append(popen_dying_with_parent(
+    [sys.executable, "-c", "import time; time.sleep(120)"], start_new_session=True)))
+asker.start()
+asker.join()
+time.sleep(1.0)
+print(got[0].pid, got[0].poll(), flush=True)   # its asking thread has ended: still running
+os.kill(os.getpid(), 9)                         # and the process dies with no cleanup at all
+"""
+
+
+def test_a_child_started_from_a_worker_thread_outlives_the_thread_and_dies_with_the_process():
+    """`collect`'s recorders are started in its per-cell threads; a SIGKILLed collect left them recording
+    for ever (Linux's parent-death signal follows the thread that forked, not the process)."""
+    proc = subprocess.run([sys.executable, "-c", SPAWNS_FROM_A_THREAD], capture_output=True, text=True, timeout=60,
+                          cwd=ROOT)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr
+    pid, poll = proc.stdout.split()
+    assert poll == "None"
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        try:
+            if psutil.Process(int(pid)).status() == psutil.STATUS_ZOMBIE:
+                break
+        except psutil.NoSuchProcess:
+            break
+        time.sleep(0.1)
+    else:
+        os.kill(int(pid), signal.SIGKILL)
+        pytest.fail("the child outlived its parent's SIGKILL")
+
+
+def test_a_router_on_loopback_that_other_machines_must_reach_is_warned_about(tmp_path):
+    from sculptbot.runtime.launch import unreachable_router
+    path = tmp_path / "lonely.yaml"
+    path.write_text(MULTI.replace("tcp/0.0.0.0:7999", "tcp/127.0.0.1:7999"))
+    assert "machine 'b' connects to tcp/10.0.0.1:7999, but the router listens on tcp/127.0.0.1:7999, loopback " \
+           "only" in unreachable_router(load_launch(str(path)))
+    path.write_text(MULTI)
+    assert unreachable_router(load_launch(str(path))) is None     # listening on every address: reachable
+
+
+@pytest.mark.parametrize("text, said", [
+    ("services:\n  - {kind: adder, args: [--frobnicate]}\n", "adder: its command line is refused: "
+                                                             "sculptbot: error: unrecognized arguments: --frobnicate"),
+    ("bus: {config: /nonexistent.json5}\nservices: [{kind: adder}]\n",
+     "adder: its command line is refused: sculptbot run: error: argument --config/-c: /nonexistent.json5: no such"),
+    ("bus: {config: BAD}\nservices: [{kind: adder}]\n", "adder: --config {tmp}/bad.json5: zenoh cannot read it"),
+    ("services:\n  - {kind: model, config: {weights: nope.pt}}\n", "config model weights 'nope.pt': no such file"),
+    ("services:\n  - {kind: model, config: {threads: 99999999999}}\n", "threads must be at most 256")])
+def test_what_every_start_would_refuse_is_refused_before_anything_starts(tmp_path, text, said):
+    """A child refused at its start used to be found only after the others had started (or, exiting 1 on a
+    missing weights file, was restarted for ever)."""
+    (tmp_path / "bad.json5").write_text("{mode: ")
+    path = tmp_path / "cell.yaml"
+    path.write_text(f"robot: refused{os.getpid()}\nrouter: tcp/127.0.0.1:{free_port()}\n"
+                    + text.replace("BAD", str(tmp_path / "bad.json5")))
+    out = subprocess.run(sculptbot_cmd("up", str(path), "--dry-run"), cwd=ROOT, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 2 and said.replace("{tmp}", str(tmp_path)) in out.stderr, out.stderr
+    assert not out.stdout   # no command line printed: nothing would start

@@ -124,7 +124,7 @@ def test_weights_name_a_path_or_a_shipped_file(tmp_path, monkeypatch):
     """A launch file names shipped weights by file name, whatever the working directory, and a file of that
     name there does not shadow them; any other name is a path, taken as given; a name that is neither is
     refused, naming it (and, for a bare name, the shipped files)."""
-    from services.model.dynamics import DEFAULT_WEIGHTS, WEIGHTS_DIR, resolve_weights
+    from services.model.configs import DEFAULT_WEIGHTS, WEIGHTS_DIR, resolve_weights
     monkeypatch.chdir(tmp_path)
     assert resolve_weights("") == DEFAULT_WEIGHTS
     for name in ("dynamics_rim_w96.pt", "dynamics_rim_w128.pt"):   # launch/sim.yaml names the second

@@ -446,3 +446,15 @@ def test_sequence_demonstrations_jitter_within_the_action_ranges():
     assert not np.array_equal(a, stored)
     wild = jittered(stored, 100.0, np.random.default_rng(1))                           # clipped, not refused
     assert np.all(wild >= ACTION_LO) and np.all(wild <= ACTION_HI)
+
+
+def test_which_demonstrations_replay_their_sequence_exactly_follows_the_targets_not_their_spelling():
+    """A resume with --shapes "T line T line" --per-shape 1 of a file begun with "T line" --per-shape 2 is the
+    same collection; the second pass used to replay the sequences unjittered (duplicates)."""
+    from types import SimpleNamespace
+    from sculptbot.apps.commands.collect_demo import demo_jobs
+    common = dict(first_trajectory=0, seed=0, max_grasps=8, samples=0, stop=None, planner="sequence", jitter=1.0)
+    once = demo_jobs(SimpleNamespace(shapes=["T", "line"], **common), None, 4, set())
+    twice = demo_jobs(SimpleNamespace(shapes=["T", "line", "T", "line"], **common), None, 4, {0, 1})
+    assert [j["jitter"] for j in once] == [0.0, 0.0, 1.0, 1.0]
+    assert twice == once[2:]

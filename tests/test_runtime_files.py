@@ -4,7 +4,7 @@ import os
 
 import pytest
 
-from sculptbot.runtime.files import atomic_write, file_sha256
+from sculptbot.runtime.files import atomic_write, file_sha256, remove_leftovers, temp_path
 
 
 def test_a_failed_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path):
@@ -54,3 +54,15 @@ def test_a_write_that_fails_names_the_file_and_the_space_left(tmp_path):
                                              r"disk is full; [\d.]+ MB free there; the previous file, if any, is kept"):
         atomic_write(tmp_path / "ckpt.pth", full)
     assert os.listdir(tmp_path) == []
+
+
+def test_a_killed_writes_temporaries_are_removed_and_nothing_else(tmp_path):
+    ckpt = tmp_path / "ckpt-last.pth"
+    killed = [temp_path(ckpt), temp_path(tmp_path / "corpus.npy"), temp_path(ckpt, ".part")]
+    kept = [tmp_path / ".ckpt-last.pth.notours.tmp", tmp_path / "ckpt-last.pth", tmp_path / ".hidden.tmp"]
+    for path in killed + kept:
+        open(path, "w").close()
+    remove_leftovers(ckpt)
+    assert not os.path.exists(killed[0]) and all(os.path.exists(p) for p in killed[1:] + kept)
+    remove_leftovers(tmp_path, every=True)
+    assert not os.path.exists(killed[1]) and os.path.exists(killed[2]) and all(os.path.exists(p) for p in kept)

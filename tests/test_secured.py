@@ -115,7 +115,7 @@ def test_a_secured_cell_lets_only_authorised_identities_command_the_arm(two_host
                                text=True, timeout=300)
         lines = probe.stdout.splitlines()
         assert probe.returncode == 0, probe.stdout + probe.stderr
-        assert lines[:2] == ["refused tls ZError", "refused tcp ZError"], lines   # no certificate, no session
+        assert lines[:2] == ["refused tls SessionOpenError", "refused tcp SessionOpenError"], lines   # no certificate, no session
         assert "sum 5.5" in lines and "camera grasp denied" in lines and "client grasp executed" in lines, lines
     finally:
         recorder.send_signal(signal.SIGINT)
@@ -265,3 +265,56 @@ def test_a_certs_folder_works_wherever_it_is_copied_and_says_what_is_missing(tmp
     with pytest.raises(security.MissingFile, match="router-key.pem is missing: identity 'router'"):
         (certs / "router-key.pem").unlink()
         security.router_config(str(certs))
+
+
+def test_a_config_whose_certificate_would_be_refused_says_why_before_the_silent_wait(tmp_path, capsys):
+    """zenoh waits a client's whole connect timeout (a minute) on a handshake the router refuses, then says
+    "Timeout!"; what can be told on this machine is said at once, naming the file: another identity's key,
+    a certificate of another CA, an expired one, a file that is not there."""
+    import base64
+    import datetime
+    import json
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    from sculptbot.runtime import security
+    for folder in ("a", "b"):
+        assert cli.main(["certs", "init", str(tmp_path / folder), "--identities", "client", "camera"]) == 0
+    a, b = tmp_path / "a", tmp_path / "b"
+    good = json.loads((a / "client.json5").read_text())
+    assert security.config_problem(str(a / "client.json5")) is None
+
+    def variant(name: str, **tls) -> str:
+        conf = json.loads(json.dumps(good))
+        conf["transport"]["link"]["tls"].update(tls)
+        (tmp_path / name).write_text(json.dumps(conf))
+        return str(tmp_path / name)
+
+    inline = lambda path: base64.b64encode(path.read_bytes()).decode()
+    ca_key = serialization.load_pem_private_key((a / "ca-key.pem").read_bytes(), None)
+    ca = x509.load_pem_x509_certificate((a / "ca.pem").read_bytes())
+    key = ec.generate_private_key(ec.SECP256R1())
+    now = datetime.datetime.now(datetime.timezone.utc)
+    expired = (x509.CertificateBuilder().subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "client")]))
+               .issuer_name(ca.subject).public_key(key.public_key()).serial_number(x509.random_serial_number())
+               .not_valid_before(now - datetime.timedelta(days=30)).not_valid_after(now - datetime.timedelta(days=1))
+               .sign(ca_key, hashes.SHA256()))
+    pem = lambda data: base64.b64encode(data).decode()
+    cases = {
+        variant("other-key.json5", connect_private_key_base64=inline(a / "camera-key.pem")): "is not the key of its connect",
+        variant("other-ca.json5", root_ca_certificate_base64=inline(b / "ca.pem")): "was not signed by its root_ca",
+        variant("expired.json5", connect_certificate_base64=pem(expired.public_bytes(serialization.Encoding.PEM)),
+                connect_private_key_base64=pem(key.private_bytes(serialization.Encoding.PEM,
+                                                                 serialization.PrivateFormat.PKCS8,
+                                                                 serialization.NoEncryption()))): "expired on",
+        variant("gone.json5", connect_private_key=str(tmp_path / "nowhere-key.pem"),
+                connect_private_key_base64=""): "nowhere-key.pem (connect_private_key), which does not exist",
+    }
+    for path, why in cases.items():
+        assert why in security.config_problem(path), path
+        line = refused(capsys, "sculptbot status: error: --config ", ["status", "--mode", "client", "--connect",
+                                                                       "tls/127.0.0.1:1", "--config", path])
+        assert path in line and why in line

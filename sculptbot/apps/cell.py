@@ -18,8 +18,8 @@ import time
 
 import numpy as np
 
-from sculptbot.runtime.bus import HEARTBEAT, Bus, BusConfig, QueryError
-from sculptbot.runtime.launch import DIE_WITH_PARENT
+from sculptbot.runtime.bus import HEARTBEAT, Bus, BusConfig, QueryError, describe
+from sculptbot.runtime.launch import popen_dying_with_parent
 from sculptbot.runtime.ports import Endpoint
 from sculptbot.interfaces import (CameraFrame, GraspRequest, GraspResult, GroundTruth, GroundTruthRequest, Heartbeat,
                                   PlannerChoice, PlanReply, PlanRequest, PointCloud, Tick, WorldReply, WorldReset)
@@ -118,6 +118,7 @@ class Cell:
         start = time.monotonic()
         deadline = start + timeout
         missing = set(services)
+        unreached_said = False
         while time.monotonic() < deadline:
             missing = set(services) - {s for s, _ in self.bus.live_services()}
             if not missing:
@@ -130,6 +131,10 @@ class Cell:
             if notice is not None and time.monotonic() - start > notice_after:
                 notice(sorted(missing))
                 notice = None
+            if not unreached_said and time.monotonic() - start > notice_after and not self.bus.reached():
+                unreached_said = True   # the services may be up elsewhere: this session reaches nothing at all
+                log.warning("this session has reached no router or peer [%s]: is the cell's router up, and is "
+                            "--connect right?", describe(self.bus.cfg))
             time.sleep(0.5)
         raise TimeoutError(f"services not up after {timeout:.0f} s: {sorted(missing)}")
 
@@ -293,11 +298,8 @@ def spawn_sculptbot(*args: str) -> subprocess.Popen:
     the tool, which then stops its children in order (recorder before the cell) with stop_process. Should the
     tool die without that (SIGKILL, a crash), the child gets SIGTERM (Linux's parent-death signal), which
     `up` and `record` take as a clean stop: a launched cell is never left running, burning CPU, with no one
-    to stop it. Linux sends that signal when the spawning *thread* ends, so only children of the main thread
-    get it: a recorder that `chaos`'s fault injector restarts must outlive the injector's thread."""
-    on_main = threading.current_thread() is threading.main_thread()
-    return subprocess.Popen([sys.executable, "-m", "sculptbot", *args], start_new_session=True,
-                            preexec_fn=DIE_WITH_PARENT if on_main else None)
+    to stop it, whichever thread started it (launch.popen_dying_with_parent)."""
+    return popen_dying_with_parent([sys.executable, "-m", "sculptbot", *args], start_new_session=True)
 
 
 def stop_process(proc: subprocess.Popen, timeout: float = 30.0) -> None:

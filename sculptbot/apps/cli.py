@@ -7,7 +7,6 @@ import faulthandler
 import importlib
 import logging
 import os
-import re
 import signal
 import sys
 import threading
@@ -48,14 +47,22 @@ def _raise_terminated(signum, frame):
     raise Terminated()
 
 
-RUST_SOURCE = re.compile(r"\s+at /\S+\.rs:\d+\.?")   # zenoh's errors end with where in its Rust code they arose
 
 
 def _readable(text: str) -> str:
     """An exception's text for the one-line report: no Rust source path, and a hint for the commonest."""
+    from sculptbot.runtime.bus import RUST_SOURCE   # zenoh's errors end with where in its Rust code they arose
     text = RUST_SOURCE.sub("", text)
     if text.startswith("Unable to connect to any of"):
-        text += " (no router answered there: is `sculptbot up` or `sculptbot router` running, and --connect right?)"
+        text += " (no router answered there: is `sculptbot up` or `sculptbot router` running, and --connect right?"
+        if "tls/" in text:
+            text += (" Over TLS a refused handshake looks the same: a certificate from another CA than the "
+                     "router's, an expired one, or a key that is not the certificate's; the router's log says which")
+        text += ")"
+    elif "failed to lookup address information" in text:
+        text += " (a host name in --connect or --listen that this machine cannot resolve)"
+    elif "invalid socket address" in text:
+        text += " (that protocol takes an IP address and port there, e.g. udp/10.0.0.2:7447)"
     return text
 
 

@@ -141,14 +141,7 @@ class DatasetFile:
     def remove_leftovers(self) -> None:
         """Delete the temporary files of rewrites that were killed (`.NAME.*.part`); call it holding the
         output's lock only."""
-        folder, name = os.path.split(os.path.abspath(self.path))
-        if os.path.isdir(folder):
-            for entry in os.listdir(folder):
-                if entry.startswith(f".{name}.") and entry.endswith(TEMP_SUFFIX):
-                    try:
-                        os.remove(os.path.join(folder, entry))
-                    except FileNotFoundError:
-                        pass
+        files.remove_leftovers(self.path, TEMP_SUFFIX)
 
     def done(self) -> set[int]:
         with self.lock:

@@ -116,9 +116,36 @@ def key_expression(text: str) -> str:
     return text
 
 
+PORTED = ("tcp", "udp", "tls", "quic", "ws")   # protocols whose address is HOST:PORT
+
+
+def endpoint_port(text: str) -> int | None:
+    """The port of a HOST:PORT endpoint (metadata after ? or # ignored), or None for other protocols."""
+    proto, _, address = text.partition("/")
+    if proto not in PORTED:
+        return None
+    port = address.split("?")[0].split("#")[0].rpartition(":")[2]
+    return int(port) if port.isdigit() else -1
+
+
 def endpoint(text: str) -> str:
+    """argparse type of --listen (and of the launch file's endpoints): PROTOCOL/ADDRESS, a port in 0..65535
+    (0: any free one)."""
     if not ENDPOINT.fullmatch(text):
         raise argparse.ArgumentTypeError(f"{text!r} is not an endpoint: PROTOCOL/ADDRESS, e.g. tcp/10.0.0.2:7447")
+    port = endpoint_port(text)
+    if port is not None and not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"{text!r}: {text.partition('/')[0]} endpoints are HOST:PORT with a port "
+                                         "in 1..65535 (0 to listen on any free one), e.g. tcp/10.0.0.2:7447")
+    return text
+
+
+def connect_endpoint(text: str) -> str:
+    """argparse type of --connect: an endpoint with a port one can connect to (not 0)."""
+    endpoint(text)
+    if endpoint_port(text) == 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: port 0 means 'any free port' to a listener; nothing can be "
+                                         "connected to there. Give the router's port, e.g. tcp/10.0.0.2:7447")
     return text
 
 
@@ -132,33 +159,93 @@ def add_bus_args(parser: argparse.ArgumentParser) -> None:
     """The standard zenoh flags (as in zenoh-python's examples) plus --robot."""
     g = parser.add_argument_group("bus")
     g.add_argument("--robot", default="default", type=key_name, help="namespace: all keys are sculptbot/<robot>/...")
-    g.add_argument("--mode", "-m", choices=["peer", "client", "router"], default="peer")
-    g.add_argument("--connect", "-e", action="append", default=None, metavar="ENDPOINT", type=endpoint,
-                   help=f"endpoint to connect to (default {DEFAULT_ROUTER})")
+    g.add_argument("--mode", "-m", choices=["peer", "client", "router"], default=None,
+                   help="zenoh mode (default: --config's, else peer)")
+    g.add_argument("--connect", "-e", action="append", default=None, metavar="ENDPOINT", type=connect_endpoint,
+                   help=f"endpoint to connect to (default: --config's, else {DEFAULT_ROUTER})")
     g.add_argument("--listen", "-l", action="append", default=None, metavar="ENDPOINT", type=endpoint,
-                   help="endpoint to listen on (default tcp/127.0.0.1:0, loopback only)")
+                   help="endpoint to listen on (default: --config's, else tcp/127.0.0.1:0, loopback only)")
     g.add_argument("--config", "-c", dest="zenoh_config", default=None, type=existing_file,
-                   help="zenoh JSON5 config file")
-    g.add_argument("--no-multicast-scouting", action="store_true", default=True,
-                   help="disable multicast scouting (the default)")
-    g.add_argument("--multicast-scouting", dest="no_multicast_scouting", action="store_false",
+                   help="zenoh JSON5 config file; a flag given beside it wins over the same setting in it")
+    g.add_argument("--no-multicast-scouting", action="store_true", default=None,
+                   help="disable multicast scouting (the default, unless --config enables it)")
+    g.add_argument("--multicast-scouting", dest="no_multicast_scouting", action="store_false", default=None,
                    help="enable multicast scouting (finds peers on the LAN)")
     g.add_argument("--no-shm", action="store_true", help="disable zenoh shared memory transport")
 
 
+RUST_SOURCE = re.compile(r"\s+at /\S+\.rs:\d+\.?")   # zenoh's errors end with where in its Rust code they arose
+
+
+def zenoh_reason(exc: BaseException) -> str:
+    """A zenoh error's text on one line, without its Rust source path."""
+    return " ".join(RUST_SOURCE.sub("", str(exc)).split())[:400] or type(exc).__name__
+
+
+def read_config_file(path: str) -> zenoh.Config:
+    """zenoh's reading of a JSON5 config; a ValueError naming the file and zenoh's reason if it cannot."""
+    if os.path.isdir(path):
+        raise ValueError(f"--config {path}: is a folder; give a zenoh JSON5 config file")
+    try:
+        return zenoh.Config.from_file(path)
+    except Exception as exc:   # zenoh's ZError, which it does not export under one name
+        reason = zenoh_reason(exc)
+        raise ValueError(f"--config {path}: zenoh cannot read it as a config: {reason}") from None
+
+
+def config_file_settings(path: str, mode: str | None = None) -> dict:
+    """The bus settings a zenoh config file sets, by BusConfig field: mode, connect, listen, multicast_scouting;
+    a setting left at zenoh's own default is absent. An endpoint list given per mode ({peer: [...], ...}) is
+    read for `mode`, else the file's mode, else peer."""
+    conf, default = read_config_file(path), zenoh.Config()
+    value = lambda key: json.loads(conf.get_json(key))
+    out = {}
+    if value("mode") is not None:
+        out["mode"] = value("mode")
+    for key, name in (("connect/endpoints", "connect"), ("listen/endpoints", "listen")):
+        got = value(key)
+        if got == json.loads(default.get_json(key)):
+            continue
+        if isinstance(got, dict):
+            got = got.get(mode or out.get("mode", "peer"))
+        if got:
+            out[name] = [str(e) for e in got]
+    if value("scouting/multicast/enabled") is not None:
+        out["multicast_scouting"] = bool(value("scouting/multicast/enabled"))
+    return out
+
+
+def check_tls(path: str) -> None:
+    """A ValueError naming what in a config file's TLS settings would fail (security.config_problem)."""
+    from sculptbot.runtime.security import config_problem
+    problem = config_problem(path)
+    if problem:
+        raise ValueError(f"--config {problem}")
+
+
 def config_from_args(args: argparse.Namespace) -> BusConfig:
-    cfg = BusConfig(robot=args.robot, mode=args.mode, config_file=args.zenoh_config,
-                    multicast_scouting=not args.no_multicast_scouting,
+    """A flag wins; a setting no flag gave comes from --config's file, else BusConfig's default (so a file's
+    own mode and endpoints are used, and a flag beside it still overrides them)."""
+    found = config_file_settings(args.zenoh_config, args.mode) if args.zenoh_config else {}
+    if args.zenoh_config:
+        check_tls(args.zenoh_config)
+    cfg = BusConfig(robot=args.robot, mode=args.mode or found.get("mode", "peer"), config_file=args.zenoh_config,
+                    multicast_scouting=(not args.no_multicast_scouting if args.no_multicast_scouting is not None
+                                        else found.get("multicast_scouting", False)),
                     shared_memory=False if args.no_shm else None)
-    if args.connect is not None:
-        cfg.connect = args.connect
-    if args.listen is not None:
-        cfg.listen = args.listen
+    connect, listen = args.connect or found.get("connect"), args.listen or found.get("listen")
+    if args.listen and cfg.mode == "client":
+        log.warning("--listen %s is not used in client mode: a client reaches everything through its router",
+                    ", ".join(args.listen))
+    if connect:
+        cfg.connect = list(connect)
+    if listen:
+        cfg.listen = list(listen)
     return cfg
 
 
 def zenoh_config(cfg: BusConfig) -> zenoh.Config:
-    conf = zenoh.Config.from_file(cfg.config_file) if cfg.config_file else zenoh.Config()
+    conf = read_config_file(cfg.config_file) if cfg.config_file else zenoh.Config()
     conf.insert_json5("mode", json.dumps(cfg.mode))
     if cfg.connect:
         conf.insert_json5("connect/endpoints", json.dumps(cfg.connect))
@@ -183,7 +270,61 @@ def open_session(cfg: BusConfig) -> zenoh.Session:
         quiet = os.environ.get("SCULPTBOT_VERBOSE") != "1"
         zenoh.init_log_from_env_or("error,zenoh_shm::watchdog=off" if quiet else "error")
         _zenoh_log_started = True
-    return zenoh.open(zenoh_config(cfg))
+    conf = zenoh_config(cfg)
+    wait = json.loads(conf.get_json("connect/timeout_ms"))
+    wait = wait.get(cfg.mode) if isinstance(wait, dict) else wait
+    if cfg.mode == "client" and isinstance(wait, (int, float)) and wait > 5000:   # say what the silence is
+        log.info("connecting to the router at %s (zenoh waits up to %.0f s for it)", ", ".join(cfg.connect), wait / 1e3)
+    try:
+        return zenoh.open(conf)
+    except Exception as exc:   # zenoh's ZError: say which session could not open, on which endpoints
+        raise SessionOpenError(f"{zenoh_reason(exc)} [{describe(cfg)}]") from None
+
+
+class LinkWatch:
+    """Says in a service's log what its session reaches: a warning when it has reached no router or peer
+    `after_s` after it started (again every `repeat_s` while that lasts), one when it loses every one it
+    had, and a line when it reaches one again. Zenoh keeps reconnecting by itself; until it does, nothing is
+    sent or received, and the service's heartbeats say "serving" to no one."""
+
+    def __init__(self, bus: "Bus", logger: logging.Logger, after_s: float = 3.0, repeat_s: float = 60.0):
+        self.bus, self.log, self.after_s, self.repeat_s = bus, logger, after_s, repeat_s
+        self.started = self.next_warning = time.monotonic() + after_s
+        self.was_reached = False
+        self.warned = False
+
+    def check(self, now: float | None = None) -> None:
+        now = time.monotonic() if now is None else now
+        reached = self.bus.reached()
+        where = describe(self.bus.cfg)
+        if reached:
+            if self.warned:
+                self.log.info("reached a router or peer again [%s]", where)
+            self.was_reached, self.warned = True, False
+            return
+        if self.was_reached:
+            self.log.warning("lost every router and peer it reached [%s]; zenoh is reconnecting, and until then "
+                             "nothing is sent or received", where)
+            self.was_reached, self.warned, self.next_warning = False, True, now + self.repeat_s
+        elif now >= self.next_warning:
+            self.log.warning("has reached no router or peer %.0f s after starting [%s]: is `sculptbot up` or "
+                             "`sculptbot router` running there, and --connect right? Still trying",
+                             now - self.started + self.after_s, where)
+            self.warned, self.next_warning = True, now + self.repeat_s
+
+
+class SessionOpenError(RuntimeError):
+    """zenoh refused to open a session; the text ends with the mode, endpoints and config file it was given."""
+
+
+def describe(cfg: BusConfig) -> str:
+    """The session's settings in the flags' words: what to check when it reaches nothing."""
+    parts = [f"--mode {cfg.mode}", "--connect " + ", ".join(cfg.connect) if cfg.connect else "no --connect"]
+    if cfg.mode != "client":
+        parts.append("--listen " + ", ".join(cfg.listen))
+    if cfg.config_file:
+        parts.append(f"--config {cfg.config_file}")
+    return "; ".join(parts)
 
 
 MSGPACK = "application/msgpack"
@@ -496,6 +637,11 @@ class Bus:
                     on_token(reply.ok)
         with self._trace_lock:
             return sorted(self._live)
+
+    def reached(self) -> bool:
+        """Whether this session is connected to a router or a peer now (what `sculptbot status` checks)."""
+        info = self.session.info
+        return bool(list(info.routers_zid()) or list(info.peers_zid()))
 
     def close(self) -> None:
         for d in reversed(self._declared):

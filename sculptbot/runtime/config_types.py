@@ -33,19 +33,37 @@ def build(kind: str, config_class: type, values: dict):
 
 
 def at_least(config, minimum: float, *keys: str) -> None:
-    """For a Config's __post_init__: each named value is at least `minimum` (None passes: "the default")."""
+    """For a Config's __post_init__: each named value is at least `minimum` (None passes: "the default";
+    NaN does not)."""
     for key in keys:
         value = getattr(config, key)
-        if value is not None and value < minimum:
+        if value is not None and not value >= minimum:
             raise ValueError(f"{key} must be at least {minimum}, got {value}")
 
 
 def above(config, minimum: float, *keys: str) -> None:
-    """For a Config's __post_init__: each named value is more than `minimum` (None passes)."""
+    """For a Config's __post_init__: each named value is more than `minimum` (None passes; NaN does not)."""
     for key in keys:
         value = getattr(config, key)
-        if value is not None and value <= minimum:
+        if value is not None and not value > minimum:
             raise ValueError(f"{key} must be more than {minimum}, got {value}")
+
+
+def at_most(config, maximum: float, *keys: str) -> None:
+    """For a Config's __post_init__: each named value is at most `maximum` (None passes; NaN does not)."""
+    for key in keys:
+        value = getattr(config, key)
+        if value is not None and not value <= maximum:
+            raise ValueError(f"{key} must be at most {maximum}, got {value}")
+
+
+def finite(config) -> None:
+    """For a Config's __post_init__: every float field is a finite number (`--lr inf`, `--clip nan` train a
+    model of NaNs)."""
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"{f.name} must be a finite number, got {value}")
 
 
 def _matches(value, hint) -> bool:

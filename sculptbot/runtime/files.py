@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 import secrets
 from pathlib import Path
 from typing import Callable
@@ -36,6 +37,21 @@ def temp_path(path: str | Path, suffix: str = ".tmp") -> str:
     """A fresh hidden name beside `path`: `.NAME.<random><suffix>`."""
     folder, name = os.path.split(os.path.abspath(path))
     return os.path.join(folder, f".{name}.{secrets.token_hex(6)}{suffix}")
+
+
+def remove_leftovers(path: str | Path, suffix: str = ".tmp", every: bool = False) -> None:
+    """Delete the hidden temporary files of writes of `path` that were killed mid-way (temp_path's
+    `.NAME.<12 hex><suffix>`); every=True: of any file in the folder `path`. Call it only holding the lock
+    on the output (sculptbot/runtime/output_lock.py): a live writer's file would go too."""
+    folder, name = (os.path.abspath(path), None) if every else os.path.split(os.path.abspath(path))
+    ours = re.compile(rf"\.{'.+' if every else re.escape(name)}\.[0-9a-f]{{12}}{re.escape(suffix)}")
+    if os.path.isdir(folder):
+        for entry in os.listdir(folder):
+            if ours.fullmatch(entry):
+                try:
+                    os.remove(os.path.join(folder, entry))
+                except FileNotFoundError:
+                    pass
 
 
 def probe_writable(folder: str | Path) -> None:

@@ -63,10 +63,12 @@ Machine selection:
 """
 from __future__ import annotations
 
+import concurrent.futures
 import ctypes
 import dataclasses
 import json
 import os
+import queue
 import signal
 import socket
 import shutil
@@ -178,6 +180,37 @@ def _custodian_here(doc: LaunchFile, machine: str | None, router_here: bool) -> 
                       "NAME}`, or `custodian: false` when one runs with the router elsewhere")
 
 
+def elsewhere(doc: LaunchFile, machine: str | None) -> list[str]:
+    """What plan(doc, machine) leaves out, each as "NAME (where it runs)": the launch file's other machines'
+    services, and those labelled for none, which start on no machine with --machine."""
+    if machine is None:
+        return []
+    out = [] if doc.router is None or _runs_on(doc.router.machines, machine) else \
+        [f"router ({', '.join(doc.router.machines)})"]
+    out += [f"{s.name} ({', '.join(s.machines) if s.machines else 'no machine: it starts nowhere'})"
+            for s in doc.services if not _runs_on(s.machines, machine)]
+    return out
+
+
+LOOPBACK = ("127.", "[::1]", "localhost")
+
+
+def unreachable_router(doc: LaunchFile) -> str | None:
+    """Where a machine is told to connect to another host while the router listens on loopback only (no
+    other machine can reach it), the words for it; else None."""
+    if doc.router is None:
+        return None
+    listen = list(doc.router.listen) or [DEFAULT_ROUTER]
+    if not all(e.partition("/")[2].startswith(LOOPBACK) for e in listen):
+        return None
+    for name, settings in doc.machines.items():
+        remote = [e for e in settings.connect or () if not e.partition("/")[2].startswith(LOOPBACK)]
+        if remote:
+            return (f"machine {name!r} connects to {remote[0]}, but the router listens on {', '.join(listen)}, "
+                    "loopback only: no other machine can reach it (router.listen: tcp/0.0.0.0:PORT or the LAN address)")
+    return None
+
+
 def plan(doc: LaunchFile, machine: str | None = None, python: str = sys.executable) -> list[Entry]:
     """The processes `up` starts for `machine` (None: everything, one-host mode), router first."""
     router = doc.router
@@ -263,6 +296,36 @@ except (OSError, AttributeError):  # not Linux: no parent-death signal, shutdown
 
 # subprocess.Popen(..., preexec_fn=DIE_WITH_PARENT): the child gets SIGTERM when its parent dies (None off Linux).
 DIE_WITH_PARENT = _die_with_parent if _prctl else None
+
+_spawns: "queue.SimpleQueue | None" = None
+_spawns_lock = threading.Lock()
+
+
+def popen_dying_with_parent(argv: list[str], **popen) -> subprocess.Popen:
+    """subprocess.Popen(argv, preexec_fn=DIE_WITH_PARENT, **popen) from whichever thread: as the signal comes
+    when the forking thread ends, a call off the main thread is forked by one spawner thread that lives as
+    long as the process. The child then dies with the process (SIGKILL included), not with the thread that
+    asked: `collect`'s per-cell recorders, started in worker threads, were orphaned by a SIGKILL; `chaos`'s
+    restarted recorder outlives the thread that restarted it."""
+    global _spawns
+    if threading.current_thread() is threading.main_thread():
+        return subprocess.Popen(argv, preexec_fn=DIE_WITH_PARENT, **popen)
+    with _spawns_lock:
+        if _spawns is None:
+            _spawns = queue.SimpleQueue()
+            threading.Thread(target=_spawner, args=(_spawns,), name="spawner", daemon=True).start()
+    done: concurrent.futures.Future = concurrent.futures.Future()
+    _spawns.put((argv, popen, done))
+    return done.result()
+
+
+def _spawner(requests: "queue.SimpleQueue") -> None:
+    while True:
+        argv, popen, done = requests.get()
+        try:
+            done.set_result(subprocess.Popen(argv, preexec_fn=DIE_WITH_PARENT, **popen))
+        except BaseException as exc:   # the caller's thread raises it
+            done.set_exception(exc)
 
 
 class Output:

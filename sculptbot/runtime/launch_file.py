@@ -13,7 +13,7 @@ from dataclasses import dataclass, field, fields, replace
 
 import yaml
 
-from sculptbot.runtime.bus import endpoint
+from sculptbot.runtime.bus import connect_endpoint, endpoint, endpoint_port
 from sculptbot.runtime.ports import NAME
 
 RESERVED = {"router", "up", "custodian"}  # the names `up` prefixes its own, the router's and the custodian's lines with
@@ -161,6 +161,8 @@ def load_launch(path: str) -> LaunchFile:
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark
         raise LaunchError(f"{path}:{mark.line + 1 if mark else '?'}: not valid YAML: {exc.problem}") from None
+    except yaml.YAMLError as exc:   # the reader's (a control character in the text), which marks no line
+        raise LaunchError(f"{path}: not valid YAML: {' '.join(str(exc).split())[:200]}") from None
     return validate(doc if doc is not None else {}, where=path)
 
 
@@ -220,21 +222,25 @@ def _optional_str(value, at: _At) -> str | None:
     return value
 
 
-def _endpoints(value, at: _At) -> tuple[str, ...]:
-    """Endpoints, refused here as `sculptbot run` would refuse them (bus.endpoint), not by every child's start."""
+def _endpoints(value, at: _At, check=endpoint) -> tuple[str, ...]:
+    """Endpoints, refused here as `sculptbot run` would refuse them (bus.endpoint, bus.connect_endpoint), not
+    by every child's start."""
     out = _strings(value, at)
     for e in out:
         try:
-            endpoint(e)
+            check(e)
         except argparse.ArgumentTypeError as exc:
             raise at.error(str(exc)) from None
     return out
 
 
-def _port(locator: str) -> int | None:
-    """The port of PROTOCOL/HOST:PORT (metadata after ? or # ignored); None where there is none (a path)."""
-    port = locator.partition("/")[2].split("?")[0].split("#")[0].rpartition(":")[2]
-    return int(port) if port.isdigit() else None
+def _router_listen(value, at: _At) -> tuple[str, ...]:
+    out = _endpoints(value, at)
+    for e in out:
+        if endpoint_port(e) == 0:   # zenoh would take a free port, and no service could be told which
+            raise at.error(f"{e}: the router needs a fixed port, which every service is told to --connect to "
+                           "(e.g. tcp/127.0.0.1:7447)")
+    return out
 
 
 def _labels(value, at: _At, machines: dict) -> tuple[str, ...]:
@@ -258,13 +264,13 @@ def _bus(value, path: str, parent, key, what: str) -> BusSettings:
     for e in listen or ():
         # Every process `up` starts on a machine (the custodian, each service) listens there: a fixed port
         # would go to the first, and the others would crash-loop on "Address already in use".
-        if _port(e):
+        if (endpoint_port(e) or 0) > 0:
             raise sub("listen").error(f"{e}: every process of the machine listens there, so the port must be 0 "
-                                      f"(each takes a free one), not {_port(e)}; a fixed port is the router's "
+                                      f"(each takes a free one), not {endpoint_port(e)}; a fixed port is the router's "
                                       "(router.listen)")
     return BusSettings(
         mode=mode,
-        connect=_endpoints(d["connect"], sub("connect")) if "connect" in d else None,
+        connect=_endpoints(d["connect"], sub("connect"), connect_endpoint) if "connect" in d else None,
         listen=listen,
         config=_optional_str(d.get("config"), sub("config")),
         no_shm=_bool(d["no_shm"], sub("no_shm")) if d.get("no_shm") is not None else None,
@@ -280,11 +286,11 @@ def _router(value, path: str, parent, machines: dict) -> RouterSpec | None:
     if value is None or value is True:
         return RouterSpec(where=where)
     if isinstance(value, str):
-        return RouterSpec(listen=_endpoints(value, at), where=where)
+        return RouterSpec(listen=_router_listen(value, at), where=where)
     d = _mapping_of(value, {"listen", "connect", "machine", "restart", "config"}, at)
     sub = lambda k: _At(path, d, k, f"router.{k}")
-    return RouterSpec(listen=_endpoints(d.get("listen"), sub("listen")),
-                      connect=_endpoints(d.get("connect"), sub("connect")),
+    return RouterSpec(listen=_router_listen(d.get("listen"), sub("listen")),
+                      connect=_endpoints(d.get("connect"), sub("connect"), connect_endpoint),
                       machines=_labels(d.get("machine"), sub("machine"), machines),
                       restart=_bool(d.get("restart", True), sub("restart")),
                       config=_optional_str(d.get("config"), sub("config")), where=where)

@@ -139,30 +139,101 @@ def write_configs(folder: str, identities: tuple[str, ...] | None = None) -> lis
     return written
 
 
-TLS_FILES = ("root_ca_certificate", "connect_certificate", "connect_private_key", "listen_certificate",
-             "listen_private_key")
-
-
 def check(folder: str, name: str) -> str | None:
-    """What in identity `name`'s zenoh config (`<name>.json5`) would stop zenoh, or None: the config missing
-    or unreadable, or a certificate or key file it names that does not exist (zenoh says only "No such file",
-    naming none). A relative path there is checked, as zenoh reads it, against the working directory."""
-    import zenoh
+    """What in identity `name`'s zenoh config (`<name>.json5`) would stop zenoh or its handshake, or None
+    (config_problem)."""
     path = config_path(folder, name)
     if not os.path.isfile(path):
         return (f"{path} is missing: identity {name!r} needs it (`sculptbot certs init` with --identities {name}, "
                 "or `sculptbot certs refresh` where its .pem files are)")
+    problem = config_problem(path)
+    return None if problem is None else problem.replace(path, f"{path} (identity {name!r})", 1)
+
+
+def config_problem(path: str) -> str | None:
+    """What in a zenoh config's TLS settings would stop zenoh, or make the router refuse the handshake after
+    a silent wait, that can be told on this machine; None if nothing. zenoh itself says only "No such file",
+    naming none, or nothing at all until a client's connect timeout (CONNECT_TIMEOUT_MS). Checked: the config
+    readable; each certificate or key it names there (a relative path, as zenoh reads it, against the working
+    directory) or holds inline; each certificate within its validity period, its key the certificate's, and
+    signed by the config's own root CA."""
+    import zenoh
     try:
-        tls = json.loads(zenoh.Config.from_file(path).get_json("transport/link/tls"))
+        conf = zenoh.Config.from_file(path)
+        tls = json.loads(conf.get_json("transport/link/tls")) or {}
     except Exception as exc:   # zenoh's ZError on a config it cannot read
-        return f"{path} (identity {name!r}) is not a zenoh config zenoh can read: {str(exc).splitlines()[0]}"
-    for setting in TLS_FILES:
-        file = (tls or {}).get(setting)
-        if file and not os.path.isfile(file):
-            return (f"{path} (identity {name!r}) names {file} ({setting}), which does not exist here: a certs "
-                    f"folder made elsewhere or moved? `sculptbot certs refresh {folder}` rewrites its configs "
-                    "with the certificates inline")
+        return f"{path} is not a zenoh config zenoh can read: {str(exc).splitlines()[0]}"
+    for setting in TLS_SETTINGS:   # the section's listing leaves the inline (secret) ones out: asked by name
+        tls[f"{setting}_base64"] = json.loads(conf.get_json(f"transport/link/tls/{setting}_base64"))
+    try:
+        ca = _pem(tls, "root_ca_certificate", path)
+        for side in ("connect", "listen"):
+            cert, key = _pem(tls, f"{side}_certificate", path), _pem(tls, f"{side}_private_key", path)
+            if cert is not None:
+                _check_certificate(cert, key, ca, side, path)
+    except _Problem as p:
+        return str(p)
     return None
+
+
+TLS_SETTINGS = ("root_ca_certificate", "connect_certificate", "connect_private_key", "listen_certificate",
+                "listen_private_key")
+
+
+class _Problem(Exception):
+    pass
+
+
+def _pem(tls: dict, setting: str, path: str) -> bytes | None:
+    """The PEM bytes of `setting` (inline as `<setting>_base64`, or the file it names), or None if unset."""
+    if tls.get(f"{setting}_base64"):
+        try:
+            return base64.b64decode(tls[f"{setting}_base64"], validate=True)
+        except ValueError:
+            raise _Problem(f"{path}: {setting}_base64 is not base64") from None
+    file = tls.get(setting)
+    if not file:
+        return None
+    if not os.path.isfile(file):
+        raise _Problem(f"{path} names {file} ({setting}), which does not exist here: a certs folder made "
+                       "elsewhere or moved? `sculptbot certs refresh FOLDER` rewrites its configs with the "
+                       "certificates inline")
+    with open(file, "rb") as f:
+        return f.read()
+
+
+def _check_certificate(cert_pem: bytes, key_pem: bytes | None, ca_pem: bytes | None, side: str, path: str) -> None:
+    from cryptography import x509
+    from cryptography.hazmat.primitives import serialization
+    try:
+        cert = x509.load_pem_x509_certificate(cert_pem)
+    except ValueError:
+        raise _Problem(f"{path}: {side}_certificate is not a PEM certificate") from None
+    now = datetime.datetime.now(datetime.timezone.utc)
+    if now > cert.not_valid_after_utc:
+        raise _Problem(f"{path}: its {side} certificate expired on {cert.not_valid_after_utc:%Y-%m-%d %H:%M} UTC: "
+                       "the router refuses it (`sculptbot certs init` makes new ones)")
+    if now < cert.not_valid_before_utc:
+        raise _Problem(f"{path}: its {side} certificate is valid only from {cert.not_valid_before_utc:%Y-%m-%d %H:%M} "
+                       "UTC: is this machine's clock right?")
+    if key_pem is None:
+        raise _Problem(f"{path}: a {side} certificate without its key ({side}_private_key)")
+    try:
+        key = serialization.load_pem_private_key(key_pem, password=None)
+    except (ValueError, TypeError):
+        raise _Problem(f"{path}: {side}_private_key is not an unencrypted PEM private key") from None
+    raw = lambda k: k.public_bytes(serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo)
+    if raw(key.public_key()) != raw(cert.public_key()):
+        raise _Problem(f"{path}: its {side}_private_key is not the key of its {side} certificate (another "
+                       "identity's?): the handshake would fail")
+    if ca_pem is not None:
+        try:
+            cert.verify_directly_issued_by(x509.load_pem_x509_certificate(ca_pem))
+        except ValueError:
+            raise _Problem(f"{path}: root_ca_certificate is not a PEM certificate") from None
+        except Exception:   # InvalidSignature, or a CA of another kind of key
+            raise _Problem(f"{path}: its {side} certificate was not signed by its root_ca_certificate: certificates "
+                           "from two certs folders mixed?") from None
 
 
 def init(folder: str, machines: dict[str, list[str]], identities: tuple[str, ...] = IDENTITIES) -> list[str]:

@@ -29,7 +29,7 @@ from typing import Any, Callable, ClassVar
 import zenoh
 
 from sculptbot.runtime import config_types
-from sculptbot.runtime.bus import HEARTBEAT, INFO, RETAINED, Bus, BusConfig, QueryError, encoding_of
+from sculptbot.runtime.bus import HEARTBEAT, INFO, RETAINED, Bus, BusConfig, LinkWatch, QueryError, encoding_of
 from sculptbot.runtime.messages import Header, MessageError, decode, encode
 from sculptbot.runtime.port_conflicts import claimed_before, conflicts, live_infos
 from sculptbot.runtime.ports import Endpoint, Topic
@@ -642,6 +642,7 @@ def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading
     state = "running"
     log.info("%s (%s) serving as %s on robot %s", service.name, service.kind, bus.instance, bus.cfg.robot)
     next_hb = next_tick = time.monotonic()
+    links = LinkWatch(bus, log)   # a service that reaches no one says so, rather than "serving" to nobody
     watchdog = os.environ.get(WATCHDOG_ENV)
     busy_until = [0.0]   # monotonic: the latest end any handler has declared since the loop last beat
 
@@ -654,6 +655,7 @@ def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading
             now = time.monotonic()
             if now >= next_hb:
                 heartbeat(state)
+                links.check(now)
                 busy_until[0] = 0.0   # the loop runs: whatever was declared is over
                 _watchdog_beat(watchdog)
                 next_hb = now + service.heartbeat_period_s

@@ -23,6 +23,7 @@ import numpy as np
 import yaml
 from scipy.spatial import cKDTree
 
+from sculptbot.runtime.mesh_files import MeshFileError, read_mesh
 from services.fusion.pipeline import FusionError, check_intrinsics, deproject, transform, voxel_mean
 
 
@@ -41,10 +42,10 @@ def load_mesh(path: str) -> tuple[np.ndarray, np.ndarray]:
     if ext not in MESH_EXTENSIONS:
         raise FusionError(f"{path}: not a mesh file (its name should end in one of {', '.join(MESH_EXTENSIONS)}, "
                           "the formats a mesh is read from)")
-    import open3d as o3d
-    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)  # it warns, and returns an empty mesh
-    mesh = o3d.io.read_triangle_mesh(path)
-    v, t = np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.triangles)
+    try:
+        v, t = read_mesh(path)
+    except MeshFileError as exc:
+        raise FusionError(str(exc)) from None
     if len(t) == 0:
         raise FusionError(f"{path}: no triangles in it (is it a {ext} mesh? a point cloud, a text file or an "
                           "empty one has none)")

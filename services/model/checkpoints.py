@@ -27,6 +27,17 @@ def torch_save(obj, path: str | Path) -> None:
     atomic_write(path, lambda tmp: torch.save(obj, tmp))
 
 
+def check_finite(tensors: dict, what: str, step: int) -> None:
+    """A CheckpointError when any tensor of `tensors` holds NaN or infinity: training diverged, and the
+    weights would only make NaN predictions (an export refuses them rather than replace good weights)."""
+    import torch
+    bad = [k for k, v in tensors.items() if isinstance(v, torch.Tensor) and v.is_floating_point()
+           and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise CheckpointError(f"{what}: {len(bad)} of its tensors hold NaN or infinity at step {step} (e.g. {bad[0]}): "
+                              "the training diverged; nothing exported. Train again with a lower --lr or --clip")
+
+
 def load_error(exc: BaseException) -> str:
     """Why torch could not read a file, in one short line."""
     text = " ".join(str(exc).split()) or "no detail"

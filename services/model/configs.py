@@ -4,10 +4,34 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from pathlib import Path
 
 from sculptbot.runtime import config_types
 
 ROTATIONS = 60  # augmentation copies per transition (services/model/dataset.py)
+WEIGHTS_DIR = Path(__file__).parent / "weights"
+DEFAULT_WEIGHTS = WEIGHTS_DIR / "dynamics_approx.pt"
+
+
+def resolve_weights(weights: str) -> Path:
+    """The weights file a model config names, as an absolute path: "" is DEFAULT_WEIGHTS; a bare file name
+    of a shipped file in services/model/weights/ is that file, so a launch file can name
+    `dynamics_rim_w128.pt` whatever directory the cell starts in (a file of that name in the working
+    directory does not shadow it); any other name is a path, taken as given. A name that is none of these
+    is refused by name."""
+    if not weights:
+        return DEFAULT_WEIGHTS
+    path = Path(weights)
+    bare = path.name == weights
+    if bare and (WEIGHTS_DIR / weights).is_file():
+        return WEIGHTS_DIR / weights
+    if path.is_file():
+        return path.resolve()
+    if not bare:
+        raise FileNotFoundError(f"model weights {weights!r}: no such file")
+    shipped = sorted(p.name for p in WEIGHTS_DIR.glob("dynamics_*.pt"))
+    raise FileNotFoundError(f"model weights {weights!r}: no such file here, nor a shipped one in {WEIGHTS_DIR} "
+                            f"(shipped: {', '.join(shipped)})")
 
 
 @dataclass(frozen=True)
@@ -19,6 +43,9 @@ class DynamicsConfig:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+MAX_THREADS = 256   # torch's thread pool with 100000 threads ends in a segmentation fault, not an error
 
 
 @dataclass
@@ -52,6 +79,9 @@ class TrainConfig:
             raise ValueError(f"centroids must be approximator or gt, got {self.centroids!r}")
         if not 0 < self.test_fraction < 1:
             raise ValueError(f"test_fraction must be in (0, 1), got {self.test_fraction}")
+        config_types.finite(self)
         config_types.at_least(self, 1, "steps", "batch", "rotations", "width", "layers", "hidden", "threads")
-        config_types.at_least(self, 0, "trajectories", "min_lr", "whole_weight", "centre_weight")
+        config_types.at_least(self, 0, "trajectories", "min_lr", "whole_weight", "centre_weight", "seed", "split_seed")
         config_types.above(self, 0, "lr", "clip", "ckpt_every_s")
+        config_types.at_most(self, MAX_THREADS, "threads")
+        config_types.at_most(self, self.lr, "min_lr")   # the cosine schedule falls from lr to min_lr

@@ -13,6 +13,7 @@ transition is ever tested on (the paper's 80/20 split over augmented copies leak
 from __future__ import annotations
 
 import os
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -48,6 +49,16 @@ class GraspData:
         take = lambda a: None if a is None else a[idx]  # noqa: E731
         return GraspData(self.states[idx], self.next_states[idx], self.actions[idx], self.trajectory[idx],
                          self.step[idx], take(self.gt_states), take(self.gt_next), self.source)
+
+
+MAX_COORDINATE_M = 5.0   # a cloud point further than this from the robot's base is not on its stage
+
+
+def _why(exc: BaseException) -> str:
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    if "allow_pickle" in text:   # numpy's advice to load it unsafely does not apply: a dataset is plain arrays
+        return "it holds Python objects, not plain arrays"
+    return text[:200]
 
 
 def load(path: str | Path) -> GraspData:
@@ -102,10 +113,12 @@ def load(path: str | Path) -> GraspData:
                                             "gt_states", "gt_next")), source=str(path))
     if not os.path.exists(path):
         raise FileNotFoundError(f"{path}: no such dataset (a .npz file or a folder of them)")
+    if not os.path.isfile(path):
+        raise ValueError(f"{path}: not a regular file (a .npz dataset or a folder of them)")
     try:
         f = np.load(path, allow_pickle=False)
-    except (ValueError, OSError, EOFError) as exc:
-        raise ValueError(f"{path}: not a readable .npz dataset ({exc})") from None
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
+        raise ValueError(f"{path}: not a readable .npz dataset ({_why(exc)})") from None
     if not hasattr(f, "files"):
         raise ValueError(f"{path}: a single .npy array, not an .npz dataset of arrays {list(REQUIRED)}")
     with f:
@@ -114,9 +127,11 @@ def load(path: str | Path) -> GraspData:
             raise ValueError(f"{path}: missing arrays {missing}")
         try:
             arrays = {k: f[k] for k in f.files}
-        except (ValueError, OSError, EOFError) as exc:  # a damaged member
-            raise ValueError(f"{path}: an array does not read ({exc})") from None
+        except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:  # a damaged member
+            raise ValueError(f"{path}: an array does not read ({_why(exc)})") from None
     n = min(len(arrays[k]) for k in REQUIRED)
+    if n == 0:
+        raise ValueError(f"{path}: holds no transitions (its arrays {list(REQUIRED)} are empty)")
     for k in CLOUD_KEYS:
         if k in arrays and (arrays[k].ndim != 3 or arrays[k].shape[2] != 3):
             raise ValueError(f"{path}: {k} must be (T, N, 3), got {arrays[k].shape}")
@@ -125,6 +140,17 @@ def load(path: str | Path) -> GraspData:
     gt = all(k in arrays for k in ("gt_states", "gt_next"))
     if gt:
         n = min(n, len(arrays["gt_states"]), len(arrays["gt_next"]))
+    for k in (*CLOUD_KEYS, "actions"):
+        if k not in arrays:
+            continue
+        values = arrays[k][:n]
+        if not np.issubdtype(values.dtype, np.number) or not np.isfinite(values).all():
+            bad = "not numbers" if not np.issubdtype(values.dtype, np.number) else \
+                f"NaN or infinite values in {int((~np.isfinite(values)).any(axis=tuple(range(1, values.ndim))).sum())} of its {n} transitions"
+            raise ValueError(f"{path}: {k} holds {bad}: training on it makes a model of NaNs")
+        if k != "actions" and np.abs(values).max() > MAX_COORDINATE_M:
+            raise ValueError(f"{path}: {k} has coordinates up to {np.abs(values).max():.4g}: clouds are in metres, in "
+                             "the robot's base frame (the stage at about x 0.6, z 0.23); millimetres?")
     step = arrays.get("step", np.zeros(n, np.int32))
     return GraspData(arrays["states"][:n].astype(np.float32), arrays["next_states"][:n].astype(np.float32),
                      arrays["actions"][:n].astype(np.float64), arrays["trajectory"][:n].astype(np.int64),

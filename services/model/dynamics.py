@@ -28,14 +28,14 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from services.model.checkpoints import torch_save
 from services.model.approximator import FINGER_HEIGHT, ApproximatorConfig, knn_edges, push_by_fingers
 from services.model.dataset import ACTION_HI, ACTION_LO
 from services.model.dvae import DiscreteVAE, DVAEConfig
 from services.model.geometry import gather_points, knn, normalize_unit_sphere, square_distance
 from services.model.configs import DynamicsConfig  # noqa: F401  (torch-free: the CLI reads it)
+from services.model.configs import DEFAULT_WEIGHTS, WEIGHTS_DIR  # noqa: F401  (callers import them here)
 
-WEIGHTS_DIR = Path(__file__).parent / "weights"
-DEFAULT_WEIGHTS = WEIGHTS_DIR / "dynamics_approx.pt"
 TOKENIZER_WEIGHTS = WEIGHTS_DIR / "tokenizer_cpu.pth"
 TOKENIZER_FALLBACK = Path("out/tokenizer/ckpt-last.pth")
 SCALED_ORIGIN = torch.tensor([0.6, 0.0, 0.24])   # the planner's frame: (p - origin) * 10
@@ -201,32 +201,14 @@ def default_tokenizer_path() -> Path:
 
 def save_model(model: DynamicsModel, path: Path, **meta) -> None:
     """Predictor and the exact tokenizer it was trained against, in one file: the decoder it feeds is part
-    of the model, so a retrained tokenizer elsewhere cannot silently break it."""
+    of the model, so a retrained tokenizer elsewhere cannot silently break it. Written atomically
+    (checkpoints.torch_save): a kill mid-export leaves the previous weights whole."""
     predictor = {k: v for k, v in model.state_dict().items() if k.startswith("predictor.")}
-    torch.save({"predictor": predictor, "config": model.cfg.to_dict(), "centroids": model.centroids,
+    torch_save({"predictor": predictor, "config": model.cfg.to_dict(), "centroids": model.centroids,
                 "tokenizer": model.tokenizer.state_dict(), "tokenizer_config": model.tokenizer.config.to_dict(),
                 "meta": {**model.meta, **meta}}, path)
 
 
-def resolve_weights(weights: str) -> Path:
-    """The weights file a model config names, as an absolute path: "" is DEFAULT_WEIGHTS; a bare file name
-    of a shipped file in services/model/weights/ is that file, so a launch file can name
-    `dynamics_rim_w128.pt` whatever directory the cell starts in (a file of that name in the working
-    directory does not shadow it); any other name is a path, taken as given. A name that is none of these
-    is refused by name."""
-    if not weights:
-        return DEFAULT_WEIGHTS
-    path = Path(weights)
-    bare = path.name == weights
-    if bare and (WEIGHTS_DIR / weights).is_file():
-        return WEIGHTS_DIR / weights
-    if path.is_file():
-        return path.resolve()
-    if not bare:
-        raise FileNotFoundError(f"model weights {weights!r}: no such file")
-    shipped = sorted(p.name for p in WEIGHTS_DIR.glob("dynamics_*.pt"))
-    raise FileNotFoundError(f"model weights {weights!r}: no such file here, nor a shipped one in {WEIGHTS_DIR} "
-                            f"(shipped: {', '.join(shipped)})")
 
 
 MODEL_KEYS = ("predictor", "config", "centroids", "tokenizer", "tokenizer_config")   # what save_model writes
@@ -247,6 +229,12 @@ def load_model(path: Path = DEFAULT_WEIGHTS) -> DynamicsModel:
             and "base_model" in ckpt else ""
         raise ValueError(f"model weights {path}: not a dynamics model, it has no {', '.join(missing)}{hint}; "
                          f"{MAKE_ONE}")
+    from services.model.checkpoints import CheckpointError, check_finite
+    tensors = {k: v for part in ("predictor", "tokenizer") if isinstance(ckpt[part], dict) for k, v in ckpt[part].items()}
+    try:   # a diverged training's export would score every candidate NaN
+        check_finite(tensors, f"model weights {path}", dict(ckpt.get("meta") or {}).get("steps", "?"))
+    except CheckpointError as exc:
+        raise ValueError(str(exc).replace("; nothing exported. Train again", ". Train it again")) from None
     try:
         tok = DiscreteVAE(DVAEConfig.from_dict(ckpt["tokenizer_config"]))
         tok.load_state_dict(ckpt["tokenizer"], strict=True)

@@ -23,6 +23,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from sculptbot.runtime.files import atomic_write
+
 from services.model import dataset as ds
 from services.model.dynamics import DynamicsModel, load_model, to_scaled
 from services.model.geometry import chamfer_l2, farthest_point_sample, gather_points, normalize_unit_sphere
@@ -137,8 +139,9 @@ def run(data_path: str, weights: dict[str, str], json_out: str | None = None, de
     models = {name: load_model(Path(p)) for name, p in weights.items()}
     res = evaluate(data, models, device)
     text = table(res, data, models)
-    if json_out:
-        Path(json_out).write_text(json.dumps(
-            {k: {kk: None if vv is None else {"mean": float(vv.mean()), "std": float(vv.std()), "n": len(vv)}
-                 for kk, vv in v.items()} for k, v in res["rows"].items()}, indent=1))
+    if json_out:   # atomically: an interrupted write leaves the previous file
+        text_json = json.dumps({k: {kk: None if vv is None else {"mean": float(vv.mean()), "std": float(vv.std()),
+                                                                 "n": len(vv)}
+                                    for kk, vv in v.items()} for k, v in res["rows"].items()}, indent=1)
+        atomic_write(json_out, lambda tmp: Path(tmp).write_text(text_json))
     return text

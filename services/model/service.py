@@ -59,7 +59,14 @@ class ModelService(Service):
         device: str = "cpu"            # auto | cpu | cuda[:N]; cpu keeps replies replayable (device.py)
 
         def __post_init__(self):
+            from services.model.configs import MAX_THREADS, resolve_weights
             config_types.at_least(self, 1, "threads", "chunk", "max_batch", "max_predict_batch")
+            config_types.at_most(self, MAX_THREADS, "threads")
+            for name in self.weights.split("+") if isinstance(self.weights, str) and self.weights else []:
+                try:   # here, not at start: `up` checks it before starting anything, and does not restart on it
+                    resolve_weights(name)
+                except FileNotFoundError as exc:
+                    raise ValueError(str(exc)) from None
 
     def __init__(self, config=None, name=None):
         super().__init__(config, name)
@@ -75,7 +82,8 @@ class ModelService(Service):
         import torch
 
         from services.model.device import pick_device
-        from services.model.dynamics import load_model, resolve_weights
+        from services.model.configs import resolve_weights
+        from services.model.dynamics import load_model
         self.device = pick_device(self.config.device, "model service config device:")
         # threads > 1 on the CPU: that many workers score whole chunks side by side, each on one torch thread.
         # The chunks are independent and made of small ops, which torch's own intra-op threads split badly

@@ -32,8 +32,8 @@ import torch
 
 from sculptbot.runtime.output_lock import OutputLock
 from services.model import dataset as ds
-from services.model.checkpoints import (load_cache, load_checkpoint, refuse_changed, stderr_and_log, steps_changed,
-                                        torch_save)
+from services.model.checkpoints import (check_finite, load_cache, load_checkpoint, refuse_changed, stderr_and_log,
+                                        steps_changed, torch_save)
 from services.model.device import pick_device
 from services.model.dvae import DiscreteVAE, DVAEConfig, load_official
 from services.model.dynamics import (DynamicsConfig, DynamicsModel, default_tokenizer_path,
@@ -41,7 +41,7 @@ from services.model.dynamics import (DynamicsConfig, DynamicsModel, default_toke
 from services.model.approximator import approximate_next_centroids
 from services.model.geometry import chamfer_l1, farthest_point_sample, gather_points, knn
 from services.model.runlog import open_run_log
-from sculptbot.runtime.files import file_sha256
+from sculptbot.runtime.files import file_sha256, remove_leftovers
 
 
 from services.model.configs import TrainConfig  # noqa: E402,F401  (torch-free: the CLI builds its flags from it)
@@ -268,6 +268,7 @@ def _train(cfg, device, data, ckpt_path, tok_path, tokenizer, tok_sha, progress,
     if ck is None and tokenizer is None:   # the checkpoint was moved away since we looked: a fresh start
         tokenizer, tok_sha = _load_tokenizer(tok_path)
     out.mkdir(parents=True, exist_ok=True)
+    remove_leftovers(ckpt_path)   # a killed run's half-written checkpoint (the cache beside <out> is shared)
     log = open_run_log(out, progress)
     warn = stderr_and_log(log, progress)
 
@@ -366,6 +367,7 @@ def _checkpoint(path: Path, model, opt, cfg, step, tok_sha, ema, fingerprint: di
 def export(ckpt_path: Path, dest: Path) -> Path:
     """Weights file for the service: predictor + the tokenizer it was trained against + metadata."""
     ck = load_checkpoint(ckpt_path, "train dynamics", CKPT_KEYS + ("loss_ema",))
+    check_finite(ck["predictor"], str(ckpt_path), ck["step"])
     cfg = TrainConfig(**ck["train_config"])
     tokenizer = DiscreteVAE(DVAEConfig.from_dict(ck["tokenizer_config"]))
     tokenizer.load_state_dict(ck["tokenizer"], strict=True)

@@ -28,10 +28,12 @@ import numpy as np
 import torch
 
 from sculptbot.runtime import config_types
+from services.model.configs import MAX_THREADS
+from sculptbot.runtime.files import remove_leftovers
 from sculptbot.runtime.output_lock import OutputLock
 from services.model import corpus as corpus_mod
-from services.model.checkpoints import (atomic_write, load_checkpoint, refuse_changed, stderr_and_log, steps_changed,
-                                        torch_save)
+from services.model.checkpoints import (atomic_write, check_finite, load_checkpoint, refuse_changed, stderr_and_log,
+                                        steps_changed, torch_save)
 from services.model.device import pick_device
 from services.model.dvae import PRESETS, DiscreteVAE, DVAEConfig, save_official
 from services.model.geometry import chamfer_l1, chamfer_l2
@@ -78,9 +80,23 @@ class TrainConfig:
         if unknown:
             raise ValueError(f"the model overrides (--model-json) name no DVAEConfig field: {sorted(unknown)} "
                              f"(fields: {', '.join(f.name for f in dataclasses.fields(DVAEConfig))})")
+        config_types.finite(self)
         config_types.at_least(self, 1, "steps", "batch", "corpus_size", "heldout_size", "val_every", "threads")
-        config_types.at_least(self, 0, "min_lr", "weight_decay")
-        config_types.above(self, 0, "lr", "ckpt_every_s")
+        config_types.at_least(self, 0, "min_lr", "weight_decay", "kl_target", "seed")
+        config_types.above(self, 0, "lr", "ckpt_every_s", "temp_start", "temp_end")
+        config_types.at_most(self, MAX_THREADS, "threads")
+        config_types.at_most(self, self.lr, "min_lr")
+        try:
+            model = DVAEConfig.from_dict({**PRESETS[self.preset].to_dict(), **self.overrides})
+        except TypeError as exc:
+            raise ValueError(f"the model overrides (--model-json): {exc}") from None
+        if len(model.enc_hidden) != 3:
+            raise ValueError(f"the model overrides (--model-json): enc_hidden takes 3 sizes, got {model.enc_hidden}")
+        sizes = {f.name: getattr(model, f.name) for f in dataclasses.fields(DVAEConfig)}
+        bad = {k: v for k, v in sizes.items() if not all(isinstance(x, int) and not isinstance(x, bool) and x >= 1
+                                                          for x in (v if isinstance(v, tuple) else (v,)))}
+        if bad:
+            raise ValueError(f"the model's sizes (--model-json) must be whole numbers of at least 1: {bad}")
 
 
 # ---- schedules (step -> value); pure functions of the step and the total, so resume is exact ----
@@ -198,6 +214,7 @@ def _train(cfg: TrainConfig, progress: bool, stop_at: int | None) -> Path:
     device = pick_device(cfg.device)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
+    remove_leftovers(out, every=True)   # a killed run's half-written checkpoint (up to 330 MB each)
     log = open_run_log(out, progress)
     warn = stderr_and_log(log, progress)
 
@@ -270,6 +287,7 @@ def _train(cfg: TrainConfig, progress: bool, stop_at: int | None) -> Path:
 def export_weights(ckpt_path: Path, dest: Path) -> None:
     """Strip optimizer and RNG state: the shipped file is the official layout plus our config."""
     ckpt = load_checkpoint(ckpt_path, "train tokenizer", CKPT_KEYS + ("epoch", "metrics"))
+    check_finite(ckpt["base_model"], str(ckpt_path), ckpt["step"])
     keep = {k: ckpt[k] for k in ("base_model", "epoch", "metrics", "config", "train_config", "step")}
     keep.update(optimizer=None, best_metrics={})
     dest.parent.mkdir(parents=True, exist_ok=True)

@@ -31,6 +31,7 @@ import numpy as np
 from sculptbot.interfaces.cloud import MIN_POINTS
 from sculptbot.interfaces.shape_metrics import HALF_WINDOW, PIXEL, height_map, silhouette
 from sculptbot.runtime.files import atomic_write
+from sculptbot.runtime.mesh_files import MeshFileError, check_regular_file, declared_counts, read_mesh, read_points
 
 STAGE_TOP = 0.2275
 STAGE_CENTRE = np.array([0.6, 0.0])
@@ -325,9 +326,11 @@ def load_target(name_or_path: str) -> np.ndarray:
         raise ValueError(f"target {path!r} is neither a library target ({', '.join(NAMES)}) nor an existing file")
     if os.path.isdir(path):
         raise ValueError(f"target {path}: is a folder; give a file of points or a mesh")
-    if not os.access(path, os.R_OK):
-        raise ValueError(f"target file {path}: cannot be read (permission denied)")
-    pts = _read_points(path)
+    try:
+        check_regular_file(path)
+        pts = _read_points(path)
+    except MeshFileError as exc:
+        raise ValueError(f"target file {exc}") from None
     if pts.ndim == 2 and pts.shape[1:] == (3,) and np.issubdtype(pts.dtype, np.number) and not np.iscomplexobj(pts):
         finite = np.isfinite(pts).all(axis=1)
         if not finite.any():
@@ -370,31 +373,15 @@ def _read_points(path: str) -> np.ndarray:
     if ext not in MESH_FILES + (".ply", ".pcd"):
         raise ValueError(f"target file {path}: expected a .npy array, a point cloud ({', '.join(POINT_CLOUD_FILES)}) "
                          f"or a mesh ({', '.join(MESH_FILES)})")
-    import open3d as o3d
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):  # our errors say what failed
-        if ext in MESH_FILES or (ext == ".ply" and _ply_has_faces(path)):
-            mesh = o3d.io.read_triangle_mesh(path)
-            if not mesh.has_triangles():
-                raise ValueError(f"target file {path}: no triangles could be read (not a {ext[1:].upper()} mesh?)")
-            return _sampled_surface(np.asarray(mesh.vertices), np.asarray(mesh.triangles), path)
-        # NaN and inf are kept here, to be counted and left out with the other formats'
-        cloud = o3d.io.read_point_cloud(path, format=ext[1:], remove_nan_points=False, remove_infinite_points=False)
-        pts = np.asarray(cloud.points)
-        if len(pts) == 0:
-            raise ValueError(f"target file {path}: no points could be read (not a point cloud {ext[1:].upper()}?)")
-        return pts
-
-
-def _ply_has_faces(path: str) -> bool:
-    """Whether a PLY's header (text, even in a binary PLY) declares faces."""
-    with open(path, "rb") as fh:
-        for line in fh.read(1 << 16).split(b"\n"):
-            words = line.split()
-            if words[:2] == [b"element", b"face"] and len(words) == 3 and words[2].isdigit():
-                return int(words[2]) > 0
-            if words[:1] == [b"end_header"]:
-                break
-    return False
+    if ext in MESH_FILES or (ext == ".ply" and declared_counts(path).get("face", 0) > 0):
+        vertices, triangles = read_mesh(path)
+        if not len(triangles):
+            raise ValueError(f"target file {path}: no triangles could be read (not a {ext[1:].upper()} mesh?)")
+        return _sampled_surface(vertices, triangles, path)
+    pts = read_points(path)   # NaN and inf are kept here, to be counted and left out with the other formats'
+    if len(pts) == 0:
+        raise ValueError(f"target file {path}: no points could be read (not a point cloud {ext[1:].upper()}?)")
+    return pts
 
 
 def _read_text_points(path: str, ext: str) -> np.ndarray:

@@ -55,7 +55,7 @@ def cmd_grasp(args) -> int:
     cfg = config_from_args(args)
     with Bus(cfg) as bus:
         t0 = time.monotonic()
-        if not wait_for_service(bus, args.topic) and not reached_anyone(bus):
+        if not wait_for_service(bus, args.topic) and not bus.reached():
             print(f"sculptbot arm grasp: reached no router or peer via {', '.join(cfg.connect)} in "
                   f"{time.monotonic() - t0:.1f} s (is the router up, and is --connect right?); nothing was sent",
                   file=sys.stderr)
@@ -78,12 +78,6 @@ def cmd_grasp(args) -> int:
     return 0 if result.ok else 1
 
 
-def reached_anyone(bus: Bus) -> bool:
-    """Whether this session reached a router or a peer (what `sculptbot status` checks)."""
-    info = bus.session.info
-    return bool(list(info.routers_zid()) + list(info.peers_zid()))
-
-
 def wait_for_service(bus: Bus, name: str, timeout: float = 5.0) -> bool:
     """A fresh session may query before it has learnt the route to the queryable (the get then ends at once
     with no reply): wait until the service's liveliness token is visible, briefly; True when it is. A service
@@ -95,7 +89,7 @@ def wait_for_service(bus: Bus, name: str, timeout: float = 5.0) -> bool:
         live = bus.live_services(timeout=0.5)
         if any(service == name for service, _ in live):
             return True
-        if not live and time.monotonic() - start >= NO_ROUTER_AFTER_S and not reached_anyone(bus):
+        if not live and time.monotonic() - start >= NO_ROUTER_AFTER_S and not bus.reached():
             return False
         time.sleep(0.2)
     return False

@@ -229,16 +229,24 @@ def _check_targets(args, dataset: DatasetFile, total: int) -> None:
                              f"would aim it at {shapes[rel % len(shapes)]!r}: use the same --shapes or another --out")
 
 
+def demo_jobs(args, options: dict | None, total: int, done: set[int]) -> list[dict]:
+    """The jobs of the trajectories not `done` (numbered from 0 at --first-trajectory)."""
+    first = args.first_trajectory
+    targets = [args.shapes[t % len(args.shapes)] for t in range(total)]
+    return [{"trajectory": first + t, "target": targets[t], "seed": args.seed * SEED_STRIDE + t,
+             "max_grasps": args.max_grasps, "samples": args.samples, "stop": args.stop, "planner": args.planner,
+             # the first trajectory toward each target is its stored sequence as it is: decided by the targets,
+             # not by how --shapes spells them ("T line" x2 and "T line T line" x1 collect the same file)
+             "options": options, "jitter": 0.0 if targets.index(targets[t]) == t else args.jitter}
+            for t in range(total) if t not in done]
+
+
 def _collect(args, options: dict | None, total: int, dataset: DatasetFile) -> int:
     from sculptbot.apps.cell_pool import run_jobs
     dataset.remove_leftovers()
     _check_targets(args, dataset, total)
     first = args.first_trajectory
-    done = {int(t) - first for t in dataset.done()}
-    jobs = [{"trajectory": first + t, "target": args.shapes[t % len(args.shapes)], "seed": args.seed * SEED_STRIDE + t,
-             "max_grasps": args.max_grasps, "samples": args.samples, "stop": args.stop, "planner": args.planner,
-             "options": options, "jitter": 0.0 if t < len(args.shapes) else args.jitter}
-            for t in range(total) if t not in done]
+    jobs = demo_jobs(args, options, total, {int(t) - first for t in dataset.done()})
     print(f"collect demo: {total - len(jobs)} of {total} trajectories already in {args.out}", flush=True)
     failures = 0
     t0 = time.monotonic()

@@ -6,7 +6,8 @@ import threading
 import yaml
 
 from sculptbot.apps.arg_types import json_object
-from sculptbot.runtime.bus import (DEFAULT_ROUTER, BusConfig, add_bus_args, config_from_args, endpoint, existing_file,
+from sculptbot.runtime.bus import (DEFAULT_ROUTER, BusConfig, add_bus_args, check_tls, config_file_settings,
+                                   config_from_args, connect_endpoint, endpoint, endpoint_port, existing_file,
                                    key_name, open_session)
 from sculptbot.runtime.signals import on_stop_signal
 
@@ -25,10 +26,10 @@ def register(sub) -> None:
     p = sub.add_parser("router", help="run a Zenoh router (there is no zenohd on PyPI or Debian)")
     p.add_argument("--listen", "-l", action="append", default=None, metavar="ENDPOINT", type=endpoint,
                    help=f"endpoint to listen on (default {DEFAULT_ROUTER})")
-    p.add_argument("--connect", "-e", action="append", default=[], metavar="ENDPOINT", type=endpoint,
+    p.add_argument("--connect", "-e", action="append", default=[], metavar="ENDPOINT", type=connect_endpoint,
                    help="other routers to connect to")
     p.add_argument("--config", "-c", dest="zenoh_config", default=None, type=existing_file,
-                   help="zenoh JSON5 config file")
+                   help="zenoh JSON5 config file (its listen and connect endpoints are used where no flag gives them)")
     p.add_argument("--no-shm", action="store_true", help="disable zenoh shared memory transport")
     p.set_defaults(func=cmd_router)
 
@@ -55,8 +56,16 @@ def cmd_run(args) -> int:
 
 
 def cmd_router(args) -> int:
-    cfg = BusConfig(mode="router", listen=args.listen or [DEFAULT_ROUTER], connect=args.connect,
+    found = config_file_settings(args.zenoh_config, "router") if args.zenoh_config else {}
+    if args.zenoh_config:
+        check_tls(args.zenoh_config)
+    cfg = BusConfig(mode="router", listen=args.listen or found.get("listen") or [DEFAULT_ROUTER],
+                    connect=args.connect or found.get("connect") or [],
                     config_file=args.zenoh_config, shared_memory=False if args.no_shm else None)
+    fixed = [e for e in cfg.listen if endpoint_port(e) == 0]
+    if fixed:   # zenoh would take a free port, and no service could be told which
+        raise ValueError(f"router: listen on {fixed[0]}: a router needs a fixed port for the services to "
+                         f"--connect to, e.g. {DEFAULT_ROUTER}")
     session = open_session(cfg)
     stop = threading.Event()
     on_stop_signal(stop.set)

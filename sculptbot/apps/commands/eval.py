@@ -30,6 +30,23 @@ DEFAULT_MODELS = {"predictor trained on approximator centroids": "services/model
                   "predictor trained on true centroids": "services/model/weights/dynamics_gt.pt"}
 
 
+def _check_json_out(path: str, inputs: list[str]) -> None:
+    """--json is refused before the evaluation when it is one of the command's own inputs (a dataset or a
+    weights file it would overwrite) or cannot be written there."""
+    from sculptbot.runtime.files import probe_writable
+    for given in inputs:
+        if os.path.exists(path) and os.path.exists(given) and os.path.samefile(path, given):
+            raise SystemExit(f"eval dynamics: --json {path} is an input of this evaluation ({given}): it would be "
+                             "overwritten; give another file")
+    if os.path.isdir(path):
+        raise SystemExit(f"eval dynamics: --json {path} is a folder; give a file")
+    folder = os.path.dirname(os.path.abspath(path))
+    try:
+        probe_writable(folder)
+    except OSError as exc:
+        raise SystemExit(f"eval dynamics: --json {path}: cannot write in {folder} ({exc.strerror or exc})") from None
+
+
 def cmd_dynamics(args) -> int:
     from services.model.device import device_or_exit
     from services.model.eval_dynamics import run
@@ -38,5 +55,7 @@ def cmd_dynamics(args) -> int:
     missing = [f"{name} ({path})" for name, path in models.items() if not os.path.isfile(path)]
     if missing:
         raise SystemExit(f"eval dynamics: no weights file for {', '.join(missing)}")
+    if args.json:
+        _check_json_out(args.json, [*args.data.split(","), *models.values()])
     print(run(args.data, models, args.json, device))
     return 0

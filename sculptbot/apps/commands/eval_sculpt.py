@@ -132,6 +132,9 @@ def eval_job(cell, job: dict) -> dict:
     return out
 
 
+RECORD_KEYS = {"target", "method", "seed", "grasps", "initial_cd", "final_cd"}   # what the report reads of each
+
+
 def load_runs(path: str) -> dict[str, dict]:
     runs = {}
     if os.path.exists(path):
@@ -141,6 +144,11 @@ def load_runs(path: str) -> dict[str, dict]:
                     r = json.loads(line) if line.strip() else None
                 except json.JSONDecodeError:  # a line cut short by a kill: that run is made again
                     print(f"eval sculpt: {path}:{n} is not a whole record; ignored", file=sys.stderr)
+                    continue
+                if r and (not isinstance(r, dict) or not RECORD_KEYS <= set(r)):
+                    lacks = sorted(RECORD_KEYS - set(r)) if isinstance(r, dict) else sorted(RECORD_KEYS)
+                    print(f"eval sculpt: {path}:{n} is not a run record (it has no {', '.join(lacks)}); ignored",
+                          file=sys.stderr)
                     continue
                 if r:
                     for key, value in SETTING_DEFAULTS.items():
@@ -191,6 +199,17 @@ def append_run(path: str, record: dict) -> None:
         fh.write(json.dumps(record) + "\n")
         fh.flush()
         os.fsync(fh.fileno())
+
+
+def check_weights_files(paths: list[str]) -> None:
+    """Each weights file loads as a model of finite numbers, or the command ends naming it: a file that is no
+    model, or a diverged training's, is said once now, not by every episode's planner."""
+    from services.model.dynamics import load_model
+    for path in paths:
+        try:
+            load_model(path)
+        except ValueError as exc:
+            raise SystemExit(f"eval sculpt: {exc}") from None
 
 
 def weights_sha256(weights: str, cache: dict) -> str:
@@ -290,6 +309,8 @@ def _eval_sculpt(args, weights: dict) -> int:
                if not all(os.path.exists(part) for part in weights.get(d, "").split("+"))]
     if missing and not args.report_only:
         raise SystemExit(f"eval sculpt: no weights for {', '.join(missing)}; pass --weights DATA=FILE")
+    if not args.report_only:
+        check_weights_files(sorted({p for d in needed for p in weights[d].split("+")}))
     hashes = {} if args.report_only else _check_resume_models(args, runs, runs_path, weights, needed)
     # Seed-major order: an interrupted evaluation has whole seeds of every target and method.
     jobs = [{"target": t, "method": m, "seed": s, "max_grasps": args.max_grasps, "oracle_keep": args.oracle_keep,

@@ -63,7 +63,7 @@ def cmd_list(args) -> int:
 
 
 def cmd_use(args) -> int:
-    from sculptbot.runtime.bus import Bus
+    from sculptbot.runtime.bus import Bus, describe
     from sculptbot.interfaces import Heartbeat, PlannerChoice
     from services.planner.planners import installed_planners, load_planner
     options = parse_options(args.set)
@@ -78,6 +78,10 @@ def cmd_use(args) -> int:
         bus.subscribe(f"{HEARTBEAT}/**", lambda _t, payload: beats.put(payload), raw=True)
         pub = bus.publisher(PLANNER_USE)
         time.sleep(1.0)  # let the planner service's subscription reach this new publisher
+        if not bus.reached():
+            print(f"planner: sent nothing: reached no router or peer [{describe(bus.cfg)}] (is the cell's router "
+                  "up, and is --connect right? `sculptbot status` checks the same)", file=sys.stderr)
+            return 1
         sent = pub.put(PlannerChoice(planner=args.name, options=options or None))
         deadline = time.monotonic() + args.wait
         while time.monotonic() < deadline:

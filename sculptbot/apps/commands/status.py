@@ -4,7 +4,7 @@ from __future__ import annotations
 import sys
 
 from sculptbot.apps.arg_types import positive_seconds
-from sculptbot.runtime.bus import Bus, add_bus_args, config_from_args
+from sculptbot.runtime.bus import Bus, add_bus_args, config_from_args, describe
 from sculptbot.runtime.status import collect, format_rows
 
 
@@ -20,10 +20,9 @@ def cmd_status(args) -> int:
     cfg = config_from_args(args)
     with Bus(cfg) as bus:
         rows, listened = collect(bus, args.timeout)
-        info = bus.session.info
-        reached = list(info.routers_zid()) + list(info.peers_zid())
+        reached = bus.reached()
     if not rows and not reached:   # not an empty cell: nothing at all answered this session
-        print(f"sculptbot status: reached no router or peer via {', '.join(cfg.connect)} in {listened:.1f} s (is the "
+        print(f"sculptbot status: reached no router or peer in {listened:.1f} s [{describe(cfg)}] (is the "
               f"router up, and is --connect right?)", file=sys.stderr)
         return 1
     if not rows:

@@ -7,7 +7,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import fields
 
-from sculptbot.apps.arg_types import json_object
+from sculptbot.apps.arg_types import int_in, json_object
 
 
 def register(sub) -> None:
@@ -28,7 +28,8 @@ def _register_tokenizer(tsub) -> None:
                        default=getattr(defaults, f.name), help=f"(default {getattr(defaults, f.name)})")
     p.add_argument("--model-json", default="{}", help="DVAEConfig overrides as a JSON object")
     p.add_argument("--export", default=None, help="after training, write the weights-only file here")
-    p.add_argument("--stop-at", type=int, default=None, help="pause at this step (checkpointed; rerun to resume)")
+    p.add_argument("--stop-at", type=int_in(1, 10**9), default=None,
+                   help="pause at this step (checkpointed; rerun to resume)")
     p.add_argument("--no-progress", action="store_true", help="log lines instead of a progress bar")
     p.set_defaults(func=cmd_tokenizer)
 
@@ -41,6 +42,7 @@ def cmd_tokenizer(args) -> int:
     cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig) if f.name != "overrides"},
                       overrides=json_object(args.model_json, "train tokenizer: --model-json"))
     device_or_exit(cfg.device, "sculptbot train tokenizer")
+    _check_export(args.export, "train tokenizer")
     ckpt = _one_line(lambda: train(cfg, progress=not args.no_progress, stop_at=args.stop_at), "train tokenizer")
     if args.export:
         _one_line(lambda: export_weights(ckpt, Path(args.export)), "train tokenizer")
@@ -56,7 +58,8 @@ def _register_dynamics(tsub) -> None:
         p.add_argument("--" + name.replace("_", "-"), type=type(default), default=default,
                        help=f"(default {default!r})", **kw)
     p.add_argument("--export", default=None, help="after training, write the service's weights file here")
-    p.add_argument("--stop-at", type=int, default=None, help="pause at this step (checkpointed; rerun to resume)")
+    p.add_argument("--stop-at", type=int_in(1, 10**9), default=None,
+                   help="pause at this step (checkpointed; rerun to resume)")
     p.add_argument("--no-progress", action="store_true", help="log lines instead of a progress bar")
     p.add_argument("--sweep", action="append", default=None, metavar="KEY=V1,V2",
                    help="a hyper-parameter sweep: every combination is a run in <out>/KEY=V,... (repeatable; "
@@ -82,11 +85,24 @@ def cmd_dynamics(args) -> int:
         return _one_line(lambda: cmd_sweep(cfg, args.sweep, args.ray), "train dynamics")
     if args.ray:
         raise SystemExit("train dynamics: --ray runs the runs of a --sweep")
+    _check_export(args.export, "train dynamics")
     ckpt = _one_line(lambda: train(cfg, progress=not args.no_progress, stop_at=args.stop_at), "train dynamics")
     if args.export:
         _one_line(lambda: export(ckpt, Path(args.export)), "train dynamics")
         print(f"exported {args.export}")
     return 0
+
+
+def _check_export(path: str | None, command: str) -> None:
+    """An --export that cannot be written is refused before the training, not after it."""
+    import os
+    if path is None:
+        return
+    folder = os.path.dirname(os.path.abspath(path)) or "."
+    if os.path.isdir(path):
+        raise SystemExit(f"{command}: --export {path} is a folder; give the weights file's path")
+    if os.path.exists(folder) and not os.path.isdir(folder):
+        raise SystemExit(f"{command}: --export {path}: {folder} is not a folder")
 
 
 def _one_line(job, command: str):

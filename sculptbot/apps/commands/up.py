@@ -11,7 +11,8 @@ import sys
 import tempfile
 
 from sculptbot.apps.arg_types import number_in
-from sculptbot.runtime.launch import LaunchError, Supervisor, check_services, load_launch, plan
+from sculptbot.runtime.launch import (LaunchError, Supervisor, check_services, elsewhere, load_launch, plan,
+                                     unreachable_router)
 from sculptbot.runtime.output_lock import OutputBusy, OutputLock
 from sculptbot.runtime.signals import on_stop_signal
 
@@ -28,6 +29,38 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_up)
 
 
+def _refused_command_lines(entries) -> list[str]:
+    """Each child's command line as its own parser reads it (its `args:`, its bus flags, a `config:` file that
+    is not there), so that a refused one is said once now rather than by the child, alone, after the others
+    have started."""
+    import contextlib
+    import io
+
+    from sculptbot.apps.cli import build_parser
+    from sculptbot.runtime.bus import check_tls, config_file_settings
+    parser, problems, read = build_parser(), [], {}
+    for e in entries:
+        said = io.StringIO()
+        with contextlib.redirect_stderr(said):
+            try:
+                parsed = parser.parse_args(e.cmd[3:])   # after `python -m sculptbot`
+            except SystemExit:
+                why = said.getvalue().strip().splitlines()
+                problems.append(f"{e.name}: its command line is refused: {why[-1] if why else 'bad arguments'}")
+                continue
+        config = getattr(parsed, "zenoh_config", None)
+        if config and config not in read:   # a zenoh config it cannot read, or TLS settings it would fail on
+            try:
+                config_file_settings(config)
+                check_tls(config)
+                read[config] = None
+            except ValueError as exc:
+                read[config] = str(exc)
+        if config and read[config]:
+            problems.append(f"{e.name}: {read[config]}")
+    return problems
+
+
 def cmd_up(args) -> int:
     try:
         doc = load_launch(args.launch_file)
@@ -42,11 +75,17 @@ def cmd_up(args) -> int:
     # Every config key and value is checked before anything starts, a dry run or not: a bad config would
     # fail the same way on every restart. (It imports the service classes, not their SDKs: about 0.4 s for
     # launch/sim.yaml.)
-    problems = check_services(doc, {e.name for e in entries})
+    problems = check_services(doc, {e.name for e in entries}) + _refused_command_lines(entries)
     if problems:
         for problem in problems:
             print(f"sculptbot up: {problem}", file=sys.stderr)
         return 2
+    others = elsewhere(doc, args.machine)
+    if others:   # --machine starts only its own entries: say which are left to the other machines
+        print(f"sculptbot up: on machine {args.machine!r}; not here: {', '.join(others)}", file=sys.stderr)
+    lonely = unreachable_router(doc)
+    if lonely:
+        print(f"sculptbot up: warning: {lonely}", file=sys.stderr)
     if args.dry_run:
         for e in entries:
             print(shlex.join(e.cmd))
