@@ -92,6 +92,8 @@ CASES = [
     (["chaos", "--faults", "nosuch", "--out", "{tmp}/r"], "--faults: unknown ['nosuch']"),
     (["calibrate", "--cameras", ",", "--robot", "nobody-here"], "--cameras ',' names no camera"),
     (["calibrate", "--out", "{tmp}/no/such/cal.yaml", "--robot", "nobody-here"], "no folder"),
+    (["calibrate", "--out", "{tmp}", "--robot", "nobody-here"], "is a folder; give the calibration file's path"),
+    (["calibrate", "--out", "README.md", "--robot", "nobody-here"], "exists and is not a calibration file"),
     (["targets", "reachable", "--shapes", "sphere", "--out", "{tmp}/r"], "--shapes ['sphere']: not library shapes"),
     (["targets", "reachable", "--shortlist", "60", "--explore", "10", "--out", "{tmp}/r"], "at most 64, got 70"),
     (["replay"], "no recording given: sculptbot replay FILE"),

@@ -216,3 +216,15 @@ def test_info_tells_repeated_sequence_numbers_from_gaps_and_disorder(tmp_path, c
     w.close()
     rc, out, _ = ran(capsys, ["recordings", "info", str(path)])
     assert rc == 0 and "demo/t from rec: 1 missing of 6 (seq 2); 2 repeated; 1 out of order" in out, out
+
+
+def test_exporting_a_recording_cut_short_says_it_ends_early(tmp_path, capsys):
+    """As `recordings cat` does; export used to say nothing of the messages the file never got."""
+    pytest.importorskip("foxglove")
+    src = tmp_path / "cut.mcap"
+    src.write_bytes(write_ticks(tmp_path / "whole.mcap", count=20)[:-120])   # the footer and summary lost
+    rc, out, err = ran(capsys, ["recordings", "export", str(src), "--foxglove", "-o", str(tmp_path / "v.mcap")])
+    assert rc == 0 and f"note: {src} ends early (" in err, err
+    rc, out, err = ran(capsys, ["recordings", "export", str(tmp_path / "whole.mcap"), "--foxglove", "-o",
+                                str(tmp_path / "w.mcap")])
+    assert rc == 0 and "ends early" not in err

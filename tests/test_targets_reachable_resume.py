@@ -5,6 +5,7 @@ temporary file of its own. The search, the model and the cell are faked: fast.""
 from __future__ import annotations
 
 import hashlib
+import re
 import os
 import shutil
 
@@ -44,6 +45,9 @@ def made(monkeypatch):
         shapes.append(grasps)
         return {"actions": np.zeros((grasps, 5)), "cd_ideal": np.linspace(2, 1, grasps + 1), "cloud": ideal}
 
+    # Imported before the patching: a module first imported while Harness is a _Fake (local_cell binds it by
+    # name) would keep the fake for every later test in this process.
+    import sculptbot.apps.local_cell  # noqa: F401
     monkeypatch.setattr("sculptbot.apps.commands.targets.search_sequence", search)
     monkeypatch.setattr("sculptbot.apps.commands.targets.observation_floor", lambda cell, a, t, rounds: np.ones(rounds))
     for name in ("services.model.service.ModelService", "sculptbot.runtime.service.Harness",
@@ -103,7 +107,7 @@ def test_a_second_build_of_the_same_file_is_refused_naming_the_first(tmp_path, m
 
 def test_save_writes_atomically_through_a_temporary_file_of_its_own(tmp_path, monkeypatch):
     out = tmp_path / "reach.npz"
-    one = {"line": {"actions": np.zeros((1, 5)), "cloud": np.zeros((4, 3)), "cd_ideal": np.ones(2),
+    one = {"line": {"actions": np.zeros((1, 5)), "cloud": np.zeros((64, 3)), "cd_ideal": np.ones(2),
                     "floor_cd": np.ones(3), "fidelity": "fast", "settings": {"grasps": 1}}}
     (tmp_path / "reach.npz.tmp.npz").mkdir()   # the name every writer used to share, taken
     save_reachable_file(str(out), one)
@@ -118,3 +122,17 @@ def test_save_writes_atomically_through_a_temporary_file_of_its_own(tmp_path, mo
         save_reachable_file(str(out), {**one, "T": one["line"]})
     assert out.read_bytes() == before                                      # the file as it was
     assert sorted(os.listdir(tmp_path)) == ["reach.npz", "reach.npz.tmp.npz"]   # and no temporary left
+
+
+@pytest.mark.parametrize("damage, said", [
+    (lambda s: s.update(cloud=np.zeros((5, 2))), "its cloud is (5, 2) float64, not (N >= 64, 3) points"),
+    (lambda s: s["cloud"].__setitem__((0, 0), np.nan), "its cloud holds NaN or infinite points"),
+    (lambda s: s.update(actions=np.zeros((3, 4))), "its actions are (3, 4), not finite (K, 5) grasps"),
+    (lambda s: s.update(floor_cd=np.array([np.inf])), "its observation floor (floor_cd) is not finite CDs")])
+def test_a_stored_target_that_is_not_usable_is_refused_naming_the_shape(tmp_path, damage, said):
+    shapes = load_reachable_file(REACHABLE)
+    line = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in shapes["line"].items()}
+    damage(line)
+    save_reachable_file(str(tmp_path / "r.npz"), {"line": line})
+    with pytest.raises(ValueError, match=rf"r.npz: shape 'line': {re.escape(said)}"):
+        load_reachable_file(str(tmp_path / "r.npz"))

@@ -81,4 +81,5 @@ def export_foxglove(src: str, dst: str) -> dict:
         if os.path.exists(part):
             writer.close()
             os.remove(part)
-    return {"topics": counts, "corrupt": list(reader.corrupt), "failed": derive.failed}
+    return {"topics": counts, "corrupt": list(reader.corrupt), "failed": derive.failed,
+            "ends_early": None if reader.finished else (reader.error or "no footer")}

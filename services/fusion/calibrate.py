@@ -23,6 +23,7 @@ import numpy as np
 import yaml
 from scipy.spatial import cKDTree
 
+from sculptbot.runtime.files import atomic_write
 from sculptbot.runtime.mesh_files import MeshFileError, read_mesh
 from services.fusion.pipeline import FusionError, check_intrinsics, deproject, transform, voxel_mean
 
@@ -342,9 +343,20 @@ def save(path: str, regs: dict[str, Registration], note: str = "", kept: dict[st
     cameras.update({name: entry for name, entry in (kept or {}).items() if name not in regs})
     doc = {"created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
            "note": note, "frame": "robot", "cameras": dict(sorted(cameras.items()))}
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path, "w") as f:
-        yaml.safe_dump(doc, f, sort_keys=False, default_flow_style=None)
+    def write(tmp: str) -> None:
+        with open(tmp, "w") as f:
+            yaml.safe_dump(doc, f, sort_keys=False, default_flow_style=None)
+    atomic_write(path, write)   # an interrupted save keeps the previous calibration whole
+
+
+def is_calibration(path: str) -> bool:
+    """Whether `path` reads as a calibration file save() wrote (a mapping with `cameras`)."""
+    try:
+        with open(path) as f:
+            doc = yaml.safe_load(f)
+    except (OSError, yaml.YAMLError, UnicodeDecodeError):
+        return False
+    return isinstance(doc, dict) and isinstance(doc.get("cameras"), dict)
 
 
 def previous_entries(path: str, names=None) -> dict[str, dict]:

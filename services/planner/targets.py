@@ -249,6 +249,10 @@ def load_reachable_file(path: str = REACHABLE) -> dict[str, dict]:
         out = {s: {f: (str(z[f"{s}/{f}"]) if f == "fidelity" else z[f"{s}/{f}"]) for f in REACHABLE_FIELDS}
                for s in shapes}
         for s, v in out.items():
+            problem = _reachable_problem(v)
+            if problem:
+                raise ValueError(f"{path}: shape {s!r}: {problem}: not a reachable target `sculptbot targets "
+                                 "reachable` wrote (move the file away to build it again)")
             v["settings"] = {"fidelity": v["fidelity"]}
             if f"{s}/settings" in files:
                 try:
@@ -256,6 +260,22 @@ def load_reachable_file(path: str = REACHABLE) -> dict[str, dict]:
                 except (ValueError, TypeError) as exc:
                     raise ValueError(f"{path}: {s}/settings is not a JSON object ({exc})") from None
         return out
+
+
+def _reachable_problem(shape: dict) -> str | None:
+    """What makes one stored reachable target unusable, or None."""
+    cloud, actions = np.asarray(shape["cloud"]), np.asarray(shape["actions"])
+    if cloud.ndim != 2 or cloud.shape[1:] != (3,) or len(cloud) < MIN_POINTS or not np.issubdtype(cloud.dtype, np.floating):
+        return f"its cloud is {cloud.shape} {cloud.dtype}, not (N >= {MIN_POINTS}, 3) points"
+    if not np.isfinite(cloud).all():
+        return "its cloud holds NaN or infinite points"
+    if actions.ndim != 2 or actions.shape[1:] != (5,) or not np.isfinite(actions).all():
+        return f"its actions are {actions.shape}, not finite (K, 5) grasps"
+    floor = np.asarray(shape["floor_cd"], dtype=float) if np.issubdtype(np.asarray(shape["floor_cd"]).dtype, np.number) \
+        else np.array([np.nan])
+    if floor.ndim != 1 or not len(floor) or not np.isfinite(floor).all() or (floor < 0).any():
+        return "its observation floor (floor_cd) is not finite CDs"
+    return None
 
 
 def save_reachable_file(path: str, targets: dict[str, dict]) -> None:

@@ -184,6 +184,12 @@ def _check_args(args) -> None:
     folder = os.path.dirname(os.path.abspath(args.out))
     if not os.path.isdir(folder):
         raise SystemExit(f"calibrate: --out {args.out}: no folder {folder} to write it in")
+    if os.path.isdir(args.out):
+        raise SystemExit(f"calibrate: --out {args.out} is a folder; give the calibration file's path")
+    from services.fusion.calibrate import is_calibration
+    if os.path.exists(args.out) and os.path.getsize(args.out) and not is_calibration(args.out):
+        raise SystemExit(f"calibrate: --out {args.out} exists and is not a calibration file; it would be replaced. "
+                         "Give another --out, or move it away")
     if args.model is not None:
         from services.fusion import calibrate
         from services.fusion.pipeline import FusionError

@@ -132,6 +132,8 @@ def cmd_export(args) -> int:
               f"{args.output}", file=sys.stderr)
     for damage in r["corrupt"]:
         print(f"DAMAGED: {damage}: those messages were not exported", file=sys.stderr)
+    if r["ends_early"] and not r["corrupt"]:   # as `recordings cat` says: a recording its writer never finished
+        print(f"note: {args.file} ends early ({r['ends_early']}): exported what it holds up to there", file=sys.stderr)
     return 1 if r["corrupt"] else 0
 
 
