@@ -429,7 +429,8 @@ def _read_text_points(path: str, ext: str) -> np.ndarray:
 def _sampled_surface(vertices: np.ndarray, triangles: np.ndarray, path: str) -> np.ndarray:
     """_OVERSAMPLE points uniform by area on a mesh's surface (deterministic: a fixed seed)."""
     tris = vertices[triangles].astype(np.float64)
-    area = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1)
+    with np.errstate(invalid="ignore", over="ignore"):   # inf vertices: refused just below, without numpy's warnings
+        area = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1)
     if not np.isfinite(area).all() or area.sum() <= 0:
         raise ValueError(f"target file {path}: its mesh has no area (degenerate or non-finite triangles)")
     return _sample_triangles(tris, _OVERSAMPLE, np.random.default_rng(0))
