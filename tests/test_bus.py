@@ -32,7 +32,11 @@ def test_standard_flags():
     assert (cfg.mode, cfg.connect, cfg.listen, cfg.robot) == ("client", ["tcp/10.0.0.2:7447"],
                                                               ["tcp/0.0.0.0:7448"], "cell2")
     assert cfg.multicast_scouting and cfg.shared_memory is False
-    assert _parse(*cfg.to_args()) == cfg  # the launcher passes configs on as flags
+    peer = BusConfig(**{**cfg.__dict__, "mode": "peer"})
+    assert _parse(*peer.to_args()) == peer  # the launcher passes configs on as flags
+    # A client listens nowhere: its flags leave --listen out (it would only be warned about as unused).
+    assert "--listen" not in cfg.to_args() and _parse(*cfg.to_args()) == BusConfig(**{**cfg.__dict__,
+                                                                                      "listen": BusConfig().listen})
 
 
 def test_robot_namespaces_keys(router):

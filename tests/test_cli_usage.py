@@ -97,7 +97,6 @@ CASES = [
     (["targets", "reachable", "--shapes", "sphere", "--out", "{tmp}/r"], "--shapes ['sphere']: not library shapes"),
     (["targets", "reachable", "--shortlist", "60", "--explore", "10", "--out", "{tmp}/r"], "at most 64, got 70"),
     (["replay"], "no recording given: sculptbot replay FILE"),
-    (["eval", "dynamics", "--data", "data/random.npz", "--json", "data/random.npz"], "is an input of this evaluation"),
     (["eval", "dynamics", "--json", "{tmp}/no/such/x.json"], "cannot write in"),
     (["train", "dynamics", "--export", "{tmp}", "--out", "{tmp}/r"], "is a folder; give the weights file's path"),
     (["train", "tokenizer", "--lr", "nan", "--out", "{tmp}/r"], "lr must be a finite number"),
@@ -155,3 +154,12 @@ def test_status_says_when_it_reached_nothing_at_all(capsys):
     assert main(["status", "--robot", "nobody", "--connect", f"tcp/127.0.0.1:{free_port()}", "--timeout", "0.5"]) == 1
     err = capsys.readouterr().err
     assert "reached no router or peer in " in err and "[--mode peer; --connect tcp/127.0.0.1:" in err
+
+
+def test_eval_dynamics_never_writes_its_json_over_one_of_its_inputs(tmp_path, capsys):
+    import shutil
+    data = tmp_path / "d.npz"
+    shutil.copy("data/random.npz", data)
+    before = data.read_bytes()
+    rc, err = usage_error(capsys, ["eval", "dynamics", "--data", str(data), "--json", str(data)])
+    assert rc == 2 and "is an input of this evaluation" in err and data.read_bytes() == before

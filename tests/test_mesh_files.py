@@ -29,7 +29,7 @@ def test_a_mesh_cut_short_is_refused_not_half_read(cube_ply, tmp_path):
     cut = tmp_path / "cut.ply"
     cut.write_bytes(cube_ply.read_bytes()[:-20])
     with pytest.raises(MeshFileError, match=r"cut.ply: its header declares 8 vertices and 12 faces, but only 8 and "
-                                            r"\d+ could be read: cut short\?"):
+                                            r"\d+ could be read: cut short"):
         read_mesh(str(cut))
 
 
@@ -70,3 +70,14 @@ def test_the_calibration_objects_mesh_is_read_with_the_same_guards(cube_ply, tmp
         load_mesh(str(cut))
     v, t = load_mesh(str(cube_ply))
     assert np.allclose(v.min(0), 0) and len(t) == 12
+
+
+def test_a_compressed_organised_cloud_is_not_mistaken_for_a_damaged_header(tmp_path):
+    """LZF packs a mostly-NaN 640 x 480 camera cloud into far fewer bytes than it has points."""
+    import open3d as o3d
+    pts = np.full((640 * 480, 3), np.nan)
+    pts[:2048] = np.random.default_rng(0).uniform([0.57, -0.03, 0.23], [0.63, 0.03, 0.25], (2048, 3))
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    assert o3d.io.write_point_cloud(str(tmp_path / "cam.pcd"), cloud, compressed=True)
+    assert os.path.getsize(tmp_path / "cam.pcd") < len(pts)
+    assert len(read_points(str(tmp_path / "cam.pcd"))) == len(pts)

@@ -313,6 +313,9 @@ def test_a_config_whose_certificate_would_be_refused_says_why_before_the_silent_
         variant("gone.json5", connect_private_key=str(tmp_path / "nowhere-key.pem"),
                 connect_private_key_base64=""): "nowhere-key.pem (connect_private_key), which does not exist",
     }
+    bundle = variant("bundle.json5", root_ca_certificate_base64=base64.b64encode(
+        (b / "ca.pem").read_bytes() + (a / "ca.pem").read_bytes()).decode())
+    assert security.config_problem(bundle) is None   # the issuing CA second in a bundle of roots: fine
     for path, why in cases.items():
         assert why in security.config_problem(path), path
         line = refused(capsys, "sculptbot status: error: --config ", ["status", "--mode", "client", "--connect",

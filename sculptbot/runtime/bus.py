@@ -85,7 +85,7 @@ class BusConfig:
         args = ["--robot", self.robot, "--mode", self.mode]
         for e in self.connect:
             args += ["--connect", e]
-        for e in self.listen:
+        for e in self.listen if self.mode != "client" else ():   # a client listens nowhere (zenoh_config)
             args += ["--listen", e]
         if self.config_file:
             args += ["--config", self.config_file]
@@ -295,6 +295,8 @@ class LinkWatch:
 
     def check(self, now: float | None = None) -> None:
         now = time.monotonic() if now is None else now
+        if self.bus.cfg.mode == "router":   # a router is what others reach; alone it waits for them
+            return
         reached = self.bus.reached()
         where = describe(self.bus.cfg)
         if reached:
@@ -320,7 +322,7 @@ class SessionOpenError(RuntimeError):
 def describe(cfg: BusConfig) -> str:
     """The session's settings in the flags' words: what to check when it reaches nothing."""
     parts = [f"--mode {cfg.mode}", "--connect " + ", ".join(cfg.connect) if cfg.connect else "no --connect"]
-    if cfg.mode != "client":
+    if cfg.mode != "client" and cfg.listen:
         parts.append("--listen " + ", ".join(cfg.listen))
     if cfg.config_file:
         parts.append(f"--config {cfg.config_file}")

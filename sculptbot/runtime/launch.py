@@ -312,11 +312,20 @@ def popen_dying_with_parent(argv: list[str], **popen) -> subprocess.Popen:
         return subprocess.Popen(argv, preexec_fn=DIE_WITH_PARENT, **popen)
     with _spawns_lock:
         if _spawns is None:
-            _spawns = queue.SimpleQueue()
-            threading.Thread(target=_spawner, args=(_spawns,), name="spawner", daemon=True).start()
+            requests: queue.SimpleQueue = queue.SimpleQueue()
+            threading.Thread(target=_spawner, args=(requests,), name="spawner", daemon=True).start()
+            _spawns = requests   # only once its thread runs: a queue nobody reads would block every caller
     done: concurrent.futures.Future = concurrent.futures.Future()
     _spawns.put((argv, popen, done))
     return done.result()
+
+
+def _no_spawner_in_child() -> None:   # a forked child has the queue but not the thread that reads it
+    global _spawns
+    _spawns = None
+
+
+os.register_at_fork(after_in_child=_no_spawner_in_child)
 
 
 def _spawner(requests: "queue.SimpleQueue") -> None:

@@ -67,11 +67,20 @@ def declared_counts(path: str) -> dict[str, int]:
 def _check_declared(path: str) -> dict[str, int]:
     counts = declared_counts(path)
     size = os.path.getsize(path)
+    if _compressed_pcd(path):   # LZF: a mostly-NaN organised cloud takes well under a byte a point
+        return counts
     for what, n in counts.items():
         if n > size:   # every element takes at least one byte, in any encoding
             raise MeshFileError(f"{path}: its header declares {n} {what} elements in a file of {size} bytes: a "
                                 "damaged header, or a file cut short")
     return counts
+
+
+def _compressed_pcd(path: str) -> bool:
+    if os.path.splitext(path)[1].lower() != ".pcd":
+        return False
+    with open(path, "rb") as fh:
+        return any(line.split()[:2] == [b"DATA", b"binary_compressed"] for line in fh.read(1 << 16).split(b"\n"))
 
 
 def read_mesh(path: str) -> tuple[np.ndarray, np.ndarray]:
@@ -89,7 +98,8 @@ def read_mesh(path: str) -> tuple[np.ndarray, np.ndarray]:
                             f"file has {len(v)} vertices")
     if len(t) and ("vertex" in counts and len(v) < counts["vertex"] or "face" in counts and len(t) < counts["face"]):
         raise MeshFileError(f"{path}: its header declares {counts.get('vertex', '?')} vertices and "
-                            f"{counts.get('face', '?')} faces, but only {len(v)} and {len(t)} could be read: cut short?")
+                            f"{counts.get('face', '?')} faces, but only {len(v)} and {len(t)} could be read: cut short, or "
+                            "a face open3d could not read?")
     return v, t
 
 

@@ -206,9 +206,10 @@ def _check_certificate(cert_pem: bytes, key_pem: bytes | None, ca_pem: bytes | N
     from cryptography import x509
     from cryptography.hazmat.primitives import serialization
     try:
-        cert = x509.load_pem_x509_certificate(cert_pem)
+        chain = x509.load_pem_x509_certificates(cert_pem)   # the certificate, and any intermediates after it
     except ValueError:
         raise _Problem(f"{path}: {side}_certificate is not a PEM certificate") from None
+    cert = chain[0]
     now = datetime.datetime.now(datetime.timezone.utc)
     if now > cert.not_valid_after_utc:
         raise _Problem(f"{path}: its {side} certificate expired on {cert.not_valid_after_utc:%Y-%m-%d %H:%M} UTC: "
@@ -228,12 +229,20 @@ def _check_certificate(cert_pem: bytes, key_pem: bytes | None, ca_pem: bytes | N
                        "identity's?): the handshake would fail")
     if ca_pem is not None:
         try:
-            cert.verify_directly_issued_by(x509.load_pem_x509_certificate(ca_pem))
+            issuers = x509.load_pem_x509_certificates(ca_pem) + chain[1:]   # a bundle of roots, the intermediates
         except ValueError:
             raise _Problem(f"{path}: root_ca_certificate is not a PEM certificate") from None
-        except Exception:   # InvalidSignature, or a CA of another kind of key
-            raise _Problem(f"{path}: its {side} certificate was not signed by its root_ca_certificate: certificates "
-                           "from two certs folders mixed?") from None
+        if not any(_issued_by(cert, issuer) for issuer in issuers):
+            raise _Problem(f"{path}: its {side} certificate was not signed by its root_ca_certificate (nor by an "
+                           "intermediate in its certificate file): certificates from two certs folders mixed?")
+
+
+def _issued_by(cert, issuer) -> bool:
+    try:
+        cert.verify_directly_issued_by(issuer)
+        return True
+    except Exception:   # another issuer's name (ValueError), signature (InvalidSignature) or kind of key
+        return False
 
 
 def init(folder: str, machines: dict[str, list[str]], identities: tuple[str, ...] = IDENTITIES) -> list[str]:

@@ -62,9 +62,9 @@ def cmd_router(args) -> int:
     cfg = BusConfig(mode="router", listen=args.listen or found.get("listen") or [DEFAULT_ROUTER],
                     connect=args.connect or found.get("connect") or [],
                     config_file=args.zenoh_config, shared_memory=False if args.no_shm else None)
-    fixed = [e for e in cfg.listen if endpoint_port(e) == 0]
-    if fixed:   # zenoh would take a free port, and no service could be told which
-        raise ValueError(f"router: listen on {fixed[0]}: a router needs a fixed port for the services to "
+    any_port = [e for e in cfg.listen if endpoint_port(e) == 0]
+    if any_port:   # zenoh would take a free port, and no service could be told which
+        raise ValueError(f"router: listen on {any_port[0]}: a router needs a fixed port for the services to "
                          f"--connect to, e.g. {DEFAULT_ROUTER}")
     session = open_session(cfg)
     stop = threading.Event()

@@ -78,6 +78,9 @@ def cmd_use(args) -> int:
         bus.subscribe(f"{HEARTBEAT}/**", lambda _t, payload: beats.put(payload), raw=True)
         pub = bus.publisher(PLANNER_USE)
         time.sleep(1.0)  # let the planner service's subscription reach this new publisher
+        waited = time.monotonic() + args.wait
+        while not bus.reached() and time.monotonic() < waited:   # a router or peer found late (scouting)
+            time.sleep(0.2)
         if not bus.reached():
             print(f"planner: sent nothing: reached no router or peer [{describe(bus.cfg)}] (is the cell's router "
                   "up, and is --connect right? `sculptbot status` checks the same)", file=sys.stderr)

@@ -73,9 +73,15 @@ def cmd_up(args) -> int:
               + (f" for machine {args.machine!r}" if args.machine else ""), file=sys.stderr)
         return 2
     # Every config key and value is checked before anything starts, a dry run or not: a bad config would
-    # fail the same way on every restart. (It imports the service classes, not their SDKs: about 0.4 s for
-    # launch/sim.yaml.)
+    # fail the same way on every restart. (It imports the service classes, not their SDKs, and the command
+    # line parser: about 1-2 s for launch/sim.yaml.)
     problems = check_services(doc, {e.name for e in entries}) + _refused_command_lines(entries)
+    if args.dry_run and args.machine:   # a preview of another machine's processes: its files may be there only
+        absent = [p for p in problems if "no such file" in p]
+        for problem in absent:
+            print(f"sculptbot up: warning: {problem} (on this host; machine {args.machine!r} may have it)",
+                  file=sys.stderr)
+        problems = [p for p in problems if p not in absent]
     if problems:
         for problem in problems:
             print(f"sculptbot up: {problem}", file=sys.stderr)
