@@ -22,7 +22,7 @@ SETTINGS = {"in_process": True, "grasps": 1, "seed": 1, "sampler": "uniform", "w
 
 
 def _tr(t: int, step: int = 0) -> dict:
-    cloud = np.full((2048, 3), t, np.float32)
+    cloud = np.full((2048, 3), t * 1e-3, np.float32)   # metres, as datasets are (one value per trajectory)
     return {"states": cloud, "next_states": cloud, "actions": np.zeros(5), "requested": np.zeros(5),
             "trajectory": np.int32(t), "step": np.int32(step), "gt_states": cloud, "gt_next": cloud}
 
