@@ -100,6 +100,9 @@ CASES = [
     (["eval", "dynamics", "--json", "{tmp}/no/such/x.json"], "cannot write in"),
     (["train", "dynamics", "--export", "{tmp}", "--out", "{tmp}/r"], "is a folder; give the weights file's path"),
     (["train", "tokenizer", "--lr", "nan", "--out", "{tmp}/r"], "lr must be a finite number"),
+    (["train", "dynamics", "--out", "README.md"], "--out README.md exists and is not a folder"),
+    (["sculpt", "--target", "line", "--out", "README.md"], "argument --out: README.md exists and is not a folder"),
+    (["demo", "--out", "README.md"], "argument --out: README.md exists and is not a folder"),
     (["replay", "{tmp}", "--check", "fusion"], "a folder, not a recording"),
 ]
 

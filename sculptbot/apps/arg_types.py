@@ -24,6 +24,15 @@ def int_in(lo: int, hi: int):
     return parse
 
 
+def folder(text: str) -> str:
+    """argparse type of an output folder: refused, naming it, when it exists and is not a folder (the OS would
+    say only "[Errno 17] File exists" once the job had started)."""
+    import os
+    if os.path.exists(text) and not os.path.isdir(text):
+        raise argparse.ArgumentTypeError(f"{text} exists and is not a folder; give a folder")
+    return text
+
+
 def nonnegative_int(text: str) -> int:
     n = int(text)
     if n < 0:

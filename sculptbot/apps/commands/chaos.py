@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sculptbot.apps.arg_types import int_in
+from sculptbot.apps.arg_types import folder, int_in
 from sculptbot.runtime.bus import BusConfig
 
 from sculptbot.apps import REPO_ROOT as ROOT  # noqa: E402
@@ -66,7 +66,7 @@ def register(sub) -> None:
     p.add_argument("--samples", type=int_in(1, 10000), default=200)
     p.add_argument("--no-fuzz", action="store_true")
     p.add_argument("--no-damage", action="store_true")
-    p.add_argument("--out", default=os.path.join(ROOT, "reports", "chaos"))
+    p.add_argument("--out", type=folder, default=os.path.join(ROOT, "reports", "chaos"))
     p.set_defaults(func=cmd_chaos)  # the bus is the launched cell's (its launch file)
 
 

@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 
+from sculptbot.apps.arg_types import folder
 from sculptbot.runtime.bus import BusConfig
 from sculptbot.apps.cell import spawn_sculptbot, stop_process, waiting_notice
 from sculptbot.apps.commands.record import output_problem
@@ -27,7 +28,7 @@ CHANGE_MM = 4  # well above the simulated sensor noise (about 1 mm at 0.5 m)
 def register(sub) -> None:
     p = sub.add_parser("demo", help="run the simulated cell end to end and leave a recording and a PNG")
     p.add_argument("--launch", default=os.path.join(ROOT, "launch", "sim.yaml"))
-    p.add_argument("--out", default=os.path.join(ROOT, "out", "demo"), help="folder for the PNG")
+    p.add_argument("--out", type=folder, default=os.path.join(ROOT, "out", "demo"), help="folder for the PNG")
     p.add_argument("--recording", default=None, help="MCAP file (default recordings/demo-<time>.mcap)")
     p.add_argument("--grasp", type=float, nargs=5, default=DEMO_GRASP, metavar=("X", "Y", "Z", "RZ", "D"))
     p.set_defaults(func=cmd_demo)

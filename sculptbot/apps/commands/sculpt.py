@@ -24,7 +24,7 @@ from sculptbot.runtime.bus import add_bus_args, config_from_args
 from sculptbot.apps.cell import spawn_sculptbot, stop_process, waiting_notice
 from sculptbot.apps.run_recording import RunRecording
 from sculptbot.apps.commands.record import output_problem
-from sculptbot.apps.arg_types import grasp_budget, planning_seed
+from sculptbot.apps.arg_types import folder, grasp_budget, planning_seed
 from sculptbot.apps.episode import add_episode_args, check_episode_args
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
 
@@ -52,7 +52,7 @@ def register(sub) -> None:
                    help="planning seed, 0..2^32-1 (each step's candidates come from it)")
     add_episode_args(p)
     p.add_argument("--no-reset", action="store_true", help="in simulation, do not reset the clay first")
-    p.add_argument("--out", default=os.path.join(ROOT, "out", "sculpt"), help="folder for the PNG and the log")
+    p.add_argument("--out", type=folder, default=os.path.join(ROOT, "out", "sculpt"), help="folder for the PNG and the log")
     p.add_argument("--recording", default=None, help="MCAP file (default recordings/sculpt-<target>-<time>.mcap)")
     p.add_argument("--no-check", action="store_true",
                    help="skip re-executing fusion, model and planner against the recording at the end")

@@ -42,6 +42,7 @@ def cmd_tokenizer(args) -> int:
     cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig) if f.name != "overrides"},
                       overrides=json_object(args.model_json, "train tokenizer: --model-json"))
     device_or_exit(cfg.device, "sculptbot train tokenizer")
+    _check_out(cfg.out, "train tokenizer")
     _check_export(args.export, "train tokenizer")
     ckpt = _one_line(lambda: train(cfg, progress=not args.no_progress, stop_at=args.stop_at), "train tokenizer")
     if args.export:
@@ -85,12 +86,19 @@ def cmd_dynamics(args) -> int:
         return _one_line(lambda: cmd_sweep(cfg, args.sweep, args.ray), "train dynamics")
     if args.ray:
         raise SystemExit("train dynamics: --ray runs the runs of a --sweep")
+    _check_out(cfg.out, "train dynamics")
     _check_export(args.export, "train dynamics")
     ckpt = _one_line(lambda: train(cfg, progress=not args.no_progress, stop_at=args.stop_at), "train dynamics")
     if args.export:
         _one_line(lambda: export(ckpt, Path(args.export)), "train dynamics")
         print(f"exported {args.export}")
     return 0
+
+
+def _check_out(path: str, command: str) -> None:
+    import os
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise SystemExit(f"{command}: --out {path} exists and is not a folder; give the run's folder")
 
 
 def _check_export(path: str | None, command: str) -> None:
