@@ -49,8 +49,13 @@ def ray_session(address: str):
     ray = _ray()
     started_here = not ray.is_initialized()
     if started_here:
-        ray.init(address=None if address == "local" else address, include_dashboard=False,
-                 log_to_driver=False, configure_logging=False)
+        try:
+            ray.init(address=None if address == "local" else address, include_dashboard=False,
+                     log_to_driver=False, configure_logging=False)
+        except (ConnectionError, RuntimeError, ValueError, ModuleNotFoundError) as exc:   # Ray's words, not ours
+            raise SystemExit(f"--ray {address}: Ray could not start or reach a cluster there "
+                             f"({type(exc).__name__}: {' '.join(str(exc).split())[:200]}); give `auto` (this "
+                             "machine's cluster), ray://HOST:10001, or nothing (Ray on this machine)") from None
     try:
         yield ray
     finally:
