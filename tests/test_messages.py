@@ -321,3 +321,11 @@ def test_a_message_above_a_limit_is_refused_naming_the_field(msg, field, why):
 
 
 from sculptbot import interfaces as s_  # noqa: E402
+
+
+def test_a_header_stamped_before_1970_or_past_2106_is_refused_on_the_wire():
+    from sculptbot.runtime.messages import MAX_STAMP_NS
+    for stamp in (-1, MAX_STAMP_NS + 1, 2**63 - 1):
+        with pytest.raises(MessageError, match=f"stamp_ns {stamp} is not a time between 1970 and 2106"):
+            decode(encode(Tick(count=1, value=0.0).with_header(Header("a", 1, stamp))))
+    assert decode(encode(Tick(count=1, value=0.0).with_header(Header("a", 1, MAX_STAMP_NS)))).header.stamp_ns == MAX_STAMP_NS

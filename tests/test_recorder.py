@@ -472,3 +472,46 @@ def test_a_recording_whose_file_is_deleted_mid_run_fails_saying_so(router, tmp_p
             proc.communicate()
     assert proc.returncode == 1, out + err
     assert "was removed or replaced while recording" in err and "recorded" not in out, out + err
+
+
+def test_a_file_both_cut_short_and_damaged_is_read_as_far_as_it_can_be(tmp_path, capsys):
+    """With no summary a reference is looked up by a scan from the start, which met the same reference again:
+    every reader, recover included, ended in a RecursionError."""
+    path, broken = tmp_path / "once.mcap", tmp_path / "broken.mcap"
+    sent = _frames_twice(path, compression="zstd")
+    data = bytearray(path.read_bytes())
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    trace_ids = {cid for cid, c in summary.channels.items() if c.topic == "_trace/world/render"}
+    victim = sorted(c.chunk_start_offset for c in summary.chunk_indexes if trace_ids & set(c.message_index_offsets))[1]
+    data[victim + 53: victim + 57] = b"\xde\xad\xbe\xef"
+    broken.write_bytes(bytes(data[:summary.chunk_indexes[-1].chunk_start_offset + 40]))   # and no footer
+    reader = RecordingReader(str(broken))
+    got = [(r.topic, r.payload) for r in reader.messages()]
+    assert got and all(s in sent for s in got) and sent[3] not in got and sent[5] not in got
+    assert any("cannot be restored" in c for c in reader.corrupt), reader.corrupt
+    assert cli.main(["recordings", "recover", str(broken), "-o", str(tmp_path / "fixed.mcap")]) == 0
+
+
+def test_a_second_recorder_of_the_same_file_is_refused_naming_the_first(router, tmp_path, capsys):
+    """Two at once (or an --overwrite of a file another records) interleaved their chunks into a file neither
+    could read, and both said "recorded N messages"."""
+    from sculptbot.runtime.output_lock import lock_path
+    from tests.conftest import refused
+    path = tmp_path / "same.mcap"
+    first = start(router, "record", "-o", str(path), "--duration", "60", stdout=subprocess.DEVNULL,
+                  stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not (path.exists() and os.path.exists(lock_path(str(path)))) and time.monotonic() < deadline:
+            time.sleep(0.1)   # the file is opened only once the lock is held
+        assert path.exists(), "the first recorder never started"
+        for more in ([], ["--overwrite"]):
+            refused(capsys, r"record: .*same\.mcap is being written by sculptbot record \(pid \d+",
+                    ["record", "-o", str(path), *more, *router.to_args()])
+    finally:
+        stop(first)
+    assert cli.main(["recordings", "info", str(path)]) == 0   # the first recorder's file is whole
+    capsys.readouterr()
+    refused(capsys, r"--flush-interval must be in \[0.01, ", ["record", "-o", str(tmp_path / "b.mcap"),
+                                                            "--flush-interval", "1e-9", *router.to_args()])

@@ -748,3 +748,45 @@ def test_a_looped_one_message_recording_does_not_spin(router, tmp_path):
     finally:
         bus.close()
     assert 1 <= sent <= 6, sent  # a pass lasts at least replay.LOOP_MIN_PERIOD_S (0.1 s)
+
+
+def test_an_instance_whose_one_emission_is_the_state_it_started_from_has_nothing_to_check(monkeypatch):
+    """A planner restored from its retained state and never asked anything was reported OK, "0 outputs, 0
+    replies ... identical": nothing had been compared."""
+    from types import SimpleNamespace
+    from sculptbot.runtime import replay_check
+
+    class Restored:   # what Check holds after running such an instance: one emission, the retained one
+        def __init__(self, index, info):
+            self.emissions = {1: object()}
+            self.counts, self.errors, self.divergence = replay_check.Counts(inputs=1), 0, None
+
+        def run(self):
+            self.counts.notes.append("started from its retained planner/state (emission #1)")
+    monkeypatch.setattr(replay_check, "Check", Restored)
+    info = SimpleNamespace(service="planner", kind="planner", instance="abc")
+    assert replay_check._check_instance(None, info).verdict == "empty"
+    compared = type("Compared", (Restored,), {"run": lambda self: setattr(self.counts, "outputs", 1)})
+    monkeypatch.setattr(replay_check, "Check", compared)
+    assert replay_check._check_instance(None, info).verdict == "ok"
+
+
+def test_a_replay_ended_by_a_signal_says_it_was_cut_short(router, tmp_path):
+    """It used to exit 0 with "replayed 5 messages", as a whole replay does."""
+    import signal
+    path = tmp_path / "slow.mcap"
+    w = RecordingWriter(str(path))
+    t0 = 1_700_000_000_000_000_000
+    for i in range(20):   # one tick a second
+        t = t0 + i * 1_000_000_000
+        w.write("demo/t", encode(Tick(count=i, value=0.0).with_header(Header("rec", i + 1, t))), t)
+    w.close()
+    got = threading.Event()
+    with Bus(router) as bus:
+        bus.subscribe("demo/t", lambda msg: got.set(), Tick)
+        proc = start(router, "replay", str(path), "--delay", "0", stderr=subprocess.PIPE, text=True)
+        assert got.wait(60), "the replay never played its first tick"   # playing now: 19 s still to go
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err
+    assert "interrupted before the end of the recording" in err

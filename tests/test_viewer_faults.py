@@ -411,3 +411,18 @@ def test_bad_input_is_left_out_and_said_once_not_fatal(caplog):
     tr = stamped(QueryTrace(key="planner/plan", role="reply", request_source="e", request_seq=1, payload=encode(reply)))
     step = dict(bridge.convert("_trace/planner/plan", tr))["/view/planner/step"]
     assert json.loads(encoded("/view/planner/step", step)[2])["predicted_cd"] is None
+
+
+def test_a_message_the_sdk_refuses_keeps_the_state_clients_joining_later_get():
+    """A PlannerChoice stamped -1 replaced the kept planner state before the SDK refused it: every client that
+    joined later got no planner state. (Such a stamp is refused on the wire now, sculptbot/runtime/messages.py.)"""
+    from services.viewer.service import FoxgloveLive
+    sink = FoxgloveLive("127.0.0.1", 0, "test")
+    try:
+        sink.log("/view/planner/state", {"planner": "cem", "options": {}}, 5, latch="/view/planner/state")
+        with pytest.raises(Exception):
+            sink.log("/view/planner/state", {"planner": "bad", "options": {}}, -1, latch="/view/planner/state")
+        data, log_time = sink.latched["/view/planner/state"]["/view/planner/state"]
+        assert log_time == 5 and json.loads(data)["planner"] == "cem"
+    finally:
+        sink.close()

@@ -170,12 +170,18 @@ def _valid_cause(cause) -> bool:
                and type(r[2]) is int and type(r[3]) is int and r[2] <= r[3] for r in cause[1])
 
 
+MAX_STAMP_NS = 2**32 * 10**9 - 1   # 2106: Foxglove's and ROS's times hold the seconds in 32 bits unsigned
+
+
 def check_header(hdr) -> Header:
-    """The Header of a wire header list; MessageError when it is malformed."""
+    """The Header of a wire header list; MessageError when it is malformed, or its stamp is before 1970 or
+    past MAX_STAMP_NS (no clock makes one, and the viewer's channels refuse it)."""
     if (not isinstance(hdr, list) or len(hdr) not in (3, 4) or not isinstance(hdr[0], str)
             or not all(isinstance(x, int) and not isinstance(x, bool) for x in hdr[1:3])
             or (len(hdr) == 4 and not _valid_cause(hdr[3]))):
         raise MessageError(f"bad message header {hdr!r}")
+    if not 0 <= hdr[2] <= MAX_STAMP_NS:
+        raise MessageError(f"bad message header: stamp_ns {hdr[2]} is not a time between 1970 and 2106")
     return new_header(*hdr)
 
 
@@ -607,7 +613,7 @@ def _decode(data, expect: type | None):
     if not isinstance(schema, str) or not isinstance(version, int) or not isinstance(body, dict):
         raise MessageError("message schema, version or body has the wrong type")
     if (type(hdr) is not list or len(hdr) != 3 or type(hdr[0]) is not str
-            or type(hdr[1]) is not int or type(hdr[2]) is not int):
+            or type(hdr[1]) is not int or type(hdr[2]) is not int or not 0 <= hdr[2] <= MAX_STAMP_NS):
         header = check_header(hdr)  # the slow path: a cause, or something wrong
     else:
         header = new_header(*hdr)

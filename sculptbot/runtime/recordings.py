@@ -23,6 +23,7 @@ import math
 import mmap
 import os
 import struct
+import threading
 from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Iterator
@@ -254,6 +255,9 @@ _MAX_OPCODE = 0x10  # the highest opcode the MCAP spec defines; anything above i
 _CHUNK_ERRORS = (McapError, struct.error, EOFError, ValueError, UnicodeDecodeError, zstandard.ZstdError, RuntimeError)
 
 
+_LOOKING = threading.local()   # .keys: (file, topic, log time) of this thread's RecordingReader._look_up scans
+
+
 class RecordingReader:
     """A scan of an MCAP file that survives a killed writer and damage, and says what it could not read.
 
@@ -469,11 +473,20 @@ class RecordingReader:
 
     def _look_up(self, topic: str, log_time: int) -> list[bytes]:
         """A message far back, or on a topic an indexed read skipped: through the chunk index of a finished
-        file, else (a file cut short) by a scan from the start."""
+        file, else (a file cut short) by a scan from the start. A scan meets the messages that refer back too,
+        and restoring one of those would look the same source up again: a lookup already under way for that
+        source finds nothing (its message cannot be restored), rather than recursing for ever."""
         summary = self._summary()
         other = RecordingReader(self.path)
         if summary is None:
-            return [r.payload for r in other.messages() if r.topic == topic and r.log_time == log_time]
+            key, under_way = (os.path.realpath(self.path), topic, log_time), _LOOKING.__dict__.setdefault("keys", set())
+            if key in under_way:
+                return []
+            under_way.add(key)
+            try:
+                return [r.payload for r in other.messages() if r.topic == topic and r.log_time == log_time]
+            finally:
+                under_way.discard(key)
         other.channels, other.schemas = dict(summary.channels), dict(summary.schemas)
         ids = {cid for cid, c in summary.channels.items() if c.topic == topic}
         found = []

@@ -582,6 +582,6 @@ def _check_instance(index: RecordingIndex, info: ServiceInfo) -> InstanceCheck:
     verdict.counts, verdict.handler_errors = chk.counts, chk.errors
     if chk.divergence:
         verdict.verdict, verdict.detail = "divergence", chk.divergence
-    elif not chk.emissions:
-        verdict.verdict = "empty"
+    elif not (chk.counts.outputs or chk.counts.replies or chk.counts.outgoing):
+        verdict.verdict = "empty"   # nothing compared (its one emission may be the retained state it started from)
     return verdict

@@ -110,10 +110,10 @@ class FoxgloveLive:
         schema, encoding, data = encoded(topic, msg)
         if ch is None:
             ch = self._channel(topic, schema, encoding)
+        ch.log(data, log_time=log_time)   # first: one it refuses (a negative stamp) must not replace the kept one
         if latch is not None:
             with self._lock:
                 self.latched.setdefault(topic, {})[latch] = (data, log_time)
-        ch.log(data, log_time=log_time)
         self.sent += 1
 
     def _resend(self, topic: str) -> None:

@@ -8,6 +8,7 @@ import time
 
 from sculptbot.apps.arg_types import int_in, positive_seconds
 from sculptbot.runtime.bus import Bus, HEARTBEAT, add_bus_args, config_from_args, key_expression
+from sculptbot.runtime.output_lock import OutputBusy, OutputLock
 from sculptbot.runtime.recorder import MAX_FLUSH_INTERVAL_S, Recorder, log
 from sculptbot.runtime.schemas import Heartbeat
 from sculptbot.runtime.signals import on_stop_signal
@@ -57,19 +58,36 @@ def output_problem(path: str, overwrite: bool = False) -> str | None:
     return None
 
 
-def cmd_record(args) -> int:
-    if not 0 < args.flush_interval <= MAX_FLUSH_INTERVAL_S:
-        raise SystemExit(f"--flush-interval must be in (0, {MAX_FLUSH_INTERVAL_S}]")
-    if os.path.isfile(args.output) and os.path.getsize(args.output) and not args.overwrite:
-        raise SystemExit(f"record: {args.output} exists ({os.path.getsize(args.output)} bytes): give a new -o, or "
-                         "--overwrite to replace it")
+MIN_FLUSH_INTERVAL_S = 0.01   # below it the writer spins a core and writes a chunk per message
 
+
+def cmd_record(args) -> int:
+    if not MIN_FLUSH_INTERVAL_S <= args.flush_interval <= MAX_FLUSH_INTERVAL_S:
+        raise SystemExit(f"--flush-interval must be in [{MIN_FLUSH_INTERVAL_S}, {MAX_FLUSH_INTERVAL_S}] s, got "
+                         f"{args.flush_interval:g}")
     if args.viewable:   # refused now, not found out message by message in the file's counts
         from services.viewer.bridge import SdkMissing, require_sdk
         try:
             require_sdk()
         except SdkMissing as exc:
             raise SystemExit(f"record: --viewable: {exc}") from None
+    # One recorder per file: two at once (or an --overwrite of a file another records) interleaved their
+    # chunks into a file neither could read, and both said "recorded".
+    lock = OutputLock(args.output, "sculptbot record")
+    try:
+        lock.__enter__()
+    except OutputBusy as exc:
+        raise SystemExit(f"record: {exc}") from None
+    try:
+        if os.path.isfile(args.output) and os.path.getsize(args.output) and not args.overwrite:
+            raise SystemExit(f"record: {args.output} exists ({os.path.getsize(args.output)} bytes): give a new -o, "
+                             "or --overwrite to replace it")
+        return _record(args)
+    finally:
+        lock.__exit__(None, None, None)
+
+
+def _record(args) -> int:
     stop = threading.Event()
     on_stop_signal(stop.set)
     try:

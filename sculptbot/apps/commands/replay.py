@@ -87,12 +87,14 @@ def cmd_replay(args) -> int:
         result = play(bus, args.file, options, stop)
     finally:
         bus.close()
-    print(f"replayed {result.sent} messages in {time.monotonic() - t0:.2f} s", file=sys.stderr, flush=True)
+    cut = stop.is_set() and not args.loop   # a signal ended it before the recording's end (--loop ends so)
+    print(f"replayed {result.sent} messages in {time.monotonic() - t0:.2f} s"
+          + ("; interrupted before the end of the recording" if cut else ""), file=sys.stderr, flush=True)
     for line in result.notes():
         print(line, file=sys.stderr, flush=True)
     for damage in result.damaged:
         print(f"DAMAGED: {damage}: those messages were not played", file=sys.stderr, flush=True)
-    return 1 if result.damaged else 0
+    return 1 if result.damaged else 130 if cut else 0
 
 
 def _given(value, default):
