@@ -3,6 +3,7 @@ capture-round synchronisation and bad input, through the service Harness (no bus
 from __future__ import annotations
 
 import dataclasses
+import logging
 import threading
 import time
 
@@ -162,12 +163,35 @@ def test_a_late_frame_of_a_closed_round_is_never_mixed_into_a_later_one(start_im
     assert h.service.stats["stale_frames"] == 2
 
 
-def test_a_restarted_trigger_count_is_not_taken_for_stale_frames(start_images):
+def restart_logs(caplog) -> dict[str, list[str]]:
+    said = {"warning": [], "info": []}
+    for r in caplog.records:
+        if "frame numbers restarted" in r.getMessage() and r.levelname.lower() in said:
+            said[r.levelname.lower()].append(r.getMessage())
+    return said
+
+
+def test_a_restarted_trigger_count_is_not_taken_for_stale_frames(start_images, caplog):
+    caplog.set_level(logging.INFO)
     h = harness()
     assert send_round(h, frames_of(start_images, 40, capture_ns=S), at_ns=S)[0][1].source_frames["cam0"] == 40
     assert send_round(h, frames_of(start_images, 39, capture_ns=S), at_ns=2 * S) == []  # old: stale
     out = send_round(h, frames_of(start_images, 1, capture_ns=10 * S), at_ns=10 * S)  # new capture, count reset
     assert out[0][1].status == "ok" and out[0][1].source_frames == {c.name: 1 for c in CAMS}
+    assert len(restart_logs(caplog)["warning"]) == 1   # no trigger said so: worth a warning
+
+
+def test_a_restart_the_trigger_announced_is_said_as_info(start_images, caplog):
+    """A cell's reset counts its rounds from 1 again and triggers round 1 first (sculptbot/apps/local_cell.py
+    reset, as every new session does): each episode of `collect` warned "frame numbers restarted"."""
+    caplog.set_level(logging.INFO)
+    h = harness()
+    send_round(h, frames_of(start_images, 40, capture_ns=S), at_ns=S)
+    h.send("trigger", Tick(count=1, value=0.0), at_ns=10 * S - 1)
+    out = send_round(h, frames_of(start_images, 1, capture_ns=10 * S), at_ns=10 * S)
+    assert out[0][1].status == "ok" and out[0][1].source_frames == {c.name: 1 for c in CAMS}
+    said = restart_logs(caplog)
+    assert said["warning"] == [] and len(said["info"]) == 1
 
 
 def test_a_frame_captured_long_before_the_others_is_left_out_as_stale(start_images):

@@ -515,3 +515,17 @@ def test_a_second_recorder_of_the_same_file_is_refused_naming_the_first(router, 
     capsys.readouterr()
     refused(capsys, r"--flush-interval must be in \[0.01, ", ["record", "-o", str(tmp_path / "b.mcap"),
                                                             "--flush-interval", "1e-9", *router.to_args()])
+
+
+def test_record_with_the_namespace_in_its_topics_says_so_and_that_nothing_matched(router, tmp_path, capsys):
+    """Topics are relative to the robot namespace: `--topics sculptbot/ROBOT/fusion/**` recorded nothing,
+    and said only "recorded 0 messages"."""
+    path = tmp_path / "none.mcap"
+    capsys.readouterr()
+    robot = router.robot
+    rc = cli.main(["record", "-o", str(path), "--duration", "0.5", "--topics", f"sculptbot/{robot}/fusion/**",
+                   *router.to_args()])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    assert "did you mean fusion/**?" in err
+    assert f"no message on robot {robot} matched --topics sculptbot/{robot}/fusion/**" in err

@@ -228,3 +228,34 @@ def test_exporting_a_recording_cut_short_says_it_ends_early(tmp_path, capsys):
     rc, out, err = ran(capsys, ["recordings", "export", str(tmp_path / "whole.mcap"), "--foxglove", "-o",
                                 str(tmp_path / "w.mcap")])
     assert rc == 0 and "ends early" not in err
+
+
+def test_cat_says_when_no_topic_matches_and_names_the_recorded_ones(tmp_path, capsys):
+    """Before: a pattern that matched nothing printed nothing at all, as if the file were empty."""
+    path = tmp_path / "ticks.mcap"
+    write_ticks(path, topic="fusion/t")
+    rc, said, err = ran(capsys, ["recordings", "cat", str(path), "--topics", "sculptbot/default/fusion/**"])
+    assert rc == 0 and said == ""
+    assert "no message" in err and "sculptbot/default/fusion/**" in err and "its topics: fusion/t" in err
+    rc, said, err = ran(capsys, ["recordings", "cat", str(path), "--topics", "fusion/**"])
+    assert rc == 0 and len(said.splitlines()) == 5 and "no message" not in err
+
+
+def test_record_hints_at_a_topic_written_with_the_namespace():
+    from sculptbot.apps.commands.record import namespace_hints
+    hints = namespace_hints(["sculptbot/demo/fusion/**", "demo/camera/*/frame", "fusion/**", "sculptbot/**"],
+                            "sculptbot/demo")
+    assert len(hints) == 3
+    assert "did you mean fusion/**?" in hints[0] and "did you mean camera/*/frame?" in hints[1]
+    assert "records sculptbot/demo/sculptbot/**" in hints[2]
+    assert "give --robot lab --topics fusion/**" in namespace_hints(["sculptbot/lab/fusion/**"], "sculptbot/demo")[0]
+    # A robot named like a service: its name leading a pattern is a topic, not the namespace.
+    assert namespace_hints(["camera/*/frame"], "sculptbot/camera") == []
+
+
+def test_replay_check_takes_an_existing_path_after_the_services_as_the_file(tmp_path, capsys):
+    """`replay --check fusion notes.txt` said "no recording given"; the file it was given is refused as such."""
+    text = tmp_path / "notes.txt"
+    text.write_text("not a recording\n")
+    rc, _, err = ran(capsys, ["replay", "--check", "fusion", str(text)])
+    assert rc != 0 and f"{text} is not an MCAP recording" in err and "no recording given" not in err

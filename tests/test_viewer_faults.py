@@ -426,3 +426,13 @@ def test_a_message_the_sdk_refuses_keeps_the_state_clients_joining_later_get():
         assert log_time == 5 and json.loads(data)["planner"] == "cem"
     finally:
         sink.close()
+
+
+def test_a_host_that_is_not_this_machine_is_named_not_the_port():
+    """`view --host 192.0.2.1` blamed the port ("is another viewer using that port?")."""
+    from services.viewer.service import FoxgloveLive, PortUnavailable, host_problem
+    assert host_problem("127.0.0.1") is None
+    with pytest.raises(PortUnavailable) as err:
+        FoxgloveLive("192.0.2.1", 0, "elsewhere")   # TEST-NET-1: no machine's own address
+    said = str(err.value)
+    assert "not an address of this machine" in said and "--host" in said and "--port" not in said

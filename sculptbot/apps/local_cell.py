@@ -71,8 +71,10 @@ class LocalCell:
         """One capture round through the four camera services into fusion: (PointCloud, {camera: frame})."""
         self._round += 1
         frames, clouds = {}, []
-        for name, cam in zip(CAMERAS, self.cameras):
-            out = cam.send("trigger", Tick(count=self._round, value=0.0))
+        tick = Tick(count=self._round, value=0.0)
+        self.fusion.send("trigger", tick)   # as the bus delivers camera/trigger to fusion too: a count back at 1 is
+        for name, cam in zip(CAMERAS, self.cameras):   # a restart it expects, not a warning
+            out = cam.send("trigger", tick)
             if not out:
                 raise RuntimeError(f"camera {name} gave no frame: {cam.service.last_reason}")
             frames[name] = out[-1][1]

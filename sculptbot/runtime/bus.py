@@ -106,12 +106,12 @@ def key_name(text: str) -> str:
 
 
 def key_expression(text: str) -> str:
-    """argparse type of --topics: a zenoh key expression (demo/**, camera/*/frame), checked by zenoh itself."""
+    """argparse type of --topics: a zenoh key expression (fusion/**, camera/*/frame), checked by zenoh itself."""
     try:
         zenoh.KeyExpr(text)
     except Exception as exc:   # zenoh's ZError, which it does not export under one name
         reason = str(exc).splitlines()[0].split(" at /")[0]   # without the Rust source path
-        raise argparse.ArgumentTypeError(f"{text!r} is not a key expression ({reason}); e.g. demo/** or "
+        raise argparse.ArgumentTypeError(f"{text!r} is not a key expression ({reason}); e.g. fusion/** or "
                                          "camera/*/frame") from None
     return text
 

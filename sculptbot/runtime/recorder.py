@@ -178,6 +178,7 @@ class Recorder:
         return {"received": q.received, "written": w.written if w else 0, "dropped": q.dropped,
                 "dropped_bytes": q.dropped_bytes, "undecodable": w.undecodable if w else 0,
                 "bytes": w.bytes if w else 0, "peak_queue_bytes": q.peak_bytes, "info_fetched": self.info_fetched,
+                "infos_written": len(self._infos_written),
                 **({"viewable": self.derived, "viewable_failed": self.derive_failed} if self.derive else {})}
 
     def _write_loop(self) -> None:

@@ -144,7 +144,12 @@ class FusionService(Service):
         r = int(msg.frame)
         if r <= self.last_closed and msg.capture_ns > self.last_capture_ns + self.config.max_skew_s * 1e9:
             # An old number but a new capture: the trigger source restarted its count, not a stale frame.
-            self._warn(ctx, f"frame numbers restarted ({cam} sent {r} after round {self.last_closed})")
+            # A trigger that counted back to this round announced it (a new session, an episode's reset).
+            text = f"frame numbers restarted ({cam} sent {r} after round {self.last_closed})"
+            if self._trigger_is_recent(ctx) and self.latest_trigger == r:
+                ctx.log.info("%s, as the trigger's count did", text)
+            else:
+                self._warn(ctx, text)
             for older in sorted(self.pending):
                 self._close(ctx, older)
             self.last_closed = -1
@@ -172,9 +177,7 @@ class FusionService(Service):
         if capture_ns < 0:
             return f"capture time must be >= 0 ns, got {capture_ns} (frame {r} from {cam})"
         # Only a trigger heard lately is a reference: if triggers stop reaching fusion, frames still do.
-        trigger_is_recent = (self.latest_trigger >= 0 and
-                             ctx.now_ns - self.latest_trigger_ns <= self.config.round_timeout_s * 1e9)
-        if trigger_is_recent and r - self.latest_trigger > self.config.max_rounds_ahead:
+        if self._trigger_is_recent(ctx) and r - self.latest_trigger > self.config.max_rounds_ahead:
             return (f"frame {r} from {cam} is {r - self.latest_trigger} rounds ahead of the latest trigger "
                     f"({self.latest_trigger}); max_rounds_ahead is {self.config.max_rounds_ahead}")
         return None
@@ -184,6 +187,10 @@ class FusionService(Service):
         for r in sorted(self.pending):
             if ctx.now_ns - self.pending[r]["first_ns"] >= deadline_ns:
                 self._close(ctx, r)
+
+    def _trigger_is_recent(self, ctx) -> bool:
+        return (self.latest_trigger >= 0 and
+                ctx.now_ns - self.latest_trigger_ns <= self.config.round_timeout_s * 1e9)
 
     def _warn(self, ctx, text: str) -> None:
         self.last_problem = text

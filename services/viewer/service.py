@@ -21,6 +21,8 @@ viewed run holds the predicted clouds too.
 """
 from __future__ import annotations
 
+import errno
+import socket
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -47,6 +49,24 @@ CAMERA_POSES_KEY = "camera_poses"  # the latch key of the cameras' transforms on
 
 class PortUnavailable(OSError):
     """The WebSocket server could not listen where it was told to."""
+
+
+def host_problem(host: str) -> str | None:
+    """Why no server can listen on `host` whatever the port (a name that does not resolve, an address of
+    another machine), or None: a bind to an ephemeral port there tells."""
+    try:
+        infos = socket.getaddrinfo(host, 0, type=socket.SOCK_STREAM)
+    except socket.gaierror as exc:
+        return f"the name does not resolve ({exc.strerror})"
+    family, kind, proto, _name, address = infos[0]
+    with socket.socket(family, kind, proto) as probe:
+        try:
+            probe.bind(address)
+        except OSError as exc:
+            if exc.errno == errno.EADDRNOTAVAIL:
+                return "it is not an address of this machine"
+            return f"{exc.strerror}"
+    return None
 
 
 class FoxgloveLive:
@@ -81,6 +101,11 @@ class FoxgloveLive:
             self.server = foxglove.start_server(name=name, host=host, port=port, context=self.context,
                                                 server_listener=Listener())
         except Exception as exc:   # the SDK's FoxgloveError: "Failed to bind port", and the like
+            wrong_host = host_problem(host)
+            if wrong_host:   # the SDK says "bind port" whatever failed; a port is not the fault here
+                raise PortUnavailable(f"the Foxglove WebSocket server cannot listen on {host}: {wrong_host}. Give "
+                                      "--host 127.0.0.1 (this machine only), 0.0.0.0 (every interface) or one of "
+                                      "this machine's addresses (`run viewer`: --set host=...)") from None
             raise PortUnavailable(f"the Foxglove WebSocket server cannot listen on {host}:{port} ({exc}): is "
                                   "another viewer (or program) using that port? Give another with --port "
                                   "(`run viewer`: --set port=N), or 0 for any free port") from None

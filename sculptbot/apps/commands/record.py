@@ -61,6 +61,30 @@ def output_problem(path: str, overwrite: bool = False) -> str | None:
 MIN_FLUSH_INTERVAL_S = 0.01   # below it the writer spins a core and writes a chunk per message
 
 
+def topic_roots() -> set[str]:
+    """The first segments of the cell's topics and endpoints (camera, fusion, model, ...)."""
+    from sculptbot.interfaces import topics
+    return {t.topic.split("/")[0] for t in vars(topics).values() if hasattr(t, "topic")}
+
+
+def namespace_hints(patterns: list[str], prefix: str) -> list[str]:
+    """A line for each pattern written with the bus prefix (sculptbot/ROBOT/) or the robot's name before it:
+    topics are relative to the namespace, so such a pattern names keys that no service publishes."""
+    root, robot = prefix.split("/", 1)
+    hints = []
+    for pattern in patterns:
+        records = f"topics are relative to the robot's namespace: it records {prefix}/{pattern}"
+        if pattern.startswith(prefix + "/"):
+            hints.append(f"--topics {pattern}: {records}; did you mean {pattern[len(prefix) + 1:]}?")
+        elif pattern.startswith(root + "/"):
+            other, _, rest = pattern[len(root) + 1:].partition("/")
+            hints.append(f"--topics {pattern}: {records}; for robot {other}'s keys give --robot {other} "
+                         f"--topics {rest or '**'}")
+        elif pattern.startswith(robot + "/") and robot not in topic_roots():   # else it may be a topic
+            hints.append(f"--topics {pattern}: {records}; did you mean {pattern[len(robot) + 1:]}?")
+    return hints
+
+
 def cmd_record(args) -> int:
     if not MIN_FLUSH_INTERVAL_S <= args.flush_interval <= MAX_FLUSH_INTERVAL_S:
         raise SystemExit(f"--flush-interval must be in [{MIN_FLUSH_INTERVAL_S}, {MAX_FLUSH_INTERVAL_S}] s, got "
@@ -95,6 +119,8 @@ def _record(args) -> int:
     except OSError as exc:
         raise SystemExit(f"cannot write {args.output}: {exc}") from None
     bus = Bus(config_from_args(args))
+    for hint in namespace_hints(args.topics or [], bus.prefix):
+        print(f"warning: {hint}", file=sys.stderr, flush=True)
     derive = None
     if args.viewable:
         from sculptbot.apps.viewable import Viewable
@@ -141,6 +167,9 @@ def _record(args) -> int:
               file=sys.stderr, flush=True)
         return 1
     secs = (rec.stop_ns - rec.start_ns) / 1e9
+    if args.topics and stats["written"] <= stats["infos_written"]:   # the _info/** always added aside
+        print(f"note: no message on robot {bus.cfg.robot} matched --topics {' '.join(args.topics)} in {secs:.1f} s "
+              "(`sculptbot status` lists what runs)", file=sys.stderr, flush=True)
     print(f"recorded {stats['written']} messages ({stats['bytes'] / 1e6:.1f} MB) in {secs:.1f} s to {args.output}; "
           f"dropped {stats['dropped']} ({stats['dropped_bytes'] / 1e6:.1f} MB), "
           f"undecodable {stats['undecodable']}, service infos fetched {stats['info_fetched']}"

@@ -11,7 +11,7 @@ from sculptbot.runtime.bus import key_expression
 from sculptbot.runtime.recordings import (PART_SUFFIX, RecordingReader, format_info, format_message, recover,
                                           require_file, same_file, summarize)
 
-TOPICS_HELP = ('key expressions, e.g. demo/** (default: all). One leading "/" is dropped from topics and patterns '
+TOPICS_HELP = ('key expressions, e.g. fusion/** (default: all). One leading "/" is dropped from topics and patterns '
                'alike before matching (MCAP topics may begin with one, bus keys cannot): ** selects every topic, '
                '/view/** the viewable copies')
 
@@ -102,12 +102,24 @@ def cmd_cat(args) -> int:
         return 0
     for damage in reader.corrupt:
         print(f"DAMAGED: {damage}", file=sys.stderr)
+    if args.topics and not shown:   # a pattern that matched nothing would otherwise print nothing at all
+        print(f"note: no message in {args.file} is on a topic matching {' '.join(args.topics)}; "
+              f"its topics: {topics_line(reader)}", file=sys.stderr)
     if reader.appended:
         print(f"warning: {args.file}: {reader.appended}: not read (a recording ends at its footer)", file=sys.stderr)
     if not reader.finished and not stopped and not reader.corrupt:
         print(f"note: {args.file} ends early ({reader.error or 'no footer'}): the messages above are those before "
               "it; `sculptbot recordings recover` finishes the file", file=sys.stderr)
     return 1 if reader.corrupt else 0
+
+
+def topics_line(reader: RecordingReader, most: int = 12) -> str:
+    """The recorded topics, sorted, for a note: the first `most`, then how many more."""
+    topics = sorted({ch.topic for ch in reader.channels.values()})
+    if not topics:
+        return "none"
+    more = f" and {len(topics) - most} more (`sculptbot recordings info`)" if len(topics) > most else ""
+    return ", ".join(topics[:most]) + more
 
 
 def cmd_export(args) -> int:

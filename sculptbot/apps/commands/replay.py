@@ -1,6 +1,7 @@
 """`sculptbot replay`: the command line of sculptbot/runtime/replay.py."""
 from __future__ import annotations
 
+import os
 import sys
 import threading
 import time
@@ -57,8 +58,11 @@ def register(sub) -> None:
 
 
 def cmd_replay(args) -> int:
-    if args.file is None and args.check and len(args.check) > 1 and args.check[-1].lower().endswith(".mcap"):
-        args.file = args.check.pop()   # `replay --check fusion run.mcap`: --check took the file as a service
+    if args.file is None and args.check and len(args.check) > 1 and (args.check[-1].lower().endswith(".mcap")
+                                                                     or os.path.exists(args.check[-1])):
+        # `replay --check fusion run.mcap`: --check took the file as a service. Any path that exists is taken
+        # as the file, so one that is no recording is refused as such (require_file), not as "no recording".
+        args.file = args.check.pop()
     if args.file is None:
         raise ValueError("no recording given: sculptbot replay FILE [--check SERVICE ...]")
     require_file(args.file)
