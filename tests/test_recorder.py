@@ -426,15 +426,22 @@ def test_frames_traced_and_published_are_stored_once_and_read_back_exactly(tmp_p
     assert "camera/cam0/frames" in capsys.readouterr().out
 
 
-def test_a_frame_whose_stored_arrays_are_damaged_is_reported_and_skipped(tmp_path, capsys):
-    path, damaged = tmp_path / "once.mcap", tmp_path / "damaged.mcap"
+def _with_second_trace_damaged(path):
+    """Two frames stored once, written to `path`; returns (what was sent, the file's bytes with the second
+    trace's chunk damaged, the summary of the intact file)."""
     sent = _frames_twice(path, compression="zstd")
     data = bytearray(path.read_bytes())
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
     trace_ids = {cid for cid, c in summary.channels.items() if c.topic == "_trace/world/render"}
     victim = sorted(c.chunk_start_offset for c in summary.chunk_indexes if trace_ids & set(c.message_index_offsets))[1]
-    data[victim + 53: victim + 57] = b"\xde\xad\xbe\xef"                   # the second trace's chunk
+    data[victim + 53: victim + 57] = b"\xde\xad\xbe\xef"
+    return sent, data, summary
+
+
+def test_a_frame_whose_stored_arrays_are_damaged_is_reported_and_skipped(tmp_path, capsys):
+    path, damaged = tmp_path / "once.mcap", tmp_path / "damaged.mcap"
+    sent, data, _summary = _with_second_trace_damaged(path)
     damaged.write_bytes(bytes(data))
     for topics in (None, ["camera/**"]):
         reader = RecordingReader(str(damaged))
@@ -478,13 +485,7 @@ def test_a_file_both_cut_short_and_damaged_is_read_as_far_as_it_can_be(tmp_path,
     """With no summary a reference is looked up by a scan from the start, which met the same reference again:
     every reader, recover included, ended in a RecursionError."""
     path, broken = tmp_path / "once.mcap", tmp_path / "broken.mcap"
-    sent = _frames_twice(path, compression="zstd")
-    data = bytearray(path.read_bytes())
-    with open(path, "rb") as f:
-        summary = make_reader(f).get_summary()
-    trace_ids = {cid for cid, c in summary.channels.items() if c.topic == "_trace/world/render"}
-    victim = sorted(c.chunk_start_offset for c in summary.chunk_indexes if trace_ids & set(c.message_index_offsets))[1]
-    data[victim + 53: victim + 57] = b"\xde\xad\xbe\xef"
+    sent, data, summary = _with_second_trace_damaged(path)
     broken.write_bytes(bytes(data[:summary.chunk_indexes[-1].chunk_start_offset + 40]))   # and no footer
     reader = RecordingReader(str(broken))
     got = [(r.topic, r.payload) for r in reader.messages()]
