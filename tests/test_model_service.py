@@ -327,7 +327,7 @@ def test_live_over_the_bus(router, harness, clouds, tmp_path):
         assert rep.cd.shape == (2,) and rep.best in (0, 1)
         pred = bus.query("model/predict", PredictRequest(state=state, actions=np.array([A1])), PredictReply)
         assert pred.clouds.shape == (1, 2048, 3)
-        with pytest.raises(QueryError, match="outside the ranges"):
+        with pytest.raises(QueryError, match=r"outside the ranges .*first at index 0: x=0.7 outside \[0.55, 0.63\]"):
             bus.query("model/predict", PredictRequest(state=state, actions=np.array([[0.7, 0, 0.2, 0, 0.02]])),
                       PredictReply)
     finally:

@@ -98,7 +98,7 @@ def test_world_score_is_what_executing_the_action_gives_and_leaves_the_clay_alon
 @pytest.mark.parametrize("actions, match", [
     (np.zeros((0, 5)), "1 <= B"),
     (np.full((65, 5), 0.6), "1 <= B"),
-    (np.array([[0.6, 0.0, 0.2, 0.0, 0.3]]), "outside the ranges"),
+    (np.array([[0.6, 0.0, 0.2, 0.0, 0.3]]), "]]: 1, first at index 0: d=0.3 outside [0.005, 0.05]"),
     (np.array([[0.6, 0.0, np.nan, 0.0, 0.03]]), "finite"),
 ])
 def test_world_score_refuses_bad_batches(world, actions, match):

@@ -26,7 +26,6 @@ from sculptbot.interfaces import (CameraFrame, GraspRequest, GraspResult, Ground
 from sculptbot.interfaces.topics import (ARM_GRASP, CAMERA_TRIGGER, CLAY_CLOUD, PLANNER_PLAN, PLANNER_STATE,
                                          PLANNER_USE, WORLD_GROUND_TRUTH, WORLD_RESET, WORLD_STATE, camera_frames)
 
-TRIGGER_TOPIC = CAMERA_TRIGGER.topic
 ABSENT_CAMERA_S = 2.0   # a camera with no live instance when its round began has this long to appear
 
 
@@ -313,7 +312,7 @@ def stop_process(proc: subprocess.Popen, timeout: float = 30.0) -> None:
             proc.wait()
 
 
-__all__ = ["Cell", "ObservationError", "QueryError", "TRIGGER_TOPIC", "spawn_sculptbot", "stop_process"]
+__all__ = ["Cell", "ObservationError", "QueryError", "spawn_sculptbot", "stop_process"]
 
 
 def waiting_notice(command: str, robot: str, launched: bool):

@@ -23,11 +23,6 @@ SETTINGS_KEY = "collection_settings"   # the run-defining settings, a 0-d JSON s
 TEMP_SUFFIX = ".part"
 
 
-def temp_path(path: str) -> str:
-    """A fresh hidden name beside `path` for a rewrite in progress: `.NAME.<random>.part`."""
-    return files.temp_path(path, TEMP_SUFFIX)
-
-
 def check_writable(path: str, folder: bool = False) -> None:
     """Make the folder `path` goes in (or, with folder=True, `path` itself) and write a scratch file there,
     before any work: a ValueError naming the folder if it cannot be written."""

@@ -1,7 +1,7 @@
 """Messages of the planner service (one MPC step: propose candidates, score them with the model, pick one).
 Robot frame, metres; actions [x, y, z, rz_deg, d] in the paper's ranges. CDs are the model service's
 (ScoreReply.variant in ScoreReply.frame, repeated in the reply). Which planner to use is a PlannerChoice
-(runtime.py) on "planner/use".
+(below) on "planner/use".
 """
 from __future__ import annotations
 

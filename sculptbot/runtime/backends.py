@@ -8,7 +8,7 @@ naming both sets. The service's Config holds the backend's as `backend_config`; 
 them again for ServiceInfo, which is how `replay --check` rebuilds the same service from a recording.
 
 Adding a backend is one new module with a class and its Config, plus one entry-point line: no existing
-module changes (DEVELOPERS.md "Add a camera backend").
+module changes (DEVELOPERS.md, "a camera or arm backend").
 """
 from __future__ import annotations
 

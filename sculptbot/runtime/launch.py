@@ -23,7 +23,7 @@ Launch file (see launch/example.yaml):
     x-defaults: &d {kind: ticker}      # top-level keys starting with x- are ignored: anchors for `<<: *d`
 
 The file is parsed into dataclasses by launch_file.py (LaunchFile, ServiceSpec, RouterSpec, BusSettings); a
-mistake is refused before anything starts, naming the file, line and entry (`cell.yaml:14: services[2] (cam0):
+mistake is refused before anything starts, naming the file, line and entry (`mycell.yaml:14: services[2] (cam0):
 unknown keys ['srial']`); endpoints are checked as the command line checks them, a machine's (or `bus`'s)
 listen port must be 0 (each process of the machine listens there), and with a `machines:` section every
 `machine:` label is one of its keys. Before anything starts `up` also checks every service's config against

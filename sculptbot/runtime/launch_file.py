@@ -1,7 +1,7 @@
 """The launch file of `sculptbot up`, parsed into dataclasses (the format is in launch.py's docstring).
 
 Every mistake is a LaunchError naming the file and line, and the entry it is in:
-`launch/cell.yaml:14: services[2] (cam0): unknown keys ['srial'] (known: ...)`. YAML itself would take the
+`mycell.yaml:14: services[2] (cam0): unknown keys ['srial'] (known: ...)`, for a camera entry with `srial:`. YAML itself would take the
 last of two equal keys silently; here a repeated key is an error too.
 """
 from __future__ import annotations

@@ -26,8 +26,3 @@ class Endpoint:
     topic: str
     request: type | None = None
     reply: type | None = None
-
-
-def topic_of(port) -> str:
-    """The topic name of a port or of a plain string."""
-    return port if isinstance(port, str) else port.topic

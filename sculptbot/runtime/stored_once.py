@@ -59,7 +59,6 @@ class StoreOnce:
     def __init__(self, min_bytes: int = MIN_BYTES, remembered: int = REMEMBERED):
         self.min_bytes, self.remembered = min_bytes, remembered
         self._where: OrderedDict[bytes, tuple[str, int, int]] = OrderedDict()
-        self.saved_bytes = 0
 
     def splice(self, topic: str, log_time: int, payload: bytes) -> bytes | None:
         """The spliced record of `payload` when some of its arrays were stored before, else None (store it as
@@ -83,13 +82,7 @@ class StoreOnce:
         if not refs:
             return None
         pieces.append(view[pos:])
-        self.saved_bytes += sum(r[1] for r in refs)
         return msgpack.packb([1, refs, b"".join(pieces)], use_bin_type=True)
-
-
-def references(record: bytes) -> list[tuple[str, int]]:
-    """(topic, log_time) of the messages a spliced record takes bytes from."""
-    return [(r[2], r[3]) for r in _unpack(record)[1]]
 
 
 def restore(record: bytes, fetch) -> bytes:

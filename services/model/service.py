@@ -31,7 +31,7 @@ from sculptbot.interfaces import PredictReply, PredictRequest, ScoreReply, Score
 from sculptbot.runtime import config_types
 from sculptbot.runtime.service import Queryable, Refused, Service
 from sculptbot.interfaces.topics import MODEL_PREDICT, MODEL_SCORE
-from sculptbot.interfaces.action import turn_actions, turn_points
+from sculptbot.interfaces.action import out_of_range, turn_actions, turn_points
 from sculptbot.interfaces.cloud import checked_cloud
 from sculptbot.interfaces.model import SCORE_RESOLUTIONS
 
@@ -230,8 +230,9 @@ class ModelService(Service):
             raise Refused("actions contain NaN or inf")
         bad = np.flatnonzero(~actions_in_range(a))
         if len(bad):
+            first = int(bad[0])
             raise Refused(f"{len(bad)} action(s) outside the ranges [{ACTION_LO.tolist()}, {ACTION_HI.tolist()}], "
-                          f"first at index {int(bad[0])}: {a[bad[0]].tolist()}")
+                          f"first at index {first}: {'; '.join(out_of_range(a[first])) or a[first].tolist()}")
         return torch.from_numpy(a.copy()).to(self.device)
 
 

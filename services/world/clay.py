@@ -124,15 +124,6 @@ class ClaySim:
         }
         self._dirty = True
 
-    def set_material(self, **values: float) -> None:
-        """Change material values (keys of MATERIAL) for this instance; the time step follows E, nu, density."""
-        unknown = set(values) - set(MATERIAL)
-        if unknown:
-            raise ValueError(f"unknown material keys {sorted(unknown)}; known: {sorted(MATERIAL)}")
-        self.material.update({k: float(v) for k, v in values.items()})
-        self.dt = self.cfg.cfl * self.dx / _wave_speed(self.material)
-        self._dirty = True
-
     def get_state(self) -> dict[str, np.ndarray]:
         """A deep copy of the full simulation state: opaque numpy arrays (simulation frame), for set_state."""
         return {k: v.copy() for k, v in self._state.items()}

@@ -255,7 +255,7 @@ class WorldService(Service):
         return GroundTruth(particles=particles, surface=surface.astype(np.float32), grasps=self._grasps())
 
     def score(self, ctx, req: ScoreRequest) -> ScoreReply:
-        from sculptbot.interfaces.action import ACTION_HIGH, ACTION_LOW
+        from sculptbot.interfaces.action import ACTION_HIGH, ACTION_LOW, out_of_range
         actions = np.asarray(req.actions, np.float64)
         target = np.asarray(req.target, np.float64)
         if actions.ndim != 2 or actions.shape[1] != 5 or not 1 <= len(actions) <= self.config.max_score_actions:
@@ -268,8 +268,11 @@ class WorldService(Service):
                 req.prefix is not None and not len(prefix)):
             raise Refused(f"prefix must be finite (K, 5) grasps, K >= 1 (None: no prefix), got shape {prefix.shape}")
         for what, a in (("actions", actions), ("prefix", prefix)):
-            if ((a < ACTION_LOW - 1e-9) | (a > ACTION_HIGH + 1e-9)).any():
-                raise Refused(f"{what} outside the ranges [{ACTION_LOW.tolist()}, {ACTION_HIGH.tolist()}]")
+            outside = np.flatnonzero(((a < ACTION_LOW - 1e-9) | (a > ACTION_HIGH + 1e-9)).any(axis=1))
+            if len(outside):
+                first = int(outside[0])
+                raise Refused(f"{what} outside the ranges [{ACTION_LOW.tolist()}, {ACTION_HIGH.tolist()}]: "
+                              f"{len(outside)}, first at index {first}: {'; '.join(out_of_range(a[first]))}")
         target = checked_cloud(target, "target", min_points=1)   # (N, 3), in the cell, more than a point
         ctx.busy(SIMULATED_GRASP_BOUND_S * (len(prefix) + len(actions)))   # minutes for 64: not a hang
         with self._clay_lock:

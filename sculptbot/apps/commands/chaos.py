@@ -156,7 +156,6 @@ class Injector(threading.Thread):
         from sculptbot.interfaces import ArmState, ClayState, QueryTrace, Tick
         types = {"arm/state": ArmState, "camera/trigger": Tick, "_trace/model/score": QueryTrace,
                  "_trace/planner/plan": QueryTrace}
-        self._watch: dict[str, list] = {t: [] for t in types}
         for topic, cls in types.items():
             cell.bus.subscribe(topic, lambda m, t=topic: self._seen(t, m), cls)
         cell.bus.subscribe("world/state", lambda m: self.state_grasps.append((time.monotonic(), m.grasps)),

@@ -18,10 +18,6 @@ def _ms(values, digits: int = 2) -> str:
     return f"{v.mean():.{digits}f} ± {v.std():.{digits}f}" if len(v) else "–"
 
 
-def _ms4(values) -> str:
-    return _ms(values, 4)
-
-
 def _order(values, preferred):
     return [v for v in preferred if v in values] + sorted(set(values) - set(preferred))
 
