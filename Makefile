@@ -8,10 +8,11 @@ STAMP  := $(VENV)/.installed-stamp
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml scripts/install-system-packages.sh
+$(STAMP): pyproject.toml scripts/install-system-packages.sh scripts/install-cpu-torch.sh
 	./scripts/install-system-packages.sh
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
+	./scripts/install-cpu-torch.sh $(BIN)/pip
 	$(BIN)/pip install -q -e '.[dev,cluster]'
 	touch $(STAMP)
 

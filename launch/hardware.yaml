@@ -4,7 +4,7 @@
 #   arm PC    (10.0.0.3):  sculptbot up launch/hardware.yaml --machine arm-pc
 # Edit the addresses, the camera serial numbers (`rs-enumerate-devices -s`) and the robot's IP (the FCI
 # address of the Franka controller) for your cell, and calibrate the cameras once (fusion needs their poses):
-#   sculptbot calibrate --manual --model MESH --out services/fusion/calibration/hardware.yaml
+#   sculptbot calibrate --robot cell1 --manual --model MESH --out services/fusion/calibration/hardware.yaml
 # Format: sculptbot/runtime/launch.py.
 robot: cell1
 

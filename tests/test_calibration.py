@@ -106,7 +106,7 @@ def test_a_model_mesh_that_cannot_be_the_object_is_refused_before_anything_is_ca
                         (str(text), r"notes.obj: no triangles in it"),
                         (str(tmp_path / "mesh"), r"mesh: not a mesh file \(its name should end in one of .ply"),
                         (str(tmp_path / "absent.ply"), r"absent.ply: no such mesh file")):
-        refused(capsys, f"calibrate: --model .*{match}", ["calibrate", "--model", path, "--robot", "nobody-here"])
+        refused(capsys, f"calibrate: error: --model .*{match}", ["calibrate", "--model", path, "--robot", "nobody-here"])
     with pytest.raises(FusionError, match="lowest point is at z = -20.0 mm"):
         calibrate.load_mesh(write_mesh(tmp_path / "centred.ply", mesh=scene.calibration_object_mesh().translate(
             (0.0, 0.0, -0.02))))

@@ -181,7 +181,7 @@ def test_a_demo_resume_is_refused_when_its_settings_or_targets_differ(tmp_path, 
     assert main(made[:made.index("--shapes")] + ["--shapes", "X", "T", "--per-shape", "1", "--first-trajectory",
                                                  "101", "--out", str(out)]) == 2
     said = capsys.readouterr()
-    assert said.err.strip() == (f"sculptbot collect demo: {out} has trajectory 102 toward 'line', but these "
+    assert said.err.strip() == (f"sculptbot collect demo: error: {out} has trajectory 102 toward 'line', but these "
                                 "--shapes would aim it at 'T': use the same --shapes or another --out"), said.err
     assert "already" not in said.out
     before = os.stat("data/demo.npz").st_mtime_ns

@@ -23,6 +23,13 @@ SIM_LAUNCH = "launch/sim.yaml"
      r"world: config fidelity must be one of \['default', 'fast'\], got 'ultra'"),
     ("dynamics_factor: 0.5", "dynamics_factor: -5", r"arm \(FrankyBackend\): config dynamics_factor must be in \(0, 1\]"),
     ("{name: cam0, trigger: true}", "{name: cam0, trigger: maybe}", "config trigger must be true or false, got 'maybe'"),
+    # Checked in the service's __init__ before, which a dry run never calls: they passed it.
+    ("realtime: ignore", "realtime: bogus", r"arm \(FrankyBackend\): config realtime must be auto, enforce or ignore"),
+    ("{name: cam0, trigger: true}", "{name: cam0, trigger: true, reopen_after: 0}", "reopen_after must be at least 1, got 0"),
+    ("{name: cam0, trigger: true}", "{name: cam0, trigger: true, compression: jpeg}", "camera compression 'jpeg': expected"),
+    ("{name: cam0, trigger: true}", "{name: cam0, trigger: true, compression: zstd+jpeg, jpeg_quality: 500}",
+     "jpeg_quality must be in 1..95, got 500"),
+    ("{name: cam0, trigger: true}", "{name: cam0, trigger: true, fps: 0}", "fps must be more than 0, got 0"),
     ("  - name: planner\n    kind: planner", "  - name: planner\n    kind: planner\n    config: {planner: cem, options: {sigma: wide}}",
      "planner: config planner 'cem': sigma must be a finite number, got 'wide'"),
 ])

@@ -46,7 +46,7 @@ def test_the_commands_take_the_flag_and_refuse_cuda_without_a_gpu(monkeypatch, c
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     for argv in (["train", "dynamics", "--device", "cuda"], ["train", "tokenizer", "--device", "cuda"],
                  ["eval", "dynamics", "--device", "cuda"]):
-        refused(capsys, f"^sculptbot {argv[0]} {argv[1]}: --device cuda: .*no CUDA GPU", argv)
+        refused(capsys, f"^sculptbot {argv[0]} {argv[1]}: error: --device cuda: .*no CUDA GPU", argv)
 
 
 @pytest.fixture(scope="module")

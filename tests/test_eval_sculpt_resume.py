@@ -172,7 +172,7 @@ def test_a_report_folder_that_cannot_be_written_is_refused_before_any_episode(tm
 def test_weights_that_are_no_model_are_refused_before_any_episode(tmp_path, capsys):
     fake = tmp_path / "fake.pt"
     fake.write_bytes(b"one")
-    refused(capsys, r"eval sculpt: model weights .*fake\.pt: not a readable weights file",
+    refused(capsys, r"eval sculpt: error: model weights .*fake\.pt: not a readable weights file",
             _argv(tmp_path / "es", "--weights", f"random-data={fake}"))
     assert not (tmp_path / "es" / "runs.jsonl").exists()
     (tmp_path / "es2").mkdir()

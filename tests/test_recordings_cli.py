@@ -132,7 +132,7 @@ def test_record_viewable_without_the_foxglove_sdk_is_refused_before_anything_is_
     from tests.conftest import refused
     out = tmp_path / "run.mcap"
     monkeypatch.setitem(sys.modules, "foxglove", None)  # `import foxglove` raises ImportError
-    refused(capsys, r"^sculptbot record: --viewable: .*pip install foxglove-sdk",
+    refused(capsys, r"^sculptbot record: error: --viewable: .*pip install foxglove-sdk",
             ["record", "-o", str(out), "--viewable", "--connect", "tcp/127.0.0.1:1"])
     assert not out.exists()
 
@@ -142,7 +142,7 @@ def test_export_without_the_foxglove_sdk_names_the_package(tmp_path, capsys, mon
     src, out = tmp_path / "in.mcap", tmp_path / "view.mcap"
     write_ticks(src)
     monkeypatch.setitem(sys.modules, "foxglove", None)  # `import foxglove` raises ImportError
-    refused(capsys, r"^sculptbot recordings export: --foxglove: .*pip install foxglove-sdk",
+    refused(capsys, r"^sculptbot recordings export: error: --foxglove: .*pip install foxglove-sdk",
             ["recordings", "export", str(src), "--foxglove", "-o", str(out)])
     assert not out.exists() and not os.path.exists(str(out) + ".part")
 

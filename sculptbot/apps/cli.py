@@ -121,10 +121,13 @@ def _command_of(argv: list[str]) -> str | None:
 
 
 def _usage_line(text: str, command: str) -> str:
-    """A command's `raise SystemExit("...")` as one line that says which command refused what."""
-    if text.startswith("sculptbot "):
-        return text
-    return f"sculptbot {text}" if text.startswith(command) else f"sculptbot {command}: error: {text}"
+    """A command's `raise SystemExit("...")` as one line that says which command refused what, in one form
+    whatever the message began with: `sculptbot COMMAND: error: WHY` (README, "Running services")."""
+    text = text.removeprefix("sculptbot ")
+    head, sep, why = text.partition(": ")
+    if not (sep and head.split(" ")[0] == command):   # the message does not name its command
+        head, why = command, text
+    return f"sculptbot {head}: {why}" if why.startswith("error: ") else f"sculptbot {head}: error: {why}"
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -126,12 +126,12 @@ class FrankyBackend(ArmBackend):
                 raise ValueError(f"dynamics_factor must be in (0, 1], got {self.dynamics_factor}")
             config_types.above(self, 0, "gripper_speed", "grasp_force", "motion_timeout_s", "call_timeout_s",
                                "settle_timeout_s", "poll_s")
+            if self.realtime not in ("auto", "enforce", "ignore"):
+                raise ValueError(f"realtime must be auto, enforce or ignore, not {self.realtime!r}")
 
     def __init__(self, config: "FrankyBackend.Config | None" = None):
         c = config if config is not None else self.Config()
         super().__init__(c)
-        if c.realtime not in ("auto", "enforce", "ignore"):
-            raise ValueError(f"realtime must be auto, enforce or ignore, not {c.realtime!r}")
         self.host = c.host
         self.dynamics_factor, self.gripper_speed, self.grasp_force = c.dynamics_factor, c.gripper_speed, c.grasp_force
         self.fingertip_offset, self.realtime = c.fingertip_offset_m, c.realtime

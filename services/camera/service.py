@@ -37,11 +37,10 @@ from dataclasses import dataclass
 from sculptbot.interfaces import Tick
 from sculptbot.interfaces.frames import COLOR_CODECS, DEPTH_CODECS, compress_frame
 from sculptbot.interfaces.topics import CAMERA_TRIGGER, camera_compressed, camera_frames
+from sculptbot.runtime import config_types
 from sculptbot.runtime.backends import BackendService
 from sculptbot.runtime.service import Input, Output, Refused
 from services.camera.backend import CameraBackend, Stream
-
-TRIGGER_TOPIC = CAMERA_TRIGGER.topic
 
 
 class CameraService(BackendService):
@@ -68,14 +67,17 @@ class CameraService(BackendService):
         jpeg_quality: int = 90
         backend_config: object = None  # the backend's own Config (SimCamera.Config, ...); None: its defaults
 
+        def __post_init__(self):   # here, not in __init__: `up --dry-run` builds Configs, never services
+            config_types.at_least(self, 1, "width", "height", "reopen_after")
+            config_types.above(self, 0, "fps", "timeout_s", "stale_after_s", "reopen_s")
+            parse_compression(self.compression, self.jpeg_quality)
+
     def __init__(self, config=None, name=None):
         config = config if config is not None else self.Config()
         if not config.name:
             config = dataclasses.replace(config, name=name or "cam0")
         super().__init__(config, name or config.name)
         c = self.config
-        if c.reopen_after < 1:
-            raise ValueError(f"camera reopen_after must be at least 1, got {c.reopen_after}")
         self.codecs = parse_compression(c.compression, c.jpeg_quality)
         self.outputs = ({"frames": Output(camera_frames(c.name))} if self.codecs is None
                         else {"compressed": Output(camera_compressed(c.name))})

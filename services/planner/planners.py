@@ -589,7 +589,7 @@ class CEMRimAheadPlanner(CEMRimPlanner):
 
 
 class HorizonPlanner(NoiseAwareStop, Planner):
-    """Plans `depth` (2 or 3) grasps ahead with the learned model, executes the first, re-plans. The first
+    """Plans `depth` (1 to 3, default 2) grasps ahead with the learned model, executes the first, re-plans. The first
     grasp's `samples` candidates (Algorithm 1's `geometric` and random shooting's rest) are scored; the
     model predicts the next cloud of the best `beam`; from each, `next_samples` further candidates are
     scored (and, at depth 3, from the best of those, again). A first grasp is worth its one-step CD less

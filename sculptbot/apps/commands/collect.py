@@ -54,7 +54,10 @@ def register(sub) -> None:
                                         "--sampler rim: grasps on the clay's outline)")
     r.add_argument("--trajectories", type=int_in(1, 10**6), default=15)
     r.add_argument("--grasps", type=grasp_budget, default=10, help="grasps per trajectory")
-    r.add_argument("--out", default=os.path.join(ROOT, "data", "random.npz"))
+    # out/, not data/: the committed data/random.npz predates stored run settings and is never extended.
+    r.add_argument("--out", default=os.path.join(ROOT, "out", "random.npz"),
+                   help="dataset file, or folder of shards with --shard-trajectories (default out/random.npz; "
+                        "data/ holds the committed datasets, data/README.md)")
     r.add_argument("--seed", type=int_in(0, 2**31), default=0, help="trajectory t draws its actions from seed (seed, t)")
     r.add_argument("--launch", default=None, help="start simulated cells from this launch file first")
     r.add_argument("--cells", type=int_in(1, 64), default=1, help="with --launch: how many cells to run in parallel")

@@ -77,7 +77,8 @@ def register_demo(csub) -> None:
                         "cluster, ray://HEAD:10001 connects to one (--workers: actors, 0 = one per cluster CPU)")
     add_progress_arg(d)
     d.add_argument("--fidelity", default="default", choices=sorted(FIDELITIES), help="clay fidelity of the simulated world")
-    d.add_argument("--out", default=os.path.join(ROOT, "data", "demo.npz"))
+    d.add_argument("--out", default=os.path.join(ROOT, "out", "demo.npz"),
+                   help="dataset file (default out/demo.npz; data/ holds the committed datasets, data/README.md)")
     d.set_defaults(func=cmd_collect_demo)
 
 

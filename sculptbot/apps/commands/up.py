@@ -10,6 +10,7 @@ import socket
 import sys
 import tempfile
 
+from sculptbot.apps import REPO_ROOT as ROOT
 from sculptbot.apps.arg_types import number_in
 from sculptbot.runtime.launch import (LaunchError, Supervisor, check_services, elsewhere, load_launch, plan,
                                      unreachable_router)
@@ -19,7 +20,8 @@ from sculptbot.runtime.signals import on_stop_signal
 
 def register(sub) -> None:
     p = sub.add_parser("up", help="start the services of a launch file, each as its own process")
-    p.add_argument("launch_file", nargs="?", default="launch/example.yaml", help="YAML launch file")
+    p.add_argument("launch_file", nargs="?", default=os.path.join(ROOT, "launch", "example.yaml"),
+                   help="YAML launch file (default: this checkout's launch/example.yaml)")
     p.add_argument("--machine", default=None, help="start only this machine's entries (see the file format)")
     p.add_argument("--dry-run", action="store_true", help="print the commands and exit")
     p.add_argument("--quiet", action="store_true",
