@@ -91,7 +91,7 @@ def test_keep_going_without_patience_is_refused_by_both_commands(tmp_path, monke
     monkeypatch.setattr("sculptbot.apps.commands.eval_sculpt.check_episode_args", refuse)
     for argv, command in ((["eval", "sculpt", "--report", str(tmp_path)], "eval sculpt"), (["sculpt", "--target", "X"], "sculpt")):
         assert main(argv) == 2   # the command's refusal, as one usage line (sculptbot/apps/cli.py)
-        assert capsys.readouterr().err == f"sculptbot {command}: checked\n"
+        assert capsys.readouterr().err == f"sculptbot {command}: error: checked\n"
 
 
 def test_a_stop_by_the_model_hints_at_letting_the_observation_decide():

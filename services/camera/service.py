@@ -69,7 +69,8 @@ class CameraService(BackendService):
 
         def __post_init__(self):   # here, not in __init__: `up --dry-run` builds Configs, never services
             config_types.at_least(self, 1, "width", "height", "reopen_after")
-            config_types.above(self, 0, "fps", "timeout_s", "stale_after_s", "reopen_s")
+            config_types.above(self, 0, "fps", "timeout_s", "stale_after_s")
+            config_types.at_least(self, 0, "reopen_s")   # 0: try again at every capture
             parse_compression(self.compression, self.jpeg_quality)
 
     def __init__(self, config=None, name=None):
