@@ -29,20 +29,25 @@ def test_a_sculpt_survives_kills_fuzz_and_damage(tmp_path):
     with open(launch, "w") as fh:
         yaml.safe_dump(doc, fh)
     out = tmp_path / "chaos"
-    run = subprocess.run(sculptbot_cmd("chaos", "--launch", launch, "--faults", "planner,world,recorder,hang:planner",
+    run = subprocess.run(sculptbot_cmd("chaos", "--launch", launch, "--faults",
+                                       "router,custodian,planner,world,recorder,hang:planner",
                                        "--samples", "100",
                                        "--out", str(out)), cwd=ROOT, capture_output=True, text=True, timeout=1200)
     table = (out / "README.md").read_text() if (out / "README.md").exists() else ""
     assert run.returncode == 0, run.stdout[-6000:] + run.stderr[-3000:]
     report = json.loads((out / "chaos.json").read_text())
     ep = report["episode"]
-    assert ep["completed"] and ep["executed_grasps"] == ep["world_grasps"] == 5, ep
-    assert ep["planner_after"] == "random"  # the choice survived the planner's restarts
+    assert ep["completed"] and ep["executed_grasps"] == ep["world_grasps"] == 7, ep
+    # The choice survived the planner's restarts, the first after the custodian's own (a new custodian,
+    # which must have taken the states again).
+    assert ep["planner_after"] == "random"
     faults = {f["service"] if f["how"] == "kill" else "hang:" + f["service"]: f for f in report["faults"]}
     hung = faults["hang:planner"]
     assert hung["back_after_s"] is not None and hung["check_rc"] == 0, hung
     assert any("watchdog killed and restarted it" in h for h in hung["happened"]), hung
     assert faults["planner"]["back_after_s"] is not None and faults["planner"]["check_rc"] == 0
+    for name in ("router", "custodian"):   # `up`'s own processes, killed mid-episode
+        assert faults[name]["back_after_s"] is not None and faults[name]["check_rc"] == 0, faults[name]
     assert faults["world"]["lost"] == "none" and any("clay restored" in h for h in faults["world"]["happened"])
     assert all(r["same_instance"] and r["all_refused"] for r in report["fuzz"]), report["fuzz"]
     assert {r["port"].split()[1] for r in report["fuzz"]} >= {"planner/plan", "planner/use", "model/score",

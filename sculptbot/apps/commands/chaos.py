@@ -4,7 +4,8 @@ recordings damaged; a table of what happened.
 1. Kills. A simulated cell (`sculptbot up`, a launch file) sculpts a target with a fast planner. At each
    episode step one service is killed with SIGKILL at the moment that hurts most (the world and the arm
    mid-grasp, fusion and a camera mid-observation, the model and the planner mid-plan, the recorder
-   mid-step); `up` restarts it, the custodian gives it its state back, the sculpt loop rides it out. Per
+   mid-step, the router mid-plan, the custodian mid-step); `up` restarts it, the custodian gives it its
+   state back, the sculpt loop rides it out. Per
    fault: did the service come back and how fast, what the episode did about it, whether the episode
    completed, whether the recording segment it fell in passes `replay --check`, and what was lost.
    `hang:NAME` stops the service instead (SIGSTOP: it answers nothing and sends no heartbeat; its liveliness
@@ -41,7 +42,12 @@ from sculptbot.runtime.bus import BusConfig
 from sculptbot.apps import REPO_ROOT as ROOT  # noqa: E402
 CELL = ["world", "arm", "cam0", "cam1", "cam2", "cam3", "fusion", "model", "planner"]
 # The world goes late, when there is squeezed clay to lose; the hang last (it takes the watchdog's minute).
-ALL_FAULTS = ["arm", "cam1", "fusion", "model", "planner", "world", "recorder", "hang:model"]
+# The router and the custodian are `up`'s own processes: no liveliness token of the router's, so it is back
+# when a new router process serves and every service of the cell is seen through it again. The custodian
+# goes before the planner: the new planner must get its choice back from the new custodian.
+ALL_FAULTS = ["arm", "cam1", "fusion", "router", "custodian", "model", "planner", "world", "recorder",
+              "hang:model"]
+NOT_HANGABLE = ("recorder", "router")   # chaos's own process, and one `up`'s watchdog does not watch
 HANG = "hang:"
 # When to kill: (what the moment is, the topic to watch, a test on its message).
 MOMENTS = {
@@ -51,6 +57,8 @@ MOMENTS = {
     "model": ("mid-plan (scoring)", "_trace/model/score", lambda m: getattr(m, "role", "") == "request"),
     "planner": ("mid-plan", "_trace/planner/plan", lambda m: getattr(m, "role", "") == "request"),
     "recorder": ("mid-step", None, None),
+    "router": ("mid-plan (scoring)", "_trace/model/score", lambda m: getattr(m, "role", "") == "request"),
+    "custodian": ("mid-step", None, None),
 }
 CAMERA_MOMENT = ("mid-observation (capture triggered)", "camera/trigger", None)
 
@@ -98,6 +106,8 @@ def _children(up_pid: int) -> dict[str, int]:
             found[cmd[cmd.index("--name") + 1]] = child.pid
         elif "custodian" in cmd[3:4]:
             found["custodian"] = child.pid
+        elif "router" in cmd[3:4]:
+            found["router"] = child.pid
     return found
 
 
@@ -203,6 +213,9 @@ class Injector(threading.Thread):
             fault.happened.append(f"recorder killed; a new one writes {os.path.basename(self.recorder.segments[-1])}")
             return
         fault.segment = self.recorder.segments[-1]
+        if fault.service == "router":
+            self._kill_router(fault)
+            return
         old = _instances(self.cell, fault.service)
         pid = _children(self.up_pid).get(fault.service)
         if pid is None:
@@ -228,6 +241,26 @@ class Injector(threading.Thread):
                 fault.happened.append(f"clay restored after {after[0]} grasps (had {before[-1]})")
                 if after[0] != before[-1]:
                     fault.lost = f"clay state: {before[-1]} grasps before, {after[0]} after the restart"
+
+
+    def _kill_router(self, fault: Fault) -> None:
+        """SIGKILL the router; back once `up` runs a new one and every service of the cell has been seen
+        through it again (their liveliness tokens, which the router's restart made the cell's bus lose)."""
+        import psutil
+        pid = _children(self.up_pid).get("router")
+        if pid is None:
+            raise RuntimeError("no router process under `up` (a launch file with `router: false`?)")
+        psutil.Process(pid).send_signal(signal.SIGKILL)
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline:
+            new = _children(self.up_pid).get("router")
+            seen = {s for s, _ in self.cell.bus.live_services()}
+            if new not in (None, pid) and set(CELL) <= seen:
+                fault.back_after_s = time.monotonic() - fault.killed_at
+                fault.happened.append("`up` restarted the router; every service was seen through the new one")
+                return
+            time.sleep(0.1)
+        fault.happened.append("the router or the cell's services were NOT back within 180 s")
 
 
 def _run_episode(cell, target, faults, injector, log) -> dict:
@@ -394,10 +427,10 @@ def cmd_chaos(args) -> int:
     names = [f for f in args.faults.split(",") if f]
     target = lambda f: f[len(HANG):] if f.startswith(HANG) else f   # noqa: E731
     unknown = [f for f in names if (target(f) not in MOMENTS and not re.fullmatch(r"cam\d+", target(f)))
-               or f == HANG + "recorder"]   # the recorder is chaos's own process, not `up`'s: no watchdog
+               or (f.startswith(HANG) and target(f) in NOT_HANGABLE)]
     if unknown or not names:
         raise ValueError(f"--faults: unknown {unknown or 'none given'}; known: {', '.join(ALL_FAULTS)} (any camera "
-                         "camN; hang:NAME for any service but the recorder)")
+                         "camN; hang:NAME for any service but the recorder and the router)")
     faults = [Fault(target(f), (CAMERA_MOMENT if target(f).startswith("cam") else MOMENTS[target(f)])[0],
                     "hang" if f.startswith(HANG) else "kill") for f in names]
     load_target(args.target)   # a bad --target or --planner: refused before the cell is launched
@@ -448,6 +481,8 @@ def cmd_chaos(args) -> int:
                 window = [m for t, m in retries if f.killed_at <= t < until]
                 if window:
                     f.happened.append(f"{len(window)} retries by the sculpt loop, e.g. \"{window[0][:140]}\"")
+                elif f.service in ("router", "custodian"):   # no query of the episode's goes to either
+                    f.happened.append("the sculpt loop needed no retry")
                 elif f.service != "recorder":
                     f.happened.append("no retry needed: the query in flight was re-sent until the new instance "
                                       "answered it")
