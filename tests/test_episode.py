@@ -144,3 +144,36 @@ def test_the_plans_next_grasp_goes_to_the_next_plan_and_not_past_a_failed_grasp(
     assert cell.sent == [(0, None), (1, [planned[0]]), (1, None), (2, [planned[1]])]
     assert ep["grasps"] == 3 and [s["sent_then"] for s in ep["steps"][:3]] == [None, None, [planned[1]]]
     assert ep["steps"][2]["then"] == [planned[2]]
+
+
+class InterruptedCell(ScriptedCell):
+    """Ctrl-C arrives during the third grasp."""
+
+    def grasp(self, action, grasp_id=""):
+        if self.grasps == 2:
+            raise KeyboardInterrupt
+        return super().grasp(action, grasp_id)
+
+
+def test_an_interrupted_episode_carries_what_it_did_and_sculpt_keeps_it(tmp_path, capsys):
+    """Ctrl-C or SIGTERM mid-`sculpt` left no PNG and no log: the grasps made were known only to the
+    recording, and nothing said the clay could be sculpted on from where it was."""
+    with pytest.raises(KeyboardInterrupt) as interrupted:
+        run_episode(InterruptedCell([0.010, 0.008, 0.006, 0.005]), TARGET, max_grasps=16, log=lambda _: None)
+    so_far = interrupted.value.episode_so_far
+    assert so_far["stop"] == "interrupted (KeyboardInterrupt)" and so_far["grasps"] == 2
+    assert so_far["final_cd"] == pytest.approx(0.006, rel=1e-3)   # the clay as last observed
+    assert [s["executed"] is not None for s in so_far["steps"]] == [True, True, False]
+
+    import argparse
+    import json
+    from sculptbot.apps.commands.sculpt import _keep_interrupted
+    args = argparse.Namespace(target="line", patience=0, keep_going=False, launch=None)
+    png, log = tmp_path / "s.png", tmp_path / "s.json"
+    _keep_interrupted(args, "line", TARGET, so_far, str(png), str(log))
+    err = capsys.readouterr().err
+    assert png.stat().st_size > 0 and json.loads(log.read_text())["stop"] == "interrupted (KeyboardInterrupt)"
+    assert "interrupted (KeyboardInterrupt) after 2 grasps" in err and "--target line --no-reset" in err
+    _keep_interrupted(argparse.Namespace(**{**vars(args), "launch": "launch/sim.yaml"}), "line", TARGET, so_far,
+                      str(png), str(log))
+    assert "--no-reset" not in capsys.readouterr().err   # a cell it launched stops with it: nothing to go on from

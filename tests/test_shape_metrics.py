@@ -54,3 +54,12 @@ def test_a_sparse_sample_of_a_shape_scores_close_to_the_shape(name):
         assert s["iou"] > least and s["height_error_mm"] < 4.0, (n, s)
     # and a wider disc never merges two shapes a dense cloud tells apart
     assert shape_scores(make_target("X")[::8], make_target("T"))["iou"] < 0.75
+
+
+def test_a_cloud_of_a_few_points_or_one_is_scored_without_running_out_of_memory():
+    """The closing disc grew as 1/sqrt(points) without a bound: a one-point cloud ran out of memory."""
+    from sculptbot.interfaces.shape_metrics import MAX_CLOSE_RADIUS, close_radius
+    assert close_radius(1) == MAX_CLOSE_RADIUS and close_radius(64) < MAX_CLOSE_RADIUS
+    one = np.array([[0.6, 0.0, 0.24]])
+    scores = shape_scores(one, one)
+    assert scores["iou"] == 1.0 and scores["height_error_mm"] == 0.0

@@ -64,7 +64,9 @@ def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, l
     max_failures times per episode; each grasp is named (grasp_id) so that a repeat never runs twice.
     patience > 0: also stop ("no_observed_progress") once that many grasps in a row have not brought the observed
     CD below its best so far by more than the observation noise (the planners' own margin,
-    services/planner/planners.py): whatever the model predicts, the clay has stopped getting closer."""
+    services/planner/planners.py): whatever the model predicts, the clay has stopped getting closer.
+    An exception out of the episode (Ctrl-C, a signal, a failure) carries what was done before it as
+    `exc.episode_so_far`: this dict, its "stop" "interrupted (KeyboardInterrupt)" and the like."""
     if not 1 <= max_grasps <= MAX_STEPS or patience < 0:
         raise ValueError(f"an episode needs max_grasps in 1..{MAX_STEPS} and patience >= 0, got {max_grasps} and "
                          f"{patience}")
@@ -78,67 +80,78 @@ def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, l
     best, since_best = None, 0   # the lowest observed CD so far, and grasps since it last fell by more than noise
     step = -1
     then = None   # what the last plan expected to do next (PlanReply.then), once its grasp is made
-    while step < max_grasps:
-        step += 1
-        observed = chamfer_scaled(cloud.points, target)
-        if step == max_grasps:  # the grasp budget: observe the result, plan nothing more
-            steps.append({"step": step, "observed_cd": observed, "planner": "", "candidates": 0, "action": None,
-                          "predicted_cd": None, "executed": None, "observed_cd_after": None, "stop": "max_grasps"})
-            log(f"step {step}: observed CD {observed:.4f}; {max_grasps} grasps done")
-            break
-        if best is None:
-            best = observed
-        if patience and since_best >= patience:
-            steps.append({"step": step, "observed_cd": observed, "planner": "", "candidates": 0, "action": None,
-                          "predicted_cd": None, "executed": None, "observed_cd_after": None,
-                          "stop": "no_observed_progress"})
-            log(f"step {step}: observed CD {observed:.4f}; the last {since_best} grasps did not lower it below "
-                f"{best:.4f} by more than the observation noise: stopping")
-            break
-        plan = cell.plan(np.asarray(cloud.points, np.float32), target, step, seed, then=then)
-        entry = {"step": step, "observed_cd": observed, "planner": plan.planner, "candidates": plan.candidates,
-                 "action": np.asarray(plan.action).tolist(),
-                 "predicted_cd": None if np.isnan(plan.predicted_cd) else float(plan.predicted_cd),
-                 "baseline_cd": None if np.isnan(plan.baseline_cd) else float(plan.baseline_cd),
-                 "sent_then": None if then is None else np.asarray(then).tolist(),
-                 "then": None if plan.then is None else np.asarray(plan.then).tolist(),
-                 "executed": None, "observed_cd_after": None, "stop": plan.reason if plan.stop else ""}
-        steps.append(entry)
-        if plan.stop and not (keep_going and plan.reason == "no_improvement" and np.isfinite(plan.predicted_cd)):
-            log(f"step {step}: observed CD {observed:.4f}; planner {plan.planner} stops ({plan.reason})")
-            break
-        result = cell.grasp(plan.action, grasp_id=f"{episode_id}:{step}:{len(failures)}")
-        if not result.ok:
-            # The robot faulted, or the arm or the world restarted under the grasp before it squeezed (or
-            # while: GraspResult.status says which). The step is planned again from a fresh observation, with
-            # a new grasp id: nothing is sent twice. (A grasp interrupted after its squeeze is ok: it counts.)
-            failures.append(f"step {step}: {result.status}: {result.error}")
-            log(f"step {step}: the grasp did not complete ({result.status}: {result.error}); observing again "
-                "and re-planning this step")
-            if len(failures) > max_failures:
-                raise RuntimeError(f"{len(failures)} grasps did not complete, the last: {failures[-1]}")
-            steps.pop()
+    try:
+        while step < max_grasps:
+            step += 1
+            observed = chamfer_scaled(cloud.points, target)
+            if step == max_grasps:  # the grasp budget: observe the result, plan nothing more
+                steps.append({"step": step, "observed_cd": observed, "planner": "", "candidates": 0, "action": None,
+                              "predicted_cd": None, "executed": None, "observed_cd_after": None, "stop": "max_grasps"})
+                log(f"step {step}: observed CD {observed:.4f}; {max_grasps} grasps done")
+                break
+            if best is None:
+                best = observed
+            if patience and since_best >= patience:
+                steps.append({"step": step, "observed_cd": observed, "planner": "", "candidates": 0, "action": None,
+                              "predicted_cd": None, "executed": None, "observed_cd_after": None,
+                              "stop": "no_observed_progress"})
+                log(f"step {step}: observed CD {observed:.4f}; the last {since_best} grasps did not lower it below "
+                    f"{best:.4f} by more than the observation noise: stopping")
+                break
+            plan = cell.plan(np.asarray(cloud.points, np.float32), target, step, seed, then=then)
+            entry = {"step": step, "observed_cd": observed, "planner": plan.planner, "candidates": plan.candidates,
+                     "action": np.asarray(plan.action).tolist(),
+                     "predicted_cd": None if np.isnan(plan.predicted_cd) else float(plan.predicted_cd),
+                     "baseline_cd": None if np.isnan(plan.baseline_cd) else float(plan.baseline_cd),
+                     "sent_then": None if then is None else np.asarray(then).tolist(),
+                     "then": None if plan.then is None else np.asarray(plan.then).tolist(),
+                     "executed": None, "observed_cd_after": None, "stop": plan.reason if plan.stop else ""}
+            steps.append(entry)
+            if plan.stop and not (keep_going and plan.reason == "no_improvement" and np.isfinite(plan.predicted_cd)):
+                log(f"step {step}: observed CD {observed:.4f}; planner {plan.planner} stops ({plan.reason})")
+                break
+            result = cell.grasp(plan.action, grasp_id=f"{episode_id}:{step}:{len(failures)}")
+            if not result.ok:
+                # The robot faulted, or the arm or the world restarted under the grasp before it squeezed (or
+                # while: GraspResult.status says which). The step is planned again from a fresh observation, with
+                # a new grasp id: nothing is sent twice. (A grasp interrupted after its squeeze is ok: it counts.)
+                failures.append(f"step {step}: {result.status}: {result.error}")
+                log(f"step {step}: the grasp did not complete ({result.status}: {result.error}); observing again "
+                    "and re-planning this step")
+                if len(failures) > max_failures:
+                    raise RuntimeError(f"{len(failures)} grasps did not complete, the last: {failures[-1]}")
+                steps.pop()
+                cloud, _ = cell.observe()
+                step -= 1  # the same step again
+                then = None   # planned for a clay the failed grasp may have left otherwise
+                continue
+            then = plan.then
+            before = cloud
             cloud, _ = cell.observe()
-            step -= 1  # the same step again
-            then = None   # planned for a clay the failed grasp may have left otherwise
-            continue
-        then = plan.then
-        before = cloud
-        cloud, _ = cell.observe()
-        if on_grasp is not None:
-            on_grasp(step, before, result, cloud)
-        entry["executed"] = np.asarray(result.executed).tolist()
-        entry["observed_cd_after"] = chamfer_scaled(cloud.points, target)
-        if best - entry["observed_cd_after"] > max(NOISE_GAIN_REL * best, NOISE_GAIN_ABS):
-            best, since_best = entry["observed_cd_after"], 0
-        else:
-            since_best += 1
-        log(f"step {step}: observed CD {observed:.4f} -> grasp {np.round(plan.action, 4).tolist()} "
-            f"({plan.planner}, {plan.candidates} candidates), predicted CD {plan.predicted_cd:.4f}, "
-            f"observed after {entry['observed_cd_after']:.4f}")
+            if on_grasp is not None:
+                on_grasp(step, before, result, cloud)
+            entry["executed"] = np.asarray(result.executed).tolist()
+            entry["observed_cd_after"] = chamfer_scaled(cloud.points, target)
+            if best - entry["observed_cd_after"] > max(NOISE_GAIN_REL * best, NOISE_GAIN_ABS):
+                best, since_best = entry["observed_cd_after"], 0
+            else:
+                since_best += 1
+            log(f"step {step}: observed CD {observed:.4f} -> grasp {np.round(plan.action, 4).tolist()} "
+                f"({plan.planner}, {plan.candidates} candidates), predicted CD {plan.predicted_cd:.4f}, "
+                f"observed after {entry['observed_cd_after']:.4f}")
+    except BaseException as exc:   # Ctrl-C, a signal, a failure: what was done so far goes with it
+        if steps:
+            exc.episode_so_far = _summary(steps, start, cloud, failures, t0,
+                                          stop=f"interrupted ({type(exc).__name__})")
+        raise
+    return _summary(steps, start, cloud, failures, t0)
+
+
+def _summary(steps: list[dict], start, cloud, failures: list[str], t0: float, stop: str | None = None) -> dict:
+    """run_episode's result from its steps; `stop` overrides the last step's reason (an interrupted one)."""
     grasps = sum(1 for s in steps if s["executed"])
     final = steps[-1]["observed_cd"] if not steps[-1]["executed"] else steps[-1]["observed_cd_after"]
     return {"steps": steps, "start": start, "result": np.asarray(cloud.points), "grasps": grasps,
             "failed_grasps": failures,
-            "initial_cd": steps[0]["observed_cd"], "final_cd": final, "stop": steps[-1]["stop"],
+            "initial_cd": steps[0]["observed_cd"], "final_cd": final, "stop": stop or steps[-1]["stop"],
             "seconds": time.monotonic() - t0}

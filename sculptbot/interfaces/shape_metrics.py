@@ -26,6 +26,9 @@ PIXEL = 0.001          # metres
 HALF_WINDOW = 0.06     # the grid spans the stage centre +- this, which holds every reachable clay shape
 CLOSE_RADIUS = 0.003   # metres: above the ~2 mm spacing of a 2048-point surface sample
 DENSE_POINTS = 2048    # clouds of at least this many points in the window are closed with CLOSE_RADIUS
+# The widest closing disc: a target file has at least 64 points (17 mm); fewer, down to one point, would
+# grow a disc wider than the window (a 1-point cloud's ran out of memory in the erosion).
+MAX_CLOSE_RADIUS = 0.02
 
 
 def _disc(radius_px: int) -> np.ndarray:
@@ -44,7 +47,7 @@ def _pixels(points) -> tuple[np.ndarray, np.ndarray, int]:
 def close_radius(points_in_window: int) -> float:
     """The closing disc's radius (metres) for a cloud of this many points: the gaps between neighbours
     grow as 1/sqrt(points) on the same surface."""
-    return CLOSE_RADIUS * max(1.0, np.sqrt(DENSE_POINTS / max(points_in_window, 1)))
+    return min(MAX_CLOSE_RADIUS, CLOSE_RADIUS * max(1.0, np.sqrt(DENSE_POINTS / max(points_in_window, 1))))
 
 
 def silhouette(points) -> np.ndarray:

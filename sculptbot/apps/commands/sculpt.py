@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 
 import numpy as np
@@ -51,7 +52,8 @@ def register(sub) -> None:
     p.add_argument("--seed", type=planning_seed, default=0,
                    help="planning seed, 0..2^32-1 (each step's candidates come from it)")
     add_episode_args(p)
-    p.add_argument("--no-reset", action="store_true", help="in simulation, do not reset the clay first")
+    p.add_argument("--no-reset", action="store_true",
+                   help="do not reset the simulated clay first: go on from it as it is (after an interrupted sculpt)")
     p.add_argument("--out", type=folder, default=os.path.join(ROOT, "out", "sculpt"), help="folder for the PNG and the log")
     p.add_argument("--recording", default=None, help="MCAP file (default recordings/sculpt-<target>-<time>.mcap)")
     p.add_argument("--no-check", action="store_true",
@@ -128,6 +130,23 @@ def _planner_options(args) -> dict:
     return options
 
 
+def _keep_interrupted(args, name: str, target, episode: dict, png: str, log_path: str) -> None:
+    """An episode that did not end by itself: its PNG and log as far as it went, and how to go on from the
+    clay it left (a running cell keeps it; one that --launch started stops with this command)."""
+    steps = episode["steps"]
+    save_figure(target, episode["start"], episode["result"], steps, png,
+                f"sculpt {name}: {episode['stop']} after {episode['grasps']} grasps, CD {episode['initial_cd']:.4f} "
+                f"-> {episode['final_cd']:.4f}")
+    with open(log_path, "w") as fh:
+        json.dump({"target": args.target, "cd": CD_NAME, "patience": args.patience, "keep_going": args.keep_going,
+                   "steps": steps, "stop": episode["stop"]}, fh, indent=1)
+    print(f"sculpt: {episode['stop']} after {episode['grasps']} grasps (CD {episode['initial_cd']:.4f} -> "
+          f"{episode['final_cd']:.4f}); PNG {png}, log {log_path}", file=sys.stderr, flush=True)
+    if not args.launch:
+        print(f"sculpt: the cell keeps the clay as it is; `sculptbot sculpt --target {args.target} --no-reset` "
+              "(with this command's other flags) goes on from it", file=sys.stderr, flush=True)
+
+
 def cmd_sculpt(args) -> int:
     from sculptbot.apps.cell import Cell
     from sculptbot.apps.episode import run_episode, stop_hint
@@ -176,12 +195,17 @@ def cmd_sculpt(args) -> int:
                 cell.use_planner(args.planner, options or None)
             if not args.no_reset:
                 cell.reset()
-            with bar(args.max_grasps, "sculpt", wanted(args), unit="grasp") as progress:
-                episode = run_episode(cell, target, args.max_grasps, args.seed,
-                                      log=lambda line: (progress.write("sculpt: " + line), recording_run.check()),
-                                      on_grasp=lambda *_: (progress.update(), recording_run.check()),
-                                      patience=args.patience,
-                                      keep_going=args.keep_going)
+            try:
+                with bar(args.max_grasps, "sculpt", wanted(args), unit="grasp") as progress:
+                    episode = run_episode(cell, target, args.max_grasps, args.seed,
+                                          log=lambda line: (progress.write("sculpt: " + line), recording_run.check()),
+                                          on_grasp=lambda *_: (progress.update(), recording_run.check()),
+                                          patience=args.patience,
+                                          keep_going=args.keep_going)
+            except BaseException as exc:   # Ctrl-C, SIGTERM, a failure: keep what was done, say how to go on
+                if getattr(exc, "episode_so_far", None) is not None:
+                    _keep_interrupted(args, name, target, exc.episode_so_far, png, log_path)
+                raise
             steps, grasps, final = episode["steps"], episode["grasps"], episode["final_cd"]
             before, after = shape_scores(episode["start"], target), shape_scores(episode["result"], target)
             print(f"sculpt: {grasps} grasps in {episode['seconds']:.0f} s ({episode['stop']}); CD to {name}: "
