@@ -140,7 +140,8 @@ def _keep_interrupted(args, name: str, target, episode: dict, png: str, log_path
     with open(log_path, "w") as fh:
         json.dump({"target": args.target, "cd": CD_NAME, "patience": args.patience, "keep_going": args.keep_going,
                    "steps": steps, "stop": episode["stop"]}, fh, indent=1)
-    print(f"sculpt: {episode['stop']} after {episode['grasps']} grasps (CD {episode['initial_cd']:.4f} -> "
+    grasps = f"{episode['grasps']} grasp{'s' if episode['grasps'] != 1 else ''}"
+    print(f"sculpt: {episode['stop']} after {grasps} (CD {episode['initial_cd']:.4f} -> "
           f"{episode['final_cd']:.4f}); PNG {png}, log {log_path}", file=sys.stderr, flush=True)
     if not args.launch:
         print(f"sculpt: the cell keeps the clay as it is; `sculptbot sculpt --target {args.target} --no-reset` "
