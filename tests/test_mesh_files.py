@@ -81,3 +81,31 @@ def test_a_compressed_organised_cloud_is_not_mistaken_for_a_damaged_header(tmp_p
     assert o3d.io.write_point_cloud(str(tmp_path / "cam.pcd"), cloud, compressed=True)
     assert os.path.getsize(tmp_path / "cam.pcd") < len(pts)
     assert len(read_points(str(tmp_path / "cam.pcd"))) == len(pts)
+
+
+def _text_clouds(tmp_path, points: np.ndarray, bad: int | None) -> list:
+    """The same points as a text PLY and a text PCD (written by open3d), value 1 of point `bad` made a word."""
+    import open3d as o3d
+    paths = []
+    for name in ("c.ply", "c.pcd"):
+        path = tmp_path / name
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+        assert o3d.io.write_point_cloud(str(path), cloud, write_ascii=True)
+        if bad is not None:
+            head, _, body = path.read_text().partition("end_header\n" if name.endswith(".ply") else "DATA ascii\n")
+            rows = body.splitlines()
+            rows[bad] = "abc " + rows[bad].split(" ", 1)[1]
+            path.write_text(head + ("end_header\n" if name.endswith(".ply") else "DATA ascii\n") + "\n".join(rows) + "\n")
+        paths.append(path)
+    return paths
+
+
+def test_a_text_cloud_with_a_word_for_a_value_is_refused_naming_the_point(tmp_path):
+    """open3d read it as 0, and for a PLY every point after it too (the RPly error only on stderr): a target
+    half at the robot's base, refused as 'not on the stage'."""
+    points = np.random.default_rng(0).uniform([0.57, -0.03, 0.23], [0.63, 0.03, 0.25], (300, 3))
+    for path in _text_clouds(tmp_path, points, bad=None):
+        assert np.allclose(read_points(str(path)), points)      # a good one reads as it was written
+    for path in _text_clouds(tmp_path, points, bad=150):
+        with pytest.raises(MeshFileError, match=rf"{path.name}: point 150 \(value 1 of its 3\) is 'abc', not a number"):
+            read_points(str(path))

@@ -6,7 +6,9 @@ Shared by the planner's targets (services/planner/targets.py) and the calibratio
 - a header that declares more elements than the file has bytes (a PLY's `element vertex 1000000000`, a PCD's
   `POINTS`, an OFF's counts): open3d allocates for the declared count first, gigabytes for a 200-byte file;
 - a file cut short: open3d says so only on its own log and returns what it read (10 of 12 triangles);
-- a face that names a vertex the file does not have.
+- a face that names a vertex the file does not have;
+- in a text (ASCII) PLY or PCD, a value that is not a number: open3d reads it, and for a PLY every vertex after
+  it, as 0 (a point at the robot's base), saying so only on stderr if at all.
 Each is a MeshFileError whose text starts with the path.
 """
 from __future__ import annotations
@@ -76,6 +78,67 @@ def _check_declared(path: str) -> dict[str, int]:
     return counts
 
 
+def _ascii_layout(path: str) -> tuple[int, int, int] | None:
+    """(byte offset where the points' values begin, points, values per point) of a text PLY whose first
+    element is its vertices with scalar properties, or of a text PCD; None for anything else."""
+    with open(path, "rb") as fh:
+        head = fh.read(1 << 16)
+    ext = os.path.splitext(path)[1].lower()
+    offset, lines = 0, []
+    for raw in head.split(b"\n"):
+        offset += len(raw) + 1
+        words = raw.split(b"#")[0].split() if ext == ".pcd" else raw.split()
+        lines.append(words)
+        if words[:1] in ([b"end_header"], [b"DATA"]):
+            break
+    else:
+        return None
+    if ext == ".ply":
+        if [b"format", b"ascii", b"1.0"] not in lines:
+            return None
+        elements = [i for i, w in enumerate(lines) if w[:1] == [b"element"]]
+        if not elements or lines[elements[0]][1:2] != [b"vertex"] or not lines[elements[0]][2:3] or \
+                not lines[elements[0]][2].isdigit():
+            return None
+        end = elements[1] if len(elements) > 1 else len(lines)
+        props = [w for w in lines[elements[0] + 1:end] if w[:1] == [b"property"]]
+        if any(w[1:2] == [b"list"] for w in props):
+            return None
+        return offset, int(lines[elements[0]][2]), len(props)
+    if ext == ".pcd" and lines[-1][:2] == [b"DATA", b"ascii"]:
+        fields = next((w[1:] for w in lines if w[:1] == [b"FIELDS"]), [])
+        count = next((w[1:] for w in lines if w[:1] == [b"COUNT"]), [b"1"] * len(fields))
+        points = next((w[1] for w in lines if w[:1] == [b"POINTS"] and len(w) == 2 and w[1].isdigit()), None)
+        if points is None or not all(c.isdigit() for c in count):
+            return None
+        return offset, int(points), sum(int(c) for c in count)
+    return None
+
+
+def _check_ascii_values(path: str) -> None:
+    """Every value of a text PLY's or PCD's points is a number (NaN and inf are: the callers count them)."""
+    layout = _ascii_layout(path)
+    if layout is None:
+        return
+    offset, points, per_point = layout
+    wanted, seen = points * per_point, 0
+    with open(path, "rb") as fh:
+        fh.seek(offset)
+        for line in fh:
+            for token in line.split():
+                if seen == wanted:
+                    return
+                try:
+                    float(token)
+                except ValueError:
+                    raise MeshFileError(f"{path}: point {seen // per_point} (value {seen % per_point + 1} of its "
+                                        f"{per_point}) is {token.decode(errors='replace')!r}, not a number") from None
+                seen += 1
+    if seen < wanted:
+        raise MeshFileError(f"{path}: its header declares {points} points of {per_point} values, but the file holds "
+                            f"{seen // per_point}: cut short?")
+
+
 def _compressed_pcd(path: str) -> bool:
     if os.path.splitext(path)[1].lower() != ".pcd":
         return False
@@ -89,6 +152,7 @@ def read_mesh(path: str) -> tuple[np.ndarray, np.ndarray]:
     say what that means for them."""
     check_regular_file(path)
     counts = _check_declared(path)
+    _check_ascii_values(path)
     import open3d as o3d
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):   # our errors say what failed
         mesh = o3d.io.read_triangle_mesh(path)
@@ -108,6 +172,7 @@ def read_points(path: str) -> np.ndarray:
     caller counts them); MeshFileError when the file cannot be one."""
     check_regular_file(path)
     counts = _check_declared(path)
+    _check_ascii_values(path)
     import open3d as o3d
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         cloud = o3d.io.read_point_cloud(path, format=os.path.splitext(path)[1][1:].lower(),
