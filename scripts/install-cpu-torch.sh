@@ -6,9 +6,10 @@
 set -euo pipefail
 pip="$1"
 index="https://download.pytorch.org/whl/cpu"
-pin=$(grep -o '"torch==[^"]*"' pyproject.toml | tr -d '"')
+pin=$(grep -o '"torch==[^"]*"' pyproject.toml | tr -d '"' || true)
 [ -n "$pin" ] || { echo "install-cpu-torch: no torch pin in pyproject.toml" >&2; exit 1; }
 python=$(dirname "$pip")/python
+[ -x "$python" ] || { echo "install-cpu-torch: no python beside $pip (give the venv's pip)" >&2; exit 1; }
 if "$python" -c "import importlib.metadata as m, sys; v = m.version('torch'); sys.exit(0 if v.startswith('${pin#torch==}') and '+cpu' in v else 1)" 2>/dev/null; then
   exit 0   # already there
 fi

@@ -177,3 +177,23 @@ def test_an_interrupted_episode_carries_what_it_did_and_sculpt_keeps_it(tmp_path
     _keep_interrupted(argparse.Namespace(**{**vars(args), "launch": "launch/sim.yaml"}), "line", TARGET, so_far,
                       str(png), str(log))
     assert "--no-reset" not in capsys.readouterr().err   # a cell it launched stops with it: nothing to go on from
+
+
+class InterruptedWhileObservingCell(ScriptedCell):
+    """Ctrl-C arrives while the clay is observed after the second grasp."""
+
+    def observe(self):
+        if self.grasps == 2:
+            raise KeyboardInterrupt
+        return super().observe()
+
+
+def test_a_grasp_made_counts_when_the_observation_after_it_is_interrupted():
+    """The grasp was counted only once observed, and the kept episode's result and final CD could disagree."""
+    cell = InterruptedWhileObservingCell([0.010, 0.008, 0.006])
+    with pytest.raises(KeyboardInterrupt) as interrupted:
+        run_episode(cell, TARGET, max_grasps=16, log=lambda _: None)
+    so_far = interrupted.value.episode_so_far
+    assert so_far["grasps"] == cell.grasps == 2
+    assert so_far["final_cd"] == pytest.approx(chamfer_scaled(so_far["result"], TARGET))   # the clay last seen
+    assert so_far["final_cd"] == pytest.approx(0.008, rel=1e-3)

@@ -249,6 +249,10 @@ def test_record_hints_at_a_topic_written_with_the_namespace():
     assert "did you mean fusion/**?" in hints[0] and "did you mean camera/*/frame?" in hints[1]
     assert "records sculptbot/demo/sculptbot/**" in hints[2]
     assert "give --robot lab --topics fusion/**" in namespace_hints(["sculptbot/lab/fusion/**"], "sculptbot/demo")[0]
+    assert "did you mean **?" in namespace_hints(["sculptbot/demo"], "sculptbot/demo")[0]
+    for over_robots in ("sculptbot/**", "sculptbot/*/fusion/**"):
+        (hint,) = namespace_hints([over_robots], "sculptbot/demo")
+        assert "--robot NAME for each robot" in hint and "--robot *" not in hint
     # A robot named like a service: its name leading a pattern is a topic, not the namespace.
     assert namespace_hints(["camera/*/frame"], "sculptbot/camera") == []
 

@@ -126,12 +126,12 @@ def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, l
                 then = None   # planned for a clay the failed grasp may have left otherwise
                 continue
             then = plan.then
+            entry["executed"] = np.asarray(result.executed).tolist()   # made: counted whatever comes next
             before = cloud
             cloud, _ = cell.observe()
+            entry["observed_cd_after"] = chamfer_scaled(cloud.points, target)
             if on_grasp is not None:
                 on_grasp(step, before, result, cloud)
-            entry["executed"] = np.asarray(result.executed).tolist()
-            entry["observed_cd_after"] = chamfer_scaled(cloud.points, target)
             if best - entry["observed_cd_after"] > max(NOISE_GAIN_REL * best, NOISE_GAIN_ABS):
                 best, since_best = entry["observed_cd_after"], 0
             else:
@@ -140,17 +140,21 @@ def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, l
                 f"({plan.planner}, {plan.candidates} candidates), predicted CD {plan.predicted_cd:.4f}, "
                 f"observed after {entry['observed_cd_after']:.4f}")
     except BaseException as exc:   # Ctrl-C, a signal, a failure: what was done so far goes with it
-        if steps:
+        if steps:   # its result and final CD are the clay as last observed, whatever step it stopped in
             exc.episode_so_far = _summary(steps, start, cloud, failures, t0,
-                                          stop=f"interrupted ({type(exc).__name__})")
+                                          stop=f"interrupted ({type(exc).__name__})",
+                                          final=chamfer_scaled(cloud.points, target))
         raise
     return _summary(steps, start, cloud, failures, t0)
 
 
-def _summary(steps: list[dict], start, cloud, failures: list[str], t0: float, stop: str | None = None) -> dict:
-    """run_episode's result from its steps; `stop` overrides the last step's reason (an interrupted one)."""
+def _summary(steps: list[dict], start, cloud, failures: list[str], t0: float, stop: str | None = None,
+             final: float | None = None) -> dict:
+    """run_episode's result from its steps; `stop` and `final` override the last step's reason and CD (an
+    interrupted episode's)."""
     grasps = sum(1 for s in steps if s["executed"])
-    final = steps[-1]["observed_cd"] if not steps[-1]["executed"] else steps[-1]["observed_cd_after"]
+    if final is None:
+        final = steps[-1]["observed_cd"] if not steps[-1]["executed"] else steps[-1]["observed_cd_after"]
     return {"steps": steps, "start": start, "result": np.asarray(cloud.points), "grasps": grasps,
             "failed_grasps": failures,
             "initial_cd": steps[0]["observed_cd"], "final_cd": final, "stop": stop or steps[-1]["stop"],

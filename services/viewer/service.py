@@ -58,15 +58,16 @@ def host_problem(host: str) -> str | None:
         infos = socket.getaddrinfo(host, 0, type=socket.SOCK_STREAM)
     except socket.gaierror as exc:
         return f"the name does not resolve ({exc.strerror})"
-    family, kind, proto, _name, address = infos[0]
-    with socket.socket(family, kind, proto) as probe:
-        try:
-            probe.bind(address)
-        except OSError as exc:
-            if exc.errno == errno.EADDRNOTAVAIL:
-                return "it is not an address of this machine"
-            return f"{exc.strerror}"
-    return None
+    problems = []
+    for family, kind, proto, _name, address in infos:   # the server binds the first that works, as this does
+        with socket.socket(family, kind, proto) as probe:
+            try:
+                probe.bind(address)
+                return None
+            except OSError as exc:
+                problems.append("it is not an address of this machine" if exc.errno == errno.EADDRNOTAVAIL
+                                else exc.strerror)
+    return problems[0] if problems else None
 
 
 class FoxgloveLive:

@@ -42,12 +42,12 @@ from sculptbot.runtime.bus import BusConfig
 from sculptbot.apps import REPO_ROOT as ROOT  # noqa: E402
 CELL = ["world", "arm", "cam0", "cam1", "cam2", "cam3", "fusion", "model", "planner"]
 # The world goes late, when there is squeezed clay to lose; the hang last (it takes the watchdog's minute).
-# The router and the custodian are `up`'s own processes: no liveliness token of the router's, so it is back
-# when a new router process serves and every service of the cell is seen through it again. The custodian
+# The router and the custodian are `up`'s own processes: the router has no liveliness token, so it is back
+# when the cell's session is linked to a new one (Injector._kill_router). The custodian
 # goes before the planner: the new planner must get its choice back from the new custodian.
 ALL_FAULTS = ["arm", "cam1", "fusion", "router", "custodian", "model", "planner", "world", "recorder",
               "hang:model"]
-NOT_HANGABLE = ("recorder", "router")   # chaos's own process, and one `up`'s watchdog does not watch
+NOT_HANGABLE = ("recorder", "router", "custodian")   # chaos's own process, and two `up`'s watchdog does not watch
 HANG = "hang:"
 # When to kill: (what the moment is, the topic to watch, a test on its message).
 MOMENTS = {
@@ -244,23 +244,28 @@ class Injector(threading.Thread):
 
 
     def _kill_router(self, fault: Fault) -> None:
-        """SIGKILL the router; back once `up` runs a new one and every service of the cell has been seen
-        through it again (their liveliness tokens, which the router's restart made the cell's bus lose)."""
+        """SIGKILL the router. Back once the cell's own session is linked to a new router (another zenoh id:
+        `up` restarted it on its port and the session reconnected), then every service of the cell must be
+        heard. The services' peers may keep their links to one another meanwhile, so their liveliness alone
+        would not show the router had gone."""
         import psutil
         pid = _children(self.up_pid).get("router")
         if pid is None:
             raise RuntimeError("no router process under `up` (a launch file with `router: false`?)")
+        info = self.cell.bus.session.info
+        old = {str(z) for z in info.routers_zid()}
         psutil.Process(pid).send_signal(signal.SIGKILL)
         deadline = time.monotonic() + 180
         while time.monotonic() < deadline:
-            new = _children(self.up_pid).get("router")
-            seen = {s for s, _ in self.cell.bus.live_services()}
-            if new not in (None, pid) and set(CELL) <= seen:
+            if {str(z) for z in info.routers_zid()} - old:
                 fault.back_after_s = time.monotonic() - fault.killed_at
-                fault.happened.append("`up` restarted the router; every service was seen through the new one")
+                missing = set(CELL) - {h.service for h in self.cell.heartbeats()}
+                fault.happened.append("`up` restarted the router and the cell's session reconnected to it; "
+                                      + (f"NOT heard from since: {', '.join(sorted(missing))}" if missing else
+                                         "every service heard from since"))
                 return
             time.sleep(0.1)
-        fault.happened.append("the router or the cell's services were NOT back within 180 s")
+        fault.happened.append("the cell's session was NOT linked to a new router within 180 s")
 
 
 def _run_episode(cell, target, faults, injector, log) -> dict:
@@ -430,7 +435,7 @@ def cmd_chaos(args) -> int:
                or (f.startswith(HANG) and target(f) in NOT_HANGABLE)]
     if unknown or not names:
         raise ValueError(f"--faults: unknown {unknown or 'none given'}; known: {', '.join(ALL_FAULTS)} (any camera "
-                         "camN; hang:NAME for any service but the recorder and the router)")
+                         "camN; hang:NAME for any service but the recorder, the router and the custodian)")
     faults = [Fault(target(f), (CAMERA_MOMENT if target(f).startswith("cam") else MOMENTS[target(f)])[0],
                     "hang" if f.startswith(HANG) else "kill") for f in names]
     load_target(args.target)   # a bad --target or --planner: refused before the cell is launched

@@ -74,12 +74,16 @@ def namespace_hints(patterns: list[str], prefix: str) -> list[str]:
     hints = []
     for pattern in patterns:
         records = f"topics are relative to the robot's namespace: it records {prefix}/{pattern}"
-        if pattern.startswith(prefix + "/"):
-            hints.append(f"--topics {pattern}: {records}; did you mean {pattern[len(prefix) + 1:]}?")
+        if pattern == prefix or pattern.startswith(prefix + "/"):
+            hints.append(f"--topics {pattern}: {records}; did you mean {pattern[len(prefix) + 1:] or '**'}?")
         elif pattern.startswith(root + "/"):
             other, _, rest = pattern[len(root) + 1:].partition("/")
-            hints.append(f"--topics {pattern}: {records}; for robot {other}'s keys give --robot {other} "
-                         f"--topics {rest or '**'}")
+            if "*" in other:   # a pattern over robots: one recorder records one robot's namespace
+                hints.append(f"--topics {pattern}: {records}; leave out {root}/{other}/ (--topics {rest or '**'}), "
+                             "and give --robot NAME for each robot to record")
+            else:
+                hints.append(f"--topics {pattern}: {records}; for robot {other}'s keys give --robot {other} "
+                             f"--topics {rest or '**'}")
         elif pattern.startswith(robot + "/") and robot not in topic_roots():   # else it may be a topic
             hints.append(f"--topics {pattern}: {records}; did you mean {pattern[len(robot) + 1:]}?")
     return hints

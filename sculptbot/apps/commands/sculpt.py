@@ -205,7 +205,11 @@ def cmd_sculpt(args) -> int:
                                           keep_going=args.keep_going)
             except BaseException as exc:   # Ctrl-C, SIGTERM, a failure: keep what was done, say how to go on
                 if getattr(exc, "episode_so_far", None) is not None:
-                    _keep_interrupted(args, name, target, exc.episode_so_far, png, log_path)
+                    try:
+                        _keep_interrupted(args, name, target, exc.episode_so_far, png, log_path)
+                    except Exception as keeping:   # never in place of what stopped the episode
+                        print(f"sculpt: WARNING: the episode so far could not be kept ({type(keeping).__name__}: "
+                              f"{keeping})", file=sys.stderr, flush=True)
                 raise
             steps, grasps, final = episode["steps"], episode["grasps"], episode["final_cd"]
             before, after = shape_scores(episode["start"], target), shape_scores(episode["result"], target)

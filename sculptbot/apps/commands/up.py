@@ -68,10 +68,10 @@ def cmd_up(args) -> int:
         doc = load_launch(args.launch_file)
         entries = plan(doc, args.machine)
     except (OSError, LaunchError) as exc:
-        print(f"sculptbot up: {exc}", file=sys.stderr)
+        print(f"sculptbot up: error: {exc}", file=sys.stderr)
         return 2
     if not entries:
-        print(f"sculptbot up: nothing to start in {args.launch_file}"
+        print(f"sculptbot up: error: nothing to start in {args.launch_file}"
               + (f" for machine {args.machine!r}" if args.machine else ""), file=sys.stderr)
         return 2
     # Every config key and value is checked before anything starts, a dry run or not: a bad config would
@@ -86,7 +86,7 @@ def cmd_up(args) -> int:
         problems = [p for p in problems if p not in absent]
     if problems:
         for problem in problems:
-            print(f"sculptbot up: {problem}", file=sys.stderr)
+            print(f"sculptbot up: error: {problem}", file=sys.stderr)
         return 2
     others = elsewhere(doc, args.machine)
     if others:   # --machine starts only its own entries: say which are left to the other machines
