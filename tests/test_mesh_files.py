@@ -109,3 +109,22 @@ def test_a_text_cloud_with_a_word_for_a_value_is_refused_naming_the_point(tmp_pa
     for path in _text_clouds(tmp_path, points, bad=150):
         with pytest.raises(MeshFileError, match=rf"{path.name}: point 150 \(value 1 of its 3\) is 'abc', not a number"):
             read_points(str(path))
+
+
+@pytest.mark.parametrize("ext", ["off", "obj"])
+def test_a_text_mesh_with_a_word_for_a_value_is_refused_naming_it(tmp_path, ext):
+    """open3d then read no faces at all, and the file was refused as 'no triangles could be read'."""
+    import open3d as o3d
+    good = tmp_path / f"box.{ext}"
+    assert o3d.io.write_triangle_mesh(str(good), o3d.geometry.TriangleMesh.create_box(0.04, 0.04, 0.03),
+                                      write_ascii=True)
+    assert [a.shape for a in read_mesh(str(good))] == [(8, 3), (12, 3)]
+    text = good.read_text().splitlines()
+    first = next(i for i, line in enumerate(text) if line.startswith("v ")) if ext == "obj" else 2
+    text[first + 3] = ("v " if ext == "obj" else "") + "abc 0.04 0"
+    bad = tmp_path / f"bad.{ext}"
+    bad.write_text("\n".join(text) + "\n")
+    match = (rf"bad\.off: point 3 \(value 1 of its 3\) is 'abc'" if ext == "off" else
+             rf"bad\.obj: line {first + 4}: vertex 'v abc 0.04 0' is not three numbers")
+    with pytest.raises(MeshFileError, match=match):
+        read_mesh(str(bad))

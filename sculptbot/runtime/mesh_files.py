@@ -8,7 +8,8 @@ Shared by the planner's targets (services/planner/targets.py) and the calibratio
 - a file cut short: open3d says so only on its own log and returns what it read (10 of 12 triangles);
 - a face that names a vertex the file does not have;
 - in a text (ASCII) PLY or PCD, a value that is not a number: open3d reads it, and for a PLY every vertex after
-  it, as 0 (a point at the robot's base), saying so only on stderr if at all.
+  it, as 0 (a point at the robot's base), saying so only on stderr if at all; in an OFF or OBJ, open3d then
+  reads no faces at all, and the file would be refused for that, not for the value.
 Each is a MeshFileError whose text starts with the path.
 """
 from __future__ import annotations
@@ -89,7 +90,7 @@ def _ascii_layout(path: str) -> tuple[int, int, int] | None:
         offset += len(raw) + 1
         words = raw.split(b"#")[0].split() if ext == ".pcd" else raw.split()
         lines.append(words)
-        if words[:1] in ([b"end_header"], [b"DATA"]):
+        if words[:1] in ([b"end_header"], [b"DATA"]) or (ext == ".off" and len(lines) > 1 and words):
             break
     else:
         return None
@@ -105,6 +106,12 @@ def _ascii_layout(path: str) -> tuple[int, int, int] | None:
         if any(w[1:2] == [b"list"] for w in props):
             return None
         return offset, int(lines[elements[0]][2]), len(props)
+    if ext == ".off" and lines and lines[0] == [b"OFF"]:   # plain OFF: "V F E" on the next line
+        counts = next((i for i, w in enumerate(lines[1:], 1) if w), None)
+        words = lines[counts] if counts is not None else []
+        if len(words) != 3 or not all(w.isdigit() for w in words):
+            return None
+        return sum(len(raw) + 1 for raw in head.split(b"\n")[:counts + 1]), int(words[0]), 3
     if ext == ".pcd" and lines[-1][:2] == [b"DATA", b"ascii"]:
         fields = next((w[1:] for w in lines if w[:1] == [b"FIELDS"]), [])
         count = next((w[1:] for w in lines if w[:1] == [b"COUNT"]), [b"1"] * len(fields))
@@ -115,8 +122,27 @@ def _ascii_layout(path: str) -> tuple[int, int, int] | None:
     return None
 
 
+def _check_obj_vertices(path: str) -> None:
+    """Every `v x y z` line of an OBJ gives three numbers."""
+    with open(path, "rb") as fh:
+        for number, line in enumerate(fh, 1):
+            words = line.split()
+            if words[:1] != [b"v"]:
+                continue
+            for token in words[1:4] if len(words) >= 4 else [b"(missing)"]:
+                try:
+                    float(token)
+                except ValueError:
+                    raise MeshFileError(f"{path}: line {number}: vertex {line.strip().decode(errors='replace')!r} "
+                                        "is not three numbers") from None
+
+
 def _check_ascii_values(path: str) -> None:
-    """Every value of a text PLY's or PCD's points is a number (NaN and inf are: the callers count them)."""
+    """Every value of a text PLY's, PCD's or OFF's points is a number (NaN and inf are: the callers count
+    them), and every vertex of an OBJ."""
+    if os.path.splitext(path)[1].lower() == ".obj":
+        _check_obj_vertices(path)
+        return
     layout = _ascii_layout(path)
     if layout is None:
         return
