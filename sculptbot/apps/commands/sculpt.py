@@ -134,13 +134,13 @@ def _keep_interrupted(args, name: str, target, episode: dict, png: str, log_path
     """An episode that did not end by itself: its PNG and log as far as it went, and how to go on from the
     clay it left (a running cell keeps it; one that --launch started stops with this command)."""
     steps = episode["steps"]
+    grasps = f"{episode['grasps']} grasp{'s' if episode['grasps'] != 1 else ''}"
     save_figure(target, episode["start"], episode["result"], steps, png,
-                f"sculpt {name}: {episode['stop']} after {episode['grasps']} grasps, CD {episode['initial_cd']:.4f} "
+                f"sculpt {name}: {episode['stop']} after {grasps}, CD {episode['initial_cd']:.4f} "
                 f"-> {episode['final_cd']:.4f}")
     with open(log_path, "w") as fh:
         json.dump({"target": args.target, "cd": CD_NAME, "patience": args.patience, "keep_going": args.keep_going,
                    "steps": steps, "stop": episode["stop"]}, fh, indent=1)
-    grasps = f"{episode['grasps']} grasp{'s' if episode['grasps'] != 1 else ''}"
     print(f"sculpt: {episode['stop']} after {grasps} (CD {episode['initial_cd']:.4f} -> "
           f"{episode['final_cd']:.4f}); PNG {png}, log {log_path}", file=sys.stderr, flush=True)
     if not args.launch:
