@@ -15,7 +15,8 @@ import pytest
 
 from sculptbot.runtime.bus import Bus, QueryError
 from sculptbot.interfaces import ArmState, ErrorReply, GraspRequest, GraspResult
-from sculptbot.runtime.service import Harness, Pending, run_live
+from sculptbot.runtime.service import Harness, Pending
+from sculptbot.runtime.live import run_live
 from services.arm.service import ArmService
 from services.world.robot import SimRobot
 

@@ -18,7 +18,8 @@ import pytest
 
 from sculptbot.interfaces import ErrorReply, GraspLog, GraspRequest, GraspResult, Heartbeat
 from sculptbot.runtime.bus import Bus, QueryError
-from sculptbot.runtime.service import Harness, run_live
+from sculptbot.runtime.service import Harness
+from sculptbot.runtime.live import run_live
 from services.arm.ledger import LedgerFile
 from services.arm.service import ArmService
 from services.world.robot import SimRobot
@@ -99,13 +100,15 @@ def test_a_gripper_that_never_answers_drops_the_connection_and_the_arm_reconnect
     command before it), so the grasp fails "not recovered", health is not running, the connection is let go
     of and opened again by itself (the robot's single connection freed), and the next grasp runs."""
     _withhold_the_gripper(sim)
-    svc = fast_arm(sim, motion_timeout_s=3.0, reconnect_period_s=0.3)
+    # One deadline holds for every motion and the gripper: 10 s, not less, so that the moves before the close
+    # finish in time on a loaded 2-core host (at 3 s the move above the clay once ran out first).
+    svc = fast_arm(sim, motion_timeout_s=10.0, reconnect_period_s=0.3)
     h = Harness(svc)
     try:
         assert svc.wait_connected(60), svc.health()
         failed = grasp(h, [0.6, 0.0, 0.23, 0.0, 0.02])
         assert isinstance(failed, GraspResult) and not failed.ok, failed
-        assert "'close'" in failed.error and "did not finish within 3 s" in failed.error, failed.error
+        assert "'close'" in failed.error and "did not finish within 10 s" in failed.error, failed.error
         assert "not recovered" in failed.error, failed.error
         assert svc.health()[0] == "degraded"
         _answer_the_gripper(sim)

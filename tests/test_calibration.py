@@ -175,7 +175,7 @@ def test_cameras_not_live_or_a_namespace_with_no_one_are_named(router, capsys, t
     from sculptbot.apps.cli import main
     from sculptbot.apps.commands.calibrate import _wait_for_cameras
     from sculptbot.runtime.bus import Bus
-    from sculptbot.runtime.service import run_live
+    from sculptbot.runtime.live import run_live
     from sculptbot.runtime.status import LiveTokens
     from services.camera.service import CameraService
 

@@ -264,7 +264,7 @@ def test_config_is_checked():
 def test_live_trigger_round_over_the_bus(router):
     """Camera process logic under run_live, a world stand-in serving "world/render", one trigger round."""
     from sculptbot.runtime.bus import Bus
-    from sculptbot.runtime.service import run_live
+    from sculptbot.runtime.live import run_live
 
     got: queue.Queue = queue.Queue()
     with Bus(router) as bus:
@@ -294,7 +294,7 @@ def test_a_stalled_world_keeps_the_live_heartbeat_going_degraded(router):
     says "degraded: no frames for X s" (a camera held up in its handler went silent: STALE)."""
     from sculptbot.runtime.bus import Bus
     from sculptbot.runtime.schemas import Heartbeat
-    from sculptbot.runtime.service import run_live
+    from sculptbot.runtime.live import run_live
 
     go = threading.Event()
     go.set()

@@ -127,7 +127,7 @@ def test_query_to_a_missing_service_names_it_and_the_namespace(router):
     import threading
 
     from sculptbot.runtime.example_services import Adder
-    from sculptbot.runtime.service import run_live
+    from sculptbot.runtime.live import run_live
     from tests.test_recorder import wait_live
     stop = threading.Event()
     thread = threading.Thread(target=run_live, args=(Adder(), router), kwargs={"stop": stop, "install_signals": False})

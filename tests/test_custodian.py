@@ -18,7 +18,8 @@ from sculptbot.runtime.custodian import Custodian
 from sculptbot.runtime.messages import decode
 from sculptbot.interfaces import (CalibrationObjectPlace, ClayState, GroundTruthRequest, PlannerChoice, SqueezeRequest,
                                   Tick)
-from sculptbot.runtime.service import Harness, run_live
+from sculptbot.runtime.service import Harness
+from sculptbot.runtime.live import run_live
 from services.planner.service import PlannerService
 from tests.conftest import wait_until
 from tests.test_recorder import wait_live

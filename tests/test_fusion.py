@@ -14,7 +14,8 @@ from scipy.spatial import cKDTree
 from sculptbot.runtime.bus import Bus
 from sculptbot.runtime.messages import encode_body
 from sculptbot.interfaces import CameraFrame, PointCloud, Tick
-from sculptbot.runtime.service import Harness, run_live
+from sculptbot.runtime.service import Harness
+from sculptbot.runtime.live import run_live
 from services.fusion import DEFAULT_CALIBRATION, calibrate
 from services.fusion.pipeline import FusionError, Params, View, fuse
 from services.fusion.service import FusionService

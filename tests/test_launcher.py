@@ -317,7 +317,8 @@ import sys, time
 from sculptbot.interfaces import Numbers, Total
 from sculptbot.runtime.bus import BusConfig
 from sculptbot.runtime.ports import Endpoint
-from sculptbot.runtime.service import Queryable, Service, run_live
+from sculptbot.runtime.service import Queryable, Service
+from sculptbot.runtime.live import run_live
 robot, endpoint = sys.argv[1:3]
 class SlowSum(Service):
     kind = "slow-sum"
@@ -336,7 +337,7 @@ import numpy as np
 from sculptbot.interfaces import Numbers, Total
 from sculptbot.runtime.bus import BusConfig
 from sculptbot.runtime.example_services import Ticker
-from sculptbot.runtime.service import run_live
+from sculptbot.runtime.live import run_live
 marker, robot, endpoint = sys.argv[1:4]
 class Waiter(Ticker):
     def on_tick(self, ctx):
@@ -521,7 +522,7 @@ PATIENT_TICKER = """
 import os, sys, time
 from sculptbot.runtime.bus import BusConfig
 from sculptbot.runtime.example_services import Ticker
-from sculptbot.runtime.service import run_live
+from sculptbot.runtime.live import run_live
 done, robot, endpoint = sys.argv[1:4]
 class Patient(Ticker):
     def on_tick(self, ctx):
@@ -538,7 +539,7 @@ STUCK_TICKER = """
 import os, sys, time
 from sculptbot.runtime.bus import BusConfig
 from sculptbot.runtime.example_services import Ticker
-from sculptbot.runtime.service import run_live
+from sculptbot.runtime.live import run_live
 stuck, robot, endpoint = sys.argv[1:4]
 class Stuck(Ticker):
     def on_tick(self, ctx):
@@ -676,7 +677,7 @@ HANGING_TICKER = """
 import os, sys, time
 from sculptbot.runtime.bus import BusConfig
 from sculptbot.runtime.example_services import Ticker
-from sculptbot.runtime.service import run_live
+from sculptbot.runtime.live import run_live
 hang, robot, endpoint = sys.argv[1:4]
 class Hanging(Ticker):
     def on_tick(self, ctx):

@@ -314,7 +314,7 @@ def test_live_over_the_bus(router, harness, clouds, tmp_path):
     import threading
 
     from sculptbot.runtime.bus import Bus, QueryError
-    from sculptbot.runtime.service import run_live
+    from sculptbot.runtime.live import run_live
     state, target = clouds
     svc = ModelService(harness.service.config)
     stop = threading.Event()

@@ -591,7 +591,7 @@ def test_the_codes_sampler_stays_linear_in_memory_on_big_clusters():
 def test_cli_swaps_the_planner_of_a_live_service(router):
     """`sculptbot planner use random --set samples=40` over the bus; the heartbeat confirms it."""
     from sculptbot.apps.cli import main
-    from sculptbot.runtime.service import run_live
+    from sculptbot.runtime.live import run_live
     svc = PlannerService()
     svc.heartbeat_period_s = 0.2
     stop = threading.Event()

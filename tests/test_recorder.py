@@ -17,8 +17,8 @@ from sculptbot.apps import cli
 from sculptbot.runtime.bus import Bus
 from sculptbot.runtime.messages import Header, decode, encode, json_schema
 from sculptbot.runtime.recorder import Recorder
-from sculptbot.runtime.recordings import (STATS_METADATA, RecordingReader, RecordingWriter, format_info, iter_messages,
-                                  summarize)
+from sculptbot.runtime.recording_tools import format_info, summarize
+from sculptbot.runtime.recordings import STATS_METADATA, RecordingReader, RecordingWriter, iter_messages
 from sculptbot.interfaces import Numbers, QueryTrace, ServiceInfo, Tick
 from tests.conftest import ROOT, sculptbot_cmd, start, stop
 

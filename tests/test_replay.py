@@ -665,7 +665,7 @@ def test_playback_refuses_a_namespace_with_live_services(router, tmp_path, capsy
     from sculptbot.apps.cli import main
     from sculptbot.runtime.example_services import Adder, Doubler
     from sculptbot.runtime.recordings import START_METADATA
-    from sculptbot.runtime.service import run_live
+    from sculptbot.runtime.live import run_live
     from tests.conftest import refused
     path = tmp_path / "rv1.mcap"
     w = RecordingWriter(str(path))

@@ -17,8 +17,8 @@ from sculptbot.runtime.example_services import Adder, Doubler, Ticker
 from sculptbot.runtime.messages import encode
 from sculptbot.interfaces import ErrorReply, Heartbeat, Numbers, Tick, Total
 from sculptbot.runtime.ports import Topic
-from sculptbot.runtime.service import (Endpoint, Harness, Input, Output, Pending, Queryable, Refused, Service,
-                                        run_live)
+from sculptbot.runtime.live import run_live
+from sculptbot.runtime.service import Endpoint, Harness, Input, Output, Pending, Queryable, Refused, Service
 from tests.conftest import sculptbot_cmd, start, stop
 
 
@@ -242,7 +242,7 @@ def test_sigterm_stops_a_service_process_cleanly(router):
 
 def test_an_input_on_a_retained_topic_gets_the_state_published_before_it_started(router):
     """A viewer started after the planner shows the planner in use: the last state comes on subscribing."""
-    from sculptbot.runtime.service import run_live
+    from sculptbot.runtime.live import run_live
     STATE = Topic("demo/kept/state", Total, retained=True)
     seen, stop_evt = [], threading.Event()
 
@@ -269,7 +269,7 @@ def test_an_input_on_a_retained_topic_gets_the_state_published_before_it_started
 
 def test_a_latest_only_input_skips_to_the_newest_message_when_its_handler_is_slow(router):
     """The viewer's camera frames: a handler slower than the stream queued every frame, without bound."""
-    from sculptbot.runtime.service import run_live
+    from sculptbot.runtime.live import run_live
     TICKS = Topic("demo/fast", Tick)
     seen, release, stop_evt = [], threading.Event(), threading.Event()
 
@@ -354,7 +354,7 @@ def test_a_second_service_on_the_same_ports_is_refused_and_the_first_keeps_servi
 def test_of_two_twins_started_together_exactly_one_serves(router):
     """Both ask for the live services at the same moment (threads released together): each must hear the
     other's claim. Before claims, both found no one and both served."""
-    from sculptbot.runtime.service import run_live
+    from sculptbot.runtime.live import run_live
     stops, codes, go = [threading.Event(), threading.Event()], [None, None], threading.Barrier(2)
 
     def twin(i):

@@ -183,7 +183,7 @@ def _node_client() -> list[str]:
 def test_the_live_viewer_serves_a_foxglove_client(router):
     """The viewer service on the bus; the client of @foxglove/ws-protocol (Foxglove's protocol library) subscribes
     and receives a point cloud and an image of the right sizes."""
-    from sculptbot.runtime.service import run_live
+    from sculptbot.runtime.live import run_live
     from services.viewer.service import ViewerService
     client = _node_client()
     viewer = ViewerService(ViewerService.Config(port=0, cameras=["cam0"], predict=False))

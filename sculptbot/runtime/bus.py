@@ -581,7 +581,7 @@ class Bus:
 
     def service_infos(self, timeout: float = 1.0) -> list[ServiceInfo]:
         """The ServiceInfo of each live service, as each answers for itself on its own key (one get, to every
-        queryable, unconsolidated; sculptbot/runtime/service.py run_live answers it)."""
+        queryable, unconsolidated; sculptbot/runtime/live.py run_live answers it)."""
         infos = []
         for reply in self.session.get(self.key(f"{INFO}/*/*"), target=zenoh.QueryTarget.ALL,
                                       consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout):

@@ -434,64 +434,104 @@ def _checker(cls, name: str, annotation, meta) -> typing.Callable[[Any], Any]:
     per field: branching on the annotation per message cost more than decoding a small message."""
     origin = typing.get_origin(annotation)
     if origin in (typing.Union, types.UnionType):
-        args = typing.get_args(annotation)
-        optional = type(None) in args
-        alternatives = [_checker(cls, name, a, meta) for a in args if a is not type(None)]
-
-        def check_union(value):
-            if value is None and optional:
-                return None
-            errors = []
-            for alt in alternatives:
-                try:
-                    return alt(value)
-                except MessageError as exc:
-                    errors.append(str(exc))
-            raise MessageError(errors[0] if errors else f"{_where(cls, name)}: bad value")
-        return check_union
+        return _union_checker(cls, name, annotation, meta)
     if annotation is np.ndarray:
-        want_dtype, want_shape = meta.get("dtype"), meta.get("shape")
-        want_dt = np.dtype(want_dtype) if want_dtype else None
-        want_ndim = None if want_shape is None else len(want_shape)
-        fixed = () if want_shape is None else tuple((i, w) for i, w in enumerate(want_shape) if w is not None)
-        max_shape = meta.get("max_shape")
-
-        def check_array(value):
-            if not isinstance(value, np.ndarray):
-                raise _type_error(cls, name, "array", value)
-            if want_dt is not None and value.dtype != want_dt and value.dtype.name != want_dtype:
-                raise MessageError(f"{_where(cls, name)}: expected dtype {want_dtype}, got {value.dtype}")
-            if want_ndim is not None:
-                shape = value.shape
-                if len(shape) != want_ndim:
-                    raise MessageError(f"{_where(cls, name)}: expected shape {want_shape}, got {shape}")
-                for i, w in fixed:
-                    if shape[i] != w:
-                        raise MessageError(f"{_where(cls, name)}: expected shape {want_shape}, got {shape}")
-            if max_shape is not None and any(m is not None and n > m for n, m in zip(value.shape, max_shape)):
-                raise MessageError(f"{_where(cls, name)}: shape {value.shape} is above the limit {max_shape}")
-            return value
-        return check_array
+        return _array_checker(cls, name, meta)
     if annotation in (int, float) and meta.get("range"):
-        plain = _checker(cls, name, annotation, {})
-        lo, hi = meta["range"]
-
-        def check_range(value):
-            value = plain(value)
-            if not lo <= value <= hi:  # NaN fails too
-                raise MessageError(f"{_where(cls, name)}: {value!r} outside the limits [{lo}, {hi}]")
-            return value
-        return check_range
+        return _range_checker(cls, name, annotation, meta["range"])
     if annotation is str and meta.get("max_len"):
-        most = meta["max_len"]
+        return _text_checker(cls, name, meta["max_len"])
+    if annotation in (float, int, str, bool, bytes):
+        return _scalar_checker(cls, name, annotation)
+    if origin in (list, tuple):
+        return _sequence_checker(cls, name, annotation)
+    if origin is dict or annotation is dict:
+        return _map_checker(cls, name, meta.get("max_bytes"))
+    if dataclasses.is_dataclass(annotation):
+        def check_nested(value):
+            if not isinstance(value, dict):
+                raise _type_error(cls, name, annotation.__name__, value)
+            return _build(annotation, value)
+        return check_nested
+    if annotation is Any:
+        return lambda value: value
 
-        def check_text(value):
-            if type(value) is not str:
-                raise _type_error(cls, name, "str", value)
-            if len(value) > most:
-                raise MessageError(f"{_where(cls, name)}: {len(value)} characters, above the limit of {most}")
-            return value
-        return check_text
+    def unsupported(value):
+        raise MessageError(f"{_where(cls, name)}: unsupported field type {annotation!r}")
+    return unsupported
+
+
+def _union_checker(cls, name: str, annotation, meta):
+    """`A | B | None`: the first alternative that accepts the value; the first one's error otherwise."""
+    args = typing.get_args(annotation)
+    optional = type(None) in args
+    alternatives = [_checker(cls, name, a, meta) for a in args if a is not type(None)]
+
+    def check_union(value):
+        if value is None and optional:
+            return None
+        errors = []
+        for alt in alternatives:
+            try:
+                return alt(value)
+            except MessageError as exc:
+                errors.append(str(exc))
+        raise MessageError(errors[0] if errors else f"{_where(cls, name)}: bad value")
+    return check_union
+
+
+def _array_checker(cls, name: str, meta):
+    """An array: its dtype and shape as the field's metadata says (None: any length on that axis), and no
+    axis above max_shape."""
+    want_dtype, want_shape = meta.get("dtype"), meta.get("shape")
+    want_dt = np.dtype(want_dtype) if want_dtype else None
+    want_ndim = None if want_shape is None else len(want_shape)
+    fixed = () if want_shape is None else tuple((i, w) for i, w in enumerate(want_shape) if w is not None)
+    max_shape = meta.get("max_shape")
+
+    def check_array(value):
+        if not isinstance(value, np.ndarray):
+            raise _type_error(cls, name, "array", value)
+        if want_dt is not None and value.dtype != want_dt and value.dtype.name != want_dtype:
+            raise MessageError(f"{_where(cls, name)}: expected dtype {want_dtype}, got {value.dtype}")
+        if want_ndim is not None:
+            shape = value.shape
+            if len(shape) != want_ndim:
+                raise MessageError(f"{_where(cls, name)}: expected shape {want_shape}, got {shape}")
+            for i, w in fixed:
+                if shape[i] != w:
+                    raise MessageError(f"{_where(cls, name)}: expected shape {want_shape}, got {shape}")
+        if max_shape is not None and any(m is not None and n > m for n, m in zip(value.shape, max_shape)):
+            raise MessageError(f"{_where(cls, name)}: shape {value.shape} is above the limit {max_shape}")
+        return value
+    return check_array
+
+
+def _range_checker(cls, name: str, annotation, limits):
+    plain = _scalar_checker(cls, name, annotation)
+    lo, hi = limits
+
+    def check_range(value):
+        value = plain(value)
+        if not lo <= value <= hi:  # NaN fails too
+            raise MessageError(f"{_where(cls, name)}: {value!r} outside the limits [{lo}, {hi}]")
+        return value
+    return check_range
+
+
+def _text_checker(cls, name: str, most: int):
+    def check_text(value):
+        if type(value) is not str:
+            raise _type_error(cls, name, "str", value)
+        if len(value) > most:
+            raise MessageError(f"{_where(cls, name)}: {len(value)} characters, above the limit of {most}")
+        return value
+    return check_text
+
+
+def _scalar_checker(cls, name: str, annotation):
+    """float takes an int too (a sender may write 1 for 1.0) and makes it a float; int refuses a bool (a bool is an
+    int in Python); str, bool and bytes are exact."""
     if annotation is float:
         def check_float(value):
             t = type(value)
@@ -509,55 +549,46 @@ def _checker(cls, name: str, annotation, meta) -> typing.Callable[[Any], Any]:
                 raise _type_error(cls, name, "int", value)
             return value
         return check_int
-    if annotation in (str, bool, bytes):
-        def check_exact(value):
-            if type(value) is not annotation:
-                raise _type_error(cls, name, annotation.__name__, value)
-            return value
-        return check_exact
-    if origin in (list, tuple):
-        args = typing.get_args(annotation)
-        item = each = None
-        if args and args[-1] is not Ellipsis and origin is list:
-            item = _checker(cls, name, args[0], {})
-        elif args and origin is tuple and Ellipsis not in args:
-            each = [_checker(cls, name, a, {}) for a in args]
 
-        def check_sequence(value):
-            if not isinstance(value, list):
-                raise _type_error(cls, name, "list", value)
-            if item is not None:
-                value = [item(v) for v in value]
-            elif each is not None:
-                if len(each) != len(value):
-                    raise MessageError(f"{_where(cls, name)}: expected {len(each)} items, got {len(value)}")
-                value = [c(v) for c, v in zip(each, value)]
-            return tuple(value) if origin is tuple else value
-        return check_sequence
-    if origin is dict or annotation is dict:
-        max_bytes = meta.get("max_bytes")
+    def check_exact(value):
+        if type(value) is not annotation:
+            raise _type_error(cls, name, annotation.__name__, value)
+        return value
+    return check_exact
 
-        def check_map(value):
-            if not isinstance(value, dict):
-                raise _type_error(cls, name, "map", value)
-            if max_bytes is not None:
-                size = len(msgpack.packb(value, use_bin_type=True, default=_pack_value))
-                if size > max_bytes:
-                    raise MessageError(f"{_where(cls, name)}: {size} bytes encoded, above the limit of {max_bytes}")
-            return value
-        return check_map
-    if dataclasses.is_dataclass(annotation):
-        def check_nested(value):
-            if not isinstance(value, dict):
-                raise _type_error(cls, name, annotation.__name__, value)
-            return _build(annotation, value)
-        return check_nested
-    if annotation is Any:
-        return lambda value: value
 
-    def unsupported(value):
-        raise MessageError(f"{_where(cls, name)}: unsupported field type {annotation!r}")
-    return unsupported
+def _sequence_checker(cls, name: str, annotation):
+    """list[T] checks each item; tuple[A, B] each position and the length; msgpack gives lists either way."""
+    origin, args = typing.get_origin(annotation), typing.get_args(annotation)
+    item = each = None
+    if args and args[-1] is not Ellipsis and origin is list:
+        item = _checker(cls, name, args[0], {})
+    elif args and origin is tuple and Ellipsis not in args:
+        each = [_checker(cls, name, a, {}) for a in args]
+
+    def check_sequence(value):
+        if not isinstance(value, list):
+            raise _type_error(cls, name, "list", value)
+        if item is not None:
+            value = [item(v) for v in value]
+        elif each is not None:
+            if len(each) != len(value):
+                raise MessageError(f"{_where(cls, name)}: expected {len(each)} items, got {len(value)}")
+            value = [c(v) for c, v in zip(each, value)]
+        return tuple(value) if origin is tuple else value
+    return check_sequence
+
+
+def _map_checker(cls, name: str, max_bytes: int | None):
+    def check_map(value):
+        if not isinstance(value, dict):
+            raise _type_error(cls, name, "map", value)
+        if max_bytes is not None:
+            size = len(msgpack.packb(value, use_bin_type=True, default=_pack_value))
+            if size > max_bytes:
+                raise MessageError(f"{_where(cls, name)}: {size} bytes encoded, above the limit of {max_bytes}")
+        return value
+    return check_map
 
 
 @functools.cache

@@ -5,7 +5,7 @@ queryable carries its own handler (`Input(TOPIC, handler=self.on_trigger)`, `Que
 self.plan)`), so nothing dispatches on port names. It never touches the bus itself: it gets a Context with `publish`, `query` and `now_ns`. The same
 handlers then run three ways:
 
-- live (`run_live`): one event loop over a queue the zenoh callbacks fill, heartbeats, liveliness, signals;
+- live (`run_live`, sculptbot/runtime/live.py): one event loop over a queue the zenoh callbacks fill, heartbeats, liveliness, signals;
 - in tests (`Harness`): feed messages and queries by hand, collect outputs, no bus at all;
 - in `replay --check`: fed from a recording, with the recording's clock.
 
@@ -16,9 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import os
-import queue
-import socket
 import threading
 import time
 import traceback
@@ -26,15 +23,11 @@ from dataclasses import dataclass
 from importlib.metadata import entry_points
 from typing import Any, Callable, ClassVar
 
-import zenoh
-
 from sculptbot.runtime import config_types
-from sculptbot.runtime.bus import HEARTBEAT, INFO, RETAINED, Bus, BusConfig, LinkWatch, QueryError, encoding_of
+from sculptbot.runtime.bus import RETAINED, QueryError
 from sculptbot.runtime.messages import Header, MessageError, decode, encode
-from sculptbot.runtime.port_conflicts import claimed_before, conflicts, live_infos
 from sculptbot.runtime.ports import Endpoint, Topic
-from sculptbot.runtime.schemas import ErrorReply, Heartbeat, RetainedRequest, ServiceInfo
-from sculptbot.runtime.signals import on_stop_signal
+from sculptbot.runtime.schemas import ErrorReply, RetainedRequest
 
 RESTORE_TIMEOUT_S = 1.5  # how long a starting service waits for the custodian (none: a fresh start)
 # Set by `up` (launch.py): a file the event loop touches at each heartbeat once serving, so that `up` can tell
@@ -47,20 +40,6 @@ def retained_selector(topic: str, cls) -> str:
     """What a starting service asks the custodian (custodian.py) for the last `cls` state on `topic`."""
     schema = getattr(cls, "SCHEMA", "")
     return f"{RETAINED}/{topic}" + (f"?schema={schema}" if schema else "")
-
-
-def _watchdog_beat(path: str | None, busy_for: float = 0.0) -> None:
-    """Replace the watchdog file (whole: `up` never reads a half-written one); its text: for how many more
-    seconds, from now, a running handler said it would be busy. A duration, not a time: clock steps do not
-    move it."""
-    if path:
-        tmp = f"{path}.{threading.get_ident()}.tmp"   # one per thread: a worker's query may beat too
-        try:
-            with open(tmp, "w") as fh:
-                fh.write(f"{busy_for:.3f}" if busy_for > 0 else "")
-            os.replace(tmp, path)
-        except OSError:   # `up` gone or its folder removed: nobody to tell, keep serving
-            pass
 
 
 def _from_topic(port, fields: tuple[str, ...]) -> None:
@@ -523,174 +502,3 @@ class Harness:
         self.now_ns = at_ns if at_ns is not None else self.now_ns + 1
         self.runner.tick(self.now_ns)
         return self.outputs[before:]
-
-
-# --------------------------------------------------------------------------------------------- live
-
-class _Newest:
-    """The newest unhandled payload of each latest_only input: one event on the loop's queue per input
-    at most, whatever the rate (zenoh's threads put, the loop takes)."""
-
-    def __init__(self, events: queue.SimpleQueue):
-        self.events, self.payloads, self.skipped = events, {}, {}
-        self.lock = threading.Lock()
-
-    def put(self, name: str, payload: bytes) -> None:
-        with self.lock:
-            waiting = name in self.payloads
-            self.payloads[name] = payload
-            if waiting:
-                self.skipped[name] = self.skipped.get(name, 0) + 1
-        if not waiting:
-            self.events.put(("newest", name))
-
-    def take(self, name: str) -> bytes:
-        with self.lock:
-            return self.payloads.pop(name)
-
-
-def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading.Event | None = None,
-             install_signals: bool = True) -> int:
-    """Serve until SIGINT/SIGTERM (or `stop` is set). One thread runs every handler, in arrival order."""
-    bus = Bus(bus_cfg or BusConfig())
-    events: queue.SimpleQueue = queue.SimpleQueue()
-    stop = stop or threading.Event()
-    log = service.log
-    info = ServiceInfo(service=service.name, kind=service.kind, instance=bus.instance,
-                       config=service.config_dict(),
-                       inputs={n: i.topic for n, i in service.inputs.items()},
-                       outputs={n: o.topic for n, o in service.outputs.items()},
-                       queryables={n: q.topic for n, q in service.queryables.items()},
-                       pid=os.getpid(), host=socket.gethostname())
-    # The info is answered from now on, stamped with this claim's time: of two twins starting at once, each
-    # sees the other's claim and the later one is refused (sculptbot/runtime/port_conflicts.py).
-    claim = info.with_header(Header(bus.instance, 0, bus.clock()))
-    info_key = bus.key(f"{INFO}/{service.name}/{bus.instance}")
-    info_bytes = encode(claim)
-
-    def answer_info(q: zenoh.Query):  # late recorders ask for the info they missed
-        q.reply(info_key, info_bytes, encoding=encoding_of(info))  # our own key: replies to a wildcard get are told apart by key
-        q.drop()
-    bus.keep(bus.session.declare_queryable(info_key, answer_info))
-
-    queryables = [q.topic for q in service.queryables.values()]
-    outputs = [o.topic for o in service.outputs.values()]
-    # Only queryables and outputs are exclusive: a service with neither (a viewer) starts without asking.
-    taken = conflicts(service.name, queryables, outputs, claimed_before(claim, live_infos(bus))) \
-        if queryables or outputs else []
-    if taken:   # before any port is declared: a refused twin never answers a query or publishes
-        log.error("%s refused to start on robot namespace %r: %s. Two would split its queries or interleave "
-                  "its messages; stop the other, or start this one with another --robot",
-                  service.name, bus.cfg.robot, "; ".join(taken))
-        bus.close()
-        return 1
-
-    if install_signals and threading.current_thread() is threading.main_thread():
-        on_stop_signal(lambda: (stop.set(), events.put(("wake",))))   # no lock taken in the handler
-    newest = _Newest(events)
-
-    try:   # a port zenoh refuses (a key expression with '$' or '#' in it) ends the service, not its exit:
-        # an open session's threads would keep the process alive
-        pubs = {name: bus.publisher(out.topic, out.type, retained=out.retained) for name, out in service.outputs.items()}
-        for name, inp in service.inputs.items():   # a retained topic's last state comes first (zenoh-ext cache)
-            deliver = ((lambda _topic, payload, name=name: newest.put(name, payload)) if inp.latest_only else
-                       (lambda _topic, payload, name=name: events.put(("msg", name, payload))))
-            bus.subscribe(inp.topic, deliver, raw=True, history=inp.retained)
-        for name, ep in service.queryables.items():
-            bus.queryable(ep.topic, lambda q, name=name: events.put(("query", name, q)))
-    except Exception:
-        bus.close()
-        raise
-    runner = Runner(service, lambda name, msg: pubs[name].put(msg),
-                    lambda topic, req, cls, timeout: bus.query(topic, req, cls, timeout),
-                    lambda fn: events.put(("call", fn)))
-
-    bus.publisher(f"{INFO}/{service.name}", ServiceInfo).put(info)
-    hb_pub = bus.publisher(f"{HEARTBEAT}/{service.name}/{bus.instance}", Heartbeat)
-    t0 = time.monotonic()
-    state = "starting"
-
-    def heartbeat(state_now: str):
-        try:
-            health_state, details = service.health()
-        except Exception as exc:
-            health_state, details = "degraded", {"health": f"health() failed: {type(exc).__name__}: {exc}"}
-        if state_now == "running":
-            state_now = health_state
-
-        def beat(details: dict) -> None:
-            hb_pub.put(Heartbeat(service=service.name, instance=bus.instance, kind=service.kind, state=state_now,
-                                 last_error=runner.last_error[:500], uptime_s=time.monotonic() - t0,
-                                 handled=runner.handled, errors=runner.errors,
-                                 period_s=service.heartbeat_period_s, details=details))
-        if newest.skipped:
-            details = {**details, "skipped_for_newer": dict(newest.skipped)}
-        try:
-            beat(details)
-        except Exception as exc:   # details that cannot be encoded: say so, and keep beating (and serving)
-            beat({"heartbeat": f"details could not be encoded: {type(exc).__name__}: {exc}"[:500]})
-
-    heartbeat(state)
-    try:
-        runner.start(time.time_ns())
-    except Exception as exc:
-        runner._fail(f"start failed: {type(exc).__name__}: {exc}")
-        heartbeat("error")
-        bus.close()
-        return 1
-    bus.liveliness_token(service.name)
-    state = "running"
-    log.info("%s (%s) serving as %s on robot %s", service.name, service.kind, bus.instance, bus.cfg.robot)
-    next_hb = next_tick = time.monotonic()
-    links = LinkWatch(bus, log)   # a service that reaches no one says so, rather than "serving" to nobody
-    watchdog = os.environ.get(WATCHDOG_ENV)
-    busy_until = [0.0]   # monotonic: the latest end any handler has declared since the loop last beat
-
-    def declare_busy(seconds: float) -> None:   # Context.busy; a shorter declaration never cuts a longer one
-        busy_until[0] = max(busy_until[0], time.monotonic() + max(0.0, float(seconds)))
-        _watchdog_beat(watchdog, busy_until[0] - time.monotonic())
-    runner.ctx._busy = declare_busy if watchdog else None
-    try:
-        while not stop.is_set():
-            now = time.monotonic()
-            if now >= next_hb:
-                heartbeat(state)
-                links.check(now)
-                busy_until[0] = 0.0   # the loop runs: whatever was declared is over
-                _watchdog_beat(watchdog)
-                next_hb = now + service.heartbeat_period_s
-            if service.tick_period_s and now >= next_tick:
-                runner.tick(time.time_ns())
-                next_tick = max(next_tick + service.tick_period_s, now)
-            wake = min(next_hb, next_tick) if service.tick_period_s else next_hb
-            try:
-                ev = events.get(timeout=max(0.0, wake - time.monotonic()))
-            except queue.Empty:
-                continue
-            if ev[0] == "msg":
-                runner.message(ev[1], ev[2])
-            elif ev[0] == "newest":
-                runner.message(ev[1], newest.take(ev[1]))
-            elif ev[0] == "call":
-                runner.call(ev[1], time.time_ns())
-            elif ev[0] in ("query", "done"):
-                name, q = ev[1], ev[2]
-                reply = runner.query(name, q.payload) if ev[0] == "query" else runner.resolve(name, ev[3])
-                if isinstance(reply, Pending):
-                    reply.future.add_done_callback(lambda _f, n=name, q=q, p=reply: events.put(("done", n, q, p)))
-                elif isinstance(reply, ErrorReply):
-                    q.reply_error(reply.error, reply.kind, cause=reply.header.cause)
-                else:
-                    try:
-                        q.reply(reply)
-                    except Exception as exc:   # that query fails, not the service (the Harness does the same)
-                        err = runner.unsendable(name, reply, exc)
-                        q.reply_error(err.error, err.kind, cause=err.header.cause)
-    finally:
-        heartbeat("stopping")
-        try:
-            service.stop(runner.ctx)
-        except Exception:
-            log.exception("stop failed")
-        bus.close()
-    return 0

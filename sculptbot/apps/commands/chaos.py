@@ -392,7 +392,8 @@ def damage(path: str, out: str) -> list[dict]:
 
     from mcap.reader import make_reader
 
-    from sculptbot.runtime.recordings import RecordingReader, recover, summarize
+    from sculptbot.runtime.recording_tools import recover, summarize
+    from sculptbot.runtime.recordings import RecordingReader
     from sculptbot.apps.commands.replay import render_check
     from sculptbot.runtime.replay_check import check
     data = open(path, "rb").read()

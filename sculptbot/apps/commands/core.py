@@ -45,7 +45,8 @@ def parse_settings(pairs: list[str], config_json: str | None = None) -> dict:
 
 
 def cmd_run(args) -> int:
-    from sculptbot.runtime.service import load_service_class, run_live, service_kinds
+    from sculptbot.runtime.service import load_service_class, service_kinds
+    from sculptbot.runtime.live import run_live
     if args.list or not args.kind:
         for kind, ep in sorted(service_kinds().items()):
             print(f"{kind:12s} {ep.value}")

@@ -8,8 +8,8 @@ import sys
 from sculptbot.apps.arg_types import int_in
 from sculptbot.apps.commands.record import output_problem
 from sculptbot.runtime.bus import key_expression
-from sculptbot.runtime.recordings import (PART_SUFFIX, RecordingReader, format_info, format_message, recover,
-                                          require_file, same_file, summarize)
+from sculptbot.runtime.recording_tools import format_info, format_message, recover, summarize
+from sculptbot.runtime.recordings import PART_SUFFIX, RecordingReader, require_file, same_file
 
 TOPICS_HELP = ('key expressions, e.g. fusion/** (default: all). One leading "/" is dropped from topics and patterns '
                'alike before matching (MCAP topics may begin with one, bus keys cannot): ** selects every topic, '

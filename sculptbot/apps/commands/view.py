@@ -39,7 +39,7 @@ def register(sub) -> None:
 
 
 def cmd_view(args) -> int:
-    from sculptbot.runtime.service import run_live
+    from sculptbot.runtime.live import run_live
     from services.viewer.bridge import SdkMissing, require_sdk
     from services.viewer.service import ViewerService
     try:

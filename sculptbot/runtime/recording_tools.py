@@ -1,0 +1,180 @@
+"""What `sculptbot recordings info|cat|recover` do with a recording (sculptbot/runtime/recordings.py reads
+and writes it): a per-topic summary with sequence gaps, one line per message, and a rewrite of everything
+readable into a finished file."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+
+from mcap.records import Metadata
+from mcap.records import Message as McapMessage
+
+from sculptbot.runtime import messages
+from sculptbot.runtime.messages import MessageError
+from sculptbot.runtime.recordings import (MESSAGE_ENCODING, PART_SUFFIX, RECOVERED_METADATA, START_METADATA,
+                                          STATS_METADATA, Record, RecordingReader, RecordingWriter, same_file)
+
+
+def summarize(path: str) -> dict:
+    """Per topic: schema, count, bytes, first/last log time; per (topic, source): sequence gaps."""
+    reader = RecordingReader(path)
+    topics: dict[str, dict] = {}
+    streams: dict[tuple[str, str], dict] = {}
+    for rec in reader.messages():
+        t = topics.setdefault(rec.topic, {"schemas": set(), "count": 0, "bytes": 0, "undecodable": 0,
+                                          "first": rec.log_time, "last": rec.log_time})
+        t["count"] += 1
+        t["bytes"] += len(rec.payload)
+        t["last"] = rec.log_time
+        if rec.encoding != MESSAGE_ENCODING:  # a viewable copy (record --viewable): no bus header
+            t["schemas"].add(f"{rec.schema} ({rec.encoding})")
+            continue
+        if not rec.schema:
+            t["undecodable"] += 1
+            continue
+        t["schemas"].add(rec.schema)
+        try:
+            source = messages.peek_schema(rec.payload)[2].source
+        except MessageError:
+            source = "?"
+        s = streams.setdefault((rec.topic, source), {"count": 0, "last": None, "missing": 0, "gaps": [],
+                                                     "repeated": 0, "out_of_order": 0})
+        s["count"] += 1
+        if s["last"] is not None:
+            if rec.sequence > s["last"] + 1:
+                s["missing"] += rec.sequence - s["last"] - 1
+                s["gaps"].append((s["last"] + 1, rec.sequence - 1))
+            elif rec.sequence == s["last"]:   # the same number again: a publisher restarted its count, or a copy
+                s["repeated"] += 1
+            elif rec.sequence < s["last"]:
+                s["out_of_order"] += 1
+        s["last"] = max(rec.sequence, s["last"] or 0)
+    times = [v for t in topics.values() for v in (t["first"], t["last"])]
+    return {"path": path, "finished": reader.finished, "error": reader.error, "corrupt": reader.corrupt,
+            "appended": reader.appended, "recovered": reader.last_metadata(RECOVERED_METADATA), "topics": topics,
+            "streams": streams, "messages": sum(t["count"] for t in topics.values()),
+            "start_ns": min(times) if times else 0, "end_ns": max(times) if times else 0,
+            "recording": reader.last_metadata(START_METADATA), "stats": reader.last_metadata(STATS_METADATA)}
+
+
+def format_info(s: dict) -> str:
+    duration = (s["end_ns"] - s["start_ns"]) / 1e9
+    state = "finished" if s["finished"] else f"NOT finished ({s['error'] or 'no footer'}; `recordings recover` it)"
+    lines = [f"file:      {s['path']} ({state})",
+             f"messages:  {s['messages']} in {duration:.3f} s"]
+    for damage in s["corrupt"]:
+        lines.append(f"DAMAGED:   {damage} (`recordings recover` keeps every intact chunk)")
+    if s["appended"]:
+        lines.append(f"WARNING:   {s['appended']}: not read (a recording ends at its footer)")
+    if s["recovered"]:
+        lines.append(f"recovered: {format_recovered(s['recovered'])}")
+    if s["recording"]:
+        lines.append(f"robot:     {s['recording'].get('robot', '?')}  topics: {s['recording'].get('topics', '**')}")
+    st = s["stats"]
+    if st:
+        lines.append(f"recorder:  received {st.get('received', '?')}, dropped {st.get('dropped', '?')} "
+                     f"({int(st.get('dropped_bytes', 0)) / 1e6:.1f} MB), undecodable {st.get('undecodable', '?')}")
+    lines.append("")
+    lines.append(f"{'topic':40s} {'schema':28s} {'count':>7s} {'MB':>9s} {'Hz':>8s}")
+    for topic in sorted(s["topics"]):
+        t = s["topics"][topic]
+        span = (t["last"] - t["first"]) / 1e9
+        hz = f"{(t['count'] - 1) / span:.1f}" if span > 0 and t["count"] > 1 else "-"
+        schema = ",".join(sorted(t["schemas"])) or "(none)"
+        if t["undecodable"]:
+            schema += f" +{t['undecodable']} undecodable"
+        lines.append(f"{topic:40s} {schema:28s} {t['count']:7d} {t['bytes'] / 1e6:9.3f} {hz:>8s}")
+    gappy = {k: v for k, v in s["streams"].items() if v["missing"] or v.get("repeated") or v["out_of_order"]}
+    lines.append("")
+    if not gappy:
+        lines.append(f"sequence gaps: none ({len(s['streams'])} (topic, source) streams)")
+    else:
+        lines.append("sequence gaps (per topic and publisher):")
+        for (topic, source), v in sorted(gappy.items()):
+            ranges = ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in v["gaps"][:10])
+            more = " ..." if len(v["gaps"]) > 10 else ""
+            said = [f"{v['missing']} missing of {v['count'] + v['missing']} (seq {ranges}{more})"] if v["missing"] else []
+            said += [f"{v[k]} {k.replace('_', ' ')}" for k in ("repeated", "out_of_order") if v.get(k)]
+            lines.append(f"  {topic} from {source}: {'; '.join(said)}")
+    return "\n".join(lines)
+
+
+def format_recovered(meta: dict) -> str:
+    """What `recover` wrote about its source (RECOVERED_METADATA), in one line."""
+    if meta.get("source_finished") == "True":
+        source = "finished"
+    else:
+        source = f"cut short ({meta.get('stopped_at') or 'no footer'})"
+    line = f"by `recordings recover` from {meta.get('from', '?')} ({source}), {meta.get('messages', '?')} messages"
+    if meta.get("damaged"):
+        line += f"; skipped: {meta['damaged']}"
+    if meta.get("after_footer"):
+        line += f"; not copied: {meta['after_footer']}"
+    return line
+
+
+def _summarize_value(value):
+    """JSON-friendly view of a decoded field: arrays and bytes become short descriptions."""
+    import numpy as np
+    if hasattr(value, "dtype") and hasattr(value, "shape") and isinstance(value, np.ndarray):
+        return f"<{value.dtype} {'x'.join(map(str, value.shape)) or 'scalar'}>"
+    if isinstance(value, (bytes, bytearray, memoryview)):
+        return f"<{len(value)} bytes>"
+    if dataclasses.is_dataclass(value):
+        return {f.name: _summarize_value(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, dict):
+        return {str(k): _summarize_value(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_summarize_value(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    return value
+
+
+def format_message(rec: Record, t0: int) -> str:
+    prefix = f"{(rec.log_time - t0) / 1e9:10.6f} {rec.topic}"
+    if rec.encoding != MESSAGE_ENCODING:
+        return f"{prefix} ({rec.schema}, {rec.encoding}, {len(rec.payload)} bytes: a viewable copy)"
+    try:
+        msg = messages.decode(rec.payload)
+    except MessageError as exc:
+        return f"{prefix} (undecodable, {len(rec.payload)} bytes: {exc})"
+    h = msg.header
+    body = {f.name: _summarize_value(getattr(msg, f.name)) for f in dataclasses.fields(msg) if f.name != "header"}
+    return f"{prefix} {msg.SCHEMA} src={h.source} seq={h.seq} {json.dumps(body, default=str)}"
+
+
+
+def recover(src: str, dst: str) -> dict:
+    """Rewrite everything readable in `src` (finished or cut short) into a finished, indexed file `dst`.
+    Written to `dst`.part and renamed only when complete: an input that is not a recording, a failure or a
+    Ctrl-C leaves `dst` as it was (and no .part)."""
+    part = dst + PART_SUFFIX
+    if same_file(src, dst) or same_file(src, part):
+        raise ValueError(f"recover writes a new file: {dst} is the input {src}; give another output path")
+    reader = RecordingReader(src)
+    reader.check()
+    out = RecordingWriter(part)
+    try:
+        for rec in reader.records():
+            if isinstance(rec, McapMessage):
+                ch = reader.channels.get(rec.channel_id)
+                # A spliced record whose arrays were lost is left out (the reader says so in `corrupt`).
+                payload = reader.payload(ch, rec) if ch is not None else None
+                if payload is not None:
+                    out.write_raw(reader.schemas.get(ch.schema_id), ch, rec, payload)
+            elif isinstance(rec, Metadata):
+                out.add_metadata(rec.name, rec.metadata)
+        out.add_metadata(RECOVERED_METADATA, {"from": os.path.abspath(src), "messages": out.written,
+                                              "source_finished": reader.finished, "stopped_at": reader.error,
+                                              "damaged": "; ".join(reader.corrupt), "after_footer": reader.appended})
+        out.close()
+        os.replace(part, dst)
+    finally:
+        if os.path.exists(part):  # failed or interrupted: a partial copy must not look like a recording
+            out.discard()
+            os.remove(part)
+    return {"messages": out.written, "finished": reader.finished, "error": reader.error, "corrupt": reader.corrupt,
+            "appended": reader.appended}
