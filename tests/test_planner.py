@@ -295,7 +295,7 @@ def test_a_mesh_target_is_its_surface_sampled_evenly(tmp_path):
         np.testing.assert_allclose(pts.max(0), [0.63, 0.03, 0.2471], atol=2e-3, err_msg=name)
         assert (np.abs(pts[:, 2] - 0.2275) < 1e-6).sum() > 300, name   # the base face is sampled too
     (tmp_path / "empty.obj").write_text("# no faces\nv 0.6 0 0.23\n")
-    with pytest.raises(ValueError, match="no triangles could be read"):
+    with pytest.raises(ValueError, match="1 vertices and no faces: a mesh target needs its faces"):
         targets.load_target(str(tmp_path / "empty.obj"))
 
 

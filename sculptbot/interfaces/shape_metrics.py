@@ -4,8 +4,8 @@ between a result and its target, and the height error between their top-view hei
 Both clouds are rasterised looking down onto the stage (robot frame, metres) on a 1 mm grid over a fixed
 12 cm square centred at the stage (DEVELOPERS.md, "Cell geometry"). A 2048-point surface cloud of the
 clay has roughly 2 mm between neighbouring points, so each point is first drawn as a disc of radius
-`CLOSE_RADIUS` and the union is then eroded by the same disc (a morphological closing) and its holes
-filled: a dense footprint, neither grown nor shrunk at its outline. Every cloud gets the same treatment,
+`CLOSE_RADIUS` and the union is then eroded by the same disc (a morphological closing) and its small holes
+filled (up to twice the disc's radius: gaps between points; a ring's middle stays open): a dense footprint, neither grown nor shrunk at its outline. Every cloud gets the same treatment,
 so result and target are compared alike whether they come from fusion, the simulator or a solid. A sparser
 cloud (a user's target of fewer points) has wider gaps, so its disc grows as 1/sqrt(points) below
 `DENSE_POINTS` (close_radius): a 512-point sample of the line scored 0.68 against the line with 3 mm, and
@@ -60,7 +60,21 @@ def silhouette(points) -> np.ndarray:
     pad = disc.shape[0]
     grid = np.pad(grid, pad)
     closed = ndimage.binary_erosion(ndimage.binary_dilation(grid, disc), disc)
-    return ndimage.binary_fill_holes(closed)[pad:-pad, pad:-pad]
+    return _small_holes_filled(closed, disc.shape[0])[pad:-pad, pad:-pad]
+
+
+def _small_holes_filled(footprint: np.ndarray, disc_px: int) -> np.ndarray:
+    """Holes narrower than about twice the closing disc are gaps between points, and are filled; wider ones
+    (a ring's middle) are the shape's, and stay open."""
+    holes, count = ndimage.label(~footprint)
+    if count <= 1:
+        return footprint
+    sizes = np.bincount(holes.ravel())
+    outside = np.unique(np.concatenate([holes[0], holes[-1], holes[:, 0], holes[:, -1]]))
+    small = sizes <= np.pi * disc_px ** 2   # a hole within a disc of twice the closing radius
+    small[0] = False
+    small[outside] = False
+    return footprint | small[holes]
 
 
 def height_map(points, footprint: np.ndarray | None = None) -> np.ndarray:

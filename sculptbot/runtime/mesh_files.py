@@ -36,6 +36,8 @@ def check_regular_file(path: str) -> None:
         raise MeshFileError(f"{path}: not a regular file (a pipe or a device?): it could be read for ever")
     if not os.access(path, os.R_OK):
         raise MeshFileError(f"{path}: cannot be read (permission denied)")
+    if os.stat(path).st_size == 0:
+        raise MeshFileError(f"{path}: is empty (0 bytes)")
 
 
 def declared_counts(path: str) -> dict[str, int]:
@@ -182,6 +184,9 @@ def read_mesh(path: str) -> tuple[np.ndarray, np.ndarray]:
     import open3d as o3d
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):   # our errors say what failed
         mesh = o3d.io.read_triangle_mesh(path)
+    if not len(mesh.triangles):   # read again, letting open3d's reader (assimp for glTF) say why, above our error
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Warning):
+            mesh = o3d.io.read_triangle_mesh(path)
     v, t = np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.triangles)
     if len(t) and (t.min() < 0 or t.max() >= len(v)):
         raise MeshFileError(f"{path}: a face names vertex {int(t.max() if t.max() >= len(v) else t.min())}, but the "

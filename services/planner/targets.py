@@ -17,7 +17,7 @@ are fixed proportions:
 
 Round shapes are 256-gons, and the volume is solved for the polygon actually sampled. Sampling is
 deterministic: 16384 points uniform by area from a fixed seed (one per shape), then farthest point sampling
-from index 0 down to 2048 for even coverage. `python -m services.planner.targets` rebuilds targets.npz.
+from index 0 down to 2048 for even coverage. `sculptbot targets library` (or `python -m services.planner.targets`) rebuilds targets.npz.
 """
 from __future__ import annotations
 
@@ -218,7 +218,13 @@ def solid_cloud(kind: str, poly: np.ndarray, height: float, seed: int, n: int = 
 
 
 def build_library(path: str = LIBRARY) -> None:
-    np.savez_compressed(path, **{name: make_target(name) for name in NAMES})
+    """Write every library target to `path` (.npz), whole or not at all."""
+    clouds = {name: make_target(name) for name in NAMES}
+
+    def write(tmp: str) -> None:
+        with open(tmp, "wb") as fh:   # a file, not its name: numpy would add ".npz" to the temporary name
+            np.savez_compressed(fh, **clouds)
+    atomic_write(path, write)
 
 
 # -------------------------------------------------------------------------------------------- loading
@@ -318,6 +324,14 @@ SPARSE_POINTS = 1024
 VOLUME_RATIO = (0.4, 2.5)       # outside: refused, no sculpture can match it (a scale or unit mistake)
 VOLUME_WARN = (0.75, 1.33)      # outside: sculpted, with a warning that the best CD is raised by the mismatch
 FLOAT_SLACK = 0.01              # a base this far above the stage top is floating
+MAX_TOP = STAGE_TOP + 0.15      # points above this are strays: a tower of the clay's volume 1 cm across stands 22 cm
+# A solid's base (its points within BASE_BAND of its lowest ones) covers its footprint (the library's and the
+# reachable targets' cover at least 0.79 of it); a mesh without its bottom faces, or a scan from above, covers only
+# its outline: below BASE_COVERED, a warning (the clay's base then counts against even a perfect sculpture).
+BASE_BAND = 0.003
+BASE_COVERED = 0.6
+PIECE_SHARE = 0.05              # a separate piece of the footprint this share of it or more: a warning
+HOLE_AREA = 1e-4                # m^2: a hole through the footprint this large or more: a warning
 log = logging.getLogger(__name__)
 
 
@@ -359,13 +373,14 @@ def load_target(name_or_path: str) -> np.ndarray:
             log.warning("target file %s: left out %d of its %d points, which are NaN or inf", path,
                         int((~finite).sum()), len(pts))
             pts = pts[finite]
-    pts = check_placement(pts, path)
+    pts = _without_strays(check_placement(pts, path), path)
     distinct = len(np.unique(pts, axis=0))
     if distinct < MIN_POINTS:
         raise ValueError(f"target file {path}: {distinct} distinct points; at least {MIN_POINTS} needed")
     if distinct < SPARSE_POINTS:
         log.warning("target file %s: %d distinct points, fewer than %d: its CD and IoU are measured coarser (the "
                     "clay's cloud has %d; a mesh gives an even sample)", path, distinct, SPARSE_POINTS, POINTS)
+    warn_shape(pts, path)
     check_volume(pts, path)
     return (_thinned(pts) if len(pts) > POINTS else pts).astype(np.float32)
 
@@ -395,13 +410,26 @@ def _read_points(path: str) -> np.ndarray:
                          f"or a mesh ({', '.join(MESH_FILES)})")
     if ext in MESH_FILES or (ext == ".ply" and declared_counts(path).get("face", 0) > 0):
         vertices, triangles = read_mesh(path)
+        vertex_count = len(vertices) or _declared_vertices(path, ext)
+        if not len(triangles) and vertex_count:
+            raise ValueError(f"target file {path}: {vertex_count} vertices and no faces: a mesh target needs its "
+                             "faces (or save the points as a point cloud: .ply, .pcd, .xyz, .npy)")
         if not len(triangles):
-            raise ValueError(f"target file {path}: no triangles could be read (not a {ext[1:].upper()} mesh?)")
+            raise ValueError(f"target file {path}: no triangles could be read (not a readable {ext[1:].upper()} "
+                             "mesh?)")
         return _sampled_surface(vertices, triangles, path)
     pts = read_points(path)   # NaN and inf are kept here, to be counted and left out with the other formats'
     if len(pts) == 0:
         raise ValueError(f"target file {path}: no points could be read (not a point cloud {ext[1:].upper()}?)")
     return pts
+
+
+def _declared_vertices(path: str, ext: str) -> int:
+    """How many vertices a text mesh holds by its header (PLY, OFF) or its `v` lines (OBJ); 0 otherwise."""
+    if ext == ".obj":
+        with open(path, "rb") as fh:
+            return sum(1 for line in fh if line.startswith(b"v "))
+    return declared_counts(path).get("vertex", 0)
 
 
 def _read_text_points(path: str, ext: str) -> np.ndarray:
@@ -410,6 +438,8 @@ def _read_text_points(path: str, ext: str) -> np.ndarray:
     rows = []
     with open(path, errors="replace") as fh:
         for number, line in enumerate(fh, 1):
+            if "\x00" in line or "\ufffd" in line:
+                raise ValueError(f"target file {path}: line {number} is binary data, not x y z text")
             fields = line.replace(",", " ").split()
             if not fields or line.lstrip().startswith(("#", "//")):
                 continue
@@ -465,9 +495,12 @@ def check_placement(pts, what: str) -> np.ndarray:
     where = f"({STAGE_CENTRE[0]}, {STAGE_CENTRE[1]}, z >= {STAGE_TOP})"
     if not np.isfinite(centre).all() or np.linalg.norm(centre[:2] - STAGE_CENTRE) > 0.1 \
             or not (STAGE_TOP - 0.05 < centre[2] < STAGE_TOP + 0.15):
-        largest = float(np.abs(centre).max()) if np.isfinite(centre).all() else float("inf")
-        unit = (" (millimetres? divide by 1000)" if 100 < largest < 1e5 else
-                " (centimetres? divide by 100)" if 10 < largest <= 100 else "")
+        with np.errstate(over="ignore", invalid="ignore"):
+            size = float(np.ptp(pts, axis=0).max())
+        # The size tells the unit (the clay is 6 cm across: 60 in millimetres, 6 in centimetres); the centre
+        # does not (a CAD part at the origin).
+        unit = (" (millimetres? divide by 1000)" if 15 < size < 2000 else
+                " (centimetres? divide by 100)" if 1.5 < size <= 15 else "")
         shown = np.round(centre, 4).tolist() if np.isfinite(centre).all() else "beyond any cell"
         raise ValueError(f"target {what}: centred at {shown}, not on the stage at {where}: "
                          f"robot frame, metres expected{unit}")
@@ -492,6 +525,44 @@ def check_placement(pts, what: str) -> np.ndarray:
                          f"from the stage centre in x or y, where the clay (6 cm across) cannot be shaped and the "
                          f"IoU is not measured: {hint}")
     return pts
+
+
+def _without_strays(pts: np.ndarray, path: str) -> np.ndarray:
+    """The points check_placement let through outside where a target can be (a scanner's strays) are left
+    out, saying how many: kept, a few points a metre away weigh more in the CD than the whole shape."""
+    stray = ((np.abs(pts[:, :2] - STAGE_CENTRE).max(axis=1) > REACH_HALF_WIDTH)
+             | (pts[:, 2] < STAGE_TOP - TARGET_SLACK) | (pts[:, 2] > MAX_TOP))
+    if stray.any():
+        log.warning("target file %s: left out %d of its %d points, strays outside where the clay can be shaped "
+                    "(more than %.0f cm from the stage centre in x or y, below the stage top or above z = %.2f)",
+                    path, int(stray.sum()), len(pts), REACH_HALF_WIDTH * 100, MAX_TOP)
+    return pts[~stray]
+
+
+def warn_shape(pts: np.ndarray, what: str) -> None:
+    """Warnings for a target the clay can be compared with, but not made into, or not as the file means:
+    no base, separate pieces, a hole through it (seen from above)."""
+    from scipy import ndimage
+    footprint = silhouette(pts)
+    area = int(footprint.sum())
+    if not area:
+        return
+    base = pts[pts[:, 2] < np.quantile(pts[:, 2], 0.01) + BASE_BAND]   # from its own foot: fusion's may float
+    covered = float((silhouette(base) & footprint).sum()) / area if len(base) else 0.0
+    if covered < BASE_COVERED:
+        log.warning("target %s: its base (points within %.0f mm of its lowest) covers %.0f%% of its footprint: "
+                    "a target is the solid's whole surface, base included, as fusion sees the clay (a mesh without "
+                    "its bottom faces, or a scan from above?); the clay's base counts against even a perfect "
+                    "sculpture of it", what, BASE_BAND * 1000, 100 * covered)
+    pieces, count = ndimage.label(footprint)
+    sizes = np.bincount(pieces.ravel())[1:]
+    if (sizes >= PIECE_SHARE * area).sum() > 1:
+        log.warning("target %s: seen from above it is %d separate pieces; the clay is one, and pinches press it, "
+                    "they do not cut it apart", what, int((sizes >= PIECE_SHARE * area).sum()))
+    hole = float((ndimage.binary_fill_holes(footprint) & ~footprint).sum()) * PIXEL ** 2
+    if hole >= HOLE_AREA:
+        log.warning("target %s: it has a hole of %.1f cm^2 through it, seen from above; pinches press the clay, "
+                    "they do not open a hole (the IoU counts the hole)", what, hole * 1e4)
 
 
 def check_volume(pts: np.ndarray, what: str) -> None:

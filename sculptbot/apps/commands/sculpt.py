@@ -62,18 +62,35 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_sculpt)
 
 
+def run_name(target: str) -> str:
+    """The name of a run's PNG, log and recording: the target's. A file keeps its extension in it (L.obj and
+    L.npy, or a user's X.npy and the library's X, write different files)."""
+    return os.path.basename(target).replace(".", "-") if os.path.exists(target) else target.replace("/", "_")
+
+
 def save_figure(target: np.ndarray, start: np.ndarray, result: np.ndarray, steps: list[dict], path: str,
                 title: str) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, axes = plt.subplots(2, 4, figsize=(18, 8))
-    for col, (name, pts) in enumerate([("start", start), ("result", result), ("target", target)]):
+    # One scale for the three clouds, in position and in colour (height), so that sizes and heights compare
+    # by eye: the same limits on every top view and every side view, and the same colour for the same height.
+    clouds = [("start", start), ("result", result), ("target", target)]
+    every = np.concatenate([np.asarray(p, np.float64).reshape(-1, 3) for _, p in clouds]) * 100
+    low, high = every.min(axis=0) - 0.5, every.max(axis=0) + 0.5
+    for col, (name, pts) in enumerate(clouds):
         for row, (a, b, view) in enumerate([(0, 1, "top (x, y)"), (0, 2, "side (x, z)")]):
             ax = axes[row, col]
-            ax.scatter(pts[:, a] * 100, pts[:, b] * 100, s=1, c=pts[:, 2], cmap="viridis")
+            if row == 0:   # seen from above: the highest points drawn last, so the colour is the top's height
+                pts = pts[np.argsort(pts[:, 2], kind="stable")]
+            dots = ax.scatter(pts[:, a] * 100, pts[:, b] * 100, s=1, c=pts[:, 2] * 100, cmap="viridis",
+                              vmin=low[2], vmax=high[2])
+            ax.set_xlim(low[a], high[a])
+            ax.set_ylim(low[b], high[b])
             ax.set_aspect("equal")
             ax.set_title(f"{name}, {view}, cm", fontsize=9)
+    fig.colorbar(dots, ax=axes[0, 2], label="height z, cm", shrink=0.8)
     ax = axes[0, 3]
     grasps = [s["step"] for s in steps]
     ax.plot([0] + [g + 1 for g in grasps if steps[g]["observed_cd_after"] is not None],
@@ -157,8 +174,7 @@ def cmd_sculpt(args) -> int:
     check_episode_args(args, "sculpt")
     target = np.asarray(load_target(args.target), dtype=np.float32)
     options = _planner_options(args)
-    name = (os.path.splitext(os.path.basename(args.target))[0] if os.path.exists(args.target)
-            else args.target.replace("/", "_"))
+    name = run_name(args.target)
     cfg = config_from_args(args)
     stamp = time.strftime("%Y%m%d-%H%M%S")
     recording = args.recording or os.path.join(ROOT, "recordings", f"sculpt-{name}-{stamp}.mcap")

@@ -42,20 +42,54 @@ SETTINGS = ("grasps", "shortlist", "explore", "seed", "fidelity", "floor_rounds"
 
 
 def register(sub) -> None:
-    from services.planner.targets import NAMES, REACHABLE
-    p = sub.add_parser("targets", help="build the target sets")
+    from services.planner.targets import LIBRARY, NAMES, REACHABLE
+    p = sub.add_parser("targets", help="build the target sets (the library's solids, the reachable targets)")
     tsub = p.add_subparsers(dest="what", required=True, metavar="SET")
-    r = tsub.add_parser("reachable", help="targets made by the simulator from the start cylinder")
-    r.add_argument("--shapes", nargs="+", default=list(NAMES), help="library shapes to make reachable versions of")
-    r.add_argument("--grasps", type=int, default=8, help="at most this many grasps per target")
-    r.add_argument("--shortlist", type=int_in(1, 63), default=6, help="model-ranked candidates simulated per step")
-    r.add_argument("--explore", type=int_in(0, 62), default=2, help="random further candidates simulated per step")
+    lib = tsub.add_parser("library", help="the library's ideal solids (X, T, ...), volume-matched to the clay: "
+                                          "deterministic, in seconds")
+    lib.add_argument("--out", default=LIBRARY, help="the .npz file to write (default: the shipped %(default)s)")
+    lib.set_defaults(func=cmd_library)
+    r = tsub.add_parser("reachable", help="targets made by the simulator from the start cylinder (minutes per "
+                                          "shape; resumable)")
+    r.add_argument("--shapes", nargs="+", default=list(NAMES),
+                   help="library shapes to make reachable versions of (default: all)")
+    r.add_argument("--grasps", type=int_in(1, 16), default=8, help="at most this many grasps per target "
+                                                                   "(1..16, default %(default)s)")
+    r.add_argument("--shortlist", type=int_in(1, 63), default=6,
+                   help="model-ranked candidates simulated per step (default %(default)s)")
+    r.add_argument("--explore", type=int_in(0, 62), default=2,
+                   help="random further candidates simulated per step (default %(default)s)")
     r.add_argument("--fidelity", default="fast", choices=sorted(FIDELITIES),
-                   help="clay fidelity (fast: as the evaluations run)")
-    r.add_argument("--floor-rounds", type=int_in(1, 20), default=3, help="capture rounds for the observation floor")
-    r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--out", default=REACHABLE)
+                   help="clay fidelity (default %(default)s: as the evaluations run)")
+    r.add_argument("--floor-rounds", type=int_in(1, 20), default=3,
+                   help="capture rounds for the observation floor (default %(default)s)")
+    r.add_argument("--seed", type=int_in(0, 2 ** 32 - 1), default=0,
+                   help="search seed (each shape's random candidates come from it; default %(default)s)")
+    r.add_argument("--out", default=REACHABLE, help="the .npz file to write or resume (default: the shipped "
+                                                     "%(default)s)")
     r.set_defaults(func=cmd_reachable)
+
+
+def out_problem(path: str) -> str | None:
+    """Why a target set could not be written to `path`, or None (asked before any work)."""
+    folder = os.path.dirname(os.path.abspath(path))
+    if os.path.isdir(path):
+        return f"{path} is a folder; give a .npz file in it"
+    if not os.path.isdir(folder):
+        return f"{folder}: no such folder"
+    if not os.access(folder, os.W_OK):
+        return f"{folder}: not writable"
+    return None
+
+
+def cmd_library(args) -> int:
+    from services.planner.targets import NAMES, build_library
+    problem = out_problem(args.out)
+    if problem:
+        raise SystemExit(f"targets library: --out {problem}")
+    build_library(args.out)
+    print(f"targets library: {', '.join(NAMES)} -> {args.out}", flush=True)
+    return 0
 
 
 def search_sequence(sim, ideal: np.ndarray, score, rng: np.random.Generator, grasps: int, shortlist: int,
@@ -127,8 +161,9 @@ def check_resume(out: str, done: dict, settings: dict) -> list[str]:
 def cmd_reachable(args) -> int:
     from sculptbot.runtime.output_lock import OutputBusy, OutputLock
     from services.planner.targets import NAMES
-    if not 1 <= args.grasps <= 16:
-        raise SystemExit(f"targets reachable: --grasps must be in 1..16, got {args.grasps}")
+    problem = out_problem(args.out)
+    if problem:
+        raise SystemExit(f"targets reachable: --out {problem}")
     if args.shortlist + args.explore > 64:   # one world/score query simulates at most 64
         raise SystemExit(f"targets reachable: --shortlist + --explore must be at most 64, got "
                          f"{args.shortlist + args.explore}")

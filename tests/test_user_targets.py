@@ -1,0 +1,115 @@
+"""A user's target file that loads but would mislead: strays kept, a mesh without its base, separate pieces,
+a hole; and the messages for files that are not what their name says (services/planner/targets.py)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sculptbot.interfaces.shape_metrics import shape_scores
+from services.planner import targets
+from services.planner.targets import NAMES, load_reachable_file, load_target, solid_cloud, warn_shape
+from tests.test_planner import cylinder
+
+
+def _ring_mesh(outer=0.038, inner=0.02, height=0.02, sides=64):
+    """An annulus standing on the stage: top, base, outer and inner walls (open3d mesh)."""
+    import open3d as o3d
+    th = np.linspace(0, 2 * np.pi, sides, endpoint=False)
+    rings = [np.column_stack([0.6 + r * np.cos(th), r * np.sin(th), np.full(sides, z)])
+             for r, z in ((outer, 0.2275), (outer, 0.2275 + height), (inner, 0.2275 + height), (inner, 0.2275))]
+    v = np.vstack(rings)
+    faces = []
+    for k in range(4):   # each band between ring k and ring k+1 (the last back to the first)
+        a, b = k * sides, ((k + 1) % 4) * sides
+        for i in range(sides):
+            j = (i + 1) % sides
+            faces += [[a + i, a + j, b + j], [a + i, b + j, b + i]]
+    return o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(np.array(faces)))
+
+
+def test_strays_in_a_target_file_are_left_out_saying_how_many(tmp_path, caplog):
+    pts = cylinder().astype(np.float64)
+    strays = np.vstack([pts[:60] + [0.8, 0, 0], pts[:10] + [0, 0, 0.3]])   # a metre away, 30 cm up: 3 %
+    np.save(tmp_path / "scan.npy", np.vstack([pts, strays]))
+    with caplog.at_level("WARNING"):
+        loaded = load_target(str(tmp_path / "scan.npy"))
+    assert "left out 70 of its 2118 points, strays outside where the clay can be shaped" in caplog.text
+    assert np.abs(loaded[:, 0] - 0.6).max() < 0.06 and loaded[:, 2].max() < 0.26
+    assert shape_scores(pts, loaded)["iou"] > 0.99
+
+
+def test_library_and_reachable_targets_raise_no_shape_warning(caplog):
+    with caplog.at_level("WARNING"):
+        for name in NAMES:
+            warn_shape(load_target(name).astype(np.float64), name)
+        for name, stored in load_reachable_file().items():   # fused clouds: their base floats a little
+            warn_shape(stored["cloud"].astype(np.float64), f"reachable/{name}")
+    assert not caplog.records, caplog.text
+
+
+def test_a_mesh_without_its_base_is_warned_of(tmp_path, caplog):
+    import open3d as o3d
+    side = 0.06
+    box = o3d.geometry.TriangleMesh.create_box(side, side, 0.0196).translate((0.6 - side / 2, -side / 2, 0.2275))
+    tris = np.asarray(box.triangles)
+    centres = np.asarray(box.vertices)[tris].mean(axis=1)
+    open_box = o3d.geometry.TriangleMesh(box.vertices, o3d.utility.Vector3iVector(tris[centres[:, 2] > 0.2276]))
+    assert o3d.io.write_triangle_mesh(str(tmp_path / "whole.obj"), box)
+    assert o3d.io.write_triangle_mesh(str(tmp_path / "open.obj"), open_box)
+    with caplog.at_level("WARNING"):
+        load_target(str(tmp_path / "whole.obj"))
+    assert "its base" not in caplog.text
+    with caplog.at_level("WARNING"):
+        load_target(str(tmp_path / "open.obj"))
+    assert "its base (points within 3 mm of its lowest) covers" in caplog.text and "base included" in caplog.text
+
+
+def test_two_pieces_and_a_hole_are_warned_of_and_the_iou_sees_the_hole(tmp_path, caplog):
+    import open3d as o3d
+    ring = _ring_mesh()
+    assert o3d.io.write_triangle_mesh(str(tmp_path / "ring.ply"), ring)
+    with caplog.at_level("WARNING"):
+        ring_pts = load_target(str(tmp_path / "ring.ply"))
+    assert "a hole of" in caplog.text and "they do not open a hole" in caplog.text
+    # A disc of the ring's outline is not the ring: the hole (11 cm^2 of 45) is the IoU's.
+    th = np.linspace(0, 2 * np.pi, 64, endpoint=False)
+    disc = solid_cloud("prism", 0.038 * np.column_stack([np.cos(th), np.sin(th)]), 0.02, seed=0)
+    assert shape_scores(disc, ring_pts)["iou"] < 0.8
+    halves = cylinder().astype(np.float64)
+    halves = np.vstack([halves * [0.6, 0.6, 1] + [0.6 * 0.4 - 0.025, 0, 0], halves * [0.6, 0.6, 1] + [0.24 + 0.025, 0, 0]])
+    np.save(tmp_path / "two.npy", halves)
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        load_target(str(tmp_path / "two.npy"))
+    assert "it is 2 separate pieces" in caplog.text
+
+
+def test_files_that_are_not_what_they_say_are_named_for_it(tmp_path):
+    pts = cylinder().astype(np.float64)
+    (tmp_path / "empty.stl").write_bytes(b"")
+    (tmp_path / "points.obj").write_text("".join(f"v {x} {y} {z}\n" for x, y, z in pts))
+    (tmp_path / "binary.xyz").write_bytes(bytes(range(256)) * 8)
+    centred = (pts - [0.6, 0, 0.2275]) * 1000   # a CAD part in millimetres at the origin
+    np.save(tmp_path / "cad_mm.npy", centred)
+    for name, match in (("empty.stl", r"is empty \(0 bytes\)"),
+                        ("points.obj", "2048 vertices and no faces"),
+                        ("binary.xyz", "line 1 is binary data, not x y z text"),
+                        ("cad_mm.npy", r"millimetres\? divide by 1000")):
+        with pytest.raises(ValueError, match=match):
+            load_target(str(tmp_path / name))
+
+
+def test_targets_library_rebuilds_the_shipped_file_exactly(tmp_path):
+    targets.build_library(str(tmp_path / "targets.npz"))
+    with np.load(tmp_path / "targets.npz") as made, np.load(targets.LIBRARY) as shipped:
+        assert sorted(made.files) == sorted(shipped.files)
+        for name in shipped.files:
+            np.testing.assert_array_equal(made[name], shipped[name], err_msg=name)
+
+
+def test_runs_toward_different_files_of_one_name_write_different_pngs(tmp_path):
+    from sculptbot.apps.commands.sculpt import run_name
+    for name in ("L.obj", "L.npy", "X.npy"):
+        (tmp_path / name).write_bytes(b"x")
+    names = {run_name(str(tmp_path / n)) for n in ("L.obj", "L.npy", "X.npy")} | {run_name("X"), run_name("reachable/X")}
+    assert names == {"L-obj", "L-npy", "X-npy", "X", "reachable_X"}
