@@ -113,3 +113,12 @@ def test_runs_toward_different_files_of_one_name_write_different_pngs(tmp_path):
         (tmp_path / name).write_bytes(b"x")
     names = {run_name(str(tmp_path / n)) for n in ("L.obj", "L.npy", "X.npy")} | {run_name("X"), run_name("reachable/X")}
     assert names == {"L-obj", "L-npy", "X-npy", "X", "reachable_X"}
+
+
+def test_a_text_cloud_with_a_column_header_reads(tmp_path):
+    pts = cylinder().astype(np.float64)
+    (tmp_path / "sheet.xyz").write_text("x,y,z\n" + "".join(f"{x:.7f},{y:.7f},{z:.7f}\n" for x, y, z in pts))
+    np.testing.assert_allclose(load_target(str(tmp_path / "sheet.xyz")), pts, atol=1e-6)
+    (tmp_path / "twice.xyz").write_text("x,y,z\nx,y,z\n" + "".join(f"{x} {y} {z}\n" for x, y, z in pts))
+    with pytest.raises(ValueError, match="line 2 is not x y z numbers: 'x,y,z'"):
+        load_target(str(tmp_path / "twice.xyz"))

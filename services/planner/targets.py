@@ -433,9 +433,10 @@ def _declared_vertices(path: str, ext: str) -> int:
 
 
 def _read_text_points(path: str, ext: str) -> np.ndarray:
-    """x y z per line, any further columns (intensity, colour) ignored; a .pts may start with a count line.
+    """x y z per line, any further columns (intensity, colour) ignored; a .pts may start with a count line, and
+    any file with one line of column names.
     (open3d's reader returns uninitialised points for a .pts with colour columns, and skips bad lines.)"""
-    rows = []
+    rows, header_seen = [], False
     with open(path, errors="replace") as fh:
         for number, line in enumerate(fh, 1):
             if "\x00" in line or "\ufffd" in line:
@@ -445,6 +446,10 @@ def _read_text_points(path: str, ext: str) -> np.ndarray:
                 continue
             if ext == ".pts" and not rows and len(fields) == 1 and fields[0].isdigit():
                 continue   # the point count
+            if not rows and not header_seen and all(f.isalpha() and f.lower() not in ("nan", "inf", "infinity")
+                                                    for f in fields):
+                header_seen = True   # a column header first ("x,y,z", "X Y Z intensity"), as spreadsheets write
+                continue
             try:
                 rows.append([float(v) for v in fields[:3]])
             except ValueError:
