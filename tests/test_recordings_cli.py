@@ -63,7 +63,10 @@ def test_the_output_is_never_the_input(tmp_path, capsys, action, link):
 @pytest.mark.parametrize("existing", ["", ".part"])
 def test_an_existing_output_is_replaced_only_with_overwrite(tmp_path, capsys, action, existing):
     src, out = tmp_path / "in.mcap", tmp_path / "out.mcap"
-    write_ticks(src)
+    if action == "export":
+        _write_arm_states(src, 3)   # ticks have nothing to view (export writes no file then)
+    else:
+        write_ticks(src)
     theirs = tmp_path / f"out.mcap{existing}"
     theirs.write_bytes(b"someone's file")
     extra = ["--foxglove"] if action == "export" else []
@@ -218,16 +221,44 @@ def test_info_tells_repeated_sequence_numbers_from_gaps_and_disorder(tmp_path, c
     assert rc == 0 and "demo/t from rec: 1 missing of 6 (seq 2); 2 repeated; 1 out of order" in out, out
 
 
+def _write_arm_states(path, count: int) -> bytes:
+    w = RecordingWriter(str(path))
+    for i in range(count):
+        t = T0 + i * 100_000_000
+        state = ArmState(position=np.zeros(3), quaternion_xyzw=np.array([0, 0, 0, 1.0])).with_header(Header("arm", i + 1, t))
+        w.write("arm/state", encode(state), t)
+    w.close()
+    return path.read_bytes()
+
+
 def test_exporting_a_recording_cut_short_says_it_ends_early(tmp_path, capsys):
     """As `recordings cat` does; export used to say nothing of the messages the file never got."""
     pytest.importorskip("foxglove")
     src = tmp_path / "cut.mcap"
-    src.write_bytes(write_ticks(tmp_path / "whole.mcap", count=20)[:-120])   # the footer and summary lost
+    src.write_bytes(_write_arm_states(tmp_path / "whole.mcap", count=20)[:-120])   # the footer and summary lost
     rc, out, err = ran(capsys, ["recordings", "export", str(src), "--foxglove", "-o", str(tmp_path / "v.mcap")])
     assert rc == 0 and f"note: {src} ends early (" in err, err
     rc, out, err = ran(capsys, ["recordings", "export", str(tmp_path / "whole.mcap"), "--foxglove", "-o",
                                 str(tmp_path / "w.mcap")])
     assert rc == 0 and "ends early" not in err
+
+
+def test_exporting_nothing_viewable_fails_and_leaves_no_empty_file(tmp_path, capsys):
+    """Before: "exported 0 viewable messages", exit 0, and an empty file that Foxglove opens without a word."""
+    pytest.importorskip("foxglove")
+    src, out = tmp_path / "ticks.mcap", tmp_path / "v.mcap"
+    write_ticks(src, topic="demo/t")
+    rc, said, err = ran(capsys, ["recordings", "export", str(src), "--foxglove", "-o", str(out)])
+    assert rc == 1 and "nothing in" in err and "are on demo/t, none of which is drawn" in err, err
+    assert not out.exists() and not os.path.exists(str(out) + ".part")
+    out.write_bytes(b"mine")
+    rc, said, err = ran(capsys, ["recordings", "export", str(src), "--foxglove", "-o", str(out), "--overwrite"])
+    assert rc == 1 and out.read_bytes() == b"mine" and "the file there is as it was" in err, err
+    out.unlink()
+    _write_arm_states(tmp_path / "arm.mcap", 3)
+    assert ran(capsys, ["recordings", "export", str(tmp_path / "arm.mcap"), "--foxglove", "-o", str(out)])[0] == 0
+    rc, said, err = ran(capsys, ["recordings", "export", str(out), "--foxglove", "-o", str(tmp_path / "again.mcap")])
+    assert rc == 1 and "holds viewable copies already (/view/" in err, err
 
 
 def test_cat_says_when_no_topic_matches_and_names_the_recorded_ones(tmp_path, capsys):

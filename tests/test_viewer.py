@@ -50,6 +50,45 @@ def plan_traces(ns=2_000_000_000):
             for i, (role, inner) in enumerate((("request", request), ("reply", reply)), 1)]
 
 
+def _plan(bridge, state, target, stop=False, ns=3_000_000_000):
+    """The bridge's output for one plan request from `state` toward `target` and its reply."""
+    request = stamped(PlanRequest(state=state, target=target, step=0), "episode", 1, ns)
+    reply = stamped(PlanReply(action=ACTION, predicted_cd=0.002, current_cd=0.003, planner="cem", step=0, stop=stop,
+                              reason="no_improvement" if stop else ""), "planner", 1, ns + 1)
+    out = []
+    for i, (role, inner) in enumerate((("request", request), ("reply", reply)), 1):
+        tr = stamped(QueryTrace(key="planner/plan", role=role, request_source="episode", request_seq=1,
+                                payload=encode(inner)), "planner", i, ns + i)
+        out += bridge.convert("_trace/planner/plan", tr)
+    return out
+
+
+def test_the_observed_cd_is_one_point_per_observation_against_its_episodes_target():
+    """Two episodes toward different targets: each cloud planned from is measured against its own request's
+    target (the next episode's first cloud comes before its request), the cloud after the last grasp once,
+    and a stop takes the chosen grasp's boxes and predicted cloud away."""
+    from sculptbot.interfaces.chamfer import chamfer_scaled
+    from services.viewer.bridge import Bridge
+    bridge = Bridge()
+    other_target = TARGET + np.float32([0.01, 0, 0])
+    after = CLOUD + np.float32([0.002, 0, 0])
+
+    def cds(pairs):
+        return [m["observed_cd"] for t, m in pairs if t == "/view/sculpt/cd"]
+    assert cds(bridge.convert("fusion/clay_cloud", stamped(PointCloud(points=CLOUD)))) == []   # no target yet
+    assert cds(_plan(bridge, CLOUD, TARGET)) == [pytest.approx(chamfer_scaled(CLOUD, TARGET))]
+    assert cds(bridge.convert("fusion/clay_cloud", stamped(PointCloud(points=after)))) == \
+        [pytest.approx(chamfer_scaled(after, TARGET))]                       # after the grasp, at once
+    stopped = _plan(bridge, after, TARGET, stop=True)
+    assert cds(stopped) == []                                                 # measured already
+    kinds = {t: type(m).__name__ for t, m in stopped}
+    assert kinds["/view/planner/grasp"] == "SceneUpdate" and b"grasp" in dict(stopped)["/view/planner/grasp"].encode()
+    assert bridge.chosen is None and len(dict(stopped)["/view/model/predicted_cloud"].encode()) < 200   # emptied
+    # The next episode, toward another target: its first cloud is not measured against the old target.
+    assert cds(bridge.convert("fusion/clay_cloud", stamped(PointCloud(points=CLOUD)))) == []
+    assert cds(_plan(bridge, CLOUD, other_target)) == [pytest.approx(chamfer_scaled(CLOUD, other_target))]
+
+
 def test_the_bridge_draws_images_clouds_the_grasp_and_the_cds():
     """Foxglove's message objects are opaque: what they carry is checked in their encoding (arrays travel as
     their raw bytes), the geometry in the bridge's own functions, the plots as the dicts they are."""

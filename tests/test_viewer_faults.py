@@ -404,8 +404,7 @@ def test_bad_input_is_left_out_and_said_once_not_fatal(caplog):
     nan_target[3] = np.inf
     req = stamped(PlanRequest(state=CLOUD, target=nan_target, step=0))
     tr = stamped(QueryTrace(key="planner/plan", role="request", request_source="e", request_seq=1, payload=encode(req)))
-    bridge.convert("_trace/planner/plan", tr)
-    cd = dict(bridge.convert("fusion/clay_cloud", stamped(PointCloud(points=CLOUD))))["/view/sculpt/cd"]
+    cd = dict(bridge.convert("_trace/planner/plan", tr))["/view/sculpt/cd"]   # of the state it plans from
     assert math.isfinite(cd["observed_cd"])
     reply = stamped(PlanReply(action=ACTION, predicted_cd=math.nan, current_cd=0.1, planner="cem", step=0))
     tr = stamped(QueryTrace(key="planner/plan", role="reply", request_source="e", request_seq=1, payload=encode(reply)))
@@ -436,3 +435,22 @@ def test_a_host_that_is_not_this_machine_is_named_not_the_port():
         FoxgloveLive("192.0.2.1", 0, "elsewhere")   # TEST-NET-1: no machine's own address
     said = str(err.value)
     assert "not an address of this machine" in said and "--host" in said and "--port" not in said
+
+
+def test_a_client_of_the_older_subprotocol_is_refused_and_the_log_says_why(caplog):
+    """foxglove-sdk's server accepts only foxglove.sdk.v1; its own log line names no reason."""
+    import socket
+    from services.viewer.service import FoxgloveLive
+    live = FoxgloveLive("127.0.0.1", 0, "t", {})
+    try:
+        with caplog.at_level("INFO"), socket.create_connection(("127.0.0.1", live.port), timeout=10) as s:
+            s.sendall(b"GET / HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                      b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n"
+                      b"Sec-WebSocket-Protocol: foxglove.websocket.v1\r\n\r\n")
+            assert s.recv(64).startswith(b"HTTP/1.1 400")
+            deadline = time.monotonic() + 10
+            while "handshake failed" not in caplog.text and time.monotonic() < deadline:
+                time.sleep(0.05)
+    finally:
+        live.server.stop()
+    assert "this server speaks foxglove.sdk.v1" in caplog.text, caplog.text

@@ -62,7 +62,8 @@ class Viewable:
 
 
 def export_foxglove(src: str, dst: str) -> dict:
-    """Write the viewable channels of recording `src` into a new MCAP `dst`; counts by topic."""
+    """Write the viewable channels of recording `src` into a new MCAP `dst`; counts by topic. Nothing
+    viewable: no file is written (and one already at `dst` is left as it was)."""
     derive = Viewable()
     reader = RecordingReader(src)
     part = dst + ".part"  # renamed when complete: a failed export leaves no file that looks finished
@@ -76,7 +77,8 @@ def export_foxglove(src: str, dst: str) -> dict:
                 writer.write_foreign(*record)
                 counts[record[0]] = counts.get(record[0], 0) + 1
         writer.close()
-        os.replace(part, dst)
+        if counts:
+            os.replace(part, dst)
     finally:
         if os.path.exists(part):
             writer.close()

@@ -19,7 +19,8 @@ msgpack channels of the same file in Rerun, whose entity for MCAP topic "fusion/
   /view/model/predicted_cloud                      PointCloud (the model's next cloud for the chosen grasp)
   /view/planner/grasp                              SceneUpdate (the two fingertip boxes of the chosen grasp, closed)
   /view/planner/step                               JSON {step, planner, predicted_cd, current_cd, stop, reason}
-  /view/sculpt/cd                                  JSON {observed_cd}: each fused cloud's CD to the target
+  /view/sculpt/cd                                  JSON {observed_cd}: the CD to the target of each cloud the
+                                                   episode planned from, and of the one after its last grasp
   /view/planner/state                              JSON {planner, options}
   /view/arm/gripper                                JSON {width, phase}
 
@@ -198,6 +199,13 @@ def grasp_boxes(action: np.ndarray, ns: int):
     return fg.SceneUpdate(entities=[entity])
 
 
+def grasp_cleared(ns: int):
+    """A SceneUpdate taking the chosen grasp's boxes away (the planner stopped: no grasp is chosen)."""
+    fg = _fg()
+    return fg.SceneUpdate(deletions=[fg.SceneEntityDeletion(timestamp=timestamp(ns), id="grasp",
+                                                            type=fg.SceneEntityDeletionType.MatchingId)])
+
+
 class Bridge:
     """One SculptBot message -> [(topic, Foxglove message or JSON dict)]. `convert` dispatches on the message
     type (and, for query traces, on the queryable); unknown messages give nothing."""
@@ -206,6 +214,13 @@ class Bridge:
         self.target: np.ndarray | None = None  # of the latest plan request
         self.state: np.ndarray | None = None  # of the latest plan request (the live viewer predicts from it)
         self.chosen: np.ndarray | None = None  # the latest grasp a plan reply chose (drawn on GRASP_TOPIC)
+        # The observed CD (/view/sculpt/cd) is that of the cloud each plan request plans from, against its
+        # target: a fused cloud alone does not say which target it is for (the next episode's first cloud comes
+        # before its first request). The one cloud after a chosen grasp is measured at once (an episode that
+        # ends on its budget plans no more); its request, which plans from it, is then not measured twice.
+        self.after_grasp = False
+        self.measured: np.ndarray | None = None   # the latest cloud whose CD was sent
+        self.latest_ns = 0   # the stamp of the latest message converted: the cameras' transforms are re-sent at it
         self.camera_poses: dict[str, np.ndarray] = {}
         self.warned: set[str] = set()  # what was already logged once (bad input is said once, then counted)
         self.dropped: dict[str, int] = {}  # what was left out of which message, counted
@@ -240,6 +255,7 @@ class Bridge:
 
     def convert(self, topic: str, msg) -> list[tuple[str, object]]:
         ns = msg.header.stamp_ns
+        self.latest_ns = ns
         if isinstance(msg, (CameraFrame, CompressedCameraFrame)):
             camera = self.camera_of(topic)
             if camera is None:
@@ -281,9 +297,14 @@ class Bridge:
         if len(points) == 0:  # an error round (or nothing finite): nothing to draw
             return []
         out = [("/view/fusion/clay_cloud", point_cloud(points, ns, cloud.frame_id or ROBOT_FRAME))]
-        if self.target is not None and len(self.target):
-            out.append(("/view/sculpt/cd", {"observed_cd": chamfer_scaled(points, self.target), "cd": CD_NAME}))
+        if self.after_grasp and self.target is not None and len(self.target):
+            self.after_grasp = False
+            out.append(self._observed_cd(points))
         return out
+
+    def _observed_cd(self, points: np.ndarray) -> tuple[str, dict]:
+        self.measured = points
+        return ("/view/sculpt/cd", {"observed_cd": chamfer_scaled(points, self.target), "cd": CD_NAME})
 
     def arm_state(self, s: ArmState, ns: int) -> list:
         out = []
@@ -333,9 +354,18 @@ class Bridge:
         except MessageError:
             return []
         if isinstance(inner, PlanRequest):
-            self.target = self._finite(inner.target, "planner/target").astype(np.float64)
+            target = self._finite(inner.target, "planner/target").astype(np.float64)
+            same_target = self.target is not None and np.array_equal(target, self.target)
+            self.target = target
             self.state = np.asarray(inner.state, np.float32)
-            return [("/view/planner/target", point_cloud(self.target, ns))]
+            out = [("/view/planner/target", point_cloud(self.target, ns))]
+            state = self._finite(self.state, "planner/state")
+            measured = (same_target and self.measured is not None and self.measured.shape == state.shape
+                        and np.array_equal(self.measured, state))
+            if len(state) and len(self.target) and not measured:
+                out.append(self._observed_cd(state))
+            self.after_grasp = False
+            return out
         if isinstance(inner, PlanReply):
             return self.plan_reply(inner, ns)
         if isinstance(inner, PredictReply) and len(inner.clouds):
@@ -350,7 +380,11 @@ class Bridge:
                                   "current_cd": nan(r.current_cd), "stop": bool(r.stop), "reason": r.reason})]
         if np.all(np.isfinite(r.action)) and not r.stop:
             self.chosen = np.asarray(r.action, np.float64)
+            self.after_grasp = True
             out.append((GRASP_TOPIC, grasp_boxes(r.action, ns)))
+        elif r.stop:   # no grasp is chosen: the last one's boxes and predicted cloud would look chosen still
+            self.chosen = None
+            out += [(GRASP_TOPIC, grasp_cleared(ns)), ("/view/model/predicted_cloud", point_cloud(np.zeros((0, 3)), ns))]
         return out
 
     def predicted(self, reply: PredictReply, ns: int) -> list:

@@ -22,6 +22,7 @@ viewed run holds the predicted clouds too.
 from __future__ import annotations
 
 import errno
+import logging
 import socket
 import threading
 import time
@@ -70,6 +71,24 @@ def host_problem(host: str) -> str | None:
     return problems[0] if problems else None
 
 
+SDK_SUBPROTOCOL = "foxglove.sdk.v1"   # all foxglove-sdk's server accepts ("foxglove.websocket.v1": refused)
+
+
+class _ClientTrouble(logging.Filter):
+    """The SDK's server logs a refused handshake as an ERROR naming no reason, and a client that went away
+    without closing as an ERROR too: the first gets its likely reason, the second is only news (INFO)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        text = record.getMessage()
+        if "handshake failed" in text:
+            record.msg, record.args = (f"{text} (a client offering only the older subprotocol foxglove.websocket.v1? "
+                                       f"this server speaks {SDK_SUBPROTOCOL}: the Foxglove app and Lichtblick "
+                                       "since 2025-12 offer it, @foxglove/ws-protocol clients must add it)"), ()
+        elif "without closing handshake" in text or "Connection reset" in text:
+            record.levelno, record.levelname = logging.INFO, "INFO"
+        return True
+
+
 class FoxgloveLive:
     """A foxglove-sdk WebSocket server and one channel per topic: those of `topics` ({topic: what it carries},
     bridge.topics_for) advertised at once, any other made on first use. Keeps the latest message of each
@@ -98,6 +117,9 @@ class FoxgloveLive:
             def on_subscribe(self, client, channel) -> None:
                 live._resend(channel.topic)
 
+        sdk_log = logging.getLogger("foxglove.websocket.server")
+        if not any(isinstance(f, _ClientTrouble) for f in sdk_log.filters):
+            sdk_log.addFilter(_ClientTrouble())
         try:
             self.server = foxglove.start_server(name=name, host=host, port=port, context=self.context,
                                                 server_listener=Listener())
@@ -275,7 +297,8 @@ class ViewerService(Service):
         return handle
 
     def _send_poses(self, ctx) -> None:
-        self._send(ctx, self.bridge.static_transforms(ctx.now_ns), latch_all=True)
+        # At the latest message's stamp, not the wall clock: a replayed recording's transforms keep its time.
+        self._send(ctx, self.bridge.static_transforms(self.bridge.latest_ns or ctx.now_ns), latch_all=True)
 
     # ------------------------------------------------------------------------------- asking, without waiting
 
@@ -375,7 +398,9 @@ class ViewerService(Service):
         self._send(ctx, pairs)
         if not any(topic == GRASP_TOPIC for topic, _ in pairs):
             return
-        self.grasp_id += 1
+        self.grasp_id += 1   # a prediction asked for the grasp before is not drawn
+        if self.bridge.chosen is None:   # the planner stopped: its boxes were taken away, nothing to predict
+            return
         if not (self.config.predict and self.bridge.state is not None):
             return
         if self.predict_error and self.clock() < self.predict_retry_at:

@@ -15,7 +15,6 @@ import time
 import numpy as np
 
 from sculptbot.apps.arg_types import folder
-from sculptbot.runtime.bus import BusConfig
 from sculptbot.apps.cell import spawn_sculptbot, stop_process, waiting_notice
 from sculptbot.apps.commands.record import output_problem
 from sculptbot.apps.run_recording import RunRecording
@@ -57,7 +56,9 @@ def _changed_fraction(before: np.ndarray, after: np.ndarray) -> float:
 
 
 def save_figure(before: dict, after: dict, clouds: tuple, path: str) -> None:
-    """Rows: colour before/after, depth before/after per camera; last row the fused clouds (two views)."""
+    """Rows: colour before/after, depth before/after per camera; last row the fused clouds (two views). One
+    scale wherever before and after are compared: a camera's two depth images, and both clouds in position
+    and in height colour."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -65,35 +66,49 @@ def save_figure(before: dict, after: dict, clouds: tuple, path: str) -> None:
     fig = plt.figure(figsize=(4 * len(cams), 15))
     rows = [("before", before, "color"), ("after", after, "color"), ("before", before, "depth"),
             ("after", after, "depth")]
+    seen = {cam: np.concatenate([f[cam].depth_mm[f[cam].depth_mm > 0].ravel() for f in (before, after)])
+            for cam in cams}
+    limits = {cam: (np.percentile(v, 1), np.percentile(v, 99)) if len(v) else (0, 1) for cam, v in seen.items()}
     for i, (label, frames, kind) in enumerate(rows):
         for j, cam in enumerate(cams):
             ax = fig.add_subplot(5, len(cams), i * len(cams) + j + 1)
             f = frames[cam]
             if kind == "color":
                 ax.imshow(f.color)
+                ax.set_title(f"{cam} colour, {label}", fontsize=9)
             else:
                 d = f.depth_mm.astype(float)
-                d[d == 0] = np.nan
-                ax.imshow(d, cmap="viridis")
-            ax.set_title(f"{cam} {kind} {label} (round {f.frame})", fontsize=9)
+                d[d == 0] = np.nan   # no depth there
+                image = ax.imshow(d, cmap="viridis", vmin=limits[cam][0], vmax=limits[cam][1])
+                fig.colorbar(image, ax=ax, label="depth, mm", shrink=0.8)
+                ax.set_title(f"{cam} depth, {label}", fontsize=9)
             ax.axis("off")
+    every = np.concatenate([np.asarray(c, np.float64) for c in clouds]) * 100
+    low, high = every.min(axis=0) - 0.5, every.max(axis=0) + 0.5
     for k, (label, pts) in enumerate([("fused clay before", clouds[0]), ("fused clay after", clouds[1])]):
         for v, (a, b, name) in enumerate([(0, 1, "top (x, y)"), (0, 2, "side (x, z)")]):
             ax = fig.add_subplot(5, len(cams), 4 * len(cams) + 2 * k + v + 1)
-            ax.scatter(pts[:, a] * 100, pts[:, b] * 100, s=1, c=pts[:, 2], cmap="viridis")
+            shown = pts[np.argsort(pts[:, 2], kind="stable")] if v == 0 else pts   # from above: the top drawn last
+            dots = ax.scatter(shown[:, a] * 100, shown[:, b] * 100, s=1, c=shown[:, 2] * 100, cmap="viridis",
+                              vmin=low[2], vmax=high[2])
+            ax.set_xlim(low[a], high[a])
+            ax.set_ylim(low[b], high[b])
             ax.set_aspect("equal")
             ax.set_title(f"{label}, {name}, cm", fontsize=9)
+    fig.colorbar(dots, ax=ax, label="height z, cm", shrink=0.8)
+    rounds = f"capture rounds {before[cams[0]].frame} and {after[cams[0]].frame}" if cams else ""
+    fig.suptitle(f"make demo: one grasp, observed by {len(cams)} cameras before and after ({rounds})")
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
 
 
 def cmd_demo(args) -> int:
-    import yaml
     from sculptbot.apps.cell import Cell
 
-    with open(args.launch) as fh:
-        robot = yaml.safe_load(fh).get("robot", "default")
+    from sculptbot.runtime.launch import bus_config, load_launch
+    cfg = bus_config(load_launch(args.launch), None)   # the robot and router of the cell it launches
+    robot = cfg.robot
     os.makedirs(args.out, exist_ok=True)
     os.makedirs(os.path.join(ROOT, "recordings"), exist_ok=True)
     recording = args.recording or os.path.join(ROOT, "recordings", f"demo-{time.strftime('%Y%m%d-%H%M%S')}.mcap")
@@ -101,7 +116,6 @@ def cmd_demo(args) -> int:
     problem = output_problem(recording)
     if problem:
         raise ValueError(f"--recording: {problem}: give another path")
-    cfg = BusConfig(robot=robot)
 
     print(f"demo: launching {args.launch} (robot {robot!r})", flush=True)
     up = spawn_sculptbot("up", "--quiet", args.launch)

@@ -134,6 +134,17 @@ def cmd_export(args) -> int:
     from sculptbot.apps.viewable import export_foxglove
     r = export_foxglove(args.file, args.output)
     total = sum(r["topics"].values())
+    if not total:   # an empty file would open in Foxglove without a word: none was written
+        held = summarize(args.file)["topics"]
+        viewable = [t for t in held if t.startswith("/view/")]
+        why = (f"it holds viewable copies already ({', '.join(sorted(viewable)[:3])}, ...): open it as it is"
+               if viewable else f"its {sum(t['count'] for t in held.values())} messages are on "
+               f"{', '.join(sorted(held)[:8])}{', ...' if len(held) > 8 else ''}, none of which is drawn" if held
+               else "it holds no messages")
+        print(f"recordings export: nothing in {args.file} converts to a viewable message ({why}); "
+              f"{args.output} not written" + (" (the file there is as it was)" if os.path.exists(args.output) else ""),
+              file=sys.stderr)
+        return 1
     print(f"exported {total} viewable messages into {args.output}: "
           + ", ".join(f"{t} {n}" for t, n in sorted(r["topics"].items())))
     print(f"open it in Foxglove (Open local file) or Rerun (`rerun {args.output}`)")
