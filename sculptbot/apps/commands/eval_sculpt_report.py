@@ -161,7 +161,8 @@ def _bar_chart(folder, targets, methods, cell, name) -> None:
     ax.plot(np.arange(len(targets)) + 0.4 - width / 2, start, "k_", markersize=30, label="start (cylinder)")
     ax.set_xticks(np.arange(len(targets)) + 0.4 - width / 2, [_label(t) for t in targets])
     ax.set_ylabel("final CD (dm^2)")
-    ax.set_title(CD_NAME, fontsize=9)
+    ax.set_title(f"final CD per target and method: mean over seeds, the bar's line one std each way; black: "
+                 f"the start\n{CD_NAME}", fontsize=9)
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))   # beside the bars, not over them
     fig.tight_layout()
     fig.savefig(os.path.join(folder, name), dpi=80)
@@ -176,9 +177,15 @@ def _shapes(folder, targets, methods, cell, name) -> None:
 
     from services.planner.targets import load_target
     fig, axes = plt.subplots(len(targets), len(methods) + 1, figsize=(2.4 * (len(methods) + 1), 2.4 * len(targets)),
-                             squeeze=False)
+                             squeeze=False, layout="constrained")
+    from sculptbot.interfaces.shape_metrics import HALF_WINDOW, PIXEL, STAGE_TOP, STAGE_XY, silhouette
+    # The target's outline drawn on every result: what a person compares by eye (the IoU in the title).
+    edges = (np.arange(int(round(2 * HALF_WINDOW / PIXEL))) + 0.5) * PIXEL - HALF_WINDOW
+    dots = None
     for i, t in enumerate(targets):
-        panels = [("target " + _label(t), load_target(t), None)] + [(m, *_cloud(folder, t, m, cell)) for m in methods]
+        target = load_target(t)
+        outline = silhouette(target).T.astype(float)   # rows y, columns x, as contour wants
+        panels = [("target " + _label(t), target, None)] + [(m, *_cloud(folder, t, m, cell)) for m in methods]
         for j, (title, pts, iou) in enumerate(panels):
             ax = axes[i, j]
             ax.set_xticks([])
@@ -190,8 +197,16 @@ def _shapes(folder, targets, methods, cell, name) -> None:
                 title += f"\nIoU {iou:.2f}"
             ax.set_title(title, fontsize=7)
             if pts is not None:
-                ax.scatter(pts[:, 0] * 100, pts[:, 1] * 100, s=0.5, c=pts[:, 2], cmap="viridis", vmin=0.2275, vmax=0.28)
-    fig.tight_layout()
+                pts = pts[np.argsort(pts[:, 2], kind="stable")]   # seen from above: the top drawn last
+                dots = ax.scatter(pts[:, 0] * 100, pts[:, 1] * 100, s=0.5, c=(pts[:, 2] - STAGE_TOP) * 1000,
+                                  cmap="viridis", vmin=0, vmax=52.5)
+            if j:
+                ax.contour((STAGE_XY[0] + edges) * 100, (STAGE_XY[1] + edges) * 100, outline, levels=[0.5],
+                           colors="red", linewidths=0.6)
+    if dots is not None:
+        fig.colorbar(dots, ax=axes, label="height above the stage, mm", shrink=0.5)
+    fig.suptitle("top views: each target, then each method's result of its lowest seed; red: the target's "
+                 "outline", fontsize=9)
     fig.savefig(os.path.join(folder, name), dpi=70)
     plt.close(fig)
 
