@@ -94,8 +94,12 @@ def test_the_bridge_draws_images_clouds_the_grasp_and_the_cds():
     their raw bytes), the geometry in the bridge's own functions, the plots as the dicts they are."""
     from services.viewer.bridge import Bridge, finger_boxes
     bridge = Bridge()
-    (color_topic, color), (depth_topic, depth) = bridge.convert("camera/cam0/frames", frame())
+    (color_topic, color), (depth_topic, depth), (calib_topic, calib) = bridge.convert("camera/cam0/frames", frame())
     assert (color_topic, depth_topic) == ("/view/camera/cam0/color", "/view/camera/cam0/depth")
+    assert calib_topic == "/view/camera/cam0/calibration" and type(calib).__name__ == "CameraCalibration"
+    k = frame().intrinsics   # K row-major as doubles in the encoding, the frame id the camera's
+    assert np.array([k.fx, 0, k.cx, 0, k.fy, k.cy, 0, 0, 1], "<f8").tobytes() in calib.encode()
+    assert b"cam0" in calib.encode()
     assert type(color).__name__ == type(depth).__name__ == "RawImage"
     assert np.full((H, W, 3), 90, np.uint8).tobytes() in color.encode() and b"rgb8" in color.encode()
     assert np.full((H, W), 450, np.uint16).tobytes() in depth.encode() and b"16UC1" in depth.encode()
@@ -196,9 +200,10 @@ def test_a_viewable_recording_keeps_the_exact_channels_for_replay(router, tmp_pa
     exact = [r for r in records if r.encoding == MESSAGE_ENCODING]
     viewable = [r for r in records if r.encoding != MESSAGE_ENCODING]
     assert {r.topic for r in exact} >= {"fusion/clay_cloud", "camera/cam0/frames"}
-    assert {r.topic for r in viewable} == {"/view/fusion/clay_cloud", "/view/camera/cam0/color", "/view/camera/cam0/depth"}
-    assert {r.schema for r in viewable} == {"foxglove.PointCloud", "foxglove.RawImage"}
-    assert stats["viewable"] == len(viewable) == 9 and stats["viewable_failed"] == 0
+    assert {r.topic for r in viewable} == {"/view/fusion/clay_cloud", "/view/camera/cam0/color", "/view/camera/cam0/depth",
+                                           "/view/camera/cam0/calibration"}
+    assert {r.schema for r in viewable} == {"foxglove.PointCloud", "foxglove.RawImage", "foxglove.CameraCalibration"}
+    assert stats["viewable"] == len(viewable) == 12 and stats["viewable_failed"] == 0   # 3 rounds: a cloud and a frame's 3 each
     assert stats["written"] == len(exact)  # the exact channels are counted as before
     index = RecordingIndex.read(str(path))
     assert "/view/fusion/clay_cloud" not in index.topics and len(index.messages("fusion/clay_cloud")) == 3

@@ -259,11 +259,13 @@ def test_compressed_frames_are_drawn_under_their_topics_camera():
     assert {"frames/cam0", "compressed/cam0"} <= set(svc.inputs)
     assert svc.inputs["compressed/cam0"].topic == "camera/cam0/compressed"
     h.send("compressed/cam0", compress_frame(frame("cam0"), "zstd", "zstd"))
-    (color_topic, color, _), (depth_topic, depth, _) = svc.sink.logged[-2:]
-    assert (color_topic, depth_topic) == ("/view/camera/cam0/color", "/view/camera/cam0/depth")
+    (color_topic, color, _), (depth_topic, depth, _), (calib_topic, _, _) = svc.sink.logged[-3:]
+    assert (color_topic, depth_topic, calib_topic) == ("/view/camera/cam0/color", "/view/camera/cam0/depth",
+                                                       "/view/camera/cam0/calibration")
     assert frame().color.tobytes() in color.encode() and frame().depth_mm.tobytes() in depth.encode()  # decoded
     h.send("frames/cam0", frame("cam9/../../x y"))   # a hostile `camera` field names no topic
-    assert svc.sink.topics_sent()[-2:] == ["/view/camera/cam0/color", "/view/camera/cam0/depth"]
+    assert svc.sink.topics_sent()[-3:] == ["/view/camera/cam0/color", "/view/camera/cam0/depth",
+                                           "/view/camera/cam0/calibration"]
     assert h.runner.errors == 0
 
 

@@ -13,6 +13,7 @@ Topics, all under "/view/": a leading "/" is never a bus key, and the prefix kee
 msgpack channels of the same file in Rerun, whose entity for MCAP topic "fusion/clay_cloud" would be
 "/fusion/clay_cloud" too:
   /view/camera/<cam>/color, /view/camera/<cam>/depth   RawImage (rgb8; 16UC1 depth in mm)
+  /view/camera/<cam>/calibration                  CameraCalibration (pinhole, no distortion: the frame's own)
   /view/tf                                        FrameTransforms (robot -> each camera, robot -> fingertips)
   /view/fusion/clay_cloud                          PointCloud (the observed clay)
   /view/planner/target                             PointCloud (the target of the latest plan request)
@@ -61,7 +62,8 @@ log = logging.getLogger("sculptbot.viewer.bridge")
 
 
 def camera_topics(camera: str) -> dict[str, str]:
-    return {f"/view/camera/{camera}/color": "RawImage", f"/view/camera/{camera}/depth": "RawImage"}
+    return {f"/view/camera/{camera}/color": "RawImage", f"/view/camera/{camera}/depth": "RawImage",
+            f"/view/camera/{camera}/calibration": "CameraCalibration"}
 
 
 def topics_for(cameras) -> dict[str, str]:
@@ -177,6 +179,15 @@ def raw_image(image: np.ndarray, encoding: str, ns: int, frame: str):
                           step=data.strides[0], data=data.tobytes())
 
 
+def calibration(k, ns: int, frame: str):
+    """A camera's pinhole intrinsics (CameraIntrinsics) as Foxglove's CameraCalibration: with it the Image
+    panel draws the 3D scene's clouds and boxes over the picture. Frames are rectified: no distortion."""
+    fx, fy, cx, cy = float(k.fx), float(k.fy), float(k.cx), float(k.cy)
+    return _fg().CameraCalibration(timestamp=timestamp(ns), frame_id=frame, width=int(k.width), height=int(k.height),
+                                   distortion_model="plumb_bob", D=[0.0] * 5, K=[fx, 0, cx, 0, fy, cy, 0, 0, 1],
+                                   R=[1.0, 0, 0, 0, 1, 0, 0, 0, 1], P=[fx, 0, cx, 0, 0, fy, cy, 0, 0, 0, 1, 0])
+
+
 def finger_boxes(action) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """The two fingertip boxes of grasp [x, y, z, rz, d] at the bottom of the squeeze, closed to d:
     [(centre xyz, quaternion xyzw, size along the closing axis / across it / up)] (sculptbot/interfaces/cell.py)."""
@@ -283,7 +294,8 @@ class Bridge:
     def camera_frame(self, f: CameraFrame, camera: str | None = None) -> list:
         camera = camera or f.camera
         return [(f"/view/camera/{camera}/color", raw_image(f.color, "rgb8", f.capture_ns, camera)),
-                (f"/view/camera/{camera}/depth", raw_image(f.depth_mm, "16UC1", f.capture_ns, camera))]
+                (f"/view/camera/{camera}/depth", raw_image(f.depth_mm, "16UC1", f.capture_ns, camera)),
+                (f"/view/camera/{camera}/calibration", calibration(f.intrinsics, f.capture_ns, camera))]
 
     def _finite(self, points, what: str) -> np.ndarray:
         pts, dropped = finite_points(points)
