@@ -71,6 +71,10 @@ def host_problem(host: str) -> str | None:
     return problems[0] if problems else None
 
 
+# Messages queued per client before the oldest are dropped: four capture rounds of four cameras (images of
+# about a megabyte each). Under a client that stops reading, 600 images grew the viewer by 553 MB with the SDK's
+# default backlog and by 64 MB with this one (`python -m benchmarks bench_viewer`, BENCHMARKS.md).
+BACKLOG = 64
 SDK_SUBPROTOCOL = "foxglove.sdk.v1"   # all foxglove-sdk's server accepts ("foxglove.websocket.v1": refused)
 
 
@@ -122,7 +126,7 @@ class FoxgloveLive:
             sdk_log.addFilter(_ClientTrouble())
         try:
             self.server = foxglove.start_server(name=name, host=host, port=port, context=self.context,
-                                                server_listener=Listener())
+                                                server_listener=Listener(), message_backlog_size=BACKLOG)
         except Exception as exc:   # the SDK's FoxgloveError: "Failed to bind port", and the like
             wrong_host = host_problem(host)
             if wrong_host:   # the SDK says "bind port" whatever failed; a port is not the fault here
