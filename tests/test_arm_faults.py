@@ -161,7 +161,10 @@ def test_after_a_reflex_in_lift_the_fingers_rise_straight_up_and_a_low_start_ris
         threading.Thread(target=reflex_after_the_squeeze, daemon=True).start()
         action = [0.6, 0.0, 0.23, 0.0, 0.02]
         failed = grasp(h, action)
-        assert not failed.ok and "during 'lift'" in failed.error and "reflex" in failed.error, failed.error
+        # The fingers had closed: the grasp is made (ok), its error kept, so an episode counts it.
+        assert failed.ok and failed.status == "failed_after_squeeze", (failed.status, failed.error)
+        assert "during 'lift'" in failed.error and "reflex" in failed.error, failed.error
+        assert "the squeeze was made before it" in failed.error, failed.error
         assert "rose straight up" in failed.error and "not recovered" not in failed.error, failed.error
         r = sim.readout()
         assert abs(r.tip[2] - SAFE_Z) < 0.004 and np.linalg.norm(r.tip[:2] - action[:2]) < 0.003, r.tip

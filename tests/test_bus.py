@@ -208,3 +208,70 @@ def test_a_session_that_reaches_nobody_says_so_and_says_when_it_loses_its_router
         assert "lost every router and peer" in caplog.text
     finally:
         linked.close()
+
+
+SLOW_SERVICE = '''
+import sys, threading
+from dataclasses import dataclass
+from sculptbot.interfaces import Numbers, Total
+from sculptbot.runtime.bus import BusConfig
+from sculptbot.runtime.live import run_live
+from sculptbot.runtime.ports import Endpoint
+from sculptbot.runtime.service import Queryable, Service
+
+class Stuck(Service):
+    """Takes every query and never answers (a handler wedged for good)."""
+    kind = "stuck"
+
+    @dataclass
+    class Config:
+        pass
+
+    def __init__(self):
+        super().__init__(None, "stuck")
+        self.queryables = {"sum": Queryable(Endpoint("demo/stuck", Numbers, Total), self.hold)}
+
+    def hold(self, ctx, request):
+        threading.Event().wait()
+
+run_live(Stuck(), BusConfig(robot=sys.argv[1], connect=[sys.argv[2]]))
+'''
+
+
+def test_a_query_whose_server_dies_holding_it_fails_soon_not_at_its_timeout(router, tmp_path):
+    """A killed cell used to leave a grasp query waiting its full 120 s: zenoh never closes a query whose
+    queryable vanished. Now the query looks, while it waits, whether the instance that has it is still live."""
+    import subprocess
+    import sys
+    import threading
+
+    from tests.test_recorder import wait_live
+    script = tmp_path / "stuck.py"
+    script.write_text(SLOW_SERVICE)
+    proc = subprocess.Popen([sys.executable, str(script), router.robot, router.connect[0]])
+    try:
+        wait_live(router, "stuck", timeout=60)
+        with Bus(router) as bus:
+            # Killed after the query's first look (8 s), which found the instance serving it.
+            threading.Timer(11.0, proc.kill).start()
+            t0 = time.monotonic()
+            with pytest.raises(QueryError) as lost:
+                bus.query("demo/stuck", Numbers(values=np.ones(2)), Total, timeout=120)
+            elapsed = time.monotonic() - t0
+    finally:
+        proc.kill()
+        proc.wait(10)
+    assert lost.value.kind == "missing" and "stuck, which had the query, went away" in str(lost.value), lost.value
+    assert 11 < elapsed < 30, elapsed
+
+
+def test_a_query_with_only_a_recorder_live_fails_naming_who_is(router):
+    """A recorder holds a liveliness token but serves nothing: it used to keep a query waiting its timeout."""
+    with Bus(router) as recorder, Bus(router) as bus:
+        recorder.liveliness_token("recorder")
+        t0 = time.monotonic()
+        with pytest.raises(QueryError) as none:
+            bus.query("arm/grasp", Numbers(values=np.ones(2)), Total, timeout=60)
+        elapsed = time.monotonic() - t0
+    assert none.value.kind == "missing" and "serves arm/grasp (live: recorder)" in str(none.value), none.value
+    assert elapsed < 20, elapsed

@@ -69,6 +69,36 @@ def test_waiting_for_a_service_ends_when_its_process_has_exited(router):
     assert time.monotonic() - t0 < 20
 
 
+def test_a_launched_cell_that_exits_ends_the_wait_and_one_already_serving_the_namespace_is_not_launched_on(router):
+    """`sculpt --launch` on a robot namespace another cell serves used to drive that cell (its own `up` had
+    exited on the taken port); and an `up` refusing its launch file left sculpt waiting 900 s."""
+    import threading
+
+    from sculptbot.apps.cell import Cell
+    from sculptbot.runtime.example_services import Adder
+    from sculptbot.runtime.live import run_live
+    from tests.test_recorder import wait_live
+    started = []
+    with Cell(router) as cell:
+        up = cell.launch(lambda: started.append(1) or subprocess.Popen(["python3", "-c", "raise SystemExit(2)"]))
+        t0 = time.monotonic()
+        with pytest.raises(RuntimeError, match=r"the cell this command launched \(`sculptbot up`\) exited "
+                                               r"\(status 2\)"):
+            cell.wait_for(["world", "arm"], timeout=60)
+        assert time.monotonic() - t0 < 20 and up.returncode == 2
+    stop = threading.Event()
+    thread = threading.Thread(target=run_live, args=(Adder(), router), kwargs={"stop": stop, "install_signals": False})
+    thread.start()
+    try:
+        wait_live(router, "adder")
+        with Cell(router) as cell, pytest.raises(RuntimeError, match=r"already has live services \(adder\)"):
+            cell.launch(lambda: started.append(2))
+    finally:
+        stop.set()
+        thread.join(20)
+    assert started == [1]   # the second launch never started anything
+
+
 def test_sigusr1_prints_every_threads_stack_and_the_command_goes_on(tmp_path):
     """`kill -USR1 PID` on any sculptbot process: where each thread is (what a hang shows), without stopping it."""
     from tests.conftest import free_port, stop, wait_port

@@ -108,6 +108,9 @@ CASES = [
     (["train", "dynamics", "--out", "README.md"], "--out README.md exists and is not a folder"),
     (["sculpt", "--target", "line", "--out", "README.md"], "argument --out: README.md exists and is not a folder"),
     (["demo", "--out", "README.md"], "argument --out: README.md exists and is not a folder"),
+    (["sculpt", "--target", "line", "--out", "README.md/sub"], "--out README.md/sub: cannot write there (Not a "
+                                                                "directory)"),
+    (["demo", "--out", "README.md/sub"], "--out README.md/sub: cannot write there (Not a directory)"),
     (["eval", "sculpt", "--targets", "line", "--methods", "random/random-data", "--seeds", "0", "--report",
       "{tmp}/es", "--ray", "bogus://x"], "--ray bogus://x: Ray could not start or reach a cluster there"),
     (["replay", "{tmp}", "--check", "fusion"], "a folder, not a recording"),

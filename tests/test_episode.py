@@ -170,13 +170,15 @@ def test_an_interrupted_episode_carries_what_it_did_and_sculpt_keeps_it(tmp_path
     from sculptbot.apps.commands.sculpt import _keep_interrupted
     args = argparse.Namespace(target="line", patience=0, keep_going=False, launch=None)
     png, log = tmp_path / "s.png", tmp_path / "s.json"
-    _keep_interrupted(args, "line", TARGET, so_far, str(png), str(log))
+    _keep_interrupted(args, "line", TARGET, so_far, str(png), str(log), world_live=True)
     err = capsys.readouterr().err
     assert png.stat().st_size > 0 and json.loads(log.read_text())["stop"] == "interrupted (KeyboardInterrupt)"
     assert "interrupted (KeyboardInterrupt) after 2 grasps" in err and "--target line --no-reset" in err
     _keep_interrupted(argparse.Namespace(**{**vars(args), "launch": "launch/sim.yaml"}), "line", TARGET, so_far,
-                      str(png), str(log))
+                      str(png), str(log), world_live=True)
     assert "--no-reset" not in capsys.readouterr().err   # a cell it launched stops with it: nothing to go on from
+    _keep_interrupted(args, "line", TARGET, so_far, str(png), str(log), world_live=False)
+    assert "--no-reset" not in capsys.readouterr().err   # the cell went away (killed): it took the clay with it
 
 
 class InterruptedWhileObservingCell(ScriptedCell):
@@ -197,3 +199,30 @@ def test_a_grasp_made_counts_when_the_observation_after_it_is_interrupted():
     assert so_far["grasps"] == cell.grasps == 2
     assert so_far["final_cd"] == pytest.approx(chamfer_scaled(so_far["result"], TARGET))   # the clay last seen
     assert so_far["final_cd"] == pytest.approx(0.008, rel=1e-3)
+
+
+class FaultyArmCell(ScriptedCell):
+    """The first grasp fails with the clay touched (the fingers were closing: not made), the second fails
+    after the squeeze (made: ok, with its error), the rest are clean."""
+
+    def grasp(self, action, grasp_id=""):
+        self.grasps += 1
+        if self.grasps == 1:
+            return GraspResult(requested=np.asarray(action), executed=np.full(5, np.nan), ok=False, status="failed",
+                               error="robot error during 'close': reflex; recovered")
+        if self.grasps == 2:
+            return GraspResult(requested=np.asarray(action), executed=np.asarray(action), status="failed_after_squeeze",
+                               error="robot error during 'lift': UDP timeout; recovered; the squeeze was made before it")
+        return super().grasp(action, grasp_id)
+
+
+def test_a_failed_first_grasp_keeps_the_start_cd_and_a_grasp_that_failed_after_its_squeeze_counts():
+    """The start CD is the start's, not the observation after a first grasp that failed (its clay may have
+    changed); a grasp whose robot error came after the fingers closed is made, and its error said."""
+    lines = []
+    cell = FaultyArmCell([0.010, 0.009, 0.007, 0.005])
+    ep = run_episode(cell, TARGET, max_grasps=2, log=lines.append)
+    assert ep["initial_cd"] == pytest.approx(0.010, rel=1e-3)   # not the re-planned step's 0.009
+    assert ep["grasps"] == 2 and len(ep["failed_grasps"]) == 1 and "'close'" in ep["failed_grasps"][0]
+    assert ep["steps"][0]["error"].startswith("robot error during 'lift'")
+    assert any("the grasp squeezed the clay, then: robot error during 'lift'" in line for line in lines), lines

@@ -784,3 +784,20 @@ def test_what_every_start_would_refuse_is_refused_before_anything_starts(tmp_pat
                          timeout=120)
     assert out.returncode == 2 and said.replace("{tmp}", str(tmp_path)) in out.stderr, out.stderr
     assert not out.stdout   # no command line printed: nothing would start
+
+
+def test_the_watchdog_folder_of_an_up_killed_outright_is_removed_by_the_next(tmp_path, monkeypatch):
+    """`kill -9` of `up` skips its shutdown, which removes its watchdog folder; one was left per kill."""
+    import tempfile
+
+    from sculptbot.runtime import launch
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    gone = subprocess.Popen(["python3", "-c", "pass"])
+    gone.wait(30)
+    dead = tmp_path / f"{launch.WATCHDOG_DIR_PREFIX}{gone.pid}-abc"
+    alive = tmp_path / f"{launch.WATCHDOG_DIR_PREFIX}{os.getpid()}-def"
+    other = tmp_path / f"{launch.WATCHDOG_DIR_PREFIX}old-layout"
+    for d in (dead, alive, other):
+        d.mkdir()
+    launch._remove_orphaned_watchdog_dirs()
+    assert not dead.exists() and alive.exists() and other.exists()

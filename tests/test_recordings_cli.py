@@ -294,3 +294,18 @@ def test_replay_check_takes_an_existing_path_after_the_services_as_the_file(tmp_
     text.write_text("not a recording\n")
     rc, _, err = ran(capsys, ["replay", "--check", "fusion", str(text)])
     assert rc != 0 and f"{text} is not an MCAP recording" in err and "no recording given" not in err
+
+
+def test_a_runs_recording_names_the_messages_its_recorder_missed(tmp_path):
+    """A router restart mid-sculpt lost 114 arm states from the recording, and the run called itself clean."""
+    from sculptbot.apps.run_recording import RunRecording
+    path = tmp_path / "run.mcap"
+    w = RecordingWriter(str(path))
+    for i, seq in enumerate([1, 2, 3, 7, 8]):   # 4, 5 and 6 never reached the recorder
+        t = T0 + i * 100_000_000
+        w.write("arm/state", encode(Tick(count=i, value=0.0).with_header(Header("arm", seq, t))), t)
+        w.write("demo/t", encode(Tick(count=i, value=0.0).with_header(Header("other", i + 1, t))), t)
+    w.close()
+    run = RunRecording(cell=None, bus_args=[], path=str(path))
+    assert run.missed() == {"arm/state": (3, 8)}
+    assert RunRecording(cell=None, bus_args=[], path=str(tmp_path / "none.mcap")).missed() == {}

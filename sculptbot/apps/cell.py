@@ -15,6 +15,7 @@ import subprocess
 import sys
 import threading
 import time
+from typing import Callable
 
 import numpy as np
 
@@ -53,6 +54,9 @@ class Cell:
 
     def _declare(self, cameras, ride_out_s: float) -> None:
         self.ride_out_s = ride_out_s
+        # The `sculptbot up` this tool started for the cell, if it did (launched()): once it has exited, no
+        # wait for a service, and no retry, can be answered by the cell it launched.
+        self.supervisor: subprocess.Popen | None = None
         self.cameras = tuple(cameras)
         self._frames: dict[tuple[str, int], CameraFrame] = {}
         self._cv = threading.Condition()
@@ -119,6 +123,7 @@ class Cell:
         missing = set(services)
         unreached_said = False
         while time.monotonic() < deadline:
+            self.check_supervisor()
             missing = set(services) - {s for s, _ in self.bus.live_services()}
             if not missing:
                 return
@@ -219,6 +224,25 @@ class Cell:
             reply = ask()
         return reply
 
+    def launch(self, start: Callable[[], subprocess.Popen]) -> subprocess.Popen:
+        """Start the cell (start(): its `sculptbot up` process) and watch it from now on. Refused first if
+        services already live on this robot namespace: the tool would drive those, whatever `up` then said
+        (its router's port taken, say)."""
+        others = sorted({s for s, _ in self.bus.live_services(timeout=2.0)} - {"recorder"})
+        if others:
+            raise RuntimeError(f"robot namespace {self.bus.cfg.robot!r} already has live services ({', '.join(others)}): "
+                               "a cell launched on it would share it with them, and this command would drive "
+                               "whichever answered; stop them, or leave out --launch to use that cell")
+        self.supervisor = start()
+        return self.supervisor
+
+    def check_supervisor(self) -> None:
+        """Raise once the cell this tool launched has exited: nothing it ran can answer any more."""
+        rc = self.supervisor.poll() if self.supervisor is not None else None
+        if rc is not None:
+            raise RuntimeError(f"the cell this command launched (`sculptbot up`) exited (status {rc}): its error is "
+                               "above")
+
     def _ride_out(self, what: str, call):
         """call(), retried with backoff while a service it needs is missing, restarting or busy, for up to
         ride_out_s. Refusals of the request itself (bad_request, failed) are raised at once."""
@@ -228,6 +252,7 @@ class Cell:
                 return call()
             except (QueryError, ObservationError, TimeoutError) as exc:
                 kind = getattr(exc, "kind", "timeout")
+                self.check_supervisor()
                 if kind not in RETRY_KINDS or time.monotonic() - t0 + delay > self.ride_out_s:
                     raise
                 log.warning("%s: %s (%s); retrying in %.1f s", what, exc, kind, delay)

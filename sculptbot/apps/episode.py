@@ -73,6 +73,7 @@ def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, l
     target = np.asarray(target, np.float32)
     cloud, _ = cell.observe()
     start = np.asarray(cloud.points)
+    start_cd = chamfer_scaled(start, target)   # the start's, even when a grasp that failed changed the clay
     steps: list[dict] = []
     t0 = time.monotonic()
     episode_id = uuid.uuid4().hex[:8]
@@ -127,6 +128,9 @@ def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, l
                 continue
             then = plan.then
             entry["executed"] = np.asarray(result.executed).tolist()   # made: counted whatever comes next
+            if result.error:   # made, but something failed after the squeeze (arm/grasp's failed_after_squeeze)
+                entry["error"] = result.error
+                log(f"step {step}: the grasp squeezed the clay, then: {result.error}")
             before = cloud
             cloud, _ = cell.observe()
             entry["observed_cd_after"] = chamfer_scaled(cloud.points, target)
@@ -141,15 +145,15 @@ def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, l
                 f"observed after {entry['observed_cd_after']:.4f}")
     except BaseException as exc:   # Ctrl-C, a signal, a failure: what was done so far goes with it
         if steps:   # its result and final CD are the clay as last observed, whatever step it stopped in
-            exc.episode_so_far = _summary(steps, start, cloud, failures, t0,
+            exc.episode_so_far = _summary(steps, start, start_cd, cloud, failures, t0,
                                           stop=f"interrupted ({type(exc).__name__})",
                                           final=chamfer_scaled(cloud.points, target))
         raise
-    return _summary(steps, start, cloud, failures, t0)
+    return _summary(steps, start, start_cd, cloud, failures, t0)
 
 
-def _summary(steps: list[dict], start, cloud, failures: list[str], t0: float, stop: str | None = None,
-             final: float | None = None) -> dict:
+def _summary(steps: list[dict], start, start_cd: float, cloud, failures: list[str], t0: float,
+             stop: str | None = None, final: float | None = None) -> dict:
     """run_episode's result from its steps; `stop` and `final` override the last step's reason and CD (an
     interrupted episode's)."""
     grasps = sum(1 for s in steps if s["executed"])
@@ -157,5 +161,5 @@ def _summary(steps: list[dict], start, cloud, failures: list[str], t0: float, st
         final = steps[-1]["observed_cd"] if not steps[-1]["executed"] else steps[-1]["observed_cd_after"]
     return {"steps": steps, "start": start, "result": np.asarray(cloud.points), "grasps": grasps,
             "failed_grasps": failures,
-            "initial_cd": steps[0]["observed_cd"], "final_cd": final, "stop": stop or steps[-1]["stop"],
+            "initial_cd": start_cd, "final_cd": final, "stop": stop or steps[-1]["stop"],
             "seconds": time.monotonic() - t0}

@@ -78,6 +78,25 @@ class RunRecording:
         """What the recorders missed cannot be replayed: not a clean run, whatever each segment's check says."""
         return not len(self.written) == len(self.segments) == 1
 
+    def missed(self) -> dict[str, tuple[int, int]]:
+        """{topic: (messages missing, messages published)} of every stream with a gap in its sequence numbers,
+        over the segments: what a recorder did not hear while it ran (a router restarted, a link went down).
+        A restarted publisher starts a new stream and leaves no gap."""
+        from sculptbot.runtime.recording_tools import summarize
+        missing: dict[str, list[int]] = {}
+        for segment in self.written:
+            try:
+                streams = summarize(segment)["streams"]
+            except Exception as exc:   # a segment that cannot be read is said by its replay check
+                self.warn(f"{segment}: its sequence numbers could not be read ({type(exc).__name__}: {exc})")
+                continue
+            for (topic, _source), v in streams.items():
+                if v["missing"]:
+                    m = missing.setdefault(topic, [0, 0])
+                    m[0] += v["missing"]
+                    m[1] += v["count"] + v["missing"]
+        return {t: (m[0], m[1]) for t, m in sorted(missing.items())}
+
     def replay_check(self, *services: str) -> int:
         """`sculptbot replay SEGMENT --check SERVICES` on every segment; the worst exit status."""
         import sys

@@ -69,7 +69,8 @@ class GraspResult(Message):
     ok: bool = True
     error: str = ""
     grasp_id: str = text(128, default="")
-    # executed | failed | already_executed (a repeat: nothing moved) | interrupted_before_squeeze |
+    # executed | failed | failed_after_squeeze (ok: a robot error once the fingers had closed; `error` says it) |
+    # already_executed (a repeat: nothing moved) | interrupted_before_squeeze |
     # interrupted_during_squeeze | interrupted_after_squeeze (the arm restarted during it: services/arm/ledger.py)
     status: str = "executed"
 

@@ -15,6 +15,7 @@ import itertools
 import json
 import logging
 import os
+import queue
 import re
 import threading
 import time
@@ -40,6 +41,10 @@ RETAINED = "_retained"  # the custodian's queryable: _retained/<a retained outpu
 
 
 MISSING_AFTER_S = 8.0   # a query with no live service on its namespace fails after this (issue: within 10 s)
+CHECK_EVERY_S = 2.0     # from then on, a pending query checks this often that its server is still live
+# Processes that hold a liveliness token but answer no queries (and no info query): with only these live, no
+# one is left to answer.
+SILENT_SERVICES = frozenset({"recorder", "custodian"})
 
 
 # Every Bus not closed yet: close_all() at a command's end (apps/cli.py), since a zenoh session left open
@@ -60,6 +65,48 @@ def close_all(keep: set = frozenset()) -> None:
             bus.close()
         except Exception as exc:
             log.debug("closing a bus left open: %s", exc)
+
+
+class _ServerWatch:
+    """Whether anyone is left to answer a pending query (Bus.query): looked up from MISSING_AFTER_S after it
+    was sent, then every CHECK_EVERY_S. The instances serving the topic at the first look are the ones that
+    can answer; once none of them is live at two looks in a row, the query is lost."""
+
+    def __init__(self, bus: "Bus", topic: str, start: float):
+        self.bus, self.topic = bus, topic
+        self.next = start + MISSING_AFTER_S
+        self.servers: set[tuple[str, str]] | None = None   # (service, instance) serving the topic
+        self.gone_once = False
+
+    def problem(self) -> str | None:
+        now = time.monotonic()
+        if now < self.next:
+            return None
+        self.next = now + CHECK_EVERY_S
+        key, robot = self.bus.key(self.topic), self.bus.cfg.robot
+        live = set(self.bus.live_services(timeout=0.5))
+        if self.servers is not None:
+            if self.servers & live:
+                self.gone_once = False
+                return None
+            if not self.gone_once:   # once more before giving up: a liveliness update may be on its way
+                self.gone_once = True
+                return None
+            went = ", ".join(sorted({s for s, _ in self.servers}))
+            return (f"no reply on {key}: {went}, which had the query, went away before answering (its liveliness "
+                    "token is gone: stopped, killed or restarting; a new instance did not get the query)")
+        if not live:
+            return (f"no reply on {key}: no service is running on robot namespace {robot!r} (no liveliness token "
+                    f"after {MISSING_AFTER_S:.0f} s; is the cell up, and is --robot right?)")
+        if self.topic.startswith("_"):   # the runtime's own keys: no service declares them
+            return None
+        names = {s for s, _ in live}
+        serving = self.bus.serving(self.topic)
+        if serving == [] or (serving is None and names <= SILENT_SERVICES):
+            return (f"no reply on {key}: no live service on robot namespace {robot!r} serves {self.topic} "
+                    f"(live: {', '.join(sorted(names))}); is it running, or restarting?")
+        self.servers = {(s, i) for s, i in live if s in (serving or ())} or None   # none seen live: look again
+        return None
 
 
 class QueryError(RuntimeError):
@@ -523,9 +570,11 @@ class Bus:
         """Send a typed request; return the typed reply. Raises QueryError for an error reply or no reply.
 
         A session that has just opened may not know the route to a queryable yet, and zenoh then returns
-        no reply at once: such a query is re-sent until `timeout` has passed, unless after MISSING_AFTER_S
-        no service at all holds a liveliness token on this robot namespace (a wrong --robot, or no cell
-        running): that fails at once, naming the namespace, instead of waiting out a long timeout. topic: a
+        no reply at once: such a query is re-sent until `timeout` has passed. From MISSING_AFTER_S on, it
+        fails at once ("missing") when no one is left to answer (_ServerWatch): no service holds a liveliness
+        token on this robot namespace (a wrong --robot, or no cell running), none serves the topic, or the
+        instances that served it when the query was sent have gone (killed, restarted: their query is lost),
+        instead of waiting out a long timeout. topic: a
         name (`key?a=b`: with selector parameters, which the queryable may read), or a typed Endpoint (ports.py:
         then its reply type unless reply_cls is given)."""
         if isinstance(topic, Endpoint):
@@ -536,7 +585,7 @@ class Bus:
         payload = encode(req)
         start = time.monotonic()
         deadline = start + timeout
-        checked = False
+        watch = _ServerWatch(self, topic, start)
 
         def failed(text: str, kind: str) -> QueryError:
             # No reply came, so no queryable traced one: say on the trace key what this query got, so that a
@@ -548,9 +597,23 @@ class Bus:
                 log.debug("could not trace the failed query on %s: %s", topic, exc)
             return QueryError(text, kind)
         while True:
-            left = deadline - time.monotonic()
-            for reply in self.session.get(selector, payload=payload, encoding=encoding_of(req),
-                                          timeout=max(left, 0.01)):
+            # The replies come through a queue, so that a long wait can look up between them whether anyone
+            # is left to answer (a killed cell: its queries would otherwise wait out their whole timeout).
+            replies: queue.SimpleQueue = queue.SimpleQueue()
+            self.session.get(selector, payload=payload, encoding=encoding_of(req),
+                             timeout=max(deadline - time.monotonic(), 0.01),
+                             handler=zenoh.handlers.Callback(lambda r, q=replies: q.put(r),
+                                                             lambda q=replies: q.put(None)))
+            while True:
+                try:
+                    reply = replies.get(timeout=min(CHECK_EVERY_S, max(deadline - time.monotonic(), 0.01)))
+                except queue.Empty:
+                    problem = watch.problem()
+                    if problem:
+                        raise failed(problem, "missing") from None
+                    continue
+                if reply is None:   # every queryable has answered, or zenoh's timeout has passed
+                    break
                 if reply.ok is not None:
                     return decode(reply.ok.payload.to_bytes(), expect=reply_cls)
                 try:
@@ -564,19 +627,9 @@ class Bus:
                 raise QueryError(err.error, err.kind)
             if deadline - time.monotonic() < 0.05:
                 raise failed(f"no reply on {self.key(topic)} within {timeout} s (is the service running?)", "timeout")
-            if not checked and time.monotonic() - start >= MISSING_AFTER_S:
-                checked = True
-                live = self.live_services(timeout=0.5)
-                if not live:
-                    raise failed(f"no reply on {self.key(topic)}: no service is running on robot namespace "
-                                 f"{self.cfg.robot!r} (no liveliness token after {MISSING_AFTER_S:.0f} s; "
-                                 f"is the cell up, and is --robot right?)", "missing")
-                serving = None if topic.startswith("_") else self.serving(topic)
-                if serving == []:
-                    names = ", ".join(sorted({s for s, _ in live}))
-                    raise failed(f"no reply on {self.key(topic)}: no live service on robot namespace "
-                                 f"{self.cfg.robot!r} serves {topic} (live: {names}); is it running, or "
-                                 "restarting?", "missing")
+            problem = watch.problem()   # no route yet (a session just opened), or no one serves it
+            if problem:
+                raise failed(problem, "missing")
             time.sleep(0.05)
 
     def service_infos(self, timeout: float = 1.0) -> list[ServiceInfo]:

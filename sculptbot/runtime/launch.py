@@ -377,11 +377,29 @@ class Child:
     busy_for: float = 0.0
 
 
+WATCHDOG_DIR_PREFIX = "sculptbot-up-watchdog-"   # then `up`'s pid: a folder whose `up` was SIGKILLed is found
+
+
+def _remove_orphaned_watchdog_dirs() -> None:
+    """The watchdog folders of `up`s that were killed outright (their shutdown never ran): gone with them."""
+    root = tempfile.gettempdir()
+    for name in os.listdir(root):
+        pid = name[len(WATCHDOG_DIR_PREFIX):].split("-", 1)[0] if name.startswith(WATCHDOG_DIR_PREFIX) else ""
+        if not pid.isdigit():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            shutil.rmtree(os.path.join(root, name), ignore_errors=True)
+        except PermissionError:   # another user's live `up`
+            pass
+
+
 class Supervisor:
     """Starts the entries (router first, waiting until it listens), restarts the ones that exit, and on
     stop() terminates services, then the router: SIGTERM, wait, SIGKILL."""
 
-    def __init__(self, entries: list[Entry], stop_timeout: float = 5.0, out=None, err=None, quiet: bool = False):
+    def __init__(self, entries: list[Entry], stop_timeout: float = 10.0, out=None, err=None, quiet: bool = False):
         """quiet: the children log from WARNING up (they run with --log-level WARNING), and the first starts
         are one line; restarts, exits and every warning still show. For tools that launch a cell and report
         their own progress (`sculptbot demo`, `sculpt --launch`)."""
@@ -392,7 +410,8 @@ class Supervisor:
         self.stop_timeout = stop_timeout
         self.io = Output(max([len(e.name) for e in entries] + [2]), out, err)
         self.stop_event = threading.Event()
-        self.watchdog_dir = tempfile.mkdtemp(prefix="sculptbot-up-watchdog-")
+        _remove_orphaned_watchdog_dirs()
+        self.watchdog_dir = tempfile.mkdtemp(prefix=f"{WATCHDOG_DIR_PREFIX}{os.getpid()}-")
 
     def say(self, text: str) -> None:
         self.io.line("up", text, self.io.err)

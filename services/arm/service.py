@@ -50,7 +50,7 @@ from sculptbot.runtime.messages import MessageError
 from sculptbot.runtime.schemas import RetainedRequest
 from sculptbot.runtime.service import RESTORE_TIMEOUT_S, Output, Pending, Queryable, Refused, retained_selector
 from services.arm.backend import ArmBackend, RobotError, quat_to_yaw_deg, wrap_yaw_deg
-from services.arm.ledger import KEEP, GraspLedger, LedgerFile
+from services.arm.ledger import AFTER_SQUEEZE, KEEP, GraspLedger, LedgerFile
 from sculptbot.interfaces.topics import arm_grasp, arm_ledger, arm_state
 
 # Timing keys are the grasp's steps; ArmState.phase uses the schema's coarser names.
@@ -370,7 +370,8 @@ class ArmService(BackendService):
     def _run_grasp(self, ctx, requested: np.ndarray, action: np.ndarray, gid: str = "") -> GraspResult:
         with self._lock:
             result = self._grasp(ctx, requested, action, gid)
-        result = dataclasses.replace(result, grasp_id=gid, status="executed" if result.ok else "failed")
+        status = "failed" if not result.ok else "failed_after_squeeze" if result.error else "executed"
+        result = dataclasses.replace(result, grasp_id=gid, status=status)
         if gid:
             self._note(ctx, gid, lambda: self.ledger.finish(gid, result))
         return result
@@ -466,7 +467,11 @@ class ArmService(BackendService):
         timings["total"] = time.monotonic() - t_start
         state.phase = "error"
         state.publish(force=True)
-        return GraspResult(requested=requested, executed=executed, timings_s=timings, ok=False, error=text)
+        # After the fingers closed to d, the clay is shaped as the grasp meant, whatever failed on the way out:
+        # the grasp is made (ok, as the ledger says of one interrupted there), its error kept.
+        squeezed = phase in AFTER_SQUEEZE
+        return GraspResult(requested=requested, executed=executed, timings_s=timings, ok=squeezed,
+                           error=text + ("; the squeeze was made before it" if squeezed else ""))
 
 
 def _action_text(action) -> str:

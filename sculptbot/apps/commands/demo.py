@@ -17,6 +17,8 @@ import numpy as np
 from sculptbot.apps.arg_types import folder
 from sculptbot.apps.cell import spawn_sculptbot, stop_process, waiting_notice
 from sculptbot.apps.commands.record import output_problem
+from sculptbot.apps.commands.sculpt import out_folder
+from sculptbot.runtime.files import atomic_write
 from sculptbot.apps.run_recording import RunRecording
 
 from sculptbot.apps import REPO_ROOT as ROOT  # noqa: E402
@@ -99,7 +101,7 @@ def save_figure(before: dict, after: dict, clouds: tuple, path: str) -> None:
     rounds = f"capture rounds {before[cams[0]].frame} and {after[cams[0]].frame}" if cams else ""
     fig.suptitle(f"make demo: one grasp, observed by {len(cams)} cameras before and after ({rounds})")
     fig.tight_layout()
-    fig.savefig(path, dpi=80)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=80))
     plt.close(fig)
 
 
@@ -109,7 +111,7 @@ def cmd_demo(args) -> int:
     from sculptbot.runtime.launch import bus_config, load_launch
     cfg = bus_config(load_launch(args.launch), None)   # the robot and router of the cell it launches
     robot = cfg.robot
-    os.makedirs(args.out, exist_ok=True)
+    out_folder(args.out)
     os.makedirs(os.path.join(ROOT, "recordings"), exist_ok=True)
     recording = args.recording or os.path.join(ROOT, "recordings", f"demo-{time.strftime('%Y%m%d-%H%M%S')}.mcap")
     png = os.path.join(args.out, "before_after.png")
@@ -117,11 +119,11 @@ def cmd_demo(args) -> int:
     if problem:
         raise ValueError(f"--recording: {problem}: give another path")
 
-    print(f"demo: launching {args.launch} (robot {robot!r})", flush=True)
-    up = spawn_sculptbot("up", "--quiet", args.launch)
-    recording_run = None
+    up = recording_run = None
     try:
         with Cell(cfg) as cell:
+            up = cell.launch(lambda: spawn_sculptbot("up", "--quiet", args.launch))
+            print(f"demo: launched {args.launch} (robot {robot!r})", flush=True)
             cell.wait_for(["world", "arm", "fusion", *cell.cameras], timeout=600,
                           notice=waiting_notice("demo", robot, launched=True))
             recording_run = RunRecording(cell, cfg.to_args(), recording,
@@ -159,7 +161,8 @@ def cmd_demo(args) -> int:
     finally:
         if recording_run is not None:
             recording_run.stop()
-        stop_process(up, timeout=60)
+        if up is not None:
+            stop_process(up, timeout=60)
     print("demo: re-executing fusion against the recording (sculptbot replay --check fusion):", flush=True)
     rc = recording_run.replay_check("fusion")
     print(f"demo: PNG       {png}\ndemo: recording {', '.join(recording_run.written)}", flush=True)

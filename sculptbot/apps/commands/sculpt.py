@@ -30,6 +30,7 @@ from sculptbot.apps.episode import add_episode_args, check_episode_args
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
 
 from sculptbot.interfaces.chamfer import CD_NAME
+from sculptbot.runtime.files import atomic_write, probe_writable
 
 from sculptbot.apps import REPO_ROOT as ROOT  # noqa: E402
 SERVICES = ["world", "arm", "fusion", "model", "planner", "cam0", "cam1", "cam2", "cam3"]
@@ -106,7 +107,8 @@ def save_figure(target: np.ndarray, start: np.ndarray, result: np.ndarray, steps
     _silhouettes(axes[1, 3], result, target)
     fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=80)
+    # Whole or not at all: a full disk must not leave a cut PNG beside an older run's log.
+    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=80))
     plt.close(fig)
 
 
@@ -124,6 +126,23 @@ def _silhouettes(ax, result: np.ndarray, target: np.ndarray) -> None:
     score = shape_scores(result, target)
     ax.set_title(f"top view: green both, red extra clay, blue missing\nIoU {score['iou']:.2f}, "
                  f"height error {score['height_error_mm']:.1f} mm", fontsize=9)
+
+
+def write_json(path: str, doc: dict) -> None:
+    def write(tmp: str) -> None:
+        with open(tmp, "w") as fh:
+            json.dump(doc, fh, indent=1)
+    atomic_write(path, write)
+
+
+def out_folder(path: str) -> None:
+    """--out made and written to once, now: a folder that cannot take the PNG is said before the episode,
+    not after it."""
+    try:
+        os.makedirs(path, exist_ok=True)
+        probe_writable(path)
+    except OSError as exc:
+        raise ValueError(f"--out {path}: cannot write there ({exc.strerror or exc}): give another folder") from None
 
 
 def _planner_options(args) -> dict:
@@ -147,20 +166,28 @@ def _planner_options(args) -> dict:
     return options
 
 
-def _keep_interrupted(args, name: str, target, episode: dict, png: str, log_path: str) -> None:
+def _world_live(cell) -> bool:
+    try:
+        return "world" in {s for s, _ in cell.bus.live_services(timeout=0.5)}
+    except Exception:   # the session itself is going: no one to ask
+        return False
+
+
+def _keep_interrupted(args, name: str, target, episode: dict, png: str, log_path: str, world_live: bool) -> None:
     """An episode that did not end by itself: its PNG and log as far as it went, and how to go on from the
-    clay it left (a running cell keeps it; one that --launch started stops with this command)."""
+    clay it left (a running cell keeps it; one that --launch started stops with this command; a cell that
+    went away took it with it)."""
     steps = episode["steps"]
     grasps = f"{episode['grasps']} grasp{'s' if episode['grasps'] != 1 else ''}"
     save_figure(target, episode["start"], episode["result"], steps, png,
                 f"sculpt {name}: {episode['stop']} after {grasps}, CD {episode['initial_cd']:.4f} "
                 f"-> {episode['final_cd']:.4f}")
-    with open(log_path, "w") as fh:
-        json.dump({"target": args.target, "cd": CD_NAME, "patience": args.patience, "keep_going": args.keep_going,
-                   "steps": steps, "stop": episode["stop"]}, fh, indent=1)
+    write_json(log_path, {"target": args.target, "cd": CD_NAME, "patience": args.patience,
+                          "keep_going": args.keep_going, "steps": steps, "stop": episode["stop"],
+                          "failed_grasps": episode.get("failed_grasps", [])})
     print(f"sculpt: {episode['stop']} after {grasps} (CD {episode['initial_cd']:.4f} -> "
           f"{episode['final_cd']:.4f}); PNG {png}, log {log_path}", file=sys.stderr, flush=True)
-    if not args.launch:
+    if not args.launch and world_live:
         print(f"sculpt: the cell keeps the clay as it is; `sculptbot sculpt --target {args.target} --no-reset` "
               "(with this command's other flags) goes on from it", file=sys.stderr, flush=True)
 
@@ -182,6 +209,7 @@ def cmd_sculpt(args) -> int:
     problem = output_problem(recording)
     if problem:
         raise ValueError(f"--recording: {problem}: give another path")
+    out_folder(args.out)
     up = None
     if args.launch:
         from sculptbot.runtime.launch import bus_config, load_launch
@@ -193,14 +221,14 @@ def cmd_sculpt(args) -> int:
             raise ValueError(f"{' and '.join(given)} would not apply: --launch {args.launch} starts its cell on robot "
                              f"{cfg.robot!r}, router {', '.join(cfg.connect) or 'its own'}; leave them out, or leave "
                              "out --launch to sculpt on a running cell")
-        print(f"sculpt: launching {args.launch} (robot {cfg.robot!r})", flush=True)
-        up = spawn_sculptbot("up", "--quiet", args.launch)
-    os.makedirs(args.out, exist_ok=True)
     png = os.path.join(args.out, f"sculpt-{name}.png")
     log_path = os.path.join(args.out, f"sculpt-{name}.json")
     recording_run = None
     try:
         with Cell(cfg) as cell:
+            if args.launch:
+                up = cell.launch(lambda: spawn_sculptbot("up", "--quiet", args.launch))
+                print(f"sculpt: launched {args.launch} (robot {cfg.robot!r})", flush=True)
             cell.wait_for(SERVICES if args.launch else ["fusion", "planner", "model", "arm", *cell.cameras], timeout=900,
                           notice=waiting_notice("sculpt", cfg.robot, launched=bool(args.launch)))
             recording_run = RunRecording(cell, cfg.to_args(), recording,
@@ -222,7 +250,7 @@ def cmd_sculpt(args) -> int:
             except BaseException as exc:   # Ctrl-C, SIGTERM, a failure: keep what was done, say how to go on
                 if getattr(exc, "episode_so_far", None) is not None:
                     try:
-                        _keep_interrupted(args, name, target, exc.episode_so_far, png, log_path)
+                        _keep_interrupted(args, name, target, exc.episode_so_far, png, log_path, _world_live(cell))
                     except Exception as keeping:   # never in place of what stopped the episode
                         print(f"sculpt: WARNING: the episode so far could not be kept ({type(keeping).__name__}: "
                               f"{keeping})", file=sys.stderr, flush=True)
@@ -239,11 +267,10 @@ def cmd_sculpt(args) -> int:
             save_figure(target, episode["start"], episode["result"], steps, png,
                         f"sculpt {name}: {grasps} grasps, CD {episode['initial_cd']:.4f} -> {final:.4f}, "
                         f"IoU {before['iou']:.2f} -> {after['iou']:.2f}")
-            with open(log_path, "w") as fh:
-                json.dump({"target": args.target, "cd": CD_NAME, "patience": args.patience,
-                           "keep_going": args.keep_going, "steps": steps, "iou": after["iou"],
-                           "state_lost": cell.state_lost,
-                           "height_error_mm": after["height_error_mm"]}, fh, indent=1)
+            write_json(log_path, {"target": args.target, "cd": CD_NAME, "patience": args.patience,
+                                  "keep_going": args.keep_going, "steps": steps, "iou": after["iou"],
+                                  "state_lost": cell.state_lost, "failed_grasps": episode.get("failed_grasps", []),
+                                  "height_error_mm": after["height_error_mm"]})
             time.sleep(1.5)
     finally:
         if recording_run is not None:
@@ -254,6 +281,12 @@ def cmd_sculpt(args) -> int:
           f"sculpt: recording {', '.join(recording_run.written) or 'NONE'}"
           + (f" ({len(recording_run.segments)} segments: the recorder was restarted)"
              if len(recording_run.segments) > 1 else ""), flush=True)
+    missed = recording_run.missed()
+    if missed:   # the record is not the run: what it lacks cannot be replayed, whatever the checks below say
+        print(f"sculpt: WARNING: the recording misses {sum(m for m, _ in missed.values())} messages the services "
+              "published while the recorder could not hear them (a router restart, a link down): "
+              + ", ".join(f"{t} {m} of {n}" for t, (m, n) in missed.items()) + " (`sculptbot recordings info` "
+              "lists the gaps)", flush=True)
     rc = 0
     if not args.no_check:
         print("sculpt: re-executing fusion, model and planner against the recording "

@@ -26,8 +26,9 @@ def register(sub) -> None:
     p.add_argument("--dry-run", action="store_true", help="print the commands and exit")
     p.add_argument("--quiet", action="store_true",
                    help="services log from WARNING up and the first starts are one line (restarts still show)")
-    p.add_argument("--stop-timeout", type=number_in(0, 3600, " s"), default=5.0,
-                   help="seconds between SIGTERM and SIGKILL at shutdown")
+    p.add_argument("--stop-timeout", type=number_in(0, 3600, " s"), default=10.0,
+                   help="seconds between SIGTERM and SIGKILL at shutdown (default 10: a service takes about 2 s "
+                        "on an idle 2-core machine, the model over 5 s under load)")
     p.set_defaults(func=cmd_up)
 
 
