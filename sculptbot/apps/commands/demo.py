@@ -16,8 +16,7 @@ import numpy as np
 
 from sculptbot.apps.arg_types import folder
 from sculptbot.apps.cell import spawn_sculptbot, stop_process, waiting_notice
-from sculptbot.apps.commands.record import output_problem
-from sculptbot.apps.commands.sculpt import out_folder
+from sculptbot.apps.commands.record import out_folder, output_problem
 from sculptbot.runtime.files import atomic_write
 from sculptbot.apps.run_recording import RunRecording
 

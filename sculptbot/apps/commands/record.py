@@ -58,6 +58,17 @@ def output_problem(path: str, overwrite: bool = False) -> str | None:
     return None
 
 
+def out_folder(path: str) -> None:
+    """--out made and written to once, now: a folder that cannot take a tool's PNG and log is said before
+    its run, not after it (sculpt, demo)."""
+    from sculptbot.runtime.files import probe_writable
+    try:
+        os.makedirs(path, exist_ok=True)
+        probe_writable(path)
+    except OSError as exc:
+        raise ValueError(f"--out {path}: cannot write there ({exc.strerror or exc}): give another folder") from None
+
+
 MIN_FLUSH_INTERVAL_S = 0.01   # below it the writer spins a core and writes a chunk per message
 
 

@@ -24,13 +24,13 @@ import numpy as np
 from sculptbot.runtime.bus import add_bus_args, config_from_args
 from sculptbot.apps.cell import spawn_sculptbot, stop_process, waiting_notice
 from sculptbot.apps.run_recording import RunRecording
-from sculptbot.apps.commands.record import output_problem
+from sculptbot.apps.commands.record import out_folder, output_problem
 from sculptbot.apps.arg_types import folder, grasp_budget, planning_seed
 from sculptbot.apps.episode import add_episode_args, check_episode_args
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
 
 from sculptbot.interfaces.chamfer import CD_NAME
-from sculptbot.runtime.files import atomic_write, probe_writable
+from sculptbot.runtime.files import atomic_write
 
 from sculptbot.apps import REPO_ROOT as ROOT  # noqa: E402
 SERVICES = ["world", "arm", "fusion", "model", "planner", "cam0", "cam1", "cam2", "cam3"]
@@ -133,16 +133,6 @@ def write_json(path: str, doc: dict) -> None:
         with open(tmp, "w") as fh:
             json.dump(doc, fh, indent=1)
     atomic_write(path, write)
-
-
-def out_folder(path: str) -> None:
-    """--out made and written to once, now: a folder that cannot take the PNG is said before the episode,
-    not after it."""
-    try:
-        os.makedirs(path, exist_ok=True)
-        probe_writable(path)
-    except OSError as exc:
-        raise ValueError(f"--out {path}: cannot write there ({exc.strerror or exc}): give another folder") from None
 
 
 def _planner_options(args) -> dict:
