@@ -309,3 +309,15 @@ def test_a_runs_recording_names_the_messages_its_recorder_missed(tmp_path):
     run = RunRecording(cell=None, bus_args=[], path=str(path))
     assert run.missed() == {"arm/state": (3, 8)}
     assert RunRecording(cell=None, bus_args=[], path=str(tmp_path / "none.mcap")).missed() == {}
+
+
+def test_an_empty_segment_a_recorder_left_on_a_full_disk_is_not_called_a_recording(tmp_path):
+    from sculptbot.apps.run_recording import RunRecording
+    first, empty = tmp_path / "run.mcap", tmp_path / "run-2.mcap"
+    write_ticks(first)
+    empty.write_bytes(b"")   # the new recorder could not write the file's header
+    run = RunRecording(cell=None, bus_args=[], path=str(first))
+    run.segments.append(str(empty))
+    assert run.written == [str(first)]
+    run.stop()
+    assert first.exists() and not empty.exists()

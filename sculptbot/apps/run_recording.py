@@ -67,11 +67,14 @@ class RunRecording:
             if self.proc.returncode not in (0, None):
                 self.warn(f"the recorder of {self.segments[-1]} ended with status {self.proc.returncode}: its "
                           "error is above")
+        for path in self.segments:   # a recorder that could not write even the file's header (a full disk)
+            if os.path.exists(path) and os.path.getsize(path) == 0:
+                os.remove(path)
 
     @property
     def written(self) -> list[str]:
-        """The segment files there are (a recorder that died before writing leaves none)."""
-        return [p for p in self.segments if os.path.exists(p)]
+        """The segment files there are (a recorder that died before writing leaves none, or an empty one)."""
+        return [p for p in self.segments if os.path.exists(p) and os.path.getsize(p) > 0]
 
     @property
     def gap(self) -> bool:

@@ -184,7 +184,10 @@ class Recorder:
     def _write_loop(self) -> None:
         try:
             self._drain()
-        except Exception as exc:  # disk full, file removed...: say so and stop, rather than drop silently
+        except OSError as exc:   # disk full, file removed...: said in a line (a traceback tells the user nothing)
+            log.error("recording to %s failed: %s", self.path, exc)
+            self.failed = f"{type(exc).__name__}: {exc}"
+        except Exception as exc:  # anything else is a bug: its traceback, then stop, rather than drop silently
             log.exception("recording to %s failed", self.path)
             self.failed = f"{type(exc).__name__}: {exc}"
         finally:
