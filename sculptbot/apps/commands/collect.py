@@ -346,6 +346,8 @@ def _over_the_bus(args, settings: dict) -> int:
         recorder = None
         try:
             with Cell(cfg) as cell:
+                if args.launch:   # its `up` exiting (a refused file, a taken port) ends the wait, and the retries
+                    cell.supervisor = procs[i]
                 cell.wait_for(["world", "arm", "fusion", *cell.cameras], timeout=600,
                               notice=waiting_notice("collect", robot, launched=bool(args.launch)))
                 topics = RECORDED_TOPICS + (["camera/**"] if args.record_frames else [])
