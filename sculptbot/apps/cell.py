@@ -30,6 +30,7 @@ from sculptbot.interfaces.topics import (ARM_GRASP, CAMERA_TRIGGER, CLAY_CLOUD, 
 ABSENT_CAMERA_S = 2.0   # a camera with no live instance when its round began has this long to appear
 
 
+LAUNCHED_ROUTER_S = 30.0   # a launched cell's router not reached after this: said
 RIDE_OUT_S = 180.0  # how long observe, plan and named grasps wait for a restarting service
 RETRY_FIRST_S, RETRY_MAX_S = 0.5, 8.0
 RETRY_KINDS = {"timeout", "missing", "busy", "unavailable"}  # QueryError kinds worth asking again
@@ -135,7 +136,10 @@ class Cell:
             if notice is not None and time.monotonic() - start > notice_after:
                 notice(sorted(missing))
                 notice = None
-            if not unreached_said and time.monotonic() - start > notice_after and not self.bus.reached():
+            # A cell this tool launched starts its router now: this session, opened before it, reaches it at its
+            # next retry, which zenoh spaces out; not reaching it is news only later.
+            unreached_after = LAUNCHED_ROUTER_S if self.supervisor is not None else notice_after
+            if not unreached_said and time.monotonic() - start > unreached_after and not self.bus.reached():
                 unreached_said = True   # the services may be up elsewhere: this session reaches nothing at all
                 log.warning("this session has reached no router or peer [%s]: is the cell's router up, and is "
                             "--connect right?", describe(self.bus.cfg))
