@@ -211,7 +211,7 @@ def test_a_session_that_reaches_nobody_says_so_and_says_when_it_loses_its_router
 
 
 SLOW_SERVICE = '''
-import sys, threading
+import sys, threading, time
 from dataclasses import dataclass
 from sculptbot.interfaces import Numbers, Total
 from sculptbot.runtime.bus import BusConfig
@@ -232,6 +232,11 @@ class Stuck(Service):
         self.queryables = {"sum": Queryable(Endpoint("demo/stuck", Numbers, Total), self.hold)}
 
     def hold(self, ctx, request):
+        if sys.argv[3] == "busy":   # the whole process busy across the query's first look (8 s), then an answer
+            time.sleep(6.0)
+            pow(3, 30_000_000)   # one C call holding the GIL: the info query is answered late, or not at all
+            time.sleep(2.0)
+            return Total(total=float(request.values.sum()), count=int(request.values.size))
         threading.Event().wait()
 
 run_live(Stuck(), BusConfig(robot=sys.argv[1], connect=[sys.argv[2]]))
@@ -248,7 +253,7 @@ def test_a_query_whose_server_dies_holding_it_fails_soon_not_at_its_timeout(rout
     from tests.test_recorder import wait_live
     script = tmp_path / "stuck.py"
     script.write_text(SLOW_SERVICE)
-    proc = subprocess.Popen([sys.executable, str(script), router.robot, router.connect[0]])
+    proc = subprocess.Popen([sys.executable, str(script), router.robot, router.connect[0], "stuck"])
     try:
         wait_live(router, "stuck", timeout=60)
         with Bus(router) as bus:
@@ -275,3 +280,32 @@ def test_a_query_with_only_a_recorder_live_fails_naming_who_is(router):
         elapsed = time.monotonic() - t0
     assert none.value.kind == "missing" and "serves arm/grasp (live: recorder)" in str(none.value), none.value
     assert elapsed < 20, elapsed
+
+
+def test_a_long_query_to_a_server_too_busy_to_answer_its_info_still_gets_its_reply(router, tmp_path):
+    """The first version of the watch failed such a query at 8 s ("no live service serves it"): the busy
+    server answered the info query late, another service in time."""
+    import subprocess
+    import sys
+
+    from sculptbot.runtime.example_services import Adder
+    from sculptbot.runtime.live import run_live
+    from tests.test_recorder import wait_live
+    import threading
+    script = tmp_path / "busy.py"
+    script.write_text(SLOW_SERVICE)
+    proc = subprocess.Popen([sys.executable, str(script), router.robot, router.connect[0], "busy"])
+    stop = threading.Event()
+    adder = threading.Thread(target=run_live, args=(Adder(), router), kwargs={"stop": stop, "install_signals": False})
+    adder.start()
+    try:
+        wait_live(router, "stuck", timeout=60)
+        wait_live(router, "adder", timeout=60)
+        with Bus(router) as bus:
+            reply = bus.query("demo/stuck", Numbers(values=np.ones(2)), Total, timeout=90)
+        assert reply.total == 2.0
+    finally:
+        stop.set()
+        adder.join(20)
+        proc.kill()
+        proc.wait(10)

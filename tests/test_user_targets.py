@@ -122,3 +122,15 @@ def test_a_text_cloud_with_a_column_header_reads(tmp_path):
     (tmp_path / "twice.xyz").write_text("x,y,z\nx,y,z\n" + "".join(f"{x} {y} {z}\n" for x, y, z in pts))
     with pytest.raises(ValueError, match="line 2 is not x y z numbers: 'x,y,z'"):
         load_target(str(tmp_path / "twice.xyz"))
+
+
+def test_a_target_mostly_out_of_reach_is_refused_and_one_stray_does_not_set_the_unit(tmp_path):
+    pts = cylinder().astype(np.float64)
+    tall = np.vstack([pts, pts[:200] + [0, 0, 0.2]])   # 9 % of its points 20 cm up
+    np.save(tmp_path / "tall.npy", tall)
+    with pytest.raises(ValueError, match="9% of its points lie outside where the clay can be shaped"):
+        load_target(str(tmp_path / "tall.npy"))
+    at_origin = np.vstack([(pts - [0.6, 0, 0.2275]) * [20, 20, 20], [[3.0, 0, 0]]])   # 1.2 m across, one stray
+    np.save(tmp_path / "origin.npy", at_origin)
+    with pytest.raises(ValueError, match=r"robot frame, metres expected$"):   # no unit guessed from the stray
+        load_target(str(tmp_path / "origin.npy"))

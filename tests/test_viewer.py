@@ -50,6 +50,11 @@ def plan_traces(ns=2_000_000_000):
             for i, (role, inner) in enumerate((("request", request), ("reply", reply)), 1)]
 
 
+def _squeezing():
+    return stamped(ArmState(position=np.array([0.6, 0.0, 0.23]), quaternion_xyzw=np.array([1.0, 0, 0, 0]),
+                            gripper_width=0.02, phase="close"), "arm", 1)
+
+
 def _plan(bridge, state, target, stop=False, ns=3_000_000_000):
     """The bridge's output for one plan request from `state` toward `target` and its reply."""
     request = stamped(PlanRequest(state=state, target=target, step=0), "episode", 1, ns)
@@ -77,6 +82,7 @@ def test_the_observed_cd_is_one_point_per_observation_against_its_episodes_targe
         return [m["observed_cd"] for t, m in pairs if t == "/view/sculpt/cd"]
     assert cds(bridge.convert("fusion/clay_cloud", stamped(PointCloud(points=CLOUD)))) == []   # no target yet
     assert cds(_plan(bridge, CLOUD, TARGET)) == [pytest.approx(chamfer_scaled(CLOUD, TARGET))]
+    bridge.convert("arm/state", _squeezing())
     assert cds(bridge.convert("fusion/clay_cloud", stamped(PointCloud(points=after)))) == \
         [pytest.approx(chamfer_scaled(after, TARGET))]                       # after the grasp, at once
     stopped = _plan(bridge, after, TARGET, stop=True)
@@ -87,6 +93,12 @@ def test_the_observed_cd_is_one_point_per_observation_against_its_episodes_targe
     # The next episode, toward another target: its first cloud is not measured against the old target.
     assert cds(bridge.convert("fusion/clay_cloud", stamped(PointCloud(points=CLOUD)))) == []
     assert cds(_plan(bridge, CLOUD, other_target)) == [pytest.approx(chamfer_scaled(CLOUD, other_target))]
+    # --keep-going makes a stop's best grasp anyway: its boxes come back at the squeeze, its result is measured.
+    _plan(bridge, CLOUD, other_target, stop=True)
+    redrawn = bridge.convert("arm/state", _squeezing())
+    assert "/view/planner/grasp" in dict(redrawn) and bridge.chosen is not None
+    assert cds(bridge.convert("fusion/clay_cloud", stamped(PointCloud(points=after)))) == \
+        [pytest.approx(chamfer_scaled(after, other_target))]
 
 
 def test_the_bridge_draws_images_clouds_the_grasp_and_the_cds():
@@ -115,6 +127,7 @@ def test_the_bridge_draws_images_clouds_the_grasp_and_the_cds():
     np.testing.assert_allclose(centres[:, :2], [ACTION[:2] - half * axis, ACTION[:2] + half * axis], atol=1e-9)
     np.testing.assert_allclose(centres[:, 2], ACTION[2] + FINGER_HEIGHT / 2)
 
+    bridge.convert("arm/state", _squeezing())   # the grasp is made: the next cloud is its result
     clouds = dict(bridge.convert("fusion/clay_cloud", stamped(PointCloud(points=CLOUD))))
     assert CLOUD.tobytes() in clouds["/view/fusion/clay_cloud"].encode()
     assert clouds["/view/sculpt/cd"]["observed_cd"] > 0  # the CD to the target the planner was last given

@@ -68,29 +68,44 @@ def close_all(keep: set = frozenset()) -> None:
 
 
 class _ServerWatch:
-    """Whether anyone is left to answer a pending query (Bus.query): looked up from MISSING_AFTER_S after it
-    was sent, then every CHECK_EVERY_S. The instances serving the topic at the first look are the ones that
-    can answer; once none of them is live at two looks in a row, the query is lost."""
+    """Whether anyone is left to answer a query (Bus.query): looked up from MISSING_AFTER_S after it was sent,
+    then every CHECK_EVERY_S, and only while this session reaches a router or peer (its own lost link hides
+    every token). `pending`: a queryable has the query (zenoh's get is still open).
+
+    Nothing has it (the get closed with no reply, and is re-sent): it fails at once when no service is live, or
+    none serves the topic. Otherwise only at two looks in a row: no service but silent ones is live, or the
+    instances that served the topic at an earlier look are all gone. While something has the query, a late
+    info reply is no sign of anything (a busy service answers it late)."""
 
     def __init__(self, bus: "Bus", topic: str, start: float):
         self.bus, self.topic = bus, topic
         self.next = start + MISSING_AFTER_S
         self.servers: set[tuple[str, str]] | None = None   # (service, instance) serving the topic
-        self.gone_once = False
+        self.bad_once = False   # the last look already found no one to answer
 
-    def problem(self) -> str | None:
+    def problem(self, pending: bool) -> str | None:
         now = time.monotonic()
         if now < self.next:
             return None
         self.next = now + CHECK_EVERY_S
+        if not self.bus.reached():
+            self.bad_once = False
+            return None
+        immediate = not pending and self.servers is None   # the old rule of a query no one took: at once
+        problem = self._look(pending)
+        if problem is None or immediate:
+            self.bad_once = False
+            return problem
+        if not self.bad_once:   # once more before giving up: a liveliness update may be on its way
+            self.bad_once = True
+            return None
+        return problem
+
+    def _look(self, pending: bool) -> str | None:
         key, robot = self.bus.key(self.topic), self.bus.cfg.robot
         live = set(self.bus.live_services(timeout=0.5))
         if self.servers is not None:
             if self.servers & live:
-                self.gone_once = False
-                return None
-            if not self.gone_once:   # once more before giving up: a liveliness update may be on its way
-                self.gone_once = True
                 return None
             went = ", ".join(sorted({s for s, _ in self.servers}))
             return (f"no reply on {key}: {went}, which had the query, went away before answering (its liveliness "
@@ -101,10 +116,13 @@ class _ServerWatch:
         if self.topic.startswith("_"):   # the runtime's own keys: no service declares them
             return None
         names = {s for s, _ in live}
+        none_serves = (f"no reply on {key}: no live service on robot namespace {robot!r} serves {self.topic} "
+                       f"(live: {', '.join(sorted(names))}); is it running, or restarting?")
+        if names <= SILENT_SERVICES:
+            return none_serves
         serving = self.bus.serving(self.topic)
-        if serving == [] or (serving is None and names <= SILENT_SERVICES):
-            return (f"no reply on {key}: no live service on robot namespace {robot!r} serves {self.topic} "
-                    f"(live: {', '.join(sorted(names))}); is it running, or restarting?")
+        if serving == [] and not pending:
+            return none_serves
         self.servers = {(s, i) for s, i in live if s in (serving or ())} or None   # none seen live: look again
         return None
 
@@ -499,6 +517,7 @@ class Bus:
         self._trace_lock = threading.Lock()
         self._declared: list = []
         self._live: set | None = None  # liveliness tokens seen, once live_services() is first called
+        self._live_setup = threading.Lock()
         _OPEN.add(self)
 
     # ----------------------------------------------------------------------------------- keys
@@ -608,7 +627,7 @@ class Bus:
                 try:
                     reply = replies.get(timeout=min(CHECK_EVERY_S, max(deadline - time.monotonic(), 0.01)))
                 except queue.Empty:
-                    problem = watch.problem()
+                    problem = watch.problem(pending=True)
                     if problem:
                         raise failed(problem, "missing") from None
                     continue
@@ -627,7 +646,7 @@ class Bus:
                 raise QueryError(err.error, err.kind)
             if deadline - time.monotonic() < 0.05:
                 raise failed(f"no reply on {self.key(topic)} within {timeout} s (is the service running?)", "timeout")
-            problem = watch.problem()   # no route yet (a session just opened), or no one serves it
+            problem = watch.problem(pending=False)   # no route yet (a session just opened), or no one serves it
             if problem:
                 raise failed(problem, "missing")
             time.sleep(0.05)
@@ -676,20 +695,21 @@ class Bus:
         Kept current by a liveliness subscriber (declared on the first call, with history), because a
         liveliness get alone sometimes answers empty at once with zenoh 1.10.2 (seen about one call in
         five); the first call also asks with a get, and waits up to `timeout` for the answers."""
-        if self._live is None:
-            self._live = set()
+        with self._live_setup:   # one thread sets it up; the others wait for it filled, not an empty set
+            if self._live is None:
+                live: set = set()
 
-            def on_token(sample: zenoh.Sample):
-                parts = self.topic_of(str(sample.key_expr)).split("/")
-                if len(parts) == 3:
-                    with self._trace_lock:
-                        (self._live.add if sample.kind == zenoh.SampleKind.PUT else self._live.discard)(
-                            (parts[1], parts[2]))
-            self._declared.append(self.session.liveliness().declare_subscriber(
-                self.key(f"{LIVE}/**"), on_token, history=True))
-            for reply in self.session.liveliness().get(self.key(f"{LIVE}/**"), timeout=timeout):
-                if reply.ok is not None:
-                    on_token(reply.ok)
+                def on_token(sample: zenoh.Sample):
+                    parts = self.topic_of(str(sample.key_expr)).split("/")
+                    if len(parts) == 3:
+                        with self._trace_lock:
+                            (live.add if sample.kind == zenoh.SampleKind.PUT else live.discard)((parts[1], parts[2]))
+                self._declared.append(self.session.liveliness().declare_subscriber(
+                    self.key(f"{LIVE}/**"), on_token, history=True))
+                for reply in self.session.liveliness().get(self.key(f"{LIVE}/**"), timeout=timeout):
+                    if reply.ok is not None:
+                        on_token(reply.ok)
+                self._live = live
         with self._trace_lock:
             return sorted(self._live)
 

@@ -500,8 +500,8 @@ def check_placement(pts, what: str) -> np.ndarray:
     where = f"({STAGE_CENTRE[0]}, {STAGE_CENTRE[1]}, z >= {STAGE_TOP})"
     if not np.isfinite(centre).all() or np.linalg.norm(centre[:2] - STAGE_CENTRE) > 0.1 \
             or not (STAGE_TOP - 0.05 < centre[2] < STAGE_TOP + 0.15):
-        with np.errstate(over="ignore", invalid="ignore"):
-            size = float(np.ptp(pts, axis=0).max())
+        with np.errstate(over="ignore", invalid="ignore"):   # the bulk's size: a few strays do not count
+            size = float((np.percentile(pts, 99, axis=0) - np.percentile(pts, 1, axis=0)).max())
         # The size tells the unit (the clay is 6 cm across: 60 in millimetres, 6 in centimetres); the centre
         # does not (a CAD part at the origin).
         unit = (" (millimetres? divide by 1000)" if 15 < size < 2000 else
@@ -537,6 +537,10 @@ def _without_strays(pts: np.ndarray, path: str) -> np.ndarray:
     out, saying how many: kept, a few points a metre away weigh more in the CD than the whole shape."""
     stray = ((np.abs(pts[:, :2] - STAGE_CENTRE).max(axis=1) > REACH_HALF_WIDTH)
              | (pts[:, 2] < STAGE_TOP - TARGET_SLACK) | (pts[:, 2] > MAX_TOP))
+    if stray.mean() > OUTSIDE_ALLOWED:   # not a few strays: the shape itself is out of reach (too tall, say)
+        raise ValueError(f"target file {path}: {stray.mean():.0%} of its points lie outside where the clay can be "
+                         f"shaped (more than {REACH_HALF_WIDTH * 100:.0f} cm from the stage centre in x or y, below "
+                         f"the stage top or above z = {MAX_TOP:.2f})")
     if stray.any():
         log.warning("target file %s: left out %d of its %d points, strays outside where the clay can be shaped "
                     "(more than %.0f cm from the stage centre in x or y, below the stage top or above z = %.2f)",

@@ -227,9 +227,11 @@ class Bridge:
         self.chosen: np.ndarray | None = None  # the latest grasp a plan reply chose (drawn on GRASP_TOPIC)
         # The observed CD (/view/sculpt/cd) is that of the cloud each plan request plans from, against its
         # target: a fused cloud alone does not say which target it is for (the next episode's first cloud comes
-        # before its first request). The one cloud after a chosen grasp is measured at once (an episode that
-        # ends on its budget plans no more); its request, which plans from it, is then not measured twice.
+        # before its first request). The one cloud after a squeeze (the arm's state says "close") is measured
+        # at once (an episode that ends on its budget plans no more); its request, which plans from it, is
+        # then not measured twice.
         self.after_grasp = False
+        self.planned: np.ndarray | None = None   # the latest plan reply's finite action, stop or not
         self.measured: np.ndarray | None = None   # the latest cloud whose CD was sent
         self.latest_ns = 0   # the stamp of the latest message converted: the cameras' transforms are re-sent at it
         self.camera_poses: dict[str, np.ndarray] = {}
@@ -320,6 +322,11 @@ class Bridge:
 
     def arm_state(self, s: ArmState, ns: int) -> list:
         out = []
+        if s.phase == "close" and self.target is not None:   # a squeeze: the next cloud is its result
+            self.after_grasp = True
+            if self.chosen is None and self.planned is not None:   # a stop's best grasp, made (--keep-going)
+                self.chosen = self.planned
+                out.append((GRASP_TOPIC, grasp_boxes(self.planned, ns)))
         q, position = unit_quaternion(s.quaternion_xyzw), np.asarray(s.position, np.float64)
         if q is None or not np.isfinite(position).all():
             self._bad("arm/state", f"an arm state with no fingertip pose (position {position.tolist()}, quaternion "
@@ -390,11 +397,12 @@ class Bridge:
         nan = lambda v: None if v is None or not math.isfinite(v) else float(v)  # JSON has no NaN
         out = [("/view/planner/step", {"step": int(r.step), "planner": r.planner, "predicted_cd": nan(r.predicted_cd),
                                   "current_cd": nan(r.current_cd), "stop": bool(r.stop), "reason": r.reason})]
-        if np.all(np.isfinite(r.action)) and not r.stop:
-            self.chosen = np.asarray(r.action, np.float64)
-            self.after_grasp = True
+        self.planned = np.asarray(r.action, np.float64) if np.all(np.isfinite(r.action)) else None
+        if self.planned is not None and not r.stop:
+            self.chosen = self.planned
             out.append((GRASP_TOPIC, grasp_boxes(r.action, ns)))
         elif r.stop:   # no grasp is chosen: the last one's boxes and predicted cloud would look chosen still
+            # (with --keep-going the episode makes this stop's best grasp anyway: drawn again at its squeeze)
             self.chosen = None
             out += [(GRASP_TOPIC, grasp_cleared(ns)), ("/view/model/predicted_cloud", point_cloud(np.zeros((0, 3)), ns))]
         return out

@@ -84,7 +84,7 @@ class _ClientTrouble(logging.Filter):
 
     def filter(self, record: logging.LogRecord) -> bool:
         text = record.getMessage()
-        if "handshake failed" in text:
+        if text.endswith(": handshake failed"):   # the SDK's own line for a refused WebSocket upgrade
             record.msg, record.args = (f"{text} (a client offering only the older subprotocol foxglove.websocket.v1? "
                                        f"this server speaks {SDK_SUBPROTOCOL}: the Foxglove app and Lichtblick "
                                        "since 2025-12 offer it, @foxglove/ws-protocol clients must add it)"), ()

@@ -143,7 +143,7 @@ def collect_trajectory(cell, traj: int, grasps: int, seed: int, on_grasp=None, w
     for step in range(grasps):
         requested = sample_action(rng, cloud, sampler, target)
         result = cell.grasp(requested)
-        if not result.ok:
+        if not result.ok or result.error:   # a grasp made but faulted after its squeeze is no clean transition
             raise RuntimeError(f"trajectory {traj} grasp {step}: the arm reported {result.error}")
         next_cloud, _ = cell.observe()
         next_gt = cell.ground_truth(surface_points=2048, seed=0).surface
