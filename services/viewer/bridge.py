@@ -21,7 +21,7 @@ msgpack channels of the same file in Rerun, whose entity for MCAP topic "fusion/
   /view/planner/grasp                              SceneUpdate (the two fingertip boxes of the chosen grasp, closed)
   /view/planner/step                               JSON {step, planner, predicted_cd, current_cd, stop, reason}
   /view/sculpt/cd                                  JSON {observed_cd}: the CD to the target of each cloud the
-                                                   episode planned from, and of the one after its last grasp
+                                                   episode planned from, and of the one after each squeeze
   /view/planner/state                              JSON {planner, options}
   /view/arm/gripper                                JSON {width, phase}
 
@@ -379,8 +379,7 @@ class Bridge:
             self.state = np.asarray(inner.state, np.float32)
             out = [("/view/planner/target", point_cloud(self.target, ns))]
             state = self._finite(self.state, "planner/state")
-            measured = (same_target and self.measured is not None and self.measured.shape == state.shape
-                        and np.array_equal(self.measured, state))
+            measured = same_target and self.measured is not None and np.array_equal(self.measured, state)
             if len(state) and len(self.target) and not measured:
                 out.append(self._observed_cd(state))
             self.after_grasp = False
