@@ -102,6 +102,8 @@ CASES = [
     (["targets", "reachable", "--out", "{tmp}"], "is a folder; give a .npz file in it"),
     (["targets", "library", "--out", "{tmp}/no/such/t.npz"], "no/such: no such folder"),
     (["replay"], "no recording given: sculptbot replay FILE"),
+    (["replay", "x.mcap", "--rate", "-inf"], "--rate/-r: must be a number from 0.001 to 1000, got -inf"),
+    (["replay", "x.mcap", "--delay", "-1e3"], "--delay/-d: must be a number from 0 to 60 s, got -1e3"),
     (["eval", "dynamics", "--json", "{tmp}/no/such/x.json"], "cannot write in"),
     (["train", "dynamics", "--export", "{tmp}", "--out", "{tmp}/r"], "is a folder; give the weights file's path"),
     (["train", "tokenizer", "--lr", "nan", "--out", "{tmp}/r"], "lr must be a finite number"),

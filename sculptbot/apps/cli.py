@@ -7,6 +7,7 @@ import faulthandler
 import importlib
 import logging
 import os
+import re
 import signal
 import sys
 import threading
@@ -73,8 +74,22 @@ def _bad_input_types() -> tuple[type, ...]:
             MessageError)
 
 
+# argparse takes only -5 and -.5 for negative numbers; it read "--rate -inf" or "--delay -1e3" as a flag after
+# --rate ("expected one argument"), so the range check that names the value never saw it.
+NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\d*\.\d+)(e[-+]?\d+)?$|^-(inf|infinity|nan)$", re.IGNORECASE)
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser that reads negative numbers written any way float() reads them as values (its
+    subcommands' parsers are of this class too: add_subparsers makes them of its parent's type)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = NEGATIVE_NUMBER
+
+
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="sculptbot", description="SculptBot: sculpt clay with a robot arm, "
+    parser = _Parser(prog="sculptbot", description="SculptBot: sculpt clay with a robot arm, "
                                      "as services on a Zenoh message bus.")
     parser.add_argument("--log-level", default="INFO", type=str.upper, choices=LOG_LEVELS, help=", ".join(LOG_LEVELS))
     parser.add_argument("--verbose", action="store_true",

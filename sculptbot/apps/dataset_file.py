@@ -30,8 +30,7 @@ def check_writable(path: str, folder: bool = False) -> None:
     if os.path.exists(where) and not os.path.isdir(where):
         raise ValueError(f"{where} exists and is not a folder; give another --out")
     try:
-        os.makedirs(where, exist_ok=True)
-        files.probe_writable(where)
+        files.make_writable_folder(where)
     except OSError as exc:
         raise ValueError(f"cannot write the dataset into {where} ({exc.strerror or exc}); give a writable --out") \
             from None

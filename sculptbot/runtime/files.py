@@ -62,6 +62,13 @@ def probe_writable(folder: str | Path) -> None:
     os.remove(probe)
 
 
+def make_writable_folder(folder: str | Path) -> None:
+    """Make `folder` (and its parents) and probe it with a scratch file: the OSError a later write there would
+    raise, now. Every tool that takes an output folder asks this before its work (datasets, sculpt, demo)."""
+    os.makedirs(folder, exist_ok=True)
+    probe_writable(folder)
+
+
 def atomic_write(path: str | Path, write: Callable[[str], None], suffix: str = ".tmp") -> None:
     """`write(tmp)` writes the file's content to the path it is given; that file becomes `path` atomically."""
     path = Path(path)

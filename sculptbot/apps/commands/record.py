@@ -61,10 +61,9 @@ def output_problem(path: str, overwrite: bool = False) -> str | None:
 def out_folder(path: str) -> None:
     """--out made and written to once, now: a folder that cannot take a tool's PNG and log is said before
     its run, not after it (sculpt, demo)."""
-    from sculptbot.runtime.files import probe_writable
+    from sculptbot.runtime.files import make_writable_folder
     try:
-        os.makedirs(path, exist_ok=True)
-        probe_writable(path)
+        make_writable_folder(path)
     except OSError as exc:
         raise ValueError(f"--out {path}: cannot write there ({exc.strerror or exc}): give another folder") from None
 
