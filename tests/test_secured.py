@@ -321,3 +321,45 @@ def test_a_config_whose_certificate_would_be_refused_says_why_before_the_silent_
         line = refused(capsys, "sculptbot status: error: --config ", ["status", "--mode", "client", "--connect",
                                                                        "tls/127.0.0.1:1", "--config", path])
         assert path in line and why in line
+
+
+def test_a_router_that_refuses_the_handshake_fails_the_open_in_seconds_saying_why(tmp_path):
+    """Certificates from two certs folders: each config is sound on its own machine (config_problem finds
+    nothing), and zenoh's client waits its whole connect timeout (a minute), then says "Timeout". One TLS
+    handshake of our own, made when the open has not returned after TLS_PROBE_AFTER_S, tells the two sides
+    of the refusal apart: the client not trusting the router's certificate, and the router not trusting the
+    client's."""
+    import base64
+    import json
+    import time
+
+    from sculptbot.runtime import security
+    from sculptbot.runtime.bus import Bus, BusConfig, SessionOpenError
+    from tests.conftest import free_port
+    for folder in ("a", "b"):
+        assert cli.main(["certs", "init", str(tmp_path / folder), "--identities", "client"]) == 0
+    a, b = tmp_path / "a", tmp_path / "b"
+    trusting_both = json.loads((b / "client.json5").read_text())   # b's certificate, and a's CA among its roots
+    trusting_both["transport"]["link"]["tls"]["root_ca_certificate_base64"] = base64.b64encode(
+        (a / "ca.pem").read_bytes() + (b / "ca.pem").read_bytes()).decode()
+    (tmp_path / "both.json5").write_text(json.dumps(trusting_both))
+    port = free_port()
+    endpoint = f"tls/127.0.0.1:{port}"
+
+    def bus(mode: str, config) -> Bus:
+        return Bus(BusConfig(robot=f"refused{os.getpid()}", mode=mode, listen=[endpoint], connect=[endpoint],
+                             config_file=str(config), shared_memory=False))
+
+    with bus("router", a / "router.json5"):
+        with bus("client", a / "client.json5"):   # the same folder's: it opens, and the probe never runs
+            pass
+        for config, why in ((b / "client.json5", "has a certificate that this config's root CA did not sign"),
+                            (tmp_path / "both.json5", "refused the handshake")):
+            assert security.config_problem(str(config)) is None
+            started = time.monotonic()
+            with pytest.raises(SessionOpenError) as refusal:
+                bus("client", config)
+            assert time.monotonic() - started < security.CONNECT_TIMEOUT_MS / 1e3 / 3, refusal.value
+            assert f"the router at {endpoint} {why}" in str(refusal.value), refusal.value
+    # No router there any more: nothing to tell, and zenoh's own wait and message stand.
+    assert security.handshake_problem(str(b / "client.json5"), [endpoint]) is None

@@ -340,10 +340,51 @@ def open_session(cfg: BusConfig) -> zenoh.Session:
     wait = wait.get(cfg.mode) if isinstance(wait, dict) else wait
     if cfg.mode == "client" and isinstance(wait, (int, float)) and wait > 5000:   # say what the silence is
         log.info("connecting to the router at %s (zenoh waits up to %.0f s for it)", ", ".join(cfg.connect), wait / 1e3)
+    secured = [e for e in cfg.connect if e.startswith("tls/")] if cfg.config_file else []
     try:
-        return zenoh.open(conf)
+        return _open_telling_refusals(conf, cfg, secured) if secured else zenoh.open(conf)
+    except SessionOpenError:
+        raise
     except Exception as exc:   # zenoh's ZError: say which session could not open, on which endpoints
         raise SessionOpenError(f"{zenoh_reason(exc)} [{describe(cfg)}]") from None
+
+
+TLS_PROBE_AFTER_S = 2.0   # a session a router accepts opens well within it
+
+
+def _open_telling_refusals(conf: zenoh.Config, cfg: BusConfig, secured: list[str]) -> zenoh.Session:
+    """zenoh.open, and if it has not returned after TLS_PROBE_AFTER_S, one TLS handshake of our own with the
+    routers at `secured` (security.handshake_problem): a router that refuses this config's certificates
+    fails the open at once, saying why, instead of after zenoh's minute of silence. The abandoned open goes
+    on in its thread and closes whatever it gets."""
+    from sculptbot.runtime.security import handshake_problem
+    lock, done = threading.Lock(), threading.Event()
+    outcome: dict = {}
+
+    def opener() -> None:
+        try:
+            session, error = zenoh.open(conf), None
+        except Exception as exc:
+            session, error = None, exc
+        with lock:
+            if outcome.get("abandoned"):
+                if session is not None:
+                    session.close()
+                return
+            outcome.update(session=session, error=error)
+            done.set()
+
+    threading.Thread(target=opener, name="zenoh-open", daemon=True).start()
+    if not done.wait(TLS_PROBE_AFTER_S):
+        problem = handshake_problem(cfg.config_file, secured)
+        with lock:
+            if problem and not done.is_set():
+                outcome["abandoned"] = True
+                raise SessionOpenError(f"{problem} [{describe(cfg)}]")
+    done.wait()
+    if outcome["error"] is not None:
+        raise outcome["error"]
+    return outcome["session"]
 
 
 class LinkWatch:

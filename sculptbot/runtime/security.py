@@ -176,6 +176,74 @@ def config_problem(path: str) -> str | None:
     return None
 
 
+def handshake_problem(path: str, endpoints: list[str], timeout_s: float = 3.0) -> str | None:
+    """Why the routers at `endpoints` (tls/HOST:PORT) refuse a TLS handshake with the zenoh config at `path`,
+    found by making one with Python's ssl module, or None (a handshake passed, or nothing answered: then
+    there is nothing to tell yet). What config_problem cannot see from this machine is the router's side:
+    a router whose certificates come from another certs folder, or not valid for the name connected to.
+    zenoh says neither; its client waits out its connect timeout (CONNECT_TIMEOUT_MS) and says "Timeout"."""
+    import socket
+    import ssl
+    import tempfile
+    import zenoh
+    try:
+        conf = zenoh.Config.from_file(path)
+        tls = json.loads(conf.get_json("transport/link/tls")) or {}
+        tls.update({f"{s}_base64": json.loads(conf.get_json(f"transport/link/tls/{s}_base64")) for s in TLS_SETTINGS})
+        ca, cert, key = (_pem(tls, s, path) for s in ("root_ca_certificate", "connect_certificate",
+                                                       "connect_private_key"))
+    except Exception:   # config_problem says what is wrong with the file itself
+        return None
+    context = ssl.SSLContext(ssl.PROTOCOL_TLS_CLIENT)
+    context.check_hostname = tls.get("verify_name_on_connect", True) is not False
+    if ca is not None:
+        context.load_verify_locations(cadata=ca.decode())
+    if cert is not None and key is not None:
+        with tempfile.TemporaryDirectory() as private:   # ssl loads a certificate chain from files only
+            files = []
+            for name, data in (("cert.pem", cert), ("key.pem", key)):
+                files.append(os.path.join(private, name))
+                fd = os.open(files[-1], os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+                with os.fdopen(fd, "wb") as f:
+                    f.write(data)
+            context.load_cert_chain(*files)
+    for endpoint in endpoints:
+        host, _, port = endpoint.split("/", 1)[1].split("#")[0].rpartition(":")
+        host = host.strip("[]")
+        try:
+            with socket.create_connection((host, int(port)), timeout=timeout_s) as raw:
+                with context.wrap_socket(raw, server_hostname=host) as secured:
+                    # TLS 1.3 checks the client's certificate after the client's side of the handshake is
+                    # done: a refusal arrives as an alert on the first read. A router that accepted says nothing.
+                    secured.settimeout(min(timeout_s, 1.0))
+                    try:
+                        secured.recv(1)
+                    except TimeoutError:
+                        pass
+        except ssl.SSLCertVerificationError as exc:
+            return f"the router at {endpoint} {_refusal(exc, host)}"
+        except ssl.SSLError as exc:   # the router's alert: it did not accept this config's certificate
+            return (f"the router at {endpoint} refused the handshake ({exc.reason or exc}): its root CA did not "
+                    f"sign {path}'s certificate, or the router wants one and it has none")
+        except (OSError, ValueError):   # refused, unreachable, not a port: zenoh's own wait and message say so
+            continue
+    return None
+
+
+def _refusal(exc, host: str) -> str:
+    """What a failed verification of the router's certificate means, in the certs folders' words."""
+    code = getattr(exc, "verify_code", None)
+    why = exc.verify_message or str(exc)
+    if code == 62:   # X509_V_ERR_HOSTNAME_MISMATCH
+        return (f"has a certificate that is not valid for {host} ({why}): make the certs folder with `sculptbot "
+                f"certs init --machines NAME={host}`, or connect by a name or address it lists")
+    if code in (9, 10):   # not yet valid, expired
+        return f"has a certificate this machine will not accept now ({why}): is either machine's clock wrong?"
+    return (f"has a certificate that this config's root CA did not sign ({why}): the router and this process "
+            "use certificates from two different certs folders (`sculptbot certs init` makes a new CA each "
+            "time); give every machine a copy of the same folder")
+
+
 TLS_SETTINGS = ("root_ca_certificate", "connect_certificate", "connect_private_key", "listen_certificate",
                 "listen_private_key")
 
