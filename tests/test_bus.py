@@ -8,7 +8,8 @@ import time
 import numpy as np
 import pytest
 
-from sculptbot.runtime.bus import DEFAULT_ROUTER, Bus, BusConfig, QueryError, add_bus_args, config_from_args, zenoh_config
+from sculptbot.runtime.bus import Bus, BusConfig, QueryError
+from sculptbot.runtime.session import DEFAULT_ROUTER, add_bus_args, config_from_args, zenoh_config
 from sculptbot.interfaces import Numbers, Tick, Total
 
 

@@ -334,7 +334,8 @@ def test_a_router_that_refuses_the_handshake_fails_the_open_in_seconds_saying_wh
     import time
 
     from sculptbot.runtime import security
-    from sculptbot.runtime.bus import Bus, BusConfig, SessionOpenError
+    from sculptbot.runtime.bus import Bus, BusConfig
+    from sculptbot.runtime.session import SessionOpenError
     from tests.conftest import free_port
     for folder in ("a", "b"):
         assert cli.main(["certs", "init", str(tmp_path / folder), "--identities", "client"]) == 0

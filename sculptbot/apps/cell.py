@@ -19,7 +19,8 @@ from typing import Callable
 
 import numpy as np
 
-from sculptbot.runtime.bus import HEARTBEAT, Bus, BusConfig, QueryError, describe
+from sculptbot.runtime.bus import HEARTBEAT, Bus, BusConfig, QueryError
+from sculptbot.runtime.session import describe
 from sculptbot.runtime.launch import popen_dying_with_parent
 from sculptbot.runtime.ports import Endpoint
 from sculptbot.interfaces import (CameraFrame, GraspRequest, GraspResult, GroundTruth, GroundTruthRequest, Heartbeat,

@@ -52,7 +52,7 @@ def _raise_terminated(signum, frame):
 
 def _readable(text: str) -> str:
     """An exception's text for the one-line report: no Rust source path, and a hint for the commonest."""
-    from sculptbot.runtime.bus import RUST_SOURCE   # zenoh's errors end with where in its Rust code they arose
+    from sculptbot.runtime.session import RUST_SOURCE   # zenoh's errors end with where in its Rust code they arose
     text = RUST_SOURCE.sub("", text)
     if text.startswith("Unable to connect to any of"):
         text += " (no router answered there: is `sculptbot up` or `sculptbot router` running, and --connect right?"

@@ -79,7 +79,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from sculptbot.runtime.bus import DEFAULT_ROUTER, BusConfig
+from sculptbot.runtime.bus import BusConfig
+from sculptbot.runtime.session import DEFAULT_ROUTER
 from sculptbot.runtime.launch_file import LaunchError, LaunchFile, load_launch, validate
 from sculptbot.runtime.security import KIND_IDENTITY
 from sculptbot.runtime.service import WATCHDOG_ENV

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field, fields, replace
 
 import yaml
 
-from sculptbot.runtime.bus import connect_endpoint, endpoint, endpoint_port
+from sculptbot.runtime.session import connect_endpoint, endpoint, endpoint_port
 from sculptbot.runtime.ports import NAME
 
 RESERVED = {"router", "up", "custodian"}  # the names `up` prefixes its own, the router's and the custodian's lines with
@@ -433,7 +433,7 @@ def validate(doc, where: str = "launch file") -> LaunchFile:
 def _check_secured(router: RouterSpec | None, services: list[ServiceSpec], security: SecuritySpec, where: str,
                    top) -> None:
     """With security, the router listens on tls/ endpoints only, and every service has a certificate."""
-    from sculptbot.runtime.bus import DEFAULT_ROUTER
+    from sculptbot.runtime.session import DEFAULT_ROUTER
     from sculptbot.runtime.security import KIND_IDENTITY, check as check_identity
     at = _At(where, top, "router", "router")
     if router is not None:

@@ -11,7 +11,8 @@ import uuid
 import numpy as np
 
 from sculptbot.apps.arg_types import finite_number, positive_seconds
-from sculptbot.runtime.bus import Bus, QueryError, add_bus_args, config_from_args
+from sculptbot.runtime.bus import Bus, QueryError
+from sculptbot.runtime.session import add_bus_args, config_from_args
 
 GRASP_ID_MAX = 128  # GraspRequest.grasp_id's limit
 NO_ROUTER_AFTER_S = 1.5  # this long with no router or peer reached: nothing could be asked (as `sculptbot status`)

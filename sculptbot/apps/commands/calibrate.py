@@ -23,7 +23,7 @@ import numpy as np
 
 from sculptbot.apps.arg_types import int_in, positive_seconds
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
-from sculptbot.runtime.bus import add_bus_args, config_from_args
+from sculptbot.runtime.session import add_bus_args, config_from_args
 from sculptbot.interfaces.topics import CAMERA_TRIGGER, camera_frames
 
 

@@ -33,7 +33,8 @@ from contextlib import ExitStack
 import numpy as np
 import yaml
 
-from sculptbot.runtime.bus import BusConfig, add_bus_args, config_from_args
+from sculptbot.runtime.bus import BusConfig
+from sculptbot.runtime.session import add_bus_args, config_from_args
 from sculptbot.apps.cell import spawn_sculptbot, stop_process, waiting_notice
 from sculptbot.apps.arg_types import grasp_budget, int_in
 from services.world.clay import FIDELITIES

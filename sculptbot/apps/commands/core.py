@@ -6,9 +6,9 @@ import threading
 import yaml
 
 from sculptbot.apps.arg_types import json_object
-from sculptbot.runtime.bus import (DEFAULT_ROUTER, BusConfig, add_bus_args, check_tls, config_file_settings,
-                                   config_from_args, connect_endpoint, endpoint, endpoint_port, existing_file,
-                                   key_name, open_session)
+from sculptbot.runtime.session import (DEFAULT_ROUTER, BusConfig, add_bus_args, check_tls, config_file_settings,
+                                       config_from_args, connect_endpoint, endpoint, endpoint_port, existing_file,
+                                       key_name, open_session)
 from sculptbot.runtime.signals import on_stop_signal
 
 

@@ -4,7 +4,8 @@ from __future__ import annotations
 import threading
 import time
 
-from sculptbot.runtime.bus import Bus, HEARTBEAT, RETAINED, add_bus_args, config_from_args
+from sculptbot.runtime.bus import Bus, HEARTBEAT, RETAINED
+from sculptbot.runtime.session import add_bus_args, config_from_args
 from sculptbot.runtime.custodian import Custodian, HEARTBEAT_PERIOD_S, log
 from sculptbot.runtime.schemas import Heartbeat
 from sculptbot.runtime.signals import on_stop_signal

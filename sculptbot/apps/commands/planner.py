@@ -10,7 +10,8 @@ import time
 import yaml
 
 from sculptbot.apps.arg_types import positive_seconds
-from sculptbot.runtime.bus import HEARTBEAT, add_bus_args, config_from_args
+from sculptbot.runtime.bus import HEARTBEAT
+from sculptbot.runtime.session import add_bus_args, config_from_args
 from sculptbot.runtime.messages import decode
 from sculptbot.interfaces.topics import PLANNER_USE
 
@@ -63,7 +64,8 @@ def cmd_list(args) -> int:
 
 
 def cmd_use(args) -> int:
-    from sculptbot.runtime.bus import Bus, describe
+    from sculptbot.runtime.bus import Bus
+    from sculptbot.runtime.session import describe
     from sculptbot.interfaces import Heartbeat, PlannerChoice
     from services.planner.planners import installed_planners, load_planner
     options = parse_options(args.set)

@@ -7,7 +7,8 @@ import threading
 import time
 
 from sculptbot.apps.arg_types import int_in, positive_seconds
-from sculptbot.runtime.bus import Bus, HEARTBEAT, add_bus_args, config_from_args, key_expression
+from sculptbot.runtime.bus import Bus, HEARTBEAT
+from sculptbot.runtime.session import add_bus_args, config_from_args, key_expression
 from sculptbot.runtime.output_lock import OutputBusy, OutputLock
 from sculptbot.runtime.recorder import MAX_FLUSH_INTERVAL_S, Recorder, log
 from sculptbot.runtime.schemas import Heartbeat

@@ -7,7 +7,7 @@ import sys
 
 from sculptbot.apps.arg_types import int_in
 from sculptbot.apps.commands.record import output_problem
-from sculptbot.runtime.bus import key_expression
+from sculptbot.runtime.session import key_expression
 from sculptbot.runtime.recording_tools import format_info, format_message, recover, summarize
 from sculptbot.runtime.recordings import PART_SUFFIX, RecordingReader, require_file, same_file
 

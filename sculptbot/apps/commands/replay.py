@@ -7,7 +7,8 @@ import threading
 import time
 
 from sculptbot.apps.arg_types import number_in
-from sculptbot.runtime.bus import Bus, add_bus_args, config_from_args, key_expression
+from sculptbot.runtime.bus import Bus
+from sculptbot.runtime.session import add_bus_args, config_from_args, key_expression
 from sculptbot.runtime.port_conflicts import live_infos
 from sculptbot.runtime.recordings import require_file
 from sculptbot.runtime.replay import (MAX_DELAY_S, MAX_START_OFFSET_S, RATE_RANGE, PlayOptions, contents, play,

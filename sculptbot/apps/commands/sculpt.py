@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from sculptbot.runtime.bus import add_bus_args, config_from_args
+from sculptbot.runtime.session import add_bus_args, config_from_args
 from sculptbot.apps.cell import spawn_sculptbot, stop_process, waiting_notice
 from sculptbot.apps.run_recording import RunRecording
 from sculptbot.apps.commands.record import out_folder, output_problem

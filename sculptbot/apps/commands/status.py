@@ -4,7 +4,8 @@ from __future__ import annotations
 import sys
 
 from sculptbot.apps.arg_types import positive_seconds
-from sculptbot.runtime.bus import Bus, add_bus_args, config_from_args, describe
+from sculptbot.runtime.bus import Bus
+from sculptbot.runtime.session import add_bus_args, config_from_args, describe
 from sculptbot.runtime.status import collect, format_rows
 
 

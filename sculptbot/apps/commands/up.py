@@ -40,7 +40,7 @@ def _refused_command_lines(entries) -> list[str]:
     import io
 
     from sculptbot.apps.cli import build_parser
-    from sculptbot.runtime.bus import check_tls, config_file_settings
+    from sculptbot.runtime.session import check_tls, config_file_settings
     parser, problems, read = build_parser(), [], {}
     for e in entries:
         said = io.StringIO()

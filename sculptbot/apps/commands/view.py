@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 
 from sculptbot.apps.arg_types import int_in
-from sculptbot.runtime.bus import add_bus_args, config_from_args, key_name
+from sculptbot.runtime.session import add_bus_args, config_from_args, key_name
 from sculptbot.runtime.ports import NAME
 
 
