@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from sculptbot import interfaces as schemas
-from sculptbot.runtime.messages import limits
+from sculptbot.runtime.message_descriptions import limits
 
 CLIENT_SET = ["PlanRequest", "ScoreRequest", "PredictRequest", "RenderRequest", "CameraFrame", "GroundTruthRequest",
               "WorldReset", "SnapshotSave", "SnapshotRestore", "CalibrationObjectPlace",

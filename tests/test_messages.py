@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from sculptbot.runtime import messages, msgpack_views
-from sculptbot.runtime.messages import Header, MessageError, decode, encode, json_schema
+from sculptbot.runtime.message_descriptions import json_schema
+from sculptbot.runtime.messages import Header, MessageError, decode, encode
 from sculptbot.interfaces import CameraFrame, CameraIntrinsics, Numbers, PointCloud, Tick
 from tests.examples import EXAMPLES
 
@@ -285,7 +286,7 @@ def test_every_option_a_client_sets_has_a_limit_and_the_docs_list_them():
     """What a client can set (a service's input or request type): every field has a documented upper bound."""
     from scripts.limits_doc import CLIENT_SET
     from sculptbot import interfaces as schemas
-    from sculptbot.runtime.messages import limits
+    from sculptbot.runtime.message_descriptions import limits
     from services.arm.service import ArmService
     from services.planner.service import PlannerService
     from services.world.service import WorldService

@@ -15,7 +15,8 @@ from mcap.reader import make_reader
 
 from sculptbot.apps import cli
 from sculptbot.runtime.bus import Bus
-from sculptbot.runtime.messages import Header, decode, encode, json_schema
+from sculptbot.runtime.message_descriptions import json_schema
+from sculptbot.runtime.messages import Header, decode, encode
 from sculptbot.runtime.recorder import Recorder
 from sculptbot.runtime.recording_tools import format_info, summarize
 from sculptbot.runtime.recordings import STATS_METADATA, RecordingReader, RecordingWriter, iter_messages

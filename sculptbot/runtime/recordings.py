@@ -2,7 +2,7 @@
 the file checks the CLI shares (`info`, `cat` and `recover` are in recording_tools.py).
 
 Layout: one channel per (topic, schema); message encoding "msgpack" (the raw bus payload, unchanged), a JSON
-schema per channel (schema encoding "jsonschema", from messages.json_schema); MCAP `sequence` = header.seq,
+schema per channel (schema encoding "jsonschema", from message_descriptions.json_schema); MCAP `sequence` = header.seq,
 `publish_time` = header.stamp_ns, `log_time` = when the recorder received it. Payloads whose envelope does
 not decode (not msgpack, unknown schema or version, bad header) go to a channel with no schema (schema id 0,
 channel metadata undecodable=true); bodies are not validated while recording (a full decode of a camera frame
@@ -35,7 +35,7 @@ from mcap.records import Message as McapMessage
 from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
-from sculptbot.runtime import messages, schemas, stored_once  # noqa: F401  (schemas: the runtime's types)
+from sculptbot.runtime import message_descriptions, messages, schemas, stored_once  # noqa: F401  (schemas: the runtime's types)
 from sculptbot.runtime.messages import MessageError
 
 MESSAGE_ENCODING = "msgpack"
@@ -126,7 +126,7 @@ class RecordingWriter:
     def _schema_id(self, cls) -> int:
         sid = self._schemas.get(cls)
         if sid is None:
-            data = json.dumps(messages.json_schema(cls), sort_keys=True).encode()
+            data = json.dumps(message_descriptions.json_schema(cls), sort_keys=True).encode()
             sid = self._schemas[cls] = self._writer.register_schema(cls.SCHEMA, SCHEMA_ENCODING, data)
         return sid
 
