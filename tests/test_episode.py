@@ -179,6 +179,34 @@ def test_an_interrupted_episode_carries_what_it_did_and_sculpt_keeps_it(tmp_path
     assert "--no-reset" not in capsys.readouterr().err   # a cell it launched stops with it: nothing to go on from
     _keep_interrupted(args, "line", TARGET, so_far, str(png), str(log), world_live=False)
     assert "--no-reset" not in capsys.readouterr().err   # the cell went away (killed): it took the clay with it
+    assert "error" not in so_far and "error" not in json.loads(log.read_text())   # a Ctrl-C is no failure
+
+
+class FailingCell(ScriptedCell):
+    """Something fails between the second and third grasp (here: the run's recording cannot go on)."""
+
+    def grasp(self, action, grasp_id=""):
+        if self.grasps == 2:
+            raise RuntimeError("the run cannot be recorded any more: a new recorder did not start")
+        return super().grasp(action, grasp_id)
+
+
+def test_a_failed_episode_says_why_in_its_log_not_only_its_kind(tmp_path, capsys):
+    """"interrupted (RuntimeError)" in the log named no cause: the reason was only in the terminal's
+    scrollback."""
+    import argparse
+    import json
+    from sculptbot.apps.commands.sculpt import _keep_interrupted
+    with pytest.raises(RuntimeError) as failed:
+        run_episode(FailingCell([0.010, 0.008, 0.006, 0.005]), TARGET, max_grasps=16, log=lambda _: None)
+    so_far = failed.value.episode_so_far
+    assert so_far["stop"] == "interrupted (RuntimeError)"
+    assert so_far["error"] == "the run cannot be recorded any more: a new recorder did not start"
+    png, log = tmp_path / "s.png", tmp_path / "s.json"
+    _keep_interrupted(argparse.Namespace(target="line", patience=0, keep_going=False, launch=None), "line", TARGET,
+                      so_far, str(png), str(log), world_live=False)
+    assert json.loads(log.read_text())["error"] == so_far["error"]
+    assert "interrupted (RuntimeError) after 2 grasps: the run cannot be recorded" in capsys.readouterr().err
 
 
 class InterruptedWhileObservingCell(ScriptedCell):

@@ -66,7 +66,8 @@ def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, l
     CD below its best so far by more than the observation noise (the planners' own margin,
     services/planner/planners.py): whatever the model predicts, the clay has stopped getting closer.
     An exception out of the episode (Ctrl-C, a signal, a failure) carries what was done before it as
-    `exc.episode_so_far`: this dict, its "stop" "interrupted (KeyboardInterrupt)" and the like."""
+    `exc.episode_so_far`: this dict, its "stop" "interrupted (KeyboardInterrupt)" and the like, and for a
+    failure its "error": the exception's text."""
     if not 1 <= max_grasps <= MAX_STEPS or patience < 0:
         raise ValueError(f"an episode needs max_grasps in 1..{MAX_STEPS} and patience >= 0, got {max_grasps} and "
                          f"{patience}")
@@ -148,6 +149,8 @@ def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, l
             exc.episode_so_far = _summary(steps, start, start_cd, cloud, failures, t0,
                                           stop=f"interrupted ({type(exc).__name__})",
                                           final=chamfer_scaled(cloud.points, target))
+            if not isinstance(exc, KeyboardInterrupt) and str(exc):   # a failure: why, in the log too
+                exc.episode_so_far["error"] = " ".join(str(exc).split())[:500]
         raise
     return _summary(steps, start, start_cd, cloud, failures, t0)
 

@@ -174,8 +174,10 @@ def _keep_interrupted(args, name: str, target, episode: dict, png: str, log_path
                 f"-> {episode['final_cd']:.4f}")
     write_json(log_path, {"target": args.target, "cd": CD_NAME, "patience": args.patience,
                           "keep_going": args.keep_going, "steps": steps, "stop": episode["stop"],
+                          **({"error": episode["error"]} if episode.get("error") else {}),
                           "failed_grasps": episode.get("failed_grasps", [])})
-    print(f"sculpt: {episode['stop']} after {grasps} (CD {episode['initial_cd']:.4f} -> "
+    why = f": {episode['error']}" if episode.get("error") else ""
+    print(f"sculpt: {episode['stop']} after {grasps}{why} (CD {episode['initial_cd']:.4f} -> "
           f"{episode['final_cd']:.4f}); PNG {png}, log {log_path}", file=sys.stderr, flush=True)
     if not args.launch and world_live:
         print(f"sculpt: the cell keeps the clay as it is; `sculptbot sculpt --target {args.target} --no-reset` "
