@@ -233,7 +233,7 @@ class Cell:
         """Start the cell (start(): its `sculptbot up` process) and watch it from now on. Refused first if
         services already live on this robot namespace: the tool would drive those, whatever `up` then said
         (its router's port taken, say)."""
-        others = sorted({s for s, _ in self.bus.live_services(timeout=2.0)} - {"recorder"})
+        others = sorted({s for s, _ in self.bus.live_services_heard()} - {"recorder"})
         if others:
             raise RuntimeError(f"robot namespace {self.bus.cfg.robot!r} already has live services ({', '.join(others)}): "
                                "a cell launched on it would share it with them, and this command would drive "

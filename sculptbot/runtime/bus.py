@@ -483,6 +483,17 @@ class Bus:
         with self._trace_lock:
             return sorted(self._live)
 
+    def live_services_heard(self, within_s: float = 3.0) -> list[tuple[str, str]]:
+        """live_services, where an empty answer is taken only after this session has had `within_s` to hear
+        the tokens: a fresh session's first answer can be empty before its router has told it anything (a
+        launch then took a served namespace for a free one). For decisions on "no one is there"."""
+        deadline = time.monotonic() + within_s
+        while True:
+            live = self.live_services(timeout=min(1.0, within_s))
+            if live or time.monotonic() >= deadline:
+                return live
+            time.sleep(0.1)
+
     def reached(self) -> bool:
         """Whether this session is connected to a router or a peer now (what `sculptbot status` checks)."""
         info = self.session.info
