@@ -86,6 +86,8 @@ CASES = [
     (["record", "-o", "{tmp}/r", "--topics", "a//b"], "'a//b' is not a key expression (Invalid Key Expr"),
     (["recordings", "cat", "{tmp}/r", "--topics", "a//b"], "is not a key expression"),
     (["view", "--port", "99999"], "argument --port: must be in 0..65535"),
+    (["status", "--connect", "foo/127.0.0.1:7447"], "'foo' is not a zenoh protocol (one of tcp, udp, tls"),
+    (["status", "--listen", "tcp/:7447"], "'tcp/:7447': no host before the port"),
     (["arm", "grasp", "0.5", "0", "nan", "0", "0.02"], "argument z: must be a finite number, got nan"),
     (["certs", "init", "{tmp}/r", "--machines", "pc=10.0.0.2", "pc=10.0.0.3"], "--machines names 'pc' twice"),
     (["certs", "init", "{tmp}/r", "--machines", "pc=not an address"], "is neither an IP address nor a host name"),
@@ -178,3 +180,16 @@ def test_eval_dynamics_never_writes_its_json_over_one_of_its_inputs(tmp_path, ca
     before = data.read_bytes()
     rc, err = usage_error(capsys, ["eval", "dynamics", "--data", str(data), "--json", str(data)])
     assert rc == 2 and "is an input of this evaluation" in err and data.read_bytes() == before
+
+
+def test_a_zenoh_config_files_endpoints_are_checked_as_the_flags_are(capsys, tmp_path):
+    """A file's `connect: {endpoints: ["tcp/127.0.0.1:0"]}` was taken, where `--connect ...:0` is refused: the
+    process then reached no router and said only that."""
+    from tests.conftest import refused
+    for endpoints, why in (('connect: {endpoints: ["tcp/127.0.0.1:0"]}', "connect/endpoints: 'tcp/127.0.0.1:0': "
+                            "port 0 means"),
+                           ('listen: {endpoints: ["bogus/10.0.0.2:7447"]}', "listen/endpoints: 'bogus/10.0.0.2:7447': "
+                            "'bogus' is not a zenoh protocol")):
+        (tmp_path / "z.json5").write_text("{" + endpoints + "}")
+        line = refused(capsys, "sculptbot status: error: --config ", ["status", "--config", str(tmp_path / "z.json5")])
+        assert why in line, line

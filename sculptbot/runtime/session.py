@@ -68,6 +68,9 @@ def key_expression(text: str) -> str:
 
 
 PORTED = ("tcp", "udp", "tls", "quic", "ws")   # protocols whose address is HOST:PORT
+# zenoh's link protocols (its docs' "Locators"); zenoh refuses another only when the session opens
+# ("Unicast not supported for foo protocol"), which under `up` was a restart loop of every process.
+PROTOCOLS = PORTED + ("unixsock-stream", "unixpipe", "serial", "vsock")
 
 
 def endpoint_port(text: str) -> int | None:
@@ -84,6 +87,13 @@ def endpoint(text: str) -> str:
     (0: any free one)."""
     if not ENDPOINT.fullmatch(text):
         raise argparse.ArgumentTypeError(f"{text!r} is not an endpoint: PROTOCOL/ADDRESS, e.g. tcp/10.0.0.2:7447")
+    proto, _, address = text.partition("/")
+    if proto not in PROTOCOLS:
+        raise argparse.ArgumentTypeError(f"{text!r}: {proto!r} is not a zenoh protocol (one of "
+                                         f"{', '.join(PROTOCOLS)}), e.g. tcp/10.0.0.2:7447")
+    if proto in PORTED and not address.split("?")[0].split("#")[0].rpartition(":")[0].strip("[]"):
+        raise argparse.ArgumentTypeError(f"{text!r}: no host before the port; e.g. {proto}/10.0.0.2:7447 (or "
+                                         f"{proto}/0.0.0.0:PORT to listen on every interface)")
     port = endpoint_port(text)
     if port is not None and not 0 <= port <= 65535:
         raise argparse.ArgumentTypeError(f"{text!r}: {text.partition('/')[0]} endpoints are HOST:PORT with a port "
@@ -161,6 +171,12 @@ def config_file_settings(path: str, mode: str | None = None) -> dict:
             got = got.get(mode or out.get("mode", "peer"))
         if got:
             out[name] = [str(e) for e in got]
+            check = connect_endpoint if name == "connect" else endpoint   # as the flags are checked
+            for e in out[name]:
+                try:
+                    check(e)
+                except argparse.ArgumentTypeError as exc:
+                    raise ValueError(f"--config {path}: {name}/endpoints: {exc}") from None
     if value("scouting/multicast/enabled") is not None:
         out["multicast_scouting"] = bool(value("scouting/multicast/enabled"))
     return out
