@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import logging
+import queue
 import signal
 import subprocess
 import sys
@@ -25,6 +26,7 @@ from sculptbot.runtime.launch import popen_dying_with_parent
 from sculptbot.runtime.ports import Endpoint
 from sculptbot.interfaces import (CameraFrame, GraspRequest, GraspResult, GroundTruth, GroundTruthRequest, Heartbeat,
                                   PlannerChoice, PlanReply, PlanRequest, PointCloud, Tick, WorldReply, WorldReset)
+from sculptbot.interfaces.planner import choice_id_of
 from sculptbot.interfaces.topics import (ARM_GRASP, CAMERA_TRIGGER, CLAY_CLOUD, PLANNER_PLAN, PLANNER_STATE,
                                          PLANNER_USE, WORLD_GROUND_TRUTH, WORLD_RESET, WORLD_STATE, camera_frames)
 
@@ -266,26 +268,41 @@ class Cell:
 
     def use_planner(self, planner: str, options: dict | None = None, timeout: float = 30.0) -> PlannerChoice:
         """Switch the planner service and wait until its retained state ("planner/state") shows the choice;
-        raises with the planner's reason when it refuses (an unknown planner, a bad option)."""
+        raises with the planner's reason as soon as its heartbeat says it refused one of these messages (an
+        unknown planner, a bad option)."""
         expect = _as_resolved(planner, options)
+        sent: set[str] = set()
+        refusals: queue.SimpleQueue = queue.SimpleQueue()
+
+        def on_beat(hb: Heartbeat) -> None:
+            details = hb.details or {}
+            if hb.kind == "planner" and details.get("refused_id"):
+                refusals.put((details["refused_id"], details.get("rejected", "")))
+
         pub = self.bus.publisher(PLANNER_USE)
+        beats = self.bus.subscribe(f"{HEARTBEAT}/**", on_beat, Heartbeat)
         try:
             deadline = time.monotonic() + timeout
             while time.monotonic() < deadline:
-                pub.put(PlannerChoice(planner=planner, options=options))  # again each second: a put can be lost
+                # again each second: a put can be lost
+                sent.add(choice_id_of(pub.put(PlannerChoice(planner=planner, options=options))))
                 end = min(deadline, time.monotonic() + 1.0)
                 while time.monotonic() < end:
                     now = self._latest_choice()   # planner/state, as _on_choice keeps it
                     if now is not None and now.planner == planner and all(
                             now.options.get(k) == v for k, v in expect.items()):
                         return now
+                    while not refusals.empty():
+                        refused, why = refusals.get()
+                        if refused in sent:
+                            raise RuntimeError(f"the planner refused {planner!r} {options or ''}: {why}")
                     time.sleep(0.05)
-            hb = [h for h in self.heartbeats() if h.service == "planner"]
-            why = (hb[-1].details or {}).get("rejected", "") if hb else "no planner heartbeat"
             now = self._latest_choice()
-            raise RuntimeError(f"the planner did not switch to {planner!r} {options or ''} within {timeout:.0f} s"
-                               f"{': ' + why if why else ''} (now: {now.planner if now else 'unknown'})")
+            raise RuntimeError(f"the planner did not switch to {planner!r} {options or ''} within {timeout:.0f} s "
+                               f"(now: {now.planner if now else 'unknown'}; no planner heartbeat said why: is it "
+                               f"live on robot {self.bus.cfg.robot!r}, or busy?)")
         finally:
+            beats.undeclare()
             pub.close()
 
     def _latest_choice(self) -> PlannerChoice | None:

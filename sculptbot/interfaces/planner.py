@@ -58,3 +58,9 @@ class PlannerChoice(Message):
     """Which planner implementation to use from the next step on (live swap)."""
     planner: str = text(64)
     options: dict | None = mapping(4096)
+
+
+def choice_id_of(choice: PlannerChoice) -> str:
+    """How the planner service's heartbeat names a PlannerChoice it took or refused (details "taken_id",
+    "refused_id"): its header's source and seq, so a sender finds the answer to its own message."""
+    return f"{choice.header.source}/{choice.header.seq}"

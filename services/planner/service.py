@@ -37,6 +37,7 @@ from services.planner.samplers import clip_actions
 from sculptbot.interfaces.topics import (MODEL_PREDICT, MODEL_SCORE, PLANNER_PLAN, PLANNER_STATE, PLANNER_USE,
                                          WORLD_SCORE)
 from sculptbot.interfaces.cloud import checked_cloud
+from sculptbot.interfaces.planner import choice_id_of
 from sculptbot.interfaces.model import SCORE_RESOLUTIONS
 
 
@@ -81,6 +82,10 @@ class PlannerService(Service):
         self.planner, self.options = self._choose(self.config.planner, options)
         self.plans = 0
         self.rejected = ""
+        # The planner/use message last taken and last refused, as "SOURCE/SEQ" of its header: a client
+        # (`sculptbot planner use`, Cell.use_planner) matches its own, not a heartbeat sent before the
+        # choice was handled nor an older refusal of the same name.
+        self.taken_id = self.refused_id = ""
 
     @staticmethod
     def _choose(name: str, options: dict | None) -> tuple[Planner, dict]:
@@ -91,6 +96,9 @@ class PlannerService(Service):
         details = {"planner": self.planner.name, "options": self.options, "plans": self.plans}
         if self.rejected:
             details["rejected"] = self.rejected
+        for key, value in (("taken_id", self.taken_id), ("refused_id", self.refused_id)):
+            if value:
+                details[key] = value
         return "running", details
 
     def restore(self, ctx, output, state: PlannerChoice | None) -> None:
@@ -110,12 +118,15 @@ class PlannerService(Service):
     def use(self, ctx, msg: PlannerChoice, restored: bool = False) -> None:
         """Switch planners (a PlannerChoice on planner/use, or the kept one at a restart)."""
         name = "restored" if restored else "use"
+        choice_id = "" if restored else choice_id_of(msg)
         try:
             self.planner, self.options = self._choose(msg.planner, msg.options)
         except (KeyError, ValueError, TypeError, OverflowError, ImportError, AttributeError) as exc:
             self.rejected = f"planner/{name} {msg.planner!r} refused, kept {self.planner.name!r}: {exc}"
+            self.refused_id = choice_id or self.refused_id
             raise Refused(self.rejected) from None  # counted in the heartbeat; the old choice stays
         self.rejected = ""
+        self.taken_id = choice_id or self.taken_id
         self.log.info("planner is now %r with %s%s", self.planner.name, self.options,
                       " (restored from before the restart)" if restored else "")
         self._announce(ctx)

@@ -67,6 +67,7 @@ def cmd_use(args) -> int:
     from sculptbot.runtime.bus import Bus
     from sculptbot.runtime.session import describe
     from sculptbot.interfaces import Heartbeat, PlannerChoice
+    from sculptbot.interfaces.planner import choice_id_of
     from services.planner.planners import installed_planners, load_planner
     options = parse_options(args.set)
     if args.name not in installed_planners():
@@ -88,6 +89,7 @@ def cmd_use(args) -> int:
                   "up, and is --connect right? `sculptbot status` checks the same)", file=sys.stderr)
             return 1
         sent = pub.put(PlannerChoice(planner=args.name, options=options or None))
+        mine, last_beat = choice_id_of(sent), None
         deadline = time.monotonic() + args.wait
         while time.monotonic() < deadline:
             try:
@@ -96,15 +98,24 @@ def cmd_use(args) -> int:
                 break
             except Exception:
                 continue
-            if not isinstance(hb, Heartbeat) or hb.kind != "planner" or hb.header.stamp_ns < sent.header.stamp_ns:
+            if not isinstance(hb, Heartbeat) or hb.kind != "planner":
                 continue
-            details = hb.details or {}
-            if details.get("planner") == args.name:
-                print(f"planner: {hb.service} now uses {args.name} with {details.get('options')}")
+            last_beat, details = time.monotonic(), hb.details or {}
+            if details.get("taken_id") == mine:   # this message, handled (not a beat sent before it was)
+                print(f"planner: {hb.service} now uses {details.get('planner')} with {details.get('options')}")
                 return 0
-            if details.get("rejected"):
-                print(f"planner: {hb.service} refused: {details['rejected']}", file=sys.stderr)
+            if details.get("refused_id") == mine:
+                print(f"planner: {hb.service} refused: {details.get('rejected')}", file=sys.stderr)
                 return 1
-    print(f"planner: sent {args.name!r}; no planner heartbeat confirmed it within {args.wait:g} s (is a planner "
-          f"service running on this bus? `sculptbot status` lists what is)", file=sys.stderr)
+        live = [i for s, i in bus.live_services_heard(1.0) if s == "planner"]
+    if not live:
+        print(f"planner: sent {args.name!r}, but no planner service is live on robot {bus.cfg.robot!r} "
+              f"[{describe(bus.cfg)}] (`sculptbot status --robot NAME` lists what is where)", file=sys.stderr)
+    elif last_beat is None:
+        print(f"planner: sent {args.name!r}; the planner service on robot {bus.cfg.robot!r} is live but sent no "
+              f"heartbeat in {args.wait:g} s: busy (a long plan?). It takes the choice before its next plan; a "
+              "longer --wait shows it confirmed", file=sys.stderr)
+    else:
+        print(f"planner: sent {args.name!r}; the planner has not taken it within {args.wait:g} s (busy with a "
+              "plan?): it takes it before its next plan; a longer --wait shows it confirmed", file=sys.stderr)
     return 1
