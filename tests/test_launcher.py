@@ -198,6 +198,14 @@ def test_a_launch_file_parses_into_dataclasses(tmp_path):
                                   {"kind": "camera", "name": "c2", "config": {"serial": "1"}}]})
     problems = check_services(cams)
     assert len(problems) == 1 and "'c2'" in problems[0] and "unknown config keys ['serial']" in problems[0], problems
+    # A backend on the entry and another in its config: the entry's won without a word.
+    with pytest.raises(LaunchError, match=r"backend is given twice: 'sim' here and 'realsense' in config; keep one"):
+        validate({"services": [{"kind": "camera", "backend": "sim", "config": {"backend": "realsense"}}]})
+    planner = validate({"services": [{"kind": "planner", "config": {"samples": 10, "options": {"samples": 20}}},
+                                     {"kind": "planner", "name": "p2", "config": {"options": {"clusters": None}}}]})
+    problems = check_services(planner)
+    assert "samples is given twice: 10 and options.samples 20" in problems[0], problems
+    assert "options ['clusters']: null is no value" in problems[1], problems
 
 
 def _file(tmp_path, text: str, name: str = "cell.yaml"):

@@ -361,6 +361,9 @@ def _service(value, i: int, path: str, parent, machines: dict) -> ServiceSpec:
     if config is not None and not isinstance(config, dict):
         raise sub("config").error(f"config must be a mapping, got {config!r}")
     _json_values(config or {}, path, d, "config", f"{label}.config")
+    if "backend" in d and "backend" in (config or {}):   # full_config would take the entry's without a word
+        raise sub("backend").error(f"backend is given twice: {d['backend']!r} here and {config['backend']!r} in "
+                                   "config; keep one")
     args = tuple(str(a) for a in _strings(d.get("args"), sub("args")))
     flag = next(filter(None, map(_file_flag, args)), None)
     if flag:

@@ -61,7 +61,14 @@ class PlannerService(Service):
         score_timeout_s: float = 300.0    # 2500 model candidates, or the oracle's simulated ones, on a shared CPU
 
         def __post_init__(self):   # where the config is built, so `up --dry-run` refuses a bad planner or option
-            options = {**(self.options or {}), **({"samples": self.samples} if self.samples is not None else {})}
+            given = self.options or {}
+            if self.samples is not None and "samples" in given:   # one would win without a word
+                raise ValueError(f"samples is given twice: {self.samples} and options.samples {given['samples']}; "
+                                 "keep one")
+            nulls = sorted(k for k, v in given.items() if v is None)
+            if nulls:   # the planner would keep its default without a word
+                raise ValueError(f"options {nulls}: null is no value (leave an option out to keep its default)")
+            options = {**given, **({"samples": self.samples} if self.samples is not None else {})}
             try:
                 load_planner(self.planner).resolve_options(options)
             except KeyError as exc:

@@ -36,11 +36,19 @@ def register(sub) -> None:
 
 def parse_settings(pairs: list[str], config_json: str | None = None) -> dict:
     config = json_object(config_json, "--config-json") if config_json is not None else {}
+    given = set()
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep or not key:
             raise SystemExit(f"--set expects KEY=VALUE, got {pair!r}")
-        config[key] = yaml.safe_load(value)
+        if key in given:   # the last would win without a word
+            raise SystemExit(f"--set {key} is given twice; give it once")
+        given.add(key)
+        try:
+            config[key] = yaml.safe_load(value)
+        except yaml.YAMLError as exc:
+            raise SystemExit(f"--set {key}: {value!r} is not a YAML value "
+                             f"({getattr(exc, 'problem', None) or type(exc).__name__})") from None
     return config
 
 

@@ -47,6 +47,9 @@ def parse_options(pairs: list[str], flag: str = "planner: --set") -> dict:
                              "written [1, 2], text with ':' or brackets in quotes)") from None
         if parsed is None:   # null, ~: the planner would keep its default silently
             raise SystemExit(f"{flag} {pair!r}: null is no value (leave the option out to keep its default)")
+        if key.strip() in out:   # the last would win without a word
+            raise SystemExit(f"{flag} {key.strip()} is given twice ({out[key.strip()]!r}, then {parsed!r}); "
+                             "give it once")
         out[key.strip()] = parsed
     return out
 
