@@ -328,3 +328,37 @@ def test_malformed_entries_of_a_restored_ledger_are_dropped_with_a_warning(caplo
         assert h.runner.errors == len(malformed)  # the refusals above; nothing failed
     finally:
         svc.stop(h.runner.ctx)
+
+
+
+def test_workspace_limits_and_periods_are_checked_before_anything_connects():
+    """SAFETY: limits check_action could not read (one number, text) failed every grasp, a reversed range
+    refused them all, and a range beyond the FR3's reach let it try for it; now the Config refuses them,
+    naming the key, so `up --dry-run` and `sculptbot run arm` stop before connecting."""
+    for values, match in (({"x_range": [0.5]}, r"x_range must be \[low, high\], two finite numbers"),
+                          ({"x_range": ["a", "b"]}, r"x_range must be \[low, high\], two finite numbers"),
+                          ({"y_range": [True, 0.03]}, "y_range must be"),
+                          ({"rz_range": [float("nan"), 90]}, "rz_range must be"),
+                          ({"x_range": [0.63, 0.55]}, "x_range must be .* low < high"),
+                          ({"d_range": [0.02, 0.02]}, "d_range must be .* low < high"),
+                          ({"d_range": [0.005, 0.09]}, r"d_range must lie within \[0, open_width"),
+                          ({"observation": [0.6, 0]}, "observation must be the fingertips' .x, y, z."),
+                          ({"observation": [0.6, 0, "up"]}, "observation must be"),
+                          ({"observation": [0.6, 0, 0.1]}, "observation z must be above stage_top"),
+                          ({"open_width": -0.08}, r"open_width must be in \(0, 0.08\]"),
+                          ({"open_width": 0.2}, r"open_width must be in \(0, 0.08\]"),
+                          ({"approach_height": 0}, "approach_height must be more than 0"),
+                          ({"state_period_s": 0}, "state_period_s must be at least 0.001"),
+                          ({"reconnect_period_s": -1}, "reconnect_period_s must be at least 0.1"),
+                          ({"hold_closed_s": -1}, "hold_closed_s must be at least 0"),
+                          ({"wedged_exit_s": -1}, "wedged_exit_s must be at least 0"),
+                          ({"z_range": [0.0, 0.1]}, "z_range .* lies under stage_top"),
+                          ({"x_range": [0, 5], "z_range": [-1, 1]}, "beyond its 0.855 m reach"),
+                          ({"x_range": [550, 630]}, "beyond its 0.855 m reach"),   # millimetres
+                          ({"observation": [0.6, 0, 1.5]}, "observation: .* beyond its 0.855 m reach"),
+                          ({"topic": "a b/**"}, "topic must be a key prefix"),
+                          ({"topic": "_live"}, "topic must be a key prefix"),
+                          ({"topic": "arm/"}, "topic must be a key prefix")):
+        with pytest.raises(ValueError, match=match):
+            ArmService.check_config({"host": "127.0.0.9", **values})
+    ArmService.check_config({"topic": "cell1/arm", "x_range": [0.5, 0.7], "z_range": [0.2, 0.3]})   # a wider cell

@@ -349,6 +349,39 @@ def test_the_camera_is_named_after_the_service_unless_configured():
     assert CameraService().config.name == "cam0"
 
 
+
+def test_sim_camera_config_is_checked_before_it_starts():
+    """What the sim camera used to take and fail on at start (KeyError, a reshape, a TypeError from
+    CameraIntrinsics) is refused when the config is built, naming the key: `up --dry-run` sees it."""
+    for values, match in (({"name": "cam9", "trigger": True}, "name 'cam9': the sim camera has no default pose"),
+                          ({"pose_world_camera": [[1, 2], [3, 4]]}, "pose_world_camera must be .* 4 rows of 4"),
+                          ({"pose_world_camera": np.diag([2.0, 2.0, 2.0, 1.0]).tolist()}, "not orthonormal"),
+                          ({"pose_world_camera": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 1, 1]]},
+                           r"last row must be \[0, 0, 0, 1\]"),
+                          ({"pose_world_camera": [[1, 0, 0, "a"]] * 4}, "4 rows of 4 numbers"),
+                          ({"intrinsics": {"fx": "a"}}, "intrinsics must be a mapping of exactly fx, fy, cx, cy"),
+                          ({"intrinsics": {"fx": 1, "fy": 1, "cx": 0, "cy": "x"}}, "intrinsics cy must be a finite"),
+                          ({"intrinsics": {"fx": 0, "fy": 1, "cx": 0, "cy": 0}}, r"intrinsics fx must be in \(0, 1e6\]"),
+                          ({"seed": -1}, "seed must be in 0..4294967295"),
+                          ({"width": 5000}, "width must be at most 4096"),
+                          ({"name": "cam 0"}, "name 'cam 0': letters, digits")):
+        with pytest.raises(ValueError, match=match):
+            CameraService.check_config({"name": "cam0", **values})
+    with pytest.raises(ValueError, match="name 'cam9'"):   # the service's name, when the config has none
+        CameraService.from_config_dict({}, name="cam9")
+    # Another camera with its own pose needs no default of its name.
+    pose = scene.look_at((0.6, -0.4, 0.5), scene.CLAY_CENTER)
+    CameraService.check_config({"name": "side", "pose_world_camera": pose.tolist()})
+
+
+def test_realsense_config_is_checked_before_it_opens():
+    with pytest.raises(ValueError, match="max_skew_s must be more than 0"):
+        CameraService.check_config({"backend": "realsense", "max_skew_s": 0})
+    with pytest.raises(ValueError, match="fps must be a whole number for a RealSense device"):
+        CameraService.check_config({"backend": "realsense", "fps": 29.97})
+    CameraService.check_config({"backend": "realsense", "fps": 29.97, "file": "played.db3"})   # a recording's own
+
+
 # A camera backend as another package would add one: one module (a class with its Config) and one entry point,
 # no SculptBot module touched (DEVELOPERS.md "To add ... a camera or arm backend").
 GREY_BACKEND = '''

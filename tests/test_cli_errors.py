@@ -3,6 +3,7 @@ failure, no traceback unless --log-level DEBUG; a query to a namespace where not
 from __future__ import annotations
 
 import dataclasses
+import re
 import signal
 import subprocess
 import time
@@ -113,7 +114,8 @@ def test_sigusr1_prints_every_threads_stack_and_the_command_goes_on(tmp_path):
         while "most recent call first" not in (tmp_path / "stderr").read_text() and time.monotonic() < deadline:
             time.sleep(0.2)
         dump = (tmp_path / "stderr").read_text()
-        assert "most recent call first" in dump and "sculptbot/runtime/bus.py" in dump, dump
+        # Our own frames, wherever the router is then (opening its session, or waiting in its command).
+        assert "most recent call first" in dump and re.search(r'sculptbot/(runtime|apps)/\S+\.py", line \d+', dump), dump
         assert proc.poll() is None                  # still routing
     finally:
         stop(proc)

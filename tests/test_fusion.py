@@ -439,3 +439,74 @@ def test_a_compressed_frame_that_does_not_decode_is_refused_and_the_round_goes_o
     assert out[0][1].status == "ok" and "missing:cam2" in out[0][1].flags
     good = send_compressed(h, frames_of(start_images, 5), 5 * S, ("zstd", "zstd"))[-1][1]
     assert good.status == "ok" and good.flags == []
+
+
+def test_a_calibration_file_fusion_cannot_use_is_refused_by_its_config_naming_file_camera_and_key(tmp_path):
+    """Checked where `up --dry-run` sees it (the Config), not once the service starts: a file that does not
+    parse, is not a mapping, has a camera without a pose or a pose of the wrong shape, or lacks a configured
+    camera. A file not there yet is said and refused at start (exit 2)."""
+    def refused(text, *expected):
+        path = tmp_path / f"cal{len(list(tmp_path.iterdir()))}.yaml"
+        path.write_text(text)
+        with pytest.raises(FusionError) as caught:
+            FusionService.check_config({"calibration": str(path)})
+        for part in (str(path), *expected):
+            assert part in str(caught.value), (part, str(caught.value))
+    refused("cameras: [a, b\n", "not valid YAML (line 2")
+    refused("- cam0\n- cam1\n", "must be a mapping", "got list")
+    refused("cameras: [cam0]\n", "`cameras` must map")
+    refused("cameras:\n  cam0: {fitness: 1}\n", "camera 'cam0'", "pose_robot_camera")
+    refused("cameras:\n  cam0: {pose_robot_camera: [[1, 0], [0, 1]]}\n", "camera 'cam0'", "no valid 4x4 pose")
+    refused("cameras:\n  cam0: {pose_robot_camera: [[1, 0, 0, a], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}\n",
+            "camera 'cam0'", "4 rows of 4 numbers")
+    two = tmp_path / "two.yaml"
+    calibrate.save(str(two), {c: calibrate.Registration(CALIBRATED[c], 1.0, 0.0, 100) for c in ("cam0", "cam1")})
+    with pytest.raises(FusionError, match=r"no calibrated pose for \['cam2', 'cam3'\] \(calibration .*two.yaml"):
+        FusionService.check_config({"calibration": str(two)})
+    absent = tmp_path / "absent.yaml"
+    assert FusionService.check_config({"calibration": str(absent)}).poses is None   # said, not refused ...
+    with pytest.raises(FusionError, match=f"calibration {absent}: no such file"):
+        FusionService.from_config_dict({"calibration": str(absent)})                # ... until it starts
+
+
+def test_a_pose_that_is_not_rigid_is_refused_in_a_file_and_inline():
+    """A scaled, sheared or mirrored matrix, or one whose last row is not [0, 0, 0, 1], is no camera pose:
+    accepted, it fused every camera's points to the wrong size or place."""
+    import re
+    good = CALIBRATED["cam0"]
+    shear = good.copy()
+    shear[0, 1] += 0.01
+    mirrored = good @ np.diag([1.0, 1.0, -1.0, 1.0])
+    last_row = good.copy()
+    last_row[3] = [0, 0, 0, 2]
+    millimetres = good.copy()
+    millimetres[:3, 3] *= 1000
+    for bad, why in ((np.diag([2.0, 2.0, 2.0, 1.0]), "not a rotation"), (shear, "not a rotation"),
+                     (mirrored, "not a rotation"), (last_row, "last row must be [0, 0, 0, 1]"),
+                     (millimetres, "millimetres")):
+        poses = {c: CALIBRATED[c].tolist() for c in CALIBRATED} | {"cam1": bad.tolist()}
+        with pytest.raises(FusionError, match=r"camera 'cam1': pose_robot_camera: .*" + re.escape(why)):
+            FusionService.check_config({"poses": poses})
+    nearly = good.copy()
+    nearly[:3, :3] = np.round(nearly[:3, :3], 4)   # typed by hand to 4 decimals: still a rotation
+    FusionService.check_config({"poses": {c: CALIBRATED[c].tolist() for c in CALIBRATED} | {"cam0": nearly.tolist()}})
+
+
+def test_fusion_config_values_are_checked_by_type_and_range():
+    for values, match in (({"cameras": []}, "cameras must be a list of one or more"),
+                          ({"cameras": ["cam0", "cam0"]}, r"\['cam0'\] named more than once"),
+                          ({"cameras": ["cam 0"]}, "is not a camera name"),
+                          ({"round_timeout_s": 0}, "round_timeout_s must be more than 0"),
+                          ({"max_skew_s": -1}, "max_skew_s must be at least 0"),
+                          ({"min_cameras": 0}, "min_cameras must be at least 1"),
+                          ({"max_pending": 0}, "max_pending must be at least 1"),
+                          ({"voxel": 0}, "voxel must be more than 0"),
+                          ({"voxel": 1.5}, "voxel must be at most 0.01"),
+                          ({"n_points": 10}, "n_points must be at least 64"),
+                          ({"seed": -1}, "seed must be at least 0"),
+                          ({"lab_min": [None, None]}, r"lab_min must be \[L, a, b\]"),
+                          ({"lab_max": [None, "x", None]}, r"lab_max must be \[L, a, b\]"),
+                          ({"lab_min": [None, 0, None], "lab_max": [None, -5, None]}, "the a bounds select no colour"),
+                          ({"trigger_topic": "camera/**"}, "trigger_topic must be a topic")):
+        with pytest.raises(ValueError, match=match):
+            FusionService.check_config(values)

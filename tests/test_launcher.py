@@ -809,3 +809,34 @@ def test_the_watchdog_folder_of_an_up_killed_outright_is_removed_by_the_next(tmp
         d.mkdir()
     launch._remove_orphaned_watchdog_dirs()
     assert not dead.exists() and alive.exists() and other.exists()
+
+
+def test_dry_run_refuses_what_fusion_cameras_model_and_arm_would_fail_on_at_start(tmp_path):
+    """Each of these passed `up --dry-run` and failed once started (fusion, a sim camera, the model) or at
+    the first grasp (the arm's limits); one `up --dry-run` now names each, exit 2, and prints no command."""
+    (tmp_path / "list.yaml").write_text("- cam0\n- cam1\n")
+    (tmp_path / "garbage.pt").write_bytes(b"not a torch file")
+    path = tmp_path / "cell.yaml"
+    path.write_text(textwrap.dedent(f"""\
+        robot: dryrun{os.getpid()}
+        router: tcp/127.0.0.1:{free_port()}
+        services:
+          - {{name: fusion, kind: fusion, config: {{calibration: {tmp_path / "list.yaml"}}}}}
+          - {{name: cam9, kind: camera, backend: sim, config: {{name: cam9, trigger: true}}}}
+          - {{name: cam0, kind: camera, backend: sim, config: {{name: cam0, pose_world_camera: [[1, 2], [3, 4]]}}}}
+          - {{name: model, kind: model, config: {{weights: {tmp_path / "garbage.pt"}, device: tpu}}}}
+          - {{name: model2, kind: model, config: {{weights: "dynamics_rim_w128.pt+"}}}}
+          - {{name: arm, kind: arm, config: {{x_range: [0.63, 0.55]}}}}
+          - {{name: arm2, kind: arm, config: {{topic: arm2, x_range: [0, 5], z_range: [-1, 1]}}}}
+    """))
+    out = subprocess.run(sculptbot_cmd("up", str(path), "--dry-run"), cwd=ROOT, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 2 and not out.stdout, out.stderr
+    for said in (f"service 'fusion': fusion: config calibration {tmp_path / 'list.yaml'} must be a mapping",
+                 "service 'cam9': name 'cam9': the sim camera has no default pose",
+                 "service 'cam0': camera (SimCamera): config pose_world_camera must be",
+                 "service 'model': model: config device 'tpu'",
+                 "service 'model2': model: config weights 'dynamics_rim_w128.pt+': an empty name",
+                 "service 'arm': x_range must be [low, high] with low < high",
+                 "service 'arm2': the workspace (x_range, y_range, z_range + approach_height)"):
+        assert said in out.stderr, (said, out.stderr)

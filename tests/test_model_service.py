@@ -334,3 +334,29 @@ def test_live_over_the_bus(router, harness, clouds, tmp_path):
         stop.set()
         th.join(10)
         bus.close()
+
+
+
+def test_config_refuses_a_bad_device_an_empty_ensemble_name_and_a_file_that_is_no_torch_file(tmp_path):
+    """Checked when the Config is built (`up --dry-run`), not at start: whether torch sees a GPU for
+    `device: cuda` stays a start-time check (services/model/service.py _check_device says why)."""
+    from services.model.service import ModelService
+    garbage, empty, pointer = tmp_path / "garbage.pt", tmp_path / "empty.pt", tmp_path / "pointer.pt"
+    garbage.write_bytes(bytes(range(256)))
+    empty.write_bytes(b"")
+    pointer.write_text("version https://git-lfs.github.com/spec/v1\noid sha256:00\nsize 1\n")
+    for values, match in (({"device": "tpu"}, "device 'tpu': expected one of auto, cpu, cuda or cuda:N"),
+                          ({"device": "cuda:x"}, "device 'cuda:x'"),
+                          ({"weights": "dynamics_rim_w128.pt+"}, "an empty name between '[+]'"),
+                          ({"weights": "+dynamics_rim_w128.pt"}, "an empty name between '[+]'"),
+                          ({"weights": str(garbage)}, "not a readable weights file: its first bytes"),
+                          ({"weights": str(empty)}, "not a readable weights file: empty"),
+                          ({"weights": str(pointer)}, "a Git LFS pointer"),
+                          ({"weights": str(tmp_path / "nope.pt")}, "no such file"),
+                          ({"max_batch": 20000}, "max_batch must be at most 10000"),
+                          ({"max_predict_batch": 5000}, "max_predict_batch must be at most 4096")):
+        with pytest.raises(ValueError, match=match):
+            ModelService.check_config(values)
+    for device in ("auto", "cpu", "cuda", "cuda:1"):   # the form only: no torch import, no GPU asked for
+        assert ModelService.check_config({"device": device}).device == device
+    ModelService.check_config({"weights": "dynamics_rim_w128.pt+dynamics_squeeze_w128.pt"})

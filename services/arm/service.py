@@ -43,10 +43,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sculptbot.interfaces import ArmState, GraspLog, GraspRequest, GraspResult
+from sculptbot.interfaces import ArmState, GraspLog, GraspRequest, GraspResult, cell
+from sculptbot.runtime import config_types
 from sculptbot.runtime.backends import BackendService
 from sculptbot.runtime.bus import QueryError
 from sculptbot.runtime.messages import MessageError
+from sculptbot.runtime.ports import NAME
 from sculptbot.runtime.schemas import RetainedRequest
 from sculptbot.runtime.service import RESTORE_TIMEOUT_S, Output, Pending, Queryable, Refused, retained_selector
 from services.arm.backend import ArmBackend, RobotError, quat_to_yaw_deg, wrap_yaw_deg
@@ -63,6 +65,80 @@ CUSTODIAN_RETRY_S = 3.0  # a second, longer ask for the kept ledger when the fir
 WEDGED_EXIT_STATUS = 3
 RESTART_ADVICE = ("if the robot is on, its FCI active and its address right, restart the arm service "
                   "(`sculptbot up` restarts it if you stop it; under `sculptbot run arm`, run it again)")
+
+# The FR3's reach: 0.855 m from its shoulder (joint 2, 0.333 m above the base; Franka's FR3 datasheet). The
+# limits are in the robot base frame, in metres (DEVELOPERS.md "Cell geometry"; docs/NOTES.md §1): a point
+# farther than this from the shoulder is none the arm can reach, so a workspace corner out there is a typo
+# or a limit in other units (`x_range: [0, 5]`), refused rather than warned about, since check_action would
+# let the arm try for it. The fingertips sit a hand's length below the flange, which only shortens the reach.
+FR3_SHOULDER = np.array([0.0, 0.0, 0.333])
+FR3_REACH_M = 0.855
+ARM_RANGES = ("x_range", "y_range", "z_range", "rz_range", "d_range")
+
+
+def check_workspace(c) -> None:
+    """ValueError naming the first ArmService.Config value that is of the wrong form or range: each range two
+    finite numbers, low < high, within the FR3's reach (with the approach above it and the observation pose);
+    widths within the Franka Hand's opening; periods positive and not so short they flood the bus."""
+    for key in ARM_RANGES:
+        value = getattr(c, key)
+        if (not isinstance(value, (list, tuple)) or len(value) != 2
+                or not all(_is_number(v) for v in value)):
+            raise ValueError(f"{key} must be [low, high], two finite numbers, got {value!r}")
+        if not value[0] < value[1]:
+            raise ValueError(f"{key} must be [low, high] with low < high, got {list(value)}: every grasp would "
+                             f"be refused")
+    obs = c.observation
+    if not isinstance(obs, (list, tuple)) or len(obs) != 3 or not all(_is_number(v) for v in obs):
+        raise ValueError(f"observation must be the fingertips' [x, y, z] between grasps, three finite numbers, "
+                         f"got {obs!r}")
+    config_types.finite(c)
+    # The Franka Hand opens to 0.08 m (DEVELOPERS.md "Cell geometry"): it can neither open nor close wider.
+    if not 0 < c.open_width <= cell.OPEN_WIDTH:
+        raise ValueError(f"open_width must be in (0, {cell.OPEN_WIDTH:g}] m (the Franka Hand's opening), got "
+                         f"{c.open_width}")
+    if c.d_range[0] < 0 or c.d_range[1] > c.open_width:
+        raise ValueError(f"d_range must lie within [0, open_width {c.open_width:g}] m (the fingertip separation "
+                         f"when closed), got {list(c.d_range)}")
+    config_types.at_least(c, cell.TABLE_Z, "stage_top")   # the stage is a pedestal on the table (z = 0)
+    config_types.at_least(c, 0, "stage_clearance", "safe_height", "hold_closed_s", "connect_grace_s",
+                          "wedged_exit_s")
+    config_types.at_most(c, 0.05, "stage_clearance")
+    if c.stage_top + c.stage_clearance >= c.z_range[1]:
+        raise ValueError(f"z_range {list(c.z_range)} lies under stage_top + stage_clearance "
+                         f"({c.stage_top + c.stage_clearance:g} m): every grasp would be clamped to that height")
+    config_types.above(c, 0, "approach_height")   # 0: the hand would move sideways at the grasp's own height
+    if c.safe_height and c.safe_height <= c.stage_top:
+        raise ValueError(f"safe_height must be 0 (the observation's z) or above stage_top {c.stage_top:g} m, "
+                         f"got {c.safe_height}")
+    if obs[2] <= c.stage_top:
+        raise ValueError(f"observation z must be above stage_top {c.stage_top:g} m, got {list(obs)}")
+    # One state message per millisecond is the FR3's own control rate; faster would only flood the bus.
+    config_types.at_least(c, 0.001, "state_period_s")
+    config_types.at_most(c, 10.0, "state_period_s")
+    config_types.at_least(c, 0.1, "reconnect_period_s")   # each try opens a connection to the control box
+    config_types.at_most(c, 600.0, "reconnect_period_s")
+    config_types.at_most(c, 60.0, "hold_closed_s")   # a grasp query waits 120 s in all (README.md, "The arm")
+    corners = np.array([[x, y, z] for x in c.x_range for y in c.y_range
+                        for z in (c.z_range[0], c.z_range[1] + c.approach_height)], dtype=float)
+    for key, points in (("the workspace (x_range, y_range, z_range + approach_height)", corners), ("observation", np.array([obs], float)),
+                        ("safe_height", np.array([[*obs[:2], c.safe_height]]) if c.safe_height else None)):
+        if points is None:
+            continue
+        far = points[np.argmax(np.linalg.norm(points - FR3_SHOULDER, axis=1))]
+        distance = float(np.linalg.norm(far - FR3_SHOULDER))
+        if distance > FR3_REACH_M:
+            raise ValueError(f"{key}: {np.round(far, 4).tolist()} is {distance:.3g} m from the FR3's shoulder "
+                             f"{FR3_SHOULDER.tolist()}, beyond its {FR3_REACH_M} m reach (robot base frame, "
+                             f"metres: DEVELOPERS.md \"Cell geometry\")")
+    if not isinstance(c.topic, str) or not c.topic or c.topic.startswith("_") or not all(
+            NAME.fullmatch(chunk) for chunk in c.topic.split("/")):
+        raise ValueError(f"topic must be a key prefix such as 'arm' (chunks of letters, digits, _ . - joined by "
+                         f"'/', not starting with '_'), got {c.topic!r}")
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 class ArmService(BackendService):
@@ -97,6 +173,11 @@ class ArmService(BackendService):
         ledger_file: str = ""  # the grasp ledger on disk too (JSON lines, see ledger.py); "": custodian only
         state_period_s: float = 0.066  # ArmState at ~15 Hz while moving
         backend_config: object = None  # the backend's own Config (FrankyBackend.Config); None: its defaults
+
+        def __post_init__(self):
+            # Here, not at the first grasp: `up --dry-run` builds Configs, never services, and a limit check_action
+            # cannot read (`x_range: [0.5]`, text) failed every grasp, a reversed one refused them all.
+            check_workspace(self)
 
     def __init__(self, config=None, name=None):
         super().__init__(config, name)

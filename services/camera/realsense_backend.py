@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sculptbot.interfaces import CameraFrame, CameraIntrinsics
+from sculptbot.runtime import config_types
 from services.camera.backend import CameraBackend, Query, Stream
 
 
@@ -71,6 +72,18 @@ class RealSenseCamera(CameraBackend):
         realtime: bool = True  # a recording at recorded speed (False: every frame as fast as read() asks)
         loop: bool = False  # a recording that ended plays again from the start (False: the camera reports it ended)
         max_skew_s: float | None = None  # depth-colour pairing tolerance; None: half a frame
+
+        def __post_init__(self):   # here, not at open(): `up --dry-run` builds Configs, never backends
+            config_types.above(self, 0, "max_skew_s")
+            config_types.finite(self)
+            config_types.at_most(self, 10.0, "max_skew_s")   # depth and colour of one moment, not of a scene
+
+        def check_stream(self, name: str, width: int, height: int, fps: float) -> None:
+            """The camera service's settings this backend needs (CameraService.Config): a device streams at a
+            whole number of frames a second (read as int(fps) at open, so 29.97 became 29 and was refused)."""
+            if not self.file and fps != int(fps):
+                raise ValueError(f"fps must be a whole number for a RealSense device (a mode of the camera, "
+                                 f"e.g. 15, 30 or 60), got {fps}")
 
     def __init__(self, stream: Stream, config: "RealSenseCamera.Config", query: Query | None = None):
         super().__init__(stream, config, query)

@@ -39,6 +39,7 @@ from sculptbot.interfaces.frames import COLOR_CODECS, DEPTH_CODECS, compress_fra
 from sculptbot.interfaces.topics import CAMERA_TRIGGER, camera_compressed, camera_frames
 from sculptbot.runtime import config_types
 from sculptbot.runtime.backends import BackendService
+from sculptbot.runtime.ports import NAME
 from sculptbot.runtime.service import Input, Output, Refused
 from services.camera.backend import CameraBackend, Stream
 
@@ -69,9 +70,18 @@ class CameraService(BackendService):
 
         def __post_init__(self):   # here, not in __init__: `up --dry-run` builds Configs, never services
             config_types.at_least(self, 1, "width", "height", "reopen_after")
+            config_types.at_most(self, 4096, "width", "height")   # a CameraFrame's limit (sculptbot/interfaces/world.py)
             config_types.above(self, 0, "fps", "timeout_s", "stale_after_s")
             config_types.at_least(self, 0, "reopen_s")   # 0: try again at every capture
             parse_compression(self.compression, self.jpeg_quality)
+            if self.name and not NAME.fullmatch(self.name):
+                raise ValueError(f"name {self.name!r}: letters, digits, _ . - only (it becomes part of the topic "
+                                 f"camera/<name>/frames)")
+            # The backend's settings that depend on the service's (the sim camera's default pose is the
+            # cell's camera of this name): checked here, where both are known (sculptbot/runtime/backends.py).
+            check_stream = getattr(self.backend_config, "check_stream", None)
+            if check_stream is not None:
+                check_stream(self.name, self.width, self.height, self.fps)
 
     def __init__(self, config=None, name=None):
         config = config if config is not None else self.Config()
@@ -79,6 +89,9 @@ class CameraService(BackendService):
             config = dataclasses.replace(config, name=name or "cam0")
         super().__init__(config, name or config.name)
         c = self.config
+        check_stream = getattr(c.backend_config, "check_stream", None)   # a backend_config of its defaults,
+        if check_stream is not None:                                     # given only now (BackendService)
+            check_stream(c.name, c.width, c.height, c.fps)
         self.codecs = parse_compression(c.compression, c.jpeg_quality)
         self.outputs = ({"frames": Output(camera_frames(c.name))} if self.codecs is None
                         else {"compressed": Output(camera_compressed(c.name))})

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import zlib
 from dataclasses import dataclass
 
@@ -22,6 +23,14 @@ def frame_seed(base: int, camera: str, frame: int) -> int:
     return int(state.generate_state(1, np.uint32)[0])
 
 
+class NoDefaultCamera(ValueError, KeyError):
+    """A sim camera named for no camera of the cell, with no pose of its own: a ValueError, as every refused
+    config value is (`up --dry-run` reports those), and a KeyError, as cell.default_camera's lookup raised."""
+
+    def __str__(self) -> str:   # KeyError's would quote the message
+        return str(self.args[0]) if self.args else ""
+
+
 class SimCamera(CameraBackend):
     """Each read asks the world to render this camera: the default camera of its name (sculptbot/interfaces/
     cell.py) unless the config gives a pose or intrinsics."""
@@ -31,6 +40,27 @@ class SimCamera(CameraBackend):
         pose_world_camera: list | None = None  # 4x4 (nested list); default: the cell's camera of this name
         intrinsics: dict | None = None  # {fx, fy, cx, cy}; default: D415-like for width x height
         seed: int = 0  # base of the per-frame noise seeds
+
+        def __post_init__(self):   # here, not at start: `up --dry-run` builds Configs, never backends
+            if self.pose_world_camera is not None:
+                problem = pose_problem(self.pose_world_camera)
+                if problem:
+                    raise ValueError(f"pose_world_camera must be a camera's 4x4 rigid pose in the world frame "
+                                     f"(metres): {problem}")
+            if self.intrinsics is not None:
+                intrinsics_problem(self.intrinsics)
+            if not 0 <= self.seed <= 2**32 - 1:   # a RenderRequest's seed is 32 bits (sculptbot/interfaces/world.py)
+                raise ValueError(f"seed must be in 0..{2**32 - 1}, got {self.seed}")
+
+        def check_stream(self, name: str, width: int, height: int, fps: float) -> None:
+            """The camera service's settings against this backend's (CameraService.Config): a camera with no
+            pose_world_camera takes the cell's default camera of its name, so that name must be one.
+            name "": the service's name decides (checked again when the service is built with it)."""
+            known = [n for n, _, _ in cell.DEFAULT_CAMERA_LAYOUT]
+            if name and self.pose_world_camera is None and name not in known:
+                raise NoDefaultCamera(f"name {name!r}: the sim camera has no default pose for it (the cell's cameras: "
+                                 f"{', '.join(known)}, sculptbot/interfaces/cell.py); give pose_world_camera "
+                                 f"(and intrinsics) for another camera")
 
     def __init__(self, stream: Stream, config: "SimCamera.Config", query: Query | None = None):
         super().__init__(stream, config, query)
@@ -75,3 +105,47 @@ def sim_geometry(stream: Stream, config: SimCamera.Config) -> tuple[CameraIntrin
     else:
         pose = cell.default_camera(stream.name, stream.width, stream.height).pose_world_camera
     return intrinsics, pose
+
+
+# A pose typed by hand to 4 decimals passes; a scaled, sheared or mirrored matrix does not.
+RIGID_TOLERANCE = 1e-3
+INTRINSICS_KEYS = ("fx", "fy", "cx", "cy")   # width and height are the camera service's
+
+
+def pose_problem(value) -> str | None:
+    """Why `value` is not a 4x4 rigid transform of finite numbers (rotation orthonormal, det +1, last row
+    [0, 0, 0, 1]), or None."""
+    if (not isinstance(value, (list, tuple)) or len(value) != 4
+            or not all(isinstance(r, (list, tuple)) and len(r) == 4 for r in value)
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for r in value for v in r)):
+        return f"it must be 4 rows of 4 numbers, got {value!r}"
+    T = np.asarray(value, dtype=np.float64)
+    if not np.all(np.isfinite(T)):
+        return f"it holds NaN or infinity: {T.tolist()}"
+    if np.abs(T[3] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-6:
+        return f"its last row must be [0, 0, 0, 1], got {T[3].tolist()}"
+    R = T[:3, :3]
+    error, det = float(np.abs(R.T @ R - np.eye(3)).max()), float(np.linalg.det(R))
+    if error > RIGID_TOLERANCE or abs(det - 1.0) > RIGID_TOLERANCE:
+        return (f"its rotation is not orthonormal with determinant +1 (to {RIGID_TOLERANCE:g}): R^T R is off "
+                f"the identity by {error:.3g}, det {det:.6g}")
+    return None
+
+
+def intrinsics_problem(value) -> None:
+    """ValueError unless `value` is {fx, fy, cx, cy}: focal lengths in (0, 1e6] px, the principal point
+    finite, within CameraIntrinsics' limits (sculptbot/interfaces/world.py)."""
+    if not isinstance(value, dict) or sorted(value) != sorted(INTRINSICS_KEYS):
+        keys = sorted(value) if isinstance(value, dict) else type(value).__name__
+        raise ValueError(f"intrinsics must be a mapping of exactly {', '.join(INTRINSICS_KEYS)} (pixels; width "
+                         f"and height are the camera's), got {keys}")
+    for key in INTRINSICS_KEYS:
+        v = value[key]
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+            raise ValueError(f"intrinsics {key} must be a finite number, got {v!r}")
+    for key in ("fx", "fy"):
+        if not 0 < value[key] <= 1e6:
+            raise ValueError(f"intrinsics {key} must be in (0, 1e6] pixels, got {value[key]}")
+    for key in ("cx", "cy"):
+        if not -1e6 <= value[key] <= 1e6:
+            raise ValueError(f"intrinsics {key} must be in [-1e6, 1e6] pixels, got {value[key]}")

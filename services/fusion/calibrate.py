@@ -377,16 +377,89 @@ def previous_entries(path: str, names=None) -> dict[str, dict]:
         return {}
 
 
+# A camera pose is a rigid transform: a rotation (orthonormal, det +1) and a translation. Rounded to 9
+# decimals in the file (save above), a calibrated pose is orthonormal to ~1e-9; 1e-3 only lets a pose
+# typed by hand to 4 decimals through. A scaled or sheared "pose" (diag(2, 2, 2, 1)) used to be accepted and
+# fused every camera's points to the wrong size.
+RIGID_TOLERANCE = 1e-3
+# Farther than this from the robot base, a camera is not in this cell: a translation in millimetres (825
+# for 0.825) or a typo. Generous: the cell's cameras stand about 1 m from the base (sim.yaml here).
+MAX_CAMERA_DISTANCE_M = 5.0
+
+
+def matrix_problem(value) -> str | None:
+    """Why `value` (nested lists or an array) is not a 4x4 matrix of finite numbers, or None."""
+    rows = value.tolist() if isinstance(value, np.ndarray) else value
+    if (not isinstance(rows, (list, tuple)) or len(rows) != 4
+            or not all(isinstance(r, (list, tuple)) and len(r) == 4 for r in rows)
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for r in rows for v in r)):
+        return f"it must be 4 rows of 4 numbers, got {value!r}"
+    if not np.all(np.isfinite(np.asarray(rows, dtype=np.float64))):
+        return f"it holds NaN or infinity: {rows}"
+    return None
+
+
+def pose_problem(value) -> str | None:
+    """Why `value` is not a camera's 4x4 rigid pose in metres (a rotation and a translation within
+    MAX_CAMERA_DISTANCE_M of the robot base), or None. The fusion service checks the poses it fuses with this
+    (services/fusion/service.py); load() checks only matrix_problem, so a file's other entries load as kept."""
+    problem = matrix_problem(value)
+    if problem:
+        return problem
+    T = np.asarray(value, dtype=np.float64)
+    if np.abs(T[3] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-6:
+        return f"its last row must be [0, 0, 0, 1], got {T[3].tolist()}"
+    R = T[:3, :3]
+    error = float(np.abs(R.T @ R - np.eye(3)).max())
+    det = float(np.linalg.det(R))
+    if error > RIGID_TOLERANCE or abs(det - 1.0) > RIGID_TOLERANCE:
+        return (f"its rotation is not a rotation (orthonormal with determinant +1, to {RIGID_TOLERANCE:g}): "
+                f"R^T R is off the identity by {error:.3g}, det {det:.6g}; a pose is rigid, never scaled, "
+                f"sheared or mirrored")
+    distance = float(np.linalg.norm(T[:3, 3]))
+    if distance > MAX_CAMERA_DISTANCE_M:
+        return (f"its camera stands {distance:.3g} m from the robot base, beyond {MAX_CAMERA_DISTANCE_M:g} m: "
+                f"a translation in millimetres? (poses are in metres, the robot frame)")
+    return None
+
+
 def load(path: str) -> dict[str, np.ndarray]:
-    """camera -> 4x4 pose in the robot frame."""
-    with open(path) as f:
-        doc = yaml.safe_load(f)
+    """camera -> 4x4 pose in the robot frame; a FusionError (a ValueError) naming the file, the camera and
+    the key for a file that is not there, does not parse, or is not what save() writes. Fusion's Config
+    calls it, so `up --dry-run` refuses such a file before anything starts (services/fusion/service.py)."""
+    if not os.path.exists(path):
+        raise FusionError(f"calibration {path}: no such file (`sculptbot calibrate` writes one)")
+    if not os.path.isfile(path):   # a folder; a pipe would be read for ever
+        raise FusionError(f"calibration {path} is not a file")
+    try:
+        with open(path, encoding="utf-8") as f:
+            doc = yaml.safe_load(f)
+    except (OSError, UnicodeDecodeError) as exc:
+        raise FusionError(f"calibration {path} cannot be read: {exc}") from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
+        what = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise FusionError(f"calibration {path} is not valid YAML{where}: {what}") from None
+    if not isinstance(doc, dict):
+        raise FusionError(f"calibration {path} must be a mapping with `cameras:` (as `sculptbot calibrate` "
+                          f"writes), got {type(doc).__name__}")
+    entries = doc.get("cameras")
+    if entries is not None and not isinstance(entries, dict):
+        raise FusionError(f"calibration {path}: `cameras` must map each camera's name to its entry, got "
+                          f"{type(entries).__name__}")
     poses = {}
-    for name, entry in (doc or {}).get("cameras", {}).items():
-        T = np.asarray(entry["pose_robot_camera"], dtype=np.float64)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-            raise FusionError(f"{path}: camera {name!r} has no valid 4x4 pose")
-        poses[name] = T
+    for name, entry in (entries or {}).items():
+        if not isinstance(name, str):
+            raise FusionError(f"calibration {path}: camera names are text, got {name!r}")
+        if not isinstance(entry, dict) or "pose_robot_camera" not in entry:
+            raise FusionError(f"calibration {path}: camera {name!r} has no valid 4x4 pose: its entry has no "
+                              f"pose_robot_camera")
+        problem = matrix_problem(entry["pose_robot_camera"])
+        if problem:
+            raise FusionError(f"calibration {path}: camera {name!r} has no valid 4x4 pose: pose_robot_camera: "
+                              f"{problem}")
+        poses[name] = np.asarray(entry["pose_robot_camera"], dtype=np.float64)
     if not poses:
-        raise FusionError(f"{path}: no cameras")
+        raise FusionError(f"calibration {path}: no cameras")
     return poses

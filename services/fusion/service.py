@@ -41,12 +41,17 @@ with the reason (it reaches the heartbeat). The service keeps serving the next r
 """
 from __future__ import annotations
 
+import logging
+import math
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from sculptbot.interfaces import CameraFrame, CameraPoses, CameraPosesRequest, PointCloud, Tick
 from sculptbot.interfaces.frames import CompressedCameraFrame, FrameCodecError, decompress_frame
+from sculptbot.runtime import config_types
+from sculptbot.runtime.ports import NAME
 from sculptbot.runtime.service import Input, Output, Queryable, Refused, Service
 from services.fusion import DEFAULT_CALIBRATION, calibrate
 from services.fusion.pipeline import FusionError, Params, Stage, View, fuse, view_problem
@@ -79,15 +84,64 @@ class FusionService(Service):
         seed: int = 0
         trigger_topic: str = CAMERA_TRIGGER.topic
 
+        def __post_init__(self):
+            # Here, not in __init__: `up --dry-run` builds Configs, never services, and a calibration file
+            # that is missing, does not parse or lacks a camera would fail every restart alike.
+            _check_cameras(self.cameras)
+            if self.poses is None and not os.path.exists(self.calibration):
+                # Said, not refused, here: a launch file names the file `sculptbot calibrate` will write on
+                # its cell (launch/hardware.yaml), and `up --dry-run` of it elsewhere must pass. The service
+                # refuses to start without it (__init__: exit 2, which `up` does not restart).
+                logging.getLogger("sculptbot.fusion").warning(
+                    "fusion: calibration %s: no such file yet (`sculptbot calibrate` writes it); fusion will "
+                    "not start without it", self.calibration)
+            else:
+                self.load_poses()
+            config_types.finite(self)
+            config_types.above(self, 0, "round_timeout_s", "voxel")
+            config_types.at_least(self, 0, "max_skew_s", "max_rounds_ahead", "seed")
+            config_types.at_least(self, 1, "min_cameras", "max_pending")
+            # The model refuses a state under 64 points (services/model/service.py).
+            config_types.at_least(self, 64, "n_points")
+            config_types.at_most(self, 100_000, "n_points")
+            config_types.at_most(self, 2**32 - 1, "seed")   # numpy's default_rng takes any, the CLI's seeds this
+            # Coarser than 1 cm leaves a few dozen voxels on the 6 cm clay (2.5 mm already leaves under 2048:
+            # services/fusion/pipeline.py Params).
+            config_types.at_most(self, 0.01, "voxel")
+            if self.min_cameras > len(self.cameras):   # said, not refused: `cameras: [cam0]` alone is a
+                # config tests and viewers build (for the calibration queryable); every round would fail
+                logging.getLogger("sculptbot.fusion").warning(
+                    "fusion: min_cameras %d is more than the %d camera(s) configured %s: every round will be "
+                    "an error", self.min_cameras, len(self.cameras), self.cameras)
+            _check_lab(self.lab_min, self.lab_max)
+            _check_topic("trigger_topic", self.trigger_topic)
+
+        def load_poses(self) -> None:
+            """poses from `calibration` unless given; FusionError naming the file (or "poses"), the camera
+            and what is wrong unless every configured camera has a rigid 4x4 pose."""
+            source = "poses"
+            if self.poses is None:
+                self.poses = {k: v.tolist() for k, v in calibrate.load(self.calibration).items()}
+                source = f"calibration {self.calibration}"
+            _check_poses(self.poses, self.cameras, source)
+
+    @classmethod
+    def check_config(cls, config: dict) -> "FusionService.Config":
+        """Service.check_config, each refusal a FusionError (a ValueError, as before the checks moved from
+        __init__ into Config)."""
+        try:
+            return super().check_config(config)
+        except FusionError:
+            raise
+        except ValueError as exc:
+            raise FusionError(str(exc)) from None
+
     def __init__(self, config=None, name=None):
         super().__init__(config, name)
         c = self.config
-        if c.poses is None:
-            c.poses = {k: v.tolist() for k, v in calibrate.load(c.calibration).items()}
+        if c.poses is None:   # a calibration file that was not there when the Config was built
+            c.load_poses()
         self.poses = {k: np.asarray(v, dtype=np.float64).reshape(4, 4) for k, v in c.poses.items()}
-        missing = [cam for cam in c.cameras if cam not in self.poses]
-        if missing:
-            raise FusionError(f"no calibrated pose for {missing} (calibration has {sorted(self.poses)})")
         self.params = Params(stage=Stage(), lab_min=tuple(c.lab_min), lab_max=tuple(c.lab_max),
                              voxel=c.voxel, n_points=c.n_points, seed=c.seed)
         self.inputs = {f"frames/{cam}": Input(camera_frames(cam),
@@ -269,3 +323,53 @@ class FusionService(Service):
         if self.last_problem:
             return "degraded", {**details, "problem": self.last_problem}
         return "running", details
+
+
+# --------------------------------------------------------------------------------- config checks
+
+def _check_cameras(cameras) -> None:
+    """One or more distinct camera names, each one key chunk: they become topics camera/<name>/frames."""
+    if not isinstance(cameras, (list, tuple)) or not cameras:
+        raise ValueError(f"cameras must be a list of one or more camera names, got {cameras!r}")
+    for cam in cameras:
+        if not isinstance(cam, str) or not NAME.fullmatch(cam):
+            raise ValueError(f"cameras: {cam!r} is not a camera name (letters, digits, _ . - only: it becomes "
+                             f"part of the topic camera/<name>/frames)")
+    repeated = sorted({cam for cam in cameras if list(cameras).count(cam) > 1})
+    if repeated:
+        raise ValueError(f"cameras: {repeated} named more than once")
+
+
+def _check_poses(poses, cameras, source: str) -> None:
+    """Every configured camera has a rigid 4x4 pose (calibrate.pose_problem) in `poses` (camera -> 4x4: a
+    calibration file's, or inline: a recording's config, or given by hand)."""
+    if not isinstance(poses, dict) or not poses:
+        raise FusionError(f"poses must map each camera to its 4x4 pose_robot_camera, got {poses!r}")
+    missing = [cam for cam in cameras if cam not in poses]
+    if missing:
+        raise FusionError(f"no calibrated pose for {missing} ({source} has {sorted(poses)})")
+    for cam in cameras:
+        problem = calibrate.pose_problem(poses[cam])
+        if problem:
+            raise FusionError(f"{source}: camera {cam!r}: pose_robot_camera: {problem}")
+
+
+def _check_lab(lab_min, lab_max) -> None:
+    """The clay's colour box: [L, a, b] bounds, each a finite number or None (no bound on that side)."""
+    for key, bounds in (("lab_min", lab_min), ("lab_max", lab_max)):
+        if not isinstance(bounds, (list, tuple)) or len(bounds) != 3 or not all(
+                v is None or (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v))
+                for v in bounds):
+            raise ValueError(f"{key} must be [L, a, b], each a finite number or null (no bound), got {bounds!r}")
+    for channel, lo, hi in zip("Lab", lab_min, lab_max):
+        if lo is not None and hi is not None and not lo < hi:
+            raise ValueError(f"lab_min {list(lab_min)} and lab_max {list(lab_max)}: the {channel} bounds select "
+                             f"no colour ({lo} is not below {hi})")
+
+
+def _check_topic(key: str, topic) -> None:
+    """A topic under the robot's namespace: key chunks joined by '/', no wildcards, not a runtime key (_*)."""
+    chunks = topic.split("/") if isinstance(topic, str) else []
+    if not chunks or not all(NAME.fullmatch(c) for c in chunks) or topic.startswith("_"):
+        raise ValueError(f"{key} must be a topic such as {CAMERA_TRIGGER.topic!r} (chunks of letters, digits, "
+                         f"_ . - joined by '/', not starting with '_'), got {topic!r}")

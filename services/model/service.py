@@ -59,14 +59,21 @@ class ModelService(Service):
         device: str = "cpu"            # auto | cpu | cuda[:N]; cpu keeps replies replayable (device.py)
 
         def __post_init__(self):
-            from services.model.configs import MAX_THREADS, resolve_weights
+            from services.model.configs import MAX_THREADS
             config_types.at_least(self, 1, "threads", "chunk", "max_batch", "max_predict_batch")
             config_types.at_most(self, MAX_THREADS, "threads")
-            for name in self.weights.split("+") if isinstance(self.weights, str) and self.weights else []:
-                try:   # here, not at start: `up` checks it before starting anything, and does not restart on it
-                    resolve_weights(name)
-                except FileNotFoundError as exc:
-                    raise ValueError(str(exc)) from None
+            # More than a request may hold (sculptbot/interfaces/model.py) would never be asked for.
+            config_types.at_most(self, 10_000, "max_batch")
+            config_types.at_most(self, 4096, "max_predict_batch")
+            # Here, not at start: `up` checks it before starting anything, and does not restart on it.
+            _check_device(self.device)
+            if isinstance(self.weights, str) and self.weights:
+                names = self.weights.split("+")
+                if "" in names:
+                    raise ValueError(f"weights {self.weights!r}: an empty name between '+' (an ensemble is "
+                                     f"\"a.pt+b.pt\")")
+                for name in names:
+                    _check_weights_file(name)
 
     def __init__(self, config=None, name=None):
         super().__init__(config, name)
@@ -234,6 +241,40 @@ class ModelService(Service):
             raise Refused(f"{len(bad)} action(s) outside the ranges [{ACTION_LO.tolist()}, {ACTION_HI.tolist()}], "
                           f"first at index {first}: {'; '.join(out_of_range(a[first])) or a[first].tolist()}")
         return torch.from_numpy(a.copy()).to(self.device)
+
+
+# A torch.save file is a zip archive (torch >= 1.6) or, from older torch, a pickle (protocol 2 and up start
+# with 0x80). Anything else fails torch.load at start: text, an HTML error page, a Git LFS pointer.
+WEIGHTS_MAGIC = (b"PK\x03\x04", b"\x80")
+LFS_POINTER = b"version https://git-lfs"
+
+
+def _check_device(device) -> None:
+    """The form services/model/device.py pick_device takes: auto, cpu, cuda or cuda:N. Whether torch sees
+    that GPU is known only by importing torch on the machine that runs the model, so it stays a start-time
+    error (pick_device): `up --dry-run --machine M` previews another machine's services from this one, and
+    importing torch would add seconds to every check of a launch file."""
+    from services.model.device import CHOICES
+    if not isinstance(device, str) or not (device in CHOICES or (device.startswith("cuda:") and device[5:].isdigit())):
+        raise ValueError(f"device {device!r}: expected one of {', '.join(CHOICES)} or cuda:N")
+
+
+def _check_weights_file(name: str) -> None:
+    """ValueError naming the weights file when it is not there, not a file, or not a torch file by its first
+    bytes; load_model (services/model/dynamics.py) checks its content at start."""
+    from services.model.configs import resolve_weights
+    try:
+        path = resolve_weights(name)
+        with open(path, "rb") as f:
+            head = f.read(len(LFS_POINTER))
+    except FileNotFoundError as exc:
+        raise ValueError(str(exc)) from None
+    except OSError as exc:   # a folder, no permission
+        raise ValueError(f"model weights {name!r}: cannot be read: {exc.strerror or exc}") from None
+    if not head.startswith(WEIGHTS_MAGIC):
+        why = ("a Git LFS pointer, not the file (`git lfs pull` fetches it)" if head.startswith(LFS_POINTER)
+               else "empty" if not head else "its first bytes are not a torch file's (a zip archive)")
+        raise ValueError(f"model weights {path}: not a readable weights file: {why}")
 
 
 def _check_shared_tokenizer(members: list, paths: list) -> None:
