@@ -531,3 +531,64 @@ def test_record_with_the_namespace_in_its_topics_says_so_and_that_nothing_matche
     assert rc == 0, err
     assert "did you mean fusion/**?" in err
     assert f"no message on robot {robot} matched --topics sculptbot/{robot}/fusion/**" in err
+
+
+def test_record_to_a_fifo_is_refused_at_once(tmp_path):
+    """Before: `record -o FIFO` waited for ever in open() for a reader, deaf to SIGINT and SIGTERM (kill -9
+    ended it, leaving .FIFO.lock beside it)."""
+    fifo = tmp_path / "p"
+    os.mkfifo(fifo)
+    r = subprocess.run(sculptbot_cmd("record", "-o", str(fifo), "--duration", "1", "--robot", "nobody", "--connect",
+                                     "tcp/127.0.0.1:9"), cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and f"record: error: -o {fifo} is a FIFO (named pipe), not a regular file" in r.stderr
+    assert os.listdir(tmp_path) == ["p"]
+
+
+def _misplace_chunk_index(data: bytes) -> bytes:
+    """The file with every ChunkIndex's chunk_start_offset one byte on and the summary CRC 0 ("not given",
+    which the MCAP spec allows): a summary that disagrees with the file, as a buggy writer's would."""
+    import struct
+    data = bytearray(data)
+    footer = len(data) - 8 - 29   # the footer record (opcode, length, 20 bytes), then the magic
+    summary_start, offsets_start = struct.unpack_from("<QQ", data, footer + 9)
+    pos, end = summary_start, offsets_start or footer
+    while pos < end:
+        opcode, length = struct.unpack_from("<BQ", data, pos)
+        if opcode == 0x08:   # ChunkIndex: start and end time, then chunk_start_offset
+            struct.pack_into("<Q", data, pos + 9 + 16, struct.unpack_from("<Q", data, pos + 9 + 16)[0] + 1)
+        pos += 9 + length
+    struct.pack_into("<I", data, footer + 9 + 16, 0)
+    return bytes(data)
+
+
+def test_a_chunk_index_that_disagrees_with_the_file_is_not_used(tmp_path, capsys):
+    """Before: `cat F --topics demo/a` said "corrupt at byte N: the indexed chunk is unreadable" for every chunk
+    and then "no message matching", though a linear read had every message."""
+    path = tmp_path / "index.mcap"
+    w = RecordingWriter(str(path), chunk_size=2000)
+    t0 = 1_700_000_000_000_000_000
+    for i in range(1, 101):
+        w.write("demo/a" if i % 2 else "demo/b", _tick("A", i, t0 + i), t0 + i)
+    w.close()
+    path.write_bytes(_misplace_chunk_index(path.read_bytes()))
+    reader = RecordingReader(str(path))
+    assert [r.sequence for r in reader.messages(["demo/a"])] == list(range(1, 101, 2)) and not reader.corrupt
+    assert len(reader.warnings) == 1 and "chunk index disagrees with the file" in reader.warnings[0]
+    assert cli.main(["recordings", "cat", str(path), "--topics", "demo/a"]) == 0
+    said = capsys.readouterr()
+    assert len(said.out.splitlines()) == 50 and "DAMAGED" not in said.err and "linear scan" in said.err, said.err
+
+
+def test_info_of_log_times_out_of_order_spans_the_earliest_to_the_latest(tmp_path, capsys):
+    """Before: log times T, T-5 s, T+1 ns, T+2 ns read "4 in 0.000 s" and 1.5e9 Hz (the span ended at the last
+    message in file order)."""
+    path = tmp_path / "disorder.mcap"
+    w = RecordingWriter(str(path))
+    t0 = 1_700_000_000_000_000_000
+    for i, t in enumerate([t0, t0 - 5 * 10**9, t0 + 1, t0 + 2], 1):
+        w.write("demo/t", _tick("A", i, t), t)
+    w.close()
+    assert cli.main(["recordings", "info", str(path)]) == 0
+    out = capsys.readouterr().out
+    line = next(ln for ln in out.splitlines() if ln.startswith("demo/t "))
+    assert "messages:  4 in 5.000 s" in out and line.split()[-1] == "0.6", out

@@ -321,3 +321,139 @@ def test_an_empty_segment_a_recorder_left_on_a_full_disk_is_not_called_a_recordi
     assert run.written == [str(first)]
     run.stop()
     assert first.exists() and not empty.exists()
+
+
+# ------------------------------------------------------------------------------- outputs that are no file
+
+def _special(tmp_path, kind: str):
+    """A path holding `kind`: a FIFO, a symbolic link (dangling, or to a regular file), a socket."""
+    import socket
+    path = tmp_path / f"{kind.replace(' ', '_')}"
+    if kind == "fifo":
+        os.mkfifo(path)
+    elif kind == "dangling link":
+        path.symlink_to(tmp_path / "nowhere")
+    elif kind == "link to a file":
+        (tmp_path / "theirs").write_bytes(b"their file")
+        path.symlink_to(tmp_path / "theirs")
+    else:
+        sock = socket.socket(socket.AF_UNIX)
+        sock.bind(str(path))
+        sock.close()
+    return path
+
+
+@pytest.mark.parametrize("action", ["export", "recover"])
+@pytest.mark.parametrize("kind, said", [("fifo", "a FIFO"), ("dangling link", "a dangling symbolic link"),
+                                        ("link to a file", "a symbolic link"), ("socket", "a socket")])
+@pytest.mark.parametrize("at", ["", ".part"])
+def test_an_output_that_is_no_regular_file_is_refused_even_with_overwrite(tmp_path, capsys, action, kind, said, at):
+    """Before: `recover killed.mcap -o FIFO` said "recovered 814 messages into FIFO", and the FIFO had become a
+    regular file (as root, `-o /dev/null` replaced /dev/null); a dangling link was replaced the same way."""
+    src = tmp_path / "in.mcap"
+    _write_arm_states(src, 3)
+    out = tmp_path / "out.mcap"
+    special = _special(tmp_path, kind)
+    os.rename(special, str(out) + at)
+    extra = ["--foxglove"] if action == "export" else []
+    for overwrite in ([], ["--overwrite"]):
+        refused(capsys, rf"recordings {action}: error: -o .*out\.mcap{at} is {said}.*, not a regular file",
+                ["recordings", action, str(src), *extra, "-o", str(out), *overwrite])
+    import stat
+    assert not stat.S_ISREG(os.lstat(str(out) + at).st_mode), "it was replaced by a regular file"
+    assert not (at == "" and os.path.exists(str(out) + ".part"))
+    if kind == "link to a file":
+        assert (tmp_path / "theirs").read_bytes() == b"their file"
+
+
+def test_a_device_is_called_one():
+    from sculptbot.apps.commands.record import output_problem
+    from sculptbot.runtime.recordings import not_a_regular_file
+    assert not_a_regular_file("/dev/null") == "a character device"
+    assert "is a character device, not a regular file" in output_problem("/dev/null", overwrite=True)
+
+
+@pytest.mark.parametrize("action", ["export", "recover"])
+@pytest.mark.parametrize("output", ["", "sub/"])
+def test_an_output_that_names_no_file_is_refused_before_anything_is_written(tmp_path, capsys, monkeypatch,
+                                                                             action, output):
+    """Before: `recover X -o ""` copied everything into ".part", then failed renaming it to ""."""
+    src = tmp_path / "in.mcap"
+    _write_arm_states(src, 3)
+    monkeypatch.chdir(tmp_path)
+    extra = ["--foxglove"] if action == "export" else []
+    refused(capsys, rf"recordings {action}: error: -o '{output}' names no file",
+            ["recordings", action, str(src), *extra, "-o", output])
+    assert sorted(os.listdir(tmp_path)) == ["in.mcap"]
+
+
+def test_info_of_a_fifo_says_it_is_no_regular_file(tmp_path, capsys):
+    """Before: "no such recording", though the FIFO was there."""
+    fifo = _special(tmp_path, "fifo")
+    rc, _, err = ran(capsys, ["recordings", "info", str(fifo)])
+    assert rc == 2 and "a FIFO (named pipe), not a regular file" in err and "no such" not in err, err
+
+
+# ------------------------------------------------------------------------------- a full disk
+
+@pytest.mark.parametrize("action", ["export", "recover"])
+@pytest.mark.parametrize("room", ["none", "half", "all but one byte"])
+def test_a_full_disk_leaves_no_part_and_the_earlier_output(tmp_path, capsys, monkeypatch, action, room):
+    """Before: an export that filled the disk failed with Errno 28 and left OUTPUT.part: its cleanup closed
+    the writer, which wrote the summary again, and raised again before removing the .part. "none": the file's
+    first bytes fail; "half": the disk fills while messages are written; "all but one byte": only the close
+    fails. Chunks of 1000 bytes and no buffer, so each write reaches the disk when it is made."""
+    import errno
+    import io
+
+    from sculptbot.runtime import recordings
+    if action == "export":
+        pytest.importorskip("foxglove")
+    src, out = tmp_path / "in.mcap", tmp_path / "out.mcap"
+    _write_arm_states(src, 60)
+    init = recordings.RecordingWriter.__init__
+    monkeypatch.setattr(recordings.RecordingWriter, "__init__",
+                        lambda self, path, **kwargs: init(self, path, **{**kwargs, "chunk_size": 1000}))
+    extra = ["--foxglove"] if action == "export" else []
+    rc, _, err = ran(capsys, ["recordings", action, str(src), *extra, "-o", str(tmp_path / "whole.mcap")])
+    assert rc == 0, err
+    whole = os.path.getsize(tmp_path / "whole.mcap")
+    limit = {"none": 0, "half": whole // 2, "all but one byte": whole - 1}[room]
+
+    class FullDisk(io.FileIO):
+        def write(self, data):
+            if self.tell() + len(data) > limit:
+                raise OSError(errno.ENOSPC, "No space left on device")
+            return super().write(data)
+
+    def opened(path, mode="r", *args, **kwargs):
+        return io.BufferedWriter(FullDisk(path, "w"), buffer_size=1) if "w" in mode else open(path, mode, *args,
+                                                                                                 **kwargs)
+
+    monkeypatch.setattr(recordings, "open", opened, raising=False)
+    out.write_bytes(b"the earlier output")
+    rc, _, err = ran(capsys, ["recordings", action, str(src), *extra, "-o", str(out), "--overwrite"])
+    assert rc == 1 and "No space left on device" in err, err
+    assert out.read_bytes() == b"the earlier output" and not os.path.exists(str(out) + ".part")
+
+
+# ------------------------------------------------------------------------------- flags given twice
+
+def test_cat_topics_given_twice_selects_both_lists(tmp_path, capsys):
+    """Before: `--topics fusion/x --topics 'demo/**'` kept only the last list, dropping fusion/x silently."""
+    path = tmp_path / "two.mcap"
+    w = RecordingWriter(str(path))
+    for i, topic in enumerate(["fusion/x", "demo/t", "arm/state"]):
+        w.write(topic, encode(Tick(count=i, value=0.0).with_header(Header("rec", 1, T0 + i))), T0 + i)
+    w.close()
+    rc, said, err = ran(capsys, ["recordings", "cat", str(path), "--topics", "fusion/x", "--topics", "demo/**"])
+    assert rc == 0 and [line.split()[1] for line in said.splitlines()] == ["fusion/x", "demo/t"], said + err
+
+
+@pytest.mark.parametrize("argv, dest", [(["record", "-o", "r.mcap"], "topics"), (["replay", "r.mcap"], "topics"),
+                                        (["replay", "r.mcap"], "check"), (["recordings", "cat", "r.mcap"], "topics")])
+def test_every_list_option_given_twice_keeps_both_lists(argv, dest):
+    from sculptbot.apps.cli import build_parser
+    flag = f"--{dest}"
+    args = build_parser(argv[0]).parse_args([*argv, flag, "fusion/a", "arm/b", flag, "model/**"])
+    assert getattr(args, dest) == ["fusion/a", "arm/b", "model/**"]

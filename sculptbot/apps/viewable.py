@@ -12,7 +12,7 @@ import numpy as np
 
 from sculptbot.runtime.bus import INFO
 from sculptbot.runtime.messages import MessageError, decode
-from sculptbot.runtime.recordings import MESSAGE_ENCODING, RecordingReader, RecordingWriter
+from sculptbot.runtime.recordings import MESSAGE_ENCODING, PART_SUFFIX, RecordingReader, RecordingWriter
 
 
 def poses_from_fusion_info(payload: bytes):
@@ -66,10 +66,11 @@ def export_foxglove(src: str, dst: str) -> dict:
     viewable: no file is written (and one already at `dst` is left as it was)."""
     derive = Viewable()
     reader = RecordingReader(src)
-    part = dst + ".part"  # renamed when complete: a failed export leaves no file that looks finished
-    writer = RecordingWriter(part)
+    part = dst + PART_SUFFIX  # renamed when complete: a failed export leaves no file that looks finished
+    writer = None
     counts: dict[str, int] = {}
     try:
+        writer = RecordingWriter(part)
         for rec in reader.messages():
             if rec.encoding != MESSAGE_ENCODING:
                 continue  # already a viewable copy (record --viewable): made again from the exact one
@@ -80,8 +81,9 @@ def export_foxglove(src: str, dst: str) -> dict:
         if counts:
             os.replace(part, dst)
     finally:
+        if writer is not None:   # as recover does (recording_tools.py): close() would write again, and on a
+            writer.discard()     # full disk raise again before the .part was removed
         if os.path.exists(part):
-            writer.close()
             os.remove(part)
     return {"topics": counts, "corrupt": list(reader.corrupt), "failed": derive.failed,
             "ends_early": None if reader.finished else (reader.error or "no footer")}

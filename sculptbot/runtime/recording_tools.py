@@ -18,7 +18,9 @@ from sculptbot.runtime.recordings import (MESSAGE_ENCODING, PART_SUFFIX, RECOVER
 
 
 def summarize(path: str) -> dict:
-    """Per topic: schema, count, bytes, first/last log time; per (topic, source): sequence gaps."""
+    """Per topic: schema, count, bytes, first/last log time (the earliest and latest: log times may go
+    backwards in a file, and the last message's made a span of 0 s and a rate of 1.5e9 Hz); per (topic,
+    source): sequence gaps."""
     reader = RecordingReader(path)
     topics: dict[str, dict] = {}
     streams: dict[tuple[str, str], dict] = {}
@@ -27,7 +29,7 @@ def summarize(path: str) -> dict:
                                           "first": rec.log_time, "last": rec.log_time})
         t["count"] += 1
         t["bytes"] += len(rec.payload)
-        t["last"] = rec.log_time
+        t["first"], t["last"] = min(t["first"], rec.log_time), max(t["last"], rec.log_time)
         if rec.encoding != MESSAGE_ENCODING:  # a viewable copy (record --viewable): no bus header
             t["schemas"].add(f"{rec.schema} ({rec.encoding})")
             continue
@@ -156,8 +158,9 @@ def recover(src: str, dst: str) -> dict:
         raise ValueError(f"recover writes a new file: {dst} is the input {src}; give another output path")
     reader = RecordingReader(src)
     reader.check()
-    out = RecordingWriter(part)
+    out = None
     try:
+        out = RecordingWriter(part)   # in the try: a full disk can fail its first bytes, after the .part exists
         for rec in reader.records():
             if isinstance(rec, McapMessage):
                 ch = reader.channels.get(rec.channel_id)
@@ -173,8 +176,9 @@ def recover(src: str, dst: str) -> dict:
         out.close()
         os.replace(part, dst)
     finally:
-        if os.path.exists(part):  # failed or interrupted: a partial copy must not look like a recording
-            out.discard()
+        if out is not None:   # failed or interrupted: a partial copy must not look like a recording
+            out.discard()       # (a no-op once closed)
+        if os.path.exists(part):
             os.remove(part)
     return {"messages": out.written, "finished": reader.finished, "error": reader.error, "corrupt": reader.corrupt,
             "appended": reader.appended}

@@ -20,6 +20,7 @@ import io
 import json
 import mmap
 import os
+import stat
 import struct
 import threading
 from collections import OrderedDict
@@ -220,10 +221,15 @@ class RecordingWriter:
             self._file.close()
 
     def discard(self) -> None:
-        """Close the file without finishing it: a copy that failed or was interrupted, about to be removed."""
-        if not self.closed:
-            self.closed = True
-            self._file.close()
+        """Close the file without finishing it: a copy that failed or was interrupted, about to be removed.
+        Also after a close() that failed midway (a full disk): the file is open still, and closing it flushes
+        what is buffered, which fails again there; the descriptor is closed all the same (io's close)."""
+        self.closed = True
+        if not self._file.closed:
+            try:
+                self._file.close()
+            except OSError:
+                pass
 
 
 # ------------------------------------------------------------------------------------------- reading
@@ -273,6 +279,7 @@ class RecordingReader:
         self.finished = False
         self.error = ""
         self.corrupt: list[str] = []
+        self.warnings: list[str] = []   # what was read otherwise than asked, though nothing was lost
         self.after_footer: tuple[int, int] | None = None
         self.metadata: list[tuple[str, dict]] = []
         self.channels: dict[int, Channel] = {}
@@ -410,7 +417,8 @@ class RecordingReader:
     def messages(self, topics: list[str] | None = None) -> Iterator[Record]:
         """Messages in log order (the recorder stamps and enqueues under one lock, so file order is log order).
         With `topics`, a finished file is read through its chunk index: chunks holding none of them (a camera
-        frame each, typically) are skipped instead of read."""
+        frame each, typically) are skipped instead of read; an index that disagrees with the file is not used
+        (a linear scan, said in `warnings`)."""
         wanted = RecordedTopicFilter(topics)
         if topics is not None:
             summary = self._summary()
@@ -516,10 +524,35 @@ class RecordingReader:
             try:
                 with open(self.path, "rb") as f:
                     summary = make_reader(f).get_summary()
+                if summary is not None and summary.chunk_indexes and not self._index_agrees(summary):
+                    summary = None
             except (McapError, struct.error, EOFError, ValueError, OSError):
                 summary = None
             self._summary_read = summary if summary is not None and summary.chunk_indexes else None
         return self._summary_read
+
+    def _index_agrees(self, summary) -> bool:
+        """Whether a chunk record of the indexed length begins at every offset the chunk index gives. A summary
+        whose offsets are wrong (its CRC may be 0: the spec allows a writer to leave it out) made every indexed
+        read report good chunks as unreadable; such a file is read by a linear scan instead, said in
+        `warnings`. Only the record heads are read here: a chunk's own damage is found when it is read."""
+        f, data = self._open()
+        try:
+            for index in summary.chunk_indexes:
+                pos = index.chunk_start_offset
+                if pos + _RECORD_HEAD.size > len(data):
+                    head = None
+                else:
+                    head = _RECORD_HEAD.unpack_from(data, pos)
+                if head is None or head[0] != _CHUNK_OPCODE or _RECORD_HEAD.size + head[1] != index.chunk_length:
+                    self.warnings.append(f"the summary's chunk index disagrees with the file (no chunk of "
+                                         f"{index.chunk_length} bytes at byte {pos}): read by a linear scan")
+                    return False
+            return True
+        finally:
+            if not isinstance(data, bytes):
+                data.close()
+            f.close()
 
     def _indexed(self, summary, wanted) -> Iterator[Record]:
         """Only the chunks the index says hold a wanted channel, each parsed and CRC-checked here."""
@@ -565,8 +598,33 @@ def same_file(a: str, b: str) -> bool:
     return os.path.exists(a) and os.path.exists(b) and os.path.samefile(a, b)
 
 
+def not_a_regular_file(path: str, follow: bool = True) -> str:
+    """What is at `path` when it exists but is no regular file ("a FIFO (named pipe)", "a symbolic link (to
+    X)", ...), else "". follow=True describes what a symbolic link leads to (an input is read through its
+    link); follow=False the link itself (an output: os.replace would put the new file where the link is,
+    and opening it writes wherever it points). Opening a FIFO waits for ever for its other end, and a device
+    is no file to replace, so both are refused before anything opens them."""
+    try:
+        st = os.lstat(path)
+    except OSError:   # nothing there (or not reachable): the caller's own checks say so
+        return ""
+    if stat.S_ISLNK(st.st_mode):
+        target = os.readlink(path)
+        if not os.path.exists(path):
+            return f"a dangling symbolic link (to {target})"
+        if not follow:
+            return f"a symbolic link (to {target})"
+        st = os.stat(path)
+    kinds = [(stat.S_ISREG, ""), (stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"),
+             (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket")]
+    return next((kind for test, kind in kinds if test(st.st_mode)), "no regular file")
+
+
 def require_file(path: str) -> None:
     if os.path.isdir(path):
         raise IsADirectoryError(f"{path}: a folder, not a recording (an .mcap file)")  # bad input: exit 2 (apps/cli.py)
+    kind = not_a_regular_file(path)
+    if kind:   # a FIFO used to be "no such recording" though it was there
+        raise FileNotFoundError(f"{path}: {kind}, not a regular file: give a recording (an .mcap file)")
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path}: no such recording")

@@ -6,6 +6,9 @@ robot's namespace, paced by log-time deltas divided by --rate. Runtime topics ("
 "_info", "_trace") are skipped unless --include-runtime: a replayed heartbeat would fake a live service.
 Queries are not re-sent: only their traces are in a recording, and those are runtime topics.
 
+A channel whose topic is no valid key expression (another tool's "/view2/arm") cannot be published: its
+messages are skipped and counted, its topic named in the notes, and the rest plays.
+
 Messages are played in file order. One logged earlier than a message before it (the file's log times go
 backwards there) is sent at once and counted; --start-offset skips by log time. A selection that plays
 nothing (a --topics filter matching none of the recording's topics, an offset past its end, a file with no
@@ -23,8 +26,11 @@ from dataclasses import dataclass, field
 from mcap.records import Channel
 from mcap.records import Message as McapMessage
 
-from sculptbot.runtime import stored_once
+import zenoh
+
+from sculptbot.runtime import messages, stored_once
 from sculptbot.runtime.bus import Bus
+from sculptbot.runtime.messages import MessageError
 from sculptbot.runtime.recordings import MESSAGE_ENCODING, START_METADATA, RecordingReader, TopicFilter
 from sculptbot.runtime.replay_check import check
 
@@ -37,6 +43,34 @@ MAX_START_OFFSET_S = 1e7   # about 115 days
 MAX_DELAY_S = 60.0
 LOOP_MIN_PERIOD_S = 0.1
 BUS_ENCODINGS = (MESSAGE_ENCODING, stored_once.SPLICED_ENCODING)  # channels holding bus payloads
+
+NOT_A_KEY = "on topics that are no valid bus key, not sent"   # a PlayResult.skipped reason; the topics: .unsendable
+_BUS_KEYS: dict[str, bool] = {}   # is_bus_key's answers, by topic
+
+
+def is_bus_key(topic: str) -> bool:
+    """Whether `topic` can be published as it is: a concrete key expression (another tool's MCAP may name a
+    topic "/view2/arm", and the bus refused "sculptbot/ROBOT//view2/arm" midway through a replay)."""
+    ok = _BUS_KEYS.get(topic)
+    if ok is None:
+        try:
+            zenoh.KeyExpr(topic)
+            ok = "*" not in topic   # a pattern names no one key: it came over no bus as a message's key
+        except Exception:   # zenoh's ZError, which it does not export under one name
+            ok = False
+        _BUS_KEYS[topic] = ok
+    return ok
+
+
+def is_sculptbot_message(payload: bytes) -> bool:
+    """Whether the payload is a message of a type this SculptBot knows (only its envelope is read)."""
+    try:
+        schema, version, _header = messages.peek_schema(payload)
+        messages.lookup(schema, version)
+    except (MessageError, TypeError):   # TypeError: a schema name of no hashable type
+        return False
+    return True
+
 
 # --------------------------------------------------------------------------------------------- playback
 
@@ -115,8 +149,11 @@ def refuse_empty_selection(held: Contents, options: PlayOptions) -> None:
         return  # what it held is in damaged stretches: playback reports them (exit 1), not a bad selection
     if not held.last_ns:
         raise ValueError(f"{held.path} holds no SculptBot bus messages, nothing to replay ({held.summary()})")
+    if not any(is_bus_key(t) for t in held.last_ns):
+        raise ValueError(f"{held.path}: none of its topics is a valid bus key, nothing to replay ({held.summary()})")
     wanted = TopicFilter(options.topics)
-    selected = [t for t in held.last_ns if wanted(t) and (options.include_runtime or not t.startswith("_"))]
+    selected = [t for t in held.last_ns if wanted(t) and is_bus_key(t)
+                and (options.include_runtime or not t.startswith("_"))]
     if not selected:
         given = f"--topics {' '.join(options.topics or [])}"
         if any(wanted(t) for t in held.last_ns):
@@ -140,10 +177,15 @@ class PlayResult:
     skipped: dict[str, int] = field(default_factory=dict)
     undecodable: int = 0  # payloads that are no SculptBot message (sent as recorded: they came over the bus)
     out_of_order: int = 0  # logged earlier than a message before them: sent at once, in file order
+    unsendable: list[str] = field(default_factory=list)  # the topics skipped as NOT_A_KEY, in file order
 
     def notes(self) -> list[str]:
         """One line on what was skipped or sent out of its timing, and one if the file ends early."""
-        parts = [f"{n} {why}" for why, n in self.skipped.items()]
+        parts = [f"{n} {why}" for why, n in self.skipped.items() if why != NOT_A_KEY]
+        if self.unsendable:
+            named = ", ".join(self.unsendable[:5]) + (f" and {len(self.unsendable) - 5} more"
+                                                     if len(self.unsendable) > 5 else "")
+            parts.append(f"{self.skipped.get(NOT_A_KEY, 0)} on topics that are no valid bus key ({named}), not sent")
         if self.undecodable:
             parts.append(f"{self.undecodable} payloads that are no SculptBot message were sent as recorded")
         if self.out_of_order:
@@ -160,6 +202,8 @@ def _skip_reason(rec, wanted: TopicFilter, options: PlayOptions, start_ns: int) 
     """Why a recorded message is not played, or ""."""
     if rec.encoding != MESSAGE_ENCODING:  # viewable copies (record --viewable), foreign channels
         return f"on channels of another encoding than {MESSAGE_ENCODING} (not bus messages)"
+    if not is_bus_key(rec.topic):
+        return NOT_A_KEY
     if rec.topic.startswith("_") and not options.include_runtime:
         return "on runtime topics (--include-runtime plays them)"
     if not wanted(rec.topic):
@@ -188,11 +232,13 @@ def play(bus: Bus, path: str, options: PlayOptions | None = None, stop: threadin
             if why:
                 if first_pass:
                     result.skipped[why] = result.skipped.get(why, 0) + 1
+                    if why == NOT_A_KEY and rec.topic not in result.unsendable:
+                        result.unsendable.append(rec.topic)
                 continue
             if wall0 is None:
                 wall0 = time.monotonic()
             if first_pass:
-                result.undecodable += not rec.schema
+                result.undecodable += not is_sculptbot_message(rec.payload)   # a schema alone may be another's
                 result.out_of_order += latest is not None and rec.log_time < latest
             latest = rec.log_time if latest is None else max(latest, rec.log_time)
             delay = wall0 + (rec.log_time - origin) / 1e9 / options.rate - time.monotonic()

@@ -2,15 +2,18 @@
 from __future__ import annotations
 
 import os
+import stat
 import sys
 import threading
 import time
 
 from sculptbot.apps.arg_types import int_in, positive_seconds
 from sculptbot.runtime.bus import Bus, HEARTBEAT
+from sculptbot.runtime.files import probe_writable
 from sculptbot.runtime.session import add_bus_args, config_from_args, key_expression
 from sculptbot.runtime.output_lock import OutputBusy, OutputLock
 from sculptbot.runtime.recorder import MAX_FLUSH_INTERVAL_S, Recorder, log
+from sculptbot.runtime.recordings import not_a_regular_file
 from sculptbot.runtime.schemas import Heartbeat
 from sculptbot.runtime.signals import on_stop_signal
 
@@ -28,8 +31,9 @@ def register(sub) -> None:
     p = sub.add_parser("record", help="record every message of the robot's namespace to an MCAP file")
     p.add_argument("-o", "--output", required=True, help="MCAP file to write (a new one: see --overwrite)")
     p.add_argument("--overwrite", action="store_true", help="replace the --output file if it exists")
-    p.add_argument("--topics", nargs="+", default=None, type=key_expression,
-                   help="key expressions relative to the robot namespace (default **); _info/** is always added")
+    p.add_argument("--topics", nargs="+", action="extend", default=None, type=key_expression,
+                   help="key expressions relative to the robot namespace (default **; given twice, both lists); "
+                        "_info/** is always added")
     p.add_argument("--duration", type=positive_seconds, default=None, help="stop after this many seconds")
     p.add_argument("--flush-interval", type=float, default=1.0,
                    help="seconds; after a kill -9 all but the last interval is in the file "
@@ -46,16 +50,30 @@ def register(sub) -> None:
 
 def output_problem(path: str, overwrite: bool = False) -> str | None:
     """Why a recorder could not write `path`, or None. Tools that start a recorder (sculpt, demo) ask before
-    they launch a cell, so a bad --recording is refused in a second, not after the cell's cold start."""
-    folder = os.path.dirname(os.path.abspath(path))
-    if os.path.isdir(path):
+    they launch a cell, so a bad --recording is refused in a second, not after the cell's cold start.
+    Only a regular file is ever replaced, and --overwrite does not change that: opening a FIFO for writing
+    waits for ever for a reader (a `record -o FIFO` that no signal ended), a device is no file to replace
+    (`recover -o /dev/null` as root replaced /dev/null), and a symbolic link, dangling or not, is refused too:
+    os.replace would put the file where the link is while opening it writes wherever it points
+    (sculptbot/runtime/recordings.py not_a_regular_file)."""
+    if path and os.path.isdir(path):
         return f"{path} is a directory"
+    if not os.path.basename(path):   # "": recover wrote all of ".part", then failed to rename it to ""
+        return f"{path!r} names no file: give a file name"
+    kind = not_a_regular_file(path, follow=False)
+    if kind:
+        return f"{path} is {kind}, not a regular file: give the path of a new or regular file"
     if os.path.isfile(path) and os.path.getsize(path) and not overwrite:
         return f"{path} exists ({os.path.getsize(path)} bytes)"
+    folder = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(folder):
         return f"{folder}: no such directory"
     if not os.access(folder, os.W_OK) or (os.path.exists(path) and not os.access(path, os.W_OK)):
         return f"{path}: not writable"
+    try:   # what os.access cannot tell (root, a read-only or full file system): a scratch file made there
+        probe_writable(folder)
+    except OSError as exc:
+        return f"{path}: cannot write in {folder} ({exc.strerror or exc})"
     return None
 
 
@@ -104,6 +122,9 @@ def cmd_record(args) -> int:
     if not MIN_FLUSH_INTERVAL_S <= args.flush_interval <= MAX_FLUSH_INTERVAL_S:
         raise SystemExit(f"--flush-interval must be in [{MIN_FLUSH_INTERVAL_S}, {MAX_FLUSH_INTERVAL_S}] s, got "
                          f"{args.flush_interval:g}")
+    problem = output_problem(args.output, overwrite=True)   # existing files: the --overwrite rule below
+    if problem:   # before the lock: a FIFO, device or link at -o is left as it was, with no lock file beside it
+        raise SystemExit(f"record: -o {problem}")
     if args.viewable:   # refused now, not found out message by message in the file's counts
         from services.viewer.bridge import SdkMissing, require_sdk
         try:
@@ -129,10 +150,14 @@ def cmd_record(args) -> int:
 def _record(args) -> int:
     stop = threading.Event()
     on_stop_signal(stop.set)
-    try:
-        open(args.output, "ab").close()
+    try:   # O_NONBLOCK: a FIFO made at -o since output_problem looked fails here (ENXIO) instead of waiting
+        fd = os.open(args.output, os.O_WRONLY | os.O_CREAT | os.O_APPEND | os.O_NONBLOCK, 0o666)
+        regular = stat.S_ISREG(os.fstat(fd).st_mode)
+        os.close(fd)
     except OSError as exc:
         raise SystemExit(f"cannot write {args.output}: {exc}") from None
+    if not regular:
+        raise SystemExit(f"record: -o {args.output} is not a regular file: give the path of a new or regular file")
     bus = Bus(config_from_args(args))
     for hint in namespace_hints(args.topics or [], bus.prefix):
         print(f"warning: {hint}", file=sys.stderr, flush=True)

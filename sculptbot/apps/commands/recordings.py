@@ -9,11 +9,11 @@ from sculptbot.apps.arg_types import int_in
 from sculptbot.apps.commands.record import output_problem
 from sculptbot.runtime.session import key_expression
 from sculptbot.runtime.recording_tools import format_info, format_message, recover, summarize
-from sculptbot.runtime.recordings import PART_SUFFIX, RecordingReader, require_file, same_file
+from sculptbot.runtime.recordings import PART_SUFFIX, RecordingReader, not_a_regular_file, require_file, same_file
 
 TOPICS_HELP = ('key expressions, e.g. fusion/** (default: all). One leading "/" is dropped from topics and patterns '
                'alike before matching (MCAP topics may begin with one, bus keys cannot): ** selects every topic, '
-               '/view/** the viewable copies')
+               '/view/** the viewable copies; given twice, both lists')
 
 
 def register(sub) -> None:
@@ -24,7 +24,7 @@ def register(sub) -> None:
     q.set_defaults(func=cmd_info)
     q = rsub.add_parser("cat", help="decoded messages, one per line (arrays shown as dtype and shape)")
     q.add_argument("file")
-    q.add_argument("--topics", nargs="+", default=None, type=recorded_topic_pattern, help=TOPICS_HELP)
+    q.add_argument("--topics", nargs="+", action="extend", default=None, type=recorded_topic_pattern, help=TOPICS_HELP)
     q.add_argument("--limit", type=int_in(1, 2**62), default=None, help="print at most this many messages")
     q.set_defaults(func=cmd_cat)
     q = rsub.add_parser("export", help="write a recording's viewable channels (Foxglove's schemas) into a new MCAP")
@@ -59,19 +59,23 @@ def recorded_topic_pattern(text: str) -> str:
 
 
 def refuse_bad_output(action: str, src: str, out: str, overwrite: bool) -> None:
-    """Exit 2 unless `out` may be written: never the input (not even through a link), an existing file only
-    with --overwrite (the convention of `sculptbot record`, sculptbot/apps/commands/record.py)."""
+    """Exit 2 unless `out` may be written: never the input (not even through a link), never anything but a
+    regular file (record.py output_problem), an existing file only with --overwrite (the convention of
+    `sculptbot record`, sculptbot/apps/commands/record.py)."""
     part = out + PART_SUFFIX
     for path in (out, part):
         if same_file(src, path):
             raise SystemExit(f"recordings {action}: {path} is the input {src}: give a new -o")
+    problem = output_problem(out, overwrite=True)   # a FIFO, device or link is refused even with --overwrite
+    kind = not_a_regular_file(part, follow=False)   # the .part is opened for writing: a FIFO there waits for ever
+    if not problem and kind:
+        problem = f"{part} is {kind}, not a regular file: remove it, or give another -o"
+    if problem:
+        raise SystemExit(f"recordings {action}: -o {problem}")
     for path in (out, part):
         if os.path.isfile(path) and os.path.getsize(path) and not overwrite:
             raise SystemExit(f"recordings {action}: {path} exists ({os.path.getsize(path)} bytes): give a new -o, "
                              "or --overwrite to replace it")
-    problem = output_problem(out, overwrite=True)
-    if problem:
-        raise SystemExit(f"recordings {action}: -o {problem}")
 
 
 def cmd_info(args) -> int:
@@ -100,6 +104,8 @@ def cmd_cat(args) -> int:
     except BrokenPipeError:  # `| head`
         sys.stderr.close()
         return 0
+    for warning in reader.warnings:
+        print(f"warning: {args.file}: {warning}", file=sys.stderr)
     for damage in reader.corrupt:
         print(f"DAMAGED: {damage}", file=sys.stderr)
     if args.topics and not shown:   # a pattern that matched nothing would otherwise print nothing at all

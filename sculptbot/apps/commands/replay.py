@@ -38,8 +38,9 @@ def register(sub) -> None:
     # Playback flags default to None, so --check can tell which were given and refuse them.
     p.add_argument("--rate", "-r", type=number_in(*RATE_RANGE), default=None,
                    help=f"playback speed factor (default 1, {RATE_RANGE[0]:g} to {RATE_RANGE[1]:g})")
-    p.add_argument("--topics", nargs="+", type=key_expression, default=None,
-                   help="key expressions to play, relative to the robot namespace (default: all)")
+    p.add_argument("--topics", nargs="+", action="extend", type=key_expression, default=None,
+                   help="key expressions to play, relative to the robot namespace (default: all; given twice, "
+                        "both lists)")
     p.add_argument("--start-offset", type=number_in(0, MAX_START_OFFSET_S, " s"), default=None,
                    help="start this many seconds into the recording (from its first message)")
     p.add_argument("--loop", action="store_true", default=None,
@@ -53,7 +54,7 @@ def register(sub) -> None:
     p.add_argument("--into-live", action="store_true", default=None,
                    help="play even though services run live on the target robot (they would handle the replayed "
                         "messages mixed with their own); refused by default, naming them")
-    p.add_argument("--check", nargs="+", metavar="SERVICE", default=None, help=CHECK_HELP)
+    p.add_argument("--check", nargs="+", action="extend", metavar="SERVICE", default=None, help=CHECK_HELP)
     add_bus_args(p)
     p.set_defaults(func=cmd_replay)
 
