@@ -790,3 +790,100 @@ def test_a_replay_ended_by_a_signal_says_it_was_cut_short(router, tmp_path):
     _, err = proc.communicate(timeout=30)
     assert proc.returncode == 130, err
     assert "interrupted before the end of the recording" in err
+
+
+def test_check_takes_nan_for_equal_to_nan():
+    """Before: a field the recording lacks failed when the replay held its default and that default was NaN
+    (ScoreReply.noop_cd), and every divergence also named the NaN fields ("reconstructed_cd (recorded nan,
+    replayed nan)"). NaN inside lists and maps counts as equal too."""
+    import msgpack
+    import numpy as np
+
+    from sculptbot.interfaces import ScoreReply
+    from sculptbot.runtime.replay_check import Divergence, compare, same_value
+    reply = ScoreReply(cd=np.array([0.1, 0.2]), best=0, best_cd=0.1)
+    assert np.isnan(reply.noop_cd) and np.isnan(reply.reconstructed_cd)
+    old = msgpack.unpackb(encode(reply), raw=False)
+    del old["body"]["noop_cd"]
+    compare("reply", msgpack.packb(old, use_bin_type=True), reply)
+    with pytest.raises(Divergence) as diverged:
+        compare("reply", encode(reply), dataclasses.replace(reply, best_cd=0.2))
+    assert "best_cd" in str(diverged.value) and "nan" not in str(diverged.value), diverged.value
+    assert same_value([1.0, {"a": [float("nan")]}], (1.0, {"a": [float("nan")]}))
+    assert not same_value({"a": float("nan")}, {"a": 0.0}) and not same_value([float("nan")], [])
+
+
+class _Wire:
+    """A stand-in for Bus in play(): keys it would publish, refusing any that is no key expression, as zenoh
+    does ("Invalid Key Expr")."""
+
+    def __init__(self):
+        self.sent: list[str] = []
+
+    def publisher(self, topic):
+        import zenoh
+        key = f"sculptbot/wire/{topic}"
+        zenoh.KeyExpr(key)
+        return type("Publisher", (), {"put_raw": lambda _self, payload: self.sent.append(topic)})()
+
+
+def test_playback_skips_topics_that_are_no_bus_key_and_plays_the_rest(tmp_path):
+    """Before: a recording with a topic "/view2/arm" played some messages, then died with "failed: Invalid
+    Key Expr sculptbot/ROBOT//view2/arm" and no summary."""
+    path = str(tmp_path / "slash.mcap")
+    w = RecordingWriter(path)
+    for i in range(6):
+        topic = ["demo/t", "/view2/arm", "demo//x"][i % 3]
+        w.write(topic, encode(Tick(count=i, value=0.0).with_header(Header("rec", i + 1, T0 + i))), T0 + i)
+    w.close()
+    wire = _Wire()
+    result = play(wire, path, PlayOptions(rate=1000))
+    assert wire.sent == ["demo/t", "demo/t"] and result.sent == 2, result
+    note = result.notes()
+    assert len(note) == 1 and "4 on topics that are no valid bus key (/view2/arm, demo//x), not sent" in note[0], note
+    from sculptbot.runtime.replay import contents, refuse_empty_selection
+    only = str(tmp_path / "only.mcap")
+    w = RecordingWriter(only)
+    w.write("/view2/arm", encode(Tick(count=0, value=0.0).with_header(Header("rec", 1, T0))), T0)
+    w.close()
+    with pytest.raises(ValueError, match="none of its topics is a valid bus key, nothing to replay"):
+        refuse_empty_selection(contents(only), PlayOptions())
+
+
+def test_playback_counts_msgpack_payloads_that_are_no_sculptbot_message(tmp_path):
+    """Another tool's msgpack channel (a schema of its own, so not schemaless) was replayed without a word."""
+    import msgpack
+    from mcap.writer import Writer
+    path = str(tmp_path / "foreign.mcap")
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        theirs = w.register_channel("demo/theirs", "msgpack", w.register_schema("other.Thing", "jsonschema", b"{}"))
+        ours = w.register_channel("demo/t", "msgpack", w.register_schema("sculptbot.Tick", "jsonschema", b"{}"))
+        for i in range(3):
+            w.add_message(theirs, T0 + i, msgpack.packb({"x": i}), T0 + i)
+        w.add_message(ours, T0 + 5, encode(Tick(count=1, value=0.0).with_header(Header("rec", 1, T0))), T0 + 5)
+        w.finish()
+    result = play(_Wire(), path, PlayOptions(rate=1000))
+    assert result.sent == 4 and result.undecodable == 3, result
+    assert "3 payloads that are no SculptBot message were sent as recorded" in result.notes()[0]
+
+
+def test_check_refuses_when_a_file_the_config_names_holds_other_bytes_than_the_recorded_runs(tmp_path, monkeypatch):
+    """The model's weights were recorded by name only: the same name with other weights in it diverged, and
+    the report blamed the service. ServiceInfo.files holds their sha256; a mismatch is refused, naming it."""
+    from sculptbot.runtime.example_services import Doubler
+    path = tmp_path / "doubler.mcap"
+    _doubler_recording(path)
+    recorded = tmp_path / "with_files.mcap"
+    _rewrite(path, recorded, _body_edit("_info/doubler", files={"weights": "a" * 64}))
+    monkeypatch.setattr(Doubler, "file_digests", lambda self: {"weights": "b" * 64})
+    rc, out = _check(recorded, "doubler")
+    assert rc == 2 and "DIVERGENCE" not in out, out
+    assert (f"REFUSED doubler (instance d0ub1e4): its weights here (the default) are not the recorded run's "
+            f"(sha256 {'a' * 12}... recorded, {'b' * 12}... here)") in out, out
+    monkeypatch.setattr(Doubler, "file_digests", lambda self: {"weights": "a" * 64})
+    rc, out = _check(recorded, "doubler")
+    assert rc == 0 and "OK doubler" in out, out
+    rc, out = _check(path, "doubler")   # recorded before ServiceInfo carried files: checked as before
+    assert rc == 0 and "OK doubler" in out, out

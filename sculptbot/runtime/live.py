@@ -70,7 +70,7 @@ def _announce(service: Service, bus: Bus) -> ServiceInfo | None:
                        inputs={n: i.topic for n, i in service.inputs.items()},
                        outputs={n: o.topic for n, o in service.outputs.items()},
                        queryables={n: q.topic for n, q in service.queryables.items()},
-                       pid=os.getpid(), host=socket.gethostname())
+                       pid=os.getpid(), host=socket.gethostname(), files=service.file_digests() or None)
     # The info is answered from now on, stamped with this claim's time: of two twins starting at once, each
     # sees the other's claim and the later one is refused (sculptbot/runtime/port_conflicts.py).
     claim = info.with_header(Header(bus.instance, 0, bus.clock()))

@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import dataclasses
 import heapq
+import math
+import numbers
 from dataclasses import dataclass, field
 
 import msgpack
@@ -82,6 +84,23 @@ def _show(v) -> str:
     return text if len(text) <= 80 else text[:77] + "..."
 
 
+def _is_nan(v) -> bool:
+    return isinstance(v, numbers.Real) and math.isnan(v)
+
+
+def same_value(a, b) -> bool:
+    """a == b, but NaN equals NaN, at any depth of lists and maps: a body compared field by field (bytes
+    differ elsewhere) named its NaN fields as differing ("recorded nan, replayed nan"), and a field the
+    recording lacks never matched a NaN default (ScoreReply.noop_cd)."""
+    if _is_nan(a) and _is_nan(b):
+        return True
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(same_value(x, y) for x, y in zip(a, b))
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(same_value(a[k], b[k]) for k in a)
+    return a == b
+
+
 def compare(what: str, recorded_payload: bytes, produced) -> None:
     """Raise Divergence unless `produced` (a message) has the recorded schema and byte-identical body."""
     schema, rec_bytes, rec_body = _body(recorded_payload)
@@ -96,8 +115,8 @@ def compare(what: str, recorded_payload: bytes, produced) -> None:
     # gained that field after the recording was made, and decoding the recorded message gives that default.
     defaults = {f.name: f.default for f in dataclasses.fields(produced) if f.default is not dataclasses.MISSING}
     diffs = [f"{k} (recorded {_show(rec_body.get(k))}, replayed {_show(my_body.get(k))})"
-             for k in sorted(set(rec_body) | set(my_body)) if rec_body.get(k) != my_body.get(k)
-             and not (k not in rec_body and k in defaults and my_body.get(k) == defaults[k])]
+             for k in sorted(set(rec_body) | set(my_body)) if not same_value(rec_body.get(k), my_body.get(k))
+             and not (k not in rec_body and k in defaults and same_value(my_body.get(k), defaults[k]))]
     if not diffs and set(rec_body) <= set(my_body):
         return
     raise Divergence(f"{what}: fields differ: {'; '.join(diffs) or 'encoding only'}")
@@ -147,6 +166,7 @@ class Check:
             self.service = cls.from_config_dict(info.config, name=info.service)
         except Exception as exc:  # live it loaded: what differs is this machine or this SculptBot, not the service
             raise NotCheckable(f"its recorded config {_show(info.config)} does not load here: {_reason(exc)}") from None
+        self._refuse_other_files()
         declared = ({n: i.topic for n, i in self.service.inputs.items()},
                     {n: o.topic for n, o in self.service.outputs.items()},
                     {n: q.topic for n, q in self.service.queryables.items()})
@@ -341,6 +361,24 @@ class Check:
                 self.divergence = (f"emission #{n}, the {e.where}: recorded, but the replay did not produce it"
                                    + self._degraded)
         self.errors = self.runner.errors
+
+    def _refuse_other_files(self) -> None:
+        """The files the recorded config names (the model's weights) must hold the bytes they held live
+        (ServiceInfo.files): the same name with other weights in it diverged, and the report blamed the
+        service. A recording made before ServiceInfo carried them is checked as before."""
+        recorded = self.info.files or {}
+        if not recorded:
+            return
+        try:
+            here = self.service.file_digests()
+        except OSError as exc:
+            raise NotCheckable(f"a file its config names cannot be read here: {_reason(exc)}") from None
+        for key in sorted(recorded):
+            if key in here and here[key] != recorded[key]:
+                short = lambda d: "+".join(part[:12] for part in str(d).split("+"))
+                raise NotCheckable(f"its {key} here ({self.info.config.get(key) or 'the default'}) are not the "
+                                   f"recorded run's (sha256 {short(recorded[key])}... recorded, {short(here[key])}... "
+                                   "here): the check would compare other files; give it the recorded ones")
 
     def _topic_of(self, port: str) -> str:
         return self.info.queryables[port[1:]] if port.startswith("?") else self.info.inputs[port]

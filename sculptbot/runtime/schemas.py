@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sculptbot.runtime.messages import INT64, Message, array_field, bounded, message, text
+from sculptbot.runtime.messages import INT64, Message, array_field, bounded, mapping, message, text
 
 __all__ = ["Heartbeat", "ServiceInfo", "QueryTrace", "ErrorReply", "Tick", "Numbers", "Total",
            "RetainedRequest"]
@@ -36,6 +36,9 @@ class ServiceInfo(Message):
     queryables: dict
     pid: int = 0
     host: str = ""
+    # The sha256 of each file the config names by a name that could hold other bytes elsewhere, by config key
+    # (the model's {"weights": "ab12...+cd34..."}): `replay --check` says when the file it would load differs.
+    files: dict | None = mapping(4096)
 
 
 @message("sculptbot.RetainedRequest", 1)

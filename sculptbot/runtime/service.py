@@ -174,6 +174,11 @@ class Service:
     def config_dict(self) -> dict:
         return dataclasses.asdict(self.config)
 
+    def file_digests(self) -> dict:
+        """{config key: sha256} of the files the config names whose bytes the recording does not hold (the
+        model's weights): ServiceInfo.files, which `replay --check` compares with the files it would load."""
+        return {}
+
 
 class Context:
     """What a handler may do: publish declared outputs, query other services, read event time."""

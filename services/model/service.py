@@ -110,6 +110,14 @@ class ModelService(Service):
                      f"of {m.meta.get('dataset', '?')})" for p, m in zip(paths, self.members)]
         self.model_name = described[0] if len(paths) == 1 else f"mean of {len(paths)}: " + "; ".join(described)
 
+    def file_digests(self) -> dict:
+        """The weights' sha256 ("+"-joined for an ensemble), as `eval sculpt` records them: the same file name
+        can hold other weights on the machine that replays."""
+        from sculptbot.runtime.files import file_sha256
+        from services.model.configs import resolve_weights
+        names = self.config.weights.split("+") if self.config.weights else [""]
+        return {"weights": "+".join(file_sha256(resolve_weights(n)) for n in names)}
+
     def stop(self, ctx) -> None:
         if self.pool is not None:
             self.pool.shutdown(wait=True)
