@@ -299,6 +299,39 @@ def test_training_resumes_exactly(tmp_path):
     assert resumed["recon_ema"] == straight["recon_ema"] is not None   # checkpointed, not restarted
 
 
+def test_a_stop_signal_mid_training_saves_the_step_it_ends_and_the_run_resumes_exactly(tmp_path, monkeypatch):
+    """Ctrl-C or SIGTERM kept only the last timed checkpoint (every 180 s): a young run lost everything. The
+    signal is held to the end of its step, that step is saved, then the signal acts as it would have."""
+    import os
+    import signal
+
+    from services.model import train_tokenizer
+    from services.model.train_tokenizer import TrainConfig, train
+    tiny = {"num_tokens": 32, "encoder_dims": 16, "tokens_dims": 8, "decoder_dims": 16,
+            "enc_hidden": [8, 16, 16], "dgcnn_width": 8, "mlp_hidden": 16, "fold_hidden": 8}
+
+    def cfg(out):
+        return TrainConfig(steps=4, batch=2, corpus_size=16, heldout_size=8, val_every=2, ckpt_every_s=1e9,
+                           out=str(out), overrides=tiny, device="cpu")
+
+    straight = torch.load(train(cfg(tmp_path / "a"), progress=False), weights_only=False)
+    batch_at = train_tokenizer.batch_at
+
+    def interrupted_in_step_one(data, c, step):
+        if step == 1:
+            os.kill(os.getpid(), signal.SIGINT)   # arrives in the middle of step 1
+        return batch_at(data, c, step)
+    monkeypatch.setattr(train_tokenizer, "batch_at", interrupted_in_step_one)
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg(tmp_path / "b"), progress=False)
+    assert torch.load(tmp_path / "b" / "ckpt-last.pth", weights_only=False)["step"] == 2   # step 1 finished
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler   # the handlers are back
+    monkeypatch.setattr(train_tokenizer, "batch_at", batch_at)
+    resumed = torch.load(train(cfg(tmp_path / "b"), progress=False), weights_only=False)
+    for k, v in straight["base_model"].items():
+        assert torch.equal(v, resumed["base_model"][k]), k
+
+
 def test_training_resume_refuses_other_settings_and_unreadable_checkpoints(tmp_path, capsys):
     from sculptbot.runtime.output_lock import OutputBusy, OutputLock
     from services.model.checkpoints import CheckpointError

@@ -44,3 +44,58 @@ def on_stop_signal(callback: Callable[[], None], signals=STOP_SIGNALS) -> Callab
         os.close(write_fd)
 
     return restore
+
+
+class DeferredStop:
+    """SIGINT / SIGTERM held until a loop reaches a point where stopping loses nothing: a trainer stopped by
+    Ctrl-C or a session's end kept only its last timed checkpoint (minutes of steps, or all of a young run).
+
+        with DeferredStop() as stop:
+            while ...:
+                one_step()
+                if stop.requested:
+                    save()
+                    stop.deliver()   # the signal's own effect now: KeyboardInterrupt, the CLI's Terminated
+
+    A second signal before deliver() is not held (a save that hangs can still be interrupted). Off the main
+    thread, where no handler can be set, nothing is held."""
+
+    def __init__(self, signals=STOP_SIGNALS):
+        self.signals, self.requested, self._previous = signals, None, {}
+
+    def __enter__(self) -> "DeferredStop":
+        try:
+            self._previous = {sig: signal.signal(sig, self._hold) for sig in self.signals}
+        except ValueError:   # not the main thread
+            self._previous = {}
+        return self
+
+    def _hold(self, signum, frame) -> None:
+        if self.requested is not None:   # the second one: at once
+            self._restore()
+            self._act(signum, frame)
+        self.requested = signum   # no lock taken in a handler (the module docstring)
+
+    def deliver(self) -> None:
+        """Act on the held signal as its previous handler would have, now."""
+        signum, self.requested = self.requested, None
+        self._restore()
+        if signum is not None:
+            self._act(signum, None)
+
+    def _act(self, signum, frame) -> None:
+        handler = self._previous.get(signum, signal.SIG_DFL)
+        if callable(handler):
+            handler(signum, frame)
+        elif signum == signal.SIGINT and handler != signal.SIG_IGN:
+            raise KeyboardInterrupt
+        elif handler == signal.SIG_DFL:
+            signal.signal(signum, signal.SIG_DFL)
+            os.kill(os.getpid(), signum)
+
+    def _restore(self) -> None:
+        for sig, old in self._previous.items():
+            signal.signal(sig, signal.SIG_DFL if old is None else old)
+
+    def __exit__(self, *exc) -> None:
+        self._restore()

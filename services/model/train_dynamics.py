@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from sculptbot.runtime.output_lock import OutputLock
+from sculptbot.runtime.signals import DeferredStop
 from services.model import dataset as ds
 from services.model.checkpoints import (check_finite, load_cache, load_checkpoint, refuse_changed, stderr_and_log,
                                         steps_changed, torch_save)
@@ -318,29 +319,34 @@ def _train(cfg, device, data, ckpt_path, tok_path, tokenizer, tok_sha, progress,
     last_ckpt, t0 = time.monotonic(), time.monotonic()
     end = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
     save = lambda: _checkpoint(ckpt_path, model, opt, cfg, step, tok_sha, ema, fingerprint)  # noqa: E731
-    while step < end:
-        lr = learning_rate(cfg, step)
-        for g in opt.param_groups:
-            g["lr"] = lr
-        terms = loss_terms(model, train_data, cache, *batch_at(cfg, len(train_data), step), cfg.centroids,
-                           [cfg.seed, step, 1])
-        loss = terms["coarse"] + terms["fine"] + cfg.whole_weight * terms["whole"] + cfg.centre_weight * terms["centres"]
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.predictor.parameters(), cfg.clip)
-        opt.step()
-        step += 1
-        ema = loss.item() if ema is None else 0.98 * ema + 0.02 * loss.item()
-        bar.update(1)
-        bar.set_postfix(loss=f"{ema:.4f}")
-        if step % 50 == 0:
-            parts = " ".join(f"{k} {v.item():.4f}" for k, v in terms.items())
-            log(f"step {step} loss {loss.item():.5f} ema {ema:.5f} ({parts}) lr {lr:.2e} "
-                f"s/step {(time.monotonic() - t0) / 50:.3f}")
-            t0 = time.monotonic()
-        if time.monotonic() - last_ckpt > cfg.ckpt_every_s or step == end:
-            save()
-            last_ckpt = time.monotonic()
+    # A stop signal is held to the end of the step and saved there (a step half done cannot be resumed).
+    with DeferredStop() as stop:
+        while step < end:
+            lr = learning_rate(cfg, step)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            terms = loss_terms(model, train_data, cache, *batch_at(cfg, len(train_data), step), cfg.centroids,
+                               [cfg.seed, step, 1])
+            loss = terms["coarse"] + terms["fine"] + cfg.whole_weight * terms["whole"] + cfg.centre_weight * terms["centres"]
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.predictor.parameters(), cfg.clip)
+            opt.step()
+            step += 1
+            ema = loss.item() if ema is None else 0.98 * ema + 0.02 * loss.item()
+            bar.update(1)
+            bar.set_postfix(loss=f"{ema:.4f}")
+            if step % 50 == 0:
+                parts = " ".join(f"{k} {v.item():.4f}" for k, v in terms.items())
+                log(f"step {step} loss {loss.item():.5f} ema {ema:.5f} ({parts}) lr {lr:.2e} "
+                    f"s/step {(time.monotonic() - t0) / 50:.3f}")
+                t0 = time.monotonic()
+            if time.monotonic() - last_ckpt > cfg.ckpt_every_s or step == end or stop.requested:
+                save()
+                last_ckpt = time.monotonic()
+            if stop.requested:
+                log(f"stopped at step {step}: checkpoint saved, the same command resumes from it")
+                stop.deliver()
     bar.close()
     if step == 0:   # nothing to train (already done): still leave a checkpoint to export
         save()

@@ -31,6 +31,7 @@ from sculptbot.runtime import config_types
 from services.model.configs import MAX_THREADS
 from sculptbot.runtime.files import remove_leftovers
 from sculptbot.runtime.output_lock import OutputLock
+from sculptbot.runtime.signals import DeferredStop
 from services.model import corpus as corpus_mod
 from services.model.checkpoints import (atomic_write, check_finite, load_checkpoint, refuse_changed, stderr_and_log,
                                         steps_changed, torch_save)
@@ -254,30 +255,35 @@ def _train(cfg: TrainConfig, progress: bool, stop_at: int | None) -> Path:
     bar = tqdm(total=cfg.steps, initial=step, disable=not progress, desc="tokenizer", dynamic_ncols=True)
     t0 = time.monotonic()
     end = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
-    while step < end:
-        lr, tau, beta = learning_rate(cfg, step), temperature(cfg, step), kl_weight(cfg, step)
-        for g in optimizer.param_groups:
-            g["lr"] = lr
-        out_ = model(batch_at(data, cfg, step).to(device), temperature=tau, hard=False)
-        recon, kl = model.get_loss(out_)
-        loss = recon + beta * kl
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        step += 1
-        ema = recon.item() if ema is None else 0.98 * ema + 0.02 * recon.item()
-        bar.update(1)
-        bar.set_postfix(recon=f"{ema * 1000:.2f}e-3", kl=f"{kl.item():.3f}", tau=f"{tau:.3f}")
-        if step % 50 == 0:
-            log(f"step {step} recon {recon.item():.5f} recon_ema {ema:.5f} kl {kl.item():.4f} "
-                f"tau {tau:.4f} kl_w {beta:.4f} lr {lr:.2e} s/step {(time.monotonic() - t0) / 50:.3f}")
-            t0 = time.monotonic()
-        if step % cfg.val_every == 0 or step == cfg.steps:
-            metrics = {"step": step, **{f"heldout_{k}": v for k, v in evaluate(model, heldout).items()}}
-            log(f"val {json.dumps(metrics)}")
-        if time.monotonic() - last_ckpt > cfg.ckpt_every_s or step == end:
-            save_checkpoint(ckpt_path, model, optimizer, cfg, step, metrics, ema)
-            last_ckpt = time.monotonic()
+    # A stop signal is held to the end of the step and saved there (a step half done cannot be resumed).
+    with DeferredStop() as stop:
+        while step < end:
+            lr, tau, beta = learning_rate(cfg, step), temperature(cfg, step), kl_weight(cfg, step)
+            for g in optimizer.param_groups:
+                g["lr"] = lr
+            out_ = model(batch_at(data, cfg, step).to(device), temperature=tau, hard=False)
+            recon, kl = model.get_loss(out_)
+            loss = recon + beta * kl
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            step += 1
+            ema = recon.item() if ema is None else 0.98 * ema + 0.02 * recon.item()
+            bar.update(1)
+            bar.set_postfix(recon=f"{ema * 1000:.2f}e-3", kl=f"{kl.item():.3f}", tau=f"{tau:.3f}")
+            if step % 50 == 0:
+                log(f"step {step} recon {recon.item():.5f} recon_ema {ema:.5f} kl {kl.item():.4f} "
+                    f"tau {tau:.4f} kl_w {beta:.4f} lr {lr:.2e} s/step {(time.monotonic() - t0) / 50:.3f}")
+                t0 = time.monotonic()
+            if step % cfg.val_every == 0 or step == cfg.steps:
+                metrics = {"step": step, **{f"heldout_{k}": v for k, v in evaluate(model, heldout).items()}}
+                log(f"val {json.dumps(metrics)}")
+            if time.monotonic() - last_ckpt > cfg.ckpt_every_s or step == end or stop.requested:
+                save_checkpoint(ckpt_path, model, optimizer, cfg, step, metrics, ema)
+                last_ckpt = time.monotonic()
+            if stop.requested:
+                log(f"stopped at step {step}: checkpoint saved, the same command resumes from it")
+                stop.deliver()
     bar.close()
     log(f"{'done' if step >= cfg.steps else 'paused'} at step {step}")
     log.close()
