@@ -52,6 +52,22 @@ def test_a_file_without_recorded_settings_is_not_resumed_but_still_loads(tmp_pat
     assert ds.load(path).trajectory.tolist() == [0]                            # the settings do not disturb
 
 
+def test_a_damaged_file_is_refused_naming_it(tmp_path):
+    """A file whose arrays fail their CRC (bit rot, a bad copy) failed the collection with numpy's "Bad
+    CRC-32 for file 'next_states.npy'", naming no file."""
+    import zipfile
+    path = tmp_path / "d.npz"
+    DatasetFile(str(path), 1, settings=SETTINGS).add([_tr(0)])
+    with zipfile.ZipFile(path) as z:
+        info = z.getinfo("next_states.npy")
+    data = bytearray(path.read_bytes())
+    start = info.header_offset + 30 + len(info.filename) + len(info.extra) + 200   # inside the array's bytes
+    data[start:start + 16] = b"\xff" * 16
+    path.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=rf"{re.escape(str(path))} is damaged \((BadZipFile|error): "):
+        DatasetFile(str(path), 1, settings=SETTINGS)
+
+
 def test_a_rewrite_in_progress_is_never_read_as_a_shard(tmp_path, monkeypatch):
     """What a reader finds if the writer is killed mid-rewrite (before the bytes, or after them but before
     the rename): the folder's shards as they were; the temporary file is hidden and not *.npz."""

@@ -180,3 +180,7 @@ def test_weights_that_are_no_model_are_refused_before_any_episode(tmp_path, caps
     refused(capsys, r"--report-only: no runs in", ["eval", "sculpt", "--report-only", "--report", str(tmp_path / "es2")])
     assert eval_sculpt.load_runs(str(tmp_path / "es2" / "runs.jsonl")) == {}
     assert "runs.jsonl:1 is not a run record (it has no final_cd, grasps" in capsys.readouterr().err
+    with open(tmp_path / "es2" / "runs.jsonl", "ab") as fh:   # bytes that are no UTF-8 (a damaged tail)
+        fh.write(b"\x9c\xff\xfe garbage\n")
+    assert eval_sculpt.load_runs(str(tmp_path / "es2" / "runs.jsonl")) == {}   # that line dropped, not a failure
+    assert "runs.jsonl:2 is not a whole record; ignored" in capsys.readouterr().err

@@ -70,3 +70,20 @@ def test_clay_laid_out_as_a_library_solid_is_seen_as_that_solid():
     from scripts.library_floor import main
     found = main(("square",))["square"]
     assert found["ratio"] < 0.25 and found["iou"] > 0.93
+
+
+def test_a_damaged_reachable_file_is_refused_naming_it(tmp_path):
+    """Bytes damaged inside one stored array failed `targets reachable` with "Bad CRC-32 for file
+    'line/cloud.npy'" (or zlib's error), naming no file."""
+    import re
+    import zipfile
+    path = tmp_path / "r.npz"
+    path.write_bytes(open(REACHABLE, "rb").read())
+    with zipfile.ZipFile(path) as z:
+        info = z.getinfo("line/cloud.npy")
+    data = bytearray(path.read_bytes())
+    start = info.header_offset + 30 + len(info.filename) + len(info.extra) + 100
+    data[start:start + 16] = bytes(16) if data[start:start + 16] != bytes(16) else b"\xff" * 16
+    path.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=rf"{re.escape(str(path))} is damaged \((BadZipFile|error): "):
+        load_reachable_file(str(path))

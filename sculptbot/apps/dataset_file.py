@@ -13,6 +13,7 @@ import json
 import os
 import threading
 import zipfile
+import zlib
 
 import numpy as np
 
@@ -126,11 +127,15 @@ class DatasetFile:
         stored = check_existing(self.path, self.grasps, self.fields, self.settings)
         if self.settings is None:
             self.settings = stored
-        with np.load(self.path, allow_pickle=False) as z:
-            for k in self.fields:
-                if k in z.files:
-                    self.data[k] = list(z[k])
-            self.finished = {k[9:]: list(z[k]) for k in z.files if k.startswith("finished_")}
+        try:
+            with np.load(self.path, allow_pickle=False) as z:
+                for k in self.fields:
+                    if k in z.files:
+                        self.data[k] = list(z[k])
+                self.finished = {k[9:]: list(z[k]) for k in z.files if k.startswith("finished_")}
+        except (zipfile.BadZipFile, zlib.error, ValueError, OSError, EOFError) as exc:   # a damaged member
+            raise ValueError(f"{self.path} is damaged ({type(exc).__name__}: {exc}): move it away to collect "
+                             "afresh, or give another --out") from None
 
     def remove_leftovers(self) -> None:
         """Delete the temporary files of rewrites that were killed (`.NAME.*.part`); call it holding the

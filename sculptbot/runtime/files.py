@@ -70,8 +70,10 @@ def make_writable_folder(folder: str | Path) -> None:
 
 
 def atomic_write(path: str | Path, write: Callable[[str], None], suffix: str = ".tmp") -> None:
-    """`write(tmp)` writes the file's content to the path it is given; that file becomes `path` atomically."""
-    path = Path(path)
+    """`write(tmp)` writes the file's content to the path it is given; that file becomes `path` atomically.
+    A symbolic link at `path` is followed: the file it points to is replaced, not the link (a dataset named
+    through a link was written beside it, and the real file never grew)."""
+    path = Path(os.path.realpath(path))
     path.parent.mkdir(parents=True, exist_ok=True)
     while True:
         tmp = temp_path(path, suffix)

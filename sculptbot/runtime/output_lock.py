@@ -19,7 +19,9 @@ class OutputBusy(RuntimeError):
 
 
 def lock_path(output: str) -> str:
-    output = os.path.abspath(output.rstrip(os.sep) or os.sep)
+    """The lock file of `output`, beside the file or folder it names: a symbolic link to the output, or to a
+    folder above it, names the same lock (two jobs on one folder through a link resumed from one checkpoint)."""
+    output = os.path.realpath(output.rstrip(os.sep) or os.sep)
     return os.path.join(os.path.dirname(output), f".{os.path.basename(output)}.lock")
 
 
@@ -42,8 +44,11 @@ class OutputLock:
                               "output")
             busy.holder = holder
             raise busy from None
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{self.job} (pid {os.getpid()})".encode(), 0)
+        try:   # who holds it, for the refusal above; the flock is the lock
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{self.job} (pid {os.getpid()})".encode(), 0)
+        except OSError:   # a full disk: the job itself says so at its first write, naming its file
+            pass
         self._fd = fd
         return self
 

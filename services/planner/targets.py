@@ -242,9 +242,16 @@ def load_reachable_file(path: str = REACHABLE) -> dict[str, dict]:
     "settings": what the shape was made with (`sculptbot targets reachable`: grasps, shortlist, explore, seed,
     fidelity, floor_rounds, model, model_sha256); a shape stored before they were recorded (the committed
     reachable.npz) has {"fidelity": its fidelity} only, the rest unknown."""
-    import json
     if not zipfile.is_zipfile(path):   # numpy would say "pickled data" of any other file
         raise ValueError(f"{path}: not a reachable-targets file (not an .npz archive)")
+    try:
+        return _read_reachable(path)
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError) as exc:   # a damaged member: bad CRC, cut
+        raise ValueError(f"{path} is damaged ({type(exc).__name__}: {exc}): move it away to build it again") from None
+
+
+def _read_reachable(path: str) -> dict[str, dict]:
+    import json
     with np.load(path, allow_pickle=False) as z:
         files = set(z.files)
         shapes = sorted({k.split("/")[0] for k in files}, key=lambda s: NAMES.index(s) if s in NAMES else 99)

@@ -138,11 +138,12 @@ RECORD_KEYS = {"target", "method", "seed", "grasps", "initial_cd", "final_cd"}  
 def load_runs(path: str) -> dict[str, dict]:
     runs = {}
     if os.path.exists(path):
-        with open(path) as fh:
-            for n, line in enumerate(fh, 1):
+        with open(path, "rb") as fh:
+            for n, raw in enumerate(fh, 1):
                 try:
+                    line = raw.decode("utf-8")
                     r = json.loads(line) if line.strip() else None
-                except json.JSONDecodeError:  # a line cut short by a kill: that run is made again
+                except (UnicodeDecodeError, json.JSONDecodeError):  # cut short by a kill, or damaged: made again
                     print(f"eval sculpt: {path}:{n} is not a whole record; ignored", file=sys.stderr)
                     continue
                 if r and (not isinstance(r, dict) or not RECORD_KEYS <= set(r)):
@@ -267,6 +268,10 @@ def cmd_eval_sculpt(args) -> int:
         raise SystemExit(f"eval sculpt: --planner-option names {sorted({k for k in keys if keys.count(k) > 1})} "
                          f"more than once")
     weights = {**WEIGHTS, **named_files(args.weights or [], "eval sculpt: --weights", "mine=runs/dynamics.pt")}
+    for flag, given in (("--targets", args.targets), ("--methods", args.methods), ("--seeds", args.seeds)):
+        twice = sorted({str(v) for v in given if given.count(v) > 1})
+        if twice:   # each would run its episodes again, and the table count them twice
+            raise SystemExit(f"eval sculpt: {flag} names {', '.join(twice)} more than once")
     if not args.report_only:
         check_planner_options(args.methods, options, args.oracle_keep)
         check_targets(args.targets)

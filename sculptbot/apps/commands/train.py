@@ -111,6 +111,11 @@ def _check_export(path: str | None, command: str) -> None:
         raise SystemExit(f"{command}: --export {path} is a folder; give the weights file's path")
     if os.path.exists(folder) and not os.path.isdir(folder):
         raise SystemExit(f"{command}: --export {path}: {folder} is not a folder")
+    from sculptbot.runtime.files import make_writable_folder
+    try:   # a read-only or full place was found when the trained weights were written, after the training
+        make_writable_folder(folder)
+    except OSError as exc:
+        raise SystemExit(f"{command}: --export {path}: cannot write in {folder} ({exc.strerror or exc})") from None
 
 
 def _one_line(job, command: str):
