@@ -81,6 +81,7 @@ def run_jobs(jobs: list[dict], job_fn: str, workers: int = 1, cell_kwargs: dict 
     for p in procs:
         jobs_q.put(None)
         p.start()
+    finished = False
     try:
         for _ in range(len(jobs)):
             while True:
@@ -90,8 +91,16 @@ def run_jobs(jobs: list[dict], job_fn: str, workers: int = 1, cell_kwargs: dict 
                 except queue.Empty:
                     if not any(p.is_alive() for p in procs):
                         raise RuntimeError("every cell worker has exited with jobs left") from None
+        finished = True
     finally:
+        # Stopped early (Ctrl-C, SIGTERM, a failure): the workers are stopped now. Waited for in turn, they
+        # went on taking queued jobs whose results no one would save, 10 s each, past a process manager's
+        # grace period. A finished run's workers have their None and exit by themselves.
+        if not finished:
+            for p in procs:
+                if p.is_alive():
+                    p.terminate()
         for p in procs:
-            p.join(10 if p.is_alive() else 0)
+            p.join((10 if finished else 5) if p.is_alive() else 0)
             if p.is_alive():
                 p.kill()

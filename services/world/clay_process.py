@@ -29,9 +29,13 @@ def _serve(conn, fidelity: str, threads: int | None) -> None:
             conn.send(("ok", None))
             return
         try:
-            conn.send(("ok", getattr(sim, method)(*args)))
+            reply = ("ok", getattr(sim, method)(*args))
         except Exception as exc:  # sent back and raised in the world, which reports it
-            conn.send(("error", f"{type(exc).__name__}: {exc}"))
+            reply = ("error", f"{type(exc).__name__}: {exc}")
+        try:
+            conn.send(reply)
+        except (BrokenPipeError, ConnectionResetError):   # the world that asked is gone (stopped, killed)
+            return
 
 
 class ClayProcess:
