@@ -10,6 +10,7 @@ from collections import defaultdict
 import numpy as np
 
 from sculptbot.interfaces.chamfer import CD_NAME
+from sculptbot.runtime.files import atomic_write
 
 
 def _ms(values, digits: int = 2) -> str:
@@ -135,8 +136,11 @@ def write_report(folder: str, runs: dict, command: str) -> str:
     if os.path.exists(notes):
         lines += [open(notes).read()]
     path = os.path.join(folder, "README.md")
-    with open(path, "w") as fh:
-        fh.write("\n".join(lines))
+    # Replaced whole (a full disk left a cut README and a 0-byte PNG where the last report was).
+    def write(tmp: str) -> None:
+        with open(tmp, "w") as fh:
+            fh.write("\n".join(lines))
+    atomic_write(path, write)
     return path
 
 
@@ -165,7 +169,7 @@ def _bar_chart(folder, targets, methods, cell, name) -> None:
                  f"the start\n{CD_NAME}", fontsize=9)
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))   # beside the bars, not over them
     fig.tight_layout()
-    fig.savefig(os.path.join(folder, name), dpi=80)
+    atomic_write(os.path.join(folder, name), lambda tmp: fig.savefig(tmp, format="png", dpi=80))
     plt.close(fig)
 
 
@@ -207,7 +211,7 @@ def _shapes(folder, targets, methods, cell, name) -> None:
         fig.colorbar(dots, ax=axes, label="height above the stage, mm", shrink=0.5)
     fig.suptitle("top views: each target, then each method's result of its lowest seed; red: the target's "
                  "outline", fontsize=9)
-    fig.savefig(os.path.join(folder, name), dpi=70)
+    atomic_write(os.path.join(folder, name), lambda tmp: fig.savefig(tmp, format="png", dpi=70))
     plt.close(fig)
 
 

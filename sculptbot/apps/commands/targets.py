@@ -175,6 +175,8 @@ def cmd_reachable(args) -> int:
         load_reachable_file(args.out)   # not such a file: said before a lock file is made beside it
     try:
         with OutputLock(args.out, "targets reachable"):   # one job per file: the check and the writes under it
+            from sculptbot.runtime.files import remove_leftovers
+            remove_leftovers(args.out)   # a killed run's half-written file (atomic_write's `.NAME.<hex>.tmp`)
             return _reachable(args)
     except OutputBusy as exc:
         raise SystemExit(f"targets reachable: --out {exc}") from None
