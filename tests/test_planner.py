@@ -588,56 +588,50 @@ def test_the_codes_sampler_stays_linear_in_memory_on_big_clusters():
     assert actions.shape == (35, 5) and np.isfinite(actions).all()
 
 
-def test_cli_swaps_the_planner_of_a_live_service(router, capsys):
-    """`sculptbot planner use random --set samples=40` over the bus; the heartbeat confirms it."""
-    from sculptbot.apps.cli import main
+@pytest.fixture
+def live_planner(router):
+    """A PlannerService served on the test router from a thread (heartbeats every 0.2 s), stopped after."""
     from sculptbot.runtime.live import run_live
     svc = PlannerService()
     svc.heartbeat_period_s = 0.2
     stop = threading.Event()
     th = threading.Thread(target=run_live, args=(svc, router, stop, False), daemon=True)
     th.start()
-    try:
-        time.sleep(1.0)
-        rc = main(["planner", "use", "random", "--set", "samples=40", "--wait", "10", *router.to_args()])
-        assert rc == 0 and svc.planner.name == "random" and svc.options["samples"] == 40
-        # Confirmed by the heartbeat that answers this message: the same planner with new options used to be
-        # confirmed by any beat naming it, sent before the change was made (it printed the old options).
-        assert main(["planner", "use", "random", "--set", "samples=50", "--wait", "10", *router.to_args()]) == 0
-        assert "now uses random with {" in capsys.readouterr().out and svc.options["samples"] == 50
-        # Refused by the service (a planner this machine lacks is sent anyway): said at once, with its reason.
-        t0 = time.monotonic()
-        assert main(["planner", "use", "nosuch", "--wait", "20", *router.to_args()]) == 1
-        assert time.monotonic() - t0 < 10 and "refused: planner/use 'nosuch' refused" in capsys.readouterr().err
-        # Nothing on the namespace given: the namespace is named.
-        assert main(["planner", "use", "random", "--wait", "1", *router.to_args()[2:], "--robot", "nobody-here"]) == 1
-        assert "no planner service is live on robot 'nobody-here'" in capsys.readouterr().err
-    finally:
-        stop.set()
-        th.join(10)
+    time.sleep(1.0)
+    yield svc
+    stop.set()
+    th.join(10)
 
 
-def test_a_cell_switching_to_a_planner_the_service_refuses_fails_at_once_with_its_reason(router):
+def test_cli_swaps_the_planner_of_a_live_service(router, live_planner, capsys):
+    """`sculptbot planner use random --set samples=40` over the bus; the heartbeat confirms it."""
+    from sculptbot.apps.cli import main
+    svc = live_planner
+    rc = main(["planner", "use", "random", "--set", "samples=40", "--wait", "10", *router.to_args()])
+    assert rc == 0 and svc.planner.name == "random" and svc.options["samples"] == 40
+    # Confirmed by the heartbeat that answers this message: the same planner with new options used to be
+    # confirmed by any beat naming it, sent before the change was made (it printed the old options).
+    assert main(["planner", "use", "random", "--set", "samples=50", "--wait", "10", *router.to_args()]) == 0
+    assert "now uses random with {" in capsys.readouterr().out and svc.options["samples"] == 50
+    # Refused by the service (a planner this machine lacks is sent anyway): said at once, with its reason.
+    t0 = time.monotonic()
+    assert main(["planner", "use", "nosuch", "--wait", "20", *router.to_args()]) == 1
+    assert time.monotonic() - t0 < 10 and "refused: planner/use 'nosuch' refused" in capsys.readouterr().err
+    # Nothing on the namespace given: the namespace is named.
+    assert main(["planner", "use", "random", "--wait", "1", *router.to_args()[2:], "--robot", "nobody-here"]) == 1
+    assert "no planner service is live on robot 'nobody-here'" in capsys.readouterr().err
+
+
+def test_a_cell_switching_to_a_planner_the_service_refuses_fails_at_once_with_its_reason(router, live_planner):
     """`sculpt --planner cemm` on a running cell re-sent its choice each second for 30 s after the planner had
     refused it, then failed; the refusal, matched to the cell's own messages, now ends it at once."""
     from sculptbot.apps.cell import Cell
-    from sculptbot.runtime.live import run_live
-    svc = PlannerService()
-    svc.heartbeat_period_s = 0.2
-    stop = threading.Event()
-    th = threading.Thread(target=run_live, args=(svc, router, stop, False), daemon=True)
-    th.start()
-    try:
-        time.sleep(1.0)
-        with Cell(router) as cell:
-            t0 = time.monotonic()
-            with pytest.raises(RuntimeError, match=r"the planner refused 'cemm' : planner/use 'cemm' refused"):
-                cell.use_planner("cemm", timeout=30)
-            assert time.monotonic() - t0 < 10
-            assert cell.use_planner("random", {"samples": 30}).options["samples"] == 30   # and it still switches
-    finally:
-        stop.set()
-        th.join(10)
+    with Cell(router) as cell:
+        t0 = time.monotonic()
+        with pytest.raises(RuntimeError, match=r"the planner refused 'cemm' : planner/use 'cemm' refused"):
+            cell.use_planner("cemm", timeout=30)
+        assert time.monotonic() - t0 < 10
+        assert cell.use_planner("random", {"samples": 30}).options["samples"] == 30   # and it still switches
 
 
 def test_kmeans_is_the_same_whatever_the_thread_count():
