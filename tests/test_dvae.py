@@ -322,10 +322,15 @@ def test_a_stop_signal_mid_training_saves_the_step_it_ends_and_the_run_resumes_e
             os.kill(os.getpid(), signal.SIGINT)   # arrives in the middle of step 1
         return batch_at(data, c, step)
     monkeypatch.setattr(train_tokenizer, "batch_at", interrupted_in_step_one)
-    with pytest.raises(KeyboardInterrupt):
-        train(cfg(tmp_path / "b"), progress=False)
+    # Python's own Ctrl-C handler, whatever an earlier test in this process left installed.
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            train(cfg(tmp_path / "b"), progress=False)
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler   # the handlers are back
+    finally:
+        signal.signal(signal.SIGINT, before)
     assert torch.load(tmp_path / "b" / "ckpt-last.pth", weights_only=False)["step"] == 2   # step 1 finished
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler   # the handlers are back
     monkeypatch.setattr(train_tokenizer, "batch_at", batch_at)
     resumed = torch.load(train(cfg(tmp_path / "b"), progress=False), weights_only=False)
     for k, v in straight["base_model"].items():

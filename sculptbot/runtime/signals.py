@@ -64,8 +64,9 @@ class DeferredStop:
         self.signals, self.requested, self._previous = signals, None, {}
 
     def __enter__(self) -> "DeferredStop":
-        try:
-            self._previous = {sig: signal.signal(sig, self._hold) for sig in self.signals}
+        try:   # a signal ignored (SIGINT of a job started in the background with `&`) stays ignored
+            self._previous = {sig: signal.signal(sig, self._hold) for sig in self.signals
+                              if signal.getsignal(sig) is not signal.SIG_IGN}
         except ValueError:   # not the main thread
             self._previous = {}
         return self
