@@ -150,6 +150,17 @@ def check(folder: str, name: str) -> str | None:
     return None if problem is None else problem.replace(path, f"{path} (identity {name!r})", 1)
 
 
+def _tls_section(path: str) -> dict:
+    """The transport/link/tls settings of the zenoh config at `path`, the inline (secret) ones included: the
+    section's listing leaves them out, so they are asked for by name. zenoh's error if it cannot read it."""
+    import zenoh
+    conf = zenoh.Config.from_file(path)
+    tls = json.loads(conf.get_json("transport/link/tls")) or {}
+    for setting in TLS_SETTINGS:
+        tls[f"{setting}_base64"] = json.loads(conf.get_json(f"transport/link/tls/{setting}_base64"))
+    return tls
+
+
 def config_problem(path: str) -> str | None:
     """What in a zenoh config's TLS settings would stop zenoh, or make the router refuse the handshake after
     a silent wait, that can be told on this machine; None if nothing. zenoh itself says only "No such file",
@@ -157,14 +168,10 @@ def config_problem(path: str) -> str | None:
     readable; each certificate or key it names there (a relative path, as zenoh reads it, against the working
     directory) or holds inline; each certificate within its validity period, its key the certificate's, and
     signed by the config's own root CA."""
-    import zenoh
     try:
-        conf = zenoh.Config.from_file(path)
-        tls = json.loads(conf.get_json("transport/link/tls")) or {}
+        tls = _tls_section(path)
     except Exception as exc:   # zenoh's ZError on a config it cannot read
         return f"{path} is not a zenoh config zenoh can read: {str(exc).splitlines()[0]}"
-    for setting in TLS_SETTINGS:   # the section's listing leaves the inline (secret) ones out: asked by name
-        tls[f"{setting}_base64"] = json.loads(conf.get_json(f"transport/link/tls/{setting}_base64"))
     try:
         ca = _pem(tls, "root_ca_certificate", path)
         for side in ("connect", "listen"):
@@ -185,11 +192,8 @@ def handshake_problem(path: str, endpoints: list[str], timeout_s: float = 3.0) -
     import socket
     import ssl
     import tempfile
-    import zenoh
     try:
-        conf = zenoh.Config.from_file(path)
-        tls = json.loads(conf.get_json("transport/link/tls")) or {}
-        tls.update({f"{s}_base64": json.loads(conf.get_json(f"transport/link/tls/{s}_base64")) for s in TLS_SETTINGS})
+        tls = _tls_section(path)
         ca, cert, key = (_pem(tls, s, path) for s in ("root_ca_certificate", "connect_certificate",
                                                        "connect_private_key"))
     except Exception:   # config_problem says what is wrong with the file itself
