@@ -330,7 +330,10 @@ def test_a_weights_file_that_is_not_a_model_is_named_with_why(tmp_path):
     torch.save({**good, "config": {**good["config"], "width_typo": 1}}, tmp_path / "other_config.pt")
     first = next(iter(good["predictor"]))
     torch.save({**good, "predictor": {**good["predictor"], first: torch.zeros(3)}}, tmp_path / "other_shape.pt")
-    expected = {"cut.pt": r"not a readable weights file \(.+\): cut short",
+    flipped = bytearray(DEFAULT_WEIGHTS.read_bytes())
+    flipped[len(flipped) // 2] ^= 0x10   # inside a tensor's bytes: torch.load alone reads it without a word
+    (tmp_path / "flipped.pt").write_bytes(bytes(flipped))
+    expected = {"flipped.pt": r"damaged \(its record .+ fails its CRC32 check","cut.pt": r"not a readable weights file \(.+\): cut short",
                 "notes.pt": r"not a readable weights file",
                 "tokenizer.pt": r"not a dynamics model, it has no predictor, .*it is a tokenizer checkpoint",
                 "other_config.pt": r"its parts do not make the model .*width_typo",

@@ -5,15 +5,23 @@ Writing: sculptbot/runtime/files.py's atomic_write, so a reader sees the old fil
 part; a crash leaves at most a hidden `.NAME.*.tmp`.
 Reading: a file that torch cannot read (cut short, overwritten, not a checkpoint) is a CheckpointError
 saying which file and how to go on; a cache that does not read is only a warning (the caller rebuilds it).
-Each job holds sculptbot/runtime/output_lock.py's lock on its output while it runs.
+torch.load does not check the CRC32 that torch.save writes for each record of its zip (a flipped bit in a
+tensor loaded silently: measured with torch 2.13), so zip_damage() checks them with Python's zipfile first.
+Each job holds sculptbot/runtime/output_lock.py's lock on its output while it runs; a file several runs
+share (a sweep's code cache) is written holding its own lock (shared_file).
 """
 from __future__ import annotations
 
+import fcntl
+import os
 import sys
+import zipfile
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable, Iterable
 
-from sculptbot.runtime.files import atomic_write  # noqa: F401  (train_tokenizer writes with it too)
+from sculptbot.runtime.files import atomic_write, remove_leftovers  # noqa: F401  (train_tokenizer writes with it too)
+from sculptbot.runtime.output_lock import lock_path
 
 START_OVER = "move it away to start over, or give another --out"
 
@@ -46,6 +54,20 @@ def load_error(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text[:200]}"
 
 
+def zip_damage(path: str | Path) -> str | None:
+    """Which record of torch's zip file at `path` fails its CRC32 check, or None: all match, or the file is
+    not a zip (torch's legacy format), or it was written without CRCs (torch.serialization.set_crc32_options:
+    every record's CRC is 0). Reads the whole file once (0.15 s for 320 MB)."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            records = z.infolist()
+            if not any(r.CRC for r in records if r.file_size):
+                return None
+            return z.testzip()
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, EOFError):
+        return None   # torch.load says what is wrong with a file that is not a whole zip
+
+
 def load_checkpoint(path: str | Path, job: str, required: Iterable[str]) -> dict:
     """The checkpoint at `path` as a dict with the `required` keys, or a CheckpointError naming the file."""
     import torch
@@ -54,6 +76,10 @@ def load_checkpoint(path: str | Path, job: str, required: Iterable[str]) -> dict
     except Exception as exc:   # torch's reasons range from "invalid literal for int()" to miniz's zip errors
         raise CheckpointError(f"{path}: not a readable {job} checkpoint ({load_error(exc)}): it was cut short or "
                               f"overwritten; {START_OVER}") from None
+    bad = zip_damage(path)
+    if bad:   # resuming would train on (or export) weights whose bits changed on the disk or in a copy
+        raise CheckpointError(f"{path}: damaged {job} checkpoint (its record {bad} fails its CRC32 check: the "
+                              f"file changed after it was written); restore a good copy, or {START_OVER}")
     missing = [k for k in required if not isinstance(ck, dict) or k not in ck]
     if missing:
         raise CheckpointError(f"{path}: not a {job} checkpoint (no {', '.join(missing)}); {START_OVER}")
@@ -71,11 +97,31 @@ def load_cache(path: str | Path, check: Callable[[object], str | None], warn: Ca
     except Exception as exc:
         warn(f"warning: cache {path} does not read ({load_error(exc)}): rebuilding it")
         return None
-    fault = check(obj)
+    bad = zip_damage(path)
+    fault = f"is damaged (its record {bad} fails its CRC32 check)" if bad else check(obj)
     if fault:
         warn(f"warning: cache {path} {fault}: rebuilding it")
         return None
     return obj
+
+
+@contextmanager
+def shared_file(path: str | Path, log: Callable[[str], None]):
+    """`with shared_file(cache, log):` read or write `cache`, a file runs on other outputs share (a sweep's
+    runs side by side make the same code cache), holding its lock (output_lock.lock_path's `.NAME.lock`, a
+    flock the kernel drops when a holder dies): a second run waits for the first to finish writing it, and
+    the hidden temp files of a write a kill cut short are removed (no live writer can own one)."""
+    fd = os.open(lock_path(str(path)), os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            log(f"waiting for another run to finish writing {path}")
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        remove_leftovers(path)
+        yield
+    finally:
+        os.close(fd)   # and the flock with it
 
 
 def stderr_and_log(log: Callable[[str], None], progress: bool) -> Callable[[str], None]:
@@ -95,6 +141,14 @@ def refuse_changed(ckpt_path: str | Path, was: dict, now: dict, keys: Iterable[s
         raise SystemExit(f"{ckpt_path} was trained with " + ", ".join(
             f"{k} {old!r} (now {new!r})" for k, (old, new) in changed.items()) +
             "; give the same flags to resume it, or another --out")
+
+
+def check_steps(ckpt_path: str | Path, step: int, steps: int) -> None:
+    """SystemExit when the checkpoint is past `steps`: nothing would be trained, and an export would be the
+    model at its step, not at the --steps asked (it used to say "done" and export it)."""
+    if step > steps:
+        raise SystemExit(f"{ckpt_path} is at step {step}, past --steps {steps}: nothing would be trained. Give "
+                         f"--steps {step} to keep (or export) it as it is, more to train on, or another --out")
 
 
 def steps_changed(was_steps: int, steps: int, step: int) -> str | None:

@@ -217,7 +217,11 @@ MAKE_ONE = "`sculptbot train dynamics` makes one (services/model/MODEL_CARD_dyna
 
 def load_model(path: Path = DEFAULT_WEIGHTS) -> DynamicsModel:
     """The model save_model wrote to `path`; a file that is not one is a ValueError naming it and why."""
-    from services.model.checkpoints import load_error
+    from services.model.checkpoints import load_error, zip_damage
+    bad = zip_damage(path)
+    if bad:   # torch.load would read flipped bits into the weights without a word
+        raise ValueError(f"model weights {path}: damaged (its record {bad} fails its CRC32 check: the file changed "
+                         f"after it was written); restore a good copy (a shipped one: git checkout); {MAKE_ONE}")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as exc:

@@ -33,8 +33,8 @@ import torch
 from sculptbot.runtime.output_lock import OutputLock
 from sculptbot.runtime.signals import DeferredStop
 from services.model import dataset as ds
-from services.model.checkpoints import (check_finite, load_cache, load_checkpoint, refuse_changed, stderr_and_log,
-                                        steps_changed, torch_save)
+from services.model.checkpoints import (check_finite, check_steps, load_cache, load_checkpoint, refuse_changed,
+                                        shared_file, stderr_and_log, steps_changed, torch_save)
 from services.model.device import pick_device
 from services.model.dvae import DiscreteVAE, DVAEConfig, load_official
 from services.model.dynamics import (DynamicsConfig, DynamicsModel, default_tokenizer_path,
@@ -51,7 +51,7 @@ from services.model.configs import TrainConfig  # noqa: E402,F401  (torch-free: 
 # The TrainConfig fields that define a run: a resume with any other value would not be the same run (the
 # learning-rate schedule's length, `steps`, may grow; threads, device and checkpointing are the machine's).
 # The data is checked by its content (data_fingerprint), not by the --data path: the same files under another
-# name resume, a changed file under the same name does not.
+# name resume, a changed file under the same name does not. So is the tokenizer (check_same_tokenizer).
 RUN_DEFINING = ("trajectories", "centroids", "batch", "lr", "min_lr", "clip", "whole_weight", "centre_weight",
                 "seed", "split_seed", "test_fraction", "rotations", "width", "layers", "hidden", "tokenizer")
 CKPT_KEYS = ("predictor", "optimizer", "step", "tokenizer", "tokenizer_config", "train_config", "torch_rng",
@@ -102,9 +102,15 @@ def cache_key(data: ds.GraspData, rotations: int, tok_sha: str) -> str:
 def cached_precompute(model, data: ds.GraspData, cfg: TrainConfig, tok_sha: str, progress: bool, log,
                       warn=None) -> dict:
     """precompute(), kept in out/dynamics/cache-<key>.pt: the two centroid modes share it, and so does a resume.
-    A cache that does not read (cut short) or does not fit the data is warned about and rebuilt."""
+    A cache that does not read (cut short, damaged) or does not fit the data is warned about and rebuilt.
+    Read and written holding the cache's lock (checkpoints.shared_file): runs of a sweep side by side make it
+    once, and a write a kill cut short leaves no temp file behind for long."""
     path = Path(cfg.out).parent / f"cache-{cache_key(data, cfg.rotations, tok_sha)}.pt"
+    with shared_file(path, log):
+        return _cached_precompute(path, model, data, cfg, progress, log, warn)
 
+
+def _cached_precompute(path: Path, model, data: ds.GraspData, cfg: TrainConfig, progress: bool, log, warn) -> dict:
     def fault(obj) -> str | None:
         if not isinstance(obj, dict) or any(not isinstance(obj.get(k), torch.Tensor) for k in CACHE_KEYS):
             return f"does not hold the arrays {', '.join(CACHE_KEYS)}"
@@ -116,7 +122,7 @@ def cached_precompute(model, data: ds.GraspData, cfg: TrainConfig, tok_sha: str,
         log(f"precomputed codes from {path}")
         return {k: cache[k] for k in CACHE_KEYS}
     cache = precompute(model, data, cfg.rotations, progress)
-    torch_save(cache, path)   # atomic, under a temp name of its own: runs of a sweep may make it side by side
+    torch_save(cache, path)   # atomic: a run that dies mid-write leaves the old cache, or none
     log(f"precomputed codes -> {path}")
     return cache
 
@@ -182,8 +188,28 @@ def _norm_paths(paths: str) -> str:
     return ",".join(os.path.normpath(p.strip()) for p in str(paths).split(",") if p.strip())
 
 
-def _same_setting(key: str, was, now) -> bool:
-    return _norm_paths(was) == _norm_paths(now) if key == "tokenizer" and was and now else was == now
+def check_same_tokenizer(ckpt_path: Path, ck: dict, cfg: TrainConfig, warn) -> None:
+    """Refuse a resume with another tokenizer than the run's, naming both. The same one however it is named
+    resumes: the name the last run gave (--tokenizer left out both times included), the same file under
+    another path (the default named explicitly), or a file of the same content (a copy). The checkpoint
+    carries the tokenizer the run began with, and the run goes on with it (the default may be a pretraining
+    that moves on)."""
+    was, now = ck["train_config"].get("tokenizer", ""), cfg.tokenizer
+    now_path = Path(now) if now else default_tokenizer_path()
+    now_sha = file_sha256(now_path) if now_path.is_file() else None
+    if _norm_paths(was) == _norm_paths(now):
+        if now_sha and now_sha != ck["tokenizer_sha256"]:
+            warn(f"note: the tokenizer {now_path} is not the one the run began with (another sha256): the run "
+                 "goes on with the one it began with, kept in its checkpoint")
+        return
+    began = Path(ck["meta"]["tokenizer_path"])   # as the first run named it (relative to where it ran)
+    if now_sha == ck["tokenizer_sha256"] or any(now_path.is_file() and p.is_file() and os.path.samefile(now_path, p)
+                                                for p in (began, Path(was or began))):
+        return
+    raise SystemExit(f"{ckpt_path} was trained with the tokenizer {began} (sha256 {ck['tokenizer_sha256'][:16]}), "
+                     f"not {now or f'the default, {_shown(now_path)}'} ("
+                     + (f"sha256 {now_sha[:16]}" if now_sha else "no such file") +
+                     "): give the run's tokenizer to resume it, or another --out")
 
 
 def approximate_rotations(model: DynamicsModel, code: dict, acts: torch.Tensor, degs: list[float]) -> torch.Tensor:
@@ -286,8 +312,10 @@ def _train(cfg, device, data, ckpt_path, tok_path, tokenizer, tok_sha, progress,
     if ck is not None:
         # The tokenizer a run started with stays its tokenizer (the pretraining checkpoint may move on).
         was = ck["train_config"]
-        refuse_changed(ckpt_path, was, asdict(cfg), RUN_DEFINING, _same_setting)
+        refuse_changed(ckpt_path, was, asdict(cfg), [k for k in RUN_DEFINING if k != "tokenizer"])
+        check_same_tokenizer(ckpt_path, ck, cfg, warn)
         check_same_data(ckpt_path, ck, fingerprint, meta, cfg, warn)
+        check_steps(ckpt_path, int(ck["step"]), cfg.steps)
         tokenizer = DiscreteVAE(DVAEConfig.from_dict(ck["tokenizer_config"]))
         tokenizer.load_state_dict(ck["tokenizer"], strict=True)
         tok_path, tok_sha = Path(ck["meta"]["tokenizer_path"]), ck["tokenizer_sha256"]
@@ -318,6 +346,9 @@ def _train(cfg, device, data, ckpt_path, tok_path, tokenizer, tok_sha, progress,
                dynamic_ncols=True)
     last_ckpt, t0 = time.monotonic(), time.monotonic()
     end = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
+    if step >= end:   # the same command rerun after the run ended: the export is of the checkpoint as it is
+        log(f"nothing to train: the checkpoint is at step {step} already (--steps {cfg.steps}"
+            + (f", --stop-at {stop_at})" if stop_at is not None else ")"))
     save = lambda: _checkpoint(ckpt_path, model, opt, cfg, step, tok_sha, ema, fingerprint)  # noqa: E731
     # A stop signal is held to the end of the step and saved there (a step half done cannot be resumed).
     with DeferredStop() as stop:
@@ -381,5 +412,7 @@ def export(ckpt_path: Path, dest: Path) -> Path:
     model.predictor.load_state_dict(ck["predictor"])
     dest.parent.mkdir(parents=True, exist_ok=True)
     meta = {**ck["meta"], "tokenizer_path": _shown(ck["meta"]["tokenizer_path"])}
-    save_model(model, dest, **meta, steps=ck["step"], final_loss_ema=ck["loss_ema"])
+    with OutputLock(str(dest), "train dynamics --export"):   # one export at a time: its leftovers are dead ones
+        remove_leftovers(dest)   # an export a kill cut short (the weights folder is not the run's)
+        save_model(model, dest, **meta, steps=ck["step"], final_loss_ema=ck["loss_ema"])
     return dest

@@ -13,7 +13,8 @@ Resumable: `ckpt-last.pth` (official layout + optimizer, step, RNG state, recon 
 every `ckpt_every_s` seconds (services/model/checkpoints.py). The batch at step i is a pure function of
 (seed, i), and the torch RNG state (Gumbel noise) is restored, so a resumed run continues the same sequence.
 A resume refuses another model config or run-defining setting (RUN_DEFINING), naming each with both values;
-another --steps is allowed (warned on stderr: the schedules rescale). The run holds the output lock on <out>.
+another --steps is allowed (warned on stderr: the schedules rescale), but not one below the step reached.
+The run holds the output lock on <out>.
 """
 from __future__ import annotations
 
@@ -33,8 +34,8 @@ from sculptbot.runtime.files import remove_leftovers
 from sculptbot.runtime.output_lock import OutputLock
 from sculptbot.runtime.signals import DeferredStop
 from services.model import corpus as corpus_mod
-from services.model.checkpoints import (atomic_write, check_finite, load_checkpoint, refuse_changed, stderr_and_log,
-                                        steps_changed, torch_save)
+from services.model.checkpoints import (atomic_write, check_finite, check_steps, load_checkpoint, refuse_changed,
+                                        stderr_and_log, steps_changed, torch_save)
 from services.model.device import pick_device
 from services.model.dvae import PRESETS, DiscreteVAE, DVAEConfig, save_official
 from services.model.geometry import chamfer_l1, chamfer_l2
@@ -191,7 +192,8 @@ def save_checkpoint(path: Path, model, optimizer, cfg: TrainConfig, step: int, m
 
 
 def check_resume(ckpt_path: Path, ckpt: dict, cfg: TrainConfig, model_cfg: DVAEConfig) -> None:
-    """SystemExit naming every model-config field and run-defining setting that differs from the checkpoint's."""
+    """SystemExit naming every model-config field and run-defining setting that differs from the checkpoint's,
+    or saying that the checkpoint is past --steps."""
     was_cfg = DVAEConfig.from_dict(ckpt["config"])
     if was_cfg != model_cfg:
         was, now = dataclasses.asdict(was_cfg), dataclasses.asdict(model_cfg)
@@ -199,6 +201,7 @@ def check_resume(ckpt_path: Path, ckpt: dict, cfg: TrainConfig, model_cfg: DVAEC
             f"{k} {was[k]!r} (now {now[k]!r})" for k in now if was[k] != now[k]) +
             " (--preset, --model-json); give the same to resume it, or another --out")
     refuse_changed(ckpt_path, ckpt["train_config"], asdict(cfg), RUN_DEFINING)
+    check_steps(ckpt_path, int(ckpt["step"]), cfg.steps)
 
 
 def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -> Path:
@@ -255,6 +258,9 @@ def _train(cfg: TrainConfig, progress: bool, stop_at: int | None) -> Path:
     bar = tqdm(total=cfg.steps, initial=step, disable=not progress, desc="tokenizer", dynamic_ncols=True)
     t0 = time.monotonic()
     end = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
+    if step >= end:   # the same command rerun after the run ended: the export is of the checkpoint as it is
+        log(f"nothing to train: the checkpoint is at step {step} already (--steps {cfg.steps}"
+            + (f", --stop-at {stop_at})" if stop_at is not None else ")"))
     # A stop signal is held to the end of the step and saved there (a step half done cannot be resumed).
     with DeferredStop() as stop:
         while step < end:
@@ -297,4 +303,6 @@ def export_weights(ckpt_path: Path, dest: Path) -> None:
     keep = {k: ckpt[k] for k in ("base_model", "epoch", "metrics", "config", "train_config", "step")}
     keep.update(optimizer=None, best_metrics={})
     dest.parent.mkdir(parents=True, exist_ok=True)
-    torch_save(keep, dest)
+    with OutputLock(str(dest), "train tokenizer --export"):   # one export at a time: its leftovers are dead ones
+        remove_leftovers(dest)   # an export a kill cut short (the weights folder is not the run's)
+        torch_save(keep, dest)

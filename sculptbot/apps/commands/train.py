@@ -78,6 +78,7 @@ def cmd_dynamics(args) -> int:
     cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
     if not args.ray:   # on Ray the cluster's GPUs count, not this machine's (train_sweep.gpus_for)
         device_or_exit(cfg.device, "sculptbot train dynamics")
+    _check_out(cfg.out, "train dynamics")   # a sweep's runs go in folders under it
     if args.sweep:
         if args.export or args.stop_at is not None:
             raise SystemExit("train dynamics: --sweep trains several models: export the chosen one afterwards "
@@ -86,7 +87,6 @@ def cmd_dynamics(args) -> int:
         return _one_line(lambda: cmd_sweep(cfg, args.sweep, args.ray), "train dynamics")
     if args.ray:
         raise SystemExit("train dynamics: --ray runs the runs of a --sweep")
-    _check_out(cfg.out, "train dynamics")
     _check_export(args.export, "train dynamics")
     ckpt = _one_line(lambda: train(cfg, progress=not args.no_progress, stop_at=args.stop_at), "train dynamics")
     if args.export:
@@ -119,10 +119,15 @@ def _check_export(path: str | None, command: str) -> None:
 
 
 def _one_line(job, command: str):
-    """job(); another job on the output, or a checkpoint that does not read, as the command's one-line refusal."""
+    """job(); another job on the output, a checkpoint that does not read, or a refused resume, as the command's
+    one-line refusal (`sculptbot train dynamics: error: ...`, not `sculptbot train: error: ...`)."""
     from sculptbot.runtime.output_lock import OutputBusy
     from services.model.checkpoints import CheckpointError
     try:
         return job()
     except (OutputBusy, CheckpointError) as exc:
         raise SystemExit(f"{command}: {exc}") from None
+    except SystemExit as exc:
+        if isinstance(exc.code, str) and not exc.code.startswith(f"{command}: "):
+            raise SystemExit(f"{command}: {exc.code}") from None
+        raise
