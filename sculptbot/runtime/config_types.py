@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import types
 import typing
 
@@ -19,8 +20,30 @@ def check_values(kind: str, config_class: type, values: dict) -> None:
     hints = typing.get_type_hints(config_class)
     for field in dataclasses.fields(config_class):
         if field.name in values and field.name in hints and not _matches(values[field.name], hints[field.name]):
-            raise ValueError(f"{kind}: config {field.name} must be {_describe(hints[field.name])}, got "
-                             f"{values[field.name]!r}")
+            value, hint = values[field.name], hints[field.name]
+            raise ValueError(f"{kind}: config {field.name} must be {_describe(hint)}, got {value!r}"
+                             + _number_as_text(value, hint))
+
+
+# A number with an exponent that YAML 1.1 (PyYAML, which `--set` values are read with) takes for text: it
+# wants a dot and a signed exponent (1.0e+3). A launch file reads these as numbers (launch_file.py).
+EXPONENT_AS_TEXT = re.compile(r"[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+")
+
+
+def _number_as_text(value, hint) -> str:
+    """A note for a number field given `1e3` or `1.0e12`, which YAML 1.1 read as text: how to write it."""
+    if not (isinstance(value, str) and EXPONENT_AS_TEXT.fullmatch(value) and (_matches(1.0, hint) or _matches(1, hint))):
+        return ""
+    number = float(value)
+    if not math.isfinite(number):
+        return ""
+    if not _matches(1.0, hint):   # a whole number wanted
+        return f" (YAML 1.1 reads {value} as text; write {int(number)})" if number.is_integer() else ""
+    mantissa, e, exponent = repr(number).partition("e")   # repr(1e-07) is '1e-07', itself text to YAML 1.1
+    if e:
+        mantissa, exponent = (mantissa if "." in mantissa else mantissa + ".0"), exponent.lstrip("+")
+        exponent = exponent if exponent.startswith("-") else "+" + exponent
+    return f" (YAML 1.1 reads {value} as text; write {mantissa}{e}{exponent})"
 
 
 def build(kind: str, config_class: type, values: dict):

@@ -66,6 +66,7 @@ from __future__ import annotations
 import concurrent.futures
 import ctypes
 import dataclasses
+import inspect
 import json
 import os
 import queue
@@ -257,7 +258,8 @@ def plan(doc: LaunchFile, machine: str | None = None, python: str = sys.executab
 
 def check_services(doc: LaunchFile, names: set[str] | None = None, configs: bool = True) -> list[str]:
     """What the file alone cannot say: every kind installed, and (configs) every config key one its service
-    takes (Service.check_config: the service classes are imported; their SDKs load only when they start).
+    takes (Service.check_config: the service classes are imported; their SDKs load only when they start),
+    and what a checked Config's `check_here()`, where it has one, finds missing on this machine.
     names: only these services (those this machine starts)."""
     from sculptbot.runtime.service import service_kinds
     kinds, problems = service_kinds(), []
@@ -269,10 +271,23 @@ def check_services(doc: LaunchFile, names: set[str] | None = None, configs: bool
             continue
         if configs:
             try:
-                kinds[s.kind].load().check_config(s.full_config())
+                checked = _check_config(kinds[s.kind].load(), s.full_config(), s.name)
             except (ValueError, TypeError) as exc:
                 problems.append(f"{s.where}: service {s.name!r}: {exc}")
+                continue
+            try:   # what only the machine that runs it can tell (the model's CUDA device); names: this machine's
+                getattr(checked, "check_here", lambda: None)()
+            except ValueError as exc:
+                problems.append(f"{s.where}: service {s.name!r}: {s.kind}: config {exc}")
     return problems
+
+
+def _check_config(cls, config: dict, name: str):
+    """cls.check_config(config), given the entry's name where it takes one (`up` starts every service with
+    `--name NAME`, and a camera without config `name` is the camera of that name)."""
+    if "name" in inspect.signature(cls.check_config).parameters:
+        return cls.check_config(config, name=name)
+    return cls.check_config(config)
 
 
 # ----------------------------------------------------------------------------------------- supervisor

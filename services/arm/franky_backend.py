@@ -25,8 +25,10 @@ interrupted"), their threads end, and the next connect is accepted.
 from __future__ import annotations
 
 import ctypes
+import ipaddress
 import logging
 import os
+import re
 import socket
 import threading
 import time
@@ -96,6 +98,34 @@ def release_connections(host: str) -> int:
     return done
 
 
+_HOST_LABEL = re.compile(r"(?!-)[A-Za-z0-9_-]{1,63}(?<!-)")   # "_": /etc/hosts takes it
+
+
+def host_problem(host) -> str | None:
+    """Why `host` is not an address franky.Robot(host) can take (an IP address or a host name, without a
+    port: libfranka's are fixed), or None."""
+    if not isinstance(host, str) or not host:
+        return "the robot's FCI address is needed (an IP address such as 172.16.0.2, or a host name)"
+    if any(c.isspace() for c in host):
+        return "an address holds no spaces"
+    try:
+        ipaddress.ip_address(host)
+        return None
+    except ValueError:
+        pass
+    if "://" in host or "/" in host:
+        return "the address alone, without a scheme or path (e.g. 172.16.0.2)"
+    if ":" in host:   # not an IPv6 address (tried above), and no host name has one
+        return (f"the address alone, without a port or brackets (libfranka's ports are fixed: "
+                f"{LIBFRANKA_PORTS[0]} and {LIBFRANKA_PORTS[1]})")
+    labels = host.rstrip(".").split(".")
+    if all(label.isdigit() for label in labels):
+        return "not an IP address (four numbers 0-255, e.g. 172.16.0.2)"
+    if len(host) > 253 or not all(_HOST_LABEL.fullmatch(label) for label in labels):
+        return "neither an IP address nor a host name (letters, digits, '-' and '_' between dots)"
+    return None
+
+
 def kernel_is_realtime() -> bool:
     try:
         with open("/sys/kernel/realtime") as f:
@@ -121,11 +151,39 @@ class FrankyBackend(ArmBackend):
         yaw_tolerance_deg: float = 3.0
         poll_s: float = 0.05
 
-        def __post_init__(self):
+        def __post_init__(self):   # here, not at connect(): `up --dry-run` builds Configs, never backends
+            problem = host_problem(self.host)
+            if problem:
+                raise ValueError(f"host {self.host!r}: {problem}")
+            config_types.finite(self)
             if not 0 < self.dynamics_factor <= 1:   # franky's relative_dynamics_factor is a fraction of the limits
                 raise ValueError(f"dynamics_factor must be in (0, 1], got {self.dynamics_factor}")
             config_types.above(self, 0, "gripper_speed", "grasp_force", "motion_timeout_s", "call_timeout_s",
-                               "settle_timeout_s", "poll_s")
+                               "settle_timeout_s", "poll_s", "settle_tolerance_m", "reach_tolerance_m",
+                               "yaw_tolerance_deg")
+            # The Franka Hand's peak grasping force is 140 N (70 N continuous); more is no setting it has.
+            config_types.at_most(self, 140.0, "grasp_force")
+            # Fingertips a few centimetres from the TCP (0.008 stock, about 0.035 custom): 8 is millimetres.
+            if not -0.05 <= self.fingertip_offset_m <= 0.1:
+                raise ValueError(f"fingertip_offset_m must be in [-0.05, 0.1] m (Desk's Franka Hand TCP down to "
+                                 f"the fingertip bottoms, e.g. 0.008), got {self.fingertip_offset_m}")
+            # A grasp query waits 120 s in all (README.md, "The arm"): a longer deadline outlives it.
+            config_types.at_most(self, 120.0, "motion_timeout_s", "call_timeout_s", "settle_timeout_s")
+            # Each poll is one call into franky under call_timeout_s (join_motion, a gripper future's wait):
+            # a poll as long as that deadline would drop the connection at every motion.
+            config_types.at_most(self, 1.0, "poll_s")
+            if self.poll_s >= self.call_timeout_s:
+                raise ValueError(f"poll_s ({self.poll_s} s) must be shorter than call_timeout_s "
+                                 f"({self.call_timeout_s} s): each poll is a call under that deadline")
+            # Settling stops once within settle_tolerance_m, then a miss beyond reach_tolerance_m fails the
+            # move; looser settling than reaching would fail moves that were still arriving.
+            if self.settle_tolerance_m > self.reach_tolerance_m:
+                raise ValueError(f"settle_tolerance_m ({self.settle_tolerance_m} m) must be at most "
+                                 f"reach_tolerance_m ({self.reach_tolerance_m} m)")
+            # Beyond these, a move that missed the clay (the workspace is 8 cm across) or turned the fingers
+            # (yaw wraps at 90 degrees) would pass as reached.
+            config_types.at_most(self, 0.02, "reach_tolerance_m")
+            config_types.at_most(self, 45.0, "yaw_tolerance_deg")
             if self.realtime not in ("auto", "enforce", "ignore"):
                 raise ValueError(f"realtime must be auto, enforce or ignore, not {self.realtime!r}")
 

@@ -83,6 +83,19 @@ class CameraService(BackendService):
             if check_stream is not None:
                 check_stream(self.name, self.width, self.height, self.fps)
 
+    @classmethod
+    def check_config(cls, config: dict, name: str | None = None) -> "CameraService.Config":
+        """BackendService.check_config, with the camera named as __init__ will name it: a config without
+        `name` takes the service's (a launch entry's `name:`), and the sim camera's default pose is that
+        camera's, so `up` checks an entry `{name: cam5, kind: camera}` before it starts, not the child."""
+        checked = super().check_config(config)
+        if checked.name or not name:
+            return checked
+        try:
+            return dataclasses.replace(checked, name=name)   # __post_init__ again, with the name
+        except ValueError as exc:
+            raise ValueError(f"camera: config name not given, so it is the service's: {exc}") from None
+
     def __init__(self, config=None, name=None):
         config = config if config is not None else self.Config()
         if not config.name:
@@ -337,13 +350,14 @@ class CameraService(BackendService):
 
 
 def parse_compression(text: str, quality: int) -> tuple[str, str] | None:
-    """"zstd+jpeg" -> ("zstd", "jpeg"); "" -> None (raw frames). A bad value is a config error, named."""
+    """"zstd+jpeg" -> ("zstd", "jpeg"); "" -> None (raw frames). A bad value is a config error, named; so is
+    a jpeg_quality out of range, whatever the codecs (a setting that would fail once jpeg is chosen)."""
+    if not 1 <= quality <= 95:
+        raise ValueError(f"camera jpeg_quality must be in 1..95, got {quality}")
     if not text:
         return None
     depth, _, color = text.partition("+")
     if depth not in DEPTH_CODECS or color not in COLOR_CODECS:
         raise ValueError(f"camera compression {text!r}: expected DEPTH+COLOUR with DEPTH one of {DEPTH_CODECS} "
                          f"and COLOUR one of {COLOR_CODECS}, e.g. 'zstd+jpeg'")
-    if color == "jpeg" and not 1 <= quality <= 95:
-        raise ValueError(f"camera jpeg_quality must be in 1..95, got {quality}")
     return depth, color

@@ -9,6 +9,31 @@ from __future__ import annotations
 CHOICES = ("auto", "cpu", "cuda")
 
 
+def is_cuda(name: str) -> bool:
+    return name == "cuda" or (name.startswith("cuda:") and name[5:].isdigit())
+
+
+def unavailable(name: str) -> str | None:
+    """Why CUDA device `name` ('cuda' or 'cuda:N') cannot be used on this machine, saying what it has; None
+    when it can. torch is imported here (seconds), so callers ask only for a CUDA name."""
+    import torch
+    if not torch.cuda.is_available():
+        build = (f"torch {torch.__version__} is built without CUDA" if torch.version.cuda is None
+                 else f"torch {torch.__version__}, built with CUDA {torch.version.cuda}, finds no GPU or driver")
+        return f"torch sees no CUDA GPU here ({build}): this machine has its CPU only; use cpu or auto"
+    index, count = int(name[5:]) if ":" in name else 0, torch.cuda.device_count()
+    if index >= count:
+        return f"this machine has {count} CUDA device(s): {', '.join(_described(torch, i) for i in range(count))}"
+    return None
+
+
+def _described(torch, index: int) -> str:
+    try:
+        return f"cuda:{index} ({torch.cuda.get_device_name(index)})"
+    except Exception:   # a driver that lists the device but will not name it: the index alone says enough
+        return f"cuda:{index}"
+
+
 def pick_device(name: str, what: str = "--device"):
     """'auto' | 'cpu' | 'cuda' | 'cuda:N' -> torch.device; a clear ValueError for anything else, or for CUDA
     asked of a machine where torch sees no GPU. `what` names the setting in the message."""
@@ -17,13 +42,10 @@ def pick_device(name: str, what: str = "--device"):
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name == "cpu":
         return torch.device("cpu")
-    if name == "cuda" or (name.startswith("cuda:") and name[5:].isdigit()):
-        if not torch.cuda.is_available():
-            raise ValueError(f"{what} {name}: torch sees no CUDA GPU here (torch {torch.__version__}, "
-                             f"built with CUDA {torch.version.cuda}); use cpu or auto")
-        index = int(name[5:]) if ":" in name else 0
-        if index >= torch.cuda.device_count():
-            raise ValueError(f"{what} {name}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    if is_cuda(name):
+        problem = unavailable(name)
+        if problem:
+            raise ValueError(f"{what} {name}: {problem}")
         return torch.device(name)
     raise ValueError(f"{what} {name!r}: expected one of {', '.join(CHOICES)} or cuda:N")
 

@@ -66,7 +66,7 @@ class ModelService(Service):
             config_types.at_most(self, 10_000, "max_batch")
             config_types.at_most(self, 4096, "max_predict_batch")
             # Here, not at start: `up` checks it before starting anything, and does not restart on it.
-            _check_device(self.device)
+            _check_device(self.device)   # its form; whether this machine has it: check_here
             if isinstance(self.weights, str) and self.weights:
                 names = self.weights.split("+")
                 if "" in names:
@@ -74,6 +74,33 @@ class ModelService(Service):
                                      f"\"a.pt+b.pt\")")
                 for name in names:
                     _check_weights_file(name)
+
+        def check_here(self) -> None:
+            """ValueError naming the device when it is CUDA that this machine lacks, and what it has (torch is
+            imported only for a CUDA name; where torch is not importable, the start says what is missing).
+            Asked by `sculptbot run` (from_config_dict) and by `up` for the services it starts on this host
+            (sculptbot/runtime/launch.py); a Config built for another machine (a test's, a preview's) is not."""
+            from services.model.device import is_cuda, unavailable
+            if not is_cuda(self.device):
+                return
+            try:
+                problem = unavailable(self.device)
+            except (ImportError, OSError):   # no usable torch here: the model's start says so
+                return
+            if problem:
+                raise ValueError(f"device {self.device}: {problem}")
+
+    @classmethod
+    def from_config_dict(cls, config: dict | None, name: str | None = None) -> "ModelService":
+        """Service.from_config_dict (`sculptbot run model`), refusing a CUDA device this machine lacks before
+        the service starts: a config error, exit 2, which `up` does not restart (at start() it was exit 1,
+        restarted for ever). check_config alone judges the form: a config may be checked for another machine."""
+        checked = cls.check_config(config or {})
+        try:
+            checked.check_here()
+        except ValueError as exc:
+            raise ValueError(f"{cls.kind}: config {exc}") from None
+        return cls(checked, name=name)
 
     def __init__(self, config=None, name=None):
         super().__init__(config, name)
@@ -259,9 +286,8 @@ LFS_POINTER = b"version https://git-lfs"
 
 def _check_device(device) -> None:
     """The form services/model/device.py pick_device takes: auto, cpu, cuda or cuda:N. Whether torch sees
-    that GPU is known only by importing torch on the machine that runs the model, so it stays a start-time
-    error (pick_device): `up --dry-run --machine M` previews another machine's services from this one, and
-    importing torch would add seconds to every check of a launch file."""
+    that GPU is known only by importing torch on the machine that runs the model (seconds): Config.check_here
+    asks, and only for a CUDA name, where the service is to run (`sculptbot run`, `up` on its machine)."""
     from services.model.device import CHOICES
     if not isinstance(device, str) or not (device in CHOICES or (device.startswith("cuda:") and device[5:].isdigit())):
         raise ValueError(f"device {device!r}: expected one of {', '.join(CHOICES)} or cuda:N")

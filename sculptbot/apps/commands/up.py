@@ -18,6 +18,11 @@ from sculptbot.runtime.output_lock import OutputBusy, OutputLock
 from sculptbot.runtime.signals import on_stop_signal
 
 
+# Problems that are facts of this host rather than of the file: a file that is not here, a GPU this host lacks
+# (services/model/device.py). A preview of another machine's processes (--dry-run --machine) only warns of them.
+HOST_FACTS = ("no such file", "no CUDA GPU here", "CUDA device(s):")
+
+
 def register(sub) -> None:
     p = sub.add_parser("up", help="start the services of a launch file, each as its own process")
     p.add_argument("launch_file", nargs="?", default=os.path.join(ROOT, "launch", "example.yaml"),
@@ -80,7 +85,7 @@ def cmd_up(args) -> int:
     # line parser: about 1-2 s for launch/sim.yaml.)
     problems = check_services(doc, {e.name for e in entries}) + _refused_command_lines(entries)
     if args.dry_run and args.machine:   # a preview of another machine's processes: its files may be there only
-        absent = [p for p in problems if "no such file" in p]
+        absent = [p for p in problems if any(fact in p for fact in HOST_FACTS)]
         for problem in absent:
             print(f"sculptbot up: warning: {problem} (on this host; machine {args.machine!r} may have it)",
                   file=sys.stderr)

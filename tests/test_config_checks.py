@@ -1,0 +1,151 @@
+"""A service's config is refused before anything starts, naming the field: the franky backend's tolerances and
+robot host, a camera named only by its launch entry, the model's CUDA device on a machine without one, numbers
+with an exponent. Each passed `up --dry-run` (or `sculptbot run`) before and failed once the service ran, or
+ran wrong. In process, no bus; `sculptbot up --dry-run` starts nothing."""
+from __future__ import annotations
+
+import subprocess
+import textwrap
+
+import pytest
+import torch
+
+from sculptbot.runtime.launch import check_services, load_launch
+from services.arm.franky_backend import host_problem
+from services.arm.service import ArmService
+from services.camera.service import CameraService
+from services.model.service import ModelService
+from tests.conftest import free_port, refused, sculptbot_cmd
+
+NO_GPU = not torch.cuda.is_available()
+
+
+@pytest.mark.parametrize("values, expect", [
+    ({"settle_tolerance_m": -0.001}, "settle_tolerance_m must be more than 0, got -0.001"),
+    ({"reach_tolerance_m": 0.0}, "reach_tolerance_m must be more than 0, got 0.0"),
+    ({"yaw_tolerance_deg": -3}, "yaw_tolerance_deg must be more than 0, got -3"),
+    ({"reach_tolerance_m": float("nan")}, "reach_tolerance_m must be a finite number, got nan"),
+    ({"reach_tolerance_m": 5}, "reach_tolerance_m must be at most 0.02, got 5"),   # millimetres
+    ({"yaw_tolerance_deg": 90}, "yaw_tolerance_deg must be at most 45.0, got 90"),
+    ({"settle_tolerance_m": 0.004, "reach_tolerance_m": 0.002},
+     r"settle_tolerance_m \(0.004 m\) must be at most reach_tolerance_m \(0.002 m\)"),
+    ({"fingertip_offset_m": 8}, r"fingertip_offset_m must be in \[-0.05, 0.1\] m"),
+    ({"grasp_force": 600}, "grasp_force must be at most 140.0, got 600"),
+    ({"poll_s": 0.5, "call_timeout_s": 0.2}, r"poll_s \(0.5 s\) must be shorter than call_timeout_s \(0.2 s\)"),
+    ({"motion_timeout_s": 1000}, "motion_timeout_s must be at most 120.0, got 1000"),
+    ({"host": ""}, "host '': the robot's FCI address is needed"),
+    ({"host": "172.16.0.2:1337"}, "host '172.16.0.2:1337': the address alone, without a port"),
+    ({"host": "[::1]:99999"}, r"host '\[::1\]:99999': the address alone, without a port or brackets"),
+    ({"host": "http://172.16.0.2"}, "host 'http://172.16.0.2': the address alone, without a scheme or path"),
+    ({"host": "172.16.0.2 "}, "host '172.16.0.2 ': an address holds no spaces"),
+    ({"host": "300.1.1.1"}, "host '300.1.1.1': not an IP address"),
+    ({"host": "robot!.lab"}, "host 'robot!.lab': neither an IP address nor a host name"),
+])
+def test_the_franky_backend_refuses_bad_tolerances_and_hosts_naming_the_key(values, expect):
+    with pytest.raises(ValueError, match=r"^arm \(FrankyBackend\): config " + expect):
+        ArmService.check_config({"backend": "franky", **values})
+
+
+def test_good_robot_addresses_pass():
+    for host in ("172.16.0.2", "127.0.0.2", "::1", "fe80::1", "franka-fr3.lab", "fr3_1", "localhost"):
+        assert host_problem(host) is None, host
+        assert ArmService.check_config({"host": host}).backend_config.host == host
+
+
+def test_up_names_a_sim_camera_whose_launch_name_has_no_default_pose(tmp_path):
+    """A camera without config `name` takes its entry's name (CameraService.__init__), and the sim camera's
+    default pose is that camera's: an entry `cam5` used to pass every check and exit 2 once started."""
+    path = tmp_path / "cell.yaml"
+    path.write_text(textwrap.dedent("""\
+        robot: h2-checks
+        router: false
+        services:
+          - {name: cam1, kind: camera, backend: sim}
+          - {name: cam5, kind: camera, backend: sim, config: {trigger: true}}
+          - {name: cam6, kind: camera, backend: sim, config: {pose_world_camera: [[1, 0, 0, 0.6], [0, 1, 0, 0], [0, 0, 1, 0.5], [0, 0, 0, 1]]}}
+          - {name: cam7, kind: camera, backend: realsense}
+    """))
+    problems = check_services(load_launch(str(path)))
+    assert len(problems) == 1, problems
+    assert problems[0].startswith(f"{path}:5: service 'cam5': camera: config name not given, so it is the "
+                                  "service's: name 'cam5': the sim camera has no default pose"), problems
+    # `run` says the same at the same moment (before any bus), as before; a name given is checked as given.
+    with pytest.raises(ValueError, match="name 'cam5': the sim camera has no default pose"):
+        CameraService.from_config_dict({"backend": "sim"}, name="cam5")
+    assert CameraService.check_config({"name": "cam0"}, name="cam5").name == "cam0"
+    assert CameraService.check_config({}, name="cam2").name == "cam2"
+
+
+def test_jpeg_quality_out_of_range_is_refused_even_before_jpeg_is_chosen():
+    with pytest.raises(ValueError, match="jpeg_quality must be in 1..95, got 1000"):
+        CameraService.check_config({"name": "cam0", "jpeg_quality": 1000})
+
+
+def _no_gpu(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+
+
+def test_cuda_on_a_machine_without_it_is_a_config_error_naming_the_device_and_what_there_is(monkeypatch):
+    _no_gpu(monkeypatch)
+    for device in ("cuda", "cuda:1"):
+        with pytest.raises(ValueError, match=rf"^model: config device {device}: torch sees no CUDA GPU here "
+                                             r"\(torch .*\): this machine has its CPU only; use cpu or auto"):
+            ModelService.from_config_dict({"device": device})
+        # The form alone is the Config's (a config may be checked for another machine, `up --dry-run --machine`).
+        assert ModelService.check_config({"device": device}).device == device
+    for device in ("cpu", "auto"):
+        assert ModelService.from_config_dict({"device": device}).config.device == device
+
+
+def test_a_machine_with_the_gpu_takes_it_and_one_with_fewer_names_them(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    monkeypatch.setattr(torch.cuda, "get_device_name", lambda i: "Test GPU")
+    for device in ("cuda", "cuda:0"):
+        assert ModelService.from_config_dict({"device": device}).config.device == device   # not started here
+    with pytest.raises(ValueError, match=r"device cuda:1: this machine has 1 CUDA device\(s\): cuda:0 \(Test GPU\)"):
+        ModelService.from_config_dict({"device": "cuda:1"})
+
+
+def test_up_refuses_cuda_this_host_lacks_and_a_preview_of_another_machine_only_warns(tmp_path, capsys, monkeypatch):
+    _no_gpu(monkeypatch)
+    path = tmp_path / "cell.yaml"
+    path.write_text(textwrap.dedent(f"""\
+        robot: h2-checks
+        router: {{listen: [tcp/127.0.0.1:{free_port()}], machine: vision}}
+        machines: {{vision: {{}}, arm: {{}}}}
+        services:
+          - {{name: model, kind: model, machine: vision, config: {{device: cuda}}}}
+    """))
+    refused(capsys, rf"^sculptbot up: error: {path}:5: service 'model': model: config device cuda: torch sees no CUDA GPU",
+            ["up", "--dry-run", str(path)])
+    from sculptbot.apps.cli import main
+    assert main(["up", "--dry-run", str(path), "--machine", "vision"]) == 0   # vision may have the GPU
+    out = capsys.readouterr()
+    assert "sculptbot up: warning:" in out.err and "no CUDA GPU here" in out.err and "may have it" in out.err
+    assert "run model --name model" in out.out
+
+
+@pytest.mark.skipif(not NO_GPU, reason="torch sees a GPU here: the model would start")
+def test_run_model_with_cuda_but_no_gpu_exits_2_before_it_serves():
+    """Exit 2: a config error, which `up` does not restart (start() refused it with exit 1, restarted for ever)."""
+    out = subprocess.run(sculptbot_cmd("run", "model", "--set", "device=cuda", "--robot", "h2-checks", "--mode",
+                                       "client", "--connect", f"tcp/127.0.0.1:{free_port()}"),
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2, out.stderr
+    assert out.stderr.startswith("sculptbot run: error: model: config device cuda: torch sees no CUDA GPU here"), out.stderr
+
+
+def test_a_launch_file_reads_numbers_with_an_exponent_and_set_says_how_to_write_them(tmp_path, capsys):
+    """YAML 1.1 reads 1e3 and 1.0e12 as text: `timeout_s: 1e3` was refused as "got '1e3'"."""
+    path = tmp_path / "cell.yaml"
+    path.write_text("robot: h2-checks\nrouter: false\nservices:\n"
+                    "  - {name: cam0, kind: camera, config: {name: cam0, timeout_s: 1e1, stale_after_s: 2.5E+0}}\n")
+    doc = load_launch(str(path))
+    assert doc.services[0].config == {"name": "cam0", "timeout_s": 10.0, "stale_after_s": 2.5}
+    assert check_services(doc) == []
+    refused(capsys, r"camera: config timeout_s must be a finite number, got '1e-3' \(YAML 1.1 reads 1e-3 as text; "
+                    r"write 0.001\)", ["run", "camera", "--set", "name=cam0", "--set", "timeout_s=1e-3",
+                                        "--robot", "h2-checks"])
+    refused(capsys, r"config width must be a whole number, got '1e3' \(YAML 1.1 reads 1e3 as text; write 1000\) \(ValueError",
+            ["run", "camera", "--set", "name=cam0", "--set", "width=1e3", "--robot", "h2-checks"])
