@@ -16,7 +16,8 @@ msgpack channels of the same file in Rerun, whose entity for MCAP topic "fusion/
   /view/camera/<cam>/calibration                  CameraCalibration (pinhole, no distortion: the frame's own)
   /view/tf                                        FrameTransforms (robot -> each camera, robot -> fingertips)
   /view/fusion/clay_cloud                          PointCloud (the observed clay)
-  /view/planner/target                             PointCloud (the target of the latest plan request)
+  /view/planner/target                             PointCloud (the target of the latest plan request; emptied when
+                                                   the simulated world is reset: that episode is over)
   /view/model/predicted_cloud                      PointCloud (the model's next cloud for the chosen grasp)
   /view/planner/grasp                              SceneUpdate (the two fingertip boxes of the chosen grasp, closed)
   /view/planner/step                               JSON {step, planner, predicted_cd, current_cd, stop, reason}
@@ -29,6 +30,10 @@ Images are named after the camera of the bus topic they came on (camera/<cam>/fr
 is decoded), never after the frame's own `camera` field. Bad input is left out, not fatal: points with a NaN
 or infinite coordinate, a camera pose that is no rigid transform, an arm state whose quaternion has no
 direction; each kind is logged once and counted (Bridge.dropped). JSON gets null for NaN (mcap_sink.py).
+
+A new episode never shows the last one's plan as current: the world's reset (`_trace/world/reset`, the simulated
+cell's start cylinder) empties the target and the predicted cloud and takes the grasp away, and so does the
+first plan request of an episode (step 0) or one toward another target (a real cell resets nothing).
 """
 from __future__ import annotations
 
@@ -40,7 +45,7 @@ from scipy.spatial.transform import Rotation
 
 from sculptbot.interfaces.frames import CompressedCameraFrame, FrameCodecError, decompress_frame
 from sculptbot.interfaces import (ArmState, CameraFrame, CameraPoses, PlannerChoice, PlanReply, PlanRequest,
-                                  PointCloud, PredictReply, QueryTrace)
+                                  PointCloud, PredictReply, QueryTrace, WorldReply)
 from sculptbot.interfaces.cell import FINGER_HEIGHT, FINGER_THICK, FINGER_WIDTH
 from sculptbot.interfaces.chamfer import CD_NAME, chamfer_scaled
 from sculptbot.runtime.bus import TRACE
@@ -57,7 +62,10 @@ TOPICS = {TF_TOPIC: "FrameTransforms", "/view/fusion/clay_cloud": "PointCloud", 
           "/view/sculpt/cd": "json", "/view/planner/state": "json", "/view/arm/gripper": "json"}
 # Topics whose latest message stands until the next (a state, not a stream): the live viewer re-sends it to
 # a client that subscribes later. The cameras' transforms on TF_TOPIC are re-sent too (by the viewer).
-LATCHED = {"/view/planner/state", "/view/planner/target", GRASP_TOPIC, "/view/model/predicted_cloud"}
+# The clay cloud and the gripper too: a triggered camera captures only when an episode observes, and the arm
+# reports only while it moves, so a client that joins between them would get neither for minutes.
+LATCHED = {"/view/planner/state", "/view/planner/target", GRASP_TOPIC, "/view/model/predicted_cloud",
+           "/view/fusion/clay_cloud", "/view/arm/gripper"}
 log = logging.getLogger("sculptbot.viewer.bridge")
 
 
@@ -78,7 +86,7 @@ def message_class(kind: str):
     """The Foxglove message class of a TOPICS entry (None for "json")."""
     return None if kind == "json" else getattr(_fg(), kind)
 # The queryables whose traces the bridge draws; every other trace (renders, scores: large) is not decoded.
-TRACED = {"planner/plan", "model/predict", "fusion/calibration"}
+TRACED = {"planner/plan", "model/predict", "fusion/calibration", "world/reset"}
 TRACE_PREFIX = f"{TRACE}/"
 GRASP_RGBA = (0.95, 0.35, 0.1, 0.8)
 
@@ -372,12 +380,17 @@ class Bridge:
             inner = decode(tr.payload)
         except MessageError:
             return []
+        if tr.key == "world/reset":
+            return self.reset(ns) if isinstance(inner, WorldReply) and inner.ok else []
         if isinstance(inner, PlanRequest):
             target = self._finite(inner.target, "planner/target").astype(np.float64)
             same_target = self.target is not None and np.array_equal(target, self.target)
+            # An episode's first plan, or one toward another target: the grasp and prediction drawn are of
+            # the episode before (a reset, when there was one, took them away already).
+            out = self.unplanned(ns) if (inner.step == 0 or not same_target) and self.planned is not None else []
             self.target = target
             self.state = np.asarray(inner.state, np.float32)
-            out = [("/view/planner/target", point_cloud(self.target, ns))]
+            out.append(("/view/planner/target", point_cloud(self.target, ns)))
             state = self._finite(self.state, "planner/state")
             measured = same_target and self.measured is not None and np.array_equal(self.measured, state)
             if len(state) and len(self.target) and not measured:
@@ -405,6 +418,18 @@ class Bridge:
             self.chosen = None
             out += [(GRASP_TOPIC, grasp_cleared(ns)), ("/view/model/predicted_cloud", point_cloud(np.zeros((0, 3)), ns))]
         return out
+
+    def unplanned(self, ns: int) -> list:
+        """No grasp chosen, none planned: the boxes taken away, the predicted cloud emptied."""
+        self.chosen = self.planned = None
+        return [(GRASP_TOPIC, grasp_cleared(ns)), ("/view/model/predicted_cloud", point_cloud(np.zeros((0, 3)), ns))]
+
+    def reset(self, ns: int) -> list:
+        """The world put its start cylinder back: the episode before is over, its target, grasp and prediction
+        are no longer what the cell works toward (the next episode's come with its first plan request)."""
+        self.target = self.state = self.measured = None
+        self.after_grasp = False
+        return self.unplanned(ns) + [("/view/planner/target", point_cloud(np.zeros((0, 3)), ns))]
 
     def predicted(self, reply: PredictReply, ns: int) -> list:
         return [("/view/model/predicted_cloud", point_cloud(self._finite(reply.clouds[0], "model/predicted_cloud"),

@@ -31,19 +31,20 @@ from dataclasses import dataclass, field
 
 from sculptbot.interfaces import CameraPoses, CameraPosesRequest, PredictRequest, QueryTrace
 from sculptbot.interfaces.topics import (CLAY_CLOUD, FUSION_CALIBRATION, MODEL_PREDICT, PLANNER_PLAN, PLANNER_STATE,
-                                         arm_state, camera_compressed, camera_frames)
+                                         WORLD_RESET, arm_state, camera_compressed, camera_frames)
 from sculptbot.runtime.bus import INFO, TRACE
 from sculptbot.runtime.config_types import above, at_least
 from sculptbot.runtime.messages import MessageError, decode
 from sculptbot.runtime.ports import NAME, Topic
 from sculptbot.runtime.schemas import ServiceInfo
 from sculptbot.runtime.service import Input, Service
-from services.viewer.bridge import (GRASP_TOPIC, LATCHED, Bridge, camera_topics, import_sdk, message_class,
-                                    topics_for)
+from services.viewer.bridge import (FINGERTIPS_FRAME, GRASP_TOPIC, LATCHED, TF_TOPIC, Bridge, camera_topics,
+                                    import_sdk, message_class, topics_for)
 from services.viewer.mcap_sink import encoded, json_schema
 
 PLAN_TRACE = Topic(f"{TRACE}/{PLANNER_PLAN.topic}", QueryTrace)  # the plan requests and replies, as traced
 CALIBRATION_TRACE = Topic(f"{TRACE}/{FUSION_CALIBRATION.topic}", QueryTrace)  # fusion's poses, to whoever asks
+RESET_TRACE = Topic(f"{TRACE}/{WORLD_RESET.topic}", QueryTrace)  # the simulated world's reset: an episode is over
 SERVICE_INFOS = Topic(f"{INFO}/*", ServiceInfo)  # what each service instance publishes as it starts
 CAMERA_POSES_KEY = "camera_poses"  # the latch key of the cameras' transforms on TF_TOPIC
 
@@ -93,6 +94,37 @@ class _ClientTrouble(logging.Filter):
         return True
 
 
+OUTBOX_LOGGER = "foxglove.websocket.connected_client.send_lossy"  # the SDK's one word on dropped messages
+
+
+class _OutboxFull(logging.Filter):
+    """foxglove-sdk drops the oldest queued messages of a client that reads slower than the viewer sends, and
+    says only "outbox for client ADDR full", at INFO, at most once in 30 s in the whole process, with no count
+    (rust/foxglove/src/websocket/connected_client/send_lossy.rs in foxglove-sdk): no API, callback or counter
+    tells more. Each such line is counted here (FoxgloveLive.health: each means one client lost at least one
+    message since the line before); the first is raised to a WARNING saying what it means."""
+
+    def __init__(self):
+        super().__init__()
+        self.reports, self.last_client = 0, ""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        text = record.getMessage()
+        if text.startswith("outbox for client ") and text.endswith(" full"):
+            self.reports += 1
+            self.last_client = text[len("outbox for client "):-len(" full")]
+            if self.reports == 1:
+                record.levelno, record.levelname = logging.WARNING, "WARNING"
+                record.msg, record.args = (f"a Foxglove client ({self.last_client}) reads slower than the viewer "
+                                           f"sends: the oldest of the {BACKLOG} messages queued for it are dropped "
+                                           "(foxglove-sdk says so at most every 30 s and counts nothing; the "
+                                           "heartbeat's outbox_full counts its reports, said once)"), ()
+        return True
+
+
+OUTBOX = _OutboxFull()
+
+
 class FoxgloveLive:
     """A foxglove-sdk WebSocket server and one channel per topic: those of `topics` ({topic: what it carries},
     bridge.topics_for) advertised at once, any other made on first use. Keeps the latest message of each
@@ -106,6 +138,7 @@ class FoxgloveLive:
         self.channels: dict[str, object] = {}
         self.latched: dict[str, dict[str, tuple[bytes, int]]] = {}  # topic -> {key: (data, log_time)}
         self.subscriptions = 0  # client subscriptions seen (tests wait on it)
+        self.on_subscribe = None   # fn(topic), called on the SDK's thread when a client subscribes
         self.sent = 0
         self._lock = threading.Lock()
         for topic, kind in (topics or {}).items():
@@ -124,6 +157,11 @@ class FoxgloveLive:
         sdk_log = logging.getLogger("foxglove.websocket.server")
         if not any(isinstance(f, _ClientTrouble) for f in sdk_log.filters):
             sdk_log.addFilter(_ClientTrouble())
+        outbox_log = logging.getLogger(OUTBOX_LOGGER)
+        outbox_log.setLevel(logging.INFO)   # counted whatever the log level (and shown from WARNING up: OUTBOX)
+        if OUTBOX not in outbox_log.filters:
+            outbox_log.addFilter(OUTBOX)
+        self.outbox_reports_before = OUTBOX.reports   # one count per process: this server's are those after
         try:
             self.server = foxglove.start_server(name=name, host=host, port=port, context=self.context,
                                                 server_listener=Listener(), message_backlog_size=BACKLOG)
@@ -140,6 +178,11 @@ class FoxgloveLive:
     @property
     def port(self) -> int:
         return self.server.port
+
+    def health(self) -> dict:
+        """What the heartbeat says of the clients: how often the SDK reported a client's queue full."""
+        reports = OUTBOX.reports - self.outbox_reports_before
+        return {"outbox_full": {"reports": reports, "last_client": OUTBOX.last_client}} if reports else {}
 
     def _channel(self, topic: str, schema: tuple[str, str, bytes], encoding: str):
         name, schema_encoding, schema_data = schema
@@ -175,6 +218,8 @@ class FoxgloveLive:
             ch = self.channels.get(topic)
         for data, log_time in kept:
             ch.log(data, log_time=log_time)
+        if self.on_subscribe is not None:
+            self.on_subscribe(topic)
 
     def close(self) -> None:
         self.server.stop()
@@ -221,6 +266,7 @@ class ViewerService(Service):
                        "planner_state": Input(PLANNER_STATE, handler=self._shows(PLANNER_STATE.topic)),
                        "plan_trace": Input(PLAN_TRACE, handler=self.on_plan_trace),
                        "calibration_trace": Input(CALIBRATION_TRACE, handler=self.on_calibration_trace),
+                       "reset_trace": Input(RESET_TRACE, handler=self.on_plan_trace),
                        "service_info": Input(SERVICE_INFOS, handler=self.on_service_info)}
         if c.images:
             for cam in c.cameras:  # a camera publishes one of the two: raw frames, or with `compression:`
@@ -229,6 +275,10 @@ class ViewerService(Service):
                                                                                    latest_only=True)
         self.tick_period_s = 1.0
         self.sink = None
+        # Each camera's latest frame, kept as it came (converted only for a client that subscribes to its
+        # images later: a triggered camera captures only when an episode observes).
+        self.last_frames: dict[str, object] = {}
+        self.frames_due: set[str] = set()   # cameras a client subscribed to since their frame was last re-sent
         self.bridge = None
         self.busy: set[str] = set()  # the queries in flight ("poses", "predict")
         # Camera poses: when fusion last answered (clock), which instance, and when to ask next.
@@ -256,6 +306,7 @@ class ViewerService(Service):
         cameras = self.config.cameras if self.config.images else []
         self.sink = self.sink_factory(self.config.host, self.config.port, f"SculptBot {self.name}",
                                       topics_for(cameras))
+        self.sink.on_subscribe = lambda topic: self._subscribed(ctx, topic)
         self.log.info("Foxglove WebSocket server on ws://%s:%d (Foxglove: Open connection -> Foxglove WebSocket; "
                       "layout: services/viewer/layout.json)", self.config.host, self.sink.port)
         self.on_tick(ctx)
@@ -279,13 +330,17 @@ class ViewerService(Service):
             details["predicts_skipped"] = self.predicts_skipped
         if self.bridge is not None and self.bridge.dropped:
             details["dropped"] = dict(self.bridge.dropped)
+        if self.sink is not None and hasattr(self.sink, "health"):
+            details.update(self.sink.health())
         return ("degraded", {**details, "problem": self.problem}) if self.problem else ("running", details)
 
     # ------------------------------------------------------------------------------- drawing
 
     def _send(self, ctx, pairs, latch_all: bool = False) -> None:
         for topic, msg in pairs:
-            latch = topic if topic in LATCHED else (CAMERA_POSES_KEY if latch_all else None)
+            # On TF_TOPIC: the cameras' transforms (latch_all) or, from the arm's state, the fingertips'
+            latch = topic if topic in LATCHED else (CAMERA_POSES_KEY if latch_all else
+                                                    FINGERTIPS_FRAME if topic == TF_TOPIC else None)
             self.sink.log(topic, msg, ctx.now_ns, latch=latch)
 
     def _shows(self, topic: str):
@@ -296,9 +351,25 @@ class ViewerService(Service):
         """The handler of a camera's frames (raw or compressed): converted (and decoded) only while a client
         looks at that camera's colour or depth."""
         def handle(ctx, msg) -> None:
+            self.last_frames[camera] = msg
+            self.frames_due.discard(camera)
             if any(self.sink.watched(t) for t in camera_topics(camera)):
                 self._send(ctx, self.bridge.convert(f"camera/{camera}/frames", msg))
         return handle
+
+    def _subscribed(self, ctx, topic: str) -> None:
+        """On the SDK's thread: a client subscribed to `topic`. A camera's images: its latest frame is sent
+        once more, on the event loop (once for all the subscriptions until then: colour, depth, calibration)."""
+        camera = next((c for c in self.config.cameras if topic in camera_topics(c)), None)
+        if camera not in self.last_frames or camera in self.frames_due:
+            return
+        self.frames_due.add(camera)
+
+        def resend(ctx) -> None:
+            if camera in self.frames_due:   # no newer frame came meanwhile (it was sent to every watcher)
+                self.frames_due.discard(camera)
+                self._send(ctx, self.bridge.convert(f"camera/{camera}/frames", self.last_frames[camera]))
+        ctx.post(resend)
 
     def _send_poses(self, ctx) -> None:
         # At the latest message's stamp, not the wall clock: a replayed recording's transforms keep its time.
@@ -397,7 +468,8 @@ class ViewerService(Service):
     # ------------------------------------------------------------------------------- plans and predictions
 
     def on_plan_trace(self, ctx, trace: QueryTrace) -> None:
-        """Draw the plan request or reply; for a chosen grasp, also ask the model for its predicted next cloud."""
+        """Draw the plan request or reply (or the world's reset, which takes the plan away); for a chosen grasp,
+        also ask the model for its predicted next cloud."""
         pairs = self.bridge.trace(trace)
         self._send(ctx, pairs)
         if not any(topic == GRASP_TOPIC for topic, _ in pairs):
