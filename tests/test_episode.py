@@ -164,6 +164,7 @@ def test_an_interrupted_episode_carries_what_it_did_and_sculpt_keeps_it(tmp_path
     assert so_far["stop"] == "interrupted (KeyboardInterrupt)" and so_far["grasps"] == 2
     assert so_far["final_cd"] == pytest.approx(0.006, rel=1e-3)   # the clay as last observed
     assert [s["executed"] is not None for s in so_far["steps"]] == [True, True, False]
+    assert so_far["grasp_under_way"] == ACTION.tolist()   # the third, sent and not answered
 
     import argparse
     import json
@@ -227,6 +228,7 @@ def test_a_grasp_made_counts_when_the_observation_after_it_is_interrupted():
     assert so_far["grasps"] == cell.grasps == 2
     assert so_far["final_cd"] == pytest.approx(chamfer_scaled(so_far["result"], TARGET))   # the clay last seen
     assert so_far["final_cd"] == pytest.approx(0.008, rel=1e-3)
+    assert "grasp_under_way" not in so_far   # the grasp was answered: none is under way
 
 
 class FaultyArmCell(ScriptedCell):

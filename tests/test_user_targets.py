@@ -2,6 +2,8 @@
 a hole; and the messages for files that are not what their name says (services/planner/targets.py)."""
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -134,3 +136,75 @@ def test_a_target_mostly_out_of_reach_is_refused_and_one_stray_does_not_set_the_
     np.save(tmp_path / "origin.npy", at_origin)
     with pytest.raises(ValueError, match=r"robot frame, metres expected$"):   # no unit guessed from the stray
         load_target(str(tmp_path / "origin.npy"))
+
+
+def test_a_shape_exported_with_y_up_or_made_about_the_origin_is_refused_saying_which(tmp_path):
+    """Blender's OBJ and glTF export (and most CAD tools) put y up; a part is often modelled about the
+    origin. Both were refused as "not on the stage" with no hint of either."""
+    pts = cylinder().astype(np.float64)
+    np.save(tmp_path / "y_up.npy", pts[:, [0, 2, 1]] * [1, 1, -1])   # Blender's (x, z, -y)
+    np.save(tmp_path / "origin.npy", pts - [0.6, 0, 0.2275])
+    np.save(tmp_path / "far.npy", pts + [0.3, 0, 0])
+    with pytest.raises(ValueError, match=r"y up\? the robot frame has z up: swap y and z\)$"):
+        load_target(str(tmp_path / "y_up.npy"))
+    with pytest.raises(ValueError, match=r"made about the origin\? move it by \(0.6, 0.0, 0.2275\)"):
+        load_target(str(tmp_path / "origin.npy"))
+    with pytest.raises(ValueError, match=r"robot frame, metres expected$"):   # elsewhere: no guess
+        load_target(str(tmp_path / "far.npy"))
+
+
+def test_a_mesh_with_holes_in_its_surface_is_warned_of_and_a_closed_stl_is_not(tmp_path, caplog):
+    import open3d as o3d
+    side = 0.06
+    box = o3d.geometry.TriangleMesh.create_box(side, side, 0.0196).translate((0.6 - side / 2, -side / 2, 0.2275))
+    box.compute_triangle_normals()
+    assert o3d.io.write_triangle_mesh(str(tmp_path / "box.stl"), box)   # each triangle its own vertices
+    tris = np.asarray(box.triangles)
+    holed = o3d.geometry.TriangleMesh(box.vertices, o3d.utility.Vector3iVector(tris[1:]))   # one side half open
+    assert o3d.io.write_triangle_mesh(str(tmp_path / "holed.obj"), holed)
+    with caplog.at_level("WARNING"):
+        load_target(str(tmp_path / "box.stl"))
+    assert "not closed" not in caplog.text, caplog.text
+    with caplog.at_level("WARNING"):
+        load_target(str(tmp_path / "holed.obj"))
+    assert "its mesh is not closed (3 edges belong to one triangle only: holes in its surface)" in caplog.text
+
+
+def test_a_huge_cloud_of_few_distinct_points_is_still_counted_exactly(tmp_path, caplog):
+    """The distinct points of a large file are counted on a sample first (sorting millions of rows took
+    seconds); a sample can only show fewer, so the refusal and the warning below stay exact."""
+    pts = cylinder().astype(np.float64)
+    np.save(tmp_path / "few.npy", np.repeat(pts[:50], 400, axis=0))   # 20000 rows, 50 distinct
+    with pytest.raises(ValueError, match="50 distinct points; at least 64 needed"):
+        load_target(str(tmp_path / "few.npy"))
+    np.save(tmp_path / "sparse.npy", np.repeat(pts[::4], 40, axis=0))   # 20480 rows, 512 distinct
+    with caplog.at_level("WARNING"):
+        load_target(str(tmp_path / "sparse.npy"))
+    assert "512 distinct points, fewer than 1024" in caplog.text
+
+
+def test_an_array_of_the_wrong_shape_is_refused_saying_how_to_save_it(tmp_path):
+    pts = cylinder().astype(np.float64)
+    for name, array, fix in (("transposed.npy", pts.T, "(transposed? save points.T)"),
+                             ("xyzi.npy", np.column_stack([pts, np.ones(len(pts))]),
+                              "(extra columns, colour or intensity? save points[:, :3])"),
+                             ("batch.npy", pts[None], "(a batch of one cloud? save points[0])"),
+                             ("flat.npy", pts.ravel(), "(flattened? save points.reshape(-1, 3))")):
+        np.save(tmp_path / name, array)
+        with pytest.raises(ValueError, match=re.escape(f"got shape {array.shape} dtype float64 {fix}") + "$"):
+            load_target(str(tmp_path / name))
+
+
+def test_a_huge_file_is_checked_on_a_sample_of_its_points(tmp_path, caplog, monkeypatch):
+    """5 million points took 12 s to check whole (20 million: most of a minute), and memory grew with them;
+    a sample stands for them, drawn from the mapped file, and says so. (MAX_POINTS is lowered here to keep
+    the file small.)"""
+    kind, poly, height = targets.shape_spec("square")
+    dense = targets.sample_prism(poly, height, 30000, np.random.default_rng(1)) + [0.6, 0.0, targets.STAGE_TOP]
+    np.save(tmp_path / "scan.npy", dense)
+    monkeypatch.setattr(targets, "MAX_POINTS", 5000)
+    with caplog.at_level("WARNING"):
+        loaded = load_target(str(tmp_path / "scan.npy"))
+    assert "30000 points; a random 5000 of them stand for it (it is thinned to 2048 anyway)" in caplog.text
+    assert loaded.shape == (2048, 3) and shape_scores(loaded, load_target("square"))["iou"] > 0.95
+    np.testing.assert_array_equal(loaded, load_target(str(tmp_path / "scan.npy")))   # the same sample each time

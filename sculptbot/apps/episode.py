@@ -66,8 +66,9 @@ def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, l
     CD below its best so far by more than the observation noise (the planners' own margin,
     services/planner/planners.py): whatever the model predicts, the clay has stopped getting closer.
     An exception out of the episode (Ctrl-C, a signal, a failure) carries what was done before it as
-    `exc.episode_so_far`: this dict, its "stop" "interrupted (KeyboardInterrupt)" and the like, and for a
-    failure its "error": the exception's text."""
+    `exc.episode_so_far`: this dict, its "stop" "interrupted (KeyboardInterrupt)" and the like, for a
+    failure its "error": the exception's text, and where a grasp had been sent and not answered its
+    "grasp_under_way": that action (the clay may have been squeezed by it since its last observation)."""
     if not 1 <= max_grasps <= MAX_STEPS or patience < 0:
         raise ValueError(f"an episode needs max_grasps in 1..{MAX_STEPS} and patience >= 0, got {max_grasps} and "
                          f"{patience}")
@@ -82,6 +83,7 @@ def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, l
     best, since_best = None, 0   # the lowest observed CD so far, and grasps since it last fell by more than noise
     step = -1
     then = None   # what the last plan expected to do next (PlanReply.then), once its grasp is made
+    under_way = None   # the action of a grasp sent and not yet answered
     try:
         while step < max_grasps:
             step += 1
@@ -112,7 +114,9 @@ def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, l
             if plan.stop and not (keep_going and plan.reason == "no_improvement" and np.isfinite(plan.predicted_cd)):
                 log(f"step {step}: observed CD {observed:.4f}; planner {plan.planner} stops ({plan.reason})")
                 break
+            under_way = plan.action   # an interruption now may leave the clay squeezed by it, unobserved
             result = cell.grasp(plan.action, grasp_id=f"{episode_id}:{step}:{len(failures)}")
+            under_way = None
             if not result.ok:
                 # The robot faulted, or the arm or the world restarted under the grasp before it squeezed (or
                 # while: GraspResult.status says which). The step is planned again from a fresh observation, with
@@ -151,6 +155,8 @@ def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, l
                                           final=chamfer_scaled(cloud.points, target))
             if not isinstance(exc, KeyboardInterrupt) and str(exc):   # a failure: why, in the log too
                 exc.episode_so_far["error"] = " ".join(str(exc).split())[:500]
+            if under_way is not None:
+                exc.episode_so_far["grasp_under_way"] = np.asarray(under_way, float).tolist()
         raise
     return _summary(steps, start, start_cd, cloud, failures, t0)
 

@@ -326,6 +326,9 @@ MESH_FILES = (".obj", ".stl", ".off", ".gltf", ".glb")  # meshes (and a .ply wit
 # grows. Random subsets of the line, X and T against the whole scored IoU 0.78-0.88 at 64 points,
 # 0.94-0.95 at 256, 0.98 at 512, 0.995 at 1024: below SPARSE_POINTS distinct points, a warning.
 SPARSE_POINTS = 1024
+# A file of more points is checked and thinned on a random sample of this many (the fractions the checks
+# measure hold for it): 5 million points took 12 s to check whole, and memory grows with them.
+MAX_POINTS = 1_000_000
 # A solid's volume from its top-view height map, against the clay's (which the clay keeps: it is
 # incompressible). The library and reachable targets measure 0.95-1.21 x START_VOLUME this way.
 VOLUME_RATIO = (0.4, 2.5)       # outside: refused, no sculpture can match it (a scale or unit mistake)
@@ -339,6 +342,7 @@ BASE_BAND = 0.003
 BASE_COVERED = 0.6
 PIECE_SHARE = 0.05              # a separate piece of the footprint this share of it or more: a warning
 HOLE_AREA = 1e-4                # m^2: a hole through the footprint this large or more: a warning
+MERGE_M = 1e-7                  # mesh vertices this close are one (an STL's copies of a vertex: float32 rounding)
 log = logging.getLogger(__name__)
 
 
@@ -372,6 +376,11 @@ def load_target(name_or_path: str) -> np.ndarray:
         pts = _read_points(path)
     except MeshFileError as exc:
         raise ValueError(f"target file {exc}") from None
+    if pts.ndim == 2 and len(pts) > MAX_POINTS:
+        log.warning("target file %s: %d points; a random %d of them stand for it (it is thinned to %d anyway)",
+                    path, len(pts), MAX_POINTS, POINTS)
+        pts = pts[np.sort(np.random.default_rng(0).choice(len(pts), MAX_POINTS, replace=False))]
+    pts = np.array(pts)   # an .npy is mapped, not read (a huge one): its points in memory from here on
     if pts.ndim == 2 and pts.shape[1:] == (3,) and np.issubdtype(pts.dtype, np.number) and not np.iscomplexobj(pts):
         finite = np.isfinite(pts).all(axis=1)
         if not finite.any():
@@ -381,7 +390,7 @@ def load_target(name_or_path: str) -> np.ndarray:
                         int((~finite).sum()), len(pts))
             pts = pts[finite]
     pts = _without_strays(check_placement(pts, path), path)
-    distinct = len(np.unique(pts, axis=0))
+    distinct = _distinct(pts)
     if distinct < MIN_POINTS:
         raise ValueError(f"target file {path}: {distinct} distinct points; at least {MIN_POINTS} needed")
     if distinct < SPARSE_POINTS:
@@ -390,6 +399,17 @@ def load_target(name_or_path: str) -> np.ndarray:
     warn_shape(pts, path)
     check_volume(pts, path)
     return (_thinned(pts) if len(pts) > POINTS else pts).astype(np.float32)
+
+
+def _distinct(pts: np.ndarray) -> int:
+    """How many distinct points, exactly where it matters (below SPARSE_POINTS: a warning or a refusal). A
+    sample of a huge file shows most often that there are enough: sorting millions of rows took seconds."""
+    if len(pts) > _OVERSAMPLE:
+        sample = pts[np.random.default_rng(0).choice(len(pts), _OVERSAMPLE, replace=False)]
+        seen = len(np.unique(sample, axis=0))
+        if seen >= SPARSE_POINTS:   # the whole has at least as many
+            return seen
+    return len(np.unique(pts, axis=0))
 
 
 def _read_points(path: str) -> np.ndarray:
@@ -402,6 +422,10 @@ def _read_points(path: str) -> np.ndarray:
             if fh.read(6) != b"\x93NUMPY":
                 raise ValueError(f"target file {path}: not a readable .npy array (no numpy header: another "
                                  "format renamed?)")
+        try:   # mapped: a huge file is sampled (MAX_POINTS) before it is read whole
+            return np.load(path, allow_pickle=False, mmap_mode="r")
+        except (ValueError, OSError):   # not mappable (Python objects, cut short): read, for numpy's reason
+            pass
         try:
             return np.load(path, allow_pickle=False)
         except ValueError as exc:
@@ -475,7 +499,23 @@ def _sampled_surface(vertices: np.ndarray, triangles: np.ndarray, path: str) -> 
         area = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1)
     if not np.isfinite(area).all() or area.sum() <= 0:
         raise ValueError(f"target file {path}: its mesh has no area (degenerate or non-finite triangles)")
+    open_edges = _open_edges(vertices, triangles)
+    if open_edges:
+        log.warning("target file %s: its mesh is not closed (%d edges belong to one triangle only: holes in its "
+                    "surface); the target lacks those patches, and the clay's surface there counts against any "
+                    "sculpture of it", path, open_edges)
     return _sample_triangles(tris, _OVERSAMPLE, np.random.default_rng(0))
+
+
+def _open_edges(vertices: np.ndarray, triangles: np.ndarray) -> int:
+    """Edges of a mesh that only one triangle has (a closed surface has none), its vertices joined where they
+    coincide to within MERGE_M first (an STL repeats each vertex in every triangle it belongs to)."""
+    _, same = np.unique(np.round(vertices / MERGE_M), axis=0, return_inverse=True)
+    tris = same.reshape(-1)[triangles]
+    tris = tris[(tris[:, 0] != tris[:, 1]) & (tris[:, 1] != tris[:, 2]) & (tris[:, 0] != tris[:, 2])]
+    edges = np.sort(np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]]), axis=1)
+    _, uses = np.unique(edges, axis=0, return_counts=True)
+    return int((uses == 1).sum())
 
 
 def _thinned(pts: np.ndarray) -> np.ndarray:
@@ -496,7 +536,12 @@ def check_placement(pts, what: str) -> np.ndarray:
     mistakes)."""
     pts = np.asarray(pts)
     if pts.ndim != 2 or pts.shape[1] != 3 or not np.issubdtype(pts.dtype, np.number) or np.iscomplexobj(pts):
-        raise ValueError(f"target {what}: expected (N, 3) real numeric points, got shape {pts.shape} dtype {pts.dtype}")
+        fix = (" (transposed? save points.T)" if pts.ndim == 2 and pts.shape[0] == 3 and pts.shape[1] > 3 else
+               " (extra columns, colour or intensity? save points[:, :3])" if pts.ndim == 2 and pts.shape[1] > 3 else
+               " (a batch of one cloud? save points[0])" if pts.ndim == 3 and pts.shape[0] == 1 else
+               " (flattened? save points.reshape(-1, 3))" if pts.ndim == 1 and pts.size % 3 == 0 else "")
+        raise ValueError(f"target {what}: expected (N, 3) real numeric points, got shape {pts.shape} dtype "
+                         f"{pts.dtype}{fix}")
     if len(pts) < MIN_POINTS:
         raise ValueError(f"target {what}: {len(pts)} points; at least {MIN_POINTS} needed")
     if not np.isfinite(pts).all():
@@ -505,14 +550,14 @@ def check_placement(pts, what: str) -> np.ndarray:
     with np.errstate(over="ignore", invalid="ignore"):
         centre = pts.mean(axis=0)
     where = f"({STAGE_CENTRE[0]}, {STAGE_CENTRE[1]}, z >= {STAGE_TOP})"
-    if not np.isfinite(centre).all() or np.linalg.norm(centre[:2] - STAGE_CENTRE) > 0.1 \
-            or not (STAGE_TOP - 0.05 < centre[2] < STAGE_TOP + 0.15):
+    if not np.isfinite(centre).all() or not _on_stage(centre):
         with np.errstate(over="ignore", invalid="ignore"):   # the bulk's size: a few strays do not count
             size = float((np.percentile(pts, 99, axis=0) - np.percentile(pts, 1, axis=0)).max())
         # The size tells the unit (the clay is 6 cm across: 60 in millimetres, 6 in centimetres); the centre
         # does not (a CAD part at the origin).
         unit = (" (millimetres? divide by 1000)" if 15 < size < 2000 else
-                " (centimetres? divide by 100)" if 1.5 < size <= 15 else "")
+                " (centimetres? divide by 100)" if 1.5 < size <= 15 else
+                _placement_hint(centre) if size <= 0.3 else "")   # metres, the clay's size: misplaced, not scaled
         shown = np.round(centre, 4).tolist() if np.isfinite(centre).all() else "beyond any cell"
         raise ValueError(f"target {what}: centred at {shown}, not on the stage at {where}: "
                          f"robot frame, metres expected{unit}")
@@ -537,6 +582,23 @@ def check_placement(pts, what: str) -> np.ndarray:
                          f"from the stage centre in x or y, where the clay (6 cm across) cannot be shaped and the "
                          f"IoU is not measured: {hint}")
     return pts
+
+
+def _on_stage(centre: np.ndarray) -> bool:
+    return bool(np.linalg.norm(centre[:2] - STAGE_CENTRE) <= 0.1 and STAGE_TOP - 0.05 < centre[2] < STAGE_TOP + 0.15)
+
+
+def _placement_hint(centre: np.ndarray) -> str:
+    """Why a shape of the right size (metres) is not on the stage, where the centre tells: exported with y up
+    (Blender's OBJ and glTF default, most CAD tools), or made about the origin."""
+    if not np.isfinite(centre).all():
+        return ""
+    if any(_on_stage(np.array([centre[0], s * centre[2], t * centre[1]])) for s in (1, -1) for t in (1, -1)):
+        return " (exported with y up? the robot frame has z up: swap y and z)"
+    if np.abs(centre).max() < 0.1:
+        return (f" (made about the origin? move it by ({STAGE_CENTRE[0]}, {STAGE_CENTRE[1]}, {STAGE_TOP}), "
+                "its base on z = 0 first)")
+    return ""
 
 
 def _without_strays(pts: np.ndarray, path: str) -> np.ndarray:

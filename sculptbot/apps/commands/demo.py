@@ -104,12 +104,36 @@ def save_figure(before: dict, after: dict, clouds: tuple, path: str) -> None:
     plt.close(fig)
 
 
+def grasp_problem(grasp, launch) -> str | None:
+    """Why the launched cell's arm would refuse this grasp (its workspace limits: the arm service's defaults,
+    or its config in the launch file), or None."""
+    import dataclasses
+    from services.arm.service import ARM_RANGES, ArmService
+    action = np.asarray(grasp, dtype=float)
+    if not np.isfinite(action).all():
+        return "X Y Z RZ D must be numbers, not NaN or infinity"
+    arms = [s.config or {} for s in launch.services if s.kind == "arm"]
+    limits = {f.name: f.default for f in dataclasses.fields(ArmService.Config) if f.name in ARM_RANGES}
+    limits.update({k: v for k, v in (arms[0] if arms else {}).items() if k in ARM_RANGES})
+    try:
+        bounds = [(float(lo), float(hi)) for lo, hi in (limits[k] for k in ARM_RANGES)]
+    except (TypeError, ValueError):   # limits the arm cannot read: its own check says so when it starts
+        return None
+    bad = [f"{n}={v:g} outside [{lo:g}, {hi:g}]" for n, v, (lo, hi) in zip(("x", "y", "z", "rz", "d"), action, bounds)
+           if not lo <= v <= hi]
+    return f"outside the arm's workspace limits: {'; '.join(bad)} (m, m, m, degrees, m)" if bad else None
+
+
 def cmd_demo(args) -> int:
     from sculptbot.apps.cell import Cell
 
     from sculptbot.runtime.launch import bus_config, load_launch
-    cfg = bus_config(load_launch(args.launch), None)   # the robot and router of the cell it launches
+    launch = load_launch(args.launch)
+    cfg = bus_config(launch, None)   # the robot and router of the cell it launches
     robot = cfg.robot
+    problem = grasp_problem(args.grasp, launch)
+    if problem:   # now, not minutes from now when the arm of the launched cell refuses it
+        raise ValueError(f"--grasp {' '.join(f'{v:g}' for v in args.grasp)}: {problem}")
     out_folder(args.out)
     os.makedirs(os.path.join(ROOT, "recordings"), exist_ok=True)
     recording = args.recording or os.path.join(ROOT, "recordings", f"demo-{time.strftime('%Y%m%d-%H%M%S')}.mcap")

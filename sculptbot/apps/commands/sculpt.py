@@ -169,19 +169,38 @@ def _keep_interrupted(args, name: str, target, episode: dict, png: str, log_path
     went away took it with it)."""
     steps = episode["steps"]
     grasps = f"{episode['grasps']} grasp{'s' if episode['grasps'] != 1 else ''}"
-    save_figure(target, episode["start"], episode["result"], steps, png,
-                f"sculpt {name}: {episode['stop']} after {grasps}, CD {episode['initial_cd']:.4f} "
-                f"-> {episode['final_cd']:.4f}")
+    under_way = episode.get("grasp_under_way")
+    # The log first: it is written in a moment, the PNG takes seconds, in which a second Ctrl-C may come.
     write_json(log_path, {"target": args.target, "cd": CD_NAME, "patience": args.patience,
                           "keep_going": args.keep_going, "steps": steps, "stop": episode["stop"],
                           **({"error": episode["error"]} if episode.get("error") else {}),
+                          **({"grasp_under_way": under_way} if under_way is not None else {}),
                           "failed_grasps": episode.get("failed_grasps", [])})
+    picture = f"PNG {png}"
+    try:
+        save_figure(target, episode["start"], episode["result"], steps, png,
+                    f"sculpt {name}: {episode['stop']} after {grasps}, CD {episode['initial_cd']:.4f} "
+                    f"-> {episode['final_cd']:.4f}")
+    except KeyboardInterrupt:   # a second Ctrl-C (or SIGTERM) while drawing: the stop goes on without the PNG
+        _remove_stale(png)
+        picture = "no PNG (interrupted again while drawing it)"
     why = f": {episode['error']}" if episode.get("error") else ""
     print(f"sculpt: {episode['stop']} after {grasps}{why} (CD {episode['initial_cd']:.4f} -> "
-          f"{episode['final_cd']:.4f}); PNG {png}, log {log_path}", file=sys.stderr, flush=True)
+          f"{episode['final_cd']:.4f}); {picture}, log {log_path}", file=sys.stderr, flush=True)
+    if under_way is not None:
+        print(f"sculpt: the grasp {np.round(under_way, 4).tolist()} was under way: the clay may have been squeezed "
+              "by it after the last observation (the result shown)", file=sys.stderr, flush=True)
     if not args.launch and world_live:
         print(f"sculpt: the cell keeps the clay as it is; `sculptbot sculpt --target {args.target} --no-reset` "
               "(with this command's other flags) goes on from it", file=sys.stderr, flush=True)
+
+
+def _remove_stale(png: str) -> None:
+    """An older run's PNG of the same name would stand beside this run's log as if it were this run's."""
+    try:
+        os.remove(png)
+    except OSError:
+        pass
 
 
 def cmd_sculpt(args) -> int:
@@ -243,9 +262,11 @@ def cmd_sculpt(args) -> int:
                 if getattr(exc, "episode_so_far", None) is not None:
                     try:
                         _keep_interrupted(args, name, target, exc.episode_so_far, png, log_path, _world_live(cell))
-                    except Exception as keeping:   # never in place of what stopped the episode
-                        print(f"sculpt: WARNING: the episode so far could not be kept ({type(keeping).__name__}: "
-                              f"{keeping})", file=sys.stderr, flush=True)
+                    except BaseException as keeping:   # never in place of what stopped the episode
+                        why = ("interrupted again" if isinstance(keeping, KeyboardInterrupt) else
+                               f"{type(keeping).__name__}: {keeping}")
+                        print(f"sculpt: WARNING: the episode so far could not be kept ({why})", file=sys.stderr,
+                              flush=True)
                 raise
             steps, grasps, final = episode["steps"], episode["grasps"], episode["final_cd"]
             before, after = shape_scores(episode["start"], target), shape_scores(episode["result"], target)
@@ -256,13 +277,20 @@ def cmd_sculpt(args) -> int:
             hint = stop_hint(episode["stop"], args.keep_going)
             if hint:
                 print(f"sculpt: {hint}", flush=True)
-            save_figure(target, episode["start"], episode["result"], steps, png,
-                        f"sculpt {name}: {grasps} grasps, CD {episode['initial_cd']:.4f} -> {final:.4f}, "
-                        f"IoU {before['iou']:.2f} -> {after['iou']:.2f}")
+            # The log before the PNG (seconds to draw): a Ctrl-C now still leaves the grasps made.
             write_json(log_path, {"target": args.target, "cd": CD_NAME, "patience": args.patience,
                                   "keep_going": args.keep_going, "steps": steps, "iou": after["iou"],
                                   "state_lost": cell.state_lost, "failed_grasps": episode.get("failed_grasps", []),
                                   "height_error_mm": after["height_error_mm"]})
+            try:
+                save_figure(target, episode["start"], episode["result"], steps, png,
+                            f"sculpt {name}: {grasps} grasps, CD {episode['initial_cd']:.4f} -> {final:.4f}, "
+                            f"IoU {before['iou']:.2f} -> {after['iou']:.2f}")
+            except KeyboardInterrupt:
+                _remove_stale(png)
+                print(f"sculpt: interrupted while drawing the PNG: the log {log_path} holds the episode's "
+                      f"{grasps} grasp{'s' if grasps != 1 else ''}", file=sys.stderr, flush=True)
+                raise
             time.sleep(1.5)
     finally:
         if recording_run is not None:
