@@ -472,3 +472,65 @@ def test_a_port_without_a_handler_is_refused_at_start_naming_the_port():
 
     with pytest.raises(TypeError, match=r"queryable 'sum' \(demo/sum\) declares no callable handler \(got 'add_up'\)"):
         Harness(Misnamed())
+
+
+class Relay(Service):
+    """Answers a sum by asking the adder for it again and again: a handler busy with queries for a long time
+    (the planner's plan, one model query after another)."""
+    kind = "relay"
+
+    def __init__(self, config=None, name=None):
+        super().__init__(config, name)
+        self.queryables = {"relay": Queryable(Endpoint("demo/relay", Numbers, Total), self.relay)}
+        self.asking = threading.Event()
+
+    def relay(self, ctx, request: Numbers) -> Total:
+        for _ in range(400):   # 40 s and more of queries, unless the stop ends them
+            total = ctx.query("demo/sum", request, Total, timeout=10.0)
+            self.asking.set()
+            time.sleep(0.1)
+        return total
+
+
+def test_a_stop_ends_a_handler_busy_with_queries_at_its_next_query(router):
+    """SIGTERM came while a handler was making one query after another: it used to run on to its end (or to
+    `up`'s SIGKILL 10 s later) while its caller waited; now its next query fails, the caller gets an error
+    reply saying the service is stopping, and the service exits."""
+    adder_stop, relay_stop, codes = threading.Event(), threading.Event(), {}
+    relay = Relay()
+    threads = [threading.Thread(target=lambda: codes.update(adder=run_live(Adder(), router, adder_stop,
+                                                                             install_signals=False))),
+               threading.Thread(target=lambda: codes.update(relay=run_live(relay, router, relay_stop,
+                                                                             install_signals=False)))]
+    for t in threads:
+        t.start()
+    bus = Bus(router)
+    failure = []
+    try:
+        asker = threading.Thread(target=lambda: failure.append(_query_error(bus)))
+        asker.start()
+        assert relay.asking.wait(60), "the relay never got its first sum"
+        relay_stop.set()
+        threads[1].join(20)
+        assert not threads[1].is_alive() and codes["relay"] == 0
+        asker.join(20)
+        assert failure and "relay is stopping: demo/sum was not asked" in str(failure[0]), failure
+    finally:
+        adder_stop.set()
+        relay_stop.set()
+        for t in threads:
+            t.join(30)
+        bus.close()
+
+
+def _query_error(bus):
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:   # the relay's queryable may not be routed yet at first
+        try:
+            bus.query("demo/relay", Numbers(values=np.arange(3.0)), Total, timeout=60)
+            return None
+        except QueryError as exc:
+            if "stopping" in str(exc):
+                return exc
+            time.sleep(0.2)
+    return None

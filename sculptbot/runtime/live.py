@@ -19,7 +19,7 @@ import time
 
 import zenoh
 
-from sculptbot.runtime.bus import HEARTBEAT, INFO, Bus, BusConfig, LinkWatch, encoding_of
+from sculptbot.runtime.bus import HEARTBEAT, INFO, Bus, BusConfig, LinkWatch, QueryError, encoding_of
 from sculptbot.runtime.messages import Header, encode
 from sculptbot.runtime.port_conflicts import claimed_before, conflicts, live_infos
 from sculptbot.runtime.schemas import ErrorReply, Heartbeat, ServiceInfo
@@ -211,9 +211,14 @@ def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading
     except Exception:
         bus.close()
         raise
-    runner = Runner(service, lambda name, msg: pubs[name].put(msg),
-                    lambda topic, req, cls, timeout: bus.query(topic, req, cls, timeout),
-                    lambda fn: events.put(("call", fn)))
+    def query(topic, req, cls, timeout):
+        # A handler still at work when the stop came (a plan making one model query after another) ends at its
+        # next query, with an error reply its caller may retry on the next instance: it would otherwise run
+        # on until `up` gave up waiting and killed the process (10 s), its caller learning nothing meanwhile.
+        if stop.is_set():
+            raise QueryError(f"{service.name} is stopping: {topic} was not asked", "unavailable")
+        return bus.query(topic, req, cls, timeout)
+    runner = Runner(service, lambda name, msg: pubs[name].put(msg), query, lambda fn: events.put(("call", fn)))
     bus.publisher(f"{INFO}/{service.name}", ServiceInfo).put(info)
     beats = _Heartbeats(service, bus, runner, newest)
     beats.send("starting")
