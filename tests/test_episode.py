@@ -256,3 +256,19 @@ def test_a_failed_first_grasp_keeps_the_start_cd_and_a_grasp_that_failed_after_i
     assert ep["grasps"] == 2 and len(ep["failed_grasps"]) == 1 and "'close'" in ep["failed_grasps"][0]
     assert ep["steps"][0]["error"].startswith("robot error during 'lift'")
     assert any("the grasp squeezed the clay, then: robot error during 'lift'" in line for line in lines), lines
+
+
+def test_a_planner_changed_mid_episode_is_said_in_the_log_and_kept_per_step():
+    """`sculptbot planner use` from another terminal swaps the planner between two steps: the episode's log says
+    which planner and options planned from which step on, and each step's entry keeps its options."""
+    class SwappedCell(ScriptedCell):
+        def plan(self, state, target, step, seed=0, then=None):
+            planner, options = ("random", {"samples": 2500}) if step < 2 else ("cem-rim", {"widths": 150})
+            return PlanReply(action=ACTION, predicted_cd=0.0, current_cd=1.0, planner=planner, options=options,
+                             candidates=1, step=step)
+    lines = []
+    ep = run_episode(SwappedCell([0.010, 0.009, 0.008, 0.007, 0.006]), TARGET, max_grasps=4, log=lines.append)
+    said = [line for line in lines if "planning with" in line]
+    assert said == ["step 0: planning with random (samples=2500)",
+                    "step 2: planning with cem-rim (widths=150), until now random"]
+    assert [s.get("planner_options") for s in ep["steps"][:4]] == [{"samples": 2500}] * 2 + [{"widths": 150}] * 2

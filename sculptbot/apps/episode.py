@@ -84,6 +84,7 @@ def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, l
     step = -1
     then = None   # what the last plan expected to do next (PlanReply.then), once its grasp is made
     under_way = None   # the action of a grasp sent and not yet answered
+    planned_with = None   # (planner, options) of the last plan: a change is said in the log
     try:
         while step < max_grasps:
             step += 1
@@ -103,7 +104,14 @@ def run_episode(cell, target: np.ndarray, max_grasps: int = 16, seed: int = 0, l
                     f"{best:.4f} by more than the observation noise: stopping")
                 break
             plan = cell.plan(np.asarray(cloud.points, np.float32), target, step, seed, then=then)
+            used = (plan.planner, dict(plan.options or {}))
+            if used != planned_with:   # the first plan, or `planner use` from another terminal mid-episode
+                log(f"step {step}: planning with {plan.planner}"
+                    + (f" ({', '.join(f'{k}={v}' for k, v in sorted(used[1].items()))})" if used[1] else "")
+                    + ("" if planned_with is None else f", until now {planned_with[0]}"))
+                planned_with = used
             entry = {"step": step, "observed_cd": observed, "planner": plan.planner, "candidates": plan.candidates,
+                     "planner_options": used[1],
                      "action": np.asarray(plan.action).tolist(),
                      "predicted_cd": None if np.isnan(plan.predicted_cd) else float(plan.predicted_cd),
                      "baseline_cd": None if np.isnan(plan.baseline_cd) else float(plan.baseline_cd),
