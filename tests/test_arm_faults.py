@@ -187,7 +187,8 @@ def test_after_a_reflex_in_lift_the_fingers_rise_straight_up_and_a_low_start_ris
 
 def test_a_client_that_stops_waiting_gets_an_id_to_ask_again_and_asking_again_never_regrasps(router, sim, capsys):
     """`sculptbot arm grasp` names every grasp; its timeout says the grasp may still run and how to ask again
-    (exit 1); asked again with that --id, the arm answers from its ledger and nothing moves."""
+    (exit 1); asked again with that --id while it still runs, the command waits for its result (it used to be
+    refused, "busy", exit 2); asked again after it, the arm answers from its ledger and nothing moves."""
     from sculptbot.apps.cli import main
     svc = fast_arm(sim)
     stop_live = threading.Event()
@@ -203,11 +204,16 @@ def test_a_client_that_stops_waiting_gets_an_id_to_ask_again_and_asking_again_ne
         assert "no reply within 1 s; the grasp may still be running" in err and "with the same --id" in err, err
         gid = err.split("grasp id ")[1].split()[0]
         assert f"--id {gid}" in err
-        wait_until(lambda: not svc._busy, 60, "the grasp did not end")
+        running = svc._busy
+        assert main([*argv, "--id", gid, "--timeout", "60"]) == 0
+        printed = capsys.readouterr()
+        out = json.loads(printed.out)
+        assert out["ok"] and out["status"] == "already_executed" and out["grasp_id"] == gid, out
+        assert not running or f"grasp {gid} is still running on the arm; waiting for its result" in printed.err
         assert main([*argv, "--id", gid, "--timeout", "30"]) == 0
         out = json.loads(capsys.readouterr().out)
         assert out["ok"] and out["status"] == "already_executed" and out["grasp_id"] == gid, out
-        assert len(sim.squeezes()) == n + 1   # one grasp, though asked twice
+        assert len(sim.squeezes()) == n + 1   # one grasp, though asked three times
     finally:
         stop_live.set()
         thread.join(20)

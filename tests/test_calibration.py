@@ -51,6 +51,24 @@ def test_another_yaw_and_camera_to_camera_refinement_stay_within_limits():
         assert rot <= MAX_ROT_DEG and trans <= MAX_TRANS_M, name
 
 
+def test_a_refinement_that_pulls_a_camera_off_the_model_is_not_kept(monkeypatch):
+    """--refine: each refined pose is scored as a registration is; one below min_fitness (here moved 5 cm)
+    keeps its registered pose and fitness, a good one gets its own fitness in the file."""
+    two = {k: v for k, v in captures().items() if k in ("cam0", "cam1")}
+    plain = calibrate.calibrate(two, *object_model(), seed=0)
+
+    def pulled(views, poses, *_args, **_kwargs):
+        out = {k: np.asarray(v).copy() for k, v in poses.items()}
+        out["cam1"][:3, 3] += [0.05, 0.0, 0.0]
+        return out
+    monkeypatch.setattr(calibrate, "refine_jointly", pulled)
+    regs = calibrate.calibrate(two, *object_model(), seed=0, refine=True)
+    assert np.allclose(regs["cam1"].pose_robot_camera, plain["cam1"].pose_robot_camera)
+    assert regs["cam1"].fitness == plain["cam1"].fitness
+    assert np.allclose(regs["cam0"].pose_robot_camera, plain["cam0"].pose_robot_camera)   # unchanged by "refinement"
+    assert abs(regs["cam0"].fitness - plain["cam0"].fitness) < 1e-6
+
+
 def test_same_input_same_pose_and_the_file_round_trips(result, tmp_path):
     again = calibrate.calibrate({"cam1": captures()["cam1"]}, *object_model(), seed=0)
     # open3d's ICP sums in parallel: equal to rounding, which the file drops

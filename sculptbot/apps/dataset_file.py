@@ -66,6 +66,11 @@ def check_existing(path: str, grasps: int | None, fields: tuple[str, ...] = FIEL
     """The stored settings of the dataset file at `path`, or a ValueError saying why it is not this
     collection's to extend: another kind of file or dataset, trajectories of another length, or (with
     `settings`, the run's) other settings, or none recorded. Reads only the small arrays."""
+    if os.path.isdir(path):   # is_zipfile says False: "is not a dataset file (not an .npz archive)" of a folder
+        shards = any(n.startswith("shard-") and n.endswith(".npz") for n in os.listdir(path))
+        raise ValueError(f"{path} is a folder, not a dataset file; give a file's path as --out"
+                         + (" (it holds shards: give the --shard-trajectories it was collected with, and "
+                            "--in-process)" if shards else ""))
     if not zipfile.is_zipfile(path):   # numpy would say "pickled data" of any other file
         raise ValueError(f"{path} exists and is not a dataset file (not an .npz archive); give another --out")
     with np.load(path, allow_pickle=False) as z:

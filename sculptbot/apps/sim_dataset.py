@@ -21,12 +21,17 @@ def make_sim_dataset(path: str | Path, trajectories: int, steps: int, seed: int 
     a stand-in for `sculptbot collect random`. Resumable: finished trajectories in `path` are kept."""
     from services.world.clay import ClaySim
 
+    import json
+
+    from sculptbot.apps.dataset_file import FIELDS as keys, SETTINGS_KEY, check_existing
     path = Path(path)
-    keys = ("states", "next_states", "actions", "requested", "trajectory", "step", "gt_states", "gt_next")
+    settings = {"tool": "sim_dataset", "seed": seed, "steps": steps, "points": points}
     data = {k: [] for k in keys}
-    if path.exists():
-        with np.load(path) as f:
-            data = {k: list(f[k]) for k in keys}
+    if path.exists():   # a resume: only this tool's file made with these settings (another --steps mixed lengths)
+        check_existing(str(path), steps, keys, settings)
+        with np.load(path, allow_pickle=False) as f:
+            data = {k: list(f[k]) for k in keys if k in f.files}
+            data.update({k: [] for k in keys if k not in data})
     done = set(int(t) for t in data["trajectory"])
     sim = ClaySim(fidelity="fast", threads=1)
     for t in range(trajectories):
@@ -47,6 +52,7 @@ def make_sim_dataset(path: str | Path, trajectories: int, steps: int, seed: int 
                 data[k].append(v)
             before, gt_before = after, gt_after
         arrays = {k: np.asarray(v, dtype=np.int32 if k in ("trajectory", "step") else None) for k, v in data.items()}
+        arrays[SETTINGS_KEY] = np.asarray(json.dumps(settings, sort_keys=True))
         atomic_write(path, lambda tmp, arrays=arrays: _savez(tmp, arrays))
         log(f"trajectory {t + 1}/{trajectories}: {len(data['actions'])} transitions -> {path}")
     return path
@@ -61,4 +67,7 @@ if __name__ == "__main__":
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args()
-    make_sim_dataset(a.path, a.trajectories, a.steps, a.seed)
+    try:
+        make_sim_dataset(a.path, a.trajectories, a.steps, a.seed)
+    except ValueError as exc:   # a path that is not this dataset to extend (dataset_file.check_existing says why)
+        raise SystemExit(f"sim_dataset: error: {exc}") from None

@@ -48,7 +48,7 @@ def status_rows(tokens: list[tuple[str, str]], heartbeats: dict[tuple[str, str],
             row.kind, row.state, row.uptime_s = hb.kind, hb.state, hb.uptime_s
             row.handled, row.errors, row.last_error, row.heartbeat_age_s = hb.handled, hb.errors, hb.last_error, age
             if hb.details and hb.state != "running":  # why it is degraded, e.g. {"camera": "no frames for 2 s"}
-                row.last_error = "; ".join(f"{k}: {v}" for k, v in hb.details.items()) + (
+                row.last_error = "; ".join(f"{k}: {v}" for k, v in _why_first(hb.details)) + (
                     f" | {hb.last_error}" if hb.last_error else "")
             if row.live and age > STALE_PERIODS * hb.period_s:
                 row.flag = "STALE"
@@ -59,6 +59,12 @@ def status_rows(tokens: list[tuple[str, str]], heartbeats: dict[tuple[str, str],
             row.last_error = f"live, but no heartbeat in {listened_s:.1f} s"
         rows.append(row)
     return rows
+
+
+def _why_first(details: dict) -> list[tuple[str, object]]:
+    """A degraded service's details, the texts that say why before the counters: fusion's "rounds: 16; errors:
+    15; flagged: 0; ...; problem: round 2: no cloud ..." showed only counters in the table's 80 characters."""
+    return sorted(details.items(), key=lambda kv: not (isinstance(kv[1], str) and " " in kv[1].strip()))
 
 
 class LiveTokens:
@@ -87,6 +93,21 @@ class LiveTokens:
     def current(self) -> list[tuple[str, str]]:
         with self._lock:
             return sorted(self._live)
+
+
+def other_namespaces(bus: Bus, timeout: float = 1.0) -> list[str]:
+    """Robot namespaces other than the bus's where some service holds a liveliness token: the hint for a wrong
+    --robot (`status`, `calibrate`). Only a hint: an access-controlled router may refuse the query ([])."""
+    found = set()
+    try:
+        for reply in bus.session.liveliness().get(f"sculptbot/*/{LIVE}/**", timeout=timeout):
+            if reply.ok is not None:
+                parts = str(reply.ok.key_expr).split("/")
+                if len(parts) > 2 and parts[1] != bus.cfg.robot:
+                    found.add(parts[1])
+    except Exception:  # refused, or the session closing: only the hint is lost
+        return []
+    return sorted(found)
 
 
 def collect(bus: Bus, timeout: float) -> tuple[list[Row], float]:
@@ -120,15 +141,39 @@ def collect(bus: Bus, timeout: float) -> tuple[list[Row], float]:
     return status_rows(tokens, heartbeats, now - t0), now - t0
 
 
+def _cut(text: str, n: int) -> str:
+    return text if len(text) <= n else text[:n - 3] + "..."   # a cut text says so (the whole is below the table)
+
+
 def _fmt(value, spec: str) -> str:
     return "-" if value is None else format(value, spec)
+
+
+LAST_ERROR_WIDTH = 80   # the table's LAST ERROR column; longer texts are cut there and shown whole below
+
+
+def _last_line(text: str) -> str:
+    return text.strip().splitlines()[-1] if text.strip() else ""   # a traceback's: the exception
+
+
+def format_details(rows: list[Row], width: int = 100) -> str:
+    """Below the table: the whole LAST ERROR text of each row that is not running well (degraded, failed, STALE,
+    NO TOKEN) and whose text the column cut, wrapped."""
+    import textwrap
+    out = []
+    for r in rows:
+        text = _last_line(r.last_error)
+        if len(text) > LAST_ERROR_WIDTH and (r.flag or r.state not in ("", "running")):
+            head = f"{r.service}/{r.instance} ({r.flag or r.state}): "
+            out.append(textwrap.fill(text, width, initial_indent=head, subsequent_indent="    "))
+    return "\n".join(out)
 
 
 def format_rows(rows: list[Row]) -> str:
     head = ("SERVICE", "INSTANCE", "KIND", "STATE", "UPTIME", "HANDLED", "ERRORS", "HB AGE", "FLAG", "LAST ERROR")
     table = [head] + [(r.service, r.instance, r.kind or "-", r.state or "-", _fmt(r.uptime_s, ".0f") + " s",
                        _fmt(r.handled, "d"), _fmt(r.errors, "d"), _fmt(r.heartbeat_age_s, ".1f") + " s",
-                       r.flag or "ok", r.last_error.strip().splitlines()[-1][:80] if r.last_error.strip() else "")
+                       r.flag or "ok", _cut(_last_line(r.last_error), LAST_ERROR_WIDTH))
                       for r in rows]
     widths = [max(len(row[i]) for row in table) for i in range(len(head))]
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in table)

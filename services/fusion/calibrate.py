@@ -162,8 +162,21 @@ def calibration_model(object_pts: np.ndarray, object_normals: np.ndarray, stage_
     return pts, normals
 
 
+def import_open3d():
+    """open3d, imported on first use (it takes a second or two). A Ctrl-C or SIGTERM during that import
+    comes out of pybind11's module initialisation as ImportError("initialization failed"): the command said
+    `failed: initialization failed (ImportError)` to a person who had pressed Ctrl-C. Re-raised as what it was."""
+    try:
+        import open3d
+    except ImportError as exc:
+        if isinstance(exc.__cause__, KeyboardInterrupt):
+            raise exc.__cause__ from None
+        raise
+    return open3d
+
+
 def _o3d_cloud(points, normals=None):
-    import open3d as o3d
+    o3d = import_open3d()
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
     if normals is not None:
         pcd.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
@@ -173,7 +186,7 @@ def _o3d_cloud(points, normals=None):
 def _fpfh(pcd, voxel, viewpoint=None):
     """Voxel-downsampled cloud and its FPFH features. FPFH depends on the normals' signs: a camera's view
     gets normals estimated and turned towards the camera; the model keeps its outward mesh normals."""
-    import open3d as o3d
+    o3d = import_open3d()
     down = pcd.voxel_down_sample(voxel)
     if viewpoint is not None:
         down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * voxel, max_nn=30))
@@ -211,7 +224,7 @@ def register(view_cam: np.ndarray, model: Model, seed: int = 0, tries: int = 8,
     object can match a turned copy of itself, so RANSAC is restarted with the seeds seed, seed+1, ...;
     each result is refined by a cheap ICP on the downsampled view and scored, stopping at a good fit,
     and only the best gets the full-resolution ICP."""
-    import open3d as o3d
+    o3d = import_open3d()
     reg = o3d.pipelines.registration
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)  # "too few correspondences" spam
     if len(view_cam) < 50:
@@ -245,6 +258,12 @@ def register(view_cam: np.ndarray, model: Model, seed: int = 0, tries: int = 8,
                         on_object)
 
 
+def _score(view_cam: np.ndarray, model: "Model", T: np.ndarray):
+    """open3d's evaluation of pose T: fitness (the fraction of the view within 2 mm of the model) and rmse."""
+    reg = import_open3d().pipelines.registration
+    return reg.evaluate_registration(_o3d_cloud(view_cam), model.cloud, 0.002, np.asarray(T, dtype=np.float64))
+
+
 def refine_jointly(views_cam: dict[str, np.ndarray], poses: dict[str, np.ndarray], model_pts: np.ndarray,
                    model_normals: np.ndarray, rounds: int = 2, dist: float = 0.002,
                    voxel: float = 0.0015) -> dict[str, np.ndarray]:
@@ -252,7 +271,7 @@ def refine_jointly(views_cam: dict[str, np.ndarray], poses: dict[str, np.ndarray
     model plus the other cameras' points, in turns. The model in the target anchors the robot frame; the
     neighbours' points add the surface patches two views share, so the cameras agree with each other.
     Views are voxel-averaged first: raw depth noise in the target would pull the fit towards it."""
-    import open3d as o3d
+    o3d = import_open3d()
     reg = o3d.pipelines.registration
     poses = {k: np.asarray(v, dtype=np.float64).copy() for k, v in poses.items()}
     names = sorted(views_cam)
@@ -325,7 +344,11 @@ def calibrate(captures: dict, model_pts: np.ndarray, model_normals: np.ndarray, 
     if refine and len(views) > 1:
         poses = refine_jointly(views, {k: r.pose_robot_camera for k, r in out.items()}, pts, normals)
         for name, T in poses.items():
-            out[name].pose_robot_camera = T
+            # The refined pose is scored as the registered one was, so the file's fitness and rmse are the
+            # pose's own; one the refinement pulled off the model (below min_fitness) keeps its registered pose.
+            fit = _score(views[name], model, T)
+            if fit.fitness >= min_fitness:
+                out[name].pose_robot_camera, out[name].fitness, out[name].rmse_m = T, fit.fitness, fit.inlier_rmse
     if failed:
         raise CalibrationFailed(failed, out)
     return out

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import queue
 import sys
-import threading
 import time
 import uuid
 
@@ -55,23 +55,40 @@ def cmd_grasp(args) -> int:
         print(f"sculptbot arm grasp: grasp id {gid}", file=sys.stderr)
     cfg = config_from_args(args)
     with Bus(cfg) as bus:
-        t0 = time.monotonic()
+        t0, waiting = time.monotonic(), False
         if not wait_for_service(bus, args.topic) and not bus.reached():
             print(f"sculptbot arm grasp: reached no router or peer via {', '.join(cfg.connect)} in "
                   f"{time.monotonic() - t0:.1f} s (is the router up, and is --connect right?); nothing was sent",
                   file=sys.stderr)
             return 1
-        try:
-            result = bus.query(f"{args.topic}/grasp", GraspRequest(action=action, grasp_id=gid), GraspResult,
-                               timeout=args.timeout)
-        except QueryError as exc:   # the service refused the request (2), or nothing answered it (1)
-            if exc.kind == "timeout":
-                print(f"sculptbot arm grasp: no reply within {args.timeout:g} s; the grasp may still be running "
-                      f"— `{again}` with the same --id to ask again", file=sys.stderr)
-                return 1
-            refused = exc.kind != "missing"
-            print(f"sculptbot arm grasp: {'refused' if refused else 'failed'} ({exc.kind}): {exc}", file=sys.stderr)
-            return 2 if refused else 1
+        deadline = time.monotonic() + args.timeout
+        while True:
+            try:
+                result = bus.query(f"{args.topic}/grasp", GraspRequest(action=action, grasp_id=gid), GraspResult,
+                                   timeout=max(deadline - time.monotonic(), 0.5))
+                break
+            except KeyboardInterrupt:   # Ctrl-C, SIGTERM: this client stops waiting; the arm does not stop with it
+                print(f"sculptbot arm grasp: stopped waiting; a grasp already sent goes on on the arm — `{again}` "
+                      "asks for its result (it never grasps twice)", file=sys.stderr)
+                raise
+            except QueryError as exc:   # the service refused the request (2), or nothing answered it (1)
+                # Asked again (--id) while that very grasp still runs (its first client was interrupted): its
+                # result is what was asked for, so wait for it rather than refuse ("refused (busy)", exit 2).
+                running = exc.kind == "busy" and f"grasp {gid} is still running" in str(exc)
+                if running and time.monotonic() < deadline - 1.0:
+                    if not waiting:
+                        print(f"sculptbot arm grasp: grasp {gid} is still running on the arm; waiting for its result",
+                              file=sys.stderr)
+                        waiting = True
+                    time.sleep(1.0)
+                    continue
+                if exc.kind == "timeout" or running:
+                    print(f"sculptbot arm grasp: no reply within {args.timeout:g} s; the grasp may still be running "
+                          f"— `{again}` with the same --id to ask again", file=sys.stderr)
+                    return 1
+                refused = exc.kind != "missing"
+                print(f"sculptbot arm grasp: {'refused' if refused else 'failed'} ({exc.kind}): {exc}", file=sys.stderr)
+                return 2 if refused else 1
     print(json.dumps({"ok": result.ok, "error": result.error, "grasp_id": result.grasp_id, "status": result.status,
                       "requested": np.round(result.requested, 5).tolist(),
                       "executed": [None if np.isnan(v) else round(float(v), 5) for v in result.executed],
@@ -98,12 +115,33 @@ def wait_for_service(bus: Bus, name: str, timeout: float = 5.0) -> bool:
 
 def cmd_state(args) -> int:
     from sculptbot.interfaces import ArmState
-    done = threading.Event()
-
-    def show(msg):
-        print(f"{msg.phase:8s} tip {np.round(msg.position, 4).tolist()} "
-              f"q_xyzw {np.round(msg.quaternion_xyzw, 3).tolist()} width {msg.gripper_width:.4f}", flush=True)
-    with Bus(config_from_args(args)) as bus:
-        bus.subscribe(f"{args.topic}/state", show, ArmState)
-        done.wait(args.seconds)
-    return 0
+    from sculptbot.runtime.status import LiveTokens
+    states: queue.SimpleQueue = queue.SimpleQueue()
+    shown = 0
+    cfg = config_from_args(args)
+    with Bus(cfg) as bus:
+        # Printed here, not in zenoh's callback: `arm state | head` raised BrokenPipeError there, a traceback per
+        # message for the rest of --seconds (the CLI ends a closed pipe quietly only on the main thread).
+        bus.subscribe(f"{args.topic}/state", states.put, ArmState)
+        tokens = LiveTokens(bus)   # who is live, should nothing come (a liveliness get sometimes says no one)
+        deadline = time.monotonic() + args.seconds
+        while (left := deadline - time.monotonic()) > 0:
+            try:
+                msg = states.get(timeout=left)
+            except queue.Empty:
+                break
+            shown += 1
+            print(f"{msg.phase:8s} tip {np.round(msg.position, 4).tolist()} "
+                  f"q_xyzw {np.round(msg.quaternion_xyzw, 3).tolist()} width {msg.gripper_width:.4f}", flush=True)
+        if shown:
+            return 0
+        # Silence said nothing: a router down, a wrong --robot and an idle arm all printed nothing, exit 0.
+        if not bus.reached():
+            print(f"sculptbot arm state: reached no router or peer via {', '.join(cfg.connect)} in {args.seconds:g} s "
+                  "(is the router up, and is --connect right?)", file=sys.stderr)
+            return 1
+        live = any(service == args.topic for service, _ in tokens.current())
+    print(f"sculptbot arm state: no {args.topic}/state in {args.seconds:g} s on robot {cfg.robot!r}: "
+          + ("the arm is live and publishes its state only while it moves" if live else
+             f"no service {args.topic!r} is live there (is the cell up, and is --robot right?)"), file=sys.stderr)
+    return 0 if live else 1

@@ -8,9 +8,9 @@ compared with the simulated cameras' true ones, read from the camera services' d
 Hardware: --manual asks a person to place and remove the object instead, and --model gives its mesh (read
 and checked with the other arguments, before anything is placed or captured).
 Failures name what failed: cameras not live (with the namespace and the live ones), no service at all on the
-namespace (with the namespaces that have some), each camera that did not register (with its reason); the
-cameras that registered are written all the same (exit 1), and cameras not calibrated now keep the poses
-they had in --out.
+namespace (with the namespaces that have some), each camera that did not register or stopped delivering
+frames mid-capture (with its reason); the cameras that registered are written all the same (exit 1), and
+cameras not calibrated now keep the poses they had in --out. Interrupted, it still takes the object off.
 """
 from __future__ import annotations
 
@@ -21,9 +21,10 @@ import time
 
 import numpy as np
 
-from sculptbot.apps.arg_types import int_in, positive_seconds
+from sculptbot.apps.arg_types import int_in, number_in, positive_seconds
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
 from sculptbot.runtime.session import add_bus_args, config_from_args
+from sculptbot.runtime.signals import DeferredStop
 from sculptbot.interfaces.topics import CAMERA_TRIGGER, camera_frames
 
 
@@ -32,9 +33,11 @@ def register(sub) -> None:
     p = sub.add_parser("calibrate", help="calibrate the cameras with the calibration object")
     p.add_argument("--cameras", default="cam0,cam1,cam2,cam3", help="comma-separated camera names")
     p.add_argument("--out", default=DEFAULT_CALIBRATION, help=f"calibration file (default {DEFAULT_CALIBRATION})")
-    p.add_argument("--yaw", type=float, default=None,
+    # Ranged here: a NaN yaw was refused only by the world's schema, after connecting ("failed", exit 1), and a
+    # frame number below 1 was ignored by the cameras, so the command waited --timeout for a round never taken.
+    p.add_argument("--yaw", type=number_in(-360.0, 360.0, " deg"), default=None,
                    help="object yaw on the stage (deg; default scene.CALIB_YAW_DEG)")
-    p.add_argument("--frame", type=int, default=None,
+    p.add_argument("--frame", type=int_in(1, 2**62), default=None,
                    help="frame number of the capture round (default: one above the highest seen on the bus)")
     p.add_argument("--manual", action="store_true", help="a person places the object (hardware)")
     p.add_argument("--model", default=None, help="object mesh file (hardware; default: the simulated object)")
@@ -94,24 +97,10 @@ def _true_poses(bus, cams: list[str], tries: int = 3) -> dict[str, np.ndarray]:
     return out
 
 
-def _other_namespaces(bus) -> list[str]:
-    """Robot namespaces other than the bus's where some service holds a liveliness token (a wrong --robot)."""
-    from sculptbot.runtime.bus import LIVE
-    found = set()
-    try:
-        for reply in bus.session.liveliness().get(f"sculptbot/*/{LIVE}/**", timeout=1.0):
-            if reply.ok is not None:
-                parts = str(reply.ok.key_expr).split("/")
-                if len(parts) > 2 and parts[1] != bus.cfg.robot:
-                    found.add(parts[1])
-    except Exception:  # an access-controlled router may refuse it: only a hint is lost
-        return []
-    return sorted(found)
-
-
 def _nobody_there(bus, waited: float) -> str:
     """Why nothing answers when no service at all is live on the namespace, naming it (and others in use)."""
-    others = _other_namespaces(bus)
+    from sculptbot.runtime.status import other_namespaces
+    others = other_namespaces(bus)
     where = (f"; services are live on robot namespace(s) {', '.join(repr(o) for o in others)}: "
              f"--robot {others[0]}?" if others else "; is the cell up, and is --robot right?")
     return f"no service is running on robot namespace {bus.cfg.robot!r} (none live after {waited:.0f} s{where})"
@@ -140,11 +129,23 @@ def _wait_for_cameras(bus, tokens, cams: list[str], seconds: float) -> None:
     others = sorted({name for name, _ in tokens.current()} - set(cameras))
     raise TimeoutError(f"camera(s) {', '.join(missing)} not live on robot namespace {bus.cfg.robot!r} after "
                        f"{seconds:.0f} s (live cameras: {', '.join(cameras) or 'none'}; other live services: "
-                       f"{', '.join(others) or 'none'}); check --cameras and --robot")
+                       f"{', '.join(others) or 'none'}); check --cameras and --robot. A camera process that is stopped "
+                       "or hung looks the same (it answers no liveliness query): `up` restarts it after its "
+                       "watchdog_s")
+
+
+class IncompleteRound(TimeoutError):
+    """No round had a frame from every camera within --timeout: `got` is the fullest round (camera -> frame),
+    `tried` the frame numbers triggered."""
+
+    def __init__(self, text: str, got: dict, tried: range):
+        super().__init__(text)
+        self.got, self.tried = got, tried
 
 
 def _capture_round(bus, trigger, frames: queue.SimpleQueue, cams: list[str], first: int, args) -> dict:
-    """Trigger rounds first, first+1, ... until one of them has a frame from every camera."""
+    """Trigger rounds first, first+1, ... until one of them has a frame from every camera; IncompleteRound
+    after --timeout."""
     rounds: dict[int, dict] = {}
     frame, deadline = first, time.monotonic() + args.timeout
     from sculptbot.interfaces import Tick
@@ -163,7 +164,8 @@ def _capture_round(bus, trigger, frames: queue.SimpleQueue, cams: list[str], fir
                     return got
         frame += 1
     best = max(rounds.values(), key=len, default={})
-    raise TimeoutError(f"no complete round within {args.timeout} s (missing {sorted(set(cams) - set(best))})")
+    raise IncompleteRound(f"no complete round within {args.timeout:g} s (missing {', '.join(sorted(set(cams) - set(best)))})",
+                          best, range(first, frame))
 
 
 def cmd_calibrate(args) -> int:
@@ -190,6 +192,12 @@ def _check_args(args) -> None:
     if os.path.exists(args.out) and os.path.getsize(args.out) and not is_calibration(args.out):
         raise SystemExit(f"calibrate: --out {args.out} exists and is not a calibration file; it would be replaced. "
                          "Give another --out, or move it away")
+    from sculptbot.runtime.files import probe_writable
+    try:   # where the file is written (through a link, beside its target): found out after the capture, it was
+        probe_writable(os.path.dirname(os.path.realpath(args.out)))   # "Permission denied: '/x/.cal.yaml.3f...tmp'"
+    except OSError as exc:
+        raise SystemExit(f"calibrate: --out {args.out}: cannot write in {os.path.dirname(os.path.realpath(args.out))} "
+                         f"({exc.strerror or exc}); give a writable --out") from None
     if args.model is not None:
         from services.fusion import calibrate
         from services.fusion.pipeline import FusionError
@@ -247,47 +255,86 @@ def _calibrate(args, bus) -> int:
 
     yaw = args.yaw if args.yaw is not None else scene.CALIB_YAW_DEG
     placed = False
+    lost: dict[str, str] = {}   # camera -> why it stopped delivering frames during the capture
     try:
         if args.manual:
-            input("Place the calibration object on the stage, then press Enter ")
+            try:
+                input("Place the calibration object on the stage, then press Enter ")
+            except EOFError:   # stdin closed or at its end (a script, `< /dev/null`): no one to press Enter
+                raise SystemExit("calibrate: --manual waits for Enter once the object is on the stage, and again once "
+                                 "it is removed, on standard input, which is closed; run it in a terminal, or pipe "
+                                 "two newlines in") from None
         else:
-            world(WORLD_CALIBRATION_PLACE, CalibrationObjectPlace(yaw_deg=yaw))  # always sent: the model below uses the same yaw
+            placed = True   # before the reply: an interrupt while the world places it still takes it off
+            try:
+                world(WORLD_CALIBRATION_PLACE, CalibrationObjectPlace(yaw_deg=yaw))  # always sent: the model below uses the same yaw
+            except QueryError as exc:
+                placed = exc.kind not in ("missing", "bad_request")   # no world got it: nothing to take off
+                raise
         placed = True
         _wait_for_cameras(bus, tokens, cams, args.wait_services)
         print(f"[{time.monotonic() - t_start:.1f} s] cameras {', '.join(cams)} live; capturing {args.rounds} round(s)")
         time.sleep(0.5)  # hear the latest frame number in use, so this round's number is new
-        rounds = []
+        rounds, capturing = [], list(cams)
         with bar(max(1, args.rounds), "capture rounds", wanted(args), unit="round") as progress:
             for _ in range(max(1, args.rounds)):
                 first = args.frame if args.frame is not None and not rounds else seen[0] + 1
-                rounds.append(_capture_round(bus, trigger, frames, cams, first, args))
+                try:
+                    rounds.append(_capture_round(bus, trigger, frames, capturing, first, args))
+                    done = "complete"
+                except IncompleteRound as exc:
+                    # A camera that was live and stopped delivering (killed, hung, restarting) fails as a camera
+                    # that does not register does: the others are calibrated all the same, it keeps its pose.
+                    if not exc.got:
+                        raise
+                    gone = [c for c in capturing if c not in exc.got]
+                    for c in gone:
+                        lost[c] = (f"sent no frame of rounds {exc.tried.start}..{exc.tried.stop - 1} within "
+                                   f"--timeout {args.timeout:g} s (stopped, hung or restarting? `sculptbot status`)")
+                    capturing = [c for c in capturing if c in exc.got]
+                    rounds.append(exc.got)
+                    done = f"complete without {', '.join(gone)}, which sent no frame: calibrating the others"
                 progress.update()
                 progress.write(f"[{time.monotonic() - t_start:.1f} s] round "
-                               f"{next(iter(rounds[-1].values())).frame} complete")
+                               f"{next(iter(rounds[-1].values())).frame} {done}")
     except (QueryError, TimeoutError) as exc:
         print(f"sculptbot calibrate: failed: {exc}", file=sys.stderr)
         return 1
     finally:
-        try:
-            if placed and args.manual:
+        if placed and args.manual:
+            try:
                 input("Remove the calibration object, then press Enter ")
-            elif placed:
-                world(WORLD_CALIBRATION_REMOVE, CalibrationObjectRemove())
-        except (QueryError, EOFError) as exc:
-            print(f"sculptbot calibrate: warning: could not remove the calibration object: {exc}", file=sys.stderr)
+            except EOFError:
+                print("sculptbot calibrate: warning: standard input closed: remove the calibration object from the "
+                      "stage", file=sys.stderr)
+        elif placed:
+            # A Ctrl-C (or SIGTERM) that landed in the removal left the object on the stage and the clay off it:
+            # later rounds fused no clay, the world refused squeezes. Held until it is off; a second one stops at once.
+            with DeferredStop() as stop:
+                try:
+                    world(WORLD_CALIBRATION_REMOVE, CalibrationObjectRemove())
+                except QueryError as exc:
+                    print(f"sculptbot calibrate: warning: could not remove the calibration object: {exc}",
+                          file=sys.stderr)
+            if stop.requested is not None:
+                stop.deliver()
 
-    return _register(args, rounds, yaw, lambda: {} if args.manual else _true_poses(bus, cams))
+    return _register(args, rounds, yaw, lambda: {} if args.manual else _true_poses(bus, cams), lost)
 
 
-def _register(args, rounds: list[dict], yaw: float, true_poses) -> int:
+def _register(args, rounds: list[dict], yaw: float, true_poses, lost: dict[str, str] | None = None) -> int:
     """Register each camera's pooled rounds, write --out, print the table; 1 if any camera failed (the ones
-    that registered are written all the same). true_poses(): camera -> its true pose (simulation)."""
+    that registered are written all the same). true_poses(): camera -> its true pose (simulation). lost:
+    camera -> why it stopped delivering frames mid-capture (failed; registered from no round)."""
     from services.fusion import calibrate
     from services.fusion.pipeline import FusionError
 
     numbers = [next(iter(r.values())).frame for r in rounds]
+    calibrate.import_open3d()   # the first import of open3d (scene's too): a Ctrl-C in it stays a Ctrl-C
     pts, normals, _ = _object_model(args, yaw)
-    captures = {c: ([r[c].depth_mm for r in rounds], f.intrinsics, f.depth_scale_m) for c, f in rounds[0].items()}
+    lost = dict(lost or {})
+    captures = {c: ([r[c].depth_mm for r in rounds], f.intrinsics, f.depth_scale_m) for c, f in rounds[0].items()
+                if c not in lost}
     t0 = time.perf_counter()
     failed: dict[str, str] = {}
     try:
@@ -297,6 +344,7 @@ def _register(args, rounds: list[dict], yaw: float, true_poses) -> int:
     except FusionError as exc:
         print(f"sculptbot calibrate: failed: {exc}", file=sys.stderr)
         return 1
+    failed.update(lost)
     hint = f" Or is --model {args.model} not the object on the stage?" if args.model else ""
     for name, why in sorted(failed.items()):
         print(f"sculptbot calibrate: failed: {name}: {why}" + (hint if "registration failed" in why else ""),
@@ -311,7 +359,7 @@ def _register(args, rounds: list[dict], yaw: float, true_poses) -> int:
                    + (", camera-to-camera refined" if args.refine else "")
                    + (f"; not recalibrated (failed): {sorted(failed)}" if failed else ""))
     truth = true_poses()
-    print(f"registered {len(regs)} of {len(captures)} cameras from rounds {numbers} in "
+    print(f"registered {len(regs)} of {len(captures) + len(lost)} cameras from rounds {numbers} in "
           f"{time.perf_counter() - t0:.1f} s; wrote {args.out}")
     for name in sorted(failed):
         print(f"{name}: FAILED, " + (f"its previous pose (calibrated {kept[name]['kept_from']}) kept in {args.out}"

@@ -33,6 +33,7 @@ from contextlib import ExitStack
 import numpy as np
 import yaml
 
+from sculptbot.runtime.files import make_writable_folder
 from sculptbot.runtime.bus import BusConfig
 from sculptbot.runtime.session import add_bus_args, config_from_args
 from sculptbot.apps.cell import spawn_sculptbot, stop_process, waiting_notice
@@ -219,6 +220,12 @@ def _busy(exc: OutputBusy) -> SystemExit:
     return SystemExit(f"collect random: {exc}")
 
 
+def _refused(exc: ValueError) -> SystemExit:
+    """A --out that is not this collection's to extend (dataset_file.py says why): a usage error, one line,
+    not `error: ... (ValueError; --log-level DEBUG shows the traceback)`."""
+    return SystemExit(f"collect random: {exc}")
+
+
 def _folder_datasets(folder: str) -> list[str]:
     """The dataset files services/model/dataset.py reads from a folder (not hidden temporary or lock files)."""
     if not os.path.isdir(folder):
@@ -244,20 +251,26 @@ def _in_process(args) -> int:
     # Every dataset file of a sharded folder is one dataset: its shards outside this run's span (another
     # process's, an earlier run's) must have been made with these settings too, --shard-trajectories included.
     checked = mine + [p for p in _folder_datasets(args.out) if p not in mine] if shard else mine
-    for path in checked:   # before anything is written: a wrong --out is refused as it is
-        if os.path.exists(path):
-            check_existing(path, args.grasps, FIELDS, settings)
-    check_writable(args.out, folder=bool(shard))
+    try:
+        for path in checked:   # before anything is written: a wrong --out is refused as it is
+            if os.path.exists(path):
+                check_existing(path, args.grasps, FIELDS, settings)
+        check_writable(args.out, folder=bool(shard))
+    except ValueError as exc:
+        raise _refused(exc) from None
     with ExitStack() as held:
         try:   # one job per file: another process may collect other shards of the folder meanwhile
             for path in mine:
                 held.enter_context(OutputLock(path, "collect random"))
         except OutputBusy as exc:
             raise _busy(exc) from None
-        for path in checked:   # again, now that nobody else writes them
-            if path not in mine and os.path.exists(path):
-                check_existing(path, args.grasps, FIELDS, settings)
-        files = {path: DatasetFile(path, args.grasps, settings=settings) for path in mine}
+        try:
+            for path in checked:   # again, now that nobody else writes them
+                if path not in mine and os.path.exists(path):
+                    check_existing(path, args.grasps, FIELDS, settings)
+            files = {path: DatasetFile(path, args.grasps, settings=settings) for path in mine}
+        except ValueError as exc:
+            raise _refused(exc) from None
         for f in files.values():
             f.remove_leftovers()
         todo = [t for t in span if t not in files[file_of(t)].done()]
@@ -299,22 +312,33 @@ def cmd_collect_random(args) -> int:
                          f"over the bus is set by its launch file)")
 
     settings = run_settings(args, False)
-    if os.path.exists(args.out):   # a wrong --out is refused before anything is written
-        check_existing(args.out, args.grasps, FIELDS, settings)
-    check_writable(args.out)
+    try:
+        if os.path.exists(args.out):   # a wrong --out is refused before anything is written
+            check_existing(args.out, args.grasps, FIELDS, settings)
+        check_writable(args.out)
+    except ValueError as exc:
+        raise _refused(exc) from None
+    try:   # its recorder refused it only after the cell was up, and collect waited 60 s for a recorder never there
+        make_writable_folder(args.recordings)
+    except OSError as exc:
+        raise SystemExit(f"collect random: --recordings {args.recordings}: cannot write the recordings there "
+                         f"({exc.strerror or exc}); give a writable folder") from None
     with ExitStack() as held:
         try:
             held.enter_context(OutputLock(args.out, "collect random"))
         except OutputBusy as exc:
             raise _busy(exc) from None
-        return _over_the_bus(args, settings)
+        try:
+            dataset = DatasetFile(args.out, args.grasps, settings=settings)
+        except ValueError as exc:
+            raise _refused(exc) from None
+        return _over_the_bus(args, dataset)
 
 
-def _over_the_bus(args, settings: dict) -> int:
+def _over_the_bus(args, dataset: DatasetFile) -> int:
     from tqdm import tqdm
 
     from sculptbot.apps.cell import Cell
-    dataset = DatasetFile(args.out, args.grasps, settings=settings)
     dataset.remove_leftovers()
     todo = [t for t in range(args.trajectories) if t not in dataset.done()]
     print(f"collect: {args.trajectories - len(todo)} of {args.trajectories} trajectories already in {args.out}",

@@ -197,15 +197,22 @@ def cmd_collect_demo(args) -> int:
         raise SystemExit(f"collect demo: --per-shape x shapes is {total} trajectories, more than one collection's "
                          f"{SEED_STRIDE}")
     settings = demo_settings(args, options)
-    if os.path.exists(args.out):   # a wrong --out is refused before anything is written
-        check_existing(args.out, None, DEMO_FIELDS, settings)
-    check_writable(args.out)
+    try:   # a --out that is not this collection's: one usage line, not "(ValueError; --log-level DEBUG ...)"
+        if os.path.exists(args.out):   # a wrong --out is refused before anything is written
+            check_existing(args.out, None, DEMO_FIELDS, settings)
+        check_writable(args.out)
+    except ValueError as exc:
+        raise SystemExit(f"collect demo: {exc}") from None
     with ExitStack() as held:
         try:
             held.enter_context(OutputLock(args.out, "collect demo"))
         except OutputBusy as exc:
             raise SystemExit(f"collect demo: {exc}") from None
-        return _collect(args, options, total, DatasetFile(args.out, None, DEMO_FIELDS, settings=settings))
+        try:
+            dataset = DatasetFile(args.out, None, DEMO_FIELDS, settings=settings)
+        except ValueError as exc:
+            raise SystemExit(f"collect demo: {exc}") from None
+        return _collect(args, options, total, dataset)
 
 
 def demo_settings(args, options: dict | None) -> dict:

@@ -6,7 +6,7 @@ import sys
 from sculptbot.apps.arg_types import positive_seconds
 from sculptbot.runtime.bus import Bus
 from sculptbot.runtime.session import add_bus_args, config_from_args, describe
-from sculptbot.runtime.status import collect, format_rows
+from sculptbot.runtime.status import collect, format_details, format_rows, other_namespaces
 
 
 def register(sub) -> None:
@@ -22,14 +22,20 @@ def cmd_status(args) -> int:
     with Bus(cfg) as bus:
         rows, listened = collect(bus, args.timeout)
         reached = bus.reached()
+        others = other_namespaces(bus) if not rows and reached else []
     if not rows and not reached:   # not an empty cell: nothing at all answered this session
         print(f"sculptbot status: reached no router or peer in {listened:.1f} s [{describe(cfg)}] (is the "
               f"router up, and is --connect right?)", file=sys.stderr)
         return 1
-    if not rows:
-        print(f"no services on robot {cfg.robot!r} (listened {listened:.1f} s via {', '.join(cfg.connect)})")
+    if not rows:   # a wrong --robot looks like an empty cell: say where services do run
+        print(f"no services on robot {cfg.robot!r} (listened {listened:.1f} s via {', '.join(cfg.connect)})"
+              + (f"; services are live on robot namespace(s) {', '.join(repr(o) for o in others)}: "
+                 f"--robot {others[0]}?" if others else ""))
         return 0
     print(format_rows(rows))
+    details = format_details(rows)
+    if details:
+        print("\n" + details)
     stale = [r for r in rows if r.flag == "STALE"]
     if stale:
         print(f"\n{len(stale)} stale: " + ", ".join(f"{r.service}/{r.instance}" for r in stale), file=sys.stderr)
