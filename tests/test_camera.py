@@ -380,6 +380,10 @@ def test_realsense_config_is_checked_before_it_opens():
     with pytest.raises(ValueError, match="fps must be a whole number for a RealSense device"):
         CameraService.check_config({"backend": "realsense", "fps": 29.97})
     CameraService.check_config({"backend": "realsense", "fps": 29.97, "file": "played.db3"})   # a recording's own
+    # The form only: the recording may be on the machine that runs the camera; `run` and `up` ask this one
+    # (CameraService.Config.check_here; tests/test_config_checks.py).
+    with pytest.raises(ValueError, match="^camera: config file played.db3: no such file"):
+        CameraService.from_config_dict({"backend": "realsense", "fps": 29.97, "file": "played.db3"})
 
 
 # A camera backend as another package would add one: one module (a class with its Config) and one entry point,

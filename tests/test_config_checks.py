@@ -4,6 +4,7 @@ with an exponent. Each passed `up --dry-run` (or `sculptbot run`) before and fai
 ran wrong. In process, no bus; `sculptbot up --dry-run` starts nothing."""
 from __future__ import annotations
 
+import os
 import subprocess
 import textwrap
 
@@ -149,3 +150,134 @@ def test_a_launch_file_reads_numbers_with_an_exponent_and_set_says_how_to_write_
                                         "--robot", "h2-checks"])
     refused(capsys, r"config width must be a whole number, got '1e3' \(YAML 1.1 reads 1e3 as text; write 1000\) \(ValueError",
             ["run", "camera", "--set", "name=cam0", "--set", "width=1e3", "--robot", "h2-checks"])
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Each of these passed `up --dry-run` and `run`, then failed at start, retried for ever, or ran wrong.
+
+@pytest.mark.parametrize("kind, config, expect", [
+    # A backend service's own ranges are named as every service's (they read "width must be at least 1").
+    ("camera", {"name": "cam0", "width": 0}, "camera: config width must be at least 1, got 0"),
+    ("camera", {"name": "cam0", "compression": "gif"}, r"camera: config compression 'gif': expected DEPTH\+COLOUR"),
+    ("camera", {"name": "cam0", "backend": "realsense", "fps": 29.97},
+     "camera: config fps must be a whole number for a RealSense device"),
+    ("arm", {"x_range": [0.6, 0.5]}, r"arm: config x_range must be \[low, high\] with low < high"),
+    # No sensible user means these; each bound is named.
+    ("camera", {"name": "cam0", "fps": 1000}, "camera: config fps must be at most 300.0, got 1000"),
+    ("camera", {"name": "cam0", "timeout_s": 1e9}, "camera: config timeout_s must be at most 60.0, got 1000000000.0"),
+    ("camera", {"name": "cam0", "reopen_s": 86400}, "camera: config reopen_s must be at most 600.0, got 86400"),
+    ("camera", {"name": "cam0", "stale_after_s": 1e6}, "camera: config stale_after_s must be at most 600.0"),
+    ("planner", {"score_timeout_s": 1.0e12}, "planner: config score_timeout_s must be at most 600.0"),
+    ("planner", {"max_grasps": 10**9}, "planner: config max_grasps must be at most 1000, got 1000000000"),
+    ("world", {"threads": 100000}, "world: config threads must be at most 256, got 100000"),
+    ("world", {"realtime": 1e9}, "world: config realtime must be at most 10.0, got 1000000000.0"),
+    ("world", {"max_score_actions": 10**6}, "world: config max_score_actions must be at most 10000"),
+    ("fusion", {"max_skew_s": 1e9}, "fusion: config max_skew_s must be at most 1.0, got 1000000000.0"),
+    ("ticker", {"period_s": 1e-9}, "ticker: config period_s must be at least 0.001, got 1e-09"),
+    ("ticker", {"period_s": 1e9}, "ticker: config period_s must be at most 3600.0"),
+    # The world's simulated robot serves on robot_host, and the arm's franky host must name the same address.
+    ("world", {"robot_host": ""}, "world: config robot_host '': an address is needed"),
+    ("world", {"robot_host": "1.2.3.4:5"}, "world: config robot_host '1.2.3.4:5': the address alone, without a port"),
+    ("world", {"robot_host": "300.1.1.1"}, "world: config robot_host '300.1.1.1': not an IP address"),
+])
+def test_a_bad_value_is_named_with_the_service_and_the_key(kind, config, expect):
+    from sculptbot.runtime.service import service_kinds
+    with pytest.raises(ValueError, match="^" + expect):
+        service_kinds()[kind].load().check_config(config)
+
+
+def test_the_bounds_leave_what_a_cell_uses():
+    from sculptbot.runtime.example_services import Ticker
+    from services.fusion.service import FusionService
+    from services.planner.service import PlannerService
+    from services.world.service import WorldService
+    CameraService.check_config({"name": "cam0", "fps": 90, "timeout_s": 30, "reopen_s": 600})
+    PlannerService.check_config({"max_grasps": 1000, "score_timeout_s": 600})
+    for host in ("127.0.0.2", "127.3.4.5", "::1", "sim-robot"):
+        assert WorldService.check_config({"robot_host": host, "threads": 2, "realtime": 2.0}).robot_host == host
+    FusionService.check_config({"max_skew_s": 0.5})
+    Ticker.check_config({"period_s": 0.001})
+
+
+def test_run_names_a_recording_that_is_not_here_and_up_previews_it_as_another_machines(tmp_path, capsys):
+    """A realsense camera whose `file:` is not there retried opening it for ever. The form alone is
+    check_config's (a recording on the vision PC is checked from a laptop: tests/test_camera.py); `run` and
+    `up` ask this machine."""
+    absent = tmp_path / "played.db3"
+    assert CameraService.check_config({"backend": "realsense", "file": str(absent)}).backend_config.file == str(absent)
+    for file, why in ((absent, "no such file"), (tmp_path, "not a file here")):
+        with pytest.raises(ValueError, match=f"^camera: config file {file}: {why}"):
+            CameraService.from_config_dict({"name": "cam0", "backend": "realsense", "file": str(file)})
+    absent.write_bytes(b"")   # there: its content is open()'s to judge, naming the file
+    CameraService.checked_here(CameraService.check_config({"backend": "realsense", "file": str(absent)}))
+    absent.unlink()
+    path = tmp_path / "cell.yaml"
+    path.write_text(textwrap.dedent(f"""\
+        robot: h6-checks
+        router: {{listen: [tcp/127.0.0.1:{free_port()}], machine: vision}}
+        machines: {{vision: {{}}}}
+        services:
+          - {{name: cam0, kind: camera, backend: realsense, machine: vision, config: {{file: {absent}}}}}
+    """))
+    refused(capsys, rf"^sculptbot up: error: {path}:5: service 'cam0': camera: config file {absent}: no such file",
+            ["up", "--dry-run", str(path)])
+    from sculptbot.apps.cli import main
+    assert main(["up", "--dry-run", str(path), "--machine", "vision"]) == 0
+    out = capsys.readouterr()
+    assert f"warning: {path}:5: service 'cam0': camera: config file {absent}: no such file" in out.err
+
+
+def test_an_arm_ledger_file_this_machine_cannot_keep_is_refused_naming_it(tmp_path):
+    """A ledger_file that is a folder, or under a file, passed every check: the arm then served without it,
+    so a repeated grasp id could run again after a restart."""
+    from services.arm.service import ledger_file_problem
+    (tmp_path / "a-file").write_text("")
+    for ledger, expect in ((tmp_path, "a folder here, not a file"),
+                           (f"{tmp_path}/new/", "a folder here, not a file"),
+                           (tmp_path / "a-file" / "ledger.jsonl", f"its folder cannot be made here: {tmp_path}/a-file is a file")):
+        with pytest.raises(ValueError, match=f"^arm: config ledger_file {ledger}: {expect}"):
+            ArmService.from_config_dict({"host": "127.0.0.9", "ledger_file": str(ledger)})
+        assert ArmService.check_config({"ledger_file": str(ledger)})   # the form: another machine may keep it
+    # A file to be made, in a folder that is there or that the ledger makes (services/arm/ledger.py), is fine.
+    for ledger in (tmp_path / "ledger.jsonl", tmp_path / "state" / "sculptbot" / "ledger.jsonl", "~/ledger.jsonl"):
+        assert ledger_file_problem(str(ledger)) is None, ledger
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes anywhere")
+def test_an_arm_ledger_file_in_a_folder_this_user_cannot_write_is_refused(tmp_path):
+    locked = tmp_path / "locked"
+    locked.mkdir(mode=0o500)
+    with pytest.raises(ValueError, match=f"ledger_file {locked}/l.jsonl: folder {locked} is not writable here"):
+        ArmService.from_config_dict({"host": "127.0.0.9", "ledger_file": str(locked / "l.jsonl")})
+
+
+def test_two_cameras_of_one_name_are_refused_naming_both_entries(tmp_path, capsys):
+    """The second camera cam0 passed every check, was refused at start ("already publishes camera/cam0/frames")
+    and restarted for ever. A camera without `name` is its entry's camera; one on another machine counts too."""
+    path = tmp_path / "cell.yaml"
+    path.write_text(textwrap.dedent(f"""\
+        robot: h6-checks
+        router: {{listen: [tcp/127.0.0.1:{free_port()}], machine: a}}
+        machines: {{a: {{}}, b: {{}}}}
+        services:
+          - {{name: cam0, kind: camera, backend: sim, machine: a}}
+          - {{name: cam1, kind: camera, backend: sim, machine: a}}
+          - {{name: side, kind: camera, backend: sim, machine: b, config: {{name: cam0}}}}
+    """))
+    doc = load_launch(str(path))
+    expect = (f"{path}:7: service 'side': camera: config name 'cam0': service 'cam0' ({path}:5) is camera 'cam0' "
+              "too; the two would publish the same topics")
+    for names in (None, {"cam0", "cam1"}, {"side"}):
+        problems = check_services(doc, names)
+        assert len(problems) == 1 and problems[0].startswith(expect), (names, problems)
+    assert check_services(doc, {"cam1"}) == []   # neither of the two starts here
+    refused(capsys, "^sculptbot up: error: " + expect.replace("(", r"\(").replace(")", r"\)"),
+            ["up", "--dry-run", str(path), "--machine", "a"])
+
+
+def test_a_refused_args_flag_names_the_file_and_line(tmp_path, capsys):
+    path = tmp_path / "cell.yaml"
+    path.write_text(f"robot: h6-checks\nrouter: tcp/127.0.0.1:{free_port()}\nservices:\n"
+                    "  - {name: t, kind: ticker}\n  - {name: a, kind: adder, args: [--bogus]}\n")
+    refused(capsys, rf"^sculptbot up: error: {path}:5: service 'a': its command line is refused: sculptbot: error: "
+                    "unrecognized arguments: --bogus", ["up", "--dry-run", str(path)])

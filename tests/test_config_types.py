@@ -26,7 +26,7 @@ SIM_LAUNCH = "launch/sim.yaml"
     # Checked in the service's __init__ before, which a dry run never calls: they passed it.
     ("realtime: ignore", "realtime: bogus", r"arm \(FrankyBackend\): config realtime must be auto, enforce or ignore"),
     ("{name: cam0, trigger: true}", "{name: cam0, trigger: true, reopen_after: 0}", "reopen_after must be at least 1, got 0"),
-    ("{name: cam0, trigger: true}", "{name: cam0, trigger: true, compression: jpeg}", "camera compression 'jpeg': expected"),
+    ("{name: cam0, trigger: true}", "{name: cam0, trigger: true, compression: jpeg}", "camera: config compression 'jpeg': expected"),
     ("{name: cam0, trigger: true}", "{name: cam0, trigger: true, compression: zstd+jpeg, jpeg_quality: 500}",
      "jpeg_quality must be in 1..95, got 500"),
     ("{name: cam0, trigger: true}", "{name: cam0, trigger: true, fps: 0}", "fps must be more than 0, got 0"),

@@ -774,10 +774,10 @@ def test_a_router_on_loopback_that_other_machines_must_reach_is_warned_about(tmp
 
 
 @pytest.mark.parametrize("text, said", [
-    ("services:\n  - {kind: adder, args: [--frobnicate]}\n", "adder: its command line is refused: "
-                                                             "sculptbot: error: unrecognized arguments: --frobnicate"),
-    ("bus: {config: /nonexistent.json5}\nservices: [{kind: adder}]\n",
-     "adder: its command line is refused: sculptbot run: error: argument --config/-c: /nonexistent.json5: no such"),
+    ("services:\n  - {kind: adder, args: [--frobnicate]}\n", "{tmp}/cell.yaml:4: service 'adder': its command line is "
+                                                             "refused: sculptbot: error: unrecognized arguments: --frobnicate"),
+    ("bus: {config: /nonexistent.json5}\nservices: [{kind: adder}]\n", "{tmp}/cell.yaml:4: service 'adder': its "
+     "command line is refused: sculptbot run: error: argument --config/-c: /nonexistent.json5: no such"),
     ("bus: {config: BAD}\nservices: [{kind: adder}]\n", "adder: --config {tmp}/bad.json5: zenoh cannot read it"),
     ("services:\n  - {kind: model, config: {weights: nope.pt}}\n", "config model weights 'nope.pt': no such file"),
     ("services:\n  - {kind: model, config: {threads: 99999999999}}\n", "threads must be at most 256")])
@@ -833,10 +833,10 @@ def test_dry_run_refuses_what_fusion_cameras_model_and_arm_would_fail_on_at_star
                          timeout=120)
     assert out.returncode == 2 and not out.stdout, out.stderr
     for said in (f"service 'fusion': fusion: config calibration {tmp_path / 'list.yaml'} must be a mapping",
-                 "service 'cam9': name 'cam9': the sim camera has no default pose",
+                 "service 'cam9': camera: config name 'cam9': the sim camera has no default pose",
                  "service 'cam0': camera (SimCamera): config pose_world_camera must be",
                  "service 'model': model: config device 'tpu'",
                  "service 'model2': model: config weights 'dynamics_rim_w128.pt+': an empty name",
-                 "service 'arm': x_range must be [low, high] with low < high",
-                 "service 'arm2': the workspace (x_range, y_range, z_range + approach_height)"):
+                 "service 'arm': arm: config x_range must be [low, high] with low < high",
+                 "service 'arm2': arm: config the workspace (x_range, y_range, z_range + approach_height)"):
         assert said in out.stderr, (said, out.stderr)

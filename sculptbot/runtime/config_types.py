@@ -9,6 +9,7 @@ bool is not a number here, and a number is not a bool.
 from __future__ import annotations
 
 import dataclasses
+import ipaddress
 import math
 import re
 import types
@@ -52,7 +53,17 @@ def build(kind: str, config_class: type, values: dict):
     try:
         return config_class(**values)
     except ValueError as exc:
-        raise ValueError(f"{kind}: config {exc}") from None
+        raise _named(exc, f"{kind}: config {exc}") from None
+
+
+def _named(exc: ValueError, text: str) -> ValueError:
+    """`exc` with the message `text`, of its own class where that takes one message (the sim camera's
+    NoDefaultCamera is a KeyError too), else a ValueError."""
+    try:
+        named = type(exc)(text)
+    except Exception:
+        return ValueError(text)
+    return named if str(named) == text else ValueError(text)
 
 
 def at_least(config, minimum: float, *keys: str) -> None:
@@ -87,6 +98,34 @@ def finite(config) -> None:
         value = getattr(config, f.name)
         if isinstance(value, float) and not math.isfinite(value):
             raise ValueError(f"{f.name} must be a finite number, got {value}")
+
+
+_HOST_LABEL = re.compile(r"(?!-)[A-Za-z0-9_-]{1,63}(?<!-)")   # "_": /etc/hosts takes it
+
+
+def host_problem(host, port_note: str = "") -> str | None:
+    """Why `host` is not an address alone (an IP address or a host name, without a port, scheme or path), or
+    None: for a Config's __post_init__ (the arm's franky `host`, the world's `robot_host`). `port_note` says
+    why no port is given (libfranka's are fixed)."""
+    if not isinstance(host, str) or not host:
+        return "an address is needed (an IP address such as 172.16.0.2, or a host name)"
+    if any(c.isspace() for c in host):
+        return "an address holds no spaces"
+    try:
+        ipaddress.ip_address(host)
+        return None
+    except ValueError:
+        pass
+    if "://" in host or "/" in host:
+        return "the address alone, without a scheme or path (e.g. 172.16.0.2)"
+    if ":" in host:   # not an IPv6 address (tried above), and no host name has one
+        return "the address alone, without a port or brackets" + (f" ({port_note})" if port_note else "")
+    labels = host.rstrip(".").split(".")
+    if all(label.isdigit() for label in labels):
+        return "not an IP address (four numbers 0-255, e.g. 172.16.0.2)"
+    if len(host) > 253 or not all(_HOST_LABEL.fullmatch(label) for label in labels):
+        return "neither an IP address nor a host name (letters, digits, '-' and '_' between dots)"
+    return None
 
 
 def _matches(value, hint) -> bool:

@@ -23,6 +23,10 @@ class Ticker(Service):
 
         def __post_init__(self):
             config_types.above(self, 0, "period_s")
+            # A kilohertz at most (the FR3's own control rate, the arm's fastest state_period_s): faster only
+            # floods the bus. An hour at most: a ticker silent for longer is a typo in the units.
+            config_types.at_least(self, 0.001, "period_s")
+            config_types.at_most(self, 3600.0, "period_s")
 
     def __init__(self, config=None, name=None):
         super().__init__(config, name)

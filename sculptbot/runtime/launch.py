@@ -259,26 +259,49 @@ def plan(doc: LaunchFile, machine: str | None = None, python: str = sys.executab
 def check_services(doc: LaunchFile, names: set[str] | None = None, configs: bool = True) -> list[str]:
     """What the file alone cannot say: every kind installed, and (configs) every config key one its service
     takes (Service.check_config: the service classes are imported; their SDKs load only when they start),
-    and what a checked Config's `check_here()`, where it has one, finds missing on this machine.
+    what a checked Config's `check_here()`, where it has one, finds missing on this machine, and two entries
+    of one kind whose Configs give one `name` (two cameras cam0: the second would be refused at every start).
     names: only these services (those this machine starts)."""
     from sculptbot.runtime.service import service_kinds
     kinds, problems = service_kinds(), []
+    instances: dict[tuple[str, str], object] = {}   # (kind, Config name) -> the first entry of it
     for s in doc.services:
-        if names is not None and s.name not in names:
-            continue
+        here = names is None or s.name in names
         if s.kind not in kinds:
-            problems.append(f"{s.where}: service {s.name!r}: unknown kind {s.kind!r}; installed: {sorted(kinds)}")
+            if here:
+                problems.append(f"{s.where}: service {s.name!r}: unknown kind {s.kind!r}; installed: {sorted(kinds)}")
             continue
-        if configs:
-            try:
-                checked = _check_config(kinds[s.kind].load(), s.full_config(), s.name)
-            except (ValueError, TypeError) as exc:
+        if not configs:
+            continue
+        try:
+            cls = kinds[s.kind].load()
+        except ImportError:   # another machine's kind may need a package this one lacks
+            if here:
+                raise
+            continue
+        named = "name" in {f.name for f in dataclasses.fields(cls.Config)}
+        if not (here or named):   # another machine's entry, checked here only for the name it takes
+            continue
+        try:
+            checked = _check_config(cls, s.full_config(), s.name)
+        except (ValueError, TypeError) as exc:
+            if here:   # another machine's entry is that machine's to report
                 problems.append(f"{s.where}: service {s.name!r}: {exc}")
-                continue
+            continue
+        if here:
             try:   # what only the machine that runs it can tell (the model's CUDA device); names: this machine's
                 getattr(checked, "check_here", lambda: None)()
             except ValueError as exc:
                 problems.append(f"{s.where}: service {s.name!r}: {s.kind}: config {exc}")
+        # A Config's `name` names the instance in its topics (camera/<name>/...), on whichever machine it runs.
+        instance = getattr(checked, "name", None) if named else None
+        if not isinstance(instance, str) or not instance:
+            continue
+        first = instances.setdefault((s.kind, instance), s)
+        if first is not s and (here or first.name in names):
+            problems.append(f"{s.where}: service {s.name!r}: {s.kind}: config name {instance!r}: service "
+                            f"{first.name!r} ({first.where}) is {s.kind} {instance!r} too; the two would publish "
+                            f"the same topics, and the second is refused at every start: give each its own name")
     return problems
 
 

@@ -25,10 +25,8 @@ interrupted"), their threads end, and the next connect is accepted.
 from __future__ import annotations
 
 import ctypes
-import ipaddress
 import logging
 import os
-import re
 import socket
 import threading
 import time
@@ -98,32 +96,14 @@ def release_connections(host: str) -> int:
     return done
 
 
-_HOST_LABEL = re.compile(r"(?!-)[A-Za-z0-9_-]{1,63}(?<!-)")   # "_": /etc/hosts takes it
-
-
 def host_problem(host) -> str | None:
     """Why `host` is not an address franky.Robot(host) can take (an IP address or a host name, without a
-    port: libfranka's are fixed), or None."""
+    port: libfranka's are fixed), or None (sculptbot/runtime/config_types.py, which the world's `robot_host`
+    is checked with too)."""
     if not isinstance(host, str) or not host:
         return "the robot's FCI address is needed (an IP address such as 172.16.0.2, or a host name)"
-    if any(c.isspace() for c in host):
-        return "an address holds no spaces"
-    try:
-        ipaddress.ip_address(host)
-        return None
-    except ValueError:
-        pass
-    if "://" in host or "/" in host:
-        return "the address alone, without a scheme or path (e.g. 172.16.0.2)"
-    if ":" in host:   # not an IPv6 address (tried above), and no host name has one
-        return (f"the address alone, without a port or brackets (libfranka's ports are fixed: "
-                f"{LIBFRANKA_PORTS[0]} and {LIBFRANKA_PORTS[1]})")
-    labels = host.rstrip(".").split(".")
-    if all(label.isdigit() for label in labels):
-        return "not an IP address (four numbers 0-255, e.g. 172.16.0.2)"
-    if len(host) > 253 or not all(_HOST_LABEL.fullmatch(label) for label in labels):
-        return "neither an IP address nor a host name (letters, digits, '-' and '_' between dots)"
-    return None
+    return config_types.host_problem(host, f"libfranka's ports are fixed: {LIBFRANKA_PORTS[0]} and "
+                                           f"{LIBFRANKA_PORTS[1]}")
 
 
 def kernel_is_realtime() -> bool:

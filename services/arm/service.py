@@ -137,6 +137,26 @@ def check_workspace(c) -> None:
                          f"'/', not starting with '_'), got {c.topic!r}")
 
 
+def ledger_file_problem(path: str) -> str | None:
+    """Why the grasp ledger cannot be kept at `path` on this machine, or None. A file not there yet is made,
+    and so are the folders above it (LedgerFile, services/arm/ledger.py), where they can be."""
+    if path.endswith(os.sep) or os.path.isdir(os.path.expanduser(path)):
+        return "a folder here, not a file (the ledger is one file of JSON lines)"
+    full = os.path.realpath(os.path.expanduser(path))   # a link is followed, as the ledger's writes follow it
+    if os.path.exists(full) and not os.access(full, os.R_OK):
+        return "cannot be read here (no permission)"
+    folder = os.path.dirname(full)
+    made = folder
+    while not os.path.exists(made):   # the nearest folder that is there, in which the rest would be made
+        made = os.path.dirname(made)
+    if not os.path.isdir(made):
+        return f"its folder cannot be made here: {made} is a file"
+    if not os.access(made, os.W_OK | os.X_OK):
+        return (f"folder {made} is not writable here" if made == folder
+                else f"its folder {folder} cannot be made here: {made} is not writable")
+    return None
+
+
 def _is_number(value) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
@@ -178,6 +198,14 @@ class ArmService(BackendService):
             # Here, not at the first grasp: `up --dry-run` builds Configs, never services, and a limit check_action
             # cannot read (`x_range: [0.5]`, text) failed every grasp, a reversed one refused them all.
             check_workspace(self)
+
+        def check_here(self) -> None:
+            """ValueError naming `ledger_file` where this machine cannot keep it (a folder, a folder that cannot
+            be made or written): the arm would serve without it, a repeated grasp id free to run again. Asked
+            by `up` for the arm it starts here (sculptbot/runtime/launch.py) and by `sculptbot run`."""
+            problem = self.ledger_file and ledger_file_problem(self.ledger_file)
+            if problem:
+                raise ValueError(f"ledger_file {self.ledger_file}: {problem}")
 
     def __init__(self, config=None, name=None):
         super().__init__(config, name)

@@ -78,6 +78,13 @@ class RealSenseCamera(CameraBackend):
             config_types.finite(self)
             config_types.at_most(self, 10.0, "max_skew_s")   # depth and colour of one moment, not of a scene
 
+        def check_here(self) -> None:
+            """A recording `file` that is not on this machine (CameraService.Config.check_here): open() would
+            refuse it at every retry, for ever. Its content is open()'s to judge."""
+            if self.file and not os.path.isfile(self.file):
+                what = "not a file here" if os.path.exists(self.file) else "no such file"
+                raise ValueError(f"file {self.file}: {what} (a RealSense recording, .db3 or .bag)")
+
         def check_stream(self, name: str, width: int, height: int, fps: float) -> None:
             """The camera service's settings this backend needs (CameraService.Config): a device streams at a
             whole number of frames a second (read as int(fps) at open, so 29.97 became 29 and was refused)."""

@@ -73,6 +73,14 @@ class CameraService(BackendService):
             config_types.at_most(self, 4096, "width", "height")   # a CameraFrame's limit (sculptbot/interfaces/world.py)
             config_types.above(self, 0, "fps", "timeout_s", "stale_after_s")
             config_types.at_least(self, 0, "reopen_s")   # 0: try again at every capture
+            # 300 frames a second is a RealSense D400's fastest mode (depth at 848x100; colour reaches 90).
+            config_types.at_most(self, 300.0, "fps")
+            # The sculpt loop waits 60 s for a capture round (sculptbot/apps/cell.py observe): a frame
+            # waited on longer comes after it gave up.
+            config_types.at_most(self, 60.0, "timeout_s")
+            # An unplugged device is looked for, and a silent one reported, within ten minutes (the arm's
+            # reconnect_period_s has the same bound).
+            config_types.at_most(self, 600.0, "reopen_s", "stale_after_s")
             parse_compression(self.compression, self.jpeg_quality)
             if self.name and not NAME.fullmatch(self.name):
                 raise ValueError(f"name {self.name!r}: letters, digits, _ . - only (it becomes part of the topic "
@@ -82,6 +90,11 @@ class CameraService(BackendService):
             check_stream = getattr(self.backend_config, "check_stream", None)
             if check_stream is not None:
                 check_stream(self.name, self.width, self.height, self.fps)
+
+        def check_here(self) -> None:
+            """What only this machine can tell (the realsense backend's recording `file` is here): asked by `up`
+            for the cameras it starts here (sculptbot/runtime/launch.py) and by `sculptbot run`."""
+            getattr(self.backend_config, "check_here", lambda: None)()
 
     @classmethod
     def check_config(cls, config: dict, name: str | None = None) -> "CameraService.Config":
@@ -95,6 +108,12 @@ class CameraService(BackendService):
             return dataclasses.replace(checked, name=name)   # __post_init__ again, with the name
         except ValueError as exc:
             raise ValueError(f"camera: config name not given, so it is the service's: {exc}") from None
+
+    @classmethod
+    def from_config_dict(cls, config: dict | None, name: str | None = None) -> "CameraService":
+        """BackendService.from_config_dict (`sculptbot run camera`), the config checked under the name the
+        service will have (check_config) and against this machine (a recording that is not here)."""
+        return cls(cls.checked_here(cls.check_config(config or {}, name=name)), name=name)
 
     def __init__(self, config=None, name=None):
         config = config if config is not None else self.Config()
@@ -353,11 +372,11 @@ def parse_compression(text: str, quality: int) -> tuple[str, str] | None:
     """"zstd+jpeg" -> ("zstd", "jpeg"); "" -> None (raw frames). A bad value is a config error, named; so is
     a jpeg_quality out of range, whatever the codecs (a setting that would fail once jpeg is chosen)."""
     if not 1 <= quality <= 95:
-        raise ValueError(f"camera jpeg_quality must be in 1..95, got {quality}")
+        raise ValueError(f"jpeg_quality must be in 1..95, got {quality}")
     if not text:
         return None
     depth, _, color = text.partition("+")
     if depth not in DEPTH_CODECS or color not in COLOR_CODECS:
-        raise ValueError(f"camera compression {text!r}: expected DEPTH+COLOUR with DEPTH one of {DEPTH_CODECS} "
+        raise ValueError(f"compression {text!r}: expected DEPTH+COLOUR with DEPTH one of {DEPTH_CODECS} "
                          f"and COLOUR one of {COLOR_CODECS}, e.g. 'zstd+jpeg'")
     return depth, color

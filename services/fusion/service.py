@@ -101,6 +101,9 @@ class FusionService(Service):
             config_types.above(self, 0, "round_timeout_s", "voxel")
             config_types.at_least(self, 0, "max_skew_s", "max_rounds_ahead", "seed")
             config_types.at_least(self, 1, "min_cameras", "max_pending")
+            # A round's frames are taken at one trigger (a camera within a frame or two of it): frames a
+            # second apart show another moment of a moving arm, fused as one cloud.
+            config_types.at_most(self, 1.0, "max_skew_s")
             # The model refuses a state under 64 points (services/model/service.py).
             config_types.at_least(self, 64, "n_points")
             config_types.at_most(self, 100_000, "n_points")

@@ -37,7 +37,7 @@ from services.planner.samplers import clip_actions
 from sculptbot.interfaces.topics import (MODEL_PREDICT, MODEL_SCORE, PLANNER_PLAN, PLANNER_STATE, PLANNER_USE,
                                          WORLD_SCORE)
 from sculptbot.interfaces.cloud import checked_cloud
-from sculptbot.interfaces.planner import choice_id_of
+from sculptbot.interfaces.planner import MAX_STEPS, choice_id_of
 from sculptbot.interfaces.model import SCORE_RESOLUTIONS
 
 
@@ -75,7 +75,10 @@ class PlannerService(Service):
                 raise ValueError(exc.args[0]) from None
             config_types.at_least(self, 0, "seed", "min_improvement")
             config_types.at_least(self, 1, "max_grasps")
+            config_types.at_most(self, MAX_STEPS, "max_grasps")   # what a PlanRequest's step counts to, as the CLI's
             config_types.above(self, 0, "score_timeout_s")
+            # The sculpt loop waits 600 s for a plan (sculptbot/apps/cell.py): a longer score would outlast it.
+            config_types.at_most(self, 600.0, "score_timeout_s")
 
     def __init__(self, config=None, name=None):
         super().__init__(config, name)

@@ -110,9 +110,20 @@ class WorldService(Service):
             from services.world.clay import FIDELITIES
             if self.fidelity not in FIDELITIES:
                 raise ValueError(f"fidelity must be one of {sorted(FIDELITIES)}, got {self.fidelity!r}")
+            problem = config_types.host_problem(self.robot_host, "libfranka's ports are fixed: 1337 and 1338")
+            if problem:   # the simulated robot serves here, and the arm's franky host names the same address
+                raise ValueError(f"robot_host {self.robot_host!r}: {problem}")
             config_types.at_least(self, 1, "threads", "max_score_actions")
             config_types.at_least(self, 0, "max_snapshots")
             config_types.above(self, 0, "realtime")
+            # Taichi's CPU threads: more than any machine's cores, as the model's (services/model/configs.py).
+            config_types.at_most(self, 256, "threads")
+            # realtime scales the pace (2.0: half speed): ten times slower stretches a grasp's motions tenfold,
+            # towards the 120 s a grasp query waits in all (README.md, "The arm").
+            config_types.at_most(self, 10.0, "realtime")
+            # No ScoreRequest holds more (sculptbot/interfaces/model.py); 1000 snapshots are 1.7 GB of clay.
+            config_types.at_most(self, 10_000, "max_score_actions")
+            config_types.at_most(self, 1000, "max_snapshots")
 
     def __init__(self, config=None, name=None):
         super().__init__(config, name)

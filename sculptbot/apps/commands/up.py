@@ -19,8 +19,10 @@ from sculptbot.runtime.signals import on_stop_signal
 
 
 # Problems that are facts of this host rather than of the file: a file that is not here, a GPU this host lacks
-# (services/model/device.py). A preview of another machine's processes (--dry-run --machine) only warns of them.
-HOST_FACTS = ("no such file", "no CUDA GPU here", "CUDA device(s):")
+# (services/model/device.py), a folder the arm's ledger_file cannot be kept in (services/arm/service.py). A
+# preview of another machine's processes (--dry-run --machine) only warns of them.
+HOST_FACTS = ("no such file", "no CUDA GPU here", "CUDA device(s):", "not a file here", "a folder here",
+              "read here", "made here", "writable here")
 
 
 def register(sub) -> None:
@@ -37,15 +39,21 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_up)
 
 
-def _refused_command_lines(entries) -> list[str]:
+def _refused_command_lines(entries, doc=None) -> list[str]:
     """Each child's command line as its own parser reads it (its `args:`, its bus flags, a `config:` file that
     is not there), so that a refused one is said once now rather than by the child, alone, after the others
-    have started."""
+    have started; named by the file and line of its entry in `doc`, as the file's other mistakes are."""
     import contextlib
     import io
 
     from sculptbot.apps.cli import build_parser
     from sculptbot.runtime.session import check_tls, config_file_settings
+    where = {}
+    if doc is not None:
+        where = {s.name: f"{s.where}: service {s.name!r}" for s in doc.services}
+        for name, spec in (("router", doc.router), ("custodian", doc.custodian)):
+            if spec is not None and spec.where:
+                where[name] = f"{spec.where}: {name}"
     parser, problems, read = build_parser(), [], {}
     for e in entries:
         said = io.StringIO()
@@ -54,7 +62,8 @@ def _refused_command_lines(entries) -> list[str]:
                 parsed = parser.parse_args(e.cmd[3:])   # after `python -m sculptbot`
             except SystemExit:
                 why = said.getvalue().strip().splitlines()
-                problems.append(f"{e.name}: its command line is refused: {why[-1] if why else 'bad arguments'}")
+                problems.append(f"{where.get(e.name, e.name)}: its command line is refused: "
+                                f"{why[-1] if why else 'bad arguments'}")
                 continue
         config = getattr(parsed, "zenoh_config", None)
         if config and config not in read:   # a zenoh config it cannot read, or TLS settings it would fail on
@@ -83,7 +92,7 @@ def cmd_up(args) -> int:
     # Every config key and value is checked before anything starts, a dry run or not: a bad config would
     # fail the same way on every restart. (It imports the service classes, not their SDKs, and the command
     # line parser: about 1-2 s for launch/sim.yaml.)
-    problems = check_services(doc, {e.name for e in entries}) + _refused_command_lines(entries)
+    problems = check_services(doc, {e.name for e in entries}) + _refused_command_lines(entries, doc)
     if args.dry_run and args.machine:   # a preview of another machine's processes: its files may be there only
         absent = [p for p in problems if any(fact in p for fact in HOST_FACTS)]
         for problem in absent:
