@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import logging
 import threading
 import time
 import traceback
@@ -141,7 +142,7 @@ class CameraService(BackendService):
         self.last_round: int | None = None  # the latest trigger count taken, and who sent it
         self.last_round_source = ""
         self.last_round_ns = 0
-        self._told_ignored = self._told_raised = self._told_dropped = False
+        self._told_ignored = self._told_raised = self._told_dropped = self._told_anew = False
         self.start_ns = self.last_ok_ns = self.last_try_ns = self.last_open_try_ns = 0
         self.last_failed = False
         self.last_reason = ""
@@ -202,8 +203,12 @@ class CameraService(BackendService):
                                      "older trigger; further ones are only counted: ignored_triggers)",
                                      self.config.name, frame, self.last_round)
                 return
-            self.log.info("camera %s: trigger %d after round %d from a new publisher or later: its count starts anew",
-                          self.config.name, frame, self.last_round)
+            # Said once at INFO: the in-process cells count anew at every reset (four lines a trajectory).
+            self.log.log(logging.DEBUG if self._told_anew else logging.INFO,
+                         "camera %s: trigger %d after round %d from a new publisher or later: its count starts anew"
+                         "%s", self.config.name, frame, self.last_round,
+                         "" if self._told_anew else " (said once; further ones at DEBUG)")
+            self._told_anew = True
         self.last_round, self.last_round_source, self.last_round_ns = frame, source, ctx.now_ns
         if self._in_background(ctx):
             self._submit(ctx, frame, ctx.now_ns)
