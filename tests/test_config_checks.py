@@ -137,18 +137,20 @@ def test_run_model_with_cuda_but_no_gpu_exits_2_before_it_serves():
     assert out.stderr.startswith("sculptbot run: error: model: config device cuda: torch sees no CUDA GPU here"), out.stderr
 
 
-def test_a_launch_file_reads_numbers_with_an_exponent_and_set_says_how_to_write_them(tmp_path, capsys):
-    """YAML 1.1 reads 1e3 and 1.0e12 as text: `timeout_s: 1e3` was refused as "got '1e3'"."""
+def test_a_launch_file_and_set_read_numbers_with_an_exponent(tmp_path, capsys):
+    """YAML 1.1 reads 1e3 and 1.0e12 as text: `timeout_s: 1e3` was refused as "got '1e3'". Launch files and
+    `--set` read them as numbers, as YAML 1.2 does (config_types.yaml_value)."""
     path = tmp_path / "cell.yaml"
     path.write_text("robot: h2-checks\nrouter: false\nservices:\n"
                     "  - {name: cam0, kind: camera, config: {name: cam0, timeout_s: 1e1, stale_after_s: 2.5E+0}}\n")
     doc = load_launch(str(path))
     assert doc.services[0].config == {"name": "cam0", "timeout_s": 10.0, "stale_after_s": 2.5}
     assert check_services(doc) == []
-    refused(capsys, r"camera: config timeout_s must be a finite number, got '1e-3' \(YAML 1.1 reads 1e-3 as text; "
-                    r"write 0.001\)", ["run", "camera", "--set", "name=cam0", "--set", "timeout_s=1e-3",
-                                        "--robot", "h2-checks"])
-    refused(capsys, r"config width must be a whole number, got '1e3' \(YAML 1.1 reads 1e3 as text; write 1000\) \(ValueError",
+    from sculptbot.apps.commands.core import parse_settings
+    assert parse_settings(["timeout_s=1e-3", "fps=5E1", "name=1e3x", "width=640"]) == {
+        "timeout_s": 0.001, "fps": 50.0, "name": "1e3x", "width": 640}
+    # A whole-number field given 1e3 is a float there, and says so (no silent rounding).
+    refused(capsys, r"config width must be a whole number, got 1000.0",
             ["run", "camera", "--set", "name=cam0", "--set", "width=1e3", "--robot", "h2-checks"])
 
 

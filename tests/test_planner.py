@@ -616,10 +616,13 @@ def test_cli_swaps_the_planner_of_a_live_service(router, live_planner, capsys):
     # Refused by the service (a planner this machine lacks is sent anyway): said at once, with its reason.
     t0 = time.monotonic()
     assert main(["planner", "use", "nosuch", "--wait", "20", *router.to_args()]) == 1
-    assert time.monotonic() - t0 < 10 and "refused: planner/use 'nosuch' refused" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert time.monotonic() - t0 < 10 and "refused: planner/use 'nosuch' refused" in err
+    assert err.splitlines()[-1].startswith("sculptbot planner use: failed: ")   # the form every command fails in
     # Nothing on the namespace given: the namespace is named.
     assert main(["planner", "use", "random", "--wait", "1", *router.to_args()[2:], "--robot", "nobody-here"]) == 1
-    assert "no planner service is live on robot 'nobody-here'" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert err.startswith("sculptbot planner use: failed: ") and "no planner service is live on robot 'nobody-here'" in err
 
 
 def test_a_cell_switching_to_a_planner_the_service_refuses_fails_at_once_with_its_reason(router, live_planner):

@@ -344,6 +344,8 @@ def test_a_second_service_on_the_same_ports_is_refused_and_the_first_keeps_servi
         assert twin.returncode == 1
         assert f"'adder' (instance {bus.live_services()[0][1]}, pid {first.pid}" in twin.stderr
         assert "already serves demo/sum" in twin.stderr and "another --robot" in twin.stderr
+        assert twin.stderr.strip().splitlines()[-1].startswith("sculptbot run: failed: adder2 (adder) refused on "
+                                                               "robot namespace")   # the command's own last line
         assert [s for s, _ in bus.live_services()] == ["adder"]
         assert bus.query("demo/sum", Numbers(values=np.arange(3.0)), Total).total == 3.0
     finally:

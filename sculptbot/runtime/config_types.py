@@ -15,6 +15,8 @@ import re
 import types
 import typing
 
+import yaml
+
 
 def check_values(kind: str, config_class: type, values: dict) -> None:
     """ValueError naming the first key whose value is not of its field's annotated kind."""
@@ -22,29 +24,32 @@ def check_values(kind: str, config_class: type, values: dict) -> None:
     for field in dataclasses.fields(config_class):
         if field.name in values and field.name in hints and not _matches(values[field.name], hints[field.name]):
             value, hint = values[field.name], hints[field.name]
-            raise ValueError(f"{kind}: config {field.name} must be {_describe(hint)}, got {value!r}"
-                             + _number_as_text(value, hint))
+            raise ValueError(f"{kind}: config {field.name} must be {_describe(hint)}, got {value!r}")
 
 
-# A number with an exponent that YAML 1.1 (PyYAML, which `--set` values are read with) takes for text: it
-# wants a dot and a signed exponent (1.0e+3). A launch file reads these as numbers (launch_file.py).
+# A number with an exponent that YAML 1.1 (PyYAML) takes for text: it wants a dot and a signed exponent
+# (1.0e+3), so `timeout_s: 1e3` was refused as "got '1e3'". Launch files (launch_file.py) and `--set` values
+# (yaml_value) read these as numbers, as YAML 1.2 does.
 EXPONENT_AS_TEXT = re.compile(r"[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+")
 
 
-def _number_as_text(value, hint) -> str:
-    """A note for a number field given `1e3` or `1.0e12`, which YAML 1.1 read as text: how to write it."""
-    if not (isinstance(value, str) and EXPONENT_AS_TEXT.fullmatch(value) and (_matches(1.0, hint) or _matches(1, hint))):
-        return ""
-    number = float(value)
-    if not math.isfinite(number):
-        return ""
-    if not _matches(1.0, hint):   # a whole number wanted
-        return f" (YAML 1.1 reads {value} as text; write {int(number)})" if number.is_integer() else ""
-    mantissa, e, exponent = repr(number).partition("e")   # repr(1e-07) is '1e-07', itself text to YAML 1.1
-    if e:
-        mantissa, exponent = (mantissa if "." in mantissa else mantissa + ".0"), exponent.lstrip("+")
-        exponent = exponent if exponent.startswith("-") else "+" + exponent
-    return f" (YAML 1.1 reads {value} as text; write {mantissa}{e}{exponent})"
+def read_exponents_as_numbers(loader: type) -> type:
+    """Teach a yaml.SafeLoader subclass to read 1e3, 1e-3 and 5E3 as floats; returns it."""
+    loader.add_implicit_resolver("tag:yaml.org,2002:float", re.compile(f"^{EXPONENT_AS_TEXT.pattern}$"),
+                                 list("-+0123456789."))
+    return loader
+
+
+class _ValueLoader(yaml.SafeLoader):
+    pass
+
+
+read_exponents_as_numbers(_ValueLoader)
+
+
+def yaml_value(text: str):
+    """One `--set KEY=VALUE` value as a launch file would read it (yaml.YAMLError when it does not read)."""
+    return yaml.load(text, Loader=_ValueLoader)
 
 
 def build(kind: str, config_class: type, values: dict):

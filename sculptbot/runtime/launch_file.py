@@ -8,13 +8,12 @@ from __future__ import annotations
 
 import argparse
 import os
-import re
 
 from dataclasses import dataclass, field, fields, replace
 
 import yaml
 
-from sculptbot.runtime.config_types import EXPONENT_AS_TEXT
+from sculptbot.runtime.config_types import read_exponents_as_numbers
 from sculptbot.runtime.session import connect_endpoint, endpoint, endpoint_port
 from sculptbot.runtime.ports import NAME
 
@@ -142,10 +141,7 @@ def _mapping(loader: _Loader, node: yaml.MappingNode) -> _Mapping:
 
 
 _Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _mapping)
-# YAML 1.1 (PyYAML) reads 1e-3, 1.0e12 and 5E3 as text: it wants a dot and a signed exponent (1.0e+12).
-# A launch file reads them as numbers, as YAML 1.2 does (`timeout_s: 1e3` was refused as "got '1e3'").
-_Loader.add_implicit_resolver("tag:yaml.org,2002:float", re.compile(f"^{EXPONENT_AS_TEXT.pattern}$"),
-                              list("-+0123456789."))
+read_exponents_as_numbers(_Loader)   # 1e-3, 1.0e12 are numbers, as in YAML 1.2 (config_types.py)
 
 
 def load_launch(path: str) -> LaunchFile:

@@ -88,6 +88,7 @@ def _announce(service: Service, bus: Bus) -> ServiceInfo | None:
     taken = conflicts(service.name, queryables, outputs, claimed_before(claim, live_infos(bus))) \
         if queryables or outputs else []
     if taken:   # before any port is declared: a refused twin never answers a query or publishes
+        service.start_problem = f"refused on robot namespace {bus.cfg.robot!r}: {'; '.join(taken)}"
         service.log.error("%s refused to start on robot namespace %r: %s. Two would split its queries or "
                           "interleave its messages; stop the other, or start this one with another --robot",
                           service.name, bus.cfg.robot, "; ".join(taken))
@@ -225,7 +226,8 @@ def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading
     try:
         runner.start(time.time_ns())
     except Exception as exc:
-        runner._fail(f"start failed: {type(exc).__name__}: {exc}")
+        service.start_problem = f"start failed: {type(exc).__name__}: {exc}"
+        runner._fail(service.start_problem)
         beats.send("error")
         bus.close()
         return 1

@@ -142,6 +142,7 @@ class Service:
         self.config = config if config is not None else self.Config()
         self.name = name or self.kind
         self.log = logging.getLogger(f"sculptbot.{self.name}")
+        self.start_problem = ""   # why run_live returned 1 (refused, or its start failed): `sculptbot run` says it
 
     # Lifecycle hooks: override what the service needs (message and query handlers sit on their ports).
     def start(self, ctx: "Context") -> None: ...

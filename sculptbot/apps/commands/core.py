@@ -1,11 +1,13 @@
 """`sculptbot run KIND` (one service in this process) and `sculptbot router`."""
 from __future__ import annotations
 
+import sys
 import threading
 
 import yaml
 
 from sculptbot.apps.arg_types import json_object
+from sculptbot.runtime.config_types import yaml_value
 from sculptbot.runtime.session import (DEFAULT_ROUTER, BusConfig, add_bus_args, check_tls, config_file_settings,
                                        config_from_args, connect_endpoint, endpoint, endpoint_port, existing_file,
                                        key_name, open_session)
@@ -45,7 +47,7 @@ def parse_settings(pairs: list[str], config_json: str | None = None) -> dict:
             raise SystemExit(f"--set {key} is given twice; give it once")
         given.add(key)
         try:
-            config[key] = yaml.safe_load(value)
+            config[key] = yaml_value(value)   # 1e3 a number, as in launch files
         except yaml.YAMLError as exc:
             raise SystemExit(f"--set {key}: {value!r} is not a YAML value "
                              f"({getattr(exc, 'problem', None) or type(exc).__name__})") from None
@@ -61,7 +63,11 @@ def cmd_run(args) -> int:
         return 0
     cls = load_service_class(args.kind)
     service = cls.from_config_dict(parse_settings(args.set, args.config_json), name=args.name)
-    return run_live(service, config_from_args(args))
+    code = run_live(service, config_from_args(args))
+    if code and service.start_problem:   # the log line above says more; this is the command's own last line
+        print(f"sculptbot run: failed: {service.name} ({service.kind}) {service.start_problem}", file=sys.stderr,
+              flush=True)
+    return code
 
 
 def cmd_router(args) -> int:

@@ -10,10 +10,15 @@ import time
 import yaml
 
 from sculptbot.apps.arg_types import positive_seconds
+from sculptbot.runtime.config_types import yaml_value
 from sculptbot.runtime.bus import HEARTBEAT
 from sculptbot.runtime.session import add_bus_args, config_from_args
 from sculptbot.runtime.messages import decode
 from sculptbot.interfaces.topics import PLANNER_USE
+
+
+# A failure as every command says one (sculptbot/apps/cli.py): what `planner use` prints before exit 1.
+FAILED = "sculptbot planner use: failed:"
 
 
 def register(sub) -> None:
@@ -40,7 +45,7 @@ def parse_options(pairs: list[str], flag: str = "planner: --set") -> dict:
         if not value.strip():   # YAML would read it as null, and the planner would keep its default silently
             raise SystemExit(f"{flag} {pair!r}: no value after '=' (leave the option out to keep its default)")
         try:
-            parsed = yaml.safe_load(value)
+            parsed = yaml_value(value)   # 1e3 a number, as in launch files
         except yaml.YAMLError as exc:
             problem = getattr(exc, "problem", None) or type(exc).__name__
             raise SystemExit(f"{flag} {key.strip()}: {value!r} is not a value ({problem}; lists are "
@@ -75,8 +80,8 @@ def cmd_use(args) -> int:
     options = parse_options(args.set)
     if args.name not in installed_planners():
         # The service may have plugins this machine lacks: send anyway, the heartbeat tells.
-        print(f"planner: {args.name!r} is not installed here ({', '.join(sorted(installed_planners()))})",
-              file=sys.stderr)
+        print(f"sculptbot planner use: note: {args.name!r} is not installed here "
+              f"({', '.join(sorted(installed_planners()))})", file=sys.stderr)
     else:   # the service would refuse them the same way: say so now, without a bus round trip
         load_planner(args.name).resolve_options(options)
     beats: queue.SimpleQueue = queue.SimpleQueue()
@@ -88,7 +93,7 @@ def cmd_use(args) -> int:
         while not bus.reached() and time.monotonic() < waited:   # a router or peer found late (scouting)
             time.sleep(0.2)
         if not bus.reached():
-            print(f"planner: sent nothing: reached no router or peer [{describe(bus.cfg)}] (is the cell's router "
+            print(f"{FAILED} sent nothing: reached no router or peer [{describe(bus.cfg)}] (is the cell's router "
                   "up, and is --connect right? `sculptbot status` checks the same)", file=sys.stderr)
             return 1
         sent = pub.put(PlannerChoice(planner=args.name, options=options or None))
@@ -108,17 +113,17 @@ def cmd_use(args) -> int:
                 print(f"planner: {hb.service} now uses {details.get('planner')} with {details.get('options')}")
                 return 0
             if details.get("refused_id") == mine:
-                print(f"planner: {hb.service} refused: {details.get('rejected')}", file=sys.stderr)
+                print(f"{FAILED} {hb.service} refused: {details.get('rejected')}", file=sys.stderr)
                 return 1
         live = [i for s, i in bus.live_services_heard(1.0) if s == "planner"]
     if not live:
-        print(f"planner: sent {args.name!r}, but no planner service is live on robot {bus.cfg.robot!r} "
+        print(f"{FAILED} sent {args.name!r}, but no planner service is live on robot {bus.cfg.robot!r} "
               f"[{describe(bus.cfg)}] (`sculptbot status --robot NAME` lists what is where)", file=sys.stderr)
     elif last_beat is None:
-        print(f"planner: sent {args.name!r}; the planner service on robot {bus.cfg.robot!r} is live but sent no "
+        print(f"{FAILED} sent {args.name!r}; the planner service on robot {bus.cfg.robot!r} is live but sent no "
               f"heartbeat in {args.wait:g} s: busy (a long plan?). It takes the choice before its next plan; a "
               "longer --wait shows it confirmed", file=sys.stderr)
     else:
-        print(f"planner: sent {args.name!r}; the planner has not taken it within {args.wait:g} s (busy with a "
+        print(f"{FAILED} sent {args.name!r}; the planner has not taken it within {args.wait:g} s (busy with a "
               "plan?): it takes it before its next plan; a longer --wait shows it confirmed", file=sys.stderr)
     return 1

@@ -200,11 +200,11 @@ def _record(args) -> int:
         stats = rec.stop()
         bus.close()
     if gone:
-        print(f"recording failed: {gone}", file=sys.stderr, flush=True)
+        print(f"sculptbot record: failed: {gone}", file=sys.stderr, flush=True)
         return 1
     if rec.failed:
-        print(f"recording failed: {rec.failed}; `sculptbot recordings recover {args.output}` keeps what was written",
-              file=sys.stderr, flush=True)
+        print(f"sculptbot record: failed: {rec.failed}; `sculptbot recordings recover {args.output}` keeps what was "
+              "written", file=sys.stderr, flush=True)
         return 1
     secs = (rec.stop_ns - rec.start_ns) / 1e9
     if args.topics and stats["written"] <= stats["infos_written"]:   # the _info/** always added aside

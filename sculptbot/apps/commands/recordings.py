@@ -147,7 +147,7 @@ def cmd_export(args) -> int:
                if viewable else f"its {sum(t['count'] for t in held.values())} messages are on "
                f"{', '.join(sorted(held)[:8])}{', ...' if len(held) > 8 else ''}, none of which is drawn" if held
                else "it holds no messages")
-        print(f"recordings export: nothing in {args.file} converts to a viewable message ({why}); "
+        print(f"sculptbot recordings export: failed: nothing in {args.file} converts to a viewable message ({why}); "
               f"{args.output} not written" + (" (the file there is as it was)" if os.path.exists(args.output) else ""),
               file=sys.stderr)
         return 1
