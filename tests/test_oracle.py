@@ -336,6 +336,9 @@ def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path, capsys):
         assert seq["grasps"] == len(seq["transitions"]) == 3 and seq["stop"] == "sequence_done"
         assert seq["final_cd"] < 1.5 * floor < 0.3 * seq["initial_cd"]
         assert [tr["step"] for tr in seq["transitions"]] == [0, 1, 2]
+        short = collect_demo.demo_job(cell, {"trajectory": 8, "target": "reachable/T", "seed": 0, "planner": "sequence",
+                                             "jitter": 0.0, "max_grasps": 2})   # --max-grasps 2: its first two
+        assert short["grasps"] == 2 and [tr["step"] for tr in short["transitions"]] == [0, 1]
         run = eval_sculpt.eval_job(cell, {"target": "X", "method": "geometric/default", "seed": 0, "max_grasps": 1,
                                           "oracle_keep": 2})
         assert run["steps"][0]["planner"] == "geometric" and run["result"].shape == (2048, 3)

@@ -40,7 +40,7 @@ from sculptbot.apps import REPO_ROOT as ROOT
 from sculptbot.apps.dataset_file import FIELDS, DatasetFile, check_existing, check_writable
 from sculptbot.apps.arg_types import grasp_budget, int_in, json_object
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
-from sculptbot.interfaces.planner import MAX_SEED
+from sculptbot.interfaces.planner import MAX_SEED, MAX_STEPS
 from sculptbot.runtime.output_lock import OutputBusy, OutputLock
 from services.world.clay import FIDELITIES
 
@@ -51,11 +51,16 @@ DEMO_FIELDS = FIELDS + ("target",)
 SEED_STRIDE = 100003
 
 
+DEFAULT_GRASPS = 6   # a demonstration's grasps (--max-grasps) unless it replays a stored sequence
+
+
 def register_demo(csub) -> None:
     d = csub.add_parser("demo", help="oracle demonstrations toward target shapes (Table III's demo data)")
     d.add_argument("--shapes", nargs="+", default=list(SHAPES), help=f"targets (default {' '.join(SHAPES)})")
     d.add_argument("--per-shape", type=int_in(1, 100000), default=3, help="trajectories per shape")
-    d.add_argument("--max-grasps", type=grasp_budget, default=6, help="grasps per trajectory")
+    d.add_argument("--max-grasps", type=grasp_budget, default=None,
+                   help=f"grasps per trajectory (default {DEFAULT_GRASPS}; with --planner sequence: at most this many "
+                        "of each stored sequence, default all of it)")
     d.add_argument("--stop", action="store_true", help="end a trajectory when no candidate improves the CD")
     d.add_argument("--samples", type=int_in(2, 64), default=10,
                    help="oracle candidates per step, half Algorithm 1's, half random, all simulated (>= 2)")
@@ -96,7 +101,7 @@ def sequence_job(cell, job: dict) -> dict:
     from services.planner.targets import REACHABLE, REACHABLE_PREFIX, load_reachable_file
     shape = job["target"][len(REACHABLE_PREFIX):]
     stored = load_reachable_file(REACHABLE)[shape]
-    actions = stored["actions"]
+    actions = stored["actions"][:job.get("max_grasps")]   # --max-grasps; None: the whole sequence
     if job["jitter"] > 0:
         actions = jittered(actions, job["jitter"], np.random.default_rng([job["seed"], job["trajectory"]]))
     target = stored["cloud"]
@@ -189,6 +194,8 @@ def cmd_collect_demo(args) -> int:
             raise SystemExit(f"collect demo: the sequences were found at clay fidelity {sorted(made_at)}; "
                              f"replaying them at --fidelity {args.fidelity} would not make the same clay")
     else:
+        if args.max_grasps is None:
+            args.max_grasps = DEFAULT_GRASPS
         _check_planner_and_shapes(args.planner, options, args.shapes)
         if args.planner != "oracle" and not args.weights:
             raise SystemExit(f"collect demo: --planner {args.planner} scores with a learned model: pass --weights FILE")
@@ -260,7 +267,7 @@ def _collect(args, options: dict | None, total: int, dataset: DatasetFile) -> in
     t0 = time.monotonic()
     progress = bar(len(jobs), "collect demo", wanted(args), unit="trajectory")
     for job, result in run_jobs(jobs, "sculptbot.apps.commands.collect_demo:demo_job", args.workers,
-                                {"fidelity": args.fidelity, "max_grasps": args.max_grasps,
+                                {"fidelity": args.fidelity, "max_grasps": args.max_grasps or MAX_STEPS,
                                  "weights": {"model": args.weights} if args.weights else {}}, ray=args.ray):
         progress.update()
         if "error" in result:
