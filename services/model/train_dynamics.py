@@ -57,6 +57,7 @@ RUN_DEFINING = ("trajectories", "centroids", "batch", "lr", "min_lr", "clip", "w
 CKPT_KEYS = ("predictor", "optimizer", "step", "tokenizer", "tokenizer_config", "train_config", "torch_rng",
              "tokenizer_sha256", "meta")
 CACHE_KEYS = ("tokens", "u", "c", "r", "approx_u", "gt_u")
+ENCODING_LINE_S = 60.0   # without a bar, a count line of the encoding at most this often
 
 
 def learning_rate(cfg: TrainConfig, step: int) -> float:
@@ -65,11 +66,18 @@ def learning_rate(cfg: TrainConfig, step: int) -> float:
 
 
 @torch.no_grad()
-def precompute(model: DynamicsModel, data: ds.GraspData, rotations: int, progress: bool = True) -> dict:
-    """Per (transition, rotation): tokens, state-frame centres, c, r, and both kinds of next centres."""
+def precompute(model: DynamicsModel, data: ds.GraspData, rotations: int, progress: bool = True,
+               log=None) -> dict:
+    """Per (transition, rotation): tokens, state-frame centres, c, r, and both kinds of next centres.
+    `progress`: a bar (the command's choice: sculptbot/apps/progress.py); without one, `log` gets a count line
+    every ENCODING_LINE_S seconds (thousands of transitions take minutes)."""
     from tqdm import tqdm
     out = {k: [] for k in ("tokens", "u", "c", "r", "approx_u", "gt_u")}
+    t0 = last = time.monotonic()
     for i in tqdm(range(len(data)), desc="encoding", disable=not progress, dynamic_ncols=True):
+        if not progress and log is not None and time.monotonic() - last >= ENCODING_LINE_S:
+            last = time.monotonic()
+            log(f"encoding: {i}/{len(data)} transitions after {last - t0:.0f} s")
         degs = [ds.rotation_deg(k) for k in range(rotations)]
         states = torch.from_numpy(np.stack([ds.rotate_points(data.states[i], d) for d in degs]))
         nexts = torch.from_numpy(np.stack([ds.rotate_points(data.next_states[i], d) for d in degs]))
@@ -121,7 +129,7 @@ def _cached_precompute(path: Path, model, data: ds.GraspData, cfg: TrainConfig, 
     if cache is not None:
         log(f"precomputed codes from {path}")
         return {k: cache[k] for k in CACHE_KEYS}
-    cache = precompute(model, data, cfg.rotations, progress)
+    cache = precompute(model, data, cfg.rotations, progress, log)
     torch_save(cache, path)   # atomic: a run that dies mid-write leaves the old cache, or none
     log(f"precomputed codes -> {path}")
     return cache
@@ -267,7 +275,9 @@ def loss_terms(model: DynamicsModel, data: ds.GraspData, cache: dict, ti: np.nda
 
 def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -> Path:
     """Train to cfg.steps (or pause at stop_at), resuming from <out>/ckpt-last.pth. Returns that path.
-    Holds <out>'s output lock throughout (OutputBusy if another job has it)."""
+    Holds <out>'s output lock throughout (OutputBusy if another job has it).
+    `progress`: tqdm bars on stderr, else train.log's lines echoed to stdout; the command decides (a bar only
+    on a terminal: sculptbot/apps/progress.py `wanted`, which services do not import)."""
     torch.set_num_threads(cfg.threads)
     device = pick_device(cfg.device)
     out = Path(cfg.out)

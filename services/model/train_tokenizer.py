@@ -206,7 +206,9 @@ def check_resume(ckpt_path: Path, ckpt: dict, cfg: TrainConfig, model_cfg: DVAEC
 
 def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -> Path:
     """Train to cfg.steps (or pause at `stop_at`), resuming from `<out>/ckpt-last.pth` if present. Holds
-    <out>'s output lock throughout (OutputBusy if another job has it)."""
+    <out>'s output lock throughout (OutputBusy if another job has it).
+    `progress`: tqdm bars on stderr, else train.log's lines echoed to stdout; the command decides (a bar only
+    on a terminal: sculptbot/apps/progress.py `wanted`, which services do not import)."""
     with OutputLock(str(cfg.out), "train tokenizer"):
         return _train(cfg, progress, stop_at)
 

@@ -38,6 +38,7 @@ from sculptbot.runtime.bus import BusConfig
 from sculptbot.runtime.session import add_bus_args, config_from_args
 from sculptbot.apps.cell import spawn_sculptbot, stop_process, waiting_notice
 from sculptbot.apps.arg_types import grasp_budget, int_in
+from sculptbot.apps.progress import add_progress_arg, bar, wanted
 from services.world.clay import FIDELITIES
 
 from sculptbot.apps import REPO_ROOT as ROOT  # noqa: E402
@@ -47,6 +48,8 @@ RECORDED_TOPICS = ["fusion/**", "world/**", "arm/state", "_trace/arm/**", "_trac
                    "_trace/world/snapshot/**", "_trace/world/calibration_object/**", "_info/**", "_heartbeat/**"]
 from sculptbot.apps.dataset_file import FIELDS, DatasetFile, check_existing, check_writable  # noqa: E402,F401
 from sculptbot.runtime.output_lock import OutputBusy, OutputLock  # noqa: E402
+
+PROGRESS_LINE_S = 60.0   # without a bar (a log file, a pipe): a count line at most this often
 
 
 def register(sub) -> None:
@@ -65,7 +68,7 @@ def register(sub) -> None:
     r.add_argument("--cells", type=int_in(1, 64), default=1, help="with --launch: how many cells to run in parallel")
     r.add_argument("--recordings", default=os.path.join(ROOT, "recordings"), help="folder for the MCAP files")
     r.add_argument("--record-frames", action="store_true", help="also record camera frames (1.5 MB each)")
-    r.add_argument("--no-progress", action="store_true")
+    add_progress_arg(r)
     r.add_argument("--in-process", action="store_true", help="in-process simulated cells, no bus (data at scale)")
     r.add_argument("--workers", type=int_in(0, 64), default=1,
                    help="with --in-process: cells in parallel, one process each (0 only with --ray)")
@@ -234,8 +237,6 @@ def _folder_datasets(folder: str) -> list[str]:
 
 
 def _in_process(args) -> int:
-    from tqdm import tqdm
-
     from sculptbot.apps.cell_pool import run_jobs
     if not (0 if args.ray else 1) <= args.workers <= 64 or args.warmup < 0 or args.shard_trajectories < 0:
         raise SystemExit("collect: --workers must be in 1..64, --warmup and --shard-trajectories >= 0")
@@ -278,16 +279,16 @@ def _in_process(args) -> int:
         jobs = [{"trajectory": t, "grasps": args.grasps, "seed": args.seed, "half": args.half,
                  "warmup": args.warmup if t % 2 else 0, "sampler": args.sampler} for t in todo]
         failures = 0
-        with tqdm(total=len(jobs), desc="trajectories", disable=args.no_progress) as bar:
+        with bar(len(jobs), "trajectories", wanted(args), unit="trajectory", every_s=PROGRESS_LINE_S) as progress:
             for job, result in run_jobs(jobs, "sculptbot.apps.commands.collect:random_job", args.workers,
                                         {"fidelity": args.fidelity, "weights": {}}, ray=args.ray):
                 if "error" in result:
                     failures += 1
-                    print(f"collect: trajectory {job['trajectory']} failed: {result['error']}", file=sys.stderr,
-                          flush=True)
+                    progress.write(f"collect: trajectory {job['trajectory']} failed: {result['error']}",
+                                   file=sys.stderr)
                 else:
                     files[file_of(job["trajectory"])].add(result["transitions"])
-                bar.update(1)
+                progress.update(1)
     done = sum(len(f.done() & set(span)) for f in files.values())
     print(f"collect: {done} of {len(span)} trajectories ({done * args.grasps} transitions) in {args.out}",
           flush=True)
@@ -336,8 +337,6 @@ def cmd_collect_random(args) -> int:
 
 
 def _over_the_bus(args, dataset: DatasetFile) -> int:
-    from tqdm import tqdm
-
     from sculptbot.apps.cell import Cell
     dataset.remove_leftovers()
     todo = [t for t in range(args.trajectories) if t not in dataset.done()]
@@ -359,12 +358,12 @@ def _over_the_bus(args, dataset: DatasetFile) -> int:
     os.makedirs(args.recordings, exist_ok=True)
     stamp = time.strftime("%Y%m%d-%H%M%S")
     errors: list[str] = []
-    bar = tqdm(total=len(todo) * args.grasps, desc="grasps", disable=args.no_progress)
+    progress = bar(len(todo) * args.grasps, "grasps", wanted(args), unit="grasp", every_s=PROGRESS_LINE_S)
     bar_lock = threading.Lock()
 
     def tick():
         with bar_lock:
-            bar.update(1)
+            progress.update(1)
 
     def work(i: int, robot: str):
         cfg = BusConfig(**{**base_cfg.__dict__, "robot": robot})
@@ -397,7 +396,7 @@ def _over_the_bus(args, dataset: DatasetFile) -> int:
         for t in threads:
             t.join()
     finally:
-        bar.close()
+        progress.close()
         for p in procs:
             stop_process(p, timeout=60)
     done = dataset.done() & set(range(args.trajectories))

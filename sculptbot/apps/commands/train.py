@@ -8,6 +8,7 @@ import dataclasses
 from dataclasses import fields
 
 from sculptbot.apps.arg_types import int_in, json_object
+from sculptbot.apps.progress import wanted
 
 
 def register(sub) -> None:
@@ -30,7 +31,8 @@ def _register_tokenizer(tsub) -> None:
     p.add_argument("--export", default=None, help="after training, write the weights-only file here")
     p.add_argument("--stop-at", type=int_in(1, 10**9), default=None,
                    help="pause at this step (checkpointed; rerun to resume)")
-    p.add_argument("--no-progress", action="store_true", help="log lines instead of a progress bar")
+    p.add_argument("--no-progress", action="store_true",
+                   help="log lines instead of a progress bar (so does output to a file or pipe)")
     p.set_defaults(func=cmd_tokenizer)
 
 
@@ -44,7 +46,7 @@ def cmd_tokenizer(args) -> int:
     device_or_exit(cfg.device, "sculptbot train tokenizer")
     _check_out(cfg.out, "train tokenizer")
     _check_export(args.export, "train tokenizer")
-    ckpt = _one_line(lambda: train(cfg, progress=not args.no_progress, stop_at=args.stop_at), "train tokenizer")
+    ckpt = _one_line(lambda: train(cfg, progress=wanted(args), stop_at=args.stop_at), "train tokenizer")
     if args.export:
         _one_line(lambda: export_weights(ckpt, Path(args.export)), "train tokenizer")
         print(f"exported {args.export}")
@@ -61,7 +63,8 @@ def _register_dynamics(tsub) -> None:
     p.add_argument("--export", default=None, help="after training, write the service's weights file here")
     p.add_argument("--stop-at", type=int_in(1, 10**9), default=None,
                    help="pause at this step (checkpointed; rerun to resume)")
-    p.add_argument("--no-progress", action="store_true", help="log lines instead of a progress bar")
+    p.add_argument("--no-progress", action="store_true",
+                   help="log lines instead of a progress bar (so does output to a file or pipe)")
     p.add_argument("--sweep", action="append", default=None, metavar="KEY=V1,V2",
                    help="a hyper-parameter sweep: every combination is a run in <out>/KEY=V,... (repeatable; "
                         "sculptbot/apps/commands/train_sweep.py)")
@@ -88,7 +91,7 @@ def cmd_dynamics(args) -> int:
     if args.ray:
         raise SystemExit("train dynamics: --ray runs the runs of a --sweep")
     _check_export(args.export, "train dynamics")
-    ckpt = _one_line(lambda: train(cfg, progress=not args.no_progress, stop_at=args.stop_at), "train dynamics")
+    ckpt = _one_line(lambda: train(cfg, progress=wanted(args), stop_at=args.stop_at), "train dynamics")
     if args.export:
         _one_line(lambda: export(ckpt, Path(args.export)), "train dynamics")
         print(f"exported {args.export}")
