@@ -204,12 +204,11 @@ def test_a_client_that_stops_waiting_gets_an_id_to_ask_again_and_asking_again_ne
         assert "no reply within 1 s; the grasp may still be running" in err and "with the same --id" in err, err
         gid = err.split("grasp id ")[1].split()[0]
         assert f"--id {gid}" in err
-        running = svc._busy
+        # Asked again: the grasp may still be running (the command then waits for it, tested on its own in
+        # test_arm_grasp_asked_again_while_it_runs_waits_for_its_result) or have ended; either way its result.
         assert main([*argv, "--id", gid, "--timeout", "60"]) == 0
-        printed = capsys.readouterr()
-        out = json.loads(printed.out)
+        out = json.loads(capsys.readouterr().out)
         assert out["ok"] and out["status"] == "already_executed" and out["grasp_id"] == gid, out
-        assert not running or f"grasp {gid} is still running on the arm; waiting for its result" in printed.err
         assert main([*argv, "--id", gid, "--timeout", "30"]) == 0
         out = json.loads(capsys.readouterr().out)
         assert out["ok"] and out["status"] == "already_executed" and out["grasp_id"] == gid, out
@@ -309,3 +308,42 @@ def test_kept_ledger_from_the_custodian_and_the_file_merge(tmp_path):
         assert isinstance(h.query("grasp", GraspRequest(action=np.array(action), grasp_id="c")), ErrorReply)
     finally:
         svc.stop(h.runner.ctx)
+
+
+def test_arm_grasp_asked_again_while_it_runs_waits_for_its_result(router, capsys):
+    """`sculptbot arm grasp ... --id GID` while that grasp still runs on the arm (its first client was
+    interrupted): the arm refuses it as busy, "still running", until it ends; the command waits and prints the
+    result, where it used to exit 2 "refused (busy)". An arm that answers busy twice, then the result."""
+    from sculptbot.apps.cli import main
+    from sculptbot.interfaces import GraspRequest, GraspResult
+    from sculptbot.runtime.live import run_live
+    from sculptbot.runtime.service import Endpoint, Queryable, Refused, Service
+
+    class RunningArm(Service):
+        kind = "arm"
+
+        def __init__(self):
+            super().__init__(name="arm")
+            self.queryables = {"grasp": Queryable(Endpoint("arm/grasp", GraspRequest, GraspResult), self.grasp)}
+            self.asked = 0
+
+        def grasp(self, ctx, req):
+            self.asked += 1
+            if self.asked <= 2:
+                raise Refused(f"grasp {req.grasp_id} is still running; ask again for its result", kind="busy")
+            return GraspResult(requested=req.action, executed=req.action, grasp_id=req.grasp_id,
+                               status="already_executed")
+
+    arm, stop_live = RunningArm(), threading.Event()
+    thread = threading.Thread(target=run_live, args=(arm, router), kwargs={"stop": stop_live, "install_signals": False})
+    thread.start()
+    try:
+        capsys.readouterr()
+        rc = main(["arm", "grasp", "0.6", "0.01", "0.23", "10", "0.02", "--id", "g1", "--timeout", "60",
+                   *router.to_args()])
+        printed = capsys.readouterr()
+        assert rc == 0 and json.loads(printed.out)["status"] == "already_executed", printed
+        assert "grasp g1 is still running on the arm; waiting for its result" in printed.err and arm.asked == 3
+    finally:
+        stop_live.set()
+        thread.join(30)

@@ -517,6 +517,7 @@ def test_a_stop_ends_a_handler_busy_with_queries_at_its_next_query(router):
         assert not threads[1].is_alive() and codes["relay"] == 0
         asker.join(20)
         assert failure and "relay is stopping: demo/sum was not asked" in str(failure[0]), failure
+        assert failure[0].kind == "unavailable"   # a caller retries such a reply (sculptbot/apps/cell.py)
     finally:
         adder_stop.set()
         relay_stop.set()

@@ -80,21 +80,6 @@ class BackendService(Service):
         # by a backend's check of the service's settings, `check_stream`) reads "camera: config width ...".
         return config_types.build(cls.kind, cls.Config, {**own, "backend_config": backend_config})
 
-    @classmethod
-    def checked_here(cls, checked):
-        """`checked`, once its `check_here()`, where its Config has one, found nothing missing on this machine
-        (a file the config names); else a ValueError named as check_config's. check_config alone judges the
-        form: a config may be checked for another machine (`up --dry-run --machine`)."""
-        try:
-            getattr(checked, "check_here", lambda: None)()
-        except ValueError as exc:
-            raise ValueError(f"{cls.kind}: config {exc}") from None
-        return checked
-
-    @classmethod
-    def from_config_dict(cls, config: dict | None, name: str | None = None) -> "BackendService":
-        return cls(cls.checked_here(cls.check_config(config or {})), name=name)
-
     def config_dict(self) -> dict:
         flat = {k: v for k, v in dataclasses.asdict(self.config).items() if k != "backend_config"}
         return {**flat, **dataclasses.asdict(self.config.backend_config)}

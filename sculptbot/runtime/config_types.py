@@ -30,7 +30,7 @@ def check_values(kind: str, config_class: type, values: dict) -> None:
 # A number with an exponent that YAML 1.1 (PyYAML) takes for text: it wants a dot and a signed exponent
 # (1.0e+3), so `timeout_s: 1e3` was refused as "got '1e3'". Launch files (launch_file.py) and `--set` values
 # (yaml_value) read these as numbers, as YAML 1.2 does.
-EXPONENT_AS_TEXT = re.compile(r"[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+")
+EXPONENT_AS_TEXT = re.compile(r"[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9][0-9_]*)[eE][-+]?[0-9]+")
 
 
 def read_exponents_as_numbers(loader: type) -> type:
@@ -59,6 +59,12 @@ def build(kind: str, config_class: type, values: dict):
         return config_class(**values)
     except ValueError as exc:
         raise _named(exc, f"{kind}: config {exc}") from None
+
+
+class NotHere(ValueError):
+    """A config problem of this machine rather than of the config: a file it names is not here, a GPU it
+    names this host lacks. `up --dry-run --machine M`, a preview of another machine's processes, only warns
+    of these (that machine may have them); everywhere else they are errors like any other."""
 
 
 def _named(exc: ValueError, text: str) -> ValueError:

@@ -81,6 +81,7 @@ import time
 from dataclasses import dataclass, field
 
 from sculptbot.runtime.bus import BusConfig
+from sculptbot.runtime.config_types import NotHere
 from sculptbot.runtime.session import DEFAULT_ROUTER
 from sculptbot.runtime.launch_file import LaunchError, LaunchFile, load_launch, validate
 from sculptbot.runtime.security import KIND_IDENTITY
@@ -256,6 +257,11 @@ def plan(doc: LaunchFile, machine: str | None = None, python: str = sys.executab
     return entries
 
 
+class HostProblem(str):
+    """A problem check_services found that is this machine's (config_types.NotHere: a file or a GPU not here),
+    which a preview of another machine's processes (`up --dry-run --machine`) only warns of."""
+
+
 def check_services(doc: LaunchFile, names: set[str] | None = None, configs: bool = True) -> list[str]:
     """What the file alone cannot say: every kind installed, and (configs) every config key one its service
     takes (Service.check_config: the service classes are imported; their SDKs load only when they start),
@@ -284,15 +290,13 @@ def check_services(doc: LaunchFile, names: set[str] | None = None, configs: bool
             continue
         try:
             checked = _check_config(cls, s.full_config(), s.name)
+            if here:   # what only the machine that runs it can tell (the model's CUDA device); names: this machine's
+                cls.checked_here(checked)
         except (ValueError, TypeError) as exc:
             if here:   # another machine's entry is that machine's to report
-                problems.append(f"{s.where}: service {s.name!r}: {exc}")
+                text = f"{s.where}: service {s.name!r}: {exc}"
+                problems.append(HostProblem(text) if isinstance(exc, NotHere) else text)
             continue
-        if here:
-            try:   # what only the machine that runs it can tell (the model's CUDA device); names: this machine's
-                getattr(checked, "check_here", lambda: None)()
-            except ValueError as exc:
-                problems.append(f"{s.where}: service {s.name!r}: {s.kind}: config {exc}")
         # A Config's `name` names the instance in its topics (camera/<name>/...), on whichever machine it runs.
         instance = getattr(checked, "name", None) if named else None
         if not isinstance(instance, str) or not instance:

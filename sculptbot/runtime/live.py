@@ -19,11 +19,11 @@ import time
 
 import zenoh
 
-from sculptbot.runtime.bus import HEARTBEAT, INFO, Bus, BusConfig, LinkWatch, QueryError, encoding_of
+from sculptbot.runtime.bus import HEARTBEAT, INFO, Bus, BusConfig, LinkWatch, encoding_of
 from sculptbot.runtime.messages import Header, encode
 from sculptbot.runtime.port_conflicts import claimed_before, conflicts, live_infos
 from sculptbot.runtime.schemas import ErrorReply, Heartbeat, ServiceInfo
-from sculptbot.runtime.service import WATCHDOG_ENV, Pending, Runner, Service
+from sculptbot.runtime.service import WATCHDOG_ENV, Pending, Runner, Service, Stopping
 from sculptbot.runtime.signals import on_stop_signal
 
 
@@ -217,7 +217,7 @@ def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading
         # next query, with an error reply its caller may retry on the next instance: it would otherwise run
         # on until `up` gave up waiting and killed the process (10 s), its caller learning nothing meanwhile.
         if stop.is_set():
-            raise QueryError(f"{service.name} is stopping: {topic} was not asked", "unavailable")
+            raise Stopping(f"{service.name} is stopping: {topic} was not asked")
         return bus.query(topic, req, cls, timeout)
     runner = Runner(service, lambda name, msg: pubs[name].put(msg), query, lambda fn: events.put(("call", fn)))
     bus.publisher(f"{INFO}/{service.name}", ServiceInfo).put(info)

@@ -113,6 +113,14 @@ class Refused(Exception):
         self.kind = kind
 
 
+class Stopping(Refused):
+    """What a handler's query raises once its service has been told to stop (sculptbot/runtime/live.py): the
+    handler ends there, and its caller gets an "unavailable" error reply, which it may ask the next instance."""
+
+    def __init__(self, text: str):
+        super().__init__(text, kind="unavailable")
+
+
 class Pending:
     """Return this from a query handler to answer later (from a worker thread): the event loop stays free, so the
     service can refuse or serve other requests meanwhile. The reply is `future`'s result (or its exception,
@@ -170,7 +178,19 @@ class Service:
 
     @classmethod
     def from_config_dict(cls, config: dict | None, name: str | None = None) -> "Service":
-        return cls(cls.check_config(config or {}), name=name)
+        """The service `sculptbot run` starts: its config checked in form and on this machine."""
+        return cls(cls.checked_here(cls.check_config(config or {})), name=name)
+
+    @classmethod
+    def checked_here(cls, checked):
+        """`checked`, once its Config's `check_here()`, where it has one, found nothing this machine lacks (a
+        file the config names, the model's GPU: config_types.NotHere, named as check_config's errors are).
+        check_config alone judges the form: a config may be checked for another machine."""
+        try:
+            getattr(checked, "check_here", lambda: None)()
+        except ValueError as exc:
+            raise config_types._named(exc, f"{cls.kind}: config {exc}") from None
+        return checked
 
     def config_dict(self) -> dict:
         return dataclasses.asdict(self.config)

@@ -205,7 +205,7 @@ class ArmService(BackendService):
             by `up` for the arm it starts here (sculptbot/runtime/launch.py) and by `sculptbot run`."""
             problem = self.ledger_file and ledger_file_problem(self.ledger_file)
             if problem:
-                raise ValueError(f"ledger_file {self.ledger_file}: {problem}")
+                raise config_types.NotHere(f"ledger_file {self.ledger_file}: {problem}")
 
     def __init__(self, config=None, name=None):
         super().__init__(config, name)

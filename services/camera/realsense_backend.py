@@ -83,7 +83,7 @@ class RealSenseCamera(CameraBackend):
             refuse it at every retry, for ever. Its content is open()'s to judge."""
             if self.file and not os.path.isfile(self.file):
                 what = "not a file here" if os.path.exists(self.file) else "no such file"
-                raise ValueError(f"file {self.file}: {what} (a RealSense recording, .db3 or .bag)")
+                raise config_types.NotHere(f"file {self.file}: {what} (a RealSense recording, .db3 or .bag)")
 
         def check_stream(self, name: str, width: int, height: int, fps: float) -> None:
             """The camera service's settings this backend needs (CameraService.Config): a device streams at a

@@ -76,10 +76,11 @@ class ModelService(Service):
                     _check_weights_file(name)
 
         def check_here(self) -> None:
-            """ValueError naming the device when it is CUDA that this machine lacks, and what it has (torch is
-            imported only for a CUDA name; where torch is not importable, the start says what is missing).
-            Asked by `sculptbot run` (from_config_dict) and by `up` for the services it starts on this host
-            (sculptbot/runtime/launch.py); a Config built for another machine (a test's, a preview's) is not."""
+            """config_types.NotHere naming the device when it is CUDA that this machine lacks, and what it has
+            (torch is imported only for a CUDA name; where torch is not importable, the start says what is
+            missing). Asked by `sculptbot run` (Service.from_config_dict) and by `up` for the services it starts
+            on this host (sculptbot/runtime/launch.py; a preview of another machine's only warns of it); a Config
+            built alone (a test's) is not asked."""
             from services.model.device import is_cuda, unavailable
             if not is_cuda(self.device):
                 return
@@ -88,19 +89,7 @@ class ModelService(Service):
             except (ImportError, OSError):   # no usable torch here: the model's start says so
                 return
             if problem:
-                raise ValueError(f"device {self.device}: {problem}")
-
-    @classmethod
-    def from_config_dict(cls, config: dict | None, name: str | None = None) -> "ModelService":
-        """Service.from_config_dict (`sculptbot run model`), refusing a CUDA device this machine lacks before
-        the service starts: a config error, exit 2, which `up` does not restart (at start() it was exit 1,
-        restarted for ever). check_config alone judges the form: a config may be checked for another machine."""
-        checked = cls.check_config(config or {})
-        try:
-            checked.check_here()
-        except ValueError as exc:
-            raise ValueError(f"{cls.kind}: config {exc}") from None
-        return cls(checked, name=name)
+                raise config_types.NotHere(f"device {self.device}: {problem}")
 
     def __init__(self, config=None, name=None):
         super().__init__(config, name)
@@ -288,8 +277,8 @@ def _check_device(device) -> None:
     """The form services/model/device.py pick_device takes: auto, cpu, cuda or cuda:N. Whether torch sees
     that GPU is known only by importing torch on the machine that runs the model (seconds): Config.check_here
     asks, and only for a CUDA name, where the service is to run (`sculptbot run`, `up` on its machine)."""
-    from services.model.device import CHOICES
-    if not isinstance(device, str) or not (device in CHOICES or (device.startswith("cuda:") and device[5:].isdigit())):
+    from services.model.device import CHOICES, is_cuda
+    if not isinstance(device, str) or not (device in CHOICES or is_cuda(device)):
         raise ValueError(f"device {device!r}: expected one of {', '.join(CHOICES)} or cuda:N")
 
 
@@ -301,10 +290,10 @@ def _check_weights_file(name: str) -> None:
         path = resolve_weights(name)
         with open(path, "rb") as f:
             head = f.read(len(LFS_POINTER))
-    except FileNotFoundError as exc:
-        raise ValueError(str(exc)) from None
+    except FileNotFoundError as exc:   # not here: another machine (an `up --machine` preview's) may have it
+        raise config_types.NotHere(str(exc)) from None
     except OSError as exc:   # a folder, no permission
-        raise ValueError(f"model weights {name!r}: cannot be read: {exc.strerror or exc}") from None
+        raise config_types.NotHere(f"model weights {name!r}: cannot be read here: {exc.strerror or exc}") from None
     if not head.startswith(WEIGHTS_MAGIC):
         why = ("a Git LFS pointer, not the file (`git lfs pull` fetches it)" if head.startswith(LFS_POINTER)
                else "empty" if not head else "its first bytes are not a torch file's (a zip archive)")

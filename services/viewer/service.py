@@ -100,7 +100,7 @@ OUTBOX_LOGGER = "foxglove.websocket.connected_client.send_lossy"  # the SDK's on
 class _OutboxFull(logging.Filter):
     """foxglove-sdk drops the oldest queued messages of a client that reads slower than the viewer sends, and
     says only "outbox for client ADDR full", at INFO, at most once in 30 s in the whole process, with no count
-    (rust/foxglove/src/websocket/connected_client/send_lossy.rs in foxglove-sdk): no API, callback or counter
+    (foxglove-sdk 0.30.3, pinned in pyproject.toml; tests/test_viewer_clients.py): no API, callback or counter
     tells more. Each such line is counted here (FoxgloveLive.health: each means one client lost at least one
     message since the line before); the first is raised to a WARNING saying what it means."""
 

@@ -131,6 +131,6 @@ def _one_line(job, command: str):
     except (OutputBusy, CheckpointError) as exc:
         raise SystemExit(f"{command}: {exc}") from None
     except SystemExit as exc:
-        if isinstance(exc.code, str) and not exc.code.startswith(f"{command}: "):
+        if isinstance(exc.code, str) and not exc.code.startswith(command):   # "train dynamics --ray: ..." too
             raise SystemExit(f"{command}: {exc.code}") from None
         raise

@@ -12,17 +12,10 @@ import tempfile
 
 from sculptbot.apps import REPO_ROOT as ROOT
 from sculptbot.apps.arg_types import number_in
-from sculptbot.runtime.launch import (LaunchError, Supervisor, check_services, elsewhere, load_launch, plan,
-                                     unreachable_router)
+from sculptbot.runtime.launch import (HostProblem, LaunchError, Supervisor, check_services, elsewhere, load_launch,
+                                     plan, unreachable_router)
 from sculptbot.runtime.output_lock import OutputBusy, OutputLock
 from sculptbot.runtime.signals import on_stop_signal
-
-
-# Problems that are facts of this host rather than of the file: a file that is not here, a GPU this host lacks
-# (services/model/device.py), a folder the arm's ledger_file cannot be kept in (services/arm/service.py). A
-# preview of another machine's processes (--dry-run --machine) only warns of them.
-HOST_FACTS = ("no such file", "no CUDA GPU here", "CUDA device(s):", "not a file here", "a folder here",
-              "read here", "made here", "writable here")
 
 
 def register(sub) -> None:
@@ -94,7 +87,7 @@ def cmd_up(args) -> int:
     # line parser: about 1-2 s for launch/sim.yaml.)
     problems = check_services(doc, {e.name for e in entries}) + _refused_command_lines(entries, doc)
     if args.dry_run and args.machine:   # a preview of another machine's processes: its files may be there only
-        absent = [p for p in problems if any(fact in p for fact in HOST_FACTS)]
+        absent = [p for p in problems if isinstance(p, HostProblem)]   # a file or a GPU not on this host
         for problem in absent:
             print(f"sculptbot up: warning: {problem} (on this host; machine {args.machine!r} may have it)",
                   file=sys.stderr)
