@@ -15,6 +15,7 @@ __all__ = ["TABLE_Z", "TABLE_XY", "STAGE_CENTER", "STAGE_RADIUS", "STAGE_TOP", "
            "default_cameras", "default_camera"]
 
 TABLE_Z = 0.0
+LIBFRANKA_PORTS = (1337, 1338)  # the robot's command port, the gripper's: libfranka's, fixed (arm and world)
 TABLE_XY = ((-0.3, 1.3), (-0.8, 0.8))  # table top extent, x and y
 STAGE_CENTER = np.array([0.6, 0.0])
 STAGE_RADIUS = 0.04

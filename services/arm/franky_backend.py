@@ -34,12 +34,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sculptbot.interfaces.cell import LIBFRANKA_PORTS  # the robot's and the gripper's TCP ports
 from sculptbot.runtime import config_types
 from services.arm.backend import ArmBackend, Progress, RobotError, quat_to_yaw_deg, wrap_yaw_deg, yaw_to_quat_xyzw
 
 log = logging.getLogger("sculptbot.arm.franky")
 
-LIBFRANKA_PORTS = (1337, 1338)  # the robot's command port, the gripper's (libfranka's fixed TCP ports)
 STATE_CHECK_S = 0.5  # while a gripper command runs, the gripper's state is read this often: a vanished robot
 # then drops the connection within about a second (libfranka's UDP timeout), not at the command's deadline
 

@@ -46,6 +46,7 @@ from sculptbot.interfaces import (CalibrationObjectPlace, CalibrationObjectRemov
 from sculptbot.interfaces.topics import (WORLD_CALIBRATION_PLACE, WORLD_CALIBRATION_REMOVE, WORLD_GROUND_TRUTH,
                                          WORLD_RENDER, WORLD_RESET, WORLD_SCORE, WORLD_SNAPSHOT_RESTORE,
                                          WORLD_SNAPSHOT_SAVE, WORLD_SQUEEZE, WORLD_SQUEEZES, WORLD_STATE)
+from sculptbot.interfaces import cell
 from sculptbot.interfaces.cloud import checked_cloud
 from sculptbot.runtime import config_types
 from sculptbot.runtime.service import Output, Queryable, Refused, Service
@@ -110,7 +111,8 @@ class WorldService(Service):
             from services.world.clay import FIDELITIES
             if self.fidelity not in FIDELITIES:
                 raise ValueError(f"fidelity must be one of {sorted(FIDELITIES)}, got {self.fidelity!r}")
-            problem = config_types.host_problem(self.robot_host, "libfranka's ports are fixed: 1337 and 1338")
+            ports = " and ".join(map(str, cell.LIBFRANKA_PORTS))
+            problem = config_types.host_problem(self.robot_host, f"libfranka's ports are fixed: {ports}")
             if problem:   # the simulated robot serves here, and the arm's franky host names the same address
                 raise ValueError(f"robot_host {self.robot_host!r}: {problem}")
             config_types.at_least(self, 1, "threads", "max_score_actions")

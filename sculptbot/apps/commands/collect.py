@@ -219,13 +219,9 @@ def run_settings(args, in_process: bool) -> dict:
             "fidelity": args.fidelity if in_process else "the cell's own"}
 
 
-def _busy(exc: OutputBusy) -> SystemExit:
-    return SystemExit(f"collect random: {exc}")
-
-
-def _refused(exc: ValueError) -> SystemExit:
-    """A --out that is not this collection's to extend (dataset_file.py says why): a usage error, one line,
-    not `error: ... (ValueError; --log-level DEBUG shows the traceback)`."""
+def _refused(exc: Exception) -> SystemExit:
+    """A --out that is not this collection's to extend (dataset_file.py says why), or that another job holds
+    (OutputBusy): a usage error, one line, not `error: ... (ValueError; --log-level DEBUG shows the traceback)`."""
     return SystemExit(f"collect random: {exc}")
 
 
@@ -264,7 +260,7 @@ def _in_process(args) -> int:
             for path in mine:
                 held.enter_context(OutputLock(path, "collect random"))
         except OutputBusy as exc:
-            raise _busy(exc) from None
+            raise _refused(exc) from None
         try:
             for path in checked:   # again, now that nobody else writes them
                 if path not in mine and os.path.exists(path):
@@ -328,7 +324,7 @@ def cmd_collect_random(args) -> int:
         try:
             held.enter_context(OutputLock(args.out, "collect random"))
         except OutputBusy as exc:
-            raise _busy(exc) from None
+            raise _refused(exc) from None
         try:
             dataset = DatasetFile(args.out, args.grasps, settings=settings)
         except ValueError as exc:
