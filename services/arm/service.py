@@ -76,6 +76,14 @@ FR3_REACH_M = 0.855
 ARM_RANGES = ("x_range", "y_range", "z_range", "rz_range", "d_range")
 
 
+def outside_workspace(config, action) -> list[str]:
+    """Each value of a finite action [x, y, z, rz, d] outside its range of the arm's Config, as "x=0.9 outside
+    [0.5, 0.7]" (empty: within). The arm refuses such a grasp (check_action); `demo --grasp` asks first."""
+    return [f"{n}={v:g} outside [{lo:g}, {hi:g}]"
+            for n, v, (lo, hi) in zip(("x", "y", "z", "rz", "d"), action, (getattr(config, k) for k in ARM_RANGES))
+            if not lo <= v <= hi]
+
+
 def check_workspace(c) -> None:
     """ValueError naming the first ArmService.Config value that is of the wrong form or range: each range two
     finite numbers, low < high, within the FR3's reach (with the approach above it and the observation pose);
@@ -457,10 +465,7 @@ class ArmService(BackendService):
         if not np.all(np.isfinite(a)):
             raise Refused(f"action contains NaN or infinity: {a.tolist()}; nothing moved")
         c = self.config
-        bad = [f"{n}={v:g} outside [{lo:g}, {hi:g}]"
-               for n, v, (lo, hi) in zip(("x", "y", "z", "rz", "d"), a,
-                                         (c.x_range, c.y_range, c.z_range, c.rz_range, c.d_range))
-               if not lo <= v <= hi]
+        bad = outside_workspace(c, a)
         if bad:
             raise Refused("action outside the workspace limits: " + "; ".join(bad) + "; nothing moved")
         return np.array([a[0], a[1], max(a[2], c.stage_top + c.stage_clearance), wrap_yaw_deg(a[3]), a[4]])

@@ -105,22 +105,18 @@ def save_figure(before: dict, after: dict, clouds: tuple, path: str) -> None:
 
 
 def grasp_problem(grasp, launch) -> str | None:
-    """Why the launched cell's arm would refuse this grasp (its workspace limits: the arm service's defaults,
-    or its config in the launch file), or None."""
-    import dataclasses
-    from services.arm.service import ARM_RANGES, ArmService
+    """Why the launched cell's arm would refuse this grasp (its workspace limits: its config in the launch
+    file, or the arm service's defaults), or None."""
+    from services.arm.service import ArmService, outside_workspace
     action = np.asarray(grasp, dtype=float)
     if not np.isfinite(action).all():
         return "X Y Z RZ D must be numbers, not NaN or infinity"
-    arms = [s.config or {} for s in launch.services if s.kind == "arm"]
-    limits = {f.name: f.default for f in dataclasses.fields(ArmService.Config) if f.name in ARM_RANGES}
-    limits.update({k: v for k, v in (arms[0] if arms else {}).items() if k in ARM_RANGES})
+    arms = [s for s in launch.services if s.kind == "arm"]
     try:
-        bounds = [(float(lo), float(hi)) for lo, hi in (limits[k] for k in ARM_RANGES)]
-    except (TypeError, ValueError):   # limits the arm cannot read: its own check says so when it starts
+        config = ArmService.check_config(arms[0].full_config() if arms else {})
+    except (ValueError, TypeError):   # an arm config `up` refuses: it says so when it checks the file
         return None
-    bad = [f"{n}={v:g} outside [{lo:g}, {hi:g}]" for n, v, (lo, hi) in zip(("x", "y", "z", "rz", "d"), action, bounds)
-           if not lo <= v <= hi]
+    bad = outside_workspace(config, action)
     return f"outside the arm's workspace limits: {'; '.join(bad)} (m, m, m, degrees, m)" if bad else None
 
 
