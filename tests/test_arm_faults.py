@@ -338,6 +338,7 @@ def test_arm_grasp_asked_again_while_it_runs_waits_for_its_result(router, capsys
     thread = threading.Thread(target=run_live, args=(arm, router), kwargs={"stop": stop_live, "install_signals": False})
     thread.start()
     try:
+        wait_live(router, "arm", timeout=60)   # before main(): it closes the sessions opened while it runs
         capsys.readouterr()
         rc = main(["arm", "grasp", "0.6", "0.01", "0.23", "10", "0.02", "--id", "g1", "--timeout", "60",
                    *router.to_args()])

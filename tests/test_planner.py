@@ -15,6 +15,7 @@ from sculptbot.runtime.service import Harness
 from services.planner import samplers, targets
 from services.planner.planners import GROUP, Searched, installed_planners, load_planner
 from services.planner.service import PlannerService
+from tests.test_recorder import wait_live
 
 LOW, HIGH = samplers.ACTION_LOW, samplers.ACTION_HIGH
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -597,7 +598,7 @@ def live_planner(router):
     stop = threading.Event()
     th = threading.Thread(target=run_live, args=(svc, router, stop, False), daemon=True)
     th.start()
-    time.sleep(1.0)
+    wait_live(router, "planner", timeout=60)   # before a test's main(): it closes the sessions opened meanwhile
     yield svc
     stop.set()
     th.join(10)

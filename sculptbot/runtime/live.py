@@ -236,7 +236,10 @@ def run_live(service: Service, bus_cfg: BusConfig | None = None, stop: threading
     try:
         _serve(service, bus, runner, events, newest, beats, stop)
     finally:
-        beats.send("stopping")
+        try:
+            beats.send("stopping")
+        except Exception as exc:   # its session closed under it (an in-process caller's close_all): no one to tell
+            service.log.debug("no stopping heartbeat: %s", exc)
         try:
             service.stop(runner.ctx)
         except Exception:
