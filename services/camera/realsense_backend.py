@@ -8,8 +8,10 @@ for rgb8; a recording's colour may be rgb8, bgr8, rgba8, bgra8, yuyv (converted 
 as a device converts it) or y8 (grey, repeated into three channels); any other format is refused at open().
 
 A recording that has played to its end says so ("recording FILE ended") and sets `ended`, so the camera
-service does not reopen it; with `loop: true` it plays again from the start instead (the capture times
-then repeat: they are the recording's).
+service does not reopen it; with `loop: true` it is opened again and plays from the start instead (the
+capture times then repeat: they are the recording's). The looping is ours, not the SDK's repeat_playback:
+played without real time, the SDK's wrap-around skipped a frameset now and then on a busy machine
+(0, 1, 2, 0, 2 where 0, 1, 2, 0, 1 was due).
 """
 from __future__ import annotations
 
@@ -103,6 +105,7 @@ class RealSenseCamera(CameraBackend):
         self.freshest = stream.trigger and not config.file
         self.depth_scale_m = 0.001
         self.ended = False  # a recording played to its end (and does not loop)
+        self._silent_starts = 0   # playbacks in a row that stopped before their first frame (_next_pair)
         self.reopen_on_failure = not config.file  # a device that stopped delivering often comes back reopened
         self.log = logging.getLogger(f"sculptbot.{stream.name or 'camera'}")
         self._pipeline = self._align = self._playback = self._yuyv = None
@@ -120,7 +123,11 @@ class RealSenseCamera(CameraBackend):
             if not os.path.isfile(self.file):
                 raise RuntimeError(f"recording {self.file}: no such file" if not os.path.exists(self.file)
                                    else f"recording {self.file} is not a file")
-            config.enable_device_from_file(self.file, repeat_playback=self.loop)
+            damage = _sqlite_damage(self.file)
+            if damage:   # pyrealsense2 crashed the process (SIGSEGV) on some cut .db3 files: never given one
+                raise RuntimeError(f"recording {self.file} is damaged or not a RealSense recording (truncated, or "
+                                   f"another kind of file?): {damage}")
+            config.enable_device_from_file(self.file, repeat_playback=False)   # looped by _next_pair
         else:
             serials = [d.get_info(rs.camera_info.serial_number) for d in rs.context().query_devices()]
             if not serials or (self.serial and self.serial not in serials):
@@ -236,9 +243,17 @@ class RealSenseCamera(CameraBackend):
             if not ok:
                 # The status reads "stopped" for a moment before playback starts: the end only after a frame
                 # came, or once playback had time to start.
-                if (self._playback is not None and not self.loop
+                if (self._playback is not None
                         and (self._played or time.monotonic() - self._opened_at > 0.5)
                         and self._playback.current_status() == rs.playback_status.stopped):
+                    # Now and then (1 run in 10 of tests/test_realsense.py) the SDK stops a playback without
+                    # giving a single frame: opened again, it plays. A recording of no frames ends after these.
+                    again = self.loop and self._played or not self._played and self._silent_starts < 3
+                    self._silent_starts = 0 if self._played else self._silent_starts + 1
+                    if again:   # from the start (a loop, or a playback that never began)
+                        self.close()
+                        self.open()
+                        continue
                     self.ended = True
                     self.last_error = self._ended_text()
                     return None
@@ -265,6 +280,21 @@ class RealSenseCamera(CameraBackend):
             except RuntimeError:
                 pass  # already stopped (device unplugged)
             self._pipeline = self._playback = None
+
+
+def _sqlite_damage(path: str) -> str | None:
+    """What SQLite's quick_check finds wrong with a .db3 recording (a ROS 2 bag is an SQLite file), or None for
+    a sound one or a file of another kind (.bag: the SDK judges it)."""
+    if not path.lower().endswith(".db3"):
+        return None
+    import contextlib
+    import sqlite3
+    try:
+        with contextlib.closing(sqlite3.connect(f"file:{path}?mode=ro", uri=True)) as db:
+            found = [row[0] for row in db.execute("PRAGMA quick_check")]
+    except sqlite3.DatabaseError as exc:
+        return str(exc)
+    return None if found == ["ok"] else "; ".join(found)[:300]
 
 
 def _same_geometry(depth_profile, color_profile) -> bool:
