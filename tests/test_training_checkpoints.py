@@ -142,10 +142,10 @@ def test_leftovers_of_killed_cache_and_export_writes_are_removed_and_runs_share_
         worker.start()
         for _ in range(600):   # until it says it waits (60 s at most)
             log = tmp_path / "runs" / "b" / "train.log"
-            if log.exists() and "waiting for another run to finish writing" in log.read_text():
+            if log.exists() and f"to finish writing {cache}" in log.read_text():
                 break
             done.wait(0.1)
-        assert "waiting for another run" in log.read_text() and live.exists() and not done.is_set()
+        assert "waiting for another process to finish writing" in log.read_text() and live.exists() and not done.is_set()
         torch_save(torch.load(cache, weights_only=True), cache)   # the writer finishes
         live.unlink()
     finally:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import fcntl
 import os
+from typing import Callable
 
 
 class OutputBusy(RuntimeError):
@@ -26,10 +27,12 @@ def lock_path(output: str) -> str:
 
 
 class OutputLock:
-    """`with OutputLock(path, "train dynamics"):` the job; raises OutputBusy if another job holds it."""
+    """`with OutputLock(path, "train dynamics"):` the job; raises OutputBusy if another job holds it, or with
+    `wait` (a file jobs on other outputs share, such as a cache) says so through `wait(message)` and waits
+    for the holder to finish."""
 
-    def __init__(self, output: str, job: str = "a job"):
-        self.output, self.job, self.path = output, job, lock_path(output)
+    def __init__(self, output: str, job: str = "a job", wait: Callable[[str], None] | None = None):
+        self.output, self.job, self.path, self.wait = output, job, lock_path(output), wait
         self._fd: int | None = None
 
     def __enter__(self) -> "OutputLock":
@@ -39,11 +42,22 @@ class OutputLock:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
+            if self.wait is not None:
+                try:
+                    self.wait(f"waiting for {holder} to finish writing {self.output}")
+                    fcntl.flock(fd, fcntl.LOCK_EX)
+                except BaseException:   # Ctrl-C while waiting: no descriptor left open
+                    os.close(fd)
+                    raise
+                return self._hold(fd)
             os.close(fd)
             busy = OutputBusy(f"{self.output} is being written by {holder}: wait for it to end, or give another "
                               "output")
             busy.holder = holder
             raise busy from None
+        return self._hold(fd)
+
+    def _hold(self, fd: int) -> "OutputLock":
         try:   # who holds it, for the refusal above; the flock is the lock
             os.ftruncate(fd, 0)
             os.pwrite(fd, f"{self.job} (pid {os.getpid()})".encode(), 0)

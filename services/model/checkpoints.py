@@ -12,8 +12,6 @@ share (a sweep's code cache) is written holding its own lock (shared_file).
 """
 from __future__ import annotations
 
-import fcntl
-import os
 import sys
 import zipfile
 from contextlib import contextmanager
@@ -21,7 +19,7 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 from sculptbot.runtime.files import atomic_write, remove_leftovers  # noqa: F401  (train_tokenizer writes with it too)
-from sculptbot.runtime.output_lock import lock_path
+from sculptbot.runtime.output_lock import OutputLock
 
 START_OVER = "move it away to start over, or give another --out"
 
@@ -108,20 +106,12 @@ def load_cache(path: str | Path, check: Callable[[object], str | None], warn: Ca
 @contextmanager
 def shared_file(path: str | Path, log: Callable[[str], None]):
     """`with shared_file(cache, log):` read or write `cache`, a file runs on other outputs share (a sweep's
-    runs side by side make the same code cache), holding its lock (output_lock.lock_path's `.NAME.lock`, a
-    flock the kernel drops when a holder dies): a second run waits for the first to finish writing it, and
-    the hidden temp files of a write a kill cut short are removed (no live writer can own one)."""
-    fd = os.open(lock_path(str(path)), os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            log(f"waiting for another run to finish writing {path}")
-            fcntl.flock(fd, fcntl.LOCK_EX)
+    runs side by side make the same code cache), holding its OutputLock: a second run waits for the first to
+    finish writing it, and the hidden temp files of a write a kill cut short are removed (no live writer can
+    own one)."""
+    with OutputLock(str(path), "a run writing the cache", wait=log):
         remove_leftovers(path)
         yield
-    finally:
-        os.close(fd)   # and the flock with it
 
 
 def stderr_and_log(log: Callable[[str], None], progress: bool) -> Callable[[str], None]:
