@@ -71,7 +71,7 @@ class BackendService(Service):
                 {k: v for k, v in config.items() if k in theirs})
 
     @classmethod
-    def check_config(cls, config: dict):
+    def check_config(cls, config: dict, name: str | None = None):
         """The Config of a flat config mapping, its backend's inside, or a ValueError naming the key that
         neither takes or the first value of the wrong kind or range (sculptbot/runtime/config_types.py)."""
         backend_class, own, theirs = cls._split(dict(config))

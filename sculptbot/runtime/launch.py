@@ -66,7 +66,6 @@ from __future__ import annotations
 import concurrent.futures
 import ctypes
 import dataclasses
-import inspect
 import json
 import os
 import queue
@@ -289,7 +288,7 @@ def check_services(doc: LaunchFile, names: set[str] | None = None, configs: bool
         if not (here or named):   # another machine's entry, checked here only for the name it takes
             continue
         try:
-            checked = _check_config(cls, s.full_config(), s.name)
+            checked = cls.check_config(s.full_config(), name=s.name)
             if here:   # what only the machine that runs it can tell (the model's CUDA device); names: this machine's
                 cls.checked_here(checked)
         except (ValueError, TypeError) as exc:
@@ -307,14 +306,6 @@ def check_services(doc: LaunchFile, names: set[str] | None = None, configs: bool
                             f"{first.name!r} ({first.where}) is {s.kind} {instance!r} too; the two would publish "
                             f"the same topics, and the second is refused at every start: give each its own name")
     return problems
-
-
-def _check_config(cls, config: dict, name: str):
-    """cls.check_config(config), given the entry's name where it takes one (`up` starts every service with
-    `--name NAME`, and a camera without config `name` is the camera of that name)."""
-    if "name" in inspect.signature(cls.check_config).parameters:
-        return cls.check_config(config, name=name)
-    return cls.check_config(config)
 
 
 # ----------------------------------------------------------------------------------------- supervisor

@@ -167,9 +167,11 @@ class Service:
         return "running", {}
 
     @classmethod
-    def check_config(cls, config: dict) -> "Service.Config":
+    def check_config(cls, config: dict, name: str | None = None) -> "Service.Config":
         """The Config of a config mapping (a launch file's, --set's), or a ValueError naming every key Config
-        lacks, or the first value of the wrong kind or range (sculptbot/runtime/config_types.py)."""
+        lacks, or the first value of the wrong kind or range (sculptbot/runtime/config_types.py). `name` is
+        the instance's (`--name`, a launch entry's `name:`), for a Config that takes its own name from it (the
+        camera's); others ignore it."""
         fields = {f.name for f in dataclasses.fields(cls.Config)}
         unknown = set(config) - fields
         if unknown:
@@ -179,7 +181,7 @@ class Service:
     @classmethod
     def from_config_dict(cls, config: dict | None, name: str | None = None) -> "Service":
         """The service `sculptbot run` starts: its config checked in form and on this machine."""
-        return cls(cls.checked_here(cls.check_config(config or {})), name=name)
+        return cls(cls.checked_here(cls.check_config(config or {}, name=name)), name=name)
 
     @classmethod
     def checked_here(cls, checked):

@@ -110,12 +110,6 @@ class CameraService(BackendService):
         except ValueError as exc:
             raise ValueError(f"camera: config name not given, so it is the service's: {exc}") from None
 
-    @classmethod
-    def from_config_dict(cls, config: dict | None, name: str | None = None) -> "CameraService":
-        """BackendService.from_config_dict (`sculptbot run camera`), the config checked under the name the
-        service will have (check_config) and against this machine (a recording that is not here)."""
-        return cls(cls.checked_here(cls.check_config(config or {}, name=name)), name=name)
-
     def __init__(self, config=None, name=None):
         config = config if config is not None else self.Config()
         if not config.name:

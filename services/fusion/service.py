@@ -129,11 +129,11 @@ class FusionService(Service):
             _check_poses(self.poses, self.cameras, source)
 
     @classmethod
-    def check_config(cls, config: dict) -> "FusionService.Config":
+    def check_config(cls, config: dict, name: str | None = None) -> "FusionService.Config":
         """Service.check_config, each refusal a FusionError (a ValueError, as before the checks moved from
         __init__ into Config)."""
         try:
-            return super().check_config(config)
+            return super().check_config(config, name)
         except FusionError:
             raise
         except ValueError as exc:
