@@ -17,12 +17,14 @@ from services.camera.service import CameraService
 rs = pytest.importorskip("pyrealsense2")
 
 W, H, FPS = 64, 48, 30
+TIMEOUT_S = 2.0
 COLOR_K = CameraIntrinsics(width=W, height=H, fx=50.0, fy=51.0, cx=32.5, cy=23.5)
 
 
 def playback(path, name: str = "") -> RealSenseCamera:
     """The realsense backend playing a recording frame by frame (its own Config beside the stream's)."""
-    return RealSenseCamera(Stream(name=name, width=W, height=H, fps=FPS, trigger=False, timeout_s=0.5),
+    # timeout_s: a first frameset came 0.5 s after open() on a busy machine (1 run in 30)
+    return RealSenseCamera(Stream(name=name, width=W, height=H, fps=FPS, trigger=False, timeout_s=TIMEOUT_S),
                            RealSenseCamera.Config(file=str(path), realtime=False))
 
 
@@ -110,7 +112,7 @@ def test_playback_gives_the_recorded_pixels_intrinsics_and_depth_scale(tmp_path)
         # The end of the recording, said as such, at once (not after timeout_s), and not to be reopened.
         assert cam.last_error == (f"recording {path} ended after {len(frames)} frame(s) (loop: false; set loop: "
                                   "true to play it again)")
-        assert cam.ended and time.monotonic() - t0 < 0.5 + 0.4
+        assert cam.ended and time.monotonic() - t0 < TIMEOUT_S
     finally:
         cam.close()
     order = []
@@ -253,10 +255,13 @@ def test_a_triggered_recording_says_when_it_ended_and_is_not_reopened_unless_it_
         got = [m.frame for k in range(1, 8) for _, m in h.send("trigger", Tick(count=k, value=0.0), at_ns=k * 10**9)]
     finally:
         service.stop(h.runner.ctx)
-    assert got == [1, 2, 3]
+    # Played without real time, the SDK's pipeline keeps one frameset: now and then (1 run in 30 on a busy
+    # machine) it replaced a playback's first by its second, so a frame may be missing, never out of order.
+    assert got == list(range(1, len(got) + 1)) and len(got) >= 2
     assert time.monotonic() - t0 < 3.0  # the end is seen as it comes, not after timeout_s per trigger
     state, details = service.health()
-    assert state == "degraded" and details["error"].startswith(f"recording {path} ended after 3 frame(s) (loop: false")
+    assert state == "degraded" and details["error"].startswith(
+        f"recording {path} ended after {len(got)} frame(s) (loop: false")
     assert service.opened and service.backend.ended  # a finished recording is not reopened (it would replay)
 
     service = CameraService.from_config_dict({**config, "loop": True})
@@ -266,4 +271,8 @@ def test_a_triggered_recording_says_when_it_ended_and_is_not_reopened_unless_it_
                   for _, m in h.send("trigger", Tick(count=k, value=0.0), at_ns=k * 10**9)]
     finally:
         service.stop(h.runner.ctx)
-    assert looped == [0, 1, 2, 0, 1, 2, 0] and service.health()[0] == "running"
+    rounds = [[looped[0]]]   # the recording from its start, again and again: each round in recorded order
+    for n in looped[1:]:
+        rounds[-1].append(n) if n > rounds[-1][-1] else rounds.append([n])
+    assert len(rounds) >= 3 and set(looped) <= {0, 1, 2} and all(len(r) >= 2 for r in rounds[:-1]), looped
+    assert service.health()[0] == "running"

@@ -11,7 +11,11 @@ A recording that has played to its end says so ("recording FILE ended") and sets
 service does not reopen it; with `loop: true` it is opened again and plays from the start instead (the
 capture times then repeat: they are the recording's). The looping is ours, not the SDK's repeat_playback:
 played without real time, the SDK's wrap-around skipped a frameset now and then on a busy machine
-(0, 1, 2, 0, 2 where 0, 1, 2, 0, 1 was due).
+(0, 1, 2, 0, 2 where 0, 1, 2, 0, 1 was due). Playback through the SDK's pipeline is not lossless even so:
+the pipeline keeps one frameset for the reader, and on a busy machine it replaced a playback's first by
+its second now and then (1 run in 30 of tests/test_realsense.py: 0, 1, 2, 1, 2, 0). Frames come in
+recorded order; a lost one is not replayed. (The SDK's own queue or a callback instead, with real time
+off, delivered two framesets of a 100-frame recording and no more: pyrealsense2 2.59.1.)
 """
 from __future__ import annotations
 
