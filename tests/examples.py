@@ -62,6 +62,9 @@ EXAMPLES += [
 ]
 EXAMPLES += [
     s.RetainedRequest(service="planner", topic="planner/state"),
+    s.LastSeenRequest(),
+    s.LastSeen(seen={"planner": {"instance": "abc", "kind": "planner", "state": "running", "last_error": "",
+                                 "age_s": 12.5}}),
     s.ClayState(fidelity="fast", x=_rng.random((4, 3), dtype=np.float32), v=np.zeros((4, 3), np.float32),
                 C=np.zeros((4, 3, 3), np.float32), b=np.tile(np.eye(3, dtype=np.float32), (4, 1, 1)), sim_grasps=1,
                 grasps=1, calibration_yaw_deg=float("nan")),

@@ -6,6 +6,7 @@ the states back from the services' zenoh-ext caches. Offline (Harness): the worl
 from __future__ import annotations
 
 import dataclasses
+import subprocess
 import threading
 import time
 
@@ -127,3 +128,36 @@ def test_a_restarted_world_restores_its_clay_and_calibration_object():
             wary.stop(h4.runner.ctx)
     finally:
         restarted.stop(h2.runner.ctx)
+
+
+def test_a_frozen_service_is_listed_gone_from_the_custodians_memory_and_a_stopped_one_is_forgotten(router):
+    """SIGSTOP freezes every thread of a service: its heartbeats stop, and seconds later (3-5 s) its
+    liveliness token goes too. `status` then lists it from the custodian's last heartbeat, GONE, instead
+    of not at all; a service that stops says so and is not listed."""
+    import os
+    import signal
+    from sculptbot.runtime.status import collect
+    from tests.conftest import start, stop as stop_proc
+    custodian = start(router, "custodian")
+    ticker = start(router, "run", "ticker", "--name", "frozen", stderr=subprocess.DEVNULL)
+    quitter = start(router, "run", "doubler", "--name", "quitter", stderr=subprocess.DEVNULL)
+    bus = Bus(router)
+    try:
+        def flags():
+            return {r.service: r.flag for r in collect(bus, 0.5)[0]}
+        wait_until(lambda: {"custodian": "", "frozen": "", "quitter": ""}.items() <= flags().items(), 30,
+                   "the custodian and both tickers to be live")
+        stop_proc(quitter)   # says it stops: forgotten
+        os.kill(ticker.pid, signal.SIGSTOP)
+        seen = []
+        wait_until(lambda: seen.append(flags()) or seen[-1].get("frozen") == "GONE", 40,
+                   "the frozen ticker to be listed GONE")
+        assert "quitter" not in seen[-1] and seen[-1]["custodian"] == ""
+        rows = {r.service: r for r in collect(bus, 0.5)[0]}
+        assert rows["frozen"].state == "running" and "no token and no heartbeat for" in rows["frozen"].last_error
+        assert rows["frozen"].heartbeat_age_s >= 5
+    finally:
+        os.kill(ticker.pid, signal.SIGCONT)
+        for proc in (ticker, quitter, custodian):
+            stop_proc(proc)
+        bus.close()

@@ -33,6 +33,7 @@ log = logging.getLogger("sculptbot.bus")
 
 TRACE, HEARTBEAT, LIVE, INFO = "_trace", "_heartbeat", "_live", "_info"
 RETAINED = "_retained"  # the custodian's queryable: _retained/<a retained output's topic> (custodian.py)
+LAST_SEEN = "_last_seen"  # the custodian's queryable: the last heartbeat of each service it heard (custodian.py)
 
 
 MISSING_AFTER_S = 8.0   # a query with no live service on its namespace fails after this (issue: within 10 s)

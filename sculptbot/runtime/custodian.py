@@ -13,6 +13,11 @@ A state is kept by message type: a starting service asks for the type its output
 (a stray or hostile publisher) is never handed to it as its state; a payload that is not a message of a
 known type is not kept at all (logged), so what is kept is bounded by the types there are.
 
+It also remembers the last heartbeat of each service (by name, whichever instance sent it) until the
+service says it stops, and answers "_last_seen" with them: a service frozen by SIGSTOP keeps no heartbeat
+going and, seconds later, no liveliness token either; `sculptbot status` lists it from this
+memory as GONE instead of losing it from the table (sculptbot/runtime/status.py).
+
 The two survive each other: a restarted custodian gets the states back from the services' caches (history),
 a restarted service gets its own from the custodian. `sculptbot up` starts one after the router. Nothing is
 written to disk; the state of a whole cell that is stopped is gone, as a fresh `up` should start fresh.
@@ -25,11 +30,14 @@ import threading
 import zenoh
 import zenoh.ext
 
-from sculptbot.runtime.bus import RETAINED, Bus, IncomingQuery
+import time
+
+from sculptbot.runtime.bus import HEARTBEAT, LAST_SEEN, RETAINED, Bus, IncomingQuery
 from sculptbot.runtime.messages import MessageError, decode, lookup, peek_schema
-from sculptbot.runtime.schemas import RetainedRequest
+from sculptbot.runtime.schemas import Heartbeat, LastSeen, LastSeenRequest, RetainedRequest
 
 HEARTBEAT_PERIOD_S = 1.0  # `sculptbot status` lists the custodian like a service
+LAST_ERROR_CHARS = 500    # of each service's last error in a LastSeen reply (its size is bounded)
 
 log = logging.getLogger("sculptbot.custodian")
 
@@ -40,6 +48,9 @@ class Custodian:
         # topic -> {schema: payload of the last state of that type published on it}, newest type last
         self._last: dict[str, dict[str, bytes]] = {}
         self._lock = threading.Lock()
+        self._heard: dict[str, tuple[Heartbeat, float]] = {}   # service -> (last heartbeat, monotonic time)
+        bus.subscribe(f"{HEARTBEAT}/**", self._on_heartbeat, raw=True)   # undeclared with the bus
+        bus.serve(LAST_SEEN, self._last_seen, LastSeenRequest)
         self._declared = [
             zenoh.ext.declare_advanced_subscriber(
                 bus.session, bus.key("**/state"), self._on_state,
@@ -68,6 +79,25 @@ class Custodian:
             kept[schema] = payload
         if first:
             log.info("keeping %s", topic)
+
+    def _on_heartbeat(self, _topic: str, payload: bytes) -> None:
+        try:
+            hb = decode(payload, expect=Heartbeat)
+        except MessageError:   # not a heartbeat: nothing to remember (status says what it hears itself)
+            return
+        with self._lock:
+            if hb.state == "stopping":   # a service that says it stops is not missed
+                self._heard.pop(hb.service, None)
+            else:
+                self._heard[hb.service] = (hb, time.monotonic())
+
+    def _last_seen(self, _request: LastSeenRequest) -> LastSeen:
+        now = time.monotonic()
+        with self._lock:
+            heard = dict(self._heard)
+        return LastSeen(seen={name: {"instance": hb.instance, "kind": hb.kind, "state": hb.state,
+                                     "last_error": hb.last_error[-LAST_ERROR_CHARS:], "age_s": round(now - at, 1)}
+                              for name, (hb, at) in heard.items()})
 
     def kept(self) -> list[str]:
         with self._lock:

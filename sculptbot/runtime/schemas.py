@@ -6,7 +6,7 @@ import numpy as np
 from sculptbot.runtime.messages import INT64, Message, array_field, bounded, mapping, message, text
 
 __all__ = ["Heartbeat", "ServiceInfo", "QueryTrace", "ErrorReply", "Tick", "Numbers", "Total",
-           "RetainedRequest"]
+           "RetainedRequest", "LastSeenRequest", "LastSeen"]
 
 
 @message("sculptbot.Heartbeat", 1)
@@ -49,6 +49,21 @@ class RetainedRequest(Message):
     recordings have it); the custodian then answers only a state of that type."""
     service: str = text(128)
     topic: str = text(256)
+
+
+@message("sculptbot.LastSeenRequest", 1)
+class LastSeenRequest(Message):
+    """`sculptbot status` asks the custodian, on `_last_seen`, what it last heard from each service."""
+
+
+@message("sculptbot.LastSeen", 1)
+class LastSeen(Message):
+    """The custodian's answer: service name -> {"instance", "kind", "state", "last_error", "age_s"}, the last
+    heartbeat it heard from that service and how many seconds ago, for every service that has not said it
+    stops. A service that stops answering without saying so (frozen by SIGSTOP or a debugger, its machine cut
+    off, killed with no `up` to restart it) loses its liveliness token when zenoh's lease runs out, and
+    would vanish from `status`; this is how status still lists it (GONE)."""
+    seen: dict = mapping(1 << 16)   # each last_error cut to LAST_ERROR_CHARS (custodian.py)
 
 
 @message("sculptbot.QueryTrace", 1)

@@ -3,7 +3,10 @@
 Two independent signals: the liveliness token (zenoh drops it about 1 ms after the process dies) and the
 heartbeat (sent from the service's main loop every `period_s`). A process hung with the GIL held, or
 stopped, keeps its token but stops heartbeating: that is STALE. Heartbeats without a token come from a
-service that is starting, stopping, or failed to start.
+service that is starting, stopping, or failed to start. A process stopped whole (SIGSTOP, a debugger, its
+machine cut off) keeps nothing going: zenoh drops its token when its session stops answering (3-5 s after a
+SIGSTOP in tests/test_custodian.py), and only the custodian's memory of its last heartbeat (custodian.py,
+"_last_seen") still lists it: GONE. A frozen service let go again (SIGCONT) comes back as it was.
 """
 from __future__ import annotations
 
@@ -13,9 +16,9 @@ from dataclasses import dataclass
 
 import zenoh
 
-from sculptbot.runtime.bus import HEARTBEAT, LIVE, Bus
+from sculptbot.runtime.bus import HEARTBEAT, LAST_SEEN, LIVE, Bus, QueryError
 from sculptbot.runtime.messages import MessageError, decode
-from sculptbot.runtime.schemas import Heartbeat
+from sculptbot.runtime.schemas import Heartbeat, LastSeen, LastSeenRequest
 
 STALE_PERIODS = 3  # no heartbeat for this many periods: stale
 DEFAULT_PERIOD_S = 1.0  # assumed for a token whose heartbeat has never been seen
@@ -33,7 +36,7 @@ class Row:
     last_error: str = ""
     heartbeat_age_s: float | None = None
     live: bool = False  # holds a liveliness token
-    flag: str = ""  # "" | "STALE" | "NO TOKEN"
+    flag: str = ""  # "" | "STALE" | "NO TOKEN" | "GONE"
 
 
 def status_rows(tokens: list[tuple[str, str]], heartbeats: dict[tuple[str, str], tuple[Heartbeat, float]],
@@ -59,6 +62,33 @@ def status_rows(tokens: list[tuple[str, str]], heartbeats: dict[tuple[str, str],
             row.last_error = f"live, but no heartbeat in {listened_s:.1f} s"
         rows.append(row)
     return rows
+
+
+def gone_rows(rows: list[Row], last_seen: dict) -> list[Row]:
+    """Rows for the services the custodian last heard (LastSeen.seen) of which nothing is live or heard now:
+    frozen, cut off, or killed with no restart, and not stopped (a stop says so, and the custodian forgets)."""
+    present = {r.service for r in rows}
+    gone = []
+    for name, seen in sorted(last_seen.items()):
+        if name in present or not isinstance(seen, dict):
+            continue
+        age = seen.get("age_s")
+        why = (f"no token and no heartbeat for {age} s (last state {seen.get('state', '?')}): frozen (SIGSTOP, a "
+               f"debugger), its machine cut off, or killed (and not restarted yet)")
+        last = str(seen.get("last_error") or "")
+        gone.append(Row(name, str(seen.get("instance", "?")), kind=str(seen.get("kind", "")),
+                        state=str(seen.get("state", "")), heartbeat_age_s=age if isinstance(age, (int, float)) else None,
+                        last_error=why + (f" | {last}" if last else ""), flag="GONE"))
+    return gone
+
+
+def last_seen(bus: Bus, timeout: float = 1.0) -> dict:
+    """The custodian's LastSeen.seen, or {} where no custodian answers (`up` with `custodian: false`, a
+    hand-started cell): then a service that vanished is simply not listed."""
+    try:
+        return bus.query(LAST_SEEN, LastSeenRequest(), LastSeen, timeout=timeout).seen or {}
+    except (QueryError, MessageError):
+        return {}
 
 
 def _why_first(details: dict) -> list[tuple[str, object]]:
@@ -138,15 +168,18 @@ def collect(bus: Bus, timeout: float) -> tuple[list[Row], float]:
     now = time.monotonic()
     with lock:
         heartbeats = {k: (hb, now - at) for k, (hb, at) in latest.items()}
-    return status_rows(tokens, heartbeats, now - t0), now - t0
+    rows = status_rows(tokens, heartbeats, now - t0)
+    if "custodian" in {service for service, _ in tokens}:
+        rows = sorted(rows + gone_rows(rows, last_seen(bus)), key=lambda r: (r.service, r.instance))
+    return rows, now - t0
 
 
 def _cut(text: str, n: int) -> str:
     return text if len(text) <= n else text[:n - 3] + "..."   # a cut text says so (the whole is below the table)
 
 
-def _fmt(value, spec: str) -> str:
-    return "-" if value is None else format(value, spec)
+def _fmt(value, spec: str, unit: str = "") -> str:
+    return "-" if value is None else format(value, spec) + unit
 
 
 LAST_ERROR_WIDTH = 80   # the table's LAST ERROR column; longer texts are cut there and shown whole below
@@ -171,8 +204,8 @@ def format_details(rows: list[Row], width: int = 100) -> str:
 
 def format_rows(rows: list[Row]) -> str:
     head = ("SERVICE", "INSTANCE", "KIND", "STATE", "UPTIME", "HANDLED", "ERRORS", "HB AGE", "FLAG", "LAST ERROR")
-    table = [head] + [(r.service, r.instance, r.kind or "-", r.state or "-", _fmt(r.uptime_s, ".0f") + " s",
-                       _fmt(r.handled, "d"), _fmt(r.errors, "d"), _fmt(r.heartbeat_age_s, ".1f") + " s",
+    table = [head] + [(r.service, r.instance, r.kind or "-", r.state or "-", _fmt(r.uptime_s, ".0f", " s"),
+                       _fmt(r.handled, "d"), _fmt(r.errors, "d"), _fmt(r.heartbeat_age_s, ".1f", " s"),
                        r.flag or "ok", _cut(_last_line(r.last_error), LAST_ERROR_WIDTH))
                       for r in rows]
     widths = [max(len(row[i]) for row in table) for i in range(len(head))]

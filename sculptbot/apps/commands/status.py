@@ -10,7 +10,8 @@ from sculptbot.runtime.status import collect, format_details, format_rows, other
 
 
 def register(sub) -> None:
-    p = sub.add_parser("status", help="list live services, their heartbeats, and the stale ones")
+    p = sub.add_parser("status", help="list live services, their heartbeats, the stale ones, and those gone "
+                                      "without stopping (the custodian's memory)")
     p.add_argument("--timeout", type=positive_seconds, default=1.5,
                    help="seconds to listen for heartbeats (longer, up to 3 periods, while one is missing)")
     add_bus_args(p)
@@ -36,8 +37,11 @@ def cmd_status(args) -> int:
     details = format_details(rows)
     if details:
         print("\n" + details)
-    stale = [r for r in rows if r.flag == "STALE"]
-    if stale:
-        print(f"\n{len(stale)} stale: " + ", ".join(f"{r.service}/{r.instance}" for r in stale), file=sys.stderr)
-        return 1
-    return 0
+    failing = 0
+    for flag in ("STALE", "GONE"):
+        flagged = [r for r in rows if r.flag == flag]
+        if flagged:
+            print(f"\n{len(flagged)} {flag.lower()}: " + ", ".join(f"{r.service}/{r.instance}" for r in flagged),
+                  file=sys.stderr)
+            failing = 1
+    return failing
