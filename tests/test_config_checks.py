@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import os
 import subprocess
+import sys
 import textwrap
+from pathlib import Path
 
 import pytest
 import torch
@@ -283,3 +285,24 @@ def test_a_refused_args_flag_names_the_file_and_line(tmp_path, capsys):
                     "  - {name: t, kind: ticker}\n  - {name: a, kind: adder, args: [--bogus]}\n")
     refused(capsys, rf"^sculptbot up: error: {path}:5: service 'a': its command line is refused: sculptbot: error: "
                     "unrecognized arguments: --bogus", ["up", "--dry-run", str(path)])
+
+
+@pytest.mark.skipif(not NO_GPU, reason="torch sees a GPU here: cuda is not refused")
+def test_a_cuda_model_is_checked_without_torch_in_the_checking_process(tmp_path):
+    """`up` checks a CUDA model's device before starting it; a supervisor that imported torch for that would
+    carry it for the cell's whole life. The check asks a child Python (device.unavailable_here), from any
+    working directory."""
+    code = textwrap.dedent("""
+        import sys
+        from services.model.service import ModelService
+        try:
+            ModelService.from_config_dict({"device": "cuda"})
+        except ValueError as exc:
+            print(exc)
+        print("torch imported:", "torch" in sys.modules)
+    """)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=300,
+                          env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+    assert done.returncode == 0, done.stderr
+    assert "model: config device cuda: torch sees no CUDA GPU here" in done.stdout, done.stdout
+    assert "torch imported: False" in done.stdout, done.stdout

@@ -6,6 +6,11 @@ against recordings and committed reports, and CUDA's scatter-adds (index_add_) a
 """
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 CHOICES = ("auto", "cpu", "cuda")
 
 
@@ -25,6 +30,31 @@ def unavailable(name: str) -> str | None:
     if index >= count:
         return f"this machine has {count} CUDA device(s): {', '.join(_described(torch, i) for i in range(count))}"
     return None
+
+
+_PROBE = ("import sys\nfrom services.model.device import unavailable\n"
+          "print(unavailable(sys.argv[1]) or '', end='')")
+
+
+def unavailable_here(name: str) -> str | None:
+    """unavailable(name), asked of a child Python where this process has not imported torch: `up` checks a
+    CUDA model's device before it starts it, and a supervisor that imported torch for that would carry it
+    (about 220 MB, and seconds) for as long as the cell runs. ImportError where the child has no usable
+    torch; None where the child fails otherwise (the model's start then says why)."""
+    if "torch" in sys.modules:
+        return unavailable(name)
+    root = str(Path(__file__).resolve().parents[2])   # this checkout's `services`, wherever `up` runs from
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, (root, os.environ.get("PYTHONPATH"))))}
+    try:
+        done = subprocess.run([sys.executable, "-c", _PROBE, name], capture_output=True, text=True, env=env,
+                              timeout=120)
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    if done.returncode != 0:
+        if "ImportError" in done.stderr or "ModuleNotFoundError" in done.stderr or "OSError" in done.stderr:
+            raise ImportError(done.stderr.strip().splitlines()[-1] if done.stderr.strip() else "torch")
+        return None
+    return done.stdout or None
 
 
 def _described(torch, index: int) -> str:
