@@ -14,6 +14,31 @@ def _savez(path: str, arrays: dict) -> None:
     with open(path, "wb") as fh:   # a file, not a name: numpy would add ".npz" to the temporary's
         np.savez(fh, **arrays)
 
+
+def _check_resumable(path: Path, settings: dict, keys: tuple[str, ...]) -> None:
+    """A ValueError, in this tool's own flags, unless `path` is a dataset this tool made with `settings` (a
+    resume; collect's check_existing words its refusals in collect's flags, --grasps and --out)."""
+    import json
+    import zipfile
+
+    from sculptbot.apps.dataset_file import SETTINGS_KEY
+    if not zipfile.is_zipfile(path):
+        raise ValueError(f"{path} exists and is not a dataset file (not an .npz archive): give another path")
+    with np.load(path, allow_pickle=False) as f:
+        lacking = [k for k in keys if k not in f.files]
+        try:
+            stored = json.loads(str(f[SETTINGS_KEY])) if SETTINGS_KEY in f.files else None
+        except ValueError:
+            stored = "unreadable"
+    if lacking:
+        raise ValueError(f"{path} holds another kind of dataset (it lacks {', '.join(lacking)}): give another path")
+    if stored != settings:
+        made = ("no settings recorded (another tool's, or an older sim_dataset's)" if stored is None
+                else f"settings {stored}")
+        raise ValueError(f"{path} was made with {made}, not this run's {settings}: give its --seed and --steps "
+                         "to extend it, or another path")
+
+
 def make_sim_dataset(path: str | Path, trajectories: int, steps: int, seed: int = 0, points: int = 2048,
                      log=print) -> Path:
     """Random grasps from the start shape with ClaySim (fast fidelity, one thread), written in the
@@ -23,12 +48,12 @@ def make_sim_dataset(path: str | Path, trajectories: int, steps: int, seed: int 
 
     import json
 
-    from sculptbot.apps.dataset_file import FIELDS as keys, SETTINGS_KEY, check_existing
+    from sculptbot.apps.dataset_file import FIELDS as keys, SETTINGS_KEY
     path = Path(path)
     settings = {"tool": "sim_dataset", "seed": seed, "steps": steps, "points": points}
     data = {k: [] for k in keys}
     if path.exists():   # a resume: only this tool's file made with these settings (another --steps mixed lengths)
-        check_existing(str(path), steps, keys, settings)
+        _check_resumable(path, settings, keys)
         with np.load(path, allow_pickle=False) as f:
             data = {k: list(f[k]) for k in keys if k in f.files}
             data.update({k: [] for k in keys if k not in data})
@@ -69,5 +94,5 @@ if __name__ == "__main__":
     a = p.parse_args()
     try:
         make_sim_dataset(a.path, a.trajectories, a.steps, a.seed)
-    except ValueError as exc:   # a path that is not this dataset to extend (dataset_file.check_existing says why)
+    except ValueError as exc:   # a path that is not this dataset to extend (_check_resumable says why)
         raise SystemExit(f"sim_dataset: error: {exc}") from None
