@@ -191,3 +191,28 @@ def test_a_demo_resume_is_refused_when_its_settings_or_targets_differ(tmp_path, 
     from sculptbot.runtime.output_lock import OutputLock
     with OutputLock(str(out), "collect demo"):
         refused(capsys, r"collect demo: .*demo.npz is being written by collect demo \(pid \d+\)", made)
+
+
+def test_collect_launch_cells_take_loopback_addresses_whose_libfranka_ports_are_free(tmp_path):
+    """Two `collect --launch --cells N` side by side (copies of one launch file, other router ports) gave
+    their simulated robots the same fixed addresses: the cells now take addresses free at the start."""
+    import socket
+
+    import yaml
+
+    from sculptbot.apps.commands.collect import _cell_launch_files
+    from sculptbot.interfaces.cell import LIBFRANKA_PORTS
+    launch = tmp_path / "cell.yaml"
+    launch.write_text(yaml.safe_dump({"robot": "c", "router": {"listen": ["tcp/127.0.0.1:7999"]}, "services": [
+        {"kind": "world"}, {"kind": "arm", "config": {"backend": "franky"}}]}))
+    with socket.socket() as taken:   # a running collection's first cell robot
+        taken.bind(("127.0.10.2", LIBFRANKA_PORTS[0]))
+        taken.listen()
+        files = _cell_launch_files(str(launch), 2, str(tmp_path))
+    hosts = []
+    for robot, path in files:
+        spec = yaml.safe_load(open(path))
+        world, arm = (e["config"] for e in spec["services"])
+        assert world["robot_host"] == arm["host"] and spec["robot"] == robot
+        hosts.append(world["robot_host"])
+    assert "127.0.10.2" not in hosts and len(set(hosts)) == 2 and [r for r, _ in files] == ["c-0", "c-1"]

@@ -176,17 +176,39 @@ def _with_retries(run, what: str, attempts: int = 3):
                   flush=True)
 
 
+def _free_robot_hosts(count: int) -> list[str]:
+    """`count` loopback addresses (127.0.K.2, K from 10) on which libfranka's fixed ports are free now: a
+    simulated robot serves there. Fixed ones (127.0.10+i.2) collided when two collections from copies of one
+    launch file ran side by side."""
+    import socket
+
+    from sculptbot.interfaces.cell import LIBFRANKA_PORTS
+    found = []
+    for k in range(10, 256):
+        host = f"127.0.{k}.2"
+        try:
+            for port in LIBFRANKA_PORTS:
+                with socket.socket() as probe:
+                    probe.bind((host, port))
+        except OSError:   # taken (another cell's robot), or no such loopback address here
+            continue
+        found.append(host)
+        if len(found) == count:
+            return found
+    raise SystemExit(f"collect: no {count} loopback addresses 127.0.K.2 with libfranka's ports "
+                     f"{LIBFRANKA_PORTS} free (found {len(found)})")
+
+
 def _cell_launch_files(launch: str, cells: int, folder: str) -> list[tuple[str, str]]:
     """(robot namespace, launch file) per cell: own namespace and simulated robot address, one router."""
     with open(launch) as fh:
         base = yaml.safe_load(fh)
     files = []
-    for i in range(cells):
+    for i, host in enumerate(_free_robot_hosts(cells)):
         spec = yaml.safe_load(yaml.safe_dump(base))
         spec["robot"] = f"{base.get('robot', 'sim')}-{i}"
         if i > 0:
             spec["router"] = False
-        host = f"127.0.{10 + i}.2"
         for entry in spec["services"]:
             if entry["kind"] == "world":
                 entry.setdefault("config", {})["robot_host"] = host
