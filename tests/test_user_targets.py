@@ -208,3 +208,26 @@ def test_a_huge_file_is_checked_on_a_sample_of_its_points(tmp_path, caplog, monk
     assert "30000 points; a random 5000 of them stand for it (it is thinned to 2048 anyway)" in caplog.text
     assert loaded.shape == (2048, 3) and shape_scores(loaded, load_target("square"))["iou"] > 0.95
     np.testing.assert_array_equal(loaded, load_target(str(tmp_path / "scan.npy")))   # the same sample each time
+
+
+def test_text_point_files_read_by_numpy_give_what_the_line_by_line_reader_gives(tmp_path):
+    """numpy's loadtxt reads a text cloud's points after its header (5x faster); the same files, read line by
+    line, give the same points: columns after x y z, a .pts count, a header, comments, blank and CRLF lines."""
+    from services.planner.targets import _read_text_points, _read_text_points_by_line
+    pts = cylinder().astype(np.float64)[:500]
+    files = {
+        "colour.xyz": "".join(f"{x:.7f} {y:.7f} {z:.7f} 255 128 0\n" for x, y, z in pts),
+        "count.pts": f"{len(pts)}\n" + "".join(f"{x:.7f} {y:.7f} {z:.7f} 7\n" for x, y, z in pts),
+        "sheet.xyz": "# scanner export\nX,Y,Z,intensity\n" + "".join(f"{x:.7f}, {y:.7f}, {z:.7f},3\n" for x, y, z in pts),
+        "crlf.xyz": "\r\n".join(f"{x:.7f}\t{y:.7f}\t{z:.7f}" for x, y, z in pts) + "\r\n\r\n// end\r\n",
+        "gaps.xyz": "\n".join(f"{x} {y} {z}" + ("\n" if i % 50 == 0 else "") for i, (x, y, z) in enumerate(pts)),
+    }
+    for name, text in files.items():
+        path = tmp_path / name
+        path.write_text(text)
+        fast, by_line = _read_text_points(str(path), path.suffix), _read_text_points_by_line(str(path), path.suffix)
+        np.testing.assert_array_equal(fast, by_line, err_msg=name)
+        np.testing.assert_allclose(fast, pts, atol=1e-6, err_msg=name)
+    (tmp_path / "mixed.xyz").write_text("".join(f"{x} {y} {z}\n" for x, y, z in pts[:5]) + "1 2\n")
+    with pytest.raises(ValueError, match=r"line 6 is not x y z numbers: '1 2'"):   # numpy fails, the lines say why
+        _read_text_points(str(tmp_path / "mixed.xyz"), ".xyz")

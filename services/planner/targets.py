@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import os
+import warnings
 import zipfile
 import zlib
 
@@ -466,7 +467,51 @@ def _declared_vertices(path: str, ext: str) -> int:
 def _read_text_points(path: str, ext: str) -> np.ndarray:
     """x y z per line, any further columns (intensity, colour) ignored; a .pts may start with a count line, and
     any file with one line of column names.
-    (open3d's reader returns uninitialised points for a .pts with colour columns, and skips bad lines.)"""
+    (open3d's reader returns uninitialised points for a .pts with colour columns, and skips bad lines.)
+    numpy's loadtxt reads the lines after the header (0.45-1.0 s a million, 2.3 s line by line); a file
+    it will not read is read line by line, which names the line that is wrong."""
+    start, delimiter = _text_points_start(path, ext)
+    if start is not None:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")   # loadtxt's "input contained no data"
+                pts = np.loadtxt(path, dtype=np.float64, comments=("#", "//"), delimiter=delimiter, skiprows=start,
+                                 usecols=(0, 1, 2), ndmin=2, encoding="utf-8")
+            if len(pts):
+                return pts
+        except (ValueError, IndexError, UnicodeDecodeError):
+            pass
+    return _read_text_points_by_line(path, ext)
+
+
+def _skipped_before_points(line: str, fields: list[str], ext: str, header_seen: bool) -> str | None:
+    """Why a line before the first point is not a point ("blank", "count", "header"), or None."""
+    if not fields or line.lstrip().startswith(("#", "//")):
+        return "blank"
+    if ext == ".pts" and len(fields) == 1 and fields[0].isdigit():
+        return "count"
+    if not header_seen and all(f.isalpha() and f.lower() not in ("nan", "inf", "infinity") for f in fields):
+        return "header"   # a column header first ("x,y,z", "X Y Z intensity"), as spreadsheets write
+    return None
+
+
+def _text_points_start(path: str, ext: str, looked: int = 1000) -> tuple[int | None, str | None]:
+    """(lines before the first point, its delimiter: "," or None for white space), or (None, None) where no
+    point line is among the first `looked` lines or one is binary."""
+    header_seen = False
+    with open(path, errors="replace") as fh:
+        for index, line in enumerate(fh):
+            if index >= looked or "\x00" in line or "\ufffd" in line:
+                return None, None
+            fields = line.replace(",", " ").split()
+            why = _skipped_before_points(line, fields, ext, header_seen)
+            header_seen |= why == "header"
+            if why is None:
+                return index, ("," if "," in line else None)
+    return None, None
+
+
+def _read_text_points_by_line(path: str, ext: str) -> np.ndarray:
     rows, header_seen = [], False
     with open(path, errors="replace") as fh:
         for number, line in enumerate(fh, 1):
@@ -475,11 +520,9 @@ def _read_text_points(path: str, ext: str) -> np.ndarray:
             fields = line.replace(",", " ").split()
             if not fields or line.lstrip().startswith(("#", "//")):
                 continue
-            if ext == ".pts" and not rows and len(fields) == 1 and fields[0].isdigit():
-                continue   # the point count
-            if not rows and not header_seen and all(f.isalpha() and f.lower() not in ("nan", "inf", "infinity")
-                                                    for f in fields):
-                header_seen = True   # a column header first ("x,y,z", "X Y Z intensity"), as spreadsheets write
+            why = None if rows else _skipped_before_points(line, fields, ext, header_seen)
+            if why is not None:
+                header_seen |= why == "header"
                 continue
             try:
                 rows.append([float(v) for v in fields[:3]])
