@@ -240,6 +240,13 @@ def test_recordings_that_cannot_deliver_are_refused_at_open_naming_file_and_reas
         with pytest.raises(RuntimeError, match=f"^recording {path}.*" + match):
             cam.open()
         assert cam._pipeline is None  # nothing left running (a reopen every 2 s would pile them up)
+    # A name with '#', '?' or '%' (a take number): the SQLite check still reads this file, read-only.
+    odd = tmp_path / "take #2?%.db3"
+    odd.write_bytes(data[:len(data) // 2])
+    before = sorted(tmp_path.iterdir())
+    with pytest.raises(RuntimeError, match=r"is damaged or not a RealSense recording"):
+        playback(odd).open()
+    assert sorted(tmp_path.iterdir()) == before   # no empty database made beside it
 
 
 def test_a_triggered_recording_says_when_it_ended_and_is_not_reopened_unless_it_loops(tmp_path):

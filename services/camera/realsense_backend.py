@@ -16,9 +16,16 @@ the pipeline keeps one frameset for the reader, and on a busy machine it replace
 its second now and then (1 run in 30 of tests/test_realsense.py: 0, 1, 2, 1, 2, 0). Frames come in
 recorded order; a lost one is not replayed. (The SDK's own queue or a callback instead, with real time
 off, delivered two framesets of a 100-frame recording and no more: pyrealsense2 2.59.1.)
+
+Known SDK crash: now and then stopping a playback pipeline ends the process with SIGSEGV, on one of the
+SDK's threads in librealsense::pipeline::config::get_repeat_playback (gdb backtraces of a loop that plays a
+3-frame recording, stops and reopens it: 3 crashes in about 1,500 cycles). Nothing in Python can prevent
+it: keeping the rs.config alive did not, and the SDK's own repeat_playback instead (no stop per wrap) gave
+no frame after the first pass with real time off.
 """
 from __future__ import annotations
 
+import functools
 import logging
 import os
 import time
@@ -274,6 +281,9 @@ class RealSenseCamera(CameraBackend):
         return None
 
     def _ended_text(self) -> str:
+        if self.loop:   # only a recording that never gave a frame ends while looping (_next_pair)
+            return (f"recording {self.file} gave no frame in {self._silent_starts} playbacks from its start "
+                    "(loop: true): it holds no frameset with depth and colour together?")
         return (f"recording {self.file} ended after {self._played} frame(s) (loop: false; set loop: true to "
                 "play it again)")
 
@@ -288,13 +298,24 @@ class RealSenseCamera(CameraBackend):
 
 def _sqlite_damage(path: str) -> str | None:
     """What SQLite's quick_check finds wrong with a .db3 recording (a ROS 2 bag is an SQLite file), or None for
-    a sound one or a file of another kind (.bag: the SDK judges it)."""
+    a sound one or a file of another kind (.bag: the SDK judges it). Checked once per file version (path,
+    size, mtime): a looping recording is opened again at every wrap, within the camera's timeout_s."""
     if not path.lower().endswith(".db3"):
         return None
+    st = os.stat(path)
+    return _quick_check(os.path.realpath(path), st.st_size, st.st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=64)
+def _quick_check(path: str, _size: int, _mtime_ns: int) -> str | None:
     import contextlib
     import sqlite3
+    from pathlib import Path
+    # A URI of the path (as_uri escapes '#', '?' and '%', which would end the path and lose mode=ro: SQLite
+    # then made an empty file beside it and judged that one sound).
+    uri = Path(path).as_uri() + "?mode=ro"
     try:
-        with contextlib.closing(sqlite3.connect(f"file:{path}?mode=ro", uri=True)) as db:
+        with contextlib.closing(sqlite3.connect(uri, uri=True)) as db:
             found = [row[0] for row in db.execute("PRAGMA quick_check")]
     except sqlite3.DatabaseError as exc:
         return str(exc)
