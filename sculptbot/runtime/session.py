@@ -110,9 +110,12 @@ def connect_endpoint(text: str) -> str:
     return text
 
 
+NO_SUCH_FILE = "no such file"   # existing_file's refusal ends so: `up --dry-run --machine` only warns of it
+
+
 def existing_file(text: str) -> str:
     if not os.path.isfile(text):
-        raise argparse.ArgumentTypeError(f"{text}: no such file")
+        raise argparse.ArgumentTypeError(f"{text}: {NO_SUCH_FILE}")
     return text
 
 

@@ -40,7 +40,7 @@ def _refused_command_lines(entries, doc=None) -> list[str]:
     import io
 
     from sculptbot.apps.cli import build_parser
-    from sculptbot.runtime.session import check_tls, config_file_settings
+    from sculptbot.runtime.session import NO_SUCH_FILE, check_tls, config_file_settings
     where = {}
     if doc is not None:
         where = {s.name: f"{s.where}: service {s.name!r}" for s in doc.services}
@@ -55,8 +55,10 @@ def _refused_command_lines(entries, doc=None) -> list[str]:
                 parsed = parser.parse_args(e.cmd[3:])   # after `python -m sculptbot`
             except SystemExit:
                 why = said.getvalue().strip().splitlines()
-                problems.append(f"{where.get(e.name, e.name)}: its command line is refused: "
-                                f"{why[-1] if why else 'bad arguments'}")
+                problem = (f"{where.get(e.name, e.name)}: its command line is refused: "
+                           f"{why[-1] if why else 'bad arguments'}")
+                # A file flag (--config F) naming a file not here: the machine it runs on may have it.
+                problems.append(HostProblem(problem) if why and why[-1].endswith(f": {NO_SUCH_FILE}") else problem)
                 continue
         config = getattr(parsed, "zenoh_config", None)
         if config and config not in read:   # a zenoh config it cannot read, or TLS settings it would fail on
@@ -67,7 +69,9 @@ def _refused_command_lines(entries, doc=None) -> list[str]:
             except ValueError as exc:
                 read[config] = str(exc)
         if config and read[config]:
-            problems.append(f"{e.name}: {read[config]}")
+            problem = f"{e.name}: {read[config]}"
+            # Certificates a TLS config names that are not here (security.py's wording): the machine's own.
+            problems.append(HostProblem(problem) if "which does not exist here" in read[config] else problem)
     return problems
 
 
