@@ -161,3 +161,30 @@ def test_a_frozen_service_is_listed_gone_from_the_custodians_memory_and_a_stoppe
         for proc in (ticker, quitter, custodian):
             stop_proc(proc)
         bus.close()
+
+
+def test_the_custodian_forgets_a_service_when_that_instance_stops_and_remembers_the_latest_64(router):
+    from sculptbot.runtime.custodian import MAX_REMEMBERED
+    from sculptbot.runtime.messages import encode
+    from sculptbot.runtime.schemas import Heartbeat, LastSeenRequest
+    bus = Bus(router)
+    custodian = Custodian(bus)
+    try:
+        def beat(service, instance, state="running"):
+            custodian._on_heartbeat("", encode(Heartbeat(service=service, instance=instance, kind="ticker",
+                                                         state=state, last_error="x" * 2000)))
+        beat("planner", "old")
+        beat("planner", "new")          # restarted: the new instance is the one remembered
+        beat("planner", "old", "stopping")   # the old one's late goodbye does not forget the new one
+        seen = custodian._last_seen(LastSeenRequest()).seen
+        assert seen["planner"]["instance"] == "new" and len(seen["planner"]["last_error"]) == 500
+        beat("planner", "new", "stopping")
+        assert "planner" not in custodian._last_seen(LastSeenRequest()).seen
+        for n in range(MAX_REMEMBERED + 10):
+            beat(f"s{n}", "i")
+        seen = custodian._last_seen(LastSeenRequest()).seen
+        assert len(seen) == MAX_REMEMBERED and "s0" not in seen and f"s{MAX_REMEMBERED + 9}" in seen
+        encode(custodian._last_seen(LastSeenRequest()))   # within LastSeen's bound, with every error at its cut
+    finally:
+        custodian.close()
+        bus.close()

@@ -13,8 +13,8 @@ A state is kept by message type: a starting service asks for the type its output
 (a stray or hostile publisher) is never handed to it as its state; a payload that is not a message of a
 known type is not kept at all (logged), so what is kept is bounded by the types there are.
 
-It also remembers the last heartbeat of each service (by name, whichever instance sent it) until the
-service says it stops, and answers "_last_seen" with them: a service frozen by SIGSTOP keeps no heartbeat
+It also remembers the last heartbeat of each service (by name, whichever instance sent it; the 64 latest)
+until that instance says it stops, and answers "_last_seen" with them: a service frozen by SIGSTOP keeps no heartbeat
 going and, seconds later, no liveliness token either; `sculptbot status` lists it from this
 memory as GONE instead of losing it from the table (sculptbot/runtime/status.py).
 
@@ -38,6 +38,7 @@ from sculptbot.runtime.schemas import Heartbeat, LastSeen, LastSeenRequest, Reta
 
 HEARTBEAT_PERIOD_S = 1.0  # `sculptbot status` lists the custodian like a service
 LAST_ERROR_CHARS = 500    # of each service's last error in a LastSeen reply (its size is bounded)
+MAX_REMEMBERED = 64       # services remembered, the latest heard: a LastSeen of these fits its 64 KiB bound
 
 log = logging.getLogger("sculptbot.custodian")
 
@@ -86,10 +87,14 @@ class Custodian:
         except MessageError:   # not a heartbeat: nothing to remember (status says what it hears itself)
             return
         with self._lock:
-            if hb.state == "stopping":   # a service that says it stops is not missed
-                self._heard.pop(hb.service, None)
-            else:
-                self._heard[hb.service] = (hb, time.monotonic())
+            if hb.state == "stopping":   # a service that says it stops is not missed (a newer instance may be)
+                if hb.service in self._heard and self._heard[hb.service][0].instance == hb.instance:
+                    del self._heard[hb.service]
+                return
+            self._heard.pop(hb.service, None)   # newest last: the oldest is the one let go
+            self._heard[hb.service] = (hb, time.monotonic())
+            while len(self._heard) > MAX_REMEMBERED:
+                del self._heard[next(iter(self._heard))]
 
     def _last_seen(self, _request: LastSeenRequest) -> LastSeen:
         now = time.monotonic()
