@@ -312,8 +312,8 @@ def test_kept_ledger_from_the_custodian_and_the_file_merge(tmp_path):
 
 def test_arm_grasp_asked_again_while_it_runs_waits_for_its_result(router, capsys):
     """`sculptbot arm grasp ... --id GID` while that grasp still runs on the arm (its first client was
-    interrupted): the arm refuses it as busy, "still running", until it ends; the command waits and prints the
-    result, where it used to exit 2 "refused (busy)". An arm that answers busy twice, then the result."""
+    interrupted): the arm refuses it, kind "running", until it ends; the command waits and prints the
+    result, where it used to exit 2 "refused (busy)". An arm that answers "running" twice, then the result."""
     from sculptbot.apps.cli import main
     from sculptbot.interfaces import GraspRequest, GraspResult
     from sculptbot.runtime.live import run_live
@@ -330,7 +330,7 @@ def test_arm_grasp_asked_again_while_it_runs_waits_for_its_result(router, capsys
         def grasp(self, ctx, req):
             self.asked += 1
             if self.asked <= 2:
-                raise Refused(f"grasp {req.grasp_id} is still running; ask again for its result", kind="busy")
+                raise Refused(f"grasp {req.grasp_id} is still running; ask again for its result", kind="running")
             return GraspResult(requested=req.action, executed=req.action, grasp_id=req.grasp_id,
                                status="already_executed")
 

@@ -253,6 +253,11 @@ def test_an_arm_ledger_file_in_a_folder_this_user_cannot_write_is_refused(tmp_pa
     locked.mkdir(mode=0o500)
     with pytest.raises(ValueError, match=f"ledger_file {locked}/l.jsonl: folder {locked} is not writable here"):
         ArmService.from_config_dict({"host": "127.0.0.9", "ledger_file": str(locked / "l.jsonl")})
+    kept = tmp_path / "kept.jsonl"   # a ledger left read-only: the first grasp's append would fail
+    kept.write_text("")
+    kept.chmod(0o444)
+    with pytest.raises(ValueError, match=f"ledger_file {kept}: cannot be written here \\(read-only\\)"):
+        ArmService.from_config_dict({"host": "127.0.0.9", "ledger_file": str(kept)})
 
 
 def test_two_cameras_of_one_name_are_refused_naming_both_entries(tmp_path, capsys):
@@ -306,3 +311,23 @@ def test_a_cuda_model_is_checked_without_torch_in_the_checking_process(tmp_path)
     assert done.returncode == 0, done.stderr
     assert "model: config device cuda: torch sees no CUDA GPU here" in done.stdout, done.stdout
     assert "torch imported: False" in done.stdout, done.stdout
+
+
+def test_a_preview_of_another_machine_only_warns_of_a_command_line_file_not_here(tmp_path, capsys):
+    """A router's zenoh `config:` file (or a service's `args: [--config F]`) may exist only on the machine that
+    runs it: `up --dry-run --machine M` warns of it; a run on this host refuses it."""
+    path = tmp_path / "cell.yaml"
+    absent = tmp_path / "lab-only.json5"
+    path.write_text(textwrap.dedent(f"""\
+        robot: h2-files
+        router: {{listen: [tcp/127.0.0.1:{free_port()}], machine: vision, config: {absent}}}
+        machines: {{vision: {{}}}}
+        services:
+          - {{name: ticker, kind: ticker, machine: vision}}
+    """))
+    refused(capsys, rf"^sculptbot up: error: {path}:2: router: its command line is refused: .*{absent}: no such file",
+            ["up", "--dry-run", str(path)])
+    from sculptbot.apps.cli import main
+    assert main(["up", "--dry-run", str(path), "--machine", "vision"]) == 0
+    out = capsys.readouterr()
+    assert f"{absent}: no such file (on this host; machine 'vision' may have it)" in out.err, out.err

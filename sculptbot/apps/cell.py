@@ -36,7 +36,7 @@ ABSENT_CAMERA_S = 2.0   # a camera with no live instance when its round began ha
 LAUNCHED_ROUTER_S = 30.0   # a launched cell's router not reached after this: said
 RIDE_OUT_S = 180.0  # how long observe, plan and named grasps wait for a restarting service
 RETRY_FIRST_S, RETRY_MAX_S = 0.5, 8.0
-RETRY_KINDS = {"timeout", "missing", "busy", "unavailable"}  # QueryError kinds worth asking again
+RETRY_KINDS = {"timeout", "missing", "busy", "running", "unavailable"}  # QueryError kinds worth asking again
 
 log = logging.getLogger("sculptbot.cell")
 

@@ -81,7 +81,7 @@ class QueryTrace(Message):
 class ErrorReply(Message):
     """What a queryable answers when it cannot serve a request."""
     error: str
-    kind: str = "error"  # bad_request | busy | failed | timeout
+    kind: str = "error"  # bad_request | busy | running (that very request still runs) | failed | timeout | ...
 
 
 @message("sculptbot.Tick", 1)

@@ -11,7 +11,8 @@ workspace limits (the paper's ranges by default), a grasp while another runs (ki
 the robot is not connected (kind "unavailable": the caller may retry once it reconnects).
 
 A named grasp (GraspRequest.grasp_id) runs at most once: a repeat (its action checked first, and the same
-as the first time: a used id asking for another action is refused) is answered from the grasp ledger
+as the first time: a used id asking for another action is refused; asked while it still runs, kind
+"running") is answered from the grasp ledger
 (services/arm/ledger.py), retained on "arm/ledger/state" so that it survives a restart of the arm, and a
 grasp the previous instance was running when it died is answered as interrupted, with whether the clay
 was squeezed. With `ledger_file` set the ledger is kept on disk as well (LedgerFile), so a restart with no
@@ -153,6 +154,8 @@ def ledger_file_problem(path: str) -> str | None:
     full = os.path.realpath(os.path.expanduser(path))   # a link is followed, as the ledger's writes follow it
     if os.path.exists(full) and not os.access(full, os.R_OK):
         return "cannot be read here (no permission)"
+    if os.path.exists(full) and not os.access(full, os.W_OK):   # each grasp appends to it (ledger.py)
+        return "cannot be written here (read-only)"
     folder = os.path.dirname(full)
     made = folder
     while not os.path.exists(made):   # the nearest folder that is there, in which the rest would be made
@@ -454,7 +457,8 @@ class ArmService(BackendService):
                 raise Refused(f"grasp_id {gid!r} was already used for action {_action_text(first)}; this request "
                               f"asks for {_action_text(requested)}; nothing moved (a new grasp needs a new id)")
             if self.ledger.running(gid):
-                raise Refused(f"grasp {gid} is still running; ask again for its result", kind="busy")
+                # Its own kind: a client asking again for that grasp waits for it (apps/commands/arm.py).
+                raise Refused(f"grasp {gid} is still running; ask again for its result", kind="running")
             return self.ledger.answer(gid)
 
     def check_action(self, action) -> np.ndarray:

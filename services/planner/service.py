@@ -44,7 +44,7 @@ from sculptbot.interfaces.model import SCORE_RESOLUTIONS
 def _passing_on(exc: QueryError) -> str:
     """The kind of the planner's refusal when a service it needs failed: "unavailable" while that service is
     missing or restarting (the caller may ask again, sculptbot/apps/cell.py does), "failed" otherwise."""
-    return "unavailable" if exc.kind in ("timeout", "missing", "unavailable", "busy") else "failed"
+    return "unavailable" if exc.kind in ("timeout", "missing", "unavailable", "busy", "running") else "failed"
 
 
 class PlannerService(Service):

@@ -74,7 +74,7 @@ def cmd_grasp(args) -> int:
             except QueryError as exc:   # the service refused the request (2), or nothing answered it (1)
                 # Asked again (--id) while that very grasp still runs (its first client was interrupted): its
                 # result is what was asked for, so wait for it rather than refuse ("refused (busy)", exit 2).
-                running = exc.kind == "busy" and f"grasp {gid} is still running" in str(exc)
+                running = exc.kind == "running"   # that grasp id, not another grasp ("busy")
                 if running and time.monotonic() < deadline - 1.0:
                     if not waiting:
                         print(f"sculptbot arm grasp: grasp {gid} is still running on the arm; waiting for its result",
