@@ -163,7 +163,9 @@ class Check:
             raise NotCheckable(f"{info.kind} is not replayable: its outputs do not follow from its inputs alone "
                                "(e.g. it reads the wall clock or hardware), so --check cannot apply")
         try:
-            self.service = cls.from_config_dict(info.config, name=info.service)
+            # Not checked against this host (checked_here): a replay never opens the recorded devices or files
+            # (_refuse_other_files compares the files it would load).
+            self.service = cls(cls.check_config(info.config, name=info.service), name=info.service)
         except Exception as exc:  # live it loaded: what differs is this machine or this SculptBot, not the service
             raise NotCheckable(f"its recorded config {_show(info.config)} does not load here: {_reason(exc)}") from None
         self._refuse_other_files()

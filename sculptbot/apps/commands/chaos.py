@@ -348,7 +348,8 @@ def fuzz_cell(cell, log) -> list[dict]:
     errors_before = {h.service: h.errors for h in cell.heartbeats()}
     rows = []
     for name, info in sorted(infos.items()):
-        svc = load_service_class(info.kind).from_config_dict(info.config, name=name)
+        service_class = load_service_class(info.kind)   # its ports only: not checked against this host
+        svc = service_class(service_class.check_config(info.config, name=name), name=name)
         ports = [("input", i.topic, i.type) for i in svc.inputs.values()]
         ports += [("query", q.topic, q.request) for q in svc.queryables.values()]
         for kind, topic, cls in ports:
