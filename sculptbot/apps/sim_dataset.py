@@ -24,12 +24,15 @@ def _check_resumable(path: Path, settings: dict, keys: tuple[str, ...]) -> None:
     from sculptbot.apps.dataset_file import SETTINGS_KEY
     if not zipfile.is_zipfile(path):
         raise ValueError(f"{path} exists and is not a dataset file (not an .npz archive): give another path")
-    with np.load(path, allow_pickle=False) as f:
-        lacking = [k for k in keys if k not in f.files]
-        try:
-            stored = json.loads(str(f[SETTINGS_KEY])) if SETTINGS_KEY in f.files else None
-        except ValueError:
-            stored = "unreadable"
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            lacking = [k for k in keys if k not in f.files]
+            try:
+                stored = json.loads(str(f[SETTINGS_KEY])) if SETTINGS_KEY in f.files else None
+            except ValueError:
+                stored = "unreadable"
+    except (zipfile.BadZipFile, OSError) as exc:   # a copy cut short: its directory is gone
+        raise ValueError(f"{path} is damaged ({exc}): give another path") from None
     if lacking:
         raise ValueError(f"{path} holds another kind of dataset (it lacks {', '.join(lacking)}): give another path")
     if stored != settings:
@@ -55,8 +58,7 @@ def make_sim_dataset(path: str | Path, trajectories: int, steps: int, seed: int 
     if path.exists():   # a resume: only this tool's file made with these settings (another --steps mixed lengths)
         _check_resumable(path, settings, keys)
         with np.load(path, allow_pickle=False) as f:
-            data = {k: list(f[k]) for k in keys if k in f.files}
-            data.update({k: [] for k in keys if k not in data})
+            data = {k: list(f[k]) for k in keys}   # every key there (_check_resumable)
     done = set(int(t) for t in data["trajectory"])
     sim = ClaySim(fidelity="fast", threads=1)
     for t in range(trajectories):

@@ -119,7 +119,9 @@ class _OutboxFull(logging.Filter):
                                            f"sends: the oldest of the {BACKLOG} messages queued for it are dropped "
                                            "(foxglove-sdk says so at most every 30 s and counts nothing; the "
                                            "heartbeat's outbox_full counts its reports, said once)"), ()
-        return True
+        # The logger is at INFO so that every report is counted; a record's level is not checked again on its
+        # way to the root's handlers, so what the root's level would not show stops here.
+        return record.levelno >= logging.getLogger().getEffectiveLevel()
 
 
 OUTBOX = _OutboxFull()

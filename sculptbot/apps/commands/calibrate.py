@@ -136,11 +136,11 @@ def _wait_for_cameras(bus, tokens, cams: list[str], seconds: float) -> None:
 
 class IncompleteRound(TimeoutError):
     """No round had a frame from every camera within --timeout: `got` is the fullest round (camera -> frame),
-    `tried` the frame numbers triggered."""
+    `tried` the frame numbers triggered, `heard` the cameras that sent a frame of any of them."""
 
-    def __init__(self, text: str, got: dict, tried: range):
+    def __init__(self, text: str, got: dict, tried: range, heard: frozenset = frozenset()):
         super().__init__(text)
-        self.got, self.tried = got, tried
+        self.got, self.tried, self.heard = got, tried, heard
 
 
 def _capture_round(bus, trigger, frames: queue.SimpleQueue, cams: list[str], first: int, args) -> dict:
@@ -165,7 +165,7 @@ def _capture_round(bus, trigger, frames: queue.SimpleQueue, cams: list[str], fir
         frame += 1
     best = max(rounds.values(), key=len, default={})
     raise IncompleteRound(f"no complete round within {args.timeout:g} s (missing {', '.join(sorted(set(cams) - set(best)))})",
-                          best, range(first, frame))
+                          best, range(first, frame), frozenset(c for got in rounds.values() for c in got))
 
 
 def cmd_calibrate(args) -> int:
@@ -288,12 +288,14 @@ def _calibrate(args, bus) -> int:
                     if not exc.got:
                         raise
                     gone = [c for c in capturing if c not in exc.got]
+                    tried = f"rounds {exc.tried.start}..{exc.tried.stop - 1} within --timeout {args.timeout:g} s"
                     for c in gone:
-                        lost[c] = (f"sent no frame of rounds {exc.tried.start}..{exc.tried.stop - 1} within "
-                                   f"--timeout {args.timeout:g} s (stopped, hung or restarting? `sculptbot status`)")
+                        lost[c] = (f"sent frames of {tried}, but none of the round the others completed (out of "
+                                   "step with them?)" if c in exc.heard else
+                                   f"sent no frame of {tried} (stopped, hung or restarting? `sculptbot status`)")
                     capturing = [c for c in capturing if c in exc.got]
                     rounds.append(exc.got)
-                    done = f"complete without {', '.join(gone)}, which sent no frame: calibrating the others"
+                    done = f"complete without {', '.join(gone)}: calibrating the others"
                 progress.update()
                 progress.write(f"[{time.monotonic() - t_start:.1f} s] round "
                                f"{next(iter(rounds[-1].values())).frame} {done}")
