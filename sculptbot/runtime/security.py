@@ -22,7 +22,8 @@ client of the router, so nothing bypasses it). Zenoh lets everything through by 
 matched by certificate common name, say who may not do what:
 
 - queries to `arm/grasp` and the world's commands (reset, squeeze, snapshots, calibration object): only the
-  `planner` and `client` identities (the sculpt client, `sculptbot sculpt`, the experiments) may;
+  `planner` and `client` identities (the sculpt client, `sculptbot sculpt`, the experiments) may, not the
+  others, nor one added with `--identities` (every identity of the folder is a subject of this rule);
 - a `camera` may publish nothing but camera topics and the runtime's own (heartbeats, service info, traces);
 - a `viewer` or `recorder` may only subscribe: no puts on the cell's topics, no queries to the arm, world or
   planner (reading the fusion's camera poses and the model's predictions stays allowed: they change nothing).
@@ -35,7 +36,10 @@ import base64
 import datetime
 import ipaddress
 import json
+import logging
 import os
+
+log = logging.getLogger("sculptbot.security")
 
 IDENTITIES = ("router", "client", "planner", "arm", "camera", "fusion", "model", "world", "viewer", "recorder",
               "custodian")
@@ -54,9 +58,12 @@ def _ns(key: str) -> str:
     return f"sculptbot/*/{key}"
 
 
-def acl_config() -> dict:
-    """The router's access_control section (see the module docstring)."""
-    others = [i for i in IDENTITIES if i not in COMMANDERS and i != "router"]
+def acl_config(identities: tuple[str, ...] = IDENTITIES) -> dict:
+    """The router's access_control section (see the module docstring) for a folder of these identities. Zenoh
+    allows what no rule denies, so every identity but the commanders is denied the commands: one left out of
+    the subjects (an `--identities` one, or the router's own certificate in a client) could grasp."""
+    identities = tuple(dict.fromkeys(IDENTITIES + tuple(identities)))
+    others = [i for i in identities if i not in COMMANDERS]
     everywhere_but_camera = [_ns(f"{t}/**") for t in CELL_TOPICS if t != "camera"]
     rules = [
         {"id": "commands", "permission": "deny", "flows": ["ingress"], "messages": ["query"],
@@ -68,7 +75,7 @@ def acl_config() -> dict:
         {"id": "observers-do-not-command", "permission": "deny", "flows": ["ingress"], "messages": ["query"],
          "key_exprs": [_ns("arm/**"), _ns("world/**"), _ns("planner/**")]},
     ]
-    subjects = [{"id": name, "cert_common_names": [name]} for name in IDENTITIES]
+    subjects = [{"id": name, "cert_common_names": [name]} for name in identities]
     policies = [{"rules": ["commands"], "subjects": others},
                 {"rules": ["camera-publishes-frames-only"], "subjects": ["camera"]},
                 {"rules": ["observers-only-subscribe", "observers-do-not-command"], "subjects": list(OBSERVERS)}]
@@ -78,6 +85,10 @@ def acl_config() -> dict:
 
 class MissingFile(FileNotFoundError):
     """A certificate or key file an identity's zenoh config needs is not in the certs folder."""
+
+
+class BadFile(ValueError):
+    """A certificate or key file of the certs folder that zenoh or the router would refuse."""
 
 
 def _inline(folder: str, file: str, name: str) -> str:
@@ -111,7 +122,14 @@ def client_config(folder: str, name: str) -> dict:
 
 
 def router_config(folder: str) -> dict:
-    return {"transport": {"link": {"tls": _tls(folder, "router", listen=True)}}, "access_control": acl_config()}
+    return {"transport": {"link": {"tls": _tls(folder, "router", listen=True)}},
+            "access_control": acl_config(folder_identities(folder))}
+
+
+def folder_identities(folder: str) -> tuple[str, ...]:
+    """The identities that have a certificate (`<name>.pem`) in the folder."""
+    return tuple(sorted(f[:-4] for f in os.listdir(folder)
+                        if f.endswith(".pem") and f != "ca.pem" and not f.endswith("-key.pem")))
 
 
 def config_path(folder: str, name: str) -> str:
@@ -122,12 +140,14 @@ def config_path(folder: str, name: str) -> str:
 def write_configs(folder: str, identities: tuple[str, ...] | None = None) -> list[str]:
     """(Re)write `<name>.json5` of every identity (None: every `<name>.pem` in the folder but the CA's) and
     router.json5 (when router.pem is there) from the folder's .pem files. Returns the files written; raises
-    MissingFile naming a file an identity needs that is not there (and then writes nothing)."""
+    MissingFile naming a file an identity needs that is not there, BadFile naming a .pem zenoh would refuse
+    (check_pems), and then writes nothing."""
     if identities is None:
-        identities = tuple(sorted(f[:-4] for f in os.listdir(folder)
-                                  if f.endswith(".pem") and f != "ca.pem" and not f.endswith("-key.pem")))
+        identities = folder_identities(folder)
     configs = {name: router_config(folder) if name == "router" else client_config(folder, name)
                for name in identities}
+    for name in identities:   # zenoh would only refuse them later, naming the config and not the .pem
+        check_pems(folder, name)
     written = []
     for name, config in configs.items():
         path = config_path(folder, name)
@@ -144,6 +164,10 @@ def check(folder: str, name: str) -> str | None:
     (config_problem)."""
     path = config_path(folder, name)
     if not os.path.isfile(path):
+        known = [i for i in folder_identities(folder) if os.path.isfile(config_path(folder, i))]
+        if known and not os.path.isfile(os.path.join(folder, f"{name}.pem")):   # a typo, or not made here
+            return (f"{path} is missing: {folder} has no identity {name!r} (it has {', '.join(known)}; "
+                    f"`sculptbot certs init` with --identities {name} makes a folder with it)")
         return (f"{path} is missing: identity {name!r} needs it (`sculptbot certs init` with --identities {name}, "
                 "or `sculptbot certs refresh` where its .pem files are)")
     problem = config_problem(path)
@@ -167,20 +191,57 @@ def config_problem(path: str) -> str | None:
     naming none, or nothing at all until a client's connect timeout (CONNECT_TIMEOUT_MS). Checked: the config
     readable; each certificate or key it names there (a relative path, as zenoh reads it, against the working
     directory) or holds inline; each certificate within its validity period, its key the certificate's, and
-    signed by the config's own root CA."""
+    signed by the config's own root CA. A private key that others may read (the config holding it inline,
+    or the key file it names) is logged as a warning: whoever reads it can pose as that identity."""
     try:
         tls = _tls_section(path)
     except Exception as exc:   # zenoh's ZError on a config it cannot read
         return f"{path} is not a zenoh config zenoh can read: {str(exc).splitlines()[0]}"
+    key_files = set()
     try:
         ca = _pem(tls, "root_ca_certificate", path)
         for side in ("connect", "listen"):
             cert, key = _pem(tls, f"{side}_certificate", path), _pem(tls, f"{side}_private_key", path)
             if cert is not None:
-                _check_certificate(cert, key, ca, side, path)
+                _check_certificate(cert, key, ca, f"{path}: ", f"its {side} certificate",
+                                   f"its {side}_private_key", "its root_ca_certificate")
+            if key is not None:
+                key_files.add(path if tls.get(f"{side}_private_key_base64") else tls[f"{side}_private_key"])
     except _Problem as p:
         return str(p)
+    for file in sorted(key_files):
+        _warn_if_exposed(file)
     return None
+
+
+def check_pems(folder: str, name: str) -> None:
+    """BadFile naming what in identity `name`'s `<name>.pem` / `<name>-key.pem` (against the folder's ca.pem)
+    the handshake would refuse, as config_problem checks a config; MissingFile if one is not there."""
+    files = [os.path.join(folder, f) for f in (f"{name}.pem", f"{name}-key.pem", "ca.pem")]
+    data = []
+    for file in files:
+        try:
+            with open(file, "rb") as f:
+                data.append(f.read())
+        except FileNotFoundError:
+            raise MissingFile(f"{file} is missing: identity {name!r} needs it (copy the whole certs folder, or "
+                              f"`sculptbot certs init` with --identities {name} in a new one)") from None
+    try:
+        _check_certificate(*data, "", *files)
+    except _Problem as p:
+        raise BadFile(str(p)) from None
+    _warn_if_exposed(files[1])
+
+
+def _warn_if_exposed(path: str) -> None:
+    """A warning if the file holding a private key may be read by others than its owner (as ssh refuses)."""
+    try:
+        mode = os.stat(path).st_mode & 0o777
+    except OSError:
+        return
+    if os.name == "posix" and mode & 0o077:
+        log.warning("%s holds a private key and others may read it (mode %s): whoever can may pose as its "
+                    "identity; chmod 600 %s", path, oct(mode)[2:], path)
 
 
 def handshake_problem(path: str, endpoints: list[str], timeout_s: float = 3.0) -> str | None:
@@ -238,7 +299,7 @@ def _refusal(exc, host: str) -> str:
     """What a failed verification of the router's certificate means, in the certs folders' words."""
     code = getattr(exc, "verify_code", None)
     why = exc.verify_message or str(exc)
-    if code == 62:   # X509_V_ERR_HOSTNAME_MISMATCH
+    if code in (62, 64):   # X509_V_ERR_HOSTNAME_MISMATCH, X509_V_ERR_IP_ADDRESS_MISMATCH
         return (f"has a certificate that is not valid for {host} ({why}): make the certs folder with `sculptbot "
                 f"certs init --machines NAME={host}`, or connect by a name or address it lists")
     if code in (9, 10):   # not yet valid, expired
@@ -274,39 +335,42 @@ def _pem(tls: dict, setting: str, path: str) -> bytes | None:
         return f.read()
 
 
-def _check_certificate(cert_pem: bytes, key_pem: bytes | None, ca_pem: bytes | None, side: str, path: str) -> None:
+def _check_certificate(cert_pem: bytes, key_pem: bytes | None, ca_pem: bytes | None, where: str, cert_name: str,
+                       key_name: str, ca_name: str) -> None:
+    """_Problem if the certificate is not PEM, out of its validity period, without its key, or not signed by
+    the CA; `where` starts each message, the names say which certificate, key and CA (setting or file)."""
     from cryptography import x509
     from cryptography.hazmat.primitives import serialization
     try:
         chain = x509.load_pem_x509_certificates(cert_pem)   # the certificate, and any intermediates after it
     except ValueError:
-        raise _Problem(f"{path}: {side}_certificate is not a PEM certificate") from None
+        raise _Problem(f"{where}{cert_name} is not a PEM certificate") from None
     cert = chain[0]
     now = datetime.datetime.now(datetime.timezone.utc)
     if now > cert.not_valid_after_utc:
-        raise _Problem(f"{path}: its {side} certificate expired on {cert.not_valid_after_utc:%Y-%m-%d %H:%M} UTC: "
+        raise _Problem(f"{where}{cert_name} expired on {cert.not_valid_after_utc:%Y-%m-%d %H:%M} UTC: "
                        "the router refuses it (`sculptbot certs init` makes new ones)")
     if now < cert.not_valid_before_utc:
-        raise _Problem(f"{path}: its {side} certificate is valid only from {cert.not_valid_before_utc:%Y-%m-%d %H:%M} "
+        raise _Problem(f"{where}{cert_name} is valid only from {cert.not_valid_before_utc:%Y-%m-%d %H:%M} "
                        "UTC: is this machine's clock right?")
     if key_pem is None:
-        raise _Problem(f"{path}: a {side} certificate without its key ({side}_private_key)")
+        raise _Problem(f"{where}{cert_name} is there without its key ({key_name})")
     try:
         key = serialization.load_pem_private_key(key_pem, password=None)
     except (ValueError, TypeError):
-        raise _Problem(f"{path}: {side}_private_key is not an unencrypted PEM private key") from None
+        raise _Problem(f"{where}{key_name} is not an unencrypted PEM private key") from None
     raw = lambda k: k.public_bytes(serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo)
     if raw(key.public_key()) != raw(cert.public_key()):
-        raise _Problem(f"{path}: its {side}_private_key is not the key of its {side} certificate (another "
-                       "identity's?): the handshake would fail")
+        raise _Problem(f"{where}{key_name} is not the key of {cert_name} (another identity's?): the handshake "
+                       "would fail")
     if ca_pem is not None:
         try:
             issuers = x509.load_pem_x509_certificates(ca_pem) + chain[1:]   # a bundle of roots, the intermediates
         except ValueError:
-            raise _Problem(f"{path}: root_ca_certificate is not a PEM certificate") from None
+            raise _Problem(f"{where}{ca_name} is not a PEM certificate") from None
         if not any(_issued_by(cert, issuer) for issuer in issuers):
-            raise _Problem(f"{path}: its {side} certificate was not signed by its root_ca_certificate (nor by an "
-                           "intermediate in its certificate file): certificates from two certs folders mixed?")
+            raise _Problem(f"{where}{cert_name} was not signed by {ca_name} (nor by an intermediate in its "
+                           "certificate file): certificates from two certs folders mixed?")
 
 
 def _issued_by(cert, issuer) -> bool:
@@ -328,10 +392,17 @@ def init(folder: str, machines: dict[str, list[str]], identities: tuple[str, ...
     from cryptography.x509.oid import NameOID
 
     identities = tuple(dict.fromkeys(identities + ("router",)))
+    if os.path.exists(folder) and not os.path.isdir(folder):
+        raise NotADirectoryError(f"{folder} is a file, not a folder for the certificates")
     os.makedirs(folder, exist_ok=True)
     if os.path.exists(os.path.join(folder, "ca.pem")):
         raise FileExistsError(f"{folder}/ca.pem exists: a new CA would orphan the certificates it signed "
                               "(use another folder, or delete the old one first)")
+    files = ["ca-key.pem"] + [f for name in identities for f in (f"{name}.pem", f"{name}-key.pem", f"{name}.json5")]
+    there = [f for f in files if os.path.exists(os.path.join(folder, f))]
+    if there:   # keys of another CA, or of a folder whose ca.pem was removed: not overwritten unasked
+        raise FileExistsError(f"{folder} already holds {', '.join(there)}: `certs init` would overwrite them "
+                              "(use another folder, or delete them first)")
     now = datetime.datetime.now(datetime.timezone.utc)
     start, end = now - datetime.timedelta(minutes=5), now + datetime.timedelta(days=VALID_DAYS)
 

@@ -54,7 +54,7 @@ def cmd_init(args) -> int:
     identities = tuple(dict.fromkeys(security.IDENTITIES + tuple(args.identities)))
     try:
         written = security.init(args.folder, machines, identities)
-    except FileExistsError as exc:
+    except (FileExistsError, NotADirectoryError) as exc:
         raise SystemExit(f"certs init: {exc}") from None
     print(f"certs init: wrote {len(written)} files to {args.folder}: ca.pem (keep ca-key.pem off the cell), "
           f"{len(identities)} identities ({', '.join(identities)}), router.json5 and one <identity>.json5 each.\n"
@@ -73,7 +73,7 @@ def cmd_refresh(args) -> int:
         raise SystemExit(f"certs refresh: {args.folder} holds no ca.pem (not a folder `sculptbot certs init` made)")
     try:
         written = security.write_configs(args.folder)
-    except security.MissingFile as exc:
+    except (security.MissingFile, security.BadFile) as exc:   # then it wrote nothing
         raise SystemExit(f"certs refresh: {exc}") from None
     print(f"certs refresh: rewrote {len(written)} zenoh configs in {args.folder}: "
           f"{', '.join(os.path.basename(w) for w in written)}")
