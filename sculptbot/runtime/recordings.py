@@ -256,7 +256,11 @@ _CHUNK_OPCODE = 0x06
 _MAX_OPCODE = 0x10  # the highest opcode the MCAP spec defines; anything above is damage
 # What a damaged chunk raises on its way out: framing and parsing errors, and from its decompression zstd's
 # error (a cut or altered frame) or lz4's RuntimeError; a chunk that decompresses to wrong bytes fails its CRC.
-_CHUNK_ERRORS = (McapError, struct.error, EOFError, ValueError, UnicodeDecodeError, zstandard.ZstdError, RuntimeError)
+# A damaged size (the chunk's uncompressed size, its records' length, the size in a zstd frame's header: no
+# CRC covers them) asks for more bytes than can be allocated: OverflowError or MemoryError (_SIZE_ERRORS).
+_SIZE_ERRORS = (OverflowError, MemoryError)
+_RECORD_ERRORS = (McapError, struct.error, EOFError, ValueError, UnicodeDecodeError, OverflowError)
+_CHUNK_ERRORS = (*_RECORD_ERRORS, zstandard.ZstdError, RuntimeError, MemoryError)
 
 
 _LOOKING = threading.local()   # .keys: (file, topic, log time) of this thread's RecordingReader._look_up scans
@@ -327,7 +331,9 @@ class RecordingReader:
         reader = StreamReader(io.BytesIO(data[pos:end]), skip_magic=True, emit_chunks=True)
         try:
             record = next(reader.records, None)
-        except (McapError, struct.error, EOFError, ValueError, UnicodeDecodeError) as exc:
+        except OverflowError:   # a flipped bit in one of its lengths: "cannot fit 'int' into an index-sized integer"
+            raise ValueError("unreadable record (a length in it is larger than any file)") from None
+        except _RECORD_ERRORS as exc:
             raise ValueError(f"unreadable record ({type(exc).__name__}: {exc})") from None
         return record, end
 
@@ -340,6 +346,9 @@ class RecordingReader:
         except (zstandard.ZstdError, RuntimeError) as exc:
             self.corrupt.append(f"corrupt at byte {pos}: a {chunk.compression} chunk of {len(chunk.data)} bytes "
                                 f"does not decompress ({exc}; its messages are skipped)")
+        except _SIZE_ERRORS:   # a flipped bit in a size field: "Python int too large" ended replay and info
+            self.corrupt.append(f"corrupt at byte {pos}: a {chunk.compression} chunk of {len(chunk.data)} bytes "
+                                "declares a size no memory holds (its messages are skipped)")
         except _CHUNK_ERRORS as exc:
             self.corrupt.append(f"corrupt at byte {pos}: a chunk's records do not parse ({type(exc).__name__})")
         return []

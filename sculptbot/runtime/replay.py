@@ -10,8 +10,9 @@ A channel whose topic is no valid key expression (another tool's "/view2/arm") c
 messages are skipped and counted, its topic named in the notes, and the rest plays.
 
 Messages are played in file order. One logged earlier than a message before it (the file's log times go
-backwards there) is sent at once and counted; --start-offset skips by log time. A selection that plays
-nothing (a --topics filter matching none of the recording's topics, an offset past its end, a file with no
+backwards there) is sent at once and counted; --start-offset skips by log time, and --playback-duration ends a
+pass at the first message logged past its window. A selection that plays nothing (a --topics filter matching
+none of the recording's topics, an offset past its end, a window holding none of them, a file with no
 SculptBot messages) is refused before anything is published, naming what the recording holds (contents(),
 refuse_empty_selection()). A looped pass lasts at least its recording's span, and at least LOOP_MIN_PERIOD_S,
 so a one-message recording does not spin.
@@ -83,6 +84,7 @@ class PlayOptions:
     start_offset_s: float = 0.0           # start this far into the recording
     loop: bool = False                    # play again from the start when done
     include_runtime: bool = False         # also the runtime topics (_heartbeat, _info, _trace, ...)
+    duration_s: float | None = None       # play only this many seconds of the recording from the offset; None: all
 
     def __post_init__(self):
         low, high = RATE_RANGE
@@ -90,6 +92,12 @@ class PlayOptions:
             raise ValueError(f"--rate must be a number from {low:g} to {high:g}, got {self.rate}")
         if not (math.isfinite(self.start_offset_s) and 0 <= self.start_offset_s <= MAX_START_OFFSET_S):
             raise ValueError(f"--start-offset must be from 0 to {MAX_START_OFFSET_S:g} s, got {self.start_offset_s}")
+        if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0):
+            raise ValueError(f"--playback-duration must be more than 0 s (and finite), got {self.duration_s}")
+
+    def end_ns(self, start_ns: int) -> int | None:
+        """The latest log time played, for a pass starting at `start_ns` (--playback-duration), or None."""
+        return None if self.duration_s is None else start_ns + int(self.duration_s * 1e9)
 
 
 @dataclass
@@ -100,9 +108,11 @@ class Contents:
     first_ns: int | None = None  # log time of the file's first message (--start-offset counts from it)
     end_ns: int | None = None  # the latest log time
     last_ns: dict[str, int] = field(default_factory=dict)  # bus topic -> its latest log time
+    earliest_ns: dict[str, int] = field(default_factory=dict)  # bus topic -> its earliest log time
     foreign: dict[str, str] = field(default_factory=dict)  # topic -> encoding, for channels of no bus payload
     robot: str = ""  # the namespace it was recorded on (its start metadata), "" if not said
     damaged: list[str] = field(default_factory=list)  # RecordingReader.corrupt: playback reports these itself
+    unfinished: str = ""  # why the file ends before its footer (RecordingReader.error), or ""
 
     @property
     def duration_s(self) -> float:
@@ -136,10 +146,12 @@ def contents(path: str) -> Contents:
             found.end_ns = max(found.end_ns or rec.log_time, rec.log_time)
             if (ch.message_encoding or MESSAGE_ENCODING) in BUS_ENCODINGS:
                 found.last_ns[ch.topic] = max(found.last_ns.get(ch.topic, rec.log_time), rec.log_time)
+                found.earliest_ns[ch.topic] = min(found.earliest_ns.get(ch.topic, rec.log_time), rec.log_time)
             else:
                 found.foreign[ch.topic] = ch.message_encoding
     found.robot = str(reader.last_metadata(START_METADATA).get("robot", ""))
     found.damaged = list(reader.corrupt)
+    found.unfinished = "" if reader.finished else (reader.error or "no footer")
     return found
 
 
@@ -147,8 +159,9 @@ def refuse_empty_selection(held: Contents, options: PlayOptions) -> None:
     """ValueError, naming what the recording holds, when these options would play none of its messages."""
     if not held.last_ns and held.damaged:
         return  # what it held is in damaged stretches: playback reports them (exit 1), not a bad selection
-    if not held.last_ns:
-        raise ValueError(f"{held.path} holds no SculptBot bus messages, nothing to replay ({held.summary()})")
+    if not held.last_ns:   # a file cut short before its first message held "none" without saying why
+        ends = f"; it ends early: {held.unfinished}" if held.unfinished else ""
+        raise ValueError(f"{held.path} holds no SculptBot bus messages, nothing to replay ({held.summary()}){ends}")
     if not any(is_bus_key(t) for t in held.last_ns):
         raise ValueError(f"{held.path}: none of its topics is a valid bus key, nothing to replay ({held.summary()})")
     wanted = TopicFilter(options.topics)
@@ -166,6 +179,11 @@ def refuse_empty_selection(held: Contents, options: PlayOptions) -> None:
     if all(held.last_ns[t] < held.first_ns + offset_ns for t in selected):
         raise ValueError(f"--start-offset {options.start_offset_s:g} s is past the last message selected "
                          f"({held.summary()})")
+    end_ns = options.end_ns(held.first_ns + offset_ns)
+    if end_ns is not None and all(held.earliest_ns[t] > end_ns or held.last_ns[t] < held.first_ns + offset_ns
+                                  for t in selected):
+        raise ValueError(f"--playback-duration {options.duration_s:g} s from {options.start_offset_s:g} s into the "
+                         f"recording holds none of the messages selected ({held.summary()})")
 
 
 @dataclass
@@ -223,11 +241,16 @@ def play(bus: Bus, path: str, options: PlayOptions | None = None, stop: threadin
     pubs: dict = {}
     first_pass = True
     while not stop.is_set():
-        origin = start_ns = wall0 = latest = None
+        origin = start_ns = end_ns = wall0 = latest = None
+        ended = False   # at --playback-duration's end, before the file's: the rest was not read
         reader = RecordingReader(path)
         for rec in reader.messages():
             if origin is None:  # the offset counts from the recording's first message, whatever its topic
                 origin = start_ns = rec.log_time + int(options.start_offset_s * 1e9)
+                end_ns = options.end_ns(start_ns)
+            if end_ns is not None and rec.log_time > end_ns:   # a recorder writes in log order: the rest is later
+                ended = True
+                break
             why = _skip_reason(rec, wanted, options, start_ns)
             if why:
                 if first_pass:
@@ -249,7 +272,7 @@ def play(bus: Bus, path: str, options: PlayOptions | None = None, stop: threadin
             result.sent += 1
         if first_pass:
             result.damaged.extend(reader.corrupt)
-            result.unfinished = "" if reader.finished else (reader.error or "no footer")
+            result.unfinished = "" if reader.finished or ended else (reader.error or "no footer")
         first_pass = False
         if not options.loop or wall0 is None:
             break

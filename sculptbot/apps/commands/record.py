@@ -1,6 +1,7 @@
 """`sculptbot record`: the command line of sculptbot/runtime/recorder.py."""
 from __future__ import annotations
 
+import argparse
 import os
 import stat
 import sys
@@ -31,9 +32,9 @@ def register(sub) -> None:
     p = sub.add_parser("record", help="record every message of the robot's namespace to an MCAP file")
     p.add_argument("-o", "--output", required=True, help="MCAP file to write (a new one: see --overwrite)")
     p.add_argument("--overwrite", action="store_true", help="replace the --output file if it exists")
-    p.add_argument("--topics", nargs="+", action="extend", default=None, type=key_expression,
-                   help="key expressions relative to the robot namespace (default **; given twice, both lists); "
-                        "_info/** is always added")
+    p.add_argument("--topics", nargs="+", action="extend", default=None, type=namespace_topic,
+                   help="key expressions relative to the robot namespace (default **; one leading \"/\" is "
+                        "dropped, as ROS writes topics; given twice, both lists); _info/** is always added")
     p.add_argument("--duration", type=positive_seconds, default=None, help="stop after this many seconds")
     p.add_argument("--flush-interval", type=float, default=1.0,
                    help="seconds; after a kill -9 all but the last interval is in the file "
@@ -46,6 +47,18 @@ def register(sub) -> None:
                         "msgpack ones, so the file opens in Foxglove and Rerun (sculptbot/apps/viewable.py)")
     add_bus_args(p)
     p.set_defaults(func=cmd_record)
+
+
+def namespace_topic(text: str) -> str:
+    """argparse type of --topics: a key expression relative to the robot namespace. One leading "/" is dropped:
+    ROS writes topics so (/arm/state), and a bus key cannot begin with one."""
+    key = text[1:] if text.startswith("/") else text
+    try:
+        return key_expression(key)
+    except argparse.ArgumentTypeError as exc:   # it names the pattern without its "/": name the one given too
+        if key == text:
+            raise
+        raise argparse.ArgumentTypeError(f"{text!r}: {exc}") from None
 
 
 def output_problem(path: str, overwrite: bool = False) -> str | None:

@@ -1,13 +1,11 @@
 """`sculptbot recordings`: the command line of sculptbot/runtime/recordings.py."""
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
 from sculptbot.apps.arg_types import int_in
-from sculptbot.apps.commands.record import output_problem
-from sculptbot.runtime.session import key_expression
+from sculptbot.apps.commands.record import namespace_topic, output_problem
 from sculptbot.runtime.recording_tools import format_info, format_message, recover, summarize
 from sculptbot.runtime.recordings import PART_SUFFIX, RecordingReader, not_a_regular_file, require_file, same_file
 
@@ -48,13 +46,9 @@ def add_output_args(q) -> None:
 
 
 def recorded_topic_pattern(text: str) -> str:
-    """argparse type of `cat --topics`: a key expression, optionally after one "/" (runtime RecordedTopicFilter)."""
-    if not text.startswith("/"):
-        return key_expression(text)
-    try:
-        key_expression(text[1:])
-    except argparse.ArgumentTypeError as exc:  # it names the pattern without its "/": name the one given too
-        raise argparse.ArgumentTypeError(f"{text!r}: {exc}") from None
+    """argparse type of `cat --topics`: a key expression, optionally after one "/", kept (runtime
+    RecordedTopicFilter drops it on both sides)."""
+    namespace_topic(text)
     return text
 
 

@@ -6,9 +6,10 @@ import sys
 import threading
 import time
 
-from sculptbot.apps.arg_types import number_in
+from sculptbot.apps.arg_types import number_in, positive_seconds
+from sculptbot.apps.commands.recordings import recorded_topic_pattern
 from sculptbot.runtime.bus import Bus
-from sculptbot.runtime.session import add_bus_args, config_from_args, key_expression
+from sculptbot.runtime.session import add_bus_args, config_from_args
 from sculptbot.runtime.port_conflicts import live_infos
 from sculptbot.runtime.recordings import require_file
 from sculptbot.runtime.replay import (MAX_DELAY_S, MAX_START_OFFSET_S, RATE_RANGE, PlayOptions, contents, play,
@@ -25,7 +26,8 @@ CHECK_HELP = ("re-execute these services from the recording, with no bus and the
               "reply (NOTHING TO CHECK), or the recording is damaged. A recording cut short (its recorder killed "
               "mid-write) is checked as far as it goes, with a warning.")
 # Playback flags, by destination, with how they are spelled: --check ignores them, so it refuses them.
-PLAYBACK_FLAGS = {"rate": "--rate", "topics": "--topics", "start_offset": "--start-offset", "loop": "--loop",
+PLAYBACK_FLAGS = {"rate": "--rate", "topics": "--topics", "start_offset": "--start-offset",
+                  "playback_duration": "--playback-duration", "loop": "--loop",
                   "include_runtime": "--include-runtime", "delay": "--delay", "into_live": "--into-live"}
 # Kinds a replay may play into: a viewer shows what it is given, replayed or live (README, "Seeing the cell").
 # (A recorder records a replay and is no service: it holds no ServiceInfo.)
@@ -38,13 +40,17 @@ def register(sub) -> None:
     # Playback flags default to None, so --check can tell which were given and refuse them.
     p.add_argument("--rate", "-r", type=number_in(*RATE_RANGE), default=None,
                    help=f"playback speed factor (default 1, {RATE_RANGE[0]:g} to {RATE_RANGE[1]:g})")
-    p.add_argument("--topics", nargs="+", action="extend", type=key_expression, default=None,
-                   help="key expressions to play, relative to the robot namespace (default: all; given twice, "
-                        "both lists)")
+    p.add_argument("--topics", nargs="+", action="extend", type=recorded_topic_pattern, default=None,
+                   help="key expressions to play, relative to the robot namespace, e.g. arm/** (default: all but "
+                        "the runtime topics; one leading \"/\" is dropped, as ROS writes topics; given twice, both "
+                        "lists)")
     p.add_argument("--start-offset", type=number_in(0, MAX_START_OFFSET_S, " s"), default=None,
                    help="start this many seconds into the recording (from its first message)")
+    p.add_argument("--playback-duration", type=positive_seconds, default=None, metavar="S",
+                   help="play S seconds of the recording from --start-offset (recording time: at --rate 2 they "
+                        "take S/2 s; each pass, with --loop), as ros2 bag play's flag does")
     p.add_argument("--loop", action="store_true", default=None,
-                   help="play again from the start when done; a pass lasts at least the recording's span and at "
+                   help="play again from the start (--start-offset) when done; a pass lasts at least the recording's span and at "
                         "least 0.1 s")
     p.add_argument("--include-runtime", action="store_true", default=None,
                    help="also play runtime topics (_heartbeat, _info, _trace, ...), skipped by default")
@@ -59,19 +65,35 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_replay)
 
 
+def _looks_like_a_file(text: str) -> bool:
+    return text.lower().endswith(".mcap") or os.path.exists(text)
+
+
+def _take_back_the_file(args) -> None:
+    """`replay --check fusion run.mcap`, `replay --topics demo/t run.mcap`: a list flag took the file as one of
+    its items (run.mcap is a valid key expression too). Any path that exists is taken as the file, so one that
+    is no recording is refused as such (require_file), not as "no recording given"."""
+    for dest, flag in (("check", "--check"), ("topics", "--topics")):
+        items = getattr(args, dest)
+        if args.file is not None or not items or not _looks_like_a_file(items[-1]):
+            continue
+        if len(items) == 1:   # `replay --topics run.mcap`: the flag has nothing left
+            raise SystemExit(f"{flag} took {items[0]} as its value: give the recording first "
+                             f"(sculptbot replay FILE {flag} ...)")
+        args.file = items.pop()
+
+
 def cmd_replay(args) -> int:
-    if args.file is None and args.check and len(args.check) > 1 and (args.check[-1].lower().endswith(".mcap")
-                                                                     or os.path.exists(args.check[-1])):
-        # `replay --check fusion run.mcap`: --check took the file as a service. Any path that exists is taken
-        # as the file, so one that is no recording is refused as such (require_file), not as "no recording".
-        args.file = args.check.pop()
+    _take_back_the_file(args)
     if args.file is None:
-        raise ValueError("no recording given: sculptbot replay FILE [--check SERVICE ...]")
+        raise SystemExit("no recording given: sculptbot replay FILE [--check SERVICE ...]")
+    if args.topics:   # ROS writes topics with a leading "/" (/arm/state); bus keys cannot begin with one
+        args.topics = [t.removeprefix("/") for t in args.topics]
     require_file(args.file)
     if args.check:
         return _check(args)
     options = PlayOptions(_given(args.rate, 1.0), args.topics, _given(args.start_offset, 0.0), bool(args.loop),
-                          bool(args.include_runtime))
+                          bool(args.include_runtime), args.playback_duration)
     held = contents(args.file)
     try:
         refuse_empty_selection(held, options)   # before connecting: a selection of nothing costs no wait
