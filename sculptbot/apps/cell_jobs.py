@@ -17,3 +17,11 @@ def run_job(fn, cell, job: dict):
         return job, fn(cell, job)
     except Exception as exc:
         return job, {"error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc(limit=5)}
+
+
+def describe_job(job: dict) -> str:
+    """A job in a line about it: its trajectory (collect, with its target for demos), or its target, method
+    and seed (eval sculpt)."""
+    if "trajectory" in job:
+        return f"trajectory {job['trajectory']}" + (f" ({job['target']})" if "target" in job else "")
+    return ", ".join(f"{k} {job[k]}" for k in ("target", "method", "seed") if k in job) or "a job"

@@ -23,7 +23,7 @@ def _serve(conn, fidelity: str, threads: int | None) -> None:
     while True:
         try:
             method, args = conn.recv()
-        except EOFError:
+        except (EOFError, ConnectionResetError):   # its owner is gone (ended, or killed: a reset)
             return
         if method == "close":
             conn.send(("ok", None))
