@@ -5,7 +5,6 @@ is warned about; a typo'd identity lists the folder's; a router certificate not 
 connected to says so (it was reported as another CA's)."""
 from __future__ import annotations
 
-import datetime
 import logging
 import os
 import shutil
@@ -16,6 +15,7 @@ import pytest
 from sculptbot.apps import cli
 from sculptbot.runtime import security
 from tests.conftest import free_port, refused
+from tests.test_secured import expired_certificate
 
 
 @pytest.fixture(scope="module")
@@ -63,25 +63,6 @@ def test_an_added_identity_and_the_routers_own_are_denied_the_commands(made):
                     other.query("arm/grasp", ask, Total, timeout=1.5)
 
 
-def _expired(folder):
-    """A certificate for `planner` signed by the folder's CA, valid until yesterday, and its key."""
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes, serialization
-    from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import NameOID
-    ca_key = serialization.load_pem_private_key((folder / "ca-key.pem").read_bytes(), None)
-    ca = x509.load_pem_x509_certificate((folder / "ca.pem").read_bytes())
-    key = ec.generate_private_key(ec.SECP256R1())
-    now = datetime.datetime.now(datetime.timezone.utc)
-    cert = (x509.CertificateBuilder().subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "planner")]))
-            .issuer_name(ca.subject).public_key(key.public_key()).serial_number(x509.random_serial_number())
-            .not_valid_before(now - datetime.timedelta(days=30)).not_valid_after(now - datetime.timedelta(days=1))
-            .sign(ca_key, hashes.SHA256()))
-    return (cert.public_bytes(serialization.Encoding.PEM),
-            key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                              serialization.NoEncryption()))
-
-
 def test_refresh_names_the_pem_file_zenoh_would_refuse_and_writes_nothing(made, tmp_path, tmp_path_factory, capsys):
     """It inlined whatever the .pem files held and said "rewrote 12 zenoh configs"; the problem showed only
     at `up`, naming the .json5 and not the file to replace."""
@@ -89,7 +70,7 @@ def test_refresh_names_the_pem_file_zenoh_would_refuse_and_writes_nothing(made, 
     other = tmp_path_factory.mktemp("other") / "certs"
     assert cli.main(["certs", "init", str(other)]) == 0
     before = (certs / "planner.json5").read_bytes()
-    cert, key = _expired(certs)
+    cert, key = expired_certificate(certs, "planner")
     spoilt = {
         "planner.pem": (b"not a certificate\n", f"{certs}/planner.pem is not a PEM certificate"),
         "planner-key.pem": ((certs / "camera-key.pem").read_bytes(),

@@ -83,6 +83,27 @@ with bus("client") as client:
 
 
 @pytest.mark.slow
+
+def expired_certificate(folder, name: str) -> tuple[bytes, bytes]:
+    """(certificate, key) PEM of identity `name`, signed by the certs folder's CA, valid until yesterday."""
+    import datetime
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+    ca_key = serialization.load_pem_private_key((folder / "ca-key.pem").read_bytes(), None)
+    ca = x509.load_pem_x509_certificate((folder / "ca.pem").read_bytes())
+    key = ec.generate_private_key(ec.SECP256R1())
+    now = datetime.datetime.now(datetime.timezone.utc)
+    cert = (x509.CertificateBuilder().subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
+            .issuer_name(ca.subject).public_key(key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(now - datetime.timedelta(days=30)).not_valid_after(now - datetime.timedelta(days=1))
+            .sign(ca_key, hashes.SHA256()))
+    return (cert.public_bytes(serialization.Encoding.PEM),
+            key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                              serialization.NoEncryption()))
+
 def test_a_secured_cell_lets_only_authorised_identities_command_the_arm(two_hosts, tmp_path):  # noqa: F811
     robot = f"sec{os.getpid()}"
     certs = tmp_path / "certs"
@@ -272,13 +293,7 @@ def test_a_config_whose_certificate_would_be_refused_says_why_before_the_silent_
     "Timeout!"; what can be told on this machine is said at once, naming the file: another identity's key,
     a certificate of another CA, an expired one, a file that is not there."""
     import base64
-    import datetime
     import json
-
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes, serialization
-    from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import NameOID
 
     from sculptbot.runtime import security
     for folder in ("a", "b"):
@@ -294,22 +309,13 @@ def test_a_config_whose_certificate_would_be_refused_says_why_before_the_silent_
         return str(tmp_path / name)
 
     inline = lambda path: base64.b64encode(path.read_bytes()).decode()
-    ca_key = serialization.load_pem_private_key((a / "ca-key.pem").read_bytes(), None)
-    ca = x509.load_pem_x509_certificate((a / "ca.pem").read_bytes())
-    key = ec.generate_private_key(ec.SECP256R1())
-    now = datetime.datetime.now(datetime.timezone.utc)
-    expired = (x509.CertificateBuilder().subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "client")]))
-               .issuer_name(ca.subject).public_key(key.public_key()).serial_number(x509.random_serial_number())
-               .not_valid_before(now - datetime.timedelta(days=30)).not_valid_after(now - datetime.timedelta(days=1))
-               .sign(ca_key, hashes.SHA256()))
+    expired, expired_key = expired_certificate(a, "client")
     pem = lambda data: base64.b64encode(data).decode()
     cases = {
         variant("other-key.json5", connect_private_key_base64=inline(a / "camera-key.pem")): "is not the key of its connect",
         variant("other-ca.json5", root_ca_certificate_base64=inline(b / "ca.pem")): "was not signed by its root_ca",
-        variant("expired.json5", connect_certificate_base64=pem(expired.public_bytes(serialization.Encoding.PEM)),
-                connect_private_key_base64=pem(key.private_bytes(serialization.Encoding.PEM,
-                                                                 serialization.PrivateFormat.PKCS8,
-                                                                 serialization.NoEncryption()))): "expired on",
+        variant("expired.json5", connect_certificate_base64=pem(expired),
+                connect_private_key_base64=pem(expired_key)): "expired on",
         variant("gone.json5", connect_private_key=str(tmp_path / "nowhere-key.pem"),
                 connect_private_key_base64=""): "nowhere-key.pem (connect_private_key), which does not exist",
     }
