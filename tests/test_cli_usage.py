@@ -88,6 +88,7 @@ CASES = [
     (["view", "--port", "99999"], "argument --port: must be in 0..65535"),
     (["status", "--connect", "foo/127.0.0.1:7447"], "'foo' is not a zenoh protocol (one of tcp, udp, tls"),
     (["status", "--listen", "tcp/:7447"], "'tcp/:7447': no host before the port"),
+    (["status", "--connect", "tls/127.0.0.1"], "'tls/127.0.0.1': no port after the host; e.g. tls/127.0.0.1:7447"),
     (["arm", "grasp", "0.5", "0", "nan", "0", "0.02"], "argument z: must be a finite number, got nan"),
     (["certs", "init", "{tmp}/r", "--machines", "pc=10.0.0.2", "pc=10.0.0.3"], "--machines names 'pc' twice"),
     (["certs", "init", "{tmp}/r", "--machines", "pc=not an address"], "is neither an IP address nor a host name"),

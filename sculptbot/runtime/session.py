@@ -91,7 +91,11 @@ def endpoint(text: str) -> str:
     if proto not in PROTOCOLS:
         raise argparse.ArgumentTypeError(f"{text!r}: {proto!r} is not a zenoh protocol (one of "
                                          f"{', '.join(PROTOCOLS)}), e.g. tcp/10.0.0.2:7447")
-    if proto in PORTED and not address.split("?")[0].split("#")[0].rpartition(":")[0].strip("[]"):
+    hostport = address.split("?")[0].split("#")[0]
+    if proto in PORTED and (":" not in hostport or hostport.endswith("]")):   # tls/10.0.0.2, tcp/[::1]
+        raise argparse.ArgumentTypeError(f"{text!r}: no port after the host; e.g. {proto}/{hostport or '10.0.0.2'}"
+                                         ":7447 (the router listens on 7447 by default)")
+    if proto in PORTED and not hostport.rpartition(":")[0].strip("[]"):
         raise argparse.ArgumentTypeError(f"{text!r}: no host before the port; e.g. {proto}/10.0.0.2:7447 (or "
                                          f"{proto}/0.0.0.0:PORT to listen on every interface)")
     port = endpoint_port(text)
