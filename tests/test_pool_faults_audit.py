@@ -140,7 +140,10 @@ def test_a_cell_that_cannot_be_built_ends_the_pool_naming_the_worker():
 def test_ctrl_c_to_the_process_group_prints_one_line_and_leaves_no_worker(tmp_path):
     """A terminal's Ctrl-C reaches the pool's parent and every worker: the workers ignore it (so do their
     children, the clay's), the parent stops them."""
-    script = (f"import sys; from sculptbot.apps import cell_pool\n"
+    # SIGINT's handler set here: a child of a shell's background job starts with SIGINT ignored, and Python
+    # then installs none (the CLI installs its own: sculptbot/apps/cli.py).
+    script = (f"import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler)\n"
+              f"from sculptbot.apps import cell_pool\n"
               f"jobs = [{{'trajectory': t, 'folder': {str(tmp_path)!r}}} for t in range(4)]\n"
               f"try:\n"
               f"    list(cell_pool._pool(jobs, '{HERE}:hold_job', 2, {{}}, cell_class='{HERE}:LightCell'))\n"
