@@ -17,11 +17,12 @@ its second now and then (1 run in 30 of tests/test_realsense.py: 0, 1, 2, 1, 2, 
 recorded order; a lost one is not replayed. (The SDK's own queue or a callback instead, with real time
 off, delivered two framesets of a 100-frame recording and no more: pyrealsense2 2.59.1.)
 
-Known SDK crash: now and then stopping a playback pipeline ends the process with SIGSEGV, on one of the
-SDK's threads in librealsense::pipeline::config::get_repeat_playback (gdb backtraces of a loop that plays a
-3-frame recording, stops and reopens it: 3 crashes in about 1,500 cycles). Nothing in Python can prevent
-it: keeping the rs.config alive did not, and the SDK's own repeat_playback instead (no stop per wrap) gave
-no frame after the first pass with real time off.
+Known SDK crash: now and then a playback pipeline ends the process with SIGSEGV, on one of the SDK's
+threads in librealsense::pipeline::config::get_repeat_playback (gdb backtraces of a loop that plays a 3-frame
+recording, stops and reopens it: 3 crashes in about 1,500 cycles while 3-4 other jobs loaded this 2-core
+machine, none in about 3,600 on the quiet machine; 2026-12-25). Keeping the rs.config alive did not prevent
+it, and the SDK's own repeat_playback (no stop per wrap) gave no frame after the first pass with real time
+off.
 """
 from __future__ import annotations
 
