@@ -218,3 +218,18 @@ def test_a_cell_that_cannot_be_built_on_ray_ends_the_run_in_one_line(ray_here):
                                            r"one of \['default', 'fast'\], got 'bogus'$"):
         list(run_jobs_on_ray([{"trajectory": 0}], f"{HERE}:hold_job", "local", 1, {},
                              cell_class=f"{HERE}:UnbuildableCell"))
+
+
+def test_ray_not_installed_is_a_usage_error_before_anything_is_written(tmp_path):
+    """`--ray` where Ray is not importable: exit 2 at the command line, no output folder or lock made."""
+    hide = tmp_path / "site"
+    hide.mkdir()
+    (hide / "sitecustomize.py").write_text("import sys\nsys.modules['ray'] = None   # as if not installed\n")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(hide), ROOT, os.environ.get("PYTHONPATH", "")]))
+    out = tmp_path / "runs" / "random.npz"
+    for args in (["collect", "random", "--in-process", "--ray", "--trajectories", "1", "--out", str(out)],
+                 ["eval", "sculpt", "--ray", "auto", "--report", str(tmp_path / "report")]):
+        done = subprocess.run([sys.executable, "-m", "sculptbot", *args], cwd=ROOT, env=env, capture_output=True,
+                              text=True, timeout=120)
+        assert done.returncode == 2 and "--ray needs Ray: pip install" in done.stderr, done.stderr
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "report").exists()

@@ -104,3 +104,14 @@ def number_in(low: float, high: float, unit: str = ""):
             raise argparse.ArgumentTypeError(f"must be a number from {low:g} to {high:g}{unit}, got {text}")
         return value
     return parse
+
+
+class RayAddress(argparse.Action):
+    """`--ray [ADDRESS]`: refused at once, a usage error, where Ray is not installed (the run's output folder
+    and lock were made, and its resume report printed, before the pool found out)."""
+
+    def __call__(self, parser, namespace, value, option_string=None):
+        import importlib.util
+        if importlib.util.find_spec("ray") is None:
+            parser.error(f"{option_string} needs Ray: pip install -e '.[cluster]' (make test installs it)")
+        setattr(namespace, self.dest, value)

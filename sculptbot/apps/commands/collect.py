@@ -37,7 +37,7 @@ from sculptbot.runtime.files import make_writable_folder
 from sculptbot.runtime.bus import BusConfig
 from sculptbot.runtime.session import add_bus_args, config_from_args
 from sculptbot.apps.cell import spawn_sculptbot, stop_process, waiting_notice
-from sculptbot.apps.arg_types import grasp_budget, int_in
+from sculptbot.apps.arg_types import RayAddress, grasp_budget, int_in
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
 from services.world.clay import FIDELITIES
 
@@ -72,7 +72,7 @@ def register(sub) -> None:
     r.add_argument("--in-process", action="store_true", help="in-process simulated cells, no bus (data at scale)")
     r.add_argument("--workers", type=int_in(0, 64), default=1,
                    help="with --in-process: cells in parallel, one process each (0 only with --ray)")
-    r.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+    r.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS", action=RayAddress,
                    help="run the cells as Ray actors: no ADDRESS starts Ray here, 'auto' joins this machine's "
                         "cluster, ray://HEAD:10001 connects to one (--workers: actors, 0 = one per cluster CPU)")
     r.add_argument("--fidelity", default="fast", choices=sorted(FIDELITIES), help="with --in-process: the clay fidelity")

@@ -38,7 +38,7 @@ import numpy as np
 
 from sculptbot.apps import REPO_ROOT as ROOT
 from sculptbot.apps.dataset_file import FIELDS, DatasetFile, check_existing, check_writable
-from sculptbot.apps.arg_types import grasp_budget, int_in, json_object
+from sculptbot.apps.arg_types import RayAddress, grasp_budget, int_in, json_object
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
 from sculptbot.interfaces.planner import MAX_SEED, MAX_STEPS
 from sculptbot.runtime.output_lock import OutputBusy, OutputLock
@@ -77,7 +77,7 @@ def register_demo(csub) -> None:
                    help="number trajectories from here (to aggregate with a dataset whose ids are below it)")
     d.add_argument("--workers", type=int_in(0, 64), default=1,
                    help="simulated cells in parallel (one process each; 0 only with --ray)")
-    d.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+    d.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS", action=RayAddress,
                    help="run the cells as Ray actors: no ADDRESS starts Ray here, 'auto' joins this machine's "
                         "cluster, ray://HEAD:10001 connects to one (--workers: actors, 0 = one per cluster CPU)")
     add_progress_arg(d)

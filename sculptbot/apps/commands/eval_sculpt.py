@@ -26,7 +26,7 @@ import time
 
 import numpy as np
 
-from sculptbot.apps.arg_types import grasp_budget, int_in, named_files, planning_seed
+from sculptbot.apps.arg_types import RayAddress, grasp_budget, int_in, named_files, planning_seed
 from sculptbot.apps.episode import add_episode_args, check_episode_args
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
 from sculptbot.interfaces.chamfer import CD_NAME
@@ -57,7 +57,7 @@ def register_sculpt(esub) -> None:
     add_episode_args(p)
     p.add_argument("--workers", type=int_in(0, 64), default=1,
                    help="simulated cells in parallel (one process each; 0 only with --ray)")
-    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS", action=RayAddress,
                    help="run the cells as Ray actors: no ADDRESS starts Ray here, 'auto' joins this machine's "
                         "cluster, ray://HEAD:10001 connects to one (--workers: actors, 0 = one per cluster CPU)")
     add_progress_arg(p)

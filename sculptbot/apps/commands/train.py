@@ -7,7 +7,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import fields
 
-from sculptbot.apps.arg_types import int_in, json_object
+from sculptbot.apps.arg_types import RayAddress, int_in, json_object
 from sculptbot.apps.progress import wanted
 
 
@@ -68,7 +68,7 @@ def _register_dynamics(tsub) -> None:
     p.add_argument("--sweep", action="append", default=None, metavar="KEY=V1,V2",
                    help="a hyper-parameter sweep: every combination is a run in <out>/KEY=V,... (repeatable; "
                         "sculptbot/apps/commands/train_sweep.py)")
-    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS", action=RayAddress,
                    help="with --sweep: each run a Ray task (no ADDRESS: Ray on this machine; 'auto': its cluster)")
     p.set_defaults(func=cmd_dynamics)
 
