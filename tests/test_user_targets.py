@@ -231,3 +231,16 @@ def test_text_point_files_read_by_numpy_give_what_the_line_by_line_reader_gives(
     (tmp_path / "mixed.xyz").write_text("".join(f"{x} {y} {z}\n" for x, y, z in pts[:5]) + "1 2\n")
     with pytest.raises(ValueError, match=r"line 6 is not x y z numbers: '1 2'"):   # numpy fails, the lines say why
         _read_text_points(str(tmp_path / "mixed.xyz"), ".xyz")
+
+
+def test_mesh_vertex_copies_one_float32_step_apart_are_one_vertex():
+    """An STL repeats each vertex per triangle; two copies one float32 step apart (0.6 m: 6e-8) were merged
+    on a 1e-7 grid, which a cell boundary between them split: a closed surface warned "not closed"."""
+    from services.planner.targets import _open_edges
+    corners = np.array([[0.6, 0, 0.23], [0.61, 0, 0.23], [0.6, 0.01, 0.23], [0.6, 0, 0.24]], np.float32)
+    faces = [(0, 1, 2), (0, 1, 3), (1, 2, 3), (0, 2, 3)]
+    vertices = corners[np.array(faces).reshape(-1)].copy()   # three copies of each corner, as an STL has
+    vertices[3, 0] = np.nextafter(vertices[3, 0], np.float32(1))
+    triangles = np.arange(len(vertices)).reshape(-1, 3)
+    assert _open_edges(vertices.astype(np.float64), triangles) == 0
+    assert _open_edges(vertices.astype(np.float64), triangles[:3]) == 3   # a face missing: a hole

@@ -553,8 +553,16 @@ def _sampled_surface(vertices: np.ndarray, triangles: np.ndarray, path: str) -> 
 def _open_edges(vertices: np.ndarray, triangles: np.ndarray) -> int:
     """Edges of a mesh that only one triangle has (a closed surface has none), its vertices joined where they
     coincide to within MERGE_M first (an STL repeats each vertex in every triangle it belongs to)."""
-    _, same = np.unique(np.round(vertices / MERGE_M), axis=0, return_inverse=True)
-    tris = same.reshape(-1)[triangles]
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+    # Within MERGE_M of each other, chained: a grid (rounding) put two copies one float32 step apart in
+    # different cells where a cell boundary fell between them, a false "not closed".
+    pairs = cKDTree(vertices).query_pairs(MERGE_M, output_type="ndarray")
+    n = len(vertices)
+    links = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, same = connected_components(links, directed=False)
+    tris = same[triangles]
     tris = tris[(tris[:, 0] != tris[:, 1]) & (tris[:, 1] != tris[:, 2]) & (tris[:, 0] != tris[:, 2])]
     edges = np.sort(np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]]), axis=1)
     _, uses = np.unique(edges, axis=0, return_counts=True)
