@@ -142,3 +142,23 @@ def test_a_router_certificate_not_valid_for_the_address_connected_to_says_so(mad
     with bus("router", "router"):
         with pytest.raises(SessionOpenError, match=r"has a certificate that is not valid for 127.0.0.2"):
             bus("client", "client")
+
+
+def test_a_plain_tcp_connect_to_a_tls_router_is_named_not_waited_out(made):
+    """`--connect tcp/H:P` beside a certs folder's config, to a router that speaks TLS on that port: zenoh
+    waits its minute and says "Timeout"; the open says what is wrong after TLS_PROBE_AFTER_S."""
+    import time
+
+    from sculptbot.runtime.bus import Bus, BusConfig
+    from sculptbot.runtime.session import SessionOpenError
+    port = free_port()
+    router = Bus(BusConfig(robot=f"audit{os.getpid()}", mode="router", listen=[f"tls/127.0.0.1:{port}"],
+                           config_file=str(made / "router.json5"), shared_memory=False))
+    with router:
+        t0 = time.monotonic()
+        with pytest.raises(SessionOpenError, match=rf"the router at tcp/127.0.0.1:{port} speaks TLS, and this "
+                                                   rf"session connects there with plain TCP: --connect "
+                                                   rf"tls/127.0.0.1:{port}"):
+            Bus(BusConfig(robot=f"audit{os.getpid()}", mode="client", connect=[f"tcp/127.0.0.1:{port}"],
+                          config_file=str(made / "client.json5"), shared_memory=False))
+        assert time.monotonic() - t0 < 30   # not zenoh's minute

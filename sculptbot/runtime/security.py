@@ -295,6 +295,30 @@ def handshake_problem(path: str, endpoints: list[str], timeout_s: float = 3.0) -
     return None
 
 
+def plain_endpoint_speaks_tls(endpoints: list[str], timeout_s: float = 3.0) -> str | None:
+    """The first of `endpoints` (tcp/HOST:PORT) where a TLS listener answers a TLS client hello, or None: a
+    client connecting there with plain TCP (a `tcp/` --connect beside a TLS config) gets no session, and
+    zenoh says only "Timeout" after its minute of waiting."""
+    import socket
+    import ssl
+    context = ssl.SSLContext(ssl.PROTOCOL_TLS_CLIENT)
+    context.check_hostname, context.verify_mode = False, ssl.CERT_NONE   # only: does it speak TLS at all?
+    for endpoint in endpoints:
+        host, _, port = endpoint.split("/", 1)[1].split("#")[0].split("?")[0].rpartition(":")
+        host = host.strip("[]")
+        try:
+            with socket.create_connection((host, int(port)), timeout=timeout_s) as raw:
+                with context.wrap_socket(raw, server_hostname=host):
+                    return endpoint   # a server hello came back: TLS is spoken there
+        except ssl.SSLError as exc:
+            # A TLS router that wants our certificate may end the handshake with an alert: still TLS.
+            if "ALERT" in str(exc).upper() or "CERTIFICATE" in str(exc).upper():
+                return endpoint
+        except (OSError, ValueError):   # a plain zenoh listener (no hello back), refused, unreachable
+            continue
+    return None
+
+
 def _refusal(exc, host: str) -> str:
     """What a failed verification of the router's certificate means, in the certs folders' words."""
     code = getattr(exc, "verify_code", None)
