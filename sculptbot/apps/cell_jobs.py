@@ -5,6 +5,17 @@ from __future__ import annotations
 import importlib
 import traceback
 
+TRIES = 2   # runs of a job whose worker (cell_pool) or actor (ray_pool) died under it, before it is given up
+LOCAL_CELL = "sculptbot.apps.local_cell:LocalCell"   # the cell a worker builds ("module:class"; tests give a light one)
+
+
+def notice(line: str) -> None:
+    """A line on stderr above a progress bar if the caller shows one (sculptbot/apps/progress.py)."""
+    import sys
+
+    from tqdm import tqdm
+    tqdm.write(line, file=sys.stderr)
+
 
 def resolve_job(spec: str):
     module, name = spec.split(":")

@@ -19,14 +19,10 @@ import multiprocessing as mp
 import multiprocessing.connection
 import os
 import signal
-import sys
 import threading
 import time
 
-from sculptbot.apps.cell_jobs import describe_job, resolve_job, run_job
-
-TRIES = 2   # runs of a job whose worker died under it, before it is given up as failed
-LOCAL_CELL = "sculptbot.apps.local_cell:LocalCell"   # the cell a worker builds ("module:class"; tests give a light one)
+from sculptbot.apps.cell_jobs import LOCAL_CELL, TRIES, describe_job, notice as _notice, resolve_job, run_job
 
 
 def _worker(job_fn: str, cell_kwargs: dict, conn, cell_class: str = LOCAL_CELL) -> None:
@@ -93,12 +89,6 @@ class _Worker:
         how = (f"was killed by {signal.Signals(-code).name}" if code is not None and code < 0
                else f"exited with code {code}")
         return f"cell worker {self.name} (pid {self.proc.pid}) {how}"
-
-
-def _notice(line: str) -> None:
-    """A line on stderr above a progress bar if the caller shows one (sculptbot/apps/progress.py)."""
-    from tqdm import tqdm
-    tqdm.write(line, file=sys.stderr)
 
 
 def _pool(jobs: list[dict], job_fn: str, workers: int, kwargs: dict, cell_class: str = LOCAL_CELL):

@@ -17,8 +17,7 @@ import re
 import signal
 import threading
 
-from sculptbot.apps.cell_jobs import describe_job
-from sculptbot.apps.cell_pool import LOCAL_CELL, TRIES, _notice
+from sculptbot.apps.cell_jobs import LOCAL_CELL, TRIES, describe_job, notice as _notice
 
 
 class CellActor:
