@@ -14,8 +14,8 @@ A state is kept by message type: a starting service asks for the type its output
 known type is not kept at all (logged), so what is kept is bounded by the types there are.
 
 It also remembers the last heartbeat of each service (by name, whichever instance sent it; the 64 latest)
-until that instance says it stops, and answers "_last_seen" with them: a service frozen by SIGSTOP keeps no heartbeat
-going and, seconds later, no liveliness token either; `sculptbot status` lists it from this
+until that instance says it stops, and answers "_last_seen" with them: a service frozen by SIGSTOP keeps
+no heartbeat going and, seconds later, no liveliness token either; `sculptbot status` lists it from this
 memory as GONE instead of losing it from the table (sculptbot/runtime/status.py).
 
 The two survive each other: a restarted custodian gets the states back from the services' caches (history),
@@ -26,11 +26,10 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 
 import zenoh
 import zenoh.ext
-
-import time
 
 from sculptbot.runtime.bus import HEARTBEAT, LAST_SEEN, RETAINED, Bus, IncomingQuery
 from sculptbot.runtime.messages import MessageError, decode, lookup, peek_schema

@@ -250,7 +250,7 @@ def open_session(cfg: BusConfig) -> zenoh.Session:
     if cfg.mode == "client" and isinstance(wait, (int, float)) and wait > 5000:   # say what the silence is
         log.info("connecting to the router at %s (zenoh waits up to %.0f s for it)", ", ".join(cfg.connect), wait / 1e3)
     secured = [e for e in cfg.connect if e.startswith("tls/")] if cfg.config_file else []
-    plain = [e for e in cfg.connect if e.startswith("tcp/")] if cfg.config_file and _has_tls(cfg.config_file) else []
+    plain = [e for e in cfg.connect if e.startswith("tcp/")] if cfg.config_file else []
     try:
         return _open_telling_refusals(conf, cfg, secured, plain) if secured or plain else zenoh.open(conf)
     except SessionOpenError:
@@ -262,22 +262,12 @@ def open_session(cfg: BusConfig) -> zenoh.Session:
 TLS_PROBE_AFTER_S = 2.0   # a session a router accepts opens well within it
 
 
-def _has_tls(path: str) -> bool:
-    """Whether the zenoh config at `path` carries a TLS client certificate (a certs folder's <identity>.json5)."""
-    from sculptbot.runtime.security import _tls_section
-    try:
-        tls = _tls_section(path)
-    except Exception:   # unreadable: zenoh.open says why
-        return False
-    return bool(tls.get("connect_certificate") or tls.get("connect_certificate_base64"))
-
-
 def _open_telling_refusals(conf: zenoh.Config, cfg: BusConfig, secured: list[str],
                            plain: list[str] = ()) -> zenoh.Session:
     """zenoh.open, and if it has not returned after TLS_PROBE_AFTER_S, one TLS handshake of our own with the
     routers at `secured` (security.handshake_problem): a router that refuses this config's certificates
     fails the open at once, saying why, instead of after zenoh's minute of silence; and at `plain` (tcp/
-    endpoints given beside a TLS config), a router that speaks TLS there is named. The abandoned open goes
+    endpoints given beside a config file), a router that speaks TLS there is named. The abandoned open goes
     on in its thread and closes whatever it gets."""
     from sculptbot.runtime.security import handshake_problem, plain_endpoint_speaks_tls
     lock, done = threading.Lock(), threading.Event()

@@ -72,15 +72,15 @@ def gone_rows(rows: list[Row], last_seen: dict) -> list[Row]:
     for name, seen in sorted(last_seen.items()):
         if name in present or not isinstance(seen, dict):
             continue
-        age, state = seen.get("age_s"), seen.get("state", "?")
+        age, state = seen.get("age_s"), seen.get("state", "")
         if state == "error":   # its start failed (live.py), or it failed and ended: the last error says why
             why = f"no token and no heartbeat for {age} s: it ended in error"
         else:
-            why = (f"no token and no heartbeat for {age} s (last state {state}): frozen (SIGSTOP, a debugger), "
+            why = (f"no token and no heartbeat for {age} s (last state {state or '?'}): frozen (SIGSTOP, a debugger), "
                    "its machine cut off, or killed (and not restarted yet)")
         last = str(seen.get("last_error") or "")
         gone.append(Row(name, str(seen.get("instance", "?")), kind=str(seen.get("kind", "")),
-                        state=str(seen.get("state", "")), heartbeat_age_s=age if isinstance(age, (int, float)) else None,
+                        state=str(state), heartbeat_age_s=age if isinstance(age, (int, float)) else None,
                         last_error=why + (f" | {last}" if last else ""), flag="GONE"))
     return gone
 

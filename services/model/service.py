@@ -78,16 +78,14 @@ class ModelService(Service):
         def check_here(self) -> None:
             """config_types.NotHere naming the device when it is CUDA that this machine lacks, and what it has
             (asked of torch in a child process where this one has not imported it: device.unavailable_here;
-            where torch is not importable, the start says what is missing). Asked by `sculptbot run` (Service.from_config_dict) and by `up` for the services it starts
-            on this host (sculptbot/runtime/launch.py; a preview of another machine's only warns of it); a Config
-            built alone (a test's) is not asked."""
+            where torch is not importable, the start says what is missing). Asked by `sculptbot run`
+            (Service.from_config_dict) and by `up` for the services it starts on this host
+            (sculptbot/runtime/launch.py; a preview of another machine's only warns of it); a Config built
+            alone (a test's) is not asked."""
             from services.model.device import is_cuda, unavailable_here
             if not is_cuda(self.device):
                 return
-            try:
-                problem = unavailable_here(self.device)
-            except (ImportError, OSError):   # no usable torch here: the model's start says so
-                return
+            problem = unavailable_here(self.device)   # None where torch cannot tell: the start says why
             if problem:
                 raise config_types.NotHere(f"device {self.device}: {problem}")
 
