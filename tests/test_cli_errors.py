@@ -124,6 +124,8 @@ def test_sigusr1_prints_every_threads_stack_and_the_command_goes_on(tmp_path):
 def test_unknown_service_kind_and_debug_traceback():
     r = run("run", "no-such-kind")
     assert r.returncode == 2 and "unknown service kind 'no-such-kind'" in r.stderr and "Traceback" not in r.stderr
+    # bad input ends with what was wrong: the exception's type and the traceback hint are for failures
+    assert "--log-level DEBUG" not in r.stderr and "(ValueError" not in r.stderr, r.stderr
     r = run("--log-level", "DEBUG", "run", "no-such-kind")
     assert r.returncode != 0 and "Traceback" in r.stderr
 
@@ -133,6 +135,7 @@ def test_no_router_at_connect_is_said_without_zenohs_source_paths():
     r = run("status", "--mode", "client", "--connect", f"tcp/127.0.0.1:{free_port()}")
     line = r.stderr.strip().splitlines()[-1]
     assert r.returncode == 1 and line.startswith("sculptbot status: failed: Unable to connect"), r.stderr
+    assert line.endswith("; --log-level DEBUG shows the traceback)"), line   # a failure says how to see where
     assert ".rs:" not in line and "is `sculptbot up` or `sculptbot router` running" in line, line
 
 

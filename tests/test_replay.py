@@ -771,8 +771,10 @@ def test_an_instance_whose_one_emission_is_the_state_it_started_from_has_nothing
     assert replay_check._check_instance(None, info).verdict == "ok"
 
 
-def test_a_replay_ended_by_a_signal_says_it_was_cut_short(router, tmp_path):
-    """It used to exit 0 with "replayed 5 messages", as a whole replay does."""
+@pytest.mark.parametrize("signame, code", [("SIGINT", 130), ("SIGTERM", 143)])
+def test_a_replay_ended_by_a_signal_says_it_was_cut_short(router, tmp_path, signame, code):
+    """It used to exit 0 with "replayed 5 messages", as a whole replay does; then 130 for SIGTERM too,
+    where every other command exits 143."""
     import signal
     path = tmp_path / "slow.mcap"
     w = RecordingWriter(str(path))
@@ -786,9 +788,9 @@ def test_a_replay_ended_by_a_signal_says_it_was_cut_short(router, tmp_path):
         bus.subscribe("demo/t", lambda msg: got.set(), Tick)
         proc = start(router, "replay", str(path), "--delay", "0", stderr=subprocess.PIPE, text=True)
         assert got.wait(60), "the replay never played its first tick"   # playing now: 19 s still to go
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(getattr(signal, signame))
     _, err = proc.communicate(timeout=30)
-    assert proc.returncode == 130, err
+    assert proc.returncode == code, err
     assert "interrupted before the end of the recording" in err
 
 

@@ -182,8 +182,11 @@ def main(argv: list[str] | None = None) -> int:
             raise
         bad_input = isinstance(exc, _bad_input_types())
         text = _readable(exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc))
-        print(f"sculptbot {args.command}: {'error' if bad_input else 'failed'}: {text or type(exc).__name__} "
-              f"({type(exc).__name__}; --log-level DEBUG shows the traceback)", file=sys.stderr)
+        # Bad input names what was wrong, and that is all its reader needs; a failure is the program's, so it
+        # says what kind of exception it was and how to see where.
+        hint = "" if bad_input else f" ({type(exc).__name__}; --log-level DEBUG shows the traceback)"
+        print(f"sculptbot {args.command}: {'error' if bad_input else 'failed'}: {text or type(exc).__name__}{hint}",
+              file=sys.stderr)
         return 2 if bad_input else 1
     finally:
         if on_main:   # main() called in-process (tests) leaves no handler behind

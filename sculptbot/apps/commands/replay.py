@@ -15,7 +15,7 @@ from sculptbot.runtime.recordings import require_file
 from sculptbot.runtime.replay import (MAX_DELAY_S, MAX_START_OFFSET_S, RATE_RANGE, PlayOptions, contents, play,
                                       refuse_empty_selection)
 from sculptbot.runtime.replay_check import CheckResult, InstanceCheck, check
-from sculptbot.runtime.signals import on_stop_signal
+from sculptbot.runtime.signals import STOP_SIGNALS, on_stop_signal
 
 
 CHECK_HELP = ("re-execute these services from the recording, with no bus and the recorded clock: each instance is "
@@ -102,8 +102,9 @@ def cmd_replay(args) -> int:
     robot = config_from_args(args).robot
     if held.robot and held.robot != robot:
         print(f"note: recorded on robot {held.robot}, replaying onto robot {robot}", file=sys.stderr, flush=True)
-    stop = threading.Event()
-    on_stop_signal(stop.set)
+    stop, stopped_by = threading.Event(), []
+    for sig in STOP_SIGNALS:   # one relay per signal, to exit as the rest of the CLI does: 130 SIGINT, 143 SIGTERM
+        on_stop_signal(lambda sig=sig: (stopped_by.append(sig), stop.set()), signals=(sig,))
     bus = Bus(config_from_args(args))
     try:
         connected = time.monotonic()
@@ -122,7 +123,7 @@ def cmd_replay(args) -> int:
         print(line, file=sys.stderr, flush=True)
     for damage in result.damaged:
         print(f"DAMAGED: {damage}: those messages were not played", file=sys.stderr, flush=True)
-    return 1 if result.damaged else 130 if cut else 0
+    return 1 if result.damaged else 128 + stopped_by[0] if cut else 0
 
 
 def _given(value, default):
