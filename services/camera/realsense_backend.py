@@ -141,9 +141,18 @@ class RealSenseCamera(CameraBackend):
                                    f"another kind of file?): {damage}")
             config.enable_device_from_file(self.file, repeat_playback=False)   # looped by _next_pair
         else:
-            serials = [d.get_info(rs.camera_info.serial_number) for d in rs.context().query_devices()]
+            devices = {d.get_info(rs.camera_info.serial_number): d for d in rs.context().query_devices()}
+            serials = list(devices)
             if not serials or (self.serial and self.serial not in serials):
                 raise RuntimeError(f"RealSense {self.serial or '(any)'} not connected (connected: {serials})")
+            # Asked of the device itself, not of a table: the SDK refuses a mode it lacks only as "Couldn't
+            # resolve requests", which names neither the mode asked for nor the ones there are. (With no
+            # serial and several devices, which one the pipeline takes is the SDK's choice: it judges.)
+            device = devices[self.serial] if self.serial else devices[serials[0]] if len(serials) == 1 else None
+            problem = None if device is None else mode_problem(self._where(), self.width, self.height, self.fps,
+                                                               device_modes(rs, device))
+            if problem:
+                raise RuntimeError(problem)
             if self.serial:
                 config.enable_device(self.serial)
             config.enable_stream(rs.stream.depth, self.width, self.height, rs.format.z16, self.fps)
@@ -166,7 +175,8 @@ class RealSenseCamera(CameraBackend):
     def _start_failed(self, exc: RuntimeError) -> str:
         text = str(exc)
         if not self.file:
-            return f"RealSense {self.serial or '(any)'} did not start: {text}"
+            return (f"RealSense {self.serial or '(any)'} did not start depth z16 and colour rgb8 at "
+                    f"{self.width}x{self.height}, {self.fps} fps: {text}")
         if "SQLite error" in text or "Error reading version" in text or "ros reader" in text:
             return (f"recording {self.file} is damaged or not a RealSense recording (truncated, or another "
                     f"kind of file?): {text.rsplit('Reason: ', 1)[-1]}")
@@ -295,6 +305,38 @@ class RealSenseCamera(CameraBackend):
             except RuntimeError:
                 pass  # already stopped (device unplugged)
             self._pipeline = self._playback = None
+
+
+def device_modes(rs, device) -> set[tuple[int, int, int]]:
+    """(width, height, fps) modes in which `device` streams depth z16 and colour rgb8 together, as open()
+    asks for them; empty if the device does not list its profiles (then pipeline.start judges)."""
+    found: dict[str, set] = {"depth": set(), "colour": set()}
+    try:
+        for sensor in device.query_sensors():
+            for p in sensor.get_stream_profiles():
+                kind = {(rs.stream.depth, rs.format.z16): "depth",
+                        (rs.stream.color, rs.format.rgb8): "colour"}.get((p.stream_type(), p.format()))
+                if kind and p.is_video_stream_profile():
+                    v = p.as_video_stream_profile()
+                    found[kind].add((v.width(), v.height(), p.fps()))
+    except RuntimeError:   # the SDK reports a device gone this way
+        return set()
+    return found["depth"] & found["colour"]
+
+
+def mode_problem(where: str, width: int, height: int, fps: int, modes: set) -> str | None:
+    """Why `where` cannot stream width x height at fps (the camera service's `width`, `height`, `fps`) when it
+    has `modes`, naming the ones it has; None if it can, or if nothing is known of its modes."""
+    if not modes or (width, height, fps) in modes:
+        return None
+    rates: dict[tuple[int, int], list[int]] = {}
+    for w, h, f in sorted(modes, key=lambda m: (-m[0] * m[1], m[2])):
+        rates.setdefault((w, h), []).append(f)
+    have = "; ".join(f"{w}x{h} at {'/'.join(map(str, fs))} fps" for (w, h), fs in rates.items())
+    what = (f"{width}x{height} at {fps} fps" if (width, height) in rates
+            else f"width x height {width}x{height}")
+    return (f"{where} has no mode {what} with depth and colour together (set the camera's width, height and "
+            f"fps to one it has: {have})")
 
 
 def _sqlite_damage(path: str) -> str | None:

@@ -23,17 +23,23 @@ A camera that stops delivering (no frames, world not answering, device unplugged
 serving and says so in its heartbeat: health() -> ("degraded", {"camera": "no frames for X s", ...}). A
 backend that reopening can help (`reopen_on_failure`: a RealSense device) is closed after `reopen_after`
 failed reads in a row and opened again, every `reopen_s` until it opens; a recording that ended is not
-reopened (its backend sets `ended`; `loop: true` plays it again instead).
+reopened (its backend sets `ended`; `loop: true` plays it again instead). A frame a backend gives that no
+consumer could use (frame_problem: not aligned, intrinsics not of the image, ...) is a lost frame too: said,
+never published.
 """
 from __future__ import annotations
 
 import collections
 import dataclasses
 import logging
+import math
+import numbers
 import threading
 import time
 import traceback
 from dataclasses import dataclass
+
+import numpy as np
 
 from sculptbot.interfaces import Tick
 from sculptbot.interfaces.frames import COLOR_CODECS, DEPTH_CODECS, compress_frame
@@ -292,6 +298,11 @@ class CameraService(BackendService):
             self._read_failed(now)
             return False
         self.failed_reads = 0
+        problem = frame_problem(result)
+        if problem:   # the device delivers, so not a failed read (reopening would give the same): a lost frame
+            self._missed(f"the {self.config.backend} backend gave a frame that cannot be used: {problem}; not "
+                         f"published")
+            return False
         late = None if asked is None else time.monotonic() - asked
         if late is not None and late > self.config.timeout_s:
             self._drop(frame, now, f"the frame for trigger {frame} came {late:.1f} s after it (more than timeout_s "
@@ -365,6 +376,50 @@ class CameraService(BackendService):
             details["error"] = f"a frame asked for {stuck:.1f} s ago has not come (the frame source is stalled)"
             return "degraded", details
         return "running", details
+
+
+# A CameraFrame's limits (sculptbot/interfaces/world.py): a frame beyond them is refused by every receiver.
+MAX_SIDE, MAX_FOCAL = 4096, 1e6
+
+
+def frame_problem(frame) -> str | None:
+    """Why a backend's frame is not one a consumer can use, or None: colour (H, W, 3) uint8 and depth (H, W)
+    uint16 of one size (aligned), intrinsics of that image with finite, positive focal lengths, a depth scale
+    in (0, 1] m and a capture time >= 0. The receivers check these too (the wire its limits, fusion the rest:
+    services/fusion/pipeline.py view_problem), but a camera that published such frames said "running" while
+    every one of them was refused or left out downstream, each time."""
+    color, depth, K = frame.color, frame.depth_mm, frame.intrinsics
+
+    def described(a) -> str:
+        return f"{a.dtype} {a.shape}" if isinstance(a, np.ndarray) else type(a).__name__
+    if not isinstance(color, np.ndarray) or color.dtype != np.uint8 or color.ndim != 3 or color.shape[2] != 3:
+        return f"colour must be an (H, W, 3) uint8 RGB image, got {described(color)}"
+    if not isinstance(depth, np.ndarray) or depth.dtype != np.uint16 or depth.ndim != 2:
+        return f"depth must be an (H, W) uint16 image (mm), got {described(depth)}"
+    if color.shape[:2] != depth.shape:
+        return (f"colour {color.shape[1]}x{color.shape[0]} and depth {depth.shape[1]}x{depth.shape[0]} are not "
+                "aligned")
+    h, w = depth.shape
+    if not (1 <= w <= MAX_SIDE and 1 <= h <= MAX_SIDE):
+        return f"the image is {w}x{h}: each side must be 1..{MAX_SIDE} pixels"
+    if K is None:
+        return "it has no intrinsics"
+    values = {"fx": K.fx, "fy": K.fy, "cx": K.cx, "cy": K.cy}
+    bad = {k: v for k, v in values.items() if not isinstance(v, numbers.Real) or not math.isfinite(v)}
+    if bad:
+        return f"intrinsics are not finite: {bad}"
+    if not (0 < K.fx <= MAX_FOCAL and 0 < K.fy <= MAX_FOCAL):
+        return f"focal lengths must be in (0, {MAX_FOCAL:g}] pixels: fx={K.fx} fy={K.fy}"
+    if not (abs(K.cx) <= MAX_FOCAL and abs(K.cy) <= MAX_FOCAL):
+        return f"the principal point must be within {MAX_FOCAL:g} pixels: cx={K.cx} cy={K.cy}"
+    if (K.width, K.height) != (w, h):
+        return f"intrinsics are {K.width}x{K.height} but the image is {w}x{h}"
+    scale = frame.depth_scale_m
+    if not isinstance(scale, numbers.Real) or not 0 < scale <= 1:
+        return f"depth scale {scale} m is not in (0, 1]"
+    if frame.capture_ns < 0:
+        return f"capture time {frame.capture_ns} ns is negative"
+    return None
 
 
 def parse_compression(text: str, quality: int) -> tuple[str, str] | None:

@@ -106,6 +106,8 @@ def scene_points(depth: np.ndarray, intr, scale_m: float, min_height: float, see
     voxel-averaged, the dominant plane (the table fills most of every view) gives the table and its
     normal, and the known stage height then leaves the stage top and the object on it: no pose needed."""
     check_intrinsics(intr, depth.shape)
+    if not np.isfinite(scale_m) or scale_m <= 0:
+        raise FusionError(f"depth scale {scale_m} is not a positive number")
     if not np.any(depth):
         raise FusionError("depth image is all zero")
     pts, _ = deproject(depth, intr, scale_m)
@@ -127,6 +129,9 @@ def fit_plane(points: np.ndarray, tol: float, seed: int, iterations: int = 300) 
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     norm = np.linalg.norm(n, axis=1)
     ok = norm > 1e-12
+    if not ok.any():   # a view of a few depth pixels (a covered lens), or all on one line: no plane in it
+        raise FusionError(f"no table plane in view: {len(points)} depth point(s) after voxel averaging, none "
+                          f"spanning a plane; is the lens covered, or the camera not looking at the table?")
     n, tri = n[ok] / norm[ok, None], tri[ok]
     d = -(n * tri[:, 0]).sum(1)
     sample = points[rng.permutation(len(points))[:5000]]  # scoring on a subset is as good and 10x faster

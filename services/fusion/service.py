@@ -18,15 +18,15 @@ excluded too and flagged "stale:<cam>". An old frame number with a capture time 
 round's (by more than max_skew_s) means the trigger count restarted (a new cell session counts from 1):
 numbering starts over.
 
-Implausible frames. A frame numbered below 0, captured before 0 ns, or numbered more than
-`max_rounds_ahead` past the count of a trigger heard within the last `round_timeout_s`, is refused (logged,
-counted in "refused_frames") and never held for a round. And one frame alone never moves the round
-bookkeeping: the last closed round moves only when two of a round's frames agree on it or a trigger asked
-for it, the capture time a restart is told by only when two frames agree on it. So no single frame, however
-wrong its number or clock, makes later rounds stale or hides a restart: fusion recovers by itself. Capture
-times are not checked against event time: they need not share a clock (sculptbot/apps/local_cell.py stamps
-fusion's input with its own; a RealSense recording played back carries the times it was recorded at,
-services/camera/realsense_backend.py).
+Implausible frames. A frame on one camera's topic that names another camera, one numbered below 0, captured
+before 0 ns, or numbered more than `max_rounds_ahead` past the count of a trigger heard within the last
+`round_timeout_s`, is refused (logged, counted in "refused_frames") and never held for a round. And one
+frame alone never moves the round bookkeeping: the last closed round moves only when two of a round's frames
+agree on it or a trigger asked for it, the capture time a restart is told by only when two frames agree on
+it. So no single frame, however wrong its number or clock, makes later rounds stale or hides a restart:
+fusion recovers by itself. Capture times are not checked against event time: they need not share a clock
+(sculptbot/apps/local_cell.py stamps fusion's input with its own; a RealSense recording played back carries
+the times it was recorded at, services/camera/realsense_backend.py).
 
 Views. A frame the pipeline cannot use (colour and depth not aligned, intrinsics not of the image, all-zero
 depth) is left out and flagged "bad:<cam>: <reason>"; one that gives no clay point (it does not see the
@@ -190,9 +190,6 @@ class FusionService(Service):
 
     def on_frame(self, ctx, cam: str, msg: CameraFrame) -> None:
         self._expire(ctx)
-        if msg.camera != cam:
-            self._warn(ctx, f"frame on {cam}'s topic claims camera {msg.camera!r}; ignored")
-            return
         problem = self._implausible(ctx, cam, msg)
         if problem:
             self.stats["refused_frames"] += 1
@@ -229,6 +226,8 @@ class FusionService(Service):
         """Why this frame cannot be what it says, or None: held, it would open a round no other camera
         takes part in."""
         r, capture_ns = int(msg.frame), int(msg.capture_ns)
+        if msg.camera != cam:   # another camera's frame (a miswired topic), fused at this camera's pose
+            return f"frame {r} on {cam}'s topic claims camera {msg.camera!r}"
         if r < 0:
             return f"frame number must be >= 0, got {r} (from {cam})"
         if capture_ns < 0:
