@@ -53,6 +53,7 @@ class ArmBackend(ABC):
         """The backend's own settings (a backend overrides this with its fields)."""
 
     longest_call_s: float = 10.0  # the longest one call may block (a backend that bounds its calls says so)
+    lost_reason: str = ""  # why the last connection was dropped ("" when it was not, or the backend cannot say)
 
     def __init__(self, config=None):
         self.config = config if config is not None else self.Config()

@@ -7,8 +7,9 @@ and yaw at the bottom, gripper width when closed) and per-phase timings. `arm/st
 `1/state_period_s` while it moves.
 
 Refused with an error reply, before anything moves: a malformed or non-finite action, one outside the
-workspace limits (the paper's ranges by default), a grasp while another runs (kind "busy"), any grasp while
-the robot is not connected (kind "unavailable": the caller may retry once it reconnects).
+workspace limits (the paper's ranges by default), a grasp_id that is blank or holds control characters, a
+grasp while another runs (kind "busy"), any grasp while the robot is not connected (kind "unavailable": the
+caller may retry once it reconnects).
 
 A named grasp (GraspRequest.grasp_id) runs at most once: a repeat (its action checked first, and the same
 as the first time: a used id asking for another action is refused; asked while it still runs, kind
@@ -23,8 +24,10 @@ counted in the heartbeat, and is followed by error recovery; the fingertips then
 `safe_height` (opening first, so they never carry clay up), and a grasp that starts below it does the same
 before anything else, so no move cuts diagonally through the clay.
 
-A dropped connection is opened again by itself (the backend lets go of the old one first). While it stays
-down the heartbeat is degraded and says why, and after `connect_grace_s` what to do. When calls into the
+A dropped connection is opened again by itself (the backend lets go of the old one first); while idle, a
+state read every `reconnect_period_s` finds a robot gone between grasps. While it stays down the heartbeat
+is degraded and says why, and after `connect_grace_s` what to do. Connected after a restart that
+interrupted a grasp, the fingertips open and rise clear of the clay before anything else. When calls into the
 robot's SDK are still stuck past their deadline (native state this process cannot free) and the robot has
 not been reached for `wedged_exit_s`, the process exits with status 3 so that its supervisor (`sculptbot
 up`) starts a fresh one, which the ledger keeps from repeating a grasp.
@@ -80,9 +83,16 @@ ARM_RANGES = ("x_range", "y_range", "z_range", "rz_range", "d_range")
 def outside_workspace(config, action) -> list[str]:
     """Each value of a finite action [x, y, z, rz, d] outside its range of the arm's Config, as "x=0.9 outside
     [0.5, 0.7]" (empty: within). The arm refuses such a grasp (check_action); `demo --grasp` asks first."""
-    return [f"{n}={v:g} outside [{lo:g}, {hi:g}]"
+    return [f"{n}={_outside_text(v, lo, hi)} outside [{lo:g}, {hi:g}]"
             for n, v, (lo, hi) in zip(("x", "y", "z", "rz", "d"), action, (getattr(config, k) for k in ARM_RANGES))
             if not lo <= v <= hi]
+
+
+def _outside_text(value, lo, hi) -> str:
+    """`value` as :g writes it, or in full where :g would round it into [lo, hi] ("rz=-90 outside [-90, 90]"
+    said of -90.0000001 reads as a refusal of a value within the limits)."""
+    text = f"{value:g}"
+    return text if not lo <= float(text) <= hi else repr(float(value))
 
 
 def check_workspace(c) -> None:
@@ -242,6 +252,7 @@ class ArmService(BackendService):
         self.ledger_file_error = ""
         self._ledger_loaded = False  # the file was read at restore (until then, or when it could not be, unwritten)
         self._exit_process = os._exit  # the wedged exit (a test replaces it)
+        self._interrupted: list[str] = []  # grasps the previous instance died in: the hand is cleared at connect
 
     # ------------------------------------------------------------------------------------ lifecycle
     def start(self, ctx) -> None:
@@ -270,7 +281,8 @@ class ArmService(BackendService):
                              "is set): grasp ids sent before this start are unknown, so a repeat of one would run "
                              "the grasp again. Run the arm under `sculptbot up` with a custodian, or set ledger_file",
                              RESTORE_TIMEOUT_S + CUSTODIAN_RETRY_S)
-        for gid in self.ledger.interrupt_running():
+        self._interrupted = self.ledger.interrupt_running()
+        for gid in self._interrupted:
             self.log.warning("grasp %s was running when the previous arm instance stopped (phase %r): a repeat "
                              "is answered as interrupted, never run again", gid, self.ledger.entries[gid]["phase"])
         if self.ledger_file is not None:
@@ -341,11 +353,12 @@ class ArmService(BackendService):
         return self._connected.wait(timeout)
 
     def _keep_connected(self) -> None:
-        """Connect, and reconnect whenever the connection is lost. For the first `connect_grace_s` a failure
-        is only INFO (a simulated robot still starting, a robot being switched on); after that the same
-        failure again and again is a WARNING once, then every 30th try. The heartbeat says it all along."""
+        """Connect, and reconnect whenever the connection is lost. For the first `connect_grace_s` the robot is
+        down (from the start, or since it was lost) a failure is only INFO (a simulated robot still starting or
+        restarting, a robot being switched on); after that the same failure again and again is a WARNING once,
+        then every 30th try. The heartbeat says it all along. Connected, the hand is first cleared of the clay
+        where the previous instance died mid-grasp (_clear_after_restart)."""
         last, repeats, warned = "", 0, False
-        t0 = time.monotonic()
         ever = False
         while not self._stop.is_set():
             if not self.backend.connected:
@@ -360,10 +373,14 @@ class ArmService(BackendService):
                         self.connect_error = f"robot not reachable: {exc}"
                     except Exception as exc:  # e.g. the SDK is not installed: report, keep serving, retry
                         self.connect_error = f"cannot connect: {type(exc).__name__}: {exc}"
+                    if self.backend.connected and self._interrupted:
+                        self._clear_after_restart()
                 if self.connect_error:
                     repeats = repeats + 1 if self.connect_error == last else 0
                     last = self.connect_error
-                    if time.monotonic() - t0 < self.config.connect_grace_s:
+                    # From when it went down, not from the start: a robot lost mid-session and coming back
+                    # (the simulated world restarting) is waited for as quietly as one still starting up.
+                    if time.monotonic() - self.down_since < self.config.connect_grace_s:
                         self.log.info("waiting for the robot: %s", self.connect_error)
                     elif repeats % 30 == 0 or not warned:
                         warned = True
@@ -381,7 +398,43 @@ class ArmService(BackendService):
                     ever, self.down_since = True, None
                     last, repeats, warned = "", 0, False
                     self._connected.set()
+            elif not self._busy and self._lock.acquire(blocking=False):
+                # Idle, nothing tells a robot gone (the simulated world killed between grasps) from one that
+                # is there: a state read does. Lost, the connection is dropped and opened again now, so the
+                # heartbeat says so and the next grasp is refused "unavailable" (nothing moved) rather than
+                # failing on its first read.
+                try:
+                    self.backend.tcp_pose()
+                except RobotError:
+                    pass   # a lost connection is dropped by the backend (below); anything else the grasp meets
+                finally:
+                    self._lock.release()
+                if not self.backend.connected:
+                    continue
             self._stop.wait(self.config.reconnect_period_s)
+
+    def _clear_after_restart(self) -> None:
+        """The previous instance died mid-grasp (restore): the hand stands where it was left, perhaps low in the
+        clay with the fingers closed on it, in the cameras' view. Open them and rise straight up to
+        safe_height, as after a failed grasp, rather than leave it there until the next grasp. Once: on a
+        failure the next grasp rises first (_grasp). Holds the robot lock: a grasp sent meanwhile waits."""
+        grasps, self._interrupted = ", ".join(self._interrupted), []
+        try:
+            if self._rise_clear(None):
+                self.log.warning("the previous arm instance stopped during grasp %s with the fingertips low: opened "
+                                 "them and rose straight up to z=%g", grasps, self.safe_height)
+        except RobotError as exc:
+            self.log.error("the previous arm instance stopped during grasp %s; the fingertips could not rise clear "
+                           "of the clay (%s): the next grasp rises first", grasps, exc)
+
+    @property
+    def down_reason(self) -> str:
+        """Why the robot is not connected: the last try's error, or, before the reconnector has tried again
+        (up to reconnect_period_s after a grasp lost the connection), why the connection was dropped."""
+        if self.connect_error:
+            return self.connect_error
+        lost = self.backend.lost_reason
+        return f"connection lost: {lost}; reconnecting" if lost else "connection lost; reconnecting"
 
     def _wedged(self) -> bool:
         """Down for wedged_exit_s with SDK calls still stuck: exit for the supervisor to start afresh (True
@@ -414,7 +467,7 @@ class ArmService(BackendService):
         if not self.backend.connected:
             down = time.monotonic() - self.down_since if self.down_since is not None else 0.0
             advice = f"; {RESTART_ADVICE}" if down >= self.config.connect_grace_s else ""
-            details["robot"] = (f"not connected for {down:.0f} s: {self.connect_error}"[:300] + advice)
+            details["robot"] = (f"not connected for {down:.0f} s: {self.down_reason}"[:300] + advice)
             return "degraded", details
         if self.ledger_file_error:
             details["ledger"] = f"{self.ledger_file_error}; a repeat after a restart may run again"[:300]
@@ -430,6 +483,11 @@ class ArmService(BackendService):
         action = self.check_action(request.action)  # first: a bad action is refused, named or not
         requested = np.array(request.action, dtype=float)
         gid = request.grasp_id
+        if gid and (not gid.strip() or not gid.isprintable()):
+            # A blank id reads as "" (no id) in every log and reply, and one with a newline or another control
+            # character splits or garbles the log lines that name it: refused, as `arm grasp --id` refuses blanks.
+            raise Refused(f"grasp_id {gid!r} must be printable text, not blank nor holding control characters "
+                          f"(e.g. '<episode>:<step>:<attempt>'); nothing moved")
         if gid:
             known = self._repeat(gid, requested)
             if known is not None:
@@ -438,7 +496,7 @@ class ArmService(BackendService):
         if self._busy:
             raise Refused("a grasp is already running; this one was not started", kind="busy")
         if not self.backend.connected:
-            raise Refused(f"robot at {self.backend.address} is not connected ({self.connect_error}); nothing moved",
+            raise Refused(f"robot at {self.backend.address} is not connected ({self.down_reason}); nothing moved",
                           kind="unavailable")
         self._busy = True
         if gid:
@@ -588,8 +646,10 @@ class ArmService(BackendService):
         # After the fingers closed to d, the clay is shaped as the grasp meant, whatever failed on the way out:
         # the grasp is made (ok, as the ledger says of one interrupted there), its error kept.
         squeezed = phase in AFTER_SQUEEZE
-        return GraspResult(requested=requested, executed=executed, timings_s=timings, ok=squeezed,
-                           error=text + ("; the squeeze was made before it" if squeezed else ""))
+        # While they closed nobody knows how far they got, as of a grasp a restart interrupted there (ledger.py).
+        made = ("; the squeeze was made before it" if squeezed else
+                "; the clay may be squeezed (the fingers were closing)" if phase == "close" else "")
+        return GraspResult(requested=requested, executed=executed, timings_s=timings, ok=squeezed, error=text + made)
 
 
 def _action_text(action) -> str:
@@ -601,7 +661,7 @@ class _StatePublisher:
 
     def __init__(self, ctx, backend: ArmBackend, period: float):
         self.ctx, self.backend, self.period = ctx, backend, period
-        self.phase, self.last, self.width = "idle", -math.inf, 0.0
+        self.phase, self.last, self.width = "idle", -math.inf, None   # None: not read yet
 
     def tick(self) -> None:
         self.publish()
@@ -613,7 +673,9 @@ class _StatePublisher:
         self.last = now
         try:
             pos, quat = self.backend.tcp_pose()
-            if self.phase in ("open", "close", "release", "idle"):  # the fingers only move in these phases
+            # The fingers only move in these phases; the first message reads it too (a grasp may start by
+            # rising with the fingers still closed: it said 0.0 m there, whatever their opening).
+            if self.width is None or self.phase in ("open", "close", "release", "idle"):
                 self.width = self.backend.gripper_width()
         except RobotError:
             return  # the grasp itself will report it

@@ -155,6 +155,7 @@ class SimRobot:
         self._hold_closing = False  # closing under a gripper command: held until the event fires
         self._hold_since = 0.0
         self._reflex_armed = False
+        self._gripper_fault_armed = ""  # which gripper command to fail (inject_gripper_failure); "": none
         self._running = threading.Event()
         self._thread: threading.Thread | None = None
         self._dispatch_q: queue.SimpleQueue = queue.SimpleQueue()
@@ -251,6 +252,15 @@ class SimRobot:
         with self._lock:
             self._reflex_armed = True
 
+    def inject_gripper_failure(self, command: str = "any") -> None:
+        """Fail the current (or the next) gripper command the way a real gripper fails one (fingers blocked, a
+        gripper fault): the fingers stop where they are and the command is answered kFail, so franky's
+        future reports no success. command: "move" (opening) or "grasp" (closing) fails only that kind."""
+        if command not in ("any", "move", "grasp"):
+            raise ValueError(f"command must be any, move or grasp, not {command!r}")
+        with self._lock:
+            self._gripper_fault_armed = command
+
     # ------------------------------------------------------------------------------------ internals
     def _bind_mujoco(self) -> None:
         import mujoco
@@ -294,6 +304,9 @@ class SimRobot:
         check = gripper._check_motion_state
 
         def held_check():
+            if self._gripper_fault_armed and gripper._pending_command_id is not None and (
+                    self._gripper_fault_armed in ("any", gripper._pending_command_type.name[1:].lower())):
+                return self._fail_gripper_command(gripper)
             if not self._hold_closing and self._hold is None:
                 return check()
             if time.monotonic() - self._hold_since > self.hold_timeout_s:
@@ -303,6 +316,21 @@ class SimRobot:
             self._hold, self._hold_closing = None, False
             return check()
         gripper._check_motion_state = held_check
+
+    def _fail_gripper_command(self, gripper) -> None:
+        from franky_sim.franka_gripper_protocol import GripperCommandStatus
+        from franky_sim.franka_gripper_server import _MotionState
+        from franky_sim.franka_server import BaseCommand
+        gripper._robot.set_hand_goal(gripper._robot.hand_width, 0.05, 70.0)   # as its own stop(): held where it is
+        BaseCommand.send_response(gripper._pending_tcp_socket, gripper._pending_command_type,
+                                  gripper._pending_command_id, GripperCommandStatus.kFail,
+                                  command_type_struct="H", status_type_struct="H")
+        log.info("injected a failure into gripper command %d", gripper._pending_command_id)
+        gripper._motion_state, gripper._settling_steps = _MotionState.IDLE, 0
+        gripper._pending_command_id = gripper._pending_tcp_socket = gripper._pending_command_type = None
+        with self._lock:
+            self._gripper_fault_armed = ""
+            self._hold_closing = False   # no squeeze follows: the fingers stopped short of rest
 
     def _loop(self) -> None:
         try:
@@ -325,6 +353,11 @@ class SimRobot:
         fired = self._detector.step(width)
         if was == "open" and self._detector.state == "closing" and self.hold_gripper and self._gripper_busy():
             self._hold_closing, self._hold_since = True, time.monotonic()
+        elif was == "closing" and self._detector.state == "open" and self._hold_closing and self._hold is None:
+            # Opened again before they came to rest (a client that died mid-close, its successor opening the
+            # fingers; a jolt): no squeeze fires for this close, so there is nothing to withhold the next
+            # gripper reply for (it waited out hold_timeout_s, as long as the arm's own gripper deadline).
+            self._hold_closing = False
         if fired or self.steps % self._readout_every == 0:
             self._take_readout()
         if fired:
