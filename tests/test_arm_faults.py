@@ -348,3 +348,29 @@ def test_arm_grasp_asked_again_while_it_runs_waits_for_its_result(router, capsys
     finally:
         stop_live.set()
         thread.join(30)
+
+
+def test_arm_grasp_says_error_for_a_bad_request_and_failed_for_a_robot_not_there(router, capsys):
+    """The CLI's rule (sculptbot/apps/cli.py): wrong input is `error:`, exit 2; the cell's state is `failed:`,
+    exit 1. `arm grasp` said "refused (unavailable)" with exit 2 for a robot that was not connected."""
+    from sculptbot.apps.cli import main
+    svc = ArmService.from_config_dict(dict(host="127.0.0.97", realtime="ignore", reconnect_period_s=0.5))
+    stop_live = threading.Event()
+    thread = threading.Thread(target=run_live, args=(svc, router), kwargs={"stop": stop_live, "install_signals": False})
+    thread.start()
+    try:
+        # Live first: main() closes the buses opened while it runs (cli.py), and that would be the service's
+        wait_live(router, "arm", timeout=30)
+        capsys.readouterr()
+        assert main(["arm", "grasp", "0.9", "0", "0.23", "0", "0.02", "--timeout", "20", *router.to_args()]) == 2
+        err = capsys.readouterr().err
+        assert "sculptbot arm grasp: error: refused (bad_request): " in err and "x=0.9 outside" in err, err
+        assert main(["arm", "grasp", "0.6", "0", "0.23", "0", "0.02", "--timeout", "20", *router.to_args()]) == 1
+        err = capsys.readouterr().err
+        assert "sculptbot arm grasp: failed: refused (unavailable): robot at 127.0.0.97" in err, err
+        with pytest.raises(SystemExit) as usage:   # argparse's own usage error
+            main(["arm", "grasp", "0.6", "0", "0.23", "0", "0.02", "--id", "a\tb", *router.to_args()])
+        assert usage.value.code == 2 and "printable characters" in capsys.readouterr().err
+    finally:
+        stop_live.set()
+        thread.join(20)

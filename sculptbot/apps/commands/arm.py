@@ -18,9 +18,15 @@ GRASP_ID_MAX = 128  # GraspRequest.grasp_id's limit
 NO_ROUTER_AFTER_S = 1.5  # this long with no router or peer reached: nothing could be asked (as `sculptbot status`)
 
 
+# Refusals that say the request itself was wrong (exit 2, "error:"); any other kind (busy, unavailable,
+# stopping, failed) is the cell's state at that moment: a runtime failure (exit 1, "failed:").
+BAD_REQUEST_KINDS = ("bad_request",)
+
+
 def grasp_id_text(text: str) -> str:
-    if not text.strip() or len(text) > GRASP_ID_MAX:
-        raise argparse.ArgumentTypeError(f"must be 1 to {GRASP_ID_MAX} characters, got {text!r}")
+    """--id: printable text, as the arm requires of grasp ids (services/arm/service.py refuses the rest)."""
+    if not text.strip() or len(text) > GRASP_ID_MAX or not text.isprintable():
+        raise argparse.ArgumentTypeError(f"must be 1 to {GRASP_ID_MAX} printable characters, not blank, got {text!r}")
     return text
 
 
@@ -86,13 +92,17 @@ def cmd_grasp(args) -> int:
                     print(f"sculptbot arm grasp: no reply within {args.timeout:g} s; the grasp may still be running "
                           f"— `{again}` with the same --id to ask again", file=sys.stderr)
                     return 1
-                refused = exc.kind != "missing"
-                print(f"sculptbot arm grasp: {'refused' if refused else 'failed'} ({exc.kind}): {exc}", file=sys.stderr)
-                return 2 if refused else 1
+                bad_request = exc.kind in BAD_REQUEST_KINDS
+                said = "nothing answered" if exc.kind == "missing" else f"refused ({exc.kind})"
+                print(f"sculptbot arm grasp: {'error' if bad_request else 'failed'}: {said}: {exc}", file=sys.stderr)
+                return 2 if bad_request else 1
     print(json.dumps({"ok": result.ok, "error": result.error, "grasp_id": result.grasp_id, "status": result.status,
                       "requested": np.round(result.requested, 5).tolist(),
                       "executed": [None if np.isnan(v) else round(float(v), 5) for v in result.executed],
                       "timings_s": {k: round(v, 3) for k, v in (result.timings_s or {}).items()}}, indent=1))
+    if not result.ok:   # the JSON above is for scripts; a person reads the line
+        print(f"sculptbot arm grasp: failed: grasp {result.grasp_id or gid}: {result.error or result.status}",
+              file=sys.stderr)
     return 0 if result.ok else 1
 
 
