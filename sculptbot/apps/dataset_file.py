@@ -41,7 +41,16 @@ def _normal(settings: dict) -> dict:
     return json.loads(json.dumps(settings, sort_keys=True))
 
 
-def _shown(value) -> str:
+def _flag(key: str) -> str:
+    """The flag a setting comes from: `weights_sha256` is the --weights file's content (collect demo)."""
+    if key.endswith("_sha256"):
+        return f"--{key[:-len('_sha256')].replace('_', '-')} (its sha256)"
+    return f"--{key.replace('_', '-')}"
+
+
+def _shown(value, key: str = "") -> str:
+    if key.endswith("_sha256") and isinstance(value, str):   # each member of an ensemble "a+b", shortened
+        return "+".join(part[:12] for part in value.split("+"))
     if isinstance(value, bool):
         return "on" if value else "off"
     if value is None:
@@ -53,7 +62,7 @@ def settings_differ(path: str, stored: dict, wanted: dict) -> str | None:
     """None if the run's settings are the file's, else a message naming each differing one with both values."""
     stored, wanted = _normal(stored), _normal(wanted)
     missing = object()
-    diffs = [f"--{k.replace('_', '-')} {_shown(stored.get(k))} in the file, {_shown(wanted.get(k))} now"
+    diffs = [f"{_flag(k)} {_shown(stored.get(k), k)} in the file, {_shown(wanted.get(k), k)} now"
              for k in sorted(set(stored) | set(wanted)) if stored.get(k, missing) != wanted.get(k, missing)]
     if not diffs:
         return None
@@ -73,18 +82,24 @@ def check_existing(path: str, grasps: int | None, fields: tuple[str, ...] = FIEL
                             "--in-process)" if shards else ""))
     if not zipfile.is_zipfile(path):   # numpy would say "pickled data" of any other file
         raise ValueError(f"{path} exists and is not a dataset file (not an .npz archive); give another --out")
-    with np.load(path, allow_pickle=False) as z:
-        lacking = [k for k in fields if k not in z.files]
-        if z.files and lacking:
-            raise ValueError(f"{path} holds another kind of dataset (it lacks {', '.join(lacking)}); give "
-                             "another --out")
-        trajectory = z["trajectory"] if "trajectory" in z.files else np.zeros(0, np.int64)
-        demos = "finished_trajectory" in z.files
-        has_any = len(trajectory) > 0 or (demos and len(z["finished_trajectory"]) > 0)
-        try:
-            stored = json.loads(str(z[SETTINGS_KEY])) if SETTINGS_KEY in z.files else None
-        except ValueError:
-            raise ValueError(f"{path}: its {SETTINGS_KEY} is not JSON; give another --out") from None
+    try:   # a small array whose CRC fails (bit rot, a bad copy) said "Bad CRC-32 for file 'trajectory.npy'"
+        with np.load(path, allow_pickle=False) as z:
+            lacking = [k for k in fields if k not in z.files] if z.files else []
+            if not lacking:   # another kind of file is said so below, whatever its arrays hold
+                trajectory = z["trajectory"] if "trajectory" in z.files else np.zeros(0, np.int64)
+                demos = "finished_trajectory" in z.files
+                has_any = len(trajectory) > 0 or (demos and len(z["finished_trajectory"]) > 0)
+                settings_text = str(z[SETTINGS_KEY]) if SETTINGS_KEY in z.files else None
+    except (zipfile.BadZipFile, zlib.error, ValueError, OSError, EOFError) as exc:   # as _read_existing says it
+        raise ValueError(f"{path} is damaged ({type(exc).__name__}: {exc}): move it away to collect afresh, or "
+                         "give another --out") from None
+    if lacking:
+        raise ValueError(f"{path} holds another kind of dataset (it lacks {', '.join(lacking)}); give "
+                         "another --out")
+    try:
+        stored = json.loads(settings_text) if settings_text is not None else None
+    except ValueError:
+        raise ValueError(f"{path}: its {SETTINGS_KEY} is not JSON; give another --out") from None
     if grasps is not None and demos:
         raise ValueError(f"{path} holds demonstrations (trajectories that end where their planner stops), not "
                          "fixed-length ones; give another --out")

@@ -2,11 +2,15 @@
 (services/model/dataset.py reads it): `python -m sculptbot.apps.sim_dataset PATH`."""
 from __future__ import annotations
 
+import json
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
 
-from sculptbot.runtime.files import atomic_write
+from sculptbot.runtime.files import atomic_write, remove_leftovers
+from sculptbot.runtime.output_lock import OutputBusy, OutputLock
 from services.model.dataset import executed, random_actions
 
 
@@ -18,9 +22,6 @@ def _savez(path: str, arrays: dict) -> None:
 def _check_resumable(path: Path, settings: dict, keys: tuple[str, ...]) -> None:
     """A ValueError, in this tool's own flags, unless `path` is a dataset this tool made with `settings` (a
     resume; collect's check_existing words its refusals in collect's flags, --grasps and --out)."""
-    import json
-    import zipfile
-
     from sculptbot.apps.dataset_file import SETTINGS_KEY
     if not zipfile.is_zipfile(path):
         raise ValueError(f"{path} exists and is not a dataset file (not an .npz archive): give another path")
@@ -46,19 +47,28 @@ def make_sim_dataset(path: str | Path, trajectories: int, steps: int, seed: int 
                      log=print) -> Path:
     """Random grasps from the start shape with ClaySim (fast fidelity, one thread), written in the
     collection's format. states are one surface sampling and gt_* another (no fusion, no camera noise):
-    a stand-in for `sculptbot collect random`. Resumable: finished trajectories in `path` are kept."""
+    a stand-in for `sculptbot collect random`. Resumable: finished trajectories in `path` are kept.
+    One run per file (OutputBusy: two resumed from one file and each rewrote it with its own trajectories),
+    and the temporary files of rewrites a kill cut short are removed (they piled up beside the file)."""
+    path = Path(path)
+    with OutputLock(str(path), "sim_dataset"):
+        remove_leftovers(path)
+        return _make(path, trajectories, steps, seed, points, log)
+
+
+def _make(path: Path, trajectories: int, steps: int, seed: int, points: int, log) -> Path:
     from services.world.clay import ClaySim
 
-    import json
-
     from sculptbot.apps.dataset_file import FIELDS as keys, SETTINGS_KEY
-    path = Path(path)
     settings = {"tool": "sim_dataset", "seed": seed, "steps": steps, "points": points}
     data = {k: [] for k in keys}
     if path.exists():   # a resume: only this tool's file made with these settings (another --steps mixed lengths)
         _check_resumable(path, settings, keys)
-        with np.load(path, allow_pickle=False) as f:
-            data = {k: list(f[k]) for k in keys}   # every key there (_check_resumable)
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                data = {k: list(f[k]) for k in keys}   # every key there (_check_resumable)
+        except (zipfile.BadZipFile, zlib.error, ValueError, OSError, EOFError) as exc:   # an array fails its CRC
+            raise ValueError(f"{path} is damaged ({exc}): give another path") from None
     done = set(int(t) for t in data["trajectory"])
     sim = ClaySim(fidelity="fast", threads=1)
     for t in range(trajectories):
@@ -96,5 +106,5 @@ if __name__ == "__main__":
     a = p.parse_args()
     try:
         make_sim_dataset(a.path, a.trajectories, a.steps, a.seed)
-    except ValueError as exc:   # a path that is not this dataset to extend (_check_resumable says why)
+    except (ValueError, OutputBusy) as exc:   # not this dataset to extend (_check_resumable says why), or in use
         raise SystemExit(f"sim_dataset: error: {exc}") from None

@@ -128,9 +128,10 @@ def refuse_changed(ckpt_path: str | Path, was: dict, now: dict, keys: Iterable[s
     same = same or (lambda k, a, b: a == b)
     changed = {k: (was[k], now[k]) for k in keys if k in was and k in now and not same(k, was[k], now[k])}
     if changed:   # going on would train another model from this one's weights, or not fit them at all
+        flags = " ".join(f"--{k.replace('_', '-')} {old}" for k, (old, _) in changed.items())
         raise SystemExit(f"{ckpt_path} was trained with " + ", ".join(
             f"{k} {old!r} (now {new!r})" for k, (old, new) in changed.items()) +
-            "; give the same flags to resume it, or another --out")
+            f"; give the same flags ({flags}) to resume it, or another --out")
 
 
 def check_steps(ckpt_path: str | Path, step: int, steps: int) -> None:

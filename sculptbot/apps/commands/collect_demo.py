@@ -41,6 +41,7 @@ from sculptbot.apps.dataset_file import FIELDS, DatasetFile, check_existing, che
 from sculptbot.apps.arg_types import RayAddress, grasp_budget, int_in, json_object
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
 from sculptbot.interfaces.planner import MAX_SEED, MAX_STEPS
+from sculptbot.runtime.files import file_sha256
 from sculptbot.runtime.output_lock import OutputBusy, OutputLock
 from services.world.clay import FIDELITIES
 
@@ -206,6 +207,7 @@ def cmd_collect_demo(args) -> int:
     settings = demo_settings(args, options)
     try:   # a --out that is not this collection's: one usage line, not "(ValueError; --log-level DEBUG ...)"
         if os.path.exists(args.out):   # a wrong --out is refused before anything is written
+            settings = _known_by_path(args.out, settings)
             check_existing(args.out, None, DEMO_FIELDS, settings)
         check_writable(args.out)
     except ValueError as exc:
@@ -228,10 +230,37 @@ def demo_settings(args, options: dict | None) -> dict:
     trajectory (_check_targets). --first-trajectory is one: trajectory t's seed and target follow from
     t - first, so another --first-trajectory would collect the file's trajectories again under new ids."""
     oracle = args.planner == "oracle" and options is None
-    return {"planner": args.planner, "planner_options": options, "weights": args.weights, "stop": args.stop,
+    return {"planner": args.planner, "planner_options": options, "weights": args.weights,
+            "weights_sha256": weights_sha256(args.weights), "stop": args.stop,
             "seed": args.seed, "fidelity": args.fidelity, "max_grasps": args.max_grasps,
             "samples": args.samples if oracle else None,   # what the oracle's candidates are; others' options say
             "jitter": args.jitter if args.planner == "sequence" else None, "first_trajectory": args.first_trajectory}
+
+
+def weights_sha256(weights: str | None) -> str | None:
+    """The sha256 of the --weights file (an ensemble "a.pt+b.pt": each member's, joined by +), found as the
+    model service finds it (a bare name is a shipped file): the model is known by its content, so the same
+    path retrained in place between a run and its resume is another model. A file that is not there is
+    refused now, before any cell is built."""
+    if not weights:
+        return None
+    from services.model.configs import resolve_weights
+    try:
+        return "+".join(file_sha256(resolve_weights(part)) for part in weights.split("+"))
+    except OSError as exc:   # resolve_weights' FileNotFoundError names the file; a folder or unreadable file too
+        raise SystemExit(f"collect demo: --weights: {exc}") from None
+
+
+def _known_by_path(path: str, settings: dict) -> dict:
+    """`settings` without the weights' sha256 when the file at `path` was collected before collections stored
+    it: its weights are known by their path alone, as they were then (a resume naming them extends it)."""
+    try:
+        stored = check_existing(path, None, DEMO_FIELDS)
+    except ValueError:   # refused by the check that follows, with the same words
+        return settings
+    if stored is not None and "weights_sha256" not in stored:
+        return {k: v for k, v in settings.items() if k != "weights_sha256"}
+    return settings
 
 
 def _check_targets(args, dataset: DatasetFile, total: int) -> None:

@@ -170,9 +170,8 @@ def cmd_reachable(args) -> int:
     unknown = [s for s in args.shapes if s not in NAMES]
     if unknown:
         raise SystemExit(f"targets reachable: --shapes {unknown}: not library shapes ({', '.join(NAMES)})")
-    from services.planner.targets import load_reachable_file
     if os.path.exists(args.out):
-        load_reachable_file(args.out)   # not such a file: said before a lock file is made beside it
+        read_out(args.out)   # not such a file: said before a lock file is made beside it
     try:
         with OutputLock(args.out, "targets reachable"):   # one job per file: the check and the writes under it
             from sculptbot.runtime.files import remove_leftovers
@@ -182,15 +181,25 @@ def cmd_reachable(args) -> int:
         raise SystemExit(f"targets reachable: --out {exc}") from None
 
 
+def read_out(path: str) -> dict:
+    """The shapes of the target set at `path`; one that is damaged or not a target set is refused in one line
+    naming it (it was `sculptbot targets: error: ... (ValueError; --log-level DEBUG shows the traceback)`)."""
+    from services.planner.targets import load_reachable_file
+    try:
+        return load_reachable_file(path)
+    except ValueError as exc:
+        raise SystemExit(f"targets reachable: --out {exc}") from None
+
+
 def _reachable(args) -> int:
     from sculptbot.apps.commands.eval_sculpt_setup import WEIGHTS
     from sculptbot.apps.local_cell import LocalCell
     from sculptbot.interfaces import ScoreRequest
     from sculptbot.runtime.service import Harness
     from services.model.service import ModelService
-    from services.planner.targets import load_reachable_file, make_target, save_reachable_file
+    from services.planner.targets import make_target, save_reachable_file
     from services.world.clay import ClaySim
-    done = load_reachable_file(args.out) if os.path.exists(args.out) else {}
+    done = read_out(args.out) if os.path.exists(args.out) else {}
     weights = WEIGHTS["random-data"]   # the model service's default (dynamics_approx.pt), given by name
     settings = run_settings(args, weights)
     partial = check_resume(args.out, done, settings)
