@@ -184,3 +184,21 @@ def test_weights_that_are_no_model_are_refused_before_any_episode(tmp_path, caps
         fh.write(b"\x9c\xff\xfe garbage\n")
     assert eval_sculpt.load_runs(str(tmp_path / "es2" / "runs.jsonl")) == {}   # that line dropped, not a failure
     assert "runs.jsonl:2 is not a whole record; ignored" in capsys.readouterr().err
+
+
+def test_a_result_cloud_is_written_whole_or_not_at_all(tmp_path, monkeypatch):
+    """Written with a plain np.save, a cut write left a truncated .npy that a record could name; now a temp file
+    fsynced and renamed (a helper audit of long jobs found it)."""
+    save_cloud = eval_sculpt.save_cloud
+    cloud = np.arange(30, dtype=np.float32).reshape(10, 3)
+    path = tmp_path / "clouds" / "X-cem-0.npy"
+    save_cloud(str(path), cloud)
+    assert np.array_equal(np.load(path), cloud) and sorted(p.name for p in path.parent.iterdir()) == [path.name]
+
+    def cut(f, array):   # the write dies half way
+        f.write(b"\x93NUMPY")
+        raise OSError("No space left on device")
+    monkeypatch.setattr(np, "save", cut)
+    with pytest.raises(Exception, match="No space left"):
+        save_cloud(str(path.with_name("T-cem-0.npy")), cloud)
+    assert sorted(p.name for p in path.parent.iterdir()) == [path.name]   # no partial file, no temp file

@@ -30,7 +30,7 @@ from sculptbot.apps.arg_types import RayAddress, grasp_budget, int_in, named_fil
 from sculptbot.apps.episode import add_episode_args, check_episode_args
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
 from sculptbot.interfaces.chamfer import CD_NAME
-from sculptbot.runtime.files import file_sha256, probe_writable
+from sculptbot.runtime.files import atomic_write, file_sha256, probe_writable
 from services.world.clay import FIDELITIES
 
 from sculptbot.apps import REPO_ROOT as ROOT  # noqa: E402
@@ -339,8 +339,10 @@ def _eval_sculpt(args, weights: dict) -> int:
                       f"{result['error']}\n{result.get('traceback', '')}", file=sys.stderr, flush=True)
                 continue
             planner, data = parse_method(job["method"])
-            np.save(os.path.join(args.report, "clouds", cloud_name(job["target"], job["method"], job["seed"])),
-                    np.asarray(result.pop("result"), np.float32))
+            # Whole or not at all, and on disk before the record that names it (a power cut left a record
+            # pointing at an empty cloud; a kill only makes the run again, as it has no record yet).
+            save_cloud(os.path.join(args.report, "clouds", cloud_name(job["target"], job["method"], job["seed"])),
+                       np.asarray(result.pop("result"), np.float32))
             record = {"target": job["target"], "method": job["method"], "seed": job["seed"],
                       "max_grasps": job["max_grasps"], "fidelity": args.fidelity, "points": args.points,
                       "patience": args.patience, "keep_going": args.keep_going,
@@ -389,3 +391,11 @@ def _check_resume_models(args, runs: dict, runs_path: str, weights: dict, needed
                                  f"--weights {data}=FILE with the weights of those runs to extend it, or another "
                                  "--report folder")
     return hashes
+
+
+def save_cloud(path: str, cloud: np.ndarray) -> None:
+    """A result cloud as .npy, written atomically (runtime/files.py atomic_write: fsynced, then renamed)."""
+    def write(tmp: str) -> None:
+        with open(tmp, "wb") as f:   # a file object: np.save given a name would add ".npy" to the temp name
+            np.save(f, cloud)
+    atomic_write(path, write)
