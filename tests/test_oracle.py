@@ -3,6 +3,7 @@ and the sculpting experiments, at the fast clay fidelity."""
 from __future__ import annotations
 
 import json
+import logging
 
 import numpy as np
 import pytest
@@ -300,13 +301,16 @@ def test_oracle_cem_refines_the_shortlist_in_the_world_around_its_best_outcomes(
         load_planner("oracle-cem").resolve_options({"keep": 2, "elites": 3})
 
 
-def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path, capsys):
+def test_local_cell_sculpts_and_eval_and_demo_commands_resume(tmp_path, capsys, caplog):
     """One cell in this process: an episode, then the two commands on tiny settings, each run twice."""
     from sculptbot.apps.cli import main
     from sculptbot.apps.commands import collect_demo, eval_sculpt
     from sculptbot.apps.episode import run_episode
     from sculptbot.apps.local_cell import LocalCell
+    caplog.set_level(logging.INFO)
     with LocalCell(fidelity="fast") as cell:
+        # no custodian in-process, by design: not said as a state perhaps lost (it was, once per cell)
+        assert "no custodian answered" not in caplog.text, caplog.text
         cell.reset()
         first, _ = cell.observe()
         cell.observe()

@@ -24,10 +24,21 @@ import numpy as np
 
 from sculptbot.interfaces import (ErrorReply, GraspResult, GroundTruthRequest, PlannerChoice, PlanReply, PlanRequest,
                                SqueezeRequest, Tick, WorldReset)
+from sculptbot.runtime.bus import RETAINED
 from sculptbot.runtime.service import Harness
 from sculptbot.interfaces.topics import MODEL_PREDICT, MODEL_SCORE, WORLD_RENDER, WORLD_SCORE
 
 CAMERAS = ("cam0", "cam1", "cam2", "cam3")
+
+
+def _harness(service, responders: dict | None = None) -> Harness:
+    """A Harness whose start-up asks for a kept state (a retained output's) are answered "nothing kept": no
+    custodian runs in this process, by design, and each cell starts fresh. Unanswered, the runtime logs
+    that a state may have been lost ("no custodian answered for world/state"), once per cell, which is
+    true of a restarted live service and only noise here."""
+    fresh = {f"{RETAINED}/{out.topic}": (lambda req: ErrorReply(error="no custodian in a local cell", kind="none"))
+             for out in service.outputs.values() if out.retained}
+    return Harness(service, responders={**fresh, **(responders or {})})
 
 
 class LocalCell:
@@ -38,22 +49,22 @@ class LocalCell:
         from services.model.service import ModelService
         from services.planner.service import PlannerService
         from services.world.service import WorldService
-        self.world = Harness(WorldService(WorldService.Config(fidelity=fidelity, threads=threads,
-                                                              simulate_robot=False)))
+        self.world = _harness(WorldService(WorldService.Config(fidelity=fidelity, threads=threads,
+                                                               simulate_robot=False)))
         render = {WORLD_RENDER.topic: lambda req: self.world.query("render", req)}
-        self.cameras = [Harness(CameraService(CameraService.Config(name=c, trigger=True)), responders=render)
+        self.cameras = [_harness(CameraService(CameraService.Config(name=c, trigger=True)), responders=render)
                         for c in CAMERAS]
-        self.fusion = Harness(FusionService(FusionService.Config(cameras=list(CAMERAS))))
+        self.fusion = _harness(FusionService(FusionService.Config(cameras=list(CAMERAS))))
         # weights None: the shipped default model; {}: no model (only the oracle with keep 0 can plan then)
-        self.models = {key: Harness(ModelService(ModelService.Config(weights=path)))
+        self.models = {key: _harness(ModelService(ModelService.Config(weights=path)))
                        for key, path in (weights if weights is not None else {"default": ""}).items()}
         self.model_key = next(iter(self.models), None)
         responders = {WORLD_SCORE.topic: lambda req: self.world.query("score", req)}
         if self.models:
             responders[MODEL_SCORE.topic] = lambda req: self.models[self.model_key].query("score", req)
             responders[MODEL_PREDICT.topic] = lambda req: self.models[self.model_key].query("predict", req)
-        self.planner = Harness(PlannerService(PlannerService.Config(seed=planner_seed, max_grasps=max_grasps)),
-                               responders=responders)
+        self.planner = _harness(PlannerService(PlannerService.Config(seed=planner_seed, max_grasps=max_grasps)),
+                                responders=responders)
         self._round = 0
         self.points = points   # the CD resolution the planner asks of the model (PlanRequest.points)
 
