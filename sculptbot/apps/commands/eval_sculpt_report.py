@@ -4,6 +4,7 @@ honest report: every cell says how many runs it holds."""
 from __future__ import annotations
 
 import os
+import textwrap
 import time
 from collections import defaultdict
 
@@ -209,8 +210,9 @@ def _shapes(folder, targets, methods, cell, name) -> None:
                            colors="red", linewidths=0.6)
     if dots is not None:
         fig.colorbar(dots, ax=axes, label="height above the stage, mm", shrink=0.5)
-    fig.suptitle("top views: each target, then each method's result of its lowest seed; red: the target's "
-                 "outline", fontsize=9)
+    # Wrapped to the figure's width (about 12 characters an inch at 9 pt): one method's figure cut it off.
+    fig.suptitle(textwrap.fill("top views: each target, then each method's result of its lowest seed; red: the "
+                               "target's outline", int(12 * 2.4 * (len(methods) + 1))), fontsize=9)
     atomic_write(os.path.join(folder, name), lambda tmp: fig.savefig(tmp, format="png", dpi=70))
     plt.close(fig)
 
