@@ -10,6 +10,7 @@ import logging
 import random
 import signal
 import subprocess
+import time
 
 import msgpack
 import numpy as np
@@ -216,12 +217,15 @@ def test_a_robot_gone_while_the_arm_is_idle_is_noticed_and_its_return_waited_for
     sim = SimRobot(host=None, realtime=0.0)
     sim.start()
     address = sim.address
-    svc = fast_arm(sim, reconnect_period_s=0.3)
+    grace = 4.0
+    svc = fast_arm(sim, reconnect_period_s=0.3, connect_grace_s=grace)
     h = Harness(svc)
     back = None
     try:
         assert svc.wait_connected(60), svc.health()
         caplog.set_level(logging.INFO, logger=svc.log.name)
+        time.sleep(grace + 0.5)   # past the grace counted from the start: only one counted from the drop is quiet
+        dropped = time.time()     # the clock log records carry
         sim.stop()
         wait_until(lambda: not svc.health()[1]["connected"], 20, "the arm to notice the robot is gone")
         state, details = svc.health()
@@ -232,7 +236,10 @@ def test_a_robot_gone_while_the_arm_is_idle_is_noticed_and_its_return_waited_for
         back = SimRobot(host=address, realtime=0.0)
         back.start()
         assert svc.wait_connected(60), svc.health()
-        assert not [r for r in caplog.records if r.levelno >= logging.WARNING and "restart the arm" in r.getMessage()]
+        tries = [r for r in caplog.records if r.created >= dropped and "robot not reachable" in r.getMessage()]
+        assert tries and tries[0].levelno == logging.INFO, [(r.levelname, r.getMessage()) for r in tries]
+        assert all(r.created >= dropped + grace for r in caplog.records
+                   if r.levelno >= logging.WARNING and "restart the arm" in r.getMessage())
         assert any("reconnected to the robot" in r.getMessage() for r in caplog.records), caplog.text
         action = [0.6, -0.01, 0.235, 40.0, 0.03]
         assert_executed(grasp(h, action), action)
@@ -268,3 +275,38 @@ def test_a_close_cut_short_by_a_new_client_does_not_withhold_the_next_gripper_re
         release_connections(sim.address)
     finally:
         sim.stop()
+
+
+def test_the_hand_is_cleared_when_the_interrupted_grasp_is_known_only_after_the_robot_connected(sim, tmp_path,
+                                                                                               monkeypatch):
+    """restore() (which finds the grasp the previous instance died in) runs after start(), whose reconnector
+    may connect first (a slow custodian or ledger file): the hand was then left in the clay, and cleared
+    unasked at some later reconnect. Now the idle arm clears it."""
+    from services.arm.ledger import GraspLedger, LedgerFile
+    low = fast_arm(sim)
+    h = Harness(low)
+    try:
+        assert low.wait_connected(60), low.health()
+        with low._lock:   # where a killed instance may leave the hand: low, fingers closed
+            low.backend.move_vertical(0.24, None)
+    finally:
+        low.stop(h.runner.ctx)
+    path = tmp_path / "ledger.jsonl"
+    book, disk = GraspLedger(), LedgerFile(str(path))
+    book.begin("k9", ACTION)
+    disk.append(book, "k9")   # running when that instance died
+    merge = ArmService._merge_ledger_file
+
+    def slow_merge(self):   # the ledger read ends only once the robot is connected
+        assert self.wait_connected(60)
+        merge(self)
+    monkeypatch.setattr(ArmService, "_merge_ledger_file", slow_merge)
+    svc = fast_arm(sim, ledger_file=str(path), reconnect_period_s=0.3)
+    h = Harness(svc)
+    try:
+        assert sim.readout().tip[2] < SAFE_Z - 0.05   # still low when the robot connected
+        cleared = wait_until(lambda: (r := sim.readout()).width > 0.075 and abs(r.tip[2] - SAFE_Z) < 0.004 and r,
+                             30, "the idle arm to clear the hand")
+        assert cleared and not svc._interrupted
+    finally:
+        svc.stop(h.runner.ctx)

@@ -208,7 +208,7 @@ class ArmService(BackendService):
         open_width: float = 0.08
         hold_closed_s: float = 0.0  # pause with the fingers closed before opening
         reconnect_period_s: float = 2.0
-        connect_grace_s: float = 30.0  # connection failures before this are INFO (a robot still starting)
+        connect_grace_s: float = 30.0  # failures this long after the robot went down (or the start) are INFO
         # Down this long while SDK calls are still stuck: exit (status 3) for the supervisor to restart it; 0: never
         wedged_exit_s: float = 60.0
         ledger_file: str = ""  # the grasp ledger on disk too (JSON lines, see ledger.py); "": custodian only
@@ -373,7 +373,7 @@ class ArmService(BackendService):
                         self.connect_error = f"robot not reachable: {exc}"
                     except Exception as exc:  # e.g. the SDK is not installed: report, keep serving, retry
                         self.connect_error = f"cannot connect: {type(exc).__name__}: {exc}"
-                    if self.backend.connected and self._interrupted:
+                    if self.backend.connected and self._interrupted and not self._busy:   # before it says connected
                         self._clear_after_restart()
                 if self.connect_error:
                     repeats = repeats + 1 if self.connect_error == last else 0
@@ -402,8 +402,11 @@ class ArmService(BackendService):
                 # Idle, nothing tells a robot gone (the simulated world killed between grasps) from one that
                 # is there: a state read does. Lost, the connection is dropped and opened again now, so the
                 # heartbeat says so and the next grasp is refused "unavailable" (nothing moved) rather than
-                # failing on its first read.
+                # failing on its first read. The hand is cleared here too, not only at a connect: restore()
+                # (which finds the interrupted grasps) may end after the first connect (a slow custodian).
                 try:
+                    if self._interrupted:
+                        self._clear_after_restart()
                     self.backend.tcp_pose()
                 except RobotError:
                     pass   # a lost connection is dropped by the backend (below); anything else the grasp meets
@@ -417,12 +420,14 @@ class ArmService(BackendService):
         """The previous instance died mid-grasp (restore): the hand stands where it was left, perhaps low in the
         clay with the fingers closed on it, in the cameras' view. Open them and rise straight up to
         safe_height, as after a failed grasp, rather than leave it there until the next grasp. Once: on a
-        failure the next grasp rises first (_grasp). Holds the robot lock: a grasp sent meanwhile waits."""
+        failure the next grasp rises first (_grasp), and a grasp that starts first does so itself (grasp()
+        drops the list). Called with the robot lock held, idle and connected."""
         grasps, self._interrupted = ", ".join(self._interrupted), []
         try:
-            if self._rise_clear(None):
-                self.log.warning("the previous arm instance stopped during grasp %s with the fingertips low: opened "
-                                 "them and rose straight up to z=%g", grasps, self.safe_height)
+            if self._below_safe_height():   # said before it moves: a real arm moving unasked is announced
+                self.log.warning("the previous arm instance stopped during grasp %s with the fingertips low: "
+                                 "opening them and rising straight up to z=%g", grasps, self.safe_height)
+                self._rise_clear(None)
         except RobotError as exc:
             self.log.error("the previous arm instance stopped during grasp %s; the fingertips could not rise clear "
                            "of the clay (%s): the next grasp rises first", grasps, exc)
@@ -499,6 +504,7 @@ class ArmService(BackendService):
             raise Refused(f"robot at {self.backend.address} is not connected ({self.down_reason}); nothing moved",
                           kind="unavailable")
         self._busy = True
+        self._interrupted = []   # this grasp rises clear first itself (_grasp), wherever the hand stands
         if gid:
             self._note(ctx, gid, lambda: self.ledger.begin(gid, requested))
         future = self._executor.submit(self._run_grasp, ctx, requested, action, gid)
