@@ -374,3 +374,25 @@ def test_arm_grasp_says_error_for_a_bad_request_and_failed_for_a_robot_not_there
     finally:
         stop_live.set()
         thread.join(20)
+
+
+def test_arm_grasp_names_a_grasp_that_failed_on_the_robot_in_a_failed_line(router, sim, capsys):
+    """A result with ok false printed only its JSON (exit 1): a person now reads one `failed:` line too."""
+    from sculptbot.apps.cli import main
+    svc = fast_arm(sim)
+    stop_live = threading.Event()
+    thread = threading.Thread(target=run_live, args=(svc, router), kwargs={"stop": stop_live, "install_signals": False})
+    thread.start()
+    try:
+        assert svc.wait_connected(60), svc.health()
+        wait_live(router, "arm", timeout=30)   # live before main(), which closes the buses opened while it runs
+        sim.inject_gripper_failure("grasp")   # the fingers stop closing: the grasp fails on the robot
+        capsys.readouterr()
+        assert main(["arm", "grasp", "0.6", "0.01", "0.23", "10", "0.02", "--timeout", "60", *router.to_args()]) == 1
+        captured = capsys.readouterr()
+        assert json.loads(captured.out)["ok"] is False
+        line = captured.err.strip().splitlines()[-1]
+        assert line.startswith("sculptbot arm grasp: failed: grasp ") and "during 'close'" in line, captured.err
+    finally:
+        stop_live.set()
+        thread.join(20)

@@ -202,3 +202,9 @@ def test_a_result_cloud_is_written_whole_or_not_at_all(tmp_path, monkeypatch):
     with pytest.raises(Exception, match="No space left"):
         save_cloud(str(path.with_name("T-cem-0.npy")), cloud)
     assert sorted(p.name for p in path.parent.iterdir()) == [path.name]   # no partial file, no temp file
+    monkeypatch.undo()
+    killed = path.parent / f".{path.name}.0123456789ab.tmp"   # what a write a kill cut short leaves
+    killed.write_bytes(b"\x93NUMPY")
+    from sculptbot.runtime.files import remove_leftovers
+    remove_leftovers(str(path.parent), every=True)   # as a run's start does, under the folder's lock
+    assert sorted(p.name for p in path.parent.iterdir()) == [path.name]

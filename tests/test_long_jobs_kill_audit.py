@@ -166,7 +166,7 @@ def test_collect_demo_knows_its_weights_by_content(tmp_path, capsys):
 
 
 def test_targets_reachable_refuses_a_damaged_out_in_one_line(tmp_path, capsys):
-    """It said `sculptbot targets: error: ... (ValueError; --log-level DEBUG shows the traceback)`."""
+    """Named as `targets reachable`'s --out; it was `sculptbot targets: error: ...`, from the loader's ValueError."""
     out = tmp_path / "r.npz"
     out.write_bytes(b"PK\x03\x04 cut short")
     refused(capsys, rf"^sculptbot targets reachable: error: --out {re.escape(str(out))}: not a reachable-targets "

@@ -27,7 +27,7 @@ def test_a_sim_dataset_resumes_with_its_settings_and_refuses_others_naming_its_o
         assert list(f["trajectory"]) == [0, 1] and np.array_equal(f["states"][:1], first)
 
     other = _run(path, "--steps", 3, "--trajectories", 2)
-    assert other.returncode != 0 and "give its --seed and --steps to extend it, or another path" in other.stderr
+    assert other.returncode == 2 and "give its --seed and --steps to extend it, or another path" in other.stderr
     assert "sim_dataset: error:" in other.stderr and "--grasps" not in other.stderr and "--out" not in other.stderr
 
     old = tmp_path / "old.npz"   # made before the tool recorded its settings

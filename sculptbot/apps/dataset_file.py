@@ -22,6 +22,9 @@ from sculptbot.runtime import files
 FIELDS = ("states", "next_states", "actions", "requested", "trajectory", "step", "gt_states", "gt_next")
 SETTINGS_KEY = "collection_settings"   # the run-defining settings, a 0-d JSON string array
 TEMP_SUFFIX = ".part"
+# What np.load raises on an .npz that is damaged: a cut copy, a member whose CRC fails (bit rot, a bad copy),
+# a member that does not inflate or parse.
+DAMAGED_NPZ = (zipfile.BadZipFile, zlib.error, ValueError, OSError, EOFError)
 
 
 def check_writable(path: str, folder: bool = False) -> None:
@@ -66,8 +69,11 @@ def settings_differ(path: str, stored: dict, wanted: dict) -> str | None:
              for k in sorted(set(stored) | set(wanted)) if stored.get(k, missing) != wanted.get(k, missing)]
     if not diffs:
         return None
+    hashed = [k for k in set(stored) | set(wanted) if k.endswith("_sha256") and stored.get(k) != wanted.get(k)]
+    content = (f" ({', '.join(_flag(k).split(' ')[0] for k in sorted(hashed))}: the file's content changed since "
+               "the collection, retrained in place? put that file back)") if hashed else ""
     return (f"{path} was collected with other settings: {'; '.join(diffs)}. Give the file's settings to extend "
-            "it, or another --out")
+            f"it{content}, or another --out")
 
 
 def check_existing(path: str, grasps: int | None, fields: tuple[str, ...] = FIELDS,
@@ -90,7 +96,7 @@ def check_existing(path: str, grasps: int | None, fields: tuple[str, ...] = FIEL
                 demos = "finished_trajectory" in z.files
                 has_any = len(trajectory) > 0 or (demos and len(z["finished_trajectory"]) > 0)
                 settings_text = str(z[SETTINGS_KEY]) if SETTINGS_KEY in z.files else None
-    except (zipfile.BadZipFile, zlib.error, ValueError, OSError, EOFError) as exc:   # as _read_existing says it
+    except DAMAGED_NPZ as exc:   # as _read_existing says it
         raise ValueError(f"{path} is damaged ({type(exc).__name__}: {exc}): move it away to collect afresh, or "
                          "give another --out") from None
     if lacking:
@@ -153,7 +159,7 @@ class DatasetFile:
                     if k in z.files:
                         self.data[k] = list(z[k])
                 self.finished = {k[9:]: list(z[k]) for k in z.files if k.startswith("finished_")}
-        except (zipfile.BadZipFile, zlib.error, ValueError, OSError, EOFError) as exc:   # a damaged member
+        except DAMAGED_NPZ as exc:   # a damaged member
             raise ValueError(f"{self.path} is damaged ({type(exc).__name__}: {exc}): move it away to collect "
                              "afresh, or give another --out") from None
 

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import json
+import sys
 import zipfile
-import zlib
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +22,7 @@ def _savez(path: str, arrays: dict) -> None:
 def _check_resumable(path: Path, settings: dict, keys: tuple[str, ...]) -> None:
     """A ValueError, in this tool's own flags, unless `path` is a dataset this tool made with `settings` (a
     resume; collect's check_existing words its refusals in collect's flags, --grasps and --out)."""
-    from sculptbot.apps.dataset_file import SETTINGS_KEY
+    from sculptbot.apps.dataset_file import DAMAGED_NPZ, SETTINGS_KEY
     if not zipfile.is_zipfile(path):
         raise ValueError(f"{path} exists and is not a dataset file (not an .npz archive): give another path")
     try:
@@ -32,7 +32,7 @@ def _check_resumable(path: Path, settings: dict, keys: tuple[str, ...]) -> None:
                 stored = json.loads(str(f[SETTINGS_KEY])) if SETTINGS_KEY in f.files else None
             except ValueError:
                 stored = "unreadable"
-    except (zipfile.BadZipFile, OSError) as exc:   # a copy cut short: its directory is gone
+    except DAMAGED_NPZ as exc:   # a copy cut short (its directory is gone), a member that fails its CRC
         raise ValueError(f"{path} is damaged ({exc}): give another path") from None
     if lacking:
         raise ValueError(f"{path} holds another kind of dataset (it lacks {', '.join(lacking)}): give another path")
@@ -59,7 +59,7 @@ def make_sim_dataset(path: str | Path, trajectories: int, steps: int, seed: int 
 def _make(path: Path, trajectories: int, steps: int, seed: int, points: int, log) -> Path:
     from services.world.clay import ClaySim
 
-    from sculptbot.apps.dataset_file import FIELDS as keys, SETTINGS_KEY
+    from sculptbot.apps.dataset_file import DAMAGED_NPZ, FIELDS as keys, SETTINGS_KEY
     settings = {"tool": "sim_dataset", "seed": seed, "steps": steps, "points": points}
     data = {k: [] for k in keys}
     if path.exists():   # a resume: only this tool's file made with these settings (another --steps mixed lengths)
@@ -67,7 +67,7 @@ def _make(path: Path, trajectories: int, steps: int, seed: int, points: int, log
         try:
             with np.load(path, allow_pickle=False) as f:
                 data = {k: list(f[k]) for k in keys}   # every key there (_check_resumable)
-        except (zipfile.BadZipFile, zlib.error, ValueError, OSError, EOFError) as exc:   # an array fails its CRC
+        except DAMAGED_NPZ as exc:   # an array fails its CRC
             raise ValueError(f"{path} is damaged ({exc}): give another path") from None
     done = set(int(t) for t in data["trajectory"])
     sim = ClaySim(fidelity="fast", threads=1)
@@ -107,4 +107,5 @@ if __name__ == "__main__":
     try:
         make_sim_dataset(a.path, a.trajectories, a.steps, a.seed)
     except (ValueError, OutputBusy) as exc:   # not this dataset to extend (_check_resumable says why), or in use
-        raise SystemExit(f"sim_dataset: error: {exc}") from None
+        print(f"sim_dataset: error: {exc}", file=sys.stderr)   # bad input: exit 2, as the CLI's errors
+        raise SystemExit(2) from None

@@ -7,9 +7,9 @@ and yaw at the bottom, gripper width when closed) and per-phase timings. `arm/st
 `1/state_period_s` while it moves.
 
 Refused with an error reply, before anything moves: a malformed or non-finite action, one outside the
-workspace limits (the paper's ranges by default), a grasp_id that is blank or holds control characters, a
-grasp while another runs (kind "busy"), any grasp while the robot is not connected (kind "unavailable": the
-caller may retry once it reconnects).
+workspace limits (the paper's ranges by default), a grasp_id that is blank or holds control or invisible
+characters, a grasp while another runs (kind "busy"), any grasp while the robot is not connected (kind
+"unavailable": the caller may retry once it reconnects).
 
 A named grasp (GraspRequest.grasp_id) runs at most once: a repeat (its action checked first, and the same
 as the first time: a used id asking for another action is refused; asked while it still runs, kind
@@ -491,8 +491,8 @@ class ArmService(BackendService):
         if gid and (not gid.strip() or not gid.isprintable()):
             # A blank id reads as "" (no id) in every log and reply, and one with a newline or another control
             # character splits or garbles the log lines that name it: refused, as `arm grasp --id` refuses blanks.
-            raise Refused(f"grasp_id {gid!r} must be printable text, not blank nor holding control characters "
-                          f"(e.g. '<episode>:<step>:<attempt>'); nothing moved")
+            raise Refused(f"grasp_id {gid!r} must be printable text: not blank, and no control or invisible "
+                          f"characters (e.g. '<episode>:<step>:<attempt>'); nothing moved")
         if gid:
             known = self._repeat(gid, requested)
             if known is not None:

@@ -22,7 +22,8 @@ threads in librealsense::pipeline::config::get_repeat_playback (gdb backtraces o
 recording, stops and reopens it: 3 crashes in about 1,500 cycles while 3-4 other jobs loaded this 2-core
 machine, none in about 3,600 on the quiet machine; 2026-12-25). Keeping the rs.config alive did not prevent
 it, and the SDK's own repeat_playback (no stop per wrap) gave no frame after the first pass with real time
-off. The suspect, read in the SDK's source (librealsense src/pipeline/pipeline.cpp, not proven): a playback
+off. The suspect, read in the SDK's own source (upstream librealsense, src/pipeline/pipeline.cpp of its
+development branch, 2026-12; not proven on the 2.59.1 build installed here): a playback
 that reaches its end posts a task to the pipeline's dispatcher thread that tests
 "_active_profile && _prev_conf->get_repeat_playback()", and pipeline::unsafe_start sets _active_profile
 before _prev_conf; a 3-frame recording played without real time can end in between. Pausing the playback

@@ -93,7 +93,9 @@ def cmd_grasp(args) -> int:
                           f"— `{again}` with the same --id to ask again", file=sys.stderr)
                     return 1
                 bad_request = exc.kind in BAD_REQUEST_KINDS
-                said = "nothing answered" if exc.kind == "missing" else f"refused ({exc.kind})"
+                said = ("nothing answered" if exc.kind == "missing" else
+                        f"the arm service failed handling it ({exc.kind})" if exc.kind in ("failed", "error") else
+                        f"refused ({exc.kind})")
                 print(f"sculptbot arm grasp: {'error' if bad_request else 'failed'}: {said}: {exc}", file=sys.stderr)
                 return 2 if bad_request else 1
     print(json.dumps({"ok": result.ok, "error": result.error, "grasp_id": result.grasp_id, "status": result.status,
@@ -102,6 +104,9 @@ def cmd_grasp(args) -> int:
                       "timings_s": {k: round(v, 3) for k, v in (result.timings_s or {}).items()}}, indent=1))
     if not result.ok:   # the JSON above is for scripts; a person reads the line
         print(f"sculptbot arm grasp: failed: grasp {result.grasp_id or gid}: {result.error or result.status}",
+              file=sys.stderr)
+    elif result.error:   # made (the squeeze happened), but something after it failed: the arm may need a look
+        print(f"sculptbot arm grasp: warning: grasp {result.grasp_id or gid} was made, then: {result.error}",
               file=sys.stderr)
     return 0 if result.ok else 1
 

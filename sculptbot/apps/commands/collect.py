@@ -243,7 +243,7 @@ def run_settings(args, in_process: bool) -> dict:
 
 def _refused(exc: Exception) -> SystemExit:
     """A --out that is not this collection's to extend (dataset_file.py says why), or that another job holds
-    (OutputBusy): a usage error, one line, not `error: ... (ValueError; --log-level DEBUG shows the traceback)`."""
+    (OutputBusy): a usage error, named as this subcommand's (`collect random: ...`) with the usage above it."""
     return SystemExit(f"collect random: {exc}")
 
 

@@ -205,7 +205,7 @@ def cmd_collect_demo(args) -> int:
         raise SystemExit(f"collect demo: --per-shape x shapes is {total} trajectories, more than one collection's "
                          f"{SEED_STRIDE}")
     settings = demo_settings(args, options)
-    try:   # a --out that is not this collection's: one usage line, not "(ValueError; --log-level DEBUG ...)"
+    try:   # a --out that is not this collection's: a usage error of this subcommand, before anything is written
         if os.path.exists(args.out):   # a wrong --out is refused before anything is written
             settings = _known_by_path(args.out, settings)
             check_existing(args.out, None, DEMO_FIELDS, settings)

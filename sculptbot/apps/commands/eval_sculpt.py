@@ -30,7 +30,7 @@ from sculptbot.apps.arg_types import RayAddress, grasp_budget, int_in, named_fil
 from sculptbot.apps.episode import add_episode_args, check_episode_args
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
 from sculptbot.interfaces.chamfer import CD_NAME
-from sculptbot.runtime.files import atomic_write, file_sha256, probe_writable
+from sculptbot.runtime.files import atomic_write, file_sha256, probe_writable, remove_leftovers
 from services.world.clay import FIDELITIES
 
 from sculptbot.apps import REPO_ROOT as ROOT  # noqa: E402
@@ -300,6 +300,8 @@ def _eval_sculpt(args, weights: dict) -> int:
     if args.report_only and not runs:
         raise SystemExit(f"eval sculpt: --report-only: no runs in {runs_path} to report")
     os.makedirs(os.path.join(args.report, "clouds"), exist_ok=True)
+    if not args.report_only:   # under the folder's lock: the temp files of cloud writes a kill cut short
+        remove_leftovers(os.path.join(args.report, "clouds"), every=True)
     mixed = mixed_settings(runs)
     if mixed:   # one table, one setting: never averaged together
         raise SystemExit(f"eval sculpt: {runs_path} holds runs of different settings: {'; '.join(mixed)}; a report "
@@ -394,7 +396,8 @@ def _check_resume_models(args, runs: dict, runs_path: str, weights: dict, needed
 
 
 def save_cloud(path: str, cloud: np.ndarray) -> None:
-    """A result cloud as .npy, written atomically (runtime/files.py atomic_write: fsynced, then renamed)."""
+    """A result cloud as .npy, written atomically (sculptbot/runtime/files.py atomic_write: fsynced, then
+    renamed; a kill leaves a hidden temp file, which the next run's start removes)."""
     def write(tmp: str) -> None:
         with open(tmp, "wb") as f:   # a file object: np.save given a name would add ".npy" to the temp name
             np.save(f, cloud)

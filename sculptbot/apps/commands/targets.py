@@ -183,7 +183,7 @@ def cmd_reachable(args) -> int:
 
 def read_out(path: str) -> dict:
     """The shapes of the target set at `path`; one that is damaged or not a target set is refused in one line
-    naming it (it was `sculptbot targets: error: ... (ValueError; --log-level DEBUG shows the traceback)`)."""
+    naming it as --out of `targets reachable` (a usage error, with the usage above it)."""
     from services.planner.targets import load_reachable_file
     try:
         return load_reachable_file(path)
