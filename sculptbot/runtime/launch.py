@@ -49,8 +49,10 @@ nothing; a stopped process), and gets SIGKILL and a restart.
 
 Restarts: 0.5 s after the first exit, doubling to 30 s while it keeps failing; back to 0.5 s once it has run
 30 s. A process that exits with code 2 (its command line or config refused: the same on every start) is not
-restarted. Ctrl-C / SIGTERM stops services (SIGTERM, then SIGKILL after --stop-timeout), then the router; exit 0.
-Children get SIGTERM if `up` itself dies (Linux parent-death signal), so nothing is orphaned.
+restarted. After CRASH_LOOP_AFTER quick exits in a row `up` says so with the service's last stderr lines, and goes on.
+Ctrl-C / SIGTERM stops services (SIGTERM, then SIGKILL after --stop-timeout; a second one: SIGKILL now), then
+the router; exit 0. Children get SIGTERM if `up` itself dies (Linux parent-death signal); one that ignores it
+is stopped by the next `up` (remove_orphans: the pids are noted in the watchdog folder).
 
 Machine selection:
 - `sculptbot up FILE` (no --machine): one-host mode. Every entry and the router start here, with the
@@ -63,6 +65,7 @@ Machine selection:
 """
 from __future__ import annotations
 
+import collections
 import concurrent.futures
 import ctypes
 import dataclasses
@@ -87,9 +90,17 @@ from sculptbot.runtime.security import KIND_IDENTITY
 from sculptbot.runtime.service import WATCHDOG_ENV
 
 __all__ = ["LaunchError", "LaunchFile", "load_launch", "validate", "plan", "bus_config", "check_services",
-           "Supervisor", "Entry"]
+           "Supervisor", "Entry", "remove_orphans"]
 
 BACKOFF_START_S, BACKOFF_MAX_S, BACKOFF_RESET_AFTER_S = 0.5, 30.0, 30.0
+# Exits in a row, each before it ran BACKOFF_RESET_AFTER_S, after which `up` says the service is crash-looping,
+# with its last lines (they scroll away among the other services' by then). It goes on restarting it: the
+# cause may pass (a robot switched back on, a device plugged in), and a cell that gave up would stay down.
+CRASH_LOOP_AFTER = 5
+TAIL_LINES = 5   # of a child's stderr, kept for the messages about its exits
+# A service that has not served (sent its first heartbeat) this long after its start is said once: the
+# watchdog never judges a starting one (weights loading, kernels compiling), so a stuck start is silent else.
+STARTING_SAY_AFTER_S = 300.0
 USAGE_ERROR = 2  # sculptbot's exit status for refused input (apps/cli.py): a restart would be refused alike
 
 
@@ -384,11 +395,14 @@ class Output:
             stream.write(f"{name:<{self.width}} | {text}\n")
             stream.flush()
 
-    def pump(self, name: str, pipe, stream) -> threading.Thread:
+    def pump(self, name: str, pipe, stream, tail: collections.deque | None = None) -> threading.Thread:
         def run():
             with pipe:
                 for raw in iter(pipe.readline, b""):
-                    self.line(name, raw.decode(errors="replace").rstrip("\r\n"), stream)
+                    text = raw.decode(errors="replace").rstrip("\r\n")
+                    self.line(name, text, stream)
+                    if tail is not None and text.strip():
+                        tail.append(text)
         t = threading.Thread(target=run, name=f"pipe-{name}", daemon=True)
         t.start()
         return t
@@ -409,24 +423,105 @@ class Child:
     beat: tuple | None = None  # the watchdog file's (mtime, text) last seen, when (monotonic), busy for (s)
     beat_seen: float = 0.0
     busy_for: float = 0.0
+    failures: int = 0  # exits in a row that came before it ran BACKOFF_RESET_AFTER_S
+    tail: collections.deque = field(default_factory=lambda: collections.deque(maxlen=TAIL_LINES))  # its stderr
+    starting_said: bool = False
 
 
 WATCHDOG_DIR_PREFIX = "sculptbot-up-watchdog-"   # then `up`'s pid: a folder whose `up` was SIGKILLed is found
 
 
-def _remove_orphaned_watchdog_dirs() -> None:
-    """The watchdog folders of `up`s that were killed outright (their shutdown never ran): gone with them."""
+CHILDREN_FILE = "children.json"   # in the watchdog folder: `up`'s and each child's (name, pid, start time)
+
+
+def _stat(pid: int) -> tuple[str, int] | None:
+    """Process pid's state letter and start time (clock ticks since boot, from /proc/PID/stat), None if there
+    is none. With the pid, the start time names one process, not whichever later reuses the number; unlike
+    psutil's create_time (boot time + ticks) it never shifts when the wall clock is stepped."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as fh:
+            fields = fh.read().rsplit(b")", 1)[1].split()   # after "pid (comm)", which may hold spaces
+        return fields[0].decode(), int(fields[19])
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def _started(pid: int) -> int | None:
+    found = _stat(pid)
+    return found[1] if found else None
+
+
+def remove_orphans(stop_timeout: float = 10.0, say=None) -> None:
+    """The watchdog folders of `up`s that were killed outright (their shutdown never ran): gone with them,
+    and so are those `up`s' children that outlived them. A child gets SIGTERM when its `up` dies, but one that
+    ignores it (a handler deadlocked in its event loop) ran on for good, holding its service's ports beside the
+    next `up`'s services. They get SIGTERM (and SIGCONT, should one be stopped), and SIGKILL
+    after stop_timeout, as at a shutdown."""
     root = tempfile.gettempdir()
+    orphans = []
     for name in os.listdir(root):
         pid = name[len(WATCHDOG_DIR_PREFIX):].split("-", 1)[0] if name.startswith(WATCHDOG_DIR_PREFIX) else ""
         if not pid.isdigit():
             continue
+        folder = os.path.join(root, name)
         try:
-            os.kill(int(pid), 0)
-        except ProcessLookupError:
-            shutil.rmtree(os.path.join(root, name), ignore_errors=True)
-        except PermissionError:   # another user's live `up`
-            pass
+            if os.stat(folder).st_uid != os.getuid():   # another user's (`up` makes it 0700): not ours to judge
+                continue
+            with open(os.path.join(folder, CHILDREN_FILE)) as fh:
+                noted = json.load(fh)
+        except (OSError, ValueError):
+            noted = {}
+        up = noted.get("up") if isinstance(noted, dict) else None
+        if isinstance(up, list) and len(up) == 2 and isinstance(up[1], int):
+            if _alive(*up):
+                continue   # that `up` runs
+        else:
+            try:
+                os.kill(int(pid), 0)
+                continue
+            except ProcessLookupError:
+                pass
+            except PermissionError:   # another user's live `up`
+                continue
+        for child in noted.get("children", []) if isinstance(noted, dict) else []:
+            try:
+                child_name, child_pid, started = child
+                if isinstance(child_pid, int) and isinstance(started, int) and _alive(child_pid, started):
+                    orphans.append((child_name, child_pid, started))
+            except (TypeError, ValueError):
+                continue
+        shutil.rmtree(folder, ignore_errors=True)
+    if not orphans:
+        return
+    (say or (lambda text: print(f"up | {text}", file=sys.stderr)))(
+        "processes of an `up` that was killed outright are still running: "
+        + ", ".join(f"{n} (pid {p})" for n, p, _ in orphans) + f"; stopping them (SIGTERM, SIGKILL after {stop_timeout:g} s)")
+    for sig in (signal.SIGTERM, signal.SIGCONT):
+        for _, p, _ in orphans:
+            _signal_group(p, sig)
+    running = lambda: [p for _, p, started in orphans if _alive(p, started)]  # noqa: E731
+    deadline = time.monotonic() + stop_timeout
+    while time.monotonic() < deadline and running():
+        time.sleep(0.1)
+    for p in running():
+        _signal_group(p, signal.SIGKILL)
+
+
+_remove_orphaned_watchdog_dirs = remove_orphans   # its former name
+
+
+def _alive(pid: int, started: int) -> bool:
+    """Whether the process pid that started at `started` runs (a zombie, dead and not yet reaped, does not)."""
+    found = _stat(pid)
+    return found is not None and found[1] == started and found[0] != "Z"
+
+
+def _signal_group(pid: int, sig: int) -> None:
+    """Signal a child's process group (each child leads its own: the service's own helpers go too)."""
+    try:
+        os.killpg(pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
 
 
 class Supervisor:
@@ -443,12 +538,25 @@ class Supervisor:
         self.quiet = quiet
         self.stop_timeout = stop_timeout
         self.io = Output(max([len(e.name) for e in entries] + [2]), out, err)
-        self.stop_event = threading.Event()
-        _remove_orphaned_watchdog_dirs()
+        self.stop_event, self.hurry = threading.Event(), threading.Event()
+        remove_orphans(stop_timeout, self.say)
         self.watchdog_dir = tempfile.mkdtemp(prefix=f"{WATCHDOG_DIR_PREFIX}{os.getpid()}-")
 
     def say(self, text: str) -> None:
         self.io.line("up", text, self.io.err)
+
+    def _note_children(self) -> None:
+        """Write down `up`'s and its children's pids and start times, for the next `up` should this one be
+        killed outright (_remove_orphaned_watchdog_dirs). Replaced whole: a reader never sees half of it."""
+        noted = {"up": [os.getpid(), _started(os.getpid())],
+                 "children": [[c.entry.name, c.proc.pid, _started(c.proc.pid)] for c in self.children if c.proc]}
+        path = os.path.join(self.watchdog_dir, CHILDREN_FILE)
+        try:
+            with open(path + ".tmp", "w") as fh:
+                json.dump(noted, fh)
+            os.replace(path + ".tmp", path)
+        except OSError as exc:   # a full /tmp: the cell runs on, the note is lost
+            self.say(f"cannot note the children's pids in {path}: {exc}")
 
     def _watchdog_file(self, c: Child) -> str:
         return os.path.join(self.watchdog_dir, c.entry.name)
@@ -475,8 +583,11 @@ class Supervisor:
             c.proc = None
             self._exited(c, 127)
             return
+        c.starting_said = False
+        c.tail.clear()
         c.threads = [self.io.pump(c.entry.name, c.proc.stdout, self.io.out),
-                     self.io.pump(c.entry.name, c.proc.stderr, self.io.err)]
+                     self.io.pump(c.entry.name, c.proc.stderr, self.io.err, c.tail)]
+        self._note_children()
         if not self.quiet or c.starts > 1:
             self.say(f"started {c.entry.name} (pid {c.proc.pid})" + (f", restart {c.starts - 1}" if c.starts > 1 else ""))
 
@@ -527,22 +638,45 @@ class Supervisor:
     def _exited(self, c: Child, code: int) -> None:
         ran = time.monotonic() - c.started_at
         c.returncode = code
+        for t in c.threads:   # its last lines, which may still be in the pipes, before what is said of its exit
+            t.join(0.5)
+        last = f": {c.tail[-1]}" if c.tail and code != 0 else ""
         if not c.entry.restart:
             c.done = True
-            self.say(f"{c.entry.name} exited with code {code} after {ran:.1f} s (restart: false)")
+            self.say(f"{c.entry.name} exited with code {code} after {ran:.1f} s (restart: false){last}")
             return
         if code == USAGE_ERROR:
             # Refused input: every restart would be refused alike, a crash loop that fixes nothing.
             c.done = True
             self.say(f"{c.entry.name} exited with code 2 after {ran:.1f} s: its command line or config was refused "
-                     "(its error is above); not restarting it. Fix the launch file and start `up` again")
+                     f"({'its error: ' + c.tail[-1] if c.tail else 'its error is above'}); not restarting it. Fix "
+                     "the launch file and start `up` again")
             return
         if ran >= BACKOFF_RESET_AFTER_S:
             c.backoff = BACKOFF_START_S  # it had been healthy: this is a new failure, not a crash loop
+            c.failures = 0
+        c.failures += 1
         c.next_start = time.monotonic() + c.backoff
         why = " (the watchdog's SIGKILL)" if c.hung_for else ""
         self.say(f"{c.entry.name} exited with code {code}{why} after {ran:.1f} s; restarting in {c.backoff:g} s")
+        if c.failures == CRASH_LOOP_AFTER:
+            self.say(f"{c.entry.name} keeps failing: {c.failures} exits in a row, each within "
+                     f"{BACKOFF_RESET_AFTER_S:g} s of its start; `up` goes on restarting it, at most every "
+                     f"{BACKOFF_MAX_S:g} s, until it runs. " + ("Its last lines:" if c.tail else "It wrote nothing on stderr."))
+            for text in list(c.tail):   # a copy: a helper process still holding the pipe may write on
+                self.say(f"    {c.entry.name} | {text}")
         c.backoff = min(c.backoff * 2, BACKOFF_MAX_S)
+
+    def _check_starting(self, c: Child, now: float) -> None:
+        """Say once of a service that has not served STARTING_SAY_AFTER_S after its start (stuck in its start:
+        a device that never answers), as the watchdog, which judges only a serving one, never would."""
+        if c.starting_said or c.beat is not None or now - c.started_at < STARTING_SAY_AFTER_S:
+            return
+        c.starting_said = True
+        if not os.path.exists(self._watchdog_file(c)):
+            self.say(f"{c.entry.name} (pid {c.proc.pid}) has not served yet, {now - c.started_at:.0f} s after its "
+                     "start (no heartbeat): still starting, or stuck in its start; the watchdog judges it only once "
+                     "it serves" + (f". Its last line: {c.tail[-1]}" if c.tail else ""))
 
     def run(self) -> int:
         """Until stop() (or every child has exited for good). 0 after a stop, else 1 if any child failed."""
@@ -567,31 +701,43 @@ class Supervisor:
                         self._exited(c, code)
                     elif c.proc is not None and c.entry.watchdog_s > 0:
                         self._check_watchdog(c)
+                        self._check_starting(c, now)
                     elif c.proc is None and now >= c.next_start:
                         self._spawn(c)
                 if all(c.done for c in self.children):
-                    self.say("every process has exited and none restarts")
-                    return 0 if all(c.returncode == 0 for c in self.children) else 1
+                    failed = [f"{c.entry.name} (code {c.returncode})" for c in self.children if c.returncode != 0]
+                    self.say("every process has exited and none restarts"
+                             + (f"; failed: {', '.join(failed)}" if failed else ""))
+                    return 1 if failed else 0
             return 0
         finally:
             self._shutdown()
 
     def stop(self) -> None:
+        """Stop the cell (SIGTERM, then SIGKILL after stop_timeout); called again while it stops (a second
+        Ctrl-C), SIGKILL what is still running at once rather than wait out a long --stop-timeout."""
+        if self.stop_event.is_set():
+            self.hurry.set()
         self.stop_event.set()
 
     def _shutdown(self) -> None:
         services = [c for c in self.children if not c.entry.is_router]
         routers = [c for c in self.children if c.entry.is_router]
+        if self.stop_event.is_set() and any(c.proc is not None and c.proc.poll() is None for c in self.children):
+            self.say(f"stopping (SIGTERM, SIGKILL after {self.stop_timeout:g} s; Ctrl-C again to SIGKILL at once)")
         for group in (services, routers):  # the router last: services say goodbye through it
             running = [c for c in group if c.proc is not None and c.proc.poll() is None]
             for c in running:
                 self._signal(c, signal.SIGTERM)
             deadline = time.monotonic() + self.stop_timeout
+            while any(c.proc.poll() is None for c in running) and time.monotonic() < deadline \
+                    and not self.hurry.wait(0.05):
+                pass
             for c in running:
-                try:
-                    c.proc.wait(max(0.0, deadline - time.monotonic()))
-                except subprocess.TimeoutExpired:
-                    self.say(f"{c.entry.name} did not stop within {self.stop_timeout} s: SIGKILL")
+                if c.proc.poll() is None:
+                    why = ("still running at the second stop signal" if self.hurry.is_set()
+                           else f"did not stop within {self.stop_timeout:g} s")
+                    self.say(f"{c.entry.name} (pid {c.proc.pid}) {why}: SIGKILL")
                     self._signal(c, signal.SIGKILL)
                     c.proc.wait()
         for c in self.children:
@@ -602,7 +748,4 @@ class Supervisor:
 
     @staticmethod
     def _signal(c: Child, sig: int) -> None:
-        try:
-            os.killpg(c.proc.pid, sig)  # the whole group: a service's own helpers go too
-        except ProcessLookupError:
-            pass
+        _signal_group(c.proc.pid, sig)  # the whole group: a service's own helpers go too

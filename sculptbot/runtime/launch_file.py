@@ -7,7 +7,10 @@ last of two equal keys silently; here a repeated key is an error too.
 from __future__ import annotations
 
 import argparse
+import collections.abc
+import json
 import os
+import reprlib
 
 from dataclasses import dataclass, field, fields, replace
 
@@ -124,6 +127,8 @@ def _mapping(loader: _Loader, node: yaml.MappingNode) -> _Mapping:
         if key_node.tag == "tag:yaml.org,2002:merge":
             continue
         key, line = loader.construct_object(key_node, deep=True), key_node.start_mark.line + 1
+        if not isinstance(key, collections.abc.Hashable):
+            raise LaunchError(f"{loader.name}:{line}: a key is a {type(key).__name__} ({_shown(key)}); keys are names")
         if key in written:
             raise LaunchError(f"{loader.name}:{line}: key {key!r} given twice (first on line {written[key]})")
         written[key] = line
@@ -144,11 +149,28 @@ _Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _mapping
 read_exponents_as_numbers(_Loader)   # 1e-3, 1.0e12 are numbers, as in YAML 1.2 (config_types.py)
 
 
+# A launch file is a page or two of YAML (launch/sim.yaml: 2 KB); a bigger one is no launch file (a log, a
+# recording named by mistake), and PyYAML takes about 0.5 s a MB to refuse it.
+MAX_FILE_BYTES = 1 << 20
+
+
+def _read(path: str) -> bytes:
+    """The file's bytes, refused as a launch file past MAX_FILE_BYTES (read no further: /dev/zero has no end).
+    A pipe is read as a file (`sculptbot up <(envsubst < cell.yaml.in)`). OSError when it cannot be read."""
+    if os.path.isdir(path):
+        raise LaunchError(f"{path}: is a folder, not a launch file (YAML)")
+    with open(path, "rb") as f:
+        raw = f.read(MAX_FILE_BYTES + 1)
+    if len(raw) > MAX_FILE_BYTES:
+        raise LaunchError(f"{path}: more than {MAX_FILE_BYTES >> 20} MB, so not a launch file (those are a few KB "
+                          "of YAML)")
+    return raw
+
+
 def load_launch(path: str) -> LaunchFile:
     """Read and check a launch file. OSError when it cannot be read, LaunchError for anything wrong in it
     (a YAML syntax error included, with its line)."""
-    with open(path, "rb") as f:
-        raw = f.read()
+    raw = _read(path)
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
@@ -160,6 +182,8 @@ def load_launch(path: str) -> LaunchFile:
             doc = loader.get_single_data()
         finally:
             loader.dispose()
+    except RecursionError:   # PyYAML composes nested nodes recursively: about 250 levels here
+        raise LaunchError(f"{path}: not a launch file: lists or mappings nested too deeply for its reader") from None
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark
         raise LaunchError(f"{path}:{mark.line + 1 if mark else '?'}: not valid YAML: {exc.problem}") from None
@@ -169,6 +193,16 @@ def load_launch(path: str) -> LaunchFile:
 
 
 # ----------------------------------------------------------------------------------------- checking
+
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxstring, _REPR.maxother = 3, 80, 80
+
+
+def _shown(value) -> str:
+    """A value for an error message, cut short: YAML aliases can make a small file hold a value whose
+    repr() runs to gigabytes (nested lists of `*alias`, a billion laughs)."""
+    return _REPR.repr(value)
+
 
 class _At:
     """Where in the file a value is, for error messages: "path:line: what"."""
@@ -187,7 +221,7 @@ def _mapping_of(value, allowed: set, at: _At) -> dict:
     if value is None:
         return {}
     if not isinstance(value, dict):
-        raise at.error(f"expected a mapping, got {type(value).__name__} {value!r}")
+        raise at.error(f"expected a mapping, got {type(value).__name__} {_shown(value)}")
     unknown = set(value) - allowed
     if unknown:
         key = sorted(unknown, key=str)[0]
@@ -203,24 +237,24 @@ def _strings(value, at: _At) -> tuple[str, ...]:
         return (value,)
     if isinstance(value, list) and all(isinstance(v, str) for v in value):
         return tuple(value)
-    raise at.error(f"expected a string or a list of strings, got {value!r}")
+    raise at.error(f"expected a string or a list of strings, got {_shown(value)}")
 
 
 def _bool(value, at: _At) -> bool:
     if not isinstance(value, bool):
-        raise at.error(f"expected true or false, got {value!r}")
+        raise at.error(f"expected true or false, got {_shown(value)}")
     return value
 
 
 def _watchdog(value, at: _At) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= WATCHDOG_MAX_S:
-        raise at.error(f"expected seconds from 0 (no watchdog) to {WATCHDOG_MAX_S:g}, got {value!r}")
+        raise at.error(f"expected seconds from 0 (no watchdog) to {WATCHDOG_MAX_S:g}, got {_shown(value)}")
     return float(value)
 
 
 def _optional_str(value, at: _At) -> str | None:
     if value is not None and not isinstance(value, str):
-        raise at.error(f"expected a string, got {value!r}")
+        raise at.error(f"expected a string, got {_shown(value)}")
     return value
 
 
@@ -345,6 +379,25 @@ def _json_values(value, path: str, parent, key, what: str) -> None:
             "JSON): write a string (quote it), a number, true/false, a list or a mapping")
 
 
+# A config reaches its service as one command-line argument (--config-json), and Linux takes at most 128 KiB
+# in one (MAX_ARG_STRLEN, its NUL included): a longer one failed every start ("Argument list too long").
+MAX_CONFIG_JSON = 128 * 1024 - 1
+
+
+def _json_length(value, memo: dict) -> int:
+    """At least len(json.dumps(value)), each node's length computed once however often it is used: YAML
+    aliases nested in aliases (a billion laughs) make a few lines expand to gigabytes of JSON."""
+    if isinstance(value, str):
+        return len(value) + 2
+    if not isinstance(value, (dict, list)):
+        return len(str(value))
+    if id(value) not in memo:
+        items = value.items() if isinstance(value, dict) else ((None, v) for v in value)
+        memo[id(value)] = 2 + sum((len(str(k)) + 4 if k is not None else 2) + _json_length(v, memo)
+                                  for k, v in items)
+    return memo[id(value)]
+
+
 def _service(value, i: int, path: str, parent, machines: dict) -> ServiceSpec:
     named = value.get("name", value.get("kind")) if isinstance(value, dict) else None
     label = f"services[{i}]" + (f" ({named})" if isinstance(named, str) else "")
@@ -357,14 +410,20 @@ def _service(value, i: int, path: str, parent, machines: dict) -> ServiceSpec:
     name = d.get("name", kind)
     sub = lambda k: _At(path, d, k, f"{label}.{k}")
     if not isinstance(name, str) or not NAME.fullmatch(name) or name in RESERVED:
-        raise sub("name").error(f"bad name {name!r} (letters, digits, _ . -; not {' or '.join(sorted(RESERVED))}); "
+        raise sub("name").error(f"bad name {_shown(name)} (letters, digits, _ . -; not {' or '.join(sorted(RESERVED))}); "
                                 "it is part of the service's keys")
     config = d.get("config")
     if config is not None and not isinstance(config, dict):
-        raise sub("config").error(f"config must be a mapping, got {config!r}")
+        raise sub("config").error(f"config must be a mapping, got {_shown(config)}")
+    too_long = f"is more than {(MAX_CONFIG_JSON + 1) // 1024} KiB as JSON (aliases expanded), the most one command-line argument may be (it " \
+               "is passed to the service as --config-json): put bulky data in a file the service reads"
+    if _json_length(config or {}, {}) > MAX_CONFIG_JSON:   # before walking it: it may expand to gigabytes
+        raise sub("config").error(too_long)
     _json_values(config or {}, path, d, "config", f"{label}.config")
+    if len(json.dumps(config or {}, sort_keys=True)) > MAX_CONFIG_JSON:   # escapes make it longer than counted
+        raise sub("config").error(too_long)
     if "backend" in d and "backend" in (config or {}):   # full_config would take the entry's without a word
-        raise sub("backend").error(f"backend is given twice: {d['backend']!r} here and {config['backend']!r} in "
+        raise sub("backend").error(f"backend is given twice: {_shown(d['backend'])} here and {_shown(config['backend'])} in "
                                    "config; keep one")
     args = tuple(str(a) for a in _strings(d.get("args"), sub("args")))
     flag = next(filter(None, map(_file_flag, args)), None)
@@ -405,7 +464,7 @@ def validate(doc, where: str = "launch file") -> LaunchFile:
     top = _mapping_of(doc, TOP_KEYS | extensions, _At(where, doc))
     robot = top.get("robot", "default")
     if not isinstance(robot, (str, int)) or isinstance(robot, bool) or not NAME.fullmatch(str(robot)):
-        raise _At(where, top, "robot", "robot").error(f"bad robot name {robot!r} (letters, digits, _ . -)")
+        raise _At(where, top, "robot", "robot").error(f"bad robot name {_shown(robot)} (letters, digits, _ . -)")
     machines_doc = top.get("machines")
     if machines_doc is not None and not isinstance(machines_doc, dict):
         raise _At(where, top, "machines", "machines").error("must be a mapping of machine name -> bus settings")
@@ -419,7 +478,7 @@ def validate(doc, where: str = "launch file") -> LaunchFile:
         spec = _service(s, i, where, services_doc, machines)
         if spec.name in seen:
             raise LaunchError(f"{spec.where}: services[{i}] ({spec.name}): two services named {spec.name!r} (the other at "
-                              f"{seen[spec.name]})")
+                              f"{seen[spec.name]}): give each its own `name:`")
         seen[spec.name] = spec.where
         services.append(spec)
     security = _security(top.get("security"), where, top)
@@ -428,6 +487,13 @@ def validate(doc, where: str = "launch file") -> LaunchFile:
         _check_secured(router, services, security, where, top)
     custodian = _custodian(top.get("custodian"), where, top, machines)
     bus = _bus(top.get("bus"), where, top, "bus", "bus")
+    # A client listens nowhere (BusConfig.to_args drops its listen endpoints): say so, not drop them silently.
+    for what, settings, at in [("bus", bus, _At(where, top, "bus", "bus"))] + [
+            (f"machines.{name}", m.over(bus), _At(where, machines_doc, name, f"machines.{name}"))
+            for name, m in machines.items()]:
+        if settings.mode == "client" and settings.listen:
+            raise at.error(f"mode client with listen {list(settings.listen)}: a client listens nowhere; drop listen, "
+                           "or use mode peer")
     if not services:  # an empty or misindented file would otherwise start a bare router
         raise _At(where, top, "services", "services").error(
             "no services to start: list them under `services:` (a router alone is `sculptbot router`)")

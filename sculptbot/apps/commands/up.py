@@ -13,7 +13,7 @@ import tempfile
 from sculptbot.apps import REPO_ROOT as ROOT
 from sculptbot.apps.arg_types import number_in
 from sculptbot.runtime.launch import (HostProblem, LaunchError, Supervisor, check_services, elsewhere, load_launch,
-                                     plan, unreachable_router)
+                                     plan, remove_orphans, tcp_address, unreachable_router)
 from sculptbot.runtime.output_lock import OutputBusy, OutputLock
 from sculptbot.runtime.signals import on_stop_signal
 
@@ -41,12 +41,13 @@ def _refused_command_lines(entries, doc=None) -> list[str]:
 
     from sculptbot.apps.cli import build_parser
     from sculptbot.runtime.session import NO_SUCH_FILE, check_tls, config_file_settings
-    where = {}
+    where, lines = {}, {}   # "file:line: service 'NAME'" (or "...: router"), and "file:line: " alone
     if doc is not None:
         where = {s.name: f"{s.where}: service {s.name!r}" for s in doc.services}
+        lines = {s.name: f"{s.where}: " for s in doc.services if s.where}
         for name, spec in (("router", doc.router), ("custodian", doc.custodian)):
             if spec is not None and spec.where:
-                where[name] = f"{spec.where}: {name}"
+                where[name], lines[name] = f"{spec.where}: {name}", f"{spec.where}: "
     parser, problems, read = build_parser(), [], {}
     for e in entries:
         said = io.StringIO()
@@ -60,6 +61,14 @@ def _refused_command_lines(entries, doc=None) -> list[str]:
                 # A file flag (--config F) naming a file not here: the machine it runs on may have it.
                 problems.append(HostProblem(problem) if why and why[-1].endswith(f": {NO_SUCH_FILE}") else problem)
                 continue
+        for listen in getattr(parsed, "listen", None) or ():
+            if listen in read:
+                continue   # said once, for the first process told to listen there
+            read[listen] = _not_listenable(listen)
+            if read[listen]:   # this host's: the machine it runs on may have that address
+                others = sum(listen in other.cmd for other in entries) - 1
+                problems.append(HostProblem(f"{where.get(e.name, e.name)}: cannot listen on {listen}: {read[listen]}"
+                                            + (f"; nor can {others} other process{'es' * (others > 1)} told to" if others else "")))
         config = getattr(parsed, "zenoh_config", None)
         if config and config not in read:   # a zenoh config it cannot read, or TLS settings it would fail on
             try:
@@ -69,10 +78,31 @@ def _refused_command_lines(entries, doc=None) -> list[str]:
             except ValueError as exc:
                 read[config] = str(exc)
         if config and read[config]:
-            problem = f"{e.name}: {read[config]}"
+            problem = f"{lines.get(e.name, '')}{e.name}: {read[config]}"
             # Certificates a TLS config names that are not here (security.py's wording): the machine's own.
             problems.append(HostProblem(problem) if "which does not exist here" in read[config] else problem)
     return problems
+
+
+def _not_listenable(endpoint: str) -> str | None:
+    """Why this host cannot listen on a tcp/ or tls/ endpoint's address (its port aside: whether it is free is
+    the router's check at start), else None. A process told to listen on another machine's address, or on a
+    name nothing resolves, fails at every start: a crash loop, the router's taking every service with it."""
+    address = tcp_address(endpoint)
+    if address is None:
+        return None
+    host = address[0]
+    try:
+        family, kind, _, _, sockaddr = socket.getaddrinfo(host, 0, type=socket.SOCK_STREAM)[0]
+        with socket.socket(family, kind) as probe:
+            probe.bind(sockaddr)
+    except socket.gaierror as exc:
+        return f"{host} does not resolve here ({exc.strerror})"
+    except OSError as exc:
+        if exc.errno == errno.EADDRNOTAVAIL:
+            return f"{host} is not an address of this machine (listen on one of its own, or tcp/0.0.0.0:PORT)"
+        return f"{host}: {exc.strerror}"
+    return None
 
 
 def cmd_up(args) -> int:
@@ -116,7 +146,7 @@ def cmd_up(args) -> int:
     try:
         lock.__enter__()   # the kernel lets go of it however `up` ends
     except OutputBusy as exc:
-        print(f"sculptbot up: robot {doc.robot!r} is already up on {args.machine or 'this host'}: {exc.holder} runs "
+        print(f"sculptbot up: error: robot {doc.robot!r} is already up on {args.machine or 'this host'}: {exc.holder} runs "
               "it; stop it first, or give this file another `robot:`", file=sys.stderr)
         return 2
     except OSError as exc:   # a folder this user cannot write: the check is lost, not the cell
@@ -141,9 +171,12 @@ def up_lock_path(doc, machine: str | None) -> str:
 
 
 def _run(args, entries) -> int:
+    # A killed `up`'s children that outlived it (deaf to SIGTERM: a deadlocked event loop) would hold the router's
+    # port or their services' ports: stopped first, and said.
+    remove_orphans(args.stop_timeout, lambda text: print(f"sculptbot up: {text}", file=sys.stderr))
     taken = _router_port_taken(entries)
     if taken:
-        print(f"sculptbot up: {taken}", file=sys.stderr)
+        print(f"sculptbot up: error: {taken}", file=sys.stderr)
         return 2
     sup = Supervisor(entries, stop_timeout=args.stop_timeout, quiet=args.quiet)
     on_stop_signal(sup.stop)
