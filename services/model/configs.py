@@ -27,6 +27,8 @@ def resolve_weights(weights: str) -> Path:
         return WEIGHTS_DIR / weights
     if path.is_file():
         return path.resolve()
+    if path.is_dir():   # there, but not a file: say so, or a user looks for a typo in the name
+        raise FileNotFoundError(f"model weights {weights!r}: no such file ({path} is a folder)")
     if not bare:
         raise FileNotFoundError(f"model weights {weights!r}: no such file")
     shipped = sorted(p.name for p in WEIGHTS_DIR.glob("dynamics_*.pt"))

@@ -233,6 +233,9 @@ def load_model(path: Path = DEFAULT_WEIGHTS) -> DynamicsModel:
             and "base_model" in ckpt else ""
         raise ValueError(f"model weights {path}: not a dynamics model, it has no {', '.join(missing)}{hint}; "
                          f"{MAKE_ONE}")
+    if not isinstance(ckpt.get("meta", {}), dict):   # the service describes a model by it
+        raise ValueError(f"model weights {path}: not a dynamics model as save_model writes one: its meta is a "
+                         f"{type(ckpt['meta']).__name__}, not a mapping; {MAKE_ONE}")
     from services.model.checkpoints import CheckpointError, check_finite
     tensors = {k: v for part in ("predictor", "tokenizer") if isinstance(ckpt[part], dict) for k, v in ckpt[part].items()}
     try:   # a diverged training's export would score every candidate NaN

@@ -16,13 +16,16 @@
   budget's last grasp (step + 1 == max_grasps) every planner is judged by its grasps' own CDs: no
   second grasp follows.
 - "planner/use" (input): PlannerChoice swaps the planner (and its options) from the next request on. An
-  unknown planner or bad options are logged and the old planner kept. The active planner is in every
-  reply and in the heartbeat's details.
+  unknown planner or bad options (a null among them) are logged and the old planner kept. The active planner
+  is in every reply and in the heartbeat's details, with the choices last taken and refused (by their
+  header's source/seq: taken_id, refused_id, and the last RECENT_CHOICES of each, so that of two sent at
+  once each sender finds its own answer).
 - "planner/state" (retained output): the active PlannerChoice, at start and after every change. The
   custodian (sculptbot/runtime/custodian.py) keeps it, so a restarted planner carries on with the same choice.
 """
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,6 +48,11 @@ def _passing_on(exc: QueryError) -> str:
     """The kind of the planner's refusal when a service it needs failed: "unavailable" while that service is
     missing or restarting (the caller may ask again, sculptbot/apps/cell.py does), "failed" otherwise."""
     return "unavailable" if exc.kind in ("timeout", "missing", "unavailable", "busy", "running") else "failed"
+
+
+# Grasps per model/predict query: the model service's default max_predict_batch (services/model/service.py).
+PREDICT_BATCH = 512
+RECENT_CHOICES = 8   # planner/use messages taken and refused that the heartbeat names (details taken_ids, refused)
 
 
 class PlannerService(Service):
@@ -96,6 +104,10 @@ class PlannerService(Service):
         # (`sculptbot planner use`, Cell.use_planner) matches its own, not a heartbeat sent before the
         # choice was handled nor an older refusal of the same name.
         self.taken_id = self.refused_id = ""
+        # The last few of each, so that a sender whose choice was handled and then followed by another before
+        # a heartbeat went out (two `planner use` at once; beats are 1 s apart) still finds its answer.
+        self.taken_ids: deque[str] = deque(maxlen=RECENT_CHOICES)
+        self.refusals: deque[tuple[str, str]] = deque(maxlen=RECENT_CHOICES)
 
     @staticmethod
     def _choose(name: str, options: dict | None) -> tuple[Planner, dict]:
@@ -109,6 +121,10 @@ class PlannerService(Service):
         for key, value in (("taken_id", self.taken_id), ("refused_id", self.refused_id)):
             if value:
                 details[key] = value
+        if self.taken_ids:
+            details["taken_ids"] = list(self.taken_ids)
+        if self.refusals:
+            details["refused"] = dict(self.refusals)
         return "running", details
 
     def restore(self, ctx, output, state: PlannerChoice | None) -> None:
@@ -130,13 +146,20 @@ class PlannerService(Service):
         name = "restored" if restored else "use"
         choice_id = "" if restored else choice_id_of(msg)
         try:
+            nulls = sorted(k for k, v in (msg.options or {}).items() if v is None)
+            if nulls:   # resolve_options would keep the defaults without a word (the Config refuses them too)
+                raise ValueError(f"options {nulls}: null is no value (leave an option out to keep its default)")
             self.planner, self.options = self._choose(msg.planner, msg.options)
         except (KeyError, ValueError, TypeError, OverflowError, ImportError, AttributeError) as exc:
             self.rejected = f"planner/{name} {msg.planner!r} refused, kept {self.planner.name!r}: {exc}"
             self.refused_id = choice_id or self.refused_id
+            if choice_id:
+                self.refusals.append((choice_id, self.rejected[:300]))   # eight in every heartbeat: bounded
             raise Refused(self.rejected) from None  # counted in the heartbeat; the old choice stays
         self.rejected = ""
         self.taken_id = choice_id or self.taken_id
+        if choice_id:
+            self.taken_ids.append(choice_id)
         self.log.info("planner is now %r with %s%s", self.planner.name, self.options,
                       " (restored from before the restart)" if restored else "")
         self._announce(ctx)
@@ -198,8 +221,14 @@ class PlannerService(Service):
         else:
             found = self.planner.search(state, target, rng, dict(self.options), model)
         acts = np.asarray(found.actions, np.float64)
-        if acts.ndim != 2 or acts.shape[1] != 5 or len(acts) == 0 or len(found.value) != len(acts):
+        if acts.ndim != 2 or acts.shape[1] != 5 or len(acts) == 0 or len(found.value) != len(acts) \
+                or len(found.cd) != len(acts):
             raise Refused(f"planner {self.planner.name!r} searched no valid (B, 5) actions with a value each",
+                          kind="failed")
+        # NaN would be chosen by argmin and sent to the arm (clipping keeps NaN): a third-party search's bug.
+        if not np.isfinite(acts).all() or np.isnan(np.asarray(found.value, np.float64)).any() \
+                or np.isnan(np.asarray(found.cd, np.float64)).any():
+            raise Refused(f"planner {self.planner.name!r} searched NaN or infinite actions, or NaN values",
                           kind="failed")
         # The stop rule and the reply compare with the current state as the first scoring saw it (the world's,
         # where the planner simulated: its figures, not the model's shortlist, decide).
@@ -212,13 +241,19 @@ class PlannerService(Service):
                         scored=int(found.scored), then=found.then)
 
     def _predict(self, ctx, state, actions) -> np.ndarray:
-        try:
-            reply = ctx.query(MODEL_PREDICT, PredictRequest(state=np.asarray(state, np.float32),
-                                                              actions=np.asarray(actions, np.float64)),
-                              PredictReply, self.config.score_timeout_s)
-        except QueryError as exc:
-            raise Refused(f"model/predict failed: {exc}", kind=_passing_on(exc)) from exc
-        return np.asarray(reply.clouds, np.float32)
+        actions = np.asarray(actions, np.float64)
+        clouds = []
+        # In parts the model takes: cem-rim's outline band may hold up to `rerank` grasps, and a plan that
+        # asked for them at once failed at the model's limit after all its scoring.
+        for i in range(0, len(actions), PREDICT_BATCH):
+            try:
+                reply = ctx.query(MODEL_PREDICT, PredictRequest(state=np.asarray(state, np.float32),
+                                                                  actions=actions[i:i + PREDICT_BATCH]),
+                                  PredictReply, self.config.score_timeout_s)
+            except QueryError as exc:
+                raise Refused(f"model/predict failed: {exc}", kind=_passing_on(exc)) from exc
+            clouds.append(np.asarray(reply.clouds, np.float32))
+        return np.concatenate(clouds) if clouds else np.zeros((0, 0, 3), np.float32)
 
     def _score(self, ctx, scorer: str, state, target, actions, points, noop_probes: int = 0, views=None,
                prefix=None, clouds: bool = False) -> ScoreReply:

@@ -13,7 +13,7 @@ from sculptbot.apps.arg_types import positive_seconds
 from sculptbot.runtime.config_types import yaml_value
 from sculptbot.runtime.bus import HEARTBEAT
 from sculptbot.runtime.session import add_bus_args, config_from_args
-from sculptbot.runtime.messages import decode
+from sculptbot.runtime.messages import MessageError, decode, encode
 from sculptbot.interfaces.topics import PLANNER_USE
 
 
@@ -50,6 +50,9 @@ def parse_options(pairs: list[str], flag: str = "planner: --set") -> dict:
             problem = getattr(exc, "problem", None) or type(exc).__name__
             raise SystemExit(f"{flag} {key.strip()}: {value!r} is not a value ({problem}; lists are "
                              "written [1, 2], text with ':' or brackets in quotes)") from None
+        except ValueError as exc:   # Python's own limit on the digits of a whole number (4300)
+            raise SystemExit(f"{flag} {key.strip()}: {value[:20]!r}... ({len(value)} characters) is not a value "
+                             f"({exc})") from None
         if parsed is None:   # null, ~: the planner would keep its default silently
             raise SystemExit(f"{flag} {pair!r}: null is no value (leave the option out to keep its default)")
         if key.strip() in out:   # the last would win without a word
@@ -78,12 +81,20 @@ def cmd_use(args) -> int:
     from sculptbot.interfaces.planner import choice_id_of
     from services.planner.planners import installed_planners, load_planner
     options = parse_options(args.set)
+    expected = None   # the options as the service resolves them, where the planner is installed here too
     if args.name not in installed_planners():
         # The service may have plugins this machine lacks: send anyway, the heartbeat tells.
         print(f"sculptbot planner use: note: {args.name!r} is not installed here "
               f"({', '.join(sorted(installed_planners()))})", file=sys.stderr)
     else:   # the service would refuse them the same way: say so now, without a bus round trip
-        load_planner(args.name).resolve_options(options)
+        expected = load_planner(args.name).resolve_options(options)
+    choice = PlannerChoice(planner=args.name, options=options or None)
+    try:   # what the planner cannot decode it cannot refuse either: the wait would end saying it was busy
+        decode(encode(choice))
+    except (MessageError, OverflowError) as exc:
+        why = exc if isinstance(exc, MessageError) else "a number among its options is beyond 64 bits"
+        raise SystemExit(f"planner use: {args.name[:64]!r}{' ...' if len(args.name) > 64 else ''} cannot be "
+                         f"sent: {why}") from None
     beats: queue.SimpleQueue = queue.SimpleQueue()
     with Bus(config_from_args(args)) as bus:
         bus.subscribe(f"{HEARTBEAT}/**", lambda _t, payload: beats.put(payload), raw=True)
@@ -96,7 +107,7 @@ def cmd_use(args) -> int:
             print(f"{FAILED} sent nothing: reached no router or peer [{describe(bus.cfg)}] (is the cell's router "
                   "up, and is --connect right? `sculptbot status` checks the same)", file=sys.stderr)
             return 1
-        sent = pub.put(PlannerChoice(planner=args.name, options=options or None))
+        sent = pub.put(choice)
         mine, last_beat = choice_id_of(sent), None
         deadline = time.monotonic() + args.wait
         while time.monotonic() < deadline:
@@ -110,10 +121,22 @@ def cmd_use(args) -> int:
                 continue
             last_beat, details = time.monotonic(), hb.details or {}
             if details.get("taken_id") == mine:   # this message, handled (not a beat sent before it was)
-                print(f"planner: {hb.service} now uses {details.get('planner')} with {details.get('options')}")
+                print(f"planner: {hb.service} now uses {details.get('planner')} with {details.get('options')} "
+                      "(from its next plan on)")
                 return 0
-            if details.get("refused_id") == mine:
-                print(f"{FAILED} {hb.service} refused: {details.get('rejected')}", file=sys.stderr)
+            refused = details.get("refused") or {}
+            if details.get("refused_id") == mine or mine in refused:
+                why = details.get("rejected") if details.get("refused_id") == mine else refused[mine]
+                print(f"{FAILED} {hb.service} refused: {why}", file=sys.stderr)
+                return 1
+            if mine in (details.get("taken_ids") or []):
+                # Taken, then another choice (a second `planner use`, a cell's --planner) before the beat.
+                now = (details.get("planner"), details.get("options"))
+                if now == (args.name, expected if expected is not None else now[1]):
+                    print(f"planner: {hb.service} now uses {now[0]} with {now[1]} (from its next plan on)")
+                    return 0
+                print(f"{FAILED} {hb.service} took {args.name!r}, then a later choice replaced it: it now uses "
+                      f"{now[0]} with {now[1]}", file=sys.stderr)
                 return 1
         live = [i for s, i in bus.live_services_heard(1.0) if s == "planner"]
     if not live:
