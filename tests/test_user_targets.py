@@ -244,3 +244,13 @@ def test_mesh_vertex_copies_one_float32_step_apart_are_one_vertex():
     triangles = np.arange(len(vertices)).reshape(-1, 3)
     assert _open_edges(vertices.astype(np.float64), triangles) == 0
     assert _open_edges(vertices.astype(np.float64), triangles[:3]) == 3   # a face missing: a hole
+
+
+def test_an_empty_or_all_nan_array_is_refused_saying_which(tmp_path):
+    """An empty (0, 3) array read as "none of its 0 points is finite (all NaN or inf)"."""
+    np.save(tmp_path / "empty.npy", np.zeros((0, 3)))
+    with pytest.raises(ValueError, match=r"empty\.npy: holds no points \(an empty \(0, 3\) array\)$"):
+        load_target(str(tmp_path / "empty.npy"))
+    np.save(tmp_path / "one.npy", np.full((1, 3), np.nan))
+    with pytest.raises(ValueError, match=r"one\.npy: none of its 1 point is finite \(all NaN or inf\)$"):
+        load_target(str(tmp_path / "one.npy"))

@@ -384,8 +384,11 @@ def load_target(name_or_path: str) -> np.ndarray:
     pts = np.array(pts)   # an .npy is mapped, not read (a huge one): its points in memory from here on
     if pts.ndim == 2 and pts.shape[1:] == (3,) and np.issubdtype(pts.dtype, np.number) and not np.iscomplexobj(pts):
         finite = np.isfinite(pts).all(axis=1)
+        if not len(pts):
+            raise ValueError(f"target file {path}: holds no points (an empty (0, 3) array)")
         if not finite.any():
-            raise ValueError(f"target file {path}: none of its {len(pts)} points is finite (all NaN or inf)")
+            raise ValueError(f"target file {path}: none of its {len(pts)} point{'s' * (len(pts) != 1)} is finite "
+                             "(all NaN or inf)")
         if not finite.all():
             log.warning("target file %s: left out %d of its %d points, which are NaN or inf", path,
                         int((~finite).sum()), len(pts))
