@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import os
+import select
 import subprocess
 import sys
 import textwrap
@@ -41,7 +42,8 @@ def _bomb(levels: int = 9) -> str:
     ("x-a: &a [[[[[[[[x, y]]]]]]]]\nrobot: *a\n" + ADDER, r"bad.yaml:2: robot: bad robot name \[\[\[\[\.\.\.\]\]\]\]"),
     # A client's listen endpoints were dropped without a word (BusConfig.to_args).
     ("bus: {listen: [tcp/127.0.0.1:0]}\nmachines:\n  a: {mode: client}\n" + ADDER,
-     r"bad.yaml:3: machines.a: mode client with listen \['tcp/127.0.0.1:0'\]: a client listens nowhere"),
+     r"bad.yaml:3: machines.a: mode client with listen \['tcp/127.0.0.1:0'\] \(inherited from bus:\): a client "
+     r"listens nowhere; give this machine `listen: \[\]`"),
 ])
 def test_a_file_that_would_hang_or_crash_up_is_refused_naming_its_line(tmp_path, text, message):
     path = tmp_path / "bad.yaml"
@@ -63,7 +65,7 @@ def test_what_is_no_launch_file_is_refused_and_a_pipe_is_read(tmp_path):
         load_launch(str(big))
     fifo = tmp_path / "cell.fifo"   # as `sculptbot up <(envsubst < cell.yaml.in)` passes it
     os.mkfifo(fifo)
-    writer = threading.Thread(target=lambda: fifo.write_text("robot: piped\n" + ADDER))
+    writer = threading.Thread(target=lambda: fifo.write_text("robot: piped\n" + ADDER), daemon=True)
     writer.start()
     try:
         assert load_launch(str(fifo)).robot == "piped"
@@ -133,11 +135,14 @@ def test_a_refused_start_is_said_with_its_error_and_the_end_names_what_failed():
 
 
 def test_a_service_that_never_serves_is_said_once(monkeypatch):
-    monkeypatch.setattr(launch, "STARTING_SAY_AFTER_S", 1.0)
+    monkeypatch.setattr(launch, "STARTING_SAY_AFTER_S", 1e9)   # lowered once it has written its line
     stuck = Entry("stuck", [sys.executable, "-c", "import sys, time; print('opening /dev/ttyUSB0', file=sys.stderr, "
                                                   "flush=True); time.sleep(120)"], watchdog_s=5)
     sup, log, runner, _ = _supervise([stuck])
     try:
+        # A loaded machine may take over a second to start Python: the line first, then the threshold passed.
+        wait_until(lambda: "stuck | opening /dev/ttyUSB0" in log.getvalue(), 60, "the service's first line")
+        monkeypatch.setattr(launch, "STARTING_SAY_AFTER_S", 0.0)
         wait_until(lambda: "has not served yet" in log.getvalue(), 30, "the note of a service stuck starting")
         time.sleep(0.5)   # ten passes of the main loop: said once, not at each
     finally:
@@ -180,6 +185,7 @@ def test_the_next_up_stops_what_a_killed_up_left_running(tmp_path, monkeypatch):
     up = subprocess.Popen([sys.executable, "-c", KILLED_UP, IGNORES_TERM], cwd=ROOT, stdout=subprocess.PIPE,
                           env=dict(os.environ, TMPDIR=str(tmp_path)))
     try:
+        assert select.select([up.stdout], [], [], 60)[0], "the supervised child printed nothing in 60 s"
         assert up.stdout.readline().strip().endswith(b"deaf")   # it runs, and ignores SIGTERM
         deaf = next(p for p in psutil.Process(up.pid).children() if IGNORES_TERM in " ".join(p.cmdline()))
 
@@ -195,7 +201,8 @@ def test_the_next_up_stops_what_a_killed_up_left_running(tmp_path, monkeypatch):
         said = []
         launch.remove_orphans(stop_timeout=1.0, say=said.append)
         assert said and f"deaf (pid {deaf.pid})" in said[0] and "killed outright" in said[0], said
-        wait_until(lambda: not deaf.is_running() or deaf.status() == psutil.STATUS_ZOMBIE, 30, "the orphan to go")
+        # gone when it returns, not only signalled: the next `up` checks the router's port right after
+        assert not deaf.is_running() or deaf.status() == psutil.STATUS_ZOMBIE
         assert not [d for d in os.listdir(tmp_path) if d.startswith(launch.WATCHDOG_DIR_PREFIX)]
     finally:
         for p in psutil.Process(up.pid).children(recursive=True) if psutil.pid_exists(up.pid) else []:

@@ -432,6 +432,8 @@ WATCHDOG_DIR_PREFIX = "sculptbot-up-watchdog-"   # then `up`'s pid: a folder who
 
 
 CHILDREN_FILE = "children.json"   # in the watchdog folder: `up`'s and each child's (name, pid, start time)
+ORPHAN_GRACE_S = 3.0       # an orphan's time to stop on SIGTERM (it ignored the parent-death one already)
+ORPHAN_KILL_WAIT_S = 5.0   # and to be gone after SIGKILL: its sockets close only when it has
 
 
 def _stat(pid: int) -> tuple[str, int] | None:
@@ -455,10 +457,12 @@ def remove_orphans(stop_timeout: float = 10.0, say=None) -> None:
     """The watchdog folders of `up`s that were killed outright (their shutdown never ran): gone with them,
     and so are those `up`s' children that outlived them. A child gets SIGTERM when its `up` dies, but one that
     ignores it (a handler deadlocked in its event loop) ran on for good, holding its service's ports beside the
-    next `up`'s services. They get SIGTERM (and SIGCONT, should one be stopped), and SIGKILL
-    after stop_timeout, as at a shutdown."""
+    next `up`'s services. They get SIGTERM (and SIGCONT, should one be stopped), SIGKILL after
+    min(stop_timeout, ORPHAN_GRACE_S) (they already ignored one SIGTERM), and are waited for: the next `up`
+    checks the router's port right after, which a process still tearing down holds. A folder goes only once
+    its orphans are gone, so that an `up` interrupted here finds them again."""
     root = tempfile.gettempdir()
-    orphans = []
+    orphans, folders = [], []
     for name in os.listdir(root):
         pid = name[len(WATCHDOG_DIR_PREFIX):].split("-", 1)[0] if name.startswith(WATCHDOG_DIR_PREFIX) else ""
         if not pid.isdigit():
@@ -490,21 +494,25 @@ def remove_orphans(stop_timeout: float = 10.0, say=None) -> None:
                     orphans.append((child_name, child_pid, started))
             except (TypeError, ValueError):
                 continue
+        folders.append(folder)
+    say = say or (lambda text: print(f"up | {text}", file=sys.stderr))
+    if orphans:
+        grace = min(stop_timeout, ORPHAN_GRACE_S)
+        say("processes of an `up` that was killed outright are still running: "
+            + ", ".join(f"{n} (pid {p})" for n, p, _ in orphans) + f"; stopping them (SIGTERM, SIGKILL after {grace:g} s)")
+        running = lambda: [(n, p, t) for n, p, t in orphans if _alive(p, t)]  # noqa: E731
+        for sig, wait_s in ((signal.SIGTERM, grace), (signal.SIGKILL, ORPHAN_KILL_WAIT_S)):
+            for _, p, t in running():
+                _signal_process(p, t, sig)
+            deadline = time.monotonic() + wait_s
+            while time.monotonic() < deadline and running():
+                time.sleep(0.05)
+        left = running()
+        if left:   # not ours to signal after all (another user's), or stuck in the kernel (D state)
+            say("still running after SIGKILL: " + ", ".join(f"{n} (pid {p})" for n, p, _ in left))
+            return   # their folders stay, for the next `up` to try again
+    for folder in folders:
         shutil.rmtree(folder, ignore_errors=True)
-    if not orphans:
-        return
-    (say or (lambda text: print(f"up | {text}", file=sys.stderr)))(
-        "processes of an `up` that was killed outright are still running: "
-        + ", ".join(f"{n} (pid {p})" for n, p, _ in orphans) + f"; stopping them (SIGTERM, SIGKILL after {stop_timeout:g} s)")
-    for sig in (signal.SIGTERM, signal.SIGCONT):
-        for _, p, _ in orphans:
-            _signal_group(p, sig)
-    running = lambda: [p for _, p, started in orphans if _alive(p, started)]  # noqa: E731
-    deadline = time.monotonic() + stop_timeout
-    while time.monotonic() < deadline and running():
-        time.sleep(0.1)
-    for p in running():
-        _signal_group(p, signal.SIGKILL)
 
 
 _remove_orphaned_watchdog_dirs = remove_orphans   # its former name
@@ -514,6 +522,20 @@ def _alive(pid: int, started: int) -> bool:
     """Whether the process pid that started at `started` runs (a zombie, dead and not yet reaped, does not)."""
     found = _stat(pid)
     return found is not None and found[1] == started and found[0] != "Z"
+
+
+def _signal_process(pid: int, started: int, sig: int) -> None:
+    """Signal an orphan's process group (each child led its own) and the process itself (one that moved to a
+    group of its own), if pid is still the process that started at `started`."""
+    if not _alive(pid, started):
+        return
+    signals = (sig, signal.SIGCONT) if sig == signal.SIGTERM else (sig,)   # a stopped one wakes to take it
+    for send in (os.killpg, os.kill):
+        for one in signals:
+            try:
+                send(pid, one)
+            except (ProcessLookupError, PermissionError):
+                pass
 
 
 def _signal_group(pid: int, sig: int) -> None:
@@ -573,6 +595,7 @@ class Supervisor:
         c.starts += 1
         c.started_at = time.monotonic()
         c.hung_for, c.beat = 0.0, None
+        c.tail.clear()   # this start's lines only (a start that fails below must not show the last run's)
         try:
             # Own process group: a terminal's Ctrl-C reaches `up` only, which stops children in order.
             c.proc = subprocess.Popen(c.entry.cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
@@ -584,7 +607,6 @@ class Supervisor:
             self._exited(c, 127)
             return
         c.starting_said = False
-        c.tail.clear()
         c.threads = [self.io.pump(c.entry.name, c.proc.stdout, self.io.out),
                      self.io.pump(c.entry.name, c.proc.stderr, self.io.err, c.tail)]
         self._note_children()
@@ -661,8 +683,8 @@ class Supervisor:
         self.say(f"{c.entry.name} exited with code {code}{why} after {ran:.1f} s; restarting in {c.backoff:g} s")
         if c.failures == CRASH_LOOP_AFTER:
             self.say(f"{c.entry.name} keeps failing: {c.failures} exits in a row, each within "
-                     f"{BACKOFF_RESET_AFTER_S:g} s of its start; `up` goes on restarting it, at most every "
-                     f"{BACKOFF_MAX_S:g} s, until it runs. " + ("Its last lines:" if c.tail else "It wrote nothing on stderr."))
+                     f"{BACKOFF_RESET_AFTER_S:g} s of its start; `up` goes on restarting it, with up to "
+                     f"{BACKOFF_MAX_S:g} s between tries, until it runs. " + ("Its last lines:" if c.tail else "It wrote nothing on stderr."))
             for text in list(c.tail):   # a copy: a helper process still holding the pipe may write on
                 self.say(f"    {c.entry.name} | {text}")
         c.backoff = min(c.backoff * 2, BACKOFF_MAX_S)

@@ -189,7 +189,10 @@ def load_launch(path: str) -> LaunchFile:
         raise LaunchError(f"{path}:{mark.line + 1 if mark else '?'}: not valid YAML: {exc.problem}") from None
     except yaml.YAMLError as exc:   # the reader's (a control character in the text), which marks no line
         raise LaunchError(f"{path}: not valid YAML: {' '.join(str(exc).split())[:200]}") from None
-    return validate(doc if doc is not None else {}, where=path)
+    try:
+        return validate(doc if doc is not None else {}, where=path)
+    except RecursionError:   # aliases of aliases: each node shallow for the reader, the value ~1000 levels deep
+        raise LaunchError(f"{path}: not a launch file: its values nest too deeply (aliases of aliases?)") from None
 
 
 # ----------------------------------------------------------------------------------------- checking
@@ -385,16 +388,16 @@ MAX_CONFIG_JSON = 128 * 1024 - 1
 
 
 def _json_length(value, memo: dict) -> int:
-    """At least len(json.dumps(value)), each node's length computed once however often it is used: YAML
-    aliases nested in aliases (a billion laughs) make a few lines expand to gigabytes of JSON."""
-    if isinstance(value, str):
-        return len(value) + 2
+    """len(json.dumps(value)), each node's length computed once however often it is used: YAML aliases nested
+    in aliases (a billion laughs) make a few lines expand to gigabytes of JSON."""
     if not isinstance(value, (dict, list)):
-        return len(str(value))
+        return len(json.dumps(value, default=str))
     if id(value) not in memo:
-        items = value.items() if isinstance(value, dict) else ((None, v) for v in value)
-        memo[id(value)] = 2 + sum((len(str(k)) + 4 if k is not None else 2) + _json_length(v, memo)
-                                  for k, v in items)
+        if isinstance(value, dict):   # {"k": v, "k2": v2}: each key quoted, ": ", and ", " between items
+            inner = sum(len(json.dumps(str(k))) + 2 + _json_length(v, memo) for k, v in value.items())
+        else:
+            inner = sum(_json_length(v, memo) for v in value)
+        memo[id(value)] = 2 + inner + 2 * max(len(value) - 1, 0)
     return memo[id(value)]
 
 
@@ -487,13 +490,17 @@ def validate(doc, where: str = "launch file") -> LaunchFile:
         _check_secured(router, services, security, where, top)
     custodian = _custodian(top.get("custodian"), where, top, machines)
     bus = _bus(top.get("bus"), where, top, "bus", "bus")
-    # A client listens nowhere (BusConfig.to_args drops its listen endpoints): say so, not drop them silently.
+    # A client listens nowhere (BusConfig.to_args drops its listen endpoints): refused, not dropped silently.
+    # A machine whose listen comes from `bus:` is told so, and how to say it listens nowhere.
     for what, settings, at in [("bus", bus, _At(where, top, "bus", "bus"))] + [
             (f"machines.{name}", m.over(bus), _At(where, machines_doc, name, f"machines.{name}"))
             for name, m in machines.items()]:
         if settings.mode == "client" and settings.listen:
-            raise at.error(f"mode client with listen {list(settings.listen)}: a client listens nowhere; drop listen, "
-                           "or use mode peer")
+            inherited = what != "bus" and machines[what.split(".", 1)[1]].listen is None
+            raise at.error(f"mode client with listen {list(settings.listen)}"
+                           + (" (inherited from bus:)" if inherited else "") + ": a client listens nowhere; "
+                           + ("give this machine `listen: []`, or use mode peer" if inherited
+                              else "drop listen, or use mode peer"))
     if not services:  # an empty or misindented file would otherwise start a bare router
         raise _At(where, top, "services", "services").error(
             "no services to start: list them under `services:` (a router alone is `sculptbot router`)")

@@ -410,6 +410,8 @@ class ArmService(BackendService):
                     self.backend.tcp_pose()
                 except RobotError:
                     pass   # a lost connection is dropped by the backend (below); anything else the grasp meets
+                except Exception:   # this thread is the arm's only reconnector: it must not end on a backend bug
+                    self.log.exception("reading the idle robot's state failed")
                 finally:
                     self._lock.release()
                 if not self.backend.connected:
@@ -422,7 +424,10 @@ class ArmService(BackendService):
         safe_height, as after a failed grasp, rather than leave it there until the next grasp. Once: on a
         failure the next grasp rises first (_grasp), and a grasp that starts first does so itself (grasp()
         drops the list). Called with the robot lock held, idle and connected."""
-        grasps, self._interrupted = ", ".join(self._interrupted), []
+        ids, self._interrupted = self._interrupted, []
+        if not ids:   # a grasp began meanwhile (grasp() emptied the list): it rises first itself
+            return
+        grasps = ", ".join(ids)
         try:
             if self._below_safe_height():   # said before it moves: a real arm moving unasked is announced
                 self.log.warning("the previous arm instance stopped during grasp %s with the fingertips low: "
@@ -431,6 +436,8 @@ class ArmService(BackendService):
         except RobotError as exc:
             self.log.error("the previous arm instance stopped during grasp %s; the fingertips could not rise clear "
                            "of the clay (%s): the next grasp rises first", grasps, exc)
+        except Exception:   # called from the reconnector, which must not end on a backend bug
+            self.log.exception("clearing the hand after grasp %s failed: the next grasp rises first", grasps)
 
     @property
     def down_reason(self) -> str:

@@ -66,7 +66,7 @@ def _refused_command_lines(entries, doc=None) -> list[str]:
                 continue   # said once, for the first process told to listen there
             read[listen] = _not_listenable(listen)
             if read[listen]:   # this host's: the machine it runs on may have that address
-                others = sum(listen in other.cmd for other in entries) - 1
+                others = sum(listen in _listens(other.cmd) for other in entries) - 1   # not those that connect there
                 problems.append(HostProblem(f"{where.get(e.name, e.name)}: cannot listen on {listen}: {read[listen]}"
                                             + (f"; nor can {others} other process{'es' * (others > 1)} told to" if others else "")))
         config = getattr(parsed, "zenoh_config", None)
@@ -84,6 +84,17 @@ def _refused_command_lines(entries, doc=None) -> list[str]:
     return problems
 
 
+def _listens(cmd: list[str]) -> list[str]:
+    """The endpoints a command line is told to listen on (--listen E, --listen=E, -l E)."""
+    out = []
+    for flag, value in zip(cmd, cmd[1:] + [""]):
+        if flag in ("--listen", "-l"):
+            out.append(value)
+        elif flag.startswith("--listen="):
+            out.append(flag.split("=", 1)[1])
+    return out
+
+
 def _not_listenable(endpoint: str) -> str | None:
     """Why this host cannot listen on a tcp/ or tls/ endpoint's address (its port aside: whether it is free is
     the router's check at start), else None. A process told to listen on another machine's address, or on a
@@ -93,16 +104,20 @@ def _not_listenable(endpoint: str) -> str | None:
         return None
     host = address[0]
     try:
-        family, kind, _, _, sockaddr = socket.getaddrinfo(host, 0, type=socket.SOCK_STREAM)[0]
-        with socket.socket(family, kind) as probe:
-            probe.bind(sockaddr)
+        found = socket.getaddrinfo(host, 0, type=socket.SOCK_STREAM)
     except socket.gaierror as exc:
         return f"{host} does not resolve here ({exc.strerror})"
-    except OSError as exc:
-        if exc.errno == errno.EADDRNOTAVAIL:
-            return f"{host} is not an address of this machine (listen on one of its own, or tcp/0.0.0.0:PORT)"
-        return f"{host}: {exc.strerror}"
-    return None
+    first = None
+    for family, kind, _, _, sockaddr in found:   # zenoh listens on the first that binds (localhost: ::1 or 127.0.0.1)
+        try:
+            with socket.socket(family, kind) as probe:
+                probe.bind(sockaddr)
+            return None
+        except OSError as exc:
+            first = first or exc
+    if first.errno == errno.EADDRNOTAVAIL:
+        return f"{host} is not an address of this machine (listen on one of its own, or tcp/0.0.0.0:PORT)"
+    return f"{host}: {first.strerror}"
 
 
 def cmd_up(args) -> int:
