@@ -276,8 +276,14 @@ class Cell:
 
         def on_beat(hb: Heartbeat) -> None:
             details = hb.details or {}
-            if hb.kind == "planner" and details.get("refused_id"):
+            if hb.kind != "planner":
+                return
+            if details.get("refused_id"):
                 refusals.put((details["refused_id"], details.get("rejected", "")))
+            recent = details.get("refused")   # the last few refused (services/planner/service.py), by id
+            if isinstance(recent, dict):
+                for choice_id, why in recent.items():
+                    refusals.put((choice_id, why))
 
         pub = self.bus.publisher(PLANNER_USE)
         beats = self.bus.subscribe(f"{HEARTBEAT}/**", on_beat, Heartbeat)
