@@ -135,7 +135,10 @@ def _arm_process(router, sim, log):
     return start(router, "run", "arm", "--set", f"host={sim.address}", "--set",
                  f"fingertip_offset_m={sim.fingertip_offset}", "--set", "realtime=ignore", "--set",
                  "dynamics_factor=0.6", "--set", "gripper_speed=0.2", "--set", "approach_height=0.03",
-                 "--set", "reconnect_period_s=0.5", cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+                 "--set", "reconnect_period_s=0.5",
+                 # The simulated FR3 lags on a loaded machine: a settle past 2 s failed a grasp 1 run in 4 while
+                 # two test suites shared the 2 cores ("unreachable or blocked?"); timing is not what is tested.
+                 "--set", "settle_timeout_s=10", cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
 
 
 def test_an_arm_killed_mid_squeeze_is_answered_from_the_ledger_and_its_successor_clears_the_clay(router, tmp_path):
@@ -233,11 +236,13 @@ def test_a_robot_gone_while_the_arm_is_idle_is_noticed_and_its_return_waited_for
         refused = grasp(h, ACTION)
         assert isinstance(refused, ErrorReply) and refused.kind == "unavailable", refused
         assert "not connected (" in refused.error and "()" not in refused.error, refused.error
+        def tries():   # connect attempts that failed since the drop
+            return [r for r in caplog.records if r.created >= dropped and "robot not reachable" in r.getMessage()]
+        wait_until(tries, 30, "a failed reconnect")   # before the robot is back: else none need fail
         back = SimRobot(host=address, realtime=0.0)
         back.start()
         assert svc.wait_connected(60), svc.health()
-        tries = [r for r in caplog.records if r.created >= dropped and "robot not reachable" in r.getMessage()]
-        assert tries and tries[0].levelno == logging.INFO, [(r.levelname, r.getMessage()) for r in tries]
+        assert tries()[0].levelno == logging.INFO, [(r.levelname, r.getMessage()) for r in tries()]
         assert all(r.created >= dropped + grace for r in caplog.records
                    if r.levelno >= logging.WARNING and "restart the arm" in r.getMessage())
         assert any("reconnected to the robot" in r.getMessage() for r in caplog.records), caplog.text
