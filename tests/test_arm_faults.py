@@ -5,6 +5,7 @@ with no custodian. Each test has a robot of its own where it breaks it.
 """
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import logging
@@ -185,16 +186,28 @@ def test_after_a_reflex_in_lift_the_fingers_rise_straight_up_and_a_low_start_ris
         svc.stop(h.runner.ctx)
 
 
+@contextlib.contextmanager
+def _serving(svc, router):
+    """svc live on the router's bus in a thread, until the block ends; live before the block begins: the
+    CLI's main() closes the buses opened while it runs (sculptbot/apps/cli.py), and that would be the service's."""
+    stop_live = threading.Event()
+    thread = threading.Thread(target=run_live, args=(svc, router), kwargs={"stop": stop_live, "install_signals": False})
+    thread.start()
+    try:
+        wait_live(router, "arm", timeout=30)
+        yield
+    finally:
+        stop_live.set()
+        thread.join(20)
+
+
 def test_a_client_that_stops_waiting_gets_an_id_to_ask_again_and_asking_again_never_regrasps(router, sim, capsys):
     """`sculptbot arm grasp` names every grasp; its timeout says the grasp may still run and how to ask again
     (exit 1); asked again with that --id while it still runs, the command waits for its result (it used to be
     refused, "busy", exit 2); asked again after it, the arm answers from its ledger and nothing moves."""
     from sculptbot.apps.cli import main
     svc = fast_arm(sim)
-    stop_live = threading.Event()
-    thread = threading.Thread(target=run_live, args=(svc, router), kwargs={"stop": stop_live, "install_signals": False})
-    thread.start()
-    try:
+    with _serving(svc, router):
         assert svc.wait_connected(60), svc.health()
         n = len(sim.squeezes())
         argv = ["arm", "grasp", "0.6", "0.01", "0.23", "10", "0.02", *router.to_args()]
@@ -213,9 +226,6 @@ def test_a_client_that_stops_waiting_gets_an_id_to_ask_again_and_asking_again_ne
         out = json.loads(capsys.readouterr().out)
         assert out["ok"] and out["status"] == "already_executed" and out["grasp_id"] == gid, out
         assert len(sim.squeezes()) == n + 1   # one grasp, though asked three times
-    finally:
-        stop_live.set()
-        thread.join(20)
 
 
 def test_a_grasp_with_no_router_says_so_at_once(capsys):
@@ -355,12 +365,7 @@ def test_arm_grasp_says_error_for_a_bad_request_and_failed_for_a_robot_not_there
     exit 1. `arm grasp` said "refused (unavailable)" with exit 2 for a robot that was not connected."""
     from sculptbot.apps.cli import main
     svc = ArmService.from_config_dict(dict(host="127.0.0.97", realtime="ignore", reconnect_period_s=0.5))
-    stop_live = threading.Event()
-    thread = threading.Thread(target=run_live, args=(svc, router), kwargs={"stop": stop_live, "install_signals": False})
-    thread.start()
-    try:
-        # Live first: main() closes the buses opened while it runs (cli.py), and that would be the service's
-        wait_live(router, "arm", timeout=30)
+    with _serving(svc, router):
         capsys.readouterr()
         assert main(["arm", "grasp", "0.9", "0", "0.23", "0", "0.02", "--timeout", "20", *router.to_args()]) == 2
         err = capsys.readouterr().err
@@ -371,21 +376,14 @@ def test_arm_grasp_says_error_for_a_bad_request_and_failed_for_a_robot_not_there
         with pytest.raises(SystemExit) as usage:   # argparse's own usage error
             main(["arm", "grasp", "0.6", "0", "0.23", "0", "0.02", "--id", "a\tb", *router.to_args()])
         assert usage.value.code == 2 and "printable characters" in capsys.readouterr().err
-    finally:
-        stop_live.set()
-        thread.join(20)
 
 
 def test_arm_grasp_names_a_grasp_that_failed_on_the_robot_in_a_failed_line(router, sim, capsys):
     """A result with ok false printed only its JSON (exit 1): a person now reads one `failed:` line too."""
     from sculptbot.apps.cli import main
     svc = fast_arm(sim)
-    stop_live = threading.Event()
-    thread = threading.Thread(target=run_live, args=(svc, router), kwargs={"stop": stop_live, "install_signals": False})
-    thread.start()
-    try:
+    with _serving(svc, router):
         assert svc.wait_connected(60), svc.health()
-        wait_live(router, "arm", timeout=30)   # live before main(), which closes the buses opened while it runs
         sim.inject_gripper_failure("grasp")   # the fingers stop closing: the grasp fails on the robot
         capsys.readouterr()
         assert main(["arm", "grasp", "0.6", "0.01", "0.23", "10", "0.02", "--timeout", "60", *router.to_args()]) == 1
@@ -393,6 +391,3 @@ def test_arm_grasp_names_a_grasp_that_failed_on_the_robot_in_a_failed_line(route
         assert json.loads(captured.out)["ok"] is False
         line = captured.err.strip().splitlines()[-1]
         assert line.startswith("sculptbot arm grasp: failed: grasp ") and "during 'close'" in line, captured.err
-    finally:
-        stop_live.set()
-        thread.join(20)
