@@ -150,7 +150,7 @@ def test_the_command_writes_the_cameras_that_registered_and_keeps_the_others_pos
     def frame(cam, seed):
         color, depth = render.render(state, cam, seed=seed)
         return CameraFrame(camera=cam.name, frame=7, capture_ns=1, intrinsics=cam.intrinsics, color=color,
-                           depth_mm=depth)
+                           depth_mm=depth, serial=f"SN-{cam.name}")
     rounds = [{"cam0": frame(CAMS[0], 1), "camaway": frame(away, 2)}]
     args = build_parser().parse_args(["calibrate", "--cameras", "cam0,camaway", "--out", str(out)])
     assert _register(args, rounds, scene.CALIB_YAW_DEG, lambda: {"cam0": CAMS[0].pose_world_camera}) == 1
@@ -161,6 +161,7 @@ def test_the_command_writes_the_cameras_that_registered_and_keeps_the_others_pos
     assert sorted(poses) == ["cam0", "cam1", "camaway"]
     assert calibrate.pose_error(poses["cam0"], CAMS[0].pose_world_camera)[1] <= MAX_TRANS_M  # recalibrated
     assert np.array_equal(poses["camaway"], np.eye(4) * 4) and np.array_equal(poses["cam1"], np.eye(4) * 3)
+    assert calibrate.load_serials(str(out)) == {"cam0": "SN-cam0"}   # the device that registered: fusion checks it
 
     import open3d as o3d
     cube = write_mesh(tmp_path / "cube.ply", mesh=o3d.geometry.TriangleMesh.create_box(0.03, 0.03, 0.03))
@@ -246,3 +247,4 @@ def test_calibrate_command_over_the_bus(router, tmp_path):
         rot, trans = calibrate.pose_error(loaded[c.name], c.pose_world_camera)
         assert rot <= MAX_ROT_DEG and trans <= MAX_TRANS_M, c.name
     assert "| cam3 |" in run.stdout
+    assert calibrate.load_serials(str(out)) == {c.name: f"sim-{c.name}" for c in CAMS}

@@ -242,6 +242,37 @@ def test_a_frame_naming_another_camera_is_refused_and_counted_and_the_round_goes
     assert out[0][1].status == "ok" and out[0][1].flags == [] and out[0][1].points.shape == (2048, 3)
 
 
+def test_a_frame_from_another_device_than_the_calibrated_one_is_refused(start_images, tmp_path):
+    """Cameras swapped on their mounts (or a replaced one) send frames under the right names from devices
+    calibrated elsewhere: fused at the calibrated poses, their views land in the wrong place. The calibration
+    file records each camera's serial; fusion refuses a frame from another device, naming both, and fuses
+    the round from the rest. A frame that names no serial, and a file that records none, are not checked."""
+    from services.fusion import DEFAULT_CALIBRATION
+    from services.fusion.pipeline import FusionError
+    from tests.test_fusion import frames_of, harness, send_round
+    path = tmp_path / "calibration.yaml"
+    poses = calibrate.load(DEFAULT_CALIBRATION)
+    calibrate.save(str(path), {c: calibrate.Registration(T, 1.0, 0.0, 100, serial="sim" if c != "cam1" else "SN-1")
+                               for c, T in poses.items()})
+    assert calibrate.load_serials(str(path)) == {"cam0": "sim", "cam1": "SN-1", "cam2": "sim", "cam3": "sim"}
+    assert calibrate.load_serials(DEFAULT_CALIBRATION) == {}
+    h = harness(round_timeout_s=1.0, calibration=str(path))
+    assert h.service.config.serials["cam1"] == "SN-1"
+    assert send_round(h, frames_of(start_images, 1), at_ns=S) == []
+    assert h.service.stats["refused_frames"] == 1
+    assert ("frame 1 from cam1 was taken by device 'sim', but cam1 was calibrated with 'SN-1'"
+            in h.runner.last_error)
+    cloud = h.send("trigger", Tick(count=2, value=0.0), at_ns=3 * S)[0][1]
+    assert cloud.status == "ok" and cloud.flags == ["missing:cam1"]
+    unnamed = frames_of(start_images, 2, cam1={"serial": ""})
+    out = send_round(h, unnamed, at_ns=4 * S)
+    assert out[0][1].status == "ok" and out[0][1].flags == [] and h.service.stats["refused_frames"] == 1
+    text = path.read_text().replace("serial: SN-1", "serial: 1234")
+    path.write_text(text)
+    with pytest.raises(FusionError, match=r"camera 'cam1': serial must be text \(quote it\), got 1234"):
+        harness(calibration=str(path))
+
+
 def test_a_round_left_with_fewer_clay_points_than_the_cloud_needs_is_an_error_not_a_short_cloud(start_images):
     """Little of the clay seen (here its colour on one pixel in 6 x 6) leaves fewer than 2048 points after
     cleaning: an error cloud with no points, never a shorter one; the next round is fused in full."""

@@ -210,6 +210,9 @@ class Registration:
     rmse_m: float  # RMS distance of those inliers
     points: int  # the camera's points used
     object_points: int = 0  # of them, on the calibration object (not the stage) after the fit
+    # The device that took the views (CameraFrame.serial; "" unknown). Saved, so fusion can tell a camera
+    # swapped or replaced since: its frames would be fused at another camera's pose (services/fusion/service.py).
+    serial: str = ""
 
 
 class Model:
@@ -366,7 +369,8 @@ def save(path: str, regs: dict[str, Registration], note: str = "", kept: dict[st
     as it was, for cameras not calibrated this time."""
     cameras = {name: {"pose_robot_camera": np.round(r.pose_robot_camera, 9).tolist(),
                       "fitness": round(r.fitness, 4), "rmse_mm": round(r.rmse_m * 1000, 3),
-                      "points": r.points, "object_points": r.object_points}
+                      "points": r.points, "object_points": r.object_points,
+                      **({"serial": r.serial} if r.serial else {})}
                for name, r in regs.items()}
     cameras.update({name: entry for name, entry in (kept or {}).items() if name not in regs})
     doc = {"created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
@@ -455,6 +459,27 @@ def load(path: str) -> dict[str, np.ndarray]:
     """camera -> 4x4 pose in the robot frame; a FusionError (a ValueError) naming the file, the camera and
     the key for a file that is not there, does not parse, or is not what save() writes. Fusion's Config
     calls it, so `up --dry-run` refuses such a file before anything starts (services/fusion/service.py)."""
+    return {name: np.asarray(entry["pose_robot_camera"], dtype=np.float64)
+            for name, entry in _entries(path).items()}
+
+
+def load_serials(path: str) -> dict[str, str]:
+    """camera -> the serial it was calibrated with, for the cameras whose entry records one (files written
+    before serials were saved record none); a FusionError as load()'s, or for a serial that is not text."""
+    out = {}
+    for name, entry in _entries(path).items():
+        serial = entry.get("serial")
+        if serial is None or serial == "":
+            continue
+        if not isinstance(serial, str):
+            raise FusionError(f"calibration {path}: camera {name!r}: serial must be text (quote it), got "
+                              f"{serial!r}")
+        out[name] = serial
+    return out
+
+
+def _entries(path: str) -> dict[str, dict]:
+    """camera -> its entry, each with a valid 4x4 pose_robot_camera; load()'s refusals."""
     if not os.path.exists(path):
         raise FusionError(f"calibration {path}: no such file (`sculptbot calibrate` writes one)")
     if not os.path.isfile(path):   # a folder; a pipe would be read for ever
@@ -476,7 +501,7 @@ def load(path: str) -> dict[str, np.ndarray]:
     if entries is not None and not isinstance(entries, dict):
         raise FusionError(f"calibration {path}: `cameras` must map each camera's name to its entry, got "
                           f"{type(entries).__name__}")
-    poses = {}
+    valid = {}
     for name, entry in (entries or {}).items():
         if not isinstance(name, str):
             raise FusionError(f"calibration {path}: camera names are text, got {name!r}")
@@ -487,7 +512,7 @@ def load(path: str) -> dict[str, np.ndarray]:
         if problem:
             raise FusionError(f"calibration {path}: camera {name!r} has no valid 4x4 pose: pose_robot_camera: "
                               f"{problem}")
-        poses[name] = np.asarray(entry["pose_robot_camera"], dtype=np.float64)
-    if not poses:
+        valid[name] = entry
+    if not valid:
         raise FusionError(f"calibration {path}: no cameras")
-    return poses
+    return valid

@@ -69,6 +69,10 @@ class FusionService(Service):
         # camera -> 4x4 pose_robot_camera. Loaded from `calibration` when not given, and then kept in the
         # config, so the ServiceInfo a recording holds carries the poses and replay needs no file.
         poses: dict | None = None
+        # camera -> the serial its pose was calibrated with (loaded with the poses; kept for replay alike). A
+        # frame from another device is refused: swapped or replaced cameras fused at these poses give a cloud
+        # of misplaced views. A camera without one (older files, inline poses) is not checked.
+        serials: dict | None = None
         round_timeout_s: float = 3.0  # simulated cameras render one after another: about 1 s a round
         max_skew_s: float = 0.1
         # A frame answers a trigger that fusion hears too. Generous: it only has to catch numbers no trigger
@@ -125,8 +129,11 @@ class FusionService(Service):
             source = "poses"
             if self.poses is None:
                 self.poses = {k: v.tolist() for k, v in calibrate.load(self.calibration).items()}
+                if self.serials is None:
+                    self.serials = calibrate.load_serials(self.calibration)
                 source = f"calibration {self.calibration}"
             _check_poses(self.poses, self.cameras, source)
+            _check_serials(self.serials)
 
     @classmethod
     def check_config(cls, config: dict, name: str | None = None) -> "FusionService.Config":
@@ -228,6 +235,12 @@ class FusionService(Service):
         r, capture_ns = int(msg.frame), int(msg.capture_ns)
         if msg.camera != cam:   # another camera's frame (a miswired topic), fused at this camera's pose
             return f"frame {r} on {cam}'s topic claims camera {msg.camera!r}"
+        calibrated = (self.config.serials or {}).get(cam)
+        if calibrated and msg.serial and msg.serial != calibrated:
+            return (f"frame {r} from {cam} was taken by device {msg.serial!r}, but {cam} was calibrated with "
+                    f"{calibrated!r} ({self.config.calibration}): cameras swapped or replaced are fused at the "
+                    f"wrong pose; give each camera service its calibrated serial, or run `sculptbot calibrate` "
+                    f"again")
         if r < 0:
             return f"frame number must be >= 0, got {r} (from {cam})"
         if capture_ns < 0:
@@ -354,6 +367,14 @@ def _check_poses(poses, cameras, source: str) -> None:
         problem = calibrate.pose_problem(poses[cam])
         if problem:
             raise FusionError(f"{source}: camera {cam!r}: pose_robot_camera: {problem}")
+
+
+def _check_serials(serials) -> None:
+    if serials is None:
+        return
+    if not isinstance(serials, dict) or not all(isinstance(k, str) and isinstance(v, str)
+                                                for k, v in serials.items()):
+        raise FusionError(f"serials must map camera names to their serials (text), got {serials!r}")
 
 
 def _check_lab(lab_min, lab_max) -> None:

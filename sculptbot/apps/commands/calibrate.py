@@ -347,6 +347,8 @@ def _register(args, rounds: list[dict], yaw: float, true_poses, lost: dict[str, 
         print(f"sculptbot calibrate: failed: {exc}", file=sys.stderr)
         return 1
     failed.update(lost)
+    for name, r in regs.items():   # saved, so fusion refuses frames from another device at this pose
+        r.serial = str(getattr(rounds[0][name], "serial", "") or "")
     hint = f" Or is --model {args.model} not the object on the stage?" if args.model else ""
     for name, why in sorted(failed.items()):
         print(f"sculptbot calibrate: failed: {name}: {why}" + (hint if "registration failed" in why else ""),
