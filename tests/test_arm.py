@@ -176,6 +176,7 @@ def test_live_grasp_over_the_bus_then_the_robot_vanishes(router):
             action = [0.575, 0.02, 0.245, 75.0, 0.03]
             result = bus.query("arm/grasp", GraspRequest(action=np.array(action)), GraspResult, timeout=90)
             replied = time.monotonic()
+            assert result.ok and sim.squeezes(), result.error   # a failed grasp's reason, not an IndexError
             assert_executed(result, action, sim.squeezes()[-1])
             assert len(released) == 1 and released[0] < replied and result.timings_s["close"] > 1.0
             time.sleep(0.3)

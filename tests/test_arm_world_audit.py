@@ -288,14 +288,7 @@ def test_the_hand_is_cleared_when_the_interrupted_grasp_is_known_only_after_the_
     may connect first (a slow custodian or ledger file): the hand was then left in the clay, and cleared
     unasked at some later reconnect. Now the idle arm clears it."""
     from services.arm.ledger import GraspLedger, LedgerFile
-    low = fast_arm(sim)
-    h = Harness(low)
-    try:
-        assert low.wait_connected(60), low.health()
-        with low._lock:   # where a killed instance may leave the hand: low, fingers closed
-            low.backend.move_vertical(0.24, None)
-    finally:
-        low.stop(h.runner.ctx)
+    _leave_the_hand_low(sim)
     path = tmp_path / "ledger.jsonl"
     book, disk = GraspLedger(), LedgerFile(str(path))
     book.begin("k9", ACTION)
@@ -313,5 +306,84 @@ def test_the_hand_is_cleared_when_the_interrupted_grasp_is_known_only_after_the_
         cleared = wait_until(lambda: (r := sim.readout()).width > 0.075 and abs(r.tip[2] - SAFE_Z) < 0.004 and r,
                              30, "the idle arm to clear the hand")
         assert cleared and not svc._interrupted
+    finally:
+        svc.stop(h.runner.ctx)
+
+
+def _leave_the_hand_low(sim) -> None:
+    low = fast_arm(sim)
+    h = Harness(low)
+    try:
+        assert low.wait_connected(60), low.health()
+        with low._lock:   # where a killed instance may leave the hand: low in the clay, over the stage
+            low.backend.move_cartesian([0.6, 0.0, SAFE_Z], 0.0, None)
+            low.backend.gripper_move(low.config.open_width, None)
+            low.backend.move_vertical(0.24, None)
+    finally:
+        low.stop(h.runner.ctx)
+
+
+def test_the_hand_is_cleared_after_a_second_crash_that_came_before_the_clear(sim, tmp_path):
+    """The instance after a crash mid-grasp marks that grasp interrupted; if it dies too before the robot
+    connects, the third one used to see an interrupted grasp, not a running one, and left the hand in the
+    clay. The mark `clear_pending` stays in the ledger until the hand is clear: the third clears it, and
+    drops the mark, so a fourth does not move."""
+    from services.arm.ledger import GraspLedger, LedgerFile
+    _leave_the_hand_low(sim)
+    path = tmp_path / "ledger.jsonl"
+    book, disk = GraspLedger(), LedgerFile(str(path))
+    book.begin("k7", ACTION)
+    book.phase("k7", "close")
+    assert book.interrupt_running() == ["k7"]   # what the second instance wrote before it died
+    disk.append(book, "k7")
+    svc = fast_arm(sim, ledger_file=str(path), reconnect_period_s=0.3)
+    h = Harness(svc)
+    try:
+        cleared = wait_until(lambda: (r := sim.readout()).width > 0.075 and abs(r.tip[2] - SAFE_Z) < 0.004 and r,
+                             30, "the arm to clear the hand after the twice-interrupted grasp")
+        assert cleared
+        wait_until(lambda: LedgerFile(str(path)).load().awaiting_clear() == [], 10, "the mark dropped on disk")
+        assert svc.ledger.answer("k7").status == "interrupted_during_squeeze"   # still answered as before
+    finally:
+        svc.stop(h.runner.ctx)
+
+
+def test_the_clear_mark_is_checked_like_every_kept_field():
+    from services.arm.ledger import GraspLedger, entry_problem
+    book = GraspLedger()
+    book.begin("k1", ACTION)
+    book.interrupt_running()
+    entry = book.entries["k1"]
+    assert entry["clear_pending"] is True and entry_problem(entry) == "" and book.awaiting_clear() == ["k1"]
+    assert entry_problem({**entry, "clear_pending": "yes"}) == "clear_pending 'yes' is not true or false"
+    book.cleared("k1")
+    assert book.awaiting_clear() == [] and "clear_pending" not in book.entries["k1"]
+
+
+def test_a_grasp_accepted_while_the_idle_poll_lost_the_robot_is_refused_unavailable_and_forgotten(sim, tmp_path):
+    """The idle poll holds the robot for its state read; a grasp accepted meanwhile waits for it. When that read
+    lost the connection, the grasp used to run on the dropped connection and fail on the robot. Now it is
+    refused `unavailable`, nothing moved, and its id is forgotten (in the ledger file too): the caller's retry
+    of the same id runs once the arm has reconnected."""
+    from services.arm.ledger import LedgerFile
+    path = tmp_path / "ledger.jsonl"
+    svc = fast_arm(sim, ledger_file=str(path), reconnect_period_s=30.0)   # the poller sleeps through the test
+    h = Harness(svc)
+    try:
+        assert svc.wait_connected(60), svc.health()
+        squeezes = len(sim.squeezes())
+        with svc._lock:   # the idle poll's read, under way
+            pending = h.query("grasp", GraspRequest(action=np.array(ACTION), grasp_id="p1"), wait=False)
+            assert isinstance(pending, Pending)
+            svc.backend.close("the idle poll's read lost the robot")
+        reply = h.runner.resolve("grasp", pending)
+        assert isinstance(reply, ErrorReply) and reply.kind == "unavailable", reply
+        assert "not connected" in reply.error and "nothing moved" in reply.error
+        assert "p1" not in svc.ledger.entries and "p1" not in LedgerFile(str(path)).load().entries
+        assert len(sim.squeezes()) == squeezes
+        with svc._lock:   # as the reconnector would, 30 s on
+            svc.backend.connect()
+        again = h.query("grasp", GraspRequest(action=np.array(ACTION), grasp_id="p1"))
+        assert isinstance(again, GraspResult) and again.ok and again.status == "executed", again
     finally:
         svc.stop(h.runner.ctx)

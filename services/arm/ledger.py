@@ -84,11 +84,21 @@ class GraspLedger:
                                  f"{what}; it is not run again")
 
     def interrupt_running(self) -> list[str]:
-        """After a restart: what the previous instance was running did not finish."""
+        """After a restart: what the previous instance was running did not finish. Each is marked
+        `clear_pending` until the hand has been cleared of the clay (cleared()): an instance that dies
+        before it clears leaves the mark for the next one, which would otherwise see an interrupted grasp
+        and leave the fingers where they stopped."""
         hit = [gid for gid, e in self.entries.items() if e["status"] == "running"]
         for gid in hit:
-            self.entries[gid]["status"] = "interrupted"
+            self.entries[gid].update(status="interrupted", clear_pending=True)
         return hit
+
+    def awaiting_clear(self) -> list[str]:
+        """The interrupted grasps after which no instance has cleared the hand yet."""
+        return [gid for gid, e in self.entries.items() if e.get("clear_pending")]
+
+    def cleared(self, grasp_id: str) -> None:
+        self.entries.get(grasp_id, {}).pop("clear_pending", None)
 
     def message(self) -> GraspLog:
         return GraspLog(entries={gid: dict(e) for gid, e in self.entries.items()})
@@ -124,6 +134,8 @@ def entry_problem(entry) -> str:
             return "no phase (how far the grasp got)"
         if not isinstance(entry["phase"], str):
             return f"phase {_short(entry['phase'])} is not a phase name"
+    if not isinstance(entry.get("clear_pending", False), bool):
+        return f"clear_pending {_short(entry['clear_pending'])} is not true or false"
     if not isinstance(entry.get("error", ""), str):
         return f"error {_short(entry['error'])} is not text"
     finished = status in ("done", "failed")

@@ -27,7 +27,8 @@ before anything else, so no move cuts diagonally through the clay.
 A dropped connection is opened again by itself (the backend lets go of the old one first); while idle, a
 state read every `reconnect_period_s` finds a robot gone between grasps. While it stays down the heartbeat
 is degraded and says why, and after `connect_grace_s` what to do. Connected after a restart that
-interrupted a grasp, the fingertips open and rise clear of the clay before anything else. When calls into the
+interrupted a grasp (or after one an earlier instance had not cleared yet: the ledger marks it), the fingertips
+open and rise clear of the clay before anything else. When calls into the
 robot's SDK are still stuck past their deadline (native state this process cannot free) and the robot has
 not been reached for `wedged_exit_s`, the process exits with status 3 so that its supervisor (`sculptbot
 up`) starts a fresh one, which the ledger keeps from repeating a grasp.
@@ -281,10 +282,11 @@ class ArmService(BackendService):
                              "is set): grasp ids sent before this start are unknown, so a repeat of one would run "
                              "the grasp again. Run the arm under `sculptbot up` with a custodian, or set ledger_file",
                              RESTORE_TIMEOUT_S + CUSTODIAN_RETRY_S)
-        self._interrupted = self.ledger.interrupt_running()
-        for gid in self._interrupted:
+        for gid in self.ledger.interrupt_running():
             self.log.warning("grasp %s was running when the previous arm instance stopped (phase %r): a repeat "
                              "is answered as interrupted, never run again", gid, self.ledger.entries[gid]["phase"])
+        # With those, the grasps an earlier instance found interrupted but stopped before it cleared the hand.
+        self._interrupted = self.ledger.awaiting_clear()
         if self.ledger_file is not None:
             self._write_ledger_file(lambda: self.ledger_file.rewrite(self.ledger))
         ctx.publish("ledger", self.ledger.message())
@@ -433,6 +435,7 @@ class ArmService(BackendService):
                 self.log.warning("the previous arm instance stopped during grasp %s with the fingertips low: "
                                  "opening them and rising straight up to z=%g", grasps, self.safe_height)
                 self._rise_clear(None)
+            self._drop_clear_marks(ids)
         except RobotError as exc:
             self.log.error("the previous arm instance stopped during grasp %s; the fingertips could not rise clear "
                            "of the clay (%s): the next grasp rises first", grasps, exc)
@@ -546,6 +549,21 @@ class ArmService(BackendService):
         return np.array([a[0], a[1], max(a[2], c.stage_top + c.stage_clearance), wrap_yaw_deg(a[3]), a[4]])
 
     # ------------------------------------------------------------------------------------ the grasp
+    def _drop_clear_marks(self, ids) -> None:
+        """The hand is clear after the interrupted grasps `ids` (or a new grasp's entry now stands for it)."""
+        for gid in ids:
+            self._note(self._ctx, gid, lambda gid=gid: self.ledger.cleared(gid))
+
+    def _forget(self, ctx, gid: str) -> None:
+        """Grasp `gid` never started: as if never asked, so the caller's retry of it runs (the ledger file is
+        rewritten without it: its appended lines would bring the entry back at a restart)."""
+        with self._lock_ledger:
+            self.ledger.entries.pop(gid, None)
+            if self.ledger_file is not None:
+                self._write_ledger_file(lambda: self.ledger_file.rewrite(self.ledger))
+            log = self.ledger.message()
+        ctx.publish("ledger", log)
+
     def _note(self, ctx, gid: str, change) -> None:
         """Change grasp `gid`'s ledger entry, write it to the ledger file (if any), publish the ledger
         (retained): from the loop or the grasp worker."""
@@ -558,6 +576,17 @@ class ArmService(BackendService):
 
     def _run_grasp(self, ctx, requested: np.ndarray, action: np.ndarray, gid: str = "") -> GraspResult:
         with self._lock:
+            if not self.backend.connected:
+                # The idle poll held the robot when this grasp was accepted, and its read lost the connection:
+                # refused as one asked while down is (the caller retries it), not failed on the robot.
+                self._interrupted = self.ledger.awaiting_clear()   # the reconnect clears after them, as before
+                if gid:
+                    self._forget(ctx, gid)
+                raise Refused(f"robot at {self.backend.address} is not connected ({self.down_reason}); nothing "
+                              f"moved", kind="unavailable")
+            # This grasp rises clear first itself; a crash from here leaves its own entry running, which the
+            # next instance clears after.
+            self._drop_clear_marks(self.ledger.awaiting_clear())
             result = self._grasp(ctx, requested, action, gid)
         status = "failed" if not result.ok else "failed_after_squeeze" if result.error else "executed"
         result = dataclasses.replace(result, grasp_id=gid, status=status)
