@@ -249,11 +249,16 @@ class Recorder:
         # fails here, before subscribing, if it cannot
         self.writer = recordings.RecordingWriter(self.path, compression=self.compression)
         self._subscribe()  # the file grows past its header only after this (tests wait for that)
-        self.writer.add_metadata(recordings.START_METADATA, {
-            "robot": self.bus.cfg.robot, "topics": " ".join(self.topics), "start_ns": self.start_ns,
-            "host": socket.gethostname(), "pid": os.getpid(), "flush_interval_s": self.flush_interval_s,
-            "queue_max_bytes": self.queue.max_bytes, "compression": self.compression})
-        self.writer.flush()
+        try:
+            self.writer.add_metadata(recordings.START_METADATA, {
+                "robot": self.bus.cfg.robot, "topics": " ".join(self.topics), "start_ns": self.start_ns,
+                "host": socket.gethostname(), "pid": os.getpid(), "flush_interval_s": self.flush_interval_s,
+                "queue_max_bytes": self.queue.max_bytes, "compression": self.compression})
+            self.writer.flush()
+        except OSError as exc:   # a full disk at the header: stop() must not write (and fail) again
+            self.failed = f"{type(exc).__name__}: {exc}"
+            self.writer.discard()
+            raise
         self._writer_thread = threading.Thread(target=self._write_loop, name="recorder-writer", daemon=True)
         self._writer_thread.start()
         self._info_thread = threading.Thread(target=self._fetch_infos, name="recorder-info", daemon=True)

@@ -17,6 +17,9 @@ from sculptbot.runtime.recordings import (MESSAGE_ENCODING, PART_SUFFIX, RECOVER
                                           STATS_METADATA, Record, RecordingReader, RecordingWriter, same_file)
 
 
+VIEW_PREFIX = "/view/"   # the viewable copies' topics (services/viewer/bridge.py)
+
+
 def summarize(path: str) -> dict:
     """Per topic: schema, count, bytes, first/last log time (the earliest and latest: log times may go
     backwards in a file, and the last message's made a span of 0 s and a rate of 1.5e9 Hz); per (topic,
@@ -26,21 +29,29 @@ def summarize(path: str) -> dict:
     streams: dict[tuple[str, str], dict] = {}
     for rec in reader.messages():
         t = topics.setdefault(rec.topic, {"schemas": set(), "count": 0, "bytes": 0, "undecodable": 0,
-                                          "first": rec.log_time, "last": rec.log_time})
+                                          "unknown": {}, "first": rec.log_time, "last": rec.log_time})
         t["count"] += 1
         t["bytes"] += len(rec.payload)
         t["first"], t["last"] = min(t["first"], rec.log_time), max(t["last"], rec.log_time)
         if rec.encoding != MESSAGE_ENCODING:  # a viewable copy (record --viewable): no bus header
             t["schemas"].add(f"{rec.schema} ({rec.encoding})")
+            t["other_encoding"] = t.get("other_encoding", 0) + 1
             continue
         if not rec.schema:
             t["undecodable"] += 1
             continue
         t["schemas"].add(rec.schema)
         try:
-            source = messages.peek_schema(rec.payload)[2].source
+            name, version, header = messages.peek_schema(rec.payload)
+            source = header.source
         except MessageError:
             source = "?"
+        else:   # a type this SculptBot lacks (a recording of a newer one) decodes nowhere here: said, counted
+            try:
+                messages.lookup(name, version)
+            except (MessageError, TypeError):
+                label = f"{name} v{version}"
+                t["unknown"][label] = t["unknown"].get(label, 0) + 1
         s = streams.setdefault((rec.topic, source), {"count": 0, "last": None, "missing": 0, "gaps": [],
                                                      "repeated": 0, "out_of_order": 0})
         s["count"] += 1
@@ -55,6 +66,7 @@ def summarize(path: str) -> dict:
         s["last"] = max(rec.sequence, s["last"] or 0)
     times = [v for t in topics.values() for v in (t["first"], t["last"])]
     return {"path": path, "finished": reader.finished, "error": reader.error, "corrupt": reader.corrupt,
+            "warnings": reader.warnings,
             "appended": reader.appended, "recovered": reader.last_metadata(RECOVERED_METADATA), "topics": topics,
             "streams": streams, "messages": sum(t["count"] for t in topics.values()),
             "start_ns": min(times) if times else 0, "end_ns": max(times) if times else 0,
@@ -64,12 +76,22 @@ def summarize(path: str) -> dict:
 def format_info(s: dict) -> str:
     duration = (s["end_ns"] - s["start_ns"]) / 1e9
     state = "finished" if s["finished"] else f"NOT finished ({s['error'] or 'no footer'}; `recordings recover` it)"
+    by_kind = {True: 0, False: 0}   # the viewable copies, and another tool's channels (a ROS 2 bag's cdr)
+    for topic, t in s["topics"].items():
+        by_kind[topic.startswith(VIEW_PREFIX)] += t.get("other_encoding", 0)
+    viewable, other = by_kind[True], by_kind[False]
+    split = [f"{s['messages'] - viewable - other} bus messages"] if viewable or other else []
+    split += [f"{viewable} viewable copies"] if viewable else []
+    split += [f"{other} of other encodings"] if other else []
+    split = f" ({', '.join(split)})" if split else ""
     lines = [f"file:      {s['path']} ({state})",
-             f"messages:  {s['messages']} in {duration:.3f} s"]
+             f"messages:  {s['messages']} in {duration:.3f} s{split}"]
     for damage in s["corrupt"]:
         lines.append(f"DAMAGED:   {damage} (`recordings recover` keeps every intact chunk)")
     if s["appended"]:
         lines.append(f"WARNING:   {s['appended']}: not read (a recording ends at its footer)")
+    for warning in s.get("warnings", ()):
+        lines.append(f"warning:   {warning}")
     if s["recovered"]:
         lines.append(f"recovered: {format_recovered(s['recovered'])}")
     if s["recording"]:
@@ -78,16 +100,30 @@ def format_info(s: dict) -> str:
     if st:
         lines.append(f"recorder:  received {st.get('received', '?')}, dropped {st.get('dropped', '?')} "
                      f"({int(st.get('dropped_bytes', 0)) / 1e6:.1f} MB), undecodable {st.get('undecodable', '?')}")
+    unknown = {label: n for t in s["topics"].values() for label, n in t.get("unknown", {}).items()}
+    if unknown:
+        lines.append(f"WARNING:   {sum(unknown.values())} messages of types this SculptBot does not know "
+                     f"({', '.join(sorted(unknown))}: recorded by another version of it?); `cat` cannot decode them, "
+                     "`replay --check` refuses them")
     lines.append("")
-    lines.append(f"{'topic':40s} {'schema':28s} {'count':>7s} {'MB':>9s} {'Hz':>8s}")
+    rows = []
     for topic in sorted(s["topics"]):
         t = s["topics"][topic]
         span = (t["last"] - t["first"]) / 1e9
-        hz = f"{(t['count'] - 1) / span:.1f}" if span > 0 and t["count"] > 1 else "-"
+        # Three figures, not one decimal: a topic published every 40 s read "0.0" Hz, as if it never was.
+        hz = f"{(t['count'] - 1) / span:.3g}" if span > 0 and t["count"] > 1 else "-"
         schema = ",".join(sorted(t["schemas"])) or "(none)"
         if t["undecodable"]:
             schema += f" +{t['undecodable']} undecodable"
-        lines.append(f"{topic:40s} {schema:28s} {t['count']:7d} {t['bytes'] / 1e6:9.3f} {hz:>8s}")
+        if t.get("unknown"):
+            schema += f" +{sum(t['unknown'].values())} of unknown type"
+        rows.append((topic, schema, str(t["count"]), f"{t['bytes'] / 1e6:.3f}", hz))
+    # Columns as wide as their widest entry: a long schema name (the viewable copies') pushed the rest along.
+    head = ("topic", "schema", "count", "MB", "Hz")
+    widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
+    for row in [head, *rows]:
+        lines.append(" ".join(c.ljust(w) if i < 2 else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths)))
+                     .rstrip())
     gappy = {k: v for k, v in s["streams"].items() if v["missing"] or v.get("repeated") or v["out_of_order"]}
     lines.append("")
     if not gappy:
@@ -137,8 +173,9 @@ def _summarize_value(value):
 
 def format_message(rec: Record, t0: int) -> str:
     prefix = f"{(rec.log_time - t0) / 1e9:10.6f} {rec.topic}"
-    if rec.encoding != MESSAGE_ENCODING:
-        return f"{prefix} ({rec.schema}, {rec.encoding}, {len(rec.payload)} bytes: a viewable copy)"
+    if rec.encoding != MESSAGE_ENCODING:   # a ROS 2 bag's cdr is no viewable copy of ours
+        what = "a viewable copy" if rec.topic.startswith(VIEW_PREFIX) else "not a SculptBot bus message"
+        return f"{prefix} ({rec.schema}, {rec.encoding}, {len(rec.payload)} bytes: {what})"
     try:
         msg = messages.decode(rec.payload)
     except MessageError as exc:

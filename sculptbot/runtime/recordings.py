@@ -247,7 +247,7 @@ class Record:
 
 
 class NotARecording(ValueError):
-    """The file is not MCAP at all (bad input, exit 2 at the command line)."""
+    """The file is not MCAP at all, or cannot be read (bad input, exit 2 at the command line)."""
 
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -296,8 +296,12 @@ class RecordingReader:
     def _open(self):
         f = open(self.path, "rb")
         size = os.path.getsize(self.path)
-        if size < len(MCAP_MAGIC) or f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+        head = f.read(len(MCAP_MAGIC))
+        if size < len(MCAP_MAGIC) or head != MCAP_MAGIC:
             f.close()
+            if head[:5] == MCAP_MAGIC[:5] and head[6:] == MCAP_MAGIC[6:]:   # the sixth byte: the format's major version
+                raise NotARecording(f"{self.path} is an MCAP file of major version {head[5:6].decode(errors='replace')}"
+                                    f", which this reader (of version {MCAP_MAGIC[5:6].decode()}) cannot read")
             raise NotARecording(f"{self.path} is not an MCAP recording (it does not begin with the MCAP magic "
                                 f"bytes; {size} bytes)")
         return f, (mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) if size else b"")
@@ -416,10 +420,17 @@ class RecordingReader:
             f.close()
 
     def _note_after_footer(self, data, footer_end: int, size: int) -> None:
-        """An MCAP ends with its footer and the magic: anything after them is another file's (`cat a b > c`)."""
+        """An MCAP ends with its footer and the magic: anything after them is another file's (`cat a b > c`).
+        A closing magic cut short (a copy that lost its last bytes) is no such thing: every record is there, and
+        it is said in `warnings` (it was called "7 bytes after the footer (another recording appended?)")."""
         end = footer_end
-        if data[end:end + len(MCAP_MAGIC)] == MCAP_MAGIC:
+        tail = bytes(data[end:end + len(MCAP_MAGIC)])
+        if tail == MCAP_MAGIC:
             end += len(MCAP_MAGIC)
+        elif end + len(tail) == size and MCAP_MAGIC.startswith(tail):
+            self.warnings.append(f"its closing magic is cut short ({len(tail)} of {len(MCAP_MAGIC)} bytes): every "
+                                 "record is there")
+            return
         if end < size:
             self.after_footer = (end, size - end)
 
@@ -637,3 +648,5 @@ def require_file(path: str) -> None:
         raise FileNotFoundError(f"{path}: {kind}, not a regular file: give a recording (an .mcap file)")
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path}: no such recording")
+    if not os.access(path, os.R_OK):   # was "failed: [Errno 13] Permission denied" (exit 1), as if the tool's fault
+        raise NotARecording(f"{path}: cannot be read (permission denied)")

@@ -35,7 +35,8 @@ from sculptbot.runtime.messages import MessageError
 from sculptbot.runtime.recordings import MESSAGE_ENCODING, START_METADATA, RecordingReader, TopicFilter
 from sculptbot.runtime.replay_check import check
 
-__all__ = ["PlayOptions", "PlayResult", "Contents", "contents", "refuse_empty_selection", "play", "check"]
+__all__ = ["PlayOptions", "PlayResult", "Contents", "contents", "refuse_empty_selection", "unmatched_patterns", "play",
+           "check"]
 
 # Bounds of the playback flags (apps/commands/replay.py checks them at the command line): past them a wait
 # no longer fits a timer, and no use of replay needs them.
@@ -65,12 +66,22 @@ def is_bus_key(topic: str) -> bool:
 
 def is_sculptbot_message(payload: bytes) -> bool:
     """Whether the payload is a message of a type this SculptBot knows (only its envelope is read)."""
+    return unknown_type(payload) == ""
+
+
+def unknown_type(payload: bytes) -> str | None:
+    """What this SculptBot lacks to decode the payload (only its envelope is read): "" for a type it knows,
+    "sculptbot.Tick v9" for a SculptBot envelope of a schema or version it does not know (a recording made by
+    another version of it), None for a payload with no SculptBot envelope at all."""
     try:
         schema, version, _header = messages.peek_schema(payload)
+    except MessageError:
+        return None
+    try:
         messages.lookup(schema, version)
     except (MessageError, TypeError):   # TypeError: a schema name of no hashable type
-        return False
-    return True
+        return f"{schema} v{version}" if isinstance(schema, str) and isinstance(version, int) else None
+    return ""
 
 
 # --------------------------------------------------------------------------------------------- playback
@@ -121,7 +132,11 @@ class Contents:
     def topics(self) -> str:
         """Its topics in a line: the runtime ones (a heartbeat per instance) only counted."""
         named = sorted(t for t in self.last_ns if not t.startswith("_"))
-        named += [f"{t} ({e})" for t, e in sorted(self.foreign.items())]
+        # The viewable copies (record --viewable: 21 of them) counted, not named: they made the line 1300 long.
+        viewable = [t for t in self.foreign if t.startswith("/view/")]
+        named += [f"{t} ({e})" for t, e in sorted(self.foreign.items()) if t not in viewable]
+        if viewable:
+            named.append(f"{len(viewable)} topics of viewable copies (/view/...: not bus messages)")
         runtime = sum(t.startswith("_") for t in self.last_ns)
         if runtime:
             named.append(f"{runtime} runtime topics")
@@ -186,6 +201,13 @@ def refuse_empty_selection(held: Contents, options: PlayOptions) -> None:
                          f"recording holds none of the messages selected ({held.summary()})")
 
 
+def unmatched_patterns(held: Contents, options: PlayOptions) -> list[str]:
+    """The --topics patterns that match none of the recording's bus topics, when others do (the selection is
+    refused when none does): `--topics arm/** _trace/fusion/calibration` of a recording made with no viewer
+    running played the arm without a word about the camera poses it lacks."""
+    return [p for p in options.topics or [] if not any(map(TopicFilter([p]), held.last_ns))]
+
+
 @dataclass
 class PlayResult:
     sent: int = 0
@@ -194,6 +216,7 @@ class PlayResult:
     # Counted on the first pass: why messages were not sent, and what was sent though not quite as recorded.
     skipped: dict[str, int] = field(default_factory=dict)
     undecodable: int = 0  # payloads that are no SculptBot message (sent as recorded: they came over the bus)
+    unknown: dict[str, int] = field(default_factory=dict)  # "schema vN" -> count, of types this SculptBot lacks
     out_of_order: int = 0  # logged earlier than a message before them: sent at once, in file order
     unsendable: list[str] = field(default_factory=list)  # the topics skipped as NOT_A_KEY, in file order
 
@@ -206,6 +229,10 @@ class PlayResult:
             parts.append(f"{self.skipped.get(NOT_A_KEY, 0)} on topics that are no valid bus key ({named}), not sent")
         if self.undecodable:
             parts.append(f"{self.undecodable} payloads that are no SculptBot message were sent as recorded")
+        if self.unknown:   # they are SculptBot's, of another version: "no SculptBot message" said the wrong thing
+            named = ", ".join(f"{t} ({n})" for t, n in sorted(self.unknown.items()))
+            parts.append(f"{sum(self.unknown.values())} messages of types this SculptBot does not know ({named}: "
+                         "recorded by another version of it?) were sent as recorded")
         if self.out_of_order:
             parts.append(f"{self.out_of_order} logged earlier than a message before them were sent at once, "
                          "in file order")
@@ -261,7 +288,11 @@ def play(bus: Bus, path: str, options: PlayOptions | None = None, stop: threadin
             if wall0 is None:
                 wall0 = time.monotonic()
             if first_pass:
-                result.undecodable += not is_sculptbot_message(rec.payload)   # a schema alone may be another's
+                unknown = unknown_type(rec.payload)   # a channel's schema alone may be another tool's
+                if unknown is None:
+                    result.undecodable += 1
+                elif unknown:
+                    result.unknown[unknown] = result.unknown.get(unknown, 0) + 1
                 result.out_of_order += latest is not None and rec.log_time < latest
             latest = rec.log_time if latest is None else max(latest, rec.log_time)
             delay = wall0 + (rec.log_time - origin) / 1e9 / options.rate - time.monotonic()

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import fcntl
 import os
 import stat
 import sys
@@ -161,16 +162,38 @@ def cmd_record(args) -> int:
 
 
 def _record(args) -> int:
-    stop = threading.Event()
-    on_stop_signal(stop.set)
+    created = not os.path.exists(args.output)
     try:   # O_NONBLOCK: a FIFO made at -o since output_problem looked fails here (ENXIO) instead of waiting
         fd = os.open(args.output, os.O_WRONLY | os.O_CREAT | os.O_APPEND | os.O_NONBLOCK, 0o666)
-        regular = stat.S_ISREG(os.fstat(fd).st_mode)
-        os.close(fd)
     except OSError as exc:
-        raise SystemExit(f"cannot write {args.output}: {exc}") from None
-    if not regular:
-        raise SystemExit(f"record: -o {args.output} is not a regular file: give the path of a new or regular file")
+        raise SystemExit(f"record: cannot write {args.output} ({exc.strerror or exc})") from None
+    rc = None
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise SystemExit(f"record: -o {args.output} is not a regular file: give the path of a new or regular "
+                             "file")
+        # The lock beside the output is by name: a hard link to a file another recorder writes is another
+        # name, and two recorders interleaved their chunks in the one file (the first said "recorded 9
+        # messages" of a file that held 2). The file itself is locked too, for as long as it is written.
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            created = False
+            raise SystemExit(f"record: {args.output} is being written by another recorder under another name (a "
+                             "hard link to its file): wait for it to end, or give another output") from None
+        rc = _record_locked(args)
+        return rc
+    finally:
+        # A recorder that failed before its first bytes (no router, a file-size limit, a full disk) leaves no
+        # empty file behind: `recordings info` called it "not an MCAP recording".
+        if rc != 0 and created and os.path.isfile(args.output) and os.path.getsize(args.output) == 0:
+            os.remove(args.output)
+        os.close(fd)
+
+
+def _record_locked(args) -> int:
+    stop = threading.Event()
+    on_stop_signal(stop.set)
     bus = Bus(config_from_args(args))
     for hint in namespace_hints(args.topics or [], bus.prefix):
         print(f"warning: {hint}", file=sys.stderr, flush=True)
@@ -181,11 +204,15 @@ def _record(args) -> int:
     rec = Recorder(bus, args.output, args.topics, args.flush_interval, args.queue_mb << 20, derive=derive,
                    compression=args.compression)
     deadline = time.monotonic() + args.duration if args.duration is not None else None
+    gone = ""
     try:
-        rec.start()
+        try:
+            rec.start()
+        except OSError as exc:   # a full disk or a file-size limit at its first bytes: the file named, in a line
+            gone = f"cannot write {args.output} ({exc.strerror or exc})"
+            return 1
         st = os.fstat(rec.writer.fileno())   # the file it opened, not whatever has the name by now
         written_to = (st.st_dev, st.st_ino)
-        gone = ""
         # Announced once subscribed: tools that start a recorder wait for this token before acting.
         # It heartbeats like a service, so `sculptbot status` shows its counts and any drops.
         bus.liveliness_token("recorder")
@@ -212,18 +239,25 @@ def _record(args) -> int:
     finally:
         stats = rec.stop()
         bus.close()
+        if gone:   # said here: the return in the try above ends the command too
+            print(f"sculptbot record: failed: {gone}", file=sys.stderr, flush=True)
     if gone:
-        print(f"sculptbot record: failed: {gone}", file=sys.stderr, flush=True)
         return 1
     if rec.failed:
-        print(f"sculptbot record: failed: {rec.failed}; `sculptbot recordings recover {args.output}` keeps what was "
-              "written", file=sys.stderr, flush=True)
+        print(f"sculptbot record: failed: writing {args.output}: {rec.failed}, after {stats['written']} messages; "
+              f"what was written before its last flush is kept: `sculptbot recordings recover {args.output} -o "
+              "FIXED.mcap` finishes it", file=sys.stderr, flush=True)
         return 1
     secs = (rec.stop_ns - rec.start_ns) / 1e9
     if args.topics and stats["written"] <= stats["infos_written"]:   # the _info/** always added aside
         print(f"note: no message on robot {bus.cfg.robot} matched --topics {' '.join(args.topics)} in {secs:.1f} s "
               "(`sculptbot status` lists what runs)", file=sys.stderr, flush=True)
-    print(f"recorded {stats['written']} messages ({stats['bytes'] / 1e6:.1f} MB) in {secs:.1f} s to {args.output}; "
+    try:   # the payloads' size is not the file's (zstd, arrays stored once): 59.7 MB received made a 19.1 MB file
+        on_disk = f", {os.path.getsize(args.output) / 1e6:.1f} MB on disk"
+    except OSError:
+        on_disk = ""
+    print(f"recorded {stats['written']} messages ({stats['bytes'] / 1e6:.1f} MB received{on_disk}) in {secs:.1f} s "
+          f"to {args.output}; "
           f"dropped {stats['dropped']} ({stats['dropped_bytes'] / 1e6:.1f} MB), "
           f"undecodable {stats['undecodable']}, service infos fetched {stats['info_fetched']}"
           + (f"; {stats['viewable']} viewable messages beside them" if args.viewable else ""), flush=True)

@@ -164,8 +164,11 @@ def cmd_recover(args) -> int:
     require_file(args.file)
     refuse_bad_output("recover", args.file, args.output, args.overwrite)
     r = recover(args.file, args.output)
-    how = "was finished" if r["finished"] else f"stopped at {r['error'] or 'end of data (no footer)'}"
+    how = "was finished" if r["finished"] else f"ends early: {r['error'] or 'no footer'}"
     print(f"recovered {r['messages']} messages into {args.output} (input {how})")
+    if not r["messages"]:   # a finished file of nothing: said, so it is not taken for the run it was meant to keep
+        print(f"warning: {args.file} holds no message that could be recovered: {args.output} is an empty recording",
+              file=sys.stderr)
     for damage in r["corrupt"]:
         print(f"  skipped: {damage}")
     if r["appended"]:

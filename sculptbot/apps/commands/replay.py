@@ -13,7 +13,7 @@ from sculptbot.runtime.session import add_bus_args, config_from_args
 from sculptbot.runtime.port_conflicts import live_infos
 from sculptbot.runtime.recordings import require_file
 from sculptbot.runtime.replay import (MAX_DELAY_S, MAX_START_OFFSET_S, RATE_RANGE, PlayOptions, contents, play,
-                                      refuse_empty_selection)
+                                      refuse_empty_selection, unmatched_patterns)
 from sculptbot.runtime.replay_check import CheckResult, InstanceCheck, check
 from sculptbot.runtime.signals import STOP_SIGNALS, on_stop_signal
 
@@ -99,6 +99,9 @@ def cmd_replay(args) -> int:
         refuse_empty_selection(held, options)   # before connecting: a selection of nothing costs no wait
     except ValueError as exc:   # the flags select nothing: a usage error
         raise SystemExit(str(exc)) from None
+    for pattern in unmatched_patterns(held, options):
+        print(f"note: --topics {pattern} matches none of the recording's topics: nothing of it is played",
+              file=sys.stderr, flush=True)
     robot = config_from_args(args).robot
     if held.robot and held.robot != robot:
         print(f"note: recorded on robot {held.robot}, replaying onto robot {robot}", file=sys.stderr, flush=True)
