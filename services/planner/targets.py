@@ -343,6 +343,9 @@ BASE_BAND = 0.003
 BASE_COVERED = 0.6
 PIECE_SHARE = 0.05              # a separate piece of the footprint this share of it or more: a warning
 HOLE_AREA = 1e-4                # m^2: a hole through the footprint this large or more: a warning
+# Thinner than this along its narrowest direction (the bulk of its points): no solid, refused (check_solid). The
+# clay clamps a squeeze at 1 mm above the stage; the library's thinnest solid is 26 mm wide (the line).
+MIN_THICKNESS = 0.002
 MERGE_M = 1e-7                  # mesh vertices this close are one (an STL's copies of a vertex: float32 rounding)
 log = logging.getLogger(__name__)
 
@@ -374,7 +377,7 @@ def load_target(name_or_path: str) -> np.ndarray:
         raise ValueError(f"target {path}: is a folder; give a file of points or a mesh")
     try:
         check_regular_file(path)
-        pts = _read_points(path)
+        pts, open_edges = _read_points(path)
     except MeshFileError as exc:
         raise ValueError(f"target file {exc}") from None
     if pts.ndim == 2 and len(pts) > MAX_POINTS:
@@ -393,7 +396,8 @@ def load_target(name_or_path: str) -> np.ndarray:
             log.warning("target file %s: left out %d of its %d points, which are NaN or inf", path,
                         int((~finite).sum()), len(pts))
             pts = pts[finite]
-    pts = _without_strays(check_placement(pts, path), path)
+    pts = _without_strays(check_placement(pts, path), path, mesh=open_edges is not None)
+    check_solid(pts, path)
     distinct = _distinct(pts)
     if distinct < MIN_POINTS:
         raise ValueError(f"target file {path}: {distinct} distinct points; at least {MIN_POINTS} needed")
@@ -401,7 +405,7 @@ def load_target(name_or_path: str) -> np.ndarray:
         log.warning("target file %s: %d distinct points, fewer than %d: its CD and IoU are measured coarser (the "
                     "clay's cloud has %d; a mesh gives an even sample)", path, distinct, SPARSE_POINTS, POINTS)
     warn_shape(pts, path)
-    check_volume(pts, path)
+    check_volume(pts, path, open_mesh=bool(open_edges))
     return (_thinned(pts) if len(pts) > POINTS else pts).astype(np.float32)
 
 
@@ -416,7 +420,9 @@ def _distinct(pts: np.ndarray) -> int:
     return len(np.unique(pts, axis=0))
 
 
-def _read_points(path: str) -> np.ndarray:
+def _read_points(path: str) -> tuple[np.ndarray, int | None]:
+    """(the file's points, or its mesh's surface sampled; how many edges of that mesh only one triangle has,
+    0 for a closed one, None for a file of points)."""
     ext = os.path.splitext(path)[1].lower()
     if ext == ".npy":
         if zipfile.is_zipfile(path):
@@ -427,11 +433,11 @@ def _read_points(path: str) -> np.ndarray:
                 raise ValueError(f"target file {path}: not a readable .npy array (no numpy header: another "
                                  "format renamed?)")
         try:   # mapped: a huge file is sampled (MAX_POINTS) before it is read whole
-            return np.load(path, allow_pickle=False, mmap_mode="r")
+            return np.load(path, allow_pickle=False, mmap_mode="r"), None
         except (ValueError, OSError):   # not mappable (Python objects, cut short): read, for numpy's reason
             pass
         try:
-            return np.load(path, allow_pickle=False)
+            return np.load(path, allow_pickle=False), None
         except ValueError as exc:
             if "allow_pickle" in str(exc):
                 raise ValueError(f"target file {path}: holds Python objects, not an array of numbers") from None
@@ -439,7 +445,7 @@ def _read_points(path: str) -> np.ndarray:
         except Exception as exc:
             raise ValueError(f"target file {path}: not a readable .npy array ({exc})") from None
     if ext in (".xyz", ".pts"):
-        return _read_text_points(path, ext)
+        return _read_text_points(path, ext), None
     if ext not in MESH_FILES + (".ply", ".pcd"):
         raise ValueError(f"target file {path}: expected a .npy array, a point cloud ({', '.join(POINT_CLOUD_FILES)}) "
                          f"or a mesh ({', '.join(MESH_FILES)})")
@@ -456,7 +462,7 @@ def _read_points(path: str) -> np.ndarray:
     pts = read_points(path)   # NaN and inf are kept here, to be counted and left out with the other formats'
     if len(pts) == 0:
         raise ValueError(f"target file {path}: no points could be read (not a point cloud {ext[1:].upper()}?)")
-    return pts
+    return pts, None
 
 
 def _declared_vertices(path: str, ext: str) -> int:
@@ -538,10 +544,21 @@ def _read_text_points_by_line(path: str, ext: str) -> np.ndarray:
     return np.array(rows)
 
 
-def _sampled_surface(vertices: np.ndarray, triangles: np.ndarray, path: str) -> np.ndarray:
-    """_OVERSAMPLE points uniform by area on a mesh's surface (deterministic: a fixed seed)."""
+def _sampled_surface(vertices: np.ndarray, triangles: np.ndarray, path: str) -> tuple[np.ndarray, int]:
+    """(_OVERSAMPLE points uniform by area on a mesh's surface (deterministic: a fixed seed), its open edges).
+    Triangles with a NaN or inf vertex are left out, saying how many, as a point file's NaN points are."""
+    finite = np.isfinite(vertices).all(axis=1)
+    if not finite.all():
+        whole = finite[triangles].all(axis=1)
+        if not whole.any():
+            raise ValueError(f"target file {path}: every triangle of its mesh has a NaN or inf vertex "
+                             f"({int((~finite).sum())} of its {len(vertices)} vertices are not finite)")
+        log.warning("target file %s: left out %d of its %d triangles, which have a NaN or inf vertex (%d of its %d "
+                    "vertices)", path, int((~whole).sum()), len(triangles), int((~finite).sum()), len(vertices))
+        used, triangles = np.unique(triangles[whole], return_inverse=True)
+        vertices, triangles = vertices[used], triangles.reshape(-1, 3)
     tris = vertices[triangles].astype(np.float64)
-    with np.errstate(invalid="ignore", over="ignore"):   # inf vertices: refused just below, without numpy's warnings
+    with np.errstate(invalid="ignore", over="ignore"):   # vertices too large to square: refused just below, quietly
         area = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1)
     if not np.isfinite(area).all() or area.sum() <= 0:
         raise ValueError(f"target file {path}: its mesh has no area (degenerate or non-finite triangles)")
@@ -550,7 +567,7 @@ def _sampled_surface(vertices: np.ndarray, triangles: np.ndarray, path: str) -> 
         log.warning("target file %s: its mesh is not closed (%d edges belong to one triangle only: holes in its "
                     "surface); the target lacks those patches, and the clay's surface there counts against any "
                     "sculpture of it", path, open_edges)
-    return _sample_triangles(tris, _OVERSAMPLE, np.random.default_rng(0))
+    return _sample_triangles(tris, _OVERSAMPLE, np.random.default_rng(0)), open_edges
 
 
 def _open_edges(vertices: np.ndarray, triangles: np.ndarray) -> int:
@@ -603,14 +620,23 @@ def check_placement(pts, what: str) -> np.ndarray:
     pts = pts.astype(np.float64)
     with np.errstate(over="ignore", invalid="ignore"):
         centre = pts.mean(axis=0)
+        low, high = np.percentile(pts, 1, axis=0), np.percentile(pts, 99, axis=0)   # the bulk: strays do not count
     where = f"({STAGE_CENTRE[0]}, {STAGE_CENTRE[1]}, z >= {STAGE_TOP})"
+    if (np.isfinite(centre).all() and not _on_stage(centre) and np.linalg.norm(centre[:2] - STAGE_CENTRE) <= 0.1
+            and abs(low[2] - STAGE_TOP) <= FLOAT_SLACK and high[2] > MAX_TOP):
+        # On the stage, in metres, but a tower: its centre's height alone would read as a wrong unit. (One whose
+        # centre is low enough has its points above MAX_TOP counted by _without_strays.)
+        raise ValueError(f"target {what}: it stands {(high[2] - STAGE_TOP) * 100:.0f} cm tall (its top at z = "
+                         f"{high[2]:.3f}); the clay can be shaped up to {(MAX_TOP - STAGE_TOP) * 100:.0f} cm above "
+                         f"the stage top ({STAGE_TOP}): make it lower and wider")
     if not np.isfinite(centre).all() or not _on_stage(centre):
-        with np.errstate(over="ignore", invalid="ignore"):   # the bulk's size: a few strays do not count
-            size = float((np.percentile(pts, 99, axis=0) - np.percentile(pts, 1, axis=0)).max())
+        with np.errstate(over="ignore", invalid="ignore"):
+            size = float((high - low).max())
         # The size tells the unit (the clay is 6 cm across: 60 in millimetres, 6 in centimetres); the centre
-        # does not (a CAD part at the origin).
-        unit = (" (millimetres? divide by 1000)" if 15 < size < 2000 else
-                " (centimetres? divide by 100)" if 1.5 < size <= 15 else
+        # does not (a CAD part at the origin: in metres, it is about the origin still).
+        scale = 1000 if 15 < size < 2000 else 100 if 1.5 < size <= 15 else None
+        unit = (f" ({'millimetres' if scale == 1000 else 'centimetres'}? divide by {scale}"
+                f"{'' if _on_stage(centre / scale) else _placement_hint(centre / scale, then=True)})" if scale else
                 _placement_hint(centre) if size <= 0.3 else "")   # metres, the clay's size: misplaced, not scaled
         shown = np.round(centre, 4).tolist() if np.isfinite(centre).all() else "beyond any cell"
         raise ValueError(f"target {what}: centred at {shown}, not on the stage at {where}: "
@@ -631,7 +657,10 @@ def check_placement(pts, what: str) -> np.ndarray:
     outside = float(np.mean(np.abs(pts[:, :2] - STAGE_CENTRE).max(axis=1) > REACH_HALF_WIDTH))
     if outside > OUTSIDE_ALLOWED:
         offset = float(np.abs(centre[:2] - STAGE_CENTRE).max())
-        hint = (f"moved {offset * 100:.1f} cm off the stage centre?" if offset > 0.01 else "scaled wrong?")
+        spans = np.ptp(pts[:, :2], axis=0) * 100
+        hint = (f"moved {offset * 100:.1f} cm off the stage centre? centre it on ({STAGE_CENTRE[0]}, "
+                f"{STAGE_CENTRE[1]})" if offset > 0.01 else
+                f"it spans {spans[0]:.1f} x {spans[1]:.1f} cm: scaled wrong?")
         raise ValueError(f"target {what}: {outside:.0%} of its points lie more than {REACH_HALF_WIDTH * 100:.0f} cm "
                          f"from the stage centre in x or y, where the clay (6 cm across) cannot be shaped and the "
                          f"IoU is not measured: {hint}")
@@ -642,33 +671,63 @@ def _on_stage(centre: np.ndarray) -> bool:
     return bool(np.linalg.norm(centre[:2] - STAGE_CENTRE) <= 0.1 and STAGE_TOP - 0.05 < centre[2] < STAGE_TOP + 0.15)
 
 
-def _placement_hint(centre: np.ndarray) -> str:
+def _placement_hint(centre: np.ndarray, then: bool = False) -> str:
     """Why a shape of the right size (metres) is not on the stage, where the centre tells: exported with y up
-    (Blender's OBJ and glTF default, most CAD tools), or made about the origin."""
+    (Blender's OBJ and glTF default, most CAD tools), or made about the origin. `then`: the fix that follows a
+    unit's ("divide by 1000, then move it by ...")."""
     if not np.isfinite(centre).all():
         return ""
     if any(_on_stage(np.array([centre[0], s * centre[2], t * centre[1]])) for s in (1, -1) for t in (1, -1)):
-        return " (exported with y up? the robot frame has z up: swap y and z)"
-    if np.abs(centre).max() < 0.1:
-        return (f" (made about the origin? move it by ({STAGE_CENTRE[0]}, {STAGE_CENTRE[1]}, {STAGE_TOP}), "
-                "its base on z = 0 first)")
-    return ""
+        why, fix = "exported with y up?", "the robot frame has z up: swap y and z"
+    elif np.abs(centre).max() < 0.1:
+        why, fix = "made about the origin?", (f"move it by ({STAGE_CENTRE[0]}, {STAGE_CENTRE[1]}, {STAGE_TOP}), its "
+                                               "base on z = 0 first")
+    else:
+        return ""
+    return f"; then, {why[:-1]} too, {fix}" if then else f" ({why} {fix})"
 
 
-def _without_strays(pts: np.ndarray, path: str) -> np.ndarray:
+def _without_strays(pts: np.ndarray, path: str, mesh: bool = False) -> np.ndarray:
     """The points check_placement let through outside where a target can be (a scanner's strays) are left
-    out, saying how many: kept, a few points a metre away weigh more in the CD than the whole shape."""
+    out, saying how many: kept, a few points a metre away weigh more in the CD than the whole shape. A mesh
+    has no strays: what is cut off is a part of its surface, said so (`mesh`)."""
     stray = ((np.abs(pts[:, :2] - STAGE_CENTRE).max(axis=1) > REACH_HALF_WIDTH)
              | (pts[:, 2] < STAGE_TOP - TARGET_SLACK) | (pts[:, 2] > MAX_TOP))
+    where = (f"more than {REACH_HALF_WIDTH * 100:.0f} cm from the stage centre in x or y, below the stage top or "
+             f"above z = {MAX_TOP:.2f}")
     if stray.mean() > OUTSIDE_ALLOWED:   # not a few strays: the shape itself is out of reach (too tall, say)
-        raise ValueError(f"target file {path}: {stray.mean():.0%} of its points lie outside where the clay can be "
-                         f"shaped (more than {REACH_HALF_WIDTH * 100:.0f} cm from the stage centre in x or y, below "
-                         f"the stage top or above z = {MAX_TOP:.2f})")
-    if stray.any():
+        raise ValueError(f"target file {path}: {stray.mean():.0%} of its {'surface' if mesh else 'points'} lie"
+                         f"{'s' * mesh} outside where the clay can be shaped ({where})")
+    if stray.any() and mesh:
+        log.warning("target file %s: left out %.1f%% of its surface, which lies outside where the clay can be "
+                    "shaped (%s): the target is the rest of it", path, 100 * stray.mean(), where)
+    elif stray.any():
         log.warning("target file %s: left out %d of its %d points, strays outside where the clay can be shaped "
-                    "(more than %.0f cm from the stage centre in x or y, below the stage top or above z = %.2f)",
-                    path, int(stray.sum()), len(pts), REACH_HALF_WIDTH * 100, MAX_TOP)
+                    "(%s)", path, int(stray.sum()), len(pts), where)
     return pts[~stray]
+
+
+def check_solid(pts: np.ndarray, what: str) -> None:
+    """Refused where the points have no thickness, so no solid: all in one plane (a flat sheet, a wall) or
+    along one line. Said before the volume (about 0 of the clay's, whose hint would be to scale
+    what no scale makes solid)."""
+    sample = pts if len(pts) <= _OVERSAMPLE else pts[np.random.default_rng(0).choice(len(pts), _OVERSAMPLE, replace=False)]
+    centred = sample - sample.mean(axis=0)
+    axes = np.linalg.svd(centred, full_matrices=False)[2]   # principal directions, widest first
+    along = centred @ axes.T
+    extents = np.percentile(along, 99, axis=0) - np.percentile(along, 1, axis=0)   # the bulk's: strays do not count
+    if extents[2] >= MIN_THICKNESS:
+        return
+    held = f"it holds about {footprint_volume(pts) / START_VOLUME:.2f} x the clay's volume"
+    if extents[1] < MIN_THICKNESS:
+        shape = f"its points lie along one line ({extents[0] * 1000:.0f} mm long)"
+    elif abs(axes[2][2]) > 0.9:
+        shape = f"it is flat: its points lie within {extents[2] * 1000:.1f} mm of z = {np.median(sample[:, 2]):.4f}"
+    else:
+        shape = f"its points lie within {extents[2] * 1000:.1f} mm of one plane (a wall, {extents[0] * 1000:.0f} x " \
+                f"{extents[1] * 1000:.0f} mm)"
+    raise ValueError(f"target {what}: {shape}, {held}: a target is a solid's whole surface, its top, sides and base "
+                     "(a mesh that is closed, or a scan of every side)")
 
 
 def warn_shape(pts: np.ndarray, what: str) -> None:
@@ -697,18 +756,40 @@ def warn_shape(pts: np.ndarray, what: str) -> None:
                     "they do not open a hole (the IoU counts the hole)", what, hole * 1e4)
 
 
-def check_volume(pts: np.ndarray, what: str) -> None:
+def check_volume(pts: np.ndarray, what: str, open_mesh: bool = False) -> None:
     """Refused if no sculpture of the clay can hold this volume; a warning if the best one stays far from it.
-    (After the density check: a sparse cloud's footprint, and so its volume, reads too small.)"""
+    (After the density check: a sparse cloud's footprint, and so its volume, reads too small.) Both say how to
+    scale it (_scale_hint); a mesh that is not closed (`open_mesh`) reads a wrong volume where faces are
+    missing (no top: no height), so it is told to close them instead."""
     ratio = footprint_volume(pts) / START_VOLUME
     clay = f"the clay's volume ({START_VOLUME * 1e6:.0f} cm^3, which squeezing keeps)"
-    scale = f"; scale it by {ratio ** (-1 / 3):.2f} about its base" if ratio > 0 else ""
+    closing = ("; its mesh is not closed, and its volume is read under its top surface: close its holes before "
+               "scaling it")
     if not VOLUME_RATIO[0] <= ratio <= VOLUME_RATIO[1]:
         raise ValueError(f"target {what}: holds about {ratio:.2f} x {clay}: no sculpture of this clay can match "
-                         f"it{scale}")
+                         f"it{closing if open_mesh else _scale_hint(pts, ratio)}")
     if not VOLUME_WARN[0] <= ratio <= VOLUME_WARN[1]:
-        log.warning("target %s holds about %.2f x %s: the closest sculpture stays that far from it%s to match "
-                    "the clay's", what, ratio, clay, scale)
+        log.warning("target %s holds about %.2f x %s: the closest sculpture stays that far from it%s", what, ratio,
+                    clay, closing if open_mesh else _scale_hint(pts, ratio, " to match the clay's"))
+
+
+def _scale_hint(pts: np.ndarray, ratio: float, purpose: str = "") -> str:
+    """How to bring a target to the clay's volume: scaled whole about its base where it then still fits the
+    square the clay can be shaped in and under MAX_TOP, else its height alone; "" where neither fits (or the
+    volume reads 0)."""
+    if not ratio > 0:
+        return ""
+    k = ratio ** (-1 / 3)
+    centre = pts[:, :2].mean(axis=0)
+    reach = float(np.abs((pts[:, :2] - centre) * k + centre - STAGE_CENTRE).max())
+    tall = float(pts[:, 2].max() - STAGE_TOP)
+    if reach <= REACH_HALF_WIDTH and STAGE_TOP + tall * k <= MAX_TOP:
+        return f"; scale it by {k:.2f} about its base{purpose}"
+    if STAGE_TOP + tall / ratio <= MAX_TOP:
+        return (f"; make it {1 / ratio:.2f} x as tall{purpose} (scaled whole by {k:.2f} it would be wider than the "
+                f"{2 * REACH_HALF_WIDTH * 100:.0f} cm the clay can be shaped in)")
+    return ""
+
 
 if __name__ == "__main__":
     build_library()
