@@ -163,13 +163,6 @@ def test_machine_selection(tmp_path):
     ("services:\n  - {kind: adder, args: [--robot, other]}\n", r"bad.yaml:2: services\[0\] \(adder\).args: --robot is set by"),
     ("services:\n  - {kind: adder, args: [--rob=other]}\n", r"args: --robot is set by the file"),
     ("services:\n  - {kind: adder, args: [-mclient]}\n", r"args: --mode is set by the file"),
-    # A fixed port is one process's: a service listening on the router's, or on another service's of its
-    # machine, would crash-loop under `up` for ever.
-    ("services:\n  - {kind: adder, args: [--lis, tcp/127.0.0.1:7447]}\n",
-     r"bad.yaml:2: adder: args --listen tcp/127.0.0.1:7447: port 7447 is taken by the router \(tcp/127.0.0.1:7447\) on "
-     r"the same machine"),
-    ("services:\n  - {kind: adder, args: ['--listen=tcp/0.0.0.0:7601']}\n  - {kind: doubler, args: [-ltcp/127.0.0.1:7601]}\n",
-     r"bad.yaml:3: doubler: args --listen tcp/127.0.0.1:7601: port 7601 is taken by adder \(tcp/0.0.0.0:7601\)"),
     # The watchdog: seconds, 0 for none.
     ("services:\n  - {kind: adder, watchdog_s: -1}\n", r"bad.yaml:2: services\[0\] \(adder\).watchdog_s: expected seconds from 0"),
     ("services:\n  - {kind: adder, watchdog_s: yes}\n", r"watchdog_s: expected seconds from 0 \(no watchdog\) to 86400, got True"),
@@ -184,14 +177,6 @@ def test_a_bad_launch_file_is_refused_naming_its_line(tmp_path, text, message):
     path.write_text(text)
     with pytest.raises(LaunchError, match=message):
         load_launch(str(path))
-
-
-def test_fixed_ports_on_different_machines_or_port_zero_are_accepted():
-    """The port check is per machine: the same fixed port on two machines, or port 0 everywhere, is fine."""
-    doc = validate({"machines": {"a": {}, "b": {}}, "router": {"listen": ["tcp/0.0.0.0:7999"], "machine": "a"},
-                    "services": [{"kind": "adder", "machine": "b", "args": ["--listen", "tcp/0.0.0.0:7999"]},
-                                 {"kind": "doubler", "machine": "a", "args": ["-l", "tcp/127.0.0.1:0"]}]})
-    assert [s.name for s in doc.services] == ["adder", "doubler"]
 
 
 def test_a_launch_file_parses_into_dataclasses(tmp_path):

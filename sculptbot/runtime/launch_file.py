@@ -488,7 +488,6 @@ def validate(doc, where: str = "launch file") -> LaunchFile:
     router = _router(top.get("router"), where, top, machines)
     if security is not None:
         _check_secured(router, services, security, where, top)
-    _check_fixed_ports(router, services)
     custodian = _custodian(top.get("custodian"), where, top, machines)
     bus = _bus(top.get("bus"), where, top, "bus", "bus")
     # A client listens nowhere (BusConfig.to_args drops its listen endpoints): refused, not dropped silently.
@@ -507,59 +506,6 @@ def validate(doc, where: str = "launch file") -> LaunchFile:
             "no services to start: list them under `services:` (a router alone is `sculptbot router`)")
     return LaunchFile(robot=str(robot), router=router, security=security, custodian=custodian, bus=bus,
                       machines=machines, services=services, path=where)
-
-
-def _args_listen(args: tuple[str, ...]) -> list[str]:
-    """The endpoints `args` adds with --listen / -l (as argparse reads them: --listen X, --listen=X, -lX, and
-    a unique prefix, --lis X)."""
-    out = []
-    for i, arg in enumerate(args):
-        name, eq, value = arg.partition("=")
-        if name.startswith("--") and len(name) > 3 and "--listen".startswith(name):
-            if eq:
-                out.append(value)
-            elif i + 1 < len(args):
-                out.append(args[i + 1])
-        elif arg == "-l" and i + 1 < len(args):
-            out.append(args[i + 1])
-        elif arg.startswith("-l") and not arg.startswith("--") and len(arg) > 2:
-            out.append(arg[2:])
-    return out
-
-
-def _same_machine(a: tuple[str, ...], b: tuple[str, ...]) -> bool:
-    """Whether two placements can run on one machine (empty: one-host mode, "*": every machine)."""
-    return not a or not b or "*" in a or "*" in b or bool(set(a) & set(b))
-
-
-def _check_fixed_ports(router: RouterSpec | None, services: list[ServiceSpec]) -> None:
-    """A port is held by one process: a service whose `args` listen on the router's port, or on one another
-    service of its machine listens on too, could never start, and `up` restarted it for ever."""
-    from sculptbot.runtime.session import DEFAULT_ROUTER
-    held: dict[int, tuple[str, tuple[str, ...]]] = {}   # port -> (who, machines)
-    if router is not None:
-        for e in router.listen or (DEFAULT_ROUTER,):
-            if endpoint_port(e):
-                held[endpoint_port(e)] = (f"the router ({e})", router.machines)
-    for s in services:
-        for e in _args_listen(s.args):
-            port = endpoint_port(e) if _is_endpoint(e) else None
-            if not port or port < 0:
-                continue
-            if port in held and _same_machine(held[port][1], s.machines):
-                raise LaunchError(f"{s.where}: {s.name}: args --listen {e}: port {port} is taken by "
-                                  f"{held[port][0]} on the same machine, so this service could never start; "
-                                  f"use port 0 (any free one) or another")
-            held.setdefault(port, (f"{s.name} ({e})", s.machines))
-
-
-def _is_endpoint(text: str) -> bool:
-    """Whether `text` reads as an endpoint (a malformed one is the service's to refuse, with its usage)."""
-    try:
-        endpoint(text)
-        return True
-    except argparse.ArgumentTypeError:
-        return False
 
 
 def _check_secured(router: RouterSpec | None, services: list[ServiceSpec], security: SecuritySpec, where: str,
