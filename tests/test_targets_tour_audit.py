@@ -97,15 +97,20 @@ def test_a_mesh_with_a_nan_vertex_leaves_its_triangles_out_saying_so(tmp_path, c
         load_target(_write(tmp_path / "allnan.ply", v, t))
 
 
-def test_a_mesh_without_its_top_is_not_told_to_scale(tmp_path, caplog):
-    """Its volume reads low (no top: no height); the hint to scale it by 1.4 would make a bigger open box."""
+def test_a_mesh_without_its_top_is_told_to_close_it_first(tmp_path, caplog):
+    """Its volume reads low (no top: no height), so a scale alone would make a bigger open box: it is told to
+    close the holes first. A mesh open only at its base reads its volume right: its scale hint stays."""
     v, t = _cylinder_mesh()
     n = len(v) // 2
     no_top = t[~(t >= n).all(axis=1)]
-    with pytest.raises(ValueError, match=r"its mesh is not closed, and its volume is read under its top surface: "
-                                         "close its holes") as caught:
+    with pytest.raises(ValueError, match=r"its mesh is not closed: if its top has holes, its volume reads low "
+                                         "there, so close them first"):
         load_target(_write(tmp_path / "open.obj", v, no_top))
-    assert "scale it by" not in str(caught.value)
+    big = v.copy()
+    big[:, :2] = (big[:, :2] - [0.6, 0.0]) * 1.8 + [0.6, 0.0]   # 3.2 x the clay's volume, still within reach
+    no_base = t[~(t < n).all(axis=1)]
+    with pytest.raises(ValueError, match=r"scale it by 0\.\d+ about its base; its mesh is not closed"):
+        load_target(_write(tmp_path / "no_base.obj", big, no_base))
 
 
 def test_a_wide_thin_target_is_told_to_grow_taller_not_wider(tmp_path):

@@ -759,18 +759,19 @@ def warn_shape(pts: np.ndarray, what: str) -> None:
 def check_volume(pts: np.ndarray, what: str, open_mesh: bool = False) -> None:
     """Refused if no sculpture of the clay can hold this volume; a warning if the best one stays far from it.
     (After the density check: a sparse cloud's footprint, and so its volume, reads too small.) Both say how to
-    scale it (_scale_hint); a mesh that is not closed (`open_mesh`) reads a wrong volume where faces are
-    missing (no top: no height), so it is told to close them instead."""
+    scale it (_scale_hint); a mesh that is not closed (`open_mesh`) is also told to close its top's holes."""
     ratio = footprint_volume(pts) / START_VOLUME
     clay = f"the clay's volume ({START_VOLUME * 1e6:.0f} cm^3, which squeezing keeps)"
-    closing = ("; its mesh is not closed, and its volume is read under its top surface: close its holes before "
-               "scaling it")
+    # An open mesh's volume reads low where its top has holes (it is read under the top surface), right where
+    # only its base is open (the commonest export): both are said, the scale and what to check first.
+    closing = ("; its mesh is not closed: if its top has holes, its volume reads low there, so close them first"
+               if open_mesh else "")
     if not VOLUME_RATIO[0] <= ratio <= VOLUME_RATIO[1]:
         raise ValueError(f"target {what}: holds about {ratio:.2f} x {clay}: no sculpture of this clay can match "
-                         f"it{closing if open_mesh else _scale_hint(pts, ratio)}")
+                         f"it{_scale_hint(pts, ratio)}{closing}")
     if not VOLUME_WARN[0] <= ratio <= VOLUME_WARN[1]:
-        log.warning("target %s holds about %.2f x %s: the closest sculpture stays that far from it%s", what, ratio,
-                    clay, closing if open_mesh else _scale_hint(pts, ratio, " to match the clay's"))
+        log.warning("target %s holds about %.2f x %s: the closest sculpture stays that far from it%s%s", what, ratio,
+                    clay, _scale_hint(pts, ratio, " to match the clay's"), closing)
 
 
 def _scale_hint(pts: np.ndarray, ratio: float, purpose: str = "") -> str:
