@@ -68,6 +68,11 @@ class Cell:
             self.bus.subscribe(camera_frames(cam), self._on_frame)
         self._clouds: dict[int, PointCloud] = {}
         self.bus.subscribe(CLAY_CLOUD, self._on_cloud)
+        # camera -> (instance, frames it has lost, why): a camera that lost this round's frame (the world not
+        # rendering, being restarted) publishes none for it, and the round would wait out its whole timeout
+        # (60 s in observe, twice in a row after a world restart) for a frame that cannot come.
+        self._camera_losses: dict[str, tuple[str, int, str]] = {}
+        self.bus.subscribe(f"{HEARTBEAT}/**", self._on_beat, Heartbeat)
         self._trigger = self.bus.publisher(CAMERA_TRIGGER)
         self._round = int(time.time())  # capture rounds are unique across runs of the tool
         self.points = 512   # the CD resolution plan() asks of the model (PlanRequest.points)
@@ -108,6 +113,27 @@ class Cell:
         with self._cv:
             self._frames[(frame.camera, frame.frame)] = frame
             self._cv.notify_all()
+
+    def _on_beat(self, hb: Heartbeat) -> None:
+        if hb.kind != "camera" or hb.service not in self.cameras:
+            return
+        details = hb.details or {}
+        try:   # services/camera/service.py health(): reads that gave no frame, triggers dropped as too late
+            lost = int(details.get("missed", 0)) + int(details.get("dropped_triggers", 0))
+        except (TypeError, ValueError):
+            return
+        with self._cv:
+            # No notify: a waiting round looks each second anyway, and each look asks for the cameras' tokens.
+            self._camera_losses[hb.service] = (hb.instance, lost, str(details.get("error") or ""))
+
+    def _lost_frames(self, before: dict[str, tuple[str, int, str]], cameras: list[str]) -> dict[str, str]:
+        """Of `cameras`, those whose instance has lost a frame since `before` (under self._cv): camera -> why."""
+        out = {}
+        for cam in cameras:
+            now, then = self._camera_losses.get(cam), before.get(cam)
+            if now is not None and then is not None and now[0] == then[0] and now[1] > then[1]:
+                out[cam] = now[2] or "its heartbeat counts a frame lost"
+        return out
 
     def _on_cloud(self, cloud: PointCloud) -> None:
         rounds = set((cloud.source_frames or {}).values())
@@ -154,6 +180,8 @@ class Cell:
         self._round += 1
         rnd = self._round
         instances = self._camera_instances()
+        with self._cv:
+            losses = dict(self._camera_losses)
         self._trigger.put(Tick(count=rnd, value=0.0))
         deadline = time.monotonic() + timeout
         with self._cv:
@@ -172,6 +200,11 @@ class Cell:
                 gone = [c for c in missing if now[c] != instances[c]]
                 if gone:
                     raise TimeoutError(f"capture round {rnd}: {gone} restarted or went away during the round")
+                lost = self._lost_frames(losses, missing)
+                if lost:
+                    whys = sorted(set(lost.values()))   # one reason, once (four cameras, one world restarting)
+                    why = whys[0] if len(whys) == 1 else "; ".join(f"{c}: {w}" for c, w in sorted(lost.items()))
+                    raise TimeoutError(f"capture round {rnd}: {sorted(lost)} lost their frame ({why})")
                 absent = [c for c in missing if not instances[c] and not now[c]]
                 if absent and timeout - left > ABSENT_CAMERA_S:
                     raise TimeoutError(f"capture round {rnd}: {absent} not running (no live camera service of "

@@ -50,9 +50,9 @@ nothing; a stopped process), and gets SIGKILL and a restart.
 Restarts: 0.5 s after the first exit, doubling to 30 s while it keeps failing; back to 0.5 s once it has run
 30 s. A process that exits with code 2 (its command line or config refused: the same on every start) is not
 restarted. After CRASH_LOOP_AFTER quick exits in a row `up` says so with the service's last stderr lines, and goes on.
-Ctrl-C / SIGTERM stops services (SIGTERM, then SIGKILL after --stop-timeout; a second one: SIGKILL now), then
-the router; exit 0. Children get SIGTERM if `up` itself dies (Linux parent-death signal); one that ignores it
-is stopped by the next `up` (remove_orphans: the pids are noted in the watchdog folder).
+Ctrl-C / SIGTERM / SIGHUP (its terminal closed) stops services (SIGTERM, then SIGKILL after --stop-timeout; a second
+one: SIGKILL now), then the router; exit 0. Children get SIGTERM if `up` itself dies (Linux parent-death signal);
+one that ignores it is stopped by the next `up` (remove_orphans: the pids are noted in the watchdog folder).
 
 Machine selection:
 - `sculptbot up FILE` (no --machine): one-host mode. Every entry and the router start here, with the
@@ -392,8 +392,14 @@ class Output:
     def line(self, name: str, text: str, stream=None) -> None:
         with self.lock:
             stream = stream or self.out
-            stream.write(f"{name:<{self.width}} | {text}\n")
-            stream.flush()
+            try:
+                stream.write(f"{name:<{self.width}} | {text}\n")
+                stream.flush()
+            except (OSError, ValueError):
+                # Its reader is gone (the terminal of an `up &` closed: EIO; `up | tee` with tee ended: EPIPE):
+                # the line is lost, not the cell. A pump that raised here stopped draining its child, which then
+                # blocked once its pipe was full (64 KiB of lines); `up` raised at its next word of its own.
+                pass
 
     def pump(self, name: str, pipe, stream, tail: collections.deque | None = None) -> threading.Thread:
         def run():

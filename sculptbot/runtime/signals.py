@@ -6,15 +6,41 @@ that takes the same lock (Event.set) then waits for itself forever. Measured: a 
 by SIGTERM hung for good in Event.set, called from its handler while its main loop sat in stop.wait(0.5)
 (tests/test_recorder.py failed once in a full run; the live process's stacks showed it). So the handler here
 takes no lock: it writes a byte to a pipe, and a relay thread started beforehand calls the callback.
+
+SIGHUP (the terminal closed, an ssh link dropped) stops as SIGTERM does: its default ended `up` with no
+orderly stop and `record` with a cut file. A terminal that hung up answers every write with EIO, so a process
+that goes on to stop cleanly would fail at its first line of output (`up`'s own, or a child's it relays; the
+recorder `sculpt` stops with SIGINT after its terminal closed ended with status 1): on each stop signal,
+stdout and stderr, where they are such a dead terminal, are pointed at /dev/null first
+(detach_hung_up_terminal; tests/test_reliability_tour_audit.py).
 """
 from __future__ import annotations
 
+import errno
 import os
 import signal
 import threading
 from typing import Callable
 
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+def detach_hung_up_terminal(fds=(1, 2)) -> list[int]:
+    """Point each of `fds` that is a terminal which hung up (a write, even of nothing, fails with EIO) at
+    /dev/null, so that what the process still writes is dropped rather than raised. Returns those fds. Safe in a
+    signal handler: system calls only, no lock."""
+    detached = []
+    for fd in fds:
+        try:
+            os.write(fd, b"")
+        except OSError as exc:
+            if exc.errno != errno.EIO:
+                continue   # closed (EBADF), a pipe whose reader left (EPIPE): not a hung-up terminal
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, fd)
+            os.close(null)
+            detached.append(fd)
+    return detached
 
 
 def on_stop_signal(callback: Callable[[], None], signals=STOP_SIGNALS) -> Callable[[], None]:
@@ -30,13 +56,16 @@ def on_stop_signal(callback: Callable[[], None], signals=STOP_SIGNALS) -> Callab
                 callback()
 
     def handler(signum, frame) -> None:
+        detach_hung_up_terminal()
         try:
             os.write(write_fd, b"s")
         except (BlockingIOError, OSError):   # thousands of signals not yet relayed, or restored: one is enough
             pass
 
     threading.Thread(target=relay, name="stop-signals", daemon=True).start()
-    previous = {sig: signal.signal(sig, handler) for sig in signals}
+    # SIGHUP ignored (`nohup sculptbot up &`) stays ignored: that is what the user asked of nohup.
+    previous = {sig: signal.signal(sig, handler) for sig in signals
+                if not (sig == signal.SIGHUP and signal.getsignal(sig) is signal.SIG_IGN)}
 
     def restore() -> None:
         for sig, old in previous.items():
@@ -72,6 +101,7 @@ class DeferredStop:
         return self
 
     def _hold(self, signum, frame) -> None:
+        detach_hung_up_terminal()
         if self.requested is not None:   # the second one: at once
             self._restore()
             self._act(signum, frame)
