@@ -96,6 +96,42 @@ def test_dry_run_refuses_listen_addresses_this_host_has_not_and_names_the_router
         assert said in out.stderr, (said, out.stderr)
 
 
+def test_a_fixed_port_another_process_of_the_machine_listens_on_is_refused_before_anything_starts(tmp_path):
+    """A service told to listen on the router's port (or on one another service of its machine has) could
+    never bind it, and `up` restarted it for ever. Judged on the planned command lines, as their own parsers
+    read them: by address and protocol, so the same port at another address, or over UDP, is no clash."""
+    port, other = free_port(), free_port()
+    clash = tmp_path / "clash.yaml"
+    clash.write_text(textwrap.dedent(f"""\
+        robot: ports{os.getpid()}
+        router: {{listen: [tcp/127.0.0.1:{port}]}}
+        services:
+          - {{kind: adder, args: [-l, "tcp/127.0.0.1:{port}"]}}
+          - {{kind: doubler, args: ["--listen=tcp/0.0.0.0:{other}"]}}
+          - {{kind: ticker, args: [--listen, "tcp/127.0.0.1:{other}"]}}
+    """))
+    out = subprocess.run(sculptbot_cmd("up", str(clash), "--dry-run"), cwd=ROOT, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 2 and not out.stdout, out.stderr
+    for said in (f"{clash}:4: service 'adder': cannot listen on tcp/127.0.0.1:{port}: {clash}:2: router listens on "
+                 f"tcp/127.0.0.1:{port} on the same machine",
+                 f"{clash}:6: service 'ticker': cannot listen on tcp/127.0.0.1:{other}: {clash}:5: service 'doubler' "
+                 f"listens on tcp/0.0.0.0:{other}"):
+        assert said in out.stderr, (said, out.stderr)
+    fine = tmp_path / "fine.yaml"
+    fine.write_text(textwrap.dedent(f"""\
+        robot: ports{os.getpid()}
+        router: {{listen: [tcp/127.0.0.1:{port}]}}
+        services:
+          - {{kind: adder, args: [-l, "udp/127.0.0.1:{port}"]}}
+          - {{kind: doubler, args: [--listen, "tcp/127.0.0.2:{port}"]}}
+          - {{kind: ticker, args: [--listen, "tcp/127.0.0.1:0"]}}
+    """))
+    out = subprocess.run(sculptbot_cmd("up", str(fine), "--dry-run"), cwd=ROOT, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0 and "cannot listen" not in out.stderr, out.stderr
+
+
 def _supervise(entries, **kwargs):
     log = io.StringIO()
     sup = Supervisor(entries, out=log, err=log, **kwargs)

@@ -49,6 +49,7 @@ def _refused_command_lines(entries, doc=None) -> list[str]:
             if spec is not None and spec.where:
                 where[name], lines[name] = f"{spec.where}: {name}", f"{spec.where}: "
     parser, problems, read = build_parser(), [], {}
+    bound: list[tuple[str, str, int, str]] = []   # (who, host, port, endpoint) of each fixed TCP listen so far
     for e in entries:
         said = io.StringIO()
         with contextlib.redirect_stderr(said):
@@ -62,6 +63,9 @@ def _refused_command_lines(entries, doc=None) -> list[str]:
                 problems.append(HostProblem(problem) if why and why[-1].endswith(f": {NO_SUCH_FILE}") else problem)
                 continue
         for listen in getattr(parsed, "listen", None) or ():
+            problem = _port_taken(listen, bound, where.get(e.name, e.name))
+            if problem:
+                problems.append(problem)
             if listen in read:
                 continue   # said once, for the first process told to listen there
             read[listen] = _not_listenable(listen)
@@ -82,6 +86,36 @@ def _refused_command_lines(entries, doc=None) -> list[str]:
             # Certificates a TLS config names that are not here (security.py's wording): the machine's own.
             problems.append(HostProblem(problem) if "which does not exist here" in read[config] else problem)
     return problems
+
+
+WILDCARDS = {"0.0.0.0": 4, "::": 6}
+
+
+def _port_taken(endpoint: str, bound: list, who: str) -> str | None:
+    """Why `who` could never listen on `endpoint` here: a process planned before it on this machine listens
+    on the same TCP port, at the same address or at a wildcard that covers it (a service told to listen on the
+    router's port crash-looped for ever). `bound` collects (who, host, port, endpoint)."""
+    proto, _, address = endpoint.partition("/")
+    host, _, port = address.split("?")[0].split("#")[0].rpartition(":")
+    if proto not in ("tcp", "tls") or not port.isdigit() or int(port) == 0:
+        return None
+    host = host.strip("[]")
+    family = 6 if ":" in host else 4
+    for other, other_host, other_port, other_endpoint in bound:
+        other_family = 6 if ":" in other_host else 4
+        if other_port == int(port) and (other_host == host or _covers(other_host, family)
+                                        or _covers(host, other_family)):
+            return (f"{who}: cannot listen on {endpoint}: {other} listens on {other_endpoint} on the same machine, "
+                    f"and a port is one process's, so it would fail at every start; give it port 0 (any free "
+                    f"one) or another")
+    bound.append((who, host, int(port), endpoint))
+    return None
+
+
+def _covers(host: str, family: int) -> bool:
+    """Whether a listener on `host` holds its port for every address of `family`: a wildcard does, for its
+    family (Linux's IPv6 one, dual-stack by default, for IPv4 too)."""
+    return WILDCARDS.get(host) in (6, family)
 
 
 def _listens(cmd: list[str]) -> list[str]:
