@@ -372,6 +372,8 @@ def test_a_grasp_accepted_while_the_idle_poll_lost_the_robot_is_refused_unavaila
     try:
         assert svc.wait_connected(60), svc.health()
         squeezes = len(sim.squeezes())
+        svc.ledger.begin("old", ACTION)
+        svc.ledger.interrupt_running()   # an earlier instance's grasp, the hand not yet cleared after it
         with svc._lock:   # the idle poll's read, under way
             pending = h.query("grasp", GraspRequest(action=np.array(ACTION), grasp_id="p1"), wait=False)
             assert isinstance(pending, Pending)
@@ -381,9 +383,12 @@ def test_a_grasp_accepted_while_the_idle_poll_lost_the_robot_is_refused_unavaila
         assert "not connected" in reply.error and "nothing moved" in reply.error
         assert "p1" not in svc.ledger.entries and "p1" not in LedgerFile(str(path)).load().entries
         assert len(sim.squeezes()) == squeezes
+        assert svc.ledger.awaiting_clear() == ["old"] and svc._interrupted == ["old"]   # kept: nothing moved
         with svc._lock:   # as the reconnector would, 30 s on
             svc.backend.connect()
         again = h.query("grasp", GraspRequest(action=np.array(ACTION), grasp_id="p1"))
         assert isinstance(again, GraspResult) and again.ok and again.status == "executed", again
+        assert svc.ledger.awaiting_clear() == []   # this grasp began clear of the clay: the mark is dropped
+        assert LedgerFile(str(path)).load().awaiting_clear() == []
     finally:
         svc.stop(h.runner.ctx)

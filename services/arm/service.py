@@ -254,6 +254,7 @@ class ArmService(BackendService):
         self._ledger_loaded = False  # the file was read at restore (until then, or when it could not be, unwritten)
         self._exit_process = os._exit  # the wedged exit (a test replaces it)
         self._interrupted: list[str] = []  # grasps the previous instance died in: the hand is cleared at connect
+        self._ctx = None   # the loop's context, set at start(): the reconnector publishes the ledger through it
 
     # ------------------------------------------------------------------------------------ lifecycle
     def start(self, ctx) -> None:
@@ -584,9 +585,6 @@ class ArmService(BackendService):
                     self._forget(ctx, gid)
                 raise Refused(f"robot at {self.backend.address} is not connected ({self.down_reason}); nothing "
                               f"moved", kind="unavailable")
-            # This grasp rises clear first itself; a crash from here leaves its own entry running, which the
-            # next instance clears after.
-            self._drop_clear_marks(self.ledger.awaiting_clear())
             result = self._grasp(ctx, requested, action, gid)
         status = "failed" if not result.ok else "failed_after_squeeze" if result.error else "executed"
         result = dataclasses.replace(result, grasp_id=gid, status=status)
@@ -615,6 +613,8 @@ class ArmService(BackendService):
             phase = "rise"
             if self._below_safe_height():  # e.g. left low by a failure it could not rise from
                 steps.insert(0, ("rise", lambda p: self._rise_clear(p)))
+            else:
+                self._drop_clear_marks(self.ledger.awaiting_clear())
             for phase, step in steps:
                 t0 = time.monotonic()
                 state.phase = STATE_PHASE.get(phase, phase)
@@ -622,6 +622,8 @@ class ArmService(BackendService):
                 if gid:
                     self._note(ctx, gid, lambda: self.ledger.phase(gid, phase))
                 step(state.tick)
+                if phase == "rise":   # clear of the clay: what an earlier instance left low is dealt with
+                    self._drop_clear_marks(self.ledger.awaiting_clear())
                 if phase == "descend":  # the executed pose: measured at the bottom
                     pos, quat = b.tcp_pose()
                     executed[:4] = [*pos, quat_to_yaw_deg(quat)]
