@@ -130,7 +130,7 @@ def test_a_restarted_world_restores_its_clay_and_calibration_object():
         restarted.stop(h2.runner.ctx)
 
 
-def test_a_frozen_service_is_listed_gone_from_the_custodians_memory_and_a_stopped_one_is_forgotten(router):
+def test_a_frozen_service_is_listed_gone_from_the_custodians_memory_and_a_stopped_one_is_forgotten(router, tmp_path):
     """SIGSTOP freezes every thread of a service: its heartbeats stop, and seconds later (3-5 s) its
     liveliness token goes too. `status` then lists it from the custodian's last heartbeat, GONE, instead
     of not at all; a service that stops says so and is not listed."""
@@ -141,24 +141,28 @@ def test_a_frozen_service_is_listed_gone_from_the_custodians_memory_and_a_stoppe
     custodian = start(router, "custodian")
     ticker = start(router, "run", "ticker", "--name", "frozen", stderr=subprocess.DEVNULL)
     quitter = start(router, "run", "doubler", "--name", "quitter", stderr=subprocess.DEVNULL)
+    # A recorder heartbeats like a service and says it stops too: after every `sculpt`, `status` listed the
+    # one it had stopped GONE ("frozen").
+    recorder = start(router, "record", "-o", str(tmp_path / "r.mcap"), "--duration", "2", stderr=subprocess.DEVNULL)
     bus = Bus(router)
     try:
         def flags():
             return {r.service: r.flag for r in collect(bus, 0.5)[0]}
         wait_until(lambda: {"custodian": "", "frozen": "", "quitter": ""}.items() <= flags().items(), 30,
                    "the custodian and both tickers to be live")
+        assert recorder.wait(60) == 0
         stop_proc(quitter)   # says it stops: forgotten
         os.kill(ticker.pid, signal.SIGSTOP)
         seen = []
         wait_until(lambda: seen.append(flags()) or seen[-1].get("frozen") == "GONE", 40,
                    "the frozen ticker to be listed GONE")
-        assert "quitter" not in seen[-1] and seen[-1]["custodian"] == ""
+        assert "quitter" not in seen[-1] and "recorder" not in seen[-1] and seen[-1]["custodian"] == ""
         rows = {r.service: r for r in collect(bus, 0.5)[0]}
         assert rows["frozen"].state == "running" and "no token and no heartbeat for" in rows["frozen"].last_error
         assert rows["frozen"].heartbeat_age_s >= 5
     finally:
         os.kill(ticker.pid, signal.SIGCONT)
-        for proc in (ticker, quitter, custodian):
+        for proc in (ticker, quitter, recorder, custodian):
             stop_proc(proc)
         bus.close()
 

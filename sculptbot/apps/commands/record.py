@@ -204,7 +204,7 @@ def _record_locked(args) -> int:
     rec = Recorder(bus, args.output, args.topics, args.flush_interval, args.queue_mb << 20, derive=derive,
                    compression=args.compression)
     deadline = time.monotonic() + args.duration if args.duration is not None else None
-    gone = ""
+    gone, beat, t0 = "", None, time.monotonic()
     try:
         try:
             rec.start()
@@ -238,6 +238,12 @@ def _record_locked(args) -> int:
             stop.wait(min(left, 0.5))
     finally:
         stats = rec.stop()
+        if beat is not None:   # as a service says it stops: the custodian forgets it, `status` does not call it GONE
+            try:
+                beat.put(Heartbeat(service="recorder", instance=bus.instance, kind="recorder", state="stopping",
+                                   uptime_s=time.monotonic() - t0, handled=stats["written"], errors=stats["dropped"]))
+            except Exception as exc:   # its session closed under it: no one to tell
+                log.debug("no stopping heartbeat: %s", exc)
         bus.close()
         if gone:   # said here: the return in the try above ends the command too
             print(f"sculptbot record: failed: {gone}", file=sys.stderr, flush=True)
