@@ -84,6 +84,40 @@ def load_checkpoint(path: str | Path, job: str, required: Iterable[str]) -> dict
     return ck
 
 
+# What an --export file of each job holds (services/model/dynamics.py save_model; train_tokenizer.py export_weights,
+# the official layout): a file of another kind at the --export path is not replaced.
+WEIGHTS_KEYS = {"dynamics": ("predictor", "config", "centroids", "tokenizer", "tokenizer_config"),
+                "tokenizer": ("base_model",)}
+
+
+def check_export_dest(dest: str | Path, kind: str) -> None:
+    """A CheckpointError when `dest` holds something an export of `kind` weights ("dynamics" or "tokenizer")
+    must not replace: a file that is not weights of that kind (a dataset, the other model's weights, a
+    training checkpoint, a report). No file, an empty one, or weights of the same kind (retraining in place)
+    pass."""
+    import torch
+    path = Path(dest)
+    if not path.is_file() or path.stat().st_size == 0:
+        return
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception:   # a dataset, a report, weights cut short: whatever it is, it is not ours to replace
+        why = "it does not read as torch weights"
+    else:
+        keys = WEIGHTS_KEYS[kind]
+        if not isinstance(obj, dict):
+            why = "it is not a weights file"
+        elif "optimizer_state" in obj or ("optimizer" in obj and "predictor" in obj):
+            why = "it is a training checkpoint (ckpt-last.pth), which a resume needs"
+        elif all(k in obj for k in keys):
+            return
+        else:
+            other = next((k for k, ks in WEIGHTS_KEYS.items() if k != kind and all(x in obj for x in ks)), None)
+            why = f"it holds {other} weights" if other else f"it is not {kind} weights (no {', '.join(keys)})"
+    raise CheckpointError(f"--export {dest}: {why}; an export would replace it. Give another --export path (or "
+                          "move that file away)")
+
+
 def load_cache(path: str | Path, check: Callable[[object], str | None], warn: Callable[[str], None]):
     """The cache at `path`, or None when there is none or it does not read / `check(obj)` names a fault
     (warned: the caller rebuilds it)."""

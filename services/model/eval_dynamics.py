@@ -52,7 +52,8 @@ def evaluate(data: ds.GraspData, models: dict[str, DynamicsModel], device=None) 
     tensor = lambda a: torch.from_numpy(a).to(device)  # noqa: E731
     idx = test_indices(data, list(models.values()))
     if len(idx) == 0:
-        raise SystemExit("no held-out trajectories: every trajectory in the dataset was trained on")
+        raise SystemExit(f"eval dynamics: no held-out trajectories: every trajectory of {data.source} was trained on "
+                         "by a model evaluated (give data they did not train on)")
     ref = next(iter(models.values()))
     g = ref.tokenizer.num_group
     rows: dict[str, dict[str, list]] = {}

@@ -33,8 +33,9 @@ import torch
 from sculptbot.runtime.output_lock import OutputLock
 from sculptbot.runtime.signals import DeferredStop
 from services.model import dataset as ds
-from services.model.checkpoints import (check_finite, check_steps, load_cache, load_checkpoint, refuse_changed,
-                                        shared_file, stderr_and_log, steps_changed, torch_save)
+from services.model.checkpoints import (check_export_dest, check_finite, check_steps, load_cache, load_checkpoint,
+                                        load_error, refuse_changed, shared_file, stderr_and_log, steps_changed,
+                                        torch_save)
 from services.model.device import pick_device
 from services.model.dvae import DiscreteVAE, DVAEConfig, load_official
 from services.model.dynamics import (DynamicsConfig, DynamicsModel, default_tokenizer_path,
@@ -282,6 +283,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -
     device = pick_device(cfg.device)
     out = Path(cfg.out)
     data = ds.load(cfg.data)   # a missing or bad dataset or tokenizer is refused before anything is written
+    check_data_fits(cfg, data)
     ckpt_path = out / "ckpt-last.pth"
     tok_path = Path(cfg.tokenizer) if cfg.tokenizer else default_tokenizer_path()
     tokenizer = tok_sha = None
@@ -291,10 +293,41 @@ def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -
         return _train(cfg, device, data, ckpt_path, tok_path, tokenizer, tok_sha, progress, stop_at)
 
 
+def check_data_fits(cfg: TrainConfig, data: ds.GraspData) -> None:
+    """A ValueError naming the flag when the data cannot give what the settings ask: more --trajectories than
+    it holds (it trained on fewer without a word), or a --batch over its training samples (transitions x
+    rotations; a batch of 1000 drawn from 80 took minutes a step, each sample many times over)."""
+    ids = np.unique(data.trajectory)
+    if cfg.trajectories > len(ids):
+        raise ValueError(f"--trajectories {cfg.trajectories}: {cfg.data} holds {len(ids)} trajectories")
+    kept = data.trajectory[np.isin(data.trajectory, ids[:cfg.trajectories] if cfg.trajectories else ids)]
+    train_idx, _ = ds.split_by_trajectory(kept, cfg.test_fraction, cfg.split_seed)
+    samples = len(train_idx) * cfg.rotations
+    if cfg.batch > samples:
+        raise ValueError(f"--batch {cfg.batch} is more than the {samples} training samples of {cfg.data} "
+                         f"({len(train_idx)} transitions x {cfg.rotations} rotations): give a smaller --batch, "
+                         "or more data or --rotations")
+
+
 def _load_tokenizer(tok_path: Path):
     if not tok_path.is_file():
         raise FileNotFoundError(f"tokenizer weights {tok_path}: no such file (--tokenizer names another)")
-    return load_official(tok_path), file_sha256(tok_path)
+    try:
+        return load_official(tok_path), file_sha256(tok_path)
+    except ValueError:   # dvae.load_official's own: not a torch file, or cut short
+        raise
+    except Exception as exc:   # a torch file of another kind: a KeyError of a config field, a state dict's mismatch
+        why = "a dynamics model's weights" if _is_dynamics_weights(tok_path) else f"{load_error(exc)}"
+        raise ValueError(f"tokenizer weights {tok_path}: not a tokenizer of services/model/dvae.py ({why}); give "
+                         "one `train tokenizer --export` wrote, or leave --tokenizer out for the shipped one") from None
+
+
+def _is_dynamics_weights(path: Path) -> bool:
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception:
+        return False
+    return isinstance(obj, dict) and "predictor" in obj
 
 
 def _train(cfg, device, data, ckpt_path, tok_path, tokenizer, tok_sha, progress, stop_at) -> Path:
@@ -423,6 +456,7 @@ def export(ckpt_path: Path, dest: Path) -> Path:
     dest.parent.mkdir(parents=True, exist_ok=True)
     meta = {**ck["meta"], "tokenizer_path": _shown(ck["meta"]["tokenizer_path"])}
     with OutputLock(str(dest), "train dynamics --export"):   # one export at a time: its leftovers are dead ones
+        check_export_dest(dest, "dynamics")   # again: a file may have come there during the training
         remove_leftovers(dest)   # an export a kill cut short (the weights folder is not the run's)
         save_model(model, dest, **meta, steps=ck["step"], final_loss_ema=ck["loss_ema"])
     return dest

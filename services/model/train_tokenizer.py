@@ -34,7 +34,7 @@ from sculptbot.runtime.files import remove_leftovers
 from sculptbot.runtime.output_lock import OutputLock
 from sculptbot.runtime.signals import DeferredStop
 from services.model import corpus as corpus_mod
-from services.model.checkpoints import (atomic_write, check_finite, check_steps, load_checkpoint, refuse_changed,
+from services.model.checkpoints import (atomic_write, check_export_dest, check_finite, check_steps, load_checkpoint, refuse_changed,
                                         stderr_and_log, steps_changed, torch_save)
 from services.model.device import pick_device
 from services.model.dvae import PRESETS, DiscreteVAE, DVAEConfig, save_official
@@ -88,6 +88,9 @@ class TrainConfig:
         config_types.above(self, 0, "lr", "ckpt_every_s", "temp_start", "temp_end")
         config_types.at_most(self, MAX_THREADS, "threads")
         config_types.at_most(self, self.lr, "min_lr")
+        if self.batch > self.corpus_size:   # a batch takes distinct shapes: numpy refused it after the corpus was made
+            raise ValueError(f"batch must be at most the corpus size, {self.corpus_size} (a batch holds distinct "
+                             f"shapes), got {self.batch}")
         try:
             model = DVAEConfig.from_dict({**PRESETS[self.preset].to_dict(), **self.overrides})
         except TypeError as exc:
@@ -306,5 +309,6 @@ def export_weights(ckpt_path: Path, dest: Path) -> None:
     keep.update(optimizer=None, best_metrics={})
     dest.parent.mkdir(parents=True, exist_ok=True)
     with OutputLock(str(dest), "train tokenizer --export"):   # one export at a time: its leftovers are dead ones
+        check_export_dest(dest, "tokenizer")   # again: a file may have come there during the training
         remove_leftovers(dest)   # an export a kill cut short (the weights folder is not the run's)
         torch_save(keep, dest)

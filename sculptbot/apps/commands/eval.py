@@ -30,6 +30,9 @@ DEFAULT_MODELS = {"predictor trained on approximator centroids": "services/model
                   "predictor trained on true centroids": "services/model/weights/dynamics_gt.pt"}
 
 
+MAX_JSON_BYTES = 1 << 20   # a report is a few kB; a larger file at --json is no report of this command
+
+
 def _check_json_out(path: str, inputs: list[str]) -> None:
     """--json is refused before the evaluation when it is one of the command's own inputs (a dataset or a
     weights file it would overwrite) or cannot be written there."""
@@ -40,6 +43,14 @@ def _check_json_out(path: str, inputs: list[str]) -> None:
                              "overwritten; give another file")
     if os.path.isdir(path):
         raise SystemExit(f"eval dynamics: --json {path} is a folder; give a file")
+    if os.path.isfile(path) and os.path.getsize(path) > 0:   # a weights file or a dataset was overwritten
+        import json
+        try:
+            with open(path, "rb") as f:
+                json.loads(f.read(MAX_JSON_BYTES + 1).decode())
+        except (ValueError, OSError) as exc:
+            raise SystemExit(f"eval dynamics: --json {path} exists and is not a JSON report "
+                             f"({type(exc).__name__}): it would be overwritten; give another file") from None
     folder = os.path.dirname(os.path.abspath(path))
     try:
         probe_writable(folder)
@@ -52,10 +63,17 @@ def cmd_dynamics(args) -> int:
     from services.model.eval_dynamics import run
     device = device_or_exit(args.device, "sculptbot eval dynamics")
     models = named_files(args.model, "eval dynamics: --model", "mine=runs/dynamics.pt") if args.model else DEFAULT_MODELS
+    if args.model and len(models) < len(args.model):   # a second NAME= replaced the first without a word
+        names = [item.partition("=")[0].strip() for item in args.model]
+        raise SystemExit(f"eval dynamics: --model {sorted({n for n in names if names.count(n) > 1})[0]!r} given "
+                         "twice; give each model its own name")
     missing = [f"{name} ({path})" for name, path in models.items() if not os.path.isfile(path)]
     if missing:
         raise SystemExit(f"eval dynamics: no weights file for {', '.join(missing)}")
     if args.json:
         _check_json_out(args.json, [*args.data.split(","), *models.values()])
-    print(run(args.data, models, args.json, device))
+    try:
+        print(run(args.data, models, args.json, device))
+    except (ValueError, FileNotFoundError) as exc:   # a bad dataset or weights file: named as this command's
+        raise SystemExit(f"eval dynamics: {exc}") from None
     return 0

@@ -41,11 +41,12 @@ def cmd_tokenizer(args) -> int:
 
     from services.model.device import device_or_exit
     from services.model.train_tokenizer import TrainConfig, export_weights, train
-    cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig) if f.name != "overrides"},
-                      overrides=json_object(args.model_json, "train tokenizer: --model-json"))
+    overrides = json_object(args.model_json, "train tokenizer: --model-json")
+    cfg = _config(lambda: TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig)
+                                         if f.name != "overrides"}, overrides=overrides), "train tokenizer")
     device_or_exit(cfg.device, "sculptbot train tokenizer")
     _check_out(cfg.out, "train tokenizer")
-    _check_export(args.export, "train tokenizer")
+    _check_export(args.export, "train tokenizer", "tokenizer", cfg.out)
     ckpt = _one_line(lambda: train(cfg, progress=wanted(args), stop_at=args.stop_at), "train tokenizer")
     if args.export:
         _one_line(lambda: export_weights(ckpt, Path(args.export)), "train tokenizer")
@@ -78,10 +79,11 @@ def cmd_dynamics(args) -> int:
 
     from services.model.device import device_or_exit
     from services.model.train_dynamics import TrainConfig, export, train
-    cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
+    cfg = _config(lambda: TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)}),
+                  "train dynamics")
     if not args.ray:   # on Ray the cluster's GPUs count, not this machine's (train_sweep.gpus_for)
         device_or_exit(cfg.device, "sculptbot train dynamics")
-    _check_out(cfg.out, "train dynamics")   # a sweep's runs go in folders under it
+    _check_out(cfg.out, "train dynamics", cache=True)   # a sweep's runs go in folders under it
     if args.sweep:
         if args.export or args.stop_at is not None:
             raise SystemExit("train dynamics: --sweep trains several models: export the chosen one afterwards "
@@ -90,7 +92,7 @@ def cmd_dynamics(args) -> int:
         return _one_line(lambda: cmd_sweep(cfg, args.sweep, args.ray), "train dynamics")
     if args.ray:
         raise SystemExit("train dynamics: --ray runs the runs of a --sweep")
-    _check_export(args.export, "train dynamics")
+    _check_export(args.export, "train dynamics", "dynamics", cfg.out)
     ckpt = _one_line(lambda: train(cfg, progress=wanted(args), stop_at=args.stop_at), "train dynamics")
     if args.export:
         _one_line(lambda: export(ckpt, Path(args.export)), "train dynamics")
@@ -98,14 +100,47 @@ def cmd_dynamics(args) -> int:
     return 0
 
 
-def _check_out(path: str, command: str) -> None:
+def _config(make, command: str):
+    """make() -> a TrainConfig; a setting it refuses as the command's one line (`sculptbot train dynamics:
+    error: steps must be at least 1, got 0`, not `sculptbot train: ...`)."""
+    try:
+        return make()
+    except ValueError as exc:
+        raise SystemExit(f"{command}: {exc}") from None
+
+
+def _check_out(path: str, command: str, cache: bool = False) -> None:
+    """--out must be a folder this job can write (made if missing), refused before any work; with cache=True
+    so must its parent, where train dynamics keeps the code cache beside the runs."""
     import os
     if os.path.exists(path) and not os.path.isdir(path):
         raise SystemExit(f"{command}: --out {path} exists and is not a folder; give the run's folder")
+    where = [os.path.abspath(path)] + ([os.path.dirname(os.path.abspath(path))] if cache else [])
+    for folder in where:
+        _probe_folder(folder, f"{command}: --out {path}")
 
 
-def _check_export(path: str | None, command: str) -> None:
-    """An --export that cannot be written is refused before the training, not after it."""
+def _probe_folder(folder: str, what: str) -> None:
+    """SystemExit naming `folder` when a file cannot be made in it, or in the nearest folder above it that
+    exists (where it would be made): without it a read-only place failed at the output lock, as a "failed"
+    PermissionError or an "error" naming the lock's hidden file. Nothing is created but a scratch file."""
+    import os
+    from sculptbot.runtime.files import probe_writable
+    there = folder
+    while not os.path.exists(there):
+        there = os.path.dirname(there)
+    if not os.path.isdir(there):
+        raise SystemExit(f"{what}: {there} is a file, not a folder")
+    try:
+        probe_writable(there)
+    except OSError as exc:
+        raise SystemExit(f"{what}: cannot write in {there} ({exc.strerror or exc})") from None
+
+
+def _check_export(path: str | None, command: str, kind: str, out: str) -> None:
+    """An --export that cannot be written, or that would replace what it must not (a file that is not
+    weights of its kind: the training data, the other model's weights, a checkpoint; the run's own
+    checkpoint), is refused before the training, not after it."""
     import os
     if path is None:
         return
@@ -114,11 +149,15 @@ def _check_export(path: str | None, command: str) -> None:
         raise SystemExit(f"{command}: --export {path} is a folder; give the weights file's path")
     if os.path.exists(folder) and not os.path.isdir(folder):
         raise SystemExit(f"{command}: --export {path}: {folder} is not a folder")
-    from sculptbot.runtime.files import make_writable_folder
-    try:   # a read-only or full place was found when the trained weights were written, after the training
-        make_writable_folder(folder)
-    except OSError as exc:
-        raise SystemExit(f"{command}: --export {path}: cannot write in {folder} ({exc.strerror or exc})") from None
+    if os.path.realpath(path) == os.path.realpath(os.path.join(out, "ckpt-last.pth")):
+        raise SystemExit(f"{command}: --export {path} is the run's own checkpoint, which a resume needs; give "
+                         "another path")
+    _probe_folder(folder, f"{command}: --export {path}")
+    from services.model.checkpoints import CheckpointError, check_export_dest
+    try:
+        check_export_dest(path, kind)
+    except CheckpointError as exc:
+        raise SystemExit(f"{command}: {exc}") from None
 
 
 def _one_line(job, command: str):
@@ -129,6 +168,8 @@ def _one_line(job, command: str):
     try:
         return job()
     except (OutputBusy, CheckpointError) as exc:
+        raise SystemExit(f"{command}: {exc}") from None
+    except (ValueError, FileNotFoundError) as exc:   # bad data, a missing file, a refused setting: exit 2 all the same
         raise SystemExit(f"{command}: {exc}") from None
     except SystemExit as exc:
         if isinstance(exc.code, str) and not exc.code.startswith(command):   # "train dynamics --ray: ..." too

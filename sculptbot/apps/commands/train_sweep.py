@@ -30,12 +30,35 @@ def sweep_configs(base, sweeps: list[str]) -> list:
             raise ValueError(f"--sweep {item!r}: values must be {kind.__name__}s") from None
         if not parsed:
             raise ValueError(f"--sweep {item!r}: no values")
+        twice = sorted({str(v) for v in parsed if parsed.count(v) > 1})
+        if twice:   # the same run twice, in one folder
+            raise ValueError(f"--sweep {item!r}: {', '.join(twice)} given twice")
+        if key in (a[0][0] for a in axes):
+            raise ValueError(f"--sweep {item!r}: {key} is swept twice; give its values in one --sweep")
         axes.append([(key, v) for v in parsed])
-    out = []
+    out, folders = [], {}
     for combo in itertools.product(*axes):
-        name = ",".join(f"{k}={v}" for k, v in combo)
+        # A value's "/" (a --tokenizer path) made folders in folders: each run's folder is one name.
+        name = ",".join(f"{k}={str(v).replace('/', '_')}" for k, v in combo)
+        if name in folders:
+            raise ValueError(f"--sweep: the runs {folders[name]} and {dict(combo)} would share the folder "
+                             f"{base.out}/{name}")
+        folders[name] = dict(combo)
         out.append(dataclasses.replace(base, **dict(combo), out=f"{base.out}/{name}"))
     return out
+
+
+def check_runs(configs: list, on_ray: bool) -> None:
+    """Refuse, before the first run trains, what a later one would stop at: a --tokenizer that is not there,
+    a device this machine lacks (on Ray the cluster's count: gpus_for)."""
+    import os
+
+    from services.model.device import device_or_exit
+    for cfg in configs:
+        if cfg.tokenizer and not os.path.isfile(cfg.tokenizer):
+            raise SystemExit(f"train dynamics: --sweep: tokenizer weights {cfg.tokenizer}: no such file")
+        if not on_ray:
+            device_or_exit(cfg.device, "train dynamics: --sweep")
 
 
 def train_one(cfg_dict: dict) -> dict:
@@ -73,6 +96,7 @@ def gpus_for(device: str, ray) -> int:
 
 def cmd_sweep(base, sweeps: list[str], ray_address: str | None) -> int:
     configs = sweep_configs(base, sweeps)
+    check_runs(configs, ray_address is not None)
     print(f"train dynamics: sweep of {len(configs)} runs under {base.out}"
           + (f" on Ray ({ray_address})" if ray_address else ""), flush=True)
     for result in run_sweep(configs, ray_address):
