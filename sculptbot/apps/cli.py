@@ -12,6 +12,8 @@ import signal
 import sys
 import threading
 
+from sculptbot.runtime.signals import detach_hung_up_terminal
+
 # command -> the module that registers it. Only the module of the command being run is imported, so a
 # `sculptbot run adder` process does not pay for torch or open3d.
 COMMANDS = {
@@ -46,6 +48,16 @@ class Terminated(KeyboardInterrupt):
 
 def _raise_terminated(signum, frame):
     raise Terminated()
+
+
+class HangUp(Terminated):
+    """SIGHUP (its terminal closed, an ssh link dropped), raised as SIGTERM is: by default it ended a command
+    on the spot (`sculpt` without its episode log, PNG or a word on where the clay was left)."""
+
+
+def _raise_hang_up(signum, frame):
+    detach_hung_up_terminal()   # the closed terminal fails every write: the command's cleanup goes on without
+    raise HangUp()
 
 
 
@@ -155,6 +167,9 @@ def main(argv: list[str] | None = None) -> int:
     bus = sys.modules.get("sculptbot.runtime.bus")
     held = bus.open_buses() if bus else set()
     previous = signal.signal(signal.SIGTERM, _raise_terminated) if on_main else None
+    # `nohup sculptbot ...` keeps SIGHUP ignored: that is what the user asked of nohup.
+    hang_up = on_main and signal.getsignal(signal.SIGHUP) is not signal.SIG_IGN
+    previous_hup = signal.signal(signal.SIGHUP, _raise_hang_up) if hang_up else None
     if on_main and hasattr(signal, "SIGUSR1"):   # `kill -USR1 PID`: every thread's stack on stderr (a hang's where)
         try:
             faulthandler.register(signal.SIGUSR1, all_threads=True, chain=False)
@@ -174,6 +189,9 @@ def main(argv: list[str] | None = None) -> int:
             pass
         return 128 + signal.SIGPIPE
     except KeyboardInterrupt as exc:
+        if isinstance(exc, HangUp):
+            print(f"sculptbot {args.command}: hung up (SIGHUP: its terminal closed)", file=sys.stderr)
+            return 128 + signal.SIGHUP
         terminated = isinstance(exc, Terminated)
         print(f"sculptbot {args.command}: {'terminated (SIGTERM)' if terminated else 'interrupted'}", file=sys.stderr)
         return 128 + (signal.SIGTERM if terminated else signal.SIGINT)
@@ -191,6 +209,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if on_main:   # main() called in-process (tests) leaves no handler behind
             signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
+        if hang_up:
+            signal.signal(signal.SIGHUP, signal.SIG_DFL if previous_hup is None else previous_hup)
         bus = sys.modules.get("sculptbot.runtime.bus")
         if bus is not None:
             bus.close_all(keep=held)

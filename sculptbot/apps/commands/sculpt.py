@@ -16,9 +16,7 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import sys
-import threading
 import time
 
 import numpy as np
@@ -30,8 +28,6 @@ from sculptbot.apps.commands.record import out_folder, output_problem
 from sculptbot.apps.arg_types import folder, grasp_budget, planning_seed
 from sculptbot.apps.episode import add_episode_args, check_episode_args
 from sculptbot.apps.progress import add_progress_arg, bar, wanted
-from sculptbot.apps.cli import Terminated
-from sculptbot.runtime.signals import detach_hung_up_terminal
 
 from sculptbot.interfaces.chamfer import CD_NAME
 from sculptbot.runtime.files import atomic_write
@@ -207,32 +203,7 @@ def _remove_stale(png: str) -> None:
         pass
 
 
-class HangUp(Terminated):
-    """SIGHUP (its terminal closed, an ssh link dropped), raised as SIGTERM is: by default it ended the command
-    on the spot, the episode's log and PNG never written and no word of where the clay was left."""
-
-
-def _hang_up(signum, frame):
-    detach_hung_up_terminal()   # the closed terminal fails every write: the episode is kept without a word
-    raise HangUp()
-
-
 def cmd_sculpt(args) -> int:
-    # On the main thread only (signal handlers live there); `nohup sculptbot sculpt` keeps SIGHUP ignored.
-    installed = (threading.current_thread() is threading.main_thread()
-                 and signal.getsignal(signal.SIGHUP) is not signal.SIG_IGN)
-    previous = signal.signal(signal.SIGHUP, _hang_up) if installed else None
-    try:
-        return _sculpt(args)
-    except HangUp:
-        print("sculptbot sculpt: hung up (SIGHUP: its terminal closed)", file=sys.stderr)
-        return 128 + signal.SIGHUP
-    finally:
-        if installed:
-            signal.signal(signal.SIGHUP, signal.SIG_DFL if previous is None else previous)
-
-
-def _sculpt(args) -> int:
     from sculptbot.apps.cell import Cell
     from sculptbot.apps.episode import run_episode, stop_hint
     from sculptbot.interfaces.shape_metrics import shape_scores
