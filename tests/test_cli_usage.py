@@ -80,6 +80,7 @@ CASES = [
     (["status", "--robot", "x/y"], "argument --robot: 'x/y': letters, digits"),
     (["status", "--connect", "bogus"], "'bogus' is not an endpoint: PROTOCOL/ADDRESS"),
     (["status", "--config", "{tmp}/none.json5"], "none.json5: no such file"),
+    (["status", "--config", "{tmp}"], ": is a folder; give a zenoh JSON5 config file"),
     (["status", "--connect", "tcp/127.0.0.1:99999"], "port in 1..65535"),
     (["router", "--listen", "tcp/127.0.0.1:0"], "a router needs a fixed port"),
     (["status", "--timeout", "-1"], "argument --timeout: must be more than 0 seconds"),

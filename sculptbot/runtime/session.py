@@ -118,6 +118,8 @@ NO_SUCH_FILE = "no such file"   # existing_file's refusal ends so: `up --dry-run
 
 
 def existing_file(text: str) -> str:
+    if os.path.isdir(text):   # said as such: "no such file" sent the user looking for a file that is there
+        raise argparse.ArgumentTypeError(f"{text}: is a folder; give a zenoh JSON5 config file")
     if not os.path.isfile(text):
         raise argparse.ArgumentTypeError(f"{text}: {NO_SUCH_FILE}")
     return text
