@@ -345,6 +345,10 @@ def test_config_refuses_a_bad_device_an_empty_ensemble_name_and_a_file_that_is_n
     garbage.write_bytes(bytes(range(256)))
     empty.write_bytes(b"")
     pointer.write_text("version https://git-lfs.github.com/spec/v1\noid sha256:00\nsize 1\n")
+    from services.model.dynamics import DEFAULT_WEIGHTS
+    dataset, cut = tmp_path / "data.npz", tmp_path / "cut.pt"
+    np.savez(dataset, states=np.zeros((2, 3)))
+    cut.write_bytes(DEFAULT_WEIGHTS.read_bytes()[:5000])
     for values, match in (({"device": "tpu"}, "device 'tpu': expected one of auto, cpu, cuda or cuda:N"),
                           ({"device": "cuda:x"}, "device 'cuda:x'"),
                           ({"weights": "dynamics_rim_w128.pt+"}, "an empty name between '[+]'"),
@@ -352,6 +356,11 @@ def test_config_refuses_a_bad_device_an_empty_ensemble_name_and_a_file_that_is_n
                           ({"weights": str(garbage)}, "not a readable weights file: its first bytes"),
                           ({"weights": str(empty)}, "not a readable weights file: empty"),
                           ({"weights": str(pointer)}, "a Git LFS pointer"),
+                          # zip archives that are no dynamics model: refused here (exit 2), not at every start
+                          ({"weights": "tokenizer_cpu.pth"}, "not a dynamics model's weights file: it holds a "
+                                                             "tokenizer"),
+                          ({"weights": str(dataset)}, r"no torch pickle in it \(a .npz dataset\?\)"),
+                          ({"weights": str(cut)}, "not a dynamics model's weights file: cut short or damaged"),
                           ({"weights": str(tmp_path / "nope.pt")}, "no such file"),
                           ({"max_batch": 20000}, "max_batch must be at most 10000"),
                           ({"max_predict_batch": 5000}, "max_predict_batch must be at most 4096")):

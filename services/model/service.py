@@ -296,6 +296,34 @@ def _check_weights_file(name: str) -> None:
         why = ("a Git LFS pointer, not the file (`git lfs pull` fetches it)" if head.startswith(LFS_POINTER)
                else "empty" if not head else "its first bytes are not a torch file's (a zip archive)")
         raise ValueError(f"model weights {path}: not a readable weights file: {why}")
+    if head.startswith(WEIGHTS_MAGIC[0]):
+        why = _zip_weights_problem(path)
+        if why:   # refused here, exit 2: at start it failed every restart, `up` restarting it for ever
+            raise ValueError(f"model weights {path}: not a dynamics model's weights file: {why}")
+
+
+# What a dynamics model's weights hold (services/model/dynamics.py save_model), by its pickle's keys.
+WEIGHTS_KEYS = (b"predictor", b"centroids", b"tokenizer_config")
+
+
+def _zip_weights_problem(path: str) -> str | None:
+    """Why the torch zip archive at `path` is not a dynamics model's weights, read from its index and its small
+    pickle alone (no tensor is loaded: `up` checks every config before it starts anything), or None."""
+    import zipfile
+    try:
+        with zipfile.ZipFile(path) as archive:
+            pickles = [n for n in archive.namelist() if n.endswith("data.pkl")]
+            if not pickles:
+                return "a zip archive with no torch pickle in it (a .npz dataset?)"
+            held = archive.read(pickles[0])
+    except (zipfile.BadZipFile, OSError, EOFError) as exc:
+        return f"cut short or damaged ({exc})"
+    if b"base_model" in held:
+        return "it holds a tokenizer (the dVAE weights `train dynamics --tokenizer` takes), not a dynamics model"
+    if b"optimizer_state" in held:
+        return "it is a training checkpoint: `sculptbot train dynamics --export FILE` makes the weights of one"
+    missing = [k.decode() for k in WEIGHTS_KEYS if k not in held]
+    return f"it holds no {', '.join(missing)}" if missing else None
 
 
 def _check_shared_tokenizer(members: list, paths: list) -> None:
