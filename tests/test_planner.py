@@ -632,7 +632,7 @@ def test_a_cell_switching_to_a_planner_the_service_refuses_fails_at_once_with_it
     from sculptbot.apps.cell import Cell
     with Cell(router) as cell:
         t0 = time.monotonic()
-        with pytest.raises(RuntimeError, match=r"the planner refused 'cemm' : planner/use 'cemm' refused"):
+        with pytest.raises(RuntimeError, match=r"the planner refused 'cemm': planner/use 'cemm' refused"):
             cell.use_planner("cemm", timeout=30)
         assert time.monotonic() - t0 < 10
         assert cell.use_planner("random", {"samples": 30}).options["samples"] == 30   # and it still switches

@@ -334,7 +334,7 @@ class Cell:
                     while not refusals.empty():
                         refused, why = refusals.get()
                         if refused in sent:
-                            raise RuntimeError(f"the planner refused {planner!r} {options or ''}: {why}")
+                            raise RuntimeError(f"the planner refused {planner!r}{f' {options}' if options else ''}: {why}")
                     time.sleep(0.05)
             now = self._latest_choice()
             raise RuntimeError(f"the planner did not switch to {planner!r} {options or ''} within {timeout:.0f} s "

@@ -195,5 +195,5 @@ def cmd_demo(args) -> int:
 def viewer_hint(recording: str, who: str) -> str:
     """How to look at a viewable recording (`record --viewable`: Foxglove's channels beside the exact ones)."""
     return (f"{who}: see it in Foxglove (Open local file: the recording; Layouts -> Import: "
-            f"services/viewer/layout.json) or Rerun (`rerun {recording}`); live: `sculptbot view --robot ROBOT`;\n"
+            f"services/viewer/layout.json) or Rerun (`rerun {recording}`); live: `sculptbot view --robot ROBOT`.\n"
             f"{who}: inspect it with `sculptbot recordings info|cat`, replay it with `sculptbot replay`")
