@@ -49,12 +49,16 @@ def make_dataset(path, trajectories=3, steps=3, seed=0):
     return path
 
 
-@pytest.fixture(scope="module")
-def files(tmp_path_factory):
-    d = tmp_path_factory.mktemp("dyn")
+def tiny_files(d) -> dict:
+    """In folder `d`: an untrained tokenizer and a small dataset, for training and loading checks."""
     torch.manual_seed(0)
     save_official(DiscreteVAE.from_preset("cpu").eval(), d / "tok.pth")
     return {"data": make_dataset(d / "data.npz"), "tok": d / "tok.pth", "dir": d}
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    return tiny_files(tmp_path_factory.mktemp("dyn"))
 
 
 # ---- dataset ---------------------------------------------------------------------------------------

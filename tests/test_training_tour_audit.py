@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from services.model import dataset as ds
-from tests.test_dynamics import make_dataset
+from tests.test_dynamics import tiny_files
 from tests.test_training_checkpoints import TINY_TOKENIZER
 
 TINY = ["--batch", "2", "--rotations", "2", "--width", "16", "--hidden", "16", "--layers", "1",
@@ -21,11 +21,7 @@ TINY = ["--batch", "2", "--rotations", "2", "--width", "16", "--hidden", "16", "
 
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
-    from services.model.dvae import DiscreteVAE, save_official
-    d = tmp_path_factory.mktemp("tour")
-    torch.manual_seed(0)
-    save_official(DiscreteVAE.from_preset("cpu").eval(), d / "tok.pth")
-    return {"data": make_dataset(d / "data.npz"), "tok": d / "tok.pth", "dir": d}
+    return tiny_files(tmp_path_factory.mktemp("tour"))
 
 
 def _main(capsys, *argv) -> tuple[int, list[str]]:

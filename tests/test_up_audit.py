@@ -101,34 +101,25 @@ def test_a_fixed_port_another_process_of_the_machine_listens_on_is_refused_befor
     never bind it, and `up` restarted it for ever. Judged on the planned command lines, as their own parsers
     read them: by address and protocol, so the same port at another address, or over UDP, is no clash."""
     port, other = free_port(), free_port()
-    clash = tmp_path / "clash.yaml"
-    clash.write_text(textwrap.dedent(f"""\
-        robot: ports{os.getpid()}
-        router: {{listen: [tcp/127.0.0.1:{port}]}}
-        services:
-          - {{kind: adder, args: [-l, "tcp/127.0.0.1:{port}"]}}
-          - {{kind: doubler, args: ["--listen=tcp/0.0.0.0:{other}"]}}
-          - {{kind: ticker, args: [--listen, "tcp/127.0.0.1:{other}"]}}
-    """))
-    out = subprocess.run(sculptbot_cmd("up", str(clash), "--dry-run"), cwd=ROOT, capture_output=True, text=True,
-                         timeout=120)
+
+    def dry_run(name: str, *args: str):
+        """`up --dry-run` of a file of a router on `port` and an adder, a doubler and a ticker given `args`."""
+        path = tmp_path / name
+        path.write_text(f"robot: ports{os.getpid()}\nrouter: {{listen: [tcp/127.0.0.1:{port}]}}\nservices:\n"
+                        + "".join(f"  - {{kind: {kind}, args: {arg}}}\n"
+                                  for kind, arg in zip(("adder", "doubler", "ticker"), args)))
+        return path, subprocess.run(sculptbot_cmd("up", str(path), "--dry-run"), cwd=ROOT, capture_output=True,
+                                    text=True, timeout=120)
+    clash, out = dry_run("clash.yaml", f'[-l, "tcp/127.0.0.1:{port}"]', f'["--listen=tcp/0.0.0.0:{other}"]',
+                         f'[--listen, "tcp/127.0.0.1:{other}"]')
     assert out.returncode == 2 and not out.stdout, out.stderr
     for said in (f"{clash}:4: service 'adder': cannot listen on tcp/127.0.0.1:{port}: {clash}:2: router listens on "
                  f"tcp/127.0.0.1:{port} on the same machine",
                  f"{clash}:6: service 'ticker': cannot listen on tcp/127.0.0.1:{other}: {clash}:5: service 'doubler' "
                  f"listens on tcp/0.0.0.0:{other}"):
         assert said in out.stderr, (said, out.stderr)
-    fine = tmp_path / "fine.yaml"
-    fine.write_text(textwrap.dedent(f"""\
-        robot: ports{os.getpid()}
-        router: {{listen: [tcp/127.0.0.1:{port}]}}
-        services:
-          - {{kind: adder, args: [-l, "udp/127.0.0.1:{port}"]}}
-          - {{kind: doubler, args: [--listen, "tcp/127.0.0.2:{port}"]}}
-          - {{kind: ticker, args: [--listen, "tcp/127.0.0.1:0"]}}
-    """))
-    out = subprocess.run(sculptbot_cmd("up", str(fine), "--dry-run"), cwd=ROOT, capture_output=True, text=True,
-                         timeout=120)
+    _, out = dry_run("fine.yaml", f'[-l, "udp/127.0.0.1:{port}"]', f'[--listen, "tcp/127.0.0.2:{port}"]',
+                     '[--listen, "tcp/127.0.0.1:0"]')
     assert out.returncode == 0 and "cannot listen" not in out.stderr, out.stderr
 
 
