@@ -104,7 +104,7 @@ def test_free_running_tolerates_a_dropped_frame_but_not_a_stall():
     h.tick(at_ns=1_100_000_000)
     assert service.health()[0] == "running"
     h.tick(at_ns=3_200_000_000)
-    assert service.health() == ("degraded", {"frames": 1, "missed": 2, "backend": "sim",
+    assert service.health() == ("degraded", {"frames": 1, "missed": 2, "backend": "sim", "lost_frame": 1,
                                              "camera": "no frames for 2.2 s",
                                              "error": "world did not render: world is busy squeezing"})
 

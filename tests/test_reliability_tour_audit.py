@@ -28,6 +28,15 @@ from tests.conftest import ROOT, free_port, sculptbot_cmd, stop
 from tests.test_launcher import service_pids, wait_for
 
 
+@pytest.fixture(autouse=True)
+def sighup_as_a_terminal_gives_it():
+    """The suite itself may run with SIGHUP ignored (`nohup make test`), which its children inherit: these
+    tests deliver SIGHUP as a closing terminal does, so they start from its default, and put it back."""
+    previous = signal.signal(signal.SIGHUP, signal.SIG_DFL)
+    yield
+    signal.signal(signal.SIGHUP, previous)
+
+
 def _hung_up_terminal() -> int:
     """The terminal side of a pty whose other side (the terminal window) has closed."""
     master, slave = os.openpty()
@@ -231,6 +240,14 @@ def test_a_capture_round_whose_frame_a_camera_lost_ends_at_its_heartbeat_not_its
             with pytest.raises(TimeoutError, match=r"\['cam1'\] lost their frame \(.*the world is restarting"):
                 cell.capture(timeout=120)
             assert time.monotonic() - t0 < 60
+            assert service.health()[1]["lost_frame"] == cell._round   # the camera says which round it lost
+            # A loss said late, of an earlier round (heartbeats are 1 s apart), does not end a later round.
+            # (camX: a name no live heartbeat writes over meanwhile.)
+            before = {"camX": ("i", 3, "", 7)}
+            cell._camera_losses["camX"] = ("i", 4, "round 7's, said late", 7)
+            assert cell._lost_frames(before, ["camX"], 8) == {}
+            cell._camera_losses["camX"] = ("i", 5, "this round's", 8)
+            assert cell._lost_frames(before, ["camX"], 8) == {"camX": "this round's"}
         finally:
             stop_camera.set()
             thread.join(10)

@@ -68,10 +68,12 @@ class Cell:
             self.bus.subscribe(camera_frames(cam), self._on_frame)
         self._clouds: dict[int, PointCloud] = {}
         self.bus.subscribe(CLAY_CLOUD, self._on_cloud)
-        # camera -> (instance, frames it has lost, why): a camera that lost this round's frame (the world not
-        # rendering, being restarted) publishes none for it, and the round would wait out its whole timeout
-        # (60 s in observe, twice in a row after a world restart) for a frame that cannot come.
-        self._camera_losses: dict[str, tuple[str, int, str]] = {}
+        # camera -> (instance, frames it has lost, why, the latest lost frame's number): a camera that lost this
+        # round's frame (the world not rendering, being restarted) publishes none for it, and the round would
+        # wait out its whole timeout (60 s in observe, twice in a row after a world restart) for a frame that
+        # cannot come. Its number tells this round's loss from an earlier round's said late (heartbeats are 1 s
+        # apart); a camera that does not say it is waited for as before.
+        self._camera_losses: dict[str, tuple[str, int, str, int | None]] = {}
         self.bus.subscribe(f"{HEARTBEAT}/**", self._on_beat, Heartbeat)
         self._trigger = self.bus.publisher(CAMERA_TRIGGER)
         self._round = int(time.time())  # capture rounds are unique across runs of the tool
@@ -120,18 +122,22 @@ class Cell:
         details = hb.details or {}
         try:   # services/camera/service.py health(): reads that gave no frame, triggers dropped as too late
             lost = int(details.get("missed", 0)) + int(details.get("dropped_triggers", 0))
+            frame = details.get("lost_frame")
+            frame = None if frame is None else int(frame)
         except (TypeError, ValueError):
             return
         with self._cv:
             # No notify: a waiting round looks each second anyway, and each look asks for the cameras' tokens.
-            self._camera_losses[hb.service] = (hb.instance, lost, str(details.get("error") or ""))
+            self._camera_losses[hb.service] = (hb.instance, lost, str(details.get("error") or ""), frame)
 
-    def _lost_frames(self, before: dict[str, tuple[str, int, str]], cameras: list[str]) -> dict[str, str]:
-        """Of `cameras`, those whose instance has lost a frame since `before` (under self._cv): camera -> why."""
+    def _lost_frames(self, before: dict, cameras: list[str], rnd: int) -> dict[str, str]:
+        """Of `cameras`, those whose instance has lost round `rnd`'s frame since `before` (under self._cv):
+        camera -> why."""
         out = {}
         for cam in cameras:
             now, then = self._camera_losses.get(cam), before.get(cam)
-            if now is not None and then is not None and now[0] == then[0] and now[1] > then[1]:
+            if (now is not None and then is not None and now[0] == then[0] and now[1] > then[1]
+                    and now[3] == rnd):
                 out[cam] = now[2] or "its heartbeat counts a frame lost"
         return out
 
@@ -200,7 +206,7 @@ class Cell:
                 gone = [c for c in missing if now[c] != instances[c]]
                 if gone:
                     raise TimeoutError(f"capture round {rnd}: {gone} restarted or went away during the round")
-                lost = self._lost_frames(losses, missing)
+                lost = self._lost_frames(losses, missing, rnd)
                 if lost:
                     whys = sorted(set(lost.values()))   # one reason, once (four cameras, one world restarting)
                     why = whys[0] if len(whys) == 1 else "; ".join(f"{c}: {w}" for c, w in sorted(lost.items()))

@@ -139,6 +139,7 @@ class CameraService(BackendService):
         self.frames = self.misses = 0
         self.failed_reads = 0  # in a row
         self.dropped = self.ignored = 0  # triggers: too old to capture / not newer than the last one
+        self.last_lost_frame: int | None = None  # the number of the latest frame lost (missed or dropped)
         self.last_round: int | None = None  # the latest trigger count taken, and who sent it
         self.last_round_source = ""
         self.last_round_ns = 0
@@ -258,7 +259,7 @@ class CameraService(BackendService):
                 else:
                     self.capture(ctx, frame, now_ns, asked)
             except Exception as exc:  # a bug here must not end the worker: counted, like a handler's failure
-                self._missed(f"capture failed: {type(exc).__name__}: {exc}")
+                self._missed(f"capture failed: {type(exc).__name__}: {exc}", frame)
                 self.log.error("camera %s: capture failed:\n%s", self.config.name, traceback.format_exc())
             finally:
                 with self._cv:
@@ -267,6 +268,7 @@ class CameraService(BackendService):
     def _drop(self, frame: int, now_ns: int, why: str) -> None:
         """A trigger whose round is over before its frame could be published: said once per stall, counted."""
         self.dropped += 1
+        self.last_lost_frame = frame
         if not self._told_dropped:
             self._told_dropped = True
             self.log.warning("camera %s: %s (until a frame comes again, further ones are only counted: "
@@ -282,7 +284,7 @@ class CameraService(BackendService):
         self.last_try_ns = max(self.last_try_ns, now)
         if not self.opened:
             if now - self.last_open_try_ns < self.config.reopen_s * 1e9 or not self._try_open(now):
-                self._missed("camera not open: " + self.open_error)
+                self._missed("camera not open: " + self.open_error, frame)
                 return False
         try:
             result = self.backend.read(frame, now)
@@ -294,14 +296,14 @@ class CameraService(BackendService):
                 self.log.error("camera %s: the %s backend's read() raised (it should return None):\n%s",
                                self.config.name, self.config.backend, traceback.format_exc())
         if result is None:
-            self._missed(self.backend.last_error or "no frame")
+            self._missed(self.backend.last_error or "no frame", frame)
             self._read_failed(now)
             return False
         self.failed_reads = 0
         problem = frame_problem(result)
         if problem:   # the device delivers, so not a failed read (reopening would give the same): a lost frame
             self._missed(f"the {self.config.backend} backend gave a frame that cannot be used: {problem}; not "
-                         f"published")
+                         f"published", frame)
             return False
         late = None if asked is None else time.monotonic() - asked
         if late is not None and late > self.config.timeout_s:
@@ -335,8 +337,9 @@ class CameraService(BackendService):
         self.open_error = f"closed after {self.config.reopen_after} reads without a frame ({why}); reopening"
         self.last_open_try_ns = now_ns - int(self.config.reopen_s * 1e9)  # the next capture tries at once
 
-    def _missed(self, why: str) -> None:
+    def _missed(self, why: str, frame: int | None = None) -> None:
         self.misses += 1
+        self.last_lost_frame = frame
         if not self.last_failed:
             self.log.warning("camera %s: %s", self.config.name, why)
         self.last_failed, self.last_reason = True, why
@@ -358,6 +361,8 @@ class CameraService(BackendService):
         details = {"frames": self.frames, "missed": self.misses, "backend": self.config.backend}
         if self.dropped:
             details["dropped_triggers"] = self.dropped
+        if self.last_lost_frame is not None:   # which round it was: a cell waiting for it stops waiting
+            details["lost_frame"] = self.last_lost_frame
         if self.ignored:
             details["ignored_triggers"] = self.ignored
         if not self.opened and not self.was_open:
