@@ -369,3 +369,7 @@ def test_config_refuses_a_bad_device_an_empty_ensemble_name_and_a_file_that_is_n
     for device in ("auto", "cpu", "cuda", "cuda:1"):   # the form only: no torch import, no GPU asked for
         assert ModelService.check_config({"device": device}).device == device
     ModelService.check_config({"weights": "dynamics_rim_w128.pt+dynamics_squeeze_w128.pt"})
+    import torch   # the keys are read, not searched for: a path in its meta naming them is no tokenizer
+    named = torch.load(DEFAULT_WEIGHTS, map_location="cpu", weights_only=False)
+    torch.save({**named, "meta": {"tokenizer_path": "/runs/base_model/optimizer_state/tok.pth"}}, tmp_path / "m.pt")
+    ModelService.check_config({"weights": str(tmp_path / "m.pt")})

@@ -22,6 +22,7 @@ paper's ranges, a state under 64 points, an unknown resolution) is refused with 
 from __future__ import annotations
 
 import functools
+import pickle
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -302,27 +303,57 @@ def _check_weights_file(name: str) -> None:
             raise ValueError(f"model weights {path}: not a dynamics model's weights file: {why}")
 
 
-# What a dynamics model's weights hold (services/model/dynamics.py save_model), by its pickle's keys.
-WEIGHTS_KEYS = (b"predictor", b"centroids", b"tokenizer_config")
+# What a dynamics model's weights hold (services/model/dynamics.py save_model): its top-level keys.
+WEIGHTS_KEYS = ("predictor", "centroids", "tokenizer_config")
+
+
+class _Shell(dict):
+    """Stands for every class a pickle names, so that its top level's keys are read and nothing is built (no
+    tensor, no code of the file's run)."""
+
+    def __init__(self, *args, **kwargs):
+        pass
+
+    def __setstate__(self, state):
+        pass
+
+    def append(self, item):
+        pass
+
+    def extend(self, items):
+        pass
+
+
+class _KeysOnly(pickle.Unpickler):
+    def find_class(self, module, name):
+        return _Shell
+
+    def persistent_load(self, pid):   # a tensor's storage, in the archive beside the pickle: not read
+        return None
 
 
 def _zip_weights_problem(path: str) -> str | None:
-    """Why the torch zip archive at `path` is not a dynamics model's weights, read from its index and its small
-    pickle alone (no tensor is loaded: `up` checks every config before it starts anything), or None."""
+    """Why the torch zip archive at `path` is not a dynamics model's weights, from its index and the keys of
+    its pickle's top level alone (no tensor is loaded: `up` checks every config before it starts anything),
+    or None."""
+    import io
     import zipfile
     try:
         with zipfile.ZipFile(path) as archive:
             pickles = [n for n in archive.namelist() if n.endswith("data.pkl")]
             if not pickles:
                 return "a zip archive with no torch pickle in it (a .npz dataset?)"
-            held = archive.read(pickles[0])
+            top = _KeysOnly(io.BytesIO(archive.read(pickles[0]))).load()
     except (zipfile.BadZipFile, OSError, EOFError) as exc:
         return f"cut short or damaged ({exc})"
-    if b"base_model" in held:
+    except Exception as exc:   # a pickle that does not read: as good as damaged
+        return f"its pickle does not read ({type(exc).__name__}: {exc})"
+    keys = set(top) if isinstance(top, dict) else set()
+    if "base_model" in keys:
         return "it holds a tokenizer (the dVAE weights `train dynamics --tokenizer` takes), not a dynamics model"
-    if b"optimizer_state" in held:
+    if "optimizer_state" in keys or "optimizer" in keys:
         return "it is a training checkpoint: `sculptbot train dynamics --export FILE` makes the weights of one"
-    missing = [k.decode() for k in WEIGHTS_KEYS if k not in held]
+    missing = [k for k in WEIGHTS_KEYS if k not in keys]
     return f"it holds no {', '.join(missing)}" if missing else None
 
 
