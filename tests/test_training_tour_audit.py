@@ -50,11 +50,10 @@ def test_datasets_of_the_wrong_shapes_are_refused_naming_the_array(files, tmp_pa
     """Clouds of 10 points trained until the kNN failed ("selected index k out of range", exit 1); float or
     (T, 1) trajectory ids were cut or mis-split without a word; a scalar array was a TypeError."""
     arrays = dict(np.load(files["data"]))
-    cases = {"few": {"states": arrays["states"][:, :10]},
-             "float_ids": {"trajectory": arrays["trajectory"] + 0.5},
+    cases = {"float_ids": {"trajectory": arrays["trajectory"] + 0.5},
              "column_ids": {"trajectory": arrays["trajectory"].reshape(-1, 1)},
              "scalar": {"step": np.int32(0)}}
-    said = {"few": "states holds clouds of 10 points, fewer than the 512", "float_ids": "trajectory must be (T,) integers",
+    said = {"float_ids": "trajectory must be (T,) integers",
             "column_ids": "trajectory must be (T,) integers, got int64 of shape (9, 1)",
             "scalar": "step must hold one entry per transition"}
     for name, change in cases.items():
@@ -63,6 +62,12 @@ def test_datasets_of_the_wrong_shapes_are_refused_naming_the_array(files, tmp_pa
         with pytest.raises(ValueError, match=rf"{name}.npz: " + said[name].replace("(", r"\(").replace(")", r"\)")):
             ds.load(path)
     assert len(ds.load(files["data"])) == 9   # the good one still loads
+    # Clouds of 10 points load (evaluation takes clouds from 64 points), and the training refuses them.
+    few = tmp_path / "few.npz"
+    np.savez(few, **{**arrays, "states": arrays["states"][:, :10], "next_states": arrays["next_states"][:, :10]})
+    from services.model.train_dynamics import TrainConfig, check_data_fits
+    with pytest.raises(ValueError, match="its clouds have 10 points, fewer than the 512 the training draws"):
+        check_data_fits(TrainConfig(data=str(few), batch=2), ds.load(few))
 
 
 def test_out_of_range_flags_are_named_with_the_command_before_any_work(files, tmp_path, capsys):
@@ -158,6 +163,8 @@ def test_a_sweep_checks_every_run_before_the_first_trains(files, tmp_path, capsy
     _refused(capsys, _dyn(files, out, "--sweep", f"tokenizer={files['tok']},{tmp_path / 'gone.pth'}"),
              "train dynamics", f"tokenizer weights {tmp_path / 'gone.pth'}: no such file")
     _refused(capsys, _dyn(files, out, "--sweep", "lr=1e-3,-1"), "train dynamics", "lr must be more than 0")
+    _refused(capsys, _dyn(files, out, "--sweep", "batch=2,50"), "train dynamics",   # the second run's, up front
+             "batch=50: --batch 50 is more than the 12 training samples")
     assert not any(p.is_dir() for p in out.glob("*")) if out.exists() else True
     code, _ = _main(capsys, *_dyn(files, out, "--sweep", f"tokenizer={files['tok']}"))
     assert code == 0

@@ -52,7 +52,6 @@ class GraspData:
 
 
 MAX_COORDINATE_M = 5.0   # a cloud point further than this from the robot's base is not on its stage
-MIN_CLOUD_POINTS = 512   # the training's whole-cloud loss draws 512 points of each next state (train_dynamics.py)
 
 
 def _why(exc: BaseException) -> str:
@@ -141,10 +140,6 @@ def load(path: str | Path) -> GraspData:
             raise ValueError(f"{path}: {k} must be (T, N, 3), got {arrays[k].shape}")
     if arrays["actions"].ndim != 2 or arrays["actions"].shape[1] != 5:
         raise ValueError(f"{path}: actions must be (T, 5), got {arrays['actions'].shape}")
-    for k in ("states", "next_states"):   # fewer failed deep in the training ("selected index k out of range")
-        if arrays[k].shape[1] < MIN_CLOUD_POINTS:
-            raise ValueError(f"{path}: {k} holds clouds of {arrays[k].shape[1]} points, fewer than the "
-                             f"{MIN_CLOUD_POINTS} the model needs (fusion's clouds have 2048)")
     for k in ("trajectory", "step"):   # ids: a float id was cut to an integer, a (T, 1) one mis-split
         if k in arrays and (arrays[k].ndim != 1 or not np.issubdtype(arrays[k].dtype, np.integer)):
             raise ValueError(f"{path}: {k} must be (T,) integers, got {arrays[k].dtype} of shape {arrays[k].shape}")

@@ -293,10 +293,17 @@ def train(cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -
         return _train(cfg, device, data, ckpt_path, tok_path, tokenizer, tok_sha, progress, stop_at)
 
 
+MIN_CLOUD_POINTS = 512   # the whole-cloud loss draws this many points of each next state (_train)
+
+
 def check_data_fits(cfg: TrainConfig, data: ds.GraspData) -> None:
     """A ValueError naming the flag when the data cannot give what the settings ask: more --trajectories than
     it holds (it trained on fewer without a word), or a --batch over its training samples (transitions x
     rotations; a batch of 1000 drawn from 80 took minutes a step, each sample many times over)."""
+    points = data.states.shape[1]
+    if points < MIN_CLOUD_POINTS:   # fewer failed deep in the training ("selected index k out of range")
+        raise ValueError(f"{cfg.data}: its clouds have {points} points, fewer than the {MIN_CLOUD_POINTS} the "
+                         f"training draws of each (fusion's clouds have 2048)")
     ids = np.unique(data.trajectory)
     if cfg.trajectories > len(ids):
         raise ValueError(f"--trajectories {cfg.trajectories}: {cfg.data} holds {len(ids)} trajectories")

@@ -170,6 +170,9 @@ def _one_line(job, command: str):
     except (OutputBusy, CheckpointError) as exc:
         raise SystemExit(f"{command}: {exc}") from None
     except (ValueError, FileNotFoundError) as exc:   # bad data, a missing file, a refused setting: exit 2 all the same
+        import logging
+        if logging.getLogger().isEnabledFor(logging.DEBUG):   # `--log-level DEBUG` shows where, as cli.main does
+            raise
         raise SystemExit(f"{command}: {exc}") from None
     except SystemExit as exc:
         if isinstance(exc.code, str) and not exc.code.startswith(command):   # "train dynamics --ray: ..." too

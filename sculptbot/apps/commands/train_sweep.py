@@ -50,15 +50,25 @@ def sweep_configs(base, sweeps: list[str]) -> list:
 
 def check_runs(configs: list, on_ray: bool) -> None:
     """Refuse, before the first run trains, what a later one would stop at: a --tokenizer that is not there,
-    a device this machine lacks (on Ray the cluster's count: gpus_for)."""
+    a device this machine lacks (on Ray the cluster's count: gpus_for), data that cannot give a run's --batch
+    or --trajectories (check_data_fits)."""
     import os
 
+    from services.model import dataset as ds
     from services.model.device import device_or_exit
+    from services.model.train_dynamics import check_data_fits
+    data = {}
     for cfg in configs:
         if cfg.tokenizer and not os.path.isfile(cfg.tokenizer):
             raise SystemExit(f"train dynamics: --sweep: tokenizer weights {cfg.tokenizer}: no such file")
         if not on_ray:
             device_or_exit(cfg.device, "train dynamics: --sweep")
+        try:
+            if cfg.data not in data:
+                data[cfg.data] = ds.load(cfg.data)
+            check_data_fits(cfg, data[cfg.data])
+        except (ValueError, FileNotFoundError) as exc:
+            raise SystemExit(f"train dynamics: --sweep: {cfg.out}: {exc}") from None
 
 
 def train_one(cfg_dict: dict) -> dict:
