@@ -139,6 +139,23 @@ def test_no_router_at_connect_is_said_without_zenohs_source_paths():
     assert ".rs:" not in line and "is `sculptbot up` or `sculptbot router` running" in line, line
 
 
+def test_shared_memory_a_file_size_limit_refuses_is_named_with_the_way_round():
+    """zenoh's shared-memory segment is a file: under `ulimit -f` every command that opens the bus failed with
+    "Unable to create POSIX shm segment: OS error 27", naming neither the cause nor --no-shm."""
+    import resource
+
+    def limited():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (1024, 1024))
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)   # the write fails (EFBIG) instead of killing the process
+    out = subprocess.run(sculptbot_cmd("status", "--timeout", "1"), capture_output=True, text=True, timeout=60,
+                         preexec_fn=limited)
+    assert out.returncode == 1 and "Unable to create POSIX shm segment" in out.stderr and "a file-size limit, `ulimit -f`, or a full /dev/shm?): --no-shm runs without it" \
+        in out.stderr, out.stderr
+    out = subprocess.run(sculptbot_cmd("status", "--timeout", "1", "--no-shm"), capture_output=True, text=True,
+                         timeout=60, preexec_fn=limited)
+    assert "shm" not in out.stderr, out.stderr
+
+
 def test_query_to_an_empty_namespace_fails_fast_naming_it(router):
     t0 = time.monotonic()
     nobody = dataclasses.replace(router, robot="nobody")

@@ -258,7 +258,13 @@ def open_session(cfg: BusConfig) -> zenoh.Session:
     except SessionOpenError:
         raise
     except Exception as exc:   # zenoh's ZError: say which session could not open, on which endpoints
-        raise SessionOpenError(f"{zenoh_reason(exc)} [{describe(cfg)}]") from None
+        reason = zenoh_reason(exc)
+        if "shm" in reason.lower() and cfg.shared_memory is not False:
+            # Its segment is a file in /dev/shm: a file-size limit (`ulimit -f`) or a full /dev/shm refuses it
+            # ("Unable to create POSIX shm segment: OS error 27"), naming neither the cause nor the way round.
+            reason += ("; zenoh's shared memory could not be set up (a file-size limit, `ulimit -f`, or a full "
+                       "/dev/shm?): --no-shm runs without it")
+        raise SessionOpenError(f"{reason} [{describe(cfg)}]") from None
 
 
 TLS_PROBE_AFTER_S = 2.0   # a session a router accepts opens well within it
