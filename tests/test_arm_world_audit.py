@@ -21,6 +21,7 @@ from sculptbot.runtime.bus import Bus, QueryError
 from sculptbot.runtime.custodian import Custodian
 from sculptbot.runtime.messages import decode, encode
 from sculptbot.runtime.service import Harness, Pending
+from services.arm.backend import quat_to_yaw_deg
 from services.arm.service import ArmService
 from services.world.robot import SimRobot
 from tests.conftest import ROOT, start, stop, wait_until
@@ -316,7 +317,10 @@ def _leave_the_hand_low(sim) -> None:
     try:
         assert low.wait_connected(60), low.health()
         with low._lock:   # where a killed instance may leave the hand: low in the clay, over the stage
-            low.backend.move_cartesian([0.6, 0.0, SAFE_Z], 0.0, None)
+            # At the yaw it has: a turn as well (from the last test's -90 degrees) outlasted the settle time
+            # under load, "fingertips stopped 0.7 mm / 4.7 deg from the target".
+            yaw = quat_to_yaw_deg(low.backend.tcp_pose()[1])
+            low.backend.move_cartesian([0.6, 0.0, SAFE_Z], yaw, None)
             low.backend.gripper_move(low.config.open_width, None)
             low.backend.move_vertical(0.24, None)
     finally:
