@@ -33,6 +33,7 @@ from sculptbot.runtime import config_types
 from sculptbot.runtime.service import Queryable, Refused, Service
 from sculptbot.interfaces.topics import MODEL_PREDICT, MODEL_SCORE
 from sculptbot.interfaces.action import out_of_range, turn_actions, turn_points
+from services.model.checkpoints import WEIGHTS_KEYS   # each kind's top-level keys, as --export checks them
 from sculptbot.interfaces.cloud import checked_cloud
 from sculptbot.interfaces.model import SCORE_RESOLUTIONS
 
@@ -303,10 +304,6 @@ def _check_weights_file(name: str) -> None:
             raise ValueError(f"model weights {path}: not a dynamics model's weights file: {why}")
 
 
-# What a dynamics model's weights hold (services/model/dynamics.py save_model): its top-level keys.
-WEIGHTS_KEYS = ("predictor", "centroids", "tokenizer_config")
-
-
 class _Shell(dict):
     """Stands for every class a pickle names, so that its top level's keys are read and nothing is built (no
     tensor, no code of the file's run)."""
@@ -349,11 +346,11 @@ def _zip_weights_problem(path: str) -> str | None:
     except Exception as exc:   # a pickle that does not read: as good as damaged
         return f"its pickle does not read ({type(exc).__name__}: {exc})"
     keys = set(top) if isinstance(top, dict) else set()
-    if "base_model" in keys:
+    if keys.issuperset(WEIGHTS_KEYS["tokenizer"]):
         return "it holds a tokenizer (the dVAE weights `train dynamics --tokenizer` takes), not a dynamics model"
     if "optimizer_state" in keys or "optimizer" in keys:
         return "it is a training checkpoint: `sculptbot train dynamics --export FILE` makes the weights of one"
-    missing = [k for k in WEIGHTS_KEYS if k not in keys]
+    missing = [k for k in WEIGHTS_KEYS["dynamics"] if k not in keys]
     return f"it holds no {', '.join(missing)}" if missing else None
 
 
